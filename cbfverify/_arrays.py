@@ -43,6 +43,15 @@ def broadcast_vectors(*, check_finite: bool = True, **named: Any) -> tuple[tuple
     which moves an O(N) pass over the inputs out of the hot path.
     """
     arrays = [as_vectors(k, v, check_finite=check_finite) for k, v in named.items()]
+    shape = arrays[0].shape
+    if all(a.shape == shape and a.flags.c_contiguous for a in arrays):
+        # Fast path, the common case of same-shape contiguous batches: the general
+        # path below returns the same read-only views, at ~15 us more per call
+        # (np.broadcast_shapes and np.broadcast_to), which is 15 ns/state at N = 1000.
+        flat = [a.reshape(-1, 2) for a in arrays]
+        for a in flat:
+            a.setflags(write=False)
+        return shape[:-1], flat
     try:
         lead = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
     except ValueError as err:

@@ -900,13 +900,18 @@ def _prepare(selected: Sequence[Method], cfg: BenchConfig, states: BenchStates
     for m, pilot, _, _ in ready:
         if pilot is None:
             continue
-        t0 = time.perf_counter()
+        # One untimed call first: a first call pays one-off costs (numba compiling a
+        # caller, OSQP's first factorisation, caches) that made the estimate ~3x high.
         if m.kind == "scalar":
             k = min(5, len(states))
+            pilot(*states.args[0])
+            t0 = time.perf_counter()
             for i in range(k):
                 pilot(*states.args[i])
             estimate += max((time.perf_counter() - t0) / k * (cfg.calls + cfg.warmup), cfg.min_seconds)
         else:
+            pilot(states.p, states.v, states.u_nom)
+            t0 = time.perf_counter()
             pilot(states.p, states.v, states.u_nom)
             estimate += (time.perf_counter() - t0) * (cfg.batches + 3)
     return ready, estimate

@@ -6,13 +6,16 @@ import numpy as np
 import pytest
 
 from cbfverify import codegen, formulas, safety_filter
-from cbfverify.errors import SolverError
+from cbfverify.errors import InvalidArgument, NonFiniteInput, SolverError
 from cbfverify.params import FilterParams
 from cbfverify.sampling import sample_all
 
 pytestmark = pytest.mark.skipif(codegen.find_compiler() is None, reason="no C compiler")
 
 OTHER = FilterParams(lam=0.7, u_max=1.5, obstacle_center=(0.3, -0.2), obstacle_radius=1.3, eps=1e-8)
+# Extreme parameters switch on the kernel's underflow tests (_kernels.needs_strict), which
+# the generated flag mirrors term for term.
+STRICT = FilterParams(u_max=1e-300)
 
 
 @pytest.fixture(scope="module")
@@ -24,9 +27,20 @@ def _bits(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a).view(np.int64)
 
 
-@pytest.mark.parametrize("params", [FilterParams(), OTHER], ids=["table-I", "other"])
-def test_c_equals_reference_bitwise_on_every_stratum(cache, params, rng):
-    cf = codegen.c_filter(params, directory=cache)
+def _runnable() -> tuple[str, ...]:
+    return codegen.c_filter().runnable if codegen.find_compiler() else ()
+
+
+RUNNABLE = _runnable()
+
+
+@pytest.mark.parametrize("variant", RUNNABLE)
+@pytest.mark.parametrize("params", [FilterParams(), OTHER, STRICT], ids=["table-I", "other", "strict"])
+def test_c_equals_reference_bitwise_on_every_stratum(cache, params, variant, rng):
+    # Every batch loop this CPU can run (the baseline one everywhere; AVX2 and
+    # AVX-512 ones where supported) gives the reference's bits.
+    cf = codegen.c_filter(params, directory=cache, variant=variant)
+    assert cf.variant == variant
     for name, b in sample_all(400, rng, params).items():
         ref = safety_filter(b.p, b.v, b.u_nom, params)
         got = cf(b.p, b.v, b.u_nom)
@@ -114,3 +128,72 @@ def test_signed_zeros_match_bitwise(cache, rng):
     base[rng.random((512, 6)) < 0.2] = 0.0
     p, v, u = base[:, 0:2], base[:, 2:4], base[:, 4:6]
     assert np.array_equal(_bits(safety_filter(p, v, u, params)), _bits(cf(p, v, u)))
+
+
+CHUNK = codegen._CHUNK
+
+
+@pytest.mark.parametrize("variant", RUNNABLE)
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 5, 9, CHUNK - 1, CHUNK, CHUNK + 1, 3 * CHUNK + 5])
+def test_batch_lengths_and_chunk_edges(cache, rng, n, variant):
+    # The C loop runs in chunks of _CHUNK states, vectorised two at a time: every
+    # remainder, and a flagged (out-of-range) state on each side of a chunk
+    # boundary, must give the reference's bits and flags.
+    params = FilterParams()
+    cf = codegen.c_filter(params, directory=cache, variant=variant)
+    p = rng.uniform(-4, 4, (n, 2))
+    v = rng.uniform(-2, 2, (n, 2))
+    u = rng.uniform(-5, 5, (n, 2))
+    huge = [i for i in (0, CHUNK - 1, CHUNK, n - 1) if 0 <= i < n]
+    p[huge] = 1e200  # squares overflow: the kernel's flag, so the 256-bit fallback
+    out = np.empty_like(p)
+    flags = np.zeros(n, dtype=np.bool_)
+    count = cf.raw(p, v, u, out, flags)
+    assert count == len(set(huge)) == int(flags.sum())
+    assert sorted(np.flatnonzero(flags)) == sorted(set(huge))
+    assert np.array_equal(_bits(cf(p, v, u)), _bits(safety_filter(p, v, u, params)))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("arg", [0, 1, 2])
+def test_non_finite_input_is_rejected(cache, rng, bad, arg):
+    cf = codegen.c_filter(directory=cache)
+    xs = [rng.uniform(-3, 3, (300, 2)) for _ in range(3)]
+    xs[arg][257, arg % 2] = bad
+    with pytest.raises(NonFiniteInput, match=("p", "v", "u_nom")[arg]):
+        cf(*xs)
+    with pytest.raises(NonFiniteInput):
+        safety_filter(*xs)
+
+
+def test_default_variant_is_the_last_runnable_and_unknown_ones_are_refused(cache):
+    cf = codegen.c_filter(directory=cache)
+    assert cf.runnable[0] == "baseline" and cf.variant == cf.runnable[-1]
+    assert set(cf.runnable) <= set(codegen.VARIANTS)
+    with pytest.raises(InvalidArgument, match="variant must be one of"):
+        codegen.c_filter(directory=cache, variant="sse9")
+
+
+def test_every_variant_is_in_the_source():
+    src = codegen.c_source()
+    for symbol in ("cbfverify_filter_batch(", "cbfverify_filter_batch_avx2(", "cbfverify_filter_batch_avx512(",
+                   "cbfverify_cpu_supports("):
+        assert symbol in src
+
+
+def test_codegen_row_confirms_every_variant_and_refutes_a_broken_filter(monkeypatch, tmp_path):
+    from cbfverify.checks import latency
+    from cbfverify.verify import CheckContext
+
+    ctx = CheckContext(seed=1, quick=True)
+    good = latency._codegen_claim(ctx)
+    assert good.verdict == "confirmed"
+    assert set(good.details["per_variant_mismatches"]) == set(RUNNABLE)
+    real = codegen.c_filter
+    # The same row on a filter generated with the sign of (12)'s lambda^2 term flipped.
+    monkeypatch.setattr(codegen, "c_filter", lambda params=None, **kw: real(params, ecbf=_broken_ecbf,
+                                                                             directory=tmp_path, **kw))
+    bad = latency._codegen_claim(ctx)
+    assert bad.verdict == "refuted" and bad.counterexample is not None
+    assert bad.counterexample["variant"] in RUNNABLE
+    assert bad.recheck is not None and bad.recheck(bad)

@@ -118,20 +118,44 @@ def check_latency(ctx: CheckContext) -> list[Claim]:
     claims.append(latency_claim(bench.run_bench(cfg, progress=ctx.progress)))
     if have_cc:
         try:
-            cf = codegen.c_filter(ctx.params)
+            claims.append(_codegen_claim(ctx))
         except codegen.CompilerUnavailable:
-            return claims
-        per = 300 if ctx.quick else 2000
-        cmp = codegen.compare_with_reference(cf, ctx.rng("codegen-c"), per_stratum=per)
-        claims.append(Claim(
-            id="codegen-c-equals-reference",
-            statement="the casadi-generated C filter (cbfverify.codegen) equals safety_filter bit for bit",
-            verdict="confirmed" if cmp.equal else "refuted",
-            method=f"bitwise comparison on sample_all ({per} states per stratum), {' '.join(codegen.CFLAGS)}",
-            states_checked=cmp.states, subject="toolkit",
-            evidence="bitwise equal on every state" if cmp.equal else
-            f"{cmp.mismatches} of {cmp.states} states differ (max |diff| {cmp.max_abs_diff:.3g})",
-            counterexample=cmp.first, details={"per_stratum_mismatches": cmp.per_stratum, "library": cf.library.name},
-            recheck=_rechecker(cmp, cf),
-        ))
+            pass  # a compiler that is found but cannot run: closed-form-c already says so
     return claims
+
+
+def _codegen_claim(ctx: CheckContext) -> Claim:
+    """``codegen-c-equals-reference``: every batch loop this CPU runs equals safety_filter bit for bit."""
+    per = 300 if ctx.quick else 2000
+    first = codegen.c_filter(ctx.params)
+    states, mismatches = 0, 0
+    per_variant: dict[str, dict[str, int]] = {}
+    failed: tuple[codegen.Comparison, codegen.CFilter] | None = None
+    last: tuple[codegen.Comparison, codegen.CFilter] | None = None
+    for variant in first.runnable:
+        cf = first if variant == first.variant else codegen.c_filter(ctx.params, variant=variant)
+        cmp = codegen.compare_with_reference(cf, ctx.rng(f"codegen-c-{variant}"), per_stratum=per)
+        states += cmp.states
+        mismatches += cmp.mismatches
+        per_variant[variant] = cmp.per_stratum
+        last = (cmp, cf)
+        if failed is None and not cmp.equal:
+            failed = (cmp, cf)
+    variants = ", ".join(first.runnable)
+    shown = failed or last  # the comparison whose first mismatch (if any) the row carries
+    assert shown is not None  # runnable always holds the baseline loop
+    return Claim(
+        id="codegen-c-equals-reference",
+        statement="the casadi-generated C filter (cbfverify.codegen) equals safety_filter bit for bit",
+        verdict="confirmed" if failed is None else "refuted",
+        method=f"bitwise comparison on sample_all ({per} states per stratum) for each batch loop this CPU runs "
+               f"({variants}), {' '.join(codegen.CFLAGS)}",
+        states_checked=states, subject="toolkit",
+        evidence=f"bitwise equal on every state, loops {variants}" if failed is None else
+        f"{mismatches} of {states} states differ (first in the {failed[1].variant} loop, "
+        f"max |diff| {failed[0].max_abs_diff:.3g})",
+        counterexample=None if failed is None else {**(failed[0].first or {}), "variant": failed[1].variant},
+        details={"per_variant_mismatches": per_variant, "default_variant": first.variant,
+                 "library": first.library.name},
+        recheck=_rechecker(*shown),
+    )
