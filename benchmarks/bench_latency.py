@@ -13,7 +13,7 @@ minimum is the least noisy estimate on a shared machine), for
 
 Usage::
 
-    python benchmarks/bench_latency.py [--repeat 7] [--json out.json]
+    python benchmarks/bench_latency.py [--repeat 15] [--json out.json]
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ def vectorized_loops(prm: FilterParams) -> int | None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", metavar="PATH")
     args = ap.parse_args()

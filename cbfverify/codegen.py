@@ -153,10 +153,10 @@ _CALL = """
       arg[0] = pi; arg[1] = vi; arg[2] = ui;
       res[0] = oi; res[1] = bad + i;"""
 _FLAGS = """
-    /* The flag is 0.0 or 1.0 (a sum of 0/1 indicators). Test the whole chunk with an
-       integer OR of the bit patterns, sign masked (nonzero iff some bad[i] != 0.0,
-       NaN included), which vectorises, and narrow to bytes one by one only in a
-       chunk with a flagged state: GCC does not vectorise that narrowing loop. */
+    /* The flag is a sum of 0/1 indicators: +0.0 when no test fired. Test the whole
+       chunk with an integer OR of the bit patterns, sign masked (nonzero iff some
+       bad[i] != 0.0, NaN included), which vectorises, and narrow to bytes one by one
+       only in a chunk with a flagged state: GCC does not vectorise that narrowing loop. */
     any = 0;
     for (i = 0; i < m; ++i) {
       unsigned long long bits;
@@ -511,6 +511,8 @@ def c_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
         If code generation or compilation fails, or the library cannot be loaded.
     """
     prm = FilterParams() if params is None else params
+    if variant is not None and variant not in VARIANTS:
+        raise InvalidArgument(f"variant must be one of {', '.join(VARIANTS)} or None, got {variant!r}")
     compiler = find_compiler()
     if compiler is None:
         raise CompilerUnavailable("no C compiler found ($CC, cc, gcc, clang): closed-form-c is unavailable")
@@ -532,29 +534,37 @@ def c_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
     runnable = tuple(name for k, name in enumerate(VARIANTS) if supports(k))
     if variant is None:
         variant = runnable[-1]
-    elif variant not in VARIANTS:
-        raise InvalidArgument(f"variant must be one of {', '.join(VARIANTS)} or None, got {variant!r}")
     elif variant not in runnable:
         raise InvalidArgument(f"this CPU cannot run the {variant} loop (it runs: {', '.join(runnable)})")
-    fn = getattr(dll, _SYMBOLS[variant])
-    fn.restype = ctypes.c_longlong
-    fn.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_longlong]
-    return CFilter(prm, lib, key, compiled, source, variant, runnable, _caller(fn))
+    return CFilter(prm, lib, key, compiled, source, variant, runnable, _caller(lib, variant))
 
 
-def _caller(fn: Any) -> Any:
-    """A numba function that calls the C loop ``fn`` on five arrays (compiled on first call).
+# (library path, variant) -> (the ctypes library, its function, the numba caller). The
+# library and function are kept so that the address compiled into the caller stays
+# valid; each numba caller is compiled once per process, not once per c_filter call.
+_CALLERS: dict[tuple[str, str], tuple[Any, Any, Any]] = {}
+
+
+def _caller(lib: Path, variant: str) -> Any:
+    """A numba function that calls the C loop ``variant`` of ``lib`` on five arrays (compiled on first call).
 
     Calling through ctypes from Python costs ~6 us per call (each ``ndarray.ctypes``
     pointer alone ~1 us), as much as 1000 states of the loop; numba calls a ctypes
     function directly from compiled code, in ~0.5 us. Not cached on disk: the
     function's address is compiled in, and differs between processes.
     """
+    key = (str(lib), variant)
+    if key not in _CALLERS:
+        dll = ctypes.CDLL(str(lib))
+        fn = getattr(dll, _SYMBOLS[variant])
+        fn.restype = ctypes.c_longlong
+        fn.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_longlong]
 
-    def call(p: Any, v: Any, u: Any, out: Any, flags: Any) -> Any:  # pragma: no cover - compiled by numba
-        return fn(p.ctypes.data, v.ctypes.data, u.ctypes.data, out.ctypes.data, flags.ctypes.data, p.shape[0])
+        def call(p: Any, v: Any, u: Any, out: Any, flags: Any) -> Any:  # pragma: no cover - compiled by numba
+            return fn(p.ctypes.data, v.ctypes.data, u.ctypes.data, out.ctypes.data, flags.ctypes.data, p.shape[0])
 
-    return numba.njit(cache=False)(call)
+        _CALLERS[key] = (dll, fn, numba.njit(cache=False)(call))
+    return _CALLERS[key][2]
 
 
 @dataclass(frozen=True, slots=True)
