@@ -146,6 +146,17 @@ _CHUNK = 256
 VARIANTS: tuple[str, ...] = ("baseline", "avx2", "avx512")
 _SYMBOLS = {"baseline": "cbfverify_filter_batch", "avx2": "cbfverify_filter_batch_avx2",
             "avx512": "cbfverify_filter_batch_avx512"}
+# The start of both loops: work arrays, the flag buffer, and the head of the chunk loop.
+_BEGIN = """
+  casadi_real w[{sz_w} + 1];
+  casadi_int iw[{sz_iw} + 1];
+  casadi_real bad[{chunk}];
+  long long i0, i, m, count = 0;
+  unsigned long long any;
+  for (i0 = 0; i0 < n; i0 += {chunk}) {
+    const double *pc = p + 2 * i0, *vc = v + 2 * i0, *uc = u + 2 * i0;
+    double* oc = out + 2 * i0;
+    m = n - i0 < {chunk} ? n - i0 : {chunk};"""
 _CALL = """
       casadi_real pi[2], vi[2], ui[2], oi[2];
       const casadi_real* arg[3];
@@ -177,16 +188,7 @@ _BATCH_LOOP = """
                  double* restrict out, unsigned char* restrict flags, long long n
 
 /* Rows read in place (the baseline: SSE2 on x86-64). */
-static inline __attribute__((always_inline)) long long cbf_batch_rows(CBF_ARGS) {
-  casadi_real w[{sz_w} + 1];
-  casadi_int iw[{sz_iw} + 1];
-  casadi_real bad[{chunk}];
-  long long i0, i, m, count = 0;
-  unsigned long long any;
-  for (i0 = 0; i0 < n; i0 += {chunk}) {
-    const double *pc = p + 2 * i0, *vc = v + 2 * i0, *uc = u + 2 * i0;
-    double* oc = out + 2 * i0;
-    m = n - i0 < {chunk} ? n - i0 : {chunk};
+static inline __attribute__((always_inline)) long long cbf_batch_rows(CBF_ARGS) {{begin}
     for (i = 0; i < m; ++i) {{call}
       pi[0] = pc[2 * i]; pi[1] = pc[2 * i + 1];
       vi[0] = vc[2 * i]; vi[1] = vc[2 * i + 1];
@@ -200,16 +202,7 @@ static inline __attribute__((always_inline)) long long cbf_batch_rows(CBF_ARGS) 
 
 /* Each chunk copied into one array per component first (for AVX2 and AVX-512). */
 static inline __attribute__((always_inline)) long long cbf_batch_columns(CBF_ARGS) {
-  casadi_real w[{sz_w} + 1];
-  casadi_int iw[{sz_iw} + 1];
-  casadi_real bad[{chunk}], px[{chunk}], py[{chunk}], vx[{chunk}], vy[{chunk}], ux[{chunk}], uy[{chunk}];
-  casadi_real ox[{chunk}], oy[{chunk}];
-  long long i0, i, m, count = 0;
-  unsigned long long any;
-  for (i0 = 0; i0 < n; i0 += {chunk}) {
-    const double *pc = p + 2 * i0, *vc = v + 2 * i0, *uc = u + 2 * i0;
-    double* oc = out + 2 * i0;
-    m = n - i0 < {chunk} ? n - i0 : {chunk};
+  casadi_real px[{chunk}], py[{chunk}], vx[{chunk}], vy[{chunk}], ux[{chunk}], uy[{chunk}], ox[{chunk}], oy[{chunk}];{begin}
     for (i = 0; i < m; ++i) {
       px[i] = pc[2 * i]; py[i] = pc[2 * i + 1];
       vx[i] = vc[2 * i]; vy[i] = vc[2 * i + 1];
@@ -361,7 +354,7 @@ def c_source(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
         body = cg.dump()
     except RuntimeError as err:
         raise SolverError(f"casadi code generation failed: {err}") from err
-    loop = _BATCH_LOOP.replace("{call}", _CALL).replace("{flags}", _FLAGS)
+    loop = _BATCH_LOOP.replace("{begin}", _BEGIN).replace("{call}", _CALL).replace("{flags}", _FLAGS)
     for key, val in (("{sz_w}", fn.sz_w()), ("{sz_iw}", fn.sz_iw()), ("{chunk}", _CHUNK)):
         loop = loop.replace(key, str(val))
     return _PRELUDE + body + loop
