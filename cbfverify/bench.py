@@ -94,6 +94,7 @@ __all__ = [
     "machine_info",
     "plot_latency",
     "polygon_qp_solution",
+    "quiet_c_stdout",
     "register_method",
     "registered_methods",
     "run_bench",
@@ -324,7 +325,7 @@ def _saturated(u: NDArray[np.float64], u_max: float) -> NDArray[np.float64]:
 
 
 @contextmanager
-def _quiet_c_stdout() -> Iterator[None]:
+def quiet_c_stdout() -> Iterator[None]:
     """Silence file descriptor 1 (OSQP's C code prints "Polishing not needed ..." even with verbose=False)."""
     try:
         sys.stdout.flush()
@@ -943,7 +944,7 @@ def run_bench(config: BenchConfig | None = None, *, progress: Progress | None = 
     states = bench_states(cfg.calls, np.random.default_rng([cfg.seed, 8]), prm, sides=cfg.sides)
     selected = _select(cfg)
     # Set everything up first (compilation, solver objects), then estimate, then time.
-    with _quiet_c_stdout():
+    with quiet_c_stdout():
         ready, estimate = _prepare(selected, cfg, states)
     if announce is not None:
         ids = [m.id for m, fn, _, _ in ready if fn is not None]
@@ -958,7 +959,7 @@ def run_bench(config: BenchConfig | None = None, *, progress: Progress | None = 
             results.append(MethodResult(m.id, m.description, m.problem, m.kind, skipped=reason))
             continue
         total = cfg.calls if m.kind == "scalar" else cfg.batches
-        with prog.stage(m.id, total=total, unit="call" if m.kind == "scalar" else "batch") as bar, _quiet_c_stdout():
+        with prog.stage(m.id, total=total, unit="call" if m.kind == "scalar" else "batch") as bar, quiet_c_stdout():
             if m.kind == "scalar":
                 lat, out = _time_scalar(fn, states.args, cfg.warmup, cfg.min_seconds, bar.advance)
             else:

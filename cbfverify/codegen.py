@@ -202,7 +202,8 @@ static inline __attribute__((always_inline)) long long cbf_batch_rows(CBF_ARGS) 
 
 /* Each chunk copied into one array per component first (for AVX2 and AVX-512). */
 static inline __attribute__((always_inline)) long long cbf_batch_columns(CBF_ARGS) {
-  casadi_real px[{chunk}], py[{chunk}], vx[{chunk}], vy[{chunk}], ux[{chunk}], uy[{chunk}], ox[{chunk}], oy[{chunk}];{begin}
+  casadi_real px[{chunk}], py[{chunk}], vx[{chunk}], vy[{chunk}], ux[{chunk}], uy[{chunk}];
+  casadi_real ox[{chunk}], oy[{chunk}];{begin}
     for (i = 0; i < m; ++i) {
       px[i] = pc[2 * i]; py[i] = pc[2 * i + 1];
       vx[i] = vc[2 * i]; vy[i] = vc[2 * i + 1];

@@ -277,8 +277,8 @@ def test_latency_claim_uses_the_measured_ratio_not_the_paper():
 def test_figure(small_result, tmp_path):
     out = bench.plot_latency(small_result, tmp_path / "fig4.png")
     assert out.stat().st_size > 10_000
-    raw = np.load(tmp_path / "fig4.npz")
-    assert "osqp-fresh" in raw.files and raw["closed-form-python"].size == 60
+    with np.load(tmp_path / "fig4.npz") as raw:  # closed here: an unclosed file warns later, in another test
+        assert "osqp-fresh" in raw.files and raw["closed-form-python"].size == 60
 
 
 def test_cli_bench(tmp_path, capsys):

@@ -69,4 +69,11 @@ TOL: dict[str, float] = {
     # proofs: the exact 2-D solution of (17) is optimal, a grid point can only tie it: the
     # exact one's cost carries ~10 roundings of O(10) values (~1e-14); 1e-9 absolute.
     "proofs_joint_vs_grid_abs": 1e-9,
+    # multi: a 256-bit or rational reference rounded to float64 is within half an ulp, i.e.
+    # u |x| relative; 2u also covers the comparison of a rounded value with a rounded one.
+    "multi_reference_rounding_rel": 2 * U,
+    # multi vs OSQP (eps_abs = eps_rel = 1e-10, polished) on the multi scenes (|b|, |q| <= ~100):
+    # termination bounds the residuals by 1e-10 (1 + 100) ~ 1e-8 before polishing refines to
+    # ~1e-12; 1e-6 leaves a factor 100 (cbfverify/checks/multi.py uses the same number).
+    "multi_osqp_abs": 1e-6,
 }

@@ -1,0 +1,646 @@
+r"""Several obstacles and the joint problem, by the exact active-set argument (:mod:`cbfverify.multi`).
+
+One registered check, ``multi``, returns four rows:
+
+``multi-kkt`` (toolkit)
+    On random scenes (K in {2, 3, 5} obstacles drawn per seed, states placed near the
+    obstacles so that constraints bind, with and without the actuation disk), every
+    feasible answer of :func:`cbfverify.multi.multi_filter` is certified by the KKT
+    conditions: primal feasibility within the rounding bound; there exist multipliers
+    :math:`\mu \ge 0` on the tight constraints with stationarity residual
+    :math:`\|u - \tilde u - \sum \mu_j A_j^\top + \mu_d u\|` within its bound (the cone
+    of the tight gradients is searched over subsets of at most two generators, which
+    suffices in the plane by the conic Carathéodory theorem). Every infeasible answer is
+    certified by :func:`cbfverify.multi.multi_feasible` (exact decision), a subsample of
+    them again by pure rational enumeration. A subsample of the half-plane problems is
+    cross-checked against OSQP (eps 1e-10, polishing), and dyadic states (exact rational
+    :math:`\tilde u`) against the exact rational QP solution.
+``multi-k1-equals-reference`` (toolkit)
+    K = 1 without the disk equals :func:`cbfverify.safety_filter` (values equal; bit
+    patterns up to the sign of zero) on every stratum of :func:`cbfverify.sampling.sample_all`;
+    so does :func:`cbfverify.multi.sequential_filter`.
+``multi-joint-equals-17`` (toolkit)
+    K = 1 with the disk against the 256-bit exact solution of (17)
+    (:func:`cbfverify.bench.joint_projection`), and infeasible exactly where
+    :func:`cbfverify.is_feasible` says so.
+``remark-II-multi`` (paper)
+    Line 164: the naive composition (saturate, then project onto each half-plane in turn)
+    is compared with the exact solution on two-obstacle states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Any
+
+import mpmath
+import numpy as np
+from numpy.typing import NDArray
+
+from cbfverify import bench, multi
+from cbfverify.claims import Claim, Verdict
+from cbfverify.feasibility import is_feasible
+from cbfverify.filters import safety_filter, saturate
+from cbfverify.multi import MultiFilterResult, Obstacle
+from cbfverify.params import FilterParams
+from cbfverify.rounding import UNIT_ROUNDOFF, gamma
+from cbfverify.sampling import sample_all
+from cbfverify.verify import CheckContext, register_check
+
+__all__ = ["Solvers", "kkt_certify", "multi_claims", "random_scene"]
+
+FloatArray = NDArray[np.float64]
+_U = UNIT_ROUNDOFF
+_GAMMA_B = gamma(12)  # rounding of b_j and of d = p - p_k (see cbfverify.multi)
+# A reported error bound larger than this (relative to the scale of the problem) is not a
+# certificate: the first-order bounds of cbfverify.multi are ~1e-15 relative except near
+# tangency (sqrt(8u) ~ 3e-8) and near-parallel vertices; 1e-6 leaves room for both.
+_RHO_CAP_REL = 1e-6
+# OSQP (eps_abs = eps_rel = 1e-10, polished) vs the exact solution: polishing solves the
+# active set's KKT system directly (~1e-12 here); without it the termination criterion
+# bounds the residual by ~1e-10 * (1 + |q|) ~ 1e-9 for these states; 1e-6 leaves a factor > 100.
+_OSQP_ABS = 1e-6
+
+STATEMENT = ('"Extension to multiple obstacles would require either a QP solver or an active-set argument" '
+             "(Section II-G, line 164): the closed-form projection (14) does not extend by composition")
+
+
+@dataclass(frozen=True, slots=True)
+class Solvers:
+    """The functions under test (the library's by default; tests substitute broken ones)."""
+
+    filter: Callable[..., MultiFilterResult] = multi.multi_filter
+    feasible: Callable[..., Any] = multi.multi_feasible
+    naive: Callable[..., Any] = multi.sequential_filter
+
+
+# ---- scenes ---------------------------------------------------------------------------------
+
+
+def random_scene(rng: np.random.Generator, k: int, n: int, params: FilterParams) -> tuple[
+        list[Obstacle], FloatArray, FloatArray, FloatArray]:
+    """``k`` obstacles in [-2, 2]^2 and ``n`` states near them: (obstacles, p, v, u_nom).
+
+    Positions sit at distance ``r_k + U(-0.2, 0.8)`` from a random obstacle (inside and
+    outside, where its half-plane binds), or, for a third of the states, near the midpoint
+    of two obstacles (where two constraints bind together); speeds up to 2 and nominal
+    commands up to 2 U_max (so that saturation acts on some). A quarter of the states
+    approach an obstacle from afar, where the constraint sets become empty.
+    """
+    centres = rng.uniform(-2.0, 2.0, (k, 2))
+    radii = rng.uniform(0.3, 1.0, k)
+    obstacles = [Obstacle((float(c[0]), float(c[1])), float(r)) for c, r in zip(centres, radii, strict=True)]
+    pick = rng.integers(0, k, n)
+    th = rng.uniform(0.0, 2.0 * np.pi, n)
+    dist = radii[pick] + rng.uniform(-0.2, 0.8, n)
+    p = centres[pick] + dist[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1)
+    if k > 1:
+        other = (pick + rng.integers(1, k, n)) % k
+        mid = 0.5 * (centres[pick] + centres[other]) + rng.normal(0.0, 0.3, (n, 2))
+        use_mid = rng.uniform(size=n) < 1.0 / 3.0
+        p = np.where(use_mid[:, None], mid, p)
+    v = rng.uniform(-2.0, 2.0, (n, 2))
+    # A quarter approach their obstacle head-on from 1.5..5 away at a speed near lam |d|, where
+    # b_k = lam^2 (|d|^2 + r^2) is largest (eq. (12) with d.v = -|d||v|): there b_k > U_max ||A_k||
+    # and the set with the disk is empty (test (18)), and opposing half-planes can conflict.
+    approach = rng.uniform(size=n) < 0.25
+    far = radii[pick] + rng.uniform(1.5, 5.0, n)
+    pa = centres[pick] + far[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1)
+    p = np.where(approach[:, None], pa, p)
+    toward = (centres[pick] - p) * (params.lam * rng.uniform(0.6, 1.4, n))[:, None]
+    v = np.where(approach[:, None], toward, v)
+    u = rng.uniform(-2.0, 2.0, (n, 2)) * params.u_max
+    return obstacles, p, v, u
+
+
+# ---- KKT certification ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class KKTReport:
+    """Counts of one certification run."""
+
+    feasible: int
+    certified: int
+    primal_fail: int
+    stationarity_fail: int
+    bound_fail: int
+    worst_primal: float
+    worst_stationarity: float
+    first_failure: int | None
+
+
+def kkt_certify(p: FloatArray, v: FloatArray, u_nom: FloatArray, obstacles: Sequence[Obstacle],
+                params: FilterParams, result: MultiFilterResult, *, norm_bound: bool) -> KKTReport:
+    r"""Certify every feasible row of ``result`` by the KKT conditions (module docstring).
+
+    Bounds, with :math:`\rho` the reported error bound of the row:
+
+    * primal: :math:`b_j - A_j u \le \|A_j\|\rho + \gamma_{12}B_j + 8u(|A_{jx}u_x| + |A_{jy}u_y|)`,
+      disk :math:`\|u\|^2 - U^2 \le 2U\rho + \rho^2 + 16u(\|u\|^2 + U^2)`;
+    * tight set: constraints whose residual is within the same bound in absolute value;
+    * stationarity: for the exact optimum the residual is 0; moving :math:`u` by :math:`\rho`
+      moves it by :math:`\rho(1 + \mu_d)`, the float :math:`A_j` (one rounding in d) by
+      :math:`2u\mu_j\|A_j\|`, and its evaluation by :math:`8u` times the sum of the magnitudes.
+
+    A row whose reported :math:`\rho` exceeds ``1e-6`` of the problem's scale is not certified.
+    """
+    ut = saturate(u_nom, params.u_max)
+    A, b = multi.multi_constraints(p, v, obstacles, params)
+    ax, ay = A[..., 0], A[..., 1]
+    d = p[:, None, :] - np.array([o.center for o in obstacles])[None]
+    radii = np.array([o.radius for o in obstacles])
+    lam = params.lam
+    bscale = (2 * (v[:, None, 0] ** 2 + v[:, None, 1] ** 2)
+              + 4 * lam * (np.abs(d[..., 0] * v[:, None, 0]) + np.abs(d[..., 1] * v[:, None, 1]))
+              + lam * lam * (d[..., 0] ** 2 + d[..., 1] ** 2 + radii[None] ** 2))
+    g = ax * ax + ay * ay >= params.eps
+    rows = np.flatnonzero(result.feasible)
+    u = result.u[rows]
+    rho = result.error_bound[rows]
+    ax, ay, b, bscale, g, ut = ax[rows], ay[rows], b[rows], bscale[rows], g[rows], ut[rows]
+    na = np.sqrt(ax * ax + ay * ay)
+    scale = 1.0 + np.abs(ut).sum(axis=1) + np.abs(u).sum(axis=1)
+    bound_ok = np.isfinite(u).all(axis=1) & (rho >= 0) & (rho <= _RHO_CAP_REL * scale)
+    rho = np.where(bound_ok, rho, 0.0)
+    res = b - (ax * u[:, None, 0] + ay * u[:, None, 1])
+    err = na * rho[:, None] + _GAMMA_B * bscale + 8 * _U * (np.abs(ax * u[:, None, 0]) + np.abs(ay * u[:, None, 1]))
+    res = np.where(g, res, -np.inf)
+    primal = (res <= err).all(axis=1)
+    worst_p = float(np.max(np.where(g, res / np.maximum(err, 1e-300), -np.inf), initial=-np.inf))
+    n2 = (u * u).sum(axis=1)
+    um2 = params.u_max ** 2
+    if norm_bound:
+        dres = n2 - um2
+        derr = 2 * params.u_max * rho + rho * rho + 16 * _U * (n2 + um2)
+        primal &= dres <= derr
+        worst_p = max(worst_p, float(np.max(dres / derr, initial=-np.inf)))
+        disk_tight = np.abs(dres) <= derr
+    else:
+        disk_tight = np.zeros(len(rows), bool)
+    tight = np.abs(res) <= err
+    # Generators of the cone: A_j for tight lines, -u for a tight disk (gradient of U^2 - ||u||^2 is -2u).
+    gx = np.concatenate([np.where(tight, ax, 0.0), np.where(disk_tight, -u[:, 0], 0.0)[:, None]], axis=1)
+    gy = np.concatenate([np.where(tight, ay, 0.0), np.where(disk_tight, -u[:, 1], 0.0)[:, None]], axis=1)
+    on = np.concatenate([tight, disk_tight[:, None]], axis=1)
+    ng = np.abs(gx) + np.abs(gy)
+    r0x, r0y = u[:, 0] - ut[:, 0], u[:, 1] - ut[:, 1]
+    base = 8 * _U * (np.abs(u).sum(axis=1) + np.abs(ut).sum(axis=1))
+    # Empty cone: mu = 0.
+    best = np.hypot(r0x, r0y) - (rho + base)
+    m = gx.shape[1]
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for i in range(m):
+            gg = gx[:, i] ** 2 + gy[:, i] ** 2
+            mu = (gx[:, i] * r0x + gy[:, i] * r0y) / np.where(gg > 0, gg, 1.0)
+            ok = on[:, i] & (gg > 0) & (mu >= 0)
+            resid = np.hypot(r0x - mu * gx[:, i], r0y - mu * gy[:, i])
+            mud = mu if i == m - 1 else 0.0
+            tol = rho * (1 + mud) + base + 10 * _U * mu * ng[:, i]
+            best = np.where(ok, np.minimum(best, resid - tol), best)
+        for i in range(m):
+            for j in range(i + 1, m):
+                det = gx[:, i] * gy[:, j] - gy[:, i] * gx[:, j]
+                safe = np.where(det != 0, det, 1.0)
+                mi = (r0x * gy[:, j] - r0y * gx[:, j]) / safe
+                mj = (gx[:, i] * r0y - gy[:, i] * r0x) / safe
+                ok = on[:, i] & on[:, j] & (det != 0) & (mi >= 0) & (mj >= 0)
+                resid = np.hypot(r0x - mi * gx[:, i] - mj * gx[:, j], r0y - mi * gy[:, i] - mj * gy[:, j])
+                mud = mj if j == m - 1 else 0.0
+                tol = rho * (1 + mud) + base + 10 * _U * (mi * ng[:, i] + mj * ng[:, j])
+                best = np.where(ok, np.minimum(best, resid - tol), best)
+    station = best <= 0
+    cert = primal & station & bound_ok
+    bad = np.flatnonzero(~cert)
+    return KKTReport(
+        feasible=len(rows), certified=int(cert.sum()), primal_fail=int((~primal).sum()),
+        stationarity_fail=int((~station).sum()), bound_fail=int((~bound_ok).sum()), worst_primal=worst_p,
+        worst_stationarity=float(np.max(best, initial=-np.inf)),
+        first_failure=int(rows[bad[0]]) if len(bad) else None)
+
+
+# ---- exact references -------------------------------------------------------------------------
+
+
+def _exact_rows(p: Sequence[float], v: Sequence[float], obstacles: Sequence[Obstacle], params: FilterParams,
+                g: Sequence[bool]) -> list[tuple[Fraction, Fraction, Fraction]]:
+    F = Fraction
+    out = []
+    for o, keep in zip(obstacles, g, strict=True):
+        if not keep:
+            continue
+        dx, dy = F(p[0]) - F(o.center[0]), F(p[1]) - F(o.center[1])
+        vx, vy = F(v[0]), F(v[1])
+        # Written from eqs. (11)-(12) directly, not through cbfverify.formulas.
+        b = -(2 * (vx * vx + vy * vy) + 4 * F(params.lam) * (dx * vx + dy * vy)
+              + F(params.lam) ** 2 * (dx * dx + dy * dy - F(o.radius) ** 2))
+        out.append((2 * dx, 2 * dy, b))
+    return out
+
+
+def exact_halfplane_qp(p: Sequence[float], v: Sequence[float], target: Sequence[float],
+                       obstacles: Sequence[Obstacle], params: FilterParams,
+                       g: Sequence[bool]) -> tuple[Fraction, Fraction] | None:
+    """Exact rational projection of ``target`` (exact as given) onto the guarded half-planes; None if empty."""
+    F = Fraction
+    rows = _exact_rows(p, v, obstacles, params, g)
+    tx, ty = F(target[0]), F(target[1])
+    cands = [(tx, ty)]
+    for ax, ay, b in rows:
+        a2 = ax * ax + ay * ay
+        mu = (b - ax * tx - ay * ty) / a2
+        cands.append((tx + mu * ax, ty + mu * ay))
+    for i in range(len(rows)):
+        for j in range(i + 1, len(rows)):
+            (a1, b1, c1), (a2_, b2, c2) = rows[i], rows[j]
+            det = a1 * b2 - b1 * a2_
+            if det != 0:
+                cands.append(((c1 * b2 - c2 * b1) / det, (a1 * c2 - a2_ * c1) / det))
+    feas = [c for c in cands if all(ax * c[0] + ay * c[1] >= b for ax, ay, b in rows)]
+    if not feas:
+        return None
+    return min(feas, key=lambda c: (c[0] - tx) ** 2 + (c[1] - ty) ** 2)
+
+
+def exact_feasible(p: Sequence[float], v: Sequence[float], obstacles: Sequence[Obstacle], params: FilterParams,
+                   g: Sequence[bool]) -> bool:
+    """Exact nonemptiness of the guarded half-planes (projection of 0 exists)."""
+    return exact_halfplane_qp(p, v, (0.0, 0.0), obstacles, params, g) is not None
+
+
+def _guard(p: FloatArray, v: FloatArray, obstacles: Sequence[Obstacle], params: FilterParams) -> NDArray[np.bool_]:
+    A, _ = multi.multi_constraints(p, v, obstacles, params)
+    return np.asarray(A[..., 0] * A[..., 0] + A[..., 1] * A[..., 1] >= params.eps)
+
+
+def _osqp_halfplane(ut: FloatArray, A: FloatArray, b: FloatArray, g: NDArray[np.bool_]) -> tuple[FloatArray, str]:
+    """OSQP on one state's half-plane QP at eps 1e-10 with polishing: (u, status)."""
+    import osqp
+    import scipy.sparse as sp
+
+    a = A[g]
+    if len(a) == 0:
+        return ut.copy(), "trivial"
+    solver = osqp.OSQP()
+    solver.setup(sp.eye(2, format="csc"), -ut, sp.csc_matrix(a), b[g], np.full(len(a), np.inf), verbose=False,
+                 eps_abs=1e-10, eps_rel=1e-10, polishing=True, max_iter=200_000)
+    res = solver.solve(raise_error=False)
+    return np.asarray(res.x, dtype=np.float64), str(res.info.status)
+
+
+# ---- rows ---------------------------------------------------------------------------------------
+
+
+def _kkt_claim(ctx: CheckContext, s: Solvers) -> Claim:
+    rng = ctx.rng("multi-kkt")
+    prm = ctx.params
+    n_total = min(100_000, max(1_000, ctx.states // 20))
+    scenes_per_k = 4
+    details: dict[str, Any] = {"per_k": {}}
+    totals = {"states": 0, "feasible": 0, "certified": 0, "infeasible": 0, "infeasible_certified": 0,
+              "infeasible_rational": 0, "infeasible_rational_ok": 0, "infeasible_single_witness": 0,
+              "feasibility_disagree": 0}
+    fails: list[dict[str, Any]] = []
+    osqp_rows: list[tuple[FloatArray, FloatArray, FloatArray, list[Obstacle], NDArray[np.bool_], FloatArray, bool]] = []
+    ks = (2, 3, 5)
+    n_osqp = 40 if ctx.quick else 150  # per K: OSQP is ~1 ms per tight solve
+    per_scene = max(1, n_total // (len(ks) * scenes_per_k * 2))
+    with ctx.progress.stage("multi-kkt", total=len(ks) * scenes_per_k * 2 * per_scene, unit="state") as bar:
+        for k in ks:
+            for sc in range(scenes_per_k):
+                obstacles, p, v, u = random_scene(rng, k, per_scene, prm)
+                for norm_bound in (False, True):
+                    r = s.filter(p, v, u, obstacles, prm, norm_bound=norm_bound)
+                    rep = kkt_certify(p, v, u, obstacles, prm, r, norm_bound=norm_bound)
+                    feas_exact = np.asarray(multi.multi_feasible(p, v, obstacles, prm, norm_bound=norm_bound))
+                    infeasible = np.flatnonzero(~r.feasible)
+                    disagree = np.flatnonzero(r.feasible != feas_exact)
+                    totals["states"] += len(p)
+                    totals["feasible"] += rep.feasible
+                    totals["certified"] += rep.certified
+                    totals["infeasible"] += len(infeasible)
+                    totals["infeasible_certified"] += int((~feas_exact[infeasible]).sum())
+                    totals["feasibility_disagree"] += len(disagree)
+                    key = f"K={k},disk={norm_bound}"
+                    per = details["per_k"].setdefault(key, {"states": 0, "feasible": 0, "certified": 0,
+                                                            "infeasible": 0})
+                    per["states"] += len(p)
+                    per["feasible"] += rep.feasible
+                    per["certified"] += rep.certified
+                    per["infeasible"] += len(infeasible)
+                    if norm_bound and len(infeasible):
+                        # An independent rigorous witness where one exists: a single guarded obstacle
+                        # failing test (18) exactly (cbfverify.is_feasible, rational arithmetic).
+                        gm = _guard(p[infeasible], v[infeasible], obstacles, prm)
+                        wit = np.zeros(len(infeasible), bool)
+                        for j, o in enumerate(obstacles):
+                            pj = dataclasses.replace(prm, obstacle_center=o.center, obstacle_radius=o.radius)
+                            wit |= gm[:, j] & ~np.asarray(is_feasible(p[infeasible], v[infeasible], pj))
+                        totals["infeasible_single_witness"] += int(wit.sum())
+                    if not norm_bound and len(infeasible):
+                        # Rational enumeration, independent of cbfverify.multi, on a few infeasible rows.
+                        gm = _guard(p, v, obstacles, prm)
+                        for i in infeasible[:8]:
+                            totals["infeasible_rational"] += 1
+                            totals["infeasible_rational_ok"] += int(not exact_feasible(p[i], v[i], obstacles, prm,
+                                                                                       gm[i]))
+                    if rep.certified < rep.feasible or len(disagree):
+                        bad = rep.first_failure if rep.first_failure is not None else int(disagree[0])
+                        if len(fails) < 3:
+                            fails.append({"K": k, "norm_bound": norm_bound, "p": p[bad].tolist(),
+                                          "v": v[bad].tolist(), "u_nom": u[bad].tolist(),
+                                          "obstacles": [[*o.center, o.radius] for o in obstacles],
+                                          "u": r.u[bad].tolist(), "feasible": bool(r.feasible[bad]),
+                                          "primal_fail": rep.primal_fail, "stationarity_fail": rep.stationarity_fail,
+                                          "bound_fail": rep.bound_fail})
+                    if not norm_bound and sc == 0:
+                        m = n_osqp
+                        osqp_rows.append((p[:m], v[:m], u[:m], obstacles, _guard(p[:m], v[:m], obstacles, prm),
+                                          r.u[:m], True))
+                    bar.advance(len(p))
+    # OSQP cross-check (half-planes; OSQP has no disk).
+    osqp_stats = {"compared": 0, "agree": 0, "infeasible_agree": 0, "not_solved": 0, "max_abs_diff": 0.0}
+    for p, v, u, obstacles, gm, got, _ in osqp_rows:
+        A, b = multi.multi_constraints(p, v, obstacles, prm)
+        ut = saturate(u, prm.u_max)
+        for i in range(len(p)):
+            with bench.quiet_c_stdout():  # OSQP's C code prints "Polishing not needed" regardless of verbose
+                x, st = _osqp_halfplane(ut[i], A[i], b[i], gm[i])
+            osqp_stats["compared"] += 1
+            if st in ("solved", "trivial") and np.isfinite(got[i]).all():
+                dif = float(np.abs(x - got[i]).max())
+                osqp_stats["max_abs_diff"] = max(osqp_stats["max_abs_diff"], dif)
+                osqp_stats["agree"] += int(dif <= _OSQP_ABS)
+            elif "infeasible" in st and not np.isfinite(got[i]).all():
+                osqp_stats["infeasible_agree"] += 1
+            else:
+                osqp_stats["not_solved"] += 1
+    osqp_bad = osqp_stats["compared"] - osqp_stats["agree"] - osqp_stats["infeasible_agree"] - osqp_stats["not_solved"]
+    # Dyadic states: u~ = u_nom exactly (no saturation), everything rational: the exact QP.
+    dy = _dyadic_check(rng, prm, s, 200 if ctx.quick else 1000)
+    ok = (totals["certified"] == totals["feasible"] and totals["infeasible_certified"] == totals["infeasible"]
+          and totals["feasibility_disagree"] == 0 and totals["infeasible_rational_ok"] == totals["infeasible_rational"]
+          and osqp_bad == 0 and dy["mismatch"] == 0)
+    details.update(totals=totals, osqp=osqp_stats, osqp_disagree=osqp_bad, dyadic=dy, failures=fails,
+                   rho_cap_rel=_RHO_CAP_REL, osqp_abs_tol=_OSQP_ABS)
+    ev = (f"{totals['certified']}/{totals['feasible']} feasible answers KKT-certified; "
+          f"{totals['infeasible_certified']}/{totals['infeasible']} infeasible ones confirmed by the exact decision "
+          f"({totals['infeasible_rational_ok']}/{totals['infeasible_rational']} half-plane ones by rational "
+          f"enumeration, {totals['infeasible_single_witness']} disk ones by one obstacle failing (18) exactly); "
+          f"OSQP agrees on {osqp_stats['agree'] + osqp_stats['infeasible_agree']}/{osqp_stats['compared']} "
+          f"({osqp_stats['not_solved']} not solved), max |diff| {osqp_stats['max_abs_diff']:.1e}; "
+          f"dyadic exact QP: {dy['agree']}/{dy['compared']} within the error bound")
+    return Claim(id="multi-kkt", statement="multi_filter returns the exact minimiser of the K-obstacle QP "
+                 "(with and without the disk ||u|| <= U_max), or reports infeasibility exactly where the set is empty",
+                 verdict="confirmed" if ok else "refuted",
+                 method=f"KKT certificates on {totals['states']} states, K in {ks}, {scenes_per_k} scenes per K; "
+                        "exact feasibility; OSQP; exact rational QP on dyadic states",
+                 states_checked=totals["states"], evidence=ev, subject="toolkit", details=details,
+                 counterexample=fails[0] if fails else None)
+
+
+def _dyadic_check(rng: np.random.Generator, prm: FilterParams, s: Solvers, n: int) -> dict[str, Any]:
+    out: dict[str, Any] = {"compared": 0, "agree": 0, "mismatch": 0, "max_over_bound": 0.0}
+    for k in (2, 3):
+        centres = rng.integers(-12, 13, (k, 2)) / 8.0
+        radii = rng.integers(3, 8, k) / 8.0
+        obstacles = [Obstacle((float(c[0]), float(c[1])), float(r)) for c, r in zip(centres, radii, strict=True)]
+        p = rng.integers(-20, 21, (n, 2)) / 8.0
+        v = rng.integers(-12, 13, (n, 2)) / 8.0
+        # ||u_nom|| <= U_max: no saturation, so u~ is exactly the dyadic u_nom.
+        u = np.clip(rng.integers(-16, 17, (n, 2)) / 16.0, -1, 1) * (prm.u_max / math.sqrt(2.0))
+        u = np.trunc(u * 16) / 16  # toward 0: stays inside the disk
+        r = s.filter(p, v, u, obstacles, prm)
+        gm = _guard(p, v, obstacles, prm)
+        for i in range(n):
+            ex = exact_halfplane_qp(p[i], v[i], u[i], obstacles, prm, gm[i])
+            out["compared"] += 1
+            if ex is None:
+                good = not bool(r.feasible[i])
+            elif not r.feasible[i]:
+                good = False
+            else:
+                with mpmath.workprec(200):
+                    dev = max(abs(mpmath.mpf(float(r.u[i, j])) - mpmath.mpf(ex[j].numerator) / ex[j].denominator)
+                              for j in range(2))
+                tol = float(r.error_bound[i]) + 2 * _U * (1 + float(np.abs(r.u[i]).max()))
+                good = bool(dev <= tol)
+                out["max_over_bound"] = max(out["max_over_bound"], float(dev / tol) if tol > 0 else 0.0)
+            out["agree"] += int(good)
+            out["mismatch"] += int(not good)
+            if not good and "first_mismatch" not in out:
+                out["first_mismatch"] = {"p": p[i].tolist(), "v": v[i].tolist(), "u_nom": u[i].tolist(),
+                                         "obstacles": [[*o.center, o.radius] for o in obstacles],
+                                         "multi": r.u[i].tolist(),
+                                         "exact": None if ex is None else [float(ex[0]), float(ex[1])]}
+    return out
+
+
+def _k1_claim(ctx: CheckContext, s: Solvers) -> Claim:
+    prm = ctx.params
+    rng = ctx.rng("multi-k1-equals-reference")
+    n = 500 if ctx.quick else 5000
+    obs = [Obstacle.from_params(prm)]
+    counts: dict[str, dict[str, int]] = {}
+    bad_state: dict[str, Any] | None = None
+    with ctx.progress.stage("multi-k1", total=0, unit="stratum") as bar:
+        for name, batch in sample_all(n, rng, prm).items():
+            keep = multi.in_range(batch.p, batch.v, obs, prm)
+            p, v, u = batch.p[keep], batch.v[keep], batch.u_nom[keep]
+            c = {"states": len(batch), "out_of_range": int((~keep).sum()), "equal": 0, "seq_equal": 0,
+                 "infeasible": 0}
+            if len(p):
+                ref = safety_filter(p, v, u, prm)
+                r = s.filter(p, v, u, obs, prm)
+                seq = np.asarray(s.naive(p, v, u, obs, prm))
+                eq = (r.u == ref).all(axis=1) & r.feasible
+                c["equal"] = int(eq.sum())
+                c["seq_equal"] = int((seq == ref).all(axis=1).sum())
+                c["infeasible"] = int((~r.feasible).sum())
+                if bad_state is None and not eq.all():
+                    i = int(np.flatnonzero(~eq)[0])
+                    bad_state = {"stratum": name, "p": p[i].tolist(), "v": v[i].tolist(), "u_nom": u[i].tolist(),
+                                 "multi": r.u[i].tolist(), "reference": ref[i].tolist()}
+            counts[name] = c
+            bar.advance()
+    checked = sum(c["states"] - c["out_of_range"] for c in counts.values())
+    equal = sum(c["equal"] for c in counts.values())
+    seq_equal = sum(c["seq_equal"] for c in counts.values())
+    skipped = sum(c["out_of_range"] for c in counts.values())
+    ok = equal == checked and seq_equal == checked and checked > 0
+    return Claim(id="multi-k1-equals-reference",
+                 statement="With one obstacle and no disk, multi_filter and sequential_filter equal safety_filter "
+                           "(eqs. (13), (16)) value for value",
+                 verdict="confirmed" if ok else "refuted",
+                 method=f"float equality on every stratum of sample_all ({n} per stratum)",
+                 states_checked=checked,
+                 evidence=(f"multi_filter equal on {equal}/{checked}, sequential_filter on {seq_equal}/{checked}; "
+                           f"{skipped} states beyond the float64 range of cbfverify.multi skipped"),
+                 subject="toolkit", details={"strata": counts}, counterexample=bad_state)
+
+
+def _joint_claim(ctx: CheckContext, s: Solvers) -> Claim:
+    prm = ctx.params
+    rng = ctx.rng("multi-joint-equals-17")
+    n = 100 if ctx.quick else 1000
+    obs = [Obstacle.from_params(prm)]
+    batches = list(sample_all(n, rng, prm).values())
+    # Plus states near the params' obstacle, where (17)'s chord case and (18)'s boundary live.
+    (o1,), p2, v2, u2 = random_scene(rng, 1, 10 * n, prm)
+    p2 = np.asarray(prm.obstacle_center) + (p2 - np.asarray(o1.center)) * (prm.obstacle_radius / o1.radius)
+    p = np.concatenate([b.p for b in batches] + [p2])
+    v = np.concatenate([b.v for b in batches] + [v2])
+    u = np.concatenate([b.u_nom for b in batches] + [u2])
+    keep = multi.in_range(p, v, obs, prm)
+    p, v, u = p[keep], v[keep], u[keep]
+    A, _ = multi.multi_constraints(p, v, obs, prm)
+    guarded = (A[:, 0, 0] ** 2 + A[:, 0, 1] ** 2) >= prm.eps
+    p, v, u = p[guarded], v[guarded], u[guarded]
+    r = s.filter(p, v, u, obs, prm, norm_bound=True)
+    f18 = np.asarray(is_feasible(p, v, prm))
+    ox, oy = prm.obstacle_center
+    stats = {"states": len(p), "feasible": 0, "agree": 0, "feasibility_disagree": int((r.feasible != f18).sum()),
+             "max_over_bound": 0.0, "skipped_out_of_range": int((~keep).sum()),
+             "skipped_safeguard": int((~guarded).sum())}
+    bad: dict[str, Any] | None = None
+    with ctx.progress.stage("multi-joint-17", total=len(p), unit="state") as bar, mpmath.workprec(256):
+        mp = mpmath.mpf
+        lam, um, rr = mp(prm.lam), mp(prm.u_max), mp(prm.obstacle_radius)
+        for i in range(len(p)):
+            sol = bench.joint_projection(mp(float(p[i, 0])) - mp(ox), mp(float(p[i, 1])) - mp(oy), mp(float(v[i, 0])),
+                                         mp(float(v[i, 1])), mp(float(u[i, 0])), mp(float(u[i, 1])), lam=lam,
+                                         u_max=um, r=rr, sqrt=mpmath.sqrt)
+            if sol is not None and r.feasible[i]:
+                stats["feasible"] += 1
+                dev = max(abs(mp(float(r.u[i, j])) - sol[j]) for j in range(2))
+                # The 256-bit value is rounded by comparison at 2^-53 of its size; rho is the
+                # filter's own first-order bound.
+                tol = float(r.error_bound[i]) + 2 * _U * (1.0 + float(abs(sol[0]) + abs(sol[1])))
+                ratio = float(dev / tol)
+                stats["max_over_bound"] = max(stats["max_over_bound"], ratio)
+                if ratio <= 1:
+                    stats["agree"] += 1
+                elif bad is None:
+                    bad = {"p": p[i].tolist(), "v": v[i].tolist(), "u_nom": u[i].tolist(), "multi": r.u[i].tolist(),
+                           "exact_17": [float(sol[0]), float(sol[1])]}
+            elif (sol is None) != (not r.feasible[i]) and bad is None:
+                bad = {"p": p[i].tolist(), "v": v[i].tolist(), "u_nom": u[i].tolist(), "multi": r.u[i].tolist(),
+                       "exact_17": None if sol is None else [float(sol[0]), float(sol[1])]}
+            bar.advance()
+    exact_feasible_count = int(f18.sum())
+    ok = (stats["agree"] == stats["feasible"] == exact_feasible_count and stats["feasibility_disagree"] == 0
+          and bad is None)
+    return Claim(id="multi-joint-equals-17",
+                 statement="With one obstacle and the disk, multi_filter solves the joint problem (17), and is "
+                           "infeasible exactly where test (18) fails",
+                 verdict="confirmed" if ok else "refuted",
+                 method="256-bit cbfverify.bench.joint_projection and exact test (18) (cbfverify.is_feasible)",
+                 states_checked=len(p),
+                 evidence=(f"{stats['agree']}/{stats['feasible']} solutions within the error bound (worst "
+                           f"{stats['max_over_bound']:.2f} of it); feasibility differs from (18) on "
+                           f"{stats['feasibility_disagree']}/{len(p)}; safeguard-fired states "
+                           f"({stats['skipped_safeguard']}) excluded: (17) has no safeguard"),
+                 subject="toolkit", details=stats, counterexample=bad)
+
+
+def _violation_exact(ce: dict[str, Any]) -> bool:
+    """Re-derive the counterexample: recompute the naive output and test the violated constraint exactly."""
+    prm = FilterParams.from_dict(ce["params"])
+    obstacles = [Obstacle((o[0], o[1]), o[2]) for o in ce["obstacles"]]
+    u = np.asarray(multi.sequential_filter(np.array(ce["p"]), np.array(ce["v"]), np.array(ce["u_nom"]),
+                                           obstacles, prm))
+    if u.tolist() != ce["u_naive"]:
+        return False
+    j = ce["violated_obstacle"]
+    rows = _exact_rows(ce["p"], ce["v"], [obstacles[j]], prm, [True])
+    ax, ay, b = rows[0]
+    return bool(ax * Fraction(float(u[0])) + ay * Fraction(float(u[1])) < b)
+
+
+def _remark_claim(ctx: CheckContext, s: Solvers, kkt_ok: bool) -> Claim:
+    prm = ctx.params
+    rng = ctx.rng("remark-II-multi")
+    n_scenes = 10
+    per = max(100, min(100_000, ctx.states // 20) // n_scenes)
+    totals = {"states": 0, "feasible": 0, "naive_violates": 0, "naive_feasible_suboptimal": 0,
+              "naive_optimal": 0}
+    worst: tuple[float, dict[str, Any]] | None = None
+    with ctx.progress.stage("remark-II-multi", total=n_scenes * per, unit="state") as bar:
+        for _ in range(n_scenes):
+            obstacles, p, v, u = random_scene(rng, 2, per, prm)
+            r = s.filter(p, v, u, obstacles, prm)
+            naive = np.asarray(s.naive(p, v, u, obstacles, prm))
+            A, b = multi.multi_constraints(p, v, obstacles, prm)
+            g = _guard(p, v, obstacles, prm)
+            d = p[:, None, :] - np.array([o.center for o in obstacles])[None]
+            radii = np.array([o.radius for o in obstacles])
+            bscale = (2 * (v[:, None, 0] ** 2 + v[:, None, 1] ** 2)
+                      + 4 * prm.lam * (np.abs(d[..., 0] * v[:, None, 0]) + np.abs(d[..., 1] * v[:, None, 1]))
+                      + prm.lam ** 2 * (d[..., 0] ** 2 + d[..., 1] ** 2 + radii[None] ** 2))
+            res = b - np.einsum("nkj,nj->nk", A, naive)
+            # A violation is counted only beyond the evaluation error of the residual at the
+            # float point (b's rounding and three roundings of the dot product), so it is certain.
+            err = _GAMMA_B * bscale + 8 * _U * np.abs(A * naive[:, None, :]).sum(axis=2)
+            viol = g & (res > err)
+            ut = saturate(u, prm.u_max)
+            feas = r.feasible
+            dist_opt = np.hypot(*(r.u - ut).T)
+            dist_naive = np.hypot(*(naive - ut).T)
+            tol = r.error_bound + 8 * _U * (1 + np.abs(ut).sum(axis=1) + np.abs(naive).sum(axis=1))
+            vrow = viol.any(axis=1) & feas
+            sub = feas & ~vrow & (dist_naive > dist_opt + tol)
+            totals["states"] += len(p)
+            totals["feasible"] += int(feas.sum())
+            totals["naive_violates"] += int(vrow.sum())
+            totals["naive_feasible_suboptimal"] += int(sub.sum())
+            totals["naive_optimal"] += int((feas & ~vrow & ~sub).sum())
+            if vrow.any():
+                score = np.where(viol, res / np.maximum(np.abs(b), 1e-300), -np.inf).max(axis=1)
+                i = int(np.argmax(np.where(vrow, score, -np.inf)))
+                if worst is None or score[i] > worst[0]:
+                    j = int(np.argmax(np.where(viol[i], res[i], -np.inf)))
+                    worst = (float(score[i]), {
+                        "p": p[i].tolist(), "v": v[i].tolist(), "u_nom": u[i].tolist(),
+                        "obstacles": [[*o.center, o.radius] for o in obstacles], "params": prm.to_dict(),
+                        "u_naive": naive[i].tolist(), "u_exact": r.u[i].tolist(), "violated_obstacle": j,
+                        "residual_b_minus_Au": float(res[i, j])})
+            bar.advance(len(p))
+    f = max(totals["feasible"], 1)
+    rates = {"violation_rate": totals["naive_violates"] / f, "suboptimal_rate": totals["naive_feasible_suboptimal"] / f}
+    ce = worst[1] if worst else None
+    confirmed = totals["naive_violates"] > 0 and kkt_ok
+    verdict: Verdict
+    if confirmed:
+        verdict = "confirmed"
+        ev = (f"the naive composition violates an obstacle's ECBF constraint on {totals['naive_violates']}/"
+              f"{totals['feasible']} feasible two-obstacle states ({100 * rates['violation_rate']:.2f} %) and is "
+              f"feasible but not optimal on {totals['naive_feasible_suboptimal']} "
+              f"({100 * rates['suboptimal_rate']:.2f} %); the active-set solution is KKT-certified everywhere")
+    else:
+        verdict = "inconclusive"
+        ev = ("the naive composition never violated a constraint here" if totals["naive_violates"] == 0
+              else "the active-set solution did not certify (multi-kkt), so the comparison is not conclusive")
+    return Claim(id="remark-II-multi", statement=STATEMENT, verdict=verdict,
+                 method=f"sequential_filter vs multi_filter on {totals['states']} states of {n_scenes} random "
+                        "two-obstacle scenes; violation beyond the residual's rounding bound",
+                 states_checked=totals["states"], evidence=ev, counterexample=ce,
+                 worst_margin=None if ce is None else -ce["residual_b_minus_Au"], subject="paper",
+                 details={**totals, **rates},
+                 recheck=(lambda c: c.counterexample is not None and _violation_exact(c.counterexample)))
+
+
+def multi_claims(ctx: CheckContext, solvers: Solvers | None = None) -> list[Claim]:
+    """The four rows (pure function of ``ctx`` and the solvers under test)."""
+    s = Solvers() if solvers is None else solvers
+    kkt = _kkt_claim(ctx, s)
+    return [kkt, _k1_claim(ctx, s), _joint_claim(ctx, s), _remark_claim(ctx, s, kkt.passed)]
+
+
+@register_check("multi", order=650)
+def multi_check(ctx: CheckContext) -> list[Claim]:
+    """Several obstacles and the joint problem by the exact active-set argument (cbfverify.multi)."""
+    return multi_claims(ctx)

@@ -1,0 +1,421 @@
+"""Several obstacles and the joint problem (cbfverify.multi) and the ``multi`` check rows."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from fractions import Fraction
+from typing import Any
+
+import mpmath
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import cbfverify as cv
+from cbfverify import bench, multi
+from cbfverify.checks import multi as mcheck
+from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidShape, InvalidType, NonFiniteInput
+from cbfverify.multi import (
+    MultiFilterResult,
+    Obstacle,
+    multi_constraints,
+    multi_feasible,
+    multi_filter,
+    sequential_filter,
+)
+from cbfverify.params import FilterParams
+from cbfverify.sampling import sample_all
+from cbfverify.strategies import states
+from cbfverify.verify import CheckContext
+from tests.tolerances import TOL
+
+PRM = FilterParams(obstacle_center=(0.25, -0.5), obstacle_radius=0.75)
+OBS1 = [Obstacle.from_params(PRM)]
+# states = 20_000: the multi-kkt sweep draws 1000 states, the other rows scale with quick.
+CTX = CheckContext(seed=3, states=20_000, quick=True)
+REL = TOL["multi_reference_rounding_rel"]
+
+
+def scene(rng: np.random.Generator, k: int, n: int) -> tuple[list[Obstacle], Any, Any, Any]:
+    return mcheck.random_scene(rng, k, n, PRM)
+
+
+# ---- API and validation -----------------------------------------------------------------------
+
+
+def test_obstacle_validation() -> None:
+    assert Obstacle((1, 2), 3).center == (1.0, 2.0)
+    for bad in [((0.0, 0.0), 0.0), ((0.0, 0.0), -1.0), ((np.nan, 0.0), 1.0), ((0.0,), 1.0), ((0.0, 0.0), np.inf)]:
+        with pytest.raises(InvalidParameter):
+            Obstacle(*bad)  # type: ignore[arg-type]
+    assert Obstacle.from_params(PRM) == Obstacle((0.25, -0.5), 0.75)
+    assert hash(Obstacle((0, 0), 1)) == hash(Obstacle((0.0, 0.0), 1.0))
+
+
+def test_argument_errors() -> None:
+    p = np.zeros((3, 2))
+    with pytest.raises(InvalidShape):
+        multi_filter(np.zeros((3, 3)), p, p, OBS1, PRM)
+    with pytest.raises(NonFiniteInput):
+        multi_filter(np.full((3, 2), np.nan), p, p, OBS1, PRM)
+    with pytest.raises(InvalidArgument):
+        multi_filter(p, p, p, [], PRM)
+    with pytest.raises(InvalidType):
+        multi_filter(p, p, p, [((0, 0), 1)], PRM)  # type: ignore[list-item]
+    with pytest.raises(InvalidArgument, match="overflow"):
+        multi_filter(np.array([[1e160, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), OBS1, PRM)
+    assert not multi.in_range(np.array([[1e160, 0.0]]), np.zeros((1, 2)), OBS1, PRM)
+
+
+def test_shapes_broadcast() -> None:
+    rng = np.random.default_rng(0)
+    obs, p, v, u = scene(rng, 3, 12)
+    A, b = multi_constraints(p.reshape(3, 4, 2), v.reshape(3, 4, 2), obs, PRM)
+    assert A.shape == (3, 4, 3, 2) and b.shape == (3, 4, 3)
+    r = multi_filter(p.reshape(3, 4, 2), v.reshape(3, 4, 2), u[0], obs, PRM)
+    assert r.u.shape == (3, 4, 2) and r.feasible.shape == (3, 4) and r.active.shape == (3, 4, 3)
+    assert r.norm_active.shape == (3, 4) and r.error_bound.shape == (3, 4)
+    flat = multi_filter(p, v, np.broadcast_to(u[0], p.shape), obs, PRM)
+    np.testing.assert_array_equal(r.u.reshape(-1, 2), flat.u)
+    assert multi.candidate_count(3) == 7 and multi.candidate_count(3, norm_bound=True) == 13
+    assert multi_feasible(p[0], v[0], obs, PRM).shape == ()
+
+
+# ---- K = 1 ------------------------------------------------------------------------------------
+
+
+def test_constraints_k1_equal_ecbf_constraint_bitwise() -> None:
+    rng = np.random.default_rng(1)
+    for batch in sample_all(200, rng, PRM).values():
+        keep = multi.in_range(batch.p, batch.v, OBS1, PRM)
+        A, b = multi_constraints(batch.p[keep], batch.v[keep], OBS1, PRM)
+        A0, b0 = cv.ecbf_constraint(batch.p[keep], batch.v[keep], PRM)
+        assert np.array_equal(A[:, 0], A0) and np.array_equal(b[:, 0], b0), batch.stratum
+
+
+def test_params_obstacle_fields_are_not_used() -> None:
+    rng = np.random.default_rng(2)
+    obs, p, v, u = scene(rng, 2, 50)
+    other = dataclasses.replace(PRM, obstacle_center=(9.0, 9.0), obstacle_radius=0.1)
+    assert np.array_equal(multi_filter(p, v, u, obs, PRM).u, multi_filter(p, v, u, obs, other).u, equal_nan=True)
+
+
+def test_k1_equals_safety_filter_on_every_stratum() -> None:
+    rng = np.random.default_rng(3)
+    for batch in sample_all(300, rng, PRM).values():
+        keep = multi.in_range(batch.p, batch.v, OBS1, PRM)
+        p, v, u = batch.p[keep], batch.v[keep], batch.u_nom[keep]
+        ref = cv.safety_filter(p, v, u, PRM)
+        r = multi_filter(p, v, u, OBS1, PRM)
+        assert r.feasible.all(), batch.stratum  # one guarded half-plane is never empty
+        assert np.array_equal(r.u, ref), batch.stratum  # equal values (bit for bit up to the sign of 0)
+        assert np.array_equal(sequential_filter(p, v, u, OBS1, PRM), ref), batch.stratum
+
+
+@settings(max_examples=60)
+@given(states(PRM))
+def test_k1_equals_safety_filter_hypothesis(s: Any) -> None:
+    if not multi.in_range(s.p, s.v, OBS1, PRM):
+        return
+    ref = cv.safety_filter(s.p, s.v, s.u_nom, PRM)
+    assert np.array_equal(multi_filter(s.p, s.v, s.u_nom, OBS1, PRM).u, ref)
+
+
+def _exact17(p: Any, v: Any, u: Any) -> tuple[float, float] | None:
+    with mpmath.workprec(256):
+        mp = mpmath.mpf
+        ox, oy = PRM.obstacle_center
+        sol = bench.joint_projection(mp(p[0]) - mp(ox), mp(p[1]) - mp(oy), mp(v[0]), mp(v[1]), mp(u[0]), mp(u[1]),
+                                     lam=mp(PRM.lam), u_max=mp(PRM.u_max), r=mp(PRM.obstacle_radius),
+                                     sqrt=mpmath.sqrt)
+        return None if sol is None else (float(sol[0]), float(sol[1]))
+
+
+def test_k1_disk_equals_exact_17() -> None:
+    rng = np.random.default_rng(4)
+    (o,), p, v, u = scene(rng, 1, 1500)
+    p = np.asarray(PRM.obstacle_center) + (p - np.asarray(o.center)) * (PRM.obstacle_radius / o.radius)
+    r = multi_filter(p, v, u, OBS1, PRM, norm_bound=True)
+    np.testing.assert_array_equal(r.feasible, cv.is_feasible(p, v, PRM))
+    assert 0 < r.feasible.sum() < len(p)  # both kinds present
+    assert r.norm_active.any() and (r.feasible & ~r.norm_active).any()
+    for i in range(len(p)):
+        ex = _exact17(p[i], v[i], u[i])
+        assert (ex is None) == (not r.feasible[i])
+        if ex is not None:
+            tol = r.error_bound[i] + REL * (1 + abs(ex[0]) + abs(ex[1]))
+            assert np.abs(r.u[i] - ex).max() <= tol, i
+    # Nowhere is the output outside the disk by more than its bound.
+    f = r.feasible
+    assert (np.hypot(*r.u[f].T) <= PRM.u_max * (1 + 16 * REL) + r.error_bound[f]).all()
+
+
+def test_k1_disk_feasibility_matches_18_near_the_boundary() -> None:
+    rng = np.random.default_rng(5)
+    batch = sample_all(400, rng, PRM)["feasibility-boundary"]
+    keep = multi.in_range(batch.p, batch.v, OBS1, PRM)
+    p, v = batch.p[keep], batch.v[keep]
+    A, _ = multi_constraints(p, v, OBS1, PRM)
+    g = (A[:, 0] ** 2).sum(axis=1) >= PRM.eps  # the safeguard drops the constraint; (18) does not
+    np.testing.assert_array_equal(multi_feasible(p[g], v[g], OBS1, PRM, norm_bound=True),
+                                  cv.is_feasible(p[g], v[g], PRM))
+
+
+# ---- K >= 2 -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("norm_bound", [False, True])
+def test_permutation_invariance(norm_bound: bool) -> None:
+    rng = np.random.default_rng(6)
+    obs, p, v, u = scene(rng, 4, 800)
+    r0 = multi_filter(p, v, u, obs, PRM, norm_bound=norm_bound)
+    for perm in [(3, 2, 1, 0), (1, 3, 0, 2)]:
+        r = multi_filter(p, v, u, [obs[i] for i in perm], PRM, norm_bound=norm_bound)
+        np.testing.assert_array_equal(r.feasible, r0.feasible)
+        f = r0.feasible
+        # The exact minimiser is unique; the two computed ones are each within their bound of it.
+        assert (np.abs(r.u[f] - r0.u[f]).max(axis=1) <= r.error_bound[f] + r0.error_bound[f]).all()
+        assert np.isnan(r.u[~f]).all()
+
+
+@pytest.mark.parametrize("norm_bound", [False, True])
+def test_feasible_command_is_returned(norm_bound: bool) -> None:
+    rng = np.random.default_rng(7)
+    obs, p, v, u = scene(rng, 3, 2000)
+    A, b = multi_constraints(p, v, obs, PRM)
+    ut = cv.saturate(u, PRM.u_max)
+    ok = (np.einsum("nkj,nj->nk", A, ut) >= b).all(axis=1)
+    assert ok.sum() > 100
+    r = multi_filter(p[ok], v[ok], u[ok], obs, PRM, norm_bound=norm_bound)
+    assert r.feasible.all() and np.array_equal(r.u, ut[ok]) and not r.active.any()
+
+
+@pytest.mark.parametrize("k", [2, 3, 5])
+@pytest.mark.parametrize("norm_bound", [False, True])
+def test_kkt_certifies_every_answer(k: int, norm_bound: bool) -> None:
+    rng = np.random.default_rng(10 + k)
+    obs, p, v, u = scene(rng, k, 1500)
+    r = multi_filter(p, v, u, obs, PRM, norm_bound=norm_bound)
+    rep = mcheck.kkt_certify(p, v, u, obs, PRM, r, norm_bound=norm_bound)
+    assert rep.certified == rep.feasible > 0
+    # Binding is exercised: some answers have two active constraints (a vertex).
+    assert (r.active.sum(axis=1) + r.norm_active >= 2).any()
+    np.testing.assert_array_equal(r.feasible, multi_feasible(p, v, obs, PRM, norm_bound=norm_bound))
+
+
+def test_kkt_certify_rejects_a_perturbed_answer() -> None:
+    rng = np.random.default_rng(8)
+    obs, p, v, u = scene(rng, 3, 500)
+    r = multi_filter(p, v, u, obs, PRM)
+    moved = dataclasses.replace(r, u=r.u + 1e-6)
+    rep = mcheck.kkt_certify(p, v, u, obs, PRM, moved, norm_bound=False)
+    assert rep.certified < rep.feasible
+
+
+def test_dyadic_states_equal_the_exact_rational_qp() -> None:
+    rng = np.random.default_rng(9)
+    obs = [Obstacle((0.5, 0.25), 0.5), Obstacle((-0.75, 0.5), 0.625), Obstacle((0.0, -1.0), 0.375)]
+    p = rng.integers(-16, 17, (300, 2)) / 8.0
+    v = rng.integers(-8, 9, (300, 2)) / 8.0
+    u = rng.integers(-16, 17, (300, 2)) / 16.0  # |u| <= sqrt(2) < U_max: no saturation, exact target
+    r = multi_filter(p, v, u, obs, PRM)
+    g = (multi_constraints(p, v, obs, PRM)[0] ** 2).sum(axis=-1) >= PRM.eps
+    for i in range(len(p)):
+        ex = mcheck.exact_halfplane_qp(p[i], v[i], u[i], obs, PRM, g[i])
+        assert (ex is None) == (not r.feasible[i])
+        if ex is not None:
+            dev = max(abs(Fraction(float(r.u[i, j])) - ex[j]) for j in range(2))
+            assert dev <= r.error_bound[i] + REL * (1 + np.abs(r.u[i]).max())
+
+
+def test_multi_feasible_exact_against_rational() -> None:
+    rng = np.random.default_rng(11)
+    obs, p, v, _ = scene(rng, 5, 400)
+    f = multi_feasible(p, v, obs, PRM)
+    g = (multi_constraints(p, v, obs, PRM)[0] ** 2).sum(axis=-1) >= PRM.eps
+    for i in range(0, len(p), 4):
+        assert bool(f[i]) == mcheck.exact_feasible(p[i], v[i], obs, PRM, g[i])
+
+
+def test_infeasible_rows_are_nan_not_silent() -> None:
+    # Robot between two obstacles, rushing at the first at speed lam |d| = 5: b_1 = lam^2 (|d|^2 + r^2)
+    # = 26 > U_max ||A_1|| = 20, so with the disk the set is empty (test (18) for that obstacle).
+    obs = [Obstacle((-5.0, 0.0), 1.0), Obstacle((5.0, 0.0), 1.0)]
+    p, v, u = np.array([[0.0, 0.0]]), np.array([[-5.0, 0.0]]), np.array([[0.0, 0.0]])
+    r = multi_filter(p, v, u, obs, PRM, norm_bound=True)
+    assert not r.feasible[0] and np.isnan(r.u[0]).all() and not r.active.any() and np.isnan(r.error_bound[0])
+    assert not multi_feasible(p, v, obs, PRM, norm_bound=True)[0]
+
+
+def test_exact_fallback_decides_ties() -> None:
+    # Exactly on (18)'s boundary: d = (2, 0), v = (-1, 0), lam = r = 1 give b = 3 and ||A|| = 4,
+    # so U_max = 3/4 makes b = U_max ||A||: the set is the single point (3/4, 0). The float
+    # margin is 0, inside its error bound: the rational fallback decides.
+    obs = [Obstacle((0.0, 0.0), 1.0)]
+    p, v, u = np.array([[2.0, 0.0]]), np.array([[-1.0, 0.0]]), np.array([[0.0, 1.0]])
+    prm = FilterParams(u_max=0.75)
+    assert multi_feasible(p, v, obs, prm, norm_bound=True)[0] and cv.is_feasible(p, v, prm)[0]
+    r = multi_filter(p, v, u, obs, prm, norm_bound=True)
+    assert r.feasible[0] and np.abs(r.u[0] - [0.75, 0.0]).max() <= r.error_bound[0] + REL
+    below = FilterParams(u_max=float(np.nextafter(0.75, 0.0)))
+    assert not multi_feasible(p, v, obs, below, norm_bound=True)[0] and not cv.is_feasible(p, v, below)[0]
+    assert not multi_filter(p, v, u, obs, below, norm_bound=True).feasible[0]
+
+
+def test_sequential_filter_can_violate_an_earlier_constraint() -> None:
+    claim = mcheck._remark_claim(CTX, mcheck.Solvers(), True)
+    assert claim.verdict == "confirmed" and claim.details["naive_violates"] > 0
+    assert claim.recheck_ok() is True
+    ce = dict(claim.counterexample or {})
+    ce["u_naive"] = [0.0, 0.0]  # tampered evidence must not re-check
+    assert claim.recheck is not None and not claim.recheck(dataclasses.replace(claim, counterexample=ce))
+
+
+# ---- the check rows catch broken solvers --------------------------------------------------------
+
+
+def _first_line_only(p, v, u, obstacles, params=None, *, norm_bound=False):  # type: ignore[no-untyped-def]
+    """Omits the vertex candidates: at a vertex, returns the projection onto one of its lines."""
+    r = multi_filter(p, v, u, obstacles, params, norm_bound=norm_bound)
+    A, b = multi_constraints(p, v, obstacles, params)
+    ut = cv.saturate(u, params.u_max)
+    out = r.u.copy()
+    for i in np.flatnonzero(r.active.sum(axis=1) >= 2):
+        k = int(np.flatnonzero(r.active[i])[0])
+        a = A[i, k]
+        out[i] = ut[i] + max(0.0, (b[i, k] - a @ ut[i]) / (a @ a)) * a
+    return dataclasses.replace(r, u=out)
+
+
+def _flipped_correction(p, v, u, obstacles, params=None, *, norm_bound=False):  # type: ignore[no-untyped-def]
+    """Moves the command the wrong way (a sign flip of the correction)."""
+    r = multi_filter(p, v, u, obstacles, params, norm_bound=norm_bound)
+    ut = cv.saturate(u, params.u_max)
+    return dataclasses.replace(r, u=2 * ut - r.u)
+
+
+def _claims_infeasible(p, v, u, obstacles, params=None, *, norm_bound=False):  # type: ignore[no-untyped-def]
+    """Declares every fifth feasible state infeasible."""
+    r = multi_filter(p, v, u, obstacles, params, norm_bound=norm_bound)
+    f = r.feasible.copy()
+    f[::5] = False
+    return MultiFilterResult(u=np.where(f[:, None], r.u, np.nan), feasible=f, active=r.active & f[:, None],
+                             norm_active=r.norm_active & f, error_bound=np.where(f, r.error_bound, np.nan))
+
+
+def _ignores_disk(p, v, u, obstacles, params=None, *, norm_bound=False):  # type: ignore[no-untyped-def]
+    return multi_filter(p, v, u, obstacles, params, norm_bound=False)
+
+
+def _one_ulp_off(p, v, u, obstacles, params=None, *, norm_bound=False):  # type: ignore[no-untyped-def]
+    r = multi_filter(p, v, u, obstacles, params, norm_bound=norm_bound)
+    return dataclasses.replace(r, u=np.nextafter(r.u, np.inf))
+
+
+@pytest.fixture(scope="module")
+def good_claims() -> dict[str, Any]:
+    return {c.id: c for c in mcheck.multi_claims(CTX)}
+
+
+def test_check_rows_pass(good_claims: dict[str, Any]) -> None:
+    assert set(good_claims) == {"multi-kkt", "multi-k1-equals-reference", "multi-joint-equals-17", "remark-II-multi"}
+    for cid in ("multi-kkt", "multi-k1-equals-reference", "multi-joint-equals-17"):
+        assert good_claims[cid].subject == "toolkit" and good_claims[cid].verdict == "confirmed", cid
+    remark = good_claims["remark-II-multi"]
+    assert remark.subject == "paper" and remark.verdict == "confirmed"
+    assert "Extension to multiple obstacles would require either a QP solver or an active-set argument" in \
+        remark.statement
+
+
+@pytest.mark.parametrize("broken", [_first_line_only, _flipped_correction, _claims_infeasible])
+def test_kkt_row_catches_broken_solver(broken: Any) -> None:
+    claim = mcheck._kkt_claim(CTX, mcheck.Solvers(filter=broken))
+    assert claim.verdict == "refuted" and claim.counterexample is not None
+
+
+def test_kkt_failure_makes_remark_inconclusive() -> None:
+    claim = mcheck._remark_claim(CTX, mcheck.Solvers(), False)
+    assert claim.verdict == "inconclusive"
+
+
+def test_remark_with_a_correct_naive_is_not_confirmed() -> None:
+    def exact(p, v, u, obstacles, params=None):  # type: ignore[no-untyped-def]
+        return multi_filter(p, v, u, obstacles, params).u
+
+    claim = mcheck._remark_claim(CTX, mcheck.Solvers(naive=exact), True)
+    assert claim.verdict == "inconclusive" and claim.details["naive_violates"] == 0
+
+
+def test_k1_row_catches_one_ulp() -> None:
+    assert mcheck._k1_claim(CTX, mcheck.Solvers(filter=_one_ulp_off)).verdict == "refuted"
+
+    def bad_naive(p, v, u, obstacles, params=None):  # type: ignore[no-untyped-def]
+        return cv.saturate(u, params.u_max)  # forgets the projection
+
+    assert mcheck._k1_claim(CTX, mcheck.Solvers(naive=bad_naive)).verdict == "refuted"
+
+
+@pytest.mark.parametrize("broken", [_ignores_disk, _flipped_correction])
+def test_joint_row_catches_broken_solver(broken: Any) -> None:
+    assert mcheck._joint_claim(CTX, mcheck.Solvers(filter=broken)).verdict == "refuted"
+
+
+def test_same_seed_same_rows(good_claims: dict[str, Any]) -> None:
+    again = {c.id: c for c in mcheck.multi_claims(CTX)}
+    for cid, c in good_claims.items():
+        assert (c.verdict, c.evidence, c.counterexample) == (again[cid].verdict, again[cid].evidence,
+                                                            again[cid].counterexample)
+
+
+@settings(max_examples=40)
+@given(st.integers(2, 4), st.integers(0, 2**32 - 1), st.booleans())
+def test_random_scenes_certify(k: int, seed: int, norm_bound: bool) -> None:
+    obs, p, v, u = scene(np.random.default_rng(seed), k, 64)
+    r = multi_filter(p, v, u, obs, PRM, norm_bound=norm_bound)
+    rep = mcheck.kkt_certify(p, v, u, obs, PRM, r, norm_bound=norm_bound)
+    assert rep.certified == rep.feasible
+    for perm in itertools.islice(itertools.permutations(range(k)), 1, 2):
+        r2 = multi_filter(p, v, u, [obs[i] for i in perm], PRM, norm_bound=norm_bound)
+        np.testing.assert_array_equal(r2.feasible, r.feasible)
+
+
+def test_duplicate_and_collinear_obstacles() -> None:
+    # A repeated obstacle gives two identical lines (determinant exactly 0); states on the line
+    # through three collinear centres give parallel constraint lines.
+    rng = np.random.default_rng(12)
+    o = Obstacle((0.0, 0.0), 1.0)
+    prm = FilterParams()
+    (o1,), p, v, u = mcheck.random_scene(rng, 1, 600, prm)
+    p = p - np.asarray(o1.center)
+    p[:200, 1] = 0.0
+    assert np.array_equal(multi_filter(p, v, u, [o, o], prm).u, cv.safety_filter(p, v, u, prm))
+    for obs in ([o, o], [o, Obstacle((3.0, 0.0), 1.0), Obstacle((-3.0, 0.0), 0.5)]):
+        for nb in (False, True):
+            r = multi_filter(p, v, u, obs, prm, norm_bound=nb)
+            rep = mcheck.kkt_certify(p, v, u, obs, prm, r, norm_bound=nb)
+            assert rep.certified == rep.feasible > 0
+            np.testing.assert_array_equal(r.feasible, multi_feasible(p, v, obs, prm, norm_bound=nb))
+
+
+@pytest.mark.parametrize("prm", [FilterParams(lam=3.0, u_max=0.5), FilterParams(lam=0.2, u_max=10.0)])
+def test_other_parameters_certify(prm: FilterParams) -> None:
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng(13), 5, 800, prm)
+    for nb in (False, True):
+        r = multi_filter(p, v, u, obs, prm, norm_bound=nb)
+        rep = mcheck.kkt_certify(p, v, u, obs, prm, r, norm_bound=nb)
+        assert rep.certified == rep.feasible > 0
+
+
+def test_agrees_with_osqp() -> None:
+    obs, p, v, u = scene(np.random.default_rng(14), 3, 40)
+    r = multi_filter(p, v, u, obs, PRM)
+    A, b = multi_constraints(p, v, obs, PRM)
+    ut = cv.saturate(u, PRM.u_max)
+    g = (A**2).sum(axis=-1) >= PRM.eps
+    for i in range(len(p)):
+        with bench.quiet_c_stdout():
+            x, status = mcheck._osqp_halfplane(ut[i], A[i], b[i], g[i])
+        assert status in ("solved", "trivial") and r.feasible[i]
+        assert np.abs(x - r.u[i]).max() <= TOL["multi_osqp_abs"]
