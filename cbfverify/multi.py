@@ -52,18 +52,32 @@ There are :math:`1 + K + K(K-1)/2\,[+\,2K]` candidates: :math:`O(K^2)`.
 
 Rounding
 --------
-Each computed candidate carries an a-priori absolute error bound :math:`\rho` (first
-order, derived in :func:`_candidates`: rounding of its own formula, the rounding of
-:math:`A_k, b_k` moving the lines, amplified by :math:`1/\sin\theta` at a vertex and by
-:math:`U/\tau` at a chord end). A candidate is *accepted* for constraint :math:`j` when
-the float residual :math:`b_j - A_j c` is at most the bound :math:`E_j` on its error
-(:math:`\tilde u` itself is tested strictly, :math:`b_j - A_j\tilde u \le 0`, exactly as
-the single-obstacle filter decides). Feasibility is decided exactly: a state is
-feasible in float only where a candidate clears every constraint by more than
-:math:`4E_j`, infeasible only where every candidate misses some constraint by more than
-:math:`4E_j`; the rest go to rational arithmetic (half-planes: exact) or to 256-bit mpmath
-(line-circle points, which involve a square root). The bounds and tests are stated in
-:func:`_select_kernel`, which evaluates them (numba; the candidates are built in numpy).
+Each computed candidate carries an a-priori error radius :math:`\rho` (first order in the
+unit roundoff u, derived in :func:`_candidates`: rounding of its own formula, the rounding
+of :math:`A_k, b_k` moving the lines, amplified by :math:`1/\sin\theta` at a vertex and by
+:math:`U/\tau` at a chord end); each float residual :math:`b_j - A_j c` a bound :math:`E_j`.
+These are first-order *estimates*, not rigorous bounds (no second-order terms; a safety
+factor 4 is applied wherever a decision rests on them). :func:`_select_kernel` classifies
+every candidate as surely feasible (every residual below :math:`-4E_j`), surely infeasible
+(some residual above :math:`4E_j`) or ambiguous, takes the nearest candidate that is surely
+feasible or passes the float test, and computes which candidates could still be the exact
+minimiser (those not surely infeasible and not provably farther than the nearest surely
+feasible one). Where one of them is a different point, where none is surely feasible, or
+where the choice's error estimate exceeds :math:`2^{20}u\,S` (:math:`S = \|\tilde u\|_1 +
+\|u\|_1 + \max_k B_k/\|A_k\| [+ U_{\max}]`, :math:`B_k` the magnitude sum of :math:`b_k`), the
+state is solved exactly by :func:`_exact_select`: rational enumeration with the target
+:math:`\tilde u` (half-planes), 256-bit mpmath for the irrational line-circle points, rounded
+once. A float answer is never one that could be on the wrong side of a crossing.
+
+Feasibility: a state is feasible in float only where a candidate clears every constraint by
+more than :math:`4E_j`, infeasible only where every candidate misses some constraint by more
+than :math:`4E_j`; the rest go to rational arithmetic (half-planes: exact) or to 256-bit mpmath
+(line-circle points). This decision is exact for the half-plane problem, and for the disk up
+to 256-bit ties, *provided* the first-order bounds hold with the factor 4 (what the
+``multi-kkt`` row and the tests check, not a proof) and the state lies in the domain of
+:func:`in_range` (magnitudes in :math:`[10^{-60}, 10^{60}]`; outside it the functions raise).
+Parameters for which the reference needs its strict kernels
+(:func:`cbfverify._kernels.needs_strict`: ``u_max < 2**-480`` or ``eps < 2**-960``) are refused.
 
 What is guaranteed
 ------------------
@@ -88,10 +102,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import formulas
 from cbfverify._arrays import broadcast_vectors
+from cbfverify._kernels import needs_strict
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
 from cbfverify.filters import saturate
 from cbfverify.params import FilterParams
-from cbfverify.rounding import UNIT_ROUNDOFF, gamma
+from cbfverify.rounding import UNIT_ROUNDOFF, b_error_bound, gamma
 
 __all__ = [
     "MultiFilterResult",
@@ -108,23 +123,31 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 _U = UNIT_ROUNDOFF
-# b of eq. (12) takes <= 9 roundings on its path (rounding.b_error_bound); 12 also covers
-# the rounding of d = p - p_o that enters A and b (one more) and the scale sum (two more).
+# b of eq. (12) takes <= 9 roundings on its path, d = p - p_k included (rounding.b_error_bound);
+# 12 keeps 3 more for the evaluation of the scale B itself (a sum of three rounded terms).
 _GAMMA_B = gamma(12)
 # Safety factor between the first-order bounds rho/E and the float decisions that claim
 # exactness: a decision is taken in float only with a margin of 4x the bound.
 _CERT_FACTOR = 4.0
+# Float answers are kept only where their error estimate is at most _EXACT_REL u S, with
+# S = |u~|_1 + |u|_1 + max_k B_k/||A_k|| [+ U_max] the data's scale (module docstring): 2^20 u
+# ~ 2.3e-10 admits vertices up to 1/sin(theta) ~ 1e4 and chords not within ~1e-5 of tangency
+# in float (random scenes: no row goes exact), and sends the rest to the exact selection.
+_EXACT_REL = 2.0**20
 # Rows per chunk: at most 4096, and (rows x candidates x K) at most 2^21 elements (16 MB per
 # float array), so that memory stays bounded for any K (K = 8 with the disk: 4096 rows).
 _CHUNK = 4096
 _CHUNK_ELEMENTS = 2**21
 
 
-def _chunk_rows(k: int, norm_bound: bool) -> int:
-    return max(16, min(_CHUNK, _CHUNK_ELEMENTS // (candidate_count(k, norm_bound=norm_bound) * k)))
 # mpmath precision of the line-circle fallback: the decision is at 256 bits, far below
 # the float64 rounding it arbitrates (2^-53); a tie within 2^-200 is counted feasible.
 _MP_BITS = 256
+
+
+def _chunk_rows(k: int, norm_bound: bool) -> int:
+    """Rows per chunk for ``k`` obstacles: (rows x candidates x K) within _CHUNK_ELEMENTS, 16..4096 rows."""
+    return max(16, min(_CHUNK, _CHUNK_ELEMENTS // (candidate_count(k, norm_bound=norm_bound) * k)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,19 +189,24 @@ class Obstacle:
 class MultiFilterResult:
     r"""Result of :func:`multi_filter`; arrays over the leading shape ``(...)`` of the inputs.
 
-    Parameters
+    Attributes
     ----------
     u
         ``(..., 2)`` the minimiser; NaN where the constraint set is empty.
     feasible
-        ``(...)`` whether the constraint set is nonempty (decided exactly; see :func:`multi_feasible`).
+        ``(...)`` whether the constraint set is nonempty (decided as :func:`multi_feasible`
+        decides it, within the domain of :func:`in_range`).
     active
         ``(..., K)`` constraints tight at ``u`` (within their rounding bound); False where infeasible.
     norm_active
         ``(...)`` the disk :math:`\|u\| \le U_{\max}` is tight at ``u`` (only with ``norm_bound``).
     error_bound
-        ``(...)`` first-order a-priori bound on :math:`\|u - u^\star\|` (the chosen candidate's
-        :math:`\rho`); NaN where infeasible.
+        ``(...)`` an *estimate* of :math:`\|u - u^\star\|` (NaN where infeasible): first order
+        in the unit roundoff, not a rigorous bound. For a float answer it is the largest
+        distance from ``u`` to a candidate that could still be the minimiser, plus that
+        candidate's first-order radius :math:`\rho`; a float answer is kept only where this is at
+        most :math:`2^{20}u\,S` (:data:`_EXACT_REL`, ``S`` the data's scale), otherwise the row is
+        solved exactly and the value is the rounding of the exact answer, :math:`u\|u\|_1`.
     """
 
     u: FloatArray
@@ -189,8 +217,26 @@ class MultiFilterResult:
 
     def __post_init__(self) -> None:
         lead = self.feasible.shape
-        if self.u.shape != (*lead, 2) or self.active.shape[:-1] != lead or self.norm_active.shape != lead:
+        if (self.u.shape != (*lead, 2) or self.active.shape[:-1] != lead or self.norm_active.shape != lead
+                or self.error_bound.shape != lead):
             raise InvalidArgument("MultiFilterResult fields have inconsistent shapes")
+
+    def check(self) -> None:
+        """Self-check of the invariants: NaN exactly where infeasible, nothing active there, estimates >= 0.
+
+        Raises
+        ------
+        InvalidArgument
+            If an invariant fails.
+        """
+        f = self.feasible
+        fin = np.isfinite(self.u).all(axis=-1)
+        if not np.array_equal(fin, f) or np.isfinite(self.u[~f]).any():
+            raise InvalidArgument("MultiFilterResult: u must be finite exactly where feasible (NaN elsewhere)")
+        if self.active[~f].any() or self.norm_active[~f].any():
+            raise InvalidArgument("MultiFilterResult: no constraint may be active where infeasible")
+        if not (self.error_bound[f] >= 0).all() or not np.isnan(self.error_bound[~f]).all():
+            raise InvalidArgument("MultiFilterResult: error_bound must be >= 0 where feasible, NaN elsewhere")
 
 
 def _check_obstacles(obstacles: Sequence[Obstacle]) -> tuple[FloatArray, FloatArray]:
@@ -218,8 +264,9 @@ def _coefficients(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: Fl
         # The very function the single-obstacle path compiles: same operations, same order,
         # elementwise IEEE in numpy (no FMA), hence equal bits.
         ax, ay, b = formulas.ecbf_coefficients(dx, dy, vx, vy, lam, radii[None, :])
-        bscale = 2 * (vx * vx + vy * vy) + 4 * lam * (np.abs(dx * vx) + np.abs(dy * vy)) + lam * lam * (
-            dx * dx + dy * dy + radii[None, :] ** 2)
+        # The magnitude sum B of b (rounding.b_error_bound, whose gamma_9 already counts the
+        # rounding of d = p - p_k; its 20 eta underflow term, divided back, only enlarges B).
+        bscale = b_error_bound(dx, dy, vx, vy, lam, radii[None, :]) / gamma(9)
     if not (np.isfinite(b).all() and np.isfinite(bscale).all() and np.isfinite(ax * ax + ay * ay).all()):
         # The single-obstacle filter recomputes such states at 256 bits; this module has no
         # extended-range fallback, so it refuses them explicitly rather than return garbage.
@@ -228,28 +275,92 @@ def _coefficients(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: Fl
     return np.asarray(ax, dtype=np.float64), np.asarray(ay, dtype=np.float64), b, bscale
 
 
+# The accepted domain (:func:`in_range`). The candidates' formulas multiply up to four data
+# magnitudes (b_k^2 in the chord ends, with b ~ |d|^2, |v|^2; b_i a_j in a vertex numerator) and
+# the error bounds have no underflow terms: with every nonzero |p - p_k|, |v| component, radius,
+# lam and U_max in [1e-60, 1e60] and the scale B_k of b_k in [1e-120, 1e120], every product the
+# module forms stays within [1e-240, 1e240] (normal float64, 2.2e-308..1.8e308), or is a
+# cancellation whose absolute error the bounds already carry (gamma_12 B_k >= 1e-135, far above
+# the subnormal spacing 4.9e-324), and squared distances of candidates stay finite. (The
+# half-plane path alone would allow ~1e-100..1e100; b^2 in the disk's chord ends needs this.)
+_LO = 1e-60
+_HI = 1e60
+
+
+def _in_range_mask(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: FloatArray,
+                   prm: FilterParams) -> BoolArray:
+    dx = pf[:, 0:1] - centres[None, :, 0]
+    dy = pf[:, 1:2] - centres[None, :, 1]
+    vx, vy = vf[:, 0:1], vf[:, 1:2]
+
+    def mag_ok(a: Any) -> Any:
+        m = np.abs(a)
+        return (m == 0) | ((m >= _LO) & (m <= _HI))
+
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+        ok = mag_ok(dx) & mag_ok(dy) & mag_ok(vx) & mag_ok(vy)
+        bscale = b_error_bound(dx, dy, vx, vy, prm.lam, radii[None, :]) / gamma(9)
+        ok = ok & (bscale >= _LO**2) & (bscale <= _HI**2)
+    par = all(_LO <= float(x) <= _HI for x in (prm.lam, prm.u_max, *radii))
+    return np.asarray(np.asarray(ok).all(axis=1) & par, dtype=np.bool_)
+
+
 def in_range(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
              params: FilterParams | None = None) -> BoolArray:
-    """Whether each state's ECBF coefficients (and their scale) are finite in float64.
+    r"""Whether each state lies in the domain where this module's error bounds hold.
 
-    The functions of this module refuse a batch containing a state outside this range
-    (they have no extended-range fallback); callers filter with this mask first.
+    The domain: every component of :math:`p - p_k` and :math:`v` is 0 or of magnitude in
+    :math:`[10^{-60}, 10^{60}]`, every radius, ``lam`` and ``u_max`` in that range, and the
+    magnitude sum :math:`B_k` of :math:`b_k` (:func:`cbfverify.rounding.b_error_bound`) in
+    :math:`[10^{-120}, 10^{120}]`. There no product the candidates' formulas form overflows or
+    underflows beyond what the bounds carry. :func:`multi_filter`, :func:`multi_feasible` and
+    :func:`sequential_filter` raise :class:`~cbfverify.errors.InvalidArgument` for a batch with a
+    state outside it (they have no extended-range fallback); callers filter with this mask first.
+
+    Parameters
+    ----------
+    p, v
+        Shape ``(..., 2)``, broadcast.
+    obstacles
+        The obstacles.
+    params
+        ``lam`` and ``u_max`` (its obstacle fields are not used).
+
+    Returns
+    -------
+    ndarray of bool, shape ``(...)``
     """
     prm = FilterParams() if params is None else params
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
-    dx = pf[:, 0:1] - centres[None, :, 0]
-    dy = pf[:, 1:2] - centres[None, :, 1]
-    vx, vy = vf[:, 0:1], vf[:, 1:2]
-    lam = prm.lam
-    with np.errstate(over="ignore", invalid="ignore"):
-        # |x| > 1e150 on p - p_k or v: squares of products of coefficients (vertices) would overflow.
-        big = 1e150
-        ok = (np.abs(dx) < big) & (np.abs(dy) < big) & (np.abs(vx) < big) & (np.abs(vy) < big)
-        bscale = 2 * (vx * vx + vy * vy) + 4 * lam * (np.abs(dx * vx) + np.abs(dy * vy)) + lam * lam * (
-            dx * dx + dy * dy + radii[None, :] ** 2)
-        ok = ok & np.isfinite(bscale) & (bscale < 1e300)
-    return np.asarray(np.asarray(ok).all(axis=1)).reshape(lead)[()]
+    return np.asarray(_in_range_mask(pf, vf, centres, radii, prm)).reshape(lead)[()]
+
+
+def _check_domain(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: FloatArray,
+                  prm: FilterParams) -> None:
+    """Refuse strict parameters (InvalidParameter) and states outside :func:`in_range` (InvalidArgument)."""
+    if needs_strict(prm.u_max, prm.eps):
+        # The reference filter routes such parameters through its strict (underflow-flagging)
+        # kernels and a 256-bit fallback; this module has neither, so it refuses them.
+        raise InvalidParameter(f"u_max={prm.u_max!r}, eps={prm.eps!r}: parameters this extreme need the "
+                               "reference's strict kernels (cbfverify._kernels.needs_strict); cbfverify.multi "
+                               "requires u_max >= 2**-480 and eps >= 2**-960")
+    ok = _in_range_mask(pf, vf, centres, radii, prm)
+    if not ok.all():
+        i = int(np.flatnonzero(~ok)[0])
+        raise InvalidArgument(f"state {i} (p={pf[i].tolist()}, v={vf[i].tolist()}) or the parameters "
+                              "(lam, u_max, radii) are outside the domain of cbfverify.multi: nonzero "
+                              "|p - p_k|, |v| components, radii, lam, u_max in [1e-60, 1e60] and the scale of "
+                              "b_k in [1e-120, 1e120]; filter the batch with cbfverify.multi.in_range")
+
+
+def _dedupe(centres: FloatArray, radii: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
+    """Identical obstacles give identical rows (A_k, b_k): keep one of each (sorted), and the map back."""
+    key = np.column_stack([centres, radii])
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    if len(uniq) == len(key):
+        return centres, radii, np.arange(len(key), dtype=np.intp)
+    return np.ascontiguousarray(uniq[:, :2]), np.ascontiguousarray(uniq[:, 2]), np.asarray(inv, np.intp).ravel()
 
 
 def multi_constraints(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
@@ -410,31 +521,46 @@ def _candidates(ax: FloatArray, ay: FloatArray, b: FloatArray, bscale: FloatArra
 
 @numba.njit(cache=True, error_model="numpy")
 def _select_kernel(x, y, rho, valid, unsure, on, on_circle, ax, ay, b, bscale, g, tx, ty, u_max,
-                   norm_bound, pick, yes, no, active, norm_active):  # type: ignore[no-untyped-def]
-    r"""Residuals, their bounds, acceptance, certification and the choice, one row at a time.
+                   norm_bound, pick, yes, no, exact, bound, active, norm_active):  # type: ignore[no-untyped-def]
+    r"""Residuals, their bounds, a three-way classification, the choice and its error, one row at a time.
 
     For candidate c and constraint j (skipped where c lies on line j by construction or j is
-    outside the guarded set G), the float residual :math:`r = b_j - A_j c` has the bound
-    :math:`E_j = \|A_j\|\rho_c + \gamma_{12}B_j + 8u(|A_{jx} c_x| + |A_{jy} c_y|)`: the candidate's
-    error moves the residual by at most :math:`\|A_j\|\rho`, b's rounding by :math:`\gamma_{12} B`,
-    and the dot product and difference take three roundings of terms bounded by the last sum.
-    The disk residual :math:`\|c\|^2 - U^2` (not for chord ends, on the circle by construction) has
-    the bound :math:`2U\rho + \rho^2 + 16u(\|c\|^2 + U^2)` (the saturated :math:`\tilde u` has
-    relative error :math:`\gamma_5` on its norm, rounding.py).
+    outside the guarded set G), the float residual :math:`r = b_j - A_j c` has the (first-order)
+    bound :math:`E_j = \|A_j\|\rho_c + \gamma_{12}B_j + 8u(|A_{jx} c_x| + |A_{jy} c_y|)`: the
+    candidate's error moves the residual by at most :math:`\|A_j\|\rho`, b's rounding by
+    :math:`\gamma_{12} B`, and the dot product and difference take three roundings of terms
+    bounded by the last sum. The disk residual :math:`\|c\|^2 - U^2` (not for chord ends, on the
+    circle by construction) has the bound :math:`2U\rho + \rho^2 + 16u(\|c\|^2 + U^2)`.
 
-    * accepted: :math:`r \le E` (:math:`r \le 0` for the target, index 0: the reference's strict
-      test), disk residual within its bound (:math:`16u\,U^2` for the target);
-    * certainly feasible (``yes``): some candidate, not unsure, clears every line by
-      :math:`4(E + \|A_j\| s)` and the disk by 4x its bound, where :math:`s = 16u\|c\|_1`: the
-      target candidate within :math:`16u\,U^2` outside the disk (the saturated :math:`\tilde u`)
-      still certifies, because the shrunk point :math:`(1 - 16u)c` is inside the disk and moved
-      by at most s (only the target qualifies: a constructed point would leave its line);
-    * certainly infeasible (``no``): every valid candidate misses a constraint by more than 4x
-      its bound, and no invalid candidate is unsure (might exist exactly);
-    * the choice: the accepted candidate nearest the target (first on ties); where none is
-      accepted, the candidate with the smallest normalised violation :math:`\max r/E`.
+    Each valid candidate is classified, with the safety factor :math:`f = 4` on every bound:
 
-    A loop instead of ``(n, C, K)`` numpy temporaries (measured 5-10x faster at K = 8).
+    * *surely feasible* (status 1): every residual :math:`r < -fE_j`, disk residual below
+      :math:`-f` times its bound, and the candidate is not ``unsure``. The target :math:`\tilde u`
+      (index 0) within :math:`16u\,U^2` outside the disk (the saturated :math:`\tilde u`) still
+      qualifies when the shrunk point :math:`(1 - 16u)\tilde u` (inside the disk, moved by at most
+      :math:`s = 16u\|\tilde u\|_1`) clears every line by :math:`f(E + \|A_j\|s)`; its error radius
+      is then :math:`s` (the exact minimiser is within :math:`s` of :math:`\tilde u`);
+    * *surely infeasible* (status -1): some residual above :math:`fE_j` (or the disk's);
+    * *ambiguous* otherwise (status 2 if it passes the float test :math:`r \le 0`, 0 if not).
+
+    The exact minimiser :math:`u^\star` is one of the exact candidates and none surely infeasible
+    is it. With :math:`q` the nearest surely feasible candidate, :math:`u^\star` lies within
+    :math:`\|q - \tilde u\| + \rho_q` of :math:`\tilde u`; so it is one of the *competitors*: the
+    non-infeasible candidates :math:`c` with :math:`\|c - \tilde u\| - \rho_c \le \|q - \tilde u\| + \rho_q`.
+    The choice is the nearest candidate of status 1 or 2 (first on ties); its error is at most
+    ``bound`` :math:`= \max_c (\|c - \mathrm{choice}\| + \rho_c)` over the competitors. The row is
+    flagged ``exact`` (resolved by :func:`_exact_select`) where a competitor is not the same point
+    as the choice up to their radii (:math:`\|c - \mathrm{choice}\| > 2(\rho_c + \rho_{ch}) + 16u(\|c\|_1 +
+    \|\mathrm{choice}\|_1)`), where no candidate is surely feasible but the row is not surely
+    infeasible, or where a candidate that is invalid in float might exist exactly (``unsure``) and is
+    not dominated (a vertex is dominated by a surely feasible projection onto one of its lines:
+    that projection is at least as near). Exception: a single guarded half-plane without the disk
+    keeps the single-obstacle filter's float decision (bit-equality with
+    :func:`cbfverify.safety_filter`); its stated error :math:`\|w - \tilde u\| + \rho_w` is then small
+    (at most the target's residual bound over :math:`\|A\|` plus :math:`2\rho_w`).
+
+    ``yes``: some candidate surely feasible; ``no``: every valid candidate surely infeasible and
+    none unsure. A loop instead of ``(n, C, K)`` numpy temporaries (measured 5-10x faster at K = 8).
     """
     n, nc = x.shape
     k = ax.shape[1]
@@ -442,14 +568,22 @@ def _select_kernel(x, y, rho, valid, unsure, on, on_circle, ax, ay, b, bscale, g
     uu = _U
     gb = _GAMMA_B
     um2 = u_max * u_max
+    st = np.empty(nc, np.int64)
+    re = np.empty(nc)
+    dist = np.empty(nc)
     for i in range(n):
-        best = np.inf
-        bi = -1
-        bestv = np.inf
-        bv = 0
         any_clear = False
         all_miss = True
+        undominated_unsure = False
+        ng = 0
+        for j in range(k):
+            if g[i, j]:
+                ng += 1
+        t1 = abs(tx[i]) + abs(ty[i])
         for c in range(nc):
+            st[c] = -1
+            re[c] = np.inf
+            dist[c] = np.inf
             if not valid[i, c]:
                 if unsure[i, c]:
                     all_miss = False
@@ -457,59 +591,125 @@ def _select_kernel(x, y, rho, valid, unsure, on, on_circle, ax, ay, b, bscale, g
             xc = x[i, c]
             yc = y[i, c]
             rc = rho[i, c]
-            accept = True
-            lines_clear = True
-            miss = False
-            vmax = -np.inf
-            shrink = 16 * uu * (abs(xc) + abs(yc))
+            shrink = 0.0
+            dres = 0.0
+            derr = 0.0
+            if norm_bound and not on_circle[c]:
+                n2 = xc * xc + yc * yc
+                dres = n2 - um2
+                derr = 2 * u_max * rc + rc * rc + 16 * uu * (n2 + um2)
+                if c == 0 and not (dres < -f * derr):
+                    shrink = 16 * uu * t1
+            sure = not unsure[i, c]
+            viol = False
+            acc = True
             for j in range(k):
                 if on[c, j] or not g[i, j]:
                     continue
                 na = math.sqrt(ax[i, j] * ax[i, j] + ay[i, j] * ay[i, j])
                 r = b[i, j] - (ax[i, j] * xc + ay[i, j] * yc)
                 e = na * rc + gb * bscale[i, j] + 8 * uu * (abs(ax[i, j] * xc) + abs(ay[i, j] * yc))
-                tol = 0.0 if c == 0 else e
-                if not (r <= tol):
-                    accept = False
                 if not (r < -f * (e + na * shrink)):
-                    lines_clear = False
-                if r > f * e:
-                    miss = True
-                vmax = max(vmax, r / max(e, 1e-300))
-            disk_clear = True
+                    sure = False
+                if not (r <= f * e):
+                    viol = True
+                if not (r <= 0):
+                    acc = False
             if norm_bound and not on_circle[c]:
-                n2 = xc * xc + yc * yc
-                dres = n2 - um2
-                derr = 2 * u_max * rc + rc * rc + 16 * uu * (n2 + um2)
-                dtol = 16 * uu * um2 if c == 0 else derr
-                if not (dres <= dtol):
-                    accept = False
-                disk_clear = (dres < -f * derr) or (c == 0 and dres <= 16 * uu * um2)
-                if dres > f * derr:
-                    miss = True
-                vmax = max(vmax, dres / max(derr, 1e-300))
-            if (not unsure[i, c]) and lines_clear and disk_clear:
-                any_clear = True
-            if not miss:
+                if c == 0:
+                    # The saturated target: inside up to 16u U^2, or its shrunk point is.
+                    if not (dres <= 16 * uu * um2):
+                        sure = False
+                        acc = False
+                        viol = True
+                else:
+                    if not (dres < -f * derr):
+                        sure = False
+                    if not (dres <= f * derr):
+                        viol = True
+                    if not (dres <= 0):
+                        acc = False
+            if not viol:
                 all_miss = False
-            if accept:
-                dist = (xc - tx[i]) ** 2 + (yc - ty[i]) ** 2
-                if dist < best:
-                    best = dist
-                    bi = c
-            if vmax < bestv:
-                bestv = vmax
-                bv = c
-        p_ = bi if bi >= 0 else bv
-        pick[i] = p_
+            re[c] = rc + shrink
+            dist[c] = math.sqrt((xc - tx[i]) ** 2 + (yc - ty[i]) ** 2)
+            if viol:
+                st[c] = -1
+            elif sure:
+                st[c] = 1
+                any_clear = True
+            elif acc:
+                st[c] = 2
+            else:
+                st[c] = 0
+        # Invalid candidates that might exist exactly: dominated or not.
+        for c in range(nc):
+            if valid[i, c] or not unsure[i, c]:
+                continue
+            dom = False
+            if not on_circle[c]:
+                for j in range(k):
+                    if on[c, j] and st[1 + j] == 1:
+                        dom = True
+            if not dom:
+                undominated_unsure = True
+        q = -1
+        ch = -1
+        for c in range(nc):
+            if st[c] == 1 and (q < 0 or dist[c] < dist[q]):
+                q = c
+            if (st[c] == 1 or st[c] == 2) and (ch < 0 or dist[c] < dist[ch]):
+                ch = c
         yes[i] = any_clear
-        no[i] = all_miss
+        no[i] = all_miss and not any_clear
+        single = (ng <= 1) and not norm_bound
+        need = False
+        bnd = np.inf
+        if ch < 0:
+            ch = 0
+            need = not no[i]
+        else:
+            xh = x[i, ch]
+            yh = y[i, ch]
+            bnd = re[ch]
+            reach = np.inf
+            if q >= 0:
+                reach = dist[q] + re[q] + 4 * uu * (t1 + abs(x[i, q]) + abs(y[i, q]))
+            else:
+                need = True
+            for c in range(nc):
+                if st[c] < 0 or c == ch:
+                    continue
+                if dist[c] - re[c] > reach:
+                    continue
+                dd = math.sqrt((x[i, c] - xh) ** 2 + (y[i, c] - yh) ** 2)
+                bnd = max(bnd, dd + re[c])
+                if dd > 2 * (re[c] + re[ch]) + 16 * uu * (abs(x[i, c]) + abs(y[i, c]) + abs(xh) + abs(yh)):
+                    need = True
+            if undominated_unsure:
+                need = True
+            # An answer whose error estimate exceeds 2^20 u S (ill-conditioned vertex, near
+            # tangency) is computed exactly instead: every float answer is then accurate to a
+            # conditioning-free multiple of the data's scale S.
+            sc = abs(tx[i]) + abs(ty[i]) + abs(xh) + abs(yh)
+            for j in range(k):
+                if g[i, j]:
+                    sc = max(sc, bscale[i, j] / math.sqrt(ax[i, j] * ax[i, j] + ay[i, j] * ay[i, j]))
+            if norm_bound:
+                sc += u_max
+            if not (bnd <= _EXACT_REL * uu * sc):
+                need = True
+        if single:
+            need = False
+        exact[i] = need
+        pick[i] = ch
+        bound[i] = bnd
         # Tight constraints at the choice: by construction, or within their bound E.
-        xc = x[i, p_]
-        yc = y[i, p_]
-        rc = rho[i, p_]
+        xc = x[i, ch]
+        yc = y[i, ch]
+        rc = re[ch]
         for j in range(k):
-            if on[p_, j]:
+            if on[ch, j] and g[i, j]:
                 active[i, j] = True
             elif g[i, j]:
                 na = math.sqrt(ax[i, j] * ax[i, j] + ay[i, j] * ay[i, j])
@@ -519,7 +719,7 @@ def _select_kernel(x, y, rho, valid, unsure, on, on_circle, ax, ay, b, bscale, g
             else:
                 active[i, j] = False
         if norm_bound:
-            if on_circle[p_]:
+            if on_circle[ch]:
                 norm_active[i] = True
             else:
                 n2 = xc * xc + yc * yc
@@ -530,17 +730,20 @@ def _select_kernel(x, y, rho, valid, unsure, on, on_circle, ax, ay, b, bscale, g
 
 def _select(c: _Cands, ax: FloatArray, ay: FloatArray, b: FloatArray, bscale: FloatArray, g: BoolArray,
             tx: FloatArray, ty: FloatArray, u_max: float, norm_bound: bool) -> tuple[Any, ...]:
-    """Run :func:`_select_kernel` on one chunk: (pick, yes, no, active, norm_active)."""
+    """Run :func:`_select_kernel` on one chunk: (pick, yes, no, exact, bound, active, norm_active)."""
     n, k = ax.shape
     pick = np.zeros(n, np.intp)
     yes = np.zeros(n, bool)
     no = np.zeros(n, bool)
+    exact = np.zeros(n, bool)
+    bound = np.zeros(n)
     active = np.zeros((n, k), bool)
     norm_active = np.zeros(n, bool)
     _select_kernel(np.ascontiguousarray(c.x), np.ascontiguousarray(c.y), np.ascontiguousarray(c.rho), c.valid,
                    c.unsure, c.on, c.on_circle, ax, ay, b, bscale, g, np.ascontiguousarray(tx),
-                   np.ascontiguousarray(ty), float(u_max), bool(norm_bound), pick, yes, no, active, norm_active)
-    return pick, yes, no, active, norm_active
+                   np.ascontiguousarray(ty), float(u_max), bool(norm_bound), pick, yes, no, exact, bound, active,
+                   norm_active)
+    return pick, yes, no, exact, bound, active, norm_active
 
 
 def _chunk_eval(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
@@ -615,15 +818,113 @@ def _feasible_exact(p: tuple[float, float], v: tuple[float, float], centres: Flo
     return False
 
 
+def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float, float], centres: FloatArray,
+                  radii: FloatArray, g: NDArray[np.bool_], prm: FilterParams,
+                  norm_bound: bool) -> tuple[bool, float, float, list[bool], bool]:
+    r"""The exact minimiser of one state, rounded once: (feasible, ux, uy, active (K,), norm_active).
+
+    Half-planes only: every candidate (the target :math:`\tilde u` as the exact rational value of
+    the float, its projections, the vertices) in :class:`~fractions.Fraction`, feasibility and
+    distances exact, the nearest feasible one rounded to float64 (half an ulp per component).
+    With the disk: the rational candidates are tested against the disk exactly; the line-circle
+    points and the radial projection :math:`U\tilde u/\|\tilde u\|` of a target exactly outside
+    the disk (the float saturation can leave it outside by an ulp) are irrational and computed at
+    256 bits (ties within :math:`2^{-200}` relative counted feasible, as :func:`_feasible_exact`),
+    distances compared at 256 bits.
+    """
+    F = Fraction
+    lam = F(prm.lam)
+    idx = [int(k) for k in np.flatnonzero(g)]
+    rows = []
+    for k in idx:
+        dx = F(float(p[0])) - F(float(centres[k, 0]))
+        dy = F(float(p[1])) - F(float(centres[k, 1]))
+        rows.append(formulas.ecbf_coefficients(dx, dy, F(float(v[0])), F(float(v[1])), lam, F(float(radii[k]))))
+    tx, ty = F(float(t[0])), F(float(t[1]))
+    umax2 = F(prm.u_max) ** 2
+    cands: list[tuple[Fraction, Fraction]] = [(tx, ty)]
+    for ax, ay, b in rows:
+        a2 = ax * ax + ay * ay
+        if a2 != 0:
+            mu = (b - ax * tx - ay * ty) / a2
+            cands.append((tx + mu * ax, ty + mu * ay))
+    for i in range(len(rows)):
+        for j in range(i + 1, len(rows)):
+            (axi, ayi, bi), (axj, ayj, bj) = rows[i], rows[j]
+            det = axi * ayj - ayi * axj
+            if det != 0:
+                cands.append(((bi * ayj - bj * ayi) / det, (axi * bj - axj * bi) / det))
+
+    def feas(x: Fraction, y: Fraction) -> bool:
+        if norm_bound and x * x + y * y > umax2:
+            return False
+        return all(ax * x + ay * y >= b for ax, ay, b in rows)
+
+    good = [(x, y) for x, y in cands if feas(x, y)]
+    k_all = len(radii)
+    if not norm_bound:
+        if not good:
+            return False, math.nan, math.nan, [False] * k_all, False
+        bx, by = min(good, key=lambda c: (c[0] - tx) ** 2 + (c[1] - ty) ** 2)
+        act = [False] * k_all
+        for k, (ax, ay, b) in zip(idx, rows, strict=True):
+            act[k] = ax * bx + ay * by == b
+        return True, float(bx), float(by), act, False
+    with mpmath.workprec(_MP_BITS):
+        mp = mpmath.mpf
+
+        def m(q: Fraction) -> Any:
+            return mp(q.numerator) / q.denominator
+
+        tiny = mp(2) ** -200
+        mrows = [(m(ax), m(ay), m(b)) for ax, ay, b in rows]
+        mtx, mty = m(tx), m(ty)
+        um = mp(prm.u_max)
+        pts = [(m(x), m(y)) for x, y in good]
+        irr = []
+        n2t = tx * tx + ty * ty
+        if n2t > umax2:
+            nt = mpmath.sqrt(m(n2t))
+            irr.append((mtx * um / nt, mty * um / nt, -1))
+        for i, (ax, ay, b) in enumerate(mrows):
+            a2 = ax * ax + ay * ay
+            if a2 == 0:
+                continue
+            tau2 = um * um - b * b / a2
+            if tau2 < 0:
+                continue
+            na = mpmath.sqrt(a2)
+            for sgn in (1, -1):
+                irr.append((b / a2 * ax - sgn * mpmath.sqrt(tau2) * ay / na,
+                            b / a2 * ay + sgn * mpmath.sqrt(tau2) * ax / na, i))
+        for x, y, i in irr:
+            if all(bx * x + by * y - bb >= -tiny * (abs(bb) + abs(bx * x) + abs(by * y) + 1)
+                   for jx, (bx, by, bb) in enumerate(mrows) if jx != i):
+                pts.append((x, y))
+        if not pts:
+            return False, math.nan, math.nan, [False] * k_all, False
+        bx, by = min(pts, key=lambda c: (c[0] - mtx) ** 2 + (c[1] - mty) ** 2)
+        scale = abs(bx) + abs(by) + um
+        act = [False] * k_all
+        for k, (ax, ay, b) in zip(idx, mrows, strict=True):
+            act[k] = bool(abs(ax * bx + ay * by - b) <= tiny * (abs(b) + abs(ax * bx) + abs(ay * by) + 1))
+        nact = bool(abs(bx * bx + by * by - um * um) <= tiny * scale * scale)
+        return True, float(bx), float(by), act, nact
+
+
 def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], params: FilterParams | None = None,
                    *, norm_bound: bool = False) -> BoolArray:
     r"""Whether :math:`\{u : A_k u \ge b_k,\ k \in G\}` [:math:`\cap \{\|u\| \le U_{\max}\}`] is nonempty.
 
     Decided for the exact rational values of the float inputs: a float decision where every
-    candidate's margin exceeds 4x its error bound (module docstring), otherwise exactly in
-    rational arithmetic for the half-planes, and for the line-circle points (with
+    candidate's margin exceeds 4x its first-order error bound (module docstring), otherwise
+    exactly in rational arithmetic for the half-planes, and for the line-circle points (with
     ``norm_bound``, whose square root is irrational) at 256 bits with ties within
-    :math:`2^{-200}` relative counted feasible. With one obstacle and ``norm_bound`` this is
+    :math:`2^{-200}` relative counted feasible. "Exact" holds under two conditions: the state
+    is in the domain of :func:`in_range` (else :class:`~cbfverify.errors.InvalidArgument`), and
+    the first-order bounds hold with the factor 4 (checked by ``multi-kkt`` and the tests, not
+    proved); strict parameters (:func:`cbfverify._kernels.needs_strict`) raise
+    :class:`~cbfverify.errors.InvalidParameter`. With one obstacle and ``norm_bound`` this is
     Proposition II.4's test (18); without the disk a single guarded half-plane is always
     nonempty. The safeguard set :math:`G` (16) is decided on the float :math:`\|A_k\|^2`, as
     the single-obstacle filter decides it.
@@ -646,6 +947,8 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
     prm = FilterParams() if params is None else params
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
+    _check_domain(pf, vf, centres, radii, prm)
+    centres, radii, _ = _dedupe(centres, radii)
     n = pf.shape[0]
     out = np.empty(n, bool)
     step = _chunk_rows(len(radii), norm_bound)
@@ -653,7 +956,7 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
     for s in range(0, n, step):
         sl = slice(s, min(s + step, n))
         m = sl.stop - sl.start
-        g, _, (_, yes, no, _, _) = _chunk_eval(pf[sl], vf[sl], zero[:m], centres, radii, prm, norm_bound)
+        g, _, (_, yes, no, _, _, _, _) = _chunk_eval(pf[sl], vf[sl], zero[:m], centres, radii, prm, norm_bound)
         out[sl] = yes
         for i in np.flatnonzero(~yes & ~no):
             r = sl.start + i
@@ -666,7 +969,7 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
 
 def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
                  params: FilterParams | None = None, *, norm_bound: bool = False) -> MultiFilterResult:
-    r"""Exact minimiser of :math:`\|u - \operatorname{sat}(u_{nom})\|^2` over every obstacle's ECBF half-plane.
+    r"""Minimiser of :math:`\|u - \operatorname{sat}(u_{nom})\|^2` over every obstacle's ECBF half-plane.
 
     .. math::
         \min_u \|u - \tilde u\|^2 \quad \text{s.t.} \quad A_k u \ge b_k \ (k : \|A_k\|^2 \ge \epsilon),
@@ -674,11 +977,15 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
 
     eqs. (11)-(13), the safeguard (16) per obstacle, and with ``norm_bound=True`` the
     joint problem (17) generalised to K obstacles: the "active-set argument" of the
-    paper's lines 164 and 294, made exact in the plane (module docstring). With one
-    obstacle and no disk the result equals :func:`cbfverify.safety_filter` bit for bit
-    (the projection candidate uses the arithmetic of :func:`cbfverify.formulas.projection_step`,
-    and :math:`\tilde u` is tested by the same float comparison); values compare equal, with
-    only the sign of a zero possibly differing.
+    paper's lines 164 and 294, made exact in the plane (module docstring): the answer is the
+    exact minimiser rounded, or a float candidate whose first-order error estimate
+    (``error_bound``) is at most :math:`2^{20}u\,S` and which no other possible minimiser
+    contradicts. With one obstacle and no disk, on the domain of :func:`in_range` and
+    for parameters that do not need the reference's strict kernels (both enforced: the
+    function raises otherwise), the result equals :func:`cbfverify.safety_filter` value for
+    value (the projection candidate uses the arithmetic of
+    :func:`cbfverify.formulas.projection_step`, and :math:`\tilde u` is tested by the same float
+    comparison); only the sign of a zero may differ.
 
     Parameters
     ----------
@@ -699,12 +1006,19 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
 
     Raises
     ------
-    InvalidShape, NonFiniteInput, InvalidType, InvalidArgument
-        Bad arrays or obstacles; coefficients beyond the float64 range.
+    InvalidShape, NonFiniteInput, InvalidType
+        Bad arrays or obstacles.
+    InvalidArgument
+        A state outside :func:`in_range`.
+    InvalidParameter
+        Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
     """
     prm = FilterParams() if params is None else params
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
+    _check_domain(pf, vf, centres, radii, prm)
+    k_in = len(radii)
+    centres, radii, back = _dedupe(centres, radii)
     n, k = pf.shape[0], len(radii)
     tf = saturate(uf, prm.u_max)  # (13), the reference's own kernel
     u = np.full((n, 2), np.nan)
@@ -715,22 +1029,37 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     step = _chunk_rows(k, norm_bound)
     for s in range(0, n, step):
         sl = slice(s, min(s + step, n))
-        g, c, (pick, yes, no, act, nact) = _chunk_eval(pf[sl], vf[sl], tf[sl], centres, radii, prm, norm_bound)
+        g, c, (pick, yes, no, ex, bnd, act, nact) = _chunk_eval(pf[sl], vf[sl], tf[sl], centres, radii, prm,
+                                                                 norm_bound)
         rows = np.arange(sl.stop - sl.start)
-        ok = yes.copy()
-        # Certainly infeasible where every candidate misses: were the set nonempty, the
-        # projection of u~ onto it would be one of these candidates and feasible.
-        for i in np.flatnonzero(~yes & ~no):
+        # Surely feasible rows take the kernel's choice; surely infeasible rows (every candidate
+        # misses: were the set nonempty, the projection of u~ onto it would be a candidate and
+        # feasible) are NaN; every other row is resolved exactly (_exact_select).
+        ok = yes & ~ex
+        ux = np.where(ok, c.x[rows, pick], np.nan)
+        uy = np.where(ok, c.y[rows, pick], np.nan)
+        eb = np.where(ok, bnd, np.nan)
+        act = ok[:, None] & act
+        nact = ok & nact
+        for i in np.flatnonzero(ex | (~yes & ~no)):
             r = sl.start + i
-            ok[i] = _feasible_exact(tuple(pf[r]), tuple(vf[r]), centres, radii, g[i], prm, norm_bound)
-        ok &= c.valid[rows, pick]
+            fe, x, y, a, na = _exact_select(tuple(pf[r]), tuple(vf[r]), tuple(tf[r]), centres, radii, g[i], prm,
+                                            norm_bound)
+            ok[i] = fe
+            if fe:
+                ux[i], uy[i] = x, y
+                # Rounded once: half an ulp per component (2^-1074 for subnormals), 256-bit ties aside.
+                eb[i] = _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
+                act[i] = a
+                nact[i] = na
         feas[sl] = ok
-        u[sl, 0] = np.where(ok, c.x[rows, pick], np.nan)
-        u[sl, 1] = np.where(ok, c.y[rows, pick], np.nan)
-        bound[sl] = np.where(ok, c.rho[rows, pick], np.nan)
-        active[sl] = ok[:, None] & act
-        norm_active[sl] = ok & nact
-    return MultiFilterResult(u=u.reshape(*lead, 2), feasible=feas.reshape(lead), active=active.reshape(*lead, k),
+        u[sl, 0] = ux
+        u[sl, 1] = uy
+        bound[sl] = eb
+        active[sl] = act
+        norm_active[sl] = nact
+    active = active[:, back]
+    return MultiFilterResult(u=u.reshape(*lead, 2), feasible=feas.reshape(lead), active=active.reshape(*lead, k_in),
                              norm_active=norm_active.reshape(lead), error_bound=bound.reshape(lead))
 
 
@@ -754,6 +1083,7 @@ def sequential_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: S
     prm = FilterParams() if params is None else params
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
+    _check_domain(pf, vf, centres, radii, prm)
     ax, ay, b, _ = _coefficients(pf, vf, centres, radii, prm.lam)
     t = saturate(uf, prm.u_max)
     ux, uy = t[:, 0].copy(), t[:, 1].copy()

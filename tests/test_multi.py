@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 import cbfverify as cv
 from cbfverify import bench, multi
+from cbfverify._kernels import needs_strict
 from cbfverify.checks import multi as mcheck
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidShape, InvalidType, NonFiniteInput
 from cbfverify.multi import (
@@ -36,10 +37,58 @@ OBS1 = [Obstacle.from_params(PRM)]
 # states = 20_000: the multi-kkt sweep draws 1000 states, the other rows scale with quick.
 CTX = CheckContext(seed=3, states=20_000, quick=True)
 REL = TOL["multi_reference_rounding_rel"]
+EX = TOL["multi_exact_rel"]
 
 
 def scene(rng: np.random.Generator, k: int, n: int) -> tuple[list[Obstacle], Any, Any, Any]:
     return mcheck.random_scene(rng, k, n, PRM)
+
+
+def data_scale(p: Any, v: Any, u_nom: Any, u: Any, obs: list[Obstacle], prm: FilterParams,
+               norm_bound: bool = False) -> Any:
+    """S = |u~|_1 + |u|_1 + max_k B_k/||A_k|| [+ U_max], written here from eq. (12)'s magnitudes."""
+    p, v = np.atleast_2d(p), np.atleast_2d(v)
+    ut = cv.saturate(np.atleast_2d(u_nom), prm.u_max)
+    uu = np.where(np.isfinite(u), u, 0.0).reshape(-1, 2)
+    beta = np.zeros(len(p))
+    for o in obs:
+        d = p - np.asarray(o.center)
+        big_b = (2 * (v**2).sum(axis=1) + 4 * prm.lam * np.abs(d * v).sum(axis=1)
+                 + prm.lam**2 * ((d**2).sum(axis=1) + o.radius**2))
+        na = 2 * np.hypot(d[:, 0], d[:, 1])
+        g = na * na >= prm.eps
+        beta = np.maximum(beta, np.where(g, big_b / np.where(na > 0, na, 1.0), 0.0))
+    return np.abs(ut).sum(axis=1) + np.abs(uu).sum(axis=1) + beta + (prm.u_max if norm_bound else 0.0)
+
+
+def ref_qp(p: Any, v: Any, target: Any, obs: list[Obstacle], prm: FilterParams) -> tuple[Fraction, Fraction] | None:
+    """Independent exact reference (not the module's code): the half-plane QP by rational enumeration.
+
+    Eqs. (11)-(12) written out here in Fraction from the exact inputs; the safeguard (16) on the
+    float ||A||^2 as the filters decide it; candidates u~, its projections, all vertices; the
+    feasible one nearest u~ (the minimiser of a strictly convex objective over the polygon).
+    """
+    F = Fraction
+    rows = []
+    for o in obs:
+        dx, dy = F(float(p[0])) - F(o.center[0]), F(float(p[1])) - F(o.center[1])
+        vx, vy, lam = F(float(v[0])), F(float(v[1])), F(prm.lam)
+        axf, ayf = 2 * (float(p[0]) - o.center[0]), 2 * (float(p[1]) - o.center[1])
+        if axf * axf + ayf * ayf >= prm.eps:
+            b = -(2 * (vx * vx + vy * vy) + 4 * lam * (dx * vx + dy * vy) + lam * lam * (dx * dx + dy * dy
+                                                                                       - F(o.radius) ** 2))
+            rows.append((2 * dx, 2 * dy, b))
+    tx, ty = F(float(target[0])), F(float(target[1]))
+    cands = [(tx, ty)]
+    for ax, ay, b in rows:
+        m = (b - ax * tx - ay * ty) / (ax * ax + ay * ay)
+        cands.append((tx + m * ax, ty + m * ay))
+    for (a1, b1, c1), (a2, b2, c2) in itertools.combinations(rows, 2):
+        det = a1 * b2 - b1 * a2
+        if det != 0:
+            cands.append(((c1 * b2 - c2 * b1) / det, (a1 * c2 - a2 * c1) / det))
+    feas = [c for c in cands if all(ax * c[0] + ay * c[1] >= b for ax, ay, b in rows)]
+    return min(feas, key=lambda c: (c[0] - tx) ** 2 + (c[1] - ty) ** 2) if feas else None
 
 
 # ---- API and validation -----------------------------------------------------------------------
@@ -64,7 +113,7 @@ def test_argument_errors() -> None:
         multi_filter(p, p, p, [], PRM)
     with pytest.raises(InvalidType):
         multi_filter(p, p, p, [((0, 0), 1)], PRM)  # type: ignore[list-item]
-    with pytest.raises(InvalidArgument, match="overflow"):
+    with pytest.raises(InvalidArgument, match="outside the domain"):
         multi_filter(np.array([[1e160, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), OBS1, PRM)
     assert not multi.in_range(np.array([[1e160, 0.0]]), np.zeros((1, 2)), OBS1, PRM)
 
@@ -141,15 +190,15 @@ def test_k1_disk_equals_exact_17() -> None:
     np.testing.assert_array_equal(r.feasible, cv.is_feasible(p, v, PRM))
     assert 0 < r.feasible.sum() < len(p)  # both kinds present
     assert r.norm_active.any() and (r.feasible & ~r.norm_active).any()
+    scale = data_scale(p, v, u, r.u, OBS1, PRM, True)
     for i in range(len(p)):
         ex = _exact17(p[i], v[i], u[i])
         assert (ex is None) == (not r.feasible[i])
         if ex is not None:
-            tol = r.error_bound[i] + REL * (1 + abs(ex[0]) + abs(ex[1]))
-            assert np.abs(r.u[i] - ex).max() <= tol, i
-    # Nowhere is the output outside the disk by more than its bound.
+            assert np.abs(r.u[i] - ex).max() <= EX * scale[i], i
+    # Nowhere is the output outside the disk by more than the fixed tolerance.
     f = r.feasible
-    assert (np.hypot(*r.u[f].T) <= PRM.u_max * (1 + 16 * REL) + r.error_bound[f]).all()
+    assert (np.hypot(*r.u[f].T) <= PRM.u_max * (1 + 16 * REL) + EX * scale[f]).all()
 
 
 def test_k1_disk_feasibility_matches_18_near_the_boundary() -> None:
@@ -175,8 +224,9 @@ def test_permutation_invariance(norm_bound: bool) -> None:
         r = multi_filter(p, v, u, [obs[i] for i in perm], PRM, norm_bound=norm_bound)
         np.testing.assert_array_equal(r.feasible, r0.feasible)
         f = r0.feasible
-        # The exact minimiser is unique; the two computed ones are each within their bound of it.
-        assert (np.abs(r.u[f] - r0.u[f]).max(axis=1) <= r.error_bound[f] + r0.error_bound[f]).all()
+        # The exact minimiser is unique; the two computed ones are each within EX * S of it.
+        tol = EX * (data_scale(p, v, u, r.u, obs, PRM, norm_bound) + data_scale(p, v, u, r0.u, obs, PRM, norm_bound))
+        assert (np.abs(r.u[f] - r0.u[f]).max(axis=1) <= tol[f]).all()
         assert np.isnan(r.u[~f]).all()
 
 
@@ -221,13 +271,13 @@ def test_dyadic_states_equal_the_exact_rational_qp() -> None:
     v = rng.integers(-8, 9, (300, 2)) / 8.0
     u = rng.integers(-16, 17, (300, 2)) / 16.0  # |u| <= sqrt(2) < U_max: no saturation, exact target
     r = multi_filter(p, v, u, obs, PRM)
-    g = (multi_constraints(p, v, obs, PRM)[0] ** 2).sum(axis=-1) >= PRM.eps
+    scale = data_scale(p, v, u, r.u, obs, PRM)
     for i in range(len(p)):
-        ex = mcheck.exact_halfplane_qp(p[i], v[i], u[i], obs, PRM, g[i])
+        ex = ref_qp(p[i], v[i], u[i], obs, PRM)
         assert (ex is None) == (not r.feasible[i])
         if ex is not None:
             dev = max(abs(Fraction(float(r.u[i, j])) - ex[j]) for j in range(2))
-            assert dev <= r.error_bound[i] + REL * (1 + np.abs(r.u[i]).max())
+            assert dev <= EX * scale[i]
 
 
 def test_multi_feasible_exact_against_rational() -> None:
@@ -258,7 +308,8 @@ def test_exact_fallback_decides_ties() -> None:
     prm = FilterParams(u_max=0.75)
     assert multi_feasible(p, v, obs, prm, norm_bound=True)[0] and cv.is_feasible(p, v, prm)[0]
     r = multi_filter(p, v, u, obs, prm, norm_bound=True)
-    assert r.feasible[0] and np.abs(r.u[0] - [0.75, 0.0]).max() <= r.error_bound[0] + REL
+    # Resolved exactly and rounded once: within half an ulp.
+    assert r.feasible[0] and np.abs(r.u[0] - [0.75, 0.0]).max() <= REL * 0.75
     below = FilterParams(u_max=float(np.nextafter(0.75, 0.0)))
     assert not multi_feasible(p, v, obs, below, norm_bound=True)[0] and not cv.is_feasible(p, v, below)[0]
     assert not multi_filter(p, v, u, obs, below, norm_bound=True).feasible[0]
@@ -419,3 +470,178 @@ def test_agrees_with_osqp() -> None:
             x, status = mcheck._osqp_halfplane(ut[i], A[i], b[i], g[i])
         assert status in ("solved", "trivial") and r.feasible[i]
         assert np.abs(x - r.u[i]).max() <= TOL["multi_osqp_abs"]
+
+
+# ---- review regressions: ambiguous selections, range, strict parameters, independent certificates -----
+
+
+def test_wedge_outside_regression() -> None:
+    # Reviewer's counterexample (Table I parameters): robot at rest at the origin, outside two
+    # obstacles whose lines cross at an angle of 2^-25; targets just beside the vertex. The old
+    # selection returned the projection onto one line, 5.7e-8 from the true vertex (certified).
+    prm = FilterParams()
+    s = 2.0**-25
+    obs = [Obstacle((0.0, -1.0), 0.999), Obstacle((s, -1.0), 0.999 * float(np.sqrt(1 + s * s)))]
+    z = np.zeros(2)
+    A, b = multi_constraints(z, z, obs, prm)
+    xv = float((b[0] * A[1, 1] - b[1] * A[0, 1]) / (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]))
+    t = np.stack([xv + np.geomspace(1e-10, 1e-5, 200), np.full(200, -1.9)], axis=1)
+    zz = np.zeros_like(t)
+    r = multi_filter(zz, zz, t, obs, prm)
+    assert r.feasible.all()
+    scale = data_scale(zz, zz, t, r.u, obs, prm)
+    worst = 0.0
+    for i in range(len(t)):
+        ex = ref_qp(z, z, t[i], obs, prm)
+        assert ex is not None
+        dev = max(abs(Fraction(float(r.u[i, j])) - ex[j]) for j in range(2))
+        worst = max(worst, float(dev / Fraction(float(scale[i]))))
+        assert dev <= EX * scale[i], (i, r.u[i].tolist(), [float(ex[0]), float(ex[1])])
+    assert worst <= EX
+    # The certificate with data-derived tolerances still passes the correct answers.
+    rep = mcheck.kkt_certify(zz, zz, t, obs, prm, r, norm_bound=False)
+    assert rep.certified == rep.feasible
+
+
+def test_case213_regression() -> None:
+    # Reviewer's case: p = v = 0, three nearly collinear centres; the old answer [-0.339, 0.215]
+    # violated constraint 2 by 8.25e-9 exactly; the exact optimum is near (59.06, 213.53).
+    prm = FilterParams(lam=1.0, u_max=2.0)
+    obs = [Obstacle((0.7354112797367934, -0.20478270584793126), 1.0815534295441567),
+           Obstacle((-1.260826664644101, 0.351088588524574), 0.8405821773802963),
+           Obstacle((1.1691883932507108, -0.32557108303551063), 1.5512004159520008)]
+    t = np.array([[-0.3391071268014315, 0.2154129708800585]])
+    z = np.zeros((1, 2))
+    r = multi_filter(z, z, t, obs, prm)
+    ex = ref_qp(z[0], z[0], t[0], obs, prm)
+    assert ex is not None and r.feasible[0]
+    dev = max(abs(Fraction(float(r.u[0, j])) - ex[j]) for j in range(2))
+    assert dev <= EX * data_scale(z, z, t, r.u, obs, prm)[0]
+
+
+@pytest.mark.parametrize("family", [0, 1])
+def test_near_concurrent_and_near_parallel_families_exact(family: int) -> None:
+    rng = np.random.default_rng(20 + family)
+    prm = FilterParams()
+    n_exact = 0
+    for _ in range(25):
+        obs, t = mcheck.degenerate_scene(rng, family, 20)
+        z = np.zeros_like(t)
+        r = multi_filter(z, z, t, obs, prm)
+        scale = data_scale(z, z, t, r.u, obs, prm)
+        ts = cv.saturate(t, prm.u_max)
+        for i in range(len(t)):
+            ex = ref_qp(z[i], z[i], ts[i], obs, prm)
+            assert (ex is None) == (not r.feasible[i])
+            if ex is not None:
+                dev = max(abs(Fraction(float(r.u[i, j])) - ex[j]) for j in range(2))
+                assert dev <= EX * scale[i]
+                n_exact += 1
+    assert n_exact > 200
+
+
+def test_in_range_boundary() -> None:
+    obs = [Obstacle((0.0, 0.0), 1e-50)]
+    prm = FilterParams(u_max=1e-50, eps=1e-250)
+    zero = np.zeros((1, 2))
+    inside = np.array([[3e-50, 1e-60]])  # smallest nonzero component exactly at the bound
+    below = np.array([[3e-50, 9e-61]])
+    assert multi.in_range(inside, zero, obs, prm) and not multi.in_range(below, zero, obs, prm)
+    assert multi_filter(inside, zero, zero, obs, prm).feasible[0]
+    for fn in (lambda: multi_filter(below, zero, zero, obs, prm), lambda: multi_feasible(below, zero, obs, prm),
+               lambda: sequential_filter(below, zero, zero, obs, prm)):
+        with pytest.raises(InvalidArgument, match="outside the domain"):
+            fn()
+    assert multi.in_range(np.array([[1e60, 0.0]]), zero, OBS1, PRM)
+    assert not multi.in_range(np.array([[1.01e60, 0.0]]), zero, OBS1, PRM)
+    # Radii and parameters outside [1e-60, 1e60] put every state outside.
+    assert not multi.in_range(zero, zero, [Obstacle((0.0, 0.0), 1e-61)], PRM)
+    assert not multi.in_range(zero, zero, OBS1, FilterParams(u_max=1e61))
+
+
+@pytest.mark.parametrize("s", [1e-55, 1e55])
+def test_scaled_scenes_certify_near_the_domain_edge(s: float) -> None:
+    # The whole problem scaled by s (u_max with it): the certificates' tolerances are relative to
+    # the data's scale, so they hold unchanged; the disk path (b^2 in the chord ends) included.
+    prm = FilterParams(u_max=2.0 * s, eps=1e-250 if s < 1 else 1e-10)
+    obs0, p, v, u = mcheck.random_scene(np.random.default_rng(18), 3, 300, FilterParams())
+    obs = [Obstacle((o.center[0] * s, o.center[1] * s), o.radius * s) for o in obs0]
+    p, v, u = p * s, v * s, u * s
+    assert multi.in_range(p, v, obs, prm).all()
+    for nb in (False, True):
+        r = multi_filter(p, v, u, obs, prm, norm_bound=nb)
+        rep = mcheck.kkt_certify(p, v, u, obs, prm, r, norm_bound=nb)
+        assert rep.certified == rep.feasible > 0
+
+
+def test_strict_parameters_refused_and_k1_equality_just_above() -> None:
+    strict = FilterParams(eps=1e-300)  # eps < 2^-960: the reference's strict kernels
+    assert needs_strict(strict.u_max, strict.eps)
+    z = np.zeros((1, 2))
+    for fn in (lambda: multi_filter(z + 2, z, z, OBS1, strict), lambda: multi_feasible(z + 2, z, OBS1, strict),
+               lambda: sequential_filter(z + 2, z, z, OBS1, strict)):
+        with pytest.raises(InvalidParameter, match="needs_strict"):
+            fn()
+    ok = dataclasses.replace(PRM, eps=2.0**-960)
+    assert not needs_strict(ok.u_max, ok.eps)
+    rng = np.random.default_rng(15)
+    for batch in sample_all(100, rng, ok).values():
+        keep = multi.in_range(batch.p, batch.v, OBS1, ok)
+        p, v, u = batch.p[keep], batch.v[keep], batch.u_nom[keep]
+        assert np.array_equal(multi_filter(p, v, u, OBS1, ok).u, cv.safety_filter(p, v, u, ok)), batch.stratum
+
+
+def test_duplicates_are_removed() -> None:
+    rng = np.random.default_rng(16)
+    obs, p, v, u = scene(rng, 2, 300)
+    r = multi_filter(p, v, u, obs, PRM)
+    r8 = multi_filter(p, v, u, obs * 4, PRM)
+    assert np.array_equal(r.u, r8.u, equal_nan=True) and r8.active.shape == (300, 8)
+    np.testing.assert_array_equal(r8.active[:, :2], r.active)
+    np.testing.assert_array_equal(r8.active[:, 6:], r.active)
+
+
+def test_result_check_method() -> None:
+    obs, p, v, u = scene(np.random.default_rng(17), 3, 50)
+    r = multi_filter(p, v, u, obs, PRM)
+    r.check()
+    with pytest.raises(InvalidArgument):
+        MultiFilterResult(u=r.u, feasible=r.feasible, active=r.active, norm_active=r.norm_active,
+                          error_bound=r.error_bound[:3])
+    bad = dataclasses.replace(r, u=np.where(r.feasible[:, None], np.nan, r.u))
+    with pytest.raises(InvalidArgument):
+        bad.check()
+
+
+def _sloppy(p, v, u, obstacles, params=None, *, norm_bound=False):  # type: ignore[no-untyped-def]
+    """The reviewer's selfbound.py: 3e-8 toward u~ (infeasible), claiming an error bound that covers it."""
+    r = multi_filter(p, v, u, obstacles, params, norm_bound=norm_bound)
+    ut = cv.saturate(u, params.u_max)
+    scale = 1 + np.abs(ut).sum(-1) + np.abs(r.u).sum(-1)
+    d = ut - r.u
+    n = np.hypot(*d.T)
+    step = np.where(n > 0, 3e-8 / np.where(n > 0, n, 1), 0)
+    return dataclasses.replace(r, u=r.u + step[:, None] * d, error_bound=np.where(r.feasible, 5e-7 * scale, np.nan))
+
+
+def test_kkt_row_catches_self_bounding_solver() -> None:
+    claim = mcheck._kkt_claim(CTX, mcheck.Solvers(filter=_sloppy))
+    assert claim.verdict == "refuted"
+    tot = claim.details["totals"]
+    assert tot["certified"] < tot["feasible"]
+    assert claim.details["dyadic"]["mismatch"] > 0 and claim.details["degenerate"]["mismatch"] > 0
+    rep_joint = mcheck._joint_claim(CTX, mcheck.Solvers(filter=_sloppy))
+    assert rep_joint.verdict == "refuted"
+
+
+def test_kkt_row_catches_broken_feasibility() -> None:
+    def flipped(p, v, obstacles, params=None, *, norm_bound=False):  # type: ignore[no-untyped-def]
+        return ~np.asarray(multi_feasible(p, v, obstacles, params, norm_bound=norm_bound))
+
+    claim = mcheck._kkt_claim(CTX, mcheck.Solvers(feasible=flipped))
+    assert claim.verdict == "refuted" and claim.details["totals"]["feasibility_disagree"] > 0
+
+
+def test_osqp_feasibility_disagreements_count() -> None:
+    claim = mcheck._kkt_claim(CTX, mcheck.Solvers(filter=_claims_infeasible))
+    assert claim.details["osqp"]["feasibility_disagree"] > 0 and claim.details["osqp_disagree"] > 0

@@ -76,4 +76,10 @@ TOL: dict[str, float] = {
     # termination bounds the residuals by 1e-10 (1 + 100) ~ 1e-8 before polishing refines to
     # ~1e-12; 1e-6 leaves a factor 100 (cbfverify/checks/multi.py uses the same number).
     "multi_osqp_abs": 1e-6,
+    # multi vs an exact (rational / 256-bit) reference, relative to the data's scale
+    # S = |u~|_1 + |u|_1 + max_k B_k/||A_k|| [+ U_max] (cbfverify.checks.multi.data_scale):
+    # cbfverify.multi keeps a float answer only where its first-order error estimate is at most
+    # 2^20 u S and computes the rest exactly (rounded once, <= u |x|); 2^22 u (~4.7e-10) leaves a
+    # factor 4 for the first-order estimates (worst seen 2x) and is the check's own number.
+    "multi_exact_rel": 2.0**22 * U,
 }

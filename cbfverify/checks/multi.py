@@ -6,15 +6,19 @@ One registered check, ``multi``, returns four rows:
     On random scenes (K in {2, 3, 5} obstacles drawn per seed, states placed near the
     obstacles so that constraints bind, with and without the actuation disk), every
     feasible answer of :func:`cbfverify.multi.multi_filter` is certified by the KKT
-    conditions: primal feasibility within the rounding bound; there exist multipliers
-    :math:`\mu \ge 0` on the tight constraints with stationarity residual
-    :math:`\|u - \tilde u - \sum \mu_j A_j^\top + \mu_d u\|` within its bound (the cone
+    conditions *within rounding*: primal feasibility within a bound derived here from the
+    data (:math:`\rho = 2^{22}u S`, :func:`data_scale`; never the solver's ``error_bound``);
+    there exist multipliers :math:`\mu \ge 0` on the tight constraints with stationarity
+    residual :math:`\|u - \tilde u - \sum \mu_j A_j^\top + \mu_d u\|` within its bound (the cone
     of the tight gradients is searched over subsets of at most two generators, which
-    suffices in the plane by the conic Carathéodory theorem). Every infeasible answer is
-    certified by :func:`cbfverify.multi.multi_feasible` (exact decision), a subsample of
-    them again by pure rational enumeration. A subsample of the half-plane problems is
-    cross-checked against OSQP (eps 1e-10, polishing), and dyadic states (exact rational
-    :math:`\tilde u`) against the exact rational QP solution.
+    suffices in the plane by the conic Carathéodory theorem). Infeasible answers are compared
+    with :func:`cbfverify.multi.multi_feasible` (``Solvers.feasible``; it shares the candidate
+    code, so this is consistency, not independence) and, independently, a subsample by this
+    module's own rational enumeration (half-planes) or one obstacle failing (18) exactly (disk).
+    KKT within rounding cannot see errors the conditioning hides (near-parallel lines), so the
+    row also compares with this module's exact rational QP on dyadic states and on
+    near-parallel / near-concurrent scenes (:func:`degenerate_scene`), within :math:`2^{22}u S`;
+    and a subsample with OSQP (eps 1e-10, polishing; a feasibility disagreement counts as one).
 ``multi-k1-equals-reference`` (toolkit)
     K = 1 without the disk equals :func:`cbfverify.safety_filter` (values equal; bit
     patterns up to the sign of zero) on every stratum of :func:`cbfverify.sampling.sample_all`;
@@ -47,19 +51,23 @@ from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter, saturate
 from cbfverify.multi import MultiFilterResult, Obstacle
 from cbfverify.params import FilterParams
-from cbfverify.rounding import UNIT_ROUNDOFF, gamma
+from cbfverify.rounding import UNIT_ROUNDOFF, b_error_bound, gamma
 from cbfverify.sampling import sample_all
 from cbfverify.verify import CheckContext, register_check
 
-__all__ = ["Solvers", "kkt_certify", "multi_claims", "random_scene"]
+__all__ = ["Solvers", "data_scale", "kkt_certify", "multi_claims", "random_scene"]
 
 FloatArray = NDArray[np.float64]
 _U = UNIT_ROUNDOFF
 _GAMMA_B = gamma(12)  # rounding of b_j and of d = p - p_k (see cbfverify.multi)
-# A reported error bound larger than this (relative to the scale of the problem) is not a
-# certificate: the first-order bounds of cbfverify.multi are ~1e-15 relative except near
-# tangency (sqrt(8u) ~ 3e-8) and near-parallel vertices; 1e-6 leaves room for both.
-_RHO_CAP_REL = 1e-6
+# Tolerances of the certificates are derived here from the data, never from the solver's
+# reported error_bound: cbfverify.multi keeps a float answer only where its (first-order)
+# error estimate is at most 2^20 u S, S = |u~|_1 + |u|_1 + max_k B_k/||A_k|| [+ U_max] (the
+# data's scale; B_k the magnitude sum of b_k, rounding.b_error_bound), and computes the rest
+# exactly (rounded once). The certificate allows 2^22 u S (~4.7e-10 S): a factor 4 over that
+# threshold for the first-order estimates (worst seen 2x, docs/multi_obstacle.md), and far below
+# the errors of the bugs it must catch (answers off by ~3e-8 S or more; tests/test_multi.py).
+_TOL_REL = 2.0**22
 # OSQP (eps_abs = eps_rel = 1e-10, polished) vs the exact solution: polishing solves the
 # active set's KKT system directly (~1e-12 here); without it the termination criterion
 # bounds the residual by ~1e-10 * (1 + |q|) ~ 1e-9 for these states; 1e-6 leaves a factor > 100.
@@ -122,7 +130,7 @@ def random_scene(rng: np.random.Generator, k: int, n: int, params: FilterParams)
 
 @dataclass(frozen=True, slots=True)
 class KKTReport:
-    """Counts of one certification run."""
+    """Counts of one certification run (``bound_fail``: feasible rows whose ``u`` is not finite)."""
 
     feasible: int
     certified: int
@@ -134,11 +142,28 @@ class KKTReport:
     first_failure: int | None
 
 
+def data_scale(ax: FloatArray, ay: FloatArray, bscale: FloatArray, g: NDArray[np.bool_], ut: FloatArray,
+               u: FloatArray, u_max: float, norm_bound: bool) -> FloatArray:
+    r"""The data's scale :math:`S = \|\tilde u\|_1 + \|u\|_1 + \max_{k \in G} B_k/\|A_k\| [+ U_{\max}]` per row."""
+    na = np.sqrt(ax * ax + ay * ay)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        beta = np.where(g, bscale / np.where(na > 0, na, 1.0), 0.0).max(axis=1, initial=0.0)
+    return np.abs(ut).sum(axis=1) + np.abs(u).sum(axis=1) + beta + (u_max if norm_bound else 0.0)
+
+
+def _bscale(p: FloatArray, v: FloatArray, obstacles: Sequence[Obstacle], lam: float) -> FloatArray:
+    d = p[:, None, :] - np.array([o.center for o in obstacles])[None]
+    radii = np.array([o.radius for o in obstacles])
+    return np.asarray(b_error_bound(d[..., 0], d[..., 1], v[:, None, 0], v[:, None, 1], lam, radii[None]) / gamma(9))
+
+
 def kkt_certify(p: FloatArray, v: FloatArray, u_nom: FloatArray, obstacles: Sequence[Obstacle],
                 params: FilterParams, result: MultiFilterResult, *, norm_bound: bool) -> KKTReport:
     r"""Certify every feasible row of ``result`` by the KKT conditions (module docstring).
 
-    Bounds, with :math:`\rho` the reported error bound of the row:
+    Every tolerance comes from the data, not from ``result.error_bound``: with
+    :math:`\rho = 2^{22}u\,S` (:func:`data_scale`; the accuracy :mod:`cbfverify.multi`
+    guarantees for a float answer up to its first-order estimates, with a factor 4):
 
     * primal: :math:`b_j - A_j u \le \|A_j\|\rho + \gamma_{12}B_j + 8u(|A_{jx}u_x| + |A_{jy}u_y|)`,
       disk :math:`\|u\|^2 - U^2 \le 2U\rho + \rho^2 + 16u(\|u\|^2 + U^2)`;
@@ -147,26 +172,22 @@ def kkt_certify(p: FloatArray, v: FloatArray, u_nom: FloatArray, obstacles: Sequ
       moves it by :math:`\rho(1 + \mu_d)`, the float :math:`A_j` (one rounding in d) by
       :math:`2u\mu_j\|A_j\|`, and its evaluation by :math:`8u` times the sum of the magnitudes.
 
-    A row whose reported :math:`\rho` exceeds ``1e-6`` of the problem's scale is not certified.
+    This certifies that ``u`` is a KKT point *within rounding*; it cannot see an error that the
+    problem's own conditioning hides (near-parallel lines), which the exact comparisons of the
+    ``multi-kkt`` row cover.
     """
     ut = saturate(u_nom, params.u_max)
     A, b = multi.multi_constraints(p, v, obstacles, params)
     ax, ay = A[..., 0], A[..., 1]
-    d = p[:, None, :] - np.array([o.center for o in obstacles])[None]
-    radii = np.array([o.radius for o in obstacles])
-    lam = params.lam
-    bscale = (2 * (v[:, None, 0] ** 2 + v[:, None, 1] ** 2)
-              + 4 * lam * (np.abs(d[..., 0] * v[:, None, 0]) + np.abs(d[..., 1] * v[:, None, 1]))
-              + lam * lam * (d[..., 0] ** 2 + d[..., 1] ** 2 + radii[None] ** 2))
+    bscale = _bscale(p, v, obstacles, params.lam)
     g = ax * ax + ay * ay >= params.eps
     rows = np.flatnonzero(result.feasible)
     u = result.u[rows]
-    rho = result.error_bound[rows]
     ax, ay, b, bscale, g, ut = ax[rows], ay[rows], b[rows], bscale[rows], g[rows], ut[rows]
+    bound_ok = np.asarray(np.isfinite(u).all(axis=1), dtype=np.bool_)
+    u = np.where(bound_ok[:, None], u, 0.0)
+    rho = _TOL_REL * _U * data_scale(ax, ay, bscale, g, ut, u, params.u_max, norm_bound)
     na = np.sqrt(ax * ax + ay * ay)
-    scale = 1.0 + np.abs(ut).sum(axis=1) + np.abs(u).sum(axis=1)
-    bound_ok = np.isfinite(u).all(axis=1) & (rho >= 0) & (rho <= _RHO_CAP_REL * scale)
-    rho = np.where(bound_ok, rho, 0.0)
     res = b - (ax * u[:, None, 0] + ay * u[:, None, 1])
     err = na * rho[:, None] + _GAMMA_B * bscale + 8 * _U * (np.abs(ax * u[:, None, 0]) + np.abs(ay * u[:, None, 1]))
     res = np.where(g, res, -np.inf)
@@ -316,7 +337,10 @@ def _kkt_claim(ctx: CheckContext, s: Solvers) -> Claim:
                 for norm_bound in (False, True):
                     r = s.filter(p, v, u, obstacles, prm, norm_bound=norm_bound)
                     rep = kkt_certify(p, v, u, obstacles, prm, r, norm_bound=norm_bound)
-                    feas_exact = np.asarray(multi.multi_feasible(p, v, obstacles, prm, norm_bound=norm_bound))
+                    # The solver-side exact decision (s.feasible): a consistency check of the two
+                    # functions, not an independent one (they share the candidate code); the
+                    # independent evidence is the rational enumeration and test (18) below.
+                    feas_exact = np.asarray(s.feasible(p, v, obstacles, prm, norm_bound=norm_bound))
                     infeasible = np.flatnonzero(~r.feasible)
                     disagree = np.flatnonzero(r.feasible != feas_exact)
                     totals["states"] += len(p)
@@ -344,7 +368,7 @@ def _kkt_claim(ctx: CheckContext, s: Solvers) -> Claim:
                     if not norm_bound and len(infeasible):
                         # Rational enumeration, independent of cbfverify.multi, on a few infeasible rows.
                         gm = _guard(p, v, obstacles, prm)
-                        for i in infeasible[:8]:
+                        for i in infeasible[:16]:
                             totals["infeasible_rational"] += 1
                             totals["infeasible_rational_ok"] += int(not exact_feasible(p[i], v[i], obstacles, prm,
                                                                                        gm[i]))
@@ -363,7 +387,8 @@ def _kkt_claim(ctx: CheckContext, s: Solvers) -> Claim:
                                           r.u[:m], True))
                     bar.advance(len(p))
     # OSQP cross-check (half-planes; OSQP has no disk).
-    osqp_stats = {"compared": 0, "agree": 0, "infeasible_agree": 0, "not_solved": 0, "max_abs_diff": 0.0}
+    osqp_stats = {"compared": 0, "agree": 0, "infeasible_agree": 0, "feasibility_disagree": 0, "not_solved": 0,
+                  "max_abs_diff": 0.0}
     for p, v, u, obstacles, gm, got, _ in osqp_rows:
         A, b = multi.multi_constraints(p, v, obstacles, prm)
         ut = saturate(u, prm.u_max)
@@ -371,34 +396,43 @@ def _kkt_claim(ctx: CheckContext, s: Solvers) -> Claim:
             with bench.quiet_c_stdout():  # OSQP's C code prints "Polishing not needed" regardless of verbose
                 x, st = _osqp_halfplane(ut[i], A[i], b[i], gm[i])
             osqp_stats["compared"] += 1
-            if st in ("solved", "trivial") and np.isfinite(got[i]).all():
+            got_feasible = bool(np.isfinite(got[i]).all())
+            if st in ("solved", "trivial") and got_feasible:
                 dif = float(np.abs(x - got[i]).max())
                 osqp_stats["max_abs_diff"] = max(osqp_stats["max_abs_diff"], dif)
                 osqp_stats["agree"] += int(dif <= _OSQP_ABS)
-            elif "infeasible" in st and not np.isfinite(got[i]).all():
+            elif "infeasible" in st and not got_feasible:
                 osqp_stats["infeasible_agree"] += 1
+            elif st in ("solved", "trivial") or "infeasible" in st:
+                # OSQP decided feasibility the other way: a disagreement, counted as one.
+                osqp_stats["feasibility_disagree"] += 1
             else:
                 osqp_stats["not_solved"] += 1
     osqp_bad = osqp_stats["compared"] - osqp_stats["agree"] - osqp_stats["infeasible_agree"] - osqp_stats["not_solved"]
     # Dyadic states: u~ = u_nom exactly (no saturation), everything rational: the exact QP.
     dy = _dyadic_check(rng, prm, s, 200 if ctx.quick else 1000)
+    dg = _degenerate_check(rng, prm, s, 20 if ctx.quick else 150)
     ok = (totals["certified"] == totals["feasible"] and totals["infeasible_certified"] == totals["infeasible"]
           and totals["feasibility_disagree"] == 0 and totals["infeasible_rational_ok"] == totals["infeasible_rational"]
-          and osqp_bad == 0 and dy["mismatch"] == 0)
-    details.update(totals=totals, osqp=osqp_stats, osqp_disagree=osqp_bad, dyadic=dy, failures=fails,
-                   rho_cap_rel=_RHO_CAP_REL, osqp_abs_tol=_OSQP_ABS)
+          and osqp_bad == 0 and dy["mismatch"] == 0 and dg["mismatch"] == 0)
+    details.update(totals=totals, osqp=osqp_stats, osqp_disagree=osqp_bad, dyadic=dy, degenerate=dg, failures=fails,
+                   tol_rel=_TOL_REL, osqp_abs_tol=_OSQP_ABS)
     ev = (f"{totals['certified']}/{totals['feasible']} feasible answers KKT-certified; "
-          f"{totals['infeasible_certified']}/{totals['infeasible']} infeasible ones confirmed by the exact decision "
-          f"({totals['infeasible_rational_ok']}/{totals['infeasible_rational']} half-plane ones by rational "
-          f"enumeration, {totals['infeasible_single_witness']} disk ones by one obstacle failing (18) exactly); "
+          f"{totals['infeasible_certified']}/{totals['infeasible']} infeasible ones agree with multi_feasible "
+          f"(same candidate code: consistency, not independent); independently, "
+          f"{totals['infeasible_rational_ok']}/{totals['infeasible_rational']} half-plane ones by rational "
+          f"enumeration, {totals['infeasible_single_witness']} disk ones by one obstacle failing (18) exactly; "
           f"OSQP agrees on {osqp_stats['agree'] + osqp_stats['infeasible_agree']}/{osqp_stats['compared']} "
-          f"({osqp_stats['not_solved']} not solved), max |diff| {osqp_stats['max_abs_diff']:.1e}; "
-          f"dyadic exact QP: {dy['agree']}/{dy['compared']} within the error bound")
-    return Claim(id="multi-kkt", statement="multi_filter returns the exact minimiser of the K-obstacle QP "
-                 "(with and without the disk ||u|| <= U_max), or reports infeasibility exactly where the set is empty",
+          f"({osqp_stats['feasibility_disagree']} feasibility disagreements, {osqp_stats['not_solved']} not solved), "
+          f"max |diff| {osqp_stats['max_abs_diff']:.1e}; exact rational QP within 2^22 u S: dyadic "
+          f"{dy['agree']}/{dy['compared']}, near-parallel/near-concurrent {dg['agree']}/{dg['compared']}")
+    return Claim(id="multi-kkt", statement="multi_filter returns the minimiser of the K-obstacle QP (with and "
+                 "without the disk ||u|| <= U_max) within 2^22 u S of the exact one, or reports infeasibility "
+                 "exactly where the set is empty",
                  verdict="confirmed" if ok else "refuted",
-                 method=f"KKT certificates on {totals['states']} states, K in {ks}, {scenes_per_k} scenes per K; "
-                        "exact feasibility; OSQP; exact rational QP on dyadic states",
+                 method=f"KKT certificates on {totals['states']} states, K in {ks}, {scenes_per_k} scenes per K, "
+                        "tolerances from the data (2^22 u S), not from the solver; OSQP; exact rational QP on "
+                        "dyadic states and on near-parallel/near-concurrent scenes",
                  states_checked=totals["states"], evidence=ev, subject="toolkit", details=details,
                  counterexample=fails[0] if fails else None)
 
@@ -416,6 +450,7 @@ def _dyadic_check(rng: np.random.Generator, prm: FilterParams, s: Solvers, n: in
         u = np.trunc(u * 16) / 16  # toward 0: stays inside the disk
         r = s.filter(p, v, u, obstacles, prm)
         gm = _guard(p, v, obstacles, prm)
+        tols = _exact_tolerance(p, v, u, obstacles, prm, r)
         for i in range(n):
             ex = exact_halfplane_qp(p[i], v[i], u[i], obstacles, prm, gm[i])
             out["compared"] += 1
@@ -427,13 +462,84 @@ def _dyadic_check(rng: np.random.Generator, prm: FilterParams, s: Solvers, n: in
                 with mpmath.workprec(200):
                     dev = max(abs(mpmath.mpf(float(r.u[i, j])) - mpmath.mpf(ex[j].numerator) / ex[j].denominator)
                               for j in range(2))
-                tol = float(r.error_bound[i]) + 2 * _U * (1 + float(np.abs(r.u[i]).max()))
+                tol = float(tols[i])
                 good = bool(dev <= tol)
                 out["max_over_bound"] = max(out["max_over_bound"], float(dev / tol) if tol > 0 else 0.0)
             out["agree"] += int(good)
             out["mismatch"] += int(not good)
             if not good and "first_mismatch" not in out:
                 out["first_mismatch"] = {"p": p[i].tolist(), "v": v[i].tolist(), "u_nom": u[i].tolist(),
+                                         "obstacles": [[*o.center, o.radius] for o in obstacles],
+                                         "multi": r.u[i].tolist(),
+                                         "exact": None if ex is None else [float(ex[0]), float(ex[1])]}
+    return out
+
+
+def _exact_tolerance(p: FloatArray, v: FloatArray, u_nom: FloatArray, obstacles: Sequence[Obstacle],
+                     prm: FilterParams, r: MultiFilterResult, *, norm_bound: bool = False) -> FloatArray:
+    """Per-row tolerance on ``|u - u*|_inf`` against an exact reference: 2^22 u S from the data (never error_bound)."""
+    A, _ = multi.multi_constraints(p, v, obstacles, prm)
+    ut = saturate(u_nom, prm.u_max)
+    g = A[..., 0] ** 2 + A[..., 1] ** 2 >= prm.eps
+    uu = np.where(np.isfinite(r.u), r.u, 0.0)
+    return _TOL_REL * _U * data_scale(A[..., 0], A[..., 1], _bscale(p, v, obstacles, prm.lam), g, ut, uu, prm.u_max,
+                                      norm_bound)
+
+
+def degenerate_scene(rng: np.random.Generator, family: int, n: int) -> tuple[list[Obstacle], FloatArray]:
+    """Robot at rest at the origin, 2-4 constraint lines nearly concurrent (0) or nearly parallel (1), targets.
+
+    With p = v = 0, eq. (12) gives the line A = -2c, b = r^2 - |c|^2: an obstacle
+    is placed per wanted line (direction, offset). The lines pass within 1e-17..1e-6 of a common
+    point (or are within 1e-12..1e-4 rad of parallel), where a vertex is ill-conditioned and
+    rounding can put a candidate on the wrong side of a crossing (the bug of wedge_outside).
+    Targets are scattered around the common point at scales 1e-12..1.
+    """
+    q = rng.uniform(-1, 1, 2)
+    k = int(rng.integers(2, 5))
+    base = rng.uniform(0, 2 * np.pi)
+    obstacles: list[Obstacle] = []
+    while len(obstacles) < k:
+        if family == 0:
+            th = rng.uniform(0, 2 * np.pi)
+            off = rng.normal() * 10.0 ** rng.uniform(-17, -6)
+        else:
+            th = base + rng.normal() * 10.0 ** rng.uniform(-12, -4) + (np.pi if rng.uniform() < 0.3 else 0.0)
+            off = rng.normal() * 10.0 ** rng.uniform(-16, -8)
+        nv = np.array([np.cos(th), np.sin(th)])
+        scale = rng.uniform(0.5, 4.0)
+        c = -scale * nv / 2
+        r2 = float(nv @ q + off) * scale + float(c @ c)
+        if r2 > 0:
+            obstacles.append(Obstacle((float(c[0]), float(c[1])), math.sqrt(r2)))
+    t = q + rng.normal(size=(n, 2)) * 10.0 ** rng.uniform(-12, 0, (n, 1))
+    return obstacles, t
+
+
+def _degenerate_check(rng: np.random.Generator, prm: FilterParams, s: Solvers, n_scenes: int) -> dict[str, Any]:
+    """Exact rational QP (this module's own enumeration) vs the solver on :func:`degenerate_scene` families."""
+    out: dict[str, Any] = {"compared": 0, "agree": 0, "mismatch": 0, "max_over_tol": 0.0}
+    per = 20
+    z = np.zeros((per, 2))
+    for sc in range(n_scenes):
+        obstacles, t = degenerate_scene(rng, sc % 2, per)
+        r = s.filter(z, z, t, obstacles, prm)
+        tols = _exact_tolerance(z, z, t, obstacles, prm, r)
+        gm = _guard(z, z, obstacles, prm)
+        ts = saturate(t, prm.u_max)
+        for i in range(per):
+            ex = exact_halfplane_qp(z[i], z[i], ts[i], obstacles, prm, gm[i])
+            out["compared"] += 1
+            if ex is None or not r.feasible[i]:
+                good = (ex is None) == (not bool(r.feasible[i]))
+            else:
+                dev = max(abs(Fraction(float(r.u[i, j])) - ex[j]) for j in range(2))
+                good = bool(dev <= Fraction(float(tols[i])))
+                out["max_over_tol"] = max(out["max_over_tol"], float(dev) / float(tols[i]))
+            out["agree"] += int(good)
+            out["mismatch"] += int(not good)
+            if not good and "first_mismatch" not in out:
+                out["first_mismatch"] = {"p": [0.0, 0.0], "v": [0.0, 0.0], "u_nom": t[i].tolist(),
                                          "obstacles": [[*o.center, o.radius] for o in obstacles],
                                          "multi": r.u[i].tolist(),
                                          "exact": None if ex is None else [float(ex[0]), float(ex[1])]}
@@ -479,7 +585,7 @@ def _k1_claim(ctx: CheckContext, s: Solvers) -> Claim:
                  method=f"float equality on every stratum of sample_all ({n} per stratum)",
                  states_checked=checked,
                  evidence=(f"multi_filter equal on {equal}/{checked}, sequential_filter on {seq_equal}/{checked}; "
-                           f"{skipped} states beyond the float64 range of cbfverify.multi skipped"),
+                           f"{skipped} states outside the accepted domain of cbfverify.multi (in_range) skipped"),
                  subject="toolkit", details={"strata": counts}, counterexample=bad_state)
 
 
@@ -501,6 +607,7 @@ def _joint_claim(ctx: CheckContext, s: Solvers) -> Claim:
     guarded = (A[:, 0, 0] ** 2 + A[:, 0, 1] ** 2) >= prm.eps
     p, v, u = p[guarded], v[guarded], u[guarded]
     r = s.filter(p, v, u, obs, prm, norm_bound=True)
+    jtol = _exact_tolerance(p, v, u, obs, prm, r, norm_bound=True)
     f18 = np.asarray(is_feasible(p, v, prm))
     ox, oy = prm.obstacle_center
     stats = {"states": len(p), "feasible": 0, "agree": 0, "feasibility_disagree": int((r.feasible != f18).sum()),
@@ -519,7 +626,7 @@ def _joint_claim(ctx: CheckContext, s: Solvers) -> Claim:
                 dev = max(abs(mp(float(r.u[i, j])) - sol[j]) for j in range(2))
                 # The 256-bit value is rounded by comparison at 2^-53 of its size; rho is the
                 # filter's own first-order bound.
-                tol = float(r.error_bound[i]) + 2 * _U * (1.0 + float(abs(sol[0]) + abs(sol[1])))
+                tol = float(jtol[i])
                 ratio = float(dev / tol)
                 stats["max_over_bound"] = max(stats["max_over_bound"], ratio)
                 if ratio <= 1:
@@ -540,8 +647,8 @@ def _joint_claim(ctx: CheckContext, s: Solvers) -> Claim:
                  verdict="confirmed" if ok else "refuted",
                  method="256-bit cbfverify.bench.joint_projection and exact test (18) (cbfverify.is_feasible)",
                  states_checked=len(p),
-                 evidence=(f"{stats['agree']}/{stats['feasible']} solutions within the error bound (worst "
-                           f"{stats['max_over_bound']:.2f} of it); feasibility differs from (18) on "
+                 evidence=(f"{stats['agree']}/{stats['feasible']} solutions within 2^22 u S of the 256-bit (17) (worst "
+                           f"{stats['max_over_bound']:.2e} of it); feasibility differs from (18) on "
                            f"{stats['feasibility_disagree']}/{len(p)}; safeguard-fired states "
                            f"({stats['skipped_safeguard']}) excluded: (17) has no safeguard"),
                  subject="toolkit", details=stats, counterexample=bad)
@@ -590,7 +697,9 @@ def _remark_claim(ctx: CheckContext, s: Solvers, kkt_ok: bool) -> Claim:
             feas = r.feasible
             dist_opt = np.hypot(*(r.u - ut).T)
             dist_naive = np.hypot(*(naive - ut).T)
-            tol = r.error_bound + 8 * _U * (1 + np.abs(ut).sum(axis=1) + np.abs(naive).sum(axis=1))
+            # Suboptimal only beyond the data-derived accuracy of the exact solution (2^22 u S).
+            tol = _exact_tolerance(p, v, u, obstacles, prm, r) + 8 * _U * (np.abs(ut).sum(axis=1)
+                                                                           + np.abs(naive).sum(axis=1))
             vrow = viol.any(axis=1) & feas
             sub = feas & ~vrow & (dist_naive > dist_opt + tol)
             totals["states"] += len(p)
@@ -619,7 +728,9 @@ def _remark_claim(ctx: CheckContext, s: Solvers, kkt_ok: bool) -> Claim:
         ev = (f"the naive composition violates an obstacle's ECBF constraint on {totals['naive_violates']}/"
               f"{totals['feasible']} feasible two-obstacle states ({100 * rates['violation_rate']:.2f} %) and is "
               f"feasible but not optimal on {totals['naive_feasible_suboptimal']} "
-              f"({100 * rates['suboptimal_rate']:.2f} %); the active-set solution is KKT-certified everywhere")
+              f"({100 * rates['suboptimal_rate']:.2f} %); this shows that the naive composition fails (not that no "
+              f"other composition could work); the active-set solution passed the multi-kkt certificates "
+              f"(on the multi-kkt states, not on these)")
     else:
         verdict = "inconclusive"
         ev = ("the naive composition never violated a constraint here" if totals["naive_violates"] == 0
