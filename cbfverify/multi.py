@@ -797,6 +797,8 @@ def _feasible_exact(p: tuple[float, float], v: tuple[float, float], centres: Flo
     if not norm_bound:
         return False
     with mpmath.workprec(_MP_BITS):
+        # Ties within 2^-200 of the residual's own terms (relative only: an absolute floor
+        # would accept clear violations once residuals are tiny, breaking scale invariance).
         tiny = mpmath.mpf(2) ** -200
         m = [(mpmath.mpf(ax.numerator) / ax.denominator, mpmath.mpf(ay.numerator) / ay.denominator,
               mpmath.mpf(b.numerator) / b.denominator) for ax, ay, b in rows]
@@ -812,7 +814,7 @@ def _feasible_exact(p: tuple[float, float], v: tuple[float, float], centres: Flo
             for sgn in (1, -1):
                 x = b / a2 * ax - sgn * mpmath.sqrt(tau2) * ay / na
                 y = b / a2 * ay + sgn * mpmath.sqrt(tau2) * ax / na
-                if all(bx * x + by * y - bb >= -tiny * (abs(bb) + abs(bx * x) + abs(by * y) + 1)
+                if all(bx * x + by * y - bb >= -tiny * (abs(bb) + abs(bx * x) + abs(by * y))
                        for jx, (bx, by, bb) in enumerate(m) if jx != i):
                     return True
     return False
@@ -876,7 +878,7 @@ def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float
         def m(q: Fraction) -> Any:
             return mp(q.numerator) / q.denominator
 
-        tiny = mp(2) ** -200
+        tiny = mp(2) ** -200  # relative tie tolerance, as in _feasible_exact
         mrows = [(m(ax), m(ay), m(b)) for ax, ay, b in rows]
         mtx, mty = m(tx), m(ty)
         um = mp(prm.u_max)
@@ -898,7 +900,7 @@ def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float
                 irr.append((b / a2 * ax - sgn * mpmath.sqrt(tau2) * ay / na,
                             b / a2 * ay + sgn * mpmath.sqrt(tau2) * ax / na, i))
         for x, y, i in irr:
-            if all(bx * x + by * y - bb >= -tiny * (abs(bb) + abs(bx * x) + abs(by * y) + 1)
+            if all(bx * x + by * y - bb >= -tiny * (abs(bb) + abs(bx * x) + abs(by * y))
                    for jx, (bx, by, bb) in enumerate(mrows) if jx != i):
                 pts.append((x, y))
         if not pts:
@@ -907,7 +909,7 @@ def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float
         scale = abs(bx) + abs(by) + um
         act = [False] * k_all
         for k, (ax, ay, b) in zip(idx, mrows, strict=True):
-            act[k] = bool(abs(ax * bx + ay * by - b) <= tiny * (abs(b) + abs(ax * bx) + abs(ay * by) + 1))
+            act[k] = bool(abs(ax * bx + ay * by - b) <= tiny * (abs(b) + abs(ax * bx) + abs(ay * by)))
         nact = bool(abs(bx * bx + by * by - um * um) <= tiny * scale * scale)
         return True, float(bx), float(by), act, nact
 

@@ -645,3 +645,31 @@ def test_kkt_row_catches_broken_feasibility() -> None:
 def test_osqp_feasibility_disagreements_count() -> None:
     claim = mcheck._kkt_claim(CTX, mcheck.Solvers(filter=_claims_infeasible))
     assert claim.details["osqp"]["feasibility_disagree"] > 0 and claim.details["osqp_disagree"] > 0
+
+
+# A state from the second review: feasibility of the disk problem changed under an exact
+# power-of-two rescaling, because the 256-bit tie tolerance had an absolute term (2^-200)
+# that dominates once residuals are ~1e-60. The set is empty at every scale.
+_REVIEW2 = {
+    "p": [-4.036757776608594e-29, -3.43929929445712e-31],
+    "v": [-4.0234581327329075e-32, 1.9710245662093472e-32],
+    "u": [1.9715249742985533e-30, -2.4613493692008704e-30],
+    "obs": [((-3.952816643862139e-29, -4.4221799877440216e-29), 4.2759682226492204e-29),
+            ((-4.062178651336002e-29, 1.274979325614151e-29), 1.4164836160165697e-29),
+            ((-4.018576529721678e-29, -9.84766814859264e-30), 8.319872375573009e-30),
+            ((-4.0425576008899594e-29, 2.5709964652022283e-30), 3.8718380499581314e-30),
+            ((-4.041535772218569e-29, 2.1536334009957504e-30), 3.43469044883077e-30)],
+    "lam": 1.2856232576884599, "u_max": 6.0285021508308905e-30, "eps": 1.5954139449824103e-60,
+}
+
+
+@pytest.mark.parametrize("k", [0, 40, 96, 120])
+def test_disk_feasibility_is_invariant_under_power_of_two_rescaling(k):
+    s = 2.0**k  # exact: A scales by s, b and eps by s^2, so the decision must not change
+    d = _REVIEW2
+    obs = [Obstacle((c[0] * s, c[1] * s), r * s) for c, r in d["obs"]]
+    prm = FilterParams(lam=d["lam"], u_max=d["u_max"] * s, eps=d["eps"] * s * s)
+    p, v, u = (np.array(d[x]) * s for x in ("p", "v", "u"))
+    res = multi_filter(p, v, u, obs, prm, norm_bound=True)
+    assert not bool(multi_feasible(p, v, obs, prm, norm_bound=True))
+    assert not bool(res.feasible) and np.isnan(res.u).all()

@@ -327,7 +327,7 @@ def _kkt_claim(ctx: CheckContext, s: Solvers) -> Claim:
               "feasibility_disagree": 0}
     fails: list[dict[str, Any]] = []
     osqp_rows: list[tuple[FloatArray, FloatArray, FloatArray, list[Obstacle], NDArray[np.bool_], FloatArray, bool]] = []
-    ks = (2, 3, 5)
+    ks = (2, 3, 5, 8)  # 8: the largest K documented; a solver broken only for large K must show here
     n_osqp = 40 if ctx.quick else 150  # per K: OSQP is ~1 ms per tight solve
     per_scene = max(1, n_total // (len(ks) * scenes_per_k * 2))
     with ctx.progress.stage("multi-kkt", total=len(ks) * scenes_per_k * 2 * per_scene, unit="state") as bar:
