@@ -797,27 +797,42 @@ def _feasible_exact(p: tuple[float, float], v: tuple[float, float], centres: Flo
     if not norm_bound:
         return False
     with mpmath.workprec(_MP_BITS):
-        # Ties within 2^-200 of the residual's own terms (relative only: an absolute floor
-        # would accept clear violations once residuals are tiny, breaking scale invariance).
-        tiny = mpmath.mpf(2) ** -200
-        m = [(mpmath.mpf(ax.numerator) / ax.denominator, mpmath.mpf(ay.numerator) / ay.denominator,
-              mpmath.mpf(b.numerator) / b.denominator) for ax, ay, b in rows]
-        um = mpmath.mpf(prm.u_max)
-        for i, (ax, ay, b) in enumerate(m):
-            a2 = ax * ax + ay * ay
-            if a2 == 0:
-                continue
-            tau2 = um * um - b * b / a2
-            if tau2 < 0:
-                continue
-            na = mpmath.sqrt(a2)
-            for sgn in (1, -1):
-                x = b / a2 * ax - sgn * mpmath.sqrt(tau2) * ay / na
-                y = b / a2 * ay + sgn * mpmath.sqrt(tau2) * ax / na
-                if all(bx * x + by * y - bb >= -tiny * (abs(bb) + abs(bx * x) + abs(by * y))
-                       for jx, (bx, by, bb) in enumerate(m) if jx != i):
-                    return True
-    return False
+        m = _mp_rows(rows)
+        return any(_satisfies(x, y, m, i) for x, y, i in _circle_points(m, mpmath.mpf(prm.u_max)))
+
+
+def _mp_rows(rows: Sequence[tuple[Fraction, Fraction, Fraction]]) -> list[tuple[Any, Any, Any]]:
+    """The rational rows ``(A_x, A_y, b)`` at the working precision (one rounding each)."""
+    return [(mpmath.mpf(ax.numerator) / ax.denominator, mpmath.mpf(ay.numerator) / ay.denominator,
+             mpmath.mpf(b.numerator) / b.denominator) for ax, ay, b in rows]
+
+
+def _circle_points(mrows: Sequence[tuple[Any, Any, Any]], um: Any) -> list[tuple[Any, Any, int]]:
+    """Each line-circle point ``c_k +- tau_k e_k`` with the index of its line, at the working precision."""
+    out = []
+    for i, (ax, ay, b) in enumerate(mrows):
+        a2 = ax * ax + ay * ay
+        if a2 == 0:
+            continue
+        tau2 = um * um - b * b / a2
+        if tau2 < 0:
+            continue
+        na = mpmath.sqrt(a2)
+        for sgn in (1, -1):
+            out.append((b / a2 * ax - sgn * mpmath.sqrt(tau2) * ay / na,
+                        b / a2 * ay + sgn * mpmath.sqrt(tau2) * ax / na, i))
+    return out
+
+
+def _satisfies(x: Any, y: Any, mrows: Sequence[tuple[Any, Any, Any]], skip: int) -> bool:
+    """Whether ``(x, y)`` meets every row but ``skip``, up to a tie of 2^-200 of the residual's terms.
+
+    Relative only: an absolute floor would accept clear violations once residuals are tiny,
+    which broke scale invariance (the second review's power-of-two rescaling test).
+    """
+    tiny = mpmath.mpf(2) ** -200
+    return all(bx * x + by * y - bb >= -tiny * (abs(bb) + abs(bx * x) + abs(by * y))
+               for jx, (bx, by, bb) in enumerate(mrows) if jx != skip)
 
 
 def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float, float], centres: FloatArray,
@@ -878,8 +893,8 @@ def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float
         def m(q: Fraction) -> Any:
             return mp(q.numerator) / q.denominator
 
-        tiny = mp(2) ** -200  # relative tie tolerance, as in _feasible_exact
-        mrows = [(m(ax), m(ay), m(b)) for ax, ay, b in rows]
+        tiny = mp(2) ** -200  # relative tie tolerance, as in _satisfies
+        mrows = _mp_rows(rows)
         mtx, mty = m(tx), m(ty)
         um = mp(prm.u_max)
         pts = [(m(x), m(y)) for x, y in good]
@@ -888,21 +903,8 @@ def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float
         if n2t > umax2:
             nt = mpmath.sqrt(m(n2t))
             irr.append((mtx * um / nt, mty * um / nt, -1))
-        for i, (ax, ay, b) in enumerate(mrows):
-            a2 = ax * ax + ay * ay
-            if a2 == 0:
-                continue
-            tau2 = um * um - b * b / a2
-            if tau2 < 0:
-                continue
-            na = mpmath.sqrt(a2)
-            for sgn in (1, -1):
-                irr.append((b / a2 * ax - sgn * mpmath.sqrt(tau2) * ay / na,
-                            b / a2 * ay + sgn * mpmath.sqrt(tau2) * ax / na, i))
-        for x, y, i in irr:
-            if all(bx * x + by * y - bb >= -tiny * (abs(bb) + abs(bx * x) + abs(by * y))
-                   for jx, (bx, by, bb) in enumerate(mrows) if jx != i):
-                pts.append((x, y))
+        irr += _circle_points(mrows, um)
+        pts += [(x, y) for x, y, i in irr if _satisfies(x, y, mrows, i)]
         if not pts:
             return False, math.nan, math.nan, [False] * k_all, False
         bx, by = min(pts, key=lambda c: (c[0] - mtx) ** 2 + (c[1] - mty) ** 2)
