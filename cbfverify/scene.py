@@ -1,0 +1,162 @@
+r"""Scenes: several circular obstacles, as every command that takes ``--scene`` reads them.
+
+The file format (JSON, schema in ``docs/schema/scene.schema.json``)::
+
+    {"obstacles": [{"center": [x, y], "radius": r}, ...]}
+
+Each obstacle is the open disk of eq. (3), :math:`\{p : \|p - c_k\| < r_k\}`; the unsafe
+set of the scene is their union. Obstacles may overlap (the union is still the unsafe set,
+and each obstacle contributes its own ECBF half-plane (11)-(12)); two obstacles with the
+same centre and radius are rejected, because a duplicate is almost always a mistake in the
+file and it would double-count the obstacle in per-obstacle statistics. Unknown keys are
+rejected so that a misspelt ``"radius"`` does not silently become a default.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
+from cbfverify.multi import Obstacle
+
+__all__ = ["Scene", "load_scene", "scene_from_dict"]
+
+
+@dataclass(frozen=True, slots=True)
+class Scene:
+    """A set of circular obstacles, at least one, no two identical.
+
+    Parameters
+    ----------
+    obstacles
+        The obstacles, in the order of the file (indices in messages and reports refer to it).
+
+    Raises
+    ------
+    InvalidArgument
+        If there is no obstacle, or two obstacles are identical.
+    InvalidType
+        If an element is not an :class:`~cbfverify.multi.Obstacle`.
+    """
+
+    obstacles: tuple[Obstacle, ...]
+
+    def __post_init__(self) -> None:
+        obs = tuple(self.obstacles)
+        if not obs:
+            raise InvalidArgument("a scene needs at least one obstacle (got an empty 'obstacles' list)")
+        for i, o in enumerate(obs):
+            if not isinstance(o, Obstacle):
+                raise InvalidType(f"obstacle {i}: expected an Obstacle, got {o!r}")
+        seen: dict[tuple[tuple[float, float], float], int] = {}
+        for i, o in enumerate(obs):
+            key = (o.center, o.radius)
+            if key in seen:
+                raise InvalidArgument(f"obstacle {i} is identical to obstacle {seen[key]} "
+                                      f"(center={o.center}, radius={o.radius}); remove the duplicate")
+            seen[key] = i
+        object.__setattr__(self, "obstacles", obs)
+
+    def __len__(self) -> int:
+        return len(self.obstacles)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form, ``{"obstacles": [{"center": [x, y], "radius": r}, ...]}``."""
+        return {"obstacles": [{"center": list(o.center), "radius": o.radius} for o in self.obstacles]}
+
+    def inside(self, p: Sequence[float]) -> list[int]:
+        """Indices of the obstacles whose open disk (3) contains the position ``p``."""
+        px, py = float(p[0]), float(p[1])
+        return [i for i, o in enumerate(self.obstacles)
+                if math.hypot(px - o.center[0], py - o.center[1]) < o.radius]
+
+
+def _number(value: Any, where: str) -> float:
+    # bool is an int subclass; true/false in a scene file is a mistake, not 1.0/0.0.
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InvalidParameter(f"{where} must be a number, got {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise InvalidParameter(f"{where} must be finite, got {value!r}")
+    return x
+
+
+def scene_from_dict(data: Any, *, source: str = "scene") -> Scene:
+    """Build a :class:`Scene` from its JSON form, with errors that name the obstacle.
+
+    Parameters
+    ----------
+    data
+        ``{"obstacles": [{"center": [x, y], "radius": r}, ...]}``.
+    source
+        Name used in error messages (the file path, for :func:`load_scene`).
+
+    Raises
+    ------
+    InvalidArgument
+        On a missing or unknown key, a wrong type, a non-finite or non-positive radius,
+        an empty list or identical obstacles; the message names ``source`` and the index.
+    """
+    if not isinstance(data, Mapping):
+        raise InvalidArgument(f"{source}: expected an object with key 'obstacles', got {type(data).__name__}")
+    extra = set(data) - {"obstacles"}
+    if extra:
+        raise InvalidArgument(f"{source}: unknown key(s) {sorted(extra)}; a scene has only 'obstacles'")
+    if "obstacles" not in data:
+        raise InvalidArgument(f"{source}: missing key 'obstacles'")
+    items = data["obstacles"]
+    if not isinstance(items, list):
+        raise InvalidArgument(f"{source}: 'obstacles' must be a list, got {type(items).__name__}")
+    obstacles = []
+    for i, item in enumerate(items):
+        where = f"{source}: obstacle {i}"
+        if not isinstance(item, Mapping):
+            raise InvalidArgument(f"{where} must be an object with 'center' and 'radius', got {item!r}")
+        keys = set(item)
+        if keys != {"center", "radius"}:
+            missing, unknown = {"center", "radius"} - keys, keys - {"center", "radius"}
+            parts = ([f"missing {sorted(missing)}"] if missing else []) + ([f"unknown {sorted(unknown)}"]
+                                                                           if unknown else [])
+            raise InvalidArgument(f"{where}: {', '.join(parts)} (keys are 'center' and 'radius')")
+        c = item["center"]
+        if not isinstance(c, (list, tuple)) or len(c) != 2:
+            raise InvalidArgument(f"{where}: 'center' must be a list [x, y], got {c!r}")
+        cx, cy = _number(c[0], f"{where} center[0]"), _number(c[1], f"{where} center[1]")
+        r = _number(item["radius"], f"{where} radius")
+        if not r > 0:
+            raise InvalidParameter(f"{where} radius={r!r} must be positive")
+        try:
+            obstacles.append(Obstacle((cx, cy), r))
+        except InvalidArgument as err:
+            raise InvalidParameter(f"{where}: {err}") from None
+    try:
+        return Scene(tuple(obstacles))
+    except InvalidArgument as err:
+        raise type(err)(f"{source}: {err}") from None
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read a scene file (JSON, format in the module docstring).
+
+    Raises
+    ------
+    InvalidArgument
+        If the file cannot be read, is not JSON, or is not a valid scene; the message
+        names the path (and the obstacle index where one is at fault).
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as err:
+        raise InvalidArgument(f"scene file {str(p)!r}: cannot be read ({err.strerror or err})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise InvalidArgument(f"scene file {str(p)!r}: not valid JSON (line {err.lineno}, column {err.colno}: "
+                              f"{err.msg})") from None
+    return scene_from_dict(data, source=f"scene file {str(p)!r}")
