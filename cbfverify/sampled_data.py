@@ -1,59 +1,127 @@
-r"""A sampled-data-safe filter: the ECBF constraint tightened by a certified intersample margin.
+r"""Sampled-data-safe filters: the published margins and our own one-step conditions.
 
 The paper's filter enforces the ECBF condition (7) only at the samples; between
 them the input is held and h can dip below zero (Remark IV.2; measured by
-:func:`cbfverify.intersample.discretization_gap`). Here the half-space (10) is
-tightened to :math:`A u \ge b + \nu(x)` with a margin :math:`\nu` that bounds, for
-every admissible held input, how much the ECBF quantity
+:func:`cbfverify.intersample.discretization_gap`). Every filter here keeps
+:math:`h \ge 0` on the whole hold period, under its stated hypotheses, by replacing
+the half-plane (10) by a *tightened* constraint set :math:`C(x_k)` and projecting
+:math:`\tilde u = \mathrm{sat}(u_{nom})` (13) onto :math:`C(x_k) \cap \{\|u\| \le U\}`.
+
+Notation. :math:`d = p - p_o`, :math:`A = 2d^\top` (eq. (11)), :math:`z = \dot h + \lambda h`
+(the ECBF's relative-degree-one barrier), :math:`\psi = \dot z + \lambda z = \ddot h + 2\lambda\dot h
++ \lambda^2 h = A u - b` (eqs. (9)-(12)), :math:`c_1 = 2\|v\|^2 + 2\lambda\, d\cdot v` (so that
+:math:`\dot z(x, u) = c_1 + A u`), U the actuation bound, T the period. Along the
+held-input trajectory :math:`q(\tau) = d + v\tau + u\tau^2/2`, :math:`w(\tau) = v + u\tau`
+(exact, sympy-checked):
 
 .. math::
-    \psi(\tau) = \ddot h + 2\lambda\dot h + \lambda^2 h
+    z(\tau) = z_0 + \tau(c_1 + A u) + \tau^2(\lambda\|v\|^2 + B\cdot u) + \tau^3\lambda\, v\cdot u
+              + (\tau^3 + \tfrac{\lambda}{4}\tau^4)\|u\|^2, \qquad B = 3v + \lambda d.
 
-can decrease over one period, and the projection is taken onto the tightened
-half-space *intersected with the actuation ball* (closed form), so that the input
-bound that the margin assumes is met.
+The methods (:data:`MARGINS`), each one public name:
 
-Three margins are provided, each a valid certificate under its own hypotheses:
+Published (Breeden, Garg & Panagou, "Control Barrier Functions in Sampled-Data
+Systems", IEEE L-CSS 6:367-372, 2022, arXiv 2103.03677). *The paper's full text
+could not be read here* (the search reached only its abstract); the conditions
+follow the authors' code, ``github.com/jbreeden-um/phd-code``, folder
+``2021/L-CSS CBFs for Sampled Data Systems/`` (``Spacecraft/Constraint.m``,
+``Unicycles/Constraint.m``, ``*/OtherNumbers.m``; the method labels are those of
+``aa_RunSim.m``). Their barrier is :math:`H \le 0` with relative degree one; for the
+double integrator that is :math:`H = -z` with :math:`\Gamma = \lambda`, which turns
+their condition :math:`L_fH + L_gH\,u \le -\Gamma H - \nu` into ours,
+:math:`A u \ge b + \nu`. Lipschitz constants of this system, in closed form:
+:math:`\|\nabla H\| = 2\sqrt{\|v + \lambda d\|^2 + \|d\|^2}`,
+:math:`\|\nabla L_fH\| = 2\sqrt{\lambda^2\|v\|^2 + \|2v + \lambda d\|^2}`,
+:math:`l_{L_gH} = 2`, :math:`l_f = 1`, :math:`l_g = 0`, :math:`\|\dot x\| = \|(v, u)\|`.
 
-``"exact"`` (this toolkit)
-    From the exact zero-order-hold trajectory of (1). With :math:`d = p - p_o`,
-    for constant u,
+``"bgp-lemma2"`` (:math:`\phi_0^g`, Lemma 2, their earlier global bound)
+    :math:`\nu = l_1 k_M (e^{l_2 T} - 1)/l_2`, :math:`l_1 = l_{L_fH} + l_{L_gH}U + \Gamma l_h`,
+    :math:`l_2 = l_{L_fH} + l_{L_gH}U` (``OtherNumbers.m``, ``nu0``).
+``"bgp-thm1"`` (:math:`\phi_1^l`, Theorem 1)
+    :math:`\nu = (\sup_B\|\nabla L_fH\| + l_{L_gH}U + \Gamma\sup_B\|\nabla H\|)\,\Delta T` over the box
+    :math:`B = x_0 \pm \Delta T` (per coordinate, as ``lower``/``upper`` in ``Constraint.m``),
+    :math:`\Delta = (\|f(x_0)\| + \|g(x_0)\|U)/(1 - (l_f + l_g U)T) = (\|v\| + U)/(1 - T)`
+    (``DeltaMax``). The two suprema are of convex functions, so they are attained at one
+    of the box's 16 vertices, which are enumerated (the authors use ``fmincon``; exact
+    here). No guarantee for :math:`T \ge 1` (their "Invalid Approximation"): :math:`\nu = \infty`.
+``"bgp-cor1"`` (:math:`\phi_1^g`, Corollary 1)
+    :math:`\nu = (l_{L_fH} + l_{L_gH}U + \Gamma l_h)\,k_M T` with the constants' suprema over
+    the :class:`LipschitzDomain` (closed form, attained at aligned d and v).
+``"bgp-thm2"`` (:math:`\phi_2^l`, Theorem 2)
+    :math:`\nu = \sup_{x \in R(x_0, T),\, \|u\| \le U} [\psi(x_0, u) - \psi(x, u)]` over the exact
+    reachable set of the held-input double integrator, :math:`R = \{(d + v\tau + a\tau^2/2,\,
+    v + a\tau) : \tau \in [0, T], \|a\| \le U\}` (its position part is the ball of radius
+    :math:`U\tau^2/2` around :math:`d + v\tau`), with u independent of a as in their
+    theorem. Expanding exactly, :math:`\psi(x_0,u) - \psi(x,u) = -2(v\tau + a\tau^2/2)\cdot u
+    - c(\tau)\cdot a - \kappa(\tau)\|a\|^2 - e(\tau)` with :math:`c = \tau(4v + 4\lambda d) +
+    \tau^2(6\lambda v + \lambda^2 d) + \tau^3\lambda^2 v`, :math:`\kappa \ge 0`,
+    :math:`e = 4\lambda\tau\|v\|^2 + 2\lambda^2\tau\, d\cdot v + \lambda^2\tau^2\|v\|^2`; the supremum
+    over u is exact (:math:`2U\|v\tau + a\tau^2/2\|`), over a it is bounded by the triangle and
+    Cauchy-Schwarz inequalities (exact to first order in T), and over :math:`\tau` the
+    resulting cubic :math:`k_1\tau + k_2\tau^2 + k_3\tau^3` is maximised exactly:
+    :math:`k_1 = 2U\|v\| + 4U\|v + \lambda d\| - 4\lambda\|v\|^2 - 2\lambda^2 d\cdot v`,
+    :math:`k_2 = U^2 + U\|6\lambda v + \lambda^2 d\| - \lambda^2\|v\|^2`, :math:`k_3 = \lambda^2 U\|v\|`.
+    **The authors' code has a bug here**: ``m1_func`` computes
+    ``LfH_func(x) - LfH_func(x)`` (identically 0) where the theorem has
+    :math:`L_fH(x) - L_fH(x_0)`, in both ``Constraint.m`` files and in the offline
+    ``nu2`` of ``OtherNumbers.m`` (the later ``delta_nu2`` block has it right). For this
+    system the dropped drift term is :math:`2\|w\|^2 - 2\|v\|^2 + 2\lambda(q\cdot w - d\cdot v)`,
+    which is not sign-definite: the bugged margin is not a certificate. We implement
+    the theorem, not the bug.
+``"bgp-thm3"`` (:math:`\phi_3^l`, Theorem 3)
+    The discrete-time-motivated condition ``RHS = -margin - gamma*H/T`` with
+    ``gamma = 1``: :math:`\dot z(x_0, u) \ge -z_0/T + \nu`, :math:`\nu = \tfrac T2\max(0, \sup\ddot H)`,
+    the supremum over the same reachable set and :math:`\|u\| \le U`. Along a held input
+    :math:`\ddot H = -\ddot z = -(6w\cdot u + 2\lambda\|w\|^2 + 2\lambda q\cdot u)`, so
+    :math:`\sup\ddot H \le U(\|6v + 2\lambda d\| + T(6U + 2\lambda\|v\|) + \lambda U T^2)
+    - 2\lambda\max(0, \|v\| - UT)^2` (both parts non-decreasing in :math:`\tau`, evaluated at T).
+``"bgp-cor3"`` (:math:`\phi_3^g`, Corollary 3)
+    The same with the global constant :math:`\kappa = \sup_D \ddot H` over the
+    :class:`LipschitzDomain`: :math:`\max_{0 \le s \le V'} U(6s + 2\lambda R') - 2\lambda s^2`.
 
-    .. math::
-        \psi(\tau) - \psi(0) = u\cdot\big(\alpha(\tau) v + \beta(\tau) d\big)
-        + \|u\|^2(3\tau^2 + 2\lambda\tau^3 + \tfrac{\lambda^2}{4}\tau^4)
-        + \|v\|^2(4\lambda\tau + \lambda^2\tau^2) + 2\lambda^2 (d\cdot v)\tau,
+Corollary 2 (an offline constant from a non-convex optimisation) is not implemented.
+Departures from the authors' code, all in the direction of exactness: closed-form
+suprema instead of ``fmincon`` (which they note "converge[s] to the correct solution
+>99% of time steps", i.e. is not a certificate); the disk :math:`\|u\| \le U` instead of
+their box ``u_max`` (our actuation set); the global constants are taken over the
+domain enlarged by one period's reach, so that :math:`x_k \in D` suffices (they take
+them over the safe set with bounds).
 
-    :math:`\alpha = 6\tau + 6\lambda\tau^2 + \lambda^2\tau^3`,
-    :math:`\beta = 4\lambda\tau + \lambda^2\tau^2`. For :math:`\|u\| \le U`,
-    :math:`\psi(0) - \psi(\tau) \le k_1\tau + k_2\tau^2 + k_3\tau^3` with
-    :math:`k_1 = U\|6v + 4\lambda d\| - 4\lambda\|v\|^2 - 2\lambda^2 d\cdot v`,
-    :math:`k_2 = \lambda U(6\|v\| + \lambda\|d\|) - \lambda^2\|v\|^2`,
-    :math:`k_3 = \lambda^2 U\|v\|`, and
-    :math:`\nu_{ex} = k_1^+\Delta t + k_2^+\Delta t^2 + k_3\Delta t^3`.
-``"bgp-lipschitz"``
-    Breeden, Garg and Panagou (IEEE L-CSS 2022), the Lipschitz margin
-    :math:`\nu = L\,\Delta\,T`: ``L`` a Lipschitz constant of :math:`x \mapsto \psi(x, u)`
-    over the domain (uniform in :math:`\|u\| \le U`), :math:`\Delta` a bound on
-    :math:`\|\dot x\|` there, T the period. *Implemented from first principles* (the
-    paper's text was not available to us): on the domain
-    :math:`\{\|d\| \le R, \|v\| \le V\}` enlarged by one period's reach,
-    :math:`\nabla_d\psi = 2u + 4\lambda v + 2\lambda^2 d`, :math:`\nabla_v\psi = 4v + 4\lambda d`,
-    so :math:`L = \sqrt{(2U + 4\lambda V' + 2\lambda^2 R')^2 + (4V' + 4\lambda R')^2}`,
-    :math:`\Delta = \sqrt{V'^2 + U^2}`.
-``"bgp-reachable"``
-    Their tighter, state-dependent margin from the reachable set: the supremum of
-    :math:`\psi(x_k, u) - \psi(y, u)` over y in an over-approximation of the
-    one-period reachable set. *Implemented from first principles* with the ball
-    over-approximation :math:`\|\delta p\| \le P = \|v\|T + UT^2/2`,
-    :math:`\|\delta v\| \le W = UT`, which gives
-    :math:`\nu = 4\|v\|W + 2PU + 4\lambda(\|d\|W + \|v\|P + PW) + 2\lambda^2\|d\|P`.
+Ours:
+
+``"exact"``
+    :math:`A u \ge b + \nu` with :math:`\nu = \sup_{[0,T]}(k_1\tau + k_2\tau^2 + k_3\tau^3)^+` bounding
+    :math:`\psi(0) - \psi(\tau)` along the *same* held u (no decoupling of u and the
+    reachable state): :math:`k_1 = U\|6v + 4\lambda d\| - 4\lambda\|v\|^2 - 2\lambda^2 d\cdot v`,
+    :math:`k_2 = U\|6\lambda v + \lambda^2 d\| - \lambda^2\|v\|^2`, :math:`k_3 = \lambda^2 U\|v\|`
+    (from :math:`\psi(\tau) - \psi(0) = u\cdot(\tau(6v + 4\lambda d) + \tau^2(6\lambda v + \lambda^2 d)
+    + \tau^3\lambda^2 v) + \|u\|^2(3\tau^2 + 2\lambda\tau^3 + \lambda^2\tau^4/4) + \|v\|^2(4\lambda\tau +
+    \lambda^2\tau^2) + 2\lambda^2(d\cdot v)\tau`). Each coefficient is at most Theorem 2's (triangle
+    inequality), so this margin is never larger than ``"bgp-thm2"``.
+``"z-margin"``
+    :math:`A u \ge -c_1 - z_0/T + \nu_z`, :math:`\nu_z = \max(0, m_2 T + m_3 T^2)`,
+    :math:`m_2 = U\|B\| - \lambda\|v\|^2`, :math:`m_3 = \lambda U\|v\|`: only :math:`z \ge 0` on the
+    period is needed (not :math:`\psi \ge 0`), and :math:`z_0 \ge 0` is slack (Theorem Z).
+``"one-step"``
+    The convex inner approximation of the exact one-step set :math:`\{u : z(\tau; u) \ge 0\
+    \forall\tau \in [0, T]\}`: the :math:`\|u\|^2` terms (non-negative) are dropped, which
+    leaves a cubic in :math:`\tau` whose coefficients are affine in u; on each of
+    ``ONE_STEP_PIECES`` equal pieces of [0, T] its Bernstein coefficients are affine in u,
+    and requiring them non-negative is a finite set of half-planes (Theorem O).
+    Projection: exact finite active-set argument in 2-D (the candidates of
+    :mod:`cbfverify.multi`: :math:`\tilde u`, the line projections, the pairwise vertices,
+    the line-circle points; the nearest feasible one).
+
+``"none"`` is the joint projection without margin (the unsafe reference of the
+comparison).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -65,11 +133,17 @@ from cbfverify.model import barrier, barrier_rate, ecbf_constraint
 from cbfverify.params import FilterParams
 
 __all__ = [
+    "ALIASES",
+    "CERTIFIED",
+    "GLOBAL_METHODS",
     "MARGINS",
+    "ONE_STEP_PIECES",
+    "PUBLISHED",
     "LipschitzDomain",
     "MarginComparison",
     "compare_margins",
     "in_second_order_set",
+    "sampled_data_constraints",
     "sampled_data_feasible",
     "sampled_data_filter",
     "sampled_data_margin",
@@ -77,22 +151,44 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-#: The margin methods of :func:`sampled_data_margin`.
-MARGINS: tuple[str, ...] = ("exact", "bgp-reachable", "bgp-lipschitz", "none")
+#: The methods of :func:`sampled_data_filter` (see the module docstring).
+MARGINS: tuple[str, ...] = ("exact", "z-margin", "one-step", "bgp-lemma2", "bgp-thm1", "bgp-cor1", "bgp-thm2",
+                            "bgp-thm3", "bgp-cor3", "none")
+#: The published conditions (Breeden, Garg & Panagou 2022).
+PUBLISHED: tuple[str, ...] = ("bgp-lemma2", "bgp-thm1", "bgp-cor1", "bgp-thm2", "bgp-thm3", "bgp-cor3")
+#: Every method that carries an intersample guarantee (all but ``"none"``).
+CERTIFIED: tuple[str, ...] = tuple(m for m in MARGINS if m != "none")
+#: Methods whose constants are global over a :class:`LipschitzDomain`: their hypotheses include x_k in it.
+GLOBAL_METHODS: tuple[str, ...] = ("bgp-lemma2", "bgp-cor1", "bgp-cor3")
+#: Former names, kept importable: the first-principles reconstructions they used to name
+#: were replaced by the faithful conditions (bgp-reachable was Theorem 2 over a ball with
+#: term-by-term Cauchy-Schwarz; bgp-lipschitz was Corollary 1).
+ALIASES: Mapping[str, str] = {"bgp-reachable": "bgp-thm2", "bgp-lipschitz": "bgp-cor1"}
+#: Pieces of [0, T] of the ``"one-step"`` condition (3 half-planes each).
+ONE_STEP_PIECES = 2
 
-#: Relative slack added to the margin so that the float64 filter meets the exact
+_ECBF_BASE = frozenset({"none", "exact", "bgp-lemma2", "bgp-thm1", "bgp-cor1", "bgp-thm2"})
+_RATE_BASE = frozenset({"z-margin", "bgp-thm3", "bgp-cor3"})
+
+#: Relative slack added to every constraint so that the float64 filter meets the exact
 #: tightened constraint: the filter's rounding is below gamma_16 ~ 1.8e-15 of the
 #: magnitudes of b, A u and the margin (cbfverify.rounding), and the computed output
 #: norm exceeds U by at most ~gamma_8 relative; 2**-36 ~ 1.5e-11 dominates both.
 _SLACK = 2.0**-36
+#: A candidate of the active-set projection is accepted where its float residual is at
+#: least -2**-40 of the row's magnitude: below the slack 2**-36 by 15/16 of it, above the
+#: residual's own rounding (a dot product and a difference: gamma_3 ~ 3e-16).
+_ACCEPT = 2.0**-40
+_CHUNK = 16384
 
 
 @dataclass(frozen=True, slots=True)
 class LipschitzDomain:
-    """The bounded domain ``{||p - p_o|| <= pos_radius, ||v|| <= speed}`` of the Lipschitz margin.
+    """The bounded domain ``{||p - p_o|| <= pos_radius, ||v|| <= speed}`` of the global constants.
 
-    The Lipschitz margin is only valid for states in this domain; the reach of one
-    period is added to both bounds before the constants are taken.
+    The global-constant methods (:data:`GLOBAL_METHODS`) are only valid for states in
+    this domain; the reach of one period is added to both bounds before the constants
+    are taken.
     """
 
     pos_radius: float = 8.0
@@ -115,40 +211,124 @@ def _check_dt(dt: object) -> float:
     return x
 
 
+def _method(method: object) -> str:
+    if not isinstance(method, str):
+        raise InvalidArgument(f"method={method!r} must be one of {MARGINS}")
+    m = ALIASES.get(method, method)
+    if m not in MARGINS:
+        raise InvalidArgument(f"method={method!r} must be one of {MARGINS}")
+    return m
+
+
 def _norm(a: FloatArray) -> FloatArray:
     return np.asarray(np.sqrt(np.einsum("ij,ij->i", a, a)))
 
 
-def _margin_flat(d: FloatArray, v: FloatArray, params: FilterParams, dt: float, method: str,
+def _dot(a: FloatArray, b: FloatArray) -> FloatArray:
+    return np.asarray(np.einsum("ij,ij->i", a, b))
+
+
+def _sup_cubic(k1: FloatArray, k2: FloatArray, k3: FloatArray, T: float) -> FloatArray:
+    r""":math:`\max(0, \sup_{\tau \in [0, T]} k_1\tau + k_2\tau^2 + k_3\tau^3)`, by its critical points.
+
+    The candidates are 0, T and the real roots of :math:`k_1 + 2k_2\tau + 3k_3\tau^2` in
+    (0, T), by the cancellation-free quadratic formula. A root off by a few ulps changes
+    the value by second order (the derivative vanishes there), far below ``_SLACK``.
+    """
+    def f(t: Any) -> Any:
+        return ((k3 * t + k2) * t + k1) * t
+
+    best = np.maximum(f(T), 0.0)
+    a, b, c = 3.0 * k3, 2.0 * k2, k1
+    disc = b * b - 4.0 * a * c
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    qq = -0.5 * (b + np.where(b >= 0, sq, -sq))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r1 = np.where(a != 0, qq / a, np.where(b != 0, -c / b, np.nan))
+        r2 = np.where(qq != 0, c / qq, np.nan)
+    for r in (r1, r2):
+        ok = (disc >= 0) & (r > 0) & (r < T)
+        best = np.where(ok, np.maximum(best, f(np.where(ok, r, 0.0))), best)
+    return np.asarray(best)
+
+
+def _enlarged(domain: LipschitzDomain, U: float, T: float) -> tuple[float, float]:
+    # One period's reach: |dp| <= V T + U T^2/2, |dv| <= U T.
+    return domain.pos_radius + domain.speed * T + 0.5 * U * T * T, domain.speed + U * T
+
+
+def _box_sup(d: FloatArray, v: FloatArray, half: FloatArray, lam: float) -> tuple[FloatArray, FloatArray]:
+    """Suprema of ||grad LfH|| and ||grad H|| over the box (d, v) +- half: at one of its 16 vertices (convexity)."""
+    s = np.array([[1.0 if (k >> i) & 1 else -1.0 for i in range(4)] for k in range(16)])
+    dd = d[:, None, :] + half[:, None, None] * s[None, :, 0:2]
+    vv = v[:, None, :] + half[:, None, None] * s[None, :, 2:4]
+    glf = 2.0 * np.sqrt(lam * lam * np.sum(vv * vv, -1) + np.sum((2 * vv + lam * dd) ** 2, -1))
+    gh = 2.0 * np.sqrt(np.sum((vv + lam * dd) ** 2, -1) + np.sum(dd * dd, -1))
+    return glf.max(axis=1), gh.max(axis=1)
+
+
+def _margin_flat(d: FloatArray, v: FloatArray, params: FilterParams, T: float, method: str,
                  domain: LipschitzDomain) -> FloatArray:
-    lam, U, T = params.lam, params.u_max, dt
-    nd, nv = _norm(d), _norm(v)
-    if method == "none":
-        return np.zeros(d.shape[0])
+    """The margin nu of a half-plane method (0 for ``"one-step"``, which has none)."""
+    lam, U = params.lam, params.u_max
+    n = d.shape[0]
+    if method in ("none", "one-step"):
+        return np.zeros(n)
+    nv, dv = _norm(v), _dot(d, v)
     if method == "exact":
-        dv = np.einsum("ij,ij->i", d, v)
         k1 = U * _norm(6.0 * v + 4.0 * lam * d) - 4.0 * lam * nv * nv - 2.0 * lam * lam * dv
-        k2 = lam * U * (6.0 * nv + lam * nd) - lam * lam * nv * nv
-        k3 = lam * lam * U * nv
-        return np.asarray(np.maximum(k1, 0.0) * T + np.maximum(k2, 0.0) * T * T + k3 * T**3)
-    if method == "bgp-reachable":
-        P = nv * T + 0.5 * U * T * T
-        W = U * T
-        return np.asarray(4 * nv * W + 2 * P * U + 4 * lam * (nd * W + nv * P + P * W) + 2 * lam * lam * nd * P)
-    if method == "bgp-lipschitz":
-        Vp = domain.speed + U * T
-        Rp = domain.pos_radius + domain.speed * T + 0.5 * U * T * T
-        L = math.hypot(2 * U + 4 * lam * Vp + 2 * lam * lam * Rp, 4 * Vp + 4 * lam * Rp)
-        delta = math.hypot(Vp, U)
-        return np.full(d.shape[0], L * delta * T)
-    raise InvalidArgument(f"method={method!r} must be one of {MARGINS}")
+        # Cauchy-Schwarz on the tau^2 vector 6 lam v + lam^2 d as a whole (not term by term).
+        k2 = U * _norm(6.0 * lam * v + lam * lam * d) - lam * lam * nv * nv
+        return _sup_cubic(k1, k2, lam * lam * U * nv, T)
+    if method == "z-margin":
+        m2 = U * _norm(3.0 * v + lam * d) - lam * nv * nv
+        return np.asarray(np.maximum(0.0, m2 * T + lam * U * nv * T * T))
+    if method == "bgp-thm2":
+        k1 = 2 * U * nv + 4 * U * _norm(v + lam * d) - 4 * lam * nv * nv - 2 * lam * lam * dv
+        k2 = U * U + U * _norm(6 * lam * v + lam * lam * d) - lam * lam * nv * nv
+        return _sup_cubic(k1, k2, lam * lam * U * nv, T)
+    if method == "bgp-thm3":
+        kap = (U * (_norm(6 * v + 2 * lam * d) + T * (6 * U + 2 * lam * nv) + lam * U * T * T)
+               - 2 * lam * np.maximum(nv - U * T, 0.0) ** 2)
+        return np.asarray(0.5 * T * np.maximum(kap, 0.0))
+    if method == "bgp-thm1":
+        if T >= 1.0:  # (l_f + l_g U) T >= 1: no bound on the reach (their "Invalid Approximation")
+            return np.full(n, np.inf)
+        delta = (nv + U) / (1.0 - T)
+        glf, gh = _box_sup(d, v, delta * T, lam)
+        return np.asarray((glf + 2.0 * U + lam * gh) * delta * T)
+    Rp, Vp = _enlarged(domain, U, T)
+    l_lfh = 2.0 * math.sqrt(lam * lam * Vp * Vp + (2 * Vp + lam * Rp) ** 2)
+    l_h = 2.0 * math.sqrt((Vp + lam * Rp) ** 2 + Rp * Rp)
+    k_m = math.hypot(Vp, U)
+    l1 = l_lfh + 2.0 * U + lam * l_h
+    l2 = l_lfh + 2.0 * U
+    if method == "bgp-cor1":
+        return np.full(n, l1 * k_m * T)
+    if method == "bgp-lemma2":
+        return np.full(n, l1 * k_m * math.expm1(l2 * T) / l2)
+    if method == "bgp-cor3":
+        sp = min(max(1.5 * U / lam, 0.0), Vp)  # the maximiser of the concave U (6 s + 2 lam R') - 2 lam s^2
+        kg = U * (6 * sp + 2 * lam * Rp) - 2 * lam * sp * sp
+        return np.full(n, 0.5 * T * max(kg, 0.0))
+    raise InvalidArgument(f"method={method!r} must be one of {MARGINS}")  # pragma: no cover
+
+
+def _in_domain(d: FloatArray, v: FloatArray, method: str, domain: LipschitzDomain) -> NDArray[np.bool_]:
+    if method not in GLOBAL_METHODS:
+        return np.ones(d.shape[0], dtype=bool)
+    return np.asarray((_norm(d) <= domain.pos_radius) & (_norm(v) <= domain.speed))
 
 
 def sampled_data_margin(
     p: ArrayLike, v: ArrayLike, params: FilterParams | None = None, *, dt: float, method: str = "exact",
     domain: LipschitzDomain | None = None,
 ) -> FloatArray:
-    r"""The intersample margin :math:`\nu(x) \ge 0` of ``method`` (see the module docstring); shape ``(...)``.
+    r"""The margin :math:`\nu(x) \ge 0` of a half-plane ``method`` (module docstring); shape ``(...)``.
+
+    For the ECBF-based methods the constraint is :math:`A u \ge b + \nu`; for
+    ``"z-margin"``, ``"bgp-thm3"`` and ``"bgp-cor3"`` it is :math:`A u \ge -c_1 - z_0/T + \nu`.
+    ``"one-step"`` has no single margin (0 is returned); ``"none"`` gives 0.
 
     Parameters
     ----------
@@ -159,12 +339,13 @@ def sampled_data_margin(
     dt
         Sample period (zero-order hold).
     method
-        One of :data:`MARGINS` (``"none"`` gives 0: the joint projection without margin).
+        One of :data:`MARGINS` (or a name of :data:`ALIASES`).
     domain
-        Domain of the ``"bgp-lipschitz"`` margin (default :class:`LipschitzDomain`).
+        Domain of the global-constant methods (default :class:`LipschitzDomain`).
     """
     params = FilterParams() if params is None else params
     dt = _check_dt(dt)
+    method = _method(method)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     d = pf - np.asarray(params.obstacle_center)
     with np.errstate(over="ignore", invalid="ignore"):
@@ -209,85 +390,225 @@ def _s2_exact(p: FloatArray, v: FloatArray, params: FilterParams) -> bool:
     return bool(h >= 0 and z >= 0)
 
 
-def _tightened(pf: FloatArray, vf: FloatArray, params: FilterParams, dt: float, method: str,
-               domain: LipschitzDomain) -> tuple[FloatArray, FloatArray, FloatArray]:
-    a, b = ecbf_constraint(pf, vf, params)
+def _one_step_weights(T: float, pieces: int, endpoint_only: bool) -> FloatArray:
+    r"""Weights W (3 pieces x 4): Bernstein coefficient = sum_k W[., k] gamma_k (all W >= 0).
+
+    On the piece :math:`[t, t + h]` the cubic :math:`\zeta = \sum_k \gamma_k\tau^k` has the Taylor
+    coefficients :math:`e_0 = \sum_k\gamma_k t^k`, :math:`e_1 = \gamma_1 + 2\gamma_2 t + 3\gamma_3 t^2`,
+    :math:`e_2 = \gamma_2 + 3\gamma_3 t`, :math:`e_3 = \gamma_3`, and in :math:`s = (\tau - t)/h`
+    the Bernstein coefficients :math:`\beta_0 = e_0`, :math:`\beta_1 = e_0 + h e_1/3`,
+    :math:`\beta_2 = e_0 + 2h e_1/3 + h^2 e_2/3`, :math:`\beta_3 = e_0 + h e_1 + h^2 e_2 + h^3 e_3`.
+    :math:`\beta_0` of the first piece is :math:`z_0 \ge 0` (hypothesis), of the others the
+    previous :math:`\beta_3`: three rows per piece.
+    """
+    rows = []
+    h = T / pieces
+    for j in range(pieces):
+        t = j * h
+        e0 = np.array([1.0, t, t * t, t**3])
+        e1 = np.array([0.0, 1.0, 2 * t, 3 * t * t])
+        e2 = np.array([0.0, 0.0, 1.0, 3 * t])
+        e3 = np.array([0.0, 0.0, 0.0, 1.0])
+        rows += [e0 + h * e1 / 3, e0 + 2 * h * e1 / 3 + h * h * e2 / 3, e0 + h * e1 + h * h * e2 + h**3 * e3]
+    w = np.array(rows)
+    return w[-1:] if endpoint_only else w
+
+
+def _rows_flat(pf: FloatArray, vf: FloatArray, params: FilterParams, T: float, method: str,
+               domain: LipschitzDomain, *, margin_scale: float = 1.0, endpoint_only: bool = False
+               ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Rows ``a (n, K, 2)``, ``b (n, K)`` of the tightened set ``a_k u >= b_k`` (slack included), nu, magnitudes."""
+    lam, U, r = params.lam, params.u_max, params.obstacle_radius
     d = pf - np.asarray(params.obstacle_center)
-    nu = _margin_flat(d, vf, params, dt, method, domain)
-    nd, nv = _norm(d), _norm(vf)
-    lam, r = params.lam, params.obstacle_radius
-    mag = 2 * nv * nv + 4 * lam * nd * nv + lam * lam * (nd * nd + r * r) + 2 * nd * params.u_max + nu
-    return a, b + nu + _SLACK * mag, nu
+    A, b_ecbf = ecbf_constraint(pf, vf, params)
+    nd, nv, dv = _norm(d), _norm(vf), _dot(d, vf)
+    nu = _margin_flat(d, vf, params, T, method, domain) * margin_scale
+    h0 = nd * nd - r * r
+    z0 = 2.0 * dv + lam * h0
+    z0_mag = 2.0 * nd * nv + lam * (nd * nd + r * r)
+    c1 = 2.0 * nv * nv + 2.0 * lam * dv
+    c1_mag = 2.0 * nv * nv + 2.0 * lam * nd * nv
+    if method in _ECBF_BASE:
+        mag = 2 * nv * nv + 4 * lam * nd * nv + lam * lam * (nd * nd + r * r) + 2 * nd * U + nu
+        return A[:, None, :], (b_ecbf + nu + _SLACK * mag)[:, None], nu, mag[:, None]
+    if method in _RATE_BASE:
+        mag = c1_mag + z0_mag / T + 2 * nd * U + nu
+        return A[:, None, :], (-c1 - z0 / T + nu + _SLACK * mag)[:, None], nu, mag[:, None]
+    # one-step: zeta(tau; u) = sum_k (g_k + G_k u) tau^k, the ||u||^2 terms dropped (>= 0)
+    w = _one_step_weights(T, ONE_STEP_PIECES, endpoint_only)
+    g = np.stack([z0, c1, lam * nv * nv, np.zeros_like(z0)], axis=1)
+    G = np.stack([np.zeros_like(pf), A, 3.0 * vf + lam * d, lam * vf], axis=1)
+    gm = np.stack([z0_mag, c1_mag, lam * nv * nv, np.zeros_like(z0)], axis=1)
+    Gm = np.stack([np.zeros_like(z0), 2 * nd * U, _norm(3.0 * vf + lam * d) * U, lam * nv * U], axis=1)
+    mag = (gm + Gm) @ w.T
+    a = np.einsum("rk,nkx->nrx", w, G)
+    b = -(g @ w.T) + _SLACK * mag
+    return a, b, nu, mag
+
+
+def _project(s: FloatArray, a: FloatArray, b: FloatArray, mag: FloatArray, U: float
+             ) -> tuple[FloatArray, NDArray[np.bool_]]:
+    r"""Exact projection of ``s`` onto :math:`\{a_k u \ge b_k\ \forall k\} \cap \{\|u\| \le U\}`, and feasibility.
+
+    The finite active-set argument of :mod:`cbfverify.multi` (its module docstring):
+    the minimiser is the feasible candidate nearest s among s, the projection onto each
+    line, each pairwise intersection and each line-circle point; the set is empty iff
+    no candidate is feasible. A candidate is accepted where every float residual is at
+    least ``-_ACCEPT`` of its row's magnitude (the rows carry ``_SLACK`` > ``_ACCEPT``, so
+    an accepted candidate meets the untightened constraints). Where the set is empty
+    the candidate in the ball with the largest smallest relative residual is returned.
+    """
+    n, K = b.shape
+    out = np.empty((n, 2))
+    feas = np.empty(n, dtype=bool)
+    jj, kk = np.triu_indices(K, 1)
+    for c0 in range(0, n, _CHUNK):
+        sl = slice(c0, min(n, c0 + _CHUNK))
+        ss, aa, bb, mm = s[sl], a[sl], b[sl], mag[sl]
+        a2 = np.sum(aa * aa, -1)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            lam_ = (bb - np.einsum("nkx,nx->nk", aa, ss)) / a2
+            feet = ss[:, None, :] + lam_[..., None] * aa
+            aj, ak, bj, bk = aa[:, jj], aa[:, kk], bb[:, jj], bb[:, kk]
+            det = aj[..., 0] * ak[..., 1] - aj[..., 1] * ak[..., 0]
+            vx = (bj * ak[..., 1] - bk * aj[..., 1]) / det
+            vy = (aj[..., 0] * bk - ak[..., 0] * bj) / det
+            verts = np.stack([vx, vy], -1)
+            foot0 = (bb / a2)[..., None] * aa
+            tau2 = U * U - np.sum(foot0 * foot0, -1)
+            e = np.stack([-aa[..., 1], aa[..., 0]], -1) / np.sqrt(a2)[..., None]
+            tq = np.where(tau2 >= 0, np.sqrt(np.maximum(tau2, 0.0)), np.nan)[..., None]
+            circ = np.concatenate([foot0 + tq * e, foot0 - tq * e], axis=1)
+            X = np.concatenate([ss[:, None, :], feet, verts, circ], axis=1)
+            res = np.einsum("ncx,nkx->nck", X, aa) - bb[:, None, :]
+            nx2 = np.sum(X * X, -1)
+            in_ball = nx2 <= U * U * (1.0 + _ACCEPT)
+            okc = np.all(res >= -_ACCEPT * mm[:, None, :], axis=-1) & in_ball & np.isfinite(nx2)
+            dist = np.where(okc, np.sum((X - ss[:, None, :]) ** 2, -1), np.inf)
+            best = np.argmin(dist, axis=1)
+            worst = np.where(in_ball & np.isfinite(nx2), np.min(res / np.maximum(mm[:, None, :], 1e-300), -1),
+                             -np.inf)
+            alt = np.argmax(worst, axis=1)
+        f = np.any(okc, axis=1)
+        pick = np.where(f, best, alt)
+        out[sl] = X[np.arange(X.shape[0]), pick]
+        feas[sl] = f
+    return out, feas
+
+
+def _hyp_flat(pf: FloatArray, vf: FloatArray, params: FilterParams, T: float, method: str,
+              domain: LipschitzDomain, **kw: Any) -> NDArray[np.bool_]:
+    a, b, _, mag = _rows_flat(pf, vf, params, T, method, domain, **kw)
+    A, _ = ecbf_constraint(pf, vf, params)
+    na2 = _dot(A, A)
+    ok = (na2 >= params.eps) & _in_domain(pf - np.asarray(params.obstacle_center), vf, method, domain)
+    if b.shape[1] == 1:
+        na = _norm(a[:, 0])
+        ok &= (b[:, 0] <= params.u_max * na) & np.isfinite(b[:, 0]) & np.isfinite(na)
+    else:
+        _, f = _project(np.zeros_like(pf), a, b, mag, params.u_max)
+        ok &= f & np.all(np.isfinite(b), axis=1)
+    return np.asarray(ok)
 
 
 def sampled_data_feasible(
     p: ArrayLike, v: ArrayLike, params: FilterParams | None = None, *, dt: float, method: str = "exact",
     domain: LipschitzDomain | None = None,
 ) -> NDArray[np.bool_]:
-    """Hypothesis (H2) of :func:`sampled_data_filter`: ``b + nu <= U_max ||A||``, ``A != 0`` (Prop. II.4, tightened)."""
+    """Hypotheses (H2)-(H3) of :func:`sampled_data_filter` (S2, (H1), is :func:`in_second_order_set`).
+
+    (H2): the tightened set meets the ball and ``||A||^2 >= eps``; (H3): for
+    :data:`GLOBAL_METHODS`, the state lies in ``domain``.
+    """
     params = FilterParams() if params is None else params
     dt = _check_dt(dt)
+    method = _method(method)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     with np.errstate(over="ignore", invalid="ignore"):
-        a, bt, _ = _tightened(pf, vf, params, dt, method, domain or LipschitzDomain())
-        na = _norm(a)
-        ok = (na * na >= params.eps) & (bt <= params.u_max * na) & np.isfinite(bt) & np.isfinite(na)
+        ok = _hyp_flat(pf, vf, params, dt, method, domain or LipschitzDomain())
     return np.asarray(ok).reshape(lead)
+
+
+def sampled_data_constraints(
+    p: ArrayLike, v: ArrayLike, params: FilterParams | None = None, *, dt: float, method: str = "exact",
+    domain: LipschitzDomain | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    r"""The tightened constraint set of ``method`` as rows :math:`a_k u \ge b_k`: ``a (..., K, 2)``, ``b (..., K)``.
+
+    K is 1 for the half-plane methods and ``3 * ONE_STEP_PIECES`` for ``"one-step"``; the
+    rounding slack of the filter (``2**-36`` of each row's magnitudes) is included, so a
+    command meeting these rows in float64 meets the exact condition.
+    """
+    params = FilterParams() if params is None else params
+    dt = _check_dt(dt)
+    method = _method(method)
+    lead, (pf, vf) = broadcast_vectors(p=p, v=v)
+    with np.errstate(over="ignore", invalid="ignore"):
+        a, b, _, _ = _rows_flat(pf, vf, params, dt, method, domain or LipschitzDomain())
+    k = b.shape[1]
+    return a.reshape(*lead, k, 2), b.reshape(*lead, k)
 
 
 def sampled_data_filter(
     p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, params: FilterParams | None = None, *, dt: float,
     method: str = "exact", domain: LipschitzDomain | None = None,
 ) -> FloatArray:
-    r"""Sampled-data-safe filter: saturate, then project onto :math:`\{A u \ge b + \nu\} \cap \{\|u\| \le U_{\max}\}`.
+    r"""Sampled-data-safe filter: saturate, then project onto the tightened set intersected with the ball.
 
-    With ``functools.partial(sampled_data_filter, dt=dt)`` it has the call signature
-    of :func:`cbfverify.safety_filter`.
+    With ``functools.partial(sampled_data_filter, dt=dt, method=m)`` it has the call
+    signature of :func:`cbfverify.safety_filter`.
 
-    Algorithm (closed form): :math:`\tilde u = \mathrm{sat}(u_{nom})` (13); the
-    half-space projection (14) onto :math:`A u \ge b' = b + \nu` (plus a rounding
-    slack of :math:`2^{-36}` of the magnitudes); if that leaves the actuation ball and
-    the tightened problem is feasible, the nearest point of the chord
-    :math:`\{A u = b'\} \cap \{\|u\| \le U\}` (the projection onto the intersection:
-    :math:`\tilde u` is inside the ball and outside the half-space, so the nearest
-    point lies on the line, and on the line the distance is a convex quadratic,
-    minimised by clamping); where infeasible, :math:`U A^\top/\|A\|`, the input that
-    maximises :math:`A u` in the ball (best effort, outside the guarantee); where
-    :math:`\|A\|^2 < \epsilon`, the saturated command (16).
+    Algorithm: :math:`\tilde u = \mathrm{sat}(u_{nom})` (13), then the exact projection onto
+    :math:`C(x_k) \cap \{\|u\| \le U\}` (:func:`sampled_data_constraints`). For a half-plane
+    :math:`a u \ge b'` in closed form: the projection (14), and if that leaves the ball,
+    the nearest point of the chord :math:`\{a u = b'\} \cap \{\|u\| \le U\}` (the nearest point
+    lies on the line since :math:`\tilde u` is in the ball; on the line the distance is a
+    convex quadratic, minimised by clamping). For ``"one-step"`` by the finite active-set
+    argument (:func:`_project`). Where the set is empty: a best-effort command (for a
+    half-plane :math:`U a/\|a\|`), outside the guarantee; where :math:`\|A\|^2 < \epsilon`, the
+    saturated command (16).
 
-    **Theorem (intersample safety).** Let the state :math:`x_k` at a sample satisfy
+    **Theorem E (ECBF-based methods: exact, bgp-lemma2/thm1/cor1/thm2).** Let
+    (H1) :math:`x_k \in S_2` (:math:`h \ge 0`, :math:`z = \dot h + \lambda h \ge 0`),
+    (H2) :math:`b + \nu \le U\|A\|` and :math:`\|A\|^2 \ge \epsilon`, (H3) for the global methods
+    :math:`x_k \in D`. Then with the output held for T, :math:`h(\tau) \ge e^{-\lambda\tau}h(x_k) \ge 0`
+    and :math:`z(\tau) \ge e^{-\lambda\tau}z(x_k) \ge 0` on [0, T]; so :math:`x_{k+1} \in S_2`.
+    *Proof.* Under (H2) the output has :math:`\|u\| \le U` and :math:`A u \ge b + \nu`
+    (half-plane projection or chord point, the chord non-empty by (H2)). :math:`\psi(0) = Au - b
+    \ge \nu`, and :math:`\psi(\tau) \ge \psi(0) - \nu` by the margin's derivation (module
+    docstring: for "exact" the exact expansion of :math:`\psi(\tau) - \psi(0)` along the held
+    u, the :math:`\|u\|^2` term dropped, Cauchy-Schwarz on the terms linear in u, the cubic
+    maximised over [0, T]; for the BGP methods their theorem with the constants above).
+    So :math:`\psi = \dot z + \lambda z \ge 0` on the period, :math:`(e^{\lambda\tau}z)' \ge 0`,
+    :math:`z(\tau) \ge e^{-\lambda\tau}z_0 \ge 0`, and likewise :math:`h' + \lambda h = z \ge 0`
+    gives :math:`h(\tau) \ge e^{-\lambda\tau}h_0 \ge 0`. :math:`\square`
 
-    * (H1) :math:`x_k \in S_2`: :math:`h(x_k) \ge 0` and :math:`\dot h(x_k) + \lambda h(x_k) \ge 0`;
-    * (H2) the tightened problem is feasible: :math:`b(x_k) + \nu(x_k) \le U_{\max}\|A(x_k)\|`
-      (:func:`sampled_data_feasible`; implies :math:`A(x_k) \ne 0`);
-    * (H3) for ``method="bgp-lipschitz"`` only: the state lies in the ``domain``.
+    **Theorem Z (z-margin, bgp-thm3, bgp-cor3).** Under (H1)-(H3) with the constraint
+    :math:`A u \ge -c_1 - z_0/T + \nu`: :math:`z(\tau) \ge 0` and :math:`h(\tau) \ge e^{-\lambda\tau}h_0 \ge 0`
+    on [0, T], so :math:`x_{k+1} \in S_2`. *Proof (z-margin).* From the expansion of z,
+    dropping :math:`(\tau^3 + \lambda\tau^4/4)\|u\|^2 \ge 0` and by Cauchy-Schwarz with
+    :math:`\|u\| \le U`: :math:`z(\tau) \ge z_0 + \tau(c_1 + Au) - m_2\tau^2 - m_3\tau^3`. For
+    :math:`\tau \in (0, T]`, :math:`c_1 + Au \ge -z_0/T + \nu_z \ge -z_0/\tau + m_2\tau + m_3\tau^2` (as
+    :math:`z_0 \ge 0` and :math:`m_2\tau + m_3\tau^2` is convex, at most its value at 0 or T), so
+    :math:`z(\tau) \ge 0`; :math:`h(\tau) \ge e^{-\lambda\tau}h_0` as in Theorem E. *(bgp-thm3/cor3,
+    their Theorem 3 with* :math:`\gamma = 1`*)*: :math:`z(\tau) \ge z_0 + \tau\dot z_0 - \kappa\tau^2/2`
+    with :math:`\kappa \ge \max(0, \sup -\ddot z)` over the reachable set, so
+    :math:`z(\tau) \ge z_0(1 - \tau/T) + \kappa\tau(T - \tau)/2 \ge 0`. :math:`\square`
 
-    Let u be the filter's output, held constant on :math:`[t_k, t_k + \Delta t]` for the
-    double integrator (1). Then for every :math:`\tau \in [0, \Delta t]`,
-    :math:`h(x(t_k+\tau)) \ge e^{-\lambda\tau} h(x_k) \ge 0` and
-    :math:`\dot h + \lambda h \ge e^{-\lambda\tau}(\dot h + \lambda h)(x_k) \ge 0`; in particular
-    :math:`x_{k+1} \in S_2`, so if (H2) holds at every sample the continuous-time
-    trajectory stays in :math:`h \ge 0` for all time.
+    **Theorem O (one-step).** Under (H1) and (H2) (the half-planes of
+    :func:`sampled_data_constraints` meet the ball; :math:`\|A\|^2 \ge \epsilon`), :math:`z \ge 0`
+    and :math:`h \ge e^{-\lambda\tau}h_0 \ge 0` on [0, T]. *Proof.* The output satisfies every
+    row. :math:`z(\tau; u) \ge \zeta(\tau; u)` since the dropped :math:`\|u\|^2` terms are
+    non-negative for :math:`\tau, \lambda \ge 0` (no bound on u is used). On a piece,
+    :math:`\zeta = \sum_i \beta_i B_{i,3}(s)` with the Bernstein basis :math:`B_{i,3} \ge 0`,
+    :math:`\sum_i B_{i,3} = 1`, so :math:`\zeta \ge \min_i\beta_i \ge 0` (:math:`\beta_0` is
+    :math:`z_0 \ge 0` or the previous piece's :math:`\beta_3`). :math:`\square`
 
-    *Proof.* (i) Under (H2) the output satisfies :math:`\|u\| \le U_{\max}` and
-    :math:`A u \ge b + \nu`: if :math:`A\tilde u \ge b'`, :math:`u = \tilde u` is in the ball;
-    otherwise the half-space projection lies on the line :math:`Au = b'`, and if it leaves
-    the ball the clamped chord point is on the line and in the ball (the chord is non-empty
-    by (H2)). (ii) :math:`\psi(0) = A u - b` (eqs. (9)-(12)); along the held-input
-    trajectory, for :math:`\|u\| \le U_{\max}`, :math:`\psi(\tau) \ge \psi(0) - \nu` (the margin's
-    derivation, module docstring: the expansion of :math:`\psi(\tau) - \psi(0)` is exact,
-    the :math:`\|u\|^2` term is dropped as non-negative, Cauchy-Schwarz bounds the terms
-    linear in u; for the BGP margins, the Lipschitz or reachable-set bound on
-    :math:`\psi(x_k, u) - \psi(x(\tau), u)`). So :math:`\psi \ge 0` on the period.
-    (iii) With :math:`z = \dot h + \lambda h`, :math:`\dot z + \lambda z = \psi \ge 0`, so
-    :math:`(e^{\lambda\tau} z)' \ge 0` and :math:`z(\tau) \ge e^{-\lambda\tau} z(0) \ge 0` by (H1);
-    likewise :math:`\dot h + \lambda h = z \ge 0` gives :math:`h(\tau) \ge e^{-\lambda\tau} h(0) \ge 0`.
-    :math:`\square`
-
-    In float64 the constraint is met up to the filter's rounding, which the slack
-    (:math:`2^{-36}` of the magnitudes, against a rounding of ~:math:`\gamma_{16}`) absorbs;
-    ``cbfverify verify`` checks the conclusion on adversarial states with
-    :func:`cbfverify.intersample.enclose_min_h`.
+    Recursive feasibility (that (H2) holds again at :math:`x_{k+1}`) is not part of these
+    theorems: it is measured and reported by :func:`compare_margins` and ``cbfverify verify``
+    (``sd-filter-*`` rows). In float64 the rows carry a slack of :math:`2^{-36}` of their
+    magnitudes against a rounding of ~:math:`\gamma_{16}`; ``cbfverify verify`` checks the
+    conclusion with :func:`cbfverify.intersample.enclose_min_h`.
 
     Parameters
     ----------
@@ -298,9 +619,9 @@ def sampled_data_filter(
     dt
         Sample period of the zero-order hold.
     method
-        The margin (:data:`MARGINS`); ``"exact"`` by default.
+        One of :data:`MARGINS` (or :data:`ALIASES`); ``"exact"`` by default.
     domain
-        Domain of the Lipschitz margin.
+        Domain of the global-constant methods.
 
     Returns
     -------
@@ -308,38 +629,25 @@ def sampled_data_filter(
     """
     params = FilterParams() if params is None else params
     dt = _check_dt(dt)
+    method = _method(method)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        out = _sd_filter_flat(pf, vf, uf, params, dt, method, domain or LipschitzDomain())
+        out = _filter_flat(pf, vf, uf, params, dt, method, domain or LipschitzDomain())
     return out.reshape(*lead, 2)
 
 
-def _sd_filter_flat(pf: FloatArray, vf: FloatArray, uf: FloatArray, params: FilterParams, dt: float, method: str,
-                    domain: LipschitzDomain) -> FloatArray:
+def _filter_flat(pf: FloatArray, vf: FloatArray, uf: FloatArray, params: FilterParams, dt: float, method: str,
+                 domain: LipschitzDomain, **kw: Any) -> FloatArray:
     U = params.u_max
     s = saturate(uf, U)
-    a, bt, _ = _tightened(pf, vf, params, dt, method, domain)
-    a2 = np.einsum("ij,ij->i", a, a)
-    guarded = a2 >= params.eps
-    safe_a2 = np.where(guarded, a2, 1.0)
-    mu = np.where(guarded, np.maximum((bt - np.einsum("ij,ij->i", a, s)) / safe_a2, 0.0), 0.0)
-    out = s + mu[:, None] * a
-    na = np.sqrt(safe_a2)
-    # Only a projected point can leave the ball: the saturated command is inside it
-    # (up to rounding, which must not send it to the chord branch).
-    outside = guarded & (mu > 0) & (np.einsum("ij,ij->i", out, out) > U * U)
-    feasible = bt <= U * na
-    chord = outside & feasible
-    if chord.any():
-        an = a[chord] / na[chord, None]
-        foot = (bt[chord] / na[chord])[:, None] * an
-        tan = np.stack([-an[:, 1], an[:, 0]], axis=1)
-        half = np.sqrt(np.maximum(U * U - np.einsum("ij,ij->i", foot, foot), 0.0))
-        st = np.clip(np.einsum("ij,ij->i", tan, s[chord]), -half, half)
-        out[chord] = foot + st[:, None] * tan
-    worst = outside & ~feasible
-    if worst.any():
-        out[worst] = U * a[worst] / na[worst, None]
+    a, b, _, mag = _rows_flat(pf, vf, params, dt, method, domain, **kw)
+    A, _ = ecbf_constraint(pf, vf, params)
+    guarded = _dot(A, A) >= params.eps
+    if b.shape[1] > 1:
+        out, _ = _project(s, a, b, mag, U)
+    else:
+        out = _halfplane(s, a[:, 0], b[:, 0], U)
+    out[~guarded] = s[~guarded]
     # States beyond the float64 range (a margin or b that overflows) are outside the
     # hypotheses; they get the saturated command rather than a non-finite output.
     bad = ~np.isfinite(out).all(axis=1)
@@ -347,38 +655,87 @@ def _sd_filter_flat(pf: FloatArray, vf: FloatArray, uf: FloatArray, params: Filt
     return out
 
 
+def _halfplane(s: FloatArray, a: FloatArray, bt: FloatArray, U: float) -> FloatArray:
+    """Closed-form projection of ``s`` (in the ball) onto ``{a u >= bt} ∩ {||u|| <= U}``."""
+    a2 = _dot(a, a)
+    nz = a2 > 0
+    safe_a2 = np.where(nz, a2, 1.0)
+    mu = np.where(nz, np.maximum((bt - _dot(a, s)) / safe_a2, 0.0), 0.0)
+    out = s + mu[:, None] * a
+    na = np.sqrt(safe_a2)
+    # Only a projected point can leave the ball: the saturated command is inside it
+    # (up to rounding, which must not send it to the chord branch).
+    outside = nz & (mu > 0) & (_dot(out, out) > U * U)
+    feasible = bt <= U * na
+    chord = outside & feasible
+    if chord.any():
+        an = a[chord] / na[chord, None]
+        foot = (bt[chord] / na[chord])[:, None] * an
+        tan = np.stack([-an[:, 1], an[:, 0]], axis=1)
+        half = np.sqrt(np.maximum(U * U - _dot(foot, foot), 0.0))
+        st = np.clip(_dot(tan, s[chord]), -half, half)
+        out[chord] = foot + st[:, None] * tan
+    worst = outside & ~feasible
+    if worst.any():
+        out[worst] = U * a[worst] / na[worst, None]
+    return out
+
+
+def _next_state(p: FloatArray, v: FloatArray, u: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
+    # The exact zero-order hold of (1), evaluated in float64.
+    return p + v * dt + 0.5 * u * dt * dt, v + u * dt
+
+
 @dataclass(frozen=True, slots=True)
 class MarginComparison:
-    """Conservatism of each margin on the same states (one row per method; see :func:`compare_margins`)."""
+    """Conservatism and certification of each filter on the same states (see :func:`compare_margins`).
+
+    ``rows``: one mapping per filter with ``method``, ``nu_mean``, ``nu_max`` (NaN for
+    ``"one-step"`` and the paper's filter), ``given_up`` (fraction of S2 whose tightened
+    problem is infeasible), ``intervention`` (mean of ||u - sat(u_nom)|| on the common
+    states), ``extra_intervention`` (the same minus the unsafe ``"none"`` filter's, state by
+    state), ``violations`` (hypothesis states whose intersample minimum is certified
+    negative, ``hi < 0``), ``uncertified`` (``lo < 0 <= hi``), ``hypothesis_states``,
+    ``next_not_s2`` (hypothesis states whose next sample is not in S2, decided exactly on
+    the float next state) and ``next_infeasible`` (fraction whose next sample's tightened
+    problem is infeasible: the measured failure of recursive feasibility).
+    """
 
     dt: float
     states: int
     in_s2: int
-    rows: tuple[dict[str, float | str | int], ...]
+    common: int
+    rows: tuple[Mapping[str, Any], ...] = field(default_factory=tuple)
+
+    def row(self, method: str) -> Mapping[str, Any]:
+        """The row of ``method``."""
+        for r in self.rows:
+            if r["method"] == method:
+                return r
+        raise InvalidArgument(f"method={method!r} is not in this comparison")
 
     def markdown(self) -> str:
         """The comparison as a Markdown table."""
-        head = ("| filter | margin nu: mean | max | S2 states given up (tightened infeasible) "
-                "| mean intervention: norm of u - sat(u_nom) | certified intersample violations |\n"
-                "|---|---:|---:|---:|---:|---:|\n")
-        lines = [f"| {r['method']} | {r['nu_mean']:.4g} | {r['nu_max']:.4g} | {r['given_up']:.4%} "
-                 f"| {r['intervention']:.4g} | {r['violations']} |" for r in self.rows]
+        head = ("| filter | margin nu: mean | max | S2 given up | mean intervention | extra over nu=0 "
+                "| certified violations | not certified | next sample infeasible |\n"
+                "|---|---:|---:|---:|---:|---:|---:|---:|---:|\n")
+        lines = [f"| {r['method']} | {r['nu_mean']:.4g} | {r['nu_max']:.4g} | {r['given_up']:.3%} "
+                 f"| {r['intervention']:.4g} | {r['extra_intervention']:+.4g} | {r['violations']} "
+                 f"| {r['uncertified']} | {r['next_infeasible']:.3%} |" for r in self.rows]
         return head + "\n".join(lines) + "\n"
 
 
 def compare_margins(
     p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, params: FilterParams | None = None, *, dt: float,
-    domain: LipschitzDomain | None = None,
+    domain: LipschitzDomain | None = None, methods: tuple[str, ...] | None = None,
 ) -> MarginComparison:
-    r"""Compare the paper's filter and the three margins on the same states.
+    r"""Compare the paper's filter and every method on the same states (the fair table).
 
-    For each method: the margin's mean and maximum over the states in S2, the
-    fraction of S2 whose tightened problem is infeasible (the part of the safe set the
-    guarantee gives up; for the paper's filter, Prop. II.4's test), the mean
-    intervention :math:`\|u - \mathrm{sat}(u_{nom})\|` over the states where every
-    method's hypotheses hold (the same states for all rows), and the number of
-    hypothesis states whose intersample minimum is certified negative by
-    :func:`cbfverify.intersample.enclose_min_h` (``hi < 0``).
+    (H1) is decided exactly (:func:`in_second_order_set` with ``exact=True``). The mean
+    intervention is taken over the *common* states, where every filter's hypotheses
+    hold, so that every row averages over the same states; the margin statistics over
+    all S2 states. Certification uses :func:`cbfverify.intersample.enclose_min_h` on
+    each filter's own hypothesis states.
     """
     from cbfverify.feasibility import is_feasible
     from cbfverify.filters import safety_filter
@@ -387,30 +744,46 @@ def compare_margins(
     params = FilterParams() if params is None else params
     dt = _check_dt(dt)
     domain = domain or LipschitzDomain()
+    methods = tuple(_method(m) for m in (methods or MARGINS))
+    if "none" not in methods:
+        methods = (*methods, "none")
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
-    s2 = in_second_order_set(pf, vf, params)
+    s2 = in_second_order_set(pf, vf, params, exact=True)
     sat = saturate(uf, params.u_max)
-    methods = ("paper", "exact", "bgp-reachable", "bgp-lipschitz")
-    feas = {"paper": np.asarray(is_feasible(pf, vf, params))}
-    outs = {"paper": safety_filter(pf, vf, uf, params)}
-    nus = {"paper": np.zeros(pf.shape[0])}
-    for m in methods[1:]:
+    names = ("paper", *methods)
+    feas: dict[str, NDArray[np.bool_]] = {"paper": np.asarray(is_feasible(pf, vf, params))}
+    outs: dict[str, FloatArray] = {"paper": safety_filter(pf, vf, uf, params)}
+    nus: dict[str, FloatArray] = {"paper": np.full(pf.shape[0], np.nan)}
+    for m in methods:
         feas[m] = sampled_data_feasible(pf, vf, params, dt=dt, method=m, domain=domain)
         outs[m] = sampled_data_filter(pf, vf, uf, params, dt=dt, method=m, domain=domain)
-        nus[m] = sampled_data_margin(pf, vf, params, dt=dt, method=m, domain=domain)
-    common = s2 & np.logical_and.reduce([feas[m] for m in methods])
-    rows: list[dict[str, float | str | int]] = []
-    for m in methods:
+        nus[m] = (np.full(pf.shape[0], np.nan) if m == "one-step"
+                  else sampled_data_margin(pf, vf, params, dt=dt, method=m, domain=domain))
+    common = s2 & np.logical_and.reduce([feas[m] for m in names])
+    dist = {m: np.linalg.norm(outs[m] - sat, axis=1) for m in names}
+    rows: list[Mapping[str, Any]] = []
+    for m in names:
         hyp = s2 & feas[m]
-        _, hi = enclose_min_h(pf[hyp], vf[hyp], outs[m][hyp], dt, params)
+        lo, hi = enclose_min_h(pf[hyp], vf[hyp], outs[m][hyp], dt, params)
+        p1, v1 = _next_state(pf[hyp], vf[hyp], outs[m][hyp], dt)
+        nxt_s2 = in_second_order_set(p1, v1, params, exact=True)
+        nxt_feas = (np.asarray(is_feasible(p1, v1, params)) if m == "paper" else
+                                sampled_data_feasible(p1, v1, params, dt=dt, method=m, domain=domain))
+        nuv = nus[m][s2]
+        nk = int(hyp.sum())
         rows.append({
             "method": m,
-            "nu_mean": float(nus[m][s2].mean()) if s2.any() else 0.0,
-            "nu_max": float(nus[m][s2].max()) if s2.any() else 0.0,
+            "nu_mean": float(np.mean(nuv)) if nuv.size else float("nan"),
+            "nu_max": float(np.max(nuv)) if nuv.size else float("nan"),
             "given_up": float((s2 & ~feas[m]).sum() / max(int(s2.sum()), 1)),
-            "intervention": (float(np.linalg.norm(outs[m][common] - sat[common], axis=1).mean())
-                             if common.any() else 0.0),
+            "intervention": float(dist[m][common].mean()) if common.any() else float("nan"),
+            "extra_intervention": (float((dist[m][common] - dist["none"][common]).mean()) if common.any()
+                                   else float("nan")),
             "violations": int((hi < 0).sum()),
-            "hypothesis_states": int(hyp.sum()),
+            "uncertified": int(((lo < 0) & (hi >= 0)).sum()),
+            "hypothesis_states": nk,
+            "next_not_s2": int((~nxt_s2).sum()),
+            "next_infeasible": float((~nxt_feas).sum() / max(nk, 1)),
         })
-    return MarginComparison(dt=dt, states=int(pf.shape[0]), in_s2=int(s2.sum()), rows=tuple(rows))
+    return MarginComparison(dt=dt, states=int(pf.shape[0]), in_s2=int(s2.sum()), common=int(common.sum()),
+                            rows=tuple(rows))

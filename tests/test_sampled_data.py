@@ -11,16 +11,22 @@ import pytest
 from hypothesis import example, given, settings
 
 from cbfverify import FilterParams, InvalidArgument, ecbf_constraint, safety_filter
-from cbfverify.checks.intersample import (
+from cbfverify.checks.intersample import gap_claims, grazing_s2_states
+from cbfverify.checks.sampled_data import (
     FilterUnderTest,
+    broken_filters,
+    broken_margin_claims,
+    closed_loop_claims,
     conservatism_claims,
-    gap_claims,
-    grazing_s2_states,
+    margin_sound_claims,
     sd_filter_claims,
 )
 from cbfverify.intersample import enclose_min_h
 from cbfverify.sampled_data import (
+    ALIASES,
+    CERTIFIED,
     MARGINS,
+    PUBLISHED,
     LipschitzDomain,
     compare_margins,
     in_second_order_set,
@@ -50,8 +56,13 @@ def test_margins_are_nonnegative_and_ordered(rng: np.random.Generator) -> None:
     assert np.all(nu["none"] == 0.0)
     for m in MARGINS:
         assert np.all(nu[m] >= 0.0)
-    # first order in dt the exact margin is the reachable one minus non-negative terms
-    assert np.all(nu["exact"] <= nu["bgp-reachable"])
+    # The exact margin drops only what Theorem 2's supremum over the decoupled reachable set adds
+    # (its k1 >= ours by the triangle inequality, its k2 >= ours): never larger, state by state.
+    assert np.all(nu["exact"] <= nu["bgp-thm2"])
+    # Corollary 1 is Theorem 1 with global constants, Lemma 2 is Corollary 1 with (e^{l T} - 1)/l >= T.
+    assert np.all(nu["bgp-cor1"] <= nu["bgp-lemma2"])
+    for old, new in ALIASES.items():
+        assert np.array_equal(sampled_data_margin(p, v, PRM, dt=DT, method=old), nu[new])
     with pytest.raises(InvalidArgument):
         sampled_data_margin(p, v, PRM, dt=DT, method="bogus")
     with pytest.raises(InvalidArgument):
@@ -69,11 +80,15 @@ def test_filter_has_the_safety_filter_signature(rng: np.random.Generator) -> Non
 
 def test_filter_meets_the_tightened_constraint_and_the_bound(rng: np.random.Generator) -> None:
     p, v, un = _mixture(rng, 20000)
-    for m in ("exact", "bgp-reachable"):
+    for m in ("exact", "bgp-thm2", "z-margin", "bgp-thm3"):
         u = sampled_data_filter(p, v, un, PRM, dt=DT, method=m)
         feas = sampled_data_feasible(p, v, PRM, dt=DT, method=m)
         a, b = ecbf_constraint(p, v, PRM)
         nu = sampled_data_margin(p, v, PRM, dt=DT, method=m)
+        if m in ("z-margin", "bgp-thm3"):
+            d = p - np.asarray(PRM.obstacle_center)
+            z0 = 2 * np.einsum("ij,ij->i", d, v) + PRM.lam * (np.einsum("ij,ij->i", d, d) - PRM.obstacle_radius**2)
+            b = -(2 * np.einsum("ij,ij->i", v, v) + 2 * PRM.lam * np.einsum("ij,ij->i", d, v)) - z0 / DT
         au = np.einsum("ij,ij->i", a, u)
         # The filter adds a slack of 2**-36 of the magnitudes to the margin, which dominates
         # its rounding: A u >= b + nu holds in float64 without tolerance.
@@ -90,7 +105,32 @@ def test_filter_leaves_a_safe_command_alone() -> None:
 
 def test_theorem_holds_on_grazing_and_annulus_states() -> None:
     claims = sd_filter_claims(CheckContext(quick=True, seed=5), n=20000)
-    assert [c.verdict for c in claims] == ["confirmed"] * 3, [c.evidence for c in claims]
+    assert [c.id for c in claims] == [f"sd-filter-{m}" for m in CERTIFIED]
+    assert [c.verdict for c in claims] == ["confirmed"] * len(CERTIFIED), [c.evidence for c in claims]
+    assert all(c.details["uncertified"] == 0 and c.details["next_not_s2"] == 0 for c in claims)
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.1])
+def test_broken_filters_are_refuted(dt: float) -> None:
+    # Margin x 0.5 (one-step: end point only): the intersample check or the margin-soundness
+    # check must refute it, or the intact margin must be more than twice what it bounds.
+    (c,) = broken_margin_claims(CheckContext(quick=True, seed=5), n=4000, dt=dt)
+    assert c.verdict == "confirmed", c.evidence
+    assert {"exact", "z-margin", "one-step", "bgp-thm2", "bgp-thm3"} <= set(c.details["caught"])
+    assert set(c.details["caught"]) | set(c.details["loose"]) == set(CERTIFIED)
+
+
+def test_margin_sound_check_passes_and_refutes_a_halved_margin() -> None:
+    ctx = CheckContext(quick=True, seed=3)
+    ms = ["exact", "z-margin", "bgp-thm2", "bgp-thm3"]
+    assert [c.verdict for c in margin_sound_claims(ctx, n=300, methods=ms)] == ["confirmed"] * 4
+    bad = margin_sound_claims(ctx, n=300, methods=ms, margin_scale=0.5)
+    assert [c.verdict for c in bad] == ["refuted"] * 4 and all(c.counterexample for c in bad)
+
+
+def test_one_step_endpoint_only_is_refuted_by_the_intersample_check() -> None:
+    (c,) = sd_filter_claims(CheckContext(quick=True, seed=5), broken_filters(DT, ["one-step"]), n=4000)
+    assert c.verdict == "refuted" and c.counterexample is not None
 
 
 def test_checker_refutes_the_filter_without_margin() -> None:
@@ -98,6 +138,7 @@ def test_checker_refutes_the_filter_without_margin() -> None:
     # certified intersample violations among the hypothesis states.
     none = FilterUnderTest("none", functools.partial(sampled_data_filter, dt=DT, method="none"),
                            functools.partial(sampled_data_feasible, dt=DT, method="none"))
+    assert "none" not in CERTIFIED and set(PUBLISHED) < set(CERTIFIED)
     paper = FilterUnderTest("paper", safety_filter,
                             lambda p, v, prm: np.ones(np.asarray(p).shape[0], dtype=bool))
     claims = sd_filter_claims(CheckContext(quick=True, seed=5), [none, paper], n=20000)
@@ -105,17 +146,20 @@ def test_checker_refutes_the_filter_without_margin() -> None:
     assert all(c.counterexample is not None for c in claims)
 
 
-@settings(max_examples=150)
+@settings(max_examples=100)
 @example(s=State(np.array([math.cos(4.0), math.sin(4.0)]), np.zeros(2), np.array([1.91077414e-308, -1.0])))
 @given(s=states(PRM, strata=["box", "safe-boundary", "activation-boundary", "saturation-boundary", "zeros"]))
 def test_property_sd_filter_never_certifiably_unsafe(s) -> None:  # type: ignore[no-untyped-def]
     p, v = s.p, s.v
     # (H1) decided exactly: a state whose float h rounds to 0 may be just inside the obstacle.
-    if not (in_second_order_set(p, v, PRM, exact=True) and sampled_data_feasible(p, v, PRM, dt=DT)):
+    if not in_second_order_set(p, v, PRM, exact=True):
         return
-    u = sampled_data_filter(p, v, s.u_nom, PRM, dt=DT)
-    lo, hi = enclose_min_h(p, v, u, DT, PRM)
-    assert hi >= 0.0
+    for m in ("exact", "z-margin", "one-step", "bgp-thm3"):
+        if not sampled_data_feasible(p, v, PRM, dt=DT, method=m):
+            continue
+        u = sampled_data_filter(p, v, s.u_nom, PRM, dt=DT, method=m)
+        lo, hi = enclose_min_h(p, v, u, DT, PRM)
+        assert hi >= 0.0, m
 
 
 def test_remark_IV2_gap_is_reproduced() -> None:
@@ -126,12 +170,33 @@ def test_remark_IV2_gap_is_reproduced() -> None:
 
 
 def test_conservatism_table_is_computed() -> None:
-    (c,) = conservatism_claims(CheckContext(quick=True), n=4000)
-    assert c.passed
-    rows = {r["method"]: r for r in c.details["table"]}
-    assert rows["exact"]["violations"] == 0 and rows["bgp-reachable"]["violations"] == 0
-    assert rows["exact"]["nu_mean"] <= rows["bgp-reachable"]["nu_mean"] <= rows["bgp-lipschitz"]["nu_mean"]
-    assert "| exact |" in c.details["markdown"]
+    (c,) = conservatism_claims(CheckContext(quick=True), n=3000, dts=(0.01, 0.05), trials=6)
+    assert c.passed, c.evidence
+    rows = {r["method"]: r for r in c.details["tables"]["0.01"]}
+    assert set(rows) == {"paper", *MARGINS}
+    for m in CERTIFIED:
+        assert rows[m]["violations"] == 0 and rows[m]["loop_collisions"] == 0
+    assert rows["exact"]["nu_mean"] <= rows["bgp-thm2"]["nu_mean"] <= rows["bgp-cor1"]["nu_mean"]
+    assert rows["none"]["extra_intervention"] == 0.0
+    assert "| one-step |" in c.details["markdown"] and set(c.details["goal"]) == {"0.01", "0.05"}
+
+
+@pytest.mark.slow
+def test_closed_loop_has_no_collision_from_s2_starts() -> None:
+    (c,) = closed_loop_claims(CheckContext(quick=True, seed=0), trials=40)
+    assert c.verdict == "confirmed", c.evidence
+
+
+def test_closed_loop_check_refutes_an_unsafe_controller() -> None:
+    # The saturated PD law without a CBF (Table II's first row) collides from S2 starts:
+    # the same check must report it.
+    from cbfverify.montecarlo import saturated_pd
+
+    (c,) = closed_loop_claims(CheckContext(quick=True, seed=0), trials=40, dts=(0.05,),
+                              row_fns={"nominal": lambda dt: saturated_pd})
+    assert c.verdict == "refuted", c.evidence
+    (ok,) = closed_loop_claims(CheckContext(quick=True, seed=0), trials=20, dts=(0.05,), methods=("one-step",))
+    assert ok.verdict == "confirmed", ok.evidence
 
 
 def test_exact_s2_membership_rejects_a_state_rounded_onto_the_boundary() -> None:
@@ -150,5 +215,8 @@ def test_compare_margins_counts_paper_violations(rng: np.random.Generator) -> No
     p, v, un = _mixture(rng, 5000)
     cmp = compare_margins(p, v, un, PRM, dt=DT)
     rows = {r["method"]: r for r in cmp.rows}
-    assert rows["paper"]["violations"] > 0
-    assert math.isclose(rows["paper"]["nu_mean"], 0.0)
+    assert rows["paper"]["violations"] > 0 and rows["none"]["violations"] > 0
+    assert math.isnan(rows["paper"]["nu_mean"]) and math.isnan(rows["one-step"]["nu_mean"])
+    assert cmp.row("exact")["violations"] == 0
+    with pytest.raises(InvalidArgument):
+        cmp.row("bogus")

@@ -415,96 +415,6 @@ def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
     )]
 
 
-@dataclass(frozen=True)
-class FilterUnderTest:
-    """A sampled-data filter and its hypothesis test (tests substitute broken ones)."""
-
-    name: str
-    filter: Callable[..., FloatArray]
-    feasible: Callable[..., NDArray[np.bool_]]
-
-
-def _domain() -> Any:
-    from cbfverify.sampled_data import LipschitzDomain
-
-    # The bounded domain of the comparison states: |d| <= 8 r, |v| <= 3 sqrt(2) r (per unit time).
-    return LipschitzDomain(pos_radius=8.0, speed=3.0 * math.sqrt(2.0))
-
-
-def _default_filters(dt: float) -> list[FilterUnderTest]:
-    from functools import partial
-
-    from cbfverify.sampled_data import sampled_data_feasible, sampled_data_filter
-
-    _DOMAIN = _domain()
-    dom = _DOMAIN
-    return [FilterUnderTest(m, partial(sampled_data_filter, dt=dt, method=m, domain=dom),
-                            partial(sampled_data_feasible, dt=dt, method=m, domain=dom))
-            for m in ("exact", "bgp-reachable", "bgp-lipschitz")]
-
-
-def sd_filter_claims(ctx: CheckContext, filters: list[FilterUnderTest] | None = None, *, n: int | None = None,
-                     dt: float = PAPER_DT) -> list[Claim]:
-    """The sampled-data filter's theorem, checked with enclose_min_h on grazing and annulus S2 states."""
-    from cbfverify.intersample import enclose_min_h
-    from cbfverify.sampled_data import in_second_order_set
-
-    prm = ctx.params
-    m = n if n is not None else (20_000 if ctx.quick else 200_000)
-    p, v, un = _s2_mixture(ctx.rng("sd-filter"), m, prm)
-    s2 = in_second_order_set(p, v, prm, exact=True)  # (H1) decided exactly: a theorem's hypothesis
-    claims = []
-    for f in filters or _default_filters(dt):
-        hyp = s2 & np.asarray(f.feasible(p, v, prm))
-        u = np.asarray(f.filter(p[hyp], v[hyp], un[hyp], prm))
-        lo, hi = enclose_min_h(p[hyp], v[hyp], u, dt, prm)
-        bad = hi < 0
-        k = int(bad.sum())
-        i = int(np.argmin(hi)) if hi.size else 0
-        cex = None if not k else {"p": p[hyp][i].tolist(), "v": v[hyp][i].tolist(), "u_nom": un[hyp][i].tolist(),
-                                  "u": u[i].tolist(), "dt": dt, "h_min_enclosure": [float(lo[i]), float(hi[i])]}
-        claims.append(Claim(
-            id=f"sd-filter-{f.name}", subject="toolkit",
-            statement=f"sampled_data_filter(method={f.name!r}) keeps h >= 0 between samples (exact zero-order hold, "
-                      f"dt = {dt:g}) on every state in S2 whose tightened problem is feasible",
-            verdict="confirmed" if k == 0 else "refuted",
-            method=f"enclose_min_h on {int(hyp.sum()):,} hypothesis states of {m:,} (grazing + annulus)",
-            states_checked=int(hyp.sum()), worst_margin=float(lo.min()) if lo.size else None,
-            evidence=(f"no violation; {int((lo >= 0).sum()):,} certified h_min >= 0, the rest within rounding of 0"
-                      if k == 0 else f"{k} certified violations (hi < 0)"),
-            counterexample=cex, details={"hypothesis_states": int(hyp.sum()), "certified_nonneg": int((lo >= 0).sum())},
-        ))
-    return claims
-
-
-def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_DT) -> list[Claim]:
-    """Side-by-side conservatism of the margins (computed table in ``details``)."""
-    from cbfverify.sampled_data import compare_margins
-
-    _DOMAIN = _domain()
-    prm = ctx.params
-    m = n if n is not None else (20_000 if ctx.quick else 200_000)
-    p, v, un = _s2_mixture(ctx.rng("sd-conservatism"), m, prm)
-    cmp = compare_margins(p, v, un, prm, dt=dt, domain=_DOMAIN)
-    rows = {r["method"]: r for r in cmp.rows}
-    from cbfverify.sampled_data import sampled_data_margin
-
-    nu_ex = sampled_data_margin(p, v, prm, dt=dt, method="exact")
-    nu_re = sampled_data_margin(p, v, prm, dt=dt, method="bgp-reachable")
-    worse = int((nu_ex > nu_re).sum())
-    ev = "; ".join(f"{k}: nu {r['nu_mean']:.3g}, gives up {r['given_up']:.3%}, intervention {r['intervention']:.3g}"
-                   for k, r in rows.items())
-    return [Claim(
-        id="sd-conservatism", subject="toolkit",
-        statement="the exact-trajectory margin is never larger than the BGP reachable-set margin (hence never larger "
-                  "than needed by it), state by state",
-        verdict="confirmed" if worse == 0 else "refuted",
-        method=f"{m:,} states (grazing + annulus), dt = {dt:g}, Table I parameters",
-        states_checked=m, evidence=ev, details={"table": [dict(r) for r in cmp.rows], "markdown": cmp.markdown(),
-                                                "states_where_exact_larger": worse, "in_s2": cmp.in_s2},
-    )]
-
-
 def integrate_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
     """integrate_min_h (solve_ivp, DOP853, rtol = atol = 1e-12) against min_h on the double integrator."""
     from cbfverify.intersample import h_scale, integrate_min_h, min_h
@@ -535,18 +445,6 @@ def integrate_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
 def check_gap(ctx: CheckContext) -> list[Claim]:
     """Remark IV.2's discretization gap, certified on grazing states."""
     return gap_claims(ctx)
-
-
-@register_check("sd-filter", order=220)
-def check_sd_filter(ctx: CheckContext) -> list[Claim]:
-    """The sampled-data filter keeps h >= 0 between samples under its hypotheses."""
-    return sd_filter_claims(ctx)
-
-
-@register_check("sd-conservatism", order=230)
-def check_conservatism(ctx: CheckContext) -> list[Claim]:
-    """Our margin against Breeden-Garg-Panagou's, on the same states."""
-    return conservatism_claims(ctx)
 
 
 @register_check("intersample-integrate", order=205)

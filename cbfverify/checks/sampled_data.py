@@ -1,0 +1,483 @@
+"""Self-checks of the sampled-data filters: certified intersample safety, broken margins caught, the fair table.
+
+Rows (``cbfverify verify``):
+
+* ``sd-filter-<method>`` for every certified method of :mod:`cbfverify.sampled_data`:
+  on states meeting the method's hypotheses (grazing S2 states and an annulus; 10^6 in
+  the full run), the held command's intersample minimum of h is certified
+  non-negative by :func:`cbfverify.intersample.enclose_min_h` (``lo >= 0``), and the
+  next sample is in S2 (decided exactly on the float next state). Recursive feasibility
+  (the next sample's tightened problem feasible) is measured, not assumed.
+* ``sd-margin-sound-<method>``: each margin is at least a sampled lower bound of the
+  supremum its derivation bounds (times, inputs and reachable states sampled; computed
+  from the definitions of psi and z, not from the library's coefficients).
+* ``sd-broken-margin``: these checks refute every margin scaled by 0.5 (and the
+  one-step condition reduced to its end point): the checks can fail.
+* ``sd-conservatism``: the fair table, every filter on the same states at
+  dt = 0.001, 0.01, 0.05, 0.1, with closed-loop collision and goal-reach rates.
+* ``sd-closed-loop``: the Table II protocol and a grazing protocol (exact hold,
+  intersample collisions) with every certified filter, from starts in S2:
+  zero collisions at dt = 0.01, 0.05, 0.1.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbfverify.checks.intersample import PAPER_DT, _s2_mixture
+from cbfverify.claims import Claim, Verdict
+from cbfverify.params import FilterParams
+from cbfverify.verify import CheckContext, register_check
+
+__all__ = ["FilterUnderTest", "TABLE_DTS", "broken_filters", "closed_loop", "closed_loop_claims",
+           "comparison_domain", "conservatism_claims", "default_filters", "margin_sound_claims",
+           "sampled_claim", "sd_filter_claims"]
+
+FloatArray = NDArray[np.float64]
+
+#: The periods of the fair table (issue 17, item 4).
+TABLE_DTS: tuple[float, ...] = (0.001, 0.01, 0.05, 0.1)
+#: The periods of the closed-loop check.
+LOOP_DTS: tuple[float, ...] = (0.01, 0.05, 0.1)
+
+
+@dataclass(frozen=True)
+class FilterUnderTest:
+    """A sampled-data filter and its hypothesis test (tests substitute broken ones)."""
+
+    name: str
+    filter: Callable[..., FloatArray]
+    feasible: Callable[..., NDArray[np.bool_]]
+
+
+def comparison_domain() -> Any:
+    """The bounded domain of the comparison states: |d| <= 8 r, |v| <= 3 sqrt(2) r (per unit time)."""
+    from cbfverify.sampled_data import LipschitzDomain
+
+    return LipschitzDomain(pos_radius=8.0, speed=3.0 * float(np.sqrt(2.0)))
+
+
+def default_filters(dt: float, methods: Sequence[str] | None = None) -> list[FilterUnderTest]:
+    """Every certified method of :mod:`cbfverify.sampled_data` at period ``dt``."""
+    from cbfverify.sampled_data import CERTIFIED, sampled_data_feasible, sampled_data_filter
+
+    dom = comparison_domain()
+    return [FilterUnderTest(m, functools.partial(sampled_data_filter, dt=dt, method=m, domain=dom),
+                            functools.partial(sampled_data_feasible, dt=dt, method=m, domain=dom))
+            for m in (methods or CERTIFIED)]
+
+
+def broken_filters(dt: float, methods: Sequence[str] | None = None) -> list[FilterUnderTest]:
+    """Every certified method broken on purpose: margin x 0.5, or the one-step condition at its end point only.
+
+    The hypotheses stay those of the intact method, so every state tested is one the
+    theorem covers; a broken filter must then be refuted by :func:`sd_filter_claims`.
+    """
+    from cbfverify import sampled_data as sd
+
+    dom = comparison_domain()
+    out = []
+    for m in methods or sd.CERTIFIED:
+        kw: dict[str, Any] = {"endpoint_only": True} if m == "one-step" else {"margin_scale": 0.5}
+
+        def fn(p: Any, v: Any, un: Any, prm: FilterParams, _m: str = m, _kw: dict[str, Any] = kw) -> FloatArray:
+            return sd._filter_flat(np.asarray(p, float), np.asarray(v, float), np.asarray(un, float), prm, dt, _m,
+                                   dom, **_kw)
+
+        out.append(FilterUnderTest(f"{m}-broken", fn, functools.partial(sd.sampled_data_feasible, dt=dt, method=m,
+                                                                         domain=dom)))
+    return out
+
+
+def sd_filter_claims(ctx: CheckContext, filters: list[FilterUnderTest] | None = None, *, n: int | None = None,
+                     dt: float = PAPER_DT) -> list[Claim]:
+    """Each filter's theorem, checked with enclose_min_h on grazing and annulus S2 states (10^6 in the full run)."""
+    from cbfverify.intersample import enclose_min_h
+    from cbfverify.sampled_data import _next_state, in_second_order_set
+
+    prm = ctx.params
+    m = n if n is not None else (20_000 if ctx.quick else 1_000_000)
+    p, v, un = _s2_mixture(ctx.rng("sd-filter"), m, prm)
+    s2 = in_second_order_set(p, v, prm, exact=True)  # (H1) decided exactly: a theorem's hypothesis
+    claims = []
+    fl = filters if filters is not None else default_filters(dt)
+    with ctx.progress.stage("sampled-data filters", total=len(fl), unit="filter") as bar:
+        for f in fl:
+            hyp = s2 & np.asarray(f.feasible(p, v, prm))
+            ph, vh, uh = p[hyp], v[hyp], un[hyp]
+            u = np.asarray(f.filter(ph, vh, uh, prm))
+            lo, hi = enclose_min_h(ph, vh, u, dt, prm)
+            p1, v1 = _next_state(ph, vh, u, dt)
+            nxt = in_second_order_set(p1, v1, prm, exact=True)
+            nxt_feas = np.asarray(f.feasible(p1, v1, prm))
+            bad = hi < 0
+            k = int(bad.sum())
+            unc = int(((lo < 0) & ~bad).sum())
+            k_next = int((~nxt).sum())
+            i = int(np.argmin(hi)) if hi.size else 0
+            cex = None if not k else {"p": ph[i].tolist(), "v": vh[i].tolist(), "u_nom": uh[i].tolist(),
+                                      "u": u[i].tolist(), "dt": dt, "h_min_enclosure": [float(lo[i]), float(hi[i])]}
+            ok = k == 0 and unc == 0 and k_next == 0
+            verdict: Verdict = "confirmed" if ok else ("refuted" if k else "inconclusive")
+            nh = int(hyp.sum())
+            claims.append(Claim(
+                id=f"sd-filter-{f.name}", subject="toolkit",
+                statement=f"sampled_data_filter(method={f.name!r}) keeps h >= 0 between samples (exact zero-order "
+                          f"hold, dt = {dt:g}) and the next sample in S2, on every state meeting its hypotheses",
+                verdict=verdict,
+                method=f"enclose_min_h on {nh:,} hypothesis states of {m:,} (grazing + annulus)",
+                states_checked=nh, worst_margin=float(lo.min()) if lo.size else None,
+                evidence=(f"{int((lo >= 0).sum()):,} certified h_min >= 0, {k} certified violations, {unc} not "
+                          f"certified, {k_next} next samples outside S2; next sample's tightened problem infeasible "
+                          f"on {int((~nxt_feas).sum()):,} ({float((~nxt_feas).mean()) if nh else 0.0:.3%})"),
+                counterexample=cex,
+                details={"hypothesis_states": nh, "certified_nonneg": int((lo >= 0).sum()), "violations": k,
+                         "uncertified": unc, "next_not_s2": k_next, "next_infeasible": int((~nxt_feas).sum())},
+            ))
+            bar.advance()
+    return claims
+
+
+# ---- the margins' own claims, sampled ------------------------------------------------------------
+
+#: Sample grid of the margin-soundness check: times, directions and radii of u (and a).
+_TAUS = 12
+_DIRS = 16
+_RADII = (1.0, 0.5)
+
+
+
+def _psi(q: FloatArray, w: FloatArray, u: FloatArray, lam: float, r: float) -> FloatArray:
+    # psi = hddot + 2 lam hdot + lam^2 h at the state (q, w) under u, from its definition (eqs. (9)-(12)).
+    return (2 * np.sum(w * w, -1) + 2 * np.sum(q * u, -1) + 4 * lam * np.sum(q * w, -1)
+            + lam * lam * (np.sum(q * q, -1) - r * r))
+
+
+def sampled_claim(method: str, d: FloatArray, v: FloatArray, params: FilterParams, dt: float) -> FloatArray:
+    r"""A sampled lower bound of the supremum that ``method``'s margin claims to bound, per state.
+
+    * ``exact``: :math:`\psi(0; u) - \psi(\tau; u)` along the held u (u and :math:`\tau` sampled);
+    * ``bgp-lemma2/thm1/cor1/thm2``: :math:`\psi(x_0, u) - \psi(x, u)` over the held-input
+      reachable set :math:`x = (d + v\tau + a\tau^2/2, v + a\tau)` (:math:`\tau`, a, u sampled);
+    * ``bgp-thm3/cor3``: :math:`(T/2)\max(0, -\ddot z(x, u))` over the same set;
+    * ``z-margin``: :math:`(z_0 + \tau\dot z_0 - z(\tau))/\tau \cdot T` with the *exact* z along the
+      held u (the margin claims :math:`z(\tau) \ge z_0 + \tau\dot z_0 - \tau\nu_z/T` ... bounded by
+      :math:`\nu_z`, see :mod:`cbfverify.sampled_data`).
+
+    Computed from the definitions of :math:`\psi` and z on the trajectory, not from the
+    library's coefficients. Any sample above the margin (beyond rounding) is a
+    counterexample to the margin's derivation.
+    """
+    lam, U, r, T = params.lam, params.u_max, params.obstacle_radius, dt
+    th = np.linspace(0, 2 * np.pi, _DIRS, endpoint=False)
+    dirs = np.stack([np.cos(th), np.sin(th)], 1)
+    us = np.concatenate([U * rad * dirs for rad in _RADII] + [np.zeros((1, 2))])  # (M, 2)
+    taus = np.linspace(T / _TAUS, T, _TAUS)
+    D, V = d[:, None, :], v[:, None, :]
+    best = np.zeros(d.shape[0])
+    for t in taus:
+        if method in ("exact", "z-margin"):
+            Uu = us[None, :, :]
+            q, w = D + V * t + 0.5 * Uu * t * t, V + Uu * t
+            if method == "exact":
+                val = _psi(D, V, Uu, lam, r) - _psi(q, w, Uu, lam, r)
+            else:
+                z0 = 2 * np.sum(D * V, -1) + lam * (np.sum(D * D, -1) - r * r)
+                zd0 = 2 * np.sum(V * V, -1) + 2 * np.sum(D * Uu, -1) + 2 * lam * np.sum(D * V, -1)
+                zt = 2 * np.sum(q * w, -1) + lam * (np.sum(q * q, -1) - r * r)
+                # z(tau) >= z0 + tau (zdot0 - nu_z / T)... the margin bounds T (z0 + tau zdot0 - z) / tau
+                # only through its polynomial part; with z0 >= 0 the claim is (z0 + tau zdot0 - z(tau)) / tau
+                # <= m2 tau + m3 tau^2 <= nu_z.
+                val = (z0 + t * zd0 - zt) / t
+            best = np.maximum(best, val.max(axis=1))
+            continue
+        # reachable-set claims: a sampled on the same grid, u independent of a
+        A = us[None, :, :]
+        q, w = D + V * t + 0.5 * A * t * t, V + A * t  # (n, M, 2)
+        if method in ("bgp-thm3", "bgp-cor3"):
+            zdd = (6 * np.einsum("nmx,kx->nmk", w, us) + 2 * lam * np.sum(w * w, -1)[..., None]
+                   + 2 * lam * np.einsum("nmx,kx->nmk", q, us))
+            val = 0.5 * T * np.maximum(-zdd, 0.0).reshape(d.shape[0], -1)
+        else:
+            p0 = _psi(D[:, :, None, :], V[:, :, None, :], us[None, None, :, :], lam, r)
+            px = _psi(q[:, :, None, :], w[:, :, None, :], us[None, None, :, :], lam, r)
+            val = (p0 - px).reshape(d.shape[0], -1)
+        best = np.maximum(best, val.max(axis=1))
+    return best
+
+
+def margin_sound_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_DT,
+                        margin_scale: float = 1.0, methods: Sequence[str] | None = None) -> list[Claim]:
+    """Each margin is at least the sampled supremum of what it claims to bound (``margin_scale`` breaks it)."""
+    from cbfverify.sampled_data import CERTIFIED, GLOBAL_METHODS, sampled_data_margin
+
+    prm = ctx.params
+    m = n if n is not None else (500 if ctx.quick else 5_000)
+    p, v, _ = _s2_mixture(ctx.rng("sd-margin-sound"), m, prm)
+    d = p - np.asarray(prm.obstacle_center)
+    dom = comparison_domain()
+    out = []
+    for meth in methods or [x for x in CERTIFIED if x != "one-step"]:
+        nu = sampled_data_margin(p, v, prm, dt=dt, method=meth, domain=dom) * margin_scale
+        ok = np.isfinite(nu)
+        if meth in GLOBAL_METHODS:
+            ok &= (np.linalg.norm(d, axis=1) <= dom.pos_radius) & (np.linalg.norm(v, axis=1) <= dom.speed)
+        claim = sampled_claim(meth, d[ok], v[ok], prm, dt)
+        # Rounding of both sides: each is a sum of O(10) products of magnitudes <= S, S the
+        # scale 2|v|^2 + 4 lam |d||v| + lam^2 (|d|^2 + r^2) + 2 U |d| + U^2; 2**-40 S is far above it.
+        S = (2 * np.sum(v * v, 1) + 4 * prm.lam * np.linalg.norm(d, axis=1) * np.linalg.norm(v, axis=1)
+             + prm.lam**2 * (np.sum(d * d, 1) + prm.obstacle_radius**2) + 2 * prm.u_max * np.linalg.norm(d, axis=1)
+             + prm.u_max**2)[ok] / min(dt, 1.0)
+        excess = claim - nu[ok] - 2.0**-40 * S
+        k = int((excess > 0).sum())
+        pos = nu[ok] > 0
+        tight = float(np.max(claim[pos] / nu[ok][pos])) if pos.any() else 0.0
+        i = int(np.argmax(excess)) if excess.size else 0
+        out.append(Claim(
+            id=f"sd-margin-sound-{meth}", subject="toolkit",
+            statement=f"the margin of {meth!r} (x {margin_scale:g}) is at least the quantity its derivation bounds, "
+                      f"on every sampled time, input and reachable state (dt = {dt:g})",
+            verdict="confirmed" if k == 0 else "refuted",
+            method=f"{_TAUS} times x {len(_RADII) * _DIRS + 1} inputs (x as many reachable states for the BGP "
+                   f"methods) on {int(ok.sum()):,} states of {m:,}",
+            states_checked=int(ok.sum()), worst_margin=-float(excess.max()) if excess.size else None,
+            evidence=(f"sampled supremum / margin at most {tight:.3g}" if k == 0 else
+                      f"{k} states where the sampled quantity exceeds the margin (ratio up to {tight:.3g})"),
+            counterexample=None if k == 0 else {"p": p[ok][i].tolist(), "v": v[ok][i].tolist(), "dt": dt,
+                                                "margin": float(nu[ok][i]), "sampled": float(claim[i])},
+            details={"max_ratio": tight, "exceeding": k},
+        ))
+    return out
+
+
+def broken_margin_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_DT) -> list[Claim]:
+    """The checks refute every certified method broken on purpose (margin x 0.5; one-step: end point only).
+
+    A broken filter counts as caught when the intersample check (:func:`sd_filter_claims`)
+    or the margin-soundness check (:func:`margin_sound_claims`) refutes it. A margin more
+    than twice the sampled supremum it bounds stays a valid bound when halved; such a
+    method is reported with its ratio rather than counted as missed.
+    """
+    from cbfverify.sampled_data import CERTIFIED
+
+    m = n if n is not None else (20_000 if ctx.quick else 200_000)
+    ms = m // 10
+    inter = {c.id.removeprefix("sd-filter-").removesuffix("-broken"): c
+             for c in sd_filter_claims(ctx, broken_filters(dt), n=m, dt=dt)}
+    half = {c.id.removeprefix("sd-margin-sound-"): c for c in margin_sound_claims(ctx, n=ms, dt=dt, margin_scale=0.5)}
+    intact = {c.id.removeprefix("sd-margin-sound-"): c for c in margin_sound_claims(ctx, n=ms, dt=dt)}
+    caught, loose, missed = [], {}, []
+    for meth in CERTIFIED:
+        if inter[meth].verdict == "refuted" or (meth in half and half[meth].verdict == "refuted"):
+            caught.append(meth)
+        elif meth in intact and intact[meth].details["max_ratio"] <= 0.5:
+            loose[meth] = intact[meth].details["max_ratio"]
+        else:
+            missed.append(meth)
+    ev = f"caught: {caught}" + (f"; halving still bounds the sampled supremum (ratio): {loose}" if loose else "")
+    return [Claim(
+        id="sd-broken-margin", subject="toolkit",
+        statement="the sd-filter and sd-margin-sound checks refute every certified method whose margin is scaled by "
+                  "0.5 (one-step: only the end-point constraint), unless the halved margin still bounds what it "
+                  "claims to on every sampled state",
+        verdict="confirmed" if not missed else "refuted",
+        method=f"enclose_min_h on {m:,} states and the sampled margin claims on {ms:,}, dt = {dt:g}",
+        states_checked=m + ms, evidence=ev + (f"; missed: {missed}" if missed else ""),
+        details={"caught": caught, "loose": loose, "missed": missed,
+                 "intersample_violations": {k: c.details["violations"] for k, c in inter.items()},
+                 "margin_exceeding": {k: c.details["exceeding"] for k, c in half.items()}},
+    )]
+
+
+def closed_loop(fn: Callable[..., FloatArray], p0: FloatArray, v0: FloatArray, goal: FloatArray, dt: float,
+                params: FilterParams, *, horizon: float = 20.0, goal_radius: float = 0.1,
+                kp: float = 1.0, kd: float = 0.5) -> dict[str, NDArray[Any]]:
+    """Closed loop under the exact zero-order hold: per trial ``collided`` (some arc with min_h < 0) and ``reached``.
+
+    ``reached``: the final position is within ``goal_radius`` of the goal (the PD law (6)
+    converges there when nothing blocks it).
+    """
+    from cbfverify.intersample import min_h
+    from cbfverify.nominal import nominal_pd
+
+    p, v = p0.copy(), v0.copy()
+    n = p.shape[0]
+    collided = np.zeros(n, dtype=bool)
+    for _ in range(int(round(horizon / dt))):
+        un = nominal_pd(p, v, goal, kp, kd)
+        u = np.asarray(fn(p, v, un, params), dtype=np.float64)
+        hm, _ = min_h(p, v, u, dt, params)
+        collided |= hm < 0
+        p, v = p + v * dt + 0.5 * u * dt * dt, v + u * dt
+    reached = np.linalg.norm(p - goal, axis=1) <= goal_radius
+    return {"collided": collided, "reached": reached}
+
+
+def _protocols(dt: float) -> dict[str, Any]:
+    from cbfverify.montecarlo import Protocol
+
+    return {
+        # Table II: the paper's boxes, read with the goal box that reproduces it (docs/montecarlo.md),
+        # under the exact hold with intersample collisions.
+        "table-II": Protocol(dt=dt, integrator="zoh", collision="intersample"),
+        # Grazing: starts 0.01-0.15 above the top of the obstacle, moving past it at speed 1-3
+        # and slightly down (about half of them in S2); the goal box pulls them across its top.
+        "grazing": Protocol(dt=dt, integrator="zoh", collision="intersample", start_box=((-0.6, 0.0), (1.01, 1.15)),
+                            velocity_box=((1.0, 3.0), (-0.05, 0.1))),
+    }
+
+
+def closed_loop_claims(ctx: CheckContext, *, trials: int | None = None, dts: Sequence[float] = LOOP_DTS,
+                       methods: Sequence[str] | None = None,
+                       row_fns: dict[str, Callable[[float], Callable[..., FloatArray]]] | None = None) -> list[Claim]:
+    """Zero collisions from S2 starts with every certified filter (cbfverify.montecarlo's Row / run_rows).
+
+    ``row_fns`` (name -> function of dt returning a controller) replaces the filters;
+    tests use it to show that an unsafe controller is refuted.
+    """
+    from cbfverify.montecarlo import Row, draw_trials, run_rows
+    from cbfverify.sampled_data import CERTIFIED, in_second_order_set
+
+    prm = ctx.params
+    nt = trials if trials is not None else (40 if ctx.quick else 400)
+    fns = row_fns or {m: functools.partial(_method_fn, method=m) for m in (methods or CERTIFIED)}
+    ms = tuple(fns)
+    results: dict[str, dict[str, int]] = {}
+    total = 0
+    for dt in dts:
+        for name, prot in _protocols(dt).items():
+            tr = draw_trials(nt, ctx.seed, prot)
+            s2 = in_second_order_set(tr.p0, tr.v0, prm, exact=True)
+            tr = tr.subset(np.flatnonzero(s2))
+            rows = [Row(m, fns[m](dt)) for m in ms]
+            res = run_rows(tr, prot, rows, progress=ctx.progress)
+            for m in ms:
+                results[f"{name}/dt={dt:g}/{m}"] = {"trials": len(tr), "collisions": int(res[m].collided.sum())}
+            total += len(tr) * len(ms)
+    bad = {k: r for k, r in results.items() if r["collisions"]}
+    return [Claim(
+        id="sd-closed-loop", subject="toolkit",
+        statement="every certified sampled-data filter has zero collisions (exact hold, intersample collisions) "
+                  "from starts in S2, Table II protocol and a grazing protocol, dt = "
+                  + ", ".join(f"{d:g}" for d in dts),
+        verdict="confirmed" if not bad else "refuted",
+        method=f"cbfverify.montecarlo.run_rows, {nt} trials per protocol (S2 starts kept), {len(ms)} filters",
+        states_checked=total, evidence=("no collision" if not bad else f"collisions: {bad}"),
+        details={"results": results},
+    )]
+
+
+def _method_fn(dt: float, *, method: str) -> Callable[..., FloatArray]:
+    return functools.partial(_row_fn, dt=dt, method=method)
+
+
+def _row_fn(p: Any, v: Any, un: Any, prm: FilterParams, *, dt: float, method: str) -> FloatArray:
+    from cbfverify.sampled_data import sampled_data_filter
+
+    return sampled_data_filter(p, v, un, prm, dt=dt, method=method, domain=comparison_domain())
+
+
+def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequence[float] = TABLE_DTS,
+                        trials: int | None = None) -> list[Claim]:
+    """The fair table: every filter on the same states at each dt, plus closed-loop goal-reach and collisions."""
+    from cbfverify.montecarlo import Protocol, draw_trials
+    from cbfverify.sampled_data import CERTIFIED, PUBLISHED, compare_margins, in_second_order_set
+
+    prm = ctx.params
+    m = n if n is not None else (20_000 if ctx.quick else 200_000)
+    nt = trials if trials is not None else (20 if ctx.quick else 200)
+    p, v, un = _s2_mixture(ctx.rng("sd-conservatism"), m, prm)
+    tables: dict[str, Any] = {}
+    markdown: list[str] = []
+    goal: dict[str, Any] = {}
+    viol = 0
+    for dt in dts:
+        cmp = compare_margins(p, v, un, prm, dt=dt, domain=comparison_domain())
+        rows = [dict(r) for r in cmp.rows]
+        tr = draw_trials(nt, ctx.seed, Protocol(dt=dt, horizon=20.0))
+        keep = np.flatnonzero(in_second_order_set(tr.p0, tr.v0, prm, exact=True))
+        for r in rows:
+            fn = _loop_fn(r["method"], dt)
+            out = closed_loop(fn, tr.p0[keep], tr.v0[keep], tr.goal[keep], dt, prm)
+            r["goal_reach"] = float(out["reached"].mean()) if keep.size else float("nan")
+            r["loop_collisions"] = int(out["collided"].sum())
+            if r["method"] in CERTIFIED:
+                viol += r["violations"] + r["loop_collisions"]
+        tables[f"{dt:g}"] = rows
+        markdown.append(f"dt = {dt:g} ({cmp.states:,} states, {cmp.in_s2:,} in S2, {cmp.common:,} common; "
+                        f"closed loop: {keep.size} S2 starts of the Table II protocol, exact hold)\n\n"
+                        + _table_md(rows))
+        ours = min((r for r in rows if r["method"] in ("exact", "z-margin", "one-step")),
+                   key=lambda r: r["extra_intervention"])
+        pub = min((r for r in rows if r["method"] in PUBLISHED), key=lambda r: r["extra_intervention"])
+        goal[f"{dt:g}"] = {"ours": ours["method"], "ours_extra": ours["extra_intervention"],
+                           "published": pub["method"], "published_extra": pub["extra_intervention"],
+                           "met": bool(ours["extra_intervention"] <= pub["extra_intervention"] / 3.0
+                                       if pub["extra_intervention"] > 0
+                                       else ours["extra_intervention"] <= pub["extra_intervention"])}
+    ev = "; ".join(f"dt={k}: ours {g['ours']} {g['ours_extra']:+.3g} vs {g['published']} {g['published_extra']:+.3g}"
+                   for k, g in goal.items())
+    return [Claim(
+        id="sd-conservatism", subject="toolkit",
+        statement="the fair table: every certified filter has zero certified intersample violations and zero "
+                  "closed-loop collisions on the same states; extra intervention over the unsafe nu = 0 filter "
+                  "of our best filter against the best published one in the details",
+        verdict="confirmed" if viol == 0 else "refuted",
+        method=f"{m:,} states (grazing + annulus), dt in {list(dts)}, Table I parameters; {nt} closed-loop trials",
+        states_checked=m * len(dts), evidence=ev,
+        details={"tables": tables, "markdown": "\n".join(markdown), "goal": goal},
+    )]
+
+
+def _loop_fn(method: str, dt: float) -> Callable[..., FloatArray]:
+    from cbfverify.filters import safety_filter
+
+    if method == "paper":
+        return safety_filter
+    return functools.partial(_row_fn, dt=dt, method=method)
+
+
+def _table_md(rows: Sequence[dict[str, Any]]) -> str:
+    head = ("| filter | nu mean | nu max | S2 given up | mean intervention | extra over nu=0 | certified violations "
+            "| not certified | next infeasible | goal reach | loop collisions |\n"
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n")
+    return head + "\n".join(
+        f"| {r['method']} | {r['nu_mean']:.4g} | {r['nu_max']:.4g} | {r['given_up']:.3%} | {r['intervention']:.4g} "
+        f"| {r['extra_intervention']:+.4g} | {r['violations']} | {r['uncertified']} | {r['next_infeasible']:.3%} "
+        f"| {r['goal_reach']:.1%} | {r['loop_collisions']} |" for r in rows) + "\n"
+
+
+@register_check("sd-filter", order=220)
+def check_sd_filter(ctx: CheckContext) -> list[Claim]:
+    """Every sampled-data filter keeps h >= 0 between samples under its hypotheses (10^6 states)."""
+    return sd_filter_claims(ctx)
+
+
+@register_check("sd-margin-sound", order=224)
+def check_margin_sound(ctx: CheckContext) -> list[Claim]:
+    """Every margin bounds the sampled supremum of what its derivation bounds."""
+    return margin_sound_claims(ctx)
+
+
+@register_check("sd-broken-margin", order=225)
+def check_broken(ctx: CheckContext) -> list[Claim]:
+    """The sd-filter check catches margins scaled by 0.5."""
+    return broken_margin_claims(ctx)
+
+
+@register_check("sd-conservatism", order=230)
+def check_conservatism(ctx: CheckContext) -> list[Claim]:
+    """The fair table of every sampled-data filter."""
+    return conservatism_claims(ctx)
+
+
+@register_check("sd-closed-loop", order=235)
+def check_closed_loop(ctx: CheckContext) -> list[Claim]:
+    """Closed-loop Monte Carlo with every certified filter: no collision from S2 starts."""
+    return closed_loop_claims(ctx)
