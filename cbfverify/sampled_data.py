@@ -164,8 +164,9 @@ GLOBAL_METHODS: tuple[str, ...] = ("bgp-lemma2", "bgp-cor1", "bgp-cor3")
 #: were replaced by the faithful conditions (bgp-reachable was Theorem 2 over a ball with
 #: term-by-term Cauchy-Schwarz; bgp-lipschitz was Corollary 1).
 ALIASES: Mapping[str, str] = {"bgp-reachable": "bgp-thm2", "bgp-lipschitz": "bgp-cor1"}
-#: Pieces of [0, T] of the ``"one-step"`` condition (3 half-planes each).
-ONE_STEP_PIECES = 2
+#: Pieces of [0, T] of the ``"one-step"`` condition (3 half-planes each). One piece: more pieces
+#: tighten it by < 0.1 % of the mean intervention (measured at dt = 0.01-0.1) at 3-10x the cost.
+ONE_STEP_PIECES = 1
 
 _ECBF_BASE = frozenset({"none", "exact", "bgp-lemma2", "bgp-thm1", "bgp-cor1", "bgp-thm2"})
 _RATE_BASE = frozenset({"z-margin", "bgp-thm3", "bgp-cor3"})

@@ -1,0 +1,293 @@
+r"""Is it safe at my dt? Certify every sampling interval of a recorded trajectory.
+
+A log is a table with the columns :data:`COLUMNS` (``t, px, py, vx, vy, ux, uy``), one
+row per sample: the time, the state (p, v) measured at that time and the input
+applied from then on. Under a zero-order hold the robot moves on the parabola
+:math:`p + v\tau + u\tau^2/2` until the next sample, so each interval
+:math:`[t_i, t_{i+1}]` is certified from its own row by
+:func:`cbfverify.intersample.enclose_min_h` with :math:`\Delta t = t_{i+1} - t_i`: a rigorous
+enclosure :math:`[lo, hi]` of :math:`\min_\tau h`. An interval is *certified safe* where
+``lo >= 0``; the interval is *unsafe* (listed in :attr:`LogCertificate.unsafe`) where the
+enclosure does not certify that (``lo < 0``; ``hi < 0`` means h certainly dips below 0).
+The next row's recorded state is not assumed to equal the hold's prediction (a real
+log has measurement noise): every interval starts from what was recorded.
+
+Membership of each interval's first sample in the second-order safe set
+:math:`S_2 = \{h \ge 0, \dot h + \lambda h \ge 0\}` is decided exactly
+(:func:`cbfverify.sampled_data.in_second_order_set`).
+
+CSV (with a header line naming the columns, in any order; other columns are ignored)
+or Parquet (``.parquet``/``.pq``, needs ``pyarrow``: ``pip install 'cbfverify[parquet]'``).
+Malformed input raises :class:`cbfverify.errors.InvalidArgument` naming the row and column.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbfverify.errors import InvalidArgument
+from cbfverify.params import FilterParams
+
+__all__ = ["COLUMNS", "LogCertificate", "TrajectoryLog", "certify_log", "plot_certificate", "read_log"]
+
+FloatArray = NDArray[np.float64]
+
+#: The required columns, in this order in :attr:`TrajectoryLog.table`.
+COLUMNS: tuple[str, ...] = ("t", "px", "py", "vx", "vy", "ux", "uy")
+_PARQUET = (".parquet", ".pq")
+
+
+@dataclass(frozen=True, slots=True)
+class TrajectoryLog:
+    """A validated log: ``table`` of shape ``(n, 7)`` in :data:`COLUMNS` order, strictly increasing t, all finite."""
+
+    table: FloatArray
+    source: str = "<array>"
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.table, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != len(COLUMNS):
+            raise InvalidArgument(f"table must have shape (n, {len(COLUMNS)}) (columns {COLUMNS}), got {a.shape}")
+        if a.shape[0] < 2:
+            raise InvalidArgument(f"{self.source}: a log needs at least two rows (one interval), got {a.shape[0]}")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            i, j = np.argwhere(bad)[0]
+            raise InvalidArgument(f"{self.source}: row {i + 1}, column {COLUMNS[j]!r}: {a[i, j]!r} is not finite")
+        dt = np.diff(a[:, 0])
+        if (dt <= 0).any():
+            i = int(np.flatnonzero(dt <= 0)[0]) + 1
+            raise InvalidArgument(f"{self.source}: row {i + 1}, column 't': t={a[i, 0]!r} is not greater than the "
+                                  f"previous row's t={a[i - 1, 0]!r} (t must be strictly increasing)")
+        object.__setattr__(self, "table", np.ascontiguousarray(a))
+
+    @property
+    def t(self) -> FloatArray:
+        """Sample times, shape ``(n,)``."""
+        return self.table[:, 0]
+
+    @property
+    def p(self) -> FloatArray:
+        """Positions, shape ``(n, 2)``."""
+        return self.table[:, 1:3]
+
+    @property
+    def v(self) -> FloatArray:
+        """Velocities, shape ``(n, 2)``."""
+        return self.table[:, 3:5]
+
+    @property
+    def u(self) -> FloatArray:
+        """Inputs held from each sample to the next, shape ``(n, 2)`` (the last row's is unused)."""
+        return self.table[:, 5:7]
+
+
+def _missing(found: Sequence[str], source: str) -> None:
+    missing = [c for c in COLUMNS if c not in found]
+    if missing:
+        raise InvalidArgument(f"{source}: missing column(s) {missing}; a log needs the columns {list(COLUMNS)} "
+                              f"(found {list(found)})")
+
+
+def _read_csv(path: Path) -> TrajectoryLog:
+    try:
+        with path.open(newline="") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            if header is None:
+                raise InvalidArgument(f"{path}: empty file (expected a header line with {list(COLUMNS)})")
+            names = [h.strip() for h in header]
+            _missing(names, str(path))
+            idx = [names.index(c) for c in COLUMNS]
+            rows: list[list[float]] = []
+            for k, rec in enumerate(reader, start=1):
+                if not rec or all(not x.strip() for x in rec):
+                    continue  # blank line
+                vals = []
+                for c, j in zip(COLUMNS, idx, strict=True):
+                    text = rec[j].strip() if j < len(rec) else ""
+                    try:
+                        x = float(text)
+                    except ValueError:
+                        raise InvalidArgument(f"{path}: row {k} (line {reader.line_num}), column {c!r}: "
+                                              f"{text!r} is not a number") from None
+                    if not math.isfinite(x):
+                        raise InvalidArgument(f"{path}: row {k} (line {reader.line_num}), column {c!r}: "
+                                              f"{text!r} is not finite")
+                    vals.append(x)
+                rows.append(vals)
+    except OSError as err:
+        raise InvalidArgument(f"cannot read {path}: {err.strerror or err}") from err
+    except UnicodeDecodeError as err:
+        raise InvalidArgument(f"{path}: not a text (CSV) file: {err}") from err
+    return TrajectoryLog(np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS)), str(path))
+
+
+def _read_parquet(path: Path) -> TrajectoryLog:
+    try:
+        import pyarrow.parquet as pq
+    except ImportError as err:
+        raise InvalidArgument(f"{path}: reading Parquet needs pyarrow (pip install 'cbfverify[parquet]')") from err
+    try:
+        tab = pq.read_table(path)
+    except OSError as err:
+        raise InvalidArgument(f"cannot read {path}: {err}") from err
+    except Exception as err:  # pyarrow's own ArrowInvalid etc.: a malformed file, not our bug
+        raise InvalidArgument(f"{path}: not a readable Parquet file: {err}") from err
+    _missing(tab.column_names, str(path))
+    cols = []
+    for c in COLUMNS:
+        col = tab.column(c).to_numpy(zero_copy_only=False)
+        try:
+            arr = np.asarray(col, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = np.array([float("nan")] * len(col))
+            for k, x in enumerate(col, start=1):
+                try:
+                    arr[k - 1] = float(x)
+                except (TypeError, ValueError):
+                    raise InvalidArgument(f"{path}: row {k}, column {c!r}: {x!r} is not a number") from None
+        cols.append(arr)
+    return TrajectoryLog(np.stack(cols, axis=1), str(path))
+
+
+def read_log(path: str | os.PathLike[str]) -> TrajectoryLog:
+    """Read a CSV or Parquet log (by suffix) and validate it; errors name the row and column."""
+    p = Path(path)
+    return _read_parquet(p) if p.suffix.lower() in _PARQUET else _read_csv(p)
+
+
+@dataclass(frozen=True, slots=True)
+class LogCertificate:
+    """Per interval i (samples i -> i+1): ``t0, t1``, the enclosure ``[lo, hi]`` of min h, ``in_s2`` of sample i."""
+
+    t0: FloatArray
+    t1: FloatArray
+    lo: FloatArray
+    hi: FloatArray
+    in_s2: NDArray[np.bool_]
+
+    @property
+    def unsafe(self) -> list[int]:
+        """Indices of the intervals whose enclosure does not certify h >= 0 (``lo < 0``)."""
+        return [int(i) for i in np.flatnonzero(self.lo < 0)]
+
+    @property
+    def passed(self) -> bool:
+        """Every interval certified safe."""
+        return not self.unsafe
+
+    @property
+    def min_h_lo(self) -> float:
+        """The certified minimum of h over the whole log (the smallest lower bound)."""
+        return float(self.lo.min())
+
+    def recheck(self, log: TrajectoryLog, params: FilterParams | None = None) -> bool:
+        """Recompute the enclosures from ``log`` and compare (a certificate re-checks its own evidence)."""
+        again = certify_log(log, params)
+        return bool(np.array_equal(again.lo, self.lo) and np.array_equal(again.hi, self.hi))
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"intervals": [{"index", "t0", "t1", "min_h_lo", "min_h_hi", "in_s2"}], "unsafe": [...]}``."""
+        return {
+            "intervals": [{"index": i, "t0": float(self.t0[i]), "t1": float(self.t1[i]), "min_h_lo": float(self.lo[i]),
+                           "min_h_hi": float(self.hi[i]), "in_s2": bool(self.in_s2[i])} for i in range(len(self.lo))],
+            "unsafe": self.unsafe,
+        }
+
+    def write_json(self, path: str | os.PathLike[str]) -> None:
+        """Write :meth:`to_dict` as JSON, atomically (temp file in the same directory, then rename)."""
+        _atomic_write(Path(path), json.dumps(self.to_dict(), indent=1) + "\n")
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except OSError as err:
+        raise InvalidArgument(f"cannot write {path}: {err.strerror or err}") from err
+
+
+def certify_log(log: TrajectoryLog, params: FilterParams | None = None) -> LogCertificate:
+    """Certify every interval of ``log`` with :func:`cbfverify.intersample.enclose_min_h` (module docstring).
+
+    Intervals of equal length are enclosed in one batch (a regular log is one batch).
+    """
+    from cbfverify.intersample import enclose_min_h
+    from cbfverify.sampled_data import in_second_order_set
+
+    params = FilterParams() if params is None else params
+    t, p, v, u = log.t, log.p, log.v, log.u
+    dts = np.diff(t)
+    n = dts.shape[0]
+    lo = np.empty(n)
+    hi = np.empty(n)
+    for dt in np.unique(dts):
+        sel = np.flatnonzero(dts == dt)
+        lo[sel], hi[sel] = enclose_min_h(p[sel], v[sel], u[sel], float(dt), params)
+    in_s2 = np.asarray(in_second_order_set(p[:-1], v[:-1], params, exact=True))
+    return LogCertificate(t0=t[:-1].copy(), t1=t[1:].copy(), lo=lo, hi=hi, in_s2=in_s2)
+
+
+def plot_certificate(cert: LogCertificate, log: TrajectoryLog, params: FilterParams | None,
+                     path: str | os.PathLike[str], *, points: int = 16) -> None:
+    """h(t) along the held-input trajectory of each interval, with the certified band of its minimum.
+
+    The band of interval i is the enclosure ``[lo, hi]`` drawn over ``[t0, t1]``; unsafe
+    intervals are red. Written atomically; PNG/SVG/PDF by suffix.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    params = FilterParams() if params is None else params
+    out = Path(path)
+    n = len(cert.lo)
+    s = np.linspace(0.0, 1.0, points)
+    dt = (cert.t1 - cert.t0)[:, None]
+    tau = dt * s[None, :]
+    o = np.asarray(params.obstacle_center)
+    q = (log.p[:-1, None, :] - o) + log.v[:-1, None, :] * tau[..., None] + 0.5 * log.u[:-1, None, :] * tau[..., None] ** 2
+    h = np.sum(q * q, -1) - params.obstacle_radius**2
+    fig, ax = plt.subplots(figsize=(9, 4))
+    tt = cert.t0[:, None] + tau
+    ax.plot(np.concatenate([tt, np.full((n, 1), np.nan)], 1).ravel(),
+            np.concatenate([h, np.full((n, 1), np.nan)], 1).ravel(), color="C0", lw=1, label="h(t), held input")
+    bad = cert.lo < 0
+    for mask, color, label in ((~bad, "C2", "certified min h (enclosure)"), (bad, "C3", "not certified >= 0")):
+        if mask.any():
+            ax.fill_between(np.stack([cert.t0[mask], cert.t1[mask]], 1).ravel(),
+                            np.repeat(cert.lo[mask], 2), np.repeat(cert.hi[mask], 2), step=None, color=color,
+                            alpha=0.5, label=label)
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("h = ||p - p_o||^2 - r_o^2 [m^2]")
+    ax.set_title(f"{log.source}: {n} intervals, {int(bad.sum())} not certified; "
+                 f"lam={params.lam:g}, r_o={params.obstacle_radius:g}, p_o={tuple(params.obstacle_center)}",
+                 fontsize=9)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    try:
+        fd, tmp = tempfile.mkstemp(dir=out.parent if str(out.parent) else ".", prefix=f".{out.name}.",
+                                   suffix=out.suffix)
+        os.close(fd)
+        fig.savefig(tmp, format=out.suffix.lstrip(".").lower() or "png")
+        os.replace(tmp, out)
+    except (OSError, ValueError) as err:
+        raise InvalidArgument(f"cannot write the plot {out}: {err}") from err
+    finally:
+        plt.close(fig)

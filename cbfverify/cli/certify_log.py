@@ -1,0 +1,59 @@
+"""``cbfverify certify-log FILE``: certify every sampling interval of a recorded trajectory."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from cbfverify.certify_log import COLUMNS, certify_log, plot_certificate, read_log
+from cbfverify.cli._common import add_params_options, params_from
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "certify-log",
+        help="certify h >= 0 on every sampling interval of a recorded trajectory (CSV or Parquet)",
+        description="Read a log with the columns " + ", ".join(COLUMNS) + " (one row per sample: time, state, and "
+        "the input held until the next sample; CSV with a header line, or Parquet with pyarrow installed) and "
+        "certify every interval [t_i, t_i+1] under the zero-order hold with a rigorous enclosure of the minimum "
+        "of h (cbfverify.intersample.enclose_min_h). Prints the certified minimum of h, the intervals where h may "
+        "dip below zero and whether each sample is in the second-order safe set. Exit status 0 when every "
+        "interval is certified safe, 1 when some interval is not, 2 on bad input.",
+    )
+    p.add_argument("file", metavar="FILE", help="the log (.csv, or .parquet/.pq)")
+    p.add_argument("--json", metavar="PATH", help="write {intervals: [...], unsafe: [...]} as JSON here")
+    p.add_argument("--plot", metavar="PATH", help="write a plot of h(t) with the certified band here (PNG/SVG/PDF)")
+    p.add_argument("--max-listed", type=int, default=20, metavar="N",
+                   help="list at most N uncertified intervals on the terminal (default 20; all go to --json)")
+    add_params_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    params = params_from(args)
+    log = read_log(args.file)
+    cert = certify_log(log, params)
+    n = len(cert.lo)
+    bad = cert.unsafe
+    outside = int((~cert.in_s2).sum())
+    print(f"{args.file}: {n} intervals, t in [{float(cert.t0[0])!r}, {float(cert.t1[-1])!r}]")
+    print(f"certified minimum of h: {cert.min_h_lo!r} (enclosures: smallest lower bound)")
+    print(f"samples outside the second-order safe set S2: {outside} of {n}")
+    if bad:
+        print(f"NOT certified safe: {len(bad)} interval(s) whose enclosure of min h reaches below 0:")
+        for i in bad[: max(args.max_listed, 0)]:
+            sure = "dips below 0 (certain)" if cert.hi[i] < 0 else "may dip below 0"
+            print(f"  interval {i}: t in [{float(cert.t0[i])!r}, {float(cert.t1[i])!r}], "
+                  f"min h in [{float(cert.lo[i])!r}, {float(cert.hi[i])!r}]"
+                  f" -- {sure}{'' if cert.in_s2[i] else '; sample outside S2'}")
+        if len(bad) > args.max_listed:
+            print(f"  ... and {len(bad) - args.max_listed} more")
+    else:
+        print("every interval certified safe: h >= 0 between all samples")
+    if args.json:
+        cert.write_json(args.json)
+        print(f"JSON: {args.json}", file=sys.stderr)
+    if args.plot:
+        plot_certificate(cert, log, params, args.plot)
+        print(f"plot: {args.plot}", file=sys.stderr)
+    return 1 if bad else 0
