@@ -261,7 +261,8 @@ def plot_certificate(cert: LogCertificate, log: TrajectoryLog, params: FilterPar
     dt = (cert.t1 - cert.t0)[:, None]
     tau = dt * s[None, :]
     o = np.asarray(params.obstacle_center)
-    q = (log.p[:-1, None, :] - o) + log.v[:-1, None, :] * tau[..., None] + 0.5 * log.u[:-1, None, :] * tau[..., None] ** 2
+    tk = tau[..., None]
+    q = (log.p[:-1, None, :] - o) + log.v[:-1, None, :] * tk + 0.5 * log.u[:-1, None, :] * tk**2
     h = np.sum(q * q, -1) - params.obstacle_radius**2
     fig, ax = plt.subplots(figsize=(9, 4))
     tt = cert.t0[:, None] + tau

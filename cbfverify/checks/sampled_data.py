@@ -102,7 +102,9 @@ def sd_filter_claims(ctx: CheckContext, filters: list[FilterUnderTest] | None = 
     from cbfverify.sampled_data import _next_state, in_second_order_set
 
     prm = ctx.params
-    m = n if n is not None else (20_000 if ctx.quick else 1_000_000)
+    # 1.1e6 draws: ~92 % are in S2 and meet every method's hypotheses, so each filter is
+    # checked on >= 10^6 hypothesis states in the full run (issue 17, item 3).
+    m = n if n is not None else (20_000 if ctx.quick else 1_100_000)
     p, v, un = _s2_mixture(ctx.rng("sd-filter"), m, prm)
     s2 = in_second_order_set(p, v, prm, exact=True)  # (H1) decided exactly: a theorem's hypothesis
     claims = []
