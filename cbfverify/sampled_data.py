@@ -123,6 +123,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -180,7 +181,6 @@ _SLACK = 2.0**-36
 #: least -2**-40 of the row's magnitude: below the slack 2**-36 by 15/16 of it, above the
 #: residual's own rounding (a dot product and a difference: gamma_3 ~ 3e-16).
 _ACCEPT = 2.0**-40
-_CHUNK = 16384
 
 
 @dataclass(frozen=True, slots=True)
@@ -258,14 +258,28 @@ def _enlarged(domain: LipschitzDomain, U: float, T: float) -> tuple[float, float
     return domain.pos_radius + domain.speed * T + 0.5 * U * T * T, domain.speed + U * T
 
 
-def _box_sup(d: FloatArray, v: FloatArray, half: FloatArray, lam: float) -> tuple[FloatArray, FloatArray]:
-    """Suprema of ||grad LfH|| and ||grad H|| over the box (d, v) +- half: at one of its 16 vertices (convexity)."""
-    s = np.array([[1.0 if (k >> i) & 1 else -1.0 for i in range(4)] for k in range(16)])
-    dd = d[:, None, :] + half[:, None, None] * s[None, :, 0:2]
-    vv = v[:, None, :] + half[:, None, None] * s[None, :, 2:4]
-    glf = 2.0 * np.sqrt(lam * lam * np.sum(vv * vv, -1) + np.sum((2 * vv + lam * dd) ** 2, -1))
-    gh = 2.0 * np.sqrt(np.sum((vv + lam * dd) ** 2, -1) + np.sum(dd * dd, -1))
-    return glf.max(axis=1), gh.max(axis=1)
+@numba.njit(cache=True, error_model="numpy")
+def _thm1_kernel(d, v, lam, U, T, out):  # type: ignore[no-untyped-def]
+    """Theorem 1's margin per state: suprema of ||grad LfH||, ||grad H|| over the box's 16 vertices."""
+    for i in range(d.shape[0]):
+        nv = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1])
+        delta = (nv + U) / (1.0 - T)
+        half = delta * T
+        glf = 0.0
+        gh = 0.0
+        # Both norms are convex in (d, v): their suprema over the box are at vertices.
+        for k in range(16):
+            dx = d[i, 0] + (half if k & 1 else -half)
+            dy = d[i, 1] + (half if k & 2 else -half)
+            vx = v[i, 0] + (half if k & 4 else -half)
+            vy = v[i, 1] + (half if k & 8 else -half)
+            a = 2 * vx + lam * dx
+            b = 2 * vy + lam * dy
+            glf = max(glf, 2.0 * math.sqrt(lam * lam * (vx * vx + vy * vy) + a * a + b * b))
+            c = vx + lam * dx
+            e = vy + lam * dy
+            gh = max(gh, 2.0 * math.sqrt(c * c + e * e + dx * dx + dy * dy))
+        out[i] = (glf + 2.0 * U + lam * gh) * delta * T
 
 
 def _margin_flat(d: FloatArray, v: FloatArray, params: FilterParams, T: float, method: str,
@@ -295,9 +309,9 @@ def _margin_flat(d: FloatArray, v: FloatArray, params: FilterParams, T: float, m
     if method == "bgp-thm1":
         if T >= 1.0:  # (l_f + l_g U) T >= 1: no bound on the reach (their "Invalid Approximation")
             return np.full(n, np.inf)
-        delta = (nv + U) / (1.0 - T)
-        glf, gh = _box_sup(d, v, delta * T, lam)
-        return np.asarray((glf + 2.0 * U + lam * gh) * delta * T)
+        out = np.empty(n)
+        _thm1_kernel(np.ascontiguousarray(d), np.ascontiguousarray(v), float(lam), float(U), float(T), out)
+        return out
     Rp, Vp = _enlarged(domain, U, T)
     l_lfh = 2.0 * math.sqrt(lam * lam * Vp * Vp + (2 * Vp + lam * Rp) ** 2)
     l_h = 2.0 * math.sqrt((Vp + lam * Rp) ** 2 + Rp * Rp)
@@ -447,6 +461,70 @@ def _rows_flat(pf: FloatArray, vf: FloatArray, params: FilterParams, T: float, m
     return a, b, nu, mag
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _project_kernel(s, a, b, mag, U, out, feas):  # type: ignore[no-untyped-def]
+    """The candidates of :func:`_project`, state by state (see there)."""
+    n, K = b.shape
+    lim = U * U * (1.0 + _ACCEPT)
+    cand = np.empty((1 + K + K * (K - 1) // 2 + 2 * K, 2))
+    for i in range(n):
+        sx, sy = s[i, 0], s[i, 1]
+        m = 0
+        cand[m, 0], cand[m, 1] = sx, sy
+        m += 1
+        for k in range(K):
+            ax, ay = a[i, k, 0], a[i, k, 1]
+            a2 = ax * ax + ay * ay
+            if not a2 > 0.0:
+                continue
+            mu = (b[i, k] - (ax * sx + ay * sy)) / a2
+            cand[m, 0], cand[m, 1] = sx + mu * ax, sy + mu * ay
+            m += 1
+            fx, fy = b[i, k] / a2 * ax, b[i, k] / a2 * ay
+            t2 = U * U - (fx * fx + fy * fy)
+            if t2 >= 0.0:
+                t = math.sqrt(t2 / a2)  # tau / |a|: e = (-ay, ax) / |a|
+                cand[m, 0], cand[m, 1] = fx - t * ay, fy + t * ax
+                cand[m + 1, 0], cand[m + 1, 1] = fx + t * ay, fy - t * ax
+                m += 2
+            for j in range(k):
+                bx, by = a[i, j, 0], a[i, j, 1]
+                det = bx * ay - by * ax
+                if det != 0.0:
+                    cand[m, 0] = (b[i, j] * ay - b[i, k] * by) / det
+                    cand[m, 1] = (bx * b[i, k] - ax * b[i, j]) / det
+                    m += 1
+        best = -1
+        bestd = np.inf
+        alt = 0
+        altv = -np.inf
+        for c in range(m):
+            x, y = cand[c, 0], cand[c, 1]
+            nx2 = x * x + y * y
+            if not (nx2 <= lim):
+                continue
+            ok = True
+            worst = np.inf
+            for k in range(K):
+                r = a[i, k, 0] * x + a[i, k, 1] * y - b[i, k]
+                if not (r >= -_ACCEPT * mag[i, k]):
+                    ok = False
+                rel = r / max(mag[i, k], 1e-300)
+                if rel < worst:
+                    worst = rel
+            if ok:
+                dd = (x - sx) * (x - sx) + (y - sy) * (y - sy)
+                if dd < bestd:
+                    bestd = dd
+                    best = c
+            elif worst > altv:
+                altv = worst
+                alt = c
+        feas[i] = best >= 0
+        pick = best if best >= 0 else alt
+        out[i, 0], out[i, 1] = cand[pick, 0], cand[pick, 1]
+
+
 def _project(s: FloatArray, a: FloatArray, b: FloatArray, mag: FloatArray, U: float
              ) -> tuple[FloatArray, NDArray[np.bool_]]:
     r"""Exact projection of ``s`` onto :math:`\{a_k u \ge b_k\ \forall k\} \cap \{\|u\| \le U\}`, and feasibility.
@@ -457,43 +535,14 @@ def _project(s: FloatArray, a: FloatArray, b: FloatArray, mag: FloatArray, U: fl
     no candidate is feasible. A candidate is accepted where every float residual is at
     least ``-_ACCEPT`` of its row's magnitude (the rows carry ``_SLACK`` > ``_ACCEPT``, so
     an accepted candidate meets the untightened constraints). Where the set is empty
-    the candidate in the ball with the largest smallest relative residual is returned.
+    the candidate in the ball with the largest smallest relative residual is returned
+    (best effort, outside every guarantee).
     """
-    n, K = b.shape
-    out = np.empty((n, 2))
-    feas = np.empty(n, dtype=bool)
-    jj, kk = np.triu_indices(K, 1)
-    for c0 in range(0, n, _CHUNK):
-        sl = slice(c0, min(n, c0 + _CHUNK))
-        ss, aa, bb, mm = s[sl], a[sl], b[sl], mag[sl]
-        a2 = np.sum(aa * aa, -1)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            lam_ = (bb - np.einsum("nkx,nx->nk", aa, ss)) / a2
-            feet = ss[:, None, :] + lam_[..., None] * aa
-            aj, ak, bj, bk = aa[:, jj], aa[:, kk], bb[:, jj], bb[:, kk]
-            det = aj[..., 0] * ak[..., 1] - aj[..., 1] * ak[..., 0]
-            vx = (bj * ak[..., 1] - bk * aj[..., 1]) / det
-            vy = (aj[..., 0] * bk - ak[..., 0] * bj) / det
-            verts = np.stack([vx, vy], -1)
-            foot0 = (bb / a2)[..., None] * aa
-            tau2 = U * U - np.sum(foot0 * foot0, -1)
-            e = np.stack([-aa[..., 1], aa[..., 0]], -1) / np.sqrt(a2)[..., None]
-            tq = np.where(tau2 >= 0, np.sqrt(np.maximum(tau2, 0.0)), np.nan)[..., None]
-            circ = np.concatenate([foot0 + tq * e, foot0 - tq * e], axis=1)
-            X = np.concatenate([ss[:, None, :], feet, verts, circ], axis=1)
-            res = np.einsum("ncx,nkx->nck", X, aa) - bb[:, None, :]
-            nx2 = np.sum(X * X, -1)
-            in_ball = nx2 <= U * U * (1.0 + _ACCEPT)
-            okc = np.all(res >= -_ACCEPT * mm[:, None, :], axis=-1) & in_ball & np.isfinite(nx2)
-            dist = np.where(okc, np.sum((X - ss[:, None, :]) ** 2, -1), np.inf)
-            best = np.argmin(dist, axis=1)
-            worst = np.where(in_ball & np.isfinite(nx2), np.min(res / np.maximum(mm[:, None, :], 1e-300), -1),
-                             -np.inf)
-            alt = np.argmax(worst, axis=1)
-        f = np.any(okc, axis=1)
-        pick = np.where(f, best, alt)
-        out[sl] = X[np.arange(X.shape[0]), pick]
-        feas[sl] = f
+    n = b.shape[0]
+    out = np.zeros((n, 2))
+    feas = np.zeros(n, dtype=np.bool_)
+    _project_kernel(np.ascontiguousarray(s), np.ascontiguousarray(a), np.ascontiguousarray(b),
+                    np.ascontiguousarray(mag), float(U), out, feas)
     return out, feas
 
 
