@@ -144,6 +144,9 @@ __all__ = [
     "MarginComparison",
     "compare_margins",
     "in_second_order_set",
+    "multi_in_second_order_set",
+    "multi_sampled_data_feasible",
+    "multi_sampled_data_filter",
     "sampled_data_constraints",
     "sampled_data_feasible",
     "sampled_data_filter",
@@ -837,3 +840,109 @@ def compare_margins(
         })
     return MarginComparison(dt=dt, states=int(pf.shape[0]), in_s2=int(s2.sum()), common=int(common.sum()),
                             rows=tuple(rows))
+
+
+# ---- several obstacles (issue 18, item 5) -------------------------------------------------------
+
+
+def _obstacle_params(obstacles: Any, params: FilterParams) -> list[FilterParams]:
+    import dataclasses
+
+    from cbfverify.multi import Obstacle
+
+    obs = list(obstacles)
+    if not obs:
+        raise InvalidArgument("obstacles=[] must contain at least one Obstacle")
+    for k, o in enumerate(obs):
+        if not isinstance(o, Obstacle):
+            raise InvalidArgument(f"obstacles[{k}]={o!r} must be a cbfverify.multi.Obstacle")
+    return [dataclasses.replace(params, obstacle_center=o.center, obstacle_radius=o.radius) for o in obs]
+
+
+def _multi_rows(pf: FloatArray, vf: FloatArray, prms: list[FilterParams], T: float, method: str,
+                domain: LipschitzDomain, **kw: Any) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+    # Every obstacle's rows side by side; an obstacle whose ||A||^2 < eps (the robot at its
+    # centre, outside S2) is dropped, as the safeguard (16) does per obstacle in cbfverify.multi.
+    aa, bb, mm, guard = [], [], [], []
+    for prm in prms:
+        a, b, _, mag = _rows_flat(pf, vf, prm, T, method, domain, **kw)
+        A, _ = ecbf_constraint(pf, vf, prm)
+        g = (_dot(A, A) >= prm.eps) & _in_domain(pf - np.asarray(prm.obstacle_center), vf, method, domain)
+        a = np.where(g[:, None, None], a, 0.0)
+        b = np.where(g[:, None], b, -_BIG_ROW)
+        mag = np.where(g[:, None], mag, 1.0)
+        aa.append(a)
+        bb.append(b)
+        mm.append(mag)
+        guard.append(g)
+    return (np.concatenate(aa, axis=1), np.concatenate(bb, axis=1), np.concatenate(mm, axis=1),
+            np.logical_and.reduce(guard))
+
+
+#: The right-hand side of a dropped row: always met (its normal is 0).
+_BIG_ROW = 1e300
+
+
+def multi_in_second_order_set(p: ArrayLike, v: ArrayLike, obstacles: Any, params: FilterParams | None = None, *,
+                              exact: bool = True) -> NDArray[np.bool_]:
+    """Membership of the intersection of every obstacle's S2 (decided exactly by default)."""
+    params = FilterParams() if params is None else params
+    prms = _obstacle_params(obstacles, params)
+    return np.logical_and.reduce([in_second_order_set(p, v, prm, exact=exact) for prm in prms])
+
+
+def multi_sampled_data_feasible(
+    p: ArrayLike, v: ArrayLike, obstacles: Any, params: FilterParams | None = None, *, dt: float,
+    method: str = "one-step", domain: LipschitzDomain | None = None,
+) -> NDArray[np.bool_]:
+    """(H2) for several obstacles: every obstacle's tightened rows and the ball have a common point.
+
+    Also requires ``||A_k||^2 >= eps`` for every obstacle (and, for :data:`GLOBAL_METHODS`,
+    the state in ``domain`` relative to every obstacle).
+    """
+    params = FilterParams() if params is None else params
+    dt = _check_dt(dt)
+    method = _method(method)
+    prms = _obstacle_params(obstacles, params)
+    lead, (pf, vf) = broadcast_vectors(p=p, v=v)
+    with np.errstate(over="ignore", invalid="ignore"):
+        a, b, mag, guard = _multi_rows(pf, vf, prms, dt, method, domain or LipschitzDomain())
+        _, f = _project(np.zeros_like(pf), a, b, mag, params.u_max)
+        ok = f & guard & np.all(np.isfinite(b), axis=1)
+    return np.asarray(ok).reshape(lead)
+
+
+def multi_sampled_data_filter(
+    p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Any, params: FilterParams | None = None, *,
+    dt: float, method: str = "one-step", domain: LipschitzDomain | None = None, **kw: Any,
+) -> FloatArray:
+    r"""The sampled-data filter for several obstacles: every obstacle's certificate at once.
+
+    Saturate (13), then project exactly (finite active set, :func:`_project`) onto the
+    intersection of every obstacle's tightened rows (:func:`sampled_data_constraints`, with
+    ``params``' lam, u_max and eps and the obstacle's centre and radius) and the ball
+    :math:`\|u\| \le U`. ``obstacles``: a sequence of :class:`cbfverify.multi.Obstacle`.
+
+    **Theorem M.** If at a sample the state is in every obstacle's S2 (H1) and the joint
+    problem is feasible (H2, :func:`multi_sampled_data_feasible`), then with the output
+    held for T, :math:`h_k(\tau) \ge e^{-\lambda\tau}h_k(x_k) \ge 0` on [0, T] for every obstacle k,
+    and the next sample is in every obstacle's S2. *Proof.* The output satisfies every
+    obstacle's rows and :math:`\|u\| \le U`; each obstacle's theorem (E, Z or O of
+    :func:`sampled_data_filter`) uses only its own rows, its own S2 and the bound on u.
+    :math:`\square` Recursive feasibility is not claimed: two obstacles close together can
+    leave no admissible input (measured by ``cbfverify verify``'s ``sd-multi`` row).
+    Where the joint problem is infeasible the output is a best effort outside the
+    guarantee (the candidate with the largest smallest relative residual).
+    """
+    params = FilterParams() if params is None else params
+    dt = _check_dt(dt)
+    method = _method(method)
+    prms = _obstacle_params(obstacles, params)
+    lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        s = saturate(uf, params.u_max)
+        a, b, mag, _ = _multi_rows(pf, vf, prms, dt, method, domain or LipschitzDomain(), **kw)
+        out, _ = _project(s, a, b, mag, params.u_max)
+        bad = ~np.isfinite(out).all(axis=1)
+        out[bad] = s[bad]
+    return out.reshape(*lead, 2)

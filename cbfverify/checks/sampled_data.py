@@ -35,8 +35,8 @@ from cbfverify.claims import Claim, Verdict
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
 
-__all__ = ["FilterUnderTest", "TABLE_DTS", "broken_filters", "closed_loop", "closed_loop_claims",
-           "comparison_domain", "conservatism_claims", "default_filters", "margin_sound_claims",
+__all__ = ["MULTI_SCENE", "FilterUnderTest", "TABLE_DTS", "broken_filters", "closed_loop", "closed_loop_claims",
+           "comparison_domain", "conservatism_claims", "default_filters", "margin_sound_claims", "multi_claims",
            "sampled_claim", "sd_filter_claims"]
 
 FloatArray = NDArray[np.float64]
@@ -483,3 +483,140 @@ def check_conservatism(ctx: CheckContext) -> list[Claim]:
 def check_closed_loop(ctx: CheckContext) -> list[Claim]:
     """Closed-loop Monte Carlo with every certified filter: no collision from S2 starts."""
     return closed_loop_claims(ctx)
+
+
+# ---- several obstacles (issue 18, item 5) -------------------------------------------------------
+
+#: The closed-loop scene of ``sd-multi``: the paper's obstacle plus two more between the
+#: Table II start box and goal box.
+MULTI_SCENE: tuple[tuple[tuple[float, float], float], ...] = (((0.0, 0.0), 1.0), ((2.6, 1.3), 0.6),
+                                                              ((2.2, -1.6), 0.7))
+
+
+def _random_scenes(rng: np.random.Generator, n: int, k: int) -> list[Any]:
+    from cbfverify.multi import Obstacle
+
+    scenes = []
+    while len(scenes) < n:
+        c = rng.uniform(-3, 3, (k, 2))
+        r = rng.uniform(0.3, 1.0, k)
+        gap = np.linalg.norm(c[:, None] - c[None], axis=-1) - r[:, None] - r[None]
+        if np.all(gap[np.triu_indices(k, 1)] > 0.05):
+            scenes.append([Obstacle((float(x), float(y)), float(rr)) for (x, y), rr in zip(c, r, strict=True)])
+    return scenes
+
+
+def multi_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_DT,
+                 methods: Sequence[str] = ("one-step", "z-margin", "exact"), endpoint_only: bool = False,
+                 trials: int | None = None) -> list[Claim]:
+    """Several obstacles: every obstacle's certificate at once, checked per obstacle with enclose_min_h.
+
+    States: random fields of 3 separated obstacles; each state grazes one of them (as
+    :func:`cbfverify.checks.intersample.grazing_s2_states`) and is kept where it is in
+    every obstacle's S2. Per method: certified violations and uncertified intervals over
+    every obstacle, the next sample outside some S2, and the fraction given up (joint
+    problem infeasible). Then a closed loop through :data:`MULTI_SCENE` from S2 starts.
+    ``endpoint_only`` breaks the one-step condition (tests show the row refutes it).
+    """
+    import dataclasses
+
+    from cbfverify.checks.intersample import grazing_s2_states
+    from cbfverify.intersample import enclose_min_h, min_h
+    from cbfverify.multi import Obstacle
+    from cbfverify.nominal import nominal_pd
+    from cbfverify.sampled_data import (
+        _next_state,
+        multi_in_second_order_set,
+        multi_sampled_data_feasible,
+        multi_sampled_data_filter,
+    )
+
+    prm = ctx.params
+    m = n if n is not None else (6_000 if ctx.quick else 120_000)
+    rng = ctx.rng("sd-multi")
+    per = 500
+    scenes = _random_scenes(rng, max(1, m // per), 3)
+    claims = []
+    for meth in methods:
+        tot = viol = unc = nxt_bad = given = hyp_n = 0
+        cex = None
+        for scene in scenes:
+            which = rng.integers(0, 3, per)
+            ps, vs, us = [], [], []
+            for k, o in enumerate(scene):
+                cnt = int((which == k).sum())
+                pk, vk, uk = grazing_s2_states(rng, cnt, dataclasses.replace(prm, obstacle_center=o.center,
+                                                                               obstacle_radius=o.radius))
+                ps.append(pk)
+                vs.append(vk)
+                us.append(uk)
+            p, v, un = np.concatenate(ps), np.concatenate(vs), np.concatenate(us)
+            s2 = multi_in_second_order_set(p, v, scene, prm)
+            feas = multi_sampled_data_feasible(p, v, scene, prm, dt=dt, method=meth)
+            hyp = s2 & feas
+            tot += int(s2.sum())
+            given += int((s2 & ~feas).sum())
+            hyp_n += int(hyp.sum())
+            u = multi_sampled_data_filter(p[hyp], v[hyp], un[hyp], scene, prm, dt=dt, method=meth,
+                                          endpoint_only=endpoint_only)
+            for o in scene:
+                po = dataclasses.replace(prm, obstacle_center=o.center, obstacle_radius=o.radius)
+                lo, hi = enclose_min_h(p[hyp], v[hyp], u, dt, po)
+                viol += int((hi < 0).sum())
+                unc += int(((lo < 0) & (hi >= 0)).sum())
+                if cex is None and (hi < 0).any():
+                    i = int(np.argmin(hi))
+                    cex = {"p": p[hyp][i].tolist(), "v": v[hyp][i].tolist(), "u": u[i].tolist(), "dt": dt,
+                           "obstacles": [[list(q.center), q.radius] for q in scene],
+                           "h_min_enclosure": [float(lo[i]), float(hi[i])]}
+            p1, v1 = _next_state(p[hyp], v[hyp], u, dt)
+            nxt_bad += int((~multi_in_second_order_set(p1, v1, scene, prm)).sum())
+        # closed loop through MULTI_SCENE from S2 starts (Table II boxes, exact hold)
+        from cbfverify.montecarlo import Protocol, draw_trials
+
+        scene = [Obstacle(c, r) for c, r in MULTI_SCENE]
+        nt = trials if trials is not None else (20 if ctx.quick else 300)
+        tr = draw_trials(nt, ctx.seed, Protocol(dt=dt))
+        keep = multi_in_second_order_set(tr.p0, tr.v0, scene, prm)
+        goal_free = np.logical_and.reduce([np.linalg.norm(tr.goal - np.asarray(o.center), axis=1) > o.radius + 0.1
+                                           for o in scene])
+        idx = np.flatnonzero(keep & goal_free)
+        pp, vv, gg = tr.p0[idx], tr.v0[idx], tr.goal[idx]
+        hit = np.zeros(len(idx), dtype=bool)
+        for _ in range(int(round(20.0 / dt))):
+            u = multi_sampled_data_filter(pp, vv, nominal_pd(pp, vv, gg), scene, prm, dt=dt, method=meth,
+                                          endpoint_only=endpoint_only)
+            for o in scene:
+                hm, _ = min_h(pp, vv, u, dt, dataclasses.replace(prm, obstacle_center=o.center,
+                                                                 obstacle_radius=o.radius))
+                hit |= hm < 0
+            pp, vv = pp + vv * dt + 0.5 * u * dt * dt, vv + u * dt
+        reached = np.linalg.norm(pp - gg, axis=1) <= 0.1
+        stopped = ~reached & (np.linalg.norm(vv, axis=1) < 0.05)
+        ok = viol == 0 and unc == 0 and nxt_bad == 0 and not hit.any()
+        verdict: Verdict = "confirmed" if ok else ("refuted" if (viol or hit.any()) else "inconclusive")
+        name = f"{meth}{'-broken' if endpoint_only else ''}"
+        claims.append(Claim(
+            id=f"sd-multi-{name}", subject="toolkit",
+            statement=f"multi_sampled_data_filter(method={meth!r}) keeps every obstacle's h >= 0 between samples "
+                      f"(dt = {dt:g}) on states in every S2 with a feasible joint problem, and in closed loop",
+            verdict=verdict,
+            method=f"enclose_min_h per obstacle on {hyp_n:,} states of {len(scenes)} random 3-obstacle scenes; "
+                   f"{len(idx)} closed-loop trials through {len(MULTI_SCENE)} obstacles",
+            states_checked=hyp_n * 3, counterexample=cex,
+            evidence=(f"{viol} certified violations, {unc} not certified, {nxt_bad} next samples outside S2; joint "
+                      f"problem infeasible on {given / max(tot, 1):.3%} of S2; closed loop: "
+                      f"{int(hit.sum())} collisions, goal reached {float(reached.mean()) if len(idx) else 0:.1%}, "
+                      f"stopped short {float(stopped.mean()) if len(idx) else 0:.1%}"),
+            details={"violations": viol, "uncertified": unc, "next_not_s2": nxt_bad, "given_up": given / max(tot, 1),
+                     "loop_trials": len(idx), "loop_collisions": int(hit.sum()),
+                     "goal_reach": float(reached.mean()) if len(idx) else None,
+                     "stopped_short": float(stopped.mean()) if len(idx) else None},
+        ))
+    return claims
+
+
+@register_check("sd-multi", order=240)
+def check_multi(ctx: CheckContext) -> list[Claim]:
+    """Several obstacles: the sampled-data certificate of every obstacle at once, and its closed loop."""
+    return multi_claims(ctx)

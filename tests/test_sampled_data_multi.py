@@ -1,0 +1,52 @@
+"""Tests of the several-obstacle sampled-data filter (issue 18, item 5)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cbfverify import FilterParams, InvalidArgument
+from cbfverify.checks.intersample import _s2_mixture
+from cbfverify.checks.sampled_data import multi_claims
+from cbfverify.multi import Obstacle
+from cbfverify.sampled_data import (
+    multi_in_second_order_set,
+    multi_sampled_data_feasible,
+    multi_sampled_data_filter,
+    sampled_data_feasible,
+    sampled_data_filter,
+)
+from cbfverify.verify import CheckContext
+
+PRM = FilterParams()
+
+
+@pytest.mark.parametrize("method", ["one-step", "z-margin", "exact"])
+def test_one_obstacle_equals_the_single_obstacle_filter(method: str) -> None:
+    p, v, un = _s2_mixture(np.random.default_rng(1), 4000, PRM)
+    one = [Obstacle.from_params(PRM)]
+    f = sampled_data_feasible(p, v, PRM, dt=0.05, method=method)
+    assert np.array_equal(f, multi_sampled_data_feasible(p, v, one, PRM, dt=0.05, method=method))
+    a = sampled_data_filter(p, v, un, PRM, dt=0.05, method=method)
+    b = multi_sampled_data_filter(p, v, un, one, PRM, dt=0.05, method=method)
+    # Same optimum where feasible; the half-plane methods' closed form and the active-set
+    # candidates round differently (a few ulps of the O(1) outputs; 1e-12 bounds it).
+    assert np.max(np.abs(a[f] - b[f])) <= 1e-12
+    from cbfverify.sampled_data import in_second_order_set
+
+    assert np.array_equal(multi_in_second_order_set(p, v, one, PRM), in_second_order_set(p, v, PRM, exact=True))
+
+
+def test_row_confirms_the_filter_and_refutes_the_broken_one() -> None:
+    ctx = CheckContext(quick=True, seed=1)
+    (ok,) = multi_claims(ctx, n=1500, dt=0.05, methods=("one-step",), trials=8)
+    assert ok.verdict == "confirmed", ok.evidence
+    (bad,) = multi_claims(ctx, n=1500, dt=0.05, methods=("one-step",), endpoint_only=True, trials=4)
+    assert bad.verdict == "refuted" and bad.counterexample is not None
+
+
+def test_bad_obstacles_are_named() -> None:
+    with pytest.raises(InvalidArgument, match="obstacles"):
+        multi_sampled_data_filter([2.0, 0.0], [0.0, 0.0], [0.0, 0.0], [], PRM, dt=0.01)
+    with pytest.raises(InvalidArgument, match=r"obstacles\[1\]"):
+        multi_sampled_data_feasible([2.0, 0.0], [0.0, 0.0], [Obstacle((0.0, 0.0), 1.0), (3.0, 1.0)], PRM, dt=0.01)
