@@ -496,7 +496,7 @@ MULTI_SCENE: tuple[tuple[tuple[float, float], float], ...] = (((0.0, 0.0), 1.0),
 def _random_scenes(rng: np.random.Generator, n: int, k: int) -> list[Any]:
     from cbfverify.multi import Obstacle
 
-    scenes = []
+    scenes: list[Any] = []
     while len(scenes) < n:
         c = rng.uniform(-3, 3, (k, 2))
         r = rng.uniform(0.3, 1.0, k)
