@@ -17,6 +17,7 @@ from cbfverify.sampled_data import (
     sampled_data_filter,
 )
 from cbfverify.verify import CheckContext
+from tests.tolerances import TOL
 
 PRM = FilterParams()
 
@@ -29,9 +30,8 @@ def test_one_obstacle_equals_the_single_obstacle_filter(method: str) -> None:
     assert np.array_equal(f, multi_sampled_data_feasible(p, v, one, PRM, dt=0.05, method=method))
     a = sampled_data_filter(p, v, un, PRM, dt=0.05, method=method)
     b = multi_sampled_data_filter(p, v, un, one, PRM, dt=0.05, method=method)
-    # Same optimum where feasible; the half-plane methods' closed form and the active-set
-    # candidates round differently (a few ulps of the O(1) outputs; 1e-12 bounds it).
-    assert np.max(np.abs(a[f] - b[f])) <= 1e-12
+    # Same optimum where feasible; the closed form and the active-set candidates round differently.
+    assert np.max(np.abs(a[f] - b[f])) <= TOL["sd_multi_vs_single_abs"]
     from cbfverify.sampled_data import in_second_order_set
 
     assert np.array_equal(multi_in_second_order_set(p, v, one, PRM), in_second_order_set(p, v, PRM, exact=True))

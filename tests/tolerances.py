@@ -37,6 +37,10 @@ TOL: dict[str, float] = {
     # Norm of the sampled-data filter's chord end point: U (1 + gamma_8) (a norm, a division,
     # two products and a sum on the path).
     "sd_output_norm_rel": gamma(8),
+    # One obstacle through multi_sampled_data_filter vs sampled_data_filter: the same optimum of the
+    # same rows, by the closed-form half-plane/chord formula or by the active-set candidates; each
+    # has <= ~10 roundings on O(1..10) values (outputs |u| <= 2): a few 1e-15; 1e-12 bounds it.
+    "sd_multi_vs_single_abs": 1e-12,
     # Euler-minus-exact position of one step, computed by subtracting two O(1) positions:
     # absolute error ~4u * |p + v dt| ~ 1e-15 against |u| dt^2/2 ~ 1e-4: 1e-11 relative; 1e-9 bounds it.
     "euler_dp_rel": 1e-9,
