@@ -269,7 +269,8 @@ def broken_margin_claims(ctx: CheckContext, *, n: int | None = None, dt: float =
     from cbfverify.sampled_data import CERTIFIED
 
     m = n if n is not None else (20_000 if ctx.quick else 200_000)
-    ms = m // 10
+    # The sampled margin claims cost ~10^4 evaluations per state: a fortieth of the states.
+    ms = max(m // 40, 100)
     inter = {c.id.removeprefix("sd-filter-").removesuffix("-broken"): c
              for c in sd_filter_claims(ctx, broken_filters(dt), n=m, dt=dt)}
     half = {c.id.removeprefix("sd-margin-sound-"): c for c in margin_sound_claims(ctx, n=ms, dt=dt, margin_scale=0.5)}
