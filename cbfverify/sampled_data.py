@@ -112,8 +112,9 @@ Ours:
     :mod:`cbfverify.multi`: :math:`\tilde u`, the line projections, the pairwise vertices,
     the line-circle points; the nearest feasible one).
 
-``"none"`` is the joint projection without margin (the unsafe reference of the
-comparison).
+``"none"`` and ``"none-rate"`` are the joint projections onto the ECBF half-plane (10)
+and onto the rate-1/T half-plane :math:`A u \ge -c_1 - z_0/T` without margin: the two unsafe
+references of the comparison (:data:`UNSAFE`).
 """
 
 from __future__ import annotations
@@ -140,6 +141,7 @@ __all__ = [
     "MARGINS",
     "ONE_STEP_PIECES",
     "PUBLISHED",
+    "UNSAFE",
     "LipschitzDomain",
     "MarginComparison",
     "compare_margins",
@@ -157,11 +159,14 @@ FloatArray = NDArray[np.float64]
 
 #: The methods of :func:`sampled_data_filter` (see the module docstring).
 MARGINS: tuple[str, ...] = ("exact", "z-margin", "one-step", "bgp-lemma2", "bgp-thm1", "bgp-cor1", "bgp-thm2",
-                            "bgp-thm3", "bgp-cor3", "none")
+                            "bgp-thm3", "bgp-cor3", "none", "none-rate")
+#: The two unsafe references (no margin): the ECBF condition (10) and the rate-1/T condition of
+#: Theorem Z, each without margin. Every other method is certified.
+UNSAFE: tuple[str, ...] = ("none", "none-rate")
 #: The published conditions (Breeden, Garg & Panagou 2022).
 PUBLISHED: tuple[str, ...] = ("bgp-lemma2", "bgp-thm1", "bgp-cor1", "bgp-thm2", "bgp-thm3", "bgp-cor3")
-#: Every method that carries an intersample guarantee (all but ``"none"``).
-CERTIFIED: tuple[str, ...] = tuple(m for m in MARGINS if m != "none")
+#: Every method that carries an intersample guarantee (all but :data:`UNSAFE`).
+CERTIFIED: tuple[str, ...] = tuple(m for m in MARGINS if m not in UNSAFE)
 #: Methods whose constants are global over a :class:`LipschitzDomain`: their hypotheses include x_k in it.
 GLOBAL_METHODS: tuple[str, ...] = ("bgp-lemma2", "bgp-cor1", "bgp-cor3")
 #: Former names, kept importable: the first-principles reconstructions they used to name
@@ -173,7 +178,7 @@ ALIASES: Mapping[str, str] = {"bgp-reachable": "bgp-thm2", "bgp-lipschitz": "bgp
 ONE_STEP_PIECES = 1
 
 _ECBF_BASE = frozenset({"none", "exact", "bgp-lemma2", "bgp-thm1", "bgp-cor1", "bgp-thm2"})
-_RATE_BASE = frozenset({"z-margin", "bgp-thm3", "bgp-cor3"})
+_RATE_BASE = frozenset({"z-margin", "bgp-thm3", "bgp-cor3", "none-rate"})
 
 #: Relative slack added to every constraint so that the float64 filter meets the exact
 #: tightened constraint: the filter's rounding is below gamma_16 ~ 1.8e-15 of the
@@ -290,7 +295,7 @@ def _margin_flat(d: FloatArray, v: FloatArray, params: FilterParams, T: float, m
     """The margin nu of a half-plane method (0 for ``"one-step"``, which has none)."""
     lam, U = params.lam, params.u_max
     n = d.shape[0]
-    if method in ("none", "one-step"):
+    if method in ("none", "none-rate", "one-step"):
         return np.zeros(n)
     nv, dv = _norm(v), _dot(d, v)
     if method == "exact":
@@ -745,12 +750,13 @@ class MarginComparison:
 
     ``rows``: one mapping per filter with ``method``, ``nu_mean``, ``nu_max`` (NaN for
     ``"one-step"`` and the paper's filter), ``given_up`` (fraction of S2 whose tightened
-    problem is infeasible), ``intervention`` (mean of ||u - sat(u_nom)|| on the common
-    states), ``extra_intervention`` (the same minus the unsafe ``"none"`` filter's, state by
-    state), ``violations`` (hypothesis states whose intersample minimum is certified
-    negative, ``hi < 0``), ``uncertified`` (``lo < 0 <= hi``), ``hypothesis_states``,
-    ``next_not_s2`` (hypothesis states whose next sample is not in S2, decided exactly on
-    the float next state) and ``next_infeasible`` (fraction whose next sample's tightened
+    problem is infeasible), ``intervention`` (mean of ||u - sat(u_nom)|| over S2),
+    ``extra_intervention`` (the same minus the unsafe ``"none"`` filter's, state by state),
+    ``extra_over_rate0`` (the same over ``"none-rate"``), ``violations`` (hypothesis states
+    whose intersample minimum is certified negative, ``hi < 0``), ``uncertified``
+    (``lo < 0 <= hi``), ``hypothesis_states``, ``next_not_s2`` (hypothesis states whose
+    next sample is not in S2, decided exactly on the float next state) and
+    ``next_infeasible`` (fraction whose next sample's tightened
     problem is infeasible: the measured failure of recursive feasibility).
     """
 
@@ -769,11 +775,12 @@ class MarginComparison:
 
     def markdown(self) -> str:
         """The comparison as a Markdown table."""
-        head = ("| filter | margin nu: mean | max | S2 given up | mean intervention | extra over nu=0 "
-                "| certified violations | not certified | next sample infeasible |\n"
-                "|---|---:|---:|---:|---:|---:|---:|---:|---:|\n")
+        head = ("| filter | margin nu: mean | max | S2 given up | mean intervention | extra over none "
+                "| extra over none-rate | certified violations | not certified | next sample infeasible |\n"
+                "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n")
         lines = [f"| {r['method']} | {r['nu_mean']:.4g} | {r['nu_max']:.4g} | {r['given_up']:.3%} "
-                 f"| {r['intervention']:.4g} | {r['extra_intervention']:+.4g} | {r['violations']} "
+                 f"| {r['intervention']:.4g} | {r['extra_intervention']:+.4g} | {r['extra_over_rate0']:+.3g} "
+                 f"| {r['violations']} "
                  f"| {r['uncertified']} | {r['next_infeasible']:.3%} |" for r in self.rows]
         return head + "\n".join(lines) + "\n"
 
@@ -784,10 +791,11 @@ def compare_margins(
 ) -> MarginComparison:
     r"""Compare the paper's filter and every method on the same states (the fair table).
 
-    (H1) is decided exactly (:func:`in_second_order_set` with ``exact=True``). The mean
-    intervention is taken over the *common* states, where every filter's hypotheses
-    hold, so that every row averages over the same states; the margin statistics over
-    all S2 states. Certification uses :func:`cbfverify.intersample.enclose_min_h` on
+    (H1) is decided exactly (:func:`in_second_order_set` with ``exact=True``). Every
+    statistic but the certification is over the same states, all of S2: the mean
+    intervention includes the states a filter gives up (there it applies its best-effort
+    command, outside its guarantee; ``given_up`` says how often). ``common`` counts the
+    states where every filter's hypotheses hold. Certification uses :func:`cbfverify.intersample.enclose_min_h` on
     each filter's own hypothesis states.
     """
     from cbfverify.feasibility import is_feasible
@@ -798,8 +806,7 @@ def compare_margins(
     dt = _check_dt(dt)
     domain = domain or LipschitzDomain()
     methods = tuple(_method(m) for m in (methods or MARGINS))
-    if "none" not in methods:
-        methods = (*methods, "none")
+    methods = (*methods, *(m for m in UNSAFE if m not in methods))
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     s2 = in_second_order_set(pf, vf, params, exact=True)
     sat = saturate(uf, params.u_max)
@@ -829,9 +836,10 @@ def compare_margins(
             "nu_mean": float(np.mean(nuv)) if nuv.size else float("nan"),
             "nu_max": float(np.max(nuv)) if nuv.size else float("nan"),
             "given_up": float((s2 & ~feas[m]).sum() / max(int(s2.sum()), 1)),
-            "intervention": float(dist[m][common].mean()) if common.any() else float("nan"),
-            "extra_intervention": (float((dist[m][common] - dist["none"][common]).mean()) if common.any()
-                                   else float("nan")),
+            "intervention": float(dist[m][s2].mean()) if s2.any() else float("nan"),
+            "extra_intervention": float((dist[m][s2] - dist["none"][s2]).mean()) if s2.any() else float("nan"),
+            "extra_over_rate0": (float((dist[m][s2] - dist["none-rate"][s2]).mean()) if s2.any()
+                                 else float("nan")),
             "violations": int((hi < 0).sum()),
             "uncertified": int(((lo < 0) & (hi >= 0)).sum()),
             "hypothesis_states": nk,

@@ -27,6 +27,7 @@ from cbfverify.sampled_data import (
     CERTIFIED,
     MARGINS,
     PUBLISHED,
+    UNSAFE,
     LipschitzDomain,
     compare_margins,
     in_second_order_set,
@@ -138,7 +139,7 @@ def test_checker_refutes_the_filter_without_margin() -> None:
     # certified intersample violations among the hypothesis states.
     none = FilterUnderTest("none", functools.partial(sampled_data_filter, dt=DT, method="none"),
                            functools.partial(sampled_data_feasible, dt=DT, method="none"))
-    assert "none" not in CERTIFIED and set(PUBLISHED) < set(CERTIFIED)
+    assert not set(UNSAFE) & set(CERTIFIED) and set(PUBLISHED) < set(CERTIFIED)
     paper = FilterUnderTest("paper", safety_filter,
                             lambda p, v, prm: np.ones(np.asarray(p).shape[0], dtype=bool))
     claims = sd_filter_claims(CheckContext(quick=True, seed=5), [none, paper], n=20000)
@@ -177,7 +178,12 @@ def test_conservatism_table_is_computed() -> None:
     for m in CERTIFIED:
         assert rows[m]["violations"] == 0 and rows[m]["loop_collisions"] == 0
     assert rows["exact"]["nu_mean"] <= rows["bgp-thm2"]["nu_mean"] <= rows["bgp-cor1"]["nu_mean"]
-    assert rows["none"]["extra_intervention"] == 0.0
+    assert rows["none"]["extra_intervention"] == 0.0 and rows["none-rate"]["extra_over_rate0"] == 0.0
+    # Over the unsafe rate-1/T condition no certified rate-1/T filter intervenes less (state by state
+    # its constraint is the unsafe one tightened, and the projection is onto a subset).
+    assert min(rows[m]["extra_over_rate0"] for m in ("z-margin", "bgp-thm3", "bgp-cor3")) >= 0.0
+    goal = c.details["goal"]["0.05"]["extra_over_rate0"]
+    assert goal["ours"] == "one-step" and goal["published"] == "bgp-thm3"
     assert "| one-step |" in c.details["markdown"] and set(c.details["goal"]) == {"0.01", "0.05"}
 
 

@@ -416,26 +416,36 @@ def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequenc
         markdown.append(f"dt = {dt:g} ({cmp.states:,} states, {cmp.in_s2:,} in S2, {cmp.common:,} common; "
                         f"closed loop: {keep.size} S2 starts of the Table II protocol, exact hold)\n\n"
                         + _table_md(rows))
-        ours = min((r for r in rows if r["method"] in ("exact", "z-margin", "one-step")),
-                   key=lambda r: r["extra_intervention"])
-        pub = min((r for r in rows if r["method"] in PUBLISHED), key=lambda r: r["extra_intervention"])
-        goal[f"{dt:g}"] = {"ours": ours["method"], "ours_extra": ours["extra_intervention"],
-                           "published": pub["method"], "published_extra": pub["extra_intervention"],
-                           "met": bool(ours["extra_intervention"] <= pub["extra_intervention"] / 3.0
-                                       if pub["extra_intervention"] > 0
-                                       else ours["extra_intervention"] <= pub["extra_intervention"])}
-    ev = "; ".join(f"dt={k}: ours {g['ours']} {g['ours_extra']:+.3g} vs {g['published']} {g['published_extra']:+.3g}"
+        ours_rows = [r for r in rows if r["method"] in ("exact", "z-margin", "one-step")]
+        pub_rows = [r for r in rows if r["method"] in PUBLISHED]
+        g: dict[str, Any] = {}
+        for ref in ("extra_intervention", "extra_over_rate0"):
+            key = functools.partial(_get, ref)
+            o = min(ours_rows, key=key)
+            b = min(pub_rows, key=key)
+            # "at most one third of the best published" is meaningful for a positive excess; where the
+            # published excess is <= 0 (below the unsafe reference), ours must simply be no larger.
+            met = o[ref] <= b[ref] / 3.0 if b[ref] > 0 else o[ref] <= b[ref]
+            g[ref] = {"ours": o["method"], "ours_extra": o[ref], "published": b["method"], "published_extra": b[ref],
+                      "ratio": o[ref] / b[ref] if b[ref] != 0 else float("nan"), "met": bool(met)}
+        goal[f"{dt:g}"] = g
+    ev = "; ".join(f"dt={k}: over none-rate {g['extra_over_rate0']['ours']} {g['extra_over_rate0']['ours_extra']:+.3g}"
+                   f" vs {g['extra_over_rate0']['published']} {g['extra_over_rate0']['published_extra']:+.3g}"
                    for k, g in goal.items())
     return [Claim(
         id="sd-conservatism", subject="toolkit",
         statement="the fair table: every certified filter has zero certified intersample violations and zero "
-                  "closed-loop collisions on the same states; extra intervention over the unsafe nu = 0 filter "
-                  "of our best filter against the best published one in the details",
+                  "closed-loop collisions on the same states; the extra intervention of our best filter over the "
+                  "unsafe references (none, none-rate) against the best published one is in the details",
         verdict="confirmed" if viol == 0 else "refuted",
         method=f"{m:,} states (grazing + annulus), dt in {list(dts)}, Table I parameters; {nt} closed-loop trials",
         states_checked=m * len(dts), evidence=ev,
         details={"tables": tables, "markdown": "\n".join(markdown), "goal": goal},
     )]
+
+
+def _get(key: str, row: dict[str, Any]) -> float:
+    return float(row[key])
 
 
 def _loop_fn(method: str, dt: float) -> Callable[..., FloatArray]:
@@ -447,12 +457,13 @@ def _loop_fn(method: str, dt: float) -> Callable[..., FloatArray]:
 
 
 def _table_md(rows: Sequence[dict[str, Any]]) -> str:
-    head = ("| filter | nu mean | nu max | S2 given up | mean intervention | extra over nu=0 | certified violations "
-            "| not certified | next infeasible | goal reach | loop collisions |\n"
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n")
+    head = ("| filter | nu mean | nu max | S2 given up | mean intervention | extra over none | extra over none-rate "
+            "| certified violations | not certified | next infeasible | goal reach | loop collisions |\n"
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n")
     return head + "\n".join(
         f"| {r['method']} | {r['nu_mean']:.4g} | {r['nu_max']:.4g} | {r['given_up']:.3%} | {r['intervention']:.4g} "
-        f"| {r['extra_intervention']:+.4g} | {r['violations']} | {r['uncertified']} | {r['next_infeasible']:.3%} "
+        f"| {r['extra_intervention']:+.3g} | {r['extra_over_rate0']:+.3g} | {r['violations']} | {r['uncertified']} "
+        f"| {r['next_infeasible']:.3%} "
         f"| {r['goal_reach']:.1%} | {r['loop_collisions']} |" for r in rows) + "\n"
 
 
