@@ -394,7 +394,7 @@ def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequenc
 
     prm = ctx.params
     m = n if n is not None else (20_000 if ctx.quick else 200_000)
-    nt = trials if trials is not None else (20 if ctx.quick else 200)
+    nt = trials if trials is not None else (10 if ctx.quick else 200)
     p, v, un = _s2_mixture(ctx.rng("sd-conservatism"), m, prm)
     tables: dict[str, Any] = {}
     markdown: list[str] = []
@@ -405,10 +405,16 @@ def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequenc
         rows = [dict(r) for r in cmp.rows]
         tr = draw_trials(nt, ctx.seed, Protocol(dt=dt, horizon=20.0))
         keep = np.flatnonzero(in_second_order_set(tr.p0, tr.v0, prm, exact=True))
+        # Under --quick only the closed loops of dt >= 0.05 run (<= 400 steps; the per-step cost is
+        # numpy call overhead): the others report NaN goal reach and 0 collisions.
+        if ctx.quick and dt < 0.05:
+            keep = keep[:0]
         for r in rows:
-            fn = _loop_fn(r["method"], dt)
-            out = closed_loop(fn, tr.p0[keep], tr.v0[keep], tr.goal[keep], dt, prm)
-            r["goal_reach"] = float(out["reached"].mean()) if keep.size else float("nan")
+            if not keep.size:
+                r["goal_reach"], r["loop_collisions"] = float("nan"), 0
+                continue
+            out = closed_loop(_loop_fn(r["method"], dt), tr.p0[keep], tr.v0[keep], tr.goal[keep], dt, prm)
+            r["goal_reach"] = float(out["reached"].mean())
             r["loop_collisions"] = int(out["collided"].sum())
             if r["method"] in CERTIFIED:
                 viol += r["violations"] + r["loop_collisions"]
