@@ -226,3 +226,28 @@ def test_compare_margins_counts_paper_violations(rng: np.random.Generator) -> No
     assert cmp.row("exact")["violations"] == 0
     with pytest.raises(InvalidArgument):
         cmp.row("bogus")
+
+
+def test_constraint_rows_have_the_documented_shapes() -> None:
+    from cbfverify.sampled_data import ONE_STEP_PIECES, sampled_data_constraints
+
+    p = np.random.default_rng(0).uniform(-3, 3, (4, 5, 2))
+    a, b = sampled_data_constraints(p, [0.5, 0.0], PRM, dt=DT, method="one-step")
+    assert a.shape == (4, 5, 3 * ONE_STEP_PIECES, 2) and b.shape == (4, 5, 3 * ONE_STEP_PIECES)
+    a1, b1 = sampled_data_constraints(p, [0.5, 0.0], PRM, dt=DT, method="bgp-thm3")
+    assert a1.shape == (4, 5, 1, 2) and b1.shape == (4, 5, 1)
+    with pytest.raises(InvalidArgument, match="method"):
+        sampled_data_constraints(p, [0.5, 0.0], PRM, dt=DT, method=3)  # type: ignore[arg-type]
+
+
+def test_theorem_1_needs_a_period_below_one() -> None:
+    # (l_f + l_g U) T = T >= 1: Theorem 1's reach bound does not exist (the authors' "Invalid Approximation").
+    nu = sampled_data_margin([2.0, 0.0], [0.0, 1.0], PRM, dt=1.0, method="bgp-thm1")
+    assert np.isinf(nu) and not sampled_data_feasible([2.0, 0.0], [0.0, 1.0], PRM, dt=1.0, method="bgp-thm1")
+
+
+@pytest.mark.slow
+def test_every_filter_on_a_million_hypothesis_states() -> None:
+    # The verify row's full size: >= 10^6 hypothesis states per filter.
+    claims = sd_filter_claims(CheckContext(quick=False, seed=0))
+    assert all(c.verdict == "confirmed" and c.states_checked >= 1_000_000 for c in claims), [c.evidence for c in claims]
