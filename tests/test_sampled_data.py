@@ -251,3 +251,60 @@ def test_every_filter_on_a_million_hypothesis_states() -> None:
     # The verify row's full size: >= 10^6 hypothesis states per filter.
     claims = sd_filter_claims(CheckContext(quick=False, seed=0))
     assert all(c.verdict == "confirmed" and c.states_checked >= 1_000_000 for c in claims), [c.evidence for c in claims]
+
+
+def test_the_expansions_the_theorems_use_are_exact() -> None:
+    # The identities of the module docstring, in sympy: z(tau) and psi(tau) along a held u, Theorem 2's
+    # expansion over the reachable set, zddot, and the Bernstein form of a cubic.
+    import sympy as sp
+
+    t, lam, r, s = sp.symbols("t lam r s", real=True)
+    d = sp.Matrix(sp.symbols("dx dy", real=True))
+    v = sp.Matrix(sp.symbols("vx vy", real=True))
+    u = sp.Matrix(sp.symbols("ux uy", real=True))
+    a = sp.Matrix(sp.symbols("ax ay", real=True))
+    q, w = d + v * t + u * t**2 / 2, v + u * t
+
+    def psi(q: sp.Matrix, w: sp.Matrix) -> sp.Expr:
+        return 2 * w.dot(w) + 2 * q.dot(u) + 4 * lam * q.dot(w) + lam**2 * (q.dot(q) - r**2)
+
+    z = 2 * q.dot(w) + lam * (q.dot(q) - r**2)
+    c1, A, B = 2 * v.dot(v) + 2 * lam * d.dot(v), 2 * d, 3 * v + lam * d
+    z_doc = (z.subs(t, 0) + t * (c1 + A.dot(u)) + t**2 * (lam * v.dot(v) + B.dot(u)) + t**3 * lam * v.dot(u)
+             + (t**3 + lam * t**4 / 4) * u.dot(u))
+    assert sp.expand(z - z_doc) == 0
+    psi_doc = (u.dot(t * (6 * v + 4 * lam * d) + t**2 * (6 * lam * v + lam**2 * d) + t**3 * lam**2 * v)
+               + u.dot(u) * (3 * t**2 + 2 * lam * t**3 + lam**2 * t**4 / 4) + v.dot(v) * (4 * lam * t + lam**2 * t**2)
+               + 2 * lam**2 * d.dot(v) * t)
+    assert sp.expand(psi(q, w) - psi(d, v) - psi_doc) == 0
+    qa, wa = d + v * t + a * t**2 / 2, v + a * t
+    c = t * (4 * v + 4 * lam * d) + t**2 * (6 * lam * v + lam**2 * d) + t**3 * lam**2 * v
+    thm2 = (-2 * (v * t + a * t**2 / 2).dot(u) - c.dot(a) - (2 * t**2 + 2 * lam * t**3 + lam**2 * t**4 / 4) * a.dot(a)
+            - (4 * lam * t * v.dot(v) + 2 * lam**2 * t * d.dot(v) + lam**2 * t**2 * v.dot(v)))
+    assert sp.expand(psi(d, v) - psi(qa, wa) - thm2) == 0
+    assert sp.expand(sp.diff(z, t, 2) - (6 * w.dot(u) + 2 * lam * w.dot(w) + 2 * lam * q.dot(u))) == 0
+    g = sp.symbols("g0:4")
+    beta = [g[0], g[0] + g[1] / 3, g[0] + 2 * g[1] / 3 + g[2] / 3, sum(g)]
+    assert sp.expand(sum(g[k] * s**k for k in range(4))
+                     - sum(beta[i] * sp.binomial(3, i) * s**i * (1 - s) ** (3 - i) for i in range(4))) == 0
+
+
+def test_one_step_rows_are_the_bernstein_coefficients_of_the_exact_expansion() -> None:
+    # Numerically: for a held u, each row's residual a_k u - b_k equals the Bernstein coefficient of
+    # z(tau; u) minus its |u|^2 terms on [0, T] (up to the 2**-36 slack and rounding).
+    from cbfverify.sampled_data import sampled_data_constraints
+
+    rng = np.random.default_rng(4)
+    p, v, u = rng.uniform(-3, 3, (50, 2)), rng.uniform(-2, 2, (50, 2)), rng.uniform(-2, 2, (50, 2))
+    a, b = sampled_data_constraints(p, v, PRM, dt=0.1, method="one-step")
+    T, lam = 0.1, PRM.lam
+    d = p - np.asarray(PRM.obstacle_center)
+    dot = functools.partial(np.einsum, "ij,ij->i")
+    z0 = 2 * dot(d, v) + lam * (dot(d, d) - PRM.obstacle_radius**2)
+    g = [z0, 2 * dot(v, v) + 2 * lam * dot(d, v) + 2 * dot(d, u), lam * dot(v, v) + dot(3 * v + lam * d, u),
+         lam * dot(v, u)]
+    dl = [g[k] * T**k for k in range(4)]
+    beta = [dl[0] + dl[1] / 3, dl[0] + 2 * dl[1] / 3 + dl[2] / 3, dl[0] + dl[1] + dl[2] + dl[3]]
+    res = np.einsum("nkx,nx->nk", a, u) - b
+    scale = np.abs(np.stack(beta, 1)) + 100.0
+    assert np.all(np.abs(res - np.stack(beta, 1)) <= TOL["sd_rows_vs_expansion_rel"] * scale)

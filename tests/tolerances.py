@@ -41,6 +41,10 @@ TOL: dict[str, float] = {
     # same rows, by the closed-form half-plane/chord formula or by the active-set candidates; each
     # has <= ~10 roundings on O(1..10) values (outputs |u| <= 2): a few 1e-15; 1e-12 bounds it.
     "sd_multi_vs_single_abs": 1e-12,
+    # One-step rows (which carry a slack of 2**-36 ~ 1.5e-11 of their magnitudes, <= ~100 on these
+    # states) vs the Bernstein coefficients recomputed in another order: slack plus ~10 roundings;
+    # 2**-34 of (|beta| + 100) covers the slack with a factor 4.
+    "sd_rows_vs_expansion_rel": 2.0**-34,
     # Euler-minus-exact position of one step, computed by subtracting two O(1) positions:
     # absolute error ~4u * |p + v dt| ~ 1e-15 against |u| dt^2/2 ~ 1e-4: 1e-11 relative; 1e-9 bounds it.
     "euler_dp_rel": 1e-9,
