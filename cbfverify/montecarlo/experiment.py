@@ -1,0 +1,160 @@
+"""One experiment (every row over one trial set, with attribution) and the readings of the protocol."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from cbfverify.errors import InvalidArgument
+from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute
+from cbfverify.montecarlo.protocol import COLLISIONS, GOAL_READINGS, INTEGRATORS, Protocol, TrialSet
+from cbfverify.montecarlo.rows import _MODES, Row, default_rows
+from cbfverify.montecarlo.simulate import RowResult, run_rows
+from cbfverify.montecarlo.statistics import INTERVENTION_READINGS, MeanSummary, RateSummary, mean_intervention, rate
+from cbfverify.progress import Progress
+
+__all__ = ["Experiment", "PAPER", "ReadingResult", "protocol_variants", "run_experiment", "run_readings"]
+
+
+#: The figures the paper reports (Table II, Section V-C), as what we compare against.
+#: ``decimals`` is the precision of the printed number: a value printed as 1.21 stands
+#: for [1.205, 1.215], so it is *compatible* with an interval that meets that range.
+PAPER: dict[str, dict[str, Any]] = {
+    "nominal_rate": {"value": 0.6944, "collisions": 6944, "trials": 10_000, "decimals": 4},
+    "filter_rate": {"value": 0.0039, "collisions": 39, "trials": 10_000, "decimals": 4},
+    "mean_intervention": {"value": 1.21, "decimals": 2},
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Experiment:
+    """One protocol reading run over one trial set with every row, plus the filter's attribution."""
+
+    protocol: Protocol
+    trials: TrialSet
+    results: dict[str, RowResult]
+    attributions: tuple[Attribution, ...]
+    seconds: float
+
+    def rate(self, row: str) -> RateSummary:
+        """:func:`rate` of row ``row``."""
+        return rate(self.results[row])
+
+    def intervention(self, reference: str = "nominal", steps: str = "all", row: str = "filter") -> MeanSummary:
+        """:func:`mean_intervention` of row ``row``."""
+        return mean_intervention(self.results[row], reference, steps, self.protocol.n_steps)
+
+    def attribution_counts(self) -> dict[str, int]:
+        """Primary-cause counts over every cause id (zeros included)."""
+        counts = {c: 0 for c in CAUSES}
+        for a in self.attributions:
+            counts[a.primary] += 1
+        return counts
+
+    def applicable_counts(self) -> dict[str, int]:
+        """How many collisions each cause applies to (a collision counts under each of its causes)."""
+        counts = {c: 0 for c in CAUSES}
+        for a in self.attributions:
+            for c in a.causes:
+                counts[c] += 1
+        return counts
+
+
+def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Sequence[Row] | None = None, *,
+                   attribution: bool = True, progress: Progress | None = None) -> Experiment:
+    """Run every row on ``trials`` and attribute the collisions of the rows marked ``attribute``."""
+    protocol = Protocol() if protocol is None else protocol
+    t0 = time.perf_counter()
+    rows = default_rows() if rows is None else tuple(rows)
+    results = run_rows(trials, protocol, rows, progress=progress)
+    atts: list[Attribution] = []
+    if attribution:
+        for row in rows:
+            if row.attribute and _MODES.get(row.fn) == 1:
+                atts += attribute(trials, protocol, np.flatnonzero(results[row.name].collided), progress=progress)
+    return Experiment(protocol, trials, results, tuple(atts), time.perf_counter() - t0)
+
+
+def protocol_variants(base: Protocol | None = None, *, full: bool = False,
+                      intersample: bool = True) -> list[Protocol]:
+    """The readings to compare: ``base`` first, then each open choice changed one at a time.
+
+    ``full=True``: every combination (goal x integrator x collision x clip: 36 readings).
+    ``intersample=False`` leaves out the readings that need ``cbfverify.intersample``.
+    """
+    base = Protocol() if base is None else base
+    collisions = COLLISIONS if intersample else ("sample",)
+    if full:
+        out = [base.replace(goal=g, integrator=i, collision=c, clip=k)
+               for g in GOAL_READINGS for i in INTEGRATORS for c in collisions for k in (False, True)]
+        out.sort(key=lambda p: p != base)
+        return out
+    out = [base]
+    out += [base.replace(goal=g) for g in GOAL_READINGS if g != base.goal]
+    out += [base.replace(integrator=i) for i in INTEGRATORS if i != base.integrator]
+    out += [base.replace(collision=c) for c in collisions if c != base.collision]
+    out += [base.replace(clip=not base.clip)]
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class ReadingResult:
+    """Table II and the mean intervention under one reading, compared with the paper."""
+
+    protocol: Protocol
+    rates: dict[str, RateSummary]
+    interventions: tuple[MeanSummary, ...]
+
+    def verdicts(self) -> dict[str, Any]:
+        """Whether each paper figure is compatible with our 95% interval under this reading."""
+        nom, fil = self.rates["nominal"], self.rates["filter"]
+        pn, pf, pi = PAPER["nominal_rate"], PAPER["filter_rate"], PAPER["mean_intervention"]
+        out: dict[str, Any] = {
+            "nominal_rate_inside": nom.contains(pn["value"], pn["decimals"]),
+            "filter_rate_inside": fil.contains(pf["value"], pf["decimals"]),
+            "intervention_inside": {m.reading: m.contains(pi["value"], pi["decimals"]) for m in self.interventions},
+        }
+        out["table_II_inside"] = out["nominal_rate_inside"] and out["filter_rate_inside"]
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary (an element of the JSON ``"readings"`` list)."""
+        p = self.protocol
+        return {
+            "label": p.label(), "goal": p.goal, "goal_box": [list(x) for x in p.goal_box],
+            "integrator": p.integrator, "collision": p.collision, "clip": p.clip,
+            "rates": {k: v.to_dict() for k, v in self.rates.items()},
+            "interventions": [m.to_dict() for m in self.interventions],
+            **self.verdicts(),
+        }
+
+
+def _reading(exp: Experiment) -> ReadingResult:
+    return ReadingResult(exp.protocol, {k: rate(v) for k, v in exp.results.items()},
+                         tuple(exp.intervention(r, s) for r, s in INTERVENTION_READINGS))
+
+
+def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Sequence[Protocol], *,
+                 rows: Sequence[Row] | None = None, progress: Progress | None = None,
+                 attribution_for_base: bool = True) -> tuple[Experiment, list[ReadingResult]]:
+    """Run every reading of ``variants``; the first is the base, whose experiment is returned in full.
+
+    ``trials_by_goal(protocol)`` supplies the trials of a reading (readings with the same goal
+    box share them; see :func:`draw_trials`).
+    """
+    if not variants:
+        raise InvalidArgument("variants must name at least one protocol")
+    base_exp: Experiment | None = None
+    readings: list[ReadingResult] = []
+    for j, prot in enumerate(variants):
+        exp = run_experiment(trials_by_goal(prot), prot, rows if j == 0 else default_rows(),
+                             attribution=attribution_for_base and j == 0, progress=progress)
+        if j == 0:
+            base_exp = exp
+        readings.append(_reading(exp))
+    assert base_exp is not None
+    return base_exp, readings

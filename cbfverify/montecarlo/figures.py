@@ -1,0 +1,131 @@
+"""The showcase trajectory of Section V-A/B and Figures 1-3."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cbfverify.errors import InvalidArgument
+from cbfverify.filters import safety_filter
+from cbfverify.montecarlo.protocol import Protocol
+from cbfverify.montecarlo.rows import saturated_pd
+from cbfverify.montecarlo.simulate import Trajectory, _min_h, _norm, trajectory
+
+__all__ = ["SHOWCASE", "Showcase", "plot_figures", "showcase"]
+
+
+#: The showcase trajectory of Section V-A/B (Table I): start, goal, zero initial velocity.
+SHOWCASE: dict[str, tuple[float, float]] = {"start": (-4.0, 0.5), "goal": (5.0, 0.0), "velocity": (0.0, 0.0)}
+
+
+@dataclass(frozen=True, slots=True)
+class Showcase:
+    """The showcase trajectory of Section V-B under both rows, with the between-sample minimum if available."""
+
+    protocol: Protocol
+    nominal: Trajectory
+    filtered: Trajectory
+    filtered_between_min_h: float | None
+    nominal_between_min_h: float | None
+
+
+def showcase(protocol: Protocol | None = None) -> Showcase:
+    """Simulate the showcase trajectory (start [-4, 0.5], goal [5, 0], zero velocity) with both rows."""
+    protocol = Protocol() if protocol is None else protocol
+    s = SHOWCASE
+    nom = trajectory(s["start"], s["velocity"], s["goal"], protocol, saturated_pd)
+    fil = trajectory(s["start"], s["velocity"], s["goal"], protocol, safety_filter)
+    between: list[float | None] = []
+    for tr in (fil, nom):
+        try:
+            mh = _min_h()
+        except InvalidArgument:
+            between.append(None)
+            continue
+        hm, _ = mh(tr.p[:-1], tr.v[:-1], tr.u, protocol.dt, protocol.params)
+        between.append(float(min(np.min(hm), tr.h.min())))
+    return Showcase(protocol, nom, fil, between[0], between[1])
+
+
+def plot_figures(sc: Showcase, outdir: str | Path) -> list[Path]:
+    """Figures 1-3 of the paper for the showcase, as PNG and SVG (matplotlib Agg), plus the raw arrays (.npz).
+
+    Fig. 1: trajectories with the obstacle; Fig. 2: control norms with U_max; Fig. 3: h(t).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    prot, prm = sc.protocol, sc.protocol.params
+    par = (f"$k_p$={prot.kp:g}, $k_d$={prot.kd:g}, $\\lambda$={prm.lam:g}, $U_{{max}}$={prm.u_max:g}, "
+           f"dt={prot.dt:g} s, {prot.integrator}")
+    files: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        for ext in ("png", "svg"):
+            path = out / f"{name}.{ext}"
+            fig.savefig(path, dpi=150, bbox_inches="tight", metadata={"Date": None} if ext == "svg" else None)
+            files.append(path)
+        plt.close(fig)
+
+    nom, fil = sc.nominal, sc.filtered
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.add_patch(plt.Circle(prm.obstacle_center, prm.obstacle_radius, color="0.6", alpha=0.6, label="obstacle"))
+    ax.plot(nom.p[:, 0], nom.p[:, 1], "r--", label="saturated PD (no CBF)")
+    ax.plot(fil.p[:, 0], fil.p[:, 1], "b-", label="saturate + CBF")
+    ax.plot(*SHOWCASE["start"], "ko", label="start")
+    ax.plot(*SHOWCASE["goal"], "k*", markersize=10, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("$p_x$ [m]")
+    ax.set_ylabel("$p_y$ [m]")
+    ax.set_title("Fig. 1: trajectories, start (-4, 0.5), goal (5, 0)\n" + par, fontsize=9)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.42), ncol=5)
+    ax.grid(alpha=0.3)
+    save(fig, "fig1_trajectories")
+
+    tu = fil.t[:-1]
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.plot(tu, _norm(fil.u_nom), "g--", label="nominal PD $\\|u_{nom}\\|$")
+    ax.plot(tu, _norm(fil.u_sat), "r:", label="saturated $\\|\\tilde u\\|$")
+    ax.plot(tu, _norm(fil.u), "b-", label="filtered $\\|u^*\\|$")
+    ax.axhline(prm.u_max, color="k", ls="--", lw=1, label="$U_{max}$")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("control norm [m/s$^2$]")
+    ax.set_title("Fig. 2: control input norm along the filtered trajectory\n" + par, fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save(fig, "fig2_control_norms")
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.plot(nom.t, nom.h, "r--", label="saturated PD (no CBF)")
+    ax.plot(fil.t, fil.h, "b-", label="saturate + CBF")
+    ax.axhline(0.0, color="k", lw=1)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("h(t) = $\\|p - p_o\\|^2 - r_o^2$ [m$^2$]")
+    ax.set_title("Fig. 3: barrier function h(t)\n" + par, fontsize=9)
+    ax.legend(fontsize=8)
+    # Inset: the dip through zero is small on the full scale (h ranges over ~90 m^2).
+    ins = ax.inset_axes((0.6, 0.47, 0.36, 0.32))
+    ins.plot(nom.t, nom.h, "r--")
+    ins.plot(fil.t, fil.h, "b-")
+    ins.axhline(0.0, color="k", lw=1)
+    ins.set_xlim(0.0, 6.0)
+    ins.set_ylim(-1.5, 6.0)
+    ins.set_xlabel("t [s]", fontsize=7)
+    ins.set_ylabel("h [m$^2$]", fontsize=7)
+    ins.tick_params(labelsize=7)
+    ins.grid(alpha=0.3)
+    ax.grid(alpha=0.3)
+    save(fig, "fig3_barrier")
+
+    raw = out / "fig1_3_showcase.npz"
+    np.savez(raw, t=fil.t, p_nominal=nom.p, p_filter=fil.p, h_nominal=nom.h, h_filter=fil.h,
+             u_nom=fil.u_nom, u_sat=fil.u_sat, u_filter=fil.u)
+    files.append(raw)
+    return files

@@ -1,0 +1,103 @@
+"""The outputs of ``cbfverify montecarlo``: the JSON document, the per-trial CSV and the text summary."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from cbfverify.claims import jsonable
+from cbfverify.montecarlo.attribution import CAUSES
+from cbfverify.montecarlo.experiment import PAPER, Experiment, ReadingResult
+from cbfverify.montecarlo.statistics import INTERVENTION_READINGS, rate
+
+__all__ = ["experiment_json", "summary_text", "write_csv"]
+
+
+def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, examples: int = 5) -> dict[str, Any]:
+    """The JSON document of ``cbfverify montecarlo --json``.
+
+    ``{"protocol", "rates": {row: {"collisions", "rate", "ci95"}}, "attribution": {cause: count},
+    "mean_intervention", "readings": [...]}`` plus ``trials``, ``seed``, ``causes`` (the cause
+    list with descriptions, in precedence order), ``attribution_all`` (counts of every
+    applicable cause), ``attribution_examples`` and ``interventions`` (every reading).
+    """
+    mi = exp.intervention("nominal", "all")
+    by_cause: dict[str, list[dict[str, Any]]] = {}
+    for a in exp.attributions:
+        lst = by_cause.setdefault(a.primary, [])
+        if len(lst) < examples:
+            lst.append({"trial": a.trial, "causes": list(a.causes), **a.facts})
+    return jsonable({
+        "protocol": exp.protocol.to_dict(),
+        "trials": len(exp.trials),
+        "seed": exp.trials.seed,
+        "rates": {k: rate(v).to_dict() for k, v in exp.results.items()},
+        "attribution": exp.attribution_counts(),
+        "attribution_all": exp.applicable_counts(),
+        "causes": [{"id": c, "description": d} for c, d in CAUSES.items()],
+        "attribution_examples": by_cause,
+        "mean_intervention": mi.mean,
+        "mean_intervention_ci95": list(mi.ci95),
+        "mean_intervention_reading": "||u - u_nom|| over every step of every successful filter trial",
+        "interventions": [exp.intervention(r, s).to_dict() for r, s in INTERVENTION_READINGS],
+        "paper": PAPER,
+        "readings": [r.to_dict() for r in readings],
+        "seconds": exp.seconds,
+    })
+
+
+def write_csv(exp: Experiment, path: str | Path) -> None:
+    """One row per trial: initial condition, goal, collisions and min h of every row, the filter's cause."""
+    causes = {a.trial: a for a in exp.attributions}
+    names = list(exp.results)
+    t = exp.trials
+    head = ["trial", "px0", "py0", "vx0", "vy0", "gx", "gy", "collided_nominal", "collided_filter",
+            "min_h_filter", "cause", "causes"]
+    extra = [n for n in names if n not in ("nominal", "filter")]
+    head += ["min_h_nominal"] + [f"collided_{n}" for n in extra] + [f"min_h_{n}" for n in extra]
+    with Path(path).open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(head)
+        for i in range(len(t)):
+            a = causes.get(i)
+            fil = exp.results.get("filter")
+            nom = exp.results.get("nominal")
+            row = [i, *(repr(float(x)) for x in (*t.p0[i], *t.v0[i], *t.goal[i])),
+                   int(nom.collided[i]) if nom else "", int(fil.collided[i]) if fil else "",
+                   repr(float(fil.min_h[i])) if fil else "", a.primary if a else "", ";".join(a.causes) if a else "",
+                   repr(float(nom.min_h[i])) if nom else ""]
+            row += [int(exp.results[n].collided[i]) for n in extra]
+            row += [repr(float(exp.results[n].min_h[i])) for n in extra]
+            w.writerow(row)
+
+
+def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str:
+    """A plain-text summary: Table II with intervals, the mean intervention, causes, and every reading."""
+    lines = [f"Monte Carlo, {len(exp.trials):,} trials, seed {exp.trials.seed}, reading {exp.protocol.label()}",
+             f"{'row':16s} {'collisions':>10s} {'rate':>8s}  95% Wilson interval"]
+    for name, res in exp.results.items():
+        r = rate(res)
+        lines.append(f"{name:16s} {r.collisions:10d} {100 * r.rate:7.2f}%  [{100 * r.ci95[0]:.2f}%, "
+                     f"{100 * r.ci95[1]:.2f}%]")
+    lines.append("paper (Table II): nominal 69.44%, filter 0.39%")
+    for ref, steps in INTERVENTION_READINGS:
+        m = exp.intervention(ref, steps)
+        lines.append(f"mean intervention {m.reading:18s} {m.mean:.4f} [{m.ci95[0]:.4f}, {m.ci95[1]:.4f}]"
+                     + ("   <- paper's definition (1.21)" if (ref, steps) == ("nominal", "all") else ""))
+    if exp.attributions:
+        counts = {k: v for k, v in exp.attribution_counts().items() if v}
+        lines.append("primary causes of the filter's collisions: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+        allc = {k: v for k, v in exp.applicable_counts().items() if v}
+        lines.append("causes that apply (a collision may have several): "
+                     + ", ".join(f"{k} {v}" for k, v in allc.items()))
+    if readings:
+        lines.append("readings (Table II inside / 1.21 inside for nominal/all):")
+        for rd in readings:
+            v = rd.verdicts()
+            nom, fil = rd.rates["nominal"], rd.rates["filter"]
+            lines.append(f"  {rd.protocol.label():42s} nominal {100 * nom.rate:6.2f}% filter {100 * fil.rate:5.2f}% "
+                         f"table-II {'yes' if v['table_II_inside'] else 'no ':3s} "
+                         f"1.21 {'yes' if v['intervention_inside']['nominal/all'] else 'no'}")
+    return "\n".join(lines)

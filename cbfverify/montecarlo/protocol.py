@@ -1,0 +1,206 @@
+"""The protocol of Section V-C: its readings (:class:`Protocol`) and the trials drawn from it (:func:`draw_trials`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbfverify.errors import InvalidArgument, InvalidParameter
+from cbfverify.params import FilterParams
+
+__all__ = [
+    "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "Protocol", "QUICK_TRIALS", "TrialSet",
+    "draw_trials",
+]
+
+
+#: Trials of Section V-C.
+DEFAULT_TRIALS = 10_000
+#: Trials under ``--quick`` (CI): Wilson half-width about 2 points on the 69% rate.
+QUICK_TRIALS = 2_000
+
+#: Readings of "goals from p_g in [3, 7]" (Section V-C): name -> (gx interval, gy interval).
+#: ``gx-box-gy-box`` takes gy from the start box's py interval [-2, 2]: the goal region then
+#: mirrors the start region across the obstacle, the reading closest to Table II.
+GOAL_READINGS: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
+    "gx-box-gy-box": ((3.0, 7.0), (-2.0, 2.0)),
+    "gx-box-gy-zero": ((3.0, 7.0), (0.0, 0.0)),
+    "both-box": ((3.0, 7.0), (3.0, 7.0)),
+}
+#: One step of the double integrator (1) under a command held over ``[t_k, t_k + dt]``:
+#: ``euler`` p += v dt, v += u dt (old v); ``semi-implicit`` v += u dt, then p += v dt
+#: (new v); ``zoh`` the exact flow p += v dt + u dt^2/2, v += u dt (Remark IV.2).
+INTEGRATORS: tuple[str, ...] = ("euler", "semi-implicit", "zoh")
+#: ``sample``: a trial collides if h < 0 at a sample time; ``intersample``: if h < 0 anywhere
+#: on the zero-order-hold arcs from the samples (exact minimum by ``cbfverify.intersample.min_h``).
+COLLISIONS: tuple[str, ...] = ("sample", "intersample")
+
+
+def _interval(name: str, value: Any) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in value)
+    except (TypeError, ValueError):
+        raise InvalidParameter(f"{name}={value!r} must be a pair (lo, hi) of finite numbers") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+        raise InvalidParameter(f"{name}={value!r} must be a pair (lo, hi) of finite numbers with lo <= hi")
+    return (lo, hi)
+
+
+def _box(name: str, value: Any) -> tuple[tuple[float, float], tuple[float, float]]:
+    try:
+        a, b = value
+    except (TypeError, ValueError):
+        raise InvalidParameter(f"{name}={value!r} must be two intervals ((xlo, xhi), (ylo, yhi))") from None
+    return (_interval(name, a), _interval(name, b))
+
+
+def _positive(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise InvalidParameter(f"{name}={value!r} must be a positive finite number")
+    return float(value)
+
+
+@dataclass(frozen=True, slots=True)
+class Protocol:
+    r"""One reading of the Monte Carlo protocol of Section V (Table I defaults).
+
+    Parameters
+    ----------
+    params
+        Filter parameters (Table I).
+    kp, kd
+        PD gains of (6).
+    dt, horizon
+        Step and horizon (Table I: 0.01 s, 20 s); ``horizon / dt`` must be a whole number.
+    start_box, velocity_box
+        Uniform boxes of the initial position and velocity, ``((xlo, xhi), (ylo, yhi))``.
+    goal
+        A key of :data:`GOAL_READINGS`.
+    integrator
+        A member of :data:`INTEGRATORS`.
+    collision
+        A member of :data:`COLLISIONS`.
+    clip
+        Apply :math:`\operatorname{sat}_{U_{\max}}(u^*)` instead of :math:`u^*`.
+    """
+
+    params: FilterParams = field(default_factory=FilterParams)
+    kp: float = 1.0
+    kd: float = 0.5
+    dt: float = 0.01
+    horizon: float = 20.0
+    start_box: tuple[tuple[float, float], tuple[float, float]] = ((-6.0, -1.0), (-2.0, 2.0))
+    velocity_box: tuple[tuple[float, float], tuple[float, float]] = ((-0.5, 0.5), (-0.5, 0.5))
+    goal: str = "gx-box-gy-box"
+    integrator: str = "euler"
+    collision: str = "sample"
+    clip: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.params, FilterParams):
+            raise InvalidParameter(f"params={self.params!r} must be a FilterParams")
+        for name in ("kp", "kd", "dt", "horizon"):
+            object.__setattr__(self, name, _positive(name, getattr(self, name)))
+        object.__setattr__(self, "start_box", _box("start_box", self.start_box))
+        object.__setattr__(self, "velocity_box", _box("velocity_box", self.velocity_box))
+        if self.goal not in GOAL_READINGS:
+            raise InvalidParameter(f"goal={self.goal!r} must be one of {sorted(GOAL_READINGS)}")
+        if self.integrator not in INTEGRATORS:
+            raise InvalidParameter(f"integrator={self.integrator!r} must be one of {INTEGRATORS}")
+        if self.collision not in COLLISIONS:
+            raise InvalidParameter(f"collision={self.collision!r} must be one of {COLLISIONS}")
+        if not isinstance(self.clip, bool):
+            raise InvalidParameter(f"clip={self.clip!r} must be a bool")
+        steps = self.horizon / self.dt
+        # 1e-9 relative: horizon/dt is a ratio of two decimal literals (20 / 0.01 = 2000.0000000000002
+        # is not exact in binary), so "whole" means within a few ulps of an integer.
+        if abs(steps - round(steps)) > 1e-9 * steps or round(steps) < 1:
+            raise InvalidParameter(f"horizon/dt={steps!r} must be a whole number of steps >= 1")
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control steps, ``horizon / dt`` (Table I: 2000)."""
+        return int(round(self.horizon / self.dt))
+
+    @property
+    def goal_box(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """The goal box of the ``goal`` reading."""
+        return GOAL_READINGS[self.goal]
+
+    def replace(self, **changes: Any) -> Protocol:
+        """A copy with ``changes`` (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def label(self) -> str:
+        """Short label: ``goal/integrator/collision[/clip]``."""
+        return f"{self.goal}/{self.integrator}/{self.collision}" + ("/clip" if self.clip else "")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON ``"protocol"`` object of :func:`experiment_json`."""
+        prm = self.params
+        return {
+            "integrator": self.integrator, "dt": self.dt, "horizon": self.horizon, "kp": self.kp, "kd": self.kd,
+            "lam": prm.lam, "u_max": prm.u_max, "obstacle_center": list(prm.obstacle_center),
+            "obstacle_radius": prm.obstacle_radius, "start_box": [list(x) for x in self.start_box],
+            "velocity_box": [list(x) for x in self.velocity_box], "goal_box": [list(x) for x in self.goal_box],
+            "collision": self.collision, "goal_reading": self.goal, "clip": self.clip, "eps": prm.eps,
+            "n_steps": self.n_steps,
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class TrialSet:
+    """Initial conditions of ``n`` trials: positions, velocities, goals, each ``(n, 2)``."""
+
+    p0: NDArray[np.float64]
+    v0: NDArray[np.float64]
+    goal: NDArray[np.float64]
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        n = self.p0.shape[0] if self.p0.ndim == 2 else -1
+        for name in ("p0", "v0", "goal"):
+            a = getattr(self, name)
+            if a.shape != (n, 2) or not np.isfinite(a).all():
+                raise InvalidArgument(f"{name} must be a finite ({n}, 2) array, got shape {a.shape}")
+
+    def __len__(self) -> int:
+        return int(self.p0.shape[0])
+
+    def subset(self, idx: Sequence[int] | NDArray[np.int64]) -> TrialSet:
+        """The trials at ``idx``."""
+        ix = np.asarray(idx, dtype=np.int64)
+        return TrialSet(self.p0[ix].copy(), self.v0[ix].copy(), self.goal[ix].copy(), self.seed)
+
+
+Box = tuple[tuple[float, float], tuple[float, float]]
+
+
+def _uniform(rng: np.random.Generator, box: Box, n: int) -> NDArray[np.float64]:
+    (xlo, xhi), (ylo, yhi) = box
+    return np.stack([rng.uniform(xlo, xhi, n), rng.uniform(ylo, yhi, n)], axis=1)
+
+
+def draw_trials(n: int, seed: int, protocol: Protocol | None = None) -> TrialSet:
+    """Draw ``n`` trials uniformly from the protocol's boxes (Section V-C).
+
+    Starts, velocities and goals come from three independent streams
+    (``default_rng([seed, 0|1|2])``), so that two readings differing only in the goal
+    box share their starts and velocities (common random numbers: their difference is
+    the reading's effect, not sampling noise).
+    """
+    protocol = Protocol() if protocol is None else protocol
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise InvalidArgument(f"n={n!r} must be a positive integer")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InvalidArgument(f"seed={seed!r} must be a non-negative integer")
+    p0 = _uniform(np.random.default_rng([seed, 0]), protocol.start_box, n)
+    v0 = _uniform(np.random.default_rng([seed, 1]), protocol.velocity_box, n)
+    goal = _uniform(np.random.default_rng([seed, 2]), protocol.goal_box, n)
+    return TrialSet(p0, v0, goal, seed)

@@ -1,0 +1,57 @@
+"""The whole study behind ``cbfverify montecarlo`` (:func:`run_study`)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from cbfverify.errors import InvalidArgument
+from cbfverify.montecarlo.experiment import Experiment, ReadingResult, protocol_variants, run_readings
+from cbfverify.montecarlo.protocol import Protocol, TrialSet, draw_trials
+from cbfverify.montecarlo.rows import Row, default_rows
+from cbfverify.montecarlo.simulate import _min_h
+from cbfverify.progress import Progress
+
+__all__ = ["run_study"]
+
+
+def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: str = "one",
+              extra_rows: Sequence[Row] = (), attribution: bool = True,
+              progress: Progress | None = None) -> tuple[Experiment, list[ReadingResult]]:
+    """The whole study behind ``cbfverify montecarlo``: the experiment under ``protocol`` and its readings.
+
+    Parameters
+    ----------
+    n, seed
+        Trials per reading and the seed of :func:`draw_trials` (the same trials for every reading
+        that shares a goal box).
+    protocol
+        The reading whose experiment is returned in full (rates, attribution, CSV).
+    readings
+        ``"none"`` (only ``protocol``), ``"one"`` (each open choice changed one at a time) or
+        ``"full"`` (every combination); see :func:`protocol_variants`.
+    extra_rows
+        Further rows (same signature as :func:`cbfverify.safety_filter`), run under ``protocol`` only.
+    attribution
+        Attribute the filter's collisions under ``protocol``.
+    """
+    protocol = Protocol() if protocol is None else protocol
+    if readings not in ("none", "one", "full"):
+        raise InvalidArgument(f"readings={readings!r} must be 'none', 'one' or 'full'")
+    try:
+        _min_h()
+        have_between = True
+    except InvalidArgument:
+        have_between = False
+    if readings == "none":
+        variants = [protocol]
+    else:
+        variants = protocol_variants(protocol, full=readings == "full", intersample=have_between)
+    cache: dict[str, TrialSet] = {}
+
+    def trials_for(p: Protocol) -> TrialSet:
+        if p.goal not in cache:
+            cache[p.goal] = draw_trials(n, seed, p)
+        return cache[p.goal]
+
+    rows = (*default_rows(), *extra_rows)
+    return run_readings(trials_for, variants, rows=rows, progress=progress, attribution_for_base=attribution)
