@@ -1,97 +1,239 @@
-"""High-precision recomputation of the rare states that float64 cannot carry.
+r"""Certified recomputation of the rare states that float64 cannot carry.
 
 A kernel flags a state when an intermediate overflowed, became NaN, or lost bits
-to gradual underflow. Such states are recomputed here with the *same formulas*
-(:mod:`cbfverify.formulas`) in mpmath, whose exponent range is unbounded, at
-``_PREC_BITS`` bits, and the result is rounded to the nearest float64.
+to gradual underflow. Such a state is recomputed here, and the value returned is
+the **correctly rounded** (round to nearest, ties to even) float64 of the exact
+output of the same formulas (:mod:`cbfverify.formulas`) on the float inputs taken
+as exact rationals. A result beyond the float64 range is returned as the largest
+finite float64 of its sign (the public functions promise a finite output for
+every finite input).
 
-A result beyond the float64 range is returned as the largest finite float64 of
-its sign, the behaviour of IEEE 754 round-toward-zero on overflow: the public
-functions promise a finite output for every finite input, and such a state
-(positions or speeds beyond ~1e154) has no physical meaning anyway. The
-verification suite counts those states separately rather than calling them verified.
+"Exact" is defined at the three places where the filter branches:
+
+* **Saturation (13)** saturates iff :math:`\|u_{nom}\|^2 > U_{\max}^2`, decided in
+  rational arithmetic.
+* **The safeguard (16)** projects iff :math:`\mathrm{RN}(\|A\|^2) \ge \epsilon`, with
+  :math:`A = 2(p - p_o)` exact and RN the rounding of the exact :math:`\|A\|^2` to
+  float64 (gradual underflow, overflow to :math:`+\infty`): the float64 value of
+  :math:`\|A\|^2` that the contract compares with ``eps``, computed without any
+  intermediate rounding.
+* **The clip of the multiplier** :math:`\max(0, (b - A\tilde u)/\|A\|^2)` of (14)
+  is decided by the exact sign of :math:`b - A\tilde u` (an algebraic number; see
+  :func:`_sign_b_minus`).
+
+How: every quantity except the saturation factor :math:`U_{\max}/\|u\|` is a
+rational function of the inputs and is computed in :class:`fractions.Fraction`.
+Where the saturation factor is irrational (:math:`\|u\|^2` is not the square of a
+rational), each output has the form :math:`P + Q/\sqrt{n}` with rationals
+:math:`P, Q, n`; it is evaluated in python-flint's ball arithmetic (``arb``) at
+increasing precision until both ends of the ball round to the same float64
+(Ziv's strategy). Rounding is monotone, so every point of the ball, the exact
+value among them, rounds to that float. The loop terminates: for :math:`Q \ne 0`
+the value is irrational, hence neither a float64 nor a midpoint between two, so a
+narrow enough ball always rounds to one float; for :math:`Q = 0` it is rational and
+rounded directly. The rounding of a rational is CPython's ``int / int``, which is
+correctly rounded (subnormal range included) and raises ``OverflowError`` exactly
+when the rounded value would be infinite.
+
+The public signatures (``filter_state(p, v, u, params)`` and the others) are those
+of the earlier fixed-precision fallback: the numba scalar path and the generated-C
+path call them unchanged.
 """
 
 from __future__ import annotations
 
 import math
+from fractions import Fraction
+from typing import Any
 
-import mpmath
+import flint
 import numpy as np
 
 from cbfverify import formulas
 from cbfverify.params import FilterParams
 
-# 256 bits: more than four times float64's 53, so the one rounding to float64 at
-# the end dominates every error made here (intermediates of the filter are
-# polynomials of degree <= 4 in the inputs, so at most ~4x53 bits can cancel).
-_PREC_BITS = 256
+__all__ = [
+    "barrier_state",
+    "barrier_rate_state",
+    "ecbf_state",
+    "filter_state",
+    "nominal_state",
+    "round_nearest",
+    "round_sum_rsqrt",
+    "saturate_state",
+]
+
 _BIG = 1.7976931348623157e308
+# Ziv's loop: the first precision, in bits, and the cap. 128 bits resolve the rounding
+# of almost every state at once; each retry doubles. The cap is far beyond any input's
+# need (the cancellation in P + Q/sqrt(n) is bounded by the bit sizes of P, Q, n, at most
+# a few thousand bits for float64 inputs) and exists only so that a bug cannot loop forever.
+_PREC0 = 128
+_PREC_MAX = 1 << 20
+
+F = Fraction
 
 
-def to_float(x: mpmath.mpf) -> float:
-    """Round ``x`` to float64, clamping overflow to the largest finite value."""
-    f = float(x)
-    if math.isinf(f) or abs(f) > _BIG:
-        return math.copysign(_BIG, f)
-    return f
+def round_nearest(q: Fraction | int) -> float:
+    """``q`` rounded to the nearest float64 (ties to even), beyond the range: the largest finite of its sign."""
+    q = F(q)
+    try:
+        # int / int true division is correctly rounded in CPython (Objects/longobject.c,
+        # long_true_divide), subnormals included; it raises where the result rounds to inf.
+        return q.numerator / q.denominator
+    except OverflowError:
+        return _BIG if q > 0 else -_BIG
 
 
-def _mp(x: float) -> mpmath.mpf:
-    return mpmath.mpf(float(x))
+def _is_square(q: Fraction) -> Fraction | None:
+    """The nonnegative rational square root of ``q >= 0``, or None when it is irrational."""
+    rn, rd = math.isqrt(q.numerator), math.isqrt(q.denominator)
+    if rn * rn == q.numerator and rd * rd == q.denominator:
+        return F(rn, rd)
+    return None
+
+
+def _arb(q: Fraction) -> Any:
+    return flint.arb(flint.fmpq(q.numerator, q.denominator))
+
+
+def _arb_ends(x: Any) -> tuple[Fraction, Fraction]:
+    """The ball ``x`` as exact rational endpoints ``(mid - rad, mid + rad)``."""
+    m, e = x.mid().man_exp()
+    rm, re = x.rad().man_exp()
+    mid = F(int(m)) * F(2) ** int(e)
+    rad = F(int(rm)) * F(2) ** int(re)
+    return mid - rad, mid + rad
+
+
+def round_sum_rsqrt(p: Fraction, q: Fraction, n: Fraction) -> float:
+    r"""The correctly rounded float64 of :math:`P + Q/\sqrt{n}` (``n > 0``), beyond the range clamped.
+
+    Exact rationals in, one float out. Rational cases (``Q = 0``, or ``n`` a rational
+    square) are rounded directly; otherwise Ziv's strategy on ``arb`` balls (see the
+    module docstring for why it terminates).
+    """
+    if q == 0:
+        return round_nearest(p)
+    root = _is_square(n)
+    if root is not None:
+        return round_nearest(p + q / root)
+    prec = _PREC0
+    while prec <= _PREC_MAX:
+        with flint.ctx.workprec(prec):
+            x = _arb(p) + _arb(q) * _arb(n).rsqrt()
+        if x.is_finite():
+            lo, hi = _arb_ends(x)
+            r_lo, r_hi = round_nearest(lo), round_nearest(hi)
+            if r_lo == r_hi and math.copysign(1.0, r_lo) == math.copysign(1.0, r_hi):
+                return r_lo
+        prec *= 2
+    raise ArithmeticError(f"Ziv's loop did not resolve P + Q/sqrt(n) at {_PREC_MAX} bits: P={p}, Q={q}, n={n}")
+
+
+def _sign(x: Fraction) -> int:
+    return (x > 0) - (x < 0)
+
+
+def _sign_b_minus(b: Fraction, c: Fraction, u_max: Fraction, n2: Fraction) -> int:
+    r"""Exact sign of :math:`b - U_{\max} c/\sqrt{n_2}` (``n_2 > 0``, ``U_max > 0``).
+
+    Equal to the sign of :math:`X - Y` with :math:`X = b\sqrt{n_2}`, :math:`Y = U_{\max} c`:
+    decided from the signs of X and Y, and where they agree by comparing
+    :math:`X^2 = b^2 n_2` with :math:`Y^2` — all rational.
+    """
+    sx, y = _sign(b), u_max * c
+    sy = _sign(y)
+    if sx == 0:
+        return -sy
+    if sy == 0 or sx != sy:
+        return sx
+    x2, y2 = b * b * n2, y * y
+    if x2 == y2:
+        return 0
+    return sx if x2 > y2 else -sx
+
+
+def _inputs(*xs: Any) -> list[Fraction]:
+    return [F(float(x)) for x in xs]
+
+
+def _ecbf_exact(px: Fraction, py: Fraction, vx: Fraction, vy: Fraction, params: FilterParams
+                ) -> tuple[Fraction, Fraction, Fraction]:
+    ox, oy, lam, r = _inputs(params.obstacle_center[0], params.obstacle_center[1], params.lam,
+                             params.obstacle_radius)
+    ax, ay, b = formulas.ecbf_coefficients(px - ox, py - oy, vx, vy, lam, r)
+    return ax, ay, b
 
 
 def filter_state(p: np.ndarray, v: np.ndarray, u: np.ndarray, params: FilterParams) -> tuple[float, float]:
-    """Saturate-then-project (13), (16) of one state in high precision."""
-    with mpmath.workprec(_PREC_BITS):
-        px, py, vx, vy, ux, uy = (_mp(z) for z in (p[0], p[1], v[0], v[1], u[0], u[1]))
-        norm = mpmath.sqrt(ux * ux + uy * uy)
-        ox, oy = (_mp(c) for c in params.obstacle_center)
-        sx, sy = formulas.filter_components(
-            px, py, vx, vy, ux, uy, norm,
-            _mp(params.lam), _mp(params.u_max), ox, oy, _mp(params.obstacle_radius), _mp(params.eps),
-        )
-        return to_float(sx), to_float(sy)
+    r"""Saturate-then-project (13), (16) of one state, correctly rounded from the exact value.
+
+    The branches are decided exactly as the module docstring defines. With
+    :math:`s = U_{\max}/\|u\|` (saturating) the output is :math:`s u` where the
+    multiplier is clipped or the safeguard fires, and otherwise
+
+    .. math::
+        u^* = s u + \frac{b - s\,A u}{\|A\|^2} A^\top
+            = \frac{b}{\|A\|^2} A^\top + s\left(u - \frac{A u}{\|A\|^2} A^\top\right),
+
+    each component of the form :math:`P + Q/\sqrt{\|u\|^2}` (:func:`round_sum_rsqrt`).
+    """
+    px, py, vx, vy, ux, uy = _inputs(p[0], p[1], v[0], v[1], u[0], u[1])
+    (u_max,) = _inputs(params.u_max)
+    ax, ay, b = _ecbf_exact(px, py, vx, vy, params)
+    a2 = ax * ax + ay * ay
+    # round_nearest clamps an overflowing ||A||^2 to the largest float, which is >= eps as
+    # +inf would be: the clamp never changes the safeguard's decision.
+    guarded = round_nearest(a2) >= params.eps
+    n2 = ux * ux + uy * uy
+    if not n2 > u_max * u_max:  # no saturation: u~ = u_nom, everything rational
+        if guarded:
+            mu = (b - (ax * ux + ay * uy)) / a2
+            if mu > 0:
+                return round_nearest(ux + mu * ax), round_nearest(uy + mu * ay)
+        return float(u[0]), float(u[1])
+    # Saturating: u~ = u_max u / sqrt(n2) = u * (u_max / sqrt(n2)).
+    if guarded:
+        c = ax * ux + ay * uy
+        if _sign_b_minus(b, c, u_max, n2) > 0:
+            kx, ky = ax / a2, ay / a2
+            return (round_sum_rsqrt(b * kx, u_max * (ux - c * kx), n2),
+                    round_sum_rsqrt(b * ky, u_max * (uy - c * ky), n2))
+    return round_sum_rsqrt(F(0), u_max * ux, n2), round_sum_rsqrt(F(0), u_max * uy, n2)
 
 
 def saturate_state(u: np.ndarray, u_max: float) -> tuple[float, float]:
-    """Saturation (13) of one vector in high precision."""
-    with mpmath.workprec(_PREC_BITS):
-        ux, uy = _mp(u[0]), _mp(u[1])
-        sx, sy = formulas.saturate_components(ux, uy, mpmath.sqrt(ux * ux + uy * uy), _mp(u_max))
-        return to_float(sx), to_float(sy)
+    """Saturation (13) of one vector, correctly rounded; saturates iff ``||u||^2 > u_max^2`` exactly."""
+    ux, uy, um = _inputs(u[0], u[1], u_max)
+    n2 = ux * ux + uy * uy
+    if not n2 > um * um:
+        return float(u[0]), float(u[1])
+    return round_sum_rsqrt(F(0), um * ux, n2), round_sum_rsqrt(F(0), um * uy, n2)
 
 
 def ecbf_state(p: np.ndarray, v: np.ndarray, params: FilterParams) -> tuple[float, float, float]:
-    """ECBF coefficients (11)-(12) of one state in high precision."""
-    with mpmath.workprec(_PREC_BITS):
-        ox, oy = (_mp(c) for c in params.obstacle_center)
-        ax, ay, b = formulas.ecbf_coefficients(
-            _mp(p[0]) - ox, _mp(p[1]) - oy, _mp(v[0]), _mp(v[1]), _mp(params.lam), _mp(params.obstacle_radius)
-        )
-        return to_float(ax), to_float(ay), to_float(b)
+    """ECBF coefficients (11)-(12) of one state: each the correctly rounded exact value."""
+    px, py, vx, vy = _inputs(p[0], p[1], v[0], v[1])
+    ax, ay, b = _ecbf_exact(px, py, vx, vy, params)
+    return round_nearest(ax), round_nearest(ay), round_nearest(b)
 
 
 def barrier_state(p: np.ndarray, params: FilterParams) -> float:
-    """Barrier (5) of one position in high precision."""
-    with mpmath.workprec(_PREC_BITS):
-        dx = _mp(p[0]) - _mp(params.obstacle_center[0])
-        dy = _mp(p[1]) - _mp(params.obstacle_center[1])
-        r = _mp(params.obstacle_radius)
-        return to_float(dx * dx + dy * dy - r * r)
+    """Barrier (5) of one position, correctly rounded."""
+    px, py, ox, oy, r = _inputs(p[0], p[1], params.obstacle_center[0], params.obstacle_center[1],
+                                params.obstacle_radius)
+    return round_nearest((px - ox) ** 2 + (py - oy) ** 2 - r * r)
 
 
 def barrier_rate_state(p: np.ndarray, v: np.ndarray, params: FilterParams) -> float:
-    """Barrier rate (8) of one state in high precision."""
-    with mpmath.workprec(_PREC_BITS):
-        dx = _mp(p[0]) - _mp(params.obstacle_center[0])
-        dy = _mp(p[1]) - _mp(params.obstacle_center[1])
-        return to_float(2 * (dx * _mp(v[0]) + dy * _mp(v[1])))
+    """Barrier rate (8) of one state, correctly rounded."""
+    px, py, vx, vy, ox, oy = _inputs(p[0], p[1], v[0], v[1], params.obstacle_center[0], params.obstacle_center[1])
+    return round_nearest(2 * ((px - ox) * vx + (py - oy) * vy))
 
 
 def nominal_state(p: np.ndarray, v: np.ndarray, g: np.ndarray, kp: float, kd: float) -> tuple[float, float]:
-    """Nominal PD law (6) of one state in high precision."""
-    with mpmath.workprec(_PREC_BITS):
-        px, py, vx, vy, gx, gy = (_mp(z) for z in (p[0], p[1], v[0], v[1], g[0], g[1]))
-        ux, uy = formulas.nominal_pd_components(px, py, vx, vy, gx, gy, _mp(kp), _mp(kd))
-        return to_float(ux), to_float(uy)
+    """Nominal PD law (6) of one state, correctly rounded."""
+    px, py, vx, vy, gx, gy, kp_, kd_ = _inputs(p[0], p[1], v[0], v[1], g[0], g[1], kp, kd)
+    ux, uy = formulas.nominal_pd_components(px, py, vx, vy, gx, gy, kp_, kd_)
+    return round_nearest(ux), round_nearest(uy)

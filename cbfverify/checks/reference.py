@@ -19,6 +19,7 @@ from typing import Any
 
 import mpmath
 import numpy as np
+from numpy.typing import NDArray
 
 from cbfverify import rounding
 from cbfverify.claims import Claim
@@ -30,7 +31,17 @@ from cbfverify.params import FilterParams
 from cbfverify.sampling import sample_all
 from cbfverify.verify import CheckContext, register_check
 
-__all__ = ["Implementation", "reference_claims"]
+__all__ = [
+    "FALLBACK_PARAMS",
+    "Implementation",
+    "cancellation_states",
+    "fallback_claims",
+    "oracle_ecbf",
+    "oracle_filter",
+    "oracle_round",
+    "oracle_saturate",
+    "reference_claims",
+]
 
 _BIG = float(np.finfo(np.float64).max)
 _PREC = 200  # bits; the oracle's only rounding (in the saturation's sqrt) is then ~2^-200 relative.
@@ -220,7 +231,244 @@ def reference_claims(
     return claims
 
 
+# ---- the fallback's correct rounding (issue 14, item 1) ------------------------------------
+#
+# The states the kernels cannot carry in float64 (flagged: an intermediate overflowed or
+# lost bits to underflow) are recomputed by cbfverify._fallback, which promises the
+# correctly rounded float64 of the exact output. The oracle below decides that value
+# independently: its own rounding (integer arithmetic, not CPython's int division), its
+# own square root (an integer-isqrt bracket, not python-flint's balls), and the
+# paper's formulas written out again. Only the definition of "exact" is shared (the
+# README's numerics contract): saturation iff ||u||^2 > U_max^2, the safeguard iff
+# RN(||A||^2) >= eps, the clip of the multiplier by its exact sign.
+
+_TWO_1024 = Fraction(2) ** 1024
+
+
+def oracle_round(q: Fraction) -> float:
+    """``q`` rounded to the nearest float64, ties to even, clamped to the finite range (integer arithmetic)."""
+    if q == 0:
+        return 0.0
+    sign, a = (1.0, q) if q > 0 else (-1.0, -q)
+    e = a.numerator.bit_length() - a.denominator.bit_length()  # 2**e <= a < 2**(e+2)
+    if a < Fraction(2) ** e:
+        e -= 1
+    elif a >= Fraction(2) ** (e + 1):
+        e += 1
+    if e >= 1024:
+        return sign * _BIG
+    qe = max(e - 52, -1074)  # the spacing of float64 numbers at a: 2**qe
+    m = a / Fraction(2) ** qe
+    n, rem = divmod(m.numerator, m.denominator)
+    twice = 2 * rem
+    if twice > m.denominator or (twice == m.denominator and n % 2 == 1):
+        n += 1
+    if Fraction(n) * Fraction(2) ** qe >= _TWO_1024 - Fraction(2) ** 970:
+        return sign * _BIG
+    return sign * math.ldexp(float(n), qe)  # n <= 2**53: exact
+
+
+def _sqrt_bracket(n2: Fraction, bits: int) -> tuple[Fraction, Fraction]:
+    """``(lo, hi)`` with ``lo <= sqrt(n2) <= hi``, ``hi/lo - 1 < 2**-bits`` (equal where the root is rational)."""
+    nd = n2.numerator * n2.denominator  # sqrt(N/D) = sqrt(N D) / D
+    k = max(0, bits - nd.bit_length() // 2 + 2)
+    m = math.isqrt(nd << (2 * k))
+    lo = Fraction(m, n2.denominator << k)
+    hi = lo if m * m == nd << (2 * k) else Fraction(m + 1, n2.denominator << k)
+    return lo, hi
+
+
+def _round_bracketed(value: Callable[[Fraction], Fraction], n2: Fraction | None) -> float:
+    """The rounding of ``value(sqrt(n2))``, for ``value`` monotone in the root (an affine function of 1/root)."""
+    if n2 is None:
+        return oracle_round(value(Fraction(1)))
+    bits = 64
+    while True:
+        lo, hi = _sqrt_bracket(n2, bits)
+        a, b = value(lo), value(hi)
+        ra, rb = oracle_round(min(a, b)), oracle_round(max(a, b))
+        if ra == rb and math.copysign(1.0, ra) == math.copysign(1.0, rb):
+            return ra
+        bits *= 2
+        if bits > 1 << 20:  # pragma: no cover - irrational values always resolve
+            raise ArithmeticError("the oracle's sqrt bracket did not resolve the rounding")
+
+
+def oracle_ecbf(p: tuple[float, float], v: tuple[float, float], prm: FilterParams) -> tuple[float, float, float]:
+    """The correctly rounded exact ``A``, ``b`` of (11)-(12)."""
+    F = Fraction
+    dx, dy = F(p[0]) - F(prm.obstacle_center[0]), F(p[1]) - F(prm.obstacle_center[1])
+    vx, vy, lam, r = F(v[0]), F(v[1]), F(prm.lam), F(prm.obstacle_radius)
+    b = -(2 * (vx**2 + vy**2) + 4 * lam * (dx * vx + dy * vy) + lam**2 * (dx**2 + dy**2 - r**2))   # (12)
+    return oracle_round(2 * dx), oracle_round(2 * dy), oracle_round(b)
+
+
+def oracle_saturate(u: tuple[float, float], u_max: float) -> tuple[float, float]:
+    """The correctly rounded exact saturation (13)."""
+    ux, uy, um = Fraction(u[0]), Fraction(u[1]), Fraction(u_max)
+    n2 = ux**2 + uy**2
+    if not n2 > um**2:
+        return float(u[0]), float(u[1])
+    return (_round_bracketed(lambda s: ux * um / s, n2), _round_bracketed(lambda s: uy * um / s, n2))
+
+
+def oracle_filter(p: tuple[float, float], v: tuple[float, float], u: tuple[float, float], prm: FilterParams
+                  ) -> tuple[float, float]:
+    """The correctly rounded exact saturate-then-project (13), (14), (16)."""
+    F = Fraction
+    dx, dy = F(p[0]) - F(prm.obstacle_center[0]), F(p[1]) - F(prm.obstacle_center[1])
+    vx, vy, ux, uy = F(v[0]), F(v[1]), F(u[0]), F(u[1])
+    lam, um, r = F(prm.lam), F(prm.u_max), F(prm.obstacle_radius)
+    ax, ay = 2 * dx, 2 * dy                                                                     # (11)
+    b = -(2 * (vx**2 + vy**2) + 4 * lam * (dx * vx + dy * vy) + lam**2 * (dx**2 + dy**2 - r**2))   # (12)
+    a2 = ax**2 + ay**2
+    project = oracle_round(a2) >= prm.eps                                                       # (16)
+    n2 = ux**2 + uy**2
+    sat = n2 > um**2                                                                            # (13)
+    c = ax * ux + ay * uy
+    if project:
+        # sign of b - A u~: with u~ = u U_max / ||u|| compare b ||u|| with U_max c by squares.
+        if not sat:
+            positive = b > c
+        else:
+            y = um * c
+            positive = (b > 0 and (y <= 0 or b * b * n2 > y * y)) or (b <= 0 and y < 0 and b * b * n2 < y * y)
+        project = positive
+
+    def comp(k: int) -> Callable[[Fraction], Fraction]:
+        ak = ax if k == 0 else ay
+
+        def value(norm: Fraction) -> Fraction:
+            scale = um / norm if sat else F(1)
+            tx, ty = ux * scale, uy * scale
+            t = tx if k == 0 else ty
+            if not project:
+                return t
+            return t + (b - (ax * tx + ay * ty)) / a2 * ak                                      # (14)
+        return value
+
+    root = n2 if sat and n2 > 0 else None
+    return _round_bracketed(comp(0), root), _round_bracketed(comp(1), root)
+
+
+def cancellation_states(rng: np.random.Generator, n: int, prm: FilterParams
+                        ) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]]:
+    """Families of states whose float64 intermediates leave the range and whose exact values cancel.
+
+    ``power-of-two``: the issue's family, ``d = (D, -1)``, ``v = lam (-D/2, D/2)``, ``D = 2**k``
+    for k in [512, 1020] (b = 2 lam^2 D exactly where lam = 1, from terms ~D^2);
+    ``b-cancels``: ``|d|`` up to 2**1000 in a random direction and ``v`` on the circle
+    where ``2|v + lam d|^2 = lam^2 |d|^2``, nudged by 2**-10 ... 2**-52 either way (b is
+    a tiny residue of huge terms, of either sign); ``huge-command``: moderate states with
+    ``||u_nom||^2`` overflowing; ``tiny``: every input below 2**-520 (squares underflow);
+    ``mixed``: huge positions with tiny velocities and commands. Each family gets
+    ``n`` states (u_nom zero, moderate, or huge).
+    """
+    o = np.asarray(prm.obstacle_center)
+    lam = prm.lam
+
+    def unit(m: int) -> NDArray[np.float64]:
+        th = rng.uniform(0.0, 2.0 * np.pi, m)
+        return np.stack([np.cos(th), np.sin(th)], axis=1)
+
+    def commands(m: int, big: float) -> NDArray[np.float64]:
+        kind = rng.integers(0, 3, m)
+        mag = np.where(kind == 0, 0.0, np.where(kind == 1, rng.uniform(0.1, 10.0, m) * prm.u_max, big))
+        return unit(m) * mag[:, None]
+
+    k = rng.integers(512, 1021, n).astype(float)
+    big = np.ldexp(1.0, k.astype(int))
+    p2 = (o + np.stack([big, -np.ones(n)], axis=1), lam * np.stack([-big / 2, big / 2], axis=1), commands(n, 1e300))
+
+    e = rng.integers(520, 1001, n)
+    d = unit(n) * np.ldexp(1.0, e)[:, None]
+    w = unit(n) * (lam * np.ldexp(1.0, e) / math.sqrt(2.0))[:, None]
+    nudge = rng.choice([-1.0, 1.0], n) * np.ldexp(1.0, -rng.integers(10, 53, n))
+    vb = -lam * d + w * (1.0 + nudge)[:, None]
+    bc = (o + d, vb, commands(n, 1e300))
+
+    huge_u = unit(n) * np.ldexp(1.0, rng.integers(520, 1023, n))[:, None]
+    hc = (o + unit(n) * rng.uniform(0.5, 4.0, n)[:, None] * prm.obstacle_radius, unit(n) * 2.0, huge_u)
+
+    def tiny(m: int) -> NDArray[np.float64]:
+        return unit(m) * np.ldexp(1.0, -rng.integers(520, 1000, m))[:, None]
+
+    ti = (o + tiny(n), tiny(n), tiny(n))
+    mx = (o + unit(n) * np.ldexp(1.0, rng.integers(520, 1020, n))[:, None], tiny(n), tiny(n))
+    return {"power-of-two": p2, "b-cancels": bc, "huge-command": hc, "tiny": ti, "mixed": mx}
+
+
+#: Parameter sets of the correct-rounding row besides the one under test: huge bounds (the
+#: issue's FilterParams(eps=1e300, u_max=1e300)) and tiny ones (the strict kernels, where
+#: underflow is flagged too).
+FALLBACK_PARAMS: tuple[FilterParams, ...] = (
+    FilterParams(eps=1e300, u_max=1e300),
+    FilterParams(eps=2.0**-1060, u_max=2.0**-600, obstacle_radius=2.0**-600),
+)
+
+
+def fallback_claims(ctx: CheckContext, impl: Implementation | None = None, *, per_family: int | None = None
+                    ) -> list[Claim]:
+    """The ``ref-fallback-correct-rounding`` row: flagged states equal the oracle's rounding bit for bit."""
+    from cbfverify import _kernels
+
+    impl = impl or Implementation()
+    n = per_family or (20 if ctx.quick else 200)
+    rng = ctx.rng("ref-fallback-correct-rounding")
+    bad: list[dict[str, Any]] = []
+    compared = 0
+    families: list[str] = []
+    for prm in (ctx.params, *FALLBACK_PARAMS):
+        scalar = impl.scalar(prm)
+        for fam, (p, v, u) in cancellation_states(rng, n, prm).items():
+            families.append(fam)
+            m = p.shape[0]
+            ox, oy = prm.obstacle_center
+            ff, fe, fs = (_kernels.flags_array(m) for _ in range(3))
+            tmp2, tmp1 = np.empty((m, 2)), np.empty(m)
+            _kernels.filter_batch(p, v, u, tmp2, ff, prm.lam, prm.u_max, ox, oy, prm.obstacle_radius, prm.eps)
+            _kernels.ecbf_batch(p, v, tmp2, tmp1, fe, prm.lam, ox, oy, prm.obstacle_radius)
+            _kernels.saturate_batch(u, tmp2, fs, prm.u_max)
+            out = impl.filter(p, v, u, prm)
+            a_f, b_f = impl.ecbf(p, v, prm)
+            sat = impl.saturate(u, prm.u_max)
+            for i in range(m):
+                pi, vi, ui = (float(p[i, 0]), float(p[i, 1])), (float(v[i, 0]), float(v[i, 1])), \
+                    (float(u[i, 0]), float(u[i, 1]))
+                checks: list[tuple[str, list[float], list[float]]] = []
+                if ff[i]:
+                    ex = list(oracle_filter(pi, vi, ui, prm))
+                    checks += [("safety_filter", ex, out[i].tolist()), ("scalar_filter", ex, list(scalar(*pi, *vi, *ui)))]
+                if fe[i]:
+                    checks.append(("ecbf_constraint", list(oracle_ecbf(pi, vi, prm)),
+                                   [a_f[i, 0], a_f[i, 1], float(b_f[i])]))
+                if fs[i]:
+                    checks.append(("saturate", list(oracle_saturate(ui, prm.u_max)), sat[i].tolist()))
+                for fn, ex, got in checks:
+                    compared += 1
+                    # Equal as floats: the sign of a zero result is not part of the promise
+                    # (the exact value has none); every other bit is.
+                    same = [float(x) for x in ex] == [float(x) for x in got]
+                    if not same and len(bad) < 5:
+                        bad.append({"function": fn, "family": fam, "p": list(pi), "v": list(vi), "u_nom": list(ui),
+                                    "params": prm.to_dict(), "expected": ex, "got": [float(x) for x in got]})
+    ok = not bad and compared > 0
+    return [Claim(
+        id="ref-fallback-correct-rounding",
+        statement="on states whose float64 intermediates leave the range, safety_filter, scalar_filter, "
+        "ecbf_constraint and saturate return the correctly rounded exact value (the README's numerics contract)",
+        verdict="confirmed" if ok else "refuted",
+        method="bitwise comparison with an exact oracle (integer rounding, isqrt brackets) on states built to "
+        "cancel: " + ", ".join(sorted(set(families))) + f"; {1 + len(FALLBACK_PARAMS)} parameter sets",
+        states_checked=compared, subject="toolkit",
+        evidence=(f"bitwise equal on all {compared:,} flagged evaluations" if ok else
+                  f"{len(bad)}+ of {compared:,} flagged evaluations differ from the correctly rounded value"
+                  if compared else "no state reached the fallback: the row tested nothing"),
+        counterexample=bad[0] if bad else None, details={"mismatches": bad, "evaluations": compared},
+    )]
+
+
 @register_check("reference", order=10)
 def check_reference(ctx: CheckContext) -> list[Claim]:
-    """The reference filter against an independent exact oracle."""
-    return reference_claims(ctx)
+    """The reference filter against an independent exact oracle, and the fallback's correct rounding."""
+    return reference_claims(ctx) + fallback_claims(ctx)
