@@ -438,7 +438,8 @@ def fallback_claims(ctx: CheckContext, impl: Implementation | None = None, *, pe
                 checks: list[tuple[str, list[float], list[float]]] = []
                 if ff[i]:
                     ex = list(oracle_filter(pi, vi, ui, prm))
-                    checks += [("safety_filter", ex, out[i].tolist()), ("scalar_filter", ex, list(scalar(*pi, *vi, *ui)))]
+                    checks += [("safety_filter", ex, out[i].tolist()),
+                               ("scalar_filter", ex, list(scalar(*pi, *vi, *ui)))]
                 if fe[i]:
                     checks.append(("ecbf_constraint", list(oracle_ecbf(pi, vi, prm)),
                                    [a_f[i, 0], a_f[i, 1], float(b_f[i])]))
