@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfverify.errors import InvalidShape, NonFiniteInput
+from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType, NonFiniteInput
 
 FloatArray = NDArray[np.float64]
 
@@ -17,20 +19,66 @@ def as_vectors(name: str, value: Any, *, check_finite: bool = True) -> FloatArra
 
     Raises
     ------
+    InvalidType
+        If the value is complex (numpy would silently drop the imaginary part), a
+        string, or another non-real type (a ``TypeError``).
+    InvalidArgument
+        If an entry (a Python integer) is beyond the float64 range.
     InvalidShape
-        If the last axis does not have length 2 (or the value is not numeric).
+        If the last axis does not have length 2 (or the value is not an array of numbers).
     NonFiniteInput
         If any entry is NaN or infinite.
     """
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise InvalidShape(f"{name} must be a float array with last axis of length 2, got {value!r}") from err
+    if isinstance(value, np.ndarray) and value.dtype == np.float64:
+        arr = value  # the common case: no conversion, no dtype inspection
+    else:
+        arr = _as_float_array(name, value)
     if arr.ndim == 0 or arr.shape[-1] != 2:
         raise InvalidShape(f"{name} must have a last axis of length 2, got shape {arr.shape}")
     if check_finite and not np.isfinite(arr).all():
         raise NonFiniteInput(f"{name} contains NaN or infinite values")
     return arr
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _as_float_array(name: str, value: Any) -> FloatArray:
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError) as err:  # ragged nesting, for example
+        raise InvalidShape(f"{name} must be a float array with last axis of length 2, got {_short(value)}") from err
+    kind = raw.dtype.kind
+    if kind == "c" or (kind == "O" and any(isinstance(x, complex | np.complexfloating) for x in raw.flat)):
+        raise InvalidType(f"{name} must be real, got a complex value: {_short(value)}")
+    if kind in "USVMm" or (kind == "O" and not all(isinstance(x, numbers.Real) for x in raw.flat)):
+        raise InvalidType(f"{name} must be an array of real numbers, got {_short(value)}")
+    try:
+        return np.asarray(raw, dtype=np.float64)
+    except OverflowError as err:  # a Python int beyond 2**1024
+        raise InvalidArgument(f"{name} has an entry beyond the float64 range: {_short(value)}") from err
+
+
+def real_scalar(name: str, value: object, *, error: type[InvalidArgument] = InvalidArgument,
+                type_error: type[Exception] = InvalidType, positive: bool = True) -> float:
+    """``value`` as a finite (and, with ``positive``, positive) float; errors name ``name`` and the value.
+
+    Python and numpy reals are accepted; ``bool``, complex, strings and other types raise
+    ``type_error``; a value that is not finite, not positive, or an integer beyond the
+    float64 range raises ``error``.
+    """
+    what = "a positive finite number" if positive else "a finite number"
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        raise type_error(f"{name}={_short(value)} must be {what}")
+    try:
+        x = float(value)
+    except OverflowError:
+        raise error(f"{name}={_short(value)} must be {what} (beyond the float64 range)") from None
+    if not (math.isfinite(x) and (x > 0.0 or not positive)):
+        raise error(f"{name}={_short(value)} must be {what}")
+    return x
 
 
 def broadcast_vectors(*, check_finite: bool = True, **named: Any) -> tuple[tuple[int, ...], list[FloatArray]]:

@@ -9,7 +9,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _kernels, formulas
 from cbfverify._arrays import broadcast_vectors, require_finite
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["feasibility_exact", "is_feasible"]
 
@@ -52,7 +52,7 @@ def is_feasible(p: ArrayLike, v: ArrayLike, params: FilterParams | None = None) 
     -------
     ndarray of bool, shape ``(...)``
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v, check_finite=False)
     n = pf.shape[0]
     out = np.empty(n, dtype=np.bool_)

@@ -17,17 +17,15 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _fallback, _kernels
-from cbfverify._arrays import broadcast_vectors, require_finite
+from cbfverify._arrays import broadcast_vectors, real_scalar, require_finite
 from cbfverify.errors import InvalidParameter, InvalidType, NonFiniteInput
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["safety_filter", "safety_filter_scalar", "saturate", "scalar_filter"]
 
 
 def _check_u_max(u_max: float) -> float:
-    if isinstance(u_max, bool) or not isinstance(u_max, (int, float)) or not (math.isfinite(u_max) and u_max > 0):
-        raise InvalidParameter(f"u_max={u_max!r} must be a positive finite number")
-    return float(u_max)
+    return real_scalar("u_max", u_max, error=InvalidParameter, type_error=InvalidParameter)
 
 
 def saturate(u: ArrayLike, u_max: float) -> NDArray[np.float64]:
@@ -94,7 +92,7 @@ def safety_filter(
     InvalidShape, NonFiniteInput
         For a wrong last axis or non-finite input (both ``ValueError``).
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom, check_finite=False)
     n = pf.shape[0]
     out = np.empty_like(pf)
@@ -152,7 +150,7 @@ def scalar_filter(params: FilterParams | None = None) -> ScalarFilter:
     arguments and numba's ``TypeError`` for arguments that are not real numbers
     (:func:`safety_filter_scalar` turns the latter into :class:`~cbfverify.errors.InvalidType`).
     """
-    return _compiled_scalar(FilterParams() if params is None else params)
+    return _compiled_scalar(resolve_params(params))
 
 
 def _slow_scalar(

@@ -47,9 +47,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _kernels
-from cbfverify._arrays import broadcast_vectors
-from cbfverify.errors import InvalidArgument, InvalidType, SolverError
-from cbfverify.params import FilterParams
+from cbfverify._arrays import broadcast_vectors, real_scalar
+from cbfverify.errors import InvalidArgument, SolverError
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = [
     "DiscretizationGap",
@@ -779,12 +779,7 @@ def _float_near(q: Fraction) -> float:
 
 
 def _check_dt(dt: object) -> float:
-    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)):
-        raise InvalidType(f"dt={dt!r} must be a positive finite real number")
-    x = float(dt)
-    if not (math.isfinite(x) and x > 0.0):
-        raise InvalidArgument(f"dt={dt!r} must be a positive finite number")
-    return x
+    return real_scalar("dt", dt)
 
 
 def min_h(
@@ -831,7 +826,7 @@ def min_h(
     rational arithmetic (:func:`enclose_min_h`'s exact path with a tolerance of 2**-70
     of the scale), so every finite input has a finite, accurate answer.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u=u)
     n = pf.shape[0]
@@ -920,7 +915,7 @@ def _enclose(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, params: Filter
              uf_: float) -> tuple[FloatArray, FloatArray]:
     # The enclosure with explicit rounding allowances: (_G, _UF) is the proved one; the
     # tests pass (0, 0), an enclosure that ignores rounding, to show the checker rejects it.
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u=u)
     n = pf.shape[0]
@@ -944,7 +939,7 @@ def h_scale(
     The rounding error of evaluating h(tau) in float64 is a small multiple of the
     unit roundoff times this quantity; accuracies of :func:`min_h` are quoted in it.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u=u)
     t = np.broadcast_to(np.asarray(tau, dtype=np.float64), lead).reshape(-1)
     d = np.abs(pf - np.asarray(params.obstacle_center))
@@ -1010,7 +1005,7 @@ def integrate_min_h(
     """
     from scipy.integrate import solve_ivp
 
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u=u)
     rhs = double_integrator if f is None else f
@@ -1103,7 +1098,7 @@ def discretization_gap(
     """
     from cbfverify.filters import safety_filter
 
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     lead, (pf, vf, unf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     filt = safety_filter if filter is None else filter
@@ -1152,7 +1147,7 @@ def euler_step_error(
     - \ldots` (computed, not expanded). ``missed`` is the exact intersample minimum minus
     h at the Euler sample: negative where the sampled simulation overlooks a dip.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     if scheme not in ("explicit", "semi-implicit"):
         raise InvalidArgument(f"scheme={scheme!r} must be 'explicit' or 'semi-implicit'")
@@ -1182,7 +1177,7 @@ def intersample_report(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, para
     non-negative over the period (``lo >= 0``), certified to go negative (``hi < 0``),
     or undecided within rounding.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     pa, va, ua = (np.asarray(x, dtype=np.float64).reshape(2) for x in (p, v, u))
     h, t = min_h(pa, va, ua, dt, params)
     lo, hi = enclose_min_h(pa, va, ua, dt, params)

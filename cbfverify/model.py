@@ -7,7 +7,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _fallback, _kernels
 from cbfverify._arrays import broadcast_vectors, require_finite
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["barrier", "barrier_rate", "ecbf_constraint"]
 
@@ -15,7 +15,7 @@ _BIG = np.finfo(np.float64).max
 
 
 def _default(params: FilterParams | None) -> FilterParams:
-    return FilterParams() if params is None else params
+    return resolve_params(params)
 
 
 def ecbf_constraint(

@@ -2,21 +2,17 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _fallback, _kernels
-from cbfverify._arrays import broadcast_vectors
+from cbfverify._arrays import broadcast_vectors, real_scalar
 from cbfverify.errors import InvalidParameter
 
 __all__ = ["nominal_pd"]
 
 def _gain(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
-        raise InvalidParameter(f"{name}={value!r} must be a positive finite number")
-    return float(value)
+    return real_scalar(name, value, error=InvalidParameter, type_error=InvalidParameter)
 
 
 def nominal_pd(

@@ -2,22 +2,19 @@
 
 from __future__ import annotations
 
-import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from cbfverify.errors import InvalidParameter
+from cbfverify._arrays import real_scalar
+from cbfverify.errors import InvalidParameter, InvalidType
 
-__all__ = ["FilterParams"]
+__all__ = ["FilterParams", "resolve_params"]
 
 
 def _positive_finite(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InvalidParameter(f"{name}={value!r} must be a positive finite number")
-    x = float(value)
-    if not (math.isfinite(x) and x > 0.0):
-        raise InvalidParameter(f"{name}={value!r} must be a positive finite number")
-    return x
+    # Python and numpy reals; an int beyond the float64 range is an InvalidParameter too.
+    return real_scalar(name, value, error=InvalidParameter, type_error=InvalidParameter)
 
 
 def _centre(value: object) -> tuple[float, float]:
@@ -27,12 +24,14 @@ def _centre(value: object) -> tuple[float, float]:
         raise InvalidParameter(
             f"obstacle_center={value!r} must be a pair of finite numbers"
         ) from None
-    if len(items) != 2 or any(
-        isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(float(c))
-        for c in items
-    ):
+    if len(items) != 2:
         raise InvalidParameter(f"obstacle_center={value!r} must be a pair of finite numbers")
-    return (float(items[0]), float(items[1]))
+    try:
+        cx, cy = (real_scalar("obstacle_center", c, error=InvalidParameter, type_error=InvalidParameter,
+                              positive=False) for c in items)
+    except InvalidParameter:
+        raise InvalidParameter(f"obstacle_center={value!r} must be a pair of finite numbers") from None
+    return (cx, cy)
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,12 +85,24 @@ class FilterParams:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FilterParams:
-        """Inverse of :meth:`to_dict`; unknown keys raise :class:`InvalidParameter`."""
+        """Inverse of :meth:`to_dict`.
+
+        Unknown keys raise :class:`InvalidParameter`; a non-mapping raises :class:`InvalidType`.
+        """
+        if not isinstance(data, Mapping):
+            raise InvalidType(f"FilterParams.from_dict takes a mapping of fields, got {data!r}")
         known = {"lam", "u_max", "obstacle_center", "obstacle_radius", "eps"}
         unknown = set(data) - known
         if unknown:
             raise InvalidParameter(f"unknown FilterParams fields: {sorted(unknown)!r}")
-        kwargs = dict(data)
-        if "obstacle_center" in kwargs:
-            kwargs["obstacle_center"] = tuple(kwargs["obstacle_center"])
-        return cls(**kwargs)
+        # obstacle_center (a JSON list) is validated and made a tuple by __post_init__.
+        return cls(**dict(data))
+
+
+def resolve_params(params: object) -> FilterParams:
+    """``params``, or Table I's :class:`FilterParams` for ``None``; anything else is an :class:`InvalidType`."""
+    if params is None:
+        return FilterParams()
+    if not isinstance(params, FilterParams):
+        raise InvalidType(f"params={params!r} must be a FilterParams or None")
+    return params

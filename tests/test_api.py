@@ -12,7 +12,14 @@ from hypothesis import strategies as st
 
 import cbfverify as cv
 from cbfverify import FilterParams
-from cbfverify.errors import CBFVerifyError, InvalidParameter, InvalidShape, InvalidType, NonFiniteInput
+from cbfverify.errors import (
+    CBFVerifyError,
+    InvalidArgument,
+    InvalidParameter,
+    InvalidShape,
+    InvalidType,
+    NonFiniteInput,
+)
 from cbfverify.sampling import STRATA, sample_all
 from tests.tolerances import TOL
 
@@ -121,11 +128,19 @@ def test_empty_batches() -> None:
 )
 def test_bad_input_is_named(call) -> None:  # type: ignore[no-untyped-def]
     for bad, exc in [([1.0, math.nan], NonFiniteInput), ([math.inf, 0.0], NonFiniteInput),
-                     ([1.0, 2.0, 3.0], InvalidShape), (1.0, InvalidShape), ("ab", InvalidShape)]:
+                     ([1.0, 2.0, 3.0], InvalidShape), (1.0, InvalidShape), ([[1.0, 2.0], [3.0]], InvalidShape),
+                     ([10**400, 0], InvalidArgument)]:
         with pytest.raises(exc) as info:
             call(bad)
         assert isinstance(info.value, ValueError) and isinstance(info.value, CBFVerifyError)
         assert any(name in str(info.value) for name in ("p", "v", "u_nom", "u", "goal"))
+    # Wrong types are TypeErrors: strings, and complex values, which numpy would silently
+    # truncate to their real part (issue 14, item 7).
+    for bad in ("ab", ["1", "2"], [1 + 2j, 0.0], np.array([0.5, 1j]), [np.complex64(1), 0.0], {"x": 1}):
+        with pytest.raises(InvalidType) as tinfo:
+            call(bad)
+        assert isinstance(tinfo.value, TypeError) and isinstance(tinfo.value, CBFVerifyError)
+        assert any(name in str(tinfo.value) for name in ("p", "v", "u_nom", "u", "goal"))
 
 
 def test_shapes_that_do_not_broadcast() -> None:
@@ -263,3 +278,41 @@ def test_one_non_finite_entry_in_a_large_batch_is_found(arg: str, bad: float) ->
     for call in calls:
         with pytest.raises(NonFiniteInput, match=r"\b(u_nom|u)\b" if arg == "u_nom" else rf"\b{arg}\b"):
             call()
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda prm: cv.safety_filter([0, 0], [0, 0], [0, 0], prm),
+        lambda prm: cv.ecbf_constraint([0, 0], [0, 0], prm),
+        lambda prm: cv.is_feasible([0, 0], [0, 0], prm),
+        lambda prm: cv.barrier([0, 0], prm),
+        lambda prm: cv.barrier_rate([0, 0], [0, 0], prm),
+        lambda prm: cv.scalar_filter(prm),
+        lambda prm: cv.safety_filter_scalar(0, 0, 0, 0, 0, 0, prm),
+    ],
+)
+@pytest.mark.parametrize("bad", ["table-I", {"lam": 1.0}, 3.0, (1.0, 2.0)])
+def test_params_of_the_wrong_type_are_invalid_type(call, bad) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(InvalidType, match="params"):
+        call(bad)
+
+
+@pytest.mark.parametrize(
+    ("call", "name"),
+    [
+        (lambda x: cv.saturate([1.0, 1.0], x), "u_max"),
+        (lambda x: cv.nominal_pd([0, 0], [0, 0], [1, 1], kp=x), "kp"),
+        (lambda x: cv.nominal_pd([0, 0], [0, 0], [1, 1], kd=x), "kd"),
+    ],
+)
+def test_scalar_options_beyond_float64_are_invalid(call, name: str) -> None:  # type: ignore[no-untyped-def]
+    for bad in (10**400, -(10**400), 1j, "2"):
+        with pytest.raises(CBFVerifyError, match=name):
+            call(bad)
+
+
+def test_scalar_path_refuses_huge_ints_and_complex() -> None:
+    for bad in (10**400, 1j):
+        with pytest.raises(InvalidType):
+            cv.safety_filter_scalar(bad, 0.0, 0.0, 0.0, 0.0, 0.0)

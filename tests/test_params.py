@@ -44,3 +44,43 @@ def test_dict_round_trip() -> None:
     assert FilterParams.from_dict(p.to_dict()) == p
     with pytest.raises(InvalidParameter, match="unknown"):
         FilterParams.from_dict({"lam": 1.0, "gamma": 2.0})
+
+
+@pytest.mark.parametrize("field", ["lam", "u_max", "obstacle_radius", "eps"])
+@pytest.mark.parametrize("bad", [10**400, 1j, {"x": 1}, [1.0], b"1"])
+def test_fields_beyond_float64_or_of_wrong_type(field: str, bad: object) -> None:
+    with pytest.raises(InvalidParameter, match=field):
+        FilterParams(**{field: bad})  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("bad", [(10**400, 0.0), (0.0, 1j), {"x": 1, "y": 2}, ("a", "b")])
+def test_centre_beyond_float64_or_of_wrong_type(bad: object) -> None:
+    with pytest.raises(InvalidParameter, match="obstacle_center"):
+        FilterParams(obstacle_center=bad)  # type: ignore[arg-type]
+
+
+def test_numpy_reals_are_accepted_and_normalised() -> None:
+    import numpy as np
+
+    p = FilterParams(lam=np.float32(0.5), u_max=np.int64(3), obstacle_center=np.array([1.0, 2.0]))
+    assert p == FilterParams(lam=0.5, u_max=3.0, obstacle_center=(1.0, 2.0))
+    assert all(type(x) is float for x in (p.lam, p.u_max, *p.obstacle_center))
+
+
+@pytest.mark.parametrize("bad", ["lam=1", None, 3, [("lam", 1.0)]])
+def test_from_dict_refuses_non_mappings(bad: object) -> None:
+    from cbfverify.errors import InvalidType
+
+    with pytest.raises(InvalidType, match="mapping"):
+        FilterParams.from_dict(bad)  # type: ignore[arg-type]
+
+
+def test_resolve_params() -> None:
+    from cbfverify.errors import InvalidType
+    from cbfverify.params import resolve_params
+
+    assert resolve_params(None) == FilterParams()
+    p = FilterParams(lam=2.0)
+    assert resolve_params(p) is p
+    with pytest.raises(InvalidType, match="params"):
+        resolve_params({"lam": 2.0})
