@@ -37,10 +37,12 @@ are returned in ``[0, dt]``.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable
 from fractions import Fraction
 from typing import Any, NamedTuple
 
+import flint
 import mpmath
 import numba
 import numpy as np
@@ -48,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _kernels
 from cbfverify._arrays import broadcast_vectors, real_scalar
-from cbfverify.errors import InvalidArgument, SolverError
+from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType, NonFiniteInput, SolverError
 from cbfverify.params import FilterParams, resolve_params
 
 __all__ = [
@@ -634,7 +636,13 @@ def _exact_candidates(d: tuple[Fraction, Fraction], v: tuple[Fraction, Fraction]
     c2 = Fraction(3, 2) * (vx * ux + vy * uy)
     c3 = Fraction(1, 2) * (ux * ux + uy * uy)
     pts = {Fraction(0), dt}
-    with mpmath.workdps(60):
+    # Working precision from the data, not fixed: a root located to 50 digits moves the
+    # trajectory by |v| tau 1e-50, which is far more than r_o where the motion per period
+    # dwarfs the obstacle (|v| dt ~ 1e252 against r_o ~ 1e181: min_h once returned +BIG for
+    # a true -2.9e362). The bits of the cubic's coefficients bound the spread of magnitudes
+    # that can cancel; 128 more leave the root's error far below every term of h.
+    prec = 128 + max(q.numerator.bit_length() + q.denominator.bit_length() for q in (c0, c1, c2, c3, dt))
+    with mpmath.workprec(prec):
         def mp(q: Fraction) -> Any:
             return mpmath.mpf(q.numerator) / q.denominator
 
@@ -690,7 +698,7 @@ def _exact_candidates(d: tuple[Fraction, Fraction], v: tuple[Fraction, Fraction]
                         tn = mpmath.sqrt(left) * mpmath.sqrt(right)
                     else:
                         tn = (left + right) / 2
-                done = abs(tn - t) <= abs(tn) * mpmath.mpf(10) ** -55
+                done = abs(tn - t) <= abs(tn) * mpmath.mpf(2) ** (32 - prec)
                 dxold = abs(tn - t)
                 t = tn
                 if done:
@@ -698,9 +706,10 @@ def _exact_candidates(d: tuple[Fraction, Fraction], v: tuple[Fraction, Fraction]
             roots.append(t)
         for t in cuts + roots:
             if 0 < t < T:
-                # 50 significant digits: the expansion point then sits within 1e-50
-                # relative of the root, so one Taylor bound closes the enclosure.
-                pts.add(Fraction(mpmath.nstr(t, 50)))
+                # The binary value exactly: the expansion point then sits within
+                # 2**(32 - prec) relative of the root, so one Taylor bound closes the enclosure.
+                man, exp = t.man_exp
+                pts.add(Fraction(int(man)) * Fraction(2) ** int(exp))
     return sorted(q for q in pts if 0 <= q <= dt)
 
 
@@ -750,6 +759,74 @@ def _exact_inputs(p: FloatArray, v: FloatArray, u: FloatArray, params: FilterPar
     ox, oy = params.obstacle_center
     return ((F(float(p[0])) - F(ox), F(float(p[1])) - F(oy)), (F(float(v[0])), F(float(v[1]))),
             (F(float(u[0])), F(float(u[1]))), F(params.obstacle_radius), F(dt))
+
+
+def _h_poly(d: tuple[Fraction, Fraction], v: tuple[Fraction, Fraction], u: tuple[Fraction, Fraction],
+            r: Fraction) -> Any:
+    """h(tau) as an exact rational polynomial in tau (python-flint ``fmpq_poly``)."""
+    (dx, dy), (vx, vy), (ux, uy) = d, v, u
+    coeffs = [dx * dx + dy * dy - r * r, 2 * (dx * vx + dy * vy), vx * vx + vy * vy + dx * ux + dy * uy,
+              vx * ux + vy * uy, (ux * ux + uy * uy) / 4]
+    return flint.fmpq_poly([flint.fmpq(c.numerator, c.denominator) for c in coeffs])
+
+
+def _roots_in(f: Any, a: Fraction, b: Fraction) -> int:
+    """Number of distinct real roots of the squarefree ``f`` in ``(a, b]`` (Sturm's theorem)."""
+    seq = [f, f.derivative()]
+    while not seq[-1].is_zero() and seq[-1].degree() > 0:
+        seq.append(-(seq[-2] % seq[-1]))
+    seq = [g for g in seq if not g.is_zero()]
+
+    def changes(x: Fraction) -> int:
+        xq = flint.fmpq(x.numerator, x.denominator)
+        signs = [sg for sg in ((g(xq) > 0) - (g(xq) < 0) for g in seq) if sg != 0]
+        return sum(1 for s0, s1 in zip(signs, signs[1:], strict=False) if s0 != s1)
+
+    return changes(a) - changes(b)
+
+
+def exact_min_sign(d: tuple[Fraction, Fraction], v: tuple[Fraction, Fraction], u: tuple[Fraction, Fraction],
+                   r: Fraction, dt: Fraction) -> int:
+    r"""The exact sign (-1, 0, 1) of :math:`\min_{\tau\in[0,\Delta t]} h(\tau)` for rational data.
+
+    h is a rational quartic in :math:`\tau`. Factor it over the rationals,
+    :math:`h = c \prod_i f_i^{m_i}`: h changes sign exactly at the roots of the factors
+    of odd multiplicity. So the minimum is negative iff h is negative at an end of
+    the period or a factor of odd multiplicity has a root inside it (Sturm's theorem
+    counts them exactly); otherwise it is zero iff h has a root in the closed period.
+    """
+    h = _h_poly(d, v, u, r)
+    if h.is_zero():
+        return 0
+    zero, q_dt = flint.fmpq(0), flint.fmpq(dt.numerator, dt.denominator)
+    h0, h1 = h(zero), h(q_dt)
+    if h0 < 0 or h1 < 0:
+        return -1
+    _, factors = h.factor()
+    for f, mult in factors:
+        if f.degree() > 0 and mult % 2 == 1:
+            inside = _roots_in(f, Fraction(0), dt) - (1 if f(q_dt) == 0 else 0)
+            if inside > 0:
+                return -1
+    if h0 == 0 or h1 == 0 or any(f.degree() > 0 and _roots_in(f, Fraction(0), dt) > 0 for f, _ in factors):
+        return 0
+    return 1
+
+
+def _signed(h: float, sign: int) -> float:
+    """``h`` moved to the exact sign ``sign`` without moving it farther from the truth than it was.
+
+    If the truth m has the sign ``sign`` and ``|h - m| <= e`` with ``h`` of the other
+    sign, then ``|-h - m| <= e`` too (m lies between 0 and ``h - e`` or ``h + e``):
+    the reflected value keeps the error bound and has the right sign.
+    """
+    if sign == 0:
+        return 0.0
+    if (h > 0 and sign > 0) or (h < 0 and sign < 0):
+        return h
+    if h == 0.0:
+        return math.copysign(5e-324, sign)
+    return -h
 
 
 def _float_down(q: Fraction) -> float:
@@ -839,7 +916,28 @@ def min_h(
             lo, hi, tau = _exact_min(*_exact_inputs(pf[i], vf[i], uf[i], params, dt), Fraction(1, 2**70))
             h[i] = _float_near(hi)
             t[i] = min(max(float(tau), 0.0), dt)
+    # The sign is certified: where |h| does not exceed the error bound (12 u times the
+    # scale, which is largest at dt; 16 u for room), on exact-path states, and where the
+    # scale leaves the float range, the sign of the true minimum is decided exactly and h
+    # is reflected to it if needed (_signed keeps the error bound).
+    sc_end = _scale_at_end(pf, vf, uf, dt, params)
+    unsure = flags | ~(np.abs(h) > _SIGN_ULPS * _U * sc_end) | ~(sc_end < _BIG)
+    for i in np.flatnonzero(unsure):
+        h[i] = _signed(float(h[i]), exact_min_sign(*_exact_inputs(pf[i], vf[i], uf[i], params, dt)))
     return h.reshape(lead), t.reshape(lead)
+
+
+#: min_h's sign check threshold, in u times the scale at dt (its error bound is 12).
+_SIGN_ULPS = 16.0
+
+
+def _scale_at_end(pf: FloatArray, vf: FloatArray, uf: FloatArray, dt: float, params: FilterParams) -> FloatArray:
+    # h_scale at tau = dt, the largest over the period (every term grows with tau); inf on overflow.
+    d = np.abs(pf - np.asarray(params.obstacle_center))
+    with np.errstate(over="ignore", invalid="ignore"):
+        q = d + np.abs(vf) * dt + (0.5 * dt * dt) * np.abs(uf)
+        out: FloatArray = np.einsum("ij,ij->i", q, q) + params.obstacle_radius * params.obstacle_radius
+    return out
 
 
 def enclose_min_h(
@@ -928,6 +1026,15 @@ def _enclose(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, params: Filter
             qlo, qhi, _ = _exact_min(*_exact_inputs(pf[i], vf[i], uf[i], params, dt), Fraction(1, 2**40))
             lo[i] = _float_down(qlo)
             hi[i] = _float_up(qhi)
+    # Where the enclosure straddles 0 (or came from the exact path), the exact sign of the
+    # minimum tightens it, soundly: a minimum of exactly 0 at a huge scale is [0, 0], not
+    # (-inf, inf).
+    for i in np.flatnonzero(flags | ((lo < 0) & (hi > 0))):
+        sign = exact_min_sign(*_exact_inputs(pf[i], vf[i], uf[i], params, dt))
+        if sign >= 0:
+            lo[i] = max(lo[i], 0.0)
+        if sign <= 0:
+            hi[i] = min(hi[i], 0.0)
     return lo.reshape(lead), hi.reshape(lead)
 
 
@@ -938,18 +1045,71 @@ def h_scale(
 
     The rounding error of evaluating h(tau) in float64 is a small multiple of the
     unit roundoff times this quantity; accuracies of :func:`min_h` are quoted in it.
+    ``tau`` is a finite real scalar or array broadcast over the leading axes. Where the
+    float64 evaluation overflows, the scale is computed exactly and rounded; a value
+    beyond the float64 range is returned as the largest finite float (never NaN).
     """
     params = resolve_params(params)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u=u)
-    t = np.broadcast_to(np.asarray(tau, dtype=np.float64), lead).reshape(-1)
+    t = _times(tau, lead)
     d = np.abs(pf - np.asarray(params.obstacle_center))
+    r = params.obstacle_radius
     with np.errstate(over="ignore", invalid="ignore"):
         q = d + np.abs(vf) * t[:, None] + 0.5 * np.abs(uf) * (t * t)[:, None]
-        s = np.einsum("ij,ij->i", q, q) + params.obstacle_radius**2
+        s = np.einsum("ij,ij->i", q, q) + r * r
+    for i in np.flatnonzero(~np.isfinite(s)):
+        # inf (or NaN from 0 * inf where tau * tau overflowed): the exact value, rounded.
+        F = Fraction
+        ti = F(float(t[i]))
+        qs = [abs(F(float(pf[i, k])) - F(params.obstacle_center[k])) + abs(F(float(vf[i, k]))) * ti
+              + abs(F(float(uf[i, k]))) * ti * ti / 2 for k in range(2)]
+        s[i] = _float_near(qs[0] ** 2 + qs[1] ** 2 + F(r) ** 2)
     return np.minimum(s, _BIG).reshape(lead)
 
 
+def _times(tau: ArrayLike, lead: tuple[int, ...]) -> FloatArray:
+    """``tau`` validated (real, finite) and broadcast to ``lead``, flattened."""
+    raw = np.asarray(tau)
+    if raw.dtype.kind not in "biuf" and not (raw.dtype.kind == "O" and all(
+            isinstance(x, numbers.Real) for x in raw.flat)):
+        raise InvalidType(f"tau must be a real number or array, got {tau!r}")
+    try:
+        arr = np.asarray(raw, dtype=np.float64)
+    except OverflowError as err:
+        raise InvalidArgument("tau has an entry beyond the float64 range") from err
+    if not np.isfinite(arr).all():
+        raise NonFiniteInput("tau contains NaN or infinite values")
+    try:
+        return np.broadcast_to(arr, lead).reshape(-1)
+    except ValueError as err:
+        raise InvalidShape(f"tau of shape {arr.shape} does not broadcast to the states' shape {lead}") from err
+
+
 # ---- adaptive integration for a general right-hand side -------------------------------------
+
+#: The explicit solve_ivp methods with dense output that integrate_min_h accepts.
+_IVP_METHODS = ("RK23", "RK45", "DOP853")
+#: Right-hand-side evaluations per state before integrate_min_h gives up: DOP853 at
+#: rtol = atol = 1e-12 needs ~100 on a Table I state; 10^5 is a run of seconds, not a hang.
+_MAX_RHS_CALLS = 100_000
+#: Largest magnitude of |p - p_o|, |v| dt, |u| dt^2 and r_o that integrate_min_h accepts:
+#: h and its rate are then below ~2**1004 and evaluate without overflow in float64.
+_INTEGRABLE_MAX = 2.0**500
+
+
+class _IntegrationStopped(Exception):
+    """Raised inside solve_ivp's right-hand side to stop the integration (becomes SolverError)."""
+
+
+def _check_integrable(pf: FloatArray, vf: FloatArray, uf: FloatArray, dt: float, params: FilterParams) -> None:
+    o = np.asarray(params.obstacle_center)
+    with np.errstate(over="ignore"):
+        mags = [("p - obstacle_center", np.abs(pf - o)), ("v dt", np.abs(vf) * dt), ("u dt^2", np.abs(uf) * dt * dt),
+                ("obstacle_radius", np.array([params.obstacle_radius]))]
+    for name, m in mags:
+        if m.size and not (m.max() <= _INTEGRABLE_MAX):
+            raise InvalidArgument(f"integrate_min_h: {name} reaches {float(m.max()):.3g}, beyond its domain "
+                                  f"(<= 2**500 = {_INTEGRABLE_MAX:.3g}, where h and its rate stay in float64)")
 
 Rhs = Callable[[NDArray[np.float64], NDArray[np.float64]], ArrayLike]
 
@@ -990,9 +1150,9 @@ def integrate_min_h(
         As in :func:`min_h` (one ``solve_ivp`` call per state: meant for checks and
         small batches, ~1 ms per state).
     rtol, atol
-        Integrator tolerances.
+        Integrator tolerances, positive finite numbers.
     method
-        Any explicit ``solve_ivp`` method with dense output.
+        ``"RK23"``, ``"RK45"`` or ``"DOP853"`` (explicit, with dense output).
 
     Returns
     -------
@@ -1000,17 +1160,31 @@ def integrate_min_h(
 
     Raises
     ------
+    InvalidArgument
+        For a tolerance that is not positive and finite, an unknown method, or a
+        state beyond the domain: every one of :math:`|p - p_o|`, :math:`|v|\Delta t`,
+        :math:`|u|\Delta t^2` and :math:`r_o` at most :math:`2^{500}` (so that h and its
+        rate evaluate in float64).
     SolverError
-        If the integration fails (the scipy message is chained).
+        If the integration fails (the scipy message is chained), ``f`` returns a
+        non-finite or wrongly shaped derivative, the state becomes non-finite, or a
+        state needs more than 100,000 evaluations of ``f``: it stops at once, never hangs.
     """
     from scipy.integrate import solve_ivp
 
     params = resolve_params(params)
     dt = _check_dt(dt)
+    rtol = real_scalar("rtol", rtol)
+    atol = real_scalar("atol", atol)
+    if method not in _IVP_METHODS:
+        raise InvalidArgument(f"method={method!r} must be one of {_IVP_METHODS}")
+    if not (f is None or callable(f)):
+        raise InvalidType(f"f={f!r} must be a callable f(x, u) -> xdot, or None")
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u=u)
+    _check_integrable(pf, vf, uf, dt, params)
     rhs = double_integrator if f is None else f
     o = np.asarray(params.obstacle_center)
-    rr = params.obstacle_radius**2
+    rr = params.obstacle_radius * params.obstacle_radius
     n = pf.shape[0]
     h = np.empty(n)
     t = np.empty(n)
@@ -1021,9 +1195,23 @@ def integrate_min_h(
 
     for i in range(n):
         ui = uf[i].copy()
+        calls = [0]
 
-        def fun(_t: float, x: NDArray[np.float64], ui: NDArray[np.float64] = ui) -> NDArray[np.float64]:
-            return np.asarray(rhs(x, ui), dtype=np.float64)
+        def fun(tt: float, x: NDArray[np.float64], ui: NDArray[np.float64] = ui, i: int = i,
+                calls: list[int] = calls) -> NDArray[np.float64]:
+            # Stop at once on a non-finite state or derivative, and after _MAX_RHS_CALLS
+            # evaluations: either would otherwise let the step-size control shrink the
+            # step forever (a NaN error estimate rejects every step).
+            calls[0] += 1
+            if calls[0] > _MAX_RHS_CALLS:
+                raise _IntegrationStopped(f"state {i}: more than {_MAX_RHS_CALLS} right-hand-side evaluations")
+            if not np.isfinite(x).all():
+                raise _IntegrationStopped(f"state {i}: the state became non-finite at t={tt!r}: {x.tolist()}")
+            xd = np.asarray(rhs(x, ui), dtype=np.float64)
+            if xd.shape != (4,) or not np.isfinite(xd).all():
+                raise _IntegrationStopped(f"state {i}: f(x, u) returned {xd.tolist()!r} at t={tt!r}; "
+                                          "expected 4 finite numbers")
+            return xd
 
         def hdot(_t: float, x: NDArray[np.float64]) -> float:
             return float(2.0 * (x[:2] - o) @ x[2:4])
@@ -1033,7 +1221,9 @@ def integrate_min_h(
         try:
             sol = solve_ivp(fun, (0.0, dt), x0, method=method, rtol=rtol, atol=atol, dense_output=True,
                             events=hdot)
-        except (ValueError, RuntimeError, ArithmeticError) as err:
+        except _IntegrationStopped as err:
+            raise SolverError(f"integrate_min_h stopped: {err}") from err
+        except (ValueError, TypeError, RuntimeError, ArithmeticError) as err:
             raise SolverError(f"solve_ivp failed on state {i}: {err}") from err
         if sol.status < 0:
             raise SolverError(f"solve_ivp failed on state {i}: {sol.message}")
@@ -1103,15 +1293,26 @@ def discretization_gap(
     lead, (pf, vf, unf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     filt = safety_filter if filter is None else filter
     u = np.asarray(filt(pf, vf, unf, params), dtype=np.float64)
+    if u.shape != pf.shape:
+        raise InvalidArgument(f"filter returned commands of shape {u.shape}, expected {pf.shape}")
+    if not np.isfinite(u).all():
+        raise InvalidArgument("filter returned non-finite commands")
     hm, tau = min_h(pf, vf, u, dt, params)
     o = np.asarray(params.obstacle_center)
-    rr = params.obstacle_radius**2
-    d0 = pf - o
-    d1 = d0 + vf * dt + 0.5 * u * dt * dt
+    rr = params.obstacle_radius * params.obstacle_radius
     with np.errstate(over="ignore", invalid="ignore"):
+        d0 = pf - o
+        d1 = d0 + vf * dt + 0.5 * u * dt * dt
         hk = np.einsum("ij,ij->i", d0, d0) - rr
         hn = np.einsum("ij,ij->i", d1, d1) - rr
-    below = np.maximum(np.minimum(hk, hn) - hm, 0.0)
+        below = np.maximum(np.minimum(hk, hn) - hm, 0.0)
+    for i in np.flatnonzero(~(np.isfinite(hk) & np.isfinite(hn) & np.isfinite(below))):
+        # Overflow: h at both samples exactly (the next sample at its exact position under
+        # the hold), each rounded once and clamped; the gap from those exact values.
+        e0 = _exact_h(pf[i], params)
+        e1 = _exact_h(_exact_hold(pf[i], vf[i], u[i], dt), params)
+        hk[i], hn[i] = _float_near(e0), _float_near(e1)
+        below[i] = _float_near(max(min(e0, e1) - Fraction(float(hm[i])), Fraction(0)))
     return DiscretizationGap(
         below_samples=below.reshape(lead), below_zero=np.maximum(-hm, 0.0).reshape(lead),
         h_min=hm.reshape(lead), tau=tau.reshape(lead), h_k=hk.reshape(lead), h_next=hn.reshape(lead),
@@ -1152,17 +1353,49 @@ def euler_step_error(
     if scheme not in ("explicit", "semi-implicit"):
         raise InvalidArgument(f"scheme={scheme!r} must be 'explicit' or 'semi-implicit'")
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u=u)
-    exact = pf + vf * dt + 0.5 * uf * dt * dt
-    euler = pf + vf * dt if scheme == "explicit" else pf + (vf + uf * dt) * dt
     o = np.asarray(params.obstacle_center)
-    rr = params.obstacle_radius**2
-    de, dx = euler - o, exact - o
+    rr = params.obstacle_radius * params.obstacle_radius
     with np.errstate(over="ignore", invalid="ignore"):
+        exact = pf + vf * dt + 0.5 * uf * dt * dt
+        euler = pf + vf * dt if scheme == "explicit" else pf + (vf + uf * dt) * dt
+        de, dx = euler - o, exact - o
         he = np.einsum("ij,ij->i", de, de) - rr
         hx = np.einsum("ij,ij->i", dx, dx) - rr
+        dp = euler - exact
     hm, _ = min_h(pf, vf, uf, dt, params)
-    return EulerStepError(dp=(euler - exact).reshape(*lead, 2), dv=np.zeros_like(pf).reshape(*lead, 2),
-                          dh=(he - hx).reshape(lead), missed=(hm - he).reshape(lead))
+    with np.errstate(over="ignore", invalid="ignore"):
+        dh = he - hx
+        missed = hm - he
+    ok = np.isfinite(dp).all(axis=1) & np.isfinite(dh) & np.isfinite(missed)
+    for i in np.flatnonzero(~ok):
+        # Overflow: both positions and both values of h exactly, every output rounded once.
+        F = Fraction
+        xe = _exact_hold(pf[i], vf[i], uf[i], dt)
+        dtq = F(dt)
+        vq = [F(float(x)) for x in vf[i]]
+        uq = [F(float(x)) for x in uf[i]]
+        pe = [F(float(pf[i, k])) + (vq[k] if scheme == "explicit" else vq[k] + uq[k] * dtq) * dtq for k in range(2)]
+        h_e, h_x = _exact_h(pe, params), _exact_h(xe, params)
+        dp[i] = [_float_near(pe[k] - xe[k]) for k in range(2)]
+        dh[i] = _float_near(h_e - h_x)
+        missed[i] = _float_near(F(float(hm[i])) - h_e)
+    return EulerStepError(dp=dp.reshape(*lead, 2), dv=np.zeros_like(pf).reshape(*lead, 2),
+                          dh=dh.reshape(lead), missed=missed.reshape(lead))
+
+
+def _exact_hold(p: FloatArray, v: FloatArray, u: FloatArray, dt: float) -> list[Fraction]:
+    """The exact position ``p + v dt + u dt^2 / 2`` after one hold period, in rationals."""
+    F = Fraction
+    t = F(dt)
+    return [F(float(p[k])) + F(float(v[k])) * t + F(float(u[k])) * t * t / 2 for k in range(2)]
+
+
+def _exact_h(pos: Any, params: FilterParams) -> Fraction:
+    """The barrier (5) at a position given as two rationals (or floats), exactly."""
+    F = Fraction
+    dx = F(pos[0]) - F(params.obstacle_center[0])
+    dy = F(pos[1]) - F(params.obstacle_center[1])
+    return dx * dx + dy * dy - F(params.obstacle_radius) ** 2
 
 
 

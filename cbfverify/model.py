@@ -70,7 +70,7 @@ def barrier(p: ArrayLike, params: FilterParams | None = None) -> NDArray[np.floa
     lead, (pf,) = broadcast_vectors(p=p)
     d = pf - np.asarray(params.obstacle_center)
     with np.errstate(over="ignore", invalid="ignore"):
-        h = np.einsum("ij,ij->i", d, d) - params.obstacle_radius**2
+        h = np.einsum("ij,ij->i", d, d) - params.obstacle_radius * params.obstacle_radius
     for i in np.flatnonzero(~np.isfinite(h)):
         h[i] = _fallback.barrier_state(pf[i], params)
     return h.reshape(lead)[()]
