@@ -911,17 +911,20 @@ def min_h(
     t = np.empty(n)
     flags = np.empty(n, dtype=np.bool_)
     ox, oy = params.obstacle_center
-    if _min_batch(pf, vf, uf, h, t, flags, ox, oy, params.obstacle_radius, dt):
-        for i in np.flatnonzero(flags):
-            lo, hi, tau = _exact_min(*_exact_inputs(pf[i], vf[i], uf[i], params, dt), Fraction(1, 2**70))
-            h[i] = _float_near(hi)
-            t[i] = min(max(float(tau), 0.0), dt)
-    # The sign is certified: where |h| does not exceed the error bound (12 u times the
-    # scale, which is largest at dt; 16 u for room), on exact-path states, and where the
-    # scale leaves the float range, the sign of the true minimum is decided exactly and h
-    # is reflected to it if needed (_signed keeps the error bound).
+    _min_batch(pf, vf, uf, h, t, flags, ox, oy, params.obstacle_radius, dt)
+    # Where the scale of h leaves the float range, an error of 12 u times the scale is no
+    # longer a float64-sized error: such states take the exact path too.
     sc_end = _scale_at_end(pf, vf, uf, dt, params)
-    unsure = flags | ~(np.abs(h) > _SIGN_ULPS * _U * sc_end) | ~(sc_end < _BIG)
+    flags |= ~(sc_end < _BIG)
+    for i in np.flatnonzero(flags):
+        lo, hi, tau = _exact_min(*_exact_inputs(pf[i], vf[i], uf[i], params, dt), Fraction(1, 2**70))
+        h[i] = _float_near(hi)
+        t[i] = min(max(float(tau), 0.0), dt)
+    # The sign is certified: where |h| does not exceed the error bound (12 u times the
+    # scale, which is largest at dt; 16 u for room) and on exact-path states, the sign of
+    # the true minimum is decided exactly and h is reflected to it if needed (_signed
+    # keeps the error bound).
+    unsure = flags | ~(np.abs(h) > _SIGN_ULPS * _U * sc_end)
     for i in np.flatnonzero(unsure):
         h[i] = _signed(float(h[i]), exact_min_sign(*_exact_inputs(pf[i], vf[i], uf[i], params, dt)))
     return h.reshape(lead), t.reshape(lead)

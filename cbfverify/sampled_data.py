@@ -190,7 +190,7 @@ def in_second_order_set(p: ArrayLike, v: ArrayLike, params: FilterParams | None 
         out = (h >= 0) & (z >= 0)
         if exact:
             d = np.abs(pf - np.asarray(params.obstacle_center))
-            sh = np.einsum("ij,ij->i", d, d) + params.obstacle_radius**2
+            sh = np.einsum("ij,ij->i", d, d) + params.obstacle_radius * params.obstacle_radius
             sz = 2 * np.einsum("ij,ij->i", d, np.abs(vf)) + params.lam * sh
             g8 = 8 * 2.0**-53 / (1 - 8 * 2.0**-53)
             unsure = (np.abs(h) <= 2 * g8 * sh) | (np.abs(z) <= 2 * g8 * sz) | ~np.isfinite(sz)

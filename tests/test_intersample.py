@@ -12,7 +12,15 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from cbfverify import FilterParams, InvalidArgument, InvalidShape, InvalidType, NonFiniteInput, safety_filter
+from cbfverify import (
+    FilterParams,
+    InvalidArgument,
+    InvalidShape,
+    InvalidType,
+    NonFiniteInput,
+    SolverError,
+    safety_filter,
+)
 from cbfverify.checks.intersample import (
     MIN_H_ULPS,
     ORACLE_REL,
@@ -285,3 +293,196 @@ def test_enclosure_contains_the_truth_on_every_stratum(s, dt: float) -> None:  #
     with mpmath.workdps(50):
         band = sc * ORACLE_REL
         assert mpmath.mpf(float(lo)) <= tr + band and tr - band <= mpmath.mpf(float(hi))
+
+
+# ---- extreme magnitudes (issue 14, item 6) ------------------------------------------------------
+#
+# The truth is exact: with u = 0, h is a quadratic in tau with its vertex at the rational
+# time -d.v/|v|^2, so the minimum over [0, dt] is a rational number; with u != 0 the
+# 50-digit oracle runs at enough digits for the spread of magnitudes.
+
+
+def _exact_min_u0(p: list[float], v: list[float], dt: float, prm: FilterParams) -> Fraction:
+    d = [Fraction(p[k]) - Fraction(prm.obstacle_center[k]) for k in range(2)]
+    w = [Fraction(x) for x in v]
+    vv = w[0] ** 2 + w[1] ** 2
+    t = Fraction(0) if vv == 0 else min(max(-(d[0] * w[0] + d[1] * w[1]) / vv, Fraction(0)), Fraction(dt))
+    return (d[0] + w[0] * t) ** 2 + (d[1] + w[1] * t) ** 2 - Fraction(prm.obstacle_radius) ** 2
+
+
+def _sign(x: Fraction | float) -> int:
+    return (x > 0) - (x < 0)
+
+
+def _clamp_q(q: Fraction) -> float:
+    big = Fraction(1.7976931348623157e308)
+    return float(max(min(q, big), -big))
+
+
+@pytest.mark.parametrize("k", list(range(60, 1001, 47)))
+def test_min_h_sign_is_right_where_the_motion_dwarfs_the_obstacle(k: int) -> None:
+    # The issue's class: p = (-D, y0) passing the centre at speed 100 D, radius R << D; the
+    # truth y0^2 - R^2 is tiny against the scale D^2 (min_h once returned +BIG for -2.9e362).
+    big = 2.0**k
+    for radius, y0 in ((big**0.75, 3.0), (big**0.5, big**0.5 * 1.5), (1.0, 0.5), (big**0.9, big**0.9)):
+        prm = FilterParams(obstacle_radius=radius)
+        p, v = [-big, y0], [100 * big * (1 + 2.0**-30), 0.0]
+        truth = _exact_min_u0(p, v, 1.0, prm)
+        h, _ = min_h(p, v, [0.0, 0.0], 1.0, prm)
+        lo, hi = enclose_min_h(p, v, [0.0, 0.0], 1.0, prm)
+        assert _sign(float(h)) == _sign(truth), (k, radius, y0, float(h), float(truth))
+        assert Fraction(float(lo)) <= truth if math.isfinite(lo) else lo == -math.inf
+        assert truth <= Fraction(float(hi)) if math.isfinite(hi) else hi == math.inf
+        sc = float(h_scale(p, v, [0.0, 0.0], 1.0, prm))
+        assert abs(Fraction(float(h)) - Fraction(_clamp_q(truth))) <= Fraction(MIN_H_ULPS * U * sc) or (
+            abs(truth) > Fraction(1.7976931348623157e308) and float(h) == _clamp_q(truth))
+
+
+@pytest.mark.parametrize("e", list(range(-480, 481, 60)))
+def test_min_h_across_magnitudes_against_the_high_precision_oracle(e: int) -> None:
+    # Table-I-shaped adversarial states, scaled in space by 2**e (radius and centre too):
+    # the answer must agree with the oracle run at enough digits for the scale.
+    s = 2.0**e
+    prm = FilterParams(obstacle_radius=s, obstacle_center=(0.5 * s, -0.25 * s))
+    p, v, u, _ = adversarial_states(np.random.default_rng(e + 1000), 30, 0.05, PRM)
+    p, v, u = p * s + np.array(prm.obstacle_center), v * s, u * s
+    h, tau = min_h(p, v, u, 0.05, prm)
+    lo, hi = enclose_min_h(p, v, u, 0.05, prm)
+    for i in range(len(p)):
+        tr, _, sc = oracle_min_h(p[i], v[i], u[i], 0.05, prm, dps=120)
+        with mpmath.workdps(120):
+            assert abs(mpmath.mpf(float(h[i])) - tr) <= MIN_H_ULPS * U * max(sc, mpmath.mpf(float(
+                h_scale(p[i], v[i], u[i], tau[i], prm)))), (e, i)
+            assert mpmath.mpf(float(lo[i])) <= tr <= mpmath.mpf(float(hi[i])), (e, i)
+            if abs(tr) > 16 * U * sc:
+                assert (float(h[i]) > 0) == (tr > 0)
+
+
+def test_min_h_and_enclosure_at_radius_1e200() -> None:
+    prm = FilterParams(obstacle_radius=1e200)
+    p = np.array([[1e200, 0.0], [2e200, 0.0], [0.0, 3e199], [6e199, 8e199]])
+    v = np.array([[0.0, 0.0], [-1e202, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    u = np.zeros((4, 2))
+    h, _ = min_h(p, v, u, 0.01, prm)
+    lo, hi = enclose_min_h(p, v, u, 0.01, prm)
+    truths = [_exact_min_u0(list(p[i]), list(v[i]), 0.01, prm) for i in range(4)]
+    for i, tr in enumerate(truths):
+        assert _sign(float(h[i])) == _sign(tr) and float(h[i]) == _clamp_q(tr), i
+        assert (lo[i] <= _clamp_q(tr) <= hi[i]) and not (lo[i] == -math.inf and hi[i] == math.inf), i
+    assert lo[0] == hi[0] == 0.0  # exactly on the circle, at rest: [0, 0], not (-inf, inf)
+    # (3, 4) 2**660 lies exactly on the circle of radius 5 2**660 (float inputs, exact truth 0)
+    q = FilterParams(obstacle_radius=5 * 2.0**660)
+    assert enclose_min_h([3 * 2.0**660, 4 * 2.0**660], [0.0, 0.0], [0.0, 0.0], 0.01, q) == (0.0, 0.0)
+    assert float(min_h([3 * 2.0**660, 4 * 2.0**660], [0.0, 0.0], [0.0, 0.0], 0.01, q)[0]) == 0.0
+
+
+@pytest.mark.parametrize("case", ["positive", "tangent", "crossing", "double", "at-rest-zero"])
+def test_exact_min_sign_against_sympy(case: str) -> None:
+    import sympy
+
+    from cbfverify.intersample import exact_min_sign
+
+    F = Fraction
+    z = (F(0), F(0))
+    data = {
+        "positive": ((F(3), F(0)), (F(-1), F(0)), z, F(1), F(1)),
+        "tangent": ((F(2), F(1)), (F(-1), F(0)), z, F(1), F(3)),               # grazes at tau = 2
+        "crossing": ((F(2), F(1, 2)), (F(-1), F(0)), z, F(1), F(3)),
+        "double": ((F(3, 2), F(0)), (F(0), F(3, 2)), (F(-3, 2), F(0)), F(3, 2), F(2)),  # circles on h = 0
+        "at-rest-zero": ((F(1), F(0)), z, z, F(1), F(1)),
+    }[case]
+    d, v, u, r, dt = data
+    t = sympy.Symbol("t", real=True)
+    R = sympy.Rational
+    qx = R(d[0]) + R(v[0]) * t + R(u[0]) * t**2 / 2
+    qy = R(d[1]) + R(v[1]) * t + R(u[1]) * t**2 / 2
+    h = sympy.expand(qx**2 + qy**2 - R(r) ** 2)
+    cands = [sympy.Integer(0), R(dt)] + [x for x in sympy.real_roots(sympy.Poly(sympy.diff(h, t), t))
+                                         if 0 <= x <= R(dt)] if sympy.diff(h, t) != 0 else [sympy.Integer(0)]
+    m = min(sympy.nsimplify(h.subs(t, c)) for c in cands)
+    expect = 0 if sympy.simplify(m) == 0 else (1 if m > 0 else -1)
+    assert exact_min_sign(d, v, u, r, dt) == expect
+
+
+def test_functions_at_radius_1e200_raise_no_overflow_error() -> None:
+    # The issue's FilterParams(obstacle_radius=1e200): every function answers (exactly where
+    # float64 overflows, clamped) or refuses with InvalidArgument; never OverflowError or NaN.
+    from cbfverify import barrier
+    from cbfverify.sampled_data import in_second_order_set
+
+    prm = FilterParams(obstacle_radius=1e200)
+    p, v, u = np.array([[3e200, 4e200], [1e200, 0.0]]), np.array([[1e190, 0.0], [0.0, 0.0]]), np.zeros((2, 2))
+    h = barrier(p, prm)
+    assert h.tolist() == [1.7976931348623157e308, 0.0]  # 2.4e401 clamped; exactly 0 on the circle
+    sc = h_scale(p, v, u, 0.01, prm)
+    assert np.isfinite(sc).all() and sc[1] == 1.7976931348623157e308  # 2e400, clamped
+    g = discretization_gap(p, v, u, 0.01, prm)
+    assert np.isfinite(np.r_[g.below_samples, g.h_k, g.h_next, g.h_min]).all() and g.h_k[1] == 0.0
+    e = euler_step_error(p, v, u, 0.01, prm)
+    assert np.isfinite(np.r_[e.dh, e.missed, e.dp.ravel()]).all()
+    assert in_second_order_set(p, v, prm).tolist() == [True, True]
+    assert in_second_order_set(p, v, prm, exact=True).tolist() == [True, True]
+    with pytest.raises(InvalidArgument, match="domain"):
+        integrate_min_h(None, p, v, u, 0.01, prm)
+
+
+def test_euler_step_error_exact_where_float_overflows() -> None:
+    # Position 1e300 with velocity 1e300 over dt = 1: the float positions overflow; the
+    # exact difference of the two steps is -u dt^2 / 2, and dh is the exact difference of h.
+    p, v, u = [1e300, 0.0], [1e300, 0.0], [2.0, 0.0]
+    e = euler_step_error(p, v, u, 1.0)
+    assert e.dp.tolist() == [-1.0, 0.0]
+    F = Fraction
+    pe, px = F(1e300) + F(1e300), F(1e300) + F(1e300) + 1
+    assert float(e.dh) == float(max(min(pe**2 - px**2, F(1.7976931348623157e308)), -F(1.7976931348623157e308)))
+
+
+def test_h_scale_validates_tau_and_never_returns_nan() -> None:
+    assert float(h_scale([1.0, 0.0], [0.0, 0.0], [0.0, 0.0], 1e200)) == 2.0  # 0 * (1e200)^2 is 0, not NaN
+    assert float(h_scale([1.0, 0.0], [1.0, 0.0], [0.0, 0.0], 1e200)) == 1.7976931348623157e308
+    with pytest.raises(NonFiniteInput, match="tau"):
+        h_scale([1.0, 0.0], [0.0, 0.0], [0.0, 0.0], math.inf)
+    with pytest.raises(InvalidType, match="tau"):
+        h_scale([1.0, 0.0], [0.0, 0.0], [0.0, 0.0], 1j)
+    with pytest.raises(InvalidShape, match="tau"):
+        h_scale([[1.0, 0.0]] * 3, [0.0, 0.0], [0.0, 0.0], [0.1, 0.2])
+
+
+# ---- integrate_min_h never hangs (issue 14, item 8) ---------------------------------------------
+
+
+@pytest.mark.parametrize("when", ["always", "later", "inf", "wrong-shape", "blows-up"])
+def test_integrate_stops_with_solver_error_on_bad_derivatives(when: str) -> None:
+    import time
+
+    def rhs(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        if when == "always":
+            return np.full(4, np.nan)
+        if when == "later" and x[0] > -1.95:  # NaN once the trajectory has moved a little
+            return np.full(4, np.nan)
+        if when == "inf":
+            return np.array([x[2], x[3], math.inf, 0.0])
+        if when == "wrong-shape":
+            return np.array([x[2], x[3]])
+        if when == "blows-up":  # xdot = x^2 in the speed: finite-time blow-up inside the period
+            return np.array([x[2], x[3], x[2] ** 2 * 1e6, 0.0])
+        return np.array([x[2], x[3], u[0], u[1]])
+
+    start = time.monotonic()
+    with pytest.raises(SolverError):
+        integrate_min_h(rhs, [-2.0, 0.0], [1.0, 0.0], [0.0, 0.0], 0.5)
+    # Not a timing assertion of speed: a hang would run for minutes; 60 s separates the two.
+    assert time.monotonic() - start < 60
+
+
+@pytest.mark.parametrize(("kw", "name"), [({"rtol": math.nan}, "rtol"), ({"rtol": -1.0}, "rtol"),
+                                          ({"atol": 0.0}, "atol"), ({"atol": math.inf}, "atol"),
+                                          ({"rtol": "1e-9"}, "rtol"), ({"method": "BDF"}, "method")])
+def test_integrate_validates_tolerances_and_method(kw: dict[str, object], name: str) -> None:
+    with pytest.raises((InvalidArgument, InvalidType), match=name):
+        integrate_min_h(None, [-2.0, 0.0], [1.0, 0.0], [0.0, 0.0], 0.5, **kw)  # type: ignore[arg-type]
+
+
+def test_integrate_refuses_a_non_callable_rhs() -> None:
+    with pytest.raises(InvalidType, match="callable"):
+        integrate_min_h("double", [-2.0, 0.0], [1.0, 0.0], [0.0, 0.0], 0.5)  # type: ignore[arg-type]
