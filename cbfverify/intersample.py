@@ -912,10 +912,8 @@ def min_h(
     flags = np.empty(n, dtype=np.bool_)
     ox, oy = params.obstacle_center
     _min_batch(pf, vf, uf, h, t, flags, ox, oy, params.obstacle_radius, dt)
-    # Where the scale of h leaves the float range, an error of 12 u times the scale is no
-    # longer a float64-sized error: such states take the exact path too.
-    sc_end = _scale_at_end(pf, vf, uf, dt, params)
-    flags |= ~(sc_end < _BIG)
+    unsure = np.empty(n, dtype=np.bool_)
+    _sign_unsure(pf, vf, uf, h, flags, unsure, ox, oy, params.obstacle_radius, dt, _SIGN_ULPS * _U)
     for i in np.flatnonzero(flags):
         lo, hi, tau = _exact_min(*_exact_inputs(pf[i], vf[i], uf[i], params, dt), Fraction(1, 2**70))
         h[i] = _float_near(hi)
@@ -924,7 +922,6 @@ def min_h(
     # scale, which is largest at dt; 16 u for room) and on exact-path states, the sign of
     # the true minimum is decided exactly and h is reflected to it if needed (_signed
     # keeps the error bound).
-    unsure = flags | ~(np.abs(h) > _SIGN_ULPS * _U * sc_end)
     for i in np.flatnonzero(unsure):
         h[i] = _signed(float(h[i]), exact_min_sign(*_exact_inputs(pf[i], vf[i], uf[i], params, dt)))
     return h.reshape(lead), t.reshape(lead)
@@ -934,13 +931,23 @@ def min_h(
 _SIGN_ULPS = 16.0
 
 
-def _scale_at_end(pf: FloatArray, vf: FloatArray, uf: FloatArray, dt: float, params: FilterParams) -> FloatArray:
-    # h_scale at tau = dt, the largest over the period (every term grows with tau); inf on overflow.
-    d = np.abs(pf - np.asarray(params.obstacle_center))
-    with np.errstate(over="ignore", invalid="ignore"):
-        q = d + np.abs(vf) * dt + (0.5 * dt * dt) * np.abs(uf)
-        out: FloatArray = np.einsum("ij,ij->i", q, q) + params.obstacle_radius * params.obstacle_radius
-    return out
+@numba.njit(cache=True, error_model="numpy")
+def _sign_unsure(p, v, u, h, flags, unsure, ox, oy, r, dt, rel):  # type: ignore[no-untyped-def]
+    """Mark the states whose sign min_h must decide exactly; send overflowing scales to the exact path.
+
+    The scale is :func:`h_scale` at ``tau = dt``, the largest over the period (every term
+    grows with tau). Where it leaves the float range, an error of 12 u times the scale is
+    no longer a float64-sized error, so the state joins ``flags`` (the exact path); every
+    flagged state, and every state with ``|h| <= rel * scale``, is marked ``unsure``.
+    """
+    half = 0.5 * dt * dt
+    for i in range(p.shape[0]):
+        qx = abs(p[i, 0] - ox) + abs(v[i, 0]) * dt + half * abs(u[i, 0])
+        qy = abs(p[i, 1] - oy) + abs(v[i, 1]) * dt + half * abs(u[i, 1])
+        sc = qx * qx + qy * qy + r * r
+        if not (sc < _BIG):
+            flags[i] = True
+        unsure[i] = flags[i] or not (abs(h[i]) > rel * sc)
 
 
 def enclose_min_h(
