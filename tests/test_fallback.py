@@ -262,3 +262,56 @@ def test_correct_rounding_row_refutes_a_one_ulp_error(monkeypatch) -> None:  # t
                         lambda p, v, prm: (*good(p, v, prm)[:2], math.nextafter(good(p, v, prm)[2], math.inf)))
     (c,) = fallback_claims(CheckContext(seed=5, quick=True), per_family=6)
     assert c.verdict == "refuted" and c.counterexample["function"] == "ecbf_constraint"
+
+
+@pytest.mark.parametrize("prm", PARAMS, ids=IDS)
+def test_fallback_output_meets_the_exact_half_space_up_to_its_own_rounding(prm: cv.FilterParams) -> None:
+    # The symptom, checked on every class: wherever the safeguard does not fire, the
+    # exact filter output satisfies A u >= b, so the returned float misses it by at most the
+    # rounding of u* (half an ulp per component, times |A|); outputs clamped to the float
+    # range are excluded (no float can meet the half-space there).
+    rng = np.random.default_rng(41)
+    for fam, (p, v, u) in cancellation_states(rng, 12, prm).items():
+        flags = _flagged_filter(p, v, u, prm)
+        out = cv.safety_filter(p, v, u, prm)
+        a, _ = cv.ecbf_constraint(p, v, prm)
+        for i in np.flatnonzero(flags):
+            if np.abs(out[i]).max() >= BIG:
+                continue
+            F = Fraction
+            ax = 2 * (F(float(p[i, 0])) - F(prm.obstacle_center[0]))
+            ay = 2 * (F(float(p[i, 1])) - F(prm.obstacle_center[1]))
+            if _fallback.round_nearest(ax * ax + ay * ay) < prm.eps:
+                continue  # the safeguard fired: (16) promises nothing about A u >= b
+            res = _residual_exact(p[i].tolist(), v[i].tolist(), out[i], prm)
+            slack = abs(ax) * F(math.ulp(out[i, 0])) / 2 + abs(ay) * F(math.ulp(out[i, 1])) / 2
+            assert res >= -slack, (fam, i)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_barrier_rate_and_nominal_fallbacks_are_correctly_rounded(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = 60
+    sgn = rng.choice([-1.0, 1.0], (n, 2))
+    p = sgn * np.ldexp(1.0, rng.integers(500, 1024, (n, 2)))
+    p[n // 2:, 0] = sgn[n // 2:, 0] * 2.0**1023  # with g = -p below, p - g overflows
+    v = -p * rng.uniform(0.999, 1.001, (n, 2))  # p + v cancels in the nominal law and in d.v
+    # goals beside p (cancelling) or opposite it (p - g overflows: the fallback path)
+    g = np.where(np.arange(n)[:, None] < n // 2, p * (1 + np.ldexp(1.0, -rng.integers(20, 52, (n, 2)))), -p)
+    prm = cv.FilterParams(obstacle_center=(3.0, -1.0))
+    h, hd = cv.barrier(p, prm), cv.barrier_rate(p, v, prm)
+    un = cv.nominal_pd(p, v, g, 1.0, 0.5)
+    F = Fraction
+    fell_back = 0
+    for i in range(n):
+        d = [F(float(p[i, k])) - F(prm.obstacle_center[k]) for k in range(2)]
+        w = [F(float(v[i, k])) for k in range(2)]
+        assert h[i] == oracle_round(d[0] ** 2 + d[1] ** 2 - 1)
+        assert hd[i] == oracle_round(2 * (d[0] * w[0] + d[1] * w[1]))
+        exp = [oracle_round(-(F(float(p[i, k])) - F(float(g[i, k]))) - F(1, 2) * w[k]) for k in range(2)]
+        with np.errstate(over="ignore", invalid="ignore"):
+            float_path = -(p[i] - g[i]) - 0.5 * v[i]
+        if not np.isfinite(float_path).all():
+            fell_back += 1
+            assert un[i].tolist() == exp
+    assert fell_back > 0
