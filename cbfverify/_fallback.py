@@ -22,7 +22,9 @@ every finite input).
   :func:`_sign_b_minus`).
 
 How: every quantity except the saturation factor :math:`U_{\max}/\|u\|` is a
-rational function of the inputs and is computed in :class:`fractions.Fraction`.
+rational function of the inputs and is computed in exact rationals (python-flint's
+``fmpq``, which makes the fallback faster than the 256-bit one it replaced:
+``benchmarks/bench_fallback.py``).
 Where the saturation factor is irrational (:math:`\|u\|^2` is not the square of a
 rational), each output has the form :math:`P + Q/\sqrt{n}` with rationals
 :math:`P, Q, n`; it is evaluated in python-flint's ball arithmetic (``arb``) at
@@ -71,48 +73,62 @@ _BIG = 1.7976931348623157e308
 _PREC0 = 128
 _PREC_MAX = 1 << 20
 
-F = Fraction
+Q = flint.fmpq
+Rational = Fraction | int | Any  # Fraction, int or flint.fmpq
 
 
-def round_nearest(q: Fraction | int) -> float:
+def _ratio(q: Rational) -> tuple[int, int]:
+    if isinstance(q, Q):
+        return int(q.p), int(q.q)
+    f = Fraction(q)
+    return f.numerator, f.denominator
+
+
+def _q(x: float) -> Any:
+    """The float ``x`` as an exact ``fmpq``."""
+    n, d = float(x).as_integer_ratio()
+    return Q(n, d)
+
+
+def round_nearest(q: Rational) -> float:
     """``q`` rounded to the nearest float64 (ties to even), beyond the range: the largest finite of its sign."""
-    q = F(q)
+    n, d = _ratio(q)
     try:
         # int / int true division is correctly rounded in CPython (Objects/longobject.c,
         # long_true_divide), subnormals included; it raises where the result rounds to inf.
-        return q.numerator / q.denominator
+        return n / d
     except OverflowError:
-        return _BIG if q > 0 else -_BIG
+        return _BIG if n > 0 else -_BIG
 
 
-def _is_square(q: Fraction) -> Fraction | None:
+def _is_square(q: Any) -> Any | None:
     """The nonnegative rational square root of ``q >= 0``, or None when it is irrational."""
-    rn, rd = math.isqrt(q.numerator), math.isqrt(q.denominator)
-    if rn * rn == q.numerator and rd * rd == q.denominator:
-        return F(rn, rd)
+    n, d = _ratio(q)
+    rn, rd = math.isqrt(n), math.isqrt(d)
+    if rn * rn == n and rd * rd == d:
+        return Q(rn, rd)
     return None
 
 
-def _arb(q: Fraction) -> Any:
-    return flint.arb(flint.fmpq(q.numerator, q.denominator))
-
-
-def _arb_ends(x: Any) -> tuple[Fraction, Fraction]:
+def _arb_ends(x: Any) -> tuple[Any, Any]:
     """The ball ``x`` as exact rational endpoints ``(mid - rad, mid + rad)``."""
-    m, e = x.mid().man_exp()
-    rm, re = x.rad().man_exp()
-    mid = F(int(m)) * F(2) ** int(e)
-    rad = F(int(rm)) * F(2) ** int(re)
+    def dyadic(m: Any, e: Any) -> Any:
+        e = int(e)
+        return Q(int(m) << e) if e >= 0 else Q(int(m), 1 << -e)
+
+    mid = dyadic(*x.mid().man_exp())
+    rad = dyadic(*x.rad().man_exp())
     return mid - rad, mid + rad
 
 
-def round_sum_rsqrt(p: Fraction, q: Fraction, n: Fraction) -> float:
+def round_sum_rsqrt(p: Rational, q: Rational, n: Rational) -> float:
     r"""The correctly rounded float64 of :math:`P + Q/\sqrt{n}` (``n > 0``), beyond the range clamped.
 
-    Exact rationals in, one float out. Rational cases (``Q = 0``, or ``n`` a rational
-    square) are rounded directly; otherwise Ziv's strategy on ``arb`` balls (see the
-    module docstring for why it terminates).
+    Exact rationals in (``Fraction``, ``int`` or ``fmpq``), one float out. Rational cases
+    (``Q = 0``, or ``n`` a rational square) are rounded directly; otherwise Ziv's
+    strategy on ``arb`` balls (see the module docstring for why it terminates).
     """
+    p, q, n = (x if isinstance(x, Q) else Q(*_ratio(x)) for x in (p, q, n))
     if q == 0:
         return round_nearest(p)
     root = _is_square(n)
@@ -121,7 +137,7 @@ def round_sum_rsqrt(p: Fraction, q: Fraction, n: Fraction) -> float:
     prec = _PREC0
     while prec <= _PREC_MAX:
         with flint.ctx.workprec(prec):
-            x = _arb(p) + _arb(q) * _arb(n).rsqrt()
+            x = flint.arb(p) + flint.arb(q) * flint.arb(n).rsqrt()
         if x.is_finite():
             lo, hi = _arb_ends(x)
             r_lo, r_hi = round_nearest(lo), round_nearest(hi)
@@ -131,11 +147,11 @@ def round_sum_rsqrt(p: Fraction, q: Fraction, n: Fraction) -> float:
     raise ArithmeticError(f"Ziv's loop did not resolve P + Q/sqrt(n) at {_PREC_MAX} bits: P={p}, Q={q}, n={n}")
 
 
-def _sign(x: Fraction) -> int:
+def _sign(x: Any) -> int:
     return (x > 0) - (x < 0)
 
 
-def _sign_b_minus(b: Fraction, c: Fraction, u_max: Fraction, n2: Fraction) -> int:
+def _sign_b_minus(b: Any, c: Any, u_max: Any, n2: Any) -> int:
     r"""Exact sign of :math:`b - U_{\max} c/\sqrt{n_2}` (``n_2 > 0``, ``U_max > 0``).
 
     Equal to the sign of :math:`X - Y` with :math:`X = b\sqrt{n_2}`, :math:`Y = U_{\max} c`:
@@ -154,12 +170,11 @@ def _sign_b_minus(b: Fraction, c: Fraction, u_max: Fraction, n2: Fraction) -> in
     return sx if x2 > y2 else -sx
 
 
-def _inputs(*xs: Any) -> list[Fraction]:
-    return [F(float(x)) for x in xs]
+def _inputs(*xs: Any) -> list[Any]:
+    return [_q(x) for x in xs]
 
 
-def _ecbf_exact(px: Fraction, py: Fraction, vx: Fraction, vy: Fraction, params: FilterParams
-                ) -> tuple[Fraction, Fraction, Fraction]:
+def _ecbf_exact(px: Any, py: Any, vx: Any, vy: Any, params: FilterParams) -> tuple[Any, Any, Any]:
     ox, oy, lam, r = _inputs(params.obstacle_center[0], params.obstacle_center[1], params.lam,
                              params.obstacle_radius)
     ax, ay, b = formulas.ecbf_coefficients(px - ox, py - oy, vx, vy, lam, r)
@@ -200,7 +215,7 @@ def filter_state(p: np.ndarray, v: np.ndarray, u: np.ndarray, params: FilterPara
             kx, ky = ax / a2, ay / a2
             return (round_sum_rsqrt(b * kx, u_max * (ux - c * kx), n2),
                     round_sum_rsqrt(b * ky, u_max * (uy - c * ky), n2))
-    return round_sum_rsqrt(F(0), u_max * ux, n2), round_sum_rsqrt(F(0), u_max * uy, n2)
+    return round_sum_rsqrt(0, u_max * ux, n2), round_sum_rsqrt(0, u_max * uy, n2)
 
 
 def saturate_state(u: np.ndarray, u_max: float) -> tuple[float, float]:
@@ -209,7 +224,7 @@ def saturate_state(u: np.ndarray, u_max: float) -> tuple[float, float]:
     n2 = ux * ux + uy * uy
     if not n2 > um * um:
         return float(u[0]), float(u[1])
-    return round_sum_rsqrt(F(0), um * ux, n2), round_sum_rsqrt(F(0), um * uy, n2)
+    return round_sum_rsqrt(0, um * ux, n2), round_sum_rsqrt(0, um * uy, n2)
 
 
 def ecbf_state(p: np.ndarray, v: np.ndarray, params: FilterParams) -> tuple[float, float, float]:
