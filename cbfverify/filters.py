@@ -44,6 +44,8 @@ def saturate(u: ArrayLike, u_max: float) -> NDArray[np.float64]:
     Returns
     -------
     ndarray, shape ``(..., 2)``
+        Vectors whose squared norm under- or overflows float64 are recomputed exactly
+        and correctly rounded (:mod:`cbfverify._fallback`).
     """
     u_max = _check_u_max(u_max)
     lead, (uf,) = broadcast_vectors(u=u, check_finite=False)
@@ -84,8 +86,11 @@ def safety_filter(
     -------
     ndarray, shape ``(..., 2)``
         Finite for every finite input. States whose intermediates leave the float64
-        range are recomputed at 256 bits (:mod:`cbfverify._fallback`); a result
-        beyond the float64 range is clamped to the largest finite float.
+        range are recomputed by :mod:`cbfverify._fallback`, which returns the
+        correctly rounded exact output (saturation decided by
+        :math:`\|u_{nom}\|^2 > U_{\max}^2` exactly, the safeguard by the correctly
+        rounded :math:`\|A\|^2 \ge \epsilon`); a result beyond the float64 range is
+        clamped to the largest finite float.
 
     Raises
     ------
@@ -116,7 +121,7 @@ def _compiled_scalar(params: FilterParams) -> ScalarFilter:
     # The parameters become compile-time constants: six arguments instead of twelve
     # halve numba's per-call dispatch cost, and the constants fold exactly (IEEE
     # arithmetic, no fast-math), so the result equals the batch kernel's bit for bit.
-    # The rare out-of-range state drops into object mode for the 256-bit fallback
+    # The rare out-of-range state drops into object mode for the certified fallback
     # inside the compiled function: no Python wrapper on the common path (measured
     # ~460 ns per call against ~700 ns with one).
     lam, u_max, r, eps = params.lam, params.u_max, params.obstacle_radius, params.eps

@@ -59,6 +59,7 @@ __all__ = [
     "discretization_gap",
     "enclose_min_h",
     "euler_step_error",
+    "exact_min_sign",
     "h_scale",
     "double_integrator",
     "integrate_min_h",

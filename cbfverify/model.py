@@ -38,8 +38,9 @@ def ecbf_constraint(
     -------
     A : ndarray, shape ``(..., 2)``
     b : ndarray, shape ``(...)``
-        Correctly rounded evaluations of the formulas in float64 order; a value
-        beyond the float64 range is returned as the largest finite float of its sign.
+        The formulas evaluated in float64 in their written order; where an intermediate
+        overflows, the correctly rounded exact values (:mod:`cbfverify._fallback`). A
+        value beyond the float64 range is returned as the largest finite float of its sign.
 
     Raises
     ------

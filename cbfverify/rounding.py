@@ -9,7 +9,8 @@ in the range these bounds cover).
 
 The bounds hold for states whose intermediates stay in the normal float64 range,
 which is exactly the set the kernels do *not* flag; flagged states are
-recomputed at 256 bits and are correctly rounded (error <= half an ulp).
+recomputed by :mod:`cbfverify._fallback` and are correctly rounded from the exact
+value (error <= half an ulp; the ``ref-fallback-correct-rounding`` row checks it).
 
 The functions take scalars of any real type with ``abs`` and a ``sqrt`` so that
 the bounds can be evaluated in high precision, where they do not overflow.
