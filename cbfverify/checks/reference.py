@@ -7,6 +7,11 @@ bits where a square root enters (saturation). It shares no code with
 derived rounding bound of :mod:`cbfverify.rounding` of the oracle's value; the
 feasibility test must agree exactly; the scalar fast path must equal the batch
 path bit for bit.
+
+A second, exact oracle (:func:`oracle_filter`, :func:`oracle_ecbf`,
+:func:`oracle_saturate`: integer rounding and isqrt brackets, no python-flint) decides
+the ``ref-fallback-correct-rounding`` row: on states whose float64 intermediates leave
+the range, the reference must return the correctly rounded exact value, bit for bit.
 """
 
 from __future__ import annotations
