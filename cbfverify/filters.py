@@ -17,17 +17,15 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _fallback, _kernels
-from cbfverify._arrays import broadcast_vectors, require_finite
+from cbfverify._arrays import broadcast_vectors, real_scalar, require_finite
 from cbfverify.errors import InvalidParameter, InvalidType, NonFiniteInput
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["safety_filter", "safety_filter_scalar", "saturate", "scalar_filter"]
 
 
 def _check_u_max(u_max: float) -> float:
-    if isinstance(u_max, bool) or not isinstance(u_max, (int, float)) or not (math.isfinite(u_max) and u_max > 0):
-        raise InvalidParameter(f"u_max={u_max!r} must be a positive finite number")
-    return float(u_max)
+    return real_scalar("u_max", u_max, error=InvalidParameter, type_error=InvalidParameter)
 
 
 def saturate(u: ArrayLike, u_max: float) -> NDArray[np.float64]:
@@ -46,6 +44,8 @@ def saturate(u: ArrayLike, u_max: float) -> NDArray[np.float64]:
     Returns
     -------
     ndarray, shape ``(..., 2)``
+        Vectors whose squared norm under- or overflows float64 are recomputed exactly
+        and correctly rounded (:mod:`cbfverify._fallback`).
     """
     u_max = _check_u_max(u_max)
     lead, (uf,) = broadcast_vectors(u=u, check_finite=False)
@@ -86,15 +86,18 @@ def safety_filter(
     -------
     ndarray, shape ``(..., 2)``
         Finite for every finite input. States whose intermediates leave the float64
-        range are recomputed at 256 bits (:mod:`cbfverify._fallback`); a result
-        beyond the float64 range is clamped to the largest finite float.
+        range are recomputed by :mod:`cbfverify._fallback`, which returns the
+        correctly rounded exact output (saturation decided by
+        :math:`\|u_{nom}\|^2 > U_{\max}^2` exactly, the safeguard by the correctly
+        rounded :math:`\|A\|^2 \ge \epsilon`); a result beyond the float64 range is
+        clamped to the largest finite float.
 
     Raises
     ------
     InvalidShape, NonFiniteInput
         For a wrong last axis or non-finite input (both ``ValueError``).
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom, check_finite=False)
     n = pf.shape[0]
     out = np.empty_like(pf)
@@ -118,7 +121,7 @@ def _compiled_scalar(params: FilterParams) -> ScalarFilter:
     # The parameters become compile-time constants: six arguments instead of twelve
     # halve numba's per-call dispatch cost, and the constants fold exactly (IEEE
     # arithmetic, no fast-math), so the result equals the batch kernel's bit for bit.
-    # The rare out-of-range state drops into object mode for the 256-bit fallback
+    # The rare out-of-range state drops into object mode for the certified fallback
     # inside the compiled function: no Python wrapper on the common path (measured
     # ~460 ns per call against ~700 ns with one).
     lam, u_max, r, eps = params.lam, params.u_max, params.obstacle_radius, params.eps
@@ -152,7 +155,7 @@ def scalar_filter(params: FilterParams | None = None) -> ScalarFilter:
     arguments and numba's ``TypeError`` for arguments that are not real numbers
     (:func:`safety_filter_scalar` turns the latter into :class:`~cbfverify.errors.InvalidType`).
     """
-    return _compiled_scalar(FilterParams() if params is None else params)
+    return _compiled_scalar(resolve_params(params))
 
 
 def _slow_scalar(
