@@ -82,4 +82,11 @@ TOL: dict[str, float] = {
     # 2^20 u S and computes the rest exactly (rounded once, <= u |x|); 2^22 u (~4.7e-10) leaves a
     # factor 4 for the first-order estimates (worst seen 2x) and is the check's own number.
     "multi_exact_rel": 2.0**22 * U,
+    # cbfverify.stats against a published table printed to 4 decimals: half a unit of the
+    # last printed digit, plus float noise.
+    "published_4_decimals": 5e-5 + 1e-12,
+    # cbfverify.stats against scipy computing the same closed formula (Welch's interval, the
+    # Clopper-Pearson bound at k = 0): different operation orders and scipy's own t/beta
+    # quantile solvers agree to ~1e-12 relative; 1e-9 leaves room for their iterative roots.
+    "scipy_same_formula_rel": 1e-9,
 }
