@@ -11,16 +11,19 @@ evidence. Report format (``--json``)::
 from __future__ import annotations
 
 import dataclasses
+import html
 import json
 import math
-from collections.abc import Callable, Iterable, Sequence
+import textwrap
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from cbfverify.errors import InvalidArgument
 
-__all__ = ["PASSING", "VERDICTS", "Claim", "Report", "Verdict", "combine", "jsonable", "merge"]
+__all__ = ["CLAIM_KINDS", "MARGIN_LEGEND", "NEGATIVE", "PASSING", "VERDICTS", "Claim", "ClaimKind", "Report", "Verdict",
+           "combine", "jsonable", "merge"]
 
 Verdict = Literal["proved", "confirmed", "refuted", "reproduced", "not-reproduced", "inconclusive"]
 VERDICTS: tuple[str, ...] = ("proved", "confirmed", "refuted", "reproduced", "not-reproduced", "inconclusive")
@@ -28,6 +31,10 @@ VERDICTS: tuple[str, ...] = ("proved", "confirmed", "refuted", "reproduced", "no
 PASSING: frozenset[str] = frozenset({"proved", "confirmed", "reproduced"})
 
 Subject = Literal["paper", "toolkit"]
+ClaimKind = Literal["", "proof", "universal", "existence", "reproduction", "timing"]
+CLAIM_KINDS: tuple[str, ...] = ("", "proof", "universal", "existence", "reproduction", "timing")
+#: Verdicts under which the statement does not hold (the negative verdicts).
+NEGATIVE: frozenset[str] = frozenset({"refuted", "not-reproduced"})
 
 
 def jsonable(x: Any) -> Any:
@@ -81,6 +88,15 @@ class Claim:
     timing_dependent
         ``True`` where the verdict itself is decided by measured time (a latency claim):
         then the whole row is a timing field, outside the same-seed-same-report promise.
+    statistics
+        The statistical statement of the method, one line (test, confidence, sample size,
+        power or detectable effect): e.g. ``TestResult.statement`` of :mod:`cbfverify.stats`.
+        Empty for a row decided exactly (a proof, a bitwise comparison), where
+        :meth:`statement_of_method` supplies the wording.
+    kind
+        The claim kind of ``docs/verdicts.md``: ``proof``, ``universal``, ``existence``,
+        ``reproduction``, ``timing``, or ``""`` (unspecified). An ``existence`` row never
+        takes a negative verdict from a search (:func:`combine` enforces it).
     """
 
     id: str
@@ -96,6 +112,8 @@ class Claim:
     seconds: float | None = None
     recheck: Callable[[Claim], bool] | None = field(default=None, compare=False, repr=False)
     timing_dependent: bool = False
+    statistics: str = ""
+    kind: ClaimKind = ""
 
     def __post_init__(self) -> None:
         if self.verdict not in VERDICTS:
@@ -106,6 +124,8 @@ class Claim:
             raise InvalidArgument("id must be a non-empty string")
         if self.states_checked < 0:
             raise InvalidArgument(f"states_checked={self.states_checked!r} must be >= 0")
+        if self.kind not in CLAIM_KINDS:
+            raise InvalidArgument(f"kind={self.kind!r} must be one of {CLAIM_KINDS}")
 
     @property
     def passed(self) -> bool:
@@ -115,6 +135,18 @@ class Claim:
     def recheck_ok(self) -> bool | None:
         """Re-derive the verdict from the stored evidence; ``None`` where no re-check exists."""
         return None if self.recheck is None else bool(self.recheck(self))
+
+    def statement_of_method(self) -> str:
+        """The row's statistical statement; for a row without one, what its verdict rests on."""
+        if self.statistics:
+            return self.statistics
+        if self.verdict == "proved":
+            return "exact proof: no sampling, no confidence level"
+        if self.counterexample and self.verdict in NEGATIVE:
+            return "a re-checkable counterexample: no confidence level"
+        if self.states_checked:
+            return f"every one of {self.states_checked:,} checked states (no distributional statement)"
+        return ""
 
     def with_seconds(self, seconds: float) -> Claim:
         """A copy with the timing field set."""
@@ -136,6 +168,8 @@ class Claim:
                 "details": self.details,
                 "seconds": self.seconds,
                 "timing_dependent": self.timing_dependent,
+                "statistics": self.statement_of_method(),
+                "kind": self.kind,
             }
         )
 
@@ -152,15 +186,61 @@ def _without_timing(x: Any) -> Any:
     return x
 
 
+#: The legend line that explains the ``worst margin`` column (table, Markdown, docs/verdicts.md).
+MARGIN_LEGEND = ("worst margin: the row's margin at its worst state; the margin is >= 0 where the statement holds "
+                 "(A u* - b, min h, 1 - error/bound, ...: each row's quantity in docs/verdicts.md), negative is bad; "
+                 "'~' marks a negative margin on a passing row: within that row's rounding bound, not a violation")
+#: The legend line for timing-dependent rows.
+TIMING_LEGEND = ("[t] timing-dependent: the verdict is decided by time measured on this machine at this load, "
+                 "outside the same-seed-same-report promise")
+
+
+def _fmt_margin(c: Claim) -> str:
+    if c.worst_margin is None:
+        return ""
+    wm = f"{c.worst_margin:.3g}"
+    return ("~" + wm) if c.worst_margin < 0 and c.passed else wm
+
+
+def _fmt_verdict(c: Claim) -> str:
+    return c.verdict + (" [t]" if c.timing_dependent else "")
+
+
+def _cut(text: str, width: int) -> str:
+    if width <= 0:
+        return ""
+    return text if len(text) <= width else text[: max(width - 1, 0)] + "…"
+
+
 @dataclass(frozen=True, slots=True)
 class Report:
-    """The result of one ``cbfverify verify`` run."""
+    """The result of one ``cbfverify verify`` run.
+
+    Parameters
+    ----------
+    version, seed, quick
+        The toolkit version, the root seed, whether it was a ``--quick`` run.
+    claims
+        The rows, combined by id (:func:`merge`).
+    errors
+        Checks that crashed and inconsistencies between checks (a bug in cbfverify).
+    interrupted
+        ``True`` when the run was stopped (Ctrl-C): ``claims`` holds the checks that finished.
+    meta
+        Run information printed as ``key: value`` header lines above the table and in the
+        Markdown (the kernel cache, the dependencies run, ...).
+    seconds
+        Wall time of the run (a timing field).
+    """
 
     version: str
     seed: int
     claims: tuple[Claim, ...]
     quick: bool = False
     errors: tuple[str, ...] = ()
+    interrupted: bool = False
+    meta: Mapping[str, Any] = field(default_factory=dict)
+    seconds: float | None = None
 
     def claim(self, claim_id: str) -> Claim:
         """The claim with id ``claim_id`` (``KeyError`` if absent)."""
@@ -174,6 +254,13 @@ class Report:
         """Every toolkit self-check passed and no check crashed."""
         return not self.errors and all(c.passed for c in self.claims if c.subject == "toolkit")
 
+    def counts(self) -> dict[str, int]:
+        """Rows per verdict, in the order of :data:`VERDICTS` (verdicts with no row omitted)."""
+        out = {v: 0 for v in VERDICTS}
+        for c in self.claims:
+            out[c.verdict] += 1
+        return {k: v for k, v in out.items() if v}
+
     def to_dict(self, *, timing: bool = True) -> dict[str, Any]:
         """The report as a dictionary; ``timing=False`` drops the timing fields."""
         claims = [c.to_dict() for c in self.claims]
@@ -182,57 +269,147 @@ class Report:
             for c in claims:
                 if c["timing_dependent"]:
                     # Everything a measured time decides is a timing field.
-                    for key in ("verdict", "evidence", "worst_margin", "details", "counterexample", "states_checked"):
+                    for key in ("verdict", "evidence", "worst_margin", "details", "counterexample", "states_checked",
+                                "statistics"):
                         c.pop(key, None)
-        return {"version": self.version, "seed": self.seed, "quick": self.quick, "errors": list(self.errors),
-                "claims": claims}
+        out: dict[str, Any] = {"version": self.version, "seed": self.seed, "quick": self.quick,
+                               "errors": list(self.errors), "interrupted": self.interrupted,
+                               "meta": jsonable(dict(self.meta)), "claims": claims}
+        if timing:
+            out["seconds"] = self.seconds
+            out["counts"] = self.counts()
+        else:
+            out["counts"] = {k: v for k, v in Report(self.version, self.seed, tuple(
+                c for c in self.claims if not c.timing_dependent)).counts().items()}
+        return out
 
     def write_json(self, path: str | Path) -> None:
         """Write the JSON report to ``path``."""
         Path(path).write_text(json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n")
 
-    def table(self, *, width: int = 60) -> str:
-        """A plain-text table: id, verdict, states, worst margin, one-line evidence."""
+    def summary(self, outputs: Sequence[str] = ()) -> str:
+        """The one summary line: rows per verdict, errors, time taken, where the full evidence is."""
+        counts = ", ".join(f"{v} {k}" for k, v in self.counts().items()) or "none"
+        parts = [f"{len(self.claims)} claims: {counts}"]
+        if self.errors:
+            parts.append(f"{len(self.errors)} toolkit error{'s' if len(self.errors) > 1 else ''}")
+        if self.interrupted:
+            parts.append("INTERRUPTED (finished checks only)")
+        if self.seconds is not None:
+            parts.append(f"{self.seconds:.1f} s")
+        parts.append("full evidence: " + (", ".join(outputs) if outputs else "--wide, --json PATH or --markdown PATH"))
+        return " | ".join(parts)
+
+    def _header(self) -> list[str]:
+        lines = [f"cbfverify {self.version} verify, seed {self.seed}{' (quick run)' if self.quick else ''}"]
+        lines += [f"{k}: {v}" for k, v in self.meta.items()]
+        return lines
+
+    def table(self, *, width: int | None = None, wide: bool = False, outputs: Sequence[str] = ()) -> str:
+        """A plain-text table: id, verdict, states, worst margin, evidence; legend and summary line after it.
+
+        Parameters
+        ----------
+        width
+            The terminal width in characters (``shutil.get_terminal_size().columns``): the
+            evidence column is cut to fit (with ``…``). ``None``: 120 columns, the width of a
+            pipe or a log file.
+        wide
+            Full evidence (no cut), and under each row its method and statistical statement.
+        outputs
+            Where the full evidence was written (file paths), named in the summary line.
+        """
+        if width is not None and (isinstance(width, bool) or not isinstance(width, int) or width < 1):
+            raise InvalidArgument(f"width={width!r} must be a positive integer or None")
+        total = 120 if width is None else width
         rows = [("id", "verdict", "states", "worst margin", "evidence")]
         for c in self.claims:
-            wm = "" if c.worst_margin is None else f"{c.worst_margin:.3g}"
-            ev = c.evidence if len(c.evidence) <= width else c.evidence[: width - 1] + "…"
-            rows.append((c.id, c.verdict, f"{c.states_checked:,}", wm, ev))
-        widths = [max(len(r[i]) for r in rows) for i in range(5)]
-        lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in rows]
-        lines.insert(1, "  ".join("-" * w for w in widths))
+            rows.append((c.id, _fmt_verdict(c), f"{c.states_checked:,}", _fmt_margin(c), c.evidence))
+        widths = [max(len(r[i]) for r in rows) for i in range(4)]
+        used = sum(widths) + 2 * 4
+        # The evidence keeps at least 20 columns; below that the line wraps in the terminal.
+        ev_width = max(total - used, 20)
+        lines = self._header()
+        for j, r in enumerate(rows):
+            ev = r[4] if wide else _cut(r[4], ev_width)
+            lines.append("  ".join(cell.ljust(w) for cell, w in zip(r[:4], widths, strict=True)) + "  " + ev)
+            lines[-1] = lines[-1].rstrip()
+            if j == 0:
+                lines.append("  ".join("-" * w for w in widths) + "  " + "-" * min(ev_width, 40))
+            elif wide:
+                c = self.claims[j - 1]
+                lines.append(f"    method: {c.method}")
+                st = c.statement_of_method()
+                if st:
+                    lines.append(f"    statistics: {st}")
         for e in self.errors:
             lines.append(f"ERROR {e}")
+        lines.append("")
+        legend = [MARGIN_LEGEND]
+        if any(c.timing_dependent for c in self.claims):
+            legend.append(TIMING_LEGEND)
+        legend.append("verdicts: docs/verdicts.md")
+        for text in legend:
+            lines += textwrap.wrap(text, width=max(total, 40)) if not wide else [text]
+        lines.append(self.summary(outputs))
         return "\n".join(lines)
 
     def markdown(self) -> str:
-        """The report as a Markdown document."""
+        """The report as a Markdown document (full evidence and statistics; legend; summary line)."""
         out = [
             f"# cbfverify {self.version} verification report",
             "",
-            f"seed {self.seed}{' (quick run)' if self.quick else ''}; {len(self.claims)} claims.",
+            f"seed {self.seed}{' (quick run)' if self.quick else ''}; {len(self.claims)} claims"
+            + (" (**interrupted**: the checks that finished)" if self.interrupted else "") + ".",
             "",
-            "| id | verdict | states | worst margin | method | evidence |",
-            "|---|---|---:|---:|---|---|",
         ]
 
         def esc(s: str) -> str:
             return s.replace("|", "\\|").replace("\n", " ")
 
+        if self.meta:
+            out += [f"- {esc(str(k))}: {esc(str(v))}" for k, v in self.meta.items()] + [""]
+        out += ["| id | verdict | timing | states | worst margin | method | statistics | evidence |",
+                "|---|---|---|---:|---:|---|---|---|"]
         for c in self.claims:
-            wm = "" if c.worst_margin is None else f"{c.worst_margin:.3g}"
             out.append(
-                f"| `{c.id}` | **{c.verdict}** | {c.states_checked:,} | {wm} | {esc(c.method)} | {esc(c.evidence)} |"
+                f"| `{c.id}` | **{c.verdict}** | {'timing-dependent' if c.timing_dependent else ''} | "
+                f"{c.states_checked:,} | {esc(_fmt_margin(c))} | {esc(c.method)} | {esc(c.statement_of_method())} | "
+                f"{esc(c.evidence)} |"
             )
+        out += ["", f"*{esc(MARGIN_LEGEND)}*", ""]
+        if any(c.timing_dependent for c in self.claims):
+            out += ["*timing-dependent: " + esc(TIMING_LEGEND.split(": ", 1)[1]) + "*", ""]
+        out += [esc(self.summary(["this file"])), ""]
         refuted = [c for c in self.claims if c.counterexample]
         if refuted:
-            out += ["", "## Counterexamples", ""]
+            out += ["## Counterexamples", ""]
             for c in refuted:
                 out += [f"### `{c.id}`", "", esc(c.statement), "", "```json",
                         json.dumps(jsonable(c.counterexample), indent=2), "```", ""]
         if self.errors:
             out += ["", "## Checks that could not run", ""] + [f"- {esc(e)}" for e in self.errors]
         return "\n".join(out) + "\n"
+
+    def _repr_html_(self) -> str:
+        """An HTML table for Jupyter (full evidence, statistics, legend and summary)."""
+        e = html.escape
+        head = "".join(f"<th>{e(h)}</th>" for h in
+                       ("id", "verdict", "states", "worst margin", "evidence", "statistics"))
+        body = []
+        for c in self.claims:
+            colour = "#1a7f37" if c.passed else ("#cf222e" if c.verdict in NEGATIVE else "#9a6700")
+            body.append(
+                f"<tr><td><code>{e(c.id)}</code></td><td style='color:{colour}'><b>{e(_fmt_verdict(c))}</b></td>"
+                f"<td style='text-align:right'>{c.states_checked:,}</td>"
+                f"<td style='text-align:right'>{e(_fmt_margin(c))}</td><td>{e(c.evidence)}</td>"
+                f"<td>{e(c.statement_of_method())}</td></tr>")
+        meta = "".join(f"<div>{e(str(k))}: {e(str(v))}</div>" for k, v in self.meta.items())
+        errs = "".join(f"<div style='color:#cf222e'>ERROR {e(x)}</div>" for x in self.errors)
+        legend = e(MARGIN_LEGEND) + ("<br>" + e(TIMING_LEGEND) if any(c.timing_dependent for c in self.claims) else "")
+        return (f"<div><div><b>{e(self._header()[0])}</b></div>{meta}<table><thead><tr>{head}</tr></thead>"
+                f"<tbody>{''.join(body)}</tbody></table>{errs}<div><small>{legend}</small></div>"
+                f"<div>{e(self.summary())}</div></div>")
 
     def write_markdown(self, path: str | Path) -> None:
         """Write the Markdown report to ``path``."""
@@ -249,12 +426,14 @@ _PRECEDENCE: tuple[str, ...] = ("refuted", "not-reproduced", "proved", "reproduc
 def combine(parts: Sequence[Claim]) -> tuple[Claim, str | None]:
     """One claim row from several rows with the same id, and an inconsistency message or ``None``.
 
-    Verdict by :data:`_PRECEDENCE`; states and seconds add up; methods and evidence
-    are joined; the first counterexample and the worst margin are kept; each part's
-    details are kept under ``details["parts"]``. A ``proved`` part next to a
+    Verdict by :data:`_PRECEDENCE`, after the existence rule (:func:`_existence_rule`: a
+    search that found no witness is never negative evidence); states and seconds add up;
+    methods, evidence and statistical statements are joined; the first counterexample and
+    the worst margin are kept; each part's details are kept under ``details["parts"]``. A ``proved`` part next to a
     ``refuted`` one is a contradiction inside the toolkit (a proof and a sweep
     disagree), reported as the message.
     """
+    parts = [_existence_rule(c) for c in parts]
     if len(parts) == 1:
         return parts[0], None
     verdicts = [c.verdict for c in parts]
@@ -281,8 +460,23 @@ def combine(parts: Sequence[Claim]) -> tuple[Claim, str | None]:
         seconds=sum(seconds) if seconds else None,
         recheck=next((c.recheck for c in parts if c.recheck), None),
         timing_dependent=any(c.timing_dependent for c in parts),
+        statistics="; ".join(dict.fromkeys(c.statement_of_method() for c in parts if c.statement_of_method())),
+        kind=next((c.kind for c in parts if c.kind), ""),
     )
     return merged, problem
+
+
+def _existence_rule(c: Claim) -> Claim:
+    """An ``existence`` row with a negative verdict and no proof of it becomes ``inconclusive``.
+
+    Not finding a witness is no evidence that none exists (docs/verdicts.md); only a proof
+    (``kind="proof"``, or a ``proved`` part elsewhere) can establish non-existence.
+    """
+    if c.kind != "existence" or c.verdict not in NEGATIVE:
+        return c
+    return dataclasses.replace(c, verdict="inconclusive",
+                               evidence=c.evidence + " (an existence search that found no witness: inconclusive, "
+                               "not negative)")
 
 
 def merge(claims: Iterable[Sequence[Claim]]) -> tuple[tuple[Claim, ...], tuple[str, ...]]:

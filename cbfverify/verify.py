@@ -15,6 +15,7 @@ top-level :mod:`proofs` package, whose import registers their checks.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import pkgutil
 import time
@@ -22,6 +23,7 @@ import traceback
 import zlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -89,13 +91,22 @@ class CheckSpec:
     fn: CheckFn
     order: int
     description: str
+    needs: tuple[str, ...] = ()
 
 
 _REGISTRY: dict[str, CheckSpec] = {}
 
 
-def register_check(name: str, *, order: int = 500) -> Callable[[CheckFn], CheckFn]:
-    """Register ``fn`` as check ``name``; checks run by ascending ``order``, then name."""
+def register_check(name: str, *, order: int = 500, needs: Sequence[str] = ()) -> Callable[[CheckFn], CheckFn]:
+    """Register ``fn`` as check ``name``; checks run by ascending ``order``, then name.
+
+    ``needs`` names the checks whose rows complete some of this check's rows (rows that
+    share an id are combined into one verdict, :func:`cbfverify.claims.merge`): selecting
+    this check alone with ``--check`` runs them too (see :func:`run`), so that a verdict
+    never depends silently on which checks ran.
+    """
+    if isinstance(needs, str):
+        raise InvalidArgument(f"needs={needs!r} must be a sequence of check names, not a string")
 
     def deco(fn: CheckFn) -> CheckFn:
         if name in _REGISTRY and _REGISTRY[name].fn is not fn:
@@ -103,7 +114,7 @@ def register_check(name: str, *, order: int = 500) -> Callable[[CheckFn], CheckF
             if (existing.__module__, existing.__qualname__) != (fn.__module__, fn.__qualname__):
                 raise InvalidArgument(f"check {name!r} is registered twice")
         doc = (fn.__doc__ or "").strip().splitlines()
-        _REGISTRY[name] = CheckSpec(name, fn, order, doc[0] if doc else "")
+        _REGISTRY[name] = CheckSpec(name, fn, order, doc[0] if doc else "", tuple(needs))
         return fn
 
     return deco
@@ -134,34 +145,107 @@ def registered_checks() -> list[CheckSpec]:
     return sorted(_REGISTRY.values(), key=lambda s: (s.order, s.name))
 
 
-def run(ctx: CheckContext, *, select: Sequence[str] | None = None) -> Report:
+def _with_needs(specs: Sequence[CheckSpec], selected: Sequence[CheckSpec]) -> tuple[list[CheckSpec], dict[str, str]]:
+    """``selected`` closed under ``needs`` (in run order), and why each added check was added."""
+    by_name = {s.name: s for s in specs}
+    chosen = {s.name for s in selected}
+    added: dict[str, str] = {}
+    todo = list(selected)
+    while todo:
+        spec = todo.pop()
+        for dep in spec.needs:
+            if dep not in by_name:
+                raise InvalidArgument(f"check {spec.name!r} needs {dep!r}, which is not registered")
+            if dep not in chosen:
+                chosen.add(dep)
+                added[dep] = spec.name
+                todo.append(by_name[dep])
+    return [s for s in specs if s.name in chosen], added
+
+
+def _build_info() -> dict[str, Any] | None:
+    # The kernel cache's identity (issue 20); absent until that module exists.
+    try:
+        from cbfverify._cache import build_info  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    return dict(build_info())
+
+
+def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies: bool = True) -> Report:
     """Run the registered checks (or those named in ``select``) and collect a report.
 
     A check that raises is recorded in ``Report.errors`` (with its traceback's last
     line) rather than aborting the run; such a run is not ``toolkit_ok``.
+
+    With ``select``, the checks they need (:func:`register_check`'s ``needs``) run too
+    (``dependencies=True``), and of those only the rows sharing an id with a selected
+    check's row are kept: ``--check proofs-invariance`` gives ``remark-IV.2`` the verdict of
+    the full run. ``meta["dependencies"]`` names them. ``dependencies=False`` skips them;
+    each selected row whose id a skipped check would have completed then says so in its
+    evidence and ``meta["waiting_for"]`` lists them (the verdict is partial, and marked).
+
+    Ctrl-C (``KeyboardInterrupt``) stops the run after the current check: the report holds
+    the rows that finished, with ``interrupted=True``.
     """
+    t_start = time.perf_counter()
     specs = registered_checks()
+    added: dict[str, str] = {}
+    skipped: dict[str, str] = {}
     if select:
         names = {s.name for s in specs}
         unknown = [n for n in select if n not in names]
         if unknown:
             raise InvalidArgument(f"unknown checks {unknown}; known: {sorted(names)}")
-        specs = [s for s in specs if s.name in select]
+        chosen = [s for s in specs if s.name in select]
+        if dependencies:
+            run_specs, added = _with_needs(specs, chosen)
+        else:
+            run_specs = chosen
+            skipped = {d: s.name for s in chosen for d in s.needs if d not in select}
+    else:
+        run_specs = specs
     groups: list[list[Claim]] = []
+    dep_groups: list[list[Claim]] = []
     errors: list[str] = []
-    with ctx.progress.stage("checks", total=len(specs)) as bar:
-        for spec in specs:
+    interrupted = False
+    with ctx.progress.stage("checks", total=len(run_specs)) as bar:
+        for spec in run_specs:
             bar.describe(spec.name)
             t0 = time.perf_counter()
             try:
                 claims = list(spec.fn(ctx))
+            except KeyboardInterrupt:
+                interrupted = True
+                break
             except Exception as err:  # a crashed check is reported, not fatal
                 last = traceback.format_exception_only(type(err), err)[-1].strip()
                 errors.append(f"{spec.name}: {last}")
                 claims = []
             dt = (time.perf_counter() - t0) / max(len(claims), 1)
-            groups.append([c.with_seconds(round(dt, 3)) for c in claims])
+            (dep_groups if spec.name in added else groups).append([c.with_seconds(round(dt, 3)) for c in claims])
             bar.advance()
+    # A dependency contributes only the rows it completes.
+    ids = {c.id for g in groups for c in g}
+    groups += [[c for c in g if c.id in ids] for g in dep_groups]
     merged, problems = merge(groups)
+    meta: dict[str, Any] = {}
+    if added:
+        meta["dependencies"] = ", ".join(f"{d} (needed by {s})" for d, s in added.items())
+    if skipped:
+        meta["waiting_for"] = ", ".join(f"{d} (needed by {s}, not run)" for d, s in skipped.items())
+        merged = tuple(_waiting(c, skipped) for c in merged)
+    info = _build_info()
+    if info is not None:
+        meta["kernel_cache"] = info
     return Report(version=__version__, seed=ctx.seed, claims=merged, quick=ctx.quick,
-                  errors=tuple(errors) + problems)
+                  errors=tuple(errors) + problems, interrupted=interrupted, meta=meta,
+                  seconds=round(time.perf_counter() - t_start, 3))
+
+
+def _waiting(c: Claim, skipped: dict[str, str]) -> Claim:
+    """Mark a row that a skipped dependency would have completed (declared in its ``details["needs"]``)."""
+    needs = [d for d in c.details.get("needs", ()) if d in skipped]
+    if not needs:
+        return c
+    return dataclasses.replace(c, evidence=c.evidence + f" (partial: waits for check {', '.join(needs)}, not run)")

@@ -478,11 +478,13 @@ def prove_remark_IV2(sampled: Claim, thm: Claim) -> Claim:
         "the samples), not a failure of the projection, is the primary source of the residual collision rate of "
         "Section V; shared with QP-based filters at the same rate",
         verdict="inconclusive", method="decomposed: remark-IV.2-sampled (proved here); the attribution needs the "
-        "per-trial Monte Carlo classification (not done by the paper; the Monte Carlo checks own it)",
+        "per-trial Monte Carlo classification (not done by the paper; check montecarlo decides it)",
         evidence=f"the sampled-data mechanism is {sampled.verdict} (remark-IV.2-sampled); 'primary source' is an "
         f"empirical attribution this module cannot decide; note thm-IV.1 is {thm.verdict}: a continuous-time failure "
         "from states with hdot + lam h < 0 exists too, a third cause the remark does not list",
-        details={"sub_rows": ["remark-IV.2-sampled"], "related": ["thm-IV.1", "thm-IV.1-corrected"]},
+        details={"sub_rows": ["remark-IV.2-sampled"], "related": ["thm-IV.1", "thm-IV.1-corrected"],
+                 # The attribution part of this row is the Monte Carlo check's (same id, combined).
+                 "needs": ["montecarlo"]},
     )
 
 
@@ -494,7 +496,7 @@ def invariance_claims(ctx: CheckContext) -> list[Claim]:
     return [*thm, *corr, sampled, prove_remark_IV2(sampled, thm[0])]
 
 
-@register_check("proofs-invariance", order=150)
+@register_check("proofs-invariance", order=150, needs=("montecarlo",))
 def check_invariance(ctx: CheckContext) -> list[Claim]:
     """Theorem IV.1, Remarks II.5 and IV.2, and the corrected statements."""
     return invariance_claims(ctx)

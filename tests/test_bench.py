@@ -254,22 +254,29 @@ def _fake(osqp_mean: float | None, cf_mean: float = 1.0) -> bench.BenchResult:
     return bench.BenchResult(bench.BenchConfig(calls=100), tuple(methods), {"cpu": "fake"})
 
 
-@pytest.mark.parametrize(("osqp_mean", "verdict"), [(500.0, "reproduced"), (260.0, "reproduced"),
-                                                    (990.0, "reproduced"), (2000.0, "not-reproduced"),
-                                                    (100.0, "not-reproduced"), (None, "inconclusive")])
-def test_latency_claim_logic(osqp_mean, verdict):
-    c = latency_claim(_fake(osqp_mean))
+@pytest.mark.parametrize(("osqp_means", "verdict"), [
+    ([500.0] * 6, "reproduced"), ([260.0, 300, 400, 500, 600, 990], "reproduced"),
+    ([2000.0, 1500, 1200, 1100, 1300, 1900], "not-reproduced"), ([100.0] * 7, "not-reproduced"),
+    # The case: 829x, 1121x, 1301x on one day; the interval straddles 1000.
+    ([829.0, 1121, 1301, 900, 950, 1010], "inconclusive"),
+    ([500.0] * 5, "inconclusive"),  # too few runs for a 95% interval of the median
+    ([None] * 6, "inconclusive")])
+def test_latency_claim_logic(osqp_means, verdict):
+    c = latency_claim([_fake(m) for m in osqp_means])
     assert c.id == "latency-500x" and c.verdict == verdict and c.subject == "paper"
-    assert "timing-dependent" in c.details["note"]
-    if osqp_mean is not None:
-        assert c.details["measured_ratio"] == pytest.approx(osqp_mean)
+    assert "timing-dependent" in c.details["note"] and c.timing_dependent and c.kind == "timing"
+    if osqp_means[0] is not None:
+        assert c.details["run_ratios"] == pytest.approx(osqp_means)
+        assert c.statistics
 
 
 def test_latency_claim_uses_the_measured_ratio_not_the_paper():
-    c = latency_claim(_fake(1500.0, cf_mean=3.0))
+    c = latency_claim([_fake(1500.0, cf_mean=3.0)] * 6)
     assert c.details["measured_ratio"] == pytest.approx(500.0) and c.verdict == "reproduced"
+    assert "median" in c.statistics and "k = 6 runs" in c.statistics
     c2 = dataclasses.replace(c)
     assert c2 == c
+    assert latency_claim(_fake(500.0)).verdict == "inconclusive"  # one run: no interval
 
 
 # ---- figure and CLI -----------------------------------------------------------------------

@@ -4,16 +4,20 @@
     "approximately 500x faster than a standard QP-based implementation (OSQP) solving
     the same constrained problem" (the abstract; 1664.876/3.34 ≈ 498.5 in Section V-D).
     Measured here as ``mean(osqp-fresh) / mean(closed-form-python)`` in one process on
-    the same states (:mod:`cbfverify.bench`). The paper's 3.34 µs is a Python
-    measurement of a Numba-compiled filter called once per timestep, which is what
-    ``closed-form-python`` times (:func:`cbfverify.scalar_filter` bound once, called per
-    state from Python); ``osqp-fresh`` is the paper's protocol (problem data and solver
-    object built inside the timed call, joint problem (17), no warm start).
-    **Criterion**: reproduced when the measured ratio lies within a factor
-    :data:`FACTOR` = 2 of :data:`TARGET` = 500, i.e. in [250, 1000]; otherwise
-    not-reproduced (both a much smaller and a much larger speed-up contradict
-    "approximately 500x"). The verdict depends on the machine and its load: it is a
-    timing, recorded with the machine in ``details``.
+    the same states (:mod:`cbfverify.bench`), the paper's statistic, in each of ``k``
+    repeated runs. The paper's 3.34 µs is a Python measurement of a Numba-compiled filter
+    called once per timestep, which is what ``closed-form-python`` times
+    (:func:`cbfverify.scalar_filter` bound once, called per state from Python);
+    ``osqp-fresh`` is the paper's protocol (problem data and solver object built inside the
+    timed call, joint problem (17), no warm start).
+    **Reading of "approximately 500x"**: within a factor :data:`FACTOR` = 2 of
+    :data:`TARGET` = 500, the band [250, 1000] (both a much smaller and a much larger
+    speed-up contradict "approximately 500x"; the factor is the reading, stated, not fitted).
+    **Test** (:func:`cbfverify.stats.ratio_in_band`): the distribution-free 95 % interval of
+    the median run ratio from ``k`` runs (:data:`RUNS`, :data:`RUNS_QUICK`); reproduced when
+    it lies inside the band, not-reproduced when it lies outside, inconclusive when it
+    straddles 250 or 1000. A single noisy ratio no longer decides the verdict. It is still a
+    timing: the row is marked timing-dependent, with the machine in ``details``.
 
 ``codegen-c-equals-reference`` (subject: toolkit)
     The casadi-generated C filter (:mod:`cbfverify.codegen`) equals
@@ -24,37 +28,56 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+from collections.abc import Callable, Sequence
 from typing import Any
 
-from cbfverify import bench, codegen
+from cbfverify import bench, codegen, stats
 from cbfverify.claims import Claim
+from cbfverify.errors import InvalidArgument
 from cbfverify.verify import CheckContext, register_check
 
-__all__ = ["FACTOR", "PAPER_CLOSED_FORM_US", "PAPER_OSQP_US", "TARGET", "latency_claim"]
+__all__ = ["FACTOR", "PAPER_CLOSED_FORM_US", "PAPER_OSQP_US", "RUNS", "RUNS_QUICK", "TARGET", "latency_claim"]
 
 #: The paper's Fig. 4 means (compared against, never used to decide).
 PAPER_OSQP_US = 1664.876
 PAPER_CLOSED_FORM_US = 3.34
-#: "approximately 500x" and the tolerance factor of the criterion.
+#: "approximately 500x" and the tolerance factor of its reading: the band [250, 1000].
 TARGET = 500.0
 FACTOR = 2.0
+#: Repeated benchmark runs: 7 (6 under --quick, the fewest whose extremes bracket the median at
+#: 95 %: 1 - 2/2^6 = 96.9 %; 7 gives 98.4 %, and the same interval [min, max]).
+RUNS = 7
+RUNS_QUICK = stats.min_repeats(stats.CONFIDENCE)
 
 _STATEMENT = ("The closed-form filter is approximately 500x faster on average than OSQP solving the joint problem "
               "(17) from scratch per call (paper: 1664.876 us / 3.34 us = 498.5, Fig. 4)")
 
 
-def latency_claim(result: bench.BenchResult, *, target: float = TARGET, factor: float = FACTOR) -> Claim:
-    """The ``latency-500x`` row from a benchmark result (pure: tests feed it fake timing tables).
+def latency_claim(results: bench.BenchResult | Sequence[bench.BenchResult], *, target: float = TARGET,
+                  factor: float = FACTOR) -> Claim:
+    """The ``latency-500x`` row from ``k`` benchmark runs (pure: tests feed it fake timing tables).
 
-    Reproduced iff ``target / factor <= mean(osqp-fresh) / mean(closed-form-python) <= target * factor``;
-    inconclusive when either method was not timed.
+    Each run gives ``mean(osqp-fresh) / mean(closed-form-python)``; the verdict is
+    :func:`cbfverify.stats.ratio_in_band` on those ratios and the band
+    ``[target / factor, target * factor]``. Inconclusive when either method was not timed, or
+    when fewer than :func:`cbfverify.stats.min_repeats` runs timed both. The first run's
+    other ratios (numpy, C, the half-space QP) are reported in ``details``.
     """
-    ratio = bench.summary_ratio(result, "osqp-fresh", bench.BASELINE)
+    runs = [results] if isinstance(results, bench.BenchResult) else list(results)
+    if not runs:
+        raise InvalidArgument("results must hold at least one benchmark run")
+    result = runs[0]
+    low, high = target / factor, target * factor
+    ratios = [r for r in (bench.summary_ratio(x, "osqp-fresh", bench.BASELINE) for x in runs) if r is not None]
+    ratio = ratios[0] if ratios else None
     means = {m.id: m.mean_us for m in result.methods if m.mean_us is not None}
     details: dict[str, Any] = {
-        "criterion": f"{target / factor:g} <= mean(osqp-fresh) / mean(closed-form-python) <= {target * factor:g}",
+        "criterion": f"95% order-statistic interval of the median over runs of mean(osqp-fresh) / "
+                     f"mean(closed-form-python) inside [{low:g}, {high:g}]",
+        "reading": f"'approximately {target:g}x' read as within a factor {factor:g}: [{low:g}, {high:g}]",
         "measured_ratio": ratio,
+        "run_ratios": ratios,
         "paper_ratio": PAPER_OSQP_US / PAPER_CLOSED_FORM_US,
         "paper_means_us": {"closed-form": PAPER_CLOSED_FORM_US, "osqp-fresh": PAPER_OSQP_US},
         "means_us": means,
@@ -65,27 +88,29 @@ def latency_claim(result: bench.BenchResult, *, target: float = TARGET, factor: 
         "osqp_fresh_max_abs_error_vs_17": next((m.max_abs_error_vs_reference for m in result.methods
                                                 if m.id == "osqp-fresh"), None),
         "calls": result.config.calls,
+        "runs": len(runs),
         "machine": {k: result.machine.get(k) for k in ("cpu", "cpu_count", "python", "osqp", "platform")},
         "note": "timing-dependent: the verdict reflects this machine and its load at the time of the run",
     }
-    method = (f"cbfverify.bench, {result.config.calls} calls per method in one process on the same states; "
-              f"ratio of means")
-    if ratio is None:
-        return Claim(id="latency-500x", statement=_STATEMENT, verdict="inconclusive", method=method,
-                     states_checked=result.config.calls, evidence="osqp-fresh or closed-form-python was not timed",
-                     details=details, timing_dependent=True)
-    ok = target / factor <= ratio <= target * factor
-    cf, qp = means[bench.BASELINE], means["osqp-fresh"]
-    # The median ratio is reported beside the verdict (which uses means, the paper's statistic):
-    # on a shared machine one preempted call can move a mean of microsecond calls by several x.
+    method = (f"cbfverify.bench, {len(runs)} runs x {result.config.calls} calls per method in one process on the "
+              "same states; ratio of means per run, interval for the median run ratio")
+    common = {"id": "latency-500x", "statement": _STATEMENT, "method": method, "kind": "timing",
+              "states_checked": result.config.calls * len(runs), "details": details, "timing_dependent": True}
+    need = stats.min_repeats(stats.CONFIDENCE)
+    if len(ratios) < need:
+        why = ("osqp-fresh or closed-form-python was not timed" if not ratios else
+               f"{len(ratios)} run(s) of {ratio:.4g}x: at least {need} are needed for a 95% interval of the median")
+        return Claim(verdict="inconclusive", evidence=why, statistics=f"no interval: {why}", **common)
+    test = stats.ratio_in_band(ratios, low, high, label="osqp-fresh / closed-form-python")
+    details["test"] = test.to_dict()
     med = _median_ratio(result)
-    details["median_ratio"] = med
-    evidence = (f"osqp-fresh {qp:.4g} us / closed-form-python {cf:.3g} us = {ratio:.4g}x "
-                f"({'within' if ok else 'outside'} [{target / factor:g}, {target * factor:g}]; paper 498.5x"
-                + (f"; medians: {med:.4g}x)" if med is not None else ")"))
-    return Claim(id="latency-500x", statement=_STATEMENT, verdict="reproduced" if ok else "not-reproduced",
-                 method=method, states_checked=result.config.calls, evidence=evidence,
-                 worst_margin=None, details=details, timing_dependent=True)
+    details["median_ratio_first_run"] = med
+    assert test.interval is not None
+    evidence = (f"osqp-fresh / closed-form-python over {len(ratios)} runs: median {test.estimate:.4g}x "
+                f"[{test.interval.low:.4g}, {test.interval.high:.4g}], {test.statement.rsplit('; ', 1)[1]}; "
+                f"paper 498.5x; first run {means['osqp-fresh']:.4g} us / {means[bench.BASELINE]:.3g} us")
+    return Claim(verdict=test.verdict, evidence=evidence, statistics=test.statement,  # type: ignore[arg-type]
+                 worst_margin=None, **common)
 
 
 def _rechecker(cmp: codegen.Comparison, cf: codegen.CFilter) -> Callable[[Claim], bool]:
@@ -115,7 +140,13 @@ def check_latency(ctx: CheckContext) -> list[Claim]:
         methods.insert(2, "closed-form-c")
     cfg = bench.BenchConfig(calls=calls, batches=20 if ctx.quick else 100, seed=ctx.seed, methods=tuple(methods),
                             params=ctx.params, min_seconds=0.3 if ctx.quick else 1.0)
-    claims.append(latency_claim(bench.run_bench(cfg, progress=ctx.progress)))
+    runs = [bench.run_bench(cfg, progress=ctx.progress)]
+    # The repeated runs time only the two methods of the ratio, on the same states: k measurements
+    # of one quantity, so the verdict rests on an interval for its median, not on one noisy ratio.
+    again = dataclasses.replace(cfg, methods=("closed-form-python", "osqp-fresh"))
+    for _ in range(1, RUNS_QUICK if ctx.quick else RUNS):
+        runs.append(bench.run_bench(again, progress=ctx.progress))
+    claims.append(latency_claim(runs))
     if have_cc:
         try:
             claims.append(_codegen_claim(ctx))
