@@ -14,6 +14,7 @@ side of false alarms, never of false passes.
 
 from __future__ import annotations
 
+import dataclasses
 import decimal
 import math
 from collections.abc import Callable
@@ -365,15 +366,83 @@ def _s2_mixture(rng: np.random.Generator, n: int, prm: FilterParams) -> tuple[Fl
     return np.concatenate([pg, pa]), np.concatenate([vg, va]), np.concatenate([ug, ua])
 
 
+def gap_witness_states(rng: np.random.Generator, n: int, params: FilterParams | None = None, dt: float = PAPER_DT
+                       ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""``n`` grazing states where the paper's filter opens the gap of Remark IV.2 by construction.
+
+    The state touches the obstacle from outside, :math:`h_0 = r^2 10^{[-14, -12]}`, moving
+    tangentially (:math:`\dot h_0 \approx 0`, so :math:`x_0 \in S_2`) at speed ``w``; the nominal
+    command points into the obstacle and against the motion, at angle :math:`\alpha \in [30°, 60°]`
+    from the inward normal, with magnitude above :math:`U_{max}` (so (13) saturates it to
+    :math:`U_{max}`). The constraint is then active: (14) replaces the radial component by
+    :math:`-w^2/r` and keeps the tangential one, :math:`-s` with :math:`s = U_{max}\sin\alpha`. Under
+    the hold, :math:`h(t) \approx t^3 (v^T u^* + \|u^*\|^2 t / 4) \approx t^3 (-w s + s^2 t/4)`, which
+    is negative until :math:`t^* = 4 w / s`; the speed :math:`w = f s\,dt/4`, :math:`f \in [0.2, 0.8]`,
+    puts :math:`t^*` inside the period, so ``h`` dips to about :math:`-0.1\, t^{*3} w s` (:math:`\sim 10^{-11}`
+    at Table I, far above :math:`h_0` and rounding) and is positive again at ``dt``. (The exact
+    witness of ``proofs.invariance.prove_remark_IV2_sampled`` is the limit case ``h_0 = 0``.)
+    """
+    prm = FilterParams() if params is None else params
+    o = np.asarray(prm.obstacle_center)
+    r, umax = prm.obstacle_radius, prm.u_max
+    nrm, tan = _unit(rng.uniform(0, 2 * np.pi, n))
+    nd = r * np.sqrt(1.0 + 10.0 ** rng.uniform(-14, -12, n))
+    alpha = np.deg2rad(rng.uniform(30.0, 60.0, n))
+    s = umax * np.sin(alpha)
+    w = rng.uniform(0.2, 0.8, n) * s * dt / 4
+    side = rng.choice([-1.0, 1.0], n)[:, None]  # direction of travel along the boundary
+    v = w[:, None] * side * tan
+    mag = umax * rng.uniform(1.0, 3.0, n)[:, None]
+    u_nom = mag * (-np.cos(alpha)[:, None] * nrm - np.sin(alpha)[:, None] * side * tan)
+    return o + nd[:, None] * nrm, v, u_nom
+
+
+def _gap_recheck(c: Claim) -> bool:
+    """Re-derive a gap witness at 50 digits: h >= 0 at both samples, A u* >= b exactly, and min h < 0."""
+    from fractions import Fraction
+
+    from cbfverify import formulas
+
+    cex = c.counterexample
+    if cex is None:
+        return c.verdict != "reproduced"
+    prm = FilterParams.from_dict(cex["params"])
+    dt = float(cex["dt"])
+    p, v, u = (np.asarray(cex[k], dtype=np.float64) for k in ("p", "v", "u_star"))
+    hmin, _, _ = oracle_min_h(p, v, u, dt, prm)
+    F = Fraction
+    dx, dy = F(p[0]) - F(prm.obstacle_center[0]), F(p[1]) - F(prm.obstacle_center[1])
+    ax, ay, b = formulas.ecbf_coefficients(dx, dy, F(v[0]), F(v[1]), F(prm.lam), F(prm.obstacle_radius))
+    T = F(dt)
+    qx = dx + F(v[0]) * T + F(u[0]) * T * T / 2
+    qy = dy + F(v[1]) * T + F(u[1]) * T * T / 2
+    r2 = F(prm.obstacle_radius) ** 2
+    safe_samples = dx * dx + dy * dy - r2 >= 0 and qx * qx + qy * qy - r2 >= 0
+    return bool(safe_samples and ax * F(u[0]) + ay * F(u[1]) >= b and hmin < 0)
+
+
 def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
-    """Remark IV.2: the paper's filter on grazing S2 states, exact hold of dt = 0.01."""
+    """Remark IV.2: the paper's filter on grazing S2 states, exact hold of dt = 0.01.
+
+    An existence claim (docs/verdicts.md): half the states are built to open the gap
+    (:func:`gap_witness_states`), half are the random grazing states of
+    :func:`grazing_s2_states` (whose rate is reported); a certified witness that re-checks at
+    50 digits gives ``reproduced``, none gives ``inconclusive`` with the search size, never
+    ``not-reproduced``.
+    """
+    from cbfverify import stats
     from cbfverify.intersample import discretization_gap, enclose_min_h
     from cbfverify.model import ecbf_constraint
     from cbfverify.sampled_data import in_second_order_set
 
     prm = ctx.params
     m = n if n is not None else (20_000 if ctx.quick else 200_000)
-    p, v, un = grazing_s2_states(ctx.rng("remark-IV.2"), m, prm)
+    rng = ctx.rng("remark-IV.2")
+    n_built = m // 2
+    pb, vb, ub = gap_witness_states(rng, n_built, prm, PAPER_DT)
+    pr, vr, ur = grazing_s2_states(rng, m - n_built, prm)
+    p, v, un = np.concatenate([pb, pr]), np.concatenate([vb, vr]), np.concatenate([ub, ur])
+    built = np.arange(m) < n_built
     gap = discretization_gap(p, v, un, PAPER_DT, prm)
     a, b = ecbf_constraint(p, v, prm)
     ecbf_ok = np.einsum("ij,ij->i", a, gap.u) >= b * (1 + np.sign(b) * 1e-12) - 1e-12 * np.abs(b)
@@ -383,12 +452,24 @@ def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
     viol = both_safe & (hi < 0)
     k = int(viol.sum())
     worst = int(np.argmin(np.where(both_safe, hi, np.inf)))
+
+    def witness(i: int) -> dict[str, Any]:
+        return {"p": p[i].tolist(), "v": v[i].tolist(), "u_nom": un[i].tolist(), "u_star": gap.u[i].tolist(),
+                "dt": PAPER_DT, "h_k": float(gap.h_k[i]), "h_next": float(gap.h_next[i]),
+                "h_min_enclosure": [float(lo[i]), float(hi[i])], "tau": float(gap.tau[i]), "params": prm.to_dict(),
+                "constructed": bool(built[i])}
+
     cex = None
-    if k:
-        cex = {"p": p[worst].tolist(), "v": v[worst].tolist(), "u_nom": un[worst].tolist(),
-               "u_star": gap.u[worst].tolist(), "dt": PAPER_DT, "h_k": float(gap.h_k[worst]),
-               "h_next": float(gap.h_next[worst]), "h_min_enclosure": [float(lo[worst]), float(hi[worst])],
-               "tau": float(gap.tau[worst])}
+    # The witness shown is the deepest certified dip that also re-checks at 50 digits with A u* >= b
+    # exact (the float test above admits a rounding-level deficit of the active constraint); the
+    # first 20 candidates are tried.
+    for i in np.flatnonzero(viol)[np.argsort(hi[viol])][:20]:
+        w = witness(int(i))
+        if _gap_recheck(Claim(id="x", statement="s", verdict="reproduced", method="m", counterexample=w)):
+            cex = w
+            break
+    if cex is None and k:
+        cex = witness(worst)
     # The paper's explicit-Euler step from the same states, against the exact hold.
     from cbfverify.intersample import euler_step_error
 
@@ -397,22 +478,31 @@ def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
              "max_abs_dh": float(np.max(np.abs(eu.dh))),
              # x_k in S2 with A u* >= b, h >= 0 at the Euler sample, yet a certified dip below 0
              "euler_sample_safe_but_dip": int((s2x & ecbf_ok & (gap.h_next + eu.dh >= 0) & (hi < 0)).sum())}
-    return [Claim(
-        id="remark-IV.2-gap", subject="paper",
+    claim = Claim(
+        id="remark-IV.2-gap", subject="paper", kind="existence",
         statement="Remark IV.2: with the filter applied only at samples (dt = 0.01), h can dip below zero between "
                   "samples even though A u* >= b held at the preceding sample",
-        verdict="reproduced" if k else "not-reproduced",
-        method=f"exact zero-order hold, certified by enclose_min_h (hi < 0), {m:,} grazing states in S2",
+        verdict="inconclusive",
+        method=f"exact zero-order hold, certified by enclose_min_h (hi < 0), re-checked at 50 digits; {m:,} grazing "
+               f"states in S2 ({n_built:,} built to open the gap, {m - n_built:,} random)",
         states_checked=m, worst_margin=float(hi[worst]) if both_safe.any() else None,
         evidence=(f"{k:,} of {int(both_safe.sum()):,} states with h_k >= 0, h_k+1 >= 0, x_k in S2 and A u* >= b dip "
-                  f"below 0 in between (deepest dip {float(-hi[worst]):.3g}, certified)" if k else
-                  "no certified intersample violation found"),
+                  f"below 0 in between (deepest dip {float(-hi[worst]):.3g}, certified; {int(viol[built].sum()):,} "
+                  f"of the {n_built:,} built, {int(viol[~built].sum()):,} of the {m - n_built:,} random)" if k else
+                  f"no certified intersample violation in {m:,} states"),
         counterexample=cex,
         details={"violations": k, "eligible": int(both_safe.sum()),
+                 "violations_constructed": int(viol[built].sum()), "violations_random": int(viol[~built].sum()),
                  "max_below_samples": float(np.max(gap.below_samples[both_safe], initial=0.0)),
                  "violations_any_next_sample": int((s2x & ecbf_ok & (hi < 0)).sum()),
                  "euler_vs_zoh": euler},
-    )]
+        recheck=_gap_recheck,
+    )
+    ok = bool(k) and _gap_recheck(claim)
+    test = stats.existence(k, m, rechecked=ok, distribution="grazing S2 states (half built to open the gap)",
+                           what="witness")
+    return [dataclasses.replace(claim, verdict=test.verdict, statistics=test.statement,
+                                details={**claim.details, "test": test.to_dict()})]
 
 
 @dataclass(frozen=True)
