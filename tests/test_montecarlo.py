@@ -331,13 +331,20 @@ def test_attribution_claims_and_broken_attribution() -> None:
     paper, tool, remark = cm.attribution_claim(exp, quick=False)
     assert paper.verdict == "refuted" and paper.counterexample["primary"] == "outside-second-order-set"
     assert tool.verdict == "confirmed"
-    assert remark.id == "remark-IV.2" and remark.verdict == "refuted"  # discretization is not the primary source
+    # One collision cannot show that the gap causes less than half of them (exact 95% interval [0, 0.975]).
+    assert remark.id == "remark-IV.2" and remark.verdict == "inconclusive" and "Clopper-Pearson" in remark.statistics
     a = exp.attributions[0]
     tampered = dataclasses.replace(exp, attributions=(dataclasses.replace(a, primary="discretization"),))
     paper2, tool2, remark2 = cm.attribution_claim(tampered, quick=False)
     assert tool2.verdict == "refuted"       # the recorded evidence does not give that cause
     assert paper2.verdict == "confirmed"    # ... and the paper's claim check follows the (tampered) causes
-    assert remark2.verdict == "confirmed"   # ... as does Remark IV.2's (the check can reach both verdicts)
+    # Twelve collisions, none (all) from the gap: the share's interval lies below (above) 1/2.
+    many = dataclasses.replace(exp, attributions=(a,) * 12)
+    assert cm.attribution_claim(many, quick=False)[2].verdict == "refuted"
+    gap = dataclasses.replace(exp, attributions=(dataclasses.replace(a, primary="discretization"),) * 12)
+    assert cm.attribution_claim(gap, quick=False)[2].verdict == "confirmed"  # the check reaches both verdicts
+    none = dataclasses.replace(exp, attributions=())
+    assert cm.attribution_claim(none, quick=False)[0].verdict == "inconclusive"  # nothing to attribute
 
 
 def test_figure_claims_and_broken_showcase() -> None:

@@ -2,9 +2,10 @@
 
 Rows (subject ``paper`` unless noted):
 
-* ``table-II``: 69.44% (saturated PD) and 0.39% (saturate + CBF) against our 95% Wilson
-  intervals under the default reading; every reading's result in ``details``.
-* ``intervention-1.21``: the mean intervention 1.21 against our 95% interval.
+* ``table-II``: 69.44% (saturated PD) and 0.39% (saturate + CBF) of the paper's 10,000 trials
+  against our rates under the default reading, each as a two-sample comparison (Newcombe's
+  interval for the difference, Bonferroni over the two rates); every reading's result in ``details``.
+* ``intervention-1.21``: the mean intervention 1.21 against ours, two-sample (Welch).
 * ``sec-V-C-attribution``: the residual collisions are "consistent with the discretization gap
   of Remark IV.2 together with configurations failing the feasibility test of Proposition II.4".
 * ``fig-1``, ``fig-2``, ``fig-3``: the showcase statements of Section V-B.
@@ -17,17 +18,21 @@ reproduces the rows of ``cbfverify verify --seed S``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from scipy import stats as sps
 
 from cbfverify import montecarlo as mc
+from cbfverify import stats
 from cbfverify.claims import Claim
 from cbfverify.rounding import gamma
 from cbfverify.verify import CheckContext, register_check
 
-__all__ = ["attribution_claim", "figure_claims", "intervention_claim", "kernel_claim", "table_claim"]
+__all__ = ["TABLE_II_CONFIDENCE", "attribution_claim", "figure_claims", "intervention_claim", "kernel_claim", "mean_test",
+           "rate_tests", "table_claim"]
 
 
 #: Trials of the sampled-data row (issue 4's filter) in ``cbfverify verify``: it runs the generic
@@ -48,62 +53,133 @@ def _pct(x: float) -> str:
     return f"{100 * x:.2f}%"
 
 
+#: Table II is one claim with two rates: each is compared at 97.5 %, so that the claim as a whole
+#: is judged at a family-wise 95 % (Bonferroni; "reproduced" needs both compatible).
+TABLE_II_CONFIDENCE = 1 - (1 - stats.CONFIDENCE) / 2
+
+
+def rate_tests(reading: mc.ReadingResult) -> dict[str, stats.TestResult]:
+    """Newcombe comparisons of a reading's two Table II rates with the paper's counts (of 10,000 trials)."""
+    out = {}
+    for row, key in (("nominal", "nominal_rate"), ("filter", "filter_rate")):
+        r, ref = reading.rates[row], mc.PAPER[key]
+        out[row] = stats.compare_proportions(r.collisions, r.trials, int(ref["collisions"]), int(ref["trials"]),
+                                             confidence=TABLE_II_CONFIDENCE, label=f"{row} rate")
+    return out
+
+
+def _sd_from_interval(m: mc.MeanSummary) -> float:
+    """The per-trial standard deviation behind a :class:`MeanSummary` interval.
+
+    ``mean_intervention`` builds ``mean +- q se`` with the Student quantile ``t_{0.975, m-1}``
+    (``all`` readings) or the normal one (``active``: delta method); inverting it is exact.
+    """
+    reading_steps = m.reading.split("/")[-1]
+    q = float(sps.t.ppf(0.975, m.trials - 1)) if reading_steps == "all" else float(sps.norm.ppf(0.975))
+    return (m.ci95[1] - m.mean) / q * math.sqrt(m.trials)
+
+
+def mean_test(m: mc.MeanSummary) -> stats.TestResult | None:
+    """Welch comparison of one mean-intervention reading with the paper's 1.21 (``None`` if undefined).
+
+    The paper reports neither the standard deviation nor the count: its standard deviation is
+    assumed equal to ours, and its count is its successful trials, 10,000 - 39 = 9,961; the
+    printed 1.21 stands for [1.205, 1.215].
+    """
+    pi, pf = mc.PAPER["mean_intervention"], mc.PAPER["filter_rate"]
+    if m.trials < 2 or not math.isfinite(m.mean):
+        return None
+    n_paper = int(pf["trials"]) - int(pf["collisions"])
+    return stats.compare_means(m.mean, _sd_from_interval(m), m.trials, float(pi["value"]), n_paper,
+                               ref_decimals=int(pi["decimals"]), label=f"mean intervention ({m.reading})")
+
+
 def table_claim(readings: Sequence[mc.ReadingResult], *, quick: bool,
                 extra_rows: dict[str, Any] | None = None) -> Claim:
-    """``table-II`` from the readings; the first reading is the default one and decides the verdict."""
+    """``table-II`` from the readings; the first reading is the default one and decides the verdict.
+
+    Each rate is compared with the paper's as two estimates (Newcombe's interval for the
+    difference, :func:`cbfverify.stats.compare_proportions`), at 97.5 % each (Bonferroni over
+    the two rates: the claim at 95 %): reproduced when both differences are compatible with 0.
+    """
     base = readings[0]
-    v = base.verdicts()
+    tests = rate_tests(base)
     nom, fil = base.rates["nominal"], base.rates["filter"]
-    ok = bool(v["table_II_inside"])
-    n_ok = sum(bool(r.verdicts()["table_II_inside"]) for r in readings)
-    ev = (f"default reading {base.protocol.label()}: saturated PD {nom.collisions}/{nom.trials} = {_pct(nom.rate)} "
-          f"[{_pct(nom.ci95[0])}, {_pct(nom.ci95[1])}] vs 69.44%; filter {fil.collisions}/{fil.trials} = "
-          f"{_pct(fil.rate)} [{_pct(fil.ci95[0])}, {_pct(fil.ci95[1])}] vs 0.39%; "
-          f"{n_ok}/{len(readings)} readings compatible")
+    ok = all(t.verdict == "reproduced" for t in tests.values())
+    per_reading = [{k: t.verdict for k, t in rate_tests(r).items()} for r in readings]
+    n_ok = sum(all(v == "reproduced" for v in x.values()) for x in per_reading)
+
+    def diff(t: stats.TestResult) -> str:
+        assert t.interval is not None
+        return f"difference {100 * t.estimate:+.2f} [{100 * t.interval.low:+.2f}, {100 * t.interval.high:+.2f}] points"
+
+    ev = (f"default reading {base.protocol.label()}: saturated PD {nom.collisions}/{nom.trials} = {_pct(nom.rate)} vs "
+          f"6944/10000, {diff(tests['nominal'])}; filter {fil.collisions}/{fil.trials} = {_pct(fil.rate)} vs 39/10000, "
+          f"{diff(tests['filter'])}; {n_ok}/{len(readings)} readings compatible")
     for name, x in (extra_rows or {}).items():
         if "collisions" in x:
             ev += f"; further row {name}: {x['collisions']}/{x['trials']} = {_pct(x['rate'])}"
     if quick:
         ev += f" (--quick: {nom.trials:,} trials, not 10,000)"
+    statistics = ("Bonferroni over 2 rates (family-wise 95%): " + "; ".join(t.statement for t in tests.values()))
+    readings_json = []
+    for r, v in zip(readings, per_reading, strict=True):
+        d = r.to_dict()
+        d["two_sample"] = v
+        readings_json.append(d)
     return Claim(
-        id="table-II",
+        id="table-II", kind="reproduction",
         statement="Table II: over 10,000 randomized trials the saturated PD controller collides in 69.44% of trials "
         "and the saturate-then-project filter in 0.39%",
         verdict="reproduced" if ok else "not-reproduced",
-        method=f"Monte Carlo, {nom.trials:,} trials x {base.protocol.n_steps} steps per reading, 95% Wilson "
-        "intervals (scipy binomtest); the paper's figure counts as inside if it meets the interval",
+        method=f"Monte Carlo, {nom.trials:,} trials x {base.protocol.n_steps} steps per reading; each rate against "
+        "the paper's count of 10,000 as two binomial estimates (Newcombe score interval of the difference, 97.5% "
+        "each: family-wise 95%)",
         states_checked=nom.trials * base.protocol.n_steps * len(readings) * 2,
-        evidence=ev,
-        details={"default_reading": base.protocol.label(), "quick": quick,
-                 "readings": [r.to_dict() for r in readings], "extra_rows": extra_rows or {}},
+        evidence=ev, statistics=statistics,
+        details={"default_reading": base.protocol.label(), "quick": quick, "readings": readings_json,
+                 "extra_rows": extra_rows or {}, "test": {k: t.to_dict() for k, t in tests.items()},
+                 "confidence_per_rate": TABLE_II_CONFIDENCE},
     )
 
 
 def intervention_claim(readings: Sequence[mc.ReadingResult], *, quick: bool) -> Claim:
-    """``intervention-1.21``: default reading ``||u* - u_nom||`` over all steps of successful trials."""
+    """``intervention-1.21``: default reading ``||u* - u_nom||`` over all steps of successful trials.
+
+    Welch's interval for our mean minus the paper's (:func:`mean_test`): the paper's figure is
+    an estimate too, from its 9,961 successful trials.
+    """
     base = readings[0]
-    pi = mc.PAPER["mean_intervention"]
     m = next(x for x in base.interventions if x.reading == "nominal/all")
-    ok = m.contains(pi["value"], pi["decimals"])
-    table = {r.protocol.label(): {x.reading: {"mean": x.mean, "ci95": list(x.ci95),
-                                              "inside": x.contains(pi["value"], pi["decimals"])}
-                                  for x in r.interventions} for r in readings}
-    n_ok = sum(bool(v["inside"]) for t in table.values() for v in t.values())
+    test = mean_test(m)
+    ok = test is not None and test.verdict == "reproduced"
+    table: dict[str, dict[str, Any]] = {}
+    for r in readings:
+        row: dict[str, Any] = {}
+        for x in r.interventions:
+            t = mean_test(x)
+            row[x.reading] = {"mean": x.mean, "ci95": list(x.ci95),
+                              "compatible": None if t is None else t.verdict == "reproduced"}
+        table[r.protocol.label()] = row
+    n_ok = sum(bool(v["compatible"]) for t in table.values() for v in t.values())
     ev = (f"default reading ||u* - u_nom|| over every step of the successful trials: {m.mean:.4f} "
           f"[{m.ci95[0]:.4f}, {m.ci95[1]:.4f}] vs 1.21 (= [1.205, 1.215]); "
+          + ("" if test is None or test.interval is None else
+             f"difference {test.estimate:+.4f}, Welch [{test.interval.low:+.4f}, {test.interval.high:+.4f}]; ")
           + ", ".join(f"{x.reading} {x.mean:.3f}" for x in base.interventions)
           + f"; {n_ok}/{sum(len(t) for t in table.values())} (reading, definition) pairs compatible")
     if quick:
         ev += f" (--quick: {m.trials:,} successful trials)"
     return Claim(
-        id="intervention-1.21",
+        id="intervention-1.21", kind="reproduction",
         statement="Section V-C: across all successful trials the mean intervention magnitude was 1.21",
         verdict="reproduced" if ok else "not-reproduced",
-        method="mean over successful filter trials of the per-trial mean ||u* - u_nom||; 95% Student t interval "
-        "over trials (delta method for the active-steps ratio readings)",
+        method="mean over successful filter trials of the per-trial mean ||u* - u_nom||, against the paper's 1.21 "
+        "from its 9,961 successful trials (Welch; the paper's SD assumed equal to ours; 1.21 = [1.205, 1.215])",
         states_checked=m.steps,
-        evidence=ev,
-        details={"default_definition": "nominal/all", "readings": table},
+        evidence=ev, statistics="" if test is None else test.statement,
+        details={"default_definition": "nominal/all", "readings": table,
+                 "test": None if test is None else test.to_dict()},
     )
 
 
@@ -116,6 +192,11 @@ def attribution_claim(exp: mc.Experiment, *, quick: bool) -> list[Claim]:
     others = {k: v for k, v in counts.items() if v and k not in ("discretization", "infeasible")}
     ok = n == paper_causes
     cex = None
+    # A universal claim over the collisions ("every residual collision is one of the two causes"):
+    # one collision with another primary cause refutes it; none at all leaves nothing to attribute.
+    bound = stats.violation_bound(max(n, 1), n - paper_causes, distribution="the filter's collisions of this run",
+                                  what="other_cause")
+    verdict_att = "inconclusive" if n == 0 else ("confirmed" if ok else "refuted")
     if not ok:
         a = next(a for a in exp.attributions if a.primary not in ("discretization", "infeasible"))
         cex = {"trial": a.trial, "primary": a.primary, "causes": list(a.causes), **a.facts}
@@ -141,7 +222,8 @@ def attribution_claim(exp: mc.Experiment, *, quick: bool) -> list[Claim]:
         statement="Section V-C / contribution 5: the filter's residual collisions are consistent with the "
         "discretization gap of Remark IV.2 together with configurations failing the feasibility test of "
         "Proposition II.4",
-        verdict="confirmed" if ok else "refuted",
+        verdict=verdict_att,  # type: ignore[arg-type]
+        kind="universal", statistics="no filter collision to attribute" if n == 0 else bound.statement,
         method="per-trial attribution: continuous-time rerun (solve_ivp DOP853, rtol 1e-10, event h = 0), exact "
         "zero-order-hold rerun, test (18) by is_feasible at every sample before the collision, S2 at t = 0",
         states_checked=n,
@@ -169,28 +251,42 @@ def attribution_claim(exp: mc.Experiment, *, quick: bool) -> list[Claim]:
     # Remark IV.2's own attribution claim, decided by the same per-trial causes; the
     # report combines it with the proofs' row of this id (which proves the mechanism
     # and leaves the attribution to this experiment).
+    # "Primary source" read as: the discretization gap is the primary cause of more than half of
+    # the collisions. Decided on the exact 95% (Clopper-Pearson) interval of its share: confirmed
+    # above 1/2, refuted below, inconclusive when the interval holds 1/2 or there is no collision.
     disc = counts["discretization"]
-    top = max(counts.values()) if counts else 0
+    share: stats.Interval | None = None
+    cex_42 = None
     if n == 0:
-        verdict_42, cex_42 = "inconclusive", None
-    elif disc > 0 and disc == top:
-        verdict_42, cex_42 = "confirmed", None
+        verdict_42 = "inconclusive"
+        stat_42 = "no filter collision: the share of the discretization gap is undefined"
     else:
-        verdict_42 = "refuted"
-        a42 = next(a for a in exp.attributions if a.primary != "discretization")
-        cex_42 = {"trial": a42.trial, "primary": a42.primary, "causes": list(a42.causes), **a42.facts}
+        from scipy.stats import binomtest
+
+        ci = binomtest(disc, n).proportion_ci(confidence_level=stats.CONFIDENCE, method="exact")
+        share = stats.Interval(float(ci.low), float(ci.high), stats.CONFIDENCE)
+        verdict_42 = "confirmed" if share.low > 0.5 else ("refuted" if share.high < 0.5 else "inconclusive")
+        stat_42 = (f"share of discretization among {n} collisions {disc}/{n} = {disc / n:.2f}, exact 95% interval "
+                   f"[{share.low:.2f}, {share.high:.2f}] (Clopper-Pearson); primary = more than half: "
+                   + {"confirmed": "above 1/2", "refuted": "below 1/2", "inconclusive": "holds 1/2"}[verdict_42])
+        if verdict_42 == "refuted":
+            a42 = next(a for a in exp.attributions if a.primary != "discretization")
+            cex_42 = {"trial": a42.trial, "primary": a42.primary, "causes": list(a42.causes), **a42.facts}
     remark = Claim(
         id="remark-IV.2",
         statement="Remark IV.2: the discretization gap, rather than a failure of the closed-form projection, is the "
         "primary source of the residual collision rate reported in Section V",
         verdict=verdict_42,  # type: ignore[arg-type]
-        method="Monte Carlo per-trial attribution (the primary cause of each filter collision)",
+        method="Monte Carlo per-trial attribution (the primary cause of each filter collision); 'primary source' "
+        "read as the cause of more than half of them",
+        kind="reproduction", statistics=stat_42,
         states_checked=n,
         evidence=(f"discretization is the primary cause of {disc} of {n} filter collisions; most frequent: "
                   + (max(counts, key=lambda k: counts[k]) if n else "none")
                   + (f" (--quick: {len(exp.trials):,} trials)" if quick else "")),
         counterexample=cex_42,
-        details={"primary": counts, "protocol": exp.protocol.label()},
+        details={"primary": counts, "protocol": exp.protocol.label(), "discretization_share_ci95":
+                 None if share is None else [share.low, share.high]},
     )
     return [paper, toolkit, remark]
 
