@@ -41,6 +41,7 @@ from cbfverify.errors import InvalidArgument
 __all__ = [
     "CONFIDENCE",
     "POWER",
+    "STRATIFIED",
     "Interval",
     "TestResult",
     "compare_means",
@@ -49,6 +50,7 @@ __all__ = [
     "min_repeats",
     "newcombe_interval",
     "ratio_in_band",
+    "sweep_statement",
     "violation_bound",
     "wilson_interval",
 ]
@@ -341,6 +343,23 @@ def violation_bound(n: int, violations: int = 0, *, distribution: str, confidenc
                       estimate=violations / n, interval=interval, sample_size={"n": n}, statement=statement,
                       assumptions=f"independent draws from {distribution} (stratified: mixture weights n_s/n)",
                       extra={"violations": violations, "distribution": distribution})
+
+
+#: The distribution of the stratified sweeps (``cbfverify.sampling``): each stratum's sampler with
+#: its share of the states as weight.
+STRATIFIED = "the stratified mixture of cbfverify.sampling (weights n_s/N)"
+
+
+def sweep_statement(n: int, violations: int = 0, *, distribution: str = STRATIFIED) -> str:
+    """The statistical statement of a sweep row: :func:`violation_bound`'s, one line.
+
+    The hypothesis search that accompanies a sweep is adversarial, not a draw from a
+    distribution, so its examples are not counted in ``n``; with ``n = 0`` (a search alone)
+    the statement says there is no distributional statement.
+    """
+    if n == 0 and violations == 0:
+        return "no sampled states (adversarial search only): no distributional statement"
+    return violation_bound(n, violations, distribution=distribution).statement
 
 
 # ---- existence claims --------------------------------------------------------------------------

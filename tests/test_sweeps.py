@@ -143,9 +143,10 @@ def test_minimality_refutes_an_overshooting_projection() -> None:
     assert c.verdict == "refuted" and c.details["filter_suboptimal"] > 0
 
 
-def test_norm_exceedance_not_reproduced_for_a_clipped_filter() -> None:
+def test_norm_exceedance_inconclusive_for_a_clipped_filter() -> None:
+    # An existence claim: finding no exceedance is not evidence that none exists (docs/verdicts.md).
     c = sweeps.norm_exceedance_claim(CTX, _clipped, n_states=3000, search_examples=SEARCH)
-    assert c.verdict == "not-reproduced"
+    assert c.verdict == "inconclusive" and "not evidence against existence" in c.statistics
 
 
 # ---- determinism ------------------------------------------------------------------------------

@@ -40,7 +40,7 @@ from hypothesis import HealthCheck, Phase, find, settings, target
 from hypothesis.errors import NoSuchExample
 from numpy.typing import NDArray
 
-from cbfverify import _kernels, rounding
+from cbfverify import _kernels, rounding, stats
 from cbfverify.claims import Claim
 from cbfverify.errors import SolverError
 from cbfverify.feasibility import is_feasible
@@ -463,6 +463,7 @@ class _ThmSweep:
                    f"(compiled) and {np.dtype(_DT).name} with rigorous rounding bounds "
                    "(cbfverify.rounding.ecbf_residual), + hypothesis search",
             states_checked=self.total + found.examples, evidence=ev,
+            kind="universal", statistics=stats.sweep_statement(self.total, viol),
             worst_margin=None if self.worst[1] is None else self.worst[0],
             counterexample=found.counterexample if found.found else self.first_violation,
             recheck=_recheck_thm,
@@ -868,6 +869,7 @@ class _PropSweep:
                    f"(exact Fraction where undecided), exact Fraction on {n_exact_done:,} nearest the boundary, "
                    f"OSQP min-norm QP with primal/dual certificates on {len(dec):,}, + hypothesis search",
             states_checked=total + found.examples, evidence=ev, worst_margin=worst if math.isfinite(worst) else None,
+            kind="universal", statistics=stats.sweep_statement(total, sweep_bad),
             counterexample=cex,
             details={"per_stratum": per, "exact": {"states": n_exact_done, "feasible": int(exact_feasible),
                                                    "max_relative_margin": max_rel_exact, "disagreements": exact_bad},
@@ -999,6 +1001,7 @@ def sat_bound_claim(ctx: CheckContext, saturate: SaturateFn = saturate, *, n_sta
                   f"rounding only (worst ||u~||/U_max - 1 = {max_rel:.3g} = {ulps:.2f} u); " + found.summary())
         if ok else f"{n_beyond:,} outputs exceed U_max beyond the rounding bound; " + found.summary(),
         worst_margin=-max_rel, counterexample=found.counterexample if found.found else beyond_cex,
+        kind="universal", statistics=stats.sweep_statement(total, n_beyond),
         details={"per_stratum": per, "max_relative_excess": max_rel,
                  "search": {"examples": found.examples, "counterexample": found.counterexample}},
     )
@@ -1086,7 +1089,10 @@ def norm_exceedance_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *
         id="norm-exceedance",
         statement="Section II-F: the projection (14) can push u* outside the ball ||u|| <= U_max "
                   "(no guarantee ||u*||_2 <= U_max after projection)",
-        verdict="reproduced" if n_exc > 0 else "not-reproduced",
+        # An existence claim: not finding an exceedance would be inconclusive, never negative.
+        verdict="reproduced" if n_exc > 0 else "inconclusive", kind="existence",
+        statistics=stats.existence(n_exc, total, rechecked=True, distribution=stats.STRATIFIED,
+                                   what="exceedance").statement,
         method=f"stratified sweep of {total:,} states, ||u*|| in {np.dtype(_DT).name} against U_max + the filter's "
                "rounding bound, split by (18), + hypothesis search for an exceedance at a feasible state",
         states_checked=total + found.examples,
@@ -1187,6 +1193,7 @@ def idempotence_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *, n_
         verdict="confirmed" if ok else "refuted",
         method=f"stratified sweep of {total:,} states, two passes, extended-precision norms, + hypothesis search",
         states_checked=total + found.examples, evidence=ev, worst_margin=1.0 - max_inside,
+        kind="universal", statistics=stats.sweep_statement(max(inside_n, 1), bad_n),
         counterexample=found.counterexample if found.found else bad_cex,
         details={"inside_ball": inside_n, "bitwise_identical": bitwise, "beyond_tolerance": bad_n,
                  "max_change_over_tolerance": max_inside, "outside_ball": outside_n,
@@ -1309,6 +1316,7 @@ def minimality_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *, n_s
                   f"(max scaled distance {md:.2g}); filter suboptimal on {n_bad:,}; solver worse on {n_miss:,}; "
                   + found.summary()),
         worst_margin=QP_TOL - md, counterexample=found.counterexample if found.found else cex,
+        kind="universal", statistics=stats.sweep_statement(max(len(code), 1), n_bad),
         details={"agree": int(np.count_nonzero(code == 0)), "filter_suboptimal": n_bad, "solver_worse": n_miss,
                  "max_scaled_distance": md, "osqp": infos,
                  "search": {"examples": found.examples, "counterexample": found.counterexample}},
