@@ -189,7 +189,8 @@ def _without_timing(x: Any) -> Any:
 #: The legend line that explains the ``worst margin`` column (table, Markdown, docs/verdicts.md).
 MARGIN_LEGEND = ("worst margin: the row's margin at its worst state; the margin is >= 0 where the statement holds "
                  "(A u* - b, min h, 1 - error/bound, ...: each row's quantity in docs/verdicts.md), negative is bad; "
-                 "'~' marks a negative margin on a passing row: within that row's rounding bound, not a violation")
+                 "'~' marks a negative margin on a passing row: within that row's rounding bound, not a violation; "
+                 "'w' marks an existence row (the claim is that a violation exists): its negative margin is the witness")
 #: The legend line for timing-dependent rows.
 TIMING_LEGEND = ("[t] timing-dependent: the verdict is decided by time measured on this machine at this load, "
                  "outside the same-seed-same-report promise")
@@ -199,7 +200,10 @@ def _fmt_margin(c: Claim) -> str:
     if c.worst_margin is None:
         return ""
     wm = f"{c.worst_margin:.3g}"
-    return ("~" + wm) if c.worst_margin < 0 and c.passed else wm
+    if c.worst_margin < 0 and c.passed:
+        # An existence row passes *because* of a violation: its negative margin is the witness.
+        return ("w" if c.kind == "existence" else "~") + wm
+    return wm
 
 
 def _fmt_verdict(c: Claim) -> str:

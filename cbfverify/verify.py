@@ -92,18 +92,23 @@ class CheckSpec:
     order: int
     description: str
     needs: tuple[str, ...] = ()
+    optional: bool = False
 
 
 _REGISTRY: dict[str, CheckSpec] = {}
 
 
-def register_check(name: str, *, order: int = 500, needs: Sequence[str] = ()) -> Callable[[CheckFn], CheckFn]:
+def register_check(name: str, *, order: int = 500, needs: Sequence[str] = (),
+                   optional: bool = False) -> Callable[[CheckFn], CheckFn]:
     """Register ``fn`` as check ``name``; checks run by ascending ``order``, then name.
 
     ``needs`` names the checks whose rows complete some of this check's rows (rows that
     share an id are combined into one verdict, :func:`cbfverify.claims.merge`): selecting
     this check alone with ``--check`` runs them too (see :func:`run`), so that a verdict
     never depends silently on which checks ran.
+
+    ``optional=True`` registers an opt-in check (e.g. the minutes-long ``stability``): it runs
+    only when named in ``select``, and ``--list`` marks it.
     """
     if isinstance(needs, str):
         raise InvalidArgument(f"needs={needs!r} must be a sequence of check names, not a string")
@@ -114,7 +119,9 @@ def register_check(name: str, *, order: int = 500, needs: Sequence[str] = ()) ->
             if (existing.__module__, existing.__qualname__) != (fn.__module__, fn.__qualname__):
                 raise InvalidArgument(f"check {name!r} is registered twice")
         doc = (fn.__doc__ or "").strip().splitlines()
-        _REGISTRY[name] = CheckSpec(name, fn, order, doc[0] if doc else "", tuple(needs))
+        desc = (doc[0] if doc else "")
+        _REGISTRY[name] = CheckSpec(name, fn, order, ("(opt-in) " if optional else "") + desc, tuple(needs),
+                                    optional)
         return fn
 
     return deco
@@ -204,7 +211,7 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
             run_specs = chosen
             skipped = {d: s.name for s in chosen for d in s.needs if d not in select}
     else:
-        run_specs = specs
+        run_specs = [s for s in specs if not s.optional]
     groups: list[list[Claim]] = []
     dep_groups: list[list[Claim]] = []
     errors: list[str] = []

@@ -83,3 +83,151 @@ def test_timing_dependent_rows_are_timing_fields() -> None:
     b = Report(version="0", seed=0, claims=(slow,)).to_dict(timing=False)
     assert a == b and "verdict" not in a["claims"][0]
     assert Report(version="0", seed=0, claims=(fast,)).to_dict()["claims"][0]["verdict"] == "reproduced"
+
+
+# ---- issue 13: the report, dependencies, interrupts, stability ---------------------------------
+
+@pytest.fixture
+def scratch_checks():  # type: ignore[no-untyped-def]
+    """Register throw-away checks for one test and remove them afterwards."""
+    from cbfverify import verify
+
+    names: list[str] = []
+
+    def add(name: str, fn, **kw):  # type: ignore[no-untyped-def]
+        verify.register_check(name, **kw)(fn)
+        names.append(name)
+
+    yield add
+    for n in names:
+        verify._REGISTRY.pop(n, None)
+
+
+def _row(cid: str, verdict: str, **kw) -> Claim:  # type: ignore[no-untyped-def]
+    return Claim(**{"id": cid, "statement": "s", "verdict": verdict, "method": "m", **kw})  # type: ignore[arg-type]
+
+
+def test_a_needed_check_runs_and_completes_the_row(scratch_checks) -> None:  # type: ignore[no-untyped-def]
+    scratch_checks("zz-mc", lambda ctx: [_row("zz-claim", "refuted"), _row("zz-other", "confirmed")], order=998)
+    scratch_checks("zz-proof", lambda ctx: [_row("zz-claim", "inconclusive", details={"needs": ["zz-mc"]})],
+                   order=997, needs=("zz-mc",))
+    full = run(CheckContext(quick=True), select=["zz-proof", "zz-mc"])
+    alone = run(CheckContext(quick=True), select=["zz-proof"])
+    # The same verdict alone as in the full run, and the report says which check was added.
+    assert alone.claim("zz-claim").verdict == full.claim("zz-claim").verdict == "refuted"
+    assert "zz-mc (needed by zz-proof)" in alone.meta["dependencies"]
+    assert [c.id for c in alone.claims] == ["zz-claim"]  # the dependency's other rows are not shown
+    skipped = run(CheckContext(quick=True), select=["zz-proof"], dependencies=False)
+    c = skipped.claim("zz-claim")
+    assert c.verdict == "inconclusive" and "waits for check zz-mc" in c.evidence and skipped.meta["waiting_for"]
+
+
+def test_every_needs_names_a_registered_check() -> None:
+    names = {s.name for s in registered_checks()}
+    assert all(set(s.needs) <= names for s in registered_checks())
+    assert "montecarlo" in next(s for s in registered_checks() if s.name == "proofs-invariance").needs
+
+
+def test_ctrl_c_returns_the_finished_rows(scratch_checks) -> None:  # type: ignore[no-untyped-def]
+    def boom(ctx):  # type: ignore[no-untyped-def]
+        raise KeyboardInterrupt
+
+    scratch_checks("zz-first", lambda ctx: [_row("zz-a", "confirmed")], order=995)
+    scratch_checks("zz-boom", boom, order=996)
+    rep = run(CheckContext(quick=True), select=["zz-first", "zz-boom"])
+    assert rep.interrupted and [c.id for c in rep.claims] == ["zz-a"]
+    d = rep.to_dict()
+    assert d["interrupted"] is True and "meta" in d and "INTERRUPTED" in rep.table()
+
+
+def test_optional_checks_run_only_when_named(scratch_checks) -> None:  # type: ignore[no-untyped-def]
+    scratch_checks("zz-opt", lambda ctx: [_row("zz-o", "confirmed")], order=999, optional=True)
+    spec = next(s for s in registered_checks() if s.name == "zz-opt")
+    assert spec.optional and spec.description.startswith("(opt-in)")
+    assert run(CheckContext(quick=True), select=["zz-opt"]).claim("zz-o").passed
+
+
+def _report() -> Report:
+    rows = (
+        _row("thm-a", "proved", worst_margin=-6.15e-16, states_checked=10_000_000, evidence="x" * 300),
+        _row("lat", "not-reproduced", timing_dependent=True, evidence="1300x", statistics="median 1300x [..]"),
+        _row("gap", "inconclusive", kind="existence", evidence="none found"),
+    )
+    return Report(version="0", seed=0, claims=rows, meta={"kernel_cache": "abc (canary ok)"}, seconds=12.5)
+
+
+def test_table_fits_the_width_and_ends_with_a_summary() -> None:
+    r = _report()
+    for width in (80, 100, 160):
+        t = r.table(width=width)
+        table_lines = t.splitlines()[1:5]  # header line, column heads, rule, rows
+        assert all(len(line) <= width for line in table_lines if "thm-a" in line or "lat" in line), width
+    t = r.table(width=80)
+    last = t.splitlines()[-1]
+    assert last.startswith("3 claims: 1 proved, 1 not-reproduced, 1 inconclusive") and "12.5 s" in last
+    assert "full evidence: --wide" in last
+    assert "kernel_cache: abc (canary ok)" in t.splitlines()[1]
+    assert "~-6.15e-16" in t and "worst margin:" in t  # negative on a passing row: marked and explained
+    assert "not-reproduced [t]" in t and "[t] timing-dependent" in t
+    assert "x" * 300 in r.table(wide=True) and "statistics: median 1300x" in r.table(wide=True)
+    assert "x" * 300 not in t
+    assert r.summary(["r.json"]).endswith("full evidence: r.json")
+    with pytest.raises(InvalidArgument, match="width"):
+        r.table(width=0)
+
+
+def test_markdown_html_and_json_carry_statistics_and_timing() -> None:
+    r = _report()
+    md = r.markdown()
+    assert "| timing |" in md and "timing-dependent" in md and "exact proof" in md and "worst margin:" in md
+    assert "- kernel_cache: abc (canary ok)" in md
+    html = r._repr_html_()
+    assert html.count("<tr>") == 4 and "not-reproduced [t]" in html and "&lt;" not in html.split("<table>")[0]
+    d = r.to_dict()
+    assert d["counts"] == {"proved": 1, "not-reproduced": 1, "inconclusive": 1} and d["seconds"] == 12.5
+    assert d["claims"][0]["statistics"] == "exact proof: no sampling, no confidence level"
+    assert "statistics" not in r.to_dict(timing=False)["claims"][1]  # decided by time: a timing field
+    json.dumps(d, allow_nan=False)
+
+
+def test_an_existence_search_is_never_negative_evidence() -> None:
+    search = _row("ex", "not-reproduced", kind="existence", method="search")
+    witness = _row("ex", "reproduced", kind="existence", method="witness")
+    (c,), problems = merge([[search], [witness]])
+    assert c.verdict == "reproduced" and not problems
+    (c,), _ = merge([[search]])
+    assert c.verdict == "inconclusive" and "not negative" in c.evidence
+    proof = _row("ex", "refuted", kind="proof", method="proof of non-existence")
+    (c,), _ = merge([[search], [proof]])
+    assert c.verdict == "refuted"  # a proof can establish non-existence
+    with pytest.raises(InvalidArgument, match="kind"):
+        _row("ex", "proved", kind="lemma")
+
+
+def test_stability_claim_detects_a_flip() -> None:
+    from cbfverify.checks.stability import flips, stability_claim
+
+    ok = {"seed 0": {"a": "reproduced", "b": "proved"}, "seed 1": {"a": "inconclusive", "b": "proved"}}
+    c = stability_claim(ok)
+    assert c.verdict == "confirmed" and c.details["weakened"] == ["a"]
+    bad = {**ok, "seed 2": {"a": "not-reproduced", "b": "proved"}}
+    assert flips(bad) == {"a": {"seed 0": "reproduced", "seed 1": "inconclusive", "seed 2": "not-reproduced"}}
+    c = stability_claim(bad)
+    assert c.verdict == "refuted" and c.subject == "toolkit" and c.counterexample is not None
+
+
+@pytest.mark.slow
+def test_remark_IV2_alone_equals_the_full_run() -> None:
+    alone = run(CheckContext(quick=True), select=["proofs-invariance"])
+    both = run(CheckContext(quick=True), select=["proofs-invariance", "montecarlo"])
+    assert alone.claim("remark-IV.2").verdict == both.claim("remark-IV.2").verdict
+
+
+@pytest.mark.slow
+def test_verdicts_are_stable() -> None:
+    # Issue 13 item 3: 5 seeds of the quick suite and the Monte Carlo at 1e4, 5e4, 1e5 trials.
+    rep = run(CheckContext(quick=True), select=["stability"])
+    c = rep.claim("verdict-stability")
+    assert c.verdict == "confirmed", c.evidence
+    mc = {k: v for k, v in c.details["runs"].items() if k.startswith("montecarlo")}
+    assert all(v["table-II"] == "reproduced" for v in mc.values()), mc  # Table II holds up to 1e5 trials

@@ -739,7 +739,7 @@ def _remark_claim(ctx: CheckContext, s: Solvers, kkt_ok: bool) -> Claim:
                  method=f"sequential_filter vs multi_filter on {totals['states']} states of {n_scenes} random "
                         "two-obstacle scenes; violation beyond the residual's rounding bound",
                  states_checked=totals["states"], evidence=ev, counterexample=ce,
-                 worst_margin=None if ce is None else -ce["residual_b_minus_Au"], subject="paper",
+                 worst_margin=None if ce is None else -ce["residual_b_minus_Au"], subject="paper", kind="existence",
                  details={**totals, **rates},
                  recheck=(lambda c: c.counterexample is not None and _violation_exact(c.counterexample)))
 
