@@ -297,7 +297,7 @@ def test_continuous_showcase() -> None:
 def _reading(nom: tuple[int, int], fil: tuple[int, int], mean: float, ci: tuple[float, float]) -> mc.ReadingResult:
     rates = {"nominal": mc.RateSummary(nom[0], nom[1], nom[0] / nom[1], mc.wilson_interval(*nom)),
              "filter": mc.RateSummary(fil[0], fil[1], fil[0] / fil[1], mc.wilson_interval(*fil))}
-    ms = tuple(mc.MeanSummary(f"{r}/{s}", mean, ci, 100, 1000) for r, s in mc.INTERVENTION_READINGS)
+    ms = tuple(mc.MeanSummary(f"{r}/{s}", mean, ci, 100, 1000, sd=0.05) for r, s in mc.INTERVENTION_READINGS)
     return mc.ReadingResult(mc.Protocol(), rates, ms)
 
 
@@ -309,6 +309,12 @@ def test_table_claim_verdicts() -> None:
     assert c.verdict == "not-reproduced" and "--quick" in c.evidence and len(c.details["readings"]) == 2
     assert cm.intervention_claim([good], quick=False).verdict == "reproduced"
     assert cm.intervention_claim([bad], quick=False).verdict == "not-reproduced"
+    # Issue 13: 68.99% of 50,000 lies outside our own interval's reach of 69.44%, yet the two
+    # estimates are compatible (the paper's rate has its own error, from 10,000 trials).
+    big = _reading((34_495, 50_000), (190, 50_000), 1.21, (1.20, 1.22))
+    assert not big.verdicts()["table_II_inside"] and big.verdicts()["table_II_compatible"]
+    c = cm.table_claim([big], quick=False)
+    assert c.verdict == "reproduced" and "Newcombe" in c.statistics and c.kind == "reproduction"
 
 
 def test_kernel_claim_detects_a_broken_path(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -420,7 +426,7 @@ def test_sampled_data_row_when_available() -> None:
 @pytest.mark.slow
 def test_full_default_run_reproduces_table_II() -> None:
     exp, readings = mc.run_study(mc.DEFAULT_TRIALS, 0, readings="none")
-    assert readings[0].verdicts()["table_II_inside"]
+    assert readings[0].verdicts()["table_II_compatible"]
     assert sum(exp.attribution_counts().values()) == exp.rate("filter").collisions
 
 

@@ -18,12 +18,10 @@ reproduces the rows of ``cbfverify verify --seed S``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from scipy import stats as sps
 
 from cbfverify import montecarlo as mc
 from cbfverify import stats
@@ -31,8 +29,7 @@ from cbfverify.claims import Claim
 from cbfverify.rounding import gamma
 from cbfverify.verify import CheckContext, register_check
 
-__all__ = ["TABLE_II_CONFIDENCE", "attribution_claim", "figure_claims", "intervention_claim", "kernel_claim", "mean_test",
-           "rate_tests", "table_claim"]
+__all__ = ["attribution_claim", "figure_claims", "intervention_claim", "kernel_claim", "table_claim"]
 
 
 #: Trials of the sampled-data row (issue 4's filter) in ``cbfverify verify``: it runs the generic
@@ -53,60 +50,19 @@ def _pct(x: float) -> str:
     return f"{100 * x:.2f}%"
 
 
-#: Table II is one claim with two rates: each is compared at 97.5 %, so that the claim as a whole
-#: is judged at a family-wise 95 % (Bonferroni; "reproduced" needs both compatible).
-TABLE_II_CONFIDENCE = 1 - (1 - stats.CONFIDENCE) / 2
-
-
-def rate_tests(reading: mc.ReadingResult) -> dict[str, stats.TestResult]:
-    """Newcombe comparisons of a reading's two Table II rates with the paper's counts (of 10,000 trials)."""
-    out = {}
-    for row, key in (("nominal", "nominal_rate"), ("filter", "filter_rate")):
-        r, ref = reading.rates[row], mc.PAPER[key]
-        out[row] = stats.compare_proportions(r.collisions, r.trials, int(ref["collisions"]), int(ref["trials"]),
-                                             confidence=TABLE_II_CONFIDENCE, label=f"{row} rate")
-    return out
-
-
-def _sd_from_interval(m: mc.MeanSummary) -> float:
-    """The per-trial standard deviation behind a :class:`MeanSummary` interval.
-
-    ``mean_intervention`` builds ``mean +- q se`` with the Student quantile ``t_{0.975, m-1}``
-    (``all`` readings) or the normal one (``active``: delta method); inverting it is exact.
-    """
-    reading_steps = m.reading.split("/")[-1]
-    q = float(sps.t.ppf(0.975, m.trials - 1)) if reading_steps == "all" else float(sps.norm.ppf(0.975))
-    return (m.ci95[1] - m.mean) / q * math.sqrt(m.trials)
-
-
-def mean_test(m: mc.MeanSummary) -> stats.TestResult | None:
-    """Welch comparison of one mean-intervention reading with the paper's 1.21 (``None`` if undefined).
-
-    The paper reports neither the standard deviation nor the count: its standard deviation is
-    assumed equal to ours, and its count is its successful trials, 10,000 - 39 = 9,961; the
-    printed 1.21 stands for [1.205, 1.215].
-    """
-    pi, pf = mc.PAPER["mean_intervention"], mc.PAPER["filter_rate"]
-    if m.trials < 2 or not math.isfinite(m.mean):
-        return None
-    n_paper = int(pf["trials"]) - int(pf["collisions"])
-    return stats.compare_means(m.mean, _sd_from_interval(m), m.trials, float(pi["value"]), n_paper,
-                               ref_decimals=int(pi["decimals"]), label=f"mean intervention ({m.reading})")
-
-
 def table_claim(readings: Sequence[mc.ReadingResult], *, quick: bool,
                 extra_rows: dict[str, Any] | None = None) -> Claim:
     """``table-II`` from the readings; the first reading is the default one and decides the verdict.
 
-    Each rate is compared with the paper's as two estimates (Newcombe's interval for the
-    difference, :func:`cbfverify.stats.compare_proportions`), at 97.5 % each (Bonferroni over
-    the two rates: the claim at 95 %): reproduced when both differences are compatible with 0.
+    Each rate is compared with the paper's as two estimates (``ReadingResult.rate_tests``:
+    Newcombe's interval for the difference, at 97.5 % each, Bonferroni over the two rates: the
+    claim at 95 %): reproduced when both differences are compatible with 0.
     """
     base = readings[0]
-    tests = rate_tests(base)
+    tests = base.rate_tests()
     nom, fil = base.rates["nominal"], base.rates["filter"]
     ok = all(t.verdict == "reproduced" for t in tests.values())
-    per_reading = [{k: t.verdict for k, t in rate_tests(r).items()} for r in readings]
+    per_reading = [{k: t.verdict for k, t in r.rate_tests().items()} for r in readings]
     n_ok = sum(all(v == "reproduced" for v in x.values()) for x in per_reading)
 
     def diff(t: stats.TestResult) -> str:
@@ -139,25 +95,26 @@ def table_claim(readings: Sequence[mc.ReadingResult], *, quick: bool,
         evidence=ev, statistics=statistics,
         details={"default_reading": base.protocol.label(), "quick": quick, "readings": readings_json,
                  "extra_rows": extra_rows or {}, "test": {k: t.to_dict() for k, t in tests.items()},
-                 "confidence_per_rate": TABLE_II_CONFIDENCE},
+                 "confidence_per_rate": mc.experiment.TABLE_II_CONFIDENCE},
     )
 
 
 def intervention_claim(readings: Sequence[mc.ReadingResult], *, quick: bool) -> Claim:
     """``intervention-1.21``: default reading ``||u* - u_nom||`` over all steps of successful trials.
 
-    Welch's interval for our mean minus the paper's (:func:`mean_test`): the paper's figure is
-    an estimate too, from its 9,961 successful trials.
+    Welch's interval for our mean minus the paper's (``ReadingResult.mean_tests``): the paper's
+    figure is an estimate too, from its 9,961 successful trials.
     """
     base = readings[0]
     m = next(x for x in base.interventions if x.reading == "nominal/all")
-    test = mean_test(m)
+    test = base.mean_tests()["nominal/all"]
     ok = test is not None and test.verdict == "reproduced"
     table: dict[str, dict[str, Any]] = {}
     for r in readings:
         row: dict[str, Any] = {}
+        tests = r.mean_tests()
         for x in r.interventions:
-            t = mean_test(x)
+            t = tests[x.reading]
             row[x.reading] = {"mean": x.mean, "ci95": list(x.ci95),
                               "compatible": None if t is None else t.verdict == "reproduced"}
         table[r.protocol.label()] = row

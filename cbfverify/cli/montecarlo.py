@@ -74,4 +74,4 @@ def run(args: argparse.Namespace) -> int:
     if args.figures:
         files = mc.plot_figures(mc.showcase(prot), args.figures)
         print(f"figures: {', '.join(str(f) for f in files)}", file=sys.stderr)
-    return 0 if readings[0].verdicts()["table_II_inside"] else 1
+    return 0 if readings[0].verdicts()["table_II_compatible"] else 1

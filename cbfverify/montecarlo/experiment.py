@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -16,9 +17,14 @@ from cbfverify.montecarlo.rows import _MODES, Row, default_rows
 from cbfverify.montecarlo.simulate import RowResult, run_rows
 from cbfverify.montecarlo.statistics import INTERVENTION_READINGS, MeanSummary, RateSummary, mean_intervention, rate
 from cbfverify.progress import Progress
+from cbfverify.stats import CONFIDENCE, TestResult, compare_means, compare_proportions
 
-__all__ = ["Experiment", "PAPER", "ReadingResult", "protocol_variants", "run_experiment", "run_readings"]
+__all__ = ["PAPER", "TABLE_II_CONFIDENCE", "Experiment", "ReadingResult", "protocol_variants", "run_experiment", "run_readings"]
 
+
+#: Table II is one claim with two rates: each is compared at 97.5 %, so that the claim as a whole
+#: is judged at a family-wise 95 % (Bonferroni; "reproduced" needs both compatible).
+TABLE_II_CONFIDENCE = 1 - (1 - CONFIDENCE) / 2
 
 #: The figures the paper reports (Table II, Section V-C), as what we compare against.
 #: ``decimals`` is the precision of the printed number: a value printed as 1.21 stands
@@ -109,8 +115,46 @@ class ReadingResult:
     rates: dict[str, RateSummary]
     interventions: tuple[MeanSummary, ...]
 
+    def rate_tests(self) -> dict[str, TestResult]:
+        """Each Table II rate against the paper's count of 10,000 trials, as two estimates.
+
+        Newcombe's interval for the difference (:func:`cbfverify.stats.compare_proportions`)
+        at :data:`TABLE_II_CONFIDENCE` = 97.5 % per rate: Bonferroni over the two rates, so
+        Table II as a whole is judged at a family-wise 95 %.
+        """
+        out = {}
+        for row, key in (("nominal", "nominal_rate"), ("filter", "filter_rate")):
+            r, ref = self.rates[row], PAPER[key]
+            out[row] = compare_proportions(r.collisions, r.trials, int(ref["collisions"]), int(ref["trials"]),
+                                           confidence=TABLE_II_CONFIDENCE, label=f"{row} rate")
+        return out
+
+    def mean_tests(self) -> dict[str, TestResult | None]:
+        """Each mean-intervention reading against the paper's 1.21 (Welch; ``None`` where undefined).
+
+        The paper reports neither a standard deviation nor a count: its standard deviation is
+        assumed equal to ours, its count is its successful trials (10,000 - 39 = 9,961), and the
+        printed 1.21 stands for [1.205, 1.215] (:func:`cbfverify.stats.compare_means`).
+        """
+        pi, pf = PAPER["mean_intervention"], PAPER["filter_rate"]
+        n_paper = int(pf["trials"]) - int(pf["collisions"])
+        out: dict[str, TestResult | None] = {}
+        for m in self.interventions:
+            if m.trials < 2 or m.sd is None or not (math.isfinite(m.mean) and math.isfinite(m.sd)):
+                out[m.reading] = None
+                continue
+            out[m.reading] = compare_means(m.mean, m.sd, m.trials, float(pi["value"]), n_paper,
+                                           ref_decimals=int(pi["decimals"]),
+                                           label=f"mean intervention ({m.reading})")
+        return out
+
     def verdicts(self) -> dict[str, Any]:
-        """Whether each paper figure is compatible with our 95% interval under this reading."""
+        """How each paper figure compares with this reading.
+
+        ``*_inside``: the paper's figure meets *our* 95% interval (as if it had no error; kept
+        for comparison). ``*_compatible``: the two-sample comparisons of :meth:`rate_tests` and
+        :meth:`mean_tests`, which decide the verdicts (``table_II_compatible``).
+        """
         nom, fil = self.rates["nominal"], self.rates["filter"]
         pn, pf, pi = PAPER["nominal_rate"], PAPER["filter_rate"], PAPER["mean_intervention"]
         out: dict[str, Any] = {
@@ -119,6 +163,12 @@ class ReadingResult:
             "intervention_inside": {m.reading: m.contains(pi["value"], pi["decimals"]) for m in self.interventions},
         }
         out["table_II_inside"] = out["nominal_rate_inside"] and out["filter_rate_inside"]
+        rt = self.rate_tests()
+        out["nominal_rate_compatible"] = rt["nominal"].verdict == "reproduced"
+        out["filter_rate_compatible"] = rt["filter"].verdict == "reproduced"
+        out["table_II_compatible"] = out["nominal_rate_compatible"] and out["filter_rate_compatible"]
+        out["intervention_compatible"] = {k: None if t is None else t.verdict == "reproduced"
+                                          for k, t in self.mean_tests().items()}
         return out
 
     def to_dict(self) -> dict[str, Any]:

@@ -81,11 +81,18 @@ def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str
         r = rate(res)
         lines.append(f"{name:16s} {r.collisions:10d} {100 * r.rate:7.2f}%  [{100 * r.ci95[0]:.2f}%, "
                      f"{100 * r.ci95[1]:.2f}%]")
-    lines.append("paper (Table II): nominal 69.44%, filter 0.39%")
+    lines.append("paper (Table II): nominal 69.44%, filter 0.39% (of 10,000 trials)")
+    if readings:
+        # The verdict's test: each rate against the paper's as two estimates (readings[0] is exp's reading).
+        for t in readings[0].rate_tests().values():
+            lines.append("  " + t.statement)
     for ref, steps in INTERVENTION_READINGS:
         m = exp.intervention(ref, steps)
         lines.append(f"mean intervention {m.reading:18s} {m.mean:.4f} [{m.ci95[0]:.4f}, {m.ci95[1]:.4f}]"
                      + ("   <- paper's definition (1.21)" if (ref, steps) == ("nominal", "all") else ""))
+    mt = readings[0].mean_tests().get("nominal/all") if readings else None
+    if mt is not None:
+        lines.append("  " + mt.statement)
     if exp.attributions:
         counts = {k: v for k, v in exp.attribution_counts().items() if v}
         lines.append("primary causes of the filter's collisions: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
@@ -93,11 +100,12 @@ def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str
         lines.append("causes that apply (a collision may have several): "
                      + ", ".join(f"{k} {v}" for k, v in allc.items()))
     if readings:
-        lines.append("readings (Table II inside / 1.21 inside for nominal/all):")
+        lines.append("readings (Table II / 1.21 for nominal/all compatible with the paper: two-sample tests, "
+                     "Newcombe / Welch at 95%):")
         for rd in readings:
             v = rd.verdicts()
             nom, fil = rd.rates["nominal"], rd.rates["filter"]
             lines.append(f"  {rd.protocol.label():42s} nominal {100 * nom.rate:6.2f}% filter {100 * fil.rate:5.2f}% "
-                         f"table-II {'yes' if v['table_II_inside'] else 'no ':3s} "
-                         f"1.21 {'yes' if v['intervention_inside']['nominal/all'] else 'no'}")
+                         f"table-II {'yes' if v['table_II_compatible'] else 'no ':3s} "
+                         f"1.21 {'yes' if v['intervention_compatible']['nominal/all'] else 'no'}")
     return "\n".join(lines)

@@ -73,6 +73,9 @@ class MeanSummary:
     ci95: tuple[float, float]
     trials: int
     steps: int
+    #: Standard deviation of the per-trial quantity the interval is over (``all``: the per-trial
+    #: means; ``active``: the delta-method residuals, scaled to the ratio); ``None`` if unknown.
+    sd: float | None = None
 
     def contains(self, value: float, decimals: int | None = None) -> bool:
         """Whether ``value`` printed with ``decimals`` decimals is compatible with the interval."""
@@ -82,7 +85,7 @@ class MeanSummary:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary."""
         return {"reading": self.reading, "mean": self.mean, "ci95": list(self.ci95), "trials": self.trials,
-                "steps": self.steps}
+                "steps": self.steps, "sd": self.sd}
 
 
 def mean_intervention(result: RowResult, reference: str = "nominal", steps: str = "all",
@@ -109,7 +112,7 @@ def mean_intervention(result: RowResult, reference: str = "nominal", steps: str 
         se = float(x.std(ddof=1)) / math.sqrt(m)
         t = float(stats.t.ppf(0.975, m - 1))
         nst = m * (n_steps or 0)
-        return MeanSummary(name, mean, (mean - t * se, mean + t * se), m, nst)
+        return MeanSummary(name, mean, (mean - t * se, mean + t * se), m, nst, se * math.sqrt(m))
     s = (result.active_nominal if reference == "nominal" else result.active_saturated)[ok]
     c = result.active_steps[ok].astype(np.float64)
     if c.sum() == 0:
@@ -118,4 +121,4 @@ def mean_intervention(result: RowResult, reference: str = "nominal", steps: str 
     # Delta method for a ratio of means: Var(R) ~ Var(s - R c) / (m cbar^2).
     resid = s - ratio * c
     se = float(resid.std(ddof=1)) / (math.sqrt(m) * float(c.mean()))
-    return MeanSummary(name, ratio, (ratio - z975 * se, ratio + z975 * se), m, int(c.sum()))
+    return MeanSummary(name, ratio, (ratio - z975 * se, ratio + z975 * se), m, int(c.sum()), se * math.sqrt(m))
