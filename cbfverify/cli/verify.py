@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 
 from cbfverify import verify
@@ -44,7 +45,10 @@ def run(args: argparse.Namespace) -> int:
     ctx = verify.CheckContext(seed=args.seed, states=states, quick=args.quick, params=params_from(args),
                               progress=Progress(enabled=False if args.no_progress else None))
     report = verify.run(ctx, select=args.check)
-    print(report.table())
+    # The terminal's width when printing to one; a pipe or file gets the table's 120 columns.
+    width = shutil.get_terminal_size().columns if sys.stdout.isatty() else None
+    print(report.table(width=width, wide=bool(getattr(args, "wide", False)),
+                       outputs=[p for p in (args.json, args.markdown) if p]))
     if args.json:
         report.write_json(args.json)
         print(f"JSON report: {args.json}", file=sys.stderr)

@@ -100,8 +100,8 @@ def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str
         lines.append("causes that apply (a collision may have several): "
                      + ", ".join(f"{k} {v}" for k, v in allc.items()))
     if readings:
-        lines.append("readings (Table II / 1.21 for nominal/all compatible with the paper: two-sample tests, "
-                     "Newcombe / Welch at 95%):")
+        lines.append("readings (Table II / 1.21 for nominal/all compatible with the paper, two-sample: Newcombe at "
+                     "97.5% per rate, family-wise 95%; Welch at 95%):")
         for rd in readings:
             v = rd.verdicts()
             nom, fil = rd.rates["nominal"], rd.rates["filter"]
