@@ -190,7 +190,8 @@ def _without_timing(x: Any) -> Any:
 MARGIN_LEGEND = ("worst margin: the row's margin at its worst state; the margin is >= 0 where the statement holds "
                  "(A u* - b, min h, 1 - error/bound, ...: each row's quantity in docs/verdicts.md), negative is bad; "
                  "'~' marks a negative margin on a passing row: within that row's rounding bound, not a violation; "
-                 "'w' marks an existence row (the claim is that a violation exists): its negative margin is the witness")
+                 "'w' marks an existence row (the claim is that a violation exists): its negative margin is the "
+                 "witness")
 #: The legend line for timing-dependent rows.
 TIMING_LEGEND = ("[t] timing-dependent: the verdict is decided by time measured on this machine at this load, "
                  "outside the same-seed-same-report promise")

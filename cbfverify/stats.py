@@ -202,7 +202,7 @@ def newcombe_interval(k1: int, n1: int, k2: int, n2: int, confidence: float = CO
 
 def compare_proportions(k: int, n: int, k_ref: int, n_ref: int, *, confidence: float = CONFIDENCE,
                         label: str = "rate", ref_label: str = "paper") -> TestResult:
-    r"""Is our rate ``k / n`` compatible with a reference rate ``k_ref / n_ref`` (e.g. the paper's)?
+    r"""Whether our rate ``k / n`` is compatible with a reference rate ``k_ref / n_ref`` (e.g. the paper's).
 
     Both are estimates, each with its own sampling error; the test is on the difference
     :math:`p - p_{ref}` by :func:`newcombe_interval`. **Decision**: ``reproduced`` when the
@@ -242,7 +242,7 @@ def compare_proportions(k: int, n: int, k_ref: int, n_ref: int, *, confidence: f
 def compare_means(mean: float, sd: float, n: int, ref_mean: float, n_ref: int, *, ref_sd: float | None = None,
                   ref_decimals: int | None = None, confidence: float = CONFIDENCE, label: str = "mean",
                   ref_label: str = "paper") -> TestResult:
-    r"""Is our mean compatible with a reference mean reported from ``n_ref`` samples? (Welch.)
+    r"""Whether our mean is compatible with a reference mean reported from ``n_ref`` samples (Welch).
 
     Welch's interval for :math:`\mu - \mu_{ref}`:
     :math:`\bar x - \bar x_{ref} \pm t_{\nu, 1-\alpha/2}\, s_e` with
@@ -407,7 +407,7 @@ def min_repeats(confidence: float = CONFIDENCE) -> int:
 
 def ratio_in_band(ratios: Sequence[float], low: float, high: float, *, confidence: float = CONFIDENCE,
                   label: str = "ratio") -> TestResult:
-    r"""Is the median of a repeatedly measured ratio within the band ``[low, high]``?
+    r"""Whether the median of a repeatedly measured ratio lies within the band ``[low, high]``.
 
     The interval for the median of the ratio's distribution is the distribution-free
     order-statistic interval :math:`[r_{(j)}, r_{(k+1-j)}]` with the largest ``j`` whose

@@ -94,8 +94,9 @@ def latency_claim(results: bench.BenchResult | Sequence[bench.BenchResult], *, t
     }
     method = (f"cbfverify.bench, {len(runs)} runs x {result.config.calls} calls per method in one process on the "
               "same states; ratio of means per run, interval for the median run ratio")
-    common = {"id": "latency-500x", "statement": _STATEMENT, "method": method, "kind": "timing",
-              "states_checked": result.config.calls * len(runs), "details": details, "timing_dependent": True}
+    common: dict[str, Any] = {"id": "latency-500x", "statement": _STATEMENT, "method": method, "kind": "timing",
+                              "states_checked": result.config.calls * len(runs), "details": details,
+                              "timing_dependent": True}
     need = stats.min_repeats(stats.CONFIDENCE)
     if len(ratios) < need:
         why = ("osqp-fresh or closed-form-python was not timed" if not ratios else

@@ -19,7 +19,8 @@ from cbfverify.montecarlo.statistics import INTERVENTION_READINGS, MeanSummary, 
 from cbfverify.progress import Progress
 from cbfverify.stats import CONFIDENCE, TestResult, compare_means, compare_proportions
 
-__all__ = ["PAPER", "TABLE_II_CONFIDENCE", "Experiment", "ReadingResult", "protocol_variants", "run_experiment", "run_readings"]
+__all__ = ["PAPER", "TABLE_II_CONFIDENCE", "Experiment", "ReadingResult", "protocol_variants", "run_experiment",
+           "run_readings"]
 
 
 #: Table II is one claim with two rates: each is compared at 97.5 %, so that the claim as a whole
