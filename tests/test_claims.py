@@ -126,6 +126,7 @@ def test_every_needs_names_a_registered_check() -> None:
     names = {s.name for s in registered_checks()}
     assert all(set(s.needs) <= names for s in registered_checks())
     assert "montecarlo" in next(s for s in registered_checks() if s.name == "proofs-invariance").needs
+    assert "proofs-feasibility" in next(s for s in registered_checks() if s.name == "sweep").needs
 
 
 def test_ctrl_c_returns_the_finished_rows(scratch_checks) -> None:  # type: ignore[no-untyped-def]

@@ -1325,7 +1325,8 @@ def minimality_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *, n_s
 
 # ---- registration -----------------------------------------------------------------------------
 
-@register_check("sweep", order=300)
+# thm-II.2 and prop-II.4 are combined with their proofs (proofs/feasibility.py): --check sweep runs them too.
+@register_check("sweep", order=300, needs=("proofs-feasibility",))
 def check_sweep(ctx: CheckContext) -> list[Claim]:
     """thm-II.2 (A u* >= b) and prop-II.4 (test (18)) on ctx.states stratified states each, one pass."""
     return sweep_claims(ctx)
