@@ -334,7 +334,7 @@ class Report:
         used = sum(widths) + 2 * 4
         # The evidence keeps at least 20 columns; below that the line wraps in the terminal.
         ev_width = max(total - used, 20)
-        lines = self._header()
+        lines = self._header() if wide else [_cut(h, total) for h in self._header()]
         for j, r in enumerate(rows):
             ev = r[4] if wide else _cut(r[4], ev_width)
             lines.append("  ".join(cell.ljust(w) for cell, w in zip(r[:4], widths, strict=True)) + "  " + ev)
