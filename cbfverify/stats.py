@@ -381,8 +381,9 @@ def existence(found: int, searched: int, *, rechecked: bool, distribution: str, 
     if found and rechecked:
         return TestResult(kind="existence", test="witness search", verdict=positive, estimate=found / searched,
                           interval=None, sample_size={"searched": searched},
-                          statement=f"existence: {found:,} re-checked {what}(es) in {searched:,} searched states of "
-                          f"{distribution}; one suffices", assumptions="the re-check is exact or certified",
+                          statement=f"existence: {found:,} {what}(es) in {searched:,} searched states of "
+                          f"{distribution}, the reported one re-checked; one suffices",
+                          assumptions="the re-check is exact or certified",
                           extra={"found": found, "distribution": distribution})
     bound = violation_bound(searched, 0, distribution=distribution, confidence=conf, what=what)
     if found:
