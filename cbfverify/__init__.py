@@ -7,7 +7,12 @@ Saturation for Safe Point Robot Navigation", and the machinery that checks it.
 from __future__ import annotations
 
 from cbfverify._version import __version__
+
+# First, before any module that compiles kernels: installs the content-keyed numba
+# cache locator (cbfverify._cache), which numba consults when a kernel is decorated.
+from cbfverify import _cache  # noqa: F401  isort: skip
 from cbfverify.errors import (
+    CacheWarning,
     CBFVerifyError,
     InvalidArgument,
     InvalidParameter,
@@ -25,6 +30,7 @@ from cbfverify.params import FilterParams
 
 __all__ = [
     "CBFVerifyError",
+    "CacheWarning",
     "FilterParams",
     "InvalidArgument",
     "InvalidParameter",

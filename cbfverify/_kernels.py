@@ -135,13 +135,42 @@ def _filter_batch(p, v, u, out, flags, lam, u_max, ox, oy, r, eps, strict):  # t
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _filter_batch_strict(p, v, u, out, flags, lam, u_max, ox, oy, r, eps):  # type: ignore[no-untyped-def]
+def _filter_batch_strict_nb(p, v, u, out, flags, lam, u_max, ox, oy, r, eps):  # type: ignore[no-untyped-def]
     return _filter_batch(p, v, u, out, flags, lam, u_max, ox, oy, r, eps, True)
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _filter_batch_moderate(p, v, u, out, flags, lam, u_max, ox, oy, r, eps):  # type: ignore[no-untyped-def]
+def _filter_batch_moderate_nb(p, v, u, out, flags, lam, u_max, ox, oy, r, eps):  # type: ignore[no-untyped-def]
     return _filter_batch(p, v, u, out, flags, lam, u_max, ox, oy, r, eps, False)
+
+
+# ---- entry points: the canary at first use ------------------------------------------------------------------
+# Each batch kernel is called from Python through the wrapper below, whose first call in
+# the process runs the canary of cbfverify._canary (compiled code against its own Python
+# source on a fixed set of states); later calls cost one set lookup (~40 ns). Kernels
+# that other kernels call (filter_one, ...) stay plain dispatchers: numba cannot call a
+# Python wrapper from compiled code; their callers' canaries cover them.
+_PENDING = {"filter_batch(strict)", "filter_batch(moderate)", "saturate_batch", "ecbf_batch",
+            "feasibility_batch", "nominal_pd_batch"}
+
+
+def _first_use(name: str) -> None:
+    from cbfverify import _canary
+
+    _canary.kernel_first_use(name)
+    _PENDING.discard(name)
+
+
+def _filter_batch_strict(p, v, u, out, flags, lam, u_max, ox, oy, r, eps):  # type: ignore[no-untyped-def]
+    if "filter_batch(strict)" in _PENDING:
+        _first_use("filter_batch(strict)")
+    return _filter_batch_strict_nb(p, v, u, out, flags, lam, u_max, ox, oy, r, eps)
+
+
+def _filter_batch_moderate(p, v, u, out, flags, lam, u_max, ox, oy, r, eps):  # type: ignore[no-untyped-def]
+    if "filter_batch(moderate)" in _PENDING:
+        _first_use("filter_batch(moderate)")
+    return _filter_batch_moderate_nb(p, v, u, out, flags, lam, u_max, ox, oy, r, eps)
 
 
 def filter_batch(p, v, u, out, flags, lam, u_max, ox, oy, r, eps):  # type: ignore[no-untyped-def]
@@ -154,7 +183,7 @@ def filter_batch(p, v, u, out, flags, lam, u_max, ox, oy, r, eps):  # type: igno
 
 
 @numba.njit(cache=True, error_model="numpy")
-def saturate_batch(u, out, flags, u_max):  # type: ignore[no-untyped-def]
+def _saturate_batch_nb(u, out, flags, u_max):  # type: ignore[no-untyped-def]
     """Saturation (13) on an ``(N, 2)`` array; returns the number of flagged states."""
     n = u.shape[0]
     count = 0
@@ -172,8 +201,15 @@ def saturate_batch(u, out, flags, u_max):  # type: ignore[no-untyped-def]
     return count
 
 
+def saturate_batch(u, out, flags, u_max):  # type: ignore[no-untyped-def]
+    """Saturation (13) on an ``(N, 2)`` array; returns the number of flagged states."""
+    if "saturate_batch" in _PENDING:
+        _first_use("saturate_batch")
+    return _saturate_batch_nb(u, out, flags, u_max)
+
+
 @numba.njit(cache=True, error_model="numpy")
-def ecbf_batch(p, v, a_out, b_out, flags, lam, ox, oy, r):  # type: ignore[no-untyped-def]
+def _ecbf_batch_nb(p, v, a_out, b_out, flags, lam, ox, oy, r):  # type: ignore[no-untyped-def]
     """ECBF coefficients (11)-(12) on ``(N, 2)`` arrays; returns the number of flagged states."""
     n = p.shape[0]
     count = 0
@@ -190,8 +226,15 @@ def ecbf_batch(p, v, a_out, b_out, flags, lam, ox, oy, r):  # type: ignore[no-un
     return count
 
 
+def ecbf_batch(p, v, a_out, b_out, flags, lam, ox, oy, r):  # type: ignore[no-untyped-def]
+    """ECBF coefficients (11)-(12) on ``(N, 2)`` arrays; returns the number of flagged states."""
+    if "ecbf_batch" in _PENDING:
+        _first_use("ecbf_batch")
+    return _ecbf_batch_nb(p, v, a_out, b_out, flags, lam, ox, oy, r)
+
+
 @numba.njit(cache=True, error_model="numpy")
-def feasibility_batch(p, v, out, flags, lam, u_max, ox, oy, r):  # type: ignore[no-untyped-def]
+def _feasibility_batch_nb(p, v, out, flags, lam, u_max, ox, oy, r):  # type: ignore[no-untyped-def]
     """Test (18) with a rigorous rounding-error bound per state.
 
     ``out[i]`` is the decision where the float margin is farther from zero than its
@@ -231,8 +274,19 @@ def feasibility_batch(p, v, out, flags, lam, u_max, ox, oy, r):  # type: ignore[
     return count
 
 
+def feasibility_batch(p, v, out, flags, lam, u_max, ox, oy, r):  # type: ignore[no-untyped-def]
+    """Test (18) with a rigorous rounding-error bound per state.
+
+    ``out[i]`` is the decision where the float margin is farther from zero than its
+    error bound; ``flags[i]`` marks states that the caller must decide exactly.
+    """
+    if "feasibility_batch" in _PENDING:
+        _first_use("feasibility_batch")
+    return _feasibility_batch_nb(p, v, out, flags, lam, u_max, ox, oy, r)
+
+
 @numba.njit(cache=True, error_model="numpy")
-def nominal_pd_batch(p, v, g, out, kp, kd):  # type: ignore[no-untyped-def]
+def _nominal_pd_batch_nb(p, v, g, out, kp, kd):  # type: ignore[no-untyped-def]
     """Nominal PD law (6) on ``(N, 2)`` arrays; returns the number of non-finite outputs."""
     n = p.shape[0]
     count = 0
@@ -243,6 +297,13 @@ def nominal_pd_batch(p, v, g, out, kp, kd):  # type: ignore[no-untyped-def]
         bad = not (abs(ux) <= _BIG) or not (abs(uy) <= _BIG)
         count += bad
     return count
+
+
+def nominal_pd_batch(p, v, g, out, kp, kd):  # type: ignore[no-untyped-def]
+    """Nominal PD law (6) on ``(N, 2)`` arrays; returns the number of non-finite outputs."""
+    if "nominal_pd_batch" in _PENDING:
+        _first_use("nominal_pd_batch")
+    return _nominal_pd_batch_nb(p, v, g, out, kp, kd)
 
 
 def flags_array(n: int) -> np.ndarray:

@@ -15,9 +15,8 @@ the reference's, in its order (casadi's own simplifications, such as folding
 arithmetic), so the C answers equal those of the numba reference
 (:mod:`cbfverify._kernels`) bit for bit; ``tests/test_codegen.py`` and the
 ``codegen-c-equals-reference`` row of ``cbfverify verify`` check this on every
-stratum of :func:`cbfverify.sampling.sample_all`. The one theoretical exception:
-where ``2 mu`` overflows (``mu > 8.9e307``, which needs speeds beyond ~1e149)
-the C loop flags the state and returns the correctly rounded 256-bit value.
+stratum of :func:`cbfverify.sampling.sample_all` and on :func:`extra_strata` (the
+centre at huge speed, where the multiplier overflows).
 
 The C source is ``casadi.CodeGenerator`` output plus a batch loop
 (:data:`_BATCH_LOOP`), compiled with the system C compiler as
@@ -48,20 +47,27 @@ The flags:
   default, and Python's and numpy's, which read status flags instead); each
   operation is still the correctly rounded IEEE one, vectorised or not.
 
-The shared library is cached in ``$XDG_CACHE_HOME/cbfverify`` (or
-``~/.cache/cbfverify``) under a name keyed by a SHA-256 of the source, the
-compiler's identity and the flags, so that a second process loads it without
-compiling. States the generated loop flags (intermediates outside the float64
-range, exactly the kernel's test in :func:`cbfverify._kernels.filter_one`) are
-recomputed by :mod:`cbfverify._fallback`, as :func:`cbfverify.safety_filter` does.
+The shared library is cached by :mod:`cbfverify._cache`: in the content-keyed
+directory ``<root>/<key>/c`` (the root is ``$XDG_CACHE_HOME/cbfverify`` or
+``~/.cache/cbfverify``), under a name keyed by a SHA-256 of the source, the
+compiler's identity and the flags and by the library's own SHA-256, which a
+sidecar file records when it is built and which is verified before every load
+(see :func:`c_filter` for what is refused, rebuilt and self-checked). States the
+generated loop flags (intermediates outside the float64 range, exactly the
+kernel's test in :func:`cbfverify._kernels.filter_one`) are recomputed by
+:mod:`cbfverify._fallback`, as :func:`cbfverify.safety_filter` does.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import ctypes
 import functools
 import hashlib
 import os
+import re
+import secrets
 import shutil
 import subprocess
 import tempfile
@@ -75,9 +81,9 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cbfverify import _fallback, _kernels, formulas
+from cbfverify import _cache, _canary, _fallback, _kernels, formulas
 from cbfverify._arrays import broadcast_vectors, require_finite
-from cbfverify.errors import CBFVerifyError, InvalidArgument, SolverError
+from cbfverify.errors import CBFVerifyError, InvalidArgument, SolverError, VerificationError
 from cbfverify.params import FilterParams
 
 __all__ = [
@@ -320,10 +326,20 @@ def casadi_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas
     a2 = ax * ax + ay * ay
     guarded = a2 >= eps
     mu = (b - (ax * sx + ay * sy)) / _select(guarded, a2, 1.0)
+    # An overflowed negative multiplier (mu = -inf: near the centre at huge speed, where
+    # b ~ -2|v|^2 is divided by a small ||A||^2) is raised to -BIG first, so that the
+    # clip below gives +0.0, as the formulas' `mu if mu > 0 else 0` does; without it,
+    # -inf + inf made NaN, the C loop flagged the state and returned the 256-bit value,
+    # one ulp from the kernel's (issue 14 item 5). A select with a nonzero branch:
+    # casadi folds a select against 0 into the products that follow it, which loses the
+    # sign of a zero product. Under -fno-trapping-math GCC if-converts it into a blend.
+    mu = ca.if_else(mu > -_BIG, mu, -_BIG)
     # mu if mu > 0 else 0, as (mu + |mu|) / 2: exactly mu for mu > 0 (doubling and
     # halving are exact), and +0.0 for mu <= 0 (x + (-x) is +0.0 under round to nearest).
     mu = (mu + ca.fabs(mu)) * 0.5
-    # mu if guarded else 0: mu >= +0.0 here, so mu * 0 = +0.0 and mu * 1 = mu.
+    # mu if guarded else 0: mu >= +0.0 here, so mu * 0 = +0.0 and mu * 1 = mu. (mu = +inf
+    # with the safeguard firing, which needs b - A u~ to overflow with ||A||^2 < eps, i.e.
+    # sqrt(eps) * u_max beyond ~1e307, would give NaN and a flag where the kernel has none.)
     mu = mu * guarded
     out_x = sx + mu * ax
     out_y = sy + mu * ay
@@ -395,9 +411,12 @@ def compiler_identity() -> str | None:
 
 
 def cache_dir() -> Path:
-    """``$XDG_CACHE_HOME/cbfverify``, or ``~/.cache/cbfverify`` when the variable is unset or empty."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "cbfverify"
+    """The cache root, ``$XDG_CACHE_HOME/cbfverify`` (``~/.cache/cbfverify`` when unset or empty).
+
+    :func:`cbfverify._cache.cache_root`; the libraries live in its content-keyed
+    subdirectory ``<key>/c`` (:func:`cbfverify._cache.layout`).
+    """
+    return _cache.cache_root()
 
 
 @dataclass(frozen=True)
@@ -424,6 +443,8 @@ class CFilter:
         The batch loop in use, one of :data:`VARIANTS`.
     runnable
         The variants of :data:`VARIANTS` this CPU and OS can run, in that order.
+    sha256
+        The library file's SHA-256 (hex), verified before it was loaded.
     """
 
     params: FilterParams
@@ -434,6 +455,7 @@ class CFilter:
     variant: str = VARIANTS[0]
     runnable: tuple[str, ...] = (VARIANTS[0],)
     _fn: Any = field(repr=False, compare=False, default=None)
+    sha256: str = ""
 
     def raw(self, p: NDArray[np.float64], v: NDArray[np.float64], u: NDArray[np.float64],
             out: NDArray[np.float64], flags: NDArray[np.bool_]) -> int:
@@ -461,35 +483,200 @@ class CFilter:
 
 
 def _compile(source: str, compiler: str, target: Path) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    # Compile into a private temporary directory, then rename atomically: several
-    # processes may build the same key at once, and none may load a half-written file.
-    with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
-        src = Path(tmp) / "filter.c"
-        src.write_text(source)
-        so = Path(tmp) / target.name
+    """Compile ``source`` into the shared library ``target`` (written atomically).
+
+    Raises
+    ------
+    CompilerUnavailable
+        If the compiler cannot be run.
+    SolverError
+        If compilation fails or the directory cannot be written (never a raw ``OSError``).
+    """
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        # Compile into a private temporary directory, then rename atomically: several
+        # processes may build the same key at once, and none may load a half-written file.
+        with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
+            src = Path(tmp) / "filter.c"
+            src.write_text(source)
+            so = Path(tmp) / target.name
+            try:
+                res = subprocess.run([compiler, *CFLAGS, "-o", str(so), str(src), "-lm"], capture_output=True,
+                                     text=True, timeout=120, check=False)
+            except (OSError, subprocess.SubprocessError) as err:
+                raise CompilerUnavailable(f"C compiler {compiler!r} cannot be run: {err}") from err
+            if res.returncode != 0:
+                raise SolverError(f"compiling the generated filter with {compiler} failed:\n{res.stderr[-2000:]}")
+            os.replace(so, target)
+    except OSError as err:
+        raise SolverError(f"cannot write the compiled filter into {target.parent}: {err}") from err
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+def _recorded(directory: Path, key: str) -> tuple[Path | None, str | None, str | None]:
+    """The library a previous build recorded for ``key``: ``(path, sha256, problem)``.
+
+    ``path`` is ``None`` when nothing usable is recorded; ``problem`` says why a
+    recorded library must not be loaded (refused outright: a foreign or writable
+    file) or needs a rebuild (a missing, truncated, altered, empty or garbage file).
+    """
+    sidecar = directory / f"cbf_filter_{key[:24]}.sha256"
+    if not sidecar.exists():
+        return None, None, None
+    problem = _cache.check_file(sidecar)
+    if problem is not None:
+        return None, None, f"refused: {problem}"
+    try:
+        digest = sidecar.read_text(encoding="ascii", errors="replace").strip()
+    except OSError as err:
+        return None, None, f"rebuild: cannot read {sidecar} ({err.strerror})"
+    if not _HEX64.fullmatch(digest):
+        return None, None, f"rebuild: {sidecar} does not hold a SHA-256"
+    lib = directory / f"cbf_filter_{key[:24]}-{digest[:16]}.so"
+    if not lib.exists():
+        return None, None, f"rebuild: {lib.name} is missing"
+    problem = _cache.check_file(lib)
+    if problem is not None:
+        return None, None, f"refused: {problem}"
+    try:
+        actual = _sha256(lib)
+    except OSError as err:
+        return None, None, f"rebuild: cannot read {lib} ({err.strerror})"
+    if actual != digest:
+        return None, None, f"rebuild: {lib.name} has SHA-256 {actual[:16]}..., recorded {digest[:16]}..."
+    return lib, digest, None
+
+
+def _build(directory: Path, key: str, source: str, compiler: str) -> tuple[Path, str]:
+    """Compile, name the library by its SHA-256, and record the hash in the sidecar (both atomic)."""
+    staging = directory / f".cbf_filter_{key[:24]}-{os.getpid()}-{secrets.token_hex(4)}.so"
+    _compile(source, compiler, staging)
+    try:
+        digest = _sha256(staging)
+        lib = directory / f"cbf_filter_{key[:24]}-{digest[:16]}.so"
+        # The name carries the content: a process never dlopens two different files
+        # under one name (the dynamic loader would hand back the first one).
+        os.replace(staging, lib)
+        _write_atomic(directory / f"cbf_filter_{key[:24]}.sha256", digest + "\n")
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            staging.unlink()
+        raise SolverError(f"cannot record the compiled filter in {directory}: {err}") from err
+    return lib, digest
+
+
+def _discard(directory: Path, key: str, lib: Path | None) -> None:
+    for path in (lib, directory / f"cbf_filter_{key[:24]}.sha256"):
+        if path is not None:
+            with contextlib.suppress(OSError):
+                path.unlink()
+
+
+_PRIVATE: list[Path] = []
+
+
+def _private_directory(reason: str) -> Path:
+    """A private temporary directory for this process's libraries (the cache refused or unwritable)."""
+    if not _PRIVATE:
         try:
-            res = subprocess.run([compiler, *CFLAGS, "-o", str(so), str(src), "-lm"], capture_output=True,
-                                 text=True, timeout=120, check=False)
-        except (OSError, subprocess.SubprocessError) as err:
-            raise CompilerUnavailable(f"C compiler {compiler!r} cannot be run: {err}") from err
-        if res.returncode != 0:
-            raise SolverError(f"compiling the generated filter with {compiler} failed:\n{res.stderr[-2000:]}")
-        os.replace(so, target)
+            tmp = Path(tempfile.mkdtemp(prefix="cbfverify-c-"))
+        except OSError as err:
+            raise SolverError(f"the C filter cache cannot be used ({reason}) and no private temporary "
+                              f"directory can be made ({err})") from err
+        atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+        _PRIVATE.append(tmp)
+    _cache.warn_once(f"cbfverify: not using the C library cache: {reason}; this process compiles the "
+                     f"C filter into the private temporary directory {_PRIVATE[0]}")
+    return _PRIVATE[0]
+
+
+def _target_directory(directory: str | Path | None) -> Path:
+    if directory is None:
+        where = _cache.layout().c_dir
+        if where is None:
+            return _private_directory(_cache.layout().problem or "no cache directory")
+        target = where
+    else:
+        target = Path(directory)
+    problem = _cache.ensure_private_directory(target)
+    if problem is not None:
+        return _private_directory(problem)
+    return target
+
+
+def _load(lib: Path) -> Any:
+    try:
+        return ctypes.CDLL(str(lib))
+    except OSError as err:
+        raise SolverError(f"cannot load the compiled filter {lib}: {err}") from err
+
+
+def _self_check(dll: Any, lib: Path, prm: FilterParams) -> str | None:
+    """The canary of a loaded library: every loop it can run against the interpreted reference kernel."""
+    supports = dll.cbfverify_cpu_supports
+    supports.restype = ctypes.c_int
+    supports.argtypes = [ctypes.c_int]
+    for k, name in enumerate(VARIANTS):
+        if supports(k):
+            fn = getattr(dll, _SYMBOLS[name])
+            fn.restype = ctypes.c_longlong
+            fn.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_longlong]
+
+            # Through ctypes, not the numba caller: 13 states, and no compilation per variant.
+            def raw(p: Any, v: Any, u: Any, out: Any, flags: Any, fn: Any = fn) -> int:
+                return int(fn(p.ctypes.data, v.ctypes.data, u.ctypes.data, out.ctypes.data, flags.ctypes.data,
+                              p.shape[0]))
+
+            problem = _canary.c_library_problem(raw, prm)
+            if problem is not None:
+                return f"the {name} loop: {problem}"
+    return None
 
 
 def c_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf_coefficients,
              directory: str | Path | None = None, variant: str | None = None) -> CFilter:
     """Generate, compile (on first use, cached on disk) and load the C filter for ``params``.
 
+    The library is cached under the content-keyed directory of :mod:`cbfverify._cache`,
+    named by a SHA-256 of its source, the compiler's identity and :data:`CFLAGS`, and
+    by its own SHA-256, which a sidecar file records at build time. Before loading,
+    the file's hash is recomputed and compared: a missing, truncated, altered,
+    empty or garbage library is never loaded, but rebuilt. A file or directory not
+    owned by the user, or writable by group or others, is refused (a
+    :class:`~cbfverify.errors.CacheWarning`, once) and the library compiled into a
+    private temporary directory instead; so is a cache that cannot be written. A
+    loaded library generated from :func:`cbfverify.formulas.ecbf_coefficients` is
+    then self-checked against the reference kernel on the canary states of
+    :mod:`cbfverify._canary`; one that fails is discarded and rebuilt once, then refused.
+
     Parameters
     ----------
     params
         Filter parameters (Table I by default).
     ecbf
-        Passed to :func:`casadi_filter` (tests substitute a broken one).
+        Passed to :func:`casadi_filter` (tests substitute a broken one; such a
+        library is not self-checked, since it is not meant to equal the reference).
     directory
-        Cache directory; :func:`cache_dir` by default.
+        Cache directory (the same ownership checks apply); the key directory's
+        ``c/`` by default.
     variant
         The batch loop, one of :data:`VARIANTS`; ``None`` (default) for the last one
         this CPU can run (the fastest measured, docs/benchmark.md). All are compiled
@@ -502,7 +689,10 @@ def c_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
     CompilerUnavailable
         If no C compiler is found or it cannot be run.
     SolverError
-        If code generation or compilation fails, or the library cannot be loaded.
+        If code generation or compilation fails, the library cannot be loaded, or no
+        directory at all can be written (never a raw ``OSError``).
+    VerificationError
+        If the library still disagrees with the reference after one rebuild.
     """
     prm = FilterParams() if params is None else params
     if variant is not None and variant not in VARIANTS:
@@ -513,15 +703,27 @@ def c_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
     source = c_source(prm, ecbf=ecbf)
     ident = _compiler_identity(compiler)
     key = hashlib.sha256("\0".join([source, compiler, ident, *CFLAGS]).encode()).hexdigest()
-    target = Path(directory) if directory is not None else cache_dir()
-    lib = target / f"cbf_filter_{key[:24]}.so"
-    compiled = not lib.is_file()
-    if compiled:
-        _compile(source, compiler, lib)
-    try:
-        dll = ctypes.CDLL(str(lib))
-    except OSError as err:
-        raise SolverError(f"cannot load the compiled filter {lib}: {err}") from err
+    target = _target_directory(directory)
+    checked = ecbf is formulas.ecbf_coefficients
+    compiled = False
+    for attempt in range(2):
+        lib, digest, problem = _recorded(target, key)
+        if problem is not None and problem.startswith("refused"):
+            target = _private_directory(problem[len("refused: "):])
+            lib, digest, problem = _recorded(target, key)
+        if lib is None or digest is None:
+            lib, digest = _build(target, key, source, compiler)
+            compiled = True
+        dll = _load(lib)
+        failure = _self_check(dll, lib, prm) if checked else None
+        if failure is None:
+            break
+        _discard(target, key, lib)
+        if attempt == 1 or compiled:
+            # A fresh build that disagrees will disagree again: refuse it now.
+            raise VerificationError(
+                f"the compiled C filter {lib.name} disagrees with the reference kernel ({failure}) "
+                f"{'after a rebuild' if attempt else 'as freshly built'}; refusing to use it")
     supports = dll.cbfverify_cpu_supports
     supports.restype = ctypes.c_int
     supports.argtypes = [ctypes.c_int]
@@ -530,7 +732,7 @@ def c_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
         variant = runnable[-1]
     elif variant not in runnable:
         raise InvalidArgument(f"this CPU cannot run the {variant} loop (it runs: {', '.join(runnable)})")
-    return CFilter(prm, lib, key, compiled, source, variant, runnable, _caller(lib, variant))
+    return CFilter(prm, lib, key, compiled, source, variant, runnable, _caller(lib, variant), digest)
 
 
 # (library path, variant) -> (the ctypes library, its function, the numba caller). The

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 __all__ = [
     "CBFVerifyError",
+    "CacheWarning",
     "InvalidArgument",
     "InvalidParameter",
     "InvalidShape",
@@ -22,6 +23,14 @@ __all__ = [
 
 class CBFVerifyError(Exception):
     """Root of every exception raised by cbfverify."""
+
+
+class CacheWarning(UserWarning):
+    """The on-disk cache of compiled kernels cannot be used safely; this process works without it.
+
+    Issued once per process, with the reason (a directory not owned by the user, writable
+    by others, read-only; see :mod:`cbfverify._cache`). Results are unaffected.
+    """
 
 
 class InvalidArgument(CBFVerifyError, ValueError):

@@ -16,7 +16,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cbfverify import _fallback, _kernels
+from cbfverify import _canary, _fallback, _kernels
 from cbfverify._arrays import broadcast_vectors, require_finite
 from cbfverify.errors import InvalidParameter, InvalidType, NonFiniteInput
 from cbfverify.params import FilterParams
@@ -136,6 +136,10 @@ def _compiled_scalar(params: FilterParams) -> ScalarFilter:
                 sx, sy = slow(px, py, vx, vy, ux, uy)
         return sx, sy
 
+    # The canary (cbfverify._canary): the compiled function against its own Python
+    # source on a fixed set of states, once per parameter set; raises VerificationError
+    # if it still disagrees after recompiling.
+    _canary.scalar_first_use(kernel, params)
     return kernel  # type: ignore[no-any-return]
 
 

@@ -1,0 +1,496 @@
+"""The one owner of cbfverify's compiled artefacts on disk: content-keyed, private, verified.
+
+Two kinds of compiled code are cached between processes: numba's kernels (the
+batch and scalar paths, Monte Carlo, intersample, several obstacles, the sweeps)
+and the casadi-generated C library of :mod:`cbfverify.codegen`. Both live under
+one *cache root*, ``$XDG_CACHE_HOME/cbfverify`` (``~/.cache/cbfverify`` when the
+variable is unset or empty), in one directory per *content key*::
+
+    <root>/<key>/numba/cbfverify/...   numba's index and data files
+    <root>/<key>/c/cbf_filter_*.so     the C library, with its SHA-256 sidecar
+
+**The content key** (:func:`content_key`) is a SHA-256 of the package version,
+the numba, llvmlite and numpy versions, the interpreter and machine, and the bytes
+of every *kernel source* (:func:`kernel_sources`): each ``.py`` file of the
+package that imports numba, discovered at run time (so a module split or a new
+kernel module is covered without a list to maintain), and every cbfverify module
+those import, transitively. A function numba compiles is either a dispatcher of
+such a module or a plain function that such a module hands to ``numba.njit``
+(``_kernels._jit(formulas.ecbf_coefficients)``): both are in files of that set,
+and so are the globals they read. numba's own ``cache=True`` keys an entry to the
+source file of the function only, not to the files of the functions it inlines:
+editing :mod:`cbfverify.formulas` left the batch kernels of ``_kernels.py`` in
+place (issue 20). Here any edit to any kernel source gives another key, hence
+another, empty directory; an old key's directory is never read.
+
+**Security model** (issue 14 item 2). numba's cache files are pickles and the C
+library runs its constructors when loaded: whoever can write the cache can run
+code as the user. So every directory on the way (root, key directory, the numba
+and C directories) is created mode 0700 and must be a real directory (not a
+symbolic link), owned by the current user and not writable by group or others;
+every file in the key directory must be owned by the user and not group- or
+other-writable; the C library's SHA-256 is recorded when it is built and verified
+before it is loaded. A root that fails these checks, or cannot be created or
+written (read-only HOME), is not used: a :class:`~cbfverify.errors.CacheWarning`
+says why, once, and this process uses a private directory made by
+:func:`tempfile.mkdtemp` (mode 0700, removed at exit) instead. If even that
+fails, numba runs without a disk cache for cbfverify's kernels.
+
+``NUMBA_CACHE_DIR``, if set, moves the root to ``$NUMBA_CACHE_DIR/cbfverify``
+(the content key still applies; numba's other users keep their own layout). The
+key is installed through numba's cache-locator API (a locator class put first in
+numba's list, used for files of this package only), so the import order of numba
+does not matter and other packages' numba caches are untouched.
+
+:func:`build_info` is the summary that ``cbfverify verify`` puts into every
+report (``meta["kernel_cache"]``): the key, the directories, whether the canary
+(:mod:`cbfverify._canary`) passed, the numba version.
+"""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import os
+import platform
+import re
+import shutil
+import stat
+import sys
+import tempfile
+import threading
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import llvmlite
+import numba
+import numpy as np
+from numba.core import caching as _nb_caching
+
+from cbfverify._version import __version__
+from cbfverify.errors import CacheWarning
+
+__all__ = [
+    "CacheLayout",
+    "build_info",
+    "cache_root",
+    "check_directory",
+    "check_file",
+    "content_key",
+    "ensure_private_directory",
+    "kernel_sources",
+    "layout",
+    "source_digests",
+]
+
+#: The package directory whose ``.py`` files the key covers.
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+# Bump when the layout under a key changes, so that an older layout is never read.
+_LAYOUT_VERSION = "1"
+
+_IMPORTS_NUMBA = re.compile(r"^[ \t]*(?:import[ \t]+numba\b|from[ \t]+numba[ \t.])", re.M)
+# `from cbfverify[.x.y] import a, b` (possibly parenthesised over several lines) and `import cbfverify.x`.
+_IMPORTS_CBFVERIFY = re.compile(
+    r"^[ \t]*from[ \t]+cbfverify((?:\.\w+)*)[ \t]+import[ \t]+(\([^)]*\)|[^\n]*)|^[ \t]*import[ \t]+cbfverify((?:\.\w+)+)",
+    re.M,
+)
+
+
+def _module_file(parts: list[str]) -> Path | None:
+    base = PACKAGE_DIR.joinpath(*parts)
+    if base.with_suffix(".py").is_file():
+        return base.with_suffix(".py")
+    if (base / "__init__.py").is_file():
+        return base / "__init__.py"
+    return None
+
+
+def _imported_modules(text: str) -> set[Path]:
+    out: set[Path] = set()
+    for m in _IMPORTS_CBFVERIFY.finditer(text):
+        if m.group(3):
+            found = _module_file([x for x in m.group(3).split(".") if x])
+            if found is not None:
+                out.add(found)
+            continue
+        parts = [x for x in m.group(1).split(".") if x]
+        found = _module_file(parts)
+        if found is not None:
+            out.add(found)
+        # `from cbfverify import formulas`: the imported names may be modules themselves.
+        names = re.sub(r"#[^\n]*", "", m.group(2)).replace("(", " ").replace(")", " ")
+        for name in re.findall(r"\b(\w+)\b(?:\s+as\s+\w+)?", names):
+            sub = _module_file([*parts, name])
+            if sub is not None:
+                out.add(sub)
+    return out
+
+
+def kernel_sources(package_dir: Path | None = None) -> tuple[Path, ...]:
+    """Every source file a compiled kernel can depend on, discovered from the files themselves.
+
+    The ``.py`` files of the package (subpackages included) that import numba, and
+    the cbfverify modules they import, transitively (``formulas.py``, whose
+    functions ``_kernels.py`` compiles, is one of them; so is ``rounding.py``).
+    """
+    root = PACKAGE_DIR if package_dir is None else Path(package_dir)
+    texts: dict[Path, str] = {}
+    for path in sorted(root.rglob("*.py")):
+        if "__pycache__" in path.parts:
+            continue
+        try:
+            texts[path] = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError):
+            continue
+    todo = [p for p, t in texts.items() if _IMPORTS_NUMBA.search(t)]
+    seen = set(todo)
+    while todo:
+        path = todo.pop()
+        for dep in _imported_modules(texts.get(path, "")):
+            if dep not in seen and dep in texts:
+                seen.add(dep)
+                todo.append(dep)
+    return tuple(sorted(seen))
+
+
+def source_digests() -> dict[str, str]:
+    """SHA-256 (hex) of each kernel source, by path relative to the package's parent."""
+    out: dict[str, str] = {}
+    for path in kernel_sources():
+        out[path.relative_to(PACKAGE_DIR.parent).as_posix()] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return out
+
+
+def _environment() -> list[str]:
+    # Everything besides our sources that decides what numba and the compiler emit.
+    return [
+        f"layout={_LAYOUT_VERSION}",
+        f"cbfverify={__version__}",
+        f"numba={numba.__version__}",
+        f"llvmlite={llvmlite.__version__}",
+        f"numpy={np.__version__}",
+        f"python={sys.implementation.cache_tag}:{sys.version}",
+        f"machine={platform.machine()}:{sys.platform}",
+    ]
+
+
+def content_key() -> str:
+    """The content key: 32 hex digits (128 bits) of the SHA-256 described in the module docstring."""
+    h = hashlib.sha256()
+    for item in _environment():
+        h.update(item.encode() + b"\0")
+    for rel, digest in sorted(source_digests().items()):
+        h.update(f"{rel}\0{digest}\0".encode())
+    return h.hexdigest()[:32]
+
+
+def cache_root() -> Path:
+    """The cache root (not checked): ``$NUMBA_CACHE_DIR/cbfverify`` if set, else ``$XDG_CACHE_HOME/cbfverify``.
+
+    ``~/.cache/cbfverify`` when ``XDG_CACHE_HOME`` is unset or empty.
+    """
+    numba_dir = os.environ.get("NUMBA_CACHE_DIR")
+    if numba_dir:
+        return Path(numba_dir) / "cbfverify"
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "cbfverify"
+
+
+def check_directory(path: Path) -> str | None:
+    """Why ``path`` may not hold compiled code, or ``None`` when it may.
+
+    It must exist as a real directory (``lstat``: a symbolic link is refused), be
+    owned by the current user, and not be writable by group or others.
+    """
+    try:
+        st = os.lstat(path)
+    except OSError as err:
+        return f"{path} cannot be inspected ({err.strerror})"
+    if stat.S_ISLNK(st.st_mode):
+        return f"{path} is a symbolic link"
+    if not stat.S_ISDIR(st.st_mode):
+        return f"{path} is not a directory"
+    return _owner_problem(path, st)
+
+
+def check_file(path: Path) -> str | None:
+    """Why the file ``path`` may not be loaded, or ``None``: a regular file of ours, not group/other-writable."""
+    try:
+        st = os.lstat(path)
+    except OSError as err:
+        return f"{path} cannot be inspected ({err.strerror})"
+    if not stat.S_ISREG(st.st_mode):
+        return f"{path} is not a regular file"
+    return _owner_problem(path, st)
+
+
+def _owner_problem(path: Path, st: os.stat_result) -> str | None:
+    uid = os.geteuid()
+    if st.st_uid != uid:
+        return f"{path} is owned by uid {st.st_uid}, not by the current user (uid {uid})"
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        return f"{path} is writable by group or others (mode {stat.S_IMODE(st.st_mode):04o})"
+    return None
+
+
+def ensure_private_directory(path: Path) -> str | None:
+    """Create ``path`` (mode 0700, parents too) if absent, then :func:`check_directory` it and test a write.
+
+    Returns the reason it cannot be used, or ``None``.
+    """
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        try:
+            path.mkdir(mode=0o700)
+        except FileExistsError:
+            pass
+    except OSError as err:
+        return f"{path} cannot be created ({err.strerror})"
+    problem = check_directory(path)
+    if problem is not None:
+        return problem
+    try:
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError as err:
+        return f"{path} is not writable ({err.strerror})"
+    return None
+
+
+def _foreign_files(key_dir: Path) -> str | None:
+    # Every entry under the key directory must be ours and not writable by others: a
+    # planted pickle or library would run code as the user when loaded.
+    try:
+        for dirpath, dirnames, filenames in os.walk(key_dir):
+            for name in dirnames:
+                problem = check_directory(Path(dirpath) / name)
+                if problem is not None:
+                    return problem
+            for name in filenames:
+                problem = check_file(Path(dirpath) / name)
+                if problem is not None:
+                    return problem
+    except OSError as err:  # pragma: no cover - os.walk swallows most errors itself
+        return f"{key_dir} cannot be listed ({err.strerror})"
+    return None
+
+
+@dataclass(frozen=True, slots=True)
+class CacheLayout:
+    """Where this process keeps its compiled artefacts.
+
+    Attributes
+    ----------
+    key
+        The content key (:func:`content_key`).
+    root
+        The cache root in use: :func:`cache_root`, or a private temporary directory.
+    key_dir
+        ``root / key``; ``None`` when no directory could be used at all.
+    private
+        ``True`` when the root is a private temporary directory of this process.
+    problem
+        Why the default root was refused (``None`` when it is used).
+    """
+
+    key: str
+    root: Path | None
+    key_dir: Path | None
+    private: bool
+    problem: str | None
+
+    @property
+    def numba_dir(self) -> Path | None:
+        """numba's part of the key directory."""
+        return None if self.key_dir is None else self.key_dir / "numba"
+
+    @property
+    def c_dir(self) -> Path | None:
+        """The C library's part of the key directory."""
+        return None if self.key_dir is None else self.key_dir / "c"
+
+
+_LOCK = threading.Lock()
+_LAYOUT: CacheLayout | None = None
+_WARNED: set[str] = set()
+
+
+def warn_once(message: str) -> None:
+    """Issue ``message`` as a :class:`CacheWarning` once per process."""
+    if message in _WARNED:
+        return
+    _WARNED.add(message)
+    warnings.warn(message, CacheWarning, stacklevel=3)
+
+
+def _usable_key_dir(root: Path, key: str) -> str | None:
+    problem = ensure_private_directory(root)
+    if problem is None:
+        key_dir = root / key
+        problem = ensure_private_directory(key_dir)
+        if problem is None:
+            for sub in ("numba", "c"):
+                problem = ensure_private_directory(key_dir / sub)
+                if problem is not None:
+                    break
+        if problem is None:
+            problem = _foreign_files(key_dir)
+    return problem
+
+
+def _private_root() -> Path | None:
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix="cbfverify-cache-"))
+    except OSError:
+        return None
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+    return tmp
+
+
+def _compute_layout() -> CacheLayout:
+    key = content_key()
+    root = cache_root()
+    problem = _usable_key_dir(root, key)
+    if problem is None:
+        return CacheLayout(key, root, root / key, False, None)
+    tmp = _private_root()
+    if tmp is not None and _usable_key_dir(tmp, key) is None:
+        warn_once(f"cbfverify: not using the kernel cache {root}: {problem}; this process compiles into "
+                  f"the private temporary directory {tmp} instead (nothing is reused between processes)")
+        return CacheLayout(key, tmp, tmp / key, True, problem)
+    warn_once(f"cbfverify: not using the kernel cache {root}: {problem}, and no private temporary directory "
+              "could be made: numba kernels are compiled without a disk cache")
+    return CacheLayout(key, None, None, True, problem)
+
+
+def layout() -> CacheLayout:
+    """The layout of this process, computed (and its directories created) on first call."""
+    global _LAYOUT
+    with _LOCK:
+        if _LAYOUT is None:
+            _LAYOUT = _compute_layout()
+        return _LAYOUT
+
+
+def _reset_for_tests() -> None:
+    """Forget the layout (tests change the environment and recompute it)."""
+    global _LAYOUT
+    with _LOCK:
+        _LAYOUT = None
+        _WARNED.clear()
+
+
+# ---- numba: a cache locator for this package's files -------------------------------------------------------
+
+_CacheImpl: Any = getattr(_nb_caching, "CacheImpl", None) or _nb_caching._CacheImpl
+
+
+def _is_ours(py_file: str) -> bool:
+    try:
+        Path(py_file).resolve().relative_to(PACKAGE_DIR)
+    except (ValueError, OSError):
+        return False
+    return True
+
+
+class _KeyedLocator(_nb_caching._CacheLocator):  # type: ignore[misc,name-defined]
+    """numba cache locator: this package's functions go to ``<root>/<key>/numba/<subpackage>``."""
+
+    def __init__(self, py_func: Any, py_file: str, directory: Path) -> None:
+        self._py_file = py_file
+        self._lineno = py_func.__code__.co_firstlineno
+        rel = Path(py_file).resolve().parent.relative_to(PACKAGE_DIR.parent)
+        self._cache_path = str(directory.joinpath(*rel.parts))
+
+    def ensure_cache_path(self) -> None:
+        os.makedirs(self._cache_path, mode=0o700, exist_ok=True)
+        tempfile.TemporaryFile(dir=self._cache_path).close()
+
+    def get_cache_path(self) -> str:
+        return self._cache_path
+
+    def get_source_stamp(self) -> str:
+        # The function's own file, by content (as numba >= 0.61 does): the directory
+        # already encodes every dependency through the key, so this only separates
+        # functions of different files that share a directory.
+        with open(self._py_file, "rb") as f:
+            return hashlib.sha256(f.read()).hexdigest()
+
+    def get_disambiguator(self) -> str:
+        return str(self._lineno)
+
+    @classmethod
+    def from_function(cls, py_func: Any, py_file: str) -> _KeyedLocator | None:
+        if not _is_ours(py_file):
+            return None  # not ours: numba's own locators decide
+        where = layout().numba_dir
+        if where is None:
+            return None  # handled by the NullCache in _enable_caching below
+        self = cls(py_func, py_file, where)
+        try:
+            self.ensure_cache_path()
+        except OSError:
+            return None
+        return self
+
+
+def _install_locator() -> None:
+    classes = _CacheImpl._locator_classes
+    if _KeyedLocator not in classes:
+        classes.insert(0, _KeyedLocator)
+    if os.environ.get("NUMBA_CACHE_LOCATOR_CLASSES"):
+        warn_once("cbfverify: NUMBA_CACHE_LOCATOR_CLASSES is set, so numba ignores cbfverify's content-keyed "
+                  "cache locator: stale compiled kernels are then possible (the canary still checks them)")
+    # Without any usable directory, numba would look for one elsewhere (the package's
+    # __pycache__, keyed by file only: the stale-kernel bug) or fail to import. Our
+    # functions then get no disk cache at all.
+    from numba.core.dispatcher import Dispatcher
+
+    original = Dispatcher.enable_caching
+    if getattr(original, "_cbfverify", False):
+        return
+
+    def enable_caching(self: Any) -> None:
+        if _is_ours(getattr(self.py_func.__code__, "co_filename", "")) and layout().numba_dir is None:
+            self._cache = _nb_caching.NullCache()
+            return
+        original(self)
+
+    enable_caching._cbfverify = True  # type: ignore[attr-defined]
+    Dispatcher.enable_caching = enable_caching  # type: ignore[method-assign]
+
+
+_install_locator()
+
+
+# ---- the report header ------------------------------------------------------------------------------------
+
+
+def build_info() -> dict[str, Any]:
+    """Which compiled code this process runs: the summary put into every ``cbfverify verify`` report.
+
+    Returns
+    -------
+    dict
+        ``key`` (content key), ``cache_dir`` (the key directory, or ``None``),
+        ``private`` (a temporary directory of this process), ``problem`` (why the
+        default root was refused), ``canary_passed`` (``True`` when every canary
+        that ran passed, ``None`` when none ran), ``canary`` (entry point ->
+        ``"passed"``/``"recompiled"``), ``numba``, ``sources`` (files in the key).
+    """
+    from cbfverify import _canary
+
+    lay = layout()
+    status = _canary.status()
+    return {
+        "key": lay.key,
+        "cache_dir": None if lay.key_dir is None else str(lay.key_dir),
+        "private": lay.private,
+        "problem": lay.problem,
+        "canary_passed": (all(s in ("passed", "recompiled") for s in status.values()) if status else None),
+        "canary": dict(sorted(status.items())),
+        "numba": numba.__version__,
+        "sources": len(kernel_sources()),
+    }
