@@ -99,8 +99,8 @@ _IMPORTS_CBFVERIFY = re.compile(
 )
 
 
-def _module_file(parts: list[str]) -> Path | None:
-    base = PACKAGE_DIR.joinpath(*parts)
+def _module_file(root: Path, parts: list[str]) -> Path | None:
+    base = root.joinpath(*parts)
     if base.with_suffix(".py").is_file():
         return base.with_suffix(".py")
     if (base / "__init__.py").is_file():
@@ -108,22 +108,22 @@ def _module_file(parts: list[str]) -> Path | None:
     return None
 
 
-def _imported_modules(text: str) -> set[Path]:
+def _imported_modules(root: Path, text: str) -> set[Path]:
     out: set[Path] = set()
     for m in _IMPORTS_CBFVERIFY.finditer(text):
         if m.group(3):
-            found = _module_file([x for x in m.group(3).split(".") if x])
+            found = _module_file(root, [x for x in m.group(3).split(".") if x])
             if found is not None:
                 out.add(found)
             continue
         parts = [x for x in m.group(1).split(".") if x]
-        found = _module_file(parts)
+        found = _module_file(root, parts)
         if found is not None:
             out.add(found)
         # `from cbfverify import formulas`: the imported names may be modules themselves.
         names = re.sub(r"#[^\n]*", "", m.group(2)).replace("(", " ").replace(")", " ")
         for name in re.findall(r"\b(\w+)\b(?:\s+as\s+\w+)?", names):
-            sub = _module_file([*parts, name])
+            sub = _module_file(root, [*parts, name])
             if sub is not None:
                 out.add(sub)
     return out
@@ -149,18 +149,19 @@ def kernel_sources(package_dir: Path | None = None) -> tuple[Path, ...]:
     seen = set(todo)
     while todo:
         path = todo.pop()
-        for dep in _imported_modules(texts.get(path, "")):
+        for dep in _imported_modules(root, texts.get(path, "")):
             if dep not in seen and dep in texts:
                 seen.add(dep)
                 todo.append(dep)
     return tuple(sorted(seen))
 
 
-def source_digests() -> dict[str, str]:
+def source_digests(package_dir: Path | None = None) -> dict[str, str]:
     """SHA-256 (hex) of each kernel source, by path relative to the package's parent."""
+    root = PACKAGE_DIR if package_dir is None else Path(package_dir)
     out: dict[str, str] = {}
-    for path in kernel_sources():
-        out[path.relative_to(PACKAGE_DIR.parent).as_posix()] = hashlib.sha256(path.read_bytes()).hexdigest()
+    for path in kernel_sources(root):
+        out[path.relative_to(root.parent).as_posix()] = hashlib.sha256(path.read_bytes()).hexdigest()
     return out
 
 
@@ -177,12 +178,15 @@ def _environment() -> list[str]:
     ]
 
 
-def content_key() -> str:
-    """The content key: 32 hex digits (128 bits) of the SHA-256 described in the module docstring."""
+def content_key(package_dir: Path | None = None) -> str:
+    """The content key: 32 hex digits (128 bits) of the SHA-256 described in the module docstring.
+
+    ``package_dir`` (tests) computes it for another copy of the package.
+    """
     h = hashlib.sha256()
     for item in _environment():
         h.update(item.encode() + b"\0")
-    for rel, digest in sorted(source_digests().items()):
+    for rel, digest in sorted(source_digests(package_dir).items()):
         h.update(f"{rel}\0{digest}\0".encode())
     return h.hexdigest()[:32]
 

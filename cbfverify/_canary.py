@@ -76,8 +76,17 @@ _STATUS: dict[str, str] = {}
 
 
 def status() -> dict[str, str]:
-    """Entry point -> ``"passed"``, ``"recompiled"`` (passed after a recompilation) or ``"failed"``."""
-    return dict(_STATUS)
+    """Entry point -> ``"passed"``, ``"recompiled"`` (passed after a recompilation) or ``"failed"``.
+
+    The scalar filters of every parameter set are summarised as one ``scalar_filter`` entry.
+    """
+    return {k: v for k, v in _STATUS.items() if not k.startswith("scalar_filter(")}
+
+
+def record(name: str, outcome: str) -> None:
+    """Record the outcome of a canary run elsewhere (the C library's self-check in :mod:`cbfverify.codegen`)."""
+    if _STATUS.get(name) not in ("failed", "recompiled"):
+        _STATUS[name] = outcome
 
 
 class _NumpyMath:
@@ -94,7 +103,8 @@ class _NumpyMath:
 
 
 _NPMATH = _NumpyMath()
-_INTERPRETED: dict[int, Callable[..., Any]] = {}
+# id -> (the dispatcher, its interpretation); the dispatcher is kept so that its id is not reused.
+_INTERPRETED: dict[int, tuple[Any, Callable[..., Any]]] = {}
 
 
 def _swap(value: Any) -> Any:
@@ -112,8 +122,8 @@ def _swap(value: Any) -> Any:
 def interpreted(dispatcher: Any) -> Callable[..., Any]:
     """The dispatcher's Python function, with compiled callees (globals and closure) interpreted too."""
     key = id(dispatcher)
-    if key in _INTERPRETED:
-        return _INTERPRETED[key]
+    if key in _INTERPRETED and _INTERPRETED[key][0] is dispatcher:
+        return _INTERPRETED[key][1]
     fn = dispatcher.py_func
     env = dict(fn.__globals__)
     for name in _names(fn.__code__):
@@ -123,7 +133,7 @@ def interpreted(dispatcher: Any) -> Callable[..., Any]:
     if fn.__closure__:
         closure = tuple(types.CellType(_swap(c.cell_contents)) for c in fn.__closure__)
     clone = types.FunctionType(fn.__code__, env, fn.__name__, fn.__defaults__, closure)
-    _INTERPRETED[key] = clone
+    _INTERPRETED[key] = (dispatcher, clone)
     return clone
 
 
@@ -385,8 +395,7 @@ def scalar_first_use(fn: Any, params: Any) -> None:
     name = f"scalar_filter({params!r})"
     first_use(name, lambda: scalar_problem(fn, params), lambda: discard_and_recompile(fn))
     # Reported once under a short name: every scalar filter of the process passed so far.
-    if _STATUS.get("scalar_filter") != "recompiled":
-        _STATUS["scalar_filter"] = _STATUS[name]
+    record("scalar_filter", _STATUS[name])
 
 
 # ---- the C library ----------------------------------------------------------------------------------------

@@ -883,6 +883,7 @@ def _prepare(selected: Sequence[Method], cfg: BenchConfig, states: BenchStates
              ) -> tuple[list[tuple[Method, Callable[..., Any] | None, str | None, float]], float]:
     """Set every method up (compilation, solver objects), then time a few pilot calls for the estimate."""
     from cbfverify.codegen import CompilerUnavailable
+    from cbfverify.errors import VerificationError
 
     ready: list[tuple[Method, Callable[..., Any] | None, str | None, float]] = []
     for m in selected:
@@ -895,6 +896,13 @@ def _prepare(selected: Sequence[Method], cfg: BenchConfig, states: BenchStates
             fn = m.setup(SetupContext(cfg.params, states, cfg.sides))
         except CompilerUnavailable as err:  # no working compiler: skip with the reason, do not crash
             ready.append((m, None, str(err), 0.0))
+            continue
+        except (SolverError, VerificationError) as err:
+            if m.id != "closed-form-c":
+                raise
+            # The C filter cannot be built or loaded (no writable directory, a failed
+            # compilation) or its library was refused by its self-check (c_filter).
+            ready.append((m, None, f"closed-form-c skipped: {err}", 0.0))
             continue
         ready.append((m, fn, None, time.perf_counter() - t0))
     estimate = 0.0

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -161,6 +161,19 @@ class Report:
     claims: tuple[Claim, ...]
     quick: bool = False
     errors: tuple[str, ...] = ()
+    interrupted: bool = False
+    meta: Mapping[str, Any] = field(default_factory=dict)
+
+    def meta_lines(self) -> list[str]:
+        """Each meta item as a ``key: value`` line (a mapping's scalar items as ``k=v``)."""
+        lines = []
+        for key, val in self.meta.items():
+            if isinstance(val, Mapping):
+                text = ", ".join(f"{k}={v}" for k, v in val.items() if not isinstance(v, (Mapping, list, tuple)))
+            else:
+                text = str(val)
+            lines.append(f"{key}: {text}")
+        return lines
 
     def claim(self, claim_id: str) -> Claim:
         """The claim with id ``claim_id`` (``KeyError`` if absent)."""
@@ -185,7 +198,7 @@ class Report:
                     for key in ("verdict", "evidence", "worst_margin", "details", "counterexample", "states_checked"):
                         c.pop(key, None)
         return {"version": self.version, "seed": self.seed, "quick": self.quick, "errors": list(self.errors),
-                "claims": claims}
+                "interrupted": self.interrupted, "meta": jsonable(dict(self.meta)), "claims": claims}
 
     def write_json(self, path: str | Path) -> None:
         """Write the JSON report to ``path``."""
@@ -201,6 +214,7 @@ class Report:
         widths = [max(len(r[i]) for r in rows) for i in range(5)]
         lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in rows]
         lines.insert(1, "  ".join("-" * w for w in widths))
+        lines[:0] = self.meta_lines()
         for e in self.errors:
             lines.append(f"ERROR {e}")
         return "\n".join(lines)
@@ -212,6 +226,8 @@ class Report:
             "",
             f"seed {self.seed}{' (quick run)' if self.quick else ''}; {len(self.claims)} claims.",
             "",
+            *[f"- {line}" for line in self.meta_lines()],
+            *([""] if self.meta else []),
             "| id | verdict | states | worst margin | method | evidence |",
             "|---|---|---:|---:|---|---|",
         ]

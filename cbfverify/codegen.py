@@ -91,6 +91,7 @@ __all__ = [
     "CFilter",
     "Comparison",
     "CompilerUnavailable",
+    "EXTRA_STRATA",
     "VARIANTS",
     "c_filter",
     "c_source",
@@ -98,6 +99,7 @@ __all__ = [
     "casadi_filter",
     "compare_with_reference",
     "compiler_identity",
+    "extra_strata",
     "find_compiler",
 ]
 
@@ -717,9 +719,12 @@ def c_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
         dll = _load(lib)
         failure = _self_check(dll, lib, prm) if checked else None
         if failure is None:
+            if checked:
+                _canary.record("c_library", "recompiled" if attempt else "passed")
             break
         _discard(target, key, lib)
         if attempt == 1 or compiled:
+            _canary.record("c_library", "failed")
             # A fresh build that disagrees will disagree again: refuse it now.
             raise VerificationError(
                 f"the compiled C filter {lib.name} disagrees with the reference kernel ({failure}) "
@@ -774,7 +779,7 @@ class Comparison:
     mismatches
         States whose output differs from :func:`cbfverify.safety_filter` in any bit.
     per_stratum
-        Mismatches per stratum of :func:`cbfverify.sampling.sample_all`.
+        Mismatches per stratum of :func:`cbfverify.sampling.sample_all` and :func:`extra_strata`.
     first
         The first mismatching state (``p``, ``v``, ``u_nom``, ``expected``, ``got``), or ``None``.
     max_abs_diff
@@ -804,12 +809,45 @@ class Comparison:
         return bool(np.any(got.view(np.int64) != ref.view(np.int64)))
 
 
+#: Strata of :func:`extra_strata`, beyond :func:`cbfverify.sampling.sample_all`'s.
+EXTRA_STRATA: tuple[str, ...] = ("centre-huge-speed",)
+
+
+def extra_strata(n: int, rng: np.random.Generator, params: FilterParams | None = None) -> dict[str, Any]:
+    """States where the generated C and the kernel once disagreed, ``n`` of each (issue 14 item 5).
+
+    ``centre-huge-speed``: positions within ``1e-8 r .. 1e-2 r`` of the centre (the
+    safeguard mostly off), speeds ``1e140 .. 1e154`` in a random direction and, half
+    of the time, along the offset (Table I: p ~ (1.9e-5, 0), v ~ (1.1e151, 0)). There
+    ``b ~ -2|v|^2`` divided by the small ``||A||^2`` overflows to ``-inf``, which the
+    filter must clip to 0 exactly as the kernel does; the squares of the largest
+    speeds overflow too and take the fallback in both.
+    """
+    from cbfverify.sampling import StateBatch
+
+    prm = FilterParams() if params is None else params
+    ox, oy = prm.obstacle_center
+    r = prm.obstacle_radius
+    th = rng.uniform(0.0, 2.0 * np.pi, n)
+    dist = r * 10.0 ** rng.uniform(-8.0, -2.0, n)
+    d = np.column_stack([np.cos(th), np.sin(th)]) * dist[:, None]
+    speed = 10.0 ** rng.uniform(140.0, 154.0, n)
+    phi = np.where(rng.random(n) < 0.5, th + np.where(rng.random(n) < 0.5, 0.0, np.pi),
+                   rng.uniform(0.0, 2.0 * np.pi, n))
+    v = np.column_stack([np.cos(phi), np.sin(phi)]) * speed[:, None]
+    u = rng.uniform(-3.0, 3.0, (n, 2)) * prm.u_max
+    p = d + np.array([ox, oy])
+    goal = rng.uniform(-6.0, 6.0, (n, 2))
+    return {"centre-huge-speed": StateBatch("centre-huge-speed", p, v, u, goal)}
+
+
 def compare_with_reference(cfilter: CFilter, rng: np.random.Generator, *, per_stratum: int = 1000) -> Comparison:
     """Compare ``cfilter`` with :func:`cbfverify.safety_filter` bit for bit on every stratum.
 
-    The states are :func:`cbfverify.sampling.sample_all` (``per_stratum`` each), which
-    include the safeguard threshold, the saturation and activation boundaries, huge and
-    tiny magnitudes and exact zeros. Equality is of the IEEE bit patterns (so ``-0.0``
+    The states are :func:`cbfverify.sampling.sample_all` and :func:`extra_strata`
+    (``per_stratum`` each), which include the safeguard threshold, the saturation and
+    activation boundaries, huge and tiny magnitudes, exact zeros, and the centre at
+    huge speed. Equality is of the IEEE bit patterns (so ``-0.0``
     and ``+0.0`` differ), the module's promise.
     """
     from cbfverify.filters import safety_filter
@@ -820,7 +858,8 @@ def compare_with_reference(cfilter: CFilter, rng: np.random.Generator, *, per_st
     first: dict[str, Any] | None = None
     total = 0
     worst = 0.0
-    for name, batch in sample_all(per_stratum, rng, prm).items():
+    strata = {**sample_all(per_stratum, rng, prm), **extra_strata(per_stratum, rng, prm)}
+    for name, batch in strata.items():
         ref = safety_filter(batch.p, batch.v, batch.u_nom, prm)
         got = cfilter(batch.p, batch.v, batch.u_nom)
         bad = np.any(ref.view(np.int64) != got.view(np.int64), axis=1)

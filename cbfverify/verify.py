@@ -163,5 +163,9 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None) -> Report:
             groups.append([c.with_seconds(round(dt, 3)) for c in claims])
             bar.advance()
     merged, problems = merge(groups)
+    # Which compiled code produced this report (issue 20 item 4): after the checks, so
+    # that the canaries of every kernel they used have run.
+    from cbfverify._cache import build_info
+
     return Report(version=__version__, seed=ctx.seed, claims=merged, quick=ctx.quick,
-                  errors=tuple(errors) + problems)
+                  errors=tuple(errors) + problems, meta={"kernel_cache": build_info()})

@@ -1,0 +1,526 @@
+"""The compiled-code cache: content keys, permissions, hashes, the canary, and stale kernels (issues 20, 14)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cbfverify as cv
+from cbfverify import _cache, _canary, _kernels, codegen
+from cbfverify.errors import CacheWarning, SolverError, VerificationError
+
+PACKAGE = Path(cv.__file__).resolve().parent
+HAS_CC = codegen.find_compiler() is not None
+MUTATION = ("4 * lam * (dx * vx + dy * vy)", "3 * lam * (dx * vx + dy * vy)")  # 4 lambda -> 3 lambda in (12)
+
+
+# ---- the content key -----------------------------------------------------------------------------------------
+
+
+def test_key_covers_every_module_that_compiles_and_what_it_imports():
+    names = {p.relative_to(PACKAGE).as_posix() for p in _cache.kernel_sources()}
+    assert {"formulas.py", "_kernels.py", "rounding.py", "filters.py", "intersample.py", "multi.py",
+            "checks/sweeps.py", "conformance.py", "codegen.py"} <= names
+    for path in PACKAGE.rglob("*.py"):
+        if "import numba" in path.read_text() or "from numba" in path.read_text():
+            assert path.relative_to(PACKAGE).as_posix() in names, path
+    # Not a kernel source: the CLI (editing it must not recompile anything).
+    assert "cli/verify.py" not in names
+
+
+def test_compiled_code_comes_only_from_keyed_files():
+    from cbfverify.checks import cache as cache_check
+
+    cv.safety_filter([1.0, 2.0], [0.1, 0.0], [0.0, 0.0])
+    used = cache_check.compiled_files()
+    assert PACKAGE / "formulas.py" in used and PACKAGE / "_kernels.py" in used
+    assert used <= set(_cache.kernel_sources())
+
+
+def _copy_package(dst: Path) -> Path:
+    pkg = dst / "cbfverify"
+    shutil.copytree(PACKAGE, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    return pkg
+
+
+def test_key_changes_with_a_dependency_and_returns_with_it(tmp_path):
+    pkg = _copy_package(tmp_path)
+    assert _cache.content_key(pkg) == _cache.content_key()  # same bytes, same key, wherever the copy is
+    formulas = pkg / "formulas.py"
+    original = formulas.read_bytes()
+    formulas.write_bytes(original.replace(MUTATION[0].encode(), MUTATION[1].encode()))
+    assert _cache.content_key(pkg) != _cache.content_key()
+    formulas.write_bytes(original)
+    assert _cache.content_key(pkg) == _cache.content_key()
+    (pkg / "cli" / "verify.py").write_text("# edited\n")  # not a kernel source
+    assert _cache.content_key(pkg) == _cache.content_key()
+
+
+# ---- directories and files ----------------------------------------------------------------------------------
+
+
+def test_directories_are_created_private_even_under_umask_000(tmp_path):
+    old = os.umask(0)
+    try:
+        assert _cache.ensure_private_directory(tmp_path / "a" / "b") is None
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a" / "b").stat().st_mode & 0o777 == 0o700
+
+
+def test_writable_by_others_foreign_and_symlinked_directories_are_refused(tmp_path, monkeypatch):
+    d = tmp_path / "d"
+    d.mkdir(mode=0o700)
+    assert _cache.check_directory(d) is None
+    d.chmod(0o777)
+    assert "writable by group or others" in _cache.check_directory(d)
+    d.chmod(0o700)
+    link = tmp_path / "link"
+    link.symlink_to(d)
+    assert "symbolic link" in _cache.check_directory(link)
+    f = d / "f"
+    f.write_text("x")
+    f.chmod(0o600)
+    assert _cache.check_file(f) is None
+    f.chmod(0o620)
+    assert "writable by group" in _cache.check_file(f)
+    real = os.geteuid()
+    monkeypatch.setattr(_cache.os, "geteuid", lambda: real + 4242)  # every file now belongs to someone else
+    assert "not by the current user" in _cache.check_directory(d)
+    assert "not by the current user" in _cache.check_file(f)
+
+
+@pytest.fixture
+def fresh_layout():
+    """Recompute the layout under a test's environment, and restore this process's afterwards."""
+    _cache._reset_for_tests()
+    yield
+    _cache._reset_for_tests()
+
+
+def test_a_planted_file_sends_the_process_to_a_private_directory(tmp_path, monkeypatch, fresh_layout):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    lay = _cache.layout()
+    assert not lay.private and lay.key_dir == tmp_path / "cbfverify" / _cache.content_key()
+    planted = lay.numba_dir / "cbfverify" / "planted.nbi"
+    planted.parent.mkdir(parents=True, exist_ok=True)
+    planted.write_bytes(b"not ours")
+    planted.chmod(0o666)
+    _cache._reset_for_tests()
+    with pytest.warns(CacheWarning, match="writable by group or others"):
+        lay = _cache.layout()
+    assert lay.private and lay.problem and lay.key_dir is not None
+    assert tmp_path not in lay.key_dir.parents
+    assert lay.key_dir.parent.stat().st_mode & 0o777 == 0o700
+
+
+def test_an_unusable_root_warns_once(tmp_path, monkeypatch, fresh_layout):
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the cache root should be")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
+    with pytest.warns(CacheWarning) as rec:
+        lay = _cache.layout()
+        assert _cache.layout() is lay
+        _cache.warn_once(str(rec[0].message))  # a second report of the same is silent
+    assert lay.private and "cannot be created" in lay.problem
+    assert len([w for w in rec if issubclass(w.category, CacheWarning)]) == 1
+
+
+def test_build_info_names_the_key_and_the_canary():
+    cv.ecbf_constraint([1.5, 0.2], [1.0, 0.0])
+    info = _cache.build_info()
+    assert info["key"] == _cache.layout().key and len(info["key"]) == 32
+    assert info["canary"]["ecbf_batch"] == "passed" and info["canary_passed"] is True
+    assert info["numba"] and info["sources"] >= 20
+    json.dumps(info)
+
+
+def test_verify_report_header_carries_the_cache(monkeypatch):
+    from cbfverify import verify
+
+    rep = verify.run(verify.CheckContext(seed=0, quick=True), select=["cache"])
+    meta = rep.meta["kernel_cache"]
+    assert meta["key"] == _cache.layout().key and meta["canary_passed"] is True
+    assert rep.table().splitlines()[0].startswith("kernel_cache: key=" + meta["key"])
+    assert "kernel_cache: key=" in rep.markdown()
+    assert rep.to_dict()["meta"]["kernel_cache"]["key"] == meta["key"]
+    assert rep.claim("cache-integrity").verdict == "confirmed"
+    assert rep.claim("kernel-canary").verdict == "confirmed"
+
+
+# ---- the canary -----------------------------------------------------------------------------------------------
+
+
+def test_canary_states_cover_every_branch():
+    p, v, u = _canary.filter_arrays(1.0, 2.0, 0.0, 0.0, 1.0)
+    n = len(p)
+    strict = (np.zeros((n, 2)), np.zeros(n, dtype=np.bool_))
+    moderate = (np.zeros((n, 2)), np.zeros(n, dtype=np.bool_))
+    _kernels._filter_batch_strict_nb(p, v, u, *strict, 1.0, 2.0, 0.0, 0.0, 1.0, 1e-10)
+    _kernels._filter_batch_moderate_nb(p, v, u, *moderate, 1.0, 2.0, 0.0, 0.0, 1.0, 1e-10)
+    with np.errstate(all="ignore"):
+        norm = np.hypot(u[:, 0], u[:, 1])
+        d2 = 4 * np.einsum("ij,ij->i", p, p)
+        sat = np.where(norm[:, None] > 2, u * (2 / norm[:, None]), u)
+    ok = ~moderate[1]
+    assert (norm[ok] > 2.0).any() and (norm[ok] <= 2.0).any()                      # saturation, both sides
+    assert (d2[ok] < 1e-10).any()                                                   # the safeguard fires
+    moved = np.any(moderate[0] != sat, axis=1)
+    assert (moved & ok).any() and (~moved & ok & (d2 >= 1e-10)).any()               # projection on and off
+    assert moderate[1].any() and (strict[1] & ~moderate[1]).any()                   # fallback; strict-only flags
+    assert np.signbit(p).any()                                                      # signed zeros
+
+
+def test_canary_protocol_recompiles_once_then_refuses():
+    calls = {"recompile": 0}
+    outcomes = iter([None])
+
+    def recompile():
+        calls["recompile"] += 1
+
+    _canary.first_use("test-ok-after-recompile", lambda: next(outcomes, "still wrong") if calls["recompile"]
+                      else "wrong", recompile)
+    assert _canary.status()["test-ok-after-recompile"] == "recompiled" and calls["recompile"] == 1
+    with pytest.raises(VerificationError, match="after its cache was discarded and it was recompiled"):
+        _canary.first_use("test-always-wrong", lambda: "state 0 differs", recompile)
+    with pytest.raises(VerificationError):  # and on every later call, without re-running
+        _canary.first_use("test-always-wrong", lambda: None, recompile)
+    assert calls["recompile"] == 2
+    for name in ("test-ok-after-recompile", "test-always-wrong"):
+        _canary._reset_for_tests(name)
+
+
+def _broken_ecbf(dx, dy, vx, vy, lam, r):
+    # eq. (12) with 3 lambda for 4 lambda: what formulas.py said when the stale kernel was compiled.
+    b = -(2 * (vx * vx + vy * vy) + 3 * lam * (dx * vx + dy * vy) + lam * lam * (dx * dx + dy * dy - r * r))
+    return 2 * dx, 2 * dy, b
+
+
+def test_canary_catches_compiled_code_that_disagrees_with_its_source(monkeypatch):
+    # Make the Python source of _ecbf say something the compiled kernels do not: exactly the
+    # situation of a stale cached kernel. The canary must find it, recompile, and refuse.
+    monkeypatch.setattr(_canary, "_INTERPRETED", {id(_kernels._ecbf): (_kernels._ecbf, _broken_ecbf)})
+    for name in ("ecbf_batch", "filter_batch(moderate)", "filter_batch(strict)"):
+        _canary._reset_for_tests(name)
+        monkeypatch.setattr(_kernels, "_PENDING", _kernels._PENDING | {name})
+        recompiled = []
+        monkeypatch.setattr(_canary, "discard_and_recompile", lambda d: recompiled.append(d))
+        with pytest.raises(VerificationError, match="disagrees with its own Python source"):
+            _canary.kernel_first_use(name)
+        assert recompiled, name
+        _canary._reset_for_tests(name)
+
+
+def test_kernel_canary_row_fails_on_a_wrong_kernel(monkeypatch):
+    from cbfverify.checks import cache as cache_check
+
+    monkeypatch.setattr(_canary, "_INTERPRETED", {id(_kernels._ecbf): (_kernels._ecbf, _broken_ecbf)})
+    monkeypatch.setattr(_canary, "discard_and_recompile", lambda d: None)
+    for name in _canary.kernel_names():
+        _canary._reset_for_tests(name)
+    claim = cache_check.canary_claim()
+    assert claim.verdict == "refuted" and "disagrees with its own Python source" in claim.evidence
+    assert claim.subject == "toolkit" and claim.counterexample["failure"]
+    for name in _canary.kernel_names():
+        _canary._reset_for_tests(name)
+    monkeypatch.undo()
+    assert cache_check.canary_claim().verdict == "confirmed"
+
+
+def test_scalar_canary_compares_with_the_interpreted_kernel(monkeypatch):
+    params = cv.FilterParams(lam=0.7, u_max=1.5, obstacle_center=(0.3, -0.2), obstacle_radius=1.3)
+    f = cv.scalar_filter(params)
+    assert _canary.scalar_problem(f, params) is None
+    # Against a source that says otherwise (a stale kernel's situation) it reports the state.
+    monkeypatch.setattr(_canary, "_INTERPRETED", {id(_kernels._ecbf): (_kernels._ecbf, _broken_ecbf)})
+    assert "scalar filter on state" in _canary.scalar_problem(f, params)
+
+
+def test_cache_integrity_row_fails_on_broken_inputs(tmp_path):
+    from cbfverify.checks import cache as cache_check
+
+    lay = _cache.layout()
+    assert cache_check.integrity_claim(lay).verdict == "confirmed"
+    # A key that leaves out formulas.py, which the kernels compile.
+    partial = [p for p in _cache.kernel_sources() if p.name != "formulas.py"]
+    cv.safety_filter([1.0, 2.0], [0.0, 0.0], [0.0, 0.0])
+    bad = cache_check.integrity_claim(lay, sources=partial)
+    assert bad.verdict == "refuted" and "formulas.py" in bad.evidence
+    # A key directory holding a file others can write, and a library whose hash is not the recorded one.
+    key_dir = tmp_path / "root" / "k"
+    for sub in ("numba", "c"):
+        (key_dir / sub).mkdir(parents=True, mode=0o700)
+    (tmp_path / "root").chmod(0o700)
+    key_dir.chmod(0o700)
+    fake = _cache.CacheLayout("k", tmp_path / "root", key_dir, False, None)
+    assert cache_check.integrity_claim(fake).verdict == "confirmed"
+    lib = key_dir / "c" / f"cbf_filter_{'a' * 24}-{'0' * 16}.so"
+    lib.write_bytes(b"\x7fELF...")
+    (key_dir / "c" / f"cbf_filter_{'a' * 24}.sha256").write_text("0" * 64 + "\n")
+    bad = cache_check.integrity_claim(fake)
+    assert bad.verdict == "refuted" and "SHA-256" in bad.evidence
+    lib.unlink()
+    (key_dir / "numba" / "x.nbi").write_bytes(b"")
+    (key_dir / "numba" / "x.nbi").chmod(0o646)
+    assert "writable by group or others" in cache_check.integrity_claim(fake).evidence
+
+
+# ---- the C library cache --------------------------------------------------------------------------------------
+
+needs_cc = pytest.mark.skipif(not HAS_CC, reason="no C compiler")
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory):
+    """One compiled library, copied instead of recompiled by the tests below (compiling takes seconds)."""
+    if not HAS_CC:
+        pytest.skip("no C compiler")
+    d = tmp_path_factory.mktemp("pristine")
+    d.chmod(0o700)
+    cf = codegen.c_filter(directory=d)
+    return cf
+
+
+@pytest.fixture
+def fast_compile(pristine, monkeypatch):
+    builds = []
+
+    def copy(source, compiler, target):
+        builds.append(target)
+        shutil.copyfile(pristine.library, target)
+
+    monkeypatch.setattr(codegen, "_compile", copy)
+    return builds
+
+
+def _fresh_dir(tmp_path: Path, pristine) -> Path:
+    d = tmp_path / "c"
+    d.mkdir(mode=0o700)
+    shutil.copyfile(pristine.library, d / pristine.library.name)
+    (d / pristine.library.name).chmod(0o600)
+    sidecar = d / f"cbf_filter_{pristine.key[:24]}.sha256"
+    sidecar.write_text(pristine.sha256 + "\n")
+    sidecar.chmod(0o600)
+    return d
+
+
+def _truncate(b: bytes) -> bytes:
+    return b[: len(b) // 3]
+
+
+def _flip(b: bytes) -> bytes:
+    i = len(b) // 2
+    return b[:i] + bytes([b[i] ^ 0x40]) + b[i + 1:]
+
+
+@needs_cc
+@pytest.mark.parametrize("corrupt", [_truncate, _flip, lambda b: b"", lambda b: os.urandom(4096)],
+                         ids=["truncated", "flipped", "empty", "garbage"])
+def test_a_corrupted_library_is_never_loaded_but_rebuilt(tmp_path, pristine, fast_compile, monkeypatch, corrupt):
+    d = _fresh_dir(tmp_path, pristine)
+    lib = d / pristine.library.name
+    lib.write_bytes(corrupt(lib.read_bytes()))
+    loaded = []
+    real_load = codegen._load
+    monkeypatch.setattr(codegen, "_load", lambda path: (loaded.append(path.read_bytes()), real_load(path))[1])
+    cf = codegen.c_filter(directory=d)
+    assert cf.compiled and len(fast_compile) == 1
+    assert all(codegen.hashlib.sha256(b).hexdigest() == pristine.sha256 for b in loaded)
+    p = np.array([[1.5, 0.2]])
+    assert np.array_equal(cf(p, [[1.0, 0.0]], [[0.0, 0.0]]), cv.safety_filter(p, [[1.0, 0.0]], [[0.0, 0.0]]))
+
+
+@needs_cc
+@pytest.mark.parametrize("sidecar", ["", "not a hash", "f" * 64], ids=["empty", "garbage", "other-hash"])
+def test_a_bad_sidecar_means_a_rebuild(tmp_path, pristine, fast_compile, sidecar):
+    d = _fresh_dir(tmp_path, pristine)
+    (d / f"cbf_filter_{pristine.key[:24]}.sha256").write_text(sidecar)
+    cf = codegen.c_filter(directory=d)
+    assert cf.compiled and cf.sha256 == pristine.sha256
+
+
+@needs_cc
+def test_an_intact_library_is_loaded_after_its_hash_is_checked(tmp_path, pristine, fast_compile):
+    d = _fresh_dir(tmp_path, pristine)
+    cf = codegen.c_filter(directory=d)
+    assert not cf.compiled and not fast_compile and cf.sha256 == pristine.sha256
+
+
+@needs_cc
+@pytest.mark.parametrize("how", ["group-writable", "foreign-owner"])
+def test_a_planted_library_is_refused(tmp_path, pristine, fast_compile, monkeypatch, how):
+    d = _fresh_dir(tmp_path, pristine)
+    lib = d / pristine.library.name
+    if how == "group-writable":
+        lib.chmod(0o664)
+    else:
+        real = os.geteuid()
+        monkeypatch.setattr(_cache, "check_file", lambda path: (
+            f"{path} is owned by uid {real + 1}, not by the current user (uid {real})" if path == lib else None))
+    monkeypatch.setattr(codegen, "_PRIVATE", [])
+    loaded = []
+    real_load = codegen._load
+    monkeypatch.setattr(codegen, "_load", lambda path: (loaded.append(path), real_load(path))[1])
+    with pytest.warns(CacheWarning, match="not using the C library cache"):
+        cf = codegen.c_filter(directory=d)
+    assert lib not in loaded and cf.library.parent != d and cf.compiled
+
+
+@needs_cc
+def test_a_library_failing_its_self_check_is_rebuilt_once_then_refused(tmp_path, pristine, fast_compile,
+                                                                        monkeypatch):
+    d = _fresh_dir(tmp_path, pristine)
+    verdicts = iter(["state 3 differs"])
+    monkeypatch.setattr(codegen._canary, "c_library_problem", lambda raw, prm: next(verdicts, None))
+    cf = codegen.c_filter(directory=d)
+    assert cf.compiled and len(fast_compile) == 1  # rebuilt once, then accepted
+    (tmp_path / "again").mkdir()
+    d2 = _fresh_dir(tmp_path / "again", pristine)
+    monkeypatch.setattr(codegen._canary, "c_library_problem", lambda raw, prm: "state 3 differs")
+    with pytest.raises(VerificationError, match="disagrees with the reference kernel"):
+        codegen.c_filter(directory=d2)
+    assert not list(d2.glob("*.so"))  # the refused library is not left to be loaded next time
+    codegen._canary._STATUS.pop("c_library", None)
+    codegen._canary.record("c_library", "passed")
+
+
+@needs_cc
+def test_an_unwritable_cache_compiles_in_a_private_directory(tmp_path, pristine, fast_compile, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setattr(codegen, "_PRIVATE", [])
+    with pytest.warns(CacheWarning, match="private temporary directory"):
+        cf = codegen.c_filter(directory=blocker / "c")
+    assert cf.library.is_file() and blocker not in cf.library.parents
+    # And with no temporary directory either: a SolverError, never a raw OSError.
+    monkeypatch.setattr(codegen, "_PRIVATE", [])
+    monkeypatch.setattr(codegen.tempfile, "mkdtemp", lambda **kw: (_ for _ in ()).throw(PermissionError(13, "ro")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CacheWarning)
+        with pytest.raises(SolverError, match="no private temporary directory"):
+            codegen.c_filter(directory=blocker / "c")
+
+
+def test_bench_skips_closed_form_c_when_the_library_cannot_be_built(monkeypatch):
+    from cbfverify import bench
+
+    def fail(*args, **kwargs):
+        raise SolverError("cannot write the compiled filter into /ro: read-only file system")
+
+    monkeypatch.setattr(codegen, "c_filter", fail)
+    monkeypatch.setattr(codegen, "find_compiler", lambda: "/usr/bin/cc")
+    res = bench.run_bench(bench.BenchConfig(calls=10, batches=2, methods=("closed-form-python", "closed-form-c"),
+                                            min_seconds=0.0))
+    c = res.method("closed-form-c")
+    assert c.skipped and "read-only" in c.skipped and c.mean_us is None
+
+
+# ---- subprocesses: a copy of the package edited as a developer would --------------------------------------------
+
+
+def _run(pkg_parent: Path, cache: Path, code: str, **env: str) -> dict:
+    environ = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "XDG_CACHE"))}
+    environ.update({"PYTHONPATH": str(pkg_parent), "XDG_CACHE_HOME": str(cache), "PYTHONDONTWRITEBYTECODE": "1"},
+                   **env)
+    script = textwrap.dedent("""
+        import json, warnings
+        warnings.simplefilter("always")
+        import cbfverify as cv
+        from cbfverify import _cache
+        out = {"file": cv.__file__}
+    """) + textwrap.dedent(code) + "\nout['info'] = _cache.build_info()\nprint(json.dumps(out))\n"
+    res = subprocess.run([sys.executable, "-c", script], env=environ, capture_output=True, text=True, timeout=600,
+                         cwd=str(pkg_parent))
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert Path(out["file"]).resolve().parent == (pkg_parent / "cbfverify").resolve()
+    out["stderr"] = res.stderr
+    return out
+
+
+ECBF = "out['b'] = float(cv.ecbf_constraint([1.5, 0.2], [1.0, 0.0])[1])\n"
+C_B = ("from cbfverify import codegen\n"
+       "out['u'] = codegen.c_filter()([-1.5, 0.2], [2.0, 0.0], [0.3, 0.0]).tolist()\n")
+
+
+def test_a_restored_formula_gives_the_restored_value(tmp_path):
+    # Issue 20's reproduction: 4 lambda -> 3 lambda in formulas.ecbf_coefficients, run, restore
+    # the file byte for byte, run again in a fresh process: the restored value, not the stale one.
+    pkg = _copy_package(tmp_path / "src")
+    formulas = pkg / "formulas.py"
+    original = formulas.read_bytes()
+    code = ECBF + (C_B if HAS_CC else "")
+    formulas.write_bytes(original.replace(MUTATION[0].encode(), MUTATION[1].encode()))
+    mutated = _run(pkg.parent, tmp_path / "cache", code)
+    formulas.write_bytes(original)
+    restored = _run(pkg.parent, tmp_path / "cache", code)
+    assert mutated["b"] == pytest.approx(-7.79, abs=1e-12) and restored["b"] == -9.29
+    assert restored["b"] == float(cv.ecbf_constraint([1.5, 0.2], [1.0, 0.0])[1])
+    assert mutated["info"]["key"] != restored["info"]["key"] == _cache.layout().key
+    if HAS_CC:
+        want = cv.safety_filter([-1.5, 0.2], [2.0, 0.0], [0.3, 0.0]).tolist()
+        assert restored["u"] == want and mutated["u"] != want
+    # Both keys' directories exist side by side; the restored run read only its own.
+    assert sorted(p.name for p in (tmp_path / "cache" / "cbfverify").iterdir()) == sorted(
+        [mutated["info"]["key"], restored["info"]["key"]])
+
+
+def test_the_canary_replaces_a_planted_stale_kernel(tmp_path):
+    # A stale kernel put under the *current* key (the mutated run's directory renamed to the
+    # restored key's name): numba loads it, the canary catches it, recompiles, and the
+    # restored value comes out.
+    pkg = _copy_package(tmp_path / "src")
+    formulas = pkg / "formulas.py"
+    original = formulas.read_bytes()
+    formulas.write_bytes(original.replace(MUTATION[0].encode(), MUTATION[1].encode()))
+    mutated = _run(pkg.parent, tmp_path / "cache", ECBF)
+    formulas.write_bytes(original)
+    root = tmp_path / "cache" / "cbfverify"
+    (root / mutated["info"]["key"]).rename(root / _cache.content_key(pkg))
+    restored = _run(pkg.parent, tmp_path / "cache", ECBF)
+    assert restored["b"] == -9.29
+    assert restored["info"]["canary"]["ecbf_batch"] == "recompiled"
+    # The recompiled kernel was written back: the next process passes without recompiling.
+    again = _run(pkg.parent, tmp_path / "cache", ECBF)
+    assert again["b"] == -9.29 and again["info"]["canary"]["ecbf_batch"] == "passed"
+
+
+def test_import_works_without_a_writable_home_or_cache(tmp_path):
+    # HOME and the cache root unusable (a file where a directory should be: read-only for
+    # root too): cbfverify imports, computes, and says why once.
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    out = _run(PACKAGE.parent, blocker, ECBF, HOME=str(blocker))
+    assert out["b"] == -9.29 and out["info"]["private"] and out["info"]["cache_dir"]
+    assert out["stderr"].count("CacheWarning") == 1 and "private temporary directory" in out["stderr"]
+    assert not Path(out["info"]["cache_dir"]).exists()  # removed at exit
+
+
+def test_no_directory_at_all_means_no_disk_cache(monkeypatch, fresh_layout):
+    monkeypatch.setattr(_cache, "_usable_key_dir", lambda root, key: f"{root} is read-only")
+    with pytest.warns(CacheWarning, match="private temporary directory"):
+        assert _cache.layout().private
+    _cache._reset_for_tests()
+    monkeypatch.setattr(_cache, "_private_root", lambda: None)
+    with pytest.warns(CacheWarning, match="without a disk cache"):
+        lay = _cache.layout()
+    assert lay.key_dir is None and lay.numba_dir is None
+    # A function decorated now gets no disk cache, and works.
+    import numba
+
+    from cbfverify import formulas
+
+    fn = numba.njit(cache=True)(formulas.feasibility_margin.__wrapped__ if hasattr(
+        formulas.feasibility_margin, "__wrapped__") else _kernels._margin.py_func)
+    assert fn(2.0, 1.0, 3.0) == 5.0
+    assert type(fn._cache).__name__ == "NullCache"
