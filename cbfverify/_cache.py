@@ -91,39 +91,62 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 # Bump when the layout under a key changes, so that an older layout is never read.
 _LAYOUT_VERSION = "1"
 
-_IMPORTS_NUMBA = re.compile(r"^[ \t]*(?:import[ \t]+numba\b|from[ \t]+numba[ \t.])", re.M)
-# `from cbfverify[.x.y] import a, b` (possibly parenthesised over several lines) and `import cbfverify.x`.
-_IMPORTS_CBFVERIFY = re.compile(
-    r"^[ \t]*from[ \t]+cbfverify((?:\.\w+)*)[ \t]+import[ \t]+(\([^)]*\)|[^\n]*)|^[ \t]*import[ \t]+cbfverify((?:\.\w+)+)",
-    re.M,
-)
+# Import statements are found line by line (a regex over whole files took ~10 ms, and the
+# key is computed at every import); an example in a docstring that looks like an import
+# statement counts too, which can only add a file to the key: the safe side.
+_FROM = re.compile(r"from\s+cbfverify((?:\.\w+)*)\s+import\s+(.*)", re.S)
+_IMPORT = re.compile(r"import\s+cbfverify((?:\.\w+)+)")
 
 
-def _module_file(root: Path, parts: list[str]) -> Path | None:
-    base = root.joinpath(*parts)
-    if base.with_suffix(".py").is_file():
-        return base.with_suffix(".py")
-    if (base / "__init__.py").is_file():
-        return base / "__init__.py"
-    return None
+def _import_statements(text: str) -> list[str]:
+    lines = text.split("\n")
+    out = []
+    for i, line in enumerate(lines):
+        if "import" not in line:
+            continue
+        stmt = line.strip()
+        if not stmt.startswith(("from ", "import ")):
+            continue
+        if "(" in stmt and ")" not in stmt:  # a parenthesised import over several lines
+            parts = [stmt]
+            for nxt in lines[i + 1:]:
+                parts.append(nxt)
+                if ")" in nxt:
+                    break
+            stmt = " ".join(parts)
+        out.append(stmt)
+    return out
 
 
-def _imported_modules(root: Path, text: str) -> set[Path]:
+def _imports_numba(text: str) -> bool:
+    return "numba" in text and any(s.startswith(("import numba", "from numba")) for s in _import_statements(text))
+
+
+def _imported_modules(modules: dict[str, Path], text: str) -> set[Path]:
+    """The package's modules that ``text`` imports; ``modules`` maps dotted names (``checks.sweeps``) to files."""
     out: set[Path] = set()
-    for m in _IMPORTS_CBFVERIFY.finditer(text):
-        if m.group(3):
-            found = _module_file(root, [x for x in m.group(3).split(".") if x])
+    if "cbfverify" not in text:
+        return out
+    for stmt in _import_statements(text):
+        if "cbfverify" not in stmt:
+            continue
+        m = _IMPORT.match(stmt)
+        if m is not None:
+            found = modules.get(m.group(1).strip("."))
             if found is not None:
                 out.add(found)
             continue
-        parts = [x for x in m.group(1).split(".") if x]
-        found = _module_file(root, parts)
+        m = _FROM.match(stmt)
+        if m is None:
+            continue
+        base = m.group(1).strip(".")
+        found = modules.get(base)
         if found is not None:
             out.add(found)
         # `from cbfverify import formulas`: the imported names may be modules themselves.
         names = re.sub(r"#[^\n]*", "", m.group(2)).replace("(", " ").replace(")", " ")
-        for name in re.findall(r"\b(\w+)\b(?:\s+as\s+\w+)?", names):
-            sub = _module_file(root, [*parts, name])
+        for name in re.findall(r"\w+", names):
+            sub = modules.get(f"{base}.{name}" if base else name)
             if sub is not None:
                 out.add(sub)
     return out
@@ -138,19 +161,23 @@ def kernel_sources(package_dir: Path | None = None) -> tuple[Path, ...]:
     """
     root = PACKAGE_DIR if package_dir is None else Path(package_dir)
     texts: dict[Path, str] = {}
+    modules: dict[str, Path] = {}
     for path in sorted(root.rglob("*.py")):
-        if "__pycache__" in path.parts:
+        rel = path.relative_to(root).parts
+        if "__pycache__" in rel:
             continue
         try:
             texts[path] = path.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError):
             continue
-    todo = [p for p, t in texts.items() if _IMPORTS_NUMBA.search(t)]
+        dotted = rel[:-1] if rel[-1] == "__init__.py" else (*rel[:-1], rel[-1][:-3])
+        modules[".".join(dotted)] = path
+    todo = [p for p, t in texts.items() if _imports_numba(t)]
     seen = set(todo)
     while todo:
         path = todo.pop()
-        for dep in _imported_modules(root, texts.get(path, "")):
-            if dep not in seen and dep in texts:
+        for dep in _imported_modules(modules, texts[path]):
+            if dep not in seen:
                 seen.add(dep)
                 todo.append(dep)
     return tuple(sorted(seen))

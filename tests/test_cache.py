@@ -475,6 +475,7 @@ def test_a_restored_formula_gives_the_restored_value(tmp_path):
         [mutated["info"]["key"], restored["info"]["key"]])
 
 
+@pytest.mark.slow  # two subprocesses compiling cold (~12 s); the in-process canary tests above are the fast ones
 def test_the_canary_replaces_a_planted_stale_kernel(tmp_path):
     # A stale kernel put under the *current* key (the mutated run's directory renamed to the
     # restored key's name): numba loads it, the canary catches it, recompiles, and the

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cbfverify import codegen, formulas, safety_filter
+from cbfverify import _kernels, codegen, formulas, safety_filter
 from cbfverify.errors import InvalidArgument, NonFiniteInput, SolverError
 from cbfverify.params import FilterParams
 from cbfverify.sampling import sample_all
@@ -197,3 +197,31 @@ def test_codegen_row_confirms_every_variant_and_refutes_a_broken_filter(monkeypa
     assert bad.verdict == "refuted" and bad.counterexample is not None
     assert bad.counterexample["variant"] in RUNNABLE
     assert bad.recheck is not None and bad.recheck(bad)
+
+
+@pytest.mark.parametrize("variant", RUNNABLE)
+def test_centre_at_huge_speed_equals_reference_bitwise(cache, rng, variant):
+    # Issue 14 item 5: near the centre at huge speed (Table I: p ~ (1.9e-5, 0), v ~ (1.1e151, 0))
+    # the multiplier overflows to -inf; the C loop must clip it to 0 as the kernel does, not turn
+    # it into NaN and take the fallback (one ulp away). The whole class, not only that state.
+    cf = codegen.c_filter(directory=cache, variant=variant)
+    for params in (FilterParams(), OTHER):
+        b = codegen.extra_strata(2000, rng, params)["centre-huge-speed"]
+        p = np.vstack([b.p, [[1.9e-5, 0.0]]])
+        v = np.vstack([b.v, [[1.1e151, 0.0]]])
+        u = np.vstack([b.u_nom, [[1.0, 1.0]]])
+        cfp = cf if params == FilterParams() else codegen.c_filter(params, directory=cache, variant=variant)
+        out, flags = np.empty_like(p), np.zeros(len(p), dtype=np.bool_)
+        cfp.raw(p, v, u, out, flags)
+        ref_out, ref_flags = np.empty_like(p), np.zeros(len(p), dtype=np.bool_)
+        ox, oy = params.obstacle_center
+        _kernels.filter_batch(p, v, u, ref_out, ref_flags, params.lam, params.u_max, ox, oy,
+                              params.obstacle_radius, params.eps)
+        assert np.array_equal(flags, ref_flags)  # the same flagging rule
+        assert np.array_equal(_bits(cfp(p, v, u)), _bits(safety_filter(p, v, u, params)))
+        assert (~flags).sum() > len(p) // 2  # most of the class is not flagged: the clip path is exercised
+
+
+def test_compare_with_reference_covers_the_extra_strata(cache, rng):
+    cmp = codegen.compare_with_reference(codegen.c_filter(directory=cache), rng, per_stratum=100)
+    assert set(codegen.EXTRA_STRATA) <= set(cmp.per_stratum) and cmp.equal

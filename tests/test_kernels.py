@@ -60,3 +60,15 @@ def test_out_of_range_states_take_the_fallback() -> None:
     assert out[1].tolist() == [1e-170, 0.0]  # safeguard: |A|^2 < eps, the unsaturated command passes
     assert not _kernels.needs_strict(P.u_max, P.eps)
     assert _kernels.needs_strict(1e-300, P.eps) and _kernels.needs_strict(P.u_max, 1e-300)
+
+
+def test_each_batch_entry_point_runs_its_canary_once() -> None:
+    from cbfverify import _canary, _kernels
+
+    cv.safety_filter([1.0, 2.0], [0.0, 0.0], [0.0, 0.0])
+    cv.ecbf_constraint([1.0, 2.0], [0.0, 0.0])
+    cv.is_feasible([1.0, 2.0], [0.0, 0.0])
+    cv.saturate([3.0, 4.0], 2.0)
+    status = _canary.status()
+    for name in ("filter_batch(moderate)", "ecbf_batch", "feasibility_batch", "saturate_batch"):
+        assert status[name] in ("passed", "recompiled") and name not in _kernels._PENDING
