@@ -21,7 +21,9 @@ and so are the globals they read. numba's own ``cache=True`` keys an entry to th
 source file of the function only, not to the files of the functions it inlines:
 editing :mod:`cbfverify.formulas` left the batch kernels of ``_kernels.py`` in
 place (issue 20). Here any edit to any kernel source gives another key, hence
-another, empty directory; an old key's directory is never read.
+another, empty directory; an old key's directory is never read. When a new key's
+directory is created, key directories unused for :data:`PRUNE_AFTER_DAYS` days are
+removed (each use touches its directory).
 
 **Security model** (issue 14 item 2). numba's cache files are pickles and the C
 library runs its constructors when loaded: whoever can write the cache can run
@@ -50,6 +52,8 @@ report (``meta["kernel_cache"]``): the key, the directories, whether the canary
 from __future__ import annotations
 
 import atexit
+import contextlib
+import functools
 import hashlib
 import os
 import platform
@@ -59,6 +63,7 @@ import stat
 import sys
 import tempfile
 import threading
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -334,7 +339,7 @@ class CacheLayout:
 
     @property
     def numba_dir(self) -> Path | None:
-        """numba's part of the key directory."""
+        """The numba part of the key directory."""
         return None if self.key_dir is None else self.key_dir / "numba"
 
     @property
@@ -356,11 +361,43 @@ def warn_once(message: str) -> None:
     warnings.warn(message, CacheWarning, stacklevel=3)
 
 
+#: A key directory unused for this long is removed when a new key's directory is created
+#: (every edit of a kernel source makes a new key; the old ones are never read again).
+PRUNE_AFTER_DAYS = 14.0
+_KEY_NAME = re.compile(r"[0-9a-f]{32}")
+
+
+def _prune(root: Path, keep: str) -> None:
+    # Only directories named like a key, owned by us, untouched for PRUNE_AFTER_DAYS;
+    # every failure is ignored (another process may be pruning the same root).
+    cutoff = time.time() - PRUNE_AFTER_DAYS * 86400.0
+    try:
+        entries = list(os.scandir(root))
+    except OSError:
+        return
+    for entry in entries:
+        if entry.name == keep or not _KEY_NAME.fullmatch(entry.name):
+            continue
+        try:
+            st = entry.stat(follow_symlinks=False)
+            if stat.S_ISDIR(st.st_mode) and st.st_uid == os.geteuid() and st.st_mtime < cutoff:
+                shutil.rmtree(entry.path, ignore_errors=True)
+        except OSError:
+            continue
+
+
 def _usable_key_dir(root: Path, key: str) -> str | None:
     problem = ensure_private_directory(root)
     if problem is None:
         key_dir = root / key
+        created = not key_dir.exists()
         problem = ensure_private_directory(key_dir)
+        if problem is None:
+            if created:
+                _prune(root, key)
+            else:
+                with contextlib.suppress(OSError):
+                    os.utime(key_dir)  # in use: kept by _prune
         if problem is None:
             for sub in ("numba", "c"):
                 problem = ensure_private_directory(key_dir / sub)
@@ -415,7 +452,8 @@ def _reset_for_tests() -> None:
 
 # ---- numba: a cache locator for this package's files -------------------------------------------------------
 
-_CacheImpl: Any = getattr(_nb_caching, "CacheImpl", None) or _nb_caching._CacheImpl
+# numba >= 0.61 calls it CacheImpl, earlier versions _CacheImpl.
+_CacheImpl: Any = getattr(_nb_caching, "CacheImpl", None) or getattr(_nb_caching, "_CacheImpl")  # noqa: B009
 
 
 def _is_ours(py_file: str) -> bool:
@@ -446,8 +484,7 @@ class _KeyedLocator(_nb_caching._CacheLocator):  # type: ignore[misc,name-define
         # The function's own file, by content (as numba >= 0.61 does): the directory
         # already encodes every dependency through the key, so this only separates
         # functions of different files that share a directory.
-        with open(self._py_file, "rb") as f:
-            return hashlib.sha256(f.read()).hexdigest()
+        return _file_digest(self._py_file)
 
     def get_disambiguator(self) -> str:
         return str(self._lineno)
@@ -465,6 +502,13 @@ class _KeyedLocator(_nb_caching._CacheLocator):  # type: ignore[misc,name-define
         except OSError:
             return None
         return self
+
+
+@functools.lru_cache(maxsize=None)
+def _file_digest(path: str) -> str:
+    # Once per file and process: numba asks for the stamp of every decorated function.
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
 
 
 def _install_locator() -> None:

@@ -230,7 +230,8 @@ def _reset_for_tests(name: str | None = None) -> None:
 # ---- the states, as arrays ------------------------------------------------------------------------------
 
 
-def filter_arrays(lam: float, u_max: float, ox: float, oy: float, r: float) -> tuple[np.ndarray, ...]:
+def filter_arrays(lam: float, u_max: float, ox: float, oy: float,
+                  r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:data:`FILTER_STATES` as ``(N, 2)`` arrays ``p, v, u_nom`` scaled to the parameters."""
     raw = np.array(FILTER_STATES, dtype=np.float64)
     with np.errstate(over="ignore"):
@@ -262,11 +263,12 @@ def compare_kernel(dispatcher: Any, args: Sequence[Any]) -> str | None:
     if _bits(np.asarray(got)) != _bits(np.asarray(want)):
         return f"{_label(dispatcher)} returned {got!r}, its Python source {want!r}"
     for k, (x, y) in enumerate(zip(a1, a2, strict=True)):
-        if isinstance(x, np.ndarray) and _bits(x) != _bits(y):
+        if isinstance(x, np.ndarray) and isinstance(y, np.ndarray) and _bits(x) != _bits(y):
             rows = np.flatnonzero(np.any(np.atleast_2d(x.reshape(len(x), -1).view(np.uint8)
                                                        != y.reshape(len(y), -1).view(np.uint8)), axis=1))
             i = int(rows[0]) if len(rows) else 0
-            return (f"{_label(dispatcher)} argument {k}, state {i} {FILTER_STATES[i] if i < len(FILTER_STATES) else ''}: "
+            state = FILTER_STATES[i] if i < len(FILTER_STATES) else ""
+            return (f"{_label(dispatcher)} argument {k}, state {i} {state}: "
                     f"compiled {x[i].tolist()!r}, Python source {y[i].tolist()!r}")
     return None
 

@@ -729,6 +729,7 @@ def c_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
             raise VerificationError(
                 f"the compiled C filter {lib.name} disagrees with the reference kernel ({failure}) "
                 f"{'after a rebuild' if attempt else 'as freshly built'}; refusing to use it")
+    assert lib is not None and digest is not None  # the loop above either loaded one or raised
     supports = dll.cbfverify_cpu_supports
     supports.restype = ctypes.c_int
     supports.argtypes = [ctypes.c_int]

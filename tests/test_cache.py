@@ -99,6 +99,19 @@ def test_writable_by_others_foreign_and_symlinked_directories_are_refused(tmp_pa
     assert "not by the current user" in _cache.check_file(f)
 
 
+def test_old_key_directories_are_pruned_when_a_new_key_starts(tmp_path):
+    root = tmp_path / "root"
+    old, recent, other = root / ("a" * 32), root / ("b" * 32), root / "hypothesis"
+    for d in (old, recent, other):
+        d.mkdir(parents=True, mode=0o700)
+    root.chmod(0o700)
+    long_ago = _cache.time.time() - (_cache.PRUNE_AFTER_DAYS + 1) * 86400
+    os.utime(old, (long_ago, long_ago))
+    os.utime(other, (long_ago, long_ago))
+    assert _cache._usable_key_dir(root, "c" * 32) is None
+    assert not old.exists() and recent.is_dir() and other.is_dir() and (root / ("c" * 32) / "numba").is_dir()
+
+
 @pytest.fixture
 def fresh_layout():
     """Recompute the layout under a test's environment, and restore this process's afterwards."""
@@ -213,8 +226,8 @@ def test_canary_catches_compiled_code_that_disagrees_with_its_source(monkeypatch
     for name in ("ecbf_batch", "filter_batch(moderate)", "filter_batch(strict)"):
         _canary._reset_for_tests(name)
         monkeypatch.setattr(_kernels, "_PENDING", _kernels._PENDING | {name})
-        recompiled = []
-        monkeypatch.setattr(_canary, "discard_and_recompile", lambda d: recompiled.append(d))
+        recompiled: list = []
+        monkeypatch.setattr(_canary, "discard_and_recompile", recompiled.append)
         with pytest.raises(VerificationError, match="disagrees with its own Python source"):
             _canary.kernel_first_use(name)
         assert recompiled, name
