@@ -384,6 +384,8 @@ def scalar_problem(fn: Any, params: Any) -> str | None:
     py_fn = interpreted(fn)
     for i in range(len(p)):
         args = (*p[i], *v[i], *u[i])
+        if not all(math.isfinite(x) for x in args):
+            continue  # scaled out of range by extreme parameters: an input error, not a branch
         got = fn(*(float(x) for x in args))
         with np.errstate(all="ignore"):
             want = py_fn(*(np.float64(x) for x in args))
