@@ -504,7 +504,7 @@ class _KeyedLocator(_nb_caching._CacheLocator):  # type: ignore[misc,name-define
         return self
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _file_digest(path: str) -> str:
     # Once per file and process: numba asks for the stamp of every decorated function.
     with open(path, "rb") as f:
@@ -528,10 +528,21 @@ def _install_locator() -> None:
         return
 
     def enable_caching(self: Any) -> None:
-        if _is_ours(getattr(self.py_func.__code__, "co_filename", "")) and layout().numba_dir is None:
+        ours = _is_ours(getattr(self.py_func.__code__, "co_filename", ""))
+        if ours and layout().numba_dir is None:
             self._cache = _nb_caching.NullCache()
             return
-        original(self)
+        try:
+            original(self)
+        except RuntimeError:  # numba found no locator at all (read-only everything)
+            if not ours:
+                raise
+            self._cache = _nb_caching.NullCache()
+            return
+        # One of ours that our locator could not serve (its directory failed) must not fall
+        # through to numba's __pycache__ locator, which keys by the function's file only.
+        if ours and not isinstance(getattr(getattr(self._cache, "_impl", None), "locator", None), _KeyedLocator):
+            self._cache = _nb_caching.NullCache()
 
     enable_caching._cbfverify = True  # type: ignore[attr-defined]
     Dispatcher.enable_caching = enable_caching  # type: ignore[method-assign]

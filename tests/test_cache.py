@@ -112,6 +112,14 @@ def test_old_key_directories_are_pruned_when_a_new_key_starts(tmp_path):
     assert not old.exists() and recent.is_dir() and other.is_dir() and (root / ("c" * 32) / "numba").is_dir()
 
 
+def test_our_kernels_never_fall_back_to_numbas_pycache_locator(monkeypatch):
+    import numba
+
+    monkeypatch.setattr(_cache._KeyedLocator, "from_function", classmethod(lambda cls, f, path: None))
+    fn = numba.njit(cache=True)(_kernels._margin.py_func)  # a function of formulas.py, not located by us
+    assert type(fn._cache).__name__ == "NullCache" and fn(2.0, 1.0, 3.0) == 5.0
+
+
 @pytest.fixture
 def fresh_layout():
     """Recompute the layout under a test's environment, and restore this process's afterwards."""
@@ -135,6 +143,20 @@ def test_a_planted_file_sends_the_process_to_a_private_directory(tmp_path, monke
     assert lay.private and lay.problem and lay.key_dir is not None
     assert tmp_path not in lay.key_dir.parents
     assert lay.key_dir.parent.stat().st_mode & 0o777 == 0o700
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="giving a file to another user needs root")
+def test_a_file_of_another_user_is_refused(tmp_path, monkeypatch, fresh_layout):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    lay = _cache.layout()
+    planted = lay.c_dir / "cbf_filter_planted.so"
+    planted.write_bytes(b"\x7fELF")
+    planted.chmod(0o600)
+    os.chown(planted, 65534, 65534)  # nobody
+    _cache._reset_for_tests()
+    with pytest.warns(CacheWarning, match="owned by uid 65534"):
+        assert _cache.layout().private
 
 
 def test_an_unusable_root_warns_once(tmp_path, monkeypatch, fresh_layout):
@@ -532,9 +554,6 @@ def test_no_directory_at_all_means_no_disk_cache(monkeypatch, fresh_layout):
     # A function decorated now gets no disk cache, and works.
     import numba
 
-    from cbfverify import formulas
-
-    fn = numba.njit(cache=True)(formulas.feasibility_margin.__wrapped__ if hasattr(
-        formulas.feasibility_margin, "__wrapped__") else _kernels._margin.py_func)
+    fn = numba.njit(cache=True)(_kernels._margin.py_func)
     assert fn(2.0, 1.0, 3.0) == 5.0
     assert type(fn._cache).__name__ == "NullCache"
