@@ -28,11 +28,13 @@ removed (each use touches its directory).
 **Security model** (issue 14 item 2). numba's cache files are pickles and the C
 library runs its constructors when loaded: whoever can write the cache can run
 code as the user. So every directory on the way (root, key directory, the numba
-and C directories) is created mode 0700 and must be a real directory (not a
-symbolic link), owned by the current user and not writable by group or others;
-every file in the key directory must be owned by the user and not group- or
-other-writable; the C library's SHA-256 is recorded when it is built and verified
-before it is loaded. A root that fails these checks, or cannot be created or
+and C directories) is created mode 0700 (missing ancestors too) and must be a real
+directory (not a symbolic link), owned by the current user and not writable by
+group or others (one of ours that others can merely read is closed to 0700); every
+file in the key directory must be owned by the user (one of ours that others could
+write, as numba leaves them under umask 000, has those bits removed: the 0700 key
+directory never let anyone reach it); the C library's SHA-256 is recorded when it
+is built and verified before it is loaded. A root that fails these checks, or cannot be created or
 written (read-only HOME), is not used: a :class:`~cbfverify.errors.CacheWarning`
 says why, once, and this process uses a private directory made by
 :func:`tempfile.mkdtemp` (mode 0700, removed at exit) instead. If even that
@@ -264,6 +266,8 @@ def check_file(path: Path) -> str | None:
 
 
 def _owner_problem(path: Path, st: os.stat_result) -> str | None:
+    if not hasattr(os, "geteuid"):  # pragma: no cover - Windows: ownership is an ACL matter there
+        return None
     uid = os.geteuid()
     if st.st_uid != uid:
         return f"{path} is owned by uid {st.st_uid}, not by the current user (uid {uid})"
@@ -278,17 +282,25 @@ def ensure_private_directory(path: Path) -> str | None:
     Returns the reason it cannot be used, or ``None``.
     """
     try:
-        path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-        try:
-            path.mkdir(mode=0o700)
-        except FileExistsError:
-            pass
+        # Missing ancestors too are created 0700 one by one (Path.mkdir(parents=True) gives
+        # them the umask's mode: under umask 000, a world-writable ~/.cache).
+        missing = [p for p in (path, *path.parents) if not p.exists()]
+        for p in reversed(missing):
+            try:
+                p.mkdir(mode=0o700)
+            except FileExistsError:
+                pass
     except OSError as err:
         return f"{path} cannot be created ({err.strerror})"
     problem = check_directory(path)
     if problem is not None:
         return problem
     try:
+        mode = stat.S_IMODE(os.lstat(path).st_mode)
+        if mode & 0o077:
+            # Ours and not writable by others, but readable or searchable by them (an older
+            # root made under umask 022): closed, so that no file below is reachable by anyone else.
+            os.chmod(path, mode & 0o700)
         tempfile.TemporaryFile(dir=path).close()
     except OSError as err:
         return f"{path} is not writable ({err.strerror})"
@@ -296,8 +308,16 @@ def ensure_private_directory(path: Path) -> str | None:
 
 
 def _foreign_files(key_dir: Path) -> str | None:
-    # Every entry under the key directory must be ours and not writable by others: a
-    # planted pickle or library would run code as the user when loaded.
+    """Why an entry under ``key_dir`` must not be trusted, or ``None``; tightens entries of ours.
+
+    A planted pickle or library would run code as the user when loaded, so every
+    directory and file must be the user's. Directories must also not be writable by
+    group or others. A *file* of ours that is (numba writes its files with the
+    umask's mode: 0666 under umask 000) has its group/other write bits removed
+    instead of being refused: the key directory has been 0700 since it was created
+    (:func:`ensure_private_directory`, checked before this), so no one else could
+    ever reach the file.
+    """
     try:
         for dirpath, dirnames, filenames in os.walk(key_dir):
             for name in dirnames:
@@ -305,7 +325,14 @@ def _foreign_files(key_dir: Path) -> str | None:
                 if problem is not None:
                     return problem
             for name in filenames:
-                problem = check_file(Path(dirpath) / name)
+                path = Path(dirpath) / name
+                problem = check_file(path)
+                if problem is not None and "writable by group or others" in problem:
+                    try:
+                        os.chmod(path, stat.S_IMODE(os.lstat(path).st_mode) & ~0o022)
+                    except OSError as err:
+                        return f"{problem}, and cannot be made private ({err.strerror})"
+                    problem = check_file(path)
                 if problem is not None:
                     return problem
     except OSError as err:  # pragma: no cover - os.walk swallows most errors itself
@@ -474,8 +501,9 @@ class _KeyedLocator(_nb_caching._CacheLocator):  # type: ignore[misc,name-define
         self._cache_path = str(directory.joinpath(*rel.parts))
 
     def ensure_cache_path(self) -> None:
-        os.makedirs(self._cache_path, mode=0o700, exist_ok=True)
-        tempfile.TemporaryFile(dir=self._cache_path).close()
+        problem = ensure_private_directory(Path(self._cache_path))  # 0700, ancestors too
+        if problem is not None:
+            raise OSError(problem)
 
     def get_cache_path(self) -> str:
         return self._cache_path

@@ -572,6 +572,7 @@ def _build(directory: Path, key: str, source: str, compiler: str) -> tuple[Path,
     staging = directory / f".cbf_filter_{key[:24]}-{os.getpid()}-{secrets.token_hex(4)}.so"
     _compile(source, compiler, staging)
     try:
+        staging.chmod(0o700)  # the compiler's output has the umask's mode (0777 under umask 000)
         digest = _sha256(staging)
         lib = directory / f"cbf_filter_{key[:24]}-{digest[:16]}.so"
         # The name carries the content: a process never dlopens two different files

@@ -75,6 +75,21 @@ def test_directories_are_created_private_even_under_umask_000(tmp_path):
     finally:
         os.umask(old)
     assert (tmp_path / "a" / "b").stat().st_mode & 0o777 == 0o700
+    assert (tmp_path / "a").stat().st_mode & 0o777 == 0o700  # the missing parent too
+    # An existing directory of ours that others can read (an older root, umask 022) is closed.
+    (tmp_path / "old").mkdir(mode=0o755)
+    (tmp_path / "old").chmod(0o755)
+    assert _cache.ensure_private_directory(tmp_path / "old") is None
+    assert (tmp_path / "old").stat().st_mode & 0o777 == 0o700
+
+
+def test_a_process_under_umask_000_leaves_a_cache_the_next_one_accepts(tmp_path):
+    # numba writes its files 0666 under umask 000; the next process must still use the cache.
+    code = "import os\nos.umask(0)\n" + ECBF
+    first = _run(PACKAGE.parent, tmp_path, code)
+    second = _run(PACKAGE.parent, tmp_path, ECBF)
+    assert not first["info"]["private"] and not second["info"]["private"]
+    assert "CacheWarning" not in second["stderr"]
 
 
 def test_writable_by_others_foreign_and_symlinked_directories_are_refused(tmp_path, monkeypatch):
@@ -133,10 +148,17 @@ def test_a_planted_file_sends_the_process_to_a_private_directory(tmp_path, monke
     monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
     lay = _cache.layout()
     assert not lay.private and lay.key_dir == tmp_path / "cbfverify" / _cache.content_key()
-    planted = lay.numba_dir / "cbfverify" / "planted.nbi"
-    planted.parent.mkdir(parents=True, exist_ok=True)
-    planted.write_bytes(b"not ours")
-    planted.chmod(0o666)
+    # A file of ours that others could write, in the 0700 key directory: made private, not refused.
+    ours = lay.numba_dir / "cbfverify" / "ours.nbi"
+    ours.parent.mkdir(parents=True, exist_ok=True)
+    ours.write_bytes(b"ours")
+    ours.chmod(0o666)
+    _cache._reset_for_tests()
+    assert not _cache.layout().private and ours.stat().st_mode & 0o777 == 0o644
+    # A directory others can write (they could have planted anything in it): refused.
+    planted = lay.numba_dir / "cbfverify" / "open"
+    planted.mkdir()
+    planted.chmod(0o777)
     _cache._reset_for_tests()
     with pytest.warns(CacheWarning, match="writable by group or others"):
         lay = _cache.layout()
@@ -305,8 +327,8 @@ def test_cache_integrity_row_fails_on_broken_inputs(tmp_path):
     bad = cache_check.integrity_claim(fake)
     assert bad.verdict == "refuted" and "SHA-256" in bad.evidence
     lib.unlink()
-    (key_dir / "numba" / "x.nbi").write_bytes(b"")
-    (key_dir / "numba" / "x.nbi").chmod(0o646)
+    (key_dir / "numba" / "x").mkdir()
+    (key_dir / "numba" / "x").chmod(0o757)
     assert "writable by group or others" in cache_check.integrity_claim(fake).evidence
 
 
