@@ -73,6 +73,7 @@ _TABLE_I = (1.0, 2.0, 0.0, 0.0, 1.0, 1e-10)  # lam, u_max, ox, oy, r, eps
 
 _LOCK = threading.RLock()
 _STATUS: dict[str, str] = {}
+_FAILURES: dict[str, str] = {}  # entry point -> the mismatch that made it fail
 
 
 def status() -> dict[str, str]:
@@ -204,6 +205,10 @@ def first_use(name: str, check: Callable[[], str | None], recompile: Callable[[]
             again = check()
             if again is None:
                 _STATUS[name] = "recompiled"
+                from cbfverify._cache import warn_once
+
+                warn_once(f"cbfverify: the cached compiled {name} disagreed with its own Python source ({problem}); "
+                          "its cache was discarded and it was recompiled, which agrees")
                 return
             _STATUS[name] = "failed"
             _FAILURES[name] = again
@@ -212,9 +217,6 @@ def first_use(name: str, check: Callable[[], str | None], recompile: Callable[[]
                 f"the compiled {name} disagrees with its own Python source (cbfverify.formulas) after its "
                 f"cache was discarded and it was recompiled: {_FAILURES[name]}; refusing to run it. Report this "
                 "as a bug with `cbfverify verify --check cache` output")
-
-
-_FAILURES: dict[str, str] = {}
 
 
 def _reset_for_tests(name: str | None = None) -> None:

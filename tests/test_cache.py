@@ -245,8 +245,9 @@ def test_canary_protocol_recompiles_once_then_refuses():
     def recompile():
         calls["recompile"] += 1
 
-    _canary.first_use("test-ok-after-recompile", lambda: next(outcomes, "still wrong") if calls["recompile"]
-                      else "wrong", recompile)
+    with pytest.warns(CacheWarning, match="was recompiled, which agrees"):
+        _canary.first_use("test-ok-after-recompile", lambda: next(outcomes, "still wrong") if calls["recompile"]
+                          else "wrong", recompile)
     assert _canary.status()["test-ok-after-recompile"] == "recompiled" and calls["recompile"] == 1
     with pytest.raises(VerificationError, match="after its cache was discarded and it was recompiled"):
         _canary.first_use("test-always-wrong", lambda: "state 0 differs", recompile)
@@ -548,6 +549,7 @@ def test_the_canary_replaces_a_planted_stale_kernel(tmp_path):
     restored = _run(pkg.parent, tmp_path / "cache", ECBF)
     assert restored["b"] == -9.29
     assert restored["info"]["canary"]["ecbf_batch"] == "recompiled"
+    assert "disagreed with its own Python source" in restored["stderr"]
     # The recompiled kernel was written back: the next process passes without recompiling.
     again = _run(pkg.parent, tmp_path / "cache", ECBF)
     assert again["b"] == -9.29 and again["info"]["canary"]["ecbf_batch"] == "passed"
