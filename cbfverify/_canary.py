@@ -48,9 +48,10 @@ from cbfverify.errors import VerificationError
 
 __all__ = ["EXACT_STATES", "FILTER_STATES", "first_use", "interpreted", "run_all", "status"]
 
-# (p, v, u_nom) in units of the obstacle radius r, of r * lam, and of u_max, relative to
-# the obstacle centre; with Table I parameters (lam = 1, u_max = 2, centre 0, r = 1,
-# eps = 1e-10) these are the absolute states. The comment says which branch each covers.
+# (p, v, u_nom): p relative to the obstacle centre in units of r, v in units of r * lam,
+# u_nom in units of u_max. With Table I parameters (lam = 1, u_max = 2, centre 0, r = 1,
+# eps = 1e-10) p and v are absolute and u_nom is twice the value written. The comment
+# says which branch each state covers (with Table I parameters).
 FILTER_STATES: tuple[tuple[tuple[float, float], tuple[float, float], tuple[float, float]], ...] = (
     ((-2.0, 0.0), (1.0, 0.0), (0.5, 0.0)),      # projection active, unsaturated (exact: mu = 7/16)
     ((-2.0, 0.0), (1.0, 0.0), (0.0, 2.0)),      # saturated by exactly 1/2, then projected (exact)
