@@ -247,6 +247,17 @@ class Report:
     meta: Mapping[str, Any] = field(default_factory=dict)
     seconds: float | None = None
 
+    def meta_lines(self) -> list[str]:
+        """Each meta item as a ``key: value`` line (a mapping's scalar items as ``k=v``)."""
+        lines = []
+        for key, val in self.meta.items():
+            if isinstance(val, Mapping):
+                text = ", ".join(f"{k}={v}" for k, v in val.items() if not isinstance(v, (Mapping, list, tuple)))
+            else:
+                text = str(val)
+            lines.append(f"{key}: {text}")
+        return lines
+
     def claim(self, claim_id: str) -> Claim:
         """The claim with id ``claim_id`` (``KeyError`` if absent)."""
         for c in self.claims:
@@ -307,7 +318,7 @@ class Report:
 
     def _header(self) -> list[str]:
         lines = [f"cbfverify {self.version} verify, seed {self.seed}{' (quick run)' if self.quick else ''}"]
-        lines += [f"{k}: {v}" for k, v in self.meta.items()]
+        lines += self.meta_lines()
         return lines
 
     def table(self, *, width: int | None = None, wide: bool = False, outputs: Sequence[str] = ()) -> str:
@@ -373,7 +384,7 @@ class Report:
             return s.replace("|", "\\|").replace("\n", " ")
 
         if self.meta:
-            out += [f"- {esc(str(k))}: {esc(str(v))}" for k, v in self.meta.items()] + [""]
+            out += [f"- {esc(line)}" for line in self.meta_lines()] + [""]
         out += ["| id | verdict | timing | states | worst margin | method | statistics | evidence |",
                 "|---|---|---|---:|---:|---|---|---|"]
         for c in self.claims:

@@ -170,12 +170,11 @@ def _with_needs(specs: Sequence[CheckSpec], selected: Sequence[CheckSpec]) -> tu
     return [s for s in specs if s.name in chosen], added
 
 
-def _build_info() -> dict[str, Any] | None:
-    # The kernel cache's identity (issue 20); absent until that module exists.
-    try:
-        from cbfverify._cache import build_info  # type: ignore[attr-defined]
-    except ImportError:
-        return None
+def _build_info() -> dict[str, Any]:
+    # Which compiled code produced this report (issue 20 item 4); called after the checks,
+    # so that the canaries of every kernel they used have run.
+    from cbfverify._cache import build_info
+
     return dict(build_info())
 
 
@@ -242,9 +241,7 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
     if skipped:
         meta["waiting_for"] = ", ".join(f"{d} (needed by {s}, not run)" for d, s in skipped.items())
         merged = tuple(_waiting(c, skipped) for c in merged)
-    info = _build_info()
-    if info is not None:
-        meta["kernel_cache"] = info
+    meta["kernel_cache"] = _build_info()
     return Report(version=__version__, seed=ctx.seed, claims=merged, quick=ctx.quick,
                   errors=tuple(errors) + problems, interrupted=interrupted, meta=meta,
                   seconds=round(time.perf_counter() - t_start, 3))
