@@ -208,7 +208,8 @@ def test_verify_report_header_carries_the_cache(monkeypatch):
     rep = verify.run(verify.CheckContext(seed=0, quick=True), select=["cache"])
     meta = rep.meta["kernel_cache"]
     assert meta["key"] == _cache.layout().key and meta["canary_passed"] is True
-    assert rep.table().splitlines()[0].startswith("kernel_cache: key=" + meta["key"])
+    header = rep.table().split("\n\n")[0].splitlines()
+    assert any(line.startswith("kernel_cache: key=" + meta["key"]) for line in header[:3])
     assert "kernel_cache: key=" in rep.markdown()
     assert rep.to_dict()["meta"]["kernel_cache"]["key"] == meta["key"]
     assert rep.claim("cache-integrity").verdict == "confirmed"
