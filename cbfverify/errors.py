@@ -10,6 +10,7 @@ from __future__ import annotations
 
 __all__ = [
     "CBFVerifyError",
+    "FilterUnderTestError",
     "InvalidArgument",
     "InvalidParameter",
     "InvalidShape",
@@ -50,3 +51,14 @@ class SolverError(CBFVerifyError, RuntimeError):
 
 class VerificationError(CBFVerifyError, RuntimeError):
     """A verification check could not be carried out (not: a check that failed)."""
+
+
+class FilterUnderTestError(CBFVerifyError, RuntimeError):
+    """The filter under test (``cbfverify check``) terminated the process it ran in, crashed or timed out.
+
+    ``kind`` is ``"terminated"`` (``SystemExit``, ``os._exit``, a signal such as SIGSEGV) or ``"timed out"``.
+    """
+
+    def __init__(self, message: str, *, kind: str = "terminated") -> None:
+        super().__init__(message)
+        self.kind = kind

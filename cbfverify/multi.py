@@ -116,6 +116,7 @@ __all__ = [
     "multi_constraints",
     "multi_feasible",
     "multi_filter",
+    "multi_filter_halfplanes",
     "sequential_filter",
 ]
 
@@ -1101,3 +1102,149 @@ def sequential_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: S
             mu = np.where(guarded, mu, 0.0)
             ux, uy = ux + mu * ax[:, j], uy + mu * ay[:, j]
     return np.stack([ux, uy], axis=-1).reshape(*lead, 2)
+
+
+# ---- extra fixed half-planes (box input limits) ---------------------------------------------------
+# Added for `cbfverify check --input-box` (issue 16): a box |u_x| <= U_X, |u_y| <= U_Y is four fixed
+# half-planes, and the active-set argument of the module docstring holds for any set of half-planes.
+# A separate function, so that multi_filter and its kernels stay as they are.
+
+
+def _exact_select_rows(rows: Sequence[tuple[Fraction, Fraction, Fraction]],
+                       t: tuple[float, float]) -> tuple[bool, float, float, list[bool]]:
+    """Exact minimiser of ``||u - t||^2`` over rational half-planes ``ax x + ay y >= b``, rounded once.
+
+    The half-plane part of :func:`_exact_select` for any rows: every candidate (``t``, its
+    projections, the pairwise vertices) in :class:`~fractions.Fraction`; the nearest feasible one.
+    """
+    tx, ty = Fraction(float(t[0])), Fraction(float(t[1]))
+    cands: list[tuple[Fraction, Fraction]] = [(tx, ty)]
+    for ax, ay, b in rows:
+        a2 = ax * ax + ay * ay
+        if a2 != 0:
+            mu = (b - ax * tx - ay * ty) / a2
+            cands.append((tx + mu * ax, ty + mu * ay))
+    for i in range(len(rows)):
+        for j in range(i + 1, len(rows)):
+            (axi, ayi, bi), (axj, ayj, bj) = rows[i], rows[j]
+            det = axi * ayj - ayi * axj
+            if det != 0:
+                cands.append(((bi * ayj - bj * ayi) / det, (axi * bj - axj * bi) / det))
+    good = [(x, y) for x, y in cands if all(ax * x + ay * y >= b for ax, ay, b in rows)]
+    if not good:
+        return False, math.nan, math.nan, [False] * len(rows)
+    bx, by = min(good, key=lambda c: (c[0] - tx) ** 2 + (c[1] - ty) ** 2)
+    return True, float(bx), float(by), [ax * bx + ay * by == b for ax, ay, b in rows]
+
+
+def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obstacles: Sequence[Obstacle],
+                            params: FilterParams | None = None, *, extra_a: ArrayLike,
+                            extra_b: ArrayLike) -> MultiFilterResult:
+    r"""Minimiser of :math:`\|u - t\|^2` over every obstacle's ECBF half-plane and fixed half-planes :math:`G u \ge h`.
+
+    .. math::
+        \min_u \|u - t\|^2 \quad \text{s.t.} \quad A_k u \ge b_k \ (k : \|A_k\|^2 \ge \epsilon),
+        \quad G_m u \ge h_m \ (m = 1..M)
+
+    The same active-set argument and candidates as :func:`multi_filter` (without the disk), with
+    the rows :math:`(G_m, h_m)` appended as exact constraints (never guarded), and the target
+    :math:`t` taken as given (no saturation). A box :math:`|u_x| \le U_X, |u_y| \le U_Y` is
+    ``extra_a = [[1, 0], [-1, 0], [0, 1], [0, -1]]``, ``extra_b = [-UX, -UX, -UY, -UY]``. Float answers
+    and exact fallbacks follow :func:`multi_filter`'s contract (the rows' :math:`h_m` enter the error
+    estimates with the scale :math:`|h_m|`).
+
+    Parameters
+    ----------
+    p, v, target
+        Shape ``(..., 2)``, broadcast; ``target`` components 0 or of magnitude in [1e-60, 1e60].
+    obstacles
+        The obstacles (K >= 1).
+    params
+        ``lam`` and ``eps`` (``u_max`` is not used: no disk, no saturation).
+    extra_a, extra_b
+        ``(M, 2)`` nonzero rows and ``(M,)`` right-hand sides, finite, magnitudes 0 or in [1e-60, 1e60].
+
+    Returns
+    -------
+    MultiFilterResult
+        ``active`` has shape ``(..., K)`` (the obstacles' constraints); ``norm_active`` is False.
+
+    Raises
+    ------
+    InvalidShape, NonFiniteInput, InvalidType, InvalidArgument, InvalidParameter
+        As :func:`multi_filter`; bad extra rows or a target outside the domain.
+    """
+    prm = FilterParams() if params is None else params
+    centres, radii = _check_obstacles(obstacles)
+    lead, (pf, vf, tf) = broadcast_vectors(p=p, v=v, target=target)
+    _check_domain(pf, vf, centres, radii, prm)
+    ea = np.asarray(extra_a, dtype=np.float64)
+    eb = np.asarray(extra_b, dtype=np.float64)
+    if ea.ndim != 2 or ea.shape[1] != 2 or eb.shape != (ea.shape[0],):
+        raise InvalidArgument(f"extra_a (shape {ea.shape}) must be (M, 2) and extra_b (shape {eb.shape}) (M,)")
+
+    def in_dom(a: Any) -> Any:
+        m = np.abs(a)
+        return np.isfinite(a) & ((m == 0) | ((m >= _LO) & (m <= _HI)))
+
+    if not (in_dom(ea).all() and in_dom(eb).all()) or (np.abs(ea).sum(axis=1) == 0).any():
+        raise InvalidArgument("extra_a rows must be nonzero and extra_a, extra_b finite, with magnitudes 0 or in "
+                              "[1e-60, 1e60]")
+    if not in_dom(tf).all():
+        i = int(np.flatnonzero(~in_dom(tf).all(axis=1))[0])
+        raise InvalidArgument(f"target {i} ({tf[i].tolist()}) is outside the domain of cbfverify.multi "
+                              "(components 0 or of magnitude in [1e-60, 1e60])")
+    centres, radii, back = _dedupe(centres, radii)
+    n, k, m = pf.shape[0], len(radii), ea.shape[0]
+    u = np.full((n, 2), np.nan)
+    feas = np.zeros(n, bool)
+    active = np.zeros((n, k), bool)
+    bound = np.full(n, np.nan)
+    step = _chunk_rows(k + m, False)
+    erows = [(Fraction(float(ea[j, 0])), Fraction(float(ea[j, 1])), Fraction(float(eb[j]))) for j in range(m)]
+    for s in range(0, n, step):
+        sl = slice(s, min(s + step, n))
+        rn = sl.stop - sl.start
+        ax, ay, b, bscale = _coefficients(pf[sl], vf[sl], centres, radii, prm.lam)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            g = (ax * ax + ay * ay) >= prm.eps
+            ax2 = np.hstack([ax, np.broadcast_to(ea[:, 0], (rn, m))])
+            ay2 = np.hstack([ay, np.broadcast_to(ea[:, 1], (rn, m))])
+            b2 = np.hstack([b, np.broadcast_to(eb, (rn, m))])
+            # The fixed rows are exact; |h| as their scale only enlarges the error estimates.
+            bs2 = np.hstack([bscale, np.broadcast_to(np.abs(eb), (rn, m))])
+            g2 = np.hstack([g, np.ones((rn, m), bool)])
+            c = _candidates(ax2, ay2, b2, bs2, g2, tf[sl, 0], tf[sl, 1], 1.0, False)
+            pick, yes, no, ex, bnd, act, _ = _select(c, ax2, ay2, b2, bs2, g2, tf[sl, 0], tf[sl, 1], 1.0, False)
+        rows = np.arange(rn)
+        ok = yes & ~ex
+        ux = np.where(ok, c.x[rows, pick], np.nan)
+        uy = np.where(ok, c.y[rows, pick], np.nan)
+        ebd = np.where(ok, bnd, np.nan)
+        act = ok[:, None] & act[:, :k]
+        for i in np.flatnonzero(ex | (~yes & ~no)):
+            r = sl.start + i
+            F = Fraction
+            orow = []
+            for kk in np.flatnonzero(g[i]):
+                dx = F(float(pf[r, 0])) - F(float(centres[kk, 0]))
+                dy = F(float(pf[r, 1])) - F(float(centres[kk, 1]))
+                orow.append(formulas.ecbf_coefficients(dx, dy, F(float(vf[r, 0])), F(float(vf[r, 1])),
+                                                       F(prm.lam), F(float(radii[kk]))))
+            fe, x, y, a = _exact_select_rows(orow + erows, (float(tf[r, 0]), float(tf[r, 1])))
+            ok[i] = fe
+            if fe:
+                ux[i], uy[i] = x, y
+                # Rounded once: half an ulp per component (2^-1074 for subnormals).
+                ebd[i] = _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
+                act[i] = False
+                act[i, np.flatnonzero(g[i])] = a[:len(orow)]
+        feas[sl] = ok
+        u[sl, 0] = ux
+        u[sl, 1] = uy
+        bound[sl] = ebd
+        active[sl] = act
+    active = active[:, back]
+    return MultiFilterResult(u=u.reshape(*lead, 2), feasible=feas.reshape(lead),
+                             active=active.reshape(*lead, len(back)), norm_active=np.zeros(lead, bool),
+                             error_bound=bound.reshape(lead))

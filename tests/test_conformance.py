@@ -27,7 +27,7 @@ from cbfverify.conformance import (
     check_states,
 )
 from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType
-from cbfverify.sampling import STRATA
+from cbfverify.conformance import STRATA
 from cbfverify.strategies import states as state_strategy
 
 PRM = FilterParams()

@@ -3,80 +3,120 @@
 from __future__ import annotations
 
 import argparse
-import importlib
-import os
 import sys
-from collections.abc import Callable
-from typing import Any
+import traceback
 
 from cbfverify import conformance
-from cbfverify.cli._common import add_params_options, nonneg_int, params_from, positive_int
-from cbfverify.errors import CBFVerifyError
-from cbfverify.sampling import STRATA
+from cbfverify.cli._common import add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.errors import CBFVerifyError, FilterUnderTestError, VerificationError
+
+# Exit statuses of CONTRACTS §1 (cbfverify.cli._common.ExitStatus once the cli branch is merged).
+_OK, _FAILED, _USAGE, _INTERNAL, _UNDER_TEST, _INTERRUPTED = 0, 1, 2, 3, 4, 130
 
 
 class _Usage(Exception):
     """Bad usage: one line for stderr, exit status 2."""
 
 
+def _positive_float(text: str) -> float:
+    x = finite_float(text)
+    if x <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return x
+
+
+def _nonneg_float(text: str) -> float:
+    x = finite_float(text)
+    if x < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return x
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "check",
         help="check your own implementation of the filter against the certified reference",
-        description="Check an implementation of the saturate-then-project filter, eqs. (13) and (16), "
-        "against the certified reference on every stratum of states, and print a shrunk counterexample "
-        "if it does not conform. TARGET is MODULE:FUNCTION with FUNCTION(p, v, u_nom) -> u on float "
-        "arrays of shape (N, 2) (or, with --scalar, FUNCTION(px, py, vx, vy, ux, uy) -> (ux, uy)); the "
-        "module is imported from the Python path, the current directory included. Or check a C function "
-        "with --c-library PATH --symbol NAME of signature " + conformance._C_SIGNATURE + ", params = "
-        "{lam, u_max, ox, oy, r, eps}. The filter parameters options say which parameters the "
-        "implementation implements. Exit status 0 when it conforms, 1 when it does not, 2 on bad usage.",
+        description="Check an implementation of the saturate-then-project filter, eqs. (13) and (16) (or of the "
+        "QP (15), the joint problem (17), a box-limited CBF-QP, or a several-obstacle filter) against the exact "
+        "reference on every stratum of states, classify any failures and print a shrunk counterexample. TARGET "
+        "is MODULE:FUNCTION with FUNCTION(p, v, u_nom) -> u on float arrays of shape (N, 2) (with --scene: "
+        "FUNCTION(p, v, u_nom, centers, radii); with --scalar: FUNCTION(px, py, vx, vy, ux, uy) -> (ux, uy)); the "
+        "module is imported from the Python path, the current directory included. Or check a C function with "
+        "--c-library PATH --symbol NAME of signature " + conformance.C_SIGNATURE + ", params = "
+        "{lam, u_max, ox, oy, r, eps}. The function runs in a child process. Exit status 0 when it conforms, "
+        "1 when it does not (or the budget ended before the minimum sample: inconclusive), 2 on bad usage, "
+        "3 on an internal error, 4 when the filter under test terminated its process, crashed or timed out.",
     )
     p.add_argument("target", nargs="?", metavar="MODULE:FUNCTION", help="the Python implementation to check")
     p.add_argument("--c-library", metavar="PATH", help="shared library holding a C implementation")
     p.add_argument("--symbol", metavar="NAME", help="name of the C function in --c-library")
     p.add_argument("--scalar", action="store_true", help="FUNCTION takes six floats and returns a pair")
     p.add_argument("--states", type=positive_int, default=conformance.DEFAULT_STATES,
-                   help=f"states, split evenly over the {len(STRATA)} strata (default {conformance.DEFAULT_STATES:,})")
+                   help=f"states, split evenly over the strata (default {conformance.DEFAULT_STATES:,})")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the sweep and the shrinking (default 0)")
-    p.add_argument("--stratum", action="append", choices=STRATA, metavar="NAME",
-                   help="check only this stratum (repeatable; default all: " + ", ".join(STRATA) + ")")
+    p.add_argument("--stratum", action="append", choices=conformance.STRATA, metavar="NAME",
+                   help="check only this stratum (repeatable; default all: " + ", ".join(conformance.STRATA) + ")")
     p.add_argument("--json", metavar="PATH", help="write the JSON report here")
+    t = p.add_argument_group("tolerance: |got - expected| <= K B + 2 ulp + atol + rtol s, s = max(|u_ref|, "
+                             "|u_target|) (default: the strict model, atol = rtol = 0)")
+    t.add_argument("--rtol", type=_nonneg_float, help="relative tolerance on the answer's scale s")
+    t.add_argument("--atol", type=_nonneg_float, help="absolute tolerance")
+    t.add_argument("--solver-tolerance", type=_nonneg_float, metavar="T",
+                   help="preset for a QP solver stopped at tolerance T: rtol = atol = T (e.g. 1e-6 for DAQP, "
+                        "Clarabel, OSQP at eps 1e-8)")
+    r = p.add_argument_group("reference problem")
+    r.add_argument("--problem", choices=conformance.PROBLEMS, default=None,
+                   help="paper: saturate then project with the safeguard (16) (default); qp: the exact QP (15) "
+                        "without the safeguard; joint: the joint problem (17)")
+    r.add_argument("--input-box", type=_positive_float, nargs=2, metavar=("UX", "UY"),
+                   help="box input limits |ux| <= UX, |uy| <= UY instead of the disk: min |u - u_nom|^2 over the "
+                        "ECBF half-planes and the box (implies --problem joint; --problem qp drops the safeguard)")
+    r.add_argument("--scene", metavar="FILE.json",
+                   help="several obstacles (docs/schema/scene.schema.json); FUNCTION(p, v, u_nom, centers, radii)")
+    x = p.add_argument_group("isolation, budget, progress")
+    x.add_argument("--timeout", type=_positive_float, default=60.0,
+                   help="seconds the filter may take per batch before it counts as hung (default 60)")
+    x.add_argument("--budget", type=_positive_float, metavar="SECONDS",
+                   help="stop after SECONDS with a partial report (inconclusive before the minimum sample)")
+    x.add_argument("--min-states", type=positive_int, metavar="N",
+                   help="minimum judged states under --budget (default min(1000, states))")
+    x.add_argument("--batch-size", type=positive_int, default=1024, help="states per call (default 1024)")
+    x.add_argument("--in-process", action="store_true",
+                   help="run the filter in this process (no isolation, no timeout; for debugging)")
+    x.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_params_options(p)
     p.set_defaults(func=run)
 
 
-def _load_python(spec: str) -> Callable[..., Any]:
-    module_name, sep, attr = spec.partition(":")
-    if not sep or not module_name or not attr:
-        raise _Usage(f"target {spec!r} must have the form MODULE:FUNCTION, e.g. my_filters:safe_u")
-    # Users expect `cbfverify check mymod:f` to find mymod.py in the directory they are in,
-    # as `python -m` does; the console script does not put it on sys.path by itself.
-    cwd = os.getcwd()
-    if cwd not in sys.path:
-        sys.path.insert(0, cwd)
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        if err.name is not None and module_name.startswith(err.name):
-            raise _Usage(f"no module named {module_name!r} on the Python path (nor in {cwd})") from None
-        raise _Usage(f"importing {module_name!r} failed: {type(err).__name__}: {err}") from None
-    except Exception as err:  # noqa: BLE001 -- the user's module failed to import: say so in one line
-        raise _Usage(f"importing {module_name!r} failed: {type(err).__name__}: {err}") from None
-    obj: Any = module
-    for part in attr.split("."):
-        try:
-            obj = getattr(obj, part)
-        except AttributeError:
-            raise _Usage(f"module {module_name!r} has no attribute {attr!r}") from None
-    if not callable(obj):
-        raise _Usage(f"{spec} is a {type(obj).__name__}, not a callable")
-    return obj  # type: ignore[no-any-return]
+def _problem(args: argparse.Namespace) -> conformance.Problem:
+    obstacles = None
+    if args.scene:
+        from cbfverify.scene import load_scene
+
+        obstacles = load_scene(args.scene).obstacles
+    name = args.problem
+    if args.input_box is not None:
+        if name == "paper":
+            raise _Usage("--input-box replaces the disk of the joint problem: use --problem joint (default with "
+                         "--input-box) or --problem qp, not --problem paper")
+        name = name or "joint"
+    return conformance.Problem(name=name or "paper", input_box=None if args.input_box is None else
+                               tuple(args.input_box), obstacles=obstacles)
+
+
+def _tolerance(args: argparse.Namespace) -> conformance.Tolerance:
+    if args.solver_tolerance is not None:
+        if args.rtol is not None or args.atol is not None:
+            raise _Usage("--solver-tolerance sets rtol and atol: give it or --rtol/--atol, not both")
+        return conformance.Tolerance.solver(args.solver_tolerance)
+    return conformance.Tolerance(rtol=args.rtol or 0.0, atol=args.atol or 0.0)
 
 
 def run(args: argparse.Namespace) -> int:
     try:
         params = params_from(args)
+        problem = _problem(args)
+        tolerance = _tolerance(args)
         if args.c_library or args.symbol:
             if args.target:
                 raise _Usage("give either MODULE:FUNCTION or --c-library/--symbol, not both")
@@ -84,20 +124,56 @@ def run(args: argparse.Namespace) -> int:
                 raise _Usage("--c-library and --symbol go together")
             if args.scalar:
                 raise _Usage("--scalar applies to Python functions, not to --c-library")
-            fn = conformance.c_filter(args.c_library, args.symbol, params)
+            if problem.scene:
+                raise _Usage("--scene needs a Python FUNCTION(p, v, u_nom, centers, radii), not --c-library")
+            fn: object = conformance.CLibrary(args.c_library, args.symbol)
         elif args.target:
-            fn = _load_python(args.target)
+            if ":" not in args.target or args.target.startswith(":") or args.target.endswith(":"):
+                raise _Usage(f"target {args.target!r} must have the form MODULE:FUNCTION, e.g. my_filters:safe_u")
+            fn = args.target
         else:
             raise _Usage("nothing to check: give MODULE:FUNCTION or --c-library PATH --symbol NAME")
-        report = conformance.check_filter(fn, params, states=args.states, seed=args.seed, scalar=args.scalar,
-                                          strata=args.stratum)
+        if args.json:
+            from pathlib import Path
+
+            parent = Path(args.json).parent
+            if not parent.is_dir():
+                raise _Usage(f"--json {args.json!r}: directory {str(parent)!r} does not exist")
+        report = conformance.check_filter(
+            fn, params, states=args.states, seed=args.seed, scalar=args.scalar, strata=args.stratum,
+            tolerance=tolerance, problem=problem, isolate=not args.in_process, timeout=args.timeout,
+            budget=args.budget, min_states=args.min_states, batch_size=args.batch_size,
+            progress=False if args.no_progress else None)
+    except KeyboardInterrupt:
+        print("cbfverify check: interrupted", file=sys.stderr)
+        return _INTERRUPTED
+    except FilterUnderTestError as err:
+        print(f"cbfverify check: {err}; no verdict (exit status {_UNDER_TEST})", file=sys.stderr)
+        return _UNDER_TEST
     except (_Usage, CBFVerifyError) as err:
+        if isinstance(err, VerificationError):
+            print(f"cbfverify check: error: {err}", file=sys.stderr)
+            return _FAILED
         if isinstance(err, CBFVerifyError) and not isinstance(err, (ValueError, TypeError)):
             raise
         print(f"cbfverify check: error: {err}", file=sys.stderr)
-        return 2
+        return _USAGE
+    except Exception:  # noqa: BLE001 -- a crash of the check itself is a bug in cbfverify: status 3
+        traceback.print_exc()
+        print("cbfverify check: internal error (a bug in cbfverify; please report it)", file=sys.stderr)
+        return _INTERNAL
     print(report.summary())
     if args.json:
-        report.write_json(args.json)
+        try:
+            report.write_json(args.json)
+        except OSError as err:
+            print(f"cbfverify check: error: cannot write --json {args.json!r}: {err}", file=sys.stderr)
+            return _USAGE
         print(f"JSON report: {args.json}", file=sys.stderr)
-    return 0 if report.passed else 1
+    if report.failures:
+        print(f"cbfverify check: does not conform ({report.explanation()})", file=sys.stderr)
+        return _FAILED
+    if report.inconclusive:
+        print(f"cbfverify check: {report.explanation()}", file=sys.stderr)
+        return _FAILED
+    return _OK

@@ -1,0 +1,411 @@
+"""The results of a conformance check: counterexamples, per-stratum counts, the classified verdict."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cbfverify.conformance.reference import CHECKS, Problem
+from cbfverify.conformance.tolerance import Tolerance
+from cbfverify.errors import InvalidArgument
+from cbfverify.params import FilterParams
+
+__all__ = ["CLASSES", "NOISE_FACTOR", "NOISE_RTOL", "ConformanceReport", "Counterexample", "StratumResult"]
+
+#: Failure classes, in the order they take precedence as the report's ``classification``.
+CLASSES: tuple[str, ...] = ("batch-dependent", "extreme-magnitude-only", "safeguard-only", "noise-level",
+                            "systematic")
+#: A failure is *noise-level* where its error is at most this many times the tolerance ...
+NOISE_FACTOR = 10.0
+#: ... or at most this relative error (the answer's scale s): a QP solver's typical stopping tolerance.
+NOISE_RTOL = 1e-4
+
+
+def _pair(x: Iterable[Any]) -> tuple[float, float]:
+    a, b = (float(z) for z in x)
+    return (a, b)
+
+
+def _num(x: float) -> float | str:
+    # JSON has no NaN/inf; write them as strings so the file stays valid and the value visible.
+    return x if math.isfinite(x) else repr(x)
+
+
+@dataclass(frozen=True, slots=True)
+class Counterexample:
+    r"""One state on which the implementation does not conform.
+
+    Parameters
+    ----------
+    p, v, u_nom
+        The state and the nominal command.
+    expected
+        The reference's output. Inside the safeguard band, where both branches of (16) are
+        accepted, the candidate nearer to ``got`` in units of its tolerance; the other is ``alternative``.
+    got
+        The implementation's output (NaN where it raised or returned non-float values; see ``raised``).
+    error
+        Euclidean distance between ``got`` and ``expected``.
+    tolerance
+        The tolerance :math:`\tau` of the model at this state.
+    error_over_tolerance
+        The worst ratio over the failed checks (> 1).
+    failed_checks
+        Names from :data:`CHECKS`.
+    stratum
+        The stratum in which the failure was found (the state itself is the shrunk one).
+    raised
+        The exception the implementation raised on this state (or its bad output), if any.
+    alternative
+        Inside the safeguard band, the other accepted output; ``None`` elsewhere.
+    rel_error
+        ``error / s``, the answer's scale (:mod:`cbfverify.conformance.tolerance`).
+    reproduces_alone
+        Whether the state fails when the implementation is called on it alone. ``False`` for a
+        batch-dependent failure: the state is then the one found in the batch, not shrunk.
+    extreme
+        Whether the state has a component of extreme magnitude (:data:`~cbfverify.conformance.reference.EXTREME_HI`).
+    """
+
+    p: tuple[float, float]
+    v: tuple[float, float]
+    u_nom: tuple[float, float]
+    expected: tuple[float, float]
+    got: tuple[float, float]
+    error: float
+    tolerance: float
+    error_over_tolerance: float
+    failed_checks: tuple[str, ...]
+    stratum: str
+    raised: str | None = None
+    alternative: tuple[float, float] | None = None
+    rel_error: float = math.nan
+    reproduces_alone: bool = True
+    extreme: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("p", "v", "u_nom", "expected", "got"):
+            object.__setattr__(self, name, _pair(getattr(self, name)))
+        if self.alternative is not None:
+            object.__setattr__(self, "alternative", _pair(self.alternative))
+        bad = set(self.failed_checks) - set(CHECKS)
+        if bad:
+            raise InvalidArgument(f"failed_checks={self.failed_checks!r}: unknown {sorted(bad)!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form (the ``"counterexample"`` of :meth:`ConformanceReport.to_dict`)."""
+        return {
+            "p": list(self.p), "v": list(self.v), "u_nom": list(self.u_nom),
+            "expected": [_num(x) for x in self.expected], "got": [_num(x) for x in self.got],
+            "error": _num(self.error), "tolerance": _num(self.tolerance),
+            "error_over_tolerance": _num(self.error_over_tolerance), "rel_error": _num(self.rel_error),
+            "failed_checks": list(self.failed_checks), "stratum": self.stratum, "raised": self.raised,
+            "alternative": None if self.alternative is None else list(self.alternative),
+            "reproduces_alone": self.reproduces_alone, "extreme": self.extreme,
+        }
+
+    def lines(self, title: str) -> list[str]:
+        """The counterexample for a terminal."""
+        out = [f"  {title} (found in stratum {self.stratum!r}; fails {', '.join(self.failed_checks)}"
+               + ("" if self.reproduces_alone else "; DOES NOT REPRODUCE ON THE STATE ALONE, shown as found "
+                  "in its batch") + "):",
+               f"    p={list(self.p)!r} v={list(self.v)!r} u_nom={list(self.u_nom)!r}",
+               f"    expected={list(self.expected)!r}" + ("" if self.alternative is None else
+               f"  (or {list(self.alternative)!r}: both branches of (16) accepted at the threshold)"),
+               f"    got     ={list(self.got)!r}" + (f"  ({self.raised})" if self.raised else ""),
+               f"    error {self.error:.3g} (relative {self.rel_error:.3g}) = {self.error_over_tolerance:.3g} x "
+               f"tolerance {self.tolerance:.3g}"]
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class StratumResult:
+    """Counts and the error distribution for one stratum.
+
+    Parameters
+    ----------
+    stratum
+        Stratum name.
+    states
+        States sampled.
+    judged
+        States judged (run and within the reference's range and feasible set).
+    beyond_range
+        States whose exact intermediates leave the reference's range (not judged).
+    failures
+        Judged states failing at least one check.
+    worst_error
+        Largest error / tolerance over the judged states (<= 1 conforms).
+    infeasible
+        States where the reference problem is empty (not judged).
+    not_run
+        States not run because the budget ended.
+    abs_error, rel_error
+        Quantiles ``{"p50", "p99", "max"}`` of the absolute and relative errors over the judged states.
+    """
+
+    stratum: str
+    states: int
+    judged: int
+    beyond_range: int
+    failures: int
+    worst_error: float
+    infeasible: int = 0
+    not_run: int = 0
+    abs_error: Mapping[str, float] = field(default_factory=dict, hash=False)
+    rel_error: Mapping[str, float] = field(default_factory=dict, hash=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {"states": self.states, "judged": self.judged, "beyond_range": self.beyond_range,
+                "infeasible": self.infeasible, "not_run": self.not_run, "failures": self.failures,
+                "worst_error": _num(self.worst_error),
+                "abs_error": {k: _num(x) for k, x in self.abs_error.items()},
+                "rel_error": {k: _num(x) for k, x in self.rel_error.items()}}
+
+
+def _atomic_write(path: str | os.PathLike[str], text: str) -> None:
+    # Temp file in the same directory + os.replace: a reader never sees half a report.
+    # (cbfverify.output.write_text, from the cli branch, does the same; the integrator may switch.)
+    target = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent if str(target.parent) else ".")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, target)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+@dataclass(frozen=True, slots=True)
+class ConformanceReport:
+    """The verdict of :func:`~cbfverify.conformance.check_filter` with its evidence.
+
+    Parameters
+    ----------
+    passed
+        ``True`` when no judged state fails any check and the sample is complete enough
+        (not ``inconclusive``).
+    params
+        The parameters the implementation was checked against.
+    seed
+        Seed of the sweep (the same seed gives the same report, timings aside).
+    states_checked
+        Judged states, all strata.
+    per_stratum
+        One :class:`StratumResult` per stratum.
+    failures
+        Judged states failing at least one check.
+    failures_by_check
+        Failing states per check name of :data:`CHECKS`.
+    worst_error
+        Largest ``error / tolerance`` over every judged state and check (<= 1 conforms).
+    worst_abs_error
+        Largest Euclidean distance to the reference over the judged states.
+    counterexample
+        The shrunk counterexample where there are failures: from ordinary magnitudes if any
+        failure is ordinary (the smallest-magnitude failing state, shrunk), else the extreme one.
+    worst_rel_error
+        Largest relative error (error / the answer's scale s).
+    tolerance
+        The :class:`~cbfverify.conformance.Tolerance` used.
+    problem
+        The reference :class:`~cbfverify.conformance.Problem`.
+    classification
+        ``None`` when there are no failures, else one of :data:`CLASSES`.
+    failure_classes
+        Counts: ``extreme`` (failing states of extreme magnitude), ``ordinary``, ``safeguard``
+        (the safeguard acts), ``noise`` (within :data:`NOISE_FACTOR` x tolerance or :data:`NOISE_RTOL`
+        relative), ``rerun`` (failing states re-run), ``pass_alone`` and ``pass_reordered`` (of those,
+        passing alone / in a reversed batch).
+    extreme_counterexample
+        A shrunk counterexample of extreme magnitude, when there are extreme failures besides ordinary ones.
+    inconclusive
+        The budget ended before the minimum sample was judged (and nothing failed).
+    budget_exhausted
+        The budget (``budget`` seconds) ended the sweep before every state was run.
+    states_planned
+        States drawn (all strata).
+    isolated, flush_to_zero
+        Whether the filter ran in a child process, and whether its process was found flushing
+        subnormals to zero after being called.
+    seconds
+        Wall time (excluded from determinism).
+    """
+
+    passed: bool
+    params: FilterParams
+    seed: int
+    states_checked: int
+    per_stratum: tuple[StratumResult, ...]
+    failures: int
+    failures_by_check: dict[str, int] = field(hash=False)
+    worst_error: float
+    worst_abs_error: float
+    counterexample: Counterexample | None
+    worst_rel_error: float = 0.0
+    tolerance: Tolerance = field(default_factory=Tolerance)
+    problem: Problem = field(default_factory=Problem)
+    classification: str | None = None
+    failure_classes: Mapping[str, int] = field(default_factory=dict, hash=False)
+    extreme_counterexample: Counterexample | None = None
+    inconclusive: bool = False
+    budget_exhausted: bool = False
+    states_planned: int = 0
+    isolated: bool = False
+    flush_to_zero: bool = False
+    seconds: float = field(default=0.0, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.passed and (self.failures or self.inconclusive):
+            raise InvalidArgument(f"passed={self.passed!r} contradicts failures={self.failures!r} / "
+                                  f"inconclusive={self.inconclusive!r}")
+        if not self.passed and not self.failures and not self.inconclusive:
+            raise InvalidArgument("a report without failures that is not inconclusive must pass")
+        if self.failures and self.counterexample is None:
+            raise InvalidArgument("a failed report must carry a counterexample")
+        if self.classification is not None and self.classification not in CLASSES:
+            raise InvalidArgument(f"classification={self.classification!r} must be one of {CLASSES}")
+
+    @property
+    def verdict(self) -> str:
+        """``"conforms"``, ``"does not conform"`` or ``"inconclusive"``."""
+        if self.failures:
+            return "does not conform"
+        return "inconclusive" if self.inconclusive else "conforms"
+
+    @property
+    def beyond_range(self) -> int:
+        """States sampled but not judged (intermediates beyond the reference's range)."""
+        return sum(s.beyond_range for s in self.per_stratum)
+
+    @property
+    def tolerance_factor(self) -> float:
+        """:math:`K` of the strict model (kept for the first release's API)."""
+        return self.tolerance.factor
+
+    @property
+    def tolerance_ulps(self) -> float:
+        """Ulps of the strict model (kept for the first release's API)."""
+        return self.tolerance.ulps
+
+    def recheck(self, fn: Callable[..., Any], *, scalar: bool = False) -> bool:
+        """Re-run ``fn`` on the counterexample; ``True`` if it still fails (``False`` if there is none)."""
+        from cbfverify.conformance.sweep import check_states
+
+        if self.counterexample is None:
+            return False
+        c = self.counterexample
+        rep = check_states(fn, [c.p], [c.v], [c.u_nom], self.params, scalar=scalar, shrink=False,
+                           tolerance=self.tolerance, problem=self.problem)
+        return not rep.passed
+
+    def explanation(self) -> str:
+        """One line saying what the failures look like (the exit message of ``cbfverify check``)."""
+        fc = self.failure_classes
+        if self.classification is None:
+            if self.inconclusive:
+                return (f"inconclusive: the budget ended after {self.states_checked:,} judged states, before the "
+                        "minimum sample; nothing failed so far")
+            return ""
+        text = {
+            "batch-dependent": f"batch-dependent: of {fc.get('rerun', 0)} failing states re-run, "
+                               f"{fc.get('pass_alone', 0)} pass when called alone and {fc.get('pass_reordered', 0)} "
+                               "pass in a reversed batch: the output depends on the other states of the call or on "
+                               "earlier calls (a stale cache or constraint matrix, a wrong batch shape)",
+            "extreme-magnitude-only": "extreme-magnitude-only: every failing state has a component of magnitude "
+                                      "outside [1e-20, 1e20]; at ordinary magnitudes it conforms",
+            "safeguard-only": "safeguard-only: every failure is where the safeguard (16) acts (||A||^2 < eps or "
+                              "at its threshold): the safeguard is missing or different",
+            "noise-level": f"noise-level: every failure is within {NOISE_FACTOR:g}x the tolerance or "
+                           f"{NOISE_RTOL:g} relative (worst relative error {self.worst_rel_error:.3g}); a QP "
+                           "solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance",
+            "systematic": f"systematic: {fc.get('ordinary', 0):,} failures at ordinary magnitudes, beyond noise "
+                          f"(worst {self.worst_error:.3g} x tolerance, relative error {self.worst_rel_error:.3g}): "
+                          "a wrong formula or branch",
+        }[self.classification]
+        return text
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form; the schema of ``cbfverify check --json`` (docs/conformance.md)."""
+        return {
+            "verdict": self.verdict,
+            "passed": self.passed,
+            "classification": self.classification,
+            "explanation": self.explanation(),
+            "states_checked": self.states_checked,
+            "states_planned": self.states_planned,
+            "worst_error": _num(self.worst_error),
+            "worst_abs_error": _num(self.worst_abs_error),
+            "worst_rel_error": _num(self.worst_rel_error),
+            "failures": self.failures,
+            "failures_by_check": dict(self.failures_by_check),
+            "failure_classes": dict(self.failure_classes),
+            "beyond_range": self.beyond_range,
+            "per_stratum": {s.stratum: s.to_dict() for s in self.per_stratum},
+            "counterexample": None if self.counterexample is None else self.counterexample.to_dict(),
+            "extreme_counterexample": (None if self.extreme_counterexample is None else
+                                       self.extreme_counterexample.to_dict()),
+            "params": self.params.to_dict(),
+            "problem": self.problem.to_dict(),
+            "seed": self.seed,
+            "tolerance": self.tolerance.to_dict(),
+            "inconclusive": self.inconclusive,
+            "budget_exhausted": self.budget_exhausted,
+            "isolated": self.isolated,
+            "flush_to_zero": self.flush_to_zero,
+            "seconds": self.seconds,
+        }
+
+    def write_json(self, path: str | os.PathLike[str]) -> None:
+        """Write :meth:`to_dict` to ``path`` (atomically: a temporary file, then a rename)."""
+        _atomic_write(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+    def summary(self) -> str:
+        """A few lines for a terminal."""
+        verdict = {"conforms": "CONFORMS", "does not conform": "DOES NOT CONFORM",
+                   "inconclusive": "INCONCLUSIVE"}[self.verdict]
+        lines = [f"{verdict}: {self.states_checked:,} states judged, {self.failures:,} failing, "
+                 f"worst error {self.worst_error:.3g} x tolerance; worst absolute error {self.worst_abs_error:.3g}, "
+                 f"worst relative error {self.worst_rel_error:.3g}",
+                 f"  reference: {self.problem.describe()}",
+                 f"  tolerance: {self.tolerance.describe()}"]
+        if self.budget_exhausted:
+            lines.append(f"  the budget ended the sweep: {self.states_checked:,} of {self.states_planned:,} states "
+                         "judged (the rest were not run)")
+        if self.flush_to_zero:
+            lines.append("  note: the filter's process flushes subnormals to zero (FTZ/DAZ), detected after calling "
+                         "it: its outputs on subnormal inputs are those of FTZ arithmetic")
+        lines.append(f"  {'stratum':22s} {'states':>8s} {'judged':>8s} {'failing':>8s} {'worst/tol':>10s} "
+                     f"{'abs p50':>9s} {'abs p99':>9s} {'abs max':>9s} {'rel p99':>9s} {'rel max':>9s}")
+        for s in self.per_stratum:
+            q = [s.abs_error.get(k, 0.0) for k in ("p50", "p99", "max")] + [s.rel_error.get(k, 0.0)
+                                                                           for k in ("p99", "max")]
+            lines.append(f"  {s.stratum:22s} {s.states:8d} {s.judged:8d} {s.failures:8d} {s.worst_error:10.3g} "
+                         + " ".join(f"{x:9.2g}" for x in q))
+        if self.beyond_range:
+            lines.append(f"  ({self.beyond_range:,} states beyond the reference's range were sampled, not judged)")
+        infeasible = sum(s.infeasible for s in self.per_stratum)
+        if infeasible:
+            lines.append(f"  ({infeasible:,} states where the reference problem is empty were sampled, not judged)")
+        if self.failures:
+            lines.append(f"  failing checks: {', '.join(f'{k}={n}' for k, n in self.failures_by_check.items() if n)}")
+            lines.append(f"  classification: {self.explanation()}")
+        elif self.inconclusive:
+            lines.append(f"  {self.explanation()}")
+        c = self.counterexample
+        if c is not None:
+            title = ("minimal counterexample" if c.reproduces_alone else "counterexample") + (
+                " (extreme magnitude: no ordinary state fails)" if c.extreme else "")
+            lines += c.lines(title)
+        if self.extreme_counterexample is not None:
+            lines += self.extreme_counterexample.lines("extreme-magnitude counterexample, reported separately")
+        return "\n".join(lines)
