@@ -1202,6 +1202,11 @@ def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obsta
     bound = np.full(n, np.nan)
     step = _chunk_rows(k + m, False)
     erows = [(Fraction(float(ea[j, 0])), Fraction(float(ea[j, 1])), Fraction(float(eb[j]))) for j in range(m)]
+    # Pairs (i < j) of all k + m rows, in _pairs order: flag the pairs of two exactly parallel fixed rows.
+    pi, pj = _pairs(k + m)
+    fixed_parallel = np.array([bool(i >= k and j >= k and erows[i - k][0] * erows[j - k][1]
+                                    == erows[i - k][1] * erows[j - k][0]) for i, j in zip(pi, pj, strict=True)],
+                              dtype=bool)
     for s in range(0, n, step):
         sl = slice(s, min(s + step, n))
         rn = sl.stop - sl.start
@@ -1215,6 +1220,12 @@ def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obsta
             bs2 = np.hstack([bscale, np.broadcast_to(np.abs(eb), (rn, m))])
             g2 = np.hstack([g, np.ones((rn, m), bool)])
             c = _candidates(ax2, ay2, b2, bs2, g2, tf[sl, 0], tf[sl, 1], 1.0, False)
+            if fixed_parallel.any():
+                # Two fixed rows exactly parallel: their vertex does not exist in exact arithmetic
+                # either, so it must not count as "might exist" (which would send every row exact).
+                unsure = c.unsure.copy()
+                unsure[:, 1 + k + m + np.flatnonzero(fixed_parallel)] = False
+                c = _Cands(x=c.x, y=c.y, rho=c.rho, valid=c.valid, unsure=unsure, on=c.on, on_circle=c.on_circle)
             pick, yes, no, ex, bnd, act, _ = _select(c, ax2, ay2, b2, bs2, g2, tf[sl, 0], tf[sl, 1], 1.0, False)
         rows = np.arange(rn)
         ok = yes & ~ex

@@ -375,12 +375,11 @@ class ConformanceReport:
                    "inconclusive": "INCONCLUSIVE"}[self.verdict]
         lines = [f"{verdict}: {self.states_checked:,} states judged, {self.failures:,} failing, "
                  f"worst error {self.worst_error:.3g} x tolerance; worst absolute error {self.worst_abs_error:.3g}, "
-                 f"worst relative error {self.worst_rel_error:.3g}",
+                 f"worst relative error {self.worst_rel_error:.3g}"
+                 + (f" (PARTIAL: the budget ended the sweep after {self.states_checked:,} of "
+                    f"{self.states_planned:,} states)" if self.budget_exhausted else ""),
                  f"  reference: {self.problem.describe()}",
                  f"  tolerance: {self.tolerance.describe()}"]
-        if self.budget_exhausted:
-            lines.append(f"  the budget ended the sweep: {self.states_checked:,} of {self.states_planned:,} states "
-                         "judged (the rest were not run)")
         if self.flush_to_zero:
             lines.append("  note: the filter's process flushes subnormals to zero (FTZ/DAZ), detected after calling "
                          "it: its outputs on subnormal inputs are those of FTZ arithmetic")

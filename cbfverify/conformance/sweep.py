@@ -196,9 +196,12 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
         order += [(k, c[m]) for k, c in enumerate(chunks) if m < len(c)]
     total = sum(len(c) for _, c in order)
     exhausted = False
+    # The budget counts from the first call of the sweep: the child's start-up and the reference's
+    # own work before it are not the filter's time.
+    t_sweep = time.perf_counter()
     with Progress(enabled=progress).stage("cbfverify check", total=total, unit="state") as bar:
         for k, idx in order:
-            if budget is not None and time.perf_counter() - t0 > budget:
+            if budget is not None and time.perf_counter() - t_sweep > budget:
                 exhausted = True
                 break
             _, p, v, u = batches[k]
@@ -299,13 +302,20 @@ def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatA
     else:
         classification = "systematic"
 
+    def is_extreme(st: Sequence[float]) -> bool:
+        a = np.asarray(st, dtype=np.float64).reshape(1, 6)
+        return bool(extreme_mask(a[:, 0:2], a[:, 2:4], a[:, 4:6], session.centres)[0])
+
     def shrunk(r: int) -> Counterexample:
         st = [*p[r], *v[r], *u[r]]
         name = batches[fk[r]][0]
         if shrink:
             anchor = (*session.centres[0], 0.0, 0.0, 0.0, 0.0)
-            st = Shrinker(session.fails, anchor).shrink(st, seed)
-            if not session.fails(st):  # cannot happen: every accepted step re-checked it
+            # An extreme counterexample stays extreme while it shrinks (else it would duplicate the ordinary one).
+            keep = bool(extreme[r])
+            pred = (lambda s_: session.fails(s_) and is_extreme(s_)) if keep else session.fails
+            st = Shrinker(pred, anchor).shrink(st, seed)
+            if not pred(st):  # cannot happen: every accepted step re-checked it
                 st = [*p[r], *v[r], *u[r]]
         return session.counterexample(st, name)
 

@@ -1,0 +1,270 @@
+"""The stated tolerance, the failure classification, the reference problems and bad input of check_states."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cbfverify import FilterParams
+from cbfverify.cli import main
+from cbfverify.conformance import (
+    CLASSES,
+    ConformanceReport,
+    Problem,
+    Tolerance,
+    check_filter,
+    check_states,
+)
+from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType
+from cbfverify.multi import Obstacle, multi_filter, multi_filter_halfplanes, sequential_filter
+from tests.test_conformance import make_filter
+
+PRM = FilterParams()
+N = 10_000  # ~660 states per stratum: every bug below shows on hundreds of them
+
+
+def _noisy(rel: float):
+    good = make_filter()
+
+    def f(p, v, u):
+        out = good(p, v, u)
+        # A QP solver's error: relative to the answer, different on every state.
+        rng = np.random.default_rng(p.shape[0])
+        return out * (1 + rel * rng.standard_normal(out.shape))
+
+    return f
+
+
+# ---- tolerance model ---------------------------------------------------------------------------
+
+
+def test_tolerance_validation_and_preset():
+    assert Tolerance().strict
+    t = Tolerance.solver(1e-6)
+    assert (t.rtol, t.atol) == (1e-6, 1e-6) and not t.strict
+    for bad in (-1.0, float("nan"), float("inf"), "1e-6", True):
+        with pytest.raises(InvalidArgument):
+            Tolerance(rtol=bad)
+    with pytest.raises(InvalidArgument, match="not both"):
+        check_filter(make_filter(), states=100, rtol=1e-6, tolerance=Tolerance())
+
+
+def test_solver_noise_fails_strict_as_noise_level_and_passes_with_stated_tolerance():
+    noisy = _noisy(1e-7)
+    strict = check_filter(noisy, states=N)
+    assert not strict.passed and strict.classification == "noise-level"
+    assert 1e-8 < strict.worst_rel_error < 1e-6
+    assert "noise-level" in strict.explanation()
+    stated = check_filter(noisy, states=N, tolerance=Tolerance.solver(1e-6))
+    assert stated.passed, stated.summary()
+
+
+def test_a_wrong_formula_still_fails_under_the_solver_tolerance_and_is_systematic():
+    rep = check_filter(make_filter(cross=3.0), states=N, tolerance=Tolerance.solver(1e-6))
+    assert not rep.passed and rep.classification == "systematic"
+    assert rep.failures > 100 and rep.worst_rel_error > 1e-2
+    assert not rep.counterexample.extreme and rep.counterexample.reproduces_alone
+
+
+def test_scale_is_that_of_the_answer_not_of_the_state():
+    # Far from the obstacle, moving away: u* = u_nom exactly. A port off by 10 there must fail,
+    # although |p| = 1e16 (the projection bound B would be ~1e17 * u there).
+    p, v, u = np.array([[1e16, 0.0]]), np.array([[1.0, 0.0]]), np.array([[0.5, 0.0]])
+    off = lambda p_, v_, u_: u_ + 10.0  # noqa: E731
+    rep = check_states(off, p, v, u, rtol=1e-6, atol=1e-6)
+    assert not rep.passed and rep.counterexample.tolerance < 1e-5
+    assert check_states(lambda p_, v_, u_: u_.copy(), p, v, u).passed
+
+
+def test_worst_absolute_and_relative_errors_and_distribution_per_stratum():
+    rep = check_filter(_noisy(1e-7), states=N)
+    d = rep.to_dict()
+    assert d["worst_abs_error"] > 0 and d["worst_rel_error"] > 0
+    box = d["per_stratum"]["box"]
+    assert set(box["abs_error"]) == {"p50", "p99", "max"} == set(box["rel_error"])
+    assert 0 < box["rel_error"]["p50"] <= box["rel_error"]["p99"] <= box["rel_error"]["max"] < 1e-6
+    assert "abs p99" in rep.summary()
+
+
+# ---- failure classification and counterexamples ---------------------------------------------------
+
+
+def test_garbage_beyond_1e100_fails_as_extreme_only_with_a_separate_counterexample():
+    good = make_filter()
+
+    def garbage(p, v, u):
+        out = good(p, v, u)
+        out[np.abs(np.hstack([p, v, u])).max(axis=1) > 1e100] = 0.0
+        return out
+
+    rep = check_filter(garbage, states=N)
+    assert not rep.passed and rep.classification == "extreme-magnitude-only"
+    assert rep.counterexample.extreme
+    large = next(s for s in rep.per_stratum if s.stratum == "large-components")
+    assert large.judged > 0.9 * large.states and large.failures > 0.5 * large.judged
+
+
+def test_ordinary_counterexample_first_and_extreme_one_apart():
+    bad = make_filter(cross=3.0)
+    rep = check_filter(bad, states=N)
+    c = rep.counterexample
+    assert not c.extreme and max(abs(x) for x in (*c.p, *c.v, *c.u_nom)) < 1e3
+    assert rep.extreme_counterexample is not None and rep.extreme_counterexample.extreme
+    assert rep.failure_classes["extreme"] > 0 and rep.failure_classes["ordinary"] > 0
+
+
+def test_safeguard_only():
+    rep = check_filter(make_filter(guard_returns_nominal=True), states=N)
+    assert rep.classification == "safeguard-only", rep.summary()
+
+
+def test_batch_dependent_failures_are_not_shrunk_as_single_states():
+    good = make_filter()
+
+    def uses_the_batch(p, v, u):
+        # Right on the first state of each call, off on the others (a constraint of the wrong shape).
+        out = good(p, v, u)
+        out[1:] += 1e-3
+        return out
+
+    rep = check_filter(uses_the_batch, states=5_000)
+    assert rep.classification == "batch-dependent", rep.summary()
+    assert rep.failure_classes["pass_alone"] > 0
+    assert not rep.counterexample.reproduces_alone
+    assert "DOES NOT REPRODUCE" in rep.summary()
+
+
+def test_history_dependent_filter_is_batch_dependent():
+    good = make_filter()
+    state = {"calls": 0}
+
+    def stale(p, v, u):
+        # A re-solve that keeps a stale matrix: the first call's answer is right, every later one off.
+        state["calls"] += 1
+        out = good(p, v, u)
+        return out if state["calls"] % 2 else out + 1e-3
+
+    rep = check_filter(stale, states=5_000, shrink=False)
+    assert rep.classification == "batch-dependent", rep.summary()
+
+
+def test_classes_are_the_documented_ones():
+    assert CLASSES == ("batch-dependent", "extreme-magnitude-only", "safeguard-only", "noise-level", "systematic")
+    with pytest.raises(InvalidArgument):
+        ConformanceReport(passed=False, params=PRM, seed=0, states_checked=1, per_stratum=(), failures=0,
+                          failures_by_check={}, worst_error=0.0, worst_abs_error=0.0, counterexample=None)
+
+
+def test_non_float_outputs_are_failures():
+    good = make_filter()
+    rep = check_filter(lambda p, v, u: good(p, v, u) + 0j, states=2_000)
+    assert not rep.passed and "complex" in rep.counterexample.raised
+    rep = check_filter(lambda p, v, u: np.round(good(p, v, u)).astype(np.int64), states=2_000)
+    assert not rep.passed and "int64" in rep.counterexample.raised
+    rep = check_filter(lambda *a: (1 + 0j, 0.0), states=500, scalar=True)
+    assert not rep.passed and "complex" in rep.counterexample.raised
+
+
+# ---- the reference problems ------------------------------------------------------------------------
+
+
+def test_problem_qp_drops_the_safeguard():
+    no_guard = make_filter(eps=0.0)
+    assert check_filter(no_guard, states=N, problem=Problem("qp")).passed
+    assert not check_filter(no_guard, states=N).passed  # against the paper's filter it fails ...
+    rep = check_filter(make_filter(), states=N, problem=Problem("qp"))  # ... and the paper's against qp
+    assert not rep.passed
+    assert rep.counterexample.p[0] ** 2 + rep.counterexample.p[1] ** 2 < 1e-9  # inside the safeguard disk
+
+
+def test_problem_joint():
+    obs = [Obstacle.from_params(PRM)]
+
+    def joint(p, v, u):
+        return multi_filter(p, v, u, obs, PRM, norm_bound=True).u
+
+    rep = check_filter(joint, states=3_000, problem=Problem("joint"))
+    assert rep.passed and rep.states_checked > 1_500
+    assert sum(s.infeasible for s in rep.per_stratum) > 0  # (17) is empty on part of the states: not judged
+    assert not check_filter(make_filter(), states=3_000, problem=Problem("joint")).passed
+
+
+def test_input_box_problem_and_its_solver():
+    ea = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+    def box(ux, uy):
+        def f(p, v, u):
+            return multi_filter_halfplanes(p, v, u, [Obstacle.from_params(PRM)], PRM, extra_a=ea,
+                                           extra_b=-np.array([ux, ux, uy, uy])).u
+        return f
+
+    prob = Problem("joint", input_box=(2.0, 1.5))
+    assert check_filter(box(2.0, 1.5), states=3_000, problem=prob).passed
+    rep = check_filter(box(2.0, 1.4), states=3_000, problem=prob)
+    assert not rep.passed and abs(rep.counterexample.got[1]) <= 1.4 + 1e-12
+    with pytest.raises(InvalidArgument, match="replaces the disk"):
+        Problem("paper", input_box=(1.0, 1.0))
+    for bad in ((0.0, 1.0), (1.0, float("inf")), (1.0,)):
+        with pytest.raises(InvalidArgument):
+            Problem("joint", input_box=bad)
+
+
+def test_scene_conformance():
+    obs = (Obstacle((0.0, 0.0), 1.0), Obstacle((2.5, 0.5), 0.6))
+
+    def exact(p, v, u, centers, radii):
+        assert centers.shape == (2, 2) and radii.shape == (2,)
+        return multi_filter(p, v, u, [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii)], PRM).u
+
+    def naive(p, v, u, centers, radii):
+        return sequential_filter(p, v, u, [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii)], PRM)
+
+    prob = Problem(obstacles=obs)
+    assert check_filter(exact, states=N, problem=prob).passed
+    rep = check_filter(naive, states=N, problem=prob)
+    assert not rep.passed and rep.classification == "systematic"
+    assert rep.counterexample.reproduces_alone
+
+
+# ---- bad input to check_states -----------------------------------------------------------------
+
+
+def test_check_states_bad_input():
+    f = make_filter()
+    with pytest.raises(InvalidArgument, match="zero states"):
+        check_states(f, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)))
+    with pytest.raises(InvalidShape, match="shape"):
+        check_states(f, [1.0, 2.0, 3.0], [1.0, 2.0, 3.0], [1.0, 2.0, 3.0])  # odd length
+    with pytest.raises(InvalidShape):
+        check_states(f, np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)))
+    with pytest.raises(InvalidType, match="complex"):
+        check_states(f, [1 + 1j, 2.0], [1.0, 2.0], [1.0, 2.0])
+    with pytest.raises(InvalidType):
+        check_states(f, ["a", "b"], [1.0, 2.0], [1.0, 2.0])
+    assert check_states(f, [3.0, 2.0], [1.0, 0.0], [0.5, 0.5]).passed  # one state as a (2,) array
+
+
+# ---- the CLI -----------------------------------------------------------------------------------
+
+
+def test_cli_tolerance_problem_and_usage(tmp_path, capsys):
+    # In-process (--in-process) so that this test spawns no child; isolation is tested separately.
+    js = tmp_path / "r.json"
+    base = ["check", "cbfverify:safety_filter", "--states", "3000", "--in-process", "--no-progress"]
+    assert main([*base, "--solver-tolerance", "1e-6", "--json", str(js)]) == 0
+    d = json.loads(js.read_text())
+    assert d["tolerance"] == {"factor": 4.0, "ulps": 2.0, "rtol": 1e-6, "atol": 1e-6} and d["verdict"] == "conforms"
+    assert main([*base, "--problem", "qp", "--json", str(js)]) == 1
+    d = json.loads(js.read_text())
+    assert d["verdict"] == "does not conform" and d["classification"] in CLASSES and d["problem"]["name"] == "qp"
+    assert "does not conform (" in capsys.readouterr().err
+    assert main([*base, "--input-box", "1", "1", "--problem", "paper"]) == 2
+    assert main([*base, "--solver-tolerance", "1e-6", "--rtol", "1e-3"]) == 2
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"obstacles": [{"center": [0, 0], "radius": 1.0}]}))
+    assert main([*base, "--scene", str(scene)]) == 2  # safety_filter does not take (centers, radii)
+    assert main([*base, "--scene", str(tmp_path / "missing.json")]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
