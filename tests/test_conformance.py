@@ -343,6 +343,8 @@ def test_c_load_errors(c_libs, tmp_path):
 def test_fast_math_library_is_refused_in_a_subprocess(tmp_path):
     # -ffast-math links crtfastmath, which turns on flush-to-zero for the whole process when
     # the library loads; run in a subprocess so that this test process keeps IEEE arithmetic.
+    # --in-process: the library is loaded in the checking process itself, which must refuse it
+    # (isolated, the default, it loads in the child: tests/test_conformance_isolation.py).
     cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if cc is None:
         pytest.skip("no C compiler (cc, gcc or clang) on PATH")
@@ -350,7 +352,7 @@ def test_fast_math_library_is_refused_in_a_subprocess(tmp_path):
     subprocess.run([cc, "-O2", "-ffast-math", "-fPIC", "-shared", str(C_DIR / "ref_filter.c"), "-o", str(lib),
                     "-lm"], check=True, capture_output=True)
     code = ("import sys; from cbfverify.cli import main; "
-            f"sys.exit(main(['check', '--c-library', {str(lib)!r}, '--symbol', 'cbf_filter', '--states', '500']))")
+            f"sys.exit(main(['check', '--c-library', {str(lib)!r}, '--symbol', 'cbf_filter', '--states', '500', '--in-process']))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if res.returncode == 0:
         pytest.skip("this platform's -ffast-math does not enable flush-to-zero at load time")

@@ -130,6 +130,9 @@ class Runner:
             raise
         except _BadOutput:
             pass  # complex or non-float values are failures of the sweep, not usage errors
+        except SystemExit as err:
+            raise FilterUnderTestError(f"the filter under test terminated: it raised SystemExit({err.code!r}) "
+                                       "on the probe batch", kind="terminated") from None
         except Exception as err:  # noqa: BLE001 -- any failure here is a usage error, reported as such
             kind = ("fn(px, py, vx, vy, ux, uy) -> (ux, uy)" if self.scalar else
                     "fn(p, v, u_nom, centers, radii) -> u" if extra else "fn(p, v, u_nom) -> u, arrays (N, 2)")
@@ -233,24 +236,17 @@ def _child_main(conn: Any, spec: tuple[Any, ...], scalar: bool) -> None:  # prag
                 runner.probe(*msg[1:])
                 conn.send(("ok", None, None, flushes_subnormals()))
             else:
-                # SystemExit from the user's code is not caught here: the child ends, and the parent says so.
-                out, raised = _call_child(conn, runner, *msg[1:])
+                out, raised = runner(*msg[1:])
                 conn.send(("ok", out, raised, flushes_subnormals()))
+        except FilterUnderTestError as err:
+            # Runner turns SystemExit into this error; in the child the faithful behaviour is to end
+            # the process as the user's code asked, after telling the parent why.
+            conn.send(("terminated", str(err)))
+            os._exit(0)
         except InvalidShape as err:
             conn.send(("shape", str(err)))
         except InvalidArgument as err:
             conn.send(("usage", str(err)))
-
-
-def _call_child(conn: Any, runner: Runner, p: FloatArray, v: FloatArray, u: FloatArray,
-                extra: tuple[Any, ...]) -> tuple[FloatArray, list[str | None]]:  # pragma: no cover -- child
-    try:
-        return runner(p, v, u, extra)
-    except FilterUnderTestError as err:
-        # Runner turns SystemExit into this error; in the child the faithful behaviour is to end the
-        # process as the user's code asked, after telling the parent why.
-        conn.send(("terminated", str(err)))
-        os._exit(0)
 
 
 def _signal_name(code: int) -> str:
