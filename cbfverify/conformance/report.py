@@ -323,15 +323,18 @@ class ConformanceReport:
                                "earlier calls (a stale cache or constraint matrix, a wrong batch shape)",
             "extreme-magnitude-only": "extreme-magnitude-only: every failing state has a component of magnitude "
                                       "outside [1e-20, 1e20]; at ordinary magnitudes it conforms",
-            "safeguard-only": "safeguard-only: every failure is where the safeguard (16) acts (||A||^2 < eps or "
-                              "at its threshold): the safeguard is missing or different",
-            "noise-level": f"noise-level: every failure is within {NOISE_FACTOR:g}x the tolerance or "
+            "safeguard-only": "safeguard-only: every failure at ordinary magnitudes is where the safeguard (16) "
+                              "acts (||A||^2 < eps or at its threshold): the safeguard is missing or different",
+            "noise-level": f"noise-level: every failure at ordinary magnitudes is within {NOISE_FACTOR:g}x the tolerance or "
                            f"{NOISE_RTOL:g} relative (worst relative error {self.worst_rel_error:.3g}); a QP "
                            "solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance",
             "systematic": f"systematic: {fc.get('ordinary', 0):,} failures at ordinary magnitudes, beyond noise "
                           f"(worst {self.worst_error:.3g} x tolerance, relative error {self.worst_rel_error:.3g}): "
-                          "a wrong formula or branch",
+                          "a wrong formula or branch, or a solver far outside the stated tolerance",
         }[self.classification]
+        if self.classification in ("safeguard-only", "noise-level", "systematic") and fc.get("extreme", 0):
+            text += (f"; besides, {fc['extreme']:,} failures at extreme magnitudes (a component outside "
+                     "[1e-20, 1e20]), reported separately")
         return text
 
     def to_dict(self) -> dict[str, Any]:

@@ -291,13 +291,15 @@ def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatA
     classes = {"extreme": int(extreme.sum()), "ordinary": int((~extreme).sum()), "safeguard": int(guard.sum()),
                "noise": int(noise.sum()), "rerun": len(pick), "pass_alone": int((~alone_fail).sum()),
                "pass_reordered": int((~reord_fail).sum())}
+    # Ordinary failures decide the class; extreme ones are reported beside it (failure_classes["extreme"]).
+    ordn = ~extreme
     if classes["pass_alone"] or classes["pass_reordered"]:
         classification = "batch-dependent"
     elif extreme.all():
         classification = "extreme-magnitude-only"
-    elif guard.all():
+    elif guard[ordn].all():
         classification = "safeguard-only"
-    elif noise.all():
+    elif noise[ordn].all():
         classification = "noise-level"
     else:
         classification = "systematic"
