@@ -32,6 +32,10 @@ def run(states: int, seed: int) -> list[dict[str, object]]:
         rows.append({"label": label, "flags": flags, "name": name, "verdict": rep.verdict,
                      "classification": rep.classification or "", "judged": rep.states_checked,
                      "failing": rep.failures, "abs": rep.worst_abs_error, "rel": rep.worst_rel_error,
+                     "ordinary": rep.failure_classes.get("ordinary", 0),
+                     "extreme": rep.failure_classes.get("extreme", 0),
+                     "where": ", ".join(f"{s.stratum} {s.failures}" for s in sorted(
+                         rep.per_stratum, key=lambda s: -s.failures)[:3] if s.failures),
                      "seconds": time.perf_counter() - t})
     return rows
 
@@ -45,11 +49,11 @@ def main() -> None:
         sys.exit("qpsolvers is not installed: pip install -e '.[test]'")
     rows = run(args.states, args.seed)
     print(f"`cbfverify check analyses.conformance_filters:NAME --states {args.states} --seed {args.seed} FLAGS`\n")
-    print("| NAME | FLAGS | verdict | classification | judged | failing | worst abs error | worst rel error | s |")
-    print("|---|---|---|---|---:|---:|---:|---:|---:|")
+    print("| NAME | FLAGS | verdict | classification | judged | failing (ordinary / extreme) | most failures in | s |")
+    print("|---|---|---|---|---:|---:|---|---:|")
     for r in rows:
         print(f"| `{r['name']}` | `{r['flags']}` | {r['verdict']} | {r['classification']} | {r['judged']:,} | "
-              f"{r['failing']:,} | {r['abs']:.2g} | {r['rel']:.2g} | {r['seconds']:.0f} |")
+              f"{r['failing']:,} ({r['ordinary']:,} / {r['extreme']:,}) | {r['where']} | {r['seconds']:.0f} |")
 
 
 if __name__ == "__main__":

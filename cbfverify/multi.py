@@ -1233,8 +1233,8 @@ def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obsta
         uy = np.where(ok, c.y[rows, pick], np.nan)
         ebd = np.where(ok, bnd, np.nan)
         act = ok[:, None] & act[:, :k]
-        for i in np.flatnonzero(ex | (~yes & ~no)):
-            r = sl.start + i
+        for i in map(int, np.flatnonzero(ex | (~yes & ~no))):
+            r = sl.start + int(i)
             F = Fraction
             orow = []
             for kk in np.flatnonzero(g[i]):

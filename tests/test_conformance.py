@@ -19,6 +19,7 @@ from cbfverify import FilterParams, safety_filter, scalar_filter
 from cbfverify.cli import main
 from cbfverify.conformance import (
     CHECKS,
+    STRATA,
     ConformanceReport,
     Counterexample,
     assert_conforms,
@@ -27,7 +28,6 @@ from cbfverify.conformance import (
     check_states,
 )
 from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType
-from cbfverify.conformance import STRATA
 from cbfverify.strategies import states as state_strategy
 
 PRM = FilterParams()
@@ -352,7 +352,8 @@ def test_fast_math_library_is_refused_in_a_subprocess(tmp_path):
     subprocess.run([cc, "-O2", "-ffast-math", "-fPIC", "-shared", str(C_DIR / "ref_filter.c"), "-o", str(lib),
                     "-lm"], check=True, capture_output=True)
     code = ("import sys; from cbfverify.cli import main; "
-            f"sys.exit(main(['check', '--c-library', {str(lib)!r}, '--symbol', 'cbf_filter', '--states', '500', '--in-process']))")
+            f"sys.exit(main(['check', '--c-library', {str(lib)!r}, '--symbol', 'cbf_filter', '--states', '500', "
+            "'--in-process']))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if res.returncode == 0:
         pytest.skip("this platform's -ffast-math does not enable flush-to-zero at load time")

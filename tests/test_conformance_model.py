@@ -216,10 +216,11 @@ def test_scene_conformance():
 
     def exact(p, v, u, centers, radii):
         assert centers.shape == (2, 2) and radii.shape == (2,)
-        return multi_filter(p, v, u, [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii)], PRM).u
+        return multi_filter(p, v, u, [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii, strict=True)], PRM).u
 
     def naive(p, v, u, centers, radii):
-        return sequential_filter(p, v, u, [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii)], PRM)
+        obs_ = [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii, strict=True)]
+        return sequential_filter(p, v, u, obs_, PRM)
 
     prob = Problem(obstacles=obs)
     assert check_filter(exact, states=N, problem=prob).passed

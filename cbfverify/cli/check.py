@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
                 raise _Usage("--scalar applies to Python functions, not to --c-library")
             if problem.scene:
                 raise _Usage("--scene needs a Python FUNCTION(p, v, u_nom, centers, radii), not --c-library")
-            fn: object = conformance.CLibrary(args.c_library, args.symbol)
+            fn: str | conformance.CLibrary = conformance.CLibrary(args.c_library, args.symbol)
         elif args.target:
             if ":" not in args.target or args.target.startswith(":") or args.target.endswith(":"):
                 raise _Usage(f"target {args.target!r} must have the form MODULE:FUNCTION, e.g. my_filters:safe_u")

@@ -9,8 +9,18 @@ boundaries, huge and tiny magnitudes -- get as many states as the bulk), judges
 each state by the tolerance model below, and shrinks the worst failure to a
 minimal counterexample with hypothesis.
 
+The user's function runs in a spawned child process with a timeout per batch
+(:mod:`~cbfverify.conformance.isolation`; ``isolate=True`` in the API, always in ``cbfverify check``),
+failures are classified (:data:`~cbfverify.conformance.report.CLASSES`), and the reference problem is
+selectable (:class:`~cbfverify.conformance.reference.Problem`: the paper's filter, the QP (15), the joint
+problem (17), box input limits, several obstacles).
+
 Tolerance model
 ---------------
+The tolerance is the *strict model* below plus a stated ``atol + rtol s``, with ``s`` the scale of the
+answer (:mod:`cbfverify.conformance.tolerance`); ``atol = rtol = 0`` by default. For the paper's
+problem:
+
 Let :math:`u^*` be the exact value of (13)+(16) at the float inputs, :math:`R`
 the reference (:func:`cbfverify.safety_filter`) and :math:`G` the implementation
 under test. :mod:`cbfverify.rounding` derives a rigorous bound

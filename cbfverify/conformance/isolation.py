@@ -141,6 +141,7 @@ class Runner:
 
     def __call__(self, p: FloatArray, v: FloatArray, u: FloatArray,
                  extra: tuple[Any, ...] = ()) -> tuple[FloatArray, list[str | None]]:
+        """Outputs ``(n, 2)`` (NaN where it raised) and the exception per state (``None`` where none)."""
         n = p.shape[0]
         raised: list[str | None] = [None] * n
         try:
@@ -183,10 +184,12 @@ class InProcessCaller:
         self.flush_to_zero = False
 
     def probe(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...] = ()) -> None:
+        """Fail early with a usage error when ``fn`` cannot even run on ordinary states."""
         self.runner.probe(p, v, u, extra)
 
     def __call__(self, p: FloatArray, v: FloatArray, u: FloatArray,
                  extra: tuple[Any, ...] = ()) -> tuple[FloatArray, list[str | None]]:
+        """Outputs ``(n, 2)`` (NaN where it raised) and the exception per state (``None`` where none)."""
         out = self.runner(p, v, u, extra)
         if flushes_subnormals():
             # Checked after the user's code ran: JAX and -ffast-math code set FTZ/DAZ when used.
@@ -196,7 +199,7 @@ class InProcessCaller:
         return out
 
     def close(self) -> None:
-        pass
+        """Nothing to release in this process."""
 
 
 # ---- the child process ----------------------------------------------------------------------------
@@ -312,10 +315,12 @@ class IsolatedCaller:
         return reply
 
     def probe(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...] = ()) -> None:
+        """The probe batch, in the child."""
         self._ask(("probe", p, v, u, extra), "on the probe batch")
 
     def __call__(self, p: FloatArray, v: FloatArray, u: FloatArray,
                  extra: tuple[Any, ...] = ()) -> tuple[FloatArray, list[str | None]]:
+        """Outputs ``(n, 2)`` (NaN where it raised) and the exception per state (``None`` where none)."""
         reply = self._ask(("call", p, v, u, extra), f"on a batch of {p.shape[0]} states")
         return reply[1], reply[2]
 

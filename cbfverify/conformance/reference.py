@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 from cbfverify import _kernels, rounding
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
-from cbfverify.filters import saturate, safety_filter
+from cbfverify.filters import safety_filter, saturate
 from cbfverify.multi import Obstacle
 from cbfverify.params import FilterParams
 

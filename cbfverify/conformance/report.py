@@ -325,7 +325,8 @@ class ConformanceReport:
                                       "outside [1e-20, 1e20]; at ordinary magnitudes it conforms",
             "safeguard-only": "safeguard-only: every failure at ordinary magnitudes is where the safeguard (16) "
                               "acts (||A||^2 < eps or at its threshold): the safeguard is missing or different",
-            "noise-level": f"noise-level: every failure at ordinary magnitudes is within {NOISE_FACTOR:g}x the tolerance or "
+            "noise-level": f"noise-level: every failure at ordinary magnitudes is within {NOISE_FACTOR:g}x the "
+                           f"tolerance or "
                            f"{NOISE_RTOL:g} relative (worst relative error {self.worst_rel_error:.3g}); a QP "
                            "solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance",
             "systematic": f"systematic: {fc.get('ordinary', 0):,} failures at ordinary magnitudes, beyond noise "

@@ -52,6 +52,7 @@ class Shrinker:
         self.calls = 0
 
     def fails(self, st: Sequence[float]) -> bool:
+        """Whether ``st`` fails (counted in ``calls``)."""
         self.calls += 1
         return self._fails(st)
 

@@ -217,7 +217,7 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
     worst = worst_abs = worst_rel = 0.0
     fails: list[tuple[int, int]] = []  # (stratum index, state index)
     judgements = []
-    for k, (name, p, v, u) in enumerate(batches):
+    for k, (name, p, _, _) in enumerate(batches):
         ref = refs[k]
         j = judge(ref, gots[k], session.tol, runs[k])
         judgements.append(j)
@@ -359,7 +359,8 @@ def _states_of(problem: Problem, names: Sequence[str], n_total: int, seed: int,
             po = FilterParams(lam=prm.lam, u_max=prm.u_max, obstacle_center=o.center, obstacle_radius=o.radius,
                               eps=prm.eps)
             parts.append(_sample(name, sub + (1 if m < rem else 0), rng, po))
-        batches.append((name, *(np.ascontiguousarray(np.vstack([q[j] for q in parts])) for j in range(3))))
+        ps, vs, us = (np.ascontiguousarray(np.vstack([q[j] for q in parts])) for j in range(3))
+        batches.append((name, ps, vs, us))
     return batches
 
 
