@@ -112,6 +112,9 @@ class Counterexample:
 
     def lines(self, title: str) -> list[str]:
         """The counterexample for a terminal."""
+        r = self.error_over_tolerance
+        # A ratio beyond 1e300 is an overflowed quotient (an answer of exactly 0 has a tolerance of ~1e-323).
+        ratio = f"{r:.3g}" if r < 1e300 else "more than 1e300"
         out = [f"  {title} (found in stratum {self.stratum!r}; fails {', '.join(self.failed_checks)}"
                + ("" if self.reproduces_alone else "; DOES NOT REPRODUCE ON THE STATE ALONE, shown as found "
                   "in its batch") + "):",
@@ -119,8 +122,10 @@ class Counterexample:
                f"    expected={list(self.expected)!r}" + ("" if self.alternative is None else
                f"  (or {list(self.alternative)!r}: both branches of (16) accepted at the threshold)"),
                f"    got     ={list(self.got)!r}" + (f"  ({self.raised})" if self.raised else ""),
-               f"    error {self.error:.3g} (relative {self.rel_error:.3g}) = {self.error_over_tolerance:.3g} x "
-               f"tolerance {self.tolerance:.3g}"]
+               f"    error {self.error:.3g} (relative {self.rel_error:.3g}) = {ratio} x tolerance {self.tolerance:.3g}"]
+        if self.expected == (0.0, 0.0) and self.tolerance < 1e-300:
+            out.append("    (the exact answer is 0: the strict tolerance there is 2 ulp of 0; "
+                       "a stated --atol covers it)")
         return out
 
 
