@@ -85,3 +85,24 @@ def test_box_reference_agrees_with_daqp():
             # DAQP (active set, factorizations of 2x2 systems) is within ~1e-14 of the exact answer
             # on these O(1) states; 1e-12 leaves two orders of margin.
             assert np.max(np.abs(x - res.u[i])) <= 1e-12
+
+
+needs_cbfpy = pytest.mark.skipif(importlib.util.find_spec("cbfpy") is None,
+                                 reason="cbfpy is not installed (pip install cbfpy): its recipe is not checked")
+
+
+@needs_cbfpy
+def test_cbfpy_wrapper_solves_the_box_qp_and_its_defaults_do_not():
+    import os
+
+    os.environ.setdefault("JAX_ENABLE_X64", "1")
+    from analyses.conformance_cbfpy import cbfpy_default, cbfpy_hard
+
+    prob = Problem("qp", input_box=(2.0, 2.0))
+    hard = check_filter(cbfpy_hard, states=1_500, tolerance=Tolerance.solver(1e-6), problem=prob, shrink=False)
+    # The wrapper poses the same problem: away from solver failures the errors are at rounding level.
+    box = next(s for s in hard.per_stratum if s.stratum == "box")
+    assert box.failures == 0 and box.abs_error["p99"] < 1e-9, hard.summary()
+    # At its defaults (a relaxed QP with slack penalty 1e3, solver_tol 1e-3) cbfpy solves another problem.
+    soft = check_filter(cbfpy_default, states=1_500, tolerance=Tolerance.solver(1e-3), problem=prob, shrink=False)
+    assert not soft.passed and soft.classification == "systematic"

@@ -333,9 +333,18 @@ def _multi_reference(problem: Problem, p: FloatArray, v: FloatArray, u: FloatArr
         feasible[idx] = res.feasible
         expected[idx] = res.u
         bound[idx] = res.error_bound
+        a, bb = multi.multi_constraints(p[idx], v[idx], obstacles, mprm)
         if problem.name != "qp":
-            a, _ = multi.multi_constraints(p[idx], v[idx], obstacles, mprm)
             safeguard[idx] = np.any(np.sum(a * a, axis=-1) < prm.eps, axis=-1)
+        else:
+            # Without the safeguard, an obstacle with A = 0 exactly (p at its centre) is the constraint
+            # 0 >= b: feasible only where b < 0 beyond its rounding (multi drops such a row, as the
+            # safeguard would). Elsewhere (15) is empty or undecidable from the floats: not judged.
+            c = np.array([o.center for o in obstacles])
+            r = np.array([o.radius for o in obstacles])
+            at_centre = (p[idx, None, 0] == c[None, :, 0]) & (p[idx, None, 1] == c[None, :, 1])
+            eb = rounding.b_error_bound(0.0, 0.0, v[idx, None, 0], v[idx, None, 1], prm.lam, r[None, :])
+            feasible[idx] &= ~np.any(at_centre & ~(bb < -eb), axis=-1)
     judged = ok & feasible
     return Reference(judged=judged, beyond=~ok, infeasible=ok & ~feasible, expected=expected,
                      bound=np.where(judged, bound, np.nan), alternative=np.full((n, 2), np.nan),
