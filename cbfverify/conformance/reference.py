@@ -137,7 +137,15 @@ class Problem:
                     f"{'' if self.name == 'qp' else ' (safeguard per obstacle)'} and the box "
                     f"|ux| <= {self.input_box[0]:g}, |uy| <= {self.input_box[1]:g}")
         if self.obstacles is not None:
-            text += f"; {len(self.obstacles)} obstacles"
+            if self.input_box is None:
+                text = {"paper": "saturate (13), then the nearest point of every obstacle's ECBF half-plane "
+                                 "(safeguard (16) per obstacle)",
+                        "qp": "saturate (13), then the nearest point of every obstacle's ECBF half-plane "
+                              "(no safeguard)",
+                        "joint": "the joint problem (17): every obstacle's half-plane and |u| <= U_max "
+                                 "(safeguard per obstacle)"}[self.name]
+                text = f"{self.name}: {text}"
+            text += f"; {len(self.obstacles)} obstacles (cbfverify.multi)"
         return text
 
     def to_dict(self) -> dict[str, object]:
