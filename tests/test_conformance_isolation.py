@@ -126,3 +126,15 @@ def test_fast_math_library_flush_to_zero_is_detected_in_the_child(tmp_path):
     if not rep.flush_to_zero:
         pytest.skip("this platform's -ffast-math does not enable flush-to-zero at load time")
     assert "flushes subnormals" in rep.summary()
+
+
+def test_a_closure_cannot_be_isolated_and_says_what_to_do():
+    from cbfverify.errors import InvalidArgument
+
+    k = 2.0
+
+    def closure(p, v, u):
+        return u * k
+
+    with pytest.raises(InvalidArgument, match="MODULE:FUNCTION"):
+        check_filter(closure, states=100, isolate=True)

@@ -250,6 +250,27 @@ def test_check_states_bad_input():
 # ---- the CLI -----------------------------------------------------------------------------------
 
 
+def scene_exact(p, v, u, centers, radii):
+    """A several-obstacle filter for the CLI test (module level: importable as MODULE:FUNCTION)."""
+    return multi_filter(p, v, u, [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii, strict=True)]).u
+
+
+def scene_naive(p, v, u, centers, radii):
+    return sequential_filter(p, v, u, [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii, strict=True)])
+
+
+def test_cli_scene(tmp_path):
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"obstacles": [{"center": [0, 0], "radius": 1.0},
+                                               {"center": [2.5, 0.5], "radius": 0.6}]}))
+    base = ["--scene", str(scene), "--states", "3000", "--in-process", "--no-progress"]
+    assert main(["check", "tests.test_conformance_model:scene_exact", *base]) == 0
+    js = tmp_path / "r.json"
+    assert main(["check", "tests.test_conformance_model:scene_naive", *base, "--json", str(js)]) == 1
+    d = json.loads(js.read_text())
+    assert len(d["problem"]["obstacles"]) == 2 and d["classification"] == "systematic"
+
+
 def test_cli_tolerance_problem_and_usage(tmp_path, capsys):
     # In-process (--in-process) so that this test spawns no child; isolation is tested separately.
     js = tmp_path / "r.json"
