@@ -290,3 +290,28 @@ def test_cli_tolerance_problem_and_usage(tmp_path, capsys):
     assert main([*base, "--scene", str(tmp_path / "missing.json")]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
+
+
+def test_exact_halfplane_selection_agrees_with_the_float_path():
+    # multi_filter_halfplanes' exact fallback (_exact_select_rows), run on every state, against its
+    # float answer: the same minimiser, up to the float path's error estimate.
+    from fractions import Fraction as F
+
+    from cbfverify import formulas
+    from cbfverify.multi import _exact_select_rows
+
+    rng = np.random.default_rng(11)
+    n = 200
+    p, v, u = rng.uniform(-3, 3, (n, 2)), rng.uniform(-4, 4, (n, 2)), rng.uniform(-4, 4, (n, 2))
+    ea = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    eb = -np.array([1.0, 1.0, 0.5, 0.5])  # a small box: some states are infeasible
+    res = multi_filter_halfplanes(p, v, u, [Obstacle.from_params(PRM)], PRM, extra_a=ea, extra_b=eb)
+    box_rows = [(F(float(a[0])), F(float(a[1])), F(float(b))) for a, b in zip(ea, eb, strict=True)]
+    for i in range(n):
+        row = formulas.ecbf_coefficients(F(float(p[i, 0])), F(float(p[i, 1])), F(float(v[i, 0])), F(float(v[i, 1])),
+                                         F(PRM.lam), F(PRM.obstacle_radius))
+        fe, x, y, _ = _exact_select_rows([row, *box_rows], (float(u[i, 0]), float(u[i, 1])))
+        assert fe == bool(res.feasible[i])
+        if fe:
+            assert np.hypot(x - res.u[i, 0], y - res.u[i, 1]) <= res.error_bound[i] + 1e-15
+    assert (~res.feasible).sum() > 5 and res.feasible.sum() > 50  # both cases were exercised
