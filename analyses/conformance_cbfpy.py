@@ -29,8 +29,12 @@ def _make(relax_qp: bool, solver_tol: float):  # type: ignore[no-untyped-def]
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # cbfpy's advice on XLA flags at import time
+        import jax
         import jax.numpy as jnp
         from cbfpy import CBF, CBFConfig
+
+        # Also where jax was imported before this module set JAX_ENABLE_X64 (in a test session, say).
+        jax.config.update("jax_enable_x64", True)
 
     class PointRobotConfig(CBFConfig):  # the way cbfpy's own point-robot demos are written
         def __init__(self) -> None:
