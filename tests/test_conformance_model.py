@@ -315,3 +315,10 @@ def test_exact_halfplane_selection_agrees_with_the_float_path():
         if fe:
             assert np.hypot(x - res.u[i, 0], y - res.u[i, 1]) <= res.error_bound[i] + 1e-15
     assert (~res.feasible).sum() > 5 and res.feasible.sum() > 50  # both cases were exercised
+
+
+@pytest.mark.parametrize("problem", [Problem(), Problem("qp"), Problem("joint")])
+def test_every_state_is_judged_beyond_range_or_infeasible(problem):
+    rep = check_filter(make_filter(), states=1_500, problem=problem, shrink=False)
+    for s in rep.per_stratum:
+        assert s.judged + s.beyond_range + s.infeasible + s.not_run == s.states, s

@@ -301,7 +301,7 @@ def _paper_reference(p: FloatArray, v: FloatArray, u: FloatArray, prm: FilterPar
         alt_bound[bidx] = esat[bidx]
     props = {"ax": ax, "ay": ay, "b": b, "a2": a2, "bnd": bnd, "esat": esat, "eb": eb, "sat": sat,
              "proj": proj.astype(np.float64), "inactive": inactive.astype(np.float64)}
-    return Reference(judged=judged, beyond=~ok_range & ~infeasible, infeasible=infeasible & ok_range,
+    return Reference(judged=judged, beyond=~ok_range, infeasible=infeasible & ok_range,
                      expected=np.where(judged[:, None], expected, np.nan), bound=main_bound,
                      alternative=alternative, alt_bound=alt_bound, target=sat,
                      safeguard=((a2 < eps) | band) if not qp else np.zeros(n, bool), props=props)
