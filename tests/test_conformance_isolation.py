@@ -27,6 +27,7 @@ BAD = textwrap.dedent("""
         return safety_filter(p, v, u)
 
     def exits(p, v, u):
+        print("FILTER-SAYS-HI")  # the filter's own output goes to stderr, not into the report
         if p.shape[0] > 4:      # passes the probe batch, then ends the process
             sys.exit(0)
         return safety_filter(p, v, u)
@@ -68,6 +69,7 @@ def test_cli_sys_exit_in_the_filter_is_exit_status_4_not_a_pass(bad_module):
     assert res.returncode == 4, (res.stdout, res.stderr)
     assert "terminated" in res.stderr and "SystemExit(0)" in res.stderr
     assert "CONFORMS" not in res.stdout
+    assert "FILTER-SAYS-HI" in res.stderr and "FILTER-SAYS-HI" not in res.stdout
 
 
 @pytest.mark.parametrize("name, message", [

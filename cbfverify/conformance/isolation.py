@@ -220,6 +220,11 @@ def _build(spec: tuple[Any, ...]) -> tuple[Callable[..., Any], str]:
 def _child_main(conn: Any, spec: tuple[Any, ...], scalar: bool) -> None:  # pragma: no cover -- runs in the child
     # Ctrl-C goes to the whole process group; the parent handles it and stops the child.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The filter's own output (prints, a C solver's messages on fd 1) goes to stderr, so that the
+    # report on stdout stays clean.
+    sys.stdout.flush()
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
     try:
         fn, name = _build(spec)
         runner = Runner(fn, scalar, name)
