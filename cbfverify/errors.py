@@ -10,6 +10,8 @@ from __future__ import annotations
 
 __all__ = [
     "CBFVerifyError",
+    "CacheWarning",
+    "FilterUnderTestError",
     "InvalidArgument",
     "InvalidParameter",
     "InvalidShape",
@@ -22,6 +24,14 @@ __all__ = [
 
 class CBFVerifyError(Exception):
     """Root of every exception raised by cbfverify."""
+
+
+class CacheWarning(UserWarning):
+    """The on-disk cache of compiled kernels cannot be used safely; this process works without it.
+
+    Issued once per process, with the reason (a directory not owned by the user, writable
+    by others, read-only; see :mod:`cbfverify._cache`). Results are unaffected.
+    """
 
 
 class InvalidArgument(CBFVerifyError, ValueError):
@@ -50,3 +60,14 @@ class SolverError(CBFVerifyError, RuntimeError):
 
 class VerificationError(CBFVerifyError, RuntimeError):
     """A verification check could not be carried out (not: a check that failed)."""
+
+
+class FilterUnderTestError(CBFVerifyError, RuntimeError):
+    """The filter under test (``cbfverify check``) terminated the process it ran in, crashed or timed out.
+
+    ``kind`` is ``"terminated"`` (``SystemExit``, ``os._exit``, a signal such as SIGSEGV) or ``"timed out"``.
+    """
+
+    def __init__(self, message: str, *, kind: str = "terminated") -> None:
+        super().__init__(message)
+        self.kind = kind

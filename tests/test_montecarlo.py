@@ -297,7 +297,7 @@ def test_continuous_showcase() -> None:
 def _reading(nom: tuple[int, int], fil: tuple[int, int], mean: float, ci: tuple[float, float]) -> mc.ReadingResult:
     rates = {"nominal": mc.RateSummary(nom[0], nom[1], nom[0] / nom[1], mc.wilson_interval(*nom)),
              "filter": mc.RateSummary(fil[0], fil[1], fil[0] / fil[1], mc.wilson_interval(*fil))}
-    ms = tuple(mc.MeanSummary(f"{r}/{s}", mean, ci, 100, 1000) for r, s in mc.INTERVENTION_READINGS)
+    ms = tuple(mc.MeanSummary(f"{r}/{s}", mean, ci, 100, 1000, sd=0.05) for r, s in mc.INTERVENTION_READINGS)
     return mc.ReadingResult(mc.Protocol(), rates, ms)
 
 
@@ -309,6 +309,12 @@ def test_table_claim_verdicts() -> None:
     assert c.verdict == "not-reproduced" and "--quick" in c.evidence and len(c.details["readings"]) == 2
     assert cm.intervention_claim([good], quick=False).verdict == "reproduced"
     assert cm.intervention_claim([bad], quick=False).verdict == "not-reproduced"
+    # Issue 13: 68.99% of 50,000 lies outside our own interval's reach of 69.44%, yet the two
+    # estimates are compatible (the paper's rate has its own error, from 10,000 trials).
+    big = _reading((34_495, 50_000), (190, 50_000), 1.21, (1.20, 1.22))
+    assert not big.verdicts()["table_II_inside"] and big.verdicts()["table_II_compatible"]
+    c = cm.table_claim([big], quick=False)
+    assert c.verdict == "reproduced" and "Newcombe" in c.statistics and c.kind == "reproduction"
 
 
 def test_kernel_claim_detects_a_broken_path(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -331,13 +337,20 @@ def test_attribution_claims_and_broken_attribution() -> None:
     paper, tool, remark = cm.attribution_claim(exp, quick=False)
     assert paper.verdict == "refuted" and paper.counterexample["primary"] == "outside-second-order-set"
     assert tool.verdict == "confirmed"
-    assert remark.id == "remark-IV.2" and remark.verdict == "refuted"  # discretization is not the primary source
+    # One collision cannot show that the gap causes less than half of them (exact 95% interval [0, 0.975]).
+    assert remark.id == "remark-IV.2" and remark.verdict == "inconclusive" and "Clopper-Pearson" in remark.statistics
     a = exp.attributions[0]
     tampered = dataclasses.replace(exp, attributions=(dataclasses.replace(a, primary="discretization"),))
     paper2, tool2, remark2 = cm.attribution_claim(tampered, quick=False)
     assert tool2.verdict == "refuted"       # the recorded evidence does not give that cause
     assert paper2.verdict == "confirmed"    # ... and the paper's claim check follows the (tampered) causes
-    assert remark2.verdict == "confirmed"   # ... as does Remark IV.2's (the check can reach both verdicts)
+    # Twelve collisions, none (all) from the gap: the share's interval lies below (above) 1/2.
+    many = dataclasses.replace(exp, attributions=(a,) * 12)
+    assert cm.attribution_claim(many, quick=False)[2].verdict == "refuted"
+    gap = dataclasses.replace(exp, attributions=(dataclasses.replace(a, primary="discretization"),) * 12)
+    assert cm.attribution_claim(gap, quick=False)[2].verdict == "confirmed"  # the check reaches both verdicts
+    none = dataclasses.replace(exp, attributions=())
+    assert cm.attribution_claim(none, quick=False)[0].verdict == "inconclusive"  # nothing to attribute
 
 
 def test_figure_claims_and_broken_showcase() -> None:
@@ -413,7 +426,7 @@ def test_sampled_data_row_when_available() -> None:
 @pytest.mark.slow
 def test_full_default_run_reproduces_table_II() -> None:
     exp, readings = mc.run_study(mc.DEFAULT_TRIALS, 0, readings="none")
-    assert readings[0].verdicts()["table_II_inside"]
+    assert readings[0].verdicts()["table_II_compatible"]
     assert sum(exp.attribution_counts().values()) == exp.rate("filter").collisions
 
 
