@@ -100,10 +100,10 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cbfverify import formulas
+from cbfverify import _multi_kernels, formulas
 from cbfverify._arrays import broadcast_vectors
 from cbfverify._kernels import needs_strict
-from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
+from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, VerificationError
 from cbfverify.filters import saturate
 from cbfverify.params import FilterParams
 from cbfverify.rounding import UNIT_ROUNDOFF, b_error_bound, gamma
@@ -334,6 +334,28 @@ def in_range(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     return np.asarray(_in_range_mask(pf, vf, centres, radii, prm)).reshape(lead)[()]
+
+
+def _check_strict(prm: FilterParams) -> None:
+    """Refuse parameters that need the reference's strict kernels (InvalidParameter)."""
+    if needs_strict(prm.u_max, prm.eps):
+        raise InvalidParameter(f"u_max={prm.u_max!r}, eps={prm.eps!r}: parameters this extreme need the "
+                               "reference's strict kernels (cbfverify._kernels.needs_strict); cbfverify.multi "
+                               "requires u_max >= 2**-480 and eps >= 2**-960")
+
+
+def _guard(p: FloatArray, v: FloatArray, centres: FloatArray, radii: FloatArray, prm: FilterParams) -> BoolArray:
+    """The safeguard mask G (16) of one state, on the float ||A_k||^2 (as the kernels decide it)."""
+    ax, ay, _, _ = _coefficients(p.reshape(1, 2), v.reshape(1, 2), centres, radii, prm.lam)
+    return np.asarray(((ax * ax + ay * ay) >= prm.eps)[0], dtype=np.bool_)
+
+
+def _domain_error(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: FloatArray, prm: FilterParams,
+                  bad: int) -> None:
+    """The compiled kernel found state ``bad`` outside the domain: raise :func:`_check_domain`'s error."""
+    _check_domain(pf, vf, centres, radii, prm)
+    # Unreachable unless the kernel's domain test and in_range disagree, which is a bug of ours.
+    raise VerificationError(f"internal: the compiled multi kernel rejected state {bad} that in_range accepts")
 
 
 def _check_domain(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: FloatArray,
@@ -951,6 +973,30 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
     prm = FilterParams() if params is None else params
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
+    _check_strict(prm)
+    centres, radii, _ = _dedupe(centres, radii)
+    n = pf.shape[0]
+    zero = np.zeros((n, 2))
+    k = len(radii)
+    yes, no = np.empty(n, bool), np.empty(n, bool)
+    bad = _multi_kernels.multi_rows(pf, vf, zero, centres, radii, prm.lam, prm.u_max, prm.eps, bool(norm_bound),
+                                    True, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, np.empty((n, 2)), yes,
+                                    no, np.empty(n, bool), np.empty(n), np.empty((n, k), bool), np.empty(n, bool))
+    if bad >= 0:
+        _domain_error(pf, vf, centres, radii, prm, bad)
+    out = yes.copy()
+    for r in np.flatnonzero(~yes & ~no):
+        g = _guard(pf[r], vf[r], centres, radii, prm)
+        out[r] = _feasible_exact(tuple(pf[r]), tuple(vf[r]), centres, radii, g, prm, norm_bound)
+    return out.reshape(lead)[()]
+
+
+def _multi_feasible_numpy(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
+                          params: FilterParams | None = None, *, norm_bound: bool = False) -> BoolArray:
+    """The numpy path of :func:`multi_feasible` (candidates in numpy): the reference of the compiled kernel."""
+    prm = FilterParams() if params is None else params
+    centres, radii = _check_obstacles(obstacles)
+    lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     _check_domain(pf, vf, centres, radii, prm)
     centres, radii, _ = _dedupe(centres, radii)
     n = pf.shape[0]
@@ -1017,6 +1063,49 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     InvalidParameter
         Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
     """
+    prm = FilterParams() if params is None else params
+    centres, radii = _check_obstacles(obstacles)
+    lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
+    _check_strict(prm)
+    k_in = len(radii)
+    centres, radii, back = _dedupe(centres, radii)
+    n, k = pf.shape[0], len(radii)
+    tf = saturate(uf, prm.u_max)  # (13), the reference's own kernel
+    uo = np.empty((n, 2))
+    yes, no, ex = np.empty(n, bool), np.empty(n, bool), np.empty(n, bool)
+    bnd = np.empty(n)
+    active = np.empty((n, k), bool)
+    norm_active = np.empty(n, bool)
+    bad = _multi_kernels.multi_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, bool(norm_bound),
+                                    False, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, uo, yes, no, ex, bnd,
+                                    active, norm_active)
+    if bad >= 0:
+        _domain_error(pf, vf, centres, radii, prm, bad)
+    # As in the numpy path: surely feasible rows the kernel did not flag keep its choice; surely
+    # infeasible rows are NaN; every other row is resolved exactly (_exact_select), unchanged.
+    ok = yes & ~ex
+    u = np.where(ok[:, None], uo, np.nan)
+    bound = np.where(ok, bnd, np.nan)
+    active &= ok[:, None]
+    norm_active &= ok
+    for r in np.flatnonzero(ex | (~yes & ~no)):
+        g = _guard(pf[r], vf[r], centres, radii, prm)
+        fe, x, y, a, na = _exact_select(tuple(pf[r]), tuple(vf[r]), tuple(tf[r]), centres, radii, g, prm, norm_bound)
+        ok[r] = fe
+        if fe:
+            u[r] = x, y
+            # Rounded once: half an ulp per component (2^-1074 for subnormals), 256-bit ties aside.
+            bound[r] = _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
+            active[r] = a
+            norm_active[r] = na
+    active = active[:, back]
+    return MultiFilterResult(u=u.reshape(*lead, 2), feasible=ok.reshape(lead), active=active.reshape(*lead, k_in),
+                             norm_active=norm_active.reshape(lead), error_bound=bound.reshape(lead))
+
+
+def _multi_filter_numpy(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
+                        params: FilterParams | None = None, *, norm_bound: bool = False) -> MultiFilterResult:
+    """The numpy path of :func:`multi_filter` (candidates in numpy): the reference of the compiled kernel."""
     prm = FilterParams() if params is None else params
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)

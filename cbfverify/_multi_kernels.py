@@ -1,0 +1,441 @@
+r"""The compiled kernel of :func:`cbfverify.multi.multi_filter` and :func:`cbfverify.multi.multi_feasible`.
+
+One numba loop over the states does, per state and without any ``(n, C, K)`` temporary,
+what the numpy path of :mod:`cbfverify.multi` does in four passes: the domain test of
+:func:`cbfverify.multi.in_range`, the coefficients (11)-(12) and the scale of :math:`b_k`, the
+safeguard (16), the :math:`O(K^2)` candidates with their first-order error radii
+(:func:`cbfverify.multi._candidates`) and the three-way classification and choice
+(:func:`cbfverify.multi._select_kernel`). Every floating-point operation is the one of the
+numpy path, in the same order (numba never contracts ``a * b + c`` into an FMA without
+``fastmath``, which is not used), so the outputs agree bit for bit; ``tests/test_multi_kernel.py``
+checks it on many generated scenes, near-degenerate ones included.
+
+What it does *differently* is the order of work, never its result:
+
+* a candidate's residuals against the K lines (the :math:`C \times K` inner loop of the numpy
+  path) are evaluated lazily, only for the candidates the decision needs: the candidates in
+  increasing distance from :math:`\tilde u` until the first surely feasible one (the choice and
+  the nearest surely feasible candidate ``q`` are the first of status 1-or-2 and of status 1 in
+  that order, ties to the lower index as in the numpy path), then the competitors (candidates
+  whose distance minus radius is within ``q``'s reach, a test that needs no residual), then the
+  projections that could dominate an ``unsure`` candidate. Where no candidate is surely
+  feasible, every candidate is classified (the infeasibility verdict ``no`` needs them all);
+* :math:`\|A_k\|` is computed once per line instead of once per (candidate, line) pair (the
+  same square root of the same number).
+
+The states it flags (``exact``, or neither surely feasible nor surely infeasible) go, as before,
+to the exact selection of :mod:`cbfverify.multi`, unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from cbfverify import rounding
+from cbfverify._kernels import _ecbf, _jit
+
+# The very b_error_bound of cbfverify.rounding (its gamma compiled alongside).
+_GAMMA9 = rounding.gamma(9)
+
+
+@numba.njit(cache=True)
+def _gamma9(k: int) -> float:
+    """``rounding.gamma(9)``, the only gamma ``b_error_bound`` calls, as a constant (no division per call)."""
+    return _GAMMA9
+
+
+# The very b_error_bound of cbfverify.rounding, its gamma(9) bound to the constant.
+_b_bound = _jit(rounding.b_error_bound, gamma=_gamma9)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _mag_ok(a: float, lo: float, hi: float) -> bool:
+    m = abs(a)
+    return (m == 0) or ((m >= lo) and (m <= hi))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _status(c, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g, k, norm_bound, u_max, t1, f, uu,
+            gb):  # type: ignore[no-untyped-def]
+    """Classify valid candidate ``c`` exactly as ``_select_kernel`` does: (status, viol)."""
+    xc = xs[c]
+    yc = ys[c]
+    rc = rho[c]
+    um2 = u_max * u_max
+    shrink = 0.0
+    dres = 0.0
+    derr = 0.0
+    if norm_bound and not on_circ[c]:
+        n2 = xc * xc + yc * yc
+        dres = n2 - um2
+        derr = 2 * u_max * rc + rc * rc + 16 * uu * (n2 + um2)
+        if c == 0 and not (dres < -f * derr):
+            shrink = 16 * uu * t1
+    sure = not unsure[c]
+    viol = False
+    acc = True
+    for j in range(k):
+        if j == onj[c] or j == onk[c] or not g[j]:
+            continue
+        r = b[j] - (ax[j] * xc + ay[j] * yc)
+        e = na[j] * rc + gb * bscale[j] + 8 * uu * (abs(ax[j] * xc) + abs(ay[j] * yc))
+        if not (r < -f * (e + na[j] * shrink)):
+            sure = False
+        if not (r <= f * e):
+            # Surely infeasible whatever the other residuals say: the status is decided.
+            viol = True
+            break
+        if not (r <= 0):
+            acc = False
+    if viol:
+        return -1, True
+    if norm_bound and not on_circ[c]:
+        if c == 0:
+            if not (dres <= 16 * uu * um2):
+                sure = False
+                acc = False
+                viol = True
+        else:
+            if not (dres < -f * derr):
+                sure = False
+            if not (dres <= f * derr):
+                viol = True
+            if not (dres <= 0):
+                acc = False
+    if viol:
+        return -1, True
+    if sure:
+        return 1, False
+    if acc:
+        return 2, False
+    return 0, False
+
+
+@numba.njit(cache=True, error_model="numpy")
+def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_only, lo, hi, cert, exact_rel, gamma_b,
+               uu, u_out, yes, no, exact, bound, active, norm_active):  # type: ignore[no-untyped-def]
+    """Every state of the batch; returns the index of the first state outside the domain, or -1.
+
+    Outputs per state ``i``: ``u_out[i]`` the choice, ``yes``/``no`` (surely feasible / surely
+    infeasible), ``exact`` (resolve exactly), ``bound`` (the error estimate), ``active[i, :]`` and
+    ``norm_active`` at the choice: the values of ``cbfverify.multi._select_kernel``. With
+    ``feas_only`` only ``yes`` and ``no`` are meaningful (the target is then 0, and the first
+    surely feasible candidate in index order settles ``yes``).
+    """
+    n = pf.shape[0]
+    k = radii.shape[0]
+    npair = k * (k - 1) // 2
+    nc = 1 + k + npair + (2 * k if norm_bound else 0)
+    f = cert
+    gb = gamma_b
+    lo2 = lo * lo
+    hi2 = hi * hi
+    # Per-line data of the current state.
+    ax = np.empty(k)
+    ay = np.empty(k)
+    b = np.empty(k)
+    bscale = np.empty(k)
+    a2 = np.empty(k)
+    na = np.empty(k)
+    safe_na = np.empty(k)
+    a1 = np.empty(k)
+    g = np.empty(k, np.bool_)
+    # Per-candidate data: the lines each lies on by construction (-1: none), the circle.
+    onj = np.full(nc, -1, np.int64)
+    onk = np.full(nc, -1, np.int64)
+    on_circ = np.zeros(nc, np.bool_)
+    for j in range(k):
+        onj[1 + j] = j
+    p = 0
+    for i1 in range(k):
+        for j1 in range(i1 + 1, k):
+            onj[1 + k + p] = i1
+            onk[1 + k + p] = j1
+            p += 1
+    if norm_bound:
+        for s in range(2):
+            for j in range(k):
+                onj[1 + k + npair + s * k + j] = j
+                on_circ[1 + k + npair + s * k + j] = True
+    xs = np.empty(nc)
+    ys = np.empty(nc)
+    rho = np.empty(nc)
+    valid = np.empty(nc, np.bool_)
+    unsure = np.empty(nc, np.bool_)
+    st = np.empty(nc, np.int64)
+    done = np.empty(nc, np.bool_)
+    re = np.empty(nc)
+    dist = np.empty(nc)
+    um2 = u_max * u_max
+    par_ok = (lo <= lam <= hi) and (lo <= u_max <= hi)
+    for j in range(k):
+        par_ok = par_ok and (lo <= radii[j] <= hi)
+    first_bad = -1
+    for i in range(n):
+        px = pf[i, 0]
+        py = pf[i, 1]
+        vx = vf[i, 0]
+        vy = vf[i, 1]
+        tx = tf[i, 0]
+        ty = tf[i, 1]
+        # ---- domain (in_range) and coefficients (11)-(12), the scale B_k, the safeguard (16)
+        ok = par_ok and _mag_ok(vx, lo, hi) and _mag_ok(vy, lo, hi)
+        for j in range(k):
+            dx = px - centres[j, 0]
+            dy = py - centres[j, 1]
+            bs = _b_bound(dx, dy, vx, vy, lam, radii[j]) / _GAMMA9
+            ok = ok and _mag_ok(dx, lo, hi) and _mag_ok(dy, lo, hi) and (bs >= lo2) and (bs <= hi2)
+            axj, ayj, bj = _ecbf(dx, dy, vx, vy, lam, radii[j])
+            ax[j] = axj
+            ay[j] = ayj
+            b[j] = bj
+            bscale[j] = bs
+            a2[j] = axj * axj + ayj * ayj
+            na[j] = math.sqrt(a2[j])
+            g[j] = a2[j] >= eps
+            safe_na[j] = na[j] if g[j] else 1.0
+            a1[j] = abs(axj) + abs(ayj)
+        if not ok:
+            if first_bad < 0:
+                first_bad = i
+            yes[i] = False
+            no[i] = False
+            exact[i] = False
+            continue
+        # ---- candidates (cbfverify.multi._candidates, same operations in the same order)
+        xs[0] = tx
+        ys[0] = ty
+        rho[0] = 0.0
+        valid[0] = True
+        unsure[0] = False
+        t1 = abs(tx) + abs(ty)
+        for j in range(k):
+            c = 1 + j
+            mu = (b[j] - (ax[j] * tx + ay[j] * ty)) / (a2[j] if g[j] else 1.0)
+            wx = tx + mu * ax[j]
+            wy = ty + mu * ay[j]
+            shift = (gb * bscale[j] + 4 * uu * a1[j] * (abs(wx) + abs(wy))) / safe_na[j]
+            xs[c] = wx
+            ys[c] = wy
+            rho[c] = 8 * uu * ((abs(tx) + abs(ty)) + abs(mu) * a1[j]) + shift
+            valid[c] = g[j]
+            unsure[c] = False
+        p = 0
+        for i1 in range(k):
+            for j1 in range(i1 + 1, k):
+                c = 1 + k + p
+                p += 1
+                det = ax[i1] * ay[j1] - ay[i1] * ax[j1]
+                dd = det if det != 0 else 1.0
+                vxx = (b[i1] * ay[j1] - b[j1] * ay[i1]) / dd
+                vyy = (ax[i1] * b[j1] - ax[j1] * b[i1]) / dd
+                adet = abs(det)
+                det_err = 8 * uu * (abs(ax[i1] * ay[j1]) + abs(ay[i1] * ax[j1]))
+                okv = g[i1] and g[j1] and (adet > 0)
+                sv = (gb * bscale[i1] + 4 * uu * a1[i1] * (abs(vxx) + abs(vyy))) / safe_na[i1]
+                sw = (gb * bscale[j1] + 4 * uu * a1[j1] * (abs(vxx) + abs(vyy))) / safe_na[j1]
+                ad = adet if adet > 0 else 1.0
+                sin_inv = safe_na[i1] * safe_na[j1] / ad
+                xs[c] = vxx
+                ys[c] = vyy
+                rho[c] = (sv + sw) * sin_inv + 8 * uu * (abs(b[i1]) * a1[j1] + abs(b[j1]) * a1[i1]) / ad
+                valid[c] = okv
+                unsure[c] = g[i1] and g[j1] and (adet <= det_err)
+        if norm_bound:
+            for j in range(k):
+                a2g = a2[j] if g[j] else 1.0
+                beta = b[j] / safe_na[j]
+                cx = b[j] / a2g * ax[j]
+                cy = b[j] / a2g * ay[j]
+                ex = -ay[j] / safe_na[j]
+                ey = ax[j] / safe_na[j]
+                tau2 = u_max * u_max - b[j] * b[j] / a2g
+                # np.maximum(tau2, 0.0) returns its first argument unless it is smaller.
+                tau = math.sqrt(tau2 if tau2 >= 0.0 else 0.0)
+                s = (gb * bscale[j] + 4 * uu * a1[j] * u_max) / safe_na[j]
+                dbeta = s + 4 * uu * abs(beta)
+                dtau2 = 2 * abs(beta) * dbeta + 8 * uu * (u_max * u_max + beta * beta)
+                q1 = math.sqrt(dtau2)
+                q2 = dtau2 / (tau if tau > 0 else 1.0)
+                dtau = q1 if q1 <= q2 else q2  # np.minimum (no NaN here: inputs finite)
+                if not (tau > 0):
+                    dtau = math.sqrt(dtau2)
+                rho_c = dbeta + dtau + 8 * uu * (abs(beta) + tau + u_max)
+                okc = g[j] and (tau2 >= -dtau2)
+                unc = g[j] and (abs(tau2) <= dtau2)
+                for sgn in range(2):
+                    sign = 1.0 if sgn == 0 else -1.0
+                    c = 1 + k + npair + sgn * k + j
+                    xs[c] = cx + sign * tau * ex
+                    ys[c] = cy + sign * tau * ey
+                    rho[c] = rho_c
+                    valid[c] = okc
+                    unsure[c] = unc
+        # Validity needs finite values; a constructed candidate that is not finite might exist exactly.
+        for c in range(nc):
+            vm = valid[c] and math.isfinite(xs[c]) and math.isfinite(ys[c]) and math.isfinite(rho[c])
+            unsure[c] = unsure[c] or ((not vm) and valid[c])
+            valid[c] = vm
+            if not vm:
+                rho[c] = np.inf
+        # ---- selection (cbfverify.multi._select_kernel), residuals evaluated lazily
+        ng = 0
+        for j in range(k):
+            if g[j]:
+                ng += 1
+        for c in range(nc):
+            done[c] = False
+            st[c] = -1
+            re[c] = np.inf
+            dist[c] = np.inf
+            if valid[c]:
+                shrink = 0.0
+                if c == 0 and norm_bound:
+                    n2 = tx * tx + ty * ty
+                    dres = n2 - um2
+                    derr = 2 * u_max * rho[0] + rho[0] * rho[0] + 16 * uu * (n2 + um2)
+                    if not (dres < -f * derr):
+                        shrink = 16 * uu * t1
+                re[c] = rho[c] + shrink
+                dist[c] = math.sqrt((xs[c] - tx) ** 2 + (ys[c] - ty) ** 2)
+        any_clear = False
+        if feas_only:
+            for c in range(nc):
+                if valid[c]:
+                    s_, _v = _status(c, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g, k,
+                                     norm_bound, u_max, t1, f, uu, gb)
+                    st[c] = s_
+                    done[c] = True
+                    if s_ == 1:
+                        any_clear = True
+                        break
+            q = -1
+            ch = -1
+        else:
+            # Candidates in increasing (distance, index) until the first surely feasible one.
+            q = -1
+            ch = -1
+            while True:
+                best = -1
+                for c in range(nc):
+                    if valid[c] and not done[c] and (best < 0 or dist[c] < dist[best]):
+                        best = c
+                if best < 0:
+                    break
+                s_, _v = _status(best, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g, k,
+                                 norm_bound, u_max, t1, f, uu, gb)
+                st[best] = s_
+                done[best] = True
+                if ch < 0 and (s_ == 1 or s_ == 2):
+                    ch = best
+                if s_ == 1:
+                    q = best
+                    any_clear = True
+                    break
+        yes[i] = any_clear
+        if not any_clear:
+            # ``no``: every valid candidate surely infeasible and none invalid-but-unsure.
+            all_miss = True
+            for c in range(nc):
+                if not valid[c]:
+                    if unsure[c]:
+                        all_miss = False
+                    continue
+                if not done[c]:
+                    s_, _v = _status(c, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g, k,
+                                     norm_bound, u_max, t1, f, uu, gb)
+                    st[c] = s_
+                    done[c] = True
+                if st[c] != -1:
+                    all_miss = False
+                    break
+            no[i] = all_miss
+            # Not surely feasible: the row is resolved exactly unless surely infeasible (the
+            # numpy path's ``exact`` flag is then irrelevant; its bound is discarded).
+            exact[i] = False
+            bound[i] = np.inf
+            u_out[i, 0] = np.nan
+            u_out[i, 1] = np.nan
+            for j in range(k):
+                active[i, j] = False
+            norm_active[i] = False
+            continue
+        no[i] = False
+        if feas_only:
+            continue
+        single = (ng <= 1) and not norm_bound
+        need = False
+        xh = xs[ch]
+        yh = ys[ch]
+        bnd = re[ch]
+        reach = dist[q] + re[q] + 4 * uu * (t1 + abs(xs[q]) + abs(ys[q]))
+        for c in range(nc):
+            if not valid[c] or c == ch:
+                continue
+            if dist[c] - re[c] > reach:
+                continue
+            if not done[c]:
+                s_, _v = _status(c, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g, k,
+                                 norm_bound, u_max, t1, f, uu, gb)
+                st[c] = s_
+                done[c] = True
+            if st[c] < 0:
+                continue
+            dd = math.sqrt((xs[c] - xh) ** 2 + (ys[c] - yh) ** 2)
+            bnd = max(bnd, dd + re[c])
+            if dd > 2 * (re[c] + re[ch]) + 16 * uu * (abs(xs[c]) + abs(ys[c]) + abs(xh) + abs(yh)):
+                need = True
+        # Invalid candidates that might exist exactly, not dominated by a surely feasible projection.
+        for c in range(nc):
+            if valid[c] or not unsure[c]:
+                continue
+            dom = False
+            if not on_circ[c]:
+                for j in range(k):
+                    if j == onj[c] or j == onk[c]:
+                        pc = 1 + j
+                        if valid[pc] and not done[pc]:
+                            s_, _v = _status(pc, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g,
+                                             k, norm_bound, u_max, t1, f, uu, gb)
+                            st[pc] = s_
+                            done[pc] = True
+                        if st[pc] == 1:
+                            dom = True
+            if not dom:
+                need = True
+        sc = abs(tx) + abs(ty) + abs(xh) + abs(yh)
+        for j in range(k):
+            if g[j]:
+                sc = max(sc, bscale[j] / math.sqrt(ax[j] * ax[j] + ay[j] * ay[j]))
+        if norm_bound:
+            sc += u_max
+        if not (bnd <= exact_rel * uu * sc):
+            need = True
+        if single:
+            need = False
+        exact[i] = need
+        bound[i] = bnd
+        u_out[i, 0] = xh
+        u_out[i, 1] = yh
+        rc = re[ch]
+        for j in range(k):
+            if (j == onj[ch] or j == onk[ch]) and g[j]:
+                active[i, j] = True
+            elif g[j]:
+                r = b[j] - (ax[j] * xh + ay[j] * yh)
+                e = na[j] * rc + gb * bscale[j] + 8 * uu * (abs(ax[j] * xh) + abs(ay[j] * yh))
+                active[i, j] = abs(r) <= e
+            else:
+                active[i, j] = False
+        if norm_bound:
+            if on_circ[ch]:
+                norm_active[i] = True
+            else:
+                n2 = xh * xh + yh * yh
+                norm_active[i] = abs(n2 - um2) <= 2 * u_max * rc + rc * rc + 16 * uu * (n2 + um2)
+        else:
+            norm_active[i] = False
+    return first_bad

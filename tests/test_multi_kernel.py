@@ -1,0 +1,141 @@
+"""The compiled kernel of multi_filter / multi_feasible (cbfverify._multi_kernels) against the numpy path.
+
+The contract: the same bits in every output (u, feasible, active, norm_active, error_bound), and
+the same states sent to the exact selection. Checked on random scenes (K = 1..8, with and without
+the disk), on near-concurrent and near-parallel families (where the exact path is taken), near
+tangency of a line with the disk, near the safeguard's threshold, and on repeated obstacles.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cbfverify import _multi_kernels, multi
+from cbfverify.checks import multi as mcheck
+from cbfverify.errors import InvalidArgument
+from cbfverify.filters import saturate
+from cbfverify.multi import Obstacle, multi_feasible, multi_filter
+from cbfverify.params import FilterParams
+
+FIELDS = ("u", "feasible", "active", "norm_active", "error_bound")
+
+
+def same_bits(a: Any, b: Any) -> bool:
+    """Equal as bit patterns (NaN == NaN, and -0.0 != +0.0)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype == np.float64:
+        return a.shape == b.shape and np.array_equal(a.view(np.int64), b.view(np.int64))
+    return np.array_equal(a, b)
+
+
+def kernel_flags(p: Any, v: Any, t: Any, obs: list[Obstacle], prm: FilterParams, nb: bool) -> tuple[Any, ...]:
+    """The kernel's (yes, no, rows resolved exactly) for saturated targets ``t``."""
+    cen, rad = multi._check_obstacles(obs)
+    cen, rad, _ = multi._dedupe(cen, rad)
+    n, k = len(p), len(rad)
+    yes, no, ex = np.empty(n, bool), np.empty(n, bool), np.empty(n, bool)
+    bad = _multi_kernels.multi_rows(p, v, t, cen, rad, prm.lam, prm.u_max, prm.eps, nb, False, multi._LO,
+                                    multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U,
+                                    np.empty((n, 2)), yes, no, ex, np.empty(n), np.empty((n, k), bool),
+                                    np.empty(n, bool))
+    assert bad == -1
+    return yes, no, ex | (~yes & ~no)
+
+
+def numpy_flags(p: Any, v: Any, t: Any, obs: list[Obstacle], prm: FilterParams, nb: bool) -> tuple[Any, ...]:
+    cen, rad = multi._check_obstacles(obs)
+    cen, rad, _ = multi._dedupe(cen, rad)
+    _, _, (_, yes, no, ex, _, _, _) = multi._chunk_eval(p, v, t, cen, rad, prm, nb)
+    return yes, no, ex | (~yes & ~no)
+
+
+def assert_agree(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams) -> int:
+    """Both paths on one batch, both problems; returns how many rows went to the exact selection."""
+    p, v, u = (np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 2)) for x in (p, v, u))
+    n_exact = 0
+    for nb in (False, True):
+        a = multi_filter(p, v, u, obs, prm, norm_bound=nb)
+        b = multi._multi_filter_numpy(p, v, u, obs, prm, norm_bound=nb)
+        for f in FIELDS:
+            assert same_bits(getattr(a, f), getattr(b, f)), (f, nb, len(obs))
+        assert same_bits(multi_feasible(p, v, obs, prm, norm_bound=nb),
+                         multi._multi_feasible_numpy(p, v, obs, prm, norm_bound=nb))
+        t = saturate(u, prm.u_max)
+        ky, kn, kx = kernel_flags(p, v, t, obs, prm, nb)
+        ny, nn, nx = numpy_flags(p, v, t, obs, prm, nb)
+        assert np.array_equal(ky, ny) and np.array_equal(kn, nn) and np.array_equal(kx, nx)
+        n_exact += int(kx.sum())
+    return n_exact
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5, 8])
+def test_random_scenes_bitwise(k: int) -> None:
+    prm = FilterParams()
+    for seed in range(3):
+        obs, p, v, u = mcheck.random_scene(np.random.default_rng([seed, k, 77]), k, 1500, prm)
+        assert_agree(p, v, u, obs, prm)
+
+
+@pytest.mark.parametrize("prm", [FilterParams(lam=3.0, u_max=0.5), FilterParams(lam=0.2, u_max=10.0, eps=1e-3)])
+def test_other_parameters_bitwise(prm: FilterParams) -> None:
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng(5), 4, 1500, prm)
+    assert_agree(p, v, u, obs, prm)
+
+
+@pytest.mark.parametrize("family", [0, 1])
+def test_near_degenerate_families_bitwise_and_exact_rows_taken(family: int) -> None:
+    # Nearly concurrent / nearly parallel lines: the exact selection must be reached, by both paths alike.
+    rng = np.random.default_rng(40 + family)
+    prm = FilterParams()
+    n_exact = 0
+    # Family 0 reaches the exact selection about once per 30 scenes (seeded), family 1 every scene.
+    for _ in range(60 if family == 0 else 15):
+        obs, t = mcheck.degenerate_scene(rng, family, 20)
+        z = np.zeros_like(t)
+        n_exact += assert_agree(z, z, t, obs, prm)
+    assert n_exact > 0
+
+
+def test_near_tangency_and_safeguard_threshold_bitwise() -> None:
+    rng = np.random.default_rng(9)
+    o = Obstacle((0.3, -0.2), 0.8)
+    # p = c + d, v = 0: b = lam^2 (r^2 - |d|^2) and ||A|| = 2|d|; the line is tangent to the disk of
+    # radius U_max where |b| / ||A|| = U_max. Pick U_max so that tangency falls at |d| = 1.7,
+    # then put states within a few ulps to 1e-6 of it.
+    dn = 1.7
+    umax = abs(o.radius**2 - dn**2) / (2 * dn)
+    prm = FilterParams(u_max=umax)
+    rel = np.concatenate([np.array([0.0]), 10.0 ** rng.uniform(-16, -6, 200) * rng.choice([-1, 1], 200)])
+    th = rng.uniform(0, 2 * np.pi, rel.size)
+    d = (dn * (1 + rel))[:, None] * np.stack([np.cos(th), np.sin(th)], axis=1)
+    p = np.asarray(o.center) + d
+    v = np.zeros_like(p)
+    u = rng.normal(size=p.shape) * umax
+    assert_agree(p, v, u, [o, Obstacle((-1.5, 1.0), 0.5)], prm)
+    # ||A||^2 = 4|d|^2 around eps: the safeguard (16) switches a constraint off.
+    prm2 = FilterParams(eps=1e-2)
+    dd = (0.05 * (1 + rng.uniform(-1e-9, 1e-9, 300)))[:, None] * np.stack([np.cos(th[:1]), np.sin(th[:1])], axis=1)
+    p2 = np.asarray(o.center) + dd
+    assert_agree(p2, rng.normal(size=p2.shape), rng.normal(size=p2.shape), [o, Obstacle((1.0, 1.0), 0.4)], prm2)
+
+
+def test_repeated_and_one_ulp_apart_obstacles_bitwise() -> None:
+    prm = FilterParams()
+    o = Obstacle((0.5, 0.5), 1.0)
+    o2 = Obstacle((np.nextafter(0.5, 1.0), 0.5), 1.0)
+    (_o,), p, v, u = mcheck.random_scene(np.random.default_rng(3), 1, 800, prm)
+    p = p - np.asarray(_o.center) + np.asarray(o.center)
+    assert_agree(p, v, u, [o, o, o2], prm)
+
+
+def test_domain_error_is_the_numpy_paths_error() -> None:
+    prm = FilterParams()
+    obs = [Obstacle((0.0, 0.0), 1.0)]
+    p = np.array([[2.0, 0.0], [1e70, 0.0]])
+    v = np.zeros((2, 2))
+    for fn in (lambda: multi_filter(p, v, v, obs, prm), lambda: multi_feasible(p, v, obs, prm)):
+        with pytest.raises(InvalidArgument, match="state 1 .* outside the domain of cbfverify.multi"):
+            fn()
