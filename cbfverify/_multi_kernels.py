@@ -57,7 +57,9 @@ def _mag_ok(a: float, lo: float, hi: float) -> bool:
     return (m == 0) or ((m >= lo) and (m <= hi))
 
 
-@numba.njit(cache=True, error_model="numpy")
+# inline="always": numba inlines it in its own IR. Left to LLVM, the call (20 array arguments,
+# each a struct) was not inlined once the loop had an early exit, and cost ~3x the whole kernel.
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _status(c, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g, k, norm_bound, u_max, t1, f, uu,
             gb):  # type: ignore[no-untyped-def]
     """Classify valid candidate ``c`` exactly as ``_select_kernel`` does: (status, viol)."""
@@ -77,7 +79,10 @@ def _status(c, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g,
     sure = not unsure[c]
     viol = False
     acc = True
-    for j in range(k):
+    j = -1
+    # Stop at the first violated line: the status is then -1 whatever the others say.
+    while j + 1 < k and not viol:
+        j += 1
         if j == onj[c] or j == onk[c] or not g[j]:
             continue
         r = b[j] - (ax[j] * xc + ay[j] * yc)
@@ -85,13 +90,9 @@ def _status(c, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g,
         if not (r < -f * (e + na[j] * shrink)):
             sure = False
         if not (r <= f * e):
-            # Surely infeasible whatever the other residuals say: the status is decided.
             viol = True
-            break
         if not (r <= 0):
             acc = False
-    if viol:
-        return -1, True
     if norm_bound and not on_circ[c]:
         if c == 0:
             if not (dres <= 16 * uu * um2):

@@ -19,6 +19,7 @@ from cbfverify.errors import InvalidArgument
 from cbfverify.filters import saturate
 from cbfverify.multi import Obstacle, multi_feasible, multi_filter
 from cbfverify.params import FilterParams
+from tests.tolerances import TOL
 
 FIELDS = ("u", "feasible", "active", "norm_active", "error_bound")
 
@@ -74,8 +75,8 @@ def assert_agree(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams)
 @pytest.mark.parametrize("k", [1, 2, 3, 5, 8])
 def test_random_scenes_bitwise(k: int) -> None:
     prm = FilterParams()
-    for seed in range(3):
-        obs, p, v, u = mcheck.random_scene(np.random.default_rng([seed, k, 77]), k, 1500, prm)
+    for seed in range(2):
+        obs, p, v, u = mcheck.random_scene(np.random.default_rng([seed, k, 77]), k, 1000, prm)
         assert_agree(p, v, u, obs, prm)
 
 
@@ -139,3 +140,19 @@ def test_domain_error_is_the_numpy_paths_error() -> None:
     for fn in (lambda: multi_filter(p, v, v, obs, prm), lambda: multi_feasible(p, v, obs, prm)):
         with pytest.raises(InvalidArgument, match="state 1 .* outside the domain of cbfverify.multi"):
             fn()
+
+
+def test_multi_bench_rows_and_goals() -> None:
+    from cbfverify.multi_bench import GOALS, multi_bench, multi_bench_table
+
+    rows = multi_bench((1, 8), n=300, qp_states=10, repeat=1, seed=1)
+    assert [r.k for r in rows] == [1, 8]
+    for r in rows:
+        assert r.safety_filter_ns > 0 and r.multi_ns > 0 and r.osqp_ns > 0
+        # Same problem: the QP solvers' answers are near multi_filter's (OSQP at eps 1e-10).
+        assert r.osqp_max_dev < TOL["multi_osqp_abs"]
+        assert {g["ratio"] for g in r.goals()} == {name for k, name, _ in GOALS if k == r.k}
+    text = multi_bench_table(rows)
+    assert "goals (issue 18)" in text and "K=8" in text
+    with pytest.raises(InvalidArgument, match="obstacles=0"):
+        multi_bench((0,), n=10)

@@ -40,10 +40,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--figure", metavar="PATH", help="write the latency histogram (PNG; raw arrays beside as .npz)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_params_options(p)
+    # Several obstacles (issue 18): a separate comparison, cbfverify.multi_bench.
+    p.add_argument("--obstacles", type=positive_int, nargs="+", metavar="K", default=None,
+                   help="instead of Fig. 4: time the several-obstacle filter multi_filter for each K (e.g. "
+                   "--obstacles 1 8) against safety_filter, warm-started OSQP and DAQP (the bench extra) on the "
+                   "same states, with the ratios of issue 18's goals; --quick, --seed, --json apply")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.obstacles:
+        return _run_obstacles(args)
     calls = args.calls or (QUICK_CALLS if args.quick else 1000)
     batches = args.batches or (QUICK_BATCHES if args.quick else 200)
     min_s = args.min_seconds if args.min_seconds is not None else (0.3 if args.quick else 1.0)
@@ -65,4 +72,21 @@ def run(args: argparse.Namespace) -> int:
     if args.figure:
         path = bench.plot_latency(result, args.figure)
         print(f"figure: {path} (raw latencies: {path.with_suffix('.npz')})", file=sys.stderr)
+    return 0
+
+
+def _run_obstacles(args: argparse.Namespace) -> int:
+    import json
+
+    from cbfverify.multi_bench import multi_bench, multi_bench_table
+
+    n, qp, rep = (5_000, 100, 3) if args.quick else (50_000, 300, 5)
+    rows = multi_bench(tuple(args.obstacles), n=n, qp_states=qp, repeat=rep, seed=args.seed, params=params_from(args),
+                       announce=None if args.no_progress else lambda s: print(s, file=sys.stderr, flush=True))
+    print(multi_bench_table(rows))
+    if args.json:
+        doc = {"rows": [r.to_dict() for r in rows], "machine": bench.machine_info()}
+        with open(args.json, "w") as fh:
+            json.dump(doc, fh, indent=2, default=str)
+        print(f"JSON: {args.json}", file=sys.stderr)
     return 0

@@ -1,0 +1,275 @@
+r"""Per-state cost of the several-obstacle filter against ``safety_filter``, warm-started OSQP and DAQP.
+
+Behind ``cbfverify bench --obstacles K`` and ``benchmarks/bench_multi.py``. For each K it times,
+in one process and on the same states (:func:`cbfverify.checks.multi.random_scene`: near the
+obstacles, where constraints bind):
+
+* ``safety_filter``: the single-obstacle reference (numba kernel) with the first obstacle,
+  batch call: the cost of one closed-form projection;
+* ``multi_filter``: the compiled several-obstacle kernel (:mod:`cbfverify._multi_kernels`),
+  batch call, with and without the norm bound (17); and the numpy path it replaced
+  (``multi._multi_filter_numpy``) for the record;
+* ``osqp-warm``: OSQP set up once and warm-started (``update`` of q, l and A, eps 1e-10,
+  polishing), one solve per state;
+* ``daqp``: DAQP's workspace (``daqp.Model``) set up once, ``update`` of f, A and the lower
+  bounds, one solve per state (DAQP is a dual active-set solver, the natural QP baseline for a
+  small dense problem; optional dependency, the ``bench`` extra).
+
+Both QP solvers solve exactly the half-plane problem of :func:`cbfverify.multi.multi_filter`:
+:math:`\min_u \tfrac12\|u\|^2 - \tilde u^\top u` s.t. :math:`A_k u \ge b_k` for the guarded
+obstacles (a row with :math:`\|A_k\|^2 < \epsilon` gets the lower bound :math:`-\infty`), and
+their answers are compared with ``multi_filter``'s on the feasible states (``*_max_dev``).
+
+Every time is the best of ``repeat`` runs (the least noisy estimate on a shared machine); the
+batch methods are timed interleaved, so that a change of machine load hits both sides of a ratio.
+The goals of issue 18 (K = 1 within 2x of ``safety_filter``, K = 8 within 15x, and at K = 8 at
+least 100x faster per state than OSQP and DAQP) are reported as measured, met or not.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from cbfverify import bench, multi
+from cbfverify.errors import InvalidArgument
+from cbfverify.filters import safety_filter, saturate
+from cbfverify.multi import Obstacle, multi_constraints, multi_filter
+from cbfverify.params import FilterParams
+
+__all__ = ["GOALS", "MultiBenchRow", "daqp_available", "multi_bench", "multi_bench_table"]
+
+FloatArray = NDArray[np.float64]
+
+#: The goals of issue 18, item 1: (K, quantity, bound).
+GOALS: tuple[tuple[int, str, float], ...] = (
+    (1, "multi_over_safety_filter", 2.0),
+    (8, "multi_over_safety_filter", 15.0),
+    (8, "osqp_over_multi", 100.0),
+    (8, "daqp_over_multi", 100.0),
+)
+
+
+def daqp_available() -> bool:
+    """Whether the optional DAQP solver is installed (``pip install 'cbfverify[bench]'``)."""
+    try:
+        import daqp  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@dataclass(frozen=True, slots=True)
+class MultiBenchRow:
+    """One K: per-state times in ns and the ratios of issue 18's goals."""
+
+    k: int
+    n: int
+    qp_states: int
+    safety_filter_ns: float
+    multi_ns: float
+    multi_disk_ns: float
+    multi_numpy_ns: float
+    osqp_ns: float
+    daqp_ns: float | None
+    osqp_max_dev: float
+    daqp_max_dev: float | None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ratios(self) -> dict[str, float | None]:
+        """The ratios: ``multi_over_safety_filter`` (and ``_disk_``), ``numpy_over_multi``, ``osqp/daqp_over_multi``."""
+        return {
+            "multi_over_safety_filter": self.multi_ns / self.safety_filter_ns,
+            "multi_disk_over_safety_filter": self.multi_disk_ns / self.safety_filter_ns,
+            "numpy_over_multi": self.multi_numpy_ns / self.multi_ns,
+            "osqp_over_multi": self.osqp_ns / self.multi_ns,
+            "daqp_over_multi": None if self.daqp_ns is None else self.daqp_ns / self.multi_ns,
+        }
+
+    def goals(self) -> list[dict[str, Any]]:
+        """The goals of :data:`GOALS` that concern this K, each with the measured ratio and whether it is met."""
+        out = []
+        rat = self.ratios
+        for k, name, bound in GOALS:
+            if k != self.k:
+                continue
+            val = rat[name]
+            within = name.endswith("over_safety_filter")
+            met = None if val is None else (val <= bound if within else val >= bound)
+            out.append({"K": k, "ratio": name, "goal": ("<= " if within else ">= ") + f"{bound:g}", "measured": val,
+                        "met": met})
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary."""
+        return {"K": self.k, "n": self.n, "qp_states": self.qp_states, "safety_filter_ns": self.safety_filter_ns,
+                "multi_ns": self.multi_ns, "multi_disk_ns": self.multi_disk_ns, "multi_numpy_ns": self.multi_numpy_ns,
+                "osqp_warm_ns": self.osqp_ns, "daqp_ns": self.daqp_ns, "osqp_max_dev": self.osqp_max_dev,
+                "daqp_max_dev": self.daqp_max_dev, "ratios": self.ratios, "goals": self.goals(), **self.extra}
+
+
+def _interleaved_best(fns: Sequence[Callable[[], Any]], repeat: int) -> list[float]:
+    """Best wall time (s) of each function over ``repeat`` rounds, the functions run in turn in each round."""
+    for fn in fns:
+        fn()  # warm-up: compilation, caches
+    best = [float("inf")] * len(fns)
+    for _ in range(repeat):
+        for j, fn in enumerate(fns):
+            t0 = time.perf_counter_ns()
+            fn()
+            best[j] = min(best[j], (time.perf_counter_ns() - t0) * 1e-9)
+    return best
+
+
+def _qp_data(p: FloatArray, v: FloatArray, u: FloatArray, obstacles: Sequence[Obstacle],
+             prm: FilterParams) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``A`` (n, K, 2), lower bounds ``b`` with -inf for unguarded rows (16), targets ``u~`` (n, 2)."""
+    a, b = multi_constraints(p, v, obstacles, prm)
+    g = (a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1]) >= prm.eps
+    return a, np.where(g, b, -np.inf), saturate(u, prm.u_max)
+
+
+def _osqp_solve_all(a: FloatArray, lo: FloatArray, ut: FloatArray) -> tuple[FloatArray, Callable[[], None]]:
+    """A warm-started OSQP solver over the states: (solutions, a function running one sweep)."""
+    import osqp
+
+    n, k = lo.shape
+    out = np.full((n, 2), np.nan)
+    solver = osqp.OSQP()
+    with bench.quiet_c_stdout():
+        solver.setup(sp.eye(2, format="csc"), -ut[0], sp.csc_matrix(np.ones((k, 2))), np.maximum(lo[0], -1e30),
+                     np.full(k, np.inf), verbose=False, eps_abs=1e-10, eps_rel=1e-10, polishing=True,
+                     warm_starting=True)
+
+    def sweep() -> None:
+        with bench.quiet_c_stdout():
+            for i in range(n):
+                # CSC data of the dense K x 2 matrix: column 0 then column 1.
+                solver.update(q=-ut[i], l=np.maximum(lo[i], -1e30), Ax=np.concatenate([a[i, :, 0], a[i, :, 1]]))
+                res = solver.solve(raise_error=False)
+                out[i] = res.x if res.x is not None else np.nan
+
+    return out, sweep
+
+
+def _daqp_solve_all(a: FloatArray, lo: FloatArray, ut: FloatArray) -> tuple[FloatArray, Callable[[], None]]:
+    """DAQP's reusable workspace over the states: (solutions, a function running one sweep)."""
+    import daqp
+
+    n, k = lo.shape
+    out = np.full((n, 2), np.nan)
+    model = daqp.Model()
+    up = np.full(k, 1e30)  # DAQP's "no upper bound"
+    model.setup(np.eye(2), -ut[0].copy(), np.ascontiguousarray(a[0]), up, np.maximum(lo[0], -1e30))
+
+    def sweep() -> None:
+        for i in range(n):
+            model.update(f=-ut[i].copy(), A=np.ascontiguousarray(a[i]), blower=np.maximum(lo[i], -1e30))
+            x, _f, flag, _info = model.solve()
+            out[i] = x if flag == 1 else np.nan
+
+    return out, sweep
+
+
+def _max_dev(x: FloatArray, ref: multi.MultiFilterResult) -> float:
+    ok = ref.feasible & np.isfinite(x).all(axis=1)
+    return float(np.max(np.abs(x[ok] - ref.u[ok]))) if ok.any() else float("nan")
+
+
+def multi_bench(ks: Sequence[int] = (1, 8), *, n: int = 100_000, qp_states: int = 300, repeat: int = 5,
+                seed: int = 0, params: FilterParams | None = None, announce: Callable[[str], None] | None = None
+                ) -> list[MultiBenchRow]:
+    """Time ``multi_filter`` for each K against ``safety_filter``, warm OSQP and DAQP (module docstring).
+
+    Parameters
+    ----------
+    ks
+        Obstacle counts (each >= 1).
+    n
+        States of the batch methods (``safety_filter``, ``multi_filter``).
+    qp_states
+        States solved one by one by the QP solvers (the first ``qp_states`` of the batch).
+    repeat
+        Rounds; each time is the best round.
+    seed
+        Seed of the scene and the states (``default_rng([seed, K])``).
+    params
+        ``lam``, ``u_max``, ``eps``.
+    announce
+        Called with a line of text before each K (progress on stderr).
+    """
+    prm = FilterParams() if params is None else params
+    for name, val, lo in (("n", n, 1), ("qp_states", qp_states, 1), ("repeat", repeat, 1)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < lo:
+            raise InvalidArgument(f"{name}={val!r} must be an integer >= {lo}")
+    from cbfverify.checks.multi import random_scene  # checks import heavier machinery; only here
+
+    rows = []
+    for k in ks:
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise InvalidArgument(f"obstacles={k!r} must be an integer >= 1")
+        if announce is not None:
+            announce(f"bench --obstacles {k}: {n:,} states (batch), {qp_states:,} states (OSQP, DAQP)")
+        obstacles, p, v, u = random_scene(np.random.default_rng([seed, k]), k, n, prm)
+        one = FilterParams(lam=prm.lam, u_max=prm.u_max, eps=prm.eps, obstacle_center=obstacles[0].center,
+                           obstacle_radius=obstacles[0].radius)
+        t_sf, t_m, t_md = _interleaved_best([
+            lambda: safety_filter(p, v, u, one),  # noqa: B023
+            lambda: multi_filter(p, v, u, obstacles, prm),  # noqa: B023
+            lambda: multi_filter(p, v, u, obstacles, prm, norm_bound=True),  # noqa: B023
+        ], repeat)
+        m_np = min(n, 20_000)  # the old numpy path is slow: a slice suffices for its per-state cost
+        (t_np,) = _interleaved_best([lambda: multi._multi_filter_numpy(  # noqa: B023
+            p[:m_np], v[:m_np], u[:m_np], obstacles, prm)], max(1, repeat // 2))  # noqa: B023
+        m = min(qp_states, n)
+        ref = multi_filter(p[:m], v[:m], u[:m], obstacles, prm)
+        a, lo_b, ut = _qp_data(p[:m], v[:m], u[:m], obstacles, prm)
+        x_osqp, sweep_osqp = _osqp_solve_all(a, lo_b, ut)
+        fns = [sweep_osqp]
+        x_daqp = None
+        if daqp_available():
+            x_daqp, sweep_daqp = _daqp_solve_all(a, lo_b, ut)
+            fns.append(sweep_daqp)
+        times = _interleaved_best(fns, max(1, repeat // 2))
+        rows.append(MultiBenchRow(
+            k=k, n=n, qp_states=m, safety_filter_ns=t_sf / n * 1e9, multi_ns=t_m / n * 1e9,
+            multi_disk_ns=t_md / n * 1e9, multi_numpy_ns=t_np / m_np * 1e9, osqp_ns=times[0] / m * 1e9,
+            daqp_ns=None if x_daqp is None else times[1] / m * 1e9, osqp_max_dev=_max_dev(x_osqp, ref),
+            daqp_max_dev=None if x_daqp is None else _max_dev(x_daqp, ref),
+            extra={"feasible_fraction": float(ref.feasible.mean()), "seed": seed},
+        ))
+    return rows
+
+
+def multi_bench_table(rows: Sequence[MultiBenchRow]) -> str:
+    """Side-by-side text table of :func:`multi_bench` and the goals (met / not met)."""
+    lines = [f"{'K':>2s} {'safety_filter':>14s} {'multi_filter':>13s} {'+ disk (17)':>12s} {'numpy path':>11s} "
+             f"{'OSQP warm':>11s} {'DAQP':>11s}   (ns per state)"]
+    for r in rows:
+        daqp = "n/a" if r.daqp_ns is None else f"{r.daqp_ns:11.0f}"
+        lines.append(f"{r.k:2d} {r.safety_filter_ns:14.1f} {r.multi_ns:13.1f} {r.multi_disk_ns:12.1f} "
+                     f"{r.multi_numpy_ns:11.1f} {r.osqp_ns:11.0f} {daqp:>11s}")
+    lines.append("ratios:")
+    for r in rows:
+        rat = r.ratios
+        d = "n/a" if rat["daqp_over_multi"] is None else f"{rat['daqp_over_multi']:.0f}x"
+        lines.append(f"  K={r.k}: multi_filter = {rat['multi_over_safety_filter']:.1f}x safety_filter "
+                     f"(with disk {rat['multi_disk_over_safety_filter']:.1f}x); {rat['numpy_over_multi']:.1f}x faster "
+                     f"than the numpy path; OSQP warm = {rat['osqp_over_multi']:.0f}x, DAQP = {d} multi_filter; "
+                     f"max |u - u_QP|: OSQP {r.osqp_max_dev:.1e}"
+                     + ("" if r.daqp_max_dev is None else f", DAQP {r.daqp_max_dev:.1e}"))
+    goals = [g for r in rows for g in r.goals()]
+    if goals:
+        lines.append("goals (issue 18):")
+        for g in goals:
+            val = "n/a" if g["measured"] is None else f"{g['measured']:.2f}"
+            met = "n/a" if g["met"] is None else ("met" if g["met"] else "NOT met")
+            lines.append(f"  K={g['K']}: {g['ratio']} {g['goal']}: measured {val}  {met}")
+    return "\n".join(lines)
