@@ -47,12 +47,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--kd", type=finite_float, default=d.kd, help=f"PD gain kd (default {d.kd})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_params_options(p)
+    # Several obstacles (issue 18): the closed loop over a scene, cbfverify.montecarlo.multi.
+    field = p.add_mutually_exclusive_group()
+    field.add_argument("--scene", metavar="FILE.json",
+                       help="run the several-obstacle closed loop over this scene ({\"obstacles\": [{\"center\": "
+                       "[x, y], \"radius\": r}, ...]}, docs/schema/scene.schema.json) instead of Table II: rows "
+                       "nominal, sequential, exact, exact-norm; collision and stall rates, infeasibility events, "
+                       "the cause of every collision; --figures draws the trajectories over the field. Exit 0 "
+                       "after a run, 2 on bad input (e.g. a scene covering the start box)")
+    field.add_argument("--random-obstacles", type=positive_int, metavar="K",
+                       help="as --scene, over K non-overlapping random obstacles drawn with --seed")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     prot = mc.Protocol(params=params_from(args), kp=args.kp, kd=args.kd, dt=args.dt, horizon=args.horizon,
                        goal=args.goal, integrator=args.integrator, collision=args.collision, clip=args.clip)
+    if args.scene or args.random_obstacles:
+        return _run_field(args, prot)
     extra = []
     if args.sampled_data:
         row = mc.sampled_data_row(prot.dt)
@@ -75,3 +87,33 @@ def run(args: argparse.Namespace) -> int:
         files = mc.plot_figures(mc.showcase(prot), args.figures)
         print(f"figures: {', '.join(str(f) for f in files)}", file=sys.stderr)
     return 0 if readings[0].verdicts()["table_II_inside"] else 1
+
+
+def _run_field(args: argparse.Namespace, prot: mc.Protocol) -> int:
+    from cbfverify.montecarlo import field, multi
+    from cbfverify.montecarlo.figures import plot_field
+    from cbfverify.scene import load_scene
+
+    if args.sampled_data:
+        print("cbfverify montecarlo: error: --sampled-data with --scene/--random-obstacles: cbfverify.sampled_data "
+              "has no several-obstacle filter yet", file=sys.stderr)
+        return 2
+    if args.scene:
+        scene, source = load_scene(args.scene), f"scene {args.scene}"
+    else:
+        scene, source = field.random_field(args.random_obstacles, args.seed), \
+            f"random field, K={args.random_obstacles}, seed {args.seed}"
+    trials = field.draw_field_trials(args.trials, args.seed, prot, scene)
+    exp = multi.run_field_study(trials, prot, scene, attribution=not args.no_attribution, source=source,
+                                progress=Progress(enabled=False if args.no_progress else None))
+    print(multi.field_summary_text(exp))
+    if args.json:
+        Path(args.json).write_text(json.dumps(multi.field_json(exp), indent=2, allow_nan=False, default=str) + "\n")
+        print(f"JSON: {args.json}", file=sys.stderr)
+    if args.csv:
+        multi.write_field_csv(exp, args.csv)
+        print(f"CSV: {args.csv}", file=sys.stderr)
+    if args.figures:
+        files = plot_field(exp, args.figures)
+        print(f"figures: {', '.join(str(f) for f in files)}", file=sys.stderr)
+    return 0

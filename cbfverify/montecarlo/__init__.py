@@ -34,7 +34,9 @@ The package holds one module per concept (one-way imports, top to bottom):
 (the continuous-time closed loop), :mod:`~cbfverify.montecarlo.attribution`,
 :mod:`~cbfverify.montecarlo.statistics`, :mod:`~cbfverify.montecarlo.experiment` (one experiment and
 its readings), :mod:`~cbfverify.montecarlo.output` (JSON, CSV, text), :mod:`~cbfverify.montecarlo.figures`
-and :mod:`~cbfverify.montecarlo.study`. Every public name is re-exported here.
+:mod:`~cbfverify.montecarlo.study`, and for several obstacles :mod:`~cbfverify.montecarlo.field` (the
+obstacle field and its trials) and :mod:`~cbfverify.montecarlo.multi` (the closed loop over it). Every
+public name is re-exported here.
 """
 
 from __future__ import annotations
@@ -53,8 +55,10 @@ from cbfverify.montecarlo.experiment import (
     run_experiment,
     run_readings,
 )
-from cbfverify.montecarlo.figures import SHOWCASE, Showcase, plot_figures, showcase
+from cbfverify.montecarlo.field import check_field_trials, draw_field_trials, random_field
+from cbfverify.montecarlo.figures import SHOWCASE, Showcase, plot_field, plot_figures, showcase
 from cbfverify.montecarlo.kernels import _advance as _advance
+from cbfverify.montecarlo.multi import FieldExperiment, default_field_rows, run_field_study
 from cbfverify.montecarlo.output import experiment_json, summary_text, write_csv
 from cbfverify.montecarlo.protocol import (
     COLLISIONS,
@@ -88,6 +92,7 @@ __all__ = [
     "ContinuousRun",
     "DEFAULT_TRIALS",
     "Experiment",
+    "FieldExperiment",
     "GOAL_READINGS",
     "INTEGRATORS",
     "INTERVENTION_READINGS",
@@ -105,14 +110,20 @@ __all__ = [
     "Trajectory",
     "TrialSet",
     "attribute",
+    "check_field_trials",
+    "default_field_rows",
     "default_rows",
+    "draw_field_trials",
     "draw_trials",
     "experiment_json",
     "mean_intervention",
+    "plot_field",
     "plot_figures",
     "protocol_variants",
+    "random_field",
     "rate",
     "run_experiment",
+    "run_field_study",
     "run_readings",
     "run_rows",
     "run_study",

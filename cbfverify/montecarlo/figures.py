@@ -14,7 +14,7 @@ from cbfverify.montecarlo.protocol import Protocol
 from cbfverify.montecarlo.rows import saturated_pd
 from cbfverify.montecarlo.simulate import Trajectory, _min_h, _norm, trajectory
 
-__all__ = ["SHOWCASE", "Showcase", "plot_figures", "showcase"]
+__all__ = ["SHOWCASE", "Showcase", "plot_field", "plot_figures", "showcase"]
 
 
 #: The showcase trajectory of Section V-A/B (Table I): start, goal, zero initial velocity.
@@ -128,4 +128,62 @@ def plot_figures(sc: Showcase, outdir: str | Path) -> list[Path]:
     np.savez(raw, t=fil.t, p_nominal=nom.p, p_filter=fil.p, h_nominal=nom.h, h_filter=fil.h,
              u_nom=fil.u_nom, u_sat=fil.u_sat, u_filter=fil.u)
     files.append(raw)
+    return files
+
+
+def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40) -> list[Path]:
+    """Trajectories over the obstacle field, one panel per row (PNG, SVG) and the raw arrays (.npz).
+
+    ``exp`` is a :class:`cbfverify.montecarlo.multi.FieldExperiment`. The first ``trajectories``
+    trials of every row are re-simulated (the arithmetic of the study) and drawn over the
+    obstacles: red where the trial collides, grey where it stalls, blue otherwise; starts are
+    dots, goals stars.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cbfverify.montecarlo.multi import _batch_trajectories, default_field_rows
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    prot, prm, scene = exp.protocol, exp.protocol.params, exp.scene
+    m = min(trajectories, len(exp.trials))
+    sub = exp.trials.subset(np.arange(m))
+    rows = [r for r in default_field_rows() if r.name in exp.results]
+    fig, axes = plt.subplots(1, len(rows), figsize=(4.2 * len(rows), 4.4), squeeze=False, sharex=True,
+                             sharey=True)
+    raw: dict[str, Any] = {"centers": np.array([o.center for o in scene.obstacles]),
+                           "radii": np.array([o.radius for o in scene.obstacles]), "p0": sub.p0, "goal": sub.goal}
+    for ax, row in zip(axes[0], rows, strict=True):
+        res = exp.results[row.name]
+        ps = _batch_trajectories(sub, prot, scene, row)
+        raw[f"p_{row.name}"] = ps
+        for o in scene.obstacles:
+            ax.add_patch(plt.Circle(o.center, o.radius, color="0.6", alpha=0.6))
+        for i in range(m):
+            col = "r" if res.collided[i] else ("0.45" if res.stalled[i] else "b")
+            ax.plot(ps[i, :, 0], ps[i, :, 1], "-", color=col, lw=0.8, alpha=0.8)
+        ax.plot(sub.p0[:, 0], sub.p0[:, 1], "k.", ms=3)
+        ax.plot(sub.goal[:, 0], sub.goal[:, 1], "k*", ms=4)
+        s = res.summary()
+        ax.set_title(f"{row.name}: {100 * s['collisions']['rate']:.1f}% collide, "
+                     f"{100 * s['stalls']['rate']:.1f}% stall\n(all {len(res):,} trials)", fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_xlabel("$p_x$ [m]")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("$p_y$ [m]")
+    fig.suptitle(f"{len(scene)} obstacles, first {m} trials (red: collision, grey: stall, blue: reached); "
+                 f"$k_p$={prot.kp:g}, $k_d$={prot.kd:g}, $\\lambda$={prm.lam:g}, $U_{{max}}$={prm.u_max:g}, "
+                 f"dt={prot.dt:g} s, {prot.integrator}", fontsize=9)
+    files: list[Path] = []
+    for ext in ("png", "svg"):
+        path = out / f"field_trajectories.{ext}"
+        fig.savefig(path, dpi=150, bbox_inches="tight", metadata={"Date": None} if ext == "svg" else None)
+        files.append(path)
+    plt.close(fig)
+    npz = out / "field_trajectories.npz"
+    np.savez(npz, **raw)
+    files.append(npz)
     return files

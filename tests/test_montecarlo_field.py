@@ -1,0 +1,159 @@
+"""The several-obstacle closed loop (cbfverify.montecarlo.field / .multi, cbfverify montecarlo --scene)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from cbfverify.cli import main
+from cbfverify.errors import InvalidArgument, InvalidParameter
+from cbfverify.montecarlo import Protocol, TrialSet
+from cbfverify.montecarlo.field import check_field_trials, draw_field_trials, field_h, random_field
+from cbfverify.montecarlo.multi import (
+    FIELD_CAUSES,
+    FieldRow,
+    attribute_field,
+    default_field_rows,
+    field_json,
+    field_summary_text,
+    run_field_rows,
+    run_field_study,
+)
+from cbfverify.multi import Obstacle
+from cbfverify.scene import Scene, scene_from_dict
+
+# Two obstacles 0.2 m apart squeeze the robot, a third behind them: the sequential composition
+# undoes one projection with the next and collides; the exact filter does not.
+SQUEEZE = Scene((Obstacle((0.0, 0.6), 0.5), Obstacle((0.0, -0.6), 0.5), Obstacle((1.5, 0.0), 0.7)))
+# Trials 9 and 91 of seed 0 in SQUEEZE (sequential collides), 0 and 1 (it does not).
+TRIALS = TrialSet(
+    np.array([[-1.3246378810611592, 0.9280247826262431], [-1.1603690503767679, 0.10408899447150066],
+              [-4.0, 1.5], [-5.0, -1.8]]),
+    np.array([[0.1187666612577356, -0.07555029895246068], [0.1992458050986835, -0.18280961105001403],
+              [0.0, 0.0], [0.1, 0.0]]),
+    np.array([[4.045518463838444, -0.383281406360362], [6.368810600672172, 0.5542140372802682],
+              [4.0, 1.8], [5.0, -1.9]]))
+PROT = Protocol(horizon=10.0)
+
+
+def test_random_field_seeded_and_non_overlapping() -> None:
+    a, b, c = random_field(6, 3), random_field(6, 3), random_field(6, 4)
+    assert a == b and a != c and len(a) == 6
+    for i, o in enumerate(a.obstacles):
+        for q in a.obstacles[i + 1:]:
+            assert math.hypot(o.center[0] - q.center[0], o.center[1] - q.center[1]) > o.radius + q.radius
+    with pytest.raises(InvalidArgument, match="no room"):
+        random_field(500, 0)
+    with pytest.raises(InvalidArgument, match="k=0"):
+        random_field(0, 0)
+
+
+def test_trials_outside_every_obstacle_and_deterministic() -> None:
+    # An obstacle covering half the start box: its draws are rejected, the rest kept in order.
+    sc = Scene((Obstacle((-3.5, 0.0), 1.5), Obstacle((5.0, 0.0), 0.5)))
+    t1 = draw_field_trials(300, 7, Protocol(), sc)
+    t2 = draw_field_trials(300, 7, Protocol(), sc)
+    assert np.array_equal(t1.p0, t2.p0) and np.array_equal(t1.goal, t2.goal) and len(t1) == 300
+    assert (field_h(t1.p0, sc) > 0).all() and (field_h(t1.goal, sc) > 0).all()
+    with pytest.raises(InvalidArgument, match="covered"):
+        draw_field_trials(10, 0, Protocol(), Scene((Obstacle((-3.0, 0.0), 6.0),)))
+
+
+def test_robot_starting_inside_an_obstacle_is_refused() -> None:
+    # Item 7: a start inside (or on) an obstacle is an error naming the trial and the obstacle.
+    t = TrialSet(np.array([[-4.0, 0.0], [0.0, 0.55]]), np.zeros((2, 2)), np.array([[4.0, 0.0], [4.0, 0.0]]))
+    with pytest.raises(InvalidArgument, match=r"trial 1: start \[0.0, 0.55\] lies inside obstacle 0"):
+        check_field_trials(t, SQUEEZE)
+    with pytest.raises(InvalidArgument, match="trial 1: start"):
+        run_field_rows(t, PROT, SQUEEZE)
+    on = TrialSet(np.array([[0.0, 0.1]]), np.zeros((1, 2)), np.array([[4.0, 0.0]]))  # exactly on obstacle 0's circle
+    with pytest.raises(InvalidArgument, match="obstacle 0"):
+        check_field_trials(on, SQUEEZE)
+    goal_in = TrialSet(np.array([[-4.0, 0.0]]), np.zeros((1, 2)), np.array([[1.5, 0.0]]))
+    with pytest.raises(InvalidArgument, match="trial 0: goal .* obstacle 2"):
+        check_field_trials(goal_in, SQUEEZE)
+
+
+@pytest.mark.parametrize("data, fragment", [
+    ({"obstacles": []}, "at least one obstacle"),
+    ({"obstacles": [{"center": [0, 0], "radius": 1}, {"center": [0, 0], "radius": 1}]}, "obstacle 1 is identical"),
+    ({"obstacles": [{"center": [0, 0], "radius": float("nan")}]}, "obstacle 0 radius"),
+    ({"obstacles": [{"center": [0, 0], "radius": -1.0}]}, "obstacle 0 radius"),
+])
+def test_bad_scenes_are_clear_errors(data: dict, fragment: str) -> None:
+    with pytest.raises((InvalidArgument, InvalidParameter), match=fragment):
+        scene_from_dict(data)
+
+
+def test_squeeze_rows_and_every_collision_attributed() -> None:
+    exp = run_field_study(TRIALS, PROT, SQUEEZE, source="squeeze")
+    r = exp.results
+    assert r["sequential"].collided[:2].all() and not r["sequential"].collided[2:].any()
+    assert not r["exact"].collided.any() and not r["exact-norm"].collided.any()
+    # The naive composition's collisions come with a violated half-plane before them.
+    assert (r["sequential"].violated_steps[:2] > 0).all() and (r["exact"].violated_steps == 0).all()
+    atts = [a for a in exp.attributions if a.row == "sequential"]
+    assert sorted(a.trial for a in atts) == [0, 1]
+    assert all(a.primary == "constraint-violated" and a.recheck(PROT) for a in atts)
+    n_col = sum(int(r[row.name].collided.sum()) for row in default_field_rows() if row.attribute)
+    assert len(exp.attributions) == n_col  # every collision of a CBF row has a cause
+    doc = field_json(exp)
+    assert doc["rows"]["sequential"]["collisions"]["count"] == 2
+    assert doc["rows"]["sequential"]["hits_per_obstacle"] == [1, 1, 0] or sum(
+        doc["rows"]["sequential"]["hits_per_obstacle"]) == 2
+    assert set(doc["attribution"]["sequential"]) == set(FIELD_CAUSES)
+    json.dumps(doc, allow_nan=False)
+    text = field_summary_text(exp)
+    assert "sequential" in text and "constraint-violated 2" in text
+
+
+def test_infeasibility_events_and_fallback() -> None:
+    # Head-on at |v| = |d| = 5 towards an obstacle of radius 0.5: b = lam^2 (|d|^2 + r^2) = 25.25 >
+    # U_max ||A|| = 20, so the joint problem (17) is empty (test (18)); exact-norm reports the
+    # event and applies its fallback, while the half-planes alone stay feasible.
+    t = TrialSet(np.array([[-5.0, 0.0]]), np.array([[5.0, 0.0]]), np.array([[4.0, 3.0]]))
+    sc = Scene((Obstacle((0.0, 0.0), 0.5), Obstacle((0.0, 3.0), 0.5)))
+    res = run_field_rows(t, Protocol(horizon=0.2), sc)
+    assert res["exact-norm"].infeasible_steps[0] > 0
+    assert res["nominal"].infeasible_steps[0] == 0 and res["exact"].infeasible_steps[0] == 0
+
+
+def test_attribution_discretization_vs_integrator_classification() -> None:
+    from cbfverify.montecarlo.multi import _classify_field
+
+    base = {"z0_negative": False, "safeguard_steps": 0, "infeasible_steps": 0, "violated_steps": 0,
+            "clipped_steps": 0, "zoh_collided": True}
+    assert _classify_field(base, PROT)[0] == "discretization"
+    assert _classify_field({**base, "zoh_collided": False}, PROT)[0] == "integrator"
+    assert _classify_field({**base, "z0_negative": True, "infeasible_steps": 3}, PROT) == (
+        "outside-second-order-set", ("outside-second-order-set", "infeasible"))
+    assert _classify_field({**base, "clipped_steps": 2}, PROT.replace(clip=True))[0] == "norm-bound"
+
+
+def test_custom_row_and_duplicate_names() -> None:
+    rows = [FieldRow("nominal", default_field_rows()[0].fn, attribute=False)]
+    res = run_field_rows(TRIALS.subset([2]), Protocol(horizon=0.5), SQUEEZE, rows)
+    assert list(res) == ["nominal"]
+    with pytest.raises(InvalidArgument, match="distinct"):
+        run_field_rows(TRIALS, PROT, SQUEEZE, rows * 2)
+    assert attribute_field(TRIALS, PROT, SQUEEZE, default_field_rows()[1], []) == []
+
+
+def test_cli_scene_and_random_obstacles(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps(SQUEEZE.to_dict()))
+    out = tmp_path / "o.json"
+    rc = main(["montecarlo", "--scene", str(scene), "--trials", "3", "--horizon", "0.5", "--no-progress",
+               "--json", str(out), "--csv", str(tmp_path / "o.csv"), "--figures", str(tmp_path / "f")])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert doc["trials"] == 3 and set(doc["rows"]) == {"nominal", "sequential", "exact", "exact-norm"}
+    assert (tmp_path / "f" / "field_trajectories.png").exists() and (tmp_path / "f" / "field_trajectories.npz").exists()
+    assert main(["montecarlo", "--random-obstacles", "3", "--trials", "2", "--horizon", "0.3", "--no-progress"]) == 0
+    assert main(["montecarlo", "--scene", str(scene), "--sampled-data", "--trials", "2", "--no-progress"]) == 2
+    empty = tmp_path / "e.json"
+    empty.write_text('{"obstacles": []}')
+    assert main(["montecarlo", "--scene", str(empty), "--trials", "2", "--no-progress"]) == 2
