@@ -371,7 +371,9 @@ def good_claims() -> dict[str, Any]:
 
 
 def test_check_rows_pass(good_claims: dict[str, Any]) -> None:
-    assert set(good_claims) == {"multi-kkt", "multi-k1-equals-reference", "multi-joint-equals-17", "remark-II-multi"}
+    assert set(good_claims) == {"multi-kkt", "multi-k1-equals-reference", "multi-joint-equals-17", "remark-II-multi",
+                                "multi-squeeze"}
+    assert good_claims["multi-squeeze"].verdict == "confirmed"
     for cid in ("multi-kkt", "multi-k1-equals-reference", "multi-joint-equals-17"):
         assert good_claims[cid].subject == "toolkit" and good_claims[cid].verdict == "confirmed", cid
     remark = good_claims["remark-II-multi"]

@@ -55,7 +55,7 @@ from cbfverify.rounding import UNIT_ROUNDOFF, b_error_bound, gamma
 from cbfverify.sampling import sample_all
 from cbfverify.verify import CheckContext, register_check
 
-__all__ = ["Solvers", "data_scale", "kkt_certify", "multi_claims", "random_scene"]
+__all__ = ["SQUEEZE", "Solvers", "data_scale", "kkt_certify", "multi_claims", "random_scene", "squeeze_claim"]
 
 FloatArray = NDArray[np.float64]
 _U = UNIT_ROUNDOFF
@@ -744,11 +744,90 @@ def _remark_claim(ctx: CheckContext, s: Solvers, kkt_ok: bool) -> Claim:
                  recheck=(lambda c: c.counterexample is not None and _violation_exact(c.counterexample)))
 
 
+#: Two obstacles 0.3 m apart (the squeeze) and a third behind them: the scene of the ``multi-squeeze``
+#: map and of the closed-loop check of ``thm-multi`` (proofs/multi.py).
+SQUEEZE: tuple[Obstacle, ...] = (Obstacle((0.0, 0.75), 0.6), Obstacle((0.0, -0.75), 0.6), Obstacle((1.6, 0.9), 0.5))
+#: Speeds [m/s] of the map, heading +x (toward the squeeze), and its extent (xmin, xmax, ymin, ymax) [m].
+SQUEEZE_SPEEDS: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+SQUEEZE_EXTENT: tuple[float, float, float, float] = (-8.0, 2.0, -3.0, 3.0)
+
+
+def _squeeze_witness_ok(w: dict[str, Any], params: FilterParams, obstacles: Sequence[Obstacle]) -> bool:
+    """Independent recheck of a squeeze state.
+
+    Each obstacle alone passes (18) by the reference's exact test (:func:`cbfverify.is_feasible`),
+    and the joint problem (17) is empty by the exact decision of ``cbfverify.multi._feasible_exact``
+    (rational vertices, 256-bit line-circle points).
+    """
+    p, v = np.asarray(w["p"]), np.asarray(w["v"])
+    alone = all(bool(is_feasible(p, v, FilterParams(lam=params.lam, u_max=params.u_max, eps=params.eps,
+                                                    obstacle_center=o.center, obstacle_radius=o.radius)))
+                for o in obstacles)
+    c = np.array([o.center for o in obstacles])
+    r = np.array([o.radius for o in obstacles])
+    g = 4.0 * ((p - c) ** 2).sum(axis=1) >= params.eps
+    joint = multi._feasible_exact((float(p[0]), float(p[1])), (float(v[0]), float(v[1])), c, r, g, params, True)
+    return alone and not joint
+
+
+def squeeze_claim(ctx: CheckContext, obstacles: Sequence[Obstacle] = SQUEEZE) -> Claim:
+    """``multi-squeeze``: a measured map of where the joint problem (17) becomes infeasible near two close obstacles.
+
+    For each speed of :data:`SQUEEZE_SPEEDS` (heading toward the gap), the position map of
+    :func:`cbfverify.field_maps.compute_field_map` counts the nodes where (17) is empty and the
+    *squeeze* nodes, where it is empty although each obstacle alone passes Proposition II.4's test
+    (18). Confirmed where a squeeze node exists and its witness passes the independent recheck.
+    """
+    from cbfverify.field_maps import FieldMapSpec, compute_field_map
+    from cbfverify.scene import Scene
+
+    prm = FilterParams(lam=ctx.params.lam, u_max=ctx.params.u_max, eps=ctx.params.eps)
+    # 120 nodes a side under --quick: the squeeze band at 4 m/s is ~0.05 m wide, a few nodes.
+    res = 120 if ctx.quick else 240
+    scene = Scene(tuple(obstacles))
+    per_speed: list[dict[str, Any]] = []
+    witness: dict[str, Any] | None = None
+    states = 0
+    for s in SQUEEZE_SPEEDS:
+        fmap = compute_field_map(scene, FieldMapSpec(extent=SQUEEZE_EXTENT, resolution=res, velocity=(s, 0.0),
+                                                     params=prm))
+        cnt = fmap.counts()
+        states += cnt["outside"]
+        joint = fmap.layers["joint_infeasible"]
+        cols = np.flatnonzero(joint.any(axis=0))
+        per_speed.append({"speed": s, **cnt, "joint_infeasible_fraction": cnt["joint_infeasible"] / cnt["outside"],
+                          "nearest_infeasible_x": float(fmap.x[cols].max()) if cols.size else None})
+        ex = fmap.example("squeeze")
+        if ex is not None and witness is None:
+            witness = {**ex, "speed": s}
+    ok = witness is not None and _squeeze_witness_ok(witness, prm, obstacles)
+    table = "; ".join(f"{d['speed']:g} m/s: {100 * d['joint_infeasible_fraction']:.1f}% infeasible, "
+                      f"{d['squeeze']} squeeze" for d in per_speed)
+    if ok and witness is not None:
+        ev = (f"position maps {res}x{res} heading into a 0.3 m gap: {table}. Witness p={witness['p']}, "
+              f"v={witness['v']}: each obstacle alone passes (18) (is_feasible, exact), jointly (17) is empty "
+              "(exact rational / 256-bit)")
+    elif witness is not None:
+        ev = f"a squeeze node was found ({witness}) but the independent exact recheck disagrees: {table}"
+    else:
+        ev = f"no squeeze node on these maps: {table}"
+    verdict: Verdict = "confirmed" if ok else "inconclusive"
+    return Claim(id="multi-squeeze",
+                 statement="with several obstacles the joint problem (17) can be empty where every obstacle's own "
+                 "test (18) passes: obstacles together leave no admissible command, e.g. two close together "
+                 "squeeze the robot (beyond Section II-G's 'would require either a QP solver or an active-set "
+                 "argument': no command may exist at all)",
+                 verdict=verdict, method="cbfverify.field_maps position maps (multi_feasible, exact) at 6 speeds; "
+                 "witness rechecked by is_feasible and the exact joint decision", states_checked=states,
+                 evidence=ev, subject="paper", details={"per_speed": per_speed, "witness": witness,
+                                                         "scene": scene.to_dict(), "extent": SQUEEZE_EXTENT})
+
+
 def multi_claims(ctx: CheckContext, solvers: Solvers | None = None) -> list[Claim]:
-    """The four rows (pure function of ``ctx`` and the solvers under test)."""
+    """The five rows (pure function of ``ctx`` and the solvers under test)."""
     s = Solvers() if solvers is None else solvers
     kkt = _kkt_claim(ctx, s)
-    return [kkt, _k1_claim(ctx, s), _joint_claim(ctx, s), _remark_claim(ctx, s, kkt.passed)]
+    return [kkt, _k1_claim(ctx, s), _joint_claim(ctx, s), _remark_claim(ctx, s, kkt.passed), squeeze_claim(ctx)]
 
 
 @register_check("multi", order=650)

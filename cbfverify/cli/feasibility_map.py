@@ -54,10 +54,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--name", default=None, help="file stem (default map_<slice>)")
     p.add_argument("--no-svg", action="store_true", help="write the PNG and the .npz only")
     add_params_options(p)
+    # Several obstacles (issue 18): cbfverify.field_maps.
+    p.add_argument("--scene", metavar="FILE.json", default=None,
+                   help="map a several-obstacle scene ({\"obstacles\": [{\"center\": [x, y], \"radius\": r}, "
+                   "...]}) over positions at the fixed --velocity: layers joint_infeasible (17), "
+                   "halfplane_infeasible, squeeze (joint infeasible although each obstacle alone passes (18)), "
+                   "naive_violates (the sequential composition violates a constraint), norm_bound_active; writes "
+                   "DIR/map_scene.png, .svg, .npz (--extent defaults to the scene's box plus 1.5 m)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.scene is not None:
+        return _run_scene(args)
     if args.velocity is not None and args.slice != "position":
         raise InvalidArgument(f"--velocity applies to the position slice only, not to --slice {args.slice}")
     spec = maps.MapSpec(
@@ -89,6 +98,35 @@ def run(args: argparse.Namespace) -> int:
     for name in ("feasible", "norm_violation_pd", "norm_violation_worst", "second_order_set"):
         frac = float(fmap.layers[name].mean())
         print(f"  {name:22s} {100.0 * frac:6.2f}% of nodes")
+    for path in written:
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+def _run_scene(args: argparse.Namespace) -> int:
+    from cbfverify import field_maps
+    from cbfverify.scene import load_scene
+
+    if args.slice != "position":
+        raise InvalidArgument(f"--scene maps the position slice only, not --slice {args.slice}")
+    scene = load_scene(args.scene)
+    spec = field_maps.FieldMapSpec(
+        extent=None if args.extent is None else tuple(args.extent), resolution=args.resolution,
+        velocity=(1.0, 0.0) if args.velocity is None else tuple(args.velocity), goal=tuple(args.goal), kp=args.kp,
+        kd=args.kd, params=params_from(args))
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InvalidArgument(f"--out {str(out)!r} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    fmap = field_maps.compute_field_map(scene, spec)
+    written = field_maps.render_field_map(fmap, out / (args.name or "map_scene"),
+                                          formats=("png",) if args.no_svg else ("png", "svg"))
+    counts = fmap.counts()
+    print(f"scene {args.scene}: {len(scene)} obstacles, {args.resolution} x {args.resolution} grid, "
+          f"{counts['outside']:,} nodes outside the obstacles, layers in {fmap.seconds:.2f} s")
+    for name in field_maps.FIELD_LAYERS:
+        frac = counts[name] / max(1, counts["outside"])
+        print(f"  {name:22s} {100.0 * frac:6.2f}% of the nodes outside the obstacles ({counts[name]:,})")
     for path in written:
         print(f"wrote {path}", file=sys.stderr)
     return 0

@@ -357,8 +357,9 @@ def field_trajectory(p0: Any, v0: Any, goal: Any, protocol: Protocol, scene: Sce
     vs.append(st[0, 2:4].copy())
     hs.append(field_h(st[:, 0:2], scene)[0])
     n = protocol.n_steps
-    return FieldTrajectory(np.arange(n + 1, dtype=np.float64) * protocol.dt, np.array(ps), np.array(vs), np.array(hs), np.array(us),
-                           np.array(uns), np.array(ups), np.array(inf, dtype=bool), np.array(vio, dtype=bool))
+    return FieldTrajectory(np.arange(n + 1, dtype=np.float64) * protocol.dt, np.array(ps), np.array(vs), np.array(hs),
+                           np.array(us), np.array(uns), np.array(ups), np.array(inf, dtype=bool),
+                           np.array(vio, dtype=bool))
 
 
 def _batch_trajectories(trials: TrialSet, protocol: Protocol, scene: Scene, row: FieldRow) -> NDArray[np.float64]:

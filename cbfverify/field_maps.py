@@ -1,0 +1,240 @@
+r"""Feasibility maps with several obstacles: where the joint problem is empty, where the naive port fails.
+
+``cbfverify feasibility-map --scene FILE.json``. Over a grid of positions :math:`p` at a fixed
+velocity (the ``position`` slice of :mod:`cbfverify.maps`), every node outside the obstacles gets
+the layers (``layer[i, j]`` at ``(x[j], y[i])``):
+
+``joint_infeasible``
+    The joint problem (17) for K obstacles, every ECBF half-plane (11)-(12) and
+    :math:`\|u\| \le U_{\max}`, is empty (:func:`cbfverify.multi.multi_feasible`,
+    ``norm_bound=True``: exact).
+``halfplane_infeasible``
+    The half-planes alone have no common point (``norm_bound=False``).
+``squeeze``
+    ``joint_infeasible`` although every obstacle's own problem passes Proposition II.4's test
+    (18): the obstacles *together* leave no admissible command (two obstacles close together
+    squeeze the robot).
+``naive_violates``
+    The sequential composition (:func:`cbfverify.multi.sequential_filter`: the single-obstacle
+    projection applied once per obstacle) of the PD nominal (6) toward ``goal`` violates some
+    guarded half-plane :math:`A_k u \ge b_k` beyond rounding (a later projection undid an
+    earlier one).
+``norm_bound_active``
+    The exact solution of (17) for the PD nominal lies on :math:`\|u\| = U_{\max}`.
+
+Nodes inside or on an obstacle (some :math:`h_k \le 0`) are ``inside`` and every layer is False
+there. The figure draws one panel per layer with the obstacles; the raw arrays go to an
+``.npz`` beside it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbfverify.errors import InvalidArgument, InvalidParameter
+from cbfverify.multi import Obstacle, multi_constraints, multi_feasible, multi_filter, sequential_filter
+from cbfverify.nominal import nominal_pd
+from cbfverify.params import FilterParams
+from cbfverify.rounding import UNIT_ROUNDOFF
+from cbfverify.scene import Scene
+
+__all__ = ["FIELD_LAYERS", "FieldMap", "FieldMapSpec", "compute_field_map", "render_field_map"]
+
+#: The layers, in the order of the figure's panels.
+FIELD_LAYERS: tuple[str, ...] = ("joint_infeasible", "halfplane_infeasible", "squeeze", "naive_violates",
+                                 "norm_bound_active")
+
+# The violation test of naive_violates: A_k u - b_k < -2^20 u (|b| + |A_x u_x| + |A_y u_y| + 1), the
+# tolerance of the Monte Carlo rows (cbfverify.montecarlo.multi._VIOL_REL): far above the rounding of
+# the residual, far below a violation that matters.
+_VIOL_REL = 2.0**20 * UNIT_ROUNDOFF
+
+
+def _finite(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InvalidParameter(f"{name}={value!r} must be a finite number")
+    return float(value)
+
+
+@dataclass(frozen=True, slots=True)
+class FieldMapSpec:
+    """A position slice over a scene.
+
+    ``extent`` ``(xmin, xmax, ymin, ymax)`` [m] (default: the scene's bounding box plus 1.5 m),
+    ``resolution`` nodes per axis, the fixed ``velocity`` [m/s], the PD nominal's ``goal`` and
+    gains, and the filter ``params`` (``lam``, ``u_max``, ``eps``; their obstacle fields are not used).
+    """
+
+    extent: tuple[float, float, float, float] | None = None
+    resolution: int = 200
+    velocity: tuple[float, float] = (1.0, 0.0)
+    goal: tuple[float, float] = (5.0, 0.0)
+    kp: float = 1.0
+    kd: float = 0.5
+    params: FilterParams = field(default_factory=FilterParams)
+
+    def __post_init__(self) -> None:
+        if self.extent is not None:
+            ext = tuple(_finite("extent", x) for x in self.extent)
+            if len(ext) != 4 or not (ext[0] < ext[1] and ext[2] < ext[3]):
+                raise InvalidParameter(f"extent={self.extent!r} must be (xmin, xmax, ymin, ymax) with min < max")
+            object.__setattr__(self, "extent", ext)
+        if isinstance(self.resolution, bool) or not isinstance(self.resolution, int) or self.resolution < 2:
+            raise InvalidParameter(f"resolution={self.resolution!r} must be an integer >= 2")
+        for name in ("velocity", "goal"):
+            val = getattr(self, name)
+            try:
+                a, b = val
+            except (TypeError, ValueError):
+                raise InvalidParameter(f"{name}={val!r} must be a pair of finite numbers") from None
+            object.__setattr__(self, name, (_finite(name, a), _finite(name, b)))
+        object.__setattr__(self, "kp", _finite("kp", self.kp))
+        object.__setattr__(self, "kd", _finite("kd", self.kd))
+        if not isinstance(self.params, FilterParams):
+            raise InvalidParameter(f"params={self.params!r} must be a FilterParams")
+
+    def extent_for(self, scene: Scene) -> tuple[float, float, float, float]:
+        """The extent, or the scene's bounding box with a 1.5 m margin."""
+        if self.extent is not None:
+            return self.extent  # type: ignore[return-value]
+        c = np.array([o.center for o in scene.obstacles])
+        r = np.array([o.radius for o in scene.obstacles])
+        m = 1.5
+        return (float((c[:, 0] - r).min() - m), float((c[:, 0] + r).max() + m),
+                float((c[:, 1] - r).min() - m), float((c[:, 1] + r).max() + m))
+
+
+@dataclass(frozen=True, slots=True)
+class FieldMap:
+    """The layers of :data:`FIELD_LAYERS` on the grid (``layer[i, j]`` at ``(x[j], y[i])``), and ``inside``."""
+
+    spec: FieldMapSpec
+    scene: Scene
+    x: NDArray[np.float64]
+    y: NDArray[np.float64]
+    layers: Mapping[str, NDArray[np.bool_]]
+    inside: NDArray[np.bool_]
+    seconds: float
+
+    def counts(self) -> dict[str, int]:
+        """Nodes per layer (and ``outside``: nodes outside every obstacle)."""
+        return {"outside": int((~self.inside).sum()), **{k: int(v.sum()) for k, v in self.layers.items()}}
+
+    def example(self, layer: str) -> dict[str, Any] | None:
+        """The first node of ``layer`` (row-major) as a state, or ``None``."""
+        idx = np.argwhere(self.layers[layer])
+        if not idx.size:
+            return None
+        i, j = (int(t) for t in idx[0])
+        return {"p": [float(self.x[j]), float(self.y[i])], "v": list(self.spec.velocity), "i": i, "j": j}
+
+    def npz_arrays(self) -> dict[str, NDArray[Any]]:
+        """``x``, ``y``, ``velocity``, ``centers``, ``radii``, ``inside`` and one array per layer."""
+        return {"x": self.x, "y": self.y, "velocity": np.array(self.spec.velocity),
+                "centers": np.array([o.center for o in self.scene.obstacles]),
+                "radii": np.array([o.radius for o in self.scene.obstacles]), "inside": self.inside,
+                **{k: np.asarray(v) for k, v in self.layers.items()}}
+
+    def save_npz(self, path: str | Path) -> Path:
+        """Write :meth:`npz_arrays` atomically (temporary file in the same directory, then ``os.replace``)."""
+        path = Path(path)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
+        os.close(fd)
+        try:
+            np.savez(tmp, **self.npz_arrays())  # type: ignore[arg-type]
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+
+def compute_field_map(scene: Scene, spec: FieldMapSpec | None = None) -> FieldMap:
+    """Evaluate every layer of :data:`FIELD_LAYERS` on the position grid of ``spec`` over ``scene``."""
+    t0 = time.perf_counter()
+    spec = FieldMapSpec() if spec is None else spec
+    if not isinstance(scene, Scene):
+        raise InvalidArgument(f"scene={scene!r} must be a cbfverify.scene.Scene")
+    prm = spec.params
+    xmin, xmax, ymin, ymax = spec.extent_for(scene)
+    n = spec.resolution
+    x = np.linspace(xmin, xmax, n)
+    y = np.linspace(ymin, ymax, n)
+    px, py = np.meshgrid(x, y)
+    p = np.stack([px.ravel(), py.ravel()], axis=1)
+    v = np.broadcast_to(np.array(spec.velocity), p.shape).copy()
+    obs: tuple[Obstacle, ...] = scene.obstacles
+    c = np.array([o.center for o in obs])
+    r = np.array([o.radius for o in obs])
+    d = p[:, None, :] - c[None]
+    inside = ((d * d).sum(axis=2) - r * r <= 0.0).any(axis=1)
+    out = ~inside
+    po, vo = p[out], v[out]
+    un = nominal_pd(po, vo, np.array(spec.goal), spec.kp, spec.kd)
+    joint = ~multi_feasible(po, vo, obs, prm, norm_bound=True)
+    half = ~multi_feasible(po, vo, obs, prm)
+    alone = np.ones(len(po), bool)
+    for o in obs:
+        alone &= multi_feasible(po, vo, [o], prm, norm_bound=True)  # (18) for this obstacle alone
+    seq = sequential_filter(po, vo, un, obs, prm)
+    a, b = multi_constraints(po, vo, obs, prm)
+    ax, ay = a[..., 0], a[..., 1]
+    g = ax * ax + ay * ay >= prm.eps
+    res = ax * seq[:, 0:1] + ay * seq[:, 1:2] - b
+    mag = np.abs(b) + np.abs(ax * seq[:, 0:1]) + np.abs(ay * seq[:, 1:2]) + 1.0
+    naive = (g & (res < -_VIOL_REL * mag)).any(axis=1)
+    sol = multi_filter(po, vo, un, obs, prm, norm_bound=True)
+    vals = {"joint_infeasible": joint, "halfplane_infeasible": half, "squeeze": joint & alone,
+            "naive_violates": naive, "norm_bound_active": sol.norm_active & sol.feasible}
+    layers: dict[str, NDArray[np.bool_]] = {}
+    for k in FIELD_LAYERS:
+        full = np.zeros(len(p), bool)
+        full[out] = vals[k]
+        layers[k] = full.reshape(n, n)
+    return FieldMap(spec, scene, x, y, layers, inside.reshape(n, n), time.perf_counter() - t0)
+
+
+def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ...] = ("png", "svg")) -> list[Path]:
+    """One panel per layer with the obstacles drawn; ``stem.png``/``.svg`` and the arrays ``stem.npz``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    spec, prm = fmap.spec, fmap.spec.params
+    ext = (float(fmap.x[0]), float(fmap.x[-1]), float(fmap.y[0]), float(fmap.y[-1]))
+    fig, axes = plt.subplots(1, len(FIELD_LAYERS), figsize=(3.6 * len(FIELD_LAYERS), 3.8), sharey=True)
+    cmap = ListedColormap(["white", "tab:red"])
+    counts = fmap.counts()
+    for ax, name in zip(axes, FIELD_LAYERS, strict=True):
+        ax.imshow(fmap.layers[name].astype(float), origin="lower", extent=ext, cmap=cmap, vmin=0, vmax=1,
+                  interpolation="nearest", aspect="equal")
+        for o in fmap.scene.obstacles:
+            ax.add_patch(plt.Circle(o.center, o.radius, color="0.55", alpha=0.8))
+        ax.set_title(f"{name}\n{counts[name]:,} of {counts['outside']:,} nodes", fontsize=9)
+        ax.set_xlabel("$p_x$ [m]")
+    axes[0].set_ylabel("$p_y$ [m]")
+    fig.suptitle(f"{len(fmap.scene)} obstacles, v = ({spec.velocity[0]:g}, {spec.velocity[1]:g}) m/s, PD goal "
+                 f"({spec.goal[0]:g}, {spec.goal[1]:g}), $\\lambda$={prm.lam:g}, $U_{{max}}$={prm.u_max:g} "
+                 "(red: the layer holds; grey: obstacles)", fontsize=9)
+    files: list[Path] = []
+    for fmt in formats:
+        path = stem.with_suffix(f".{fmt}")
+        fig.savefig(path, dpi=130, bbox_inches="tight", metadata={"Date": None} if fmt == "svg" else None)
+        files.append(path)
+    plt.close(fig)
+    files.append(fmap.save_npz(stem.with_suffix(".npz")))
+    return files
