@@ -440,3 +440,96 @@ def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_onl
         else:
             norm_active[i] = False
     return first_bad
+
+
+@numba.njit(cache=True, error_model="numpy")
+def single_rows(pf, vf, tf, cx, cy, r, lam, u_max, eps, lo, hi, cert, gamma_b, uu, u_out, yes, no, exact, bound,
+                active, norm_active):  # type: ignore[no-untyped-def]
+    """:func:`multi_rows` specialised to one obstacle without the disk: the same outputs, bit for bit.
+
+    With one guarded line there are two candidates, the target ``t`` and its projection ``w``
+    (always surely feasible: it lies on the only line), and the row is ``single`` (never sent to
+    the exact selection). The general kernel's decisions reduce to the target's status: surely
+    feasible (1), accepted (2), or neither; the choice is ``t`` for 1 and 2, ``w`` otherwise, and the
+    error ``bound`` is ``max(0, |w - t| + rho_w)`` (``t`` chosen, ``w`` a competitor), or ``rho_w``
+    (``w`` chosen, ``t`` surely infeasible), or ``max(rho_w, |t - w|)`` (``w`` chosen, ``t`` of status
+    0). Written as selects so that the loop has no data-dependent branch but the domain test.
+    Returns the first state outside the domain or -1; a state whose projection is not finite
+    (impossible inside the domain) returns ``-2 - i`` so that the caller uses :func:`multi_rows`.
+    """
+    n = pf.shape[0]
+    f = cert
+    gb = gamma_b
+    lo2 = lo * lo
+    hi2 = hi * hi
+    par_ok = (lo <= lam <= hi) and (lo <= u_max <= hi) and (lo <= r <= hi)
+    first_bad = -1
+    for i in range(n):
+        px = pf[i, 0]
+        py = pf[i, 1]
+        vx = vf[i, 0]
+        vy = vf[i, 1]
+        tx = tf[i, 0]
+        ty = tf[i, 1]
+        dx = px - cx
+        dy = py - cy
+        bs = _b_bound(dx, dy, vx, vy, lam, r) / _GAMMA9
+        ok = (par_ok and _mag_ok(vx, lo, hi) and _mag_ok(vy, lo, hi) and _mag_ok(dx, lo, hi) and _mag_ok(dy, lo, hi)
+              and (bs >= lo2) and (bs <= hi2))
+        if not ok:
+            if first_bad < 0:
+                first_bad = i
+            yes[i] = False
+            no[i] = False
+            exact[i] = False
+            continue
+        ax, ay, b = _ecbf(dx, dy, vx, vy, lam, r)
+        a2 = ax * ax + ay * ay
+        na = math.sqrt(a2)
+        g = a2 >= eps
+        safe_na = na if g else 1.0
+        a1 = abs(ax) + abs(ay)
+        t1 = abs(tx) + abs(ty)
+        # The projection w (candidate 1) and its radius, as in multi_rows.
+        mu = (b - (ax * tx + ay * ty)) / (a2 if g else 1.0)
+        wx = tx + mu * ax
+        wy = ty + mu * ay
+        shift = (gb * bs + 4 * uu * a1 * (abs(wx) + abs(wy))) / safe_na
+        rho1 = 8 * uu * ((abs(tx) + abs(ty)) + abs(mu) * a1) + shift
+        if g and not (math.isfinite(wx) and math.isfinite(wy) and math.isfinite(rho1)):
+            return -2 - i
+        # The target's status against the line (no residual where the line is dropped).
+        rr = b - (ax * tx + ay * ty)
+        e = na * 0.0 + gb * bs + 8 * uu * (abs(ax * tx) + abs(ay * ty))
+        sure = (not g) or (rr < -f * (e + na * 0.0))
+        viol = g and not (rr <= f * e)
+        acc = (not g) or (rr <= 0)
+        st0 = -1 if viol else (1 if sure else (2 if acc else 0))
+        take_t = st0 == 1 or st0 == 2
+        d1 = math.sqrt((wx - tx) ** 2 + (wy - ty) ** 2)
+        if take_t:
+            # t chosen; w (if valid) a competitor when within reach (q = t for status 1, q = w for 2).
+            if st0 == 1:
+                reach = 0.0 + 0.0 + 4 * uu * (t1 + abs(tx) + abs(ty))
+            else:
+                reach = d1 + rho1 + 4 * uu * (t1 + abs(wx) + abs(wy))
+            comp = g and not (d1 - rho1 > reach)
+            bnd = max(0.0, d1 + rho1) if comp else 0.0
+            ux = tx
+            uy = ty
+            act = g and (abs(rr) <= e)
+        else:
+            dd = math.sqrt((tx - wx) ** 2 + (ty - wy) ** 2)
+            bnd = max(rho1, dd + 0.0) if st0 == 0 else rho1
+            ux = wx
+            uy = wy
+            act = True
+        yes[i] = True
+        no[i] = False
+        exact[i] = False
+        bound[i] = bnd
+        u_out[i, 0] = ux
+        u_out[i, 1] = uy
+        active[i, 0] = act
+        norm_active[i] = False
+    return first_bad

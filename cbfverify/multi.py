@@ -978,6 +978,7 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
     n = pf.shape[0]
     zero = np.zeros((n, 2))
     k = len(radii)
+    pf, vf = np.ascontiguousarray(pf), np.ascontiguousarray(vf)
     yes, no = np.empty(n, bool), np.empty(n, bool)
     bad = _multi_kernels.multi_rows(pf, vf, zero, centres, radii, prm.lam, prm.u_max, prm.eps, bool(norm_bound),
                                     True, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, np.empty((n, 2)), yes,
@@ -1076,19 +1077,34 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     bnd = np.empty(n)
     active = np.empty((n, k), bool)
     norm_active = np.empty(n, bool)
-    bad = _multi_kernels.multi_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, bool(norm_bound),
-                                    False, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, uo, yes, no, ex, bnd,
-                                    active, norm_active)
+    # C-contiguous inputs: the kernels are compiled for them (an 'A'-layout view is ~4x slower).
+    pf, vf, tf = (np.ascontiguousarray(a) for a in (pf, vf, tf))
+    bad = -2
+    if k == 1 and not norm_bound:
+        # One line, no disk: the specialised loop (same outputs bit for bit, tests/test_multi_kernel.py).
+        bad = _multi_kernels.single_rows(pf, vf, tf, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]),
+                                         prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR, _GAMMA_B, _U, uo, yes,
+                                         no, ex, bnd, active, norm_active)
+    if bad <= -2:
+        bad = _multi_kernels.multi_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, bool(norm_bound),
+                                        False, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, uo, yes, no, ex,
+                                        bnd, active, norm_active)
     if bad >= 0:
         _domain_error(pf, vf, centres, radii, prm, bad)
     # As in the numpy path: surely feasible rows the kernel did not flag keep its choice; surely
     # infeasible rows are NaN; every other row is resolved exactly (_exact_select), unchanged.
     ok = yes & ~ex
-    u = np.where(ok[:, None], uo, np.nan)
-    bound = np.where(ok, bnd, np.nan)
-    active &= ok[:, None]
-    norm_active &= ok
-    for r in np.flatnonzero(ex | (~yes & ~no)):
+    if ok.all():
+        # Every row surely feasible and kept: nothing to mask, nothing to resolve (the common case).
+        u, bound = uo, bnd
+        rows: NDArray[np.intp] = np.empty(0, np.intp)
+    else:
+        u = np.where(ok[:, None], uo, np.nan)
+        bound = np.where(ok, bnd, np.nan)
+        active &= ok[:, None]
+        norm_active &= ok
+        rows = np.flatnonzero(ex | (~yes & ~no))
+    for r in rows:
         g = _guard(pf[r], vf[r], centres, radii, prm)
         fe, x, y, a, na = _exact_select(tuple(pf[r]), tuple(vf[r]), tuple(tf[r]), centres, radii, g, prm, norm_bound)
         ok[r] = fe
@@ -1098,7 +1114,8 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
             bound[r] = _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
             active[r] = a
             norm_active[r] = na
-    active = active[:, back]
+    if k != k_in:
+        active = active[:, back]
     return MultiFilterResult(u=u.reshape(*lead, 2), feasible=ok.reshape(lead), active=active.reshape(*lead, k_in),
                              norm_active=norm_active.reshape(lead), error_bound=bound.reshape(lead))
 

@@ -121,6 +121,8 @@ def test_near_tangency_and_safeguard_threshold_bitwise() -> None:
     dd = (0.05 * (1 + rng.uniform(-1e-9, 1e-9, 300)))[:, None] * np.stack([np.cos(th[:1]), np.sin(th[:1])], axis=1)
     p2 = np.asarray(o.center) + dd
     assert_agree(p2, rng.normal(size=p2.shape), rng.normal(size=p2.shape), [o, Obstacle((1.0, 1.0), 0.4)], prm2)
+    # One obstacle (the specialised single-line loop) on both sides of the threshold.
+    assert_agree(p2, rng.normal(size=p2.shape), rng.normal(size=p2.shape), [o], prm2)
 
 
 def test_repeated_and_one_ulp_apart_obstacles_bitwise() -> None:
