@@ -126,17 +126,28 @@ def joint_filter(obstacles: Sequence[Obstacle], params: FilterParams) -> JointFi
 
 def squeeze_states(n: int, rng: np.random.Generator, obstacles: Sequence[Obstacle], params: FilterParams
                    ) -> list[dict[str, Any]]:
-    """``n`` states in every :math:`S_{2,k}`, left of the squeeze, moving right at 0.5-3 m/s, goals behind it."""
+    """``n`` states in every :math:`S_{2,k}`, half on an obstacle's boundary, left of the squeeze, goals behind it."""
     out: list[dict[str, Any]] = []
     c = np.array([o.center for o in obstacles])
     r = np.array([o.radius for o in obstacles])
     while len(out) < n:
-        p = np.array([rng.uniform(-3.0, -0.8), rng.uniform(-1.2, 1.2)])
-        v = np.array([rng.uniform(0.5, 3.0), rng.uniform(-0.6, 0.6)])
+        if len(out) % 2 == 0:
+            # Half the states start on an obstacle's boundary h_k = 0 (where the bound is tightest),
+            # on its side facing the start, with z_k = 2 d.v >= 0 (tangential or leaving).
+            j = int(rng.integers(0, len(obstacles)))
+            ang = rng.uniform(0.5 * np.pi, 1.5 * np.pi)
+            e = np.array([np.cos(ang), np.sin(ang)])
+            p = c[j] + r[j] * e
+            v = rng.uniform(-2.0, 2.0, 2)
+            v = v - min(0.0, float(v @ e)) * e  # remove an inward radial component
+        else:
+            p = np.array([rng.uniform(-3.0, -0.8), rng.uniform(-1.2, 1.2)])
+            v = np.array([rng.uniform(0.5, 3.0), rng.uniform(-0.6, 0.6)])
         d = p - c
         h = (d * d).sum(axis=1) - r * r
         z = 2 * (d @ v) + params.lam * h
-        if (h > 0).all() and (z >= 0).all():
+        # h_k >= 0 up to the rounding of a boundary point (|h| <= 1e-15): the start is in every S2_k.
+        if (h >= -1e-15).all() and (z >= 0).all():
             # Goals behind the obstacles as often as behind the gap: the nominal drives into them.
             out.append({"p": p.tolist(), "v": v.tolist(), "goal": [3.0, float(rng.uniform(-1.0, 1.0))]})
     return out
