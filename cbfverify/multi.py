@@ -82,9 +82,16 @@ Parameters for which the reference needs its strict kernels
 What is guaranteed
 ------------------
 Pointwise feasibility of the constraint set and the optimal projection onto it, state by
-state. *Not* forward invariance of the safe set for several obstacles: Theorem IV.1
-covers one barrier; a nonempty intersection at every instant does not by itself keep the
-intersection nonempty along the trajectory.
+state. Over time, in continuous time: the intersection of the second-order safe sets is
+forward invariant *while the joint problem stays feasible* (``thm-multi``, ``proofs/multi.py``);
+nothing keeps it feasible along the trajectory (``multi-squeeze`` maps where it is not).
+
+Speed
+-----
+:func:`multi_filter` and :func:`multi_feasible` run the compiled kernel of
+:mod:`cbfverify._multi_kernels` (candidates and selection in one numba loop, bit for bit the
+numpy path kept as :func:`_multi_filter_numpy` / :func:`_multi_feasible_numpy`); the states it
+flags go to the exact selection below, unchanged.
 """
 
 from __future__ import annotations
