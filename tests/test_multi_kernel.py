@@ -158,3 +158,16 @@ def test_multi_bench_rows_and_goals() -> None:
     assert "goals (issue 18)" in text and "K=8" in text
     with pytest.raises(InvalidArgument, match="obstacles=0"):
         multi_bench((0,), n=10)
+
+
+def test_cli_bench_obstacles(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from cbfverify.cli import main
+
+    out = tmp_path / "b.json"
+    assert main(["bench", "--obstacles", "1", "2", "--quick", "--no-progress", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "goals (issue 18)" in text and "DAQP" in text
+    doc = json.loads(out.read_text())
+    assert [r["K"] for r in doc["rows"]] == [1, 2] and "ratios" in doc["rows"][0]
