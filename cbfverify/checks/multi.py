@@ -45,7 +45,7 @@ import mpmath
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfverify import bench, multi
+from cbfverify import bench, multi, stats
 from cbfverify.claims import Claim, Verdict
 from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter, saturate
@@ -801,6 +801,9 @@ def squeeze_claim(ctx: CheckContext, obstacles: Sequence[Obstacle] = SQUEEZE) ->
         if ex is not None and witness is None:
             witness = {**ex, "speed": s}
     ok = witness is not None and _squeeze_witness_ok(witness, prm, obstacles)
+    n_found = sum(d["squeeze"] for d in per_speed)
+    stat = stats.existence(n_found, states, rechecked=ok, positive="confirmed", what="squeeze node",
+                           distribution=f"{res}x{res} position grids at {len(SQUEEZE_SPEEDS)} speeds")
     table = "; ".join(f"{d['speed']:g} m/s: {100 * d['joint_infeasible_fraction']:.1f}% infeasible, "
                       f"{d['squeeze']} squeeze" for d in per_speed)
     if ok and witness is not None:
@@ -811,7 +814,7 @@ def squeeze_claim(ctx: CheckContext, obstacles: Sequence[Obstacle] = SQUEEZE) ->
         ev = f"a squeeze node was found ({witness}) but the independent exact recheck disagrees: {table}"
     else:
         ev = f"no squeeze node on these maps: {table}"
-    verdict: Verdict = "confirmed" if ok else "inconclusive"
+    verdict: Verdict = "confirmed" if stat.verdict == "confirmed" else "inconclusive"
     return Claim(id="multi-squeeze",
                  statement="with several obstacles the joint problem (17) can be empty where every obstacle's own "
                  "test (18) passes: obstacles together leave no admissible command, e.g. two close together "
@@ -819,7 +822,10 @@ def squeeze_claim(ctx: CheckContext, obstacles: Sequence[Obstacle] = SQUEEZE) ->
                  "argument': no command may exist at all)",
                  verdict=verdict, method="cbfverify.field_maps position maps (multi_feasible, exact) at 6 speeds; "
                  "witness rechecked by is_feasible and the exact joint decision", states_checked=states,
-                 evidence=ev, subject="paper", details={"per_speed": per_speed, "witness": witness,
+                 evidence=ev, subject="paper", kind="existence", statistics=stat.statement,
+                 recheck=lambda c: c.details["witness"] is not None and _squeeze_witness_ok(c.details["witness"], prm,
+                                                                                            obstacles),
+                 details={"per_speed": per_speed, "witness": witness,
                                                          "scene": scene.to_dict(), "extent": SQUEEZE_EXTENT})
 
 
