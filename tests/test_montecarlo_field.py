@@ -157,3 +157,11 @@ def test_cli_scene_and_random_obstacles(tmp_path) -> None:  # type: ignore[no-un
     empty = tmp_path / "e.json"
     empty.write_text('{"obstacles": []}')
     assert main(["montecarlo", "--scene", str(empty), "--trials", "2", "--no-progress"]) == 2
+
+
+def test_overlapping_obstacles_run() -> None:
+    # Overlapping obstacles are allowed (the unsafe set is their union; each brings its half-plane).
+    sc = Scene((Obstacle((0.0, 0.0), 0.8), Obstacle((0.5, 0.3), 0.8)))
+    t = TrialSet(np.array([[-3.0, 0.2]]), np.array([[0.5, 0.0]]), np.array([[4.0, 0.0]]))
+    res = run_field_rows(t, Protocol(horizon=0.5), sc)
+    assert not any(r.collided[0] for r in res.values() if r.name != "nominal")
