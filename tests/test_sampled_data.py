@@ -308,3 +308,27 @@ def test_one_step_rows_are_the_bernstein_coefficients_of_the_exact_expansion() -
     res = np.einsum("nkx,nx->nk", a, u) - b
     scale = np.abs(np.stack(beta, 1)) + 100.0
     assert np.all(np.abs(res - np.stack(beta, 1)) <= TOL["sd_rows_vs_expansion_rel"] * scale)
+
+
+def test_the_authors_theorem_2_bug_is_not_a_certificate() -> None:
+    # Their m1_func computes LfH_func(x) - LfH_func(x) = 0 where Theorem 2 has LfH(x) - LfH(x0). For the
+    # double integrator the bugged supremum is sup [-2 (q - d).u - lam (z(x) - z0)] over the held-input
+    # reachable set; bounded *above* term by term (triangle, Cauchy-Schwarz) it is at most the cubic below.
+    # The margin-soundness check's sampled lower bound of the true Theorem 2 supremum exceeds even that
+    # upper bound: the bugged margin misses part of psi's decrease, so it certifies nothing.
+    from cbfverify.checks.intersample import _s2_mixture
+    from cbfverify.checks.sampled_data import sampled_claim
+    from cbfverify.sampled_data import _sup_cubic
+
+    p, v, _ = _s2_mixture(np.random.default_rng(2), 400, PRM)
+    d = p - np.asarray(PRM.obstacle_center)
+    lam, U, T = PRM.lam, PRM.u_max, 0.05
+    nd, nv, dv = np.linalg.norm(d, axis=1), np.linalg.norm(v, axis=1), np.einsum("ij,ij->i", d, v)
+    k1 = 2 * U * nv - 2 * lam * nv**2 + 2 * lam * U * nd - 2 * lam**2 * dv
+    k2 = U**2 + 3 * lam * U * nv - lam**2 * nv**2 + lam**2 * U * nd
+    k3 = lam**2 * U * nv
+    bug_upper = _sup_cubic(k1, k2, k3, T)
+    true_lower = sampled_claim("bgp-thm2", d, v, PRM, T)
+    assert np.sum(true_lower > bug_upper * (1 + 1e-9) + 1e-12) > 0.5 * len(d)
+    # ... while the faithful margin bounds it everywhere.
+    assert np.all(true_lower <= sampled_data_margin(p, v, PRM, dt=T, method="bgp-thm2") * (1 + 1e-9) + 1e-12)
