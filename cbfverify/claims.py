@@ -13,12 +13,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from cbfverify.errors import InvalidArgument
+from cbfverify.output import write_text
 
 __all__ = ["PASSING", "VERDICTS", "Claim", "Report", "Verdict", "combine", "jsonable", "merge"]
 
@@ -161,6 +162,10 @@ class Report:
     claims: tuple[Claim, ...]
     quick: bool = False
     errors: tuple[str, ...] = ()
+    #: The run was stopped (Ctrl-C, SIGTERM) before every check finished; ``claims`` holds the finished rows.
+    interrupted: bool = False
+    #: Run information shown above the table (``key: value``), e.g. ``kernel_cache``.
+    meta: Mapping[str, Any] = field(default_factory=dict)
 
     def claim(self, claim_id: str) -> Claim:
         """The claim with id ``claim_id`` (``KeyError`` if absent)."""
@@ -185,24 +190,34 @@ class Report:
                     for key in ("verdict", "evidence", "worst_margin", "details", "counterexample", "states_checked"):
                         c.pop(key, None)
         return {"version": self.version, "seed": self.seed, "quick": self.quick, "errors": list(self.errors),
-                "claims": claims}
+                "interrupted": self.interrupted, "meta": jsonable(dict(self.meta)), "claims": claims}
 
     def write_json(self, path: str | Path) -> None:
-        """Write the JSON report to ``path``."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n")
+        """Write the JSON report to ``path`` atomically (``"-"``: standard output)."""
+        write_text(path, json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n", option="--json")
 
-    def table(self, *, width: int = 60) -> str:
-        """A plain-text table: id, verdict, states, worst margin, one-line evidence."""
+    def table(self, *, width: int | None = None, wide: bool = False) -> str:
+        """A plain-text table: id, verdict, states, worst margin, one-line evidence.
+
+        ``width`` is the line width to fit (the evidence is cut to fit it; 60
+        characters of evidence when ``None``); ``wide=True`` keeps the full evidence.
+        """
+        # TODO(integrator): verdicts' issue-13 table rendering replaces this minimal version.
         rows = [("id", "verdict", "states", "worst margin", "evidence")]
         for c in self.claims:
             wm = "" if c.worst_margin is None else f"{c.worst_margin:.3g}"
-            ev = c.evidence if len(c.evidence) <= width else c.evidence[: width - 1] + "…"
-            rows.append((c.id, c.verdict, f"{c.states_checked:,}", wm, ev))
+            rows.append((c.id, c.verdict, f"{c.states_checked:,}", wm, c.evidence))
+        if not wide:
+            fixed = sum(max(len(r[i]) for r in rows) + 2 for i in range(4))
+            cut = 60 if width is None else max(20, width - fixed)
+            rows = [r[:4] + (r[4] if len(r[4]) <= cut else r[4][: cut - 1] + "…",) for r in rows]
         widths = [max(len(r[i]) for r in rows) for i in range(5)]
         lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in rows]
         lines.insert(1, "  ".join("-" * w for w in widths))
         for e in self.errors:
             lines.append(f"ERROR {e}")
+        if self.interrupted:
+            lines.append(f"INTERRUPTED: {len(self.claims)} finished rows only")
         return "\n".join(lines)
 
     def markdown(self) -> str:
@@ -210,7 +225,8 @@ class Report:
         out = [
             f"# cbfverify {self.version} verification report",
             "",
-            f"seed {self.seed}{' (quick run)' if self.quick else ''}; {len(self.claims)} claims.",
+            f"seed {self.seed}{' (quick run)' if self.quick else ''}; {len(self.claims)} claims"
+            + (" (**interrupted**: the finished rows only)." if self.interrupted else "."),
             "",
             "| id | verdict | states | worst margin | method | evidence |",
             "|---|---|---:|---:|---|---|",
@@ -235,8 +251,8 @@ class Report:
         return "\n".join(out) + "\n"
 
     def write_markdown(self, path: str | Path) -> None:
-        """Write the Markdown report to ``path``."""
-        Path(path).write_text(self.markdown())
+        """Write the Markdown report to ``path`` atomically (``"-"``: standard output)."""
+        write_text(path, self.markdown(), option="--markdown")
 
 
 #: Precedence when several checks give evidence on one claim id: a failure found by

@@ -15,6 +15,7 @@ __all__ = [
     "InvalidShape",
     "InvalidType",
     "NonFiniteInput",
+    "OutputPathError",
     "SolverError",
     "VerificationError",
 ]
@@ -42,6 +43,14 @@ class InvalidType(CBFVerifyError, TypeError):
 
 class NonFiniteInput(InvalidArgument):
     """An array argument contains NaN or infinity."""
+
+
+class OutputPathError(InvalidArgument):
+    """An output (or input) path cannot be used: missing folder, not writable, a directory, a device.
+
+    Raised before any work starts (:func:`cbfverify.output.check_output_path`), or
+    when an atomic write fails; the message names the option and the path.
+    """
 
 
 class SolverError(CBFVerifyError, RuntimeError):

@@ -1,4 +1,9 @@
-"""Progress bars on stderr (tqdm), silent when disabled or when stderr is not a terminal."""
+"""Progress bars (tqdm): on stderr in a terminal, as widgets in a Jupyter notebook, silent otherwise.
+
+``tqdm.auto`` picks the notebook widget when running under an IPython kernel (and
+falls back to the text bar when ipywidgets is missing), so that ``verify.run(...)``,
+the Monte Carlo and the maps show progress from Python as they do from the shell.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +12,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-from tqdm import tqdm
+from tqdm.auto import tqdm
 
-__all__ = ["Bar", "Progress"]
+__all__ = ["Bar", "Progress", "in_notebook"]
 
 
 class Bar:
@@ -29,16 +34,31 @@ class Bar:
             self._bar.set_postfix_str(text, refresh=False)
 
 
+def in_notebook() -> bool:
+    """Whether the code runs under a Jupyter (IPython) kernel, where stderr is no terminal but bars show."""
+    shell = sys.modules.get("IPython")
+    if shell is None:
+        return False
+    try:
+        ip = shell.get_ipython()  # type: ignore[attr-defined]
+    except Exception:  # noqa: BLE001 -- any failure means: not a kernel we can draw in
+        return False
+    return ip is not None and "IPKernelApp" in getattr(ip, "config", {})
+
+
 @dataclass(frozen=True, slots=True)
 class Progress:
-    """Factory of per-stage bars. ``enabled=None`` means: only if stderr is a terminal."""
+    """Factory of per-stage bars. ``enabled=None`` means: if stderr is a terminal or in a notebook."""
 
     enabled: bool | None = None
 
     @property
     def active(self) -> bool:
         """Whether bars are drawn."""
-        return sys.stderr.isatty() if self.enabled is None else self.enabled
+        if self.enabled is not None:
+            return self.enabled
+        isatty = getattr(sys.stderr, "isatty", None)
+        return bool(isatty and isatty()) or in_notebook()
 
     @contextmanager
     def stage(self, name: str, total: int | None = None, unit: str = "it") -> Iterator[Bar]:

@@ -149,19 +149,24 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None) -> Report:
         specs = [s for s in specs if s.name in select]
     groups: list[list[Claim]] = []
     errors: list[str] = []
-    with ctx.progress.stage("checks", total=len(specs)) as bar:
-        for spec in specs:
-            bar.describe(spec.name)
-            t0 = time.perf_counter()
-            try:
-                claims = list(spec.fn(ctx))
-            except Exception as err:  # a crashed check is reported, not fatal
-                last = traceback.format_exception_only(type(err), err)[-1].strip()
-                errors.append(f"{spec.name}: {last}")
-                claims = []
-            dt = (time.perf_counter() - t0) / max(len(claims), 1)
-            groups.append([c.with_seconds(round(dt, 3)) for c in claims])
-            bar.advance()
+    interrupted = False
+    try:
+        with ctx.progress.stage("checks", total=len(specs)) as bar:
+            for spec in specs:
+                bar.describe(spec.name)
+                t0 = time.perf_counter()
+                try:
+                    claims = list(spec.fn(ctx))
+                except Exception as err:  # a crashed check is reported, not fatal
+                    last = traceback.format_exception_only(type(err), err)[-1].strip()
+                    errors.append(f"{spec.name}: {last}")
+                    claims = []
+                dt = (time.perf_counter() - t0) / max(len(claims), 1)
+                groups.append([c.with_seconds(round(dt, 3)) for c in claims])
+                bar.advance()
+    except KeyboardInterrupt:
+        # Ctrl-C / SIGTERM: stop, and report the checks that finished (marked interrupted).
+        interrupted = True
     merged, problems = merge(groups)
     return Report(version=__version__, seed=ctx.seed, claims=merged, quick=ctx.quick,
-                  errors=tuple(errors) + problems)
+                  errors=tuple(errors) + problems, interrupted=interrupted)

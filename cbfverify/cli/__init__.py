@@ -2,51 +2,166 @@
 
 Each subcommand lives in its own module of this package and exposes
 ``add_parser(subparsers)``, which registers the subcommand and sets ``func`` to a
-function ``(args) -> int`` (the exit status: 0 = the thing checked holds,
-1 = it does not, 2 = bad usage).
+function ``(args) -> int`` returning an :class:`~cbfverify.cli._common.ExitStatus`.
+
+:func:`main` maps every other outcome to a status in one place, the same for every
+subcommand: an error on the user's input (:class:`~cbfverify.errors.CBFVerifyError`
+that is a ``ValueError``/``TypeError``, or an ``OSError`` on a path) is one line and
+status 2; any other exception is a bug in cbfverify, one line and status 3 (the
+traceback with ``--debug`` or ``CBFVERIFY_DEBUG=1``); Ctrl-C and SIGTERM are one line
+and status 130; a closed standard output ends quietly (status 141).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
+import signal
 import sys
-from collections.abc import Sequence
+import traceback
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
 
 from cbfverify._version import __version__
+from cbfverify.cli._common import ExitStatus, user_cache_dir
 from cbfverify.errors import CBFVerifyError
 
-__all__ = ["build_parser", "main"]
+__all__ = ["DEBUG_ENV", "build_parser", "main"]
+
+#: Environment variable that makes an internal error print its traceback (as ``--debug`` does).
+DEBUG_ENV = "CBFVERIFY_DEBUG"
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand module of this package."""
     parser = argparse.ArgumentParser(
         prog="cbfverify",
-        description="Sampled-data safety verification of closed-form CBF safety filters.",
+        description="Sampled-data safety verification of closed-form CBF safety filters. Exit status of every "
+        "subcommand: 0 the checked thing holds, 1 it does not, 2 bad usage or an I/O error on a path, "
+        "3 an internal error (a bug in cbfverify), 4 the filter under test crashed (check), 130 interrupted.",
     )
     parser.add_argument("--version", action="version", version=f"cbfverify {__version__}")
+    parser.add_argument("--debug", action="store_true",
+                        help=f"print the traceback of an internal error (or set {DEBUG_ENV}=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
         if not info.name.startswith("_"):
             importlib.import_module(f"{__name__}.{info.name}").add_parser(sub)
+    # --debug after the subcommand too (`cbfverify verify --debug`); SUPPRESS keeps the
+    # top-level value when it is not given there.
+    for sp in sub.choices.values():
+        sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="print the traceback of an internal error")
     return parser
 
 
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    # SIGTERM (a CI timeout, `kill`) stops a run the way Ctrl-C does: partial results kept.
+    raise KeyboardInterrupt
+
+
+@contextmanager
+def _signals() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt for the duration of a command (main thread only)."""
+    try:
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    except (ValueError, OSError):  # not the main thread: leave the handlers alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextmanager
+def _hypothesis_home() -> Iterator[None]:
+    """Keep hypothesis' files (example database, constants cache) out of the user's working directory.
+
+    Hypothesis writes ``./.hypothesis/`` by default; a command run from any folder
+    must not leave clutter there. Its files go to the user cache directory instead,
+    unless ``HYPOTHESIS_STORAGE_DIRECTORY`` says where. Restored afterwards, so that
+    ``main()`` called in-process (tests, notebooks) leaves the caller's setting alone.
+    """
+    if os.environ.get("HYPOTHESIS_STORAGE_DIRECTORY"):
+        yield
+        return
+    home = user_cache_dir() / "hypothesis"
+    os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = str(home)
+    try:  # hypothesis may already have been imported: tell it directly as well
+        from hypothesis.configuration import set_hypothesis_home_dir
+    except ImportError:  # pragma: no cover - older hypothesis reads the variable only
+        set_hypothesis_home_dir = None  # type: ignore[assignment]
+    if set_hypothesis_home_dir is not None:
+        set_hypothesis_home_dir(home)
+    try:
+        yield
+    finally:
+        os.environ.pop("HYPOTHESIS_STORAGE_DIRECTORY", None)
+        if set_hypothesis_home_dir is not None:
+            set_hypothesis_home_dir(None)
+
+
+def _pipe_closed() -> None:
+    """The reader of stdout went away (``cbfverify verify | head``): end quietly.
+
+    The recipe of the Python documentation (signal module, "Note on SIGPIPE"): point
+    stdout at devnull so that the interpreter's final flush does not raise again.
+    """
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # stdout replaced by a non-file object (tests)
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``cbfverify`` console script."""
+    """Entry point of the ``cbfverify`` console script; returns the exit status (:class:`ExitStatus`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
-        return 2
+        return ExitStatus.USAGE
+    debug = bool(getattr(args, "debug", False)) or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    name = f"cbfverify {args.command}"
     try:
-        return int(args.func(args))
+        with _signals(), _hypothesis_home():
+            status = int(args.func(args))
+            sys.stdout.flush()  # a closed pipe shows here, inside the mapping, not at interpreter exit
+            return status
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return ExitStatus.INTERRUPTED
+    except BrokenPipeError:
+        _pipe_closed()
+        return ExitStatus.PIPE_CLOSED
     except CBFVerifyError as err:
-        # Errors of the toolkit's own making on the user's input: a message, not a traceback.
-        print(f"cbfverify {args.command}: error: {err}", file=sys.stderr)
-        return 2 if isinstance(err, (ValueError, TypeError)) else 1
+        if isinstance(err, (ValueError, TypeError)):
+            # An error on the user's input, of the toolkit's own making: a message, not a traceback.
+            print(f"{name}: error: {err}", file=sys.stderr)
+            return ExitStatus.USAGE
+        return _internal(name, err, debug)
+    except OSError as err:
+        if err.filename is not None:
+            # An input or output path the system refused (missing input file, full disk, ...).
+            print(f"{name}: error: {err.filename}: {err.strerror or err}", file=sys.stderr)
+            return ExitStatus.USAGE
+        return _internal(name, err, debug)
+    except Exception as err:  # noqa: BLE001 -- the one place every other outcome is mapped to a status
+        return _internal(name, err, debug)
+
+
+def _internal(name: str, err: BaseException, debug: bool) -> int:
+    """A bug in cbfverify: one line (the traceback with --debug), exit status 3."""
+    if debug:
+        traceback.print_exception(err, file=sys.stderr)
+    last = traceback.format_exception_only(type(err), err)[-1].strip()
+    hint = "" if debug else f" (rerun with --debug or {DEBUG_ENV}=1 for the traceback)"
+    print(f"{name}: internal error, a bug in cbfverify: {last}{hint}", file=sys.stderr)
+    return ExitStatus.INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

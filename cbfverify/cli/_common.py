@@ -1,11 +1,42 @@
-"""Argument types and option groups shared by several subcommands."""
+"""Argument types, option groups and the exit statuses shared by every subcommand."""
 
 from __future__ import annotations
 
 import argparse
+import enum
 import math
+import os
+from pathlib import Path
 
 from cbfverify.params import FilterParams
+
+
+class ExitStatus(enum.IntEnum):
+    """The exit status of every ``cbfverify`` subcommand (one mapping for all of them).
+
+    ``OK``: the checked thing holds. ``FAILED``: it does not (a refuted claim with
+    ``--fail-on-refuted``, a non-conforming filter, an uncertified interval). ``USAGE``:
+    bad usage, bad input, or an I/O error on an input or output path. ``INTERNAL``: a
+    bug in cbfverify (a toolkit self-check failed or a check crashed). ``UNDER_TEST``:
+    ``check`` only, the filter under test terminated, crashed or timed out.
+    ``INTERRUPTED``: Ctrl-C or SIGTERM (128 + SIGINT, the shells' convention).
+    ``PIPE_CLOSED``: the reader of standard output went away (128 + SIGPIPE, what a
+    process killed by SIGPIPE reports); the run ends quietly.
+    """
+
+    OK = 0
+    FAILED = 1
+    USAGE = 2
+    INTERNAL = 3
+    UNDER_TEST = 4
+    INTERRUPTED = 130
+    PIPE_CLOSED = 141
+
+
+def user_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/cbfverify``, or ``~/.cache/cbfverify`` (the same as :func:`cbfverify.codegen.cache_dir`)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "cbfverify"
 
 
 def positive_int(text: str) -> int:

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 
 from cbfverify import verify
-from cbfverify.cli._common import add_params_options, nonneg_int, params_from, positive_int
+from cbfverify.claims import Report
+from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from, positive_int
+from cbfverify.errors import InvalidArgument
+from cbfverify.output import check_output_path
 from cbfverify.progress import Progress
 
 
@@ -16,16 +20,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         help="run every check and print one verdict per claim",
         description="Run the verification suite: one verdict per claim of the paper, plus the toolkit's "
         "self-checks. Exit status 0 when every self-check of the toolkit passed (verdicts on the paper's "
-        "claims are findings, whatever they are); 1 when a self-check failed or a check crashed, or, with "
-        "--fail-on-refuted, when a claim of the paper is refuted or not reproduced; 2 on bad usage.",
+        "claims are findings, whatever they are); 1 with --fail-on-refuted when a claim of the paper is refuted "
+        "or not reproduced; 2 on bad usage or an unusable output path (checked before the run); 3 when a "
+        "self-check failed or a check crashed (a bug in cbfverify); 130 when interrupted (Ctrl-C, SIGTERM: the "
+        "finished rows are written, marked \"interrupted\": true).",
     )
     p.add_argument("--seed", type=nonneg_int, default=0, help="root seed of every random draw (default 0)")
     p.add_argument("--states", type=positive_int, default=None,
                    help=f"states per large sweep (default {verify.DEFAULT_STATES:,}; "
                    f"{verify.QUICK_STATES:,} with --quick)")
     p.add_argument("--quick", action="store_true", help="the CI budget: every proof, smaller sweeps")
-    p.add_argument("--json", metavar="PATH", help="write the JSON report here")
-    p.add_argument("--markdown", metavar="PATH", help="write the Markdown report here")
+    p.add_argument("--json", metavar="PATH", help="write the JSON report here ('-': standard output)")
+    p.add_argument("--markdown", metavar="PATH", help="write the Markdown report here ('-': standard output)")
+    p.add_argument("--wide", action="store_true",
+                   help="print the full evidence in the table instead of fitting it to the terminal width")
     p.add_argument("--check", action="append", metavar="NAME", help="run only this check (repeatable)")
     p.add_argument("--list", action="store_true", help="list the registered checks and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -35,25 +43,49 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.set_defaults(func=run)
 
 
+def _table(report: Report, wide: bool) -> str:
+    width = shutil.get_terminal_size().columns
+    try:
+        return report.table(width=width, wide=wide)
+    except TypeError:  # a Report.table without these keywords (before the table-rendering merge)
+        return report.table()
+
+
 def run(args: argparse.Namespace) -> int:
     if args.list:
         for spec in verify.registered_checks():
             print(f"{spec.name:24s} {spec.description}")
-        return 0
+        return ExitStatus.OK
+    # Every output path is checked before the (possibly long) run.
+    if args.json == "-" and args.markdown == "-":
+        raise InvalidArgument("--json - and --markdown - cannot both write to standard output")
+    json_path = check_output_path(args.json, "--json") if args.json else None
+    md_path = check_output_path(args.markdown, "--markdown") if args.markdown else None
+    to_stdout = "-" in (args.json, args.markdown)
     states = args.states or (verify.QUICK_STATES if args.quick else verify.DEFAULT_STATES)
     ctx = verify.CheckContext(seed=args.seed, states=states, quick=args.quick, params=params_from(args),
                               progress=Progress(enabled=False if args.no_progress else None))
     report = verify.run(ctx, select=args.check)
-    print(report.table())
-    if args.json:
-        report.write_json(args.json)
-        print(f"JSON report: {args.json}", file=sys.stderr)
-    if args.markdown:
-        report.write_markdown(args.markdown)
-        print(f"Markdown report: {args.markdown}", file=sys.stderr)
+    # Files first: a reader that closes the pipe early (`| head`) must not cost the reports.
+    if json_path is not None:
+        report.write_json(json_path)
+        print(f"JSON report: {json_path}", file=sys.stderr)
+    if md_path is not None:
+        report.write_markdown(md_path)
+        print(f"Markdown report: {md_path}", file=sys.stderr)
+    if args.json == "-":
+        report.write_json("-")
+    elif args.markdown == "-":
+        report.write_markdown("-")
+    # With a report on stdout the table goes to stderr, so that stdout stays one document.
+    print(_table(report, args.wide), file=sys.stderr if to_stdout else sys.stdout)
+    if report.interrupted:
+        print(f"cbfverify verify: interrupted after {len(report.claims)} rows"
+              + ("; the finished rows are in the reports" if (args.json or args.markdown) else ""), file=sys.stderr)
+        return ExitStatus.INTERRUPTED
     if not report.toolkit_ok:
-        return 1
+        return ExitStatus.INTERNAL
     if args.fail_on_refuted and any(c.verdict in ("refuted", "not-reproduced") for c in report.claims
                                     if c.subject == "paper"):
-        return 1
-    return 0
+        return ExitStatus.FAILED
+    return ExitStatus.OK

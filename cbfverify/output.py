@@ -1,0 +1,238 @@
+"""Output files: every path checked before the work starts, every file written atomically.
+
+A command that runs for minutes and then fails to write its report has wasted the
+minutes, and a report half-written over a good one is worse than none. So every
+writer of cbfverify goes through this module:
+
+* :func:`check_output_path` / :func:`check_output_dir` are called by the command line
+  *before* any computation: a missing or unwritable folder, a directory where a file
+  is expected, or a device such as ``/dev/full`` raises :class:`OutputPathError`
+  (exit status 2, a one-line message naming the option and the path).
+* :func:`write_text`, :func:`write_bytes` and :func:`atomic_path` write to a temporary
+  file in the destination's folder and rename it over the destination
+  (:func:`os.replace`, atomic on POSIX and Windows within one file system), so a
+  reader sees either the previous file or the complete new one -- never a truncated
+  one, even on Ctrl-C or a full disk.
+* ``"-"`` means standard output (:data:`STDOUT`) for the text formats.
+* :func:`save_figure` writes matplotlib figures byte-reproducibly (fixed
+  ``svg.hashsalt``, no date or software metadata), atomically.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from cbfverify.errors import OutputPathError
+
+__all__ = [
+    "FIGURE_RC",
+    "STDOUT",
+    "atomic_path",
+    "check_output_dir",
+    "check_output_path",
+    "reproducible_figures",
+    "save_figure",
+    "write_bytes",
+    "write_text",
+]
+
+#: The path that means standard output.
+STDOUT = "-"
+
+#: rcParams that make matplotlib's output a function of the figure alone: SVG ids
+#: (clip paths, glyphs) are hashes salted with ``svg.hashsalt``, random by default.
+FIGURE_RC: dict[str, Any] = {"svg.hashsalt": "cbfverify"}
+
+#: Per-format metadata that would otherwise carry the date or the matplotlib version.
+_FIGURE_METADATA: dict[str, dict[str, Any]] = {
+    "svg": {"Date": None, "Creator": None},
+    "png": {"Software": None},
+    "pdf": {"CreationDate": None, "ModDate": None, "Producer": None, "Creator": None},
+}
+
+
+def _probe_writable(folder: Path, option: str, shown: str) -> None:
+    """Create and remove a file in ``folder``: the only test that also catches read-only mounts and root."""
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".cbfverify-probe-")
+    except OSError as err:
+        raise OutputPathError(f"{option} {shown!r}: folder {str(folder)!r} is not writable "
+                              f"({err.strerror or err})") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
+
+
+def check_output_path(path: str | os.PathLike[str], option: str, *, stdout: bool = True,
+                      create_parent: bool = False) -> Path | None:
+    """Validate an output file path before any work; ``None`` for ``"-"`` (standard output).
+
+    Parameters
+    ----------
+    path
+        The path the user gave.
+    option
+        The option that named it (``"--json"``), for the message.
+    stdout
+        Whether ``"-"`` is accepted as standard output.
+    create_parent
+        Create a missing parent folder (where the documentation says so) instead of
+        refusing it.
+
+    Raises
+    ------
+    OutputPathError
+        The path is a directory, an existing non-regular file (a device or a FIFO),
+        or its folder is missing (and not to be created), not a folder, or not writable.
+    """
+    shown = os.fspath(path)
+    if shown == STDOUT:
+        if stdout:
+            return None
+        raise OutputPathError(f"{option} '-': standard output is not supported for this option; give a file path")
+    if not shown:
+        raise OutputPathError(f"{option} '': empty path")
+    p = Path(shown)
+    if p.is_dir():
+        raise OutputPathError(f"{option} {shown!r} is a directory, not a file")
+    if p.exists() and not p.is_file():
+        # A device (/dev/full, /dev/null) or a FIFO: os.replace would swap the node itself.
+        raise OutputPathError(f"{option} {shown!r} exists and is not a regular file"
+                              + (" (use '-' for standard output)" if stdout else ""))
+    parent = p.parent
+    if not parent.exists():
+        if not create_parent:
+            raise OutputPathError(f"{option} {shown!r}: folder {str(parent)!r} does not exist")
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise OutputPathError(f"{option} {shown!r}: cannot create folder {str(parent)!r} "
+                                  f"({err.strerror or err})") from None
+    if not parent.is_dir():
+        raise OutputPathError(f"{option} {shown!r}: {str(parent)!r} is not a folder")
+    _probe_writable(parent, option, shown)
+    return p
+
+
+def check_output_dir(path: str | os.PathLike[str], option: str, *, create: bool = True) -> Path:
+    """Validate (and by default create) an output directory before any work.
+
+    Raises
+    ------
+    OutputPathError
+        ``path`` exists and is not a directory, cannot be created, or is not writable.
+    """
+    shown = os.fspath(path)
+    if not shown or shown == STDOUT:
+        raise OutputPathError(f"{option} {shown!r}: a directory is needed")
+    p = Path(shown)
+    if p.exists() and not p.is_dir():
+        raise OutputPathError(f"{option} {shown!r} exists and is not a directory")
+    if not p.exists():
+        if not create:
+            raise OutputPathError(f"{option} {shown!r}: directory does not exist")
+        try:
+            p.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise OutputPathError(f"{option} {shown!r}: cannot create the directory ({err.strerror or err})") from None
+    _probe_writable(p, option, shown)
+    return p
+
+
+def _mode_for(target: Path) -> int:
+    """The permission bits of the new file: the old file's, or the usual ones under the umask."""
+    try:
+        return target.stat().st_mode & 0o7777
+    except OSError:
+        mask = os.umask(0)
+        os.umask(mask)
+        return 0o666 & ~mask
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str], *, option: str = "output") -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; renamed over ``path`` on success.
+
+    The temporary file keeps ``path``'s suffix (``numpy.savez`` and ``savefig`` choose
+    the format by it). On any exception, KeyboardInterrupt included, it is removed and
+    ``path`` is left as it was.
+
+    Raises
+    ------
+    OutputPathError
+        The temporary file cannot be created or renamed (an ``OSError`` in the write
+        itself is re-raised as this, naming ``option`` and ``path``).
+    """
+    target = Path(path)
+    try:
+        fd, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=f".tmp{target.suffix}")
+    except OSError as err:
+        raise OutputPathError(f"{option} {str(target)!r}: cannot write ({err.strerror or err})") from None
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        os.chmod(tmp, _mode_for(target))
+        os.replace(tmp, target)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise OutputPathError(f"{option} {str(target)!r}: cannot write ({err.strerror or err})") from None
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def write_bytes(path: str | os.PathLike[str], data: bytes, *, option: str = "output") -> Path:
+    """Write ``data`` to ``path`` atomically (flushed and fsynced before the rename)."""
+    target = Path(path)
+    with atomic_path(target, option=option) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    return target
+
+
+def write_text(path: str | os.PathLike[str], text: str, *, option: str = "output") -> Path | None:
+    """Write ``text`` (UTF-8) to ``path`` atomically, or to standard output for ``"-"``.
+
+    Returns the path written, ``None`` for standard output.
+    """
+    if os.fspath(path) == STDOUT:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        return None
+    return write_bytes(path, text.encode("utf-8"), option=option)
+
+
+@contextlib.contextmanager
+def reproducible_figures() -> Iterator[None]:
+    """A context in which matplotlib writes the same bytes for the same figure (:data:`FIGURE_RC`)."""
+    import matplotlib
+
+    with matplotlib.rc_context(FIGURE_RC):
+        yield
+
+
+def save_figure(fig: Any, path: str | os.PathLike[str], *, option: str = "figure", fmt: str | None = None,
+                **kwargs: Any) -> Path:
+    """``fig.savefig`` to ``path``, atomically and byte-reproducibly.
+
+    The format is ``fmt`` or ``path``'s suffix; ``metadata`` without a date, the
+    software's version or a random SVG salt (:data:`FIGURE_RC`), so that regenerating
+    a tracked figure leaves the working tree clean. Further keywords go to ``savefig``.
+    """
+    target = Path(path)
+    fmt = (fmt or target.suffix.lstrip(".") or "png").lower()
+    metadata = {**_FIGURE_METADATA.get(fmt, {}), **kwargs.pop("metadata", {})}
+    with reproducible_figures(), atomic_path(target, option=option) as tmp:
+        fig.savefig(tmp, format=fmt, metadata=metadata or None, **kwargs)
+    return target
