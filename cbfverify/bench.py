@@ -999,17 +999,25 @@ def _with_ratio(r: MethodResult, ratio: float) -> MethodResult:
 # ---- the figure --------------------------------------------------------------------------------
 
 def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str] | None = None) -> Path:
-    """Histograms of latency per method on a log-x axis, like Fig. 4; PNG at ``path``, raw arrays beside it (.npz).
+    """Histograms of latency per method on a log-x axis, like Fig. 4, at ``path``; raw arrays beside it (.npz).
 
-    Each histogram is normalised to the fraction of calls (batch methods: of batches, per-state
-    time), so that methods with different call counts share the y axis.
+    The format follows ``path``'s suffix (``.png``, ``.svg``, ``.pdf``; none: ``.png`` is
+    appended). Each histogram is normalised to the fraction of calls (batch methods: of
+    batches, per-state time), so that methods with different call counts share the y
+    axis. Both files are written atomically and byte-reproducibly
+    (:func:`cbfverify.output.save_figure`).
     """
+    from cbfverify.output import atomic_path, save_figure
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     path = Path(path)
+    if path.suffix.lower() not in (".png", ".svg", ".pdf"):
+        # The file written is the file returned (savefig would silently append .png).
+        path = path.with_name(path.name + ".png")
     chosen = [m for m in result.methods if m.skipped is None and m.latencies_us.size
               and (methods is None or m.id in set(methods))]
     if not chosen:
@@ -1034,10 +1042,13 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     ax.grid(True, which="both", alpha=0.2)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    try:
+        save_figure(fig, path, option="--figure")
+    finally:
+        plt.close(fig)
     raw: dict[str, Any] = {m.id: m.latencies_us for m in chosen}
-    np.savez(path.with_suffix(".npz"), **raw)
+    with atomic_path(path.with_suffix(".npz"), option="--figure") as tmp:
+        np.savez_compressed(tmp, **raw)
     return path
 
 

@@ -54,6 +54,7 @@ The figures and the ``.npz`` are written by :func:`render_map` and
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -70,6 +71,7 @@ from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter, safety_filter_scalar, saturate
 from cbfverify.model import barrier, barrier_rate, ecbf_constraint
 from cbfverify.nominal import nominal_pd
+from cbfverify.output import atomic_path, save_figure
 from cbfverify.params import FilterParams
 from cbfverify.rounding import UNIT_ROUNDOFF, gamma
 
@@ -84,10 +86,13 @@ __all__ = [
     "FeasibilityMap",
     "MapSpec",
     "compute_map",
+    "load_npz",
+    "npz_size_estimate",
     "point_layers",
     "position_slice_circles",
     "render_map",
     "slice_states",
+    "spec_from_dict",
     "worst_case_norm",
 ]
 
@@ -430,16 +435,24 @@ class FeasibilityMap:
         return bad
 
     def npz_arrays(self) -> dict[str, Any]:
-        """The arrays :meth:`save_npz` writes (see ``docs/feasibility_maps.md``)."""
-        # The fixed vector of the slice is stored compactly; varying ones per node.
+        """The arrays :meth:`save_npz` writes (see ``docs/feasibility_maps.md``).
+
+        The grid is stored once, as its axes ``x`` and ``y``; the states in the
+        smallest shape that broadcasts to ``(ny, nx, 2)``, and not at all where they
+        are the grid itself (the position slice's ``position``, ``(x[j], y[i])``).
+        :func:`load_npz` gives every state back at full shape.
+        """
+        ny, nx = self.spec.shape
+        out: dict[str, Any] = {"x": self.x, "y": self.y}
         if self.spec.slice == "position":
-            velocity: Any = np.asarray(self.spec.velocity)
-            position: Any = self.position
+            out["velocity"] = np.asarray(self.spec.velocity)
         elif self.spec.slice == "radial":
-            velocity, position = np.ascontiguousarray(self.velocity), np.ascontiguousarray(self.position)
+            # position depends on x only, velocity on y only.
+            out["position"] = np.ascontiguousarray(self.position[:1, :, :])
+            out["velocity"] = np.ascontiguousarray(self.velocity[:, :1, :])
         else:
-            velocity, position = self.velocity, np.asarray(self.spec.position)
-        out: dict[str, Any] = {"x": self.x, "y": self.y, "velocity": velocity, "position": position}
+            out["position"] = np.asarray(self.spec.position)
+            out["velocity"] = np.ascontiguousarray(self.velocity)
         out.update({k: np.asarray(a) for k, a in self.layers.items()})
         out.update({k: np.asarray(a) for k, a in self.fields.items()})
         out["slice"] = np.array(self.spec.slice)
@@ -447,10 +460,63 @@ class FeasibilityMap:
         return out
 
     def save_npz(self, path: str | Path) -> Path:
-        """Write :meth:`npz_arrays` to ``path`` (uncompressed ``numpy.savez``)."""
+        """Write :meth:`npz_arrays` to ``path``, compressed (``numpy.savez_compressed``) and atomically.
+
+        Returns the path written (``.npz`` appended when missing, as numpy does).
+        """
         path = Path(path)
-        np.savez(path, **self.npz_arrays())
-        return path if path.suffix == ".npz" else path.with_name(path.name + ".npz")
+        if path.suffix != ".npz":
+            path = path.with_name(path.name + ".npz")
+        with atomic_path(path, option="npz") as tmp:
+            np.savez_compressed(tmp, **self.npz_arrays())
+        return path
+
+
+def spec_from_dict(data: Mapping[str, Any]) -> MapSpec:
+    """The :class:`MapSpec` of :meth:`MapSpec.to_dict` (the ``spec`` entry of a map's ``.npz``)."""
+    d = dict(data)
+    params = FilterParams.from_dict(dict(d.pop("params")))
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return MapSpec(**d, params=params)
+
+
+def load_npz(path: str | Path) -> dict[str, Any]:
+    """Every array of a map's ``.npz``, with ``position`` and ``velocity`` at full shape ``(ny, nx, 2)``.
+
+    The file stores the states compactly (:meth:`FeasibilityMap.npz_arrays`); they are
+    recomputed from its ``spec`` by :func:`slice_states`, the function that produced
+    them, so they equal the map's states bit for bit. ``slice`` and ``spec`` are
+    returned as a string and a dictionary.
+    """
+    with np.load(Path(path), allow_pickle=False) as data:
+        out: dict[str, Any] = {k: data[k] for k in data.files}
+    out["slice"] = str(out["slice"])
+    out["spec"] = json.loads(str(out["spec"]))
+    p3, v3 = slice_states(spec_from_dict(out["spec"]))
+    out["position"], out["velocity"] = p3, v3
+    return out
+
+
+def npz_size_estimate(spec: MapSpec) -> int:
+    """Bytes of the arrays of ``spec``'s ``.npz`` before compression (the upper end of the file's size).
+
+    Measured per node on a 2 x 2 map of the same slice, so that it counts every
+    layer and field there is, whatever their dtypes.
+    """
+    ny, nx = spec.shape
+    total = 0.0
+    for a in compute_map(dataclasses.replace(spec, resolution=2)).npz_arrays().values():
+        a = np.asarray(a)
+        lead = a.shape[:2] if a.ndim >= 2 else ()
+        if lead == (2, 2):
+            total += a.nbytes * (nx * ny) / 4.0  # per node
+        elif lead == (1, 2):
+            total += a.nbytes * nx / 2.0
+        elif lead == (2, 1):
+            total += a.nbytes * ny / 2.0
+        else:
+            total += a.nbytes  # axes are counted below; fixed vectors and strings as they are
+    return int(total + 8 * (nx + ny))
 
 
 def compute_map(spec: MapSpec) -> FeasibilityMap:
@@ -810,7 +876,8 @@ def render_map(fmap: FeasibilityMap, stem: str | Path, *, formats: tuple[str, ..
     written = []
     for fmt in formats:
         out = stem.with_name(f"{stem.name}.{fmt}")
-        fig.savefig(out, format=fmt, dpi=dpi)
+        # Atomic and byte-reproducible (fixed SVG salt, no date): regenerating a tracked figure changes nothing.
+        save_figure(fig, out, fmt=fmt, dpi=dpi)
         written.append(out)
     return written
 

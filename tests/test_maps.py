@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+import zipfile
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -21,6 +22,7 @@ from cbfverify.maps import (
     FeasibilityMap,
     MapSpec,
     compute_map,
+    load_npz,
     point_layers,
     position_slice_circles,
     render_map,
@@ -270,12 +272,24 @@ def test_npz_round_trip(computed: dict[str, FeasibilityMap], tmp_path: Path) -> 
             for key in (*LAYERS, *AUX_FIELDS):
                 assert np.array_equal(data[key], (m.layers | m.fields)[key])
             ny, nx = m.spec.shape
-            # position and velocity broadcast to the grid and give back the states.
+            # The states are stored in the smallest shape that broadcasts to the grid, and not
+            # at all where they are the grid itself (the axes are stored once).
             assert np.array_equal(np.broadcast_to(data["velocity"], (ny, nx, 2)), m.velocity)
-            assert np.array_equal(np.broadcast_to(data["position"], (ny, nx, 2)), m.position)
-            assert str(data["slice"]) == name
             if name == "position":
-                assert data["velocity"].shape == (2,)
+                assert data["velocity"].shape == (2,) and "position" not in data.files
+            else:
+                assert np.array_equal(np.broadcast_to(data["position"], (ny, nx, 2)), m.position)
+            assert max(data[k].size for k in ("position", "velocity") if k in data.files) <= 2 * nx * ny
+            assert str(data["slice"]) == name
+        # load_npz gives back every state at full shape, bit for bit.
+        full = load_npz(path)
+        assert np.array_equal(full["position"], m.position) and np.array_equal(full["velocity"], m.velocity)
+        assert full["slice"] == name and full["spec"] == m.spec.to_dict()
+        for key in (*LAYERS, *AUX_FIELDS):
+            assert np.array_equal(full[key], (m.layers | m.fields)[key])
+        # Compressed: the zip members are deflated.
+        with zipfile.ZipFile(path) as zf:
+            assert all(i.compress_type == zipfile.ZIP_DEFLATED for i in zf.infolist())
 
 
 # ---- bad arguments ------------------------------------------------------------------------------

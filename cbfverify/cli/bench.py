@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
+from pathlib import Path
 
 from cbfverify import bench
-from cbfverify.cli._common import add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.errors import InvalidArgument
+from cbfverify.output import check_output_dir, check_output_path, write_text
 from cbfverify.progress import Progress
+
+#: Figure formats of --figure (by the file's suffix).
+FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
 
 #: --quick: 300 states / calls per method and 50 batches (well under the 60 s budget).
 QUICK_CALLS, QUICK_BATCHES = 300, 50
@@ -21,7 +29,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         description="Time every method in one process on the same states: mean/std/p50/p99/max latency, the ratio "
         "to closed-form-python and the error against the exact solution of (15) or (17). Methods: "
         + ", ".join(ids) + ". Exit status 0 after a run (a method that cannot run here, e.g. closed-form-c without a C "
-        "compiler, is reported as skipped), 1 when a solver fails, 2 on bad usage.",
+        "compiler, is reported as skipped), 2 on bad usage or an unusable output path (checked before the run), 3 when a "
+        "solver fails, 130 when interrupted.",
     )
     p.add_argument("--quick", action="store_true",
                    help=f"{QUICK_CALLS} calls and {QUICK_BATCHES} batches per method (the CI budget)")
@@ -36,14 +45,31 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--sides", type=positive_int, default=bench.DEFAULT_SIDES,
                    help=f"sides of the inscribed polygon replacing the disk of (17) in OSQP "
                    f"(default {bench.DEFAULT_SIDES})")
-    p.add_argument("--json", metavar="PATH", help="write the results as JSON")
-    p.add_argument("--figure", metavar="PATH", help="write the latency histogram (PNG; raw arrays beside as .npz)")
+    p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-': standard output)")
+    p.add_argument("--figure", metavar="PATH",
+                   help="write the latency histogram to PATH (.png, .svg or .pdf; a directory: PATH/latency.png), "
+                   "the raw latencies beside it as .npz")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_params_options(p)
     p.set_defaults(func=run)
 
 
+def figure_path(text: str) -> Path:
+    """The file ``--figure TEXT`` names (a directory means ``TEXT/latency.png``), checked before the run."""
+    p = Path(text)
+    if text.endswith(("/", os.sep)) or p.is_dir():
+        return check_output_dir(p, "--figure") / "latency.png"
+    if p.suffix.lower() not in FIGURE_SUFFIXES:
+        raise InvalidArgument(f"--figure {text!r}: give a file ending in {', '.join(FIGURE_SUFFIXES)}, or a directory")
+    checked = check_output_path(p, "--figure", stdout=False, create_parent=True)
+    check_output_path(p.with_suffix(".npz"), "--figure (raw latencies)", stdout=False)
+    return checked  # type: ignore[return-value]
+
+
 def run(args: argparse.Namespace) -> int:
+    # Every output path is checked before the run.
+    json_path = check_output_path(args.json, "--json") if args.json else None
+    fig_path = figure_path(args.figure) if args.figure else None
     calls = args.calls or (QUICK_CALLS if args.quick else 1000)
     batches = args.batches or (QUICK_BATCHES if args.quick else 200)
     min_s = args.min_seconds if args.min_seconds is not None else (0.3 if args.quick else 1.0)
@@ -52,17 +78,21 @@ def run(args: argparse.Namespace) -> int:
                             sides=args.sides, min_seconds=min_s)
     result = bench.run_bench(cfg, progress=Progress(enabled=False if args.no_progress else None),
                              announce=lambda text: print(text, file=sys.stderr, flush=True))
-    print(result.table())
+    out = sys.stderr if args.json == "-" else sys.stdout
+    text = json.dumps(result.to_dict(), indent=2, allow_nan=False) + "\n"
+    if json_path is not None:
+        write_text(json_path, text, option="--json")
+        print(f"JSON: {json_path}", file=sys.stderr)
+    if fig_path is not None:
+        path = bench.plot_latency(result, fig_path)
+        print(f"figure: {path} (raw latencies: {path.with_suffix('.npz')})", file=sys.stderr)
+    print(result.table(), file=out)
     print(f"states: {result.states.get('halfspace_active_fraction', 0):.0%} with (15) active, "
           f"{result.states.get('norm_bound_active_fraction', 0):.0%} with the norm bound of (17) active; "
-          f"{result.states.get('polygon')}; total {result.seconds:.1f} s")
+          f"{result.states.get('polygon')}; total {result.seconds:.1f} s", file=out)
     for m in result.methods:
         if m.skipped:
             print(f"note: {m.id} skipped: {m.skipped}", file=sys.stderr)
-    if args.json:
-        result.write_json(args.json)
-        print(f"JSON: {args.json}", file=sys.stderr)
-    if args.figure:
-        path = bench.plot_latency(result, args.figure)
-        print(f"figure: {path} (raw latencies: {path.with_suffix('.npz')})", file=sys.stderr)
-    return 0
+    if args.json == "-":
+        write_text("-", text)
+    return ExitStatus.OK

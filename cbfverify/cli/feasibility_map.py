@@ -8,8 +8,12 @@ import time
 from pathlib import Path
 
 from cbfverify import maps
-from cbfverify.cli._common import add_params_options, finite_float, params_from, positive_int
+from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, params_from, positive_int
 from cbfverify.errors import InvalidArgument
+from cbfverify.output import check_output_dir, check_output_path
+
+#: Above this estimated size of the .npz (before compression) the command warns first (~100 MB).
+NPZ_WARN_BYTES = 100 * 1024 * 1024
 
 
 def _resolution(text: str) -> int:
@@ -25,11 +29,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "feasibility-map",
         help="draw where the filter's guarantees hold over a 2-D slice of the state space",
         description="Evaluate the layers " + ", ".join(maps.LAYERS) + " on a grid over a slice of the state "
-        "space and write DIR/map_<slice>.png, .svg and .npz (arrays x, y, velocity, position and one per layer, "
-        "layer[i, j] at (x[j], y[i])). Slices: 'position' (x, y = p [m] at the fixed --velocity), 'radial' "
+        "space and write DIR/map_<slice>.png, .svg and a compressed .npz (axes x, y, the states velocity and position "
+        "where not the grid itself, and one array per layer, layer[i, j] at (x[j], y[i]); "
+        "cbfverify.maps.load_npz reads it back with the full states). Slices: 'position' (x, y = p [m] at the fixed --velocity), 'radial' "
         "(x = distance to the obstacle centre [m], y = approach speed [m/s], at --tangential-speed along the ray "
         "--direction), 'heading' (x = speed [m/s], y = heading [deg] from the direction to the obstacle centre, "
-        "at --position). See docs/feasibility_maps.md. Exit status 0 on success, 2 on bad usage.",
+        "at --position). See docs/feasibility_maps.md. Exit status 0 on success, 2 on bad usage or an unusable --out (checked "
+        "before the run), 130 when interrupted.",
     )
     p.add_argument("--slice", choices=maps.SLICES, default="position", help="the slice (default position)")
     p.add_argument("--velocity", type=finite_float, nargs=2, metavar=("VX", "VY"), default=None,
@@ -52,7 +58,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--position", type=finite_float, nargs=2, metavar=("PX", "PY"), default=[-2.0, 0.5],
                    help="heading slice: fixed position [m] (default -2 0.5)")
     p.add_argument("--name", default=None, help="file stem (default map_<slice>)")
-    p.add_argument("--no-svg", action="store_true", help="write the PNG and the .npz only")
+    p.add_argument("--no-svg", action="store_true", help="write no SVG")
+    p.add_argument("--no-npz", action="store_true", help="write no .npz (the figures only)")
     add_params_options(p)
     p.set_defaults(func=run)
 
@@ -74,16 +81,23 @@ def run(args: argparse.Namespace) -> int:
         dt=args.dt,
         params=params_from(args),
     )
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InvalidArgument(f"--out {str(out)!r} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(Path(args.out), "--out")
     stem = out / (args.name or f"map_{spec.slice}")
+    formats = ("png",) if args.no_svg else ("png", "svg")
+    for fmt in (*formats, *(() if args.no_npz else ("npz",))):
+        check_output_path(stem.with_name(f"{stem.name}.{fmt}"), "--out", stdout=False)
+    if not args.no_npz:
+        size = maps.npz_size_estimate(spec)
+        if size > NPZ_WARN_BYTES:
+            print(f"cbfverify feasibility-map: warning: the .npz will hold about {size / 1e6:,.0f} MB of arrays "
+                  "before compression (the file is smaller, by how much depends on the map); --no-npz skips it",
+                  file=sys.stderr)
     fmap = maps.compute_map(spec)
     t0 = time.perf_counter()
-    written = maps.render_map(fmap, stem, formats=("png",) if args.no_svg else ("png", "svg"))
+    written = maps.render_map(fmap, stem, formats=formats)
     render_s = time.perf_counter() - t0
-    written.append(fmap.save_npz(stem.with_name(stem.name + ".npz")))
+    if not args.no_npz:
+        written.append(fmap.save_npz(stem.with_name(stem.name + ".npz")))
     nx, ny = spec.resolution  # type: ignore[misc]
     print(f"{spec.slice} slice, {nx} x {ny} grid: layers in {fmap.seconds:.2f} s, figures in {render_s:.2f} s")
     for name in ("feasible", "norm_violation_pd", "norm_violation_worst", "second_order_set"):
@@ -91,4 +105,4 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {name:22s} {100.0 * frac:6.2f}% of nodes")
     for path in written:
         print(f"wrote {path}", file=sys.stderr)
-    return 0
+    return ExitStatus.OK

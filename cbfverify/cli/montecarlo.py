@@ -5,10 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 from cbfverify import montecarlo as mc
-from cbfverify.cli._common import add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.errors import InvalidArgument
+from cbfverify.output import atomic_path, check_output_dir, check_output_path, reproducible_figures, write_text
 from cbfverify.progress import Progress
 
 
@@ -20,15 +23,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "saturate-then-project filter (and any further row) on the same trials, 95% Wilson intervals on the "
         "collision rates, the mean intervention, a primary cause for every filter collision, and Figures 1-3 "
         "of the showcase. Exit status 0 when Table II's rates (69.44%, 0.39%) are inside the intervals under "
-        "the chosen reading, 1 when not, 2 on bad usage.",
+        "the chosen reading, 1 when not, 2 on bad usage or an unusable output path (checked before the run), "
+        "130 when interrupted.",
     )
     d = mc.Protocol()
     p.add_argument("--trials", type=positive_int, default=mc.DEFAULT_TRIALS,
                    help=f"randomized trials (default {mc.DEFAULT_TRIALS:,})")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the trial draw (default 0)")
-    p.add_argument("--json", metavar="PATH", help="write the JSON summary here")
-    p.add_argument("--csv", metavar="PATH", help="write one row per trial here")
-    p.add_argument("--figures", metavar="DIR", help="write Figures 1-3 (PNG, SVG, .npz) into DIR")
+    p.add_argument("--json", metavar="PATH", help="write the JSON summary here ('-': standard output)")
+    p.add_argument("--csv", metavar="PATH", help="write one row per trial here ('-': standard output)")
+    p.add_argument("--figures", metavar="DIR", help="write Figures 1-3 (PNG, SVG, .npz) into DIR (created if missing)")
     p.add_argument("--integrator", choices=mc.INTEGRATORS, default=d.integrator,
                    help=f"integrator of (1) (default {d.integrator}, Section V-A)")
     p.add_argument("--goal", choices=sorted(mc.GOAL_READINGS), default=d.goal,
@@ -50,7 +54,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.set_defaults(func=run)
 
 
+def _write_csv(exp: mc.Experiment, path: Path | None) -> None:
+    """The per-trial CSV, atomically; ``None``: to standard output."""
+    if path is not None:
+        with atomic_path(path, option="--csv") as tmp:
+            mc.write_csv(exp, tmp)
+        return
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d) / "trials.csv"
+        mc.write_csv(exp, tmp)
+        write_text("-", tmp.read_text())
+
+
 def run(args: argparse.Namespace) -> int:
+    # Every output path is checked before the (possibly long) run.
+    if args.json == "-" and args.csv == "-":
+        raise InvalidArgument("--json - and --csv - cannot both write to standard output")
+    json_path = check_output_path(args.json, "--json") if args.json else None
+    csv_path = check_output_path(args.csv, "--csv") if args.csv else None
+    fig_dir = check_output_dir(args.figures, "--figures") if args.figures else None
     prot = mc.Protocol(params=params_from(args), kp=args.kp, kd=args.kd, dt=args.dt, horizon=args.horizon,
                        goal=args.goal, integrator=args.integrator, collision=args.collision, clip=args.clip)
     extra = []
@@ -58,20 +80,28 @@ def run(args: argparse.Namespace) -> int:
         row = mc.sampled_data_row(prot.dt)
         if row is None:
             print("cbfverify montecarlo: error: --sampled-data needs cbfverify.sampled_data", file=sys.stderr)
-            return 2
+            return ExitStatus.USAGE
         extra.append(row)
     progress = Progress(enabled=False if args.no_progress else None)
     exp, readings = mc.run_study(args.trials, args.seed, prot, readings=args.readings, extra_rows=extra,
                                  attribution=not args.no_attribution, progress=progress)
     doc = mc.experiment_json(exp, readings)
-    print(mc.summary_text(exp, readings))
-    if args.json:
-        Path(args.json).write_text(json.dumps(doc, indent=2, allow_nan=False, default=str) + "\n")
-        print(f"JSON: {args.json}", file=sys.stderr)
+    text = json.dumps(doc, indent=2, allow_nan=False, default=str) + "\n"
+    # Files first: a reader that closes the pipe early (`| head`) must not cost them.
+    if json_path is not None:
+        write_text(json_path, text, option="--json")
+        print(f"JSON: {json_path}", file=sys.stderr)
     if args.csv:
-        mc.write_csv(exp, args.csv)
-        print(f"CSV: {args.csv}", file=sys.stderr)
-    if args.figures:
-        files = mc.plot_figures(mc.showcase(prot), args.figures)
+        _write_csv(exp, csv_path)
+        if csv_path is not None:
+            print(f"CSV: {csv_path}", file=sys.stderr)
+    if fig_dir is not None:
+        with reproducible_figures():  # fixed svg.hashsalt: the same figures give the same bytes
+            files = mc.plot_figures(mc.showcase(prot), fig_dir)
         print(f"figures: {', '.join(str(f) for f in files)}", file=sys.stderr)
-    return 0 if readings[0].verdicts()["table_II_inside"] else 1
+    if args.json == "-":
+        write_text("-", text)
+    summary = mc.summary_text(exp, readings)
+    # With a document on stdout the summary goes to stderr, so that stdout stays one document.
+    print(summary, file=sys.stderr if "-" in (args.json, args.csv) else sys.stdout)
+    return ExitStatus.OK if readings[0].verdicts()["table_II_inside"] else ExitStatus.FAILED
