@@ -9,8 +9,9 @@ A check is one function registered in one place, its own module::
         rng = ctx.rng("my-check")
         ...
 
-:func:`discover` imports every module of :mod:`cbfverify.checks` and of the
-top-level :mod:`proofs` package, whose import registers their checks.
+:func:`discover` imports every module of :mod:`cbfverify.checks` and of
+:mod:`cbfverify.proofs` (the repository's ``proofs/`` folder, installed under that
+name), whose import registers their checks.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 
 from cbfverify._version import __version__
 from cbfverify.claims import Claim, Report, merge
-from cbfverify.errors import InvalidArgument
+from cbfverify.errors import InvalidArgument, VerificationError
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
 
@@ -114,7 +115,10 @@ def _iter_modules(package: str) -> Iterator[str]:
         pkg = importlib.import_module(package)
     except ModuleNotFoundError as err:
         if err.name == package:
-            return
+            # Both packages ship with cbfverify: a missing one is a broken install, and a
+            # suite that silently skipped the proofs would report too little.
+            raise VerificationError(f"{package} is not importable: reinstall cbfverify "
+                                    "(.venv/bin/pip install -e .)") from err
         raise
     for info in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
         if not info.name.startswith("_"):
@@ -123,7 +127,7 @@ def _iter_modules(package: str) -> Iterator[str]:
 
 def discover() -> None:
     """Import every check module (idempotent)."""
-    for package in ("cbfverify.checks", "proofs"):
+    for package in ("cbfverify.checks", "cbfverify.proofs"):
         for mod in _iter_modules(package):
             importlib.import_module(mod)
 

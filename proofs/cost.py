@@ -1,6 +1,6 @@
 """Execution cost: "a strictly bounded, deterministic number of floating-point operations, independent of the state".
 
-Run ``python -m proofs.cost`` to print the claim rows.
+Run ``python -m cbfverify.proofs.cost`` to print the claim rows.
 
 The formulas are traced with a counting number type (:class:`Counted`): every ``+ - * /``,
 square root and comparison on a traced value is counted, and the outcome of every comparison
@@ -29,7 +29,7 @@ from cbfverify import formulas
 from cbfverify.claims import Claim
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
-from proofs._common import frac_params, print_rows
+from cbfverify.proofs._common import frac_params, print_rows
 
 __all__ = ["Counted", "count_ops", "paper_filter", "prove_bounded", "prove_bounded_corrected", "reference_filter"]
 

@@ -1,9 +1,9 @@
 """The ECBF constraint: eqs. (7), (10)-(12), derived from the model and compared with paper and code.
 
-Run ``python -m proofs.ecbf`` to print the claim rows.
+Run ``python -m cbfverify.proofs.ecbf`` to print the claim rows.
 
 The left side of (7), ``E(x, u) = hddot + 2 lam hdot + lam^2 h``, is built from the
-*derived* derivatives (:func:`proofs._common.derive_model`). ``E`` is shown affine in ``u``
+*derived* derivatives (:func:`cbfverify.proofs._common.derive_model`). ``E`` is shown affine in ``u``
 (its Hessian in ``u`` vanishes); ``A`` is its coefficient row and ``b`` minus its ``u``-free
 part, so ``E == A u - b`` identically and ``A u >= b`` is the same inequality as (7).
 
@@ -26,7 +26,7 @@ import sympy as sp
 from cbfverify import formulas
 from cbfverify.claims import Claim
 from cbfverify.verify import CheckContext, register_check
-from proofs._common import PAPER, SYM, derive_model, is_identity, print_rows
+from cbfverify.proofs._common import PAPER, SYM, derive_model, is_identity, print_rows
 
 __all__ = ["ecbf_claims", "impl_ecbf", "prove_eq10", "prove_eq11", "prove_eq12"]
 

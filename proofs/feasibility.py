@@ -1,6 +1,6 @@
 """Feasibility: Theorem II.2, Remark II.3, Proposition II.4 / eq. (18), and the joint problem (17) by ipopt.
 
-Run ``python -m proofs.feasibility`` to print the claim rows.
+Run ``python -m cbfverify.proofs.feasibility`` to print the claim rows.
 
 * ``thm-II.2`` (see :data:`THM_II2_ID`; combined in the report with the 10^7-state sweep of the
   same id): for ``A != 0`` the filter (13)-(14) gives ``A u* >= b`` (``A u* - b`` is
@@ -36,8 +36,8 @@ from cbfverify.errors import SolverError
 from cbfverify.feasibility import is_feasible
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
-from proofs._common import SYM, derive_model, frac_params, is_identity, print_rows, quiet_stdout, rational_state
-from proofs.filter import _projection_cases, paper_projection
+from cbfverify.proofs._common import SYM, derive_model, frac_params, is_identity, print_rows, quiet_stdout, rational_state
+from cbfverify.proofs.filter import _projection_cases, paper_projection
 
 __all__ = [
     "PROP_II4_ID",
@@ -155,7 +155,7 @@ def prove_prop_II4(n: int, rng: np.random.Generator, params: FilterParams, *,
     q = frac_params(params)
     mismatches: list[dict[str, Any]] = []
     checked = 0
-    from proofs._common import pythagorean_vector
+    from cbfverify.proofs._common import pythagorean_vector
 
     for i in range(n):
         na = Fraction(int(rng.integers(0, 33)), 8) if i % 8 else Fraction(0)

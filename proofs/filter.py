@@ -1,6 +1,6 @@
 """The filter's two steps: saturation (13), projection (14), safeguard (16), Remark II.1.
 
-Run ``python -m proofs.filter`` to print the claim rows.
+Run ``python -m cbfverify.proofs.filter`` to print the claim rows.
 
 * ``eq-13``: ``||sat(u)|| <= U_max`` for every ``u`` (both cases, symbolically).
 * ``eq-14``: for ``A != 0``, ``u*`` of (14) satisfies ``A u* >= b`` for *every* ``u~``, and
@@ -31,7 +31,7 @@ from cbfverify import formulas
 from cbfverify.claims import Claim
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
-from proofs._common import SYM, frac_params, is_identity, print_rows, rational_state
+from cbfverify.proofs._common import SYM, frac_params, is_identity, print_rows, rational_state
 
 __all__ = [
     "filter_claims",

@@ -1,6 +1,6 @@
 """Safety and invariance: Theorem IV.1, Remark II.5, Remark IV.2; the corrected statements.
 
-Run ``python -m proofs.invariance`` to print the claim rows.
+Run ``python -m cbfverify.proofs.invariance`` to print the claim rows.
 
 The proof of Theorem IV.1 sets ``z = hdot + lam h`` and gets ``z(t) >= e^{-lam t} z(0)``;
 its last step ("with ``h(0) >= 0`` this implies ``h(t) >= 0``") needs ``z(0) >= 0``, which is
@@ -42,8 +42,8 @@ from cbfverify.errors import InvalidArgument, SolverError
 from cbfverify.filters import scalar_filter
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
-from proofs._common import SYM, derive_model, frac_params, is_identity, print_rows
-from proofs.feasibility import joint_qp_exact
+from cbfverify.proofs._common import SYM, derive_model, frac_params, is_identity, print_rows
+from cbfverify.proofs.feasibility import joint_qp_exact
 
 __all__ = [
     "Trajectory",

@@ -1,6 +1,6 @@
 """The KKT derivation of Section III: eqs. (15), (19)-(26), and a casadi/qpOASES cross-check.
 
-Run ``python -m proofs.kkt`` to print the claim rows.
+Run ``python -m cbfverify.proofs.kkt`` to print the claim rows.
 
 * ``eq-15``: (14) is *the* minimiser of (15) (= (19)) for ``A != 0``: feasible (``eq-14``) and
   ``||u - u~||^2 - ||u* - u~||^2 = ||u - u*||^2 + 2 k (A u - b)`` with ``k >= 0`` in both cases,
@@ -35,8 +35,8 @@ from cbfverify import formulas
 from cbfverify.claims import Claim
 from cbfverify.errors import SolverError
 from cbfverify.verify import CheckContext, register_check
-from proofs._common import SYM, dyadic, is_identity, print_rows, quiet_stdout
-from proofs.filter import _decide_max, _projection_cases, paper_projection
+from cbfverify.proofs._common import SYM, dyadic, is_identity, print_rows, quiet_stdout
+from cbfverify.proofs.filter import _decide_max, _projection_cases, paper_projection
 
 __all__ = [
     "kkt_claims",

@@ -1,13 +1,13 @@
 """Model and barrier derivatives: eqs. (5), (8), (9), by sympy and by casadi's automatic differentiation.
 
-Run ``python -m proofs.model`` to print the claim rows.
+Run ``python -m cbfverify.proofs.model`` to print the claim rows.
 
 * ``eq-5``: ``S = {h >= 0}`` is exactly the set of states outside the unsafe disk (3), and
   ``h`` is continuously differentiable (a polynomial).
 * ``eq-6``: the implementation's PD law is (6), and ``(p_g, 0)`` is asymptotically stable
   for ``k_p, k_d > 0`` without constraints (characteristic polynomial, Routh-Hurwitz).
 * ``eq-8``, ``eq-9``: ``hdot`` and ``hddot`` derived by Lie differentiation of (5) along (1)
-  (:func:`proofs._common.derive_model`) equal the paper's (8) and (9); ``hdot`` is free of
+  (:func:`cbfverify.proofs._common.derive_model`) equal the paper's (8) and (9); ``hdot`` is free of
   ``u`` and ``u`` enters ``hddot`` with coefficient ``2 (p - p_o)^T``: relative degree two
   wherever ``p != p_o``.
 * ``casadi-ad`` (toolkit): casadi's AD (``jtimes`` and ``jacobian``) reproduces the sympy
@@ -32,7 +32,7 @@ from cbfverify.model import barrier, barrier_rate
 from cbfverify.params import FilterParams
 from cbfverify.rounding import gamma
 from cbfverify.verify import CheckContext, register_check
-from proofs._common import PAPER, SYM, derive_model, dyadic, is_identity, print_rows
+from cbfverify.proofs._common import PAPER, SYM, derive_model, dyadic, is_identity, print_rows
 
 __all__ = ["casadi_derivatives", "impl_model", "model_claims", "prove_eq5", "prove_eq6", "prove_eq8", "prove_eq9"]
 

@@ -15,9 +15,9 @@ from cbfverify.claims import PASSING
 from cbfverify.model import barrier
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, registered_checks
-from proofs import cost, ecbf, feasibility, invariance, kkt, model
-from proofs import filter as pfilter
-from proofs._common import PAPER, SYM
+from cbfverify.proofs import cost, ecbf, feasibility, invariance, kkt, model
+from cbfverify.proofs import filter as pfilter
+from cbfverify.proofs._common import PAPER, SYM
 from tests.tolerances import TOL
 
 PRM = FilterParams()
@@ -38,7 +38,7 @@ def test_every_proof_module_is_registered_in_order():
 
 
 def test_module_entry_point_prints_rows():
-    out = subprocess.run([sys.executable, "-m", "proofs.cost"], capture_output=True, text=True, check=True,
+    out = subprocess.run([sys.executable, "-m", "cbfverify.proofs.cost"], capture_output=True, text=True, check=True,
                          cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
     assert "claim-bounded-flops" in out.stdout
 
