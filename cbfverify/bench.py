@@ -1007,9 +1007,9 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     axis. Both files are written atomically and byte-reproducibly
     (:func:`cbfverify.output.save_figure`).
     """
-    from cbfverify.output import atomic_path, save_figure
-
     import matplotlib
+
+    from cbfverify.output import atomic_path, save_figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

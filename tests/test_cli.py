@@ -1,13 +1,18 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 
-from cbfverify import __version__
+from cbfverify import __version__, verify
 from cbfverify.cli import main
+from cbfverify.cli._common import ExitStatus
 
 
 def test_version_and_help(capsys: pytest.CaptureFixture[str]) -> None:
@@ -48,3 +53,206 @@ def test_invalid_params_are_a_message_not_a_traceback(capsys: pytest.CaptureFixt
 def test_console_script_module_entry() -> None:
     done = subprocess.run([sys.executable, "-m", "cbfverify", "--version"], capture_output=True, text=True, check=True)
     assert __version__ in done.stdout
+
+
+# ---- exit statuses: one mapping for every subcommand ---------------------------------------------
+
+QUICK_VERIFY = ["verify", "--quick", "--check", "sat-bound", "--no-progress"]
+
+
+def test_exit_status_numbers_are_the_documented_ones() -> None:
+    assert [int(s) for s in ExitStatus] == [0, 1, 2, 3, 4, 130, 141]
+    assert (ExitStatus.OK, ExitStatus.FAILED, ExitStatus.USAGE, ExitStatus.INTERNAL) == (0, 1, 2, 3)
+
+
+def _never_run(*args, **kwargs):  # type: ignore[no-untyped-def]
+    raise AssertionError("the computation started before the output path was checked")
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["verify", "--json", "{tmp}/missing/r.json"], "--json"),
+        (["verify", "--markdown", "{tmp}"], "--markdown"),
+        (["verify", "--json", "/dev/full"], "--json"),
+        (["verify", "--json", "/proc/r.json"], "--json"),
+        (["verify", "--json", "-", "--markdown", "-"], "standard output"),
+        (["montecarlo", "--csv", "{tmp}/missing/t.csv"], "--csv"),
+        (["montecarlo", "--json", "{tmp}/missing/m.json"], "--json"),
+        (["montecarlo", "--figures", "{tmp}/file"], "--figures"),
+        (["bench", "--json", "{tmp}/missing/b.json"], "--json"),
+        (["bench", "--figure", "{tmp}/fig.txt"], "--figure"),
+        (["intersample", "--p", "-2", "0", "--v", "1", "0", "--u", "0", "0", "--dt", "0.1", "--json", "{tmp}"],
+         "--json"),
+        (["feasibility-map", "--out", "{tmp}/file"], "--out"),
+    ],
+)
+def test_unusable_output_paths_exit_2_before_any_work(argv: list[str], needle: str, tmp_path: Path, monkeypatch,
+                                                      capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify import bench, intersample, maps
+    from cbfverify import montecarlo as mc
+
+    (tmp_path / "file").write_text("x")
+    for mod, name in ((verify, "run"), (mc, "run_study"), (bench, "run_bench"), (maps, "compute_map")):
+        monkeypatch.setattr(mod, name, _never_run)
+    monkeypatch.setattr("cbfverify.cli.intersample.intersample_report", _never_run)
+    assert intersample  # imported for the patch target's module
+    rc = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    err = capsys.readouterr().err
+    assert rc == ExitStatus.USAGE, err
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_json_dash_is_stdout_and_the_table_goes_to_stderr(tmp_path: Path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.chdir(tmp_path)
+    assert main([*QUICK_VERIFY, "--json", "-"]) == 0
+    cap = capsys.readouterr()
+    assert json.loads(cap.out)["claims"][0]["id"] == "sat-bound"
+    assert "sat-bound" in cap.err and not (tmp_path / "-").exists()
+
+
+def test_wide_keeps_the_full_evidence(capsys) -> None:  # type: ignore[no-untyped-def]
+    assert main([*QUICK_VERIFY, "--wide"]) == 0
+    wide = capsys.readouterr().out
+    assert "…" not in wide
+
+
+def test_internal_error_is_one_line_and_exit_3_traceback_with_debug(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    def crash(ctx, *, select=None):  # type: ignore[no-untyped-def]
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(verify, "run", crash)
+    monkeypatch.delenv("CBFVERIFY_DEBUG", raising=False)
+    assert main(QUICK_VERIFY) == ExitStatus.INTERNAL
+    err = capsys.readouterr().err
+    assert "internal error" in err and "ZeroDivisionError: a bug" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert main([*QUICK_VERIFY, "--debug"]) == ExitStatus.INTERNAL
+    assert "Traceback" in capsys.readouterr().err
+    monkeypatch.setenv("CBFVERIFY_DEBUG", "1")
+    assert main(QUICK_VERIFY) == ExitStatus.INTERNAL
+    assert "Traceback" in capsys.readouterr().err
+
+
+def test_crashed_check_exits_3(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    def crashing(ctx):  # type: ignore[no-untyped-def]
+        raise RuntimeError("boom")
+
+    monkeypatch.setitem(verify._REGISTRY, "zz-crash", verify.CheckSpec("zz-crash", crashing, 999, "crashes"))
+    assert main(["verify", "--quick", "--check", "zz-crash", "--no-progress"]) == ExitStatus.INTERNAL
+    assert "zz-crash: RuntimeError: boom" in capsys.readouterr().out
+
+
+def _interrupting(kind: str):  # type: ignore[no-untyped-def]
+    def check(ctx):  # type: ignore[no-untyped-def]
+        if kind == "sigterm":
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(1000):  # the handler raises at the next bytecode boundary
+                pass
+        raise KeyboardInterrupt
+
+    return check
+
+
+@pytest.mark.parametrize("kind", ["ctrl-c", "sigterm"])
+def test_interrupt_writes_the_finished_rows_marked_interrupted(kind: str, tmp_path: Path, monkeypatch,
+                                                              capsys) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setitem(verify._REGISTRY, "zz-stop", verify.CheckSpec("zz-stop", _interrupting(kind), 999, "stops"))
+    (tmp_path / "r.json").write_text("previous")
+    rc = main([*QUICK_VERIFY, "--check", "zz-stop", "--json", str(tmp_path / "r.json"),
+               "--markdown", str(tmp_path / "r.md")])
+    assert rc == ExitStatus.INTERRUPTED == 130
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["interrupted"] is True and [c["id"] for c in data["claims"]] == ["sat-bound"]
+    assert "interrupted" in (tmp_path / "r.md").read_text()
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "interrupted after 1 rows" in err
+    assert signal.getsignal(signal.SIGTERM) is not None  # restored (not left raising in the test process)
+
+
+def test_interrupt_outside_verify_is_one_line_and_130(tmp_path: Path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify import maps
+
+    def stop(spec):  # type: ignore[no-untyped-def]
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(maps, "compute_map", stop)
+    monkeypatch.setattr(maps, "npz_size_estimate", lambda spec: 0)
+    rc = main(["feasibility-map", "--out", str(tmp_path / "maps")])
+    assert rc == 130
+    assert capsys.readouterr().err.strip() == "cbfverify feasibility-map: interrupted"
+
+
+def test_closed_pipe_ends_quietly(tmp_path: Path) -> None:
+    # The reader goes away before the report is written: no BrokenPipeError traceback.
+    proc = subprocess.Popen([sys.executable, "-m", "cbfverify", *QUICK_VERIFY, "--json", "-"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    proc.stderr.close()
+    assert proc.wait(timeout=300) == ExitStatus.PIPE_CLOSED, err
+    assert "Traceback" not in err and "BrokenPipe" not in err
+
+
+def test_no_hypothesis_folder_in_the_working_directory(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "HYPOTHESIS_STORAGE_DIRECTORY"}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "cache")
+    work = tmp_path / "work"
+    work.mkdir()
+    done = subprocess.run([sys.executable, "-m", "cbfverify", *QUICK_VERIFY], cwd=work, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert list(work.iterdir()) == []
+    # The check does use hypothesis' storage; it went to the user cache directory.
+    assert (tmp_path / "cache" / "cbfverify" / "hypothesis").is_dir()
+
+
+# ---- the other subcommands' outputs ---------------------------------------------------------------
+
+def test_montecarlo_csv_to_stdout_and_figures_dir(tmp_path: Path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.chdir(tmp_path)
+    rc = main(["montecarlo", "--trials", "40", "--readings", "none", "--no-attribution", "--no-progress",
+               "--csv", "-", "--json", "m.json"])
+    assert rc in (ExitStatus.OK, ExitStatus.FAILED)
+    cap = capsys.readouterr()
+    lines = cap.out.strip().splitlines()
+    assert lines[0].startswith("trial,") and len(lines) == 41 and not (tmp_path / "-").exists()
+    assert json.loads((tmp_path / "m.json").read_text())["protocol"]["dt"] == 0.01
+
+
+def test_bench_figure_directory_gets_a_file_inside(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    d = tmp_path / "figs"
+    rc = main(["bench", "--methods", "closed-form-python", "--calls", "20", "--batches", "3", "--min-seconds", "0",
+               "--no-progress", "--figure", f"{d}/", "--json", str(tmp_path / "b.json")])
+    assert rc == 0
+    assert (d / "latency.png").is_file() and (d / "latency.npz").is_file() and not Path(f"{d}.png").exists()
+    assert f"figure: {d / 'latency.png'}" in capsys.readouterr().err
+    with np.load(d / "latency.npz") as data:
+        assert data["closed-form-python"].size >= 20
+
+
+def test_feasibility_map_no_npz_and_size_warning(tmp_path: Path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify import maps
+
+    out = tmp_path / "m"
+    assert main(["feasibility-map", "--resolution", "12", "--no-svg", "--no-npz", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["map_position.png"]
+    assert "warning" not in capsys.readouterr().err
+    monkeypatch.setattr(maps, "npz_size_estimate", lambda spec: 250 * 10**6)
+    assert main(["feasibility-map", "--resolution", "12", "--no-svg", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the .npz will hold about 250 MB" in err and "--no-npz" in err
+
+
+def test_npz_size_estimate_counts_the_arrays(tmp_path: Path) -> None:
+    from cbfverify import maps
+
+    spec = maps.MapSpec(resolution=(30, 20))
+    path = maps.compute_map(spec).save_npz(tmp_path / "m.npz")
+    with np.load(path) as data:
+        raw = sum(data[k].nbytes for k in data.files)
+    est = maps.npz_size_estimate(spec)
+    assert raw <= est <= raw + 64 * 30  # the axes counted at full length; strings as on the small map
+    assert est > path.stat().st_size  # the estimate is the size before compression
+    assert maps.npz_size_estimate(maps.MapSpec(resolution=5000)) > 100 * 2**20  # the README's warning case

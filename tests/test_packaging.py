@@ -35,14 +35,15 @@ def test_every_subpackage_is_listed_in_pyproject() -> None:
     # find cannot see the mapped proofs/ folder, so the list is explicit; a new subpackage
     # of cbfverify left out of it would be missing from the wheel.
     listed = set(_pyproject()["tool"]["setuptools"]["packages"])
-    found = {"cbfverify"} | {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "cbfverify").rglob("__init__.py")
-                             if "__pycache__" not in p.parts}
+    inits = (ROOT / "cbfverify").rglob("__init__.py")
+    found = {".".join(p.parent.relative_to(ROOT).parts) for p in inits if "__pycache__" not in p.parts}
     assert found | {"cbfverify.proofs"} == listed
     assert _pyproject()["tool"]["setuptools"]["package-dir"] == {"cbfverify.proofs": "proofs"}
 
 
 def test_editable_install_maps_no_top_level_proofs() -> None:
-    finders = [m for name, m in sys.modules.items() if name.startswith("__editable___cbfverify") and hasattr(m, "MAPPING")]
+    finders = [m for name, m in sys.modules.items()
+               if name.startswith("__editable___cbfverify") and hasattr(m, "MAPPING")]
     if not finders:
         pytest.skip("cbfverify is not installed in editable mode here")
     mapping = finders[0].MAPPING

@@ -29,8 +29,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         description="Time every method in one process on the same states: mean/std/p50/p99/max latency, the ratio "
         "to closed-form-python and the error against the exact solution of (15) or (17). Methods: "
         + ", ".join(ids) + ". Exit status 0 after a run (a method that cannot run here, e.g. closed-form-c without a C "
-        "compiler, is reported as skipped), 2 on bad usage or an unusable output path (checked before the run), 3 when a "
-        "solver fails, 130 when interrupted.",
+        "compiler, is reported as skipped), 2 on bad usage or an unusable output path (checked before the run), "
+        "3 when a solver fails, 130 when interrupted.",
     )
     p.add_argument("--quick", action="store_true",
                    help=f"{QUICK_CALLS} calls and {QUICK_BATCHES} batches per method (the CI budget)")

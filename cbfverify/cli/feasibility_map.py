@@ -29,13 +29,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "feasibility-map",
         help="draw where the filter's guarantees hold over a 2-D slice of the state space",
         description="Evaluate the layers " + ", ".join(maps.LAYERS) + " on a grid over a slice of the state "
-        "space and write DIR/map_<slice>.png, .svg and a compressed .npz (axes x, y, the states velocity and position "
-        "where not the grid itself, and one array per layer, layer[i, j] at (x[j], y[i]); "
+        "space and write DIR/map_<slice>.png, .svg and a compressed .npz (axes x, y, the states velocity and "
+        "position where not the grid itself, and one array per layer, layer[i, j] at (x[j], y[i]); "
         "cbfverify.maps.load_npz reads it back with the full states). Slices: 'position' (x, y = p [m] at the fixed --velocity), 'radial' "
         "(x = distance to the obstacle centre [m], y = approach speed [m/s], at --tangential-speed along the ray "
         "--direction), 'heading' (x = speed [m/s], y = heading [deg] from the direction to the obstacle centre, "
-        "at --position). See docs/feasibility_maps.md. Exit status 0 on success, 2 on bad usage or an unusable --out (checked "
-        "before the run), 130 when interrupted.",
+        "at --position). See docs/feasibility_maps.md. Exit status 0 on success, 2 on bad usage or an unusable "
+        "--out (checked before the run), 130 when interrupted.",
     )
     p.add_argument("--slice", choices=maps.SLICES, default="position", help="the slice (default position)")
     p.add_argument("--velocity", type=finite_float, nargs=2, metavar=("VX", "VY"), default=None,

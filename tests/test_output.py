@@ -1,0 +1,138 @@
+"""cbfverify.output: paths checked before the work, atomic writes, '-' = stdout, reproducible figures."""
+
+from __future__ import annotations
+
+import errno
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cbfverify import output
+from cbfverify.errors import InvalidArgument, OutputPathError
+
+
+def _file(path: Path) -> Path:
+    path.write_text("")
+    return path
+
+
+def test_output_path_error_is_an_invalid_argument() -> None:
+    assert issubclass(OutputPathError, InvalidArgument) and issubclass(OutputPathError, ValueError)
+
+
+def test_dash_is_stdout_and_a_good_path_is_returned(tmp_path: Path) -> None:
+    assert output.check_output_path("-", "--json") is None
+    assert output.check_output_path(tmp_path / "r.json", "--json") == tmp_path / "r.json"
+    with pytest.raises(OutputPathError, match="--figure '-'"):
+        output.check_output_path("-", "--figure", stdout=False)
+
+
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (lambda t: t / "missing" / "r.json", "folder .* does not exist"),
+        (lambda t: t, "is a directory"),
+        (lambda t: Path("/dev/full"), "not a regular file"),
+        (lambda t: Path("/proc/r.json"), "not writable"),  # refused even to root, unlike a chmod'ed folder
+        (lambda t: _file(t / "f") / "r.json", "is not a folder"),
+    ],
+)
+def test_unusable_paths_raise_naming_option_and_path(tmp_path: Path, make, match: str) -> None:  # type: ignore[no-untyped-def]
+    path = make(tmp_path)
+    with pytest.raises(OutputPathError, match=match) as e:
+        output.check_output_path(path, "--json")
+    assert str(e.value).startswith("--json ") and str(path) in str(e.value)
+    assert "\n" not in str(e.value)
+
+
+def test_create_parent_where_documented(tmp_path: Path) -> None:
+    p = tmp_path / "a" / "b" / "fig.png"
+    assert output.check_output_path(p, "--figure", create_parent=True) == p and p.parent.is_dir()
+
+
+def test_check_output_dir(tmp_path: Path) -> None:
+    d = output.check_output_dir(tmp_path / "new" / "dir", "--out")
+    assert d.is_dir()
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OutputPathError, match="--out .* not a directory"):
+        output.check_output_dir(tmp_path / "file", "--out")
+    with pytest.raises(OutputPathError, match="not writable|cannot create"):
+        output.check_output_dir("/proc/cbfverify-out", "--out")
+    # The probe leaves nothing behind.
+    assert list(d.iterdir()) == []
+
+
+def test_write_text_is_atomic_and_keeps_the_old_file_on_failure(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    target = tmp_path / "r.json"
+    output.write_text(target, '{"old": true}\n', option="--json")
+    assert target.read_text() == '{"old": true}\n'
+
+    def full_disk(src, dst):  # type: ignore[no-untyped-def]
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    with pytest.raises(OutputPathError, match="--json .*No space left"):
+        output.write_text(target, '{"new": ' + "1" * 100_000 + "}\n", option="--json")
+    assert target.read_text() == '{"old": true}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]  # no temporary left
+
+
+def test_interrupt_during_a_write_keeps_the_old_file(tmp_path: Path) -> None:
+    target = tmp_path / "a.npz"
+    target.write_bytes(b"previous")
+    with pytest.raises(KeyboardInterrupt), output.atomic_path(target) as tmp:
+        assert tmp.suffix == ".npz" and tmp.parent == tmp_path
+        tmp.write_bytes(b"half")
+        raise KeyboardInterrupt
+    assert target.read_bytes() == b"previous" and sorted(p.name for p in tmp_path.iterdir()) == ["a.npz"]
+
+
+def test_new_file_permissions_follow_the_umask(tmp_path: Path) -> None:
+    mask = os.umask(0o022)
+    try:
+        output.write_text(tmp_path / "r.md", "x", option="--markdown")
+    finally:
+        os.umask(mask)
+    assert (tmp_path / "r.md").stat().st_mode & 0o777 == 0o644
+
+
+def test_write_text_dash_writes_stdout(tmp_path: Path, capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.chdir(tmp_path)
+    assert output.write_text("-", "hello\n", option="--json") is None
+    assert capsys.readouterr().out == "hello\n" and not (tmp_path / "-").exists()
+
+
+def _figure():  # type: ignore[no-untyped-def]
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(3, 2))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    x = np.linspace(0, 1, 50)
+    ax.plot(x, x**2, label="x^2")
+    ax.fill_between(x, 0, x)  # clip paths: the ids matplotlib salts at random by default
+    ax.set_xlabel("x [m]")
+    ax.legend()
+    return fig
+
+
+@pytest.mark.parametrize("fmt", ["svg", "png"])
+def test_save_figure_is_byte_reproducible(tmp_path: Path, fmt: str) -> None:
+    a, b = tmp_path / f"a.{fmt}", tmp_path / f"b.{fmt}"
+    output.save_figure(_figure(), a)
+    output.save_figure(_figure(), b)
+    assert a.read_bytes() == b.read_bytes()
+    if fmt == "svg":
+        text = a.read_text()
+        assert "<dc:date>" not in text and "clip-path" in text
+
+
+def test_plain_savefig_is_not_reproducible(tmp_path: Path) -> None:
+    # The failure save_figure prevents: without the fixed salt the SVG ids differ between runs.
+    a, b = tmp_path / "a.svg", tmp_path / "b.svg"
+    _figure().savefig(a, metadata={"Date": None})
+    _figure().savefig(b, metadata={"Date": None})
+    assert a.read_bytes() != b.read_bytes()
