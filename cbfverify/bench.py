@@ -1009,7 +1009,7 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     """
     import matplotlib
 
-    from cbfverify.output import atomic_path, save_figure
+    from cbfverify.output import save_figure, save_npz
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -1047,8 +1047,7 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     finally:
         plt.close(fig)
     raw: dict[str, Any] = {m.id: m.latencies_us for m in chosen}
-    with atomic_path(path.with_suffix(".npz"), option="--figure") as tmp:
-        np.savez_compressed(tmp, **raw)
+    save_npz(path.with_suffix(".npz"), raw, option="--figure")
     return path
 
 

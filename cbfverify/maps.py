@@ -71,7 +71,7 @@ from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter, safety_filter_scalar, saturate
 from cbfverify.model import barrier, barrier_rate, ecbf_constraint
 from cbfverify.nominal import nominal_pd
-from cbfverify.output import atomic_path, save_figure
+from cbfverify.output import save_figure, save_npz
 from cbfverify.params import FilterParams
 from cbfverify.rounding import UNIT_ROUNDOFF, gamma
 
@@ -460,16 +460,12 @@ class FeasibilityMap:
         return out
 
     def save_npz(self, path: str | Path) -> Path:
-        """Write :meth:`npz_arrays` to ``path``, compressed (``numpy.savez_compressed``) and atomically.
+        """Write :meth:`npz_arrays` to ``path``, compressed (the format of ``numpy.savez_compressed``).
 
-        Returns the path written (``.npz`` appended when missing, as numpy does).
+        Atomic and byte-reproducible (:func:`cbfverify.output.save_npz`). Returns the
+        path written (``.npz`` appended when missing, as numpy does).
         """
-        path = Path(path)
-        if path.suffix != ".npz":
-            path = path.with_name(path.name + ".npz")
-        with atomic_path(path, option="npz") as tmp:
-            np.savez_compressed(tmp, **self.npz_arrays())
-        return path
+        return save_npz(path, self.npz_arrays(), option="npz")
 
 
 def spec_from_dict(data: Mapping[str, Any]) -> MapSpec:

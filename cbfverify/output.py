@@ -15,7 +15,8 @@ writer of cbfverify goes through this module:
   one, even on Ctrl-C or a full disk.
 * ``"-"`` means standard output (:data:`STDOUT`) for the text formats.
 * :func:`save_figure` writes matplotlib figures byte-reproducibly (fixed
-  ``svg.hashsalt``, no date or software metadata), atomically.
+  ``svg.hashsalt``, no date or software metadata), atomically; :func:`save_npz`
+  writes ``.npz`` archives atomically, every member with a fixed date.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import contextlib
 import os
 import sys
 import tempfile
-from collections.abc import Iterator
+import zipfile
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +40,7 @@ __all__ = [
     "check_output_path",
     "reproducible_figures",
     "save_figure",
+    "save_npz",
     "write_bytes",
     "write_text",
 ]
@@ -235,4 +238,35 @@ def save_figure(fig: Any, path: str | os.PathLike[str], *, option: str = "figure
     metadata = {**_FIGURE_METADATA.get(fmt, {}), **kwargs.pop("metadata", {})}
     with reproducible_figures(), atomic_path(target, option=option) as tmp:
         fig.savefig(tmp, format=fmt, metadata=metadata or None, **kwargs)
+    return target
+
+
+#: The timestamp of every member of a :func:`save_npz` archive (the earliest a zip can hold).
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+def save_npz(path: str | os.PathLike[str], arrays: Mapping[str, Any], *, option: str = "npz",
+             compressed: bool = True) -> Path:
+    """Write ``arrays`` as a ``.npz`` that ``numpy.load`` reads, atomically and byte-reproducibly.
+
+    The format of ``numpy.savez_compressed`` (``compressed=False``: of ``numpy.savez``):
+    one ``.npy`` member per array, deflated, each member dated :data:`_ZIP_EPOCH`
+    explicitly (not left to the zipfile module), so that the same arrays give the
+    same bytes.
+    ``.npz`` is appended to ``path`` when missing, as numpy does. Object arrays are
+    refused (``allow_pickle=False``), as ``numpy.load`` refuses them by default.
+    """
+    import numpy as np
+
+    target = Path(path)
+    if target.suffix != ".npz":
+        target = target.with_name(target.name + ".npz")
+    method = zipfile.ZIP_DEFLATED if compressed else zipfile.ZIP_STORED
+    with atomic_path(target, option=option) as tmp:
+        with zipfile.ZipFile(tmp, "w", compression=method, allowZip64=True) as zf:
+            for key, value in arrays.items():
+                info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_EPOCH)
+                info.compress_type = method
+                with zf.open(info, "w", force_zip64=True) as fh:
+                    np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
     return target

@@ -136,3 +136,30 @@ def test_plain_savefig_is_not_reproducible(tmp_path: Path) -> None:
     _figure().savefig(a, metadata={"Date": None})
     _figure().savefig(b, metadata={"Date": None})
     assert a.read_bytes() != b.read_bytes()
+
+
+def test_save_npz_round_trips_and_is_byte_reproducible(tmp_path: Path) -> None:
+    arrays = {"x": np.linspace(0, 1, 7), "mask": np.array([[True, False]]), "slice": np.array("position")}
+    a = output.save_npz(tmp_path / "a", arrays)
+    assert a.name == "a.npz"
+    b = output.save_npz(tmp_path / "b.npz", arrays)
+    assert a.read_bytes() == b.read_bytes()
+    with np.load(a) as data:
+        assert sorted(data.files) == ["mask", "slice", "x"]
+        assert np.array_equal(data["x"], arrays["x"]) and data["mask"].dtype == bool
+        assert str(data["slice"]) == "position"
+    with pytest.raises(ValueError):
+        output.save_npz(tmp_path / "c.npz", {"o": np.array([object()])})
+    assert not (tmp_path / "c.npz").exists()
+
+
+def test_a_map_svg_and_npz_regenerate_to_the_same_bytes(tmp_path: Path) -> None:
+    from cbfverify.maps import MapSpec, compute_map, render_map
+
+    spec = MapSpec(resolution=8, velocity=(3.0, 0.0))
+    for run in ("a", "b"):
+        m = compute_map(spec)
+        render_map(m, tmp_path / run, formats=("svg", "png"))
+        m.save_npz(tmp_path / f"{run}.npz")
+    for ext in ("svg", "png", "npz"):
+        assert (tmp_path / f"a.{ext}").read_bytes() == (tmp_path / f"b.{ext}").read_bytes(), ext
