@@ -2,11 +2,12 @@
 
 Run from the repository root::
 
-    /work/venv/bin/python analyses/make_maps.py [--out docs/img] [--resolution 600] [--npz DIR]
+    .venv/bin/python analyses/make_maps.py [--out docs/img] [--resolution 600] [--npz DIR]
 
 Writes ``map_position``, ``map_radial`` and ``map_heading`` (PNG and SVG) with the
 paper's Table I parameters; every number in them is computed by
-:mod:`cbfverify.maps`. No logic lives here: only the choice of slices.
+:mod:`cbfverify.maps`. No logic lives here: only the choice of slices. The figures
+are byte-reproducible, so rerunning this leaves the tracked ``docs/img`` unchanged.
 """
 
 from __future__ import annotations
