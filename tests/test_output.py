@@ -163,3 +163,18 @@ def test_a_map_svg_and_npz_regenerate_to_the_same_bytes(tmp_path: Path) -> None:
         m.save_npz(tmp_path / f"{run}.npz")
     for ext in ("svg", "png", "npz"):
         assert (tmp_path / f"a.{ext}").read_bytes() == (tmp_path / f"b.{ext}").read_bytes(), ext
+
+
+@pytest.mark.slow
+def test_regenerating_the_tracked_figures_gives_the_tracked_bytes(tmp_path: Path) -> None:
+    # Regenerating docs/img leaves git clean: Figures 1-3 rebuilt into a temporary folder equal
+    # the tracked files byte for byte (same matplotlib and freetype as the ones that made them).
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, str(root / "analyses" / "figures_1_3.py"), "--out", str(tmp_path)], check=True,
+                   capture_output=True, timeout=600)
+    for name in ("fig1_trajectories", "fig2_control_norms", "fig3_barrier"):
+        for ext in ("svg", "png"):
+            assert (tmp_path / f"{name}.{ext}").read_bytes() == (root / "docs" / "img" / f"{name}.{ext}").read_bytes()
