@@ -5,7 +5,7 @@ fast path <= 1 us median per call. Figures are reported next to a plain numpy
 array-of-structs implementation measured in the same process (the machine is shared
 and noisy, so the ratio is the robust figure).
 
-Run: ``python benchmarks/bench_filter.py [--states N] [--repeat R] [--json PATH]``
+Run: ``.venv/bin/python benchmarks/bench_filter.py [--states N] [--repeat R] [--json PATH]``
 """
 
 from __future__ import annotations

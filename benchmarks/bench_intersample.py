@@ -1,6 +1,6 @@
 """Throughput of min_h and enclose_min_h, one core, with numpy baselines measured in the same process.
 
-Run:  /work/venv/bin/python benchmarks/bench_intersample.py [--states N] [--dt DT] [--repeat R]
+Run:  .venv/bin/python benchmarks/bench_intersample.py [--states N] [--dt DT] [--repeat R]
 
 Goals (issue 4): min_h >= 5e6 states/s and enclose_min_h >= 1e6 states/s on one core.
 The machine is shared, so the ratios against the numpy baselines (timed in the same

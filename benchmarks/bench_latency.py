@@ -13,7 +13,7 @@ minimum is the least noisy estimate on a shared machine), for
 
 Usage::
 
-    python benchmarks/bench_latency.py [--repeat 15] [--json out.json]
+    .venv/bin/python benchmarks/bench_latency.py [--repeat 15] [--json out.json]
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Speed of the feasibility maps: every layer on a 1000 x 1000 grid (goal: <= 10 s on 2 cores).
 
-Run: ``/work/venv/bin/python benchmarks/bench_maps.py [--resolution N] [--repeat R] [--render]``
+Run: ``.venv/bin/python benchmarks/bench_maps.py [--resolution N] [--repeat R] [--render]``
 
 Layers and figures are timed separately. The machine is shared, so besides the
 wall-clock times the script reports each map's time as a ratio to a baseline

@@ -5,7 +5,7 @@ Targets on a 2-core machine: <= 5 s for both controllers with the sampled collis
 
 Run::
 
-    /work/venv/bin/python benchmarks/bench_montecarlo.py [--trials 10000] [--repeat 3]
+    .venv/bin/python benchmarks/bench_montecarlo.py [--trials 10000] [--repeat 3]
 
 The machine is shared, so besides wall times the script reports ratios against a baseline
 measured in the same process: the generic path (one numpy batch call of the filter per step,

@@ -11,7 +11,7 @@ Times are the best of ``--repeat`` runs (the least noisy estimate on a shared ma
 States come from :func:`cbfverify.checks.multi.random_scene` (near the obstacles, so that
 constraints bind). Usage::
 
-    python benchmarks/bench_multi.py [--n 100000] [--osqp-states 300] [--repeat 5] [--json out.json]
+    .venv/bin/python benchmarks/bench_multi.py [--n 100000] [--osqp-states 300] [--repeat 5] [--json out.json]
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ here, in this process:
 
 Usage::
 
-    /work/venv/bin/python benchmarks/bench_sweeps.py [--states 10000000] [--repeat 3]
+    .venv/bin/python benchmarks/bench_sweeps.py [--states 10000000] [--repeat 3]
 """
 
 from __future__ import annotations

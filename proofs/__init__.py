@@ -2,5 +2,5 @@
 
 One module per topic (``model``, ``ecbf``, ``filter``, ``kkt``, ``feasibility``, ``invariance``,
 ``cost``); each registers a check with :func:`cbfverify.verify.register_check` (orders 100-199),
-so ``cbfverify verify`` reports its rows, and runs standalone as ``python -m cbfverify.proofs.<name>``.
+so ``cbfverify verify`` reports its rows, and runs standalone as ``.venv/bin/python -m cbfverify.proofs.<name>``.
 """

@@ -261,6 +261,6 @@ def quiet_stdout() -> Iterator[None]:
 
 
 def print_rows(claims: Sequence[Claim]) -> None:
-    """Print claim rows as the ``python -m cbfverify.proofs.<name>`` entry points do."""
+    """Print claim rows as the ``.venv/bin/python -m cbfverify.proofs.<name>`` entry points do."""
     for c in claims:
         print(f"{c.id:28s} {c.verdict:13s} {c.states_checked:>8,d}  {c.evidence}")

@@ -1,6 +1,6 @@
 """Execution cost: "a strictly bounded, deterministic number of floating-point operations, independent of the state".
 
-Run ``python -m cbfverify.proofs.cost`` to print the claim rows.
+Run ``.venv/bin/python -m cbfverify.proofs.cost`` to print the claim rows.
 
 The formulas are traced with a counting number type (:class:`Counted`): every ``+ - * /``,
 square root and comparison on a traced value is counted, and the outcome of every comparison

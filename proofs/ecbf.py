@@ -1,6 +1,6 @@
 """The ECBF constraint: eqs. (7), (10)-(12), derived from the model and compared with paper and code.
 
-Run ``python -m cbfverify.proofs.ecbf`` to print the claim rows.
+Run ``.venv/bin/python -m cbfverify.proofs.ecbf`` to print the claim rows.
 
 The left side of (7), ``E(x, u) = hddot + 2 lam hdot + lam^2 h``, is built from the
 *derived* derivatives (:func:`cbfverify.proofs._common.derive_model`). ``E`` is shown affine in ``u``

@@ -1,6 +1,6 @@
 """Feasibility: Theorem II.2, Remark II.3, Proposition II.4 / eq. (18), and the joint problem (17) by ipopt.
 
-Run ``python -m cbfverify.proofs.feasibility`` to print the claim rows.
+Run ``.venv/bin/python -m cbfverify.proofs.feasibility`` to print the claim rows.
 
 * ``thm-II.2`` (see :data:`THM_II2_ID`; combined in the report with the 10^7-state sweep of the
   same id): for ``A != 0`` the filter (13)-(14) gives ``A u* >= b`` (``A u* - b`` is

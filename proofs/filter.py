@@ -1,6 +1,6 @@
 """The filter's two steps: saturation (13), projection (14), safeguard (16), Remark II.1.
 
-Run ``python -m cbfverify.proofs.filter`` to print the claim rows.
+Run ``.venv/bin/python -m cbfverify.proofs.filter`` to print the claim rows.
 
 * ``eq-13``: ``||sat(u)|| <= U_max`` for every ``u`` (both cases, symbolically).
 * ``eq-14``: for ``A != 0``, ``u*`` of (14) satisfies ``A u* >= b`` for *every* ``u~``, and

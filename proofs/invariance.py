@@ -1,6 +1,6 @@
 """Safety and invariance: Theorem IV.1, Remark II.5, Remark IV.2; the corrected statements.
 
-Run ``python -m cbfverify.proofs.invariance`` to print the claim rows.
+Run ``.venv/bin/python -m cbfverify.proofs.invariance`` to print the claim rows.
 
 The proof of Theorem IV.1 sets ``z = hdot + lam h`` and gets ``z(t) >= e^{-lam t} z(0)``;
 its last step ("with ``h(0) >= 0`` this implies ``h(t) >= 0``") needs ``z(0) >= 0``, which is

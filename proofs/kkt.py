@@ -1,6 +1,6 @@
 """The KKT derivation of Section III: eqs. (15), (19)-(26), and a casadi/qpOASES cross-check.
 
-Run ``python -m cbfverify.proofs.kkt`` to print the claim rows.
+Run ``.venv/bin/python -m cbfverify.proofs.kkt`` to print the claim rows.
 
 * ``eq-15``: (14) is *the* minimiser of (15) (= (19)) for ``A != 0``: feasible (``eq-14``) and
   ``||u - u~||^2 - ||u* - u~||^2 = ||u - u*||^2 + 2 k (A u - b)`` with ``k >= 0`` in both cases,

@@ -1,6 +1,6 @@
 """Model and barrier derivatives: eqs. (5), (8), (9), by sympy and by casadi's automatic differentiation.
 
-Run ``python -m cbfverify.proofs.model`` to print the claim rows.
+Run ``.venv/bin/python -m cbfverify.proofs.model`` to print the claim rows.
 
 * ``eq-5``: ``S = {h >= 0}`` is exactly the set of states outside the unsafe disk (3), and
   ``h`` is continuously differentiable (a polynomial).
