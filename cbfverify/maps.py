@@ -462,9 +462,11 @@ class FeasibilityMap:
     def save_npz(self, path: str | Path) -> Path:
         """Write :meth:`npz_arrays` to ``path``, compressed (the format of ``numpy.savez_compressed``).
 
-        Atomic and byte-reproducible (:func:`cbfverify.output.save_npz`). Returns the
-        path written (``.npz`` appended when missing, as numpy does).
+        Atomic and byte-reproducible (:func:`cbfverify.output.save_npz`); the folder is
+        created if missing. Returns the path written (``.npz`` appended when missing, as
+        numpy does).
         """
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         return save_npz(path, self.npz_arrays(), option="npz")
 
 
@@ -869,6 +871,7 @@ def render_map(fmap: FeasibilityMap, stem: str | Path, *, formats: tuple[str, ..
     leg.text(0.0, 0.35, "\n".join(lines), transform=leg.transAxes, fontsize=9, va="top", family="monospace")
 
     stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)  # as for the CLI's --out: created if missing
     written = []
     for fmt in formats:
         out = stem.with_name(f"{stem.name}.{fmt}")
