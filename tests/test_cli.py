@@ -185,7 +185,8 @@ def test_interrupt_outside_verify_is_one_line_and_130(tmp_path: Path, monkeypatc
 
 def test_closed_pipe_ends_quietly(tmp_path: Path) -> None:
     # The reader goes away before the report is written: no BrokenPipeError traceback.
-    proc = subprocess.Popen([sys.executable, "-m", "cbfverify", *QUICK_VERIFY, "--json", "-"], cwd=tmp_path,
+    argv = ["intersample", "--p", "-2", "0", "--v", "1", "0", "--u", "0", "0", "--dt", "0.1", "--json", "-"]
+    proc = subprocess.Popen([sys.executable, "-m", "cbfverify", *argv], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     assert proc.stdout is not None and proc.stderr is not None
     proc.stdout.close()
@@ -240,6 +241,7 @@ def test_feasibility_map_no_npz_and_size_warning(tmp_path: Path, monkeypatch, ca
     assert sorted(p.name for p in out.iterdir()) == ["map_position.png"]
     assert "warning" not in capsys.readouterr().err
     monkeypatch.setattr(maps, "npz_size_estimate", lambda spec: 250 * 10**6)
+    monkeypatch.setattr(maps, "render_map", lambda *a, **k: [])
     assert main(["feasibility-map", "--resolution", "12", "--no-svg", "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "warning: the .npz will hold about 250 MB" in err and "--no-npz" in err

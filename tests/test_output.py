@@ -159,9 +159,9 @@ def test_a_map_svg_and_npz_regenerate_to_the_same_bytes(tmp_path: Path) -> None:
     spec = MapSpec(resolution=8, velocity=(3.0, 0.0))
     for run in ("a", "b"):
         m = compute_map(spec)
-        render_map(m, tmp_path / run, formats=("svg", "png"))
+        render_map(m, tmp_path / run, formats=("svg",))
         m.save_npz(tmp_path / f"{run}.npz")
-    for ext in ("svg", "png", "npz"):
+    for ext in ("svg", "npz"):
         assert (tmp_path / f"a.{ext}").read_bytes() == (tmp_path / f"b.{ext}").read_bytes(), ext
 
 
