@@ -54,7 +54,11 @@ def plot_figures(sc: Showcase, outdir: str | Path) -> list[Path]:
     """Figures 1-3 of the paper for the showcase, as PNG and SVG (matplotlib Agg), plus the raw arrays (.npz).
 
     Fig. 1: trajectories with the obstacle; Fig. 2: control norms with U_max; Fig. 3: h(t).
+    Every file is written atomically and byte-reproducibly (:func:`cbfverify.output.save_figure`,
+    :func:`cbfverify.output.save_npz`): regenerating the tracked ``docs/img`` changes nothing.
     """
+    from cbfverify.output import save_figure, save_npz
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -70,7 +74,7 @@ def plot_figures(sc: Showcase, outdir: str | Path) -> list[Path]:
     def save(fig: Any, name: str) -> None:
         for ext in ("png", "svg"):
             path = out / f"{name}.{ext}"
-            fig.savefig(path, dpi=150, bbox_inches="tight", metadata={"Date": None} if ext == "svg" else None)
+            save_figure(fig, path, option="--figures", dpi=150, bbox_inches="tight")
             files.append(path)
         plt.close(fig)
 
@@ -125,7 +129,7 @@ def plot_figures(sc: Showcase, outdir: str | Path) -> list[Path]:
     save(fig, "fig3_barrier")
 
     raw = out / "fig1_3_showcase.npz"
-    np.savez(raw, t=fil.t, p_nominal=nom.p, p_filter=fil.p, h_nominal=nom.h, h_filter=fil.h,
-             u_nom=fil.u_nom, u_sat=fil.u_sat, u_filter=fil.u)
+    save_npz(raw, {"t": fil.t, "p_nominal": nom.p, "p_filter": fil.p, "h_nominal": nom.h, "h_filter": fil.h,
+                   "u_nom": fil.u_nom, "u_sat": fil.u_sat, "u_filter": fil.u}, option="--figures")
     files.append(raw)
     return files
