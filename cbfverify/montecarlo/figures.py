@@ -13,6 +13,7 @@ from cbfverify.filters import safety_filter
 from cbfverify.montecarlo.protocol import Protocol
 from cbfverify.montecarlo.rows import saturated_pd
 from cbfverify.montecarlo.simulate import Trajectory, _min_h, _norm, trajectory
+from cbfverify.output import save_figure, save_npz
 
 __all__ = ["SHOWCASE", "Showcase", "plot_figures", "showcase"]
 
@@ -57,8 +58,6 @@ def plot_figures(sc: Showcase, outdir: str | Path) -> list[Path]:
     Every file is written atomically and byte-reproducibly (:func:`cbfverify.output.save_figure`,
     :func:`cbfverify.output.save_npz`): regenerating the tracked ``docs/img`` changes nothing.
     """
-    from cbfverify.output import save_figure, save_npz
-
     import matplotlib
 
     matplotlib.use("Agg")
