@@ -5,9 +5,8 @@ Usage::
     .venv/bin/python analyses/figures_1_3.py [--out docs/img] [--integrator euler|semi-implicit|zoh]
 
 A thin script: the simulation and the plotting are :func:`cbfverify.montecarlo.showcase`
-and :func:`cbfverify.montecarlo.plot_figures`, under
-:func:`cbfverify.output.reproducible_figures` so that rerunning it leaves the tracked
-``docs/img`` unchanged.
+and :func:`cbfverify.montecarlo.plot_figures`, which writes byte-reproducible files, so that
+rerunning it leaves the tracked ``docs/img`` unchanged.
 """
 
 from __future__ import annotations
@@ -16,7 +15,6 @@ import argparse
 from pathlib import Path
 
 from cbfverify import montecarlo as mc
-from cbfverify.output import reproducible_figures
 
 
 def main() -> None:
@@ -25,9 +23,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs" / "img"))
     ap.add_argument("--integrator", choices=mc.INTEGRATORS, default="euler")
     args = ap.parse_args()
-    with reproducible_figures():
-        paths = mc.plot_figures(mc.showcase(mc.Protocol(integrator=args.integrator)), args.out)
-    for path in paths:
+    for path in mc.plot_figures(mc.showcase(mc.Protocol(integrator=args.integrator)), args.out):
         print(path)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from cbfverify import montecarlo as mc
 from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
 from cbfverify.errors import InvalidArgument
-from cbfverify.output import atomic_path, check_output_dir, check_output_path, reproducible_figures, write_text
+from cbfverify.output import atomic_path, check_output_dir, check_output_path, write_text
 from cbfverify.progress import Progress
 
 
@@ -96,8 +96,7 @@ def run(args: argparse.Namespace) -> int:
         if csv_path is not None:
             print(f"CSV: {csv_path}", file=sys.stderr)
     if fig_dir is not None:
-        with reproducible_figures():  # fixed svg.hashsalt: the same figures give the same bytes
-            files = mc.plot_figures(mc.showcase(prot), fig_dir)
+        files = mc.plot_figures(mc.showcase(prot), fig_dir)
         print(f"figures: {', '.join(str(f) for f in files)}", file=sys.stderr)
     if args.json == "-":
         write_text("-", text)
