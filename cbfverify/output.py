@@ -221,7 +221,7 @@ def reproducible_figures() -> Iterator[None]:
     """A context in which matplotlib writes the same bytes for the same figure (:data:`FIGURE_RC`)."""
     import matplotlib
 
-    with matplotlib.rc_context(FIGURE_RC):
+    with matplotlib.rc_context(FIGURE_RC):  # type: ignore[arg-type]
         yield
 
 

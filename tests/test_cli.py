@@ -258,3 +258,21 @@ def test_npz_size_estimate_counts_the_arrays(tmp_path: Path) -> None:
     assert raw <= est <= raw + 64 * 30  # the axes counted at full length; strings as on the small map
     assert est > path.stat().st_size  # the estimate is the size before compression
     assert maps.npz_size_estimate(maps.MapSpec(resolution=5000)) > 100 * 2**20  # the README's warning case
+
+
+def test_verification_error_is_one_line_and_exit_1(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.errors import SolverError, VerificationError
+
+    def cannot(ctx, *, select=None):  # type: ignore[no-untyped-def]
+        raise VerificationError("the check could not be carried out")
+
+    monkeypatch.setattr(verify, "run", cannot)
+    assert main(QUICK_VERIFY) == ExitStatus.FAILED
+    err = capsys.readouterr().err
+    assert err.strip() == "cbfverify verify: error: the check could not be carried out"
+
+    def solver(ctx, *, select=None):  # type: ignore[no-untyped-def]
+        raise SolverError("osqp failed")
+
+    monkeypatch.setattr(verify, "run", solver)
+    assert main(QUICK_VERIFY) == ExitStatus.INTERNAL

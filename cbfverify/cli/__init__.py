@@ -7,7 +7,9 @@ function ``(args) -> int`` returning an :class:`~cbfverify.cli._common.ExitStatu
 :func:`main` maps every other outcome to a status in one place, the same for every
 subcommand: an error on the user's input (:class:`~cbfverify.errors.CBFVerifyError`
 that is a ``ValueError``/``TypeError``, or an ``OSError`` on a path) is one line and
-status 2; any other exception is a bug in cbfverify, one line and status 3 (the
+status 2; a check that could not be carried out on what was given
+(:class:`~cbfverify.errors.VerificationError`) is one line and status 1 (nothing is shown
+to hold); any other exception is a bug in cbfverify, one line and status 3 (the
 traceback with ``--debug`` or ``CBFVERIFY_DEBUG=1``); Ctrl-C and SIGTERM are one line
 and status 130; a closed standard output ends quietly (status 141).
 """
@@ -27,7 +29,7 @@ from typing import Any
 
 from cbfverify._version import __version__
 from cbfverify.cli._common import ExitStatus, user_cache_dir
-from cbfverify.errors import CBFVerifyError
+from cbfverify.errors import CBFVerifyError, VerificationError
 
 __all__ = ["DEBUG_ENV", "build_parser", "main"]
 
@@ -143,6 +145,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             # An error on the user's input, of the toolkit's own making: a message, not a traceback.
             print(f"{name}: error: {err}", file=sys.stderr)
             return ExitStatus.USAGE
+        if isinstance(err, VerificationError):
+            # The check could not be carried out on what was given (e.g. a library that switches the
+            # process to flush-to-zero): the checked thing is not shown to hold; as `check` reports it.
+            print(f"{name}: error: {err}", file=sys.stderr)
+            return ExitStatus.FAILED
         return _internal(name, err, debug)
     except OSError as err:
         if err.filename is not None:
