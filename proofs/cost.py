@@ -25,11 +25,12 @@ from collections.abc import Callable
 from fractions import Fraction
 from typing import Any
 
+from cbfverify.proofs._common import frac_params, print_rows
+
 from cbfverify import formulas
 from cbfverify.claims import Claim
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
-from cbfverify.proofs._common import frac_params, print_rows
 
 __all__ = ["Counted", "count_ops", "paper_filter", "prove_bounded", "prove_bounded_corrected", "reference_filter"]
 

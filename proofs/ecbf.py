@@ -22,11 +22,11 @@ from collections.abc import Callable
 from typing import Any
 
 import sympy as sp
+from cbfverify.proofs._common import PAPER, SYM, derive_model, is_identity, print_rows
 
 from cbfverify import formulas
 from cbfverify.claims import Claim
 from cbfverify.verify import CheckContext, register_check
-from cbfverify.proofs._common import PAPER, SYM, derive_model, is_identity, print_rows
 
 __all__ = ["ecbf_claims", "impl_ecbf", "prove_eq10", "prove_eq11", "prove_eq12"]
 

@@ -29,6 +29,16 @@ from typing import Any
 import casadi as ca
 import numpy as np
 import sympy as sp
+from cbfverify.proofs._common import (
+    SYM,
+    derive_model,
+    frac_params,
+    is_identity,
+    print_rows,
+    quiet_stdout,
+    rational_state,
+)
+from cbfverify.proofs.filter import _projection_cases, paper_projection
 
 from cbfverify import formulas
 from cbfverify.claims import Claim
@@ -36,8 +46,6 @@ from cbfverify.errors import SolverError
 from cbfverify.feasibility import is_feasible
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
-from cbfverify.proofs._common import SYM, derive_model, frac_params, is_identity, print_rows, quiet_stdout, rational_state
-from cbfverify.proofs.filter import _projection_cases, paper_projection
 
 __all__ = [
     "PROP_II4_ID",

@@ -26,12 +26,12 @@ from typing import Any
 
 import numpy as np
 import sympy as sp
+from cbfverify.proofs._common import SYM, frac_params, is_identity, print_rows, rational_state
 
 from cbfverify import formulas
 from cbfverify.claims import Claim
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
-from cbfverify.proofs._common import SYM, frac_params, is_identity, print_rows, rational_state
 
 __all__ = [
     "filter_claims",

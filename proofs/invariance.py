@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 import sympy as sp
+from cbfverify.proofs._common import SYM, derive_model, frac_params, is_identity, print_rows
+from cbfverify.proofs.feasibility import joint_qp_exact
 from scipy.integrate import solve_ivp
 
 from cbfverify import formulas
@@ -42,8 +44,6 @@ from cbfverify.errors import InvalidArgument, SolverError
 from cbfverify.filters import scalar_filter
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
-from cbfverify.proofs._common import SYM, derive_model, frac_params, is_identity, print_rows
-from cbfverify.proofs.feasibility import joint_qp_exact
 
 __all__ = [
     "Trajectory",

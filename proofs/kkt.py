@@ -30,13 +30,13 @@ from typing import Any
 import casadi as ca
 import numpy as np
 import sympy as sp
+from cbfverify.proofs._common import SYM, dyadic, is_identity, print_rows, quiet_stdout
+from cbfverify.proofs.filter import _decide_max, _projection_cases, paper_projection
 
 from cbfverify import formulas
 from cbfverify.claims import Claim
 from cbfverify.errors import SolverError
 from cbfverify.verify import CheckContext, register_check
-from cbfverify.proofs._common import SYM, dyadic, is_identity, print_rows, quiet_stdout
-from cbfverify.proofs.filter import _decide_max, _projection_cases, paper_projection
 
 __all__ = [
     "kkt_claims",

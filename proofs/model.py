@@ -25,6 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 import sympy as sp
+from cbfverify.proofs._common import PAPER, SYM, derive_model, dyadic, is_identity, print_rows
 
 from cbfverify import formulas
 from cbfverify.claims import Claim
@@ -32,7 +33,6 @@ from cbfverify.model import barrier, barrier_rate
 from cbfverify.params import FilterParams
 from cbfverify.rounding import gamma
 from cbfverify.verify import CheckContext, register_check
-from cbfverify.proofs._common import PAPER, SYM, derive_model, dyadic, is_identity, print_rows
 
 __all__ = ["casadi_derivatives", "impl_model", "model_claims", "prove_eq5", "prove_eq6", "prove_eq8", "prove_eq9"]
 

@@ -9,15 +9,15 @@ from fractions import Fraction
 import numpy as np
 import pytest
 import sympy as sp
+from cbfverify.proofs import cost, ecbf, feasibility, invariance, kkt, model
+from cbfverify.proofs import filter as pfilter
+from cbfverify.proofs._common import PAPER, SYM
 
 from cbfverify import formulas
 from cbfverify.claims import PASSING
 from cbfverify.model import barrier
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, registered_checks
-from cbfverify.proofs import cost, ecbf, feasibility, invariance, kkt, model
-from cbfverify.proofs import filter as pfilter
-from cbfverify.proofs._common import PAPER, SYM
 from tests.tolerances import TOL
 
 PRM = FilterParams()
