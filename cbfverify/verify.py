@@ -142,7 +142,9 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None) -> Report:
     """Run the registered checks (or those named in ``select``) and collect a report.
 
     A check that raises is recorded in ``Report.errors`` (with its traceback's last
-    line) rather than aborting the run; such a run is not ``toolkit_ok``.
+    line) rather than aborting the run; such a run is not ``toolkit_ok``. Ctrl-C
+    (``KeyboardInterrupt``, and SIGTERM under the command line) stops the run: the
+    report of the checks that finished is returned with ``interrupted=True``.
     """
     specs = registered_checks()
     if select:
