@@ -246,3 +246,44 @@ def test_docs_python_blocks_run(where: str, clone: Path, monkeypatch: pytest.Mon
     ns: dict[str, object] = {"__name__": "docs"}
     exec(MY_FILTER, ns)  # noqa: S102 -- the user's filter the docs name
     exec(compile(body, where, "exec"), ns)  # noqa: S102 -- the docs' own code
+
+
+def docstring_commands() -> list[tuple[str, str]]:
+    """``.venv/bin/python`` commands named in the code's docstrings: (``file:line``, command)."""
+    files = subprocess.run(["git", "ls-files", "*.py"], cwd=ROOT, capture_output=True, text=True,
+                           check=True).stdout.split()
+    out = []
+    for name in files:
+        if name.startswith("tests/"):
+            continue
+        for k, line in enumerate((ROOT / name).read_text().splitlines(), 1):
+            m = re.search(r"\.venv/bin/python (-m [\w.<>]+|[\w/]+\.py)((?: \[?--[\w-]+[^\]`]*\]?)*)", line)
+            if m:
+                out.append((f"{name}:{k}", m.group(0)))
+    return out
+
+
+DOCSTRING_COMMANDS = docstring_commands()
+
+
+@pytest.mark.parametrize("cmd", [c for _, c in DOCSTRING_COMMANDS], ids=[w for w, _ in DOCSTRING_COMMANDS])
+def test_docstring_commands_name_what_exists(cmd: str) -> None:
+    import importlib.util
+
+    argv = cmd.split()[1:]
+    if argv[0] == "-m":
+        module = argv[1].replace("<name>", "model")  # the proofs' generic "cbfverify.proofs.<name>"
+        assert importlib.util.find_spec(module) is not None, module
+        return
+    script = ROOT / argv[0]
+    assert script.is_file(), argv[0]
+    source = script.read_text()
+    for option in re.findall(r"--[\w-]+", cmd):
+        assert f'"{option}"' in source, f"{argv[0]} has no option {option}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", sorted({c.split()[1] for _, c in DOCSTRING_COMMANDS if c.split()[1] != "-m"}))
+def test_docstring_scripts_run_help(script: str) -> None:
+    done = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "usage" in done.stdout, done.stderr
