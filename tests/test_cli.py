@@ -276,3 +276,22 @@ def test_verification_error_is_one_line_and_exit_1(monkeypatch, capsys) -> None:
 
     monkeypatch.setattr(verify, "run", solver)
     assert main(QUICK_VERIFY) == ExitStatus.INTERNAL
+
+
+def test_progress_bars_show_in_a_notebook_kernel(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import types
+
+    from cbfverify.progress import Progress, in_notebook
+
+    class Shell:
+        config = {"IPKernelApp": {}}
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False, raising=False)
+    monkeypatch.delitem(sys.modules, "IPython", raising=False)
+    assert not in_notebook() and not Progress().active
+    fake = types.ModuleType("IPython")
+    fake.get_ipython = lambda: Shell()  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "IPython", fake)
+    assert in_notebook() and Progress().active and not Progress(enabled=False).active
+    fake.get_ipython = lambda: None  # type: ignore[attr-defined]  # plain IPython terminal, no kernel
+    assert not in_notebook()
