@@ -211,6 +211,9 @@ def _env(clone: Path) -> dict[str, str]:
 
 @pytest.mark.parametrize("cmd", _params(("quick", "slow")))
 def test_command_runs_as_written(cmd: str, clone: Path) -> None:
+    program = shlex.split(cmd)[0]
+    if program.startswith(".venv/bin/") and not (clone / program).exists():
+        pytest.skip(f"{program} is installed by the dev extra (README, Development), not by the test extra")
     done = subprocess.run(cmd, shell=True, cwd=clone, env=_env(clone), capture_output=True, text=True,
                           timeout=1800, executable="/bin/bash")
     # 0, or 1 where the command's checked thing does not hold (documented; not a crash).
