@@ -7,7 +7,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _fallback, _kernels
 from cbfverify._arrays import broadcast_vectors, require_finite
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["barrier", "barrier_rate", "ecbf_constraint"]
 
@@ -15,7 +15,7 @@ _BIG = np.finfo(np.float64).max
 
 
 def _default(params: FilterParams | None) -> FilterParams:
-    return FilterParams() if params is None else params
+    return resolve_params(params)
 
 
 def ecbf_constraint(
@@ -38,8 +38,9 @@ def ecbf_constraint(
     -------
     A : ndarray, shape ``(..., 2)``
     b : ndarray, shape ``(...)``
-        Correctly rounded evaluations of the formulas in float64 order; a value
-        beyond the float64 range is returned as the largest finite float of its sign.
+        The formulas evaluated in float64 in their written order; where an intermediate
+        overflows, the correctly rounded exact values (:mod:`cbfverify._fallback`). A
+        value beyond the float64 range is returned as the largest finite float of its sign.
 
     Raises
     ------
@@ -70,7 +71,7 @@ def barrier(p: ArrayLike, params: FilterParams | None = None) -> NDArray[np.floa
     lead, (pf,) = broadcast_vectors(p=p)
     d = pf - np.asarray(params.obstacle_center)
     with np.errstate(over="ignore", invalid="ignore"):
-        h = np.einsum("ij,ij->i", d, d) - params.obstacle_radius**2
+        h = np.einsum("ij,ij->i", d, d) - params.obstacle_radius * params.obstacle_radius
     for i in np.flatnonzero(~np.isfinite(h)):
         h[i] = _fallback.barrier_state(pf[i], params)
     return h.reshape(lead)[()]

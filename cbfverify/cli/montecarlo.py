@@ -103,4 +103,4 @@ def run(args: argparse.Namespace) -> int:
     summary = mc.summary_text(exp, readings)
     # With a document on stdout the summary goes to stderr, so that stdout stays one document.
     print(summary, file=sys.stderr if "-" in (args.json, args.csv) else sys.stdout)
-    return ExitStatus.OK if readings[0].verdicts()["table_II_inside"] else ExitStatus.FAILED
+    return ExitStatus.OK if readings[0].verdicts()["table_II_compatible"] else ExitStatus.FAILED

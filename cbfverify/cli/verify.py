@@ -43,12 +43,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.set_defaults(func=run)
 
 
-def _table(report: Report, wide: bool) -> str:
-    width = shutil.get_terminal_size().columns
-    try:
-        return report.table(width=width, wide=wide)
-    except TypeError:  # a Report.table without these keywords (before the table-rendering merge)
-        return report.table()
+def _table(report: Report, wide: bool, outputs: list[str], stream: object) -> str:
+    # The terminal's width when printing to one; a pipe or file gets the table's 120 columns.
+    isatty = getattr(stream, "isatty", None)
+    width = shutil.get_terminal_size().columns if isatty is not None and isatty() else None
+    return report.table(width=width, wide=wide, outputs=outputs)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -78,7 +77,9 @@ def run(args: argparse.Namespace) -> int:
     elif args.markdown == "-":
         report.write_markdown("-")
     # With a report on stdout the table goes to stderr, so that stdout stays one document.
-    print(_table(report, args.wide), file=sys.stderr if to_stdout else sys.stdout)
+    stream = sys.stderr if to_stdout else sys.stdout
+    outputs = [str(p) for p in (json_path, md_path) if p is not None] + (["stdout"] if to_stdout else [])
+    print(_table(report, args.wide, outputs, stream), file=stream)
     if report.interrupted:
         print(f"cbfverify verify: interrupted after {len(report.claims)} rows"
               + ("; the finished rows are in the reports" if (args.json or args.markdown) else ""), file=sys.stderr)
