@@ -60,6 +60,8 @@ SLOW: tuple[str, ...] = (
     "my_filter:safe_u --lam 2",
     "my_filter:safe_scalar",
     "my_filter:f6",
+    # ~6 s each in a fresh process; the same subcommands run in-process in tests/test_cli.py.
+    "intersample --p -0.20026056449010027",
 )
 
 #: The user's filter the docs call ``my_filter`` (a correct port: the reference itself).
