@@ -17,7 +17,7 @@ shared machine); the canaries are reset between runs so that each run does the f
 
 Usage::
 
-    python benchmarks/bench_canary.py [--repeat 20] [--json out.json]
+    .venv/bin/python benchmarks/bench_canary.py [--repeat 20] [--json out.json]
 """
 
 from __future__ import annotations

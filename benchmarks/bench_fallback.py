@@ -6,7 +6,7 @@ the same process on the same states (the ratio is the robust figure on a shared
 machine). The 256-bit baseline is the previous implementation: the formulas in mpmath
 at 256 bits, rounded once (wrong under cancellation, which is why it was replaced).
 
-Run: ``python benchmarks/bench_fallback.py [--states N] [--json PATH]``
+Run: ``.venv/bin/python benchmarks/bench_fallback.py [--states N] [--json PATH]``
 """
 
 from __future__ import annotations

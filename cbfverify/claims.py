@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from cbfverify.errors import InvalidArgument
+from cbfverify.output import write_text
 
 __all__ = ["CLAIM_KINDS", "MARGIN_LEGEND", "NEGATIVE", "PASSING", "VERDICTS", "Claim", "ClaimKind", "Report", "Verdict",
            "combine", "jsonable", "merge"]
@@ -300,8 +301,8 @@ class Report:
         return out
 
     def write_json(self, path: str | Path) -> None:
-        """Write the JSON report to ``path``."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n")
+        """Write the JSON report to ``path`` atomically (``"-"``: standard output)."""
+        write_text(path, json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n", option="--json")
 
     def summary(self, outputs: Sequence[str] = ()) -> str:
         """The one summary line: rows per verdict, errors, time taken, where the full evidence is."""
@@ -428,8 +429,8 @@ class Report:
                 f"<div>{e(self.summary())}</div></div>")
 
     def write_markdown(self, path: str | Path) -> None:
-        """Write the Markdown report to ``path``."""
-        Path(path).write_text(self.markdown())
+        """Write the Markdown report to ``path`` atomically (``"-"``: standard output)."""
+        write_text(path, self.markdown(), option="--markdown")
 
 
 #: Precedence when several checks give evidence on one claim id: a failure found by
