@@ -1,6 +1,6 @@
 r"""Several obstacles: forward invariance of the intersection of the second-order safe sets.
 
-Run ``python -m proofs.multi`` to print the claim row.
+Run ``.venv/bin/python -m cbfverify.proofs.multi`` to print the claim row.
 
 **Theorem (``thm-multi``).** Let obstacles :math:`k = 1..K` have barriers
 :math:`h_k = \|p - c_k\|^2 - r_k^2` (eq. (5) for each), :math:`z_k = \dot h_k + \lambda h_k`, and
@@ -17,7 +17,7 @@ output meets every constraint, the ``multi-kkt`` row.)
 :math:`\dot z_k + \lambda z_k = \ddot h_k + 2\lambda \dot h_k + \lambda^2 h_k = A_k u - b_k`
 (sympy identity, with the toolkit's own :func:`cbfverify.formulas.ecbf_coefficients` for
 :math:`A_k, b_k`; the identity of obstacle k involves no other obstacle's data). With
-:math:`A_k u - b_k \ge 0` the comparison lemma (:func:`proofs.invariance.prove_comparison_lemma`:
+:math:`A_k u - b_k \ge 0` the comparison lemma (:func:`cbfverify.proofs.invariance.prove_comparison_lemma`:
 :math:`(e^{\lambda t} y)' = e^{\lambda t}(y' + \lambda y)`) gives :math:`z_k(t) \ge e^{-\lambda t} z_k(0)
 \ge 0`, and applied to :math:`h_k` (with :math:`\dot h_k + \lambda h_k = z_k \ge 0`),
 :math:`h_k(t) \ge e^{-\lambda t} h_k(0) \ge 0`. The K arguments are independent; what couples
@@ -45,6 +45,8 @@ from typing import Any
 
 import numpy as np
 import sympy as sp
+from cbfverify.proofs._common import SYM, is_identity, print_rows
+from cbfverify.proofs.invariance import prove_comparison_lemma
 from scipy.integrate import solve_ivp
 
 from cbfverify import formulas
@@ -55,8 +57,6 @@ from cbfverify.filters import saturate
 from cbfverify.multi import Obstacle, multi_feasible, multi_filter
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
-from proofs._common import SYM, is_identity, print_rows
-from proofs.invariance import prove_comparison_lemma
 
 __all__ = [
     "SQUEEZE",
@@ -234,8 +234,8 @@ def prove_thm_multi(n: int, rng: np.random.Generator, params: FilterParams, *, e
         ev = f"symbolic steps fail: identity per obstacle {ident['per_obstacle']}, coupled {ident['coupled']}"
     verdict: Verdict = "proved" if ok else ("inconclusive" if symbolic else "refuted")
     return Claim(id="thm-multi", statement=statement, verdict=verdict, kind="proof",
-                 method="sympy: Lie derivative of z_k per obstacle, comparison lemma (proofs.invariance); DOP853 "
-                 "closed loop under multi_filter(norm_bound=True), feasibility by multi_feasible",
+                 method="sympy: Lie derivative of z_k per obstacle, comparison lemma (cbfverify.proofs.invariance); "
+                 "DOP853 closed loop under multi_filter(norm_bound=True), feasibility by multi_feasible",
                  states_checked=n + len(states), evidence=ev, worst_margin=worst,
                  details={"identity": ident, "lemma": {k: lemma[k] for k in ("step2", "sharp")},
                           "worst_trajectory": worst_state, "infeasible_trajectories": n_inf,

@@ -29,7 +29,7 @@ MUTATION = ("4 * lam * (dx * vx + dy * vy)", "3 * lam * (dx * vx + dy * vy)")  #
 def test_key_covers_every_module_that_compiles_and_what_it_imports():
     names = {p.relative_to(PACKAGE).as_posix() for p in _cache.kernel_sources()}
     assert {"formulas.py", "_kernels.py", "rounding.py", "filters.py", "intersample.py", "multi.py",
-            "checks/sweeps.py", "conformance.py", "codegen.py"} <= names
+            "checks/sweeps.py", "codegen.py"} <= names
     for path in PACKAGE.rglob("*.py"):
         if "import numba" in path.read_text() or "from numba" in path.read_text():
             assert path.relative_to(PACKAGE).as_posix() in names, path

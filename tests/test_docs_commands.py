@@ -40,6 +40,9 @@ SKIP: dict[str, str] = {
     "bench --json bench.json --figure fig4.png": "the full benchmark, minutes of timing on 2 shared cores",
     "bench --methods closed-form-python osqp-fresh --calls 1000": "1000 OSQP problems rebuilt per call, minutes",
     "benchmarks/": "speed measurements of minutes each (docs/benchmark.md); never part of the tests",
+    "my_qp:": "a placeholder QP-solver filter module; the same recipes (DAQP, box QP) run in "
+    "tests/test_conformance_recipes.py from analyses/conformance_filters.py",
+    "my_multi:": "a placeholder several-obstacle filter module; tests/test_conformance.py checks --scene",
     "montecarlo --trials 10000": "10^4 trials under every reading, minutes; tests/test_cli.py runs the command small",
 }
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from cbfverify.proofs import multi as pm
 
 from cbfverify.checks import multi as mcheck
 from cbfverify.cli import main
@@ -15,7 +16,6 @@ from cbfverify.multi import Obstacle, multi_filter
 from cbfverify.params import FilterParams
 from cbfverify.scene import Scene
 from cbfverify.verify import CheckContext, registered_checks
-from proofs import multi as pm
 
 PRM = FilterParams()
 # In every S2_k (z_k > 0) and heading straight at obstacle 1 (the lower one of the squeeze).
