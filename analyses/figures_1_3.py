@@ -2,10 +2,11 @@
 
 Usage::
 
-    python analyses/figures_1_3.py [--out docs/img] [--integrator euler|semi-implicit|zoh]
+    .venv/bin/python analyses/figures_1_3.py [--out docs/img] [--integrator euler|semi-implicit|zoh]
 
 A thin script: the simulation and the plotting are :func:`cbfverify.montecarlo.showcase`
-and :func:`cbfverify.montecarlo.plot_figures`.
+and :func:`cbfverify.montecarlo.plot_figures`, which writes byte-reproducible files, so that
+rerunning it leaves the tracked ``docs/img`` unchanged.
 """
 
 from __future__ import annotations

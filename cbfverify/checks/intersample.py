@@ -380,7 +380,7 @@ def gap_witness_states(rng: np.random.Generator, n: int, params: FilterParams | 
     is negative until :math:`t^* = 4 w / s`; the speed :math:`w = f s\,dt/4`, :math:`f \in [0.2, 0.8]`,
     puts :math:`t^*` inside the period, so ``h`` dips to about :math:`-0.1\, t^{*3} w s` (:math:`\sim 10^{-11}`
     at Table I, far above :math:`h_0` and rounding) and is positive again at ``dt``. (The exact
-    witness of ``proofs.invariance.prove_remark_IV2_sampled`` is the limit case ``h_0 = 0``.)
+    witness of ``cbfverify.proofs.invariance.prove_remark_IV2_sampled`` is the limit case ``h_0 = 0``.)
     """
     prm = FilterParams() if params is None else params
     o = np.asarray(prm.obstacle_center)
