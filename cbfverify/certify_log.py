@@ -27,7 +27,6 @@ import csv
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -207,18 +206,10 @@ class LogCertificate:
         }
 
     def write_json(self, path: str | os.PathLike[str]) -> None:
-        """Write :meth:`to_dict` as JSON, atomically (temp file in the same directory, then rename)."""
-        _atomic_write(Path(path), json.dumps(self.to_dict(), indent=1) + "\n")
+        """Write :meth:`to_dict` as JSON, atomically (:func:`cbfverify.output.write_text`; ``"-"``: stdout)."""
+        from cbfverify.output import write_text
 
-
-def _atomic_write(path: Path, text: str) -> None:
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.")
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except OSError as err:
-        raise InvalidArgument(f"cannot write {path}: {err.strerror or err}") from err
+        write_text(path, json.dumps(self.to_dict(), indent=1) + "\n", option="json")
 
 
 def certify_log(log: TrajectoryLog, params: FilterParams | None = None) -> LogCertificate:
@@ -247,12 +238,15 @@ def plot_certificate(cert: LogCertificate, log: TrajectoryLog, params: FilterPar
     """h(t) along the held-input trajectory of each interval, with the certified band of its minimum.
 
     The band of interval i is the enclosure ``[lo, hi]`` drawn over ``[t0, t1]``; unsafe
-    intervals are red. Written atomically; PNG/SVG/PDF by suffix.
+    intervals are red. Written atomically and byte-reproducibly (:func:`cbfverify.output.save_figure`);
+    PNG/SVG/PDF by suffix.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from cbfverify.output import save_figure
 
     params = FilterParams() if params is None else params
     out = Path(path)
@@ -283,12 +277,8 @@ def plot_certificate(cert: LogCertificate, log: TrajectoryLog, params: FilterPar
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
     try:
-        fd, tmp = tempfile.mkstemp(dir=out.parent if str(out.parent) else ".", prefix=f".{out.name}.",
-                                   suffix=out.suffix)
-        os.close(fd)
-        fig.savefig(tmp, format=out.suffix.lstrip(".").lower() or "png")
-        os.replace(tmp, out)
-    except (OSError, ValueError) as err:
+        save_figure(fig, out, option="plot")
+    except OSError as err:
         raise InvalidArgument(f"cannot write the plot {out}: {err}") from err
     finally:
         plt.close(fig)

@@ -138,3 +138,14 @@ def test_parquet(tmp_path: Path) -> None:
         read_log(f)
     (tmp_path / "junk.parquet").write_bytes(b"not parquet")
     assert main(["certify-log", str(tmp_path / "junk.parquet")]) == 2
+
+
+def test_json_to_stdout_and_output_paths_checked_before_work(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    f = _write_csv(tmp_path / "log.csv", _closed_loop_log(0.05, 4))
+    assert main(["certify-log", str(f), "--json", "-"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc) == {"intervals", "unsafe"} and len(doc["intervals"]) == 4
+    # A plot into a missing folder is refused before the log is even read (a missing log would also be 2).
+    assert main(["certify-log", str(tmp_path / "missing.csv"), "--plot", str(tmp_path / "no" / "h.png")]) == 2
+    assert "--plot" in capsys.readouterr().err

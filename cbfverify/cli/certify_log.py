@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 from cbfverify.certify_log import COLUMNS, certify_log, plot_certificate, read_log
-from cbfverify.cli._common import add_params_options, params_from
+from cbfverify.cli._common import ExitStatus, add_params_options, params_from
+from cbfverify.output import check_output_path, write_text
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -21,7 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "interval is certified safe, 1 when some interval is not, 2 on bad input.",
     )
     p.add_argument("file", metavar="FILE", help="the log (.csv, or .parquet/.pq)")
-    p.add_argument("--json", metavar="PATH", help="write {intervals: [...], unsafe: [...]} as JSON here")
+    p.add_argument("--json", metavar="PATH",
+                   help="write {intervals: [...], unsafe: [...]} as JSON here ('-': standard output)")
     p.add_argument("--plot", metavar="PATH", help="write a plot of h(t) with the certified band here (PNG/SVG/PDF)")
     p.add_argument("--max-listed", type=int, default=20, metavar="N",
                    help="list at most N uncertified intervals on the terminal (default 20; all go to --json)")
@@ -30,30 +33,36 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def run(args: argparse.Namespace) -> int:
+    # Output paths are checked before any work (cbfverify.output), the input is read next.
+    json_path = check_output_path(args.json, "--json") if args.json else None
+    plot_path = check_output_path(args.plot, "--plot", stdout=False) if args.plot else None
     params = params_from(args)
     log = read_log(args.file)
     cert = certify_log(log, params)
+    out = sys.stderr if args.json == "-" else sys.stdout
     n = len(cert.lo)
     bad = cert.unsafe
     outside = int((~cert.in_s2).sum())
-    print(f"{args.file}: {n} intervals, t in [{float(cert.t0[0])!r}, {float(cert.t1[-1])!r}]")
-    print(f"certified minimum of h: {cert.min_h_lo!r} (enclosures: smallest lower bound)")
-    print(f"samples outside the second-order safe set S2: {outside} of {n}")
+    print(f"{args.file}: {n} intervals, t in [{float(cert.t0[0])!r}, {float(cert.t1[-1])!r}]", file=out)
+    print(f"certified minimum of h: {cert.min_h_lo!r} (enclosures: smallest lower bound)", file=out)
+    print(f"samples outside the second-order safe set S2: {outside} of {n}", file=out)
     if bad:
-        print(f"NOT certified safe: {len(bad)} interval(s) whose enclosure of min h reaches below 0:")
+        print(f"NOT certified safe: {len(bad)} interval(s) whose enclosure of min h reaches below 0:", file=out)
         for i in bad[: max(args.max_listed, 0)]:
             sure = "dips below 0 (certain)" if cert.hi[i] < 0 else "may dip below 0"
             print(f"  interval {i}: t in [{float(cert.t0[i])!r}, {float(cert.t1[i])!r}], "
                   f"min h in [{float(cert.lo[i])!r}, {float(cert.hi[i])!r}]"
-                  f" -- {sure}{'' if cert.in_s2[i] else '; sample outside S2'}")
+                  f" -- {sure}{'' if cert.in_s2[i] else '; sample outside S2'}", file=out)
         if len(bad) > args.max_listed:
-            print(f"  ... and {len(bad) - args.max_listed} more")
+            print(f"  ... and {len(bad) - args.max_listed} more", file=out)
     else:
-        print("every interval certified safe: h >= 0 between all samples")
+        print("every interval certified safe: h >= 0 between all samples", file=out)
     if args.json:
-        cert.write_json(args.json)
-        print(f"JSON: {args.json}", file=sys.stderr)
-    if args.plot:
-        plot_certificate(cert, log, params, args.plot)
-        print(f"plot: {args.plot}", file=sys.stderr)
-    return 1 if bad else 0
+        write_text(json_path if json_path is not None else "-", json.dumps(cert.to_dict(), indent=1) + "\n",
+                   option="--json")
+        if json_path is not None:
+            print(f"JSON: {json_path}", file=sys.stderr)
+    if plot_path is not None:
+        plot_certificate(cert, log, params, plot_path)
+        print(f"plot: {plot_path}", file=sys.stderr)
+    return ExitStatus.FAILED if bad else ExitStatus.OK
