@@ -329,6 +329,7 @@ def test_the_authors_theorem_2_bug_is_not_a_certificate() -> None:
     k3 = lam**2 * U * nv
     bug_upper = _sup_cubic(k1, k2, k3, T)
     true_lower = sampled_claim("bgp-thm2", d, v, PRM, T)
-    assert np.sum(true_lower > bug_upper * (1 + 1e-9) + 1e-12) > 0.5 * len(d)
+    rel, ab = TOL["sd_margin_vs_sample_rel"], TOL["sd_margin_vs_sample_abs"]
+    assert np.sum(true_lower > bug_upper * (1 + rel) + ab) > 0.5 * len(d)
     # ... while the faithful margin bounds it everywhere.
-    assert np.all(true_lower <= sampled_data_margin(p, v, PRM, dt=T, method="bgp-thm2") * (1 + 1e-9) + 1e-12)
+    assert np.all(true_lower <= sampled_data_margin(p, v, PRM, dt=T, method="bgp-thm2") * (1 + rel) + ab)

@@ -45,6 +45,11 @@ TOL: dict[str, float] = {
     # states) vs the Bernstein coefficients recomputed in another order: slack plus ~10 roundings;
     # 2**-34 of (|beta| + 100) covers the slack with a factor 4.
     "sd_rows_vs_expansion_rel": 2.0**-34,
+    # A sampled psi difference vs a margin, both sums of ~10 products of O(1..100) values: rounding
+    # ~1e-14 absolute; 1e-9 relative plus 1e-12 absolute is far above it and far below the gaps tested
+    # (the authors' bugged margin misses a first-order term, ~0.1 at dt = 0.05).
+    "sd_margin_vs_sample_rel": 1e-9,
+    "sd_margin_vs_sample_abs": 1e-12,
     # Euler-minus-exact position of one step, computed by subtracting two O(1) positions:
     # absolute error ~4u * |p + v dt| ~ 1e-15 against |u| dt^2/2 ~ 1e-4: 1e-11 relative; 1e-9 bounds it.
     "euler_dp_rel": 1e-9,
