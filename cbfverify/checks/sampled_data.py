@@ -390,7 +390,7 @@ def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequenc
                         trials: int | None = None) -> list[Claim]:
     """The fair table: every filter on the same states at each dt, plus closed-loop goal-reach and collisions."""
     from cbfverify.montecarlo import Protocol, draw_trials
-    from cbfverify.sampled_data import CERTIFIED, PUBLISHED, compare_margins, in_second_order_set
+    from cbfverify.sampled_data import CERTIFIED, PUBLISHED, compare_margins, in_second_order_set, sampled_data_margin
 
     prm = ctx.params
     m = n if n is not None else (20_000 if ctx.quick else 200_000)
@@ -400,9 +400,20 @@ def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequenc
     markdown: list[str] = []
     goal: dict[str, Any] = {}
     viol = 0
+    ratios: dict[str, Any] = {}
+    s2_all = in_second_order_set(p, v, prm, exact=True)
     for dt in dts:
         cmp = compare_margins(p, v, un, prm, dt=dt, domain=comparison_domain())
         rows = [dict(r) for r in cmp.rows]
+        # State-by-state margin ratios against ours (the literature comparison of docs/sampled_data.md).
+        nu = {mm: sampled_data_margin(p[s2_all], v[s2_all], prm, dt=dt, method=mm, domain=comparison_domain())
+              for mm in ("exact", "bgp-thm2", "bgp-thm3")}
+        pos = nu["exact"] > 0
+        ratios[f"{dt:g}"] = {
+            "thm2_over_exact_median": float(np.median(nu["bgp-thm2"][pos] / nu["exact"][pos])) if pos.any() else None,
+            "thm3_over_exact_median": float(np.median(nu["bgp-thm3"][pos] / nu["exact"][pos])) if pos.any() else None,
+            "thm3_below_exact_fraction": float(np.mean(nu["bgp-thm3"] < nu["exact"])),
+        }
         tr = draw_trials(nt, ctx.seed, Protocol(dt=dt, horizon=20.0))
         keep = np.flatnonzero(in_second_order_set(tr.p0, tr.v0, prm, exact=True))
         # Under --quick only the closed loops of dt >= 0.05 run (<= 400 steps; the per-step cost is
@@ -446,7 +457,7 @@ def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequenc
         verdict="confirmed" if viol == 0 else "refuted",
         method=f"{m:,} states (grazing + annulus), dt in {list(dts)}, Table I parameters; {nt} closed-loop trials",
         states_checked=m * len(dts), evidence=ev,
-        details={"tables": tables, "markdown": "\n".join(markdown), "goal": goal},
+        details={"tables": tables, "markdown": "\n".join(markdown), "goal": goal, "margin_ratios": ratios},
     )]
 
 
