@@ -10,6 +10,8 @@ from __future__ import annotations
 
 __all__ = [
     "CBFVerifyError",
+    "CheckpointError",
+    "DistributedError",
     "InvalidArgument",
     "InvalidParameter",
     "InvalidShape",
@@ -26,6 +28,14 @@ class CBFVerifyError(Exception):
 
 class InvalidArgument(CBFVerifyError, ValueError):
     """An argument has a value the function cannot accept."""
+
+
+class CheckpointError(InvalidArgument):
+    """A ``--checkpoint`` directory belongs to another run (other parameters or version) or is unusable."""
+
+
+class DistributedError(InvalidArgument):
+    """A ``--scheduler`` cannot be used: Dask is not installed, the scheduler is unreachable, no worker joined."""
 
 
 class InvalidParameter(InvalidArgument):

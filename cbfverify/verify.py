@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cbfverify._version import __version__
+from cbfverify.chunks import Executor
 from cbfverify.claims import Claim, Report, merge
 from cbfverify.errors import InvalidArgument
 from cbfverify.params import FilterParams
@@ -55,6 +56,9 @@ class CheckContext:
         Filter parameters under test (Table I by default).
     progress
         Progress reporter (stderr bar, or silent).
+    executor
+        Where chunked checks run (:mod:`cbfverify.chunks`: in process, or on Dask) and where their
+        chunks are checkpointed; ``None`` is in process without a checkpoint. Never changes a result.
     """
 
     seed: int = 0
@@ -62,6 +66,7 @@ class CheckContext:
     quick: bool = False
     params: FilterParams = field(default_factory=FilterParams)
     progress: Progress = field(default_factory=lambda: Progress(enabled=False))
+    executor: Executor | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:

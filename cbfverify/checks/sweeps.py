@@ -25,6 +25,7 @@ same ``ctx.states`` states, :func:`sweep_claims`), ``sat-bound`` (320), ``norm-e
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 from collections.abc import Callable, Iterator
@@ -41,6 +42,7 @@ from hypothesis.errors import NoSuchExample
 from numpy.typing import NDArray
 
 from cbfverify import _kernels, rounding
+from cbfverify.chunks import Chunk, plan_groups, run_chunks
 from cbfverify.claims import Claim
 from cbfverify.errors import SolverError
 from cbfverify.feasibility import is_feasible
@@ -402,7 +404,12 @@ def _detail(batch: StateBatch, j: int, out: NDArray[np.float64], prm: FilterPara
 
 
 class _ThmSweep:
-    """Accumulates Theorem II.2's classes over chunks of states (one pass may feed several sweeps)."""
+    """Accumulates Theorem II.2's classes over chunks of states (one pass may feed several sweeps).
+
+    A chunk's worker runs :meth:`update` on a fresh accumulator and returns :meth:`partial`; the
+    client merges the partials (:meth:`merge`) in chunk order, which gives what ``update`` on every
+    chunk in that order would (the same comparisons in the same order).
+    """
 
     def __init__(self, prm: FilterParams, filter: FilterFn) -> None:
         self.prm, self.filter = prm, filter
@@ -431,6 +438,31 @@ class _ThmSweep:
         if self.first_violation is None and np.any(code == 2):
             self.first_violation = _detail(batch, int(np.flatnonzero(code == 2)[0]), out, prm)
         self.total += len(batch)
+
+    def spec(self) -> Callable[[], _ThmSweep]:
+        """A maker of a fresh accumulator with this one's configuration (sent to the workers)."""
+        return functools.partial(_ThmSweep, self.prm, self.filter)
+
+    def key(self) -> dict[str, Any]:
+        """What the results depend on besides the states (the checkpoint key)."""
+        return {"thm": _qualname(self.filter)}
+
+    def partial(self) -> dict[str, Any]:
+        """The counts so far as a chunk result (JSON and arrays only)."""
+        return {"per": {s: c for s, c in self.per.items() if any(c)}, "dropped_violating": self.dropped_violating,
+                "worst_margin": self.worst[0], "worst": self.worst[1], "first_violation": self.first_violation,
+                "total": self.total}
+
+    def merge(self, part: dict[str, Any]) -> None:
+        """Add a chunk's :meth:`partial` (chunks merged in plan order)."""
+        for s, cnt in part["per"].items():
+            self.per[s] = [a + b for a, b in zip(self.per[s], cnt, strict=True)]
+        self.dropped_violating += part["dropped_violating"]
+        if part["worst"] is not None and part["worst_margin"] < self.worst[0]:
+            self.worst = (part["worst_margin"], part["worst"])
+        if self.first_violation is None:
+            self.first_violation = part["first_violation"]
+        self.total += part["total"]
 
     def claim(self, ctx: CheckContext, search_examples: int | None) -> Claim:
         prm, filter = self.prm, self.filter
@@ -494,12 +526,37 @@ def _recheck_thm(c: Claim) -> bool:
     return (residual < -F(cex.get("tolerance", 0.0))) == (c.verdict == "refuted")
 
 
+def _qualname(fn: Any) -> str:
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
+
+
+def _sweep_chunk(chunk: Chunk, *, prm: FilterParams, makers: tuple[Callable[[], Any], ...]) -> dict[str, Any]:
+    """One chunk of a sweep (runs on a worker): sample its states from its own seed, feed fresh accumulators."""
+    with np.errstate(all="ignore"):
+        batch = sample(chunk.group, chunk.size, chunk.rng(), prm)
+    out: dict[str, Any] = {}
+    for i, make in enumerate(makers):
+        acc = make()
+        acc.update(batch)
+        out[str(i)] = acc.partial()
+    return out
+
+
 def _sweep(ctx: CheckContext, name: str, n: int, sweeps: list[Any]) -> None:
-    with ctx.progress.stage(f"{name} sweep", total=n, unit="state") as bar:
-        for batch in _chunks(allocate(n), ctx.rng(name), ctx.params):
-            for s in sweeps:
-                s.update(batch)
-            bar.advance(len(batch))
+    """Feed ``n`` stratified states to ``sweeps``, chunked (:mod:`cbfverify.chunks`) on ``ctx.executor``.
+
+    Chunks of :data:`CHUNK` states per stratum, each seeded by (seed, ``name``, chunk index): the
+    same states and the same merged counts whatever runs the chunks.
+    """
+    chunks = plan_groups(name, allocate(n), CHUNK, ctx.seed)
+    fn = functools.partial(_sweep_chunk, prm=ctx.params, makers=tuple(s.spec() for s in sweeps))
+    key: dict[str, Any] = {"params": ctx.params.to_dict(), "states": n}
+    for s in sweeps:
+        key.update(s.key())
+    run = run_chunks(fn, chunks, executor=ctx.executor, key=key, progress=ctx.progress, label=f"{name} sweep")
+    for part in run.results:
+        for i, s in enumerate(sweeps):
+            s.merge(part[str(i)])
 
 
 def thm_ii2_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *, n_states: int | None = None,
@@ -740,7 +797,7 @@ def _nearest(x: NDArray[np.float64], k: int) -> NDArray[np.int64]:
 
 
 class _PropSweep:
-    """Accumulates Proposition II.4's comparisons over chunks of states."""
+    """Accumulates Proposition II.4's comparisons over chunks of states (partials merged as in :class:`_ThmSweep`)."""
 
     def __init__(self, prm: FilterParams, feasible: FeasibleFn, n: int, k_exact: int, k_solver: int) -> None:
         self.prm, self.feasible, self.n, self.k_exact, self.k_solver = prm, feasible, n, k_exact, min(n, k_solver)
@@ -795,6 +852,50 @@ class _PropSweep:
             self.solver_impl.append(got[sel])
             self.solver_strata += [batch.stratum] * take
         self.total += len(batch)
+
+    def spec(self) -> Callable[[], _PropSweep]:
+        """A maker of a fresh accumulator with this one's configuration (sent to the workers)."""
+        return functools.partial(_PropSweep, self.prm, self.feasible, self.n, self.k_exact, self.k_solver)
+
+    def key(self) -> dict[str, Any]:
+        """What the results depend on besides the states (the checkpoint key)."""
+        return {"prop": _qualname(self.feasible), "k_exact": self.k_exact, "k_solver": self.k_solver}
+
+    def partial(self) -> dict[str, Any]:
+        """The state so far as a chunk result (JSON and arrays only)."""
+        def cat(xs: list[Any], shape: tuple[int, ...], dt: Any) -> Any:
+            return np.concatenate(xs) if xs else np.empty(shape, dtype=dt)
+
+        return {"per": {s: c for s, c in self.per.items() if c["states"]}, "disagreements": self.disagreements,
+                "worst": self.worst, "pool_m": self.pool_m, "pool_pv": self.pool_pv, "pool_impl": self.pool_impl,
+                "pool_s": self.pool_s, "solver_p": cat(self.solver_p, (0, 2), np.float64),
+                "solver_v": cat(self.solver_v, (0, 2), np.float64),
+                "solver_impl": cat(self.solver_impl, (0,), np.bool_), "solver_strata": self.solver_strata,
+                "total": self.total}
+
+    def merge(self, part: dict[str, Any]) -> None:
+        """Add a chunk's :meth:`partial` (chunks merged in plan order): the same pool trimming as :meth:`update`."""
+        k_exact = self.k_exact
+        for s, c in part["per"].items():
+            for k, x in c.items():
+                self.per[s][k] += x
+        self.disagreements += part["disagreements"][: max(0, 5 - len(self.disagreements))]
+        self.worst = min(self.worst, part["worst"])
+        if len(part["pool_m"]):
+            self.pool_m = np.concatenate([self.pool_m, part["pool_m"]])
+            self.pool_pv = np.vstack([self.pool_pv, part["pool_pv"]])
+            self.pool_impl = np.concatenate([self.pool_impl, part["pool_impl"]])
+            self.pool_s += part["pool_s"]
+            if len(self.pool_m) > 4 * k_exact:
+                o = _nearest(self.pool_m, k_exact)
+                self.pool_m, self.pool_pv, self.pool_impl = self.pool_m[o], self.pool_pv[o], self.pool_impl[o]
+                self.pool_s = [self.pool_s[i] for i in o]
+        if len(part["solver_p"]):
+            self.solver_p.append(part["solver_p"])
+            self.solver_v.append(part["solver_v"])
+            self.solver_impl.append(part["solver_impl"])
+            self.solver_strata += part["solver_strata"]
+        self.total += part["total"]
 
     def claim(self, ctx: CheckContext, search_examples: int | None) -> Claim:
         prm, feasible, k_exact, k_solver = self.prm, self.feasible, self.k_exact, self.k_solver
