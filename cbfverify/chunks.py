@@ -347,6 +347,9 @@ class Executor:
 
     def __init__(self, *, checkpoint: Checkpoint | None = None) -> None:
         self.checkpoint = checkpoint
+        #: messages of the DistributedError / CheckpointError raised inside runs: a check that hits one
+        #: is reported as crashed by verify.run; the command line reads them to exit with status 2.
+        self.failures: list[str] = []
 
     def completed(self, fn: ChunkFn, chunks: Sequence[Chunk]) -> Iterator[tuple[int, Mapping[str, Any]]]:
         """Run ``fn`` on every chunk; yield ``(position in chunks, result)`` as each finishes."""
@@ -464,7 +467,7 @@ _SCHEDULER = re.compile(r"^(tcp|tls|inproc|ws|wss)://\S+$")
 
 def make_executor(scheduler: str | None = None, workers: int | None = None, *,
                   checkpoint: str | os.PathLike[str] | Checkpoint | None = None,
-                  timeout: float = CONNECT_TIMEOUT) -> Executor:
+                  timeout: float | None = None) -> Executor:
     """The executor named by ``--scheduler`` / ``--workers`` / ``--checkpoint``.
 
     Parameters
@@ -478,7 +481,7 @@ def make_executor(scheduler: str | None = None, workers: int | None = None, *,
     checkpoint
         A directory (or :class:`Checkpoint`) for finished chunks.
     timeout
-        Seconds to wait for the scheduler and the workers.
+        Seconds to wait for the scheduler and the workers (default :data:`CONNECT_TIMEOUT`).
 
     Raises
     ------
@@ -499,13 +502,17 @@ def make_executor(scheduler: str | None = None, workers: int | None = None, *,
     distributed = _import_distributed()
     import logging
 
+    timeout = CONNECT_TIMEOUT if timeout is None else float(timeout)
+
     if scheduler == "dask-local":
         n = 2 if workers is None else workers
         # single-threaded worker processes: the kernels are single-threaded numpy/numba, and processes
-        # (not threads) give each its own GIL. No dashboard: it would take a fixed port.
+        # (not threads) give each its own GIL. No dashboard, and the scheduler's HTTP server on a free
+        # port (":0"): its default, 8787, is taken by any other cluster on the machine.
         try:
             cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                               dashboard_address=None, silence_logs=logging.ERROR)
+                                               dashboard_address=":0", scheduler_kwargs={"dashboard": False},
+                                               silence_logs=logging.ERROR)
             client = distributed.Client(cluster, timeout=timeout)
         except Exception as err:
             raise DistributedError(f"could not start a Dask LocalCluster of {n} workers: {err}") from err
@@ -561,6 +568,15 @@ def run_chunks(fn: ChunkFn, chunks: Sequence[Chunk], *, executor: Executor | Non
     ex = InProcessExecutor() if executor is None else executor
     if not chunks:
         return ChunkRun((), 0, 0)
+    try:
+        return _run(fn, chunks, ex, key, progress, label)
+    except (CheckpointError, DistributedError) as err:
+        ex.failures.append(str(err))
+        raise
+
+
+def _run(fn: ChunkFn, chunks: Sequence[Chunk], ex: Executor, key: Mapping[str, Any] | None,
+         progress: Progress | None, label: str | None) -> ChunkRun:
     check_id = chunks[0].check_id
     if any(c.check_id != check_id for c in chunks):
         raise InvalidArgument("run_chunks: every chunk of a plan must belong to the same check")

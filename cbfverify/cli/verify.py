@@ -7,6 +7,7 @@ import sys
 
 from cbfverify import verify
 from cbfverify.cli._common import add_params_options, nonneg_int, params_from, positive_int
+from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.progress import Progress
 
 
@@ -32,6 +33,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--fail-on-refuted", action="store_true",
                    help="exit 1 when a claim of the paper is refuted or not reproduced")
     add_params_options(p)
+    add_distributed_options(p)
     p.set_defaults(func=run)
 
 
@@ -41,9 +43,12 @@ def run(args: argparse.Namespace) -> int:
             print(f"{spec.name:24s} {spec.description}")
         return 0
     states = args.states or (verify.QUICK_STATES if args.quick else verify.DEFAULT_STATES)
-    ctx = verify.CheckContext(seed=args.seed, states=states, quick=args.quick, params=params_from(args),
-                              progress=Progress(enabled=False if args.no_progress else None))
-    report = verify.run(ctx, select=args.check)
+    params = params_from(args)
+    with executor_from(args) as executor:
+        ctx = verify.CheckContext(seed=args.seed, states=states, quick=args.quick, params=params,
+                                  progress=Progress(enabled=False if args.no_progress else None), executor=executor)
+        report = verify.run(ctx, select=args.check)
+    refused = report_reuse(executor, "verify")
     print(report.table())
     if args.json:
         report.write_json(args.json)
@@ -51,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
     if args.markdown:
         report.write_markdown(args.markdown)
         print(f"Markdown report: {args.markdown}", file=sys.stderr)
+    if refused is not None:
+        return refused
     if not report.toolkit_ok:
         return 1
     if args.fail_on_refuted and any(c.verdict in ("refuted", "not-reproduced") for c in report.claims

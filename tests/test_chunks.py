@@ -1,0 +1,132 @@
+"""The chunk engine (cbfverify.chunks) in process: plans, seeds, checkpoints, resumption, refusals."""
+
+from __future__ import annotations
+
+import builtins
+import json
+
+import numpy as np
+import pytest
+
+from cbfverify import chunks
+from cbfverify.errors import CheckpointError, DistributedError, InvalidArgument
+
+
+def _draws(c: chunks.Chunk) -> dict:
+    x = c.rng().standard_normal(c.size)
+    return {"sum": float(x.sum()), "head": x[:3], "group": c.group, "nested": {"n": c.size, "t": (1, 2)}}
+
+
+def test_plan_cuts_fixed_size_chunks_with_seeds_from_the_chunk_alone() -> None:
+    pl = chunks.plan_groups("thm-II.2", {"box": 10, "tiny": 0, "dyadic": 3}, 4, 7)
+    assert [(c.group, c.start, c.size, c.index) for c in pl] == [
+        ("box", 0, 4, 0), ("box", 4, 4, 1), ("box", 8, 2, 2), ("dyadic", 0, 3, 3)]
+    # the seed is (root seed, check id, index): the same chunk draws the same numbers, a different one not
+    a, b = pl[1].rng().random(5), chunks.Chunk("thm-II.2", 1, 4, 4, 7, "box").rng().random(5)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, pl[2].rng().random(5))
+    assert not np.array_equal(a, chunks.Chunk("prop-II.4", 1, 4, 4, 7, "box").rng().random(5))
+    assert not np.array_equal(a, chunks.Chunk("thm-II.2", 1, 4, 4, 8, "box").rng().random(5))
+    assert len(chunks.plan("x", 0, 5, 0)) == 0 and len(chunks.plan("x", 11, 5, 0)) == 3
+    with pytest.raises(InvalidArgument, match="chunk_size"):
+        chunks.plan("x", 10, 0, 0)
+    with pytest.raises(InvalidArgument, match="n_items"):
+        chunks.plan("x", -1, 5, 0)
+
+
+def test_results_come_back_in_chunk_order_normalised() -> None:
+    pl = chunks.plan("order", 50, 8, 3)
+    run = chunks.run_chunks(_draws, pl)
+    assert run.reused == 0 and run.computed == len(pl) == 7
+    assert [r["nested"]["n"] for r in run.results] == [8] * 6 + [2]
+    # a fresh result is what a checkpoint would give back: tuples become lists, arrays stay arrays
+    assert run.results[0]["nested"]["t"] == [1, 2] and isinstance(run.results[0]["head"], np.ndarray)
+    with pytest.raises(InvalidArgument, match="numpy's"):
+        chunks.run_chunks(lambda c: {"x": np.float64(1.0)}, pl)
+    with pytest.raises(InvalidArgument, match="same check"):
+        chunks.run_chunks(_draws, (*pl[:2], chunks.Chunk("other", 2, 0, 1, 3)))
+
+
+class _Interrupt:
+    """A chunk function that is interrupted (Ctrl-C) at its ``stop``-th call."""
+
+    def __init__(self, stop: int) -> None:
+        self.calls, self.stop = 0, stop
+
+    def __call__(self, c: chunks.Chunk) -> dict:
+        self.calls += 1
+        if self.calls == self.stop:
+            raise KeyboardInterrupt
+        return _draws(c)
+
+
+def test_interrupted_run_resumes_from_its_checkpoint_to_the_identical_result(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    pl = chunks.plan("mc", 90, 10, 11)
+    ref = chunks.run_chunks(_draws, pl)
+    ck = chunks.Checkpoint(tmp_path / "ck")
+    ex = chunks.InProcessExecutor(checkpoint=ck)
+    with pytest.raises(KeyboardInterrupt):
+        chunks.run_chunks(_Interrupt(5), pl, executor=ex, key={"n": 90})
+    assert len(list((tmp_path / "ck" / "mc").glob("chunk-*.npz"))) == 4
+    counting = _Interrupt(10**9)
+    run = chunks.run_chunks(counting, pl, executor=ex, key={"n": 90})
+    assert (run.reused, run.computed, counting.calls) == (4, 5, 5)
+    assert ck.reused["mc"] == (4, 9)
+    for a, b in zip(ref.results, run.results, strict=True):
+        assert a["sum"] == b["sum"] and np.array_equal(a["head"], b["head"]) and a["nested"] == b["nested"]
+    # everything stored: a third run computes nothing
+    assert chunks.run_chunks(_Interrupt(1), pl, executor=ex, key={"n": 90}).computed == 0
+
+
+def test_a_checkpoint_of_another_run_is_refused_not_mixed(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    pl = chunks.plan("sweep", 40, 10, 0)
+    ex = chunks.InProcessExecutor(checkpoint=chunks.Checkpoint(tmp_path))
+    chunks.run_chunks(_draws, pl, executor=ex, key={"lam": 1.0})
+    with pytest.raises(CheckpointError, match=r"param:lam: stored 1.0, this run 2.0"):
+        chunks.run_chunks(_draws, pl, executor=ex, key={"lam": 2.0})
+    with pytest.raises(CheckpointError, match="root_seed"):
+        chunks.run_chunks(_draws, chunks.plan("sweep", 40, 10, 1), executor=ex, key={"lam": 1.0})
+    with pytest.raises(CheckpointError, match="plan_sha256"):
+        chunks.run_chunks(_draws, chunks.plan("sweep", 40, 8, 0), executor=ex, key={"lam": 1.0})
+    assert ex.failures and "another run" in ex.failures[0]
+    monkeypatch.setattr(chunks, "__version__", "99.0")
+    with pytest.raises(CheckpointError, match="version: stored '0"):
+        chunks.run_chunks(_draws, pl, executor=ex, key={"lam": 1.0})
+    monkeypatch.undo()
+    # a chunk file copied in from another run is refused too (its hash names the run)
+    other = tmp_path / "o"
+    chunks.run_chunks(_draws, pl, executor=chunks.InProcessExecutor(checkpoint=chunks.Checkpoint(other)),
+                      key={"lam": 3.0})
+    (tmp_path / "sweep" / "chunk-000001.npz").write_bytes((other / "sweep" / "chunk-000001.npz").read_bytes())
+    with pytest.raises(CheckpointError, match="belongs to another run"):
+        chunks.run_chunks(_draws, pl, executor=ex, key={"lam": 1.0})
+    (tmp_path / "sweep" / "chunk-000001.npz").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        chunks.run_chunks(_draws, pl, executor=ex, key={"lam": 1.0})
+    key = json.loads((tmp_path / "sweep" / "key.json").read_text())
+    assert key["key"]["check_id"] == "sweep" and len(key["sha256"]) == 64
+    (tmp_path / "f").write_text("")
+    with pytest.raises(CheckpointError, match="not a directory"):
+        chunks.Checkpoint(tmp_path / "f")
+
+
+def test_scheduler_options_are_validated_and_dask_absence_names_the_extra(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    assert isinstance(chunks.make_executor(), chunks.InProcessExecutor)
+    with pytest.raises(InvalidArgument, match="needs a scheduler"):
+        chunks.make_executor(None, 2)
+    with pytest.raises(InvalidArgument, match="scheduler='local'"):
+        chunks.make_executor("local")
+    with pytest.raises(InvalidArgument, match="workers=0"):
+        chunks.make_executor("dask-local", 0)
+    real_import = builtins.__import__
+
+    def no_dask(name, *a, **k):  # type: ignore[no-untyped-def]
+        if name.split(".")[0] in ("distributed", "dask"):
+            raise ImportError(f"No module named {name!r}")
+        return real_import(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_dask)
+    with pytest.raises(DistributedError, match=r"pip install -e '\.\[dask\]'"):
+        chunks.make_executor("dask-local", 1)
+    from cbfverify.cli import main
+    assert main(["verify", "--check", "sweep", "--scheduler", "tcp://127.0.0.1:9"]) == 2

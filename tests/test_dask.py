@@ -1,0 +1,193 @@
+"""Real Dask components: a LocalCluster, and a `dask scheduler` with `dask worker`s as separate processes.
+
+Every run here is compared with the in-process run of the same plan: the results (and the
+``verify`` report, timing aside) must be identical. The worker-kill test kills a worker process by
+its pid while it is running a chunk; the run must still complete with the identical result.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cbfverify import chunks
+from cbfverify.checks import sweeps
+from cbfverify.cli import main
+from cbfverify.errors import DistributedError
+from cbfverify.verify import CheckContext
+
+pytest.importorskip("distributed", reason="the dask extra (pip install -e '.[dask]') is not installed")
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Seconds a test waits for a scheduler or worker process to come up: generous for a loaded 2-core machine.
+STARTUP = 60.0
+
+
+def _draws(c: chunks.Chunk) -> dict:
+    x = c.rng().standard_normal(c.size)
+    return {"sum": float(x.sum()), "head": x[:4], "pid": 0}
+
+
+def _slow(c: chunks.Chunk, *, marks: str, delay: float) -> dict:
+    """``_draws`` after ``delay`` seconds, leaving start/done marks (file names carry the worker's pid)."""
+    Path(marks, f"start-{c.index}-{os.getpid()}").touch()
+    time.sleep(delay)
+    out = _draws(c)
+    Path(marks, f"done-{c.index}-{os.getpid()}").touch()
+    return out
+
+
+def _same(a: chunks.ChunkRun, b: chunks.ChunkRun) -> bool:
+    return all(x["sum"] == y["sum"] and np.array_equal(x["head"], y["head"])
+               for x, y in zip(a.results, b.results, strict=True)) and len(a.results) == len(b.results)
+
+
+def _strip(d):  # type: ignore[no-untyped-def]
+    if isinstance(d, dict):
+        return {k: _strip(v) for k, v in d.items() if k not in ("seconds", "wall_seconds", "elapsed_seconds")}
+    if isinstance(d, list):
+        return [_strip(x) for x in d]
+    return d
+
+
+# ---- LocalCluster ---------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def local() -> chunks.Executor:
+    with chunks.make_executor("dask-local", 2) as ex:
+        yield ex
+
+
+def test_local_cluster_gives_the_in_process_results(local: chunks.Executor) -> None:
+    assert local.workers == 2 and "dask" in local.describe()
+    pl = chunks.plan("lc", 300, 16, 4)
+    assert _same(chunks.run_chunks(_draws, pl), chunks.run_chunks(_draws, pl, executor=local))
+
+
+def test_sweep_claims_identical_on_a_local_cluster(local: chunks.Executor) -> None:
+    ctx = dict(seed=9, states=30_000, quick=True)
+    a = sweeps.sweep_claims(CheckContext(**ctx), search_examples=10)
+    b = sweeps.sweep_claims(CheckContext(**ctx, executor=local), search_examples=10)
+    assert [c.to_dict() for c in a] == [c.to_dict() for c in b]
+    assert a[0].details["classes"]["certified"] > 0
+
+
+def test_verify_json_identical_in_process_and_on_dask_local(tmp_path: Path) -> None:
+    base = ["verify", "--quick", "--check", "sweep", "--no-progress", "--seed", "4", "--states", "40000"]
+    assert main([*base, "--json", str(tmp_path / "a.json")]) == 0
+    assert main([*base, "--scheduler", "dask-local", "--workers", "2", "--json", str(tmp_path / "b.json")]) == 0
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
+    assert _strip(a) == _strip(b) and len(a["claims"]) == 2
+
+
+# ---- a scheduler and workers as separate processes (the path a cluster user takes) ------------------
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class _Cluster:
+    """``dask scheduler`` and ``dask worker`` processes on 127.0.0.1; every one killed in :meth:`close`."""
+
+    def __init__(self, n_workers: int) -> None:
+        self.port = _free_port()
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        self.env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+        self.procs: list[subprocess.Popen[bytes]] = []
+        # --idle-timeout / --death-timeout: a process that outlives a crashed test still stops by itself
+        self._spawn(["scheduler", "--host", "127.0.0.1", "--port", str(self.port), "--no-dashboard",
+                     "--dashboard-address", ":0",
+                     "--idle-timeout", "300"])
+        self.workers = [self._spawn(["worker", self.address, "--nthreads", "1", "--no-nanny", "--no-dashboard",
+                                     "--host", "127.0.0.1", "--death-timeout", "60", "--name", f"w{i}"])
+                        for i in range(n_workers)]
+
+    def _spawn(self, argv: list[str]) -> subprocess.Popen[bytes]:
+        p = subprocess.Popen([sys.executable, "-m", "dask", *argv], cwd=ROOT, env=self.env,
+                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.procs.append(p)
+        return p
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                p.kill()
+        for p in self.procs:
+            p.wait(timeout=30)
+
+
+@pytest.fixture
+def cluster() -> _Cluster:
+    c = _Cluster(2)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def test_separate_scheduler_and_workers_give_the_in_process_results_and_survive_a_killed_worker(
+        cluster: _Cluster, tmp_path: Path) -> None:
+    pl = chunks.plan("kill", 12 * 8, 8, 21)
+    ref = chunks.run_chunks(_draws, pl)
+    fn = functools.partial(_slow, marks=str(tmp_path), delay=0.4)
+    victim = cluster.workers[0]
+    killed: list[int] = []
+
+    def kill_when_busy() -> None:
+        # kill worker 0 while it is in the middle of a chunk: a start mark of its pid without a done mark
+        t_end = time.monotonic() + STARTUP
+        while time.monotonic() < t_end and not killed:
+            for f in tmp_path.glob(f"start-*-{victim.pid}"):
+                if not (tmp_path / f.name.replace("start", "done")).exists():
+                    os.kill(victim.pid, signal.SIGKILL)
+                    killed.append(int(f.name.split("-")[1]))
+                    return
+            time.sleep(0.01)
+
+    with chunks.make_executor(cluster.address, 2, timeout=STARTUP) as ex:
+        assert ex.workers == 2
+        assert _same(ref, chunks.run_chunks(_draws, pl, executor=ex))  # all workers alive
+        killer = threading.Thread(target=kill_when_busy, daemon=True)
+        killer.start()
+        run = chunks.run_chunks(fn, pl, executor=ex)
+        killer.join(timeout=5)
+        assert killed, "the worker was never caught in the middle of a chunk"
+        victim.wait(timeout=10)
+        assert victim.returncode == -signal.SIGKILL
+        # the chunk the dead worker held was recomputed elsewhere; every result is the in-process one
+        assert _same(ref, run) and run.computed == len(pl)
+        assert any(f.name.startswith(f"done-{killed[0]}-") for f in tmp_path.iterdir())
+        assert ex.workers == 1
+    # verify through the same cluster (one worker left): the report of the in-process run
+    base = ["verify", "--quick", "--check", "sweep", "--no-progress", "--seed", "2", "--states", "30000"]
+    assert main([*base, "--json", str(tmp_path / "a.json")]) == 0
+    assert main([*base, "--scheduler", cluster.address, "--json", str(tmp_path / "b.json")]) == 0
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
+    assert _strip(a) == _strip(b)
+
+
+def test_unreachable_scheduler_is_a_clear_error_naming_the_address(capsys: pytest.CaptureFixture[str]) -> None:
+    address = f"tcp://127.0.0.1:{_free_port()}"  # nothing listens there
+    with pytest.raises(DistributedError, match=address.replace(".", r"\.")):
+        chunks.make_executor(address, timeout=1.0)
+    chunks_timeout = chunks.CONNECT_TIMEOUT
+    try:
+        chunks.CONNECT_TIMEOUT = 1.0
+        assert main(["verify", "--check", "sweep", "--no-progress", "--scheduler", address]) == 2
+    finally:
+        chunks.CONNECT_TIMEOUT = chunks_timeout
+    err = capsys.readouterr().err
+    assert f"cannot reach the Dask scheduler at {address!r}" in err
