@@ -130,3 +130,40 @@ def test_scheduler_options_are_validated_and_dask_absence_names_the_extra(monkey
         chunks.make_executor("dask-local", 1)
     from cbfverify.cli import main
     assert main(["verify", "--check", "sweep", "--scheduler", "tcp://127.0.0.1:9"]) == 2
+
+
+def test_killed_verify_run_resumes_from_its_checkpoint_to_the_identical_report(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """A real interruption: ``cbfverify verify --checkpoint`` SIGKILLed mid-sweep, then run again."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from cbfverify.cli import main
+
+    ck = tmp_path / "ck"
+    # 1.5e6 states: 13 strata of ~115k states, 13 chunks (< CHUNK each); ~0.2 s a chunk
+    base = ["verify", "--quick", "--check", "sweep", "--no-progress", "--seed", "6", "--states", "1500000"]
+    proc = subprocess.Popen([sys.executable, "-m", "cbfverify", *base, "--checkpoint", str(ck)],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + 120
+        while time.monotonic() < t_end and proc.poll() is None and len(list(ck.glob("sweep/chunk-*.npz"))) < 3:
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    stored = len(list(ck.glob("sweep/chunk-*.npz")))
+    assert proc.returncode == -signal.SIGKILL and 3 <= stored < 13, stored
+    assert main([*base, "--checkpoint", str(ck), "--json", str(tmp_path / "resumed.json")]) == 0
+    assert f"reused {stored} of 13 chunks" in capsys.readouterr().err
+    assert main([*base, "--json", str(tmp_path / "straight.json")]) == 0
+
+    def strip(d):  # type: ignore[no-untyped-def]
+        if isinstance(d, dict):
+            return {k: strip(v) for k, v in d.items() if k != "seconds"}
+        return [strip(x) for x in d] if isinstance(d, list) else d
+
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("resumed.json", "straight.json"))
+    assert strip(a) == strip(b)
+    assert len(list(ck.glob("sweep/chunk-*.npz"))) == 13
