@@ -83,6 +83,15 @@ def test_sweep_claims_identical_on_a_local_cluster(local: chunks.Executor) -> No
     assert a[0].details["classes"]["certified"] > 0
 
 
+def test_sweep_table_identical_on_a_local_cluster(local: chunks.Executor) -> None:
+    from cbfverify import sweep
+
+    grid = sweep.Grid(lam=(0.5, 1.0), dt=(0.01, 0.02))
+    a = sweep.run_sweep(grid, trials=12, states=300, seed=5)
+    b = sweep.run_sweep(grid, trials=12, states=300, seed=5, executor=local)
+    assert a.to_dict() == b.to_dict() and len(a.rows) == 4
+
+
 def test_verify_json_identical_in_process_and_on_dask_local(tmp_path: Path) -> None:
     base = ["verify", "--quick", "--check", "sweep", "--no-progress", "--seed", "4", "--states", "40000"]
     assert main([*base, "--json", str(tmp_path / "a.json")]) == 0
