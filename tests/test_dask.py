@@ -81,6 +81,10 @@ def test_sweep_claims_identical_on_a_local_cluster(local: chunks.Executor) -> No
     b = sweeps.sweep_claims(CheckContext(**ctx, executor=local), search_examples=10)
     assert [c.to_dict() for c in a] == [c.to_dict() for c in b]
     assert a[0].details["classes"]["certified"] > 0
+    for claim in (sweeps.sat_bound_claim, sweeps.norm_exceedance_claim, sweeps.idempotence_claim):
+        x = claim(CheckContext(**ctx), n_states=6_000, search_examples=5)
+        y = claim(CheckContext(**ctx, executor=local), n_states=6_000, search_examples=5)
+        assert x.to_dict() == y.to_dict() and x.states_checked >= 6_000, x.id
 
 
 def test_sweep_table_identical_on_a_local_cluster(local: chunks.Executor) -> None:

@@ -1027,9 +1027,26 @@ def sweep_claims(ctx: CheckContext, filter: FilterFn = safety_filter, feasible: 
 
 # ---- saturation (13), norm exceedance, idempotence ----------------------------------------------
 
-def _small_sweep(ctx: CheckContext, name: str, n: int | None) -> tuple[Iterator[StateBatch], int]:
+def _batch_chunk(chunk: Chunk, *, prm: FilterParams, body: Callable[[StateBatch], dict[str, Any]]) -> dict[str, Any]:
+    """One chunk of a small sweep (runs on a worker): its states from its own seed, ``body``'s summary of them."""
+    with np.errstate(all="ignore"):
+        batch = sample(chunk.group, chunk.size, chunk.rng(), prm)
+    return {"stratum": batch.stratum, "n": len(batch), **body(batch)}
+
+
+def _small_sweep(ctx: CheckContext, name: str, n: int | None, body: Callable[[StateBatch], dict[str, Any]],
+                 impl: Any) -> tuple[tuple[dict[str, Any], ...], int]:
+    """``body``'s per-chunk summaries (in chunk order) over ``n`` stratified states, chunked on ``ctx.executor``.
+
+    ``body(batch)`` returns JSON-ready values; the caller reduces the summaries in order, which is
+    the reduction a single loop over the same chunks would do.
+    """
     m = max(len(STRATA) * 100, ctx.states // 10) if n is None else n
-    return _chunks(allocate(m), ctx.rng(name), ctx.params), m
+    chunks = plan_groups(name, allocate(m), CHUNK, ctx.seed)
+    key = {"params": ctx.params.to_dict(), "states": m, "impl": _qualname(impl)}
+    run = run_chunks(functools.partial(_batch_chunk, prm=ctx.params, body=body), chunks, executor=ctx.executor,
+                     key=key, progress=ctx.progress, label=f"{name} sweep")
+    return run.results, m
 
 
 def _norm_ext(u: NDArray[np.float64]) -> Any:
@@ -1051,7 +1068,6 @@ def sat_bound_claim(ctx: CheckContext, saturate: SaturateFn = saturate, *, n_sta
     umax = _DT(prm.u_max)
     g = rounding.gamma_for(3, _DT)
     limit = umax + _DT(rounding.saturation_error_bound(prm.u_max, prm.u_max))
-    chunks, m = _small_sweep(ctx, "sat-bound", n_states)
     per: dict[str, dict[str, int]] = {}
     max_rel = -math.inf
     beyond_cex: dict[str, Any] | None = None
@@ -1064,19 +1080,25 @@ def sat_bound_claim(ctx: CheckContext, saturate: SaturateFn = saturate, *, n_sta
         beyond = nrm * (1 - g) > limit
         return exceeds, beyond, nrm / umax - 1, s
 
-    with ctx.progress.stage("sat-bound sweep", total=m, unit="state") as bar:
-        for batch in chunks:
-            exceeds, beyond, rel, s = judge_arr(batch.u_nom)
-            st = per.setdefault(batch.stratum, {"states": 0, "exceeds_by_rounding": 0, "beyond_bound": 0})
-            st["states"] += len(batch)
-            st["exceeds_by_rounding"] += int(np.count_nonzero(exceeds & ~beyond))
-            st["beyond_bound"] += int(np.count_nonzero(beyond))
-            max_rel = max(max_rel, _f(np.max(rel)))
-            if beyond_cex is None and beyond.any():
-                j = int(np.flatnonzero(beyond)[0])
-                beyond_cex = _state(batch, j, u_tilde=s[j].tolist(), relative_excess=_f(rel[j]))
-            total += len(batch)
-            bar.advance(len(batch))
+    def body(batch: StateBatch) -> dict[str, Any]:
+        exceeds, beyond, rel, s = judge_arr(batch.u_nom)
+        cex = None
+        if beyond.any():
+            j = int(np.flatnonzero(beyond)[0])
+            cex = _state(batch, j, u_tilde=s[j].tolist(), relative_excess=_f(rel[j]))
+        return {"exceeds_by_rounding": int(np.count_nonzero(exceeds & ~beyond)),
+                "beyond_bound": int(np.count_nonzero(beyond)), "max_rel": _f(np.max(rel)), "cex": cex}
+
+    parts, m = _small_sweep(ctx, "sat-bound", n_states, body, saturate)
+    for r in parts:
+        st = per.setdefault(r["stratum"], {"states": 0, "exceeds_by_rounding": 0, "beyond_bound": 0})
+        st["states"] += r["n"]
+        st["exceeds_by_rounding"] += r["exceeds_by_rounding"]
+        st["beyond_bound"] += r["beyond_bound"]
+        max_rel = max(max_rel, r["max_rel"])
+        if beyond_cex is None:
+            beyond_cex = r["cex"]
+        total += r["n"]
 
     def judge(st_: State) -> tuple[bool, float, dict[str, Any]]:
         _, beyond, rel, s = judge_arr(st_.u_nom.reshape(1, 2))
@@ -1135,32 +1157,41 @@ def norm_exceedance_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *
     verdict is ``reproduced`` where exceedances are found.
     """
     prm = ctx.params
-    chunks, m = _small_sweep(ctx, "norm-exceedance", n_states)
     per: dict[str, dict[str, Any]] = {}
     worst: tuple[float, dict[str, Any] | None] = (0.0, None)
     total = 0
-    with ctx.progress.stage("norm-exceedance sweep", total=m, unit="state") as bar:
-        for batch in chunks:
-            out, e, _ = _filter_and_bound(filter, batch.p, batch.v, batch.u_nom, prm)
-            nrm = _norm_ext(out)
-            exc = (nrm - _DT(prm.u_max) > e) & np.all(np.abs(out) < _BIG, axis=1)
-            ratio = (nrm / _DT(prm.u_max)).astype(np.float64)
-            feas = np.asarray(is_feasible(batch.p, batch.v, prm), dtype=bool)
-            st = per.setdefault(batch.stratum, {"states": 0, "exceed": 0, "exceed_feasible": 0,
-                                                "exceed_infeasible": 0, "max_ratio": 1.0, "ratios": []})
-            st["states"] += len(batch)
-            st["exceed"] += int(exc.sum())
-            st["exceed_feasible"] += int(np.count_nonzero(exc & feas))
-            st["exceed_infeasible"] += int(np.count_nonzero(exc & ~feas))
-            if exc.any():
-                r_ = ratio[exc]
-                st["max_ratio"] = max(st["max_ratio"], float(r_.max()))
-                st["ratios"].append(np.quantile(r_, [0.5, 0.99]))
-                j = int(np.flatnonzero(exc)[int(np.argmax(r_))])
-                if batch.stratum not in EXTREME and ratio[j] > worst[0]:
-                    worst = (float(ratio[j]), _state(batch, j, u_star=out[j].tolist(), feasible=bool(feas[j])))
-            total += len(batch)
-            bar.advance(len(batch))
+
+    def body(batch: StateBatch) -> dict[str, Any]:
+        out, e, _ = _filter_and_bound(filter, batch.p, batch.v, batch.u_nom, prm)
+        nrm = _norm_ext(out)
+        exc = (nrm - _DT(prm.u_max) > e) & np.all(np.abs(out) < _BIG, axis=1)
+        ratio = (nrm / _DT(prm.u_max)).astype(np.float64)
+        feas = np.asarray(is_feasible(batch.p, batch.v, prm), dtype=bool)
+        r: dict[str, Any] = {"exceed": int(exc.sum()), "exceed_feasible": int(np.count_nonzero(exc & feas)),
+                             "exceed_infeasible": int(np.count_nonzero(exc & ~feas)), "max_ratio": None,
+                             "quantiles": None, "worst_ratio": None, "worst": None}
+        if exc.any():
+            r_ = ratio[exc]
+            r["max_ratio"] = float(r_.max())
+            r["quantiles"] = np.quantile(r_, [0.5, 0.99])
+            j = int(np.flatnonzero(exc)[int(np.argmax(r_))])
+            r["worst_ratio"] = float(ratio[j])
+            r["worst"] = _state(batch, j, u_star=out[j].tolist(), feasible=bool(feas[j]))
+        return r
+
+    parts, m = _small_sweep(ctx, "norm-exceedance", n_states, body, filter)
+    for r in parts:
+        st = per.setdefault(r["stratum"], {"states": 0, "exceed": 0, "exceed_feasible": 0,
+                                           "exceed_infeasible": 0, "max_ratio": 1.0, "ratios": []})
+        st["states"] += r["n"]
+        for k in ("exceed", "exceed_feasible", "exceed_infeasible"):
+            st[k] += r[k]
+        if r["max_ratio"] is not None:
+            st["max_ratio"] = max(st["max_ratio"], r["max_ratio"])
+            st["ratios"].append(r["quantiles"])
+            if r["stratum"] not in EXTREME and r["worst_ratio"] > worst[0]:
+                worst = (r["worst_ratio"], r["worst"])
+        total += r["n"]
     for st in per.values():
         qs = st.pop("ratios")
         st["median_ratio"] = float(np.median([q[0] for q in qs])) if qs else None
@@ -1221,7 +1252,6 @@ def idempotence_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *, n_
     bitwise-equal re-filterings and fails where a change exceeds that tolerance.
     """
     prm = ctx.params
-    chunks, m = _small_sweep(ctx, "idempotence", n_states)
     inside_n = bitwise = outside_n = bad_n = 0
     max_inside = 0.0
     max_outside = 0.0
@@ -1241,29 +1271,40 @@ def idempotence_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *, n_
         tol = 4 * e1 + e2
         return inside, change, tol, finite, u1, u2
 
-    with ctx.progress.stage("idempotence sweep", total=m, unit="state") as bar:
-        for batch in chunks:
-            with np.errstate(over="ignore", invalid="ignore"):
-                inside, change, tol, finite, u1, u2 = judge_arr(batch.p, batch.v, batch.u_nom)
-            same = np.all(u1 == u2, axis=1)
-            bad = inside & (change > tol)
-            inside_n += int(inside.sum())
-            bitwise += int(np.count_nonzero(inside & same))
-            outside = ~inside & finite & ~same
-            outside_n += int(np.count_nonzero(~inside & finite))
-            if inside.any():
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    rel = np.where(tol > 0, change / tol, np.where(change > 0, np.inf, 0))
-                max_inside = max(max_inside, _f(np.max(rel[inside])))
-            if outside.any():
-                max_outside = max(max_outside, _f(np.max((change / _DT(prm.u_max))[outside])))
-            bad_n += int(bad.sum())
-            if bad_cex is None and bad.any():
-                j = int(np.flatnonzero(bad)[0])
-                bad_cex = _state(batch, j, u_star=u1[j].tolist(), refiltered=u2[j].tolist(),
-                                 change=_f(change[j]), tolerance=_f(tol[j]))
-            total += len(batch)
-            bar.advance(len(batch))
+    def body(batch: StateBatch) -> dict[str, Any]:
+        with np.errstate(over="ignore", invalid="ignore"):
+            inside, change, tol, finite, u1, u2 = judge_arr(batch.p, batch.v, batch.u_nom)
+        same = np.all(u1 == u2, axis=1)
+        bad = inside & (change > tol)
+        outside = ~inside & finite & ~same
+        r: dict[str, Any] = {"inside": int(inside.sum()), "bitwise": int(np.count_nonzero(inside & same)),
+                             "outside": int(np.count_nonzero(~inside & finite)), "bad": int(bad.sum()),
+                             "max_inside": None, "max_outside": None, "cex": None}
+        if inside.any():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rel = np.where(tol > 0, change / tol, np.where(change > 0, np.inf, 0))
+            r["max_inside"] = _f(np.max(rel[inside]))
+        if outside.any():
+            r["max_outside"] = _f(np.max((change / _DT(prm.u_max))[outside]))
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            r["cex"] = _state(batch, j, u_star=u1[j].tolist(), refiltered=u2[j].tolist(),
+                              change=_f(change[j]), tolerance=_f(tol[j]))
+        return r
+
+    parts, m = _small_sweep(ctx, "idempotence", n_states, body, filter)
+    for r in parts:
+        inside_n += r["inside"]
+        bitwise += r["bitwise"]
+        outside_n += r["outside"]
+        if r["max_inside"] is not None:
+            max_inside = max(max_inside, r["max_inside"])
+        if r["max_outside"] is not None:
+            max_outside = max(max_outside, r["max_outside"])
+        bad_n += r["bad"]
+        if bad_cex is None:
+            bad_cex = r["cex"]
+        total += r["n"]
 
     def judge(s: State) -> tuple[bool, float, dict[str, Any]]:
         p, v, u = _one(s)
