@@ -96,6 +96,31 @@ def test_sweep_table_identical_on_a_local_cluster(local: chunks.Executor) -> Non
     assert a.to_dict() == b.to_dict() and len(a.rows) == 4
 
 
+def test_montecarlo_identical_chunked_in_process_and_on_a_local_cluster(local: chunks.Executor, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify import montecarlo as mc
+
+    prot = mc.Protocol(collision="intersample", horizon=4.0)  # 400 steps: most early collisions, a fifth of the cost
+    rows = (*mc.default_rows(), mc.sampled_data_row(prot.dt))
+    trials = mc.draw_trials(1_100, 3, prot)  # 3 chunks of <= 500 trials, the last one short
+    whole = mc.run_rows(trials, prot, rows)
+    ck = chunks.InProcessExecutor(checkpoint=chunks.Checkpoint(tmp_path))
+    for ex in (ck, local):
+        part = mc.run_rows(trials, prot, rows, executor=ex)
+        for name, r in whole.items():
+            for f in mc.simulate._ROW_FIELDS:
+                assert np.array_equal(getattr(r, f), getattr(part[name], f)), (name, f)
+    assert whole["filter"].collided.any()  # the comparison covers colliding trials
+    assert ck.checkpoint is not None and ck.checkpoint.reused == {
+        f"montecarlo-{r.name}-{prot.label()}": (0, 3) for r in rows}
+    # the command line: the same JSON summary (timing aside) in process and on dask-local
+    base = ["montecarlo", "--trials", "700", "--seed", "1", "--readings", "none", "--no-progress",
+            "--no-attribution", "--horizon", "5"]
+    main([*base, "--json", str(tmp_path / "a.json")])
+    main([*base, "--scheduler", "dask-local", "--workers", "2", "--json", str(tmp_path / "b.json")])
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
+    assert _strip(a) == _strip(b) and a["trials"] == 700
+
+
 def test_verify_json_identical_in_process_and_on_dask_local(tmp_path: Path) -> None:
     base = ["verify", "--quick", "--check", "sweep", "--no-progress", "--seed", "4", "--states", "40000"]
     assert main([*base, "--json", str(tmp_path / "a.json")]) == 0

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from cbfverify import montecarlo as mc
 from cbfverify.cli._common import add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.progress import Progress
 
 
@@ -47,6 +48,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--kd", type=finite_float, default=d.kd, help=f"PD gain kd (default {d.kd})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_params_options(p)
+    add_distributed_options(p)
     p.set_defaults(func=run)
 
 
@@ -61,8 +63,12 @@ def run(args: argparse.Namespace) -> int:
             return 2
         extra.append(row)
     progress = Progress(enabled=False if args.no_progress else None)
-    exp, readings = mc.run_study(args.trials, args.seed, prot, readings=args.readings, extra_rows=extra,
-                                 attribution=not args.no_attribution, progress=progress)
+    with executor_from(args) as executor:
+        exp, readings = mc.run_study(args.trials, args.seed, prot, readings=args.readings, extra_rows=extra,
+                                     attribution=not args.no_attribution, progress=progress, executor=executor)
+    refused = report_reuse(executor, "montecarlo")
+    if refused is not None:
+        return refused
     doc = mc.experiment_json(exp, readings)
     print(mc.summary_text(exp, readings))
     if args.json:

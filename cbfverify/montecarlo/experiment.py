@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from cbfverify.chunks import Executor
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute
 from cbfverify.montecarlo.protocol import COLLISIONS, GOAL_READINGS, INTEGRATORS, Protocol, TrialSet
@@ -65,12 +66,13 @@ class Experiment:
 
 
 def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Sequence[Row] | None = None, *,
-                   attribution: bool = True, progress: Progress | None = None) -> Experiment:
+                   attribution: bool = True, progress: Progress | None = None,
+                   executor: Executor | None = None) -> Experiment:
     """Run every row on ``trials`` and attribute the collisions of the rows marked ``attribute``."""
     protocol = Protocol() if protocol is None else protocol
     t0 = time.perf_counter()
     rows = default_rows() if rows is None else tuple(rows)
-    results = run_rows(trials, protocol, rows, progress=progress)
+    results = run_rows(trials, protocol, rows, progress=progress, executor=executor)
     atts: list[Attribution] = []
     if attribution:
         for row in rows:
@@ -140,7 +142,8 @@ def _reading(exp: Experiment) -> ReadingResult:
 
 def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Sequence[Protocol], *,
                  rows: Sequence[Row] | None = None, progress: Progress | None = None,
-                 attribution_for_base: bool = True) -> tuple[Experiment, list[ReadingResult]]:
+                 attribution_for_base: bool = True, executor: Executor | None = None
+                 ) -> tuple[Experiment, list[ReadingResult]]:
     """Run every reading of ``variants``; the first is the base, whose experiment is returned in full.
 
     ``trials_by_goal(protocol)`` supplies the trials of a reading (readings with the same goal
@@ -152,7 +155,7 @@ def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Seque
     readings: list[ReadingResult] = []
     for j, prot in enumerate(variants):
         exp = run_experiment(trials_by_goal(prot), prot, rows if j == 0 else default_rows(),
-                             attribution=attribution_for_base and j == 0, progress=progress)
+                             attribution=attribution_for_base and j == 0, progress=progress, executor=executor)
         if j == 0:
             base_exp = exp
         readings.append(_reading(exp))

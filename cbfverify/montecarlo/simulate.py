@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -10,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import safety_filter, saturate
 from cbfverify.montecarlo.kernels import (
@@ -192,7 +195,7 @@ def _run_row(trials: TrialSet, protocol: Protocol, row: Row, bar: Any = None) ->
 
 
 def run_rows(trials: TrialSet, protocol: Protocol, rows: Sequence[Row] | None = None, *,
-             progress: Progress | None = None) -> dict[str, RowResult]:
+             progress: Progress | None = None, executor: Executor | None = None) -> dict[str, RowResult]:
     """Simulate every row on every trial (Section V-C).
 
     Parameters
@@ -204,7 +207,11 @@ def run_rows(trials: TrialSet, protocol: Protocol, rows: Sequence[Row] | None = 
     rows
         Controllers; :func:`default_rows` when omitted.
     progress
-        Progress reporter (one bar per row, in trial-steps).
+        Progress reporter (one bar per row, in trial-steps; in chunks with an ``executor``).
+    executor
+        Run each row in chunks of :data:`TRIAL_CHUNK` trials on this :mod:`cbfverify.chunks` executor
+        (in process or on Dask, checkpointed if it has a checkpoint). Every trial is simulated on
+        its own, so the chunked rows are bit for bit those of the single call.
 
     Returns
     -------
@@ -218,10 +225,42 @@ def run_rows(trials: TrialSet, protocol: Protocol, rows: Sequence[Row] | None = 
     progress = Progress(enabled=False) if progress is None else progress
     out: dict[str, RowResult] = {}
     for row in rows:
+        if executor is not None:
+            out[row.name] = _run_row_chunked(trials, protocol, row, executor, progress)
+            continue
         with progress.stage(f"{row.name} ({protocol.label()})", total=len(trials) * protocol.n_steps,
                             unit="step") as bar:
             out[row.name] = _run_row(trials, protocol, row, bar)
     return out
+
+
+#: Trials per chunk of a chunked row (:func:`run_rows` with an executor): ~0.1-1 s of simulation.
+TRIAL_CHUNK = 500
+_ROW_FIELDS = ("collided", "first_step", "min_h", "min_h_sampled", "int_nominal", "int_saturated", "active_steps",
+               "active_nominal", "active_saturated", "max_norm")
+
+
+def _row_chunk(chunk: Chunk, *, trials: TrialSet, protocol: Protocol, row: Row) -> dict[str, Any]:
+    # runs on a worker: the chunk's trials are a contiguous index range of the whole set
+    part = _run_row(trials.subset(np.arange(chunk.start, chunk.start + chunk.size)), protocol, row)
+    return {f: getattr(part, f) for f in _ROW_FIELDS}
+
+
+def _run_row_chunked(trials: TrialSet, protocol: Protocol, row: Row, executor: Executor,
+                     progress: Progress) -> RowResult:
+    t0 = time.perf_counter()
+    # The trials are drawn from the root seed (draw_trials) as in a single run, so a chunked run
+    # reproduces the documented numbers; chunks only split the trial range and draw nothing.
+    plan = plan_groups(f"montecarlo-{row.name}-{protocol.label()}", {"": len(trials)}, TRIAL_CHUNK,
+                       trials.seed or 0)
+    digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes()
+                                     for a in (trials.p0, trials.v0, trials.goal))).hexdigest()
+    fn_name = f"{getattr(row.fn, '__module__', '?')}.{getattr(row.fn, '__qualname__', repr(row.fn))}"
+    key = {"protocol": protocol.to_dict(), "trials_sha256": digest, "row": row.name, "fn": fn_name}
+    run = run_chunks(functools.partial(_row_chunk, trials=trials, protocol=protocol, row=row), plan,
+                     executor=executor, key=key, progress=progress, label=f"{row.name} ({protocol.label()})")
+    cat = {f: np.concatenate([r[f] for r in run.results]) for f in _ROW_FIELDS}
+    return RowResult(name=row.name, **cat, seconds=time.perf_counter() - t0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from cbfverify.chunks import Executor
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.experiment import Experiment, ReadingResult, protocol_variants, run_readings
 from cbfverify.montecarlo.protocol import Protocol, TrialSet, draw_trials
@@ -16,7 +17,8 @@ __all__ = ["run_study"]
 
 def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: str = "one",
               extra_rows: Sequence[Row] = (), attribution: bool = True,
-              progress: Progress | None = None) -> tuple[Experiment, list[ReadingResult]]:
+              progress: Progress | None = None, executor: Executor | None = None
+              ) -> tuple[Experiment, list[ReadingResult]]:
     """The whole study behind ``cbfverify montecarlo``: the experiment under ``protocol`` and its readings.
 
     Parameters
@@ -33,6 +35,8 @@ def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: 
         Further rows (same signature as :func:`cbfverify.safety_filter`), run under ``protocol`` only.
     attribution
         Attribute the filter's collisions under ``protocol``.
+    executor
+        Where the rows' chunks of trials run (:mod:`cbfverify.chunks`); the results do not depend on it.
     """
     protocol = Protocol() if protocol is None else protocol
     if readings not in ("none", "one", "full"):
@@ -54,4 +58,5 @@ def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: 
         return cache[p.goal]
 
     rows = (*default_rows(), *extra_rows)
-    return run_readings(trials_for, variants, rows=rows, progress=progress, attribution_for_base=attribution)
+    return run_readings(trials_for, variants, rows=rows, progress=progress, attribution_for_base=attribution,
+                        executor=executor)
