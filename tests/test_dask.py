@@ -121,12 +121,33 @@ def test_montecarlo_identical_chunked_in_process_and_on_a_local_cluster(local: c
     assert _strip(a) == _strip(b) and a["trials"] == 700
 
 
+def _untimed(report: dict) -> dict:
+    """A JSON report without its timing fields, as ``Report.to_dict(timing=False)`` defines them."""
+    out = _strip(report)
+    for c in out["claims"]:
+        if c.get("timing_dependent"):
+            for key in ("verdict", "evidence", "worst_margin", "details", "counterexample", "states_checked"):
+                c.pop(key, None)
+    return out
+
+
 def test_verify_json_identical_in_process_and_on_dask_local(tmp_path: Path) -> None:
-    base = ["verify", "--quick", "--check", "sweep", "--no-progress", "--seed", "4", "--states", "40000"]
+    # every check that runs chunked; the whole --quick suite is the slow test below
+    base = ["verify", "--quick", "--no-progress", "--seed", "4", "--states", "40000", "--check", "sweep",
+            "--check", "sat-bound", "--check", "norm-exceedance", "--check", "idempotence"]
     assert main([*base, "--json", str(tmp_path / "a.json")]) == 0
     assert main([*base, "--scheduler", "dask-local", "--workers", "2", "--json", str(tmp_path / "b.json")]) == 0
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
-    assert _strip(a) == _strip(b) and len(a["claims"]) == 2
+    assert _strip(a) == _strip(b) and len(a["claims"]) == 5
+
+
+@pytest.mark.slow
+def test_whole_quick_suite_identical_in_process_and_on_dask_local(tmp_path: Path) -> None:
+    base = ["verify", "--quick", "--no-progress", "--seed", "7"]
+    main([*base, "--json", str(tmp_path / "a.json")])
+    main([*base, "--scheduler", "dask-local", "--json", str(tmp_path / "b.json")])
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
+    assert _untimed(a) == _untimed(b) and not a["errors"]
 
 
 # ---- a scheduler and workers as separate processes (the path a cluster user takes) ------------------
