@@ -186,7 +186,7 @@ def _to_bytes(result: Mapping[str, Any], header: Mapping[str, Any]) -> bytes:
     # keys keep their order (no sort_keys): the decoded result must equal _normalize's, order included
     meta = json.dumps({"header": dict(header), "body": body})
     buf = io.BytesIO()
-    np.savez(buf, __meta__=np.array(meta), **arrays)
+    np.savez(buf, __meta__=np.array(meta), **arrays)  # type: ignore[arg-type]  # numpy's stub misreads **kwargs
     return buf.getvalue()
 
 

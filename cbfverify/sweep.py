@@ -453,7 +453,7 @@ def plot_heatmaps(result: SweepResult, out: str | Path) -> list[Path]:
             else:
                 ax.set_yticks([])
             tx = _position(xs, TABLE_I[xname])
-            ty = _position(ys, TABLE_I[yname]) if yname else 0.0
+            ty = _position(getattr(grid, yname), TABLE_I[yname]) if yname else 0.0
             if tx is not None and ty is not None and all(c == TABLE_I[n] for n, c in zip(rest, combo, strict=True)):
                 ax.plot(tx, ty, marker="*", ms=16, mfc="none", mec="red", mew=1.5, ls="none",
                         label="Table I (" + ", ".join(f"{n}={TABLE_I[n]:g}" for n in axes) + ")")
