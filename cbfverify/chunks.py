@@ -437,7 +437,7 @@ class DaskExecutor(Executor):
                 except distributed.client.FutureCancelledError as err:
                     raise DistributedError(f"a chunk was cancelled by the scheduler at {self.address!r}: {err}") \
                         from err
-                except (distributed.comm.CommClosedError, OSError) as err:
+                except distributed.comm.CommClosedError as err:  # not OSError: a chunk's own I/O error is its own
                     raise DistributedError(f"lost the connection to the Dask scheduler at {self.address!r}: "
                                            f"{err}") from err
                 except distributed.scheduler.KilledWorker as err:
