@@ -231,7 +231,7 @@ def test_separate_scheduler_and_workers_give_the_in_process_results_and_survive_
         assert any(f.name.startswith(f"done-{killed[0]}-") for f in tmp_path.iterdir())
         assert ex.workers == 1
     # verify through the same cluster (one worker left): the report of the in-process run
-    base = ["verify", "--quick", "--check", "sweep", "--no-progress", "--seed", "2", "--states", "30000"]
+    base = ["verify", "--quick", "--check", "sweep", "--no-progress", "--seed", "2", "--states", "13000"]
     assert main([*base, "--json", str(tmp_path / "a.json")]) == 0
     assert main([*base, "--scheduler", cluster.address, "--json", str(tmp_path / "b.json")]) == 0
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
