@@ -81,3 +81,9 @@ def test_bad_grids_are_refused_with_the_argument_named() -> None:
         sweep.Grid(dt=(0.03,))
     with pytest.raises(InvalidArgument, match="trials"):
         sweep.run_sweep(sweep.Grid(), trials=1)
+
+
+def test_an_unusable_out_directory_is_refused_before_the_work(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    (tmp_path / "f").write_text("")
+    assert main(["sweep", "--out", str(tmp_path / "f" / "x"), "--trials", "2", "--no-progress"]) == 2
+    assert "--out=" in capsys.readouterr().err

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from cbfverify import sweep
 from cbfverify.cli._common import finite_float, nonneg_int, positive_int
@@ -45,6 +46,11 @@ def run(args: argparse.Namespace) -> int:
     except ImportError:
         raise InvalidArgument("cbfverify sweep writes Parquet with pyarrow, which is not installed: "
                               "pip install -e '.[dask]'") from None
+    out = Path(args.out)
+    try:  # the output directory is checked before the work, not after it
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InvalidArgument(f"--out={args.out!r} cannot be used as a directory: {err}") from None
     grid = sweep.Grid(lam=args.lam, u_max=args.u_max, dt=args.dt, obstacle_radius=args.obstacle_radius, eps=args.eps)
     n = len(grid.points())
     print(f"sweep: {n} grid point{'s' if n != 1 else ''} over {', '.join(grid.axes) or 'no parameter'}",
@@ -56,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     refused = report_reuse(executor, "sweep")
     if refused is not None:
         return refused
-    files = res.write(args.out)
+    files = res.write(out)
     cols = [c for c in (*grid.axes, "filter_rate", "sd_rate", "s2_infeasible_fraction", "norm_exceedance_rate",
                         "worst_dip_lo") if c in res.rows[0]]
     widths = [max(10, len(c)) for c in cols]
