@@ -309,7 +309,7 @@ def check_montecarlo(ctx: CheckContext) -> list[Claim]:
             cache[p.goal] = mc.draw_trials(n, ctx.seed, p)
         return cache[p.goal]
 
-    exp, readings = mc.run_readings(trials_for, variants, progress=ctx.progress)
+    exp, readings = mc.run_readings(trials_for, variants, progress=ctx.progress, executor=ctx.executor)
     extra: dict[str, Any] = {}
     row = mc.sampled_data_row(base.dt)
     if row is not None:
@@ -318,7 +318,7 @@ def check_montecarlo(ctx: CheckContext) -> list[Claim]:
         m = _SAMPLED_DATA_TRIALS_QUICK if ctx.quick else _SAMPLED_DATA_TRIALS
         sub = trials_for(base).subset(np.arange(min(m, n)))
         try:
-            res = mc.run_rows(sub, base, [row], progress=ctx.progress)[row.name]
+            res = mc.run_rows(sub, base, [row], progress=ctx.progress, executor=ctx.executor)[row.name]
             z0 = mc.second_order_margin(sub.p0, sub.v0, base.params)
             extra[row.name] = {
                 **mc.rate(res).to_dict(), "seconds": res.seconds,
