@@ -85,6 +85,11 @@ def test_sweep_claims_identical_on_a_local_cluster(local: chunks.Executor) -> No
         x = claim(CheckContext(**ctx), n_states=6_000, search_examples=5)
         y = claim(CheckContext(**ctx, executor=local), n_states=6_000, search_examples=5)
         assert x.to_dict() == y.to_dict() and x.states_checked >= 6_000, x.id
+    from cbfverify.checks.intersample import intersample_claims
+
+    x = intersample_claims(CheckContext(**ctx), n=150)
+    y = intersample_claims(CheckContext(**ctx, executor=local), n=150)
+    assert [c.to_dict() for c in x] == [c.to_dict() for c in y] and x[0].states_checked == 150
 
 
 def test_sweep_table_identical_on_a_local_cluster(local: chunks.Executor) -> None:

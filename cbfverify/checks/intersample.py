@@ -15,6 +15,7 @@ side of false alarms, never of false passes.
 from __future__ import annotations
 
 import decimal
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify import intersample
+from cbfverify.chunks import Chunk, plan_groups, run_chunks
 from cbfverify.claims import Claim
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
@@ -240,17 +242,69 @@ def _well_conditioned(p: FloatArray, v: FloatArray, u: FloatArray, dt: float, pr
     return np.asarray(move <= 10.0 * (d + prm.obstacle_radius))
 
 
+#: States per chunk of the oracle comparison: ~1-3 s of 50-digit work each.
+_ORACLE_CHUNK = 250
+
+
+def _name(fn: Any) -> str:
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', repr(fn))}"
+
+
+def _oracle_chunk(chunk: Chunk, *, impl: IntersampleImpl, prm: FilterParams) -> dict[str, Any]:
+    """One chunk of :func:`intersample_claims` (runs on a worker): its states against the 50-digit oracle."""
+    dt = float(chunk.group)
+    m = chunk.size
+    p, v, u, kinds = adversarial_states(chunk.rng(), m, dt, prm)
+    h, tau = impl.min_h(p, v, u, dt, prm)
+    lo, hi = impl.enclose(p, v, u, dt, prm)
+    # The error of min_h is bounded by the scale at the true minimiser or at the
+    # returned time, whichever is larger (two near-equal minima can be evaluated
+    # with different conditioning; the float choice between them is within both).
+    sc_ret = intersample.h_scale(p, v, u, np.clip(tau, 0.0, dt), prm)
+    wc = _well_conditioned(p, v, u, dt, prm)
+    out: dict[str, Any] = {"n": m, "worst_ulps": 0.0, "worst_state": None, "misses": [], "by_kind": {}, "n_wc": 0,
+                           "wide_ratio": 0.0, "wide": None}
+    widths: list[float] = []
+    for i in range(m):
+        tr, tt, sc = oracle_min_h(p[i], v[i], u[i], dt, prm)
+        state = {"p": p[i].tolist(), "v": v[i].tolist(), "u": u[i].tolist(), "dt": dt, "kind": str(kinds[i])}
+        with mpmath.workdps(50):
+            err = float(abs(mpmath.mpf(float(h[i])) - tr) / max(sc, mpmath.mpf(float(sc_ret[i])))) / _U
+            band = sc * ORACLE_REL
+            inside = mpmath.mpf(float(lo[i])) <= tr + band and tr - band <= mpmath.mpf(float(hi[i]))
+            width = float((mpmath.mpf(float(hi[i])) - mpmath.mpf(float(lo[i]))) / sc)
+        if err > out["worst_ulps"]:
+            out["worst_ulps"], out["worst_state"] = err, {**state, "got": float(h[i]), "truth": float(tr)}
+        if not inside and len(out["misses"]) < 5:
+            out["misses"].append({**state, "lo": float(lo[i]), "hi": float(hi[i]), "truth": mpmath.nstr(tr, 30)})
+        if not inside:
+            out["by_kind"][str(kinds[i])] = out["by_kind"].get(str(kinds[i]), 0) + 1
+        if wc[i]:
+            out["n_wc"] += 1
+            widths.append(width)
+            if width > out["wide_ratio"]:
+                out["wide_ratio"], out["wide"] = width, {**state, "lo": float(lo[i]), "hi": float(hi[i])}
+    out["widths"] = np.asarray(widths, dtype=np.float64)
+    return out
+
+
 def intersample_claims(ctx: CheckContext, impl: IntersampleImpl | None = None, *, n: int | None = None
                        ) -> list[Claim]:
     """Claim rows: min_h accuracy, enclosure soundness and width, on adversarial states."""
     impl = impl or IntersampleImpl()
     prm = ctx.params
     total = n if n is not None else (2000 if ctx.quick else 10_000)
-    rng = ctx.rng("intersample")
     # 70% at the paper's dt, the rest spread over very small and large periods.
     plan = [(0.01, int(total * 0.7))]
     rest = total - plan[0][1]
     plan += [(1e-7, rest // 3), (1.0, rest // 3), (1e4, rest - 2 * (rest // 3))]
+    # chunks of states per period (cbfverify.chunks): each drawn from its own seed, run anywhere,
+    # reduced below in chunk order
+    chunks = plan_groups("intersample", {repr(dt): m for dt, m in plan}, _ORACLE_CHUNK, ctx.seed)
+    run = run_chunks(functools.partial(_oracle_chunk, impl=impl, prm=prm), chunks, executor=ctx.executor,
+                     key={"params": prm.to_dict(), "states": total, "min_h": _name(impl.min_h),
+                          "enclose": _name(impl.enclose)},
+                     progress=ctx.progress, label="intersample vs 50-digit oracle")
     worst_ulps, worst_state = 0.0, None
     misses: list[dict[str, Any]] = []
     widths: list[float] = []
@@ -258,37 +312,17 @@ def intersample_claims(ctx: CheckContext, impl: IntersampleImpl | None = None, *
     wide_ratio = 0.0
     n_done = n_wc = 0
     by_kind: dict[str, int] = {}
-    with ctx.progress.stage("intersample vs 50-digit oracle", total=total, unit="state") as bar:
-        for dt, m in plan:
-            p, v, u, kinds = adversarial_states(rng, m, dt, prm)
-            h, tau = impl.min_h(p, v, u, dt, prm)
-            lo, hi = impl.enclose(p, v, u, dt, prm)
-            # The error of min_h is bounded by the scale at the true minimiser or at the
-            # returned time, whichever is larger (two near-equal minima can be evaluated
-            # with different conditioning; the float choice between them is within both).
-            sc_ret = intersample.h_scale(p, v, u, np.clip(tau, 0.0, dt), prm)
-            wc = _well_conditioned(p, v, u, dt, prm)
-            for i in range(m):
-                tr, tt, sc = oracle_min_h(p[i], v[i], u[i], dt, prm)
-                state = {"p": p[i].tolist(), "v": v[i].tolist(), "u": u[i].tolist(), "dt": dt, "kind": str(kinds[i])}
-                with mpmath.workdps(50):
-                    err = float(abs(mpmath.mpf(float(h[i])) - tr) / max(sc, mpmath.mpf(float(sc_ret[i])))) / _U
-                    band = sc * ORACLE_REL
-                    inside = mpmath.mpf(float(lo[i])) <= tr + band and tr - band <= mpmath.mpf(float(hi[i]))
-                    width = float((mpmath.mpf(float(hi[i])) - mpmath.mpf(float(lo[i]))) / sc)
-                if err > worst_ulps:
-                    worst_ulps, worst_state = err, {**state, "got": float(h[i]), "truth": float(tr)}
-                if not inside and len(misses) < 5:
-                    misses.append({**state, "lo": float(lo[i]), "hi": float(hi[i]), "truth": mpmath.nstr(tr, 30)})
-                if not inside:
-                    by_kind[str(kinds[i])] = by_kind.get(str(kinds[i]), 0) + 1
-                if wc[i]:
-                    n_wc += 1
-                    widths.append(width)
-                    if width > wide_ratio:
-                        wide_ratio, wide = width, {**state, "lo": float(lo[i]), "hi": float(hi[i])}
-                bar.advance()
-            n_done += m
+    for r in run.results:
+        if r["worst_ulps"] > worst_ulps:
+            worst_ulps, worst_state = r["worst_ulps"], r["worst_state"]
+        misses += r["misses"][: max(0, 5 - len(misses))]
+        for k, c in r["by_kind"].items():
+            by_kind[k] = by_kind.get(k, 0) + c
+        n_wc += r["n_wc"]
+        widths += r["widths"].tolist()
+        if r["wide_ratio"] > wide_ratio:
+            wide_ratio, wide = r["wide_ratio"], r["wide"]
+        n_done += r["n"]
     n_miss = sum(by_kind.values())
     method = (f"50-digit mpmath oracle (numpy roots + Newton, decimal bisection), {n_done:,} adversarial states, "
               "dt in {0.01, 1e-7, 1, 1e4}")
