@@ -165,7 +165,8 @@ def _encode(value: Any, arrays: dict[str, np.ndarray]) -> Any:
     if isinstance(value, (list, tuple)):
         return [_encode(v, arrays) for v in value]
     if isinstance(value, np.generic):
-        raise InvalidArgument(f"chunk results hold Python scalars, not numpy's {type(value).__name__} ({value!r})")
+        # a numpy scalar becomes the Python scalar of the same value (as a checkpoint would return it)
+        return value.item()
     return value
 
 
@@ -550,9 +551,10 @@ def run_chunks(fn: ChunkFn, chunks: Sequence[Chunk], *, executor: Executor | Non
     Parameters
     ----------
     fn
-        ``chunk -> mapping`` of numpy arrays, Python scalars, strings, lists and dicts (no numpy
-        scalars: they would not survive the checkpoint's JSON). Must be a function of the chunk
-        alone (it runs on any worker, possibly twice). Dask pickles it with cloudpickle.
+        ``chunk -> mapping`` of numpy arrays, scalars, strings, lists and dicts (numpy scalars come
+        back as the Python scalars of the same value, tuples as lists: what the checkpoint's JSON
+        keeps). Must be a function of the chunk alone (it runs on any worker, possibly twice). Dask
+        pickles it with cloudpickle.
     chunks
         The plan (:func:`plan`, :func:`plan_groups`), all of one check.
     executor

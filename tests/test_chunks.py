@@ -41,8 +41,8 @@ def test_results_come_back_in_chunk_order_normalised() -> None:
     assert [r["nested"]["n"] for r in run.results] == [8] * 6 + [2]
     # a fresh result is what a checkpoint would give back: tuples become lists, arrays stay arrays
     assert run.results[0]["nested"]["t"] == [1, 2] and isinstance(run.results[0]["head"], np.ndarray)
-    with pytest.raises(InvalidArgument, match="numpy's"):
-        chunks.run_chunks(lambda c: {"x": np.float64(1.0)}, pl)
+    back = chunks.run_chunks(lambda c: {"x": np.float64(0.1), "k": np.int64(3), "b": np.bool_(True)}, pl).results[0]
+    assert back == {"x": 0.1, "k": 3, "b": True} and type(back["x"]) is float and type(back["b"]) is bool
     with pytest.raises(InvalidArgument, match="same check"):
         chunks.run_chunks(_draws, (*pl[:2], chunks.Chunk("other", 2, 0, 1, 3)))
 

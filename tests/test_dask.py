@@ -115,6 +115,13 @@ def test_montecarlo_identical_chunked_in_process_and_on_a_local_cluster(local: c
             for f in mc.simulate._ROW_FIELDS:
                 assert np.array_equal(getattr(r, f), getattr(part[name], f)), (name, f)
     assert whole["filter"].collided.any()  # the comparison covers colliding trials
+    # the failure attribution in chunks: the same attributions, in the same order
+    exp_a = mc.run_experiment(trials, prot)
+    exp_b = mc.run_experiment(trials, prot, executor=local)
+    assert len(exp_a.attributions) > 0
+    assert [(a.trial, a.primary, a.causes, a.facts) for a in exp_a.attributions] == \
+        [(b.trial, b.primary, b.causes, b.facts) for b in exp_b.attributions]
+    assert _strip(mc.experiment_json(exp_a)) == _strip(mc.experiment_json(exp_b))
     assert ck.checkpoint is not None and ck.checkpoint.reused == {
         f"montecarlo-{r.name}-{prot.label()}": (0, 3) for r in rows}
     # the command line: the same JSON summary (timing aside) in process and on dask-local

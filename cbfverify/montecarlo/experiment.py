@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -9,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from cbfverify.chunks import Executor
+from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute
 from cbfverify.montecarlo.protocol import COLLISIONS, GOAL_READINGS, INTEGRATORS, Protocol, TrialSet
@@ -77,8 +79,40 @@ def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Seq
     if attribution:
         for row in rows:
             if row.attribute and _MODES.get(row.fn) == 1:
-                atts += attribute(trials, protocol, np.flatnonzero(results[row.name].collided), progress=progress)
+                hit = np.flatnonzero(results[row.name].collided)
+                if executor is None:
+                    atts += attribute(trials, protocol, hit, progress=progress)
+                else:
+                    atts += _attribute_chunked(trials, protocol, hit, executor, progress)
     return Experiment(protocol, trials, results, tuple(atts), time.perf_counter() - t0)
+
+
+#: Collisions attributed per chunk (each a continuous-time solve_ivp run and a zero-order-hold rerun).
+ATTRIBUTION_CHUNK = 8
+
+
+def _attribution_chunk(chunk: Chunk, *, trials: TrialSet, protocol: Protocol, hit: tuple[int, ...]) -> dict[str, Any]:
+    out = attribute(trials, protocol, hit[chunk.start:chunk.start + chunk.size])
+    return {"attributions": [{"trial": a.trial, "primary": a.primary, "causes": list(a.causes), "facts": a.facts}
+                             for a in out]}
+
+
+def _trials_digest(trials: TrialSet) -> str:
+    return hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes()
+                                   for a in (trials.p0, trials.v0, trials.goal))).hexdigest()
+
+
+def _attribute_chunked(trials: TrialSet, protocol: Protocol, hit: Any, executor: Executor,
+                       progress: Progress | None) -> list[Attribution]:
+    """:func:`attribute` on ``hit`` in chunks of :data:`ATTRIBUTION_CHUNK` collisions (same attributions, in order)."""
+    idx = tuple(int(i) for i in hit)
+    plan = plan_groups(f"attribution-{protocol.label()}", {"": len(idx)}, ATTRIBUTION_CHUNK, trials.seed or 0)
+    run = run_chunks(functools.partial(_attribution_chunk, trials=trials, protocol=protocol, hit=idx), plan,
+                     executor=executor, key={"protocol": protocol.to_dict(), "collided": list(idx),
+                                             "trials_sha256": _trials_digest(trials)},
+                     progress=progress, label="attribution")
+    return [Attribution(d["trial"], d["primary"], tuple(d["causes"]), d["facts"])
+            for r in run.results for d in r["attributions"]]
 
 
 def protocol_variants(base: Protocol | None = None, *, full: bool = False,
