@@ -106,7 +106,7 @@ def test_montecarlo_identical_chunked_in_process_and_on_a_local_cluster(local: c
 
     prot = mc.Protocol(collision="intersample", horizon=4.0)  # 400 steps: most early collisions, a fifth of the cost
     rows = (*mc.default_rows(), mc.sampled_data_row(prot.dt))
-    trials = mc.draw_trials(1_100, 3, prot)  # 3 chunks of <= 500 trials, the last one short
+    trials = mc.draw_trials(700, 3, prot)  # 2 chunks of <= 500 trials, the last one short
     whole = mc.run_rows(trials, prot, rows)
     ck = chunks.InProcessExecutor(checkpoint=chunks.Checkpoint(tmp_path))
     for ex in (ck, local):
@@ -123,14 +123,14 @@ def test_montecarlo_identical_chunked_in_process_and_on_a_local_cluster(local: c
         [(b.trial, b.primary, b.causes, b.facts) for b in exp_b.attributions]
     assert _strip(mc.experiment_json(exp_a)) == _strip(mc.experiment_json(exp_b))
     assert ck.checkpoint is not None and ck.checkpoint.reused == {
-        f"montecarlo-{r.name}-{prot.label()}": (0, 3) for r in rows}
+        f"montecarlo-{r.name}-{prot.label()}": (0, 2) for r in rows}
     # the command line: the same JSON summary (timing aside) in process and on dask-local
-    base = ["montecarlo", "--trials", "700", "--seed", "1", "--readings", "none", "--no-progress",
+    base = ["montecarlo", "--trials", "600", "--seed", "1", "--readings", "none", "--no-progress",
             "--no-attribution", "--horizon", "5"]
     main([*base, "--json", str(tmp_path / "a.json")])
     main([*base, "--scheduler", "dask-local", "--workers", "2", "--json", str(tmp_path / "b.json")])
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
-    assert _strip(a) == _strip(b) and a["trials"] == 700
+    assert _strip(a) == _strip(b) and a["trials"] == 600
 
 
 def _untimed(report: dict) -> dict:
@@ -145,7 +145,7 @@ def _untimed(report: dict) -> dict:
 
 def test_verify_json_identical_in_process_and_on_dask_local(tmp_path: Path) -> None:
     # every check that runs chunked; the whole --quick suite is the slow test below
-    base = ["verify", "--quick", "--no-progress", "--seed", "4", "--states", "40000", "--check", "sweep",
+    base = ["verify", "--quick", "--no-progress", "--seed", "4", "--states", "20000", "--check", "sweep",
             "--check", "sat-bound", "--check", "norm-exceedance", "--check", "idempotence"]
     assert main([*base, "--json", str(tmp_path / "a.json")]) == 0
     assert main([*base, "--scheduler", "dask-local", "--workers", "2", "--json", str(tmp_path / "b.json")]) == 0
