@@ -394,6 +394,20 @@ def classify_residual(p: NDArray[np.float64], v: NDArray[np.float64], u_nom: NDA
     return {"code": code, "residual": res, "bound": ebound, "tolerance": tol, "margin": margin}
 
 
+def _raw(batch: StateBatch, j: int, out: NDArray[np.float64]) -> dict[str, Any]:
+    """One state as it stands (its report entry, :func:`_detail_raw`, is computed once, at the end)."""
+    return _state(batch, j, u_star=out[j].tolist())
+
+
+def _detail_raw(raw: dict[str, Any] | None, prm: FilterParams) -> dict[str, Any] | None:
+    """:func:`_detail` of a state kept by :func:`_raw` (the same values: 1-row arrays of the same floats)."""
+    if raw is None:
+        return None
+    p, v, u, out = (np.array([raw[k]], dtype=np.float64) for k in ("p", "v", "u_nom", "u_star"))
+    batch = StateBatch(raw["stratum"], p, v, u, np.zeros_like(p))
+    return _detail(batch, 0, out, prm)
+
+
 def _detail(batch: StateBatch, j: int, out: NDArray[np.float64], prm: FilterParams) -> dict[str, Any]:
     """The report entry of one state: its residual, bound and tolerance in extended precision."""
     sl = slice(j, j + 1)
@@ -434,9 +448,9 @@ class _ThmSweep:
             idx = np.flatnonzero(judged)
             j = int(idx[int(np.argmin(margin[idx]))])
             if float(margin[j]) < self.worst[0]:
-                self.worst = (float(margin[j]), _detail(batch, j, out, prm))
+                self.worst = (float(margin[j]), _raw(batch, j, out))
         if self.first_violation is None and np.any(code == 2):
-            self.first_violation = _detail(batch, int(np.flatnonzero(code == 2)[0]), out, prm)
+            self.first_violation = _raw(batch, int(np.flatnonzero(code == 2)[0]), out)
         self.total += len(batch)
 
     def spec(self) -> Callable[[], _ThmSweep]:
@@ -496,12 +510,12 @@ class _ThmSweep:
                    "(cbfverify.rounding.ecbf_residual), + hypothesis search",
             states_checked=self.total + found.examples, evidence=ev,
             worst_margin=None if self.worst[1] is None else self.worst[0],
-            counterexample=found.counterexample if found.found else self.first_violation,
+            counterexample=found.counterexample if found.found else _detail_raw(self.first_violation, prm),
             recheck=_recheck_thm,
             details={"classes": dict(zip(RESIDUAL_CLASSES, sums, strict=True)),
                      "per_stratum": {s: dict(zip(RESIDUAL_CLASSES, per[s], strict=True)) for s in STRATA},
                      "safeguard_violating_dropped_constraint": self.dropped_violating,
-                     "worst_state": self.worst[1], "params": prm.to_dict(),
+                     "worst_state": _detail_raw(self.worst[1], prm), "params": prm.to_dict(),
                      "search": {"examples": found.examples, "counterexample": found.counterexample},
                      "strata": {s: STRATUM_DOCS[s] for s in STRATA}, "residual_dtype": np.dtype(_DT).name},
         )
