@@ -12,6 +12,8 @@ __all__ = [
     "CBFVerifyError",
     "CacheWarning",
     "FilterUnderTestError",
+    "CheckpointError",
+    "DistributedError",
     "InvalidArgument",
     "InvalidParameter",
     "InvalidShape",
@@ -37,6 +39,14 @@ class CacheWarning(UserWarning):
 
 class InvalidArgument(CBFVerifyError, ValueError):
     """An argument has a value the function cannot accept."""
+
+
+class CheckpointError(InvalidArgument):
+    """A ``--checkpoint`` directory belongs to another run (other parameters or version) or is unusable."""
+
+
+class DistributedError(InvalidArgument):
+    """A ``--scheduler`` cannot be used: Dask is not installed, the scheduler is unreachable, no worker joined."""
 
 
 class InvalidParameter(InvalidArgument):

@@ -40,6 +40,9 @@ SKIP: dict[str, str] = {
     "bench --json bench.json --figure fig4.png": "the full benchmark, minutes of timing on 2 shared cores",
     "bench --methods closed-form-python osqp-fresh --calls 1000": "1000 OSQP problems rebuilt per call, minutes",
     "benchmarks/": "speed measurements of minutes each (docs/benchmark.md); never part of the tests",
+    "dask scheduler": "a long-running cluster process; tests/test_dask.py starts real ones and stops them",
+    "dask worker": "a long-running cluster process; tests/test_dask.py starts real ones and stops them",
+    "--scheduler tcp://": "a placeholder host; tests/test_dask.py runs verify through a real tcp:// scheduler",
     "my_qp:": "a placeholder QP-solver filter module; the same recipes (DAQP, box QP) run in "
     "tests/test_conformance_recipes.py from analyses/conformance_filters.py",
     "my_multi:": "a placeholder several-obstacle filter module; tests/test_conformance.py checks --scene",
@@ -63,6 +66,8 @@ SLOW: tuple[str, ...] = (
     "my_filter:safe_u --lam 2",
     "my_filter:safe_scalar",
     "my_filter:f6",
+    "verify --quick --scheduler dask-local",
+    "sweep --lam 0.5 1 2 --dt 0.01 0.02 --trials 1000",
     # ~6 s each in a fresh process; the same subcommands run in-process in tests/test_cli.py.
     "intersample --p -0.20026056449010027",
 )
