@@ -86,8 +86,14 @@ def make_filter(kind: str) -> Batch:
     batched = jax.jit(jax.vmap(lambda x, u: ctrl.optimal_control(x, u)[0]))
 
     def f(p: NDArray[np.float64], v: NDArray[np.float64], u_nom: NDArray[np.float64]) -> NDArray[np.float64]:
-        x = jnp.asarray(np.concatenate([p, v], axis=1))
-        return np.array(batched(x, jnp.asarray(u_nom)), dtype=np.float64)
+        n = p.shape[0]
+        # jit compiles once per batch shape (a QP filter: ~2 s each); padding to the next power of
+        # two with copies of the first state keeps the shapes few. vmap maps each state alone, so
+        # the padding does not touch the other answers.
+        m = 1 << max(n - 1, 0).bit_length()
+        x = np.concatenate([p, v], axis=1)
+        x, u = (np.concatenate([a, np.repeat(a[:1], m - n, axis=0)]) for a in (x, u_nom))
+        return np.array(batched(jnp.asarray(x), jnp.asarray(u)), dtype=np.float64)[:n]
 
     return f
 

@@ -106,3 +106,107 @@ def test_cbfpy_wrapper_solves_the_box_qp_and_its_defaults_do_not():
     # At its defaults (a relaxed QP with slack penalty 1e3, solver_tol 1e-3) cbfpy solves another problem.
     soft = check_filter(cbfpy_default, states=1_500, tolerance=Tolerance.solver(1e-3), problem=prob, shrink=False)
     assert not soft.passed and soft.classification == "systematic"
+
+
+# cbfjax (analyses/conformance_cbfjax.py): each test skips itself when cbfjax is missing (pip install cbfjax).
+
+
+def _cbfjax():  # type: ignore[no-untyped-def]
+    pytest.importorskip("cbfjax")
+    import analyses.conformance_cbfjax as recipes
+
+    return recipes
+
+
+def test_cbfjax_closed_form_conforms_strictly_to_the_qp_and_a_wrong_lam_does_not():
+    from cbfverify import FilterParams
+
+    cbfjax = _cbfjax()
+    # cbfjax's closed form has no input limit: the QP (15) with the saturation moved to 1e150.
+    rep = check_filter(cbfjax.cbfjax_cf, FilterParams(u_max=1e150), states=1_500, problem=Problem("qp"),
+                       shrink=False)
+    # The strict model (rounding only) at every ordinary magnitude; what fails is extreme
+    # (the slack term psi_1^2 / 1e24 near the centre and its overflow beyond |p| ~ 1e77).
+    assert rep.failure_classes["ordinary"] == 0 and rep.classification == "extreme-magnitude-only", rep.summary()
+    assert not rep.flush_to_zero
+    # The check can fail on this filter: told that it implements lam = 2, it does not conform.
+    wrong = check_filter(cbfjax.cbfjax_cf, FilterParams(lam=2.0, u_max=1e150), states=1_500,
+                         problem=Problem("qp"), shrink=False)
+    assert not wrong.passed and wrong.classification == "systematic"
+
+
+def test_cbfjax_closed_form_slack_acts_as_a_soft_safeguard_at_an_unsampled_ordinary_state():
+    from cbfverify.conformance import check_states
+
+    cbfjax = _cbfjax()
+    # p - p_o = (1e-13, 0), v = 0, u_nom = 0: A = (2e-13, 0), b = 1 - 1e-26, so the QP's u* = b / A_x = 5e12;
+    # cbfjax's denominator |A|^2 + psi_1^2 / 1e24 = 4e-26 + 1e-24 gives u_x = 2e-13 / 1.04e-24 = 1.92e11.
+    p, v, u = np.array([1e-13, 0.0]), np.zeros(2), np.zeros(2)
+    got = cbfjax.cbfjax_cf(p[None], v[None], u[None])[0]
+    assert abs(got[0] / (2e-13 / (4e-26 + 1e-24)) - 1) < 1e-12 and got[1] == 0.0
+    from cbfverify import FilterParams
+
+    rep = check_states(cbfjax.cbfjax_cf, p, v, u, FilterParams(u_max=1e150), problem=Problem("qp"))
+    assert not rep.passed and rep.counterexample.expected[0] == pytest.approx(5e12, rel=1e-12)
+
+
+def _box_qp_data(p, v, u_nom, lam=1.0, box=2.0):  # type: ignore[no-untyped-def]
+    """The QP cbfjax's MinIntervInputConstQPSafeControl hands qpax, built by hand: Q = 2I, c = -2 u_nom,
+    rows [ECBF; -I; I] (cbfjax's order), G u <= h."""
+    a = 2.0 * p                                                   # Lg psi_1 = A of (11)
+    b = -(2.0 * v @ v + 2.0 * lam * (2.0 * p @ v) + lam**2 * (p @ p - 1.0))   # b of (12)
+    g = np.vstack([-a, -np.eye(2), np.eye(2)])
+    h = np.concatenate([[-b], [box, box, box, box]])
+    return 2.0 * np.eye(2), -2.0 * u_nom, g, h
+
+
+def test_cbfjax_box_qp_returns_an_unconverged_qpax_iterate_as_its_answer():
+    from cbfverify.conformance import check_states
+    from tests.tolerances import TOL
+
+    cbfjax = _cbfjax()
+    import jax.numpy as jnp
+    import qpax
+
+    # The shrunk counterexample of the sweep: p = (0.25, 0), v = (2.7, 0), u_nom = 0. A u_nom = 0 >= b = -16.34,
+    # so u* = u_nom = 0, strictly inside the box; cbfjax answers (1.96, 0).
+    p, v, u = np.array([0.25, 0.0]), np.array([2.7, 0.0]), np.zeros(2)
+    got = cbfjax.cbfjax_qp_box(p[None], v[None], u[None])[0]
+    rep = check_states(cbfjax.cbfjax_qp_box, p, v, u, problem=Problem("qp", input_box=(2.0, 2.0)),
+                       tolerance=Tolerance.solver(TOL["cbfjax_qpax_loose"]))
+    assert not rep.passed and np.all(np.array(rep.counterexample.expected) == 0.0) and abs(got[0]) > 1.0
+    # The cause: qpax stops at its iteration cap (30) with converged = 0, and cbfjax's qpax adapter
+    # (cbfjax.utils.qp._solve_qpax -> qpax.solve_qp_primal) drops that flag and returns the iterate.
+    q, c, g, h = (jnp.asarray(x) for x in _box_qp_data(p, v, u))
+    x, _, _, _, converged, iters = qpax.solve_qp(q, c, jnp.zeros((0, 2)), jnp.zeros(0), g, h, solver_tol=1e-5)
+    assert int(converged) == 0 and int(iters) == 30
+    assert np.max(np.abs(np.asarray(x) - got)) <= TOL["cbfjax_same_qpax_iterate_abs"]
+
+
+def test_cbfjax_slacked_box_qp_solves_another_problem():
+    from cbfverify.conformance import check_states
+    from tests.tolerances import TOL
+
+    cbfjax = _cbfjax()
+    # p = (0.4, 0), v = 0, u_nom = 0: A = (0.8, 0), b = 0.84, so the hard QP's u* = (1.05, 0), inside the box.
+    # The README's slack (gain 200) relaxes the row: cbfjax answers about (1.027, 0).
+    p, v, u = np.array([0.4, 0.0]), np.zeros(2), np.zeros(2)
+    rep = check_states(cbfjax.cbfjax_qp_box_slacked, p, v, u, problem=Problem("qp", input_box=(2.0, 2.0)),
+                       tolerance=Tolerance.solver(TOL["cbfjax_qpax_loose"]))
+    assert not rep.passed and rep.counterexample.expected[0] == pytest.approx(1.05, rel=1e-12)
+    # The hard QP at the same state is within the loose tolerance: the difference is the slack's.
+    assert check_states(cbfjax.cbfjax_qp_box, p, v, u, problem=Problem("qp", input_box=(2.0, 2.0)),
+                        tolerance=Tolerance.solver(TOL["cbfjax_qpax_loose"])).passed
+
+
+def test_jax_flushes_subnormals_inside_its_kernels_where_the_check_cannot_see_it():
+    _cbfjax()
+    import jax
+    import jax.numpy as jnp
+
+    # XLA's CPU kernels flush subnormal results (and inputs) to zero, IEEE arithmetic keeps them ...
+    assert float(jax.jit(lambda a: a * 1.5)(jnp.array(1e-310))) == 0.0 and 1e-310 * 1.5 > 0.0
+    # ... but restore the floating-point mode after each call: the isolated check (as the CLI
+    # runs it), testing the child's arithmetic after every call, finds no flush-to-zero.
+    rep = check_filter("analyses.conformance_cbfjax:cbfjax_cf", states=150, isolate=True, shrink=False)
+    assert rep.isolated and not rep.flush_to_zero

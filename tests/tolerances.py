@@ -89,4 +89,14 @@ TOL: dict[str, float] = {
     # Clopper-Pearson bound at k = 0): different operation orders and scipy's own t/beta
     # quantile solvers agree to ~1e-12 relative; 1e-9 leaves room for their iterative roots.
     "scipy_same_formula_rel": 1e-9,
+    # cbfjax recipes (tests/test_conformance_recipes.py). cbfjax calls qpax with its default
+    # solver_tol = 1e-5 and no way to change it; on 20,000 states (docs/conformance.md) qpax's
+    # converged answers are within 2.3e-3 of the exact box QP (the activation boundary, where an
+    # interior-point method stops short of an almost-active row). 1e-2, 1000x qpax's tolerance and
+    # 4x that worst converged error, is "certainly not solver noise": what fails it is another answer.
+    "cbfjax_qpax_loose": 1e-2,
+    # qpax's iterate on the same QP data, called alone vs inside cbfjax's jitted, vmapped filter:
+    # the same 30 iterations compiled two ways differ by rounding (seen: 6.7e-16, 3 ulp at 1.96);
+    # 1e-12 leaves three decades for the iterations' amplification and is 1e12x below the error shown.
+    "cbfjax_same_qpax_iterate_abs": 1e-12,
 }
