@@ -150,6 +150,21 @@ def test_cbfjax_closed_form_slack_acts_as_a_soft_safeguard_at_an_unsampled_ordin
     assert not rep.passed and rep.counterexample.expected[0] == pytest.approx(5e12, rel=1e-12)
 
 
+
+def test_cbfjax_closed_form_returns_u_nom_unprojected_where_its_slack_term_overflows():
+    from cbfverify import FilterParams
+    from cbfverify.conformance import check_states
+
+    cbfjax = _cbfjax()
+    # p - p_o = (1e100, 0), v = (-1e100, 0), u_nom = 0: psi_1 = hd + lam h = -1e200, so psi_1^2 / 1e24 = inf,
+    # the multiplier relu(-omega) / inf = 0 and cbfjax returns u_nom, which violates A u >= b = 1e200;
+    # the QP's answer is b / A_x = 5e99. Extreme magnitudes only (|p| > ~1e77), reported apart.
+    p, v, u = np.array([1e100, 0.0]), np.array([-1e100, 0.0]), np.zeros(2)
+    assert np.all(cbfjax.cbfjax_cf(p[None], v[None], u[None]) == 0.0)
+    rep = check_states(cbfjax.cbfjax_cf, p, v, u, FilterParams(u_max=1e150), problem=Problem("qp"))
+    cx = rep.counterexample
+    assert cx.extreme and "ecbf-constraint" in cx.failed_checks and cx.expected[0] == pytest.approx(5e99, rel=1e-12)
+
 def _box_qp_data(p, v, u_nom, lam=1.0, box=2.0):  # type: ignore[no-untyped-def]
     """The QP cbfjax's MinIntervInputConstQPSafeControl hands qpax, built by hand: Q = 2I, c = -2 u_nom,
     rows [ECBF; -I; I] (cbfjax's order), G u <= h."""

@@ -90,10 +90,11 @@ TOL: dict[str, float] = {
     # quantile solvers agree to ~1e-12 relative; 1e-9 leaves room for their iterative roots.
     "scipy_same_formula_rel": 1e-9,
     # cbfjax recipes (tests/test_conformance_recipes.py). cbfjax calls qpax with its default
-    # solver_tol = 1e-5 and no way to change it; on 20,000 states (docs/conformance.md) qpax's
-    # converged answers are within 2.3e-3 of the exact box QP (the activation boundary, where an
-    # interior-point method stops short of an almost-active row). 1e-2, 1000x qpax's tolerance and
-    # 4x that worst converged error, is "certainly not solver noise": what fails it is another answer.
+    # solver_tol = 1e-5 and no way to change it. On 20,000 states (seed 0, docs/conformance.md) all
+    # but 5 of its box-QP answers are within 2.4e-3 of the exact box QP (worst on the activation
+    # boundary, where an interior-point method stops short of an almost-active row); the 5 fail
+    # by up to 1.9 (the two traced: unconverged solves). 1e-2 -- 1000x qpax's tolerance, 4x that worst error --
+    # is "certainly not solver noise": what fails it is another answer.
     "cbfjax_qpax_loose": 1e-2,
     # qpax's iterate on the same QP data, called alone vs inside cbfjax's jitted, vmapped filter:
     # the same 30 iterations compiled two ways differ by rounding (seen: 6.7e-16, 3 ulp at 1.96);
