@@ -195,6 +195,8 @@ def test_cbfjax_box_qp_returns_an_unconverged_qpax_iterate_as_its_answer():
     q, c, g, h = (jnp.asarray(x) for x in _box_qp_data(p, v, u))
     x, _, _, _, converged, iters = qpax.solve_qp(q, c, jnp.zeros((0, 2)), jnp.zeros(0), g, h, solver_tol=1e-5)
     assert int(converged) == 0 and int(iters) == 30
+    # More iterations do not help: qpax never converges on this QP.
+    assert int(qpax.solve_qp(q, c, jnp.zeros((0, 2)), jnp.zeros(0), g, h, solver_tol=1e-5, max_iter=100)[4]) == 0
     assert np.max(np.abs(np.asarray(x) - got)) <= TOL["cbfjax_same_qpax_iterate_abs"]
 
 
@@ -214,14 +216,28 @@ def test_cbfjax_slacked_box_qp_solves_another_problem():
                         tolerance=Tolerance.solver(TOL["cbfjax_qpax_loose"])).passed
 
 
-def test_jax_flushes_subnormals_inside_its_kernels_where_the_check_cannot_see_it():
-    _cbfjax()
+def _jax_flushes_inside_its_kernels() -> bool:
     import jax
     import jax.numpy as jnp
 
-    # XLA's CPU kernels flush subnormal results (and inputs) to zero, IEEE arithmetic keeps them ...
-    assert float(jax.jit(lambda a: a * 1.5)(jnp.array(1e-310))) == 0.0 and 1e-310 * 1.5 > 0.0
-    # ... but restore the floating-point mode after each call: the isolated check (as the CLI
-    # runs it), testing the child's arithmetic after every call, finds no flush-to-zero.
+    # XLA's CPU kernels flush subnormal results (and inputs) to zero; IEEE arithmetic keeps them.
+    return float(jax.jit(lambda a: a * 1.5)(jnp.array(1e-310))) == 0.0 and 1e-310 * 1.5 > 0.0
+
+
+def test_jax_flushes_subnormals_inside_its_kernels_where_the_check_cannot_see_it():
+    cbfjax = _cbfjax()
+    assert _jax_flushes_inside_its_kernels()
+    # ... but the calling thread's floating-point mode is left as it was: the check, testing the
+    # process's arithmetic after every call of the filter, finds no flush-to-zero (in this process
+    # it would stop with an error if it did).
+    rep = check_filter(cbfjax.cbfjax_cf, states=150, shrink=False)
+    assert not rep.flush_to_zero
+
+
+@pytest.mark.slow
+def test_jax_flush_is_not_seen_by_the_isolated_check_either():
+    _cbfjax()
+    assert _jax_flushes_inside_its_kernels()
+    # As the CLI runs it: a spawned child that imports jax itself (~10 s: start-up and compiles).
     rep = check_filter("analyses.conformance_cbfjax:cbfjax_cf", states=150, isolate=True, shrink=False)
     assert rep.isolated and not rep.flush_to_zero
