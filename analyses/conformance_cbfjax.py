@@ -41,6 +41,7 @@ os.environ.setdefault("JAX_ENABLE_X64", "1")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 from collections.abc import Callable  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
@@ -66,14 +67,15 @@ def make_controller(kind: str):  # type: ignore[no-untyped-def]
     c = jnp.array(CENTER)
     barrier = cbfjax.Barrier(barrier_func=lambda x: jnp.sum((x[:2] - c) ** 2) - RADIUS**2,  # eq. (5)
                              dynamics=dyn, rel_deg=2, alphas=(LAM,))
-    common = dict(action_dim=2, alpha=lambda h: LAM * h, dynamics=dyn, barrier=barrier,
+    common: dict[str, Any] = dict(action_dim=2, alpha=lambda h: LAM * h, dynamics=dyn, barrier=barrier,
                   desired_control=lambda x, u_d: (u_d, u_d), desired_control_init_state=lambda: jnp.zeros(2))
     if kind == "cf":
         return cbfjax.MinIntervCFSafeControl(**common)
     if kind in ("qp_box", "qp_box_slacked"):
         params = {"slacked": kind == "qp_box_slacked", "slack_gain": 200.0, "qp_solver": "qpax"}
-        return cbfjax.MinIntervInputConstQPSafeControl(**common, control_low=(-U_BOX, -U_BOX),
-                                                       control_high=(U_BOX, U_BOX), params=params)
+        # mypy reads equinox's dataclass fields, not cbfjax's own __init__ (which takes these).
+        return cbfjax.MinIntervInputConstQPSafeControl(  # type: ignore[call-arg]
+            **common, control_low=(-U_BOX, -U_BOX), control_high=(U_BOX, U_BOX), params=params)
     raise ValueError(f"kind={kind!r} must be 'cf', 'qp_box' or 'qp_box_slacked'")
 
 
