@@ -446,3 +446,12 @@ def test_cli_as_a_subprocess_finds_the_module_in_the_current_directory(user_modu
     assert res.returncode == 1, res.stderr
     res = subprocess.run([str(exe), "check", "nowhere_mod:f"], cwd=user_module, capture_output=True, text=True)
     assert res.returncode == 2 and "Traceback" not in res.stderr
+
+
+def test_huge_u_max_is_not_an_internal_error():
+    # u_max**2 once overflowed in the reference's triage (OverflowError, exit 3) for u_max > ~1.3e154.
+    from cbfverify.cli import main
+
+    rc = main(["check", "cbfverify:safety_filter", "--problem", "qp", "--u-max", "1e200", "--states", "2000",
+               "--in-process", "--no-progress"])
+    assert rc in (0, 1)
