@@ -153,7 +153,10 @@ def test_cli_scene_and_random_obstacles(tmp_path) -> None:  # type: ignore[no-un
     assert doc["trials"] == 3 and set(doc["rows"]) == {"nominal", "sequential", "exact", "exact-norm"}
     assert (tmp_path / "f" / "field_trajectories.png").exists() and (tmp_path / "f" / "field_trajectories.npz").exists()
     assert main(["montecarlo", "--random-obstacles", "3", "--trials", "2", "--horizon", "0.3", "--no-progress"]) == 0
-    assert main(["montecarlo", "--scene", str(scene), "--sampled-data", "--trials", "2", "--no-progress"]) == 2
+    out2 = tmp_path / "sd.json"
+    assert main(["montecarlo", "--scene", str(scene), "--sampled-data", "--trials", "3", "--horizon", "0.5",
+                 "--no-progress", "--json", str(out2)]) == 0
+    assert "sampled-data" in json.loads(out2.read_text())["rows"]
     empty = tmp_path / "e.json"
     empty.write_text('{"obstacles": []}')
     assert main(["montecarlo", "--scene", str(empty), "--trials", "2", "--no-progress"]) == 2

@@ -130,16 +130,14 @@ def _run_field(args: argparse.Namespace, prot: mc.Protocol, json_path: Path | No
     from cbfverify.montecarlo.figures import plot_field
     from cbfverify.scene import load_scene
 
-    if args.sampled_data:
-        raise InvalidArgument("--sampled-data with --scene/--random-obstacles: cbfverify.sampled_data has no "
-                              "several-obstacle filter yet")
     if args.scene:
         scene, source = load_scene(args.scene), f"scene {args.scene}"
     else:
         scene, source = field.random_field(args.random_obstacles, args.seed), \
             f"random field, K={args.random_obstacles}, seed {args.seed}"
     trials = field.draw_field_trials(args.trials, args.seed, prot, scene)
-    exp = multi.run_field_study(trials, prot, scene, attribution=not args.no_attribution, source=source,
+    rows = multi.default_field_rows() + ((multi.sampled_data_field_row(prot.dt),) if args.sampled_data else ())
+    exp = multi.run_field_study(trials, prot, scene, rows=rows, attribution=not args.no_attribution, source=source,
                                 progress=Progress(enabled=False if args.no_progress else None))
     if args.json:
         text = json.dumps(multi.field_json(exp), indent=2, allow_nan=False, default=str) + "\n"

@@ -17,8 +17,13 @@ Where a row's problem is empty (an *infeasibility event*), the row applies a doc
 ``exact`` applies :math:`\tilde u` (what the single-obstacle filter does when its safeguard drops
 the constraint), ``exact-norm`` the half-plane solution saturated to :math:`U_{\max}` if the
 half-planes alone are feasible, else :math:`\tilde u`. For ``sequential`` the event is the
-emptiness of the half-plane problem it approximates. The sampled-data filter has no
-several-obstacle form in :mod:`cbfverify.sampled_data` yet, so it is not a row here.
+emptiness of the half-plane problem it approximates.
+
+With ``--sampled-data`` (:func:`sampled_data_field_row`) a fifth row, ``sampled-data``, runs
+:func:`cbfverify.sampled_data.multi_sampled_data_filter` (every obstacle's one-step certificate at
+once, Theorem M there) at the protocol's dt; its infeasibility event is the emptiness of the
+tightened joint problem (:func:`cbfverify.sampled_data.multi_sampled_data_feasible`), where the
+filter's documented best-effort output is applied.
 
 Per trial and row: collision (``min_k h_k < 0`` at a sample, or between samples with
 ``collision="intersample"``, by :func:`cbfverify.intersample.min_h` per obstacle), the obstacle hit
@@ -66,6 +71,7 @@ __all__ = [
     "GOAL_TOL",
     "attribute_field",
     "default_field_rows",
+    "sampled_data_field_row",
     "field_json",
     "field_summary_text",
     "field_trajectory",
@@ -153,6 +159,17 @@ def default_field_rows() -> tuple[FieldRow, ...]:
     """``nominal``, ``sequential``, ``exact``, ``exact-norm`` (module docstring)."""
     return (FieldRow("nominal", _row_nominal, attribute=False), FieldRow("sequential", _row_sequential),
             FieldRow("exact", _row_exact), FieldRow("exact-norm", _row_exact_norm))
+
+
+def sampled_data_field_row(dt: float, method: str = "one-step") -> FieldRow:
+    """The ``sampled-data`` row: the several-obstacle sampled-data filter at sample period ``dt``."""
+    from cbfverify.sampled_data import multi_sampled_data_feasible, multi_sampled_data_filter
+
+    def fn(p: Any, v: Any, un: Any, obs: Obstacles, prm: FilterParams) -> tuple[Any, Any]:
+        u = multi_sampled_data_filter(p, v, un, obs, prm, dt=dt, method=method)
+        return u, ~multi_sampled_data_feasible(p, v, obs, prm, dt=dt, method=method)
+
+    return FieldRow("sampled-data", fn)
 
 
 def _violations(p: Any, v: Any, u: Any, obs: Obstacles, prm: FilterParams) -> NDArray[np.bool_]:
@@ -520,7 +537,6 @@ def field_json(exp: FieldExperiment, *, examples: int = 5) -> dict[str, Any]:
                         or r != "nominal"},
         "causes": [{"id": c, "description": d} for c, d in FIELD_CAUSES.items()],
         "attribution_examples": ex, "seconds": exp.seconds,
-        "note": "no sampled-data row: cbfverify.sampled_data has no several-obstacle filter yet",
     })
 
 
@@ -542,7 +558,6 @@ def field_summary_text(exp: FieldExperiment) -> str:
         counts = {k: v for k, v in exp.attribution_counts(name).items() if v}
         if counts:
             lines.append(f"causes ({name}): " + ", ".join(f"{k} {v}" for k, v in counts.items()))
-    lines.append("(no sampled-data row: cbfverify.sampled_data has no several-obstacle filter yet)")
     return "\n".join(lines)
 
 
