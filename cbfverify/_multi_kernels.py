@@ -34,8 +34,8 @@ import math
 import numba
 import numpy as np
 
-from cbfverify import rounding
-from cbfverify._kernels import _ecbf, _jit
+from cbfverify import formulas, rounding
+from cbfverify._kernels import _BIG, _NORMAL_MIN, _TINY, _ecbf, _jit
 
 # The very b_error_bound of cbfverify.rounding (its gamma compiled alongside).
 _GAMMA9 = rounding.gamma(9)
@@ -533,3 +533,94 @@ def single_rows(pf, vf, tf, cx, cy, r, lam, u_max, eps, lo, hi, cert, gamma_b, u
         active[i, 0] = act
         norm_active[i] = False
     return first_bad
+
+
+_sat = _jit(formulas.saturate_components)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def single_fast(pf, vf, uf, cx, cy, r, lam, u_max, eps, lo, hi, cert, gamma_b, uu, u_out, bound,
+                active, flag):  # type: ignore[no-untyped-def]
+    """:func:`single_rows` fused with the saturation (13) and without a branch: the loop vectorises.
+
+    Takes the *unsaturated* ``uf`` and saturates it as :func:`cbfverify.filters.saturate` does
+    (the same compiled :func:`cbfverify.formulas.saturate_components` on the same norm), so that
+    the per-call cost of a separate saturation pass and its arrays disappears. Every quantity of
+    :func:`single_rows` is computed for every row and the outcome chosen by selects (no early
+    exit, no data-dependent branch), so that LLVM vectorises the loop; the values are those of
+    :func:`single_rows`, operation for operation.
+
+    ``flag[i]`` marks a row this fast path does not settle: outside the domain, a saturation
+    that :func:`cbfverify.filters.saturate` would send to its exact fallback (under- or overflow
+    of ``||u||^2``, a subnormal scale; every non-finite ``u`` among them), or a non-finite
+    projection. Returns the number of flagged rows; with any, the caller discards the outputs
+    and takes the general path (which raises the right error or handles the row). ``u_out`` is
+    flat, ``(2n,)`` (row ``i`` at ``2i, 2i + 1``), and ``active`` is ``(n,)``.
+    """
+    n = pf.shape[0]
+    f = cert
+    gb = gamma_b
+    lo2 = lo * lo
+    hi2 = hi * hi
+    par_ok = (lo <= lam <= hi) and (lo <= u_max <= hi) and (lo <= r <= hi)
+    count = 0
+    for i in range(n):
+        px = pf[i, 0]
+        py = pf[i, 1]
+        vx = vf[i, 0]
+        vy = vf[i, 1]
+        qx = uf[i, 0]
+        qy = uf[i, 1]
+        # ---- saturation (13): cbfverify._kernels._saturate_batch_nb, its flag included
+        n2 = qx * qx + qy * qy
+        norm = math.sqrt(n2)
+        tx, ty = _sat(qx, qy, norm, u_max)
+        sat_bad = (not (n2 <= _BIG)) | ((n2 < _TINY) & ((qx != 0.0) | (qy != 0.0))) | (
+            (norm > u_max) & (u_max / norm < _NORMAL_MIN))
+        # ---- single_rows, as selects
+        dx = px - cx
+        dy = py - cy
+        bs = _b_bound(dx, dy, vx, vy, lam, r) / _GAMMA9
+        ok = (par_ok & _mag_ok(vx, lo, hi) & _mag_ok(vy, lo, hi) & _mag_ok(dx, lo, hi) & _mag_ok(dy, lo, hi)
+              & (bs >= lo2) & (bs <= hi2))
+        ax, ay, b = _ecbf(dx, dy, vx, vy, lam, r)
+        a2 = ax * ax + ay * ay
+        na = math.sqrt(a2)
+        g = a2 >= eps
+        safe_na = na if g else 1.0
+        a1 = abs(ax) + abs(ay)
+        t1 = abs(tx) + abs(ty)
+        mu = (b - (ax * tx + ay * ty)) / (a2 if g else 1.0)
+        wx = tx + mu * ax
+        wy = ty + mu * ay
+        shift = (gb * bs + 4 * uu * a1 * (abs(wx) + abs(wy))) / safe_na
+        rho1 = 8 * uu * ((abs(tx) + abs(ty)) + abs(mu) * a1) + shift
+        w_bad = g & ~(math.isfinite(wx) & math.isfinite(wy) & math.isfinite(rho1))
+        rr = b - (ax * tx + ay * ty)
+        # single_rows' ``na * 0.0 +`` terms dropped: +0.0 added to a number >= 0 returns it (na
+        # is finite on the domain; a row off the domain is flagged and its outputs discarded).
+        e = gb * bs + 8 * uu * (abs(ax * tx) + abs(ay * ty))
+        sure = (not g) | (rr < -f * e)
+        viol = g & (not (rr <= f * e))
+        acc = (not g) | (rr <= 0)
+        st1 = (not viol) & sure
+        take_t = (not viol) & (sure | acc)
+        d1 = math.sqrt((wx - tx) ** 2 + (wy - ty) ** 2)
+        # t chosen: w a competitor when within reach (q = t for status 1, q = w for status 2).
+        reach = (4 * uu * (t1 + abs(tx) + abs(ty))) if st1 else (
+            d1 + rho1 + 4 * uu * (t1 + abs(wx) + abs(wy)))
+        comp = g & (not (d1 - rho1 > reach))
+        # max(0, d1 + rho1) of single_rows is d1 + rho1: both are >= 0 and finite where comp.
+        bnd_t = (d1 + rho1) if comp else 0.0
+        # w chosen: t of status 0 (neither accepted nor surely infeasible) or -1. single_rows'
+        # |t - w| is d1 bit for bit: (a - b)**2 == (b - a)**2 exactly (negation is exact).
+        bnd_w = rho1 if viol else max(rho1, d1)
+        bad = sat_bad | (not ok) | w_bad
+        flag[i] = bad
+        count += bad
+        bound[i] = bnd_t if take_t else bnd_w
+        # Flat (2n,) and (n,) outputs: LLVM does not vectorise stores into a 2-D array's columns.
+        u_out[2 * i] = tx if take_t else wx
+        u_out[2 * i + 1] = ty if take_t else wy
+        active[i] = (g & (abs(rr) <= e)) if take_t else True
+    return count

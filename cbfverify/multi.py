@@ -1026,6 +1026,34 @@ def _multi_feasible_numpy(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstac
 # ---- the filter ----------------------------------------------------------------------------
 
 
+def _single_fast(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, centres: FloatArray, radii: FloatArray,
+                 prm: FilterParams, back: NDArray[np.intp]) -> MultiFilterResult | None:
+    """One guarded line, no disk: :func:`cbfverify._multi_kernels.single_fast`, or None to take the general path.
+
+    The per-call cost matters at K = 1 (the kernel itself is ~10 ns per state): the inputs are
+    not scanned for finiteness and not saturated in separate passes (the kernel saturates, and
+    flags every row with a non-finite input, outside the domain, or whose saturation needs the
+    exact fallback), and the result is built without masking. Any flagged row: None, and
+    :func:`multi_filter` redoes the batch on its general path, which raises the right error or
+    resolves the row (the same outputs, bit for bit: ``tests/test_multi_kernel.py``).
+    """
+    lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom, check_finite=False)
+    n = pf.shape[0]
+    uo = np.empty(2 * n)
+    bnd = np.empty(n)
+    active = np.empty(n, bool)
+    flag = np.empty(n, bool)
+    if _multi_kernels.single_fast(pf, vf, uf, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]), prm.lam,
+                                  prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR, _GAMMA_B, _U, uo, bnd, active, flag):
+        return None
+    active = active.reshape(n, 1)
+    if len(back) != 1:
+        active = active[:, back]
+    return MultiFilterResult(u=uo.reshape(*lead, 2), feasible=np.ones(lead, bool),
+                             active=active.reshape(*lead, len(back)), norm_active=np.zeros(lead, bool),
+                             error_bound=bnd.reshape(lead))
+
+
 def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
                  params: FilterParams | None = None, *, norm_bound: bool = False) -> MultiFilterResult:
     r"""Minimiser of :math:`\|u - \operatorname{sat}(u_{nom})\|^2` over every obstacle's ECBF half-plane.
@@ -1074,11 +1102,17 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     """
     prm = FilterParams() if params is None else params
     centres, radii = _check_obstacles(obstacles)
+    k_in = len(radii)
+    # One obstacle is its own deduplication (np.unique costs ~30 us per call, 0.7 ns per state at 50k).
+    centres, radii, back = (centres, radii, np.zeros(1, np.intp)) if k_in == 1 else _dedupe(centres, radii)
+    k = len(radii)
+    if k == 1 and not norm_bound and not needs_strict(prm.u_max, prm.eps):
+        fast = _single_fast(p, v, u_nom, centres, radii, prm, back)
+        if fast is not None:
+            return fast
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     _check_strict(prm)
-    k_in = len(radii)
-    centres, radii, back = _dedupe(centres, radii)
-    n, k = pf.shape[0], len(radii)
+    n = pf.shape[0]
     tf = saturate(uf, prm.u_max)  # (13), the reference's own kernel
     uo = np.empty((n, 2))
     yes, no, ex = np.empty(n, bool), np.empty(n, bool), np.empty(n, bool)

@@ -15,7 +15,7 @@ import pytest
 
 from cbfverify import _multi_kernels, multi
 from cbfverify.checks import multi as mcheck
-from cbfverify.errors import InvalidArgument
+from cbfverify.errors import InvalidArgument, NonFiniteInput
 from cbfverify.filters import saturate
 from cbfverify.multi import Obstacle, multi_feasible, multi_filter
 from cbfverify.params import FilterParams
@@ -171,3 +171,71 @@ def test_cli_bench_obstacles(tmp_path, capsys) -> None:  # type: ignore[no-untyp
     assert "goals (issue 18)" in text and "DAQP" in text
     doc = json.loads(out.read_text())
     assert [r["K"] for r in doc["rows"]] == [1, 2] and "ratios" in doc["rows"][0]
+
+
+# ---- the fused single-obstacle fast path (multi._single_fast / _multi_kernels.single_fast) ----------------------
+
+
+def _fast_flags(p: Any, v: Any, u: Any, o: Obstacle, prm: FilterParams) -> Any:
+    """How many rows the fused K = 1 kernel flags (0: the fast path settles the batch)."""
+    n = len(p)
+    flag = np.empty(n, bool)
+    return _multi_kernels.single_fast(p, v, u, o.center[0], o.center[1], o.radius, prm.lam, prm.u_max, prm.eps,
+                                      multi._LO, multi._HI, multi._CERT_FACTOR, multi._GAMMA_B, multi._U,
+                                      np.empty(2 * n), np.empty(n), np.empty(n, bool), flag), flag
+
+
+def test_single_fast_path_taken_and_bitwise_on_hard_rows() -> None:
+    # The fast path must settle ordinary batches (else the speed-up is never used) and agree with the
+    # numpy path bit for bit on rows where t is on the line, inside, saturated, zero and near the safeguard.
+    prm = FilterParams(eps=1e-2)
+    rng = np.random.default_rng(21)
+    (o,), p, v, u = mcheck.random_scene(rng, 1, 2000, prm)
+    cnt, _ = _fast_flags(p, v, u, o, prm)
+    assert cnt == 0
+    u[:50] = 0.0
+    u[50:100] *= 1e6  # saturated
+    # p = c + d with ||A||^2 = 4|d|^2 (v = 0) a hair around eps: the safeguard on both sides.
+    d = 0.05 * (1 + rng.uniform(-1e-12, 1e-12, 100))
+    p[100:200] = np.asarray(o.center) + np.stack([d, np.zeros_like(d)], axis=1)
+    v[100:200] = 0.0
+    assert_agree(p, v, u, [o], prm)
+    # t exactly on the line through a second obstacle-free batch: the projection itself as u_nom.
+    w = multi_filter(p, v, u, [o], prm).u
+    assert_agree(p, v, w, [o], prm)
+
+
+def test_single_fast_flags_and_falls_back() -> None:
+    # Rows the fused kernel cannot settle are flagged (a kernel that flagged nothing would fail here),
+    # and multi_filter then answers as the numpy path does: same bits, or the same error.
+    prm = FilterParams()
+    (o,), p, v, u = mcheck.random_scene(np.random.default_rng(22), 1, 200, prm)
+    u2 = u.copy()
+    u2[7] = [1e200, 1e200]  # ||u||^2 overflows: saturate's exact fallback
+    cnt, flag = _fast_flags(p, v, u2, o, prm)
+    assert cnt == 1 and flag[7]
+    assert_agree(p, v, u2, [o], prm)
+    for arr, name in ((u, "u_nom"), (p, "p"), (v, "v")):
+        bad = arr.copy()
+        bad[3, 1] = np.nan
+        args = {"p": p, "v": v, "u_nom": u, {"u_nom": "u_nom", "p": "p", "v": "v"}[name]: bad}
+        assert _fast_flags(args["p"], args["v"], args["u_nom"], o, prm)[0] >= 1
+        with pytest.raises(NonFiniteInput, match=name):
+            multi_filter(args["p"], args["v"], args["u_nom"], [o], prm)
+    far = p.copy()
+    far[5] = [1e70, 0.0]
+    assert _fast_flags(far, v, u, o, prm)[1][5]
+    with pytest.raises(InvalidArgument, match="state 5 .* outside the domain"):
+        multi_filter(far, v, u, [o], prm)
+
+
+def test_single_fast_shapes_and_duplicates() -> None:
+    # Leading shapes, broadcasting, and one obstacle given twice (deduplicated to K = 1: active (..., 2)).
+    prm = FilterParams()
+    (o,), p, v, u = mcheck.random_scene(np.random.default_rng(23), 1, 24, prm)
+    a = multi_filter(p.reshape(4, 6, 2), v.reshape(4, 6, 2), u[0], [o, o], prm)
+    b = multi._multi_filter_numpy(p.reshape(4, 6, 2), v.reshape(4, 6, 2), u[0], [o, o], prm)
+    assert a.u.shape == (4, 6, 2) and a.active.shape == (4, 6, 2)
+    for f in FIELDS:
+        assert same_bits(getattr(a, f), getattr(b, f)), f
+    a.check()
