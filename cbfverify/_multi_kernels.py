@@ -25,6 +25,13 @@ What it does *differently* is the order of work, never its result:
 
 The states it flags (``exact``, or neither surely feasible nor surely infeasible) go, as before,
 to the exact selection of :mod:`cbfverify.multi`, unchanged.
+
+One obstacle without the disk has two loops: :func:`single_rows` (the general kernel's decisions
+for two candidates, written as selects) and :func:`single_fast`, the same values with the
+saturation (13) fused in and flat outputs, so that :func:`cbfverify.multi.multi_filter` needs no
+separate finiteness scan, saturation pass or masking at K = 1; any row it cannot settle (outside
+the domain, a saturation needing the exact fallback, a non-finite input or projection) sends the
+whole batch to the general path, which raises the right error or handles the row.
 """
 
 from __future__ import annotations
@@ -547,8 +554,10 @@ def single_fast(pf, vf, uf, cx, cy, r, lam, u_max, eps, lo, hi, cert, gamma_b, u
     (the same compiled :func:`cbfverify.formulas.saturate_components` on the same norm), so that
     the per-call cost of a separate saturation pass and its arrays disappears. Every quantity of
     :func:`single_rows` is computed for every row and the outcome chosen by selects (no early
-    exit, no data-dependent branch), so that LLVM vectorises the loop; the values are those of
-    :func:`single_rows`, operation for operation.
+    exit, no data-dependent branch), so that LLVM can vectorise the loop (measured: no faster than
+    the scalar loop, the divisions and square roots dominate); the values are those of
+    :func:`single_rows`, operation for operation, except three that cannot change a bit: ``+ 0.0``
+    on a number >= 0, ``max(0, x)`` of an ``x >= 0``, and ``|t - w|`` taken as ``|w - t|``.
 
     ``flag[i]`` marks a row this fast path does not settle: outside the domain, a saturation
     that :func:`cbfverify.filters.saturate` would send to its exact fallback (under- or overflow

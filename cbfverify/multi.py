@@ -91,7 +91,9 @@ Speed
 :func:`multi_filter` and :func:`multi_feasible` run the compiled kernel of
 :mod:`cbfverify._multi_kernels` (candidates and selection in one numba loop, bit for bit the
 numpy path kept as :func:`_multi_filter_numpy` / :func:`_multi_feasible_numpy`); the states it
-flags go to the exact selection below, unchanged.
+flags go to the exact selection below, unchanged. One obstacle without the disk takes a fused
+fast path (:func:`_single_fast`: saturation inside the kernel, no separate input scan), falling
+back to the general path for any row it cannot settle.
 """
 
 from __future__ import annotations
@@ -1046,11 +1048,10 @@ def _single_fast(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, centres: FloatArr
     if _multi_kernels.single_fast(pf, vf, uf, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]), prm.lam,
                                   prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR, _GAMMA_B, _U, uo, bnd, active, flag):
         return None
-    active = active.reshape(n, 1)
-    if len(back) != 1:
-        active = active[:, back]
+    # back maps every given obstacle to the one kept (all to index 0): (n, 1) -> (n, K_in).
+    act2: BoolArray = active.reshape(n, 1) if len(back) == 1 else active.reshape(n, 1)[:, back]
     return MultiFilterResult(u=uo.reshape(*lead, 2), feasible=np.ones(lead, bool),
-                             active=active.reshape(*lead, len(back)), norm_active=np.zeros(lead, bool),
+                             active=act2.reshape(*lead, len(back)), norm_active=np.zeros(lead, bool),
                              error_bound=bnd.reshape(lead))
 
 
