@@ -239,3 +239,16 @@ def test_single_fast_shapes_and_duplicates() -> None:
     for f in FIELDS:
         assert same_bits(getattr(a, f), getattr(b, f)), f
     a.check()
+
+
+def test_concentric_and_redundant_obstacles_bitwise() -> None:
+    # Concentric obstacles: the same offset d for every k, so exactly parallel lines A_k (their vertices
+    # do not exist); and one near obstacle among seven far ones whose lines are far from u~ (redundant).
+    prm = FilterParams()
+    rng = np.random.default_rng(31)
+    (o,), p, v, u = mcheck.random_scene(rng, 1, 600, prm)
+    rings = [Obstacle(o.center, o.radius * s) for s in (1.0, 0.9, 0.75, 0.5)]
+    assert_agree(p, v, u, rings, prm)
+    far = [Obstacle((o.center[0] + 40.0 * np.cos(a), o.center[1] + 40.0 * np.sin(a)), 0.5)
+           for a in np.linspace(0, 2 * np.pi, 7, endpoint=False)]
+    assert_agree(p, v, u, [o, *far], prm)
