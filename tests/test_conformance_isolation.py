@@ -92,8 +92,11 @@ def test_budget_gives_an_honest_partial_report():
         time.sleep(0.02)
         return safety_filter(p, v, u)
 
-    # 0.02 s per call of 64 states, budget 0.3 s: well under the 1,000-state minimum sample.
-    part = check_filter(slow, states=20_000, budget=0.3, batch_size=64)
+    # Compile everything the sweep uses first, so that the budget is spent on batches, not on numba.
+    check_filter(safety_filter, states=2_000)
+    # >= 0.02 s per call of 16 states, budget 1 s: at most 50 batches, 800 states, under the 1,000-state
+    # minimum sample, yet time for every stratum's first batch even on a loaded machine.
+    part = check_filter(slow, states=20_000, budget=1.0, batch_size=16)
     assert part.budget_exhausted and part.inconclusive and not part.passed
     assert 0 < part.states_checked < 1_000 and part.verdict == "inconclusive"
     assert sum(s.not_run for s in part.per_stratum) > 0
@@ -101,7 +104,7 @@ def test_budget_gives_an_honest_partial_report():
     # Every stratum got its share before the budget ended (round robin over the strata).
     assert all(s.judged > 0 for s in part.per_stratum if s.stratum != "huge")
     # Past the minimum sample the partial sweep conforms, and says it is partial.
-    ok = check_filter(slow, states=20_000, budget=0.3, batch_size=64, min_states=50)
+    ok = check_filter(slow, states=20_000, budget=1.0, batch_size=16, min_states=50)
     assert ok.passed and ok.budget_exhausted and "PARTIAL" in ok.summary()
 
 
