@@ -455,3 +455,17 @@ def test_huge_u_max_is_not_an_internal_error():
     rc = main(["check", "cbfverify:safety_filter", "--problem", "qp", "--u-max", "1e200", "--states", "2000",
                "--in-process", "--no-progress"])
     assert rc in (0, 1)
+
+
+def test_check_json_path_is_checked_first_and_dash_is_stdout(tmp_path, capsys):
+    from cbfverify.cli import main
+
+    # A missing folder: exit 2 before the sweep (the JSON is never written).
+    assert main(["check", "cbfverify:safety_filter", "--states", "500", "--in-process", "--no-progress",
+                 "--json", str(tmp_path / "missing" / "r.json")]) == 2
+    assert "--json" in capsys.readouterr().err
+    # '-': the JSON report alone on stdout, the summary on stderr.
+    assert main(["check", "cbfverify:safety_filter", "--states", "500", "--in-process", "--no-progress",
+                 "--json", "-"]) == 0
+    out = capsys.readouterr().out
+    assert json.loads(out)["passed"] is True

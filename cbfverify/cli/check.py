@@ -7,11 +7,13 @@ import sys
 import traceback
 
 from cbfverify import conformance
-from cbfverify.cli._common import add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
 from cbfverify.errors import CBFVerifyError, FilterUnderTestError, VerificationError
+from cbfverify.output import check_output_path, write_text
 
-# Exit statuses of CONTRACTS §1 (cbfverify.cli._common.ExitStatus once the cli branch is merged).
-_OK, _FAILED, _USAGE, _INTERNAL, _UNDER_TEST, _INTERRUPTED = 0, 1, 2, 3, 4, 130
+# The shared exit statuses (cbfverify.cli._common.ExitStatus); UNDER_TEST is check's own.
+_OK, _FAILED, _USAGE = ExitStatus.OK, ExitStatus.FAILED, ExitStatus.USAGE
+_INTERNAL, _UNDER_TEST, _INTERRUPTED = ExitStatus.INTERNAL, ExitStatus.UNDER_TEST, ExitStatus.INTERRUPTED
 
 
 class _Usage(Exception):
@@ -133,12 +135,8 @@ def run(args: argparse.Namespace) -> int:
             fn = args.target
         else:
             raise _Usage("nothing to check: give MODULE:FUNCTION or --c-library PATH --symbol NAME")
-        if args.json:
-            from pathlib import Path
-
-            parent = Path(args.json).parent
-            if not parent.is_dir():
-                raise _Usage(f"--json {args.json!r}: directory {str(parent)!r} does not exist")
+        # Checked before the sweep (missing folder, a directory, unwritable): exit 2 at once.
+        json_path = check_output_path(args.json, "--json") if args.json else None
         report = conformance.check_filter(
             fn, params, states=args.states, seed=args.seed, scalar=args.scalar, strata=args.stratum,
             tolerance=tolerance, problem=problem, isolate=not args.in_process, timeout=args.timeout,
@@ -162,14 +160,16 @@ def run(args: argparse.Namespace) -> int:
         traceback.print_exc()
         print("cbfverify check: internal error (a bug in cbfverify; please report it)", file=sys.stderr)
         return _INTERNAL
-    print(report.summary())
+    # With the JSON report on stdout ('-') the summary goes to stderr, so that stdout stays one document.
+    print(report.summary(), file=sys.stderr if args.json == "-" else sys.stdout)
     if args.json:
         try:
-            report.write_json(args.json)
+            write_text(json_path if json_path is not None else "-", report.json_text(), option="--json")
         except OSError as err:
             print(f"cbfverify check: error: cannot write --json {args.json!r}: {err}", file=sys.stderr)
             return _USAGE
-        print(f"JSON report: {args.json}", file=sys.stderr)
+        if json_path is not None:
+            print(f"JSON report: {json_path}", file=sys.stderr)
     if report.failures:
         print(f"cbfverify check: does not conform ({report.explanation()})", file=sys.stderr)
         return _FAILED

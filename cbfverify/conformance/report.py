@@ -5,10 +5,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from cbfverify.conformance.reference import CHECKS, Problem
@@ -173,21 +171,6 @@ class StratumResult:
                 "worst_error": _num(self.worst_error),
                 "abs_error": {k: _num(x) for k, x in self.abs_error.items()},
                 "rel_error": {k: _num(x) for k, x in self.rel_error.items()}}
-
-
-def _atomic_write(path: str | os.PathLike[str], text: str) -> None:
-    # Temp file in the same directory + os.replace: a reader never sees half a report.
-    # (cbfverify.output.write_text, from the cli branch, does the same; the integrator may switch.)
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent if str(target.parent) else ".")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 @dataclass(frozen=True, slots=True)
@@ -374,9 +357,15 @@ class ConformanceReport:
             "seconds": self.seconds,
         }
 
+    def json_text(self) -> str:
+        """The JSON report (:meth:`to_dict`) as text, as ``--json`` writes it."""
+        return json.dumps(self.to_dict(), indent=2) + "\n"
+
     def write_json(self, path: str | os.PathLike[str]) -> None:
-        """Write :meth:`to_dict` to ``path`` (atomically: a temporary file, then a rename)."""
-        _atomic_write(path, json.dumps(self.to_dict(), indent=2) + "\n")
+        """Write :meth:`to_dict` to ``path`` atomically (``"-"``: standard output); see :mod:`cbfverify.output`."""
+        from cbfverify.output import write_text
+
+        write_text(path, self.json_text(), option="--json")
 
     def summary(self) -> str:
         """A few lines for a terminal."""
