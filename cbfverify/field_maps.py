@@ -30,8 +30,6 @@ there. The figure draws one panel per layer with the obstacles; the raw arrays g
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -44,6 +42,7 @@ from numpy.typing import NDArray
 from cbfverify.errors import InvalidArgument, InvalidParameter
 from cbfverify.multi import Obstacle, multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
+from cbfverify.output import save_figure, save_npz
 from cbfverify.params import FilterParams
 from cbfverify.rounding import UNIT_ROUNDOFF
 from cbfverify.scene import Scene
@@ -146,17 +145,8 @@ class FieldMap:
                 **{k: np.asarray(v) for k, v in self.layers.items()}}
 
     def save_npz(self, path: str | Path) -> Path:
-        """Write :meth:`npz_arrays` atomically (temporary file in the same directory, then ``os.replace``)."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-        os.close(fd)
-        try:
-            np.savez(tmp, **self.npz_arrays())  # type: ignore[arg-type]
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return path
+        """Write :meth:`npz_arrays` atomically and byte-reproducibly (:func:`cbfverify.output.save_npz`)."""
+        return save_npz(path, self.npz_arrays(), option="--out")
 
 
 def compute_field_map(scene: Scene, spec: FieldMapSpec | None = None) -> FieldMap:
@@ -233,7 +223,7 @@ def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ..
     files: list[Path] = []
     for fmt in formats:
         path = stem.with_suffix(f".{fmt}")
-        fig.savefig(path, dpi=130, bbox_inches="tight", metadata={"Date": None} if fmt == "svg" else None)
+        save_figure(fig, path, option="--out", dpi=130, bbox_inches="tight")
         files.append(path)
     plt.close(fig)
     files.append(fmap.save_npz(stem.with_suffix(".npz")))

@@ -47,6 +47,7 @@ from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter
 from cbfverify.intersample import enclose_min_h
 from cbfverify.nominal import nominal_pd
+from cbfverify.output import atomic_path, save_figure, save_npz, write_text
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
 from cbfverify.sampled_data import in_second_order_set
@@ -297,12 +298,14 @@ class SweepResult:
         table = table.replace_schema_metadata({"cbfverify": json.dumps({k: v for k, v in self.to_dict().items()
                                                                         if k != "rows"})})
         files = [d / "sweep.parquet", d / "sweep.csv", d / "sweep.json"]
-        pq.write_table(table, files[0])
-        with files[1].open("w", newline="") as fh:
+        # Every file atomically (cbfverify.output): an interrupted write never leaves half a table.
+        with atomic_path(files[0], option="--out") as tmp:
+            pq.write_table(table, tmp)
+        with atomic_path(files[1], option="--out") as tmp, tmp.open("w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=cols)
             w.writeheader()
             w.writerows(flat)
-        files[2].write_text(json.dumps(self.to_dict(), indent=1, default=str) + "\n")
+        write_text(files[2], json.dumps(self.to_dict(), indent=1, default=str) + "\n", option="--out")
         return files + plot_heatmaps(self, d)
 
 
@@ -465,11 +468,10 @@ def plot_heatmaps(result: SweepResult, out: str | Path) -> list[Path]:
                      + ", ".join(f"{n}={v:g}" for n, v in fixed.items()), fontsize=9)
         for ext in ("png", "svg"):
             path = d / f"heatmap_{measure}.{ext}"
-            fig.savefig(path, dpi=120)
+            save_figure(fig, path, option="--out", dpi=120)
             files.append(path)
         plt.close(fig)
-    np.savez(d / "heatmaps.npz", **arrays)
-    files.append(d / "heatmaps.npz")
+    files.append(save_npz(d / "heatmaps.npz", arrays, option="--out"))
     return files
 
 

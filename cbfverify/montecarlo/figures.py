@@ -183,10 +183,8 @@ def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40) -> list[
     files: list[Path] = []
     for ext in ("png", "svg"):
         path = out / f"field_trajectories.{ext}"
-        fig.savefig(path, dpi=150, bbox_inches="tight", metadata={"Date": None} if ext == "svg" else None)
+        save_figure(fig, path, option="--figures", dpi=150, bbox_inches="tight")
         files.append(path)
     plt.close(fig)
-    npz = out / "field_trajectories.npz"
-    np.savez(npz, **raw)
-    files.append(npz)
+    files.append(save_npz(out / "field_trajectories.npz", raw, option="--figures"))
     return files
