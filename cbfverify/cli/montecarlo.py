@@ -24,7 +24,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "collision rates, the mean intervention, a primary cause for every filter collision, and Figures 1-3 "
         "of the showcase. Exit status 0 when Table II's rates (69.44%, 0.39%) are inside the intervals under "
         "the chosen reading, 1 when not, 2 on bad usage or an unusable output path (checked before the run), "
-        "130 when interrupted.",
+        "130 when interrupted (Ctrl-C, SIGTERM: the rows and readings that finished are written to --json and "
+        "--csv, marked \"interrupted\": true and by an interrupted column; no figures).",
     )
     d = mc.Protocol()
     p.add_argument("--trials", type=positive_int, default=mc.DEFAULT_TRIALS,
@@ -99,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
                                  attribution=not args.no_attribution, progress=progress)
     doc = mc.experiment_json(exp, readings)
     text = json.dumps(doc, indent=2, allow_nan=False, default=str) + "\n"
+    if exp.interrupted:
+        return _interrupted(args, exp, readings, text, json_path, csv_path)
     # Files first: a reader that closes the pipe early (`| head`) must not cost them.
     if json_path is not None:
         write_text(json_path, text, option="--json")
@@ -116,6 +119,32 @@ def run(args: argparse.Namespace) -> int:
     # With a document on stdout the summary goes to stderr, so that stdout stays one document.
     print(summary, file=sys.stderr if "-" in (args.json, args.csv) else sys.stdout)
     return ExitStatus.OK if readings[0].verdicts()["table_II_compatible"] else ExitStatus.FAILED
+
+
+def _interrupted(args: argparse.Namespace, exp: mc.Experiment, readings: list[mc.ReadingResult], text: str,
+                 json_path: Path | None, csv_path: Path | None) -> int:
+    """Ctrl-C or SIGTERM: the finished rows to the requested outputs (atomically), one line, status 130.
+
+    The figures are not drawn (the showcase is more simulation). A second signal while the
+    files are written stops the writing: ``atomic_path`` leaves the previous files as they were.
+    """
+    if json_path is not None:
+        write_text(json_path, text, option="--json")
+    if csv_path is not None:
+        _write_csv(exp, csv_path)
+    written = [str(p) for p in (json_path, csv_path) if p is not None]
+    if "-" in (args.json, args.csv):
+        if args.json == "-":
+            write_text("-", text)
+        else:
+            _write_csv(exp, None)
+        written.append("stdout")
+    else:
+        print(mc.summary_text(exp, readings))
+    rows = ", ".join(exp.results) or "none"
+    print(f"cbfverify montecarlo: interrupted; rows finished: {rows}; readings finished: {len(readings)}"
+          + (f"; written to {', '.join(written)}" if written else ""), file=sys.stderr)
+    return ExitStatus.INTERRUPTED
 
 
 def _run_field(args: argparse.Namespace, prot: mc.Protocol, json_path: Path | None, csv_path: Path | None,

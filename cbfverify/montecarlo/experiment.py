@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -14,7 +15,7 @@ from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute
 from cbfverify.montecarlo.protocol import COLLISIONS, GOAL_READINGS, INTEGRATORS, Protocol, TrialSet
 from cbfverify.montecarlo.rows import _MODES, Row, default_rows
-from cbfverify.montecarlo.simulate import RowResult, run_rows
+from cbfverify.montecarlo.simulate import RowResult, RowsInterrupted, run_rows
 from cbfverify.montecarlo.statistics import INTERVENTION_READINGS, MeanSummary, RateSummary, mean_intervention, rate
 from cbfverify.progress import Progress
 from cbfverify.stats import CONFIDENCE, TestResult, compare_means, compare_proportions
@@ -39,13 +40,19 @@ PAPER: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True, slots=True)
 class Experiment:
-    """One protocol reading run over one trial set with every row, plus the filter's attribution."""
+    """One protocol reading run over one trial set with every row, plus the filter's attribution.
+
+    ``interrupted``: the run was stopped (Ctrl-C, SIGTERM); ``results`` holds the rows that
+    finished (each over every trial), ``attributions`` is empty unless the attribution finished,
+    and the readings after the one in progress are missing.
+    """
 
     protocol: Protocol
     trials: TrialSet
     results: dict[str, RowResult]
     attributions: tuple[Attribution, ...]
     seconds: float
+    interrupted: bool = False
 
     def rate(self, row: str) -> RateSummary:
         """:func:`rate` of row ``row``."""
@@ -73,16 +80,28 @@ class Experiment:
 
 def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Sequence[Row] | None = None, *,
                    attribution: bool = True, progress: Progress | None = None) -> Experiment:
-    """Run every row on ``trials`` and attribute the collisions of the rows marked ``attribute``."""
+    """Run every row on ``trials`` and attribute the collisions of the rows marked ``attribute``.
+
+    Ctrl-C or SIGTERM (``KeyboardInterrupt``) does not propagate: the experiment is returned
+    with the rows that finished and ``interrupted=True`` (as :func:`cbfverify.verify.run` does).
+    """
     protocol = Protocol() if protocol is None else protocol
     t0 = time.perf_counter()
     rows = default_rows() if rows is None else tuple(rows)
-    results = run_rows(trials, protocol, rows, progress=progress)
+    try:
+        results = run_rows(trials, protocol, rows, progress=progress)
+    except RowsInterrupted as stop:
+        return Experiment(protocol, trials, stop.finished, (), time.perf_counter() - t0, interrupted=True)
     atts: list[Attribution] = []
-    if attribution:
-        for row in rows:
-            if row.attribute and _MODES.get(row.fn) == 1:
-                atts += attribute(trials, protocol, np.flatnonzero(results[row.name].collided), progress=progress)
+    try:
+        if attribution:
+            for row in rows:
+                if row.attribute and _MODES.get(row.fn) == 1:
+                    atts += attribute(trials, protocol, np.flatnonzero(results[row.name].collided),
+                                      progress=progress)
+    except KeyboardInterrupt:
+        # Every row finished; a partial attribution would undercount some causes: none is kept.
+        return Experiment(protocol, trials, results, (), time.perf_counter() - t0, interrupted=True)
     return Experiment(protocol, trials, results, tuple(atts), time.perf_counter() - t0)
 
 
@@ -196,16 +215,32 @@ def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Seque
 
     ``trials_by_goal(protocol)`` supplies the trials of a reading (readings with the same goal
     box share them; see :func:`draw_trials`).
+
+    On Ctrl-C or SIGTERM the base experiment is returned with ``interrupted=True``, with the
+    readings that finished (the base's own reading only when all its rows finished: a reading
+    needs every row).
     """
     if not variants:
         raise InvalidArgument("variants must name at least one protocol")
     base_exp: Experiment | None = None
     readings: list[ReadingResult] = []
     for j, prot in enumerate(variants):
-        exp = run_experiment(trials_by_goal(prot), prot, rows if j == 0 else default_rows(),
-                             attribution=attribution_for_base and j == 0, progress=progress)
-        if j == 0:
-            base_exp = exp
-        readings.append(_reading(exp))
+        used = tuple(rows if (j == 0 and rows is not None) else default_rows())
+        try:
+            exp = run_experiment(trials_by_goal(prot), prot, used, attribution=attribution_for_base and j == 0,
+                                 progress=progress)
+            if j == 0:
+                base_exp = exp
+            if exp.interrupted:
+                # A reading needs every row; the base's attribution may be what was stopped.
+                if j == 0 and len(exp.results) == len(used):
+                    readings.append(_reading(exp))
+                assert base_exp is not None
+                return dataclasses.replace(base_exp, interrupted=True), readings
+            readings.append(_reading(exp))
+        except KeyboardInterrupt:
+            if base_exp is None:  # stopped before the first experiment started (drawing the trials)
+                raise
+            return dataclasses.replace(base_exp, interrupted=True), readings
     assert base_exp is not None
     return base_exp, readings

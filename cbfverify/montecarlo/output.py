@@ -22,8 +22,13 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
     "mean_intervention", "readings": [...]}`` plus ``trials``, ``seed``, ``causes`` (the cause
     list with descriptions, in precedence order), ``attribution_all`` (counts of every
     applicable cause), ``attribution_examples`` and ``interventions`` (every reading).
+
+    ``"interrupted"``: ``true`` when the run was stopped (Ctrl-C, SIGTERM); then ``rates`` holds
+    the rows that finished (each over every trial), ``readings`` the readings that finished,
+    ``finished`` says which, and the mean intervention is ``null`` without the filter row.
     """
-    mi = exp.intervention("nominal", "all")
+    have_filter = "filter" in exp.results
+    mi = exp.intervention("nominal", "all") if have_filter else None
     by_cause: dict[str, list[dict[str, Any]]] = {}
     for a in exp.attributions:
         lst = by_cause.setdefault(a.primary, [])
@@ -38,18 +43,25 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
         "attribution_all": exp.applicable_counts(),
         "causes": [{"id": c, "description": d} for c, d in CAUSES.items()],
         "attribution_examples": by_cause,
-        "mean_intervention": mi.mean,
-        "mean_intervention_ci95": list(mi.ci95),
+        "mean_intervention": mi.mean if mi is not None else None,
+        "mean_intervention_ci95": list(mi.ci95) if mi is not None else None,
         "mean_intervention_reading": "||u - u_nom|| over every step of every successful filter trial",
-        "interventions": [exp.intervention(r, s).to_dict() for r, s in INTERVENTION_READINGS],
+        "interventions": [exp.intervention(r, s).to_dict() for r, s in INTERVENTION_READINGS] if have_filter else [],
         "paper": PAPER,
         "readings": [r.to_dict() for r in readings],
         "seconds": exp.seconds,
+        "interrupted": exp.interrupted,
+        **({"finished": {"rows": list(exp.results), "readings": [r.protocol.label() for r in readings]}}
+           if exp.interrupted else {}),
     })
 
 
 def write_csv(exp: Experiment, path: str | Path) -> None:
-    """One row per trial: initial condition, goal, collisions and min h of every row, the filter's cause."""
+    """One row per trial: initial condition, goal, collisions and min h of every row, the filter's cause.
+
+    An interrupted run (``exp.interrupted``) has a last column ``interrupted``, 1 on every line,
+    and the cells of the rows that did not finish empty: a CSV reader sees the mark on any line.
+    """
     causes = {a.trial: a for a in exp.attributions}
     names = list(exp.results)
     t = exp.trials
@@ -57,6 +69,9 @@ def write_csv(exp: Experiment, path: str | Path) -> None:
             "min_h_filter", "cause", "causes"]
     extra = [n for n in names if n not in ("nominal", "filter")]
     head += ["min_h_nominal"] + [f"collided_{n}" for n in extra] + [f"min_h_{n}" for n in extra]
+    mark = [1] if exp.interrupted else []
+    if exp.interrupted:
+        head.append("interrupted")
     with Path(path).open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(head)
@@ -70,7 +85,7 @@ def write_csv(exp: Experiment, path: str | Path) -> None:
                    repr(float(nom.min_h[i])) if nom else ""]
             row += [int(exp.results[n].collided[i]) for n in extra]
             row += [repr(float(exp.results[n].min_h[i])) for n in extra]
-            w.writerow(row)
+            w.writerow(row + mark)
 
 
 def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str:
@@ -82,6 +97,11 @@ def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str
         lines.append(f"{name:16s} {r.collisions:10d} {100 * r.rate:7.2f}%  [{100 * r.ci95[0]:.2f}%, "
                      f"{100 * r.ci95[1]:.2f}%]")
     lines.append("paper (Table II): nominal 69.44%, filter 0.39% (of 10,000 trials)")
+    if exp.interrupted:
+        lines.append(f"INTERRUPTED: the rows that finished ({', '.join(exp.results) or 'none'}) and "
+                     f"{len(readings)} reading(s)")
+    if "filter" not in exp.results:
+        return "\n".join(lines)
     if readings:
         # The verdict's test: each rate against the paper's as two estimates (readings[0] is exp's reading).
         for t in readings[0].rate_tests().values():

@@ -31,13 +31,40 @@ from cbfverify.montecarlo.rows import _MODES, Filter, Row, default_rows
 from cbfverify.nominal import nominal_pd
 from cbfverify.progress import Progress
 
-__all__ = ["RowResult", "Trajectory", "run_rows", "trajectory"]
+__all__ = ["RowResult", "RowsInterrupted", "Trajectory", "run_rows", "trajectory"]
 
 
 # Number of steps of the intersample check's record buffer: 64 steps x 10^4 trials x 8
 # doubles = 41 MB, small enough for a shared 2-core machine, long enough that the per-chunk
 # Python overhead (one min_h call) is amortized over 6.4e5 arcs.
 _CHUNK = 64
+
+# Trial-steps per call of the compiled kernel. Ctrl-C and SIGTERM reach Python only between
+# two calls (numba code does not check for signals), so a call must be short: at ~30 ns per
+# trial-step (the built-in rows on one core, 10^4 trials x 200 steps measured at 65 ms)
+# 5e5 trial-steps are ~15 ms, ~50 ms on a loaded machine, well under the 0.2 s the stop may
+# take; and long enough that the ~5 us of Python around a call is lost in it (< 0.1 %).
+# Chunking cannot change a result: every trial is advanced by the same operations in the
+# same order whatever the blocks (its state and accumulators are its own row of ``st`` and
+# ``acc``), and the per-trial reductions across arcs are minima, which are exact in any order.
+_CALL_BUDGET = 500_000
+
+
+def _blocks(n: int, size: int) -> list[tuple[int, int]]:
+    """``[(0, size), (size, 2 size), ..., (.., n)]``: the half-open blocks covering ``range(n)``."""
+    return [(i, min(n, i + size)) for i in range(0, n, max(1, size))]
+
+
+class RowsInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM during :func:`run_rows`; ``finished`` holds the rows that completed.
+
+    A ``KeyboardInterrupt``, so that a caller who does not look for partial results
+    stops as on any Ctrl-C.
+    """
+
+    def __init__(self, finished: dict[str, RowResult]) -> None:
+        super().__init__(f"interrupted after {len(finished)} rows")
+        self.finished = finished
 
 def _norm(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.sqrt(a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1])
@@ -140,36 +167,48 @@ def _run_row(trials: TrialSet, protocol: Protocol, row: Row, bar: Any = None) ->
     min_h = _min_h() if between else None
     mode = _MODES.get(row.fn)
     steps = protocol.n_steps
-    chunk = _CHUNK if between else max(1, min(steps, 200))
-    cand = np.empty((n * chunk, 8)) if (between and mode is not None) else np.empty((0, 8))
+    chunk = _CHUNK if between else max(1, min(steps, 200, _CALL_BUDGET // max(n, 1)))
+    # Trials per kernel call: all of them when a chunk of steps fits the budget, else blocks.
+    block = max(1, min(n, _CALL_BUDGET // chunk))
+    cand = np.empty((min(n, block) * chunk, 8)) if (between and mode is not None) else np.empty((0, 8))
     no_rec = np.empty((0, 0, 8))
+    def take_arcs(arcs: NDArray[np.float64], offset: int) -> None:
+        # Fold the exact between-sample minima of ``arcs`` (trial numbers from ``offset``) into the trials'.
+        if min_h is None or not len(arcs):
+            return
+        hm, _tau = min_h(arcs[:, 2:4], arcs[:, 4:6], arcs[:, 6:8], protocol.dt, prm)
+        hm = np.asarray(hm, dtype=np.float64).reshape(-1)
+        ii = arcs[:, 0].astype(np.int64) + offset
+        np.minimum.at(arc_min, ii, hm)
+        neg = hm < 0.0
+        kneg = arcs[neg, 1].astype(np.int64)
+        # First negative arc per trial: the chunks of steps come in step order, so the first
+        # chunk with a negative arc of a trial sets it; within a chunk, the least step wins.
+        big = np.iinfo(np.int64).max
+        tmp = np.full(n, big, dtype=np.int64)
+        np.minimum.at(tmp, ii[neg], kneg)
+        fresh = (tmp < big) & (arc_first < 0)
+        arc_first[fresh] = tmp[fresh]
+
     for k0 in range(0, steps, chunk):
         k1 = min(steps, k0 + chunk)
         if mode is not None:
-            nc = _advance(st, goal, k0, k1, mode, _INTEG[protocol.integrator], protocol.clip, protocol.dt,
-                          protocol.kp, protocol.kd, prm.lam, prm.u_max, ox, oy, prm.obstacle_radius, prm.eps, acc,
-                          no_rec, False, cand, between)
-            arcs = cand[:nc]
-        else:
-            recs = [_generic_step(st, goal, k, row.fn, protocol, acc) for k in range(k0, k1)]
-            if between:
-                rec = np.stack(recs, axis=1).reshape(-1, 8)
-                ii = np.repeat(np.arange(n), k1 - k0)
-                kk = np.tile(np.arange(k0, k1), n)
-                arcs = np.column_stack([ii, kk, rec[:, 0:6]])
-        if between and min_h is not None and len(arcs):
-            hm, _tau = min_h(arcs[:, 2:4], arcs[:, 4:6], arcs[:, 6:8], protocol.dt, prm)
-            hm = np.asarray(hm, dtype=np.float64).reshape(-1)
-            ii = arcs[:, 0].astype(np.int64)
-            np.minimum.at(arc_min, ii, hm)
-            neg = hm < 0.0
-            kneg = arcs[neg, 1].astype(np.int64)
-            # First negative arc per trial: arcs come in step order only within a trial's block.
-            big = np.iinfo(np.int64).max
-            tmp = np.full(n, big, dtype=np.int64)
-            np.minimum.at(tmp, ii[neg], kneg)
-            fresh = (tmp < big) & (arc_first < 0)
-            arc_first[fresh] = tmp[fresh]
+            for i0, i1 in _blocks(n, block):
+                # Row slices of C-contiguous arrays are C-contiguous views: updated in place, no recompilation.
+                nc = _advance(st[i0:i1], goal[i0:i1], k0, k1, mode, _INTEG[protocol.integrator], protocol.clip,
+                              protocol.dt, protocol.kp, protocol.kd, prm.lam, prm.u_max, ox, oy,
+                              prm.obstacle_radius, prm.eps, acc[i0:i1], no_rec, False, cand, between)
+                if between:  # the kernel numbers the trials of its block from 0
+                    take_arcs(cand[:nc], i0)
+                if bar is not None:
+                    bar.advance((i1 - i0) * (k1 - k0))
+            continue
+        recs = [_generic_step(st, goal, k, row.fn, protocol, acc) for k in range(k0, k1)]
+        if between:
+            rec = np.stack(recs, axis=1).reshape(-1, 8)
+            ii = np.repeat(np.arange(n), k1 - k0)
+            kk = np.tile(np.arange(k0, k1), n)
+            take_arcs(np.column_stack([ii, kk, rec[:, 0:6]]), 0)
         if bar is not None:
             bar.advance(n * (k1 - k0))
     _final_sample(st, acc, steps, ox, oy, prm.obstacle_radius)
@@ -210,6 +249,13 @@ def run_rows(trials: TrialSet, protocol: Protocol, rows: Sequence[Row] | None = 
     -------
     dict
         Row name -> :class:`RowResult`.
+
+    Raises
+    ------
+    RowsInterrupted
+        On Ctrl-C or SIGTERM (a ``KeyboardInterrupt``), with the rows that finished; the
+        compiled kernel is called in blocks of ``_CALL_BUDGET`` trial-steps so that the
+        signal is seen within milliseconds.
     """
     rows = default_rows() if rows is None else tuple(rows)
     names = [r.name for r in rows]
@@ -218,9 +264,14 @@ def run_rows(trials: TrialSet, protocol: Protocol, rows: Sequence[Row] | None = 
     progress = Progress(enabled=False) if progress is None else progress
     out: dict[str, RowResult] = {}
     for row in rows:
-        with progress.stage(f"{row.name} ({protocol.label()})", total=len(trials) * protocol.n_steps,
-                            unit="step") as bar:
-            out[row.name] = _run_row(trials, protocol, row, bar)
+        try:
+            with progress.stage(f"{row.name} ({protocol.label()})", total=len(trials) * protocol.n_steps,
+                                unit="step") as bar:
+                out[row.name] = _run_row(trials, protocol, row, bar)
+        except KeyboardInterrupt:
+            # The row in progress is dropped: a rate over part of the trials would not be paired
+            # with the other rows' (Table II compares the rows on the same trials).
+            raise RowsInterrupted(dict(out)) from None
     return out
 
 
