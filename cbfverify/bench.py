@@ -79,6 +79,7 @@ from cbfverify.filters import safety_filter, scalar_filter
 from cbfverify.model import ecbf_constraint
 from cbfverify.nominal import nominal_pd
 from cbfverify.params import FilterParams
+from cbfverify.interrupts import Interrupted
 from cbfverify.progress import Progress
 
 __all__ = [
@@ -708,6 +709,8 @@ class BenchResult:
     machine: dict[str, Any]
     states: dict[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
+    #: The run was stopped (Ctrl-C, SIGTERM): ``methods`` holds the methods whose timing finished.
+    interrupted: bool = False
 
     def method(self, mid: str) -> MethodResult:
         """The result of method ``mid`` (``KeyError`` if it was not run)."""
@@ -717,9 +720,10 @@ class BenchResult:
         raise KeyError(mid)
 
     def to_dict(self) -> dict[str, Any]:
-        """``{"methods": [...], "machine": {...}, "config": {...}, "states": {...}, "seconds"}``."""
+        """``{"methods": [...], "machine": {...}, "config": {...}, "states": {...}, "seconds", "interrupted"}``."""
         return jsonable({"methods": [m.to_dict() for m in self.methods], "machine": self.machine,
-                          "config": self.config.to_dict(), "states": self.states, "seconds": self.seconds})
+                          "config": self.config.to_dict(), "states": self.states, "seconds": self.seconds,
+                          "interrupted": self.interrupted})
 
     def write_json(self, path: str | Path) -> None:
         """Write :meth:`to_dict` as JSON."""
@@ -944,6 +948,10 @@ def run_bench(config: BenchConfig | None = None, *, progress: Progress | None = 
     ------
     SolverError
         If a solver fails (OSQP set-up or solve raising, C compilation failing).
+    cbfverify.interrupts.Interrupted
+        On Ctrl-C or SIGTERM during the timed loops; ``partial`` is the :class:`BenchResult`
+        of the methods whose timing finished (the one in progress dropped), ``interrupted``
+        true. Earlier (set-up, references) a plain ``KeyboardInterrupt``: nothing is timed yet.
     """
     cfg = config or BenchConfig()
     prog = progress or Progress(enabled=False)
@@ -962,16 +970,24 @@ def run_bench(config: BenchConfig | None = None, *, progress: Progress | None = 
     ref17 = exact_joint(states, prm)
     refpoly = polygon_qp_solution(states, prm, cfg.sides)
     results: list[MethodResult] = []
+    interrupted = False
     for m, fn, reason, setup_s in ready:
         if fn is None:
             results.append(MethodResult(m.id, m.description, m.problem, m.kind, skipped=reason))
             continue
         total = cfg.calls if m.kind == "scalar" else cfg.batches
-        with prog.stage(m.id, total=total, unit="call" if m.kind == "scalar" else "batch") as bar, quiet_c_stdout():
-            if m.kind == "scalar":
-                lat, out = _time_scalar(fn, states.args, cfg.warmup, cfg.min_seconds, bar.advance)
-            else:
-                lat, out = _time_batch(fn, states, cfg.batches, cfg.warmup, bar.advance)
+        try:
+            with prog.stage(m.id, total=total, unit="call" if m.kind == "scalar" else "batch") as bar, \
+                    quiet_c_stdout():
+                if m.kind == "scalar":
+                    lat, out = _time_scalar(fn, states.args, cfg.warmup, cfg.min_seconds, bar.advance)
+                else:
+                    lat, out = _time_batch(fn, states, cfg.batches, cfg.warmup, bar.advance)
+        except KeyboardInterrupt:
+            # Ctrl-C or SIGTERM: the methods timed so far are kept (each call is microseconds to
+            # milliseconds, so the signal is seen at once); the one in progress is dropped.
+            interrupted = True
+            break
         ref = ref15 if m.problem == "15" else ref17
         emax, emean, fails = _errors(out, ref)
         epoly = _errors(out, refpoly)[0] if m.problem == "17" else None
@@ -995,7 +1011,12 @@ def run_bench(config: BenchConfig | None = None, *, progress: Progress | None = 
                    "norm_bound_active_fraction": float(norm_active.mean()),
                    "polygon": f"inscribed regular {cfg.sides}-gon, max gap U_max(1-cos(pi/K)) = "
                    f"{prm.u_max * (1 - math.cos(math.pi / cfg.sides)):.3g}"}
-    return BenchResult(cfg, tuple(results), machine_info(), info_states, round(time.perf_counter() - t_start, 3))
+    result = BenchResult(cfg, tuple(results), machine_info(), info_states,
+                         round(time.perf_counter() - t_start, 3), interrupted=interrupted)
+    if interrupted:
+        timed = sum(1 for r in results if r.skipped is None)
+        raise Interrupted(result, f"interrupted after {timed} timed methods")
+    return result
 
 
 def _with_ratio(r: MethodResult, ratio: float) -> MethodResult:

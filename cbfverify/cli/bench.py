@@ -11,6 +11,7 @@ from pathlib import Path
 from cbfverify import bench
 from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
 from cbfverify.errors import InvalidArgument
+from cbfverify.interrupts import Interrupted
 from cbfverify.output import check_output_dir, check_output_path, write_text
 from cbfverify.progress import Progress
 
@@ -30,7 +31,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "to closed-form-python and the error against the exact solution of (15) or (17). Methods: "
         + ", ".join(ids) + ". Exit status 0 after a run (a method that cannot run here, e.g. closed-form-c without a C "
         "compiler, is reported as skipped), 2 on bad usage or an unusable output path (checked before the run), "
-        "3 when a solver fails, 130 when interrupted.",
+        "3 when a solver fails, 130 when interrupted (Ctrl-C, SIGTERM during the timing: the methods that finished "
+        "are written to --json, marked \"interrupted\": true; no figure).",
     )
     p.add_argument("--quick", action="store_true",
                    help=f"{QUICK_CALLS} calls and {QUICK_BATCHES} batches per method (the CI budget)")
@@ -83,10 +85,22 @@ def run(args: argparse.Namespace) -> int:
     cfg = bench.BenchConfig(calls=calls, batches=batches, seed=args.seed,
                             methods=tuple(args.methods) if args.methods else None, params=params_from(args),
                             sides=args.sides, min_seconds=min_s)
-    result = bench.run_bench(cfg, progress=Progress(enabled=False if args.no_progress else None),
-                             announce=lambda text: print(text, file=sys.stderr, flush=True))
+    try:
+        result = bench.run_bench(cfg, progress=Progress(enabled=False if args.no_progress else None),
+                                 announce=lambda text: print(text, file=sys.stderr, flush=True))
+    except Interrupted as stop:
+        result = stop.partial
     out = sys.stderr if args.json == "-" else sys.stdout
     text = json.dumps(result.to_dict(), indent=2, allow_nan=False) + "\n"
+    if result.interrupted:
+        # Ctrl-C or SIGTERM during the timing: the methods that finished, to --json (atomically); no figure.
+        if args.json:
+            write_text(json_path if json_path is not None else "-", text, option="--json")
+        print(result.table(), file=out)
+        done = [m.id for m in result.methods if m.skipped is None]
+        print(f"cbfverify bench: interrupted; methods finished: {', '.join(done) or 'none'}"
+              + (f"; written to {json_path or 'stdout'}" if args.json else ""), file=sys.stderr)
+        return ExitStatus.INTERRUPTED
     if json_path is not None:
         write_text(json_path, text, option="--json")
         print(f"JSON: {json_path}", file=sys.stderr)

@@ -11,6 +11,7 @@ from pathlib import Path
 from cbfverify import montecarlo as mc
 from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
 from cbfverify.errors import InvalidArgument
+from cbfverify.interrupts import Interrupted
 from cbfverify.output import atomic_path, check_output_dir, check_output_path, write_text
 from cbfverify.progress import Progress
 
@@ -96,8 +97,11 @@ def run(args: argparse.Namespace) -> int:
             return ExitStatus.USAGE
         extra.append(row)
     progress = Progress(enabled=False if args.no_progress else None)
-    exp, readings = mc.run_study(args.trials, args.seed, prot, readings=args.readings, extra_rows=extra,
-                                 attribution=not args.no_attribution, progress=progress)
+    try:
+        exp, readings = mc.run_study(args.trials, args.seed, prot, readings=args.readings, extra_rows=extra,
+                                     attribution=not args.no_attribution, progress=progress)
+    except Interrupted as stop:  # Ctrl-C, SIGTERM: what finished, marked interrupted, written below
+        exp, readings = stop.partial
     doc = mc.experiment_json(exp, readings)
     text = json.dumps(doc, indent=2, allow_nan=False, default=str) + "\n"
     if exp.interrupted:

@@ -66,12 +66,15 @@ def run(args: argparse.Namespace) -> int:
                               progress=Progress(enabled=False if args.no_progress else None))
     report = verify.run(ctx, select=args.check)
     # Files first: a reader that closes the pipe early (`| head`) must not cost the reports.
+    # An interrupted run says where its files are in its one line (below), not here.
     if json_path is not None:
         report.write_json(json_path)
-        print(f"JSON report: {json_path}", file=sys.stderr)
+        if not report.interrupted:
+            print(f"JSON report: {json_path}", file=sys.stderr)
     if md_path is not None:
         report.write_markdown(md_path)
-        print(f"Markdown report: {md_path}", file=sys.stderr)
+        if not report.interrupted:
+            print(f"Markdown report: {md_path}", file=sys.stderr)
     if args.json == "-":
         report.write_json("-")
     elif args.markdown == "-":
@@ -79,11 +82,14 @@ def run(args: argparse.Namespace) -> int:
     # With a report on stdout the table goes to stderr, so that stdout stays one document.
     stream = sys.stderr if to_stdout else sys.stdout
     outputs = [str(p) for p in (json_path, md_path) if p is not None] + (["stdout"] if to_stdout else [])
-    print(_table(report, args.wide, outputs, stream), file=stream)
     if report.interrupted:
+        # One line on stderr (the table of the finished rows on stdout, unless a report is there).
+        if not to_stdout:
+            print(_table(report, args.wide, outputs, stream), file=stream)
         print(f"cbfverify verify: interrupted after {len(report.claims)} rows"
-              + ("; the finished rows are in the reports" if (args.json or args.markdown) else ""), file=sys.stderr)
+              + (f"; the finished rows are in {', '.join(outputs)}" if outputs else ""), file=sys.stderr)
         return ExitStatus.INTERRUPTED
+    print(_table(report, args.wide, outputs, stream), file=stream)
     if not report.toolkit_ok:
         return ExitStatus.INTERNAL
     if args.fail_on_refuted and any(c.verdict in ("refuted", "not-reproduced") for c in report.claims

@@ -12,10 +12,11 @@ from typing import Any
 import numpy as np
 
 from cbfverify.errors import InvalidArgument
+from cbfverify.interrupts import Interrupted
 from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute
 from cbfverify.montecarlo.protocol import COLLISIONS, GOAL_READINGS, INTEGRATORS, Protocol, TrialSet
 from cbfverify.montecarlo.rows import _MODES, Row, default_rows
-from cbfverify.montecarlo.simulate import RowResult, RowsInterrupted, run_rows
+from cbfverify.montecarlo.simulate import RowResult, run_rows
 from cbfverify.montecarlo.statistics import INTERVENTION_READINGS, MeanSummary, RateSummary, mean_intervention, rate
 from cbfverify.progress import Progress
 from cbfverify.stats import CONFIDENCE, TestResult, compare_means, compare_proportions
@@ -82,16 +83,20 @@ def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Seq
                    attribution: bool = True, progress: Progress | None = None) -> Experiment:
     """Run every row on ``trials`` and attribute the collisions of the rows marked ``attribute``.
 
-    Ctrl-C or SIGTERM (``KeyboardInterrupt``) does not propagate: the experiment is returned
-    with the rows that finished and ``interrupted=True`` (as :func:`cbfverify.verify.run` does).
+    Raises
+    ------
+    cbfverify.interrupts.Interrupted
+        On Ctrl-C or SIGTERM; ``partial`` is the :class:`Experiment` with the rows that
+        finished and ``interrupted=True`` (no attribution unless it finished).
     """
     protocol = Protocol() if protocol is None else protocol
     t0 = time.perf_counter()
     rows = default_rows() if rows is None else tuple(rows)
     try:
         results = run_rows(trials, protocol, rows, progress=progress)
-    except RowsInterrupted as stop:
-        return Experiment(protocol, trials, stop.finished, (), time.perf_counter() - t0, interrupted=True)
+    except Interrupted as stop:
+        exp = Experiment(protocol, trials, stop.partial, (), time.perf_counter() - t0, interrupted=True)
+        raise Interrupted(exp, str(stop)) from None
     atts: list[Attribution] = []
     try:
         if attribution:
@@ -101,7 +106,8 @@ def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Seq
                                       progress=progress)
     except KeyboardInterrupt:
         # Every row finished; a partial attribution would undercount some causes: none is kept.
-        return Experiment(protocol, trials, results, (), time.perf_counter() - t0, interrupted=True)
+        exp = Experiment(protocol, trials, results, (), time.perf_counter() - t0, interrupted=True)
+        raise Interrupted(exp, "interrupted during the attribution") from None
     return Experiment(protocol, trials, results, tuple(atts), time.perf_counter() - t0)
 
 
@@ -216,9 +222,13 @@ def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Seque
     ``trials_by_goal(protocol)`` supplies the trials of a reading (readings with the same goal
     box share them; see :func:`draw_trials`).
 
-    On Ctrl-C or SIGTERM the base experiment is returned with ``interrupted=True``, with the
-    readings that finished (the base's own reading only when all its rows finished: a reading
-    needs every row).
+    Raises
+    ------
+    cbfverify.interrupts.Interrupted
+        On Ctrl-C or SIGTERM, once the base experiment has started; ``partial`` is
+        ``(base, readings)`` as returned, ``base.interrupted`` true, with the readings that
+        finished (the base's own reading only when all its rows finished: a reading needs
+        every row).
     """
     if not variants:
         raise InvalidArgument("variants must name at least one protocol")
@@ -231,16 +241,15 @@ def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Seque
                                  progress=progress)
             if j == 0:
                 base_exp = exp
-            if exp.interrupted:
-                # A reading needs every row; the base's attribution may be what was stopped.
-                if j == 0 and len(exp.results) == len(used):
-                    readings.append(_reading(exp))
-                assert base_exp is not None
-                return dataclasses.replace(base_exp, interrupted=True), readings
             readings.append(_reading(exp))
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as stop:
+            if j == 0 and isinstance(stop, Interrupted):
+                base_exp = stop.partial
+                if len(base_exp.results) == len(used):  # stopped in the attribution: the rows are complete
+                    readings.append(_reading(base_exp))
             if base_exp is None:  # stopped before the first experiment started (drawing the trials)
                 raise
-            return dataclasses.replace(base_exp, interrupted=True), readings
+            raise Interrupted((dataclasses.replace(base_exp, interrupted=True), readings),
+                              f"interrupted after {len(readings)} of {len(variants)} readings") from None
     assert base_exp is not None
     return base_exp, readings

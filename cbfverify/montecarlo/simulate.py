@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import safety_filter, saturate
+from cbfverify.interrupts import Interrupted
 from cbfverify.montecarlo.kernels import (
     _A_ACTNOM,
     _A_ACTSAT,
@@ -31,7 +32,7 @@ from cbfverify.montecarlo.rows import _MODES, Filter, Row, default_rows
 from cbfverify.nominal import nominal_pd
 from cbfverify.progress import Progress
 
-__all__ = ["RowResult", "RowsInterrupted", "Trajectory", "run_rows", "trajectory"]
+__all__ = ["RowResult", "Trajectory", "run_rows", "trajectory"]
 
 
 # Number of steps of the intersample check's record buffer: 64 steps x 10^4 trials x 8
@@ -252,8 +253,9 @@ def run_rows(trials: TrialSet, protocol: Protocol, rows: Sequence[Row] | None = 
 
     Raises
     ------
-    RowsInterrupted
-        On Ctrl-C or SIGTERM (a ``KeyboardInterrupt``), with the rows that finished; the
+    cbfverify.interrupts.Interrupted
+        On Ctrl-C or SIGTERM (a ``KeyboardInterrupt``), ``partial`` the dict of the rows that
+        finished (each over every trial; the row in progress is dropped); the
         compiled kernel is called in blocks of ``_CALL_BUDGET`` trial-steps so that the
         signal is seen within milliseconds.
     """
@@ -271,7 +273,7 @@ def run_rows(trials: TrialSet, protocol: Protocol, rows: Sequence[Row] | None = 
         except KeyboardInterrupt:
             # The row in progress is dropped: a rate over part of the trials would not be paired
             # with the other rows' (Table II compares the rows on the same trials).
-            raise RowsInterrupted(dict(out)) from None
+            raise Interrupted(dict(out), f"interrupted after {len(out)} of {len(rows)} rows") from None
     return out
 
 

@@ -33,6 +33,12 @@ def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: 
         Further rows (same signature as :func:`cbfverify.safety_filter`), run under ``protocol`` only.
     attribution
         Attribute the filter's collisions under ``protocol``.
+
+    Raises
+    ------
+    cbfverify.interrupts.Interrupted
+        On Ctrl-C or SIGTERM; ``partial`` is ``(experiment, readings)`` with what finished
+        (:func:`run_readings`), ``experiment.interrupted`` true.
     """
     protocol = Protocol() if protocol is None else protocol
     if readings not in ("none", "one", "full"):
