@@ -1,0 +1,333 @@
+"""Ctrl-C and SIGTERM (issue 15, item 2): prompt stop, one line, the finished work kept, exit 130.
+
+Three layers: the compiled Monte Carlo kernel called in blocks gives the same bits as
+one call; the library raises :class:`cbfverify.interrupts.Interrupted` carrying what
+finished; a real subprocess sent SIGINT or SIGTERM mid-run writes a partial report that
+validates against its schema and exits 130 with one line on stderr.
+"""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import json
+import os
+import pty
+import re
+import select
+import signal
+import struct
+import subprocess
+import sys
+import termios
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cbfverify import bench
+from cbfverify import montecarlo as mc
+from cbfverify.cli import main
+from cbfverify.interrupts import Interrupted
+from cbfverify.montecarlo import simulate
+from cbfverify.montecarlo.protocol import Protocol, draw_trials
+from cbfverify.montecarlo.rows import default_rows
+from tests.test_schema import assert_valid
+
+_FIELDS = ("collided", "first_step", "min_h", "min_h_sampled", "int_nominal", "int_saturated", "active_steps",
+           "active_nominal", "active_saturated", "max_norm")
+
+
+# --- 1. blocks of kernel calls change no bit ---------------------------------------------------------------
+
+def _rows(protocol: Protocol, n: int, budget: int, monkeypatch: pytest.MonkeyPatch) -> tuple[dict[str, Any], int]:
+    """Every default row over ``n`` trials with ``_CALL_BUDGET = budget``; the results and the kernel calls made."""
+    calls = 0
+    kernel = simulate._advance
+
+    def counting(*args: Any) -> Any:
+        nonlocal calls
+        calls += 1
+        return kernel(*args)
+
+    monkeypatch.setattr(simulate, "_CALL_BUDGET", budget)
+    monkeypatch.setattr(simulate, "_advance", counting)
+    trials = draw_trials(n, 3, protocol)
+    out = simulate.run_rows(trials, protocol, default_rows())
+    monkeypatch.undo()
+    return out, calls
+
+
+@pytest.mark.parametrize("collision", ["sample", "intersample"])
+def test_chunked_kernel_calls_give_the_same_bits(collision: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Exact equality (0 ulps, as tolerances "scalar_vs_batch_ulps"): the blocks only regroup
+    # independent per-trial loops; the cross-arc reductions are minima, exact in any order.
+    prot = Protocol().replace(horizon=4.0, collision=collision)
+    n = 90
+    whole, calls_whole = _rows(prot, n, 10**12, monkeypatch)
+    # 37 trial-steps per call: 1 step of blocks of 37 trials (sample) or blocks of 1 trial x 64 steps.
+    chunked, calls_chunked = _rows(prot, n, 37, monkeypatch)
+    steps = prot.n_steps
+    assert calls_whole == 2 * -(-steps // (200 if collision == "sample" else 64))
+    assert calls_chunked > 10 * calls_whole  # the blocking happened (the test is not vacuous)
+    assert any(r.collided.any() for r in whole.values())  # first_step is exercised, not all -1
+    for name, ref in whole.items():
+        for f in _FIELDS:
+            np.testing.assert_array_equal(getattr(chunked[name], f), getattr(ref, f), err_msg=f"{name}.{f}")
+
+
+def test_a_broken_block_offset_would_be_caught(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The comparison above fails when the blocks are wrong: number the arcs of every block from
+    # trial 0 (the kernel's local numbering, uncorrected) and the per-trial minima move.
+    prot = Protocol().replace(horizon=4.0, collision="intersample")
+    whole, _ = _rows(prot, 90, 10**12, monkeypatch)
+    blocks = simulate._blocks
+    monkeypatch.setattr(simulate, "_blocks", lambda n, size: [(0, b - a) if a else (a, b) for a, b in blocks(n, size)])
+    monkeypatch.setattr(simulate, "_CALL_BUDGET", 37)
+    broken = simulate.run_rows(draw_trials(90, 3, prot), prot, default_rows())
+    assert not all(np.array_equal(broken[k].min_h, whole[k].min_h) for k in whole)
+
+
+# --- 2. the library keeps what finished -------------------------------------------------------------------
+
+def _stop_at_row(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    real = simulate._run_row
+
+    def run_row(trials, protocol, row, bar=None):  # type: ignore[no-untyped-def]
+        if row.name == name:
+            raise KeyboardInterrupt
+        return real(trials, protocol, row, bar)
+
+    monkeypatch.setattr(simulate, "_run_row", run_row)
+
+
+def test_run_study_interrupted_keeps_the_finished_rows(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    _stop_at_row("filter", monkeypatch)
+    with pytest.raises(Interrupted) as info:
+        mc.run_study(40, 0, Protocol().replace(horizon=2.0), readings="one")
+    assert isinstance(info.value, KeyboardInterrupt)  # callers that do not look for it stop as on Ctrl-C
+    exp, readings = info.value.partial
+    assert exp.interrupted and list(exp.results) == ["nominal"] and readings == []
+    doc = mc.experiment_json(exp, readings)
+    assert doc["interrupted"] is True and doc["finished"] == {"rows": ["nominal"], "readings": []}
+    assert_valid("montecarlo", json.loads(json.dumps(doc)))
+    mc.write_csv(exp, tmp_path / "t.csv")
+    with (tmp_path / "t.csv").open() as fh:
+        lines = list(csv.DictReader(fh))
+    assert len(lines) == 40 and all(r["interrupted"] == "1" and r["collided_filter"] == "" for r in lines)
+    assert "INTERRUPTED" in mc.summary_text(exp, readings)
+
+
+def test_interrupted_document_without_the_mark_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The schema accepts missing rows only when "interrupted" is true: the same document unmarked fails.
+    import jsonschema
+
+    from tests.test_schema import validator
+
+    _stop_at_row("filter", monkeypatch)
+    with pytest.raises(Interrupted) as info:
+        mc.run_study(20, 0, Protocol().replace(horizon=1.0), readings="none")
+    doc = json.loads(json.dumps(mc.experiment_json(*info.value.partial)))
+    doc["interrupted"] = False
+    with pytest.raises(jsonschema.ValidationError):
+        validator("montecarlo").validate(doc)
+
+
+def test_later_reading_interrupted_keeps_the_base_and_finished_readings(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = simulate._run_row
+    seen: list[str] = []
+
+    def run_row(trials, protocol, row, bar=None):  # type: ignore[no-untyped-def]
+        seen.append(protocol.label())
+        if len(set(seen)) == 3:  # the third reading
+            raise KeyboardInterrupt
+        return real(trials, protocol, row, bar)
+
+    monkeypatch.setattr(simulate, "_run_row", run_row)
+    with pytest.raises(Interrupted) as info:
+        mc.run_study(30, 0, Protocol().replace(horizon=1.0), readings="one", attribution=False)
+    exp, readings = info.value.partial
+    assert exp.interrupted and set(exp.results) == {"nominal", "filter"} and len(readings) == 2
+    assert_valid("montecarlo", json.loads(json.dumps(mc.experiment_json(exp, readings))))
+
+
+def test_bench_interrupted_keeps_the_finished_methods(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = bench._time_scalar
+
+    def stop(*args: Any) -> Any:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bench, "_time_scalar", stop)
+    cfg = bench.BenchConfig(calls=20, batches=2, methods=("closed-form-numpy", "closed-form-python"), min_seconds=0)
+    with pytest.raises(Interrupted) as info:
+        bench.run_bench(cfg)
+    res = info.value.partial
+    assert res.interrupted and [m.id for m in res.methods] == ["closed-form-numpy"]
+    doc = json.loads(json.dumps(res.to_dict()))
+    assert doc["interrupted"] is True
+    assert_valid("bench", doc)
+    monkeypatch.setattr(bench, "_time_scalar", real)
+    assert bench.run_bench(cfg).interrupted is False
+
+
+def test_cli_montecarlo_interrupted_writes_atomically_and_exits_130(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    _stop_at_row("filter", monkeypatch)
+    (tmp_path / "r.json").write_text("previous")
+    rc = main(["montecarlo", "--trials", "30", "--horizon", "1", "--readings", "none", "--no-progress",
+               "--json", str(tmp_path / "r.json"), "--csv", str(tmp_path / "r.csv")])
+    assert rc == 130
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert doc["interrupted"] is True and list(doc["rates"]) == ["nominal"]
+    assert_valid("montecarlo", doc)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.csv", "r.json"]  # no temporary file left
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("cbfverify montecarlo: interrupted; rows finished: nominal")
+
+
+def test_cli_interrupt_while_writing_leaves_the_previous_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    # A second Ctrl-C during the write of the partial report: the previous file stays intact.
+    import cbfverify.output as output
+
+    _stop_at_row("filter", monkeypatch)
+
+    def stopped_write(path, data, *, option="output"):  # type: ignore[no-untyped-def]
+        with output.atomic_path(path, option=option) as tmp:
+            tmp.write_bytes(data[:10])
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(output, "write_bytes", stopped_write)
+    (tmp_path / "r.json").write_text("previous")
+    rc = main(["montecarlo", "--trials", "20", "--horizon", "1", "--readings", "none", "--no-progress",
+               "--json", str(tmp_path / "r.json")])
+    assert rc == 130 and (tmp_path / "r.json").read_text() == "previous"
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]
+    assert capsys.readouterr().err.strip() == "cbfverify montecarlo: interrupted"
+
+
+# --- 3. a real process, a real signal ----------------------------------------------------------------------
+
+# tqdm's bar with a count above zero: "  12%|#2   | 1.20M/10.0M [..." (unit_scale) or "3/20 [".
+_BAR = re.compile(r"\|\s*([0-9.]+)([kMG]?)/[0-9.]+[kMG]?\s*\[")
+
+
+def _bar_with_work(text: str, label: str) -> bool:
+    """Whether the last bar line naming ``label`` shows a count above zero."""
+    for seg in reversed(re.split(r"[\r\n]", text)):
+        if label in seg:
+            m = _BAR.search(seg)
+            if m and float(m.group(1)) > 0:
+                return True
+    return False
+
+
+def _messages(text: str) -> list[str]:
+    """The lines of ``text`` that are not progress bars (nor the blanks tqdm leaves clearing them)."""
+    out = []
+    for seg in re.split(r"[\r\n]", text):
+        seg = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", seg).strip()
+        if seg and not ("%|" in seg or _BAR.search(seg)):
+            out.append(seg)
+    return out
+
+
+def run_and_signal(argv: list[str], cwd: Path, sig: int, label: str, *, timeout: float = 240.0
+                   ) -> tuple[int, float, list[str]]:
+    """Start ``cbfverify argv`` with stderr on a pseudo-terminal (so that it draws progress bars), wait until
+    the bar named ``label`` shows work, send ``sig``; the exit status, the seconds from the signal to the
+    exit, and the non-bar lines written to stderr after the signal."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 160, 0, 0))
+    # A shell's background job (and so this test when run as one) ignores SIGINT, and an ignored
+    # signal stays ignored across exec; the child must get Python's own Ctrl-C handler, as in a terminal.
+    proc = subprocess.Popen([sys.executable, "-m", "cbfverify", *argv], cwd=cwd, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=slave,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    os.close(slave)
+    before = b""
+    after = b""
+    sent_at: float | None = None
+    deadline = time.monotonic() + timeout
+    try:
+        while True:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no progress on {label!r} within {timeout} s: {before[-500:]!r}")
+            ready, _, _ = select.select([master], [], [], 0.05)
+            chunk = b""
+            if ready:
+                try:
+                    chunk = os.read(master, 65536)
+                except OSError:  # EIO: the child closed the terminal (it exited)
+                    chunk = b""
+                if not chunk:
+                    break
+            if sent_at is None:
+                before += chunk
+                if _bar_with_work(before.decode(errors="replace"), label):
+                    sent_at = time.perf_counter()
+                    proc.send_signal(sig)
+                elif proc.poll() is not None:
+                    raise AssertionError(f"exited ({proc.returncode}) before {label!r} showed work: {before[-800:]!r}")
+            else:
+                after += chunk
+        rc = proc.wait(timeout=30)
+        assert sent_at is not None
+        latency = time.perf_counter() - sent_at
+    finally:
+        os.close(master)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return rc, latency, _messages(after.decode(errors="replace"))
+
+
+# A signal-to-exit bound for a loaded 2-core machine; the latency itself is measured by
+# benchmarks/bench_interrupt.py (speed goals live in benchmarks, not in tests).
+_GENEROUS_S = 5.0
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_montecarlo_subprocess_signal(sig: int, tmp_path: Path) -> None:
+    # 40,000 trials: each row runs for seconds, so the signal lands inside the filter row.
+    argv = ["montecarlo", "--trials", "40000", "--readings", "none", "--no-attribution",
+            "--json", "r.json", "--csv", "r.csv"]
+    rc, latency, lines = run_and_signal(argv, tmp_path, sig, "filter (")
+    print(f"montecarlo {signal.Signals(sig).name}: {latency:.3f} s from the signal to the exit")
+    assert rc == 130
+    assert len(lines) == 1 and lines[0].startswith("cbfverify montecarlo: interrupted; rows finished: nominal;")
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert doc["interrupted"] is True and doc["finished"]["rows"] == ["nominal"]
+    assert_valid("montecarlo", doc)
+    with (tmp_path / "r.csv").open() as fh:
+        head = next(csv.reader(fh))
+    assert head[-1] == "interrupted"
+    assert latency < _GENEROUS_S
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM], ids=["SIGTERM"])
+def test_verify_subprocess_signal(sig: int, tmp_path: Path) -> None:
+    rc, latency, lines = run_and_signal(["verify", "--quick", "--json", "r.json"], tmp_path, sig, "checks")
+    print(f"verify {signal.Signals(sig).name}: {latency:.3f} s from the signal to the exit")
+    assert rc == 130
+    assert len(lines) == 1 and re.match(r"cbfverify verify: interrupted after \d+ rows", lines[0]), lines
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert doc["interrupted"] is True
+    assert_valid("verify", doc)
+    assert latency < _GENEROUS_S
+
+
+def test_bench_subprocess_signal(tmp_path: Path) -> None:
+    # closed-form-numpy is timed first (3 batches), then closed-form-python repeats for 60 s: signalled there.
+    argv = ["bench", "--methods", "closed-form-numpy", "closed-form-python", "--calls", "300", "--batches", "3",
+            "--min-seconds", "60", "--json", "b.json"]
+    rc, latency, lines = run_and_signal(argv, tmp_path, signal.SIGINT, "closed-form-python")
+    print(f"bench SIGINT: {latency:.3f} s from the signal to the exit")
+    assert rc == 130
+    assert lines == ["cbfverify bench: interrupted; methods finished: closed-form-numpy; written to b.json"], lines
+    doc = json.loads((tmp_path / "b.json").read_text())
+    assert doc["interrupted"] is True and [m["id"] for m in doc["methods"]] == ["closed-form-numpy"]
+    assert_valid("bench", doc)
+    assert latency < _GENEROUS_S
