@@ -214,12 +214,12 @@ def test_cli_interrupt_while_writing_leaves_the_previous_file(tmp_path: Path, mo
 _BAR = re.compile(r"\|\s*([0-9.]+)([kMG]?)/[0-9.]+[kMG]?\s*\[")
 
 
-def _bar_with_work(text: str, label: str) -> bool:
-    """Whether the last bar line naming ``label`` shows a count above zero."""
+def _bar_with_work(text: str, label: str, started: bool = False) -> bool:
+    """Whether a bar naming ``label`` shows a count above zero (``started``: whether it is drawn at all)."""
     for seg in reversed(re.split(r"[\r\n]", text)):
         if label in seg:
             m = _BAR.search(seg)
-            if m and float(m.group(1)) > 0:
+            if m and (started or float(m.group(1)) > 0):
                 return True
     return False
 
@@ -234,11 +234,12 @@ def _messages(text: str) -> list[str]:
     return out
 
 
-def run_and_signal(argv: list[str], cwd: Path, sig: int, label: str, *, timeout: float = 240.0
-                   ) -> tuple[int, float, list[str]]:
+def run_and_signal(argv: list[str], cwd: Path, sig: int, label: str, *, started: bool = False,
+                   timeout: float = 240.0) -> tuple[int, float, list[str]]:
     """Start ``cbfverify argv`` with stderr on a pseudo-terminal (so that it draws progress bars), wait until
-    the bar named ``label`` shows work, send ``sig``; the exit status, the seconds from the signal to the
-    exit, and the non-bar lines written to stderr after the signal."""
+    the bar named ``label`` shows work (``started``: is drawn, i.e. the stage before it finished), send
+    ``sig``; the exit status, the seconds from the signal to the exit, and the non-bar lines written to
+    stderr after the signal."""
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 160, 0, 0))
     # A shell's background job (and so this test when run as one) ignores SIGINT, and an ignored
@@ -266,7 +267,7 @@ def run_and_signal(argv: list[str], cwd: Path, sig: int, label: str, *, timeout:
                     break
             if sent_at is None:
                 before += chunk
-                if _bar_with_work(before.decode(errors="replace"), label):
+                if _bar_with_work(before.decode(errors="replace"), label, started):
                     sent_at = time.perf_counter()
                     proc.send_signal(sig)
                 elif proc.poll() is not None:
@@ -320,10 +321,12 @@ def test_verify_subprocess_signal(sig: int, tmp_path: Path) -> None:
 
 
 def test_bench_subprocess_signal(tmp_path: Path) -> None:
-    # closed-form-numpy is timed first (3 batches), then closed-form-python repeats for 60 s: signalled there.
-    argv = ["bench", "--methods", "closed-form-numpy", "closed-form-python", "--calls", "300", "--batches", "3",
+    # closed-form-numpy is timed first (3 batches), then closed-form-python repeats passes over 2,000
+    # states for seconds (10,000 passes at most): signalled once its bar is drawn. Its first pass is
+    # too short for tqdm to redraw a count above 0, hence started=True.
+    argv = ["bench", "--methods", "closed-form-numpy", "closed-form-python", "--calls", "2000", "--batches", "3",
             "--min-seconds", "60", "--json", "b.json"]
-    rc, latency, lines = run_and_signal(argv, tmp_path, signal.SIGINT, "closed-form-python")
+    rc, latency, lines = run_and_signal(argv, tmp_path, signal.SIGINT, "closed-form-python", started=True)
     print(f"bench SIGINT: {latency:.3f} s from the signal to the exit")
     assert rc == 130
     assert lines == ["cbfverify bench: interrupted; methods finished: closed-form-numpy; written to b.json"], lines

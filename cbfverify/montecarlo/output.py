@@ -7,6 +7,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cbfverify.claims import jsonable
 from cbfverify.montecarlo.attribution import CAUSES
 from cbfverify.montecarlo.experiment import PAPER, Experiment, ReadingResult
@@ -69,23 +71,33 @@ def write_csv(exp: Experiment, path: str | Path) -> None:
             "min_h_filter", "cause", "causes"]
     extra = [n for n in names if n not in ("nominal", "filter")]
     head += ["min_h_nominal"] + [f"collided_{n}" for n in extra] + [f"min_h_{n}" for n in extra]
-    mark = [1] if exp.interrupted else []
     if exp.interrupted:
         head.append("interrupted")
+    n = len(t)
+    blank = [""] * n
+
+    def floats(x: Any) -> list[str]:
+        # Column-wise (tolist gives Python floats): ~4x faster than per-cell numpy scalars, the same
+        # text (repr, the shortest round-trip form), so that a large partial CSV is written quickly.
+        return list(map(repr, np.asarray(x, dtype=np.float64).tolist()))
+
+    def flags(res: Any) -> list[Any]:
+        return res.collided.astype(np.int64).tolist() if res is not None else blank
+
+    fil = exp.results.get("filter")
+    nom = exp.results.get("nominal")
+    cols: list[list[Any]] = [list(range(n)), *(floats(c) for c in (*t.p0.T, *t.v0.T, *t.goal.T)),
+                             flags(nom), flags(fil), floats(fil.min_h) if fil else blank,
+                             [causes[i].primary if i in causes else "" for i in range(n)],
+                             [";".join(causes[i].causes) if i in causes else "" for i in range(n)],
+                             floats(nom.min_h) if nom else blank]
+    cols += [flags(exp.results[x]) for x in extra] + [floats(exp.results[x].min_h) for x in extra]
+    if exp.interrupted:
+        cols.append([1] * n)
     with Path(path).open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(head)
-        for i in range(len(t)):
-            a = causes.get(i)
-            fil = exp.results.get("filter")
-            nom = exp.results.get("nominal")
-            row = [i, *(repr(float(x)) for x in (*t.p0[i], *t.v0[i], *t.goal[i])),
-                   int(nom.collided[i]) if nom else "", int(fil.collided[i]) if fil else "",
-                   repr(float(fil.min_h[i])) if fil else "", a.primary if a else "", ";".join(a.causes) if a else "",
-                   repr(float(nom.min_h[i])) if nom else ""]
-            row += [int(exp.results[n].collided[i]) for n in extra]
-            row += [repr(float(exp.results[n].min_h[i])) for n in extra]
-            w.writerow(row + mark)
+        w.writerows(zip(*cols, strict=True))
 
 
 def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str:
