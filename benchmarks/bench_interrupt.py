@@ -1,6 +1,7 @@
 """Signal-to-exit latency of Ctrl-C / SIGTERM (issue 15, item 2: "the run stops within a second").
 
-For ``cbfverify verify --quick`` and ``cbfverify montecarlo``: start the command with its
+For ``cbfverify verify --quick`` and ``cbfverify montecarlo`` (with and without the
+10,000-line ``--csv``): start the command with its
 stderr on a pseudo-terminal (so that it draws progress bars, as in a terminal), wait until
 a bar shows work, send SIGINT or SIGTERM, and time the interval from the signal to the
 process's exit, which includes writing the partial JSON report and the interpreter's own
@@ -41,8 +42,11 @@ _BAR = re.compile(r"\|\s*([0-9.]+)([kMG]?)/[0-9.]+[kMG]?\s*\[")
 COMMANDS: dict[str, tuple[list[str], str]] = {
     # (arguments, the bar whose work triggers the signal)
     "verify": (["-m", "cbfverify", "verify", "--quick", "--json", "r.json"], "checks"),
-    "montecarlo": (["-m", "cbfverify", "montecarlo", "--trials", "40000", "--readings", "none",
+    "montecarlo": (["-m", "cbfverify", "montecarlo", "--trials", "10000", "--horizon", "60", "--readings", "none",
                     "--no-attribution", "--json", "r.json", "--csv", "r.csv"], "filter ("),
+    # The same without the per-trial CSV (10,000 lines to write): the stop itself.
+    "montecarlo-json": (["-m", "cbfverify", "montecarlo", "--trials", "10000", "--horizon", "60", "--readings", "none",
+                         "--no-attribution", "--json", "r.json"], "filter ("),
     # The interpreter's shutdown with the same imports, interrupted while idle.
     # SIGTERM raises KeyboardInterrupt there too, as in cbfverify.cli.
     "baseline": (["-c", "import signal, sys, time, numba, cbfverify.cli, cbfverify.montecarlo, cbfverify.verify\n"
@@ -107,7 +111,7 @@ def main() -> None:
     args = ap.parse_args()
     results: dict[str, dict[str, float]] = {}
     base: dict[str, float] = {}
-    for name in ("baseline", "montecarlo", "verify"):
+    for name in ("baseline", "montecarlo", "montecarlo-json", "verify"):
         for sig in (signal.SIGINT, signal.SIGTERM):
             runs = [latency(name, sig) for _ in range(args.repeat)]
             times = [t for t, _ in runs]

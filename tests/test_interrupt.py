@@ -292,8 +292,8 @@ _GENEROUS_S = 5.0
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_montecarlo_subprocess_signal(sig: int, tmp_path: Path) -> None:
-    # 40,000 trials: each row runs for seconds, so the signal lands inside the filter row.
-    argv = ["montecarlo", "--trials", "40000", "--readings", "none", "--no-attribution",
+    # A 60 s horizon (6,000 steps): each row runs for seconds, so the signal lands inside the filter row.
+    argv = ["montecarlo", "--trials", "10000", "--horizon", "60", "--readings", "none", "--no-attribution",
             "--json", "r.json", "--csv", "r.csv"]
     rc, latency, lines = run_and_signal(argv, tmp_path, sig, "filter (")
     print(f"montecarlo {signal.Signals(sig).name}: {latency:.3f} s from the signal to the exit")

@@ -121,7 +121,43 @@ def _pipe_closed() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``cbfverify`` console script; returns the exit status (:class:`ExitStatus`)."""
+    """Entry point of the ``cbfverify`` console script; returns the exit status (:class:`ExitStatus`).
+
+    Run as the command (``argv`` not given), an interrupted run leaves through
+    :func:`_exit_interrupted` once its files are written and its line printed.
+    """
+    status = _main(argv)
+    if status == ExitStatus.INTERRUPTED and argv is None:
+        _exit_interrupted(status)
+    return status
+
+
+def _exit_interrupted(status: int) -> None:
+    """Exit at once after Ctrl-C or SIGTERM, without the interpreter's module teardown.
+
+    With numba, sympy, casadi and ~1,900 modules loaded, finalizing the interpreter takes
+    ~1 s on a loaded 2-core machine (measured: ``verify`` 20 ms from the signal to the end
+    of :func:`main`, 1.1 s more to the process's exit), which is most of the stop the user
+    waits for. Everything that matters is done first: the atexit handlers (multiprocessing's
+    children, ``weakref.finalize`` and temporary folders, logging), then the standard streams
+    are flushed; every file of cbfverify is already written, closed and renamed into place
+    (:mod:`cbfverify.output`). Only the command line does this; ``main([...])`` called from
+    Python returns normally.
+    """
+    import atexit
+
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError, AttributeError):  # a closed pipe or a replaced stream
+                pass
+        os._exit(status)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
