@@ -76,10 +76,10 @@ from cbfverify import _fallback
 from cbfverify.claims import jsonable
 from cbfverify.errors import InvalidArgument, SolverError
 from cbfverify.filters import safety_filter, scalar_filter
+from cbfverify.interrupts import Interrupted
 from cbfverify.model import ecbf_constraint
 from cbfverify.nominal import nominal_pd
 from cbfverify.params import FilterParams
-from cbfverify.interrupts import Interrupted
 from cbfverify.progress import Progress
 
 __all__ = [
