@@ -219,22 +219,25 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
     dep_groups: list[list[Claim]] = []
     errors: list[str] = []
     interrupted = False
-    with ctx.progress.stage("checks", total=len(run_specs)) as bar:
-        for spec in run_specs:
-            bar.describe(spec.name)
-            t0 = time.perf_counter()
-            try:
-                claims = list(spec.fn(ctx))
-            except KeyboardInterrupt:
-                interrupted = True
-                break
-            except Exception as err:  # a crashed check is reported, not fatal
-                last = traceback.format_exception_only(type(err), err)[-1].strip()
-                errors.append(f"{spec.name}: {last}")
-                claims = []
-            dt = (time.perf_counter() - t0) / max(len(claims), 1)
-            (dep_groups if spec.name in added else groups).append([c.with_seconds(round(dt, 3)) for c in claims])
-            bar.advance()
+    # The KeyboardInterrupt handler spans the whole loop, not only the check: a signal arriving
+    # between two checks (the bar's update, the bookkeeping) must keep the finished rows too.
+    try:
+        with ctx.progress.stage("checks", total=len(run_specs)) as bar:
+            for spec in run_specs:
+                bar.describe(spec.name)
+                t0 = time.perf_counter()
+                try:
+                    claims = list(spec.fn(ctx))
+                except Exception as err:  # a crashed check is reported, not fatal
+                    last = traceback.format_exception_only(type(err), err)[-1].strip()
+                    errors.append(f"{spec.name}: {last}")
+                    claims = []
+                dt = (time.perf_counter() - t0) / max(len(claims), 1)
+                rows = [c.with_seconds(round(dt, 3)) for c in claims]
+                (dep_groups if spec.name in added else groups).append(rows)
+                bar.advance()
+    except KeyboardInterrupt:
+        interrupted = True
     # A dependency contributes only the rows it completes.
     ids = {c.id for g in groups for c in g}
     groups += [[c for c in g if c.id in ids] for g in dep_groups]

@@ -308,7 +308,7 @@ def test_montecarlo_subprocess_signal(sig: int, tmp_path: Path) -> None:
     assert latency < _GENEROUS_S
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM], ids=["SIGTERM"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_verify_subprocess_signal(sig: int, tmp_path: Path) -> None:
     rc, latency, lines = run_and_signal(["verify", "--quick", "--json", "r.json"], tmp_path, sig, "checks")
     print(f"verify {signal.Signals(sig).name}: {latency:.3f} s from the signal to the exit")
