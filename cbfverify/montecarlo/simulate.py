@@ -56,17 +56,6 @@ def _blocks(n: int, size: int) -> list[tuple[int, int]]:
     return [(i, min(n, i + size)) for i in range(0, n, max(1, size))]
 
 
-class RowsInterrupted(KeyboardInterrupt):
-    """Ctrl-C or SIGTERM during :func:`run_rows`; ``finished`` holds the rows that completed.
-
-    A ``KeyboardInterrupt``, so that a caller who does not look for partial results
-    stops as on any Ctrl-C.
-    """
-
-    def __init__(self, finished: dict[str, RowResult]) -> None:
-        super().__init__(f"interrupted after {len(finished)} rows")
-        self.finished = finished
-
 def _norm(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.sqrt(a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1])
 
@@ -173,6 +162,7 @@ def _run_row(trials: TrialSet, protocol: Protocol, row: Row, bar: Any = None) ->
     block = max(1, min(n, _CALL_BUDGET // chunk))
     cand = np.empty((min(n, block) * chunk, 8)) if (between and mode is not None) else np.empty((0, 8))
     no_rec = np.empty((0, 0, 8))
+
     def take_arcs(arcs: NDArray[np.float64], offset: int) -> None:
         # Fold the exact between-sample minima of ``arcs`` (trial numbers from ``offset``) into the trials'.
         if min_h is None or not len(arcs):
