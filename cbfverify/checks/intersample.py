@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import decimal
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify import intersample
+from cbfverify.chunks import Chunk, plan_groups, run_chunks
 from cbfverify.claims import Claim
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
@@ -241,17 +243,69 @@ def _well_conditioned(p: FloatArray, v: FloatArray, u: FloatArray, dt: float, pr
     return np.asarray(move <= 10.0 * (d + prm.obstacle_radius))
 
 
+#: States per chunk of the oracle comparison: ~1-3 s of 50-digit work each.
+_ORACLE_CHUNK = 250
+
+
+def _name(fn: Any) -> str:
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', repr(fn))}"
+
+
+def _oracle_chunk(chunk: Chunk, *, impl: IntersampleImpl, prm: FilterParams) -> dict[str, Any]:
+    """One chunk of :func:`intersample_claims` (runs on a worker): its states against the 50-digit oracle."""
+    dt = float(chunk.group)
+    m = chunk.size
+    p, v, u, kinds = adversarial_states(chunk.rng(), m, dt, prm)
+    h, tau = impl.min_h(p, v, u, dt, prm)
+    lo, hi = impl.enclose(p, v, u, dt, prm)
+    # The error of min_h is bounded by the scale at the true minimiser or at the
+    # returned time, whichever is larger (two near-equal minima can be evaluated
+    # with different conditioning; the float choice between them is within both).
+    sc_ret = intersample.h_scale(p, v, u, np.clip(tau, 0.0, dt), prm)
+    wc = _well_conditioned(p, v, u, dt, prm)
+    out: dict[str, Any] = {"n": m, "worst_ulps": 0.0, "worst_state": None, "misses": [], "by_kind": {}, "n_wc": 0,
+                           "wide_ratio": 0.0, "wide": None}
+    widths: list[float] = []
+    for i in range(m):
+        tr, tt, sc = oracle_min_h(p[i], v[i], u[i], dt, prm)
+        state = {"p": p[i].tolist(), "v": v[i].tolist(), "u": u[i].tolist(), "dt": dt, "kind": str(kinds[i])}
+        with mpmath.workdps(50):
+            err = float(abs(mpmath.mpf(float(h[i])) - tr) / max(sc, mpmath.mpf(float(sc_ret[i])))) / _U
+            band = sc * ORACLE_REL
+            inside = mpmath.mpf(float(lo[i])) <= tr + band and tr - band <= mpmath.mpf(float(hi[i]))
+            width = float((mpmath.mpf(float(hi[i])) - mpmath.mpf(float(lo[i]))) / sc)
+        if err > out["worst_ulps"]:
+            out["worst_ulps"], out["worst_state"] = err, {**state, "got": float(h[i]), "truth": float(tr)}
+        if not inside and len(out["misses"]) < 5:
+            out["misses"].append({**state, "lo": float(lo[i]), "hi": float(hi[i]), "truth": mpmath.nstr(tr, 30)})
+        if not inside:
+            out["by_kind"][str(kinds[i])] = out["by_kind"].get(str(kinds[i]), 0) + 1
+        if wc[i]:
+            out["n_wc"] += 1
+            widths.append(width)
+            if width > out["wide_ratio"]:
+                out["wide_ratio"], out["wide"] = width, {**state, "lo": float(lo[i]), "hi": float(hi[i])}
+    out["widths"] = np.asarray(widths, dtype=np.float64)
+    return out
+
+
 def intersample_claims(ctx: CheckContext, impl: IntersampleImpl | None = None, *, n: int | None = None
                        ) -> list[Claim]:
     """Claim rows: min_h accuracy, enclosure soundness and width, on adversarial states."""
     impl = impl or IntersampleImpl()
     prm = ctx.params
     total = n if n is not None else (2000 if ctx.quick else 10_000)
-    rng = ctx.rng("intersample")
     # 70% at the paper's dt, the rest spread over very small and large periods.
     plan = [(0.01, int(total * 0.7))]
     rest = total - plan[0][1]
     plan += [(1e-7, rest // 3), (1.0, rest // 3), (1e4, rest - 2 * (rest // 3))]
+    # chunks of states per period (cbfverify.chunks): each drawn from its own seed, run anywhere,
+    # reduced below in chunk order
+    chunks = plan_groups("intersample", {repr(dt): m for dt, m in plan}, _ORACLE_CHUNK, ctx.seed)
+    run = run_chunks(functools.partial(_oracle_chunk, impl=impl, prm=prm), chunks, executor=ctx.executor,
+                     key={"params": prm.to_dict(), "states": total, "min_h": _name(impl.min_h),
+                          "enclose": _name(impl.enclose)},
+                     progress=ctx.progress, label="intersample vs 50-digit oracle")
     worst_ulps, worst_state = 0.0, None
     misses: list[dict[str, Any]] = []
     widths: list[float] = []
@@ -259,37 +313,17 @@ def intersample_claims(ctx: CheckContext, impl: IntersampleImpl | None = None, *
     wide_ratio = 0.0
     n_done = n_wc = 0
     by_kind: dict[str, int] = {}
-    with ctx.progress.stage("intersample vs 50-digit oracle", total=total, unit="state") as bar:
-        for dt, m in plan:
-            p, v, u, kinds = adversarial_states(rng, m, dt, prm)
-            h, tau = impl.min_h(p, v, u, dt, prm)
-            lo, hi = impl.enclose(p, v, u, dt, prm)
-            # The error of min_h is bounded by the scale at the true minimiser or at the
-            # returned time, whichever is larger (two near-equal minima can be evaluated
-            # with different conditioning; the float choice between them is within both).
-            sc_ret = intersample.h_scale(p, v, u, np.clip(tau, 0.0, dt), prm)
-            wc = _well_conditioned(p, v, u, dt, prm)
-            for i in range(m):
-                tr, tt, sc = oracle_min_h(p[i], v[i], u[i], dt, prm)
-                state = {"p": p[i].tolist(), "v": v[i].tolist(), "u": u[i].tolist(), "dt": dt, "kind": str(kinds[i])}
-                with mpmath.workdps(50):
-                    err = float(abs(mpmath.mpf(float(h[i])) - tr) / max(sc, mpmath.mpf(float(sc_ret[i])))) / _U
-                    band = sc * ORACLE_REL
-                    inside = mpmath.mpf(float(lo[i])) <= tr + band and tr - band <= mpmath.mpf(float(hi[i]))
-                    width = float((mpmath.mpf(float(hi[i])) - mpmath.mpf(float(lo[i]))) / sc)
-                if err > worst_ulps:
-                    worst_ulps, worst_state = err, {**state, "got": float(h[i]), "truth": float(tr)}
-                if not inside and len(misses) < 5:
-                    misses.append({**state, "lo": float(lo[i]), "hi": float(hi[i]), "truth": mpmath.nstr(tr, 30)})
-                if not inside:
-                    by_kind[str(kinds[i])] = by_kind.get(str(kinds[i]), 0) + 1
-                if wc[i]:
-                    n_wc += 1
-                    widths.append(width)
-                    if width > wide_ratio:
-                        wide_ratio, wide = width, {**state, "lo": float(lo[i]), "hi": float(hi[i])}
-                bar.advance()
-            n_done += m
+    for r in run.results:
+        if r["worst_ulps"] > worst_ulps:
+            worst_ulps, worst_state = r["worst_ulps"], r["worst_state"]
+        misses += r["misses"][: max(0, 5 - len(misses))]
+        for k, c in r["by_kind"].items():
+            by_kind[k] = by_kind.get(k, 0) + c
+        n_wc += r["n_wc"]
+        widths += r["widths"].tolist()
+        if r["wide_ratio"] > wide_ratio:
+            wide_ratio, wide = r["wide_ratio"], r["wide"]
+        n_done += r["n"]
     n_miss = sum(by_kind.values())
     method = (f"50-digit mpmath oracle (numpy roots + Newton, decimal bisection), {n_done:,} adversarial states, "
               "dt in {0.01, 1e-7, 1, 1e4}")
@@ -505,96 +539,6 @@ def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
                                 details={**claim.details, "test": test.to_dict()})]
 
 
-@dataclass(frozen=True)
-class FilterUnderTest:
-    """A sampled-data filter and its hypothesis test (tests substitute broken ones)."""
-
-    name: str
-    filter: Callable[..., FloatArray]
-    feasible: Callable[..., NDArray[np.bool_]]
-
-
-def _domain() -> Any:
-    from cbfverify.sampled_data import LipschitzDomain
-
-    # The bounded domain of the comparison states: |d| <= 8 r, |v| <= 3 sqrt(2) r (per unit time).
-    return LipschitzDomain(pos_radius=8.0, speed=3.0 * math.sqrt(2.0))
-
-
-def _default_filters(dt: float) -> list[FilterUnderTest]:
-    from functools import partial
-
-    from cbfverify.sampled_data import sampled_data_feasible, sampled_data_filter
-
-    _DOMAIN = _domain()
-    dom = _DOMAIN
-    return [FilterUnderTest(m, partial(sampled_data_filter, dt=dt, method=m, domain=dom),
-                            partial(sampled_data_feasible, dt=dt, method=m, domain=dom))
-            for m in ("exact", "bgp-reachable", "bgp-lipschitz")]
-
-
-def sd_filter_claims(ctx: CheckContext, filters: list[FilterUnderTest] | None = None, *, n: int | None = None,
-                     dt: float = PAPER_DT) -> list[Claim]:
-    """The sampled-data filter's theorem, checked with enclose_min_h on grazing and annulus S2 states."""
-    from cbfverify.intersample import enclose_min_h
-    from cbfverify.sampled_data import in_second_order_set
-
-    prm = ctx.params
-    m = n if n is not None else (20_000 if ctx.quick else 200_000)
-    p, v, un = _s2_mixture(ctx.rng("sd-filter"), m, prm)
-    s2 = in_second_order_set(p, v, prm, exact=True)  # (H1) decided exactly: a theorem's hypothesis
-    claims = []
-    for f in filters or _default_filters(dt):
-        hyp = s2 & np.asarray(f.feasible(p, v, prm))
-        u = np.asarray(f.filter(p[hyp], v[hyp], un[hyp], prm))
-        lo, hi = enclose_min_h(p[hyp], v[hyp], u, dt, prm)
-        bad = hi < 0
-        k = int(bad.sum())
-        i = int(np.argmin(hi)) if hi.size else 0
-        cex = None if not k else {"p": p[hyp][i].tolist(), "v": v[hyp][i].tolist(), "u_nom": un[hyp][i].tolist(),
-                                  "u": u[i].tolist(), "dt": dt, "h_min_enclosure": [float(lo[i]), float(hi[i])]}
-        claims.append(Claim(
-            id=f"sd-filter-{f.name}", subject="toolkit",
-            statement=f"sampled_data_filter(method={f.name!r}) keeps h >= 0 between samples (exact zero-order hold, "
-                      f"dt = {dt:g}) on every state in S2 whose tightened problem is feasible",
-            verdict="confirmed" if k == 0 else "refuted",
-            method=f"enclose_min_h on {int(hyp.sum()):,} hypothesis states of {m:,} (grazing + annulus)",
-            states_checked=int(hyp.sum()), worst_margin=float(lo.min()) if lo.size else None,
-            evidence=(f"no violation; {int((lo >= 0).sum()):,} certified h_min >= 0, the rest within rounding of 0"
-                      if k == 0 else f"{k} certified violations (hi < 0)"),
-            counterexample=cex, details={"hypothesis_states": int(hyp.sum()), "certified_nonneg": int((lo >= 0).sum())},
-        ))
-    return claims
-
-
-def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_DT) -> list[Claim]:
-    """Side-by-side conservatism of the margins (computed table in ``details``)."""
-    from cbfverify.sampled_data import compare_margins
-
-    _DOMAIN = _domain()
-    prm = ctx.params
-    m = n if n is not None else (20_000 if ctx.quick else 200_000)
-    p, v, un = _s2_mixture(ctx.rng("sd-conservatism"), m, prm)
-    cmp = compare_margins(p, v, un, prm, dt=dt, domain=_DOMAIN)
-    rows = {r["method"]: r for r in cmp.rows}
-    from cbfverify.sampled_data import sampled_data_margin
-
-    nu_ex = sampled_data_margin(p, v, prm, dt=dt, method="exact")
-    nu_re = sampled_data_margin(p, v, prm, dt=dt, method="bgp-reachable")
-    worse = int((nu_ex > nu_re).sum())
-    ev = "; ".join(f"{k}: nu {r['nu_mean']:.3g}, gives up {r['given_up']:.3%}, intervention {r['intervention']:.3g}"
-                   for k, r in rows.items())
-    return [Claim(
-        id="sd-conservatism", subject="toolkit",
-        statement="the exact-trajectory margin is never larger than the BGP reachable-set margin (hence never larger "
-                  "than needed by it), state by state",
-        verdict="confirmed" if worse == 0 else "refuted",
-        method=f"{m:,} states (grazing + annulus), dt = {dt:g}, Table I parameters",
-        states_checked=m, evidence=ev, details={"table": [dict(r) for r in cmp.rows], "markdown": cmp.markdown(),
-                                                "states_where_exact_larger": worse, "in_s2": cmp.in_s2},
-    )]
-
-
 def integrate_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
     """integrate_min_h (solve_ivp, DOP853, rtol = atol = 1e-12) against min_h on the double integrator."""
     from cbfverify.intersample import h_scale, integrate_min_h, min_h
@@ -625,18 +569,6 @@ def integrate_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
 def check_gap(ctx: CheckContext) -> list[Claim]:
     """Remark IV.2's discretization gap, certified on grazing states."""
     return gap_claims(ctx)
-
-
-@register_check("sd-filter", order=220)
-def check_sd_filter(ctx: CheckContext) -> list[Claim]:
-    """The sampled-data filter keeps h >= 0 between samples under its hypotheses."""
-    return sd_filter_claims(ctx)
-
-
-@register_check("sd-conservatism", order=230)
-def check_conservatism(ctx: CheckContext) -> list[Claim]:
-    """Our margin against Breeden-Garg-Panagou's, on the same states."""
-    return conservatism_claims(ctx)
 
 
 @register_check("intersample-integrate", order=205)

@@ -25,6 +25,7 @@ same ``ctx.states`` states, :func:`sweep_claims`), ``sat-bound`` (320), ``norm-e
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 from collections.abc import Callable, Iterator
@@ -41,6 +42,7 @@ from hypothesis.errors import NoSuchExample
 from numpy.typing import NDArray
 
 from cbfverify import _kernels, rounding, stats
+from cbfverify.chunks import Chunk, plan_groups, run_chunks
 from cbfverify.claims import Claim
 from cbfverify.errors import SolverError
 from cbfverify.feasibility import is_feasible
@@ -392,6 +394,20 @@ def classify_residual(p: NDArray[np.float64], v: NDArray[np.float64], u_nom: NDA
     return {"code": code, "residual": res, "bound": ebound, "tolerance": tol, "margin": margin}
 
 
+def _raw(batch: StateBatch, j: int, out: NDArray[np.float64]) -> dict[str, Any]:
+    """One state as it stands (its report entry, :func:`_detail_raw`, is computed once, at the end)."""
+    return _state(batch, j, u_star=out[j].tolist())
+
+
+def _detail_raw(raw: dict[str, Any] | None, prm: FilterParams) -> dict[str, Any] | None:
+    """:func:`_detail` of a state kept by :func:`_raw` (the same values: 1-row arrays of the same floats)."""
+    if raw is None:
+        return None
+    p, v, u, out = (np.array([raw[k]], dtype=np.float64) for k in ("p", "v", "u_nom", "u_star"))
+    batch = StateBatch(raw["stratum"], p, v, u, np.zeros_like(p))
+    return _detail(batch, 0, out, prm)
+
+
 def _detail(batch: StateBatch, j: int, out: NDArray[np.float64], prm: FilterParams) -> dict[str, Any]:
     """The report entry of one state: its residual, bound and tolerance in extended precision."""
     sl = slice(j, j + 1)
@@ -402,7 +418,12 @@ def _detail(batch: StateBatch, j: int, out: NDArray[np.float64], prm: FilterPara
 
 
 class _ThmSweep:
-    """Accumulates Theorem II.2's classes over chunks of states (one pass may feed several sweeps)."""
+    """Accumulates Theorem II.2's classes over chunks of states (one pass may feed several sweeps).
+
+    A chunk's worker runs :meth:`update` on a fresh accumulator and returns :meth:`partial`; the
+    client merges the partials (:meth:`merge`) in chunk order, which gives what ``update`` on every
+    chunk in that order would (the same comparisons in the same order).
+    """
 
     def __init__(self, prm: FilterParams, filter: FilterFn) -> None:
         self.prm, self.filter = prm, filter
@@ -427,10 +448,35 @@ class _ThmSweep:
             idx = np.flatnonzero(judged)
             j = int(idx[int(np.argmin(margin[idx]))])
             if float(margin[j]) < self.worst[0]:
-                self.worst = (float(margin[j]), _detail(batch, j, out, prm))
+                self.worst = (float(margin[j]), _raw(batch, j, out))
         if self.first_violation is None and np.any(code == 2):
-            self.first_violation = _detail(batch, int(np.flatnonzero(code == 2)[0]), out, prm)
+            self.first_violation = _raw(batch, int(np.flatnonzero(code == 2)[0]), out)
         self.total += len(batch)
+
+    def spec(self) -> Callable[[], _ThmSweep]:
+        """A maker of a fresh accumulator with this one's configuration (sent to the workers)."""
+        return functools.partial(_ThmSweep, self.prm, self.filter)
+
+    def key(self) -> dict[str, Any]:
+        """What the results depend on besides the states (the checkpoint key)."""
+        return {"thm": _qualname(self.filter)}
+
+    def partial(self) -> dict[str, Any]:
+        """The counts so far as a chunk result (JSON and arrays only)."""
+        return {"per": {s: c for s, c in self.per.items() if any(c)}, "dropped_violating": self.dropped_violating,
+                "worst_margin": self.worst[0], "worst": self.worst[1], "first_violation": self.first_violation,
+                "total": self.total}
+
+    def merge(self, part: dict[str, Any]) -> None:
+        """Add a chunk's :meth:`partial` (chunks merged in plan order)."""
+        for s, cnt in part["per"].items():
+            self.per[s] = [a + b for a, b in zip(self.per[s], cnt, strict=True)]
+        self.dropped_violating += part["dropped_violating"]
+        if part["worst"] is not None and part["worst_margin"] < self.worst[0]:
+            self.worst = (part["worst_margin"], part["worst"])
+        if self.first_violation is None:
+            self.first_violation = part["first_violation"]
+        self.total += part["total"]
 
     def claim(self, ctx: CheckContext, search_examples: int | None) -> Claim:
         prm, filter = self.prm, self.filter
@@ -465,12 +511,12 @@ class _ThmSweep:
             states_checked=self.total + found.examples, evidence=ev,
             kind="universal", statistics=stats.sweep_statement(self.total, viol),
             worst_margin=None if self.worst[1] is None else self.worst[0],
-            counterexample=found.counterexample if found.found else self.first_violation,
+            counterexample=found.counterexample if found.found else _detail_raw(self.first_violation, prm),
             recheck=_recheck_thm,
             details={"classes": dict(zip(RESIDUAL_CLASSES, sums, strict=True)),
                      "per_stratum": {s: dict(zip(RESIDUAL_CLASSES, per[s], strict=True)) for s in STRATA},
                      "safeguard_violating_dropped_constraint": self.dropped_violating,
-                     "worst_state": self.worst[1], "params": prm.to_dict(),
+                     "worst_state": _detail_raw(self.worst[1], prm), "params": prm.to_dict(),
                      "search": {"examples": found.examples, "counterexample": found.counterexample},
                      "strata": {s: STRATUM_DOCS[s] for s in STRATA}, "residual_dtype": np.dtype(_DT).name},
         )
@@ -495,12 +541,37 @@ def _recheck_thm(c: Claim) -> bool:
     return (residual < -F(cex.get("tolerance", 0.0))) == (c.verdict == "refuted")
 
 
+def _qualname(fn: Any) -> str:
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
+
+
+def _sweep_chunk(chunk: Chunk, *, prm: FilterParams, makers: tuple[Callable[[], Any], ...]) -> dict[str, Any]:
+    """One chunk of a sweep (runs on a worker): sample its states from its own seed, feed fresh accumulators."""
+    with np.errstate(all="ignore"):
+        batch = sample(chunk.group, chunk.size, chunk.rng(), prm)
+    out: dict[str, Any] = {}
+    for i, make in enumerate(makers):
+        acc = make()
+        acc.update(batch)
+        out[str(i)] = acc.partial()
+    return out
+
+
 def _sweep(ctx: CheckContext, name: str, n: int, sweeps: list[Any]) -> None:
-    with ctx.progress.stage(f"{name} sweep", total=n, unit="state") as bar:
-        for batch in _chunks(allocate(n), ctx.rng(name), ctx.params):
-            for s in sweeps:
-                s.update(batch)
-            bar.advance(len(batch))
+    """Feed ``n`` stratified states to ``sweeps``, chunked (:mod:`cbfverify.chunks`) on ``ctx.executor``.
+
+    Chunks of :data:`CHUNK` states per stratum, each seeded by (seed, ``name``, chunk index): the
+    same states and the same merged counts whatever runs the chunks.
+    """
+    chunks = plan_groups(name, allocate(n), CHUNK, ctx.seed)
+    fn = functools.partial(_sweep_chunk, prm=ctx.params, makers=tuple(s.spec() for s in sweeps))
+    key: dict[str, Any] = {"params": ctx.params.to_dict(), "states": n}
+    for s in sweeps:
+        key.update(s.key())
+    run = run_chunks(fn, chunks, executor=ctx.executor, key=key, progress=ctx.progress, label=f"{name} sweep")
+    for part in run.results:
+        for i, s in enumerate(sweeps):
+            s.merge(part[str(i)])
 
 
 def thm_ii2_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *, n_states: int | None = None,
@@ -741,7 +812,7 @@ def _nearest(x: NDArray[np.float64], k: int) -> NDArray[np.int64]:
 
 
 class _PropSweep:
-    """Accumulates Proposition II.4's comparisons over chunks of states."""
+    """Accumulates Proposition II.4's comparisons over chunks of states (partials merged as in :class:`_ThmSweep`)."""
 
     def __init__(self, prm: FilterParams, feasible: FeasibleFn, n: int, k_exact: int, k_solver: int) -> None:
         self.prm, self.feasible, self.n, self.k_exact, self.k_solver = prm, feasible, n, k_exact, min(n, k_solver)
@@ -796,6 +867,50 @@ class _PropSweep:
             self.solver_impl.append(got[sel])
             self.solver_strata += [batch.stratum] * take
         self.total += len(batch)
+
+    def spec(self) -> Callable[[], _PropSweep]:
+        """A maker of a fresh accumulator with this one's configuration (sent to the workers)."""
+        return functools.partial(_PropSweep, self.prm, self.feasible, self.n, self.k_exact, self.k_solver)
+
+    def key(self) -> dict[str, Any]:
+        """What the results depend on besides the states (the checkpoint key)."""
+        return {"prop": _qualname(self.feasible), "k_exact": self.k_exact, "k_solver": self.k_solver}
+
+    def partial(self) -> dict[str, Any]:
+        """The state so far as a chunk result (JSON and arrays only)."""
+        def cat(xs: list[Any], shape: tuple[int, ...], dt: Any) -> Any:
+            return np.concatenate(xs) if xs else np.empty(shape, dtype=dt)
+
+        return {"per": {s: c for s, c in self.per.items() if c["states"]}, "disagreements": self.disagreements,
+                "worst": self.worst, "pool_m": self.pool_m, "pool_pv": self.pool_pv, "pool_impl": self.pool_impl,
+                "pool_s": self.pool_s, "solver_p": cat(self.solver_p, (0, 2), np.float64),
+                "solver_v": cat(self.solver_v, (0, 2), np.float64),
+                "solver_impl": cat(self.solver_impl, (0,), np.bool_), "solver_strata": self.solver_strata,
+                "total": self.total}
+
+    def merge(self, part: dict[str, Any]) -> None:
+        """Add a chunk's :meth:`partial` (chunks merged in plan order): the same pool trimming as :meth:`update`."""
+        k_exact = self.k_exact
+        for s, c in part["per"].items():
+            for k, x in c.items():
+                self.per[s][k] += x
+        self.disagreements += part["disagreements"][: max(0, 5 - len(self.disagreements))]
+        self.worst = min(self.worst, part["worst"])
+        if len(part["pool_m"]):
+            self.pool_m = np.concatenate([self.pool_m, part["pool_m"]])
+            self.pool_pv = np.vstack([self.pool_pv, part["pool_pv"]])
+            self.pool_impl = np.concatenate([self.pool_impl, part["pool_impl"]])
+            self.pool_s += part["pool_s"]
+            if len(self.pool_m) > 4 * k_exact:
+                o = _nearest(self.pool_m, k_exact)
+                self.pool_m, self.pool_pv, self.pool_impl = self.pool_m[o], self.pool_pv[o], self.pool_impl[o]
+                self.pool_s = [self.pool_s[i] for i in o]
+        if len(part["solver_p"]):
+            self.solver_p.append(part["solver_p"])
+            self.solver_v.append(part["solver_v"])
+            self.solver_impl.append(part["solver_impl"])
+            self.solver_strata += part["solver_strata"]
+        self.total += part["total"]
 
     def claim(self, ctx: CheckContext, search_examples: int | None) -> Claim:
         prm, feasible, k_exact, k_solver = self.prm, self.feasible, self.k_exact, self.k_solver
@@ -928,9 +1043,26 @@ def sweep_claims(ctx: CheckContext, filter: FilterFn = safety_filter, feasible: 
 
 # ---- saturation (13), norm exceedance, idempotence ----------------------------------------------
 
-def _small_sweep(ctx: CheckContext, name: str, n: int | None) -> tuple[Iterator[StateBatch], int]:
+def _batch_chunk(chunk: Chunk, *, prm: FilterParams, body: Callable[[StateBatch], dict[str, Any]]) -> dict[str, Any]:
+    """One chunk of a small sweep (runs on a worker): its states from its own seed, ``body``'s summary of them."""
+    with np.errstate(all="ignore"):
+        batch = sample(chunk.group, chunk.size, chunk.rng(), prm)
+    return {"stratum": batch.stratum, "n": len(batch), **body(batch)}
+
+
+def _small_sweep(ctx: CheckContext, name: str, n: int | None, body: Callable[[StateBatch], dict[str, Any]],
+                 impl: Any) -> tuple[tuple[dict[str, Any], ...], int]:
+    """``body``'s per-chunk summaries (in chunk order) over ``n`` stratified states, chunked on ``ctx.executor``.
+
+    ``body(batch)`` returns JSON-ready values; the caller reduces the summaries in order, which is
+    the reduction a single loop over the same chunks would do.
+    """
     m = max(len(STRATA) * 100, ctx.states // 10) if n is None else n
-    return _chunks(allocate(m), ctx.rng(name), ctx.params), m
+    chunks = plan_groups(name, allocate(m), CHUNK, ctx.seed)
+    key = {"params": ctx.params.to_dict(), "states": m, "impl": _qualname(impl)}
+    run = run_chunks(functools.partial(_batch_chunk, prm=ctx.params, body=body), chunks, executor=ctx.executor,
+                     key=key, progress=ctx.progress, label=f"{name} sweep")
+    return run.results, m
 
 
 def _norm_ext(u: NDArray[np.float64]) -> Any:
@@ -952,7 +1084,6 @@ def sat_bound_claim(ctx: CheckContext, saturate: SaturateFn = saturate, *, n_sta
     umax = _DT(prm.u_max)
     g = rounding.gamma_for(3, _DT)
     limit = umax + _DT(rounding.saturation_error_bound(prm.u_max, prm.u_max))
-    chunks, m = _small_sweep(ctx, "sat-bound", n_states)
     per: dict[str, dict[str, int]] = {}
     max_rel = -math.inf
     beyond_cex: dict[str, Any] | None = None
@@ -965,19 +1096,25 @@ def sat_bound_claim(ctx: CheckContext, saturate: SaturateFn = saturate, *, n_sta
         beyond = nrm * (1 - g) > limit
         return exceeds, beyond, nrm / umax - 1, s
 
-    with ctx.progress.stage("sat-bound sweep", total=m, unit="state") as bar:
-        for batch in chunks:
-            exceeds, beyond, rel, s = judge_arr(batch.u_nom)
-            st = per.setdefault(batch.stratum, {"states": 0, "exceeds_by_rounding": 0, "beyond_bound": 0})
-            st["states"] += len(batch)
-            st["exceeds_by_rounding"] += int(np.count_nonzero(exceeds & ~beyond))
-            st["beyond_bound"] += int(np.count_nonzero(beyond))
-            max_rel = max(max_rel, _f(np.max(rel)))
-            if beyond_cex is None and beyond.any():
-                j = int(np.flatnonzero(beyond)[0])
-                beyond_cex = _state(batch, j, u_tilde=s[j].tolist(), relative_excess=_f(rel[j]))
-            total += len(batch)
-            bar.advance(len(batch))
+    def body(batch: StateBatch) -> dict[str, Any]:
+        exceeds, beyond, rel, s = judge_arr(batch.u_nom)
+        cex = None
+        if beyond.any():
+            j = int(np.flatnonzero(beyond)[0])
+            cex = _state(batch, j, u_tilde=s[j].tolist(), relative_excess=_f(rel[j]))
+        return {"exceeds_by_rounding": int(np.count_nonzero(exceeds & ~beyond)),
+                "beyond_bound": int(np.count_nonzero(beyond)), "max_rel": _f(np.max(rel)), "cex": cex}
+
+    parts, m = _small_sweep(ctx, "sat-bound", n_states, body, saturate)
+    for r in parts:
+        st = per.setdefault(r["stratum"], {"states": 0, "exceeds_by_rounding": 0, "beyond_bound": 0})
+        st["states"] += r["n"]
+        st["exceeds_by_rounding"] += r["exceeds_by_rounding"]
+        st["beyond_bound"] += r["beyond_bound"]
+        max_rel = max(max_rel, r["max_rel"])
+        if beyond_cex is None:
+            beyond_cex = r["cex"]
+        total += r["n"]
 
     def judge(st_: State) -> tuple[bool, float, dict[str, Any]]:
         _, beyond, rel, s = judge_arr(st_.u_nom.reshape(1, 2))
@@ -1037,32 +1174,41 @@ def norm_exceedance_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *
     verdict is ``reproduced`` where exceedances are found.
     """
     prm = ctx.params
-    chunks, m = _small_sweep(ctx, "norm-exceedance", n_states)
     per: dict[str, dict[str, Any]] = {}
     worst: tuple[float, dict[str, Any] | None] = (0.0, None)
     total = 0
-    with ctx.progress.stage("norm-exceedance sweep", total=m, unit="state") as bar:
-        for batch in chunks:
-            out, e, _ = _filter_and_bound(filter, batch.p, batch.v, batch.u_nom, prm)
-            nrm = _norm_ext(out)
-            exc = (nrm - _DT(prm.u_max) > e) & np.all(np.abs(out) < _BIG, axis=1)
-            ratio = (nrm / _DT(prm.u_max)).astype(np.float64)
-            feas = np.asarray(is_feasible(batch.p, batch.v, prm), dtype=bool)
-            st = per.setdefault(batch.stratum, {"states": 0, "exceed": 0, "exceed_feasible": 0,
-                                                "exceed_infeasible": 0, "max_ratio": 1.0, "ratios": []})
-            st["states"] += len(batch)
-            st["exceed"] += int(exc.sum())
-            st["exceed_feasible"] += int(np.count_nonzero(exc & feas))
-            st["exceed_infeasible"] += int(np.count_nonzero(exc & ~feas))
-            if exc.any():
-                r_ = ratio[exc]
-                st["max_ratio"] = max(st["max_ratio"], float(r_.max()))
-                st["ratios"].append(np.quantile(r_, [0.5, 0.99]))
-                j = int(np.flatnonzero(exc)[int(np.argmax(r_))])
-                if batch.stratum not in EXTREME and ratio[j] > worst[0]:
-                    worst = (float(ratio[j]), _state(batch, j, u_star=out[j].tolist(), feasible=bool(feas[j])))
-            total += len(batch)
-            bar.advance(len(batch))
+
+    def body(batch: StateBatch) -> dict[str, Any]:
+        out, e, _ = _filter_and_bound(filter, batch.p, batch.v, batch.u_nom, prm)
+        nrm = _norm_ext(out)
+        exc = (nrm - _DT(prm.u_max) > e) & np.all(np.abs(out) < _BIG, axis=1)
+        ratio = (nrm / _DT(prm.u_max)).astype(np.float64)
+        feas = np.asarray(is_feasible(batch.p, batch.v, prm), dtype=bool)
+        r: dict[str, Any] = {"exceed": int(exc.sum()), "exceed_feasible": int(np.count_nonzero(exc & feas)),
+                             "exceed_infeasible": int(np.count_nonzero(exc & ~feas)), "max_ratio": None,
+                             "quantiles": None, "worst_ratio": None, "worst": None}
+        if exc.any():
+            r_ = ratio[exc]
+            r["max_ratio"] = float(r_.max())
+            r["quantiles"] = np.quantile(r_, [0.5, 0.99])
+            j = int(np.flatnonzero(exc)[int(np.argmax(r_))])
+            r["worst_ratio"] = float(ratio[j])
+            r["worst"] = _state(batch, j, u_star=out[j].tolist(), feasible=bool(feas[j]))
+        return r
+
+    parts, m = _small_sweep(ctx, "norm-exceedance", n_states, body, filter)
+    for r in parts:
+        st = per.setdefault(r["stratum"], {"states": 0, "exceed": 0, "exceed_feasible": 0,
+                                           "exceed_infeasible": 0, "max_ratio": 1.0, "ratios": []})
+        st["states"] += r["n"]
+        for k in ("exceed", "exceed_feasible", "exceed_infeasible"):
+            st[k] += r[k]
+        if r["max_ratio"] is not None:
+            st["max_ratio"] = max(st["max_ratio"], r["max_ratio"])
+            st["ratios"].append(r["quantiles"])
+            if r["stratum"] not in EXTREME and r["worst_ratio"] > worst[0]:
+                worst = (r["worst_ratio"], r["worst"])
+        total += r["n"]
     for st in per.values():
         qs = st.pop("ratios")
         st["median_ratio"] = float(np.median([q[0] for q in qs])) if qs else None
@@ -1126,7 +1272,6 @@ def idempotence_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *, n_
     bitwise-equal re-filterings and fails where a change exceeds that tolerance.
     """
     prm = ctx.params
-    chunks, m = _small_sweep(ctx, "idempotence", n_states)
     inside_n = bitwise = outside_n = bad_n = 0
     max_inside = 0.0
     max_outside = 0.0
@@ -1146,29 +1291,40 @@ def idempotence_claim(ctx: CheckContext, filter: FilterFn = safety_filter, *, n_
         tol = 4 * e1 + e2
         return inside, change, tol, finite, u1, u2
 
-    with ctx.progress.stage("idempotence sweep", total=m, unit="state") as bar:
-        for batch in chunks:
-            with np.errstate(over="ignore", invalid="ignore"):
-                inside, change, tol, finite, u1, u2 = judge_arr(batch.p, batch.v, batch.u_nom)
-            same = np.all(u1 == u2, axis=1)
-            bad = inside & (change > tol)
-            inside_n += int(inside.sum())
-            bitwise += int(np.count_nonzero(inside & same))
-            outside = ~inside & finite & ~same
-            outside_n += int(np.count_nonzero(~inside & finite))
-            if inside.any():
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    rel = np.where(tol > 0, change / tol, np.where(change > 0, np.inf, 0))
-                max_inside = max(max_inside, _f(np.max(rel[inside])))
-            if outside.any():
-                max_outside = max(max_outside, _f(np.max((change / _DT(prm.u_max))[outside])))
-            bad_n += int(bad.sum())
-            if bad_cex is None and bad.any():
-                j = int(np.flatnonzero(bad)[0])
-                bad_cex = _state(batch, j, u_star=u1[j].tolist(), refiltered=u2[j].tolist(),
-                                 change=_f(change[j]), tolerance=_f(tol[j]))
-            total += len(batch)
-            bar.advance(len(batch))
+    def body(batch: StateBatch) -> dict[str, Any]:
+        with np.errstate(over="ignore", invalid="ignore"):
+            inside, change, tol, finite, u1, u2 = judge_arr(batch.p, batch.v, batch.u_nom)
+        same = np.all(u1 == u2, axis=1)
+        bad = inside & (change > tol)
+        outside = ~inside & finite & ~same
+        r: dict[str, Any] = {"inside": int(inside.sum()), "bitwise": int(np.count_nonzero(inside & same)),
+                             "outside": int(np.count_nonzero(~inside & finite)), "bad": int(bad.sum()),
+                             "max_inside": None, "max_outside": None, "cex": None}
+        if inside.any():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rel = np.where(tol > 0, change / tol, np.where(change > 0, np.inf, 0))
+            r["max_inside"] = _f(np.max(rel[inside]))
+        if outside.any():
+            r["max_outside"] = _f(np.max((change / _DT(prm.u_max))[outside]))
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            r["cex"] = _state(batch, j, u_star=u1[j].tolist(), refiltered=u2[j].tolist(),
+                              change=_f(change[j]), tolerance=_f(tol[j]))
+        return r
+
+    parts, m = _small_sweep(ctx, "idempotence", n_states, body, filter)
+    for r in parts:
+        inside_n += r["inside"]
+        bitwise += r["bitwise"]
+        outside_n += r["outside"]
+        if r["max_inside"] is not None:
+            max_inside = max(max_inside, r["max_inside"])
+        if r["max_outside"] is not None:
+            max_outside = max(max_outside, r["max_outside"])
+        bad_n += r["bad"]
+        if bad_cex is None:
+            bad_cex = r["cex"]
+        total += r["n"]
 
     def judge(s: State) -> tuple[bool, float, dict[str, Any]]:
         p, v, u = _one(s)

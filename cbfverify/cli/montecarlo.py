@@ -10,6 +10,7 @@ from pathlib import Path
 
 from cbfverify import montecarlo as mc
 from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
 from cbfverify.interrupts import Interrupted
 from cbfverify.output import atomic_path, check_output_dir, check_output_path, write_text
@@ -63,6 +64,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                        "after a run, 2 on bad input (e.g. a scene covering the start box)")
     field.add_argument("--random-obstacles", type=positive_int, metavar="K",
                        help="as --scene, over K non-overlapping random obstacles drawn with --seed")
+    add_distributed_options(p)
     p.set_defaults(func=run)
 
 
@@ -97,11 +99,15 @@ def run(args: argparse.Namespace) -> int:
             return ExitStatus.USAGE
         extra.append(row)
     progress = Progress(enabled=False if args.no_progress else None)
-    try:
-        exp, readings = mc.run_study(args.trials, args.seed, prot, readings=args.readings, extra_rows=extra,
-                                     attribution=not args.no_attribution, progress=progress)
-    except Interrupted as stop:  # Ctrl-C, SIGTERM: what finished, marked interrupted, written below
-        exp, readings = stop.partial
+    with executor_from(args) as executor:
+        try:
+            exp, readings = mc.run_study(args.trials, args.seed, prot, readings=args.readings, extra_rows=extra,
+                                         attribution=not args.no_attribution, progress=progress, executor=executor)
+        except Interrupted as stop:  # Ctrl-C, SIGTERM: what finished, marked interrupted, written below
+            exp, readings = stop.partial
+    refused = report_reuse(executor, "montecarlo")
+    if refused is not None and not exp.interrupted:
+        return refused
     doc = mc.experiment_json(exp, readings)
     text = json.dumps(doc, indent=2, allow_nan=False, default=str) + "\n"
     if exp.interrupted:
@@ -157,16 +163,14 @@ def _run_field(args: argparse.Namespace, prot: mc.Protocol, json_path: Path | No
     from cbfverify.montecarlo.figures import plot_field
     from cbfverify.scene import load_scene
 
-    if args.sampled_data:
-        raise InvalidArgument("--sampled-data with --scene/--random-obstacles: cbfverify.sampled_data has no "
-                              "several-obstacle filter yet")
     if args.scene:
         scene, source = load_scene(args.scene), f"scene {args.scene}"
     else:
         scene, source = field.random_field(args.random_obstacles, args.seed), \
             f"random field, K={args.random_obstacles}, seed {args.seed}"
     trials = field.draw_field_trials(args.trials, args.seed, prot, scene)
-    exp = multi.run_field_study(trials, prot, scene, attribution=not args.no_attribution, source=source,
+    rows = multi.default_field_rows() + ((multi.sampled_data_field_row(prot.dt),) if args.sampled_data else ())
+    exp = multi.run_field_study(trials, prot, scene, rows=rows, attribution=not args.no_attribution, source=source,
                                 progress=Progress(enabled=False if args.no_progress else None))
     if args.json:
         text = json.dumps(multi.field_json(exp), indent=2, allow_nan=False, default=str) + "\n"

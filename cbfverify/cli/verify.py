@@ -9,6 +9,7 @@ import sys
 from cbfverify import verify
 from cbfverify.claims import Report
 from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from, positive_int
+from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
 from cbfverify.output import check_output_path
 from cbfverify.progress import Progress
@@ -40,6 +41,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--fail-on-refuted", action="store_true",
                    help="exit 1 when a claim of the paper is refuted or not reproduced")
     add_params_options(p)
+    add_distributed_options(p)
     p.set_defaults(func=run)
 
 
@@ -62,9 +64,12 @@ def run(args: argparse.Namespace) -> int:
     md_path = check_output_path(args.markdown, "--markdown") if args.markdown else None
     to_stdout = "-" in (args.json, args.markdown)
     states = args.states or (verify.QUICK_STATES if args.quick else verify.DEFAULT_STATES)
-    ctx = verify.CheckContext(seed=args.seed, states=states, quick=args.quick, params=params_from(args),
-                              progress=Progress(enabled=False if args.no_progress else None))
-    report = verify.run(ctx, select=args.check)
+    params = params_from(args)
+    with executor_from(args) as executor:
+        ctx = verify.CheckContext(seed=args.seed, states=states, quick=args.quick, params=params,
+                                  progress=Progress(enabled=False if args.no_progress else None), executor=executor)
+        report = verify.run(ctx, select=args.check)
+    refused = report_reuse(executor, "verify")
     # Files first: a reader that closes the pipe early (`| head`) must not cost the reports.
     # An interrupted run says where its files are in its one line (below), not here.
     if json_path is not None:
@@ -90,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
               + (f"; the finished rows are in {', '.join(outputs)}" if outputs else ""), file=sys.stderr)
         return ExitStatus.INTERRUPTED
     print(_table(report, args.wide, outputs, stream), file=stream)
+    if refused is not None:
+        return refused
     if not report.toolkit_ok:
         return ExitStatus.INTERNAL
     if args.fail_on_refuted and any(c.verdict in ("refuted", "not-reproduced") for c in report.claims

@@ -271,9 +271,13 @@ def _paper_reference(p: FloatArray, v: FloatArray, u: FloatArray, prm: FilterPar
         infeasible = guard & ~(exact_zero & (b < -eb))
         guard = guard & ~infeasible
     # Underflow-only states are judged where the exact answer is u_nom unchanged (the safeguard
-    # fires and ||u_nom|| is below u_max beyond its rounding): there the reference's 256-bit
-    # fallback returns u_nom too, so we take it directly.
-    trivial = guard & (n2 <= prm.u_max**2 * (1 - rounding.gamma(4)))
+    # fires and ||u_nom|| is below u_max beyond its rounding): there the reference's correctly
+    # rounded fallback returns u_nom too, so we take it directly. u_max^2 in float64 with overflow
+    # to inf allowed (a Python float power would raise OverflowError for u_max > ~1.3e154): every
+    # finite ||u_nom||^2 is below an overflowing u_max^2.
+    with np.errstate(over="ignore"):
+        umax2 = np.float64(prm.u_max) * np.float64(prm.u_max)
+    trivial = guard & (n2 <= umax2 * (1 - rounding.gamma(4)))
     ref[flagged & trivial] = u[flagged & trivial]
     sat[flagged & trivial] = u[flagged & trivial]
     with np.errstate(over="ignore", invalid="ignore"):

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -11,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
 from cbfverify.errors import InvalidArgument
 from cbfverify.interrupts import Interrupted
 from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute
@@ -80,7 +83,8 @@ class Experiment:
 
 
 def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Sequence[Row] | None = None, *,
-                   attribution: bool = True, progress: Progress | None = None) -> Experiment:
+                   attribution: bool = True, progress: Progress | None = None,
+                   executor: Executor | None = None) -> Experiment:
     """Run every row on ``trials`` and attribute the collisions of the rows marked ``attribute``.
 
     Raises
@@ -93,7 +97,7 @@ def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Seq
     t0 = time.perf_counter()
     rows = default_rows() if rows is None else tuple(rows)
     try:
-        results = run_rows(trials, protocol, rows, progress=progress)
+        results = run_rows(trials, protocol, rows, progress=progress, executor=executor)
     except Interrupted as stop:
         exp = Experiment(protocol, trials, stop.partial, (), time.perf_counter() - t0, interrupted=True)
         raise Interrupted(exp, str(stop)) from None
@@ -102,13 +106,44 @@ def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Seq
         if attribution:
             for row in rows:
                 if row.attribute and _MODES.get(row.fn) == 1:
-                    atts += attribute(trials, protocol, np.flatnonzero(results[row.name].collided),
-                                      progress=progress)
+                    hit = np.flatnonzero(results[row.name].collided)
+                    if executor is None:
+                        atts += attribute(trials, protocol, hit, progress=progress)
+                    else:
+                        atts += _attribute_chunked(trials, protocol, hit, executor, progress)
     except KeyboardInterrupt:
         # Every row finished; a partial attribution would undercount some causes: none is kept.
         exp = Experiment(protocol, trials, results, (), time.perf_counter() - t0, interrupted=True)
         raise Interrupted(exp, "interrupted during the attribution") from None
     return Experiment(protocol, trials, results, tuple(atts), time.perf_counter() - t0)
+
+
+#: Collisions attributed per chunk (each a continuous-time solve_ivp run and a zero-order-hold rerun).
+ATTRIBUTION_CHUNK = 8
+
+
+def _attribution_chunk(chunk: Chunk, *, trials: TrialSet, protocol: Protocol, hit: tuple[int, ...]) -> dict[str, Any]:
+    out = attribute(trials, protocol, hit[chunk.start:chunk.start + chunk.size])
+    return {"attributions": [{"trial": a.trial, "primary": a.primary, "causes": list(a.causes), "facts": a.facts}
+                             for a in out]}
+
+
+def _trials_digest(trials: TrialSet) -> str:
+    return hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes()
+                                   for a in (trials.p0, trials.v0, trials.goal))).hexdigest()
+
+
+def _attribute_chunked(trials: TrialSet, protocol: Protocol, hit: Any, executor: Executor,
+                       progress: Progress | None) -> list[Attribution]:
+    """:func:`attribute` on ``hit`` in chunks of :data:`ATTRIBUTION_CHUNK` collisions (same attributions, in order)."""
+    idx = tuple(int(i) for i in hit)
+    plan = plan_groups(f"attribution-{protocol.label()}", {"": len(idx)}, ATTRIBUTION_CHUNK, trials.seed or 0)
+    run = run_chunks(functools.partial(_attribution_chunk, trials=trials, protocol=protocol, hit=idx), plan,
+                     executor=executor, key={"protocol": protocol.to_dict(), "collided": list(idx),
+                                             "trials_sha256": _trials_digest(trials)},
+                     progress=progress, label="attribution")
+    return [Attribution(d["trial"], d["primary"], tuple(d["causes"]), d["facts"])
+            for r in run.results for d in r["attributions"]]
 
 
 def protocol_variants(base: Protocol | None = None, *, full: bool = False,
@@ -216,7 +251,8 @@ def _reading(exp: Experiment) -> ReadingResult:
 
 def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Sequence[Protocol], *,
                  rows: Sequence[Row] | None = None, progress: Progress | None = None,
-                 attribution_for_base: bool = True) -> tuple[Experiment, list[ReadingResult]]:
+                 attribution_for_base: bool = True, executor: Executor | None = None
+                 ) -> tuple[Experiment, list[ReadingResult]]:
     """Run every reading of ``variants``; the first is the base, whose experiment is returned in full.
 
     ``trials_by_goal(protocol)`` supplies the trials of a reading (readings with the same goal
@@ -238,7 +274,7 @@ def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Seque
         used = tuple(rows if (j == 0 and rows is not None) else default_rows())
         try:
             exp = run_experiment(trials_by_goal(prot), prot, used, attribution=attribution_for_base and j == 0,
-                                 progress=progress)
+                                 progress=progress, executor=executor)
             if j == 0:
                 base_exp = exp
             readings.append(_reading(exp))
