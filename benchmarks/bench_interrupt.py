@@ -14,8 +14,8 @@ Run::
 The machine is shared, so besides the wall times the script reports each latency as a
 ratio to a baseline measured in the same run: a Python process that imports the same
 modules (numba, the kernels) and is interrupted while idle, i.e. the interpreter's
-shutdown alone. A ratio near 1 means the command's own stop (the signal seen between two
-kernel calls, the partial report written) costs little beyond that shutdown.
+shutdown alone. An interrupted command skips the module teardown (``cbfverify.cli._exit_interrupted``),
+so its ratio is below 1 unless seeing the signal or writing the partial report is slow.
 """
 
 from __future__ import annotations
