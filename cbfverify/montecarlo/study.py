@@ -37,6 +37,12 @@ def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: 
         Attribute the filter's collisions under ``protocol``.
     executor
         Where the rows' chunks of trials run (:mod:`cbfverify.chunks`); the results do not depend on it.
+
+    Raises
+    ------
+    cbfverify.interrupts.Interrupted
+        On Ctrl-C or SIGTERM; ``partial`` is ``(experiment, readings)`` with what finished
+        (:func:`run_readings`), ``experiment.interrupted`` true.
     """
     protocol = Protocol() if protocol is None else protocol
     if readings not in ("none", "one", "full"):
