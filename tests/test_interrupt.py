@@ -286,8 +286,10 @@ def run_and_signal(argv: list[str], cwd: Path, sig: int, label: str, *, started:
 
 
 # A signal-to-exit bound for a loaded 2-core machine; the latency itself is measured by
-# benchmarks/bench_interrupt.py (speed goals live in benchmarks, not in tests).
-_GENEROUS_S = 5.0
+# benchmarks/bench_interrupt.py (speed goals live in benchmarks, not in tests). Generous because a
+# numba compilation in progress (a cold cache: the first run after any kernel source changed) holds
+# the signal until it returns; this bound only catches a run that does not stop at all.
+_GENEROUS_S = 30.0
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
