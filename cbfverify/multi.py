@@ -867,6 +867,26 @@ def _satisfies(x: Any, y: Any, mrows: Sequence[tuple[Any, Any, Any]], skip: int)
                for jx, (bx, by, bb) in enumerate(mrows) if jx != skip)
 
 
+def _rational_candidates(rows: Sequence[tuple[Fraction, Fraction, Fraction]], tx: Fraction,
+                         ty: Fraction) -> list[tuple[Fraction, Fraction]]:
+    """The half-plane candidates of the module docstring, exactly: the target, its projection onto
+    each line, and each pairwise vertex (parallel pairs have none).
+    """
+    cands: list[tuple[Fraction, Fraction]] = [(tx, ty)]
+    for ax, ay, b in rows:
+        a2 = ax * ax + ay * ay
+        if a2 != 0:
+            mu = (b - ax * tx - ay * ty) / a2
+            cands.append((tx + mu * ax, ty + mu * ay))
+    for i in range(len(rows)):
+        for j in range(i + 1, len(rows)):
+            (axi, ayi, bi), (axj, ayj, bj) = rows[i], rows[j]
+            det = axi * ayj - ayi * axj
+            if det != 0:
+                cands.append(((bi * ayj - bj * ayi) / det, (axi * bj - axj * bi) / det))
+    return cands
+
+
 def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float, float], centres: FloatArray,
                   radii: FloatArray, g: NDArray[np.bool_], prm: FilterParams,
                   norm_bound: bool) -> tuple[bool, float, float, list[bool], bool]:
@@ -891,18 +911,7 @@ def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float
         rows.append(formulas.ecbf_coefficients(dx, dy, F(float(v[0])), F(float(v[1])), lam, F(float(radii[k]))))
     tx, ty = F(float(t[0])), F(float(t[1]))
     umax2 = F(prm.u_max) ** 2
-    cands: list[tuple[Fraction, Fraction]] = [(tx, ty)]
-    for ax, ay, b in rows:
-        a2 = ax * ax + ay * ay
-        if a2 != 0:
-            mu = (b - ax * tx - ay * ty) / a2
-            cands.append((tx + mu * ax, ty + mu * ay))
-    for i in range(len(rows)):
-        for j in range(i + 1, len(rows)):
-            (axi, ayi, bi), (axj, ayj, bj) = rows[i], rows[j]
-            det = axi * ayj - ayi * axj
-            if det != 0:
-                cands.append(((bi * ayj - bj * ayi) / det, (axi * bj - axj * bi) / det))
+    cands = _rational_candidates(rows, tx, ty)
 
     def feas(x: Fraction, y: Fraction) -> bool:
         if norm_bound and x * x + y * y > umax2:
@@ -1266,18 +1275,7 @@ def _exact_select_rows(rows: Sequence[tuple[Fraction, Fraction, Fraction]],
     projections, the pairwise vertices) in :class:`~fractions.Fraction`; the nearest feasible one.
     """
     tx, ty = Fraction(float(t[0])), Fraction(float(t[1]))
-    cands: list[tuple[Fraction, Fraction]] = [(tx, ty)]
-    for ax, ay, b in rows:
-        a2 = ax * ax + ay * ay
-        if a2 != 0:
-            mu = (b - ax * tx - ay * ty) / a2
-            cands.append((tx + mu * ax, ty + mu * ay))
-    for i in range(len(rows)):
-        for j in range(i + 1, len(rows)):
-            (axi, ayi, bi), (axj, ayj, bj) = rows[i], rows[j]
-            det = axi * ayj - ayi * axj
-            if det != 0:
-                cands.append(((bi * ayj - bj * ayi) / det, (axi * bj - axj * bi) / det))
+    cands = _rational_candidates(rows, tx, ty)
     good = [(x, y) for x, y in cands if all(ax * x + ay * y >= b for ax, ay, b in rows)]
     if not good:
         return False, math.nan, math.nan, [False] * len(rows)
