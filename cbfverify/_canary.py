@@ -109,9 +109,21 @@ _NPMATH = _NumpyMath()
 _INTERPRETED: dict[int, tuple[Any, Callable[..., Any]]] = {}
 
 
+class _ModuleProxy:
+    """A cbfverify module seen from an interpreted kernel: its dispatchers interpreted (``_kernels.filter_one``)."""
+
+    def __init__(self, module: types.ModuleType) -> None:
+        self._module = module
+
+    def __getattr__(self, name: str) -> Any:
+        return _swap(getattr(self._module, name))
+
+
 def _swap(value: Any) -> Any:
     if isinstance(value, Dispatcher):
         return interpreted(value)
+    if isinstance(value, types.ModuleType) and value.__name__.startswith("cbfverify"):
+        return _ModuleProxy(value)
     if value is math:
         return _NPMATH
     if value is math.sqrt:
@@ -157,8 +169,12 @@ def _reachable(dispatcher: Any) -> list[Any]:
             return
         seen.add(id(d))
         fn = d.py_func
-        values = [fn.__globals__.get(n) for n in _names(fn.__code__)]
+        names = _names(fn.__code__)
+        values = [fn.__globals__.get(n) for n in names]
         values += [c.cell_contents for c in (fn.__closure__ or ())]
+        # A compiled callee reached as a module attribute (``_kernels.filter_one(...)``).
+        values += [getattr(m, n, None) for m in list(values) if isinstance(m, types.ModuleType)
+                   and m.__name__.startswith("cbfverify") for n in names]
         for val in values:
             if isinstance(val, Dispatcher):
                 visit(val)
@@ -225,9 +241,11 @@ def _reset_for_tests(name: str | None = None) -> None:
         if name is None:
             _STATUS.clear()
             _FAILURES.clear()
+            _ENSURED.clear()
         else:
             _STATUS.pop(name, None)
             _FAILURES.pop(name, None)
+            _ENSURED.difference_update(f for f, names in FAMILIES.items() if name in names or name == f)
 
 
 # ---- the states, as arrays ------------------------------------------------------------------------------
@@ -435,11 +453,269 @@ def c_library_problem(raw: Callable[..., int], params: Any) -> str | None:
     return None
 
 
+
+
+# ---- every other compiled entry point: the generic canary ---------------------------------------------------
+# Each entry point below is a module-level dispatcher that Python code calls directly. Its
+# canary runs it and its interpretation (compare_kernel) on every argument tuple its
+# ``calls`` builder returns: a handful of states (and, for the loops, of steps), built from
+# FILTER_STATES, chosen so that every branch of the kernel runs; the comment of each builder
+# says which. The argument *types* are those of the call site (a different type would make
+# numba compile, and the canary check, another specialisation). A family is what one hook
+# checks: ``ensure(family)`` at the call site, before the first call of its kernels.
+
+
+def _moderate_states(n: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    # The first n canary states (no overflow): the extreme ones are added per kernel where they are a branch.
+    p, v, u = filter_arrays(*_TABLE_I[:5])
+    return p[:n].copy(), v[:n].copy(), u[:n].copy()
+
+
+def _montecarlo_calls() -> list[tuple[Any, ...]]:
+    # Trials: filter active head-on (and colliding: h < 0 sets the first collision step), inside
+    # the obstacle from the start, the safeguard at the centre, a generic oblique approach. The
+    # configurations run both modes (saturated PD / filter), the three integrators, clip on and
+    # off, the record and the between-sample candidates on and off.
+    p0 = np.array([[-2.0, 0.0], [0.5, 0.0], [1e-6, 0.0], [-1.5, 0.2]])
+    v0 = np.array([[1.5, 0.0], [0.0, 0.0], [0.5, 0.5], [1.0, 0.0]])
+    goal = np.array([[3.0, 0.0], [2.0, 1.0], [0.1, -0.2], [3.0, 0.1]])
+    lam, u_max, ox, oy, r, eps = _TABLE_I
+    n, k0, k1 = len(p0), 0, 3
+    calls = []
+    for mode, integ, clip, record, between in ((0, 0, False, True, True), (1, 0, True, False, True),
+                                                (1, 1, False, True, False), (1, 2, True, True, True)):
+        st = np.ascontiguousarray(np.hstack([p0, v0]))
+        acc = np.zeros((n, 8))
+        acc[:, 0] = np.inf
+        acc[:, 1] = -1.0
+        rec = np.zeros((n, k1 - k0, 8)) if record else np.zeros((0, 0, 8))
+        cand = np.zeros((n * (k1 - k0), 8)) if between else np.zeros((0, 8))
+        calls.append((st, goal, k0, k1, mode, integ, clip, 0.25, 1.0, 2.0, lam, u_max, ox, oy, r, eps, acc, rec,
+                      record, cand, between))
+    return calls
+
+
+def _final_sample_calls() -> list[tuple[Any, ...]]:
+    # One state inside (a new minimum, the first collision), one outside, one already collided.
+    st = np.array([[0.5, 0.0, 0.0, 0.0], [3.0, 1.0, 0.0, 0.0], [0.0, 0.2, 0.0, 0.0]])
+    acc = np.zeros((3, 8))
+    acc[:, 0] = [0.0, -1.0, -0.5]
+    acc[:, 1] = [-1.0, -1.0, 2.0]
+    return [(st, acc, 7, 0.0, 0.0, 1.0)]
+
+
+def _intersample_states() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    # The moderate canary states (interior minima, the ends, zero motion), plus: tiny values
+    # (the rescaled path), huge ones (rescaled), and values that cannot be rescaled (flagged).
+    p, v, u = _moderate_states(6)
+    extra_p = np.array([[1e-80, 3e-80], [1e80, 0.0], [1e300, 1e300]])
+    extra_v = np.array([[1e-79, 0.0], [-1e80, 1e79], [1e300, 0.0]])
+    extra_u = np.array([[0.0, 1e-78], [1e81, 0.0], [1e300, 0.0]])
+    return (np.ascontiguousarray(np.vstack([p, extra_p])), np.ascontiguousarray(np.vstack([v, extra_v])),
+            np.ascontiguousarray(np.vstack([u, extra_u])))
+
+
+def _min_h_calls() -> list[tuple[Any, ...]]:
+    p, v, u = _intersample_states()
+    n = len(p)
+    # dt = 0.5 (the fast path where in range) and dt = 2**-70 (outside the fast range: rescaled).
+    return [(p, v, u, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_), 0.0, 0.0, 1.0, dt)
+            for dt in (0.5, 2.0**-70)]
+
+
+def _sign_unsure_calls() -> list[tuple[Any, ...]]:
+    from cbfverify import intersample
+
+    p, v, u = _intersample_states()
+    n = len(p)
+    # h: zero, tiny and clear values (unsure and sure); flags: one already set; the last
+    # state's scale overflows (flagged by the kernel).
+    h = np.array([0.0, 1e-20, -3.0, 2.5, 1e-30, -1e-18, 1.0, 1e159, 0.0][:n])
+    flags = np.zeros(n, dtype=np.bool_)
+    flags[1] = True
+    return [(p, v, u, h, flags, np.zeros(n, dtype=np.bool_), 0.0, 0.0, 1.0, 0.5,
+             intersample._SIGN_ULPS * intersample._U)]
+
+
+def _enclose_calls() -> list[tuple[Any, ...]]:
+    from cbfverify import intersample
+
+    p, v, u = _intersample_states()
+    n = len(p)
+    return [(p, v, u, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_), 0.0, 0.0, 1.0, 0.5,
+             intersample._G, intersample._UF)]
+
+
+def _multi_inputs() -> tuple[np.ndarray, ...]:
+    # Two obstacles (the centre one of Table I and one at (2.5, 0) of radius 1/2): the moderate
+    # canary states (active, inactive, saturated, the safeguard at a centre), one state between
+    # the obstacles where both constraints are active, and one outside the kernels' domain.
+    from cbfverify.filters import saturate
+
+    p, v, u = _moderate_states(8)
+    p = np.ascontiguousarray(np.vstack([p, [[1.25, 0.1], [1e70, 0.0]]]))
+    v = np.ascontiguousarray(np.vstack([v, [[0.5, -0.3], [1.0, 0.0]]]))
+    u = np.vstack([u, [[0.0, 3.0], [0.0, 0.0]]])
+    t = np.ascontiguousarray(saturate(u, _TABLE_I[1]))
+    return p, v, t, np.array([[0.0, 0.0], [2.5, 0.0]]), np.array([1.0, 0.5])
+
+
+def _multi_rows_calls() -> list[tuple[Any, ...]]:
+    from cbfverify import multi
+
+    p, v, t, centres, radii = _multi_inputs()
+    lam, u_max, _ox, _oy, _r, eps = _TABLE_I
+    n, k = len(p), len(radii)
+    calls = []
+    # With and without the actuation disk; the selection and the feasibility-only variant.
+    for norm_bound, feas_only in ((True, False), (False, False), (True, True)):
+        calls.append((p, v, np.zeros((n, 2)) if feas_only else t, centres, radii, lam, u_max, eps, norm_bound,
+                      feas_only, multi._LO, multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B,
+                      multi._U, np.zeros((n, 2)), np.zeros(n, np.bool_), np.zeros(n, np.bool_),
+                      np.zeros(n, np.bool_), np.zeros(n), np.zeros((n, k), np.bool_), np.zeros(n, np.bool_)))
+    return calls
+
+
+def _single_rows_calls() -> list[tuple[Any, ...]]:
+    from cbfverify import multi
+
+    p, v, t, _centres, _radii = _multi_inputs()
+    lam, u_max, ox, oy, r, eps = _TABLE_I
+    n = len(p)
+    return [(p, v, t, ox, oy, r, lam, u_max, eps, multi._LO, multi._HI, multi._CERT_FACTOR, multi._GAMMA_B,
+             multi._U, np.zeros((n, 2)), np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_),
+             np.zeros(n), np.zeros((n, 1), np.bool_), np.zeros(n, np.bool_))]
+
+
+def _select_calls() -> list[tuple[Any, ...]]:
+    # The candidates of the two-obstacle states, built by multi's own numpy path as multi._chunk_eval does.
+    from cbfverify import multi
+
+    p, v, t, centres, radii = _multi_inputs()
+    p, v, t = p[:-1], v[:-1], t[:-1]  # the selection only sees states inside the domain
+    lam, u_max, _ox, _oy, _r, eps = _TABLE_I
+    n, k = len(p), len(radii)
+    calls = []
+    for norm_bound in (True, False):
+        ax, ay, b, bscale = multi._coefficients(p, v, centres, radii, lam)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            g = (ax * ax + ay * ay) >= eps
+            c = multi._candidates(ax, ay, b, bscale, g, t[:, 0], t[:, 1], u_max, norm_bound)
+        calls.append((np.ascontiguousarray(c.x), np.ascontiguousarray(c.y), np.ascontiguousarray(c.rho), c.valid,
+                      c.unsure, c.on, c.on_circle, ax, ay, b, bscale, g, np.ascontiguousarray(t[:, 0]),
+                      np.ascontiguousarray(t[:, 1]), float(u_max), bool(norm_bound), np.zeros(n, np.intp),
+                      np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n),
+                      np.zeros((n, k), bool), np.zeros(n, bool)))
+    return calls
+
+
+def _bounds_calls() -> list[tuple[Any, ...]]:
+    # Every canary state (the filter's branches, the overflow and underflow flags), with the
+    # parameters' eps and with the QP problem's tiny eps (the safeguard never fires).
+    from cbfverify.conformance import reference
+
+    p, v, u = filter_arrays(*_TABLE_I[:5])
+    lam, u_max, ox, oy, r, eps = _TABLE_I
+    return [(p, v, u, np.zeros((len(p), 14)), lam, u_max, ox, oy, r, e) for e in (eps, reference._TINY_EPS)]
+
+
+def _thm_calls() -> list[tuple[Any, ...]]:
+    # Every canary state with the reference output, and with the output moved off the
+    # constraint (violations, NaN): the class codes 0-5 and the out-of-range flag.
+    from cbfverify import _kernels
+
+    p, v, u = filter_arrays(*_TABLE_I[:5])
+    lam, u_max, ox, oy, r, eps = _TABLE_I
+    n = len(p)
+    out = np.zeros((n, 2))
+    _kernels._filter_batch_strict_nb(p, v, u, out, np.zeros(n, dtype=np.bool_), *_TABLE_I)
+    moved = out.copy()
+    moved[:, 0] += np.array([0.5, -0.5, 1e-17, 0.0, 3.0, -1.0, 0.0, np.nan, 1e300, 0.0, 0.0, 0.0, 0.0])[:n]
+    return [(p, v, u, np.ascontiguousarray(q), lam, u_max, ox, oy, r, eps, np.zeros(n, dtype=np.int8),
+             np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_)) for q in (out, moved)]
+
+
+def _feas_calls() -> list[tuple[Any, ...]]:
+    p, v, _u = filter_arrays(*_TABLE_I[:5])
+    lam, u_max, ox, oy, r, _eps = _TABLE_I
+    n = len(p)
+    return [(p, v, lam, u_max, ox, oy, r, np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_),
+             np.zeros(n), np.zeros(n))]
+
+
+#: Entry point -> (module, attribute of its dispatcher, builder of its canary's argument tuples).
+ENTRY_POINTS: dict[str, tuple[str, str, Callable[[], list[tuple[Any, ...]]]]] = {
+    "montecarlo.advance": ("cbfverify.montecarlo.kernels", "_advance", _montecarlo_calls),
+    "montecarlo.final_sample": ("cbfverify.montecarlo.kernels", "_final_sample", _final_sample_calls),
+    "intersample.min_batch": ("cbfverify.intersample", "_min_batch", _min_h_calls),
+    "intersample.sign_unsure": ("cbfverify.intersample", "_sign_unsure", _sign_unsure_calls),
+    "intersample.enclose_batch": ("cbfverify.intersample", "_enclose_batch", _enclose_calls),
+    "multi.multi_rows": ("cbfverify._multi_kernels", "multi_rows", _multi_rows_calls),
+    "multi.single_rows": ("cbfverify._multi_kernels", "single_rows", _single_rows_calls),
+    "multi.select_kernel": ("cbfverify.multi", "_select_kernel", _select_calls),
+    "conformance.bounds_batch": ("cbfverify.conformance.reference", "_bounds_batch", _bounds_calls),
+    "sweeps.thm_kernel": ("cbfverify.checks.sweeps", "_thm_kernel", _thm_calls),
+    "sweeps.feas_kernel": ("cbfverify.checks.sweeps", "_feas_kernel", _feas_calls),
+}
+
+#: Family (the argument of :func:`ensure` at a call site) -> the entry points it checks.
+FAMILIES: dict[str, tuple[str, ...]] = {
+    "montecarlo": ("montecarlo.advance", "montecarlo.final_sample"),
+    "intersample.min_h": ("intersample.min_batch", "intersample.sign_unsure"),
+    "intersample.enclose": ("intersample.enclose_batch",),
+    "multi.rows": ("multi.multi_rows", "multi.single_rows"),
+    "multi.select": ("multi.select_kernel",),
+    "conformance": ("conformance.bounds_batch",),
+    "sweeps.theorem": ("sweeps.thm_kernel",),
+    "sweeps.feasibility": ("sweeps.feas_kernel",),
+}
+
+_ENSURED: set[str] = set()  # families whose every entry point passed in this process
+
+
+def entry_dispatcher(name: str) -> Any:
+    """The dispatcher of entry point ``name`` (a key of :data:`ENTRY_POINTS`), looked up now."""
+    import importlib
+
+    module, attr, _calls = ENTRY_POINTS[name]
+    return getattr(importlib.import_module(module), attr)
+
+
+def entry_problem(name: str) -> str | None:
+    """Compare entry point ``name`` with its interpretation on every canary call; the first difference."""
+    kernel = entry_dispatcher(name)
+    for k, args in enumerate(ENTRY_POINTS[name][2]()):
+        problem = compare_kernel(kernel, args)
+        if problem is not None:
+            return f"call {k}: {problem}"
+    return None
+
+
+def ensure(family: str) -> None:
+    """The canary of every entry point of ``family`` (a key of :data:`FAMILIES`), once per process.
+
+    Called at the call site before the kernels' first use; later calls cost one set lookup.
+
+    Raises
+    ------
+    VerificationError
+        If an entry point still disagrees with its Python source after recompiling.
+    """
+    if family in _ENSURED:
+        return
+    for name in FAMILIES[family]:
+        first_use(name, lambda name=name: entry_problem(name),
+                  lambda name=name: discard_and_recompile(entry_dispatcher(name)))
+    _ENSURED.add(family)
+
+
 def run_all() -> dict[str, str]:
-    """Run every batch-kernel canary and the Table I scalar canary now (the ``kernel-canary`` row)."""
+    """Run every canary now: batch kernels, the Table I scalar filter, every family (``kernel-canary``)."""
     from cbfverify.filters import scalar_filter
 
     for name in kernel_names():
         kernel_first_use(name)
     scalar_filter()
+    for family in FAMILIES:
+        ensure(family)
     return status()
