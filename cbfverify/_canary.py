@@ -719,3 +719,44 @@ def run_all() -> dict[str, str]:
     for family in FAMILIES:
         ensure(family)
     return status()
+
+
+# ---- coverage: every dispatcher of the package is canaried, reached by a canaried one, or exempt -------------
+
+#: Dispatchers (by ``module.qualname`` of their Python source) deliberately not canaried as
+#: entry points of their own, and why. Any other module-level dispatcher must be an entry
+#: point (:func:`kernel_names`, :data:`ENTRY_POINTS`) or compiled into one (tests/test_canary.py).
+EXEMPT: dict[str, str] = {
+    "cbfverify._kernels.filter_one_moderate":
+        "compiled into the scalar filters of cbfverify.scalar_filter whose parameters do not need the strict "
+        "kernel; each such filter runs its own canary (scalar_first_use) at its first use, and the C library's "
+        "self-check interprets it",
+}
+
+
+def entry_dispatchers() -> dict[str, Any]:
+    """Every canaried entry point -> its dispatcher (the batch kernels and :data:`ENTRY_POINTS`)."""
+    from cbfverify import _kernels
+
+    out = {name: _kernels_dispatcher(_kernels, name) for name in kernel_names()}
+    out.update((name, entry_dispatcher(name)) for name in ENTRY_POINTS)
+    return out
+
+
+def _kernels_dispatcher(module: Any, name: str) -> Any:
+    attr = {"filter_batch(strict)": "_filter_batch_strict_nb", "filter_batch(moderate)": "_filter_batch_moderate_nb"}
+    return getattr(module, attr.get(name, f"_{name}_nb"))
+
+
+def classify(dispatchers: Sequence[Any]) -> dict[str, list[str]]:
+    """Sort ``dispatchers`` into ``entry`` (canaried), ``callee`` (compiled into one), ``exempt`` and ``uncovered``."""
+    entries = entry_dispatchers()
+    entry_ids = {id(d) for d in entries.values()}
+    reached = {id(c) for d in entries.values() for c in _reachable(d)}
+    out: dict[str, list[str]] = {"entry": [], "callee": [], "exempt": [], "uncovered": []}
+    for d in dispatchers:
+        label = _label(d)
+        kind = ("entry" if id(d) in entry_ids else "callee" if id(d) in reached
+                else "exempt" if label in EXEMPT else "uncovered")
+        out[kind].append(label)
+    return {k: sorted(set(v)) for k, v in out.items()}

@@ -48,7 +48,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cbfverify import _kernels
+from cbfverify import _canary, _kernels
 from cbfverify._arrays import broadcast_vectors, real_scalar
 from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType, NonFiniteInput, SolverError
 from cbfverify.params import FilterParams, resolve_params
@@ -912,6 +912,7 @@ def min_h(
     t = np.empty(n)
     flags = np.empty(n, dtype=np.bool_)
     ox, oy = params.obstacle_center
+    _canary.ensure("intersample.min_h")
     _min_batch(pf, vf, uf, h, t, flags, ox, oy, params.obstacle_radius, dt)
     unsure = np.empty(n, dtype=np.bool_)
     _sign_unsure(pf, vf, uf, h, flags, unsure, ox, oy, params.obstacle_radius, dt, _SIGN_ULPS * _U)
@@ -1032,6 +1033,7 @@ def _enclose(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, params: Filter
     hi = np.empty(n)
     flags = np.empty(n, dtype=np.bool_)
     ox, oy = params.obstacle_center
+    _canary.ensure("intersample.enclose")
     if _enclose_batch(pf, vf, uf, lo, hi, flags, ox, oy, params.obstacle_radius, dt, g, uf_):
         for i in np.flatnonzero(flags):
             qlo, qhi, _ = _exact_min(*_exact_inputs(pf[i], vf[i], uf[i], params, dt), Fraction(1, 2**40))

@@ -107,7 +107,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cbfverify import _multi_kernels, formulas
+from cbfverify import _canary, _multi_kernels, formulas
 from cbfverify._arrays import broadcast_vectors
 from cbfverify._kernels import needs_strict
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, VerificationError
@@ -769,6 +769,7 @@ def _select(c: _Cands, ax: FloatArray, ay: FloatArray, b: FloatArray, bscale: Fl
     bound = np.zeros(n)
     active = np.zeros((n, k), bool)
     norm_active = np.zeros(n, bool)
+    _canary.ensure("multi.select")
     _select_kernel(np.ascontiguousarray(c.x), np.ascontiguousarray(c.y), np.ascontiguousarray(c.rho), c.valid,
                    c.unsure, c.on, c.on_circle, ax, ay, b, bscale, g, np.ascontiguousarray(tx),
                    np.ascontiguousarray(ty), float(u_max), bool(norm_bound), pick, yes, no, exact, bound, active,
@@ -988,6 +989,7 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
     k = len(radii)
     pf, vf = np.ascontiguousarray(pf), np.ascontiguousarray(vf)
     yes, no = np.empty(n, bool), np.empty(n, bool)
+    _canary.ensure("multi.rows")
     bad = _multi_kernels.multi_rows(pf, vf, zero, centres, radii, prm.lam, prm.u_max, prm.eps, bool(norm_bound),
                                     True, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, np.empty((n, 2)), yes,
                                     no, np.empty(n, bool), np.empty(n), np.empty((n, k), bool), np.empty(n, bool))
@@ -1087,6 +1089,7 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     norm_active = np.empty(n, bool)
     # C-contiguous inputs: the kernels are compiled for them (an 'A'-layout view is ~4x slower).
     pf, vf, tf = (np.ascontiguousarray(a) for a in (pf, vf, tf))
+    _canary.ensure("multi.rows")
     bad = -2
     if k == 1 and not norm_bound:
         # One line, no disk: the specialised loop (same outputs bit for bit, tests/test_multi_kernel.py).

@@ -40,7 +40,7 @@ from hypothesis import HealthCheck, Phase, find, settings, target
 from hypothesis.errors import NoSuchExample
 from numpy.typing import NDArray
 
-from cbfverify import _kernels, rounding, stats
+from cbfverify import _canary, _kernels, rounding, stats
 from cbfverify.claims import Claim
 from cbfverify.errors import SolverError
 from cbfverify.feasibility import is_feasible
@@ -317,6 +317,7 @@ def classify_residual_fast(p: NDArray[np.float64], v: NDArray[np.float64], u_nom
     tol = np.empty(n)
     flags = np.empty(n, dtype=np.bool_)
     ox, oy = prm.obstacle_center
+    _canary.ensure("sweeps.theorem")
     _thm_kernel(p, v, u_nom, np.ascontiguousarray(u_star, dtype=np.float64), prm.lam, prm.u_max, ox, oy,
                 prm.obstacle_radius, prm.eps, code, margin, tol, flags)
     fl = np.flatnonzero(flags)
@@ -599,6 +600,7 @@ def classify_feasibility(p: NDArray[np.float64], v: NDArray[np.float64], prm: Fi
     rel = np.empty(n)
     norm_a = np.empty(n)
     ox, oy = prm.obstacle_center
+    _canary.ensure("sweeps.feasibility")
     _feas_kernel(p, v, prm.lam, prm.u_max, ox, oy, prm.obstacle_radius, dec, need, rel, norm_a)
     idx = np.flatnonzero(need)
     exact = np.zeros(n, dtype=np.bool_)

@@ -36,7 +36,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfverify import _kernels, rounding
+from cbfverify import _canary, _kernels, rounding
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
 from cbfverify.filters import safety_filter, saturate
@@ -256,6 +256,7 @@ def _paper_reference(p: FloatArray, v: FloatArray, u: FloatArray, prm: FilterPar
     ox, oy = prm.obstacle_center
     eps = _TINY_EPS if qp else prm.eps
     q = np.empty((n, 14))
+    _canary.ensure("conformance")
     _bounds_batch(p, v, u, q, prm.lam, prm.u_max, ox, oy, prm.obstacle_radius, eps)
     ax, ay, b, a2, n2, bnd, esat, eb = (q[:, k] for k in range(8))
     flagged, over = q[:, 8] > 0, q[:, 9] > 0

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfverify import _canary
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import safety_filter, saturate
 from cbfverify.montecarlo.kernels import (
@@ -143,6 +144,7 @@ def _run_row(trials: TrialSet, protocol: Protocol, row: Row, bar: Any = None) ->
     chunk = _CHUNK if between else max(1, min(steps, 200))
     cand = np.empty((n * chunk, 8)) if (between and mode is not None) else np.empty((0, 8))
     no_rec = np.empty((0, 0, 8))
+    _canary.ensure("montecarlo")
     for k0 in range(0, steps, chunk):
         k1 = min(steps, k0 + chunk)
         if mode is not None:
@@ -253,6 +255,7 @@ def trajectory(p0: Any, v0: Any, goal: Any, protocol: Protocol, fn: Filter = saf
     acc[:, 0] = np.inf
     acc[:, 1] = -1.0
     mode = _MODES.get(fn)
+    _canary.ensure("montecarlo")
     if mode is not None:
         rec3 = np.empty((1, n, 8))
         _advance(st, trials.goal, 0, n, mode, _INTEG[protocol.integrator], protocol.clip, protocol.dt, protocol.kp,
