@@ -34,6 +34,7 @@ rows). :func:`status` is what :func:`cbfverify._cache.build_info` reports.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import types
@@ -671,6 +672,14 @@ FAMILIES: dict[str, tuple[str, ...]] = {
 }
 
 _ENSURED: set[str] = set()  # families whose every entry point passed in this process
+_STATES: dict[str, int] = {}  # entry point -> states (rows, trials) its canary ran
+
+
+def states_checked(name: str) -> int:
+    """How many states (rows of the leading array, over every canary call) entry point ``name``'s canary ran."""
+    if name in _STATES:
+        return _STATES[name]
+    return len(FILTER_STATES)  # the batch kernels, the scalar filters and the C library run FILTER_STATES
 
 
 def entry_dispatcher(name: str) -> Any:
@@ -684,7 +693,9 @@ def entry_dispatcher(name: str) -> Any:
 def entry_problem(name: str) -> str | None:
     """Compare entry point ``name`` with its interpretation on every canary call; the first difference."""
     kernel = entry_dispatcher(name)
-    for k, args in enumerate(ENTRY_POINTS[name][2]()):
+    calls = ENTRY_POINTS[name][2]()
+    _STATES[name] = sum(next((len(a) for a in args if isinstance(a, np.ndarray) and a.ndim), 0) for args in calls)
+    for k, args in enumerate(calls):
         problem = compare_kernel(kernel, args)
         if problem is not None:
             return f"call {k}: {problem}"
@@ -704,9 +715,12 @@ def ensure(family: str) -> None:
     if family in _ENSURED:
         return
     for name in FAMILIES[family]:
-        first_use(name, lambda name=name: entry_problem(name),
-                  lambda name=name: discard_and_recompile(entry_dispatcher(name)))
+        first_use(name, functools.partial(entry_problem, name), functools.partial(_recompile_entry, name))
     _ENSURED.add(family)
+
+
+def _recompile_entry(name: str) -> None:
+    discard_and_recompile(entry_dispatcher(name))
 
 
 def run_all() -> dict[str, str]:

@@ -180,3 +180,18 @@ def test_hooks_run_the_canary_before_the_first_compiled_call(monkeypatch):
     with pytest.raises(_Hooked, match="multi"):
         multi.multi_filter([1.2, 0.1], [0.5, 0.0], [0.0, 0.0], obstacles)
     assert set(calls) == set(_canary.FAMILIES)
+
+
+def test_kernel_canary_row_names_every_entry_point_and_refuses_an_uncovered_kernel(monkeypatch):
+    from cbfverify import intersample
+    from cbfverify.checks import cache as cache_check
+
+    claim = cache_check.canary_claim()
+    assert claim.verdict == "confirmed"
+    for name in (*_canary.ENTRY_POINTS, *_canary.kernel_names(), "scalar_filter"):
+        assert name in claim.evidence and claim.details["entry_points"][name] in ("passed", "recompiled")
+    # A new module-level kernel that no canary checks makes the row fail, naming it.
+    monkeypatch.setattr(intersample, "_new_kernel", numba.njit(lambda x: x + 1.0), raising=False)
+    claim = cache_check.canary_claim()
+    assert claim.verdict == "refuted" and "compiled kernels no canary checks" in claim.evidence
+    assert claim.counterexample["uncovered"]

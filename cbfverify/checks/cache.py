@@ -9,9 +9,12 @@
     group or others; and every C library recorded in the key directory has the
     SHA-256 its sidecar records.
 ``kernel-canary`` (subject: toolkit)
-    Every compiled entry point the canary covers (:mod:`cbfverify._canary`: the
-    batch kernels, the scalar filter, the C library when a compiler exists) agrees
-    with its own Python source on the canary states.
+    Every compiled entry point (:mod:`cbfverify._canary`: the batch kernels, the
+    scalar filter, the Monte Carlo, intersample, several-obstacle, conformance and
+    sweep kernels, the C library when a compiler exists) agrees bit for bit with its
+    own Python source on its canary inputs; the row names each entry point and its
+    outcome, and refutes if a module-level dispatcher of a loaded cbfverify module is
+    neither canaried, compiled into a canaried one, nor exempted with a reason.
 """
 
 from __future__ import annotations
@@ -29,7 +32,16 @@ from cbfverify.claims import Claim
 from cbfverify.errors import CBFVerifyError, VerificationError
 from cbfverify.verify import CheckContext, register_check
 
-__all__ = ["canary_claim", "compiled_files", "integrity_claim", "integrity_problems"]
+__all__ = ["canary_claim", "compiled_files", "integrity_claim", "integrity_problems", "loaded_dispatchers"]
+
+
+def loaded_dispatchers() -> list[Any]:
+    """Every module-level numba dispatcher of the loaded cbfverify modules."""
+    found: dict[int, Any] = {}
+    for name, mod in list(sys.modules.items()):
+        if (name == "cbfverify" or name.startswith("cbfverify.")) and mod is not None:
+            found.update((id(v), v) for v in list(vars(mod).values()) if isinstance(v, Dispatcher))
+    return list(found.values())
 
 
 def compiled_files() -> set[Path]:
@@ -140,21 +152,33 @@ def canary_claim(ctx: CheckContext | None = None) -> Claim:
             c_note = f"C library not built ({err})"
     status = _canary.status()
     bad = sorted(k for k, v in status.items() if v not in ("passed", "recompiled"))
-    ok = failure is None and not bad
+    kinds = _canary.classify(loaded_dispatchers())
+    ok = failure is None and not bad and not kinds["uncovered"]
     recompiled = sorted(k for k, v in status.items() if v == "recompiled")
+    passed = sorted(k for k, v in status.items() if v == "passed")
+    states = sum(_canary.states_checked(k) for k in status)
+    if ok:
+        evidence = (f"{len(status)} entry points agree ({', '.join(passed + recompiled)}); {c_note}; "
+                    f"{len(kinds['callee'])} compiled callees covered through them, {len(kinds['exempt'])} exempt"
+                    + (f"; recompiled after a mismatch: {', '.join(recompiled)}" if recompiled else ""))
+    elif failure is not None or bad:
+        evidence = failure or f"failed: {', '.join(bad)}"
+    else:
+        evidence = f"compiled kernels no canary checks: {', '.join(kinds['uncovered'])}"
     return Claim(
         id="kernel-canary",
         statement="every compiled entry point agrees bit for bit with its own Python source "
-                  "(cbfverify.formulas) on the canary states",
+                  "(cbfverify.formulas and the kernels' own code) on its canary inputs",
         verdict="confirmed" if ok else "refuted",
-        method=f"{len(_canary.FILTER_STATES)} fixed states covering every branch, compiled vs interpreted "
-               "(numpy float64 scalars), exact rationals on the dyadic ones",
-        states_checked=len(_canary.FILTER_STATES) * max(len(status), 1), subject="toolkit",
-        evidence=(f"{len(status)} entry points agree; {c_note}"
-                  + (f"; recompiled after a mismatch: {', '.join(recompiled)}" if recompiled else ""))
-        if ok else (failure or f"failed: {', '.join(bad)}"),
-        counterexample=None if ok else {"failure": failure, "failed": bad},
-        details={"entry_points": dict(sorted(status.items()))},
+        method="fixed inputs covering the branches of each kernel (the filter's on "
+               f"{len(_canary.FILTER_STATES)} states), compiled vs interpreted with compiled callees interpreted too "
+               "(numpy float64 scalars), exact rationals on the dyadic filter states; run-time walk of every "
+               "dispatcher of the loaded modules against the canaried entry points and the exemption list",
+        states_checked=states, subject="toolkit",
+        evidence=evidence,
+        counterexample=None if ok else {"failure": failure, "failed": bad, "uncovered": kinds["uncovered"]},
+        details={"entry_points": dict(sorted(status.items())), "callees": kinds["callee"],
+                 "exempt": {k: _canary.EXEMPT[k] for k in kinds["exempt"]}, "uncovered": kinds["uncovered"]},
     )
 
 
