@@ -516,12 +516,39 @@ def _intersample_states() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             np.ascontiguousarray(np.vstack([u, extra_u])))
 
 
+# States of a random search (seeded) whose interpretation reaches the rarer branches of the
+# intersample kernels, with their dt: the cubic's third stationary point and the root finder's
+# bracketing steps (the three refinements: toward 0, geometric, bisection), and the enclosure's
+# branch and bound (its first Taylor bound not tight enough).
+_INTERSAMPLE_HARD: tuple[tuple[float, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]], ...] = (
+    (1.0, ((-0.39095423117842104, -0.12859612030943535), (-2.7560290529937044, 12.940638143982072),
+           (0.10067243153057943, -0.2711162478965969))),
+    (1.0, ((0.37486304513279944, -1.5808554455055794), (2.1154245813660975, 5.68793030687371),
+           (-4.231075877172385, -11.378951623330767))),
+    (2.0, ((-0.11001076471125099, -0.4458281530112322), (0.01936328483771538, -0.16308492324351012),
+           (-0.04512900333451565, 0.3261593585213474))),
+    (2.0, ((0.9142151189977501, 1.0100366835752226), (1.1184453655989488, -2.0199072851705604),
+           (-0.235699368607321, -12.656369792245638))),
+    (2.0, ((-0.46611015268597605, 1.4357836689067494), (-11.392946703429757, -7.796379162397446),
+           (22.781302691302386, 15.605021030798053))),
+)
+
+
+def _intersample_batches() -> list[tuple[tuple[np.ndarray, np.ndarray, np.ndarray], float]]:
+    # dt = 0.5 (the fast path where in range), dt = 2**-70 (outside the fast range: rescaled),
+    # a subnormal dt (cannot be rescaled: every state flagged), and the hard states.
+    base = _intersample_states()
+    out = [(base, 0.5), (base, 2.0**-70), (tuple(a[:2].copy() for a in base), 1e-310)]
+    for dt in (1.0, 2.0):
+        rows = np.array([s for d, s in _INTERSAMPLE_HARD if d == dt])
+        out.append(((np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1]),
+                     np.ascontiguousarray(rows[:, 2])), dt))
+    return out  # type: ignore[return-value]
+
+
 def _min_h_calls() -> list[tuple[Any, ...]]:
-    p, v, u = _intersample_states()
-    n = len(p)
-    # dt = 0.5 (the fast path where in range) and dt = 2**-70 (outside the fast range: rescaled).
-    return [(p, v, u, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_), 0.0, 0.0, 1.0, dt)
-            for dt in (0.5, 2.0**-70)]
+    return [(p, v, u, np.zeros(len(p)), np.zeros(len(p)), np.zeros(len(p), dtype=np.bool_), 0.0, 0.0, 1.0, dt)
+            for (p, v, u), dt in _intersample_batches()]
 
 
 def _sign_unsure_calls() -> list[tuple[Any, ...]]:
@@ -541,10 +568,8 @@ def _sign_unsure_calls() -> list[tuple[Any, ...]]:
 def _enclose_calls() -> list[tuple[Any, ...]]:
     from cbfverify import intersample
 
-    p, v, u = _intersample_states()
-    n = len(p)
-    return [(p, v, u, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_), 0.0, 0.0, 1.0, 0.5,
-             intersample._G, intersample._UF)]
+    return [(p, v, u, np.zeros(len(p)), np.zeros(len(p)), np.zeros(len(p), dtype=np.bool_), 0.0, 0.0, 1.0, dt,
+             intersample._G, intersample._UF) for (p, v, u), dt in _intersample_batches()]
 
 
 def _multi_inputs() -> tuple[np.ndarray, ...]:
