@@ -507,11 +507,12 @@ def _final_sample_calls() -> list[tuple[Any, ...]]:
 
 def _intersample_states() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # The moderate canary states (interior minima, the ends, zero motion), plus: tiny values
-    # (the rescaled path), huge ones (rescaled), and values that cannot be rescaled (flagged).
+    # (the rescaled path), huge ones (rescaled), values that cannot be rescaled (flagged), and
+    # uniform motion (u = 0) with its minimum inside the period, at tau = 0.2.
     p, v, u = _moderate_states(6)
-    extra_p = np.array([[1e-80, 3e-80], [1e80, 0.0], [1e300, 1e300]])
-    extra_v = np.array([[1e-79, 0.0], [-1e80, 1e79], [1e300, 0.0]])
-    extra_u = np.array([[0.0, 1e-78], [1e81, 0.0], [1e300, 0.0]])
+    extra_p = np.array([[1e-80, 3e-80], [1e80, 0.0], [1e300, 1e300], [-0.2, 1.5]])
+    extra_v = np.array([[1e-79, 0.0], [-1e80, 1e79], [1e300, 0.0], [1.0, 0.0]])
+    extra_u = np.array([[0.0, 1e-78], [1e81, 0.0], [1e300, 0.0], [0.0, 0.0]])
     return (np.ascontiguousarray(np.vstack([p, extra_p])), np.ascontiguousarray(np.vstack([v, extra_v])),
             np.ascontiguousarray(np.vstack([u, extra_u])))
 
@@ -519,7 +520,7 @@ def _intersample_states() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 # States of a random search (seeded) whose interpretation reaches the rarer branches of the
 # intersample kernels, with their dt: the cubic's third stationary point and the root finder's
 # bracketing steps (the three refinements: toward 0, geometric, bisection), and the enclosure's
-# branch and bound (its first Taylor bound not tight enough).
+# branch and bound (its first Taylor bound not tight enough; its interval split and hi tightened).
 _INTERSAMPLE_HARD: tuple[tuple[float, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]], ...] = (
     (1.0, ((-0.39095423117842104, -0.12859612030943535), (-2.7560290529937044, 12.940638143982072),
            (0.10067243153057943, -0.2711162478965969))),
@@ -531,6 +532,10 @@ _INTERSAMPLE_HARD: tuple[tuple[float, tuple[tuple[float, float], tuple[float, fl
            (-0.235699368607321, -12.656369792245638))),
     (2.0, ((-0.46611015268597605, 1.4357836689067494), (-11.392946703429757, -7.796379162397446),
            (22.781302691302386, 15.605021030798053))),
+    (0.5, ((1.187546171524501, 0.13787289283264367), (1.017486474381074, -1.3066112595978296),
+           (-4.1168679360574725, 18.27518567008105))),   # the enclosure splits geometrically
+    (0.5, ((-12.331146156756589, 3.084393775771597), (-1.0009248488718936, -1.2506957588019882),
+           (1.7669068013414209, -2.5221647701749235))),  # the enclosure splits and tightens hi
 )
 
 
@@ -539,7 +544,7 @@ def _intersample_batches() -> list[tuple[tuple[np.ndarray, np.ndarray, np.ndarra
     # a subnormal dt (cannot be rescaled: every state flagged), and the hard states.
     base = _intersample_states()
     out = [(base, 0.5), (base, 2.0**-70), (tuple(a[:2].copy() for a in base), 1e-310)]
-    for dt in (1.0, 2.0):
+    for dt in (0.5, 1.0, 2.0):
         rows = np.array([s for d, s in _INTERSAMPLE_HARD if d == dt])
         out.append(((np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1]),
                      np.ascontiguousarray(rows[:, 2])), dt))
@@ -558,7 +563,7 @@ def _sign_unsure_calls() -> list[tuple[Any, ...]]:
     n = len(p)
     # h: zero, tiny and clear values (unsure and sure); flags: one already set; the last
     # state's scale overflows (flagged by the kernel).
-    h = np.array([0.0, 1e-20, -3.0, 2.5, 1e-30, -1e-18, 1.0, 1e159, 0.0][:n])
+    h = np.array([0.0, 1e-20, -3.0, 2.5, 1e-30, -1e-18, 1.0, 1e159, 0.0, 0.5][:n])
     flags = np.zeros(n, dtype=np.bool_)
     flags[1] = True
     return [(p, v, u, h, flags, np.zeros(n, dtype=np.bool_), 0.0, 0.0, 1.0, 0.5,
