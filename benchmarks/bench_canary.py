@@ -96,8 +96,8 @@ def main() -> None:
     print(f"{'total, first runs':28s} {first_total:8.3f} ms   (the new entry points at their first run)")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"rows_ms": rows, "first_ms": first, "total_first_ms": first_total, "total_ms": total, "goal_ms": GOAL_MS, "repeat": args.repeat,
-                       "warm_s": warm, "key": _cache.layout().key}, fh, indent=2)
+            json.dump({"rows_ms": rows, "first_ms": first, "total_first_ms": first_total, "total_ms": total,
+                       "goal_ms": GOAL_MS, "repeat": args.repeat, "warm_s": warm, "key": _cache.layout().key}, fh, indent=2)
 
 
 if __name__ == "__main__":

@@ -26,10 +26,15 @@ the same way against the interpreted kernel, by :func:`c_library_problem`.
 Entry points covered: the batch kernels of :mod:`cbfverify._kernels`
 (``filter_batch`` strict and moderate, ``saturate_batch``, ``ecbf_batch``,
 ``feasibility_batch``, ``nominal_pd_batch``), each scalar filter of
-:func:`cbfverify.scalar_filter`, and the C library. The Monte Carlo, intersample
-and several-obstacle kernels are not canaried (their compiled code is covered by
-the content key only; their results are checked by their own ``cbfverify verify``
-rows). :func:`status` is what :func:`cbfverify._cache.build_info` reports.
+:func:`cbfverify.scalar_filter`, the C library, and every other module-level kernel
+that Python code calls (:data:`ENTRY_POINTS`: the Monte Carlo loop, the intersample
+minimum and enclosure, the several-obstacle rows and selection, the conformance
+bounds, the sweep kernels), each on its own small fixed input and checked by one
+:func:`ensure` call at its call site. :func:`classify` sorts any set of dispatchers
+into canaried entry points, callees compiled into one, :data:`EXEMPT` (with a reason)
+and uncovered; tests/test_canary.py and the ``kernel-canary`` row require the last to
+be empty for every dispatcher of the package. :func:`status` is what
+:func:`cbfverify._cache.build_info` reports.
 """
 
 from __future__ import annotations
@@ -47,7 +52,8 @@ from numba.core.dispatcher import Dispatcher
 
 from cbfverify.errors import VerificationError
 
-__all__ = ["EXACT_STATES", "FILTER_STATES", "first_use", "interpreted", "run_all", "status"]
+__all__ = ["ENTRY_POINTS", "EXACT_STATES", "EXEMPT", "FAMILIES", "FILTER_STATES", "classify", "ensure", "first_use",
+           "interpreted", "run_all", "status"]
 
 # (p, v, u_nom): p relative to the obstacle centre in units of r, v in units of r * lam,
 # u_nom in units of u_max. With Table I parameters (lam = 1, u_max = 2, centre 0, r = 1,
