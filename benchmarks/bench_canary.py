@@ -97,7 +97,8 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"rows_ms": rows, "first_ms": first, "total_first_ms": first_total, "total_ms": total,
-                       "goal_ms": GOAL_MS, "repeat": args.repeat, "warm_s": warm, "key": _cache.layout().key}, fh, indent=2)
+                       "goal_ms": GOAL_MS, "repeat": args.repeat, "warm_s": warm, "key": _cache.layout().key},
+                      fh, indent=2)
 
 
 if __name__ == "__main__":
