@@ -2,7 +2,9 @@
 
 Built from the compiled formulas of :mod:`cbfverify._kernels`; the generic path
 (:func:`cbfverify.montecarlo.simulate._generic_step`) evaluates the same floating-point
-operations in the same order, so the two agree bit for bit.
+operations in the same order, so the two agree bit for bit. Both kernels are checked
+against their own Python source at their first use in a process (the ``montecarlo``
+family of :mod:`cbfverify._canary`, called by :mod:`cbfverify.montecarlo.simulate`).
 """
 
 from __future__ import annotations
