@@ -680,6 +680,32 @@ def _feas_calls() -> list[tuple[Any, ...]]:
              np.zeros(n), np.zeros(n))]
 
 
+def _thm1_calls() -> list[tuple[Any, ...]]:
+    # Theorem 1's margin (sampled_data, method "bgp-thm1"): the moderate canary states relative
+    # to the centre; every state visits all 16 box vertices (the loop has no other branch).
+    p, v, _u = _moderate_states(8)
+    lam, u_max = _TABLE_I[0], _TABLE_I[1]
+    return [(p, v, lam, u_max, 0.1, np.zeros(len(p)))]
+
+
+def _project_calls() -> list[tuple[Any, ...]]:
+    # The tightened sets of sampled_data built by its own numpy path (_rows_flat): one row
+    # (an ECBF method, "exact") and the one-step rows, at a period where some sets are empty.
+    from cbfverify import sampled_data
+    from cbfverify.filters import saturate
+    from cbfverify.params import FilterParams
+
+    p, v, u = _moderate_states(8)
+    s = np.ascontiguousarray(saturate(u, _TABLE_I[1]))
+    calls = []
+    for method, period in (("exact", 0.1), ("one-step", 0.1), ("one-step", 0.6)):
+        a, b, _nu, mag = sampled_data._rows_flat(p, v, FilterParams(), period, method,
+                                                 sampled_data.LipschitzDomain())
+        calls.append((s, np.ascontiguousarray(a), np.ascontiguousarray(b), np.ascontiguousarray(mag),
+                      float(_TABLE_I[1]), np.zeros((len(p), 2)), np.zeros(len(p), dtype=np.bool_)))
+    return calls
+
+
 #: Entry point -> (module, attribute of its dispatcher, builder of its canary's argument tuples).
 ENTRY_POINTS: dict[str, tuple[str, str, Callable[[], list[tuple[Any, ...]]]]] = {
     "montecarlo.advance": ("cbfverify.montecarlo.kernels", "_advance", _montecarlo_calls),
@@ -693,6 +719,8 @@ ENTRY_POINTS: dict[str, tuple[str, str, Callable[[], list[tuple[Any, ...]]]]] = 
     "conformance.bounds_batch": ("cbfverify.conformance.reference", "_bounds_batch", _bounds_calls),
     "sweeps.thm_kernel": ("cbfverify.checks.sweeps", "_thm_kernel", _thm_calls),
     "sweeps.feas_kernel": ("cbfverify.checks.sweeps", "_feas_kernel", _feas_calls),
+    "sampled_data.thm1_kernel": ("cbfverify.sampled_data", "_thm1_kernel", _thm1_calls),
+    "sampled_data.project_kernel": ("cbfverify.sampled_data", "_project_kernel", _project_calls),
 }
 
 #: Family (the argument of :func:`ensure` at a call site) -> the entry points it checks.
@@ -705,6 +733,8 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "conformance": ("conformance.bounds_batch",),
     "sweeps.theorem": ("sweeps.thm_kernel",),
     "sweeps.feasibility": ("sweeps.feas_kernel",),
+    "sampled_data.thm1": ("sampled_data.thm1_kernel",),
+    "sampled_data.project": ("sampled_data.project_kernel",),
 }
 
 _ENSURED: set[str] = set()  # families whose every entry point passed in this process

@@ -87,6 +87,8 @@ MUTATIONS = [
     ("conformance", "conformance.bounds_batch", ("a2 = ax * ax + ay * ay", "a2 = ax * ax + ay * ay * 1.5")),
     ("sweeps.theorem", "sweeps.thm_kernel", ("margin[i] = res / scale", "margin[i] = 1.5 * res / scale")),
     ("sweeps.feasibility", "sweeps.feas_kernel", ("rel[i] = m / scale", "rel[i] = -m / scale")),
+    ("sampled_data.thm1", "sampled_data.thm1_kernel", ("c = vx + lam * dx", "c = vx + 0.5 * lam * dx")),
+    ("sampled_data.project", "sampled_data.project_kernel", ("feas[i] = best >= 0", "feas[i] = best > 0")),
 ]
 
 
@@ -150,7 +152,7 @@ def test_hooks_run_the_canary_before_the_first_compiled_call(monkeypatch):
     # Each public path calls its family's canary before its kernels: a canary that raises stops
     # the call there (so no kernel needs to run for this test).
     import cbfverify as cv
-    from cbfverify import intersample, multi
+    from cbfverify import intersample, multi, sampled_data
     from cbfverify.checks import sweeps
     from cbfverify.conformance import reference
     from cbfverify.montecarlo import simulate
@@ -173,6 +175,10 @@ def test_hooks_run_the_canary_before_the_first_compiled_call(monkeypatch):
         "multi.select": lambda: multi._chunk_eval(p, v, u, np.array([[0.0, 0.0], [2.5, 0.0]]), np.array([1.0, 0.5]),
                                                   cv.FilterParams(), True),
         "sweeps.theorem": lambda: sweeps.classify_residual_fast(p, v, u, u, cv.FilterParams()),
+        "sampled_data.thm1": lambda: sampled_data._margin_flat(p, v, cv.FilterParams(), 0.1, "bgp-thm1",
+                                                                sampled_data.LipschitzDomain()),
+        "sampled_data.project": lambda: sampled_data._project(p, np.zeros((1, 1, 2)), np.zeros((1, 1)),
+                                                              np.ones((1, 1)), 2.0),
     }
     for family, call in calls.items():
         with pytest.raises(_Hooked, match=family.replace(".", r"\.")):

@@ -11,16 +11,23 @@ import pytest
 from hypothesis import example, given, settings
 
 from cbfverify import FilterParams, InvalidArgument, ecbf_constraint, safety_filter
-from cbfverify.checks.intersample import (
+from cbfverify.checks.intersample import gap_claims, grazing_s2_states
+from cbfverify.checks.sampled_data import (
     FilterUnderTest,
+    broken_filters,
+    broken_margin_claims,
+    closed_loop_claims,
     conservatism_claims,
-    gap_claims,
-    grazing_s2_states,
+    margin_sound_claims,
     sd_filter_claims,
 )
 from cbfverify.intersample import enclose_min_h
 from cbfverify.sampled_data import (
+    ALIASES,
+    CERTIFIED,
     MARGINS,
+    PUBLISHED,
+    UNSAFE,
     LipschitzDomain,
     compare_margins,
     in_second_order_set,
@@ -50,8 +57,13 @@ def test_margins_are_nonnegative_and_ordered(rng: np.random.Generator) -> None:
     assert np.all(nu["none"] == 0.0)
     for m in MARGINS:
         assert np.all(nu[m] >= 0.0)
-    # first order in dt the exact margin is the reachable one minus non-negative terms
-    assert np.all(nu["exact"] <= nu["bgp-reachable"])
+    # The exact margin drops only what Theorem 2's supremum over the decoupled reachable set adds
+    # (its k1 >= ours by the triangle inequality, its k2 >= ours): never larger, state by state.
+    assert np.all(nu["exact"] <= nu["bgp-thm2"])
+    # Corollary 1 is Theorem 1 with global constants, Lemma 2 is Corollary 1 with (e^{l T} - 1)/l >= T.
+    assert np.all(nu["bgp-cor1"] <= nu["bgp-lemma2"])
+    for old, new in ALIASES.items():
+        assert np.array_equal(sampled_data_margin(p, v, PRM, dt=DT, method=old), nu[new])
     with pytest.raises(InvalidArgument):
         sampled_data_margin(p, v, PRM, dt=DT, method="bogus")
     with pytest.raises(InvalidArgument):
@@ -69,11 +81,15 @@ def test_filter_has_the_safety_filter_signature(rng: np.random.Generator) -> Non
 
 def test_filter_meets_the_tightened_constraint_and_the_bound(rng: np.random.Generator) -> None:
     p, v, un = _mixture(rng, 20000)
-    for m in ("exact", "bgp-reachable"):
+    for m in ("exact", "bgp-thm2", "z-margin", "bgp-thm3"):
         u = sampled_data_filter(p, v, un, PRM, dt=DT, method=m)
         feas = sampled_data_feasible(p, v, PRM, dt=DT, method=m)
         a, b = ecbf_constraint(p, v, PRM)
         nu = sampled_data_margin(p, v, PRM, dt=DT, method=m)
+        if m in ("z-margin", "bgp-thm3"):
+            d = p - np.asarray(PRM.obstacle_center)
+            z0 = 2 * np.einsum("ij,ij->i", d, v) + PRM.lam * (np.einsum("ij,ij->i", d, d) - PRM.obstacle_radius**2)
+            b = -(2 * np.einsum("ij,ij->i", v, v) + 2 * PRM.lam * np.einsum("ij,ij->i", d, v)) - z0 / DT
         au = np.einsum("ij,ij->i", a, u)
         # The filter adds a slack of 2**-36 of the magnitudes to the margin, which dominates
         # its rounding: A u >= b + nu holds in float64 without tolerance.
@@ -90,7 +106,32 @@ def test_filter_leaves_a_safe_command_alone() -> None:
 
 def test_theorem_holds_on_grazing_and_annulus_states() -> None:
     claims = sd_filter_claims(CheckContext(quick=True, seed=5), n=20000)
-    assert [c.verdict for c in claims] == ["confirmed"] * 3, [c.evidence for c in claims]
+    assert [c.id for c in claims] == [f"sd-filter-{m}" for m in CERTIFIED]
+    assert [c.verdict for c in claims] == ["confirmed"] * len(CERTIFIED), [c.evidence for c in claims]
+    assert all(c.details["uncertified"] == 0 and c.details["next_not_s2"] == 0 for c in claims)
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.1])
+def test_broken_filters_are_refuted(dt: float) -> None:
+    # Margin x 0.5 (one-step: end point only): the intersample check or the margin-soundness
+    # check must refute it, or the intact margin must be more than twice what it bounds.
+    (c,) = broken_margin_claims(CheckContext(quick=True, seed=5), n=4000, dt=dt)
+    assert c.verdict == "confirmed", c.evidence
+    assert {"exact", "z-margin", "one-step", "bgp-thm2", "bgp-thm3"} <= set(c.details["caught"])
+    assert set(c.details["caught"]) | set(c.details["loose"]) == set(CERTIFIED)
+
+
+def test_margin_sound_check_passes_and_refutes_a_halved_margin() -> None:
+    ctx = CheckContext(quick=True, seed=3)
+    ms = ["exact", "z-margin", "bgp-thm2", "bgp-thm3"]
+    assert [c.verdict for c in margin_sound_claims(ctx, n=300, methods=ms)] == ["confirmed"] * 4
+    bad = margin_sound_claims(ctx, n=300, methods=ms, margin_scale=0.5)
+    assert [c.verdict for c in bad] == ["refuted"] * 4 and all(c.counterexample for c in bad)
+
+
+def test_one_step_endpoint_only_is_refuted_by_the_intersample_check() -> None:
+    (c,) = sd_filter_claims(CheckContext(quick=True, seed=5), broken_filters(DT, ["one-step"]), n=4000)
+    assert c.verdict == "refuted" and c.counterexample is not None
 
 
 def test_checker_refutes_the_filter_without_margin() -> None:
@@ -98,6 +139,7 @@ def test_checker_refutes_the_filter_without_margin() -> None:
     # certified intersample violations among the hypothesis states.
     none = FilterUnderTest("none", functools.partial(sampled_data_filter, dt=DT, method="none"),
                            functools.partial(sampled_data_feasible, dt=DT, method="none"))
+    assert not set(UNSAFE) & set(CERTIFIED) and set(PUBLISHED) < set(CERTIFIED)
     paper = FilterUnderTest("paper", safety_filter,
                             lambda p, v, prm: np.ones(np.asarray(p).shape[0], dtype=bool))
     claims = sd_filter_claims(CheckContext(quick=True, seed=5), [none, paper], n=20000)
@@ -105,17 +147,20 @@ def test_checker_refutes_the_filter_without_margin() -> None:
     assert all(c.counterexample is not None for c in claims)
 
 
-@settings(max_examples=150)
+@settings(max_examples=100)
 @example(s=State(np.array([math.cos(4.0), math.sin(4.0)]), np.zeros(2), np.array([1.91077414e-308, -1.0])))
 @given(s=states(PRM, strata=["box", "safe-boundary", "activation-boundary", "saturation-boundary", "zeros"]))
 def test_property_sd_filter_never_certifiably_unsafe(s) -> None:  # type: ignore[no-untyped-def]
     p, v = s.p, s.v
     # (H1) decided exactly: a state whose float h rounds to 0 may be just inside the obstacle.
-    if not (in_second_order_set(p, v, PRM, exact=True) and sampled_data_feasible(p, v, PRM, dt=DT)):
+    if not in_second_order_set(p, v, PRM, exact=True):
         return
-    u = sampled_data_filter(p, v, s.u_nom, PRM, dt=DT)
-    lo, hi = enclose_min_h(p, v, u, DT, PRM)
-    assert hi >= 0.0
+    for m in ("exact", "z-margin", "one-step", "bgp-thm3"):
+        if not sampled_data_feasible(p, v, PRM, dt=DT, method=m):
+            continue
+        u = sampled_data_filter(p, v, s.u_nom, PRM, dt=DT, method=m)
+        lo, hi = enclose_min_h(p, v, u, DT, PRM)
+        assert hi >= 0.0, m
 
 
 def test_remark_IV2_gap_is_reproduced() -> None:
@@ -126,12 +171,38 @@ def test_remark_IV2_gap_is_reproduced() -> None:
 
 
 def test_conservatism_table_is_computed() -> None:
-    (c,) = conservatism_claims(CheckContext(quick=True), n=4000)
-    assert c.passed
-    rows = {r["method"]: r for r in c.details["table"]}
-    assert rows["exact"]["violations"] == 0 and rows["bgp-reachable"]["violations"] == 0
-    assert rows["exact"]["nu_mean"] <= rows["bgp-reachable"]["nu_mean"] <= rows["bgp-lipschitz"]["nu_mean"]
-    assert "| exact |" in c.details["markdown"]
+    (c,) = conservatism_claims(CheckContext(quick=True), n=3000, dts=(0.01, 0.05), trials=6)
+    assert c.passed, c.evidence
+    rows = {r["method"]: r for r in c.details["tables"]["0.01"]}
+    assert set(rows) == {"paper", *MARGINS}
+    for m in CERTIFIED:
+        assert rows[m]["violations"] == 0 and rows[m]["loop_collisions"] == 0
+    assert rows["exact"]["nu_mean"] <= rows["bgp-thm2"]["nu_mean"] <= rows["bgp-cor1"]["nu_mean"]
+    assert rows["none"]["extra_intervention"] == 0.0 and rows["none-rate"]["extra_over_rate0"] == 0.0
+    # Over the unsafe rate-1/T condition no certified rate-1/T filter intervenes less (state by state
+    # its constraint is the unsafe one tightened, and the projection is onto a subset).
+    assert min(rows[m]["extra_over_rate0"] for m in ("z-margin", "bgp-thm3", "bgp-cor3")) >= 0.0
+    goal = c.details["goal"]["0.05"]["extra_over_rate0"]
+    assert goal["ours"] == "one-step" and goal["published"] == "bgp-thm3"
+    assert "| one-step |" in c.details["markdown"] and set(c.details["goal"]) == {"0.01", "0.05"}
+
+
+@pytest.mark.slow
+def test_closed_loop_has_no_collision_from_s2_starts() -> None:
+    (c,) = closed_loop_claims(CheckContext(quick=True, seed=0), trials=40)
+    assert c.verdict == "confirmed", c.evidence
+
+
+def test_closed_loop_check_refutes_an_unsafe_controller() -> None:
+    # The saturated PD law without a CBF (Table II's first row) collides from S2 starts:
+    # the same check must report it.
+    from cbfverify.montecarlo import saturated_pd
+
+    (c,) = closed_loop_claims(CheckContext(quick=True, seed=0), trials=40, dts=(0.05,),
+                              row_fns={"nominal": lambda dt: saturated_pd})
+    assert c.verdict == "refuted", c.evidence
+    (ok,) = closed_loop_claims(CheckContext(quick=True, seed=0), trials=20, dts=(0.05,), methods=("one-step",))
+    assert ok.verdict == "confirmed", ok.evidence
 
 
 def test_exact_s2_membership_rejects_a_state_rounded_onto_the_boundary() -> None:
@@ -150,5 +221,115 @@ def test_compare_margins_counts_paper_violations(rng: np.random.Generator) -> No
     p, v, un = _mixture(rng, 5000)
     cmp = compare_margins(p, v, un, PRM, dt=DT)
     rows = {r["method"]: r for r in cmp.rows}
-    assert rows["paper"]["violations"] > 0
-    assert math.isclose(rows["paper"]["nu_mean"], 0.0)
+    assert rows["paper"]["violations"] > 0 and rows["none"]["violations"] > 0
+    assert math.isnan(rows["paper"]["nu_mean"]) and math.isnan(rows["one-step"]["nu_mean"])
+    assert cmp.row("exact")["violations"] == 0
+    with pytest.raises(InvalidArgument):
+        cmp.row("bogus")
+
+
+def test_constraint_rows_have_the_documented_shapes() -> None:
+    from cbfverify.sampled_data import ONE_STEP_PIECES, sampled_data_constraints
+
+    p = np.random.default_rng(0).uniform(-3, 3, (4, 5, 2))
+    a, b = sampled_data_constraints(p, [0.5, 0.0], PRM, dt=DT, method="one-step")
+    assert a.shape == (4, 5, 3 * ONE_STEP_PIECES, 2) and b.shape == (4, 5, 3 * ONE_STEP_PIECES)
+    a1, b1 = sampled_data_constraints(p, [0.5, 0.0], PRM, dt=DT, method="bgp-thm3")
+    assert a1.shape == (4, 5, 1, 2) and b1.shape == (4, 5, 1)
+    with pytest.raises(InvalidArgument, match="method"):
+        sampled_data_constraints(p, [0.5, 0.0], PRM, dt=DT, method=3)  # type: ignore[arg-type]
+
+
+def test_theorem_1_needs_a_period_below_one() -> None:
+    # (l_f + l_g U) T = T >= 1: Theorem 1's reach bound does not exist (the authors' "Invalid Approximation").
+    nu = sampled_data_margin([2.0, 0.0], [0.0, 1.0], PRM, dt=1.0, method="bgp-thm1")
+    assert np.isinf(nu) and not sampled_data_feasible([2.0, 0.0], [0.0, 1.0], PRM, dt=1.0, method="bgp-thm1")
+
+
+@pytest.mark.slow
+def test_every_filter_on_a_million_hypothesis_states() -> None:
+    # The verify row's full size: >= 10^6 hypothesis states per filter.
+    claims = sd_filter_claims(CheckContext(quick=False, seed=0))
+    assert all(c.verdict == "confirmed" and c.states_checked >= 1_000_000 for c in claims), [c.evidence for c in claims]
+
+
+def test_the_expansions_the_theorems_use_are_exact() -> None:
+    # The identities of the module docstring, in sympy: z(tau) and psi(tau) along a held u, Theorem 2's
+    # expansion over the reachable set, zddot, and the Bernstein form of a cubic.
+    import sympy as sp
+
+    t, lam, r, s = sp.symbols("t lam r s", real=True)
+    d = sp.Matrix(sp.symbols("dx dy", real=True))
+    v = sp.Matrix(sp.symbols("vx vy", real=True))
+    u = sp.Matrix(sp.symbols("ux uy", real=True))
+    a = sp.Matrix(sp.symbols("ax ay", real=True))
+    q, w = d + v * t + u * t**2 / 2, v + u * t
+
+    def psi(q: sp.Matrix, w: sp.Matrix) -> sp.Expr:
+        return 2 * w.dot(w) + 2 * q.dot(u) + 4 * lam * q.dot(w) + lam**2 * (q.dot(q) - r**2)
+
+    z = 2 * q.dot(w) + lam * (q.dot(q) - r**2)
+    c1, A, B = 2 * v.dot(v) + 2 * lam * d.dot(v), 2 * d, 3 * v + lam * d
+    z_doc = (z.subs(t, 0) + t * (c1 + A.dot(u)) + t**2 * (lam * v.dot(v) + B.dot(u)) + t**3 * lam * v.dot(u)
+             + (t**3 + lam * t**4 / 4) * u.dot(u))
+    assert sp.expand(z - z_doc) == 0
+    psi_doc = (u.dot(t * (6 * v + 4 * lam * d) + t**2 * (6 * lam * v + lam**2 * d) + t**3 * lam**2 * v)
+               + u.dot(u) * (3 * t**2 + 2 * lam * t**3 + lam**2 * t**4 / 4) + v.dot(v) * (4 * lam * t + lam**2 * t**2)
+               + 2 * lam**2 * d.dot(v) * t)
+    assert sp.expand(psi(q, w) - psi(d, v) - psi_doc) == 0
+    qa, wa = d + v * t + a * t**2 / 2, v + a * t
+    c = t * (4 * v + 4 * lam * d) + t**2 * (6 * lam * v + lam**2 * d) + t**3 * lam**2 * v
+    thm2 = (-2 * (v * t + a * t**2 / 2).dot(u) - c.dot(a) - (2 * t**2 + 2 * lam * t**3 + lam**2 * t**4 / 4) * a.dot(a)
+            - (4 * lam * t * v.dot(v) + 2 * lam**2 * t * d.dot(v) + lam**2 * t**2 * v.dot(v)))
+    assert sp.expand(psi(d, v) - psi(qa, wa) - thm2) == 0
+    assert sp.expand(sp.diff(z, t, 2) - (6 * w.dot(u) + 2 * lam * w.dot(w) + 2 * lam * q.dot(u))) == 0
+    g = sp.symbols("g0:4")
+    beta = [g[0], g[0] + g[1] / 3, g[0] + 2 * g[1] / 3 + g[2] / 3, sum(g)]
+    assert sp.expand(sum(g[k] * s**k for k in range(4))
+                     - sum(beta[i] * sp.binomial(3, i) * s**i * (1 - s) ** (3 - i) for i in range(4))) == 0
+
+
+def test_one_step_rows_are_the_bernstein_coefficients_of_the_exact_expansion() -> None:
+    # Numerically: for a held u, each row's residual a_k u - b_k equals the Bernstein coefficient of
+    # z(tau; u) minus its |u|^2 terms on [0, T] (up to the 2**-36 slack and rounding).
+    from cbfverify.sampled_data import sampled_data_constraints
+
+    rng = np.random.default_rng(4)
+    p, v, u = rng.uniform(-3, 3, (50, 2)), rng.uniform(-2, 2, (50, 2)), rng.uniform(-2, 2, (50, 2))
+    a, b = sampled_data_constraints(p, v, PRM, dt=0.1, method="one-step")
+    T, lam = 0.1, PRM.lam
+    d = p - np.asarray(PRM.obstacle_center)
+    dot = functools.partial(np.einsum, "ij,ij->i")
+    z0 = 2 * dot(d, v) + lam * (dot(d, d) - PRM.obstacle_radius**2)
+    g = [z0, 2 * dot(v, v) + 2 * lam * dot(d, v) + 2 * dot(d, u), lam * dot(v, v) + dot(3 * v + lam * d, u),
+         lam * dot(v, u)]
+    dl = [g[k] * T**k for k in range(4)]
+    beta = [dl[0] + dl[1] / 3, dl[0] + 2 * dl[1] / 3 + dl[2] / 3, dl[0] + dl[1] + dl[2] + dl[3]]
+    res = np.einsum("nkx,nx->nk", a, u) - b
+    scale = np.abs(np.stack(beta, 1)) + 100.0
+    assert np.all(np.abs(res - np.stack(beta, 1)) <= TOL["sd_rows_vs_expansion_rel"] * scale)
+
+
+def test_the_authors_theorem_2_bug_is_not_a_certificate() -> None:
+    # Their m1_func computes LfH_func(x) - LfH_func(x) = 0 where Theorem 2 has LfH(x) - LfH(x0). For the
+    # double integrator the bugged supremum is sup [-2 (q - d).u - lam (z(x) - z0)] over the held-input
+    # reachable set; bounded *above* term by term (triangle, Cauchy-Schwarz) it is at most the cubic below.
+    # The margin-soundness check's sampled lower bound of the true Theorem 2 supremum exceeds even that
+    # upper bound: the bugged margin misses part of psi's decrease, so it certifies nothing.
+    from cbfverify.checks.intersample import _s2_mixture
+    from cbfverify.checks.sampled_data import sampled_claim
+    from cbfverify.sampled_data import _sup_cubic
+
+    p, v, _ = _s2_mixture(np.random.default_rng(2), 400, PRM)
+    d = p - np.asarray(PRM.obstacle_center)
+    lam, U, T = PRM.lam, PRM.u_max, 0.05
+    nd, nv, dv = np.linalg.norm(d, axis=1), np.linalg.norm(v, axis=1), np.einsum("ij,ij->i", d, v)
+    k1 = 2 * U * nv - 2 * lam * nv**2 + 2 * lam * U * nd - 2 * lam**2 * dv
+    k2 = U**2 + 3 * lam * U * nv - lam**2 * nv**2 + lam**2 * U * nd
+    k3 = lam**2 * U * nv
+    bug_upper = _sup_cubic(k1, k2, k3, T)
+    true_lower = sampled_claim("bgp-thm2", d, v, PRM, T)
+    rel, ab = TOL["sd_margin_vs_sample_rel"], TOL["sd_margin_vs_sample_abs"]
+    assert np.sum(true_lower > bug_upper * (1 + rel) + ab) > 0.5 * len(d)
+    # ... while the faithful margin bounds it everywhere.
+    assert np.all(true_lower <= sampled_data_margin(p, v, PRM, dt=T, method="bgp-thm2") * (1 + rel) + ab)

@@ -37,6 +37,19 @@ TOL: dict[str, float] = {
     # Norm of the sampled-data filter's chord end point: U (1 + gamma_8) (a norm, a division,
     # two products and a sum on the path).
     "sd_output_norm_rel": gamma(8),
+    # One obstacle through multi_sampled_data_filter vs sampled_data_filter: the same optimum of the
+    # same rows, by the closed-form half-plane/chord formula or by the active-set candidates; each
+    # has <= ~10 roundings on O(1..10) values (outputs |u| <= 2): a few 1e-15; 1e-12 bounds it.
+    "sd_multi_vs_single_abs": 1e-12,
+    # One-step rows (which carry a slack of 2**-36 ~ 1.5e-11 of their magnitudes, <= ~100 on these
+    # states) vs the Bernstein coefficients recomputed in another order: slack plus ~10 roundings;
+    # 2**-34 of (|beta| + 100) covers the slack with a factor 4.
+    "sd_rows_vs_expansion_rel": 2.0**-34,
+    # A sampled psi difference vs a margin, both sums of ~10 products of O(1..100) values: rounding
+    # ~1e-14 absolute; 1e-9 relative plus 1e-12 absolute is far above it and far below the gaps tested
+    # (the authors' bugged margin misses a first-order term, ~0.1 at dt = 0.05).
+    "sd_margin_vs_sample_rel": 1e-9,
+    "sd_margin_vs_sample_abs": 1e-12,
     # Euler-minus-exact position of one step, computed by subtracting two O(1) positions:
     # absolute error ~4u * |p + v dt| ~ 1e-15 against |u| dt^2/2 ~ 1e-4: 1e-11 relative; 1e-9 bounds it.
     "euler_dp_rel": 1e-9,
@@ -89,4 +102,15 @@ TOL: dict[str, float] = {
     # Clopper-Pearson bound at k = 0): different operation orders and scipy's own t/beta
     # quantile solvers agree to ~1e-12 relative; 1e-9 leaves room for their iterative roots.
     "scipy_same_formula_rel": 1e-9,
+    # cbfjax recipes (tests/test_conformance_recipes.py). cbfjax calls qpax with its default
+    # solver_tol = 1e-5 and no way to change it. On 20,000 states (seed 0, docs/conformance.md) all
+    # but 5 of its box-QP answers are within 2.4e-3 of the exact box QP (worst on the activation
+    # boundary, where an interior-point method stops short of an almost-active row); the 5 fail
+    # by up to 1.9 (the two traced: unconverged solves). 1e-2 -- 1000x qpax's tolerance, 4x that worst error --
+    # is "certainly not solver noise": what fails it is another answer.
+    "cbfjax_qpax_loose": 1e-2,
+    # qpax's iterate on the same QP data, called alone vs inside cbfjax's jitted, vmapped filter:
+    # the same 30 iterations compiled two ways differ by rounding (seen: 6.7e-16, 3 ulp at 1.96);
+    # 1e-12 leaves three decades for the iterations' amplification and is 1e12x below the error shown.
+    "cbfjax_same_qpax_iterate_abs": 1e-12,
 }
