@@ -624,6 +624,23 @@ def _single_rows_calls() -> list[tuple[Any, ...]]:
              np.zeros(n), np.zeros((n, 1), np.bool_), np.zeros(n, np.bool_))]
 
 
+def _single_fast_calls() -> list[tuple[Any, ...]]:
+    # The fused saturation + one-line kernel on the unsaturated commands of the multi states
+    # (saturated and not, one outside the domain: flagged), and on one with ||u||^2 overflowing.
+    from cbfverify import multi
+
+    p, v, _t, _centres, _radii = _multi_inputs()
+    _p, _v, u = _moderate_states(8)
+    u = np.vstack([u, [[0.0, 3.0], [1e160, 0.0]]])
+    lam, u_max, ox, oy, r, eps = _TABLE_I
+    n = len(p)
+    return [(p, v, np.ascontiguousarray(u), ox, oy, r, lam, u_max, eps, multi._LO, multi._HI, multi._CERT_FACTOR,
+             multi._GAMMA_B, multi._U, np.zeros(2 * n), np.zeros(n), np.zeros(n, np.bool_), np.zeros(n, np.bool_)),
+            (p[:-1].copy(), v[:-1].copy(), np.ascontiguousarray(u[:-1]), ox, oy, r, lam, u_max, eps, multi._LO,
+             multi._HI, multi._CERT_FACTOR, multi._GAMMA_B, multi._U, np.zeros(2 * n - 2), np.zeros(n - 1),
+             np.zeros(n - 1, np.bool_), np.zeros(n - 1, np.bool_))]
+
+
 def _select_calls() -> list[tuple[Any, ...]]:
     # The candidates of the two-obstacle states, built by multi's own numpy path as multi._chunk_eval does.
     from cbfverify import multi
@@ -715,6 +732,7 @@ ENTRY_POINTS: dict[str, tuple[str, str, Callable[[], list[tuple[Any, ...]]]]] = 
     "intersample.enclose_batch": ("cbfverify.intersample", "_enclose_batch", _enclose_calls),
     "multi.multi_rows": ("cbfverify._multi_kernels", "multi_rows", _multi_rows_calls),
     "multi.single_rows": ("cbfverify._multi_kernels", "single_rows", _single_rows_calls),
+    "multi.single_fast": ("cbfverify._multi_kernels", "single_fast", _single_fast_calls),
     "multi.select_kernel": ("cbfverify.multi", "_select_kernel", _select_calls),
     "conformance.bounds_batch": ("cbfverify.conformance.reference", "_bounds_batch", _bounds_calls),
     "sweeps.thm_kernel": ("cbfverify.checks.sweeps", "_thm_kernel", _thm_calls),
@@ -728,7 +746,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "montecarlo": ("montecarlo.advance", "montecarlo.final_sample"),
     "intersample.min_h": ("intersample.min_batch", "intersample.sign_unsure"),
     "intersample.enclose": ("intersample.enclose_batch",),
-    "multi.rows": ("multi.multi_rows", "multi.single_rows"),
+    "multi.rows": ("multi.multi_rows", "multi.single_rows", "multi.single_fast"),
     "multi.select": ("multi.select_kernel",),
     "conformance": ("conformance.bounds_batch",),
     "sweeps.theorem": ("sweeps.thm_kernel",),

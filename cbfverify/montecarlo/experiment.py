@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import math
@@ -14,6 +15,7 @@ import numpy as np
 
 from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
 from cbfverify.errors import InvalidArgument
+from cbfverify.interrupts import Interrupted
 from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute
 from cbfverify.montecarlo.protocol import COLLISIONS, GOAL_READINGS, INTEGRATORS, Protocol, TrialSet
 from cbfverify.montecarlo.rows import _MODES, Row, default_rows
@@ -42,13 +44,19 @@ PAPER: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True, slots=True)
 class Experiment:
-    """One protocol reading run over one trial set with every row, plus the filter's attribution."""
+    """One protocol reading run over one trial set with every row, plus the filter's attribution.
+
+    ``interrupted``: the run was stopped (Ctrl-C, SIGTERM); ``results`` holds the rows that
+    finished (each over every trial), ``attributions`` is empty unless the attribution finished,
+    and the readings after the one in progress are missing.
+    """
 
     protocol: Protocol
     trials: TrialSet
     results: dict[str, RowResult]
     attributions: tuple[Attribution, ...]
     seconds: float
+    interrupted: bool = False
 
     def rate(self, row: str) -> RateSummary:
         """:func:`rate` of row ``row``."""
@@ -77,20 +85,36 @@ class Experiment:
 def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Sequence[Row] | None = None, *,
                    attribution: bool = True, progress: Progress | None = None,
                    executor: Executor | None = None) -> Experiment:
-    """Run every row on ``trials`` and attribute the collisions of the rows marked ``attribute``."""
+    """Run every row on ``trials`` and attribute the collisions of the rows marked ``attribute``.
+
+    Raises
+    ------
+    cbfverify.interrupts.Interrupted
+        On Ctrl-C or SIGTERM; ``partial`` is the :class:`Experiment` with the rows that
+        finished and ``interrupted=True`` (no attribution unless it finished).
+    """
     protocol = Protocol() if protocol is None else protocol
     t0 = time.perf_counter()
     rows = default_rows() if rows is None else tuple(rows)
-    results = run_rows(trials, protocol, rows, progress=progress, executor=executor)
+    try:
+        results = run_rows(trials, protocol, rows, progress=progress, executor=executor)
+    except Interrupted as stop:
+        exp = Experiment(protocol, trials, stop.partial, (), time.perf_counter() - t0, interrupted=True)
+        raise Interrupted(exp, str(stop)) from None
     atts: list[Attribution] = []
-    if attribution:
-        for row in rows:
-            if row.attribute and _MODES.get(row.fn) == 1:
-                hit = np.flatnonzero(results[row.name].collided)
-                if executor is None:
-                    atts += attribute(trials, protocol, hit, progress=progress)
-                else:
-                    atts += _attribute_chunked(trials, protocol, hit, executor, progress)
+    try:
+        if attribution:
+            for row in rows:
+                if row.attribute and _MODES.get(row.fn) == 1:
+                    hit = np.flatnonzero(results[row.name].collided)
+                    if executor is None:
+                        atts += attribute(trials, protocol, hit, progress=progress)
+                    else:
+                        atts += _attribute_chunked(trials, protocol, hit, executor, progress)
+    except KeyboardInterrupt:
+        # Every row finished; a partial attribution would undercount some causes: none is kept.
+        exp = Experiment(protocol, trials, results, (), time.perf_counter() - t0, interrupted=True)
+        raise Interrupted(exp, "interrupted during the attribution") from None
     return Experiment(protocol, trials, results, tuple(atts), time.perf_counter() - t0)
 
 
@@ -233,16 +257,35 @@ def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Seque
 
     ``trials_by_goal(protocol)`` supplies the trials of a reading (readings with the same goal
     box share them; see :func:`draw_trials`).
+
+    Raises
+    ------
+    cbfverify.interrupts.Interrupted
+        On Ctrl-C or SIGTERM, once the base experiment has started; ``partial`` is
+        ``(base, readings)`` as returned, ``base.interrupted`` true, with the readings that
+        finished (the base's own reading only when all its rows finished: a reading needs
+        every row).
     """
     if not variants:
         raise InvalidArgument("variants must name at least one protocol")
     base_exp: Experiment | None = None
     readings: list[ReadingResult] = []
     for j, prot in enumerate(variants):
-        exp = run_experiment(trials_by_goal(prot), prot, rows if j == 0 else default_rows(),
-                             attribution=attribution_for_base and j == 0, progress=progress, executor=executor)
-        if j == 0:
-            base_exp = exp
-        readings.append(_reading(exp))
+        used = tuple(rows if (j == 0 and rows is not None) else default_rows())
+        try:
+            exp = run_experiment(trials_by_goal(prot), prot, used, attribution=attribution_for_base and j == 0,
+                                 progress=progress, executor=executor)
+            if j == 0:
+                base_exp = exp
+            readings.append(_reading(exp))
+        except KeyboardInterrupt as stop:
+            if j == 0 and isinstance(stop, Interrupted):
+                base_exp = stop.partial
+                if len(base_exp.results) == len(used):  # stopped in the attribution: the rows are complete
+                    readings.append(_reading(base_exp))
+            if base_exp is None:  # stopped before the first experiment started (drawing the trials)
+                raise
+            raise Interrupted((dataclasses.replace(base_exp, interrupted=True), readings),
+                              f"interrupted after {len(readings)} of {len(variants)} readings") from None
     assert base_exp is not None
     return base_exp, readings
