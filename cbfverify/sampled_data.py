@@ -128,6 +128,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cbfverify import _canary
 from cbfverify._arrays import broadcast_vectors
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import saturate
@@ -318,6 +319,7 @@ def _margin_flat(d: FloatArray, v: FloatArray, params: FilterParams, T: float, m
         if T >= 1.0:  # (l_f + l_g U) T >= 1: no bound on the reach (their "Invalid Approximation")
             return np.full(n, np.inf)
         out = np.empty(n)
+        _canary.ensure("sampled_data.thm1")
         _thm1_kernel(np.ascontiguousarray(d), np.ascontiguousarray(v), float(lam), float(U), float(T), out)
         return out
     Rp, Vp = _enlarged(domain, U, T)
@@ -549,6 +551,7 @@ def _project(s: FloatArray, a: FloatArray, b: FloatArray, mag: FloatArray, U: fl
     n = b.shape[0]
     out = np.zeros((n, 2))
     feas = np.zeros(n, dtype=np.bool_)
+    _canary.ensure("sampled_data.project")
     _project_kernel(np.ascontiguousarray(s), np.ascontiguousarray(a), np.ascontiguousarray(b),
                     np.ascontiguousarray(mag), float(U), out, feas)
     return out, feas

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfverify import _canary
 from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import safety_filter, saturate
@@ -165,6 +166,7 @@ def _run_row(trials: TrialSet, protocol: Protocol, row: Row, bar: Any = None) ->
     block = max(1, min(n, _CALL_BUDGET // chunk))
     cand = np.empty((min(n, block) * chunk, 8)) if (between and mode is not None) else np.empty((0, 8))
     no_rec = np.empty((0, 0, 8))
+    _canary.ensure("montecarlo")
 
     def take_arcs(arcs: NDArray[np.float64], offset: int) -> None:
         # Fold the exact between-sample minima of ``arcs`` (trial numbers from ``offset``) into the trials'.
@@ -336,6 +338,7 @@ def trajectory(p0: Any, v0: Any, goal: Any, protocol: Protocol, fn: Filter = saf
     acc[:, 0] = np.inf
     acc[:, 1] = -1.0
     mode = _MODES.get(fn)
+    _canary.ensure("montecarlo")
     if mode is not None:
         rec3 = np.empty((1, n, 8))
         _advance(st, trials.goal, 0, n, mode, _INTEG[protocol.integrator], protocol.clip, protocol.dt, protocol.kp,
