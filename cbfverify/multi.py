@@ -870,8 +870,9 @@ def _satisfies(x: Any, y: Any, mrows: Sequence[tuple[Any, Any, Any]], skip: int)
 
 def _rational_candidates(rows: Sequence[tuple[Fraction, Fraction, Fraction]], tx: Fraction,
                          ty: Fraction) -> list[tuple[Fraction, Fraction]]:
-    """The half-plane candidates of the module docstring, exactly: the target, its projection onto
-    each line, and each pairwise vertex (parallel pairs have none).
+    """The half-plane candidates of the module docstring, in exact rationals.
+
+    The target, its projection onto each line, and each pairwise vertex (parallel pairs have none).
     """
     cands: list[tuple[Fraction, Fraction]] = [(tx, ty)]
     for ax, ay, b in rows:
