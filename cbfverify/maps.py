@@ -517,13 +517,20 @@ def npz_size_estimate(spec: MapSpec) -> int:
     return int(total + 8 * (nx + ny))
 
 
+#: Nodes per block of :func:`compute_map`: every layer is pointwise, so blocks give the same bits
+#: as one call; a block of 2**16 nodes takes a few tens of ms, so Ctrl-C / SIGTERM (seen by Python
+#: only between compiled calls) stops a large map promptly (issue 15, item 2).
+MAP_BLOCK = 1 << 16
+
+
 def compute_map(spec: MapSpec) -> FeasibilityMap:
     """Evaluate every layer of :data:`LAYERS` (and :data:`AUX_FIELDS`) on the grid of ``spec``.
 
-    Vectorised: each quantity is one call of the compiled batch API
-    (:func:`cbfverify.is_feasible`, :func:`cbfverify.safety_filter`, ...) on all nodes,
-    so node ``[i, j]`` equals the pointwise API at that state bit for bit
-    (:func:`point_layers`, :meth:`FeasibilityMap.recheck`).
+    Vectorised: each quantity is a call of the compiled batch API
+    (:func:`cbfverify.is_feasible`, :func:`cbfverify.safety_filter`, ...) on blocks of
+    :data:`MAP_BLOCK` nodes; every quantity is pointwise, so node ``[i, j]`` equals the
+    pointwise API at that state bit for bit (:func:`point_layers`,
+    :meth:`FeasibilityMap.recheck`) whatever the block size.
 
     Raises
     ------
@@ -532,11 +539,24 @@ def compute_map(spec: MapSpec) -> FeasibilityMap:
         overflows (an extent beyond ~1e150).
     """
     t0 = time.perf_counter()
-    prm = spec.params
     ny, nx = spec.shape
     p3, v3 = slice_states(spec)
     p = np.ascontiguousarray(p3).reshape(-1, 2)
     v = np.ascontiguousarray(v3).reshape(-1, 2)
+    blocks = [_map_block(p[i:i + MAP_BLOCK], v[i:i + MAP_BLOCK], spec) for i in range(0, len(p), MAP_BLOCK)]
+    layers = {k: np.concatenate([bl[0][k] for bl in blocks]) for k in blocks[0][0]}
+    fields = {k: np.concatenate([bl[1][k] for bl in blocks]) for k in blocks[0][1]}
+    shaped = {k: a_.reshape(ny, nx) for k, a_ in layers.items()}
+    fshaped = {k: a_.reshape(ny, nx) for k, a_ in fields.items()}
+    x, y = spec.axes()
+    return FeasibilityMap(spec=spec, x=x, y=y, position=p3, velocity=v3, layers=shaped, fields=fshaped,
+                          seconds=time.perf_counter() - t0)
+
+
+def _map_block(p: NDArray[np.float64], v: NDArray[np.float64],
+               spec: MapSpec) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Every layer and auxiliary field on the nodes ``p``, ``v`` (flat ``(n, 2)``), as flat arrays."""
+    prm = spec.params
     u_nom = nominal_pd(p, v, np.asarray(spec.goal), kp=spec.kp, kd=spec.kd)
     u_sat = saturate(u_nom, prm.u_max)
     u = safety_filter(p, v, u_nom, prm)
@@ -578,11 +598,7 @@ def compute_map(spec: MapSpec) -> FeasibilityMap:
         "hidden_collision": (h_min < 0.0) & (h >= 0.0) & (h_next >= 0.0),
         "ecbf_violated": em < -(ECBF_RTOL * scale),
     }
-    shaped = {k: a_.reshape(ny, nx) for k, a_ in layers.items()}
-    fshaped = {k: a_.reshape(ny, nx) for k, a_ in fields.items()}
-    x, y = spec.axes()
-    return FeasibilityMap(spec=spec, x=x, y=y, position=p3, velocity=v3, layers=shaped, fields=fshaped,
-                          seconds=time.perf_counter() - t0)
+    return layers, fields
 
 
 def point_layers(p: Any, v: Any, spec: MapSpec) -> dict[str, Any]:

@@ -467,3 +467,19 @@ def test_full_resolution_map_rechecks(name: str) -> None:
         assert arr.shape == (1000, 1000)
         if arr.dtype != np.bool_:
             assert np.isfinite(arr).all()
+
+
+def test_blocks_give_the_same_bits_as_one_call(monkeypatch):
+    # compute_map evaluates blocks of MAP_BLOCK nodes (so that Ctrl-C is seen promptly); every layer
+    # is pointwise, so any block size, including one that splits rows unevenly, gives the same bits.
+    from cbfverify import maps as m
+
+    spec = m.MapSpec(velocity=(4.0, 0.0), extent=(-4.0, 2.0, -2.0, 2.0), resolution=37)
+    monkeypatch.setattr(m, "MAP_BLOCK", 10**9)
+    one = m.compute_map(spec)
+    monkeypatch.setattr(m, "MAP_BLOCK", 7)
+    blocked = m.compute_map(spec)
+    for k in one.layers:
+        assert np.array_equal(one.layers[k], blocked.layers[k], equal_nan=True), k
+    for k in one.fields:
+        assert np.array_equal(one.fields[k], blocked.fields[k], equal_nan=True), k
