@@ -53,6 +53,7 @@ from cbfverify.errors import InvalidArgument
 from cbfverify.filters import saturate
 from cbfverify.montecarlo.field import check_field_trials, field_h
 from cbfverify.montecarlo.protocol import Protocol, TrialSet
+from cbfverify.montecarlo.simulate import integrate_step
 from cbfverify.montecarlo.statistics import wilson_interval
 from cbfverify.multi import multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
@@ -220,16 +221,7 @@ def _step(st: NDArray[np.float64], goal: NDArray[np.float64], row: FieldRow, pro
     u = saturate(u0, prm.u_max) if protocol.clip else u0
     viol = _violations(p, v, u, obs, prm)
     hb = _min_h_between(p, v, u, protocol.dt, obs, prm) if protocol.collision == "intersample" else None
-    dt = protocol.dt
-    if protocol.integrator == "euler":
-        st[:, 0:2] = p + v * dt
-        st[:, 2:4] = v + u * dt
-    elif protocol.integrator == "semi-implicit":
-        st[:, 2:4] = v + u * dt
-        st[:, 0:2] = p + st[:, 2:4] * dt
-    else:
-        st[:, 0:2] = p + v * dt + 0.5 * u * dt * dt
-        st[:, 2:4] = v + u * dt
+    integrate_step(st, p, v, u, protocol)
     return _StepOut(u, un, u0, np.asarray(infeasible, dtype=np.bool_), viol, h, hb)
 
 

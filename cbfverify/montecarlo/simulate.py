@@ -64,6 +64,25 @@ def _norm(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.sqrt(a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1])
 
 
+def integrate_step(st: NDArray[np.float64], p: NDArray[np.float64], v: NDArray[np.float64],
+                   u: NDArray[np.float64], protocol: Protocol) -> None:
+    """Advance ``st`` (``(n, 4)``: p, v) in place by one step of the protocol's integrator, ``u`` held.
+
+    ``euler``: p += v dt, v += u dt; ``semi-implicit``: v first, then p with the new v;
+    ``zoh``: the exact flow of (1) under the held ``u``. ``p``, ``v`` are the sample's copies.
+    """
+    dt = protocol.dt
+    if protocol.integrator == "euler":
+        st[:, 0:2] = p + v * dt
+        st[:, 2:4] = v + u * dt
+    elif protocol.integrator == "semi-implicit":
+        st[:, 2:4] = v + u * dt
+        st[:, 0:2] = p + st[:, 2:4] * dt
+    else:
+        st[:, 0:2] = p + v * dt + 0.5 * u * dt * dt
+        st[:, 2:4] = v + u * dt
+
+
 def _generic_step(st: NDArray[np.float64], goal: NDArray[np.float64], k: int, fn: Filter, protocol: Protocol,
                   acc: NDArray[np.float64]) -> NDArray[np.float64]:
     """One step of every trial for any row ``fn``; the numpy twin of :func:`_advance`. Returns the record."""
@@ -92,16 +111,7 @@ def _generic_step(st: NDArray[np.float64], goal: NDArray[np.float64], k: int, fn
     acc[act, 6] += ds[act]
     np.maximum(acc[:, 7], _norm(u), out=acc[:, 7])
     rec = np.hstack([st, u, un])
-    dt = protocol.dt
-    if protocol.integrator == "euler":
-        st[:, 0:2] = p + v * dt
-        st[:, 2:4] = v + u * dt
-    elif protocol.integrator == "semi-implicit":
-        st[:, 2:4] = v + u * dt
-        st[:, 0:2] = p + st[:, 2:4] * dt
-    else:
-        st[:, 0:2] = p + v * dt + 0.5 * u * dt * dt
-        st[:, 2:4] = v + u * dt
+    integrate_step(st, p, v, u, protocol)
     return rec
 
 
