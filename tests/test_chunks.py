@@ -167,3 +167,22 @@ def test_killed_verify_run_resumes_from_its_checkpoint_to_the_identical_report(t
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("resumed.json", "straight.json"))
     assert strip(a) == strip(b)
     assert len(list(ck.glob("sweep/chunk-*.npz"))) == 13
+
+
+def test_chunked_gap_and_integrate_checks_resume_from_a_checkpoint_to_the_identical_claims(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.checks.intersample import gap_claims, integrate_claims
+    from cbfverify.verify import CheckContext
+
+    for fn, n in ((gap_claims, 40_000), (integrate_claims, 30)):
+        plain = [c.to_dict() for c in fn(CheckContext(seed=3, quick=True), n=n)]
+        ck = chunks.Checkpoint(tmp_path / fn.__name__)
+        first = [c.to_dict() for c in fn(CheckContext(seed=3, quick=True, executor=chunks.InProcessExecutor(
+            checkpoint=ck)), n=n)]
+        again = chunks.InProcessExecutor(checkpoint=ck)
+        second = [c.to_dict() for c in fn(CheckContext(seed=3, quick=True, executor=again), n=n)]
+        assert plain == first == second
+        (check_id, (reused, total)), = ck.reused.items()
+        assert reused == total > 1, (check_id, reused, total)
+        # another seed draws other states: its chunks differ (the seed is part of every chunk's stream)
+        other = [c.to_dict() for c in fn(CheckContext(seed=4, quick=True), n=n)]
+        assert other != plain

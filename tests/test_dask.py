@@ -90,6 +90,15 @@ def test_sweep_claims_identical_on_a_local_cluster(local: chunks.Executor) -> No
     x = intersample_claims(CheckContext(**ctx), n=150)
     y = intersample_claims(CheckContext(**ctx, executor=local), n=150)
     assert [c.to_dict() for c in x] == [c.to_dict() for c in y] and x[0].states_checked == 150
+    from cbfverify.checks.intersample import gap_claims, integrate_claims
+
+    # 2 x 20,000 grazing states: 2 chunks per group, the last ones short; 50 states: 3 chunks
+    x = gap_claims(CheckContext(**ctx), n=40_000)
+    y = gap_claims(CheckContext(**ctx, executor=local), n=40_000)
+    assert [c.to_dict() for c in x] == [c.to_dict() for c in y] and x[0].verdict == "reproduced"
+    x = integrate_claims(CheckContext(**ctx), n=50)
+    y = integrate_claims(CheckContext(**ctx, executor=local), n=50)
+    assert [c.to_dict() for c in x] == [c.to_dict() for c in y] and x[0].states_checked == 50
 
 
 def test_sweep_table_identical_on_a_local_cluster(local: chunks.Executor) -> None:
@@ -146,11 +155,12 @@ def _untimed(report: dict) -> dict:
 def test_verify_json_identical_in_process_and_on_dask_local(tmp_path: Path) -> None:
     # every check that runs chunked; the whole --quick suite is the slow test below
     base = ["verify", "--quick", "--no-progress", "--seed", "4", "--states", "20000", "--check", "sweep",
-            "--check", "sat-bound", "--check", "norm-exceedance", "--check", "idempotence"]
+            "--check", "sat-bound", "--check", "norm-exceedance", "--check", "idempotence",
+            "--check", "remark-IV.2-gap", "--check", "intersample-integrate"]
     assert main([*base, "--json", str(tmp_path / "a.json")]) == 0
     assert main([*base, "--scheduler", "dask-local", "--workers", "2", "--json", str(tmp_path / "b.json")]) == 0
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
-    assert _strip(a) == _strip(b) and len(a["claims"]) == 5
+    assert _strip(a) == _strip(b) and len(a["claims"]) == 7
 
 
 @pytest.mark.slow

@@ -455,28 +455,26 @@ def _gap_recheck(c: Claim) -> bool:
     return bool(safe_samples and ax * F(u[0]) + ay * F(u[1]) >= b and hmin < 0)
 
 
-def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
-    """Remark IV.2: the paper's filter on grazing S2 states, exact hold of dt = 0.01.
+#: States per chunk of remark-IV.2-gap: vectorised numpy, ~0.1 s per chunk.
+_GAP_CHUNK = 1 << 14
+#: Candidate witnesses re-checked at 50 digits (the deepest certified dips, in order).
+_GAP_CANDIDATES = 20
 
-    An existence claim (docs/verdicts.md): half the states are built to open the gap
-    (:func:`gap_witness_states`), half are the random grazing states of
-    :func:`grazing_s2_states` (whose rate is reported); a certified witness that re-checks at
-    50 digits gives ``reproduced``, none gives ``inconclusive`` with the search size, never
-    ``not-reproduced``.
+
+def _gap_chunk(chunk: Chunk, *, prm: FilterParams) -> dict[str, Any]:
+    """One chunk of :func:`gap_claims` (runs on a worker): its grazing states, their counts and best witnesses.
+
+    ``chunk.group`` is ``"built"`` (:func:`gap_witness_states`) or ``"random"``
+    (:func:`grazing_s2_states`); the states come from the chunk's own seed.
     """
-    from cbfverify import stats
-    from cbfverify.intersample import discretization_gap, enclose_min_h
+    from cbfverify.intersample import discretization_gap, enclose_min_h, euler_step_error
     from cbfverify.model import ecbf_constraint
     from cbfverify.sampled_data import in_second_order_set
 
-    prm = ctx.params
-    m = n if n is not None else (20_000 if ctx.quick else 200_000)
-    rng = ctx.rng("remark-IV.2")
-    n_built = m // 2
-    pb, vb, ub = gap_witness_states(rng, n_built, prm, PAPER_DT)
-    pr, vr, ur = grazing_s2_states(rng, m - n_built, prm)
-    p, v, un = np.concatenate([pb, pr]), np.concatenate([vb, vr]), np.concatenate([ub, ur])
-    built = np.arange(m) < n_built
+    rng = chunk.rng()
+    built = chunk.group == "built"
+    p, v, un = (gap_witness_states(rng, chunk.size, prm, PAPER_DT) if built
+                else grazing_s2_states(rng, chunk.size, prm))
     gap = discretization_gap(p, v, un, PAPER_DT, prm)
     a, b = ecbf_constraint(p, v, prm)
     ecbf_ok = np.einsum("ij,ij->i", a, gap.u) >= b * (1 + np.sign(b) * 1e-12) - 1e-12 * np.abs(b)
@@ -484,34 +482,74 @@ def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
     both_safe = (gap.h_k >= 0) & (gap.h_next >= 0) & s2x & ecbf_ok
     lo, hi = enclose_min_h(p, v, gap.u, PAPER_DT, prm)
     viol = both_safe & (hi < 0)
-    k = int(viol.sum())
-    worst = int(np.argmin(np.where(both_safe, hi, np.inf)))
 
     def witness(i: int) -> dict[str, Any]:
         return {"p": p[i].tolist(), "v": v[i].tolist(), "u_nom": un[i].tolist(), "u_star": gap.u[i].tolist(),
                 "dt": PAPER_DT, "h_k": float(gap.h_k[i]), "h_next": float(gap.h_next[i]),
                 "h_min_enclosure": [float(lo[i]), float(hi[i])], "tau": float(gap.tau[i]), "params": prm.to_dict(),
-                "constructed": bool(built[i])}
+                "constructed": built}
 
-    cex = None
+    # stable sort: equal dips keep the order of the states, so the merge below is deterministic
+    cand = np.flatnonzero(viol)[np.argsort(hi[viol], kind="stable")][:_GAP_CANDIDATES]
+    eu = euler_step_error(p, v, gap.u, PAPER_DT, prm)
+    worst = int(np.argmin(np.where(both_safe, hi, np.inf)))
+    return {
+        "n": chunk.size, "built": built, "violations": int(viol.sum()), "eligible": int(both_safe.sum()),
+        "candidates": [witness(int(i)) for i in cand],
+        "worst_hi": float(hi[worst]) if both_safe.any() else None,
+        "worst": witness(worst) if both_safe.any() else None,
+        "max_below_samples": float(np.max(gap.below_samples[both_safe], initial=0.0)),
+        "violations_any_next_sample": int((s2x & ecbf_ok & (hi < 0)).sum()),
+        "euler_max_position_error": float(np.max(np.linalg.norm(eu.dp, axis=1), initial=0.0)),
+        "euler_max_abs_dh": float(np.max(np.abs(eu.dh), initial=0.0)),
+        # x_k in S2 with A u* >= b, h >= 0 at the Euler sample, yet a certified dip below 0
+        "euler_sample_safe_but_dip": int((s2x & ecbf_ok & (gap.h_next + eu.dh >= 0) & (hi < 0)).sum()),
+    }
+
+
+def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
+    """Remark IV.2: the paper's filter on grazing S2 states, exact hold of dt = 0.01.
+
+    An existence claim (docs/verdicts.md): half the states are built to open the gap
+    (:func:`gap_witness_states`), half are the random grazing states of
+    :func:`grazing_s2_states` (whose rate is reported); a certified witness that re-checks at
+    50 digits gives ``reproduced``, none gives ``inconclusive`` with the search size, never
+    ``not-reproduced``. The states are drawn in chunks of :data:`_GAP_CHUNK` (:mod:`cbfverify.chunks`),
+    each from its own seed, and reduced in chunk order: the same report whatever runs them.
+    """
+    from cbfverify import stats
+
+    prm = ctx.params
+    m = n if n is not None else (20_000 if ctx.quick else 200_000)
+    n_built = m // 2
+    chunks = plan_groups("remark-IV.2-gap", {"built": n_built, "random": m - n_built}, _GAP_CHUNK, ctx.seed)
+    run = run_chunks(functools.partial(_gap_chunk, prm=prm), chunks, executor=ctx.executor,
+                     key={"params": prm.to_dict(), "states": m}, progress=ctx.progress,
+                     label="remark-IV.2 gap")
+    res = run.results
+    k = sum(r["violations"] for r in res)
+    eligible = sum(r["eligible"] for r in res)
+    k_built = sum(r["violations"] for r in res if r["built"])
+    worst_hi: float | None = None
+    worst_w: dict[str, Any] | None = None
+    for r in res:  # the first deepest dip in chunk order (np.argmin's rule over the concatenation)
+        if r["worst_hi"] is not None and (worst_hi is None or r["worst_hi"] < worst_hi):
+            worst_hi, worst_w = r["worst_hi"], r["worst"]
     # The witness shown is the deepest certified dip that also re-checks at 50 digits with A u* >= b
-    # exact (the float test above admits a rounding-level deficit of the active constraint); the
-    # first 20 candidates are tried.
-    for i in np.flatnonzero(viol)[np.argsort(hi[viol])][:20]:
-        w = witness(int(i))
+    # exact (the float test admits a rounding-level deficit of the active constraint); the
+    # first _GAP_CANDIDATES candidates over all chunks are tried (stable in chunk order).
+    cands = sorted((w for r in res for w in r["candidates"]), key=lambda w: w["h_min_enclosure"][1])
+    cex = None
+    for w in cands[:_GAP_CANDIDATES]:
         if _gap_recheck(Claim(id="x", statement="s", verdict="reproduced", method="m", counterexample=w)):
             cex = w
             break
     if cex is None and k:
-        cex = witness(worst)
+        cex = worst_w
     # The paper's explicit-Euler step from the same states, against the exact hold.
-    from cbfverify.intersample import euler_step_error
-
-    eu = euler_step_error(p, v, gap.u, PAPER_DT, prm)
-    euler = {"max_position_error": float(np.max(np.linalg.norm(eu.dp, axis=1))),
-             "max_abs_dh": float(np.max(np.abs(eu.dh))),
-             # x_k in S2 with A u* >= b, h >= 0 at the Euler sample, yet a certified dip below 0
-             "euler_sample_safe_but_dip": int((s2x & ecbf_ok & (gap.h_next + eu.dh >= 0) & (hi < 0)).sum())}
+    euler = {"max_position_error": max(r["euler_max_position_error"] for r in res),
+             "max_abs_dh": max(r["euler_max_abs_dh"] for r in res),
+             "euler_sample_safe_but_dip": sum(r["euler_sample_safe_but_dip"] for r in res)}
     claim = Claim(
         id="remark-IV.2-gap", subject="paper", kind="existence",
         statement="Remark IV.2: with the filter applied only at samples (dt = 0.01), h can dip below zero between "
@@ -519,16 +557,16 @@ def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
         verdict="inconclusive",
         method=f"exact zero-order hold, certified by enclose_min_h (hi < 0), re-checked at 50 digits; {m:,} grazing "
                f"states in S2 ({n_built:,} built to open the gap, {m - n_built:,} random)",
-        states_checked=m, worst_margin=float(hi[worst]) if both_safe.any() else None,
-        evidence=(f"{k:,} of {int(both_safe.sum()):,} states with h_k >= 0, h_k+1 >= 0, x_k in S2 and A u* >= b dip "
-                  f"below 0 in between (deepest dip {float(-hi[worst]):.3g}, certified; {int(viol[built].sum()):,} "
-                  f"of the {n_built:,} built, {int(viol[~built].sum()):,} of the {m - n_built:,} random)" if k else
+        states_checked=m, worst_margin=worst_hi,
+        evidence=(f"{k:,} of {eligible:,} states with h_k >= 0, h_k+1 >= 0, x_k in S2 and A u* >= b dip "
+                  f"below 0 in between (deepest dip {-worst_hi if worst_hi is not None else 0.0:.3g}, certified; "
+                  f"{k_built:,} of the {n_built:,} built, {k - k_built:,} of the {m - n_built:,} random)" if k else
                   f"no certified intersample violation in {m:,} states"),
         counterexample=cex,
-        details={"violations": k, "eligible": int(both_safe.sum()),
-                 "violations_constructed": int(viol[built].sum()), "violations_random": int(viol[~built].sum()),
-                 "max_below_samples": float(np.max(gap.below_samples[both_safe], initial=0.0)),
-                 "violations_any_next_sample": int((s2x & ecbf_ok & (hi < 0)).sum()),
+        details={"violations": k, "eligible": eligible,
+                 "violations_constructed": k_built, "violations_random": k - k_built,
+                 "max_below_samples": max((r["max_below_samples"] for r in res), default=0.0),
+                 "violations_any_next_sample": sum(r["violations_any_next_sample"] for r in res),
                  "euler_vs_zoh": euler},
         recheck=_gap_recheck,
     )
@@ -539,23 +577,41 @@ def gap_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
                                 details={**claim.details, "test": test.to_dict()})]
 
 
-def integrate_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
-    """integrate_min_h (solve_ivp, DOP853, rtol = atol = 1e-12) against min_h on the double integrator."""
+#: States per chunk of intersample-integrate: solve_ivp per state, ~0.05 s each.
+_INTEGRATE_CHUNK = 20
+#: The hold of intersample-integrate: long enough for many adaptive steps.
+_INTEGRATE_DT = 0.5
+
+
+def _integrate_chunk(chunk: Chunk, *, prm: FilterParams) -> dict[str, Any]:
+    """One chunk of :func:`integrate_claims` (runs on a worker): worst relative disagreement on its states."""
     from cbfverify.intersample import h_scale, integrate_min_h, min_h
 
+    p, v, u, _ = adversarial_states(chunk.rng(), chunk.size, _INTEGRATE_DT, prm)
+    hi, _ = integrate_min_h(None, p, v, u, _INTEGRATE_DT, prm)
+    hm, tm = min_h(p, v, u, _INTEGRATE_DT, prm)
+    err = np.abs(hi - hm) / h_scale(p, v, u, tm, prm)
+    return {"n": chunk.size, "worst": float(err.max(initial=0.0))}
+
+
+def integrate_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
+    """integrate_min_h (solve_ivp, DOP853, rtol = atol = 1e-12) against min_h on the double integrator.
+
+    Adversarial states (:func:`adversarial_states`) in chunks of :data:`_INTEGRATE_CHUNK`, each drawn
+    from its own seed (:mod:`cbfverify.chunks`): the same report whatever runs the chunks.
+    """
     prm = ctx.params
     m = n if n is not None else (40 if ctx.quick else 200)
-    p, v, u, _ = adversarial_states(ctx.rng("intersample-integrate"), m, 0.5, prm)
-    hi, ti = integrate_min_h(None, p, v, u, 0.5, prm)
-    hm, tm = min_h(p, v, u, 0.5, prm)
-    sc = h_scale(p, v, u, tm, prm)
-    err = np.abs(hi - hm) / sc
+    chunks = plan_groups("intersample-integrate", {"": m}, _INTEGRATE_CHUNK, ctx.seed)
+    run = run_chunks(functools.partial(_integrate_chunk, prm=prm), chunks, executor=ctx.executor,
+                     key={"params": prm.to_dict(), "states": m}, progress=ctx.progress,
+                     label="integrate_min_h vs min_h")
     # DOP853 reproduces a quadratic trajectory exactly up to rounding (its order is 8),
     # so the state error is rounding accumulated over the steps (< 1e3 steps of ~u)
     # plus the event time located to ~4 eps by brentq; h changes by 2|q| |dp| + |dp|^2:
     # 1e-10 of the scale covers it with a factor ~100.
     tol = 1e-10
-    w = float(err.max())
+    w = max((r["worst"] for r in run.results), default=0.0)
     return [Claim(
         id="intersample-integrate", subject="toolkit",
         statement="integrate_min_h (adaptive solve_ivp with events) agrees with min_h on the double integrator",
