@@ -99,6 +99,14 @@ def test_sweep_claims_identical_on_a_local_cluster(local: chunks.Executor) -> No
     x = integrate_claims(CheckContext(**ctx), n=50)
     y = integrate_claims(CheckContext(**ctx, executor=local), n=50)
     assert [c.to_dict() for c in x] == [c.to_dict() for c in y] and x[0].states_checked == 50
+    from cbfverify.checks.sampled_data import broken_filters, default_filters, sd_filter_claims
+
+    # 20,000 states: 2 chunks; the broken filters are refuted, so their counterexamples are compared too
+    fl = default_filters(0.01, ["exact", "bgp-cor3"]) + broken_filters(0.01, ["z-margin", "one-step"])
+    x = sd_filter_claims(CheckContext(**ctx), fl, n=20_000)
+    y = sd_filter_claims(CheckContext(**ctx, executor=local), fl, n=20_000)
+    assert [c.to_dict() for c in x] == [c.to_dict() for c in y]
+    assert [c.verdict for c in x] == ["confirmed", "confirmed", "refuted", "refuted"]
 
 
 def test_sweep_table_identical_on_a_local_cluster(local: chunks.Executor) -> None:

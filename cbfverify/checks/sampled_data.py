@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.checks.intersample import PAPER_DT, _s2_mixture
+from cbfverify.chunks import Chunk, plan_groups, run_chunks
 from cbfverify.claims import Claim, Verdict
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
@@ -95,55 +96,99 @@ def broken_filters(dt: float, methods: Sequence[str] | None = None) -> list[Filt
     return out
 
 
-def sd_filter_claims(ctx: CheckContext, filters: list[FilterUnderTest] | None = None, *, n: int | None = None,
-                     dt: float = PAPER_DT) -> list[Claim]:
-    """Each filter's theorem, checked with enclose_min_h on grazing and annulus S2 states (10^6 in the full run)."""
+#: States per chunk of sd-filter: every filter on 2^14 states, ~0.4 s per chunk.
+_SD_CHUNK = 1 << 14
+
+
+def _sd_filter_chunk(chunk: Chunk, *, prm: FilterParams, filters: tuple[FilterUnderTest, ...], dt: float
+                     ) -> dict[str, Any]:
+    """One chunk of :func:`sd_filter_claims` (runs on a worker): every filter on the chunk's own S2 mixture."""
     from cbfverify.intersample import enclose_min_h
     from cbfverify.sampled_data import _next_state, in_second_order_set
 
+    p, v, un = _s2_mixture(chunk.rng(), chunk.size, prm)
+    s2 = in_second_order_set(p, v, prm, exact=True)  # (H1) decided exactly: a theorem's hypothesis
+    out: dict[str, Any] = {}
+    for j, f in enumerate(filters):
+        hyp = s2 & np.asarray(f.feasible(p, v, prm))
+        ph, vh, uh = p[hyp], v[hyp], un[hyp]
+        u = np.asarray(f.filter(ph, vh, uh, prm))
+        lo, hi = enclose_min_h(ph, vh, u, dt, prm)
+        p1, v1 = _next_state(ph, vh, u, dt)
+        nxt = in_second_order_set(p1, v1, prm, exact=True)
+        nxt_feas = np.asarray(f.feasible(p1, v1, prm))
+        bad = hi < 0
+        i = int(np.argmin(hi)) if hi.size else 0
+        out[str(j)] = {
+            "hyp": int(hyp.sum()), "certified_nonneg": int((lo >= 0).sum()), "violations": int(bad.sum()),
+            "uncertified": int(((lo < 0) & ~bad).sum()), "next_not_s2": int((~nxt).sum()),
+            "next_infeasible": int((~nxt_feas).sum()), "lo_min": float(lo.min()) if lo.size else None,
+            "hi_min": float(hi[i]) if hi.size else None,
+            "worst": ({"p": ph[i].tolist(), "v": vh[i].tolist(), "u_nom": uh[i].tolist(), "u": u[i].tolist(),
+                       "dt": dt, "h_min_enclosure": [float(lo[i]), float(hi[i])]} if hi.size else None),
+        }
+    return out
+
+
+def sd_filter_claims(ctx: CheckContext, filters: list[FilterUnderTest] | None = None, *, n: int | None = None,
+                     dt: float = PAPER_DT) -> list[Claim]:
+    """Each filter's theorem, checked with enclose_min_h on grazing and annulus S2 states (10^6 in the full run).
+
+    The states are drawn in chunks of :data:`_SD_CHUNK` (:mod:`cbfverify.chunks`), each from its
+    own seed, every filter on every chunk; the counts are reduced in chunk order, so the rows are
+    the same whatever runs the chunks.
+    """
     prm = ctx.params
     # 1.1e6 draws: ~92 % are in S2 and meet every method's hypotheses, so each filter is
     # checked on >= 10^6 hypothesis states in the full run (issue 17, item 3).
     m = n if n is not None else (20_000 if ctx.quick else 1_100_000)
-    p, v, un = _s2_mixture(ctx.rng("sd-filter"), m, prm)
-    s2 = in_second_order_set(p, v, prm, exact=True)  # (H1) decided exactly: a theorem's hypothesis
+    fl = tuple(filters if filters is not None else default_filters(dt))
+    chunks = plan_groups("sd-filter", {"": m}, _SD_CHUNK, ctx.seed)
+    run = run_chunks(functools.partial(_sd_filter_chunk, prm=prm, filters=fl, dt=dt), chunks,
+                     executor=ctx.executor, progress=ctx.progress, label="sampled-data filters",
+                     key={"params": prm.to_dict(), "states": m, "dt": dt,
+                          "filters": [(f.name, _qualname(f.filter), _qualname(f.feasible)) for f in fl]})
     claims = []
-    fl = filters if filters is not None else default_filters(dt)
-    with ctx.progress.stage("sampled-data filters", total=len(fl), unit="filter") as bar:
-        for f in fl:
-            hyp = s2 & np.asarray(f.feasible(p, v, prm))
-            ph, vh, uh = p[hyp], v[hyp], un[hyp]
-            u = np.asarray(f.filter(ph, vh, uh, prm))
-            lo, hi = enclose_min_h(ph, vh, u, dt, prm)
-            p1, v1 = _next_state(ph, vh, u, dt)
-            nxt = in_second_order_set(p1, v1, prm, exact=True)
-            nxt_feas = np.asarray(f.feasible(p1, v1, prm))
-            bad = hi < 0
-            k = int(bad.sum())
-            unc = int(((lo < 0) & ~bad).sum())
-            k_next = int((~nxt).sum())
-            i = int(np.argmin(hi)) if hi.size else 0
-            cex = None if not k else {"p": ph[i].tolist(), "v": vh[i].tolist(), "u_nom": uh[i].tolist(),
-                                      "u": u[i].tolist(), "dt": dt, "h_min_enclosure": [float(lo[i]), float(hi[i])]}
-            ok = k == 0 and unc == 0 and k_next == 0
-            verdict: Verdict = "confirmed" if ok else ("refuted" if k else "inconclusive")
-            nh = int(hyp.sum())
-            claims.append(Claim(
-                id=f"sd-filter-{f.name}", subject="toolkit",
-                statement=f"sampled_data_filter(method={f.name!r}) keeps h >= 0 between samples (exact zero-order "
-                          f"hold, dt = {dt:g}) and the next sample in S2, on every state meeting its hypotheses",
-                verdict=verdict,
-                method=f"enclose_min_h on {nh:,} hypothesis states of {m:,} (grazing + annulus)",
-                states_checked=nh, worst_margin=float(lo.min()) if lo.size else None,
-                evidence=(f"{int((lo >= 0).sum()):,} certified h_min >= 0, {k} certified violations, {unc} not "
-                          f"certified, {k_next} next samples outside S2; next sample's tightened problem infeasible "
-                          f"on {int((~nxt_feas).sum()):,} ({float((~nxt_feas).mean()) if nh else 0.0:.3%})"),
-                counterexample=cex,
-                details={"hypothesis_states": nh, "certified_nonneg": int((lo >= 0).sum()), "violations": k,
-                         "uncertified": unc, "next_not_s2": k_next, "next_infeasible": int((~nxt_feas).sum())},
-            ))
-            bar.advance()
+    for j, f in enumerate(fl):
+        parts = [r[str(j)] for r in run.results]
+        nh = sum(x["hyp"] for x in parts)
+        k = sum(x["violations"] for x in parts)
+        unc = sum(x["uncertified"] for x in parts)
+        k_next = sum(x["next_not_s2"] for x in parts)
+        n_inf = sum(x["next_infeasible"] for x in parts)
+        cert = sum(x["certified_nonneg"] for x in parts)
+        los = [x["lo_min"] for x in parts if x["lo_min"] is not None]
+        worst: dict[str, Any] | None = None
+        worst_hi = np.inf
+        for x in parts:  # the first smallest hi in chunk order (np.argmin's rule over the concatenation)
+            if x["hi_min"] is not None and x["hi_min"] < worst_hi:
+                worst_hi, worst = x["hi_min"], x["worst"]
+        cex = worst if k else None
+        ok = k == 0 and unc == 0 and k_next == 0
+        verdict: Verdict = "confirmed" if ok else ("refuted" if k else "inconclusive")
+        claims.append(Claim(
+            id=f"sd-filter-{f.name}", subject="toolkit",
+            statement=f"sampled_data_filter(method={f.name!r}) keeps h >= 0 between samples (exact zero-order "
+                      f"hold, dt = {dt:g}) and the next sample in S2, on every state meeting its hypotheses",
+            verdict=verdict,
+            method=f"enclose_min_h on {nh:,} hypothesis states of {m:,} (grazing + annulus)",
+            states_checked=nh, worst_margin=min(los) if los else None,
+            evidence=(f"{cert:,} certified h_min >= 0, {k} certified violations, {unc} not "
+                      f"certified, {k_next} next samples outside S2; next sample's tightened problem infeasible "
+                      f"on {n_inf:,} ({n_inf / nh if nh else 0.0:.3%})"),
+            counterexample=cex,
+            details={"hypothesis_states": nh, "certified_nonneg": cert, "violations": k,
+                     "uncertified": unc, "next_not_s2": k_next, "next_infeasible": n_inf},
+        ))
     return claims
+
+
+def _qualname(fn: Any) -> str:
+    # a partial names its function and keywords: a checkpoint of another filter is refused
+    if isinstance(fn, functools.partial):
+        kw = ", ".join(f"{k}={v!r}" for k, v in sorted(fn.keywords.items()))
+        return f"partial({_qualname(fn.func)}, {kw})"
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
 
 
 # ---- the margins' own claims, sampled ------------------------------------------------------------
