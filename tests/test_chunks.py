@@ -187,3 +187,25 @@ def test_chunked_gap_integrate_and_sd_filter_checks_resume_from_a_checkpoint_to_
         # another seed draws other states: its chunks differ (the seed is part of every chunk's stream)
         other = [c.to_dict() for c in fn(CheckContext(seed=4, quick=True), n=n)]
         assert other != plain
+
+
+def test_a_sweep_keeps_one_chunk_of_states_alive_only_while_it_runs() -> None:
+    # checks/sweeps.py holds the previous chunk's states between chunks (malloc would otherwise return
+    # and re-fault that memory every chunk); once the sweep is over nothing is held
+    from cbfverify.checks import sweeps
+    from cbfverify.verify import CheckContext
+
+    seen: list[bool] = []
+    orig = sweeps.sample
+
+    def spy(*a, **k):  # type: ignore[no-untyped-def]
+        seen.append(sweeps._LAST_BATCH[0] is not None)
+        return orig(*a, **k)
+
+    sweeps.sample = spy
+    try:
+        sweeps.thm_ii2_claim(CheckContext(seed=1, states=4_000, quick=True), search_examples=0)
+    finally:
+        sweeps.sample = orig
+    assert len(seen) > 2 and not seen[0] and all(seen[1:])
+    assert sweeps._LAST_BATCH[0] is None

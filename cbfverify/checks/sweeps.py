@@ -546,10 +546,26 @@ def _qualname(fn: Any) -> str:
     return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
 
 
-def _sweep_chunk(chunk: Chunk, *, prm: FilterParams, makers: tuple[Callable[[], Any], ...]) -> dict[str, Any]:
-    """One chunk of a sweep (runs on a worker): sample its states from its own seed, feed fresh accumulators."""
+#: The states of the last chunk this process sampled, kept alive until the next chunk's are drawn
+#: (what the loop before the chunk engine did). Freeing every array of a chunk at its end lets
+#: glibc's malloc return the top of the heap to the OS, and the next chunk page-faults the same
+#: memory back in: 12 % of the thm-II.2 sweep's time in process at 2^18 states per chunk
+#: (benchmarks/bench_dask.py). Holding one chunk's states (~16 MB) keeps that memory mapped;
+#: it changes no result (the batch is never read again) and is dropped at the end of a sweep.
+_LAST_BATCH: list[StateBatch | None] = [None]
+
+
+def _sample_chunk(chunk: Chunk, prm: FilterParams) -> StateBatch:
+    """The states of ``chunk`` (from its own seed), the previous chunk's kept until they exist."""
     with np.errstate(all="ignore"):
         batch = sample(chunk.group, chunk.size, chunk.rng(), prm)
+    _LAST_BATCH[0] = batch
+    return batch
+
+
+def _sweep_chunk(chunk: Chunk, *, prm: FilterParams, makers: tuple[Callable[[], Any], ...]) -> dict[str, Any]:
+    """One chunk of a sweep (runs on a worker): sample its states from its own seed, feed fresh accumulators."""
+    batch = _sample_chunk(chunk, prm)
     out: dict[str, Any] = {}
     for i, make in enumerate(makers):
         acc = make()
@@ -569,7 +585,10 @@ def _sweep(ctx: CheckContext, name: str, n: int, sweeps: list[Any]) -> None:
     key: dict[str, Any] = {"params": ctx.params.to_dict(), "states": n}
     for s in sweeps:
         key.update(s.key())
-    run = run_chunks(fn, chunks, executor=ctx.executor, key=key, progress=ctx.progress, label=f"{name} sweep")
+    try:
+        run = run_chunks(fn, chunks, executor=ctx.executor, key=key, progress=ctx.progress, label=f"{name} sweep")
+    finally:
+        _LAST_BATCH[0] = None
     for part in run.results:
         for i, s in enumerate(sweeps):
             s.merge(part[str(i)])
@@ -1047,8 +1066,7 @@ def sweep_claims(ctx: CheckContext, filter: FilterFn = safety_filter, feasible: 
 
 def _batch_chunk(chunk: Chunk, *, prm: FilterParams, body: Callable[[StateBatch], dict[str, Any]]) -> dict[str, Any]:
     """One chunk of a small sweep (runs on a worker): its states from its own seed, ``body``'s summary of them."""
-    with np.errstate(all="ignore"):
-        batch = sample(chunk.group, chunk.size, chunk.rng(), prm)
+    batch = _sample_chunk(chunk, prm)
     return {"stratum": batch.stratum, "n": len(batch), **body(batch)}
 
 
@@ -1062,8 +1080,11 @@ def _small_sweep(ctx: CheckContext, name: str, n: int | None, body: Callable[[St
     m = max(len(STRATA) * 100, ctx.states // 10) if n is None else n
     chunks = plan_groups(name, allocate(m), CHUNK, ctx.seed)
     key = {"params": ctx.params.to_dict(), "states": m, "impl": _qualname(impl)}
-    run = run_chunks(functools.partial(_batch_chunk, prm=ctx.params, body=body), chunks, executor=ctx.executor,
-                     key=key, progress=ctx.progress, label=f"{name} sweep")
+    try:
+        run = run_chunks(functools.partial(_batch_chunk, prm=ctx.params, body=body), chunks,
+                         executor=ctx.executor, key=key, progress=ctx.progress, label=f"{name} sweep")
+    finally:
+        _LAST_BATCH[0] = None
     return run.results, m
 
 
