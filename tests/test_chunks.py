@@ -171,10 +171,11 @@ def test_killed_verify_run_resumes_from_its_checkpoint_to_the_identical_report(t
 
 def test_chunked_gap_integrate_and_sd_filter_checks_resume_from_a_checkpoint_to_the_identical_claims(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from cbfverify.checks.intersample import gap_claims, integrate_claims
-    from cbfverify.checks.sampled_data import sd_filter_claims
+    from cbfverify.checks.sampled_data import margin_sound_claims, sd_filter_claims
     from cbfverify.verify import CheckContext
 
-    for fn, n in ((gap_claims, 40_000), (integrate_claims, 30), (sd_filter_claims, 20_000)):
+    for fn, n in ((gap_claims, 40_000), (integrate_claims, 30), (sd_filter_claims, 20_000),
+                  (margin_sound_claims, 500)):
         plain = [c.to_dict() for c in fn(CheckContext(seed=3, quick=True), n=n)]
         ck = chunks.Checkpoint(tmp_path / fn.__name__)
         first = [c.to_dict() for c in fn(CheckContext(seed=3, quick=True, executor=chunks.InProcessExecutor(

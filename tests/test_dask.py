@@ -107,6 +107,14 @@ def test_sweep_claims_identical_on_a_local_cluster(local: chunks.Executor) -> No
     y = sd_filter_claims(CheckContext(**ctx, executor=local), fl, n=20_000)
     assert [c.to_dict() for c in x] == [c.to_dict() for c in y]
     assert [c.verdict for c in x] == ["confirmed", "confirmed", "refuted", "refuted"]
+    from cbfverify.checks.sampled_data import margin_sound_claims
+
+    for scale in (1.0, 0.5):  # 0.5: broken margins, refuted with counterexamples
+        x = margin_sound_claims(CheckContext(**ctx), n=500, margin_scale=scale, methods=["exact", "bgp-thm2"])
+        y = margin_sound_claims(CheckContext(**ctx, executor=local), n=500, margin_scale=scale,
+                                methods=["exact", "bgp-thm2"])
+        assert [c.to_dict() for c in x] == [c.to_dict() for c in y]
+        assert {c.verdict for c in x} == {"confirmed" if scale == 1.0 else "refuted"}
 
 
 def test_sweep_table_identical_on_a_local_cluster(local: chunks.Executor) -> None:

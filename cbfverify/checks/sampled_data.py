@@ -259,18 +259,20 @@ def sampled_claim(method: str, d: FloatArray, v: FloatArray, params: FilterParam
     return best
 
 
-def margin_sound_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_DT,
-                        margin_scale: float = 1.0, methods: Sequence[str] | None = None) -> list[Claim]:
-    """Each margin is at least the sampled supremum of what it claims to bound (``margin_scale`` breaks it)."""
-    from cbfverify.sampled_data import CERTIFIED, GLOBAL_METHODS, sampled_data_margin
+#: States per chunk of sd-margin-sound: every margin's sampled supremum on 250 states.
+_MARGIN_CHUNK = 250
 
-    prm = ctx.params
-    m = n if n is not None else (500 if ctx.quick else 5_000)
-    p, v, _ = _s2_mixture(ctx.rng("sd-margin-sound"), m, prm)
+
+def _margin_sound_chunk(chunk: Chunk, *, prm: FilterParams, dt: float, margin_scale: float,
+                        methods: tuple[str, ...]) -> dict[str, Any]:
+    """One chunk of :func:`margin_sound_claims` (runs on a worker): every margin on the chunk's own states."""
+    from cbfverify.sampled_data import GLOBAL_METHODS, sampled_data_margin
+
+    p, v, _ = _s2_mixture(chunk.rng(), chunk.size, prm)
     d = p - np.asarray(prm.obstacle_center)
     dom = comparison_domain()
-    out = []
-    for meth in methods or [x for x in CERTIFIED if x != "one-step"]:
+    out: dict[str, Any] = {}
+    for meth in methods:
         nu = sampled_data_margin(p, v, prm, dt=dt, method=meth, domain=dom) * margin_scale
         ok = np.isfinite(nu)
         if meth in GLOBAL_METHODS:
@@ -282,22 +284,58 @@ def margin_sound_claims(ctx: CheckContext, *, n: int | None = None, dt: float = 
              + prm.lam**2 * (np.sum(d * d, 1) + prm.obstacle_radius**2) + 2 * prm.u_max * np.linalg.norm(d, axis=1)
              + prm.u_max**2)[ok] / min(dt, 1.0)
         excess = claim - nu[ok] - 2.0**-40 * S
-        k = int((excess > 0).sum())
         pos = nu[ok] > 0
-        tight = float(np.max(claim[pos] / nu[ok][pos])) if pos.any() else 0.0
         i = int(np.argmax(excess)) if excess.size else 0
+        out[meth] = {
+            "n_ok": int(ok.sum()), "exceeding": int((excess > 0).sum()),
+            "tight": float(np.max(claim[pos] / nu[ok][pos])) if pos.any() else 0.0,
+            "excess_max": float(excess[i]) if excess.size else None,
+            "worst": ({"p": p[ok][i].tolist(), "v": v[ok][i].tolist(), "dt": dt, "margin": float(nu[ok][i]),
+                       "sampled": float(claim[i])} if excess.size else None),
+        }
+    return out
+
+
+def margin_sound_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_DT,
+                        margin_scale: float = 1.0, methods: Sequence[str] | None = None) -> list[Claim]:
+    """Each margin is at least the sampled supremum of what it claims to bound (``margin_scale`` breaks it).
+
+    The states are drawn in chunks of :data:`_MARGIN_CHUNK` (:mod:`cbfverify.chunks`), each from its
+    own seed, and reduced in chunk order: the same rows whatever runs the chunks.
+    """
+    from cbfverify.sampled_data import CERTIFIED
+
+    prm = ctx.params
+    m = n if n is not None else (500 if ctx.quick else 5_000)
+    meths = tuple(methods or [x for x in CERTIFIED if x != "one-step"])
+    chunks = plan_groups("sd-margin-sound", {"": m}, _MARGIN_CHUNK, ctx.seed)
+    run = run_chunks(functools.partial(_margin_sound_chunk, prm=prm, dt=dt, margin_scale=margin_scale,
+                                       methods=meths), chunks, executor=ctx.executor, progress=ctx.progress,
+                     label="sampled-data margins",
+                     key={"params": prm.to_dict(), "states": m, "dt": dt, "margin_scale": margin_scale,
+                          "methods": list(meths)})
+    out = []
+    for meth in meths:
+        parts = [r[meth] for r in run.results]
+        n_ok = sum(x["n_ok"] for x in parts)
+        k = sum(x["exceeding"] for x in parts)
+        tight = max((x["tight"] for x in parts), default=0.0)
+        emax: float | None = None
+        worst: dict[str, Any] | None = None
+        for x in parts:  # the first largest excess in chunk order (np.argmax's rule over the concatenation)
+            if x["excess_max"] is not None and (emax is None or x["excess_max"] > emax):
+                emax, worst = x["excess_max"], x["worst"]
         out.append(Claim(
             id=f"sd-margin-sound-{meth}", subject="toolkit",
             statement=f"the margin of {meth!r} (x {margin_scale:g}) is at least the quantity its derivation bounds, "
                       f"on every sampled time, input and reachable state (dt = {dt:g})",
             verdict="confirmed" if k == 0 else "refuted",
             method=f"{_TAUS} times x {len(_RADII) * _DIRS + 1} inputs (x as many reachable states for the BGP "
-                   f"methods) on {int(ok.sum()):,} states of {m:,}",
-            states_checked=int(ok.sum()), worst_margin=-float(excess.max()) if excess.size else None,
+                   f"methods) on {n_ok:,} states of {m:,}",
+            states_checked=n_ok, worst_margin=-emax if emax is not None else None,
             evidence=(f"sampled supremum / margin at most {tight:.3g}" if k == 0 else
                       f"{k} states where the sampled quantity exceeds the margin (ratio up to {tight:.3g})"),
-            counterexample=None if k == 0 else {"p": p[ok][i].tolist(), "v": v[ok][i].tolist(), "dt": dt,
-                                                "margin": float(nu[ok][i]), "sampled": float(claim[i])},
+            counterexample=None if k == 0 else worst,
             details={"max_ratio": tight, "exceeding": k},
         ))
     return out
