@@ -613,6 +613,32 @@ def _multi_rows_calls() -> list[tuple[Any, ...]]:
     return calls
 
 
+def _fast_rows_calls() -> list[tuple[Any, ...]]:
+    # The certified fast path (K >= 2, no disk): the two-obstacle states (one outside the domain),
+    # and a seeded four-obstacle scene whose rows reach every certificate, the dual steps and the
+    # fallback flag; with the certificate's projection test on and (the tests' broken variant) off.
+    from cbfverify import multi
+    from cbfverify.checks.multi import random_scene
+    from cbfverify.filters import saturate
+    from cbfverify.params import FilterParams
+
+    lam, u_max, _ox, _oy, _r, eps = _TABLE_I
+    p, v, t, centres, radii = _multi_inputs()
+    obs, p4, v4, u4 = random_scene(np.random.default_rng(18), 4, 48, FilterParams())
+    c4 = np.array([o.center for o in obs])
+    r4 = np.array([o.radius for o in obs])
+    t4 = np.ascontiguousarray(saturate(u4, u_max))
+    calls = []
+    for (pp, vv, tt, cc, rr), check_w in (((p, v, t, centres, radii), True),
+                                          ((np.ascontiguousarray(p4), np.ascontiguousarray(v4), t4, c4, r4), True),
+                                          ((np.ascontiguousarray(p4), np.ascontiguousarray(v4), t4, c4, r4), False)):
+        n, k = len(pp), len(rr)
+        calls.append((pp, vv, tt, cc, rr, lam, u_max, eps, multi._LO, multi._HI, multi._CERT_FACTOR,
+                      multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, np.zeros((n, 2)), np.zeros(n),
+                      np.zeros((n, k), np.bool_), np.zeros(n, np.bool_)))
+    return calls
+
+
 def _single_rows_calls() -> list[tuple[Any, ...]]:
     from cbfverify import multi
 
@@ -733,6 +759,7 @@ ENTRY_POINTS: dict[str, tuple[str, str, Callable[[], list[tuple[Any, ...]]]]] = 
     "multi.multi_rows": ("cbfverify._multi_kernels", "multi_rows", _multi_rows_calls),
     "multi.single_rows": ("cbfverify._multi_kernels", "single_rows", _single_rows_calls),
     "multi.single_fast": ("cbfverify._multi_kernels", "single_fast", _single_fast_calls),
+    "multi.fast_rows": ("cbfverify._multi_fast", "fast_rows", _fast_rows_calls),
     "multi.select_kernel": ("cbfverify.multi", "_select_kernel", _select_calls),
     "conformance.bounds_batch": ("cbfverify.conformance.reference", "_bounds_batch", _bounds_calls),
     "sweeps.thm_kernel": ("cbfverify.checks.sweeps", "_thm_kernel", _thm_calls),
@@ -747,6 +774,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "intersample.min_h": ("intersample.min_batch", "intersample.sign_unsure"),
     "intersample.enclose": ("intersample.enclose_batch",),
     "multi.rows": ("multi.multi_rows", "multi.single_rows", "multi.single_fast"),
+    "multi.fast": ("multi.fast_rows",),
     "multi.select": ("multi.select_kernel",),
     "conformance": ("conformance.bounds_batch",),
     "sweeps.theorem": ("sweeps.thm_kernel",),

@@ -109,7 +109,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cbfverify import _canary, _multi_kernels, formulas
+from cbfverify import _canary, _multi_fast, _multi_kernels, formulas
 from cbfverify._arrays import broadcast_vectors
 from cbfverify._kernels import needs_strict
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, VerificationError
@@ -1114,6 +1114,45 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     InvalidParameter
         Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
     """
+    return _multi_filter_impl(p, v, u_nom, obstacles, params, norm_bound=norm_bound, fast=True)
+
+
+def _fast_then_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
+                    prm: FilterParams, uo: FloatArray, yes: BoolArray, no: BoolArray, ex: BoolArray, bnd: FloatArray,
+                    active: BoolArray, norm_active: BoolArray) -> int:
+    """K >= 2, no disk: the certified fast path (:mod:`cbfverify._multi_fast`), ``multi_rows`` on the rest.
+
+    Fills the outputs of ``multi_rows`` for every row: a certified row is surely feasible and kept
+    (``yes``, not ``no``, not ``exact``); every flagged row gets ``multi_rows``' own outputs, computed
+    on the gathered flagged rows (order kept, so the first state outside the domain is the first
+    flagged one that ``multi_rows`` reports). Returns ``multi_rows``' domain answer, mapped back.
+    """
+    n, k = pf.shape[0], len(radii)
+    flag = np.empty(n, bool)
+    _canary.ensure("multi.fast")
+    nf = _multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
+                               _EXACT_REL, _GAMMA_B, _U, True, uo, bnd, active, flag)
+    yes[:] = True
+    no[:] = False
+    ex[:] = False
+    norm_active[:] = False
+    if nf == 0:
+        return -1
+    idx = np.flatnonzero(flag)
+    m = len(idx)
+    uo_s, bnd_s, na_s = np.empty((m, 2)), np.empty(m), np.empty(m, bool)
+    yes_s, no_s, ex_s, act_s = np.empty(m, bool), np.empty(m, bool), np.empty(m, bool), np.empty((m, k), bool)
+    bad = _multi_kernels.multi_rows(pf[idx], vf[idx], tf[idx], centres, radii, prm.lam, prm.u_max, prm.eps, False,
+                                    False, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, uo_s, yes_s, no_s, ex_s,
+                                    bnd_s, act_s, na_s)
+    uo[idx], bnd[idx], yes[idx], no[idx], ex[idx], active[idx], norm_active[idx] = (uo_s, bnd_s, yes_s, no_s, ex_s,
+                                                                                    act_s, na_s)
+    return int(idx[bad]) if bad >= 0 else bad
+
+
+def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
+                       params: FilterParams | None, *, norm_bound: bool, fast: bool) -> MultiFilterResult:
+    """:func:`multi_filter`; ``fast=False`` skips the certified fast path of K >= 2 (the tests' reference)."""
     prm = FilterParams() if params is None else params
     centres, radii = _check_obstacles(obstacles)
     k_in = len(radii)
@@ -1142,6 +1181,8 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
         bad = _multi_kernels.single_rows(pf, vf, tf, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]),
                                          prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR, _GAMMA_B, _U, uo, yes,
                                          no, ex, bnd, active, norm_active)
+    if bad <= -2 and fast and k >= 2 and not norm_bound:
+        bad = _fast_then_rows(pf, vf, tf, centres, radii, prm, uo, yes, no, ex, bnd, active, norm_active)
     if bad <= -2:
         bad = _multi_kernels.multi_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, bool(norm_bound),
                                         False, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, uo, yes, no, ex,
