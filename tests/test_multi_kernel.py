@@ -4,6 +4,13 @@ The contract: the same bits in every output (u, feasible, active, norm_active, e
 the same states sent to the exact selection. Checked on random scenes (K = 1..8, with and without
 the disk), on near-concurrent and near-parallel families (where the exact path is taken), near
 tangency of a line with the disk, near the safeguard's threshold, and on repeated obstacles.
+
+Bit identity no longer holds for the public ``multi_filter`` with K >= 2 and no disk: it first
+takes the KKT-certified fast path of :mod:`cbfverify._multi_fast`, whose certified rows may pick
+another candidate within the error bounds. For that case the bit-for-bit contract is checked on
+the general path (``multi._multi_filter_impl(..., fast=False)``: ``multi_rows`` and the exact
+selection, what the fast path falls back to), and the public function is checked against the fast
+path's own contract (``tests/test_multi_fast.py::assert_fast_contract``) on the same batches.
 """
 
 from __future__ import annotations
@@ -57,9 +64,17 @@ def assert_agree(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams)
     """Both paths on one batch, both problems; returns how many rows went to the exact selection."""
     p, v, u = (np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 2)) for x in (p, v, u))
     n_exact = 0
+    from tests.test_multi_fast import assert_fast_contract
+
     for nb in (False, True):
-        a = multi_filter(p, v, u, obs, prm, norm_bound=nb)
+        a = multi._multi_filter_impl(p, v, u, obs, prm, norm_bound=nb, fast=False)
         b = multi._multi_filter_numpy(p, v, u, obs, prm, norm_bound=nb)
+        if not nb:
+            assert_fast_contract(p, v, u, obs, prm)
+        else:
+            # With the disk the public function is the general path.
+            assert all(same_bits(getattr(multi_filter(p, v, u, obs, prm, norm_bound=nb), f), getattr(a, f))
+                       for f in FIELDS)
         for f in FIELDS:
             assert same_bits(getattr(a, f), getattr(b, f)), (f, nb, len(obs))
         assert same_bits(multi_feasible(p, v, obs, prm, norm_bound=nb),

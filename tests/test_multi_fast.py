@@ -1,0 +1,223 @@
+"""The KKT-certified fast path of multi_filter for K >= 2 without the disk (cbfverify._multi_fast).
+
+The contract (module docstring of cbfverify._multi_fast): ``feasible`` identical to the numpy
+path; a row the fast path certifies is within its ``error_bound`` of the exact minimiser, hence
+within ``bound_fast + bound_numpy`` of the numpy path's answer; a row it flags gets exactly what
+the general kernel (``multi_rows`` and the exact selection) gives, bit for bit; ``multi_feasible``
+is untouched. Checked on random scenes (K = 2..8), on other parameters, on the near-degenerate
+families of tests/test_multi_kernel.py, against the independent rational reference of
+tests/test_multi.py on samples, and the certificate is shown to reject a wrong vertex that a
+certificate without its projection test accepts.
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cbfverify import _multi_fast, multi
+from cbfverify.checks import multi as mcheck
+from cbfverify.filters import saturate
+from cbfverify.multi import Obstacle, multi_feasible, multi_filter
+from cbfverify.params import FilterParams
+
+FIELDS = ("u", "feasible", "active", "norm_active", "error_bound")
+
+
+def _bits(a: Any, b: Any) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype == np.float64:
+        return a.shape == b.shape and np.array_equal(a.view(np.int64), b.view(np.int64))
+    return np.array_equal(a, b)
+
+
+def fast_flags(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams, check_w: bool = True
+               ) -> tuple[Any, ...]:
+    """The fast kernel on the deduplicated obstacles: (flag, u, bound, active) per row."""
+    cen, rad = multi._check_obstacles(obs)
+    cen, rad, _ = multi._dedupe(cen, rad)
+    p, v = np.ascontiguousarray(p), np.ascontiguousarray(v)
+    t = np.ascontiguousarray(saturate(u, prm.u_max))
+    n, k = len(p), len(rad)
+    uo, bnd, act, flag = np.empty((n, 2)), np.empty(n), np.empty((n, k), bool), np.empty(n, bool)
+    cnt = _multi_fast.fast_rows(p, v, t, cen, rad, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI,
+                                multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, uo, bnd, act,
+                                flag)
+    assert cnt == int(flag.sum())
+    return flag, uo, bnd, act
+
+
+def assert_fast_contract(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams) -> tuple[int, int]:
+    """The public multi_filter (fast path) against the numpy path and the general kernel; (certified, flagged)."""
+    p, v, u = (np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 2)) for x in (p, v, u))
+    a = multi_filter(p, v, u, obs, prm)
+    ref = multi._multi_filter_numpy(p, v, u, obs, prm)
+    gen = multi._multi_filter_impl(p, v, u, obs, prm, norm_bound=False, fast=False)
+    assert _bits(a.feasible, ref.feasible)
+    assert not a.norm_active.any()
+    if len(set(obs)) < 2:
+        for f in FIELDS:  # K = 1 never takes this path
+            assert _bits(getattr(a, f), getattr(gen, f)), f
+        return 0, len(p)
+    flag = fast_flags(p, v, u, obs, prm)[0]
+    # Flagged rows: the general kernel's outputs, bit for bit.
+    for f in FIELDS:
+        assert _bits(getattr(a, f)[flag], getattr(gen, f)[flag]), f
+    # Certified rows: feasible, and within both error bounds of the numpy path's answer.
+    c = ~flag
+    assert a.feasible[c].all()
+    dev = np.hypot(*(a.u[c] - ref.u[c]).T)
+    assert (dev <= a.error_bound[c] + ref.error_bound[c]).all(), float(np.max(dev - a.error_bound[c]
+                                                                               - ref.error_bound[c]))
+    assert (a.error_bound[c] >= 0).all()
+    a.check()
+    return int(c.sum()), int(flag.sum())
+
+
+def _exact_dist(x: float, y: float, q: tuple[Fraction, Fraction]) -> float:
+    return float(((Fraction(x) - q[0]) ** 2 + (Fraction(y) - q[1]) ** 2)) ** 0.5
+
+
+@pytest.mark.parametrize("k", [2, 3, 5, 8])
+def test_random_scenes_contract(k: int) -> None:
+    prm = FilterParams()
+    tot_c = tot_f = 0
+    for seed in range(2):
+        obs, p, v, u = mcheck.random_scene(np.random.default_rng([seed, k, 18]), k, 1500, prm)
+        c, f = assert_fast_contract(p, v, u, obs, prm)
+        tot_c, tot_f = tot_c + c, tot_f + f
+    # The fast path must actually be used (a path that flagged every row would pass the rest).
+    assert tot_c > 0.9 * (tot_c + tot_f)
+
+
+@pytest.mark.parametrize("prm", [FilterParams(lam=3.0, u_max=0.5), FilterParams(lam=0.2, u_max=10.0, eps=1e-3)])
+def test_other_parameters_contract(prm: FilterParams) -> None:
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng(6), 4, 1500, prm)
+    assert_fast_contract(p, v, u, obs, prm)
+
+
+@pytest.mark.parametrize("family", [0, 1])
+def test_near_degenerate_families_contract(family: int) -> None:
+    # Nearly concurrent / parallel lines: some rows must be flagged (unsure vertices, large radii).
+    rng = np.random.default_rng(60 + family)
+    prm = FilterParams()
+    tot_c = tot_f = 0
+    for _ in range(40):
+        obs, t = mcheck.degenerate_scene(rng, family, 20)
+        z = np.zeros_like(t)
+        c, f = assert_fast_contract(z, z, t, obs, prm)
+        tot_c, tot_f = tot_c + c, tot_f + f
+    assert tot_c > 0 and tot_f > 0
+
+
+def test_certified_rows_within_bound_of_exact_minimiser() -> None:
+    # The independent rational reference of tests/test_multi.py on a sample of certified rows.
+    from tests.test_multi import ref_qp
+
+    prm = FilterParams()
+    rng = np.random.default_rng(181)
+    checked = 0
+    for k in (2, 4, 8):
+        obs, p, v, u = mcheck.random_scene(rng, k, 400, prm)
+        a = multi_filter(p, v, u, obs, prm)
+        flag = fast_flags(p, v, u, obs, prm)[0]
+        t = saturate(u, prm.u_max)
+        for i in np.flatnonzero(~flag)[:60]:
+            q = ref_qp(p[i], v[i], t[i], obs, prm)
+            assert q is not None
+            assert _exact_dist(a.u[i, 0], a.u[i, 1], q) <= a.error_bound[i], (k, i)
+            checked += 1
+    assert checked == 180
+
+
+def test_rows_outside_domain_and_infeasible_fall_back() -> None:
+    prm = FilterParams()
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng(7), 3, 300, prm)
+    far = p.copy()
+    far[5] = [1e70, 0.0]
+    assert fast_flags(far, v, u, obs, prm)[0][5]
+    with pytest.raises(multi.InvalidArgument, match="state 5 .* outside the domain"):
+        multi_filter(far, v, u, obs, prm)
+    # Infeasible rows (random_scene's head-on approaches make some at K = 8): no certificate holds
+    # for an empty set, so they are flagged and answered as the general path answers them.
+    obs8, p8, v8, u8 = mcheck.random_scene(np.random.default_rng(9), 8, 6000, prm)
+    ref = multi._multi_filter_numpy(p8, v8, u8, obs8, prm)
+    assert (~ref.feasible).sum() > 0
+    flag = fast_flags(p8, v8, u8, obs8, prm)[0]
+    assert flag[~ref.feasible].all()
+    res = multi_filter(p8, v8, u8, obs8, prm)
+    assert np.isnan(res.u[~ref.feasible]).all()
+    assert_fast_contract(p8, v8, u8, obs8, prm)
+
+
+def test_multi_feasible_unchanged() -> None:
+    prm = FilterParams()
+    obs, p, v, _u = mcheck.random_scene(np.random.default_rng(8), 5, 800, prm)
+    for nb in (False, True):
+        assert _bits(multi_feasible(p, v, obs, prm, norm_bound=nb),
+                     multi._multi_feasible_numpy(p, v, obs, prm, norm_bound=nb))
+
+
+def _block(lines: list[tuple[float, float, float]], t: tuple[float, float]) -> tuple[Any, Any]:
+    """The per-line data D, I of cbfverify._multi_fast for one state (column 0), lines ``a.u >= b``."""
+    k = len(lines)
+    mf = _multi_fast
+    d = np.zeros((mf._NF, k, 1))
+    ii = np.zeros((mf._NI, k, 1), np.int64)
+    for j, (ax, ay, b) in enumerate(lines):
+        a2 = ax * ax + ay * ay
+        na = a2**0.5
+        d[[mf._AX, mf._AY, mf._B, mf._BS, mf._A2G, mf._NA, mf._SNA, mf._A1], j, 0] = (ax, ay, b, abs(b), a2, na, na,
+                                                                                       abs(ax) + abs(ay))
+        ii[mf._G, j, 0] = 1
+    for j in range(k):
+        s, r = mf._sign(d, j, 0, t[0], t[1], 0.0, multi._CERT_FACTOR, multi._GAMMA_B, multi._U)
+        ii[mf._TS, j, 0] = s
+        d[mf._TD, j, 0] = r / d[mf._NA, j, 0]
+    return d, ii
+
+
+def test_certificate_rejects_a_wrong_vertex() -> None:
+    # t = 0 violates x >= 1 (line 0) and x + y >= 1/2 (line 1); their vertex (1, -1/2) is feasible,
+    # but the minimiser is the projection (1, 0) onto line 0, which satisfies line 1. The vertex is
+    # excluded only by certificate 3's projection test: without it the vertex would be certified.
+    from tests.test_multi import ref_qp
+
+    lines = [(1.0, 0.0, 1.0), (1.0, 1.0, 0.5)]
+    d, ii = _block(lines, (0.0, 0.0))
+    assert list(ii[_multi_fast._TS, :, 0]) == [1, 1]
+    vx, vy, _rho, ok = _multi_fast._vertex(d, ii, 0, 1, 0, multi._GAMMA_B, multi._U)
+    assert ok and (vx, vy) == (1.0, -0.5)
+    args = (0, 1, 0, 0.0, 0.0, multi._CERT_FACTOR, multi._GAMMA_B, multi._U)
+    assert not _multi_fast.pair_certified(d, ii, np.zeros((4, 2)), *args, True)
+    assert _multi_fast.pair_certified(d, ii, np.zeros((4, 2)), *args, False)
+    # The same geometry as ECBF lines (v = 0: A = 2(p - c), b = lam^2 (r^2 - |p - c|^2)), solved
+    # exactly: the minimiser is not the vertex the broken certificate accepts.
+    prm = FilterParams()
+    p = np.zeros(2)
+    obs = [Obstacle((-0.5, 0.0), (0.25 + 1.0) ** 0.5), Obstacle((-0.5, -0.5), (0.5 + 0.5) ** 0.5)]
+    q = ref_qp(p, np.zeros(2), np.zeros(2), obs, prm)
+    assert q is not None and q != (Fraction(1), Fraction(-1, 2))
+    res = multi_filter(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), obs, prm)
+    assert _exact_dist(res.u[0, 0], res.u[0, 1], q) <= res.error_bound[0]
+
+
+def test_kernel_without_the_projection_test_is_wrong_on_a_random_row() -> None:
+    # The same broken certificate inside the kernel (check_w=False) on a seeded random scene: row
+    # 1909 takes a dual step whose first vertex passes every test but the projection one, and is
+    # certified wrongly; the real kernel rejects it and certifies the exact minimiser's candidate.
+    from tests.test_multi import ref_qp
+
+    prm = FilterParams()
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng([2, 8, 5]), 8, 3000, prm)
+    i = 1909
+    q = ref_qp(p[i], v[i], saturate(u, prm.u_max)[i], obs, prm)
+    assert q is not None
+    good = fast_flags(p[i:i + 1], v[i:i + 1], u[i:i + 1], obs, prm, True)
+    broken = fast_flags(p[i:i + 1], v[i:i + 1], u[i:i + 1], obs, prm, False)
+    assert not good[0][0] and not broken[0][0]
+    assert _exact_dist(good[1][0, 0], good[1][0, 1], q) <= good[2][0]
+    assert _exact_dist(broken[1][0, 0], broken[1][0, 1], q) > 1e3 * broken[2][0]
