@@ -23,10 +23,10 @@ subset :math:`S \subseteq G` of the constraints) **and is feasible for all of** 
    relaxation; if it satisfies every other guarded line, :math:`w_j = u^\star`.
 3. The vertex :math:`v_{ij}` of two non-parallel lines. The relaxation :math:`S = \{i, j\}` is
    nonempty (the lines cross) and its minimiser :math:`m` has an active set :math:`I \subseteq
-   \{i, j\}`: :math:`I = \emptyset` means :math:`m = \tilde u`, excluded if :math:`\tilde u` violates i or
-   j; :math:`I = \{i\}` means :math:`m = w_i` with a multiplier :math:`\ge 0`, i.e. :math:`A_i \tilde u \le
+   \{i, j\}`: :math:`IN = \emptyset` means :math:`m = \tilde u`, excluded if :math:`\tilde u` violates i or
+   j; :math:`IN = \{i\}` means :math:`m = w_i` with a multiplier :math:`\ge 0`, i.e. :math:`A_i \tilde u \le
    b_i`, excluded if :math:`\tilde u` satisfies i strictly *or* :math:`w_i` violates j (then :math:`w_i`
-   is not feasible for the relaxation); the same for :math:`\{j\}`; what is left is :math:`I = \{i,
+   is not feasible for the relaxation); the same for :math:`\{j\}`; what is left is :math:`IN = \{i,
    j\}`, the only point on both lines, :math:`v_{ij}`. So, with those exclusions, :math:`v_{ij}`
    minimises the relaxation, and if it satisfies every other guarded line, :math:`v_{ij} = u^\star`.
 
@@ -94,11 +94,11 @@ BLOCK = 64
 # Fields of the per-line float data D[field, line, state of the block]: A_x, A_y, b, the scale
 # B_j, ||A_j||^2 where guarded (else 1: the divisor of the multiplier), ||A_j||, ||A_j|| where
 # guarded (else 1), ||A_j||_1, B_j / ||A_j||, and t's residual over ||A_j||. One array (and one
-# integer array, I) rather than twenty: numba increfs and decrefs every array an inlined helper
+# integer array, IN) rather than twenty: numba increfs and decrefs every array an inlined helper
 # receives, and with twenty arrays the atomic counts cost more than the search itself.
 _AX, _AY, _B, _BS, _A2G, _NA, _SNA, _A1, _SL, _TD = range(10)
 _NF = 10
-# Fields of the integer data I[field, line, state]: the sign of the line at t (-1 surely
+# Fields of the integer data IN[field, line, state]: the sign of the line at t (-1 surely
 # satisfied or not guarded, 1 surely violated, 0 neither), whether the line is guarded (16),
 # whether it is active at t (multi_rows' test with radius 0).
 _TS, _G, _TACT = range(3)
@@ -127,7 +127,7 @@ def _proj(D, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _vertex(D, I, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
+def _vertex(D, IN, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
     """Vertex of lines ``i1 < j1``: (x, y, rho, ok), ``ok`` = valid, not unsure, finite (``multi_rows`` verbatim)."""
     axi = D[_AX, i1, q]
     ayi = D[_AY, i1, q]
@@ -135,8 +135,8 @@ def _vertex(D, I, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
     axk = D[_AX, j1, q]
     ayk = D[_AY, j1, q]
     bk = D[_B, j1, q]
-    gi = I[_G, i1, q] == 1
-    gk = I[_G, j1, q] == 1
+    gi = IN[_G, i1, q] == 1
+    gk = IN[_G, j1, q] == 1
     det = axi * ayk - ayi * axk
     dd = det if det != 0 else 1.0
     vxx = (bi * ayk - bk * ayi) / dd
@@ -166,7 +166,7 @@ def _sign(D, j, q, x, y, rc, f, gb, uu):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _scan(D, I, x, y, rc, s1, s2, k, q, f, gb, uu):  # type: ignore[no-untyped-def]
+def _scan(D, IN, x, y, rc, s1, s2, k, q, f, gb, uu):  # type: ignore[no-untyped-def]
     """Every guarded line but ``s1``, ``s2`` at (x, y): (all surely satisfied, most violated line, its sign).
 
     "Most violated": the largest ``r / ||A_j||`` among the lines not surely satisfied (a heuristic
@@ -177,7 +177,7 @@ def _scan(D, I, x, y, rc, s1, s2, k, q, f, gb, uu):  # type: ignore[no-untyped-d
     wsign = 0
     wd = -np.inf
     for j in range(k):
-        if j == s1 or j == s2 or I[_G, j, q] == 0:
+        if j == s1 or j == s2 or IN[_G, j, q] == 0:
             continue
         s, r = _sign(D, j, q, x, y, rc, f, gb, uu)
         if s != -1:
@@ -200,10 +200,10 @@ def _w(D, W, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def pair_certified(D, I, W, i, j, q, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
+def pair_certified(D, IN, W, i, j, q, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
     r"""Certificate 3's exclusions for the vertex of lines ``i``, ``j``: whether it minimises their relaxation.
 
-    ``D`` and ``I`` are the block's per-line data (``(field, K, block)``; the state is column
+    ``D`` and ``IN`` are the block's per-line data (``(field, K, block)``; the state is column
     ``q``); ``W`` (``(4, K)``) caches the state's projections (x, y, radius, computed), filled
     here on demand. Requires ``t`` surely violating ``i`` or ``j`` and, for each of the two lines,
     ``t`` surely satisfying it or its projection surely violating the other line.
@@ -211,12 +211,12 @@ def pair_certified(D, I, W, i, j, q, tx, ty, f, gb, uu, check_w):  # type: ignor
     only by the tests to show that the real one rejects a wrong vertex). The vertex's own
     validity and feasibility against the other lines are tested by the caller.
     """
-    if not (I[_TS, i, q] == 1 or I[_TS, j, q] == 1):
+    if not (IN[_TS, i, q] == 1 or IN[_TS, j, q] == 1):
         return False
     for side in range(2):
         p = i if side == 0 else j
         o = j if side == 0 else i
-        if I[_TS, p, q] == -1 or not check_w:
+        if IN[_TS, p, q] == -1 or not check_w:
             continue
         if not _w(D, W, p, q, tx, ty, gb, uu):
             return False
@@ -227,7 +227,7 @@ def pair_certified(D, I, W, i, j, q, tx, ty, f, gb, uu, check_w):  # type: ignor
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _search(D, I, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
+def _search(D, IN, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
     """The search of the module docstring for a state whose ``t`` is not surely feasible.
 
     ``jst`` is the surely violated line farthest from ``t`` (-1: none). Returns (certified, x, y,
@@ -238,7 +238,7 @@ def _search(D, I, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no-
     # Certificate 2 for w_{j*}.
     if not _w(D, W, jst, q, tx, ty, gb, uu):
         return False, 0.0, 0.0, 0.0, -1, -1
-    w_ok, m, msign = _scan(D, I, W[0, jst], W[1, jst], W[2, jst], jst, -1, k, q, f, gb, uu)
+    w_ok, m, msign = _scan(D, IN, W[0, jst], W[1, jst], W[2, jst], jst, -1, k, q, f, gb, uu)
     if w_ok:
         return True, W[0, jst], W[1, jst], W[2, jst], jst, -1
     if msign != 1:
@@ -250,34 +250,137 @@ def _search(D, I, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no-
     while True:
         i1 = p1 if p1 < p2 else p2
         j1 = p2 if p1 < p2 else p1
-        qx, qy, qrho, qok = _vertex(D, I, i1, j1, q, gb, uu)
+        qx, qy, qrho, qok = _vertex(D, IN, i1, j1, q, gb, uu)
         if not qok:
             return False, 0.0, 0.0, 0.0, -1, -1
-        v_ok, l, lsign = _scan(D, I, qx, qy, qrho, i1, j1, k, q, f, gb, uu)
+        v_ok, ln, lsign = _scan(D, IN, qx, qy, qrho, i1, j1, k, q, f, gb, uu)
         if v_ok:
-            if pair_certified(D, I, W, i1, j1, q, tx, ty, f, gb, uu, check_w):
+            if pair_certified(D, IN, W, i1, j1, q, tx, ty, f, gb, uu, check_w):
                 return True, qx, qy, qrho, i1, j1
             return False, 0.0, 0.0, 0.0, -1, -1
         if lsign != 1 or step >= MAX_STEPS:
             return False, 0.0, 0.0, 0.0, -1, -1
         step += 1
-        # The minimiser of the relaxation with l added has l active: w_l, v_{l p1} or v_{l p2}.
-        if I[_TS, l, q] == 1 and _w(D, W, l, q, tx, ty, gb, uu):
-            wl_ok, _m2, _s2 = _scan(D, I, W[0, l], W[1, l], W[2, l], l, -1, k, q, f, gb, uu)
+        # The minimiser of the relaxation with ln added has ln active: w_ln, v_{ln p1} or v_{ln p2}.
+        if IN[_TS, ln, q] == 1 and _w(D, W, ln, q, tx, ty, gb, uu):
+            wl_ok, _m2, _s2 = _scan(D, IN, W[0, ln], W[1, ln], W[2, ln], ln, -1, k, q, f, gb, uu)
             if wl_ok:
-                return True, W[0, l], W[1, l], W[2, l], l, -1
+                return True, W[0, ln], W[1, ln], W[2, ln], ln, -1
         for side in range(2):
             o = p1 if side == 0 else p2
-            i2 = o if o < l else l
-            j2 = l if o < l else o
-            rx, ry, rrho, rok = _vertex(D, I, i2, j2, q, gb, uu)
+            i2 = o if o < ln else ln
+            j2 = ln if o < ln else o
+            rx, ry, rrho, rok = _vertex(D, IN, i2, j2, q, gb, uu)
             if not rok:
                 continue
-            r_ok, _l2, _s3 = _scan(D, I, rx, ry, rrho, i2, j2, k, q, f, gb, uu)
-            if r_ok and pair_certified(D, I, W, i2, j2, q, tx, ty, f, gb, uu, check_w):
+            r_ok, _l2, _s3 = _scan(D, IN, rx, ry, rrho, i2, j2, k, q, f, gb, uu)
+            if r_ok and pair_certified(D, IN, W, i2, j2, q, tx, ty, f, gb, uu, check_w):
                 return True, rx, ry, rrho, i2, j2
-        # Neither pair certifies: go on from the pair {p1, l} (the dual step's heuristic).
-        p2 = l
+        # Neither pair certifies: go on from the pair {p1, ln} (the dual step's heuristic).
+        p2 = ln
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _block(nb, bpx, bpy, bvx, bvy, btx, bty, centres, radii, par_ok, lam, eps, lo, hi, f, gb, uu, D, IN, okb, tok, bjst,
+           bjd, bsl, bng, bwx, bwy, bwr, wok, wact):  # type: ignore[no-untyped-def]
+    """The block phase of :func:`fast_rows`: per-line data, t's signs and w_{j*}'s test for ``nb`` states.
+
+    Loops over the block's states, without data-dependent branches, so that LLVM vectorises them.
+    """
+    k = radii.shape[0]
+    lo2 = lo * lo
+    hi2 = hi * hi
+    # ---- per-line data (multi_rows verbatim) and t's residuals: branch-free loops over the block.
+    # Three loops per line, each storing into at most five arrays: with more, LLVM gives up the
+    # runtime alias checks and leaves the loop scalar (measured ~5x slower at K = 8).
+    for q in range(nb):
+        okb[q] = par_ok & _mag(bvx[q], lo, hi) & _mag(bvy[q], lo, hi)
+        tok[q] = True
+        bjst[q] = -1
+        bjd[q] = -np.inf
+        bsl[q] = 0.0
+        bng[q] = 0
+    for j in range(k):
+        cxj = centres[j, 0]
+        cyj = centres[j, 1]
+        rj = radii[j]
+        axr, ayr, br, bsr, nar = D[_AX, j], D[_AY, j], D[_B, j], D[_BS, j], D[_NA, j]
+        for q in range(nb):
+            vx = bvx[q]
+            vy = bvy[q]
+            dx = bpx[q] - cxj
+            dy = bpy[q] - cyj
+            bs = _b_bound(dx, dy, vx, vy, lam, rj) / _GAMMA9
+            okb[q] = okb[q] & _mag(dx, lo, hi) & _mag(dy, lo, hi) & (bs >= lo2) & (bs <= hi2)
+            axj, ayj, bj = _ecbf(dx, dy, vx, vy, lam, rj)
+            axr[q] = axj
+            ayr[q] = ayj
+            br[q] = bj
+            bsr[q] = bs
+            nar[q] = math.sqrt(axj * axj + ayj * ayj)
+        a2r, gr, snr, a1r = D[_A2G, j], IN[_G, j], D[_SNA, j], D[_A1, j]
+        for q in range(nb):
+            axj = axr[q]
+            ayj = ayr[q]
+            a2j = axj * axj + ayj * ayj  # the bits of the square root's argument above
+            gj = a2j >= eps
+            a2r[q] = a2j if gj else 1.0
+            gr[q] = 1 if gj else 0
+            snr[q] = nar[q] if gj else 1.0
+            a1r[q] = abs(axj) + abs(ayj)
+        slr, tdr, tsr, tar = D[_SL, j], D[_TD, j], IN[_TS, j], IN[_TACT, j]
+        for q in range(nb):
+            axj = axr[q]
+            ayj = ayr[q]
+            naj = nar[q]
+            bs = bsr[q]
+            gj = gr[q] == 1
+            # multi_rows' scale term B_j / ||A_j|| (its sqrt(ax*ax + ay*ay) is naj, bit for bit).
+            slr[q] = bs / naj
+            tx = btx[q]
+            ty = bty[q]
+            # t's residual and its bound (radius 0: multi_rows' na * 0.0 term kept, same bits).
+            r = br[q] - (axj * tx + ayj * ty)
+            e = naj * 0.0 + gb * bs + 8 * uu * (abs(axj * tx) + abs(ayj * ty))
+            sure = r < -f * e
+            tsr[q] = -1 if (sure | (not gj)) else (1 if r > f * e else 0)
+            tdr[q] = r / naj
+            tar[q] = 1 if (gj & (abs(r) <= e)) else 0
+            tok[q] = tok[q] & (sure | (not gj))
+        # The farthest surely violated line at t (ties: the lower index), the largest guarded
+        # B_j / ||A_j|| (multi_rows' scale: a max, whose value does not depend on the order of
+        # these positive finite numbers) and the number of guarded lines, as selects.
+        for q in range(nb):
+            far = (tsr[q] == 1) & ((bjst[q] < 0) | (tdr[q] > bjd[q]))
+            bjst[q] = j if far else bjst[q]
+            bjd[q] = tdr[q] if far else bjd[q]
+            gj = gr[q] == 1
+            bsl[q] = slr[q] if (gj & (slr[q] > bsl[q])) else bsl[q]
+            bng[q] += gr[q]
+    # ---- certificate 2 for w_{j*} (the most common answer where t is not feasible), also over
+    # the block: the projection onto each state's farthest violated line, then its residuals
+    # against every line in branch-free loops (with multi_rows' active test at w).
+    for q in range(nb):
+        jq = bjst[q]
+        jj = jq if jq >= 0 else 0
+        wxq, wyq, wrq = _proj(D, jj, q, btx[q], bty[q], gb, uu)
+        bwx[q] = wxq
+        bwy[q] = wyq
+        bwr[q] = wrq
+        wok[q] = (jq >= 0) & math.isfinite(wxq) & math.isfinite(wyq) & math.isfinite(wrq)
+    for j in range(k):
+        axr, ayr, br, bsr, nar, gr, war = D[_AX, j], D[_AY, j], D[_B, j], D[_BS, j], D[_NA, j], IN[_G, j], wact[j]
+        for q in range(nb):
+            x = bwx[q]
+            y = bwy[q]
+            axj = axr[q]
+            ayj = ayr[q]
+            r = br[q] - (axj * x + ayj * y)
+            e = nar[q] * bwr[q] + gb * bsr[q] + 8 * uu * (abs(axj * x) + abs(ayj * y))
+            on = bjst[q] == j
+            gj = gr[q] == 1
+            wok[q] = wok[q] & (on | (not gj) | (r < -f * e))
+            war[q] = gj & (on | (abs(r) <= e))
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -296,11 +399,9 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
     k = radii.shape[0]
     f = cert
     gb = gamma_b
-    lo2 = lo * lo
-    hi2 = hi * hi
     nbk = BLOCK
     D = np.empty((_NF, k, nbk))
-    I = np.empty((_NI, k, nbk), np.int64)  # noqa: E741
+    IN = np.empty((_NI, k, nbk), np.int64)
     W = np.empty((4, k))
     okb = np.empty(nbk, np.bool_)
     tok = np.empty(nbk, np.bool_)
@@ -308,6 +409,11 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
     bjd = np.empty(nbk)
     bsl = np.empty(nbk)
     bng = np.empty(nbk, np.int64)
+    bwx = np.empty(nbk)
+    bwy = np.empty(nbk)
+    bwr = np.empty(nbk)
+    wok = np.empty(nbk, np.bool_)
+    wact = np.empty((k, nbk), np.bool_)
     bpx = np.empty(nbk)
     bpy = np.empty(nbk)
     bvx = np.empty(nbk)
@@ -327,74 +433,9 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             bvy[q] = vf[s0 + q, 1]
             btx[q] = tf[s0 + q, 0]
             bty[q] = tf[s0 + q, 1]
-        # ---- per-line data (multi_rows verbatim) and t's residuals: branch-free loops over the block.
-        # Three loops per line, each storing into at most five arrays: with more, LLVM gives up the
-        # runtime alias checks and leaves the loop scalar (measured ~5x slower at K = 8).
-        for q in range(nb):
-            okb[q] = par_ok & _mag(bvx[q], lo, hi) & _mag(bvy[q], lo, hi)
-            tok[q] = True
-            bjst[q] = -1
-            bjd[q] = -np.inf
-            bsl[q] = 0.0
-            bng[q] = 0
-        for j in range(k):
-            cxj = centres[j, 0]
-            cyj = centres[j, 1]
-            rj = radii[j]
-            axr, ayr, br, bsr, nar = D[_AX, j], D[_AY, j], D[_B, j], D[_BS, j], D[_NA, j]
-            for q in range(nb):
-                vx = bvx[q]
-                vy = bvy[q]
-                dx = bpx[q] - cxj
-                dy = bpy[q] - cyj
-                bs = _b_bound(dx, dy, vx, vy, lam, rj) / _GAMMA9
-                okb[q] = okb[q] & _mag(dx, lo, hi) & _mag(dy, lo, hi) & (bs >= lo2) & (bs <= hi2)
-                axj, ayj, bj = _ecbf(dx, dy, vx, vy, lam, rj)
-                axr[q] = axj
-                ayr[q] = ayj
-                br[q] = bj
-                bsr[q] = bs
-                nar[q] = math.sqrt(axj * axj + ayj * ayj)
-            a2r, gr, snr, a1r = D[_A2G, j], I[_G, j], D[_SNA, j], D[_A1, j]
-            for q in range(nb):
-                axj = axr[q]
-                ayj = ayr[q]
-                a2j = axj * axj + ayj * ayj  # the bits of the square root's argument above
-                gj = a2j >= eps
-                a2r[q] = a2j if gj else 1.0
-                gr[q] = 1 if gj else 0
-                snr[q] = nar[q] if gj else 1.0
-                a1r[q] = abs(axj) + abs(ayj)
-            slr, tdr, tsr, tar = D[_SL, j], D[_TD, j], I[_TS, j], I[_TACT, j]
-            for q in range(nb):
-                axj = axr[q]
-                ayj = ayr[q]
-                naj = nar[q]
-                bs = bsr[q]
-                gj = gr[q] == 1
-                # multi_rows' scale term B_j / ||A_j|| (its sqrt(ax*ax + ay*ay) is naj, bit for bit).
-                slr[q] = bs / naj
-                tx = btx[q]
-                ty = bty[q]
-                # t's residual and its bound (radius 0: multi_rows' na * 0.0 term kept, same bits).
-                r = br[q] - (axj * tx + ayj * ty)
-                e = naj * 0.0 + gb * bs + 8 * uu * (abs(axj * tx) + abs(ayj * ty))
-                sure = r < -f * e
-                tsr[q] = -1 if (sure | (not gj)) else (1 if r > f * e else 0)
-                tdr[q] = r / naj
-                tar[q] = 1 if (gj & (abs(r) <= e)) else 0
-                tok[q] = tok[q] & (sure | (not gj))
-            # The farthest surely violated line at t (ties: the lower index), the largest guarded
-            # B_j / ||A_j|| (multi_rows' scale: a max, whose value does not depend on the order of
-            # these positive finite numbers) and the number of guarded lines, as selects.
-            for q in range(nb):
-                far = (tsr[q] == 1) & ((bjst[q] < 0) | (tdr[q] > bjd[q]))
-                bjst[q] = j if far else bjst[q]
-                bjd[q] = tdr[q] if far else bjd[q]
-                gj = gr[q] == 1
-                bsl[q] = slr[q] if (gj & (slr[q] > bsl[q])) else bsl[q]
-                bng[q] += gr[q]
-        # ---- per state: certificate 1, else the search
+        _block(nb, bpx, bpy, bvx, bvy, btx, bty, centres, radii, par_ok, lam, eps, lo, hi, f, gb, uu, D, IN, okb, tok,
+               bjst, bjd, bsl, bng, bwx, bwy, bwr, wok, wact)
+        # ---- per state: certificate 1, then 2 for w_{j*}, else the search
         for q in range(nb):
             i = s0 + q
             flag[i] = True
@@ -410,11 +451,26 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
                 u_out[i, 1] = ty
                 bound[i] = 0.0
                 for j in range(k):
-                    active[i, j] = I[_TACT, j, q] == 1
+                    active[i, j] = IN[_TACT, j, q] == 1
+                continue
+            if wok[q]:
+                cx = bwx[q]
+                cy = bwy[q]
+                crho = bwr[q]
+                sc = max(abs(tx) + abs(ty) + abs(cx) + abs(cy), bsl[q])
+                if not (crho <= exact_rel * uu * sc) and bng[q] > 1:
+                    count += 1
+                    continue
+                flag[i] = False
+                u_out[i, 0] = cx
+                u_out[i, 1] = cy
+                bound[i] = crho
+                for j in range(k):
+                    active[i, j] = wact[j, q]
                 continue
             for j in range(k):
                 W[3, j] = 0.0
-            certified, cx, cy, crho, on1, on2 = _search(D, I, W, q, k, bjst[q], tx, ty, f, gb, uu, check_w)
+            certified, cx, cy, crho, on1, on2 = _search(D, IN, W, q, k, bjst[q], tx, ty, f, gb, uu, check_w)
             if not certified:
                 count += 1
                 continue
@@ -433,5 +489,5 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
                 ayj = D[_AY, j, q]
                 r = D[_B, j, q] - (axj * cx + ayj * cy)
                 e = D[_NA, j, q] * crho + gb * D[_BS, j, q] + 8 * uu * (abs(axj * cx) + abs(ayj * cy))
-                active[i, j] = (I[_G, j, q] == 1) & ((j == on1) | (j == on2) | (abs(r) <= e))
+                active[i, j] = (IN[_G, j, q] == 1) & ((j == on1) | (j == on2) | (abs(r) <= e))
     return count

@@ -93,7 +93,12 @@ Speed
 numpy path kept as :func:`_multi_filter_numpy` / :func:`_multi_feasible_numpy`); the states it
 flags go to the exact selection below, unchanged. One obstacle without the disk takes a fused
 fast path (:func:`_single_fast`: saturation inside the kernel, no separate input scan), falling
-back to the general path for any row it cannot settle.
+back to the general path for any row it cannot settle. Two or more obstacles without the disk
+first take the KKT-certified fast path of :mod:`cbfverify._multi_fast` (a few O(K) steps of a
+dual active-set search per state, kept only where a certificate proves the candidate is the
+minimiser; its proof is that module's docstring), and the rows it cannot certify go to
+``multi_rows`` and then, as before, to the exact selection (:func:`_fast_then_rows`). Its certified
+rows agree with the numpy path within the two error bounds, not bit for bit.
 """
 
 from __future__ import annotations
@@ -1160,9 +1165,9 @@ def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: 
     centres, radii, back = (centres, radii, np.zeros(1, np.intp)) if k_in == 1 else _dedupe(centres, radii)
     k = len(radii)
     if k == 1 and not norm_bound and not needs_strict(prm.u_max, prm.eps):
-        fast = _single_fast(p, v, u_nom, centres, radii, prm, back)
-        if fast is not None:
-            return fast
+        one = _single_fast(p, v, u_nom, centres, radii, prm, back)
+        if one is not None:
+            return one
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     _check_strict(prm)
     n = pf.shape[0]

@@ -78,7 +78,7 @@ def assert_fast_contract(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: Filte
 
 
 def _exact_dist(x: float, y: float, q: tuple[Fraction, Fraction]) -> float:
-    return float(((Fraction(x) - q[0]) ** 2 + (Fraction(y) - q[1]) ** 2)) ** 0.5
+    return float((Fraction(x) - q[0]) ** 2 + (Fraction(y) - q[1]) ** 2) ** 0.5
 
 
 @pytest.mark.parametrize("k", [2, 3, 5, 8])
