@@ -76,11 +76,12 @@ import math
 
 import numba
 import numpy as np
+from numpy.typing import NDArray
 
 from cbfverify._kernels import _ecbf
 from cbfverify._multi_kernels import _GAMMA9, _b_bound
 
-__all__ = ["BLOCK", "MAX_STEPS", "fast_rows", "pair_certified"]
+__all__ = ["BLOCK", "MAX_STEPS", "fallback_fraction", "fast_rows", "pair_certified"]
 
 #: Dual active-set steps after the vertex of the first two lines (each adds one violated line).
 MAX_STEPS = 2
@@ -491,3 +492,24 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
                 e = D[_NA, j, q] * crho + gb * D[_BS, j, q] + 8 * uu * (abs(axj * cx) + abs(ayj * cy))
                 active[i, j] = (IN[_G, j, q] == 1) & ((j == on1) | (j == on2) | (abs(r) <= e))
     return count
+
+
+def fallback_fraction(p: NDArray[np.float64], v: NDArray[np.float64], u_nom: NDArray[np.float64],
+                      centres: NDArray[np.float64], radii: NDArray[np.float64], lam: float, u_max: float, eps: float,
+                      ) -> float:
+    """The fraction of rows :func:`fast_rows` flags (sent to ``multi_rows``) for these states and obstacles.
+
+    ``p, v, u_nom`` are ``(n, 2)``, ``u_nom`` unsaturated; the obstacles deduplicated, K >= 2.
+    What ``benchmarks/bench_multi.py`` reports as the fast path's fallback fraction.
+    """
+    from cbfverify import multi
+    from cbfverify.filters import saturate
+
+    pf, vf = np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(v, dtype=np.float64)
+    tf = np.ascontiguousarray(saturate(u_nom, u_max))
+    n, k = pf.shape[0], radii.shape[0]
+    flag = np.empty(n, np.bool_)
+    cnt = fast_rows(pf, vf, tf, np.ascontiguousarray(centres), np.ascontiguousarray(radii), lam, u_max, eps,
+                    multi._LO, multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True,
+                    np.empty((n, 2)), np.empty(n), np.empty((n, k), np.bool_), flag)
+    return int(cnt) / max(n, 1)

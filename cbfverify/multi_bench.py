@@ -6,8 +6,10 @@ obstacles, where constraints bind):
 
 * ``safety_filter``: the single-obstacle reference (numba kernel) with the first obstacle,
   batch call: the cost of one closed-form projection;
-* ``multi_filter``: the compiled several-obstacle kernel (:mod:`cbfverify._multi_kernels`),
-  batch call, with and without the norm bound (17); and the numpy path it replaced
+* ``multi_filter``: the compiled several-obstacle kernels, batch call, with and without the
+  norm bound (17) (for K >= 2 without the disk the KKT-certified fast path of
+  :mod:`cbfverify._multi_fast`, with the fraction of rows it sends to ``multi_rows``; with the
+  disk :mod:`cbfverify._multi_kernels`); and the numpy path they replaced
   (``multi._multi_filter_numpy``) for the record;
 * ``osqp-warm``: OSQP set up once and warm-started (``update`` of q, l and A, eps 1e-10,
   polishing), one solve per state;
@@ -243,9 +245,21 @@ def multi_bench(ks: Sequence[int] = (1, 8), *, n: int = 100_000, qp_states: int 
             multi_disk_ns=t_md / n * 1e9, multi_numpy_ns=t_np / m_np * 1e9, osqp_ns=times[0] / m * 1e9,
             daqp_ns=None if x_daqp is None else times[1] / m * 1e9, osqp_max_dev=_max_dev(x_osqp, ref),
             daqp_max_dev=None if x_daqp is None else _max_dev(x_daqp, ref),
-            extra={"feasible_fraction": float(ref.feasible.mean()), "seed": seed},
+            extra={"feasible_fraction": float(ref.feasible.mean()), "seed": seed,
+                   "fast_fallback_fraction": _fallback(p, v, u, obstacles, prm)},
         ))
     return rows
+
+
+def _fallback(p: FloatArray, v: FloatArray, u: FloatArray, obstacles: Sequence[Obstacle],
+              prm: FilterParams) -> float | None:
+    """Fraction of the batch the certified fast path of K >= 2 (no disk) sends to ``multi_rows``; None below K = 2."""
+    from cbfverify import _multi_fast
+
+    centres, radii = multi._dedupe(*multi._check_obstacles(obstacles))[:2]
+    if len(radii) < 2:
+        return None
+    return _multi_fast.fallback_fraction(p, v, u, centres, radii, prm.lam, prm.u_max, prm.eps)
 
 
 def multi_bench_table(rows: Sequence[MultiBenchRow]) -> str:
@@ -264,7 +278,9 @@ def multi_bench_table(rows: Sequence[MultiBenchRow]) -> str:
                      f"(with disk {rat['multi_disk_over_safety_filter']:.1f}x); {rat['numpy_over_multi']:.1f}x faster "
                      f"than the numpy path; OSQP warm = {rat['osqp_over_multi']:.0f}x, DAQP = {d} multi_filter; "
                      f"max |u - u_QP|: OSQP {r.osqp_max_dev:.1e}"
-                     + ("" if r.daqp_max_dev is None else f", DAQP {r.daqp_max_dev:.1e}"))
+                     + ("" if r.daqp_max_dev is None else f", DAQP {r.daqp_max_dev:.1e}")
+                     + ("" if r.extra.get("fast_fallback_fraction") is None else
+                        f"; fast path fell back on {100 * r.extra['fast_fallback_fraction']:.2f} % of rows"))
     goals = [g for r in rows for g in r.goals()]
     if goals:
         lines.append("goals (issue 18):")

@@ -221,3 +221,14 @@ def test_kernel_without_the_projection_test_is_wrong_on_a_random_row() -> None:
     assert not good[0][0] and not broken[0][0]
     assert _exact_dist(good[1][0, 0], good[1][0, 1], q) <= good[2][0]
     assert _exact_dist(broken[1][0, 0], broken[1][0, 1], q) > 1e3 * broken[2][0]
+
+
+def test_bench_reports_the_fallback_fraction() -> None:
+    from cbfverify.multi_bench import multi_bench, multi_bench_table
+
+    rows = multi_bench((1, 3), n=400, qp_states=5, repeat=1, seed=2)
+    assert rows[0].extra["fast_fallback_fraction"] is None
+    frac = rows[1].extra["fast_fallback_fraction"]
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng([2, 3]), 3, 400, FilterParams())
+    assert frac == float(fast_flags(p, v, u, obs, FilterParams())[0].mean())
+    assert "fell back on" in multi_bench_table(rows)
