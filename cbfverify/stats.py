@@ -31,12 +31,15 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from scipy import stats as _st
 
 from cbfverify.errors import InvalidArgument
+
+if TYPE_CHECKING:  # claims imports nothing from here, but at run time the import stays lazy (cheap import)
+    from cbfverify.claims import Verdict
 
 __all__ = [
     "CONFIDENCE",
@@ -134,7 +137,7 @@ class TestResult:
 
     kind: Kind
     test: str
-    verdict: str
+    verdict: Verdict
     estimate: float
     interval: Interval | None
     sample_size: dict[str, int]
@@ -327,6 +330,7 @@ def violation_bound(n: int, violations: int = 0, *, distribution: str, confidenc
     """
     conf = _check_conf(confidence)
     violations, n = _check_count(violations, n, "violations", "n")
+    verdict: Verdict
     if violations == 0:
         ci = _st.binomtest(0, n, alternative="less").proportion_ci(confidence_level=conf, method="exact")
         ub = float(ci.high)
@@ -364,7 +368,7 @@ def sweep_statement(n: int, violations: int = 0, *, distribution: str = STRATIFI
 
 # ---- existence claims --------------------------------------------------------------------------
 
-def existence(found: int, searched: int, *, rechecked: bool, distribution: str, positive: str = "reproduced",
+def existence(found: int, searched: int, *, rechecked: bool, distribution: str, positive: Verdict = "reproduced",
               confidence: float = CONFIDENCE, what: str = "witness") -> TestResult:
     """The verdict on "there exists a state such that ...", from a search of ``searched`` states.
 
@@ -434,6 +438,7 @@ def ratio_in_band(ratios: Sequence[float], low: float, high: float, *, confidenc
     ci = _st.quantile_test(r, q=float(np.median(r)), p=0.5).confidence_interval(confidence_level=conf)
     iv = Interval(float(ci.low), float(ci.high), conf)
     med = float(np.median(r))
+    verdict: Verdict
     if low <= iv.low and iv.high <= high:
         verdict, word = "reproduced", "inside"
     elif iv.high < low or iv.low > high:

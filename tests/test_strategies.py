@@ -47,8 +47,10 @@ def test_feasibility_boundary_is_near_18(s: State) -> None:
 def test_anti_aligned(s: State) -> None:
     d = s.p - np.asarray(PRM.obstacle_center)
     cross = d[0] * s.v[1] - d[1] * s.v[0]
-    # cos/sin rounding: the cross product vanishes to a few ulps of |d||v|
-    assert abs(cross) <= 8 * 2.0**-52 * np.linalg.norm(d) * np.linalg.norm(s.v) + 1e-300
+    # cos/sin rounding: the cross product vanishes to a few ulps of |d||v|. math.hypot, not
+    # np.linalg.norm: the stratum draws speeds down to ~1e-170, whose square underflows to 0 in
+    # norm's sqrt(v @ v) and left only the 1e-300 floor (a spurious failure under random profiles).
+    assert abs(cross) <= 8 * 2.0**-52 * math.hypot(*d) * math.hypot(*s.v) + 1e-300
     assert d @ s.v <= 0.0
 
 
