@@ -22,6 +22,7 @@ from cbfverify.conformance import (
     STRATA,
     ConformanceReport,
     Counterexample,
+    Problem,
     assert_conforms,
     c_filter,
     check_filter,
@@ -469,3 +470,31 @@ def test_check_json_path_is_checked_first_and_dash_is_stdout(tmp_path, capsys):
                  "--json", "-"]) == 0
     out = capsys.readouterr().out
     assert json.loads(out)["passed"] is True
+
+
+def test_a_slack_safeguard_at_ordinary_offsets_is_found_by_the_near_centre_stratum():
+    # A soft safeguard, mu = (b - A s) / (|A|^2 + 1e-24) and no hard guard, checked against the QP (15)
+    # (no safeguard, --problem qp; the saturation out of reach): wrong where |A|^2 is not >> 1e-24,
+    # i.e. |p - p_o| below ~1e-11 -- ordinary magnitudes (>= 1e-20) that only the near-centre stratum
+    # samples (the rest of them at extreme ones, reported apart). The same bug as cbfjax's slack term
+    # (docs/conformance.md), written here without JAX.
+    prm = FilterParams(u_max=1e150)
+
+    def slack(p, v, u):
+        d = p - np.asarray(prm.obstacle_center)
+        a = 2.0 * d
+        lam = prm.lam
+        b = -(2.0 * (v[:, 0] ** 2 + v[:, 1] ** 2) + 4 * lam * (d[:, 0] * v[:, 0] + d[:, 1] * v[:, 1])
+              + lam**2 * (d[:, 0] ** 2 + d[:, 1] ** 2) - lam**2 * prm.obstacle_radius**2)
+        mu = np.maximum(b - a[:, 0] * u[:, 0] - a[:, 1] * u[:, 1], 0.0) / (a[:, 0] ** 2 + a[:, 1] ** 2 + 1e-24)
+        return u + mu[:, None] * a
+
+    rep = check_filter(slack, prm, states=N, seed=3, problem=Problem("qp"))
+    by = {s.stratum: s.failures for s in rep.per_stratum}
+    assert not rep.passed and by["near-centre"] > 0
+    assert rep.classification == "systematic" and not rep.counterexample.extreme
+    assert math.hypot(*rep.counterexample.p) < 1e-9  # found where the slack acts, nowhere else
+    # Without the stratum every ordinary failure disappears: the bug hid there.
+    rest = check_filter(slack, prm, states=N, seed=3, problem=Problem("qp"),
+                        strata=[s for s in STRATA if s != "near-centre"])
+    assert rest.classification == "extreme-magnitude-only" or rest.passed

@@ -8,6 +8,7 @@ analyses/conformance_recipes.py prints the full table at 20,000 states. Run in t
 from __future__ import annotations
 
 import importlib.util
+import math
 
 import numpy as np
 import pytest
@@ -123,12 +124,20 @@ def test_cbfjax_closed_form_conforms_strictly_to_the_qp_and_a_wrong_lam_does_not
 
     cbfjax = _cbfjax()
     # cbfjax's closed form has no input limit: the QP (15) with the saturation moved to 1e150.
+    from cbfverify.conformance import STRATA
+
+    rest = [s for s in STRATA if s != "near-centre"]
     rep = check_filter(cbfjax.cbfjax_cf, FilterParams(u_max=1e150), states=1_500, problem=Problem("qp"),
-                       shrink=False)
-    # The strict model (rounding only) at every ordinary magnitude; what fails is extreme
-    # (the slack term psi_1^2 / 1e24 near the centre and its overflow beyond |p| ~ 1e77).
+                       shrink=False, strata=rest)
+    # The strict model (rounding only) at every ordinary magnitude of these strata; what fails is
+    # extreme (the slack term psi_1^2 / 1e24 near the centre and its overflow beyond |p| ~ 1e77).
     assert rep.failure_classes["ordinary"] == 0 and rep.classification == "extreme-magnitude-only", rep.summary()
     assert not rep.flush_to_zero
+    # ... except where the slack acts at ordinary offsets, 1e-20 < |p - p_o| < ~1e-11: the near-centre
+    # stratum samples them and the closed form fails there (the next test shows one such state).
+    near = check_filter(cbfjax.cbfjax_cf, FilterParams(u_max=1e150), states=300, problem=Problem("qp"),
+                        strata=["near-centre"])
+    assert not near.passed and not near.counterexample.extreme and math.hypot(*near.counterexample.p) < 1e-9
     # The check can fail on this filter: told that it implements lam = 2, it does not conform.
     wrong = check_filter(cbfjax.cbfjax_cf, FilterParams(lam=2.0, u_max=1e150), states=1_500,
                          problem=Problem("qp"), shrink=False)

@@ -54,13 +54,20 @@ MIN_STATES = 1000
 
 #: The strata of the check: :data:`cbfverify.sampling.STRATA` plus two of judged extreme magnitudes
 #: (``huge`` and ``tiny`` are mostly beyond the float64 range, so they judge few states).
-STRATA: tuple[str, ...] = (*sampling.STRATA, "large-components", "small-components")
+STRATA: tuple[str, ...] = (*sampling.STRATA, "large-components", "small-components", "near-centre")
 STRATUM_DOCS: dict[str, str] = {
     **sampling.STRATUM_DOCS,
     "large-components": "box states with 1 to 6 components (of p - p_o, v, u_nom) of magnitude 1e100 to 1e150: "
                         "large but judged (intermediates stay below 1.8e308)",
     "small-components": "box states with 1 to 6 components of magnitude 1e-150 to 1e-100",
+    "near-centre": "|p - p_o| log-uniform in [1e-19, 1e-6] at a uniform angle, v and u_nom from the box: "
+                   "ordinary magnitudes deep inside the obstacle, between 'centre' (exactly 0) and 'box'",
 }
+
+#: Range of |p - p_o| in the near-centre stratum (decades). Below ~1e-5 the safeguard (16) drops the
+#: constraint for eps = 1e-10 and |v| ~ 1, above it the box covers; a soft or relative safeguard
+#: (a slack term, ``|A| < tol * |b|``) acts in between, where no other stratum samples.
+NEAR_CENTRE_DECADES: tuple[float, float] = (-19.0, -6.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,6 +90,13 @@ def _sample(name: str, n: int, rng: np.random.Generator, prm: FilterParams) -> t
     if name in sampling.STRATA:
         sb = sampling.sample(name, n, rng, prm)
         return sb.p, sb.v, sb.u_nom
+    if name == "near-centre":
+        rho = 10.0 ** rng.uniform(*NEAR_CENTRE_DECADES, n)
+        th = rng.uniform(0.0, 2 * np.pi, n)
+        d = np.stack([rho * np.cos(th), rho * np.sin(th)], axis=1)
+        p = d + np.asarray(prm.obstacle_center)
+        return (np.ascontiguousarray(p), np.ascontiguousarray(rng.uniform(-3, 3, (n, 2))),
+                np.ascontiguousarray(rng.uniform(-6, 6, (n, 2))))
     lo, hi = (100.0, 150.0) if name == "large-components" else (-150.0, -100.0)
     base = np.hstack([rng.uniform(-6, 6, (n, 2)), rng.uniform(-3, 3, (n, 2)), rng.uniform(-6, 6, (n, 2))])
     mask = rng.random((n, 6)) < 0.3
