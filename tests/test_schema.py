@@ -15,7 +15,7 @@ from cbfverify import verify
 from cbfverify.cli import main
 
 SCHEMAS = Path(__file__).resolve().parents[1] / "docs" / "schema"
-NAMES = ("verify", "montecarlo", "bench", "check", "intersample", "map", "scene")
+NAMES = ("verify", "montecarlo", "bench", "check", "intersample", "map", "scene", "sweep", "certify-log")
 
 
 def validator(name: str) -> jsonschema.Draft202012Validator:
@@ -55,7 +55,15 @@ def written(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         "check": ["check", "schema_target_filter:good", "--states", "1300", "--json", str(d / "check.json")],
         "check-fail": ["check", "schema_target_filter:bad", "--states", "1300", "--json", str(d / "check-fail.json")],
         "map": ["feasibility-map", "--resolution", "9", "--no-svg", "--out", str(d / "maps")],
+        "sweep": ["sweep", "--lam", "1", "2", "--trials", "20", "--states", "400", "--no-progress",
+                  "--out", str(d / "sweep")],
+        "certify-log": ["certify-log", str(d / "log.csv"), "--json", str(d / "certify-log.json")],
     }
+    # A two-interval log, the first interval the Remark IV.2 gap (unsafe between safe samples).
+    (d / "log.csv").write_text(
+        "t,px,py,vx,vy,ux,uy\n0.0,-0.20026056449010027,0.9797426735180712,1.334608197535528,0.27279549848645807,"
+        "0.36954646925823836,-1.818427316212288\n0.01,-0.18687602,0.98000,1.338,0.2546,0.0,0.0\n"
+        "0.02,-0.17349,0.98255,1.338,0.2546,0.0,0.0\n")
     mp = pytest.MonkeyPatch()
     mp.chdir(d)
     mp.syspath_prepend(str(d))
@@ -64,13 +72,16 @@ def written(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     finally:
         mp.undo()
     assert status["verify"] == 0 and status["check"] == 0 and status["check-fail"] == 1 and status["map"] == 0
-    out = {name: json.loads((d / f"{name}.json").read_text()) for name in runs if name != "map"}
+    assert status["sweep"] == 0 and status["certify-log"] == 1  # the log's first interval is unsafe
+    out = {name: json.loads((d / f"{name}.json").read_text()) for name in runs if name not in ("map", "sweep")}
+    out["sweep"] = json.loads((d / "sweep" / "sweep.json").read_text())
     with np.load(d / "maps" / "map_position.npz") as data:
         out["map"] = json.loads(str(data["spec"]))
     return out
 
 
-@pytest.mark.parametrize("name", ["verify", "montecarlo", "bench", "intersample", "check", "check-fail", "map"])
+@pytest.mark.parametrize("name", ["verify", "montecarlo", "bench", "intersample", "check", "check-fail", "map", "sweep",
+                                  "certify-log"])
 def test_written_file_validates(written: dict[str, Any], name: str) -> None:
     assert_valid(name.removesuffix("-fail"), written[name])
 
@@ -113,6 +124,11 @@ def test_timing_free_report_validates() -> None:
         ("intersample", lambda d: d.update(p=[1.0])),
         ("map", lambda d: d.update(slice="diagonal")),
         ("map", lambda d: d.update(resolution=[1, 5])),
+        ("sweep", lambda d: d["rows"][0].update(filter_rate=1.5)),
+        ("sweep", lambda d: d["rows"][0].pop("sd_rate")),
+        ("sweep", lambda d: d["grid"].pop("dt")),
+        ("certify-log", lambda d: d["intervals"][0].update(in_s2="yes")),
+        ("certify-log", lambda d: d.pop("unsafe")),
     ],
 )
 def test_a_broken_file_does_not_validate(written: dict[str, Any], name: str, breakage) -> None:  # type: ignore[no-untyped-def]
@@ -123,7 +139,7 @@ def test_a_broken_file_does_not_validate(written: dict[str, Any], name: str, bre
 
 def test_additional_properties_are_allowed(written: dict[str, Any]) -> None:
     # Other features add fields in parallel; the schemas require the documented keys only.
-    for name in ("verify", "montecarlo", "bench", "check", "intersample", "map"):
+    for name in ("verify", "montecarlo", "bench", "check", "intersample", "map", "sweep", "certify-log"):
         doc = copy.deepcopy(written[name])
         doc["a_field_added_later"] = {"x": 1}
         assert_valid(name, doc)
