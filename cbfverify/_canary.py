@@ -634,10 +634,12 @@ def _single_fast_calls() -> list[tuple[Any, ...]]:
     u = np.vstack([u, [[0.0, 3.0], [1e160, 0.0]]])
     lam, u_max, ox, oy, r, eps = _TABLE_I
     n = len(p)
-    return [(p, v, np.ascontiguousarray(u), ox, oy, r, lam, u_max, eps, multi._LO, multi._HI, multi._CERT_FACTOR,
-             multi._GAMMA_B, multi._U, np.zeros(2 * n), np.zeros(n), np.zeros(n, np.bool_), np.zeros(n, np.bool_)),
-            (p[:-1].copy(), v[:-1].copy(), np.ascontiguousarray(u[:-1]), ox, oy, r, lam, u_max, eps, multi._LO,
-             multi._HI, multi._CERT_FACTOR, multi._GAMMA_B, multi._U, np.zeros(2 * n - 2), np.zeros(n - 1),
+    # The kernel takes flat (2n,) inputs (state i at 2i, 2i + 1), as multi._single_fast passes them.
+    return [(p.ravel(), v.ravel(), np.ascontiguousarray(u).ravel(), ox, oy, r, lam, u_max, eps, multi._LO, multi._HI,
+             multi._CERT_FACTOR, multi._GAMMA_B, multi._U, np.zeros(2 * n), np.zeros(n), np.zeros(n, np.bool_),
+             np.zeros(n, np.bool_)),
+            (p[:-1].ravel(), v[:-1].ravel(), np.ascontiguousarray(u[:-1]).ravel(), ox, oy, r, lam, u_max, eps,
+             multi._LO, multi._HI, multi._CERT_FACTOR, multi._GAMMA_B, multi._U, np.zeros(2 * n - 2), np.zeros(n - 1),
              np.zeros(n - 1, np.bool_), np.zeros(n - 1, np.bool_))]
 
 

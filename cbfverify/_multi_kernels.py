@@ -554,19 +554,26 @@ def single_fast(pf, vf, uf, cx, cy, r, lam, u_max, eps, lo, hi, cert, gamma_b, u
     (the same compiled :func:`cbfverify.formulas.saturate_components` on the same norm), so that
     the per-call cost of a separate saturation pass and its arrays disappears. Every quantity of
     :func:`single_rows` is computed for every row and the outcome chosen by selects (no early
-    exit, no data-dependent branch), so that LLVM can vectorise the loop (measured: no faster than
-    the scalar loop, the divisions and square roots dominate); the values are those of
-    :func:`single_rows`, operation for operation, except three that cannot change a bit: ``+ 0.0``
-    on a number >= 0, ``max(0, x)`` of an ``x >= 0``, and ``|t - w|`` taken as ``|w - t|``.
+    exit, no data-dependent branch), so that LLVM vectorises the loop (AVX2: four states per
+    iteration); the values are those of :func:`single_rows`, operation for operation, except
+    three that cannot change a bit: ``+ 0.0`` on a number >= 0, ``max(0, x)`` of an ``x >= 0``,
+    and ``|t - w|`` taken as ``|w - t|``. Vectorising changes no bit either: every lane does the
+    same IEEE operations (correctly rounded division and square root, no FMA, no reassociation).
+
+    Every array is flat: ``pf``, ``vf``, ``uf`` and ``u_out`` are ``(2n,)`` (state ``i`` at ``2i,
+    2i + 1``: the ``(n, 2)`` C-contiguous arrays raveled, a view), ``bound``, ``active`` and ``flag``
+    ``(n,)``; the caller guarantees the lengths (no bounds check). Why flat: indexed as ``pf[i, 0]``,
+    a 2-D array's row stride is its runtime ``shape[1]``, and LLVM versions the vector loop on
+    ``shape[1] == 1`` (its unit-stride case), so for ``(n, 2)`` inputs only the scalar loop with its
+    branches ever ran (measured: 35 ns per state, against 12 ns flat, the same bits).
 
     ``flag[i]`` marks a row this fast path does not settle: outside the domain, a saturation
     that :func:`cbfverify.filters.saturate` would send to its exact fallback (under- or overflow
     of ``||u||^2``, a subnormal scale; every non-finite ``u`` among them), or a non-finite
     projection. Returns the number of flagged rows; with any, the caller discards the outputs
-    and takes the general path (which raises the right error or handles the row). ``u_out`` is
-    flat, ``(2n,)`` (row ``i`` at ``2i, 2i + 1``), and ``active`` is ``(n,)``.
+    and takes the general path (which raises the right error or handles the row).
     """
-    n = pf.shape[0]
+    n = pf.shape[0] // 2
     f = cert
     gb = gamma_b
     lo2 = lo * lo
@@ -574,12 +581,12 @@ def single_fast(pf, vf, uf, cx, cy, r, lam, u_max, eps, lo, hi, cert, gamma_b, u
     par_ok = (lo <= lam <= hi) and (lo <= u_max <= hi) and (lo <= r <= hi)
     count = 0
     for i in range(n):
-        px = pf[i, 0]
-        py = pf[i, 1]
-        vx = vf[i, 0]
-        vy = vf[i, 1]
-        qx = uf[i, 0]
-        qy = uf[i, 1]
+        px = pf[2 * i]
+        py = pf[2 * i + 1]
+        vx = vf[2 * i]
+        vy = vf[2 * i + 1]
+        qx = uf[2 * i]
+        qy = uf[2 * i + 1]
         # ---- saturation (13): cbfverify._kernels._saturate_batch_nb, its flag included
         n2 = qx * qx + qy * qy
         norm = math.sqrt(n2)

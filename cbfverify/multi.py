@@ -1040,32 +1040,59 @@ def _multi_feasible_numpy(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstac
 # ---- the filter ----------------------------------------------------------------------------
 
 
-def _single_fast(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, centres: FloatArray, radii: FloatArray,
-                 prm: FilterParams, back: NDArray[np.intp]) -> MultiFilterResult | None:
+def _flat_batch(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike) -> tuple[tuple[int, ...], FloatArray, FloatArray,
+                                                                         FloatArray] | None:
+    """Flat ``(2n,)`` views of three float64 C-contiguous arrays of one shape ``(..., 2)``, or None.
+
+    The common case of :func:`broadcast_vectors` (same shape, contiguous, float64) without its
+    per-argument conversion and its read-only marking (the views never leave
+    :func:`_single_fast`): ~5 us less per call, 5 ns per state at n = 1000. None for anything
+    else, which then takes :func:`broadcast_vectors` and its validation (the same errors).
+    """
+    if not (type(p) is np.ndarray and type(v) is np.ndarray and type(u_nom) is np.ndarray):
+        return None
+    shape = p.shape
+    if (p.dtype != np.float64 or v.dtype != np.float64 or u_nom.dtype != np.float64 or not shape
+            or shape[-1] != 2 or v.shape != shape or u_nom.shape != shape or not p.flags.c_contiguous
+            or not v.flags.c_contiguous or not u_nom.flags.c_contiguous):
+        return None
+    return shape[:-1], p.reshape(-1), v.reshape(-1), u_nom.reshape(-1)
+
+
+def _single_fast(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, cx: float, cy: float, r: float, prm: FilterParams,
+                 k_in: int) -> MultiFilterResult | None:
     """One guarded line, no disk: :func:`cbfverify._multi_kernels.single_fast`, or None to take the general path.
 
-    The per-call cost matters at K = 1 (the kernel itself is ~10 ns per state): the inputs are
-    not scanned for finiteness and not saturated in separate passes (the kernel saturates, and
-    flags every row with a non-finite input, outside the domain, or whose saturation needs the
-    exact fallback), and the result is built without masking. Any flagged row: None, and
-    :func:`multi_filter` redoes the batch on its general path, which raises the right error or
-    resolves the row (the same outputs, bit for bit: ``tests/test_multi_kernel.py``).
+    ``(cx, cy)`` and ``r`` are the obstacle (given ``k_in`` times, identical). The per-call cost
+    matters at K = 1 (the kernel, vectorised, costs about what safety_filter's does per state):
+    the inputs are not converted when they are already float64, contiguous and of one shape
+    (:func:`_flat_batch`), not scanned for finiteness and not saturated in separate passes (the
+    kernel saturates, and flags every row with a non-finite input, outside the domain, or whose
+    saturation needs the exact fallback), and the result is built without masking. Any flagged
+    row: None, and :func:`multi_filter` redoes the batch on its general path, which raises the
+    right error or resolves the row (the same outputs, bit for bit: ``tests/test_multi_kernel.py``).
     """
-    lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom, check_finite=False)
-    n = pf.shape[0]
+    flat = _flat_batch(p, v, u_nom)
+    if flat is None:
+        lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom, check_finite=False)
+        # Flat (2n,) views of the C-contiguous (n, 2) arrays: with 2-D indexing the kernel's
+        # loop never vectorises (single_fast's docstring), 3x slower.
+        pr, vr, ur = pf.reshape(-1), vf.reshape(-1), uf.reshape(-1)
+    else:
+        lead, pr, vr, ur = flat
+    n = pr.shape[0] // 2
     uo = np.empty(2 * n)
     bnd = np.empty(n)
     active = np.empty(n, bool)
     flag = np.empty(n, bool)
     _canary.ensure("multi.rows")
-    if _multi_kernels.single_fast(pf, vf, uf, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]), prm.lam,
-                                  prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR, _GAMMA_B, _U, uo, bnd, active, flag):
+    if _multi_kernels.single_fast(pr, vr, ur, cx, cy, r, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
+                                  _GAMMA_B, _U, uo, bnd, active, flag):
         return None
-    # back maps every given obstacle to the one kept (all to index 0): (n, 1) -> (n, K_in).
-    act2: BoolArray = active.reshape(n, 1) if len(back) == 1 else active.reshape(n, 1)[:, back]
-    return MultiFilterResult(u=uo.reshape(*lead, 2), feasible=np.ones(lead, bool),
-                             active=act2.reshape(*lead, len(back)), norm_active=np.zeros(lead, bool),
-                             error_bound=bnd.reshape(lead))
+    # The obstacle given k_in times is one line: (n,) -> (..., k_in), the same column repeated.
+    act2: BoolArray = active.reshape(*lead, 1) if k_in == 1 else np.repeat(active.reshape(*lead, 1), k_in, axis=-1)
+    return MultiFilterResult(u=uo.reshape(*lead, 2), feasible=np.ones(lead, bool), active=act2,
+                             norm_active=np.zeros(lead, bool), error_bound=bnd.reshape(lead))
 
 
 def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
@@ -1115,13 +1142,23 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
         Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
     """
     prm = FilterParams() if params is None else params
+    tried = False  # the fused K = 1 path already ran (and flagged a row): not twice
+    if (not norm_bound and type(obstacles) in (list, tuple) and len(obstacles) == 1
+            and type(obstacles[0]) is Obstacle and not needs_strict(prm.u_max, prm.eps)):
+        tried = True
+        # One obstacle in a list, the common K = 1 call: its floats straight from the (validated,
+        # frozen) Obstacle, without _check_obstacles' arrays (~2-4 us per call).
+        (o,) = obstacles
+        fast = _single_fast(p, v, u_nom, o.center[0], o.center[1], o.radius, prm, 1)
+        if fast is not None:
+            return fast
     centres, radii = _check_obstacles(obstacles)
     k_in = len(radii)
     # One obstacle is its own deduplication (np.unique costs ~30 us per call, 0.7 ns per state at 50k).
     centres, radii, back = (centres, radii, np.zeros(1, np.intp)) if k_in == 1 else _dedupe(centres, radii)
     k = len(radii)
-    if k == 1 and not norm_bound and not needs_strict(prm.u_max, prm.eps):
-        fast = _single_fast(p, v, u_nom, centres, radii, prm, back)
+    if k == 1 and not norm_bound and not tried and not needs_strict(prm.u_max, prm.eps):
+        fast = _single_fast(p, v, u_nom, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]), prm, k_in)
         if fast is not None:
             return fast
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)

@@ -180,6 +180,8 @@ def _fast_flags(p: Any, v: Any, u: Any, o: Obstacle, prm: FilterParams) -> Any:
     """How many rows the fused K = 1 kernel flags (0: the fast path settles the batch)."""
     n = len(p)
     flag = np.empty(n, bool)
+    # Flat (2n,) inputs, as multi._single_fast passes them (the kernel vectorises only so).
+    p, v, u = (np.ascontiguousarray(x, dtype=np.float64).reshape(-1) for x in (p, v, u))
     return _multi_kernels.single_fast(p, v, u, o.center[0], o.center[1], o.radius, prm.lam, prm.u_max, prm.eps,
                                       multi._LO, multi._HI, multi._CERT_FACTOR, multi._GAMMA_B, multi._U,
                                       np.empty(2 * n), np.empty(n), np.empty(n, bool), flag), flag
