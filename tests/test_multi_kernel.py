@@ -16,7 +16,7 @@ import pytest
 from cbfverify import _multi_kernels, multi
 from cbfverify.checks import multi as mcheck
 from cbfverify.errors import InvalidArgument, NonFiniteInput
-from cbfverify.filters import saturate
+from cbfverify.filters import safety_filter, saturate
 from cbfverify.multi import Obstacle, multi_feasible, multi_filter
 from cbfverify.params import FilterParams
 from tests.tolerances import TOL
@@ -254,3 +254,68 @@ def test_concentric_and_redundant_obstacles_bitwise() -> None:
     far = [Obstacle((o.center[0] + 40.0 * np.cos(a), o.center[1] + 40.0 * np.sin(a)), 0.5)
            for a in np.linspace(0, 2 * np.pi, 7, endpoint=False)]
     assert_agree(p, v, u, [o, *far], prm)
+
+
+def test_single_fast_every_input_form_bitwise() -> None:
+    # multi_filter's K = 1 call path takes plain float64 (..., 2) batches without broadcast_vectors
+    # (_flat_batch) and one Obstacle without _check_obstacles; every other form (views, Fortran order,
+    # lists, float32, broadcasting, a tuple, a bare Obstacle, the obstacle twice) goes the validated way.
+    # All must give the numpy path's bits, and safety_filter's values.
+    prm = FilterParams()
+    (o,), p, v, u = mcheck.random_scene(np.random.default_rng(24), 1, 60, prm)
+    one = FilterParams(obstacle_center=o.center, obstacle_radius=o.radius)
+    ref = multi._multi_filter_numpy(p, v, u, [o], prm)
+    forms = {
+        "plain": (p, v, u),
+        "strided view": (np.repeat(p, 2, axis=0)[::2], v, u),
+        "fortran": (np.asfortranarray(p), np.asfortranarray(v), np.asfortranarray(u)),
+        "lists": (p.tolist(), v.tolist(), u.tolist()),
+        "3-d": (p.reshape(3, 20, 2), v.reshape(3, 20, 2), u.reshape(3, 20, 2)),
+    }
+    for name, (pp, vv, uu) in forms.items():
+        for obs in ([o], (o,), o, [o, o]):
+            a = multi_filter(pp, vv, uu, obs, prm)  # type: ignore[arg-type]
+            k = 2 if isinstance(obs, list) and len(obs) == 2 else 1
+            lead = np.asarray(pp).shape[:-1]
+            assert a.u.shape == (*lead, 2) and a.active.shape == (*lead, k), (name, obs)
+            a.check()
+            for f in FIELDS:
+                want = getattr(ref, f)
+                if f == "active":
+                    want = np.repeat(want, k, axis=1)
+                got = getattr(a, f).reshape(want.shape)
+                assert same_bits(got, want), (name, f, obs)
+        np.testing.assert_array_equal(multi_filter(pp, vv, uu, [o], prm).u.reshape(-1, 2),
+                                      safety_filter(p, v, u, one))
+    # One state (lead ()), and broadcasting one state against a batch.
+    s = multi_filter(p[0], v[0], u[0], [o], prm)
+    assert s.u.shape == (2,) and s.feasible.shape == () and s.active.shape == (1,)
+    assert same_bits(s.u, ref.u[0]) and same_bits(s.error_bound, ref.error_bound[0])
+    b = multi_filter(p, v[0], u, [o], prm)
+    assert same_bits(b.u, multi._multi_filter_numpy(p, v[0], u, [o], prm).u)
+    # float32 inputs are converted (the same values as float64 inputs of those values).
+    p32, v32, u32 = (x.astype(np.float32) for x in (p, v, u))
+    assert same_bits(multi_filter(p32, v32, u32, [o], prm).u,
+                     multi._multi_filter_numpy(p32.astype(float), v32.astype(float), u32.astype(float), [o], prm).u)
+
+
+def test_single_fast_runs_once_on_a_flagged_batch(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A batch the fused kernel flags goes to the general path once (not through the fused kernel twice).
+    prm = FilterParams()
+    (o,), p, v, u = mcheck.random_scene(np.random.default_rng(25), 1, 50, prm)
+    u[4] = [1e200, 1e200]  # ||u||^2 overflows: flagged
+    calls = []
+    real = _multi_kernels.single_fast
+
+    def counting(*args: Any) -> Any:
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(_multi_kernels, "single_fast", counting)
+    a = multi_filter(p, v, u, [o], prm)
+    assert len(calls) == 1
+    for f in FIELDS:
+        assert same_bits(getattr(a, f), getattr(multi._multi_filter_numpy(p, v, u, [o], prm), f)), f
+    calls.clear()
+    multi_filter(p[:4], v[:4], u[:4], [o], prm)
+    assert len(calls) == 1  # and the fast path is taken where nothing is flagged
