@@ -231,6 +231,22 @@ class MultiFilterResult:
                 or self.error_bound.shape != lead):
             raise InvalidArgument("MultiFilterResult fields have inconsistent shapes")
 
+    @classmethod
+    def _trusted(cls, u: FloatArray, feasible: BoolArray, active: BoolArray, norm_active: BoolArray,
+                 error_bound: FloatArray) -> MultiFilterResult:
+        """Private: the result of arrays whose shapes the caller built consistent, without re-checking them.
+
+        For :func:`_single_fast` only, whose five arrays are reshapes of kernel outputs over one
+        leading shape by construction (``tests/test_multi_kernel.py`` rebuilds its results with the
+        public, validating constructor). Saves ``__post_init__`` and the frozen ``__init__``: ~1 us
+        per call, 1 ns per state at n = 1000. The instance is the same frozen dataclass.
+        """
+        self = object.__new__(cls)
+        for name, value in (("u", u), ("feasible", feasible), ("active", active), ("norm_active", norm_active),
+                            ("error_bound", error_bound)):
+            object.__setattr__(self, name, value)
+        return self
+
     def check(self) -> None:
         """Self-check of the invariants: NaN exactly where infeasible, nothing active there, estimates >= 0.
 
@@ -1091,8 +1107,9 @@ def _single_fast(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, cx: float, cy: fl
         return None
     # The obstacle given k_in times is one line: (n,) -> (..., k_in), the same column repeated.
     act2: BoolArray = active.reshape(*lead, 1) if k_in == 1 else np.repeat(active.reshape(*lead, 1), k_in, axis=-1)
-    return MultiFilterResult(u=uo.reshape(*lead, 2), feasible=np.ones(lead, bool), active=act2,
-                             norm_active=np.zeros(lead, bool), error_bound=bnd.reshape(lead))
+    # Shapes (..., 2), (...), (..., k_in), (...), (...) by construction: the trusted constructor.
+    return MultiFilterResult._trusted(uo.reshape(*lead, 2), np.ones(lead, bool), act2, np.zeros(lead, bool),
+                                      bnd.reshape(lead))
 
 
 def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],

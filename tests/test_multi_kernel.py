@@ -8,6 +8,7 @@ tangency of a line with the disk, near the safeguard's threshold, and on repeate
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -17,7 +18,7 @@ from cbfverify import _multi_kernels, multi
 from cbfverify.checks import multi as mcheck
 from cbfverify.errors import InvalidArgument, NonFiniteInput
 from cbfverify.filters import safety_filter, saturate
-from cbfverify.multi import Obstacle, multi_feasible, multi_filter
+from cbfverify.multi import MultiFilterResult, Obstacle, multi_feasible, multi_filter
 from cbfverify.params import FilterParams
 from tests.tolerances import TOL
 
@@ -279,6 +280,11 @@ def test_single_fast_every_input_form_bitwise() -> None:
             lead = np.asarray(pp).shape[:-1]
             assert a.u.shape == (*lead, 2) and a.active.shape == (*lead, k), (name, obs)
             a.check()
+            # Built by MultiFilterResult._trusted: the validating constructor accepts the same fields.
+            assert isinstance(a, MultiFilterResult)
+            MultiFilterResult(**{f: getattr(a, f) for f in FIELDS})
+            with pytest.raises(dataclasses.FrozenInstanceError):
+                a.u = a.u  # type: ignore[misc]
             for f in FIELDS:
                 want = getattr(ref, f)
                 if f == "active":
