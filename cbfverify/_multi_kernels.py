@@ -28,7 +28,7 @@ to the exact selection of :mod:`cbfverify.multi`, unchanged.
 
 One obstacle without the disk has two loops: :func:`single_rows` (the general kernel's decisions
 for two candidates, written as selects) and :func:`single_fast`, the same values with the
-saturation (13) fused in and flat outputs, so that :func:`cbfverify.multi.multi_filter` needs no
+saturation (13) fused in and flat arrays, so that :func:`cbfverify.multi.multi_filter` needs no
 separate finiteness scan, saturation pass or masking at K = 1; any row it cannot settle (outside
 the domain, a saturation needing the exact fallback, a non-finite input or projection) sends the
 whole batch to the general path, which raises the right error or handles the row.
@@ -635,7 +635,7 @@ def single_fast(pf, vf, uf, cx, cy, r, lam, u_max, eps, lo, hi, cert, gamma_b, u
         flag[i] = bad
         count += bad
         bound[i] = bnd_t if take_t else bnd_w
-        # Flat (2n,) and (n,) outputs: LLVM does not vectorise stores into a 2-D array's columns.
+        # Flat outputs like the flat inputs: a 2-D array's row stride is its runtime shape[1] (docstring).
         u_out[2 * i] = tx if take_t else wx
         u_out[2 * i + 1] = ty if take_t else wy
         active[i] = (g & (abs(rr) <= e)) if take_t else True
