@@ -8,6 +8,7 @@ tangency of a line with the disk, near the safeguard's threshold, and on repeate
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -16,8 +17,8 @@ import pytest
 from cbfverify import _multi_kernels, multi
 from cbfverify.checks import multi as mcheck
 from cbfverify.errors import InvalidArgument, NonFiniteInput
-from cbfverify.filters import saturate
-from cbfverify.multi import Obstacle, multi_feasible, multi_filter
+from cbfverify.filters import safety_filter, saturate
+from cbfverify.multi import MultiFilterResult, Obstacle, multi_feasible, multi_filter
 from cbfverify.params import FilterParams
 from tests.tolerances import TOL
 
@@ -180,6 +181,8 @@ def _fast_flags(p: Any, v: Any, u: Any, o: Obstacle, prm: FilterParams) -> Any:
     """How many rows the fused K = 1 kernel flags (0: the fast path settles the batch)."""
     n = len(p)
     flag = np.empty(n, bool)
+    # Flat (2n,) inputs, as multi._single_fast passes them (the kernel vectorises only so).
+    p, v, u = (np.ascontiguousarray(x, dtype=np.float64).reshape(-1) for x in (p, v, u))
     return _multi_kernels.single_fast(p, v, u, o.center[0], o.center[1], o.radius, prm.lam, prm.u_max, prm.eps,
                                       multi._LO, multi._HI, multi._CERT_FACTOR, multi._GAMMA_B, multi._U,
                                       np.empty(2 * n), np.empty(n), np.empty(n, bool), flag), flag
@@ -252,3 +255,73 @@ def test_concentric_and_redundant_obstacles_bitwise() -> None:
     far = [Obstacle((o.center[0] + 40.0 * np.cos(a), o.center[1] + 40.0 * np.sin(a)), 0.5)
            for a in np.linspace(0, 2 * np.pi, 7, endpoint=False)]
     assert_agree(p, v, u, [o, *far], prm)
+
+
+def test_single_fast_every_input_form_bitwise() -> None:
+    # multi_filter's K = 1 call path takes plain float64 (..., 2) batches without broadcast_vectors
+    # (_flat_batch) and one Obstacle without _check_obstacles; every other form (views, Fortran order,
+    # lists, float32, broadcasting, a tuple, a bare Obstacle, the obstacle twice) goes the validated way.
+    # All must give the numpy path's bits, and safety_filter's values.
+    prm = FilterParams()
+    (o,), p, v, u = mcheck.random_scene(np.random.default_rng(24), 1, 60, prm)
+    one = FilterParams(obstacle_center=o.center, obstacle_radius=o.radius)
+    ref = multi._multi_filter_numpy(p, v, u, [o], prm)
+    forms = {
+        "plain": (p, v, u),
+        "strided view": (np.repeat(p, 2, axis=0)[::2], v, u),
+        "fortran": (np.asfortranarray(p), np.asfortranarray(v), np.asfortranarray(u)),
+        "lists": (p.tolist(), v.tolist(), u.tolist()),
+        "3-d": (p.reshape(3, 20, 2), v.reshape(3, 20, 2), u.reshape(3, 20, 2)),
+    }
+    for name, (pp, vv, uu) in forms.items():
+        for obs in ([o], (o,), o, [o, o]):
+            a = multi_filter(pp, vv, uu, obs, prm)  # type: ignore[arg-type]
+            k = 2 if isinstance(obs, list) and len(obs) == 2 else 1
+            lead = np.asarray(pp).shape[:-1]
+            assert a.u.shape == (*lead, 2) and a.active.shape == (*lead, k), (name, obs)
+            a.check()
+            # Built by MultiFilterResult._trusted: the validating constructor accepts the same fields.
+            assert isinstance(a, MultiFilterResult)
+            MultiFilterResult(**{f: getattr(a, f) for f in FIELDS})
+            with pytest.raises(dataclasses.FrozenInstanceError):
+                a.u = a.u  # type: ignore[misc]
+            for f in FIELDS:
+                want = getattr(ref, f)
+                if f == "active":
+                    want = np.repeat(want, k, axis=1)
+                got = getattr(a, f).reshape(want.shape)
+                assert same_bits(got, want), (name, f, obs)
+        np.testing.assert_array_equal(multi_filter(pp, vv, uu, [o], prm).u.reshape(-1, 2),
+                                      safety_filter(p, v, u, one))
+    # One state (lead ()), and broadcasting one state against a batch.
+    s = multi_filter(p[0], v[0], u[0], [o], prm)
+    assert s.u.shape == (2,) and s.feasible.shape == () and s.active.shape == (1,)
+    assert same_bits(s.u, ref.u[0]) and same_bits(s.error_bound, ref.error_bound[0])
+    b = multi_filter(p, v[0], u, [o], prm)
+    assert same_bits(b.u, multi._multi_filter_numpy(p, v[0], u, [o], prm).u)
+    # float32 inputs are converted (the same values as float64 inputs of those values).
+    p32, v32, u32 = (x.astype(np.float32) for x in (p, v, u))
+    assert same_bits(multi_filter(p32, v32, u32, [o], prm).u,
+                     multi._multi_filter_numpy(p32.astype(float), v32.astype(float), u32.astype(float), [o], prm).u)
+
+
+def test_single_fast_runs_once_on_a_flagged_batch(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A batch the fused kernel flags goes to the general path once (not through the fused kernel twice).
+    prm = FilterParams()
+    (o,), p, v, u = mcheck.random_scene(np.random.default_rng(25), 1, 50, prm)
+    u[4] = [1e200, 1e200]  # ||u||^2 overflows: flagged
+    calls = []
+    real = _multi_kernels.single_fast
+
+    def counting(*args: Any) -> Any:
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(_multi_kernels, "single_fast", counting)
+    a = multi_filter(p, v, u, [o], prm)
+    assert len(calls) == 1
+    for f in FIELDS:
+        assert same_bits(getattr(a, f), getattr(multi._multi_filter_numpy(p, v, u, [o], prm), f)), f
+    calls.clear()
+    multi_filter(p[:4], v[:4], u[:4], [o], prm)
+    assert len(calls) == 1  # and the fast path is taken where nothing is flagged
