@@ -168,3 +168,101 @@ def test_overlapping_obstacles_run() -> None:
     t = TrialSet(np.array([[-3.0, 0.2]]), np.array([[0.5, 0.0]]), np.array([[4.0, 0.0]]))
     res = run_field_rows(t, Protocol(horizon=0.5), sc)
     assert not any(r.collided[0] for r in res.values() if r.name != "nominal")
+
+
+# ---- the study in chunks (issue 19): per-chunk draws, identical on every scheduler, resumable ----
+
+# Fast starts (|v| up to 2.5 m/s) into the squeeze: some start outside S2, so the CBF rows collide
+# and the attribution runs inside the chunks; 40 trials in chunks of 16 (the last one short).
+FAST = Protocol(horizon=2.0, velocity_box=((1.0, 2.5), (-0.5, 0.5)))
+
+
+def _chunked(executor=None, *, seed: int = 1, chunk_size: int = 16, scene: Scene | None = None):  # type: ignore[no-untyped-def]
+    from cbfverify.montecarlo.multi import run_field_montecarlo
+
+    return run_field_montecarlo(40, seed, FAST, scene or load_scene_squeeze(), rows=default_field_rows()[:2],
+                                executor=executor, chunk_size=chunk_size)
+
+
+def load_scene_squeeze() -> Scene:
+    from cbfverify.scene import load_scene
+
+    return load_scene("docs/scenes/squeeze.json")
+
+
+def _doc(exp) -> dict:  # type: ignore[no-untyped-def]
+    d = field_json(exp)
+    d.pop("seconds")
+    return d
+
+
+def test_chunked_study_draws_per_chunk_and_equals_the_unchunked_study_on_the_same_trials(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify import chunks
+    from cbfverify.montecarlo.field import draw_chunked_field_trials, draw_field_block
+
+    sc = load_scene_squeeze()
+    exp = _chunked()
+    # the trials are the concatenation of the blocks each chunk drew itself, block b from its own seed
+    trials = draw_chunked_field_trials(40, 1, FAST, sc, chunk_size=16)
+    assert np.array_equal(exp.trials.p0, trials.p0) and np.array_equal(exp.trials.goal, trials.goal)
+    b1 = draw_field_block(1, 16, 1, FAST, sc)
+    assert np.array_equal(trials.v0[16:32], b1.v0) and not np.array_equal(trials.v0[:16], b1.v0)
+    # every trial is simulated on its own: the chunked study is the unchunked one on those trials
+    whole = run_field_study(trials, FAST, sc, rows=default_field_rows()[:2])
+    assert _doc(exp) == _doc(whole)
+    assert [(a.trial, a.row, a.primary, a.facts) for a in exp.attributions] == \
+        [(a.trial, a.row, a.primary, a.facts) for a in whole.attributions]
+    n_seq = int(exp.results["sequential"].collided.sum())
+    assert n_seq > 0 and len(exp.attributions) == n_seq  # the comparison covers attributed collisions
+    assert all(a.recheck(FAST) for a in exp.attributions)
+    # resumable: a second run reuses every chunk and reports the same; another seed draws other trials
+    ck = chunks.Checkpoint(tmp_path / "ck")
+    first = _chunked(chunks.InProcessExecutor(checkpoint=ck))
+    again = chunks.InProcessExecutor(checkpoint=ck)
+    second = _chunked(again)
+    assert _doc(first) == _doc(second) == _doc(exp)
+    assert ck.reused == {"montecarlo-field": (6, 6)}
+    assert not np.array_equal(_chunked(seed=2).trials.p0, exp.trials.p0)
+
+
+def test_a_field_checkpoint_of_another_run_is_refused(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify import chunks
+    from cbfverify.errors import CheckpointError
+
+    ck = chunks.Checkpoint(tmp_path / "ck")
+    _chunked(chunks.InProcessExecutor(checkpoint=ck))
+    for kw, field in (({"seed": 2}, "root_seed"), ({"chunk_size": 20}, "param:chunk"),
+                      ({"scene": SQUEEZE}, "param:scene")):
+        with pytest.raises(CheckpointError, match="another run") as err:
+            _chunked(chunks.InProcessExecutor(checkpoint=ck), **kw)
+        assert field in str(err.value) and "another run" in str(err.value)
+    # a checkpoint written when the trials were drawn otherwise (an older key) is refused, not mixed in
+    kfile = tmp_path / "ck" / "montecarlo-field" / "key.json"
+    stored = json.loads(kfile.read_text())
+    stored["key"]["param:draw"] = "draw_field_trials(n, seed) in the client"
+    stored["sha256"] = "0" * 64
+    kfile.write_text(json.dumps(stored))
+    with pytest.raises(CheckpointError, match="param:draw"):
+        _chunked(chunks.InProcessExecutor(checkpoint=ck))
+
+
+def test_chunked_study_identical_on_a_local_cluster_and_through_the_cli(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    pytest.importorskip("distributed", reason="the dask extra (pip install -e '.[dask]') is not installed")
+    from cbfverify import chunks
+
+    with chunks.make_executor("dask-local", 2) as local:
+        assert _doc(_chunked(local)) == _doc(_chunked())
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps(SQUEEZE.to_dict()))
+    base = ["montecarlo", "--scene", str(scene), "--trials", "30", "--horizon", "1.0", "--no-progress",
+            "--sampled-data"]
+    assert main([*base, "--json", str(tmp_path / "a.json")]) == 0
+    assert main([*base, "--scheduler", "dask-local", "--workers", "2", "--checkpoint", str(tmp_path / "ck"),
+                 "--json", str(tmp_path / "b.json")]) == 0
+    assert main([*base, "--checkpoint", str(tmp_path / "ck"), "--json", str(tmp_path / "c.json")]) == 0
+    a, b, c = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json", "c.json"))
+    for d in (a, b, c):
+        d.pop("seconds")
+    assert a == b == c and set(a["rows"]) == {"nominal", "sequential", "exact", "exact-norm", "sampled-data"}
+    # another seed in the same checkpoint: refused, exit status 2
+    assert main([*base, "--seed", "5", "--checkpoint", str(tmp_path / "ck")]) == 2

@@ -168,10 +168,16 @@ def _run_field(args: argparse.Namespace, prot: mc.Protocol, json_path: Path | No
     else:
         scene, source = field.random_field(args.random_obstacles, args.seed), \
             f"random field, K={args.random_obstacles}, seed {args.seed}"
-    trials = field.draw_field_trials(args.trials, args.seed, prot, scene)
     rows = multi.default_field_rows() + ((multi.sampled_data_field_row(prot.dt),) if args.sampled_data else ())
-    exp = multi.run_field_study(trials, prot, scene, rows=rows, attribution=not args.no_attribution, source=source,
-                                progress=Progress(enabled=False if args.no_progress else None))
+    with executor_from(args) as executor:
+        # each chunk draws its own trials (montecarlo.field.draw_field_block) on whichever worker runs it
+        exp = multi.run_field_montecarlo(args.trials, args.seed, prot, scene, rows=rows,
+                                         attribution=not args.no_attribution, source=source,
+                                         progress=Progress(enabled=False if args.no_progress else None),
+                                         executor=executor)
+    refused = report_reuse(executor, "montecarlo")
+    if refused is not None:
+        return refused
     if args.json:
         text = json.dumps(multi.field_json(exp), indent=2, allow_nan=False, default=str) + "\n"
         write_text(json_path if json_path is not None else "-", text, option="--json")

@@ -12,6 +12,12 @@ trial of a collision-avoidance task:
   fewer than 1 draw in 100 is usable;
 * :func:`check_field_trials` *refuses* a user-supplied :class:`~cbfverify.montecarlo.TrialSet`
   with such a trial: the error names the trial and the obstacle.
+
+The study of ``cbfverify montecarlo --scene`` draws its trials in blocks of :data:`FIELD_CHUNK`
+(:func:`draw_field_block`): block ``b`` of root seed ``s`` is :func:`draw_field_trials` seeded from
+``SeedSequence([s, crc32("montecarlo-field/trials"), b])`` (:func:`cbfverify.chunks.chunk_seed`), so
+each chunk of the study draws its own trials on its worker, and every row's chunk ``b`` sees the
+same trials (common random numbers across the rows).
 """
 
 from __future__ import annotations
@@ -21,12 +27,14 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfverify.chunks import chunk_seed
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.protocol import Protocol, TrialSet, _uniform
 from cbfverify.multi import Obstacle
 from cbfverify.scene import Scene
 
-__all__ = ["FIELD_REGION", "FIELD_RADII", "check_field_trials", "draw_field_trials", "field_h", "random_field"]
+__all__ = ["FIELD_CHUNK", "FIELD_REGION", "FIELD_RADII", "check_field_trials", "draw_chunked_field_trials",
+           "draw_field_block", "draw_field_trials", "field_h", "random_field"]
 
 #: Region of the random field's centres, ((xlo, xhi), (ylo, yhi)): between the start box
 #: (px <= -1) and the goal box (px >= 3) of Section V-C, so that every trial crosses it.
@@ -36,6 +44,14 @@ FIELD_RADII: tuple[float, float] = (0.3, 0.8)
 # Smallest gap between two random obstacles (m): they may come close enough to squeeze the
 # robot (the infeasibility the several-obstacle theorem is about) but do not overlap.
 _FIELD_GAP = 0.05
+#: Trials per chunk (and per block of draws) of the several-obstacle study. A step costs mostly
+#: numpy call overhead, so small chunks multiply the in-process time (squeeze scene, 200 steps of
+#: one row: 250 trials 0.77 s, 500 trials 0.83 s, 1,000 trials 1.30 s). With 1,000 a run of up to
+#: 1,000 trials costs in process what one batch did; the rows are separate chunk groups, so
+#: such a run still has one chunk per row to spread over the workers.
+FIELD_CHUNK = 1000
+#: Check id of the trial blocks (part of every block's seed).
+_BLOCK_ID = "montecarlo-field/trials"
 # Draws tried per obstacle before giving up on placing it without overlap.
 _FIELD_TRIES = 1000
 # A trial draw is refused when fewer than 1 in this many draws is usable.
@@ -131,3 +147,37 @@ def draw_field_trials(n: int, seed: int, protocol: Protocol, scene: Scene) -> Tr
         keep = [np.vstack([keep[0], p0[ok]]), np.vstack([keep[1], v0[ok]]), np.vstack([keep[2], g[ok]])]
         drawn += n
     return TrialSet(keep[0][:n].copy(), keep[1][:n].copy(), keep[2][:n].copy(), seed)
+
+
+def draw_field_block(block: int, n: int, seed: int, protocol: Protocol, scene: Scene) -> TrialSet:
+    """The ``n`` trials of block ``block`` of a run with root ``seed`` (module docstring).
+
+    :func:`draw_field_trials` seeded by the first word of
+    ``chunk_seed(seed, "montecarlo-field/trials", block)``; the returned set carries ``seed``.
+
+    Raises
+    ------
+    InvalidArgument
+        As :func:`draw_field_trials`.
+    """
+    _check_int("block", block, 0)
+    _check_int("seed", seed, 0)
+    word = int(chunk_seed(seed, _BLOCK_ID, block).generate_state(1)[0])
+    t = draw_field_trials(n, word, protocol, scene)
+    return TrialSet(t.p0, t.v0, t.goal, seed)
+
+
+def draw_chunked_field_trials(n: int, seed: int, protocol: Protocol, scene: Scene, *,
+                              chunk_size: int = FIELD_CHUNK) -> TrialSet:
+    """All ``n`` trials of a chunked study, block by block (what its chunks draw, concatenated in order).
+
+    The chunked study never calls this (each chunk draws its own block on its worker); it is the
+    client-side statement of which trials a seed means, for tests and for rerunning one trial.
+    ``chunk_size`` is the study's (the blocks are its chunks).
+    """
+    _check_int("n", n, 1)
+    _check_int("chunk_size", chunk_size, 1)
+    blocks = [draw_field_block(b, min(chunk_size, n - start), seed, protocol, scene)
+              for b, start in enumerate(range(0, n, chunk_size))]
+    return TrialSet(np.vstack([t.p0 for t in blocks]), np.vstack([t.v0 for t in blocks]),
+                    np.vstack([t.goal for t in blocks]), seed)

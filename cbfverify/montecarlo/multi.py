@@ -36,10 +36,18 @@ Every collision of the CBF rows is attributed (:func:`attribute_field`) to the f
 :data:`FIELD_CAUSES` that applies, following the hypotheses of the several-obstacle theorem
 (``proofs/multi.py``: forward invariance of :math:`\bigcap_k S_{2,k}` in continuous time while the
 half-plane problem stays feasible and the constraints are met).
+
+:func:`run_field_montecarlo` (``cbfverify montecarlo --scene``) runs the study as fixed-size chunks
+(:mod:`cbfverify.chunks`): one chunk group per row, chunks of
+:data:`~cbfverify.montecarlo.field.FIELD_CHUNK` trials; chunk ``b`` of every row draws trial block
+``b`` itself (:func:`~cbfverify.montecarlo.field.draw_field_block`), simulates the row on it and
+attributes the row's collisions in it. The results are reduced in chunk order, so the report is
+the same in process, on ``dask-local`` and on a cluster, and a ``--checkpoint`` resumes it.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -48,10 +56,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
 from cbfverify.claims import jsonable
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import saturate
-from cbfverify.montecarlo.field import check_field_trials, field_h
+from cbfverify.montecarlo.field import FIELD_CHUNK, check_field_trials, draw_field_block, field_h
 from cbfverify.montecarlo.protocol import Protocol, TrialSet
 from cbfverify.montecarlo.simulate import integrate_step
 from cbfverify.montecarlo.statistics import wilson_interval
@@ -76,6 +85,7 @@ __all__ = [
     "field_json",
     "field_summary_text",
     "field_trajectory",
+    "run_field_montecarlo",
     "run_field_rows",
     "run_field_study",
     "write_field_csv",
@@ -162,15 +172,18 @@ def default_field_rows() -> tuple[FieldRow, ...]:
             FieldRow("exact", _row_exact), FieldRow("exact-norm", _row_exact_norm))
 
 
-def sampled_data_field_row(dt: float, method: str = "one-step") -> FieldRow:
-    """The ``sampled-data`` row: the several-obstacle sampled-data filter at sample period ``dt``."""
+def _row_sampled_data(p: Any, v: Any, un: Any, obs: Obstacles, prm: FilterParams, *, dt: float, method: str
+                      ) -> tuple[Any, Any]:
     from cbfverify.sampled_data import multi_sampled_data_feasible, multi_sampled_data_filter
 
-    def fn(p: Any, v: Any, un: Any, obs: Obstacles, prm: FilterParams) -> tuple[Any, Any]:
-        u = multi_sampled_data_filter(p, v, un, obs, prm, dt=dt, method=method)
-        return u, ~multi_sampled_data_feasible(p, v, obs, prm, dt=dt, method=method)
+    u = multi_sampled_data_filter(p, v, un, obs, prm, dt=dt, method=method)
+    return u, ~multi_sampled_data_feasible(p, v, obs, prm, dt=dt, method=method)
 
-    return FieldRow("sampled-data", fn)
+
+def sampled_data_field_row(dt: float, method: str = "one-step") -> FieldRow:
+    """The ``sampled-data`` row: the several-obstacle sampled-data filter at sample period ``dt``."""
+    # a partial of a module function (not a closure): it names dt and method in a checkpoint's key
+    return FieldRow("sampled-data", functools.partial(_row_sampled_data, dt=dt, method=method))
 
 
 def _violations(p: Any, v: Any, u: Any, obs: Obstacles, prm: FilterParams) -> NDArray[np.bool_]:
@@ -511,6 +524,112 @@ def run_field_study(trials: TrialSet, protocol: Protocol, scene: Scene, *, rows:
             if row.attribute:
                 atts += attribute_field(trials, protocol, scene, row, np.flatnonzero(results[row.name].collided),
                                         progress=progress)
+    return FieldExperiment(protocol, scene, trials, results, tuple(atts), time.perf_counter() - t0, source)
+
+
+def _fn_name(fn: Any) -> str:
+    # a partial names its function and keywords: a checkpoint of another row is refused
+    if isinstance(fn, functools.partial):
+        kw = ", ".join(f"{k}={v!r}" for k, v in sorted(fn.keywords.items()))
+        return f"partial({_fn_name(fn.func)}, {kw})"
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
+
+
+#: Check id of the chunked several-obstacle study (its chunks' seeds, its checkpoint directory).
+FIELD_CHECK_ID = "montecarlo-field"
+#: How a chunk draws its trials; part of the checkpoint key, so that a checkpoint written when the
+#: trials were drawn otherwise (all at once in the client, before the chunks) is refused.
+_DRAW = "per-chunk blocks of draw_field_block"
+
+_RESULT_ARRAYS = ("collided", "first_step", "hit", "min_h", "stalled", "final_distance", "infeasible_steps",
+                  "violated_steps")
+
+
+def _field_chunk(chunk: Chunk, *, protocol: Protocol, scene: Scene, rows: tuple[FieldRow, ...],
+                 attribution: bool, chunk_size: int) -> dict[str, Any]:
+    """One chunk (runs on a worker): draw trial block ``start // chunk_size``, run one row, attribute its collisions."""
+    row = next(r for r in rows if r.name == chunk.group)
+    trials = draw_field_block(chunk.start // chunk_size, chunk.size, chunk.root_seed, protocol, scene)
+    res = _run_field_row(trials, protocol, scene, row)
+    atts: list[dict[str, Any]] = []
+    if attribution and row.attribute:
+        for a in attribute_field(trials, protocol, scene, row, np.flatnonzero(res.collided)):
+            atts.append({"trial": chunk.start + a.trial, "primary": a.primary, "causes": list(a.causes),
+                         "facts": a.facts})
+    return {"p0": trials.p0, "v0": trials.v0, "goal": trials.goal, "seconds": res.seconds,
+            **{k: getattr(res, k) for k in _RESULT_ARRAYS}, "attributions": atts}
+
+
+def run_field_montecarlo(n_trials: int, seed: int, protocol: Protocol, scene: Scene, *,
+                         rows: Sequence[FieldRow] | None = None, attribution: bool = True, source: str = "",
+                         progress: Progress | None = None, executor: Executor | None = None,
+                         chunk_size: int = FIELD_CHUNK) -> FieldExperiment:
+    """The study of ``cbfverify montecarlo --scene``, in chunks: ``n_trials`` trials of root ``seed``, every row.
+
+    Parameters
+    ----------
+    n_trials, seed
+        The trials: blocks of :data:`~cbfverify.montecarlo.field.FIELD_CHUNK` drawn by
+        :func:`~cbfverify.montecarlo.field.draw_field_block`, each inside its chunk (their
+        concatenation is :func:`~cbfverify.montecarlo.field.draw_chunked_field_trials`).
+    protocol, scene, rows, attribution, source
+        As :func:`run_field_study`.
+    progress
+        One bar of chunks (done / total, rate, ETA) for every backend.
+    executor
+        Where the chunks run and are checkpointed (:func:`cbfverify.chunks.make_executor`;
+        default in process). The result does not depend on it.
+    chunk_size
+        Trials per chunk and per block of draws (the trials a seed means depend on it; the
+        command line uses :data:`~cbfverify.montecarlo.field.FIELD_CHUNK`).
+
+    Returns
+    -------
+    FieldExperiment
+        Equal, row for row and attribution for attribution, to :func:`run_field_study` on
+        :func:`~cbfverify.montecarlo.field.draw_chunked_field_trials` (every trial is simulated on its
+        own); ``seconds`` is this call's wall time.
+
+    Raises
+    ------
+    InvalidArgument
+        Bad ``n_trials`` or ``seed``, duplicate row names, or a scene that covers the boxes.
+    cbfverify.errors.CheckpointError
+        The checkpoint holds this study's chunks for another run (seed, scene, protocol, rows,
+        trials, version, or the way trials were drawn).
+    """
+    for name, value, lo in (("n_trials", n_trials, 1), ("seed", seed, 0), ("chunk_size", chunk_size, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+            raise InvalidArgument(f"{name}={value!r} must be an integer >= {lo}")
+    t0 = time.perf_counter()
+    rows = default_field_rows() if rows is None else tuple(rows)
+    names = [r.name for r in rows]
+    if len(set(names)) != len(names) or not names:
+        raise InvalidArgument(f"row names must be distinct and at least one, got {names}")
+    chunks = plan_groups(FIELD_CHECK_ID, dict.fromkeys(names, n_trials), chunk_size, seed)
+    run = run_chunks(functools.partial(_field_chunk, protocol=protocol, scene=scene, rows=rows,
+                                       attribution=attribution, chunk_size=chunk_size), chunks,
+                     executor=executor, progress=progress,
+                     label=f"{len(scene)} obstacles, {len(rows)} rows ({protocol.label()})",
+                     key={"protocol": protocol.to_dict(), "scene": scene.to_dict(), "trials": n_trials,
+                          "rows": [[r.name, _fn_name(r.fn), r.attribute] for r in rows],
+                          "attribution": attribution, "chunk": chunk_size, "draw": _DRAW})
+    by_row: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
+    for c, r in zip(chunks, run.results, strict=True):
+        by_row[c.group].append(r)
+    first = by_row[names[0]]
+    trials = TrialSet(np.vstack([r["p0"] for r in first]), np.vstack([r["v0"] for r in first]),
+                      np.vstack([r["goal"] for r in first]), seed)
+    results: dict[str, FieldRowResult] = {}
+    atts: list[FieldAttribution] = []
+    for row in rows:
+        parts = by_row[row.name]
+        arrays = {k: np.concatenate([np.asarray(r[k]) for r in parts]) for k in _RESULT_ARRAYS}
+        results[row.name] = FieldRowResult(row.name, n_obstacles=len(scene),
+                                           seconds=float(sum(r["seconds"] for r in parts)), **arrays)
+    for row in rows:  # the order of run_field_study: row by row, each row's collisions in trial order
+        atts += [FieldAttribution(int(a["trial"]), row.name, str(a["primary"]), tuple(a["causes"]), dict(a["facts"]))
+                 for r in by_row[row.name] for a in r["attributions"]]
     return FieldExperiment(protocol, scene, trials, results, tuple(atts), time.perf_counter() - t0, source)
 
 
