@@ -210,3 +210,29 @@ def test_a_sweep_keeps_one_chunk_of_states_alive_only_while_it_runs() -> None:
         sweeps.sample = orig
     assert len(seen) > 2 and not seen[0] and all(seen[1:])
     assert sweeps._LAST_BATCH[0] is None
+
+
+def test_sd_conservatism_in_chunks_resumes_and_refuses_another_runs_checkpoint(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.checks.sampled_data import conservatism_claims
+    from cbfverify.errors import CheckpointError
+    from cbfverify.verify import CheckContext
+
+    # 20,000 states: 2 chunks of states (the last one short); 6 trials at dt = 0.05 for each of 12 filters
+    kw = dict(n=20_000, dts=(0.05,), trials=6)
+    plain = [c.to_dict() for c in conservatism_claims(CheckContext(seed=3, quick=True), **kw)]
+    ck = chunks.Checkpoint(tmp_path / "ck")
+    first = [c.to_dict() for c in conservatism_claims(
+        CheckContext(seed=3, quick=True, executor=chunks.InProcessExecutor(checkpoint=ck)), **kw)]
+    again = chunks.Checkpoint(tmp_path / "ck")
+    second = [c.to_dict() for c in conservatism_claims(
+        CheckContext(seed=3, quick=True, executor=chunks.InProcessExecutor(checkpoint=again)), **kw)]
+    assert plain == first == second and plain[0]["verdict"] == "confirmed"
+    assert again.reused == {"sd-conservatism": (2, 2), "sd-conservatism-loop": (12, 12)}
+    assert "20,000 states" in plain[0]["details"]["markdown"]
+    # another seed draws other states, and its chunks are refused by this checkpoint, not mixed in
+    assert conservatism_claims(CheckContext(seed=4, quick=True), **kw)[0].to_dict() != plain[0]
+    with pytest.raises(CheckpointError, match="root_seed"):
+        conservatism_claims(CheckContext(seed=4, quick=True, executor=chunks.InProcessExecutor(checkpoint=ck)), **kw)
+    with pytest.raises(CheckpointError, match="param:trials"):
+        conservatism_claims(CheckContext(seed=3, quick=True, executor=chunks.InProcessExecutor(checkpoint=ck)),
+                            **{**kw, "trials": 7})

@@ -126,6 +126,15 @@ def test_sweep_table_identical_on_a_local_cluster(local: chunks.Executor) -> Non
     assert a.to_dict() == b.to_dict() and len(a.rows) == 4
 
 
+def test_sd_conservatism_identical_on_a_local_cluster(local: chunks.Executor) -> None:
+    from cbfverify.checks.sampled_data import conservatism_claims
+
+    kw = dict(n=20_000, dts=(0.01, 0.05), trials=6)  # 2 chunks of states per dt; loops at dt = 0.05
+    x = conservatism_claims(CheckContext(seed=9, quick=True), **kw)
+    y = conservatism_claims(CheckContext(seed=9, quick=True, executor=local), **kw)
+    assert [c.to_dict() for c in x] == [c.to_dict() for c in y] and x[0].verdict == "confirmed"
+
+
 def test_montecarlo_identical_chunked_in_process_and_on_a_local_cluster(local: chunks.Executor, tmp_path) -> None:  # type: ignore[no-untyped-def]
     from cbfverify import montecarlo as mc
 
@@ -274,6 +283,17 @@ def test_separate_scheduler_and_workers_give_the_in_process_results_and_survive_
     assert main([*base, "--scheduler", cluster.address, "--json", str(tmp_path / "b.json")]) == 0
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
     assert _strip(a) == _strip(b)
+
+
+def test_scene_montecarlo_through_a_separate_scheduler_gives_the_in_process_report(
+        cluster: _Cluster, tmp_path: Path) -> None:
+    # cbfverify montecarlo --scene on tcp://: every row's chunks drawn and run by the worker processes
+    base = ["montecarlo", "--scene", str(ROOT / "docs" / "scenes" / "squeeze.json"), "--trials", "20",
+            "--horizon", "1.0", "--seed", "3", "--no-progress"]
+    assert main([*base, "--json", str(tmp_path / "a.json")]) == 0
+    assert main([*base, "--scheduler", cluster.address, "--workers", "2", "--json", str(tmp_path / "b.json")]) == 0
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
+    assert _strip(a) == _strip(b) and a["trials"] == 20
 
 
 def test_unreachable_scheduler_is_a_clear_error_naming_the_address(capsys: pytest.CaptureFixture[str]) -> None:

@@ -31,8 +31,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.checks.intersample import PAPER_DT, _s2_mixture
-from cbfverify.chunks import Chunk, plan_groups, run_chunks
+from cbfverify.chunks import Chunk, chunk_seed, plan_groups, run_chunks
 from cbfverify.claims import Claim, Verdict
+from cbfverify.errors import InvalidArgument
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
 
@@ -469,52 +470,175 @@ def _row_fn(p: Any, v: Any, un: Any, prm: FilterParams, *, dt: float, method: st
     return sampled_data_filter(p, v, un, prm, dt=dt, method=method, domain=comparison_domain())
 
 
+#: States per chunk of sd-conservatism: every filter (compare_margins) at one dt on 2^14 states.
+_CONS_CHUNK = 1 << 14
+#: Closed-loop trials per chunk of sd-conservatism (one filter at one dt). A closed-loop step costs
+#: mostly numpy call overhead, so one chunk holds every trial of the default run (200): in process
+#: the loops cost what they did unchunked, and the 4 x 12 (dt, filter) chunks spread over workers.
+_LOOP_CHUNK = 200
+
+
+def _cons_states_chunk(chunk: Chunk, *, prm: FilterParams, dts: tuple[float, ...]) -> dict[str, Any]:
+    """One chunk of the fair table (runs on a worker): block ``start // _CONS_CHUNK`` of states at one dt.
+
+    The block's states are drawn from ``chunk_seed(root, "sd-conservatism/states", block)``, the same
+    block at every dt (every filter and every dt on the same states). The means of
+    :func:`~cbfverify.sampled_data.compare_margins` come back with their counts, to be pooled.
+    """
+    from cbfverify.sampled_data import compare_margins, in_second_order_set, sampled_data_margin
+
+    dt = dts[int(chunk.group)]
+    rng = np.random.default_rng(chunk_seed(chunk.root_seed, "sd-conservatism/states", chunk.start // _CONS_CHUNK))
+    p, v, un = _s2_mixture(rng, chunk.size, prm)
+    cmp = compare_margins(p, v, un, prm, dt=dt, domain=comparison_domain())
+    s2 = in_second_order_set(p, v, prm, exact=True)
+    nu = {mm: sampled_data_margin(p[s2], v[s2], prm, dt=dt, method=mm, domain=comparison_domain())
+          for mm in ("exact", "bgp-thm2", "bgp-thm3")}
+    pos = nu["exact"] > 0
+    return {"states": cmp.states, "in_s2": cmp.in_s2, "common": cmp.common, "rows": [dict(r) for r in cmp.rows],
+            "thm2_over_exact": nu["bgp-thm2"][pos] / nu["exact"][pos],
+            "thm3_over_exact": nu["bgp-thm3"][pos] / nu["exact"][pos],
+            "thm3_below_exact": int(np.count_nonzero(nu["bgp-thm3"] < nu["exact"])), "s2_margins": int(s2.sum())}
+
+
+def _cons_loop_chunk(chunk: Chunk, *, prm: FilterParams, dts: tuple[float, ...], methods: tuple[str, ...]
+                     ) -> dict[str, Any]:
+    """One closed-loop chunk (runs on a worker): one filter at one dt on trial block ``start // _LOOP_CHUNK``.
+
+    The block's trials (Table II's boxes, 20 s) come from ``chunk_seed(root, "sd-conservatism/trials",
+    block)``, the same block for every filter and dt; only its starts in S2 are run.
+    """
+    from cbfverify.montecarlo import Protocol, draw_trials
+    from cbfverify.sampled_data import in_second_order_set
+
+    i, j = (int(x) for x in chunk.group.split("/"))
+    dt, method = dts[i], methods[j]
+    word = int(chunk_seed(chunk.root_seed, "sd-conservatism/trials", chunk.start // _LOOP_CHUNK).generate_state(1)[0])
+    tr = draw_trials(chunk.size, word, Protocol(dt=dt, horizon=20.0))
+    keep = np.flatnonzero(in_second_order_set(tr.p0, tr.v0, prm, exact=True))
+    if not keep.size:
+        return {"kept": 0, "reached": 0, "collided": 0}
+    out = closed_loop(_loop_fn(method, dt), tr.p0[keep], tr.v0[keep], tr.goal[keep], dt, prm)
+    return {"kept": int(keep.size), "reached": int(out["reached"].sum()), "collided": int(out["collided"].sum())}
+
+
+def _pool_rows(parts: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of compare_margins over the union of the chunks' states, reduced in chunk order.
+
+    Means are pooled with their own counts (``nu_mean`` and the interventions over the S2 states,
+    ``next_infeasible`` over the hypothesis states); fractions of counts are rebuilt exactly
+    (``round(fraction * n)`` recovers the count: its rounding error is far below 1/2).
+    """
+    n_s2 = [int(x["in_s2"]) for x in parts]
+    s2 = sum(n_s2)
+    out = []
+    for k, first in enumerate(parts[0]["rows"]):
+        rows = [x["rows"][k] for x in parts]
+        if any(r["method"] != first["method"] for r in rows):
+            raise AssertionError("sd-conservatism: the chunks' rows are not in the same order")
+        hyp = [int(r["hypothesis_states"]) for r in rows]
+
+        def pooled(key: str, weights: Sequence[int], rows: list[dict[str, Any]] = rows) -> float:
+            tot = sum(weights)
+            if not tot:
+                return float("nan")
+            return float(sum(float(r[key]) * w for r, w in zip(rows, weights, strict=True) if w) / tot)
+
+        def count(key: str, weights: Sequence[int], rows: list[dict[str, Any]] = rows) -> int:
+            return sum(round(float(r[key]) * max(w, 1)) for r, w in zip(rows, weights, strict=True))
+
+        nh = sum(hyp)
+        out.append({
+            "method": first["method"],
+            "nu_mean": pooled("nu_mean", n_s2),
+            "nu_max": float(np.max([float(r["nu_max"]) for r, w in zip(rows, n_s2, strict=True) if w]))
+            if s2 else float("nan"),
+            "given_up": count("given_up", n_s2) / max(s2, 1),
+            "intervention": pooled("intervention", n_s2),
+            "extra_intervention": pooled("extra_intervention", n_s2),
+            "extra_over_rate0": pooled("extra_over_rate0", n_s2),
+            "violations": sum(int(r["violations"]) for r in rows),
+            "uncertified": sum(int(r["uncertified"]) for r in rows),
+            "hypothesis_states": nh,
+            "next_not_s2": sum(int(r["next_not_s2"]) for r in rows),
+            "next_infeasible": count("next_infeasible", hyp) / max(nh, 1),
+        })
+    return out
+
+
 def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequence[float] = TABLE_DTS,
                         trials: int | None = None) -> list[Claim]:
-    """The fair table: every filter on the same states at each dt, plus closed-loop goal-reach and collisions."""
-    from cbfverify.montecarlo import Protocol, draw_trials
-    from cbfverify.sampled_data import CERTIFIED, PUBLISHED, compare_margins, in_second_order_set, sampled_data_margin
+    """The fair table: every filter on the same states at each dt, plus closed-loop goal-reach and collisions.
+
+    Fixed-size seeded chunks (:mod:`cbfverify.chunks`): the states in blocks of :data:`_CONS_CHUNK`,
+    one chunk per (dt, block); the closed loops in blocks of :data:`_LOOP_CHUNK` trials, one chunk per
+    (dt, filter, block). Every block is drawn inside its chunk from its own seed, the same block for
+    every dt and filter; the chunks are reduced in chunk order, so the row is the same whatever runs
+    them, and a ``--checkpoint`` resumes it.
+    """
+    from cbfverify.sampled_data import CERTIFIED, MARGINS, PUBLISHED, UNSAFE
 
     prm = ctx.params
     m = n if n is not None else (20_000 if ctx.quick else 200_000)
     nt = trials if trials is not None else (10 if ctx.quick else 200)
-    p, v, un = _s2_mixture(ctx.rng("sd-conservatism"), m, prm)
+    dts = tuple(float(d) for d in dts)
+    for name, value in (("n", m), ("trials", nt)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise InvalidArgument(f"{name}={value!r} must be a positive integer")
+    # compare_margins' rows: the paper's filter, every margin, then the unsafe references
+    methods = ("paper", *MARGINS, *(u for u in UNSAFE if u not in MARGINS))
+    st_plan = plan_groups("sd-conservatism", {str(i): m for i in range(len(dts))}, _CONS_CHUNK, ctx.seed)
+    st = run_chunks(functools.partial(_cons_states_chunk, prm=prm, dts=dts), st_plan, executor=ctx.executor,
+                    progress=ctx.progress, label="sampled-data fair table",
+                    key={"params": prm.to_dict(), "states": m, "dts": list(dts), "chunk": _CONS_CHUNK})
+    # Under --quick only the closed loops of dt >= 0.05 run (<= 400 steps; the per-step cost is
+    # numpy call overhead): the others report NaN goal reach and 0 collisions.
+    loop_counts = {f"{i}/{j}": (0 if ctx.quick and dt < 0.05 else nt)
+                   for i, dt in enumerate(dts) for j in range(len(methods))}
+    lp_plan = plan_groups("sd-conservatism-loop", loop_counts, _LOOP_CHUNK, ctx.seed)
+    lp = run_chunks(functools.partial(_cons_loop_chunk, prm=prm, dts=dts, methods=methods), lp_plan,
+                    executor=ctx.executor, progress=ctx.progress, label="fair table closed loops",
+                    key={"params": prm.to_dict(), "trials": nt, "dts": list(dts), "methods": list(methods),
+                         "quick": ctx.quick, "chunk": _LOOP_CHUNK})
+    loops: dict[str, list[dict[str, Any]]] = {g: [] for g in loop_counts}
+    for c, r in zip(lp_plan, lp.results, strict=True):
+        loops[c.group].append(r)
     tables: dict[str, Any] = {}
     markdown: list[str] = []
     goal: dict[str, Any] = {}
     viol = 0
     ratios: dict[str, Any] = {}
-    s2_all = in_second_order_set(p, v, prm, exact=True)
-    for dt in dts:
-        cmp = compare_margins(p, v, un, prm, dt=dt, domain=comparison_domain())
-        rows = [dict(r) for r in cmp.rows]
+    for i, dt in enumerate(dts):
+        parts = [r for c, r in zip(st_plan, st.results, strict=True) if c.group == str(i)]
+        rows = _pool_rows(parts)
+        if [r["method"] for r in rows] != list(methods):
+            raise AssertionError(f"sd-conservatism: compare_margins rows {[r['method'] for r in rows]} != {methods}")
+        r2 = np.concatenate([np.asarray(x["thm2_over_exact"]) for x in parts])
+        r3 = np.concatenate([np.asarray(x["thm3_over_exact"]) for x in parts])
+        n_nu = sum(int(x["s2_margins"]) for x in parts)
         # State-by-state margin ratios against ours (the literature comparison of docs/sampled_data.md).
-        nu = {mm: sampled_data_margin(p[s2_all], v[s2_all], prm, dt=dt, method=mm, domain=comparison_domain())
-              for mm in ("exact", "bgp-thm2", "bgp-thm3")}
-        pos = nu["exact"] > 0
         ratios[f"{dt:g}"] = {
-            "thm2_over_exact_median": float(np.median(nu["bgp-thm2"][pos] / nu["exact"][pos])) if pos.any() else None,
-            "thm3_over_exact_median": float(np.median(nu["bgp-thm3"][pos] / nu["exact"][pos])) if pos.any() else None,
-            "thm3_below_exact_fraction": float(np.mean(nu["bgp-thm3"] < nu["exact"])),
+            "thm2_over_exact_median": float(np.median(r2)) if r2.size else None,
+            "thm3_over_exact_median": float(np.median(r3)) if r3.size else None,
+            "thm3_below_exact_fraction": sum(int(x["thm3_below_exact"]) for x in parts) / n_nu if n_nu
+            else float("nan"),
         }
-        tr = draw_trials(nt, ctx.seed, Protocol(dt=dt, horizon=20.0))
-        keep = np.flatnonzero(in_second_order_set(tr.p0, tr.v0, prm, exact=True))
-        # Under --quick only the closed loops of dt >= 0.05 run (<= 400 steps; the per-step cost is
-        # numpy call overhead): the others report NaN goal reach and 0 collisions.
-        if ctx.quick and dt < 0.05:
-            keep = keep[:0]
-        for r in rows:
-            if not keep.size:
+        kept = 0
+        for j, r in enumerate(rows):
+            lps = loops[f"{i}/{j}"]
+            k = sum(x["kept"] for x in lps)
+            kept = k
+            if not k:
                 r["goal_reach"], r["loop_collisions"] = float("nan"), 0
                 continue
-            out = closed_loop(_loop_fn(r["method"], dt), tr.p0[keep], tr.v0[keep], tr.goal[keep], dt, prm)
-            r["goal_reach"] = float(out["reached"].mean())
-            r["loop_collisions"] = int(out["collided"].sum())
+            r["goal_reach"] = sum(x["reached"] for x in lps) / k
+            r["loop_collisions"] = sum(x["collided"] for x in lps)
             if r["method"] in CERTIFIED:
                 viol += r["violations"] + r["loop_collisions"]
         tables[f"{dt:g}"] = rows
-        markdown.append(f"dt = {dt:g} ({cmp.states:,} states, {cmp.in_s2:,} in S2, {cmp.common:,} common; "
-                        f"closed loop: {keep.size} S2 starts of the Table II protocol, exact hold)\n\n"
+        markdown.append(f"dt = {dt:g} ({sum(x['states'] for x in parts):,} states, "
+                        f"{sum(x['in_s2'] for x in parts):,} in S2, {sum(x['common'] for x in parts):,} common; "
+                        f"closed loop: {kept} S2 starts of the Table II protocol, exact hold)\n\n"
                         + _table_md(rows))
         ours_rows = [r for r in rows if r["method"] in ("exact", "z-margin", "one-step")]
         pub_rows = [r for r in rows if r["method"] in PUBLISHED]
@@ -538,7 +662,8 @@ def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequenc
                   "closed-loop collisions on the same states; the extra intervention of our best filter over the "
                   "unsafe references (none, none-rate) against the best published one is in the details",
         verdict="confirmed" if viol == 0 else "refuted",
-        method=f"{m:,} states (grazing + annulus), dt in {list(dts)}, Table I parameters; {nt} closed-loop trials",
+        method=f"{m:,} states (grazing + annulus) in chunks of {_CONS_CHUNK:,}, dt in {list(dts)}, Table I "
+               f"parameters; {nt} closed-loop trials in chunks of {_LOOP_CHUNK}",
         states_checked=m * len(dts), evidence=ev,
         details={"tables": tables, "markdown": "\n".join(markdown), "goal": goal, "margin_ratios": ratios},
     )]
