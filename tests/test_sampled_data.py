@@ -187,6 +187,30 @@ def test_conservatism_table_is_computed() -> None:
     assert "| one-step |" in c.details["markdown"] and set(c.details["goal"]) == {"0.01", "0.05"}
 
 
+def test_conservatism_chunks_pool_to_the_table_of_their_concatenated_states() -> None:
+    # The chunked fair table against compare_margins on the union of its chunks' states (the blocks
+    # each chunk draws, concatenated): counts equal, pooled means equal to rounding. The unsafe
+    # references' hundreds of certified violations go through the same pooling as the certified
+    # filters' zeros, so a pooling that lost or doubled a chunk would show here.
+    from cbfverify.checks.intersample import _s2_mixture
+    from cbfverify.checks.sampled_data import _CONS_CHUNK, comparison_domain
+    from cbfverify.chunks import chunk_seed
+
+    prm = FilterParams()
+    (c,) = conservatism_claims(CheckContext(quick=True, seed=5), n=_CONS_CHUNK + 900, dts=(0.05,), trials=4)
+    blocks = [_s2_mixture(np.random.default_rng(chunk_seed(5, "sd-conservatism/states", b)), size, prm)
+              for b, size in enumerate((_CONS_CHUNK, 900))]
+    p, v, un = (np.concatenate([blk[i] for blk in blocks]) for i in range(3))
+    ref = {r["method"]: r for r in compare_margins(p, v, un, prm, dt=0.05, domain=comparison_domain()).rows}
+    rows = {r["method"]: r for r in c.details["tables"]["0.05"]}
+    assert list(rows) == list(ref) and rows["none"]["violations"] > 100
+    for m, r in ref.items():
+        for key in ("violations", "uncertified", "hypothesis_states", "next_not_s2", "given_up", "next_infeasible"):
+            assert rows[m][key] == r[key], (m, key)
+        for key in ("nu_mean", "nu_max", "intervention", "extra_intervention", "extra_over_rate0"):
+            assert rows[m][key] == pytest.approx(r[key], rel=1e-12, abs=1e-15, nan_ok=True), (m, key)
+
+
 @pytest.mark.slow
 def test_closed_loop_has_no_collision_from_s2_starts() -> None:
     (c,) = closed_loop_claims(CheckContext(quick=True, seed=0), trials=40)
