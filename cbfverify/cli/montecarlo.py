@@ -60,7 +60,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                        help="run the several-obstacle closed loop over this scene ({\"obstacles\": [{\"center\": "
                        "[x, y], \"radius\": r}, ...]}, docs/schema/scene.schema.json) instead of Table II: rows "
                        "nominal, sequential, exact, exact-norm; collision and stall rates, infeasibility events, "
-                       "the cause of every collision; --figures draws the trajectories over the field. Exit 0 "
+                       "the cause of every collision; --figures draws the trajectories over the field; runs in "
+                       "chunks, so --scheduler, --workers and --checkpoint apply. Exit 0 "
                        "after a run, 2 on bad input (e.g. a scene covering the start box)")
     field.add_argument("--random-obstacles", type=positive_int, metavar="K",
                        help="as --scene, over K non-overlapping random obstacles drawn with --seed")

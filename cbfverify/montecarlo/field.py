@@ -45,8 +45,9 @@ FIELD_RADII: tuple[float, float] = (0.3, 0.8)
 # robot (the infeasibility the several-obstacle theorem is about) but do not overlap.
 _FIELD_GAP = 0.05
 #: Trials per chunk (and per block of draws) of the several-obstacle study. A step costs mostly
-#: numpy call overhead, so small chunks multiply the in-process time (squeeze scene, 200 steps of
-#: one row: 250 trials 0.77 s, 500 trials 0.83 s, 1,000 trials 1.30 s). With 1,000 a run of up to
+#: numpy call overhead, so small chunks multiply the in-process time (run_field_rows, squeeze scene,
+#: 200 steps, the 4 default rows: 250 trials 0.77 s, 500 trials 0.83 s, 1,000 trials 1.30 s, on the
+#: shared 2-core machine). With 1,000 a run of up to
 #: 1,000 trials costs in process what one batch did; the rows are separate chunk groups, so
 #: such a run still has one chunk per row to spread over the workers.
 FIELD_CHUNK = 1000
