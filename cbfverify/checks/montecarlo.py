@@ -12,8 +12,9 @@ Rows (subject ``paper`` unless noted):
 * ``mc-kernel`` (toolkit): the compiled kernel equals the generic path bit for bit.
 * ``mc-attribution`` (toolkit): every attribution re-derives from its evidence.
 
-The trials are drawn with ``draw_trials(n, ctx.seed)``, so ``cbfverify montecarlo --seed S``
-reproduces the rows of ``cbfverify verify --seed S``.
+The trials are the :class:`~cbfverify.montecarlo.TrialPlan` ``(n, ctx.seed)``, drawn chunk by chunk
+from each chunk's own seed, so ``cbfverify montecarlo --seed S`` reproduces the rows of
+``cbfverify verify --seed S``, on every scheduler.
 """
 
 from __future__ import annotations
@@ -162,12 +163,10 @@ def attribution_claim(exp: mc.Experiment, *, quick: bool) -> list[Claim]:
         lst = examples.setdefault(a.primary, [])
         if len(lst) < 3:
             lst.append({"trial": a.trial, "causes": list(a.causes), **a.facts})
-    # How the collisions split over starts inside / outside the second-order safe set S2.
-    z0 = mc.second_order_margin(exp.trials.p0, exp.trials.v0, exp.protocol.params)
-    col = exp.results["filter"].collided
-    s2 = {"starts_outside_S2": int(np.count_nonzero(z0 < 0)),
-          "collisions_outside_S2": int(np.count_nonzero(col & (z0 < 0))),
-          "collisions_inside_S2": int(np.count_nonzero(col & (z0 >= 0)))}
+    # How the collisions split over starts inside / outside the second-order safe set S2 (counted in the chunks).
+    fres = exp.results["filter"]
+    s2 = {"starts_outside_S2": fres.starts_outside_s2, "collisions_outside_S2": fres.collisions_outside_s2,
+          "collisions_inside_S2": fres.collisions_inside_s2}
     nz = ", ".join(f"{k} {v}" for k, v in counts.items() if v) or "none"
     ev = (f"{n} filter collisions; primary causes: {nz}; discretization applies to {allc['discretization']}, "
           f"infeasible to {allc['infeasible']}; {s2['starts_outside_S2']} starts outside S2, "
@@ -190,9 +189,9 @@ def attribution_claim(exp: mc.Experiment, *, quick: bool) -> list[Claim]:
                  "other_primary": others, "protocol": exp.protocol.label()},
     )
     bad = [a.trial for a in exp.attributions if not a.recheck(exp.protocol)]
-    first = exp.results["filter"].first_step
-    mismatch = [a.trial for a in exp.attributions if a.facts["first_step"] != int(first[a.trial])]
-    collided = int(np.count_nonzero(exp.results["filter"].collided))
+    first = fres.first_steps()
+    mismatch = [a.trial for a in exp.attributions if a.facts["first_step"] != first.get(a.trial)]
+    collided = fres.collisions
     tk_ok = not bad and not mismatch and n == collided and sum(counts.values()) == n
     toolkit = Claim(
         id="mc-attribution",
@@ -355,28 +354,22 @@ def check_montecarlo(ctx: CheckContext) -> list[Claim]:
     n = mc.QUICK_TRIALS if ctx.quick else mc.DEFAULT_TRIALS
     base = mc.Protocol(params=ctx.params)
     variants = mc.protocol_variants(base, intersample=_intersample_available())
-    cache: dict[str, mc.TrialSet] = {}
-
-    def trials_for(p: mc.Protocol) -> mc.TrialSet:
-        if p.goal not in cache:
-            cache[p.goal] = mc.draw_trials(n, ctx.seed, p)
-        return cache[p.goal]
-
-    exp, readings = mc.run_readings(trials_for, variants, progress=ctx.progress, executor=ctx.executor)
+    plan = mc.TrialPlan(n, ctx.seed)
+    exp, readings = mc.run_readings(plan, variants, progress=ctx.progress, executor=ctx.executor)
     extra: dict[str, Any] = {}
     row = mc.sampled_data_row(base.dt)
     if row is not None:
         # The sampled-data filter runs the generic path (one batch call per step, ~1.6 ms per
         # step for 2,000 trials): on a subset, so that the checks stay within their time budget.
+        # The first m trials of the plan: a plan of m trials with the same seed and chunk size.
         m = _SAMPLED_DATA_TRIALS_QUICK if ctx.quick else _SAMPLED_DATA_TRIALS
-        sub = trials_for(base).subset(np.arange(min(m, n)))
         try:
-            res = mc.run_rows(sub, base, [row], progress=ctx.progress, executor=ctx.executor)[row.name]
-            z0 = mc.second_order_margin(sub.p0, sub.v0, base.params)
+            res = mc.run_plan_rows(mc.TrialPlan(min(m, n), ctx.seed, plan.chunk), base, [row], progress=ctx.progress,
+                                   executor=ctx.executor)[row.name]
             extra[row.name] = {
                 **mc.rate(res).to_dict(), "seconds": res.seconds,
-                "collisions_from_S2_starts": int(np.count_nonzero(res.collided & (z0 >= 0))),
-                "collisions_from_outside_S2": int(np.count_nonzero(res.collided & (z0 < 0))),
+                "collisions_from_S2_starts": res.collisions_inside_s2,
+                "collisions_from_outside_S2": res.collisions_outside_s2,
                 "mean_intervention": mc.mean_intervention(res, "nominal", "all", base.n_steps).to_dict(),
             }
         except Exception as err:  # a further row must not sink the paper's rows
@@ -387,7 +380,7 @@ def check_montecarlo(ctx: CheckContext) -> list[Claim]:
     # per step): every integrator, clipped, and the between-sample reading. 3 s (6 s) covers the
     # approach to the obstacle, where the projection is active, for starts in the Table I box.
     short = base.replace(horizon=3.0 if ctx.quick else 6.0)
-    sub = trials_for(base).subset(np.arange(16 if ctx.quick else 32))
+    sub = plan.take(range(16 if ctx.quick else 32), base)
     prots = [short.replace(integrator=i) for i in mc.INTEGRATORS] + [short.replace(clip=True)]
     if _intersample_available():
         prots.append(short.replace(collision="intersample"))

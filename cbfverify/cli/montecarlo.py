@@ -102,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
     with executor_from(args) as executor:
         try:
             exp, readings = mc.run_study(args.trials, args.seed, prot, readings=args.readings, extra_rows=extra,
-                                         attribution=not args.no_attribution, progress=progress, executor=executor)
+                                         attribution=not args.no_attribution, progress=progress, executor=executor,
+                                         per_trial=bool(args.csv))
         except Interrupted as stop:  # Ctrl-C, SIGTERM: what finished, marked interrupted, written below
             exp, readings = stop.partial
     refused = report_reuse(executor, "montecarlo")

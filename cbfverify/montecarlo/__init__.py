@@ -66,12 +66,15 @@ from cbfverify.montecarlo.protocol import (
     GOAL_READINGS,
     INTEGRATORS,
     QUICK_TRIALS,
+    TRIAL_CHUNK,
+    TRIALS_CHECK_ID,
     Protocol,
+    TrialPlan,
     TrialSet,
     draw_trials,
 )
 from cbfverify.montecarlo.rows import Row, default_rows, sampled_data_row, saturated_pd
-from cbfverify.montecarlo.simulate import RowResult, Trajectory, run_rows, trajectory
+from cbfverify.montecarlo.simulate import RowResult, RowSummary, Trajectory, run_plan_rows, run_rows, trajectory
 from cbfverify.montecarlo.simulate import _generic_step as _generic_step
 from cbfverify.montecarlo.simulate import _min_h as _min_h
 from cbfverify.montecarlo.statistics import (
@@ -105,9 +108,13 @@ __all__ = [
     "ReadingResult",
     "Row",
     "RowResult",
+    "RowSummary",
     "SHOWCASE",
     "Showcase",
+    "TRIALS_CHECK_ID",
+    "TRIAL_CHUNK",
     "Trajectory",
+    "TrialPlan",
     "TrialSet",
     "attribute",
     "check_field_trials",
@@ -124,6 +131,7 @@ __all__ = [
     "rate",
     "run_experiment",
     "run_field_study",
+    "run_plan_rows",
     "run_readings",
     "run_rows",
     "run_study",

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfverify.errors import InvalidArgument
 from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter
 from cbfverify.model import barrier, barrier_rate
@@ -57,7 +58,7 @@ class Attribution:
     Attributes
     ----------
     trial
-        Index in the :class:`TrialSet`.
+        Trial number (in the :class:`~cbfverify.montecarlo.protocol.TrialPlan` of the study, or the index in the :class:`TrialSet`).
     primary
         The first cause of :data:`CAUSES` (precedence order) that applies.
     causes
@@ -134,8 +135,11 @@ def _classify(facts: Mapping[str, Any], protocol: Protocol) -> tuple[str, tuple[
 
 
 def attribute(trials: TrialSet, protocol: Protocol, indices: Iterable[int], *,
-              progress: Progress | None = None) -> list[Attribution]:
+              progress: Progress | None = None, ids: Iterable[int] | None = None) -> list[Attribution]:
     """Attribute each collision of the paper's filter (the trials at ``indices``) to a cause.
+
+    ``ids``: the trial numbers to record, one per index (default the indices themselves): a
+    chunk that redrew a few trials of a large plan records their numbers in the plan.
 
     For each trial: rerun it step by step (same arithmetic as :func:`run_rows`), find the first
     collision, and evaluate every cause predicate of :data:`CAUSES`:
@@ -155,10 +159,13 @@ def attribute(trials: TrialSet, protocol: Protocol, indices: Iterable[int], *,
     prm = protocol.params
     progress = Progress(enabled=False) if progress is None else progress
     idx = [int(i) for i in indices]
+    names = idx if ids is None else [int(i) for i in ids]
+    if len(names) != len(idx):
+        raise InvalidArgument(f"ids has {len(names)} entries for {len(idx)} indices")
     out: list[Attribution] = []
     zoh = protocol.replace(integrator="zoh")
     with progress.stage("attribution", total=len(idx), unit="trial") as bar:
-        for i in idx:
+        for i, name in zip(idx, names, strict=True):
             p0, v0, g = trials.p0[i], trials.v0[i], trials.goal[i]
             tr = trajectory(p0, v0, g, protocol, safety_filter)
             k = _first_collision(tr, protocol)
@@ -191,6 +198,6 @@ def attribute(trials: TrialSet, protocol: Protocol, indices: Iterable[int], *,
                 "zoh_collided": bool(zoh_collided),
             }
             primary, causes = _classify(facts, protocol)
-            out.append(Attribution(i, primary, causes, facts))
+            out.append(Attribution(name, primary, causes, facts))
             bar.advance()
     return out

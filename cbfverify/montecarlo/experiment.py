@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,9 +16,9 @@ from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
 from cbfverify.errors import InvalidArgument
 from cbfverify.interrupts import Interrupted
 from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute
-from cbfverify.montecarlo.protocol import COLLISIONS, GOAL_READINGS, INTEGRATORS, Protocol, TrialSet
+from cbfverify.montecarlo.protocol import COLLISIONS, GOAL_READINGS, INTEGRATORS, Protocol, TrialPlan, TrialSet
 from cbfverify.montecarlo.rows import _MODES, Row, default_rows
-from cbfverify.montecarlo.simulate import RowResult, run_rows
+from cbfverify.montecarlo.simulate import RowSummary, run_plan_rows
 from cbfverify.montecarlo.statistics import INTERVENTION_READINGS, MeanSummary, RateSummary, mean_intervention, rate
 from cbfverify.progress import Progress
 from cbfverify.stats import CONFIDENCE, TestResult, compare_means, compare_proportions
@@ -44,7 +43,10 @@ PAPER: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True, slots=True)
 class Experiment:
-    """One protocol reading run over one trial set with every row, plus the filter's attribution.
+    """One protocol reading run over one trial plan with every row, plus the filter's attribution.
+
+    ``trials`` is the :class:`TrialPlan` (the trials themselves are drawn inside the chunks and
+    redrawn where needed, :meth:`TrialPlan.take`); ``results`` the rows' :class:`RowSummary`.
 
     ``interrupted``: the run was stopped (Ctrl-C, SIGTERM); ``results`` holds the rows that
     finished (each over every trial), ``attributions`` is empty unless the attribution finished,
@@ -52,8 +54,8 @@ class Experiment:
     """
 
     protocol: Protocol
-    trials: TrialSet
-    results: dict[str, RowResult]
+    trials: TrialPlan
+    results: dict[str, RowSummary]
     attributions: tuple[Attribution, ...]
     seconds: float
     interrupted: bool = False
@@ -82,10 +84,14 @@ class Experiment:
         return counts
 
 
-def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Sequence[Row] | None = None, *,
-                   attribution: bool = True, progress: Progress | None = None,
-                   executor: Executor | None = None) -> Experiment:
-    """Run every row on ``trials`` and attribute the collisions of the rows marked ``attribute``.
+def run_experiment(trials: TrialPlan | TrialSet, protocol: Protocol | None = None, rows: Sequence[Row] | None = None,
+                   *, attribution: bool = True, progress: Progress | None = None,
+                   executor: Executor | None = None, per_trial: bool = False) -> Experiment:
+    """Run every row on the trials and attribute the collisions of the rows marked ``attribute``.
+
+    ``trials``: a :class:`TrialPlan` (drawn chunk by chunk) or an explicit :class:`TrialSet`
+    (:meth:`TrialPlan.of`). ``per_trial``: keep every trial's outcome (for :func:`write_csv`).
+    Rows and attribution run in chunks on ``executor`` (default: in process).
 
     Raises
     ------
@@ -94,53 +100,50 @@ def run_experiment(trials: TrialSet, protocol: Protocol | None = None, rows: Seq
         finished and ``interrupted=True`` (no attribution unless it finished).
     """
     protocol = Protocol() if protocol is None else protocol
+    plan = TrialPlan.of(trials) if isinstance(trials, TrialSet) else trials
     t0 = time.perf_counter()
     rows = default_rows() if rows is None else tuple(rows)
+    attributed = [r for r in rows if r.attribute and _MODES.get(r.fn) == 1]
     try:
-        results = run_rows(trials, protocol, rows, progress=progress, executor=executor)
+        results = run_plan_rows(plan, protocol, rows, progress=progress, executor=executor,
+                                keep=[r.name for r in attributed], per_trial=per_trial)
     except Interrupted as stop:
-        exp = Experiment(protocol, trials, stop.partial, (), time.perf_counter() - t0, interrupted=True)
+        exp = Experiment(protocol, plan, stop.partial, (), time.perf_counter() - t0, interrupted=True)
         raise Interrupted(exp, str(stop)) from None
     atts: list[Attribution] = []
     try:
         if attribution:
-            for row in rows:
-                if row.attribute and _MODES.get(row.fn) == 1:
-                    hit = np.flatnonzero(results[row.name].collided)
-                    if executor is None:
-                        atts += attribute(trials, protocol, hit, progress=progress)
-                    else:
-                        atts += _attribute_chunked(trials, protocol, hit, executor, progress)
+            for row in attributed:
+                hit = results[row.name].collided_trials
+                assert hit is not None  # kept: the row is in ``attributed``
+                atts += _attribute_chunked(plan, protocol, hit, executor, progress)
     except KeyboardInterrupt:
         # Every row finished; a partial attribution would undercount some causes: none is kept.
-        exp = Experiment(protocol, trials, results, (), time.perf_counter() - t0, interrupted=True)
+        exp = Experiment(protocol, plan, results, (), time.perf_counter() - t0, interrupted=True)
         raise Interrupted(exp, "interrupted during the attribution") from None
-    return Experiment(protocol, trials, results, tuple(atts), time.perf_counter() - t0)
+    return Experiment(protocol, plan, results, tuple(atts), time.perf_counter() - t0)
 
 
 #: Collisions attributed per chunk (each a continuous-time solve_ivp run and a zero-order-hold rerun).
 ATTRIBUTION_CHUNK = 8
 
 
-def _attribution_chunk(chunk: Chunk, *, trials: TrialSet, protocol: Protocol, hit: tuple[int, ...]) -> dict[str, Any]:
-    out = attribute(trials, protocol, hit[chunk.start:chunk.start + chunk.size])
+def _attribution_chunk(chunk: Chunk, *, plan: TrialPlan, protocol: Protocol, hit: tuple[int, ...]) -> dict[str, Any]:
+    # runs on a worker: redraw the chunk's collided trials from their own chunks' seeds
+    ids = hit[chunk.start:chunk.start + chunk.size]
+    out = attribute(plan.take(ids, protocol), protocol, range(len(ids)), ids=ids)
     return {"attributions": [{"trial": a.trial, "primary": a.primary, "causes": list(a.causes), "facts": a.facts}
                              for a in out]}
 
 
-def _trials_digest(trials: TrialSet) -> str:
-    return hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes()
-                                   for a in (trials.p0, trials.v0, trials.goal))).hexdigest()
-
-
-def _attribute_chunked(trials: TrialSet, protocol: Protocol, hit: Any, executor: Executor,
+def _attribute_chunked(plan: TrialPlan, protocol: Protocol, hit: Any, executor: Executor | None,
                        progress: Progress | None) -> list[Attribution]:
-    """:func:`attribute` on ``hit`` in chunks of :data:`ATTRIBUTION_CHUNK` collisions (same attributions, in order)."""
+    """:func:`attribute` on the trials ``hit`` in chunks of :data:`ATTRIBUTION_CHUNK` collisions, in order."""
     idx = tuple(int(i) for i in hit)
-    plan = plan_groups(f"attribution-{protocol.label()}", {"": len(idx)}, ATTRIBUTION_CHUNK, trials.seed or 0)
-    run = run_chunks(functools.partial(_attribution_chunk, trials=trials, protocol=protocol, hit=idx), plan,
+    chunks = plan_groups(f"attribution-{protocol.label()}", {"": len(idx)}, ATTRIBUTION_CHUNK, plan.seed)
+    run = run_chunks(functools.partial(_attribution_chunk, plan=plan, protocol=protocol, hit=idx), chunks,
                      executor=executor, key={"protocol": protocol.to_dict(), "collided": list(idx),
-                                             "trials_sha256": _trials_digest(trials)},
+                                             "trials": plan.to_key()},
                      progress=progress, label="attribution")
     return [Attribution(d["trial"], d["primary"], tuple(d["causes"]), d["facts"])
             for r in run.results for d in r["attributions"]]
@@ -249,14 +252,15 @@ def _reading(exp: Experiment) -> ReadingResult:
                          tuple(exp.intervention(r, s) for r, s in INTERVENTION_READINGS))
 
 
-def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Sequence[Protocol], *,
+def run_readings(trials: TrialPlan | TrialSet, variants: Sequence[Protocol], *,
                  rows: Sequence[Row] | None = None, progress: Progress | None = None,
-                 attribution_for_base: bool = True, executor: Executor | None = None
+                 attribution_for_base: bool = True, executor: Executor | None = None, per_trial: bool = False
                  ) -> tuple[Experiment, list[ReadingResult]]:
     """Run every reading of ``variants``; the first is the base, whose experiment is returned in full.
 
-    ``trials_by_goal(protocol)`` supplies the trials of a reading (readings with the same goal
-    box share them; see :func:`draw_trials`).
+    Every reading runs over the same :class:`TrialPlan`: readings with the same goal box see the
+    same trials, readings that differ in the goal box the same starts and velocities.
+    ``per_trial`` applies to the base experiment only (the CSV is the base's).
 
     Raises
     ------
@@ -273,8 +277,8 @@ def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Seque
     for j, prot in enumerate(variants):
         used = tuple(rows if (j == 0 and rows is not None) else default_rows())
         try:
-            exp = run_experiment(trials_by_goal(prot), prot, used, attribution=attribution_for_base and j == 0,
-                                 progress=progress, executor=executor)
+            exp = run_experiment(trials, prot, used, attribution=attribution_for_base and j == 0,
+                                 progress=progress, executor=executor, per_trial=per_trial and j == 0)
             if j == 0:
                 base_exp = exp
             readings.append(_reading(exp))
@@ -283,7 +287,7 @@ def run_readings(trials_by_goal: Callable[[Protocol], TrialSet], variants: Seque
                 base_exp = stop.partial
                 if len(base_exp.results) == len(used):  # stopped in the attribution: the rows are complete
                     readings.append(_reading(base_exp))
-            if base_exp is None:  # stopped before the first experiment started (drawing the trials)
+            if base_exp is None:  # stopped before the first experiment started
                 raise
             raise Interrupted((dataclasses.replace(base_exp, interrupted=True), readings),
                               f"interrupted after {len(readings)} of {len(variants)} readings") from None

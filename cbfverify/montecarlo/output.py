@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from cbfverify.claims import jsonable
+from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.attribution import CAUSES
 from cbfverify.montecarlo.experiment import PAPER, Experiment, ReadingResult
 from cbfverify.montecarlo.statistics import INTERVENTION_READINGS, rate
@@ -40,6 +41,7 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
         "protocol": exp.protocol.to_dict(),
         "trials": len(exp.trials),
         "seed": exp.trials.seed,
+        "trial_chunk": exp.trials.chunk,
         "rates": {k: rate(v).to_dict() for k, v in exp.results.items()},
         "attribution": exp.attribution_counts(),
         "attribution_all": exp.applicable_counts(),
@@ -61,43 +63,59 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
 def write_csv(exp: Experiment, path: str | Path) -> None:
     """One row per trial: initial condition, goal, collisions and min h of every row, the filter's cause.
 
+    Needs the rows' per-trial outcomes (``run_study(..., per_trial=True)``, what ``cbfverify
+    montecarlo --csv`` asks for); the initial conditions are redrawn chunk by chunk from the
+    plan (:meth:`TrialPlan.block`), so only one chunk of them is in memory at a time.
+
     An interrupted run (``exp.interrupted``) has a last column ``interrupted``, 1 on every line,
     and the cells of the rows that did not finish empty: a CSV reader sees the mark on any line.
     """
+    missing = [k for k, v in exp.results.items() if v.collided is None or v.min_h_trials is None]
+    if missing:
+        raise InvalidArgument(f"write_csv needs the per-trial outcomes of every row, missing for {missing}: run "
+                              "the study with per_trial=True (cbfverify montecarlo --csv does)")
     causes = {a.trial: a for a in exp.attributions}
     names = list(exp.results)
-    t = exp.trials
+    plan = exp.trials
     head = ["trial", "px0", "py0", "vx0", "vy0", "gx", "gy", "collided_nominal", "collided_filter",
             "min_h_filter", "cause", "causes"]
     extra = [n for n in names if n not in ("nominal", "filter")]
     head += ["min_h_nominal"] + [f"collided_{n}" for n in extra] + [f"min_h_{n}" for n in extra]
     if exp.interrupted:
         head.append("interrupted")
-    n = len(t)
-    blank = [""] * n
 
     def floats(x: Any) -> list[str]:
         # Column-wise (tolist gives Python floats): ~4x faster than per-cell numpy scalars, the same
         # text (repr, the shortest round-trip form), so that a large partial CSV is written quickly.
         return list(map(repr, np.asarray(x, dtype=np.float64).tolist()))
 
-    def flags(res: Any) -> list[Any]:
-        return res.collided.astype(np.int64).tolist() if res is not None else blank
-
-    fil = exp.results.get("filter")
-    nom = exp.results.get("nominal")
-    cols: list[list[Any]] = [list(range(n)), *(floats(c) for c in (*t.p0.T, *t.v0.T, *t.goal.T)),
-                             flags(nom), flags(fil), floats(fil.min_h) if fil else blank,
-                             [causes[i].primary if i in causes else "" for i in range(n)],
-                             [";".join(causes[i].causes) if i in causes else "" for i in range(n)],
-                             floats(nom.min_h) if nom else blank]
-    cols += [flags(exp.results[x]) for x in extra] + [floats(exp.results[x].min_h) for x in extra]
-    if exp.interrupted:
-        cols.append([1] * n)
     with Path(path).open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(head)
-        w.writerows(zip(*cols, strict=True))
+        for b in range(plan.n_chunks):
+            start, m = plan.bounds(b)
+            t = plan.block(b, exp.protocol)
+            sl = slice(start, start + m)
+            blank = [""] * m
+
+            def flags(name: str, sl: slice = sl, blank: list[str] = blank) -> list[Any]:
+                res = exp.results.get(name)
+                return blank if res is None or res.collided is None else res.collided[sl].astype(np.int64).tolist()
+
+            def minh(name: str, sl: slice = sl, blank: list[str] = blank) -> list[str]:
+                res = exp.results.get(name)
+                return blank if res is None or res.min_h_trials is None else floats(res.min_h_trials[sl])
+
+            ids = range(start, start + m)
+            cols: list[list[Any]] = [list(ids), *(floats(c) for c in (*t.p0.T, *t.v0.T, *t.goal.T)),
+                                     flags("nominal"), flags("filter"), minh("filter"),
+                                     [causes[i].primary if i in causes else "" for i in ids],
+                                     [";".join(causes[i].causes) if i in causes else "" for i in ids],
+                                     minh("nominal")]
+            cols += [flags(x) for x in extra] + [minh(x) for x in extra]
+            if exp.interrupted:
+                cols.append([1] * m)
+            w.writerows(zip(*cols, strict=True))
 
 
 def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str:

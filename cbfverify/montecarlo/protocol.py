@@ -1,22 +1,31 @@
-"""The protocol of Section V-C: its readings (:class:`Protocol`) and the trials drawn from it (:func:`draw_trials`)."""
+"""The protocol of Section V-C: its readings (:class:`Protocol`) and the trials drawn from it.
+
+The Monte Carlo study draws its trials chunk by chunk (:class:`TrialPlan`): trial ``j`` belongs to
+chunk ``j // TRIAL_CHUNK`` and is drawn, inside that chunk, from the chunk's own seed
+``cbfverify.chunks.chunk_seed(seed, TRIALS_CHECK_ID, j // TRIAL_CHUNK)``; no process ever holds
+every trial. :func:`draw_trials` is the older draw of ``n`` trials from the root seed alone, kept
+for the callers that build a small trial set of their own (the sampled-data checks, the sweep).
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfverify.chunks import chunk_seed
 from cbfverify.errors import InvalidArgument, InvalidParameter
 from cbfverify.params import FilterParams
 
 __all__ = [
-    "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "Protocol", "QUICK_TRIALS", "TrialSet",
-    "draw_trials",
+    "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "Protocol", "QUICK_TRIALS", "TRIALS_CHECK_ID",
+    "TRIAL_CHUNK", "TrialPlan", "TrialSet", "draw_trials",
 ]
 
 
@@ -204,3 +213,127 @@ def draw_trials(n: int, seed: int, protocol: Protocol | None = None) -> TrialSet
     v0 = _uniform(np.random.default_rng([seed, 1]), protocol.velocity_box, n)
     goal = _uniform(np.random.default_rng([seed, 2]), protocol.goal_box, n)
     return TrialSet(p0, v0, goal, seed)
+
+
+#: Trials per chunk of the study. Part of the definition of the trials (trial ``j`` is drawn in chunk
+#: ``j // TRIAL_CHUNK``), never of who runs them. 5,000 trials x 2,000 steps are ~0.3 s of one core for
+#: a built-in row: long enough that a Dask task's ~ms of overhead is lost in it, and 10^9 trials are
+#: 2 10^5 chunk results of a few hundred bytes each in the client.
+TRIAL_CHUNK = 5_000
+#: The check id of the trial draw in :func:`cbfverify.chunks.chunk_seed`. One id for every row and
+#: every reading: the rows of a reading, and the readings that share a goal box, see the same trials.
+TRIALS_CHECK_ID = "montecarlo/trials"
+#: Version of the draw (part of every checkpoint key that depends on the trials).
+TRIAL_SCHEME = "chunk-seed/1"
+
+
+def _scaled(rng: np.random.Generator, box: Box, n: int) -> NDArray[np.float64]:
+    # rng.random((n, 2)) fills row by row, one double per draw: the first k rows of a draw of n
+    # are the draw of k, so a short last chunk (or a prefix of a chunk) is a prefix of the full one.
+    (xlo, xhi), (ylo, yhi) = box
+    lo = np.array([xlo, ylo])
+    return lo + (np.array([xhi, yhi]) - lo) * rng.random((n, 2))
+
+
+@dataclass(frozen=True, slots=True)
+class TrialPlan:
+    """The trials of a Monte Carlo study, defined chunk by chunk and drawn only where they are used.
+
+    Chunk ``b`` holds trials ``b * chunk`` .. ``min(n, (b + 1) * chunk) - 1``. Its starts,
+    velocities and goals come from three independent streams, the children ``0, 1, 2`` of
+    ``chunk_seed(seed, TRIALS_CHECK_ID, b)`` (``SeedSequence.spawn``), so that two readings that
+    differ only in the goal box share their starts and velocities (common random numbers: their
+    difference is the reading's effect, not sampling noise); and the rows of a reading share
+    every trial.
+
+    Parameters
+    ----------
+    n
+        Number of trials.
+    seed
+        The root seed (``--seed``).
+    chunk
+        Trials per chunk (:data:`TRIAL_CHUNK`; part of the trials' definition).
+    given
+        An explicit :class:`TrialSet` instead of the draw (small hand-made sets in tests and
+        examples): its chunks are slices of it and the protocol's boxes are not used.
+    """
+
+    n: int
+    seed: int = 0
+    chunk: int = TRIAL_CHUNK
+    given: TrialSet | None = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.given is not None:
+            if not isinstance(self.given, TrialSet):
+                raise InvalidArgument(f"given={self.given!r} must be a TrialSet")
+            object.__setattr__(self, "n", len(self.given))
+            if self.given.seed is not None and self.seed == 0:
+                object.__setattr__(self, "seed", int(self.given.seed))
+        for name in ("n", "chunk"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InvalidArgument(f"{name}={v!r} must be a positive integer")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise InvalidArgument(f"seed={self.seed!r} must be a non-negative integer")
+
+    @classmethod
+    def of(cls, trials: TrialSet, chunk: int = TRIAL_CHUNK) -> TrialPlan:
+        """The plan over an explicit trial set."""
+        return cls(len(trials), int(trials.seed or 0), chunk, given=trials)
+
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def n_chunks(self) -> int:
+        """Number of chunks, ``ceil(n / chunk)``."""
+        return -(-self.n // self.chunk)
+
+    def bounds(self, index: int) -> tuple[int, int]:
+        """``(first trial, number of trials)`` of chunk ``index``."""
+        if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < self.n_chunks:
+            raise InvalidArgument(f"chunk index={index!r} must be in [0, {self.n_chunks})")
+        start = index * self.chunk
+        return start, min(self.chunk, self.n - start)
+
+    def block(self, index: int, protocol: Protocol, size: int | None = None) -> TrialSet:
+        """The trials of chunk ``index`` under ``protocol``'s boxes (the first ``size`` of them if given)."""
+        start, m = self.bounds(index)
+        m = m if size is None else min(m, int(size))
+        if self.given is not None:
+            return self.given.subset(np.arange(start, start + m))
+        streams = chunk_seed(self.seed, TRIALS_CHECK_ID, index).spawn(3)
+        p0, v0, goal = (_scaled(np.random.default_rng(s), box, m)
+                        for s, box in zip(streams, (protocol.start_box, protocol.velocity_box, protocol.goal_box),
+                                          strict=True))
+        return TrialSet(p0, v0, goal, self.seed)
+
+    def take(self, indices: Iterable[int], protocol: Protocol) -> TrialSet:
+        """The trials at ``indices`` (any order, repeats allowed), redrawn from their chunks' seeds."""
+        ix = np.asarray([int(i) for i in indices], dtype=np.int64)
+        if ix.size and (ix.min() < 0 or ix.max() >= self.n):
+            raise InvalidArgument(f"trial indices must be in [0, {self.n})")
+        p0, v0, goal = (np.empty((ix.size, 2)) for _ in range(3))
+        for b in np.unique(ix // self.chunk).tolist():
+            sel = np.flatnonzero(ix // self.chunk == b)
+            local = ix[sel] - b * self.chunk
+            t = self.block(int(b), protocol, size=int(local.max()) + 1)
+            p0[sel], v0[sel], goal[sel] = t.p0[local], t.v0[local], t.goal[local]
+        return TrialSet(p0, v0, goal, self.seed)
+
+    def draw(self, protocol: Protocol) -> TrialSet:
+        """Every trial at once (small plans only: the study itself never calls this)."""
+        parts = [self.block(b, protocol) for b in range(self.n_chunks)]
+        return TrialSet(*(np.concatenate([getattr(t, f) for t in parts]) for f in ("p0", "v0", "goal")),
+                        seed=self.seed)
+
+    def to_key(self) -> dict[str, Any]:
+        """What the trials are, for checkpoint keys (a digest of the arrays for a ``given`` set)."""
+        out: dict[str, Any] = {"n": self.n, "seed": self.seed, "chunk": self.chunk, "scheme": TRIAL_SCHEME}
+        if self.given is not None:
+            out["given_sha256"] = hashlib.sha256(b"".join(
+                np.ascontiguousarray(a).tobytes() for a in (self.given.p0, self.given.v0, self.given.goal))
+            ).hexdigest()
+        return out

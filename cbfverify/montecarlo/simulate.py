@@ -1,9 +1,10 @@
-"""Simulation of the rows over a trial set (:func:`run_rows`) and of one trial (:func:`trajectory`)."""
+"""Simulation of the rows: over a trial plan in chunks (:func:`run_plan_rows`), over a trial set (:func:`run_rows`),
+and of one trial (:func:`trajectory`)."""
 
 from __future__ import annotations
 
 import functools
-import hashlib
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -31,12 +32,13 @@ from cbfverify.montecarlo.kernels import (
     _advance,
     _final_sample,
 )
-from cbfverify.montecarlo.protocol import Protocol, TrialSet
+from cbfverify.model import barrier, barrier_rate
+from cbfverify.montecarlo.protocol import Protocol, TrialPlan, TrialSet
 from cbfverify.montecarlo.rows import _MODES, Filter, Row, default_rows
 from cbfverify.nominal import nominal_pd
 from cbfverify.progress import Progress
 
-__all__ = ["RowResult", "Trajectory", "run_rows", "trajectory"]
+__all__ = ["RowResult", "RowSummary", "Trajectory", "run_plan_rows", "run_rows", "trajectory"]
 
 
 # Number of steps of the intersample check's record buffer: 64 steps x 10^4 trials x 8
@@ -237,23 +239,22 @@ def _run_row(trials: TrialSet, protocol: Protocol, row: Row, bar: Any = None) ->
 
 
 def run_rows(trials: TrialSet, protocol: Protocol, rows: Sequence[Row] | None = None, *,
-             progress: Progress | None = None, executor: Executor | None = None) -> dict[str, RowResult]:
-    """Simulate every row on every trial (Section V-C).
+             progress: Progress | None = None) -> dict[str, RowResult]:
+    """Simulate every row on every trial of an explicit trial set, in this process (Section V-C).
+
+    The per-trial outcomes of a small set (tests, the kernel self-check, the sweep's chunks); the
+    study itself runs :func:`run_plan_rows`, which never holds every trial.
 
     Parameters
     ----------
     trials
-        Initial conditions (:func:`draw_trials`).
+        Initial conditions (:func:`draw_trials`, :meth:`TrialPlan.block`).
     protocol
         The reading of the protocol.
     rows
         Controllers; :func:`default_rows` when omitted.
     progress
-        Progress reporter (one bar per row, in trial-steps; in chunks with an ``executor``).
-    executor
-        Run each row in chunks of :data:`TRIAL_CHUNK` trials on this :mod:`cbfverify.chunks` executor
-        (in process or on Dask, checkpointed if it has a checkpoint). Every trial is simulated on
-        its own, so the chunked rows are bit for bit those of the single call.
+        Progress reporter (one bar per row, in trial-steps).
 
     Returns
     -------
@@ -268,55 +269,252 @@ def run_rows(trials: TrialSet, protocol: Protocol, rows: Sequence[Row] | None = 
         compiled kernel is called in blocks of ``_CALL_BUDGET`` trial-steps so that the
         signal is seen within milliseconds.
     """
-    rows = default_rows() if rows is None else tuple(rows)
-    names = [r.name for r in rows]
-    if len(set(names)) != len(names):
-        raise InvalidArgument(f"row names must be distinct, got {names}")
+    rows = _distinct(rows)
     progress = Progress(enabled=False) if progress is None else progress
     out: dict[str, RowResult] = {}
     for row in rows:
         try:
-            if executor is not None:
-                out[row.name] = _run_row_chunked(trials, protocol, row, executor, progress)
-                continue
             with progress.stage(f"{row.name} ({protocol.label()})", total=len(trials) * protocol.n_steps,
                                 unit="step") as bar:
                 out[row.name] = _run_row(trials, protocol, row, bar)
         except KeyboardInterrupt:
             # The row in progress is dropped: a rate over part of the trials would not be paired
-            # with the other rows' (Table II compares the rows on the same trials). With a
-            # checkpointing executor its finished chunks are kept there, for a resumed run.
+            # with the other rows' (Table II compares the rows on the same trials).
             raise Interrupted(dict(out), f"interrupted after {len(out)} of {len(rows)} rows") from None
     return out
 
 
-#: Trials per chunk of a chunked row (:func:`run_rows` with an executor): ~0.1-1 s of simulation.
-TRIAL_CHUNK = 500
+def _distinct(rows: Sequence[Row] | None) -> tuple[Row, ...]:
+    rows = default_rows() if rows is None else tuple(rows)
+    names = [r.name for r in rows]
+    if len(set(names)) != len(names):
+        raise InvalidArgument(f"row names must be distinct, got {names}")
+    return rows
+
+
 _ROW_FIELDS = ("collided", "first_step", "min_h", "min_h_sampled", "int_nominal", "int_saturated", "active_steps",
                "active_nominal", "active_saturated", "max_norm")
+#: The per-trial quantities whose moments a :class:`RowSummary` keeps, over the successful trials:
+#: the two per-trial mean interventions, the two sums over active steps, and the active-step count.
+MOMENT_FIELDS = ("int_nominal", "int_saturated", "active_nominal", "active_saturated", "active_steps")
+#: Version of a chunk result of :func:`run_plan_rows` (part of its checkpoint key).
+_SUMMARY_LAYOUT = 1
 
 
-def _row_chunk(chunk: Chunk, *, trials: TrialSet, protocol: Protocol, row: Row) -> dict[str, Any]:
-    # runs on a worker: the chunk's trials are a contiguous index range of the whole set
-    part = _run_row(trials.subset(np.arange(chunk.start, chunk.start + chunk.size)), protocol, row)
-    return {f: getattr(part, f) for f in _ROW_FIELDS}
+def _moments(x: NDArray[np.float64]) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
+    """``(count, mean, centred cross-product matrix)`` of the rows of ``x`` (``(m, k)``)."""
+    m = int(x.shape[0])
+    if m == 0:
+        return 0, np.zeros(x.shape[1]), np.zeros((x.shape[1], x.shape[1]))
+    mean = x.mean(axis=0)
+    d = x - mean
+    return m, mean, d.T @ d
 
 
-def _run_row_chunked(trials: TrialSet, protocol: Protocol, row: Row, executor: Executor,
-                     progress: Progress) -> RowResult:
-    t0 = time.perf_counter()
-    # The trials are drawn from the root seed (draw_trials) as in a single run, so a chunked run
-    # reproduces the documented numbers; chunks only split the trial range and draw nothing.
-    plan = plan_groups(f"montecarlo-{row.name}-{protocol.label()}", {"": len(trials)}, TRIAL_CHUNK,
-                       trials.seed or 0)
-    digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes()
-                                     for a in (trials.p0, trials.v0, trials.goal))).hexdigest()
-    fn_name = f"{getattr(row.fn, '__module__', '?')}.{getattr(row.fn, '__qualname__', repr(row.fn))}"
-    key = {"protocol": protocol.to_dict(), "trials_sha256": digest, "row": row.name, "fn": fn_name}
-    run = run_chunks(functools.partial(_row_chunk, trials=trials, protocol=protocol, row=row), plan,
-                     executor=executor, key=key, progress=progress, label=f"{row.name} ({protocol.label()})")
-    cat = {f: np.concatenate([r[f] for r in run.results]) for f in _ROW_FIELDS}
-    return RowResult(name=row.name, **cat, seconds=time.perf_counter() - t0)
+def _merge(a: tuple[int, NDArray[np.float64], NDArray[np.float64]],
+           b: tuple[int, NDArray[np.float64], NDArray[np.float64]]
+           ) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
+    """Two ``_moments`` of disjoint sets combined (Chan, Golub and LeVeque's pairwise update: no cancellation
+    of large sums, so the standard deviations of 10^9 trials keep their digits)."""
+    na, ma, ca = a
+    nb, mb, cb = b
+    if nb == 0:
+        return a
+    if na == 0:
+        return b
+    n = na + nb
+    d = mb - ma
+    return n, ma + d * (nb / n), ca + cb + np.outer(d, d) * (na * nb / n)
+
+
+@dataclass(frozen=True, slots=True)
+class RowSummary:
+    r"""One row over a whole :class:`TrialPlan`, reduced chunk by chunk to what the reports use.
+
+    Everything Table II, the mean intervention, the attribution and the claims need, in memory
+    independent of the number of trials except ``collided_trials`` (the collisions of a row whose
+    collisions are attributed, a few per thousand for the paper's filter) and the optional
+    per-trial columns of the CSV.
+
+    Attributes
+    ----------
+    trials, collisions
+        Trials run and trials that collided (the protocol's ``collision`` reading).
+    successes, mean, comoment
+        Over the successful (non-colliding) trials: their count, the mean of each of
+        :data:`MOMENT_FIELDS` and the centred cross-product matrix (sums of products of the
+        deviations), merged over chunks in chunk order (:func:`_merge`).
+    active_steps_total
+        Active steps summed over the successful trials (an exact integer).
+    min_h, max_norm
+        Least h and largest applied ``||u||`` over every trial.
+    starts_outside_s2, collisions_outside_s2
+        Trials whose start has z(0) < 0 (outside the second-order safe set S2), and those of them that collided.
+    collided_trials, collided_first_step
+        Trial numbers and first collision steps of the collisions (``None`` unless kept).
+    collided, min_h_trials
+        Per-trial collision flags and least h (``None`` unless ``per_trial``; the CSV needs them).
+    """
+
+    name: str
+    trials: int
+    collisions: int
+    successes: int
+    mean: NDArray[np.float64]
+    comoment: NDArray[np.float64]
+    active_steps_total: int
+    min_h: float
+    max_norm: float
+    starts_outside_s2: int
+    collisions_outside_s2: int
+    collided_trials: NDArray[np.int64] | None = None
+    collided_first_step: NDArray[np.int64] | None = None
+    collided: NDArray[np.bool_] | None = None
+    min_h_trials: NDArray[np.float64] | None = None
+    seconds: float = 0.0
+
+    def __post_init__(self) -> None:
+        k = len(MOMENT_FIELDS)
+        if not 0 <= self.collisions <= self.trials or self.successes != self.trials - self.collisions:
+            raise InvalidArgument(f"RowSummary: need 0 <= collisions <= trials and successes = trials - collisions, "
+                                  f"got {self.collisions}, {self.trials}, {self.successes}")
+        if np.shape(self.mean) != (k,) or np.shape(self.comoment) != (k, k):
+            raise InvalidArgument(f"RowSummary: mean must be ({k},) and comoment ({k}, {k})")
+
+    def __len__(self) -> int:
+        return self.trials
+
+    @property
+    def collisions_inside_s2(self) -> int:
+        """Collisions from starts inside S2 (z(0) >= 0)."""
+        return self.collisions - self.collisions_outside_s2
+
+    def first_steps(self) -> dict[int, int]:
+        """Trial number -> first collision step, of the kept collisions."""
+        if self.collided_trials is None or self.collided_first_step is None:
+            raise InvalidArgument(f"row {self.name!r} did not keep its collisions")
+        return dict(zip(self.collided_trials.tolist(), self.collided_first_step.tolist(), strict=True))
+
+    @classmethod
+    def of(cls, result: RowResult, trials: TrialSet | None = None, protocol: Protocol | None = None, *,
+           keep: bool = True, per_trial: bool = False) -> RowSummary:
+        """The summary of a :class:`RowResult` (one chunk); S2 counts need ``trials`` and ``protocol``."""
+        return cls.merge(result.name, [_summary_chunk(result, trials, protocol, 0, keep, per_trial)],
+                         result.seconds)
+
+    @classmethod
+    def merge(cls, name: str, parts: Sequence[dict[str, Any]], seconds: float = 0.0) -> RowSummary:
+        """The summary of a row from its chunk results (:func:`_summary_chunk`), in chunk order."""
+        k = len(MOMENT_FIELDS)
+        mom: tuple[int, NDArray[np.float64], NDArray[np.float64]] = (0, np.zeros(k), np.zeros((k, k)))
+        for p in parts:
+            mom = _merge(mom, (int(p["successes"]), np.asarray(p["mean"], dtype=np.float64),
+                               np.asarray(p["comoment"], dtype=np.float64)))
+
+        def cat(key: str, dtype: Any) -> Any:
+            if not parts or any(p.get(key) is None for p in parts):
+                return None
+            return np.concatenate([np.asarray(p[key], dtype=dtype).reshape(-1) for p in parts])
+
+        return cls(
+            name=name, trials=sum(int(p["trials"]) for p in parts), collisions=sum(int(p["collisions"]) for p in parts),
+            successes=mom[0], mean=mom[1], comoment=mom[2],
+            active_steps_total=sum(int(p["active_steps_total"]) for p in parts),
+            min_h=min((float(p["min_h"]) for p in parts), default=math.inf),
+            max_norm=max((float(p["max_norm"]) for p in parts), default=0.0),
+            starts_outside_s2=sum(int(p["starts_outside_s2"]) for p in parts),
+            collisions_outside_s2=sum(int(p["collisions_outside_s2"]) for p in parts),
+            collided_trials=cat("collided_trials", np.int64), collided_first_step=cat("collided_first_step", np.int64),
+            collided=cat("collided", np.bool_), min_h_trials=cat("min_h_trials", np.float64), seconds=seconds,
+        )
+
+
+def _summary_chunk(res: RowResult, trials: TrialSet | None, protocol: Protocol | None, offset: int, keep: bool,
+                   per_trial: bool) -> dict[str, Any]:
+    """What a chunk sends back: counts, moments, and the collisions (``keep``) or every trial (``per_trial``)."""
+    ok = ~res.collided
+    x = np.column_stack([np.asarray(getattr(res, f), dtype=np.float64)[ok] for f in MOMENT_FIELDS])
+    m, mean, com = _moments(x)
+    if trials is not None and protocol is not None:
+        prm = protocol.params
+        outside = (barrier_rate(trials.p0, trials.v0, prm) + prm.lam * barrier(trials.p0, prm)) < 0.0
+    else:
+        outside = np.zeros(len(res), dtype=bool)
+    hit = np.flatnonzero(res.collided)
+    return {
+        "trials": len(res), "collisions": int(hit.size), "successes": m, "mean": mean, "comoment": com,
+        "active_steps_total": int(res.active_steps[ok].sum()),
+        "min_h": float(res.min_h.min()) if len(res) else math.inf,
+        "max_norm": float(res.max_norm.max()) if len(res) else 0.0,
+        "starts_outside_s2": int(np.count_nonzero(outside)),
+        "collisions_outside_s2": int(np.count_nonzero(outside & res.collided)),
+        "collided_trials": (hit + offset).astype(np.int64) if keep else None,
+        "collided_first_step": res.first_step[hit].astype(np.int64) if keep else None,
+        "collided": res.collided.copy() if per_trial else None,
+        "min_h_trials": res.min_h.copy() if per_trial else None,
+    }
+
+
+def _plan_chunk(chunk: Chunk, *, plan: TrialPlan, protocol: Protocol, row: Row, keep: bool,
+                per_trial: bool) -> dict[str, Any]:
+    # runs on a worker: the chunk draws its own trials from its own seed (TrialPlan.block)
+    trials = plan.block(chunk.index, protocol)
+    return _summary_chunk(_run_row(trials, protocol, row), trials, protocol, chunk.start, keep, per_trial)
+
+
+def run_plan_rows(plan: TrialPlan, protocol: Protocol, rows: Sequence[Row] | None = None, *,
+                  progress: Progress | None = None, executor: Executor | None = None,
+                  keep: Sequence[str] | None = None, per_trial: bool = False) -> dict[str, RowSummary]:
+    """Simulate every row on every trial of ``plan``, chunk by chunk, and reduce each row to a :class:`RowSummary`.
+
+    Each chunk of ``plan.chunk`` trials is one task of :func:`cbfverify.chunks.run_chunks`: it draws
+    its trials from its own seed (:meth:`TrialPlan.block`), simulates them, and returns a few
+    hundred bytes (counts, moments, the kept collisions). The client never holds every trial; the
+    results are reduced in chunk order, so the summary is the same on every executor.
+
+    Parameters
+    ----------
+    plan
+        The trials.
+    protocol
+        The reading of the protocol (the goal box of the draw, the simulation).
+    rows
+        Controllers; :func:`default_rows` when omitted.
+    progress
+        Progress reporter (one bar per row, in chunks).
+    executor
+        Where the chunks run (default: in process), checkpointed if it has a checkpoint.
+    keep
+        Rows whose collisions (trial numbers, first steps) are kept; default the rows marked ``attribute``.
+    per_trial
+        Also keep every trial's collision flag and least h (what the per-trial CSV needs; memory O(trials)).
+
+    Raises
+    ------
+    cbfverify.interrupts.Interrupted
+        On Ctrl-C or SIGTERM, ``partial`` the dict of the rows that finished; with a
+        checkpointing executor the finished chunks of the row in progress are kept there.
+    """
+    rows = _distinct(rows)
+    progress = Progress(enabled=False) if progress is None else progress
+    kept = {r.name for r in rows if r.attribute} if keep is None else set(keep)
+    out: dict[str, RowSummary] = {}
+    for row in rows:
+        t0 = time.perf_counter()
+        label = f"{row.name} ({protocol.label()})"
+        chunks = plan_groups(f"montecarlo-{row.name}-{protocol.label()}" + ("+trials" if per_trial else ""),
+                             {"": plan.n}, plan.chunk, plan.seed)
+        fn_name = f"{getattr(row.fn, '__module__', '?')}.{getattr(row.fn, '__qualname__', repr(row.fn))}"
+        key = {"protocol": protocol.to_dict(), "trials": plan.to_key(), "row": row.name, "fn": fn_name,
+               "layout": _SUMMARY_LAYOUT, "keep": row.name in kept, "per_trial": per_trial}
+        fn = functools.partial(_plan_chunk, plan=plan, protocol=protocol, row=row, keep=row.name in kept,
+                               per_trial=per_trial)
+        try:
+            run = run_chunks(fn, chunks, executor=executor, key=key, progress=progress, label=label)
+        except KeyboardInterrupt:
+            raise Interrupted(dict(out), f"interrupted after {len(out)} of {len(rows)} rows") from None
+        out[row.name] = RowSummary.merge(row.name, run.results, time.perf_counter() - t0)
+    return out
 
 
 @dataclass(frozen=True, slots=True)

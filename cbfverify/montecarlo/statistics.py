@@ -10,7 +10,7 @@ import numpy as np
 from scipy import stats
 
 from cbfverify.errors import InvalidArgument
-from cbfverify.montecarlo.simulate import RowResult
+from cbfverify.montecarlo.simulate import MOMENT_FIELDS, RowResult, RowSummary
 
 __all__ = ["INTERVENTION_READINGS", "MeanSummary", "RateSummary", "mean_intervention", "rate", "wilson_interval"]
 
@@ -57,9 +57,9 @@ def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
     return (float(ci.low), float(ci.high))
 
 
-def rate(result: RowResult) -> RateSummary:
+def rate(result: RowResult | RowSummary) -> RateSummary:
     """Collision count, rate and 95% Wilson interval of one row."""
-    k = int(np.count_nonzero(result.collided))
+    k = result.collisions if isinstance(result, RowSummary) else int(np.count_nonzero(result.collided))
     n = len(result)
     return RateSummary(k, n, k / n, wilson_interval(k, n))
 
@@ -88,7 +88,7 @@ class MeanSummary:
                 "steps": self.steps, "sd": self.sd}
 
 
-def mean_intervention(result: RowResult, reference: str = "nominal", steps: str = "all",
+def mean_intervention(result: RowResult | RowSummary, reference: str = "nominal", steps: str = "all",
                       n_steps: int | None = None) -> MeanSummary:
     r"""Mean intervention magnitude over the successful (non-colliding) trials of one row.
 
@@ -97,28 +97,36 @@ def mean_intervention(result: RowResult, reference: str = "nominal", steps: str 
     same number of steps, so this is the mean of the per-trial means; 95% Student t interval
     over trials, which are independent); ``active`` pools the steps where the filter changed
     :math:`\tilde u` (a ratio of two trial-level sums; 95% interval by the delta method).
+
+    Computed from the moments of a :class:`RowSummary` (a :class:`RowResult` is summarised first), so
+    a row run in chunks and the same row run at once give the same figures up to rounding.
     """
     if reference not in ("nominal", "saturated") or steps not in ("all", "active"):
         raise InvalidArgument(f"reading ({reference!r}, {steps!r}) must be in {INTERVENTION_READINGS}")
-    ok = ~result.collided
-    m = int(np.count_nonzero(ok))
+    s = result if isinstance(result, RowSummary) else RowSummary.of(result, keep=False)
+    m = s.successes
     name = f"{reference}/{steps}"
     if m < 2:
         return MeanSummary(name, math.nan, (math.nan, math.nan), m, 0)
+    col = MOMENT_FIELDS.index
     z975 = float(stats.norm.ppf(0.975))
     if steps == "all":
-        x = (result.int_nominal if reference == "nominal" else result.int_saturated)[ok]
-        mean = float(x.mean())
-        se = float(x.std(ddof=1)) / math.sqrt(m)
+        j = col("int_nominal" if reference == "nominal" else "int_saturated")
+        mean = float(s.mean[j])
+        sd = math.sqrt(max(float(s.comoment[j, j]), 0.0) / (m - 1))
+        se = sd / math.sqrt(m)
         t = float(stats.t.ppf(0.975, m - 1))
         nst = m * (n_steps or 0)
-        return MeanSummary(name, mean, (mean - t * se, mean + t * se), m, nst, se * math.sqrt(m))
-    s = (result.active_nominal if reference == "nominal" else result.active_saturated)[ok]
-    c = result.active_steps[ok].astype(np.float64)
-    if c.sum() == 0:
+        return MeanSummary(name, mean, (mean - t * se, mean + t * se), m, nst, sd)
+    a = col("active_nominal" if reference == "nominal" else "active_saturated")
+    c = col("active_steps")
+    if s.active_steps_total == 0:
         return MeanSummary(name, math.nan, (math.nan, math.nan), m, 0)
-    ratio = float(s.sum() / c.sum())
-    # Delta method for a ratio of means: Var(R) ~ Var(s - R c) / (m cbar^2).
-    resid = s - ratio * c
-    se = float(resid.std(ddof=1)) / (math.sqrt(m) * float(c.mean()))
-    return MeanSummary(name, ratio, (ratio - z975 * se, ratio + z975 * se), m, int(c.sum()), se * math.sqrt(m))
+    cbar = float(s.mean[c])
+    ratio = float(s.mean[a]) / cbar
+    # Delta method for a ratio of means: Var(R) ~ Var(s - R c) / (m cbar^2); the residuals have mean 0,
+    # and their sum of squares is the quadratic form of the centred cross-products.
+    ss = float(s.comoment[a, a] - 2.0 * ratio * s.comoment[a, c] + ratio * ratio * s.comoment[c, c])
+    sd = math.sqrt(max(ss, 0.0) / (m - 1)) / cbar
+    se = sd / math.sqrt(m)
+    return MeanSummary(name, ratio, (ratio - z975 * se, ratio + z975 * se), m, s.active_steps_total, sd)

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from cbfverify.chunks import Executor
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.experiment import Experiment, ReadingResult, protocol_variants, run_readings
-from cbfverify.montecarlo.protocol import Protocol, TrialSet, draw_trials
+from cbfverify.montecarlo.protocol import TRIAL_CHUNK, Protocol, TrialPlan
 from cbfverify.montecarlo.rows import Row, default_rows
 from cbfverify.montecarlo.simulate import _min_h
 from cbfverify.progress import Progress
@@ -17,15 +17,15 @@ __all__ = ["run_study"]
 
 def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: str = "one",
               extra_rows: Sequence[Row] = (), attribution: bool = True,
-              progress: Progress | None = None, executor: Executor | None = None
-              ) -> tuple[Experiment, list[ReadingResult]]:
+              progress: Progress | None = None, executor: Executor | None = None, per_trial: bool = False,
+              chunk: int = TRIAL_CHUNK) -> tuple[Experiment, list[ReadingResult]]:
     """The whole study behind ``cbfverify montecarlo``: the experiment under ``protocol`` and its readings.
 
     Parameters
     ----------
     n, seed
-        Trials per reading and the seed of :func:`draw_trials` (the same trials for every reading
-        that shares a goal box).
+        Trials per reading and the root seed of the :class:`TrialPlan` (the same trials for every
+        reading that shares a goal box, the same starts and velocities for all).
     protocol
         The reading whose experiment is returned in full (rates, attribution, CSV).
     readings
@@ -37,6 +37,10 @@ def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: 
         Attribute the filter's collisions under ``protocol``.
     executor
         Where the rows' chunks of trials run (:mod:`cbfverify.chunks`); the results do not depend on it.
+    per_trial
+        Keep every trial's outcome under ``protocol`` (for :func:`write_csv`; memory O(n)).
+    chunk
+        Trials per chunk (:data:`TRIAL_CHUNK`): part of the trials' definition, as the seed is.
 
     Raises
     ------
@@ -56,13 +60,6 @@ def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: 
         variants = [protocol]
     else:
         variants = protocol_variants(protocol, full=readings == "full", intersample=have_between)
-    cache: dict[str, TrialSet] = {}
-
-    def trials_for(p: Protocol) -> TrialSet:
-        if p.goal not in cache:
-            cache[p.goal] = draw_trials(n, seed, p)
-        return cache[p.goal]
-
     rows = (*default_rows(), *extra_rows)
-    return run_readings(trials_for, variants, rows=rows, progress=progress, attribution_for_base=attribution,
-                        executor=executor)
+    return run_readings(TrialPlan(n, seed, chunk), variants, rows=rows, progress=progress,
+                        attribution_for_base=attribution, executor=executor, per_trial=per_trial)
