@@ -131,31 +131,33 @@ def test_montecarlo_identical_chunked_in_process_and_on_a_local_cluster(local: c
 
     prot = mc.Protocol(collision="intersample", horizon=4.0)  # 400 steps: most early collisions, a fifth of the cost
     rows = (*mc.default_rows(), mc.sampled_data_row(prot.dt))
-    trials = mc.draw_trials(700, 3, prot)  # 2 chunks of <= 500 trials, the last one short
-    whole = mc.run_rows(trials, prot, rows)
+    plan = mc.TrialPlan(700, 3, 300)  # 3 chunks, each drawing its own trials, the last one short
+    whole = mc.run_rows(plan.draw(prot), prot, rows)  # every trial at once, in this process
     ck = chunks.InProcessExecutor(checkpoint=chunks.Checkpoint(tmp_path))
-    for ex in (ck, local):
-        part = mc.run_rows(trials, prot, rows, executor=ex)
+    for ex in (None, ck, local):
+        part = mc.run_plan_rows(plan, prot, rows, executor=ex, per_trial=True)
         for name, r in whole.items():
-            for f in mc.simulate._ROW_FIELDS:
-                assert np.array_equal(getattr(r, f), getattr(part[name], f)), (name, f)
+            assert mc.rate(part[name]) == mc.rate(r), name
+            assert np.array_equal(part[name].collided, r.collided) and np.array_equal(part[name].min_h_trials, r.min_h)
     assert whole["filter"].collided.any()  # the comparison covers colliding trials
-    # the failure attribution in chunks: the same attributions, in the same order
-    exp_a = mc.run_experiment(trials, prot)
-    exp_b = mc.run_experiment(trials, prot, executor=local)
+    # the whole experiment, attribution included: the same JSON in process and on the cluster
+    exp_a = mc.run_experiment(plan, prot)
+    exp_b = mc.run_experiment(plan, prot, executor=local)
     assert len(exp_a.attributions) > 0
     assert [(a.trial, a.primary, a.causes, a.facts) for a in exp_a.attributions] == \
         [(b.trial, b.primary, b.causes, b.facts) for b in exp_b.attributions]
     assert _strip(mc.experiment_json(exp_a)) == _strip(mc.experiment_json(exp_b))
     assert ck.checkpoint is not None and ck.checkpoint.reused == {
-        f"montecarlo-{r.name}-{prot.label()}": (0, 2) for r in rows}
-    # the command line: the same JSON summary (timing aside) in process and on dask-local
-    base = ["montecarlo", "--trials", "600", "--seed", "1", "--readings", "none", "--no-progress",
-            "--no-attribution", "--horizon", "5"]
-    main([*base, "--json", str(tmp_path / "a.json")])
-    main([*base, "--scheduler", "dask-local", "--workers", "2", "--json", str(tmp_path / "b.json")])
+        f"montecarlo-{r.name}-{prot.label()}+trials": (0, 3) for r in rows}
+    # the command line: the same JSON summary and CSV (timing aside) in process and on dask-local
+    base = ["montecarlo", "--trials", "6000", "--seed", "1", "--readings", "none", "--no-progress",
+            "--horizon", "2"]  # 2 chunks of the default 5,000 trials
+    main([*base, "--json", str(tmp_path / "a.json"), "--csv", str(tmp_path / "a.csv")])
+    main([*base, "--scheduler", "dask-local", "--workers", "2", "--json", str(tmp_path / "b.json"),
+          "--csv", str(tmp_path / "b.csv")])
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
-    assert _strip(a) == _strip(b) and a["trials"] == 600
+    assert _strip(a) == _strip(b) and a["trials"] == 6000 and a["trial_chunk"] == mc.TRIAL_CHUNK
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
 
 
 def _untimed(report: dict) -> dict:
@@ -274,6 +276,12 @@ def test_separate_scheduler_and_workers_give_the_in_process_results_and_survive_
     assert main([*base, "--scheduler", cluster.address, "--json", str(tmp_path / "b.json")]) == 0
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
     assert _strip(a) == _strip(b)
+    # the Monte Carlo study through the same cluster: every chunk draws its own trials on a worker
+    mc_args = ["montecarlo", "--trials", "900", "--seed", "3", "--readings", "none", "--no-progress", "--horizon", "4"]
+    main([*mc_args, "--json", str(tmp_path / "c.json")])
+    main([*mc_args, "--scheduler", cluster.address, "--json", str(tmp_path / "d.json")])
+    c, d = (json.loads((tmp_path / f).read_text()) for f in ("c.json", "d.json"))
+    assert _strip(c) == _strip(d) and c["rates"]["filter"]["trials"] == 900
 
 
 def test_unreachable_scheduler_is_a_clear_error_naming_the_address(capsys: pytest.CaptureFixture[str]) -> None:

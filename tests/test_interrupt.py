@@ -106,7 +106,7 @@ def _stop_at_row(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
 def test_run_study_interrupted_keeps_the_finished_rows(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     _stop_at_row("filter", monkeypatch)
     with pytest.raises(Interrupted) as info:
-        mc.run_study(40, 0, Protocol().replace(horizon=2.0), readings="one")
+        mc.run_study(40, 0, Protocol().replace(horizon=2.0), readings="one", per_trial=True)
     assert isinstance(info.value, KeyboardInterrupt)  # callers that do not look for it stop as on Ctrl-C
     exp, readings = info.value.partial
     assert exp.interrupted and list(exp.results) == ["nominal"] and readings == []

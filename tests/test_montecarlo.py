@@ -445,7 +445,7 @@ def test_attribution_under_intersample_reading_matches_kernel() -> None:
     exp = mc.run_experiment(trials, prot)
     assert [a.trial for a in exp.attributions] == [0]
     a = exp.attributions[0]
-    assert a.facts["first_step"] == exp.results["filter"].first_step[0] and a.recheck(prot)
+    assert a.facts["first_step"] == exp.results["filter"].first_steps()[0] and a.recheck(prot)
     assert a.primary == "outside-second-order-set"
 
 

@@ -58,7 +58,8 @@ class Attribution:
     Attributes
     ----------
     trial
-        Trial number (in the :class:`~cbfverify.montecarlo.protocol.TrialPlan` of the study, or the index in the :class:`TrialSet`).
+        Trial number: in the study's :class:`~cbfverify.montecarlo.protocol.TrialPlan`, or the index in
+        the :class:`TrialSet`.
     primary
         The first cause of :data:`CAUSES` (precedence order) that applies.
     causes

@@ -10,8 +10,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
 from cbfverify.errors import InvalidArgument
 from cbfverify.interrupts import Interrupted

@@ -326,8 +326,8 @@ class TrialPlan:
     def draw(self, protocol: Protocol) -> TrialSet:
         """Every trial at once (small plans only: the study itself never calls this)."""
         parts = [self.block(b, protocol) for b in range(self.n_chunks)]
-        return TrialSet(*(np.concatenate([getattr(t, f) for t in parts]) for f in ("p0", "v0", "goal")),
-                        seed=self.seed)
+        p0, v0, goal = (np.concatenate([getattr(t, f) for t in parts]) for f in ("p0", "v0", "goal"))
+        return TrialSet(p0, v0, goal, self.seed)
 
     def to_key(self) -> dict[str, Any]:
         """What the trials are, for checkpoint keys (a digest of the arrays for a ``given`` set)."""

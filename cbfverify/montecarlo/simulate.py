@@ -1,5 +1,9 @@
-"""Simulation of the rows: over a trial plan in chunks (:func:`run_plan_rows`), over a trial set (:func:`run_rows`),
-and of one trial (:func:`trajectory`)."""
+"""Simulation of the rows: over a trial plan, over a trial set, and of one trial.
+
+:func:`run_plan_rows` runs a :class:`TrialPlan` in chunks and reduces each row to a
+:class:`RowSummary`; :func:`run_rows` gives the per-trial outcomes of an explicit trial set;
+:func:`trajectory` one trial step by step.
+"""
 
 from __future__ import annotations
 
@@ -18,6 +22,7 @@ from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import safety_filter, saturate
 from cbfverify.interrupts import Interrupted
+from cbfverify.model import barrier, barrier_rate
 from cbfverify.montecarlo.kernels import (
     _A_ACTNOM,
     _A_ACTSAT,
@@ -32,7 +37,6 @@ from cbfverify.montecarlo.kernels import (
     _advance,
     _final_sample,
 )
-from cbfverify.model import barrier, barrier_rate
 from cbfverify.montecarlo.protocol import Protocol, TrialPlan, TrialSet
 from cbfverify.montecarlo.rows import _MODES, Filter, Row, default_rows
 from cbfverify.nominal import nominal_pd
@@ -314,8 +318,11 @@ def _moments(x: NDArray[np.float64]) -> tuple[int, NDArray[np.float64], NDArray[
 def _merge(a: tuple[int, NDArray[np.float64], NDArray[np.float64]],
            b: tuple[int, NDArray[np.float64], NDArray[np.float64]]
            ) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
-    """Two ``_moments`` of disjoint sets combined (Chan, Golub and LeVeque's pairwise update: no cancellation
-    of large sums, so the standard deviations of 10^9 trials keep their digits)."""
+    """Two ``_moments`` of disjoint sets combined.
+
+    Chan, Golub and LeVeque's pairwise update: no cancellation of large sums, so the standard
+    deviations of 10^9 trials keep their digits.
+    """
     na, ma, ca = a
     nb, mb, cb = b
     if nb == 0:
