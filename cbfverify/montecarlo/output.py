@@ -24,7 +24,9 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
     ``{"protocol", "rates": {row: {"collisions", "rate", "ci95"}}, "attribution": {cause: count},
     "mean_intervention", "readings": [...]}`` plus ``trials``, ``seed``, ``causes`` (the cause
     list with descriptions, in precedence order), ``attribution_all`` (counts of every
-    applicable cause), ``attribution_examples`` and ``interventions`` (every reading).
+    applicable cause), ``attribution_examples``, ``interventions`` (every reading), ``trial_chunk``,
+    ``max_norm`` (row -> largest ``||u||`` applied), ``starts_outside_S2`` and
+    ``collisions_outside_S2`` (row -> collisions from those starts).
 
     ``"interrupted"``: ``true`` when the run was stopped (Ctrl-C, SIGTERM); then ``rates`` holds
     the rows that finished (each over every trial), ``readings`` the readings that finished,
@@ -43,6 +45,10 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
         "seed": exp.trials.seed,
         "trial_chunk": exp.trials.chunk,
         "rates": {k: rate(v).to_dict() for k, v in exp.results.items()},
+        # the largest ||u|| each row applied, and the starts outside S2 (counted in the chunks)
+        "max_norm": {k: v.max_norm for k, v in exp.results.items()},
+        "starts_outside_S2": next((v.starts_outside_s2 for v in exp.results.values()), None),
+        "collisions_outside_S2": {k: v.collisions_outside_s2 for k, v in exp.results.items()},
         "attribution": exp.attribution_counts(),
         "attribution_all": exp.applicable_counts(),
         "causes": [{"id": c, "description": d} for c, d in CAUSES.items()],
