@@ -165,7 +165,8 @@ def _untimed(report: dict) -> dict:
     out = _strip(report)
     for c in out["claims"]:
         if c.get("timing_dependent"):
-            for key in ("verdict", "evidence", "worst_margin", "details", "counterexample", "states_checked"):
+            for key in ("verdict", "evidence", "worst_margin", "details", "counterexample", "states_checked",
+                        "statistics"):  # the list of Report.to_dict(timing=False): a timing row's statistics vary
                 c.pop(key, None)
     return out
 
