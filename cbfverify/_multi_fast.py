@@ -30,6 +30,12 @@ subset :math:`S \subseteq G` of the constraints) **and is feasible for all of** 
    j\}`, the only point on both lines, :math:`v_{ij}`. So, with those exclusions, :math:`v_{ij}`
    minimises the relaxation, and if it satisfies every other guarded line, :math:`v_{ij} = u^\star`.
 
+4. Emptiness: if a relaxation to three lines is nonempty, its minimiser is one of its seven
+   candidates (:math:`\tilde u`, three projections, three vertices; the theorem of
+   :mod:`cbfverify.multi`) and satisfies the three lines; so if every one of the seven violates
+   one of the three (every vertex existing), the relaxation is empty, and so is the constraint
+   set, which it contains (:func:`triple_empty`).
+
 Lines outside :math:`G` are not constraints and are ignored.
 
 In floating point each test is made *surely*, with the first-order error estimates of
@@ -65,7 +71,8 @@ against every line; if some is violated, the most violated one :math:`m` (larges
 (certificate 3, building :math:`w_m` only if its exclusion needs it). If that vertex violates a
 line :math:`l`, one more dual step: the minimiser of the relaxation with :math:`l` added has
 :math:`l` active, so :math:`w_l`, then the vertices of :math:`l` with the two previous lines, are
-tried in turn, each with its full certificate. Up to :data:`MAX_STEPS` such steps; any
+tried in turn, each with its full certificate; before each such step the three lines (the
+vertex's two and :math:`l`) are tested for certificate 4. Up to :data:`MAX_STEPS` such steps; any
 ambiguity (a residual neither surely satisfied nor surely violated where the search needs a
 sign), a non-finite candidate, or no certified candidate flags the row.
 """
@@ -81,7 +88,7 @@ from numpy.typing import NDArray
 from cbfverify._kernels import _ecbf
 from cbfverify._multi_kernels import _GAMMA9, _b_bound
 
-__all__ = ["BLOCK", "MAX_STEPS", "fallback_fraction", "fast_rows", "pair_certified"]
+__all__ = ["BLOCK", "MAX_STEPS", "fallback_fraction", "fast_rows", "pair_certified", "triple_empty"]
 
 #: Dual active-set steps after the vertex of the first two lines (each adds one violated line).
 MAX_STEPS = 2
@@ -228,11 +235,47 @@ def pair_certified(D, IN, W, i, j, q, tx, ty, f, gb, uu, check_w):  # type: igno
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
+def triple_empty(D, IN, W, a, b, c, q, tx, ty, f, gb, uu):  # type: ignore[no-untyped-def]
+    r"""Certificate 4: whether the three guarded lines ``a, b, c`` surely have an empty intersection.
+
+    If the relaxation to these three lines were nonempty, its minimiser would be one of its seven
+    candidates (:math:`\tilde u`, the three projections, the three vertices: the theorem of
+    :mod:`cbfverify.multi`), feasible for the three; so if each candidate surely violates one of
+    the three lines, the relaxation, and with it the whole constraint set, is empty. Every vertex
+    must exist surely (valid, not ``unsure``, finite) and every projection be finite, else False:
+    the test of ``multi_rows``' ``no``, on three lines instead of all.
+    """
+    if not (IN[_TS, a, q] == 1 or IN[_TS, b, q] == 1 or IN[_TS, c, q] == 1):
+        return False
+    for side in range(3):
+        p = a if side == 0 else (b if side == 1 else c)
+        o1 = b if side == 0 else a
+        o2 = c if side != 2 else b
+        if not _w(D, W, p, q, tx, ty, gb, uu):
+            return False
+        s1, _r1 = _sign(D, o1, q, W[0, p], W[1, p], W[2, p], f, gb, uu)
+        s2, _r2 = _sign(D, o2, q, W[0, p], W[1, p], W[2, p], f, gb, uu)
+        if not (s1 == 1 or s2 == 1):
+            return False
+        # The vertex of the two other lines (o1 < o2 needs no swap: they are taken in order).
+        i1 = o1 if o1 < o2 else o2
+        j1 = o2 if o1 < o2 else o1
+        vx, vy, vrho, vok = _vertex(D, IN, i1, j1, q, gb, uu)
+        if not vok:
+            return False
+        s3, _r3 = _sign(D, p, q, vx, vy, vrho, f, gb, uu)
+        if s3 != 1:
+            return False
+    return True
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _search(D, IN, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
     """The search of the module docstring for a state whose ``t`` is not surely feasible.
 
     ``jst`` is the surely violated line farthest from ``t`` (-1: none). Returns (certified, x, y,
-    rho, line 1, line 2) with -1 for a line the candidate is not on.
+    rho, line 1, line 2) with -1 for a line the candidate is not on; (False, NaN, NaN, NaN, -2, -2)
+    where certificate 4 proves the constraint set empty (a vertex's lines and the line it violates).
     """
     if jst < 0:
         return False, 0.0, 0.0, 0.0, -1, -1
@@ -259,6 +302,8 @@ def _search(D, IN, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no
             if pair_certified(D, IN, W, i1, j1, q, tx, ty, f, gb, uu, check_w):
                 return True, qx, qy, qrho, i1, j1
             return False, 0.0, 0.0, 0.0, -1, -1
+        if lsign == 1 and triple_empty(D, IN, W, i1, j1, ln, q, tx, ty, f, gb, uu):
+            return False, np.nan, np.nan, np.nan, -2, -2
         if lsign != 1 or step >= MAX_STEPS:
             return False, 0.0, 0.0, 0.0, -1, -1
         step += 1
@@ -393,7 +438,8 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
     domain of :func:`cbfverify.multi.in_range`, or the answer's radius fails ``multi_rows``' rule
     for a float answer): the row's other outputs are then meaningless and the caller runs
     ``multi_rows`` on it. Otherwise ``u_out[i]``, ``bound[i]`` and ``active[i, :]`` are the certified
-    minimiser, its error radius and the active lines (module docstring). ``check_w`` is True
+    minimiser, its error radius and the active lines (module docstring), or NaN, NaN and False
+    where certificate 4 proves the constraint set empty. ``check_w`` is True
     except in a test of the certificate (:func:`pair_certified`).
     """
     n = pf.shape[0]
@@ -472,6 +518,15 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             for j in range(k):
                 W[3, j] = 0.0
             certified, cx, cy, crho, on1, on2 = _search(D, IN, W, q, k, bjst[q], tx, ty, f, gb, uu, check_w)
+            if on1 == -2:
+                # Certificate 4: the constraint set is empty (u NaN, as MultiFilterResult has it).
+                flag[i] = False
+                u_out[i, 0] = np.nan
+                u_out[i, 1] = np.nan
+                bound[i] = np.nan
+                for j in range(k):
+                    active[i, j] = False
+                continue
             if not certified:
                 count += 1
                 continue

@@ -1172,17 +1172,20 @@ def _fast_then_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: Flo
     """K >= 2, no disk: the certified fast path (:mod:`cbfverify._multi_fast`), ``multi_rows`` on the rest.
 
     Fills the outputs of ``multi_rows`` for every row: a certified row is surely feasible and kept
-    (``yes``, not ``no``, not ``exact``); every flagged row gets ``multi_rows``' own outputs, computed
-    on the gathered flagged rows (order kept, so the first state outside the domain is the first
-    flagged one that ``multi_rows`` reports). Returns ``multi_rows``' domain answer, mapped back.
+    (``yes``, not ``no``, not ``exact``), or surely infeasible (``no``: certificate 4); every
+    flagged row gets ``multi_rows``' own outputs, computed on the gathered flagged rows (order
+    kept, so the first state outside the domain is the first flagged one that ``multi_rows``
+    reports). Returns ``multi_rows``' domain answer, mapped back.
     """
     n, k = pf.shape[0], len(radii)
     flag = np.empty(n, bool)
     _canary.ensure("multi.fast")
     nf = _multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
                                _EXACT_REL, _GAMMA_B, _U, True, uo, bnd, active, flag)
-    yes[:] = True
-    no[:] = False
+    # Certified rows are surely feasible, except those certified empty (u NaN: certificate 4).
+    empty = ~flag & np.isnan(uo[:, 0])
+    np.logical_not(empty, out=yes)
+    no[:] = empty
     ex[:] = False
     norm_active[:] = False
     if nf == 0:

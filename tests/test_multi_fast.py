@@ -66,15 +66,18 @@ def assert_fast_contract(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: Filte
     # Flagged rows: the general kernel's outputs, bit for bit.
     for f in FIELDS:
         assert _bits(getattr(a, f)[flag], getattr(gen, f)[flag]), f
+    # Rows certified empty (certificate 4, u NaN): infeasible for the numpy path too.
+    empty = ~flag & np.isnan(fast_flags(p, v, u, obs, prm)[1][:, 0])
+    assert not ref.feasible[empty].any() and np.isnan(a.u[empty]).all()
     # Certified rows: feasible, and within both error bounds of the numpy path's answer.
-    c = ~flag
+    c = ~flag & ~empty
     assert a.feasible[c].all()
     dev = np.hypot(*(a.u[c] - ref.u[c]).T)
     assert (dev <= a.error_bound[c] + ref.error_bound[c]).all(), float(np.max(dev - a.error_bound[c]
                                                                                - ref.error_bound[c]))
     assert (a.error_bound[c] >= 0).all()
     a.check()
-    return int(c.sum()), int(flag.sum())
+    return int(c.sum() + empty.sum()), int(flag.sum())
 
 
 def _exact_dist(x: float, y: float, q: tuple[Fraction, Fraction]) -> float:
@@ -141,13 +144,14 @@ def test_rows_outside_domain_and_infeasible_fall_back() -> None:
     assert fast_flags(far, v, u, obs, prm)[0][5]
     with pytest.raises(multi.InvalidArgument, match="state 5 .* outside the domain"):
         multi_filter(far, v, u, obs, prm)
-    # Infeasible rows (random_scene's head-on approaches make some at K = 8): no certificate holds
-    # for an empty set, so they are flagged and answered as the general path answers them.
+    # Infeasible rows (random_scene's head-on approaches make some at K = 8): each is either
+    # certified empty (certificate 4: u NaN) or flagged and answered as the general path answers it.
     obs8, p8, v8, u8 = mcheck.random_scene(np.random.default_rng(9), 8, 6000, prm)
     ref = multi._multi_filter_numpy(p8, v8, u8, obs8, prm)
     assert (~ref.feasible).sum() > 0
-    flag = fast_flags(p8, v8, u8, obs8, prm)[0]
-    assert flag[~ref.feasible].all()
+    flag, uo8 = fast_flags(p8, v8, u8, obs8, prm)[:2]
+    empty = ~flag & np.isnan(uo8[:, 0])
+    assert (flag | empty)[~ref.feasible].all() and empty.any()
     res = multi_filter(p8, v8, u8, obs8, prm)
     assert np.isnan(res.u[~ref.feasible]).all()
     assert_fast_contract(p8, v8, u8, obs8, prm)
@@ -232,3 +236,15 @@ def test_bench_reports_the_fallback_fraction() -> None:
     obs, p, v, u = mcheck.random_scene(np.random.default_rng([2, 3]), 3, 400, FilterParams())
     assert frac == float(fast_flags(p, v, u, obs, FilterParams())[0].mean())
     assert "fell back on" in multi_bench_table(rows)
+
+
+def test_emptiness_certificate_on_constructed_triples() -> None:
+    # Three lines around the origin: x >= 1, y >= 1, x + y <= 1 (i.e. -x - y >= -1) are empty;
+    # with the last relaxed to x + y <= 3 they meet in a triangle. t = 0 violates the first two.
+    empty_lines = [(1.0, 0.0, 1.0), (0.0, 1.0, 1.0), (-1.0, -1.0, -1.0)]
+    open_lines = [(1.0, 0.0, 1.0), (0.0, 1.0, 1.0), (-1.0, -1.0, -3.0)]
+    args = (0, 1, 2, 0, 0.0, 0.0, multi._CERT_FACTOR, multi._GAMMA_B, multi._U)
+    d, ii = _block(empty_lines, (0.0, 0.0))
+    assert _multi_fast.triple_empty(d, ii, np.zeros((4, 3)), *args)
+    d, ii = _block(open_lines, (0.0, 0.0))
+    assert not _multi_fast.triple_empty(d, ii, np.zeros((4, 3)), *args)
