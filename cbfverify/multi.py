@@ -93,7 +93,12 @@ Speed
 numpy path kept as :func:`_multi_filter_numpy` / :func:`_multi_feasible_numpy`); the states it
 flags go to the exact selection below, unchanged. One obstacle without the disk takes a fused
 fast path (:func:`_single_fast`: saturation inside the kernel, no separate input scan), falling
-back to the general path for any row it cannot settle.
+back to the general path for any row it cannot settle. Two or more obstacles without the disk
+first take the KKT-certified fast path of :mod:`cbfverify._multi_fast` (a few O(K) steps of a
+dual active-set search per state, kept only where a certificate proves the candidate is the
+minimiser; its proof is that module's docstring), and the rows it cannot certify go to
+``multi_rows`` and then, as before, to the exact selection (:func:`_fast_then_rows`). Its certified
+rows agree with the numpy path within the two error bounds, not bit for bit.
 """
 
 from __future__ import annotations
@@ -109,7 +114,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cbfverify import _canary, _multi_kernels, formulas
+from cbfverify import _canary, _multi_fast, _multi_kernels, formulas
 from cbfverify._arrays import broadcast_vectors
 from cbfverify._kernels import needs_strict
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, VerificationError
@@ -1158,6 +1163,48 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     InvalidParameter
         Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
     """
+    return _multi_filter_impl(p, v, u_nom, obstacles, params, norm_bound=norm_bound, fast=True)
+
+
+def _fast_then_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
+                    prm: FilterParams, uo: FloatArray, yes: BoolArray, no: BoolArray, ex: BoolArray, bnd: FloatArray,
+                    active: BoolArray, norm_active: BoolArray) -> int:
+    """K >= 2, no disk: the certified fast path (:mod:`cbfverify._multi_fast`), ``multi_rows`` on the rest.
+
+    Fills the outputs of ``multi_rows`` for every row: a certified row is surely feasible and kept
+    (``yes``, not ``no``, not ``exact``), or surely infeasible (``no``: certificate 4); every
+    flagged row gets ``multi_rows``' own outputs, computed on the gathered flagged rows (order
+    kept, so the first state outside the domain is the first flagged one that ``multi_rows``
+    reports). Returns ``multi_rows``' domain answer, mapped back.
+    """
+    n, k = pf.shape[0], len(radii)
+    flag = np.empty(n, bool)
+    _canary.ensure("multi.fast")
+    nf = _multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
+                               _EXACT_REL, _GAMMA_B, _U, True, uo, bnd, active, flag)
+    # Certified rows are surely feasible, except those certified empty (u NaN: certificate 4).
+    empty = ~flag & np.isnan(uo[:, 0])
+    np.logical_not(empty, out=yes)
+    no[:] = empty
+    ex[:] = False
+    norm_active[:] = False
+    if nf == 0:
+        return -1
+    idx = np.flatnonzero(flag)
+    m = len(idx)
+    uo_s, bnd_s, na_s = np.empty((m, 2)), np.empty(m), np.empty(m, bool)
+    yes_s, no_s, ex_s, act_s = np.empty(m, bool), np.empty(m, bool), np.empty(m, bool), np.empty((m, k), bool)
+    bad = _multi_kernels.multi_rows(pf[idx], vf[idx], tf[idx], centres, radii, prm.lam, prm.u_max, prm.eps, False,
+                                    False, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, uo_s, yes_s, no_s, ex_s,
+                                    bnd_s, act_s, na_s)
+    uo[idx], bnd[idx], yes[idx], no[idx], ex[idx], active[idx], norm_active[idx] = (uo_s, bnd_s, yes_s, no_s, ex_s,
+                                                                                    act_s, na_s)
+    return int(idx[bad]) if bad >= 0 else bad
+
+
+def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
+                       params: FilterParams | None, *, norm_bound: bool, fast: bool) -> MultiFilterResult:
+    """:func:`multi_filter`; ``fast=False`` skips the certified fast path of K >= 2 (the tests' reference)."""
     prm = FilterParams() if params is None else params
     tried = False  # the fused K = 1 path already ran (and flagged a row): not twice
     if (not norm_bound and type(obstacles) in (list, tuple) and len(obstacles) == 1
@@ -1166,18 +1213,18 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
         # One obstacle in a list, the common K = 1 call: its floats straight from the (validated,
         # frozen) Obstacle, without _check_obstacles' arrays (~2-4 us per call).
         (o,) = obstacles
-        fast = _single_fast(p, v, u_nom, o.center[0], o.center[1], o.radius, prm, 1)
-        if fast is not None:
-            return fast
+        one = _single_fast(p, v, u_nom, o.center[0], o.center[1], o.radius, prm, 1)
+        if one is not None:
+            return one
     centres, radii = _check_obstacles(obstacles)
     k_in = len(radii)
     # One obstacle is its own deduplication (np.unique costs ~30 us per call, 0.7 ns per state at 50k).
     centres, radii, back = (centres, radii, np.zeros(1, np.intp)) if k_in == 1 else _dedupe(centres, radii)
     k = len(radii)
     if k == 1 and not norm_bound and not tried and not needs_strict(prm.u_max, prm.eps):
-        fast = _single_fast(p, v, u_nom, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]), prm, k_in)
-        if fast is not None:
-            return fast
+        one = _single_fast(p, v, u_nom, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]), prm, k_in)
+        if one is not None:
+            return one
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     _check_strict(prm)
     n = pf.shape[0]
@@ -1196,6 +1243,8 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
         bad = _multi_kernels.single_rows(pf, vf, tf, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]),
                                          prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR, _GAMMA_B, _U, uo, yes,
                                          no, ex, bnd, active, norm_active)
+    if bad <= -2 and fast and k >= 2 and not norm_bound:
+        bad = _fast_then_rows(pf, vf, tf, centres, radii, prm, uo, yes, no, ex, bnd, active, norm_active)
     if bad <= -2:
         bad = _multi_kernels.multi_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, bool(norm_bound),
                                         False, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, uo, yes, no, ex,
