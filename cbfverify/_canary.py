@@ -669,6 +669,15 @@ def _single_fast_calls() -> list[tuple[Any, ...]]:
              np.zeros(n - 1, np.bool_), np.zeros(n - 1, np.bool_))]
 
 
+def _saturate_flat_calls() -> list[tuple[Any, ...]]:
+    # The flat saturation of multi._saturated on the commands of _single_fast_calls (saturated and
+    # not, ||u||^2 overflowing: flagged), raveled as multi._saturated passes them.
+    _p, _v, u = _moderate_states(8)
+    u = np.ascontiguousarray(np.vstack([u, [[0.0, 3.0], [1e160, 0.0], [0.0, 0.0]]]))
+    n = len(u)
+    return [(u.ravel(), _TABLE_I[1], np.zeros(2 * n), np.zeros(n, np.bool_))]
+
+
 def _select_calls() -> list[tuple[Any, ...]]:
     # The candidates of the two-obstacle states, built by multi's own numpy path as multi._chunk_eval does.
     from cbfverify import multi
@@ -762,6 +771,7 @@ ENTRY_POINTS: dict[str, tuple[str, str, Callable[[], list[tuple[Any, ...]]]]] = 
     "multi.single_rows": ("cbfverify._multi_kernels", "single_rows", _single_rows_calls),
     "multi.single_fast": ("cbfverify._multi_kernels", "single_fast", _single_fast_calls),
     "multi.fast_rows": ("cbfverify._multi_fast", "fast_rows", _fast_rows_calls),
+    "multi.saturate_flat": ("cbfverify._multi_kernels", "saturate_flat", _saturate_flat_calls),
     "multi.select_kernel": ("cbfverify.multi", "_select_kernel", _select_calls),
     "conformance.bounds_batch": ("cbfverify.conformance.reference", "_bounds_batch", _bounds_calls),
     "sweeps.thm_kernel": ("cbfverify.checks.sweeps", "_thm_kernel", _thm_calls),
@@ -775,7 +785,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "montecarlo": ("montecarlo.advance", "montecarlo.final_sample"),
     "intersample.min_h": ("intersample.min_batch", "intersample.sign_unsure"),
     "intersample.enclose": ("intersample.enclose_batch",),
-    "multi.rows": ("multi.multi_rows", "multi.single_rows", "multi.single_fast"),
+    "multi.rows": ("multi.multi_rows", "multi.single_rows", "multi.single_fast", "multi.saturate_flat"),
     "multi.fast": ("multi.fast_rows",),
     "multi.select": ("multi.select_kernel",),
     "conformance": ("conformance.bounds_batch",),

@@ -640,3 +640,34 @@ def single_fast(pf, vf, uf, cx, cy, r, lam, u_max, eps, lo, hi, cert, gamma_b, u
         u_out[2 * i + 1] = ty if take_t else wy
         active[i] = (g & (abs(rr) <= e)) if take_t else True
     return count
+
+
+
+@numba.njit(cache=True, error_model="numpy")
+def saturate_flat(uf, u_max, out, flag):  # type: ignore[no-untyped-def]
+    """Saturation (13) on flat ``(2n,)`` arrays, as :func:`cbfverify.filters.saturate`'s kernel; returns the flag count.
+
+    ``cbfverify._kernels._saturate_batch_nb`` operation for operation (the same compiled
+    :func:`cbfverify.formulas.saturate_components` on the same norm, the same flag: the
+    expression of :func:`single_fast`), on the raveled ``(n, 2)`` arrays: indexed ``u[i, 0]`` the
+    loop never vectorises (LLVM versions it on ``shape[1] == 1``, :func:`single_fast`'s
+    docstring), flat it does. ``flag[i]`` (``(n,)``) marks a row whose saturation
+    :func:`cbfverify.filters.saturate` sends to its exact fallback (every non-finite ``u`` among
+    them); with any, the caller calls ``saturate`` itself. ``out`` (``(2n,)``) holds the saturated
+    vectors of the unflagged rows, bit for bit those of ``saturate``.
+    """
+    n = uf.shape[0] // 2
+    count = 0
+    for i in range(n):
+        qx = uf[2 * i]
+        qy = uf[2 * i + 1]
+        n2 = qx * qx + qy * qy
+        norm = math.sqrt(n2)
+        tx, ty = _sat(qx, qy, norm, u_max)
+        bad = (not (n2 <= _BIG)) | ((n2 < _TINY) & ((qx != 0.0) | (qy != 0.0))) | (
+            (norm > u_max) & (u_max / norm < _NORMAL_MIN))
+        out[2 * i] = tx
+        out[2 * i + 1] = ty
+        flag[i] = bad
+        count += bad
+    return count

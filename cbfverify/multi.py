@@ -1080,6 +1080,23 @@ def _flat_batch(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike) -> tuple[tuple[int
     return shape[:-1], p.reshape(-1), v.reshape(-1), u_nom.reshape(-1)
 
 
+def _saturated(uf: FloatArray, u_max: float) -> FloatArray:
+    """:func:`cbfverify.filters.saturate` of the ``(n, 2)`` float64 ``uf``, bit for bit, in one vectorised pass.
+
+    :func:`cbfverify._multi_kernels.saturate_flat` on the raveled array (~1 ns per state against
+    ~8 for ``saturate``, whose ``(n, 2)`` loop does not vectorise); any row it flags (under- or
+    overflow, a subnormal scale, a non-finite input) and ``saturate`` itself runs, with its exact
+    fallback and its errors.
+    """
+    n = uf.shape[0]
+    out = np.empty(2 * n)
+    flag = np.empty(n, bool)
+    _canary.ensure("multi.rows")
+    if n == 0 or _multi_kernels.saturate_flat(np.ascontiguousarray(uf).reshape(-1), float(u_max), out, flag):
+        return saturate(uf, u_max)
+    return out.reshape(n, 2)
+
+
 def _single_fast(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, cx: float, cy: float, r: float, prm: FilterParams,
                  k_in: int) -> MultiFilterResult | None:
     """One guarded line, no disk: :func:`cbfverify._multi_kernels.single_fast`, or None to take the general path.
@@ -1228,7 +1245,7 @@ def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: 
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     _check_strict(prm)
     n = pf.shape[0]
-    tf = saturate(uf, prm.u_max)  # (13), the reference's own kernel
+    tf = _saturated(uf, prm.u_max)  # (13), saturate's values
     uo = np.empty((n, 2))
     yes, no, ex = np.empty(n, bool), np.empty(n, bool), np.empty(n, bool)
     bnd = np.empty(n)
@@ -1259,11 +1276,16 @@ def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: 
         u, bound = uo, bnd
         rows: NDArray[np.intp] = np.empty(0, np.intp)
     else:
-        u = np.where(ok[:, None], uo, np.nan)
-        bound = np.where(ok, bnd, np.nan)
-        active &= ok[:, None]
-        norm_active &= ok
-        rows = np.flatnonzero(ex | (~yes & ~no))
+        # Masked in place, on the few rows not kept (np.where over every row cost ~15 ns per state
+        # at K = 8, n = 50000): the same values and order as the masks over the whole batch.
+        u, bound = uo, bnd
+        drop = np.flatnonzero(~ok)
+        u[drop] = np.nan
+        bound[drop] = np.nan
+        active[drop] = False
+        norm_active[drop] = False
+        # ex | (~yes & ~no) implies ~ok: the rows to resolve are among the dropped ones, in order.
+        rows = drop[ex[drop] | (~yes[drop] & ~no[drop])]
     for r in rows:
         g = _guard(pf[r], vf[r], centres, radii, prm)
         fe, x, y, a, na = _exact_select(tuple(pf[r]), tuple(vf[r]), tuple(tf[r]), centres, radii, g, prm, norm_bound)

@@ -340,3 +340,26 @@ def test_single_fast_runs_once_on_a_flagged_batch(monkeypatch: pytest.MonkeyPatc
     calls.clear()
     multi_filter(p[:4], v[:4], u[:4], [o], prm)
     assert len(calls) == 1  # and the fast path is taken where nothing is flagged
+
+
+def test_flat_saturation_is_saturate_bit_for_bit_and_defers_its_flagged_rows(monkeypatch: pytest.MonkeyPatch
+                                                                               ) -> None:
+    # multi._saturated (the flat kernel) against filters.saturate: ordinary, saturated, zero and
+    # signed-zero commands bit for bit; a batch with a row saturate sends to its exact fallback
+    # (||u||^2 overflowing, underflowing, a subnormal scale) goes to saturate itself.
+    rng = np.random.default_rng(1818)
+    u = np.vstack([rng.normal(scale=3.0, size=(200, 2)), [[0.0, 0.0], [-0.0, 0.0], [2.0, 0.0], [0.0, -2.0]]])
+    got = multi._saturated(u, 2.0)
+    assert np.array_equal(got.view(np.int64), saturate(u, 2.0).view(np.int64))
+    for hard in ([1e160, 0.0], [1e-170, 1e-170], [1e300, 1e300]):
+        uh = np.vstack([u[:3], [hard]])
+        out, flag = np.empty(8), np.empty(4, bool)
+        assert _multi_kernels.saturate_flat(uh.ravel(), 2.0, out, flag) == 1 and flag[3]
+        assert np.array_equal(multi._saturated(uh, 2.0).view(np.int64), saturate(uh, 2.0).view(np.int64))
+    # A kernel that never flags would return its own (overflowed) value: the deferral is what fixes it.
+    monkeypatch.setattr(_multi_kernels, "saturate_flat", lambda uf, um, out, flag: (out.__setitem__(
+        slice(None), 0.0), 0)[1])
+    assert not np.array_equal(multi._saturated(u, 2.0), saturate(u, 2.0))
+    with pytest.raises(NonFiniteInput):
+        monkeypatch.undo()
+        multi._saturated(np.array([[np.nan, 0.0]]), 2.0)
