@@ -372,8 +372,11 @@ def _block(nb, bpx, bpy, bvx, bvy, btx, bty, centres, radii, par_ok, lam, eps, l
             gj = a2j >= eps
             a2r[q] = a2j if gj else 1.0
             gr[q] = 1 if gj else 0
-            snr[q] = nar[q] if gj else 1.0
-            a1r[q] = abs(axj) + abs(ayj)
+        # A loop of its own: with the four stores in one loop LLVM left it scalar (measured ~15 ns
+        # per state at K = 8); gr[q] == 1 is gj, so the values are the same.
+        for q in range(nb):
+            snr[q] = nar[q] if gr[q] == 1 else 1.0
+            a1r[q] = abs(axr[q]) + abs(ayr[q])
         slr, tdr, tsr, tar = D[_SL, j], D[_TD, j], IN[_TS, j], IN[_TACT, j]
         for q in range(nb):
             axj = axr[q]
