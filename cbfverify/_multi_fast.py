@@ -337,8 +337,9 @@ def _block(nb, bpx, bpy, bvx, bvy, btx, bty, centres, radii, par_ok, lam, eps, l
     lo2 = lo * lo
     hi2 = hi * hi
     # ---- per-line data (multi_rows verbatim) and t's residuals: branch-free loops over the block.
-    # Three loops per line, each storing into at most five arrays: with more, LLVM gives up the
-    # runtime alias checks and leaves the loop scalar (measured ~5x slower at K = 8).
+    # Five loops per line, each storing into few arrays: with more stores (and loads), LLVM gives
+    # up the runtime alias checks and leaves the loop scalar (measured ~5x slower at K = 8; the
+    # limit is not a fixed count, each split below was timed).
     for q in range(nb):
         okb[q] = par_ok & _mag(bvx[q], lo, hi) & _mag(bvy[q], lo, hi)
         tok[q] = True
@@ -363,15 +364,15 @@ def _block(nb, bpx, bpy, bvx, bvy, btx, bty, centres, radii, par_ok, lam, eps, l
             ayr[q] = ayj
             br[q] = bj
             bsr[q] = bs
-            nar[q] = math.sqrt(axj * axj + ayj * ayj)
         a2r, gr, snr, a1r = D[_A2G, j], IN[_G, j], D[_SNA, j], D[_A1, j]
         for q in range(nb):
             axj = axr[q]
             ayj = ayr[q]
-            a2j = axj * axj + ayj * ayj  # the bits of the square root's argument above
+            a2j = axj * axj + ayj * ayj  # multi_rows' a2, the argument of its square root
             gj = a2j >= eps
             a2r[q] = a2j if gj else 1.0
             gr[q] = 1 if gj else 0
+            nar[q] = math.sqrt(a2j)  # ||A_j||, moved here: five stores per loop at most
         # A loop of its own: with the four stores in one loop LLVM left it scalar (measured ~15 ns
         # per state at K = 8); gr[q] == 1 is gj, so the values are the same.
         for q in range(nb):
