@@ -1219,6 +1219,82 @@ def _fast_then_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: Flo
     return int(idx[bad]) if bad >= 0 else bad
 
 
+def _multi_fast_flat(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, centres: FloatArray, radii: FloatArray,
+                     back: NDArray[np.intp], k_in: int, prm: FilterParams) -> MultiFilterResult | None:
+    """K >= 2, no disk, float64 C-contiguous inputs of one shape: :func:`_fast_then_rows` with less around it.
+
+    The general path's outputs, bit for bit, with its per-batch passes cut: the inputs are read
+    through :func:`_flat_batch`'s views (no conversion, no finiteness scan: every row with a
+    non-finite ``p`` or ``v`` is outside :func:`in_range`, so :func:`cbfverify._multi_fast.fast_rows`
+    flags it, and a non-finite ``u_nom`` is flagged by the flat saturation), ``multi_rows`` and the
+    exact selection run on the flagged rows only, with their masks on those rows, and the result
+    is built by the trusted constructor. None where the general path must decide (another input
+    form, a flagged saturation, a flagged row with a non-finite input, a state outside the
+    domain): it then redoes the batch and raises the same error (``tests/test_multi_fast.py``).
+    """
+    flat = _flat_batch(p, v, u_nom)
+    if flat is None:
+        return None
+    lead, pr, vr, ur = flat
+    n = pr.shape[0] // 2
+    if n == 0 or needs_strict(prm.u_max, prm.eps):
+        return None  # the general path raises InvalidParameter (after its input checks, as before)
+    tr = np.empty(2 * n)
+    sflag = np.empty(n, bool)
+    _canary.ensure("multi.rows")
+    if _multi_kernels.saturate_flat(ur, float(prm.u_max), tr, sflag):
+        return None
+    pf, vf, tf = pr.reshape(n, 2), vr.reshape(n, 2), tr.reshape(n, 2)
+    k = len(radii)
+    uo = np.empty((n, 2))
+    bnd = np.empty(n)
+    active = np.empty((n, k), bool)
+    flag = np.empty(n, bool)
+    _canary.ensure("multi.fast")
+    nf = _multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
+                               _EXACT_REL, _GAMMA_B, _U, True, uo, bnd, active, flag)
+    # Certified rows: feasible exactly where not certified empty (certificate 4: u and bound NaN;
+    # a certified candidate and its radius are finite, fast_rows' tests).
+    feas = ~np.isnan(bnd)
+    na = np.zeros(n, bool)
+    if nf:
+        idx = np.flatnonzero(flag)
+        if not (np.isfinite(pf[idx]).all() and np.isfinite(vf[idx]).all()):
+            return None  # broadcast_vectors' NonFiniteInput, on the general path
+        m = len(idx)
+        ps, vs, ts = pf[idx], vf[idx], tf[idx]
+        uo_s, bnd_s, na_s = np.empty((m, 2)), np.empty(m), np.empty(m, bool)
+        yes_s, no_s, ex_s, act_s = np.empty(m, bool), np.empty(m, bool), np.empty(m, bool), np.empty((m, k), bool)
+        bad = _multi_kernels.multi_rows(ps, vs, ts, centres, radii, prm.lam, prm.u_max, prm.eps, False, False, _LO,
+                                        _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, uo_s, yes_s, no_s, ex_s, bnd_s,
+                                        act_s, na_s)
+        if bad >= 0:
+            return None  # the domain error, raised by the general path for the same first state
+        # _multi_filter_impl's masking and exact selection, on the flagged rows (in order).
+        ok_s = yes_s & ~ex_s
+        drop = np.flatnonzero(~ok_s)
+        uo_s[drop] = np.nan
+        bnd_s[drop] = np.nan
+        act_s[drop] = False
+        na_s[drop] = False
+        for r in drop[ex_s[drop] | (~yes_s[drop] & ~no_s[drop])]:
+            g = _guard(ps[r], vs[r], centres, radii, prm)
+            fe, x, y, a, nact = _exact_select(tuple(ps[r]), tuple(vs[r]), tuple(ts[r]), centres, radii, g, prm,
+                                              False)
+            ok_s[r] = fe
+            if fe:
+                uo_s[r] = x, y
+                bnd_s[r] = _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
+                act_s[r] = a
+                na_s[r] = nact
+        uo[idx], bnd[idx], feas[idx], active[idx], na[idx] = uo_s, bnd_s, ok_s, act_s, na_s
+    if k != k_in:
+        active = active[:, back]
+    # Shapes (..., 2), (...), (..., k_in), (...), (...) by construction: the trusted constructor.
+    return MultiFilterResult._trusted(uo.reshape(*lead, 2), feas.reshape(lead), active.reshape(*lead, k_in),
+                                      na.reshape(lead), bnd.reshape(lead))
+
+
 def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
                        params: FilterParams | None, *, norm_bound: bool, fast: bool) -> MultiFilterResult:
     """:func:`multi_filter`; ``fast=False`` skips the certified fast path of K >= 2 (the tests' reference)."""
@@ -1242,6 +1318,10 @@ def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: 
         one = _single_fast(p, v, u_nom, float(centres[0, 0]), float(centres[0, 1]), float(radii[0]), prm, k_in)
         if one is not None:
             return one
+    if fast and k >= 2 and not norm_bound:
+        res = _multi_fast_flat(p, v, u_nom, centres, radii, back, k_in, prm)
+        if res is not None:
+            return res
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     _check_strict(prm)
     n = pf.shape[0]
