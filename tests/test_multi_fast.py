@@ -20,6 +20,7 @@ import pytest
 
 from cbfverify import _multi_fast, multi
 from cbfverify.checks import multi as mcheck
+from cbfverify.errors import CBFVerifyError
 from cbfverify.filters import saturate
 from cbfverify.multi import Obstacle, multi_feasible, multi_filter
 from cbfverify.params import FilterParams
@@ -248,3 +249,51 @@ def test_emptiness_certificate_on_constructed_triples() -> None:
     assert _multi_fast.triple_empty(d, ii, np.zeros((4, 3)), *args)
     d, ii = _block(open_lines, (0.0, 0.0))
     assert not _multi_fast.triple_empty(d, ii, np.zeros((4, 3)), *args)
+
+
+def test_flat_path_equals_the_general_fast_path_bit_for_bit() -> None:
+    # multi._multi_fast_flat (float64 C-contiguous inputs of one shape) against the same fast path
+    # reached through broadcast_vectors (list inputs): every field bit for bit, on a (2, n/2)
+    # leading shape with a duplicated obstacle (k != k_in) and rows flagged, empty and exact.
+    prm = FilterParams()
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng([3, 8, 18]), 8, 6000, prm)
+    obs = [*obs, obs[2]]
+    flag = fast_flags(p, v, u, obs, prm)[0]
+    assert flag.any()  # multi_rows and the masks on the flagged rows are exercised
+    p3, v3, u3 = (x.reshape(2, -1, 2) for x in (p, v, u))
+    cen, rad = multi._check_obstacles(obs)
+    cen, rad, back = multi._dedupe(cen, rad)
+    flat = multi._multi_fast_flat(p3, v3, u3, cen, rad, back, len(obs), prm)
+    assert flat is not None  # the flat path itself answered
+    gen = multi_filter(p3.tolist(), v3.tolist(), u3.tolist(), obs, prm)
+    for f in FIELDS:
+        assert _bits(getattr(flat, f), getattr(gen, f)), f
+    assert (~flat.feasible).any()
+    flat.check()
+    # The comparison can fail: perturbed nominal inputs change the answer.
+    u4 = u3.copy()
+    u4[0] += 0.125
+    other = multi._multi_fast_flat(p3, v3, u4, cen, rad, back, len(obs), prm)
+    assert other is not None and not all(_bits(getattr(other, f), getattr(gen, f)) for f in FIELDS)
+
+
+def test_flat_path_leaves_errors_to_the_general_path() -> None:
+    # A non-finite p, v or u_nom, a state outside the domain and strict parameters: the flat path
+    # returns None and multi_filter raises what the general path raises (same type and message).
+    prm = FilterParams()
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng(11), 3, 200, prm)
+    cen, rad = multi._check_obstacles(obs)
+    cen, rad, back = multi._dedupe(cen, rad)
+    for which, val in ((0, np.nan), (1, np.inf), (2, np.nan), (0, 1e70)):
+        arrs = [p.copy(), v.copy(), u.copy()]
+        arrs[which][7, 1] = val
+        assert multi._multi_fast_flat(*arrs, cen, rad, back, 3, prm) is None
+        with pytest.raises(CBFVerifyError) as flat_err:
+            multi_filter(*arrs, obs, prm)
+        with pytest.raises(CBFVerifyError) as gen_err:
+            multi_filter(*(a.tolist() for a in arrs), obs, prm)
+        assert type(flat_err.value) is type(gen_err.value) and str(flat_err.value) == str(gen_err.value)
+    strict = FilterParams(u_max=2.0**-500)
+    assert multi._multi_fast_flat(p, v, u, cen, rad, back, 3, strict) is None
+    with pytest.raises(multi.InvalidParameter):
+        multi_filter(p, v, u, obs, strict)
