@@ -121,6 +121,16 @@ def _mag(a, lo, hi):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
+def _kept(crho, tx, ty, cx, cy, bsl, bng, exact_rel, uu):  # type: ignore[no-untyped-def]
+    """``multi_rows``' rule for keeping a float answer: its radius within 2^20 u S (its scale S, the same operations).
+
+    Never applied with at most one guarded line (``multi_rows``' ``single`` rows are always kept).
+    """
+    sc = max(abs(tx) + abs(ty) + abs(cx) + abs(cy), bsl)
+    return (crho <= exact_rel * uu * sc) or bng <= 1
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _proj(D, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
     """Projection ``w_j`` of ``t`` onto line j (state column ``q``) and its radius: ``multi_rows`` verbatim."""
     axj = D[_AX, j, q]
@@ -508,8 +518,7 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
                 cx = bwx[q]
                 cy = bwy[q]
                 crho = bwr[q]
-                sc = max(abs(tx) + abs(ty) + abs(cx) + abs(cy), bsl[q])
-                if not (crho <= exact_rel * uu * sc) and bng[q] > 1:
+                if not _kept(crho, tx, ty, cx, cy, bsl[q], bng[q], exact_rel, uu):
                     count += 1
                     continue
                 flag[i] = False
@@ -534,9 +543,7 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             if not certified:
                 count += 1
                 continue
-            # ---- multi_rows' rule for keeping a float answer (its scale S, the same operations)
-            sc = max(abs(tx) + abs(ty) + abs(cx) + abs(cy), bsl[q])
-            if not (crho <= exact_rel * uu * sc) and bng[q] > 1:
+            if not _kept(crho, tx, ty, cx, cy, bsl[q], bng[q], exact_rel, uu):
                 count += 1
                 continue
             flag[i] = False

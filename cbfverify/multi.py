@@ -1271,22 +1271,7 @@ def _multi_fast_flat(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, centres: Floa
         if bad >= 0:
             return None  # the domain error, raised by the general path for the same first state
         # _multi_filter_impl's masking and exact selection, on the flagged rows (in order).
-        ok_s = yes_s & ~ex_s
-        drop = np.flatnonzero(~ok_s)
-        uo_s[drop] = np.nan
-        bnd_s[drop] = np.nan
-        act_s[drop] = False
-        na_s[drop] = False
-        for r in drop[ex_s[drop] | (~yes_s[drop] & ~no_s[drop])]:
-            g = _guard(ps[r], vs[r], centres, radii, prm)
-            fe, x, y, a, nact = _exact_select(tuple(ps[r]), tuple(vs[r]), tuple(ts[r]), centres, radii, g, prm,
-                                              False)
-            ok_s[r] = fe
-            if fe:
-                uo_s[r] = x, y
-                bnd_s[r] = _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
-                act_s[r] = a
-                na_s[r] = nact
+        ok_s = _settle_rows(ps, vs, ts, centres, radii, prm, False, uo_s, yes_s, no_s, ex_s, bnd_s, act_s, na_s)
         uo[idx], bnd[idx], feas[idx], active[idx], na[idx] = uo_s, bnd_s, ok_s, act_s, na_s
     if k != k_in:
         active = active[:, back]
@@ -1348,38 +1333,44 @@ def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: 
                                         bnd, active, norm_active)
     if bad >= 0:
         _domain_error(pf, vf, centres, radii, prm, bad)
-    # As in the numpy path: surely feasible rows the kernel did not flag keep its choice; surely
-    # infeasible rows are NaN; every other row is resolved exactly (_exact_select), unchanged.
-    ok = yes & ~ex
+    ok = _settle_rows(pf, vf, tf, centres, radii, prm, bool(norm_bound), uo, yes, no, ex, bnd, active, norm_active)
+    if k != k_in:
+        active = active[:, back]
+    return MultiFilterResult(u=uo.reshape(*lead, 2), feasible=ok.reshape(lead), active=active.reshape(*lead, k_in),
+                             norm_active=norm_active.reshape(lead), error_bound=bnd.reshape(lead))
+
+
+def _settle_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
+                 prm: FilterParams, norm_bound: bool, uo: FloatArray, yes: BoolArray, no: BoolArray, ex: BoolArray,
+                 bnd: FloatArray, active: BoolArray, norm_active: BoolArray) -> BoolArray:
+    """The kernels' rows made final, in place; returns ``feasible``.
+
+    As in the numpy path: surely feasible rows the kernel did not flag keep its choice; surely
+    infeasible rows are NaN; every other row is resolved exactly (:func:`_exact_select`), unchanged.
+    """
+    ok: BoolArray = yes & ~ex
     if ok.all():
         # Every row surely feasible and kept: nothing to mask, nothing to resolve (the common case).
-        u, bound = uo, bnd
-        rows: NDArray[np.intp] = np.empty(0, np.intp)
-    else:
-        # Masked in place, on the few rows not kept (np.where over every row cost ~15 ns per state
-        # at K = 8, n = 50000): the same values and order as the masks over the whole batch.
-        u, bound = uo, bnd
-        drop = np.flatnonzero(~ok)
-        u[drop] = np.nan
-        bound[drop] = np.nan
-        active[drop] = False
-        norm_active[drop] = False
-        # ex | (~yes & ~no) implies ~ok: the rows to resolve are among the dropped ones, in order.
-        rows = drop[ex[drop] | (~yes[drop] & ~no[drop])]
-    for r in rows:
+        return ok
+    # Masked in place, on the few rows not kept (np.where over every row cost ~15 ns per state
+    # at K = 8, n = 50000): the same values and order as the masks over the whole batch.
+    drop = np.flatnonzero(~ok)
+    uo[drop] = np.nan
+    bnd[drop] = np.nan
+    active[drop] = False
+    norm_active[drop] = False
+    # ex | (~yes & ~no) implies ~ok: the rows to resolve are among the dropped ones, in order.
+    for r in drop[ex[drop] | (~yes[drop] & ~no[drop])]:
         g = _guard(pf[r], vf[r], centres, radii, prm)
         fe, x, y, a, na = _exact_select(tuple(pf[r]), tuple(vf[r]), tuple(tf[r]), centres, radii, g, prm, norm_bound)
         ok[r] = fe
         if fe:
-            u[r] = x, y
+            uo[r] = x, y
             # Rounded once: half an ulp per component (2^-1074 for subnormals), 256-bit ties aside.
-            bound[r] = _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
+            bnd[r] = _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
             active[r] = a
             norm_active[r] = na
-    if k != k_in:
-        active = active[:, back]
-    return MultiFilterResult(u=u.reshape(*lead, 2), feasible=ok.reshape(lead), active=active.reshape(*lead, k_in),
-                             norm_active=norm_active.reshape(lead), error_bound=bound.reshape(lead))
+    return ok
 
 
 def _multi_filter_numpy(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
