@@ -75,42 +75,97 @@ tried in turn, each with its full certificate; before each such step the three l
 vertex's two and :math:`l`) are tested for certificate 4. Up to :data:`MAX_STEPS` such steps; any
 ambiguity (a residual neither surely satisfied nor surely violated where the search needs a
 sign), a non-finite candidate, or no certified candidate flags the row.
+
+How the work is laid out (the cost, never the result)
+-----------------------------------------------------
+States go in blocks of :data:`BLOCK`. For a block, loops over its states that LLVM vectorises
+compute each line's data, :math:`\tilde u`'s signs and the farthest violated line
+(:func:`_tline`, four lines per pass), then :math:`w_{j^\ast}` and its test against every line
+(:func:`_wline`); then each state takes certificate 1 or 2 from that data, and the rest take
+the search, whose first vertex step (the usual end) runs without early exits
+(:func:`_first_vertex`) before the full search. On the bench states at K = 8 nearly nine
+rows in ten end with certificate 1 or 2 and most of the rest at the first vertex;
+``benchmarks/bench_multi.py`` prints the fraction flagged.
 """
 
 from __future__ import annotations
 
 import math
+import types
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfverify._kernels import _ecbf
-from cbfverify._multi_kernels import _GAMMA9, _b_bound
+from cbfverify import formulas, rounding
+from cbfverify._multi_kernels import _GAMMA9
 
 __all__ = ["BLOCK", "MAX_STEPS", "fallback_fraction", "fast_rows", "pair_certified", "triple_empty"]
 
 #: Dual active-set steps after the vertex of the first two lines (each adds one violated line).
 MAX_STEPS = 2
 
-
 #: States per block: the per-line data of a block is computed first, in loops over the block's
-#: states that LLVM vectorises (measured ~5x faster than the state-by-state loop at K = 8), then
-#: each state's search reads its column.
-BLOCK = 64
+#: states that LLVM vectorises, then each state's certificates read its column. 32 rather than
+#: 64: the block's data (~30 KB at K = 8) then stays in a 32 KB L1 (measured 1-3 % faster).
+BLOCK = 32
 
-# Fields of the per-line float data D[field, line, state of the block]: A_x, A_y, b, the scale
-# B_j, ||A_j||^2 where guarded (else 1: the divisor of the multiplier), ||A_j||, ||A_j|| where
-# guarded (else 1), ||A_j||_1, B_j / ||A_j||, and t's residual over ||A_j||. One array (and one
-# integer array, IN) rather than twenty: numba increfs and decrefs every array an inlined helper
-# receives, and with twenty arrays the atomic counts cost more than the search itself.
-_AX, _AY, _B, _BS, _A2G, _NA, _SNA, _A1, _SL, _TD = range(10)
-_NF = 10
-# Fields of the integer data IN[field, line, state]: the sign of the line at t (-1 surely
-# satisfied or not guarded, 1 surely violated, 0 neither), whether the line is guarded (16),
-# whether it is active at t (multi_rows' test with radius 0).
-_TS, _G, _TACT = range(3)
-_NI = 3
+#: Lines per pass of the block loops: the scene is padded to a multiple of four with unguarded
+#: copies of line 0, and each pass computes four lines per state, so that the per-state
+#: accumulators are loaded and stored once per four lines instead of once per line (numba has
+#: no loop over the lines inside the vectorised loop over the states; the accumulators' loads
+#: and stores, once per line, cost more than the arithmetic: measured ~25 % of the block).
+_GRP = 4
+
+# The block's per-state rows S[row * BLOCK + q] (one float64 array, offsets compile-time
+# constants: LLVM sees one object with constant dependence distances, and needs a runtime alias
+# check only against the per-line array L): the inputs p, v, t; in the domain (see fast_rows);
+# t surely feasible; the farthest surely violated line at t and its r / ||A||; w_{j*} (x, y,
+# radius) and its certificate; line j*'s data gathered for w_{j*}'s loop.
+(_PX, _PY, _VX, _VY, _TX, _TY, _OK, _TOK, _JST, _JR, _WX, _WY, _WR, _WOK, _GAX, _GAY, _GB, _GBS, _GNA,
+ _GG) = range(20)
+_NS = 20
+# The per-line data _at(L, j, field, q) (one float64 array): A_x, A_y, b, the scale
+# B_j, ||A_j||, guarded (16) (1.0 / 0.0), t's sign (-1 surely satisfied or not guarded, 1 surely
+# violated, 0 neither), active at t, active at w_{j*} (1.0 / 0.0). Floats throughout: the loops
+# that write them compare and select in the vector registers.
+_AX, _AY, _B, _BS, _NA, _G, _TS, _TACT, _WACT = range(9)
+_NF = 9
+_FMAX = 1.7976931348623157e308
+# p's nonzero components at least this large: then every nonzero p_x - c_x (c_x 0 or as large)
+# is at least 2^-152 > 1e-60 (fast_rows' domain test).
+_PMIN = 2.0**-100
+
+
+def _inline(fn, **callees):  # type: ignore[no-untyped-def]
+    """``cbfverify._kernels._jit`` compiled for inlining in numba's IR (the formula's source, unchanged).
+
+    Left to LLVM, four calls of the formulas in one vectorised loop body were not inlined, and
+    a call keeps the loop scalar.
+    """
+    env = dict(fn.__globals__)
+    env.update(callees)
+    clone = types.FunctionType(fn.__code__, env, fn.__name__, fn.__defaults__, fn.__closure__)
+    clone.__qualname__ = fn.__qualname__
+    clone.__module__ = fn.__module__
+    return numba.njit(cache=True, error_model="numpy", inline="always")(clone)
+
+
+@numba.njit(cache=True, inline="always")
+def _gamma9(k):  # type: ignore[no-untyped-def]
+    """``rounding.gamma(9)``, the only gamma ``b_error_bound`` calls, as a constant (``_multi_kernels._gamma9``)."""
+    return _GAMMA9
+
+
+# The very formulas of the other kernels: (11)-(12) and b's error scale.
+_ecbf = _inline(formulas.ecbf_coefficients)
+_b_bound = _inline(rounding.b_error_bound, gamma=_gamma9)
+
+
+@numba.njit(cache=True, inline="always")
+def _at(L, j, fld, q):  # type: ignore[no-untyped-def]
+    """Line ``j``'s field ``fld`` for the block's state ``q`` (the layout above)."""
+    return L[(j * _NF + fld) * BLOCK + q]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
@@ -121,40 +176,55 @@ def _mag(a, lo, hi):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _kept(crho, tx, ty, cx, cy, bsl, bng, exact_rel, uu):  # type: ignore[no-untyped-def]
+def _kept(crho, tx, ty, cx, cy, L, k, q, exact_rel, uu):  # type: ignore[no-untyped-def]
     """``multi_rows``' rule for keeping a float answer: its radius within 2^20 u S (its scale S, the same operations).
 
+    S is the max of ``|t|_1 + |c|_1`` and the guarded ``B_j / ||A_j||``; the second is needed only
+    where the radius exceeds the bound with the first (a product by a positive constant is
+    monotone in floating point), so it is computed only then, with ``multi_rows``' operations.
     Never applied with at most one guarded line (``multi_rows``' ``single`` rows are always kept).
     """
-    sc = max(abs(tx) + abs(ty) + abs(cx) + abs(cy), bsl)
+    s1 = abs(tx) + abs(ty) + abs(cx) + abs(cy)
+    if crho <= exact_rel * uu * s1:
+        return True
+    bsl = 0.0
+    bng = 0
+    for j in range(k):
+        if _at(L, j, _G, q) == 1.0:
+            bng += 1
+            sl = _at(L, j, _BS, q) / _at(L, j, _NA, q)
+            bsl = sl if sl > bsl else bsl
+    sc = max(s1, bsl)
     return (crho <= exact_rel * uu * sc) or bng <= 1
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _proj(D, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
+def _proj(L, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
     """Projection ``w_j`` of ``t`` onto line j (state column ``q``) and its radius: ``multi_rows`` verbatim."""
-    axj = D[_AX, j, q]
-    ayj = D[_AY, j, q]
-    a1j = D[_A1, j, q]
-    mu = (D[_B, j, q] - (axj * tx + ayj * ty)) / D[_A2G, j, q]
+    axj = _at(L, j, _AX, q)
+    ayj = _at(L, j, _AY, q)
+    gj = _at(L, j, _G, q) == 1.0
+    a1j = abs(axj) + abs(ayj)
+    a2j = axj * axj + ayj * ayj
+    mu = (_at(L, j, _B, q) - (axj * tx + ayj * ty)) / (a2j if gj else 1.0)
     wx = tx + mu * axj
     wy = ty + mu * ayj
-    shift = (gb * D[_BS, j, q] + 4 * uu * a1j * (abs(wx) + abs(wy))) / D[_SNA, j, q]
+    shift = (gb * _at(L, j, _BS, q) + 4 * uu * a1j * (abs(wx) + abs(wy))) / (_at(L, j, _NA, q) if gj else 1.0)
     rho = 8 * uu * ((abs(tx) + abs(ty)) + abs(mu) * a1j) + shift
     return wx, wy, rho
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _vertex(D, IN, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
+def _vertex(L, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
     """Vertex of lines ``i1 < j1``: (x, y, rho, ok), ``ok`` = valid, not unsure, finite (``multi_rows`` verbatim)."""
-    axi = D[_AX, i1, q]
-    ayi = D[_AY, i1, q]
-    bi = D[_B, i1, q]
-    axk = D[_AX, j1, q]
-    ayk = D[_AY, j1, q]
-    bk = D[_B, j1, q]
-    gi = IN[_G, i1, q] == 1
-    gk = IN[_G, j1, q] == 1
+    axi = _at(L, i1, _AX, q)
+    ayi = _at(L, i1, _AY, q)
+    bi = _at(L, i1, _B, q)
+    axk = _at(L, j1, _AX, q)
+    ayk = _at(L, j1, _AY, q)
+    bk = _at(L, j1, _B, q)
+    gi = _at(L, i1, _G, q) == 1.0
+    gk = _at(L, j1, _G, q) == 1.0
     det = axi * ayk - ayi * axk
     dd = det if det != 0 else 1.0
     vxx = (bi * ayk - bk * ayi) / dd
@@ -162,29 +232,33 @@ def _vertex(D, IN, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
     adet = abs(det)
     det_err = 8 * uu * (abs(axi * ayk) + abs(ayi * axk))
     okv = gi and gk and (adet > 0)
-    sv = (gb * D[_BS, i1, q] + 4 * uu * D[_A1, i1, q] * (abs(vxx) + abs(vyy))) / D[_SNA, i1, q]
-    sw = (gb * D[_BS, j1, q] + 4 * uu * D[_A1, j1, q] * (abs(vxx) + abs(vyy))) / D[_SNA, j1, q]
+    a1i = abs(axi) + abs(ayi)
+    a1k = abs(axk) + abs(ayk)
+    sni = _at(L, i1, _NA, q) if gi else 1.0
+    snk = _at(L, j1, _NA, q) if gk else 1.0
+    sv = (gb * _at(L, i1, _BS, q) + 4 * uu * a1i * (abs(vxx) + abs(vyy))) / sni
+    sw = (gb * _at(L, j1, _BS, q) + 4 * uu * a1k * (abs(vxx) + abs(vyy))) / snk
     ad = adet if adet > 0 else 1.0
-    sin_inv = D[_SNA, i1, q] * D[_SNA, j1, q] / ad
-    rho = (sv + sw) * sin_inv + 8 * uu * (abs(bi) * D[_A1, j1, q] + abs(bk) * D[_A1, i1, q]) / ad
+    sin_inv = sni * snk / ad
+    rho = (sv + sw) * sin_inv + 8 * uu * (abs(bi) * a1k + abs(bk) * a1i) / ad
     unsure = gi and gk and (adet <= det_err)
     ok = okv and not unsure and math.isfinite(vxx) and math.isfinite(vyy) and math.isfinite(rho)
     return vxx, vyy, rho, ok
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _sign(D, j, q, x, y, rc, f, gb, uu):  # type: ignore[no-untyped-def]
+def _sign(L, j, q, x, y, rc, f, gb, uu):  # type: ignore[no-untyped-def]
     """Line j at candidate (x, y) of radius rc: -1 surely satisfied, 1 surely violated, 0 neither; and r."""
-    axj = D[_AX, j, q]
-    ayj = D[_AY, j, q]
-    r = D[_B, j, q] - (axj * x + ayj * y)
-    e = D[_NA, j, q] * rc + gb * D[_BS, j, q] + 8 * uu * (abs(axj * x) + abs(ayj * y))
+    axj = _at(L, j, _AX, q)
+    ayj = _at(L, j, _AY, q)
+    r = _at(L, j, _B, q) - (axj * x + ayj * y)
+    e = _at(L, j, _NA, q) * rc + gb * _at(L, j, _BS, q) + 8 * uu * (abs(axj * x) + abs(ayj * y))
     s = -1 if r < -f * e else (1 if r > f * e else 0)
     return s, r
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _scan(D, IN, x, y, rc, s1, s2, k, q, f, gb, uu):  # type: ignore[no-untyped-def]
+def _scan(L, x, y, rc, s1, s2, k, q, f, gb, uu):  # type: ignore[no-untyped-def]
     """Every guarded line but ``s1``, ``s2`` at (x, y): (all surely satisfied, most violated line, its sign).
 
     "Most violated": the largest ``r / ||A_j||`` among the lines not surely satisfied (a heuristic
@@ -194,58 +268,62 @@ def _scan(D, IN, x, y, rc, s1, s2, k, q, f, gb, uu):  # type: ignore[no-untyped-
     worst = -1
     wsign = 0
     wd = -np.inf
+    # Branch-free over the lines (the branches of a scan are unpredictable): every line's sign,
+    # then selects.
     for j in range(k):
-        if j == s1 or j == s2 or IN[_G, j, q] == 0:
-            continue
-        s, r = _sign(D, j, q, x, y, rc, f, gb, uu)
-        if s != -1:
-            ok = False
-            d = r / D[_NA, j, q]
-            if worst < 0 or d > wd:
-                worst = j
-                wd = d
-                wsign = s
+        axj = _at(L, j, _AX, q)
+        ayj = _at(L, j, _AY, q)
+        naj = _at(L, j, _NA, q)
+        r = _at(L, j, _B, q) - (axj * x + ayj * y)
+        e = naj * rc + gb * _at(L, j, _BS, q) + 8 * uu * (abs(axj * x) + abs(ayj * y))
+        skip = (j == s1) | (j == s2) | (_at(L, j, _G, q) != 1.0) | (r < -f * e)
+        ok = ok & skip
+        d = r / naj
+        better = (not skip) & ((worst < 0) | (d > wd))
+        worst = j if better else worst
+        wd = d if better else wd
+        wsign = (1 if r > f * e else 0) if better else wsign
     return ok, worst, wsign
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _w(D, W, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
+def _w(L, W, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
     """The state's projection onto line j, computed once (``W[3, j]`` set) and cached in ``W``; whether finite."""
     if W[3, j] == 0.0:
-        W[0, j], W[1, j], W[2, j] = _proj(D, j, q, tx, ty, gb, uu)
+        W[0, j], W[1, j], W[2, j] = _proj(L, j, q, tx, ty, gb, uu)
         W[3, j] = 1.0
     return math.isfinite(W[0, j]) and math.isfinite(W[1, j]) and math.isfinite(W[2, j])
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def pair_certified(D, IN, W, i, j, q, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
+def pair_certified(L, W, i, j, q, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
     r"""Certificate 3's exclusions for the vertex of lines ``i``, ``j``: whether it minimises their relaxation.
 
-    ``D`` and ``IN`` are the block's per-line data (``(field, K, block)``; the state is column
-    ``q``); ``W`` (``(4, K)``) caches the state's projections (x, y, radius, computed), filled
-    here on demand. Requires ``t`` surely violating ``i`` or ``j`` and, for each of the two lines,
-    ``t`` surely satisfying it or its projection surely violating the other line.
-    ``check_w=False`` skips the projection exclusions (a deliberately broken certificate, used
-    only by the tests to show that the real one rejects a wrong vertex). The vertex's own
-    validity and feasibility against the other lines are tested by the caller.
+    ``S`` is the block's scratch (:func:`scratch`; the state is column ``q``); ``W`` (``(4, K)``)
+    caches the state's projections (x, y, radius, computed), filled here on demand. Requires
+    ``t`` surely violating ``i`` or ``j`` and, for each of the two lines, ``t`` surely satisfying
+    it or its projection surely violating the other line. ``check_w=False`` skips the projection
+    exclusions (a deliberately broken certificate, used only by the tests to show that the real
+    one rejects a wrong vertex). The vertex's own validity and feasibility against the other
+    lines are tested by the caller.
     """
-    if not (IN[_TS, i, q] == 1 or IN[_TS, j, q] == 1):
+    if not (_at(L, i, _TS, q) == 1.0 or _at(L, j, _TS, q) == 1.0):
         return False
     for side in range(2):
         p = i if side == 0 else j
         o = j if side == 0 else i
-        if IN[_TS, p, q] == -1 or not check_w:
+        if _at(L, p, _TS, q) == -1.0 or not check_w:
             continue
-        if not _w(D, W, p, q, tx, ty, gb, uu):
+        if not _w(L, W, p, q, tx, ty, gb, uu):
             return False
-        s, _r = _sign(D, o, q, W[0, p], W[1, p], W[2, p], f, gb, uu)
+        s, _r = _sign(L, o, q, W[0, p], W[1, p], W[2, p], f, gb, uu)
         if s != 1:
             return False
     return True
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def triple_empty(D, IN, W, a, b, c, q, tx, ty, f, gb, uu):  # type: ignore[no-untyped-def]
+def triple_empty(L, W, a, b, c, q, tx, ty, f, gb, uu):  # type: ignore[no-untyped-def]
     r"""Certificate 4: whether the three guarded lines ``a, b, c`` surely have an empty intersection.
 
     If the relaxation to these three lines were nonempty, its minimiser would be one of its seven
@@ -255,32 +333,65 @@ def triple_empty(D, IN, W, a, b, c, q, tx, ty, f, gb, uu):  # type: ignore[no-un
     must exist surely (valid, not ``unsure``, finite) and every projection be finite, else False:
     the test of ``multi_rows``' ``no``, on three lines instead of all.
     """
-    if not (IN[_TS, a, q] == 1 or IN[_TS, b, q] == 1 or IN[_TS, c, q] == 1):
+    if not (_at(L, a, _TS, q) == 1.0 or _at(L, b, _TS, q) == 1.0 or _at(L, c, _TS, q) == 1.0):
         return False
     for side in range(3):
         p = a if side == 0 else (b if side == 1 else c)
         o1 = b if side == 0 else a
         o2 = c if side != 2 else b
-        if not _w(D, W, p, q, tx, ty, gb, uu):
+        if not _w(L, W, p, q, tx, ty, gb, uu):
             return False
-        s1, _r1 = _sign(D, o1, q, W[0, p], W[1, p], W[2, p], f, gb, uu)
-        s2, _r2 = _sign(D, o2, q, W[0, p], W[1, p], W[2, p], f, gb, uu)
+        s1, _r1 = _sign(L, o1, q, W[0, p], W[1, p], W[2, p], f, gb, uu)
+        s2, _r2 = _sign(L, o2, q, W[0, p], W[1, p], W[2, p], f, gb, uu)
         if not (s1 == 1 or s2 == 1):
             return False
         # The vertex of the two other lines (o1 < o2 needs no swap: they are taken in order).
         i1 = o1 if o1 < o2 else o2
         j1 = o2 if o1 < o2 else o1
-        vx, vy, vrho, vok = _vertex(D, IN, i1, j1, q, gb, uu)
+        vx, vy, vrho, vok = _vertex(L, i1, j1, q, gb, uu)
         if not vok:
             return False
-        s3, _r3 = _sign(D, p, q, vx, vy, vrho, f, gb, uu)
+        s3, _r3 = _sign(L, p, q, vx, vy, vrho, f, gb, uu)
         if s3 != 1:
             return False
     return True
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _search(D, IN, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
+def _first_vertex(L, q, k, jst, wx, wy, wr, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
+    """The search's first vertex step, without its early exits: (certified, x, y, rho, line 1, line 2).
+
+    For a state whose ``t`` is not surely feasible and whose ``w_{j*}`` (``wx, wy, wr``, the
+    block's) is not certified: the line m most violated at ``w_{j*}``, the vertex of ``{j*, m}``,
+    its test against the other lines and :func:`pair_certified`'s exclusions, every one computed
+    (a valid index stands in where m is missing) and combined at the end, so that the states of a
+    block overlap in the pipeline instead of each waiting on its branches. Certified exactly
+    where :func:`_search` certifies that vertex as its first step, with the same values; any
+    other state takes :func:`_search`.
+    """
+    wfin = math.isfinite(wx) and math.isfinite(wy) and math.isfinite(wr)
+    w_ok, m, msign = _scan(L, wx, wy, wr, jst, -1, k, q, f, gb, uu)
+    mm = m if m >= 0 else (1 if jst == 0 else 0)
+    i1 = jst if jst < mm else mm
+    j1 = mm if jst < mm else jst
+    vx, vy, vrho, vok = _vertex(L, i1, j1, q, gb, uu)
+    v_ok, _ln, _ls = _scan(L, vx, vy, vrho, i1, j1, k, q, f, gb, uu)
+    # pair_certified(i1, j1): the projection onto j* is w_{j*}, the one onto m is computed.
+    mx, my, mrho = _proj(L, mm, q, tx, ty, gb, uu)
+    mfin = math.isfinite(mx) and math.isfinite(my) and math.isfinite(mrho)
+    ts_j = _at(L, jst, _TS, q)
+    ts_m = _at(L, mm, _TS, q)
+    s_j, _r1 = _sign(L, mm, q, wx, wy, wr, f, gb, uu)  # line m at w_{j*}
+    s_m, _r2 = _sign(L, jst, q, mx, my, mrho, f, gb, uu)  # line j* at w_m
+    ok_j = (ts_j == -1.0) or (not check_w) or (wfin and s_j == 1)
+    ok_m = (ts_m == -1.0) or (not check_w) or (mfin and s_m == 1)
+    pair = ((ts_j == 1.0) or (ts_m == 1.0)) and ok_j and ok_m
+    cert = wfin and (not w_ok) and (m >= 0) and (msign == 1) and vok and v_ok and pair
+    return cert, vx, vy, vrho, i1, j1
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _search(L, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no-untyped-def]
     """The search of the module docstring for a state whose ``t`` is not surely feasible.
 
     ``jst`` is the surely violated line farthest from ``t`` (-1: none). Returns (certified, x, y,
@@ -290,9 +401,11 @@ def _search(D, IN, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no
     if jst < 0:
         return False, 0.0, 0.0, 0.0, -1, -1
     # Certificate 2 for w_{j*}.
-    if not _w(D, W, jst, q, tx, ty, gb, uu):
+    # (The caller put the block's w_{j*} in W; it is not certified, so the line m most violated
+    # at w, with its sign, is not surely satisfied.)
+    if not _w(L, W, jst, q, tx, ty, gb, uu):
         return False, 0.0, 0.0, 0.0, -1, -1
-    w_ok, m, msign = _scan(D, IN, W[0, jst], W[1, jst], W[2, jst], jst, -1, k, q, f, gb, uu)
+    w_ok, m, msign = _scan(L, W[0, jst], W[1, jst], W[2, jst], jst, -1, k, q, f, gb, uu)
     if w_ok:
         return True, W[0, jst], W[1, jst], W[2, jst], jst, -1
     if msign != 1:
@@ -304,233 +417,340 @@ def _search(D, IN, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no
     while True:
         i1 = p1 if p1 < p2 else p2
         j1 = p2 if p1 < p2 else p1
-        qx, qy, qrho, qok = _vertex(D, IN, i1, j1, q, gb, uu)
+        qx, qy, qrho, qok = _vertex(L, i1, j1, q, gb, uu)
         if not qok:
             return False, 0.0, 0.0, 0.0, -1, -1
-        v_ok, ln, lsign = _scan(D, IN, qx, qy, qrho, i1, j1, k, q, f, gb, uu)
+        v_ok, ln, lsign = _scan(L, qx, qy, qrho, i1, j1, k, q, f, gb, uu)
         if v_ok:
-            if pair_certified(D, IN, W, i1, j1, q, tx, ty, f, gb, uu, check_w):
+            if pair_certified(L, W, i1, j1, q, tx, ty, f, gb, uu, check_w):
                 return True, qx, qy, qrho, i1, j1
             return False, 0.0, 0.0, 0.0, -1, -1
-        if lsign == 1 and triple_empty(D, IN, W, i1, j1, ln, q, tx, ty, f, gb, uu):
+        if lsign == 1 and triple_empty(L, W, i1, j1, ln, q, tx, ty, f, gb, uu):
             return False, np.nan, np.nan, np.nan, -2, -2
         if lsign != 1 or step >= MAX_STEPS:
             return False, 0.0, 0.0, 0.0, -1, -1
         step += 1
         # The minimiser of the relaxation with ln added has ln active: w_ln, v_{ln p1} or v_{ln p2}.
-        if IN[_TS, ln, q] == 1 and _w(D, W, ln, q, tx, ty, gb, uu):
-            wl_ok, _m2, _s2 = _scan(D, IN, W[0, ln], W[1, ln], W[2, ln], ln, -1, k, q, f, gb, uu)
+        if _at(L, ln, _TS, q) == 1.0 and _w(L, W, ln, q, tx, ty, gb, uu):
+            wl_ok, _m2, _s2 = _scan(L, W[0, ln], W[1, ln], W[2, ln], ln, -1, k, q, f, gb, uu)
             if wl_ok:
                 return True, W[0, ln], W[1, ln], W[2, ln], ln, -1
         for side in range(2):
             o = p1 if side == 0 else p2
             i2 = o if o < ln else ln
             j2 = ln if o < ln else o
-            rx, ry, rrho, rok = _vertex(D, IN, i2, j2, q, gb, uu)
+            rx, ry, rrho, rok = _vertex(L, i2, j2, q, gb, uu)
             if not rok:
                 continue
-            r_ok, _l2, _s3 = _scan(D, IN, rx, ry, rrho, i2, j2, k, q, f, gb, uu)
-            if r_ok and pair_certified(D, IN, W, i2, j2, q, tx, ty, f, gb, uu, check_w):
+            r_ok, _l2, _s3 = _scan(L, rx, ry, rrho, i2, j2, k, q, f, gb, uu)
+            if r_ok and pair_certified(L, W, i2, j2, q, tx, ty, f, gb, uu, check_w):
                 return True, rx, ry, rrho, i2, j2
         # Neither pair certifies: go on from the pair {p1, ln} (the dual step's heuristic).
         p2 = ln
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _tline(Lg, o, q, px, py, vx, vy, tx, ty, cx, cy, rj, epsj, fj, tok, js, jd, lam, f, gb, uu):  # type: ignore[no-untyped-def]
+    """One line of the fused pass: its data into ``Lg`` at offset ``o``, t's test; the updated accumulators.
+
+    ``epsj`` is eps (the safeguard (16)), or +inf for a padding line (never guarded). The tests
+    are written on ``rg``, the residual where the line is guarded and -inf where not (so that an
+    unguarded line is surely satisfied and never active), as float selects: LLVM keeps them in
+    the vector registers, where boolean combinations cost it packing and unpacking of masks.
+    """
+    B = BLOCK
+    dx = px - cx
+    dy = py - cy
+    bs = _b_bound(dx, dy, vx, vy, lam, rj) / _GAMMA9
+    axj, ayj, bj = _ecbf(dx, dy, vx, vy, lam, rj)
+    a2j = axj * axj + ayj * ayj  # multi_rows' a2, the argument of its square root
+    gj = a2j >= epsj
+    naj = math.sqrt(a2j)
+    # t's residual and its bound (radius 0: multi_rows' na * 0.0 term is +0.0 for a finite
+    # ||A_j||, and adding it changes no bit).
+    r = bj - (axj * tx + ayj * ty)
+    e = gb * bs + 8 * uu * (abs(axj * tx) + abs(ayj * ty))
+    fe = f * e
+    rg = r if gj else -np.inf
+    sure = rg < -fe
+    viol = rg > fe
+    Lg[o + _AX * B + q] = axj
+    Lg[o + _AY * B + q] = ayj
+    Lg[o + _B * B + q] = bj
+    Lg[o + _BS * B + q] = bs
+    Lg[o + _NA * B + q] = naj
+    Lg[o + _G * B + q] = 1.0 if gj else 0.0
+    Lg[o + _TS * B + q] = -1.0 if sure else (1.0 if viol else 0.0)
+    Lg[o + _TACT * B + q] = 1.0 if abs(rg) <= e else 0.0
+    # The farthest surely violated line (largest r / ||A_j||, ties to the lower index).
+    d = r / naj if viol else -np.inf
+    far = d > jd
+    return (tok if sure else 0.0), (fj if far else js), (d if far else jd)
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _wline(Lg, o, q, x, y, wr, js, fj, wok, f, gb, uu):  # type: ignore[no-untyped-def]
+    """One line against w_{j*}: certificate 2's test (the updated flag) and multi_rows' active test at w.
+
+    As float selects (:func:`_tline`): ``rs`` is the residual, or -inf on j* itself and on an
+    unguarded line (both pass the test); ``ra`` is ``|r|``, 0 on j* (active), +inf unguarded.
+    """
+    B = BLOCK
+    axj = Lg[o + _AX * B + q]
+    ayj = Lg[o + _AY * B + q]
+    r = Lg[o + _B * B + q] - (axj * x + ayj * y)
+    e = Lg[o + _NA * B + q] * wr + gb * Lg[o + _BS * B + q] + 8 * uu * (abs(axj * x) + abs(ayj * y))
+    on = js == fj
+    gj = Lg[o + _G * B + q] == 1.0
+    ra = (0.0 if on else abs(r)) if gj else np.inf
+    Lg[o + _WACT * B + q] = 1.0 if ra <= e else 0.0
+    rs = -np.inf if (on or not gj) else r
+    return wok if rs < -f * e else 0.0
+
+
 @numba.njit(cache=True, error_model="numpy")
-def _block(nb, bpx, bpy, bvx, bvy, btx, bty, centres, radii, par_ok, lam, eps, lo, hi, f, gb, uu, D, IN, okb, tok, bjst,
-           bjd, bsl, bng, bwx, bwy, bwr, wok, wact):  # type: ignore[no-untyped-def]
+def _block(nb, S, L, cen, rad, val, par_ok, lam, eps, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax):  # type: ignore[no-untyped-def]
     """The block phase of :func:`fast_rows`: per-line data, t's signs and w_{j*}'s test for ``nb`` states.
 
-    Loops over the block's states, without data-dependent branches, so that LLVM vectorises them.
+    Loops over the block's states without data-dependent branches, so that LLVM vectorises
+    them: the domain test, then four lines per pass (:func:`_tline`), the gather of line j* and
+    w_{j*}, then four lines per pass against w_{j*} (:func:`_wline`). The inputs are S's first
+    rows (copied by the caller); ``cen``, ``rad``, ``val`` the padded scene (``val``: eps, or
+    +inf for a padding line).
     """
-    k = radii.shape[0]
-    lo2 = lo * lo
-    hi2 = hi * hi
-    # ---- per-line data (multi_rows verbatim) and t's residuals: branch-free loops over the block.
-    # Five loops per line, each storing into few arrays: with more stores (and loads), LLVM gives
-    # up the runtime alias checks and leaves the loop scalar (measured ~5x slower at K = 8; the
-    # limit is not a fixed count, each split below was timed).
+    B = BLOCK
     for q in range(nb):
-        okb[q] = par_ok & _mag(bvx[q], lo, hi) & _mag(bvy[q], lo, hi)
-        tok[q] = True
-        bjst[q] = -1
-        bjd[q] = -np.inf
-        bsl[q] = 0.0
-        bng[q] = 0
-    for j in range(k):
-        cxj = centres[j, 0]
-        cyj = centres[j, 1]
-        rj = radii[j]
-        axr, ayr, br, bsr, nar = D[_AX, j], D[_AY, j], D[_B, j], D[_BS, j], D[_NA, j]
+        # The domain (in_range), sufficiently and per state (fast_rows' docstring):
+        # p's components 0 or in [2^-100, hi / 2], v's in {0} U [lo, hi], and an upper bound of
+        # every B_j within hi^2; the scene's part (centres, radii, lam) is par_ok.
+        px = S[_PX * B + q]
+        py = S[_PY * B + q]
+        vx = S[_VX * B + q]
+        vy = S[_VY * B + q]
+        apx = abs(px)
+        apy = abs(py)
+        avx = abs(vx)
+        avy = abs(vy)
+        ex = apx + cxm
+        ey = apy + cym
+        bup = 2 * (avx * avx + avy * avy) + 4 * lam * (ex * avx + ey * avy) + lam * lam * (ex * ex + ey * ey + rm2)
+        okq = (par_ok & _mag(px, _PMIN, ph) & _mag(py, _PMIN, ph) & _mag(vx, lo, hi) & _mag(vy, lo, hi)
+               & (bup <= bmax))
+        S[_OK * B + q] = 1.0 if okq else 0.0
+        S[_TOK * B + q] = 1.0
+        S[_JST * B + q] = -1.0
+        S[_JR * B + q] = -np.inf
+    kp = cen.shape[0]
+    for g0 in range(0, kp, _GRP):
+        # Four lines per pass (the scene is padded to a multiple of four with unguarded copies of
+        # line 0): t's test, the accumulators and the loads of the state are shared by the four.
+        c0x, c0y, r0, u0 = cen[g0, 0], cen[g0, 1], rad[g0], val[g0]
+        c1x, c1y, r1, u1 = cen[g0 + 1, 0], cen[g0 + 1, 1], rad[g0 + 1], val[g0 + 1]
+        c2x, c2y, r2, u2 = cen[g0 + 2, 0], cen[g0 + 2, 1], rad[g0 + 2], val[g0 + 2]
+        c3x, c3y, r3, u3 = cen[g0 + 3, 0], cen[g0 + 3, 1], rad[g0 + 3], val[g0 + 3]
+        f0 = float(g0)
+        Lg = L[g0 * _NF * B:(g0 + _GRP) * _NF * B]
         for q in range(nb):
-            vx = bvx[q]
-            vy = bvy[q]
-            dx = bpx[q] - cxj
-            dy = bpy[q] - cyj
-            bs = _b_bound(dx, dy, vx, vy, lam, rj) / _GAMMA9
-            okb[q] = okb[q] & _mag(dx, lo, hi) & _mag(dy, lo, hi) & (bs >= lo2) & (bs <= hi2)
-            axj, ayj, bj = _ecbf(dx, dy, vx, vy, lam, rj)
-            axr[q] = axj
-            ayr[q] = ayj
-            br[q] = bj
-            bsr[q] = bs
-        a2r, gr, snr, a1r = D[_A2G, j], IN[_G, j], D[_SNA, j], D[_A1, j]
-        for q in range(nb):
-            axj = axr[q]
-            ayj = ayr[q]
-            a2j = axj * axj + ayj * ayj  # multi_rows' a2, the argument of its square root
-            gj = a2j >= eps
-            a2r[q] = a2j if gj else 1.0
-            gr[q] = 1 if gj else 0
-            nar[q] = math.sqrt(a2j)  # ||A_j||, moved here: five stores per loop at most
-        # A loop of its own: with the four stores in one loop LLVM left it scalar (measured ~15 ns
-        # per state at K = 8); gr[q] == 1 is gj, so the values are the same.
-        for q in range(nb):
-            snr[q] = nar[q] if gr[q] == 1 else 1.0
-            a1r[q] = abs(axr[q]) + abs(ayr[q])
-        slr, tdr, tsr, tar = D[_SL, j], D[_TD, j], IN[_TS, j], IN[_TACT, j]
-        for q in range(nb):
-            axj = axr[q]
-            ayj = ayr[q]
-            naj = nar[q]
-            bs = bsr[q]
-            gj = gr[q] == 1
-            # multi_rows' scale term B_j / ||A_j|| (its sqrt(ax*ax + ay*ay) is naj, bit for bit).
-            slr[q] = bs / naj
-            tx = btx[q]
-            ty = bty[q]
-            # t's residual and its bound (radius 0: multi_rows' na * 0.0 term kept, same bits).
-            r = br[q] - (axj * tx + ayj * ty)
-            e = naj * 0.0 + gb * bs + 8 * uu * (abs(axj * tx) + abs(ayj * ty))
-            sure = r < -f * e
-            tsr[q] = -1 if (sure | (not gj)) else (1 if r > f * e else 0)
-            tdr[q] = r / naj
-            tar[q] = 1 if (gj & (abs(r) <= e)) else 0
-            tok[q] = tok[q] & (sure | (not gj))
-        # The farthest surely violated line at t (ties: the lower index), the largest guarded
-        # B_j / ||A_j|| (multi_rows' scale: a max, whose value does not depend on the order of
-        # these positive finite numbers) and the number of guarded lines, as selects.
-        for q in range(nb):
-            far = (tsr[q] == 1) & ((bjst[q] < 0) | (tdr[q] > bjd[q]))
-            bjst[q] = j if far else bjst[q]
-            bjd[q] = tdr[q] if far else bjd[q]
-            gj = gr[q] == 1
-            bsl[q] = slr[q] if (gj & (slr[q] > bsl[q])) else bsl[q]
-            bng[q] += gr[q]
+            px = S[_PX * B + q]
+            py = S[_PY * B + q]
+            vx = S[_VX * B + q]
+            vy = S[_VY * B + q]
+            tx = S[_TX * B + q]
+            ty = S[_TY * B + q]
+            tok = S[_TOK * B + q]
+            js = S[_JST * B + q]
+            jd = S[_JR * B + q]
+            tok, js, jd = _tline(Lg, 0, q, px, py, vx, vy, tx, ty, c0x, c0y, r0, u0, f0, tok, js, jd, lam, f, gb, uu)
+            tok, js, jd = _tline(Lg, _NF * B, q, px, py, vx, vy, tx, ty, c1x, c1y, r1, u1, f0 + 1.0, tok, js, jd, lam,
+                                 f, gb, uu)
+            tok, js, jd = _tline(Lg, 2 * _NF * B, q, px, py, vx, vy, tx, ty, c2x, c2y, r2, u2, f0 + 2.0, tok, js, jd,
+                                 lam, f, gb, uu)
+            tok, js, jd = _tline(Lg, 3 * _NF * B, q, px, py, vx, vy, tx, ty, c3x, c3y, r3, u3, f0 + 3.0, tok, js, jd,
+                                 lam, f, gb, uu)
+            S[_TOK * B + q] = tok
+            S[_JST * B + q] = js
+            S[_JR * B + q] = jd
     # ---- certificate 2 for w_{j*} (the most common answer where t is not feasible), also over
     # the block: the projection onto each state's farthest violated line, then its residuals
     # against every line in branch-free loops (with multi_rows' active test at w).
+    # The line j* of each state, gathered (scalar loads), then w_{j*} in a loop LLVM vectorises.
     for q in range(nb):
-        jq = bjst[q]
+        jq = int(S[_JST * B + q])
         jj = jq if jq >= 0 else 0
-        wxq, wyq, wrq = _proj(D, jj, q, btx[q], bty[q], gb, uu)
-        bwx[q] = wxq
-        bwy[q] = wyq
-        bwr[q] = wrq
-        wok[q] = (jq >= 0) & math.isfinite(wxq) & math.isfinite(wyq) & math.isfinite(wrq)
-    for j in range(k):
-        axr, ayr, br, bsr, nar, gr, war = D[_AX, j], D[_AY, j], D[_B, j], D[_BS, j], D[_NA, j], IN[_G, j], wact[j]
+        o = jj * _NF * B + q
+        S[_GAX * B + q] = L[o + _AX * B]
+        S[_GAY * B + q] = L[o + _AY * B]
+        S[_GB * B + q] = L[o + _B * B]
+        S[_GBS * B + q] = L[o + _BS * B]
+        S[_GNA * B + q] = L[o + _NA * B]
+        S[_GG * B + q] = L[o + _G * B]
+    for q in range(nb):
+        # _proj verbatim, on the gathered line.
+        tx = S[_TX * B + q]
+        ty = S[_TY * B + q]
+        axj = S[_GAX * B + q]
+        ayj = S[_GAY * B + q]
+        gj = S[_GG * B + q] == 1.0
+        a1j = abs(axj) + abs(ayj)
+        a2j = axj * axj + ayj * ayj
+        mu = (S[_GB * B + q] - (axj * tx + ayj * ty)) / (a2j if gj else 1.0)
+        wxq = tx + mu * axj
+        wyq = ty + mu * ayj
+        shift = (gb * S[_GBS * B + q] + 4 * uu * a1j * (abs(wxq) + abs(wyq))) / (S[_GNA * B + q] if gj else 1.0)
+        wrq = 8 * uu * ((abs(tx) + abs(ty)) + abs(mu) * a1j) + shift
+        S[_WX * B + q] = wxq
+        S[_WY * B + q] = wyq
+        S[_WR * B + q] = wrq
+        fin = (abs(wxq) <= _FMAX) & (abs(wyq) <= _FMAX) & (abs(wrq) <= _FMAX)
+        S[_WOK * B + q] = 1.0 if ((S[_JST * B + q] >= 0) & fin) else 0.0
+    # w_{j*}'s residuals against every line: certificate 2, multi_rows' active test at w, and the
+    # line most violated at w (largest r / ||A_j|| among the guarded lines other than j* not
+    # surely satisfied, compared without a division; the search's next line, a heuristic only).
+    for g0 in range(0, kp, _GRP):
+        f0 = float(g0)
+        Lg = L[g0 * _NF * B:(g0 + _GRP) * _NF * B]
         for q in range(nb):
-            x = bwx[q]
-            y = bwy[q]
-            axj = axr[q]
-            ayj = ayr[q]
-            r = br[q] - (axj * x + ayj * y)
-            e = nar[q] * bwr[q] + gb * bsr[q] + 8 * uu * (abs(axj * x) + abs(ayj * y))
-            on = bjst[q] == j
-            gj = gr[q] == 1
-            wok[q] = wok[q] & (on | (not gj) | (r < -f * e))
-            war[q] = gj & (on | (abs(r) <= e))
+            x = S[_WX * B + q]
+            y = S[_WY * B + q]
+            wr = S[_WR * B + q]
+            js = S[_JST * B + q]
+            wok = S[_WOK * B + q]
+            wok = _wline(Lg, 0, q, x, y, wr, js, f0, wok, f, gb, uu)
+            wok = _wline(Lg, _NF * B, q, x, y, wr, js, f0 + 1.0, wok, f, gb, uu)
+            wok = _wline(Lg, 2 * _NF * B, q, x, y, wr, js, f0 + 2.0, wok, f, gb, uu)
+            wok = _wline(Lg, 3 * _NF * B, q, x, y, wr, js, f0 + 3.0, wok, f, gb, uu)
+            S[_WOK * B + q] = wok
 
 
 @numba.njit(cache=True, error_model="numpy")
 def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_rel, gamma_b, uu, check_w, u_out,
               bound, active, flag):  # type: ignore[no-untyped-def]
-    """Certified answers for the half-plane problem (module docstring); returns the number of flagged rows.
+    r"""Certified answers for the half-plane problem (module docstring); returns the number of flagged rows.
 
-    Per state ``i``: ``flag[i]`` True where no certificate holds (or the state is outside the
-    domain of :func:`cbfverify.multi.in_range`, or the answer's radius fails ``multi_rows``' rule
-    for a float answer): the row's other outputs are then meaningless and the caller runs
-    ``multi_rows`` on it. Otherwise ``u_out[i]``, ``bound[i]`` and ``active[i, :]`` are the certified
-    minimiser, its error radius and the active lines (module docstring), or NaN, NaN and False
-    where certificate 4 proves the constraint set empty. ``check_w`` is True
+    Per state ``i``: ``flag[i]`` True where no certificate holds (or the state is not surely in
+    the domain of :func:`cbfverify.multi.in_range`, below, or the answer's radius fails
+    ``multi_rows``' rule for a float answer): the row's other outputs are then meaningless and
+    the caller runs ``multi_rows`` on it. Otherwise ``u_out[i]``, ``bound[i]`` and ``active[i, :]``
+    are the certified minimiser, its error radius and the active lines (module docstring), or
+    NaN, NaN and False where certificate 4 proves the constraint set empty. ``check_w`` is True
     except in a test of the certificate (:func:`pair_certified`).
+
+    The domain is tested per state, by a sufficient condition, instead of per line (the per-line
+    minima and maxima cost ~20 % of the block): ``lam``, ``u_max`` and every radius in
+    :math:`[10^{-60}, 10^{60}]`; every component of ``p`` and of every centre 0 or of magnitude in
+    :math:`[2^{-100}, 10^{60}/2]`; every component of ``v`` 0 or in :math:`[10^{-60}, 10^{60}]`;
+    :math:`\lambda^2 r_{\min}^2 (1 - 2^{-40}) \ge 10^{-120}`; and a bound of every :math:`B_j`
+    (``bup``: the sum :math:`B` with :math:`|d_x| \le |p_x| + \max_k |c_{k,x}|`, the same in y, and
+    :math:`r_{\max}`) at most :math:`10^{120}(1 - 2^{-40})`. It implies ``in_range``: a nonzero
+    :math:`p_x - c_x` of two doubles that are 0 or at least :math:`2^{-100}` in magnitude is a
+    nonzero multiple of :math:`2^{-152} > 10^{-60}` (or at least :math:`2^{-100}` with a zero or
+    opposite signs), and at most :math:`10^{60}`; the computed :math:`B_j` lies within a factor
+    :math:`1 \pm 40u` of its bound and of :math:`\lambda^2 r_j^2`, far inside the :math:`2^{-40}`
+    margins. A state of ``in_range`` that fails it (a coordinate below :math:`2^{-100}`, say) is
+    flagged, and ``multi_rows`` decides it with the exact test, as before.
     """
     n = pf.shape[0]
     k = radii.shape[0]
     f = cert
     gb = gamma_b
-    nbk = BLOCK
-    D = np.empty((_NF, k, nbk))
-    IN = np.empty((_NI, k, nbk), np.int64)
+    B = BLOCK
+    S = np.zeros(_NS * B)
+    kp = (k + _GRP - 1) // _GRP * _GRP
+    L = np.zeros(kp * _NF * B)
+    cen = np.empty((kp, 2))
+    rad = np.empty(kp)
+    val = np.zeros(kp)
+    for j in range(kp):
+        jj = j if j < k else 0
+        cen[j, 0] = centres[jj, 0]
+        cen[j, 1] = centres[jj, 1]
+        rad[j] = radii[jj]
+        val[j] = eps if j < k else np.inf
     W = np.empty((4, k))
-    okb = np.empty(nbk, np.bool_)
-    tok = np.empty(nbk, np.bool_)
-    bjst = np.empty(nbk, np.int64)
-    bjd = np.empty(nbk)
-    bsl = np.empty(nbk)
-    bng = np.empty(nbk, np.int64)
-    bwx = np.empty(nbk)
-    bwy = np.empty(nbk)
-    bwr = np.empty(nbk)
-    wok = np.empty(nbk, np.bool_)
-    wact = np.empty((k, nbk), np.bool_)
-    bpx = np.empty(nbk)
-    bpy = np.empty(nbk)
-    bvx = np.empty(nbk)
-    bvy = np.empty(nbk)
-    btx = np.empty(nbk)
-    bty = np.empty(nbk)
     par_ok = (lo <= lam <= hi) and (lo <= u_max <= hi)
+    cxm = 0.0
+    cym = 0.0
+    rmin = np.inf
+    rmax = 0.0
     for j in range(k):
         par_ok = par_ok and (lo <= radii[j] <= hi)
+        par_ok = par_ok and _mag(centres[j, 0], _PMIN, 0.5 * hi) and _mag(centres[j, 1], _PMIN, 0.5 * hi)
+        cxm = max(cxm, abs(centres[j, 0]))
+        cym = max(cym, abs(centres[j, 1]))
+        rmin = min(rmin, radii[j])
+        rmax = max(rmax, radii[j])
+    lo2 = lo * lo
+    hi2 = hi * hi
+    # Every B_j >= lam^2 r_j^2 (its third term), so the lower bound of the domain holds for all
+    # states where lam^2 r_min^2 clears lo^2 with room for B_j's roundings.
+    par_ok = par_ok and (lam * lam * (rmin * rmin)) * (1 - 2.0**-40) >= lo2
+    rm2 = rmax * rmax
+    ph = 0.5 * hi
+    bmax = hi2 * (1 - 2.0**-40)
     count = 0
-    for s0 in range(0, n, nbk):
-        nb = min(nbk, n - s0)
+    for s0 in range(0, n, B):
+        nb = min(B, n - s0)
         for q in range(nb):
-            bpx[q] = pf[s0 + q, 0]
-            bpy[q] = pf[s0 + q, 1]
-            bvx[q] = vf[s0 + q, 0]
-            bvy[q] = vf[s0 + q, 1]
-            btx[q] = tf[s0 + q, 0]
-            bty[q] = tf[s0 + q, 1]
-        _block(nb, bpx, bpy, bvx, bvy, btx, bty, centres, radii, par_ok, lam, eps, lo, hi, f, gb, uu, D, IN, okb, tok,
-               bjst, bjd, bsl, bng, bwx, bwy, bwr, wok, wact)
-        # ---- per state: certificate 1, then 2 for w_{j*}, else the search
+            S[_PX * B + q] = pf[s0 + q, 0]
+            S[_PY * B + q] = pf[s0 + q, 1]
+            S[_VX * B + q] = vf[s0 + q, 0]
+            S[_VY * B + q] = vf[s0 + q, 1]
+            S[_TX * B + q] = tf[s0 + q, 0]
+            S[_TY * B + q] = tf[s0 + q, 1]
+        _block(nb, S, L, cen, rad, val, par_ok, lam, eps, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax)
+        # ---- per state: certificate 1 or 2 (as selects: which of the two is unpredictable, that
+        # one is taken is not), else the rest
         for q in range(nb):
             i = s0 + q
+            okq = S[_OK * B + q] == 1.0
+            tk = S[_TOK * B + q] == 1.0
+            tx = S[_TX * B + q]
+            ty = S[_TY * B + q]
+            wx = S[_WX * B + q]
+            wy = S[_WY * B + q]
+            wr = S[_WR * B + q]
+            # t: radius 0, so multi_rows' rule (0 <= 2^20 u S, S >= 0) always keeps it; w_{j*}
+            # with the rule's scale |t|_1 + |w|_1 (the full rule, for the rest, below).
+            keep1 = wr <= exact_rel * uu * (abs(tx) + abs(ty) + abs(wx) + abs(wy))
+            wk = S[_WOK * B + q] == 1.0
+            if okq and (tk or (wk and keep1)):
+                flag[i] = False
+                u_out[i, 0] = tx if tk else wx
+                u_out[i, 1] = ty if tk else wy
+                bound[i] = 0.0 if tk else wr
+                fa = _TACT if tk else _WACT
+                for j in range(k):
+                    active[i, j] = _at(L, j, fa, q) == 1.0
+                continue
             flag[i] = True
-            if not okb[q]:
+            if not okq:
                 count += 1
                 continue
-            tx = btx[q]
-            ty = bty[q]
-            if tok[q]:
-                # t: radius 0, so multi_rows' rule (0 <= 2^20 u S, S >= 0) always keeps it.
-                flag[i] = False
-                u_out[i, 0] = tx
-                u_out[i, 1] = ty
-                bound[i] = 0.0
-                for j in range(k):
-                    active[i, j] = IN[_TACT, j, q] == 1
-                continue
-            if wok[q]:
-                cx = bwx[q]
-                cy = bwy[q]
-                crho = bwr[q]
-                if not _kept(crho, tx, ty, cx, cy, bsl[q], bng[q], exact_rel, uu):
+            if wk:
+                if not _kept(wr, tx, ty, wx, wy, L, k, q, exact_rel, uu):
                     count += 1
                     continue
                 flag[i] = False
-                u_out[i, 0] = cx
-                u_out[i, 1] = cy
-                bound[i] = crho
+                u_out[i, 0] = wx
+                u_out[i, 1] = wy
+                bound[i] = wr
                 for j in range(k):
-                    active[i, j] = wact[j, q]
+                    active[i, j] = _at(L, j, _WACT, q) == 1.0
                 continue
-            for j in range(k):
-                W[3, j] = 0.0
-            certified, cx, cy, crho, on1, on2 = _search(D, IN, W, q, k, bjst[q], tx, ty, f, gb, uu, check_w)
+            jst = int(S[_JST * B + q])
+            certified = False
+            if jst >= 0 and k >= 2:
+                certified, cx, cy, crho, on1, on2 = _first_vertex(L, q, k, jst, S[_WX * B + q], S[_WY * B + q],
+                                                                  S[_WR * B + q], tx, ty, f, gb, uu, check_w)
+            if not certified:
+                for j in range(k):
+                    W[3, j] = 0.0
+                if jst >= 0:
+                    W[0, jst] = S[_WX * B + q]
+                    W[1, jst] = S[_WY * B + q]
+                    W[2, jst] = S[_WR * B + q]
+                    W[3, jst] = 1.0
+                certified, cx, cy, crho, on1, on2 = _search(L, W, q, k, jst, tx, ty, f, gb, uu, check_w)
             if on1 == -2:
                 # Certificate 4: the constraint set is empty (u NaN, as MultiFilterResult has it).
                 flag[i] = False
@@ -543,7 +763,7 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             if not certified:
                 count += 1
                 continue
-            if not _kept(crho, tx, ty, cx, cy, bsl[q], bng[q], exact_rel, uu):
+            if not _kept(crho, tx, ty, cx, cy, L, k, q, exact_rel, uu):
                 count += 1
                 continue
             flag[i] = False
@@ -552,11 +772,11 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             bound[i] = crho
             # multi_rows' formula, as selects: guarded, and on the candidate's lines or within e.
             for j in range(k):
-                axj = D[_AX, j, q]
-                ayj = D[_AY, j, q]
-                r = D[_B, j, q] - (axj * cx + ayj * cy)
-                e = D[_NA, j, q] * crho + gb * D[_BS, j, q] + 8 * uu * (abs(axj * cx) + abs(ayj * cy))
-                active[i, j] = (IN[_G, j, q] == 1) & ((j == on1) | (j == on2) | (abs(r) <= e))
+                axj = _at(L, j, _AX, q)
+                ayj = _at(L, j, _AY, q)
+                r = _at(L, j, _B, q) - (axj * cx + ayj * cy)
+                e = _at(L, j, _NA, q) * crho + gb * _at(L, j, _BS, q) + 8 * uu * (abs(axj * cx) + abs(ayj * cy))
+                active[i, j] = (_at(L, j, _G, q) == 1.0) & ((j == on1) | (j == on2) | (abs(r) <= e))
     return count
 
 

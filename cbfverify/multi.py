@@ -410,6 +410,12 @@ def _check_domain(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: Fl
 def _dedupe(centres: FloatArray, radii: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
     """Identical obstacles give identical rows (A_k, b_k): keep one of each (sorted), and the map back."""
     key = np.column_stack([centres, radii])
+    k = len(key)
+    # No two obstacles equal, the common case, by the pairwise test (~3 us at K = 8, where
+    # np.unique takes ~30 us: ~0.6 ns per state at n = 50000, most of a call at n = 1). Where it
+    # sees a pair equal, np.unique decides, as before (the values are finite: Obstacle checks).
+    if k <= 256 and int((key[:, None, :] == key[None, :, :]).all(axis=2).sum()) == k:
+        return centres, radii, np.arange(k, dtype=np.intp)
     uniq, inv = np.unique(key, axis=0, return_inverse=True)
     if len(uniq) == len(key):
         return centres, radii, np.arange(len(key), dtype=np.intp)

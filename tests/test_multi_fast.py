@@ -166,23 +166,23 @@ def test_multi_feasible_unchanged() -> None:
                      multi._multi_feasible_numpy(p, v, obs, prm, norm_bound=nb))
 
 
-def _block(lines: list[tuple[float, float, float]], t: tuple[float, float]) -> tuple[Any, Any]:
-    """The per-line data D, I of cbfverify._multi_fast for one state (column 0), lines ``a.u >= b``."""
+def _block(lines: list[tuple[float, float, float]], t: tuple[float, float]) -> Any:
+    """The per-line data L of cbfverify._multi_fast for one state (column 0), lines ``a.u >= b``."""
     k = len(lines)
     mf = _multi_fast
-    d = np.zeros((mf._NF, k, 1))
-    ii = np.zeros((mf._NI, k, 1), np.int64)
+    d = np.zeros(k * mf._NF * mf.BLOCK)
+
+    def at(j: int, fld: int) -> int:
+        return (j * mf._NF + fld) * mf.BLOCK
+
     for j, (ax, ay, b) in enumerate(lines):
-        a2 = ax * ax + ay * ay
-        na = a2**0.5
-        d[[mf._AX, mf._AY, mf._B, mf._BS, mf._A2G, mf._NA, mf._SNA, mf._A1], j, 0] = (ax, ay, b, abs(b), a2, na, na,
-                                                                                       abs(ax) + abs(ay))
-        ii[mf._G, j, 0] = 1
+        for fld, val in ((mf._AX, ax), (mf._AY, ay), (mf._B, b), (mf._BS, abs(b)), (mf._NA, (ax * ax + ay * ay) ** 0.5),
+                         (mf._G, 1.0)):
+            d[at(j, fld)] = val
     for j in range(k):
-        s, r = mf._sign(d, j, 0, t[0], t[1], 0.0, multi._CERT_FACTOR, multi._GAMMA_B, multi._U)
-        ii[mf._TS, j, 0] = s
-        d[mf._TD, j, 0] = r / d[mf._NA, j, 0]
-    return d, ii
+        s, _r = mf._sign(d, j, 0, t[0], t[1], 0.0, multi._CERT_FACTOR, multi._GAMMA_B, multi._U)
+        d[at(j, mf._TS)] = s
+    return d
 
 
 def test_certificate_rejects_a_wrong_vertex() -> None:
@@ -192,13 +192,13 @@ def test_certificate_rejects_a_wrong_vertex() -> None:
     from tests.test_multi import ref_qp
 
     lines = [(1.0, 0.0, 1.0), (1.0, 1.0, 0.5)]
-    d, ii = _block(lines, (0.0, 0.0))
-    assert list(ii[_multi_fast._TS, :, 0]) == [1, 1]
-    vx, vy, _rho, ok = _multi_fast._vertex(d, ii, 0, 1, 0, multi._GAMMA_B, multi._U)
+    d = _block(lines, (0.0, 0.0))
+    assert [_multi_fast._at(d, j, _multi_fast._TS, 0) for j in range(2)] == [1.0, 1.0]
+    vx, vy, _rho, ok = _multi_fast._vertex(d, 0, 1, 0, multi._GAMMA_B, multi._U)
     assert ok and (vx, vy) == (1.0, -0.5)
     args = (0, 1, 0, 0.0, 0.0, multi._CERT_FACTOR, multi._GAMMA_B, multi._U)
-    assert not _multi_fast.pair_certified(d, ii, np.zeros((4, 2)), *args, True)
-    assert _multi_fast.pair_certified(d, ii, np.zeros((4, 2)), *args, False)
+    assert not _multi_fast.pair_certified(d, np.zeros((4, 2)), *args, True)
+    assert _multi_fast.pair_certified(d, np.zeros((4, 2)), *args, False)
     # The same geometry as ECBF lines (v = 0: A = 2(p - c), b = lam^2 (r^2 - |p - c|^2)), solved
     # exactly: the minimiser is not the vertex the broken certificate accepts.
     prm = FilterParams()
@@ -245,10 +245,10 @@ def test_emptiness_certificate_on_constructed_triples() -> None:
     empty_lines = [(1.0, 0.0, 1.0), (0.0, 1.0, 1.0), (-1.0, -1.0, -1.0)]
     open_lines = [(1.0, 0.0, 1.0), (0.0, 1.0, 1.0), (-1.0, -1.0, -3.0)]
     args = (0, 1, 2, 0, 0.0, 0.0, multi._CERT_FACTOR, multi._GAMMA_B, multi._U)
-    d, ii = _block(empty_lines, (0.0, 0.0))
-    assert _multi_fast.triple_empty(d, ii, np.zeros((4, 3)), *args)
-    d, ii = _block(open_lines, (0.0, 0.0))
-    assert not _multi_fast.triple_empty(d, ii, np.zeros((4, 3)), *args)
+    d = _block(empty_lines, (0.0, 0.0))
+    assert _multi_fast.triple_empty(d, np.zeros((4, 3)), *args)
+    d = _block(open_lines, (0.0, 0.0))
+    assert not _multi_fast.triple_empty(d, np.zeros((4, 3)), *args)
 
 
 def test_flat_path_equals_the_general_fast_path_bit_for_bit() -> None:
@@ -297,3 +297,96 @@ def test_flat_path_leaves_errors_to_the_general_path() -> None:
     assert multi._multi_fast_flat(p, v, u, cen, rad, back, 3, strict) is None
     with pytest.raises(multi.InvalidParameter):
         multi_filter(p, v, u, obs, strict)
+
+
+def _domain_states(rng: np.random.Generator, n: int) -> tuple[Any, Any]:
+    """States whose components span 0 and 1e-80..1e70 (log-uniform, random signs): both sides of the domain."""
+    def comp(size: tuple[int, ...]) -> Any:
+        mag = 10.0 ** rng.uniform(-80, 70, size)
+        x = np.where(rng.uniform(size=size) < 0.5, -mag, mag)
+        return np.where(rng.uniform(size=size) < 0.1, 0.0, x)
+
+    p = np.where(rng.uniform(size=(n, 1)) < 0.5, comp((n, 2)), rng.uniform(-3, 3, (n, 2)) + comp((n, 2)) * 1e-70)
+    v = np.where(rng.uniform(size=(n, 1)) < 0.5, comp((n, 2)), rng.uniform(-2, 2, (n, 2)))
+    return p, v
+
+
+def _unflagged_outside_in_range(kernel: Any, obs: list[Obstacle], p: Any, v: Any, prm: FilterParams) -> int:
+    """States ``kernel`` (a fast_rows) does not flag although in_range refuses them."""
+    cen, rad = multi._dedupe(*multi._check_obstacles(obs))[:2]
+    n, k = len(p), len(rad)
+    t = np.zeros((n, 2))
+    flag = np.empty(n, bool)
+    kernel(np.ascontiguousarray(p), np.ascontiguousarray(v), t, cen, rad, prm.lam, prm.u_max, prm.eps, multi._LO,
+           multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True, np.empty((n, 2)),
+           np.empty(n), np.empty((n, k), bool), flag)
+    return int((~flag & ~multi.in_range(p, v, obs, prm)).sum())
+
+
+def test_the_per_state_domain_test_implies_in_range() -> None:
+    # fast_rows tests the domain per state by a sufficient condition (its docstring): every row it
+    # keeps must be in in_range, on states spanning both sides of every bound (p's components 0 or
+    # 1e-80..1e70, tiny offsets from the centres, zero and huge velocities), with centres at 0 and
+    # at ordinary values; and the rows it flags get the general path's result or its error.
+    prm = FilterParams()
+    rng = np.random.default_rng([18, 60])
+    scenes = [[Obstacle((0.0, 0.0), 0.5), Obstacle((1.0, -0.5), 0.3)],
+              [Obstacle((0.0, 1.0), 1e-30), Obstacle((2.5, 0.0), 0.7), Obstacle((-1e30, 3.0), 1e20)]]
+    for obs in scenes:
+        p, v = _domain_states(rng, 4000)
+        assert _unflagged_outside_in_range(_multi_fast.fast_rows, obs, p, v, prm) == 0
+        ok = multi.in_range(p, v, obs, prm)
+        assert 0 < ok.sum() < len(ok)  # both sides present
+        u = rng.uniform(-3, 3, p.shape)
+        assert_fast_contract(p[ok], v[ok], u[ok], obs, prm)
+    # In in_range but not in the sufficient test (a coordinate in (0, 2^-100), no centre at 0):
+    # flagged, and the general path's bits.
+    obs = [Obstacle((0.5, 0.5), 0.5), Obstacle((1.0, -0.5), 0.3)]
+    p = np.array([[1e-70, 1.5], [0.7, -1e-40], [0.0, 1.5]])
+    v = np.array([[0.3, 0.1], [0.0, 0.2], [0.1, 0.1]])
+    u = np.array([[0.5, -2.0], [1.0, 1.0], [-0.3, 0.2]])
+    assert multi.in_range(p, v, obs, prm).all()
+    assert list(fast_flags(p, v, u, obs, prm)[0]) == [True, True, False]
+    assert_fast_contract(p, v, u, obs, prm)
+    # A centre component in (0, 2^-100) fails the scene's part of the test: every row flagged, the
+    # general path's results.
+    tiny = [Obstacle((1e-40, 0.5), 0.5), Obstacle((1.0, -0.5), 0.3)]
+    assert fast_flags(p, v, u, tiny, prm)[0].all()
+    assert_fast_contract(p, v, u, tiny, prm)
+    # Outside in_range (p_x - c_x = 1e-70): the same error as the general path.
+    obs = scenes[0]
+    bad = np.array([[1e-70, 0.0]])
+    with pytest.raises(CBFVerifyError) as fast_err:
+        multi_filter(bad, np.zeros((1, 2)), np.zeros((1, 2)), obs, prm)
+    with pytest.raises(CBFVerifyError) as gen_err:
+        multi._multi_filter_impl(bad, np.zeros((1, 2)), np.zeros((1, 2)), obs, prm, norm_bound=False, fast=False)
+    assert type(fast_err.value) is type(gen_err.value) and str(fast_err.value) == str(gen_err.value)
+
+
+def test_a_weaker_domain_test_is_caught() -> None:
+    # The property above can fail: fast_rows compiled with _block's lower bound on p dropped
+    # (_PMIN -> 0) keeps states whose offset p_x - c_x = 1e-70 is below in_range's 1e-60.
+    import inspect
+    import textwrap
+
+    import numba
+
+    def compiled(fn: Any, env: dict[str, Any], old: str = "", new: str = "") -> Any:
+        src = textwrap.dedent(inspect.getsource(fn.py_func))
+        if old:
+            assert src.count(old) == 2
+            src = src.replace(old, new)
+        g = dict(fn.py_func.__globals__)
+        g.update(env)
+        exec("\n".join(ln for ln in src.splitlines() if not ln.startswith("@")), g)  # noqa: S102 - own source
+        return numba.njit(error_model="numpy")(g[fn.py_func.__name__])
+
+    weak_block = compiled(_multi_fast._block, {}, "_PMIN, ph)", "0.0, ph)")
+    weak = compiled(_multi_fast.fast_rows, {"_block": weak_block})
+    prm = FilterParams()
+    obs = [Obstacle((0.0, 0.0), 0.5), Obstacle((1.0, -0.5), 0.3)]
+    p = np.array([[1e-70, 1.5], [-1e-65, 0.4]])
+    v = np.array([[0.3, 0.1], [0.2, 0.2]])
+    assert not multi.in_range(p, v, obs, prm).any()
+    assert _unflagged_outside_in_range(weak, obs, p, v, prm) == 2
+    assert _unflagged_outside_in_range(_multi_fast.fast_rows, obs, p, v, prm) == 0
