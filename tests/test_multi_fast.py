@@ -85,7 +85,8 @@ def _exact_dist(x: float, y: float, q: tuple[Fraction, Fraction]) -> float:
     return float((Fraction(x) - q[0]) ** 2 + (Fraction(y) - q[1]) ** 2) ** 0.5
 
 
-@pytest.mark.parametrize("k", [2, 3, 5, 8])
+# 13: four passes of four lines, the last with three padding lines (cbfverify._multi_fast._GRP).
+@pytest.mark.parametrize("k", [2, 3, 5, 8, 13])
 def test_random_scenes_contract(k: int) -> None:
     prm = FilterParams()
     tot_c = tot_f = 0
