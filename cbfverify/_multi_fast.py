@@ -400,9 +400,7 @@ def _search(L, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no-unt
     """
     if jst < 0:
         return False, 0.0, 0.0, 0.0, -1, -1
-    # Certificate 2 for w_{j*}.
-    # (The caller put the block's w_{j*} in W; it is not certified, so the line m most violated
-    # at w, with its sign, is not surely satisfied.)
+    # Certificate 2 for w_{j*} (the caller put the block's w_{j*} in W).
     if not _w(L, W, jst, q, tx, ty, gb, uu):
         return False, 0.0, 0.0, 0.0, -1, -1
     w_ok, m, msign = _scan(L, W[0, jst], W[1, jst], W[2, jst], jst, -1, k, q, f, gb, uu)
@@ -603,9 +601,7 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, eps, lo, hi, f, gb, uu, cxm, cy
         S[_WR * B + q] = wrq
         fin = (abs(wxq) <= _FMAX) & (abs(wyq) <= _FMAX) & (abs(wrq) <= _FMAX)
         S[_WOK * B + q] = 1.0 if ((S[_JST * B + q] >= 0) & fin) else 0.0
-    # w_{j*}'s residuals against every line: certificate 2, multi_rows' active test at w, and the
-    # line most violated at w (largest r / ||A_j|| among the guarded lines other than j* not
-    # surely satisfied, compared without a division; the search's next line, a heuristic only).
+    # w_{j*}'s residuals against every line: certificate 2 and multi_rows' active test at w.
     for g0 in range(0, kp, _GRP):
         f0 = float(g0)
         Lg = L[g0 * _NF * B:(g0 + _GRP) * _NF * B]
