@@ -199,19 +199,26 @@ def _kept(crho, tx, ty, cx, cy, L, k, q, exact_rel, uu):  # type: ignore[no-unty
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _proj(L, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
-    """Projection ``w_j`` of ``t`` onto line j (state column ``q``) and its radius: ``multi_rows`` verbatim."""
-    axj = _at(L, j, _AX, q)
-    ayj = _at(L, j, _AY, q)
-    gj = _at(L, j, _G, q) == 1.0
+def _proj_line(axj, ayj, bj, bsj, naj, gj, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
+    """Projection of ``t`` onto the line ``(A_j, b_j)`` (scale ``B_j``, norm ``||A_j||``, guarded ``gj``), its radius.
+
+    ``multi_rows`` verbatim; the one formula of :func:`_proj` and of ``_block``'s vectorised loop.
+    """
     a1j = abs(axj) + abs(ayj)
     a2j = axj * axj + ayj * ayj
-    mu = (_at(L, j, _B, q) - (axj * tx + ayj * ty)) / (a2j if gj else 1.0)
+    mu = (bj - (axj * tx + ayj * ty)) / (a2j if gj else 1.0)
     wx = tx + mu * axj
     wy = ty + mu * ayj
-    shift = (gb * _at(L, j, _BS, q) + 4 * uu * a1j * (abs(wx) + abs(wy))) / (_at(L, j, _NA, q) if gj else 1.0)
+    shift = (gb * bsj + 4 * uu * a1j * (abs(wx) + abs(wy))) / (naj if gj else 1.0)
     rho = 8 * uu * ((abs(tx) + abs(ty)) + abs(mu) * a1j) + shift
     return wx, wy, rho
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _proj(L, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
+    """Projection ``w_j`` of ``t`` onto line j (state column ``q``) and its radius: ``multi_rows`` verbatim."""
+    return _proj_line(_at(L, j, _AX, q), _at(L, j, _AY, q), _at(L, j, _B, q), _at(L, j, _BS, q), _at(L, j, _NA, q),
+                      _at(L, j, _G, q) == 1.0, tx, ty, gb, uu)
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
@@ -247,12 +254,19 @@ def _vertex(L, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _sign(L, j, q, x, y, rc, f, gb, uu):  # type: ignore[no-untyped-def]
-    """Line j at candidate (x, y) of radius rc: -1 surely satisfied, 1 surely violated, 0 neither; and r."""
+def _res(L, j, q, x, y, rc, gb, uu):  # type: ignore[no-untyped-def]
+    """Line j's residual ``r = b_j - A_j x`` at candidate (x, y) of radius rc and its bound ``e`` (module docstring)."""
     axj = _at(L, j, _AX, q)
     ayj = _at(L, j, _AY, q)
     r = _at(L, j, _B, q) - (axj * x + ayj * y)
     e = _at(L, j, _NA, q) * rc + gb * _at(L, j, _BS, q) + 8 * uu * (abs(axj * x) + abs(ayj * y))
+    return r, e
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _sign(L, j, q, x, y, rc, f, gb, uu):  # type: ignore[no-untyped-def]
+    """Line j at candidate (x, y) of radius rc: -1 surely satisfied, 1 surely violated, 0 neither; and r."""
+    r, e = _res(L, j, q, x, y, rc, gb, uu)
     s = -1 if r < -f * e else (1 if r > f * e else 0)
     return s, r
 
@@ -271,14 +285,10 @@ def _scan(L, x, y, rc, s1, s2, k, q, f, gb, uu):  # type: ignore[no-untyped-def]
     # Branch-free over the lines (the branches of a scan are unpredictable): every line's sign,
     # then selects.
     for j in range(k):
-        axj = _at(L, j, _AX, q)
-        ayj = _at(L, j, _AY, q)
-        naj = _at(L, j, _NA, q)
-        r = _at(L, j, _B, q) - (axj * x + ayj * y)
-        e = naj * rc + gb * _at(L, j, _BS, q) + 8 * uu * (abs(axj * x) + abs(ayj * y))
+        r, e = _res(L, j, q, x, y, rc, gb, uu)
         skip = (j == s1) | (j == s2) | (_at(L, j, _G, q) != 1.0) | (r < -f * e)
         ok = ok & skip
-        d = r / naj
+        d = r / _at(L, j, _NA, q)
         better = (not skip) & ((worst < 0) | (d > wd))
         worst = j if better else worst
         wd = d if better else wd
@@ -448,14 +458,15 @@ def _search(L, W, q, k, jst, tx, ty, f, gb, uu, check_w):  # type: ignore[no-unt
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _tline(Lg, o, q, px, py, vx, vy, tx, ty, cx, cy, rj, epsj, fj, tok, js, jd, lam, f, gb, uu):  # type: ignore[no-untyped-def]
-    """One line of the fused pass: its data into ``Lg`` at offset ``o``, t's test; the updated accumulators.
+def _tline(Lg, i, q, px, py, vx, vy, tx, ty, cx, cy, rj, epsj, fj, tok, js, jd, lam, f, gb, uu):  # type: ignore[no-untyped-def]
+    """Line ``i`` of the fused pass: its data into ``Lg``, t's test; the updated accumulators.
 
     ``epsj`` is eps (the safeguard (16)), or +inf for a padding line (never guarded). The tests
     are written on ``rg``, the residual where the line is guarded and -inf where not (so that an
     unguarded line is surely satisfied and never active), as float selects: LLVM keeps them in
     the vector registers, where boolean combinations cost it packing and unpacking of masks.
     """
+    o = i * _NF * BLOCK
     B = BLOCK
     dx = px - cx
     dy = py - cy
@@ -487,27 +498,23 @@ def _tline(Lg, o, q, px, py, vx, vy, tx, ty, cx, cy, rj, epsj, fj, tok, js, jd, 
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _wline(Lg, o, q, x, y, wr, js, fj, wok, f, gb, uu):  # type: ignore[no-untyped-def]
-    """One line against w_{j*}: certificate 2's test (the updated flag) and multi_rows' active test at w.
+def _wline(Lg, i, q, x, y, wr, js, fj, wok, f, gb, uu):  # type: ignore[no-untyped-def]
+    """Line ``i`` of the pass against w_{j*}: certificate 2's test (the updated flag) and multi_rows' active test at w.
 
     As float selects (:func:`_tline`): ``rs`` is the residual, or -inf on j* itself and on an
     unguarded line (both pass the test); ``ra`` is ``|r|``, 0 on j* (active), +inf unguarded.
     """
-    B = BLOCK
-    axj = Lg[o + _AX * B + q]
-    ayj = Lg[o + _AY * B + q]
-    r = Lg[o + _B * B + q] - (axj * x + ayj * y)
-    e = Lg[o + _NA * B + q] * wr + gb * Lg[o + _BS * B + q] + 8 * uu * (abs(axj * x) + abs(ayj * y))
+    r, e = _res(Lg, i, q, x, y, wr, gb, uu)
     on = js == fj
-    gj = Lg[o + _G * B + q] == 1.0
+    gj = _at(Lg, i, _G, q) == 1.0
     ra = (0.0 if on else abs(r)) if gj else np.inf
-    Lg[o + _WACT * B + q] = 1.0 if ra <= e else 0.0
+    Lg[(i * _NF + _WACT) * BLOCK + q] = 1.0 if ra <= e else 0.0
     rs = -np.inf if (on or not gj) else r
     return wok if rs < -f * e else 0.0
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _block(nb, S, L, cen, rad, val, par_ok, lam, eps, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax):  # type: ignore[no-untyped-def]
+def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax):  # type: ignore[no-untyped-def]
     """The block phase of :func:`fast_rows`: per-line data, t's signs and w_{j*}'s test for ``nb`` states.
 
     Loops over the block's states without data-dependent branches, so that LLVM vectorises
@@ -559,11 +566,11 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, eps, lo, hi, f, gb, uu, cxm, cy
             js = S[_JST * B + q]
             jd = S[_JR * B + q]
             tok, js, jd = _tline(Lg, 0, q, px, py, vx, vy, tx, ty, c0x, c0y, r0, u0, f0, tok, js, jd, lam, f, gb, uu)
-            tok, js, jd = _tline(Lg, _NF * B, q, px, py, vx, vy, tx, ty, c1x, c1y, r1, u1, f0 + 1.0, tok, js, jd, lam,
+            tok, js, jd = _tline(Lg, 1, q, px, py, vx, vy, tx, ty, c1x, c1y, r1, u1, f0 + 1.0, tok, js, jd, lam,
                                  f, gb, uu)
-            tok, js, jd = _tline(Lg, 2 * _NF * B, q, px, py, vx, vy, tx, ty, c2x, c2y, r2, u2, f0 + 2.0, tok, js, jd,
+            tok, js, jd = _tline(Lg, 2, q, px, py, vx, vy, tx, ty, c2x, c2y, r2, u2, f0 + 2.0, tok, js, jd,
                                  lam, f, gb, uu)
-            tok, js, jd = _tline(Lg, 3 * _NF * B, q, px, py, vx, vy, tx, ty, c3x, c3y, r3, u3, f0 + 3.0, tok, js, jd,
+            tok, js, jd = _tline(Lg, 3, q, px, py, vx, vy, tx, ty, c3x, c3y, r3, u3, f0 + 3.0, tok, js, jd,
                                  lam, f, gb, uu)
             S[_TOK * B + q] = tok
             S[_JST * B + q] = js
@@ -583,19 +590,8 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, eps, lo, hi, f, gb, uu, cxm, cy
         S[_GNA * B + q] = L[o + _NA * B]
         S[_GG * B + q] = L[o + _G * B]
     for q in range(nb):
-        # _proj verbatim, on the gathered line.
-        tx = S[_TX * B + q]
-        ty = S[_TY * B + q]
-        axj = S[_GAX * B + q]
-        ayj = S[_GAY * B + q]
-        gj = S[_GG * B + q] == 1.0
-        a1j = abs(axj) + abs(ayj)
-        a2j = axj * axj + ayj * ayj
-        mu = (S[_GB * B + q] - (axj * tx + ayj * ty)) / (a2j if gj else 1.0)
-        wxq = tx + mu * axj
-        wyq = ty + mu * ayj
-        shift = (gb * S[_GBS * B + q] + 4 * uu * a1j * (abs(wxq) + abs(wyq))) / (S[_GNA * B + q] if gj else 1.0)
-        wrq = 8 * uu * ((abs(tx) + abs(ty)) + abs(mu) * a1j) + shift
+        wxq, wyq, wrq = _proj_line(S[_GAX * B + q], S[_GAY * B + q], S[_GB * B + q], S[_GBS * B + q], S[_GNA * B + q],
+                                   S[_GG * B + q] == 1.0, S[_TX * B + q], S[_TY * B + q], gb, uu)
         S[_WX * B + q] = wxq
         S[_WY * B + q] = wyq
         S[_WR * B + q] = wrq
@@ -612,9 +608,9 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, eps, lo, hi, f, gb, uu, cxm, cy
             js = S[_JST * B + q]
             wok = S[_WOK * B + q]
             wok = _wline(Lg, 0, q, x, y, wr, js, f0, wok, f, gb, uu)
-            wok = _wline(Lg, _NF * B, q, x, y, wr, js, f0 + 1.0, wok, f, gb, uu)
-            wok = _wline(Lg, 2 * _NF * B, q, x, y, wr, js, f0 + 2.0, wok, f, gb, uu)
-            wok = _wline(Lg, 3 * _NF * B, q, x, y, wr, js, f0 + 3.0, wok, f, gb, uu)
+            wok = _wline(Lg, 1, q, x, y, wr, js, f0 + 1.0, wok, f, gb, uu)
+            wok = _wline(Lg, 2, q, x, y, wr, js, f0 + 2.0, wok, f, gb, uu)
+            wok = _wline(Lg, 3, q, x, y, wr, js, f0 + 3.0, wok, f, gb, uu)
             S[_WOK * B + q] = wok
 
 
@@ -693,9 +689,9 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             S[_VY * B + q] = vf[s0 + q, 1]
             S[_TX * B + q] = tf[s0 + q, 0]
             S[_TY * B + q] = tf[s0 + q, 1]
-        _block(nb, S, L, cen, rad, val, par_ok, lam, eps, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax)
+        _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax)
         # ---- per state: certificate 1 or 2 (as selects: which of the two is unpredictable, that
-        # one is taken is not), else the rest
+        # one is taken is not), else the search
         for q in range(nb):
             i = s0 + q
             okq = S[_OK * B + q] == 1.0
@@ -705,11 +701,11 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             wx = S[_WX * B + q]
             wy = S[_WY * B + q]
             wr = S[_WR * B + q]
-            # t: radius 0, so multi_rows' rule (0 <= 2^20 u S, S >= 0) always keeps it; w_{j*}
-            # with the rule's scale |t|_1 + |w|_1 (the full rule, for the rest, below).
-            keep1 = wr <= exact_rel * uu * (abs(tx) + abs(ty) + abs(wx) + abs(wy))
             wk = S[_WOK * B + q] == 1.0
-            if okq and (tk or (wk and keep1)):
+            # t: radius 0, so multi_rows' rule (0 <= 2^20 u S, S >= 0) always keeps it; w_{j*}
+            # under the rule (_kept).
+            kept_w = wk and _kept(wr, tx, ty, wx, wy, L, k, q, exact_rel, uu)
+            if okq and (tk or kept_w):
                 flag[i] = False
                 u_out[i, 0] = tx if tk else wx
                 u_out[i, 1] = ty if tk else wy
@@ -723,15 +719,8 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
                 count += 1
                 continue
             if wk:
-                if not _kept(wr, tx, ty, wx, wy, L, k, q, exact_rel, uu):
-                    count += 1
-                    continue
-                flag[i] = False
-                u_out[i, 0] = wx
-                u_out[i, 1] = wy
-                bound[i] = wr
-                for j in range(k):
-                    active[i, j] = _at(L, j, _WACT, q) == 1.0
+                # w_{j*} certified, its radius over the rule.
+                count += 1
                 continue
             jst = int(S[_JST * B + q])
             certified = False
@@ -768,10 +757,7 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             bound[i] = crho
             # multi_rows' formula, as selects: guarded, and on the candidate's lines or within e.
             for j in range(k):
-                axj = _at(L, j, _AX, q)
-                ayj = _at(L, j, _AY, q)
-                r = _at(L, j, _B, q) - (axj * cx + ayj * cy)
-                e = _at(L, j, _NA, q) * crho + gb * _at(L, j, _BS, q) + 8 * uu * (abs(axj * cx) + abs(ayj * cy))
+                r, e = _res(L, j, q, cx, cy, crho, gb, uu)
                 active[i, j] = (_at(L, j, _G, q) == 1.0) & ((j == on1) | (j == on2) | (abs(r) <= e))
     return count
 
