@@ -94,12 +94,18 @@ MUTATIONS = [
 ]
 
 
-def _compiled_from_mutated_source(kernel: Any, old: str, new: str) -> Any:
-    """A dispatcher whose machine code comes from the mutated source, its ``py_func`` the true one."""
+def _compiled_from_mutated_source(kernel: Any, old: str, new: str, *, count: int = 1,
+                                  callees: dict[str, Any] | None = None) -> Any:
+    """A dispatcher whose machine code comes from the mutated source, its ``py_func`` the true one.
+
+    ``old`` must occur ``count`` times; ``callees`` rebinds globals of the kernel (a mutated
+    kernel it calls), as tests/test_multi_fast.py does.
+    """
     source = textwrap.dedent(inspect.getsource(kernel.py_func))
-    assert source.count(old) == 1, f"mutation {old!r} not found once in {kernel.py_func.__name__}"
+    assert source.count(old) == count, f"mutation {old!r} not found {count} time(s) in {kernel.py_func.__name__}"
     lines = [ln for ln in source.replace(old, new).splitlines() if not ln.startswith("@")]
     env = dict(kernel.py_func.__globals__)
+    env.update(callees or {})
     exec("\n".join(lines), env)  # noqa: S102 - the kernel's own source, mutated by this test
     bad = numba.njit(error_model="numpy")(env[kernel.py_func.__name__])
     bad.py_func = kernel.py_func  # what a stale object file is: compiled code older than its source

@@ -367,23 +367,12 @@ def test_the_per_state_domain_test_implies_in_range() -> None:
 def test_a_weaker_domain_test_is_caught() -> None:
     # The property above can fail: fast_rows compiled with _block's lower bound on p dropped
     # (_PMIN -> 0) keeps states whose offset p_x - c_x = 1e-70 is below in_range's 1e-60.
-    import inspect
-    import textwrap
+    from tests.test_canary import _compiled_from_mutated_source
 
-    import numba
-
-    def compiled(fn: Any, env: dict[str, Any], old: str = "", new: str = "") -> Any:
-        src = textwrap.dedent(inspect.getsource(fn.py_func))
-        if old:
-            assert src.count(old) == 2
-            src = src.replace(old, new)
-        g = dict(fn.py_func.__globals__)
-        g.update(env)
-        exec("\n".join(ln for ln in src.splitlines() if not ln.startswith("@")), g)  # noqa: S102 - own source
-        return numba.njit(error_model="numpy")(g[fn.py_func.__name__])
-
-    weak_block = compiled(_multi_fast._block, {}, "_PMIN, ph)", "0.0, ph)")
-    weak = compiled(_multi_fast.fast_rows, {"_block": weak_block})
+    weak_block = _compiled_from_mutated_source(_multi_fast._block, "_PMIN, ph)", "0.0, ph)", count=2)
+    # fast_rows' own source unchanged (a no-op mutation), calling the weakened _block.
+    weak = _compiled_from_mutated_source(_multi_fast.fast_rows, "    count = 0\n", "    count = 0\n",
+                                         callees={"_block": weak_block})
     prm = FilterParams()
     obs = [Obstacle((0.0, 0.0), 0.5), Obstacle((1.0, -0.5), 0.3)]
     p = np.array([[1e-70, 1.5], [-1e-65, 0.4]])
