@@ -17,6 +17,14 @@ obstacles, where constraints bind):
   bounds, one solve per state (DAQP is a dual active-set solver, the natural QP baseline for a
   small dense problem; optional dependency, the ``bench`` extra).
 
+The QP solvers are timed through their Python interfaces, one call per state, as a user of them
+would call them on a stream of states; every state's arguments are built before the timed sweep
+(vectorised), so that the sweep holds the solvers' ``update`` and ``solve`` and nothing of ours.
+For context the rows also carry each solver's own time per state as it reports it
+(``osqp_own_run_ns``: OSQP's ``info.run_time``; ``daqp_own_solve_ns``: DAQP's ``solve_time``),
+the medians over the states: most of a per-state call is the interface, not the solve, and the
+goals are stated against the per-state call.
+
 Both QP solvers solve exactly the half-plane problem of :func:`cbfverify.multi.multi_filter`:
 :math:`\min_u \tfrac12\|u\|^2 - \tilde u^\top u` s.t. :math:`A_k u \ge b_k` for the guarded
 obstacles (a row with :math:`\|A_k\|^2 < \epsilon` gets the lower bound :math:`-\infty`), and
@@ -138,46 +146,67 @@ def _qp_data(p: FloatArray, v: FloatArray, u: FloatArray, obstacles: Sequence[Ob
     return a, np.where(g, b, -np.inf), saturate(u, prm.u_max)
 
 
-def _osqp_solve_all(a: FloatArray, lo: FloatArray, ut: FloatArray) -> tuple[FloatArray, Callable[[], None]]:
-    """A warm-started OSQP solver over the states: (solutions, a function running one sweep)."""
+def _osqp_solve_all(a: FloatArray, lo: FloatArray, ut: FloatArray
+                    ) -> tuple[FloatArray, FloatArray, Callable[[], None]]:
+    """A warm-started OSQP solver over the states: (solutions, OSQP's own run times in s, one sweep).
+
+    Each state's arguments (q, l and the CSC data of A, column 0 then column 1) are built before
+    the sweep, in one vectorised pass: the sweep times OSQP's ``update`` and ``solve``, not our
+    array building (which had cost ~2 us per state, one np.concatenate and one np.maximum).
+    """
     import osqp
 
     n, k = lo.shape
     out = np.full((n, 2), np.nan)
+    run = np.full(n, np.nan)
+    qs = np.ascontiguousarray(-ut)
+    ls = np.ascontiguousarray(np.maximum(lo, -1e30))
+    axs = np.ascontiguousarray(np.concatenate([a[:, :, 0], a[:, :, 1]], axis=1))
     solver = osqp.OSQP()
     with bench.quiet_c_stdout():
-        solver.setup(sp.eye(2, format="csc"), -ut[0], sp.csc_matrix(np.ones((k, 2))), np.maximum(lo[0], -1e30),
-                     np.full(k, np.inf), verbose=False, eps_abs=1e-10, eps_rel=1e-10, polishing=True,
-                     warm_starting=True)
+        solver.setup(sp.eye(2, format="csc"), qs[0], sp.csc_matrix(np.ones((k, 2))), ls[0], np.full(k, np.inf),
+                     verbose=False, eps_abs=1e-10, eps_rel=1e-10, polishing=True, warm_starting=True)
 
     def sweep() -> None:
         with bench.quiet_c_stdout():
             for i in range(n):
-                # CSC data of the dense K x 2 matrix: column 0 then column 1.
-                solver.update(q=-ut[i], l=np.maximum(lo[i], -1e30), Ax=np.concatenate([a[i, :, 0], a[i, :, 1]]))
+                solver.update(q=qs[i], l=ls[i], Ax=axs[i])
                 res = solver.solve(raise_error=False)
                 out[i] = res.x if res.x is not None else np.nan
+                run[i] = res.info.run_time
 
-    return out, sweep
+    return out, run, sweep
 
 
-def _daqp_solve_all(a: FloatArray, lo: FloatArray, ut: FloatArray) -> tuple[FloatArray, Callable[[], None]]:
-    """DAQP's reusable workspace over the states: (solutions, a function running one sweep)."""
+def _daqp_solve_all(a: FloatArray, lo: FloatArray, ut: FloatArray
+                    ) -> tuple[FloatArray, FloatArray, Callable[[], None]]:
+    """DAQP's reusable workspace over the states: (solutions, DAQP's own solve times in s, one sweep).
+
+    Each state's arguments (f, A, the lower bounds with DAQP's 1e30 for "no bound") are built
+    before the sweep: the sweep times DAQP's ``update`` and ``solve`` through its Python
+    interface, not our array building (which had cost ~2.6 us of the ~7.9 us per state).
+    """
     import daqp
 
     n, k = lo.shape
     out = np.full((n, 2), np.nan)
+    core = np.full(n, np.nan)
+    fs = np.ascontiguousarray(-ut)
+    As = np.ascontiguousarray(a)
+    ls = np.ascontiguousarray(np.maximum(lo, -1e30))
+    fs_i, as_i, ls_i = list(fs), list(As), list(ls)  # C-contiguous rows, indexed once here
     model = daqp.Model()
     up = np.full(k, 1e30)  # DAQP's "no upper bound"
-    model.setup(np.eye(2), -ut[0].copy(), np.ascontiguousarray(a[0]), up, np.maximum(lo[0], -1e30))
+    model.setup(np.eye(2), fs_i[0].copy(), as_i[0].copy(), up, ls_i[0].copy())
 
     def sweep() -> None:
         for i in range(n):
-            model.update(f=-ut[i].copy(), A=np.ascontiguousarray(a[i]), blower=np.maximum(lo[i], -1e30))
-            x, _f, flag, _info = model.solve()
+            model.update(f=fs_i[i], A=as_i[i], blower=ls_i[i])
+            x, _f, flag, info = model.solve()
             out[i] = x if flag == 1 else np.nan
+            core[i] = info["solve_time"]
 
-    return out, sweep
+    return out, core, sweep
 
 
 def _max_dev(x: FloatArray, ref: multi.MultiFilterResult) -> float:
@@ -233,11 +262,11 @@ def multi_bench(ks: Sequence[int] = (1, 8), *, n: int = 100_000, qp_states: int 
         m = min(qp_states, n)
         ref = multi_filter(p[:m], v[:m], u[:m], obstacles, prm)
         a, lo_b, ut = _qp_data(p[:m], v[:m], u[:m], obstacles, prm)
-        x_osqp, sweep_osqp = _osqp_solve_all(a, lo_b, ut)
+        x_osqp, run_osqp, sweep_osqp = _osqp_solve_all(a, lo_b, ut)
         fns = [sweep_osqp]
-        x_daqp = None
+        x_daqp = core_daqp = None
         if daqp_available():
-            x_daqp, sweep_daqp = _daqp_solve_all(a, lo_b, ut)
+            x_daqp, core_daqp, sweep_daqp = _daqp_solve_all(a, lo_b, ut)
             fns.append(sweep_daqp)
         times = _interleaved_best(fns, max(1, repeat // 2))
         rows.append(MultiBenchRow(
@@ -246,7 +275,11 @@ def multi_bench(ks: Sequence[int] = (1, 8), *, n: int = 100_000, qp_states: int 
             daqp_ns=None if x_daqp is None else times[1] / m * 1e9, osqp_max_dev=_max_dev(x_osqp, ref),
             daqp_max_dev=None if x_daqp is None else _max_dev(x_daqp, ref),
             extra={"feasible_fraction": float(ref.feasible.mean()), "seed": seed,
-                   "fast_fallback_fraction": _fallback(p, v, u, obstacles, prm)},
+                   "fast_fallback_fraction": _fallback(p, v, u, obstacles, prm),
+                   # The solvers' own times (median over the states of the last sweep): context
+                   # for the per-state times above, which are the Python interfaces' (no goal).
+                   "osqp_own_run_ns": float(np.median(run_osqp)) * 1e9,
+                   "daqp_own_solve_ns": None if core_daqp is None else float(np.median(core_daqp)) * 1e9},
         ))
     return rows
 
@@ -281,6 +314,11 @@ def multi_bench_table(rows: Sequence[MultiBenchRow]) -> str:
                      + ("" if r.daqp_max_dev is None else f", DAQP {r.daqp_max_dev:.1e}")
                      + ("" if r.extra.get("fast_fallback_fraction") is None else
                         f"; fast path fell back on {100 * r.extra['fast_fallback_fraction']:.2f} % of rows"))
+        own = [f"OSQP run_time {r.extra['osqp_own_run_ns']:.0f}"] if "osqp_own_run_ns" in r.extra else []
+        if r.extra.get("daqp_own_solve_ns") is not None:
+            own.append(f"DAQP solve_time {r.extra['daqp_own_solve_ns']:.0f}")
+        if own:
+            lines.append(f"    the solvers' own times (median ns per state; context, no goal): {', '.join(own)}")
     goals = [g for r in rows for g in r.goals()]
     if goals:
         lines.append("goals (issue 18):")

@@ -161,7 +161,7 @@ def test_domain_error_is_the_numpy_paths_error() -> None:
 
 
 def test_multi_bench_rows_and_goals() -> None:
-    from cbfverify.multi_bench import GOALS, multi_bench, multi_bench_table
+    from cbfverify.multi_bench import GOALS, daqp_available, multi_bench, multi_bench_table
 
     rows = multi_bench((1, 8), n=300, qp_states=10, repeat=1, seed=1)
     assert [r.k for r in rows] == [1, 8]
@@ -170,8 +170,17 @@ def test_multi_bench_rows_and_goals() -> None:
         # Same problem: the QP solvers' answers are near multi_filter's (OSQP at eps 1e-10).
         assert r.osqp_max_dev < TOL["multi_osqp_abs"]
         assert {g["ratio"] for g in r.goals()} == {name for k, name, _ in GOALS if k == r.k}
+        # The solvers' own times, as they report them, beside the per-state calls that hold them.
+        assert 0 < r.extra["osqp_own_run_ns"] < r.osqp_ns
+        if daqp_available():
+            # Two sweeps (warm-up and the timed round) on the prebuilt arguments: DAQP's answers
+            # still agree, so the sweep does not alter the arguments it is given.
+            assert r.daqp_max_dev is not None and r.daqp_max_dev < TOL["multi_daqp_abs"]
+            assert 0 < r.extra["daqp_own_solve_ns"] < r.daqp_ns
+        else:
+            assert r.daqp_ns is None and r.extra["daqp_own_solve_ns"] is None
     text = multi_bench_table(rows)
-    assert "goals (issue 18)" in text and "K=8" in text
+    assert "goals (issue 18)" in text and "K=8" in text and "the solvers' own times" in text
     with pytest.raises(InvalidArgument, match="obstacles=0"):
         multi_bench((0,), n=10)
 

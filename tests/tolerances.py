@@ -89,6 +89,10 @@ TOL: dict[str, float] = {
     # termination bounds the residuals by 1e-10 (1 + 100) ~ 1e-8 before polishing refines to
     # ~1e-12; 1e-6 leaves a factor 100 (cbfverify/checks/multi.py uses the same number).
     "multi_osqp_abs": 1e-6,
+    # multi vs DAQP on the same scenes: DAQP ends on an active set and solves its KKT system
+    # (at most 2 x 2 here) directly, so it is off by rounding only, ~u |u| cond with |u| <= ~100
+    # (measured 2.2e-15 on the bench's 300 states at K = 8); 1e-9 leaves room for a cond ~1e4.
+    "multi_daqp_abs": 1e-9,
     # multi vs an exact (rational / 256-bit) reference, relative to the data's scale
     # S = |u~|_1 + |u|_1 + max_k B_k/||A_k|| [+ U_max] (cbfverify.checks.multi.data_scale):
     # cbfverify.multi keeps a float answer only where its first-order error estimate is at most
