@@ -629,12 +629,15 @@ def _fast_rows_calls() -> list[tuple[Any, ...]]:
     r4 = np.array([o.radius for o in obs])
     t4 = np.ascontiguousarray(saturate(u4, u_max))
     calls = []
-    for (pp, vv, tt, cc, rr), check_w in (((p, v, t, centres, radii), True),
-                                          ((np.ascontiguousarray(p4), np.ascontiguousarray(v4), t4, c4, r4), True),
-                                          ((np.ascontiguousarray(p4), np.ascontiguousarray(v4), t4, c4, r4), False)):
+    two = (p, v, t, centres, radii)
+    four = (np.ascontiguousarray(p4), np.ascontiguousarray(v4), t4, c4, r4)
+    # The full depth (3), and the lower ones that only the parts benchmark uses (0: the block
+    # alone; 2: no search past the first vertex step).
+    for (pp, vv, tt, cc, rr), check_w, depth in ((two, True, 3), (four, True, 3), (four, False, 3), (two, True, 0),
+                                                 (four, True, 2)):
         n, k = len(pp), len(rr)
         calls.append((pp, vv, tt, cc, rr, lam, u_max, eps, multi._LO, multi._HI, multi._CERT_FACTOR,
-                      multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, np.zeros((n, 2)), np.zeros(n),
+                      multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, depth, np.zeros((n, 2)), np.zeros(n),
                       np.zeros((n, k), np.bool_), np.zeros(n, np.bool_)))
     return calls
 

@@ -100,10 +100,14 @@ from numpy.typing import NDArray
 from cbfverify import formulas, rounding
 from cbfverify._multi_kernels import _GAMMA9
 
-__all__ = ["BLOCK", "MAX_STEPS", "fallback_fraction", "fast_rows", "pair_certified", "triple_empty"]
+__all__ = ["BLOCK", "DEPTH_FULL", "MAX_STEPS", "fallback_fraction", "fast_rows", "pair_certified", "triple_empty"]
 
 #: Dual active-set steps after the vertex of the first two lines (each adds one violated line).
 MAX_STEPS = 2
+
+#: ``fast_rows``' ``depth`` of the fast path as used: certificates 1 and 2, the first vertex step
+#: and the search (lower depths stop earlier and flag the rest: they only measure the parts).
+DEPTH_FULL = 3
 
 #: States per block: the per-line data of a block is computed first, in loops over the block's
 #: states that LLVM vectorises, then each state's certificates read its column. 32 rather than
@@ -615,8 +619,8 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm
 
 
 @numba.njit(cache=True, error_model="numpy")
-def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_rel, gamma_b, uu, check_w, u_out,
-              bound, active, flag):  # type: ignore[no-untyped-def]
+def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_rel, gamma_b, uu, check_w, depth,
+              u_out, bound, active, flag):  # type: ignore[no-untyped-def]
     r"""Certified answers for the half-plane problem (module docstring); returns the number of flagged rows.
 
     Per state ``i``: ``flag[i]`` True where no certificate holds (or the state is not surely in
@@ -626,6 +630,13 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
     are the certified minimiser, its error radius and the active lines (module docstring), or
     NaN, NaN and False where certificate 4 proves the constraint set empty. ``check_w`` is True
     except in a test of the certificate (:func:`pair_certified`).
+
+    ``depth`` is :data:`DEPTH_FULL` (3) but where the cost of the parts is measured
+    (:func:`cbfverify.multi_bench.fast_path_parts`): at 0 only the block phase runs and every row
+    is flagged; at 1 the rows that certificates 1 and 2 do not settle are flagged; at 2 also those
+    the search's first vertex step does not certify. Every depth is a correct fast path (a flagged
+    row is decided by ``multi_rows``), only a slower one; a row settled at a lower depth is
+    settled with the same values at a higher one.
 
     The domain is tested per state, by a sufficient condition, instead of per line (the per-line
     minima and maxima cost ~20 % of the block): ``lam``, ``u_max`` and every radius in
@@ -690,6 +701,11 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             S[_TX * B + q] = tf[s0 + q, 0]
             S[_TY * B + q] = tf[s0 + q, 1]
         _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax)
+        if depth < 1:
+            for q in range(nb):
+                flag[s0 + q] = True
+            count += nb
+            continue
         # ---- per state: certificate 1 or 2 (as selects: which of the two is unpredictable, that
         # one is taken is not), else the search
         for q in range(nb):
@@ -725,9 +741,15 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             jst = int(S[_JST * B + q])
             certified = False
             if jst >= 0 and k >= 2:
+                if depth < 2:
+                    count += 1
+                    continue
                 certified, cx, cy, crho, on1, on2 = _first_vertex(L, q, k, jst, S[_WX * B + q], S[_WY * B + q],
                                                                   S[_WR * B + q], tx, ty, f, gb, uu, check_w)
             if not certified:
+                if depth < 3:
+                    count += 1
+                    continue
                 for j in range(k):
                     W[3, j] = 0.0
                 if jst >= 0:
@@ -764,11 +786,12 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
 
 def fallback_fraction(p: NDArray[np.float64], v: NDArray[np.float64], u_nom: NDArray[np.float64],
                       centres: NDArray[np.float64], radii: NDArray[np.float64], lam: float, u_max: float, eps: float,
-                      ) -> float:
+                      depth: int = DEPTH_FULL) -> float:
     """The fraction of rows :func:`fast_rows` flags (sent to ``multi_rows``) for these states and obstacles.
 
     ``p, v, u_nom`` are ``(n, 2)``, ``u_nom`` unsaturated; the obstacles deduplicated, K >= 2.
-    What ``benchmarks/bench_multi.py`` reports as the fast path's fallback fraction.
+    What ``benchmarks/bench_multi.py`` reports as the fast path's fallback fraction; with a lower
+    ``depth`` (:func:`fast_rows`), the fraction left after that part.
     """
     from cbfverify import multi
     from cbfverify.filters import saturate
@@ -779,5 +802,5 @@ def fallback_fraction(p: NDArray[np.float64], v: NDArray[np.float64], u_nom: NDA
     flag = np.empty(n, np.bool_)
     cnt = fast_rows(pf, vf, tf, np.ascontiguousarray(centres), np.ascontiguousarray(radii), lam, u_max, eps,
                     multi._LO, multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True,
-                    np.empty((n, 2)), np.empty(n), np.empty((n, k), np.bool_), flag)
+                    int(depth), np.empty((n, 2)), np.empty(n), np.empty((n, k), np.bool_), flag)
     return int(cnt) / max(n, 1)

@@ -1204,7 +1204,7 @@ def _fast_then_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: Flo
     flag = np.empty(n, bool)
     _canary.ensure("multi.fast")
     nf = _multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
-                               _EXACT_REL, _GAMMA_B, _U, True, uo, bnd, active, flag)
+                               _EXACT_REL, _GAMMA_B, _U, True, _multi_fast.DEPTH_FULL, uo, bnd, active, flag)
     # Certified rows are surely feasible, except those certified empty (u NaN: certificate 4).
     empty = ~flag & np.isnan(uo[:, 0])
     np.logical_not(empty, out=yes)
@@ -1258,7 +1258,7 @@ def _multi_fast_flat(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, centres: Floa
     flag = np.empty(n, bool)
     _canary.ensure("multi.fast")
     nf = _multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
-                               _EXACT_REL, _GAMMA_B, _U, True, uo, bnd, active, flag)
+                               _EXACT_REL, _GAMMA_B, _U, True, _multi_fast.DEPTH_FULL, uo, bnd, active, flag)
     # Certified rows: feasible exactly where not certified empty (certificate 4: u and bound NaN;
     # a certified candidate and its radius are finite, fast_rows' tests).
     feas = ~np.isnan(bnd)

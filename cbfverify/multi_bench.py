@@ -53,7 +53,8 @@ from cbfverify.filters import safety_filter, saturate
 from cbfverify.multi import Obstacle, multi_constraints, multi_filter
 from cbfverify.params import FilterParams
 
-__all__ = ["GOALS", "MultiBenchRow", "daqp_available", "multi_bench", "multi_bench_table"]
+__all__ = ["GOALS", "PARTS", "MultiBenchRow", "daqp_available", "fast_path_parts", "fast_path_parts_table",
+           "multi_bench", "multi_bench_table"]
 
 FloatArray = NDArray[np.float64]
 
@@ -293,6 +294,67 @@ def _fallback(p: FloatArray, v: FloatArray, u: FloatArray, obstacles: Sequence[O
     if len(radii) < 2:
         return None
     return _multi_fast.fallback_fraction(p, v, u, centres, radii, prm.lam, prm.u_max, prm.eps)
+
+
+#: The parts of the K >= 2 fast path that ``fast_rows``' depths add, in order (:func:`fast_path_parts`).
+PARTS: tuple[str, ...] = ("block phase (per-line data, t's and w_{j*}'s tests)", "certificates 1 and 2, their outputs",
+                          "the search's first vertex step", "the rest of the search (dual steps, certificate 4)")
+
+
+def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int = 0,
+                    params: FilterParams | None = None) -> dict[str, Any]:
+    """Where the K >= 2 fast path's time goes: ``fast_rows`` at each depth, and ``multi_filter``, in one process.
+
+    The states of :func:`multi_bench` for this K (the same seed). ``fast_rows``
+    (:mod:`cbfverify._multi_fast`) is timed at every ``depth`` (0: the block phase alone, every
+    row flagged; 1: with certificates 1 and 2; 2: with the search's first vertex step; 3: the
+    full fast path), interleaved with ``multi_filter`` (the kernel and the Python, saturation and
+    fallback around it), best of ``repeat`` rounds. The difference of two depths is the cost of
+    the part the higher one adds (:data:`PARTS`), per state of the batch; ``flagged_fraction`` is
+    the fraction of rows a depth leaves to ``multi_rows``.
+    """
+    from cbfverify import _multi_fast
+    from cbfverify.checks.multi import random_scene
+
+    prm = FilterParams() if params is None else params
+    for name, val, lo in (("k", k, 2), ("n", n, 1), ("repeat", repeat, 1)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < lo:
+            raise InvalidArgument(f"{name}={val!r} must be an integer >= {lo}")
+    obstacles, p, v, u = random_scene(np.random.default_rng([seed, k]), k, n, prm)
+    centres, radii = multi._dedupe(*multi._check_obstacles(obstacles))[:2]
+    pf, vf = np.ascontiguousarray(p), np.ascontiguousarray(v)
+    tf = np.ascontiguousarray(saturate(u, prm.u_max))
+    kk = len(radii)
+    out = (np.empty((n, 2)), np.empty(n), np.empty((n, kk), bool), np.empty(n, bool))
+    flagged: dict[int, int] = {}
+
+    def at(depth: int) -> Callable[[], None]:
+        def run() -> None:
+            flagged[depth] = int(_multi_fast.fast_rows(
+                pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI, multi._CERT_FACTOR,
+                multi._EXACT_REL, multi._GAMMA_B, multi._U, True, depth, *out))
+        return run
+
+    depths = range(_multi_fast.DEPTH_FULL + 1)
+    times = _interleaved_best([*(at(d) for d in depths), lambda: multi_filter(p, v, u, obstacles, prm)], repeat)
+    return {"K": k, "n": n, "seed": seed, "repeat": repeat, "multi_filter_ns": times[-1] / n * 1e9,
+            "depths": [{"depth": d, "part": PARTS[d], "ns": times[d] / n * 1e9, "flagged_fraction": flagged[d] / n}
+                       for d in depths]}
+
+
+def fast_path_parts_table(parts: dict[str, Any]) -> str:
+    """Text table of :func:`fast_path_parts`: each depth's time, the part it adds, the rows it leaves."""
+    lines = [f"K = {parts['K']}, {parts['n']:,} states (seed {parts['seed']}), best of {parts['repeat']}; ns per "
+             "state of the batch",
+             f"{'depth':>5s} {'fast_rows':>10s} {'part adds':>10s} {'rows left':>10s}  part"]
+    prev = 0.0
+    for r in parts["depths"]:
+        lines.append(f"{r['depth']:5d} {r['ns']:10.1f} {r['ns'] - prev:10.1f} {100 * r['flagged_fraction']:9.2f}%  "
+                     f"{r['part']}")
+        prev = r["ns"]
+    lines.append(f"multi_filter {parts['multi_filter_ns']:.1f} (the kernel at depth 3 plus "
+                 f"{parts['multi_filter_ns'] - prev:.1f}: Python, saturation, the fallback rows)")
+    return "\n".join(lines)
 
 
 def multi_bench_table(rows: Sequence[MultiBenchRow]) -> str:

@@ -35,8 +35,8 @@ def _bits(a: Any, b: Any) -> bool:
     return np.array_equal(a, b)
 
 
-def fast_flags(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams, check_w: bool = True
-               ) -> tuple[Any, ...]:
+def fast_flags(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams, check_w: bool = True,
+               depth: int = _multi_fast.DEPTH_FULL) -> tuple[Any, ...]:
     """The fast kernel on the deduplicated obstacles: (flag, u, bound, active) per row."""
     cen, rad = multi._check_obstacles(obs)
     cen, rad, _ = multi._dedupe(cen, rad)
@@ -45,8 +45,8 @@ def fast_flags(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams, c
     n, k = len(p), len(rad)
     uo, bnd, act, flag = np.empty((n, 2)), np.empty(n), np.empty((n, k), bool), np.empty(n, bool)
     cnt = _multi_fast.fast_rows(p, v, t, cen, rad, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI,
-                                multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, uo, bnd, act,
-                                flag)
+                                multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, depth, uo, bnd,
+                                act, flag)
     assert cnt == int(flag.sum())
     return flag, uo, bnd, act
 
@@ -240,6 +240,31 @@ def test_bench_reports_the_fallback_fraction() -> None:
     assert "fell back on" in multi_bench_table(rows)
 
 
+def test_every_depth_is_a_correct_fast_path_and_the_parts_bench_counts_it() -> None:
+    # fast_rows' depth stops the fast path after a part and flags the rest: a row settled at a
+    # lower depth is settled with the same bits at the full depth, the flagged counts fall with
+    # depth, and each depth reaches rows the one below does not (block, certificates 1 and 2,
+    # first vertex, search), on a seeded K = 8 scene.
+    from cbfverify.multi_bench import fast_path_parts
+
+    prm = FilterParams()
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng([2, 8, 6]), 8, 4000, prm)
+    full = fast_flags(p, v, u, obs, prm)
+    counts = []
+    for depth in range(_multi_fast.DEPTH_FULL + 1):
+        got = fast_flags(p, v, u, obs, prm, True, depth)
+        kept = ~got[0]
+        assert not (kept & full[0]).any()
+        for a, b in zip(got[1:], full[1:], strict=True):
+            assert _bits(a[kept], b[kept])
+        counts.append(int(got[0].sum()))
+    assert counts[0] == len(p) and counts[0] > counts[1] > counts[2] > counts[3]
+    parts = fast_path_parts(8, n=4000, repeat=1, seed=0)
+    assert [r["depth"] for r in parts["depths"]] == list(range(_multi_fast.DEPTH_FULL + 1))
+    fr = [r["flagged_fraction"] for r in parts["depths"]]
+    assert fr[0] == 1.0 and fr == sorted(fr, reverse=True) and all(r["ns"] > 0 for r in parts["depths"])
+
+
 def test_emptiness_certificate_on_constructed_triples() -> None:
     # Three lines around the origin: x >= 1, y >= 1, x + y <= 1 (i.e. -x - y >= -1) are empty;
     # with the last relaxed to x + y <= 3 they meet in a triangle. t = 0 violates the first two.
@@ -319,7 +344,8 @@ def _unflagged_outside_in_range(kernel: Any, obs: list[Obstacle], p: Any, v: Any
     t = np.zeros((n, 2))
     flag = np.empty(n, bool)
     kernel(np.ascontiguousarray(p), np.ascontiguousarray(v), t, cen, rad, prm.lam, prm.u_max, prm.eps, multi._LO,
-           multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True, np.empty((n, 2)),
+           multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True, _multi_fast.DEPTH_FULL,
+           np.empty((n, 2)),
            np.empty(n), np.empty((n, k), bool), flag)
     return int((~flag & ~multi.in_range(p, v, obs, prm)).sum())
 
