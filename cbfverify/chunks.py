@@ -25,6 +25,7 @@ chunk alone, the recomputed result is the one that would have come back.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import io
 import json
@@ -52,6 +53,7 @@ __all__ = [
     "DaskExecutor",
     "Executor",
     "InProcessExecutor",
+    "callable_key",
     "chunk_seed",
     "make_executor",
     "plan",
@@ -68,6 +70,23 @@ CONNECT_TIMEOUT = 15.0
 CHECKPOINT_FORMAT = 1
 
 ChunkFn = Callable[["Chunk"], Mapping[str, Any]]
+
+
+# ---- what a chunk's function is, for a checkpoint's key ------------------------------------------
+
+def callable_key(fn: Any) -> str:
+    """A text naming ``fn`` for a checkpoint's key: its module and qualified name, and for a partial its arguments.
+
+    ``functools.partial(f, 1, a=2)`` is ``"partial(mod.f, 1, a=2)"`` (keywords sorted; a partial's
+    own function named the same way), so that two rows that differ only in a partial's arguments (a sample period,
+    a margin method) do not share a checkpoint; a plain function is ``"mod.qualname"``. The
+    arguments enter by their ``repr``.
+    """
+    if isinstance(fn, functools.partial):
+        parts = [callable_key(fn.func), *(repr(a) for a in fn.args),
+                 *(f"{k}={v!r}" for k, v in sorted(fn.keywords.items()))]
+        return f"partial({', '.join(parts)})"
+    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
 
 
 # ---- chunks and their seeds ---------------------------------------------------------------------

@@ -145,6 +145,7 @@ __all__ = [
     "UNSAFE",
     "LipschitzDomain",
     "MarginComparison",
+    "check_method",
     "compare_margins",
     "in_second_order_set",
     "multi_in_second_order_set",
@@ -221,13 +222,23 @@ def _check_dt(dt: object) -> float:
     return x
 
 
-def _method(method: object) -> str:
+def check_method(method: object) -> str:
+    """``method`` as a name of :data:`MARGINS` (a former name of :data:`ALIASES` resolved).
+
+    Raises
+    ------
+    cbfverify.errors.InvalidArgument
+        If it is not a string naming a method.
+    """
     if not isinstance(method, str):
         raise InvalidArgument(f"method={method!r} must be one of {MARGINS}")
     m = ALIASES.get(method, method)
     if m not in MARGINS:
         raise InvalidArgument(f"method={method!r} must be one of {MARGINS}")
     return m
+
+
+_method = check_method
 
 
 def _norm(a: FloatArray) -> FloatArray:

@@ -457,5 +457,26 @@ def test_cli_sampled_data_row(tmp_path) -> None:  # type: ignore[no-untyped-def]
           "--json", str(js), "--csv", str(cs), "--no-progress"])
     doc = json.loads(js.read_text())
     assert "sampled-data" in doc["rates"]
+    # the JSON names what each row ran: the sampled-data row's dt and (default) method
+    assert doc["functions"]["sampled-data"] == ("partial(cbfverify.sampled_data.sampled_data_filter, dt=0.01, "
+                                                "method='exact')")
+    assert doc["functions"]["filter"] == "cbfverify.filters.safety_filter"
     with cs.open() as fh:
         assert "collided_sampled-data" in next(csv.reader(fh))
+
+
+def test_cli_sampled_data_method(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    js = tmp_path / "mc.json"
+    args = ["montecarlo", "--trials", "6", "--horizon", "0.5", "--readings", "none", "--no-progress", "--json", str(js)]
+    # (exit 0 or 1: six trials decide nothing about Table II's rates)
+    assert main([*args, "--sampled-data", "--sampled-data-method", "one-step"]) in (0, 1)
+    assert "method='one-step'" in json.loads(js.read_text())["functions"]["sampled-data"]
+    # without the row it chooses for, or with an unknown method: usage errors, nothing written
+    js.unlink()
+    assert main([*args, "--sampled-data-method", "one-step"]) == 2
+    assert "--sampled-data-method needs --sampled-data" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main([*args, "--sampled-data", "--sampled-data-method", "bogus"])
+    assert exc.value.code == 2 and not js.exists()
+    with pytest.raises(InvalidArgument, match="method='bogus'"):
+        mc.sampled_data_row(0.01, "bogus")

@@ -8,6 +8,7 @@ every trial. The comparisons across schedulers are in ``tests/test_dask.py``.
 
 from __future__ import annotations
 
+import functools
 import json
 import tracemalloc
 from pathlib import Path
@@ -175,6 +176,36 @@ def test_interrupted_checkpointed_study_resumes_to_the_identical_report(tmp_path
     # a resumed run with other parameters is refused, not mixed in
     with pytest.raises(CheckpointError):
         mc.run_study(600, 6, prot, executor=chunks.InProcessExecutor(checkpoint=ck2), **kw)
+
+
+def test_callable_key_names_a_partials_arguments() -> None:
+    from cbfverify.filters import safety_filter
+
+    assert chunks.callable_key(safety_filter) == "cbfverify.filters.safety_filter"
+    p = functools.partial(safety_filter, params=None)
+    assert chunks.callable_key(p) == "partial(cbfverify.filters.safety_filter, params=None)"
+    # (functools flattens a partial of a partial; positional arguments before keywords)
+    assert chunks.callable_key(functools.partial(p, 1, 2.5)) == (
+        "partial(cbfverify.filters.safety_filter, 1, 2.5, params=None)")
+    assert chunks.callable_key(functools.partial(safety_filter, b=1, a=2)) == (
+        "partial(cbfverify.filters.safety_filter, a=2, b=1)")
+
+
+def test_a_checkpoint_of_another_sampled_data_method_is_refused(tmp_path: Path) -> None:
+    # The same row name with another margin method: the checkpoint's key holds the partial's
+    # arguments, so the chunks of "exact" are not reused for "one-step" (before, the key said
+    # only "functools.partial").
+    prot = mc.Protocol(horizon=0.5)
+    ck = chunks.Checkpoint(tmp_path / "ck")
+    kw: dict = {"readings": "none", "attribution": False, "chunk": 10}
+    exact = mc.sampled_data_row(prot.dt, "exact")
+    mc.run_study(10, 0, prot, extra_rows=[exact], executor=chunks.InProcessExecutor(checkpoint=ck), **kw)
+    again = chunks.Checkpoint(tmp_path / "ck")
+    mc.run_study(10, 0, prot, extra_rows=[exact], executor=chunks.InProcessExecutor(checkpoint=again), **kw)
+    assert again.reused[f"montecarlo-sampled-data-{prot.label()}"] == (1, 1)
+    with pytest.raises(CheckpointError, match="one-step"):
+        mc.run_study(10, 0, prot, extra_rows=[mc.sampled_data_row(prot.dt, "one-step")],
+                     executor=chunks.InProcessExecutor(checkpoint=chunks.Checkpoint(tmp_path / "ck")), **kw)
 
 
 def test_a_checkpoint_of_the_root_seed_draw_is_refused(tmp_path: Path) -> None:

@@ -156,7 +156,14 @@ def test_cli_scene_and_random_obstacles(tmp_path) -> None:  # type: ignore[no-un
     out2 = tmp_path / "sd.json"
     assert main(["montecarlo", "--scene", str(scene), "--sampled-data", "--trials", "3", "--horizon", "0.5",
                  "--no-progress", "--json", str(out2)]) == 0
-    assert "sampled-data" in json.loads(out2.read_text())["rows"]
+    doc2 = json.loads(out2.read_text())
+    assert "sampled-data" in doc2["rows"]
+    assert doc2["functions"]["sampled-data"] == ("partial(cbfverify.montecarlo.multi._row_sampled_data, dt=0.01, "
+                                                 "method='one-step')")
+    # --sampled-data-method chooses the several-obstacle row's margin method too
+    assert main(["montecarlo", "--scene", str(scene), "--sampled-data", "--sampled-data-method", "exact", "--trials",
+                 "3", "--horizon", "0.5", "--no-progress", "--json", str(out2)]) == 0
+    assert "method='exact'" in json.loads(out2.read_text())["functions"]["sampled-data"]
     empty = tmp_path / "e.json"
     empty.write_text('{"obstacles": []}')
     assert main(["montecarlo", "--scene", str(empty), "--trials", "2", "--no-progress"]) == 2

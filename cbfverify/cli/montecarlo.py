@@ -17,6 +17,12 @@ from cbfverify.output import atomic_path, check_output_dir, check_output_path, w
 from cbfverify.progress import Progress
 
 
+def _margins() -> tuple[str, ...]:
+    from cbfverify.sampled_data import MARGINS
+
+    return MARGINS
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "montecarlo",
@@ -48,6 +54,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--no-attribution", action="store_true", help="skip the per-trial failure attribution")
     p.add_argument("--sampled-data", action="store_true",
                    help="add the sampled-data-safe filter (cbfverify.sampled_data) as a further row")
+    p.add_argument("--sampled-data-method", metavar="METHOD", choices=_margins(),
+                   help="its margin method (with --sampled-data): one of " + ", ".join(_margins())
+                   + " (default exact for Table II's obstacle, one-step with --scene / --random-obstacles)")
     p.add_argument("--dt", type=finite_float, default=d.dt, help=f"time step [s] (default {d.dt})")
     p.add_argument("--horizon", type=finite_float, default=d.horizon, help=f"horizon [s] (default {d.horizon})")
     p.add_argument("--kp", type=finite_float, default=d.kp, help=f"PD gain kp (default {d.kp})")
@@ -90,11 +99,13 @@ def run(args: argparse.Namespace) -> int:
     fig_dir = check_output_dir(args.figures, "--figures") if args.figures else None
     prot = mc.Protocol(params=params_from(args), kp=args.kp, kd=args.kd, dt=args.dt, horizon=args.horizon,
                        goal=args.goal, integrator=args.integrator, collision=args.collision, clip=args.clip)
+    if args.sampled_data_method is not None and not args.sampled_data:
+        raise InvalidArgument("--sampled-data-method needs --sampled-data (the row it chooses the margin of)")
     if args.scene or args.random_obstacles:
         return _run_field(args, prot, json_path, csv_path, fig_dir)
     extra = []
     if args.sampled_data:
-        row = mc.sampled_data_row(prot.dt)
+        row = mc.sampled_data_row(prot.dt, args.sampled_data_method or "exact")
         if row is None:
             print("cbfverify montecarlo: error: --sampled-data needs cbfverify.sampled_data", file=sys.stderr)
             return ExitStatus.USAGE
@@ -170,7 +181,8 @@ def _run_field(args: argparse.Namespace, prot: mc.Protocol, json_path: Path | No
     else:
         scene, source = field.random_field(args.random_obstacles, args.seed), \
             f"random field, K={args.random_obstacles}, seed {args.seed}"
-    rows = multi.default_field_rows() + ((multi.sampled_data_field_row(prot.dt),) if args.sampled_data else ())
+    sd = (multi.sampled_data_field_row(prot.dt, args.sampled_data_method or "one-step"),) if args.sampled_data else ()
+    rows = multi.default_field_rows() + sd
     with executor_from(args) as executor:
         # each chunk draws its own trials (montecarlo.field.draw_field_block) on whichever worker runs it
         exp = multi.run_field_montecarlo(args.trials, args.seed, prot, scene, rows=rows,

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
+from cbfverify.chunks import Chunk, Executor, callable_key, plan_groups, run_chunks
 from cbfverify.claims import jsonable
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import saturate
@@ -181,9 +181,16 @@ def _row_sampled_data(p: Any, v: Any, un: Any, obs: Obstacles, prm: FilterParams
 
 
 def sampled_data_field_row(dt: float, method: str = "one-step") -> FieldRow:
-    """The ``sampled-data`` row: the several-obstacle sampled-data filter at sample period ``dt``."""
+    """The ``sampled-data`` row: the several-obstacle sampled-data filter at sample period ``dt``.
+
+    ``method``: the margin method of :func:`cbfverify.sampled_data.multi_sampled_data_filter`
+    (:data:`cbfverify.sampled_data.MARGINS`, default ``"one-step"``); an unknown one raises
+    :class:`cbfverify.errors.InvalidArgument` here, before any trial runs.
+    """
+    from cbfverify.sampled_data import check_method
+
     # a partial of a module function (not a closure): it names dt and method in a checkpoint's key
-    return FieldRow("sampled-data", functools.partial(_row_sampled_data, dt=dt, method=method))
+    return FieldRow("sampled-data", functools.partial(_row_sampled_data, dt=dt, method=check_method(method)))
 
 
 def _violations(p: Any, v: Any, u: Any, obs: Obstacles, prm: FilterParams) -> NDArray[np.bool_]:
@@ -257,6 +264,8 @@ class FieldRowResult:
     violated_steps: NDArray[np.int64]
     n_obstacles: int = 0
     seconds: float = 0.0
+    #: The row's function (:func:`cbfverify.chunks.callable_key`: a partial with its arguments).
+    function: str = ""
 
     def __len__(self) -> int:
         return int(self.collided.shape[0])
@@ -313,7 +322,7 @@ def _run_field_row(trials: TrialSet, protocol: Protocol, scene: Scene, row: Fiel
     collided = first >= 0
     dist = np.hypot(st[:, 0] - goal[:, 0], st[:, 1] - goal[:, 1])
     return FieldRowResult(row.name, collided, first, hit, min_h, (~collided) & (dist > GOAL_TOL), dist, n_inf, n_viol,
-                          len(scene), time.perf_counter() - t0)
+                          len(scene), time.perf_counter() - t0, function=callable_key(row.fn))
 
 
 def run_field_rows(trials: TrialSet, protocol: Protocol, scene: Scene, rows: Sequence[FieldRow] | None = None, *,
@@ -527,14 +536,6 @@ def run_field_study(trials: TrialSet, protocol: Protocol, scene: Scene, *, rows:
     return FieldExperiment(protocol, scene, trials, results, tuple(atts), time.perf_counter() - t0, source)
 
 
-def _fn_name(fn: Any) -> str:
-    # a partial names its function and keywords: a checkpoint of another row is refused
-    if isinstance(fn, functools.partial):
-        kw = ", ".join(f"{k}={v!r}" for k, v in sorted(fn.keywords.items()))
-        return f"partial({_fn_name(fn.func)}, {kw})"
-    return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
-
-
 #: Check id of the chunked several-obstacle study (its chunks' seeds, its checkpoint directory).
 FIELD_CHECK_ID = "montecarlo-field"
 #: How a chunk draws its trials; part of the checkpoint key, so that a checkpoint written when the
@@ -612,7 +613,7 @@ def run_field_montecarlo(n_trials: int, seed: int, protocol: Protocol, scene: Sc
                      executor=executor, progress=progress,
                      label=f"{len(scene)} obstacles, {len(rows)} rows ({protocol.label()})",
                      key={"protocol": protocol.to_dict(), "scene": scene.to_dict(), "trials": n_trials,
-                          "rows": [[r.name, _fn_name(r.fn), r.attribute] for r in rows],
+                          "rows": [[r.name, callable_key(r.fn), r.attribute] for r in rows],
                           "attribution": attribution, "chunk": chunk_size, "draw": _DRAW})
     by_row: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
     for c, r in zip(chunks, run.results, strict=True):
@@ -626,7 +627,8 @@ def run_field_montecarlo(n_trials: int, seed: int, protocol: Protocol, scene: Sc
         parts = by_row[row.name]
         arrays = {k: np.concatenate([np.asarray(r[k]) for r in parts]) for k in _RESULT_ARRAYS}
         results[row.name] = FieldRowResult(row.name, n_obstacles=len(scene),
-                                           seconds=float(sum(r["seconds"] for r in parts)), **arrays)
+                                           seconds=float(sum(r["seconds"] for r in parts)),
+                                           function=callable_key(row.fn), **arrays)
     for row in rows:  # the order of run_field_study: row by row, each row's collisions in trial order
         atts += [FieldAttribution(int(a["trial"]), row.name, str(a["primary"]), tuple(a["causes"]), dict(a["facts"]))
                  for r in by_row[row.name] for a in r["attributions"]]
@@ -644,6 +646,8 @@ def field_json(exp: FieldExperiment, *, examples: int = 5) -> dict[str, Any]:
         "scene": exp.scene.to_dict(), "scene_source": exp.source, "protocol": exp.protocol.to_dict(),
         "trials": len(exp.trials), "seed": exp.trials.seed, "goal_tol": GOAL_TOL,
         "rows": {k: v.summary() for k, v in exp.results.items()},
+        # what each row ran (a partial with its arguments: the sampled-data row's dt and method)
+        "functions": {k: v.function for k, v in exp.results.items()},
         "attribution": {r: exp.attribution_counts(r) for r in exp.results if any(a.row == r for a in exp.attributions)
                         or r != "nominal"},
         "causes": [{"id": c, "description": d} for c, d in FIELD_CAUSES.items()],

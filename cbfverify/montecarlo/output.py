@@ -25,7 +25,8 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
     "mean_intervention", "readings": [...]}`` plus ``trials``, ``seed``, ``causes`` (the cause
     list with descriptions, in precedence order), ``attribution_all`` (counts of every
     applicable cause), ``attribution_examples``, ``interventions`` (every reading), ``trial_chunk``,
-    ``max_norm`` (row -> largest ``||u||`` applied), ``starts_outside_S2`` and
+    ``functions`` (row -> what it ran, :func:`cbfverify.chunks.callable_key`), ``max_norm`` (row
+    -> largest ``||u||`` applied), ``starts_outside_S2`` and
     ``collisions_outside_S2`` (row -> collisions from those starts).
 
     ``"interrupted"``: ``true`` when the run was stopped (Ctrl-C, SIGTERM); then ``rates`` holds
@@ -45,6 +46,8 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
         "seed": exp.trials.seed,
         "trial_chunk": exp.trials.chunk,
         "rates": {k: rate(v).to_dict() for k, v in exp.results.items()},
+        # what each row ran (a partial with its arguments: the sampled-data row's dt and method)
+        "functions": {k: v.function for k, v in exp.results.items()},
         # the largest ||u|| each row applied, and the starts outside S2 (counted in the chunks)
         "max_norm": {k: v.max_norm for k, v in exp.results.items()},
         "starts_outside_S2": next((v.starts_outside_s2 for v in exp.results.values()), None),

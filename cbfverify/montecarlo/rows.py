@@ -55,10 +55,23 @@ def default_rows() -> tuple[Row, ...]:
     return (Row("nominal", saturated_pd), Row("filter", safety_filter, attribute=True))
 
 
-def sampled_data_row(dt: float) -> Row | None:
-    """The sampled-data-safe filter of :mod:`cbfverify.sampled_data` as a row, or ``None`` if absent."""
+def sampled_data_row(dt: float, method: str = "exact") -> Row | None:
+    """The sampled-data-safe filter of :mod:`cbfverify.sampled_data` at period ``dt`` as a row, or ``None`` if absent.
+
+    ``method`` is the filter's margin method (:data:`cbfverify.sampled_data.MARGINS`; default
+    ``"exact"``, the exact ECBF margin). The row's function is a partial naming ``dt`` and
+    ``method``, so both are part of a checkpoint's key (:func:`cbfverify.chunks.callable_key`).
+
+    Raises
+    ------
+    cbfverify.errors.InvalidArgument
+        For a method :func:`cbfverify.sampled_data.sampled_data_filter` does not know.
+    """
     try:
-        from cbfverify.sampled_data import sampled_data_filter  # type: ignore[import-not-found,unused-ignore]
+        from cbfverify.sampled_data import (  # type: ignore[import-not-found,unused-ignore]
+            check_method,
+            sampled_data_filter,
+        )
     except ImportError:
         return None
-    return Row("sampled-data", functools.partial(sampled_data_filter, dt=dt))
+    return Row("sampled-data", functools.partial(sampled_data_filter, dt=dt, method=check_method(method)))

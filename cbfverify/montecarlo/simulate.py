@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -18,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify import _canary
-from cbfverify.chunks import Chunk, Executor, plan_groups, run_chunks
+from cbfverify.chunks import Chunk, Executor, callable_key, plan_groups, run_chunks
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import safety_filter, saturate
 from cbfverify.interrupts import Interrupted
@@ -379,6 +380,8 @@ class RowSummary:
     collided: NDArray[np.bool_] | None = None
     min_h_trials: NDArray[np.float64] | None = None
     seconds: float = 0.0
+    #: The row's function (:func:`cbfverify.chunks.callable_key`: a partial with its arguments).
+    function: str = ""
 
     def __post_init__(self) -> None:
         k = len(MOMENT_FIELDS)
@@ -511,8 +514,10 @@ def run_plan_rows(plan: TrialPlan, protocol: Protocol, rows: Sequence[Row] | Non
         label = f"{row.name} ({protocol.label()})"
         chunks = plan_groups(f"montecarlo-{row.name}-{protocol.label()}" + ("+trials" if per_trial else ""),
                              {"": plan.n}, plan.chunk, plan.seed)
-        fn_name = f"{getattr(row.fn, '__module__', '?')}.{getattr(row.fn, '__qualname__', repr(row.fn))}"
-        key = {"protocol": protocol.to_dict(), "trials": plan.to_key(), "row": row.name, "fn": fn_name,
+        # the row's function with a partial's arguments (callable_key): a checkpoint of the same
+        # row name with another sample period or margin method is refused
+        fn_key = callable_key(row.fn)
+        key = {"protocol": protocol.to_dict(), "trials": plan.to_key(), "row": row.name, "fn": fn_key,
                "layout": _SUMMARY_LAYOUT, "keep": row.name in kept, "per_trial": per_trial}
         fn = functools.partial(_plan_chunk, plan=plan, protocol=protocol, row=row, keep=row.name in kept,
                                per_trial=per_trial)
@@ -520,7 +525,8 @@ def run_plan_rows(plan: TrialPlan, protocol: Protocol, rows: Sequence[Row] | Non
             run = run_chunks(fn, chunks, executor=executor, key=key, progress=progress, label=label)
         except KeyboardInterrupt:
             raise Interrupted(dict(out), f"interrupted after {len(out)} of {len(rows)} rows") from None
-        out[row.name] = RowSummary.merge(row.name, run.results, time.perf_counter() - t0)
+        out[row.name] = dataclasses.replace(RowSummary.merge(row.name, run.results, time.perf_counter() - t0),
+                                            function=fn_key)
     return out
 
 
