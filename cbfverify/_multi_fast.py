@@ -80,8 +80,8 @@ How the work is laid out (the cost, never the result)
 -----------------------------------------------------
 States go in blocks of :data:`BLOCK`. For a block, loops over its states that LLVM vectorises
 compute each line's data, :math:`\tilde u`'s signs and the farthest violated line
-(:func:`_tline`, four lines per pass), then :math:`w_{j^\ast}` and its test against every line
-(:func:`_wline`); then each state takes certificate 1 or 2 from that data, and the rest take
+(:func:`_tline`, four lines per pass, two in a last pass), then :math:`w_{j^\ast}` and its test
+against every line (:func:`_wline`); then each state takes certificate 1 or 2 from that data, and the rest take
 the search, whose first vertex step (the usual end) runs without early exits
 (:func:`_first_vertex`) before the full search. On the bench states at K = 8 nearly nine
 rows in ten end with certificate 1 or 2 and most of the rest at the first vertex;
@@ -114,12 +114,14 @@ DEPTH_FULL = 3
 #: 64: the block's data (~30 KB at K = 8) then stays in a 32 KB L1 (measured 1-3 % faster).
 BLOCK = 32
 
-#: Lines per pass of the block loops: the scene is padded to a multiple of four with unguarded
-#: copies of line 0, and each pass computes four lines per state, so that the per-state
-#: accumulators are loaded and stored once per four lines instead of once per line (numba has
-#: no loop over the lines inside the vectorised loop over the states; the accumulators' loads
-#: and stores, once per line, cost more than the arithmetic: measured ~25 % of the block).
+#: Lines per pass of the block loops: each pass computes four lines per state, so that the
+#: per-state accumulators are loaded and stored once per four lines instead of once per line
+#: (numba has no loop over the lines inside the vectorised loop over the states; the
+#: accumulators' loads and stores, once per line, cost more than the arithmetic: measured ~25 %
+#: of the block). The scene is padded to a multiple of :data:`_PAD` with unguarded copies of
+#: line 0, and a last pass of two lines takes the rest (K = 2 or 6 then computes no padding line).
 _GRP = 4
+_PAD = 2
 
 # The block's per-state rows S[row * BLOCK + q] (one float64 array, offsets compile-time
 # constants: LLVM sees one object with constant dependence distances, and needs a runtime alias
@@ -522,8 +524,8 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm
     """The block phase of :func:`fast_rows`: per-line data, t's signs and w_{j*}'s test for ``nb`` states.
 
     Loops over the block's states without data-dependent branches, so that LLVM vectorises
-    them: the domain test, then four lines per pass (:func:`_tline`), the gather of line j* and
-    w_{j*}, then four lines per pass against w_{j*} (:func:`_wline`). The inputs are S's first
+    them: the domain test, then four lines per pass, two in a last one (:func:`_tline`), the
+    gather of line j* and w_{j*}, then the same passes against w_{j*} (:func:`_wline`). The inputs are S's first
     rows (copied by the caller); ``cen``, ``rad``, ``val`` the padded scene (``val``: eps, or
     +inf for a padding line).
     """
@@ -550,35 +552,61 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm
         S[_JST * B + q] = -1.0
         S[_JR * B + q] = -np.inf
     kp = cen.shape[0]
-    for g0 in range(0, kp, _GRP):
-        # Four lines per pass (the scene is padded to a multiple of four with unguarded copies of
-        # line 0): t's test, the accumulators and the loads of the state are shared by the four.
+    g0 = 0
+    while g0 < kp:
+        # Four lines per pass (two in the last if two are left; the scene is padded to a multiple
+        # of two with unguarded copies of line 0): t's test, the accumulators and the loads of the
+        # state are shared by the lines of a pass.
+        four = kp - g0 >= _GRP
         c0x, c0y, r0, u0 = cen[g0, 0], cen[g0, 1], rad[g0], val[g0]
         c1x, c1y, r1, u1 = cen[g0 + 1, 0], cen[g0 + 1, 1], rad[g0 + 1], val[g0 + 1]
-        c2x, c2y, r2, u2 = cen[g0 + 2, 0], cen[g0 + 2, 1], rad[g0 + 2], val[g0 + 2]
-        c3x, c3y, r3, u3 = cen[g0 + 3, 0], cen[g0 + 3, 1], rad[g0 + 3], val[g0 + 3]
         f0 = float(g0)
-        Lg = L[g0 * _NF * B:(g0 + _GRP) * _NF * B]
-        for q in range(nb):
-            px = S[_PX * B + q]
-            py = S[_PY * B + q]
-            vx = S[_VX * B + q]
-            vy = S[_VY * B + q]
-            tx = S[_TX * B + q]
-            ty = S[_TY * B + q]
-            tok = S[_TOK * B + q]
-            js = S[_JST * B + q]
-            jd = S[_JR * B + q]
-            tok, js, jd = _tline(Lg, 0, q, px, py, vx, vy, tx, ty, c0x, c0y, r0, u0, f0, tok, js, jd, lam, f, gb, uu)
-            tok, js, jd = _tline(Lg, 1, q, px, py, vx, vy, tx, ty, c1x, c1y, r1, u1, f0 + 1.0, tok, js, jd, lam,
-                                 f, gb, uu)
-            tok, js, jd = _tline(Lg, 2, q, px, py, vx, vy, tx, ty, c2x, c2y, r2, u2, f0 + 2.0, tok, js, jd,
-                                 lam, f, gb, uu)
-            tok, js, jd = _tline(Lg, 3, q, px, py, vx, vy, tx, ty, c3x, c3y, r3, u3, f0 + 3.0, tok, js, jd,
-                                 lam, f, gb, uu)
-            S[_TOK * B + q] = tok
-            S[_JST * B + q] = js
-            S[_JR * B + q] = jd
+        if four:
+            c2x, c2y, r2, u2 = cen[g0 + 2, 0], cen[g0 + 2, 1], rad[g0 + 2], val[g0 + 2]
+            c3x, c3y, r3, u3 = cen[g0 + 3, 0], cen[g0 + 3, 1], rad[g0 + 3], val[g0 + 3]
+            Lg = L[g0 * _NF * B:(g0 + _GRP) * _NF * B]
+            for q in range(nb):
+                px = S[_PX * B + q]
+                py = S[_PY * B + q]
+                vx = S[_VX * B + q]
+                vy = S[_VY * B + q]
+                tx = S[_TX * B + q]
+                ty = S[_TY * B + q]
+                tok = S[_TOK * B + q]
+                js = S[_JST * B + q]
+                jd = S[_JR * B + q]
+                tok, js, jd = _tline(Lg, 0, q, px, py, vx, vy, tx, ty, c0x, c0y, r0, u0, f0, tok, js, jd, lam, f, gb,
+                                     uu)
+                tok, js, jd = _tline(Lg, 1, q, px, py, vx, vy, tx, ty, c1x, c1y, r1, u1, f0 + 1.0, tok, js, jd, lam,
+                                     f, gb, uu)
+                tok, js, jd = _tline(Lg, 2, q, px, py, vx, vy, tx, ty, c2x, c2y, r2, u2, f0 + 2.0, tok, js, jd,
+                                     lam, f, gb, uu)
+                tok, js, jd = _tline(Lg, 3, q, px, py, vx, vy, tx, ty, c3x, c3y, r3, u3, f0 + 3.0, tok, js, jd,
+                                     lam, f, gb, uu)
+                S[_TOK * B + q] = tok
+                S[_JST * B + q] = js
+                S[_JR * B + q] = jd
+            g0 += _GRP
+        else:
+            Lg = L[g0 * _NF * B:(g0 + _PAD) * _NF * B]
+            for q in range(nb):
+                px = S[_PX * B + q]
+                py = S[_PY * B + q]
+                vx = S[_VX * B + q]
+                vy = S[_VY * B + q]
+                tx = S[_TX * B + q]
+                ty = S[_TY * B + q]
+                tok = S[_TOK * B + q]
+                js = S[_JST * B + q]
+                jd = S[_JR * B + q]
+                tok, js, jd = _tline(Lg, 0, q, px, py, vx, vy, tx, ty, c0x, c0y, r0, u0, f0, tok, js, jd, lam, f, gb,
+                                     uu)
+                tok, js, jd = _tline(Lg, 1, q, px, py, vx, vy, tx, ty, c1x, c1y, r1, u1, f0 + 1.0, tok, js, jd, lam,
+                                     f, gb, uu)
+                S[_TOK * B + q] = tok
+                S[_JST * B + q] = js
+                S[_JR * B + q] = jd
+            g0 += _PAD
     # ---- certificate 2 for w_{j*} (the most common answer where t is not feasible), also over
     # the block: the projection onto each state's farthest violated line, then its residuals
     # against every line in branch-free loops (with multi_rows' active test at w).
@@ -602,20 +630,35 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm
         fin = (abs(wxq) <= _FMAX) & (abs(wyq) <= _FMAX) & (abs(wrq) <= _FMAX)
         S[_WOK * B + q] = 1.0 if ((S[_JST * B + q] >= 0) & fin) else 0.0
     # w_{j*}'s residuals against every line: certificate 2 and multi_rows' active test at w.
-    for g0 in range(0, kp, _GRP):
+    g0 = 0
+    while g0 < kp:
         f0 = float(g0)
-        Lg = L[g0 * _NF * B:(g0 + _GRP) * _NF * B]
-        for q in range(nb):
-            x = S[_WX * B + q]
-            y = S[_WY * B + q]
-            wr = S[_WR * B + q]
-            js = S[_JST * B + q]
-            wok = S[_WOK * B + q]
-            wok = _wline(Lg, 0, q, x, y, wr, js, f0, wok, f, gb, uu)
-            wok = _wline(Lg, 1, q, x, y, wr, js, f0 + 1.0, wok, f, gb, uu)
-            wok = _wline(Lg, 2, q, x, y, wr, js, f0 + 2.0, wok, f, gb, uu)
-            wok = _wline(Lg, 3, q, x, y, wr, js, f0 + 3.0, wok, f, gb, uu)
-            S[_WOK * B + q] = wok
+        if kp - g0 >= _GRP:
+            Lg = L[g0 * _NF * B:(g0 + _GRP) * _NF * B]
+            for q in range(nb):
+                x = S[_WX * B + q]
+                y = S[_WY * B + q]
+                wr = S[_WR * B + q]
+                js = S[_JST * B + q]
+                wok = S[_WOK * B + q]
+                wok = _wline(Lg, 0, q, x, y, wr, js, f0, wok, f, gb, uu)
+                wok = _wline(Lg, 1, q, x, y, wr, js, f0 + 1.0, wok, f, gb, uu)
+                wok = _wline(Lg, 2, q, x, y, wr, js, f0 + 2.0, wok, f, gb, uu)
+                wok = _wline(Lg, 3, q, x, y, wr, js, f0 + 3.0, wok, f, gb, uu)
+                S[_WOK * B + q] = wok
+            g0 += _GRP
+        else:
+            Lg = L[g0 * _NF * B:(g0 + _PAD) * _NF * B]
+            for q in range(nb):
+                x = S[_WX * B + q]
+                y = S[_WY * B + q]
+                wr = S[_WR * B + q]
+                js = S[_JST * B + q]
+                wok = S[_WOK * B + q]
+                wok = _wline(Lg, 0, q, x, y, wr, js, f0, wok, f, gb, uu)
+                wok = _wline(Lg, 1, q, x, y, wr, js, f0 + 1.0, wok, f, gb, uu)
+                S[_WOK * B + q] = wok
+            g0 += _PAD
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -658,7 +701,7 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
     gb = gamma_b
     B = BLOCK
     S = np.zeros(_NS * B)
-    kp = (k + _GRP - 1) // _GRP * _GRP
+    kp = (k + _PAD - 1) // _PAD * _PAD
     L = np.zeros(kp * _NF * B)
     cen = np.empty((kp, 2))
     rad = np.empty(kp)

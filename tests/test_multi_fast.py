@@ -85,8 +85,10 @@ def _exact_dist(x: float, y: float, q: tuple[Fraction, Fraction]) -> float:
     return float((Fraction(x) - q[0]) ** 2 + (Fraction(y) - q[1]) ** 2) ** 0.5
 
 
-# 13: four passes of four lines, the last with three padding lines (cbfverify._multi_fast._GRP).
-@pytest.mark.parametrize("k", [2, 3, 5, 8, 13])
+# The block's passes (cbfverify._multi_fast._GRP, _PAD): 2 one pass of two lines; 3 one of four
+# with a padding line; 5 four and two with a padding line; 6 four and two; 8 two of four; 13
+# three of four and one of two with a padding line.
+@pytest.mark.parametrize("k", [2, 3, 5, 6, 8, 13])
 def test_random_scenes_contract(k: int) -> None:
     prm = FilterParams()
     tot_c = tot_f = 0
