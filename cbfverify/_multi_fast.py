@@ -129,8 +129,8 @@ _PAD = 2
 # t surely feasible; the farthest surely violated line at t and its r / ||A||; w_{j*} (x, y,
 # radius) and its certificate; line j*'s data gathered for w_{j*}'s loop.
 (_PX, _PY, _VX, _VY, _TX, _TY, _OK, _TOK, _JST, _JR, _WX, _WY, _WR, _WOK, _GAX, _GAY, _GB, _GBS, _GNA,
- _GG) = range(20)
-_NS = 20
+ _GG, _SET, _UX, _UY, _UR) = range(24)
+_NS = 24
 # The per-line data _at(L, j, field, q) (one float64 array): A_x, A_y, b, the scale
 # B_j, ||A_j||, guarded (16) (1.0 / 0.0), t's sign (-1 surely satisfied or not guarded, 1 surely
 # violated, 0 neither), active at t, active at w_{j*} (1.0 / 0.0). Floats throughout: the loops
@@ -734,6 +734,7 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
     ph = 0.5 * hi
     bmax = hi2 * (1 - 2.0**-40)
     count = 0
+    uf = u_out.reshape(2 * n)  # u_out's rows, flat (a loop storing u_out[i, 0], u_out[i, 1] stays scalar)
     for s0 in range(0, n, B):
         nb = min(B, n - s0)
         for q in range(nb):
@@ -749,37 +750,61 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
                 flag[s0 + q] = True
             count += nb
             continue
-        # ---- per state: certificate 1 or 2 (as selects: which of the two is unpredictable, that
-        # one is taken is not), else the search
+        # ---- certificates 1 and 2 where the answer passes the quick test of multi_rows' rule
+        # (_kept's first test: the usual case), for every state of the block in a loop without
+        # branches (LLVM vectorises it; which certificate holds is unpredictable): u, the
+        # radius and the flag are written for every row (a row left flagged has meaningless
+        # outputs, a row settled below overwrites them), S[_SET] marks the rows settled here.
         for q in range(nb):
-            i = s0 + q
-            okq = S[_OK * B + q] == 1.0
             tk = S[_TOK * B + q] == 1.0
             tx = S[_TX * B + q]
             ty = S[_TY * B + q]
             wx = S[_WX * B + q]
             wy = S[_WY * B + q]
             wr = S[_WR * B + q]
-            wk = S[_WOK * B + q] == 1.0
-            # t: radius 0, so multi_rows' rule (0 <= 2^20 u S, S >= 0) always keeps it; w_{j*}
-            # under the rule (_kept).
-            kept_w = wk and _kept(wr, tx, ty, wx, wy, L, k, q, exact_rel, uu)
-            if okq and (tk or kept_w):
-                flag[i] = False
-                u_out[i, 0] = tx if tk else wx
-                u_out[i, 1] = ty if tk else wy
-                bound[i] = 0.0 if tk else wr
-                fa = _TACT if tk else _WACT
-                for j in range(k):
-                    active[i, j] = _at(L, j, fa, q) == 1.0
+            # t: radius 0, so multi_rows' rule (0 <= 2^20 u S, S >= 0) always keeps it; w_{j*}:
+            # _kept's quick test, the same operations.
+            quick = wr <= exact_rel * uu * (abs(tx) + abs(ty) + abs(wx) + abs(wy))
+            st = (S[_OK * B + q] == 1.0) & (tk | ((S[_WOK * B + q] == 1.0) & quick))
+            S[_UX * B + q] = tx if tk else wx
+            S[_UY * B + q] = ty if tk else wy
+            S[_UR * B + q] = 0.0 if tk else wr
+            S[_SET * B + q] = 1.0 if st else 0.0
+        # Copied out, one output array per loop (with more, LLVM leaves the loop scalar).
+        for q in range(nb):
+            uf[2 * (s0 + q)] = S[_UX * B + q]
+            uf[2 * (s0 + q) + 1] = S[_UY * B + q]
+        for q in range(nb):
+            bound[s0 + q] = S[_UR * B + q]
+        for q in range(nb):
+            flag[s0 + q] = S[_SET * B + q] != 1.0
+        # The active lines at t or w_{j*} (every row: the others' are overwritten or meaningless).
+        for q in range(nb):
+            i = s0 + q
+            fa = _TACT if S[_TOK * B + q] == 1.0 else _WACT
+            for j in range(k):
+                active[i, j] = _at(L, j, fa, q) == 1.0
+        # ---- the other rows: w_{j*} under the rule's full test, else the search
+        for q in range(nb):
+            if S[_SET * B + q] == 1.0:
                 continue
-            flag[i] = True
+            i = s0 + q
+            okq = S[_OK * B + q] == 1.0
+            tx = S[_TX * B + q]
+            ty = S[_TY * B + q]
+            wx = S[_WX * B + q]
+            wy = S[_WY * B + q]
+            wr = S[_WR * B + q]
             if not okq:
                 count += 1
                 continue
-            if wk:
-                # w_{j*} certified, its radius over the rule.
-                count += 1
+            if S[_WOK * B + q] == 1.0:
+                # w_{j*} certified (t is not: an in-domain row with t certified is settled above),
+                # its outputs written above: kept if its radius passes the rule's full test.
+                if _kept(wr, tx, ty, wx, wy, L, k, q, exact_rel, uu):
+                    flag[i] = False
+                else:
+                    count += 1
                 continue
             jst = int(S[_JST * B + q])
             certified = False

@@ -83,7 +83,7 @@ MUTATIONS = [
     ("intersample.enclose", "intersample.enclose_batch", ("hi_out[i] = _unscale_up(hi, -2 * m, fb, ib)",
                                                           "hi_out[i] = _unscale_up(hi, -2 * m + 1, fb, ib)")),
     ("multi.rows", "multi.single_rows", ("wx = tx + mu * ax", "wx = tx + mu * ax * 1.5")),
-    ("multi.fast", "multi.fast_rows", ("bound[i] = 0.0 if tk else wr", "bound[i] = 1e-300 if tk else wr")),
+    ("multi.fast", "multi.fast_rows", ("S[_UR * B + q] = 0.0 if tk else wr", "S[_UR * B + q] = 1e-300 if tk else wr")),
     ("multi.rows", "multi.saturate_flat", ("out[2 * i + 1] = ty", "out[2 * i + 1] = ty * 1.5")),
     ("multi.select", "multi.select_kernel", ("bound[i] = bnd", "bound[i] = 1.5 * bnd")),
     ("conformance", "conformance.bounds_batch", ("a2 = ax * ax + ay * ay", "a2 = ax * ax + ay * ay * 1.5")),
