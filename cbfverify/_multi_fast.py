@@ -81,11 +81,14 @@ How the work is laid out (the cost, never the result)
 States go in blocks of :data:`BLOCK`. For a block, loops over its states that LLVM vectorises
 compute each line's data, :math:`\tilde u`'s signs and the farthest violated line
 (:func:`_tline`, four lines per pass, two in a last pass), then :math:`w_{j^\ast}` and its test
-against every line (:func:`_wline`); then each state takes certificate 1 or 2 from that data, and the rest take
-the search, whose first vertex step (the usual end) runs without early exits
+against every line (:func:`_wline`); then one more such loop settles every state whose
+certificate 1 or 2 holds with an answer that passes the quick test of ``multi_rows``' rule
+(:func:`_kept_quick`), and a loop over the states left applies the rule's full test or runs the
+search, whose first vertex step (the usual end) runs without early exits
 (:func:`_first_vertex`) before the full search. On the bench states at K = 8 nearly nine
 rows in ten end with certificate 1 or 2 and most of the rest at the first vertex;
-``benchmarks/bench_multi.py`` prints the fraction flagged.
+``benchmarks/bench_multi.py`` prints the fraction flagged and ``benchmarks/bench_multi_parts.py``
+the cost of each part (``fast_rows``' ``depth``).
 """
 
 from __future__ import annotations
@@ -182,6 +185,12 @@ def _mag(a, lo, hi):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
+def _kept_quick(crho, tx, ty, cx, cy, exact_rel, uu):  # type: ignore[no-untyped-def]
+    """:func:`_kept`'s first test, with the scale ``|t|_1 + |c|_1`` alone (True: kept; False: the full test decides)."""
+    return crho <= exact_rel * uu * (abs(tx) + abs(ty) + abs(cx) + abs(cy))
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _kept(crho, tx, ty, cx, cy, L, k, q, exact_rel, uu):  # type: ignore[no-untyped-def]
     """``multi_rows``' rule for keeping a float answer: its radius within 2^20 u S (its scale S, the same operations).
 
@@ -190,9 +199,9 @@ def _kept(crho, tx, ty, cx, cy, L, k, q, exact_rel, uu):  # type: ignore[no-unty
     monotone in floating point), so it is computed only then, with ``multi_rows``' operations.
     Never applied with at most one guarded line (``multi_rows``' ``single`` rows are always kept).
     """
-    s1 = abs(tx) + abs(ty) + abs(cx) + abs(cy)
-    if crho <= exact_rel * uu * s1:
+    if _kept_quick(crho, tx, ty, cx, cy, exact_rel, uu):
         return True
+    s1 = abs(tx) + abs(ty) + abs(cx) + abs(cy)
     bsl = 0.0
     bng = 0
     for j in range(k):
@@ -763,8 +772,8 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
             wy = S[_WY * B + q]
             wr = S[_WR * B + q]
             # t: radius 0, so multi_rows' rule (0 <= 2^20 u S, S >= 0) always keeps it; w_{j*}:
-            # _kept's quick test, the same operations.
-            quick = wr <= exact_rel * uu * (abs(tx) + abs(ty) + abs(wx) + abs(wy))
+            # _kept's quick test.
+            quick = _kept_quick(wr, tx, ty, wx, wy, exact_rel, uu)
             st = (S[_OK * B + q] == 1.0) & (tk | ((S[_WOK * B + q] == 1.0) & quick))
             S[_UX * B + q] = tx if tk else wx
             S[_UY * B + q] = ty if tk else wy
