@@ -153,7 +153,7 @@ def _osqp_solve_all(a: FloatArray, lo: FloatArray, ut: FloatArray
 
     Each state's arguments (q, l and the CSC data of A, column 0 then column 1) are built before
     the sweep, in one vectorised pass: the sweep times OSQP's ``update`` and ``solve``, not our
-    array building (which had cost ~2 us per state, one np.concatenate and one np.maximum).
+    array building (one np.concatenate and one np.maximum per state, inside the sweep before).
     """
     import osqp
 
@@ -185,7 +185,7 @@ def _daqp_solve_all(a: FloatArray, lo: FloatArray, ut: FloatArray
 
     Each state's arguments (f, A, the lower bounds with DAQP's 1e30 for "no bound") are built
     before the sweep: the sweep times DAQP's ``update`` and ``solve`` through its Python
-    interface, not our array building (which had cost ~2.6 us of the ~7.9 us per state).
+    interface, not our array building (inside the sweep it had made DAQP look ~1.4x slower).
     """
     import daqp
 
