@@ -130,7 +130,8 @@ _PAD = 2
 # constants: LLVM sees one object with constant dependence distances, and needs a runtime alias
 # check only against the per-line array L): the inputs p, v, t; in the domain (see fast_rows);
 # t surely feasible; the farthest surely violated line at t and its r / ||A||; w_{j*} (x, y,
-# radius) and its certificate; line j*'s data gathered for w_{j*}'s loop.
+# radius) and its certificate; line j*'s data gathered for w_{j*}'s loop; settled by certificate 1
+# or 2 (the settling loop of fast_rows), and the answer it writes (x, y, radius).
 (_PX, _PY, _VX, _VY, _TX, _TY, _OK, _TOK, _JST, _JR, _WX, _WY, _WR, _WOK, _GAX, _GAY, _GB, _GBS, _GNA,
  _GG, _SET, _UX, _UY, _UR) = range(24)
 _NS = 24
