@@ -529,6 +529,30 @@ def _wline(Lg, i, q, x, y, wr, js, fj, wok, f, gb, uu):  # type: ignore[no-untyp
     return wok if rs < -f * e else 0.0
 
 
+@numba.njit(cache=True, inline="always")
+def _tstate(S, q):  # type: ignore[no-untyped-def]
+    """State ``q``'s rows a pass of :func:`_tline` reads: p, v, t and the accumulators (t feasible, j*, r / ||A||)."""
+    B = BLOCK
+    return (S[_PX * B + q], S[_PY * B + q], S[_VX * B + q], S[_VY * B + q], S[_TX * B + q], S[_TY * B + q],
+            S[_TOK * B + q], S[_JST * B + q], S[_JR * B + q])
+
+
+@numba.njit(cache=True, inline="always")
+def _tstore(S, q, tok, js, jd):  # type: ignore[no-untyped-def]
+    """The accumulators of :func:`_tstate` back into state ``q``'s rows after a pass."""
+    B = BLOCK
+    S[_TOK * B + q] = tok
+    S[_JST * B + q] = js
+    S[_JR * B + q] = jd
+
+
+@numba.njit(cache=True, inline="always")
+def _wstate(S, q):  # type: ignore[no-untyped-def]
+    """State ``q``'s row values a pass of :func:`_wline` reads: w_{j*} (x, y, radius), j* and its certificate so far."""
+    B = BLOCK
+    return S[_WX * B + q], S[_WY * B + q], S[_WR * B + q], S[_JST * B + q], S[_WOK * B + q]
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax):  # type: ignore[no-untyped-def]
     """The block phase of :func:`fast_rows`: per-line data, t's signs and w_{j*}'s test for ``nb`` states.
@@ -567,24 +591,15 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm
         # Four lines per pass (two in the last if two are left; the scene is padded to a multiple
         # of two with unguarded copies of line 0): t's test, the accumulators and the loads of the
         # state are shared by the lines of a pass.
-        four = kp - g0 >= _GRP
         c0x, c0y, r0, u0 = cen[g0, 0], cen[g0, 1], rad[g0], val[g0]
         c1x, c1y, r1, u1 = cen[g0 + 1, 0], cen[g0 + 1, 1], rad[g0 + 1], val[g0 + 1]
         f0 = float(g0)
-        if four:
+        if kp - g0 >= _GRP:
             c2x, c2y, r2, u2 = cen[g0 + 2, 0], cen[g0 + 2, 1], rad[g0 + 2], val[g0 + 2]
             c3x, c3y, r3, u3 = cen[g0 + 3, 0], cen[g0 + 3, 1], rad[g0 + 3], val[g0 + 3]
             Lg = L[g0 * _NF * B:(g0 + _GRP) * _NF * B]
             for q in range(nb):
-                px = S[_PX * B + q]
-                py = S[_PY * B + q]
-                vx = S[_VX * B + q]
-                vy = S[_VY * B + q]
-                tx = S[_TX * B + q]
-                ty = S[_TY * B + q]
-                tok = S[_TOK * B + q]
-                js = S[_JST * B + q]
-                jd = S[_JR * B + q]
+                px, py, vx, vy, tx, ty, tok, js, jd = _tstate(S, q)
                 tok, js, jd = _tline(Lg, 0, q, px, py, vx, vy, tx, ty, c0x, c0y, r0, u0, f0, tok, js, jd, lam, f, gb,
                                      uu)
                 tok, js, jd = _tline(Lg, 1, q, px, py, vx, vy, tx, ty, c1x, c1y, r1, u1, f0 + 1.0, tok, js, jd, lam,
@@ -593,29 +608,17 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm
                                      lam, f, gb, uu)
                 tok, js, jd = _tline(Lg, 3, q, px, py, vx, vy, tx, ty, c3x, c3y, r3, u3, f0 + 3.0, tok, js, jd,
                                      lam, f, gb, uu)
-                S[_TOK * B + q] = tok
-                S[_JST * B + q] = js
-                S[_JR * B + q] = jd
+                _tstore(S, q, tok, js, jd)
             g0 += _GRP
         else:
             Lg = L[g0 * _NF * B:(g0 + _PAD) * _NF * B]
             for q in range(nb):
-                px = S[_PX * B + q]
-                py = S[_PY * B + q]
-                vx = S[_VX * B + q]
-                vy = S[_VY * B + q]
-                tx = S[_TX * B + q]
-                ty = S[_TY * B + q]
-                tok = S[_TOK * B + q]
-                js = S[_JST * B + q]
-                jd = S[_JR * B + q]
+                px, py, vx, vy, tx, ty, tok, js, jd = _tstate(S, q)
                 tok, js, jd = _tline(Lg, 0, q, px, py, vx, vy, tx, ty, c0x, c0y, r0, u0, f0, tok, js, jd, lam, f, gb,
                                      uu)
                 tok, js, jd = _tline(Lg, 1, q, px, py, vx, vy, tx, ty, c1x, c1y, r1, u1, f0 + 1.0, tok, js, jd, lam,
                                      f, gb, uu)
-                S[_TOK * B + q] = tok
-                S[_JST * B + q] = js
-                S[_JR * B + q] = jd
+                _tstore(S, q, tok, js, jd)
             g0 += _PAD
     # ---- certificate 2 for w_{j*} (the most common answer where t is not feasible), also over
     # the block: the projection onto each state's farthest violated line, then its residuals
@@ -646,11 +649,7 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm
         if kp - g0 >= _GRP:
             Lg = L[g0 * _NF * B:(g0 + _GRP) * _NF * B]
             for q in range(nb):
-                x = S[_WX * B + q]
-                y = S[_WY * B + q]
-                wr = S[_WR * B + q]
-                js = S[_JST * B + q]
-                wok = S[_WOK * B + q]
+                x, y, wr, js, wok = _wstate(S, q)
                 wok = _wline(Lg, 0, q, x, y, wr, js, f0, wok, f, gb, uu)
                 wok = _wline(Lg, 1, q, x, y, wr, js, f0 + 1.0, wok, f, gb, uu)
                 wok = _wline(Lg, 2, q, x, y, wr, js, f0 + 2.0, wok, f, gb, uu)
@@ -660,11 +659,7 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm
         else:
             Lg = L[g0 * _NF * B:(g0 + _PAD) * _NF * B]
             for q in range(nb):
-                x = S[_WX * B + q]
-                y = S[_WY * B + q]
-                wr = S[_WR * B + q]
-                js = S[_JST * B + q]
-                wok = S[_WOK * B + q]
+                x, y, wr, js, wok = _wstate(S, q)
                 wok = _wline(Lg, 0, q, x, y, wr, js, f0, wok, f, gb, uu)
                 wok = _wline(Lg, 1, q, x, y, wr, js, f0 + 1.0, wok, f, gb, uu)
                 S[_WOK * B + q] = wok

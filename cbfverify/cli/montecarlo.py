@@ -54,8 +54,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--no-attribution", action="store_true", help="skip the per-trial failure attribution")
     p.add_argument("--sampled-data", action="store_true",
                    help="add the sampled-data-safe filter (cbfverify.sampled_data) as a further row")
-    p.add_argument("--sampled-data-method", metavar="METHOD", choices=_margins(),
-                   help="its margin method (with --sampled-data): one of " + ", ".join(_margins())
+    margins = _margins()
+    p.add_argument("--sampled-data-method", metavar="METHOD", choices=margins,
+                   help="its margin method (with --sampled-data): one of " + ", ".join(margins)
                    + " (default exact for Table II's obstacle, one-step with --scene / --random-obstacles)")
     p.add_argument("--dt", type=finite_float, default=d.dt, help=f"time step [s] (default {d.dt})")
     p.add_argument("--horizon", type=finite_float, default=d.horizon, help=f"horizon [s] (default {d.horizon})")
