@@ -9,7 +9,10 @@ Run::
 
 The machine is shared, so besides wall times the script reports ratios against a baseline
 measured in the same process: the generic path (one numpy batch call of the filter per step,
-vectorized across trials), timed on 200 steps and scaled to the horizon.
+vectorized across trials), timed on 200 steps and scaled to the horizon. ``kernel_sample_s`` times
+``run_rows`` on one drawn trial set; ``chunked_sample_s`` the path ``cbfverify montecarlo`` runs
+(``run_plan_rows``: the trial plan's chunks, each drawn from its own seed and reduced to a summary,
+in process), and ``chunked_over_kernel`` the ratio of the two.
 """
 
 from __future__ import annotations
@@ -53,6 +56,14 @@ def main() -> None:
     f_sample = lambda: mc.run_rows(trials, base)  # noqa: E731
     out["kernel_sample_s"] = _best(f_sample, args.repeat)
     out["kernel_sample_cpu_s"] = _CPU[id(f_sample)]
+    # The path `cbfverify montecarlo` runs: the plan's chunks (each drawn from its own seed, then
+    # reduced to a summary), in process. Its own trials (TrialPlan's draw), as many; the ratio to
+    # the unchunked kernel above is the cost of the chunking, drawing and reduction.
+    plan = mc.TrialPlan(args.trials, args.seed)
+    f_plan = lambda: mc.run_plan_rows(plan, base)  # noqa: E731
+    out["chunked_sample_s"] = _best(f_plan, args.repeat)
+    out["chunked_sample_cpu_s"] = _CPU[id(f_plan)]
+    out["chunked_over_kernel"] = out["chunked_sample_s"] / out["kernel_sample_s"]
     try:
         mc._min_h()
         between = base.replace(collision="intersample")

@@ -200,9 +200,9 @@ def _kept(crho, tx, ty, cx, cy, L, k, q, exact_rel, uu):  # type: ignore[no-unty
     monotone in floating point), so it is computed only then, with ``multi_rows``' operations.
     Never applied with at most one guarded line (``multi_rows``' ``single`` rows are always kept).
     """
-    if _kept_quick(crho, tx, ty, cx, cy, exact_rel, uu):
+    s1 = abs(tx) + abs(ty) + abs(cx) + abs(cy)  # _kept_quick's scale, computed once for both tests
+    if crho <= exact_rel * uu * s1:
         return True
-    s1 = abs(tx) + abs(ty) + abs(cx) + abs(cy)
     bsl = 0.0
     bng = 0
     for j in range(k):
@@ -868,12 +868,13 @@ def fallback_fraction(p: NDArray[np.float64], v: NDArray[np.float64], u_nom: NDA
     """
     from cbfverify import multi
     from cbfverify.filters import saturate
+    from cbfverify.params import FilterParams
 
     pf, vf = np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(v, dtype=np.float64)
     tf = np.ascontiguousarray(saturate(u_nom, u_max))
     n, k = pf.shape[0], radii.shape[0]
     flag = np.empty(n, np.bool_)
-    cnt = fast_rows(pf, vf, tf, np.ascontiguousarray(centres), np.ascontiguousarray(radii), lam, u_max, eps,
-                    multi._LO, multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True,
-                    int(depth), np.empty((n, 2)), np.empty(n), np.empty((n, k), np.bool_), flag)
-    return int(cnt) / max(n, 1)
+    prm = FilterParams(lam=lam, u_max=u_max, eps=eps)
+    cnt = multi._fast_rows(pf, vf, tf, np.ascontiguousarray(centres), np.ascontiguousarray(radii), prm,
+                           np.empty((n, 2)), np.empty(n), np.empty((n, k), np.bool_), flag, depth=depth)
+    return cnt / max(n, 1)

@@ -1189,6 +1189,21 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     return _multi_filter_impl(p, v, u_nom, obstacles, params, norm_bound=norm_bound, fast=True)
 
 
+def _fast_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
+               prm: FilterParams, uo: FloatArray, bnd: FloatArray, active: BoolArray, flag: BoolArray, *,
+               check_w: bool = True, depth: int = _multi_fast.DEPTH_FULL) -> int:
+    """:func:`cbfverify._multi_fast.fast_rows` with this module's constants: the one place its argument list is spelled.
+
+    ``pf, vf, tf`` ``(n, 2)`` C-contiguous float64 (``tf`` saturated), the obstacles deduplicated
+    (K >= 2); fills ``uo`` ``(n, 2)``, ``bnd`` ``(n,)``, ``active`` ``(n, K)`` and ``flag`` ``(n,)``
+    and returns the number of flagged rows. ``check_w`` and ``depth`` as ``fast_rows`` has them
+    (the tests' broken certificate, the parts bench).
+    """
+    _canary.ensure("multi.fast")
+    return int(_multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
+                                     _EXACT_REL, _GAMMA_B, _U, check_w, int(depth), uo, bnd, active, flag))
+
+
 def _fast_then_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
                     prm: FilterParams, uo: FloatArray, yes: BoolArray, no: BoolArray, ex: BoolArray, bnd: FloatArray,
                     active: BoolArray, norm_active: BoolArray) -> int:
@@ -1202,9 +1217,7 @@ def _fast_then_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: Flo
     """
     n, k = pf.shape[0], len(radii)
     flag = np.empty(n, bool)
-    _canary.ensure("multi.fast")
-    nf = _multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
-                               _EXACT_REL, _GAMMA_B, _U, True, _multi_fast.DEPTH_FULL, uo, bnd, active, flag)
+    nf = _fast_rows(pf, vf, tf, centres, radii, prm, uo, bnd, active, flag)
     # Certified rows are surely feasible, except those certified empty (u NaN: certificate 4).
     empty = ~flag & np.isnan(uo[:, 0])
     np.logical_not(empty, out=yes)
@@ -1256,9 +1269,7 @@ def _multi_fast_flat(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, centres: Floa
     bnd = np.empty(n)
     active = np.empty((n, k), bool)
     flag = np.empty(n, bool)
-    _canary.ensure("multi.fast")
-    nf = _multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
-                               _EXACT_REL, _GAMMA_B, _U, True, _multi_fast.DEPTH_FULL, uo, bnd, active, flag)
+    nf = _fast_rows(pf, vf, tf, centres, radii, prm, uo, bnd, active, flag)
     # Certified rows: feasible exactly where not certified empty (certificate 4: u and bound NaN;
     # a certified candidate and its radius are finite, fast_rows' tests).
     feas = ~np.isnan(bnd)

@@ -330,9 +330,7 @@ def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int =
 
     def at(depth: int) -> Callable[[], None]:
         def run() -> None:
-            flagged[depth] = int(_multi_fast.fast_rows(
-                pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI, multi._CERT_FACTOR,
-                multi._EXACT_REL, multi._GAMMA_B, multi._U, True, depth, *out))
+            flagged[depth] = multi._fast_rows(pf, vf, tf, centres, radii, prm, *out, depth=depth)
         return run
 
     depths = range(_multi_fast.DEPTH_FULL + 1)

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import signal
@@ -58,6 +59,34 @@ def test_console_script_module_entry() -> None:
 # ---- exit statuses: one mapping for every subcommand ---------------------------------------------
 
 QUICK_VERIFY = ["verify", "--quick", "--check", "sat-bound", "--no-progress"]
+
+
+def test_the_parser_imports_no_monte_carlo_statistics() -> None:
+    # Every command's --help builds the whole parser; the Monte Carlo package's names load on first
+    # use (cbfverify.montecarlo.__getattr__), so the parser's defaults, read from its protocol,
+    # do not pull in scipy's statistics and integrators (about 1 s of start-up, measured with
+    # `python -X importtime -c "from cbfverify.cli import build_parser; build_parser()"`).
+    code = ("import sys\nfrom cbfverify.cli import build_parser\nbuild_parser()\n"
+            "print(sorted(m for m in ('scipy.stats', 'scipy.integrate', 'cbfverify.montecarlo.statistics',"
+            " 'cbfverify.montecarlo.experiment') if m in sys.modules))\n"
+            "import cbfverify.montecarlo as mc\nmc.run_study\n"
+            "print('cbfverify.montecarlo.study' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split("\n")[:2] == ["[]", "True"]
+
+
+def test_the_monte_carlo_package_resolves_every_name_it_exports() -> None:
+    import cbfverify.montecarlo as mc
+
+    names = [*mc.__all__, "_classify", "_advance", "_generic_step", "_min_h"]
+    assert sorted(mc._WHERE) == sorted(names)
+    for name in names:
+        obj = getattr(mc, name)
+        assert getattr(importlib.import_module(f"cbfverify.montecarlo.{mc._WHERE[name]}"), name) is obj
+    assert set(names) <= set(dir(mc))
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        mc.nope  # noqa: B018
 
 
 def test_exit_status_numbers_are_the_documented_ones() -> None:

@@ -44,9 +44,7 @@ def fast_flags(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams, c
     t = np.ascontiguousarray(saturate(u, prm.u_max))
     n, k = len(p), len(rad)
     uo, bnd, act, flag = np.empty((n, 2)), np.empty(n), np.empty((n, k), bool), np.empty(n, bool)
-    cnt = _multi_fast.fast_rows(p, v, t, cen, rad, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI,
-                                multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, depth, uo, bnd,
-                                act, flag)
+    cnt = multi._fast_rows(p, v, t, cen, rad, prm, uo, bnd, act, flag, check_w=check_w, depth=depth)
     assert cnt == int(flag.sum())
     return flag, uo, bnd, act
 

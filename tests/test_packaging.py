@@ -67,3 +67,70 @@ def test_wheel_holds_cbfverify_proofs_and_no_top_level_proofs(tmp_path: Path) ->
     assert not [n for n in names if n.startswith("proofs/")]
     tops = {n.split("/")[0] for n in names}
     assert tops == {"cbfverify", next(t for t in tops if t.endswith(".dist-info"))}
+
+
+def test_a_read_only_package_directory_is_never_written(tmp_path: Path) -> None:
+    # cbfverify installed where its user cannot write (a system site-packages, a read-only
+    # image): its compiled kernels must go to the cache root (cbfverify._cache), never next to
+    # the sources, and the answers must not change. The copy is made read-only; as root that
+    # stops nothing, so the assertion is that no file in it appears or changes. The
+    # interpreter's own bytecode is switched off: writing __pycache__ is Python's behaviour
+    # (skipped silently where it cannot write), not cbfverify's.
+    import os
+    import shutil
+    import stat
+
+    files = subprocess.run(["git", "ls-files", "cbfverify"], cwd=ROOT, capture_output=True, text=True,
+                           check=True).stdout.split()
+    pkg = tmp_path / "site"
+    for f in files:
+        if (ROOT / f).is_file():
+            (pkg / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / f, pkg / f)
+    if not (pkg / "cbfverify" / "_version.py").exists():  # generated at install time, if untracked
+        shutil.copy2(ROOT / "cbfverify" / "_version.py", pkg / "cbfverify" / "_version.py")
+    tree = [pkg, *pkg.rglob("*")]
+    for p in tree:
+        p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+    before = {p: p.stat().st_mtime_ns for p in tree}
+    code = (
+        "import json, numpy as np, cbfverify\n"
+        "from cbfverify import multi, safety_filter\n"
+        "p = np.array([[-1.0, 0.2], [0.5, -0.7], [0.05, 0.4]])\n"
+        "v = np.array([[0.4, 0.1], [-0.2, 0.3], [0.0, -0.6]])\n"
+        "u = np.array([[1.0, 0.0], [0.3, 0.9], [-2.5, 0.7]])\n"
+        "obs = [multi.Obstacle((0.5, 0.5), 0.3), multi.Obstacle((-0.4, 0.6), 0.2)]\n"
+        "out = {'file': cbfverify.__file__, 'sf': safety_filter(p, v, u).tolist(),\n"
+        "       'mf': multi.multi_filter(p, v, u, obs).u.tolist()}\n"
+        "from cbfverify import _cache\n"
+        "print(json.dumps({**out, 'cache': _cache.build_info()}))\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update(PYTHONPATH=str(pkg), PYTHONDONTWRITEBYTECODE="1")
+    try:
+        done = subprocess.run([sys.executable, "-W", "error::UserWarning", "-c", code], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=600)
+        after = {p: p.stat().st_mtime_ns for p in [pkg, *pkg.rglob("*")]}
+    finally:
+        for p in tree:  # writable again, so that pytest can remove tmp_path
+            p.chmod(p.stat().st_mode | stat.S_IWUSR)
+    assert done.returncode == 0, done.stderr
+    import json
+
+    import numpy as np
+
+    from cbfverify import multi, safety_filter
+
+    out = json.loads(done.stdout)
+    assert Path(out["file"]).resolve() == (pkg / "cbfverify" / "__init__.py").resolve()
+    # The kernels' cache: the user's cache root (not private: the root was usable), outside the copy.
+    cache = out["cache"]
+    assert not cache["private"] and cache["problem"] is None and cache["canary_passed"]
+    assert Path(cache["cache_dir"]).is_dir() and pkg.resolve() not in Path(cache["cache_dir"]).resolve().parents
+    assert sorted(map(str, set(after) - set(before))) == []
+    assert [str(p) for p in before if after.get(p) != before[p]] == []
+    p = np.array([[-1.0, 0.2], [0.5, -0.7], [0.05, 0.4]])
+    v = np.array([[0.4, 0.1], [-0.2, 0.3], [0.0, -0.6]])
+    u = np.array([[1.0, 0.0], [0.3, 0.9], [-2.5, 0.7]])
+    obs = [multi.Obstacle((0.5, 0.5), 0.3), multi.Obstacle((-0.4, 0.6), 0.2)]
+    assert out["sf"] == safety_filter(p, v, u).tolist()
+    assert out["mf"] == multi.multi_filter(p, v, u, obs).u.tolist()

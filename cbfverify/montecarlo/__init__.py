@@ -41,51 +41,137 @@ public name is re-exported here.
 
 from __future__ import annotations
 
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute, second_order_margin
+    from cbfverify.montecarlo.attribution import _classify as _classify
+    from cbfverify.montecarlo.continuous import CONTINUOUS_BAND, IVP_OPTIONS, ContinuousRun, simulate_continuous
+    from cbfverify.montecarlo.experiment import (
+        PAPER,
+        Experiment,
+        ReadingResult,
+        protocol_variants,
+        run_experiment,
+        run_readings,
+    )
+    from cbfverify.montecarlo.field import check_field_trials, draw_field_trials, random_field
+    from cbfverify.montecarlo.figures import SHOWCASE, Showcase, plot_field, plot_figures, showcase
+    from cbfverify.montecarlo.kernels import _advance as _advance
+    from cbfverify.montecarlo.multi import FieldExperiment, default_field_rows, run_field_study
+    from cbfverify.montecarlo.output import experiment_json, summary_text, write_csv
+    from cbfverify.montecarlo.protocol import (
+        COLLISIONS,
+        DEFAULT_TRIALS,
+        GOAL_READINGS,
+        INTEGRATORS,
+        QUICK_TRIALS,
+        TRIAL_CHUNK,
+        TRIALS_CHECK_ID,
+        Protocol,
+        TrialPlan,
+        TrialSet,
+        draw_trials,
+    )
+    from cbfverify.montecarlo.rows import Row, default_rows, sampled_data_row, saturated_pd
+    from cbfverify.montecarlo.simulate import RowResult, RowSummary, Trajectory, run_plan_rows, run_rows, trajectory
+    from cbfverify.montecarlo.simulate import _generic_step as _generic_step
+    from cbfverify.montecarlo.simulate import _min_h as _min_h
+    from cbfverify.montecarlo.statistics import (
+        INTERVENTION_READINGS,
+        MeanSummary,
+        RateSummary,
+        mean_intervention,
+        rate,
+        wilson_interval,
+    )
+    from cbfverify.montecarlo.study import run_study
+
+# Each name re-exported here and the submodule that defines it, imported on first use (PEP 562):
+# ``import cbfverify.montecarlo`` (or one light submodule, the protocol's readings that the CLI's
+# parser needs) then costs no import of scipy's statistics and integrators, which every command's
+# ``--help`` paid before (about 1 s). ``from cbfverify.montecarlo import X`` and
+# ``cbfverify.montecarlo.X`` work as they did.
 # The private names ``_classify``, ``_advance``, ``_generic_step`` and ``_min_h`` are re-exported
 # too (redundant aliases): tests, checks and benchmarks reach them as ``cbfverify.montecarlo._x``,
 # as they did when the package was one module.
-from cbfverify.montecarlo.attribution import CAUSES, Attribution, attribute, second_order_margin
-from cbfverify.montecarlo.attribution import _classify as _classify
-from cbfverify.montecarlo.continuous import CONTINUOUS_BAND, IVP_OPTIONS, ContinuousRun, simulate_continuous
-from cbfverify.montecarlo.experiment import (
-    PAPER,
-    Experiment,
-    ReadingResult,
-    protocol_variants,
-    run_experiment,
-    run_readings,
-)
-from cbfverify.montecarlo.field import check_field_trials, draw_field_trials, random_field
-from cbfverify.montecarlo.figures import SHOWCASE, Showcase, plot_field, plot_figures, showcase
-from cbfverify.montecarlo.kernels import _advance as _advance
-from cbfverify.montecarlo.multi import FieldExperiment, default_field_rows, run_field_study
-from cbfverify.montecarlo.output import experiment_json, summary_text, write_csv
-from cbfverify.montecarlo.protocol import (
-    COLLISIONS,
-    DEFAULT_TRIALS,
-    GOAL_READINGS,
-    INTEGRATORS,
-    QUICK_TRIALS,
-    TRIAL_CHUNK,
-    TRIALS_CHECK_ID,
-    Protocol,
-    TrialPlan,
-    TrialSet,
-    draw_trials,
-)
-from cbfverify.montecarlo.rows import Row, default_rows, sampled_data_row, saturated_pd
-from cbfverify.montecarlo.simulate import RowResult, RowSummary, Trajectory, run_plan_rows, run_rows, trajectory
-from cbfverify.montecarlo.simulate import _generic_step as _generic_step
-from cbfverify.montecarlo.simulate import _min_h as _min_h
-from cbfverify.montecarlo.statistics import (
-    INTERVENTION_READINGS,
-    MeanSummary,
-    RateSummary,
-    mean_intervention,
-    rate,
-    wilson_interval,
-)
-from cbfverify.montecarlo.study import run_study
+_WHERE: dict[str, str] = {
+    "CAUSES": "attribution",
+    "Attribution": "attribution",
+    "attribute": "attribution",
+    "second_order_margin": "attribution",
+    "_classify": "attribution",
+    "CONTINUOUS_BAND": "continuous",
+    "IVP_OPTIONS": "continuous",
+    "ContinuousRun": "continuous",
+    "simulate_continuous": "continuous",
+    "PAPER": "experiment",
+    "Experiment": "experiment",
+    "ReadingResult": "experiment",
+    "protocol_variants": "experiment",
+    "run_experiment": "experiment",
+    "run_readings": "experiment",
+    "check_field_trials": "field",
+    "draw_field_trials": "field",
+    "random_field": "field",
+    "SHOWCASE": "figures",
+    "Showcase": "figures",
+    "plot_field": "figures",
+    "plot_figures": "figures",
+    "showcase": "figures",
+    "_advance": "kernels",
+    "FieldExperiment": "multi",
+    "default_field_rows": "multi",
+    "run_field_study": "multi",
+    "experiment_json": "output",
+    "summary_text": "output",
+    "write_csv": "output",
+    "COLLISIONS": "protocol",
+    "DEFAULT_TRIALS": "protocol",
+    "GOAL_READINGS": "protocol",
+    "INTEGRATORS": "protocol",
+    "QUICK_TRIALS": "protocol",
+    "TRIAL_CHUNK": "protocol",
+    "TRIALS_CHECK_ID": "protocol",
+    "Protocol": "protocol",
+    "TrialPlan": "protocol",
+    "TrialSet": "protocol",
+    "draw_trials": "protocol",
+    "Row": "rows",
+    "default_rows": "rows",
+    "sampled_data_row": "rows",
+    "saturated_pd": "rows",
+    "RowResult": "simulate",
+    "RowSummary": "simulate",
+    "Trajectory": "simulate",
+    "run_plan_rows": "simulate",
+    "run_rows": "simulate",
+    "trajectory": "simulate",
+    "_generic_step": "simulate",
+    "_min_h": "simulate",
+    "INTERVENTION_READINGS": "statistics",
+    "MeanSummary": "statistics",
+    "RateSummary": "statistics",
+    "mean_intervention": "statistics",
+    "rate": "statistics",
+    "wilson_interval": "statistics",
+    "run_study": "study",
+}
+
+
+def __getattr__(name: str) -> Any:
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
+    globals()[name] = value  # the next access is a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_WHERE))
+
 
 __all__ = [
     "Attribution",
