@@ -128,9 +128,9 @@ def test_a_read_only_package_directory_is_never_written(tmp_path: Path) -> None:
     assert Path(cache["cache_dir"]).is_dir() and pkg.resolve() not in Path(cache["cache_dir"]).resolve().parents
     assert sorted(map(str, set(after) - set(before))) == []
     assert [str(p) for p in before if after.get(p) != before[p]] == []
-    p = np.array([[-1.0, 0.2], [0.5, -0.7], [0.05, 0.4]])
-    v = np.array([[0.4, 0.1], [-0.2, 0.3], [0.0, -0.6]])
-    u = np.array([[1.0, 0.0], [0.3, 0.9], [-2.5, 0.7]])
+    ps = np.array([[-1.0, 0.2], [0.5, -0.7], [0.05, 0.4]])
+    vs = np.array([[0.4, 0.1], [-0.2, 0.3], [0.0, -0.6]])
+    us = np.array([[1.0, 0.0], [0.3, 0.9], [-2.5, 0.7]])
     obs = [multi.Obstacle((0.5, 0.5), 0.3), multi.Obstacle((-0.4, 0.6), 0.2)]
-    assert out["sf"] == safety_filter(p, v, u).tolist()
-    assert out["mf"] == multi.multi_filter(p, v, u, obs).u.tolist()
+    assert out["sf"] == safety_filter(ps, vs, us).tolist()
+    assert out["mf"] == multi.multi_filter(ps, vs, us, obs).u.tolist()
