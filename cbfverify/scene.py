@@ -10,6 +10,13 @@ and each obstacle contributes its own ECBF half-plane (11)-(12)); two obstacles 
 same centre and radius are rejected, because a duplicate is almost always a mistake in the
 file and it would double-count the obstacle in per-obstacle statistics. Unknown keys are
 rejected so that a misspelt ``"radius"`` does not silently become a default.
+
+Every obstacle must lie in the domain of :mod:`cbfverify.multi` (:func:`cbfverify.multi.in_range`),
+which every consumer of a scene solves: a radius in :math:`[10^{-60}, 10^{60}]` and centre
+components of magnitude at most :data:`CENTRE_MAX` (:math:`10^{60}/2`), so that a position of
+that size is within :math:`10^{60}` of every centre. A scene beyond it could be loaded, but no
+state near its obstacles could be filtered, mapped or checked (the commands failed later, with
+messages that named a state instead of the obstacle, or with an overflow).
 """
 
 from __future__ import annotations
@@ -22,9 +29,14 @@ from pathlib import Path
 from typing import Any
 
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
-from cbfverify.multi import Obstacle
+from cbfverify.multi import _HI, _LO, Obstacle
 
-__all__ = ["Scene", "load_scene", "scene_from_dict"]
+__all__ = ["CENTRE_MAX", "RADIUS_RANGE", "Scene", "load_scene", "scene_from_dict"]
+
+#: The radii a scene accepts: :mod:`cbfverify.multi`'s domain (module docstring).
+RADIUS_RANGE: tuple[float, float] = (_LO, _HI)
+#: The largest magnitude of a centre component a scene accepts (module docstring).
+CENTRE_MAX: float = _HI / 2
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,7 +51,8 @@ class Scene:
     Raises
     ------
     InvalidArgument
-        If there is no obstacle, or two obstacles are identical.
+        If there is no obstacle, two obstacles are identical, or an obstacle lies outside the
+        domain of :mod:`cbfverify.multi` (:data:`RADIUS_RANGE`, :data:`CENTRE_MAX`).
     InvalidType
         If an element is not an :class:`~cbfverify.multi.Obstacle`.
     """
@@ -53,6 +66,13 @@ class Scene:
         for i, o in enumerate(obs):
             if not isinstance(o, Obstacle):
                 raise InvalidType(f"obstacle {i}: expected an Obstacle, got {o!r}")
+            if not RADIUS_RANGE[0] <= o.radius <= RADIUS_RANGE[1]:
+                raise InvalidParameter(f"obstacle {i}: radius={o.radius!r} is outside [{RADIUS_RANGE[0]:g}, "
+                                       f"{RADIUS_RANGE[1]:g}], the domain of cbfverify.multi")
+            if max(abs(o.center[0]), abs(o.center[1])) > CENTRE_MAX:
+                raise InvalidParameter(f"obstacle {i}: center={list(o.center)} has a component beyond "
+                                       f"{CENTRE_MAX:g} in magnitude, outside the domain of cbfverify.multi "
+                                       "(positions near it could not be filtered)")
         seen: dict[tuple[tuple[float, float], float], int] = {}
         for i, o in enumerate(obs):
             key = (o.center, o.radius)
@@ -80,7 +100,11 @@ def _number(value: Any, where: str) -> float:
     # bool is an int subclass; true/false in a scene file is a mistake, not 1.0/0.0.
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InvalidParameter(f"{where} must be a number, got {value!r}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer literal beyond float64 (JSON integers are unbounded)
+        raise InvalidParameter(f"{where} must be finite, got an integer of {len(str(abs(value)))} digits, "
+                               "beyond float64") from None
     if not math.isfinite(x):
         raise InvalidParameter(f"{where} must be finite, got {value!r}")
     return x
@@ -100,7 +124,8 @@ def scene_from_dict(data: Any, *, source: str = "scene") -> Scene:
     ------
     InvalidArgument
         On a missing or unknown key, a wrong type, a non-finite or non-positive radius,
-        an empty list or identical obstacles; the message names ``source`` and the index.
+        an empty list, identical obstacles or an obstacle outside :class:`Scene`'s domain; the
+        message names ``source`` and the index.
     """
     if not isinstance(data, Mapping):
         raise InvalidArgument(f"{source}: expected an object with key 'obstacles', got {type(data).__name__}")
@@ -154,6 +179,9 @@ def load_scene(path: str | Path) -> Scene:
         text = p.read_text(encoding="utf-8")
     except OSError as err:
         raise InvalidArgument(f"scene file {str(p)!r}: cannot be read ({err.strerror or err})") from None
+    except UnicodeDecodeError as err:
+        raise InvalidArgument(f"scene file {str(p)!r}: not UTF-8 text (byte {err.start}: {err.reason}); a scene "
+                              "is a JSON file") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as err:

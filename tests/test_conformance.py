@@ -498,3 +498,122 @@ def test_a_slack_safeguard_at_ordinary_offsets_is_found_by_the_near_centre_strat
     rest = check_filter(slack, prm, states=N, seed=3, problem=Problem("qp"),
                         strata=[s for s in STRATA if s != "near-centre"])
     assert rest.classification == "extreme-magnitude-only" or rest.passed
+
+
+# ---- zero judged states, the extreme mask, the classification's figures (review of issue 18) ----
+
+
+def _nan_filter(p, v, u):  # type: ignore[no-untyped-def]
+    return np.full(np.shape(p), np.nan)
+
+
+def test_zero_judged_states_are_inconclusive_not_a_pass() -> None:
+    # 1e300-sized states are beyond cbfverify.multi's domain (the joint problem's reference):
+    # nothing is judged, so a NaN filter must not "conform" there.
+    p, v, u = [[1e300, 1e300]], [[1e300, 0.0]], [[0.0, 0.0]]
+    rep = check_states(_nan_filter, p, v, u, PRM, problem=Problem("joint"))
+    assert rep.states_checked == 0 and rep.inconclusive and not rep.passed and rep.verdict == "inconclusive"
+    assert "none of the 1 states could be judged (1 beyond the reference's range" in rep.explanation()
+    with pytest.raises(AssertionError, match="could be judged"):
+        assert_conforms(_nan_filter, p, v, u, PRM, problem=Problem("joint"))
+    # One judged state is evidence again: the NaN filter fails on it.
+    rep2 = check_states(_nan_filter, [[1e300, 1e300], [-3.0, 0.5]], [[1e300, 0.0], [1.0, 0.0]],
+                        [[0.0, 0.0], [1.0, 0.0]], PRM, problem=Problem("joint"), shrink=False)
+    assert rep2.states_checked == 1 and rep2.failures == 1 and not rep2.inconclusive
+
+
+def test_assert_conforms_rejects_unjudged_examples_inside_hypothesis() -> None:
+    from hypothesis import strategies as hst
+    from hypothesis.errors import Unsatisfiable
+
+    seen: list[float] = []
+
+    @settings(max_examples=20, database=None, deadline=None)
+    @given(hst.sampled_from([1e300, -1e300]))
+    def only_unjudged(x: float) -> None:
+        seen.append(x)
+        assert_conforms(_nan_filter, [[x, x]], [[x, 0.0]], [[0.0, 0.0]], PRM, problem=Problem("joint"))
+
+    # Every example is rejected (none passes vacuously), so hypothesis reports the test unsatisfiable.
+    with pytest.raises(Unsatisfiable):
+        only_unjudged()
+    assert seen
+
+    @settings(max_examples=20, database=None, deadline=None)
+    @given(hst.sampled_from([1e300, -3.0]))
+    def mixed(x: float) -> None:
+        assert_conforms(make_filter(), [[x, 0.5]], [[1.0, 0.0]], [[1.0, 0.0]], PRM)
+
+    mixed()  # the judged examples conform; the others are rejected, not failed
+
+
+def test_the_extreme_mask_looks_at_the_offsets_not_at_p() -> None:
+    from cbfverify.conformance.reference import extreme_mask
+
+    c = (2e20, 0.0)
+    near = np.array([[2e20 + 2.0**22, 0.0]])  # |p| > 1e20, p - c = 4.2e6: ordinary
+    v, u = np.array([[1.0, 0.0]]), np.array([[1.0, 1.0]])
+    assert not extreme_mask(near, v, u, [c])[0]
+    assert extreme_mask(near, v, u, [(0.0, 0.0)])[0]  # the same p, an obstacle at the origin: extreme
+    assert extreme_mask(np.array([[1.0, 0.0]]), np.array([[1e21, 0.0]]), u, [c])[0]  # v extreme
+
+
+def test_the_classification_quotes_the_ordinary_failures() -> None:
+    # Huge errors at an extreme state, small ones at an ordinary state: the systematic class is
+    # about the ordinary failures, and its figures must be theirs.
+    def f(p, v, u):  # type: ignore[no-untyped-def]
+        out = np.array(safety_filter(p, v, u, PRM), dtype=np.float64)
+        big = np.abs(np.asarray(p)).max(axis=1) > 1e20
+        out[big] = 1e300
+        out[~big] += 1e-3
+        return out
+
+    rep = check_states(f, [[-3.0, 0.5], [1e30, 1e30]], [[1.0, 0.0], [1.0, 0.0]], [[1.0, 0.0], [0.5, 0.0]], PRM,
+                       shrink=False)
+    assert rep.failures == 2 and rep.classification == "systematic"
+    assert 0 < rep.ordinary_worst_error < rep.worst_error
+    assert f"worst {rep.ordinary_worst_error:.3g} x tolerance" in rep.explanation()
+    assert rep.to_dict()["ordinary_worst_error"] == rep.ordinary_worst_error
+
+
+@pytest.mark.parametrize("prm, fragment", [
+    (FilterParams(u_max=1e-70), "u_max=1e-70 is outside [1e-60, 1e+60]"),
+    (FilterParams(lam=1e70), "lam=1e+70 is outside"),
+    (FilterParams(obstacle_radius=1e-70), "obstacle 0 radius=1e-70 is outside"),
+])
+def test_parameters_outside_multis_domain_are_refused_before_any_work(prm: FilterParams, fragment: str) -> None:
+    with pytest.raises(InvalidArgument, match=fragment.replace("[", r"\[").replace("+", r"\+")):
+        check_states(make_filter(prm), [[-3.0, 0.5]], [[1.0, 0.0]], [[1.0, 0.0]], prm, problem=Problem("joint"))
+    # the paper problem has its own reference, with no such domain: not refused
+    check_states(make_filter(prm), [[-3.0, 0.5]], [[1.0, 0.0]], [[1.0, 0.0]], prm)
+
+
+def test_the_probe_batch_is_drawn_around_the_scene() -> None:
+    # A scene far from the origin (inside cbfverify.scene's bounds), lam = 3: states near the origin
+    # are outside cbfverify.multi's domain (B_k > 1e120), so a probe drawn there made a correct
+    # filter raise and the check blame its signature.
+    from cbfverify import multi
+
+    obs = (multi.Obstacle((5e59, 0.0), 1.0),)
+    prm = FilterParams(lam=3.0)
+
+    def good(p, v, u, centers, radii):  # type: ignore[no-untyped-def]
+        o = [multi.Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii, strict=True)]
+        return multi.multi_filter(p, v, u, o, prm).u
+
+    assert not bool(multi.in_range([0.0, 0.0], [1.0, 0.0], obs, prm))
+    rep = check_filter(good, prm, states=16, strata=("box",), problem=Problem(obstacles=obs), shrink=False)
+    assert rep.failures == 0
+
+
+def test_a_non_finite_output_is_not_told_that_atol_covers_it() -> None:
+    # The exact answer is 0 here (u_nom = 0, the constraint inactive): the note about 0's strict
+    # tolerance is for a finite output; a NaN one gets its own note.
+    rep = check_states(_nan_filter, [[-3.0, 0.5]], [[0.0, 0.0]], [[0.0, 0.0]], PRM, shrink=False)
+    assert rep.counterexample is not None and rep.counterexample.expected == (0.0, 0.0)
+    text = "\n".join(rep.counterexample.lines("counterexample"))
+    assert "not finite: no tolerance covers it" in text and "--atol covers it" not in text
+    near_zero = check_states(lambda p, v, u: np.asarray(u) + 1e-300, [[-3.0, 0.5]], [[0.0, 0.0]], [[0.0, 0.0]], PRM,
+                             shrink=False)
+    assert near_zero.counterexample is not None
+    assert "--atol covers it" in "\n".join(near_zero.counterexample.lines("c"))

@@ -33,11 +33,30 @@ def test_roundtrip(tmp_path):
     ({"obstacles": [{"centre": [0, 0], "radius": 1}]}, "missing ['center']"),
     ({"obstacles": [{"center": [0, 0], "radius": 1}, {"center": [0, 0], "radius": 1}]},
      "obstacle 1 is identical to obstacle 0"),
+    # JSON integers are unbounded: one beyond float64 is an error, not an OverflowError.
+    ({"obstacles": [{"center": [0, 0], "radius": 10**330}]}, "obstacle 0 radius must be finite"),
+    ({"obstacles": [{"center": [0, -(10**330)], "radius": 1}]}, "obstacle 0 center[1] must be finite"),
+    # Outside cbfverify.multi's domain, which every consumer of a scene solves.
+    ({"obstacles": [{"center": [0, 0], "radius": 1}, {"center": [0, 0], "radius": 1e-320}]},
+     "obstacle 1: radius=1e-320 is outside"),
+    ({"obstacles": [{"center": [0, 0], "radius": 1e200}]}, "obstacle 0: radius=1e+200 is outside"),
+    ({"obstacles": [{"center": [1e200, 0], "radius": 1}]}, "obstacle 0: center=[1e+200, 0.0] has a component"),
 ])
 def test_bad_scenes_name_the_obstacle(data, fragment):
     with pytest.raises(InvalidArgument) as err:
         scene_from_dict(data)
     assert fragment in str(err.value)
+
+
+def test_the_domain_bounds_are_inclusive_and_from_multi():
+    from cbfverify import multi
+    from cbfverify.scene import CENTRE_MAX, RADIUS_RANGE
+
+    assert RADIUS_RANGE == (multi._LO, multi._HI) and CENTRE_MAX == multi._HI / 2
+    s = Scene((Obstacle((CENTRE_MAX, -CENTRE_MAX), RADIUS_RANGE[0]), Obstacle((0.0, 1.0), RADIUS_RANGE[1])))
+    assert len(s) == 2
+    # a state near the extreme obstacle is in multi's domain: the bounds are not too tight
+    assert bool(multi.in_range([CENTRE_MAX, -CENTRE_MAX + 1.0], [0.5, 0.0], s.obstacles[:1]))
 
 
 def test_overlapping_obstacles_are_allowed():
@@ -52,8 +71,21 @@ def test_file_errors_name_the_path(tmp_path):
     f.write_text("{not json")
     with pytest.raises(InvalidArgument, match="not valid JSON"):
         load_scene(f)
+    f.write_bytes(b"\xff\xfe{")
+    with pytest.raises(InvalidArgument, match="not UTF-8 text"):
+        load_scene(f)
 
 
 def test_scene_type_checks():
     with pytest.raises(InvalidType):
         Scene((Obstacle((0, 0), 1), "x"))  # type: ignore[arg-type]
+
+
+def test_a_scene_is_a_problems_obstacles():
+    from cbfverify.conformance import Problem
+
+    s = scene_from_dict({"obstacles": [{"center": [0, 0], "radius": 1}, {"center": [3, 0], "radius": 0.5}]})
+    assert Problem(obstacles=s).obstacles == s.obstacles  # type: ignore[arg-type]
+    assert Problem(obstacles=list(s.obstacles)).obstacles == s.obstacles
+    with pytest.raises(InvalidArgument, match="nonempty sequence of Obstacle"):
+        Problem(obstacles=["x"])  # type: ignore[list-item]

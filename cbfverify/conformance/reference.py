@@ -81,7 +81,8 @@ class Problem:
         ``(UX, UY)``: box input limits instead of the disk (``name`` must be ``"joint"`` or ``"qp"``:
         ``"joint"`` keeps the safeguard per obstacle, ``"qp"`` drops it).
     obstacles
-        Several obstacles (a scene); ``None``: the one obstacle of the ``FilterParams``.
+        Several obstacles: a sequence of :class:`~cbfverify.multi.Obstacle` or a
+        :class:`cbfverify.scene.Scene`; ``None``: the one obstacle of the ``FilterParams``.
 
     Raises
     ------
@@ -108,7 +109,8 @@ class Problem:
                                       "(with the safeguard) or 'qp' (without); 'paper' saturates onto the disk")
             object.__setattr__(self, "input_box", (ux, uy))
         if self.obstacles is not None:
-            obs = tuple(self.obstacles)
+            # A Scene (cbfverify.scene, what load_scene returns) stands for its obstacles.
+            obs = tuple(getattr(self.obstacles, "obstacles", self.obstacles))
             if not obs or not all(isinstance(o, Obstacle) for o in obs):
                 raise InvalidArgument(f"obstacles={self.obstacles!r} must be a nonempty sequence of Obstacle")
             object.__setattr__(self, "obstacles", obs)
@@ -450,11 +452,28 @@ def check_problem_params(problem: Problem, prm: FilterParams) -> None:
     if problem.uses_multi and _kernels.needs_strict(prm.u_max, prm.eps) and problem.name != "qp":
         raise InvalidParameter(f"u_max={prm.u_max!r}, eps={prm.eps!r}: cbfverify.multi (the reference of "
                                f"{problem.describe()!r}) requires u_max >= 2**-480 and eps >= 2**-960")
+    if problem.uses_multi:
+        # cbfverify.multi judges no state at all outside its parameter domain (in_range): refuse
+        # such parameters here, as bad usage, rather than sweep to a report with nothing judged.
+        from cbfverify import multi
+
+        vals = [("lam", prm.lam), ("u_max", prm.u_max)]
+        vals += [(f"obstacle {k} radius", o.radius) for k, o in enumerate(problem.obstacle_list(prm))]
+        for name, val in vals:
+            if not multi._LO <= val <= multi._HI:
+                raise InvalidParameter(f"{name}={val!r} is outside [{multi._LO:g}, {multi._HI:g}], the domain of "
+                                       f"cbfverify.multi (the reference of {problem.describe()!r}): no state "
+                                       "could be judged")
 
 
 def extreme_mask(p: FloatArray, v: FloatArray, u: FloatArray, centres: Sequence[tuple[float, float]]) -> BoolArray:
-    """States with a nonzero component of magnitude outside [1e-20, 1e20] (p, p - p_k, v or u_nom)."""
-    arrs = [p, v, u] + [p - np.asarray(c, dtype=np.float64) for c in centres]
+    """States with a nonzero component of magnitude outside [1e-20, 1e20] (p - p_k for some k, v or u_nom).
+
+    ``p`` itself is not tested: the problems depend on it only through the offsets ``p - p_k``, so
+    a state near obstacles far from the origin is ordinary (a filter failing there fails at
+    ordinary magnitudes, and is classified so).
+    """
+    arrs = [v, u] + [p - np.asarray(c, dtype=np.float64) for c in centres]
     with np.errstate(over="ignore", invalid="ignore"):
         m = np.abs(np.hstack(arrs))
         out = ((m != 0) & ((m < EXTREME_LO) | (m > EXTREME_HI))).any(axis=1)

@@ -121,7 +121,10 @@ class Counterexample:
                f"  (or {list(self.alternative)!r}: both branches of (16) accepted at the threshold)"),
                f"    got     ={list(self.got)!r}" + (f"  ({self.raised})" if self.raised else ""),
                f"    error {self.error:.3g} (relative {self.rel_error:.3g}) = {ratio} x tolerance {self.tolerance:.3g}"]
-        if self.expected == (0.0, 0.0) and self.tolerance < 1e-300:
+        finite = all(math.isfinite(x) for x in self.got)
+        if not finite:
+            out.append("    (the output is not finite: no tolerance covers it)")
+        elif self.expected == (0.0, 0.0) and self.tolerance < 1e-300:
             out.append("    (the exact answer is 0: the strict tolerance there is 2 ulp of 0; "
                        "a stated --atol covers it)")
         return out
@@ -203,6 +206,10 @@ class ConformanceReport:
         failure is ordinary (the smallest-magnitude failing state, shrunk), else the extreme one.
     worst_rel_error
         Largest relative error (error / the answer's scale s).
+    ordinary_worst_error, ordinary_worst_rel_error
+        The same two over the failing states of ordinary magnitude only (0 where none fails): the
+        figures the classification quotes, which extreme failures (a float32 overflow, say) would
+        otherwise dominate.
     tolerance
         The :class:`~cbfverify.conformance.Tolerance` used.
     problem
@@ -217,7 +224,9 @@ class ConformanceReport:
     extreme_counterexample
         A shrunk counterexample of extreme magnitude, when there are extreme failures besides ordinary ones.
     inconclusive
-        The budget ended before the minimum sample was judged (and nothing failed).
+        Nothing failed, but too few states were judged to conclude: the budget ended before the
+        minimum sample, or no state at all could be judged (every one beyond the reference's
+        range or where its problem is empty).
     budget_exhausted
         The budget (``budget`` seconds) ended the sweep before every state was run.
     states_planned
@@ -248,6 +257,8 @@ class ConformanceReport:
     inconclusive: bool = False
     budget_exhausted: bool = False
     states_planned: int = 0
+    ordinary_worst_error: float = 0.0
+    ordinary_worst_rel_error: float = 0.0
     isolated: bool = False
     flush_to_zero: bool = False
     seconds: float = field(default=0.0, compare=False)
@@ -300,6 +311,11 @@ class ConformanceReport:
         """One line saying what the failures look like (the exit message of ``cbfverify check``)."""
         fc = self.failure_classes
         if self.classification is None:
+            if self.inconclusive and not self.budget_exhausted:
+                infeasible = sum(s.infeasible for s in self.per_stratum)
+                return (f"inconclusive: none of the {self.states_planned:,} states could be judged "
+                        f"({self.beyond_range:,} beyond the reference's range, {infeasible:,} where its problem "
+                        "is empty): no evidence either way")
             if self.inconclusive:
                 return (f"inconclusive: the budget ended after {self.states_checked:,} judged states, before the "
                         "minimum sample; nothing failed so far")
@@ -315,10 +331,11 @@ class ConformanceReport:
                               "acts (||A||^2 < eps or at its threshold): the safeguard is missing or different",
             "noise-level": f"noise-level: every failure at ordinary magnitudes is within {NOISE_FACTOR:g}x the "
                            f"tolerance or "
-                           f"{NOISE_RTOL:g} relative (worst relative error {self.worst_rel_error:.3g}); a QP "
+                           f"{NOISE_RTOL:g} relative (worst relative error {self.ordinary_worst_rel_error:.3g}); a QP "
                            "solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance",
             "systematic": f"systematic: {fc.get('ordinary', 0):,} failures at ordinary magnitudes, beyond noise "
-                          f"(worst {self.worst_error:.3g} x tolerance, relative error {self.worst_rel_error:.3g}): "
+                          f"(worst {self.ordinary_worst_error:.3g} x tolerance, relative error "
+                          f"{self.ordinary_worst_rel_error:.3g}): "
                           "a wrong formula or branch, or a solver far outside the stated tolerance",
         }[self.classification]
         if self.classification in ("safeguard-only", "noise-level", "systematic") and fc.get("extreme", 0):
@@ -338,6 +355,8 @@ class ConformanceReport:
             "worst_error": _num(self.worst_error),
             "worst_abs_error": _num(self.worst_abs_error),
             "worst_rel_error": _num(self.worst_rel_error),
+            "ordinary_worst_error": _num(self.ordinary_worst_error),
+            "ordinary_worst_rel_error": _num(self.ordinary_worst_rel_error),
             "failures": self.failures,
             "failures_by_check": dict(self.failures_by_check),
             "failure_classes": dict(self.failure_classes),

@@ -256,12 +256,14 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
     classification = None
     cex = ext_cex = None
     inconclusive = False
+    ord_worst = (0.0, 0.0)
     if n_fail:
-        classification, classes, cex, ext_cex = _classify(session, batches, judgements, gots, raiseds, refs, fails,
-                                                          seed, shrink)
+        classification, classes, cex, ext_cex, ord_worst = _classify(session, batches, judgements, gots, raiseds,
+                                                                     refs, fails, seed, shrink)
     else:
-        # A sweep with nothing judged is no evidence (check_filter); check_states passes min_states=0:
-        # the user's own states beyond the range are counted, and assert_conforms accepts them as before.
+        # A sweep with nothing judged is no evidence, for check_filter and check_states alike (a
+        # report that "conforms" on zero judged states would pass a NaN filter on states beyond
+        # the reference's range); assert_conforms rejects such an example inside hypothesis.
         if exhausted:
             need = min(MIN_STATES, total) if min_states is None else min_states
         else:
@@ -273,6 +275,7 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
         worst_abs_error=worst_abs, counterexample=cex, worst_rel_error=worst_rel, tolerance=session.tol,
         problem=problem, classification=classification, failure_classes=classes, extreme_counterexample=ext_cex,
         inconclusive=inconclusive, budget_exhausted=exhausted, states_planned=planned,
+        ordinary_worst_error=ord_worst[0], ordinary_worst_rel_error=ord_worst[1],
         isolated=session.caller.isolated, flush_to_zero=session.caller.flush_to_zero,
         seconds=time.perf_counter() - t0)
 
@@ -280,8 +283,12 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
 def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray, FloatArray]],
               judgements: list[Judgement], gots: list[FloatArray], raiseds: list[list[str | None]],
               refs: list[Any], fails: list[tuple[int, int]], seed: int,
-              shrink: bool) -> tuple[str, dict[str, int], Counterexample, Counterexample | None]:
-    """Failure classes (report.CLASSES), the re-runs alone and reordered, and the counterexamples."""
+              shrink: bool) -> tuple[str, dict[str, int], Counterexample, Counterexample | None, tuple[float, float]]:
+    """Failure classes (report.CLASSES), the re-runs alone and reordered, the counterexamples, the worst ordinary.
+
+    The last: the worst error / tolerance and relative error over the ordinary failures (0, 0 if
+    there are none).
+    """
     fk = np.array([k for k, _ in fails])
     fi = np.array([i for _, i in fails])
     p = np.vstack([batches[k][1][i] for k, i in fails])
@@ -355,7 +362,8 @@ def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatA
         cex = session.counterexample([*p[r], *v[r], *u[r]], batches[k][0], alone=False,
                                      batch=(p, gots[k], raiseds[k], judgements[k], i))
         ext = None
-    return classification, classes, cex, ext
+    ordn_worst = ((float(np.max(ratio[ordn])), float(np.max(rel[ordn]))) if ordn.any() else (0.0, 0.0))
+    return classification, classes, cex, ext, ordn_worst
 
 
 def _states_of(problem: Problem, names: Sequence[str], n_total: int, seed: int,
@@ -498,7 +506,13 @@ def check_filter(
     session = _session(fn, prm, scalar=scalar, isolate=isolate, timeout=timeout_s or DEFAULT_TIMEOUT, problem=prob,
                        tol=tol)
     try:
-        probe = sampling.sample("box", 4, np.random.default_rng([seed, 1]), prm)
+        # Ordinary states around the first obstacle of the problem (a scene's, not the parameters'
+        # one, which a scene does not use: a scene far from the origin would otherwise put the probe
+        # outside the filter's domain and blame the signature).
+        o0 = prob.obstacle_list(prm)[0]
+        pp = FilterParams(lam=prm.lam, u_max=prm.u_max, obstacle_center=o0.center, obstacle_radius=o0.radius,
+                          eps=prm.eps)
+        probe = sampling.sample("box", 4, np.random.default_rng([seed, 1]), pp)
         session.caller.probe(probe.p, probe.v, probe.u_nom, session.extra)
         return _run(session, batches, seed, shrink, t0, budget=budget, batch_size=batch_size, progress=progress,
                     min_states=min_states)
@@ -568,7 +582,7 @@ def check_states(
                        or DEFAULT_TIMEOUT, problem=prob, tol=_tolerance(tolerance, rtol, atol))
     try:
         return _run(session, [("given", arrs[0], arrs[1], arrs[2])], _check_int("seed", seed, 0), shrink, t0,
-                    budget=None, batch_size=max(1, arrs[0].shape[0]), progress=False, min_states=0)
+                    budget=None, batch_size=max(1, arrs[0].shape[0]), progress=False, min_states=1)
     finally:
         session.caller.close()
 
@@ -580,8 +594,17 @@ def assert_conforms(
     """Raise ``AssertionError`` (with the counterexample) unless ``fn`` conforms on these states.
 
     Meant for ``@given(cbfverify.strategies.states())`` tests; no shrinking here,
-    hypothesis shrinks the state itself.
+    hypothesis shrinks the state itself. Where none of the states can be judged (every one
+    beyond the reference's range, or its problem empty), there is no evidence either way: inside
+    a hypothesis test the example is rejected (as ``hypothesis.assume(False)`` would: hypothesis
+    draws another, and reports the test unsatisfiable if too few can be judged); outside one,
+    ``AssertionError`` says so.
     """
     rep = check_states(fn, p, v, u_nom, params, scalar=scalar, shrink=False, rtol=rtol, atol=atol, problem=problem)
+    if rep.inconclusive and not rep.failures:
+        import hypothesis
+
+        if hypothesis.currently_in_test_context():
+            hypothesis.reject()
     if not rep.passed:
         raise AssertionError(rep.summary())
