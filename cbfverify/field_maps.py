@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument, InvalidParameter
+from cbfverify.maps import grid_axes, grid_problem
 from cbfverify.multi import Obstacle, multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
 from cbfverify.output import save_figure, save_npz
@@ -47,7 +48,17 @@ from cbfverify.params import FilterParams
 from cbfverify.rounding import UNIT_ROUNDOFF
 from cbfverify.scene import Scene
 
-__all__ = ["FIELD_LAYERS", "FieldMap", "FieldMapSpec", "compute_field_map", "render_field_map"]
+__all__ = ["FIELD_LAYERS", "FIELD_MAX_COST", "FieldMap", "FieldMapSpec", "check_field_size", "compute_field_map",
+           "render_field_map"]
+
+#: The largest map :func:`compute_field_map` takes, as ``nodes x (K + 6)``: every layer is computed
+#: on the whole grid at once, and the peak memory measured at 1000 x 1000 nodes was about 460 MB for
+#: K = 2 and 800 MB for K = 8 (``/usr/bin/time -v .venv/bin/python -c "from cbfverify import field_maps;
+#: from cbfverify.montecarlo import random_field; field_maps.compute_field_map(random_field(K, 0),
+#: field_maps.FieldMapSpec(resolution=1000))"``, less the interpreter's 115 MB), about
+#: 60 (K + 6) bytes per node; this cap keeps a map under about 4 GB (2,800^2 nodes at K = 2, 2,000^2
+#: at K = 10) instead of letting a large ``--resolution`` exhaust the machine's memory.
+FIELD_MAX_COST: int = 64_000_000
 
 #: The layers, in the order of the figure's panels.
 FIELD_LAYERS: tuple[str, ...] = ("joint_infeasible", "halfplane_infeasible", "squeeze", "naive_violates",
@@ -72,6 +83,13 @@ class FieldMapSpec:
     ``extent`` ``(xmin, xmax, ymin, ymax)`` [m] (default: the scene's bounding box plus 1.5 m),
     ``resolution`` nodes per axis, the fixed ``velocity`` [m/s], the PD nominal's ``goal`` and
     gains, and the filter ``params`` (``lam``, ``u_max``, ``eps``; their obstacle fields are not used).
+
+    Raises
+    ------
+    InvalidParameter
+        For a non-finite or empty extent, one whose grid float64 cannot resolve at
+        ``resolution`` (:func:`cbfverify.maps.grid_problem`), a resolution below 2, or a
+        non-finite velocity, goal or gain.
     """
 
     extent: tuple[float, float, float, float] | None = None
@@ -83,13 +101,17 @@ class FieldMapSpec:
     params: FilterParams = field(default_factory=FilterParams)
 
     def __post_init__(self) -> None:
+        # The resolution first: the extent's grid check needs it.
+        if isinstance(self.resolution, bool) or not isinstance(self.resolution, int) or self.resolution < 2:
+            raise InvalidParameter(f"resolution={self.resolution!r} must be an integer >= 2")
         if self.extent is not None:
             ext = tuple(_finite("extent", x) for x in self.extent)
             if len(ext) != 4 or not (ext[0] < ext[1] and ext[2] < ext[3]):
                 raise InvalidParameter(f"extent={self.extent!r} must be (xmin, xmax, ymin, ymax) with min < max")
+            reason = grid_problem(ext, (self.resolution, self.resolution))  # type: ignore[arg-type]
+            if reason is not None:
+                raise InvalidParameter(f"extent={ext!r} at resolution {self.resolution} x {self.resolution}: {reason}")
             object.__setattr__(self, "extent", ext)
-        if isinstance(self.resolution, bool) or not isinstance(self.resolution, int) or self.resolution < 2:
-            raise InvalidParameter(f"resolution={self.resolution!r} must be an integer >= 2")
         for name in ("velocity", "goal"):
             val = getattr(self, name)
             try:
@@ -103,14 +125,29 @@ class FieldMapSpec:
             raise InvalidParameter(f"params={self.params!r} must be a FilterParams")
 
     def extent_for(self, scene: Scene) -> tuple[float, float, float, float]:
-        """The extent, or the scene's bounding box with a 1.5 m margin."""
+        """The extent, or the scene's bounding box with a 1.5 m margin.
+
+        Raises
+        ------
+        InvalidParameter
+            If the default extent's grid cannot be resolved in float64 at ``resolution``
+            (:func:`cbfverify.maps.grid_problem`): far from the origin the box's width
+            can be below float64's spacing there, and its nodes would coincide. A given
+            extent was checked when the spec was made.
+        """
         if self.extent is not None:
             return self.extent  # type: ignore[return-value]
         c = np.array([o.center for o in scene.obstacles])
         r = np.array([o.radius for o in scene.obstacles])
         m = 1.5
-        return (float((c[:, 0] - r).min() - m), float((c[:, 0] + r).max() + m),
-                float((c[:, 1] - r).min() - m), float((c[:, 1] + r).max() + m))
+        ext = (float((c[:, 0] - r).min() - m), float((c[:, 0] + r).max() + m),
+               float((c[:, 1] - r).min() - m), float((c[:, 1] + r).max() + m))
+        reason = grid_problem(ext, (self.resolution, self.resolution))
+        if reason is not None:
+            raise InvalidParameter(f"the default extent (the scene's bounding box plus {m:g} m) {ext!r} at "
+                                   f"resolution {self.resolution} x {self.resolution}: {reason}; give an explicit "
+                                   "extent, or move the scene nearer the origin")
+        return ext
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,17 +186,28 @@ class FieldMap:
         return save_npz(path, self.npz_arrays(), option="--out")
 
 
+def check_field_size(spec: FieldMapSpec, scene: Scene) -> None:
+    """Refuse a map above :data:`FIELD_MAX_COST` (``InvalidParameter``), before any work."""
+    nodes = spec.resolution * spec.resolution
+    cost = nodes * (len(scene) + 6)
+    if cost > FIELD_MAX_COST:
+        raise InvalidParameter(f"resolution={spec.resolution} with {len(scene)} obstacles: {nodes:,} nodes x "
+                               f"(K + 6) = {cost:,} is above FIELD_MAX_COST = {FIELD_MAX_COST:,} (about 4 GB of "
+                               "memory); lower the resolution")
+
+
 def compute_field_map(scene: Scene, spec: FieldMapSpec | None = None) -> FieldMap:
     """Evaluate every layer of :data:`FIELD_LAYERS` on the position grid of ``spec`` over ``scene``."""
     t0 = time.perf_counter()
     spec = FieldMapSpec() if spec is None else spec
     if not isinstance(scene, Scene):
         raise InvalidArgument(f"scene={scene!r} must be a cbfverify.scene.Scene")
+    check_field_size(spec, scene)
     prm = spec.params
-    xmin, xmax, ymin, ymax = spec.extent_for(scene)
     n = spec.resolution
-    x = np.linspace(xmin, xmax, n)
-    y = np.linspace(ymin, ymax, n)
+    # The grid of cbfverify.maps (the same construction and float64 check); extent_for has
+    # checked the default extent already, so grid_axes does not raise here.
+    x, y = grid_axes(spec.extent_for(scene), (n, n))
     px, py = np.meshgrid(x, y)
     p = np.stack([px.ravel(), py.ravel()], axis=1)
     v = np.broadcast_to(np.array(spec.velocity), p.shape).copy()
@@ -194,8 +242,27 @@ def compute_field_map(scene: Scene, spec: FieldMapSpec | None = None) -> FieldMa
     return FieldMap(spec, scene, x, y, layers, inside.reshape(n, n), time.perf_counter() - t0)
 
 
-def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ...] = ("png", "svg")) -> list[Path]:
-    """One panel per layer with the obstacles drawn; ``stem.png``/``.svg`` and the arrays ``stem.npz``."""
+def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ...] = ("png", "svg"),
+                     npz: bool = True) -> list[Path]:
+    """One panel per layer with the obstacles drawn; ``stem.png``/``.svg`` and the arrays ``stem.npz``.
+
+    Parameters
+    ----------
+    fmap
+        The computed map.
+    stem
+        Path without the extension: the files are ``stem`` plus ``.png``, ``.svg``, ``.npz``
+        (appended, as :func:`cbfverify.maps.render_map` does, so a stem with a dot keeps it).
+    formats
+        The figure formats.
+    npz
+        Also write the arrays (:meth:`FieldMap.save_npz`) to ``stem.npz``.
+
+    Returns
+    -------
+    list of Path
+        The files written, the figures first.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -222,9 +289,10 @@ def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ..
                  "(red: the layer holds; grey: obstacles)", fontsize=9)
     files: list[Path] = []
     for fmt in formats:
-        path = stem.with_suffix(f".{fmt}")
+        path = stem.with_name(f"{stem.name}.{fmt}")
         save_figure(fig, path, option="--out", dpi=130, bbox_inches="tight")
         files.append(path)
     plt.close(fig)
-    files.append(fmap.save_npz(stem.with_suffix(".npz")))
+    if npz:
+        files.append(fmap.save_npz(stem.with_name(f"{stem.name}.npz")))
     return files

@@ -80,12 +80,15 @@ __all__ = [
     "DEFAULT_EXTENTS",
     "DIP_ULPS",
     "ECBF_RTOL",
+    "GRID_MIN_ULPS",
     "LAYERS",
     "NORM_RTOL",
     "SLICES",
     "FeasibilityMap",
     "MapSpec",
     "compute_map",
+    "grid_axes",
+    "grid_problem",
     "load_npz",
     "npz_size_estimate",
     "point_layers",
@@ -151,6 +154,15 @@ ECBF_RTOL: float = gamma(16)
 DIP_ULPS: float = 64.0
 #: Largest grid a map accepts (nodes); 25 million nodes take about 3 GB of arrays.
 MAX_NODES: int = 25_000_000
+#: Smallest node spacing of a grid axis, in float64 ulps at the axis's largest magnitude
+#: (:func:`grid_problem`). ``numpy.linspace`` rounds twice per node (the product
+#: ``i * step`` and the sum with the start), so a node is within about one ulp of its
+#: exact place and two neighbours move by at most two ulps relative to each other. With
+#: a spacing of at least 4 ulps that is at most half a cell: the nodes stay strictly
+#: increasing and each stays in its own cell of the figure's uniform raster. Below it
+#: the nodes coincide or bunch, and the map would show a few columns (or one) stretched
+#: over an extent that float64 cannot represent at that magnitude.
+GRID_MIN_ULPS: float = 4.0
 
 
 def _finite(name: str, value: object) -> float:
@@ -170,6 +182,74 @@ def _pair(name: str, value: object) -> tuple[float, float]:
     if len(items) != 2:
         raise InvalidArgument(f"{name}={value!r} must be a pair of finite numbers")
     return (_finite(name, items[0]), _finite(name, items[1]))
+
+
+def _axis_problem(name: str, lo: float, hi: float, n: int) -> str | None:
+    """Why ``numpy.linspace(lo, hi, n)`` is no usable grid axis in float64, or ``None``."""
+    if not lo < hi:
+        # Reachable for an extent computed in float64 (a scene's box plus its margin far from
+        # the origin): the rounded bounds coincide although the exact ones differ.
+        return (f"the {name} interval is empty in float64 ({name}min={lo!r}, {name}max={hi!r}): its width is "
+                f"below float64's resolution at |{name}| = {max(abs(lo), abs(hi)):.6g}")
+    width = hi - lo
+    if not math.isfinite(width):
+        return f"the width of the {name} interval, {name}max - {name}min, overflows float64"
+    mag = max(abs(lo), abs(hi))
+    ulp = float(np.spacing(mag))
+    step = width / (n - 1)
+    if step < GRID_MIN_ULPS * ulp:
+        return (f"float64 cannot resolve its {n} {name} nodes: their spacing ({name}max - {name}min)/{n - 1} = "
+                f"{step:.6g} is below {GRID_MIN_ULPS:g} ulps of float64 at |{name}| = {mag:.6g} "
+                f"({GRID_MIN_ULPS:g} x {ulp:.6g} = {GRID_MIN_ULPS * ulp:.6g}), so the nodes would coincide or "
+                "bunch; use a wider interval, fewer nodes, or coordinates nearer the origin")
+    axis = np.linspace(lo, hi, n)
+    # Implied by the spacing test (see GRID_MIN_ULPS); checked on the nodes themselves all the same,
+    # since they are what the map is computed and drawn on.
+    if not bool(np.all(np.diff(axis) > 0.0)):
+        return f"its {n} {name} nodes are not strictly increasing in float64"
+    return None
+
+
+def grid_problem(extent: tuple[float, float, float, float], resolution: tuple[int, int]) -> str | None:
+    """Why the grid of ``extent`` at ``resolution`` cannot be represented in float64, or ``None``.
+
+    Parameters
+    ----------
+    extent
+        ``(xmin, xmax, ymin, ymax)``, finite floats.
+    resolution
+        ``(nx, ny)``, nodes per axis, each >= 2.
+
+    Returns
+    -------
+    str or None
+        ``None`` when each axis ``numpy.linspace(min, max, n)`` is strictly increasing
+        with a node spacing of at least :data:`GRID_MIN_ULPS` ulps at the axis's largest
+        magnitude (and its width is finite); otherwise the reason, one sentence
+        fragment naming the axis, for the caller's error message.
+    """
+    xmin, xmax, ymin, ymax = extent
+    nx, ny = resolution
+    return _axis_problem("x", xmin, xmax, nx) or _axis_problem("y", ymin, ymax, ny)
+
+
+def grid_axes(extent: tuple[float, float, float, float], resolution: tuple[int, int]) -> tuple[FloatArray, FloatArray]:
+    """The grid axes ``x`` (length nx) and ``y`` (length ny), end points included.
+
+    The one construction of a map's grid (:class:`MapSpec` and
+    :func:`cbfverify.field_maps.compute_field_map`): ``numpy.linspace`` per axis.
+
+    Raises
+    ------
+    InvalidArgument
+        If float64 cannot represent the grid (:func:`grid_problem`).
+    """
+    reason = grid_problem(extent, resolution)
+    if reason is not None:
+        raise InvalidArgument(f"extent={tuple(extent)!r} at resolution {resolution[0]} x {resolution[1]}: {reason}")
+    xmin, xmax, ymin, ymax = extent
+    nx, ny = resolution
+    return np.linspace(xmin, xmax, nx), np.linspace(ymin, ymax, ny)
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,7 +286,8 @@ class MapSpec:
     ------
     InvalidArgument
         For an unknown slice, an empty or non-finite extent, a resolution below 2
-        or above :data:`MAX_NODES` nodes, a non-positive ``dt``, ``kp`` or ``kd``.
+        or above :data:`MAX_NODES` nodes, an extent whose grid float64 cannot resolve
+        at that resolution (:func:`grid_problem`), a non-positive ``dt``, ``kp`` or ``kd``.
     """
 
     slice: str = "position"
@@ -255,6 +336,11 @@ class MapSpec:
         if int(nx) * int(ny) > MAX_NODES:
             raise InvalidArgument(f"resolution={res!r} gives {int(nx) * int(ny):,} nodes, above {MAX_NODES:,}")
         object.__setattr__(self, "resolution", (int(nx), int(ny)))
+        # Checked here, before any work: a grid whose nodes coincide in float64 would give a
+        # degenerate map (a few columns stretched over the extent) and no error.
+        reason = grid_problem((xmin, xmax, ymin, ymax), (int(nx), int(ny)))
+        if reason is not None:
+            raise InvalidArgument(f"extent={ext!r} at resolution {int(nx)} x {int(ny)}: {reason}")
         object.__setattr__(self, "velocity", _pair("velocity", self.velocity))
         object.__setattr__(self, "position", _pair("position", self.position))
         object.__setattr__(self, "goal", _pair("goal", self.goal))
@@ -275,10 +361,8 @@ class MapSpec:
         return (ny, nx)
 
     def axes(self) -> tuple[FloatArray, FloatArray]:
-        """The grid axes ``x`` (length nx) and ``y`` (length ny), end points included."""
-        xmin, xmax, ymin, ymax = self.extent  # type: ignore[misc]
-        nx, ny = self.resolution  # type: ignore[misc]
-        return np.linspace(xmin, xmax, nx), np.linspace(ymin, ymax, ny)
+        """The grid axes ``x`` (length nx) and ``y`` (length ny), end points included (:func:`grid_axes`)."""
+        return grid_axes(self.extent, self.resolution)  # type: ignore[arg-type]
 
     def axis_labels(self) -> tuple[str, str]:
         """Axis labels with units."""
@@ -907,8 +991,12 @@ def _outline(ax: Any, x: FloatArray, y: FloatArray, mask: NDArray[Any], color: s
 def _contour_fields(spec: MapSpec) -> tuple[FloatArray, FloatArray, dict[str, FloatArray]]:
     """The closed-form fields b, z, U||A|| - b on a grid fine enough for smooth contours."""
     nx, ny = spec.resolution  # type: ignore[misc]
-    fine = MapSpec(**{**{k: getattr(spec, k) for k in MapSpec.__dataclass_fields__},
-                      "resolution": (max(nx, 400) if nx < 400 else nx, max(ny, 400) if ny < 400 else ny)})
+    xmin, xmax, ymin, ymax = spec.extent  # type: ignore[misc]
+    # An axis keeps its own node count where 400 nodes would be finer than float64 resolves
+    # there (the spec's own grid passed grid_problem; a finer one need not).
+    fx = 400 if nx < 400 and _axis_problem("x", xmin, xmax, 400) is None else nx
+    fy = 400 if ny < 400 and _axis_problem("y", ymin, ymax, 400) is None else ny
+    fine = MapSpec(**{**{k: getattr(spec, k) for k in MapSpec.__dataclass_fields__}, "resolution": (fx, fy)})
     p3, v3 = slice_states(fine)
     p = np.ascontiguousarray(p3).reshape(-1, 2)
     v = np.ascontiguousarray(v3).reshape(-1, 2)

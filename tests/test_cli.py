@@ -313,7 +313,7 @@ def test_progress_bars_show_in_a_notebook_kernel(monkeypatch) -> None:  # type: 
     from cbfverify.progress import Progress, in_notebook
 
     class Shell:
-        config = {"IPKernelApp": {}}
+        config: dict[str, dict[str, object]] = {"IPKernelApp": {}}
 
     monkeypatch.setattr(sys.stderr, "isatty", lambda: False, raising=False)
     monkeypatch.delitem(sys.modules, "IPython", raising=False)
@@ -324,3 +324,33 @@ def test_progress_bars_show_in_a_notebook_kernel(monkeypatch) -> None:  # type: 
     assert in_notebook() and Progress().active and not Progress(enabled=False).active
     fake.get_ipython = lambda: None  # type: ignore[attr-defined]  # plain IPython terminal, no kernel
     assert not in_notebook()
+
+
+@pytest.mark.parametrize("option", [["--obstacle-center", "5", "5"], ["--obstacle-radius", "3"],
+                                    ["--obstacle-center", "5", "5", "--obstacle-radius", "3"]])
+def test_check_scene_rejects_the_single_obstacle_options(option: list[str], tmp_path: Path, monkeypatch,  # type: ignore[no-untyped-def]
+                                                         capsys) -> None:
+    # With --scene the file gives the obstacles; --obstacle-center/--obstacle-radius were silently ignored.
+    from cbfverify import conformance
+    from cbfverify.params import FilterParams
+
+    monkeypatch.setattr(conformance, "check_filter", _never_run)
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"obstacles": [{"center": [0, 0], "radius": 1.0}]}))
+    base = ["check", "tests.test_conformance_model:scene_exact", "--scene", str(scene), "--in-process"]
+    assert main([*base, *option]) == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert "--scene" in err and all(o in err for o in option if o.startswith("--"))
+    assert "Traceback" not in err
+    # The defaults given explicitly are not a conflict: the check runs, on the scene's obstacles.
+    calls: list[dict[str, object]] = []
+
+    def record(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(kwargs)
+        raise KeyboardInterrupt  # stop there: what was asked for is all this test looks at
+
+    monkeypatch.setattr(conformance, "check_filter", record)
+    d = FilterParams()
+    explicit = ["--obstacle-center", *map(repr, d.obstacle_center), "--obstacle-radius", repr(d.obstacle_radius)]
+    assert main([*base, *explicit]) == ExitStatus.INTERRUPTED
+    assert len(calls) == 1 and len(calls[0]["problem"].obstacles) == 1  # type: ignore[attr-defined]

@@ -483,3 +483,216 @@ def test_blocks_give_the_same_bits_as_one_call(monkeypatch):
         assert np.array_equal(one.layers[k], blocked.layers[k], equal_nan=True), k
     for k in one.fields:
         assert np.array_equal(one.fields[k], blocked.fields[k], equal_nan=True), k
+
+
+# ---- --scene maps (cbfverify.field_maps): options, files, and grids float64 cannot resolve -------
+
+TWO_OBSTACLES = {"obstacles": [{"center": [5.0, 5.0], "radius": 1.0}, {"center": [5.5, 3.0], "radius": 0.6}]}
+
+
+def _scene_file(tmp_path: Path, data: dict) -> Path:  # type: ignore[type-arg]
+    import json
+
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+def _no_field_map(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make any layer computation fail the test: the error must come before any work."""
+    from cbfverify import field_maps
+
+    def never(*args: object, **kwargs: object) -> None:
+        raise AssertionError("compute_field_map ran although the arguments were rejected")
+
+    monkeypatch.setattr(field_maps, "compute_field_map", never)
+
+
+def _status(argv: list[str]) -> int:
+    try:
+        return main(argv)
+    except SystemExit as exc:  # argparse's own usage errors
+        return int(exc.code)  # type: ignore[arg-type]
+
+
+def test_cli_scene_no_npz_writes_figures_only_and_explicit_defaults_pass(tmp_path: Path) -> None:
+    # --no-npz with --scene used to write DIR/map_scene.npz all the same. The scene-less options
+    # given at their parser defaults are accepted (only a changed value is rejected).
+    from cbfverify.cli import build_parser
+
+    d = build_parser().parse_args(["feasibility-map", "--out", "x"])
+    defaults = ["--tangential-speed", repr(d.tangential_speed), "--direction", repr(d.direction),
+                "--position", *map(repr, d.position), "--dt", repr(d.dt),
+                "--obstacle-center", *map(repr, d.obstacle_center), "--obstacle-radius", repr(d.obstacle_radius)]
+    scene = _scene_file(tmp_path, TWO_OBSTACLES)
+    out = tmp_path / "m"
+    base = ["feasibility-map", "--scene", str(scene), "--resolution", "3", "--out", str(out)]
+    assert main([*base, "--no-npz", *defaults]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["map_scene.png", "map_scene.svg"]
+    # A stem with a dot keeps it (the files are appended to it, as for the single-obstacle map).
+    assert main([*base, "--no-svg", "--name", "scene.v1"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["map_scene.png", "map_scene.svg", "scene.v1.npz",
+                                                     "scene.v1.png"]
+
+
+def test_render_field_map_npz_keyword(tmp_path: Path) -> None:
+    from cbfverify.field_maps import FieldMapSpec, compute_field_map, render_field_map
+    from cbfverify.scene import scene_from_dict
+
+    fmap = compute_field_map(scene_from_dict(TWO_OBSTACLES), FieldMapSpec(resolution=3))
+    assert render_field_map(fmap, tmp_path / "a.b", formats=("png",), npz=False) == [tmp_path / "a.b.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.b.png"]
+
+
+def test_cli_scene_unusable_output_file_exits_2_before_any_work(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    scene = _scene_file(tmp_path, TWO_OBSTACLES)
+    out = tmp_path / "m"
+    (out / "map_scene.npz").mkdir(parents=True)  # a directory where the .npz is to go
+    _no_field_map(monkeypatch)
+    assert _status(["feasibility-map", "--scene", str(scene), "--resolution", "3", "--out", str(out)]) == 2
+    assert "map_scene.npz" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option", [["--tangential-speed", "0.5"], ["--direction", "90"], ["--position", "-4", "1"],
+                                    ["--dt", "0.02"], ["--obstacle-center", "5", "5"], ["--obstacle-radius", "3"]])
+def test_cli_scene_rejects_options_it_would_ignore(option: list[str], tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    scene = _scene_file(tmp_path, TWO_OBSTACLES)
+    _no_field_map(monkeypatch)
+    out = tmp_path / "m"
+    status = _status(["feasibility-map", "--scene", str(scene), "--resolution", "3", "--out", str(out), *option])
+    err = capsys.readouterr().err
+    assert status == 2
+    assert option[0] in err and "--scene" in err and "Traceback" not in err
+    assert not out.exists()  # rejected before the output directory was made
+
+
+def test_cli_scene_names_every_ignored_option(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    scene = _scene_file(tmp_path, TWO_OBSTACLES)
+    _no_field_map(monkeypatch)
+    assert _status(["feasibility-map", "--scene", str(scene), "--out", str(tmp_path / "m"),
+                    "--tangential-speed", "1", "--position", "0", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--tangential-speed" in err and "--position" in err and "--direction" not in err
+
+
+def _unresolvable_hi(lo: float, n: int) -> float:
+    """An upper bound whose n nodes from ``lo`` are half the spacing float64 resolves there."""
+    from cbfverify.maps import GRID_MIN_ULPS
+
+    hi = lo + 0.5 * GRID_MIN_ULPS * float(np.spacing(lo)) * (n - 1)
+    assert hi > lo
+    return hi
+
+
+def test_grid_problem_threshold_and_strict_increase() -> None:
+    from cbfverify.maps import GRID_MIN_ULPS, grid_axes, grid_problem
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        lo = float(rng.choice([-1.0, 1.0]) * 10.0 ** rng.uniform(-3, 20))
+        n = int(rng.integers(2, 2000))
+        # The ulp at 2|lo| is at least the one at either end (hi is within 1e-11 relative of lo), so
+        # this spacing is just above the threshold: accepted, and then the nodes are strictly
+        # increasing (grid_problem's own check of them passes): the claim GRID_MIN_ULPS rests on.
+        ulp = float(np.spacing(2.0 * abs(lo)))
+        hi = lo + GRID_MIN_ULPS * ulp * (n - 1) * (1.0 + 1e-6)
+        assert grid_problem((lo, hi, 0.0, 1.0), (n, 2)) is None, (lo, hi, n)
+        x, _ = grid_axes((lo, hi, 0.0, 1.0), (n, 2))
+        assert np.all(np.diff(x) > 0) and x[0] == lo and x[-1] == hi
+    # Below the threshold the check fires, and there the nodes do degenerate: the check has teeth.
+    lo, n = 1e20, 300
+    hi = lo + float(np.spacing(lo)) * (n - 1) / 4  # a quarter ulp per node
+    assert np.unique(np.linspace(lo, hi, n)).size < n
+    reason = grid_problem((lo, hi, 0.0, 1.0), (n, n))
+    assert reason is not None and "x nodes" in reason and "ulps" in reason
+    assert "y nodes" in (grid_problem((0.0, 1.0, lo, hi), (n, n)) or "")
+    assert "overflows" in (grid_problem((-1e308, 1e308, 0.0, 1.0), (3, 3)) or "")
+    assert "empty" in (grid_problem((1e20, 1e20, 0.0, 1.0), (3, 3)) or "")
+    with pytest.raises(InvalidArgument, match="cannot resolve"):
+        grid_axes((lo, hi, 0.0, 1.0), (n, n))
+
+
+@pytest.mark.parametrize("slice_", ["position", "radial", "heading"])
+def test_map_spec_rejects_an_unresolvable_extent(slice_: str) -> None:
+    n = 300
+    lo = 1e15
+    with pytest.raises(InvalidArgument, match=r"extent=.*cannot resolve its 300 x nodes"):
+        MapSpec(slice=slice_, extent=(lo, _unresolvable_hi(lo, n), 0.0, 1.0), resolution=n)
+    with pytest.raises(InvalidArgument, match="cannot resolve its 300 y nodes"):
+        MapSpec(slice=slice_, extent=(0.0, 1.0, lo, _unresolvable_hi(lo, n)), resolution=n)
+
+
+def test_field_map_spec_rejects_unresolvable_extents() -> None:
+    from cbfverify.errors import InvalidParameter
+    from cbfverify.field_maps import FieldMapSpec
+    from cbfverify.scene import scene_from_dict
+
+    lo = 1e12
+    with pytest.raises(InvalidParameter, match="cannot resolve its 50 x nodes"):
+        FieldMapSpec(extent=(lo, _unresolvable_hi(lo, 50), 0.0, 1.0), resolution=50)
+    far = scene_from_dict({"obstacles": [{"center": [1e20, 0.0], "radius": 1.0}]})
+    with pytest.raises(InvalidParameter, match=r"default extent .*\(1e\+20, 1e\+20, .*empty in float64"):
+        FieldMapSpec(resolution=3).extent_for(far)
+    # Near the origin the same scene shape is fine (the check is about magnitude, not the scene).
+    near = scene_from_dict({"obstacles": [{"center": [0.0, 0.0], "radius": 1.0}]})
+    assert FieldMapSpec(resolution=3).extent_for(near) == (-2.5, 2.5, -2.5, 2.5)
+
+
+def test_cli_unresolvable_extents_exit_2_before_any_work(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    from cbfverify import maps
+
+    _no_field_map(monkeypatch)
+
+    def never(*args: object, **kwargs: object) -> None:
+        raise AssertionError("compute_map ran although the extent was rejected")
+
+    monkeypatch.setattr(maps, "compute_map", never)
+    far = _scene_file(tmp_path, {"obstacles": [{"center": [1e20, 0.0], "radius": 1.0}]})
+    out = tmp_path / "m"
+    # The default extent of a far scene: the reviewer's case (exit 0 and a one-column map before).
+    assert _status(["feasibility-map", "--scene", str(far), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "default extent" in err and "float64" in err and "Traceback" not in err
+    lo, n = 1e20, 300
+    bad = ["--extent", repr(lo), repr(_unresolvable_hi(lo, n)), "0", "1", "--resolution", str(n)]
+    assert _status(["feasibility-map", "--scene", str(far), "--out", str(out), *bad]) == 2  # a given one
+    err = capsys.readouterr().err
+    assert "extent=(1e+20" in err and "cannot resolve" in err
+    assert _status(["feasibility-map", "--out", str(out), *bad]) == 2  # the single-obstacle map
+    err = capsys.readouterr().err
+    assert "extent=(1e+20" in err and "cannot resolve" in err
+    assert not out.exists()
+
+
+def test_contour_grid_stays_within_what_float64_resolves() -> None:
+    # render_map's contours use >= 400 nodes an axis; where the spec's own grid is resolvable but
+    # 400 nodes are not, that axis keeps the spec's count instead of failing in the middle of a run.
+    from cbfverify import maps
+
+    lo, n = 1e6, 3
+    hi = lo + 4 * maps.GRID_MIN_ULPS * float(np.spacing(lo))  # twice the minimum spacing at 3 nodes
+    assert maps.grid_problem((lo, hi, 0.0, 1.0), (n, n)) is None
+    assert maps.grid_problem((lo, hi, 0.0, 1.0), (400, 400)) is not None
+    cx, cy, fields = maps._contour_fields(MapSpec(extent=(lo, hi, 0.0, 1.0), resolution=n))
+    assert (cx.size, cy.size) == (n, 400) and np.all(np.diff(cx) > 0)
+    assert fields["b"].shape == (400, n)
+
+
+def test_a_scene_map_too_large_for_memory_is_refused_before_any_work(tmp_path: Path) -> None:
+    from cbfverify import field_maps
+    from cbfverify.montecarlo import random_field
+
+    scene = random_field(8, 0)
+    big = field_maps.FieldMapSpec(resolution=2700)  # 7.29e6 nodes x 14 > FIELD_MAX_COST
+    with pytest.raises(InvalidArgument, match="above FIELD_MAX_COST"):
+        field_maps.compute_field_map(scene, big)
+    field_maps.check_field_size(field_maps.FieldMapSpec(resolution=2000), scene)  # 5.6e7: accepted
+    f = _scene_file(tmp_path, scene.to_dict())
+    out = tmp_path / "out"
+    assert main(["feasibility-map", "--scene", str(f), "--resolution", "20000", "--out", str(out)]) == 2
+    assert not out.exists()

@@ -480,3 +480,70 @@ def test_cli_sampled_data_method(tmp_path, capsys) -> None:  # type: ignore[no-u
     assert exc.value.code == 2 and not js.exists()
     with pytest.raises(InvalidArgument, match="method='bogus'"):
         mc.sampled_data_row(0.01, "bogus")
+
+
+# Fast starts (|v| from 1 to 2.5 m/s towards the obstacle): some start outside S2, so the filter
+# collides within 2 s and a skipped attribution leaves collisions without a cause.
+FAST = mc.Protocol(horizon=2.0, velocity_box=((1.0, 2.5), (-0.5, 0.5)))
+
+
+def test_skipped_attribution_is_null_not_zero_counts(monkeypatch: pytest.MonkeyPatch) -> None:
+    from cbfverify.interrupts import Interrupted
+    from cbfverify.montecarlo import experiment as mexp
+    from tests.test_schema import assert_valid
+
+    exp = mc.run_experiment(mc.TrialPlan(40, 0), FAST, attribution=False)
+    assert exp.rate("filter").collisions > 0 and not exp.attributed and exp.attributions == ()
+    doc = json.loads(json.dumps(mc.experiment_json(exp)))
+    # zero counts would read "no cause applied" to collisions that were never examined
+    assert doc["attribution"] is None and doc["attribution_all"] is None and doc["attribution_examples"] is None
+    assert_valid("montecarlo", doc)
+    text = mc.summary_text(exp)
+    assert f"failure attribution: not run (--no-attribution); the filter's {exp.rate('filter').collisions}" in text
+    # a run whose attribution finished keeps the counts (every cause, zeros included)
+    ran = mc.run_experiment(mc.TrialSet(np.array([[-4.0, 0.5]]), np.zeros((1, 2)), np.array([[5.0, 0.0]])), SHORT)
+    assert ran.attributed and mc.experiment_json(ran)["attribution"] == dict.fromkeys(mc.CAUSES, 0)
+
+    # stopped during the attribution: nothing kept, and the document says it did not run
+    def stop(*args: object, **kw: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mexp, "_attribute_chunked", stop)
+    with pytest.raises(Interrupted) as info:
+        mc.run_experiment(mc.TrialPlan(40, 0), FAST)
+    part = info.value.partial
+    assert part.interrupted and not part.attributed
+    assert mc.experiment_json(part)["attribution"] is None and "failure attribution: not run" in mc.summary_text(part)
+
+
+def test_cli_no_attribution_json_says_not_run(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from tests.test_schema import assert_valid
+
+    js = tmp_path / "na.json"
+    rc = main(["montecarlo", "--trials", "60", "--seed", "4", "--horizon", "4", "--readings", "none",
+               "--no-attribution", "--json", str(js), "--no-progress"])
+    assert rc in (0, 1)
+    doc = json.loads(js.read_text())
+    assert doc["attribution"] is None and doc["attribution_all"] is None
+    assert_valid("montecarlo", doc)
+    assert "failure attribution: not run (--no-attribution)" in capsys.readouterr().out
+
+
+def test_cli_json_and_csv_on_one_file_refused(tmp_path, capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "link.json").symlink_to(tmp_path / "out.json")
+    same = (("out.json", "out.json"), ("out.json", "./sub/../out.json"), ("link.json", str(tmp_path / "out.json")))
+    for js, cs in same:
+        # refused before any work (the CSV, written second, would replace the JSON)
+        assert main(["montecarlo", "--trials", "5", "--no-progress", "--json", js, "--csv", cs]) == 2
+        assert "--json and --csv name the same file" in capsys.readouterr().err
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_help_says_a_field_run_writes_nothing_when_interrupted(capsys) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(SystemExit) as exc:
+        main(["montecarlo", "--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "no figures; with --scene or --random-obstacles nothing is written and previous files stay" in text

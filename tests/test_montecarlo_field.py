@@ -273,3 +273,63 @@ def test_chunked_study_identical_on_a_local_cluster_and_through_the_cli(tmp_path
     assert a == b == c and set(a["rows"]) == {"nominal", "sequential", "exact", "exact-norm", "sampled-data"}
     # another seed in the same checkpoint: refused, exit status 2
     assert main([*base, "--seed", "5", "--checkpoint", str(tmp_path / "ck")]) == 2
+
+
+# ---- figures of every row, skipped attribution, options that do not apply to a field ----
+
+
+def test_plot_field_draws_every_row_that_ran(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import dataclasses
+
+    from cbfverify.montecarlo.figures import plot_field
+    from cbfverify.montecarlo.multi import sampled_data_field_row
+
+    rows = (*default_field_rows(), sampled_data_field_row(0.01))
+    exp = run_field_study(TRIALS.subset([2, 3]), Protocol(horizon=0.3), SQUEEZE, rows=rows, attribution=False)
+    assert [r.name for r in exp.rows] == list(exp.results)
+    plot_field(exp, tmp_path / "f", trajectories=2)
+    with np.load(tmp_path / "f" / "field_trajectories.npz") as data:
+        drawn = {k.removeprefix("p_") for k in data.files if k.startswith("p_")}
+    assert drawn == set(exp.results) and "sampled-data" in drawn  # one panel per row, not the default four
+    # assembled without its rows: a row it cannot re-simulate is an error, not a missing panel
+    bare = dataclasses.replace(exp, rows=())
+    with pytest.raises(InvalidArgument, match="sampled-data"):
+        plot_field(bare, tmp_path / "g", trajectories=1)
+    assert plot_field(bare, tmp_path / "g", trajectories=1, rows=rows)[-1].name == "field_trajectories.npz"
+
+
+def test_skipped_field_attribution_is_null_not_zero_counts() -> None:
+    from cbfverify.montecarlo.multi import run_field_montecarlo
+
+    exp = run_field_montecarlo(40, 1, FAST, load_scene_squeeze(), rows=default_field_rows()[:2], attribution=False,
+                               chunk_size=16)
+    assert exp.results["sequential"].collided.any() and not exp.attributed
+    doc = field_json(exp)
+    assert doc["attribution"] is None and doc["attribution_examples"] is None
+    assert "causes: not attributed" in field_summary_text(exp)
+
+
+@pytest.mark.parametrize("option", [["--readings", "full"], ["--readings", "none"], ["--obstacle-center", "1", "2"],
+                                    ["--obstacle-radius", "0.5"]])
+@pytest.mark.parametrize("field", [["--scene", "docs/scenes/squeeze.json"], ["--random-obstacles", "3"]])
+def test_table_ii_only_options_refused_with_a_field(option: list[str], field: list[str], tmp_path,  # type: ignore[no-untyped-def]
+                                                    capsys) -> None:
+    out = tmp_path / "o.json"
+    assert main(["montecarlo", *field, *option, "--trials", "2", "--no-progress", "--json", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{option[0]} " in err and f"not used with {field[0]}" in err and not out.exists()
+
+
+def test_cli_field_every_row_in_the_figure_and_no_attribution(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    out, figs = tmp_path / "o.json", tmp_path / "f"
+    # the defaults given explicitly are accepted: only a value the field would ignore is refused
+    rc = main(["montecarlo", "--scene", "docs/scenes/squeeze.json", "--sampled-data", "--no-attribution",
+               "--readings", "one", "--obstacle-radius", "1", "--obstacle-center", "0", "0", "--trials", "2",
+               "--horizon", "0.3", "--no-progress", "--json", str(out), "--figures", str(figs)])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert doc["attribution"] is None
+    # Table II's single obstacle is not recorded as if it were part of the scene's study
+    assert "obstacle_center" not in doc["protocol"] and "obstacle_radius" not in doc["protocol"]
+    with np.load(figs / "field_trajectories.npz") as data:
+        assert {f"p_{r}" for r in doc["rows"]} <= set(data.files) and "p_sampled-data" in data.files

@@ -15,6 +15,18 @@ from cbfverify.output import check_output_dir, check_output_path
 #: Above this estimated size of the .npz (before compression) the command warns first (~100 MB).
 NPZ_WARN_BYTES = 100 * 1024 * 1024
 
+#: Options a --scene map has no use for, with why: (argparse dest, flag, reason). The scene map is a
+#: position slice over the scene file's obstacles with the layers of cbfverify.field_maps, so the
+#: other slices' fixed values, the single obstacle and the intersample layer's period mean nothing.
+_NOT_WITH_SCENE: tuple[tuple[str, str, str], ...] = (
+    ("tangential_speed", "--tangential-speed", "a radial-slice option"),
+    ("direction", "--direction", "a radial-slice option"),
+    ("position", "--position", "a heading-slice option"),
+    ("dt", "--dt", "the period of the single-obstacle intersample_dip layer, which a scene map does not have"),
+    ("obstacle_center", "--obstacle-center", "the single obstacle's; the scene file gives the obstacles"),
+    ("obstacle_radius", "--obstacle-radius", "the single obstacle's; the scene file gives the obstacles"),
+)
+
 
 def _resolution(text: str) -> int:
     """Nodes per axis for argparse, a whole number >= 2 (a grid needs two nodes a side)."""
@@ -68,8 +80,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    "...]}) over positions at the fixed --velocity: layers joint_infeasible (17), "
                    "halfplane_infeasible, squeeze (joint infeasible although each obstacle alone passes (18)), "
                    "naive_violates (the sequential composition violates a constraint), norm_bound_active; writes "
-                   "DIR/map_scene.png, .svg, .npz (--extent defaults to the scene's box plus 1.5 m)")
-    p.set_defaults(func=run)
+                   "DIR/map_scene.png, .svg, .npz (--extent defaults to the scene's box plus 1.5 m); "
+                   + ", ".join(flag for _, flag, _ in _NOT_WITH_SCENE) + " do not apply")
+    # The parser's own defaults of those options, so that --scene rejects exactly a value the user
+    # changed (an explicit default is harmless), and the defaults are spelt once, above.
+    p.set_defaults(func=run, not_with_scene_defaults={dest: p.get_default(dest) for dest, _, _ in _NOT_WITH_SCENE})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -118,21 +133,50 @@ def run(args: argparse.Namespace) -> int:
     return ExitStatus.OK
 
 
+def _reject_options_without_scene_meaning(args: argparse.Namespace) -> None:
+    """Raise :class:`InvalidArgument` if an option of :data:`_NOT_WITH_SCENE` differs from its default.
+
+    A --scene map would otherwise run and silently ignore it (a user asking for a radial
+    tangential speed or an obstacle centre gets a map that does not show it).
+    """
+    defaults = args.not_with_scene_defaults
+
+    def same(value: object, default: object) -> bool:
+        # nargs=2 options arrive as lists, their defaults may be lists or tuples.
+        if isinstance(value, (list, tuple)) and isinstance(default, (list, tuple)):
+            return list(value) == list(default)
+        return value == default
+
+    given = [(flag, why) for dest, flag, why in _NOT_WITH_SCENE if not same(getattr(args, dest), defaults[dest])]
+    if given:
+        raise InvalidArgument("--scene maps positions over the scene's obstacles and does not use "
+                              + "; ".join(f"{flag} ({why})" for flag, why in given) + ": drop "
+                              + ("it" if len(given) == 1 else "them"))
+
+
 def _run_scene(args: argparse.Namespace) -> int:
     from cbfverify import field_maps
     from cbfverify.scene import load_scene
 
     if args.slice != "position":
         raise InvalidArgument(f"--scene maps the position slice only, not --slice {args.slice}")
+    _reject_options_without_scene_meaning(args)
     scene = load_scene(args.scene)
     spec = field_maps.FieldMapSpec(
         extent=None if args.extent is None else tuple(args.extent), resolution=args.resolution,
         velocity=(1.0, 0.0) if args.velocity is None else tuple(args.velocity), goal=tuple(args.goal), kp=args.kp,
         kd=args.kd, params=params_from(args))
+    # The default extent depends on the scene: its float64 grid check (a given extent's ran in
+    # FieldMapSpec) before the output directory is made or any layer computed.
+    spec.extent_for(scene)
+    field_maps.check_field_size(spec, scene)
     out = check_output_dir(Path(args.out), "--out")
+    stem = out / (args.name or "map_scene")
+    formats = ("png",) if args.no_svg else ("png", "svg")
+    for fmt in (*formats, *(() if args.no_npz else ("npz",))):
+        check_output_path(stem.with_name(f"{stem.name}.{fmt}"), "--out", stdout=False)
     fmap = field_maps.compute_field_map(scene, spec)
-    written = field_maps.render_field_map(fmap, out / (args.name or "map_scene"),
-                                          formats=("png",) if args.no_svg else ("png", "svg"))
+    written = field_maps.render_field_map(fmap, stem, formats=formats, npz=not args.no_npz)
     counts = fmap.counts()
     print(f"scene {args.scene}: {len(scene)} obstacles, {args.resolution} x {args.resolution} grid, "
           f"{counts['outside']:,} nodes outside the obstacles, layers in {fmap.seconds:.2f} s")

@@ -23,6 +23,11 @@ def _margins() -> tuple[str, ...]:
     return MARGINS
 
 
+#: Options that mean something for Table II's single obstacle only: argparse dest -> option.
+_TABLE_II_ONLY: dict[str, str] = {"readings": "--readings", "obstacle_center": "--obstacle-center",
+                                  "obstacle_radius": "--obstacle-radius"}
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "montecarlo",
@@ -33,7 +38,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "of the showcase. Exit status 0 when Table II's rates (69.44%, 0.39%) are inside the intervals under "
         "the chosen reading, 1 when not, 2 on bad usage or an unusable output path (checked before the run), "
         "130 when interrupted (Ctrl-C, SIGTERM: the rows and readings that finished are written to --json and "
-        "--csv, marked \"interrupted\": true and by an interrupted column; no figures).",
+        "--csv, marked \"interrupted\": true and by an interrupted column; no figures; with --scene or "
+        "--random-obstacles nothing is written and previous files stay, docs/interrupts.md).",
     )
     d = mc.Protocol()
     p.add_argument("--trials", type=positive_int, default=mc.DEFAULT_TRIALS,
@@ -50,7 +56,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help=f"h < 0 at a sample or anywhere between samples (default {d.collision})")
     p.add_argument("--clip", action="store_true", help="apply u* clipped to U_max instead of u*")
     p.add_argument("--readings", choices=("none", "one", "full"), default="one",
-                   help="also run the other readings: one at a time (default), every combination, or none")
+                   help="also run the other readings: one at a time (default), every combination, or none "
+                   "(Table II only: refused with --scene / --random-obstacles)")
     p.add_argument("--no-attribution", action="store_true", help="skip the per-trial failure attribution")
     p.add_argument("--sampled-data", action="store_true",
                    help="add the sampled-data-safe filter (cbfverify.sampled_data) as a further row")
@@ -69,14 +76,56 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     field.add_argument("--scene", metavar="FILE.json",
                        help="run the several-obstacle closed loop over this scene ({\"obstacles\": [{\"center\": "
                        "[x, y], \"radius\": r}, ...]}, docs/schema/scene.schema.json) instead of Table II: rows "
-                       "nominal, sequential, exact, exact-norm; collision and stall rates, infeasibility events, "
+                       "nominal, sequential, exact, exact-norm (and sampled-data with --sampled-data); collision "
+                       "and stall rates, infeasibility events, "
                        "the cause of every collision; --figures draws the trajectories over the field; runs in "
-                       "chunks, so --scheduler, --workers and --checkpoint apply. Exit 0 "
-                       "after a run, 2 on bad input (e.g. a scene covering the start box)")
+                       "chunks, so --scheduler, --workers and --checkpoint apply; --readings, --obstacle-center "
+                       "and --obstacle-radius do not (refused). Exit 0 after a run, 2 on bad input (e.g. a "
+                       "scene covering the start box), 130 when interrupted, with nothing written")
     field.add_argument("--random-obstacles", type=positive_int, metavar="K",
                        help="as --scene, over K non-overlapping random obstacles drawn with --seed")
     add_distributed_options(p)
-    p.set_defaults(func=run)
+    # The parser's own defaults of the Table II-only options: run() refuses another value with a
+    # field (the several-obstacle study would ignore it silently).
+    p.set_defaults(func=run, table_ii_only_defaults={dest: p.get_default(dest) for dest in _TABLE_II_ONLY})
+
+
+def _check_field_options(args: argparse.Namespace) -> None:
+    """Refuse, before any work, the options a ``--scene`` / ``--random-obstacles`` run would ignore.
+
+    Only a value other than the parser's default is detectable (and matters): the study over a
+    scene runs the one reading given by --integrator, --goal, --collision, --clip, and takes its
+    obstacles from the scene.
+
+    Raises
+    ------
+    InvalidArgument
+        ``--readings``, ``--obstacle-center`` or ``--obstacle-radius`` given another value.
+    """
+    defaults: dict[str, object] = args.table_ii_only_defaults
+    given: list[str] = []
+    for dest, option in _TABLE_II_ONLY.items():
+        value = getattr(args, dest)
+        if value != defaults[dest]:
+            shown = " ".join(f"{x:g}" for x in value) if isinstance(value, list) else (
+                f"{value:g}" if isinstance(value, float) else str(value))
+            given.append(f"{option} {shown}")
+    if given:
+        field = "--scene" if args.scene else "--random-obstacles"
+        raise InvalidArgument(f"{', '.join(given)}: not used with {field} (the several-obstacle study runs one "
+                              "reading, the one of --integrator/--goal/--collision/--clip, and takes its obstacles "
+                              "from the scene or the random field); drop "
+                              + ("it" if len(given) == 1 else "them"))
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether two output paths are one file: the same path once resolved, or (both existing) one inode."""
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and a.samefile(b)  # hard links, case-insensitive file systems
+    except OSError:  # unreadable: check_output_path has vouched for both paths, so they differ as far as we know
+        return False
 
 
 def _write_csv(exp: mc.Experiment, path: Path | None) -> None:
@@ -95,8 +144,13 @@ def run(args: argparse.Namespace) -> int:
     # Every output path is checked before the (possibly long) run.
     if args.json == "-" and args.csv == "-":
         raise InvalidArgument("--json - and --csv - cannot both write to standard output")
+    if args.scene or args.random_obstacles:
+        _check_field_options(args)
     json_path = check_output_path(args.json, "--json") if args.json else None
     csv_path = check_output_path(args.csv, "--csv") if args.csv else None
+    if json_path is not None and csv_path is not None and _same_file(json_path, csv_path):
+        # the CSV is written after the JSON and would replace it without a word
+        raise InvalidArgument(f"--json and --csv name the same file ({json_path}): give two paths")
     fig_dir = check_output_dir(args.figures, "--figures") if args.figures else None
     prot = mc.Protocol(params=params_from(args), kp=args.kp, kd=args.kd, dt=args.dt, horizon=args.horizon,
                        goal=args.goal, integrator=args.integrator, collision=args.collision, clip=args.clip)

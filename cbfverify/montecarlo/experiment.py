@@ -49,6 +49,12 @@ class Experiment:
     ``interrupted``: the run was stopped (Ctrl-C, SIGTERM); ``results`` holds the rows that
     finished (each over every trial), ``attributions`` is empty unless the attribution finished,
     and the readings after the one in progress are missing.
+
+    ``attributed``: the failure attribution ran to the end over every collision of the attributed
+    row. ``False`` with ``attribution=False`` (``--no-attribution``), without a row to attribute,
+    or when the run was interrupted before the attribution finished; then ``attributions`` is
+    empty although collisions may have occurred, and :func:`experiment_json` writes
+    ``"attribution": null`` instead of zero counts a reader would take for "no cause applied".
     """
 
     protocol: Protocol
@@ -57,6 +63,7 @@ class Experiment:
     attributions: tuple[Attribution, ...]
     seconds: float
     interrupted: bool = False
+    attributed: bool = True
 
     def rate(self, row: str) -> RateSummary:
         """:func:`rate` of row ``row``."""
@@ -101,25 +108,28 @@ def run_experiment(trials: TrialPlan | TrialSet, protocol: Protocol | None = Non
     plan = TrialPlan.of(trials) if isinstance(trials, TrialSet) else trials
     t0 = time.perf_counter()
     rows = default_rows() if rows is None else tuple(rows)
-    attributed = [r for r in rows if r.attribute and _MODES.get(r.fn) == 1]
+    to_attribute = [r for r in rows if r.attribute and _MODES.get(r.fn) == 1]
     try:
         results = run_plan_rows(plan, protocol, rows, progress=progress, executor=executor,
-                                keep=[r.name for r in attributed], per_trial=per_trial)
+                                keep=[r.name for r in to_attribute], per_trial=per_trial)
     except Interrupted as stop:
-        exp = Experiment(protocol, plan, stop.partial, (), time.perf_counter() - t0, interrupted=True)
+        exp = Experiment(protocol, plan, stop.partial, (), time.perf_counter() - t0, interrupted=True,
+                         attributed=False)
         raise Interrupted(exp, str(stop)) from None
     atts: list[Attribution] = []
     try:
         if attribution:
-            for row in attributed:
+            for row in to_attribute:
                 hit = results[row.name].collided_trials
-                assert hit is not None  # kept: the row is in ``attributed``
+                assert hit is not None  # kept: the row is in ``to_attribute``
                 atts += _attribute_chunked(plan, protocol, hit, executor, progress)
     except KeyboardInterrupt:
         # Every row finished; a partial attribution would undercount some causes: none is kept.
-        exp = Experiment(protocol, plan, results, (), time.perf_counter() - t0, interrupted=True)
+        exp = Experiment(protocol, plan, results, (), time.perf_counter() - t0, interrupted=True, attributed=False)
         raise Interrupted(exp, "interrupted during the attribution") from None
-    return Experiment(protocol, plan, results, tuple(atts), time.perf_counter() - t0)
+    # Without a row to attribute nothing was attributed either: zero counts would read as "no cause".
+    return Experiment(protocol, plan, results, tuple(atts), time.perf_counter() - t0,
+                      attributed=attribution and bool(to_attribute))
 
 
 #: Collisions attributed per chunk (each a continuous-time solve_ivp run and a zero-order-hold rerun).

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -14,6 +15,9 @@ from cbfverify.montecarlo.protocol import Protocol
 from cbfverify.montecarlo.rows import saturated_pd
 from cbfverify.montecarlo.simulate import Trajectory, _min_h, _norm, trajectory
 from cbfverify.output import save_figure, save_npz
+
+if TYPE_CHECKING:  # the several-obstacle module is imported lazily, where a figure is drawn
+    from cbfverify.montecarlo.multi import FieldRow
 
 __all__ = ["SHOWCASE", "Showcase", "plot_field", "plot_figures", "showcase"]
 
@@ -134,13 +138,37 @@ def plot_figures(sc: Showcase, outdir: str | Path) -> list[Path]:
     return files
 
 
-def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40) -> list[Path]:
+def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40, rows: Sequence[FieldRow] | None = None
+               ) -> list[Path]:
     """Trajectories over the obstacle field, one panel per row (PNG, SVG) and the raw arrays (.npz).
 
-    ``exp`` is a :class:`cbfverify.montecarlo.multi.FieldExperiment`. The first ``trajectories``
-    trials of every row are re-simulated (the arithmetic of the study) and drawn over the
-    obstacles: red where the trial collides, grey where it stalls, blue otherwise; starts are
-    dots, goals stars.
+    The first ``trajectories`` trials of every row of ``exp.results`` (the ``sampled-data`` row
+    and any custom row included) are re-simulated (the arithmetic of the study) and drawn over
+    the obstacles: red where the trial collides, grey where it stalls, blue otherwise; starts
+    are dots, goals stars. The .npz holds ``p_<row>`` for every row.
+
+    Parameters
+    ----------
+    exp
+        A :class:`cbfverify.montecarlo.multi.FieldExperiment`.
+    outdir
+        Folder of ``field_trajectories.{png,svg,npz}`` (created if missing).
+    trajectories
+        Trials drawn per row (the first ones).
+    rows
+        The :class:`~cbfverify.montecarlo.multi.FieldRow` objects to re-simulate, looked up by
+        name; default ``exp.rows`` (the rows the study ran), or the default rows for an
+        experiment assembled without them.
+
+    Returns
+    -------
+    list of Path
+        The files written.
+
+    Raises
+    ------
+    InvalidArgument
+        A row of ``exp.results`` with no row object to re-simulate it.
     """
     import matplotlib
 
@@ -149,17 +177,25 @@ def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40) -> list[
 
     from cbfverify.montecarlo.multi import _batch_trajectories, default_field_rows
 
+    prot, prm, scene = exp.protocol, exp.protocol.params, exp.scene
+    # Every row that was run, in the study's order: the rows come from the experiment itself, not
+    # from the default list, which would drop --sampled-data and custom rows without a word.
+    given = tuple(rows) if rows is not None else (tuple(exp.rows) or default_field_rows())
+    known = {r.name: r for r in given}
+    missing = [name for name in exp.results if name not in known]
+    if missing:
+        raise InvalidArgument(f"plot_field: no row to re-simulate {missing}; pass rows= with them "
+                              f"(have {sorted(known)})")
+    drawn = [known[name] for name in exp.results]
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
-    prot, prm, scene = exp.protocol, exp.protocol.params, exp.scene
     m = min(trajectories, len(exp.trials))
     sub = exp.trials.subset(np.arange(m))
-    rows = [r for r in default_field_rows() if r.name in exp.results]
-    fig, axes = plt.subplots(1, len(rows), figsize=(4.2 * len(rows), 4.4), squeeze=False, sharex=True,
+    fig, axes = plt.subplots(1, len(drawn), figsize=(4.2 * len(drawn), 4.4), squeeze=False, sharex=True,
                              sharey=True)
     raw: dict[str, Any] = {"centers": np.array([o.center for o in scene.obstacles]),
                            "radii": np.array([o.radius for o in scene.obstacles]), "p0": sub.p0, "goal": sub.goal}
-    for ax, row in zip(axes[0], rows, strict=True):
+    for ax, row in zip(axes[0], drawn, strict=True):
         res = exp.results[row.name]
         ps = _batch_trajectories(sub, prot, scene, row)
         raw[f"p_{row.name}"] = ps

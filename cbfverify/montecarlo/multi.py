@@ -500,7 +500,14 @@ def attribute_field(trials: TrialSet, protocol: Protocol, scene: Scene, row: Fie
 
 @dataclass(frozen=True, slots=True)
 class FieldExperiment:
-    """Every row over one trial set in one field, with the attribution of every collision of the CBF rows."""
+    """Every row over one trial set in one field, with the attribution of every collision of the CBF rows.
+
+    ``rows``: the rows that were run, in the order of ``results`` (what :func:`plot_field
+    <cbfverify.montecarlo.figures.plot_field>` re-simulates; empty for an experiment assembled by
+    hand). ``attributed``: the attribution ran (``attribution=True`` and some row marked
+    ``attribute``); when false, ``attributions`` is empty whatever collided, and
+    :func:`field_json` writes ``"attribution": null``.
+    """
 
     protocol: Protocol
     scene: Scene
@@ -510,6 +517,8 @@ class FieldExperiment:
     seconds: float
     source: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    rows: tuple[FieldRow, ...] = ()
+    attributed: bool = True
 
     def attribution_counts(self, row: str) -> dict[str, int]:
         """Primary-cause counts of ``row`` over every cause (zeros included)."""
@@ -533,7 +542,8 @@ def run_field_study(trials: TrialSet, protocol: Protocol, scene: Scene, *, rows:
             if row.attribute:
                 atts += attribute_field(trials, protocol, scene, row, np.flatnonzero(results[row.name].collided),
                                         progress=progress)
-    return FieldExperiment(protocol, scene, trials, results, tuple(atts), time.perf_counter() - t0, source)
+    return FieldExperiment(protocol, scene, trials, results, tuple(atts), time.perf_counter() - t0, source,
+                           rows=rows, attributed=attribution and any(r.attribute for r in rows))
 
 
 #: Check id of the chunked several-obstacle study (its chunks' seeds, its checkpoint directory).
@@ -632,26 +642,53 @@ def run_field_montecarlo(n_trials: int, seed: int, protocol: Protocol, scene: Sc
     for row in rows:  # the order of run_field_study: row by row, each row's collisions in trial order
         atts += [FieldAttribution(int(a["trial"]), row.name, str(a["primary"]), tuple(a["causes"]), dict(a["facts"]))
                  for r in by_row[row.name] for a in r["attributions"]]
-    return FieldExperiment(protocol, scene, trials, results, tuple(atts), time.perf_counter() - t0, source)
+    return FieldExperiment(protocol, scene, trials, results, tuple(atts), time.perf_counter() - t0, source,
+                           rows=rows, attributed=attribution and any(r.attribute for r in rows))
+
+
+#: Keys of :meth:`Protocol.to_dict` that describe Table II's single obstacle: the scene replaces them,
+#: so the several-obstacle document leaves them out rather than record an obstacle that was not there.
+_SINGLE_OBSTACLE_KEYS = ("obstacle_center", "obstacle_radius")
 
 
 def field_json(exp: FieldExperiment, *, examples: int = 5) -> dict[str, Any]:
-    """The JSON document of ``cbfverify montecarlo --scene/--random-obstacles --json``."""
+    """The JSON document of ``cbfverify montecarlo --scene/--random-obstacles --json``.
+
+    Parameters
+    ----------
+    exp
+        The study (:func:`run_field_montecarlo` or :func:`run_field_study`).
+    examples
+        At most this many attributed collisions per ``row/cause`` in ``attribution_examples``.
+
+    Returns
+    -------
+    dict
+        ``scene``, ``scene_source``, ``protocol`` (:meth:`Protocol.to_dict` without
+        ``obstacle_center`` and ``obstacle_radius``: the obstacles are the scene's), ``trials``,
+        ``seed``, ``goal_tol``, ``rows`` (row -> :meth:`FieldRowResult.summary`), ``functions``,
+        ``attribution`` (row -> primary cause -> count; ``null`` when the attribution did not run,
+        ``exp.attributed`` false, e.g. ``--no-attribution``), ``causes``, ``attribution_examples``
+        (``null`` likewise) and ``seconds``.
+    """
     ex: dict[str, list[dict[str, Any]]] = {}
     for a in exp.attributions:
         lst = ex.setdefault(f"{a.row}/{a.primary}", [])
         if len(lst) < examples:
             lst.append({"trial": a.trial, "causes": list(a.causes), **a.facts})
+    prot = {k: v for k, v in exp.protocol.to_dict().items() if k not in _SINGLE_OBSTACLE_KEYS}
+    # null, not zero counts, when the attribution did not run: the collisions have no cause then
+    att = ({r: exp.attribution_counts(r) for r in exp.results if any(a.row == r for a in exp.attributions)
+            or r != "nominal"} if exp.attributed else None)
     return jsonable({
-        "scene": exp.scene.to_dict(), "scene_source": exp.source, "protocol": exp.protocol.to_dict(),
+        "scene": exp.scene.to_dict(), "scene_source": exp.source, "protocol": prot,
         "trials": len(exp.trials), "seed": exp.trials.seed, "goal_tol": GOAL_TOL,
         "rows": {k: v.summary() for k, v in exp.results.items()},
         # what each row ran (a partial with its arguments: the sampled-data row's dt and method)
         "functions": {k: v.function for k, v in exp.results.items()},
-        "attribution": {r: exp.attribution_counts(r) for r in exp.results if any(a.row == r for a in exp.attributions)
-                        or r != "nominal"},
+        "attribution": att,
         "causes": [{"id": c, "description": d} for c, d in FIELD_CAUSES.items()],
-        "attribution_examples": ex, "seconds": exp.seconds,
+        "attribution_examples": ex if exp.attributed else None, "seconds": exp.seconds,
     })
 
 
@@ -669,6 +706,8 @@ def field_summary_text(exp: FieldExperiment) -> str:
         s = res.summary()
         lines.append(f"{name:12s} {cell(s['collisions']):>22s} {cell(s['stalls']):>22s} "
                      f"{cell(s['infeasible_trials']):>22s} {cell(s['violation_trials']):>22s}")
+    if not exp.attributed:
+        lines.append("causes: not attributed (the attribution did not run, --no-attribution)")
     for name in exp.results:
         counts = {k: v for k, v in exp.attribution_counts(name).items() if v}
         if counts:

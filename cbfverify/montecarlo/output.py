@@ -32,6 +32,10 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
     ``"interrupted"``: ``true`` when the run was stopped (Ctrl-C, SIGTERM); then ``rates`` holds
     the rows that finished (each over every trial), ``readings`` the readings that finished,
     ``finished`` says which, and the mean intervention is ``null`` without the filter row.
+
+    ``attribution``, ``attribution_all`` and ``attribution_examples`` are ``null`` when the
+    attribution did not run (``exp.attributed`` false: ``--no-attribution``, or interrupted before
+    it finished), so that a skipped attribution is not read as "no cause applied".
     """
     have_filter = "filter" in exp.results
     mi = exp.intervention("nominal", "all") if have_filter else None
@@ -52,10 +56,11 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
         "max_norm": {k: v.max_norm for k, v in exp.results.items()},
         "starts_outside_S2": next((v.starts_outside_s2 for v in exp.results.values()), None),
         "collisions_outside_S2": {k: v.collisions_outside_s2 for k, v in exp.results.items()},
-        "attribution": exp.attribution_counts(),
-        "attribution_all": exp.applicable_counts(),
+        # null, not zero counts, when the attribution did not run (the collisions have no cause then)
+        "attribution": exp.attribution_counts() if exp.attributed else None,
+        "attribution_all": exp.applicable_counts() if exp.attributed else None,
         "causes": [{"id": c, "description": d} for c, d in CAUSES.items()],
-        "attribution_examples": by_cause,
+        "attribution_examples": by_cause if exp.attributed else None,
         "mean_intervention": mi.mean if mi is not None else None,
         "mean_intervention_ci95": list(mi.ci95) if mi is not None else None,
         "mean_intervention_reading": "||u - u_nom|| over every step of every successful filter trial",
@@ -152,7 +157,12 @@ def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str
     mt = readings[0].mean_tests().get("nominal/all") if readings else None
     if mt is not None:
         lines.append("  " + mt.statement)
-    if exp.attributions:
+    if not exp.attributed:
+        lines.append("failure attribution: not run"
+                     + (" (--no-attribution, or interrupted before it finished)" if exp.interrupted
+                        else " (--no-attribution)")
+                     + f"; the filter's {exp.rate('filter').collisions} collision(s) have no cause assigned")
+    elif exp.attributions:
         counts = {k: v for k, v in exp.attribution_counts().items() if v}
         lines.append("primary causes of the filter's collisions: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
         allc = {k: v for k, v in exp.applicable_counts().items() if v}
