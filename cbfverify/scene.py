@@ -165,6 +165,17 @@ def scene_from_dict(data: Any, *, source: str = "scene") -> Scene:
         raise type(err)(f"{source}: {err}") from None
 
 
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    # json keeps the last of two equal keys; in a scene ("radius": 1, "radius": 2) that is a mistake
+    # in the file, not a choice.
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise InvalidArgument(f"key {key!r} appears twice in one object (values {out[key]!r} and {value!r})")
+        out[key] = value
+    return out
+
+
 def load_scene(path: str | Path) -> Scene:
     """Read a scene file (JSON, format in the module docstring).
 
@@ -183,8 +194,10 @@ def load_scene(path: str | Path) -> Scene:
         raise InvalidArgument(f"scene file {str(p)!r}: not UTF-8 text (byte {err.start}: {err.reason}); a scene "
                               "is a JSON file") from None
     try:
-        data = json.loads(text)
+        data = json.loads(text, object_pairs_hook=_no_duplicate_keys)
     except json.JSONDecodeError as err:
         raise InvalidArgument(f"scene file {str(p)!r}: not valid JSON (line {err.lineno}, column {err.colno}: "
                               f"{err.msg})") from None
+    except InvalidArgument as err:  # _no_duplicate_keys
+        raise InvalidArgument(f"scene file {str(p)!r}: {err}") from None
     return scene_from_dict(data, source=f"scene file {str(p)!r}")

@@ -71,6 +71,9 @@ def test_file_errors_name_the_path(tmp_path):
     f.write_text("{not json")
     with pytest.raises(InvalidArgument, match="not valid JSON"):
         load_scene(f)
+    f.write_text('{"obstacles": [{"center": [0, 0], "radius": 1, "radius": 2}]}')
+    with pytest.raises(InvalidArgument, match="'radius' appears twice in one object .values 1 and 2."):
+        load_scene(f)
     f.write_bytes(b"\xff\xfe{")
     with pytest.raises(InvalidArgument, match="not UTF-8 text"):
         load_scene(f)
