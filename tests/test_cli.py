@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import signal
@@ -58,6 +59,34 @@ def test_console_script_module_entry() -> None:
 # ---- exit statuses: one mapping for every subcommand ---------------------------------------------
 
 QUICK_VERIFY = ["verify", "--quick", "--check", "sat-bound", "--no-progress"]
+
+
+def test_the_parser_imports_no_monte_carlo_statistics() -> None:
+    # Every command's --help builds the whole parser; the Monte Carlo package's names load on first
+    # use (cbfverify.montecarlo.__getattr__), so the parser's defaults, read from its protocol,
+    # do not pull in scipy's statistics and integrators (about 1 s of start-up, measured with
+    # `python -X importtime -c "from cbfverify.cli import build_parser; build_parser()"`).
+    code = ("import sys\nfrom cbfverify.cli import build_parser\nbuild_parser()\n"
+            "print(sorted(m for m in ('scipy.stats', 'scipy.integrate', 'cbfverify.montecarlo.statistics',"
+            " 'cbfverify.montecarlo.experiment') if m in sys.modules))\n"
+            "import cbfverify.montecarlo as mc\nmc.run_study\n"
+            "print('cbfverify.montecarlo.study' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split("\n")[:2] == ["[]", "True"]
+
+
+def test_the_monte_carlo_package_resolves_every_name_it_exports() -> None:
+    import cbfverify.montecarlo as mc
+
+    names = [*mc.__all__, "_classify", "_advance", "_generic_step", "_min_h"]
+    assert sorted(mc._WHERE) == sorted(names)
+    for name in names:
+        obj = getattr(mc, name)
+        assert getattr(importlib.import_module(f"cbfverify.montecarlo.{mc._WHERE[name]}"), name) is obj
+    assert set(names) <= set(dir(mc))
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        mc.nope  # noqa: B018
 
 
 def test_exit_status_numbers_are_the_documented_ones() -> None:
@@ -284,7 +313,7 @@ def test_progress_bars_show_in_a_notebook_kernel(monkeypatch) -> None:  # type: 
     from cbfverify.progress import Progress, in_notebook
 
     class Shell:
-        config = {"IPKernelApp": {}}
+        config: dict[str, dict[str, object]] = {"IPKernelApp": {}}
 
     monkeypatch.setattr(sys.stderr, "isatty", lambda: False, raising=False)
     monkeypatch.delitem(sys.modules, "IPython", raising=False)
@@ -295,3 +324,33 @@ def test_progress_bars_show_in_a_notebook_kernel(monkeypatch) -> None:  # type: 
     assert in_notebook() and Progress().active and not Progress(enabled=False).active
     fake.get_ipython = lambda: None  # type: ignore[attr-defined]  # plain IPython terminal, no kernel
     assert not in_notebook()
+
+
+@pytest.mark.parametrize("option", [["--obstacle-center", "5", "5"], ["--obstacle-radius", "3"],
+                                    ["--obstacle-center", "5", "5", "--obstacle-radius", "3"]])
+def test_check_scene_rejects_the_single_obstacle_options(option: list[str], tmp_path: Path, monkeypatch,  # type: ignore[no-untyped-def]
+                                                         capsys) -> None:
+    # With --scene the file gives the obstacles; --obstacle-center/--obstacle-radius were silently ignored.
+    from cbfverify import conformance
+    from cbfverify.params import FilterParams
+
+    monkeypatch.setattr(conformance, "check_filter", _never_run)
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps({"obstacles": [{"center": [0, 0], "radius": 1.0}]}))
+    base = ["check", "tests.test_conformance_model:scene_exact", "--scene", str(scene), "--in-process"]
+    assert main([*base, *option]) == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert "--scene" in err and all(o in err for o in option if o.startswith("--"))
+    assert "Traceback" not in err
+    # The defaults given explicitly are not a conflict: the check runs, on the scene's obstacles.
+    calls: list[dict[str, object]] = []
+
+    def record(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(kwargs)
+        raise KeyboardInterrupt  # stop there: what was asked for is all this test looks at
+
+    monkeypatch.setattr(conformance, "check_filter", record)
+    d = FilterParams()
+    explicit = ["--obstacle-center", *map(repr, d.obstacle_center), "--obstacle-radius", repr(d.obstacle_radius)]
+    assert main([*base, *explicit]) == ExitStatus.INTERRUPTED
+    assert len(calls) == 1 and len(calls[0]["problem"].obstacles) == 1  # type: ignore[attr-defined]
