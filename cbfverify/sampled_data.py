@@ -487,7 +487,7 @@ def _project_kernel(s, a, b, mag, U, out, feas):  # type: ignore[no-untyped-def]
     """The candidates of :func:`_project`, state by state (see there)."""
     n, K = b.shape
     lim = U * U * (1.0 + _ACCEPT)
-    cand = np.empty((1 + K + K * (K - 1) // 2 + 2 * K, 2))
+    cand = np.empty((1 + K + K * (K - 1) // 2 + 2 * K + K, 2))
     for i in range(n):
         sx, sy = s[i, 0], s[i, 1]
         m = 0
@@ -515,6 +515,17 @@ def _project_kernel(s, a, b, mag, U, out, feas):  # type: ignore[no-untyped-def]
                     cand[m, 0] = (b[i, j] * ay - b[i, k] * by) / det
                     cand[m, 1] = (bx * b[i, k] - ax * b[i, j]) / det
                     m += 1
+        # The best-effort candidates, for an empty set only: U a_k / |a_k|, the command of the ball
+        # that most increases row k (the half-plane methods' best effort). Without them, where no
+        # line reaches the ball (outside S2, say: every row asks more than U |a_k|) the only
+        # candidate in the ball was s itself, and the "best effort" passed sat(u_nom) through.
+        m0 = m
+        for k in range(K):
+            ax, ay = a[i, k, 0], a[i, k, 1]
+            na = math.sqrt(ax * ax + ay * ay)
+            if na > 0.0 and math.isfinite(na):
+                cand[m, 0], cand[m, 1] = U * (ax / na), U * (ay / na)
+                m += 1
         best = -1
         bestd = np.inf
         alt = 0
@@ -533,7 +544,7 @@ def _project_kernel(s, a, b, mag, U, out, feas):  # type: ignore[no-untyped-def]
                 rel = r / max(mag[i, k], 1e-300)
                 if rel < worst:
                     worst = rel
-            if ok:
+            if ok and c < m0:  # the minimiser is among the candidates of the theorem
                 dd = (x - sx) * (x - sx) + (y - sy) * (y - sy)
                 if dd < bestd:
                     bestd = dd
@@ -557,7 +568,9 @@ def _project(s: FloatArray, a: FloatArray, b: FloatArray, mag: FloatArray, U: fl
     least ``-_ACCEPT`` of its row's magnitude (the rows carry ``_SLACK`` > ``_ACCEPT``, so
     an accepted candidate meets the untightened constraints). Where the set is empty
     the candidate in the ball with the largest smallest relative residual is returned
-    (best effort, outside every guarantee).
+    (best effort, outside every guarantee), among those candidates and the points
+    :math:`U a_k/\|a_k\|` (each row's best command in the ball, the half-plane methods' best
+    effort; these are never taken where the set is nonempty).
     """
     n = b.shape[0]
     out = np.zeros((n, 2))

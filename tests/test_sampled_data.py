@@ -11,6 +11,7 @@ import pytest
 from hypothesis import example, given, settings
 
 from cbfverify import FilterParams, InvalidArgument, ecbf_constraint, safety_filter
+from cbfverify.filters import saturate
 from cbfverify.checks.intersample import gap_claims, grazing_s2_states
 from cbfverify.checks.sampled_data import (
     FilterUnderTest,
@@ -357,3 +358,35 @@ def test_the_authors_theorem_2_bug_is_not_a_certificate() -> None:
     assert np.sum(true_lower > bug_upper * (1 + rel) + ab) > 0.5 * len(d)
     # ... while the faithful margin bounds it everywhere.
     assert np.all(true_lower <= sampled_data_margin(p, v, PRM, dt=T, method="bgp-thm2") * (1 + rel) + ab)
+
+
+def test_one_step_best_effort_brakes_where_its_set_is_empty() -> None:
+    # Outside S2 (5 cm off the obstacle, closing at 2 m/s) every one-step row asks more than the
+    # ball gives: no line reaches the ball, and the best effort used to be sat(u_nom) itself
+    # (accelerating into the obstacle). Now it is the command of the ball that best meets the rows.
+    from cbfverify import sampled_data as sd
+
+    p, v, u = np.array([-1.05, 0.0]), np.array([2.0, 0.0]), np.array([0.5, 0.0])
+    assert not sd.in_second_order_set(p, v) and not sd.sampled_data_feasible(p, v, dt=0.01, method="one-step")
+    out = sd.sampled_data_filter(p, v, u, dt=0.01, method="one-step")
+    assert out[0] < 0 and np.hypot(*out) <= 2.0 * (1 + 1e-12)
+    # On random states whose one-step set is empty, the best effort is never worse than passing
+    # sat(u_nom) through, by the selection's own measure (the smallest relative residual).
+    rng = np.random.default_rng(7)
+    ang = rng.uniform(0, 2 * np.pi, 4000)
+    rad = 1.0 + rng.uniform(0.0, 0.5, 4000)
+    ps = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
+    vs, us = rng.uniform(-3, 3, (4000, 2)), rng.uniform(-3, 3, (4000, 2))
+    empty = ~sd.sampled_data_feasible(ps, vs, dt=0.01, method="one-step")
+    assert empty.sum() > 500
+    pe, ve = np.ascontiguousarray(ps[empty]), np.ascontiguousarray(vs[empty])
+    a, b, _, mag = sd._rows_flat(pe, ve, FilterParams(), 0.01, "one-step", sd.LipschitzDomain())
+    got = sd.sampled_data_filter(pe, ve, us[empty], dt=0.01, method="one-step")
+    sat = saturate(us[empty], 2.0)
+
+    def worst(x: np.ndarray) -> np.ndarray:
+        r = np.einsum("nkx,nx->nk", a, x) - b
+        return np.min(r / np.maximum(mag, 1e-300), axis=1)
+
+    assert np.all(worst(got) >= worst(sat) - 1e-12)
+    assert np.mean(np.all(got == sat, axis=1)) < 0.05
