@@ -36,6 +36,9 @@ __all__ = [
     "FIGURE_RC",
     "STDOUT",
     "atomic_path",
+    "FIGURE_SUFFIXES",
+    "check_distinct_files",
+    "check_figure_path",
     "check_output_dir",
     "check_output_path",
     "reproducible_figures",
@@ -47,6 +50,9 @@ __all__ = [
 
 #: The path that means standard output.
 STDOUT = "-"
+
+#: The figure formats every ``--plot`` / ``--figure`` file accepts (by its suffix).
+FIGURE_SUFFIXES: tuple[str, ...] = (".png", ".svg", ".pdf")
 
 #: rcParams that make matplotlib's output a function of the figure alone: SVG ids
 #: (clip paths, glyphs) are hashes salted with ``svg.hashsalt``, random by default.
@@ -121,6 +127,54 @@ def check_output_path(path: str | os.PathLike[str], option: str, *, stdout: bool
         raise OutputPathError(f"{option} {shown!r}: {str(parent)!r} is not a folder")
     _probe_writable(parent, option, shown)
     return p
+
+
+def check_figure_path(path: str | os.PathLike[str], option: str) -> Path:
+    """:func:`check_output_path` for a figure file, whose suffix must be one of :data:`FIGURE_SUFFIXES`.
+
+    Checked before any work: matplotlib refuses another suffix only when the figure is saved,
+    after the run.
+    """
+    p = check_output_path(path, option, stdout=False)
+    assert p is not None  # stdout=False
+    if p.suffix.lower() not in FIGURE_SUFFIXES:
+        raise OutputPathError(f"{option} {os.fspath(path)!r}: give a file ending in {', '.join(FIGURE_SUFFIXES)}")
+    return p
+
+
+def _same(a: Path, b: Path) -> bool:
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and a.samefile(b)  # hard links, case-insensitive file systems
+    except OSError:
+        return False
+
+
+def check_distinct_files(outputs: Mapping[str, Path | None], inputs: Mapping[str, Path | None] | None = None) -> None:
+    """Refuse, before any work, two outputs that are one file, or an output that is an input file.
+
+    Parameters
+    ----------
+    outputs
+        Option -> the checked output path (``None``: not given, or standard output).
+    inputs
+        Option (or name) -> an input file the command reads.
+
+    Raises
+    ------
+    OutputPathError
+        Two outputs name one file (the later would silently replace the earlier), or an output
+        names an input (which the command would overwrite).
+    """
+    outs = [(k, v) for k, v in outputs.items() if v is not None]
+    for i, (ka, a) in enumerate(outs):
+        for kb, b in outs[:i]:
+            if _same(a, b):
+                raise OutputPathError(f"{kb} and {ka} name the same file ({a}): give two paths")
+        for kb, b in (inputs or {}).items():
+            if b is not None and _same(a, b):
+                raise OutputPathError(f"{ka} {str(a)!r} is the input {kb}: it would be overwritten; give another path")
 
 
 def check_output_dir(path: str | os.PathLike[str], option: str, *, create: bool = True) -> Path:

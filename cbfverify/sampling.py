@@ -158,7 +158,9 @@ def feasibility_boundary_transform(
     reached for :math:`|\delta| \le 1` (there :math:`\max_s b = \lambda^2(\rho^2 + r_o^2)
     \ge 4 U_{\max}\rho`).
     """
-    lam, umax, r = prm.lam, prm.u_max, prm.obstacle_radius
+    # numpy scalars: a square beyond float64 (lam = 1e155, a radius of 1e155) is inf, as in the
+    # arrays below, not Python's OverflowError; sample() replaces the non-finite rows.
+    lam, umax, r = np.float64(prm.lam), np.float64(prm.u_max), np.float64(prm.obstacle_radius)
     rho = np.asarray(rho, dtype=np.float64)
     theta = np.asarray(theta, dtype=np.float64)
     phi = np.asarray(phi, dtype=np.float64)

@@ -149,3 +149,17 @@ def test_json_to_stdout_and_output_paths_checked_before_work(tmp_path: Path,
     # A plot into a missing folder is refused before the log is even read (a missing log would also be 2).
     assert main(["certify-log", str(tmp_path / "missing.csv"), "--plot", str(tmp_path / "no" / "h.png")]) == 2
     assert "--plot" in capsys.readouterr().err
+
+
+def test_output_paths_that_would_lose_data_are_refused_before_any_work(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    f = _write_csv(tmp_path / "log.csv", _closed_loop_log(0.05, 20))
+    before = f.read_text()
+    # a figure format matplotlib cannot write: refused before the run, not an internal error after it
+    assert main(["certify-log", str(f), "--json", str(tmp_path / "c.json"), "--plot", str(tmp_path / "h.txt")]) == 2
+    assert not (tmp_path / "c.json").exists() and "--plot" in capsys.readouterr().err
+    # the report over its own input log
+    assert main(["certify-log", str(f), "--json", str(f)]) == 2
+    assert "is the input FILE" in capsys.readouterr().err and f.read_text() == before
+    with pytest.raises(SystemExit) as e:
+        main(["certify-log", str(f), "--max-listed", "-1"])
+    assert e.value.code == 2

@@ -354,3 +354,9 @@ def test_check_scene_rejects_the_single_obstacle_options(option: list[str], tmp_
     explicit = ["--obstacle-center", *map(repr, d.obstacle_center), "--obstacle-radius", repr(d.obstacle_radius)]
     assert main([*base, *explicit]) == ExitStatus.INTERRUPTED
     assert len(calls) == 1 and len(calls[0]["problem"].obstacles) == 1  # type: ignore[attr-defined]
+
+
+def test_verify_json_and_markdown_on_one_file_are_refused(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    out = tmp_path / "same.out"
+    assert main([*QUICK_VERIFY, "--json", str(out), "--markdown", str(tmp_path / "." / "same.out")]) == 2
+    assert "--json and --markdown name the same file" in capsys.readouterr().err and not out.exists()

@@ -11,7 +11,6 @@ import pytest
 from hypothesis import example, given, settings
 
 from cbfverify import FilterParams, InvalidArgument, ecbf_constraint, safety_filter
-from cbfverify.filters import saturate
 from cbfverify.checks.intersample import gap_claims, grazing_s2_states
 from cbfverify.checks.sampled_data import (
     FilterUnderTest,
@@ -22,6 +21,7 @@ from cbfverify.checks.sampled_data import (
     margin_sound_claims,
     sd_filter_claims,
 )
+from cbfverify.filters import saturate
 from cbfverify.intersample import enclose_min_h
 from cbfverify.sampled_data import (
     ALIASES,

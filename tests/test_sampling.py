@@ -84,3 +84,12 @@ def test_bad_arguments() -> None:
         sampling.sample("nowhere", 3, np.random.default_rng(0))
     with pytest.raises(InvalidArgument):
         sampling.sample("box", -1, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("prm", [FilterParams(lam=1e155), FilterParams(obstacle_radius=1e155)])
+def test_parameters_whose_squares_overflow_still_sample_finite_states(prm: FilterParams) -> None:
+    # lam**2 on a Python float raised OverflowError (an internal error of `cbfverify check`, exit 3);
+    # as numpy scalars the square is inf and sample() replaces the non-finite rows.
+    for name in sampling.STRATA:
+        b = sampling.sample(name, 16, np.random.default_rng(0), prm)
+        assert all(np.isfinite(x).all() for x in (b.p, b.v, b.u_nom))

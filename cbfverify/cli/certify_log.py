@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from cbfverify.certify_log import COLUMNS, certify_log, plot_certificate, read_log
-from cbfverify.cli._common import ExitStatus, add_params_options, params_from
-from cbfverify.output import check_output_path, write_text
+from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from
+from cbfverify.output import check_distinct_files, check_figure_path, check_output_path, write_text
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -26,7 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--json", metavar="PATH",
                    help="write {intervals: [...], unsafe: [...]} as JSON here ('-': standard output)")
     p.add_argument("--plot", metavar="PATH", help="write a plot of h(t) with the certified band here (PNG/SVG/PDF)")
-    p.add_argument("--max-listed", type=int, default=20, metavar="N",
+    p.add_argument("--max-listed", type=nonneg_int, default=20, metavar="N",
                    help="list at most N uncertified intervals on the terminal (default 20; all go to --json)")
     add_params_options(p)
     p.set_defaults(func=run)
@@ -35,7 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 def run(args: argparse.Namespace) -> int:
     # Output paths are checked before any work (cbfverify.output), the input is read next.
     json_path = check_output_path(args.json, "--json") if args.json else None
-    plot_path = check_output_path(args.plot, "--plot", stdout=False) if args.plot else None
+    plot_path = check_figure_path(args.plot, "--plot") if args.plot else None
+    check_distinct_files({"--json": json_path, "--plot": plot_path}, {"FILE": Path(args.file)})
     params = params_from(args)
     log = read_log(args.file)
     cert = certify_log(log, params)

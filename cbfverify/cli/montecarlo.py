@@ -13,7 +13,7 @@ from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, 
 from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
 from cbfverify.interrupts import Interrupted
-from cbfverify.output import atomic_path, check_output_dir, check_output_path, write_text
+from cbfverify.output import atomic_path, check_distinct_files, check_output_dir, check_output_path, write_text
 from cbfverify.progress import Progress
 
 
@@ -118,16 +118,6 @@ def _check_field_options(args: argparse.Namespace) -> None:
                               + ("it" if len(given) == 1 else "them"))
 
 
-def _same_file(a: Path, b: Path) -> bool:
-    """Whether two output paths are one file: the same path once resolved, or (both existing) one inode."""
-    if a.resolve() == b.resolve():
-        return True
-    try:
-        return a.exists() and b.exists() and a.samefile(b)  # hard links, case-insensitive file systems
-    except OSError:  # unreadable: check_output_path has vouched for both paths, so they differ as far as we know
-        return False
-
-
 def _write_csv(exp: mc.Experiment, path: Path | None) -> None:
     """The per-trial CSV, atomically; ``None``: to standard output."""
     if path is not None:
@@ -148,9 +138,8 @@ def run(args: argparse.Namespace) -> int:
         _check_field_options(args)
     json_path = check_output_path(args.json, "--json") if args.json else None
     csv_path = check_output_path(args.csv, "--csv") if args.csv else None
-    if json_path is not None and csv_path is not None and _same_file(json_path, csv_path):
-        # the CSV is written after the JSON and would replace it without a word
-        raise InvalidArgument(f"--json and --csv name the same file ({json_path}): give two paths")
+    # the CSV is written after the JSON and would replace it without a word
+    check_distinct_files({"--json": json_path, "--csv": csv_path})
     fig_dir = check_output_dir(args.figures, "--figures") if args.figures else None
     prot = mc.Protocol(params=params_from(args), kp=args.kp, kd=args.kd, dt=args.dt, horizon=args.horizon,
                        goal=args.goal, integrator=args.integrator, collision=args.collision, clip=args.clip)

@@ -11,7 +11,7 @@ from cbfverify.claims import Report
 from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from, positive_int
 from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
-from cbfverify.output import check_output_path
+from cbfverify.output import check_distinct_files, check_output_path
 from cbfverify.progress import Progress
 
 
@@ -62,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidArgument("--json - and --markdown - cannot both write to standard output")
     json_path = check_output_path(args.json, "--json") if args.json else None
     md_path = check_output_path(args.markdown, "--markdown") if args.markdown else None
+    check_distinct_files({"--json": json_path, "--markdown": md_path})
     to_stdout = "-" in (args.json, args.markdown)
     states = args.states or (verify.QUICK_STATES if args.quick else verify.DEFAULT_STATES)
     params = params_from(args)
