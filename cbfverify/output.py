@@ -135,8 +135,10 @@ def check_figure_path(path: str | os.PathLike[str], option: str) -> Path:
     Checked before any work: matplotlib refuses another suffix only when the figure is saved,
     after the run.
     """
-    p = check_output_path(path, option, stdout=False)
-    assert p is not None  # stdout=False
+    checked = check_output_path(path, option, stdout=False)
+    if checked is None:  # cannot happen: stdout=False refuses "-"
+        raise OutputPathError(f"{option} '-': give a file path")
+    p = checked
     if p.suffix.lower() not in FIGURE_SUFFIXES:
         raise OutputPathError(f"{option} {os.fspath(path)!r}: give a file ending in {', '.join(FIGURE_SUFFIXES)}")
     return p
