@@ -174,9 +174,9 @@ def check_distinct_files(outputs: Mapping[str, Path | None], inputs: Mapping[str
         for kb, b in outs[:i]:
             if _same(a, b):
                 raise OutputPathError(f"{kb} and {ka} name the same file ({a}): give two paths")
-        for kb, b in (inputs or {}).items():
-            if b is not None and _same(a, b):
-                raise OutputPathError(f"{ka} {str(a)!r} is the input {kb}: it would be overwritten; give another path")
+        for kc, c in (inputs or {}).items():
+            if c is not None and _same(a, c):
+                raise OutputPathError(f"{ka} {str(a)!r} is the input {kc}: it would be overwritten; give another path")
 
 
 def check_output_dir(path: str | os.PathLike[str], option: str, *, create: bool = True) -> Path:
