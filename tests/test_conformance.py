@@ -617,3 +617,28 @@ def test_a_non_finite_output_is_not_told_that_atol_covers_it() -> None:
                              shrink=False)
     assert near_zero.counterexample is not None
     assert "--atol covers it" in "\n".join(near_zero.counterexample.lines("c"))
+
+
+@pytest.mark.parametrize("small", [1, 7])
+def test_a_filter_wrong_only_on_small_calls_does_not_conform(small: int) -> None:
+    # Every stratum's first states are sent alone and in batches of 2 and 3 (SMALL_CALLS): a
+    # filter wrong for len(p) <= small passed a sweep of large batches.
+    good = make_filter()
+
+    def wrong_small(p, v, u):  # type: ignore[no-untyped-def]
+        out = np.array(good(p, v, u), dtype=np.float64)
+        return out * 1.5 + 0.1 if len(p) <= small else out
+
+    assert check_filter(good, PRM, states=2000, shrink=False).passed
+    rep = check_filter(wrong_small, PRM, states=2000, shrink=False)
+    assert not rep.passed and rep.failures >= 16
+
+
+def test_the_call_sizes_cover_every_state_once() -> None:
+    from cbfverify.conformance.sweep import SMALL_CALLS, _call_chunks
+
+    for n, bs in ((0, 8), (3, 8), (20, 8), (20, 2), (5000, 1024)):
+        calls = _call_chunks(np.arange(n), bs)
+        assert np.array_equal(np.concatenate(calls) if calls else np.arange(0), np.arange(n))
+        assert all(1 <= len(c) <= bs for c in calls)
+        assert [len(c) for c in calls[:len(SMALL_CALLS)]] == [min(s, bs) for s in SMALL_CALLS][:len(calls)]

@@ -52,6 +52,26 @@ RERUN_STATES = 32
 #: The minimum sample when a budget ends the sweep early: fewer judged states give ``inconclusive``.
 MIN_STATES = 1000
 
+#: The sizes of the first calls of every stratum, before its states go in batches of
+#: ``batch_size``: four states alone, then batches of 2 and 3. A control loop calls a batch
+#: filter with one state; a filter wrong only for a small N (a shape bug, a special case for
+#: ``len(p) == 1``) passed a sweep of large batches alone.
+SMALL_CALLS: tuple[int, ...] = (1, 1, 1, 1, 2, 3)
+
+
+def _call_chunks(idx: NDArray[np.intp], batch_size: int) -> list[NDArray[np.intp]]:
+    """``idx`` (a stratum's judged states, in order) cut into calls: :data:`SMALL_CALLS`, then ``batch_size``."""
+    out: list[NDArray[np.intp]] = []
+    s = 0
+    for size in SMALL_CALLS:
+        if s >= len(idx):
+            break
+        size = min(size, batch_size)
+        out.append(idx[s:s + size])
+        s += size
+    out += [idx[t:t + batch_size] for t in range(s, len(idx), batch_size)]
+    return out
+
 #: The strata of the check: :data:`cbfverify.sampling.STRATA` plus two of judged extreme magnitudes
 #: (``huge`` and ``tiny`` are mostly beyond the float64 range, so they judge few states).
 STRATA: tuple[str, ...] = (*sampling.STRATA, "large-components", "small-components", "near-centre")
@@ -202,8 +222,7 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
     gots = [np.full((p.shape[0], 2), np.nan) for _, p, _, _ in batches]
     raiseds: list[list[str | None]] = [[None] * p.shape[0] for _, p, _, _ in batches]
     runs = [np.zeros(p.shape[0], bool) for _, p, _, _ in batches]
-    chunks = [[idx[s:s + batch_size] for s in range(0, len(idx), batch_size)]
-              for idx in (np.flatnonzero(r.judged) for r in refs)]
+    chunks = [_call_chunks(np.flatnonzero(r.judged), batch_size) for r in refs]
     # Round robin over the strata: a sweep cut short by the budget has covered every stratum alike.
     order = []
     for m in range(max((len(c) for c in chunks), default=0)):
