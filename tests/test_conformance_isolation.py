@@ -103,8 +103,9 @@ def test_budget_gives_an_honest_partial_report():
     assert "PARTIAL" in part.summary()
     # Every stratum got its share before the budget ended (round robin over the strata).
     assert all(s.judged > 0 for s in part.per_stratum if s.stratum != "huge")
-    # Past the minimum sample the partial sweep conforms, and says it is partial.
-    ok = check_filter(slow, states=20_000, budget=1.0, batch_size=16, min_states=50)
+    # Past the minimum sample the partial sweep conforms, and says it is partial. (Each stratum's
+    # first calls are small, SMALL_CALLS: the first ~100 calls judge only ~150 states.)
+    ok = check_filter(slow, states=20_000, budget=1.0, batch_size=16, min_states=10)
     assert ok.passed and ok.budget_exhausted and "PARTIAL" in ok.summary()
 
 
