@@ -547,3 +547,9 @@ def test_help_says_a_field_run_writes_nothing_when_interrupted(capsys) -> None: 
     assert exc.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "no figures; with --scene or --random-obstacles nothing is written and previous files stay" in text
+
+
+def test_a_dt_that_does_not_divide_the_horizon_names_it_and_the_nearest_that_do() -> None:
+    with pytest.raises(InvalidParameter, match=r"dt=0.03 must divide the horizon 20.0 s .* dt = 0.03003, 0.029985"):
+        mc.Protocol(dt=0.03)
+    assert mc.Protocol(dt=0.025).n_steps == 800

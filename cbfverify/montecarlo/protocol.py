@@ -130,7 +130,10 @@ class Protocol:
         # 1e-9 relative: horizon/dt is a ratio of two decimal literals (20 / 0.01 = 2000.0000000000002
         # is not exact in binary), so "whole" means within a few ulps of an integer.
         if abs(steps - round(steps)) > 1e-9 * steps or round(steps) < 1:
-            raise InvalidParameter(f"horizon/dt={steps!r} must be a whole number of steps >= 1")
+            near = [self.horizon / m for m in (math.floor(steps), math.ceil(steps)) if m >= 1]
+            hint = f" (the nearest that do: dt = {', '.join(f'{x:.6g}' for x in near)})" if near else ""
+            raise InvalidParameter(f"dt={self.dt!r} must divide the horizon {self.horizon!r} s into a whole number of "
+                                   f"steps >= 1 (horizon/dt = {steps!r}){hint}")
 
     @property
     def n_steps(self) -> int:
