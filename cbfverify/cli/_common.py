@@ -89,3 +89,26 @@ def params_from(args: argparse.Namespace) -> FilterParams:
     """The :class:`FilterParams` named by :func:`add_params_options` (validated)."""
     return FilterParams(lam=args.lam, u_max=args.u_max, obstacle_center=tuple(args.obstacle_center),
                         obstacle_radius=args.obstacle_radius, eps=args.eps)
+
+
+def remember_defaults(parser: argparse.ArgumentParser, dests: tuple[str, ...]) -> None:
+    """Keep the parser's own defaults of ``dests`` in the parsed namespace, for :func:`changed_options`.
+
+    A subcommand that ignores some options in one of its modes (``--scene``) refuses exactly the
+    values the user changed; argparse does not tell an explicit default from none, and an explicit
+    default is harmless.
+    """
+    parser.set_defaults(option_defaults={d: parser.get_default(d) for d in dests})
+
+
+def changed_options(args: argparse.Namespace, dests: tuple[str, ...]) -> list[str]:
+    """The ``dests`` (kept by :func:`remember_defaults`) whose value differs from the parser's default.
+
+    ``nargs`` options compare by their items (a list against a list or a tuple default).
+    """
+    defaults = args.option_defaults
+
+    def norm(x: object) -> object:
+        return list(x) if isinstance(x, (list, tuple)) else x
+
+    return [d for d in dests if norm(getattr(args, d)) != norm(defaults[d])]

@@ -7,10 +7,21 @@ import sys
 import traceback
 
 from cbfverify import conformance
-from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.cli._common import (
+    ExitStatus,
+    add_params_options,
+    changed_options,
+    finite_float,
+    nonneg_int,
+    params_from,
+    positive_int,
+    remember_defaults,
+)
 from cbfverify.errors import CBFVerifyError, FilterUnderTestError, VerificationError
 from cbfverify.output import check_output_path, write_text
-from cbfverify.params import FilterParams
+
+#: The single obstacle's options, which --scene replaces (refused there when changed).
+_NOT_WITH_SCENE = ("obstacle_center", "obstacle_radius")
 
 # The shared exit statuses (cbfverify.cli._common.ExitStatus); UNDER_TEST is check's own.
 _OK, _FAILED, _USAGE = ExitStatus.OK, ExitStatus.FAILED, ExitStatus.USAGE
@@ -89,17 +100,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     x.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_params_options(p)
     p.set_defaults(func=run)
+    remember_defaults(p, _NOT_WITH_SCENE)
 
 
 def _problem(args: argparse.Namespace) -> conformance.Problem:
     obstacles = None
     if args.scene:
         # The scene file gives the obstacles; the single-obstacle options would be silently ignored.
-        # Their defaults are add_params_options', i.e. FilterParams' (an explicit default is harmless).
-        d = FilterParams()
-        given = [flag for flag, changed in (
-            ("--obstacle-center", [float(c) for c in args.obstacle_center] != list(d.obstacle_center)),
-            ("--obstacle-radius", float(args.obstacle_radius) != d.obstacle_radius)) if changed]
+        given = ["--" + d.replace("_", "-") for d in changed_options(args, _NOT_WITH_SCENE)]
         if given:
             raise _Usage(f"--scene gives the obstacles; {' and '.join(given)} (the single obstacle's) "
                          f"would be ignored: drop {'it' if len(given) == 1 else 'them'}")

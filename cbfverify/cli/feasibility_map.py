@@ -8,7 +8,15 @@ import time
 from pathlib import Path
 
 from cbfverify import maps
-from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, params_from, positive_int
+from cbfverify.cli._common import (
+    ExitStatus,
+    add_params_options,
+    changed_options,
+    finite_float,
+    params_from,
+    positive_int,
+    remember_defaults,
+)
 from cbfverify.errors import InvalidArgument
 from cbfverify.output import check_output_dir, check_output_path
 
@@ -82,9 +90,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    "naive_violates (the sequential composition violates a constraint), norm_bound_active; writes "
                    "DIR/map_scene.png, .svg, .npz (--extent defaults to the scene's box plus 1.5 m); "
                    + ", ".join(flag for _, flag, _ in _NOT_WITH_SCENE) + " do not apply")
-    # The parser's own defaults of those options, so that --scene rejects exactly a value the user
-    # changed (an explicit default is harmless), and the defaults are spelt once, above.
-    p.set_defaults(func=run, not_with_scene_defaults={dest: p.get_default(dest) for dest, _, _ in _NOT_WITH_SCENE})
+    p.set_defaults(func=run)
+    remember_defaults(p, tuple(dest for dest, _, _ in _NOT_WITH_SCENE))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -139,15 +146,8 @@ def _reject_options_without_scene_meaning(args: argparse.Namespace) -> None:
     A --scene map would otherwise run and silently ignore it (a user asking for a radial
     tangential speed or an obstacle centre gets a map that does not show it).
     """
-    defaults = args.not_with_scene_defaults
-
-    def same(value: object, default: object) -> bool:
-        # nargs=2 options arrive as lists, their defaults may be lists or tuples.
-        if isinstance(value, (list, tuple)) and isinstance(default, (list, tuple)):
-            return list(value) == list(default)
-        return value == default
-
-    given = [(flag, why) for dest, flag, why in _NOT_WITH_SCENE if not same(getattr(args, dest), defaults[dest])]
+    changed = changed_options(args, tuple(dest for dest, _, _ in _NOT_WITH_SCENE))
+    given = [(flag, why) for dest, flag, why in _NOT_WITH_SCENE if dest in changed]
     if given:
         raise InvalidArgument("--scene maps positions over the scene's obstacles and does not use "
                               + "; ".join(f"{flag} ({why})" for flag, why in given) + ": drop "

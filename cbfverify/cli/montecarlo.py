@@ -9,7 +9,16 @@ import tempfile
 from pathlib import Path
 
 from cbfverify import montecarlo as mc
-from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.cli._common import (
+    ExitStatus,
+    add_params_options,
+    changed_options,
+    finite_float,
+    nonneg_int,
+    params_from,
+    positive_int,
+    remember_defaults,
+)
 from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
 from cbfverify.interrupts import Interrupted
@@ -85,9 +94,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     field.add_argument("--random-obstacles", type=positive_int, metavar="K",
                        help="as --scene, over K non-overlapping random obstacles drawn with --seed")
     add_distributed_options(p)
-    # The parser's own defaults of the Table II-only options: run() refuses another value with a
-    # field (the several-obstacle study would ignore it silently).
-    p.set_defaults(func=run, table_ii_only_defaults={dest: p.get_default(dest) for dest in _TABLE_II_ONLY})
+    p.set_defaults(func=run)
+    # run() refuses another value of the Table II-only options with a field (the several-obstacle
+    # study would ignore it silently).
+    remember_defaults(p, tuple(_TABLE_II_ONLY))
 
 
 def _check_field_options(args: argparse.Namespace) -> None:
@@ -102,14 +112,12 @@ def _check_field_options(args: argparse.Namespace) -> None:
     InvalidArgument
         ``--readings``, ``--obstacle-center`` or ``--obstacle-radius`` given another value.
     """
-    defaults: dict[str, object] = args.table_ii_only_defaults
     given: list[str] = []
-    for dest, option in _TABLE_II_ONLY.items():
+    for dest in changed_options(args, tuple(_TABLE_II_ONLY)):
         value = getattr(args, dest)
-        if value != defaults[dest]:
-            shown = " ".join(f"{x:g}" for x in value) if isinstance(value, list) else (
-                f"{value:g}" if isinstance(value, float) else str(value))
-            given.append(f"{option} {shown}")
+        shown = " ".join(f"{x:g}" for x in value) if isinstance(value, list) else (
+            f"{value:g}" if isinstance(value, float) else str(value))
+        given.append(f"{_TABLE_II_ONLY[dest]} {shown}")
     if given:
         field = "--scene" if args.scene else "--random-obstacles"
         raise InvalidArgument(f"{', '.join(given)}: not used with {field} (the several-obstacle study runs one "
