@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument, InvalidParameter
-from cbfverify.maps import grid_axes, grid_problem
+from cbfverify.maps import check_grid, grid_axes, grid_problem
 from cbfverify.multi import Obstacle, multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
 from cbfverify.output import save_figure, save_npz
@@ -108,9 +108,7 @@ class FieldMapSpec:
             ext = tuple(_finite("extent", x) for x in self.extent)
             if len(ext) != 4 or not (ext[0] < ext[1] and ext[2] < ext[3]):
                 raise InvalidParameter(f"extent={self.extent!r} must be (xmin, xmax, ymin, ymax) with min < max")
-            reason = grid_problem(ext, (self.resolution, self.resolution))  # type: ignore[arg-type]
-            if reason is not None:
-                raise InvalidParameter(f"extent={ext!r} at resolution {self.resolution} x {self.resolution}: {reason}")
+            check_grid(ext, (self.resolution, self.resolution), error=InvalidParameter)  # type: ignore[arg-type]
             object.__setattr__(self, "extent", ext)
         for name in ("velocity", "goal"):
             val = getattr(self, name)

@@ -87,6 +87,7 @@ __all__ = [
     "FeasibilityMap",
     "MapSpec",
     "compute_map",
+    "check_grid",
     "grid_axes",
     "grid_problem",
     "load_npz",
@@ -233,6 +234,17 @@ def grid_problem(extent: tuple[float, float, float, float], resolution: tuple[in
     return _axis_problem("x", xmin, xmax, nx) or _axis_problem("y", ymin, ymax, ny)
 
 
+def check_grid(extent: tuple[float, float, float, float], resolution: tuple[int, int], *,
+               error: type[InvalidArgument] = InvalidArgument) -> None:
+    """Raise ``error`` if float64 cannot represent the grid, naming the extent, resolution and reason.
+
+    The one check of :class:`MapSpec`, :func:`grid_axes` and :class:`cbfverify.field_maps.FieldMapSpec`.
+    """
+    reason = grid_problem(extent, resolution)
+    if reason is not None:
+        raise error(f"extent={tuple(extent)!r} at resolution {resolution[0]} x {resolution[1]}: {reason}")
+
+
 def grid_axes(extent: tuple[float, float, float, float], resolution: tuple[int, int]) -> tuple[FloatArray, FloatArray]:
     """The grid axes ``x`` (length nx) and ``y`` (length ny), end points included.
 
@@ -244,9 +256,7 @@ def grid_axes(extent: tuple[float, float, float, float], resolution: tuple[int, 
     InvalidArgument
         If float64 cannot represent the grid (:func:`grid_problem`).
     """
-    reason = grid_problem(extent, resolution)
-    if reason is not None:
-        raise InvalidArgument(f"extent={tuple(extent)!r} at resolution {resolution[0]} x {resolution[1]}: {reason}")
+    check_grid(extent, resolution)
     xmin, xmax, ymin, ymax = extent
     nx, ny = resolution
     return np.linspace(xmin, xmax, nx), np.linspace(ymin, ymax, ny)
@@ -338,9 +348,7 @@ class MapSpec:
         object.__setattr__(self, "resolution", (int(nx), int(ny)))
         # Checked here, before any work: a grid whose nodes coincide in float64 would give a
         # degenerate map (a few columns stretched over the extent) and no error.
-        reason = grid_problem((xmin, xmax, ymin, ymax), (int(nx), int(ny)))
-        if reason is not None:
-            raise InvalidArgument(f"extent={ext!r} at resolution {int(nx)} x {int(ny)}: {reason}")
+        check_grid((xmin, xmax, ymin, ymax), (int(nx), int(ny)))
         object.__setattr__(self, "velocity", _pair("velocity", self.velocity))
         object.__setattr__(self, "position", _pair("position", self.position))
         object.__setattr__(self, "goal", _pair("goal", self.goal))
