@@ -16,8 +16,10 @@ Membership of each interval's first sample in the second-order safe set
 :math:`S_2 = \{h \ge 0, \dot h + \lambda h \ge 0\}` is decided exactly
 (:func:`cbfverify.sampled_data.in_second_order_set`).
 
-CSV (with a header line naming the columns, in any order; other columns are ignored)
-or Parquet (``.parquet``/``.pq``, needs ``pyarrow``: ``pip install 'cbfverify[parquet]'``).
+CSV (with a header line naming the columns, in any order; other columns are ignored; a
+UTF-8 byte-order mark is skipped; every row has as many fields as the header; each number in
+decimal or exponent notation, such as ``-1.5``, ``2e-3``: not ``1_000``, which Python's
+``float`` would take) or Parquet (``.parquet``/``.pq``, needs ``pyarrow``: ``pip install 'cbfverify[parquet]'``).
 Malformed input raises :class:`cbfverify.errors.InvalidArgument` naming the row and column.
 """
 
@@ -27,6 +29,7 @@ import csv
 import json
 import math
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +48,9 @@ FloatArray = NDArray[np.float64]
 #: The required columns, in this order in :attr:`TrajectoryLog.table`.
 COLUMNS: tuple[str, ...] = ("t", "px", "py", "vx", "vy", "ux", "uy")
 _PARQUET = (".parquet", ".pq")
+# A number as a CSV log writes it (and as Python's float also reads it, without the underscores,
+# "infinity" and surrounding text float accepts): NaN and inf pass, to be refused as not finite.
+_NUMBER = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf|nan)", re.IGNORECASE)
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,11 +103,14 @@ def _missing(found: Sequence[str], source: str) -> None:
     if missing:
         raise InvalidArgument(f"{source}: missing column(s) {missing}; a log needs the columns {list(COLUMNS)} "
                               f"(found {list(found)})")
+    twice = [c for c in COLUMNS if list(found).count(c) > 1]
+    if twice:  # which of the two is the state? Not ours to guess.
+        raise InvalidArgument(f"{source}: column(s) {twice} appear more than once in the header")
 
 
 def _read_csv(path: Path) -> TrajectoryLog:
     try:
-        with path.open(newline="") as fh:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
             reader = csv.reader(fh)
             header = next(reader, None)
             if header is None:
@@ -113,14 +122,16 @@ def _read_csv(path: Path) -> TrajectoryLog:
             for k, rec in enumerate(reader, start=1):
                 if not rec or all(not x.strip() for x in rec):
                     continue  # blank line
+                if len(rec) != len(names):  # a shifted or truncated row: its columns are not the header's
+                    raise InvalidArgument(f"{path}: row {k} (line {reader.line_num}) has {len(rec)} field(s), "
+                                          f"the header {len(names)}")
                 vals = []
                 for c, j in zip(COLUMNS, idx, strict=True):
-                    text = rec[j].strip() if j < len(rec) else ""
-                    try:
-                        x = float(text)
-                    except ValueError:
+                    text = rec[j].strip()
+                    if not _NUMBER.fullmatch(text):
                         raise InvalidArgument(f"{path}: row {k} (line {reader.line_num}), column {c!r}: "
-                                              f"{text!r} is not a number") from None
+                                              f"{text!r} is not a number")
+                    x = float(text)
                     if not math.isfinite(x):
                         raise InvalidArgument(f"{path}: row {k} (line {reader.line_num}), column {c!r}: "
                                               f"{text!r} is not finite")
@@ -139,12 +150,15 @@ def _read_parquet(path: Path) -> TrajectoryLog:
     except ImportError as err:
         raise InvalidArgument(f"{path}: reading Parquet needs pyarrow (pip install 'cbfverify[parquet]')") from err
     try:
-        tab = pq.read_table(path)
+        # The header first (a column twice is our message, not pyarrow's), then only the log's columns.
+        _missing(pq.read_schema(path).names, str(path))
+        tab = pq.read_table(path, columns=list(COLUMNS))
     except OSError as err:
         raise InvalidArgument(f"cannot read {path}: {err}") from err
+    except InvalidArgument:
+        raise
     except Exception as err:  # pyarrow's own ArrowInvalid etc.: a malformed file, not our bug
         raise InvalidArgument(f"{path}: not a readable Parquet file: {err}") from err
-    _missing(tab.column_names, str(path))
     cols = []
     for c in COLUMNS:
         col = tab.column(c).to_numpy(zero_copy_only=False)

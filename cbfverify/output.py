@@ -34,6 +34,7 @@ from cbfverify.errors import OutputPathError
 
 __all__ = [
     "FIGURE_RC",
+    "counted",
     "STDOUT",
     "atomic_path",
     "FIGURE_SUFFIXES",
@@ -64,6 +65,11 @@ _FIGURE_METADATA: dict[str, dict[str, Any]] = {
     "png": {"Software": None},
     "pdf": {"CreationDate": None, "ModDate": None, "Producer": None, "Creator": None},
 }
+
+
+def counted(n: int, noun: str) -> str:
+    """``"1 obstacle"``, ``"2 obstacles"``, ``"12,000 states"``: a count and its noun, singular for one."""
+    return f"{n:,} {noun}{'' if n == 1 else 's'}"
 
 
 def _probe_writable(folder: Path, option: str, shown: str) -> None:

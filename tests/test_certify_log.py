@@ -163,3 +163,40 @@ def test_output_paths_that_would_lose_data_are_refused_before_any_work(tmp_path:
     with pytest.raises(SystemExit) as e:
         main(["certify-log", str(f), "--max-listed", "-1"])
     assert e.value.code == 2
+
+
+def test_a_byte_order_mark_is_skipped(tmp_path: Path) -> None:
+    table = _closed_loop_log(0.05, 4)
+    f = _write_csv(tmp_path / "bom.csv", table)
+    f.write_bytes(b"\xef\xbb\xbf" + f.read_bytes())  # as spreadsheet programs save "CSV UTF-8"
+    assert np.array_equal(read_log(f).table, table)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda lines: lines.__setitem__(2, lines[2] + ",7.0"), "row 2 (line 3) has 8 field(s), the header 7"),
+    (lambda lines: lines.__setitem__(3, lines[3].rsplit(",", 1)[0]), "row 3 (line 4) has 6 field(s), the header 7"),
+    (lambda lines: lines.__setitem__(0, lines[0] + ",px"), "column(s) ['px'] appear more than once"),
+    (lambda lines: lines.__setitem__(2, "1_000" + lines[2][lines[2].index(","):]), "'1_000' is not a number"),
+    (lambda lines: lines.__setitem__(2, " 0.1x" + lines[2][lines[2].index(","):]), "'0.1x' is not a number"),
+])
+def test_rows_that_do_not_fit_the_header_are_refused(tmp_path: Path, edit, message: str) -> None:  # type: ignore[no-untyped-def]
+    f = _write_csv(tmp_path / "log.csv", _closed_loop_log(0.05, 5))
+    lines = f.read_text().splitlines()
+    if "px" in message:  # a duplicated column needs a value in every row too
+        lines = [lines[0]] + [ln + ",0.0" for ln in lines[1:]]
+    edit(lines)
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InvalidArgument) as err:
+        read_log(f)
+    assert message in str(err.value)
+
+
+def test_parquet_with_a_column_twice_is_refused(tmp_path: Path) -> None:
+    pa = pytest.importorskip("pyarrow")
+    pq = pytest.importorskip("pyarrow.parquet")
+    table = _closed_loop_log(0.05, 4)
+    arrays = [pa.array(table[:, j]) for j in range(len(COLUMNS))] + [pa.array(table[:, 0] + 1.0)]
+    f = tmp_path / "twice.parquet"
+    pq.write_table(pa.Table.from_arrays(arrays, names=[*COLUMNS, "t"]), f)
+    with pytest.raises(InvalidArgument, match=r"column\(s\) \['t'\] appear more than once"):
+        read_log(f)

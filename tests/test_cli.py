@@ -360,3 +360,27 @@ def test_verify_json_and_markdown_on_one_file_are_refused(tmp_path: Path, capsys
     out = tmp_path / "same.out"
     assert main([*QUICK_VERIFY, "--json", str(out), "--markdown", str(tmp_path / "." / "same.out")]) == 2
     assert "--json and --markdown name the same file" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.parametrize(("text", "value"), [("-2e0", -2.0), ("-2.5E-1", -0.25), ("-.5e1", -5.0), ("-3", -3.0)])
+def test_a_negative_number_in_exponent_form_is_a_value_not_an_option(text: str, value: float) -> None:
+    from cbfverify.cli import build_parser
+
+    args = build_parser().parse_args(["intersample", "--p", text, "0", "--v", "1", "0", "--u", "0", "0",
+                                      "--dt", "0.01"])
+    assert args.p == [value, 0.0]
+
+
+def test_a_negative_non_finite_value_is_refused_by_its_option(capsys: pytest.CaptureFixture[str]) -> None:
+    # -inf reaches the option's own type (one message naming it), not "expected 2 arguments".
+    with pytest.raises(SystemExit) as exc:
+        main(["intersample", "--p", "-inf", "0", "--v", "1", "0", "--u", "0", "0", "--dt", "0.01"])
+    assert exc.value.code == 2
+    assert "'-inf' must be finite" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option", [["--figure", "x.png"], ["--sides", "12"], ["--methods", "osqp-warm"],
+                                    ["--calls", "5"], ["--obstacle-radius", "2"]])
+def test_bench_obstacles_refuses_the_options_it_would_ignore(option: list[str], capsys) -> None:  # type: ignore[no-untyped-def]
+    assert main(["bench", "--obstacles", "2", *option]) == ExitStatus.USAGE
+    assert f"{option[0]} would be ignored" in capsys.readouterr().err

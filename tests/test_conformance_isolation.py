@@ -144,3 +144,22 @@ def test_a_closure_cannot_be_isolated_and_says_what_to_do():
 
     with pytest.raises(InvalidArgument, match="MODULE:FUNCTION"):
         check_filter(closure, states=100, isolate=True)
+
+
+def test_a_script_without_a_main_guard_is_told_to_add_one(bad_module):
+    # spawn imports the script again in the child, which calls check_filter once more at its top
+    # level: that is the user's script, not their filter crashing, and the error says what to do.
+    (bad_module / "unguarded.py").write_text(textwrap.dedent("""
+        from cbfverify.conformance import check_filter
+        from cbfverify.errors import InvalidArgument
+        try:
+            check_filter("bad_filters:good", isolate=True, states=64)
+        except InvalidArgument as err:
+            print("REFUSED:", err)
+        else:
+            print("NO ERROR")
+    """))
+    out = subprocess.run([sys.executable, "unguarded.py"], cwd=bad_module, capture_output=True, text=True,
+                         timeout=300)
+    assert out.stdout.startswith("REFUSED:"), (out.stdout, out.stderr)
+    assert 'if __name__ == "__main__":' in out.stdout

@@ -178,3 +178,10 @@ def test_regenerating_the_tracked_figures_gives_the_tracked_bytes(tmp_path: Path
     for name in ("fig1_trajectories", "fig2_control_norms", "fig3_barrier"):
         for ext in ("svg", "png"):
             assert (tmp_path / f"{name}.{ext}").read_bytes() == (root / "docs" / "img" / f"{name}.{ext}").read_bytes()
+
+
+def test_counted_is_singular_for_one() -> None:
+    from cbfverify.output import counted
+
+    assert [counted(n, "obstacle") for n in (0, 1, 2, 12000)] == ["0 obstacles", "1 obstacle", "2 obstacles",
+                                                                   "12,000 obstacles"]

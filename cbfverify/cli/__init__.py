@@ -20,6 +20,7 @@ import argparse
 import importlib
 import os
 import pkgutil
+import re
 import signal
 import sys
 import traceback
@@ -35,6 +36,12 @@ __all__ = ["DEBUG_ENV", "build_parser", "main"]
 
 #: Environment variable that makes an internal error print its traceback (as ``--debug`` does).
 DEBUG_ENV = "CBFVERIFY_DEBUG"
+
+# What argparse takes for a negative number rather than an option: its own pattern accepts only
+# -2 and -2.5, so `--p -2e0 0` stopped with "expected 2 arguments". This one also takes an
+# exponent and -inf / -nan (which the option's own type then refuses with a message naming it).
+# No option of cbfverify looks like a negative number, so nothing else changes.
+_NEGATIVE_NUMBER = re.compile(r"^-(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf(?:inity)?|nan)$", re.IGNORECASE)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     for sp in sub.choices.values():
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="print the traceback of an internal error")
+    for ps in (parser, *sub.choices.values()):
+        ps._negative_number_matcher = _NEGATIVE_NUMBER  # private, but the one hook argparse has
     return parser
 
 

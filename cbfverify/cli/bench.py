@@ -9,7 +9,16 @@ import sys
 from pathlib import Path
 
 from cbfverify import bench
-from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, nonneg_int, params_from, positive_int
+from cbfverify.cli._common import (
+    ExitStatus,
+    add_params_options,
+    changed_options,
+    finite_float,
+    nonneg_int,
+    params_from,
+    positive_int,
+    remember_defaults,
+)
 from cbfverify.errors import InvalidArgument
 from cbfverify.interrupts import Interrupted
 from cbfverify.output import check_output_dir, check_output_path, write_text
@@ -20,6 +29,11 @@ FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
 
 #: --quick: 300 states / calls per method and 50 batches (well under the 60 s budget).
 QUICK_CALLS, QUICK_BATCHES = 300, 50
+
+#: Options of Fig. 4's comparison that --obstacles (a different comparison, its own random scenes)
+#: would ignore: refused when given, rather than silently dropped.
+_NOT_WITH_OBSTACLES = ("calls", "batches", "min_seconds", "methods", "sides", "figure", "obstacle_center",
+                       "obstacle_radius")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -57,8 +71,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--obstacles", type=positive_int, nargs="+", metavar="K", default=None,
                    help="instead of Fig. 4: time the several-obstacle filter multi_filter for each K (e.g. "
                    "--obstacles 1 8) against safety_filter, warm-started OSQP and DAQP (the bench extra) on the "
-                   "same states, with the ratios of issue 18's goals; --quick, --seed, --json apply")
+                   "same states, with the ratios of issue 18's goals; --quick, --seed, --json, --lam, --u-max, "
+                   "--eps apply (the obstacles are random scenes; the other options are refused)")
     p.set_defaults(func=run)
+    remember_defaults(p, _NOT_WITH_OBSTACLES)
 
 
 def figure_path(text: str) -> Path:
@@ -74,6 +90,11 @@ def figure_path(text: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.obstacles:
+        given = ["--" + d.replace("_", "-") for d in changed_options(args, _NOT_WITH_OBSTACLES)]
+        if given:
+            raise InvalidArgument(f"--obstacles times the several-obstacle filter on random scenes; "
+                                  f"{' and '.join(given)} would be ignored: drop {'it' if len(given) == 1 else 'them'}")
     # Every output path is checked before the run.
     json_path = check_output_path(args.json, "--json") if args.json else None
     fig_path = figure_path(args.figure) if args.figure else None

@@ -33,6 +33,16 @@ FloatArray = NDArray[np.float64]
 #: Seconds the child may take to start and import the filter's module, on top of ``timeout``.
 STARTUP_SECONDS = 120.0
 
+#: The exit status of a spawned child that was itself about to start a checker: the script that
+#: called ``check_filter(isolate=True)`` did so at its top level, and spawn re-imports the main
+#: module in the child (multiprocessing's "bootstrapping phase" error, which the parent would
+#: otherwise report as the filter crashing while starting).
+_MAIN_GUARD_EXIT = 86
+_MAIN_GUARD = ("check_filter(isolate=True) runs the filter in a child process started "
+               "with multiprocessing's spawn method, which imports your script's main module again in the child; "
+               "the script calls the check at its top level, so the child tried to start one more. Put the call "
+               "under `if __name__ == \"__main__\":`, or pass isolate=False")
+
 
 class _BadOutput(Exception):
     """The implementation returned complex or non-float values: every state of the batch fails."""
@@ -272,6 +282,10 @@ class IsolatedCaller:
     def __init__(self, spec: tuple[Any, ...], scalar: bool, timeout: float) -> None:
         self.timeout = float(timeout)
         self.flush_to_zero = False
+        if getattr(multiprocessing.current_process(), "_inheriting", False):
+            # In the child, importing the main module (see _MAIN_GUARD): a distinct status for the parent.
+            print(f"cbfverify: {_MAIN_GUARD}", file=sys.stderr)
+            sys.exit(_MAIN_GUARD_EXIT)
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_child_main, args=(child, spec, scalar), daemon=True,
@@ -296,6 +310,8 @@ class IsolatedCaller:
         except (EOFError, ConnectionResetError, BrokenPipeError):
             self._proc.join(5)
             code = self._proc.exitcode
+            if code == _MAIN_GUARD_EXIT and during.startswith("while starting"):
+                raise InvalidArgument(_MAIN_GUARD) from None
             how = (f"killed by {_signal_name(code)}" if code is not None and code < 0 else
                    f"exited with status {code}")
             raise FilterUnderTestError(f"the filter under test terminated its process {during}: {how} "

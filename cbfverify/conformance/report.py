@@ -12,6 +12,7 @@ from typing import Any
 from cbfverify.conformance.reference import CHECKS, Problem
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument
+from cbfverify.output import counted
 from cbfverify.params import FilterParams
 
 __all__ = ["CLASSES", "NOISE_FACTOR", "NOISE_RTOL", "ConformanceReport", "Counterexample", "StratumResult"]
@@ -390,7 +391,7 @@ class ConformanceReport:
         """A few lines for a terminal."""
         verdict = {"conforms": "CONFORMS", "does not conform": "DOES NOT CONFORM",
                    "inconclusive": "INCONCLUSIVE"}[self.verdict]
-        lines = [f"{verdict}: {self.states_checked:,} states judged, {self.failures:,} failing, "
+        lines = [f"{verdict}: {counted(self.states_checked, 'state')} judged, {self.failures:,} failing, "
                  f"worst error {self.worst_error:.3g} x tolerance; worst absolute error {self.worst_abs_error:.3g}, "
                  f"worst relative error {self.worst_rel_error:.3g}"
                  + (f" (PARTIAL: the budget ended the sweep after {self.states_checked:,} of "

@@ -14,7 +14,7 @@ from cbfverify.filters import safety_filter
 from cbfverify.montecarlo.protocol import Protocol
 from cbfverify.montecarlo.rows import saturated_pd
 from cbfverify.montecarlo.simulate import Trajectory, _min_h, _norm, trajectory
-from cbfverify.output import save_figure, save_npz
+from cbfverify.output import counted, save_figure, save_npz
 
 if TYPE_CHECKING:  # the several-obstacle module is imported lazily, where a figure is drawn
     from cbfverify.montecarlo.multi import FieldRow
@@ -213,7 +213,8 @@ def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40, rows: Se
         ax.set_xlabel("$p_x$ [m]")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("$p_y$ [m]")
-    fig.suptitle(f"{len(scene)} obstacles, first {m} trials (red: collision, grey: stall, blue: reached); "
+    fig.suptitle(f"{counted(len(scene), 'obstacle')}, first {counted(m, 'trial')} "
+                 "(red: collision, grey: stall, blue: reached); "
                  f"$k_p$={prot.kp:g}, $k_d$={prot.kd:g}, $\\lambda$={prm.lam:g}, $U_{{max}}$={prm.u_max:g}, "
                  f"dt={prot.dt:g} s, {prot.integrator}", fontsize=9)
     files: list[Path] = []

@@ -66,6 +66,7 @@ from cbfverify.montecarlo.simulate import integrate_step
 from cbfverify.montecarlo.statistics import wilson_interval
 from cbfverify.multi import multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
+from cbfverify.output import counted
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
 from cbfverify.rounding import UNIT_ROUNDOFF
@@ -343,7 +344,7 @@ def run_field_rows(trials: TrialSet, protocol: Protocol, scene: Scene, rows: Seq
     progress = Progress(enabled=False) if progress is None else progress
     out: dict[str, FieldRowResult] = {}
     for row in rows:
-        with progress.stage(f"{row.name} ({len(scene)} obstacles, {protocol.label()})",
+        with progress.stage(f"{row.name} ({counted(len(scene), 'obstacle')}, {protocol.label()})",
                             total=len(trials) * protocol.n_steps, unit="step") as bar:
             out[row.name] = _run_field_row(trials, protocol, scene, row, bar)
     return out
@@ -621,7 +622,7 @@ def run_field_montecarlo(n_trials: int, seed: int, protocol: Protocol, scene: Sc
     run = run_chunks(functools.partial(_field_chunk, protocol=protocol, scene=scene, rows=rows,
                                        attribution=attribution, chunk_size=chunk_size), chunks,
                      executor=executor, progress=progress,
-                     label=f"{len(scene)} obstacles, {len(rows)} rows ({protocol.label()})",
+                     label=f"{counted(len(scene), 'obstacle')}, {counted(len(rows), 'row')} ({protocol.label()})",
                      key={"protocol": protocol.to_dict(), "scene": scene.to_dict(), "trials": n_trials,
                           "rows": [[r.name, callable_key(r.fn), r.attribute] for r in rows],
                           "attribution": attribution, "chunk": chunk_size, "draw": _DRAW})
@@ -694,7 +695,8 @@ def field_json(exp: FieldExperiment, *, examples: int = 5) -> dict[str, Any]:
 
 def field_summary_text(exp: FieldExperiment) -> str:
     """Plain-text table: per row collisions, stalls, infeasibility events, violations (95% Wilson), and causes."""
-    lines = [f"Monte Carlo with {len(exp.scene)} obstacles ({exp.source or 'scene'}), {len(exp.trials):,} trials, "
+    lines = [f"Monte Carlo with {counted(len(exp.scene), 'obstacle')} ({exp.source or 'scene'}), "
+             f"{counted(len(exp.trials), 'trial')}, "
              f"seed {exp.trials.seed}, reading {exp.protocol.label()}",
              f"{'row':12s} {'collisions':>22s} {'stalls':>22s} {'infeasible (trials)':>22s} "
              f"{'violations (trials)':>22s}   (95% Wilson intervals; stall: ends > {GOAL_TOL:g} m from the goal)"]
