@@ -57,6 +57,7 @@ __all__ = [
     "MAX_ATTRIBUTED",
     "MEASURES",
     "SWEEP_PARAMETERS",
+    "HORIZON",
     "TABLE_I",
     "Grid",
     "SweepResult",
@@ -69,6 +70,8 @@ __all__ = [
 SWEEP_PARAMETERS: tuple[str, ...] = ("lam", "u_max", "dt", "obstacle_radius", "eps")
 #: The paper's Table I point (dt from Section V-A), marked on every heat map.
 TABLE_I: dict[str, float] = {"lam": 1.0, "u_max": 2.0, "dt": 0.01, "obstacle_radius": 1.0, "eps": 1e-10}
+#: The Monte Carlo horizon [s] of a grid unless given (Section V: 20 s).
+HORIZON = 20.0
 #: Trials per chunk: a few seconds of the sampled-data filter's per-step Python loop.
 TRIAL_CHUNK = 250
 #: S2 states per chunk (the enclosure is ~10^6 states/s; 20,000 keeps a chunk well under a second).
@@ -117,8 +120,9 @@ class Grid:
     Parameters
     ----------
     lam, u_max, dt, obstacle_radius, eps
-        Values of each parameter (positive, finite, distinct); ``horizon / dt`` must be whole
-        (20 s, Table I).
+        Values of each parameter (positive, finite, distinct); ``horizon / dt`` must be whole.
+    horizon
+        The Monte Carlo horizon [s] of every grid point (one value, not swept; 20 s, Section V).
     """
 
     lam: tuple[float, ...] = (TABLE_I["lam"],)
@@ -126,10 +130,15 @@ class Grid:
     dt: tuple[float, ...] = (TABLE_I["dt"],)
     obstacle_radius: tuple[float, ...] = (TABLE_I["obstacle_radius"],)
     eps: tuple[float, ...] = (TABLE_I["eps"],)
+    horizon: float = HORIZON
 
     def __post_init__(self) -> None:
         for name in SWEEP_PARAMETERS:
             object.__setattr__(self, name, _values(name, getattr(self, name)))
+        h = self.horizon
+        if isinstance(h, bool) or not isinstance(h, (int, float)) or not (math.isfinite(h) and h > 0):
+            raise InvalidArgument(f"horizon={h!r} must be one positive finite number [s] (it is not swept)")
+        object.__setattr__(self, "horizon", float(h))
         for pt in self.points():
             self.protocol(pt)  # validates every point (FilterParams, whole number of steps)
 
@@ -143,16 +152,15 @@ class Grid:
         return [dict(zip(SWEEP_PARAMETERS, combo, strict=True))
                 for combo in itertools.product(*(getattr(self, n) for n in SWEEP_PARAMETERS))]
 
-    @staticmethod
-    def protocol(point: Mapping[str, float]) -> mc.Protocol:
-        """The Monte Carlo protocol (Section V, Table I) at ``point``."""
+    def protocol(self, point: Mapping[str, float]) -> mc.Protocol:
+        """The Monte Carlo protocol (Section V, Table I) at ``point``, over the grid's horizon."""
         prm = FilterParams(lam=point["lam"], u_max=point["u_max"], obstacle_radius=point["obstacle_radius"],
                            eps=point["eps"])
-        return mc.Protocol(params=prm, dt=point["dt"])
+        return mc.Protocol(params=prm, dt=point["dt"], horizon=self.horizon)
 
-    def to_dict(self) -> dict[str, list[float]]:
-        """``{parameter: [values]}``."""
-        return {n: list(getattr(self, n)) for n in SWEEP_PARAMETERS}
+    def to_dict(self) -> dict[str, Any]:
+        """``{parameter: [values]}`` and ``horizon`` (one number)."""
+        return {**{n: list(getattr(self, n)) for n in SWEEP_PARAMETERS}, "horizon": self.horizon}
 
 
 # ---- S2 states ----------------------------------------------------------------------------------

@@ -87,3 +87,15 @@ def test_an_unusable_out_directory_is_refused_before_the_work(tmp_path, capsys) 
     (tmp_path / "f").write_text("")
     assert main(["sweep", "--out", str(tmp_path / "f" / "x"), "--trials", "2", "--no-progress"]) == 2
     assert "--out=" in capsys.readouterr().err
+
+
+def test_the_horizon_is_the_grids_and_every_dt_must_divide_it() -> None:
+    grid = sweep.Grid(dt=(0.02, 0.05), horizon=2.0)
+    assert [grid.protocol(pt).n_steps for pt in grid.points()] == [100, 40]
+    assert grid.to_dict()["horizon"] == 2.0
+    assert sweep.Grid().protocol(sweep.Grid().points()[0]).horizon == sweep.HORIZON
+    with pytest.raises(InvalidArgument, match="horizon 2.0 s"):
+        sweep.Grid(dt=(0.03,), horizon=2.0)
+    for bad in (-1.0, 0.0, float("inf"), (2.0, 4.0), True):
+        with pytest.raises(InvalidArgument, match="horizon="):
+            sweep.Grid(horizon=bad)  # type: ignore[arg-type]

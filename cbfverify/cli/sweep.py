@@ -29,6 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                        ("obstacle_radius", "--obstacle-radius"), ("eps", "--eps")):
         g.add_argument(flag, dest=name, type=finite_float, nargs="+", default=[sweep.TABLE_I[name]],
                        metavar="X", help=f"values of {name} (default {sweep.TABLE_I[name]:g})")
+    p.add_argument("--horizon", type=finite_float, default=sweep.HORIZON,
+                   help=f"Monte Carlo horizon [s] of every grid point, not swept (default {sweep.HORIZON:g}); "
+                   "every --dt must divide it")
     p.add_argument("--trials", type=positive_int, default=1000, help="Monte Carlo trials per grid point (default 1000)")
     p.add_argument("--states", type=positive_int, default=20_000,
                    help="S2 states per grid point for (18), the norm and the dip (default 20,000)")
@@ -51,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise InvalidArgument(f"--out={args.out!r} cannot be used as a directory: {err}") from None
-    grid = sweep.Grid(lam=args.lam, u_max=args.u_max, dt=args.dt, obstacle_radius=args.obstacle_radius, eps=args.eps)
+    grid = sweep.Grid(lam=args.lam, u_max=args.u_max, dt=args.dt, obstacle_radius=args.obstacle_radius, eps=args.eps,
+                      horizon=args.horizon)
     n = len(grid.points())
     print(f"sweep: {n} grid point{'s' if n != 1 else ''} over {', '.join(grid.axes) or 'no parameter'}",
           file=sys.stderr)
