@@ -642,3 +642,11 @@ def test_the_call_sizes_cover_every_state_once() -> None:
         assert np.array_equal(np.concatenate(calls) if calls else np.arange(0), np.arange(n))
         assert all(1 <= len(c) <= bs for c in calls)
         assert [len(c) for c in calls[:len(SMALL_CALLS)]] == [min(s, bs) for s in SMALL_CALLS][:len(calls)]
+
+
+def test_an_overflowed_ratio_reads_the_same_everywhere() -> None:
+    from cbfverify.conformance.report import _ratio
+
+    assert _ratio(2.5) == "2.5" and _ratio(2.5, 10) == " " * 7 + "2.5"
+    assert _ratio(1.8e308) == _ratio(float("inf")) == "more than 1e300"
+    assert _ratio(float("inf"), 10) == "    >1e300" and _ratio(float("nan")) == "nan"

@@ -26,6 +26,17 @@ NOISE_FACTOR = 10.0
 NOISE_RTOL = 1e-4
 
 
+def _ratio(r: float, width: int = 0) -> str:
+    """An error / tolerance ratio for a terminal, the same in the headline, the table and the counterexample.
+
+    A ratio beyond 1e300 is an overflowed quotient (an answer of exactly 0 has a tolerance of
+    ~1e-323): its digits mean nothing.
+    """
+    if r < 1e300 or math.isnan(r):
+        return f"{r:{width}.3g}"
+    return f"{'>1e300':>{width}s}" if width else "more than 1e300"
+
+
 def _pair(x: Iterable[Any]) -> tuple[float, float]:
     a, b = (float(z) for z in x)
     return (a, b)
@@ -111,9 +122,7 @@ class Counterexample:
 
     def lines(self, title: str) -> list[str]:
         """The counterexample for a terminal."""
-        r = self.error_over_tolerance
-        # A ratio beyond 1e300 is an overflowed quotient (an answer of exactly 0 has a tolerance of ~1e-323).
-        ratio = f"{r:.3g}" if r < 1e300 else "more than 1e300"
+        ratio = _ratio(self.error_over_tolerance)
         out = [f"  {title} (found in stratum {self.stratum!r}; fails {', '.join(self.failed_checks)}"
                + ("" if self.reproduces_alone else "; DOES NOT REPRODUCE ON THE STATE ALONE, shown as found "
                   "in its batch") + "):",
@@ -335,7 +344,7 @@ class ConformanceReport:
                            f"{NOISE_RTOL:g} relative (worst relative error {self.ordinary_worst_rel_error:.3g}); a QP "
                            "solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance",
             "systematic": f"systematic: {fc.get('ordinary', 0):,} failures at ordinary magnitudes, beyond noise "
-                          f"(worst {self.ordinary_worst_error:.3g} x tolerance, relative error "
+                          f"(worst {_ratio(self.ordinary_worst_error)} x tolerance, relative error "
                           f"{self.ordinary_worst_rel_error:.3g}): "
                           "a wrong formula or branch, or a solver far outside the stated tolerance",
         }[self.classification]
@@ -392,7 +401,8 @@ class ConformanceReport:
         verdict = {"conforms": "CONFORMS", "does not conform": "DOES NOT CONFORM",
                    "inconclusive": "INCONCLUSIVE"}[self.verdict]
         lines = [f"{verdict}: {counted(self.states_checked, 'state')} judged, {self.failures:,} failing, "
-                 f"worst error {self.worst_error:.3g} x tolerance; worst absolute error {self.worst_abs_error:.3g}, "
+                 f"worst error {_ratio(self.worst_error)} x tolerance; "
+                 f"worst absolute error {self.worst_abs_error:.3g}, "
                  f"worst relative error {self.worst_rel_error:.3g}"
                  + (f" (PARTIAL: the budget ended the sweep after {self.states_checked:,} of "
                     f"{self.states_planned:,} states)" if self.budget_exhausted else ""),
@@ -406,7 +416,7 @@ class ConformanceReport:
         for s in self.per_stratum:
             q = [s.abs_error.get(k, 0.0) for k in ("p50", "p99", "max")] + [s.rel_error.get(k, 0.0)
                                                                            for k in ("p99", "max")]
-            lines.append(f"  {s.stratum:22s} {s.states:8d} {s.judged:8d} {s.failures:8d} {s.worst_error:10.3g} "
+            lines.append(f"  {s.stratum:22s} {s.states:8d} {s.judged:8d} {s.failures:8d} {_ratio(s.worst_error, 10)} "
                          + " ".join(f"{x:9.2g}" for x in q))
         if self.beyond_range:
             lines.append(f"  ({self.beyond_range:,} states beyond the reference's range were sampled, not judged)")
