@@ -29,8 +29,10 @@ def as_vectors(name: str, value: Any, *, check_finite: bool = True) -> FloatArra
     NonFiniteInput
         If any entry is NaN or infinite.
     """
-    if isinstance(value, np.ndarray) and value.dtype == np.float64:
-        arr = value  # the common case: no conversion, no dtype inspection
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        # The common case: no conversion, no dtype inspection. Exactly ndarray: a subclass (a
+        # masked array, np.matrix) is converted below, or the kernels would get the subclass.
+        arr = value
     else:
         arr = _as_float_array(name, value)
     if arr.ndim == 0 or arr.shape[-1] != 2:
@@ -46,6 +48,9 @@ def _short(value: Any) -> str:
 
 
 def _as_float_array(name: str, value: Any) -> FloatArray:
+    if isinstance(value, np.ma.MaskedArray) and np.ma.getmaskarray(value).any():
+        # np.asarray drops the mask: the hidden data would be filtered as if it were the state.
+        raise InvalidType(f"{name} is a masked array with masked entries; fill them first (np.ma.filled)")
     try:
         raw = np.asarray(value)
     except (TypeError, ValueError) as err:  # ragged nesting, for example
@@ -53,6 +58,8 @@ def _as_float_array(name: str, value: Any) -> FloatArray:
     kind = raw.dtype.kind
     if kind == "c" or (kind == "O" and any(isinstance(x, complex | np.complexfloating) for x in raw.flat)):
         raise InvalidType(f"{name} must be real, got a complex value: {_short(value)}")
+    if kind == "b":  # True as 1.0 is never what a state means (FilterParams refuses a bool too)
+        raise InvalidType(f"{name} must be an array of real numbers, got booleans: {_short(value)}")
     if kind in "USVMm" or (kind == "O" and not all(isinstance(x, numbers.Real) for x in raw.flat)):
         raise InvalidType(f"{name} must be an array of real numbers, got {_short(value)}")
     try:

@@ -79,7 +79,7 @@ from cbfverify.filters import safety_filter, scalar_filter
 from cbfverify.interrupts import Interrupted
 from cbfverify.model import ecbf_constraint
 from cbfverify.nominal import nominal_pd
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 from cbfverify.progress import Progress
 
 __all__ = [
@@ -158,7 +158,7 @@ def bench_states(n: int, rng: np.random.Generator, params: FilterParams | None =
     exact reference of (17) is well conditioned):
     :math:`b \\le (1 - 10^{-3}) U_{\\max}\\cos(\\pi/K)\\|A\\|`.
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise InvalidArgument(f"n={n!r} must be a positive integer")
     o = np.asarray(prm.obstacle_center)

@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["COLUMNS", "LogCertificate", "TrajectoryLog", "certify_log", "plot_certificate", "read_log"]
 
@@ -69,12 +69,13 @@ class TrajectoryLog:
         bad = ~np.isfinite(a)
         if bad.any():
             i, j = np.argwhere(bad)[0]
-            raise InvalidArgument(f"{self.source}: row {i + 1}, column {COLUMNS[j]!r}: {a[i, j]!r} is not finite")
+            raise InvalidArgument(f"{self.source}: row {i + 1}, column {COLUMNS[j]!r}: {float(a[i, j])!r} is not "
+                                  "finite")
         dt = np.diff(a[:, 0])
         if (dt <= 0).any():
             i = int(np.flatnonzero(dt <= 0)[0]) + 1
-            raise InvalidArgument(f"{self.source}: row {i + 1}, column 't': t={a[i, 0]!r} is not greater than the "
-                                  f"previous row's t={a[i - 1, 0]!r} (t must be strictly increasing)")
+            raise InvalidArgument(f"{self.source}: row {i + 1}, column 't': t={float(a[i, 0])!r} is not greater than "
+                                  f"the previous row's t={float(a[i - 1, 0])!r} (t must be strictly increasing)")
         object.__setattr__(self, "table", np.ascontiguousarray(a))
 
     @property
@@ -234,7 +235,7 @@ def certify_log(log: TrajectoryLog, params: FilterParams | None = None) -> LogCe
     from cbfverify.intersample import enclose_min_h
     from cbfverify.sampled_data import in_second_order_set
 
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     t, p, v, u = log.t, log.p, log.v, log.u
     dts = np.diff(t)
     n = dts.shape[0]
@@ -262,7 +263,7 @@ def plot_certificate(cert: LogCertificate, log: TrajectoryLog, params: FilterPar
 
     from cbfverify.output import save_figure
 
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     out = Path(path)
     n = len(cert.lo)
     s = np.linspace(0.0, 1.0, points)

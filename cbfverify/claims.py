@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from cbfverify.errors import InvalidArgument
-from cbfverify.output import write_text
+from cbfverify.output import counted, write_text
 
 __all__ = ["CLAIM_KINDS", "MARGIN_LEGEND", "NEGATIVE", "PASSING", "VERDICTS", "Claim", "ClaimKind", "Report", "Verdict",
            "combine", "jsonable", "merge"]
@@ -307,7 +307,7 @@ class Report:
     def summary(self, outputs: Sequence[str] = ()) -> str:
         """The one summary line: rows per verdict, errors, time taken, where the full evidence is."""
         counts = ", ".join(f"{v} {k}" for k, v in self.counts().items()) or "none"
-        parts = [f"{len(self.claims)} claims: {counts}"]
+        parts = [f"{counted(len(self.claims), 'claim')}: {counts}"]
         if self.errors:
             parts.append(f"{len(self.errors)} toolkit error{'s' if len(self.errors) > 1 else ''}")
         if self.interrupted:

@@ -84,7 +84,7 @@ from numpy.typing import ArrayLike, NDArray
 from cbfverify import _cache, _canary, _fallback, _kernels, formulas
 from cbfverify._arrays import broadcast_vectors, require_finite
 from cbfverify.errors import CBFVerifyError, InvalidArgument, SolverError, VerificationError
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = [
     "CFLAGS",
@@ -308,7 +308,7 @@ def casadi_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas
         ``bad`` is nonzero where an intermediate left the float64 range (the
         reference kernel's flag), else 0.
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     lam, u_max, r, eps = prm.lam, prm.u_max, prm.obstacle_radius, prm.eps
     ox, oy = prm.obstacle_center
     p, v, u = ca.SX.sym("p", 2), ca.SX.sym("v", 2), ca.SX.sym("u_nom", 2)
@@ -697,7 +697,7 @@ def c_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
     VerificationError
         If the library still disagrees with the reference after one rebuild.
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     if variant is not None and variant not in VARIANTS:
         raise InvalidArgument(f"variant must be one of {', '.join(VARIANTS)} or None, got {variant!r}")
     compiler = find_compiler()
@@ -827,7 +827,7 @@ def extra_strata(n: int, rng: np.random.Generator, params: FilterParams | None =
     """
     from cbfverify.sampling import StateBatch
 
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     ox, oy = prm.obstacle_center
     r = prm.obstacle_radius
     th = rng.uniform(0.0, 2.0 * np.pi, n)

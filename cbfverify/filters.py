@@ -17,8 +17,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _canary, _fallback, _kernels
-from cbfverify._arrays import broadcast_vectors, real_scalar, require_finite
-from cbfverify.errors import InvalidParameter, InvalidType, NonFiniteInput
+from cbfverify._arrays import _short, broadcast_vectors, real_scalar, require_finite
+from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, NonFiniteInput
 from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["safety_filter", "safety_filter_scalar", "saturate", "scalar_filter"]
@@ -187,10 +187,19 @@ def safety_filter_scalar(
         If an argument is NaN or infinite.
     InvalidType
         If an argument is not a real number (a ``TypeError``).
+    InvalidArgument
+        If an argument is a Python integer beyond the float64 range (as everywhere in the API).
     """
     f = scalar_filter(params)
     try:
         return f(px, py, vx, vy, ux, uy)  # type: ignore[no-any-return]
     except TypeError as err:  # numba's "no matching definition": not six real numbers
         args = (px, py, vx, vy, ux, uy)
+        # Only after the failure (the fast path stays as it is): a huge int is a value error, not a type error.
+        for name, x in zip(("px", "py", "vx", "vy", "ux", "uy"), args, strict=True):
+            if isinstance(x, int) and not isinstance(x, bool):
+                try:
+                    float(x)
+                except OverflowError:
+                    raise InvalidArgument(f"{name}={_short(x)} is beyond the float64 range") from None
         raise InvalidType(f"the scalar filter takes six real numbers, got {args!r}") from err

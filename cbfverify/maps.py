@@ -72,7 +72,7 @@ from cbfverify.filters import safety_filter, safety_filter_scalar, saturate
 from cbfverify.model import barrier, barrier_rate, ecbf_constraint
 from cbfverify.nominal import nominal_pd
 from cbfverify.output import save_figure, save_npz
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 from cbfverify.rounding import UNIT_ROUNDOFF, gamma
 
 __all__ = [
@@ -463,7 +463,7 @@ def worst_case_norm(p: Any, v: Any, params: FilterParams | None = None) -> Float
     ndarray, shape ``(...)``
         Evaluated as ``sqrt(U*U + c*c)`` with ``c = max(0, b) / sqrt(||A||^2)``.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     a, b = ecbf_constraint(p, v, params)
     return _worst_norm_from(a, b, params)
 
@@ -777,7 +777,7 @@ def position_slice_circles(velocity: Any, params: FilterParams | None = None) ->
     dict
         ``{"h": (centre, radius), "z": (centre, radius), "b": (centre, radius)}``.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     vx, vy = _pair("velocity", velocity)
     o = np.asarray(params.obstacle_center)
     lam, r = params.lam, params.obstacle_radius

@@ -119,7 +119,7 @@ from cbfverify._arrays import broadcast_vectors
 from cbfverify._kernels import needs_strict
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, VerificationError
 from cbfverify.filters import saturate
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 from cbfverify.rounding import UNIT_ROUNDOFF, b_error_bound, gamma
 
 __all__ = [
@@ -361,10 +361,17 @@ def in_range(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
     -------
     ndarray of bool, shape ``(...)``
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     return np.asarray(_in_range_mask(pf, vf, centres, radii, prm)).reshape(lead)[()]
+
+
+def _check_flag(name: str, value: object) -> bool:
+    """A keyword switch as a bool: ``norm_bound="False"`` is truthy, and would turn the disk on."""
+    if not isinstance(value, bool | np.bool_):
+        raise InvalidType(f"{name}={value!r} must be True or False")
+    return bool(value)
 
 
 def _check_strict(prm: FilterParams) -> None:
@@ -450,7 +457,7 @@ def multi_constraints(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
     InvalidShape, NonFiniteInput, InvalidType, InvalidArgument
         Bad arrays, bad obstacles, or coefficients beyond the float64 range.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     ax, ay, b, _ = _coefficients(pf, vf, centres, radii, params.lam)
@@ -1018,7 +1025,8 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
     -------
     ndarray of bool, shape ``(...)``
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
+    norm_bound = _check_flag("norm_bound", norm_bound)
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     _check_strict(prm)
@@ -1044,7 +1052,7 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
 def _multi_feasible_numpy(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
                           params: FilterParams | None = None, *, norm_bound: bool = False) -> BoolArray:
     """The numpy path of :func:`multi_feasible` (candidates in numpy): the reference of the compiled kernel."""
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     _check_domain(pf, vf, centres, radii, prm)
@@ -1300,7 +1308,8 @@ def _multi_fast_flat(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, centres: Floa
 def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
                        params: FilterParams | None, *, norm_bound: bool, fast: bool) -> MultiFilterResult:
     """:func:`multi_filter`; ``fast=False`` skips the certified fast path of K >= 2 (the tests' reference)."""
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
+    norm_bound = _check_flag("norm_bound", norm_bound)
     tried = False  # the fused K = 1 path already ran (and flagged a row): not twice
     if (not norm_bound and type(obstacles) in (list, tuple) and len(obstacles) == 1
             and type(obstacles[0]) is Obstacle and not needs_strict(prm.u_max, prm.eps)):
@@ -1393,7 +1402,8 @@ def _settle_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatA
 def _multi_filter_numpy(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
                         params: FilterParams | None = None, *, norm_bound: bool = False) -> MultiFilterResult:
     """The numpy path of :func:`multi_filter` (candidates in numpy): the reference of the compiled kernel."""
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
+    norm_bound = _check_flag("norm_bound", norm_bound)
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     _check_domain(pf, vf, centres, radii, prm)
@@ -1460,7 +1470,7 @@ def sequential_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: S
     -------
     ndarray, shape ``(..., 2)``
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     _check_domain(pf, vf, centres, radii, prm)
@@ -1538,7 +1548,7 @@ def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obsta
     InvalidShape, NonFiniteInput, InvalidType, InvalidArgument, InvalidParameter
         As :func:`multi_filter`; bad extra rows or a target outside the domain.
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf, tf) = broadcast_vectors(p=p, v=v, target=target)
     _check_domain(pf, vf, centres, radii, prm)

@@ -51,7 +51,7 @@ from cbfverify import bench, multi
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import safety_filter, saturate
 from cbfverify.multi import Obstacle, multi_constraints, multi_filter
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["GOALS", "PARTS", "MultiBenchRow", "daqp_available", "fast_path_parts", "fast_path_parts_table",
            "multi_bench", "multi_bench_table"]
@@ -237,7 +237,7 @@ def multi_bench(ks: Sequence[int] = (1, 8), *, n: int = 100_000, qp_states: int 
     announce
         Called with a line of text before each K (progress on stderr).
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     for name, val, lo in (("n", n, 1), ("qp_states", qp_states, 1), ("repeat", repeat, 1)):
         if isinstance(val, bool) or not isinstance(val, int) or val < lo:
             raise InvalidArgument(f"{name}={val!r} must be an integer >= {lo}")
@@ -316,7 +316,7 @@ def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int =
     from cbfverify import _multi_fast
     from cbfverify.checks.multi import random_scene
 
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     for name, val, lo in (("k", k, 2), ("n", n, 1), ("repeat", repeat, 1)):
         if isinstance(val, bool) or not isinstance(val, int) or val < lo:
             raise InvalidArgument(f"{name}={val!r} must be an integer >= {lo}")

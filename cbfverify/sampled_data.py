@@ -129,11 +129,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _canary
-from cbfverify._arrays import broadcast_vectors
-from cbfverify.errors import InvalidArgument
+from cbfverify._arrays import broadcast_vectors, real_scalar
+from cbfverify.errors import InvalidArgument, InvalidType
 from cbfverify.filters import saturate
 from cbfverify.model import barrier, barrier_rate, ecbf_constraint
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = [
     "ALIASES",
@@ -214,12 +214,18 @@ class LipschitzDomain:
 
 
 def _check_dt(dt: object) -> float:
-    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)):
-        raise InvalidArgument(f"dt={dt!r} must be a positive finite number")
-    x = float(dt)
-    if not (math.isfinite(x) and x > 0):
-        raise InvalidArgument(f"dt={dt!r} must be a positive finite number")
-    return x
+    # The one check of intersample's dt: a type is InvalidType, a value (an integer beyond float64
+    # included) InvalidArgument.
+    return real_scalar("dt", dt)
+
+
+def _resolve_domain(domain: object) -> LipschitzDomain:
+    """``domain``, or the default :class:`LipschitzDomain` for ``None``; anything else is an ``InvalidType``."""
+    if domain is None:
+        return LipschitzDomain()
+    if not isinstance(domain, LipschitzDomain):
+        raise InvalidType(f"domain={domain!r} must be a LipschitzDomain or None")
+    return domain
 
 
 def check_method(method: object) -> str:
@@ -379,14 +385,14 @@ def sampled_data_margin(
     domain
         Domain of the global-constant methods (default :class:`LipschitzDomain`).
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     method = _method(method)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     d = pf - np.asarray(params.obstacle_center)
     with np.errstate(over="ignore", invalid="ignore"):
         # beyond the float64 range the margin is +inf (no guarantee there)
-        nu = _margin_flat(d, vf, params, dt, method, domain or LipschitzDomain())
+        nu = _margin_flat(d, vf, params, dt, method, _resolve_domain(domain))
     return np.where(np.isnan(nu), np.inf, nu).reshape(lead)
 
 
@@ -399,7 +405,7 @@ def in_second_order_set(p: ArrayLike, v: ArrayLike, params: FilterParams | None 
     margins lie within their rounding bound of 0 (gamma_8 of the magnitudes: at most
     6 roundings on a path of ``hdot + lam h``) are decided in rational arithmetic.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     h = barrier(pf, params)
     with np.errstate(over="ignore", invalid="ignore"):
@@ -605,12 +611,12 @@ def sampled_data_feasible(
     (H2): the tightened set meets the ball and ``||A||^2 >= eps``; (H3): for
     :data:`GLOBAL_METHODS`, the state lies in ``domain``.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     method = _method(method)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     with np.errstate(over="ignore", invalid="ignore"):
-        ok = _hyp_flat(pf, vf, params, dt, method, domain or LipschitzDomain())
+        ok = _hyp_flat(pf, vf, params, dt, method, _resolve_domain(domain))
     return np.asarray(ok).reshape(lead)
 
 
@@ -624,12 +630,12 @@ def sampled_data_constraints(
     rounding slack of the filter (``2**-36`` of each row's magnitudes) is included, so a
     command meeting these rows in float64 meets the exact condition.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     method = _method(method)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     with np.errstate(over="ignore", invalid="ignore"):
-        a, b, _, _ = _rows_flat(pf, vf, params, dt, method, domain or LipschitzDomain())
+        a, b, _, _ = _rows_flat(pf, vf, params, dt, method, _resolve_domain(domain))
     k = b.shape[1]
     return a.reshape(*lead, k, 2), b.reshape(*lead, k)
 
@@ -712,12 +718,12 @@ def sampled_data_filter(
     -------
     ndarray, shape ``(..., 2)``
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     method = _method(method)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        out = _filter_flat(pf, vf, uf, params, dt, method, domain or LipschitzDomain())
+        out = _filter_flat(pf, vf, uf, params, dt, method, _resolve_domain(domain))
     return out.reshape(*lead, 2)
 
 
@@ -829,9 +835,9 @@ def compare_margins(
     from cbfverify.filters import safety_filter
     from cbfverify.intersample import enclose_min_h
 
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
-    domain = domain or LipschitzDomain()
+    domain = _resolve_domain(domain)
     methods = tuple(_method(m) for m in (methods or MARGINS))
     methods = (*methods, *(m for m in UNSAFE if m not in methods))
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
@@ -921,7 +927,7 @@ _BIG_ROW = 1e300
 def multi_in_second_order_set(p: ArrayLike, v: ArrayLike, obstacles: Any, params: FilterParams | None = None, *,
                               exact: bool = True) -> NDArray[np.bool_]:
     """Membership of the intersection of every obstacle's S2 (decided exactly by default)."""
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     prms = _obstacle_params(obstacles, params)
     return np.logical_and.reduce([in_second_order_set(p, v, prm, exact=exact) for prm in prms])
 
@@ -935,13 +941,13 @@ def multi_sampled_data_feasible(
     Also requires ``||A_k||^2 >= eps`` for every obstacle (and, for :data:`GLOBAL_METHODS`,
     the state in ``domain`` relative to every obstacle).
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     method = _method(method)
     prms = _obstacle_params(obstacles, params)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     with np.errstate(over="ignore", invalid="ignore"):
-        a, b, mag, guard = _multi_rows(pf, vf, prms, dt, method, domain or LipschitzDomain())
+        a, b, mag, guard = _multi_rows(pf, vf, prms, dt, method, _resolve_domain(domain))
         _, f = _project(np.zeros_like(pf), a, b, mag, params.u_max)
         ok = f & guard & np.all(np.isfinite(b), axis=1)
     return np.asarray(ok).reshape(lead)
@@ -969,14 +975,14 @@ def multi_sampled_data_filter(
     Where the joint problem is infeasible the output is a best effort outside the
     guarantee (the candidate with the largest smallest relative residual).
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     dt = _check_dt(dt)
     method = _method(method)
     prms = _obstacle_params(obstacles, params)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         s = saturate(uf, params.u_max)
-        a, b, mag, _ = _multi_rows(pf, vf, prms, dt, method, domain or LipschitzDomain(), **kw)
+        a, b, mag, _ = _multi_rows(pf, vf, prms, dt, method, _resolve_domain(domain), **kw)
         out, _ = _project(s, a, b, mag, params.u_max)
         bad = ~np.isfinite(out).all(axis=1)
         out[bad] = s[bad]

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = [
     "DYADIC_LIMITS",
@@ -292,7 +292,7 @@ def sample(stratum: str, n: int, rng: np.random.Generator, params: FilterParams 
         raise InvalidArgument(f"stratum={stratum!r} must be one of {STRATA}")
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
         raise InvalidArgument(f"n={n!r} must be a non-negative integer")
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     # A stratum's construction can overflow for extreme parameters (e.g. lam = 1e5 with
     # u_max = 1e200 in the feasibility-boundary formula); every state handed out is
     # finite all the same: non-finite rows are replaced by the box stratum's draws.

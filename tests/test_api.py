@@ -11,7 +11,7 @@ from hypothesis import example, given
 from hypothesis import strategies as st
 
 import cbfverify as cv
-from cbfverify import FilterParams
+from cbfverify import FilterParams, multi, sampled_data
 from cbfverify.errors import (
     CBFVerifyError,
     InvalidArgument,
@@ -24,6 +24,7 @@ from cbfverify.sampling import STRATA, sample_all
 from tests.tolerances import TOL
 
 P = FilterParams()
+_ONE = [multi.Obstacle((0.0, 0.0), 1.0)]
 BIG = float(np.finfo(np.float64).max)
 finite = st.floats(allow_nan=False, allow_infinity=False)
 moderate = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
@@ -290,6 +291,14 @@ def test_one_non_finite_entry_in_a_large_batch_is_found(arg: str, bad: float) ->
         lambda prm: cv.barrier_rate([0, 0], [0, 0], prm),
         lambda prm: cv.scalar_filter(prm),
         lambda prm: cv.safety_filter_scalar(0, 0, 0, 0, 0, 0, prm),
+        # the several-obstacle and sampled-data functions too
+        lambda prm: multi.multi_filter([-1.5, 0.2], [1, 0], [2, 0], _ONE, prm),
+        lambda prm: multi.multi_feasible([-1.5, 0.2], [1, 0], _ONE, prm),
+        lambda prm: multi.sequential_filter([-1.5, 0.2], [1, 0], [2, 0], _ONE, prm),
+        lambda prm: multi.multi_constraints([-1.5, 0.2], [1, 0], _ONE, prm),
+        lambda prm: multi.in_range([-1.5, 0.2], [1, 0], _ONE, prm),
+        lambda prm: sampled_data.sampled_data_filter([-1.5, 0.2], [1, 0], [2, 0], prm, dt=0.01),
+        lambda prm: sampled_data.multi_sampled_data_filter([-1.5, 0.2], [1, 0], [2, 0], _ONE, prm, dt=0.01),
     ],
 )
 @pytest.mark.parametrize("bad", ["table-I", {"lam": 1.0}, 3.0, (1.0, 2.0)])
@@ -313,6 +322,49 @@ def test_scalar_options_beyond_float64_are_invalid(call, name: str) -> None:  # 
 
 
 def test_scalar_path_refuses_huge_ints_and_complex() -> None:
-    for bad in (10**400, 1j):
-        with pytest.raises(InvalidType):
-            cv.safety_filter_scalar(bad, 0.0, 0.0, 0.0, 0.0, 0.0)
+    # As docs/numerics.md has it: a type is InvalidType, an integer beyond float64 InvalidArgument.
+    with pytest.raises(InvalidType):
+        cv.safety_filter_scalar(1j, 0.0, 0.0, 0.0, 0.0, 0.0)
+    with pytest.raises(InvalidArgument, match="vx=1000"):
+        cv.safety_filter_scalar(0.0, 0.0, 10**400, 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("call", [
+    lambda dt: sampled_data.sampled_data_filter([-1.5, 0.2], [1, 0], [2, 0], dt=dt),
+    lambda dt: sampled_data.sampled_data_constraints([-1.5, 0.2], [1, 0], dt=dt),
+    lambda dt: sampled_data.sampled_data_feasible([-1.5, 0.2], [1, 0], dt=dt),
+    lambda dt: sampled_data.sampled_data_margin([-1.5, 0.2], [1, 0], dt=dt),
+    lambda dt: sampled_data.multi_sampled_data_filter([-1.5, 0.2], [1, 0], [2, 0], _ONE, dt=dt),
+])
+def test_sampled_data_dt_is_checked_as_intersample_checks_it(call) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(InvalidArgument, match="dt=1000.*float64"):
+        call(10**400)
+    with pytest.raises(InvalidType, match="dt="):
+        call("0.01")
+    with pytest.raises(InvalidArgument, match="dt="):
+        call(-0.01)
+
+
+def test_a_domain_or_a_switch_of_the_wrong_type_is_invalid_type() -> None:
+    with pytest.raises(InvalidType, match="domain='x'"):
+        sampled_data.sampled_data_filter([-1.5, 0.2], [1, 0], [2, 0], dt=0.01, method="bgp-cor1", domain="x")
+    for bad in ("False", 0, None):
+        with pytest.raises(InvalidType, match="norm_bound"):  # "False" is truthy: it would turn the disk on
+            multi.multi_filter([-1.5, 0.0], [1.5, 0.0], [0.0, 2.0], _ONE, norm_bound=bad)
+        with pytest.raises(InvalidType, match="norm_bound"):
+            multi.multi_feasible([-1.5, 0.0], [1.5, 0.0], _ONE, norm_bound=bad)
+    assert multi.multi_filter([-1.5, 0.0], [1.5, 0.0], [0.0, 2.0], _ONE, norm_bound=np.True_).u.shape == (2,)
+
+
+def test_booleans_and_masked_entries_are_not_states() -> None:
+    for bad in ([True, False], np.array([[True, False]])):
+        with pytest.raises(InvalidType, match="booleans"):
+            cv.safety_filter(bad, [1.0, 0.0], [6.0, -0.2])
+    masked = np.ma.array([-1.5, 0.2], mask=[True, False])
+    for call in (lambda p: cv.safety_filter(p, [1.0, 0.0], [6.0, -0.2]),
+                 lambda p: multi.multi_filter(p, [1.0, 0.0], [6.0, -0.2], _ONE).u):
+        with pytest.raises(InvalidType, match="masked"):
+            call(masked)
+        # nothing masked: the plain array's answer, as a plain ndarray
+        out = call(np.ma.array([-1.5, 0.2], mask=False))
+        assert type(out) is np.ndarray and np.array_equal(out, call(np.array([-1.5, 0.2])))

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from cbfverify import intersample
 from cbfverify.chunks import Chunk, plan_groups, run_chunks
 from cbfverify.claims import Claim
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 from cbfverify.verify import CheckContext, register_check
 
 __all__ = ["ADVERSARIAL_KINDS", "IntersampleImpl", "adversarial_states", "intersample_claims", "oracle_min_h"]
@@ -65,7 +65,7 @@ def adversarial_states(rng: np.random.Generator, n: int, dt: float, params: Filt
     an interior time: h' has a double root there, up to rounding and a perturbation
     of 1e-12..1), ``near-zero-u-v`` (u or v zero or as small as 1e-16), ``generic``.
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     o = np.asarray(prm.obstacle_center)
     r = prm.obstacle_radius
     k = n // 5
@@ -114,7 +114,7 @@ def oracle_min_h(p: FloatArray, v: FloatArray, u: FloatArray, dt: float, params:
     faster than mpmath for this loop); h is then evaluated at every candidate in
     mpmath at ``dps`` digits. Float inputs convert exactly to both number types.
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     D = decimal.Decimal
     ctx = decimal.Context(prec=dps + 10, Emax=999999, Emin=-999999)
     dxd = ctx.subtract(D(float(p[0])), D(prm.obstacle_center[0]))
@@ -377,7 +377,7 @@ def grazing_s2_states(rng: np.random.Generator, n: int, params: FilterParams | N
     ``[0, lam h]`` (so the state is in S2), the tangential speed is 0.2..3 (times r),
     and the nominal command is uniform in [-6, 6]^2 (mostly saturated).
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     o = np.asarray(prm.obstacle_center)
     r, lam = prm.obstacle_radius, prm.lam
     nrm, tan = _unit(rng.uniform(0, 2 * np.pi, n))
@@ -416,7 +416,7 @@ def gap_witness_states(rng: np.random.Generator, n: int, params: FilterParams | 
     at Table I, far above :math:`h_0` and rounding) and is positive again at ``dt``. (The exact
     witness of ``cbfverify.proofs.invariance.prove_remark_IV2_sampled`` is the limit case ``h_0 = 0``.)
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     o = np.asarray(prm.obstacle_center)
     r, umax = prm.obstacle_radius, prm.u_max
     nrm, tan = _unit(rng.uniform(0, 2 * np.pi, n))

@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     outside = int((~cert.in_s2).sum())
     print(f"{args.file}: {n} intervals, t in [{float(cert.t0[0])!r}, {float(cert.t1[-1])!r}]", file=out)
     print(f"certified minimum of h: {cert.min_h_lo!r} (enclosures: smallest lower bound)", file=out)
-    print(f"samples outside the second-order safe set S2: {outside} of {n}", file=out)
+    print(f"intervals starting outside the second-order safe set S2: {outside} of {n}", file=out)
     if bad:
         print(f"NOT certified safe: {len(bad)} interval(s) whose enclosure of min h reaches below 0:", file=out)
         for i in bad[: max(args.max_listed, 0)]:

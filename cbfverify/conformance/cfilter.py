@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument, VerificationError
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["C_SIGNATURE", "c_filter", "flushes_subnormals"]
 
@@ -72,7 +72,7 @@ def c_filter(library: str | os.PathLike[str], symbol: str, params: FilterParams 
         If loading the library switched the process to flush-to-zero arithmetic
         (a library built with ``-ffast-math``) and ``refuse_flush_to_zero``.
     """
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     path = os.fspath(library)
     # A bare file name would make dlopen search the system paths, not the directory the user means.
     if os.path.exists(path):

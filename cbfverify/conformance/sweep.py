@@ -33,7 +33,7 @@ from cbfverify.conformance.report import (
 from cbfverify.conformance.shrink import Shrinker
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 from cbfverify.progress import Progress
 
 __all__ = ["DEFAULT_STATES", "STRATA", "CLibrary", "assert_conforms", "check_filter", "check_states"]
@@ -504,7 +504,7 @@ def check_filter(
         Not isolated, and the process flushes subnormals to zero after calling ``fn``.
     """
     t0 = time.perf_counter()
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     if not isinstance(prm, FilterParams):
         raise InvalidType(f"params={params!r} must be a FilterParams")
     prob = Problem() if problem is None else problem
@@ -589,7 +589,7 @@ def check_states(
         Complex or non-numeric arrays.
     """
     t0 = time.perf_counter()
-    prm = FilterParams() if params is None else params
+    prm = resolve_params(params)
     if not isinstance(prm, FilterParams):
         raise InvalidType(f"params={params!r} must be a FilterParams")
     prob = Problem() if problem is None else problem

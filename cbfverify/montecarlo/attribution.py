@@ -16,7 +16,7 @@ from cbfverify.model import barrier, barrier_rate
 from cbfverify.montecarlo.continuous import simulate_continuous
 from cbfverify.montecarlo.protocol import Protocol, TrialSet
 from cbfverify.montecarlo.simulate import Trajectory, _min_h, _norm, trajectory
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 from cbfverify.progress import Progress
 
 __all__ = ["Attribution", "CAUSES", "attribute", "second_order_margin"]
@@ -87,7 +87,7 @@ def second_order_margin(p: Any, v: Any, params: FilterParams | None = None) -> N
     bounds :math:`z(t) \ge e^{-\lambda t} z(0)`, which keeps h >= 0 only if
     z(0) >= 0 (owner_map: the corrected hypothesis).
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     return barrier_rate(p, v, params) + params.lam * barrier(p, params)
 
 

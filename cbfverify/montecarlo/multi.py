@@ -62,7 +62,7 @@ from cbfverify.errors import InvalidArgument
 from cbfverify.filters import saturate
 from cbfverify.montecarlo.field import FIELD_CHUNK, check_field_trials, draw_field_block, field_h
 from cbfverify.montecarlo.protocol import Protocol, TrialSet
-from cbfverify.montecarlo.simulate import integrate_step
+from cbfverify.montecarlo.simulate import integrate_step, row_output
 from cbfverify.montecarlo.statistics import wilson_interval
 from cbfverify.multi import multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
@@ -229,7 +229,7 @@ class _StepOut:
 
 
 def _step(st: NDArray[np.float64], goal: NDArray[np.float64], row: FieldRow, protocol: Protocol,
-          scene: Scene) -> _StepOut:
+          scene: Scene, step: int = 0) -> _StepOut:
     """One step of every trial (command from the sample, held for one step); ``st`` updated in place."""
     prm = protocol.params
     obs = scene.obstacles
@@ -238,7 +238,7 @@ def _step(st: NDArray[np.float64], goal: NDArray[np.float64], row: FieldRow, pro
     h = field_h(p, scene)
     un = nominal_pd(p, v, goal, protocol.kp, protocol.kd)
     u0, infeasible = row.fn(p, v, un, obs, prm)
-    u0 = np.asarray(u0, dtype=np.float64).reshape(-1, 2)
+    u0 = row_output(u0, p.shape[0], row.name, step)
     u = saturate(u0, prm.u_max) if protocol.clip else u0
     viol = _violations(p, v, u, obs, prm)
     hb = _min_h_between(p, v, u, protocol.dt, obs, prm) if protocol.collision == "intersample" else None
@@ -299,7 +299,7 @@ def _run_field_row(trials: TrialSet, protocol: Protocol, scene: Scene, row: Fiel
     steps = protocol.n_steps
     between = protocol.collision == "intersample"
     for s in range(steps):
-        out = _step(st, goal, row, protocol, scene)
+        out = _step(st, goal, row, protocol, scene, s)
         # The sample's h, and (intersample) the arc's minimum, which includes the sample.
         hk = out.h_between if between and out.h_between is not None else out.h
         hk = np.minimum(hk, out.h)
@@ -375,10 +375,10 @@ def field_trajectory(p0: Any, v0: Any, goal: Any, protocol: Protocol, scene: Sce
     st = np.array([[*np.asarray(p0, float), *np.asarray(v0, float)]])
     g = np.asarray(goal, dtype=np.float64).reshape(1, 2)
     ps, vs, hs, us, uns, ups, inf, vio = [], [], [], [], [], [], [], []
-    for _ in range(protocol.n_steps):
+    for s in range(protocol.n_steps):
         ps.append(st[0, 0:2].copy())
         vs.append(st[0, 2:4].copy())
-        out = _step(st, g, row, protocol, scene)
+        out = _step(st, g, row, protocol, scene, s)
         hs.append(out.h[0])
         us.append(out.u[0])
         uns.append(out.u_nom[0])
@@ -400,7 +400,7 @@ def _batch_trajectories(trials: TrialSet, protocol: Protocol, scene: Scene, row:
     out = np.empty((len(trials), protocol.n_steps + 1, 2))
     for s in range(protocol.n_steps):
         out[:, s] = st[:, 0:2]
-        _step(st, trials.goal, row, protocol, scene)
+        _step(st, trials.goal, row, protocol, scene, s)
     out[:, -1] = st[:, 0:2]
     return out
 

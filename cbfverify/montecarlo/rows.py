@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import safety_filter, saturate
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["Row", "default_rows", "sampled_data_row", "saturated_pd"]
 
@@ -25,7 +25,7 @@ def saturated_pd(p: Any, v: Any, u_nom: Any, params: FilterParams | None = None)
 
     Has the call signature of :func:`cbfverify.safety_filter` so that it is one more row.
     """
-    params = FilterParams() if params is None else params
+    params = resolve_params(params)
     return saturate(u_nom, params.u_max)
 
 

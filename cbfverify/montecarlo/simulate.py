@@ -90,8 +90,31 @@ def integrate_step(st: NDArray[np.float64], p: NDArray[np.float64], v: NDArray[n
         st[:, 2:4] = v + u * dt
 
 
+def row_output(u: object, n: int, name: str, k: int) -> NDArray[np.float64]:
+    """A row's command for the ``n`` trials at step ``k`` as ``(n, 2)`` float64, or an error naming the row.
+
+    A non-finite command would carry NaN into the state, where ``h < 0`` is False: the trial
+    would silently never collide. A wrong shape would be broadcast or fail inside numpy.
+    """
+    try:
+        a = np.asarray(u, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise InvalidArgument(f"row {name!r}: its filter returned {type(u).__name__} at step {k}, not a float "
+                              f"array of shape ({n}, 2): {err}") from None
+    if a.shape != (n, 2):
+        raise InvalidArgument(f"row {name!r}: its filter returned shape {a.shape} at step {k} for {n} trials; "
+                              f"expected ({n}, 2)")
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InvalidArgument(f"row {name!r}: its filter returned a non-finite command {a[i].tolist()} at step {k} "
+                              f"(trial {i} of the call, {int(bad.sum())} such trials): a NaN state would never "
+                              "count as a collision")
+    return a
+
+
 def _generic_step(st: NDArray[np.float64], goal: NDArray[np.float64], k: int, fn: Filter, protocol: Protocol,
-                  acc: NDArray[np.float64]) -> NDArray[np.float64]:
+                  acc: NDArray[np.float64], name: str = "row") -> NDArray[np.float64]:
     """One step of every trial for any row ``fn``; the numpy twin of :func:`_advance`. Returns the record."""
     prm = protocol.params
     ox, oy = prm.obstacle_center
@@ -105,7 +128,7 @@ def _generic_step(st: NDArray[np.float64], goal: NDArray[np.float64], k: int, fn
     acc[(h < 0.0) & (acc[:, 1] < 0.0), 1] = k
     un = nominal_pd(p, v, goal, protocol.kp, protocol.kd)
     us = saturate(un, prm.u_max)
-    u = np.asarray(fn(p, v, un, prm), dtype=np.float64).reshape(-1, 2)
+    u = row_output(fn(p, v, un, prm), p.shape[0], name, k)
     if protocol.clip:
         u = saturate(u, prm.u_max)
     dn = _norm(u - un)
@@ -216,7 +239,7 @@ def _run_row(trials: TrialSet, protocol: Protocol, row: Row, bar: Any = None) ->
                 if bar is not None:
                     bar.advance((i1 - i0) * (k1 - k0))
             continue
-        recs = [_generic_step(st, goal, k, row.fn, protocol, acc) for k in range(k0, k1)]
+        recs = [_generic_step(st, goal, k, row.fn, protocol, acc, row.name) for k in range(k0, k1)]
         if between:
             rec = np.stack(recs, axis=1).reshape(-1, 8)
             ii = np.repeat(np.arange(n), k1 - k0)
