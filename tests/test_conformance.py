@@ -650,3 +650,12 @@ def test_an_overflowed_ratio_reads_the_same_everywhere() -> None:
     assert _ratio(2.5) == "2.5" and _ratio(2.5, 10) == " " * 7 + "2.5"
     assert _ratio(1.8e308) == _ratio(float("inf")) == "more than 1e300"
     assert _ratio(float("inf"), 10) == "    >1e300" and _ratio(float("nan")) == "nan"
+
+
+def test_a_float32_port_is_told_its_own_rounding_not_a_solver_tolerance() -> None:
+    rep = check_filter(lambda p, v, u: safety_filter(p, v, u).astype(np.float32), states=800)
+    assert not rep.passed and rep.narrow_output == "float32"
+    assert rep.classification == "noise-level" and "returns float32" in rep.explanation()
+    assert "QP solver" not in rep.explanation() and rep.to_dict()["narrow_output"] == "float32"
+    # the float64 reference itself: nothing narrow
+    assert check_filter(safety_filter, states=200).narrow_output is None

@@ -106,6 +106,9 @@ class Runner:
         self.fn = fn
         self.scalar = scalar
         self.name = name or getattr(fn, "__qualname__", None) or repr(fn)
+        #: The dtype of an output narrower than float64 (``"float32"``), once one was seen: its own
+        #: rounding (relative 6e-8 for float32) is then the likely cause of noise-level failures.
+        self.narrow_output: str | None = None
 
     def _batch(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...]) -> FloatArray:
         n = p.shape[0]
@@ -115,6 +118,10 @@ class Runner:
             for i in range(n):
                 r = fn(float(p[i, 0]), float(p[i, 1]), float(v[i, 0]), float(v[i, 1]), float(u[i, 0]), float(u[i, 1]))
                 out[i] = _as_float_pair(r, self.name)
+                if self.narrow_output is None:
+                    x = r[0]
+                    if isinstance(x, np.floating | np.ndarray) and x.dtype.itemsize < 8:
+                        self.narrow_output = str(x.dtype)
             return out
         # Copies: the implementation must not be able to change our states.
         res = self.fn(p.copy(), v.copy(), u.copy(), *(np.array(x, copy=True) for x in extra))
@@ -130,6 +137,8 @@ class Runner:
             raise _BadOutput(f"returned complex values (dtype {out.dtype})")
         if out.dtype.kind != "f":
             raise _BadOutput(f"returned dtype {out.dtype}, not a real floating-point array")
+        if out.dtype.itemsize < 8:
+            self.narrow_output = str(out.dtype)
         return np.asarray(out, dtype=np.float64)
 
     def probe(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...] = ()) -> None:
@@ -193,6 +202,11 @@ class InProcessCaller:
         self.name = self.runner.name
         self.flush_to_zero = False
 
+    @property
+    def narrow_output(self) -> str | None:
+        """:attr:`Runner.narrow_output`."""
+        return self.runner.narrow_output
+
     def probe(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...] = ()) -> None:
         """Fail early with a usage error when ``fn`` cannot even run on ordinary states."""
         self.runner.probe(p, v, u, extra)
@@ -255,7 +269,7 @@ def _child_main(conn: Any, spec: tuple[Any, ...], scalar: bool) -> None:  # prag
                 conn.send(("ok", None, None, flushes_subnormals()))
             else:
                 out, raised = runner(*msg[1:])
-                conn.send(("ok", out, raised, flushes_subnormals()))
+                conn.send(("ok", out, raised, flushes_subnormals(), runner.narrow_output))
         except FilterUnderTestError as err:
             # Runner turns SystemExit into this error; in the child the faithful behaviour is to end
             # the process as the user's code asked, after telling the parent why.
@@ -282,6 +296,7 @@ class IsolatedCaller:
     def __init__(self, spec: tuple[Any, ...], scalar: bool, timeout: float) -> None:
         self.timeout = float(timeout)
         self.flush_to_zero = False
+        self.narrow_output: str | None = None  # the child's Runner.narrow_output, as it reports it
         if getattr(multiprocessing.current_process(), "_inheriting", False):
             # In the child, importing the main module (see _MAIN_GUARD): a distinct status for the parent.
             print(f"cbfverify: {_MAIN_GUARD}", file=sys.stderr)
@@ -318,6 +333,8 @@ class IsolatedCaller:
                                        "(SystemExit, os._exit or a crash in its code)", kind="terminated") from None
         if msg[0] == "ok" and msg[3]:
             self.flush_to_zero = True
+        if msg[0] == "ok" and len(msg) > 4 and msg[4]:
+            self.narrow_output = str(msg[4])
         return msg  # type: ignore[no-any-return]
 
     def _ask(self, msg: tuple[Any, ...], during: str) -> tuple[Any, ...]:

@@ -9,6 +9,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from cbfverify.conformance.reference import CHECKS, Problem
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument
@@ -244,6 +246,8 @@ class ConformanceReport:
     isolated, flush_to_zero
         Whether the filter ran in a child process, and whether its process was found flushing
         subnormals to zero after being called.
+    narrow_output
+        The dtype of the filter's output where narrower than float64 (``"float32"``), else None.
     seconds
         Wall time (excluded from determinism).
     """
@@ -271,6 +275,7 @@ class ConformanceReport:
     ordinary_worst_rel_error: float = 0.0
     isolated: bool = False
     flush_to_zero: bool = False
+    narrow_output: str | None = None
     seconds: float = field(default=0.0, compare=False)
 
     def __post_init__(self) -> None:
@@ -341,8 +346,11 @@ class ConformanceReport:
                               "acts (||A||^2 < eps or at its threshold): the safeguard is missing or different",
             "noise-level": f"noise-level: every failure at ordinary magnitudes is within {NOISE_FACTOR:g}x the "
                            f"tolerance or "
-                           f"{NOISE_RTOL:g} relative (worst relative error {self.ordinary_worst_rel_error:.3g}); a QP "
-                           "solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance",
+                           f"{NOISE_RTOL:g} relative (worst relative error {self.ordinary_worst_rel_error:.3g}); "
+                           + (f"the filter returns {self.narrow_output} (relative precision "
+                              f"{float(np.finfo(self.narrow_output).eps) / 2:.2g}): its own rounding is at this "
+                              "level; compute and return float64" if self.narrow_output else
+                              "a QP solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance"),
             "systematic": f"systematic: {fc.get('ordinary', 0):,} failures at ordinary magnitudes, beyond noise "
                           f"(worst {_ratio(self.ordinary_worst_error)} x tolerance, relative error "
                           f"{self.ordinary_worst_rel_error:.3g}): "
@@ -383,6 +391,7 @@ class ConformanceReport:
             "budget_exhausted": self.budget_exhausted,
             "isolated": self.isolated,
             "flush_to_zero": self.flush_to_zero,
+            "narrow_output": self.narrow_output,
             "seconds": self.seconds,
         }
 
@@ -408,6 +417,9 @@ class ConformanceReport:
                     f"{self.states_planned:,} states)" if self.budget_exhausted else ""),
                  f"  reference: {self.problem.describe()}",
                  f"  tolerance: {self.tolerance.describe()}"]
+        if self.narrow_output:
+            lines.append(f"  note: the filter returns {self.narrow_output} arrays (compared as float64): its answers "
+                         "carry that precision's rounding")
         if self.flush_to_zero:
             lines.append("  note: the filter's process flushes subnormals to zero (FTZ/DAZ), detected after calling "
                          "it: its outputs on subnormal inputs are those of FTZ arithmetic")

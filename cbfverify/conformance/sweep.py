@@ -296,7 +296,7 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
         inconclusive=inconclusive, budget_exhausted=exhausted, states_planned=planned,
         ordinary_worst_error=ord_worst[0], ordinary_worst_rel_error=ord_worst[1],
         isolated=session.caller.isolated, flush_to_zero=session.caller.flush_to_zero,
-        seconds=time.perf_counter() - t0)
+        narrow_output=getattr(session.caller, "narrow_output", None), seconds=time.perf_counter() - t0)
 
 
 def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray, FloatArray]],
