@@ -19,8 +19,12 @@ Membership of each interval's first sample in the second-order safe set
 CSV (with a header line naming the columns, in any order; other columns are ignored; a
 UTF-8 byte-order mark is skipped; every row has as many fields as the header; each number in
 decimal or exponent notation, such as ``-1.5``, ``2e-3``: not ``1_000``, which Python's
-``float`` would take) or Parquet (``.parquet``/``.pq``, needs ``pyarrow``: ``pip install 'cbfverify[parquet]'``).
-Malformed input raises :class:`cbfverify.errors.InvalidArgument` naming the row and column.
+``float`` would take) or Parquet (``.parquet``/``.pq``, needs ``pyarrow``: ``pip install 'cbfverify[parquet]'``;
+each log column floating-point of any width, or integer with every value exactly representable in float64,
+``|x| <= 2**53``; every other pyarrow type is refused, a timestamp or duration among them: convert it to seconds
+as float first; a null cell is refused as a missing value). Rows are numbered from 1 over the data rows only (the
+header and blank lines are not counted; a CSV message also gives the line), so row k is the same row in every
+message. Malformed input raises :class:`cbfverify.errors.InvalidArgument` naming the row and column.
 """
 
 from __future__ import annotations
@@ -71,11 +75,20 @@ class TrajectoryLog:
             i, j = np.argwhere(bad)[0]
             raise InvalidArgument(f"{self.source}: row {i + 1}, column {COLUMNS[j]!r}: {float(a[i, j])!r} is not "
                                   "finite")
-        dt = np.diff(a[:, 0])
-        if (dt <= 0).any():
-            i = int(np.flatnonzero(dt <= 0)[0]) + 1
-            raise InvalidArgument(f"{self.source}: row {i + 1}, column 't': t={float(a[i, 0])!r} is not greater than "
-                                  f"the previous row's t={float(a[i - 1, 0])!r} (t must be strictly increasing)")
+        # Finite t can still differ by more than float64 holds (t=-1e308, then 1e308): that difference is
+        # refused below with its row, so numpy's overflow warning would only be noise ahead of the message.
+        with np.errstate(over="ignore"):
+            dt = np.diff(a[:, 0])
+        bad_dt = ~((dt > 0) & np.isfinite(dt))
+        if bad_dt.any():
+            i = int(np.flatnonzero(bad_dt)[0]) + 1  # the later row of the first bad interval, 0-based
+            if dt[i - 1] <= 0:
+                raise InvalidArgument(f"{self.source}: row {i + 1}, column 't': t={float(a[i, 0])!r} is not greater "
+                                      f"than the previous row's t={float(a[i - 1, 0])!r} (t must be strictly "
+                                      "increasing)")
+            raise InvalidArgument(f"{self.source}: row {i + 1}, column 't': the interval from the previous row's "
+                                  f"t={float(a[i - 1, 0])!r} to t={float(a[i, 0])!r} has a length beyond the float64 "
+                                  "range")
         object.__setattr__(self, "table", np.ascontiguousarray(a))
 
     @property
@@ -120,9 +133,11 @@ def _read_csv(path: Path) -> TrajectoryLog:
             _missing(names, str(path))
             idx = [names.index(c) for c in COLUMNS]
             rows: list[list[float]] = []
-            for k, rec in enumerate(reader, start=1):
+            k = 0  # data rows only: row k here is row k of TrajectoryLog's messages (the line number is separate)
+            for rec in reader:
                 if not rec or all(not x.strip() for x in rec):
                     continue  # blank line
+                k += 1
                 if len(rec) != len(names):  # a shifted or truncated row: its columns are not the header's
                     raise InvalidArgument(f"{path}: row {k} (line {reader.line_num}) has {len(rec)} field(s), "
                                           f"the header {len(names)}")
@@ -145,14 +160,55 @@ def _read_csv(path: Path) -> TrajectoryLog:
     return TrajectoryLog(np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS)), str(path))
 
 
+def _parquet_type_error(path: Path, name: str, typ: Any) -> str | None:
+    """Why a Parquet column of pyarrow type ``typ`` cannot be a log column, or ``None`` if it can.
+
+    Parameters
+    ----------
+    path : Path
+        The file, for the message.
+    name : str
+        The column.
+    typ : pyarrow.DataType
+        Its type in the file's schema.
+
+    Returns
+    -------
+    str or None
+        The one-line message, or ``None`` for a floating-point or integer column (and for the
+        null type, a column of nulls only, which the caller reports as missing values row by row).
+
+    Notes
+    -----
+    Only a float or an integer is the number itself: a timestamp or duration is a count of its unit
+    (ns, ms, ...), taken for seconds it is off by that factor; a bool is no measurement; a string or
+    binary cell would be parsed by numpy's rules, not the CSV reader's (``"1_000"``); a decimal would
+    be rounded. Integers are checked against 2**53 by the caller, on the values.
+    """
+    import pyarrow.types as pat
+
+    if pat.is_floating(typ) or pat.is_integer(typ) or pat.is_null(typ):  # null: all missing, reported per row
+        return None
+    msg = f"{path}: column {name!r} has pyarrow type {typ}; a log column must be floating-point or integer"
+    if pat.is_timestamp(typ) or pat.is_duration(typ):
+        msg += " (convert it to seconds as float, e.g. elapsed time since the first sample)"
+    return msg
+
+
 def _read_parquet(path: Path) -> TrajectoryLog:
     try:
         import pyarrow.parquet as pq
     except ImportError as err:
         raise InvalidArgument(f"{path}: reading Parquet needs pyarrow (pip install 'cbfverify[parquet]')") from err
     try:
-        # The header first (a column twice is our message, not pyarrow's), then only the log's columns.
-        _missing(pq.read_schema(path).names, str(path))
+        # The header first (a column twice is our message, not pyarrow's; a column of the wrong type is refused
+        # before any data is read), then only the log's columns.
+        schema = pq.read_schema(path)
+        _missing(schema.names, str(path))
+        for c in COLUMNS:
+            why = _parquet_type_error(path, c, schema.field(c).type)
+            if why is not None:
+                raise InvalidArgument(why)
         tab = pq.read_table(path, columns=list(COLUMNS))
     except OSError as err:
         raise InvalidArgument(f"cannot read {path}: {err}") from err
@@ -160,20 +216,26 @@ def _read_parquet(path: Path) -> TrajectoryLog:
         raise
     except Exception as err:  # pyarrow's own ArrowInvalid etc.: a malformed file, not our bug
         raise InvalidArgument(f"{path}: not a readable Parquet file: {err}") from err
-    cols = []
-    for c in COLUMNS:
-        col = tab.column(c).to_numpy(zero_copy_only=False)
-        try:
-            arr = np.asarray(col, dtype=np.float64)
-        except (TypeError, ValueError):
-            arr = np.array([float("nan")] * len(col))
-            for k, x in enumerate(col, start=1):
-                try:
-                    arr[k - 1] = float(x)
-                except (TypeError, ValueError):
-                    raise InvalidArgument(f"{path}: row {k}, column {c!r}: {x!r} is not a number") from None
-        cols.append(arr)
-    return TrajectoryLog(np.stack(cols, axis=1), str(path))
+    # A null would become NaN and be reported as "nan is not finite": say what it is, at the first null
+    # in row-major order, as the CSV reader would meet it.
+    nulls = np.stack([tab.column(c).is_null().to_numpy(zero_copy_only=False) for c in COLUMNS], axis=1)
+    if nulls.any():
+        i, j = np.argwhere(nulls)[0]
+        raise InvalidArgument(f"{path}: row {i + 1}, column {COLUMNS[j]!r}: missing value (null)")
+    raw = [tab.column(c).to_numpy(zero_copy_only=False) for c in COLUMNS]  # float or integer of its width, no nulls
+    # Beyond 2**53 not every integer is a float64: the value would be rounded silently. (Row-major, as above.)
+    big = np.zeros((tab.num_rows, len(COLUMNS)), dtype=bool)
+    for j, col in enumerate(raw):
+        if col.dtype.kind in "iu":
+            big[:, j] = col > 2**53
+            if col.dtype.kind == "i":
+                big[:, j] |= col < -(2**53)
+    if big.any():
+        i, j = np.argwhere(big)[0]
+        raise InvalidArgument(f"{path}: row {i + 1}, column {COLUMNS[j]!r}: the integer {int(raw[j][i])} is not "
+                              "exactly representable as a float64 (|x| > 2**53)")
+    cols = [np.asarray(col, dtype=np.float64) for col in raw]
+    return TrajectoryLog(np.stack(cols, axis=1).reshape(-1, len(COLUMNS)), str(path))
 
 
 def read_log(path: str | os.PathLike[str]) -> TrajectoryLog:

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import datetime
+import decimal
 import functools
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -200,3 +203,152 @@ def test_parquet_with_a_column_twice_is_refused(tmp_path: Path) -> None:
     pq.write_table(pa.Table.from_arrays(arrays, names=[*COLUMNS, "t"]), f)
     with pytest.raises(InvalidArgument, match=r"column\(s\) \['t'\] appear more than once"):
         read_log(f)
+
+
+def _write_parquet_with(path: Path, column: str, array) -> Path:  # type: ignore[no-untyped-def]
+    # A safe, regular 1 s log with `column` replaced by `array` (a pyarrow array of 3 values).
+    pa = pytest.importorskip("pyarrow")
+    pq = pytest.importorskip("pyarrow.parquet")
+    table = _closed_loop_log(1.0, 2)
+    cols = {c: pa.array(table[:, j]) for j, c in enumerate(COLUMNS)} | {column: array}
+    pq.write_table(pa.table(cols), path)
+    return path
+
+
+def test_parquet_timestamp_and_duration_t_is_refused_not_read_as_seconds(tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    pa = pytest.importorskip("pyarrow")
+    # 1 s apart; as raw counts of ms or ns these were 1000 s or 1e9 s intervals, certified as such.
+    for unit in ("ms", "ns"):
+        for array in (pa.array(np.array([0, 1, 2], "datetime64[s]").astype(f"datetime64[{unit}]")),
+                      pa.array(np.array([0, 1, 2], "timedelta64[s]").astype(f"timedelta64[{unit}]"))):
+            f = _write_parquet_with(tmp_path / "ts.parquet", "t", array)
+            with pytest.raises(InvalidArgument) as err:
+                read_log(f)
+            msg = str(err.value)
+            assert "column 't'" in msg and f"[{unit}]" in msg and str(array.type) in msg
+            assert "convert it to seconds as float" in msg and "\n" not in msg
+            assert main(["certify-log", str(f)]) == 2
+            assert "convert it to seconds as float" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["bool", "string", "large_string", "binary", "decimal", "date", "time", "list",
+                                  "struct", "dictionary"])
+def test_parquet_columns_that_are_not_numbers_are_refused_with_their_type(tmp_path: Path, kind: str) -> None:
+    pa = pytest.importorskip("pyarrow")
+    arrays = {
+        "bool": pa.array([True, False, True]),
+        "string": pa.array(["-2.99", "-2.98", "1_000"]),  # numpy would have taken every one of them
+        "large_string": pa.array(["-2.99", "-2.98", "-2.97"], pa.large_string()),
+        "binary": pa.array([b"-2.99", b"-2.98", b"-2.97"]),
+        "decimal": pa.array([decimal.Decimal("-2.99"), decimal.Decimal("-2.98"), decimal.Decimal("-2.97")]),
+        "date": pa.array([datetime.date(2024, 1, d) for d in (1, 2, 3)]),
+        "time": pa.array([datetime.time(0, 0, s) for s in (0, 1, 2)]),
+        "list": pa.array([[-2.99], [-2.98], [-2.97]]),
+        "struct": pa.array([{"x": -2.99}, {"x": -2.98}, {"x": -2.97}]),
+        "dictionary": pa.array(["-2.99", "-2.98", "-2.97"]).dictionary_encode(),
+    }
+    f = _write_parquet_with(tmp_path / "typed.parquet", "px", arrays[kind])
+    with pytest.raises(InvalidArgument) as err:
+        read_log(f)
+    msg = str(err.value)
+    stored = pytest.importorskip("pyarrow.parquet").read_schema(f).field("px").type  # list<item> comes back <element>
+    assert f"column 'px' has pyarrow type {stored}" in msg, msg
+    assert "floating-point or integer" in msg and "seconds" not in msg
+
+
+def test_parquet_float_of_any_width_and_exact_integers_are_read(tmp_path: Path) -> None:
+    pa = pytest.importorskip("pyarrow")
+    table = _closed_loop_log(1.0, 2)
+    for t in (np.array([0, 1, 2], np.float16), np.array([0, 1, 2], np.float32), np.array([0, 1, 2], np.int8),
+              np.array([0, 1, 2], np.uint64)):
+        f = _write_parquet_with(tmp_path / "ok.parquet", "t", pa.array(t))
+        assert np.array_equal(read_log(f).table, table)
+    # 2**53 and -2**53 are exact in float64 (and their rows keep px finite and the log valid)
+    f = _write_parquet_with(tmp_path / "edge.parquet", "px", pa.array(np.array([-(2**53), 0, 2**53], np.int64)))
+    assert read_log(f).table[:, 1].tolist() == [-(2.0**53), 0.0, 2.0**53]
+
+
+@pytest.mark.parametrize(("values", "dtype", "row"), [
+    ([0, 1, 2**53 + 1], np.int64, 3),
+    ([-(2**53) - 1, 1, 2], np.int64, 1),
+    ([0, 2**63, 2], np.uint64, 2),
+])
+def test_parquet_integers_beyond_2_53_are_refused_not_rounded(tmp_path: Path, values: list[int], dtype: type,
+                                                              row: int) -> None:
+    pa = pytest.importorskip("pyarrow")
+    f = _write_parquet_with(tmp_path / "big.parquet", "ux", pa.array(np.array(values, dtype)))
+    with pytest.raises(InvalidArgument, match=rf"row {row}, column 'ux': the integer {values[row - 1]} is not exactly "
+                                              r"representable as a float64"):
+        read_log(f)
+    # two columns out of range: the first in row order is reported, as for nulls and non-finite cells
+    big = pa.array(np.array([0, 2**60, 2**60], np.int64))
+    f = _write_parquet_with(tmp_path / "big2.parquet", "px", pa.array(np.array([0, 1, 2**60], np.int64)))
+    pq = pytest.importorskip("pyarrow.parquet")
+    pq.write_table(pq.read_table(f).set_column(COLUMNS.index("vy"), "vy", big), f)
+    with pytest.raises(InvalidArgument, match=rf"row 2, column 'vy': the integer {2**60} is not exactly"):
+        read_log(f)
+
+
+def test_parquet_null_is_reported_as_missing_not_as_nan(tmp_path: Path) -> None:
+    pa = pytest.importorskip("pyarrow")
+    pq = pytest.importorskip("pyarrow.parquet")
+    f = _write_parquet_with(tmp_path / "null.parquet", "vy", pa.array([0.0, None, 0.0], pa.float64()))
+    with pytest.raises(InvalidArgument, match=r"null\.parquet: row 2, column 'vy': missing value \(null\)$"):
+        read_log(f)
+    f = _write_parquet_with(tmp_path / "nulli.parquet", "t", pa.array([0, 1, None], pa.int32()))
+    with pytest.raises(InvalidArgument, match=r"row 3, column 't': missing value \(null\)$"):
+        read_log(f)
+    f = _write_parquet_with(tmp_path / "nulls.parquet", "uy", pa.nulls(3))  # pyarrow type null: no value at all
+    with pytest.raises(InvalidArgument, match=r"row 1, column 'uy': missing value \(null\)$"):
+        read_log(f)
+    # over row groups, the first null in row order (as the CSV reader meets cells), not in column order
+    table = _closed_loop_log(0.05, 9)
+    cols = {c: pa.array(table[:, j]) for j, c in enumerate(COLUMNS)}
+    cols["px"] = pa.array([*table[:8, 1], None, table[9, 1]], pa.float64())
+    cols["vy"] = pa.array([*table[:7, 4], None, *table[8:, 4]], pa.float64())
+    pq.write_table(pa.table(cols), f, row_group_size=3)
+    with pytest.raises(InvalidArgument, match=r"row 8, column 'vy': missing value \(null\)$"):
+        read_log(f)
+
+
+def test_an_overflowing_interval_names_its_row_without_a_warning(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    table = _closed_loop_log(0.05, 3)
+    table[2, 0], table[3, 0] = -1e308, 1e308  # t also decreases into row 3: that comes first and is reported
+    with pytest.raises(InvalidArgument, match=r"row 3, column 't': t=-1e\+308 is not greater"):
+        TrajectoryLog(table)
+    table[:2, 0] = [-1.5e308, -1.2e308]  # now strictly increasing, but t[3] - t[2] = 2e308 > float64's maximum
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's "overflow encountered in subtract" would be noise before the message
+        with pytest.raises(InvalidArgument) as err:
+            TrajectoryLog(table, "x.csv")
+    assert str(err.value) == ("x.csv: row 4, column 't': the interval from the previous row's t=-1e+308 to t=1e+308 "
+                              "has a length beyond the float64 range")
+    f = tmp_path / "overflow.csv"
+    f.write_text("t,px,py,vx,vy,ux,uy\n-1e308,-3,0.5,1,0,0,0\n1e308,-2.99,0.5,1,0,0,0\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main(["certify-log", str(f)]) == 2
+    err_text = capsys.readouterr().err
+    assert "row 2, column 't'" in err_text and "beyond the float64 range" in err_text and "dt=inf" not in err_text
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("t,px,py,vx,vy,ux,uy\n\n0,-3,0.5,1,0,0,0\n\n0.01,xx,0.5,1,0,0,0\n",
+     "row 2 (line 5), column 'px': 'xx' is not a number"),
+    ("t,px,py,vx,vy,ux,uy\n\n\n0,-3,0.5,1,0,0,0\n\n0.01,-2.99,0.5,1,0,0,0\n0.005,-2.99,0.5,1,0,0,0\n",
+     "row 3, column 't': t=0.005 is not greater than the previous row's t=0.01"),
+    ("t,px,py,vx,vy,ux,uy\n\n0,-3,0.5,1,0,0,0\n\n\n0.01,-2.99,0.5,1,0,0\n",
+     "row 2 (line 6) has 6 field(s), the header 7"),
+    ("t,px,py,vx,vy,ux,uy\n\n0,-3,0.5,1,0,0,0\n\n0.01,-2.99,0.5,1,0,0,inf\n",
+     "row 2 (line 5), column 'uy': 'inf' is not finite"),
+], ids=["not-a-number", "t-not-increasing", "short-row", "not-finite"])
+def test_csv_rows_are_counted_over_data_rows_only(tmp_path: Path, text: str, message: str) -> None:
+    # Blank lines are skipped and not counted: "row k" is the k-th data row in the CSV reader's messages and in
+    # TrajectoryLog's (the line number is given beside it).
+    f = tmp_path / "blank.csv"
+    f.write_text(text)
+    with pytest.raises(InvalidArgument) as err:
+        read_log(f)
+    assert message in str(err.value)
