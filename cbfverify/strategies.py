@@ -253,7 +253,21 @@ def stratum_states(stratum: str, params: FilterParams | None = None) -> SearchSt
     """
     if stratum not in _BUILDERS:
         raise InvalidArgument(f"stratum={stratum!r} must be one of {sampling.STRATA}")
-    return _BUILDERS[stratum](_params(params))
+    # At extreme parameters (u_max = 1e300, lam = 1e-300, a radius of 1e200) a stratum's formulas
+    # can overflow to inf or NaN: such a "state" is not a state, and a filter that refuses it is
+    # right to. Discarded here, so that no test or verify row counts the refusal as a failure.
+    return _quiet(_BUILDERS[stratum](_params(params))).filter(_finite_state)
+
+
+@st.composite
+def _quiet(draw: st.DrawFn, strategy: SearchStrategy[State]) -> State:
+    # The overflow of such a draw is expected (it is then discarded): no RuntimeWarning for it.
+    with np.errstate(all="ignore"):
+        return draw(strategy)
+
+
+def _finite_state(s: State) -> bool:
+    return bool(np.isfinite(s.p).all() and np.isfinite(s.v).all() and np.isfinite(s.u_nom).all())
 
 
 def states(params: FilterParams | None = None, *, strata: Iterable[str] | None = None) -> SearchStrategy[State]:
@@ -269,7 +283,8 @@ def states(params: FilterParams | None = None, *, strata: Iterable[str] | None =
     Returns
     -------
     SearchStrategy[State]
-        Each example is a :class:`State` whose fields are float64 arrays of shape ``(2,)``.
+        Each example is a :class:`State` whose fields are finite float64 arrays of shape ``(2,)``
+        (where extreme parameters make a stratum's construction overflow, that example is discarded).
 
     Raises
     ------

@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import os
 import pkgutil
+import sys
 import time
 import traceback
 import zlib
@@ -31,7 +33,7 @@ import numpy as np
 from cbfverify._version import __version__
 from cbfverify.chunks import Executor
 from cbfverify.claims import Claim, Report, merge
-from cbfverify.errors import InvalidArgument, VerificationError
+from cbfverify.errors import CheckpointError, DistributedError, InvalidArgument, VerificationError
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
 
@@ -41,6 +43,11 @@ __all__ = ["CheckContext", "CheckSpec", "discover", "register_check", "registere
 DEFAULT_STATES = 10_000_000
 #: The budget under ``--quick`` (CI): enough to exercise every stratum.
 QUICK_STATES = 200_000
+#: The environment variable that makes a crashed check print its traceback (``cbfverify --debug``
+#: sets it for the command; the same name as ``cbfverify.cli.DEBUG_ENV``).
+DEBUG_ENV = "CBFVERIFY_DEBUG"
+#: A crashed check's error line is cut to this many characters (the traceback has it all).
+_ERROR_CHARS = 500
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,9 +240,16 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
                 t0 = time.perf_counter()
                 try:
                     claims = list(spec.fn(ctx))
+                except (CheckpointError, DistributedError):
+                    raise  # a refused checkpoint or an unreachable scheduler is the user's input: exit 2
                 except Exception as err:  # a crashed check is reported, not fatal
                     last = traceback.format_exception_only(type(err), err)[-1].strip()
+                    if len(last) > _ERROR_CHARS:  # a hypothesis strategy's repr can run to kilobytes
+                        last = last[:_ERROR_CHARS] + "..."
                     errors.append(f"{spec.name}: {last}")
+                    if os.environ.get(DEBUG_ENV, "") not in ("", "0"):
+                        print(f"cbfverify verify: check {spec.name} crashed:", file=sys.stderr)
+                        traceback.print_exception(err, file=sys.stderr)
                     claims = []
                 dt = (time.perf_counter() - t0) / max(len(claims), 1)
                 rows = [c.with_seconds(round(dt, 3)) for c in claims]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 import os
 import sys
 from collections.abc import Iterator, Sequence
@@ -221,6 +222,33 @@ def rational_state(rng: np.random.Generator, params: FilterParams, *, speed: flo
     norm = Fraction(int(rng.integers(1, 64)), 16)  # 1/16 .. 4: both sides of U_max = 2
     u = pythagorean_vector(rng, norm)
     return {"p": p, "v": v, "u": u, "norm_u": norm}
+
+
+def approx(x: Any, spec: str = "g") -> str:
+    """An exact number (Fraction, sympy, int) formatted as a float for an evidence line, never raising.
+
+    At extreme parameters (``lam = 1e300``) an exact value can exceed the float64 range, where
+    ``float(x)`` raises ``OverflowError``; it is then printed with six significant digits from a
+    decimal quotient of its numerator and denominator.
+    """
+    try:
+        f = float(x)
+    except OverflowError:
+        f = math.inf
+    if not math.isinf(f):
+        return format(f, spec)
+    if isinstance(x, int | Fraction):
+        import decimal
+
+        q = Fraction(x)
+        with decimal.localcontext() as ctx:
+            ctx.prec = 20
+            text = format(decimal.Decimal(q.numerator) / decimal.Decimal(q.denominator), spec if "." in spec else ".6g")
+        mant, _, exp = text.partition("e")
+        if "." in mant:  # as float's "g" prints: no trailing zeros
+            mant = mant.rstrip("0").rstrip(".")
+        return f"{mant}e{exp}" if exp else mant
+    return str(sp.N(x, 6))  # sympy's own printing of a value beyond the float range (or a true infinity)
 
 
 def frac_params(params: FilterParams) -> dict[str, Fraction]:

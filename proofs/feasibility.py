@@ -31,6 +31,7 @@ import numpy as np
 import sympy as sp
 from cbfverify.proofs._common import (
     SYM,
+    approx,
     derive_model,
     frac_params,
     is_identity,
@@ -223,7 +224,7 @@ def prove_remark_II3(params: FilterParams, *, filter_components: Callable[..., A
         "safeguard; a state whose half-space misses the actuation ball is infeasible for any bounded-input controller",
         verdict="proved" if ok else "refuted", states_checked=1,
         method="exact evaluation of filter_components at p = p_o; b at A = 0 (sympy); Proposition II.4 (=>)",
-        evidence=f"at p = p_o the filter returns u~ exactly; there b = {float(b):g} > 0, so no input satisfies (10) "
+        evidence=f"at p = p_o the filter returns u~ exactly; there b = {approx(b)} > 0, so no input satisfies (10) "
         "(the safeguard 'handles' A = 0 by returning u~, it cannot satisfy (7)); (=>) of prop-II.4 gives (c)" if ok
         else f"returns u~ at A = 0: {returns_sat}; b > 0 at the slow state: {no_input}",
     )

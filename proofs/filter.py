@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 import sympy as sp
-from cbfverify.proofs._common import SYM, frac_params, is_identity, print_rows, rational_state
+from cbfverify.proofs._common import SYM, approx, frac_params, is_identity, print_rows, rational_state
 
 from cbfverify import formulas
 from cbfverify.claims import Claim
@@ -224,10 +224,11 @@ def prove_eq16(params: FilterParams, *, filter_components: Callable[..., Vec] = 
     proj_ok = ax * Fraction(str(proj[0])) + ay * Fraction(str(proj[1])) >= b
     gap_shown = bool(in_band and violated and feasible and proj_ok)
     ok = bool(a2_identity and never_in_safe and gap_shown)
-    ev = (f"||A||^2 = 4||p - p_o||^2 >= 4 r_o^2 = {float(4 * q['r'] ** 2):g} >= eps = {params.eps:g} where h >= 0: "
-          f"never fires in S. Not guaranteed: at p - p_o = ({float(dx):.3g}, 0), ||A||^2 = {float(a2):.3g} < eps, "
+    ev = (f"||A||^2 = 4||p - p_o||^2 >= 4 r_o^2 = {approx(4 * q['r'] ** 2)} >= eps = {params.eps:g} where h >= 0: "
+          f"never fires in S. Not guaranteed: at p - p_o = ({approx(dx, '.3g')}, 0), "
+          f"||A||^2 = {approx(a2, '.3g')} < eps, "
           f"(18) holds, (14) would satisfy (10), but the safeguard's u = u~ has A u - b = "
-          f"{float(ax * out[0] + ay * out[1] - b):.3g} < 0")
+          f"{approx(ax * out[0] + ay * out[1] - b, '.3g')} < 0")
     if not ok:
         ev = (f"||A||^2 identity: {a2_identity}; eps <= 4 r_o^2: {never_in_safe}; "
               f"dropped-constraint witness confirmed: {gap_shown}")
@@ -296,7 +297,7 @@ def prove_remark_II1(params: FilterParams, *, safeguard_condition: Callable[[Any
         verdict="refuted" if refuted else "proved",
         method="sympy: solve 4||p - p_o||^2 < eps; area by polar integration; exact witness point",
         evidence=f"{{||A||^2 < eps}} = {{||p - p_o|| < sqrt(eps)/2}} x R^2: a disk of area pi eps/4 = "
-        f"{float(area):.3g} "
+        f"{approx(area, '.3g')} "
         "> 0 in p (positive measure); only {A = 0} = {p = p_o} is measure-zero" if refuted else
         f"the set has area {area}",
         counterexample=cex if refuted else None, recheck=recheck if refuted else None,

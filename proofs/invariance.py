@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 import sympy as sp
-from cbfverify.proofs._common import SYM, derive_model, frac_params, is_identity, print_rows
+from cbfverify.proofs._common import SYM, approx, derive_model, frac_params, is_identity, print_rows
 from cbfverify.proofs.feasibility import joint_qp_exact
 from scipy.integrate import solve_ivp
 
@@ -458,10 +458,11 @@ def prove_remark_IV2_sampled(params: FilterParams, dt: Fraction = Fraction(1, 10
         "A(x) u* >= b(x) held at the preceding sample", verdict="proved" if ok else "refuted", states_checked=1,
         method="exact: filter_components on rationals; the ZOH quartic h(t) minimised over [0, dt] via exact real "
         "roots of h'(t) (sympy)",
-        evidence=f"at p - p_o = ({float(dx):g}, {float(dy):g}), v = ({float(wv['vx']):g}, {float(wv['vy']):g}) (h = 0, "
-        f"hdot + lam h = 0: in S2), u* = ({float(us[0]):g}, {float(us[1]):g}) with A u* = b; min over "
-        f"[0, {float(dt):g}]"
-        f" of h = {float(sp.N(hmin, 30)):.6g} < 0 at t = {float(sp.N(tmin, 30)):.4g}; (15) and (17) give the same u*"
+        evidence=f"at p - p_o = ({approx(dx)}, {approx(dy)}), v = ({approx(wv['vx'])}, {approx(wv['vy'])}) (h = 0, "
+        f"hdot + lam h = 0: in S2), u* = ({approx(us[0])}, {approx(us[1])}) with A u* = b; min over "
+        f"[0, {approx(dt)}]"
+        f" of h = {approx(sp.N(hmin, 30), '.6g')} < 0 at t = {approx(sp.N(tmin, 30), '.4g')}; "
+        "(15) and (17) give the same u*"
         if ok else f"A u* >= b: {holds}; dips: {dips}; h0 >= 0: {h0 >= 0}",
         counterexample=None if ok else {"h_min": str(hmin)},
         details={"h_of_t": str(hpoly), "h_min_exact": str(hmin), "t_min": str(tmin), "u_star_in_ball": in_ball,

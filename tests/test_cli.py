@@ -384,3 +384,32 @@ def test_a_negative_non_finite_value_is_refused_by_its_option(capsys: pytest.Cap
 def test_bench_obstacles_refuses_the_options_it_would_ignore(option: list[str], capsys) -> None:  # type: ignore[no-untyped-def]
     assert main(["bench", "--obstacles", "2", *option]) == ExitStatus.USAGE
     assert f"{option[0]} would be ignored" in capsys.readouterr().err
+
+
+def test_a_crashed_check_prints_its_traceback_with_debug(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    def crashing(ctx):  # type: ignore[no-untyped-def]
+        raise RuntimeError("boom" * 500)  # a long message: the ERROR line is cut, the traceback has it all
+
+    monkeypatch.setitem(verify._REGISTRY, "zz-crash", verify.CheckSpec("zz-crash", crashing, 999, "crashes"))
+    monkeypatch.delenv("CBFVERIFY_DEBUG", raising=False)
+    argv = ["verify", "--quick", "--check", "zz-crash", "--no-progress"]
+    assert main(argv) == ExitStatus.INTERNAL
+    out = capsys.readouterr()
+    assert "Traceback" not in out.err and "zz-crash: RuntimeError: boomboom" in out.out
+    assert max(len(line) for line in out.out.splitlines() if "zz-crash: RuntimeError" in line) < 600
+    assert main([*argv, "--debug"]) == ExitStatus.INTERNAL
+    err = capsys.readouterr().err
+    assert "check zz-crash crashed" in err and "Traceback" in err and "boom" * 500 in err
+    assert "CBFVERIFY_DEBUG" not in os.environ  # --debug is for that command only
+
+
+def test_a_refused_checkpoint_is_a_usage_error_not_a_toolkit_error(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.errors import CheckpointError
+
+    def refusing(ctx):  # type: ignore[no-untyped-def]
+        raise CheckpointError("the checkpoint belongs to another run")
+
+    monkeypatch.setitem(verify._REGISTRY, "zz-ck", verify.CheckSpec("zz-ck", refusing, 999, "refuses"))
+    assert main(["verify", "--quick", "--check", "zz-ck", "--no-progress"]) == ExitStatus.USAGE
+    out = capsys.readouterr()
+    assert "belongs to another run" in out.err and "toolkit error" not in out.out + out.err

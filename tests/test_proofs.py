@@ -439,3 +439,14 @@ def test_verify_run_reports_every_proof_row():
                 "remark-IV.2-sampled", "claim-bounded-flops", "claim-bounded-flops-corrected",
                 *(f"eq-{k}" for k in range(20, 27))}
     assert expected <= ids
+
+
+def test_evidence_beyond_the_float_range_is_printed_not_raised() -> None:
+    # lam = 1e300 makes b ~ lam^2 r^2 an exact rational beyond float64: float(b) raised OverflowError.
+    from cbfverify.params import FilterParams
+    from cbfverify.proofs._common import approx
+
+    claim = feasibility.prove_remark_II3(FilterParams(lam=1e300))
+    assert claim.verdict == "proved" and "b = 1e+600 > 0" in claim.evidence
+    assert approx(Fraction(10**400, 3)) == "3.33333e+399" and approx(Fraction(1, 3), ".3g") == "0.333"
+    assert approx(sp.Rational(-(10**400), 7)) == "-1.42857e+399" and approx(2.5) == "2.5"

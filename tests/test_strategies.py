@@ -7,7 +7,7 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cbfverify import FilterParams, sampling
@@ -98,3 +98,19 @@ def test_bad_arguments() -> None:
         states(params={"lam": 1.0})  # type: ignore[arg-type]
     with pytest.raises(InvalidArgument):
         filter_params(gain=1.0)
+
+
+@pytest.mark.parametrize("prm", [FilterParams(u_max=1e300), FilterParams(lam=1e-300), FilterParams(obstacle_radius=1e200)])
+def test_extreme_parameters_never_give_a_non_finite_state(prm: FilterParams) -> None:
+    # At these parameters some strata's formulas overflow: such draws are discarded, not handed to
+    # a test (verify counted the filter's refusal of a NaN v as a refutation of Theorem II.2).
+    seen = []
+
+    @settings(max_examples=300, database=None, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(states(prm))
+    def draw(s):  # type: ignore[no-untyped-def]
+        seen.append(s)
+        assert np.isfinite(s.p).all() and np.isfinite(s.v).all() and np.isfinite(s.u_nom).all()
+
+    draw()
+    assert len(seen) > 50

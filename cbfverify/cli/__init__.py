@@ -174,6 +174,11 @@ def _main(argv: Sequence[str] | None) -> int:
         return ExitStatus.USAGE
     debug = bool(getattr(args, "debug", False)) or os.environ.get(DEBUG_ENV, "") not in ("", "0")
     name = f"cbfverify {args.command}"
+    # --debug reaches the library through the environment (verify prints a crashed check's
+    # traceback with it), for this command only.
+    previous_debug = os.environ.get(DEBUG_ENV)
+    if debug:
+        os.environ[DEBUG_ENV] = "1"
     try:
         with _signals(), _hypothesis_home():
             status = int(args.func(args))
@@ -204,6 +209,11 @@ def _main(argv: Sequence[str] | None) -> int:
         return _internal(name, err, debug)
     except Exception as err:  # noqa: BLE001 -- the one place every other outcome is mapped to a status
         return _internal(name, err, debug)
+    finally:
+        if previous_debug is None:
+            os.environ.pop(DEBUG_ENV, None)
+        else:
+            os.environ[DEBUG_ENV] = previous_debug
 
 
 def _internal(name: str, err: BaseException, debug: bool) -> int:
