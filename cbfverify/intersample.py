@@ -1419,19 +1419,34 @@ def intersample_report(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, para
     ``consistent`` is True when the enclosure contains :func:`min_h`'s value and the
     integrated value lies within ``1e-9`` of the scale of h of it (DOP853 at
     ``rtol = atol = 1e-12`` reproduces the quadratic trajectory to rounding; see the
-    ``intersample-integrate`` check). ``verdict`` says whether h is certified to stay
-    non-negative over the period (``lo >= 0``), certified to go negative (``hi < 0``),
-    or undecided within rounding.
+    ``intersample-integrate`` check). Beyond the integrator's domain (a magnitude above
+    2^500) ``h_integrated`` and ``tau_integrated`` are None and only the enclosure is compared.
+    ``verdict`` says whether h is certified to stay non-negative over the period
+    (``lo >= 0``) or to go negative (``hi < 0``); where the enclosure straddles 0 it is
+    decided by :func:`min_h`'s sign, which is certified (exact where it is within rounding of 0),
+    and "undecided" is left only for a minimum of exactly 0 (h touches 0).
     """
     params = resolve_params(params)
     pa, va, ua = (np.asarray(x, dtype=np.float64).reshape(2) for x in (p, v, u))
     h, t = min_h(pa, va, ua, dt, params)
     lo, hi = enclose_min_h(pa, va, ua, dt, params)
-    hi_, ti_ = integrate_min_h(None, pa, va, ua, dt, params)
+    try:
+        hi_, ti_ = integrate_min_h(None, pa, va, ua, dt, params)
+    except InvalidArgument:  # beyond the integrator's domain: the exact and rigorous answers stand alone
+        hi_ = ti_ = None
     sc = float(h_scale(pa, va, ua, t, params))
-    consistent = bool(lo <= h <= hi) and abs(float(hi_) - float(h)) <= 1e-9 * sc
-    verdict = ("h >= 0 throughout (certified)" if lo >= 0 else
-               "h < 0 inside the period (certified)" if hi < 0 else "undecided: the minimum is within rounding of 0")
+    consistent = bool(lo <= h <= hi) and (hi_ is None or abs(float(hi_) - float(h)) <= 1e-9 * sc)
+    if lo >= 0:
+        verdict = "h >= 0 throughout (certified)"
+    elif hi < 0:
+        verdict = "h < 0 inside the period (certified)"
+    elif h < 0:
+        verdict = "h < 0 inside the period (certified by the exact sign of min_h; the enclosure straddles 0)"
+    elif h > 0:
+        verdict = "h > 0 throughout (certified by the exact sign of min_h; the enclosure straddles 0)"
+    else:
+        verdict = "undecided: the minimum of h is 0 (h touches the boundary)"
     return {"p": pa.tolist(), "v": va.tolist(), "u": ua.tolist(), "dt": float(dt), "params": params.to_dict(),
-            "h_min": float(h), "tau": float(t), "lo": float(lo), "hi": float(hi), "h_integrated": float(hi_),
-            "tau_integrated": float(ti_), "scale": sc, "consistent": consistent, "verdict": verdict}
+            "h_min": float(h), "tau": float(t), "lo": float(lo), "hi": float(hi),
+            "h_integrated": None if hi_ is None else float(hi_), "tau_integrated": None if ti_ is None else float(ti_),
+            "scale": sc, "consistent": consistent, "verdict": verdict}

@@ -486,3 +486,16 @@ def test_integrate_validates_tolerances_and_method(kw: dict[str, object], name: 
 def test_integrate_refuses_a_non_callable_rhs() -> None:
     with pytest.raises(InvalidType, match="callable"):
         integrate_min_h("double", [-2.0, 0.0], [1.0, 0.0], [0.0, 0.0], 0.5)  # type: ignore[arg-type]
+
+
+def test_the_report_decides_by_min_hs_certified_sign_where_the_enclosure_straddles_zero() -> None:
+    from cbfverify.intersample import intersample_report
+
+    # Through the obstacle's centre from 1e100 m away: the enclosure is [-2.8e186, 0], min h = -1 exactly.
+    rep = intersample_report([1e100, 0.0], [-1e100, 0.0], [0.0, 0.0], 1.0)
+    assert rep["lo"] < 0 <= rep["hi"] and rep["h_min"] == -1.0
+    assert rep["verdict"].startswith("h < 0 inside the period (certified by the exact sign of min_h")
+    # Beyond the integrator's domain: the exact and rigorous answers alone, the integrator's null.
+    far = intersample_report([1e200, 0.0], [0.0, 0.0], [0.0, 0.0], 1.0)
+    assert far["h_integrated"] is None and far["tau_integrated"] is None and far["consistent"]
+    assert far["verdict"] == "h >= 0 throughout (certified)"

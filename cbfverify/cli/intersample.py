@@ -40,8 +40,12 @@ def run(args: argparse.Namespace) -> int:
     out = sys.stderr if args.json == "-" else sys.stdout
     print(f"exact minimum   h_min = {rep['h_min']!r} at tau = {rep['tau']!r}", file=out)
     print(f"enclosure       [{rep['lo']!r}, {rep['hi']!r}]  (width {rep['hi'] - rep['lo']:.3g})", file=out)
-    print(f"adaptive (DOP853, rtol=atol=1e-12)  h_min = {rep['h_integrated']!r} at tau = {rep['tau_integrated']!r}",
-          file=out)
+    if rep["h_integrated"] is None:
+        print("adaptive (DOP853)  not run: the state is beyond the integrator's domain (a magnitude above 2**500)",
+              file=out)
+    else:
+        print(f"adaptive (DOP853, rtol=atol=1e-12)  h_min = {rep['h_integrated']!r} at tau = "
+              f"{rep['tau_integrated']!r}", file=out)
     print(f"between samples: {rep['verdict']}", file=out)
     if args.json == "-":
         write_text("-", text)
