@@ -413,3 +413,10 @@ def test_a_refused_checkpoint_is_a_usage_error_not_a_toolkit_error(monkeypatch, 
     assert main(["verify", "--quick", "--check", "zz-ck", "--no-progress"]) == ExitStatus.USAGE
     out = capsys.readouterr()
     assert "belongs to another run" in out.err and "toolkit error" not in out.out + out.err
+
+
+def test_verify_list_refuses_the_options_it_would_ignore(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    assert main(["verify", "--list", "--check", "nosuch"]) == ExitStatus.USAGE
+    assert "--check would be ignored" in capsys.readouterr().err
+    assert main(["verify", "--list", "--json", str(tmp_path / "x.json")]) == ExitStatus.USAGE
+    assert not (tmp_path / "x.json").exists()

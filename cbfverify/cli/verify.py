@@ -54,6 +54,10 @@ def _table(report: Report, wide: bool, outputs: list[str], stream: object) -> st
 
 def run(args: argparse.Namespace) -> int:
     if args.list:
+        ignored = [opt for opt, given in (("--check", args.check), ("--json", args.json),
+                                          ("--markdown", args.markdown)) if given]
+        if ignored:  # --list runs nothing: these would be silently dropped
+            raise InvalidArgument(f"--list only lists the checks; {' and '.join(ignored)} would be ignored")
         for spec in verify.registered_checks():
             print(f"{spec.name:24s} {spec.description}")
         return ExitStatus.OK
