@@ -43,6 +43,9 @@ __all__ = ["CheckContext", "CheckSpec", "discover", "register_check", "registere
 DEFAULT_STATES = 10_000_000
 #: The budget under ``--quick`` (CI): enough to exercise every stratum.
 QUICK_STATES = 200_000
+#: The most states per large sweep a run takes: 1000 x the default, about a day of the two-core
+#: machine's sweeps (``--states 1e30`` was accepted and would never end).
+MAX_STATES = 10_000_000_000
 #: The environment variable that makes a crashed check print its traceback (``cbfverify --debug``
 #: sets it for the command; the same name as ``cbfverify.cli.DEBUG_ENV``).
 DEBUG_ENV = "CBFVERIFY_DEBUG"
@@ -83,6 +86,9 @@ class CheckContext:
             raise InvalidArgument(f"seed={self.seed!r} must be a non-negative integer")
         if isinstance(self.states, bool) or not isinstance(self.states, int) or self.states < 1:
             raise InvalidArgument(f"states={self.states!r} must be a positive integer")
+        if self.states > MAX_STATES:
+            raise InvalidArgument(f"states={self.states:,} is above MAX_STATES = {MAX_STATES:,} (about a day of "
+                                  "sweeps on two cores)")
 
     def rng(self, name: str) -> np.random.Generator:
         """A generator seeded by ``(seed, crc32(name))``.

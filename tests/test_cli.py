@@ -420,3 +420,18 @@ def test_verify_list_refuses_the_options_it_would_ignore(tmp_path: Path, capsys)
     assert "--check would be ignored" in capsys.readouterr().err
     assert main(["verify", "--list", "--json", str(tmp_path / "x.json")]) == ExitStatus.USAGE
     assert not (tmp_path / "x.json").exists()
+
+
+def test_count_options_take_whole_exponent_literals_and_refuse_overflow(capsys) -> None:  # type: ignore[no-untyped-def]
+    import argparse
+
+    from cbfverify.cli._common import nonneg_int, positive_int
+
+    assert nonneg_int("1e3") == 1000 and nonneg_int("0") == 0 and positive_int("2e5") == 200_000
+    for bad in ("1e400", "1.5", "nan", "-1"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            positive_int(bad)
+        with pytest.raises(argparse.ArgumentTypeError):
+            nonneg_int(bad)
+    assert main(["verify", "--states", "1e30", "--no-progress"]) == ExitStatus.USAGE
+    assert "MAX_STATES" in capsys.readouterr().err

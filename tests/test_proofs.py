@@ -443,8 +443,9 @@ def test_verify_run_reports_every_proof_row():
 
 def test_evidence_beyond_the_float_range_is_printed_not_raised() -> None:
     # lam = 1e300 makes b ~ lam^2 r^2 an exact rational beyond float64: float(b) raised OverflowError.
-    from cbfverify.params import FilterParams
     from cbfverify.proofs._common import approx
+
+    from cbfverify.params import FilterParams
 
     claim = feasibility.prove_remark_II3(FilterParams(lam=1e300))
     assert claim.verdict == "proved" and "b = 1e+600 > 0" in claim.evidence

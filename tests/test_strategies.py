@@ -100,7 +100,8 @@ def test_bad_arguments() -> None:
         filter_params(gain=1.0)
 
 
-@pytest.mark.parametrize("prm", [FilterParams(u_max=1e300), FilterParams(lam=1e-300), FilterParams(obstacle_radius=1e200)])
+@pytest.mark.parametrize("prm", [FilterParams(u_max=1e300), FilterParams(lam=1e-300),
+                                 FilterParams(obstacle_radius=1e200)])
 def test_extreme_parameters_never_give_a_non_finite_state(prm: FilterParams) -> None:
     # At these parameters some strata's formulas overflow: such draws are discarded, not handed to
     # a test (verify counted the filter's refusal of a NaN v as a refutation of Theorem II.2).

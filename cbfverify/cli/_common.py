@@ -45,20 +45,22 @@ def positive_int(text: str) -> int:
         value = float(text) if any(c in text for c in "eE.") else int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value != int(value) or value < 1:
+    if not math.isfinite(value) or value != int(value) or value < 1:  # 1e400 is inf: int() would raise
         raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 1")
     return int(value)
 
 
 def nonneg_int(text: str) -> int:
-    """Argparse type: an integer >= 0."""
+    """Argparse type: an integer >= 0 (accepts 1e3-style literals that are whole, as :func:`positive_int`)."""
     try:
-        value = int(text)
+        value = float(text) if any(c in text for c in "eE.") else int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not math.isfinite(value) or value != int(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number")
     if value < 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return value
+    return int(value)
 
 
 def finite_float(text: str) -> float:
