@@ -1430,10 +1430,13 @@ def intersample_report(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, para
     pa, va, ua = (np.asarray(x, dtype=np.float64).reshape(2) for x in (p, v, u))
     h, t = min_h(pa, va, ua, dt, params)
     lo, hi = enclose_min_h(pa, va, ua, dt, params)
+    hi_: float | None = None
+    ti_: float | None = None
     try:
-        hi_, ti_ = integrate_min_h(None, pa, va, ua, dt, params)
+        hx, tx = integrate_min_h(None, pa, va, ua, dt, params)
+        hi_, ti_ = float(hx), float(tx)
     except InvalidArgument:  # beyond the integrator's domain: the exact and rigorous answers stand alone
-        hi_ = ti_ = None
+        pass
     sc = float(h_scale(pa, va, ua, t, params))
     consistent = bool(lo <= h <= hi) and (hi_ is None or abs(float(hi_) - float(h)) <= 1e-9 * sc)
     if lo >= 0:
@@ -1448,5 +1451,5 @@ def intersample_report(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, para
         verdict = "undecided: the minimum of h is 0 (h touches the boundary)"
     return {"p": pa.tolist(), "v": va.tolist(), "u": ua.tolist(), "dt": float(dt), "params": params.to_dict(),
             "h_min": float(h), "tau": float(t), "lo": float(lo), "hi": float(hi),
-            "h_integrated": None if hi_ is None else float(hi_), "tau_integrated": None if ti_ is None else float(ti_),
+            "h_integrated": hi_, "tau_integrated": ti_,
             "scale": sc, "consistent": consistent, "verdict": verdict}

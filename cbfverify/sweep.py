@@ -47,7 +47,7 @@ from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter
 from cbfverify.intersample import enclose_min_h
 from cbfverify.nominal import nominal_pd
-from cbfverify.output import atomic_path, save_figure, save_npz, write_text
+from cbfverify.output import atomic_path, check_output_dir, save_figure, save_npz, write_text
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
 from cbfverify.sampled_data import in_second_order_set
@@ -55,12 +55,15 @@ from cbfverify.sampled_data import in_second_order_set
 __all__ = [
     "EXCEED_REL",
     "MAX_ATTRIBUTED",
+    "MAX_OBSTACLE_RADIUS",
     "MEASURES",
+    "S2_DRAWS_PER_STATE",
     "SWEEP_PARAMETERS",
     "HORIZON",
     "TABLE_I",
     "Grid",
     "SweepResult",
+    "check_settings",
     "plot_heatmaps",
     "run_sweep",
     "s2_states",
@@ -88,6 +91,16 @@ EXCEED_REL = 2.0**-40
 #: velocities in [-3, 3]^2 m/s.
 POSITION_HALF_WIDTH = 8.0
 VELOCITY_HALF_WIDTH = 3.0
+#: The largest obstacle radius [m] of a grid: :data:`POSITION_HALF_WIDTH`, the obstacle inside the position
+#: box. Then at least 1 - pi/4 ~ 21 % of the box lies outside the obstacle and, the velocities being drawn
+#: symmetrically, at least half of those positions also have hdot + lam h >= 0: at least ~10 % of the uniform
+#: draws of :func:`s2_states` are in S2. Beyond it the share falls to 0 at sqrt(2) * 8 ~ 11.3 m (the obstacle
+#: covers the box), and the sampling of S2 would take ever longer, then forever.
+MAX_OBSTACLE_RADIUS = POSITION_HALF_WIDTH
+#: Draws :func:`s2_states` makes per requested state (of at least 64 states) before it gives up: ten times
+#: the ~10 draws per state that the smallest share allowed by :data:`MAX_OBSTACLE_RADIUS` needs, so that
+#: a grid's sampling never fails by chance, and no input can keep the sampling running.
+S2_DRAWS_PER_STATE = 100
 
 #: Heat-mapped measures: column -> label.
 MEASURES: dict[str, str] = {
@@ -120,7 +133,10 @@ class Grid:
     Parameters
     ----------
     lam, u_max, dt, obstacle_radius, eps
-        Values of each parameter (positive, finite, distinct); ``horizon / dt`` must be whole.
+        Values of each parameter (positive, finite, distinct); ``horizon / dt`` must be whole and at
+        most :data:`cbfverify.montecarlo.protocol.MAX_STEPS`; every ``obstacle_radius`` at most
+        :data:`MAX_OBSTACLE_RADIUS` = :data:`POSITION_HALF_WIDTH` = 8 m (the obstacle inside the position
+        box whose S2 states are sampled, so that at least 1 - pi/4 ~ 21 % of the box is outside it).
     horizon
         The Monte Carlo horizon [s] of every grid point (one value, not swept; 20 s, Section V).
     """
@@ -135,6 +151,12 @@ class Grid:
     def __post_init__(self) -> None:
         for name in SWEEP_PARAMETERS:
             object.__setattr__(self, name, _values(name, getattr(self, name)))
+        too_big = [r for r in self.obstacle_radius if r > MAX_OBSTACLE_RADIUS]
+        if too_big:
+            raise InvalidArgument(
+                f"obstacle_radius={too_big[0]!r} must be at most {MAX_OBSTACLE_RADIUS:g} m, the half-width of the "
+                f"position box [-{POSITION_HALF_WIDTH:g}, {POSITION_HALF_WIDTH:g}]^2 whose S2 states are sampled (a "
+                "larger obstacle leaves less than 1 - pi/4 ~ 21% of the box outside it)")
         h = self.horizon
         if isinstance(h, bool) or not isinstance(h, (int, float)) or not (math.isfinite(h) and h > 0):
             raise InvalidArgument(f"horizon={h!r} must be one positive finite number [s] (it is not swept)")
@@ -206,9 +228,28 @@ def s2_states(rng: np.random.Generator, n: int, params: FilterParams, *, grazing
     goal uniform in ``goal_box`` (the Monte Carlo goals). ``grazing=True``: states of :math:`S_2`
     within :math:`10^{-12}..10^{-2} r^2` of the obstacle, moving along it, commands uniform in
     :math:`[-3U_{\max}, 3U_{\max}]^2` (the states where the intersample dip is largest).
+
+    Raises
+    ------
+    InvalidArgument
+        ``n`` is not a non-negative integer, or fewer than ``n`` states of :math:`S_2` were found in
+        :data:`S2_DRAWS_PER_STATE` draws per state (at least 64 states' worth): :math:`S_2 \cap B`
+        is (nearly) empty, e.g. an obstacle radius above :data:`MAX_OBSTACLE_RADIUS`.
     """
-    ps, vs, us, have = [], [], [], 0
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise InvalidArgument(f"n={n!r} must be a non-negative integer")
+    n = int(n)
+    # A bounded number of draws: where S2 misses the box (an obstacle covering the box) rejection
+    # sampling would never end; the bound is far above what any grid's radius needs.
+    budget = S2_DRAWS_PER_STATE * max(n, 64)
+    ps, vs, us, have, drawn = [], [], [], 0, 0
     while have < n:
+        if drawn >= budget:
+            raise InvalidArgument(
+                f"s2_states: only {have} of n={n} states of S2 in {drawn} {'grazing' if grazing else 'uniform'} draws "
+                f"(obstacle_radius={params.obstacle_radius!r}, lam={params.lam!r}, positions within "
+                f"{POSITION_HALF_WIDTH:g} m of the centre): too few draws are in S2; obstacle_radius <= "
+                f"{MAX_OBSTACLE_RADIUS:g} leaves enough of the box")
         m = max(64, 2 * (n - have))
         p, v, u = _draw_grazing(rng, m, params) if grazing else _draw_uniform(rng, m, params, goal_box)
         keep = in_second_order_set(p, v, params, exact=True)
@@ -216,6 +257,9 @@ def s2_states(rng: np.random.Generator, n: int, params: FilterParams, *, grazing
         vs.append(v[keep])
         us.append(u[keep])
         have += int(keep.sum())
+        drawn += m
+    if not ps:  # n == 0 (a chunk of one state has no uniform half): empty (0, 2) arrays
+        return tuple(np.empty((0, 2)) for _ in range(3))
     return tuple(np.concatenate(a)[:n] for a in (ps, vs, us))
 
 
@@ -298,8 +342,7 @@ class SweepResult:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        d = Path(out)
-        d.mkdir(parents=True, exist_ok=True)
+        d = check_output_dir(out, "--out")
         cols = self.table_columns()
         flat = [{k: _flat(r[k]) for k in cols} for r in self.rows]
         table = pa.Table.from_pylist(flat)
@@ -323,6 +366,22 @@ def _flat(x: Any) -> Any:
     return x
 
 
+def check_settings(*, trials: int, states: int, seed: int) -> None:
+    """Validate :func:`run_sweep`'s ``trials``, ``states`` and ``seed`` (before any work or output).
+
+    Raises
+    ------
+    InvalidArgument
+        ``trials`` or ``states`` is not an integer >= 2 (``states`` is split into a uniform and a
+        grazing half, and the uniform half must not be empty), or ``seed`` is not a non-negative integer.
+    """
+    for name, val in (("trials", trials), ("states", states)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < 2:
+            raise InvalidArgument(f"{name}={val!r} must be an integer >= 2")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InvalidArgument(f"seed={seed!r} must be a non-negative integer")
+
+
 def run_sweep(grid: Grid, *, trials: int = 1000, states: int = 20_000, seed: int = 0, sampled_data: bool = True,
               executor: Executor | None = None, progress: Progress | None = None) -> SweepResult:
     """Evaluate every grid point (see the module docstring); chunked on ``executor``.
@@ -334,7 +393,9 @@ def run_sweep(grid: Grid, *, trials: int = 1000, states: int = 20_000, seed: int
     trials
         Monte Carlo trials per grid point (Section V-C uses 10^4).
     states
-        S2 states per grid point (half uniform on S2, half grazing; see :func:`s2_states`).
+        S2 states per grid point: in each block of :data:`STATE_CHUNK`, half (rounded down) uniform on
+        S2 (the fraction where (18) fails and the norm-exceedance rate are of these), the rest grazing;
+        the dip is over all of them (see :func:`s2_states`).
     seed
         Root seed; the same seed gives the same table.
     sampled_data
@@ -342,11 +403,7 @@ def run_sweep(grid: Grid, *, trials: int = 1000, states: int = 20_000, seed: int
     executor, progress
         Where the chunks run (and are checkpointed), and the progress bars.
     """
-    for name, val in (("trials", trials), ("states", states)):
-        if isinstance(val, bool) or not isinstance(val, int) or val < 2:
-            raise InvalidArgument(f"{name}={val!r} must be an integer >= 2")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InvalidArgument(f"seed={seed!r} must be a non-negative integer")
+    check_settings(trials=trials, states=states, seed=seed)
     points = grid.points()
     protocols = tuple(grid.protocol(pt) for pt in points)
     key = {"grid": grid.to_dict(), "trials": trials, "states": states, "sampled_data": sampled_data}

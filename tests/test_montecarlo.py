@@ -553,3 +553,22 @@ def test_a_dt_that_does_not_divide_the_horizon_names_it_and_the_nearest_that_do(
     with pytest.raises(InvalidParameter, match=r"dt=0.03 must divide the horizon 20.0 s .* dt = 0.03003, 0.029985"):
         mc.Protocol(dt=0.03)
     assert mc.Protocol(dt=0.025).n_steps == 800
+
+
+def test_protocol_refuses_more_control_steps_than_max_steps(capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.montecarlo.protocol import MAX_STEPS
+
+    # 1e-300 divides 20 s "exactly" in float64 (2e301 steps), and 1e300 / 1e-300 is inf: both refused, not run
+    for kw, count in (({"dt": 1e-300}, r"2e\+301"), ({"horizon": 1e300}, r"1e\+302"),
+                      ({"dt": 1e-300, "horizon": 1e300}, "inf"), ({"dt": 0.001, "horizon": 10_000.001}, "1e\\+07")):
+        with pytest.raises(InvalidParameter, match=rf"dt=.* and horizon=.* s give {count} control steps per trial, "
+                           r"more than MAX_STEPS = 10,000,000"):
+            mc.Protocol(**kw)
+    assert mc.Protocol(dt=0.001, horizon=10_000.0).n_steps == MAX_STEPS
+    # the defaults and the finest dt the checks use (Table II's 1 ms over 20 s) stay far below the cap
+    from cbfverify.checks.sampled_data import LOOP_DTS, TABLE_DTS
+
+    assert mc.Protocol().n_steps == 2000
+    assert all(mc.Protocol(dt=dt).n_steps <= MAX_STEPS for dt in (*TABLE_DTS, *LOOP_DTS))
+    assert main(["montecarlo", "--dt", "1e-300", "--trials", "2", "--readings", "none", "--no-progress"]) == 2
+    assert "more than MAX_STEPS" in capsys.readouterr().err

@@ -4,13 +4,28 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from cbfverify import sweep
 from cbfverify.cli._common import finite_float, nonneg_int, positive_int
 from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
+from cbfverify.montecarlo.protocol import MAX_STEPS
+from cbfverify.output import check_output_dir
 from cbfverify.progress import Progress
+
+
+def _at_least_two(text: str) -> int:
+    """Argparse type: a whole number >= 2, :func:`cbfverify.sweep.run_sweep`'s bound on trials and states.
+
+    Refused by argparse, before the work, rather than by ``run_sweep`` after the grid is set up.
+    """
+    try:
+        value = positive_int(text)
+    except OverflowError:  # "1e400" is a float infinity, which int() cannot take
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 2")
+    return value
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -22,19 +37,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "intervals and failure causes, the fraction of the second-order safe set S2 where Proposition II.4's "
         "test (18) fails, the norm-exceedance rate, and the worst certified intersample dip. Writes one table "
         "(sweep.parquet, sweep.csv, sweep.json) and one heat map per measure into --out. Exit status 0 when "
-        "written, 2 on bad usage.",
+        "written, 2 on bad usage (a grid, --trials, --states or --out that cannot be used is refused before --out "
+        "is created and the run starts), 3 on an internal error, 130 when interrupted (Ctrl-C, SIGTERM).",
     )
     g = p.add_argument_group("the grid (lists of values; Table I when omitted)")
+    limits = {"dt": f"; horizon/dt whole, at most {MAX_STEPS:,} steps",
+              "obstacle_radius": f"; each at most {sweep.MAX_OBSTACLE_RADIUS:g} m, the half-width of the "
+              "sampled position box"}
     for name, flag in (("lam", "--lam"), ("u_max", "--u-max"), ("dt", "--dt"),
                        ("obstacle_radius", "--obstacle-radius"), ("eps", "--eps")):
         g.add_argument(flag, dest=name, type=finite_float, nargs="+", default=[sweep.TABLE_I[name]],
-                       metavar="X", help=f"values of {name} (default {sweep.TABLE_I[name]:g})")
+                       metavar="X", help=f"values of {name} (default {sweep.TABLE_I[name]:g}{limits.get(name, '')})")
     p.add_argument("--horizon", type=finite_float, default=sweep.HORIZON,
                    help=f"Monte Carlo horizon [s] of every grid point, not swept (default {sweep.HORIZON:g}); "
-                   "every --dt must divide it")
-    p.add_argument("--trials", type=positive_int, default=1000, help="Monte Carlo trials per grid point (default 1000)")
-    p.add_argument("--states", type=positive_int, default=20_000,
-                   help="S2 states per grid point for (18), the norm and the dip (default 20,000)")
+                   f"every --dt must divide it into at most {MAX_STEPS:,} steps")
+    p.add_argument("--trials", type=_at_least_two, default=1000,
+                   help="Monte Carlo trials per grid point, >= 2 (default 1000)")
+    p.add_argument("--states", type=_at_least_two, default=20_000,
+                   help=f"S2 states per grid point, >= 2 (default 20,000): in each block of {sweep.STATE_CHUNK:,}, "
+                   "half (rounded down) uniform on S2, which give the fraction where (18) fails and the "
+                   "norm-exceedance rate; the rest grazing the obstacle; the worst dip is over both")
     p.add_argument("--seed", type=nonneg_int, default=0, help="root seed (default 0)")
     p.add_argument("--out", metavar="DIR", required=True, help="directory for the table and the heat maps")
     p.add_argument("--no-sampled-data", action="store_true", help="skip the sampled-data filter's Monte Carlo row")
@@ -49,13 +71,12 @@ def run(args: argparse.Namespace) -> int:
     except ImportError:
         raise InvalidArgument("cbfverify sweep writes Parquet with pyarrow, which is not installed: "
                               "pip install -e '.[dask]'") from None
-    out = Path(args.out)
-    try:  # the output directory is checked before the work, not after it
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InvalidArgument(f"--out={args.out!r} cannot be used as a directory: {err}") from None
+    # Every usage error before the output directory is created: a refused grid leaves no empty directory.
     grid = sweep.Grid(lam=args.lam, u_max=args.u_max, dt=args.dt, obstacle_radius=args.obstacle_radius, eps=args.eps,
                       horizon=args.horizon)
+    sweep.check_settings(trials=args.trials, states=args.states, seed=args.seed)
+    # Then the directory, before the work, not after it (refuses '' and '-', probes that it is writable).
+    out = check_output_dir(args.out, "--out")
     n = len(grid.points())
     print(f"sweep: {n} grid point{'s' if n != 1 else ''} over {', '.join(grid.axes) or 'no parameter'}",
           file=sys.stderr)

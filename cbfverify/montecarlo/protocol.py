@@ -24,8 +24,8 @@ from cbfverify.errors import InvalidArgument, InvalidParameter
 from cbfverify.params import FilterParams
 
 __all__ = [
-    "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "Protocol", "QUICK_TRIALS", "TRIALS_CHECK_ID",
-    "TRIAL_CHUNK", "TrialPlan", "TrialSet", "draw_trials",
+    "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "MAX_STEPS", "Protocol", "QUICK_TRIALS",
+    "TRIALS_CHECK_ID", "TRIAL_CHUNK", "TrialPlan", "TrialSet", "draw_trials",
 ]
 
 
@@ -49,6 +49,12 @@ INTEGRATORS: tuple[str, ...] = ("euler", "semi-implicit", "zoh")
 #: ``sample``: a trial collides if h < 0 at a sample time; ``intersample``: if h < 0 anywhere
 #: on the zero-order-hold arcs from the samples (exact minimum by ``cbfverify.intersample.min_h``).
 COLLISIONS: tuple[str, ...] = ("sample", "intersample")
+#: The most control steps (``horizon / dt``) of one trial: 5,000 times Table I's 2,000 (dt = 1e-4 s over
+#: 1,000 s). The compiled kernel runs ~4 10^7 trial-steps/s, so a trial this long is ~0.25 s of one core
+#: and Section V-C's 10^4 of them most of an hour; ``simulate.trajectory`` (the figures, the attribution)
+#: peaks at ~190 bytes per step of one trial, ~2 GB here. Far beyond it a run would not end or not fit in
+#: memory (``dt = 1e-300`` asks for 10^301 steps), so the protocol refuses it up front.
+MAX_STEPS = 10_000_000
 
 
 def _interval(name: str, value: Any) -> tuple[float, float]:
@@ -86,7 +92,8 @@ class Protocol:
     kp, kd
         PD gains of (6).
     dt, horizon
-        Step and horizon (Table I: 0.01 s, 20 s); ``horizon / dt`` must be a whole number.
+        Step and horizon (Table I: 0.01 s, 20 s); ``horizon / dt`` must be a whole number of steps,
+        at most :data:`MAX_STEPS`.
     start_box, velocity_box
         Uniform boxes of the initial position and velocity, ``((xlo, xhi), (ylo, yhi))``.
     goal
@@ -127,6 +134,11 @@ class Protocol:
         if not isinstance(self.clip, bool):
             raise InvalidParameter(f"clip={self.clip!r} must be a bool")
         steps = self.horizon / self.dt
+        # Before the whole-number test: an astronomic (or infinite) step count passes it, or crashes round().
+        # "+ 0.5": the count is round(steps), so a ratio a few ulps above MAX_STEPS is MAX_STEPS steps.
+        if not steps < MAX_STEPS + 0.5:
+            raise InvalidParameter(f"dt={self.dt!r} and horizon={self.horizon!r} s give {steps:.4g} control steps per "
+                                   f"trial, more than MAX_STEPS = {MAX_STEPS:,}: give a larger dt or a shorter horizon")
         # 1e-9 relative: horizon/dt is a ratio of two decimal literals (20 / 0.01 = 2000.0000000000002
         # is not exact in binary), so "whole" means within a few ulps of an integer.
         if abs(steps - round(steps)) > 1e-9 * steps or round(steps) < 1:
