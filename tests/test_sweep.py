@@ -223,7 +223,7 @@ def test_trials_and_states_below_two_are_argparse_errors_and_the_help_says_what_
         assert f"argument {flag}: '1' must be a whole number >= 2" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         main(["sweep", "--trials", "1e400", "--out", "never"])
-    assert exc.value.code == 2 and "'1e400' is not a whole number" in capsys.readouterr().err
+    assert exc.value.code == 2 and "'1e400' must be a whole number" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["sweep", "--help"])
     text = " ".join(capsys.readouterr().out.split())

@@ -19,10 +19,7 @@ def _at_least_two(text: str) -> int:
 
     Refused by argparse, before the work, rather than by ``run_sweep`` after the grid is set up.
     """
-    try:
-        value = positive_int(text)
-    except OverflowError:  # "1e400" is a float infinity, which int() cannot take
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    value = positive_int(text)  # refuses "1e400" (an infinity) and fractions
     if value < 2:
         raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 2")
     return value
