@@ -87,8 +87,8 @@ class CheckContext:
         if isinstance(self.states, bool) or not isinstance(self.states, int) or self.states < 1:
             raise InvalidArgument(f"states={self.states!r} must be a positive integer")
         if self.states > MAX_STATES:
-            raise InvalidArgument(f"states={self.states:,} is above MAX_STATES = {MAX_STATES:,} (about a day of "
-                                  "sweeps on two cores)")
+            raise InvalidArgument(f"states={float(self.states):.3g} is above MAX_STATES = {MAX_STATES:,} "
+                                  "(about a day of sweeps on two cores)")
 
     def rng(self, name: str) -> np.random.Generator:
         """A generator seeded by ``(seed, crc32(name))``.

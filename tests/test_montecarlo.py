@@ -572,3 +572,11 @@ def test_protocol_refuses_more_control_steps_than_max_steps(capsys) -> None:  # 
     assert all(mc.Protocol(dt=dt).n_steps <= MAX_STEPS for dt in (*TABLE_DTS, *LOOP_DTS))
     assert main(["montecarlo", "--dt", "1e-300", "--trials", "2", "--readings", "none", "--no-progress"]) == 2
     assert "more than MAX_STEPS" in capsys.readouterr().err
+
+
+def test_a_plan_of_more_trials_than_max_trials_is_refused() -> None:
+    from cbfverify.errors import InvalidArgument
+
+    with pytest.raises(InvalidArgument, match="MAX_TRIALS"):
+        mc.TrialPlan(mc.MAX_TRIALS + 1)
+    assert len(mc.TrialPlan(mc.MAX_TRIALS)) == mc.MAX_TRIALS  # the cap itself is a plan (drawn lazily)

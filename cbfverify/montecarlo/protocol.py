@@ -24,13 +24,17 @@ from cbfverify.errors import InvalidArgument, InvalidParameter
 from cbfverify.params import FilterParams
 
 __all__ = [
-    "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "MAX_STEPS", "Protocol", "QUICK_TRIALS",
+    "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "MAX_STEPS", "MAX_TRIALS", "Protocol",
+    "QUICK_TRIALS",
     "TRIALS_CHECK_ID", "TRIAL_CHUNK", "TrialPlan", "TrialSet", "draw_trials",
 ]
 
 
 #: Trials of Section V-C.
 DEFAULT_TRIALS = 10_000
+#: The most trials a plan takes: 10^5 x Section V-C's, about 14 hours of Table I's protocol on two
+#: cores (~4e7 trial-steps/s, 2,000 steps). ``--trials 1e300`` would plan 10^297 chunks.
+MAX_TRIALS = 1_000_000_000
 #: Trials under ``--quick`` (CI): Wilson half-width about 2 points on the 69% rate.
 QUICK_TRIALS = 2_000
 
@@ -290,6 +294,8 @@ class TrialPlan:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InvalidArgument(f"{name}={v!r} must be a positive integer")
+        if self.n > MAX_TRIALS:
+            raise InvalidArgument(f"n={float(self.n):.3g} trials is above MAX_TRIALS = {MAX_TRIALS:,}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise InvalidArgument(f"seed={self.seed!r} must be a non-negative integer")
 
