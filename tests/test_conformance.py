@@ -28,6 +28,7 @@ from cbfverify.conformance import (
     check_filter,
     check_states,
 )
+from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType
 from cbfverify.strategies import states as state_strategy
 
@@ -659,3 +660,65 @@ def test_a_float32_port_is_told_its_own_rounding_not_a_solver_tolerance() -> Non
     assert "QP solver" not in rep.explanation() and rep.to_dict()["narrow_output"] == "float32"
     # the float64 reference itself: nothing narrow
     assert check_filter(safety_filter, states=200).narrow_output is None
+
+
+def _paper_numpy(p, v, u_nom):  # type: ignore[no-untyped-def]
+    # An engineer's vectorised port of the paper's filter (Table I), right at every distance.
+    n = np.sqrt(np.einsum("ij,ij->i", u_nom, u_nom))
+    u = u_nom * np.where(n > 2.0, 2.0 / np.where(n > 0, n, 1.0), 1.0)[:, None]
+    a = 2.0 * p
+    b = -(2.0 * np.einsum("ij,ij->i", v, v) + 4.0 * np.einsum("ij,ij->i", p, v) + (np.einsum("ij,ij->i", p, p) - 1.0))
+    aa = np.einsum("ij,ij->i", a, a)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.where(aa < 1e-10, 0.0, np.maximum(0.0, b - np.einsum("ij,ij->i", a, u)) / aa)
+    return u + k[:, None] * a
+
+
+def test_a_distance_cut_off_is_found_by_the_far_stratum() -> None:
+    # "Ignore the obstacle beyond 20 m": wrong wherever the robot closes fast, at every distance. Only
+    # the far stratum samples ordinary states that far out (the box reaches 6 radii).
+    def skip_far(p, v, u_nom):  # type: ignore[no-untyped-def]
+        out = _paper_numpy(p, v, u_nom)
+        far = np.hypot(p[:, 0], p[:, 1]) > 20.0
+        out[far] = safety_filter(p[far], v[far], u_nom[far], FilterParams(obstacle_radius=1e-300))  # sat only
+        return out
+
+    assert check_filter(_paper_numpy, states=600, strata=["far"]).passed
+    rep = check_filter(skip_far, states=600, strata=["far"])
+    assert not rep.passed and rep.classification == "systematic" and not rep.counterexample.extreme
+    assert rep.counterexample.stratum == "far" and math.hypot(*rep.counterexample.p) > 20.0
+
+
+def test_a_wrong_shape_on_some_calls_is_a_failure_not_a_usage_error() -> None:
+    # Right on every batch of two or more (the probe passes), shape (2,) on a one-state call.
+    rep = check_filter(lambda p, v, u: np.squeeze(_paper_numpy(p, v, u)), states=300)
+    assert not rep.passed and rep.classification == "batch-dependent"
+    assert "returned shape (2,)" in (rep.counterexample.raised or "")
+
+
+def test_a_filter_that_writes_into_its_arguments_is_named() -> None:
+    def mutates(p, v, u):  # type: ignore[no-untyped-def]
+        out = _paper_numpy(p, v, u)
+        p *= 2.0
+        return out
+
+    rep = check_filter(mutates, states=200)
+    assert rep.passed and rep.mutates_inputs == ("p",) and "WARNING" in rep.summary()
+    assert check_filter(_paper_numpy, states=200).mutates_inputs == ()
+
+
+def test_the_atol_hint_is_only_for_rounding_sized_errors_and_a_stated_tolerance_is_named() -> None:
+    from cbfverify.conformance.report import ATOL_HINT_MAX
+
+    # No eps safeguard: at the centre the answer is 0 (16) and this returns O(1e13): not an --atol matter.
+    def no_guard(p, v, u):  # type: ignore[no-untyped-def]
+        out = _paper_numpy(p, v, u)
+        c = (p == 0).all(axis=1)
+        out[c] = 1e13
+        return out
+
+    rep = check_filter(no_guard, states=300, strata=["centre"], shrink=False)
+    assert not rep.passed and rep.counterexample.error > ATOL_HINT_MAX and "--atol covers" not in rep.summary()
+    slack = check_filter(lambda p, v, u: _paper_numpy(p, v, u) * (1 + 1e-7), states=300,
+                         tolerance=Tolerance.solver(1e-9))
+    assert slack.classification == "noise-level" and "beyond the stated tolerance" in slack.explanation()

@@ -109,6 +109,9 @@ class Runner:
         #: The dtype of an output narrower than float64 (``"float32"``), once one was seen: its own
         #: rounding (relative 6e-8 for float32) is then the likely cause of noise-level failures.
         self.narrow_output: str | None = None
+        #: The arguments the filter was found to change in place (``"p"``, ``"u_nom"``), once seen: the
+        #: check passes copies, so its verdict is unaffected, but a control loop's state would not be.
+        self.mutates_inputs: tuple[str, ...] = ()
 
     def _batch(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...]) -> FloatArray:
         n = p.shape[0]
@@ -124,7 +127,14 @@ class Runner:
                         self.narrow_output = str(x.dtype)
             return out
         # Copies: the implementation must not be able to change our states.
-        res = self.fn(p.copy(), v.copy(), u.copy(), *(np.array(x, copy=True) for x in extra))
+        args = (p.copy(), v.copy(), u.copy())
+        res = self.fn(*args, *(np.array(x, copy=True) for x in extra))
+        if not self.mutates_inputs:
+            # Compared bitwise (NaN-safe): any write into an argument, whatever its value.
+            changed = tuple(name for name, a, b in zip(("p", "v", "u_nom"), args, (p, v, u), strict=True)
+                            if a.tobytes() != b.tobytes())
+            if changed:
+                self.mutates_inputs = changed
         try:
             out = np.asarray(res)
         except (TypeError, ValueError) as err:
@@ -166,8 +176,10 @@ class Runner:
         try:
             with np.errstate(all="ignore"):
                 return self._batch(p, v, u, extra), raised
-        except InvalidShape:
-            raise
+        except InvalidShape as err:
+            # The probe batch ran with the right shape: a wrong shape now (on a one-state call,
+            # say) is the filter failing on these states, not a usage error.
+            return np.full((n, 2), np.nan), [str(err)] * n
         except _BadOutput as err:
             return np.full((n, 2), np.nan), [f"{self.name} {err}"] * n
         except SystemExit as err:
@@ -180,8 +192,8 @@ class Runner:
             try:
                 with np.errstate(all="ignore"):
                     out[i] = self._batch(p[i:i + 1], v[i:i + 1], u[i:i + 1], extra)[0]
-            except InvalidShape:
-                raise
+            except InvalidShape as err:
+                raised[i] = str(err)
             except _BadOutput as err:
                 raised[i] = f"{self.name} {err}"
             except SystemExit as err:
@@ -206,6 +218,11 @@ class InProcessCaller:
     def narrow_output(self) -> str | None:
         """:attr:`Runner.narrow_output`."""
         return self.runner.narrow_output
+
+    @property
+    def mutates_inputs(self) -> tuple[str, ...]:
+        """:attr:`Runner.mutates_inputs`."""
+        return self.runner.mutates_inputs
 
     def probe(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...] = ()) -> None:
         """Fail early with a usage error when ``fn`` cannot even run on ordinary states."""
@@ -269,7 +286,7 @@ def _child_main(conn: Any, spec: tuple[Any, ...], scalar: bool) -> None:  # prag
                 conn.send(("ok", None, None, flushes_subnormals()))
             else:
                 out, raised = runner(*msg[1:])
-                conn.send(("ok", out, raised, flushes_subnormals(), runner.narrow_output))
+                conn.send(("ok", out, raised, flushes_subnormals(), runner.narrow_output, runner.mutates_inputs))
         except FilterUnderTestError as err:
             # Runner turns SystemExit into this error; in the child the faithful behaviour is to end
             # the process as the user's code asked, after telling the parent why.
@@ -297,6 +314,7 @@ class IsolatedCaller:
         self.timeout = float(timeout)
         self.flush_to_zero = False
         self.narrow_output: str | None = None  # the child's Runner.narrow_output, as it reports it
+        self.mutates_inputs: tuple[str, ...] = ()  # and its Runner.mutates_inputs
         if getattr(multiprocessing.current_process(), "_inheriting", False):
             # In the child, importing the main module (see _MAIN_GUARD): a distinct status for the parent.
             print(f"cbfverify: {_MAIN_GUARD}", file=sys.stderr)
@@ -335,6 +353,8 @@ class IsolatedCaller:
             self.flush_to_zero = True
         if msg[0] == "ok" and len(msg) > 4 and msg[4]:
             self.narrow_output = str(msg[4])
+        if msg[0] == "ok" and len(msg) > 5 and msg[5]:
+            self.mutates_inputs = tuple(msg[5])
         return msg  # type: ignore[no-any-return]
 
     def _ask(self, msg: tuple[Any, ...], during: str) -> tuple[Any, ...]:

@@ -17,7 +17,8 @@ from cbfverify.errors import InvalidArgument
 from cbfverify.output import counted
 from cbfverify.params import FilterParams
 
-__all__ = ["CLASSES", "NOISE_FACTOR", "NOISE_RTOL", "ConformanceReport", "Counterexample", "StratumResult"]
+__all__ = ["ATOL_HINT_MAX", "CLASSES", "NOISE_FACTOR", "NOISE_RTOL", "ConformanceReport", "Counterexample",
+           "StratumResult"]
 
 #: Failure classes, in the order they take precedence as the report's ``classification``.
 CLASSES: tuple[str, ...] = ("batch-dependent", "extreme-magnitude-only", "safeguard-only", "noise-level",
@@ -26,6 +27,10 @@ CLASSES: tuple[str, ...] = ("batch-dependent", "extreme-magnitude-only", "safegu
 NOISE_FACTOR = 10.0
 #: ... or at most this relative error (the answer's scale s): a QP solver's typical stopping tolerance.
 NOISE_RTOL = 1e-4
+#: The largest error at an exact answer of 0 for which a counterexample suggests ``--atol``: below it
+#: the error can be another order of operations' rounding of a cancellation (|u| up to ~1e6);
+#: above it, a stated absolute tolerance would hide a real difference.
+ATOL_HINT_MAX = 1e-9
 
 
 def _ratio(r: float, width: int = 0) -> str:
@@ -136,7 +141,9 @@ class Counterexample:
         finite = all(math.isfinite(x) for x in self.got)
         if not finite:
             out.append("    (the output is not finite: no tolerance covers it)")
-        elif self.expected == (0.0, 0.0) and self.tolerance < 1e-300:
+        elif self.expected == (0.0, 0.0) and self.tolerance < 1e-300 and self.error <= ATOL_HINT_MAX:
+            # Only for an error that could be rounding elsewhere in a port: an error of O(1) at an
+            # exact 0 is a bug, and the hint would invite hiding it under --atol.
             out.append("    (the exact answer is 0: the strict tolerance there is 2 ulp of 0; "
                        "a stated --atol covers it)")
         return out
@@ -248,6 +255,9 @@ class ConformanceReport:
         subnormals to zero after being called.
     narrow_output
         The dtype of the filter's output where narrower than float64 (``"float32"``), else None.
+    mutates_inputs
+        The arguments the filter writes into (``("p",)``): the check passes copies, so the verdict
+        is about the outputs alone; a caller's state would be changed.
     seconds
         Wall time (excluded from determinism).
     """
@@ -276,6 +286,7 @@ class ConformanceReport:
     isolated: bool = False
     flush_to_zero: bool = False
     narrow_output: str | None = None
+    mutates_inputs: tuple[str, ...] = ()
     seconds: float = field(default=0.0, compare=False)
 
     def __post_init__(self) -> None:
@@ -339,9 +350,12 @@ class ConformanceReport:
             "batch-dependent": f"batch-dependent: of {fc.get('rerun', 0)} failing states re-run, "
                                f"{fc.get('pass_alone', 0)} pass when called alone and {fc.get('pass_reordered', 0)} "
                                "pass in a reversed batch: the output depends on the other states of the call or on "
-                               "earlier calls (a stale cache or constraint matrix, a wrong batch shape)",
+                               "earlier calls (a stale cache or constraint matrix, a wrong batch shape); the re-runs "
+                               "are calls in the same process, after the others: where the output depends on earlier "
+                               "calls, the counterexample may not reproduce in a fresh process",
             "extreme-magnitude-only": "extreme-magnitude-only: every failing state has a component of magnitude "
-                                      "outside [1e-20, 1e20]; at ordinary magnitudes it conforms",
+                                      "outside [1e-20, 1e20]; none of the states sampled at ordinary magnitudes fails "
+                                      "(evidence, not a proof: a region no stratum samples can still hide a bug)",
             "safeguard-only": "safeguard-only: every failure at ordinary magnitudes is where the safeguard (16) "
                               "acts (||A||^2 < eps or at its threshold): the safeguard is missing or different",
             "noise-level": f"noise-level: every failure at ordinary magnitudes is within {NOISE_FACTOR:g}x the "
@@ -350,7 +364,10 @@ class ConformanceReport:
                            + (f"the filter returns {self.narrow_output} (relative precision "
                               f"{float(np.finfo(self.narrow_output).eps) / 2:.2g}): its own rounding is at this "
                               "level; compute and return float64" if self.narrow_output else
-                              "a QP solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance"),
+                              "a QP solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance"
+                              if self.tolerance.strict else
+                              f"beyond the stated tolerance (rtol {self.tolerance.rtol:g}, atol "
+                              f"{self.tolerance.atol:g}): a solver stopping looser than stated?"),
             "systematic": f"systematic: {fc.get('ordinary', 0):,} failures at ordinary magnitudes, beyond noise "
                           f"(worst {_ratio(self.ordinary_worst_error)} x tolerance, relative error "
                           f"{self.ordinary_worst_rel_error:.3g}): "
@@ -392,6 +409,7 @@ class ConformanceReport:
             "isolated": self.isolated,
             "flush_to_zero": self.flush_to_zero,
             "narrow_output": self.narrow_output,
+            "mutates_inputs": list(self.mutates_inputs),
             "seconds": self.seconds,
         }
 
@@ -417,6 +435,10 @@ class ConformanceReport:
                     f"{self.states_planned:,} states)" if self.budget_exhausted else ""),
                  f"  reference: {self.problem.describe()}",
                  f"  tolerance: {self.tolerance.describe()}"]
+        if self.mutates_inputs:
+            lines.append(f"  WARNING: the filter changes its argument(s) {', '.join(self.mutates_inputs)} in place: "
+                         "the check passed copies (its verdict is about the outputs), but a caller's state "
+                         "would change")
         if self.narrow_output:
             lines.append(f"  note: the filter returns {self.narrow_output} arrays (compared as float64): its answers "
                          "carry that precision's rounding")

@@ -74,7 +74,7 @@ def _call_chunks(idx: NDArray[np.intp], batch_size: int) -> list[NDArray[np.intp
 
 #: The strata of the check: :data:`cbfverify.sampling.STRATA` plus two of judged extreme magnitudes
 #: (``huge`` and ``tiny`` are mostly beyond the float64 range, so they judge few states).
-STRATA: tuple[str, ...] = (*sampling.STRATA, "large-components", "small-components", "near-centre")
+STRATA: tuple[str, ...] = (*sampling.STRATA, "large-components", "small-components", "near-centre", "far")
 STRATUM_DOCS: dict[str, str] = {
     **sampling.STRATUM_DOCS,
     "large-components": "box states with 1 to 6 components (of p - p_o, v, u_nom) of magnitude 1e100 to 1e150: "
@@ -82,7 +82,15 @@ STRATUM_DOCS: dict[str, str] = {
     "small-components": "box states with 1 to 6 components of magnitude 1e-150 to 1e-100",
     "near-centre": "|p - p_o| log-uniform in [1e-19, 1e-6] at a uniform angle, v and u_nom from the box: "
                    "ordinary magnitudes deep inside the obstacle, between 'centre' (exactly 0) and 'box'",
+    "far": "|p - p_o| log-uniform in [10, 1e6] obstacle radii at a uniform angle; half the states closing on the "
+           "obstacle at lam |p - p_o| x [0.2, 2] (the constraint active far away), half with a speed log-uniform "
+           "up to that; u_nom from the box: ordinary magnitudes beyond the box",
 }
+
+#: Range of |p - p_o| in the far stratum, in obstacle radii (decades). The box reaches 6 (its
+#: half-width); a filter that skips the obstacle beyond a cut-off distance (a common shortcut)
+#: is wrong wherever a robot closes fast enough, at every distance, and is found here.
+FAR_DECADES: tuple[float, float] = (1.0, 6.0)
 
 #: Range of |p - p_o| in the near-centre stratum (decades). Below ~1e-5 the safeguard (16) drops the
 #: constraint for eps = 1e-10 and |v| ~ 1, above it the box covers; a soft or relative safeguard
@@ -110,6 +118,20 @@ def _sample(name: str, n: int, rng: np.random.Generator, prm: FilterParams) -> t
     if name in sampling.STRATA:
         sb = sampling.sample(name, n, rng, prm)
         return sb.p, sb.v, sb.u_nom
+    if name == "far":
+        rho = prm.obstacle_radius * 10.0 ** rng.uniform(*FAR_DECADES, n)
+        th = rng.uniform(0.0, 2 * np.pi, n)
+        out = np.stack([np.cos(th), np.sin(th)], axis=1)  # unit vector from the obstacle to the robot
+        d = rho[:, None] * out
+        # Closing: speed lam |d| x [0.2, 2] towards the obstacle, within 0.5 rad of head-on (b > 0 there,
+        # so the projection acts); the other half: any direction, speed log-uniform in [1e-3, lam |d|].
+        closing = rng.random(n) < 0.5
+        speed = np.where(closing, prm.lam * rho * rng.uniform(0.2, 2.0, n),
+                         10.0 ** rng.uniform(-3.0, np.log10(np.maximum(prm.lam * rho, 1e-3)), n))
+        ang = np.where(closing, th + np.pi + rng.uniform(-0.5, 0.5, n), rng.uniform(0.0, 2 * np.pi, n))
+        v = speed[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        p = d + np.asarray(prm.obstacle_center)
+        return (np.ascontiguousarray(p), np.ascontiguousarray(v), np.ascontiguousarray(rng.uniform(-6, 6, (n, 2))))
     if name == "near-centre":
         rho = 10.0 ** rng.uniform(*NEAR_CENTRE_DECADES, n)
         th = rng.uniform(0.0, 2 * np.pi, n)
@@ -296,7 +318,8 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
         inconclusive=inconclusive, budget_exhausted=exhausted, states_planned=planned,
         ordinary_worst_error=ord_worst[0], ordinary_worst_rel_error=ord_worst[1],
         isolated=session.caller.isolated, flush_to_zero=session.caller.flush_to_zero,
-        narrow_output=getattr(session.caller, "narrow_output", None), seconds=time.perf_counter() - t0)
+        narrow_output=getattr(session.caller, "narrow_output", None),
+        mutates_inputs=tuple(getattr(session.caller, "mutates_inputs", ())), seconds=time.perf_counter() - t0)
 
 
 def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray, FloatArray]],
