@@ -264,6 +264,205 @@ def test_written_png_and_svg_are_valid(rendered: list[Path]) -> None:
     assert root.tag.endswith("svg")
 
 
+# ---- overlays: the circles are cut to the axes, at a cost that does not grow with their size ----------
+
+def _exact_circle_points(c: tuple[float, float], r: float, box: tuple[float, float, float, float],
+                         n: int = 300) -> np.ndarray:
+    """Points of the circle (c, r) in ``box``, where it crosses n vertical and n horizontal lines.
+
+    In 60-digit decimals: for a circle of radius 1e8 through a box of a few metres, r**2 - dx**2
+    in float64 cancels to noise.
+    """
+    import decimal
+
+    ctx = decimal.Context(prec=60)
+    D = decimal.Decimal
+    rr = ctx.multiply(D(r), D(r))
+    out = []
+    for axis, (lo, hi), (lo2, hi2) in ((0, box[:2], box[2:]), (1, box[2:], box[:2])):
+        cu, cw = D(c[axis]), D(c[1 - axis])
+        for u in np.linspace(lo, hi, n):
+            du = ctx.subtract(D(float(u)), cu)
+            q = ctx.subtract(rr, ctx.multiply(du, du))
+            if q < 0:
+                continue
+            for sign in (1, -1):
+                w = float(ctx.add(cw, sign * ctx.sqrt(q)))
+                if lo2 <= w <= hi2:
+                    out.append((float(u), w) if axis == 0 else (w, float(u)))
+    return np.array(out).reshape(-1, 2)
+
+
+def _distance_to_path(points: np.ndarray, verts: np.ndarray, codes: np.ndarray) -> np.ndarray:
+    """Distance from each point to the polyline of (verts, codes) (MOVETO starts a new piece)."""
+    from matplotlib.path import Path as MplPath
+
+    seg = codes[1:] != MplPath.MOVETO
+    a, b = verts[:-1][seg], verts[1:][seg]
+    ab = b - a
+    t = np.clip(np.einsum("pij,ij->pi", points[:, None, :] - a, ab) / np.maximum((ab * ab).sum(1), 1e-300), 0, 1)
+    closest = a + t[..., None] * ab
+    return np.linalg.norm(points[:, None, :] - closest, axis=2).min(axis=1)
+
+
+BOX = (-4.5, 4.5, -3.5, 3.5)
+_BIG_V = position_slice_circles((1e8, 0.0), FilterParams())
+_OVERLAY_CIRCLES = {
+    "inside": ((0.5, -0.2), 1.3),
+    "crossing an edge": ((4.0, 1.0), 2.0),
+    "centre outside, through a corner": ((6.0, 5.0), 3.0),
+    "box inside the circle": ((0.0, 0.0), 10.0),
+    "beyond the box": ((20.0, 0.0), 3.0),
+    "tiny": ((1.0, 1.0), 1e-9),
+    "S2 circle at v = 1e8": (tuple(_BIG_V["z"][0]), _BIG_V["z"][1]),
+    "b = 0 circle at v = 1e8 (outside the box)": (tuple(_BIG_V["b"][0]), _BIG_V["b"][1]),
+    "radius 1e12 through the box": ((0.3, 1e12), 1e12 + 1.5),
+    "radius 1e12 centred in the box": ((0.0, 0.0), 1e12),
+}
+
+
+@pytest.mark.parametrize("case", list(_OVERLAY_CIRCLES))
+def test_clipped_circle_is_the_visible_part_at_a_fixed_cost(case: str) -> None:
+    from matplotlib.path import Path as MplPath
+
+    from cbfverify.maps import OVERLAY_POINTS, _clipped_circle
+
+    c, r = _OVERLAY_CIRCLES[case]
+    size = math.hypot(BOX[1] - BOX[0], BOX[3] - BOX[2])
+    tol = 1e-4 * size
+    exact = _exact_circle_points(c, r, BOX)
+    line = _clipped_circle(c, r, BOX)
+    if line is None:
+        assert len(exact) == 0, case
+    else:
+        verts, codes = line
+        # A fixed number of points whatever the size, all on the circle (to the rounding of c + r e).
+        assert len(verts) <= OVERLAY_POINTS + 1 and len(verts) == len(codes) and codes[0] == MplPath.MOVETO
+        rounding = 8 * np.finfo(float).eps * (r + max(abs(c[0]), abs(c[1])))
+        np.testing.assert_allclose(np.hypot(verts[:, 0] - c[0], verts[:, 1] - c[1]), r, rtol=0, atol=rounding)
+        # No piece goes more than one step (at most pi / (OVERLAY_POINTS - 1) of arc) past the box.
+        step = min(2 * math.pi * r, 2 * size) * math.pi / (OVERLAY_POINTS - 1)
+        assert verts[:, 0].min() >= BOX[0] - step and verts[:, 0].max() <= BOX[1] + step
+        assert verts[:, 1].min() >= BOX[2] - step and verts[:, 1].max() <= BOX[3] + step
+        # ... and every visible point of the circle is on it (to chord error).
+        if len(exact):
+            assert _distance_to_path(exact, verts, codes).max() <= tol, case
+    # The disk: a polygon holding the grid points of the box inside the circle and none outside
+    # (but those within tol of the circle, where the chords may cut either way).
+    disk = _clipped_circle(c, r, BOX, disk=True)
+    gx, gy = np.meshgrid(np.linspace(BOX[0] + 1e-3, BOX[1] - 1e-3, 61), np.linspace(BOX[2] + 1e-3, BOX[3] - 1e-3, 47))
+    grid = np.column_stack([gx.ravel(), gy.ravel()])
+    dist = np.hypot(grid[:, 0] - c[0], grid[:, 1] - c[1]) - r
+    if disk is None:
+        assert (dist > -tol).all(), case
+        return
+    verts, codes = disk
+    assert len(verts) <= OVERLAY_POINTS + 10
+    assert (verts[:, 0] >= BOX[0]).all() and (verts[:, 0] <= BOX[1]).all()
+    assert (verts[:, 1] >= BOX[2]).all() and (verts[:, 1] <= BOX[3]).all()
+    inside = MplPath(verts, codes).contains_points(grid)
+    clear = np.abs(dist) > tol
+    assert np.array_equal(inside[clear], dist[clear] < 0), case
+
+
+def _render_capturing(monkeypatch: pytest.MonkeyPatch, fmap: FeasibilityMap, stem: Path,
+                      **kwargs: object) -> tuple[object, list[Path]]:
+    """render_map, also returning the Figure it saved (to look at its artists)."""
+    import cbfverify.maps as maps_module
+
+    figs: list[object] = []
+    real = maps_module.save_figure
+
+    def capture(fig: object, *args: object, **kw: object) -> Path:
+        figs.append(fig)
+        return real(fig, *args, **kw)
+
+    monkeypatch.setattr(maps_module, "save_figure", capture)
+    written = render_map(fmap, stem, **kwargs)  # type: ignore[arg-type]
+    assert figs and all(f is figs[0] for f in figs)
+    return figs[0], written
+
+
+def _overlay_paths(ax: object) -> list[np.ndarray]:
+    from matplotlib.patches import PathPatch
+
+    return [p.get_path().vertices for p in ax.patches if isinstance(p, PathPatch)]  # type: ignore[attr-defined]
+
+
+def test_overlays_at_a_huge_velocity_render_as_fast_as_at_an_ordinary_one(monkeypatch: pytest.MonkeyPatch,
+                                                                           tmp_path: Path) -> None:
+    # `feasibility-map --resolution 8 --velocity 1e8 0` spent minutes in Agg stroking the dashed S2
+    # and dotted b = 0 circles whole (centres ~ -v/lam, -2v/lam, radii ~ |v|, a few metres of them
+    # visible), uninterruptibly. The CLI's path: compute_map, then render_map.
+    import time
+
+    ordinary = compute_map(MapSpec(slice="position", resolution=8, velocity=(1.0, 0.0)))
+    huge = compute_map(MapSpec(slice="position", resolution=8, velocity=(1e8, 0.0)))
+    times: dict[str, float] = {"ordinary": math.inf, "huge": math.inf}
+    for _ in range(2):  # the best of up to two, against the noise of a shared machine
+        for name, fmap in (("ordinary", ordinary), ("huge", huge)):
+            t0 = time.perf_counter()
+            fig, _ = _render_capturing(monkeypatch, fmap, tmp_path / name, formats=("png",), dpi=40)
+            times[name] = min(times[name], time.perf_counter() - t0)
+        if not 5.0 * times["ordinary"] <= times["huge"] <= 20.0 * times["ordinary"]:
+            break  # passed, or so slow that it is not noise (unfixed, the huge render takes minutes)
+    assert times["huge"] < 5.0 * times["ordinary"], times
+    # The last figure is the huge one's: each panel has the obstacle and the S2 boundary, here
+    # all but the line x = 0 (z = 2 v.d + lam (|d|^2 - r^2) = 0 with |v| = 1e8 in a box of metres);
+    # the b = 0 circle passes ~6e7 m away and is not drawn.
+    ax = fig.axes[0]  # type: ignore[attr-defined]
+    disk, s2 = _overlay_paths(ax)
+    np.testing.assert_allclose(np.hypot(disk[:, 0], disk[:, 1]), 1.0, atol=1e-12)
+    xmin, xmax = ax.get_xlim()
+    ymin, ymax = ax.get_ylim()
+    seen = s2[(s2[:, 0] >= xmin) & (s2[:, 0] <= xmax) & (s2[:, 1] >= ymin) & (s2[:, 1] <= ymax)]
+    assert len(seen) > 50 and np.abs(seen[:, 0]).max() < 1e-6
+    assert seen[:, 1].min() < ymin + 0.1 and seen[:, 1].max() > ymax - 0.1  # across the whole panel
+
+
+def test_overlay_circles_are_drawn_where_they_are(computed: dict[str, FeasibilityMap],
+                                                   monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    # An ordinary position map: the obstacle disk, the S2 circle (dashed) and the b = 0 circle
+    # (dotted purple) on every panel, where position_slice_circles puts them, cut at the axes.
+    m = computed["position"]
+    dpi = 100
+    fig, (png, _svg) = _render_capturing(monkeypatch, m, tmp_path / "map_position", dpi=dpi)
+    circles = position_slice_circles(m.spec.velocity, m.spec.params)
+    for ax in fig.axes[:7]:  # type: ignore[attr-defined]
+        paths = _overlay_paths(ax)
+        assert len(paths) == 3
+        for key, verts in zip(("h", "z", "b"), paths, strict=True):
+            c, r = circles[key]
+            d = np.hypot(verts[:, 0] - c[0], verts[:, 1] - c[1])
+            np.testing.assert_allclose(d, r, atol=1e-12)
+            (xmin, xmax), (ymin, ymax) = ax.get_xlim(), ax.get_ylim()
+            out = (verts[:, 0] < xmin) | (verts[:, 0] > xmax) | (verts[:, 1] < ymin) | (verts[:, 1] > ymax)
+            # The disk is in the panel, whole; the other two leave it: cut, reaching past its edges.
+            assert not out.any() if key == "h" else out.any() and not out.all(), key
+    # In the PNG, the dotted purple (#9467bd) b = 0 circle is where it should be, and not 5 % or 15 %
+    # off, on the two panels whose colours have no purple (a blue well above the green, a red above it).
+    img = mpimg.imread(png)[..., :3]
+    purple = (img[..., 2] - img[..., 1] > 0.15) & (img[..., 0] - img[..., 1] > 0.05)
+    scale = dpi / fig.dpi  # type: ignore[attr-defined]
+    c, r = circles["b"]
+
+    def purple_near(ax: object, radius: float) -> float:
+        t = np.linspace(0.0, 2 * np.pi, 2000)
+        pts = np.column_stack([c[0] + radius * np.cos(t), c[1] + radius * np.sin(t)])
+        (xmin, xmax), (ymin, ymax) = ax.get_xlim(), ax.get_ylim()  # type: ignore[attr-defined]
+        mx, my = 0.03 * (xmax - xmin), 0.03 * (ymax - ymin)
+        keep = (pts[:, 0] > xmin + mx) & (pts[:, 0] < xmax - mx) & (pts[:, 1] > ymin + my) & (pts[:, 1] < ymax - my)
+        assert keep.sum() > 100
+        px = ax.transData.transform(pts[keep]) * scale  # type: ignore[attr-defined]
+        cols, rows = np.rint(px[:, 0]).astype(int), np.rint(img.shape[0] - px[:, 1]).astype(int)
+        return float(np.mean([purple[i - 2:i + 3, j - 2:j + 3].any() for i, j in zip(rows, cols, strict=True)]))
+
+    for name in ("feasible", "second_order_set"):
+        ax = fig.axes[LAYERS.index(name)]  # type: ignore[attr-defined]
+        assert purple_near(ax, r) > 0.8, name
+        assert max(purple_near(ax, f * r) for f in (0.85, 0.95, 1.05, 1.15)) < 0.02, name
+
+
 def test_npz_round_trip(computed: dict[str, FeasibilityMap], tmp_path: Path) -> None:
     for name, m in computed.items():
         path = m.save_npz(tmp_path / f"{name}.npz")
