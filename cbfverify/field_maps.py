@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument, InvalidParameter
-from cbfverify.maps import check_grid, grid_axes, grid_problem
+from cbfverify.maps import OVERLAY_MARGIN, _clipped_circle, check_grid, grid_axes, grid_problem
 from cbfverify.multi import Obstacle, multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
 from cbfverify.output import save_figure, save_npz
@@ -266,11 +266,15 @@ def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ..
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
+    from matplotlib.patches import PathPatch
+    from matplotlib.path import Path as MplPath
 
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     spec, prm = fmap.spec, fmap.spec.params
     ext = (float(fmap.x[0]), float(fmap.x[-1]), float(fmap.y[0]), float(fmap.y[-1]))
+    mx, my = OVERLAY_MARGIN * (ext[1] - ext[0]), OVERLAY_MARGIN * (ext[3] - ext[2])
+    box = (ext[0] - mx, ext[1] + mx, ext[2] - my, ext[3] + my)
     fig, axes = plt.subplots(1, len(FIELD_LAYERS), figsize=(3.6 * len(FIELD_LAYERS), 3.8), sharey=True)
     cmap = ListedColormap(["white", "tab:red"])
     counts = fmap.counts()
@@ -278,7 +282,11 @@ def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ..
         ax.imshow(fmap.layers[name].astype(float), origin="lower", extent=ext, cmap=cmap, vmin=0, vmax=1,
                   interpolation="nearest", aspect="equal")
         for o in fmap.scene.obstacles:
-            ax.add_patch(plt.Circle(o.center, o.radius, color="0.55", alpha=0.8))
+            # The visible part only, at a fixed cost: a whole disk of radius 1e10 beside a map of a few
+            # metres took Agg tens of seconds (maps._clipped_circle).
+            disk = _clipped_circle(o.center, o.radius, box, disk=True)
+            if disk is not None:
+                ax.add_patch(PathPatch(MplPath(*disk), facecolor="0.55", edgecolor="none", alpha=0.8))
         ax.set_title(f"{name}\n{counts[name]:,} of {counts['outside']:,} nodes", fontsize=9)
         ax.set_xlabel("$p_x$ [m]")
     axes[0].set_ylabel("$p_y$ [m]")
