@@ -47,7 +47,7 @@ from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter
 from cbfverify.intersample import enclose_min_h
 from cbfverify.nominal import nominal_pd
-from cbfverify.output import atomic_path, save_figure, save_npz, write_text
+from cbfverify.output import atomic_path, check_output_dir, save_figure, save_npz, write_text
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
 from cbfverify.sampled_data import in_second_order_set
@@ -55,11 +55,15 @@ from cbfverify.sampled_data import in_second_order_set
 __all__ = [
     "EXCEED_REL",
     "MAX_ATTRIBUTED",
+    "MAX_OBSTACLE_RADIUS",
     "MEASURES",
+    "S2_DRAWS_PER_STATE",
     "SWEEP_PARAMETERS",
+    "HORIZON",
     "TABLE_I",
     "Grid",
     "SweepResult",
+    "check_settings",
     "plot_heatmaps",
     "run_sweep",
     "s2_states",
@@ -69,8 +73,12 @@ __all__ = [
 SWEEP_PARAMETERS: tuple[str, ...] = ("lam", "u_max", "dt", "obstacle_radius", "eps")
 #: The paper's Table I point (dt from Section V-A), marked on every heat map.
 TABLE_I: dict[str, float] = {"lam": 1.0, "u_max": 2.0, "dt": 0.01, "obstacle_radius": 1.0, "eps": 1e-10}
+#: The Monte Carlo horizon [s] of a grid unless given (Section V: 20 s).
+HORIZON = 20.0
 #: Trials per chunk: a few seconds of the sampled-data filter's per-step Python loop.
 TRIAL_CHUNK = 250
+#: The most S2 states per grid point (as ``verify.MAX_STATES``: about a day of the two-core machine).
+MAX_STATES = 10_000_000_000
 #: S2 states per chunk (the enclosure is ~10^6 states/s; 20,000 keeps a chunk well under a second).
 STATE_CHUNK = 20_000
 #: Collisions of the paper's filter attributed per chunk of trials (each costs a continuous-time
@@ -85,6 +93,16 @@ EXCEED_REL = 2.0**-40
 #: velocities in [-3, 3]^2 m/s.
 POSITION_HALF_WIDTH = 8.0
 VELOCITY_HALF_WIDTH = 3.0
+#: The largest obstacle radius [m] of a grid: :data:`POSITION_HALF_WIDTH`, the obstacle inside the position
+#: box. Then at least 1 - pi/4 ~ 21 % of the box lies outside the obstacle and, the velocities being drawn
+#: symmetrically, at least half of those positions also have hdot + lam h >= 0: at least ~10 % of the uniform
+#: draws of :func:`s2_states` are in S2. Beyond it the share falls to 0 at sqrt(2) * 8 ~ 11.3 m (the obstacle
+#: covers the box), and the sampling of S2 would take ever longer, then forever.
+MAX_OBSTACLE_RADIUS = POSITION_HALF_WIDTH
+#: Draws :func:`s2_states` makes per requested state (of at least 64 states) before it gives up: ten times
+#: the ~10 draws per state that the smallest share allowed by :data:`MAX_OBSTACLE_RADIUS` needs, so that
+#: a grid's sampling never fails by chance, and no input can keep the sampling running.
+S2_DRAWS_PER_STATE = 100
 
 #: Heat-mapped measures: column -> label.
 MEASURES: dict[str, str] = {
@@ -117,8 +135,12 @@ class Grid:
     Parameters
     ----------
     lam, u_max, dt, obstacle_radius, eps
-        Values of each parameter (positive, finite, distinct); ``horizon / dt`` must be whole
-        (20 s, Table I).
+        Values of each parameter (positive, finite, distinct); ``horizon / dt`` must be whole and at
+        most :data:`cbfverify.montecarlo.protocol.MAX_STEPS`; every ``obstacle_radius`` at most
+        :data:`MAX_OBSTACLE_RADIUS` = :data:`POSITION_HALF_WIDTH` = 8 m (the obstacle inside the position
+        box whose S2 states are sampled, so that at least 1 - pi/4 ~ 21 % of the box is outside it).
+    horizon
+        The Monte Carlo horizon [s] of every grid point (one value, not swept; 20 s, Section V).
     """
 
     lam: tuple[float, ...] = (TABLE_I["lam"],)
@@ -126,10 +148,21 @@ class Grid:
     dt: tuple[float, ...] = (TABLE_I["dt"],)
     obstacle_radius: tuple[float, ...] = (TABLE_I["obstacle_radius"],)
     eps: tuple[float, ...] = (TABLE_I["eps"],)
+    horizon: float = HORIZON
 
     def __post_init__(self) -> None:
         for name in SWEEP_PARAMETERS:
             object.__setattr__(self, name, _values(name, getattr(self, name)))
+        too_big = [r for r in self.obstacle_radius if r > MAX_OBSTACLE_RADIUS]
+        if too_big:
+            raise InvalidArgument(
+                f"obstacle_radius={too_big[0]!r} must be at most {MAX_OBSTACLE_RADIUS:g} m, the half-width of the "
+                f"position box [-{POSITION_HALF_WIDTH:g}, {POSITION_HALF_WIDTH:g}]^2 whose S2 states are sampled (a "
+                "larger obstacle leaves less than 1 - pi/4 ~ 21% of the box outside it)")
+        h = self.horizon
+        if isinstance(h, bool) or not isinstance(h, (int, float)) or not (math.isfinite(h) and h > 0):
+            raise InvalidArgument(f"horizon={h!r} must be one positive finite number [s] (it is not swept)")
+        object.__setattr__(self, "horizon", float(h))
         for pt in self.points():
             self.protocol(pt)  # validates every point (FilterParams, whole number of steps)
 
@@ -143,16 +176,15 @@ class Grid:
         return [dict(zip(SWEEP_PARAMETERS, combo, strict=True))
                 for combo in itertools.product(*(getattr(self, n) for n in SWEEP_PARAMETERS))]
 
-    @staticmethod
-    def protocol(point: Mapping[str, float]) -> mc.Protocol:
-        """The Monte Carlo protocol (Section V, Table I) at ``point``."""
+    def protocol(self, point: Mapping[str, float]) -> mc.Protocol:
+        """The Monte Carlo protocol (Section V, Table I) at ``point``, over the grid's horizon."""
         prm = FilterParams(lam=point["lam"], u_max=point["u_max"], obstacle_radius=point["obstacle_radius"],
                            eps=point["eps"])
-        return mc.Protocol(params=prm, dt=point["dt"])
+        return mc.Protocol(params=prm, dt=point["dt"], horizon=self.horizon)
 
-    def to_dict(self) -> dict[str, list[float]]:
-        """``{parameter: [values]}``."""
-        return {n: list(getattr(self, n)) for n in SWEEP_PARAMETERS}
+    def to_dict(self) -> dict[str, Any]:
+        """``{parameter: [values]}`` and ``horizon`` (one number)."""
+        return {**{n: list(getattr(self, n)) for n in SWEEP_PARAMETERS}, "horizon": self.horizon}
 
 
 # ---- S2 states ----------------------------------------------------------------------------------
@@ -198,9 +230,28 @@ def s2_states(rng: np.random.Generator, n: int, params: FilterParams, *, grazing
     goal uniform in ``goal_box`` (the Monte Carlo goals). ``grazing=True``: states of :math:`S_2`
     within :math:`10^{-12}..10^{-2} r^2` of the obstacle, moving along it, commands uniform in
     :math:`[-3U_{\max}, 3U_{\max}]^2` (the states where the intersample dip is largest).
+
+    Raises
+    ------
+    InvalidArgument
+        ``n`` is not a non-negative integer, or fewer than ``n`` states of :math:`S_2` were found in
+        :data:`S2_DRAWS_PER_STATE` draws per state (at least 64 states' worth): :math:`S_2 \cap B`
+        is (nearly) empty, e.g. an obstacle radius above :data:`MAX_OBSTACLE_RADIUS`.
     """
-    ps, vs, us, have = [], [], [], 0
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise InvalidArgument(f"n={n!r} must be a non-negative integer")
+    n = int(n)
+    # A bounded number of draws: where S2 misses the box (an obstacle covering the box) rejection
+    # sampling would never end; the bound is far above what any grid's radius needs.
+    budget = S2_DRAWS_PER_STATE * max(n, 64)
+    ps, vs, us, have, drawn = [], [], [], 0, 0
     while have < n:
+        if drawn >= budget:
+            raise InvalidArgument(
+                f"s2_states: only {have} of n={n} states of S2 in {drawn} {'grazing' if grazing else 'uniform'} draws "
+                f"(obstacle_radius={params.obstacle_radius!r}, lam={params.lam!r}, positions within "
+                f"{POSITION_HALF_WIDTH:g} m of the centre): too few draws are in S2; obstacle_radius <= "
+                f"{MAX_OBSTACLE_RADIUS:g} leaves enough of the box")
         m = max(64, 2 * (n - have))
         p, v, u = _draw_grazing(rng, m, params) if grazing else _draw_uniform(rng, m, params, goal_box)
         keep = in_second_order_set(p, v, params, exact=True)
@@ -208,6 +259,9 @@ def s2_states(rng: np.random.Generator, n: int, params: FilterParams, *, grazing
         vs.append(v[keep])
         us.append(u[keep])
         have += int(keep.sum())
+        drawn += m
+    if not ps:  # n == 0 (a chunk of one state has no uniform half): empty (0, 2) arrays
+        return tuple(np.empty((0, 2)) for _ in range(3))
     return tuple(np.concatenate(a)[:n] for a in (ps, vs, us))
 
 
@@ -290,8 +344,7 @@ class SweepResult:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        d = Path(out)
-        d.mkdir(parents=True, exist_ok=True)
+        d = check_output_dir(out, "--out")
         cols = self.table_columns()
         flat = [{k: _flat(r[k]) for k in cols} for r in self.rows]
         table = pa.Table.from_pylist(flat)
@@ -315,6 +368,24 @@ def _flat(x: Any) -> Any:
     return x
 
 
+def check_settings(*, trials: int, states: int, seed: int) -> None:
+    """Validate :func:`run_sweep`'s ``trials``, ``states`` and ``seed`` (before any work or output).
+
+    Raises
+    ------
+    InvalidArgument
+        ``trials`` or ``states`` is not an integer >= 2 (``states`` is split into a uniform and a
+        grazing half, and the uniform half must not be empty), or ``seed`` is not a non-negative integer.
+    """
+    for name, val, most in (("trials", trials, mc.MAX_TRIALS), ("states", states, MAX_STATES)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < 2:
+            raise InvalidArgument(f"{name}={val!r} must be an integer >= 2")
+        if val > most:  # --trials 1e300 would plan 10^297 chunks
+            raise InvalidArgument(f"{name}={float(val):.3g} is above {most:,} per grid point")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InvalidArgument(f"seed={seed!r} must be a non-negative integer")
+
+
 def run_sweep(grid: Grid, *, trials: int = 1000, states: int = 20_000, seed: int = 0, sampled_data: bool = True,
               executor: Executor | None = None, progress: Progress | None = None) -> SweepResult:
     """Evaluate every grid point (see the module docstring); chunked on ``executor``.
@@ -326,7 +397,9 @@ def run_sweep(grid: Grid, *, trials: int = 1000, states: int = 20_000, seed: int
     trials
         Monte Carlo trials per grid point (Section V-C uses 10^4).
     states
-        S2 states per grid point (half uniform on S2, half grazing; see :func:`s2_states`).
+        S2 states per grid point: in each block of :data:`STATE_CHUNK`, half (rounded down) uniform on
+        S2 (the fraction where (18) fails and the norm-exceedance rate are of these), the rest grazing;
+        the dip is over all of them (see :func:`s2_states`).
     seed
         Root seed; the same seed gives the same table.
     sampled_data
@@ -334,11 +407,7 @@ def run_sweep(grid: Grid, *, trials: int = 1000, states: int = 20_000, seed: int
     executor, progress
         Where the chunks run (and are checkpointed), and the progress bars.
     """
-    for name, val in (("trials", trials), ("states", states)):
-        if isinstance(val, bool) or not isinstance(val, int) or val < 2:
-            raise InvalidArgument(f"{name}={val!r} must be an integer >= 2")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InvalidArgument(f"seed={seed!r} must be a non-negative integer")
+    check_settings(trials=trials, states=states, seed=seed)
     points = grid.points()
     protocols = tuple(grid.protocol(pt) for pt in points)
     key = {"grid": grid.to_dict(), "trials": trials, "states": states, "sampled_data": sampled_data}

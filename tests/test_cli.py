@@ -360,3 +360,78 @@ def test_verify_json_and_markdown_on_one_file_are_refused(tmp_path: Path, capsys
     out = tmp_path / "same.out"
     assert main([*QUICK_VERIFY, "--json", str(out), "--markdown", str(tmp_path / "." / "same.out")]) == 2
     assert "--json and --markdown name the same file" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.parametrize(("text", "value"), [("-2e0", -2.0), ("-2.5E-1", -0.25), ("-.5e1", -5.0), ("-3", -3.0)])
+def test_a_negative_number_in_exponent_form_is_a_value_not_an_option(text: str, value: float) -> None:
+    from cbfverify.cli import build_parser
+
+    args = build_parser().parse_args(["intersample", "--p", text, "0", "--v", "1", "0", "--u", "0", "0",
+                                      "--dt", "0.01"])
+    assert args.p == [value, 0.0]
+
+
+def test_a_negative_non_finite_value_is_refused_by_its_option(capsys: pytest.CaptureFixture[str]) -> None:
+    # -inf reaches the option's own type (one message naming it), not "expected 2 arguments".
+    with pytest.raises(SystemExit) as exc:
+        main(["intersample", "--p", "-inf", "0", "--v", "1", "0", "--u", "0", "0", "--dt", "0.01"])
+    assert exc.value.code == 2
+    assert "'-inf' must be finite" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option", [["--figure", "x.png"], ["--sides", "12"], ["--methods", "osqp-warm"],
+                                    ["--calls", "5"], ["--obstacle-radius", "2"]])
+def test_bench_obstacles_refuses_the_options_it_would_ignore(option: list[str], capsys) -> None:  # type: ignore[no-untyped-def]
+    assert main(["bench", "--obstacles", "2", *option]) == ExitStatus.USAGE
+    assert f"{option[0]} would be ignored" in capsys.readouterr().err
+
+
+def test_a_crashed_check_prints_its_traceback_with_debug(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    def crashing(ctx):  # type: ignore[no-untyped-def]
+        raise RuntimeError("boom" * 500)  # a long message: the ERROR line is cut, the traceback has it all
+
+    monkeypatch.setitem(verify._REGISTRY, "zz-crash", verify.CheckSpec("zz-crash", crashing, 999, "crashes"))
+    monkeypatch.delenv("CBFVERIFY_DEBUG", raising=False)
+    argv = ["verify", "--quick", "--check", "zz-crash", "--no-progress"]
+    assert main(argv) == ExitStatus.INTERNAL
+    out = capsys.readouterr()
+    assert "Traceback" not in out.err and "zz-crash: RuntimeError: boomboom" in out.out
+    assert max(len(line) for line in out.out.splitlines() if "zz-crash: RuntimeError" in line) < 600
+    assert main([*argv, "--debug"]) == ExitStatus.INTERNAL
+    err = capsys.readouterr().err
+    assert "check zz-crash crashed" in err and "Traceback" in err and "boom" * 500 in err
+    assert "CBFVERIFY_DEBUG" not in os.environ  # --debug is for that command only
+
+
+def test_a_refused_checkpoint_is_a_usage_error_not_a_toolkit_error(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.errors import CheckpointError
+
+    def refusing(ctx):  # type: ignore[no-untyped-def]
+        raise CheckpointError("the checkpoint belongs to another run")
+
+    monkeypatch.setitem(verify._REGISTRY, "zz-ck", verify.CheckSpec("zz-ck", refusing, 999, "refuses"))
+    assert main(["verify", "--quick", "--check", "zz-ck", "--no-progress"]) == ExitStatus.USAGE
+    out = capsys.readouterr()
+    assert "belongs to another run" in out.err and "toolkit error" not in out.out + out.err
+
+
+def test_verify_list_refuses_the_options_it_would_ignore(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    assert main(["verify", "--list", "--check", "nosuch"]) == ExitStatus.USAGE
+    assert "--check would be ignored" in capsys.readouterr().err
+    assert main(["verify", "--list", "--json", str(tmp_path / "x.json")]) == ExitStatus.USAGE
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_count_options_take_whole_exponent_literals_and_refuse_overflow(capsys) -> None:  # type: ignore[no-untyped-def]
+    import argparse
+
+    from cbfverify.cli._common import nonneg_int, positive_int
+
+    assert nonneg_int("1e3") == 1000 and nonneg_int("0") == 0 and positive_int("2e5") == 200_000
+    for bad in ("1e400", "1.5", "nan", "-1"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            positive_int(bad)
+        with pytest.raises(argparse.ArgumentTypeError):
+            nonneg_int(bad)
+    assert main(["verify", "--states", "1e30", "--no-progress"]) == ExitStatus.USAGE
+    assert "MAX_STATES" in capsys.readouterr().err

@@ -20,6 +20,7 @@ import argparse
 import importlib
 import os
 import pkgutil
+import re
 import signal
 import sys
 import traceback
@@ -35,6 +36,12 @@ __all__ = ["DEBUG_ENV", "build_parser", "main"]
 
 #: Environment variable that makes an internal error print its traceback (as ``--debug`` does).
 DEBUG_ENV = "CBFVERIFY_DEBUG"
+
+# What argparse takes for a negative number rather than an option: its own pattern accepts only
+# -2 and -2.5, so `--p -2e0 0` stopped with "expected 2 arguments". This one also takes an
+# exponent and -inf / -nan (which the option's own type then refuses with a message naming it).
+# No option of cbfverify looks like a negative number, so nothing else changes.
+_NEGATIVE_NUMBER = re.compile(r"^-(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf(?:inity)?|nan)$", re.IGNORECASE)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     for sp in sub.choices.values():
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="print the traceback of an internal error")
+    for ps in (parser, *sub.choices.values()):
+        ps._negative_number_matcher = _NEGATIVE_NUMBER  # private, but the one hook argparse has
     return parser
 
 
@@ -165,6 +174,11 @@ def _main(argv: Sequence[str] | None) -> int:
         return ExitStatus.USAGE
     debug = bool(getattr(args, "debug", False)) or os.environ.get(DEBUG_ENV, "") not in ("", "0")
     name = f"cbfverify {args.command}"
+    # --debug reaches the library through the environment (verify prints a crashed check's
+    # traceback with it), for this command only.
+    previous_debug = os.environ.get(DEBUG_ENV)
+    if debug:
+        os.environ[DEBUG_ENV] = "1"
     try:
         with _signals(), _hypothesis_home():
             status = int(args.func(args))
@@ -195,6 +209,11 @@ def _main(argv: Sequence[str] | None) -> int:
         return _internal(name, err, debug)
     except Exception as err:  # noqa: BLE001 -- the one place every other outcome is mapped to a status
         return _internal(name, err, debug)
+    finally:
+        if previous_debug is None:
+            os.environ.pop(DEBUG_ENV, None)
+        else:
+            os.environ[DEBUG_ENV] = previous_debug
 
 
 def _internal(name: str, err: BaseException, debug: bool) -> int:

@@ -33,6 +33,16 @@ FloatArray = NDArray[np.float64]
 #: Seconds the child may take to start and import the filter's module, on top of ``timeout``.
 STARTUP_SECONDS = 120.0
 
+#: The exit status of a spawned child that was itself about to start a checker: the script that
+#: called ``check_filter(isolate=True)`` did so at its top level, and spawn re-imports the main
+#: module in the child (multiprocessing's "bootstrapping phase" error, which the parent would
+#: otherwise report as the filter crashing while starting).
+_MAIN_GUARD_EXIT = 86
+_MAIN_GUARD = ("check_filter(isolate=True) runs the filter in a child process started "
+               "with multiprocessing's spawn method, which imports your script's main module again in the child; "
+               "the script calls the check at its top level, so the child tried to start one more. Put the call "
+               "under `if __name__ == \"__main__\":`, or pass isolate=False")
+
 
 class _BadOutput(Exception):
     """The implementation returned complex or non-float values: every state of the batch fails."""
@@ -96,6 +106,12 @@ class Runner:
         self.fn = fn
         self.scalar = scalar
         self.name = name or getattr(fn, "__qualname__", None) or repr(fn)
+        #: The dtype of an output narrower than float64 (``"float32"``), once one was seen: its own
+        #: rounding (relative 6e-8 for float32) is then the likely cause of noise-level failures.
+        self.narrow_output: str | None = None
+        #: The arguments the filter was found to change in place (``"p"``, ``"u_nom"``), once seen: the
+        #: check passes copies, so its verdict is unaffected, but a control loop's state would not be.
+        self.mutates_inputs: tuple[str, ...] = ()
 
     def _batch(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...]) -> FloatArray:
         n = p.shape[0]
@@ -105,9 +121,20 @@ class Runner:
             for i in range(n):
                 r = fn(float(p[i, 0]), float(p[i, 1]), float(v[i, 0]), float(v[i, 1]), float(u[i, 0]), float(u[i, 1]))
                 out[i] = _as_float_pair(r, self.name)
+                if self.narrow_output is None:
+                    x = r[0]
+                    if isinstance(x, np.floating | np.ndarray) and x.dtype.itemsize < 8:
+                        self.narrow_output = str(x.dtype)
             return out
         # Copies: the implementation must not be able to change our states.
-        res = self.fn(p.copy(), v.copy(), u.copy(), *(np.array(x, copy=True) for x in extra))
+        args = (p.copy(), v.copy(), u.copy())
+        res = self.fn(*args, *(np.array(x, copy=True) for x in extra))
+        if not self.mutates_inputs:
+            # Compared bitwise (NaN-safe): any write into an argument, whatever its value.
+            changed = tuple(name for name, a, b in zip(("p", "v", "u_nom"), args, (p, v, u), strict=True)
+                            if a.tobytes() != b.tobytes())
+            if changed:
+                self.mutates_inputs = changed
         try:
             out = np.asarray(res)
         except (TypeError, ValueError) as err:
@@ -120,6 +147,8 @@ class Runner:
             raise _BadOutput(f"returned complex values (dtype {out.dtype})")
         if out.dtype.kind != "f":
             raise _BadOutput(f"returned dtype {out.dtype}, not a real floating-point array")
+        if out.dtype.itemsize < 8:
+            self.narrow_output = str(out.dtype)
         return np.asarray(out, dtype=np.float64)
 
     def probe(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...] = ()) -> None:
@@ -147,8 +176,10 @@ class Runner:
         try:
             with np.errstate(all="ignore"):
                 return self._batch(p, v, u, extra), raised
-        except InvalidShape:
-            raise
+        except InvalidShape as err:
+            # The probe batch ran with the right shape: a wrong shape now (on a one-state call,
+            # say) is the filter failing on these states, not a usage error.
+            return np.full((n, 2), np.nan), [str(err)] * n
         except _BadOutput as err:
             return np.full((n, 2), np.nan), [f"{self.name} {err}"] * n
         except SystemExit as err:
@@ -161,8 +192,8 @@ class Runner:
             try:
                 with np.errstate(all="ignore"):
                     out[i] = self._batch(p[i:i + 1], v[i:i + 1], u[i:i + 1], extra)[0]
-            except InvalidShape:
-                raise
+            except InvalidShape as err:
+                raised[i] = str(err)
             except _BadOutput as err:
                 raised[i] = f"{self.name} {err}"
             except SystemExit as err:
@@ -182,6 +213,16 @@ class InProcessCaller:
         self.runner = Runner(fn, scalar)
         self.name = self.runner.name
         self.flush_to_zero = False
+
+    @property
+    def narrow_output(self) -> str | None:
+        """:attr:`Runner.narrow_output`."""
+        return self.runner.narrow_output
+
+    @property
+    def mutates_inputs(self) -> tuple[str, ...]:
+        """:attr:`Runner.mutates_inputs`."""
+        return self.runner.mutates_inputs
 
     def probe(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...] = ()) -> None:
         """Fail early with a usage error when ``fn`` cannot even run on ordinary states."""
@@ -245,7 +286,7 @@ def _child_main(conn: Any, spec: tuple[Any, ...], scalar: bool) -> None:  # prag
                 conn.send(("ok", None, None, flushes_subnormals()))
             else:
                 out, raised = runner(*msg[1:])
-                conn.send(("ok", out, raised, flushes_subnormals()))
+                conn.send(("ok", out, raised, flushes_subnormals(), runner.narrow_output, runner.mutates_inputs))
         except FilterUnderTestError as err:
             # Runner turns SystemExit into this error; in the child the faithful behaviour is to end
             # the process as the user's code asked, after telling the parent why.
@@ -272,6 +313,12 @@ class IsolatedCaller:
     def __init__(self, spec: tuple[Any, ...], scalar: bool, timeout: float) -> None:
         self.timeout = float(timeout)
         self.flush_to_zero = False
+        self.narrow_output: str | None = None  # the child's Runner.narrow_output, as it reports it
+        self.mutates_inputs: tuple[str, ...] = ()  # and its Runner.mutates_inputs
+        if getattr(multiprocessing.current_process(), "_inheriting", False):
+            # In the child, importing the main module (see _MAIN_GUARD): a distinct status for the parent.
+            print(f"cbfverify: {_MAIN_GUARD}", file=sys.stderr)
+            sys.exit(_MAIN_GUARD_EXIT)
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_child_main, args=(child, spec, scalar), daemon=True,
@@ -296,12 +343,18 @@ class IsolatedCaller:
         except (EOFError, ConnectionResetError, BrokenPipeError):
             self._proc.join(5)
             code = self._proc.exitcode
+            if code == _MAIN_GUARD_EXIT and during.startswith("while starting"):
+                raise InvalidArgument(_MAIN_GUARD) from None
             how = (f"killed by {_signal_name(code)}" if code is not None and code < 0 else
                    f"exited with status {code}")
             raise FilterUnderTestError(f"the filter under test terminated its process {during}: {how} "
                                        "(SystemExit, os._exit or a crash in its code)", kind="terminated") from None
         if msg[0] == "ok" and msg[3]:
             self.flush_to_zero = True
+        if msg[0] == "ok" and len(msg) > 4 and msg[4]:
+            self.narrow_output = str(msg[4])
+        if msg[0] == "ok" and len(msg) > 5 and msg[5]:
+            self.mutates_inputs = tuple(msg[5])
         return msg  # type: ignore[no-any-return]
 
     def _ask(self, msg: tuple[Any, ...], during: str) -> tuple[Any, ...]:

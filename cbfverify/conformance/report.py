@@ -9,12 +9,16 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from cbfverify.conformance.reference import CHECKS, Problem
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument
+from cbfverify.output import counted
 from cbfverify.params import FilterParams
 
-__all__ = ["CLASSES", "NOISE_FACTOR", "NOISE_RTOL", "ConformanceReport", "Counterexample", "StratumResult"]
+__all__ = ["ATOL_HINT_MAX", "CLASSES", "NOISE_FACTOR", "NOISE_RTOL", "ConformanceReport", "Counterexample",
+           "StratumResult"]
 
 #: Failure classes, in the order they take precedence as the report's ``classification``.
 CLASSES: tuple[str, ...] = ("batch-dependent", "extreme-magnitude-only", "safeguard-only", "noise-level",
@@ -23,6 +27,21 @@ CLASSES: tuple[str, ...] = ("batch-dependent", "extreme-magnitude-only", "safegu
 NOISE_FACTOR = 10.0
 #: ... or at most this relative error (the answer's scale s): a QP solver's typical stopping tolerance.
 NOISE_RTOL = 1e-4
+#: The largest error at an exact answer of 0 for which a counterexample suggests ``--atol``: below it
+#: the error can be another order of operations' rounding of a cancellation (|u| up to ~1e6);
+#: above it, a stated absolute tolerance would hide a real difference.
+ATOL_HINT_MAX = 1e-9
+
+
+def _ratio(r: float, width: int = 0) -> str:
+    """An error / tolerance ratio for a terminal, the same in the headline, the table and the counterexample.
+
+    A ratio beyond 1e300 is an overflowed quotient (an answer of exactly 0 has a tolerance of
+    ~1e-323): its digits mean nothing.
+    """
+    if r < 1e300 or math.isnan(r):
+        return f"{r:{width}.3g}"
+    return f"{'>1e300':>{width}s}" if width else "more than 1e300"
 
 
 def _pair(x: Iterable[Any]) -> tuple[float, float]:
@@ -110,9 +129,7 @@ class Counterexample:
 
     def lines(self, title: str) -> list[str]:
         """The counterexample for a terminal."""
-        r = self.error_over_tolerance
-        # A ratio beyond 1e300 is an overflowed quotient (an answer of exactly 0 has a tolerance of ~1e-323).
-        ratio = f"{r:.3g}" if r < 1e300 else "more than 1e300"
+        ratio = _ratio(self.error_over_tolerance)
         out = [f"  {title} (found in stratum {self.stratum!r}; fails {', '.join(self.failed_checks)}"
                + ("" if self.reproduces_alone else "; DOES NOT REPRODUCE ON THE STATE ALONE, shown as found "
                   "in its batch") + "):",
@@ -124,7 +141,9 @@ class Counterexample:
         finite = all(math.isfinite(x) for x in self.got)
         if not finite:
             out.append("    (the output is not finite: no tolerance covers it)")
-        elif self.expected == (0.0, 0.0) and self.tolerance < 1e-300:
+        elif self.expected == (0.0, 0.0) and self.tolerance < 1e-300 and self.error <= ATOL_HINT_MAX:
+            # Only for an error that could be rounding elsewhere in a port: an error of O(1) at an
+            # exact 0 is a bug, and the hint would invite hiding it under --atol.
             out.append("    (the exact answer is 0: the strict tolerance there is 2 ulp of 0; "
                        "a stated --atol covers it)")
         return out
@@ -234,6 +253,11 @@ class ConformanceReport:
     isolated, flush_to_zero
         Whether the filter ran in a child process, and whether its process was found flushing
         subnormals to zero after being called.
+    narrow_output
+        The dtype of the filter's output where narrower than float64 (``"float32"``), else None.
+    mutates_inputs
+        The arguments the filter writes into (``("p",)``): the check passes copies, so the verdict
+        is about the outputs alone; a caller's state would be changed.
     seconds
         Wall time (excluded from determinism).
     """
@@ -261,6 +285,8 @@ class ConformanceReport:
     ordinary_worst_rel_error: float = 0.0
     isolated: bool = False
     flush_to_zero: bool = False
+    narrow_output: str | None = None
+    mutates_inputs: tuple[str, ...] = ()
     seconds: float = field(default=0.0, compare=False)
 
     def __post_init__(self) -> None:
@@ -324,17 +350,26 @@ class ConformanceReport:
             "batch-dependent": f"batch-dependent: of {fc.get('rerun', 0)} failing states re-run, "
                                f"{fc.get('pass_alone', 0)} pass when called alone and {fc.get('pass_reordered', 0)} "
                                "pass in a reversed batch: the output depends on the other states of the call or on "
-                               "earlier calls (a stale cache or constraint matrix, a wrong batch shape)",
+                               "earlier calls (a stale cache or constraint matrix, a wrong batch shape); the re-runs "
+                               "are calls in the same process, after the others: where the output depends on earlier "
+                               "calls, the counterexample may not reproduce in a fresh process",
             "extreme-magnitude-only": "extreme-magnitude-only: every failing state has a component of magnitude "
-                                      "outside [1e-20, 1e20]; at ordinary magnitudes it conforms",
+                                      "outside [1e-20, 1e20]; none of the states sampled at ordinary magnitudes fails "
+                                      "(evidence, not a proof: a region no stratum samples can still hide a bug)",
             "safeguard-only": "safeguard-only: every failure at ordinary magnitudes is where the safeguard (16) "
                               "acts (||A||^2 < eps or at its threshold): the safeguard is missing or different",
             "noise-level": f"noise-level: every failure at ordinary magnitudes is within {NOISE_FACTOR:g}x the "
                            f"tolerance or "
-                           f"{NOISE_RTOL:g} relative (worst relative error {self.ordinary_worst_rel_error:.3g}); a QP "
-                           "solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance",
+                           f"{NOISE_RTOL:g} relative (worst relative error {self.ordinary_worst_rel_error:.3g}); "
+                           + (f"the filter returns {self.narrow_output} (relative precision "
+                              f"{float(np.finfo(self.narrow_output).eps) / 2:.2g}): its own rounding is at this "
+                              "level; compute and return float64" if self.narrow_output else
+                              "a QP solver's stopping tolerance? state it with --rtol/--atol or --solver-tolerance"
+                              if self.tolerance.strict else
+                              f"beyond the stated tolerance (rtol {self.tolerance.rtol:g}, atol "
+                              f"{self.tolerance.atol:g}): a solver stopping looser than stated?"),
             "systematic": f"systematic: {fc.get('ordinary', 0):,} failures at ordinary magnitudes, beyond noise "
-                          f"(worst {self.ordinary_worst_error:.3g} x tolerance, relative error "
+                          f"(worst {_ratio(self.ordinary_worst_error)} x tolerance, relative error "
                           f"{self.ordinary_worst_rel_error:.3g}): "
                           "a wrong formula or branch, or a solver far outside the stated tolerance",
         }[self.classification]
@@ -373,6 +408,8 @@ class ConformanceReport:
             "budget_exhausted": self.budget_exhausted,
             "isolated": self.isolated,
             "flush_to_zero": self.flush_to_zero,
+            "narrow_output": self.narrow_output,
+            "mutates_inputs": list(self.mutates_inputs),
             "seconds": self.seconds,
         }
 
@@ -390,13 +427,21 @@ class ConformanceReport:
         """A few lines for a terminal."""
         verdict = {"conforms": "CONFORMS", "does not conform": "DOES NOT CONFORM",
                    "inconclusive": "INCONCLUSIVE"}[self.verdict]
-        lines = [f"{verdict}: {self.states_checked:,} states judged, {self.failures:,} failing, "
-                 f"worst error {self.worst_error:.3g} x tolerance; worst absolute error {self.worst_abs_error:.3g}, "
+        lines = [f"{verdict}: {counted(self.states_checked, 'state')} judged, {self.failures:,} failing, "
+                 f"worst error {_ratio(self.worst_error)} x tolerance; "
+                 f"worst absolute error {self.worst_abs_error:.3g}, "
                  f"worst relative error {self.worst_rel_error:.3g}"
                  + (f" (PARTIAL: the budget ended the sweep after {self.states_checked:,} of "
                     f"{self.states_planned:,} states)" if self.budget_exhausted else ""),
                  f"  reference: {self.problem.describe()}",
                  f"  tolerance: {self.tolerance.describe()}"]
+        if self.mutates_inputs:
+            lines.append(f"  WARNING: the filter changes its argument(s) {', '.join(self.mutates_inputs)} in place: "
+                         "the check passed copies (its verdict is about the outputs), but a caller's state "
+                         "would change")
+        if self.narrow_output:
+            lines.append(f"  note: the filter returns {self.narrow_output} arrays (compared as float64): its answers "
+                         "carry that precision's rounding")
         if self.flush_to_zero:
             lines.append("  note: the filter's process flushes subnormals to zero (FTZ/DAZ), detected after calling "
                          "it: its outputs on subnormal inputs are those of FTZ arithmetic")
@@ -405,7 +450,7 @@ class ConformanceReport:
         for s in self.per_stratum:
             q = [s.abs_error.get(k, 0.0) for k in ("p50", "p99", "max")] + [s.rel_error.get(k, 0.0)
                                                                            for k in ("p99", "max")]
-            lines.append(f"  {s.stratum:22s} {s.states:8d} {s.judged:8d} {s.failures:8d} {s.worst_error:10.3g} "
+            lines.append(f"  {s.stratum:22s} {s.states:8d} {s.judged:8d} {s.failures:8d} {_ratio(s.worst_error, 10)} "
                          + " ".join(f"{x:9.2g}" for x in q))
         if self.beyond_range:
             lines.append(f"  ({self.beyond_range:,} states beyond the reference's range were sampled, not judged)")

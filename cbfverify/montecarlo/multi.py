@@ -62,10 +62,11 @@ from cbfverify.errors import InvalidArgument
 from cbfverify.filters import saturate
 from cbfverify.montecarlo.field import FIELD_CHUNK, check_field_trials, draw_field_block, field_h
 from cbfverify.montecarlo.protocol import Protocol, TrialSet
-from cbfverify.montecarlo.simulate import integrate_step
+from cbfverify.montecarlo.simulate import integrate_step, row_output
 from cbfverify.montecarlo.statistics import wilson_interval
 from cbfverify.multi import multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
+from cbfverify.output import counted
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
 from cbfverify.rounding import UNIT_ROUNDOFF
@@ -228,7 +229,7 @@ class _StepOut:
 
 
 def _step(st: NDArray[np.float64], goal: NDArray[np.float64], row: FieldRow, protocol: Protocol,
-          scene: Scene) -> _StepOut:
+          scene: Scene, step: int = 0) -> _StepOut:
     """One step of every trial (command from the sample, held for one step); ``st`` updated in place."""
     prm = protocol.params
     obs = scene.obstacles
@@ -237,7 +238,7 @@ def _step(st: NDArray[np.float64], goal: NDArray[np.float64], row: FieldRow, pro
     h = field_h(p, scene)
     un = nominal_pd(p, v, goal, protocol.kp, protocol.kd)
     u0, infeasible = row.fn(p, v, un, obs, prm)
-    u0 = np.asarray(u0, dtype=np.float64).reshape(-1, 2)
+    u0 = row_output(u0, p.shape[0], row.name, step)
     u = saturate(u0, prm.u_max) if protocol.clip else u0
     viol = _violations(p, v, u, obs, prm)
     hb = _min_h_between(p, v, u, protocol.dt, obs, prm) if protocol.collision == "intersample" else None
@@ -298,7 +299,7 @@ def _run_field_row(trials: TrialSet, protocol: Protocol, scene: Scene, row: Fiel
     steps = protocol.n_steps
     between = protocol.collision == "intersample"
     for s in range(steps):
-        out = _step(st, goal, row, protocol, scene)
+        out = _step(st, goal, row, protocol, scene, s)
         # The sample's h, and (intersample) the arc's minimum, which includes the sample.
         hk = out.h_between if between and out.h_between is not None else out.h
         hk = np.minimum(hk, out.h)
@@ -343,7 +344,7 @@ def run_field_rows(trials: TrialSet, protocol: Protocol, scene: Scene, rows: Seq
     progress = Progress(enabled=False) if progress is None else progress
     out: dict[str, FieldRowResult] = {}
     for row in rows:
-        with progress.stage(f"{row.name} ({len(scene)} obstacles, {protocol.label()})",
+        with progress.stage(f"{row.name} ({counted(len(scene), 'obstacle')}, {protocol.label()})",
                             total=len(trials) * protocol.n_steps, unit="step") as bar:
             out[row.name] = _run_field_row(trials, protocol, scene, row, bar)
     return out
@@ -374,10 +375,10 @@ def field_trajectory(p0: Any, v0: Any, goal: Any, protocol: Protocol, scene: Sce
     st = np.array([[*np.asarray(p0, float), *np.asarray(v0, float)]])
     g = np.asarray(goal, dtype=np.float64).reshape(1, 2)
     ps, vs, hs, us, uns, ups, inf, vio = [], [], [], [], [], [], [], []
-    for _ in range(protocol.n_steps):
+    for s in range(protocol.n_steps):
         ps.append(st[0, 0:2].copy())
         vs.append(st[0, 2:4].copy())
-        out = _step(st, g, row, protocol, scene)
+        out = _step(st, g, row, protocol, scene, s)
         hs.append(out.h[0])
         us.append(out.u[0])
         uns.append(out.u_nom[0])
@@ -399,7 +400,7 @@ def _batch_trajectories(trials: TrialSet, protocol: Protocol, scene: Scene, row:
     out = np.empty((len(trials), protocol.n_steps + 1, 2))
     for s in range(protocol.n_steps):
         out[:, s] = st[:, 0:2]
-        _step(st, trials.goal, row, protocol, scene)
+        _step(st, trials.goal, row, protocol, scene, s)
     out[:, -1] = st[:, 0:2]
     return out
 
@@ -621,7 +622,7 @@ def run_field_montecarlo(n_trials: int, seed: int, protocol: Protocol, scene: Sc
     run = run_chunks(functools.partial(_field_chunk, protocol=protocol, scene=scene, rows=rows,
                                        attribution=attribution, chunk_size=chunk_size), chunks,
                      executor=executor, progress=progress,
-                     label=f"{len(scene)} obstacles, {len(rows)} rows ({protocol.label()})",
+                     label=f"{counted(len(scene), 'obstacle')}, {counted(len(rows), 'row')} ({protocol.label()})",
                      key={"protocol": protocol.to_dict(), "scene": scene.to_dict(), "trials": n_trials,
                           "rows": [[r.name, callable_key(r.fn), r.attribute] for r in rows],
                           "attribution": attribution, "chunk": chunk_size, "draw": _DRAW})
@@ -694,7 +695,8 @@ def field_json(exp: FieldExperiment, *, examples: int = 5) -> dict[str, Any]:
 
 def field_summary_text(exp: FieldExperiment) -> str:
     """Plain-text table: per row collisions, stalls, infeasibility events, violations (95% Wilson), and causes."""
-    lines = [f"Monte Carlo with {len(exp.scene)} obstacles ({exp.source or 'scene'}), {len(exp.trials):,} trials, "
+    lines = [f"Monte Carlo with {counted(len(exp.scene), 'obstacle')} ({exp.source or 'scene'}), "
+             f"{counted(len(exp.trials), 'trial')}, "
              f"seed {exp.trials.seed}, reading {exp.protocol.label()}",
              f"{'row':12s} {'collisions':>22s} {'stalls':>22s} {'infeasible (trials)':>22s} "
              f"{'violations (trials)':>22s}   (95% Wilson intervals; stall: ends > {GOAL_TOL:g} m from the goal)"]

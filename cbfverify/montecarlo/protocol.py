@@ -24,13 +24,17 @@ from cbfverify.errors import InvalidArgument, InvalidParameter
 from cbfverify.params import FilterParams
 
 __all__ = [
-    "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "Protocol", "QUICK_TRIALS", "TRIALS_CHECK_ID",
-    "TRIAL_CHUNK", "TrialPlan", "TrialSet", "draw_trials",
+    "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "MAX_STEPS", "MAX_TRIALS", "Protocol",
+    "QUICK_TRIALS",
+    "TRIALS_CHECK_ID", "TRIAL_CHUNK", "TrialPlan", "TrialSet", "draw_trials",
 ]
 
 
 #: Trials of Section V-C.
 DEFAULT_TRIALS = 10_000
+#: The most trials a plan takes: 10^5 x Section V-C's, about 14 hours of Table I's protocol on two
+#: cores (~4e7 trial-steps/s, 2,000 steps). ``--trials 1e300`` would plan 10^297 chunks.
+MAX_TRIALS = 1_000_000_000
 #: Trials under ``--quick`` (CI): Wilson half-width about 2 points on the 69% rate.
 QUICK_TRIALS = 2_000
 
@@ -49,6 +53,12 @@ INTEGRATORS: tuple[str, ...] = ("euler", "semi-implicit", "zoh")
 #: ``sample``: a trial collides if h < 0 at a sample time; ``intersample``: if h < 0 anywhere
 #: on the zero-order-hold arcs from the samples (exact minimum by ``cbfverify.intersample.min_h``).
 COLLISIONS: tuple[str, ...] = ("sample", "intersample")
+#: The most control steps (``horizon / dt``) of one trial: 5,000 times Table I's 2,000 (dt = 1e-4 s over
+#: 1,000 s). The compiled kernel runs ~4 10^7 trial-steps/s, so a trial this long is ~0.25 s of one core
+#: and Section V-C's 10^4 of them most of an hour; ``simulate.trajectory`` (the figures, the attribution)
+#: peaks at ~190 bytes per step of one trial, ~2 GB here. Far beyond it a run would not end or not fit in
+#: memory (``dt = 1e-300`` asks for 10^301 steps), so the protocol refuses it up front.
+MAX_STEPS = 10_000_000
 
 
 def _interval(name: str, value: Any) -> tuple[float, float]:
@@ -86,7 +96,8 @@ class Protocol:
     kp, kd
         PD gains of (6).
     dt, horizon
-        Step and horizon (Table I: 0.01 s, 20 s); ``horizon / dt`` must be a whole number.
+        Step and horizon (Table I: 0.01 s, 20 s); ``horizon / dt`` must be a whole number of steps,
+        at most :data:`MAX_STEPS`.
     start_box, velocity_box
         Uniform boxes of the initial position and velocity, ``((xlo, xhi), (ylo, yhi))``.
     goal
@@ -127,6 +138,11 @@ class Protocol:
         if not isinstance(self.clip, bool):
             raise InvalidParameter(f"clip={self.clip!r} must be a bool")
         steps = self.horizon / self.dt
+        # Before the whole-number test: an astronomic (or infinite) step count passes it, or crashes round().
+        # "+ 0.5": the count is round(steps), so a ratio a few ulps above MAX_STEPS is MAX_STEPS steps.
+        if not steps < MAX_STEPS + 0.5:
+            raise InvalidParameter(f"dt={self.dt!r} and horizon={self.horizon!r} s give {steps:.4g} control steps per "
+                                   f"trial, more than MAX_STEPS = {MAX_STEPS:,}: give a larger dt or a shorter horizon")
         # 1e-9 relative: horizon/dt is a ratio of two decimal literals (20 / 0.01 = 2000.0000000000002
         # is not exact in binary), so "whole" means within a few ulps of an integer.
         if abs(steps - round(steps)) > 1e-9 * steps or round(steps) < 1:
@@ -278,6 +294,8 @@ class TrialPlan:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InvalidArgument(f"{name}={v!r} must be a positive integer")
+        if self.n > MAX_TRIALS:
+            raise InvalidArgument(f"n={float(self.n):.3g} trials is above MAX_TRIALS = {MAX_TRIALS:,}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise InvalidArgument(f"seed={self.seed!r} must be a non-negative integer")
 
