@@ -1038,13 +1038,13 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     """
     import matplotlib
 
-    from cbfverify.output import save_figure, save_npz
+    from cbfverify.output import FIGURE_SUFFIXES, save_figure, save_npz
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    if path.suffix.lower() not in (".png", ".svg", ".pdf"):
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
         # The file written is the file returned (savefig would silently append .png).
         path = path.with_name(path.name + ".png")
     chosen = [m for m in result.methods if m.skipped is None and m.latencies_us.size

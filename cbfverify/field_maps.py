@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument, InvalidParameter
-from cbfverify.maps import OVERLAY_MARGIN, _clipped_circle, check_grid, grid_axes, grid_problem
+from cbfverify.maps import _clipped_circle, _overlay_box, check_grid, grid_axes, grid_problem
 from cbfverify.multi import Obstacle, multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
 from cbfverify.output import save_figure, save_npz
@@ -273,8 +273,7 @@ def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ..
     stem.parent.mkdir(parents=True, exist_ok=True)
     spec, prm = fmap.spec, fmap.spec.params
     ext = (float(fmap.x[0]), float(fmap.x[-1]), float(fmap.y[0]), float(fmap.y[-1]))
-    mx, my = OVERLAY_MARGIN * (ext[1] - ext[0]), OVERLAY_MARGIN * (ext[3] - ext[2])
-    box = (ext[0] - mx, ext[1] + mx, ext[2] - my, ext[3] + my)
+    box = _overlay_box(ext)
     fig, axes = plt.subplots(1, len(FIELD_LAYERS), figsize=(3.6 * len(FIELD_LAYERS), 3.8), sharey=True)
     cmap = ListedColormap(["white", "tab:red"])
     counts = fmap.counts()

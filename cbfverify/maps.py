@@ -872,8 +872,7 @@ def render_map(fmap: FeasibilityMap, stem: str | Path, *, formats: tuple[str, ..
     cx, cy, cf = _contour_fields(spec)
     # Overlays are cut to the extent enlarged by OVERLAY_MARGIN (the cut ends and edges fall outside the
     # axes, which clip them): whatever a circle's size, it costs OVERLAY_POINTS points (_clipped_circle).
-    mx, my = OVERLAY_MARGIN * (ext[1] - ext[0]), OVERLAY_MARGIN * (ext[3] - ext[2])
-    box = (ext[0] - mx, ext[1] + mx, ext[2] - my, ext[3] + my)
+    box = _overlay_box(ext)
     circles = position_slice_circles(spec.velocity, prm) if spec.slice == "position" else None
     arcs: dict[str, tuple[FloatArray, NDArray[np.uint8]] | None] = {}
     if circles is not None:
@@ -1017,6 +1016,12 @@ OVERLAY_POINTS = 721
 #: Fraction of the axes' width and height by which :func:`_clipped_circle` enlarges the extent it clips to:
 #: the clipped ends and the cut edges of a disk lie outside the axes, where matplotlib's own clipping hides them.
 OVERLAY_MARGIN = 0.05
+
+
+def _overlay_box(ext: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    """The axes' extent ``(xmin, xmax, ymin, ymax)`` plus :data:`OVERLAY_MARGIN` a side, where overlays are cut."""
+    mx, my = OVERLAY_MARGIN * (ext[1] - ext[0]), OVERLAY_MARGIN * (ext[3] - ext[2])
+    return (ext[0] - mx, ext[1] + mx, ext[2] - my, ext[3] + my)
 
 
 def _clipped_circle(center: Any, radius: float, box: tuple[float, float, float, float], *, disk: bool = False,

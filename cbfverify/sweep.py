@@ -51,6 +51,7 @@ from cbfverify.output import atomic_path, check_output_dir, save_figure, save_np
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
 from cbfverify.sampled_data import in_second_order_set
+from cbfverify.verify import MAX_STATES
 
 __all__ = [
     "EXCEED_REL",
@@ -77,8 +78,6 @@ TABLE_I: dict[str, float] = {"lam": 1.0, "u_max": 2.0, "dt": 0.01, "obstacle_rad
 HORIZON = 20.0
 #: Trials per chunk: a few seconds of the sampled-data filter's per-step Python loop.
 TRIAL_CHUNK = 250
-#: The most S2 states per grid point (as ``verify.MAX_STATES``: about a day of the two-core machine).
-MAX_STATES = 10_000_000_000
 #: S2 states per chunk (the enclosure is ~10^6 states/s; 20,000 keeps a chunk well under a second).
 STATE_CHUNK = 20_000
 #: Collisions of the paper's filter attributed per chunk of trials (each costs a continuous-time
@@ -377,6 +376,7 @@ def check_settings(*, trials: int, states: int, seed: int) -> None:
         ``trials`` or ``states`` is not an integer >= 2 (``states`` is split into a uniform and a
         grazing half, and the uniform half must not be empty), or ``seed`` is not a non-negative integer.
     """
+    # States per grid point: the bound of verify's sweeps (about a day of the two-core machine).
     for name, val, most in (("trials", trials, mc.MAX_TRIALS), ("states", states, MAX_STATES)):
         if isinstance(val, bool) or not isinstance(val, int) or val < 2:
             raise InvalidArgument(f"{name}={val!r} must be an integer >= 2")

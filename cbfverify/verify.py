@@ -46,11 +46,16 @@ QUICK_STATES = 200_000
 #: The most states per large sweep a run takes: 1000 x the default, about a day of the two-core
 #: machine's sweeps (``--states 1e30`` was accepted and would never end).
 MAX_STATES = 10_000_000_000
-#: The environment variable that makes a crashed check print its traceback (``cbfverify --debug``
-#: sets it for the command; the same name as ``cbfverify.cli.DEBUG_ENV``).
+#: The environment variable that makes an internal error, and a crashed check, print its traceback
+#: (``cbfverify --debug`` sets it for the command; re-exported as ``cbfverify.cli.DEBUG_ENV``).
 DEBUG_ENV = "CBFVERIFY_DEBUG"
 #: A crashed check's error line is cut to this many characters (the traceback has it all).
 _ERROR_CHARS = 500
+
+
+def debug_requested() -> bool:
+    """Whether :data:`DEBUG_ENV` asks for tracebacks (set, and neither empty nor ``"0"``)."""
+    return os.environ.get(DEBUG_ENV, "") not in ("", "0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -253,7 +258,7 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
                     if len(last) > _ERROR_CHARS:  # a hypothesis strategy's repr can run to kilobytes
                         last = last[:_ERROR_CHARS] + "..."
                     errors.append(f"{spec.name}: {last}")
-                    if os.environ.get(DEBUG_ENV, "") not in ("", "0"):
+                    if debug_requested():
                         print(f"cbfverify verify: check {spec.name} crashed:", file=sys.stderr)
                         traceback.print_exception(err, file=sys.stderr)
                     claims = []

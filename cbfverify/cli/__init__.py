@@ -31,11 +31,10 @@ from typing import Any
 from cbfverify._version import __version__
 from cbfverify.cli._common import ExitStatus, user_cache_dir
 from cbfverify.errors import CBFVerifyError, VerificationError
+from cbfverify.verify import DEBUG_ENV, debug_requested
 
 __all__ = ["DEBUG_ENV", "build_parser", "main"]
 
-#: Environment variable that makes an internal error print its traceback (as ``--debug`` does).
-DEBUG_ENV = "CBFVERIFY_DEBUG"
 
 # What argparse takes for a negative number rather than an option: its own pattern accepts only
 # -2 and -2.5, so `--p -2e0 0` stopped with "expected 2 arguments". This one also takes an
@@ -172,7 +171,7 @@ def _main(argv: Sequence[str] | None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return ExitStatus.USAGE
-    debug = bool(getattr(args, "debug", False)) or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    debug = bool(getattr(args, "debug", False)) or debug_requested()
     name = f"cbfverify {args.command}"
     # --debug reaches the library through the environment (verify prints a crashed check's
     # traceback with it), for this command only.

@@ -8,6 +8,7 @@ import math
 import os
 from pathlib import Path
 
+from cbfverify.errors import InvalidArgument
 from cbfverify.params import FilterParams
 
 
@@ -114,3 +115,14 @@ def changed_options(args: argparse.Namespace, dests: tuple[str, ...]) -> list[st
         return list(x) if isinstance(x, (list, tuple)) else x
 
     return [d for d in dests if norm(getattr(args, d)) != norm(defaults[d])]
+
+
+def refuse_changed(args: argparse.Namespace, dests: tuple[str, ...], mode: str,
+                   error: type[Exception] = InvalidArgument) -> None:
+    """Raise ``error`` naming the ``dests`` the user changed (:func:`changed_options`), which ``mode`` ignores.
+
+    The message: ``"<mode>; --a and --b would be ignored: drop them"``.
+    """
+    given = ["--" + d.replace("_", "-") for d in changed_options(args, dests)]
+    if given:
+        raise error(f"{mode}; {' and '.join(given)} would be ignored: drop {'it' if len(given) == 1 else 'them'}")

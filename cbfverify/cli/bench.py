@@ -12,20 +12,17 @@ from cbfverify import bench
 from cbfverify.cli._common import (
     ExitStatus,
     add_params_options,
-    changed_options,
     finite_float,
     nonneg_int,
     params_from,
     positive_int,
+    refuse_changed,
     remember_defaults,
 )
 from cbfverify.errors import InvalidArgument
 from cbfverify.interrupts import Interrupted
-from cbfverify.output import check_output_dir, check_output_path, write_text
+from cbfverify.output import FIGURE_SUFFIXES, check_output_dir, check_output_path, write_text
 from cbfverify.progress import Progress
-
-#: Figure formats of --figure (by the file's suffix).
-FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
 
 #: --quick: 300 states / calls per method and 50 batches (well under the 60 s budget).
 QUICK_CALLS, QUICK_BATCHES = 300, 50
@@ -91,10 +88,7 @@ def figure_path(text: str) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     if args.obstacles:
-        given = ["--" + d.replace("_", "-") for d in changed_options(args, _NOT_WITH_OBSTACLES)]
-        if given:
-            raise InvalidArgument(f"--obstacles times the several-obstacle filter on random scenes; "
-                                  f"{' and '.join(given)} would be ignored: drop {'it' if len(given) == 1 else 'them'}")
+        refuse_changed(args, _NOT_WITH_OBSTACLES, "--obstacles times the several-obstacle filter on random scenes")
     # Every output path is checked before the run.
     json_path = check_output_path(args.json, "--json") if args.json else None
     fig_path = figure_path(args.figure) if args.figure else None

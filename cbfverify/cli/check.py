@@ -10,11 +10,11 @@ from cbfverify import conformance
 from cbfverify.cli._common import (
     ExitStatus,
     add_params_options,
-    changed_options,
     finite_float,
     nonneg_int,
     params_from,
     positive_int,
+    refuse_changed,
     remember_defaults,
 )
 from cbfverify.errors import CBFVerifyError, FilterUnderTestError, VerificationError
@@ -107,10 +107,8 @@ def _problem(args: argparse.Namespace) -> conformance.Problem:
     obstacles = None
     if args.scene:
         # The scene file gives the obstacles; the single-obstacle options would be silently ignored.
-        given = ["--" + d.replace("_", "-") for d in changed_options(args, _NOT_WITH_SCENE)]
-        if given:
-            raise _Usage(f"--scene gives the obstacles; {' and '.join(given)} (the single obstacle's) "
-                         f"would be ignored: drop {'it' if len(given) == 1 else 'them'}")
+        refuse_changed(args, _NOT_WITH_SCENE, "--scene gives the obstacles, not the single obstacle's options",
+                       error=_Usage)
         from cbfverify.scene import load_scene
 
         obstacles = load_scene(args.scene).obstacles
