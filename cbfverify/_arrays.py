@@ -47,6 +47,16 @@ def _short(value: Any) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
+def real_array(name: str, value: Any) -> FloatArray:
+    """``value`` as a float64 array of any shape, or an error naming ``name``.
+
+    Booleans, strings, complex numbers, dates and masked entries are refused, where
+    ``np.asarray(value, float)`` would convert some of them silently (True as 1.0, "1.5" as 1.5)
+    or drop the mask.
+    """
+    return _as_float_array(name, value)
+
+
 def _as_float_array(name: str, value: Any) -> FloatArray:
     if isinstance(value, np.ma.MaskedArray) and np.ma.getmaskarray(value).any():
         # np.asarray drops the mask: the hidden data would be filtered as if it were the state.

@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfverify._arrays import real_array
 from cbfverify.errors import InvalidArgument
 from cbfverify.params import FilterParams, resolve_params
 
@@ -65,7 +66,7 @@ class TrajectoryLog:
     source: str = "<array>"
 
     def __post_init__(self) -> None:
-        a = np.asarray(self.table, dtype=np.float64)
+        a = real_array("table", self.table)
         if a.ndim != 2 or a.shape[1] != len(COLUMNS):
             raise InvalidArgument(f"table must have shape (n, {len(COLUMNS)}) (columns {COLUMNS}), got {a.shape}")
         if a.shape[0] < 2:

@@ -89,7 +89,7 @@ class MultiBenchRow:
     multi_numpy_ns: float
     osqp_ns: float
     daqp_ns: float | None
-    osqp_max_dev: float
+    osqp_max_dev: float | None
     daqp_max_dev: float | None
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -210,9 +210,10 @@ def _daqp_solve_all(a: FloatArray, lo: FloatArray, ut: FloatArray
     return out, core, sweep
 
 
-def _max_dev(x: FloatArray, ref: multi.MultiFilterResult) -> float:
+def _max_dev(x: FloatArray, ref: multi.MultiFilterResult) -> float | None:
+    """Max ``|x - u|`` over the states ``multi_filter`` finds feasible and the solver answered; None if none."""
     ok = ref.feasible & np.isfinite(x).all(axis=1)
-    return float(np.max(np.abs(x[ok] - ref.u[ok]))) if ok.any() else float("nan")
+    return float(np.max(np.abs(x[ok] - ref.u[ok]))) if ok.any() else None
 
 
 def multi_bench(ks: Sequence[int] = (1, 8), *, n: int = 100_000, qp_states: int = 300, repeat: int = 5,
@@ -355,6 +356,11 @@ def fast_path_parts_table(parts: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _dev(dev: float | None) -> str:
+    """A ``*_max_dev`` for the table: ``n/a`` where no state was feasible."""
+    return "n/a (no feasible state)" if dev is None else f"{dev:.1e}"
+
+
 def multi_bench_table(rows: Sequence[MultiBenchRow]) -> str:
     """Side-by-side text table of :func:`multi_bench` and the goals (met / not met)."""
     lines = [f"{'K':>2s} {'safety_filter':>14s} {'multi_filter':>13s} {'+ disk (17)':>12s} {'numpy path':>11s} "
@@ -370,8 +376,8 @@ def multi_bench_table(rows: Sequence[MultiBenchRow]) -> str:
         lines.append(f"  K={r.k}: multi_filter = {rat['multi_over_safety_filter']:.1f}x safety_filter "
                      f"(with disk {rat['multi_disk_over_safety_filter']:.1f}x); {rat['numpy_over_multi']:.1f}x faster "
                      f"than the numpy path; OSQP warm = {rat['osqp_over_multi']:.0f}x, DAQP = {d} multi_filter; "
-                     f"max |u - u_QP|: OSQP {r.osqp_max_dev:.1e}"
-                     + ("" if r.daqp_max_dev is None else f", DAQP {r.daqp_max_dev:.1e}")
+                     f"max |u - u_QP|: OSQP {_dev(r.osqp_max_dev)}"
+                     + ("" if r.daqp_ns is None else f", DAQP {_dev(r.daqp_max_dev)}")
                      + ("" if r.extra.get("fast_fallback_fraction") is None else
                         f"; fast path fell back on {100 * r.extra['fast_fallback_fraction']:.2f} % of rows"))
         own = [f"OSQP run_time {r.extra['osqp_own_run_ns']:.0f}"] if "osqp_own_run_ns" in r.extra else []

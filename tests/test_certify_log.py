@@ -352,3 +352,18 @@ def test_csv_rows_are_counted_over_data_rows_only(tmp_path: Path, text: str, mes
     with pytest.raises(InvalidArgument) as err:
         read_log(f)
     assert message in str(err.value)
+
+
+def test_a_table_of_strings_booleans_or_masked_entries_is_refused_not_converted() -> None:
+    # np.asarray(table, float) would read "1.5" as 1.5 and True as 1.0, and drop a mask: a log
+    # from Python is validated like a state (cbfverify._arrays.real_array).
+    from cbfverify.errors import InvalidType
+
+    table = _closed_loop_log(0.05, 3)
+    TrajectoryLog(table.tolist())  # plain lists of numbers are a table
+    with pytest.raises(InvalidType, match="table must be an array of real numbers"):
+        TrajectoryLog(table.astype(str).tolist())
+    with pytest.raises(InvalidType, match="got booleans"):
+        TrajectoryLog(np.ones(table.shape, bool))
+    with pytest.raises(InvalidType, match="masked entries"):
+        TrajectoryLog(np.ma.masked_array(table, mask=table > table.mean()))

@@ -168,7 +168,7 @@ def test_multi_bench_rows_and_goals() -> None:
     for r in rows:
         assert r.safety_filter_ns > 0 and r.multi_ns > 0 and r.osqp_ns > 0
         # Same problem: the QP solvers' answers are near multi_filter's (OSQP at eps 1e-10).
-        assert r.osqp_max_dev < TOL["multi_osqp_abs"]
+        assert r.osqp_max_dev is not None and r.osqp_max_dev < TOL["multi_osqp_abs"]
         assert {g["ratio"] for g in r.goals()} == {name for k, name, _ in GOALS if k == r.k}
         # The solvers' own times, as they report them, beside the per-state calls that hold them.
         assert 0 < r.extra["osqp_own_run_ns"] < r.osqp_ns
@@ -183,6 +183,28 @@ def test_multi_bench_rows_and_goals() -> None:
     assert "goals (issue 18)" in text and "K=8" in text and "the solvers' own times" in text
     with pytest.raises(InvalidArgument, match="obstacles=0"):
         multi_bench((0,), n=10)
+
+
+def test_multi_bench_with_no_feasible_state_writes_null_not_nan() -> None:
+    # Where multi_filter finds no state feasible, the solvers' deviation has nothing to measure:
+    # None in the row, null in strict JSON, "n/a" in the table (it was NaN, which no strict JSON
+    # reader accepts).
+    import json
+
+    from cbfverify import multi_bench as mb
+
+    # At rest inside two discs on either side: b_j > 0 for both, A_1 = -A_2, so -b_1 >= u_x >= b_2
+    # has no solution.
+    p = np.zeros((3, 2))
+    obs = [Obstacle((0.5, 0.0), 1.0), Obstacle((-0.5, 0.0), 1.0), Obstacle((0.0, 0.6), 1.0)]
+    ref = multi_filter(p, np.zeros((3, 2)), np.ones((3, 2)), obs, FilterParams())
+    assert not ref.feasible.any()
+    assert mb._max_dev(np.zeros((3, 2)), ref) is None
+    row = mb.MultiBenchRow(k=8, n=3, qp_states=3, safety_filter_ns=10.0, multi_ns=50.0, multi_disk_ns=60.0,
+                           multi_numpy_ns=500.0, osqp_ns=5e4, daqp_ns=5e3, osqp_max_dev=None, daqp_max_dev=None)
+    doc = json.loads(json.dumps(row.to_dict(), allow_nan=False))
+    assert doc["osqp_max_dev"] is None and doc["daqp_max_dev"] is None
+    assert "OSQP n/a (no feasible state), DAQP n/a (no feasible state)" in mb.multi_bench_table([row])
 
 
 def test_cli_bench_obstacles(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]

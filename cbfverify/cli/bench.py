@@ -144,7 +144,7 @@ def _run_obstacles(args: argparse.Namespace, json_path: Path | None) -> int:
     if args.json:
         doc = {"rows": [r.to_dict() for r in rows], "machine": bench.machine_info()}
         write_text(json_path if json_path is not None else "-",
-                   json.dumps(doc, indent=2, default=str) + "\n", option="--json")
+                   json.dumps(doc, indent=2, default=str, allow_nan=False) + "\n", option="--json")
         if json_path is not None:
             print(f"JSON: {json_path}", file=sys.stderr)
     return ExitStatus.OK
