@@ -32,6 +32,7 @@ import json
 import math
 import os
 import re
+import shutil
 import tempfile
 import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -47,6 +48,8 @@ from cbfverify.progress import Progress
 
 __all__ = [
     "DASK_EXTRA_HINT",
+    "MAX_LOCAL_WORKERS",
+    "ROOT_FILE",
     "Checkpoint",
     "Chunk",
     "ChunkRun",
@@ -54,6 +57,7 @@ __all__ = [
     "Executor",
     "InProcessExecutor",
     "callable_key",
+    "check_executor_options",
     "chunk_seed",
     "make_executor",
     "plan",
@@ -68,6 +72,8 @@ DASK_EXTRA_HINT = "pip install -e '.[dask]'"
 CONNECT_TIMEOUT = 15.0
 #: Version of the checkpoint layout (bumped when the file format changes: old checkpoints are refused).
 CHECKPOINT_FORMAT = 1
+#: The checkpoint directory's own record: the root seed of the run that first used it (:class:`Checkpoint`).
+ROOT_FILE = "checkpoint.json"
 
 ChunkFn = Callable[["Chunk"], Mapping[str, Any]]
 
@@ -255,20 +261,73 @@ class Checkpoint:
     SHA-256; every chunk file ``chunk-NNNNNN.npz`` repeats the hash. A run whose key differs is
     refused with the fields that differ, never mixed in.
 
+    ``DIR/checkpoint.json`` (:data:`ROOT_FILE`) records the root seed of the run that first
+    used the directory: a run with another seed is refused when it opens its first check, before
+    any work (its own keys would be refused one by one, some only after their work, since some
+    keys depend on results). An executor used as a context manager (``with make_executor(...)
+    as ex:``, as every command does) is one run: if a key of that run was refused, the check
+    directories the run created are removed when the block ends (:meth:`discard_created`): they
+    hold that run's chunks only, and left behind they would refuse the run the directory belongs to.
+
     Parameters
     ----------
     root
-        The checkpoint directory (created on first use).
+        The checkpoint directory (created by :meth:`prepare`, or on first use).
     """
 
     root: Path
     #: chunks reused / total, per check id, of this process' runs (filled by :func:`run_chunks`).
     reused: dict[str, tuple[int, int]] = field(default_factory=dict, compare=False)
+    #: the check directories created through this object (:meth:`discard_created`).
+    created: list[Path] = field(default_factory=list, compare=False)
+    #: the refusals of another run's chunks through this object (their messages).
+    refused: list[str] = field(default_factory=list, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", Path(self.root))
         if self.root.exists() and not self.root.is_dir():
             raise CheckpointError(f"checkpoint={str(self.root)!r} exists and is not a directory")
+
+    def prepare(self) -> None:
+        """Create the directory and probe that it is writable: an unusable one is refused before any work."""
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=self.root, prefix=".probe.", suffix=".tmp")
+            os.close(fd)
+            os.unlink(tmp)
+        except OSError as err:
+            raise CheckpointError(f"checkpoint={str(self.root)!r}: cannot use the directory "
+                                  f"({err.strerror or err})") from None
+
+    def _refuse(self, message: str) -> CheckpointError:
+        """The error refusing another run's chunks, recorded in :attr:`refused`."""
+        self.refused.append(message)
+        return CheckpointError(message)
+
+    def discard_created(self) -> None:
+        """Remove the check directories created through this object (a refused run's, see above)."""
+        for d in self.created:
+            shutil.rmtree(d, ignore_errors=True)
+        self.created.clear()
+
+    def _check_root_seed(self, root_seed: int | None) -> None:
+        if root_seed is None:
+            return
+        path = self.root / ROOT_FILE
+        if path.exists():
+            try:
+                stored = json.loads(path.read_text())
+                seed = stored["root_seed"]
+            except (OSError, ValueError, KeyError, TypeError) as err:
+                raise CheckpointError(f"checkpoint file {str(path)!r} is damaged ({type(err).__name__}: {err}); "
+                                      "delete the directory, or use another --checkpoint directory") from None
+            if seed != root_seed:
+                raise self._refuse(f"checkpoint={str(self.root)!r} holds the chunks of a run with seed {seed!r}; "
+                                   f"this run's seed is {root_seed!r}: they are not mixed in: use another "
+                                   "--checkpoint directory")
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        _atomic_write(path, (json.dumps({"format": CHECKPOINT_FORMAT, "root_seed": root_seed}) + "\n").encode())
 
     def key(self, check_id: str, chunks: Sequence[Chunk], key: Mapping[str, Any]) -> dict[str, Any]:
         """The full key of a run: the caller's fields plus version, format, root seed and chunk plan."""
@@ -290,22 +349,39 @@ class Checkpoint:
         d = self._dir(check_id)
         kfile = d / "key.json"
         try:
+            self._check_root_seed(full["root_seed"])
             if kfile.exists():
-                stored = json.loads(kfile.read_text())
-                if stored.get("sha256") != digest:
-                    old = stored.get("key", {})
+                stored = _read_key(kfile)
+                if stored["sha256"] != digest:
+                    old = stored["key"]
                     diff = sorted(k for k in set(old) | set(full) if old.get(k) != full.get(k))
                     shown = "; ".join(f"{k}: stored {old.get(k)!r}, this run {full.get(k)!r}" for k in diff[:6])
-                    raise CheckpointError(
+                    raise self._refuse(
                         f"checkpoint={str(self.root)!r}: the chunks of {check_id!r} were written for another run "
                         f"({shown}); they are not mixed in: use another --checkpoint directory or delete {str(d)!r}")
             else:
-                d.mkdir(parents=True, exist_ok=True)
+                if not d.exists():
+                    d.mkdir(parents=True)
+                    self.created.append(d)
                 _atomic_write(kfile, (json.dumps({"sha256": digest, "key": full}, indent=1, sort_keys=True)
                                       + "\n").encode())
         except OSError as err:
             raise CheckpointError(f"checkpoint={str(self.root)!r}: cannot use {str(d)!r}: {err}") from err
-        return _Store(d, digest)
+        return _Store(d, digest, self)
+
+
+def _read_key(kfile: Path) -> dict[str, Any]:
+    """A check's ``key.json``: ``{"sha256": str, "key": dict}``, or a :class:`CheckpointError` saying it is damaged."""
+    try:
+        stored = json.loads(kfile.read_text())
+    except ValueError as err:  # JSONDecodeError, or bytes that are not UTF-8
+        stored = err
+    if (not isinstance(stored, dict) or not isinstance(stored.get("sha256"), str)
+            or not isinstance(stored.get("key"), dict)):
+        why = f" ({stored})" if isinstance(stored, ValueError) else ""
+        raise CheckpointError(f"checkpoint file {str(kfile)!r} is damaged{why}: it is not the key a run wrote; "
+                              f"delete {str(kfile.parent)!r} to recompute that check")
+    return stored
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -327,6 +403,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
 class _Store:
     directory: Path
     digest: str
+    checkpoint: Checkpoint
 
     def _path(self, index: int) -> Path:
         return self.directory / f"chunk-{index:06d}.npz"
@@ -341,7 +418,7 @@ class _Store:
             raise CheckpointError(f"checkpoint file {str(path)!r} is unreadable ({err}); delete it to recompute") \
                 from err
         if header.get("sha256") != self.digest or header.get("index") != chunk.index:
-            raise CheckpointError(f"checkpoint file {str(path)!r} belongs to another run; it is not mixed in")
+            raise self.checkpoint._refuse(f"checkpoint file {str(path)!r} belongs to another run; it is not mixed in")
         return body
 
     def save(self, chunk: Chunk, result: Mapping[str, Any]) -> None:
@@ -387,6 +464,9 @@ class Executor:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        # The block is one run: if another run's chunks refused it, what it wrote goes (Checkpoint).
+        if self.checkpoint is not None and self.checkpoint.refused:
+            self.checkpoint.discard_created()
         self.close()
 
     def describe(self) -> str:
@@ -482,7 +562,88 @@ class DaskExecutor(Executor):
             self.cluster = None
 
 
-_SCHEDULER = re.compile(r"^(tcp|tls|inproc|ws|wss)://\S+$")
+# tcp://HOST:PORT, HOST a name, an IPv4 address or a bracketed IPv6 one. Dask's other schemes are
+# refused: tls:// needs a security configuration these options do not take, inproc:// is a
+# scheduler inside this very process, ws:// needs a scheduler started for it.
+_SCHEDULER = re.compile(r"^tcp://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):([0-9]{1,5})$")
+
+#: Most worker processes ``dask-local`` starts: 4 per core of this machine (more only oversubscribe
+#: it: the chunks are single-threaded and CPU-bound, and each worker process costs ~100 MB).
+MAX_LOCAL_WORKERS = 4 * (os.cpu_count() or 1)
+
+
+def _check_address(scheduler: str) -> None:
+    m = _SCHEDULER.match(scheduler)
+    if m is None or not 1 <= int(m.group(2)) <= 65535:
+        raise InvalidArgument(f"scheduler={scheduler!r} must be 'dask-local' or an address tcp://HOST:PORT such as "
+                              "tcp://127.0.0.1:8786 (PORT 1-65535; only tcp:// is supported)")
+
+
+def _probe_scheduler(distributed: Any, address: str, timeout: float) -> None:
+    """Ask ``address`` who it is (the scheduler's ``identity`` call), within ``timeout`` s in all.
+
+    ``distributed.Client`` waits forever on a server that accepts the connection and never
+    answers, and fails deep inside on one that answers in another protocol (an HTTP server's
+    first bytes read as a frame length of exabytes): this asks first, with a deadline.
+    """
+    import asyncio
+
+    async def identity() -> Any:
+        comm = await distributed.comm.connect(address, timeout=timeout)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    hint = "start one with `dask scheduler` and pass the address it prints"
+    try:
+        info = asyncio.run(asyncio.wait_for(identity(), timeout))
+    except TimeoutError:  # asyncio's, since Python 3.11
+        raise DistributedError(f"no Dask scheduler answered at {address!r} within {timeout:g} s (nothing listens "
+                               f"there, or something that does not speak Dask's protocol); {hint}") from None
+    except OSError as err:
+        raise DistributedError(f"cannot reach the Dask scheduler at {address!r} within {timeout:g} s ({err}); "
+                               f"{hint}") from None
+    except Exception as err:  # noqa: BLE001  (a stranger's bytes can fail any way: MemoryError, ValueError, ...)
+        raise DistributedError(f"the server at {address!r} is not a Dask scheduler (its answer could not be read: "
+                               f"{type(err).__name__}); {hint}") from None
+    if not isinstance(info, dict) or info.get("type") != "Scheduler":
+        raise DistributedError(f"the server at {address!r} is not a Dask scheduler (it answered as "
+                               f"{info.get('type') if isinstance(info, dict) else type(info).__name__!r}); {hint}")
+
+
+def check_executor_options(scheduler: str | None = None, workers: int | None = None,
+                           checkpoint: str | os.PathLike[str] | Checkpoint | None = None) -> Checkpoint | None:
+    """:func:`make_executor`'s checks of its options, without connecting or starting anything.
+
+    A command calls it before it creates its outputs, so that a bad ``--scheduler``,
+    ``--workers`` or ``--checkpoint`` leaves nothing behind; the checkpoint directory is created
+    and probed (:meth:`Checkpoint.prepare`). Returns the :class:`Checkpoint` (or ``None``).
+
+    Raises
+    ------
+    InvalidArgument, CheckpointError
+        As :func:`make_executor` (everything but the connection's errors).
+    """
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise InvalidArgument(f"workers={workers!r} must be a positive integer")
+    if checkpoint is not None and not isinstance(checkpoint, Checkpoint) and not os.fspath(checkpoint):
+        raise CheckpointError("checkpoint='': a directory is needed")  # Path("") is ".", here: never meant
+    ck = checkpoint if isinstance(checkpoint, Checkpoint) or checkpoint is None else Checkpoint(Path(checkpoint))
+    if scheduler is None or scheduler == "in-process":
+        if workers is not None:
+            raise InvalidArgument(f"workers={workers!r} needs a scheduler (--scheduler dask-local or tcp://HOST:PORT)")
+    elif not isinstance(scheduler, str):
+        raise InvalidArgument(f"scheduler={scheduler!r} must be a string")
+    elif scheduler != "dask-local":
+        _check_address(scheduler)
+    elif workers is not None and workers > MAX_LOCAL_WORKERS:
+        raise InvalidArgument(f"workers={workers} is more than dask-local starts on this machine "
+                              f"({MAX_LOCAL_WORKERS}: 4 per core); for more, start a cluster and pass its address")
+    if ck is not None:
+        ck.prepare()
+    return ck
 
 
 def make_executor(scheduler: str | None = None, workers: int | None = None, *,
@@ -507,18 +668,18 @@ def make_executor(scheduler: str | None = None, workers: int | None = None, *,
     ------
     DistributedError
         Dask is not installed (the message says which extra to install), the scheduler cannot
-        be reached (the message names the address), or no worker joined in time.
+        be reached, or what answers at the address is not a Dask scheduler (the message names the
+        address), or no worker joined in time.
+    InvalidArgument
+        ``scheduler`` is neither ``"dask-local"`` nor ``tcp://HOST:PORT``; ``workers`` is not a
+        positive integer, is given without a scheduler, or exceeds :data:`MAX_LOCAL_WORKERS` for
+        ``dask-local``.
+    CheckpointError
+        ``checkpoint`` is empty, or cannot be created or written (before any work).
     """
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise InvalidArgument(f"workers={workers!r} must be a positive integer")
-    ck = checkpoint if isinstance(checkpoint, Checkpoint) or checkpoint is None else Checkpoint(Path(checkpoint))
+    ck = check_executor_options(scheduler, workers, checkpoint)
     if scheduler is None or scheduler == "in-process":
-        if workers is not None:
-            raise InvalidArgument(f"workers={workers!r} needs a scheduler (--scheduler dask-local or tcp://HOST:PORT)")
         return InProcessExecutor(checkpoint=ck)
-    if scheduler != "dask-local" and not _SCHEDULER.match(scheduler):
-        raise InvalidArgument(f"scheduler={scheduler!r} must be 'dask-local' or an address such as "
-                              "tcp://127.0.0.1:8786")
     distributed = _import_distributed()
     import logging
 
@@ -537,6 +698,7 @@ def make_executor(scheduler: str | None = None, workers: int | None = None, *,
         except Exception as err:
             raise DistributedError(f"could not start a Dask LocalCluster of {n} workers: {err}") from err
         return DaskExecutor(client, cluster, checkpoint=ck, address=str(cluster.scheduler_address))
+    _probe_scheduler(distributed, scheduler, timeout)
     try:
         client = distributed.Client(scheduler, timeout=timeout)
     except (OSError, TimeoutError) as err:

@@ -84,7 +84,7 @@ def test_a_checkpoint_of_another_run_is_refused_not_mixed(tmp_path, monkeypatch)
     chunks.run_chunks(_draws, pl, executor=ex, key={"lam": 1.0})
     with pytest.raises(CheckpointError, match=r"param:lam: stored 1.0, this run 2.0"):
         chunks.run_chunks(_draws, pl, executor=ex, key={"lam": 2.0})
-    with pytest.raises(CheckpointError, match="root_seed"):
+    with pytest.raises(CheckpointError, match="a run with seed 0; this run's seed is 1"):
         chunks.run_chunks(_draws, chunks.plan("sweep", 40, 10, 1), executor=ex, key={"lam": 1.0})
     with pytest.raises(CheckpointError, match="plan_sha256"):
         chunks.run_chunks(_draws, chunks.plan("sweep", 40, 8, 0), executor=ex, key={"lam": 1.0})
@@ -110,6 +110,52 @@ def test_a_checkpoint_of_another_run_is_refused_not_mixed(tmp_path, monkeypatch)
         chunks.Checkpoint(tmp_path / "f")
 
 
+def test_a_damaged_key_is_refused_and_an_unusable_directory_before_any_work(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    pl = chunks.plan("sweep", 40, 10, 0)
+    chunks.run_chunks(_draws, pl, executor=chunks.InProcessExecutor(checkpoint=chunks.Checkpoint(tmp_path)))
+    key = tmp_path / "sweep" / "key.json"
+    for damaged in ('{"key": ', "[]", "", '{"sha256": 1, "key": {}}', b"\xff\xfe"):
+        key.write_bytes(damaged if isinstance(damaged, bytes) else damaged.encode())
+        with pytest.raises(CheckpointError, match="key.json' is damaged.*delete"):
+            chunks.run_chunks(_draws, pl, executor=chunks.InProcessExecutor(checkpoint=chunks.Checkpoint(tmp_path)))
+    (tmp_path / chunks.ROOT_FILE).write_text("{")
+    with pytest.raises(CheckpointError, match="checkpoint.json' is damaged"):
+        chunks.run_chunks(_draws, pl, executor=chunks.InProcessExecutor(checkpoint=chunks.Checkpoint(tmp_path)))
+    with pytest.raises(CheckpointError, match="checkpoint='': a directory is needed"):
+        chunks.make_executor(checkpoint="")
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(CheckpointError, match="cannot use the directory"):
+        chunks.make_executor(checkpoint=blocker / "ck")  # a path through a file: refused when made, not at a check
+
+
+def test_a_refused_run_leaves_the_checkpoint_as_it_found_it(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # Run A writes checks "x" and "z". Run B (same seed, another budget) uses a new check "y" and
+    # then "z" under another key: refused at z, B's "y" is removed with the block that made it, so
+    # it cannot refuse a later run; A's own directories stay.
+    def ck() -> chunks.Checkpoint:
+        return chunks.Checkpoint(tmp_path)
+
+    with chunks.InProcessExecutor(checkpoint=ck()) as ex:
+        chunks.run_chunks(_draws, chunks.plan("x", 20, 10, 0), executor=ex, key={"n": 1})
+        chunks.run_chunks(_draws, chunks.plan("z", 20, 10, 0), executor=ex, key={"n": 1})
+    with pytest.raises(CheckpointError, match="the chunks of 'z' were written for another run"):
+        with chunks.InProcessExecutor(checkpoint=ck()) as ex:
+            chunks.run_chunks(_draws, chunks.plan("y", 20, 10, 0), executor=ex, key={"n": 2})
+            assert (tmp_path / "y").is_dir()
+            chunks.run_chunks(_draws, chunks.plan("z", 20, 10, 0), executor=ex, key={"n": 2})
+    assert sorted(p.name for p in tmp_path.iterdir()) == [chunks.ROOT_FILE, "x", "z"]
+    # Another seed is refused at the first check it opens, before its work and before it writes.
+    with pytest.raises(CheckpointError, match="a run with seed 0; this run's seed is 5"):
+        with chunks.InProcessExecutor(checkpoint=ck()) as ex:
+            chunks.run_chunks(_draws, chunks.plan("w", 20, 10, 5), executor=ex, key={"n": 1})
+    assert not (tmp_path / "w").exists()
+    # A run that is not refused keeps what it wrote.
+    with chunks.InProcessExecutor(checkpoint=ck()) as ex:
+        chunks.run_chunks(_draws, chunks.plan("y", 20, 10, 0), executor=ex, key={"n": 2})
+    assert (tmp_path / "y" / "chunk-000001.npz").is_file()
+
+
 def test_scheduler_options_are_validated_and_dask_absence_names_the_extra(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     assert isinstance(chunks.make_executor(), chunks.InProcessExecutor)
     with pytest.raises(InvalidArgument, match="needs a scheduler"):
@@ -118,6 +164,14 @@ def test_scheduler_options_are_validated_and_dask_absence_names_the_extra(monkey
         chunks.make_executor("local")
     with pytest.raises(InvalidArgument, match="workers=0"):
         chunks.make_executor("dask-local", 0)
+    # Only tcp://HOST:PORT: a malformed address or another scheme is bad usage, refused before Dask
+    # is imported (each was an internal error inside distributed).
+    for bad in ("tcp://127.0.0.1:notaport", "tcp://127.0.0.1:70000", "tcp://127.0.0.1:0", "inproc://x",
+                "tls://127.0.0.1:1", "tcp://[::1:8786", "tcp://", "tcp://host"):
+        with pytest.raises(InvalidArgument, match="only tcp:// is supported"):
+            chunks.make_executor(bad)
+    with pytest.raises(InvalidArgument, match=f"workers={chunks.MAX_LOCAL_WORKERS + 1} is more than dask-local"):
+        chunks.make_executor("dask-local", chunks.MAX_LOCAL_WORKERS + 1)
     real_import = builtins.__import__
 
     def no_dask(name, *a, **k):  # type: ignore[no-untyped-def]
@@ -231,8 +285,23 @@ def test_sd_conservatism_in_chunks_resumes_and_refuses_another_runs_checkpoint(t
     assert "20,000 states" in plain[0]["details"]["markdown"]
     # another seed draws other states, and its chunks are refused by this checkpoint, not mixed in
     assert conservatism_claims(CheckContext(seed=4, quick=True), **kw)[0].to_dict() != plain[0]
-    with pytest.raises(CheckpointError, match="root_seed"):
+    with pytest.raises(CheckpointError, match="a run with seed 3; this run's seed is 4"):
         conservatism_claims(CheckContext(seed=4, quick=True, executor=chunks.InProcessExecutor(checkpoint=ck)), **kw)
     with pytest.raises(CheckpointError, match="param:trials"):
         conservatism_claims(CheckContext(seed=3, quick=True, executor=chunks.InProcessExecutor(checkpoint=ck)),
                             **{**kw, "trials": 7})
+
+
+def test_bad_distributed_options_stop_sweep_before_it_creates_its_directory(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.cli import main
+
+    pytest.importorskip("pyarrow")
+    base = ["sweep", "--trials", "300", "--states", "2000", "--no-progress"]
+    for i, extra in enumerate((["--scheduler", "tcp://127.0.0.1:notaport"], ["--checkpoint", ""],
+                               ["--checkpoint", str(tmp_path / "file" / "ck")])):
+        (tmp_path / "file").write_text("")
+        out = tmp_path / f"out{i}"
+        assert main([*base, "--out", str(out), *extra]) == 2
+        assert not out.exists(), extra
+    err = capsys.readouterr().err
+    assert "only tcp:// is supported" in err and "checkpoint='': a directory is needed" in err

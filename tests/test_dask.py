@@ -54,8 +54,11 @@ def _same(a: chunks.ChunkRun, b: chunks.ChunkRun) -> bool:
 
 
 def _strip(d):  # type: ignore[no-untyped-def]
+    # The timing fields, and verify's meta.kernel_cache: the process that wrote the report, whose
+    # canaries are those of the kernels that ran in it (docs/distributed.md, "Deterministic").
     if isinstance(d, dict):
-        return {k: _strip(v) for k, v in d.items() if k not in ("seconds", "wall_seconds", "elapsed_seconds")}
+        return {k: _strip(v) for k, v in d.items()
+                if k not in ("seconds", "wall_seconds", "elapsed_seconds", "kernel_cache")}
     if isinstance(d, list):
         return [_strip(x) for x in d]
     return d
@@ -303,6 +306,53 @@ def test_scene_montecarlo_through_a_separate_scheduler_gives_the_in_process_repo
     assert main([*base, "--scheduler", cluster.address, "--workers", "2", "--json", str(tmp_path / "b.json")]) == 0
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
     assert _strip(a) == _strip(b) and a["trials"] == 20
+
+
+def _serve(port: int, reply: bytes | None, stop: threading.Event) -> threading.Thread:
+    """A TCP server that is no Dask scheduler: it sends ``reply`` to each connection, or nothing (None)."""
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.1", port))
+    srv.listen(8)
+    srv.settimeout(0.2)
+    held: list[socket.socket] = []
+
+    def loop() -> None:
+        while not stop.is_set():
+            try:
+                conn, _ = srv.accept()
+            except TimeoutError:
+                continue
+            if reply is None:
+                held.append(conn)  # accepted, never answered
+            else:
+                conn.sendall(reply)
+                conn.close()
+        for c in held:
+            c.close()
+        srv.close()
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    return th
+
+
+@pytest.mark.parametrize(("reply", "message"), [
+    (None, "no Dask scheduler answered at"),  # Client waited forever on it
+    (b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n", "is not a Dask scheduler"),  # exit 3 before
+])
+def test_a_server_that_is_no_scheduler_is_a_clear_error_not_a_hang(reply: bytes | None, message: str) -> None:
+    port = _free_port()
+    stop = threading.Event()
+    th = _serve(port, reply, stop)
+    try:
+        t0 = time.perf_counter()
+        with pytest.raises(DistributedError, match=message):
+            chunks.make_executor(f"tcp://127.0.0.1:{port}", timeout=2.0)
+        assert time.perf_counter() - t0 < 30
+    finally:
+        stop.set()
+        th.join(5)
 
 
 def test_unreachable_scheduler_is_a_clear_error_naming_the_address(capsys: pytest.CaptureFixture[str]) -> None:

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
-from cbfverify.chunks import Executor, make_executor
+from cbfverify.chunks import Executor, check_executor_options, make_executor
 from cbfverify.cli._common import positive_int
+from cbfverify.verify import debug_requested
 
 
 def add_distributed_options(parser: argparse.ArgumentParser) -> None:
@@ -22,8 +24,17 @@ def add_distributed_options(parser: argparse.ArgumentParser) -> None:
                    help="store every finished chunk in DIR and reuse the ones already there (resume)")
 
 
+def check_distributed_options(args: argparse.Namespace) -> None:
+    """The options' own errors (exit 2), before a command creates its outputs (``chunks.check_executor_options``)."""
+    check_executor_options(args.scheduler, args.workers, args.checkpoint)
+
+
 def executor_from(args: argparse.Namespace) -> Executor:
     """The executor the options name (raises :class:`cbfverify.errors.DistributedError` -> exit 2)."""
+    if args.scheduler is not None and not debug_requested():
+        # A scheduler lost mid-run is one line of ours (exit 2); Dask's client would log its own
+        # traceback of the lost connection first. With --debug it does.
+        logging.getLogger("distributed").setLevel(logging.CRITICAL)
     ex = make_executor(args.scheduler, args.workers, checkpoint=args.checkpoint)
     if args.scheduler is not None:
         print(f"running chunks on {ex.describe()}", file=sys.stderr)

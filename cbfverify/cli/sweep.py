@@ -7,7 +7,7 @@ import sys
 
 from cbfverify import sweep
 from cbfverify.cli._common import finite_float, nonneg_int, positive_int
-from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
+from cbfverify.cli._distributed import add_distributed_options, check_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.protocol import MAX_STEPS
 from cbfverify.output import check_output_dir
@@ -72,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
     grid = sweep.Grid(lam=args.lam, u_max=args.u_max, dt=args.dt, obstacle_radius=args.obstacle_radius, eps=args.eps,
                       horizon=args.horizon)
     sweep.check_settings(trials=args.trials, states=args.states, seed=args.seed)
+    check_distributed_options(args)
     # Then the directory, before the work, not after it (refuses '' and '-', probes that it is writable).
     out = check_output_dir(args.out, "--out")
     n = len(grid.points())
