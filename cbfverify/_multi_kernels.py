@@ -46,6 +46,9 @@ from cbfverify._kernels import _BIG, _NORMAL_MIN, _TINY, _ecbf, _jit
 
 # The very b_error_bound of cbfverify.rounding (its gamma compiled alongside).
 _GAMMA9 = rounding.gamma(9)
+#: Candidates multi_rows takes by a scan for the nearest unclassified one before it takes the rest
+#: from a heap (the same order; a scan costs O(K^2), the heap O(K^2) once and O(log K) a candidate).
+SCAN_STEPS = 16
 
 
 @numba.njit(cache=True)
@@ -122,6 +125,28 @@ def _status(c, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g,
     return 0, False
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _before(dist, a, b):  # type: ignore[no-untyped-def]
+    """Candidate ``a`` comes before ``b`` in (distance, index) order: the scan's order (lower index on ties)."""
+    return dist[a] < dist[b] or (dist[a] == dist[b] and a < b)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _sift_down(heap, m, pos, dist):  # type: ignore[no-untyped-def]
+    """Restore the heap order of ``heap[:m]`` below ``pos`` (a min-heap by :func:`_before`)."""
+    while True:
+        left = 2 * pos + 1
+        if left >= m:
+            return
+        s = left
+        if left + 1 < m and _before(dist, heap[left + 1], heap[left]):
+            s = left + 1
+        if not _before(dist, heap[s], heap[pos]):
+            return
+        heap[s], heap[pos] = heap[pos], heap[s]
+        pos = s
+
+
 @numba.njit(cache=True, error_model="numpy")
 def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_only, lo, hi, cert, exact_rel, gamma_b,
                uu, u_out, yes, no, exact, bound, active, norm_active):  # type: ignore[no-untyped-def]
@@ -177,6 +202,7 @@ def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_onl
     done = np.empty(nc, np.bool_)
     re = np.empty(nc)
     dist = np.empty(nc)
+    heap = np.empty(nc, np.int64)
     um2 = u_max * u_max
     par_ok = (lo <= lam <= hi) and (lo <= u_max <= hi)
     for j in range(k):
@@ -323,16 +349,24 @@ def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_onl
             q = -1
             ch = -1
         else:
-            # Candidates in increasing (distance, index) until the first surely feasible one.
+            # Candidates in increasing (distance, index) until the first surely feasible one: a
+            # scan for the nearest one not yet classified, for the first SCAN_STEPS of them, then
+            # the rest in that order from a heap. The same order either way (the scan keeps the
+            # lower index on equal distances, the heap's key is (distance, index)), so the same
+            # result; the heap keeps a dense scene, where hundreds of candidates can come before
+            # the first surely feasible one, from costing a scan of all O(K^2) per candidate
+            # (O(K^4) per state before).
             q = -1
             ch = -1
-            while True:
+            steps = 0
+            while steps < SCAN_STEPS:
                 best = -1
                 for c in range(nc):
                     if valid[c] and not done[c] and (best < 0 or dist[c] < dist[best]):
                         best = c
                 if best < 0:
                     break
+                steps += 1
                 s_, _v = _status(best, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g, k,
                                  norm_bound, u_max, t1, f, uu, gb)
                 st[best] = s_
@@ -343,6 +377,32 @@ def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_onl
                     q = best
                     any_clear = True
                     break
+            if steps == SCAN_STEPS and not any_clear:
+                # A binary heap of the candidates left, keyed by (distance, index): built in O(nc),
+                # each pop O(log nc) (numba's argsort of the ~3,400 candidates at K = 80 cost more
+                # than the scans it replaced).
+                m = 0
+                for c in range(nc):
+                    if valid[c] and not done[c]:
+                        heap[m] = c
+                        m += 1
+                for pos in range(m // 2 - 1, -1, -1):
+                    _sift_down(heap, m, pos, dist)
+                while m > 0:
+                    best = heap[0]
+                    m -= 1
+                    heap[0] = heap[m]
+                    _sift_down(heap, m, 0, dist)
+                    s_, _v = _status(best, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g, k,
+                                     norm_bound, u_max, t1, f, uu, gb)
+                    st[best] = s_
+                    done[best] = True
+                    if ch < 0 and (s_ == 1 or s_ == 2):
+                        ch = best
+                    if s_ == 1:
+                        q = best
+                        any_clear = True
+                        break
         yes[i] = any_clear
         if not any_clear:
             # ``no``: every valid candidate surely infeasible and none invalid-but-unsure.

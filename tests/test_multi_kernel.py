@@ -96,6 +96,29 @@ def test_random_scenes_bitwise(k: int) -> None:
         assert_agree(p, v, u, obs, prm)
 
 
+def test_dense_scene_bitwise_where_the_kernel_takes_candidates_from_its_heap() -> None:
+    # 40 small obstacles around the robot: many candidates lie nearer the target than the answer.
+    # multi_rows classifies them in (distance, index) order, by a scan for the first SCAN_STEPS and
+    # from a heap after; the numpy path classifies every candidate. Bit-equal answers, on rows whose
+    # answer has more than SCAN_STEPS valid candidates before it (so the heap decided them).
+    prm = FilterParams()
+    rng = np.random.default_rng(40)
+    k, n = 40, 300
+    obs = [Obstacle((float(rng.uniform(-1, 2.5)), float(rng.uniform(-2.5, 2.5))), float(rng.uniform(0.02, 0.4)))
+           for _ in range(k)]
+    p = np.column_stack([rng.uniform(-1.5, 3, n), rng.uniform(-3, 3, n)])
+    v = rng.uniform(-2, 2, (n, 2))
+    u = rng.uniform(-3, 3, (n, 2))
+    assert_agree(p, v, u, obs, prm)
+    cen, rad, _ = multi._dedupe(*multi._check_obstacles(obs))
+    t = np.ascontiguousarray(saturate(u, prm.u_max))
+    for nb in (False, True):
+        _, c, (pick, yes, *_rest) = multi._chunk_eval(p, v, t, cen, rad, prm, nb)
+        dist = np.where(c.valid, np.hypot(c.x - t[:, :1], c.y - t[:, 1:]), np.inf)
+        rank = (dist < dist[np.arange(n), pick][:, None]).sum(axis=1)
+        assert (rank[yes] > _multi_kernels.SCAN_STEPS).sum() >= 20, nb
+
+
 @pytest.mark.parametrize("prm", [FilterParams(lam=3.0, u_max=0.5), FilterParams(lam=0.2, u_max=10.0, eps=1e-3)])
 def test_other_parameters_bitwise(prm: FilterParams) -> None:
     obs, p, v, u = mcheck.random_scene(np.random.default_rng(5), 4, 1500, prm)
