@@ -318,7 +318,7 @@ class Checkpoint:
             try:
                 stored = json.loads(path.read_text())
                 seed = stored["root_seed"]
-            except (OSError, ValueError, KeyError, TypeError) as err:
+            except (OSError, ValueError, KeyError, TypeError, RecursionError) as err:
                 raise CheckpointError(f"checkpoint file {str(path)!r} is damaged ({type(err).__name__}: {err}); "
                                       "delete the directory, or use another --checkpoint directory") from None
             if seed != root_seed:
@@ -374,8 +374,8 @@ def _read_key(kfile: Path) -> dict[str, Any]:
     """A check's ``key.json``: ``{"sha256": str, "key": dict}``, or a :class:`CheckpointError` saying it is damaged."""
     try:
         stored = json.loads(kfile.read_text())
-    except ValueError as err:  # JSONDecodeError, or bytes that are not UTF-8
-        stored = err
+    except (ValueError, RecursionError) as err:  # JSONDecodeError, bytes that are not UTF-8, [[[...]]]
+        stored = ValueError(f"{type(err).__name__}: {err}")
     if (not isinstance(stored, dict) or not isinstance(stored.get("sha256"), str)
             or not isinstance(stored.get("key"), dict)):
         why = f" ({stored})" if isinstance(stored, ValueError) else ""

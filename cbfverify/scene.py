@@ -14,7 +14,10 @@ rejected so that a misspelt ``"radius"`` does not silently become a default.
 Every obstacle must lie in the domain of :mod:`cbfverify.multi` (:func:`cbfverify.multi.in_range`),
 which every consumer of a scene solves: a radius in :math:`[10^{-60}, 10^{60}]` and centre
 components of magnitude at most :data:`CENTRE_MAX` (:math:`10^{60}/2`), so that a position of
-that size is within :math:`10^{60}` of every centre. A scene beyond it could be loaded, but no
+that size is within :math:`10^{60}` of every centre, and each nonzero centre component at least
+:data:`CENTRE_MIN` (:math:`2^{-100}`) in magnitude, so that a position whose components are 0 or
+as large (every grid of ``feasibility-map``, say, which has nodes at 0) is 0 or at least
+:math:`2^{-152} > 10^{-60}` from it in each component. A scene beyond it could be loaded, but no
 state near its obstacles could be filtered, mapped or checked (the commands failed later, with
 messages that named a state instead of the obstacle, or with an overflow).
 """
@@ -31,12 +34,14 @@ from typing import Any
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
 from cbfverify.multi import _HI, _LO, Obstacle
 
-__all__ = ["CENTRE_MAX", "RADIUS_RANGE", "Scene", "load_scene", "scene_from_dict"]
+__all__ = ["CENTRE_MAX", "CENTRE_MIN", "RADIUS_RANGE", "Scene", "load_scene", "scene_from_dict"]
 
 #: The radii a scene accepts: :mod:`cbfverify.multi`'s domain (module docstring).
 RADIUS_RANGE: tuple[float, float] = (_LO, _HI)
 #: The largest magnitude of a centre component a scene accepts (module docstring).
 CENTRE_MAX: float = _HI / 2
+#: The smallest magnitude of a nonzero centre component a scene accepts (module docstring).
+CENTRE_MIN: float = 2.0**-100
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,6 +78,11 @@ class Scene:
                 raise InvalidParameter(f"obstacle {i}: center={list(o.center)} has a component beyond "
                                        f"{CENTRE_MAX:g} in magnitude, outside the domain of cbfverify.multi "
                                        "(positions near it could not be filtered)")
+            tiny = [c for c in o.center if c != 0 and abs(c) < CENTRE_MIN]
+            if tiny:
+                raise InvalidParameter(f"obstacle {i}: center={list(o.center)} has a component {tiny[0]!r}, neither "
+                                       f"0 nor at least 2^-100 = {CENTRE_MIN:.3g} in magnitude: a position at 0 "
+                                       "would be nearer it than cbfverify.multi's domain allows (1e-60); write 0")
         seen: dict[tuple[tuple[float, float], float], int] = {}
         for i, o in enumerate(obs):
             key = (o.center, o.radius)
@@ -195,6 +205,9 @@ def load_scene(path: str | Path) -> Scene:
                               "is a JSON file") from None
     try:
         data = json.loads(text, object_pairs_hook=_no_duplicate_keys)
+    except RecursionError:  # json's decoder recurses once per level: [[[[...]]]] 1,000 deep
+        raise InvalidArgument(f"scene file {str(p)!r}: nested too deeply to be a scene (a scene is "
+                              '{"obstacles": [{"center": [x, y], "radius": r}, ...]})') from None
     except json.JSONDecodeError as err:
         raise InvalidArgument(f"scene file {str(p)!r}: not valid JSON (line {err.lineno}, column {err.colno}: "
                               f"{err.msg})") from None

@@ -707,6 +707,27 @@ def test_a_filter_that_writes_into_its_arguments_is_named() -> None:
     assert check_filter(_paper_numpy, states=200).mutates_inputs == ()
 
 
+def test_a_scene_filter_that_writes_into_the_scene_arrays_is_named() -> None:
+    # fn(p, v, u_nom, centers, radii): writes into centers or radii are named like writes into p.
+    from cbfverify import multi
+
+    obs = (multi.Obstacle((0.0, 0.0), 1.0), multi.Obstacle((3.0, 1.0), 0.5))
+
+    def answer(p, v, u, centers, radii):  # type: ignore[no-untyped-def]
+        o = [multi.Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii, strict=True)]
+        return multi.multi_filter(p, v, u, o).u
+
+    def mutates(p, v, u, centers, radii):  # type: ignore[no-untyped-def]
+        out = answer(p, v, u, centers, radii)
+        centers += 1.0
+        radii *= 2.0
+        return out
+
+    rep = check_filter(mutates, states=200, problem=Problem(obstacles=obs))
+    assert rep.passed and rep.mutates_inputs == ("centers", "radii") and "WARNING" in rep.summary()
+    assert check_filter(answer, states=200, problem=Problem(obstacles=obs)).mutates_inputs == ()
+
+
 def test_the_atol_hint_is_only_for_rounding_sized_errors_and_a_stated_tolerance_is_named() -> None:
     from cbfverify.conformance.report import ATOL_HINT_MAX
 

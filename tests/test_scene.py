@@ -41,6 +41,8 @@ def test_roundtrip(tmp_path):
      "obstacle 1: radius=1e-320 is outside"),
     ({"obstacles": [{"center": [0, 0], "radius": 1e200}]}, "obstacle 0: radius=1e+200 is outside"),
     ({"obstacles": [{"center": [1e200, 0], "radius": 1}]}, "obstacle 0: center=[1e+200, 0.0] has a component"),
+    # A component in (0, 2^-100): a position at 0 would be within 1e-60 of it (feasibility-map's grid has one).
+    ({"obstacles": [{"center": [1e-65, 0.0], "radius": 1}]}, "obstacle 0: center=[1e-65, 0.0] has a component 1e-65"),
 ])
 def test_bad_scenes_name_the_obstacle(data, fragment):
     with pytest.raises(InvalidArgument) as err:
@@ -55,6 +57,12 @@ def test_the_domain_bounds_are_inclusive_and_from_multi():
     assert RADIUS_RANGE == (multi._LO, multi._HI) and CENTRE_MAX == multi._HI / 2
     s = Scene((Obstacle((CENTRE_MAX, -CENTRE_MAX), RADIUS_RANGE[0]), Obstacle((0.0, 1.0), RADIUS_RANGE[1])))
     assert len(s) == 2
+    # The smallest nonzero centre component: a position at 0 is still in the domain.
+    from cbfverify.scene import CENTRE_MIN
+
+    tiny = Scene((Obstacle((CENTRE_MIN, -CENTRE_MIN), 1.0),))
+    assert bool(multi.in_range([0.0, 0.0], [0.5, 0.0], tiny.obstacles))
+    assert not bool(multi.in_range([0.0, 0.0], [0.5, 0.0], [Obstacle((1e-65, 0.0), 1.0)]))  # what is refused
     # a state near the extreme obstacle is in multi's domain: the bounds are not too tight
     assert bool(multi.in_range([CENTRE_MAX, -CENTRE_MAX + 1.0], [0.5, 0.0], s.obstacles[:1]))
 
@@ -76,6 +84,9 @@ def test_file_errors_name_the_path(tmp_path):
         load_scene(f)
     f.write_bytes(b"\xff\xfe{")
     with pytest.raises(InvalidArgument, match="not UTF-8 text"):
+        load_scene(f)
+    f.write_text('{"obstacles": ' + "[" * 3000 + "]" * 3000 + "}")  # 6 KB; json's decoder recursed out
+    with pytest.raises(InvalidArgument, match="nested too deeply to be a scene"):
         load_scene(f)
 
 

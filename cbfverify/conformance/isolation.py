@@ -97,6 +97,10 @@ def _as_float_pair(r: Any, name: str) -> tuple[float, float]:
     return float(a), float(b)
 
 
+#: The names of a several-obstacle filter's arguments after ``p, v, u_nom`` (fn(p, v, u_nom, centers, radii)).
+_EXTRA_NAMES = ("centers", "radii")
+
+
 class Runner:
     """Calls the implementation on ``(n, 2)`` arrays, isolating states on which it raises."""
 
@@ -126,12 +130,16 @@ class Runner:
                     if isinstance(x, np.floating | np.ndarray) and x.dtype.itemsize < 8:
                         self.narrow_output = str(x.dtype)
             return out
-        # Copies: the implementation must not be able to change our states.
-        args = (p.copy(), v.copy(), u.copy())
-        res = self.fn(*args, *(np.array(x, copy=True) for x in extra))
+        # Copies: the implementation must not be able to change our states (or the scene's arrays).
+        extras = tuple(np.array(x, copy=True) for x in extra)
+        args = (p.copy(), v.copy(), u.copy(), *extras)
+        res = self.fn(*args)
         if not self.mutates_inputs:
             # Compared bitwise (NaN-safe): any write into an argument, whatever its value.
-            changed = tuple(name for name, a, b in zip(("p", "v", "u_nom"), args, (p, v, u), strict=True)
+            names = ("p", "v", "u_nom", *(_EXTRA_NAMES[i] if i < len(_EXTRA_NAMES) else f"argument {i + 4}"
+                                          for i in range(len(extra))))
+            originals = (p, v, u, *(np.asarray(x) for x in extra))
+            changed = tuple(name for name, a, b in zip(names, args, originals, strict=True)
                             if a.tobytes() != b.tobytes())
             if changed:
                 self.mutates_inputs = changed
