@@ -43,7 +43,7 @@ from cbfverify.errors import InvalidArgument, InvalidParameter
 from cbfverify.maps import _clipped_circle, _overlay_box, check_grid, grid_axes, grid_problem
 from cbfverify.multi import Obstacle, multi_constraints, multi_feasible, multi_filter, sequential_filter
 from cbfverify.nominal import nominal_pd
-from cbfverify.output import save_figure, save_npz
+from cbfverify.output import counted, save_figure, save_npz
 from cbfverify.params import FilterParams
 from cbfverify.rounding import UNIT_ROUNDOFF
 from cbfverify.scene import Scene
@@ -274,7 +274,13 @@ def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ..
     spec, prm = fmap.spec, fmap.spec.params
     ext = (float(fmap.x[0]), float(fmap.x[-1]), float(fmap.y[0]), float(fmap.y[-1]))
     box = _overlay_box(ext)
-    fig, axes = plt.subplots(1, len(FIELD_LAYERS), figsize=(3.6 * len(FIELD_LAYERS), 3.8), sharey=True)
+    # Each panel as tall as the map's aspect asks (clamped), and constrained layout: with a fixed
+    # height, a scene taller than wide shrank its panels under the figure title, which then lay
+    # over the panel titles.
+    aspect = (ext[3] - ext[2]) / (ext[1] - ext[0])
+    panel_h = min(max(3.2 * aspect, 1.6), 9.0)
+    fig, axes = plt.subplots(1, len(FIELD_LAYERS), figsize=(3.6 * len(FIELD_LAYERS), panel_h + 1.2), sharey=True,
+                             layout="constrained")
     cmap = ListedColormap(["white", "tab:red"])
     counts = fmap.counts()
     for ax, name in zip(axes, FIELD_LAYERS, strict=True):
@@ -289,8 +295,8 @@ def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ..
         ax.set_title(f"{name}\n{counts[name]:,} of {counts['outside']:,} nodes", fontsize=9)
         ax.set_xlabel("$p_x$ [m]")
     axes[0].set_ylabel("$p_y$ [m]")
-    fig.suptitle(f"{len(fmap.scene)} obstacles, v = ({spec.velocity[0]:g}, {spec.velocity[1]:g}) m/s, PD goal "
-                 f"({spec.goal[0]:g}, {spec.goal[1]:g}), $\\lambda$={prm.lam:g}, $U_{{max}}$={prm.u_max:g} "
+    fig.suptitle(f"{counted(len(fmap.scene), 'obstacle')}, v = ({spec.velocity[0]:g}, {spec.velocity[1]:g}) m/s, "
+                 f"PD goal ({spec.goal[0]:g}, {spec.goal[1]:g}), $\\lambda$={prm.lam:g}, $U_{{max}}$={prm.u_max:g} "
                  "(red: the layer holds; grey: obstacles)", fontsize=9)
     files: list[Path] = []
     for fmt in formats:

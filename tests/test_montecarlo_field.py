@@ -333,3 +333,17 @@ def test_cli_field_every_row_in_the_figure_and_no_attribution(tmp_path) -> None:
     assert "obstacle_center" not in doc["protocol"] and "obstacle_radius" not in doc["protocol"]
     with np.load(figs / "field_trajectories.npz") as data:
         assert {f"p_{r}" for r in doc["rows"]} <= set(data.files) and "p_sampled-data" in data.files
+
+
+def test_the_field_figure_frames_the_trajectories_not_a_huge_obstacle() -> None:
+    # A wall modelled as a disk of radius ~1e6 m set the axes to +-1e6 m (matplotlib autoscales to
+    # a whole Circle patch) and hid every trajectory; it is now clipped to the trajectories' box.
+    from cbfverify.montecarlo.figures import _field_extent
+    from cbfverify.scene import scene_from_dict
+
+    paths = {"exact": np.array([[[0.0, 0.0], [4.0, 1.0]]])}
+    p0, goal = np.array([[0.0, 0.0]]), np.array([[4.0, 1.0]])
+    scene = scene_from_dict({"obstacles": [{"center": [2.0, -1.0], "radius": 0.5},
+                                           {"center": [0.0, 1e6], "radius": 999_990.0}]})
+    x0, x1, y0, y1 = _field_extent(paths, p0, goal, scene)
+    assert -0.3 < x0 < 0 and 4 < x1 < 4.3 and -1.8 < y0 < -1.5 and 1 < y1 < 1.3  # the small disk included

@@ -11,6 +11,7 @@ import numpy as np
 
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import safety_filter
+from cbfverify.maps import _clipped_circle, _overlay_box
 from cbfverify.montecarlo.protocol import Protocol
 from cbfverify.montecarlo.rows import saturated_pd
 from cbfverify.montecarlo.simulate import Trajectory, _min_h, _norm, trajectory
@@ -138,6 +139,26 @@ def plot_figures(sc: Showcase, outdir: str | Path) -> list[Path]:
     return files
 
 
+def _field_extent(paths: dict[str, Any], p0: Any, goal: Any, scene: Any) -> tuple[float, float, float, float]:
+    """The axes of the field figure: the trajectories, starts and goals, and every obstacle no larger than them.
+
+    An obstacle of a radius more than twice the size of that box (a wall modelled as a huge disk)
+    is drawn clipped to it instead of widening it; 5 % margins. ``(xmin, xmax, ymin, ymax)``.
+    """
+    pts = [np.asarray(p0, dtype=float).reshape(-1, 2), np.asarray(goal, dtype=float).reshape(-1, 2)]
+    pts += [np.asarray(ps, dtype=float).reshape(-1, 2) for ps in paths.values()]
+    allp = np.concatenate(pts)
+    allp = allp[np.isfinite(allp).all(axis=1)]
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    size = float(max(hi[0] - lo[0], hi[1] - lo[1], 1e-9))
+    for o in scene.obstacles:
+        if o.radius <= 2 * size:
+            c = np.asarray(o.center, dtype=float)
+            lo, hi = np.minimum(lo, c - o.radius), np.maximum(hi, c + o.radius)
+    mx, my = 0.05 * max(hi[0] - lo[0], 1e-9), 0.05 * max(hi[1] - lo[1], 1e-9)
+    return float(lo[0] - mx), float(hi[0] + mx), float(lo[1] - my), float(hi[1] + my)
+
+
 def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40, rows: Sequence[FieldRow] | None = None
                ) -> list[Path]:
     """Trajectories over the obstacle field, one panel per row (PNG, SVG) and the raw arrays (.npz).
@@ -174,6 +195,8 @@ def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40, rows: Se
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import PathPatch
+    from matplotlib.path import Path as MplPath
 
     from cbfverify.montecarlo.multi import _batch_trajectories, default_field_rows
 
@@ -191,16 +214,27 @@ def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40, rows: Se
     out.mkdir(parents=True, exist_ok=True)
     m = min(trajectories, len(exp.trials))
     sub = exp.trials.subset(np.arange(m))
+    # Constrained layout: with equal aspect, a scene taller than wide shrinks the panels, and the
+    # figure title would lie over theirs (as in the scene maps).
     fig, axes = plt.subplots(1, len(drawn), figsize=(4.2 * len(drawn), 4.4), squeeze=False, sharex=True,
-                             sharey=True)
+                             sharey=True, layout="constrained")
     raw: dict[str, Any] = {"centers": np.array([o.center for o in scene.obstacles]),
                            "radii": np.array([o.radius for o in scene.obstacles]), "p0": sub.p0, "goal": sub.goal}
+    paths = {row.name: _batch_trajectories(sub, prot, scene, row) for row in drawn}
+    ext = _field_extent(paths, sub.p0, sub.goal, scene)
+    box = _overlay_box(ext)
     for ax, row in zip(axes[0], drawn, strict=True):
         res = exp.results[row.name]
-        ps = _batch_trajectories(sub, prot, scene, row)
+        ps = paths[row.name]
         raw[f"p_{row.name}"] = ps
         for o in scene.obstacles:
-            ax.add_patch(plt.Circle(o.center, o.radius, color="0.6", alpha=0.6))
+            # The visible part only (maps._clipped_circle): a whole disk of radius 1e6 would set
+            # the axes to +-1e6 m and hide the trajectories, and cost Agg seconds to fill.
+            disk = _clipped_circle(o.center, o.radius, box, disk=True)
+            if disk is not None:
+                ax.add_patch(PathPatch(MplPath(*disk), facecolor="0.6", edgecolor="none", alpha=0.6))
+        ax.set_xlim(ext[0], ext[1])
+        ax.set_ylim(ext[2], ext[3])
         for i in range(m):
             col = "r" if res.collided[i] else ("0.45" if res.stalled[i] else "b")
             ax.plot(ps[i, :, 0], ps[i, :, 1], "-", color=col, lw=0.8, alpha=0.8)
@@ -218,8 +252,8 @@ def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40, rows: Se
                  f"$k_p$={prot.kp:g}, $k_d$={prot.kd:g}, $\\lambda$={prm.lam:g}, $U_{{max}}$={prm.u_max:g}, "
                  f"dt={prot.dt:g} s, {prot.integrator}", fontsize=9)
     files: list[Path] = []
-    for ext in ("png", "svg"):
-        path = out / f"field_trajectories.{ext}"
+    for fmt in ("png", "svg"):
+        path = out / f"field_trajectories.{fmt}"
         save_figure(fig, path, option="--figures", dpi=150, bbox_inches="tight")
         files.append(path)
     plt.close(fig)
