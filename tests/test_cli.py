@@ -435,3 +435,19 @@ def test_count_options_take_whole_exponent_literals_and_refuse_overflow(capsys) 
             nonneg_int(bad)
     assert main(["verify", "--states", "1e30", "--no-progress"]) == ExitStatus.USAGE
     assert "MAX_STATES" in capsys.readouterr().err
+
+
+def test_a_crash_inside_check_is_one_line_and_status_3_like_every_command(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    # check printed the whole traceback and its own wording; it now goes through the CLI's one handler.
+    from cbfverify import conformance
+
+    def boom(*a, **k):  # type: ignore[no-untyped-def]
+        raise RuntimeError("simulated bug")
+
+    monkeypatch.setattr(conformance, "check_filter", boom)
+    assert main(["check", "x:f", "--states", "10"]) == 3
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == ["cbfverify check: internal error, a bug in cbfverify: RuntimeError: simulated "
+                                        "bug (rerun with --debug or CBFVERIFY_DEBUG=1 for the traceback)"]
+    assert main(["--debug", "check", "x:f", "--states", "10"]) == 3
+    assert "Traceback" in capsys.readouterr().err

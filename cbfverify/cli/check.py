@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import traceback
 
 from cbfverify import conformance
 from cbfverify.cli._common import (
@@ -172,10 +171,8 @@ def run(args: argparse.Namespace) -> int:
             raise
         print(f"cbfverify check: error: {err}", file=sys.stderr)
         return _USAGE
-    except Exception:  # noqa: BLE001 -- a crash of the check itself is a bug in cbfverify: status 3
-        traceback.print_exc()
-        print("cbfverify check: internal error (a bug in cbfverify; please report it)", file=sys.stderr)
-        return _INTERNAL
+    # Anything else is a crash of the check itself, a bug in cbfverify: the CLI's one handler maps it
+    # to one line and status 3 (the traceback with --debug), as for every command.
     # With the JSON report on stdout ('-') the summary goes to stderr, so that stdout stays one document.
     print(report.summary(), file=sys.stderr if args.json == "-" else sys.stdout)
     if args.json:
