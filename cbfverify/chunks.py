@@ -322,8 +322,8 @@ class Checkpoint:
                 raise CheckpointError(f"checkpoint file {str(path)!r} is damaged ({type(err).__name__}: {err}); "
                                       "delete the directory, or use another --checkpoint directory") from None
             if seed != root_seed:
-                raise self._refuse(f"checkpoint={str(self.root)!r} holds the chunks of a run with seed {seed!r}; "
-                                   f"this run's seed is {root_seed!r}: they are not mixed in: use another "
+                raise self._refuse(f"checkpoint={str(self.root)!r} holds the chunks of another run, with seed "
+                                   f"{seed!r}; this run's seed is {root_seed!r}: they are not mixed in: use another "
                                    "--checkpoint directory")
             return
         self.root.mkdir(parents=True, exist_ok=True)
@@ -589,20 +589,26 @@ def _probe_scheduler(distributed: Any, address: str, timeout: float) -> None:
     import asyncio
 
     async def identity() -> Any:
+        # Dask's connect (TCP, then its handshake) honours its timeout; the reply gets its own.
         comm = await distributed.comm.connect(address, timeout=timeout)
         try:
             await comm.write({"op": "identity", "reply": True})
-            return await comm.read()
+            return await asyncio.wait_for(comm.read(), timeout)
         finally:
             comm.abort()
 
     hint = "start one with `dask scheduler` and pass the address it prints"
+    silent = (f"no Dask scheduler answered at {address!r} within {timeout:g} s (something accepts connections "
+              f"there but does not speak Dask's protocol); {hint}")
     try:
-        info = asyncio.run(asyncio.wait_for(identity(), timeout))
+        # The outer deadline backs up the inner ones (Dask retries a handshake that gets no answer); its
+        # 2 s of grace let an unreachable port fail with connect's own error.
+        info = asyncio.run(asyncio.wait_for(identity(), timeout + 2))
     except TimeoutError:  # asyncio's, since Python 3.11
-        raise DistributedError(f"no Dask scheduler answered at {address!r} within {timeout:g} s (nothing listens "
-                               f"there, or something that does not speak Dask's protocol); {hint}") from None
+        raise DistributedError(silent) from None
     except OSError as err:
+        if "handshake" in str(err).lower():
+            raise DistributedError(silent) from None
         raise DistributedError(f"cannot reach the Dask scheduler at {address!r} within {timeout:g} s ({err}); "
                                f"{hint}") from None
     except Exception as err:  # noqa: BLE001  (a stranger's bytes can fail any way: MemoryError, ValueError, ...)

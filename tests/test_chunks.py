@@ -84,7 +84,7 @@ def test_a_checkpoint_of_another_run_is_refused_not_mixed(tmp_path, monkeypatch)
     chunks.run_chunks(_draws, pl, executor=ex, key={"lam": 1.0})
     with pytest.raises(CheckpointError, match=r"param:lam: stored 1.0, this run 2.0"):
         chunks.run_chunks(_draws, pl, executor=ex, key={"lam": 2.0})
-    with pytest.raises(CheckpointError, match="a run with seed 0; this run's seed is 1"):
+    with pytest.raises(CheckpointError, match="another run, with seed 0; this run's seed is 1"):
         chunks.run_chunks(_draws, chunks.plan("sweep", 40, 10, 1), executor=ex, key={"lam": 1.0})
     with pytest.raises(CheckpointError, match="plan_sha256"):
         chunks.run_chunks(_draws, chunks.plan("sweep", 40, 8, 0), executor=ex, key={"lam": 1.0})
@@ -146,7 +146,7 @@ def test_a_refused_run_leaves_the_checkpoint_as_it_found_it(tmp_path) -> None:  
             chunks.run_chunks(_draws, chunks.plan("z", 20, 10, 0), executor=ex, key={"n": 2})
     assert sorted(p.name for p in tmp_path.iterdir()) == [chunks.ROOT_FILE, "x", "z"]
     # Another seed is refused at the first check it opens, before its work and before it writes.
-    with pytest.raises(CheckpointError, match="a run with seed 0; this run's seed is 5"):
+    with pytest.raises(CheckpointError, match="another run, with seed 0; this run's seed is 5"):
         with chunks.InProcessExecutor(checkpoint=ck()) as ex:
             chunks.run_chunks(_draws, chunks.plan("w", 20, 10, 5), executor=ex, key={"n": 1})
     assert not (tmp_path / "w").exists()
@@ -285,7 +285,7 @@ def test_sd_conservatism_in_chunks_resumes_and_refuses_another_runs_checkpoint(t
     assert "20,000 states" in plain[0]["details"]["markdown"]
     # another seed draws other states, and its chunks are refused by this checkpoint, not mixed in
     assert conservatism_claims(CheckContext(seed=4, quick=True), **kw)[0].to_dict() != plain[0]
-    with pytest.raises(CheckpointError, match="a run with seed 3; this run's seed is 4"):
+    with pytest.raises(CheckpointError, match="another run, with seed 3; this run's seed is 4"):
         conservatism_claims(CheckContext(seed=4, quick=True, executor=chunks.InProcessExecutor(checkpoint=ck)), **kw)
     with pytest.raises(CheckpointError, match="param:trials"):
         conservatism_claims(CheckContext(seed=3, quick=True, executor=chunks.InProcessExecutor(checkpoint=ck)),

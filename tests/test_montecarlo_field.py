@@ -238,7 +238,7 @@ def test_a_field_checkpoint_of_another_run_is_refused(tmp_path) -> None:  # type
 
     ck = chunks.Checkpoint(tmp_path / "ck")
     _chunked(chunks.InProcessExecutor(checkpoint=ck))
-    for kw, field in (({"seed": 2}, "root_seed"), ({"chunk_size": 20}, "param:chunk"),
+    for kw, field in (({"seed": 2}, "with seed 1; this run's seed is 2"), ({"chunk_size": 20}, "param:chunk"),
                       ({"scene": SQUEEZE}, "param:scene")):
         with pytest.raises(CheckpointError, match="another run") as err:
             _chunked(chunks.InProcessExecutor(checkpoint=ck), **kw)
