@@ -359,11 +359,31 @@ def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_onl
             q = -1
             ch = -1
             steps = 0
-            while steps < SCAN_STEPS:
-                best = -1
-                for c in range(nc):
-                    if valid[c] and not done[c] and (best < 0 or dist[c] < dist[best]):
-                        best = c
+            m = -1  # candidates left in the heap; -1 until it is built
+            while True:
+                if steps < SCAN_STEPS:
+                    best = -1
+                    for c in range(nc):
+                        if valid[c] and not done[c] and (best < 0 or dist[c] < dist[best]):
+                            best = c
+                else:
+                    if m < 0:
+                        # A binary heap of the candidates left, keyed by (distance, index): built in
+                        # O(nc), each pop O(log nc) (numba's argsort of the ~3,400 candidates at K = 80
+                        # cost more than the scans it replaced).
+                        m = 0
+                        for c in range(nc):
+                            if valid[c] and not done[c]:
+                                heap[m] = c
+                                m += 1
+                        for pos in range(m // 2 - 1, -1, -1):
+                            _sift_down(heap, m, pos, dist)
+                    best = -1
+                    if m > 0:
+                        best = heap[0]
+                        m -= 1
+                        heap[0] = heap[m]
+                        _sift_down(heap, m, 0, dist)
                 if best < 0:
                     break
                 steps += 1
@@ -377,32 +397,6 @@ def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_onl
                     q = best
                     any_clear = True
                     break
-            if steps == SCAN_STEPS and not any_clear:
-                # A binary heap of the candidates left, keyed by (distance, index): built in O(nc),
-                # each pop O(log nc) (numba's argsort of the ~3,400 candidates at K = 80 cost more
-                # than the scans it replaced).
-                m = 0
-                for c in range(nc):
-                    if valid[c] and not done[c]:
-                        heap[m] = c
-                        m += 1
-                for pos in range(m // 2 - 1, -1, -1):
-                    _sift_down(heap, m, pos, dist)
-                while m > 0:
-                    best = heap[0]
-                    m -= 1
-                    heap[0] = heap[m]
-                    _sift_down(heap, m, 0, dist)
-                    s_, _v = _status(best, xs, ys, rho, unsure, onj, onk, on_circ, ax, ay, na, b, bscale, g, k,
-                                     norm_bound, u_max, t1, f, uu, gb)
-                    st[best] = s_
-                    done[best] = True
-                    if ch < 0 and (s_ == 1 or s_ == 2):
-                        ch = best
-                    if s_ == 1:
-                        q = best
-                        any_clear = True
-                        break
         yes[i] = any_clear
         if not any_clear:
             # ``no``: every valid candidate surely infeasible and none invalid-but-unsure.

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cbfverify._multi_fast import _PMIN
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
 from cbfverify.multi import _HI, _LO, Obstacle
 
@@ -40,8 +41,9 @@ __all__ = ["CENTRE_MAX", "CENTRE_MIN", "RADIUS_RANGE", "Scene", "load_scene", "s
 RADIUS_RANGE: tuple[float, float] = (_LO, _HI)
 #: The largest magnitude of a centre component a scene accepts (module docstring).
 CENTRE_MAX: float = _HI / 2
-#: The smallest magnitude of a nonzero centre component a scene accepts (module docstring).
-CENTRE_MIN: float = 2.0**-100
+#: The smallest magnitude of a nonzero centre component a scene accepts (module docstring): the
+#: bound the several-obstacle fast path already puts on the components of p and of every centre.
+CENTRE_MIN: float = _PMIN
 
 
 @dataclass(frozen=True, slots=True)

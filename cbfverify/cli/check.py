@@ -24,7 +24,7 @@ _NOT_WITH_SCENE = ("obstacle_center", "obstacle_radius")
 
 # The shared exit statuses (cbfverify.cli._common.ExitStatus); UNDER_TEST is check's own.
 _OK, _FAILED, _USAGE = ExitStatus.OK, ExitStatus.FAILED, ExitStatus.USAGE
-_INTERNAL, _UNDER_TEST, _INTERRUPTED = ExitStatus.INTERNAL, ExitStatus.UNDER_TEST, ExitStatus.INTERRUPTED
+_UNDER_TEST, _INTERRUPTED = ExitStatus.UNDER_TEST, ExitStatus.INTERRUPTED
 
 
 class _Usage(Exception):
