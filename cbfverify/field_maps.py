@@ -20,7 +20,11 @@ the layers (``layer[i, j]`` at ``(x[j], y[i])``):
     guarded half-plane :math:`A_k u \ge b_k` beyond rounding (a later projection undid an
     earlier one).
 ``norm_bound_active``
-    The exact solution of (17) for the PD nominal lies on :math:`\|u\| = U_{\max}`.
+    :func:`cbfverify.multi.multi_filter`'s answer of (17) for the PD nominal has the disk tight
+    (its ``norm_active``): on :math:`\|u\| = U_{\max}` within the answer's rounding bound. The
+    saturated nominal, on the circle up to the roundings of (13), counts as tight (the float
+    :math:`\tilde u` may lie a rounding inside the circle: the exact selection, where a row needs it,
+    then finds the disk slack, and so a node of the saturated band can read False).
 
 Nodes inside or on an obstacle (some :math:`h_k \le 0`) are ``inside`` and every layer is False
 there. The figure draws one panel per layer with the obstacles; the raw arrays go to an

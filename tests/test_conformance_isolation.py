@@ -47,6 +47,11 @@ BAD = textwrap.dedent("""
             time.sleep(1000)
         return safety_filter(p, v, u)
 
+    def interrupts(p, v, u):
+        if p.shape[0] > 4:
+            raise KeyboardInterrupt
+        return safety_filter(p, v, u)
+
     def slow(p, v, u):
         time.sleep(0.02)
         return safety_filter(p, v, u)
@@ -76,6 +81,9 @@ def test_cli_sys_exit_in_the_filter_is_exit_status_4_not_a_pass(bad_module):
     pytest.param("hard_exit", "exited with status 0", marks=pytest.mark.slow),  # same path as the segfault
     ("segfault", "SIGSEGV"),
     ("hangs", "timed out"),
+    # The child ignores SIGINT, so a KeyboardInterrupt there is the filter's own: named, like SystemExit
+    # (before, the child died with a traceback and the parent could only say "exited with status 1").
+    ("interrupts", "raised KeyboardInterrupt itself"),
 ])
 def test_exit_crash_and_hang_raise_filter_under_test_error(bad_module, name, message):
     with pytest.raises(FilterUnderTestError, match=message) as info:

@@ -300,6 +300,12 @@ def _child_main(conn: Any, spec: tuple[Any, ...], scalar: bool) -> None:  # prag
             # the process as the user's code asked, after telling the parent why.
             conn.send(("terminated", str(err)))
             os._exit(0)
+        except KeyboardInterrupt:
+            # The child ignores SIGINT (above), so this KeyboardInterrupt is the filter's own code
+            # raising it: the filter ends the check, as SystemExit does, named, without a traceback.
+            conn.send(("terminated", "the filter under test terminated: it raised KeyboardInterrupt itself (the "
+                                     "isolated child ignores Ctrl-C, which only the parent receives)"))
+            os._exit(0)
         except InvalidShape as err:
             conn.send(("shape", str(err)))
         except InvalidArgument as err:

@@ -214,14 +214,16 @@ def plot_field(exp: Any, outdir: str | Path, *, trajectories: int = 40, rows: Se
     out.mkdir(parents=True, exist_ok=True)
     m = min(trajectories, len(exp.trials))
     sub = exp.trials.subset(np.arange(m))
-    # Constrained layout: with equal aspect, a scene taller than wide shrinks the panels, and the
-    # figure title would lie over theirs (as in the scene maps).
-    fig, axes = plt.subplots(1, len(drawn), figsize=(4.2 * len(drawn), 4.4), squeeze=False, sharex=True,
-                             sharey=True, layout="constrained")
     raw: dict[str, Any] = {"centers": np.array([o.center for o in scene.obstacles]),
                            "radii": np.array([o.radius for o in scene.obstacles]), "p0": sub.p0, "goal": sub.goal}
     paths = {row.name: _batch_trajectories(sub, prot, scene, row) for row in drawn}
     ext = _field_extent(paths, sub.p0, sub.goal, scene)
+    # Constrained layout: with equal aspect, a scene taller than wide shrinks the panels, and the
+    # figure title would lie over theirs (as in the scene maps). The height follows the extent's
+    # aspect (clamped), so that a wide field is not drawn as a strip under a band of white.
+    aspect = min(max((ext[3] - ext[2]) / (ext[1] - ext[0]), 0.25), 2.5)
+    fig, axes = plt.subplots(1, len(drawn), figsize=(4.2 * len(drawn), 4.2 * aspect + 1.6), squeeze=False,
+                             sharex=True, sharey=True, layout="constrained")
     box = overlay_box(ext)
     for ax, row in zip(axes[0], drawn, strict=True):
         res = exp.results[row.name]
