@@ -221,7 +221,12 @@ class MultiFilterResult:
     active
         ``(..., K)`` constraints tight at ``u`` (within their rounding bound); False where infeasible.
     norm_active
-        ``(...)`` the disk :math:`\|u\| \le U_{\max}` is tight at ``u`` (only with ``norm_bound``).
+        ``(...)`` the disk :math:`\|u\| \le U_{\max}` is tight at ``u`` (only with ``norm_bound``), in the
+        same sense: ``u`` is on the circle within the chosen candidate's rounding radius (so a
+        saturated command, on the circle up to the roundings of (13), is tight). Where a row is
+        solved exactly (``error_bound`` then the rounding's :math:`u\|u\|_1 + 2^{-1073}`),
+        ``active`` and ``norm_active`` are those of the exact minimiser, which may find the float
+        command a rounding inside the circle.
     error_bound
         ``(...)`` an *estimate* of :math:`\|u - u^\star\|` (NaN where infeasible): first order
         in the unit roundoff, not a rigorous bound. For a float answer it is the largest
