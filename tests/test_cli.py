@@ -163,6 +163,21 @@ def test_internal_error_is_one_line_and_exit_3_traceback_with_debug(monkeypatch,
     assert "Traceback" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("note", ["   ", "\n"])
+def test_internal_error_names_the_exception_when_its_last_line_is_blank(monkeypatch, capsys, note) -> None:  # type: ignore[no-untyped-def]
+    # An exception whose formatted last line is blank (a note of spaces, an exception group) had
+    # printed "internal error, a bug in cbfverify:" and nothing after it.
+    def crash(ctx, *, select=None):  # type: ignore[no-untyped-def]
+        err = ZeroDivisionError("a bug")
+        err.add_note(note)
+        raise err
+
+    monkeypatch.setattr(verify, "run", crash)
+    monkeypatch.delenv("CBFVERIFY_DEBUG", raising=False)
+    assert main(QUICK_VERIFY) == ExitStatus.INTERNAL
+    assert "a bug in cbfverify: ZeroDivisionError: a bug (rerun" in capsys.readouterr().err
+
+
 def test_crashed_check_exits_3(monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
     def crashing(ctx):  # type: ignore[no-untyped-def]
         raise RuntimeError("boom")

@@ -150,6 +150,31 @@ def test_history_dependent_filter_is_batch_dependent():
     assert rep.classification == "batch-dependent", rep.summary()
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_nondeterministic_filter_is_reported_not_an_internal_error(seed):
+    # A filter that answers the same state two ways (noise on ~30 % of its calls, a seeded stream):
+    # hypothesis' shrinking raised its Flaky error, an internal error of cbfverify with no message
+    # (a reviewer's filter, about one run in three). Now: batch-dependent, and the counterexample
+    # shown is one that failed (its batch's values when it passes on its own).
+    good = make_filter()
+    rng = np.random.default_rng(seed)
+
+    def nondeterministic(p, v, u):
+        out = good(p, v, u)
+        return out + 1e-3 if rng.random() < 0.3 else out
+
+    rep = check_filter(nondeterministic, states=2_000, seed=seed)
+    assert not rep.passed and rep.classification == "batch-dependent", rep.summary()
+    assert rep.counterexample.error_over_tolerance > 1.0, rep.summary()
+    def multi_nondeterministic(p, v, u, c, r):
+        out = multi_filter(p, v, u, [Obstacle(tuple(ck), float(rk)) for ck, rk in zip(c, r, strict=True)]).u
+        return out + 1e-3 if rng.random() < 0.3 else out
+
+    mrep = check_filter(multi_nondeterministic, states=2_000, seed=seed,
+                        problem=Problem(obstacles=(Obstacle((0.0, 0.0), 1.0), Obstacle((2.5, 0.5), 0.8))))
+    assert not mrep.passed and mrep.counterexample.error_over_tolerance > 1.0, mrep.summary()
+
+
 def test_classes_are_the_documented_ones():
     assert CLASSES == ("batch-dependent", "extreme-magnitude-only", "safeguard-only", "noise-level", "systematic")
     with pytest.raises(InvalidArgument):
@@ -227,6 +252,55 @@ def test_scene_conformance():
     rep = check_filter(naive, states=N, problem=prob)
     assert not rep.passed and rep.classification == "systematic"
     assert rep.counterexample.reproduces_alone
+
+
+def _scene_filter(rel: float):
+    """multi_filter after a saturation written another way (one quotient, then a product), off by ``rel``."""
+
+    def f(p, v, u, centers, radii):
+        n = np.hypot(u[:, 0], u[:, 1])
+        k = np.where(n > PRM.u_max, PRM.u_max / np.where(n > 0, n, 1.0), 1.0) * (1.0 + rel)
+        obs = [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii, strict=True)]
+        return multi_filter(p, v, u * k[:, None], obs, PRM).u
+
+    return f
+
+
+@pytest.mark.parametrize("obs", [(Obstacle((0.0, 0.0), 1.0),), (Obstacle((0.0, 0.0), 1.0), Obstacle((2.5, 0.5), 0.6))])
+def test_scene_tolerance_covers_another_correct_saturation_and_no_more(obs):
+    # A reviewer's filter: the exact several-obstacle answer after sat(u_nom) by hypot and one
+    # quotient failed 71 of 2,316 states at 1.1x the tolerance (error_bound took the reference's
+    # own rounding of sat(u_nom) as exact). The saturation's bound now counts; a saturation off
+    # by 2^-40 (~4,000 ulps) still fails.
+    prob = Problem(obstacles=obs)
+    ok = check_filter(_scene_filter(0.0), states=3_000, problem=prob)
+    assert ok.passed, ok.summary()
+    bad = check_filter(_scene_filter(2.0**-40), states=3_000, problem=prob)
+    assert not bad.passed and bad.failures > 100, bad.summary()  # "noise-level": 1e-12 relative
+
+
+def test_a_far_obstacle_of_the_scene_does_not_make_ordinary_states_extreme():
+    from cbfverify.conformance.reference import extreme_mask
+
+    centres = [(0.0, 0.0), (1e30, 0.0)]
+    p = np.array([[1.5, 0.3], [1e30 + 1e15, 2.0], [-1e31, 0.0]])
+    v = np.array([[1.0, 0.0]] * 3)
+    u = np.array([[0.5, 0.5]] * 3)
+    # Near obstacle 0 (obstacle 1 far): ordinary. Near obstacle 1 (obstacle 0 far): ordinary too
+    # (its offset 1e15, 2 is within range). Both far: extreme.
+    assert extreme_mask(p, v, u, centres).tolist() == [False, False, True]
+    assert extreme_mask(p[:1], v[:1], u[:1], centres[:1]).tolist() == [False]
+    # A reviewer's scene: a filter without saturation fails at ordinary states near obstacle 0, and
+    # every failure had read "extreme-magnitude-only".
+    obs = (Obstacle((0.0, 0.0), 1.0), Obstacle((1e30, 0.0), 1.0))
+
+    def no_saturation(p, v, u, c, r):
+        return multi_filter(p, v, u, [Obstacle(tuple(ck), float(rk)) for ck, rk in zip(c, r, strict=True)],
+                            FilterParams(u_max=1e30)).u
+
+    rep = check_filter(no_saturation, states=3_000, problem=Problem(obstacles=obs))
+    assert rep.classification == "systematic", rep.summary()
+    assert not rep.counterexample.extreme
 
 
 # ---- bad input to check_states -----------------------------------------------------------------

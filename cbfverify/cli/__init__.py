@@ -219,7 +219,10 @@ def _internal(name: str, err: BaseException, debug: bool) -> int:
     """A bug in cbfverify: one line (the traceback with --debug), exit status 3."""
     if debug:
         traceback.print_exception(err, file=sys.stderr)
-    last = traceback.format_exception_only(type(err), err)[-1].strip()
+    # The last line that says something (a SyntaxError's message is its last line; an exception
+    # group or one with notes can end in blank or indented lines): never an empty message.
+    lines = [ln.strip() for ln in traceback.format_exception_only(type(err), err) if ln.strip()]
+    last = lines[-1] if lines else type(err).__name__
     hint = "" if debug else f" (rerun with --debug or {DEBUG_ENV}=1 for the traceback)"
     print(f"{name}: internal error, a bug in cbfverify: {last}{hint}", file=sys.stderr)
     return ExitStatus.INTERNAL

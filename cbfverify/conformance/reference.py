@@ -19,10 +19,13 @@ r"""The reference problems a filter is checked against, and the judgement of its
 
 For the problems solved by :mod:`cbfverify.multi` the strict part of the tolerance uses
 ``MultiFilterResult.error_bound`` (a first-order estimate of the reference's own error, the
-rounding of the exact answer where the state was resolved exactly) in place of the derived bound
-:math:`B`, and only the reference comparison is made (no property checks). States outside
-:func:`cbfverify.multi.in_range` are counted ``beyond_range``; states where the reference problem is
-empty are counted ``infeasible``; neither is judged.
+rounding of the exact answer where the state was resolved exactly) plus the saturation's bound
+(:func:`cbfverify.rounding.saturation_error_bound`: the minimiser is 1-Lipschitz in
+:math:`\tilde u`, and another correct saturation rounds it another way; not with ``input_box``,
+whose target is ``u_nom``) in place of the derived bound :math:`B`, and only the reference
+comparison is made (no property checks). States outside :func:`cbfverify.multi.in_range` are
+counted ``beyond_range``; states where the reference problem is empty are counted ``infeasible``;
+neither is judged.
 """
 
 from __future__ import annotations
@@ -348,6 +351,13 @@ def _multi_reference(problem: Problem, p: FloatArray, v: FloatArray, u: FloatArr
         feasible[idx] = res.feasible
         expected[idx] = res.u
         bound[idx] = res.error_bound
+        if box is None:
+            # error_bound takes the float sat(u_nom) as the problem's data; an implementation that
+            # saturates another way (hypot, a quotient taken once, extended precision) starts from
+            # another rounding of the exact sat(u_nom). The minimiser is a projection onto a convex
+            # set, 1-Lipschitz in its target, so the saturation's own bound (13) adds once.
+            nu = np.hypot(u[idx, 0], u[idx, 1])
+            bound[idx] += np.vectorize(rounding.saturation_error_bound, otypes=[np.float64])(nu, prm.u_max)
         a, bb = multi.multi_constraints(p[idx], v[idx], obstacles, mprm)
         if problem.name != "qp":
             safeguard[idx] = np.any(np.sum(a * a, axis=-1) < prm.eps, axis=-1)
@@ -471,13 +481,24 @@ def extreme_mask(p: FloatArray, v: FloatArray, u: FloatArray, centres: Sequence[
 
     ``p`` itself is not tested: the problems depend on it only through the offsets ``p - p_k``, so
     a state near obstacles far from the origin is ordinary (a filter failing there fails at
-    ordinary magnitudes, and is classified so).
+    ordinary magnitudes, and is classified so). For the same reason an obstacle farther than
+    1e20 from the state is not tested where some obstacle is nearer: it belongs to the scene the
+    user gave, not to an extreme sample (one obstacle at 1e30 had made every failure of a scene
+    "extreme-magnitude-only"); where every obstacle is that far, the state is extreme.
     """
-    arrs = [v, u] + [p - np.asarray(c, dtype=np.float64) for c in centres]
     with np.errstate(over="ignore", invalid="ignore"):
-        m = np.abs(np.hstack(arrs))
-        out = ((m != 0) & ((m < EXTREME_LO) | (m > EXTREME_HI))).any(axis=1)
-    return np.asarray(out, bool)
+
+        def beyond(a: FloatArray) -> BoolArray:
+            m = np.abs(a)
+            return np.asarray(((m != 0) & ((m < EXTREME_LO) | (m > EXTREME_HI))).any(axis=1), bool)
+
+        offs = [p - np.asarray(c, dtype=np.float64) for c in centres]
+        far = [np.hypot(d[:, 0], d[:, 1]) > EXTREME_HI for d in offs]
+        all_far = np.logical_and.reduce(far) if far else np.zeros(p.shape[0], bool)
+        out = beyond(v) | beyond(u)
+        for d, f in zip(offs, far, strict=True):
+            out |= beyond(d) & (~f | all_far)
+    return out
 
 
 #: Magnitudes outside [EXTREME_LO, EXTREME_HI] (any nonzero component of p, p - p_o, v, u_nom) make a

@@ -431,8 +431,8 @@ class ConformanceReport:
                  f"worst error {_ratio(self.worst_error)} x tolerance; "
                  f"worst absolute error {self.worst_abs_error:.3g}, "
                  f"worst relative error {self.worst_rel_error:.3g}"
-                 + (f" (PARTIAL: the budget ended the sweep after {self.states_checked:,} of "
-                    f"{self.states_planned:,} states)" if self.budget_exhausted else ""),
+                 + (f" (PARTIAL: the budget ended the sweep with {sum(s.not_run for s in self.per_stratum):,} of "
+                    f"the {self.states_planned:,} sampled states not run)" if self.budget_exhausted else ""),
                  f"  reference: {self.problem.describe()}",
                  f"  tolerance: {self.tolerance.describe()}"]
         if self.mutates_inputs:
@@ -445,12 +445,16 @@ class ConformanceReport:
         if self.flush_to_zero:
             lines.append("  note: the filter's process flushes subnormals to zero (FTZ/DAZ), detected after calling "
                          "it: its outputs on subnormal inputs are those of FTZ arithmetic")
-        lines.append(f"  {'stratum':22s} {'states':>8s} {'judged':>8s} {'failing':>8s} {'worst/tol':>10s} "
+        # "states": sampled; a partial sweep adds how many of them the budget left unrun.
+        part = self.budget_exhausted
+        lines.append(f"  {'stratum':22s} {'states':>8s} " + (f"{'not run':>8s} " if part else "")
+                     + f"{'judged':>8s} {'failing':>8s} {'worst/tol':>10s} "
                      f"{'abs p50':>9s} {'abs p99':>9s} {'abs max':>9s} {'rel p99':>9s} {'rel max':>9s}")
         for s in self.per_stratum:
             q = [s.abs_error.get(k, 0.0) for k in ("p50", "p99", "max")] + [s.rel_error.get(k, 0.0)
                                                                            for k in ("p99", "max")]
-            lines.append(f"  {s.stratum:22s} {s.states:8d} {s.judged:8d} {s.failures:8d} {_ratio(s.worst_error, 10)} "
+            lines.append(f"  {s.stratum:22s} {s.states:8d} " + (f"{s.not_run:8d} " if part else "")
+                         + f"{s.judged:8d} {s.failures:8d} {_ratio(s.worst_error, 10)} "
                          + " ".join(f"{x:9.2g}" for x in q))
         if self.beyond_range:
             lines.append(f"  ({self.beyond_range:,} states beyond the reference's range were sampled, not judged)")

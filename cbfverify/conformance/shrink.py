@@ -78,10 +78,14 @@ class Shrinker:
         return cur
 
     def hypothesis(self, st: Sequence[float], seed: int, max_examples: int) -> list[float] | None:
-        """hypothesis.find over the candidate grid around ``st``: joint moves of several coordinates."""
+        """hypothesis.find over the candidate grid around ``st``: joint moves of several coordinates.
+
+        None where hypothesis finds nothing, or where ``fails`` is not a function of the state
+        (hypothesis' ``Flaky``: a filter that answers one state two ways).
+        """
         from hypothesis import HealthCheck, Phase, Verbosity, find, settings
         from hypothesis import strategies as hst
-        from hypothesis.errors import NoSuchExample
+        from hypothesis.errors import Flaky, NoSuchExample
 
         strat = hst.tuples(*(hst.sampled_from(candidates(st[i], self.anchor[i])) for i in range(6)))
         cfg = settings(database=None, max_examples=max_examples, deadline=None, derandomize=False,
@@ -90,6 +94,11 @@ class Shrinker:
         try:
             found = find(strat, self.fails, settings=cfg, random=random.Random(seed))
         except NoSuchExample:
+            return None
+        except Flaky:
+            # The filter under test answered one state two ways (a nondeterministic filter):
+            # hypothesis cannot shrink that; the greedy pass still can, and the sweep's own
+            # recheck reports the filter as batch-dependent.
             return None
         return list(found)
 

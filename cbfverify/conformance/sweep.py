@@ -380,9 +380,16 @@ def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatA
             keep = bool(extreme[r])
             pred = (lambda s_: session.fails(s_) and is_extreme(s_)) if keep else session.fails
             st = Shrinker(pred, anchor).shrink(st, seed)
-            if not pred(st):  # cannot happen: every accepted step re-checked it
+            if not pred(st):  # a deterministic filter cannot get here: every accepted step re-checked it
                 st = [*p[r], *v[r], *u[r]]
-        return session.counterexample(st, name)
+        c = session.counterexample(st, name)
+        if c.error_over_tolerance <= 1.0:
+            # The state passed when called once more for the report (a filter whose output is not a
+            # function of its input): show it as it failed in its batch, unshrunk, not a passing "counterexample".
+            k, i = int(fk[r]), int(fi[r])
+            c = session.counterexample([*p[r], *v[r], *u[r]], name, alone=False,
+                                       batch=(p, gots[k], raiseds[k], judgements[k], i))
+        return c
 
     reproducible = [int(r) for m, r in enumerate(pick) if alone_fail[m]]
     ordinary = [r for r in reproducible if not extreme[r]]
