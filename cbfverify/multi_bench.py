@@ -54,8 +54,8 @@ from cbfverify.filters import safety_filter, saturate
 from cbfverify.multi import Obstacle, multi_constraints, multi_filter
 from cbfverify.params import FilterParams, resolve_params
 
-__all__ = ["GOALS", "PARTS", "MultiBenchRow", "daqp_available", "fast_path_parts", "fast_path_parts_table",
-           "interleaved_best", "multi_bench", "multi_bench_table"]
+__all__ = ["GOALS", "MAX_OBSTACLES", "PARTS", "MultiBenchRow", "daqp_available", "fast_path_parts",
+           "fast_path_parts_table", "interleaved_best", "multi_bench", "multi_bench_table"]
 
 FloatArray = NDArray[np.float64]
 
@@ -66,6 +66,12 @@ GOALS: tuple[tuple[int, str, float], ...] = (
     (8, "osqp_over_multi", 100.0),
     (8, "daqp_over_multi", 100.0),
 )
+
+
+#: The most obstacles :func:`multi_bench` takes (``bench --obstacles``): ``multi_rows`` allocates
+#: every candidate of a state (~70 bytes each; K = 1000: 35 MB, 3 s for 2,000 states on the bench
+#: machine; K = 100,000 ran out of memory after 43 s, an internal error before this limit).
+MAX_OBSTACLES: int = 1000
 
 
 def daqp_available() -> bool:
@@ -243,12 +249,19 @@ def multi_bench(ks: Sequence[int] = (1, 8), *, n: int = 100_000, qp_states: int 
     for name, val, lo in (("n", n, 1), ("qp_states", qp_states, 1), ("repeat", repeat, 1)):
         if isinstance(val, bool) or not isinstance(val, int) or val < lo:
             raise InvalidArgument(f"{name}={val!r} must be an integer >= {lo}")
+    for k in ks:  # every K checked before any work
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise InvalidArgument(f"obstacles={k!r} must be an integer >= 1")
+        if k > MAX_OBSTACLES:
+            gb = 70 * (1 + k + k * (k - 1) // 2) / 1e9
+            raise InvalidArgument(
+                f"obstacles={k:,} is more than {MAX_OBSTACLES:,}: the general kernel the benchmark runs holds a "
+                f"state's 1 + K + K(K-1)/2 candidates at once (~70 bytes each: {gb:.3g} GB here) and tests each "
+                "against all K lines")
     from cbfverify.checks.multi import random_scene  # checks import heavier machinery; only here
 
     rows = []
     for k in ks:
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-            raise InvalidArgument(f"obstacles={k!r} must be an integer >= 1")
         if announce is not None:
             announce(f"bench --obstacles {k}: {n:,} states (batch), {qp_states:,} states (OSQP, DAQP)")
         obstacles, p, v, u = random_scene(np.random.default_rng([seed, k]), k, n, prm)

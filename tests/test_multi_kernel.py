@@ -212,6 +212,26 @@ def test_multi_bench_rows_and_goals() -> None:
         multi_bench((0,), n=10)
 
 
+def test_bench_refuses_too_many_obstacles_before_any_work(capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # bench --obstacles 100000 ran 43 s, then ran out of memory in multi_rows: an internal error
+    # (exit 3) for bad input. Every K is checked first, so K = 8 does not run before the refusal.
+    from cbfverify.checks import multi as cmulti
+    from cbfverify.cli import main
+    from cbfverify.multi_bench import MAX_OBSTACLES, multi_bench
+
+    scenes: list[int] = []
+    monkeypatch.setattr(cmulti, "random_scene", lambda rng, k, n, prm: scenes.append(k))
+    with pytest.raises(InvalidArgument, match=f"more than {MAX_OBSTACLES:,}"):
+        multi_bench((8, MAX_OBSTACLES + 1), n=10)
+    assert main(["bench", "--obstacles", "8", "100000", "--quick", "--no-progress"]) == 2
+    assert scenes == []  # no scene drawn: nothing ran
+    assert "obstacles=100,000 is more than 1,000" in capsys.readouterr().err
+    # The help states the limit (written there as a number: the CLI does not import multi_bench).
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    assert f"at most {MAX_OBSTACLES})" in " ".join(capsys.readouterr().out.split())
+
+
 def test_multi_bench_with_no_feasible_state_writes_null_not_nan() -> None:
     # Where multi_filter finds no state feasible, the solvers' deviation has nothing to measure:
     # None in the row, null in strict JSON, "n/a" in the table (it was NaN, which no strict JSON

@@ -67,9 +67,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     # Several obstacles (issue 18): a separate comparison, cbfverify.multi_bench.
     p.add_argument("--obstacles", type=positive_int, nargs="+", metavar="K", default=None,
                    help="instead of Fig. 4: time the several-obstacle filter multi_filter for each K (e.g. "
-                   "--obstacles 1 8) against safety_filter, warm-started OSQP and DAQP (the bench extra) on the "
-                   "same states, with the ratios of issue 18's goals; --quick, --seed, --json, --lam, --u-max, "
-                   "--eps apply (the obstacles are random scenes; the other options are refused)")
+                   # 1000: multi_bench.MAX_OBSTACLES (not imported here: it costs every command ~0.2 s;
+                   # tests/test_multi_kernel.py checks the two agree).
+                   "--obstacles 1 8; at most 1000) against safety_filter, warm-started OSQP and DAQP (the bench "
+                   "extra) on the same states, with the ratios of issue 18's goals; --quick, --seed, --json, --lam, "
+                   "--u-max, --eps apply (the obstacles are random scenes; the other options are refused)")
     p.set_defaults(func=run)
     remember_defaults(p, _NOT_WITH_OBSTACLES)
 
