@@ -136,6 +136,7 @@ __all__ = [
     "in_range",
     "multi_constraints",
     "multi_feasible",
+    "obstacle_list",
     "multi_filter",
     "multi_filter_halfplanes",
     "sequential_filter",
@@ -282,18 +283,34 @@ class MultiFilterResult:
             raise InvalidArgument("MultiFilterResult: error_bound must be >= 0 where feasible, NaN elsewhere")
 
 
-def _check_obstacles(obstacles: Sequence[Obstacle]) -> tuple[FloatArray, FloatArray]:
+def obstacle_list(obstacles: Obstacle | Sequence[Obstacle]) -> list[Obstacle]:
+    """The obstacles as a list, validated as every function of this module takes them.
+
+    One :class:`Obstacle` stands for a list of one.
+
+    Raises
+    ------
+    InvalidType
+        Not a sequence, or an element that is not an :class:`Obstacle`.
+    InvalidArgument
+        No obstacle.
+    """
     if isinstance(obstacles, Obstacle):
-        obstacles = [obstacles]
+        return [obstacles]
     try:
         obs = list(obstacles)
     except TypeError:
         raise InvalidType(f"obstacles={obstacles!r} must be a sequence of Obstacle") from None
     if not obs:
         raise InvalidArgument("obstacles must contain at least one Obstacle")
-    for o in obs:
+    for k, o in enumerate(obs):
         if not isinstance(o, Obstacle):
-            raise InvalidType(f"obstacles must contain Obstacle instances, got {o!r}")
+            raise InvalidType(f"obstacles[{k}]={o!r} must be a cbfverify.multi.Obstacle")
+    return obs
+
+
+def _check_obstacles(obstacles: Sequence[Obstacle]) -> tuple[FloatArray, FloatArray]:
+    obs = obstacle_list(obstacles)
     return np.array([o.center for o in obs], dtype=np.float64), np.array([o.radius for o in obs])
 
 

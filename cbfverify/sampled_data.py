@@ -889,15 +889,11 @@ def compare_margins(
 def _obstacle_params(obstacles: Any, params: FilterParams) -> list[FilterParams]:
     import dataclasses
 
-    from cbfverify.multi import Obstacle
+    from cbfverify.multi import obstacle_list
 
-    obs = list(obstacles)
-    if not obs:
-        raise InvalidArgument("obstacles=[] must contain at least one Obstacle")
-    for k, o in enumerate(obs):
-        if not isinstance(o, Obstacle):
-            raise InvalidArgument(f"obstacles[{k}]={o!r} must be a cbfverify.multi.Obstacle")
-    return [dataclasses.replace(params, obstacle_center=o.center, obstacle_radius=o.radius) for o in obs]
+    # Validated as cbfverify.multi takes them (one Obstacle, or a sequence; its error classes).
+    return [dataclasses.replace(params, obstacle_center=o.center, obstacle_radius=o.radius)
+            for o in obstacle_list(obstacles)]
 
 
 def _multi_rows(pf: FloatArray, vf: FloatArray, prms: list[FilterParams], T: float, method: str,
@@ -955,7 +951,7 @@ def multi_sampled_data_feasible(
 
 def multi_sampled_data_filter(
     p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Any, params: FilterParams | None = None, *,
-    dt: float, method: str = "one-step", domain: LipschitzDomain | None = None, **kw: Any,
+    dt: float, method: str = "one-step", domain: LipschitzDomain | None = None, endpoint_only: bool = False,
 ) -> FloatArray:
     r"""The sampled-data filter for several obstacles: every obstacle's certificate at once.
 
@@ -973,7 +969,9 @@ def multi_sampled_data_filter(
     :math:`\square` Recursive feasibility is not claimed: two obstacles close together can
     leave no admissible input (measured by ``cbfverify verify``'s ``sd-multi`` row).
     Where the joint problem is infeasible the output is a best effort outside the
-    guarantee (the candidate with the largest smallest relative residual).
+    guarantee (the candidate with the largest smallest relative residual). ``endpoint_only``
+    is False but in the refutation check of ``verify``'s ``sd-multi`` row and its tests: the
+    one-step margin at the hold's endpoint only, a deliberately unsound certificate.
     """
     params = resolve_params(params)
     dt = _check_dt(dt)
@@ -982,7 +980,8 @@ def multi_sampled_data_filter(
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         s = saturate(uf, params.u_max)
-        a, b, mag, _ = _multi_rows(pf, vf, prms, dt, method, _resolve_domain(domain), **kw)
+        a, b, mag, _ = _multi_rows(pf, vf, prms, dt, method, _resolve_domain(domain),
+                                   endpoint_only=bool(endpoint_only))
         out, _ = _project(s, a, b, mag, params.u_max)
         bad = ~np.isfinite(out).all(axis=1)
         out[bad] = s[bad]

@@ -188,6 +188,14 @@ def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _float64(literal: str) -> float:
+    # json reads 1e400 as inf: the message would then report a value the file does not hold.
+    x = float(literal)
+    if not math.isfinite(x):
+        raise InvalidArgument(f"the number {literal} is beyond float64 (a scene's numbers are float64)")
+    return x
+
+
 def load_scene(path: str | Path) -> Scene:
     """Read a scene file (JSON, format in the module docstring).
 
@@ -199,14 +207,14 @@ def load_scene(path: str | Path) -> Scene:
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_text(encoding="utf-8-sig")  # a byte-order mark, as some editors write, is not content
     except OSError as err:
         raise InvalidArgument(f"scene file {str(p)!r}: cannot be read ({err.strerror or err})") from None
     except UnicodeDecodeError as err:
         raise InvalidArgument(f"scene file {str(p)!r}: not UTF-8 text (byte {err.start}: {err.reason}); a scene "
                               "is a JSON file") from None
     try:
-        data = json.loads(text, object_pairs_hook=_no_duplicate_keys)
+        data = json.loads(text, object_pairs_hook=_no_duplicate_keys, parse_float=_float64)
     except RecursionError:  # json's decoder recurses once per level: [[[[...]]]] 1,000 deep
         raise InvalidArgument(f"scene file {str(p)!r}: nested too deeply to be a scene (a scene is "
                               '{"obstacles": [{"center": [x, y], "radius": r}, ...]})') from None

@@ -347,3 +347,22 @@ def test_the_field_figure_frames_the_trajectories_not_a_huge_obstacle() -> None:
                                            {"center": [0.0, 1e6], "radius": 999_990.0}]})
     x0, x1, y0, y1 = _field_extent(paths, p0, goal, scene)
     assert -0.3 < x0 < 0 and 4 < x1 < 4.3 and -1.8 < y0 < -1.5 and 1 < y1 < 1.3  # the small disk included
+
+
+def test_a_velocity_below_the_domain_reaches_the_filters_as_zero() -> None:
+    # A parked robot's velocity decays geometrically; montecarlo --scene --horizon 1500 reached
+    # components below 1e-60 and ended with cbfverify.multi's domain error about one state.
+    from cbfverify.montecarlo.multi import V_FLOOR, default_field_rows, field_trajectory
+    from cbfverify.multi import in_range
+
+    scene = scene_from_dict({"obstacles": [{"center": [0.0, 0.0], "radius": 1.0},
+                                           {"center": [2.5, 1.0], "radius": 0.5}]})
+    obs = scene.obstacles
+    p = np.array([[-3.0, 0.3]])
+    # V_FLOOR is the lower edge of the domain: the smallest accepted nonzero magnitude.
+    assert in_range(p, np.array([[V_FLOOR, 0.0]]), obs).all()
+    assert not in_range(p, np.array([[np.nextafter(V_FLOOR, 0.0), 0.0]]), obs).any()
+    prot = Protocol(horizon=0.05)
+    for row in default_field_rows():
+        tr = field_trajectory((-3.0, 0.3), (1e-61, -3e-70), (4.0, -0.5), prot, scene, row)
+        assert np.isfinite(tr.u).all(), row.name

@@ -8,6 +8,7 @@ import pytest
 from cbfverify import FilterParams, InvalidArgument
 from cbfverify.checks.intersample import _s2_mixture
 from cbfverify.checks.sampled_data import multi_claims
+from cbfverify.errors import InvalidType
 from cbfverify.multi import Obstacle
 from cbfverify.sampled_data import (
     multi_in_second_order_set,
@@ -48,5 +49,27 @@ def test_row_confirms_the_filter_and_refutes_the_broken_one() -> None:
 def test_bad_obstacles_are_named() -> None:
     with pytest.raises(InvalidArgument, match="obstacles"):
         multi_sampled_data_filter([2.0, 0.0], [0.0, 0.0], [0.0, 0.0], [], PRM, dt=0.01)
-    with pytest.raises(InvalidArgument, match=r"obstacles\[1\]"):
+    with pytest.raises(InvalidType, match=r"obstacles\[1\]"):  # multi_filter's class for it
         multi_sampled_data_feasible([2.0, 0.0], [0.0, 0.0], [Obstacle((0.0, 0.0), 1.0), (3.0, 1.0)], PRM, dt=0.01)
+
+
+def test_bad_obstacles_are_the_toolkits_errors_as_in_multi_filter() -> None:
+    # obstacles=None, an int, a bare Obstacle or a tuple in its place: Python's TypeError before.
+    from cbfverify.multi import Obstacle, multi_filter
+    from cbfverify.sampled_data import multi_in_second_order_set, multi_sampled_data_feasible, multi_sampled_data_filter
+
+    o = Obstacle((0.0, 0.0), 1.0)
+    p, v, u = np.array([-1.5, 0.2]), np.array([1.0, 0.0]), np.array([1.5, -1.0])
+    calls = (lambda obs: multi_sampled_data_filter(p, v, u, obs, dt=0.01),
+             lambda obs: multi_sampled_data_feasible(p, v, obs, dt=0.01),
+             lambda obs: multi_in_second_order_set(p, v, obs),
+             lambda obs: multi_filter(p, v, u, obs))
+    for fn in calls:
+        for bad, err in ((None, InvalidType), (3, InvalidType), ([(0.0, 0.0)], InvalidType), ([], InvalidArgument)):
+            with pytest.raises(err):
+                fn(bad)
+        fn(o)  # one Obstacle stands for a list of one, everywhere
+    one = multi_sampled_data_filter(p, v, u, o, dt=0.01)
+    assert np.array_equal(one, multi_sampled_data_filter(p, v, u, [o], dt=0.01))
+    with pytest.raises(TypeError, match="multi_sampled_data_filter.*'foo'"):
+        multi_sampled_data_filter(p, v, u, [o], dt=0.01, foo=1)  # type: ignore[call-arg]

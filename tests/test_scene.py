@@ -103,3 +103,14 @@ def test_a_scene_is_a_problems_obstacles():
     assert Problem(obstacles=list(s.obstacles)).obstacles == s.obstacles
     with pytest.raises(InvalidArgument, match="nonempty sequence of Obstacle"):
         Problem(obstacles=["x"])  # type: ignore[list-item]
+
+
+def test_a_number_beyond_float64_is_named_and_a_byte_order_mark_is_skipped(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    big = tmp_path / "big.json"
+    big.write_text('{"obstacles": [{"center": [0, 0], "radius": 1e400}]}')
+    with pytest.raises(InvalidArgument, match=r"1e400 is beyond float64") as info:
+        load_scene(big)
+    assert "inf" not in str(info.value)
+    bom = tmp_path / "bom.json"
+    bom.write_bytes(b'\xef\xbb\xbf{"obstacles": [{"center": [0, 0], "radius": 1}]}')
+    assert load_scene(bom).obstacles[0].radius == 1.0

@@ -80,6 +80,7 @@ __all__ = [
     "FieldRowResult",
     "FieldTrajectory",
     "GOAL_TOL",
+    "V_FLOOR",
     "attribute_field",
     "default_field_rows",
     "sampled_data_field_row",
@@ -228,6 +229,11 @@ class _StepOut:
     h_between: NDArray[np.float64] | None
 
 
+#: Velocity components of smaller magnitude reach the filters as 0 (:func:`_step`): the lower edge
+#: of :func:`cbfverify.multi.in_range`'s domain (``tests/test_montecarlo_field.py`` checks the two agree).
+V_FLOOR: float = 1e-60
+
+
 def _step(st: NDArray[np.float64], goal: NDArray[np.float64], row: FieldRow, protocol: Protocol,
           scene: Scene, step: int = 0) -> _StepOut:
     """One step of every trial (command from the sample, held for one step); ``st`` updated in place."""
@@ -237,10 +243,15 @@ def _step(st: NDArray[np.float64], goal: NDArray[np.float64], row: FieldRow, pro
     v = st[:, 2:4].copy()
     h = field_h(p, scene)
     un = nominal_pd(p, v, goal, protocol.kp, protocol.kd)
-    u0, infeasible = row.fn(p, v, un, obs, prm)
+    # The filters see a velocity component below V_FLOOR as 0: a parked robot's velocity decays
+    # geometrically, and after several hundred seconds (--horizon 1500) left cbfverify.multi's
+    # domain, which ended the study with an error about one state. The change of the data is far
+    # below every rounding of the command; the integrator keeps the true state.
+    vf = np.where(np.abs(v) < V_FLOOR, 0.0, v)
+    u0, infeasible = row.fn(p, vf, un, obs, prm)
     u0 = row_output(u0, p.shape[0], row.name, step)
     u = saturate(u0, prm.u_max) if protocol.clip else u0
-    viol = _violations(p, v, u, obs, prm)
+    viol = _violations(p, vf, u, obs, prm)
     hb = _min_h_between(p, v, u, protocol.dt, obs, prm) if protocol.collision == "intersample" else None
     integrate_step(st, p, v, u, protocol)
     return _StepOut(u, un, u0, np.asarray(infeasible, dtype=np.bool_), viol, h, hb)
