@@ -136,6 +136,7 @@ __all__ = [
     "in_range",
     "multi_constraints",
     "multi_feasible",
+    "obstacle_list",
     "multi_filter",
     "multi_filter_halfplanes",
     "sequential_filter",
@@ -221,7 +222,12 @@ class MultiFilterResult:
     active
         ``(..., K)`` constraints tight at ``u`` (within their rounding bound); False where infeasible.
     norm_active
-        ``(...)`` the disk :math:`\|u\| \le U_{\max}` is tight at ``u`` (only with ``norm_bound``).
+        ``(...)`` the disk :math:`\|u\| \le U_{\max}` is tight at ``u`` (only with ``norm_bound``), in the
+        same sense: ``u`` is on the circle within the chosen candidate's rounding radius (so a
+        saturated command, on the circle up to the roundings of (13), is tight). Where a row is
+        solved exactly (``error_bound`` then the rounding's :math:`u\|u\|_1 + 2^{-1073}`),
+        ``active`` and ``norm_active`` are those of the exact minimiser, which may find the float
+        command a rounding inside the circle.
     error_bound
         ``(...)`` an *estimate* of :math:`\|u - u^\star\|` (NaN where infeasible): first order
         in the unit roundoff, not a rigorous bound. For a float answer it is the largest
@@ -277,18 +283,34 @@ class MultiFilterResult:
             raise InvalidArgument("MultiFilterResult: error_bound must be >= 0 where feasible, NaN elsewhere")
 
 
-def _check_obstacles(obstacles: Sequence[Obstacle]) -> tuple[FloatArray, FloatArray]:
+def obstacle_list(obstacles: Obstacle | Sequence[Obstacle]) -> list[Obstacle]:
+    """The obstacles as a list, validated as every function of this module takes them.
+
+    One :class:`Obstacle` stands for a list of one.
+
+    Raises
+    ------
+    InvalidType
+        Not a sequence, or an element that is not an :class:`Obstacle`.
+    InvalidArgument
+        No obstacle.
+    """
     if isinstance(obstacles, Obstacle):
-        obstacles = [obstacles]
+        return [obstacles]
     try:
         obs = list(obstacles)
     except TypeError:
         raise InvalidType(f"obstacles={obstacles!r} must be a sequence of Obstacle") from None
     if not obs:
         raise InvalidArgument("obstacles must contain at least one Obstacle")
-    for o in obs:
+    for k, o in enumerate(obs):
         if not isinstance(o, Obstacle):
-            raise InvalidType(f"obstacles must contain Obstacle instances, got {o!r}")
+            raise InvalidType(f"obstacles[{k}]={o!r} must be a cbfverify.multi.Obstacle")
+    return obs
+
+
+def _check_obstacles(obstacles: Sequence[Obstacle]) -> tuple[FloatArray, FloatArray]:
+    obs = obstacle_list(obstacles)
     return np.array([o.center for o in obs], dtype=np.float64), np.array([o.radius for o in obs])
 
 
