@@ -59,7 +59,7 @@ import math
 import numba
 import numpy as np
 
-from cbfverify._multi_kernels import _GAMMA9, _b_bound, _ecbf
+from cbfverify._multi_kernels import _GAMMA9, _active_row, _b_bound, _ecbf
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
@@ -84,20 +84,6 @@ def _kept(bnd, tx, ty, x, y, u_max, exact_rel, uu, AX, AY, BS, GG):  # type: ign
             sc = max(sc, BS[j] / math.sqrt(AX[j] * AX[j] + AY[j] * AY[j]))
     sc += u_max
     return bnd <= exact_rel * uu * sc
-
-
-@numba.njit(cache=True, error_model="numpy", inline="always")
-def _active(i, x, y, rc, on, gb, uu, AX, AY, BB, BS, NA, GG, active):  # type: ignore[no-untyped-def]
-    """``multi_rows``' ``active`` at the answer (x, y) of radius ``rc`` lying on line ``on`` (-1: none), into row i."""
-    for m in range(GG.shape[0]):
-        if m == on and GG[m]:
-            active[i, m] = True
-        elif GG[m]:
-            rm = BB[m] - (AX[m] * x + AY[m] * y)
-            em = NA[m] * rc + gb * BS[m] + 8 * uu * (abs(AX[m] * x) + abs(AY[m] * y))
-            active[i, m] = abs(rm) <= em
-        else:
-            active[i, m] = False
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -159,7 +145,7 @@ def disk_rows(pf, vf, tf, centres, radii, lam, u_max, eps, cert, exact_rel, gamm
                         lines_ok = lines_ok and (r < -f * (e0 + NA[j] * s))
                 if lines_ok and _kept(s, tx, ty, x, y, u_max, exact_rel, uu, AX, AY, BS, GG):
                     bound[i] = s
-                    _active(i, tx, ty, s, -1, gb, uu, AX, AY, BB, BS, NA, GG, active)
+                    _active_row(i, tx, ty, s, -1, -1, gb, uu, AX, AY, BB, BS, NA, GG, active)
                     norm_active[i] = abs(dres) <= 2 * u_max * s + s * s + 16 * uu * (n2 + um2)
                     continue
         elif dt <= 16 * uu * um2:
@@ -171,7 +157,7 @@ def disk_rows(pf, vf, tf, centres, radii, lam, u_max, eps, cert, exact_rel, gamm
                 u_out[i, 0] = x6
                 u_out[i, 1] = y6
                 bound[i] = r6
-                _active(i, x6, y6, r6, j6, gb, uu, AX, AY, BB, BS, NA, GG, active)
+                _active_row(i, x6, y6, r6, j6, -1, gb, uu, AX, AY, BB, BS, NA, GG, active)
                 norm_active[i] = True
                 continue
         # Not kept: certificate 5 (module docstring), else flagged for multi_rows.

@@ -147,6 +147,24 @@ def _sift_down(heap, m, pos, dist):  # type: ignore[no-untyped-def]
         pos = s
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _active_row(i, x, y, rc, on1, on2, gb, uu, ax, ay, b, bscale, na, g, active):  # type: ignore[no-untyped-def]
+    """``active`` of row ``i`` at the answer (x, y) of radius ``rc`` on lines ``on1``, ``on2`` (-1: none).
+
+    The guarded lines the answer lies on, and the guarded lines whose residual is within its
+    estimate ``e``; the formula of :func:`multi_rows` and of ``cbfverify._multi_disk``.
+    """
+    for j in range(g.shape[0]):
+        if (j == on1 or j == on2) and g[j]:
+            active[i, j] = True
+        elif g[j]:
+            r = b[j] - (ax[j] * x + ay[j] * y)
+            e = na[j] * rc + gb * bscale[j] + 8 * uu * (abs(ax[j] * x) + abs(ay[j] * y))
+            active[i, j] = abs(r) <= e
+        else:
+            active[i, j] = False
+
+
 @numba.njit(cache=True, error_model="numpy")
 def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_only, lo, hi, cert, exact_rel, gamma_b,
                uu, u_out, yes, no, exact, bound, active, norm_active):  # type: ignore[no-untyped-def]
@@ -483,15 +501,7 @@ def multi_rows(pf, vf, tf, centres, radii, lam, u_max, eps, norm_bound, feas_onl
         u_out[i, 0] = xh
         u_out[i, 1] = yh
         rc = re[ch]
-        for j in range(k):
-            if (j == onj[ch] or j == onk[ch]) and g[j]:
-                active[i, j] = True
-            elif g[j]:
-                r = b[j] - (ax[j] * xh + ay[j] * yh)
-                e = na[j] * rc + gb * bscale[j] + 8 * uu * (abs(ax[j] * xh) + abs(ay[j] * yh))
-                active[i, j] = abs(r) <= e
-            else:
-                active[i, j] = False
+        _active_row(i, xh, yh, rc, onj[ch], onk[ch], gb, uu, ax, ay, b, bscale, na, g, active)
         if norm_bound:
             if on_circ[ch]:
                 norm_active[i] = True

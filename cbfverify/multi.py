@@ -136,9 +136,9 @@ __all__ = [
     "in_range",
     "multi_constraints",
     "multi_feasible",
-    "obstacle_list",
     "multi_filter",
     "multi_filter_halfplanes",
+    "obstacle_list",
     "sequential_filter",
 ]
 
