@@ -134,3 +134,19 @@ def test_a_read_only_package_directory_is_never_written(tmp_path: Path) -> None:
     obs = [multi.Obstacle((0.5, 0.5), 0.3), multi.Obstacle((-0.4, 0.6), 0.2)]
     assert out["sf"] == safety_filter(ps, vs, us).tolist()
     assert out["mf"] == multi.multi_filter(ps, vs, us, obs).u.tolist()
+
+
+#: The design card's top level, and the repository's own files: anything else tracked at the root
+#: is a stray output (two Monte Carlo JSON files were once committed there by accident).
+_ROOT_ENTRIES = {".ci", ".gitignore", "CHANGELOG.md", "README.md", "analyses", "benchmarks", "cbfverify",
+                 "docs", "proofs", "pyproject.toml", "tests"}
+
+
+def test_the_repository_root_tracks_only_the_design_cards_entries() -> None:
+    try:
+        out = subprocess.run(["git", "-C", str(ROOT), "ls-files"], capture_output=True, text=True, check=True,
+                             timeout=60).stdout
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("not a git checkout (an sdist or an installed copy)")
+    top = {line.split("/", 1)[0] for line in out.splitlines() if line}
+    assert top <= _ROOT_ENTRIES, f"stray files at the repository root: {sorted(top - _ROOT_ENTRIES)}"
