@@ -75,7 +75,11 @@ than :math:`4E_j`; the rest go to rational arithmetic (half-planes: exact) or to
 (line-circle points). This decision is exact for the half-plane problem, and for the disk up
 to 256-bit ties, *provided* the first-order bounds hold with the factor 4 (what the
 ``multi-kkt`` row and the tests check, not a proof) and the state lies in the domain of
-:func:`in_range` (magnitudes in :math:`[10^{-60}, 10^{60}]`; outside it the functions raise).
+:func:`in_range` (magnitudes in :math:`[10^{-60}, 10^{60}]`). Outside it no float decision is
+taken: :func:`multi_filter` and :func:`multi_feasible` solve such a state by the exact selection
+(rational arithmetic, 256 bits for the line-circle points; milliseconds per state), with the
+safeguard (16) decided on the correctly rounded :math:`\|A_k\|^2` as the single-obstacle
+fallback decides it; :func:`sequential_filter` and :func:`multi_filter_halfplanes` refuse it.
 Parameters for which the reference needs its strict kernels
 (:func:`cbfverify._kernels.needs_strict`: ``u_max < 2**-480`` or ``eps < 2**-960``) are refused.
 
@@ -166,6 +170,8 @@ _CHUNK_ELEMENTS = 2**21
 # mpmath precision of the line-circle fallback: the decision is at 256 bits, far below
 # the float64 rounding it arbitrates (2^-53); a tie within 2^-200 is counted feasible.
 _MP_BITS = 256
+# The largest finite float64: an exact answer beyond the range is returned as it (_rounded).
+_FMAX = 1.7976931348623157e308
 
 
 def _chunk_rows(k: int, norm_bound: bool) -> int:
@@ -218,7 +224,7 @@ class MultiFilterResult:
         ``(..., 2)`` the minimiser; NaN where the constraint set is empty.
     feasible
         ``(...)`` whether the constraint set is nonempty (decided as :func:`multi_feasible`
-        decides it, within the domain of :func:`in_range`).
+        decides it).
     active
         ``(..., K)`` constraints tight at ``u`` (within their rounding bound); False where infeasible.
     norm_active
@@ -234,7 +240,9 @@ class MultiFilterResult:
         distance from ``u`` to a candidate that could still be the minimiser, plus that
         candidate's first-order radius :math:`\rho`; a float answer is kept only where this is at
         most :math:`2^{20}u\,S` (:data:`_EXACT_REL`, ``S`` the data's scale), otherwise the row is
-        solved exactly and the value is the rounding of the exact answer, :math:`u\|u\|_1`.
+        solved exactly and the value is the rounding of the exact answer, :math:`u\|u\|_1` (plus
+        twice the smallest subnormal), infinite where a component of the exact answer lies beyond
+        the float64 range (``u`` then holds the largest finite float64 of its sign).
     """
 
     u: FloatArray
@@ -373,9 +381,11 @@ def in_range(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
     :math:`[10^{-60}, 10^{60}]`, every radius, ``lam`` and ``u_max`` in that range, and the
     magnitude sum :math:`B_k` of :math:`b_k` (:func:`cbfverify.rounding.b_error_bound`) in
     :math:`[10^{-120}, 10^{120}]`. There no product the candidates' formulas form overflows or
-    underflows beyond what the bounds carry. :func:`multi_filter`, :func:`multi_feasible` and
-    :func:`sequential_filter` raise :class:`~cbfverify.errors.InvalidArgument` for a batch with a
-    state outside it (they have no extended-range fallback); callers filter with this mask first.
+    underflows beyond what the bounds carry. :func:`multi_filter` and :func:`multi_feasible`
+    solve a state outside it exactly (the exact selection: correct at any magnitude, but
+    milliseconds per state instead of nanoseconds); :func:`sequential_filter` and
+    :func:`multi_filter_halfplanes` raise :class:`~cbfverify.errors.InvalidArgument` for a batch with
+    a state outside it (they have no extended-range fallback); callers filter with this mask first.
 
     Parameters
     ----------
@@ -415,14 +425,6 @@ def _guard(p: FloatArray, v: FloatArray, centres: FloatArray, radii: FloatArray,
     """The safeguard mask G (16) of one state, on the float ||A_k||^2 (as the kernels decide it)."""
     ax, ay, _, _ = _coefficients(p.reshape(1, 2), v.reshape(1, 2), centres, radii, prm.lam)
     return np.asarray(((ax * ax + ay * ay) >= prm.eps)[0], dtype=np.bool_)
-
-
-def _domain_error(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: FloatArray, prm: FilterParams,
-                  bad: int) -> None:
-    """The compiled kernel found state ``bad`` outside the domain: raise :func:`_check_domain`'s error."""
-    _check_domain(pf, vf, centres, radii, prm)
-    # Unreachable unless the kernel's domain test and in_range disagree, which is a bug of ours.
-    raise VerificationError(f"internal: the compiled multi kernel rejected state {bad} that in_range accepts")
 
 
 def _check_domain(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: FloatArray,
@@ -952,6 +954,54 @@ def _rational_candidates(rows: Sequence[tuple[Fraction, Fraction, Fraction]], tx
     return cands
 
 
+def _rounded(q: Fraction) -> float:
+    """``q`` rounded to the nearest float64 (CPython's ``int / int``), or the largest finite float64 of its sign.
+
+    Only a state outside :func:`in_range` can have a minimiser beyond the float64 range (a
+    projection ``b_k A_k / ||A_k||^2`` with ``b_k`` near 1e308 ...); the caller reports an infinite
+    error bound for it (:func:`_bound_of`), as the single-obstacle fallback returns such a value.
+    """
+    try:
+        return float(q)
+    except OverflowError:
+        return _FMAX if q > 0 else -_FMAX
+
+
+def _bound_of(x: float, y: float) -> float:
+    """The error bound of an exact answer rounded once: half an ulp per component (2^-1074 for subnormals).
+
+    Infinite for a component clamped to the largest float64 (:func:`_rounded`): the exact value may lie
+    beyond it. (256-bit ties of the line-circle points aside, as :func:`_exact_select` says.)
+    """
+    if abs(x) == _FMAX or abs(y) == _FMAX:
+        return math.inf
+    return _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
+
+
+def _exact_guard(p: tuple[float, float], v: tuple[float, float], centres: FloatArray, radii: FloatArray,
+                 prm: FilterParams) -> NDArray[np.bool_]:
+    r"""The safeguard mask G (16) of one state outside :func:`in_range`: :math:`\mathrm{RN}(\|A_k\|^2) \ge \epsilon`.
+
+    There the float :math:`\|A_k\|^2` the kernels compare with :math:`\epsilon` may itself have over-
+    or underflowed, so the comparison is made, as the single-obstacle fallback makes it
+    (``docs/numerics.md``), with the float64 nearest to the exact :math:`\|A_k\|^2` of the exact
+    rational inputs (``+inf`` beyond the range).
+    """
+    F = Fraction
+    out = np.zeros(len(radii), dtype=np.bool_)
+    for k in range(len(radii)):
+        dx = F(float(p[0])) - F(float(centres[k, 0]))
+        dy = F(float(p[1])) - F(float(centres[k, 1]))
+        ax, ay, _ = formulas.ecbf_coefficients(dx, dy, F(float(v[0])), F(float(v[1])), F(prm.lam),
+                                               F(float(radii[k])))
+        try:
+            a2 = float(ax * ax + ay * ay)
+        except OverflowError:
+            a2 = math.inf
+        out[k] = a2 >= prm.eps
+    return out
+
+
 def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float, float], centres: FloatArray,
                   radii: FloatArray, g: NDArray[np.bool_], prm: FilterParams,
                   norm_bound: bool) -> tuple[bool, float, float, list[bool], bool]:
@@ -992,7 +1042,7 @@ def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float
         act = [False] * k_all
         for k, (ax, ay, b) in zip(idx, rows, strict=True):
             act[k] = ax * bx + ay * by == b
-        return True, float(bx), float(by), act, False
+        return True, _rounded(bx), _rounded(by), act, False
     with mpmath.workprec(_MP_BITS):
         mp = mpmath.mpf
 
@@ -1030,14 +1080,15 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
     candidate's margin exceeds 4x its first-order error bound (module docstring), otherwise
     exactly in rational arithmetic for the half-planes, and for the line-circle points (with
     ``norm_bound``, whose square root is irrational) at 256 bits with ties within
-    :math:`2^{-200}` relative counted feasible. "Exact" holds under two conditions: the state
-    is in the domain of :func:`in_range` (else :class:`~cbfverify.errors.InvalidArgument`), and
-    the first-order bounds hold with the factor 4 (checked by ``multi-kkt`` and the tests, not
-    proved); strict parameters (:func:`cbfverify._kernels.needs_strict`) raise
-    :class:`~cbfverify.errors.InvalidParameter`. With one obstacle and ``norm_bound`` this is
-    Proposition II.4's test (18); without the disk a single guarded half-plane is always
-    nonempty. The safeguard set :math:`G` (16) is decided on the float :math:`\|A_k\|^2`, as
-    the single-obstacle filter decides it.
+    :math:`2^{-200}` relative counted feasible. A float decision is exact where the first-order
+    bounds hold with the factor 4 (checked by ``multi-kkt`` and the tests, not proved), on the
+    domain of :func:`in_range`; a state outside it is decided exactly by the same rational and
+    256-bit test, without a float decision (milliseconds per state). Strict parameters
+    (:func:`cbfverify._kernels.needs_strict`) raise :class:`~cbfverify.errors.InvalidParameter`.
+    With one obstacle and ``norm_bound`` this is Proposition II.4's test (18); without the disk a
+    single guarded half-plane is always nonempty. The safeguard set :math:`G` (16) is decided on
+    the float :math:`\|A_k\|^2`, as the single-obstacle filter decides it (outside the domain on
+    the correctly rounded one, as its fallback does).
 
     Parameters
     ----------
@@ -1092,7 +1143,7 @@ def _multi_feasible_impl(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacl
                                         np.empty((m, 2)), yes, no, np.empty(m, bool), np.empty(m),
                                         np.empty((m, k), bool), np.empty(m, bool))
         if bad >= 0:
-            _domain_error(pf, vf, centres, radii, prm, int(rows[bad]))
+            return _outside_domain_feasible(pf, vf, centres, radii, prm, norm_bound, fast).reshape(lead)[()]
         out[rows] = yes
         for r in rows[~yes & ~no]:
             g = _guard(pf[r], vf[r], centres, radii, prm)
@@ -1212,10 +1263,13 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     paper's lines 164 and 294, made exact in the plane (module docstring): the answer is the
     exact minimiser rounded, or a float candidate whose first-order error estimate
     (``error_bound``) is at most :math:`2^{20}u\,S` and which no other possible minimiser
-    contradicts. With one obstacle and no disk, on the domain of :func:`in_range` and
-    for parameters that do not need the reference's strict kernels (both enforced: the
-    function raises otherwise), the result equals :func:`cbfverify.safety_filter` value for
-    value (the projection candidate uses the arithmetic of
+    contradicts. A state outside the domain of :func:`in_range` (where those estimates do not
+    hold) is always solved exactly: the exact minimiser rounded once, at any magnitude of the
+    float inputs (milliseconds per state; a component beyond the float64 range is returned as
+    the largest finite float64 of its sign, with an infinite ``error_bound``). With one obstacle
+    and no disk, on the domain of :func:`in_range` and for parameters that do not need the
+    reference's strict kernels (which raise), the result equals :func:`cbfverify.safety_filter`
+    value for value (the projection candidate uses the arithmetic of
     :func:`cbfverify.formulas.projection_step`, and :math:`\tilde u` is tested by the same float
     comparison); only the sign of a zero may differ.
 
@@ -1241,7 +1295,7 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequen
     InvalidShape, NonFiniteInput, InvalidType
         Bad arrays or obstacles.
     InvalidArgument
-        A state outside :func:`in_range`.
+        No obstacle.
     InvalidParameter
         Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
     """
@@ -1429,12 +1483,74 @@ def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: 
                                         False, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, uo, yes, no, ex,
                                         bnd, active, norm_active)
     if bad >= 0:
-        _domain_error(pf, vf, centres, radii, prm, bad)
+        return _outside_domain(pf, vf, uf, tf, centres, radii, back, lead, prm, bool(norm_bound), fast)
     ok = _settle_rows(pf, vf, tf, centres, radii, prm, bool(norm_bound), uo, yes, no, ex, bnd, active, norm_active)
     if k != k_in:
         active = active[:, back]
     return MultiFilterResult(u=uo.reshape(*lead, 2), feasible=ok.reshape(lead), active=active.reshape(*lead, k_in),
                              norm_active=norm_active.reshape(lead), error_bound=bnd.reshape(lead))
+
+
+def _outside_domain(pf: FloatArray, vf: FloatArray, uf: FloatArray, tf: FloatArray, centres: FloatArray,
+                    radii: FloatArray, back: NDArray[np.intp], lead: tuple[int, ...], prm: FilterParams,
+                    norm_bound: bool, fast: bool) -> MultiFilterResult:
+    """A batch with states outside :func:`in_range`: those solved exactly, the others as any batch.
+
+    Outside the domain the float error bounds do not hold (module docstring), so no float answer is
+    kept there: each such state is solved by :func:`_exact_select` with the safeguard of
+    :func:`_exact_guard` (~1-10 ms per state at K = 8; the answer rounded once, as the exact
+    selection of any state). The states inside go through :func:`_multi_filter_impl` again as a
+    batch of their own, so their outputs are, bit for bit, what they are in a batch without the others.
+    ``centres``, ``radii`` are deduplicated, ``back`` maps the caller's obstacles to them.
+    """
+    inside = _in_range_mask(pf, vf, centres, radii, prm)
+    if inside.all():
+        # The kernels flagged a state that in_range accepts: their domain tests disagree, a bug of ours.
+        raise VerificationError("internal: a compiled multi kernel rejected a state that in_range accepts")
+    n, k = pf.shape[0], len(radii)
+    uo = np.full((n, 2), np.nan)
+    feas = np.zeros(n, bool)
+    active = np.zeros((n, k), bool)
+    norm_active = np.zeros(n, bool)
+    bnd = np.full(n, np.nan)
+    idx = np.flatnonzero(inside)
+    if len(idx):
+        obs = [Obstacle((float(c[0]), float(c[1])), float(r)) for c, r in zip(centres, radii, strict=True)]
+        sub = _multi_filter_impl(pf[idx], vf[idx], uf[idx], obs, prm, norm_bound=norm_bound, fast=fast)
+        uo[idx], feas[idx], active[idx] = sub.u, sub.feasible, sub.active
+        norm_active[idx], bnd[idx] = sub.norm_active, sub.error_bound
+    for r in np.flatnonzero(~inside):
+        p, v = (float(pf[r, 0]), float(pf[r, 1])), (float(vf[r, 0]), float(vf[r, 1]))
+        g = _exact_guard(p, v, centres, radii, prm)
+        fe, x, y, a, na = _exact_select(p, v, (float(tf[r, 0]), float(tf[r, 1])), centres, radii, g, prm, norm_bound)
+        feas[r] = fe
+        if fe:
+            uo[r] = x, y
+            bnd[r] = _bound_of(x, y)
+            active[r] = a
+            norm_active[r] = na
+    if k != len(back):
+        active = active[:, back]
+    return MultiFilterResult(u=uo.reshape(*lead, 2), feasible=feas.reshape(lead),
+                             active=active.reshape(*lead, len(back)), norm_active=norm_active.reshape(lead),
+                             error_bound=bnd.reshape(lead))
+
+
+def _outside_domain_feasible(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: FloatArray,
+                             prm: FilterParams, norm_bound: bool, fast: bool) -> BoolArray:
+    """:func:`_outside_domain` for :func:`multi_feasible`: exact (:func:`_feasible_exact`) outside, a batch inside."""
+    inside = _in_range_mask(pf, vf, centres, radii, prm)
+    if inside.all():
+        raise VerificationError("internal: a compiled multi kernel rejected a state that in_range accepts")
+    out = np.zeros(pf.shape[0], bool)
+    idx = np.flatnonzero(inside)
+    if len(idx):
+        obs = [Obstacle((float(c[0]), float(c[1])), float(r)) for c, r in zip(centres, radii, strict=True)]
+        out[idx] = _multi_feasible_impl(pf[idx], vf[idx], obs, prm, norm_bound=norm_bound, fast=fast)
+    for r in np.flatnonzero(~inside):
+        p, v = (float(pf[r, 0]), float(pf[r, 1])), (float(vf[r, 0]), float(vf[r, 1]))
+        out[r] = _feasible_exact(p, v, centres, radii, _exact_guard(p, v, centres, radii, prm), prm, norm_bound)
+    return out
 
 
 def _settle_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
@@ -1463,8 +1579,7 @@ def _settle_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatA
         ok[r] = fe
         if fe:
             uo[r] = x, y
-            # Rounded once: half an ulp per component (2^-1074 for subnormals), 256-bit ties aside.
-            bnd[r] = _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
+            bnd[r] = _bound_of(x, y)
             active[r] = a
             norm_active[r] = na
     return ok

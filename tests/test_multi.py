@@ -114,9 +114,14 @@ def test_argument_errors() -> None:
         multi_filter(p, p, p, [], PRM)
     with pytest.raises(InvalidType):
         multi_filter(p, p, p, [((0, 0), 1)], PRM)  # type: ignore[list-item]
+    # Outside the domain: solved exactly (far from the obstacle, at rest: u~ = 0 is the answer);
+    # the naive composition, float arithmetic only, refuses it.
+    far = np.array([[1e160, 0.0]])
+    assert not multi.in_range(far, np.zeros((1, 2)), OBS1, PRM)
+    res = multi_filter(far, np.zeros((1, 2)), np.zeros((1, 2)), OBS1, PRM)
+    assert res.feasible[0] and (res.u == 0).all() and res.error_bound[0] <= 2 * 2.0**-1074
     with pytest.raises(InvalidArgument, match="outside the domain"):
-        multi_filter(np.array([[1e160, 0.0]]), np.zeros((1, 2)), np.zeros((1, 2)), OBS1, PRM)
-    assert not multi.in_range(np.array([[1e160, 0.0]]), np.zeros((1, 2)), OBS1, PRM)
+        sequential_filter(far, np.zeros((1, 2)), np.zeros((1, 2)), OBS1, PRM)
 
 
 def test_shapes_broadcast() -> None:
@@ -551,10 +556,11 @@ def test_in_range_boundary() -> None:
     below = np.array([[3e-50, 9e-61]])
     assert multi.in_range(inside, zero, obs, prm) and not multi.in_range(below, zero, obs, prm)
     assert multi_filter(inside, zero, zero, obs, prm).feasible[0]
-    for fn in (lambda: multi_filter(below, zero, zero, obs, prm), lambda: multi_feasible(below, zero, obs, prm),
-               lambda: sequential_filter(below, zero, zero, obs, prm)):
-        with pytest.raises(InvalidArgument, match="outside the domain"):
-            fn()
+    # Below the edge the state is solved exactly (here as inside: at rest, outside the obstacle).
+    out = multi_filter(below, zero, zero, obs, prm)
+    assert out.feasible[0] and (out.u == 0).all() and multi_feasible(below, zero, obs, prm)
+    with pytest.raises(InvalidArgument, match="outside the domain"):
+        sequential_filter(below, zero, zero, obs, prm)
     assert multi.in_range(np.array([[1e60, 0.0]]), zero, OBS1, PRM)
     assert not multi.in_range(np.array([[1.01e60, 0.0]]), zero, OBS1, PRM)
     # Radii and parameters outside [1e-60, 1e60] put every state outside.
@@ -726,3 +732,97 @@ def test_b_cancelling_to_zero_is_decided_exactly_on_a_generated_family() -> None
             assert bool(multi_filter(p, v, [[1.0, 1.0]], o, prm, norm_bound=True).feasible[0]) == want, (cx, vy, r)
     # The family reaches the float b = 0 of an empty set (the state the first-order estimate missed).
     assert zero_b >= 5
+
+
+# ---- states outside in_range: the exact selection at any magnitude ---------------------------------
+
+
+def _scaled(s: float, obs: list[Obstacle], prm: FilterParams) -> tuple[list[Obstacle], FilterParams]:
+    """The scene and parameters scaled by the power of two ``s``: (11)-(12) scale A by s, b by s^2, so u* by s."""
+    return ([Obstacle((o.center[0] * s, o.center[1] * s), o.radius * s) for o in obs],
+            FilterParams(lam=prm.lam, u_max=prm.u_max * s, eps=prm.eps * s * s))
+
+
+def _scaled_mismatches(s: float, k: int, norm_bound: bool, n: int, seed: int) -> list[str]:
+    """Where ``multi_filter`` / ``multi_feasible`` on the scaled batch (every state outside the domain)
+    disagree with the unscaled batch (inside it): feasibility must be identical, and ``u / s`` within
+    the two error bounds of the unscaled answer (the scaling is exact: powers of two, no underflow)."""
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng(seed), k, n, PRM)
+    sobs, sprm = _scaled(s, obs, PRM)
+    assert not multi.in_range(p * s, v * s, sobs, sprm).any()
+    a = multi_filter(p * s, v * s, u * s, sobs, sprm, norm_bound=norm_bound)
+    b = multi_filter(p, v, u, obs, PRM, norm_bound=norm_bound)
+    fa = multi_feasible(p * s, v * s, sobs, sprm, norm_bound=norm_bound)
+    bad = []
+    for i in range(n):
+        if not (a.feasible[i] == b.feasible[i] == fa[i]):
+            bad.append(f"state {i}: feasible {a.feasible[i]}, {fa[i]} scaled against {b.feasible[i]}")
+        elif b.feasible[i]:
+            err = float(np.abs(a.u[i] / s - b.u[i]).sum())
+            if not err <= b.error_bound[i] + a.error_bound[i] / s:
+                bad.append(f"state {i}: |u/s - u| = {err:.3g} beyond the bounds")
+            if not (a.active[i] == b.active[i]).all():
+                bad.append(f"state {i}: active {a.active[i]} against {b.active[i]}")
+    return bad
+
+
+@pytest.mark.parametrize("s", [2.0**-250, 2.0**250])
+@pytest.mark.parametrize(("k", "norm_bound"), [(1, False), (3, False), (8, False), (2, True), (5, True)])
+def test_states_outside_the_domain_are_solved_exactly_at_any_scale(s: float, k: int, norm_bound: bool) -> None:
+    # Was InvalidArgument for the whole batch. The scaled batch is answered by the exact selection,
+    # the unscaled one by the kernels: the same problem, so the same answers within the bounds.
+    assert _scaled_mismatches(s, k, norm_bound, 60, seed=k) == []
+
+
+def test_an_exact_path_that_ignores_the_disk_outside_the_domain_is_caught(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = multi._exact_select
+
+    def no_disk(*args: Any) -> Any:
+        return real(*args[:-1], False)
+
+    monkeypatch.setattr(multi, "_exact_select", no_disk)
+    assert len(_scaled_mismatches(2.0**-250, 2, True, 60, seed=2)) > 5
+
+
+def test_a_batch_mixing_both_sides_of_the_domain_keeps_the_inside_rows_bits() -> None:
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng(7), 3, 300, PRM)
+    pf, vf = p.copy(), v.copy()
+    pf[5] = [1e70, 0.0]  # far beyond the domain: at rest far away, u~ itself
+    vf[9] = [1e-70, 0.0]  # a velocity component below it (a parked robot's)
+    for nb in (False, True):
+        res = multi_filter(pf, vf, u, obs, PRM, norm_bound=nb)
+        keep = np.setdiff1d(np.arange(300), [5, 9])
+        alone = multi_filter(pf[keep], vf[keep], u[keep], obs, PRM, norm_bound=nb)
+        for f in ("u", "feasible", "active", "norm_active", "error_bound"):
+            assert np.array_equal(getattr(res, f)[keep], getattr(alone, f), equal_nan=True), f
+        one = multi_filter(pf[[9]], np.array([[0.0, 0.0]]), u[[9]], obs, PRM, norm_bound=nb)
+        assert res.feasible[9] and np.abs(res.u[9] - one.u[0]).sum() <= 1e-12 * (1 + np.abs(one.u[0]).sum())
+        assert multi_feasible(pf, vf, obs, PRM, norm_bound=nb)[[5, 9]].all()
+    t = multi.saturate(u[5], PRM.u_max)
+    assert np.array_equal(multi_filter(pf, vf, u, obs, PRM).u[5], t)
+
+
+def test_an_exact_answer_beyond_the_float_range_is_the_largest_float_with_an_infinite_bound() -> None:
+    # lam = 10 (k1 = 20, k0 = 100), d = (-1e307, 0), v = (1e308, 0) toward the obstacle: b is about
+    # 100 |d|^2 and the projection's step b / ||A|| about 50 |d| = 5e308, beyond float64 (the float
+    # kernels' intermediates overflow: the state is outside the domain).
+    prm = FilterParams(lam=10.0)
+    p, v, obs = [[-1e307, 0.0]], [[1e308, 0.0]], [Obstacle((0.0, 0.0), 1.0)]
+    assert not multi.in_range(p, v, obs, prm)
+    res = multi_filter(p, v, [[0.0, 0.0]], obs, prm)
+    assert res.feasible[0] and res.u[0, 0] == -np.finfo(float).max and res.error_bound[0] == np.inf
+    assert res.u[0, 1] == 0 and res.active[0, 0]
+    exact = multi._rounded(Fraction(-3) * Fraction(10**200) ** 2)  # any value that large clamps the same
+    assert exact == -np.finfo(float).max
+
+
+def test_the_exact_safeguard_compares_the_correctly_rounded_norm() -> None:
+    # ||A||^2 = 4 |p - c|^2 with |p - c| = 2^-600: 2^-1198 rounds to 0 in float64 but not exactly;
+    # RN(2^-1198) = 0 < eps, unguarded: the line is no constraint and u~ is the answer.
+    obs = [Obstacle((0.0, 0.0), 1.0)]
+    g = multi._exact_guard((2.0**-600, 0.0), (0.0, 0.0), np.zeros((1, 2)), np.ones(1), PRM)
+    assert not g[0]
+    g = multi._exact_guard((1e-70, 0.0), (0.0, 0.0), np.zeros((1, 2)), np.ones(1), FilterParams(eps=4e-140))
+    assert g[0] == (float(Fraction(4) * Fraction(1e-70) ** 2) >= 4e-140)
+    res = multi_filter([[2.0**-600, 0.0]], [[0.0, 0.0]], [[1.0, 0.5]], obs, PRM)
+    assert res.feasible[0] and (res.u[0] == [1.0, 0.5]).all() and not res.active[0, 0]

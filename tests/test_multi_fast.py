@@ -144,8 +144,10 @@ def test_rows_outside_domain_and_infeasible_fall_back() -> None:
     far = p.copy()
     far[5] = [1e70, 0.0]
     assert fast_flags(far, v, u, obs, prm)[0][5]
-    with pytest.raises(multi.InvalidArgument, match="state 5 .* outside the domain"):
-        multi_filter(far, v, u, obs, prm)
+    # Flagged, then solved exactly (outside in_range), and the other rows keep their bits.
+    res = multi_filter(far, v, u, obs, prm)
+    rest = multi_filter(np.delete(far, 5, 0), np.delete(v, 5, 0), np.delete(u, 5, 0), obs, prm)
+    assert res.feasible[5] and _bits(np.delete(res.u, 5, 0), rest.u)
     # Infeasible rows (random_scene's head-on approaches make some at K = 8): each is either
     # certified empty (certificate 4: u NaN) or flagged and answered as the general path answers it.
     obs8, p8, v8, u8 = mcheck.random_scene(np.random.default_rng(9), 8, 6000, prm)
@@ -305,7 +307,8 @@ def test_flat_path_equals_the_general_fast_path_bit_for_bit() -> None:
 
 def test_flat_path_leaves_errors_to_the_general_path() -> None:
     # A non-finite p, v or u_nom, a state outside the domain and strict parameters: the flat path
-    # returns None and multi_filter raises what the general path raises (same type and message).
+    # returns None and multi_filter raises what the general path raises (same type and message),
+    # or, outside the domain, answers as it answers (the exact selection: the same bits).
     prm = FilterParams()
     obs, p, v, u = mcheck.random_scene(np.random.default_rng(11), 3, 200, prm)
     cen, rad = multi._check_obstacles(obs)
@@ -314,6 +317,10 @@ def test_flat_path_leaves_errors_to_the_general_path() -> None:
         arrs = [p.copy(), v.copy(), u.copy()]
         arrs[which][7, 1] = val
         assert multi._multi_fast_flat(*arrs, cen, rad, back, 3, prm) is None
+        if val == 1e70:
+            flat, gen = multi_filter(*arrs, obs, prm), multi_filter(*(a.tolist() for a in arrs), obs, prm)
+            assert all(_bits(getattr(flat, f), getattr(gen, f)) for f in FIELDS)
+            continue
         with pytest.raises(CBFVerifyError) as flat_err:
             multi_filter(*arrs, obs, prm)
         with pytest.raises(CBFVerifyError) as gen_err:
@@ -380,14 +387,12 @@ def test_the_per_state_domain_test_implies_in_range() -> None:
     tiny = [Obstacle((1e-40, 0.5), 0.5), Obstacle((1.0, -0.5), 0.3)]
     assert fast_flags(p, v, u, tiny, prm)[0].all()
     assert_fast_contract(p, v, u, tiny, prm)
-    # Outside in_range (p_x - c_x = 1e-70): the same error as the general path.
+    # Outside in_range (p_x - c_x = 1e-70): the same exact answer as the general path.
     obs = scenes[0]
     bad = np.array([[1e-70, 0.0]])
-    with pytest.raises(CBFVerifyError) as fast_err:
-        multi_filter(bad, np.zeros((1, 2)), np.zeros((1, 2)), obs, prm)
-    with pytest.raises(CBFVerifyError) as gen_err:
-        multi._multi_filter_impl(bad, np.zeros((1, 2)), np.zeros((1, 2)), obs, prm, norm_bound=False, fast=False)
-    assert type(fast_err.value) is type(gen_err.value) and str(fast_err.value) == str(gen_err.value)
+    fast = multi_filter(bad, np.zeros((1, 2)), np.zeros((1, 2)), obs, prm)
+    gen = multi._multi_filter_impl(bad, np.zeros((1, 2)), np.zeros((1, 2)), obs, prm, norm_bound=False, fast=False)
+    assert all(_bits(getattr(fast, f), getattr(gen, f)) for f in FIELDS)
 
 
 def test_a_weaker_domain_test_is_caught() -> None:

@@ -177,12 +177,18 @@ def test_repeated_and_one_ulp_apart_obstacles_bitwise() -> None:
     assert_agree(p, v, u, [o, o, o2], prm)
 
 
-def test_domain_error_is_the_numpy_paths_error() -> None:
+def test_outside_the_domain_the_kernels_solve_exactly_where_the_numpy_path_refuses() -> None:
+    # The numpy path (the kernels' test reference) keeps the old refusal; multi_filter and
+    # multi_feasible answer such a state by the exact selection (tests/test_multi.py checks the
+    # answers at any scale): here at rest far from the obstacle, u~ = 0 itself.
     prm = FilterParams()
     obs = [Obstacle((0.0, 0.0), 1.0)]
     p = np.array([[2.0, 0.0], [1e70, 0.0]])
     v = np.zeros((2, 2))
-    for fn in (lambda: multi_filter(p, v, v, obs, prm), lambda: multi_feasible(p, v, obs, prm)):
+    res = multi_filter(p, v, v, obs, prm)
+    assert res.feasible.all() and (res.u == 0).all() and multi_feasible(p, v, obs, prm).all()
+    for fn in (lambda: multi._multi_filter_numpy(p, v, v, obs, prm),
+               lambda: multi._multi_feasible_numpy(p, v, obs, prm)):
         with pytest.raises(InvalidArgument, match="state 1 .* outside the domain of cbfverify.multi"):
             fn()
 
@@ -321,8 +327,12 @@ def test_single_fast_flags_and_falls_back() -> None:
     far = p.copy()
     far[5] = [1e70, 0.0]
     assert _fast_flags(far, v, u, o, prm)[1][5]
-    with pytest.raises(InvalidArgument, match="state 5 .* outside the domain"):
-        multi_filter(far, v, u, [o], prm)
+    # Flagged, then solved exactly (far away: u~ itself), the other rows with their bits.
+    res = multi_filter(far, v, u, [o], prm)
+    rest = multi_filter(np.delete(far, 5, 0), np.delete(v, 5, 0), np.delete(u, 5, 0), [o], prm)
+    assert np.array_equal(res.u[5], multi.saturate(u[5], prm.u_max)) and res.feasible[5]
+    for f in FIELDS:
+        assert np.array_equal(np.delete(getattr(res, f), 5, 0), getattr(rest, f), equal_nan=True), f
 
 
 def test_single_fast_shapes_and_duplicates() -> None:
