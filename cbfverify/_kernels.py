@@ -72,6 +72,19 @@ def _bad_scale(norm: float, u_max: float) -> bool:
     return (norm > u_max) & (u_max / norm < _NORMAL_MIN)
 
 
+def lam_underflows(lam: float) -> bool:
+    r"""Whether ``lam * lam`` is subnormal (or 0): then every state goes to the exact fallback.
+
+    ``b`` of (12) multiplies the computed :math:`\lambda^2` by :math:`\|d\|^2 - r_o^2`, which can be
+    as large as 2^1024; a subnormal :math:`\lambda^2` has lost bits to gradual underflow (its
+    relative error is unbounded), and no bound of :mod:`cbfverify.rounding` covers the product
+    (a reviewer's lam = 2^-540, r = 2^500: ``b`` was -0.0 for the exact 8.3e-25, and
+    ``is_feasible`` wrong). A parameter test (``lam < ~1.5e-154``); the kernels test it per
+    state (LLVM hoists it out of the loop), so the scalar path and the generated C agree.
+    """
+    return bool(lam * lam < _NORMAL_MIN)
+
+
 def needs_strict(u_max: float, eps: float) -> bool:
     """Whether the parameters are extreme enough that underflow can change a filter result.
 
@@ -97,7 +110,7 @@ def _filter_one(px, py, vx, vy, ux, uy, lam, u_max, ox, oy, r, eps, strict):  # 
     a2 = ax * ax + ay * ay
     # One comparison catches inf or NaN in any of these (a sum that overflows although
     # its terms do not only sends a harmless state to the fallback).
-    bad = not ((n2 + a2 + abs(b) + abs(sx) + abs(sy)) <= _BIG)
+    bad = (not ((n2 + a2 + abs(b) + abs(sx) + abs(sy)) <= _BIG)) | (lam * lam < _NORMAL_MIN)
     if strict:  # a compile-time constant in each caller below: no branch in the loop
         bad = bad | _bad_square(n2, ux, uy) | _bad_square(a2, dx, dy) | _bad_scale(norm, u_max)
     return sx, sy, bad
@@ -220,7 +233,7 @@ def _ecbf_batch_nb(p, v, a_out, b_out, flags, lam, ox, oy, r):  # type: ignore[n
         a_out[i, 0] = ax
         a_out[i, 1] = ay
         b_out[i] = b
-        bad = not (abs(ax) <= _BIG) or not (abs(ay) <= _BIG) or not (abs(b) <= _BIG)
+        bad = not (abs(ax) <= _BIG) or not (abs(ay) <= _BIG) or not (abs(b) <= _BIG) or lam * lam < _NORMAL_MIN
         flags[i] = bad
         count += bad
     return count
@@ -242,6 +255,11 @@ def _feasibility_batch_nb(p, v, out, flags, lam, u_max, ox, oy, r):  # type: ign
     """
     n = p.shape[0]
     count = 0
+    # The margin's floor for gradual underflow: 2**-996 covered b_error_bound's 20 subnormal
+    # spacings with room; its (20 + 8 lam + 3 lam^2) spacings grow with lam (inf where lam^2
+    # overflows: every state then decided exactly), so the floor grows with them.
+    floor = 2.0**-996 * (1.0 + (8.0 * lam + 3.0 * lam * lam) / 20.0)
+    lam_bad = lam * lam < _NORMAL_MIN
     for i in range(n):
         dx = p[i, 0] - ox
         dy = p[i, 1] - oy
@@ -266,8 +284,8 @@ def _feasibility_batch_nb(p, v, out, flags, lam, u_max, ox, oy, r):  # type: ign
         # The 20 subnormal spacings of gradual underflow are covered by asking |m| > 2**-996
         # as well: adding the subnormal 20 * 2**-1074 to every error would cost a
         # microcode assist per state. Margins that small go to the exact decision.
-        decided = (abs(m) > err) & (abs(m) > 2.0**-996)
-        bad = (not decided) or _bad_square(a2, dx, dy) or not (scale <= _BIG)
+        decided = (abs(m) > err) & (abs(m) > floor)
+        bad = (not decided) or _bad_square(a2, dx, dy) or not (scale <= _BIG) or lam_bad
         out[i] = m >= 0.0
         flags[i] = bad
         count += bad

@@ -354,6 +354,8 @@ def casadi_filter(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas
         # Compared as a quotient: norm * _NORMAL_MIN is subnormal for norm < 1 (slow on x86).
         bad_scale = (norm > u_max) * (u_max / norm < _NORMAL_MIN)
         bad = bad + _bad_square(n2, ux, uy) + _bad_square(a2k, dx, dy) + bad_scale
+    if _kernels.lam_underflows(lam):
+        bad = bad + 1  # a subnormal lam^2: every state to the fallback, as the kernels flag it
     return ca.Function(_FUNC, [p, v, u], [ca.vertcat(out_x, out_y), bad], ["p", "v", "u_nom"], ["u", "bad"])
 
 

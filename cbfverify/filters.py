@@ -116,8 +116,22 @@ def safety_filter(
 ScalarFilter = Callable[[float, float, float, float, float, float], tuple[float, float]]
 
 
+def _zero_signs(params: FilterParams) -> tuple[float, float]:
+    """The signs of the obstacle centre's components: the cache key :func:`_compiled_scalar` adds to ``params``.
+
+    ``FilterParams`` compares by value, so ``obstacle_center=(-0.0, -0.0)`` equals ``(0.0, 0.0)``;
+    the compiled constants are not equal (``px - (-0.0)`` keeps the sign of a zero ``px``, ``px - 0.0``
+    does not), and a cache keyed on ``params`` alone returned the first one's kernel for both
+    (``scalar_filter`` then differed from ``safety_filter`` in the sign of zeros, depending on the
+    process' history). The other fields are positive (validated): no signed zero there, and
+    ``eps = -0.0`` decides the safeguard as ``0.0`` does.
+    """
+    ox, oy = params.obstacle_center
+    return math.copysign(1.0, ox), math.copysign(1.0, oy)
+
+
 @functools.lru_cache(maxsize=64)
-def _compiled_scalar(params: FilterParams) -> ScalarFilter:
+def _compiled_scalar(params: FilterParams, signs: tuple[float, float]) -> ScalarFilter:
     # The parameters become compile-time constants: six arguments instead of twelve
     # halve numba's per-call dispatch cost, and the constants fold exactly (IEEE
     # arithmetic, no fast-math), so the result equals the batch kernel's bit for bit.
@@ -159,7 +173,8 @@ def scalar_filter(params: FilterParams | None = None) -> ScalarFilter:
     arguments and numba's ``TypeError`` for arguments that are not real numbers
     (:func:`safety_filter_scalar` turns the latter into :class:`~cbfverify.errors.InvalidType`).
     """
-    return _compiled_scalar(resolve_params(params))
+    prm = resolve_params(params)
+    return _compiled_scalar(prm, _zero_signs(prm))
 
 
 def _slow_scalar(

@@ -333,7 +333,7 @@ def _coefficients(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: Fl
         # elementwise IEEE in numpy (no FMA), hence equal bits.
         ax, ay, b = formulas.ecbf_coefficients(dx, dy, vx, vy, lam, radii[None, :])
         # The magnitude sum B of b (rounding.b_error_bound, whose gamma_9 already counts the
-        # rounding of d = p - p_k; its 20 eta underflow term, divided back, only enlarges B).
+        # rounding of d = p - p_k; its (20 + 8 lam + 3 lam^2) eta underflow term, divided back, only enlarges B).
         bscale = b_error_bound(dx, dy, vx, vy, lam, radii[None, :]) / gamma(9)
     if not (np.isfinite(b).all() and np.isfinite(bscale).all() and np.isfinite(ax * ax + ay * ay).all()):
         # The single-obstacle filter recomputes such states at 256 bits; this module has no

@@ -67,10 +67,16 @@ def b_error_bound(dx: Any, dy: Any, vx: Any, vy: Any, lam: Any, r: Any) -> Any:
     .. math::
         B = 2\|v\|^2 + 4\lambda(|d_x v_x| + |d_y v_y|) + \lambda^2(d_x^2 + d_y^2 + r_o^2),
 
-    plus :math:`20\eta` for gradual underflow (one subnormal spacing per product).
+    plus :math:`(20 + 8\lambda + 3\lambda^2)\eta` for gradual underflow: one subnormal spacing per
+    product, and those of ``dx*vx``, ``dy*vy`` multiplied afterwards by :math:`4\lambda`, those of
+    ``dx*dx``, ``dy*dy``, ``r*r`` by :math:`\lambda^2` (a large :math:`\lambda` amplifies them: with
+    :math:`\lambda = 2^{500}` and :math:`|d| \approx 2^{-530}` the former :math:`20\eta` was exceeded
+    4e8 times). Valid where ``lam*lam`` itself is normal: a subnormal :math:`\lambda^2`, whose
+    relative error is unbounded, is multiplied by :math:`\|d\|^2 - r_o^2`; the kernels send every
+    state to the exact fallback then (:func:`cbfverify._kernels.lam_underflows`).
     """
     big_b = 2 * (vx * vx + vy * vy) + 4 * lam * (abs(dx * vx) + abs(dy * vy)) + lam * lam * (dx * dx + dy * dy + r * r)
-    return gamma(9) * big_b + 20 * _ETA
+    return gamma(9) * big_b + (20 + 8 * lam + 3 * lam * lam) * _ETA
 
 
 def saturation_error_bound(norm_u: Any, u_max: Any) -> Any:
@@ -278,7 +284,7 @@ def filter_error_bound_terms(
     b = -(2 * (vx * vx + vy * vy) + 4 * lam * (dx * vx + dy * vy) + lam * lam * (dx * dx + dy * dy - r * r))
     num = b - 2 * (dx * sx + dy * sy)
     big_b = 2 * (vx * vx + vy * vy) + 4 * lam * (abs(dx * vx) + abs(dy * vy)) + lam * lam * (dx * dx + dy * dy + r * r)
-    e_b = _G9 * big_b + 20 * _ETA64
+    e_b = _G9 * big_b + (20 + 8 * lam + 3 * lam * lam) * _ETA64  # b_error_bound's terms
     e_sat = _G5 * u_max * (norm_u > u_max * (1 - _G4)) + 4 * _ETA64
     e_num = e_b + (_G4 * ns + e_sat) * na + uu * abs(num)
     # The projection's error terms apply wherever the exact multiplier may be positive: a computed

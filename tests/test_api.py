@@ -261,6 +261,25 @@ def test_scalar_filter_is_cached_per_params() -> None:
     assert f(-1.5, 0.0, 1.0, 0.0, 1.0, 0.0) == tuple(cv.safety_filter([-1.5, 0.0], [1.0, 0.0], [1.0, 0.0], q))
 
 
+def test_centres_that_differ_only_in_the_sign_of_zero_get_their_own_scalar_kernel() -> None:
+    # FilterParams((0, 0)) == FilterParams((-0.0, -0.0)): a cache keyed on the params alone handed the
+    # second the first's kernel, whose constants differ (px - 0.0 against px - (-0.0)), and the scalar
+    # path lost the batch path's signs of zero (a review: 72 of 288 states) depending on call order.
+    pos, neg = FilterParams(obstacle_center=(0.0, 0.0)), FilterParams(obstacle_center=(-0.0, -0.0))
+    zs = (0.0, -0.0)
+    states = [(px, py, 0.0, vy, ux, uy) for px in zs for py in zs for vy in zs for ux in (3.0, -0.0) for uy in zs]
+    for first, second in ((pos, neg), (neg, pos)):
+        cv.scalar_filter(first)
+        f = cv.scalar_filter(second)
+        assert f is not cv.scalar_filter(first)
+        for st in states:
+            want = cv.safety_filter(list(st[:2]), list(st[2:4]), list(st[4:]), second)
+            got = np.array(f(*st))
+            assert np.array_equal(np.signbit(got), np.signbit(want)) and np.array_equal(got, want), st
+            got2 = np.array(cv.safety_filter_scalar(*st, second))
+            assert np.array_equal(np.signbit(got2), np.signbit(want)), st
+
+
 @pytest.mark.parametrize("arg", ["p", "v", "u_nom"])
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_one_non_finite_entry_in_a_large_batch_is_found(arg: str, bad: float) -> None:

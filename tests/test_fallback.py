@@ -315,3 +315,62 @@ def test_barrier_rate_and_nominal_fallbacks_are_correctly_rounded(seed: int) -> 
             fell_back += 1
             assert un[i].tolist() == exp
     assert fell_back > 0
+
+
+# ---- lam at the edges of the float range (a review's wrong answers) ----------------------------
+
+
+def _exact_feasible(p: tuple[float, float], v: tuple[float, float], prm: cv.FilterParams) -> bool:
+    """Test (18) in rationals: b <= U_max ||A||, i.e. b <= 0 or b^2 <= U_max^2 ||A||^2."""
+    F = Fraction
+    ax, ay, b = formulas.ecbf_coefficients(F(p[0]) - F(prm.obstacle_center[0]), F(p[1]) - F(prm.obstacle_center[1]),
+                                           F(v[0]), F(v[1]), F(prm.lam), F(prm.obstacle_radius))
+    return b <= 0 or b * b <= F(prm.u_max) ** 2 * (ax * ax + ay * ay)
+
+
+def test_a_subnormal_lam_squared_sends_every_state_to_the_exact_fallback() -> None:
+    # lam^2 subnormal, multiplied by ||d||^2 - r^2 up to 2^1000: b was -0.0 for the exact 8.3e-25,
+    # the filter [0, 0] for 4.1e-25 and is_feasible True for False (no flag caught it).
+    rng = np.random.default_rng(540)
+    wrong_before = 0
+    for lam, r in ((2.0**-540, 2.0**500), (2.0**-530, 2.0**300), (2.0**-512, 2.0**400), (5e-324, 2.0**1000)):
+        prm = cv.FilterParams(lam=lam, u_max=2.0**-90, obstacle_radius=r)
+        assert _kernels.lam_underflows(lam)
+        p = rng.uniform(-3, 3, (12, 2))
+        v = rng.uniform(-1, 1, (12, 2)) * 2.0 ** rng.integers(-100, -60, (12, 1))
+        u = rng.uniform(-1, 1, (12, 2)) * 2.0**-90
+        assert _flagged_filter(p, v, u, prm).all()
+        out, (a, b) = cv.safety_filter(p, v, u, prm), cv.ecbf_constraint(p, v, prm)
+        feas, f = cv.is_feasible(p, v, prm), cv.scalar_filter(prm)
+        for i in range(12):
+            pi, vi, ui = tuple(p[i].tolist()), tuple(v[i].tolist()), tuple(u[i].tolist())
+            assert out[i].tolist() == list(oracle_filter(pi, vi, ui, prm))
+            assert list(f(*pi, *vi, *ui)) == list(oracle_filter(pi, vi, ui, prm))
+            assert [a[i, 0], a[i, 1], b[i]] == list(oracle_ecbf(pi, vi, prm))
+            assert bool(feas[i]) == _exact_feasible(pi, vi, prm)
+            ax, ay, bf = formulas.ecbf_coefficients(pi[0], pi[1], vi[0], vi[1], lam, r)  # Python floats
+            wrong_before += bf != oracle_ecbf(pi, vi, prm)[2]
+    assert wrong_before > 20  # the float formula itself is wrong here: what the flag guards
+
+
+def test_a_large_lam_amplifies_underflow_within_the_bound_and_feasibility_stays_exact() -> None:
+    # lam = 2^500: the subnormal spacings of dx*dx, dy*dy, r*r are multiplied by lam^2 = 2^1000, those of
+    # dx*vx, dy*vy by 4 lam; b was 4e8 times its former bound's 20 eta. The bound counts them now,
+    # and the feasibility kernel's floor grows with it (its decisions exact).
+    from cbfverify import rounding
+
+    rng = np.random.default_rng(500)
+    for lam, r in ((2.0**500, 2.0**-540), (2.0**300, 2.0**-600), (1e100, 1e-200)):
+        prm = cv.FilterParams(lam=lam, u_max=2.0, obstacle_radius=r, eps=1e-300)
+        sc = r * 2.0 ** rng.uniform(1, 12, (40, 1))
+        p = rng.uniform(-1, 1, (40, 2)) * sc
+        v = rng.uniform(-1, 1, (40, 2)) * sc * 2.0 ** rng.uniform(-60, 0, (40, 1))
+        a, b = cv.ecbf_constraint(p, v, prm)
+        feas = cv.is_feasible(p, v, prm)
+        for i in range(40):
+            pi, vi = tuple(p[i].tolist()), tuple(v[i].tolist())
+            F = Fraction
+            exact_b = formulas.ecbf_coefficients(F(pi[0]), F(pi[1]), F(vi[0]), F(vi[1]), F(lam), F(r))[2]
+            bound = rounding.b_error_bound(pi[0], pi[1], vi[0], vi[1], lam, r)
+            assert abs(F(float(b[i])) - exact_b) <= F(bound), (lam, i)
+            assert bool(feas[i]) == _exact_feasible(pi, vi, prm), (lam, i)
