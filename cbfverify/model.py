@@ -70,9 +70,13 @@ def barrier(p: ArrayLike, params: FilterParams | None = None) -> NDArray[np.floa
     params = _default(params)
     lead, (pf,) = broadcast_vectors(p=p)
     d = pf - np.asarray(params.obstacle_center)
-    with np.errstate(over="ignore", invalid="ignore"):
-        h = np.einsum("ij,ij->i", d, d) - params.obstacle_radius * params.obstacle_radius
-    for i in np.flatnonzero(~np.isfinite(h)):
+    r = params.obstacle_radius
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+        h = np.einsum("ij,ij->i", d, d) - r * r
+        # Gradual underflow (a square of a nonzero number below 2**-968 has lost bits, as the
+        # kernels' _bad_square says) sends the state to the fallback too, as the contract lists it.
+        lost = ((d * d < _kernels._TINY) & (d != 0)).any(axis=1) | (r * r < _kernels._TINY)
+    for i in np.flatnonzero(~np.isfinite(h) | lost):
         h[i] = _fallback.barrier_state(pf[i], params)
     return h.reshape(lead)[()]
 
@@ -82,8 +86,10 @@ def barrier_rate(p: ArrayLike, v: ArrayLike, params: FilterParams | None = None)
     params = _default(params)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     d = pf - np.asarray(params.obstacle_center)
-    with np.errstate(over="ignore", invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
         hd = 2.0 * np.einsum("ij,ij->i", d, vf)
-    for i in np.flatnonzero(~np.isfinite(hd)):
+        # A product of two nonzero numbers below 2**-968 has lost bits to gradual underflow: fallback.
+        lost = ((np.abs(d * vf) < _kernels._TINY) & (d != 0) & (vf != 0)).any(axis=1)
+    for i in np.flatnonzero(~np.isfinite(hd) | lost):
         hd[i] = _fallback.barrier_rate_state(pf[i], vf[i], params)
     return hd.reshape(lead)[()]

@@ -374,3 +374,27 @@ def test_a_large_lam_amplifies_underflow_within_the_bound_and_feasibility_stays_
             bound = rounding.b_error_bound(pi[0], pi[1], vi[0], vi[1], lam, r)
             assert abs(F(float(b[i])) - exact_b) <= F(bound), (lam, i)
             assert bool(feas[i]) == _exact_feasible(pi, vi, prm), (lam, i)
+
+
+def test_barrier_and_its_rate_under_gradual_underflow_are_correctly_rounded() -> None:
+    # The contract lists gradual underflow among the states the fallback takes; barrier and
+    # barrier_rate sent only non-finite values there (a review: 0.0 for the correctly rounded 5e-324).
+    rng = np.random.default_rng(537)
+    n = 80
+    sc = np.ldexp(1.0, rng.integers(-560, -500, (n, 1)))
+    p = rng.uniform(-2, 2, (n, 2)) * sc
+    v = rng.uniform(-2, 2, (n, 2)) * np.ldexp(1.0, rng.integers(-560, -400, (n, 1)))
+    prm = cv.FilterParams(obstacle_radius=float(np.ldexp(1.25, -537)))
+    h, hd = cv.barrier(p, prm), cv.barrier_rate(p, v, prm)
+    F = Fraction
+    tiny = F(2) ** -968  # a product below it has lost bits (the kernels' _bad_square)
+    lost_rate = 0
+    for i in range(n):
+        d, w = [F(float(x)) for x in p[i]], [F(float(x)) for x in v[i]]
+        # r^2 = 1.5625 2^-1074... underflows: every barrier value is the fallback's
+        assert h[i] == oracle_round(d[0] ** 2 + d[1] ** 2 - F(prm.obstacle_radius) ** 2), i
+        if any(abs(a * b) < tiny and a != 0 and b != 0 for a, b in zip(d, w, strict=True)):
+            lost_rate += 1
+            assert hd[i] == oracle_round(2 * (d[0] * w[0] + d[1] * w[1])), i
+    assert lost_rate > 20
+    assert cv.barrier((1.5 * 2.0**-537, 0.0), prm) == 5e-324
