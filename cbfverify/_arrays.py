@@ -57,6 +57,17 @@ def real_array(name: str, value: Any) -> FloatArray:
     return _as_float_array(name, value)
 
 
+def _holds_bool(value: Any) -> bool:
+    """Whether a (nested) list, tuple or object array holds a ``bool`` or ``numpy.bool_`` (a scan of its entries)."""
+    if isinstance(value, bool | np.bool_):
+        return True
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind == "b" or (value.dtype.kind == "O" and any(_holds_bool(x) for x in value.flat))
+    if isinstance(value, list | tuple):
+        return any(_holds_bool(x) for x in value)
+    return False
+
+
 def _as_float_array(name: str, value: Any) -> FloatArray:
     if isinstance(value, np.ma.MaskedArray) and np.ma.getmaskarray(value).any():
         # np.asarray drops the mask: the hidden data would be filtered as if it were the state.
@@ -68,7 +79,9 @@ def _as_float_array(name: str, value: Any) -> FloatArray:
     kind = raw.dtype.kind
     if kind == "c" or (kind == "O" and any(isinstance(x, complex | np.complexfloating) for x in raw.flat)):
         raise InvalidType(f"{name} must be real, got a complex value: {_short(value)}")
-    if kind == "b":  # True as 1.0 is never what a state means (FilterParams refuses a bool too)
+    # True as 1.0 is never what a state means (FilterParams refuses a bool too): a bool array, and
+    # a bool inside a list or an object array, which numpy would silently convert with the floats.
+    if kind == "b" or ((kind == "O" or not isinstance(value, np.ndarray)) and _holds_bool(value)):
         raise InvalidType(f"{name} must be an array of real numbers, got booleans: {_short(value)}")
     if kind in "USVMm" or (kind == "O" and not all(isinstance(x, numbers.Real) for x in raw.flat)):
         raise InvalidType(f"{name} must be an array of real numbers, got {_short(value)}")

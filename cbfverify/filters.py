@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from collections.abc import Callable
 
 import numba
@@ -217,4 +218,10 @@ def safety_filter_scalar(
                     float(x)
                 except OverflowError:
                     raise InvalidArgument(f"{name}={_short(x)} is beyond the float64 range") from None
+        if all(isinstance(x, numbers.Real) and not isinstance(x, bool | np.bool_) for x in args):
+            # Real numbers numba has no type for (a Fraction, say): the value each stands for,
+            # rounded to float64 as the array functions round it.
+            fx = [real_scalar(n, x, positive=False) for n, x in zip(("px", "py", "vx", "vy", "ux", "uy"), args,
+                                                                      strict=True)]
+            return safety_filter_scalar(fx[0], fx[1], fx[2], fx[3], fx[4], fx[5], params)
         raise InvalidType(f"the scalar filter takes six real numbers, got {args!r}") from err

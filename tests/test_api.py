@@ -261,6 +261,14 @@ def test_scalar_filter_is_cached_per_params() -> None:
     assert f(-1.5, 0.0, 1.0, 0.0, 1.0, 0.0) == tuple(cv.safety_filter([-1.5, 0.0], [1.0, 0.0], [1.0, 0.0], q))
 
 
+def test_the_scalar_path_takes_real_numbers_numba_has_no_type_for() -> None:
+    # A Fraction was "takes six real numbers" although arrays and FilterParams take it.
+    got = cv.safety_filter_scalar(Fraction(-3, 2), Fraction(1, 5), 1, 0, Fraction(1), 0)
+    assert got == cv.safety_filter_scalar(-1.5, 0.2, 1.0, 0.0, 1.0, 0.0)
+    with pytest.raises(InvalidType, match="six real numbers"):
+        cv.safety_filter_scalar("1", 0.2, 1.0, 0.0, 1.0, 0.0)  # type: ignore[arg-type]
+
+
 def test_centres_that_differ_only_in_the_sign_of_zero_get_their_own_scalar_kernel() -> None:
     # FilterParams((0, 0)) == FilterParams((-0.0, -0.0)): a cache keyed on the params alone handed the
     # second the first's kernel, whose constants differ (px - 0.0 against px - (-0.0)), and the scalar
@@ -272,12 +280,12 @@ def test_centres_that_differ_only_in_the_sign_of_zero_get_their_own_scalar_kerne
         cv.scalar_filter(first)
         f = cv.scalar_filter(second)
         assert f is not cv.scalar_filter(first)
-        for st in states:
-            want = cv.safety_filter(list(st[:2]), list(st[2:4]), list(st[4:]), second)
-            got = np.array(f(*st))
-            assert np.array_equal(np.signbit(got), np.signbit(want)) and np.array_equal(got, want), st
-            got2 = np.array(cv.safety_filter_scalar(*st, second))
-            assert np.array_equal(np.signbit(got2), np.signbit(want)), st
+        for x in states:
+            want = cv.safety_filter(list(x[:2]), list(x[2:4]), list(x[4:]), second)
+            got = np.array(f(*x))
+            assert np.array_equal(np.signbit(got), np.signbit(want)) and np.array_equal(got, want), x
+            got2 = np.array(cv.safety_filter_scalar(*x, second))
+            assert np.array_equal(np.signbit(got2), np.signbit(want)), x
 
 
 @pytest.mark.parametrize("arg", ["p", "v", "u_nom"])
@@ -376,7 +384,9 @@ def test_a_domain_or_a_switch_of_the_wrong_type_is_invalid_type() -> None:
 
 
 def test_booleans_and_masked_entries_are_not_states() -> None:
-    for bad in ([True, False], np.array([[True, False]])):
+    # Also a bool among floats (numpy converts the list to float64 silently) and in an object array.
+    for bad in ([True, False], np.array([[True, False]]), [np.True_, 0.0], [[0.0, False]],
+                np.array([True, 1.0], dtype=object)):
         with pytest.raises(InvalidType, match="booleans"):
             cv.safety_filter(bad, [1.0, 0.0], [6.0, -0.2])
     masked = np.ma.array([-1.5, 0.2], mask=[True, False])
