@@ -4,7 +4,8 @@ Two kinds of compiled code are cached between processes: numba's kernels (the
 batch and scalar paths, Monte Carlo, intersample, several obstacles, the sweeps)
 and the casadi-generated C library of :mod:`cbfverify.codegen`. Both live under
 one *cache root*, ``$XDG_CACHE_HOME/cbfverify`` (``~/.cache/cbfverify`` when the
-variable is unset or empty), in one directory per *content key*::
+variable is unset, empty or relative: the XDG Base Directory specification says a
+relative path is to be ignored), in one directory per *content key*::
 
     <root>/<key>/numba/cbfverify/...   numba's index and data files
     <root>/<key>/c/cbf_filter_*.so     the C library, with its SHA-256 sidecar
@@ -27,7 +28,13 @@ removed (each use touches its directory).
 
 **Security model** (issue 14 item 2). numba's cache files are pickles and the C
 library runs its constructors when loaded: whoever can write the cache can run
-code as the user. So every directory on the way (root, key directory, the numba
+code as the user. So every ancestor of the root, up to ``/`` (the root's path is
+made absolute and its symbolic links resolved first, and that resolved path is the
+one used from then on), must be owned by the user or by root and not be writable by
+group or others unless its sticky bit is set (``/tmp``: others cannot rename what is
+ours in it), OpenSSH's ``StrictModes`` rule (:func:`check_ancestors`), since whoever
+can write an ancestor can rename the root away and put a tree of their own in its
+place. Every directory from the root down (root, key directory, the numba
 and C directories) is created mode 0700 (missing ancestors too) and must be a real
 directory (not a symbolic link), owned by the current user and not writable by
 group or others (one of ours that others can merely read is closed to 0700); every
@@ -41,7 +48,10 @@ says why, once, and this process uses a private directory made by
 fails, numba runs without a disk cache for cbfverify's kernels.
 
 ``NUMBA_CACHE_DIR``, if set, moves the root to ``$NUMBA_CACHE_DIR/cbfverify``
-(the content key still applies; numba's other users keep their own layout). The
+(the content key still applies; numba's other users keep their own layout). A
+relative ``NUMBA_CACHE_DIR`` means what it means to numba, a directory relative to
+the current one, taken once, when the layout is computed (at import): a later
+``os.chdir`` does not move this process's cache, as it would move numba's. The
 key is installed through numba's cache-locator API (a locator class put first in
 numba's list, used for files of this package only), so the import order of numba
 does not matter and other packages' numba caches are untouched.
@@ -83,6 +93,7 @@ __all__ = [
     "CacheLayout",
     "build_info",
     "cache_root",
+    "check_ancestors",
     "check_directory",
     "check_file",
     "content_key",
@@ -225,16 +236,36 @@ def content_key(package_dir: Path | None = None) -> str:
     return h.hexdigest()[:32]
 
 
+def _resolved(path: Path) -> Path:
+    """``path`` made absolute, with its symbolic links (and ``..``) resolved as far as it exists."""
+    try:
+        return path.resolve()
+    except (OSError, RuntimeError):  # a symlink loop (RuntimeError before Python 3.13)
+        # Left as named: the ancestor check then fails on the looping component, with its reason.
+        return path.absolute()
+
+
 def cache_root() -> Path:
     """The cache root (not checked): ``$NUMBA_CACHE_DIR/cbfverify`` if set, else ``$XDG_CACHE_HOME/cbfverify``.
 
-    ``~/.cache/cbfverify`` when ``XDG_CACHE_HOME`` is unset or empty.
+    ``~/.cache/cbfverify`` when ``XDG_CACHE_HOME`` is unset, empty or relative (the
+    XDG Base Directory specification: "If an implementation encounters a relative path
+    in any of these variables it should consider the path invalid and ignore it").
+    A relative ``NUMBA_CACHE_DIR`` is relative to the current directory, as numba reads it.
+
+    The path returned is absolute and its parent is resolved (:meth:`pathlib.Path.resolve`);
+    the last component, ``cbfverify``, is left as named, so that a symbolic link there is
+    still refused by :func:`check_directory`. The directories :func:`check_ancestors`
+    inspects are thus the very ones every later access goes through: a symbolic link on
+    the way, which another user might re-point after the check, is never followed again.
     """
     numba_dir = os.environ.get("NUMBA_CACHE_DIR")
     if numba_dir:
-        return Path(numba_dir) / "cbfverify"
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "cbfverify"
+        base = Path(numba_dir)
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME", "")
+        base = Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache"
+    return _resolved(base) / "cbfverify"
 
 
 def check_directory(path: Path) -> str | None:
@@ -276,11 +307,62 @@ def _owner_problem(path: Path, st: os.stat_result) -> str | None:
     return None
 
 
-def ensure_private_directory(path: Path) -> str | None:
+def check_ancestors(path: Path) -> str | None:
+    """Why another user could swap ``path`` for a tree of theirs through one of its ancestors, or ``None``.
+
+    Every existing ancestor of ``path`` (its parent, resolved, up to ``/``) must be a
+    directory owned by the current user or by root, and not be writable by group or
+    others unless its sticky bit is set: OpenSSH's ``StrictModes`` rule. Whoever can
+    write a directory can rename any entry of it and put another in its place (a
+    symbolic link to a tree they own) however private the entry itself is; in a sticky
+    directory (``/tmp``) only the entry's owner, the directory's owner and root can,
+    hence the owner rule. Root is trusted: it can run code as the user anyway.
+
+    Ancestors that do not exist (yet) are skipped, and so is one that is not a
+    directory: :func:`ensure_private_directory` creates the missing ones mode 0700,
+    or fails to, and checks again once they exist.
+    """
+    if not hasattr(os, "geteuid"):  # pragma: no cover - Windows: ownership is an ACL matter there
+        return None
+    uid = os.geteuid()
+    parent = _resolved(Path(path).parent)
+    for d in (parent, *parent.parents):
+        try:
+            st = os.lstat(d)
+        except (FileNotFoundError, NotADirectoryError):
+            continue
+        except OSError as err:
+            return f"{d}, an ancestor of {path}, cannot be inspected ({err.strerror})"
+        if stat.S_ISLNK(st.st_mode):
+            # Resolved a moment ago: the link was put there since (or it loops).
+            return f"{d}, an ancestor of {path}, is a symbolic link"
+        if not stat.S_ISDIR(st.st_mode):
+            continue
+        if st.st_uid not in (uid, 0):
+            return (f"{d}, an ancestor of {path}, is owned by uid {st.st_uid}, neither the current user "
+                    f"(uid {uid}) nor root: its owner could replace what it holds")
+        if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not st.st_mode & stat.S_ISVTX:
+            return (f"{d}, an ancestor of {path}, is writable by group or others without the sticky bit "
+                    f"(mode {stat.S_IMODE(st.st_mode):04o}): they could rename what it holds and put their own "
+                    "in its place")
+    return None
+
+
+def ensure_private_directory(path: Path, *, ancestors: bool = True) -> str | None:
     """Create ``path`` (mode 0700, parents too) if absent, then :func:`check_directory` it and test a write.
+
+    With ``ancestors`` (the default), :func:`check_ancestors` too, before anything is
+    created (nothing is made in a directory others could rename it out of) and after
+    (a missing ancestor in a sticky directory may have been made by someone else first).
+    ``ancestors=False`` is for a path below a root already checked (see
+    :meth:`_KeyedLocator.ensure_cache_path`).
 
     Returns the reason it cannot be used, or ``None``.
     """
+    if ancestors:
+        problem = check_ancestors(path)
+        if problem is not None:
+            return problem
     try:
         # Missing ancestors too are created 0700 one by one (Path.mkdir(parents=True) gives
         # them the umask's mode: under umask 000, a world-writable ~/.cache).
@@ -292,7 +374,9 @@ def ensure_private_directory(path: Path) -> str | None:
                 pass
     except OSError as err:
         return f"{path} cannot be created ({err.strerror})"
-    problem = check_directory(path)
+    problem = check_ancestors(path) if ancestors else None
+    if problem is None:
+        problem = check_directory(path)
     if problem is not None:
         return problem
     try:
@@ -414,6 +498,16 @@ def _prune(root: Path, keep: str) -> None:
 
 
 def _usable_key_dir(root: Path, key: str) -> str | None:
+    # Once this passes, no other user can swap anything on the way to a kernel file for the
+    # rest of the process (numba opens each kernel's index and pickles lazily, long after):
+    # replacing or renaming an entry of a directory needs write permission on it, and, in a
+    # sticky one, ownership of the entry or of the directory. Every ancestor of the root
+    # grants that to the user and root only (check_ancestors: owned by one of them, and not
+    # writable by group or others unless sticky, where the entry on our way is the user's or
+    # root's); ``root`` is resolved (cache_root, _private_root), so no symbolic link is
+    # followed again; and the root, the key directory and its numba and C directories are the
+    # user's and 0700, so no one else can even look a name up below the root. Root can swap
+    # things, but root can run code as the user anyway.
     problem = ensure_private_directory(root)
     if problem is None:
         key_dir = root / key
@@ -437,7 +531,8 @@ def _usable_key_dir(root: Path, key: str) -> str | None:
 
 def _private_root() -> Path | None:
     try:
-        tmp = Path(tempfile.mkdtemp(prefix="cbfverify-cache-"))
+        # Resolved, as cache_root is: the path checked is the path used (TMPDIR may name a link).
+        tmp = _resolved(Path(tempfile.mkdtemp(prefix="cbfverify-cache-")))
     except OSError:
         return None
     atexit.register(shutil.rmtree, tmp, ignore_errors=True)
@@ -501,7 +596,11 @@ class _KeyedLocator(_nb_caching._CacheLocator):  # type: ignore[misc,name-define
         self._cache_path = str(directory.joinpath(*rel.parts))
 
     def ensure_cache_path(self) -> None:
-        problem = ensure_private_directory(Path(self._cache_path))  # 0700, ancestors too
+        # Created 0700 with its missing parents. Its ancestors are not inspected again (numba
+        # asks once per function): they are the numba directory, checked with the root's
+        # ancestors by layout(), and directories of ours inside it, which no other user can
+        # swap afterwards (see _usable_key_dir).
+        problem = ensure_private_directory(Path(self._cache_path), ancestors=False)
         if problem is not None:
             raise OSError(problem)
 

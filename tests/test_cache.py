@@ -193,6 +193,159 @@ def test_an_unusable_root_warns_once(tmp_path, monkeypatch, fresh_layout):
     assert len([w for w in rec if issubclass(w.category, CacheWarning)]) == 1
 
 
+# ---- the ancestors of the root, and where the root is ---------------------------------------------------------
+
+
+def _isolated_env(monkeypatch, **env: str) -> None:
+    for name in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME"):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+
+
+def _cache_warnings(rec) -> list[str]:
+    return [str(w.message) for w in rec if issubclass(w.category, CacheWarning)]
+
+
+@pytest.mark.parametrize("below", ["", "deep/er"], ids=["parent", "grandparent"])
+def test_an_ancestor_others_can_write_sends_the_process_to_a_private_directory(tmp_path, monkeypatch,
+                                                                               fresh_layout, below):
+    # The review's reproduction: XDG_CACHE_HOME in a world-writable, non-sticky directory, where
+    # another user can rename cbfverify/ away after import and put a link to a tree of theirs in
+    # its place, read when numba next loads a kernel. Refused before anything is created there.
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    _isolated_env(monkeypatch, XDG_CACHE_HOME=str(shared / below))
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        lay = _cache.layout()
+    [message] = _cache_warnings(rec)
+    assert f"{shared}, an ancestor of" in message and "without the sticky bit (mode 0777)" in message
+    assert lay.private and lay.key_dir is not None and lay.key_dir.is_dir() and shared not in lay.key_dir.parents
+    assert lay.problem is not None and str(shared) in lay.problem
+    assert list(shared.iterdir()) == []
+
+
+def test_a_sticky_ancestor_is_accepted_and_the_usual_test_setup_too(tmp_path, monkeypatch, fresh_layout):
+    # pytest's tmp_path lives under /tmp (root's, 1777) in directories of ours, 0700: accepted.
+    assert _cache.check_ancestors(tmp_path / "cbfverify") is None
+    sticky = tmp_path / "sticky"
+    sticky.mkdir()
+    sticky.chmod(0o1777)  # like /tmp: others cannot rename what is ours in it
+    _isolated_env(monkeypatch, XDG_CACHE_HOME=str(sticky))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CacheWarning)
+        lay = _cache.layout()
+    assert not lay.private and lay.root == sticky / "cbfverify" and lay.numba_dir.is_dir()
+
+
+def test_check_ancestors_is_the_strict_modes_rule(tmp_path, monkeypatch):
+    a = tmp_path / "a"
+    (a / "b").mkdir(parents=True)
+    target = a / "b" / "cbfverify"
+    assert _cache.check_ancestors(target) is None
+    for mode in (0o777, 0o775, 0o757):
+        a.chmod(mode)
+        assert f"{a}, an ancestor of {target}, is writable by group or others without the sticky bit" in (
+            _cache.check_ancestors(target) or "")
+    a.chmod(0o1777)
+    assert _cache.check_ancestors(target) is None
+    assert _cache.check_ancestors(a / "missing" / "cbfverify") is None  # created 0700 by ensure_private_directory
+    a.chmod(0o755)
+    # Root's directories are trusted whoever runs: seen by another user, a chain of root's is
+    # accepted (every directory here is root's when the tests run as root), one of ours is not.
+    real = os.geteuid()
+    monkeypatch.setattr(_cache.os, "geteuid", lambda: real + 4242)
+    problem = _cache.check_ancestors(target)
+    assert problem is None if real == 0 else f"is owned by uid {real}, neither the current user" in problem
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="giving a directory to another user needs root")
+@pytest.mark.parametrize("mode", [0o755, 0o1777], ids=["private", "sticky"])
+def test_an_ancestor_of_another_user_is_refused(tmp_path, monkeypatch, fresh_layout, mode):
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    theirs.chmod(mode)
+    os.chown(theirs, 65534, 65534)  # nobody: it can rename what it holds, sticky or not
+    _isolated_env(monkeypatch, XDG_CACHE_HOME=str(theirs))
+    with pytest.warns(CacheWarning, match=f"{theirs}, an ancestor of .* is owned by uid 65534"):
+        assert _cache.layout().private
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="giving a directory to another user needs root")
+def test_an_ancestor_made_by_another_user_meanwhile_is_refused(tmp_path, monkeypatch):
+    # XDG_CACHE_HOME=/tmp/x with x missing: another user may make x in the sticky /tmp between
+    # the check and our mkdir (which then finds it there): the ancestors are checked again.
+    sticky = tmp_path / "sticky"
+    sticky.mkdir()
+    sticky.chmod(0o1777)
+    real_check = _cache.check_ancestors
+
+    def check_then_race(path):
+        problem = real_check(path)
+        if not (sticky / "x").exists():
+            (sticky / "x").mkdir(mode=0o755)
+            os.chown(sticky / "x", 65534, 65534)
+        return problem
+
+    monkeypatch.setattr(_cache, "check_ancestors", check_then_race)
+    problem = _cache.ensure_private_directory(sticky / "x" / "cbfverify")
+    assert problem is not None and f"{sticky / 'x'}, an ancestor of" in problem and "owned by uid 65534" in problem
+
+
+def test_the_root_is_resolved_so_a_link_on_the_way_is_never_followed_again(tmp_path, monkeypatch, fresh_layout):
+    # A link in a directory others can write, to a directory of ours: what is checked is the
+    # resolved path, and that path is what numba is given. Re-pointing the link after the
+    # check (to a tree of theirs) changes nothing for this process.
+    ours = tmp_path / "ours"
+    ours.mkdir(mode=0o700)
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    (shared / "link").symlink_to(ours)
+    _isolated_env(monkeypatch, XDG_CACHE_HOME=str(shared / "link"))
+    lay = _cache.layout()
+    assert not lay.private and lay.root == ours / "cbfverify"
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (shared / "link").unlink()
+    (shared / "link").symlink_to(theirs)
+    fn = _kernels._margin.py_func
+    loc = _cache._KeyedLocator.from_function(fn, fn.__code__.co_filename)
+    assert Path(loc.get_cache_path()).is_relative_to(ours / "cbfverify") and list(theirs.iterdir()) == []
+
+
+def test_a_relative_xdg_cache_home_is_ignored(tmp_path, monkeypatch, fresh_layout):
+    # XDG Base Directory specification: a relative path in XDG_CACHE_HOME is invalid and ignored.
+    (tmp_path / "cwd").mkdir()
+    monkeypatch.chdir(tmp_path / "cwd")
+    _isolated_env(monkeypatch, XDG_CACHE_HOME="relxdg", HOME=str(tmp_path / "home"))
+    assert _cache.cache_root() == tmp_path / "home" / ".cache" / "cbfverify"
+    lay = _cache.layout()
+    assert not lay.private and lay.root == tmp_path / "home" / ".cache" / "cbfverify"
+    assert not (tmp_path / "cwd" / "relxdg").exists()
+
+
+def test_a_relative_numba_cache_dir_is_taken_from_the_current_directory_once(tmp_path, monkeypatch,
+                                                                              fresh_layout):
+    # numba reads a relative NUMBA_CACHE_DIR against the current directory; ours is made
+    # absolute when the layout is computed, so a later chdir does not move it (where nothing
+    # was checked).
+    for d in ("cwd", "elsewhere"):
+        (tmp_path / d).mkdir()
+    monkeypatch.chdir(tmp_path / "cwd")
+    _isolated_env(monkeypatch, NUMBA_CACHE_DIR="relnumba")
+    assert _cache.cache_root() == tmp_path / "cwd" / "relnumba" / "cbfverify"
+    lay = _cache.layout()
+    assert not lay.private and lay.key_dir == tmp_path / "cwd" / "relnumba" / "cbfverify" / lay.key
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    fn = _kernels._margin.py_func
+    loc = _cache._KeyedLocator.from_function(fn, fn.__code__.co_filename)
+    assert Path(loc.get_cache_path()).is_relative_to(lay.numba_dir)
+    assert list((tmp_path / "elsewhere").iterdir()) == []
+
+
 def test_build_info_names_the_key_and_the_canary():
     cv.ecbf_constraint([1.5, 0.2], [1.0, 0.0])
     info = _cache.build_info()
