@@ -325,6 +325,10 @@ def test_a_relative_xdg_cache_home_is_ignored(tmp_path, monkeypatch, fresh_layou
     lay = _cache.layout()
     assert not lay.private and lay.root == tmp_path / "home" / ".cache" / "cbfverify"
     assert not (tmp_path / "cwd" / "relxdg").exists()
+    # The CLI's hypothesis directory follows the same rule.
+    from cbfverify.cli._common import user_cache_dir
+
+    assert user_cache_dir() == tmp_path / "home" / ".cache" / "cbfverify"
 
 
 def test_a_relative_numba_cache_dir_is_taken_from_the_current_directory_once(tmp_path, monkeypatch,

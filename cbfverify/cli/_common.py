@@ -35,8 +35,14 @@ class ExitStatus(enum.IntEnum):
 
 
 def user_cache_dir() -> Path:
-    """``$XDG_CACHE_HOME/cbfverify``, or ``~/.cache/cbfverify`` (the same as :func:`cbfverify.codegen.cache_dir`)."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    """``$XDG_CACHE_HOME/cbfverify``, or ``~/.cache/cbfverify`` (the same as :func:`cbfverify.codegen.cache_dir`).
+
+    A relative ``XDG_CACHE_HOME`` is ignored, as the XDG Base Directory spec says (and as
+    :func:`cbfverify._cache.cache_root` ignores it).
+    """
+    base = os.environ.get("XDG_CACHE_HOME") or ""
+    if not os.path.isabs(base):
+        base = str(Path.home() / ".cache")
     return Path(base) / "cbfverify"
 
 
