@@ -273,3 +273,31 @@ def test_additional_properties_are_allowed(written: dict[str, Any]) -> None:
         doc = copy.deepcopy(written[name])
         doc["a_field_added_later"] = {"x": 1}
         assert_valid(SCHEMA_OF.get(name, name), doc)
+
+
+def _strict_json(text: str) -> Any:
+    """``json.loads`` that refuses NaN and +-Infinity, as JavaScript's ``JSON.parse`` and RFC 8259 do."""
+    def refuse(const: str) -> Any:
+        raise ValueError(f"not JSON: {const}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_an_infinite_enclosure_bound_is_written_as_valid_json(tmp_path: Path) -> None:
+    # intersample and certify-log wrote "-Infinity" (json.dumps' default), which strict parsers refuse.
+    # Through the centre of an obstacle of radius 1e200: min h = -1e400, beyond the float range.
+    main(["intersample", "--p", "2e200", "0", "--v", "-2e200", "0", "--u", "0", "0", "--dt", "1",
+          "--obstacle-radius", "1e200", "--json", str(tmp_path / "i.json")])
+    doc = _strict_json((tmp_path / "i.json").read_text())
+    assert doc["lo"] == "-inf"
+    assert_valid("intersample", doc)
+    log = tmp_path / "huge.csv"
+    log.write_text("t,px,py,vx,vy,ux,uy\n0,2e200,0,-2e200,0,0,0\n1,0,0,0,0,0,0\n")
+    main(["certify-log", str(log), "--obstacle-radius", "1e200", "--json", str(tmp_path / "c.json")])
+    doc = _strict_json((tmp_path / "c.json").read_text())
+    assert doc["intervals"][0]["min_h_lo"] == "-inf"
+    assert_valid("certify-log", doc)
+    broken = copy.deepcopy(doc)
+    broken["intervals"][0]["min_h_lo"] = "minus infinity"
+    with pytest.raises(AssertionError):
+        assert_valid("certify-log", broken)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from cbfverify.certify_log import COLUMNS, certify_log, plot_certificate, read_log
+from cbfverify.claims import jsonable
 from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from
 from cbfverify.output import check_distinct_files, check_figure_path, check_output_path, write_text
 
@@ -60,8 +61,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         print("every interval certified safe: h >= 0 between all samples", file=out)
     if args.json:
-        write_text(json_path if json_path is not None else "-", json.dumps(cert.to_dict(), indent=1) + "\n",
-                   option="--json")
+        # Non-finite bounds as their repr ("-inf"): JSON has no infinity (a strict parser refuses it).
+        write_text(json_path if json_path is not None else "-",
+                   json.dumps(jsonable(cert.to_dict()), indent=1, allow_nan=False) + "\n", option="--json")
         if json_path is not None:
             print(f"JSON: {json_path}", file=sys.stderr)
     if plot_path is not None:

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from cbfverify.claims import jsonable
 from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, params_from
 from cbfverify.intersample import intersample_report
 from cbfverify.output import check_output_path, write_text
@@ -33,7 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 def run(args: argparse.Namespace) -> int:
     json_path = check_output_path(args.json, "--json") if args.json else None
     rep = intersample_report(args.p, args.v, args.u, args.dt, params_from(args))
-    text = json.dumps(rep, indent=2) + "\n"
+    # Non-finite floats as their repr ("-inf"): JSON has no infinity, and a strict parser refuses it.
+    text = json.dumps(jsonable(rep), indent=2, allow_nan=False) + "\n"
     if json_path is not None:
         write_text(json_path, text, option="--json")
         print(f"JSON: {json_path}", file=sys.stderr)
