@@ -47,6 +47,7 @@ __all__ = [
     "save_figure",
     "save_npz",
     "write_bytes",
+    "write_stdout",
     "write_text",
 ]
 
@@ -286,10 +287,32 @@ def write_text(path: str | os.PathLike[str], text: str, *, option: str = "output
     Returns the path written, ``None`` for standard output.
     """
     if os.fspath(path) == STDOUT:
-        sys.stdout.write(text)
-        sys.stdout.flush()
+        write_stdout(text)
         return None
     return write_bytes(path, text.encode("utf-8"), option=option)
+
+
+def write_stdout(text: str) -> None:
+    """Write ``text`` to standard output so that a reader that closes it is noticed (``BrokenPipeError``).
+
+    Through the file descriptor, in pieces: a large ``sys.stdout.write`` to a pipe whose reader
+    has gone (``... --csv - | head -c 100``) wrote part and lost the EPIPE in CPython's buffered
+    writer, so the command exited 0 with its output cut (a review). ``os.write`` raises
+    ``BrokenPipeError``, which the CLI maps to status 141. A standard output without a descriptor
+    (a test's capture) is written as before.
+    """
+    out = sys.stdout
+    try:
+        fd = out.fileno()
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation is both OSError and ValueError
+        out.write(text)
+        out.flush()
+        return
+    out.flush()  # what was printed before comes first
+    data = memoryview(text.encode(getattr(out, "encoding", None) or "utf-8", getattr(out, "errors", None) or "strict"))
+    while data:
+        n = os.write(fd, data[:1 << 20])
+        data = data[n:]
 
 
 @contextlib.contextmanager

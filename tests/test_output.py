@@ -185,3 +185,16 @@ def test_counted_is_singular_for_one() -> None:
 
     assert [counted(n, "obstacle") for n in (0, 1, 2, 12000)] == ["0 obstacles", "1 obstacle", "2 obstacles",
                                                                    "12,000 obstacles"]
+
+
+def test_a_closed_pipe_is_noticed_on_a_large_write() -> None:
+    # `cbfverify montecarlo --csv - | head -c 100` exited 0 with its output cut: CPython's buffered
+    # writer lost the EPIPE of a large write. Through the descriptor it is a BrokenPipeError (-> 141).
+    import subprocess
+    import sys as _sys
+
+    code = ("import sys\nfrom cbfverify.output import write_text\n"
+            "try:\n    write_text('-', 'x' * 10_000_000)\nexcept BrokenPipeError:\n    sys.exit(41)\n")
+    res = subprocess.run(f"{_sys.executable} -c \"{code}\" | head -c 10 > /dev/null; exit ${{PIPESTATUS[0]}}",
+                         shell=True, executable="/bin/bash", capture_output=True, timeout=120)
+    assert res.returncode == 41, res.stderr
