@@ -466,3 +466,14 @@ def test_a_crash_inside_check_is_one_line_and_status_3_like_every_command(monkey
                                         "bug (rerun with --debug or CBFVERIFY_DEBUG=1 for the traceback)"]
     assert main(["--debug", "check", "x:f", "--states", "10"]) == 3
     assert "Traceback" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["verify", "--states", "0"], ["bogus"], ["intersample", "--p", "1"],
+                                  ["certify-log", "x.csv", "--max-listed", "-1"], ["sweep", "--lam", "nan"]])
+def test_a_usage_error_is_one_line_with_status_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    # argparse printed its whole usage block (6-10 lines) before the error; the README promises one line.
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "error:" in err and "--help" in err, err

@@ -24,9 +24,10 @@ import re
 import signal
 import sys
 import traceback
+import types
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, NoReturn
 
 from cbfverify._version import __version__
 from cbfverify.cli._common import ExitStatus, user_cache_dir
@@ -65,7 +66,17 @@ def build_parser() -> argparse.ArgumentParser:
                         help="print the traceback of an internal error")
     for ps in (parser, *sub.choices.values()):
         ps._negative_number_matcher = _NEGATIVE_NUMBER  # private, but the one hook argparse has
+        ps.error = types.MethodType(_one_line_error, ps)  # type: ignore[method-assign]
     return parser
+
+
+def _one_line_error(self: argparse.ArgumentParser, message: str) -> NoReturn:
+    """``ArgumentParser.error`` as one line, status 2: argparse printed the whole usage block first.
+
+    The README's exit table promises a one-line message for bad usage, as every error found after
+    parsing is; the usage is one ``--help`` away.
+    """
+    self.exit(ExitStatus.USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:
