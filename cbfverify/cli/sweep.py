@@ -34,7 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "the Monte Carlo collision rate of the paper's filter and of the sampled-data filter with 95% Wilson "
         "intervals and failure causes, the fraction of the second-order safe set S2 where Proposition II.4's "
         "test (18) fails, the norm-exceedance rate, and the worst certified intersample dip. Writes one table "
-        "(sweep.parquet, sweep.csv, sweep.json) and one heat map per measure into --out. Exit status 0 when "
+        "(sweep.parquet, sweep.csv, sweep.json) and one heat map per measure into --out; the Parquet table needs "
+        "pyarrow (pip install -e '.[parquet]', also in the dask extra), checked before any work. Exit status 0 when "
         "written, 2 on bad usage (a grid, --trials, --states or --out that cannot be used is refused before --out "
         "is created and the run starts), 3 on an internal error, 130 when interrupted (Ctrl-C, SIGTERM).",
     )
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         import pyarrow  # noqa: F401  (checked before the work: the table is written as Parquet)
     except ImportError:
         raise InvalidArgument("cbfverify sweep writes Parquet with pyarrow, which is not installed: "
-                              "pip install -e '.[dask]'") from None
+                              "pip install -e '.[parquet]' (or '.[dask]', which includes it)") from None
     # Every usage error before the output directory is created: a refused grid leaves no empty directory.
     grid = sweep.Grid(lam=args.lam, u_max=args.u_max, dt=args.dt, obstacle_radius=args.obstacle_radius, eps=args.eps,
                       horizon=args.horizon)
