@@ -275,7 +275,7 @@ def test_an_ancestor_of_another_user_is_refused(tmp_path, monkeypatch, fresh_lay
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="giving a directory to another user needs root")
 def test_an_ancestor_made_by_another_user_meanwhile_is_refused(tmp_path, monkeypatch):
-    # XDG_CACHE_HOME=/tmp/x with x missing: another user may make x in the sticky /tmp between
+    # XDG_CACHE_HOME pointing at a missing folder of a sticky world-writable directory: another user may make it between
     # the check and our mkdir (which then finds it there): the ancestors are checked again.
     sticky = tmp_path / "sticky"
     sticky.mkdir()
