@@ -110,6 +110,31 @@ BatchCall = Callable[[NDArray[np.float64], NDArray[np.float64], NDArray[np.float
 BASELINE = "closed-form-python"
 #: Sides of the inscribed polygon standing in for the disk of (17) in OSQP.
 DEFAULT_SIDES = 32
+
+# The size limits of a run, checked by BenchConfig before any work. Every one of these sizes is
+# held in memory at once, so a large one (``--calls 1e12``, ``--sides 1e9``) failed to allocate
+# after the set-up (exit status 3) or was killed by the system; the message of a refused one says
+# how much memory it would take. The bytes per unit were measured with tracemalloc.
+#: The most states (``calls``) a run takes: 1000 x the paper's trials. Their exact references take
+#: ~1 ms each (17 minutes here), the OSQP methods ~1 ms per call each.
+MAX_CALLS = 1_000_000
+#: Peak bytes per state of :func:`bench_states` (arrays and float tuples, ~760 measured at 20,000 states).
+STATE_BYTES = 800
+#: The most timed calls of each batch method (``batches``).
+MAX_BATCHES = 10_000_000
+#: Bytes per batch: its int64 latency, the float64 per-state copies and the statistics' sorted copy.
+BATCH_BYTES = 32
+#: The most sides of the polygon (``sides``): 4096 leaves a gap of U_max (1 - cos(pi/4096)) = 2.9e-7 U_max
+#: to the disk, the finest polygon the tests compare with.
+MAX_SIDES = 4096
+#: Peak bytes per side of :func:`polygon_qp_solution` (its candidates for a chunk of 256 states,
+#: ~126 kB measured at 32 to 4096 sides).
+SIDE_BYTES = 126_000
+#: The most timed calls of a scalar method, over all its passes (``min_seconds``): every latency is
+#: kept (8 bytes, then 8 more as float64, for the percentiles and the figure's .npz), so without a
+#: bound a long ``min_seconds`` over many states would fill the memory. 10,000 passes over the
+#: paper's 1000 states; the first pass is always complete (``MAX_CALLS`` is below it).
+MAX_TIMED_CALLS = 10_000_000
 _PREC = 256  # bits of the exact references (as cbfverify._fallback)
 
 
@@ -607,7 +632,15 @@ class BenchConfig:
         Untimed calls before each timed loop.
     min_seconds
         Scalar methods repeat passes over the same states until their timed loop has run
-        this long (see :func:`_time_scalar`); a slow method makes one pass.
+        this long (see :func:`_time_scalar`), up to :data:`MAX_TIMED_CALLS` timed calls in
+        all; a slow method makes one pass.
+
+    Raises
+    ------
+    InvalidArgument
+        A size above its limit (:data:`MAX_CALLS`, :data:`MAX_BATCHES`, :data:`MAX_SIDES`; the
+        message says how much memory it would take), a method unknown or listed twice, or
+        another invalid field.
     """
 
     calls: int = 1000
@@ -626,6 +659,11 @@ class BenchConfig:
                 raise InvalidArgument(f"{name}={x!r} must be a positive integer")
         if self.sides < 3:
             raise InvalidArgument(f"sides={self.sides!r} must be >= 3")
+        for name, (limit, per, what) in _SIZE_LIMITS.items():
+            x = getattr(self, name)
+            if x > limit:
+                raise InvalidArgument(f"{name}={x:,} is above MAX_{name.upper()} = {limit:,}: {what} would take "
+                                      f"about {x * per / 1e9:.3g} GB of memory")
         for name in ("seed", "warmup"):
             x = getattr(self, name)
             if isinstance(x, bool) or not isinstance(x, int) or x < 0:
@@ -639,12 +677,25 @@ class BenchConfig:
             unknown = [m for m in self.methods if m not in known]
             if unknown:
                 raise InvalidArgument(f"unknown methods {unknown}; known: {sorted(known)}")
+            # A method listed twice would be timed twice and written under one id twice (as
+            # cbfverify.sweep refuses a value listed twice).
+            twice = sorted({m for m in self.methods if self.methods.count(m) > 1})
+            if twice:
+                raise InvalidArgument(f"methods={list(self.methods)!r} lists a value twice: {', '.join(twice)}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
         return {"calls": self.calls, "batches": self.batches, "seed": self.seed,
                 "methods": None if self.methods is None else list(self.methods), "params": self.params.to_dict(),
                 "sides": self.sides, "warmup": self.warmup, "min_seconds": self.min_seconds}
+
+
+#: The sizes :class:`BenchConfig` bounds: field -> (its limit, bytes per unit, what those bytes hold).
+_SIZE_LIMITS: dict[str, tuple[int, int, str]] = {
+    "calls": (MAX_CALLS, STATE_BYTES, "the states"),
+    "batches": (MAX_BATCHES, BATCH_BYTES, "each batch method's latencies"),
+    "sides": (MAX_SIDES, SIDE_BYTES, "the exact polygon QP's candidates"),
+}
 
 
 @dataclass(frozen=True)
@@ -802,6 +853,11 @@ def machine_info() -> dict[str, Any]:
 
 # ---- the harness ------------------------------------------------------------------------------
 
+def _max_passes(n: int) -> int:
+    """The most passes over ``n`` states a scalar method makes: :data:`MAX_TIMED_CALLS` in all, at least one."""
+    return max(1, MAX_TIMED_CALLS // max(1, n))
+
+
 def _time_scalar(fn: Callable[..., Any], args: Sequence[tuple[float, ...]], warmup: int, min_seconds: float,
                  tick: Callable[[int], None]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Time ``fn`` once per state, then again over the same states until ``min_seconds`` have passed.
@@ -810,8 +866,10 @@ def _time_scalar(fn: Callable[..., Any], args: Sequence[tuple[float, ...]], warm
     costs milliseconds, which in a few hundred calls of a microsecond would decide the mean.
     Timing for a fixed wall time instead (as timeit's autorange does) gives every method
     the same exposure to the machine's interruptions. The outputs are those of the first pass.
+    At most :func:`_max_passes` passes (:data:`MAX_TIMED_CALLS` calls): every latency is kept.
     """
     n = len(args)
+    max_passes = _max_passes(n)
     for i in range(min(warmup, n)):
         fn(*args[i])
     out = np.empty((n, 2))
@@ -837,7 +895,7 @@ def _time_scalar(fn: Callable[..., Any], args: Sequence[tuple[float, ...]], warm
             passes.append(lat)
             if first:
                 tick(n & 127)
-            if (clock() - start) / 1e9 >= min_seconds or len(passes) >= 10_000:
+            if (clock() - start) / 1e9 >= min_seconds or len(passes) >= max_passes:
                 break
     finally:
         if enabled:
@@ -921,7 +979,12 @@ def _prepare(selected: Sequence[Method], cfg: BenchConfig, states: BenchStates
             t0 = time.perf_counter()
             for i in range(k):
                 pilot(*states.args[i])
-            estimate += max((time.perf_counter() - t0) / k * (cfg.calls + cfg.warmup), cfg.min_seconds)
+            per_call = (time.perf_counter() - t0) / k
+            one_pass = per_call * cfg.calls
+            # Passes until min_seconds, but no more than _time_scalar makes (MAX_TIMED_CALLS in all):
+            # a long --min-seconds announced its own length and then stopped at that bound.
+            estimate += min(max(one_pass, cfg.min_seconds), one_pass * _max_passes(cfg.calls)) \
+                + per_call * cfg.warmup
         else:
             pilot(states.p, states.v, states.u_nom)
             t0 = time.perf_counter()

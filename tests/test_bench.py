@@ -296,3 +296,94 @@ def test_cli_bench(tmp_path, capsys):
     out = capsys.readouterr()
     assert "osqp-halfspace" in out.out and "estimated" in out.err
     assert [m["id"] for m in json.loads(path.read_text())["methods"]] == ["closed-form-python", "osqp-halfspace"]
+
+
+# ---- limits, duplicates and output paths (checked before any work) ------------------------------
+
+def _never_run(*args, **kwargs):  # type: ignore[no-untyped-def]
+    raise AssertionError("the benchmark started although its options are refused")
+
+
+def _usage(argv: list[str], capsys) -> str:  # type: ignore[no-untyped-def]
+    """Run ``cbfverify bench ARGV``; assert exit status 2 with one line on stderr; return the line."""
+    rc = main(["bench", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    return err
+
+
+@pytest.mark.parametrize(("field", "limit"), [("calls", bench.MAX_CALLS), ("batches", bench.MAX_BATCHES),
+                                              ("sides", bench.MAX_SIDES)])
+def test_sizes_above_their_limits_are_refused_with_the_memory_they_would_take(field, limit):
+    with pytest.raises(InvalidArgument, match=rf"{field}=1,000,000,000,000 is above MAX_{field.upper()} = "
+                       rf"{limit:,}: .* would take about [0-9.e+]+ GB of memory"):
+        bench.BenchConfig(**{field: 10**12})
+    with pytest.raises(InvalidArgument, match=f"MAX_{field.upper()}"):
+        bench.BenchConfig(**{field: limit + 1})
+    assert getattr(bench.BenchConfig(**{field: limit}), field) == limit  # the limit itself is a run
+
+
+@pytest.mark.parametrize(("option", "limit"), [("--calls", bench.MAX_CALLS), ("--batches", bench.MAX_BATCHES),
+                                               ("--sides", bench.MAX_SIDES)])
+def test_cli_refuses_a_size_above_its_limit_before_any_work(option, limit, tmp_path, monkeypatch, capsys):
+    # --calls 1e12 was an exit 3 (numpy could not allocate 14.6 TiB), --sides 1e9 a kill by the system
+    monkeypatch.setattr(bench, "run_bench", _never_run)
+    d = tmp_path / "figs"
+    err = _usage([option, "1e12", "--json", str(tmp_path / "b.json"), "--figure", f"{d}/"], capsys)
+    assert f"{limit:,}" in err and "GB of memory" in err
+    assert not d.exists() and not (tmp_path / "b.json").exists()  # refused before the figure folder is made
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    assert f"{limit:,}" in capsys.readouterr().out  # the limit is in --help
+
+
+def test_a_method_or_an_obstacle_count_listed_twice_is_refused(monkeypatch, capsys):
+    with pytest.raises(InvalidArgument, match="lists a value twice: closed-form-python"):
+        bench.BenchConfig(methods=("closed-form-python", "osqp-fresh", "closed-form-python"))
+    monkeypatch.setattr(bench, "run_bench", _never_run)
+    assert "lists a value twice" in _usage(["--methods", "closed-form-python", "closed-form-python"], capsys)
+    import cbfverify.multi_bench
+
+    monkeypatch.setattr(cbfverify.multi_bench, "multi_bench", _never_run)
+    assert "--obstacles 1 8 1 lists a value twice: 1" in _usage(["--obstacles", "1", "8", "1"], capsys)
+
+
+@pytest.mark.parametrize(("json_name", "figure", "needle"), [
+    ("out.png", "out.png", "--json and --figure name the same file"),
+    ("out.npz", "out.png", "--json and --figure's raw latencies name the same file"),
+    ("sub/../out.png", "./out.png", "--json and --figure name the same file"),
+    ("figs", "figs/", "--json and --figure's folder name the same file"),  # the folder is still to be made
+    ("sub/latency.png", "sub/", "--json and --figure name the same file"),
+    ("sub/latency.npz", "sub", "--json and --figure's raw latencies name the same file"),
+])
+def test_cli_refuses_json_on_a_file_of_the_figure(json_name, figure, needle, tmp_path, monkeypatch, capsys):
+    # --json out.png --figure out.png ran, then the figure replaced the JSON: refused before any work now
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    monkeypatch.setattr(bench, "run_bench", _never_run)
+    assert needle in _usage(["--json", json_name, "--figure", figure], capsys)
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["sub"]  # nothing written, no figure folder made
+
+
+def test_cli_figure_in_a_missing_folder_is_refused_as_every_file_option(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(bench, "run_bench", _never_run)
+    fig = tmp_path / "no" / "such" / "a.png"
+    assert "does not exist" in _usage(["--figure", str(fig)], capsys)
+    assert not (tmp_path / "no").exists()  # --figure created the missing folders
+    assert "empty path" in _usage(["--figure", ""], capsys)  # '' is not "no figure", nor the current folder
+    assert "empty path" in _usage(["--json", ""], capsys)
+
+
+def test_min_seconds_stops_at_max_timed_calls_and_the_estimate_counts_with_it(monkeypatch):
+    # --min-seconds 1000 announced "estimated 1002 s" and stopped after 6 s at an undocumented
+    # 10,000 passes; the bound is MAX_TIMED_CALLS calls (the latencies are all kept), in the estimate too.
+    monkeypatch.setattr(bench, "MAX_TIMED_CALLS", 100)
+    said: list[str] = []
+    res = bench.run_bench(bench.BenchConfig(calls=20, batches=2, methods=("closed-form-python",),
+                                            min_seconds=1000.0), announce=said.append)
+    assert res.method("closed-form-python").calls == 100  # 5 passes of 20
+    (line,) = said
+    estimate = float(line.split("estimated ")[1].split(" s")[0])
+    assert estimate < 30, line
+    assert bench._max_passes(7) == 14 and bench._max_passes(1000) == 1  # at least the one pass

@@ -473,6 +473,46 @@ def test_check_json_path_is_checked_first_and_dash_is_stdout(tmp_path, capsys):
     assert json.loads(out)["passed"] is True
 
 
+def _check_never_run(*args, **kwargs):  # type: ignore[no-untyped-def]
+    raise AssertionError("the check started although its options are refused")
+
+
+@pytest.mark.parametrize("argv, message", [
+    # --states 1e12 was an exit 3 (877 GiB could not be allocated); --timeout 1e300 overflowed the wait
+    (["--states", "1e12"], r"--states 1,000,000,000,000 is above MAX_STATES = 10,000,000: .* [0-9.e+]+ GB of memory"),
+    (["--states", "10000001"], "MAX_STATES = 10,000,000"),
+    (["--timeout", "1e300"], r"--timeout 1e\+300 is above 604,800 s \(a week\)"),
+    (["--stratum", "box", "--stratum", "far", "--stratum", "box"], "--stratum box given twice"),
+    (["--json", "{tmp}/scene.json", "--scene", "{tmp}/scene.json"], "is the input --scene"),
+    (["--json", "{tmp}/lib.so"], "is the input --c-library"),
+    (["--json", ""], "--json '': empty path"),
+])
+def test_cli_refuses_sizes_repeats_and_inputs_as_outputs_before_any_work(argv, message, tmp_path, monkeypatch,
+                                                                        capsys):
+    import re
+
+    import cbfverify.conformance as conformance_pkg
+
+    monkeypatch.setattr(conformance_pkg, "check_filter", _check_never_run)
+    (tmp_path / "scene.json").write_text('{"obstacles": [{"center": [0, 0], "radius": 1}]}')
+    (tmp_path / "lib.so").write_text("not a library")
+    target = ["--c-library", str(tmp_path / "lib.so"), "--symbol", "f"] if "lib.so" in " ".join(argv) else \
+        ["cbfverify:safety_filter"]
+    assert main(["check", *target, *(a.replace("{tmp}", str(tmp_path)) for a in argv)]) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err), err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert (tmp_path / "scene.json").read_text().startswith('{"obstacles"')  # the inputs are untouched
+    assert (tmp_path / "lib.so").read_text() == "not a library"
+
+
+def test_cli_help_states_the_limits(capsys):
+    with pytest.raises(SystemExit):
+        main(["check", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "at most 10,000,000, about 4.6 GB of memory" in text and "at most 604,800, a week" in text
+
+
 def test_a_slack_safeguard_at_ordinary_offsets_is_found_by_the_near_centre_stratum():
     # A soft safeguard, mu = (b - A s) / (|A|^2 + 1e-24) and no hard guard, checked against the QP (15)
     # (no safeguard, --problem qp; the saturation out of reach): wrong where |A|^2 is not >> 1e-24,

@@ -907,3 +907,79 @@ def test_a_velocity_outside_the_domain_names_the_maps_settings(velocity: tuple[f
 
     with pytest.raises(InvalidArgument, match=r"the map's velocity .*\(--velocity\) or extent \(--extent\)"):
         compute_field_map(scene_from_dict(TWO_OBSTACLES), FieldMapSpec(resolution=3, velocity=velocity))
+
+
+def _no_map(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make the map computation fail the test: a refused command must stop before any work."""
+    import cbfverify.maps
+
+    def never(*args: object, **kwargs: object) -> None:
+        raise AssertionError("compute_map ran although the arguments were rejected")
+
+    monkeypatch.setattr(cbfverify.maps, "compute_map", never)
+
+
+@pytest.mark.parametrize("value", ["0", "1", "-3", "1.5", "1e400"])
+def test_cli_resolution_below_two_has_one_message_naming_the_real_minimum(value: str, tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    # --resolution 0 said ">= 1" (positive_int's minimum), --resolution 1 ">= 2"
+    assert _status(["feasibility-map", "--out", str(tmp_path / "o"), "--resolution", value]) == 2
+    err = capsys.readouterr().err
+    assert f"argument --resolution: {value!r} must be a whole number >= 2" in err and ">= 1" not in err
+
+
+def test_cli_resolution_above_the_node_limit_says_the_memory_and_help_states_it(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    from cbfverify import field_maps, maps
+    from cbfverify.cli import feasibility_map
+
+    _no_map(monkeypatch)
+    out = tmp_path / "o"
+    assert _status(["feasibility-map", "--out", str(out), "--resolution", "5001"]) == 2
+    err = capsys.readouterr().err
+    assert "--resolution 5,001: 5,001 x 5,001 nodes is above maps.MAX_NODES = 25,000,000 (5,000 a side): its " \
+           "arrays would take about 3 GB of memory" in err and not out.exists()
+    assert feasibility_map.MAX_RESOLUTION ** 2 <= maps.MAX_NODES < (feasibility_map.MAX_RESOLUTION + 1) ** 2
+    assert feasibility_map.FIELD_MAX_COST == field_maps.FIELD_MAX_COST  # the copy --help shows
+    with pytest.raises(SystemExit):
+        main(["feasibility-map", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "grid nodes per axis, 2 to 5,000" in text and "at most 64,000,000 for K obstacles" in text
+
+
+def test_cli_out_empty_is_refused_as_sweep_refuses_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    # --out '' ran and wrote map_position.* into the current directory (Path('') is '.')
+    monkeypatch.chdir(tmp_path)
+    _no_map(monkeypatch)
+    assert _status(["feasibility-map", "--out", "", "--resolution", "10"]) == 2
+    assert "--out '': a directory is needed" in capsys.readouterr().err
+    scene = _scene_file(tmp_path, TWO_OBSTACLES)
+    _no_field_map(monkeypatch)
+    assert _status(["feasibility-map", "--scene", str(scene), "--out", "", "--resolution", "10"]) == 2
+    assert "--out '': a directory is needed" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.json"]
+
+
+@pytest.mark.parametrize("name", ["../escaped", "sub/map", "/tmp/abs", "", ".", "..", "a\0b"])
+def test_cli_name_must_be_a_plain_file_stem(name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    # --name ../escaped wrote ../escaped.png beside --out, outside it
+    _no_map(monkeypatch)
+    out = tmp_path / "o"
+    (out / "sub").mkdir(parents=True)
+    assert _status(["feasibility-map", "--out", str(out), "--resolution", "10", "--name", name]) == 2
+    assert f"argument --name: {name!r} is not a plain file name" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["o", "sub"]
+
+
+def test_cli_scene_file_among_the_outputs_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    scene = tmp_path / "s.png"  # a scene file (JSON) that --out and --name would overwrite with the figure
+    scene.write_text(json.dumps(TWO_OBSTACLES))
+    _no_field_map(monkeypatch)
+    assert _status(["feasibility-map", "--scene", str(scene), "--out", str(tmp_path), "--name", "s",
+                    "--resolution", "10"]) == 2
+    assert "--out (s.png) " in capsys.readouterr().err and json.loads(scene.read_text()) == TWO_OBSTACLES

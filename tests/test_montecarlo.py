@@ -393,6 +393,10 @@ def test_cli_json_csv_figures(tmp_path) -> None:  # type: ignore[no-untyped-def]
     assert {p.name for p in figs.iterdir()} >= {f"fig{i}_{n}.{e}" for i, n in
                                                 ((1, "trajectories"), (2, "control_norms"), (3, "barrier"))
                                                 for e in ("png", "svg")}
+    # the names the CLI compares --json and --csv with before the run are the files written
+    from cbfverify.cli.montecarlo import FIGURE_FILES
+
+    assert sorted(p.name for p in figs.iterdir()) == sorted(FIGURE_FILES)
 
 
 def test_cli_bad_usage() -> None:
@@ -580,3 +584,56 @@ def test_a_plan_of_more_trials_than_max_trials_is_refused() -> None:
     with pytest.raises(InvalidArgument, match="MAX_TRIALS"):
         mc.TrialPlan(mc.MAX_TRIALS + 1)
     assert len(mc.TrialPlan(mc.MAX_TRIALS)) == mc.MAX_TRIALS  # the cap itself is a plan (drawn lazily)
+
+
+def _mc_never_run(*args, **kwargs):  # type: ignore[no-untyped-def]
+    raise AssertionError("the study started although its outputs collide")
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    # each ran to the end, then a figure replaced the JSON or the CSV
+    (["--json", "figs/fig1_trajectories.png"], "--json and --figures (fig1_trajectories.png) name the same file"),
+    (["--csv", "figs/fig1_3_showcase.npz"], "--csv and --figures (fig1_3_showcase.npz) name the same file"),
+    (["--json", "figs/../figs/fig3_barrier.svg"], "--json and --figures (fig3_barrier.svg)"),
+    (["--random-obstacles", "3", "--csv", "figs/field_trajectories.npz"],
+     "--csv and --figures (field_trajectories.npz) name the same file"),
+    (["--scene", "scene.json", "--json", "figs/field_trajectories.png"], "--figures (field_trajectories.png)"),
+    (["--scene", "scene.json", "--json", "scene.json"], "--json 'scene.json' is the input --scene"),
+])
+def test_cli_an_output_among_the_figures_or_the_scene_is_refused_before_any_work(argv, needle, tmp_path, monkeypatch,
+                                                                                 capsys) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.montecarlo import multi
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "figs").mkdir()
+    scene = '{"obstacles": [{"center": [0, 0], "radius": 1}]}'
+    (tmp_path / "scene.json").write_text(scene)
+    monkeypatch.setattr(mc, "run_study", _mc_never_run)
+    monkeypatch.setattr(multi, "run_field_montecarlo", _mc_never_run)
+    assert main(["montecarlo", "--trials", "5", "--no-progress", *argv, "--figures", "figs"]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not any((tmp_path / "figs").iterdir()) and (tmp_path / "scene.json").read_text() == scene
+
+
+def test_cli_an_output_on_the_figures_folder_to_be_made_is_refused_and_none_made(tmp_path, monkeypatch,
+                                                                               capsys) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(mc, "run_study", _mc_never_run)
+    # the folder did not exist: --csv passed its check, the run took its time, then writing the CSV failed
+    assert main(["montecarlo", "--trials", "5", "--no-progress", "--csv", "out", "--figures", "out"]) == 2
+    assert "--csv and --figures name the same file" in capsys.readouterr().err
+    for empty in (["--json", ""], ["--csv", ""], ["--figures", ""]):  # '' is not "no file"
+        assert main(["montecarlo", "--trials", "5", "--no-progress", *empty]) == 2
+        assert "''" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+def test_the_field_figure_names_are_the_files_plot_field_writes(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.cli.montecarlo import FIELD_FIGURE_FILES
+
+    figs = tmp_path / "figs"
+    rc = main(["montecarlo", "--random-obstacles", "2", "--trials", "4", "--horizon", "1", "--no-progress",
+               "--no-attribution", "--figures", str(figs)])
+    assert rc == 0
+    assert sorted(p.name for p in figs.iterdir()) == sorted(FIELD_FIGURE_FILES)

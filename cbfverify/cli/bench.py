@@ -21,7 +21,14 @@ from cbfverify.cli._common import (
 )
 from cbfverify.errors import InvalidArgument
 from cbfverify.interrupts import Interrupted
-from cbfverify.output import FIGURE_SUFFIXES, check_output_dir, check_output_path, write_text
+from cbfverify.output import (
+    FIGURE_SUFFIXES,
+    check_distinct_files,
+    check_figure_path,
+    check_output_dir,
+    check_output_path,
+    write_text,
+)
 from cbfverify.progress import Progress
 
 #: --quick: 300 states / calls per method and 50 batches (well under the 60 s budget).
@@ -48,20 +55,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--quick", action="store_true",
                    help=f"{QUICK_CALLS} calls and {QUICK_BATCHES} batches per method (the CI budget)")
     p.add_argument("--calls", type=positive_int, default=None,
-                   help="states and timed calls per scalar method (default 1000, the paper's trials)")
-    p.add_argument("--batches", type=positive_int, default=None, help="timed calls per batch method (default 200)")
+                   help="states and timed calls per scalar method (default 1000, the paper's trials; at most "
+                   f"{bench.MAX_CALLS:,})")
+    p.add_argument("--batches", type=positive_int, default=None,
+                   help=f"timed calls per batch method (default 200; at most {bench.MAX_BATCHES:,})")
     p.add_argument("--min-seconds", type=finite_float, default=None,
                    help="scalar methods repeat passes over the states for at least this long (default 1; 0.3 with "
-                   "--quick), so that a cheap method's mean is not decided by one preempted call")
+                   "--quick), so that a cheap method's mean is not decided by one preempted call; but at most "
+                   f"{bench.MAX_TIMED_CALLS:,} timed calls per method, at least one pass (every latency is kept)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the states (default 0)")
-    p.add_argument("--methods", nargs="+", metavar="ID", choices=ids, help="methods to run (default: all)")
+    p.add_argument("--methods", nargs="+", metavar="ID", choices=ids,
+                   help="methods to run, each once (default: all)")
     p.add_argument("--sides", type=positive_int, default=bench.DEFAULT_SIDES,
                    help=f"sides of the inscribed polygon replacing the disk of (17) in OSQP "
-                   f"(default {bench.DEFAULT_SIDES})")
+                   f"(default {bench.DEFAULT_SIDES}; 3 to {bench.MAX_SIDES:,})")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-': standard output)")
     p.add_argument("--figure", metavar="PATH",
-                   help="write the latency histogram to PATH (.png, .svg or .pdf; a directory: PATH/latency.png), "
-                   "the raw latencies beside it as .npz")
+                   help="write the latency histogram to PATH (.png, .svg or .pdf, in an existing folder; a "
+                   "directory: PATH/latency.png, the directory created if missing), the raw latencies beside it "
+                   "as .npz; each must differ from --json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_params_options(p)
     # Several obstacles (issue 18): a separate comparison, cbfverify.multi_bench.
@@ -69,39 +81,91 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="instead of Fig. 4: time the several-obstacle filter multi_filter for each K (e.g. "
                    # 1000: multi_bench.MAX_OBSTACLES (not imported here: it costs every command ~0.2 s;
                    # tests/test_multi_kernel.py checks the two agree).
-                   "--obstacles 1 8; at most 1000) against safety_filter, warm-started OSQP and DAQP (the bench "
-                   "extra) on the same states, with the ratios of issue 18's goals; --quick, --seed, --json, --lam, "
-                   "--u-max, --eps apply (the obstacles are random scenes; the other options are refused)")
+                   "--obstacles 1 8; each K once, at most 1000) against safety_filter, warm-started OSQP and DAQP "
+                   "(the bench extra) on the same states, with the ratios of issue 18's goals; --quick, --seed, "
+                   "--json, --lam, --u-max, --eps apply (the obstacles are random scenes; the other options are "
+                   "refused)")
     p.set_defaults(func=run)
     remember_defaults(p, _NOT_WITH_OBSTACLES)
 
 
-def figure_path(text: str) -> Path:
-    """The file ``--figure TEXT`` names (a directory means ``TEXT/latency.png``), checked before the run."""
+def _is_dir_form(text: str) -> bool:
+    """Whether ``--figure TEXT`` names a directory (a trailing separator, or an existing directory).
+
+    Not ``''``, which :class:`~pathlib.Path` reads as the current directory: it is refused as an empty path.
+    """
+    return bool(text) and (text.endswith(("/", os.sep)) or Path(text).is_dir())
+
+
+def figure_files(text: str) -> dict[str, Path]:
+    """Every path ``--figure TEXT`` writes or creates, by what it is, without checking or creating any.
+
+    The figure, its raw latencies (``.npz`` beside it) and, for a directory, the directory:
+    compared with ``--json`` before anything is checked or created (:func:`run`). None for ``''``,
+    which :func:`figure_path` refuses.
+    """
+    if not text:
+        return {}
+    if _is_dir_form(text):
+        folder = Path(text)
+        return {"--figure": folder / "latency.png", "--figure's raw latencies": folder / "latency.npz",
+                "--figure's folder": folder}
     p = Path(text)
-    if text.endswith(("/", os.sep)) or p.is_dir():
-        return check_output_dir(p, "--figure") / "latency.png"
+    return {"--figure": p, "--figure's raw latencies": p.with_suffix(".npz")}
+
+
+def figure_path(text: str) -> Path:
+    """The file ``--figure TEXT`` names (a directory means ``TEXT/latency.png``), checked before the run.
+
+    A file's folder must exist, as for every other file option (:func:`cbfverify.output.check_figure_path`);
+    a directory is created if missing, as every directory option is.
+    """
+    if not text:
+        raise InvalidArgument("--figure '': empty path")
+    if _is_dir_form(text):
+        return check_output_dir(Path(text), "--figure") / "latency.png"
+    p = Path(text)
     if p.suffix.lower() not in FIGURE_SUFFIXES:
         raise InvalidArgument(f"--figure {text!r}: give a file ending in {', '.join(FIGURE_SUFFIXES)}, or a directory")
-    checked = check_output_path(p, "--figure", stdout=False, create_parent=True)
+    checked = check_figure_path(p, "--figure")
     check_output_path(p.with_suffix(".npz"), "--figure (raw latencies)", stdout=False)
-    return checked  # type: ignore[return-value]
+    return checked
+
+
+def _refuse_repeated(option: str, values: list[int]) -> None:
+    """Raise :class:`InvalidArgument` when ``values`` lists one twice (it would be run and reported twice)."""
+    twice = sorted({v for v in values if values.count(v) > 1})
+    if twice:
+        raise InvalidArgument(f"{option} {' '.join(map(str, values))} lists a value twice: "
+                              f"{', '.join(map(str, twice))}")
+
+
+def _config(args: argparse.Namespace) -> bench.BenchConfig:
+    """The :class:`cbfverify.bench.BenchConfig` of Fig. 4's comparison (its sizes and methods validated)."""
+    calls = args.calls or (QUICK_CALLS if args.quick else 1000)
+    batches = args.batches or (QUICK_BATCHES if args.quick else 200)
+    min_s = args.min_seconds if args.min_seconds is not None else (0.3 if args.quick else 1.0)
+    return bench.BenchConfig(calls=calls, batches=batches, seed=args.seed,
+                             methods=tuple(args.methods) if args.methods else None, params=params_from(args),
+                             sides=args.sides, min_seconds=min_s)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.obstacles:
         refuse_changed(args, _NOT_WITH_OBSTACLES, "--obstacles times the several-obstacle filter on random scenes")
-    # Every output path is checked before the run.
-    json_path = check_output_path(args.json, "--json") if args.json else None
-    fig_path = figure_path(args.figure) if args.figure else None
-    if args.obstacles:
+        _refuse_repeated("--obstacles", args.obstacles)
+    # The configuration first (a size above its limit, a method listed twice), before any output
+    # path is checked or a --figure directory created.
+    cfg = None if args.obstacles else _config(args)
+    # Every output path is checked before the run, and no two outputs may be one file: the figure
+    # is written after the JSON and would replace it without a word (and the .npz beside it too).
+    # (`is not None`: an empty path is refused, not taken for "no file".)
+    json_path = check_output_path(args.json, "--json") if args.json is not None else None
+    if args.figure is not None:
+        check_distinct_files({"--json": json_path, **figure_files(args.figure)})
+    fig_path = figure_path(args.figure) if args.figure is not None else None
+    if cfg is None:
         return _run_obstacles(args, json_path)
-    calls = args.calls or (QUICK_CALLS if args.quick else 1000)
-    batches = args.batches or (QUICK_BATCHES if args.quick else 200)
-    min_s = args.min_seconds if args.min_seconds is not None else (0.3 if args.quick else 1.0)
-    cfg = bench.BenchConfig(calls=calls, batches=batches, seed=args.seed,
-                            methods=tuple(args.methods) if args.methods else None, params=params_from(args),
-                            sides=args.sides, min_seconds=min_s)
     try:
         result = bench.run_bench(cfg, progress=Progress(enabled=False if args.no_progress else None),
                                  announce=lambda text: print(text, file=sys.stderr, flush=True))

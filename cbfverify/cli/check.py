@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from cbfverify import conformance
 from cbfverify.cli._common import (
@@ -17,10 +18,21 @@ from cbfverify.cli._common import (
     remember_defaults,
 )
 from cbfverify.errors import CBFVerifyError, FilterUnderTestError, VerificationError
-from cbfverify.output import check_output_path, write_text
+from cbfverify.output import check_distinct_files, check_output_path, write_text
 
 #: The single obstacle's options, which --scene replaces (refused there when changed).
 _NOT_WITH_SCENE = ("obstacle_center", "obstacle_radius")
+
+#: The most states a check takes (``--states``): 100 x the default. The sweep holds every state of
+#: every stratum with its reference at once, :data:`STATE_BYTES` each, so ``--states 1e12`` failed to
+#: allocate (exit status 3) or was killed by the system; refused before any work instead.
+MAX_STATES = 10_000_000
+#: Peak memory per state of the sweep: 380 to 460 bytes measured (the growth of the peak resident
+#: size from 20,000 to 200,000 and to 1,000,000 states, ``/usr/bin/time -f %M``, isolated and in process).
+STATE_BYTES = 460
+#: The longest ``--timeout`` (seconds): a week. The isolated filter's answer is awaited with it,
+#: and the system's wait overflows far above it (``--timeout 1e300`` was an internal error).
+MAX_TIMEOUT = 7 * 24 * 3600.0
 
 # The shared exit statuses (cbfverify.cli._common.ExitStatus); UNDER_TEST is check's own.
 _OK, _FAILED, _USAGE = ExitStatus.OK, ExitStatus.FAILED, ExitStatus.USAGE
@@ -65,11 +77,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--symbol", metavar="NAME", help="name of the C function in --c-library")
     p.add_argument("--scalar", action="store_true", help="FUNCTION takes six floats and returns a pair")
     p.add_argument("--states", type=positive_int, default=conformance.DEFAULT_STATES,
-                   help=f"states, split evenly over the strata (default {conformance.DEFAULT_STATES:,})")
+                   help=f"states, split evenly over the strata (default {conformance.DEFAULT_STATES:,}; at most "
+                   f"{MAX_STATES:,}, about {MAX_STATES * STATE_BYTES / 1e9:.2g} GB of memory)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the sweep and the shrinking (default 0)")
     p.add_argument("--stratum", action="append", choices=conformance.STRATA, metavar="NAME",
-                   help="check only this stratum (repeatable; default all: " + ", ".join(conformance.STRATA) + ")")
-    p.add_argument("--json", metavar="PATH", help="write the JSON report here")
+                   help="check only this stratum (repeatable, each stratum once; default all: "
+                   + ", ".join(conformance.STRATA) + ")")
+    p.add_argument("--json", metavar="PATH",
+                   help="write the JSON report here ('-': standard output; not the --scene or --c-library file)")
     t = p.add_argument_group("tolerance: |got - expected| <= K B + 2 ulp + atol + rtol s, s = max(|u_ref|, "
                              "|u_target|) (default: the strict model, atol = rtol = 0)")
     t.add_argument("--rtol", type=_nonneg_float, help="relative tolerance on the answer's scale s")
@@ -88,7 +103,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="several obstacles (docs/schema/scene.schema.json); FUNCTION(p, v, u_nom, centers, radii)")
     x = p.add_argument_group("isolation, budget, progress")
     x.add_argument("--timeout", type=_positive_float, default=60.0,
-                   help="seconds the filter may take per batch before it counts as hung (default 60)")
+                   help=f"seconds the filter may take per batch before it counts as hung (default 60; at most "
+                   f"{MAX_TIMEOUT:,.0f}, a week)")
     x.add_argument("--budget", type=_positive_float, metavar="SECONDS",
                    help="stop after SECONDS with a partial report (inconclusive before the minimum sample)")
     x.add_argument("--min-states", type=positive_int, metavar="N",
@@ -129,8 +145,23 @@ def _tolerance(args: argparse.Namespace) -> conformance.Tolerance:
     return conformance.Tolerance(rtol=args.rtol or 0.0, atol=args.atol or 0.0)
 
 
+def _check_sizes(args: argparse.Namespace) -> None:
+    """Raise :class:`_Usage` for a size beyond its limit or a stratum given twice, before any work."""
+    if args.states > MAX_STATES:
+        raise _Usage(f"--states {args.states:,} is above MAX_STATES = {MAX_STATES:,}: the sweep holds every state "
+                     f"and its reference at once, about {STATE_BYTES} bytes each: "
+                     f"{args.states * STATE_BYTES / 1e9:.3g} GB of memory here")
+    if args.timeout > MAX_TIMEOUT:
+        raise _Usage(f"--timeout {args.timeout:g} is above {MAX_TIMEOUT:,.0f} s (a week)")
+    twice = sorted({s for s in args.stratum or () if args.stratum.count(s) > 1})
+    if twice:
+        # it would be sampled and reported twice, as a second row of the same name
+        raise _Usage(f"--stratum {', '.join(twice)} given twice: give each stratum once")
+
+
 def run(args: argparse.Namespace) -> int:
     try:
+        _check_sizes(args)
         params = params_from(args)
         problem = _problem(args)
         tolerance = _tolerance(args)
@@ -150,8 +181,12 @@ def run(args: argparse.Namespace) -> int:
             fn = args.target
         else:
             raise _Usage("nothing to check: give MODULE:FUNCTION or --c-library PATH --symbol NAME")
-        # Checked before the sweep (missing folder, a directory, unwritable): exit 2 at once.
-        json_path = check_output_path(args.json, "--json") if args.json else None
+        # Checked before the sweep (missing folder, a directory, unwritable, the file of an input,
+        # which it would overwrite): exit 2 at once. (`is not None`: '' is refused, not "no file".)
+        json_path = check_output_path(args.json, "--json") if args.json is not None else None
+        check_distinct_files({"--json": json_path},
+                             {opt: Path(v) for opt, v in (("--scene", args.scene), ("--c-library", args.c_library))
+                              if v})
         report = conformance.check_filter(
             fn, params, states=args.states, seed=args.seed, scalar=args.scalar, strata=args.stratum,
             tolerance=tolerance, problem=problem, isolate=not args.in_process, timeout=args.timeout,

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -14,11 +16,10 @@ from cbfverify.cli._common import (
     changed_options,
     finite_float,
     params_from,
-    positive_int,
     remember_defaults,
 )
 from cbfverify.errors import InvalidArgument
-from cbfverify.output import check_output_dir, check_output_path
+from cbfverify.output import check_distinct_files, check_output_dir, check_output_path
 
 #: Above this estimated size of the .npz (before compression) the command warns first (~100 MB).
 NPZ_WARN_BYTES = 100 * 1024 * 1024
@@ -36,12 +37,54 @@ _NOT_WITH_SCENE: tuple[tuple[str, str, str], ...] = (
 )
 
 
+#: Bytes of arrays per node of a map: :data:`cbfverify.maps.MAX_NODES` (25 million) take about 3 GB.
+_NODE_BYTES = 120
+#: The most nodes per axis: the square grid's nodes at most :data:`cbfverify.maps.MAX_NODES`.
+MAX_RESOLUTION = math.isqrt(maps.MAX_NODES)
+#: :data:`cbfverify.field_maps.FIELD_MAX_COST`, for --help (not imported here: the several-obstacle
+#: machinery costs every command its import; tests/test_maps.py checks the two agree).
+FIELD_MAX_COST = 64_000_000
+
+
 def _resolution(text: str) -> int:
-    """Nodes per axis for argparse, a whole number >= 2 (a grid needs two nodes a side)."""
-    n = positive_int(text)
-    if n < 2:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 2")
-    return n
+    """Nodes per axis for argparse: a whole number >= 2 (a grid needs two nodes a side).
+
+    One message for every value below the minimum: :func:`~cbfverify.cli._common.positive_int`'s
+    own says ">= 1", which ``--resolution 1`` is and is refused.
+    """
+    try:
+        value = float(text) if any(c in text for c in "eE.") else int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not math.isfinite(value) or value != int(value) or value < 2:  # 1e400 is inf: int() would raise
+        raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 2 (a grid needs two nodes a side)")
+    return int(value)
+
+
+def _check_resolution(n: int) -> None:
+    """Refuse a position, radial or heading map above :data:`MAX_RESOLUTION`, with the memory it would take.
+
+    ``maps.MapSpec`` refuses it too, without saying why; a --scene map has its own, smaller bound
+    (``field_maps.check_field_size``, which says it).
+    """
+    if n > MAX_RESOLUTION:
+        raise InvalidArgument(f"--resolution {n:,}: {n:,} x {n:,} nodes is above maps.MAX_NODES = {maps.MAX_NODES:,} "
+                              f"({MAX_RESOLUTION:,} a side): its arrays would take about "
+                              f"{n * n * _NODE_BYTES / 1e9:.3g} GB of memory")
+
+
+def _stem(text: str) -> str:
+    """``--name`` for argparse: a plain file name without its suffix, written into ``--out`` and nowhere else.
+
+    A separator or ``..`` would put the files outside ``--out`` (``--name ../escaped``), and so would
+    ``.`` (``DIR/.`` is ``DIR``: ``DIR.png`` beside it); ``''`` was silently taken for the default
+    name; no file name can hold a NUL byte.
+    """
+    seps = {"/", os.sep, *((os.altsep,) if os.altsep else ())}
+    if not text or text in (".", "..") or any(c in text for c in seps) or "\0" in text:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a plain file name: give a stem such as map_position, "
+                                         "without a folder (the files go into --out)")
+    return text
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -65,7 +108,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="grid extent in the slice's units (defaults: position -4 4 -3 3, radial 0 4 -2 4, "
                    "heading 0 4 -180 180)")
     p.add_argument("--resolution", type=_resolution, default=300, metavar="N",
-                   help="grid nodes per axis, >= 2 (default 300)")
+                   help=f"grid nodes per axis, 2 to {MAX_RESOLUTION:,} (default 300; with --scene N x N x (K + 6) "
+                   f"at most {FIELD_MAX_COST:,} for K obstacles, about 4 GB)")
     p.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing)")
     p.add_argument("--dt", type=finite_float, default=0.01, help="sample period of intersample_dip [s] (default 0.01)")
     p.add_argument("--goal", type=finite_float, nargs=2, metavar=("GX", "GY"), default=[5.0, 0.0],
@@ -78,7 +122,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="radial slice: angle of the ray from the obstacle centre [deg] (default 180)")
     p.add_argument("--position", type=finite_float, nargs=2, metavar=("PX", "PY"), default=[-2.0, 0.5],
                    help="heading slice: fixed position [m] (default -2 0.5)")
-    p.add_argument("--name", default=None, help="file stem (default map_<slice>)")
+    p.add_argument("--name", type=_stem, default=None,
+                   help="file stem, a plain file name without a folder (default map_<slice>)")
     p.add_argument("--no-svg", action="store_true", help="write no SVG")
     p.add_argument("--no-npz", action="store_true", help="write no .npz (the figures only)")
     add_params_options(p)
@@ -99,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
         return _run_scene(args)
     if args.velocity is not None and args.slice != "position":
         raise InvalidArgument(f"--velocity applies to the position slice only, not to --slice {args.slice}")
+    _check_resolution(args.resolution)
     spec = maps.MapSpec(
         slice=args.slice,
         extent=None if args.extent is None else tuple(args.extent),
@@ -113,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
         dt=args.dt,
         params=params_from(args),
     )
-    out = check_output_dir(Path(args.out), "--out")
+    # args.out as given, not Path(args.out): Path('') is '.', and '' must be refused as sweep --out '' is.
+    out = check_output_dir(args.out, "--out")
     stem = out / (args.name or f"map_{spec.slice}")
     formats = ("png",) if args.no_svg else ("png", "svg")
     for fmt in (*formats, *(() if args.no_npz else ("npz",))):
@@ -170,11 +217,14 @@ def _run_scene(args: argparse.Namespace) -> int:
     # FieldMapSpec) before the output directory is made or any layer computed.
     spec.extent_for(scene)
     field_maps.check_field_size(spec, scene)
-    out = check_output_dir(Path(args.out), "--out")
+    out = check_output_dir(args.out, "--out")  # as given: see run()
     stem = out / (args.name or "map_scene")
     formats = ("png",) if args.no_svg else ("png", "svg")
-    for fmt in (*formats, *(() if args.no_npz else ("npz",))):
-        check_output_path(stem.with_name(f"{stem.name}.{fmt}"), "--out", stdout=False)
+    files = [stem.with_name(f"{stem.name}.{fmt}") for fmt in (*formats, *(() if args.no_npz else ("npz",)))]
+    for path in files:
+        check_output_path(path, "--out", stdout=False)
+    # The scene file could be one of them (--out beside it, --name its stem): it would be overwritten.
+    check_distinct_files({f"--out ({f.name})": f for f in files}, {"--scene": Path(args.scene)})
     fmap = field_maps.compute_field_map(scene, spec)
     written = field_maps.render_field_map(fmap, stem, formats=formats, npz=not args.no_npz)
     counts = fmap.counts()

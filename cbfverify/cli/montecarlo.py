@@ -39,6 +39,16 @@ def _margins() -> tuple[str, ...]:
     return MARGINS
 
 
+#: The files ``--figures DIR`` holds afterwards, by mode: Table II's Figures 1-3
+#: (:func:`cbfverify.montecarlo.figures.plot_figures`) and the several-obstacle trajectories
+#: (:func:`~cbfverify.montecarlo.figures.plot_field`). Known before the run, so that a --json or --csv
+#: path among them is refused then (the figures are written last and would replace it);
+#: tests/test_montecarlo.py checks them against the files the two functions write.
+FIGURE_FILES: tuple[str, ...] = (*(f"fig{i}_{name}.{ext}" for i, name in ((1, "trajectories"), (2, "control_norms"),
+                                                                        (3, "barrier")) for ext in ("png", "svg")),
+                                 "fig1_3_showcase.npz")
+FIELD_FIGURE_FILES: tuple[str, ...] = ("field_trajectories.png", "field_trajectories.svg", "field_trajectories.npz")
+
 #: Options that mean something for Table II's single obstacle only: argparse dest -> option.
 _TABLE_II_ONLY: dict[str, str] = {"readings": "--readings", "obstacle_center": "--obstacle-center",
                                   "obstacle_radius": "--obstacle-radius"}
@@ -63,7 +73,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the trial draw (default 0)")
     p.add_argument("--json", metavar="PATH", help="write the JSON summary here ('-': standard output)")
     p.add_argument("--csv", metavar="PATH", help="write one row per trial here ('-': standard output)")
-    p.add_argument("--figures", metavar="DIR", help="write Figures 1-3 (PNG, SVG, .npz) into DIR (created if missing)")
+    p.add_argument("--figures", metavar="DIR",
+                   help="write Figures 1-3 (PNG, SVG, .npz: " + ", ".join(FIGURE_FILES) + "; with --scene or "
+                   "--random-obstacles " + ", ".join(FIELD_FIGURE_FILES) + ") into DIR (created if missing); "
+                   "--json and --csv must be other files")
     p.add_argument("--integrator", choices=mc.INTEGRATORS, default=d.integrator,
                    help=f"integrator of (1) (default {d.integrator}, Section V-A)")
     p.add_argument("--goal", choices=sorted(mc.GOAL_READINGS), default=d.goal,
@@ -145,18 +158,31 @@ def _write_csv(exp: mc.Experiment, path: Path | None) -> None:
         write_text("-", tmp.read_text())
 
 
+def _figure_outputs(args: argparse.Namespace) -> dict[str, Path]:
+    """The paths ``--figures DIR`` writes in the run's mode, and ``DIR`` itself, by a label for messages."""
+    if not args.figures:  # none, or '' (refused by check_output_dir)
+        return {}
+    folder = Path(args.figures)
+    names = FIELD_FIGURE_FILES if args.scene or args.random_obstacles else FIGURE_FILES
+    return {"--figures": folder, **{f"--figures ({name})": folder / name for name in names}}
+
+
 def run(args: argparse.Namespace) -> int:
     # Every output path is checked before the (possibly long) run.
     if args.json == "-" and args.csv == "-":
         raise InvalidArgument("--json - and --csv - cannot both write to standard output")
     if args.scene or args.random_obstacles:
         _check_field_options(args)
-    json_path = check_output_path(args.json, "--json") if args.json else None
-    csv_path = check_output_path(args.csv, "--csv") if args.csv else None
-    # the CSV is written after the JSON and would replace it without a word
-    check_distinct_files({"--json": json_path, "--csv": csv_path})
-    existed = not args.figures or Path(args.figures).exists()
-    fig_dir = check_output_dir(args.figures, "--figures") if args.figures else None
+    # (`is not None`: an empty path is refused, not taken for "no file".)
+    json_path = check_output_path(args.json, "--json") if args.json is not None else None
+    csv_path = check_output_path(args.csv, "--csv") if args.csv is not None else None
+    # No two outputs may be one file: the CSV is written after the JSON and the figures after both,
+    # each would replace the earlier without a word; nor the --scene file, which they would overwrite.
+    # Before the --figures directory is created, which a refused run must not leave behind.
+    check_distinct_files({"--json": json_path, "--csv": csv_path, **_figure_outputs(args)},
+                         {"--scene": Path(args.scene)} if args.scene else None)
+    existed = args.figures is None or Path(args.figures).exists()
+    fig_dir = check_output_dir(args.figures, "--figures") if args.figures is not None else None
     status = None
     try:
         status = _run_checked(args, json_path, csv_path, fig_dir)
