@@ -477,3 +477,17 @@ def test_a_usage_error_is_one_line_with_status_2(argv: list[str], capsys: pytest
     assert exc.value.code == ExitStatus.USAGE
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "error:" in err and "--help" in err, err
+
+
+def test_montecarlo_help_states_the_exit_rule_it_applies(capsys: pytest.CaptureFixture[str]) -> None:
+    # --help said exit 0 "when Table II's rates are inside the intervals"; the command exits on
+    # table_II_compatible (at 10^5 trials the nominal rate is compatible but not inside: exit 0).
+    with pytest.raises(SystemExit):
+        main(["montecarlo", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "are compatible with ours" in text and "inside the intervals" not in text
+    import inspect
+
+    from cbfverify.cli import montecarlo as cli_mc
+
+    assert 'verdicts()["table_II_compatible"]' in inspect.getsource(cli_mc.run)
