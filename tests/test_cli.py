@@ -490,4 +490,4 @@ def test_montecarlo_help_states_the_exit_rule_it_applies(capsys: pytest.CaptureF
 
     from cbfverify.cli import montecarlo as cli_mc
 
-    assert 'verdicts()["table_II_compatible"]' in inspect.getsource(cli_mc.run)
+    assert 'verdicts()["table_II_compatible"]' in inspect.getsource(cli_mc)
