@@ -217,10 +217,11 @@ def test_out_is_checked_and_usage_errors_leave_no_directory(tmp_path, capsys, mo
 
 def test_trials_and_states_below_two_are_argparse_errors_and_the_help_says_what_is_used(capsys) -> None:  # type: ignore[no-untyped-def]
     for flag in ("--trials", "--states"):
-        with pytest.raises(SystemExit) as exc:
-            main(["sweep", flag, "1", "--out", "never"])
-        assert exc.value.code == 2
-        assert f"argument {flag}: '1' must be a whole number >= 2" in capsys.readouterr().err
+        for value in ("1", "0"):  # one message below the bound (0 said ">= 1")
+            with pytest.raises(SystemExit) as exc:
+                main(["sweep", flag, value, "--out", "never"])
+            assert exc.value.code == 2
+            assert f"argument {flag}: '{value}' must be a whole number >= 2" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         main(["sweep", "--trials", "1e400", "--out", "never"])
     assert exc.value.code == 2 and "'1e400' must be a whole number" in capsys.readouterr().err

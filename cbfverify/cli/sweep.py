@@ -20,7 +20,10 @@ def _at_least_two(text: str) -> int:
 
     Refused by argparse, before the work, rather than by ``run_sweep`` after the grid is set up.
     """
-    value = positive_int(text)  # refuses "1e400" (an infinity) and fractions
+    try:
+        value = positive_int(text)  # refuses "1e400" (an infinity) and fractions
+    except argparse.ArgumentTypeError:
+        value = 0  # one message for every value below the bound, not ">= 1" for 0 and ">= 2" for 1
     if value < 2:
         raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 2")
     return value
