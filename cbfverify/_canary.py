@@ -15,11 +15,14 @@ multiply-adds and does not reassociate without ``fastmath``, which cbfverify nev
 uses): the compiled result must equal the interpreted one bit for bit. On the
 dyadic states of the set (:data:`EXACT_STATES`), where every operation is exact,
 the result is also compared with :mod:`cbfverify.formulas` in exact rational
-arithmetic, which checks the interpretation itself.
+arithmetic, which checks the interpretation itself. Kernels whose outputs are
+booleans are also compared where those outputs change (:func:`boundary_probes`): far
+from a decision boundary a changed formula decides as the true one does.
 
-A mismatch discards the cache of every dispatcher the entry point reaches
-(numba's index is flushed) and recompiles them, callees first; if the entry point
-still disagrees, :class:`~cbfverify.errors.VerificationError` is raised, and again
+A mismatch, or an exception raised by the check (a corrupted cache entry, first read
+there: :func:`load_cache_entries`), discards the cache of every dispatcher the entry
+point reaches (numba's index is flushed) and recompiles them, callees first; if the
+entry point still disagrees (or fails), :class:`~cbfverify.errors.VerificationError` is raised, and again
 on every later call. The generated C library (:mod:`cbfverify.codegen`) is checked
 the same way against the interpreted kernel, by :func:`c_library_problem`.
 
@@ -78,10 +81,12 @@ FILTER_STATES: tuple[tuple[tuple[float, float], tuple[float, float], tuple[float
 EXACT_STATES: tuple[int, ...] = (0, 1, 2, 3)
 
 _TABLE_I = (1.0, 2.0, 0.0, 0.0, 1.0, 1e-10)  # lam, u_max, ox, oy, r, eps
+_BIG = 1.7976931348623157e308  # the largest finite float64
 
 _LOCK = threading.RLock()
 _STATUS: dict[str, str] = {}
 _FAILURES: dict[str, str] = {}  # entry point -> the mismatch that made it fail
+_ERRORS: dict[str, Exception] = {}  # entry point -> the exception its failing check raised, if any
 
 
 def status() -> dict[str, str]:
@@ -204,6 +209,35 @@ def discard_and_recompile(dispatcher: Any) -> None:
             d.recompile()
 
 
+def load_cache_entries(dispatcher: Any) -> None:
+    """Read and unpickle every disk-cache entry (index and data files) of every dispatcher ``dispatcher`` reaches.
+
+    numba loads an entry only when a call needs its signature, and the canary's call needs one
+    signature of the entry point alone: a corrupted index of a callee, or the data file of another
+    signature, would otherwise first be read by a later call, outside the canary, and raise there
+    on every call of every process. Reading them here raises what they raise in the canary
+    (:func:`first_use` then discards the cache). Entries whose pickles are intact but whose
+    machine code is not are beyond this test; on the canary's signature its comparison catches them.
+    """
+    for d in _reachable(dispatcher):
+        cache_file = getattr(getattr(d, "_cache", None), "_cache_file", None)
+        if cache_file is None:
+            continue  # no disk cache (numba's NullCache)
+        for data_name in cache_file._load_index().values():
+            try:
+                cache_file._load_data(data_name)
+            except FileNotFoundError:
+                pass  # removed while the index still names it: numba then compiles (caching.py does the same)
+
+
+def _loading_first(dispatcher: Any, check: Callable[[], str | None]) -> Callable[[], str | None]:
+    def run() -> str | None:
+        load_cache_entries(dispatcher)
+        return check()
+
+    return run
+
+
 def first_use(name: str, check: Callable[[], str | None], recompile: Callable[[], None]) -> None:
     """Run the canary ``check`` of entry point ``name`` unless it already ran in this process.
 
@@ -221,26 +255,54 @@ def first_use(name: str, check: Callable[[], str | None], recompile: Callable[[]
     with _LOCK:
         state = _STATUS.get(name)
         if state is None:
-            problem = check()
+            problem, first_error = _run_check(check)
             if problem is None:
                 _STATUS[name] = "passed"
                 return
             recompile()
-            again = check()
+            again, error = _run_check(check)
             if again is None:
                 _STATUS[name] = "recompiled"
                 from cbfverify._cache import warn_once
 
-                warn_once(f"cbfverify: the cached compiled {name} disagreed with its own Python source ({problem}); "
-                          "its cache was discarded and it was recompiled, which agrees")
+                what = ("could not be loaded or run" if first_error is not None else
+                        "disagreed with its own Python source")
+                warn_once(f"cbfverify: the cached compiled {name} {what} ({problem}); its cache was discarded and "
+                          "it was recompiled, which agrees with its own Python source")
                 return
             _STATUS[name] = "failed"
             _FAILURES[name] = again
+            if error is not None:
+                _ERRORS[name] = error
         if _STATUS[name] == "failed":
+            what = ("still fails" if name in _ERRORS else
+                    "disagrees with its own Python source (cbfverify.formulas)")
             raise VerificationError(
-                f"the compiled {name} disagrees with its own Python source (cbfverify.formulas) after its "
-                f"cache was discarded and it was recompiled: {_FAILURES[name]}; refusing to run it. Report this "
-                "as a bug with `cbfverify verify --check cache` output")
+                f"the compiled {name} {what} after its cache was discarded and it was recompiled: "
+                f"{_FAILURES[name]}; refusing to run it. Report this as a bug with `cbfverify verify --check cache` "
+                "output") from _ERRORS.get(name)
+
+
+
+def _run_check(check: Callable[[], str | None]) -> tuple[str | None, Exception | None]:
+    """``check()``, with an exception it raises turned into a mismatch: (description or None, the exception).
+
+    The canary's first call of a kernel is where numba first loads its cache entry, and a
+    corrupted or truncated entry (index or data file) raises whatever unpickling garbage raises:
+    ``UnpicklingError``, ``EOFError``, ``ValueError``, ``TypeError``, ``AttributeError``,
+    ``ImportError``, ... no narrower list is complete. Any ``Exception`` is therefore handled as a
+    stale result: the cache is discarded and the kernel recompiled from its source, which is
+    harmless when the cause lies elsewhere (a compile error, a bug of the canary's own): it
+    recurs on the second check and is raised as ``VerificationError``, chained to it.
+    ``MemoryError`` is not a property of the cache and propagates; ``BaseException`` outside
+    ``Exception`` (``KeyboardInterrupt``, ``SystemExit``) is never caught.
+    """
+    try:
+        return check(), None
+    except MemoryError:
+        raise
+    except Exception as exc:  # any exception a corrupted cache entry can raise (see the docstring)
+        return f"raised {type(exc).__module__}.{type(exc).__qualname__}: {exc}", exc
 
 
 def _reset_for_tests(name: str | None = None) -> None:
@@ -248,10 +310,12 @@ def _reset_for_tests(name: str | None = None) -> None:
         if name is None:
             _STATUS.clear()
             _FAILURES.clear()
+            _ERRORS.clear()
             _ENSURED.clear()
         else:
             _STATUS.pop(name, None)
             _FAILURES.pop(name, None)
+            _ERRORS.pop(name, None)
             _ENSURED.difference_update(f for f, names in FAMILIES.items() if name in names or name == f)
 
 
@@ -260,17 +324,26 @@ def _reset_for_tests(name: str | None = None) -> None:
 
 def filter_arrays(lam: float, u_max: float, ox: float, oy: float,
                   r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:data:`FILTER_STATES` as ``(N, 2)`` arrays ``p, v, u_nom`` scaled to the parameters."""
+    """:data:`FILTER_STATES` as ``(N, 2)`` arrays ``p, v, u_nom`` scaled to the parameters.
+
+    Every value is finite: a unit or a scaled value beyond float64 (extreme parameters, such as
+    ``lam = r = 1e300``) is clamped to the largest finite float of its sign. Unclamped, the velocity
+    unit ``r lam`` would be infinite, ``0 * inf`` NaN, and every state non-finite: an input the
+    filter refuses, so a canary of nothing. Clamped, the states are the most extreme finite inputs
+    of their branch (mostly the overflow flag, which is what such parameters reach).
+    """
     raw = np.array(FILTER_STATES, dtype=np.float64)
     with np.errstate(over="ignore"):
-        p = raw[:, 0] * r
+        v_unit = min(r * lam, _BIG)  # a Python float product: inf on overflow, no warning
+        p = np.clip(raw[:, 0] * r, -_BIG, _BIG)
         # A zero centre coordinate is not added, so that a signed zero stays signed.
         if ox != 0.0:
             p[:, 0] += ox
         if oy != 0.0:
             p[:, 1] += oy
-        v = raw[:, 1] * (r * lam)
-        u = raw[:, 2] * u_max
+        p = np.clip(p, -_BIG, _BIG)
+        v = np.clip(raw[:, 1] * v_unit, -_BIG, _BIG)
+        u = np.clip(raw[:, 2] * u_max, -_BIG, _BIG)
     return np.ascontiguousarray(p), np.ascontiguousarray(v), np.ascontiguousarray(u)
 
 
@@ -278,10 +351,11 @@ def _bits(*arrays: Any) -> list[bytes]:
     return [np.ascontiguousarray(a).tobytes() for a in arrays]
 
 
-def compare_kernel(dispatcher: Any, args: Sequence[Any]) -> str | None:
+def compare_kernel(dispatcher: Any, args: Sequence[Any], labels: Sequence[Any] = FILTER_STATES) -> str | None:
     """Run ``dispatcher`` and its interpretation on copies of ``args``; describe the first difference.
 
     Every array argument (inputs and outputs) and the return value are compared bit for bit.
+    ``labels[i]`` names state ``i`` in the description (the canary states by default).
     """
     a1 = [np.copy(a) if isinstance(a, np.ndarray) else a for a in args]
     a2 = [np.copy(a) if isinstance(a, np.ndarray) else np.float64(a) if isinstance(a, float) else a for a in args]
@@ -295,7 +369,7 @@ def compare_kernel(dispatcher: Any, args: Sequence[Any]) -> str | None:
             rows = np.flatnonzero(np.any(np.atleast_2d(x.reshape(len(x), -1).view(np.uint8)
                                                        != y.reshape(len(y), -1).view(np.uint8)), axis=1))
             i = int(rows[0]) if len(rows) else 0
-            state = FILTER_STATES[i] if i < len(FILTER_STATES) else ""
+            state = labels[i] if i < len(labels) else ""
             return (f"{_label(dispatcher)} argument {k}, state {i} {state}: "
                     f"compiled {x[i].tolist()!r}, Python source {y[i].tolist()!r}")
     return None
@@ -303,6 +377,273 @@ def compare_kernel(dispatcher: Any, args: Sequence[Any]) -> str | None:
 
 def _label(dispatcher: Any) -> str:
     return f"{dispatcher.py_func.__module__}.{dispatcher.py_func.__qualname__}"
+
+
+# ---- boolean outputs: probes at the decision boundaries ----------------------------------------------------
+# A kernel whose outputs are booleans (a decision, a flag) hides a changed formula on every
+# state far from its decision boundary: test (18) with 3 lambda for 4 lambda decides the 13
+# filter states as the true test does. Such kernels are also probed along one-parameter
+# families of states that cross their boundaries: the *compiled* kernel is bisected (on the
+# bit patterns of a positive float parameter, so at most 64 steps) to adjacent floats t-, t+
+# where its outputs change, and the canary then compares it with its interpretation at both,
+# and at the ends of the family. Whatever the compiled code computes, this is sound: if its
+# boundary is not the source's (to within one ulp of t), the interpretation decides t- and t+
+# alike while the compiled kernel does not, so one of them differs; and a compiled kernel
+# with no boundary in the family differs at one of its ends. The bisection costs compiled
+# calls only (microseconds); the interpretation runs on the few probes.
+
+
+def boundary_probes(decide: Callable[[np.ndarray], np.ndarray], lo: np.ndarray, hi: np.ndarray,
+                    flips: int = 3, sections: int = 32) -> np.ndarray:
+    """Probe parameters of ``len(lo)`` one-parameter families: their ends and both sides of each change found.
+
+    Parameters
+    ----------
+    decide
+        ``t`` (shape ``(n, q)``, positive floats) -> the boolean outputs of the compiled kernel on
+        the state of family ``i`` at each ``t[i, j]``, shape ``(n, q, m)``.
+    lo, hi
+        The families' ends, ``0 < lo < hi``.
+    flips
+        How many successive changes to look for in each family, from ``lo`` towards ``hi``.
+    sections
+        Points per step of the search: each compiled call narrows the interval ``sections``-fold.
+
+    Returns
+    -------
+    ndarray, shape ``(n, 2 + 2 * flips)``
+        ``lo``, ``hi``, then for each change the adjacent floats on either side of it (a family
+        with fewer changes repeats ``hi``).
+    """
+    lo = np.ascontiguousarray(lo, dtype=np.float64)
+    hi = np.ascontiguousarray(hi, dtype=np.float64)
+    n = len(lo)
+    rows = np.arange(n)
+    frac = np.arange(1, sections) / sections
+    top = hi.view(np.int64)
+    a = lo.view(np.int64).copy()
+    ends = decide(np.stack([lo, hi], axis=1))
+    ra, rtop = ends[:, 0], ends[:, 1]
+    probes = [lo, hi]
+    for _ in range(flips):
+        live = np.any(rtop != ra, axis=1)
+        b = top.copy()
+        # Invariant: the outputs at a are ra, those at b are not (positive floats order as their bits).
+        while True:
+            gap = b - a
+            open_ = live & (gap > 1)
+            if not open_.any():
+                break
+            pts = np.minimum(a[:, None] + np.maximum((gap[:, None] * frac).astype(np.int64), 1), b[:, None])
+            differs = np.any(decide(pts.view(np.float64)) != ra[:, None, :], axis=2)
+            j = np.where(differs.any(axis=1), differs.argmax(axis=1), len(frac))  # the first that differs
+            b = np.where(open_ & (j < len(frac)), pts[rows, np.minimum(j, len(frac) - 1)], b)
+            a = np.where(open_ & (j > 0), pts[rows, np.maximum(j - 1, 0)], a)
+        a = np.where(live, a, top)
+        b = np.where(live, b, top)
+        probes += [a.view(np.float64), b.view(np.float64)]
+        a = b  # the next change, from the far side of this one
+        ra = decide(a.view(np.float64)[:, None])[:, 0]
+    return np.stack(probes, axis=1)
+
+
+#: Parameter sets ``(lam, u_max, ox, oy, r)`` of the boundary probes, several magnitudes apart;
+#: none has a unit ``lam`` or ``u_max``, which would hide a changed power or factor of them.
+BOUNDARY_PARAMS: tuple[tuple[float, float, float, float, float], ...] = (
+    (1.0, 2.0, 0.0, 0.0, 1.0),                  # Table I
+    (0.37, 0.83, 1.7, -2.3, 0.61),
+    (2.9e3, 4.1e5, -3.3e4, 1.2e4, 17.0),
+    (3.1e-3, 7.3e-7, 2.1e-2, 5.3e-3, 2.3e-4),
+)
+# (|d| / r, direction of d, angle of v off the head-on approach): candidate geometries, |d| / r
+# outside the obstacle in units of max(1, U / (lam^2 r)) (where lam^2 |d|^2 is comparable with
+# 2 U |d|, so that test (18) can be crossed); the first ones crossable give up to eight roots.
+_BOUNDARY_GEOMETRY: tuple[tuple[float, float, float], ...] = (
+    (0.6, 0.7, 0.3), (1.5, 2.3, 0.2), (3.0, -1.1, 0.9), (10.0, 4.0, 0.5), (40.0, -2.6, 0.1),
+)
+
+
+def _feasibility_roots(lam: float, u_max: float, ox: float, oy: float,
+                       r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """States ``p``, velocity directions ``w`` and speeds ``s`` (rounded) where ``v = s w`` meets test (18).
+
+    With ``v = s w`` the margin ``U ||A|| - b`` is ``2 s^2 |w|^2 + 4 lam s d.w + lam^2 (|d|^2 - r^2)
+    + 2 U |d|``, a quadratic in ``s``: each geometry where its minimum is negative gives its two
+    roots (up to eight states), every term of ``b`` of comparable size there.
+    """
+    ps, ws, roots = [], [], []
+    unit = max(1.0, u_max / (lam * lam * r))
+    for rho, theta, alpha in _BOUNDARY_GEOMETRY:
+        rho = rho * unit if rho > 1.0 else rho
+        p = np.array([ox + rho * r * math.cos(theta), oy + rho * r * math.sin(theta)])
+        w = -np.array([math.cos(theta + alpha), math.sin(theta + alpha)])
+        d = p - (ox, oy)
+        dw, w2 = float(d @ w), float(w @ w)
+        const = lam * lam * (float(d @ d) - r * r) + 2.0 * u_max * math.sqrt(float(d @ d))
+        vertex = -lam * dw / w2
+        low = const - 2.0 * lam * lam * dw * dw / w2
+        if not (vertex > 0.0 and low < -1e-3 * abs(const)):
+            continue
+        half = math.sqrt(-low / (2.0 * w2))
+        for root in (vertex + half, vertex - half):
+            if root > 0.0:
+                ps.append(p)
+                ws.append(w)
+                roots.append(root)
+        if len(ps) >= 8:
+            break
+    return np.array(ps), np.array(ws), np.array(roots)
+
+
+# The probes' families span s (1 -+ 2**-30) about each computed root (which is accurate to far
+# better): wide enough to hold the flagged band of the rounding-error test on either side of the
+# decision, narrow enough for ~24 bisection steps per change. A formula that moves the
+# boundary farther shows at the ends. The ladder adds states decided either way.
+_BRACKET = 2.0**-30
+_LADDER = (2.0**-3, 2.0**-12, 2.0**-21)
+
+
+def probe_call(kernel: Any, lo: np.ndarray, hi: np.ndarray, make_args: Callable[[np.ndarray, int], tuple[Any, ...]],
+               outputs: Sequence[int], flips: int = 3, ladder: bool = True) -> tuple[Any, ...]:
+    """The arguments of ``kernel`` at the boundary probes of its families (:func:`boundary_probes`) and a ladder.
+
+    ``make_args(t, q)`` builds a call on ``len(lo) * q`` states, family ``i``'s ``q`` states at
+    rows ``i q`` to ``i q + q - 1`` with the parameters ``t`` (flat, in that order); ``outputs``
+    are the positions of its boolean output arrays. With ``ladder``, each family also gets the
+    parameters ``sqrt(lo hi) (1 -+ x)`` for ``x`` in ``_LADDER``, decided either way.
+    """
+    n = len(lo)
+
+    def decide(t: np.ndarray) -> np.ndarray:
+        q = t.shape[1]
+        args = make_args(np.ascontiguousarray(t).ravel(), q)
+        kernel(*args)
+        return np.stack([args[k] for k in outputs], axis=1).reshape(n, q, len(outputs))
+
+    t = boundary_probes(decide, lo, hi, flips)
+    if ladder:
+        mid = np.sqrt(lo * hi)[:, None]
+        t = np.hstack([t, mid * np.array([1.0 + x for x in _LADDER] + [1.0 - x for x in _LADDER])])
+    return make_args(np.ascontiguousarray(t).ravel(), t.shape[1])
+
+
+def _speeds(p: np.ndarray, w: np.ndarray) -> Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray]]:
+    # The states of the families v = s w at p: positions and velocities for the flat speeds s.
+    def states(s: np.ndarray, q: int) -> tuple[np.ndarray, np.ndarray]:
+        return np.repeat(p, q, axis=0), np.ascontiguousarray(np.repeat(w, q, axis=0) * s[:, None])
+
+    return states
+
+
+def _feasibility_boundary_calls(kernel: Any) -> list[tuple[Any, ...]]:
+    """The arguments of ``kernel`` (``_feasibility_batch_nb``) at its boundary probes, one call per parameter set."""
+    calls = []
+    for prm in BOUNDARY_PARAMS:
+        p, w, root = _feasibility_roots(*prm)
+        states = _speeds(p, w)
+
+        def make_args(s: np.ndarray, q: int, states: Any = states, prm: tuple[float, ...] = prm) -> tuple[Any, ...]:
+            pq, vq = states(s, q)
+            return (pq, vq, np.zeros(len(s), dtype=np.bool_), np.zeros(len(s), dtype=np.bool_), *prm)
+
+        calls.append(probe_call(kernel, root * (1.0 - _BRACKET), root * (1.0 + _BRACKET), make_args, (2, 3)))
+    return calls
+
+
+def _multi_boundary_families() -> list[tuple[tuple[float, float, float, float, float], np.ndarray, np.ndarray,
+                                             np.ndarray, np.ndarray, np.ndarray]]:
+    """Per parameter set ``(lam, u_max, ox, oy, r)``: the families of test (18) with a second obstacle far off.
+
+    ``(prm, p, w, root, centres, radii)``, at three of :data:`BOUNDARY_PARAMS` and two of their
+    families (the interpreted kernels cost ~0.1 ms per state). The second obstacle (radius r, some thousand radii
+    away, left behind by every family) constrains nothing near the first one's boundary: there
+    the state is feasible with the actuation disk exactly where test (18) holds for the first
+    (the half-plane's point of least norm has the norm b / ||A||), so ``multi_feasible``'s
+    kernels cross their decision there.
+    """
+    out = []
+    for prm in (BOUNDARY_PARAMS[0], BOUNDARY_PARAMS[1], BOUNDARY_PARAMS[3]):
+        lam, u_max, ox, oy, r = prm
+        p, w, root = (a[:2] for a in _feasibility_roots(*prm))  # the two roots of one geometry
+        far = 1e3 * r * max(1.0, u_max / (lam * lam * r))
+        centres = np.array([[ox, oy], [ox - 0.6 * far, oy + 0.8 * far]])
+        out.append((prm, p, w, root, centres, np.array([r, r])))
+    return out
+
+
+def _multi_rows_boundary_calls() -> list[tuple[Any, ...]]:
+    # multi_rows' feasibility-only variant with the disk (outputs yes, no: booleans only).
+    from cbfverify import multi
+
+    eps = _TABLE_I[5]
+    calls = []
+    for (lam, u_max, _ox, _oy, _r), p, w, root, centres, radii in _multi_boundary_families():
+        states = _speeds(p, w)
+
+        def make_args(s: np.ndarray, q: int, states: Any = states, centres: np.ndarray = centres,
+                      radii: np.ndarray = radii, lam: float = lam, u_max: float = u_max) -> tuple[Any, ...]:
+            pq, vq = states(s, q)
+            n, k = len(s), len(radii)
+            return (pq, vq, np.zeros((n, 2)), centres, radii, lam, u_max, eps, True, True, multi._LO, multi._HI,
+                    multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, np.zeros((n, 2)),
+                    np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n),
+                    np.zeros((n, k), np.bool_), np.zeros(n, np.bool_))
+
+        from cbfverify import _multi_kernels
+
+        calls.append(probe_call(_multi_kernels.multi_rows, root * (1.0 - _BRACKET), root * (1.0 + _BRACKET),
+                                make_args, (17, 18), ladder=False))
+    return calls
+
+
+def _feasible_rows_boundary_calls() -> list[tuple[Any, ...]]:
+    # feasible_rows (outputs out, flag: booleans only) on fast_rows' answers for the target 0, with
+    # the disk (without it these states are all feasible); fast_rows is compiled (canaried before
+    # it in its family).
+    from cbfverify import _multi_disk, _multi_fast, multi
+
+    eps = _TABLE_I[5]
+    calls = []
+    for (lam, u_max, _ox, _oy, _r), p, w, root, centres, radii in _multi_boundary_families():
+        states = _speeds(p, w)
+        for norm_bound in (True,):
+
+            def make_args(s: np.ndarray, q: int, states: Any = states, centres: np.ndarray = centres,
+                          radii: np.ndarray = radii, lam: float = lam, u_max: float = u_max,
+                          norm_bound: bool = norm_bound) -> tuple[Any, ...]:
+                pq, vq = states(s, q)
+                n, k = len(s), len(radii)
+                uo, bnd, flag = np.zeros((n, 2)), np.zeros(n), np.zeros(n, np.bool_)
+                _multi_fast.fast_rows(pq, vq, np.zeros((n, 2)), centres, radii, lam, u_max, eps, multi._LO,
+                                      multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True,
+                                      _multi_fast.DEPTH_FULL, uo, bnd, np.zeros((n, k), np.bool_), flag)
+                return (pq, vq, centres, radii, lam, u_max, eps, multi._CERT_FACTOR, multi._GAMMA_B, multi._U,
+                        norm_bound, uo, bnd, flag, np.zeros(n, np.bool_))
+
+            calls.append(probe_call(_multi_disk.feasible_rows, root * (1.0 - _BRACKET), root * (1.0 + _BRACKET),
+                                    make_args, (13, 14), ladder=False))
+    return calls
+
+
+def _sign_unsure_boundary_calls() -> list[tuple[Any, ...]]:
+    # sign_unsure (output unsure: booleans only) with h crossing rel * scale, for each state not
+    # flagged, at two (centre, radius, dt): |h| from 2**-1074 to 1e300.
+    from cbfverify import intersample
+
+    p, v, u = _intersample_states()
+    rel = intersample._SIGN_ULPS * intersample._U
+    calls = []
+    for ox, oy, r, dt in ((0.0, 0.0, 1.0, 0.5), (0.3, -0.7, 1.7, 0.37)):
+
+        def make_args(h: np.ndarray, q: int, ox: float = ox, oy: float = oy, r: float = r,
+                      dt: float = dt) -> tuple[Any, ...]:
+            n = len(h)
+            return (np.repeat(p, q, axis=0), np.repeat(v, q, axis=0), np.repeat(u, q, axis=0), h,
+                    np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), ox, oy, r, dt, rel)
+
+        lo, hi = np.full(len(p), 5e-324), np.full(len(p), 1e300)
+        calls.append(probe_call(entry_dispatcher("intersample.sign_unsure"), lo, hi, make_args, (4, 5), flips=1))
+    return calls
 
 
 # ---- the batch kernels of cbfverify._kernels --------------------------------------------------------------
@@ -363,10 +704,21 @@ def _kernel_entries() -> dict[str, tuple[Any, Callable[[], str | None]]]:
         n = len(p)
         return (p, v, np.zeros((n, 2)), np.zeros(n), np.zeros(n, dtype=np.bool_), lam, ox, oy, r)
 
-    def feas_args() -> tuple[Any, ...]:
+    def feas_check() -> str | None:
+        # The 13 filter states (the flags' branches), then the boundary of test (18) at several
+        # parameter sets: the kernel's outputs are booleans, which a changed formula leaves alone
+        # on any state far from that boundary.
         p, v, _ = pv()
         n = len(p)
-        return (p, v, np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_), lam, u_max, ox, oy, r)
+        problem = compare_kernel(k._feasibility_batch_nb, (p, v, np.zeros(n, dtype=np.bool_),
+                                                           np.zeros(n, dtype=np.bool_), lam, u_max, ox, oy, r))
+        if problem is not None:
+            return problem
+        for args in _feasibility_boundary_calls(k._feasibility_batch_nb):
+            problem = compare_kernel(k._feasibility_batch_nb, args, labels=())
+            if problem is not None:
+                return f"at the boundary of test (18), parameters {args[4:]}: {problem}"
+        return None
 
     def pd_args() -> tuple[Any, ...]:
         p, v, u = pv()
@@ -377,7 +729,7 @@ def _kernel_entries() -> dict[str, tuple[Any, Callable[[], str | None]]]:
         "filter_batch(moderate)": (k._filter_batch_moderate_nb, _filter_check(k._filter_batch_moderate_nb)),
         "saturate_batch": (k._saturate_batch_nb, _simple_check(k._saturate_batch_nb, sat_args)),
         "ecbf_batch": (k._ecbf_batch_nb, _simple_check(k._ecbf_batch_nb, ecbf_args)),
-        "feasibility_batch": (k._feasibility_batch_nb, _simple_check(k._feasibility_batch_nb, feas_args)),
+        "feasibility_batch": (k._feasibility_batch_nb, feas_check),
         "nominal_pd_batch": (k._nominal_pd_batch_nb, _simple_check(k._nominal_pd_batch_nb, pd_args)),
     }
 
@@ -393,7 +745,7 @@ def kernel_first_use(name: str) -> None:
     if _ENTRIES is None:
         _ENTRIES = _kernel_entries()
     kernel, check = _ENTRIES[name]
-    first_use(name, check, lambda: discard_and_recompile(kernel))
+    first_use(name, _loading_first(kernel, check), lambda: discard_and_recompile(kernel))
 
 
 def kernel_names() -> tuple[str, ...]:
@@ -425,7 +777,7 @@ def scalar_problem(fn: Any, params: Any) -> str | None:
 def scalar_first_use(fn: Any, params: Any) -> None:
     """The canary of one compiled scalar filter (each parameter set compiles its own)."""
     name = f"scalar_filter({params!r})"
-    first_use(name, lambda: scalar_problem(fn, params), lambda: discard_and_recompile(fn))
+    first_use(name, _loading_first(fn, lambda: scalar_problem(fn, params)), lambda: discard_and_recompile(fn))
     # Reported once under a short name: every scalar filter of the process passed so far.
     record("scalar_filter", _STATUS[name])
 
@@ -572,8 +924,9 @@ def _sign_unsure_calls() -> list[tuple[Any, ...]]:
     h = np.array([0.0, 1e-20, -3.0, 2.5, 1e-30, -1e-18, 1.0, 1e159, 0.0, 0.5][:n])
     flags = np.zeros(n, dtype=np.bool_)
     flags[1] = True
+    # Its only output is a boolean: also probed where it changes (_sign_unsure_boundary_calls).
     return [(p, v, u, h, flags, np.zeros(n, dtype=np.bool_), 0.0, 0.0, 1.0, 0.5,
-             intersample._SIGN_ULPS * intersample._U)]
+             intersample._SIGN_ULPS * intersample._U), *_sign_unsure_boundary_calls()]
 
 
 def _enclose_calls() -> list[tuple[Any, ...]]:
@@ -610,7 +963,8 @@ def _multi_rows_calls() -> list[tuple[Any, ...]]:
                       feas_only, multi._LO, multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B,
                       multi._U, np.zeros((n, 2)), np.zeros(n, np.bool_), np.zeros(n, np.bool_),
                       np.zeros(n, np.bool_), np.zeros(n), np.zeros((n, k), np.bool_), np.zeros(n, np.bool_)))
-    return calls
+    # The feasibility-only variant's outputs are booleans: also probed where they change.
+    return calls + _multi_rows_boundary_calls()
 
 
 def _fast_rows_calls() -> list[tuple[Any, ...]]:
@@ -686,7 +1040,8 @@ def _feasible_rows_calls() -> list[tuple[Any, ...]]:
     lam, u_max, _ox, _oy, _r, eps = _TABLE_I
     return [(pp, vv, cc, rr, lam, u_max, eps, multi._CERT_FACTOR, multi._GAMMA_B, multi._U, norm_bound, uo, bnd,
              flag, np.zeros(len(pp), np.bool_))
-            for pp, vv, _tt, cc, rr, uo, bnd, _act, flag in _fast_outputs(True) for norm_bound in (True, False)]
+            for pp, vv, _tt, cc, rr, uo, bnd, _act, flag in _fast_outputs(True) for norm_bound in (True, False)
+            ] + _feasible_rows_boundary_calls()  # its outputs are booleans: also probed where they change
 
 
 def _single_rows_calls() -> list[tuple[Any, ...]]:
@@ -769,7 +1124,8 @@ def _thm_calls() -> list[tuple[Any, ...]]:
     lam, u_max, ox, oy, r, eps = _TABLE_I
     n = len(p)
     out = np.zeros((n, 2))
-    _kernels._filter_batch_strict_nb(p, v, u, out, np.zeros(n, dtype=np.bool_), *_TABLE_I)
+    # Through the canaried wrapper: the strict kernel's own canary runs first (and handles its cache).
+    _kernels._filter_batch_strict(p, v, u, out, np.zeros(n, dtype=np.bool_), *_TABLE_I)
     moved = out.copy()
     moved[:, 0] += np.array([0.5, -0.5, 1e-17, 0.0, 3.0, -1.0, 0.0, np.nan, 1e300, 0.0, 0.0, 0.0, 0.0])[:n]
     return [(p, v, u, np.ascontiguousarray(q), lam, u_max, ox, oy, r, eps, np.zeros(n, dtype=np.int8),
@@ -869,6 +1225,7 @@ def entry_dispatcher(name: str) -> Any:
 def entry_problem(name: str) -> str | None:
     """Compare entry point ``name`` with its interpretation on every canary call; the first difference."""
     kernel = entry_dispatcher(name)
+    load_cache_entries(kernel)
     calls = ENTRY_POINTS[name][2]()
     _STATES[name] = sum(next((len(a) for a in args if isinstance(a, np.ndarray) and a.ndim), 0) for args in calls)
     for k, args in enumerate(calls):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import pkgutil
+import re
 import textwrap
 from typing import Any
 
@@ -91,6 +92,11 @@ MUTATIONS = [
     ("sweeps.feasibility", "sweeps.feas_kernel", ("rel[i] = m / scale", "rel[i] = -m / scale")),
     ("sampled_data.thm1", "sampled_data.thm1_kernel", ("c = vx + lam * dx", "c = vx + 0.5 * lam * dx")),
     ("sampled_data.project", "sampled_data.project_kernel", ("feas[i] = best >= 0", "feas[i] = best > 0")),
+    # Kernels whose outputs are booleans only: each caught at its decision boundary (the boundary probes).
+    ("intersample.min_h", "intersample.sign_unsure", ("sc = qx * qx + qy * qy + r * r",
+                                                      "sc = qx * qx + qy * qy + 2 * r * r")),
+    ("multi.fast", "multi.feasible_rows", ("dres = n2 - um2", "dres = n2 - 1.01 * um2")),
+    ("multi.fast", "multi.feasible_rows", ("derr = 2 * u_max * rc", "derr = 3 * u_max * rc")),
 ]
 
 
@@ -112,7 +118,7 @@ def _compiled_from_mutated_source(kernel: Any, old: str, new: str, *, count: int
     return bad
 
 
-@pytest.mark.parametrize(("family", "name", "mutation"), MUTATIONS, ids=[m[1] for m in MUTATIONS])
+@pytest.mark.parametrize(("family", "name", "mutation"), MUTATIONS, ids=[f"{m[1]}:{m[2][1]}" for m in MUTATIONS])
 def test_the_canary_refuses_a_compiled_kernel_that_disagrees_with_its_source(monkeypatch, family, name,
                                                                             mutation):
     module_name, attr, _calls = _canary.ENTRY_POINTS[name]
@@ -212,3 +218,218 @@ def test_kernel_canary_row_names_every_entry_point_and_refuses_an_uncovered_kern
     claim = cache_check.canary_claim()
     assert claim.verdict == "refuted" and "compiled kernels no canary checks" in claim.evidence
     assert claim.counterexample["uncovered"]
+
+
+# ---- the batch kernels of cbfverify._kernels ----------------------------------------------------------------
+
+# The reviewer's stale kernel: formulas.ecbf_coefficients with 3 lambda for 4 lambda.
+ECBF_MUTATION = ("4 * lam * (dx * vx + dy * vy)", "3 * lam * (dx * vx + dy * vy)")
+
+# (batch kernel, its dispatcher in _kernels, mutation of its own source or None, mutation of
+# formulas.ecbf_coefficients compiled into it or None).
+KERNEL_MUTATIONS = [
+    ("feasibility_batch", "_feasibility_batch_nb", None, ECBF_MUTATION),  # decides the 13 states alike
+    ("feasibility_batch", "_feasibility_batch_nb", ("err = 16.0 *", "err = 8.0 *"), None),  # the flag's bound
+    ("feasibility_batch", "_feasibility_batch_nb", ("m = _margin(math.sqrt(a2), b, u_max)",
+                                                    "m = _margin(math.sqrt(a2) * 1.000001, b, u_max)"), None),
+    ("ecbf_batch", "_ecbf_batch_nb", None, ECBF_MUTATION),
+    ("saturate_batch", "_saturate_batch_nb", ("out[i, 1] = sy", "out[i, 1] = sy * 1.5"), None),
+    ("nominal_pd_batch", "_nominal_pd_batch_nb", ("out[i, 0] = ux", "out[i, 0] = ux * 1.5"), None),
+    ("filter_batch(strict)", "_filter_batch_strict_nb", ("u_max, ox, oy, r, eps, True)",
+                                                         "u_max * 1.5, ox, oy, r, eps, True)"), None),
+    ("filter_batch(moderate)", "_filter_batch_moderate_nb", ("u_max, ox, oy, r, eps, False)",
+                                                             "u_max * 1.5, ox, oy, r, eps, False)"), None),
+]
+
+
+def _mutated_batch_kernel(attr: str, own: tuple[str, str] | None, ecbf: tuple[str, str] | None) -> Any:
+    from cbfverify import _kernels, formulas
+
+    good = getattr(_kernels, attr)
+    callees = {}
+    if ecbf is not None:
+        source = textwrap.dedent(inspect.getsource(formulas.ecbf_coefficients))
+        assert source.count(ecbf[0]) == 1
+        env = dict(formulas.ecbf_coefficients.__globals__)
+        exec(source.replace(*ecbf), env)  # noqa: S102 - the formula's own source, mutated by this test
+        callees["_ecbf"] = numba.njit(error_model="numpy")(env["ecbf_coefficients"])
+    old, new = own if own is not None else ("n = p.shape[0]", "n = p.shape[0]")
+    return _compiled_from_mutated_source(good, old, new, callees=callees)
+
+
+@pytest.mark.parametrize(("name", "attr", "own", "ecbf"), KERNEL_MUTATIONS,
+                         ids=[f"{m[0]}:{(m[2] or m[3])[1]}" for m in KERNEL_MUTATIONS])
+def test_the_canary_refuses_a_stale_batch_kernel(monkeypatch, name, attr, own, ecbf):
+    from cbfverify import _kernels
+
+    bad = _mutated_batch_kernel(attr, own, ecbf)
+    monkeypatch.setattr(_kernels, attr, bad)
+    monkeypatch.setattr(_canary, "_ENTRIES", None)  # rebuilt with the stale dispatcher
+    monkeypatch.setattr(_canary, "discard_and_recompile", lambda d: d.recompile())  # the mutation again
+    _canary._reset_for_tests(name)
+    try:
+        with pytest.raises(VerificationError, match=rf"{re.escape(name)} disagrees with its own Python source"):
+            _canary.kernel_first_use(name)
+        assert _canary.status()[name] == "failed"
+    finally:
+        _canary._reset_for_tests(name)
+        monkeypatch.undo()
+    _canary._ENTRIES = None
+    _canary.kernel_first_use(name)
+    assert _canary.status()[name] == "passed"
+
+
+def test_a_stale_feasibility_kernel_no_longer_answers_wrongly(monkeypatch):
+    # The review's reproduction: the stale kernel said True for a state whose exact answer is False.
+    from cbfverify import _kernels
+    from cbfverify.feasibility import feasibility_exact
+
+    params = cbfverify.FilterParams(u_max=0.5)
+    assert not feasibility_exact((-1.5, 0.2), (1.0, 0.3), params)  # b = 2.29 > u_max ||A|| = 1.51
+    bad = _mutated_batch_kernel("_feasibility_batch_nb", None, ECBF_MUTATION)
+    out, flags = np.zeros(1, np.bool_), np.zeros(1, np.bool_)
+    bad(np.array([[-1.5, 0.2]]), np.array([[1.0, 0.3]]), out, flags, 1.0, 0.5, 0.0, 0.0, 1.0)
+    assert out[0] and not flags[0]  # what the stale kernel decides
+    monkeypatch.setattr(_kernels, "_feasibility_batch_nb", bad)
+    monkeypatch.setattr(_kernels, "_PENDING", _kernels._PENDING | {"feasibility_batch"})
+    monkeypatch.setattr(_canary, "_ENTRIES", None)
+    monkeypatch.setattr(_canary, "discard_and_recompile", lambda d: d.recompile())
+    _canary._reset_for_tests("feasibility_batch")
+    try:
+        with pytest.raises(VerificationError, match="at the boundary of test \\(18\\)"):
+            cbfverify.is_feasible([-1.5, 0.2], [1.0, 0.3], params)
+    finally:
+        _canary._reset_for_tests("feasibility_batch")
+        monkeypatch.undo()
+    _canary._ENTRIES = None
+    assert not cbfverify.is_feasible([-1.5, 0.2], [1.0, 0.3], params)
+
+
+def test_boundary_probes_straddle_every_change_of_the_outputs():
+    # Three changes along t (at 2, 3 and 5): each is found to adjacent floats; a family with
+    # none gives its ends only.
+    def decide(t: np.ndarray) -> np.ndarray:
+        return np.stack([(t >= 2.0) & (t < 5.0), t >= 3.0], axis=-1) & (np.arange(len(t))[:, None, None] == 0)
+
+    probes = _canary.boundary_probes(decide, np.array([1.0, 1.0]), np.array([8.0, 8.0]))
+    assert probes[0].tolist() == [1.0, 8.0, np.nextafter(2.0, 0), 2.0, np.nextafter(3.0, 0), 3.0,
+                                  np.nextafter(5.0, 0), 5.0]
+    assert set(probes[1].tolist()) == {1.0, 8.0}
+
+
+def test_every_boolean_probe_family_crosses_its_boundary():
+    # The probes are where the true kernels' decisions change: each family's decision differs
+    # between its ends, at every parameter set (a family that never crosses would probe nothing).
+    from cbfverify import _kernels
+
+    for args in _canary._feasibility_boundary_calls(_kernels._feasibility_batch_nb):
+        args = list(args)
+        _kernels._feasibility_batch_nb(*args)
+        dec = args[2].reshape(-1, 14)
+        assert len(dec) >= 2 and (dec[:, 0] != dec[:, 1]).all()
+        assert args[3].reshape(-1, 14)[:, 2:8].any(axis=1).all()  # the flagged band is probed too
+
+
+# ---- a corrupted cache file -----------------------------------------------------------------------------------
+
+
+def _run_with_cache(cache: Any, code: str) -> Any:
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "XDG_CACHE"))}
+    env["XDG_CACHE_HOME"] = str(cache)
+    script = ("import json, warnings\nwarnings.simplefilter('always')\nimport cbfverify as cv\n"
+              "from cbfverify import _cache, _canary\nout = {}\n" + code + "\nout['status'] = _canary.status()\n"
+              "out['key'] = _cache.layout().key\nprint(json.dumps(out))\n")
+    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout.strip().splitlines()[-1]), res.stderr
+
+
+@pytest.mark.parametrize("suffix", [".nbi", ".nbc"])
+def test_a_corrupted_cache_file_is_discarded_and_recompiled(tmp_path, suffix):
+    # A private copy of this process's cache (the same key: no cold compilation), with the
+    # moderate filter kernel's index or every data file overwritten by random bytes.
+    import shutil
+
+    from cbfverify import _cache
+
+    lay = _cache.layout()
+    if lay.key_dir is None or lay.private:
+        pytest.skip("no shared disk cache to copy")
+    cbfverify.safety_filter([-1.5, 0.2], [1.0, 0.3], [0.3, 0.0])  # the kernel is in the cache
+    root = tmp_path / "cache" / "cbfverify" / lay.key
+    shutil.copytree(lay.key_dir, root)
+    files = sorted(root.rglob(f"_kernels._filter_batch_moderate_nb-*{suffix}"))
+    assert files
+    rng = np.random.default_rng(4)
+    for f in files:
+        f.write_bytes(rng.bytes(100))
+    code = "out['u'] = cv.safety_filter([-1.5, 0.2], [1.0, 0.3], [0.3, 0.0]).tolist()"
+    want = cbfverify.safety_filter([-1.5, 0.2], [1.0, 0.3], [0.3, 0.0]).tolist()
+    out, err = _run_with_cache(tmp_path / "cache", code)
+    assert out["key"] == lay.key  # it read the corrupted copy (the sources did not change meanwhile)
+    assert out["u"] == want and out["status"]["filter_batch(moderate)"] == "recompiled"
+    assert err.count("CacheWarning") == 1 and "could not be loaded or run" in err
+    # The recompiled kernel was written back: the next process loads it and passes.
+    out, err = _run_with_cache(tmp_path / "cache", code)
+    assert out["u"] == want and out["status"]["filter_batch(moderate)"] == "passed" and "CacheWarning" not in err
+
+
+def test_a_check_that_raises_is_recompiled_once_then_refused_with_its_cause():
+    calls = {"recompile": 0}
+
+    def recompile() -> None:
+        calls["recompile"] += 1
+
+    def corrupt_then_fine() -> str | None:
+        if calls["recompile"] == 0:
+            raise EOFError("Ran out of input")  # what a truncated cache file raises
+        return None
+
+    try:
+        with pytest.warns(CacheWarning, match="test-raises-once could not be loaded or run.*EOFError"):
+            _canary.first_use("test-raises-once", corrupt_then_fine, recompile)
+        assert _canary.status()["test-raises-once"] == "recompiled" and calls["recompile"] == 1
+
+        def always() -> str | None:
+            raise ValueError("unsupported pickle protocol: 56")
+
+        with pytest.raises(VerificationError, match="test-raises-always still fails.*ValueError") as info:
+            _canary.first_use("test-raises-always", always, recompile)
+        assert isinstance(info.value.__cause__, ValueError) and calls["recompile"] == 2
+        with pytest.raises(VerificationError) as info:  # and on every later call, with its cause
+            _canary.first_use("test-raises-always", always, recompile)
+        assert isinstance(info.value.__cause__, ValueError) and calls["recompile"] == 2
+
+        def oom() -> str | None:
+            raise MemoryError
+
+        with pytest.raises(MemoryError):  # not a property of the cache: not retried
+            _canary.first_use("test-oom", oom, recompile)
+        assert calls["recompile"] == 2
+    finally:
+        for name in ("test-raises-once", "test-raises-always", "test-oom"):
+            _canary._reset_for_tests(name)
+
+
+# ---- extreme parameters -----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("prm", [dict(lam=1e300, obstacle_radius=1e300), dict(u_max=1e300, obstacle_radius=1e300),
+                                 dict(lam=1e200, u_max=1e300, obstacle_center=(1e308, -1e308))])
+def test_extreme_parameters_leak_no_warning_and_probe_finite_states(prm):
+    import warnings
+
+    params = cbfverify.FilterParams(**prm)
+    ox, oy = params.obstacle_center
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        arrays = _canary.filter_arrays(params.lam, params.u_max, ox, oy, params.obstacle_radius)
+        assert all(np.isfinite(a).all() for a in arrays)  # every state is compared, none skipped
+        assert np.signbit(arrays[0]).any() or ox != 0.0  # the signed zero survives
+        fn = cbfverify.scalar_filter(params)
+        assert _canary.scalar_problem(fn, params) is None
