@@ -961,7 +961,7 @@ def test_cli_out_empty_is_refused_as_sweep_refuses_it(tmp_path: Path, monkeypatc
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.json"]
 
 
-@pytest.mark.parametrize("name", ["../escaped", "sub/map", "/tmp/abs", "", ".", "..", "a\0b"])
+@pytest.mark.parametrize("name", ["../escaped", "sub/map", "/abs/map", "", ".", "..", "a\0b"])
 def test_cli_name_must_be_a_plain_file_stem(name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     # --name ../escaped wrote ../escaped.png beside --out, outside it
