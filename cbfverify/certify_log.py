@@ -5,10 +5,21 @@ row per sample: the time, the state (p, v) measured at that time and the input
 applied from then on. Under a zero-order hold the robot moves on the parabola
 :math:`p + v\tau + u\tau^2/2` until the next sample, so each interval
 :math:`[t_i, t_{i+1}]` is certified from its own row by
-:func:`cbfverify.intersample.enclose_min_h` with :math:`\Delta t = t_{i+1} - t_i`: a rigorous
-enclosure :math:`[lo, hi]` of :math:`\min_\tau h`. An interval is *certified safe* where
+:func:`cbfverify.intersample.enclose_min_h` over its exact length :math:`\Delta t = t_{i+1} - t_i`: a
+rigorous enclosure :math:`[lo, hi]` of :math:`\min_\tau h`. An interval is *certified safe* where
 ``lo >= 0``; the interval is *unsafe* (listed in :attr:`LogCertificate.unsafe`) where the
 enclosure does not certify that (``lo < 0``; ``hi < 0`` means h certainly dips below 0).
+
+The length :math:`t_{i+1} - t_i` of two float64 times need not be a float64 (it is exact when
+:math:`t_i \ge t_{i+1}/2`, Sterbenz's lemma, but ``t = 5.6e-17, 0.7500000000000001`` rounds it
+down, and an enclosure over the rounded length would leave the last sliver of the interval
+unchecked). So the length is bracketed by two adjacent floats :math:`\Delta t^- \le \Delta t \le
+\Delta t^+` (equal where it is exact; :func:`_interval_lengths`), and since the minimum over
+:math:`[0, \Delta t]` is non-increasing in :math:`\Delta t`, ``lo`` is the enclosure's lower bound over
+:math:`[0, \Delta t^+]` and ``hi`` its upper bound over :math:`[0, \Delta t^-]`: both verdicts, certified
+safe and certainly unsafe, hold for the exact interval. Where the two disagree (``lo < 0 <= hi``: a dip
+may lie in the sliver between them), the exact rational length decides: the enclosure's exact path and
+the exact sign of the minimum (:func:`cbfverify.intersample.exact_min_sign`) on it.
 The next row's recorded state is not assumed to equal the hold's prediction (a real
 log has measurement noise): every interval starts from what was recorded.
 
@@ -36,6 +47,7 @@ import os
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -78,9 +90,13 @@ class TrajectoryLog:
                                   "finite")
         # Finite t can still differ by more than float64 holds (t=-1e308, then 1e308): that difference is
         # refused below with its row, so numpy's overflow warning would only be noise ahead of the message.
+        # The test is on the exact length (its upper float bound): one just above the largest float can
+        # round down to it.
         with np.errstate(over="ignore"):
             dt = np.diff(a[:, 0])
-        bad_dt = ~((dt > 0) & np.isfinite(dt))
+        increasing = dt > 0
+        _, dt_up = _interval_lengths(a[:, 0], increasing)
+        bad_dt = ~(increasing & np.isfinite(dt_up))
         if bad_dt.any():
             i = int(np.flatnonzero(bad_dt)[0]) + 1  # the later row of the first bad interval, 0-based
             if dt[i - 1] <= 0:
@@ -111,6 +127,68 @@ class TrajectoryLog:
     def u(self) -> FloatArray:
         """Inputs held from each sample to the next, shape ``(n, 2)`` (the last row's is unused)."""
         return self.table[:, 5:7]
+
+
+def _interval_lengths(t: FloatArray, valid: NDArray[np.bool_] | None = None) -> tuple[FloatArray, FloatArray]:
+    r"""Adjacent float64 bounds ``(lo, hi)`` of the exact lengths :math:`t_{i+1} - t_i`, shape ``(n - 1,)``.
+
+    Parameters
+    ----------
+    t : ndarray, shape ``(n,)``
+        Finite times.
+    valid : ndarray of bool, shape ``(n - 1,)``, optional
+        The intervals to bound (the others get ``nan``); all when omitted.
+
+    Returns
+    -------
+    lo, hi : ndarray
+        ``lo <= t[i+1] - t[i] <= hi`` exactly, ``lo == hi`` where the length is a float64, else the two
+        floats around it; ``hi`` is ``inf`` where the exact length exceeds the largest float.
+
+    Notes
+    -----
+    The rounding error of ``s = fl(a + b)`` is recovered exactly by Knuth's TwoSum
+    (``e = (a - (s - b')) + (b - b')``, ``b' = s - (s - b)``; Higham, *Accuracy and Stability*,
+    sec. 4.3), barring overflow, and also under gradual underflow (a sum that lands among the
+    subnormals is exact). Its sign says on which side of ``s`` the exact length lies. Where a
+    time or the sum reaches 2**1021, an intermediate could overflow: those lengths are
+    taken in rationals instead.
+    """
+    a, b = t[1:], -t[:-1]
+    with np.errstate(over="ignore", invalid="ignore"):
+        s = a + b
+        a1 = s - b
+        b1 = s - a1
+        e = (a - a1) + (b - b1)
+        lo = np.where(e < 0, np.nextafter(s, -np.inf), s)
+        hi = np.where(e > 0, np.nextafter(s, np.inf), s)
+    big = ~((np.abs(a) < 2.0**1021) & (np.abs(b) < 2.0**1021) & (np.abs(s) < 2.0**1021))
+    if valid is not None:
+        big &= valid
+    for i in np.flatnonzero(big):
+        exact = Fraction(float(a[i])) + Fraction(float(b[i]))
+        lo[i] = _round_toward(exact, -math.inf)
+        hi[i] = _round_toward(exact, math.inf)
+    if valid is not None:
+        lo[~valid] = np.nan
+        hi[~valid] = np.nan
+    return lo, hi
+
+
+def _round_toward(q: Fraction, direction: float) -> float:
+    """``q`` rounded toward ``direction`` (+-inf) in float64: ``q`` itself where representable."""
+    big = float(np.finfo(np.float64).max)
+    try:
+        f = float(q)
+    except OverflowError:  # beyond the largest float: infinity on the far side, the largest float on the near
+        if q > 0:
+            return math.inf if direction > 0 else big
+        return -big if direction > 0 else -math.inf
+    if Fraction(f) == q or math.isinf(f):
+        return f
+    if (Fraction(f) < q) == (direction > 0):
+        return math.nextafter(f, direction)
+    return f
 
 
 def _missing(found: Sequence[str], source: str) -> None:
@@ -293,20 +371,46 @@ class LogCertificate:
 def certify_log(log: TrajectoryLog, params: FilterParams | None = None) -> LogCertificate:
     """Certify every interval of ``log`` with :func:`cbfverify.intersample.enclose_min_h` (module docstring).
 
-    Intervals of equal length are enclosed in one batch (a regular log is one batch).
+    Intervals of equal length are enclosed in one batch (a regular log is one batch). The length of
+    each is exact: ``lo`` is enclosed over the float64 length rounded up, ``hi`` over it rounded
+    down (module docstring); where ``t1 - t0`` is exact in float64 (Sterbenz: ``t0 >= t1/2``) both are
+    that float and one enclosure serves; where the two lengths' verdicts differ, the exact rational
+    length decides (exact sign and exact bounds).
     """
-    from cbfverify.intersample import enclose_min_h
+    from cbfverify.intersample import _exact_inputs, _exact_min, _float_down, _float_up, enclose_min_h, exact_min_sign
     from cbfverify.sampled_data import in_second_order_set
 
     params = resolve_params(params)
     t, p, v, u = log.t, log.p, log.v, log.u
-    dts = np.diff(t)
-    n = dts.shape[0]
+    dt_lo, dt_hi = _interval_lengths(t)  # dt_lo <= t[i+1] - t[i] <= dt_hi, exactly
+    n = dt_lo.shape[0]
     lo = np.empty(n)
     hi = np.empty(n)
-    for dt in np.unique(dts):
-        sel = np.flatnonzero(dts == dt)
+    # The minimum over [0, dt] only decreases as dt grows: a lower bound over [0, dt_hi] bounds the
+    # exact interval's minimum below, an upper bound over [0, dt_lo] bounds it above.
+    # Where the length is exact (dt_lo == dt_hi, the common case) one enclosure gives both bounds.
+    exact = dt_lo == dt_hi
+    for dt in np.unique(dt_hi[exact]):
+        sel = np.flatnonzero(exact & (dt_hi == dt))
         lo[sel], hi[sel] = enclose_min_h(p[sel], v[sel], u[sel], float(dt), params)
+    for dts, out, which in ((dt_hi, lo, 0), (dt_lo, hi, 1)):
+        for dt in np.unique(dts[~exact]):
+            sel = np.flatnonzero(~exact & (dts == dt))
+            out[sel] = enclose_min_h(p[sel], v[sel], u[sel], float(dt), params)[which]
+    # Where the two bracketing lengths disagree on the verdict (lo < 0 <= hi: the dip may lie in
+    # the sliver between them), decide on the exact rational length: its exact sign, and the exact
+    # branch and bound's bounds (rounded outward), as enclose_min_h's own exact path does.
+    for i in np.flatnonzero(~exact & (lo < 0) & (hi >= 0)):
+        d, vq, uq, r, _ = _exact_inputs(p[i], v[i], u[i], params, float(dt_hi[i]))
+        length = Fraction(float(t[i + 1])) - Fraction(float(t[i]))
+        qlo, qhi, _ = _exact_min(d, vq, uq, r, length, Fraction(1, 2**40))
+        lo[i] = max(lo[i], _float_down(qlo))
+        hi[i] = min(hi[i], _float_up(qhi))
+        sign = exact_min_sign(d, vq, uq, r, length)
+        if sign >= 0:
+            lo[i] = max(lo[i], 0.0)
+        if sign <= 0:
+            hi[i] = min(hi[i], 0.0)
     in_s2 = np.asarray(in_second_order_set(p[:-1], v[:-1], params, exact=True))
     return LogCertificate(t0=t[:-1].copy(), t1=t[1:].copy(), lo=lo, hi=hi, in_s2=in_s2)
 

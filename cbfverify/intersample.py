@@ -461,9 +461,20 @@ def _min_batch(p, v, u, h_out, t_out, flags, ox, oy, r, dt):  # type: ignore[no-
         # Fast path, no rescaling: where every term of p(tau) - p_o over the period and
         # r_o lie within 2**+-250, h cannot overflow and underflow is far below the
         # rounding of h (2**-1074 against u * 2**-500); the tolerances are relative to dt.
+        # The cubic g's critical points need more: its discriminant (2 c2)^2 - 12 c3 c1 has
+        # terms up to 21 K^2, K = mg^2 / dt^3 (|v| <= mg/dt, |u| <= mg/dt^2), which the two
+        # bounds above leave free up to 2**1360: it overflowed for d = -2**160, u = 2**290,
+        # dt = 2**-39 (K = 2**541), the critical points became 0 and -inf, the root of g
+        # was never bracketed and min_h returned h(0), 1e42 times the true dip. With
+        # K in [2**-256, 2**256] the terms stay below 2**517, and a term of relative size
+        # 2**-212 (u**4) or more stays above 2**-724, far from the subnormals (smaller ones
+        # move g's critical points by far less than h's rounding). Otherwise: rescale.
         mg = max(max(max(abs(dx), abs(dy)), (abs(vx) + abs(vy)) * dt), max((abs(ux) + abs(uy)) * (dt * dt), r))
         fast = (mg >= 5.527147875260445e-76) & (mg <= 1.8092513943330656e75) & (dt >= 8.673617379884035e-19) \
             & (dt <= 1.152921504606847e18)
+        if fast:
+            kd = mg * (mg / (dt * (dt * dt)))  # dt^3 in [2**-180, 2**180], mg^2/dt^3 <= 2**680: no overflow
+            fast = (kd >= 8.636168555094445e-78) & (kd <= 1.157920892373162e77)
         if fast:
             ok = True
             sdx = sdy = svx = svy = sux = suy = sr = sdt = 0.0
@@ -715,8 +726,13 @@ def _exact_candidates(d: tuple[Fraction, Fraction], v: tuple[Fraction, Fraction]
 
 
 def _exact_min(d: tuple[Fraction, Fraction], v: tuple[Fraction, Fraction], u: tuple[Fraction, Fraction],
-               r: Fraction, dt: Fraction, tol_rel: Fraction) -> tuple[Fraction, Fraction, Fraction]:
-    """``(lo, hi, tau)`` in exact rational arithmetic: the branch and bound of the kernel with no rounding."""
+               r: Fraction, dt: Fraction, tol_rel: Fraction, tol_abs: Fraction | None = None
+               ) -> tuple[Fraction, Fraction, Fraction]:
+    """``(lo, hi, tau)`` in exact rational arithmetic: the branch and bound of the kernel with no rounding.
+
+    An interval is refined until its bound is within ``tol_rel`` times the scale of h of the best
+    upper bound (or ``tol_abs``, where given and smaller), or to depth 80.
+    """
     dx, dy = d
     vx, vy = v
     ux, uy = u
@@ -725,7 +741,7 @@ def _exact_min(d: tuple[Fraction, Fraction], v: tuple[Fraction, Fraction], u: tu
     cands = _exact_candidates(d, v, u, dt)
     vals = [(_h_upper(dx, dy, vx, vy, ux, uy, rr, c, zero, zero), c) for c in cands]
     (hi, _, scale), best = min(vals, key=lambda x: x[0][0])
-    tol = tol_rel * scale
+    tol = tol_rel * scale if tol_abs is None else min(tol_rel * scale, tol_abs)
     low = _taylor_lower(dx, dy, vx, vy, ux, uy, rr, zero, dt, best, zero, zero, 1)
     if low >= hi - tol:
         return low, hi, best
@@ -1004,9 +1020,17 @@ def enclose_min_h(
 
     (5) *Unscaling and flagged states.* Both bounds are scaled back by
     :math:`2^{-2m}`; an inexact (underflowed) result is moved one float outward, an
-    overflowed one becomes the largest float (``lo``) or infinity (``hi``). Flagged
+    overflowed one becomes infinite, and the state is flagged (the rounding allowance of
+    (2), ~32u times the scale of h, can exceed float64 where the minimum does not). Flagged
     states run the same branch and bound in exact rational arithmetic (no rounding,
-    so no error terms) and round ``lo`` down and ``hi`` up to float64. :math:`\square`
+    so no error terms), refined to :math:`2^{-40}` of the scale of h, or of ``|hi|`` where the
+    former leaves ``lo`` below the float range but not ``hi``, and round ``lo`` down and ``hi``
+    up to float64. (6) *Exact sign.* Where the enclosure straddles 0 or came from the exact
+    path, the exact sign of the minimum (:func:`exact_min_sign`) clamps ``lo`` to 0 (sign >= 0) or
+    ``hi`` to 0 (sign <= 0); a straddling float enclosure with a negative sign takes the exact
+    path's bounds as well. Enclosures from the exact path for states the kernel did not flag are
+    widened to contain :func:`min_h`'s value (whose sign is certified): intersections and
+    widenings of sound enclosures are sound. :math:`\square`
 
     Returns
     -------
@@ -1015,8 +1039,15 @@ def enclose_min_h(
         most ~10x the geometry; the ``intersample-enclosure-width`` check) ``hi - lo``
         is at most ~1e-9 of the scale of h (:func:`h_scale`), typically ~1e-14; where
         evaluating h cancels heavily (motion per period far beyond the geometry) it is
-        wider, about the rounding of h there. ``-inf``/``inf`` appear only where the
-        true value is beyond the float64 range.
+        wider, about the rounding of h there. ``hi = inf`` only where the minimum is beyond
+        the float64 range (``hi`` is h at a candidate time, a root of h' located to far more
+        than float64 precision). ``lo = -inf`` where the minimum is below ``-1.8e308``, and
+        otherwise only where the exact branch and bound, refined to :math:`2^{-40}|hi|` but at
+        most to depth 80, still ends below the float range: h must then vary by more than
+        float64's range over :math:`2^{-80}` of the period near its minimum (a scale of h
+        beyond about :math:`2^{1180}`; not met in the tests). The minimum -0.75 of
+        ``((1e200, 0.5), (-1e200, 0), u = 0, dt = 1)``, at a scale of 4e400, is enclosed as
+        ``[-0.75, -0.75]``.
     """
     return _enclose(p, v, u, dt, params, _G, _UF)
 
@@ -1034,16 +1065,44 @@ def _enclose(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, params: Filter
     flags = np.empty(n, dtype=np.bool_)
     ox, oy = params.obstacle_center
     _canary.ensure("intersample.enclose")
-    if _enclose_batch(pf, vf, uf, lo, hi, flags, ox, oy, params.obstacle_radius, dt, g, uf_):
-        for i in np.flatnonzero(flags):
-            qlo, qhi, _ = _exact_min(*_exact_inputs(pf[i], vf[i], uf[i], params, dt), Fraction(1, 2**40))
-            lo[i] = _float_down(qlo)
-            hi[i] = _float_up(qhi)
+    _enclose_batch(pf, vf, uf, lo, hi, flags, ox, oy, params.obstacle_radius, dt, g, uf_)
+    # An end that overflowed in unscaling (-inf or inf) is the kernel's rounding allowance, ~32 u
+    # times the scale of h, beyond float64, not necessarily the minimum: ((1e200, 0.5), (-1e200, 0),
+    # u = 0, dt = 1) has the minimum -0.75 but a scale of 4e400, and was enclosed by (-inf, 0).
+    # Such states take the exact path too (rational arithmetic has no rounding allowance).
+    widen = ~(np.isfinite(lo) & np.isfinite(hi)) & ~flags
+    flags |= widen
+    for i in np.flatnonzero(flags):
+        args = _exact_inputs(pf[i], vf[i], uf[i], params, dt)
+        qlo, qhi, _ = _exact_min(*args, Fraction(1, 2**40))
+        if _float_down(qlo) == -math.inf and qhi != 0 and abs(qhi) <= Fraction(_BIG):
+            # The tolerance, 2**-40 of a scale of h beyond float64, let lo fall below the float
+            # range where hi is inside it: refine to 2**-40 of |hi| instead (lo >= min - tol).
+            qlo, qhi, _ = _exact_min(*args, Fraction(1, 2**40), abs(qhi) / 2**40)
+        lo[i] = _float_down(qlo)
+        hi[i] = _float_up(qhi)
     # Where the enclosure straddles 0 (or came from the exact path), the exact sign of the
     # minimum tightens it, soundly: a minimum of exactly 0 at a huge scale is [0, 0], not
     # (-inf, inf).
     for i in np.flatnonzero(flags | ((lo < 0) & (hi > 0))):
-        sign = exact_min_sign(*_exact_inputs(pf[i], vf[i], uf[i], params, dt))
+        args = _exact_inputs(pf[i], vf[i], uf[i], params, dt)
+        sign = exact_min_sign(*args)
+        if sign < 0 and hi[i] > 0 and not flags[i]:
+            # Certainly negative, but hi = 0 would say only "may dip" (and a float just below 0 need
+            # not bound a minimum of, say, -1e-400): where the float enclosure straddles 0 with a
+            # negative minimum (its allowance, ~32 u times the scale of h, exceeds |min|: motion per
+            # period far beyond the obstacle), the exact path gives the upper bound h(candidate) < 0.
+            qlo, qhi, _ = _exact_min(*args, Fraction(1, 2**40))
+            lo[i] = max(lo[i], _float_down(qlo))
+            hi[i] = min(hi[i], _float_up(qhi))
+            widen[i] = True
+        if widen[i]:
+            # The exact path's hi is h at a candidate, about the minimum itself, narrower than
+            # min_h's error bound (12 u times the scale): widened (still sound) to contain min_h's
+            # value, whose sign is certified, so the verdicts stay (hi < 0 where the minimum is).
+            hm = float(min_h(pf[i], vf[i], uf[i], dt, params)[0])
+            lo[i] = min(lo[i], hm)
+            hi[i] = max(hi[i], hm)
         if sign >= 0:
             lo[i] = max(lo[i], 0.0)
         if sign <= 0:
@@ -1357,9 +1416,14 @@ def euler_step_error(
     :math:`p_{k+1} = p + v_{k+1}\Delta t`. The exact hold gives
     :math:`p + v\Delta t + u\Delta t^2/2`: the one-step position error is
     :math:`\mp u\Delta t^2/2` (local error :math:`O(\Delta t^2)`, global :math:`O(\Delta t)`),
-    and its effect on h is :math:`h(p^{E}) - h(p^{ZOH}) = \mp (d + v\Delta t)\cdot u\Delta t^2
-    - \ldots` (computed, not expanded). ``missed`` is the exact intersample minimum minus
-    h at the Euler sample: negative where the sampled simulation overlooks a dip.
+    and its effect on h is :math:`h(p^{E}) - h(p^{ZOH}) = \delta\cdot(2(d + v\Delta t) + (2 \pm 1)\,
+    u\Delta t^2/2)` with :math:`\delta = \mp u\Delta t^2/2`. Both ``dp`` and ``dh`` are evaluated
+    by these formulas (``dp`` to :math:`\gamma_2` relative, ``dh`` to a few roundings of its
+    factors' magnitudes), not as differences of rounded positions and values, which cancel
+    where :math:`|p| \gg |u|\Delta t^2` (at :math:`|p| = 10^{12}`, ``dt = 0.01``, the difference was 0);
+    where a float intermediate overflows, from the exact positions, rounded once.
+    ``missed`` is the exact intersample minimum minus h at the Euler sample: negative where
+    the sampled simulation overlooks a dip.
     """
     params = resolve_params(params)
     dt = _check_dt(dt)
@@ -1369,15 +1433,22 @@ def euler_step_error(
     o = np.asarray(params.obstacle_center)
     rr = params.obstacle_radius * params.obstacle_radius
     with np.errstate(over="ignore", invalid="ignore"):
-        exact = pf + vf * dt + 0.5 * uf * dt * dt
         euler = pf + vf * dt if scheme == "explicit" else pf + (vf + uf * dt) * dt
-        de, dx = euler - o, exact - o
+        de = euler - o
         he = np.einsum("ij,ij->i", de, de) - rr
-        hx = np.einsum("ij,ij->i", dx, dx) - rr
-        dp = euler - exact
+        # dp and dh by their formulas, not as differences of the rounded positions and values:
+        # at |p| = 1e12, dt = 0.01 the positions' ulp (1.2e-4) exceeds u dt^2/2 = 5e-5 and
+        # euler - exact gave 0 (at 1e8 it was off by 1.3e-4 relative). With s = -1 (explicit)
+        # or +1 (semi-implicit), dp = s u dt^2/2 (two roundings), and
+        #   h(p^E) - h(p^ZOH) = dp . (d^E + d^ZOH) = dp . (2 (d + v dt) + (2 + s) u dt^2/2)
+        # (d = p - p_o); each factor is a few roundings relative to its magnitudes (dp: gamma_2).
+        sgn = -1.0 if scheme == "explicit" else 1.0
+        half = 0.5 * uf * dt * dt
+        dp = sgn * half + 0.0  # + 0.0: no -0.0 where u = 0
+        d1 = (pf - o) + vf * dt
+        dh = np.einsum("ij,ij->i", dp, 2.0 * d1 + (2.0 + sgn) * half)
     hm, _ = min_h(pf, vf, uf, dt, params)
     with np.errstate(over="ignore", invalid="ignore"):
-        dh = he - hx
         missed = hm - he
     ok = np.isfinite(dp).all(axis=1) & np.isfinite(dh) & np.isfinite(missed)
     for i in np.flatnonzero(~ok):

@@ -339,21 +339,50 @@ def _margin_flat(d: FloatArray, v: FloatArray, params: FilterParams, T: float, m
         _canary.ensure("sampled_data.thm1")
         _thm1_kernel(np.ascontiguousarray(d), np.ascontiguousarray(v), float(lam), float(U), float(T), out)
         return out
+    # The global constants in Python floats: a product overflows to inf (the margin is then +inf,
+    # no guarantee), but ** and math.expm1 raise OverflowError instead, so neither is used on a
+    # quantity that grows with T (sqrt and hypot of inf are inf).
     Rp, Vp = _enlarged(domain, U, T)
-    l_lfh = 2.0 * math.sqrt(lam * lam * Vp * Vp + (2 * Vp + lam * Rp) ** 2)
-    l_h = 2.0 * math.sqrt((Vp + lam * Rp) ** 2 + Rp * Rp)
+    a_lfh = 2 * Vp + lam * Rp
+    a_h = Vp + lam * Rp
+    l_lfh = 2.0 * math.sqrt(lam * lam * Vp * Vp + a_lfh * a_lfh)
+    l_h = 2.0 * math.sqrt(a_h * a_h + Rp * Rp)
     k_m = math.hypot(Vp, U)
     l1 = l_lfh + 2.0 * U + lam * l_h
     l2 = l_lfh + 2.0 * U
     if method == "bgp-cor1":
         return np.full(n, l1 * k_m * T)
     if method == "bgp-lemma2":
-        return np.full(n, l1 * k_m * math.expm1(l2 * T) / l2)
+        return np.full(n, _lemma2_margin(l1 * k_m / l2, l2 * T))
     if method == "bgp-cor3":
         sp = min(max(1.5 * U / lam, 0.0), Vp)  # the maximiser of the concave U (6 s + 2 lam R') - 2 lam s^2
         kg = U * (6 * sp + 2 * lam * Rp) - 2 * lam * sp * sp
         return np.full(n, 0.5 * T * max(kg, 0.0))
     raise InvalidArgument(f"method={method!r} must be one of {MARGINS}")  # pragma: no cover
+
+
+def _lemma2_margin(c: float, x: float) -> float:
+    r"""Lemma 2's :math:`\nu = c\,(e^x - 1)` (:math:`c = l_1 k_M/l_2`, :math:`x = l_2 T`); +inf beyond float64.
+
+    ``math.expm1`` raises OverflowError for :math:`x > \ln(\max\text{float}) \approx 709.78`
+    (from ``dt = 4.60`` with Table I's constants and the default domain), although
+    :math:`c\,e^x` may still be finite for a small c. There :math:`\nu = c\,e^x(1 - e^{-x})`, and
+    :math:`e^{-x} < 2^{-1022}` is far below float64's resolution at 1, so :math:`\nu` is
+    :math:`e^{\ln c + x}` to rounding: the argument is rounded by at most :math:`u(|\ln c| + x)`,
+    the result's relative error about that. c is a quotient of floats (:math:`\ln c \ge -745`),
+    so the result is finite only for :math:`x < 709.79 + 745`: the error is below
+    :math:`1455u < 2^{-42}`, inside the filter's slack of :math:`2^{-36}` of each row's magnitudes
+    (which include :math:`\nu`). Where c or x is NaN or infinite (constants overflowed upstream),
+    the margin is +inf.
+    """
+    if not (math.isfinite(c) and math.isfinite(x)):
+        return math.inf
+    if x <= 709.0:
+        return c * math.expm1(x)  # a float product: inf, not an exception, where it overflows
+    try:
+        return math.exp(math.log(c) + x) if c > 0 else 0.0
+    except OverflowError:  # beyond the float64 range
+        return math.inf
 
 
 def _in_domain(d: FloatArray, v: FloatArray, method: str, domain: LipschitzDomain) -> NDArray[np.bool_]:
@@ -445,15 +474,56 @@ def _one_step_weights(T: float, pieces: int, endpoint_only: bool) -> FloatArray:
     """
     rows = []
     h = T / pieces
-    for j in range(pieces):
-        t = j * h
-        e0 = np.array([1.0, t, t * t, t**3])
-        e1 = np.array([0.0, 1.0, 2 * t, 3 * t * t])
-        e2 = np.array([0.0, 0.0, 1.0, 3 * t])
-        e3 = np.array([0.0, 0.0, 0.0, 1.0])
-        rows += [e0 + h * e1 / 3, e0 + 2 * h * e1 / 3 + h * h * e2 / 3, e0 + h * e1 + h * h * e2 + h**3 * e3]
+    # Products, not **: Python's float ** raises OverflowError where a product gives inf (a huge
+    # T; the caller then rescales, _one_step_rows_scaled).
+    with np.errstate(over="ignore", invalid="ignore"):
+        for j in range(pieces):
+            t = j * h
+            e0 = np.array([1.0, t, t * t, t * t * t])
+            e1 = np.array([0.0, 1.0, 2 * t, 3 * t * t])
+            e2 = np.array([0.0, 0.0, 1.0, 3 * t])
+            e3 = np.array([0.0, 0.0, 0.0, 1.0])
+            rows += [e0 + h * e1 / 3, e0 + 2 * h * e1 / 3 + h * h * e2 / 3, e0 + h * e1 + h * h * e2 + h * h * h * e3]
     w = np.array(rows)
     return w[-1:] if endpoint_only else w
+
+
+def _one_step_rows_scaled(g: FloatArray, G: FloatArray, gm: FloatArray, Gm: FloatArray, T: float,
+                          endpoint_only: bool) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""The one-step rows ``a, b, mag`` of :func:`_rows_flat` for a period that overflows them, each row rescaled.
+
+    With :math:`2^e \le h = T/\text{pieces} < 2^{e+1}`, column k of the weights is homogeneous of
+    degree k in (t, h) (each entry a sum of products of k factors t or h), so the weights
+    :math:`W'` computed for the period :math:`T 2^{-e}` are the true ones times :math:`2^{-ek}`, exactly
+    (power-of-two scaling commutes with rounding; :math:`W'` is of order 1). Row r of a state,
+    :math:`\sum_k W_{rk}(g_k + G_k u) \ge 0`, is :math:`2^{S}\sum_k W'_{rk}\, 2^{ek - S}(g_k + G_k u) \ge 0`,
+    the same constraint for any S. S is chosen per state and row as the largest
+    :math:`ek + \lceil\log_2 m_k\rceil` over the row's columns (:math:`W'_{rk} \ne 0`) with magnitude
+    :math:`m_k = gm_k + Gm_k > 0`: every scaled coefficient is below 1 (no overflow; ``dt = 1e200``
+    gave ``h**3`` OverflowError, then inf and 0 * inf = NaN), the largest at least 1/2. A scaled
+    coefficient lost to underflow is below :math:`2^{-1022}`, far below the row's slack,
+    :math:`2^{-36}` of its magnitudes (at least :math:`W'_{rk}/2 \ge 1/6` for the largest). One scale
+    per state would not do: the :math:`\tau^3` column's would underflow the :math:`\tau` column of a row
+    of degree one, and with it the row's whole constraint on :math:`c_1 + A u`.
+    """
+    e = math.frexp(T / ONE_STEP_PIECES)[1] - 1
+    w = _one_step_weights(math.ldexp(T, -e), ONE_STEP_PIECES, endpoint_only)
+    m = gm + Gm  # (n, 4), non-negative
+    ek = e * np.arange(4)
+    ex = np.where(m > 0, np.frexp(m)[1], -(2**30))  # m_k < 2**ex_k; a zero column never sets S
+    n, rows = g.shape[0], w.shape[0]
+    a = np.empty((n, rows, 2))
+    b = np.empty((n, rows))
+    mag = np.empty((n, rows))
+    for r in range(rows):
+        cols = np.flatnonzero(w[r] != 0)
+        S = (ek[cols][None, :] + ex[:, cols]).max(axis=1, keepdims=True)
+        f = ek[None, cols] - S  # column k of this row scaled by 2**f
+        wr = w[r, cols]
+        mag[:, r] = np.ldexp(m[:, cols], f) @ wr
+        a[:, r] = np.einsum("k,nkx->nx", wr, np.ldexp(G[:, cols], f[:, :, None]))
+        b[:, r] = -(np.ldexp(g[:, cols], f) @ wr) + _SLACK * mag[:, r]
+    return a, b, mag
 
 
 def _rows_flat(pf: FloatArray, vf: FloatArray, params: FilterParams, T: float, method: str,
@@ -477,14 +547,23 @@ def _rows_flat(pf: FloatArray, vf: FloatArray, params: FilterParams, T: float, m
         mag = c1_mag + z0_mag / T + 2 * nd * U + nu
         return A[:, None, :], (-c1 - z0 / T + nu + _SLACK * mag)[:, None], nu, mag[:, None]
     # one-step: zeta(tau; u) = sum_k (g_k + G_k u) tau^k, the ||u||^2 terms dropped (>= 0)
-    w = _one_step_weights(T, ONE_STEP_PIECES, endpoint_only)
     g = np.stack([z0, c1, lam * nv * nv, np.zeros_like(z0)], axis=1)
     G = np.stack([np.zeros_like(pf), A, 3.0 * vf + lam * d, lam * vf], axis=1)
     gm = np.stack([z0_mag, c1_mag, lam * nv * nv, np.zeros_like(z0)], axis=1)
     Gm = np.stack([np.zeros_like(z0), 2 * nd * U, _norm(3.0 * vf + lam * d) * U, lam * nv * U], axis=1)
+    w = _one_step_weights(T, ONE_STEP_PIECES, endpoint_only)
     mag = (gm + Gm) @ w.T
     a = np.einsum("rk,nkx->nrx", w, G)
     b = -(g @ w.T) + _SLACK * mag
+    # Where a long period overflows a state's rows (h^3 and its products; 0 * inf is NaN) or
+    # leaves them beyond 2**500 (the projection squares them: |a|^2 <= 2**1001 stays finite), the
+    # same constraints rescaled (_one_step_rows_scaled); other rows keep their bits. Rows still
+    # non-finite are a state beyond float64: outside the hypotheses.
+    big = np.maximum(np.max(np.abs(a), axis=(1, 2)), np.maximum(np.max(np.abs(b), axis=1), np.max(mag, axis=1)))
+    bad = ~(big <= 2.0**500)  # NaN included
+    if bad.any():
+        sel = np.flatnonzero(bad)
+        a[sel], b[sel], mag[sel] = _one_step_rows_scaled(g[sel], G[sel], gm[sel], Gm[sel], T, endpoint_only)
     return a, b, nu, mag
 
 

@@ -6,14 +6,17 @@ import datetime
 import decimal
 import functools
 import json
+import math
+import sys
 import warnings
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cbfverify import FilterParams
-from cbfverify.certify_log import COLUMNS, TrajectoryLog, certify_log, read_log
+from cbfverify.certify_log import COLUMNS, TrajectoryLog, _interval_lengths, certify_log, read_log
 from cbfverify.cli import main
 from cbfverify.errors import InvalidArgument
 from cbfverify.intersample import enclose_min_h
@@ -367,3 +370,54 @@ def test_a_table_of_strings_booleans_or_masked_entries_is_refused_not_converted(
         TrajectoryLog(np.ones(table.shape, bool))
     with pytest.raises(InvalidType, match="masked entries"):
         TrajectoryLog(np.ma.masked_array(table, mask=table > table.mean()))
+
+
+def test_an_interval_whose_length_rounds_down_is_certified_over_its_exact_length(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # t1 - t0 = 0.75000000000000005... rounds down to 0.75 (t0 < t1/2: no Sterbenz); at 0.75 the robot is
+    # exactly on the circle (h = 0), in the last 5.5e-17 s it is inside: the exact minimum is -1.09e-16.
+    # Certified over the rounded length, the log passed ("every interval certified safe", exit 0).
+    t0, t1 = 5.637851296924623e-17, 0.7500000000000001
+    length = Fraction(t1) - Fraction(t0)
+    assert Fraction(t1 - t0) < length
+    truth = (Fraction(1.75) - length) ** 2 - 1  # p(tau) = 1.75 - tau on the x-axis, h minimal at the end
+    assert truth < 0
+    f = tmp_path / "gap.csv"
+    f.write_text(f"t,px,py,vx,vy,ux,uy\n{t0!r},1.75,0,-1,0,0,0\n{t1!r},0.9,0,-1,0,0,0\n")
+    assert main(["certify-log", str(f)]) == 1
+    assert "dips below 0 (certain)" in capsys.readouterr().out
+    cert = certify_log(read_log(f), PRM)
+    assert cert.unsafe == [0] and Fraction(float(cert.lo[0])) <= truth <= Fraction(float(cert.hi[0])) < 0
+    # lo over the length rounded up, hi over it rounded down (both verdicts hold for the exact interval);
+    # they disagree here (0 is the minimum over [0, 0.75]), so the exact rational length decided.
+    up, down = math.nextafter(t1 - t0, math.inf), t1 - t0
+    lo_up = enclose_min_h((1.75, 0.0), (-1.0, 0.0), (0.0, 0.0), up, PRM)[0]
+    hi_down = enclose_min_h((1.75, 0.0), (-1.0, 0.0), (0.0, 0.0), down, PRM)[1]
+    assert lo_up < 0 <= hi_down and lo_up <= cert.lo[0] and cert.hi[0] <= hi_down
+    assert float(cert.hi[0]) - float(cert.lo[0]) <= 4 * 2.0**-53 * 1.1e-16
+
+
+def test_interval_lengths_bracket_the_exact_difference() -> None:
+    # Adjacent floats around t1 - t0, exact where it is a float; for every exponent range, with the
+    # rational path where a time reaches 2**1021 (TwoSum could overflow) and an infinite upper bound
+    # where the exact length passes the largest float.
+    rng = np.random.default_rng(12)
+    t = np.sort(np.concatenate([rng.uniform(0, 1, 300) * 2.0 ** rng.integers(-80, 80, 300),
+                                -rng.uniform(0, 1, 50) * 2.0 ** rng.integers(-80, 80, 50), [0.0, 5e-324, 1e-310]]))
+    t = np.unique(t)
+    for tt in (t, np.array([-1.2e308, 1.7e308]), np.array([-2.0**1021, 2.0**1022, 1.79e308]),
+               np.array([-(2.0**1021 + 2.0**969), sys.float_info.max - 2.0**1021])):
+        lo, hi = _interval_lengths(tt)
+        for i in range(len(tt) - 1):
+            exact = Fraction(float(tt[i + 1])) - Fraction(float(tt[i]))
+            if exact > Fraction(sys.float_info.max):
+                assert hi[i] == math.inf and lo[i] == sys.float_info.max
+                continue
+            assert Fraction(float(lo[i])) <= exact <= Fraction(float(hi[i]))
+            assert lo[i] == hi[i] if Fraction(float(lo[i])) == exact else math.nextafter(lo[i], math.inf) == hi[i]
+    # A length just above the largest float rounds down to it: refused, not certified as the largest float.
+    table = _closed_loop_log(0.05, 1)
+    table[:, 0] = [-(2.0**1021 + 2.0**969), sys.float_info.max - 2.0**1021]  # length: the largest float + 2**969
+    assert float(table[1, 0] - table[0, 0]) == sys.float_info.max
+    with pytest.raises(InvalidArgument, match="beyond the float64 range"):
+        TrajectoryLog(table)

@@ -491,11 +491,105 @@ def test_integrate_refuses_a_non_callable_rhs() -> None:
 def test_the_report_decides_by_min_hs_certified_sign_where_the_enclosure_straddles_zero() -> None:
     from cbfverify.intersample import intersample_report
 
-    # Through the obstacle's centre from 1e100 m away: the enclosure is [-2.8e186, 0], min h = -1 exactly.
+    # Through the obstacle's centre from 1e100 m away: the float enclosure straddles 0 ([-2.8e186, 0]
+    # before the exact sign), min h = -1 exactly. A certainly negative minimum is now enclosed by the
+    # exact path ([-1, -1]), so the report says so from the enclosure itself.
     rep = intersample_report([1e100, 0.0], [-1e100, 0.0], [0.0, 0.0], 1.0)
-    assert rep["lo"] < 0 <= rep["hi"] and rep["h_min"] == -1.0
-    assert rep["verdict"].startswith("h < 0 inside the period (certified by the exact sign of min_h")
+    assert rep["lo"] == rep["hi"] == rep["h_min"] == -1.0
+    assert rep["verdict"] == "h < 0 inside the period (certified)"
     # Beyond the integrator's domain: the exact and rigorous answers alone, the integrator's null.
     far = intersample_report([1e200, 0.0], [0.0, 0.0], [0.0, 0.0], 1.0)
     assert far["h_integrated"] is None and far["tau_integrated"] is None and far["consistent"]
     assert far["verdict"] == "h >= 0 throughout (certified)"
+
+
+def test_min_h_where_the_derivatives_discriminant_overflowed_the_fast_path() -> None:
+    # d = -2**k, v = 0, u = 2**(k+130), r = 2**(k-70), dt = 2**-39: p(tau) - p_o crosses 0 at
+    # tau* = 2**-64.5 < dt, so the exact minimum is -r^2 (at tau*), against a scale h_scale(tau*) =
+    # (2|d|)^2 + r^2. Without rescaling, g's discriminant (~2**(4k+389)) overflowed for k >= 158 (the
+    # fast path admitted magnitudes to 2**250): its critical points were lost, the root never
+    # bracketed, and min_h returned h(0) (reflected to -h(0) by the exact sign), 2e15 u x scale off.
+    for k in sorted(set(range(-460, 501, 10)) | set(range(150, 200))):  # 158..198 failed
+        prm = FilterParams(obstacle_radius=2.0 ** (k - 70))
+        a = ((-(2.0**k), 0.0), (0.0, 0.0), (2.0 ** (k + 130), 0.0), 2.0**-39)
+        h, tau = min_h(*a, prm)
+        lo, hi = enclose_min_h(*a, prm)
+        truth = -Fraction(2) ** (2 * k - 140)
+        scale = Fraction(2) ** (2 * k + 2) + Fraction(2) ** (2 * k - 140)
+        assert abs(Fraction(float(h)) - truth) <= MIN_H_ULPS * Fraction(U) * scale, (k, float(h))
+        assert float(h) < 0 and lo <= h <= hi and Fraction(float(lo)) <= truth <= Fraction(float(hi)), k
+        assert abs(float(tau) - 2.0**-64.5) <= 1e-6 * 2.0**-64.5, k
+
+
+def test_min_h_lies_in_the_enclosure_at_extreme_magnitudes() -> None:
+    # Random states at magnitudes 2**[-250, 250] (where min_h's fast path may run) and beyond, with
+    # periods 2**[-60, 60] and components spread over 2**+-40 (some zero): min_h is always inside
+    # enclose_min_h's rigorous interval (the overflowing discriminant above was caught here too).
+    rng = np.random.default_rng(2024)
+    for trial in range(150):
+        e = int(rng.integers(-250, 251)) if trial < 120 else int(rng.integers(-900, 901))
+        dt = float(2.0 ** int(rng.integers(-60, 61)) * rng.uniform(1, 2))
+        s = 2.0**e
+        prm = FilterParams(obstacle_radius=s * 2.0 ** int(rng.integers(-80, 5)))
+
+        def comp(scale: float) -> np.ndarray:
+            x = rng.choice([-1.0, 1.0], (20, 2)) * rng.uniform(0.5, 2, (20, 2)) * rng.choice([0, 1, 1, 1], (20, 2))
+            return x * (scale * 2.0 ** rng.integers(-40, 41, (20, 2)).astype(float))
+
+        with np.errstate(over="ignore", invalid="ignore"):
+            p, v, u = comp(s), comp(s / dt), comp(s / dt / dt)
+        ok = np.isfinite(p).all(1) & np.isfinite(v).all(1) & np.isfinite(u).all(1)
+        h, _ = min_h(p[ok], v[ok], u[ok], dt, prm)
+        lo, hi = enclose_min_h(p[ok], v[ok], u[ok], dt, prm)
+        bad = np.flatnonzero(~((lo <= h) & (h <= hi)))
+        assert bad.size == 0, (trial, p[ok][bad[0]].tolist(), v[ok][bad[0]].tolist(), u[ok][bad[0]].tolist(), dt,
+                               prm.obstacle_radius, float(h[bad[0]]), float(lo[bad[0]]), float(hi[bad[0]]))
+
+
+@pytest.mark.parametrize("scheme", ["explicit", "semi-implicit"])
+def test_euler_step_error_at_large_positions_is_the_documented_formula(scheme: str) -> None:
+    # dp = -+ u dt^2/2 and dh = h(p^E) - h(p^ZOH) against exact rationals (the positions of both steps
+    # exact): computed as differences of rounded positions, dp was [0, 0] at |p| = 1e12 and off by
+    # 1.3e-4 relative at 1e8, dh off by as much or more. Tolerances: dp is u * dt * dt / 2, two roundings
+    # (gamma_2); dh = dp . (2 (d + v dt) + c u dt^2/2) has <= 6 roundings on a path, so its error is at most
+    # gamma_6 times |dp| . (2 (|d| + |v| dt) + c |u| dt^2/2) (Higham, Lemma 3.1); 8u covers it.
+    F = Fraction
+    rng = np.random.default_rng(6)
+    p = np.concatenate([[[1e12, 0.0], [1e8, 0.0], [-3e15, 2e9]], rng.uniform(-1, 1, (20, 2)) * 10.0 ** rng.integers(
+        6, 16, (20, 1))])
+    v = np.concatenate([[[0.0, 0.0]] * 3, rng.uniform(-5, 5, (20, 2))])
+    u = np.concatenate([[[1.0, 0.0]] * 3, rng.uniform(-2, 2, (20, 2))])
+    dt, sgn, c = 0.01, (-1 if scheme == "explicit" else 1), (1 if scheme == "explicit" else 3)
+    e = euler_step_error(p, v, u, dt, PRM, scheme=scheme)
+    assert e.dp[0].tolist() == [sgn * 5e-05, 0.0]  # u dt^2/2 = 5e-05 at p = 1e12 (was [0, 0])
+    T = F(dt)
+    for i in range(len(p)):
+        pq, vq, uq = ([F(float(x)) for x in a[i]] for a in (p, v, u))
+        xz = [pq[k] + vq[k] * T + uq[k] * T * T / 2 for k in range(2)]
+        xe = [pq[k] + vq[k] * T + (uq[k] * T * T if sgn > 0 else 0) for k in range(2)]
+        for k in range(2):
+            dp = xe[k] - xz[k]
+            assert abs(F(float(e.dp[i, k])) - dp) <= 2 * F(U) * abs(dp) / (1 - 2 * F(U)), (i, k)
+        o = [F(x) for x in PRM.obstacle_center]
+        dh = sum((xe[k] - o[k]) ** 2 - (xz[k] - o[k]) ** 2 for k in range(2))
+        mag = sum(abs(uq[k]) * T * T / 2 * (2 * (abs(pq[k] - o[k]) + abs(vq[k]) * T) + c * abs(uq[k]) * T * T / 2)
+                  for k in range(2))
+        assert abs(F(float(e.dh[i])) - dh) <= 8 * F(U) * mag, i
+
+
+def test_enclosure_is_finite_where_only_the_scale_of_h_is_beyond_float64() -> None:
+    # Motion of 1e155..1e300 per period passing the obstacle at y: the minimum y^2 - r^2 is small, the
+    # scale of h ~X^2 beyond float64. The kernel's rounding allowance (~32 u X^2) overflowed on
+    # unscaling: (1e200, 0.5), (-1e200, 0), dt = 1 was enclosed by (-inf, 0.0) for a minimum of -0.75
+    # (and hi = 0 hid that it is certainly negative). Now such states take the exact path.
+    assert enclose_min_h((1e200, 0.5), (-1e200, 0.0), (0.0, 0.0), 1.0) == (-0.75, -0.75)
+    for X in (1e155, 3.7e199, 1e200, 2.0**700, 1e300):
+        for y, truth in ((0.5, -0.75), (2.0, 3.0), (1.0, 0.0), (0.75, -0.4375)):
+            # x(tau) = X (1 - tau), X (1 - 2 tau) and X (1 - tau)^2: the minimum at the end, inside, at the end
+            for v, u in (((-X, 0.0), (0.0, 0.0)), ((-2 * X, 0.0), (0.0, 0.0)), ((-2 * X, 0.0), (2 * X, 0.0))):
+                lo, hi = enclose_min_h((X, y), v, u, 1.0, PRM)
+                assert math.isfinite(lo) and math.isfinite(hi) and lo <= truth <= hi, (X, y, v, u, lo, hi)
+                # the verdicts: certainly negative (hi < 0), certified safe (lo >= 0)
+                assert (truth < 0) == (hi < 0) and (truth >= 0) == (lo >= 0), (X, y, v, u, lo, hi)
+                if truth <= 0 or X > 1e160:  # exact path (or [0, 0]); a positive minimum at 1e155 is [0, ~1e296]
+                    assert hi - lo <= 2.0**-30 * max(abs(truth), 1.0), (X, y, v, u, lo, hi)

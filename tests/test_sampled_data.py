@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import inspect
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -32,6 +33,7 @@ from cbfverify.sampled_data import (
     LipschitzDomain,
     compare_margins,
     in_second_order_set,
+    sampled_data_constraints,
     sampled_data_feasible,
     sampled_data_filter,
     sampled_data_margin,
@@ -390,3 +392,48 @@ def test_one_step_best_effort_brakes_where_its_set_is_empty() -> None:
 
     assert np.all(worst(got) >= worst(sat) - 1e-12)
     assert np.mean(np.all(got == sat, axis=1)) < 0.05
+
+
+@pytest.mark.parametrize("dt", [5.0, 50.0, 1e10, 1e80, 1e155, 1e200, 1e300, 1.7e308])
+@pytest.mark.parametrize("method", MARGINS)
+def test_a_huge_period_raises_no_overflow_error(method: str, dt: float) -> None:
+    # bgp-lemma2's math.expm1(l2 T) raised OverflowError from dt = 5 (l2 ~ 192 at Table I's constants),
+    # the global constants' ** 2 from dt ~ 1e80 (bgp-cor1, bgp-cor3), one-step's h**3 from dt ~ 1e155:
+    # margin, feasible, constraints and filter all failed, and `montecarlo --dt 5` exited 3. Now a
+    # margin beyond float64 is +inf (no guarantee: infeasible, the filter gives a finite command).
+    p, v, un = np.array([[2.0, 0.0], [-1.5, 2.5]]), np.array([[0.0, 1.0], [0.5, -0.25]]), np.array([[1.0, 0.0]] * 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        nu = sampled_data_margin(p, v, PRM, dt=dt, method=method)
+        ok = sampled_data_feasible(p, v, PRM, dt=dt, method=method)
+        a, b = sampled_data_constraints(p, v, PRM, dt=dt, method=method)
+        u = sampled_data_filter(p, v, un, PRM, dt=dt, method=method)
+    assert (nu >= 0).all() and not np.isnan(nu).any() and np.isfinite(u).all()
+    assert not np.isnan(a).any() and not np.isnan(b).any()
+    if method in ("bgp-lemma2", "bgp-thm1"):  # e^(l2 T) - 1 beyond float64 at dt >= 5; Theorem 1 needs T < 1
+        assert (nu == np.inf).all()
+    assert not ok[nu == np.inf].any()  # an infinite margin is no guarantee
+    if ok.any():  # the guarantee holds where claimed (h >= 0 over the whole huge period)
+        lo, _ = enclose_min_h(p[ok], v[ok], u[ok], dt, PRM)
+        assert (lo >= 0).all()
+
+
+def test_bgp_lemma2_margin_is_finite_up_to_the_float64_range() -> None:
+    # nu = c (e^x - 1), c = l1 k_M / l2, x = l2 T: where e^x alone overflows (x > 709.78) but c e^x does
+    # not, the margin is e^(ln c + x), within 1455 u of the exact value (mpmath at 50 digits).
+    import mpmath
+
+    from cbfverify.sampled_data import _lemma2_margin
+
+    for c, x in ((1e-300, 1000.0), (2.5e-200, 900.5), (1e-10, 709.5), (3.0, 10.0), (0.5, 1e-20)):
+        with mpmath.workdps(50):
+            truth = mpmath.mpf(c) * mpmath.expm1(mpmath.mpf(x))
+            assert abs(mpmath.mpf(_lemma2_margin(c, x)) - truth) <= 1455 * 2.0**-53 * truth
+    assert _lemma2_margin(1.0, 710.0) == math.inf and _lemma2_margin(1e-300, 1e6) == math.inf
+    assert _lemma2_margin(math.nan, 1.0) == math.inf  # constants that overflowed upstream (inf / inf)
+    # The one-step rows of a huge period: the same constraint set as the unscaled rows (a row divided by
+    # a positive number) where those are still finite, so the same feasibility and command.
+    p, v, un = np.array([[2.0, 0.0]]), np.array([[0.0, 1.0]]), np.array([[1.0, 0.0]])
+    u = [sampled_data_filter(p, v, un, PRM, dt=dt, method="one-step") for dt in (1e50, 1e100, 1e200, 1.7e308)]
+    assert all(np.allclose(x, u[0], rtol=1e-9, atol=1e-12) for x in u)
+    assert u[0][0, 0] == 1.0 and 0 < u[0][0, 1] < 1e-10  # v . u > 0 required by the slack on the tau^3 row
