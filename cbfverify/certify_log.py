@@ -363,9 +363,11 @@ class LogCertificate:
 
     def write_json(self, path: str | os.PathLike[str]) -> None:
         """Write :meth:`to_dict` as JSON, atomically (:func:`cbfverify.output.write_text`; ``"-"``: stdout)."""
+        from cbfverify.claims import jsonable
         from cbfverify.output import write_text
 
-        write_text(path, json.dumps(self.to_dict(), indent=1) + "\n", option="json")
+        # An infinite bound as "-inf" (JSON has no infinity; a strict parser refuses -Infinity).
+        write_text(path, json.dumps(jsonable(self.to_dict()), indent=1, allow_nan=False) + "\n", option="json")
 
 
 def certify_log(log: TrajectoryLog, params: FilterParams | None = None) -> LogCertificate:

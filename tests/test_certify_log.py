@@ -421,3 +421,25 @@ def test_interval_lengths_bracket_the_exact_difference() -> None:
     assert float(table[1, 0] - table[0, 0]) == sys.float_info.max
     with pytest.raises(InvalidArgument, match="beyond the float64 range"):
         TrajectoryLog(table)
+
+
+def test_the_library_json_is_strict_json_and_one_interval_is_singular(tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    # Through the centre of an obstacle of radius 1e200: the lower bound is -inf. write_json wrote
+    # -Infinity (not JSON); the CLI said "1 intervals".
+    from cbfverify.certify_log import certify_log as certify
+    from cbfverify.cli import main as cli_main
+    from cbfverify.params import FilterParams
+
+    log = tmp_path / "huge.csv"
+    log.write_text("t,px,py,vx,vy,ux,uy\n0,2e200,0,-2e200,0,0,0\n1,0,0,0,0,0,0\n")
+    cert = certify(read_log(log), FilterParams(obstacle_radius=1e200))
+    cert.write_json(tmp_path / "c.json")
+
+    def refuse(const: str) -> None:
+        raise ValueError(const)
+
+    doc = json.loads((tmp_path / "c.json").read_text(), parse_constant=refuse)
+    assert doc["intervals"][0]["min_h_lo"] == "-inf"
+    cli_main(["certify-log", str(log), "--obstacle-radius", "1e200"])
+    assert ": 1 interval, t in" in capsys.readouterr().out

@@ -10,7 +10,7 @@ from pathlib import Path
 from cbfverify.certify_log import COLUMNS, certify_log, plot_certificate, read_log
 from cbfverify.claims import jsonable
 from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from
-from cbfverify.output import check_distinct_files, check_figure_path, check_output_path, write_text
+from cbfverify.output import check_distinct_files, check_figure_path, check_output_path, counted, write_text
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     n = len(cert.lo)
     bad = cert.unsafe
     outside = int((~cert.in_s2).sum())
-    print(f"{args.file}: {n} intervals, t in [{float(cert.t0[0])!r}, {float(cert.t1[-1])!r}]", file=out)
+    print(f"{args.file}: {counted(n, 'interval')}, t in [{float(cert.t0[0])!r}, {float(cert.t1[-1])!r}]", file=out)
     print(f"certified minimum of h: {cert.min_h_lo!r} (enclosures: smallest lower bound)", file=out)
     print(f"intervals starting outside the second-order safe set S2: {outside} of {n}", file=out)
     if bad:

@@ -63,7 +63,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "collision rates, the mean intervention, a primary cause for every filter collision, and Figures 1-3 "
         "of the showcase. Exit status 0 when Table II's rates (69.44%, 0.39%) are compatible with ours under the "
         "chosen reading (Newcombe's interval for the difference against the paper's 10,000 trials, "
-        "docs/montecarlo.md; not merely inside our 95% interval, which narrows as the trials grow), 1 when not, 2 on bad usage or an unusable output path (checked before the run), "
+        "docs/montecarlo.md; not merely inside our 95% interval, which narrows as the trials grow), 1 when not, "
+        "2 on bad usage or an unusable output path (checked before the run), "
         "130 when interrupted (Ctrl-C, SIGTERM: the rows and readings that finished are written to --json and "
         "--csv, marked \"interrupted\": true and by an interrupted column; no figures; with --scene or "
         "--random-obstacles nothing is written and previous files stay, docs/interrupts.md).",
