@@ -116,24 +116,28 @@ _FROM = re.compile(r"from\s+cbfverify((?:\.\w+)*)\s+import\s+(.*)", re.S)
 _IMPORT = re.compile(r"import\s+cbfverify((?:\.\w+)+)")
 
 
-def _import_statements(text: str) -> list[str]:
-    lines = text.split("\n")
+@functools.lru_cache(maxsize=256)
+def _import_statements(text: str) -> tuple[str, ...]:
+    # Cached: the key's discovery asks twice per kernel file (does it import numba, and what).
     out = []
-    for i, line in enumerate(lines):
-        if "import" not in line:
-            continue
-        stmt = line.strip()
-        if not stmt.startswith(("from ", "import ")):
-            continue
-        if "(" in stmt and ")" not in stmt:  # a parenthesised import over several lines
-            parts = [stmt]
-            for nxt in lines[i + 1:]:
-                parts.append(nxt)
-                if ")" in nxt:
-                    break
-            stmt = " ".join(parts)
-        out.append(stmt)
-    return out
+    # Only the lines that hold "import", found with str.find (in C): splitting every file into
+    # lines and looping over all of them in Python cost ~8 ms of the key at every import.
+    n = len(text)
+    i = text.find("import")
+    while i >= 0:
+        start = text.rfind("\n", 0, i) + 1
+        end = text.find("\n", i)
+        end = n if end < 0 else end
+        stmt = text[start:end].strip()
+        if stmt.startswith(("from ", "import ")):
+            if "(" in stmt and ")" not in stmt:  # a parenthesised import over several lines
+                close = text.find(")", end)
+                stop = n if close < 0 else text.find("\n", close)
+                rest = text[end + 1:n if stop < 0 else stop].split("\n") if end < n else []
+                stmt = " ".join([stmt, *rest])
+            out.append(stmt)
+        i = text.find("import", end)
+    return tuple(out)
 
 
 def _imports_numba(text: str) -> bool:
@@ -177,7 +181,13 @@ def kernel_sources(package_dir: Path | None = None) -> tuple[Path, ...]:
     the cbfverify modules they import, transitively (``formulas.py``, whose
     functions ``_kernels.py`` compiles, is one of them; so is ``rounding.py``).
     """
+    return tuple(_kernel_source_bytes(package_dir))
+
+
+def _kernel_source_bytes(package_dir: Path | None = None) -> dict[Path, bytes]:
+    """:func:`kernel_sources` with each file's bytes, sorted by path: every file is read once for the key."""
     root = PACKAGE_DIR if package_dir is None else Path(package_dir)
+    raw: dict[Path, bytes] = {}
     texts: dict[Path, str] = {}
     modules: dict[str, Path] = {}
     for path in sorted(root.rglob("*.py")):
@@ -185,9 +195,13 @@ def kernel_sources(package_dir: Path | None = None) -> tuple[Path, ...]:
         if "__pycache__" in rel:
             continue
         try:
-            texts[path] = path.read_text(encoding="utf-8")
+            data = path.read_bytes()
+            # read_text's decoding and universal newlines, on the bytes the digest hashes.
+            text = data.decode("utf-8")
+            texts[path] = text.replace("\r\n", "\n").replace("\r", "\n") if "\r" in text else text
         except (OSError, UnicodeDecodeError):
             continue
+        raw[path] = data
         dotted = rel[:-1] if rel[-1] == "__init__.py" else (*rel[:-1], rel[-1][:-3])
         modules[".".join(dotted)] = path
     todo = [p for p, t in texts.items() if _imports_numba(t)]
@@ -198,16 +212,14 @@ def kernel_sources(package_dir: Path | None = None) -> tuple[Path, ...]:
             if dep not in seen:
                 seen.add(dep)
                 todo.append(dep)
-    return tuple(sorted(seen))
+    return {p: raw[p] for p in sorted(seen)}
 
 
 def source_digests(package_dir: Path | None = None) -> dict[str, str]:
     """SHA-256 (hex) of each kernel source, by path relative to the package's parent."""
     root = PACKAGE_DIR if package_dir is None else Path(package_dir)
-    out: dict[str, str] = {}
-    for path in kernel_sources(root):
-        out[path.relative_to(root.parent).as_posix()] = hashlib.sha256(path.read_bytes()).hexdigest()
-    return out
+    return {path.relative_to(root.parent).as_posix(): hashlib.sha256(data).hexdigest()
+            for path, data in _kernel_source_bytes(root).items()}
 
 
 def _environment() -> list[str]:
@@ -638,6 +650,52 @@ def _file_digest(path: str) -> str:
         return hashlib.sha256(f.read()).hexdigest()
 
 
+_DAMAGE_SEEN: list[str] = []  # the first damaged cache file of the process (one warning)
+
+
+def _tolerate_damage(cache_file: Any) -> None:
+    """Make a damaged entry of one of our dispatchers' caches a cache miss, with one ``CacheWarning``.
+
+    numba reads an index (``.nbi``) when a dispatcher first compiles and a data file (``.nbc``)
+    when a call needs its signature; a file that cannot be unpickled (a truncated write, a disk
+    error: our directories are private, so not another user) raised ``UnpicklingError`` or
+    ``EOFError`` from that call, in every process, until the cache was deleted (a review). Here
+    such an entry is a miss: numba compiles the function again and its ``save`` writes a fresh
+    index and data file over the damaged ones. ``OSError`` keeps numba's own handling (a file
+    removed meanwhile), ``MemoryError`` is not a property of the file. Per instance, for our
+    dispatchers only: numba's class is not patched for anyone else.
+    """
+    load_index, load = cache_file._load_index, cache_file.load
+
+    def damaged(what: str, err: BaseException) -> None:
+        # Once per process, naming the first file: a damaged directory holds several.
+        if not _DAMAGE_SEEN:
+            _DAMAGE_SEEN.append(what)
+            warn_once(f"cbfverify: a compiled-code cache file is damaged ({what}: {type(err).__name__}: {err}); "
+                      "it is compiled again and rewritten (any other damaged file of the cache too, silently)")
+
+    def _load_index() -> dict[Any, Any]:
+        try:
+            return load_index()  # type: ignore[no-any-return]
+        except (OSError, MemoryError):
+            raise
+        except Exception as err:  # noqa: BLE001 -- a damaged pickle can raise almost anything
+            damaged(str(cache_file._index_path), err)
+            return {}
+
+    def _load(key: Any) -> Any:
+        try:
+            return load(key)
+        except (OSError, MemoryError):
+            raise
+        except Exception as err:  # noqa: BLE001 -- as above, for a data file
+            damaged(f"a data file of {cache_file._index_name}", err)
+            return None
+
+    cache_file._load_index = _load_index
+    cache_file.load = _load
+
+
 def _install_locator() -> None:
     classes = _CacheImpl._locator_classes
     if _KeyedLocator not in classes:
@@ -670,6 +728,8 @@ def _install_locator() -> None:
         # through to numba's __pycache__ locator, which keys by the function's file only.
         if ours and not isinstance(getattr(getattr(self._cache, "_impl", None), "locator", None), _KeyedLocator):
             self._cache = _nb_caching.NullCache()
+        elif ours:
+            _tolerate_damage(self._cache._cache_file)
 
     enable_caching._cbfverify = True  # type: ignore[attr-defined]
     Dispatcher.enable_caching = enable_caching  # type: ignore[method-assign]

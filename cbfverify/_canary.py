@@ -19,8 +19,7 @@ arithmetic, which checks the interpretation itself. Kernels whose outputs are
 booleans are also compared where those outputs change (:func:`boundary_probes`): far
 from a decision boundary a changed formula decides as the true one does.
 
-A mismatch, or an exception raised by the check (a corrupted cache entry, first read
-there: :func:`load_cache_entries`), discards the cache of every dispatcher the entry
+A mismatch, or an exception raised by the check, discards the cache of every dispatcher the entry
 point reaches (numba's index is flushed) and recompiles them, callees first; if the
 entry point still disagrees (or fails), :class:`~cbfverify.errors.VerificationError` is raised, and again
 on every later call. The generated C library (:mod:`cbfverify.codegen`) is checked
@@ -207,35 +206,6 @@ def discard_and_recompile(dispatcher: Any) -> None:
                 pass  # a read-only cache: the recompiled code is then used from memory only
         if d.signatures:
             d.recompile()
-
-
-def load_cache_entries(dispatcher: Any) -> None:
-    """Read and unpickle every disk-cache entry (index and data files) of every dispatcher ``dispatcher`` reaches.
-
-    numba loads an entry only when a call needs its signature, and the canary's call needs one
-    signature of the entry point alone: a corrupted index of a callee, or the data file of another
-    signature, would otherwise first be read by a later call, outside the canary, and raise there
-    on every call of every process. Reading them here raises what they raise in the canary
-    (:func:`first_use` then discards the cache). Entries whose pickles are intact but whose
-    machine code is not are beyond this test; on the canary's signature its comparison catches them.
-    """
-    for d in _reachable(dispatcher):
-        cache_file = getattr(getattr(d, "_cache", None), "_cache_file", None)
-        if cache_file is None:
-            continue  # no disk cache (numba's NullCache)
-        for data_name in cache_file._load_index().values():
-            try:
-                cache_file._load_data(data_name)
-            except FileNotFoundError:
-                pass  # removed while the index still names it: numba then compiles (caching.py does the same)
-
-
-def _loading_first(dispatcher: Any, check: Callable[[], str | None]) -> Callable[[], str | None]:
-    def run() -> str | None:
-        load_cache_entries(dispatcher)
-        return check()
-
-    return run
 
 
 def first_use(name: str, check: Callable[[], str | None], recompile: Callable[[], None]) -> None:
@@ -538,7 +508,9 @@ def _speeds(p: np.ndarray, w: np.ndarray) -> Callable[[np.ndarray, int], tuple[n
 def _feasibility_boundary_calls(kernel: Any) -> list[tuple[Any, ...]]:
     """The arguments of ``kernel`` (``_feasibility_batch_nb``) at its boundary probes, one call per parameter set."""
     calls = []
-    for prm in BOUNDARY_PARAMS:
+    # Two of the sets, far apart in magnitude and with no unit lam or u_max: each set is one more
+    # compiled bisection (~2 ms of numpy around its calls), and the canary's budget is per process.
+    for prm in (BOUNDARY_PARAMS[1], BOUNDARY_PARAMS[2]):
         p, w, root = _feasibility_roots(*prm)
         states = _speeds(p, w)
 
@@ -554,7 +526,7 @@ def _multi_boundary_families() -> list[tuple[tuple[float, float, float, float, f
                                              np.ndarray, np.ndarray, np.ndarray]]:
     """Per parameter set ``(lam, u_max, ox, oy, r)``: the families of test (18) with a second obstacle far off.
 
-    ``(prm, p, w, root, centres, radii)``, at three of :data:`BOUNDARY_PARAMS` and two of their
+    ``(prm, p, w, root, centres, radii)``, at two of :data:`BOUNDARY_PARAMS` and two of their
     families (the interpreted kernels cost ~0.1 ms per state). The second obstacle (radius r, some thousand radii
     away, left behind by every family) constrains nothing near the first one's boundary: there
     the state is feasible with the actuation disk exactly where test (18) holds for the first
@@ -562,7 +534,7 @@ def _multi_boundary_families() -> list[tuple[tuple[float, float, float, float, f
     kernels cross their decision there.
     """
     out = []
-    for prm in (BOUNDARY_PARAMS[0], BOUNDARY_PARAMS[1], BOUNDARY_PARAMS[3]):
+    for prm in (BOUNDARY_PARAMS[1], BOUNDARY_PARAMS[3]):
         lam, u_max, ox, oy, r = prm
         p, w, root = (a[:2] for a in _feasibility_roots(*prm))  # the two roots of one geometry
         far = 1e3 * r * max(1.0, u_max / (lam * lam * r))
@@ -745,7 +717,7 @@ def kernel_first_use(name: str) -> None:
     if _ENTRIES is None:
         _ENTRIES = _kernel_entries()
     kernel, check = _ENTRIES[name]
-    first_use(name, _loading_first(kernel, check), lambda: discard_and_recompile(kernel))
+    first_use(name, check, lambda: discard_and_recompile(kernel))
 
 
 def kernel_names() -> tuple[str, ...]:
@@ -777,7 +749,7 @@ def scalar_problem(fn: Any, params: Any) -> str | None:
 def scalar_first_use(fn: Any, params: Any) -> None:
     """The canary of one compiled scalar filter (each parameter set compiles its own)."""
     name = f"scalar_filter({params!r})"
-    first_use(name, _loading_first(fn, lambda: scalar_problem(fn, params)), lambda: discard_and_recompile(fn))
+    first_use(name, lambda: scalar_problem(fn, params), lambda: discard_and_recompile(fn))
     # Reported once under a short name: every scalar filter of the process passed so far.
     record("scalar_filter", _STATUS[name])
 
@@ -1225,7 +1197,6 @@ def entry_dispatcher(name: str) -> Any:
 def entry_problem(name: str) -> str | None:
     """Compare entry point ``name`` with its interpretation on every canary call; the first difference."""
     kernel = entry_dispatcher(name)
-    load_cache_entries(kernel)
     calls = ENTRY_POINTS[name][2]()
     _STATES[name] = sum(next((len(a) for a in args if isinstance(a, np.ndarray) and a.ndim), 0) for args in calls)
     for k, args in enumerate(calls):

@@ -350,7 +350,8 @@ def _run_with_cache(cache: Any, code: str) -> Any:
 
 
 @pytest.mark.parametrize("suffix", [".nbi", ".nbc"])
-def test_a_corrupted_cache_file_is_discarded_and_recompiled(tmp_path, suffix):
+@pytest.mark.parametrize("signature", ["canary's", "read-only"])
+def test_a_corrupted_cache_file_is_discarded_and_recompiled(tmp_path, suffix, signature):
     # A private copy of this process's cache (the same key: no cold compilation), with the
     # moderate filter kernel's index or every data file overwritten by random bytes.
     import shutil
@@ -369,11 +370,20 @@ def test_a_corrupted_cache_file_is_discarded_and_recompiled(tmp_path, suffix):
     for f in files:
         f.write_bytes(rng.bytes(100))
     code = "out['u'] = cv.safety_filter([-1.5, 0.2], [1.0, 0.3], [0.3, 0.0]).tolist()"
+    if signature == "read-only":
+        # After the canary: another signature's data file (read-only arrays), read by this call only.
+        code = ("cv.safety_filter([-1.5, 0.2], [1.0, 0.3], [0.3, 0.0])\n"
+                "from cbfverify import _kernels\nimport numpy as np\n"
+                "a = np.array([[-1.5, 0.2]]); b = np.array([[1.0, 0.3]]); c = np.array([[0.3, 0.0]])\n"
+                "for x in (a, b, c): x.setflags(write=False)\n"
+                "o = np.empty((1, 2)); f = np.empty(1, np.bool_)\n"
+                "_kernels._filter_batch_moderate_nb(a, b, c, o, f, 1.0, 2.0, 0.0, 0.0, 1.0, 1e-10)\n" + code)
     want = cbfverify.safety_filter([-1.5, 0.2], [1.0, 0.3], [0.3, 0.0]).tolist()
     out, err = _run_with_cache(tmp_path / "cache", code)
     assert out["key"] == lay.key  # it read the corrupted copy (the sources did not change meanwhile)
-    assert out["u"] == want and out["status"]["filter_batch(moderate)"] == "recompiled"
-    assert err.count("CacheWarning") == 1 and "could not be loaded or run" in err
+    # The damaged file is a miss (compiled again, rewritten): the canary then passes.
+    assert out["u"] == want and out["status"]["filter_batch(moderate)"] in ("passed", "recompiled")
+    assert err.count("CacheWarning") == 1 and "cache file is damaged" in err
     # The recompiled kernel was written back: the next process loads it and passes.
     out, err = _run_with_cache(tmp_path / "cache", code)
     assert out["u"] == want and out["status"]["filter_batch(moderate)"] == "passed" and "CacheWarning" not in err
