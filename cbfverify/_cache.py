@@ -4,7 +4,8 @@ Two kinds of compiled code are cached between processes: numba's kernels (the
 batch and scalar paths, Monte Carlo, intersample, several obstacles, the sweeps)
 and the casadi-generated C library of :mod:`cbfverify.codegen`. Both live under
 one *cache root*, ``$XDG_CACHE_HOME/cbfverify`` (``~/.cache/cbfverify`` when the
-variable is unset or empty), in one directory per *content key*::
+variable is unset, empty or relative: the XDG Base Directory specification says a
+relative path is to be ignored), in one directory per *content key*::
 
     <root>/<key>/numba/cbfverify/...   numba's index and data files
     <root>/<key>/c/cbf_filter_*.so     the C library, with its SHA-256 sidecar
@@ -27,7 +28,13 @@ removed (each use touches its directory).
 
 **Security model** (issue 14 item 2). numba's cache files are pickles and the C
 library runs its constructors when loaded: whoever can write the cache can run
-code as the user. So every directory on the way (root, key directory, the numba
+code as the user. So every ancestor of the root, up to ``/`` (the root's path is
+made absolute and its symbolic links resolved first, and that resolved path is the
+one used from then on), must be owned by the user or by root and not be writable by
+group or others unless its sticky bit is set (``/tmp``: others cannot rename what is
+ours in it), OpenSSH's ``StrictModes`` rule (:func:`check_ancestors`), since whoever
+can write an ancestor can rename the root away and put a tree of their own in its
+place. Every directory from the root down (root, key directory, the numba
 and C directories) is created mode 0700 (missing ancestors too) and must be a real
 directory (not a symbolic link), owned by the current user and not writable by
 group or others (one of ours that others can merely read is closed to 0700); every
@@ -41,7 +48,10 @@ says why, once, and this process uses a private directory made by
 fails, numba runs without a disk cache for cbfverify's kernels.
 
 ``NUMBA_CACHE_DIR``, if set, moves the root to ``$NUMBA_CACHE_DIR/cbfverify``
-(the content key still applies; numba's other users keep their own layout). The
+(the content key still applies; numba's other users keep their own layout). A
+relative ``NUMBA_CACHE_DIR`` means what it means to numba, a directory relative to
+the current one, taken once, when the layout is computed (at import): a later
+``os.chdir`` does not move this process's cache, as it would move numba's. The
 key is installed through numba's cache-locator API (a locator class put first in
 numba's list, used for files of this package only), so the import order of numba
 does not matter and other packages' numba caches are untouched.
@@ -83,6 +93,7 @@ __all__ = [
     "CacheLayout",
     "build_info",
     "cache_root",
+    "check_ancestors",
     "check_directory",
     "check_file",
     "content_key",
@@ -105,24 +116,28 @@ _FROM = re.compile(r"from\s+cbfverify((?:\.\w+)*)\s+import\s+(.*)", re.S)
 _IMPORT = re.compile(r"import\s+cbfverify((?:\.\w+)+)")
 
 
-def _import_statements(text: str) -> list[str]:
-    lines = text.split("\n")
+@functools.lru_cache(maxsize=256)
+def _import_statements(text: str) -> tuple[str, ...]:
+    # Cached: the key's discovery asks twice per kernel file (does it import numba, and what).
     out = []
-    for i, line in enumerate(lines):
-        if "import" not in line:
-            continue
-        stmt = line.strip()
-        if not stmt.startswith(("from ", "import ")):
-            continue
-        if "(" in stmt and ")" not in stmt:  # a parenthesised import over several lines
-            parts = [stmt]
-            for nxt in lines[i + 1:]:
-                parts.append(nxt)
-                if ")" in nxt:
-                    break
-            stmt = " ".join(parts)
-        out.append(stmt)
-    return out
+    # Only the lines that hold "import", found with str.find (in C): splitting every file into
+    # lines and looping over all of them in Python cost ~8 ms of the key at every import.
+    n = len(text)
+    i = text.find("import")
+    while i >= 0:
+        start = text.rfind("\n", 0, i) + 1
+        end = text.find("\n", i)
+        end = n if end < 0 else end
+        stmt = text[start:end].strip()
+        if stmt.startswith(("from ", "import ")):
+            if "(" in stmt and ")" not in stmt:  # a parenthesised import over several lines
+                close = text.find(")", end)
+                stop = n if close < 0 else text.find("\n", close)
+                rest = text[end + 1:n if stop < 0 else stop].split("\n") if end < n else []
+                stmt = " ".join([stmt, *rest])
+            out.append(stmt)
+        i = text.find("import", end)
+    return tuple(out)
 
 
 def _imports_numba(text: str) -> bool:
@@ -166,7 +181,13 @@ def kernel_sources(package_dir: Path | None = None) -> tuple[Path, ...]:
     the cbfverify modules they import, transitively (``formulas.py``, whose
     functions ``_kernels.py`` compiles, is one of them; so is ``rounding.py``).
     """
+    return tuple(_kernel_source_bytes(package_dir))
+
+
+def _kernel_source_bytes(package_dir: Path | None = None) -> dict[Path, bytes]:
+    """:func:`kernel_sources` with each file's bytes, sorted by path: every file is read once for the key."""
     root = PACKAGE_DIR if package_dir is None else Path(package_dir)
+    raw: dict[Path, bytes] = {}
     texts: dict[Path, str] = {}
     modules: dict[str, Path] = {}
     for path in sorted(root.rglob("*.py")):
@@ -174,9 +195,13 @@ def kernel_sources(package_dir: Path | None = None) -> tuple[Path, ...]:
         if "__pycache__" in rel:
             continue
         try:
-            texts[path] = path.read_text(encoding="utf-8")
+            data = path.read_bytes()
+            # read_text's decoding and universal newlines, on the bytes the digest hashes.
+            text = data.decode("utf-8")
+            texts[path] = text.replace("\r\n", "\n").replace("\r", "\n") if "\r" in text else text
         except (OSError, UnicodeDecodeError):
             continue
+        raw[path] = data
         dotted = rel[:-1] if rel[-1] == "__init__.py" else (*rel[:-1], rel[-1][:-3])
         modules[".".join(dotted)] = path
     todo = [p for p, t in texts.items() if _imports_numba(t)]
@@ -187,16 +212,14 @@ def kernel_sources(package_dir: Path | None = None) -> tuple[Path, ...]:
             if dep not in seen:
                 seen.add(dep)
                 todo.append(dep)
-    return tuple(sorted(seen))
+    return {p: raw[p] for p in sorted(seen)}
 
 
 def source_digests(package_dir: Path | None = None) -> dict[str, str]:
     """SHA-256 (hex) of each kernel source, by path relative to the package's parent."""
     root = PACKAGE_DIR if package_dir is None else Path(package_dir)
-    out: dict[str, str] = {}
-    for path in kernel_sources(root):
-        out[path.relative_to(root.parent).as_posix()] = hashlib.sha256(path.read_bytes()).hexdigest()
-    return out
+    return {path.relative_to(root.parent).as_posix(): hashlib.sha256(data).hexdigest()
+            for path, data in _kernel_source_bytes(root).items()}
 
 
 def _environment() -> list[str]:
@@ -225,16 +248,36 @@ def content_key(package_dir: Path | None = None) -> str:
     return h.hexdigest()[:32]
 
 
+def _resolved(path: Path) -> Path:
+    """``path`` made absolute, with its symbolic links (and ``..``) resolved as far as it exists."""
+    try:
+        return path.resolve()
+    except (OSError, RuntimeError):  # a symlink loop (RuntimeError before Python 3.13)
+        # Left as named: the ancestor check then fails on the looping component, with its reason.
+        return path.absolute()
+
+
 def cache_root() -> Path:
     """The cache root (not checked): ``$NUMBA_CACHE_DIR/cbfverify`` if set, else ``$XDG_CACHE_HOME/cbfverify``.
 
-    ``~/.cache/cbfverify`` when ``XDG_CACHE_HOME`` is unset or empty.
+    ``~/.cache/cbfverify`` when ``XDG_CACHE_HOME`` is unset, empty or relative (the
+    XDG Base Directory specification: "If an implementation encounters a relative path
+    in any of these variables it should consider the path invalid and ignore it").
+    A relative ``NUMBA_CACHE_DIR`` is relative to the current directory, as numba reads it.
+
+    The path returned is absolute and its parent is resolved (:meth:`pathlib.Path.resolve`);
+    the last component, ``cbfverify``, is left as named, so that a symbolic link there is
+    still refused by :func:`check_directory`. The directories :func:`check_ancestors`
+    inspects are thus the very ones every later access goes through: a symbolic link on
+    the way, which another user might re-point after the check, is never followed again.
     """
     numba_dir = os.environ.get("NUMBA_CACHE_DIR")
     if numba_dir:
-        return Path(numba_dir) / "cbfverify"
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "cbfverify"
+        base = Path(numba_dir)
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME", "")
+        base = Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache"
+    return _resolved(base) / "cbfverify"
 
 
 def check_directory(path: Path) -> str | None:
@@ -276,11 +319,62 @@ def _owner_problem(path: Path, st: os.stat_result) -> str | None:
     return None
 
 
-def ensure_private_directory(path: Path) -> str | None:
+def check_ancestors(path: Path) -> str | None:
+    """Why another user could swap ``path`` for a tree of theirs through one of its ancestors, or ``None``.
+
+    Every existing ancestor of ``path`` (its parent, resolved, up to ``/``) must be a
+    directory owned by the current user or by root, and not be writable by group or
+    others unless its sticky bit is set: OpenSSH's ``StrictModes`` rule. Whoever can
+    write a directory can rename any entry of it and put another in its place (a
+    symbolic link to a tree they own) however private the entry itself is; in a sticky
+    directory (``/tmp``) only the entry's owner, the directory's owner and root can,
+    hence the owner rule. Root is trusted: it can run code as the user anyway.
+
+    Ancestors that do not exist (yet) are skipped, and so is one that is not a
+    directory: :func:`ensure_private_directory` creates the missing ones mode 0700,
+    or fails to, and checks again once they exist.
+    """
+    if not hasattr(os, "geteuid"):  # pragma: no cover - Windows: ownership is an ACL matter there
+        return None
+    uid = os.geteuid()
+    parent = _resolved(Path(path).parent)
+    for d in (parent, *parent.parents):
+        try:
+            st = os.lstat(d)
+        except (FileNotFoundError, NotADirectoryError):
+            continue
+        except OSError as err:
+            return f"{d}, an ancestor of {path}, cannot be inspected ({err.strerror})"
+        if stat.S_ISLNK(st.st_mode):
+            # Resolved a moment ago: the link was put there since (or it loops).
+            return f"{d}, an ancestor of {path}, is a symbolic link"
+        if not stat.S_ISDIR(st.st_mode):
+            continue
+        if st.st_uid not in (uid, 0):
+            return (f"{d}, an ancestor of {path}, is owned by uid {st.st_uid}, neither the current user "
+                    f"(uid {uid}) nor root: its owner could replace what it holds")
+        if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not st.st_mode & stat.S_ISVTX:
+            return (f"{d}, an ancestor of {path}, is writable by group or others without the sticky bit "
+                    f"(mode {stat.S_IMODE(st.st_mode):04o}): they could rename what it holds and put their own "
+                    "in its place")
+    return None
+
+
+def ensure_private_directory(path: Path, *, ancestors: bool = True) -> str | None:
     """Create ``path`` (mode 0700, parents too) if absent, then :func:`check_directory` it and test a write.
+
+    With ``ancestors`` (the default), :func:`check_ancestors` too, before anything is
+    created (nothing is made in a directory others could rename it out of) and after
+    (a missing ancestor in a sticky directory may have been made by someone else first).
+    ``ancestors=False`` is for a path below a root already checked (see
+    :meth:`_KeyedLocator.ensure_cache_path`).
 
     Returns the reason it cannot be used, or ``None``.
     """
+    if ancestors:
+        problem = check_ancestors(path)
+        if problem is not None:
+            return problem
     try:
         # Missing ancestors too are created 0700 one by one (Path.mkdir(parents=True) gives
         # them the umask's mode: under umask 000, a world-writable ~/.cache).
@@ -292,7 +386,9 @@ def ensure_private_directory(path: Path) -> str | None:
                 pass
     except OSError as err:
         return f"{path} cannot be created ({err.strerror})"
-    problem = check_directory(path)
+    problem = check_ancestors(path) if ancestors else None
+    if problem is None:
+        problem = check_directory(path)
     if problem is not None:
         return problem
     try:
@@ -414,6 +510,16 @@ def _prune(root: Path, keep: str) -> None:
 
 
 def _usable_key_dir(root: Path, key: str) -> str | None:
+    # Once this passes, no other user can swap anything on the way to a kernel file for the
+    # rest of the process (numba opens each kernel's index and pickles lazily, long after):
+    # replacing or renaming an entry of a directory needs write permission on it, and, in a
+    # sticky one, ownership of the entry or of the directory. Every ancestor of the root
+    # grants that to the user and root only (check_ancestors: owned by one of them, and not
+    # writable by group or others unless sticky, where the entry on our way is the user's or
+    # root's); ``root`` is resolved (cache_root, _private_root), so no symbolic link is
+    # followed again; and the root, the key directory and its numba and C directories are the
+    # user's and 0700, so no one else can even look a name up below the root. Root can swap
+    # things, but root can run code as the user anyway.
     problem = ensure_private_directory(root)
     if problem is None:
         key_dir = root / key
@@ -437,7 +543,8 @@ def _usable_key_dir(root: Path, key: str) -> str | None:
 
 def _private_root() -> Path | None:
     try:
-        tmp = Path(tempfile.mkdtemp(prefix="cbfverify-cache-"))
+        # Resolved, as cache_root is: the path checked is the path used (TMPDIR may name a link).
+        tmp = _resolved(Path(tempfile.mkdtemp(prefix="cbfverify-cache-")))
     except OSError:
         return None
     atexit.register(shutil.rmtree, tmp, ignore_errors=True)
@@ -501,7 +608,11 @@ class _KeyedLocator(_nb_caching._CacheLocator):  # type: ignore[misc,name-define
         self._cache_path = str(directory.joinpath(*rel.parts))
 
     def ensure_cache_path(self) -> None:
-        problem = ensure_private_directory(Path(self._cache_path))  # 0700, ancestors too
+        # Created 0700 with its missing parents. Its ancestors are not inspected again (numba
+        # asks once per function): they are the numba directory, checked with the root's
+        # ancestors by layout(), and directories of ours inside it, which no other user can
+        # swap afterwards (see _usable_key_dir).
+        problem = ensure_private_directory(Path(self._cache_path), ancestors=False)
         if problem is not None:
             raise OSError(problem)
 
@@ -539,6 +650,52 @@ def _file_digest(path: str) -> str:
         return hashlib.sha256(f.read()).hexdigest()
 
 
+_DAMAGE_SEEN: list[str] = []  # the first damaged cache file of the process (one warning)
+
+
+def _tolerate_damage(cache_file: Any) -> None:
+    """Make a damaged entry of one of our dispatchers' caches a cache miss, with one ``CacheWarning``.
+
+    numba reads an index (``.nbi``) when a dispatcher first compiles and a data file (``.nbc``)
+    when a call needs its signature; a file that cannot be unpickled (a truncated write, a disk
+    error: our directories are private, so not another user) raised ``UnpicklingError`` or
+    ``EOFError`` from that call, in every process, until the cache was deleted (a review). Here
+    such an entry is a miss: numba compiles the function again and its ``save`` writes a fresh
+    index and data file over the damaged ones. ``OSError`` keeps numba's own handling (a file
+    removed meanwhile), ``MemoryError`` is not a property of the file. Per instance, for our
+    dispatchers only: numba's class is not patched for anyone else.
+    """
+    load_index, load = cache_file._load_index, cache_file.load
+
+    def damaged(what: str, err: BaseException) -> None:
+        # Once per process, naming the first file: a damaged directory holds several.
+        if not _DAMAGE_SEEN:
+            _DAMAGE_SEEN.append(what)
+            warn_once(f"cbfverify: a compiled-code cache file is damaged ({what}: {type(err).__name__}: {err}); "
+                      "it is compiled again and rewritten (any other damaged file of the cache too, silently)")
+
+    def _load_index() -> dict[Any, Any]:
+        try:
+            return load_index()  # type: ignore[no-any-return]
+        except (OSError, MemoryError):
+            raise
+        except Exception as err:  # noqa: BLE001 -- a damaged pickle can raise almost anything
+            damaged(str(cache_file._index_path), err)
+            return {}
+
+    def _load(key: Any) -> Any:
+        try:
+            return load(key)
+        except (OSError, MemoryError):
+            raise
+        except Exception as err:  # noqa: BLE001 -- as above, for a data file
+            damaged(f"a data file of {cache_file._index_name}", err)
+            return None
+
+    cache_file._load_index = _load_index
+    cache_file.load = _load
+
+
 def _install_locator() -> None:
     classes = _CacheImpl._locator_classes
     if _KeyedLocator not in classes:
@@ -571,6 +728,8 @@ def _install_locator() -> None:
         # through to numba's __pycache__ locator, which keys by the function's file only.
         if ours and not isinstance(getattr(getattr(self._cache, "_impl", None), "locator", None), _KeyedLocator):
             self._cache = _nb_caching.NullCache()
+        elif ours:
+            _tolerate_damage(self._cache._cache_file)
 
     enable_caching._cbfverify = True  # type: ignore[attr-defined]
     Dispatcher.enable_caching = enable_caching  # type: ignore[method-assign]
