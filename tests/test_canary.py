@@ -302,6 +302,10 @@ def test_a_stale_feasibility_kernel_no_longer_answers_wrongly(monkeypatch):
         _canary._reset_for_tests("feasibility_batch")
         monkeypatch.undo()
     _canary._ENTRIES = None
+    # The real kernel's canary again: the restored _PENDING no longer names it, and later tests
+    # (tests/test_kernels.py) read its status.
+    _canary.kernel_first_use("feasibility_batch")
+    assert _canary.status()["feasibility_batch"] == "passed"
     assert not cbfverify.is_feasible([-1.5, 0.2], [1.0, 0.3], params)
 
 
