@@ -116,9 +116,7 @@ _FROM = re.compile(r"from\s+cbfverify((?:\.\w+)*)\s+import\s+(.*)", re.S)
 _IMPORT = re.compile(r"import\s+cbfverify((?:\.\w+)+)")
 
 
-@functools.lru_cache(maxsize=256)
 def _import_statements(text: str) -> tuple[str, ...]:
-    # Cached: the key's discovery asks twice per kernel file (does it import numba, and what).
     out = []
     # Only the lines that hold "import", found with str.find (in C): splitting every file into
     # lines and looping over all of them in Python cost ~8 ms of the key at every import.
@@ -140,16 +138,14 @@ def _import_statements(text: str) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _imports_numba(text: str) -> bool:
-    return "numba" in text and any(s.startswith(("import numba", "from numba")) for s in _import_statements(text))
+def _imports_numba(statements: tuple[str, ...]) -> bool:
+    return any(s.startswith(("import numba", "from numba")) for s in statements)
 
 
-def _imported_modules(modules: dict[str, Path], text: str) -> set[Path]:
-    """The package's modules that ``text`` imports; ``modules`` maps dotted names (``checks.sweeps``) to files."""
+def _imported_modules(modules: dict[str, Path], statements: tuple[str, ...]) -> set[Path]:
+    """The package's modules that ``statements`` import; ``modules`` maps dotted names (``checks.sweeps``) to files."""
     out: set[Path] = set()
-    if "cbfverify" not in text:
-        return out
-    for stmt in _import_statements(text):
+    for stmt in statements:
         if "cbfverify" not in stmt:
             continue
         m = _IMPORT.match(stmt)
@@ -188,7 +184,9 @@ def _kernel_source_bytes(package_dir: Path | None = None) -> dict[Path, bytes]:
     """:func:`kernel_sources` with each file's bytes, sorted by path: every file is read once for the key."""
     root = PACKAGE_DIR if package_dir is None else Path(package_dir)
     raw: dict[Path, bytes] = {}
-    texts: dict[Path, str] = {}
+    # Each file's import statements, found once (the discovery asks whether it imports numba,
+    # then what it imports); () for a file that names neither numba nor cbfverify.
+    statements: dict[Path, tuple[str, ...]] = {}
     modules: dict[str, Path] = {}
     for path in sorted(root.rglob("*.py")):
         rel = path.relative_to(root).parts
@@ -198,17 +196,19 @@ def _kernel_source_bytes(package_dir: Path | None = None) -> dict[Path, bytes]:
             data = path.read_bytes()
             # read_text's decoding and universal newlines, on the bytes the digest hashes.
             text = data.decode("utf-8")
-            texts[path] = text.replace("\r\n", "\n").replace("\r", "\n") if "\r" in text else text
         except (OSError, UnicodeDecodeError):
             continue
+        if "\r" in text:
+            text = text.replace("\r\n", "\n").replace("\r", "\n")
         raw[path] = data
+        statements[path] = _import_statements(text) if ("numba" in text or "cbfverify" in text) else ()
         dotted = rel[:-1] if rel[-1] == "__init__.py" else (*rel[:-1], rel[-1][:-3])
         modules[".".join(dotted)] = path
-    todo = [p for p, t in texts.items() if _imports_numba(t)]
+    todo = [p for p, st in statements.items() if _imports_numba(st)]
     seen = set(todo)
     while todo:
         path = todo.pop()
-        for dep in _imported_modules(modules, texts[path]):
+        for dep in _imported_modules(modules, statements[path]):
             if dep not in seen:
                 seen.add(dep)
                 todo.append(dep)

@@ -545,7 +545,7 @@ def _multi_boundary_families() -> list[tuple[tuple[float, float, float, float, f
 
 def _multi_rows_boundary_calls() -> list[tuple[Any, ...]]:
     # multi_rows' feasibility-only variant with the disk (outputs yes, no: booleans only).
-    from cbfverify import multi
+    from cbfverify import _multi_kernels, multi
 
     eps = _TABLE_I[5]
     calls = []
@@ -560,8 +560,6 @@ def _multi_rows_boundary_calls() -> list[tuple[Any, ...]]:
                     multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, np.zeros((n, 2)),
                     np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n),
                     np.zeros((n, k), np.bool_), np.zeros(n, np.bool_))
-
-        from cbfverify import _multi_kernels
 
         calls.append(probe_call(_multi_kernels.multi_rows, root * (1.0 - _BRACKET), root * (1.0 + _BRACKET),
                                 make_args, (17, 18), ladder=False))
@@ -578,22 +576,21 @@ def _feasible_rows_boundary_calls() -> list[tuple[Any, ...]]:
     calls = []
     for (lam, u_max, _ox, _oy, _r), p, w, root, centres, radii in _multi_boundary_families():
         states = _speeds(p, w)
-        for norm_bound in (True,):
 
-            def make_args(s: np.ndarray, q: int, states: Any = states, centres: np.ndarray = centres,
-                          radii: np.ndarray = radii, lam: float = lam, u_max: float = u_max,
-                          norm_bound: bool = norm_bound) -> tuple[Any, ...]:
-                pq, vq = states(s, q)
-                n, k = len(s), len(radii)
-                uo, bnd, flag = np.zeros((n, 2)), np.zeros(n), np.zeros(n, np.bool_)
-                _multi_fast.fast_rows(pq, vq, np.zeros((n, 2)), centres, radii, lam, u_max, eps, multi._LO,
-                                      multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True,
-                                      _multi_fast.DEPTH_FULL, uo, bnd, np.zeros((n, k), np.bool_), flag)
-                return (pq, vq, centres, radii, lam, u_max, eps, multi._CERT_FACTOR, multi._GAMMA_B, multi._U,
-                        norm_bound, uo, bnd, flag, np.zeros(n, np.bool_))
+        def make_args(s: np.ndarray, q: int, states: Any = states, centres: np.ndarray = centres,
+                      radii: np.ndarray = radii, lam: float = lam, u_max: float = u_max) -> tuple[Any, ...]:
+            pq, vq = states(s, q)
+            n, k = len(s), len(radii)
+            uo, bnd, flag = np.zeros((n, 2)), np.zeros(n), np.zeros(n, np.bool_)
+            _multi_fast.fast_rows(pq, vq, np.zeros((n, 2)), centres, radii, lam, u_max, eps, multi._LO,
+                                  multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True,
+                                  _multi_fast.DEPTH_FULL, uo, bnd, np.zeros((n, k), np.bool_), flag)
+            # norm_bound True: with the disk (without it these states are all feasible).
+            return (pq, vq, centres, radii, lam, u_max, eps, multi._CERT_FACTOR, multi._GAMMA_B, multi._U,
+                    True, uo, bnd, flag, np.zeros(n, np.bool_))
 
-            calls.append(probe_call(_multi_disk.feasible_rows, root * (1.0 - _BRACKET), root * (1.0 + _BRACKET),
-                                    make_args, (13, 14), ladder=False))
+        calls.append(probe_call(_multi_disk.feasible_rows, root * (1.0 - _BRACKET), root * (1.0 + _BRACKET),
+                                make_args, (13, 14), ladder=False))
     return calls
 
 

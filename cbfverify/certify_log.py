@@ -165,30 +165,17 @@ def _interval_lengths(t: FloatArray, valid: NDArray[np.bool_] | None = None) -> 
     big = ~((np.abs(a) < 2.0**1021) & (np.abs(b) < 2.0**1021) & (np.abs(s) < 2.0**1021))
     if valid is not None:
         big &= valid
-    for i in np.flatnonzero(big):
-        exact = Fraction(float(a[i])) + Fraction(float(b[i]))
-        lo[i] = _round_toward(exact, -math.inf)
-        hi[i] = _round_toward(exact, math.inf)
+    if big.any():
+        from cbfverify.intersample import _float_down, _float_up  # imported where used, as certify_log() does
+
+        for i in np.flatnonzero(big):
+            exact = Fraction(float(a[i])) + Fraction(float(b[i]))
+            lo[i] = _float_down(exact)
+            hi[i] = _float_up(exact)
     if valid is not None:
         lo[~valid] = np.nan
         hi[~valid] = np.nan
     return lo, hi
-
-
-def _round_toward(q: Fraction, direction: float) -> float:
-    """``q`` rounded toward ``direction`` (+-inf) in float64: ``q`` itself where representable."""
-    big = float(np.finfo(np.float64).max)
-    try:
-        f = float(q)
-    except OverflowError:  # beyond the largest float: infinity on the far side, the largest float on the near
-        if q > 0:
-            return math.inf if direction > 0 else big
-        return -big if direction > 0 else -math.inf
-    if Fraction(f) == q or math.isinf(f):
-        return f
-    if (Fraction(f) < q) == (direction > 0):
-        return math.nextafter(f, direction)
-    return f
 
 
 def _missing(found: Sequence[str], source: str) -> None:

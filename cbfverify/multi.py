@@ -115,7 +115,7 @@ the rows it flags; its answers are the same booleans.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any
@@ -978,7 +978,7 @@ def _bound_of(x: float, y: float) -> float:
     return _U * (abs(x) + abs(y)) + 2 * 2.0**-1074
 
 
-def _exact_guard(p: tuple[float, float], v: tuple[float, float], centres: FloatArray, radii: FloatArray,
+def _exact_guard(p: FloatArray, v: FloatArray, centres: FloatArray, radii: FloatArray,
                  prm: FilterParams) -> NDArray[np.bool_]:
     r"""The safeguard mask G (16) of one state outside :func:`in_range`: :math:`\mathrm{RN}(\|A_k\|^2) \ge \epsilon`.
 
@@ -1491,6 +1491,19 @@ def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: 
                              norm_active=norm_active.reshape(lead), error_bound=bnd.reshape(lead))
 
 
+def _domain_split(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: FloatArray,
+                  prm: FilterParams) -> tuple[BoolArray, list[Obstacle]]:
+    """The states inside :func:`in_range` of a batch that has some outside, and the (deduplicated) obstacles.
+
+    The obstacles as :class:`Obstacle` objects, for the batch of the states inside.
+    """
+    inside = _in_range_mask(pf, vf, centres, radii, prm)
+    if inside.all():
+        # The kernels flagged a state that in_range accepts: their domain tests disagree, a bug of ours.
+        raise VerificationError("internal: a compiled multi kernel rejected a state that in_range accepts")
+    return inside, [Obstacle((float(c[0]), float(c[1])), float(r)) for c, r in zip(centres, radii, strict=True)]
+
+
 def _outside_domain(pf: FloatArray, vf: FloatArray, uf: FloatArray, tf: FloatArray, centres: FloatArray,
                     radii: FloatArray, back: NDArray[np.intp], lead: tuple[int, ...], prm: FilterParams,
                     norm_bound: bool, fast: bool) -> MultiFilterResult:
@@ -1503,10 +1516,7 @@ def _outside_domain(pf: FloatArray, vf: FloatArray, uf: FloatArray, tf: FloatArr
     batch of their own, so their outputs are, bit for bit, what they are in a batch without the others.
     ``centres``, ``radii`` are deduplicated, ``back`` maps the caller's obstacles to them.
     """
-    inside = _in_range_mask(pf, vf, centres, radii, prm)
-    if inside.all():
-        # The kernels flagged a state that in_range accepts: their domain tests disagree, a bug of ours.
-        raise VerificationError("internal: a compiled multi kernel rejected a state that in_range accepts")
+    inside, obs = _domain_split(pf, vf, centres, radii, prm)
     n, k = pf.shape[0], len(radii)
     uo = np.full((n, 2), np.nan)
     feas = np.zeros(n, bool)
@@ -1515,20 +1525,11 @@ def _outside_domain(pf: FloatArray, vf: FloatArray, uf: FloatArray, tf: FloatArr
     bnd = np.full(n, np.nan)
     idx = np.flatnonzero(inside)
     if len(idx):
-        obs = [Obstacle((float(c[0]), float(c[1])), float(r)) for c, r in zip(centres, radii, strict=True)]
         sub = _multi_filter_impl(pf[idx], vf[idx], uf[idx], obs, prm, norm_bound=norm_bound, fast=fast)
         uo[idx], feas[idx], active[idx] = sub.u, sub.feasible, sub.active
         norm_active[idx], bnd[idx] = sub.norm_active, sub.error_bound
-    for r in np.flatnonzero(~inside):
-        p, v = (float(pf[r, 0]), float(pf[r, 1])), (float(vf[r, 0]), float(vf[r, 1]))
-        g = _exact_guard(p, v, centres, radii, prm)
-        fe, x, y, a, na = _exact_select(p, v, (float(tf[r, 0]), float(tf[r, 1])), centres, radii, g, prm, norm_bound)
-        feas[r] = fe
-        if fe:
-            uo[r] = x, y
-            bnd[r] = _bound_of(x, y)
-            active[r] = a
-            norm_active[r] = na
+    _resolve_exactly(np.flatnonzero(~inside), pf, vf, tf, centres, radii, prm, norm_bound, _exact_guard, feas, uo,
+                     bnd, active, norm_active)
     if k != len(back):
         active = active[:, back]
     return MultiFilterResult(u=uo.reshape(*lead, 2), feasible=feas.reshape(lead),
@@ -1539,18 +1540,36 @@ def _outside_domain(pf: FloatArray, vf: FloatArray, uf: FloatArray, tf: FloatArr
 def _outside_domain_feasible(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: FloatArray,
                              prm: FilterParams, norm_bound: bool, fast: bool) -> BoolArray:
     """:func:`_outside_domain` for :func:`multi_feasible`: exact (:func:`_feasible_exact`) outside, a batch inside."""
-    inside = _in_range_mask(pf, vf, centres, radii, prm)
-    if inside.all():
-        raise VerificationError("internal: a compiled multi kernel rejected a state that in_range accepts")
+    inside, obs = _domain_split(pf, vf, centres, radii, prm)
     out = np.zeros(pf.shape[0], bool)
     idx = np.flatnonzero(inside)
     if len(idx):
-        obs = [Obstacle((float(c[0]), float(c[1])), float(r)) for c, r in zip(centres, radii, strict=True)]
         out[idx] = _multi_feasible_impl(pf[idx], vf[idx], obs, prm, norm_bound=norm_bound, fast=fast)
     for r in np.flatnonzero(~inside):
-        p, v = (float(pf[r, 0]), float(pf[r, 1])), (float(vf[r, 0]), float(vf[r, 1]))
-        out[r] = _feasible_exact(p, v, centres, radii, _exact_guard(p, v, centres, radii, prm), prm, norm_bound)
+        g = _exact_guard(pf[r], vf[r], centres, radii, prm)
+        out[r] = _feasible_exact(tuple(pf[r]), tuple(vf[r]), centres, radii, g, prm, norm_bound)
     return out
+
+
+def _resolve_exactly(rows: NDArray[np.intp], pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray,
+                     radii: FloatArray, prm: FilterParams, norm_bound: bool,
+                     guard: Callable[[FloatArray, FloatArray, FloatArray, FloatArray, FilterParams], BoolArray],
+                     ok: BoolArray, uo: FloatArray, bnd: FloatArray, active: BoolArray, norm_active: BoolArray) -> None:
+    """Solve ``rows`` by the exact selection (:func:`_exact_select`), writing their outputs in place.
+
+    ``guard`` decides the safeguard set: :func:`_guard` (the float ``||A_k||^2``, inside the domain)
+    or :func:`_exact_guard` (the correctly rounded one, outside). An empty set leaves ``u``, the
+    bound and the flags as the caller set them (NaN, False).
+    """
+    for r in rows:
+        g = guard(pf[r], vf[r], centres, radii, prm)
+        fe, x, y, a, na = _exact_select(tuple(pf[r]), tuple(vf[r]), tuple(tf[r]), centres, radii, g, prm, norm_bound)
+        ok[r] = fe
+        if fe:
+            uo[r] = x, y
+            bnd[r] = _bound_of(x, y)
+            active[r] = a
+            norm_active[r] = na
 
 
 def _settle_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
@@ -1573,15 +1592,8 @@ def _settle_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatA
     active[drop] = False
     norm_active[drop] = False
     # ex | (~yes & ~no) implies ~ok: the rows to resolve are among the dropped ones, in order.
-    for r in drop[ex[drop] | (~yes[drop] & ~no[drop])]:
-        g = _guard(pf[r], vf[r], centres, radii, prm)
-        fe, x, y, a, na = _exact_select(tuple(pf[r]), tuple(vf[r]), tuple(tf[r]), centres, radii, g, prm, norm_bound)
-        ok[r] = fe
-        if fe:
-            uo[r] = x, y
-            bnd[r] = _bound_of(x, y)
-            active[r] = a
-            norm_active[r] = na
+    _resolve_exactly(drop[ex[drop] | (~yes[drop] & ~no[drop])], pf, vf, tf, centres, radii, prm, norm_bound, _guard,
+                     ok, uo, bnd, active, norm_active)
     return ok
 
 

@@ -46,15 +46,23 @@ def user_cache_dir() -> Path:
     return Path(base) / "cbfverify"
 
 
-def positive_int(text: str) -> int:
-    """Argparse type: an integer >= 1 (accepts 1e7-style literals that are whole)."""
+def whole_number(text: str, minimum: int, why: str = "") -> int:
+    """``text`` as an integer >= ``minimum`` for an argparse type (1e7-style literals that are whole too).
+
+    One message for every value below the minimum, ``why`` appended to it (`` (a grid needs ...)``).
+    """
     try:
         value = float(text) if any(c in text for c in "eE.") else int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if not math.isfinite(value) or value != int(value) or value < 1:  # 1e400 is inf: int() would raise
-        raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 1")
+    if not math.isfinite(value) or value != int(value) or value < minimum:  # 1e400 is inf: int() would raise
+        raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= {minimum}{why}")
     return int(value)
+
+
+def positive_int(text: str) -> int:
+    """Argparse type: an integer >= 1 (accepts 1e7-style literals that are whole)."""
+    return whole_number(text, 1)
 
 
 def nonneg_int(text: str) -> int:

@@ -17,6 +17,7 @@ from cbfverify.cli._common import (
     finite_float,
     params_from,
     remember_defaults,
+    whole_number,
 )
 from cbfverify.errors import InvalidArgument
 from cbfverify.output import check_distinct_files, check_output_dir, check_output_path
@@ -47,18 +48,8 @@ FIELD_MAX_COST = 64_000_000
 
 
 def _resolution(text: str) -> int:
-    """Nodes per axis for argparse: a whole number >= 2 (a grid needs two nodes a side).
-
-    One message for every value below the minimum: :func:`~cbfverify.cli._common.positive_int`'s
-    own says ">= 1", which ``--resolution 1`` is and is refused.
-    """
-    try:
-        value = float(text) if any(c in text for c in "eE.") else int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if not math.isfinite(value) or value != int(value) or value < 2:  # 1e400 is inf: int() would raise
-        raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 2 (a grid needs two nodes a side)")
-    return int(value)
+    """Nodes per axis for argparse: a whole number >= 2 (a grid needs two nodes a side), one message below it."""
+    return whole_number(text, 2, " (a grid needs two nodes a side)")
 
 
 def _check_resolution(n: int) -> None:

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from cbfverify import sweep
-from cbfverify.cli._common import finite_float, nonneg_int, positive_int
+from cbfverify.cli._common import finite_float, nonneg_int, whole_number
 from cbfverify.cli._distributed import add_distributed_options, check_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.protocol import MAX_STEPS
@@ -20,13 +20,7 @@ def _at_least_two(text: str) -> int:
 
     Refused by argparse, before the work, rather than by ``run_sweep`` after the grid is set up.
     """
-    try:
-        value = positive_int(text)  # refuses "1e400" (an infinity) and fractions
-    except argparse.ArgumentTypeError:
-        value = 0  # one message for every value below the bound, not ">= 1" for 0 and ">= 2" for 1
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a whole number >= 2")
-    return value
+    return whole_number(text, 2)  # one message below the bound (positive_int's said ">= 1" for 0)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
