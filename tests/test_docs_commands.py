@@ -70,6 +70,9 @@ SLOW: tuple[str, ...] = (
     "sweep --lam 0.5 1 2 --dt 0.01 0.02 --trials 1000",
     # ~6 s each in a fresh process; the same subcommands run in-process in tests/test_cli.py.
     "intersample --p -0.20026056449010027",
+    # ~35-60 s (every reference check, unquick); tests/test_claims.py and tests/test_cli.py run
+    # the same check in-process with --quick.
+    "verify --check reference",
 )
 
 #: The user's filter the docs call ``my_filter`` (a correct port: the reference itself).

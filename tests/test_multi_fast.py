@@ -395,6 +395,7 @@ def test_the_per_state_domain_test_implies_in_range() -> None:
     assert all(_bits(getattr(fast, f), getattr(gen, f)) for f in FIELDS)
 
 
+@pytest.mark.slow  # ~35-65 s: two mutated copies of the largest kernel compiled (no cache)
 def test_a_weaker_domain_test_is_caught() -> None:
     # The property above can fail: fast_rows compiled with _block's lower bound on p dropped
     # (_PMIN -> 0) keeps states whose offset p_x - c_x = 1e-70 is below in_range's 1e-60.
