@@ -491,3 +491,19 @@ def test_montecarlo_help_states_the_exit_rule_it_applies(capsys: pytest.CaptureF
     from cbfverify.cli import montecarlo as cli_mc
 
     assert 'verdicts()["table_II_compatible"]' in inspect.getsource(cli_mc)
+
+
+def _never_run(*args, **kwargs):  # type: ignore[no-untyped-def]
+    raise AssertionError("the command started although its options are refused")
+
+
+@pytest.mark.parametrize("checks", [["reference", "reference"], ["reference", "proofs-invariance", "reference"]])
+def test_verify_refuses_a_check_named_twice_as_every_list_option(checks: list[str], monkeypatch,  # type: ignore[no-untyped-def]
+                                                                 capsys) -> None:
+    # --check reference --check reference ran the check once, silently; bench --obstacles and
+    # check --stratum refuse a value listed twice with the same one line (cli._common.refuse_repeated).
+    monkeypatch.setattr(verify, "run", _never_run)
+    assert main(["verify", *(a for c in checks for a in ("--check", c)), "--no-progress"]) == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert f"--check {' '.join(checks)} lists a value twice: reference" in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1

@@ -482,7 +482,7 @@ def _check_never_run(*args, **kwargs):  # type: ignore[no-untyped-def]
     (["--states", "1e12"], r"--states 1,000,000,000,000 is above MAX_STATES = 10,000,000: .* [0-9.e+]+ GB of memory"),
     (["--states", "10000001"], "MAX_STATES = 10,000,000"),
     (["--timeout", "1e300"], r"--timeout 1e\+300 is above 604,800 s \(a week\)"),
-    (["--stratum", "box", "--stratum", "far", "--stratum", "box"], "--stratum box given twice"),
+    (["--stratum", "box", "--stratum", "far", "--stratum", "box"], "--stratum box far box lists a value twice: box"),
     (["--json", "{tmp}/scene.json", "--scene", "{tmp}/scene.json"], "is the input --scene"),
     (["--json", "{tmp}/lib.so"], "is the input --c-library"),
     (["--json", ""], "--json '': empty path"),

@@ -6,6 +6,7 @@ import argparse
 import enum
 import math
 import os
+from collections.abc import Hashable, Sequence
 from pathlib import Path
 
 from cbfverify.errors import InvalidArgument
@@ -129,6 +130,18 @@ def changed_options(args: argparse.Namespace, dests: tuple[str, ...]) -> list[st
         return list(x) if isinstance(x, (list, tuple)) else x
 
     return [d for d in dests if norm(getattr(args, d)) != norm(defaults[d])]
+
+
+def refuse_repeated(option: str, values: Sequence[Hashable]) -> None:
+    """Raise :class:`InvalidArgument` when ``values`` (of ``option``, in one list or repeated) lists one twice.
+
+    It would be run (or sampled) and reported twice, as a second row of the same name. The message:
+    ``"--obstacles 1 8 1 lists a value twice: 1"``, the same for every option that takes a list.
+    """
+    twice = dict.fromkeys(v for v in values if values.count(v) > 1)  # in the order given
+    if twice:
+        raise InvalidArgument(f"{option} {' '.join(map(str, values))} lists a value twice: "
+                              f"{', '.join(map(str, twice))}")
 
 
 def refuse_changed(args: argparse.Namespace, dests: tuple[str, ...], mode: str,

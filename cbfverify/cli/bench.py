@@ -17,6 +17,7 @@ from cbfverify.cli._common import (
     params_from,
     positive_int,
     refuse_changed,
+    refuse_repeated,
     remember_defaults,
 )
 from cbfverify.errors import InvalidArgument
@@ -132,14 +133,6 @@ def figure_path(text: str) -> Path:
     return checked
 
 
-def _refuse_repeated(option: str, values: list[int]) -> None:
-    """Raise :class:`InvalidArgument` when ``values`` lists one twice (it would be run and reported twice)."""
-    twice = sorted({v for v in values if values.count(v) > 1})
-    if twice:
-        raise InvalidArgument(f"{option} {' '.join(map(str, values))} lists a value twice: "
-                              f"{', '.join(map(str, twice))}")
-
-
 def _config(args: argparse.Namespace) -> bench.BenchConfig:
     """The :class:`cbfverify.bench.BenchConfig` of Fig. 4's comparison (its sizes and methods validated)."""
     calls = args.calls or (QUICK_CALLS if args.quick else 1000)
@@ -153,7 +146,7 @@ def _config(args: argparse.Namespace) -> bench.BenchConfig:
 def run(args: argparse.Namespace) -> int:
     if args.obstacles:
         refuse_changed(args, _NOT_WITH_OBSTACLES, "--obstacles times the several-obstacle filter on random scenes")
-        _refuse_repeated("--obstacles", args.obstacles)
+        refuse_repeated("--obstacles", args.obstacles)
     # The configuration first (a size above its limit, a method listed twice), before any output
     # path is checked or a --figure directory created.
     cfg = None if args.obstacles else _config(args)

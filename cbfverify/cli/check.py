@@ -15,6 +15,7 @@ from cbfverify.cli._common import (
     params_from,
     positive_int,
     refuse_changed,
+    refuse_repeated,
     remember_defaults,
 )
 from cbfverify.errors import CBFVerifyError, FilterUnderTestError, VerificationError
@@ -146,17 +147,14 @@ def _tolerance(args: argparse.Namespace) -> conformance.Tolerance:
 
 
 def _check_sizes(args: argparse.Namespace) -> None:
-    """Raise :class:`_Usage` for a size beyond its limit or a stratum given twice, before any work."""
+    """Refuse a size beyond its limit (:class:`_Usage`) or a stratum given twice, before any work."""
     if args.states > MAX_STATES:
         raise _Usage(f"--states {args.states:,} is above MAX_STATES = {MAX_STATES:,}: the sweep holds every state "
                      f"and its reference at once, about {STATE_BYTES} bytes each: "
                      f"{args.states * STATE_BYTES / 1e9:.3g} GB of memory here")
     if args.timeout > MAX_TIMEOUT:
         raise _Usage(f"--timeout {args.timeout:g} is above {MAX_TIMEOUT:,.0f} s (a week)")
-    twice = sorted({s for s in args.stratum or () if args.stratum.count(s) > 1})
-    if twice:
-        # it would be sampled and reported twice, as a second row of the same name
-        raise _Usage(f"--stratum {', '.join(twice)} given twice: give each stratum once")
+    refuse_repeated("--stratum", args.stratum or ())
 
 
 def run(args: argparse.Namespace) -> int:

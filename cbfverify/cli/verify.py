@@ -8,7 +8,14 @@ import sys
 
 from cbfverify import verify
 from cbfverify.claims import Report
-from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from, positive_int
+from cbfverify.cli._common import (
+    ExitStatus,
+    add_params_options,
+    nonneg_int,
+    params_from,
+    positive_int,
+    refuse_repeated,
+)
 from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
 from cbfverify.output import check_distinct_files, check_output_path
@@ -61,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
         for spec in verify.registered_checks():
             print(f"{spec.name:24s} {spec.description}")
         return ExitStatus.OK
+    # A check named twice would run once, silently: refused as every command refuses a value listed twice.
+    refuse_repeated("--check", args.check or ())
     # Every output path is checked before the (possibly long) run.
     if args.json == "-" and args.markdown == "-":
         raise InvalidArgument("--json - and --markdown - cannot both write to standard output")
