@@ -43,6 +43,7 @@ __all__ = [
     "check_output_dir",
     "discard_empty_dir",
     "check_output_path",
+    "refuse_empty_path",
     "reproducible_figures",
     "save_figure",
     "save_npz",
@@ -86,6 +87,17 @@ def _probe_writable(folder: Path, option: str, shown: str) -> None:
         os.unlink(tmp)
 
 
+def refuse_empty_path(path: str | os.PathLike[str], option: str) -> None:
+    """Raise :class:`OutputPathError` for an empty ``path``, naming ``option`` (``"--json '': empty path"``).
+
+    An empty path given explicitly is a mistake (an unset shell variable), never "no file": and
+    :class:`~pathlib.Path` reads ``''`` as the current directory. Every path check of this module and
+    every path option of the CLI (:func:`cbfverify.cli._common.refuse_empty_paths`) says it this way.
+    """
+    if not os.fspath(path):
+        raise OutputPathError(f"{option} '': empty path")
+
+
 def check_output_path(path: str | os.PathLike[str], option: str, *, stdout: bool = True,
                       create_parent: bool = False) -> Path | None:
     """Validate an output file path before any work; ``None`` for ``"-"`` (standard output).
@@ -113,8 +125,7 @@ def check_output_path(path: str | os.PathLike[str], option: str, *, stdout: bool
         if stdout:
             return None
         raise OutputPathError(f"{option} '-': standard output is not supported for this option; give a file path")
-    if not shown:
-        raise OutputPathError(f"{option} '': empty path")
+    refuse_empty_path(shown, option)
     p = Path(shown)
     if p.is_dir():
         raise OutputPathError(f"{option} {shown!r} is a directory, not a file")
@@ -193,11 +204,12 @@ def check_output_dir(path: str | os.PathLike[str], option: str, *, create: bool 
     Raises
     ------
     OutputPathError
-        ``path`` exists and is not a directory, cannot be created, or is not writable.
+        ``path`` is empty or ``"-"``, exists and is not a directory, cannot be created, or is not writable.
     """
     shown = os.fspath(path)
-    if not shown or shown == STDOUT:
-        raise OutputPathError(f"{option} {shown!r}: a directory is needed")
+    refuse_empty_path(shown, option)
+    if shown == STDOUT:
+        raise OutputPathError(f"{option} '-': a directory is needed")
     p = Path(shown)
     if p.exists() and not p.is_dir():
         raise OutputPathError(f"{option} {shown!r} exists and is not a directory")

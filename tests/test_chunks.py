@@ -326,4 +326,4 @@ def test_bad_distributed_options_stop_sweep_before_it_creates_its_directory(tmp_
         assert main([*base, "--out", str(out), *extra]) == 2
         assert not out.exists(), extra
     err = capsys.readouterr().err
-    assert "only tcp:// is supported" in err and "checkpoint='': a directory is needed" in err
+    assert "only tcp:// is supported" in err and "--checkpoint '': empty path" in err

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import argparse
 import importlib
 import json
 import os
@@ -507,3 +508,49 @@ def test_verify_refuses_a_check_named_twice_as_every_list_option(checks: list[st
     err = capsys.readouterr().err
     assert f"--check {' '.join(checks)} lists a value twice: reference" in err, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def _path_options() -> list[tuple[str, str]]:
+    """(subcommand, option) of every option of type ``path_text`` (a positional by its metavar)."""
+    from cbfverify.cli import build_parser
+    from cbfverify.cli._common import path_text
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return [(cmd, a.option_strings[0] if a.option_strings else str(a.metavar))
+            for cmd, sp in sorted(sub.choices.items()) for a in sp._actions if a.type is path_text]
+
+
+#: What each subcommand needs to parse at all (its required options and arguments).
+_REQUIRED = {"intersample": ["--p", "0", "0", "--v", "1", "0", "--u", "0", "0", "--dt", "0.1"],
+             "feasibility-map": ["--out", "out"], "sweep": ["--out", "out"], "certify-log": ["log.csv"]}
+
+
+def test_every_file_and_directory_option_is_a_path_option() -> None:
+    # A new path option without type=path_text would take '' for "no file" again.
+    from cbfverify.cli import build_parser
+    from cbfverify.cli._common import path_text
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    unmarked = [(cmd, a.dest) for cmd, sp in sub.choices.items() for a in sp._actions
+                if a.metavar in ("PATH", "DIR", "FILE", "FILE.json") and a.type is not path_text]
+    assert not unmarked
+    assert {("verify", "--json"), ("verify", "--markdown"), ("verify", "--checkpoint"), ("certify-log", "FILE"),
+            ("check", "--c-library"), ("montecarlo", "--scene"), ("sweep", "--out")} <= set(_path_options())
+
+
+@pytest.mark.parametrize(("command", "option"), _path_options())
+def test_an_empty_path_is_refused_for_every_path_option_of_every_command(command: str, option: str, tmp_path: Path,
+                                                                         monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    # `verify --json ''` (and --markdown, intersample --json, certify-log --json/--plot, check --scene,
+    # montecarlo --scene) took '' for "no file" and ran; one check now refuses it for every command.
+    monkeypatch.chdir(tmp_path)
+    for module in ("bench", "certify_log", "check", "feasibility_map", "intersample", "montecarlo", "sweep", "verify"):
+        monkeypatch.setattr(importlib.import_module(f"cbfverify.cli.{module}"), "run", _never_run)
+    required = [] if option in ("FILE", *_REQUIRED.get(command, [])[:1]) else _REQUIRED.get(command, [])
+    argv = [command, *required, *([""] if option == "FILE" else [option, ""])]
+    assert main(argv) == ExitStatus.USAGE
+    err = capsys.readouterr().err
+    assert err == f"cbfverify {command}: error: {option} '': empty path\n"
+    assert not any(tmp_path.iterdir())  # nothing created, not even --out's directory

@@ -953,11 +953,11 @@ def test_cli_out_empty_is_refused_as_sweep_refuses_it(tmp_path: Path, monkeypatc
     monkeypatch.chdir(tmp_path)
     _no_map(monkeypatch)
     assert _status(["feasibility-map", "--out", "", "--resolution", "10"]) == 2
-    assert "--out '': a directory is needed" in capsys.readouterr().err
+    assert "--out '': empty path" in capsys.readouterr().err
     scene = _scene_file(tmp_path, TWO_OBSTACLES)
     _no_field_map(monkeypatch)
     assert _status(["feasibility-map", "--scene", str(scene), "--out", "", "--resolution", "10"]) == 2
-    assert "--out '': a directory is needed" in capsys.readouterr().err
+    assert "--out '': empty path" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.json"]
 
 

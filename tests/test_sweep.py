@@ -184,9 +184,9 @@ def test_out_is_checked_and_usage_errors_leave_no_directory(tmp_path, capsys, mo
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sweep, "run_sweep", _no_run)
     base = ["sweep", "--trials", "2", "--states", "2", "--no-progress"]
-    for out in ("-", ""):
+    for out, why in (("-", "a directory is needed"), ("", "empty path")):
         assert main([*base, "--out", out]) == 2
-        assert f"--out {out!r}: a directory is needed" in capsys.readouterr().err
+        assert f"--out {out!r}: {why}" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []  # no directory named '-', nothing written into the current one
     if Path("/sys/kernel").is_dir():  # a folder not even root may write into
         for out in ("/sys/kernel", "/sys/kernel/cbfverify-sweep"):

@@ -30,7 +30,7 @@ from contextlib import contextmanager
 from typing import Any, NoReturn
 
 from cbfverify._version import __version__
-from cbfverify.cli._common import ExitStatus, user_cache_dir
+from cbfverify.cli._common import ExitStatus, refuse_empty_paths, remember_path_options, user_cache_dir
 from cbfverify.errors import CBFVerifyError, VerificationError
 from cbfverify.verify import DEBUG_ENV, debug_requested
 
@@ -64,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     for sp in sub.choices.values():
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="print the traceback of an internal error")
+        remember_path_options(sp)  # for refuse_empty_paths in _main: one check of '' for every path option
     for ps in (parser, *sub.choices.values()):
         ps._negative_number_matcher = _NEGATIVE_NUMBER  # private, but the one hook argparse has
         ps.error = types.MethodType(_one_line_error, ps)  # type: ignore[method-assign]
@@ -191,6 +192,7 @@ def _main(argv: Sequence[str] | None) -> int:
         os.environ[DEBUG_ENV] = "1"
     try:
         with _signals(), _hypothesis_home():
+            refuse_empty_paths(args)  # '' is never "no file" (output.refuse_empty_path), for every command
             status = int(args.func(args))
             sys.stdout.flush()  # a closed pipe shows here, inside the mapping, not at interpreter exit
             return status

@@ -10,6 +10,7 @@ from collections.abc import Hashable, Sequence
 from pathlib import Path
 
 from cbfverify.errors import InvalidArgument
+from cbfverify.output import refuse_empty_path
 from cbfverify.params import FilterParams
 
 
@@ -77,6 +78,39 @@ def nonneg_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
     return int(value)
+
+
+def path_text(text: str) -> str:
+    """Argparse type of every file and directory option (and of a FILE argument): the text as given.
+
+    It marks the option for :func:`remember_path_options`; an empty value is refused after parsing by
+    :func:`refuse_empty_paths`, not here: argparse would end ``main()`` with ``SystemExit``, where every
+    other refused value is one line and the returned status 2. Not a :class:`~pathlib.Path`:
+    ``Path('')`` is ``'.'``, and ``'-'`` (standard output) must reach the command as given.
+    """
+    return text
+
+
+def remember_path_options(parser: argparse.ArgumentParser) -> None:
+    """Keep the options of ``parser`` of type :func:`path_text` (dest -> the name to show) in the namespace.
+
+    Run once per subcommand by :func:`cbfverify.cli.build_parser`, after every option is added.
+    """
+    # ``_actions``: argparse has no public list of a parser's options; read once, at build time.
+    parser.set_defaults(path_options={a.dest: a.option_strings[0] if a.option_strings else str(a.metavar)
+                                      for a in parser._actions if a.type is path_text})
+
+
+def refuse_empty_paths(args: argparse.Namespace) -> None:
+    """Raise :class:`~cbfverify.errors.OutputPathError` for a path option given as ``''``, naming it.
+
+    The one check of every path option of every subcommand (:func:`remember_path_options`), before the
+    command runs; an option not given (``None``) keeps its default.
+    """
+    for dest, name in getattr(args, "path_options", {}).items():
+        value = getattr(args, dest, None)
+        if value is not None:
+            refuse_empty_path(value, name)
 
 
 def finite_float(text: str) -> float:

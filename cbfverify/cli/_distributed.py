@@ -7,7 +7,7 @@ import logging
 import sys
 
 from cbfverify.chunks import Executor, check_executor_options, make_executor
-from cbfverify.cli._common import positive_int
+from cbfverify.cli._common import path_text, positive_int
 from cbfverify.verify import debug_requested
 
 
@@ -20,7 +20,7 @@ def add_distributed_options(parser: argparse.ArgumentParser) -> None:
                    "needs pip install -e '.[dask]')")
     g.add_argument("--workers", type=positive_int, default=None,
                    help="worker processes of dask-local (default 2); with tcp://, wait for this many workers")
-    g.add_argument("--checkpoint", metavar="DIR", default=None,
+    g.add_argument("--checkpoint", metavar="DIR", type=path_text, default=None,
                    help="store every finished chunk in DIR and reuse the ones already there (resume)")
 
 

@@ -15,6 +15,7 @@ from cbfverify.cli._common import (
     finite_float,
     nonneg_int,
     params_from,
+    path_text,
     positive_int,
     refuse_changed,
     refuse_repeated,
@@ -70,8 +71,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--sides", type=positive_int, default=bench.DEFAULT_SIDES,
                    help=f"sides of the inscribed polygon replacing the disk of (17) in OSQP "
                    f"(default {bench.DEFAULT_SIDES}; 3 to {bench.MAX_SIDES:,})")
-    p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-': standard output)")
-    p.add_argument("--figure", metavar="PATH",
+    p.add_argument("--json", metavar="PATH", type=path_text, help="write the results as JSON ('-': standard output)")
+    p.add_argument("--figure", metavar="PATH", type=path_text,
                    help="write the latency histogram to PATH (.png, .svg or .pdf, in an existing folder; a "
                    "directory: PATH/latency.png, the directory created if missing), the raw latencies beside it "
                    "as .npz; each must differ from --json")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from cbfverify.certify_log import COLUMNS, certify_log, plot_certificate, read_log
 from cbfverify.claims import jsonable
-from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from
+from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from, path_text
 from cbfverify.output import check_distinct_files, check_figure_path, check_output_path, counted, write_text
 
 
@@ -24,10 +24,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "dip below zero and whether each sample is in the second-order safe set. Exit status 0 when every "
         "interval is certified safe, 1 when some interval is not, 2 on bad input.",
     )
-    p.add_argument("file", metavar="FILE", help="the log (.csv, or .parquet/.pq)")
-    p.add_argument("--json", metavar="PATH",
+    p.add_argument("file", metavar="FILE", type=path_text, help="the log (.csv, or .parquet/.pq)")
+    p.add_argument("--json", metavar="PATH", type=path_text,
                    help="write {intervals: [...], unsafe: [...]} as JSON here ('-': standard output)")
-    p.add_argument("--plot", metavar="PATH", help="write a plot of h(t) with the certified band here (PNG/SVG/PDF)")
+    p.add_argument("--plot", metavar="PATH", type=path_text,
+                   help="write a plot of h(t) with the certified band here (PNG/SVG/PDF)")
     p.add_argument("--max-listed", type=nonneg_int, default=20, metavar="N",
                    help="list at most N uncertified intervals on the terminal (default 20; all go to --json)")
     add_params_options(p)

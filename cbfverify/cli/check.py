@@ -13,6 +13,7 @@ from cbfverify.cli._common import (
     finite_float,
     nonneg_int,
     params_from,
+    path_text,
     positive_int,
     refuse_changed,
     refuse_repeated,
@@ -74,7 +75,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "3 on an internal error, 4 when the filter under test terminated its process, crashed or timed out.",
     )
     p.add_argument("target", nargs="?", metavar="MODULE:FUNCTION", help="the Python implementation to check")
-    p.add_argument("--c-library", metavar="PATH", help="shared library holding a C implementation")
+    p.add_argument("--c-library", metavar="PATH", type=path_text, help="shared library holding a C implementation")
     p.add_argument("--symbol", metavar="NAME", help="name of the C function in --c-library")
     p.add_argument("--scalar", action="store_true", help="FUNCTION takes six floats and returns a pair")
     p.add_argument("--states", type=positive_int, default=conformance.DEFAULT_STATES,
@@ -84,7 +85,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--stratum", action="append", choices=conformance.STRATA, metavar="NAME",
                    help="check only this stratum (repeatable, each stratum once; default all: "
                    + ", ".join(conformance.STRATA) + ")")
-    p.add_argument("--json", metavar="PATH",
+    p.add_argument("--json", metavar="PATH", type=path_text,
                    help="write the JSON report here ('-': standard output; not the --scene or --c-library file)")
     t = p.add_argument_group("tolerance: |got - expected| <= K B + 2 ulp + atol + rtol s, s = max(|u_ref|, "
                              "|u_target|) (default: the strict model, atol = rtol = 0)")
@@ -100,7 +101,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     r.add_argument("--input-box", type=_positive_float, nargs=2, metavar=("UX", "UY"),
                    help="box input limits |ux| <= UX, |uy| <= UY instead of the disk: min |u - u_nom|^2 over the "
                         "ECBF half-planes and the box (implies --problem joint; --problem qp drops the safeguard)")
-    r.add_argument("--scene", metavar="FILE.json",
+    r.add_argument("--scene", metavar="FILE.json", type=path_text,
                    help="several obstacles (docs/schema/scene.schema.json); FUNCTION(p, v, u_nom, centers, radii)")
     x = p.add_argument_group("isolation, budget, progress")
     x.add_argument("--timeout", type=_positive_float, default=60.0,

@@ -16,6 +16,7 @@ from cbfverify.cli._common import (
     changed_options,
     finite_float,
     params_from,
+    path_text,
     remember_defaults,
     whole_number,
 )
@@ -101,7 +102,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--resolution", type=_resolution, default=300, metavar="N",
                    help=f"grid nodes per axis, 2 to {MAX_RESOLUTION:,} (default 300; with --scene N x N x (K + 6) "
                    f"at most {FIELD_MAX_COST:,} for K obstacles, about 4 GB)")
-    p.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing)")
+    p.add_argument("--out", metavar="DIR", type=path_text, required=True, help="output directory (created if missing)")
     p.add_argument("--dt", type=finite_float, default=0.01, help="sample period of intersample_dip [s] (default 0.01)")
     p.add_argument("--goal", type=finite_float, nargs=2, metavar=("GX", "GY"), default=[5.0, 0.0],
                    help="goal of the PD nominal (default 5 0)")
@@ -119,7 +120,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--no-npz", action="store_true", help="write no .npz (the figures only)")
     add_params_options(p)
     # Several obstacles (issue 18): cbfverify.field_maps.
-    p.add_argument("--scene", metavar="FILE.json", default=None,
+    p.add_argument("--scene", metavar="FILE.json", type=path_text, default=None,
                    help="map a several-obstacle scene ({\"obstacles\": [{\"center\": [x, y], \"radius\": r}, "
                    "...]}) over positions at the fixed --velocity: layers joint_infeasible (17), "
                    "halfplane_infeasible, squeeze (joint infeasible although each obstacle alone passes (18)), "

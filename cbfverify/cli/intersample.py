@@ -7,7 +7,7 @@ import json
 import sys
 
 from cbfverify.claims import jsonable
-from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, params_from
+from cbfverify.cli._common import ExitStatus, add_params_options, finite_float, params_from, path_text
 from cbfverify.intersample import intersample_report
 from cbfverify.output import check_output_path, write_text
 
@@ -26,7 +26,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--v", type=finite_float, nargs=2, required=True, metavar=("VX", "VY"), help="velocity")
     p.add_argument("--u", type=finite_float, nargs=2, required=True, metavar=("UX", "UY"), help="held input")
     p.add_argument("--dt", type=finite_float, required=True, help="sample period (> 0)")
-    p.add_argument("--json", metavar="PATH", help="write the results as JSON here ('-': standard output)")
+    p.add_argument("--json", metavar="PATH", type=path_text,
+                   help="write the results as JSON here ('-': standard output)")
     add_params_options(p)
     p.set_defaults(func=run)
 

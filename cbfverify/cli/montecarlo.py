@@ -16,6 +16,7 @@ from cbfverify.cli._common import (
     finite_float,
     nonneg_int,
     params_from,
+    path_text,
     positive_int,
     remember_defaults,
 )
@@ -73,9 +74,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--trials", type=positive_int, default=mc.DEFAULT_TRIALS,
                    help=f"randomized trials (default {mc.DEFAULT_TRIALS:,})")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the trial draw (default 0)")
-    p.add_argument("--json", metavar="PATH", help="write the JSON summary here ('-': standard output)")
-    p.add_argument("--csv", metavar="PATH", help="write one row per trial here ('-': standard output)")
-    p.add_argument("--figures", metavar="DIR",
+    p.add_argument("--json", metavar="PATH", type=path_text, help="write the JSON summary here ('-': standard output)")
+    p.add_argument("--csv", metavar="PATH", type=path_text, help="write one row per trial here ('-': standard output)")
+    p.add_argument("--figures", metavar="DIR", type=path_text,
                    help="write Figures 1-3 (PNG, SVG, .npz: " + ", ".join(FIGURE_FILES) + "; with --scene or "
                    "--random-obstacles " + ", ".join(FIELD_FIGURE_FILES) + ") into DIR (created if missing); "
                    "--json and --csv must be other files")
@@ -104,7 +105,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     add_params_options(p)
     # Several obstacles (issue 18): the closed loop over a scene, cbfverify.montecarlo.multi.
     field = p.add_mutually_exclusive_group()
-    field.add_argument("--scene", metavar="FILE.json",
+    field.add_argument("--scene", metavar="FILE.json", type=path_text,
                        help="run the several-obstacle closed loop over this scene ({\"obstacles\": [{\"center\": "
                        "[x, y], \"radius\": r}, ...]}, docs/schema/scene.schema.json) instead of Table II: rows "
                        "nominal, sequential, exact, exact-norm (and sampled-data with --sampled-data); collision "

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from cbfverify import sweep
-from cbfverify.cli._common import finite_float, nonneg_int, whole_number
+from cbfverify.cli._common import finite_float, nonneg_int, path_text, whole_number
 from cbfverify.cli._distributed import add_distributed_options, check_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.protocol import MAX_STEPS
@@ -54,7 +54,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    "half (rounded down) uniform on S2, which give the fraction where (18) fails and the "
                    "norm-exceedance rate; the rest grazing the obstacle; the worst dip is over both")
     p.add_argument("--seed", type=nonneg_int, default=0, help="root seed (default 0)")
-    p.add_argument("--out", metavar="DIR", required=True, help="directory for the table and the heat maps")
+    p.add_argument("--out", metavar="DIR", type=path_text, required=True,
+                   help="directory for the table and the heat maps")
     p.add_argument("--no-sampled-data", action="store_true", help="skip the sampled-data filter's Monte Carlo row")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_distributed_options(p)

@@ -13,6 +13,7 @@ from cbfverify.cli._common import (
     add_params_options,
     nonneg_int,
     params_from,
+    path_text,
     positive_int,
     refuse_repeated,
 )
@@ -38,8 +39,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help=f"states per large sweep (default {verify.DEFAULT_STATES:,}; "
                    f"{verify.QUICK_STATES:,} with --quick)")
     p.add_argument("--quick", action="store_true", help="the CI budget: every proof, smaller sweeps")
-    p.add_argument("--json", metavar="PATH", help="write the JSON report here ('-': standard output)")
-    p.add_argument("--markdown", metavar="PATH", help="write the Markdown report here ('-': standard output)")
+    p.add_argument("--json", metavar="PATH", type=path_text, help="write the JSON report here ('-': standard output)")
+    p.add_argument("--markdown", metavar="PATH", type=path_text,
+                   help="write the Markdown report here ('-': standard output)")
     p.add_argument("--wide", action="store_true",
                    help="print the full evidence in the table instead of fitting it to the terminal width")
     p.add_argument("--check", action="append", metavar="NAME", help="run only this check (repeatable)")
