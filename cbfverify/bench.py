@@ -1097,19 +1097,33 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     appended). Each histogram is normalised to the fraction of calls (batch methods: of
     batches, per-state time), so that methods with different call counts share the y
     axis. Both files are written atomically and byte-reproducibly
-    (:func:`cbfverify.output.save_figure`).
+    (:func:`cbfverify.output.save_figure`). The folder of ``path`` must exist: it is not
+    created, as ``cbfverify bench --figure`` creates none (:func:`cbfverify.output.check_output_path`).
+
+    Raises
+    ------
+    OutputPathError
+        ``path`` is empty, its folder does not exist or is not writable, or the figure or its
+        ``.npz`` is a directory; checked before anything is drawn.
+    InvalidArgument
+        ``result`` has no timed method (of ``methods``) to plot.
     """
-    import matplotlib
+    from cbfverify.output import FIGURE_SUFFIXES, check_output_path, refuse_empty_path, save_figure, save_npz
 
-    from cbfverify.output import FIGURE_SUFFIXES, save_figure, save_npz
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    refuse_empty_path(path, "--figure")  # Path('') is '.', which has no name to suffix
     path = Path(path)
     if path.suffix.lower() not in FIGURE_SUFFIXES:
         # The file written is the file returned (savefig would silently append .png).
         path = path.with_name(path.name + ".png")
+    # Both files checked first, as the CLI checks --figure: a missing folder is refused, not created.
+    check_output_path(path, "--figure", stdout=False)
+    check_output_path(path.with_suffix(".npz"), "--figure (raw latencies)", stdout=False)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     chosen = [m for m in result.methods if m.skipped is None and m.latencies_us.size
               and (methods is None or m.id in set(methods))]
     if not chosen:
@@ -1133,7 +1147,6 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     ax.legend(fontsize=7, loc="upper right")
     ax.grid(True, which="both", alpha=0.2)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
     try:
         save_figure(fig, path, option="--figure")
     finally:

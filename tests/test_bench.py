@@ -13,7 +13,7 @@ import pytest
 from cbfverify import bench, rounding
 from cbfverify.checks.latency import latency_claim
 from cbfverify.cli import main
-from cbfverify.errors import InvalidArgument, SolverError
+from cbfverify.errors import InvalidArgument, OutputPathError, SolverError
 from cbfverify.model import ecbf_constraint
 from cbfverify.params import FilterParams
 from tests.tolerances import TOL
@@ -286,6 +286,16 @@ def test_figure(small_result, tmp_path):
     assert out.stat().st_size > 10_000
     with np.load(tmp_path / "fig4.npz") as raw:  # closed here: an unclosed file warns later, in another test
         assert "osqp-fresh" in raw.files and raw["closed-form-python"].size == 60
+
+
+def test_plot_latency_refuses_a_missing_folder_as_the_cli_does(tmp_path):
+    # plot_latency created the missing folders of its file, where bench --figure refuses them.
+    fig = tmp_path / "no" / "such" / "fig4.png"
+    with pytest.raises(OutputPathError, match=r"--figure '.*fig4\.png': folder '.*such' does not exist"):
+        bench.plot_latency(_fake(500.0), fig)
+    assert not (tmp_path / "no").exists()
+    with pytest.raises(OutputPathError, match="--figure '': empty path"):
+        bench.plot_latency(_fake(500.0), "")
 
 
 def test_cli_bench(tmp_path, capsys):
