@@ -19,6 +19,7 @@ from cbfverify import FilterParams, safety_filter, scalar_filter
 from cbfverify.cli import main
 from cbfverify.conformance import (
     CHECKS,
+    MAX_STATES,
     STRATA,
     ConformanceReport,
     Counterexample,
@@ -27,6 +28,7 @@ from cbfverify.conformance import (
     c_filter,
     check_filter,
     check_states,
+    states_over_limit,
 )
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType
@@ -504,6 +506,16 @@ def test_cli_refuses_sizes_repeats_and_inputs_as_outputs_before_any_work(argv, m
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert (tmp_path / "scene.json").read_text().startswith('{"obstacles"')  # the inputs are untouched
     assert (tmp_path / "lib.so").read_text() == "not a library"
+
+
+def test_check_filter_refuses_the_states_check_refuses_with_the_memory_they_would_take():
+    # Only the CLI's --states had a limit: check_filter(fn, states=10**12) tried to allocate 460 TB.
+    with pytest.raises(InvalidArgument, match=r"^states=1,000,000,000,000 is above MAX_STATES = 10,000,000: "
+                                              r".* 460 bytes each: 4.6e\+05 GB of memory$"):
+        check_filter(_check_never_run, states=10**12)
+    with pytest.raises(InvalidArgument, match="MAX_STATES"):
+        check_filter(_check_never_run, states=MAX_STATES + 1)
+    assert states_over_limit(MAX_STATES) is None  # the limit itself is allowed, by the CLI too (one constant)
 
 
 def test_cli_help_states_the_limits(capsys):

@@ -25,13 +25,6 @@ from cbfverify.output import check_distinct_files, check_output_path, write_text
 #: The single obstacle's options, which --scene replaces (refused there when changed).
 _NOT_WITH_SCENE = ("obstacle_center", "obstacle_radius")
 
-#: The most states a check takes (``--states``): 100 x the default. The sweep holds every state of
-#: every stratum with its reference at once, :data:`STATE_BYTES` each, so ``--states 1e12`` failed to
-#: allocate (exit status 3) or was killed by the system; refused before any work instead.
-MAX_STATES = 10_000_000
-#: Peak memory per state of the sweep: 380 to 460 bytes measured (the growth of the peak resident
-#: size from 20,000 to 200,000 and to 1,000,000 states, ``/usr/bin/time -f %M``, isolated and in process).
-STATE_BYTES = 460
 #: The longest ``--timeout`` (seconds): a week. The isolated filter's answer is awaited with it,
 #: and the system's wait overflows far above it (``--timeout 1e300`` was an internal error).
 MAX_TIMEOUT = 7 * 24 * 3600.0
@@ -80,7 +73,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--scalar", action="store_true", help="FUNCTION takes six floats and returns a pair")
     p.add_argument("--states", type=positive_int, default=conformance.DEFAULT_STATES,
                    help=f"states, split evenly over the strata (default {conformance.DEFAULT_STATES:,}; at most "
-                   f"{MAX_STATES:,}, about {MAX_STATES * STATE_BYTES / 1e9:.2g} GB of memory)")
+                   f"{conformance.MAX_STATES:,}, about {conformance.MAX_STATES * conformance.STATE_BYTES / 1e9:.2g} GB "
+                   "of memory)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the sweep and the shrinking (default 0)")
     p.add_argument("--stratum", action="append", choices=conformance.STRATA, metavar="NAME",
                    help="check only this stratum (repeatable, each stratum once; default all: "
@@ -149,10 +143,10 @@ def _tolerance(args: argparse.Namespace) -> conformance.Tolerance:
 
 def _check_sizes(args: argparse.Namespace) -> None:
     """Refuse a size beyond its limit (:class:`_Usage`) or a stratum given twice, before any work."""
-    if args.states > MAX_STATES:
-        raise _Usage(f"--states {args.states:,} is above MAX_STATES = {MAX_STATES:,}: the sweep holds every state "
-                     f"and its reference at once, about {STATE_BYTES} bytes each: "
-                     f"{args.states * STATE_BYTES / 1e9:.3g} GB of memory here")
+    # The library's limit and message (conformance.MAX_STATES), before the paths and the target are checked.
+    too_many = conformance.states_over_limit(args.states)
+    if too_many:
+        raise _Usage(f"--states {too_many}")
     if args.timeout > MAX_TIMEOUT:
         raise _Usage(f"--timeout {args.timeout:g} is above {MAX_TIMEOUT:,.0f} s (a week)")
     refuse_repeated("--stratum", args.stratum or ())

@@ -99,12 +99,15 @@ from cbfverify.conformance.report import (
 )
 from cbfverify.conformance.sweep import (
     DEFAULT_STATES,
+    MAX_STATES,
+    STATE_BYTES,
     STRATA,
     STRATUM_DOCS,
     CLibrary,
     assert_conforms,
     check_filter,
     check_states,
+    states_over_limit,
 )
 from cbfverify.conformance.tolerance import (
     SOLVER_TOLERANCE_PRESETS,
@@ -123,10 +126,12 @@ __all__ = [
     "DEFAULT_STATES",
     "EXTREME_HI",
     "EXTREME_LO",
+    "MAX_STATES",
     "NOISE_FACTOR",
     "NOISE_RTOL",
     "PROBLEMS",
     "SOLVER_TOLERANCE_PRESETS",
+    "STATE_BYTES",
     "STRATA",
     "STRATUM_DOCS",
     "TOLERANCE_FACTOR",
@@ -141,4 +146,5 @@ __all__ = [
     "c_filter",
     "check_filter",
     "check_states",
+    "states_over_limit",
 ]

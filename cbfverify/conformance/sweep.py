@@ -36,13 +36,30 @@ from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType
 from cbfverify.params import FilterParams, resolve_params
 from cbfverify.progress import Progress
 
-__all__ = ["DEFAULT_STATES", "STRATA", "CLibrary", "assert_conforms", "check_filter", "check_states"]
+__all__ = [
+    "DEFAULT_STATES",
+    "MAX_STATES",
+    "STATE_BYTES",
+    "STRATA",
+    "CLibrary",
+    "assert_conforms",
+    "check_filter",
+    "check_states",
+    "states_over_limit",
+]
 
 FloatArray = NDArray[np.float64]
 Caller = InProcessCaller | IsolatedCaller
 
 #: Default number of states of :func:`check_filter`, split evenly over the strata.
 DEFAULT_STATES = 100_000
+#: The most states of one :func:`check_filter` (and ``cbfverify check --states``): 100 x the default.
+#: The sweep holds every state of every stratum with its reference at once, :data:`STATE_BYTES` each,
+#: so ``states=10**12`` failed to allocate or was killed by the system; refused before any work instead.
+MAX_STATES = 10_000_000
+#: Peak memory per state of the sweep: 380 to 460 bytes measured (the growth of the peak resident
+#: size from 20,000 to 200,000 and to 1,000,000 states, ``/usr/bin/time -f %M``, isolated and in process).
+STATE_BYTES = 460
 #: States per call of the implementation (fixed, so that the same seed gives the same batches).
 DEFAULT_BATCH = 1024
 #: Seconds the isolated implementation may take per batch before it counts as hung (``--timeout``).
@@ -153,6 +170,18 @@ def _check_int(name: str, value: object, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
         raise InvalidArgument(f"{name}={value!r} must be an integer >= {lo}")
     return int(value)
+
+
+def states_over_limit(states: int) -> str | None:
+    """Why ``states`` are too many for one check (above :data:`MAX_STATES`, with the memory they would take).
+
+    ``None`` when they are not. The message follows the name of the argument or option
+    (``"states="`` in :func:`check_filter`, ``"--states "`` in ``cbfverify check``).
+    """
+    if states <= MAX_STATES:
+        return None
+    return (f"{states:,} is above MAX_STATES = {MAX_STATES:,}: the sweep holds every state and its reference at "
+            f"once, about {STATE_BYTES} bytes each: {states * STATE_BYTES / 1e9:.3g} GB of memory")
 
 
 def _check_seconds(name: str, value: object) -> float | None:
@@ -482,7 +511,8 @@ def check_filter(
     params
         The parameters ``fn`` implements; Table I when omitted.
     states
-        Total number of states, split evenly over the strata (:data:`STRATA`).
+        Total number of states, split evenly over the strata (:data:`STRATA`); at most
+        :data:`MAX_STATES`.
     seed
         Seed of the sweep and of the shrinking; the same seed gives the same report.
     scalar
@@ -525,7 +555,8 @@ def check_filter(
     InvalidType
         If ``fn`` is not callable.
     InvalidArgument
-        Invalid options, or ``fn`` raises on a probe batch of ordinary states (a wrong signature).
+        Invalid options (``states`` above :data:`MAX_STATES`: the message says how much
+        memory they would take), or ``fn`` raises on a probe batch of ordinary states (a wrong signature).
     InvalidShape
         If ``fn`` returns something other than an ``(N, 2)`` array (or a pair).
     FilterUnderTestError
@@ -541,6 +572,9 @@ def check_filter(
     check_problem_params(prob, prm)
     tol = _tolerance(tolerance, rtol, atol)
     n_total = _check_int("states", states, 1)
+    too_many = states_over_limit(n_total)
+    if too_many:
+        raise InvalidArgument(f"states={too_many}")
     seed = _check_int("seed", seed, 0)
     batch_size = _check_int("batch_size", batch_size, 1)
     if min_states is not None:
