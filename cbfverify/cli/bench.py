@@ -15,8 +15,10 @@ from cbfverify.cli._common import (
     finite_float,
     nonneg_int,
     params_from,
+    path_text,
     positive_int,
     refuse_changed,
+    refuse_repeated,
     remember_defaults,
 )
 from cbfverify.errors import InvalidArgument
@@ -69,8 +71,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--sides", type=positive_int, default=bench.DEFAULT_SIDES,
                    help=f"sides of the inscribed polygon replacing the disk of (17) in OSQP "
                    f"(default {bench.DEFAULT_SIDES}; 3 to {bench.MAX_SIDES:,})")
-    p.add_argument("--json", metavar="PATH", help="write the results as JSON ('-': standard output)")
-    p.add_argument("--figure", metavar="PATH",
+    p.add_argument("--json", metavar="PATH", type=path_text, help="write the results as JSON ('-': standard output)")
+    p.add_argument("--figure", metavar="PATH", type=path_text,
                    help="write the latency histogram to PATH (.png, .svg or .pdf, in an existing folder; a "
                    "directory: PATH/latency.png, the directory created if missing), the raw latencies beside it "
                    "as .npz; each must differ from --json")
@@ -132,14 +134,6 @@ def figure_path(text: str) -> Path:
     return checked
 
 
-def _refuse_repeated(option: str, values: list[int]) -> None:
-    """Raise :class:`InvalidArgument` when ``values`` lists one twice (it would be run and reported twice)."""
-    twice = sorted({v for v in values if values.count(v) > 1})
-    if twice:
-        raise InvalidArgument(f"{option} {' '.join(map(str, values))} lists a value twice: "
-                              f"{', '.join(map(str, twice))}")
-
-
 def _config(args: argparse.Namespace) -> bench.BenchConfig:
     """The :class:`cbfverify.bench.BenchConfig` of Fig. 4's comparison (its sizes and methods validated)."""
     calls = args.calls or (QUICK_CALLS if args.quick else 1000)
@@ -153,7 +147,7 @@ def _config(args: argparse.Namespace) -> bench.BenchConfig:
 def run(args: argparse.Namespace) -> int:
     if args.obstacles:
         refuse_changed(args, _NOT_WITH_OBSTACLES, "--obstacles times the several-obstacle filter on random scenes")
-        _refuse_repeated("--obstacles", args.obstacles)
+        refuse_repeated("--obstacles", args.obstacles)
     # The configuration first (a size above its limit, a method listed twice), before any output
     # path is checked or a --figure directory created.
     cfg = None if args.obstacles else _config(args)

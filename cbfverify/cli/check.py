@@ -13,8 +13,10 @@ from cbfverify.cli._common import (
     finite_float,
     nonneg_int,
     params_from,
+    path_text,
     positive_int,
     refuse_changed,
+    refuse_repeated,
     remember_defaults,
 )
 from cbfverify.errors import CBFVerifyError, FilterUnderTestError, VerificationError
@@ -23,13 +25,6 @@ from cbfverify.output import check_distinct_files, check_output_path, write_text
 #: The single obstacle's options, which --scene replaces (refused there when changed).
 _NOT_WITH_SCENE = ("obstacle_center", "obstacle_radius")
 
-#: The most states a check takes (``--states``): 100 x the default. The sweep holds every state of
-#: every stratum with its reference at once, :data:`STATE_BYTES` each, so ``--states 1e12`` failed to
-#: allocate (exit status 3) or was killed by the system; refused before any work instead.
-MAX_STATES = 10_000_000
-#: Peak memory per state of the sweep: 380 to 460 bytes measured (the growth of the peak resident
-#: size from 20,000 to 200,000 and to 1,000,000 states, ``/usr/bin/time -f %M``, isolated and in process).
-STATE_BYTES = 460
 #: The longest ``--timeout`` (seconds): a week. The isolated filter's answer is awaited with it,
 #: and the system's wait overflows far above it (``--timeout 1e300`` was an internal error).
 MAX_TIMEOUT = 7 * 24 * 3600.0
@@ -73,17 +68,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "3 on an internal error, 4 when the filter under test terminated its process, crashed or timed out.",
     )
     p.add_argument("target", nargs="?", metavar="MODULE:FUNCTION", help="the Python implementation to check")
-    p.add_argument("--c-library", metavar="PATH", help="shared library holding a C implementation")
+    p.add_argument("--c-library", metavar="PATH", type=path_text, help="shared library holding a C implementation")
     p.add_argument("--symbol", metavar="NAME", help="name of the C function in --c-library")
     p.add_argument("--scalar", action="store_true", help="FUNCTION takes six floats and returns a pair")
     p.add_argument("--states", type=positive_int, default=conformance.DEFAULT_STATES,
                    help=f"states, split evenly over the strata (default {conformance.DEFAULT_STATES:,}; at most "
-                   f"{MAX_STATES:,}, about {MAX_STATES * STATE_BYTES / 1e9:.2g} GB of memory)")
+                   f"{conformance.MAX_STATES:,}, about {conformance.MAX_STATES * conformance.STATE_BYTES / 1e9:.2g} GB "
+                   "of memory)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the sweep and the shrinking (default 0)")
     p.add_argument("--stratum", action="append", choices=conformance.STRATA, metavar="NAME",
                    help="check only this stratum (repeatable, each stratum once; default all: "
                    + ", ".join(conformance.STRATA) + ")")
-    p.add_argument("--json", metavar="PATH",
+    p.add_argument("--json", metavar="PATH", type=path_text,
                    help="write the JSON report here ('-': standard output; not the --scene or --c-library file)")
     t = p.add_argument_group("tolerance: |got - expected| <= K B + 2 ulp + atol + rtol s, s = max(|u_ref|, "
                              "|u_target|) (default: the strict model, atol = rtol = 0)")
@@ -99,7 +95,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     r.add_argument("--input-box", type=_positive_float, nargs=2, metavar=("UX", "UY"),
                    help="box input limits |ux| <= UX, |uy| <= UY instead of the disk: min |u - u_nom|^2 over the "
                         "ECBF half-planes and the box (implies --problem joint; --problem qp drops the safeguard)")
-    r.add_argument("--scene", metavar="FILE.json",
+    r.add_argument("--scene", metavar="FILE.json", type=path_text,
                    help="several obstacles (docs/schema/scene.schema.json); FUNCTION(p, v, u_nom, centers, radii)")
     x = p.add_argument_group("isolation, budget, progress")
     x.add_argument("--timeout", type=_positive_float, default=60.0,
@@ -146,17 +142,14 @@ def _tolerance(args: argparse.Namespace) -> conformance.Tolerance:
 
 
 def _check_sizes(args: argparse.Namespace) -> None:
-    """Raise :class:`_Usage` for a size beyond its limit or a stratum given twice, before any work."""
-    if args.states > MAX_STATES:
-        raise _Usage(f"--states {args.states:,} is above MAX_STATES = {MAX_STATES:,}: the sweep holds every state "
-                     f"and its reference at once, about {STATE_BYTES} bytes each: "
-                     f"{args.states * STATE_BYTES / 1e9:.3g} GB of memory here")
+    """Refuse a size beyond its limit (:class:`_Usage`) or a stratum given twice, before any work."""
+    # The library's limit and message (conformance.MAX_STATES), before the paths and the target are checked.
+    too_many = conformance.states_over_limit(args.states)
+    if too_many:
+        raise _Usage(f"--states {too_many}")
     if args.timeout > MAX_TIMEOUT:
         raise _Usage(f"--timeout {args.timeout:g} is above {MAX_TIMEOUT:,.0f} s (a week)")
-    twice = sorted({s for s in args.stratum or () if args.stratum.count(s) > 1})
-    if twice:
-        # it would be sampled and reported twice, as a second row of the same name
-        raise _Usage(f"--stratum {', '.join(twice)} given twice: give each stratum once")
+    refuse_repeated("--stratum", args.stratum or ())
 
 
 def run(args: argparse.Namespace) -> int:

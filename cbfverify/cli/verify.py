@@ -8,7 +8,15 @@ import sys
 
 from cbfverify import verify
 from cbfverify.claims import Report
-from cbfverify.cli._common import ExitStatus, add_params_options, nonneg_int, params_from, positive_int
+from cbfverify.cli._common import (
+    ExitStatus,
+    add_params_options,
+    nonneg_int,
+    params_from,
+    path_text,
+    positive_int,
+    refuse_repeated,
+)
 from cbfverify.cli._distributed import add_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
 from cbfverify.output import check_distinct_files, check_output_path
@@ -31,8 +39,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help=f"states per large sweep (default {verify.DEFAULT_STATES:,}; "
                    f"{verify.QUICK_STATES:,} with --quick)")
     p.add_argument("--quick", action="store_true", help="the CI budget: every proof, smaller sweeps")
-    p.add_argument("--json", metavar="PATH", help="write the JSON report here ('-': standard output)")
-    p.add_argument("--markdown", metavar="PATH", help="write the Markdown report here ('-': standard output)")
+    p.add_argument("--json", metavar="PATH", type=path_text, help="write the JSON report here ('-': standard output)")
+    p.add_argument("--markdown", metavar="PATH", type=path_text,
+                   help="write the Markdown report here ('-': standard output)")
     p.add_argument("--wide", action="store_true",
                    help="print the full evidence in the table instead of fitting it to the terminal width")
     p.add_argument("--check", action="append", metavar="NAME", help="run only this check (repeatable)")
@@ -61,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         for spec in verify.registered_checks():
             print(f"{spec.name:24s} {spec.description}")
         return ExitStatus.OK
+    # A check named twice would run once, silently: refused as every command refuses a value listed twice.
+    refuse_repeated("--check", args.check or ())
     # Every output path is checked before the (possibly long) run.
     if args.json == "-" and args.markdown == "-":
         raise InvalidArgument("--json - and --markdown - cannot both write to standard output")
