@@ -71,7 +71,10 @@ DASK_EXTRA_HINT = "pip install -e '.[dask]'"
 #: scheduler on a loaded machine, short enough that a wrong address fails while the user watches.
 CONNECT_TIMEOUT = 15.0
 #: Version of the checkpoint layout (bumped when the file format changes: old checkpoints are refused).
-CHECKPOINT_FORMAT = 1
+#: 2: every chunk file's header holds the SHA-256 of its body (``body_sha256``), checked on read; and the
+#: trial draws of the sweep, the several-obstacle study and sd-conservatism seed from the chunk's whole
+#: SeedSequence (format 1's chunks of those drew from one 32-bit word of it).
+CHECKPOINT_FORMAT = 2
 #: The checkpoint directory's own record: the root seed of the run that first used it (:class:`Checkpoint`).
 ROOT_FILE = "checkpoint.json"
 
@@ -205,22 +208,59 @@ def _decode(value: Any, arrays: Mapping[str, np.ndarray]) -> Any:
     return value
 
 
+def _body_digest(body: Any, arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 of a chunk file's body: its JSON text, then every array (name, dtype, shape, bytes) by name.
+
+    The zip's CRC only catches a damaged member; this also catches a body that was rewritten whole (an
+    edited count, an emptied body under the original header), which would otherwise be reused.
+    """
+    h = hashlib.sha256(json.dumps(body).encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(json.dumps([name, a.dtype.str, list(a.shape)]).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def _to_bytes(result: Mapping[str, Any], header: Mapping[str, Any]) -> bytes:
     arrays: dict[str, np.ndarray] = {}
     body = _encode(result, arrays)
     # json writes floats by repr (exact round trip) and keeps inf/nan as Infinity/NaN.
     # keys keep their order (no sort_keys): the decoded result must equal _normalize's, order included
-    meta = json.dumps({"header": dict(header), "body": body})
+    meta = json.dumps({"header": {**header, "body_sha256": _body_digest(body, arrays)}, "body": body})
     buf = io.BytesIO()
     np.savez(buf, __meta__=np.array(meta), **arrays)  # type: ignore[arg-type]  # numpy's stub misreads **kwargs
     return buf.getvalue()
 
 
+class _Damaged(Exception):
+    """A chunk file that reads but is not what :func:`_to_bytes` wrote (its message says how)."""
+
+
 def _from_bytes(data: bytes) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A chunk file's ``(header, result)``; :class:`_Damaged` if its structure or body digest is wrong.
+
+    Unreadable bytes (not a zip, a bad CRC) raise whatever numpy or json raises.
+    """
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        if "__meta__" not in z.files:
+            raise _Damaged("no '__meta__' member")
         arrays = {k: z[k] for k in z.files if k != "__meta__"}
         meta = json.loads(str(z["__meta__"]))
-    return meta["header"], _decode(meta["body"], arrays)
+    if not isinstance(meta, dict) or not isinstance(meta.get("header"), dict) or not isinstance(meta.get("body"), dict):
+        raise _Damaged("its '__meta__' is not {'header': {...}, 'body': {...}}")
+    header, body = meta["header"], meta["body"]
+    for name, kind in (("sha256", str), ("index", int), ("size", int), ("body_sha256", str)):
+        value = header.get(name)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise _Damaged(f"its header's {name!r} is {'missing' if value is None else repr(value)}")
+    if _body_digest(body, arrays) != header["body_sha256"]:
+        raise _Damaged("its body does not match the SHA-256 in its header")
+    try:
+        result = _decode(body, arrays)
+    except (KeyError, TypeError) as err:  # an array reference to no member (cannot pass the digest unless forged)
+        raise _Damaged(f"its body refers to a missing array ({err})") from None
+    return header, result
 
 
 def _normalize(result: Mapping[str, Any]) -> dict[str, Any]:
@@ -258,8 +298,11 @@ class Checkpoint:
 
     ``DIR/<check id>/key.json`` records what the chunks were computed for (check id, the
     parameters the caller names, cbfverify's version, the chunk plan, the root seed) and its
-    SHA-256; every chunk file ``chunk-NNNNNN.npz`` repeats the hash. A run whose key differs is
-    refused with the fields that differ, never mixed in.
+    SHA-256; every chunk file ``chunk-NNNNNN.npz`` repeats the hash, and holds the SHA-256 of its own
+    body (``body_sha256``), checked on read. A run whose key differs is refused with the fields that
+    differ, never mixed in; a chunk file whose body, header or structure is not what was written is
+    refused as damaged, naming the file (:class:`~cbfverify.errors.CheckpointError`, exit status 2).
+    A checkpoint of another :data:`CHECKPOINT_FORMAT` is refused as such.
 
     ``DIR/checkpoint.json`` (:data:`ROOT_FILE`) records the root seed of the run that first
     used the directory: a run with another seed is refused when it opens its first check, before
@@ -318,9 +361,16 @@ class Checkpoint:
             try:
                 stored = json.loads(path.read_text())
                 seed = stored["root_seed"]
-            except (OSError, ValueError, KeyError, TypeError, RecursionError) as err:
+                fmt = stored.get("format")
+            except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as err:
                 raise CheckpointError(f"checkpoint file {str(path)!r} is damaged ({type(err).__name__}: {err}); "
                                       "delete the directory, or use another --checkpoint directory") from None
+            if fmt != CHECKPOINT_FORMAT:
+                # Before any work, and before a key: every check directory of it is of that format.
+                raise self._refuse(f"checkpoint={str(self.root)!r} was written in checkpoint format {fmt!r}; this "
+                                   f"cbfverify reads format {CHECKPOINT_FORMAT} only (its chunk files carry a digest "
+                                   "of their contents, and some checks draw other trials): delete the directory, or "
+                                   "use another --checkpoint directory")
             if seed != root_seed:
                 raise self._refuse(f"checkpoint={str(self.root)!r} holds the chunks of another run, with seed "
                                    f"{seed!r}; this run's seed is {root_seed!r}: they are not mixed in: use another "
@@ -352,6 +402,12 @@ class Checkpoint:
             self._check_root_seed(full["root_seed"])
             if kfile.exists():
                 stored = _read_key(kfile)
+                if stored["key"].get("format") != CHECKPOINT_FORMAT:
+                    raise self._refuse(
+                        f"checkpoint={str(self.root)!r}: the chunks of {check_id!r} are in checkpoint format "
+                        f"{stored['key'].get('format')!r}; this cbfverify reads format {CHECKPOINT_FORMAT} only (its "
+                        f"chunk files carry a digest of their contents, and some checks draw other trials): delete "
+                        f"{str(d)!r} to recompute, or use another --checkpoint directory")
                 if stored["sha256"] != digest:
                     old = stored["key"]
                     diff = sorted(k for k in set(old) | set(full) if old.get(k) != full.get(k))
@@ -414,11 +470,17 @@ class _Store:
             return None
         try:
             header, body = _from_bytes(path.read_bytes())
+        except _Damaged as err:  # reads, but is not a chunk file as written: refused, never reused or crashed on
+            raise CheckpointError(f"checkpoint file {str(path)!r} is damaged ({err}); delete it to recompute") \
+                from None
         except Exception as err:  # a damaged file is refused, not silently recomputed
             raise CheckpointError(f"checkpoint file {str(path)!r} is unreadable ({err}); delete it to recompute") \
                 from err
-        if header.get("sha256") != self.digest or header.get("index") != chunk.index:
+        if header["sha256"] != self.digest or header["index"] != chunk.index:
             raise self.checkpoint._refuse(f"checkpoint file {str(path)!r} belongs to another run; it is not mixed in")
+        if header["size"] != chunk.size:
+            raise CheckpointError(f"checkpoint file {str(path)!r} is damaged (its header's size {header['size']} is "
+                                  f"not the chunk's {chunk.size}); delete it to recompute")
         return body
 
     def save(self, chunk: Chunk, result: Mapping[str, Any]) -> None:
@@ -447,6 +509,9 @@ class Executor:
         #: messages of the DistributedError / CheckpointError raised inside runs: a check that hits one
         #: is reported as crashed by verify.run; the command line reads them to exit with status 2.
         self.failures: list[str] = []
+        #: functions called when the ``with`` block ends, after :meth:`close` (the command line restores
+        #: the log levels it changed for the run here: Dask logs the lost connection while closing too).
+        self.on_exit: list[Callable[[], None]] = []
 
     def completed(self, fn: ChunkFn, chunks: Sequence[Chunk]) -> Iterator[tuple[int, Mapping[str, Any]]]:
         """Run ``fn`` on every chunk; yield ``(position in chunks, result)`` as each finishes."""
@@ -467,7 +532,11 @@ class Executor:
         # The block is one run: if another run's chunks refused it, what it wrote goes (Checkpoint).
         if self.checkpoint is not None and self.checkpoint.refused:
             self.checkpoint.discard_created()
-        self.close()
+        try:
+            self.close()
+        finally:
+            while self.on_exit:
+                self.on_exit.pop()()
 
     def describe(self) -> str:
         """One line for logs: the backend and its size."""
@@ -535,11 +604,17 @@ class DaskExecutor(Executor):
                 try:
                     result = fut.result()
                 except distributed.client.FutureCancelledError as err:
-                    raise DistributedError(f"a chunk was cancelled by the scheduler at {self.address!r}: {err}") \
+                    # Dask cancels every future when the client loses the scheduler: that is a lost
+                    # connection, not a cancellation by the scheduler, and is said as one (in one line).
+                    if getattr(err, "reason", None) == "scheduler-connection-lost":
+                        raise DistributedError(f"lost the connection to the Dask scheduler at {self.address!r} "
+                                               "(it stopped or became unreachable mid-run)") from err
+                    why = getattr(err, "reason", None) or " ".join(str(err).split())
+                    raise DistributedError(f"a chunk was cancelled by the scheduler at {self.address!r} ({why})") \
                         from err
                 except distributed.comm.CommClosedError as err:  # not OSError: a chunk's own I/O error is its own
                     raise DistributedError(f"lost the connection to the Dask scheduler at {self.address!r}: "
-                                           f"{err}") from err
+                                           f"{' '.join(str(err).split())}") from err
                 except distributed.scheduler.KilledWorker as err:
                     raise DistributedError(f"a chunk killed every worker that ran it (scheduler {self.address!r}): "
                                            f"{err}") from err

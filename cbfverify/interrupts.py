@@ -14,13 +14,19 @@ Two parts, used by every long-running command:
   (marked ``interrupted=True``). A caller that does not look for it stops as on any
   Ctrl-C; the command line catches it and writes the partial report, marked
   ``"interrupted": true``, to the requested outputs (atomically), then exits 130.
+
+:func:`deferred_interrupts` holds the two signals over a step that must not be split (a
+command putting its several output files in place), and delivers them after it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import signal
+from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["Interrupted"]
+__all__ = ["Interrupted", "deferred_interrupts"]
 
 
 class Interrupted(KeyboardInterrupt):
@@ -38,3 +44,41 @@ class Interrupted(KeyboardInterrupt):
     def __init__(self, partial: Any, message: str = "interrupted") -> None:
         super().__init__(message)
         self.partial = partial
+
+
+@contextlib.contextmanager
+def deferred_interrupts() -> Iterator[None]:
+    """Hold Ctrl-C (SIGINT) and SIGTERM for the duration of the block, then deliver them.
+
+    For a step that must not be split, such as putting several finished files in place
+    (:func:`cbfverify.output.staged_dir`): a signal that arrives inside the block is
+    recorded, and raised again with :func:`signal.raise_signal` once the previous handlers are
+    restored, so it has its usual effect (``KeyboardInterrupt``, the command line's SIGTERM
+    handler) right after the block. The block must be short: it cannot be interrupted.
+    Outside the main thread, where Python cannot install handlers, the block runs unprotected.
+    """
+    pending: list[int] = []
+
+    def hold(signum: int, frame: Any) -> None:
+        pending.append(signum)
+
+    previous: dict[int, Any] = {}
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old = signal.getsignal(sig)
+            if old is None:  # a handler installed from C: it could not be put back, so it is left alone
+                continue
+            signal.signal(sig, hold)
+            previous[sig] = old
+    except ValueError:  # not the main thread
+        for held, handler in previous.items():
+            signal.signal(held, handler)
+        yield
+        return
+    try:
+        yield
+    finally:
+        for held, handler in previous.items():
+            signal.signal(held, handler)
+        for signum in dict.fromkeys(pending):
+            signal.raise_signal(signum)

@@ -14,6 +14,11 @@ writer of cbfverify goes through this module:
   reader sees either the previous file or the complete new one -- never a truncated
   one, even on Ctrl-C or a full disk.
 * ``"-"`` means standard output (:data:`STDOUT`) for the text formats.
+* :func:`staged_dir` is for a command that writes several files into one directory: they
+  are written into a staging directory first and put in place together, in one step that
+  Ctrl-C and SIGTERM cannot split (:func:`cbfverify.interrupts.deferred_interrupts`); the
+  command's own file names that the run did not write are removed in that step, so the
+  directory never mixes two runs' outputs.
 * :func:`save_figure` writes matplotlib figures byte-reproducibly (fixed
   ``svg.hashsalt``, no date or software metadata), atomically; :func:`save_npz`
   writes ``.npz`` archives atomically, every member with a fixed date.
@@ -23,14 +28,16 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import sys
 import tempfile
 import zipfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 from cbfverify.errors import OutputPathError
+from cbfverify.interrupts import deferred_interrupts
 
 __all__ = [
     "FIGURE_RC",
@@ -46,6 +53,7 @@ __all__ = [
     "reproducible_figures",
     "save_figure",
     "save_npz",
+    "staged_dir",
     "write_bytes",
     "write_stdout",
     "write_text",
@@ -268,6 +276,66 @@ def atomic_path(path: str | os.PathLike[str], *, option: str = "output") -> Iter
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+
+
+#: Prefix of :func:`staged_dir`'s staging directories.
+STAGING_PREFIX = ".cbfverify-staging-"
+
+
+@contextlib.contextmanager
+def staged_dir(out: str | os.PathLike[str], owned: Collection[str], *, option: str = "output") -> Iterator[Path]:
+    """A staging directory for the files of ``out``; on success they replace ``out``'s in one step.
+
+    The block writes its files (plain files, no sub-directories) into the staging directory it
+    is given. When it ends normally, every file written there is renamed into ``out``
+    (:func:`os.replace`, over the previous file of that name), and every name of ``owned`` (the
+    command's own output names) that this run did not write is removed from ``out``; the
+    renames and removals run inside :func:`cbfverify.interrupts.deferred_interrupts`, so Ctrl-C
+    or SIGTERM cannot leave ``out`` holding part of this run's files next to part of the
+    previous run's. Any other file in ``out`` (the user's) is never touched. If the block
+    raises (KeyboardInterrupt included), the staging directory is removed and ``out`` is left
+    as it was.
+
+    The staging directory is inside ``out`` (hidden, :data:`STAGING_PREFIX`), not beside it:
+    on the same file system as ``out``'s files (so the renames are renames, not copies), and in
+    the folder :func:`check_output_dir` probed for writing before the work, where ``out``'s
+    parent may not be writable at all.
+
+    Parameters
+    ----------
+    out
+        The output directory (checked with :func:`check_output_dir` before the work).
+    owned
+        The file names this command writes into ``out`` in any run.
+    option
+        The option that named ``out``, for messages.
+
+    Raises
+    ------
+    OutputPathError
+        The staging directory cannot be created, or a file cannot be put in place.
+    """
+    target = Path(out)
+    try:
+        stage = Path(tempfile.mkdtemp(dir=target, prefix=STAGING_PREFIX))
+    except OSError as err:
+        raise OutputPathError(f"{option} {str(target)!r}: cannot write ({err.strerror or err})") from None
+    try:
+        yield stage
+        written = sorted(p.name for p in stage.iterdir() if p.is_file() and not p.name.startswith("."))
+        with deferred_interrupts():
+            for name in written:
+                src, dst = stage / name, target / name
+                os.chmod(src, _mode_for(dst))
+                os.replace(src, dst)
+            for name in sorted(set(owned) - set(written)):
+                stale = target / name
+                if stale.is_file() or stale.is_symlink():
+                    stale.unlink()
+    except OSError as err:
+        raise OutputPathError(f"{option} {str(target)!r}: cannot write ({err.strerror or err})") from None
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def write_bytes(path: str | os.PathLike[str], data: bytes, *, option: str = "output") -> Path:

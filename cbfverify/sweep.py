@@ -31,6 +31,7 @@ import functools
 import itertools
 import json
 import math
+import textwrap
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -47,7 +48,7 @@ from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter
 from cbfverify.intersample import enclose_min_h
 from cbfverify.nominal import nominal_pd
-from cbfverify.output import atomic_path, check_output_dir, save_figure, save_npz, write_text
+from cbfverify.output import atomic_path, check_output_dir, save_figure, save_npz, staged_dir, write_text
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
 from cbfverify.sampled_data import in_second_order_set
@@ -57,7 +58,9 @@ __all__ = [
     "EXCEED_REL",
     "MAX_ATTRIBUTED",
     "MAX_OBSTACLE_RADIUS",
+    "MAX_RUN_CHUNKS",
     "MEASURES",
+    "OUTPUT_NAMES",
     "S2_DRAWS_PER_STATE",
     "SWEEP_PARAMETERS",
     "HORIZON",
@@ -78,6 +81,9 @@ TABLE_I: dict[str, float] = {"lam": 1.0, "u_max": 2.0, "dt": 0.01, "obstacle_rad
 HORIZON = 20.0
 #: Trials per chunk: a few seconds of the sampled-data filter's per-step Python loop.
 TRIAL_CHUNK = 250
+# How a trial block is drawn, in the checkpoint key (a checkpoint of another draw is refused): from the
+# block's whole seed sequence; the first draw seeded draw_trials with one 32-bit word of it.
+_TRIAL_DRAW = "draw_trials(chunk_seed sequence)/2"
 #: S2 states per chunk (the enclosure is ~10^6 states/s; 20,000 keeps a chunk well under a second).
 STATE_CHUNK = 20_000
 #: Collisions of the paper's filter attributed per chunk of trials (each costs a continuous-time
@@ -111,6 +117,16 @@ MEASURES: dict[str, str] = {
     "norm_exceedance_rate": "||u*|| > U_max rate on S2",
     "worst_dip_lo": "worst certified intersample min h (lower bound)",
 }
+#: Every file name a sweep writes into ``--out`` (in some run): after a run, those of them it did
+#: not write (the sampled-data heat map of a run with ``--no-sampled-data``) are removed, so that
+#: ``--out`` holds one run's outputs; no other file there is touched.
+OUTPUT_NAMES: tuple[str, ...] = ("sweep.parquet", "sweep.csv", "sweep.json", "heatmaps.npz",
+                                 *(f"heatmap_{m}.{ext}" for m in MEASURES for ext in ("png", "svg")))
+#: Most chunks (of :data:`TRIAL_CHUNK` trials or :data:`STATE_CHUNK` states) one run plans, over all its
+#: grid points. The plan and the chunks' results are held in the client (~1-2 kB a chunk), and
+#: 200,000 chunks are about a week of one core (a trial chunk takes a few seconds): the bound keeps a
+#: typo such as ``--trials 1e9`` over four points (16 million chunks, GBs of plan) a usage error.
+MAX_RUN_CHUNKS = 200_000
 
 
 def _values(name: str, value: Any) -> tuple[float, ...]:
@@ -266,11 +282,19 @@ def s2_states(rng: np.random.Generator, n: int, params: FilterParams, *, grazing
 
 # ---- chunk functions (run on the workers) -------------------------------------------------------
 
+def _block_trials(seed: int, block: int, size: int, protocol: mc.Protocol) -> mc.TrialSet:
+    """The first ``size`` trials of block ``block`` (of :data:`TRIAL_CHUNK`) of root ``seed`` under ``protocol``.
+
+    Drawn from the block's whole seed sequence ``chunk_seed(seed, "sweep/trials", block)``: one 32-bit
+    word of it as an integer seed made blocks 115,804 and 118,488 of seed 0 the same trials.
+    """
+    return mc.draw_trials(size, chunk_seed(seed, "sweep/trials", block), protocol)
+
+
 def _trials_chunk(chunk: Chunk, *, protocols: tuple[mc.Protocol, ...], seed: int, sampled: bool) -> dict[str, Any]:
     prot = protocols[int(chunk.group)]
     # the same trials at every grid point: the seed names the block of trials, not the point
-    block = chunk_seed(seed, "sweep/trials", chunk.start // TRIAL_CHUNK)
-    trials = mc.draw_trials(chunk.size, int(block.generate_state(1)[0]), prot)
+    trials = _block_trials(seed, chunk.start // TRIAL_CHUNK, chunk.size, prot)
     rows = [mc.Row("filter", safety_filter)]
     if sampled:
         row = mc.sampled_data_row(prot.dt)
@@ -349,16 +373,21 @@ class SweepResult:
         table = pa.Table.from_pylist(flat)
         table = table.replace_schema_metadata({"cbfverify": json.dumps({k: v for k, v in self.to_dict().items()
                                                                         if k != "rows"})})
-        files = [d / "sweep.parquet", d / "sweep.csv", d / "sweep.json"]
-        # Every file atomically (cbfverify.output): an interrupted write never leaves half a table.
-        with atomic_path(files[0], option="--out") as tmp:
-            pq.write_table(table, tmp)
-        with atomic_path(files[1], option="--out") as tmp, tmp.open("w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=cols)
-            w.writeheader()
-            w.writerows(flat)
-        write_text(files[2], json.dumps(self.to_dict(), indent=1, default=str) + "\n", option="--out")
-        return files + plot_heatmaps(self, d)
+        # All files into a staging directory, then put in place together (cbfverify.output.staged_dir): an
+        # interrupt while the figures are drawn (1-2 s) leaves the previous run's files, not a mix of
+        # two runs; and the names this run does not write (sd_rate's map without the sampled-data row)
+        # are removed with the same step.
+        with staged_dir(d, OUTPUT_NAMES, option="--out") as stage:
+            files = [stage / "sweep.parquet", stage / "sweep.csv", stage / "sweep.json"]
+            with atomic_path(files[0], option="--out") as tmp:
+                pq.write_table(table, tmp)
+            with atomic_path(files[1], option="--out") as tmp, tmp.open("w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=cols)
+                w.writeheader()
+                w.writerows(flat)
+            write_text(files[2], json.dumps(self.to_dict(), indent=1, default=str) + "\n", option="--out")
+            files += plot_heatmaps(self, stage)
+        return [d / f.name for f in files]
 
 
 def _flat(x: Any) -> Any:
@@ -367,23 +396,44 @@ def _flat(x: Any) -> Any:
     return x
 
 
-def check_settings(*, trials: int, states: int, seed: int) -> None:
+def _chunk_count(grid: Grid, *, trials: int, states: int) -> int:
+    """The chunks a run plans: ``ceil(trials / TRIAL_CHUNK) + ceil(states / STATE_CHUNK)`` per grid point."""
+    return len(grid.points()) * (-(-trials // TRIAL_CHUNK) + -(-states // STATE_CHUNK))
+
+
+def check_settings(*, trials: int, states: int, seed: int, grid: Grid | None = None) -> None:
     """Validate :func:`run_sweep`'s ``trials``, ``states`` and ``seed`` (before any work or output).
+
+    With ``grid``, also the size of the whole run: at most :data:`MAX_RUN_CHUNKS` chunks over all its
+    grid points (:func:`run_chunks_needed`).
 
     Raises
     ------
     InvalidArgument
         ``trials`` or ``states`` is not an integer >= 2 (``states`` is split into a uniform and a
-        grazing half, and the uniform half must not be empty), or ``seed`` is not a non-negative integer.
+        grazing half, and the uniform half must not be empty) or is above its bound per grid point
+        (:data:`cbfverify.montecarlo.MAX_TRIALS`, :data:`cbfverify.verify.MAX_STATES`), ``seed`` is
+        not a non-negative integer, or the run over ``grid`` would plan more than
+        :data:`MAX_RUN_CHUNKS` chunks.
     """
     # States per grid point: the bound of verify's sweeps (about a day of the two-core machine).
     for name, val, most in (("trials", trials, mc.MAX_TRIALS), ("states", states, MAX_STATES)):
         if isinstance(val, bool) or not isinstance(val, int) or val < 2:
             raise InvalidArgument(f"{name}={val!r} must be an integer >= 2")
         if val > most:  # --trials 1e300 would plan 10^297 chunks
-            raise InvalidArgument(f"{name}={float(val):.3g} is above {most:,} per grid point")
+            raise InvalidArgument(f"{name}={val:,} is above {most:,} per grid point")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InvalidArgument(f"seed={seed!r} must be a non-negative integer")
+    if grid is not None:
+        # The cap is on the run, not the point: the plan (and every chunk's result) is held in the
+        # client, so four points of 10^9 trials planned 16 million chunks and ran out of memory.
+        n = len(grid.points())
+        need = _chunk_count(grid, trials=trials, states=states)
+        if need > MAX_RUN_CHUNKS:
+            raise InvalidArgument(
+                f"the run would take {need:,} chunks ({n:,} grid point{'s' if n != 1 else ''} x ({trials:,} trials "
+                f"in chunks of {TRIAL_CHUNK:,} + {states:,} states in chunks of {STATE_CHUNK:,})), more than "
+                f"MAX_RUN_CHUNKS = {MAX_RUN_CHUNKS:,} per run: give fewer grid points, --trials or --states")
 
 
 def run_sweep(grid: Grid, *, trials: int = 1000, states: int = 20_000, seed: int = 0, sampled_data: bool = True,
@@ -407,10 +457,11 @@ def run_sweep(grid: Grid, *, trials: int = 1000, states: int = 20_000, seed: int
     executor, progress
         Where the chunks run (and are checkpointed), and the progress bars.
     """
-    check_settings(trials=trials, states=states, seed=seed)
+    check_settings(trials=trials, states=states, seed=seed, grid=grid)
     points = grid.points()
     protocols = tuple(grid.protocol(pt) for pt in points)
-    key = {"grid": grid.to_dict(), "trials": trials, "states": states, "sampled_data": sampled_data}
+    key = {"grid": grid.to_dict(), "trials": trials, "states": states, "sampled_data": sampled_data,
+           "trial_draw": _TRIAL_DRAW}
     mc_plan = plan_groups("sweep-montecarlo", {str(i): trials for i in range(len(points))}, TRIAL_CHUNK, seed)
     st_plan = plan_groups("sweep-states", {str(i): states for i in range(len(points))}, STATE_CHUNK, seed)
     mc_run = run_chunks(functools.partial(_trials_chunk, protocols=protocols, seed=seed, sampled=sampled_data),
@@ -463,20 +514,15 @@ def _row(point: Mapping[str, float], mcs: Sequence[Mapping[str, Any]], sts: Sequ
 
 # ---- figures ------------------------------------------------------------------------------------
 
-def _position(values: Sequence[float], x: float) -> float | None:
-    """Where ``x`` falls on a categorical axis of ``values`` (index units; log-interpolated), or None outside."""
-    v = np.asarray(values)
-    if x < v.min() or x > v.max():
-        return None
-    order = np.argsort(v)
-    return float(np.interp(np.log(x), np.log(v[order]), order.astype(float)))
-
-
 def plot_heatmaps(result: SweepResult, out: str | Path) -> list[Path]:
     """One heat map per measure (PNG + SVG, the arrays in ``heatmaps.npz``), Table I's point marked.
 
     x is the first swept parameter, y the second (one row if only one is swept); further swept
-    parameters give one panel per combination of their values.
+    parameters give one panel per combination of their values (the last varying fastest). The star
+    marks the cell whose every parameter, swept and fixed, is Table I's; a grid without that point
+    has no star. ``heatmaps.npz`` holds each measure as a ``(panel, y, x)`` array, ``axis_<name>``
+    for every swept parameter (its values in grid order) and ``panel_<name>`` for each panel
+    parameter (its value in each panel).
     """
     import matplotlib
 
@@ -494,13 +540,27 @@ def plot_heatmaps(result: SweepResult, out: str | Path) -> list[Path]:
     fixed = {n: getattr(grid, n)[0] for n in SWEEP_PARAMETERS if n not in axes}
     d = Path(out)
     files: list[Path] = []
-    arrays: dict[str, Any] = {f"axis_{xname}": np.asarray(xs)}
-    if yname:
-        arrays[f"axis_{yname}"] = np.asarray(ys)
+    # Every swept parameter's values (x, y and the panels'), and each panel's value of every panel
+    # parameter: the npz read alone names every cell of (panel, y, x).
+    arrays: dict[str, Any] = {f"axis_{n}": np.asarray(getattr(grid, n)) for n in axes}
+    for k, n in enumerate(rest):
+        arrays[f"panel_{n}"] = np.asarray([combo[k] for combo in panels])
+    # Table I's cell: only where every parameter, swept or fixed, is Table I's (no star otherwise).
+    star = None
+    if all(v == TABLE_I[n] for n, v in fixed.items()) and TABLE_I[xname] in xs \
+            and (yname is None or TABLE_I[yname] in ys):
+        star = (xs.index(TABLE_I[xname]), ys.index(TABLE_I[yname]) if yname else 0,
+                tuple(TABLE_I[n] for n in rest))
     for measure, label in MEASURES.items():
         if rows and measure not in rows[0]:
             continue
-        fig, axs = plt.subplots(1, len(panels), figsize=(1.6 + 1.3 * len(xs) * len(panels), 1.8 + 0.9 * len(ys)),
+        width = 1.6 + 1.3 * len(xs) * len(panels)
+        # The title wrapped to the figure's width (constrained_layout does not wrap a suptitle: one line of
+        # settings was clipped at both edges of a one-row figure): ~0.6 em a character at 9 pt.
+        title = [label, *textwrap.wrap(f"{result.trials:,} trials, {result.states:,} S2 states per point, seed "
+                                       f"{result.seed}; " + ", ".join(f"{n}={v:g}" for n, v in fixed.items()),
+                                       width=max(30, int(width * 72 / (9 * 0.6))))]
+        fig, axs = plt.subplots(1, len(panels), figsize=(width, 1.8 + 0.9 * len(ys) + 0.15 * (len(title) - 2)),
                                 squeeze=False, constrained_layout=True)
         data = np.full((len(panels), len(ys), len(xs)), np.nan)
         for r in rows:
@@ -524,17 +584,14 @@ def plot_heatmaps(result: SweepResult, out: str | Path) -> list[Path]:
                 ax.set_ylabel(_axis_label(yname))
             else:
                 ax.set_yticks([])
-            tx = _position(xs, TABLE_I[xname])
-            ty = _position(getattr(grid, yname), TABLE_I[yname]) if yname else 0.0
-            if tx is not None and ty is not None and all(c == TABLE_I[n] for n, c in zip(rest, combo, strict=True)):
-                ax.plot(tx, ty, marker="*", ms=16, mfc="none", mec="red", mew=1.5, ls="none",
+            if star is not None and combo == star[2]:
+                ax.plot(star[0], star[1], marker="*", ms=16, mfc="none", mec="red", mew=1.5, ls="none",
                         label="Table I (" + ", ".join(f"{n}={TABLE_I[n]:g}" for n in axes) + ")")
                 ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
             if rest:
                 ax.set_title(", ".join(f"{n}={c:g}" for n, c in zip(rest, combo, strict=True)), fontsize=9)
         fig.colorbar(im, ax=list(axs[0]), label=label)
-        fig.suptitle(f"{label}\n{result.trials} trials, {result.states} S2 states per point, seed {result.seed}; "
-                     + ", ".join(f"{n}={v:g}" for n, v in fixed.items()), fontsize=9)
+        fig.suptitle("\n".join(title), fontsize=9)
         for ext in ("png", "svg"):
             path = d / f"heatmap_{measure}.{ext}"
             save_figure(fig, path, option="--out", dpi=120)

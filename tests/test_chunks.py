@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import builtins
+import io
 import json
 
 import numpy as np
@@ -327,3 +328,39 @@ def test_bad_distributed_options_stop_sweep_before_it_creates_its_directory(tmp_
         assert not out.exists(), extra
     err = capsys.readouterr().err
     assert "only tcp:// is supported" in err and "checkpoint='': a directory is needed" in err
+
+
+def test_a_chunk_file_with_a_valid_header_but_another_body_is_refused_as_damaged(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    # The sweep's S2-state chunks: the header kept, the body emptied or one count edited.
+    from cbfverify.cli import main
+
+    argv = ["sweep", "--trials", "2", "--states", "2", "--horizon", "0.1", "--no-sampled-data", "--no-progress",
+            "--checkpoint", str(tmp_path / "ck"), "--out", str(tmp_path / "o")]
+    assert main(argv) == 0
+    path = tmp_path / "ck" / "sweep-states" / "chunk-000000.npz"
+    good = path.read_bytes()
+    with np.load(path) as z:
+        meta = json.loads(str(z["__meta__"]))
+    for body in ({}, {**meta["body"], "s2_infeasible": 250}):
+        buf = io.BytesIO()
+        np.savez(buf, __meta__=np.array(json.dumps({"header": meta["header"], "body": body})))
+        path.write_bytes(buf.getvalue())
+        capsys.readouterr()
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"checkpoint file {str(path)!r} is damaged (its body does not match the SHA-256" in err, err
+    for header in ({k: v for k, v in meta["header"].items() if k != "body_sha256"}, {**meta["header"], "index": "0"}):
+        buf = io.BytesIO()
+        np.savez(buf, __meta__=np.array(json.dumps({"header": header, "body": meta["body"]})))
+        path.write_bytes(buf.getvalue())
+        assert main(argv) == 2
+        assert f"checkpoint file {str(path)!r} is damaged (its header's" in capsys.readouterr().err
+    path.write_bytes(good)
+    assert main(argv) == 0  # the file as written is reused
+
+
+def test_a_checkpoint_of_the_previous_format_is_refused_by_name(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    (tmp_path / chunks.ROOT_FILE).write_text(json.dumps({"format": 1, "root_seed": 0}))
+    ck = chunks.Checkpoint(tmp_path)
+    with pytest.raises(CheckpointError, match=r"written in checkpoint format 1; this cbfverify reads format 2"):
+        chunks.run_chunks(_draws, chunks.plan("x", 4, 2, 0), executor=chunks.InProcessExecutor(checkpoint=ck))

@@ -367,3 +367,53 @@ def test_unreachable_scheduler_is_a_clear_error_naming_the_address(capsys: pytes
         chunks.CONNECT_TIMEOUT = chunks_timeout
     err = capsys.readouterr().err
     assert f"cannot reach the Dask scheduler at {address!r}" in err
+
+
+def test_sweep_and_every_scheduler_command_silence_every_dask_logger_then_restore_them(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # Dask's configuration gives distributed.client a level of its own: the parent's CRITICAL did not
+    # silence its ERROR traceback of a lost scheduler. No cluster needed: the executor is a stand-in.
+    import argparse
+    import logging
+
+    import distributed  # noqa: F401  (configures the loggers)
+
+    from cbfverify.cli import _distributed
+
+    own = {name: lg.level for name, lg in logging.root.manager.loggerDict.items()
+           if name.startswith("distributed") and isinstance(lg, logging.Logger) and lg.level != logging.NOTSET}
+    assert "distributed.client" in own  # the case the parent's level does not cover
+    monkeypatch.delenv("CBFVERIFY_DEBUG", raising=False)
+    monkeypatch.setattr(_distributed, "make_executor", lambda *a, **k: chunks.InProcessExecutor())
+    args = argparse.Namespace(scheduler="tcp://127.0.0.1:1", workers=None, checkpoint=None)
+    with _distributed.executor_from(args):
+        for name in own:
+            assert logging.getLogger(name).getEffectiveLevel() == logging.CRITICAL, name
+        assert logging.getLogger("distributed.client").isEnabledFor(logging.ERROR) is False
+    assert {name: logging.getLogger(name).level for name in own} == own  # restored after the run
+
+
+def test_a_lost_scheduler_is_said_as_such_in_one_line(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from distributed.client import FutureCancelledError
+
+    class _Fut:
+        key = "k"
+
+        def done(self) -> bool:
+            return True
+
+        def result(self):  # type: ignore[no-untyped-def]
+            raise FutureCancelledError("k", "scheduler-connection-lost", "Client lost the connection.\nPlease re-run.")
+
+    class _Client:
+        def submit(self, fn, c, pure=False):  # type: ignore[no-untyped-def]
+            return _Fut()
+
+    import distributed
+
+    ex = chunks.DaskExecutor(_Client(), address="tcp://127.0.0.1:18786")
+    monkeypatch.setattr(distributed, "as_completed", lambda futures: iter(futures))
+    with pytest.raises(DistributedError) as err:
+        list(ex.completed(_draws, chunks.plan("x", 2, 2, 0)))
+    msg = str(err.value)
+    assert msg.startswith("lost the connection to the Dask scheduler at 'tcp://127.0.0.1:18786'") and "\n" not in msg
+    assert "cancelled" not in msg

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import json
 import os
 import signal
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -48,7 +50,7 @@ def test_a_3x2_sweep_writes_its_table_and_figures_and_resumes_identically(tmp_pa
     # the dip over one hold grows with the hold: worst certified min h is lower at dt = 0.02
     by = {(r["lam"], r["dt"]): r for r in table}
     assert all(by[(lam, 0.02)]["worst_dip_hi"] < by[(lam, 0.01)]["worst_dip_lo"] for lam in (0.5, 1, 2))
-    capsys.readouterr()
+    assert f"checkpoint {tmp_path / 'ck'}: new, 12 chunks" in capsys.readouterr().err  # not "reused 0 of 12"
     # resumed from the checkpoint: nothing recomputed, the same table
     assert main([*argv, "--out", str(tmp_path / "b")]) == 0
     assert "reused 12 of 12 chunks" in capsys.readouterr().err
@@ -232,3 +234,155 @@ def test_trials_and_states_below_two_are_argparse_errors_and_the_help_says_what_
     assert "half (rounded down) uniform on S2, which give the fraction where (18) fails" in text
     assert "at most 8 m" in text and "at most 10,000,000 steps" in text
     assert not Path("never").exists()
+
+
+# ---- review 13 ----------------------------------------------------------------------------------
+
+#: A tiny grid that runs in well under a second: 10 steps of 0.01 s, two trials and two states a point.
+_TINY = {"trials": 2, "states": 2, "seed": 1}
+
+
+def _tiny(sampled_data: bool = True, **grid: Any) -> sweep.SweepResult:
+    return sweep.run_sweep(sweep.Grid(horizon=0.1, **grid), sampled_data=sampled_data, **_TINY)  # type: ignore[arg-type]
+
+
+def _snapshot(d: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())}
+
+
+def test_an_interrupt_while_the_sweep_writes_leaves_the_previous_outputs(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    res = _tiny(lam=(0.5, 1.0))
+    res.write(tmp_path)
+    before = _snapshot(tmp_path)
+    calls = []
+    real = sweep.save_figure
+
+    def interrupted(fig, path, **kw):  # type: ignore[no-untyped-def]
+        calls.append(path)
+        if len(calls) == 3:  # Ctrl-C while the heat maps are drawn, after the table is written
+            raise KeyboardInterrupt
+        return real(fig, path, **kw)
+
+    monkeypatch.setattr(sweep, "save_figure", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        dataclasses.replace(res, seed=9).write(tmp_path)  # another run's table (its seed in the JSON)
+    assert _snapshot(tmp_path) == before  # nothing of the new run, no staging directory left
+
+
+def test_the_sweep_puts_its_outputs_in_place_in_a_step_an_interrupt_cannot_split(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from cbfverify.interrupts import deferred_interrupts
+    from cbfverify.output import staged_dir
+
+    with pytest.raises(KeyboardInterrupt):
+        with deferred_interrupts():
+            os.kill(os.getpid(), signal.SIGINT)
+            done = True  # reached: the signal waits for the end of the block
+    assert done and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    (tmp_path / "a.txt").write_text("old")
+    (tmp_path / "mine.txt").write_text("the user's")
+    with pytest.raises(KeyboardInterrupt):
+        with staged_dir(tmp_path, ("a.txt", "b.txt")) as stage:
+            (stage / "a.txt").write_text("new")
+            (stage / "b.txt").write_text("new")
+            os.kill(os.getpid(), signal.SIGINT)  # arrives before the step: nothing is put in place
+    assert _snapshot(tmp_path) == {"a.txt": b"old", "mine.txt": b"the user's"}
+
+
+def test_a_rerun_leaves_exactly_its_own_outputs_and_the_users_files(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    _tiny(lam=(0.5, 1.0)).write(tmp_path)
+    assert (tmp_path / "heatmap_sd_rate.png").exists()
+    (tmp_path / "notes.txt").write_text("keep me")
+    written = _tiny(sampled_data=False, lam=(0.5, 1.0)).write(tmp_path)
+    names = {p.name for p in tmp_path.iterdir()}
+    assert names == {p.name for p in written} | {"notes.txt"}
+    assert not {"heatmap_sd_rate.png", "heatmap_sd_rate.svg"} & names
+    assert names - {"notes.txt"} <= set(sweep.OUTPUT_NAMES)
+    assert "sd_rate" not in pq.read_table(tmp_path / "sweep.parquet").column_names
+    assert (tmp_path / "notes.txt").read_text() == "keep me"
+
+
+def test_trial_blocks_are_drawn_from_their_whole_seed_sequence() -> None:
+    # Seeded with one 32-bit word of their sequences, these two blocks of seed 0 drew the same trials.
+    prot = sweep.Grid().protocol(sweep.TABLE_I)
+    a, b = (sweep._block_trials(0, k, 250, prot) for k in (115804, 118488))
+    assert not np.array_equal(a.p0, b.p0) and not np.array_equal(a.goal, b.goal)
+    from cbfverify.chunks import chunk_seed
+    from cbfverify.montecarlo import draw_trials
+
+    # the documented stream: the starts come from child 0 of the block's SeedSequence (docs/distributed.md)
+    seq = chunk_seed(0, "sweep/trials", 7)
+    first = draw_trials(5, seq, prot)
+    (xlo, xhi), _ = prot.start_box
+    assert np.array_equal(first.p0[:, 0], np.random.default_rng(seq.spawn(3)[0]).uniform(xlo, xhi, 5))
+    assert np.array_equal(sweep._block_trials(0, 7, 5, prot).p0, first.p0)
+
+
+def _figures(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    seen: list[Any] = []
+
+    def keep(fig, path, **kw):  # type: ignore[no-untyped-def]
+        if str(path).endswith(".png"):
+            fig.canvas.draw()
+            seen.append((fig, [(ax, [ln for ln in ax.get_lines() if ln.get_marker() == "*"]) for ax in fig.axes]))
+        return Path(path)
+
+    monkeypatch.setattr(sweep, "save_figure", keep)
+    monkeypatch.setattr(sweep, "save_npz", lambda path, arrays, **kw: Path(path))
+    return seen
+
+
+def test_the_table_i_star_is_only_on_the_cell_whose_every_parameter_is_table_is(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    seen = _figures(monkeypatch)
+    # u_max fixed at 3: no point of the grid is Table I's, so no star (it was drawn at lam = 1)
+    res = _tiny(lam=(0.5, 1.0, 2.0), u_max=(3.0,))
+    assert not any(r["table_I"] for r in res.rows)
+    sweep.plot_heatmaps(res, tmp_path)
+    assert seen and all(not stars for _, axes in seen for _, stars in axes)
+    for fig, _ in seen:  # the title, wrapped, fits the figure
+        box = fig._suptitle.get_window_extent()
+        assert 0 <= box.x0 and box.x1 <= fig.bbox.width
+    # Table I's lam between two grid values: not a cell of the grid, no star (it was interpolated)
+    seen.clear()
+    sweep.plot_heatmaps(_tiny(lam=(0.5, 2.0)), tmp_path)
+    assert all(not stars for _, axes in seen for _, stars in axes)
+    # the Table I cell itself: one star per figure, at lam = 1 (x index 1)
+    seen.clear()
+    res = _tiny(lam=(0.5, 1.0, 2.0))
+    sweep.plot_heatmaps(res, tmp_path)
+    stars = [ln for _, axes in seen for _, lines in axes for ln in lines]
+    assert len(stars) == len(seen) == len(sweep.MEASURES)
+    assert all(list(ln.get_xdata()) == [1] and list(ln.get_ydata()) == [0] for ln in stars)
+
+
+def test_heatmaps_npz_names_every_swept_parameter(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    res = _tiny(sampled_data=False, lam=(0.5, 1.0), dt=(0.01, 0.02), u_max=(1.0, 2.0, 3.0))
+    sweep.plot_heatmaps(res, tmp_path)
+    z = np.load(tmp_path / "heatmaps.npz")
+    assert z["filter_rate"].shape == (2, 3, 2)  # panels (dt), y (u_max), x (lam)
+    assert list(z["axis_lam"]) == [0.5, 1.0] and list(z["axis_u_max"]) == [1.0, 2.0, 3.0]
+    assert list(z["axis_dt"]) == [0.01, 0.02] and list(z["panel_dt"]) == [0.01, 0.02]
+    by = {(r["dt"], r["u_max"], r["lam"]): r["filter_rate"] for r in res.rows}
+    for (p, yi, xi), val in np.ndenumerate(z["filter_rate"]):
+        assert val == by[(z["panel_dt"][p], z["axis_u_max"][yi], z["axis_lam"][xi])]
+
+
+def test_the_bounds_on_trials_and_states_are_stated_and_values_printed_exactly(tmp_path, capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(InvalidArgument, match=r"states=10,000,000,001 is above 10,000,000,000 per grid point"):
+        sweep.check_settings(trials=2, states=10_000_000_001, seed=0)
+    with pytest.raises(InvalidArgument, match=r"trials=1,000,000,001 is above 1,000,000,000 per grid point"):
+        sweep.check_settings(trials=1_000_000_001, states=2, seed=0)
+    with pytest.raises(SystemExit):
+        main(["sweep", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "2 to 1,000,000,000" in text and "2 to 10,000,000,000" in text
+    assert f"at most {sweep.MAX_RUN_CHUNKS:,} chunks" in text
+    # the whole run is capped: four points of 10^9 trials are 16 million chunks, refused before the work
+    monkeypatch.setattr(sweep, "run_sweep", _no_run)
+    with _deadline(60):
+        rc = main(["sweep", "--lam", "1", "2", "3", "4", "--trials", "1e9", "--states", "2", "--no-sampled-data",
+                   "--no-progress", "--out", str(tmp_path / "u3")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "the run would take 16,000,004 chunks (4 grid points x (1,000,000,000 trials" in err
+    assert f"MAX_RUN_CHUNKS = {sweep.MAX_RUN_CHUNKS:,}" in err and not (tmp_path / "u3").exists()
+    sweep.check_settings(trials=250 * sweep.MAX_RUN_CHUNKS // 2 - 250, states=2, seed=0,
+                         grid=sweep.Grid(lam=(1.0, 2.0)))  # just below the cap: accepted

@@ -476,6 +476,9 @@ _CONS_CHUNK = 1 << 14
 #: mostly numpy call overhead, so one chunk holds every trial of the default run (200): in process
 #: the loops cost what they did unchunked, and the 4 x 12 (dt, filter) chunks spread over workers.
 _LOOP_CHUNK = 200
+#: How a closed-loop block's trials are drawn (in the checkpoint key: a checkpoint of another draw is
+#: refused). Was one 32-bit word of the block's seed sequence as an integer seed.
+_LOOP_DRAW = "draw_trials(chunk_seed sequence)/2"
 
 
 def _cons_states_chunk(chunk: Chunk, *, prm: FilterParams, dts: tuple[float, ...]) -> dict[str, Any]:
@@ -513,8 +516,9 @@ def _cons_loop_chunk(chunk: Chunk, *, prm: FilterParams, dts: tuple[float, ...],
 
     i, j = (int(x) for x in chunk.group.split("/"))
     dt, method = dts[i], methods[j]
-    word = int(chunk_seed(chunk.root_seed, "sd-conservatism/trials", chunk.start // _LOOP_CHUNK).generate_state(1)[0])
-    tr = draw_trials(chunk.size, word, Protocol(dt=dt, horizon=20.0))
+    # the block's whole seed sequence, not one 32-bit word of it (two blocks' words can coincide)
+    block = chunk_seed(chunk.root_seed, "sd-conservatism/trials", chunk.start // _LOOP_CHUNK)
+    tr = draw_trials(chunk.size, block, Protocol(dt=dt, horizon=20.0))
     keep = np.flatnonzero(in_second_order_set(tr.p0, tr.v0, prm, exact=True))
     if not keep.size:
         return {"kept": 0, "reached": 0, "collided": 0}
@@ -599,7 +603,7 @@ def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequenc
     lp = run_chunks(functools.partial(_cons_loop_chunk, prm=prm, dts=dts, methods=methods), lp_plan,
                     executor=ctx.executor, progress=ctx.progress, label="fair table closed loops",
                     key={"params": prm.to_dict(), "trials": nt, "dts": list(dts), "methods": list(methods),
-                         "quick": ctx.quick, "chunk": _LOOP_CHUNK})
+                         "quick": ctx.quick, "chunk": _LOOP_CHUNK, "draw": _LOOP_DRAW})
     loops: dict[str, list[dict[str, Any]]] = {g: [] for g in loop_counts}
     for c, r in zip(lp_plan, lp.results, strict=True):
         loops[c.group].append(r)

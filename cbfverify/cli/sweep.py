@@ -10,9 +10,10 @@ from cbfverify import sweep
 from cbfverify.cli._common import finite_float, nonneg_int, whole_number
 from cbfverify.cli._distributed import add_distributed_options, check_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
-from cbfverify.montecarlo.protocol import MAX_STEPS
+from cbfverify.montecarlo.protocol import MAX_STEPS, MAX_TRIALS
 from cbfverify.output import check_output_dir, discard_empty_dir
 from cbfverify.progress import Progress
+from cbfverify.verify import MAX_STATES
 
 
 def _at_least_two(text: str) -> int:
@@ -48,11 +49,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help=f"Monte Carlo horizon [s] of every grid point, not swept (default {sweep.HORIZON:g}); "
                    f"every --dt must divide it into at most {MAX_STEPS:,} steps")
     p.add_argument("--trials", type=_at_least_two, default=1000,
-                   help="Monte Carlo trials per grid point, >= 2 (default 1000)")
+                   help=f"Monte Carlo trials per grid point, 2 to {MAX_TRIALS:,} (default 1000)")
     p.add_argument("--states", type=_at_least_two, default=20_000,
-                   help=f"S2 states per grid point, >= 2 (default 20,000): in each block of {sweep.STATE_CHUNK:,}, "
-                   "half (rounded down) uniform on S2, which give the fraction where (18) fails and the "
-                   "norm-exceedance rate; the rest grazing the obstacle; the worst dip is over both")
+                   help=f"S2 states per grid point, 2 to {MAX_STATES:,} (default 20,000): in each block of "
+                   f"{sweep.STATE_CHUNK:,}, half (rounded down) uniform on S2, which give the fraction where (18) "
+                   "fails and the norm-exceedance rate; the rest grazing the obstacle; the worst dip is over both. "
+                   f"The whole run is at most {sweep.MAX_RUN_CHUNKS:,} chunks: grid points x (trials/"
+                   f"{sweep.TRIAL_CHUNK} + states/{sweep.STATE_CHUNK:,}), each rounded up")
     p.add_argument("--seed", type=nonneg_int, default=0, help="root seed (default 0)")
     p.add_argument("--out", metavar="DIR", required=True, help="directory for the table and the heat maps")
     p.add_argument("--no-sampled-data", action="store_true", help="skip the sampled-data filter's Monte Carlo row")
@@ -70,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     # Every usage error before the output directory is created: a refused grid leaves no empty directory.
     grid = sweep.Grid(lam=args.lam, u_max=args.u_max, dt=args.dt, obstacle_radius=args.obstacle_radius, eps=args.eps,
                       horizon=args.horizon)
-    sweep.check_settings(trials=args.trials, states=args.states, seed=args.seed)
+    sweep.check_settings(trials=args.trials, states=args.states, seed=args.seed, grid=grid)
     check_distributed_options(args)
     # Then the directory, before the work, not after it (refuses '' and '-', probes that it is writable);
     # removed again if the run is refused or fails before it writes anything.

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from cbfverify.chunks import chunk_seed
 from cbfverify.errors import InvalidArgument
-from cbfverify.montecarlo.protocol import Protocol, TrialSet, _uniform
+from cbfverify.montecarlo.protocol import Protocol, TrialSet, _streams, _uniform
 from cbfverify.multi import Obstacle
 from cbfverify.scene import Scene
 
@@ -121,11 +121,12 @@ def check_field_trials(trials: TrialSet, scene: Scene) -> None:
                                   f"radius={o.radius}); a trial must start and end outside every obstacle")
 
 
-def draw_field_trials(n: int, seed: int, protocol: Protocol, scene: Scene) -> TrialSet:
+def draw_field_trials(n: int, seed: int | np.random.SeedSequence, protocol: Protocol, scene: Scene) -> TrialSet:
     """``n`` trials of the protocol's boxes whose start and goal lie outside every obstacle (rejection).
 
-    The three streams of :func:`cbfverify.montecarlo.draw_trials` are drawn in rounds of ``n``;
-    the usable draws are kept in draw order until there are ``n``. Deterministic in ``seed``.
+    The three streams of :func:`cbfverify.montecarlo.draw_trials` (of an integer ``seed`` or of a
+    ``SeedSequence``) are drawn in rounds of ``n``; the usable draws are kept in draw order until
+    there are ``n``. Deterministic in ``seed``.
 
     Raises
     ------
@@ -133,8 +134,7 @@ def draw_field_trials(n: int, seed: int, protocol: Protocol, scene: Scene) -> Tr
         If fewer than 1 draw in 100 is usable (the boxes are covered by the obstacles).
     """
     _check_int("n", n, 1)
-    _check_int("seed", seed, 0)
-    rs = [np.random.default_rng([seed, j]) for j in range(3)]
+    rs = _streams(seed)
     keep: list[NDArray[np.float64]] = [np.empty((0, 2))] * 3
     drawn = 0
     while len(keep[0]) < n:
@@ -147,14 +147,15 @@ def draw_field_trials(n: int, seed: int, protocol: Protocol, scene: Scene) -> Tr
         ok = (field_h(p0, scene) > 0.0).all(axis=1) & (field_h(g, scene) > 0.0).all(axis=1)
         keep = [np.vstack([keep[0], p0[ok]]), np.vstack([keep[1], v0[ok]]), np.vstack([keep[2], g[ok]])]
         drawn += n
-    return TrialSet(keep[0][:n].copy(), keep[1][:n].copy(), keep[2][:n].copy(), seed)
+    return TrialSet(keep[0][:n].copy(), keep[1][:n].copy(), keep[2][:n].copy(),
+                    None if isinstance(seed, np.random.SeedSequence) else seed)
 
 
 def draw_field_block(block: int, n: int, seed: int, protocol: Protocol, scene: Scene) -> TrialSet:
     """The ``n`` trials of block ``block`` of a run with root ``seed`` (module docstring).
 
-    :func:`draw_field_trials` seeded by the first word of
-    ``chunk_seed(seed, "montecarlo-field/trials", block)``; the returned set carries ``seed``.
+    :func:`draw_field_trials` seeded by the whole ``chunk_seed(seed, "montecarlo-field/trials", block)``
+    (its children 0, 1, 2); the returned set carries ``seed``.
 
     Raises
     ------
@@ -163,8 +164,7 @@ def draw_field_block(block: int, n: int, seed: int, protocol: Protocol, scene: S
     """
     _check_int("block", block, 0)
     _check_int("seed", seed, 0)
-    word = int(chunk_seed(seed, _BLOCK_ID, block).generate_state(1)[0])
-    t = draw_field_trials(n, word, protocol, scene)
+    t = draw_field_trials(n, chunk_seed(seed, _BLOCK_ID, block), protocol, scene)
     return TrialSet(t.p0, t.v0, t.goal, seed)
 
 

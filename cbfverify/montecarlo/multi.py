@@ -562,7 +562,7 @@ def run_field_study(trials: TrialSet, protocol: Protocol, scene: Scene, *, rows:
 FIELD_CHECK_ID = "montecarlo-field"
 #: How a chunk draws its trials; part of the checkpoint key, so that a checkpoint written when the
 #: trials were drawn otherwise (all at once in the client, before the chunks) is refused.
-_DRAW = "per-chunk blocks of draw_field_block"
+_DRAW = "per-chunk blocks of draw_field_block, each from its block's whole SeedSequence"
 
 _RESULT_ARRAYS = ("collided", "first_step", "hit", "min_h", "stalled", "final_distance", "infeasible_steps",
                   "violated_steps")

@@ -215,23 +215,46 @@ def _uniform(rng: np.random.Generator, box: Box, n: int) -> NDArray[np.float64]:
     return np.stack([rng.uniform(xlo, xhi, n), rng.uniform(ylo, yhi, n)], axis=1)
 
 
-def draw_trials(n: int, seed: int, protocol: Protocol | None = None) -> TrialSet:
+def _streams(seed: int | np.random.SeedSequence) -> list[np.random.Generator]:
+    """The three generators of a trial draw (starts, velocities, goals) of ``seed``.
+
+    An integer ``seed`` gives ``default_rng([seed, 0|1|2])``; a ``SeedSequence`` (a chunk's,
+    :func:`cbfverify.chunks.chunk_seed`) gives its children 0, 1, 2, the streams of
+    ``seed.spawn(3)`` on a fresh sequence. They are built from the sequence's entropy and spawn key
+    rather than by ``spawn``, which would advance the caller's sequence. A chunk passes its whole
+    sequence: one 32-bit word of it (``generate_state(1)[0]``) as an integer seed made two of the
+    ~10^6 blocks of a large run repeat each other's trials (a birthday collision among 2^32 values).
+
+    Raises
+    ------
+    InvalidArgument
+        ``seed`` is neither a non-negative integer nor a ``SeedSequence``.
+    """
+    if isinstance(seed, np.random.SeedSequence):
+        return [np.random.default_rng(np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, j),
+                                                             pool_size=seed.pool_size)) for j in range(3)]
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InvalidArgument(f"seed={seed!r} must be a non-negative integer or a numpy SeedSequence")
+    return [np.random.default_rng([seed, j]) for j in range(3)]
+
+
+def draw_trials(n: int, seed: int | np.random.SeedSequence, protocol: Protocol | None = None) -> TrialSet:
     """Draw ``n`` trials uniformly from the protocol's boxes (Section V-C).
 
-    Starts, velocities and goals come from three independent streams
-    (``default_rng([seed, 0|1|2])``), so that two readings differing only in the goal
-    box share their starts and velocities (common random numbers: their difference is
-    the reading's effect, not sampling noise).
+    Starts, velocities and goals come from three independent streams (``default_rng([seed, 0|1|2])``
+    for an integer ``seed``; for a ``SeedSequence``, its children 0, 1, 2), so that two readings
+    differing only in the goal box share their starts and velocities (common random numbers: their
+    difference is the reading's effect, not sampling noise). The returned set's ``seed`` is the
+    integer seed, ``None`` for a ``SeedSequence``.
     """
     protocol = Protocol() if protocol is None else protocol
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise InvalidArgument(f"n={n!r} must be a positive integer")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InvalidArgument(f"seed={seed!r} must be a non-negative integer")
-    p0 = _uniform(np.random.default_rng([seed, 0]), protocol.start_box, n)
-    v0 = _uniform(np.random.default_rng([seed, 1]), protocol.velocity_box, n)
-    goal = _uniform(np.random.default_rng([seed, 2]), protocol.goal_box, n)
-    return TrialSet(p0, v0, goal, seed)
+    rs = _streams(seed)
+    p0 = _uniform(rs[0], protocol.start_box, n)
+    v0 = _uniform(rs[1], protocol.velocity_box, n)
+    goal = _uniform(rs[2], protocol.goal_box, n)
+    return TrialSet(p0, v0, goal, None if isinstance(seed, np.random.SeedSequence) else seed)
 
 
 #: Trials per chunk of the study. Part of the definition of the trials (trial ``j`` is drawn in chunk
