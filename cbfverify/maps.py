@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfverify import _map_exact
 from cbfverify.errors import InvalidArgument, InvalidParameter
 from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter, safety_filter_scalar, saturate
@@ -128,6 +129,8 @@ AUX_FIELDS: tuple[str, ...] = (
     "intersample_min_h",  # min over [0, dt] of h under the ZOH of u*
     "hidden_collision",  # h_min < 0 although h_k >= 0 and h_{k+1} >= 0
     "ecbf_violated",  # A u* - b < 0 beyond its rounding bound (only where the safeguard fires)
+    "dip_below_floor",  # intersample_dip reported below DIP_ULPS u * scale: certified positive by signs
+    "beyond_range",  # some stored value is saturated (largest float) or a nonzero rounded to 0
 )
 #: Default extent per slice: (xmin, xmax, ymin, ymax) in the slice's units.
 DEFAULT_EXTENTS: dict[str, tuple[float, float, float, float]] = {
@@ -656,44 +659,89 @@ def _map_block(p: NDArray[np.float64], v: NDArray[np.float64],
     u_sat = saturate(u_nom, prm.u_max)
     u = safety_filter(p, v, u_nom, prm)
     a, b = ecbf_constraint(p, v, prm)
-    a2 = a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1]
     h = barrier(p, prm)
-    z = barrier_rate(p, v, prm) + prm.lam * h
-    u_norm = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
-    dux = u[:, 0] - u_sat[:, 0]
-    duy = u[:, 1] - u_sat[:, 1]
-    worst = _worst_norm_from(a, b, prm)
     dt = spec.dt
     min_h, h_scale = _intersample()
     h_min, _tau = min_h(p, v, u, dt, prm)
     h_min = np.asarray(h_min, dtype=np.float64).reshape(-1)
-    h_next = barrier(p + v * dt + u * (0.5 * dt * dt), prm)
-    dip = np.minimum(h, h_next) - h_min
-    dip_floor = DIP_ULPS * UNIT_ROUNDOFF * h_scale(p, v, u, dt, prm)
-    em = a[:, 0] * u[:, 0] + a[:, 1] * u[:, 1] - b
+    next_scale = h_scale(p, v, u, dt, prm)
     d = p - np.asarray(prm.obstacle_center)
-    scale = _residual_scale(d[:, 0], d[:, 1], v[:, 0], v[:, 1], u[:, 0], u[:, 1], prm.lam, prm.obstacle_radius)
-    layers = {
-        "feasible": is_feasible(p, v, prm),
-        "norm_violation_pd": u_norm > prm.u_max * (1.0 + NORM_RTOL),
-        "norm_violation_worst": (b > 0.0) & (a2 >= prm.eps),
-        "intervention": np.sqrt(dux * dux + duy * duy),
-        "ecbf_margin": em,
-        "second_order_set": (h >= 0.0) & (z >= 0.0) & (a2 >= prm.eps),
-        "intersample_dip": np.where(dip > dip_floor, dip, 0.0),
-    }
-    fields = {
-        "feasibility_margin": prm.u_max * np.sqrt(a2) - b,
-        "u_norm_pd": u_norm,
-        "u_norm_worst": worst,
-        "h": h,
-        "z": z,
-        "b": b,
-        "intersample_min_h": h_min,
-        "hidden_collision": (h_min < 0.0) & (h >= 0.0) & (h_next >= 0.0),
-        "ecbf_violated": em < -(ECBF_RTOL * scale),
-    }
+    # Overflow and underflow here are expected at huge and tiny magnitudes: every node where they
+    # happen (or where a sum is not surely of the sign computed) is recomputed exactly below
+    # (_certify), so the float64 values they spoil are never returned.
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+        a2 = a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1]
+        z = barrier_rate(p, v, prm) + prm.lam * h
+        u_norm = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
+        dux = u[:, 0] - u_sat[:, 0]
+        duy = u[:, 1] - u_sat[:, 1]
+        worst = _worst_norm_from(a, b, prm)
+        h_next = barrier(p + v * dt + u * (0.5 * dt * dt), prm)
+        dip = np.minimum(h, h_next) - h_min
+        dip_floor = DIP_ULPS * UNIT_ROUNDOFF * next_scale
+        em = a[:, 0] * u[:, 0] + a[:, 1] * u[:, 1] - b
+        scale = _residual_scale(d[:, 0], d[:, 1], v[:, 0], v[:, 1], u[:, 0], u[:, 1], prm.lam, prm.obstacle_radius)
+        em_threshold = -(ECBF_RTOL * scale)
+        hidden = (h_min < 0.0) & (h >= 0.0) & (h_next >= 0.0)
+        # A dip below the rounding floor is still reported where signs certify it (a hidden collision).
+        shown = (dip > dip_floor) | (hidden & (dip > 0.0))
+        layers = {
+            "feasible": is_feasible(p, v, prm),
+            "norm_violation_pd": u_norm > prm.u_max * (1.0 + NORM_RTOL),
+            "norm_violation_worst": (b > 0.0) & (a2 >= prm.eps),
+            "intervention": np.sqrt(dux * dux + duy * duy),
+            "ecbf_margin": em,
+            "second_order_set": (h >= 0.0) & (z >= 0.0) & (a2 >= prm.eps),
+            "intersample_dip": np.where(shown, dip, 0.0),
+        }
+        fields = {
+            "feasibility_margin": prm.u_max * np.sqrt(a2) - b,
+            "u_norm_pd": u_norm,
+            "u_norm_worst": worst,
+            "h": h,
+            "z": z,
+            "b": b,
+            "intersample_min_h": h_min,
+            "hidden_collision": hidden,
+            "ecbf_violated": em < em_threshold,
+            "dip_below_floor": shown & ~(dip > dip_floor),
+            "beyond_range": np.zeros(len(p), dtype=np.bool_),
+        }
+    values = {"a2": a2, "h": h, "z": z, "b": b, "u_norm": u_norm, "em": em, "em_threshold": em_threshold,
+              "em_scale": scale, "h_next": h_next, "next_scale": next_scale}
+    _certify(layers, fields, p, v, u, u_sat, h_min, values, dip_floor, spec)
     return layers, fields
+
+
+def _certify(layers: dict[str, Any], fields: dict[str, Any], p: FloatArray, v: FloatArray, u: FloatArray,
+             u_sat: FloatArray, h_min: FloatArray, values: dict[str, FloatArray], dip_floor: FloatArray,
+             spec: MapSpec) -> None:
+    """Recompute, in place and exactly, every node whose float64 layers are not certified.
+
+    :func:`cbfverify._map_exact.uncertified` finds them (overflow, underflow, a clamped library
+    value: every value is recomputed; or, in range, a predicate's float value within its rounding
+    bound of the threshold: the predicates and :data:`_DECIDED_EXACTLY` are);
+    :func:`cbfverify._map_exact.exact_node` gives their exact predicates and correctly rounded
+    fields. ``feasible`` is exact already (:func:`cbfverify.is_feasible`). The one step shared by
+    :func:`compute_map` and :func:`point_layers`, so that both return the same bits.
+    """
+    prm = spec.params
+    thr = prm.u_max * (1.0 + NORM_RTOL)
+    out, near = _map_exact.uncertified(p, v, u, u_sat, h_min, {"norm": thr}, values, prm)
+    for i in np.flatnonzero(out | near):
+        node = _map_exact.exact_node(
+            (float(p[i, 0]), float(p[i, 1])), (float(v[i, 0]), float(v[i, 1])), (float(u[i, 0]), float(u[i, 1])),
+            (float(u_sat[i, 0]), float(u_sat[i, 1])), float(h_min[i]), params=prm, dt=spec.dt,
+            norm_threshold=thr, ecbf_rtol=ECBF_RTOL, dip_floor=float(dip_floor[i]))
+        # In range, only the undecided predicates and the fields whose sign they state change (by
+        # rounding-level amounts); the other fields keep their float64 values in the written order.
+        for name in node if out[i] else _DECIDED_EXACTLY:
+            (layers if name in layers else fields)[name][i] = node[name]
+
+
+#: What an in-range node whose float64 predicates are undecided takes from the exact evaluation.
+_DECIDED_EXACTLY: tuple[str, ...] = ("norm_violation_pd", "norm_violation_worst", "second_order_set",
+                                     "hidden_collision", "h", "z", "b", "intersample_dip", "dip_below_floor")
 
 
 def point_layers(p: Any, v: Any, spec: MapSpec) -> dict[str, Any]:
@@ -702,7 +750,8 @@ def point_layers(p: Any, v: Any, spec: MapSpec) -> dict[str, Any]:
     The independent twin of :func:`compute_map` for one state: the scalar fast path
     :func:`cbfverify.safety_filter_scalar` instead of the batch filter, plain Python
     floats instead of array arithmetic (the same IEEE operations in the same order,
-    so the values agree bit for bit).
+    so the values agree bit for bit). A state whose float64 values are not certified is
+    recomputed exactly by the same step as in the map (:func:`_certify`).
 
     Parameters
     ----------
@@ -721,41 +770,59 @@ def point_layers(p: Any, v: Any, spec: MapSpec) -> dict[str, Any]:
     ux, uy = safety_filter_scalar(px, py, vx, vy, unx, uny, prm)
     a, b_arr = ecbf_constraint(pa, va, prm)
     ax, ay, b = float(a[0]), float(a[1]), float(b_arr)
-    a2 = ax * ax + ay * ay
     h = float(barrier(pa, prm))
-    z = float(barrier_rate(pa, va, prm)) + prm.lam * h
-    u_norm = math.sqrt(ux * ux + uy * uy)
-    c = max(b, 0.0) / math.sqrt(a2) if a2 >= prm.eps else 0.0
     dt = spec.dt
     ua = np.array([ux, uy])
     min_h, h_scale = _intersample()
     h_min_arr, _ = min_h(pa, va, ua, dt, prm)
     h_min = float(np.asarray(h_min_arr).reshape(()))
-    h_next = float(barrier(pa + va * dt + ua * (0.5 * dt * dt), prm))
-    dip = min(h, h_next) - h_min
-    dip_floor = DIP_ULPS * UNIT_ROUNDOFF * float(h_scale(pa, va, ua, dt, prm))
-    dux, duy = ux - sx, uy - sy
-    em = ax * ux + ay * uy - b
+    next_scale = float(h_scale(pa, va, ua, dt, prm))
     ox, oy = prm.obstacle_center
-    scale = _residual_scale(px - ox, py - oy, vx, vy, ux, uy, prm.lam, prm.obstacle_radius)
-    return {
-        "feasible": bool(is_feasible(pa, va, prm)),
-        "norm_violation_pd": u_norm > prm.u_max * (1.0 + NORM_RTOL),
-        "norm_violation_worst": b > 0.0 and a2 >= prm.eps,
-        "intervention": math.sqrt(dux * dux + duy * duy),
-        "ecbf_margin": em,
-        "second_order_set": h >= 0.0 and z >= 0.0 and a2 >= prm.eps,
-        "intersample_dip": dip if dip > dip_floor else 0.0,
-        "feasibility_margin": prm.u_max * math.sqrt(a2) - b,
-        "u_norm_pd": u_norm,
-        "u_norm_worst": math.sqrt(prm.u_max * prm.u_max + c * c),
-        "h": h,
-        "z": z,
-        "b": b,
-        "intersample_min_h": h_min,
-        "hidden_collision": h_min < 0.0 and h >= 0.0 and h_next >= 0.0,
-        "ecbf_violated": em < -(ECBF_RTOL * scale),
-    }
+    # Python floats give inf silently on overflow; the numpy scalars (barrier_rate, barrier) would
+    # warn: silenced as in _map_block, for the same reason (uncertified nodes are recomputed).
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+        a2 = ax * ax + ay * ay
+        z = float(barrier_rate(pa, va, prm)) + prm.lam * h
+        u_norm = math.sqrt(ux * ux + uy * uy)
+        c = max(b, 0.0) / math.sqrt(a2) if a2 >= prm.eps else 0.0
+        h_next = float(barrier(pa + va * dt + ua * (0.5 * dt * dt), prm))
+        dip = min(h, h_next) - h_min
+        dip_floor = DIP_ULPS * UNIT_ROUNDOFF * next_scale
+        dux, duy = ux - sx, uy - sy
+        em = ax * ux + ay * uy - b
+        scale = _residual_scale(px - ox, py - oy, vx, vy, ux, uy, prm.lam, prm.obstacle_radius)
+        em_threshold = -(ECBF_RTOL * scale)
+        hidden = h_min < 0.0 and h >= 0.0 and h_next >= 0.0
+        shown = dip > dip_floor or (hidden and dip > 0.0)
+        out: dict[str, Any] = {
+            "feasible": bool(is_feasible(pa, va, prm)),
+            "norm_violation_pd": u_norm > prm.u_max * (1.0 + NORM_RTOL),
+            "norm_violation_worst": b > 0.0 and a2 >= prm.eps,
+            "intervention": math.sqrt(dux * dux + duy * duy),
+            "ecbf_margin": em,
+            "second_order_set": h >= 0.0 and z >= 0.0 and a2 >= prm.eps,
+            "intersample_dip": dip if shown else 0.0,
+            "feasibility_margin": prm.u_max * math.sqrt(a2) - b,
+            "u_norm_pd": u_norm,
+            "u_norm_worst": math.sqrt(prm.u_max * prm.u_max + c * c),
+            "h": h,
+            "z": z,
+            "b": b,
+            "intersample_min_h": h_min,
+            "hidden_collision": hidden,
+            "ecbf_violated": em < em_threshold,
+            "dip_below_floor": shown and not dip > dip_floor,
+            "beyond_range": False,
+        }
+    arrays = {k: np.array([x]) for k, x in out.items()}
+    values = {k: np.array([x], dtype=np.float64) for k, x in
+              (("a2", a2), ("h", h), ("z", z), ("b", b), ("u_norm", u_norm), ("em", em),
+               ("em_threshold", em_threshold), ("em_scale", scale), ("h_next", h_next), ("next_scale", next_scale))}
+    layers = {k: arrays[k] for k in LAYERS}
+    fields = {k: arrays[k] for k in AUX_FIELDS}
+    _certify(layers, fields, pa[None, :], va[None, :], ua[None, :], np.array([[sx, sy]]), np.array([h_min]),
+             values, np.array([dip_floor]), spec)
+    return {k: (layers | fields)[k][0].item() for k in out}
 
 
 def position_slice_circles(velocity: Any, params: FilterParams | None = None) -> dict[str, tuple[FloatArray, float]]:
@@ -924,45 +991,49 @@ def render_map(fmap: FeasibilityMap, stem: str | Path, *, formats: tuple[str, ..
         show(ax, data.astype(np.float64), cmap, colors.BoundaryNorm([-0.5, 0.5, 1.5], 2), "",
              ticks=[0, 1], ticklabels=[no, yes])
 
-    L = fmap.layers
-    panels = dict(zip(LAYERS, axs.flat, strict=False))  # 7 layers, 8 axes
-    binary(panels["feasible"], L["feasible"], "infeasible", "feasible", "#d6604d", "#d1e5f0")
-    # Norm ratios: diverging at 1 (= U_max); the colour scale stops at the 99th
-    # percentile (at least 1.5) so that a few huge values do not wash out the map.
-    ratio = f["u_norm_pd"] / prm.u_max
-    top = max(1.5, float(np.nanpercentile(ratio, 99)))
-    show(panels["norm_violation_pd"], ratio, "RdBu_r", colors.TwoSlopeNorm(1.0, 0.0, top), "$\\|u^*\\|/U_{max}$",
-         extend="max" if np.nanmax(ratio) > top else "neither")
-    _outline(panels["norm_violation_pd"], x, y, L["norm_violation_pd"], "darkred")
-    wr = f["u_norm_worst"] / prm.u_max
-    topw = max(1.5, float(np.nanpercentile(wr, 99)))
-    show(panels["norm_violation_worst"], wr, "Reds", colors.Normalize(1.0, topw),
-         "worst $\\|u^*\\|/U_{max}$", extend="max" if np.nanmax(wr) > topw else "neither")
-    iv = L["intervention"]
-    topi = max(float(np.nanpercentile(iv, 99.5)), 1e-12)
-    show(panels["intervention"], iv, "magma_r", colors.Normalize(0.0, topi), "$\\|u^* - \\tilde u\\|$ [m/s$^2$]",
-         extend="max" if np.nanmax(iv) > topi else "neither")
-    em = L["ecbf_margin"]
-    # Residuals within the rounding bound (ECBF_RTOL) are shown as 0: they are exact
-    # zeros of the active projection, and their sign is noise.
-    shown = np.where(f["ecbf_violated"], em, np.maximum(em, 0.0))
-    lin = max(1e-3, 0.01 * float(np.nanpercentile(np.abs(shown), 95)))
-    lo, hi = float(np.nanmin(shown)), float(np.nanmax(shown))
-    show(panels["ecbf_margin"], shown, "viridis",
-         colors.SymLogNorm(lin, vmin=min(lo, 0.0), vmax=max(hi, lin)), "$A u^* - b$ [m$^2$/s$^2$] (symlog)")
-    _outline(panels["ecbf_margin"], x, y, f["ecbf_violated"], "red")
-    binary(panels["second_order_set"], L["second_order_set"], "outside S2", "in S2", "#f4a582", "#92c5de")
-    dip = L["intersample_dip"]
-    # The dip is nonzero only on the band where hdot changes sign within one period
-    # (width ~ ||v|| dt): a log scale over six decades, zero shown as the background.
-    topd = float(np.nanmax(dip))
-    if topd > 0.0:
-        dcmap = colormaps["YlOrBr"].with_extremes(bad="#fffff2", under="#fffff2")
-        show(panels["intersample_dip"], np.ma.masked_equal(dip, 0.0), dcmap, colors.LogNorm(topd * 1e-6, topd),
-             "dip [m$^2$] (log)", extend="min")
-    else:
-        show(panels["intersample_dip"], dip, "YlOrBr", colors.Normalize(0.0, 1.0), "dip [m$^2$] (all zero)")
-    _outline(panels["intersample_dip"], x, y, f["hidden_collision"], "red")
+    # Saturated values (the largest float, beyond_range) are shown clipped to +-DISPLAY_LIMIT
+    # (_display); the remaining overflow is matplotlib's, in normalising the contour fields of
+    # closed-form curves near the float limit. Drawing only: the arrays saved are unaffected.
+    with np.errstate(over="ignore", invalid="ignore"):
+        L = fmap.layers
+        panels = dict(zip(LAYERS, axs.flat, strict=False))  # 7 layers, 8 axes
+        binary(panels["feasible"], L["feasible"], "infeasible", "feasible", "#d6604d", "#d1e5f0")
+        # Norm ratios: diverging at 1 (= U_max); the colour scale stops at the 99th
+        # percentile (at least 1.5) so that a few huge values do not wash out the map.
+        ratio = _display(f["u_norm_pd"] / prm.u_max)
+        top = max(1.5, float(np.nanpercentile(ratio, 99)))
+        show(panels["norm_violation_pd"], ratio, "RdBu_r", colors.TwoSlopeNorm(1.0, 0.0, top), "$\\|u^*\\|/U_{max}$",
+             extend="max" if np.nanmax(ratio) > top else "neither")
+        _outline(panels["norm_violation_pd"], x, y, L["norm_violation_pd"], "darkred")
+        wr = _display(f["u_norm_worst"] / prm.u_max)
+        topw = max(1.5, float(np.nanpercentile(wr, 99)))
+        show(panels["norm_violation_worst"], wr, "Reds", colors.Normalize(1.0, topw),
+             "worst $\\|u^*\\|/U_{max}$", extend="max" if np.nanmax(wr) > topw else "neither")
+        iv = _display(L["intervention"])
+        topi = max(float(np.nanpercentile(iv, 99.5)), 1e-12)
+        show(panels["intervention"], iv, "magma_r", colors.Normalize(0.0, topi), "$\\|u^* - \\tilde u\\|$ [m/s$^2$]",
+             extend="max" if np.nanmax(iv) > topi else "neither")
+        em = _display(L["ecbf_margin"])
+        # Residuals within the rounding bound (ECBF_RTOL) are shown as 0: they are exact
+        # zeros of the active projection, and their sign is noise.
+        shown = np.where(f["ecbf_violated"], em, np.maximum(em, 0.0))
+        lin = max(1e-3, 0.01 * float(np.nanpercentile(np.abs(shown), 95)))
+        lo, hi = float(np.nanmin(shown)), float(np.nanmax(shown))
+        show(panels["ecbf_margin"], shown, "viridis",
+             colors.SymLogNorm(lin, vmin=min(lo, 0.0), vmax=max(hi, lin)), "$A u^* - b$ [m$^2$/s$^2$] (symlog)")
+        _outline(panels["ecbf_margin"], x, y, f["ecbf_violated"], "red")
+        binary(panels["second_order_set"], L["second_order_set"], "outside S2", "in S2", "#f4a582", "#92c5de")
+        dip = _display(L["intersample_dip"])
+        # The dip is nonzero only on the band where hdot changes sign within one period
+        # (width ~ ||v|| dt): a log scale over six decades, zero shown as the background.
+        topd = float(np.nanmax(dip))
+        if topd > 0.0:
+            dcmap = colormaps["YlOrBr"].with_extremes(bad="#fffff2", under="#fffff2")
+            show(panels["intersample_dip"], np.ma.masked_equal(dip, 0.0), dcmap, colors.LogNorm(topd * 1e-6, topd),
+                 "dip [m$^2$] (log)", extend="min")
+        else:
+            show(panels["intersample_dip"], dip, "YlOrBr", colors.Normalize(0.0, 1.0), "dip [m$^2$] (all zero)")
+        _outline(panels["intersample_dip"], x, y, f["hidden_collision"], "red")
     for name, ax in panels.items():
         overlay(ax)
         ax.set_title(_PANEL_TITLES[name], fontsize=9.5)
@@ -1008,6 +1079,16 @@ def render_map(fmap: FeasibilityMap, stem: str | Path, *, formats: tuple[str, ..
     return written
 
 
+#: Largest magnitude a panel shows: matplotlib's colour normalisation computes vmax - vmin and
+#: 10**log10(vmax), which overflow near the largest float; 2**1000 leaves room for both.
+DISPLAY_LIMIT: float = 2.0**1000
+
+
+def _display(a: NDArray[Any]) -> NDArray[np.float64]:
+    """``a`` clipped to +-:data:`DISPLAY_LIMIT` for drawing (a no-op at ordinary magnitudes)."""
+    return np.clip(np.asarray(a, dtype=np.float64), -DISPLAY_LIMIT, DISPLAY_LIMIT)
+
+
 def _outline(ax: Any, x: FloatArray, y: FloatArray, mask: NDArray[Any], color: str) -> None:
     """Outline the region where ``mask`` holds (the 0.5 contour of the boolean)."""
     m = np.asarray(mask, dtype=np.float64)
@@ -1028,10 +1109,28 @@ def _contour_fields(spec: MapSpec) -> tuple[FloatArray, FloatArray, dict[str, Fl
     p = np.ascontiguousarray(p3).reshape(-1, 2)
     v = np.ascontiguousarray(v3).reshape(-1, 2)
     prm = spec.params
-    a, b = ecbf_constraint(p, v, prm)
-    a2 = a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1]
-    z = barrier_rate(p, v, prm) + prm.lam * barrier(p, prm)
     shape = fine.shape
     cx, cy = fine.axes()
-    return cx, cy, {"b": b.reshape(shape), "z": z.reshape(shape),
-                    "feasibility_margin": (prm.u_max * np.sqrt(a2) - b).reshape(shape)}
+    d = p - np.asarray(prm.obstacle_center)
+    lam, r, u_max = prm.lam, prm.obstacle_radius, prm.u_max
+    mag = max(float(np.max(np.abs(d))), float(np.max(np.abs(v))), r, u_max)
+    if 2.0**-200 <= mag <= 2.0**200:
+        # Ordinary magnitudes: the library's own fields, as every figure drawn so far.
+        a, b = ecbf_constraint(p, v, prm)
+        a2 = a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1]
+        z = barrier_rate(p, v, prm) + prm.lam * barrier(p, prm)
+        return cx, cy, {"b": b.reshape(shape), "z": z.reshape(shape),
+                        "feasibility_margin": (prm.u_max * np.sqrt(a2) - b).reshape(shape)}
+    # Huge or tiny magnitudes: d, v, r and U scaled by 2**-k (exactly, but for underflow), which
+    # scales z, b and the margin by 2**-2k and keeps their zero sets, the only thing drawn; in
+    # float64 the unscaled fields overflow, or saturate and cancel to wrong signs.
+    k = math.frexp(mag)[1]
+    d, v = np.ldexp(d, -k), np.ldexp(v, -k)
+    r, u_max = math.ldexp(r, -k), math.ldexp(u_max, -k)
+    with np.errstate(under="ignore"):  # r^2 below 2**-1074 next to terms of order 1: negligible
+        dd = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+        dv = d[:, 0] * v[:, 0] + d[:, 1] * v[:, 1]
+        z = 2.0 * dv + lam * (dd - r * r)
+        b = -(2.0 * (v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1]) + 4.0 * lam * dv + lam * lam * (dd - r * r))
+        margin = u_max * np.sqrt(4.0 * dd) - b
+    return cx, cy, {"b": b.reshape(shape), "z": z.reshape(shape), "feasibility_margin": margin.reshape(shape)}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 import xml.etree.ElementTree as ET
 import zipfile
 from collections.abc import Callable
@@ -983,3 +984,96 @@ def test_cli_scene_file_among_the_outputs_is_refused(tmp_path: Path, monkeypatch
     assert _status(["feasibility-map", "--scene", str(scene), "--out", str(tmp_path), "--name", "s",
                     "--resolution", "10"]) == 2
     assert "--out (s.png) " in capsys.readouterr().err and json.loads(scene.read_text()) == TWO_OBSTACLES
+
+
+# ---- huge and tiny magnitudes: every layer decided exactly (rational arithmetic) ----------------
+
+def _exact_disagreements(m: FeasibilityMap) -> list[tuple[object, ...]]:
+    """Nodes where a layer or field differs from its exact definition, recomputed with Fraction.
+
+    Independent of cbfverify._map_exact: the definitions of docs/feasibility_maps.md written out
+    again on the float inputs as exact rationals; each float field must be the correctly rounded
+    exact value (the largest float where beyond the range, with beyond_range set).
+    """
+    from fractions import Fraction as F
+
+    big = float(np.finfo(np.float64).max)
+
+    def rn(q: F) -> float:
+        try:
+            return q.numerator / q.denominator  # int / int: correctly rounded
+        except OverflowError:
+            return big if q > 0 else -big
+
+    prm = m.spec.params
+    ox, oy = (F(c) for c in prm.obstacle_center)
+    lam, r = F(prm.lam), F(prm.obstacle_radius)
+    everything = m.layers | m.fields
+    bad: list[tuple[object, ...]] = []
+    ny, nx = m.spec.shape
+    for i in range(ny):
+        for j in range(nx):
+            px, py = (F(float(c)) for c in m.position[i, j])
+            vx, vy = (F(float(c)) for c in m.velocity[i, j])
+            dx, dy = px - ox, py - oy
+            h = dx * dx + dy * dy - r * r
+            z = 2 * (dx * vx + dy * vy) + lam * h
+            b = -(2 * (vx * vx + vy * vy) + 4 * lam * (dx * vx + dy * vy) + lam * lam * h)
+            active = rn(4 * (dx * dx + dy * dy)) >= prm.eps
+            exact = {"second_order_set": h >= 0 and z >= 0 and active, "norm_violation_worst": b > 0 and active}
+            for key, want in exact.items():
+                if bool(m.layers[key][i, j]) != want:
+                    bad.append((key, i, j))
+            for key, q in (("h", h), ("z", z), ("b", b)):
+                got = float(m.fields[key][i, j])
+                if got != rn(q) or (abs(got) == big) != bool(m.fields["beyond_range"][i, j] and abs(got) == big):
+                    bad.append((key, i, j, got, rn(q)))
+            if m.fields["hidden_collision"][i, j] and not m.layers["intersample_dip"][i, j] > 0:
+                bad.append(("hidden_collision without a dip", i, j))
+            for key, arr in everything.items():
+                if arr.dtype != np.bool_ and not np.isfinite(arr[i, j]):
+                    bad.append(("not finite", key, i, j))
+    return bad
+
+
+EXTREME = [
+    MapSpec(slice="radial", extent=(0.0, 1e200, -1e200, 1e200), resolution=7),
+    MapSpec(slice="position", extent=(-1e200, 1e200, -1e200, 1e200), resolution=7, velocity=(1e200, -3e199)),
+    MapSpec(slice="heading", extent=(0.0, 1e200, -180.0, 180.0), resolution=7, position=(1e200, 1.0)),
+    MapSpec(slice="position", extent=(-1e-200, 1e-200, -1e-200, 1e-200), resolution=7, velocity=(1e-200, 3e-201)),
+    MapSpec(slice="radial", extent=(0.0, 1e-200, -1e-200, 1e-200), resolution=7, tangential_speed=1e200),
+    MapSpec(slice="heading", extent=(0.0, 1e-200, -180.0, 180.0), resolution=7, position=(1e-200, 0.0)),
+]
+
+
+@pytest.mark.parametrize("spec", EXTREME, ids=lambda s: f"{s.slice}-{s.extent[1]:g}")
+def test_extreme_magnitude_maps_equal_the_exact_definitions(spec: MapSpec) -> None:
+    # Defect: at extent 1e200, barrier_rate and barrier were each clamped to +-1.8e308 and summed
+    # to z = 0, so second_order_set was True where the exact z is -7.5e397 (155 of 441 nodes of
+    # the review's 21 x 21 radial map wrong), with overflow warnings only.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow RuntimeWarning reaches the user
+        m = compute_map(spec)
+    assert _exact_disagreements(m) == []
+    assert m.recheck(n=6, seed=1) == []
+
+
+def test_the_reviews_node_is_outside_s2_and_z_saturated() -> None:
+    m = compute_map(MapSpec(slice="radial", extent=(0.0, 1e200, -1e200, 1e200), resolution=21))
+    # p = (-5e198, 6.1e182), v = (1e199, -1.2e183): exact z = -7.5e397.
+    assert m.position[11, 1, 0] == pytest.approx(-5e198) and m.velocity[11, 1, 0] == pytest.approx(1e199)
+    assert not m.layers["second_order_set"][11, 1]
+    assert m.fields["z"][11, 1] == -np.finfo(np.float64).max and m.fields["beyond_range"][11, 1]
+
+
+def test_hidden_collision_always_has_a_dip() -> None:
+    # Defect: at --velocity 1e200 0, hidden_collision held on 58 nodes while intersample_dip was 0
+    # everywhere: the rounding floor 64 u h_scale (h_scale at dt ~ 1e396, clamped) swallowed dips
+    # up to ~5.8 that the certified signs prove positive. Now reported, and flagged below the floor.
+    m = compute_map(MapSpec(velocity=(1e200, 0.0), resolution=25))
+    hidden = m.fields["hidden_collision"]
+    assert hidden.any()
+    assert (m.layers["intersample_dip"][hidden] > 0).all()
+    assert m.fields["dip_below_floor"][hidden].all()
+    # Where no dip is below the floor the flag stays off (ordinary maps).
+    assert not compute_map(SPECS["position"]).fields["dip_below_floor"].any()
