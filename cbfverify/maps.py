@@ -29,9 +29,15 @@ named array ``layer[i, j]`` at ``(x[j], y[i])``:
     ``dt``: :math:`\min(h_k, h_{k+1}) - \min_{t\in[0, dt]} h(t) \ge 0`, how far
     :math:`h` sinks between the samples below both sample values (0 when the
     minimum is at a sample, or the difference is within :data:`DIP_ULPS` unit
-    roundoffs of the scale of h, i.e. rounding). The minimum is
+    roundoffs of the scale of h, i.e. rounding, unless a hidden collision proves it
+    positive: then it is reported and ``dip_below_floor`` set). The minimum is
     :func:`cbfverify.intersample.min_h`; the auxiliary field ``hidden_collision``
     marks :math:`h_{\min} < 0 \le h_k, h_{k+1}`: a collision no sample sees (Remark IV.2).
+
+Where float64 cannot certify a node (an intermediate out of range, a clamped
+library value, a predicate within its rounding bound of its threshold), its layers
+are decided exactly and its fields correctly rounded (:mod:`cbfverify._map_exact`);
+``beyond_range`` marks nodes with a saturated value.
 
 The slices (``MapSpec.slice``), with ``x``/``y`` the grid axes:
 
