@@ -637,3 +637,27 @@ def test_the_field_figure_names_are_the_files_plot_field_writes(tmp_path) -> Non
                "--no-attribution", "--figures", str(figs)])
     assert rc == 0
     assert sorted(p.name for p in figs.iterdir()) == sorted(FIELD_FIGURE_FILES)
+
+
+# ---------------------------------------------------------------------------------------------
+# One trial; parameters beyond the simulation's range; attribution's grazes and cost
+
+
+def test_one_trial_statistics_undefined_alike_in_text_and_json(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    # One successful trial: its mean is defined, its interval and the Welch test are not; the text
+    # says "undefined" / "undecided" where the JSON has null, and the steps are the steps simulated.
+    path = tmp_path / "t1.json"
+    main(["montecarlo", "--trials", "1", "--horizon", "2", "--readings", "none", "--no-progress",
+          "--no-attribution", "--json", str(path)])
+    out = capsys.readouterr().out
+    doc = json.loads(path.read_text())
+    n_steps = doc["protocol"]["n_steps"]
+    first = doc["interventions"][0]
+    assert first["reading"] == "nominal/all" and first["trials"] == 1
+    assert first["steps"] == n_steps and isinstance(first["mean"], float)
+    assert first["ci95"] == [None, None] and first["sd"] is None
+    assert doc["mean_intervention"] == first["mean"] and doc["mean_intervention_ci95"] == [None, None]
+    assert doc["readings"][0]["intervention_compatible"]["nominal/all"] is None
+    assert "nan" not in out
+    assert f"{first['mean']:.4f} [undefined" in out
+    assert "1.21 undecided" in out

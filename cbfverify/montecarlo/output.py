@@ -61,8 +61,9 @@ def experiment_json(exp: Experiment, readings: Sequence[ReadingResult] = (), *, 
         "attribution_all": exp.applicable_counts() if exp.attributed else None,
         "causes": [{"id": c, "description": d} for c, d in CAUSES.items()],
         "attribution_examples": by_cause if exp.attributed else None,
-        "mean_intervention": mi.mean if mi is not None else None,
-        "mean_intervention_ci95": list(mi.ci95) if mi is not None else None,
+        # undefined statistics (one successful trial: no interval) are null, as in "interventions"
+        "mean_intervention": mi.to_dict()["mean"] if mi is not None else None,
+        "mean_intervention_ci95": mi.to_dict()["ci95"] if mi is not None else None,
         "mean_intervention_reading": "||u - u_nom|| over every step of every successful filter trial",
         "interventions": [exp.intervention(r, s).to_dict() for r, s in INTERVENTION_READINGS] if have_filter else [],
         "paper": PAPER,
@@ -132,6 +133,11 @@ def write_csv(exp: Experiment, path: str | Path) -> None:
             w.writerows(zip(*cols, strict=True))
 
 
+def _verdict_word(compatible: bool | None) -> str:
+    """``yes`` / ``no``, or ``undecided`` where the JSON has ``null`` (too few successful trials for the test)."""
+    return "undecided" if compatible is None else ("yes" if compatible else "no")
+
+
 def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str:
     """A plain-text summary: Table II with intervals, the mean intervention, causes, and every reading."""
     lines = [f"Monte Carlo, {len(exp.trials):,} trials, seed {exp.trials.seed}, reading {exp.protocol.label()}",
@@ -152,7 +158,7 @@ def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str
             lines.append("  " + t.statement)
     for ref, steps in INTERVENTION_READINGS:
         m = exp.intervention(ref, steps)
-        lines.append(f"mean intervention {m.reading:18s} {m.mean:.4f} [{m.ci95[0]:.4f}, {m.ci95[1]:.4f}]"
+        lines.append(f"mean intervention {m.reading:18s} {m.text()}"
                      + ("   <- paper's definition (1.21)" if (ref, steps) == ("nominal", "all") else ""))
     mt = readings[0].mean_tests().get("nominal/all") if readings else None
     if mt is not None:
@@ -176,5 +182,5 @@ def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str
             nom, fil = rd.rates["nominal"], rd.rates["filter"]
             lines.append(f"  {rd.protocol.label():42s} nominal {100 * nom.rate:6.2f}% filter {100 * fil.rate:5.2f}% "
                          f"table-II {'yes' if v['table_II_compatible'] else 'no ':3s} "
-                         f"1.21 {'yes' if v['intervention_compatible']['nominal/all'] else 'no'}")
+                         f"1.21 {_verdict_word(v['intervention_compatible']['nominal/all'])}")
     return "\n".join(lines)

@@ -83,9 +83,26 @@ class MeanSummary:
         return self.ci95[0] <= value + half and value - half <= self.ci95[1]
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dictionary."""
-        return {"reading": self.reading, "mean": self.mean, "ci95": list(self.ci95), "trials": self.trials,
-                "steps": self.steps, "sd": self.sd}
+        """JSON-ready dictionary; a statistic undefined for these trials (NaN) is ``null``, as :meth:`text` says."""
+        def defined(x: float | None) -> float | None:
+            return x if x is not None and math.isfinite(x) else None
+
+        return {"reading": self.reading, "mean": defined(self.mean), "ci95": [defined(x) for x in self.ci95],
+                "trials": self.trials, "steps": self.steps, "sd": defined(self.sd)}
+
+    def text(self) -> str:
+        """``mean [lo, hi]`` with 4 decimals; ``undefined`` where :meth:`to_dict` has ``null``, with the reason."""
+        if not math.isfinite(self.mean):
+            return f"undefined ({_why_undefined(self.trials, self.steps)})"
+        if not (math.isfinite(self.ci95[0]) and math.isfinite(self.ci95[1])):
+            return f"{self.mean:.4f} [undefined: {self.trials} successful trial, no spread to estimate]"
+        return f"{self.mean:.4f} [{self.ci95[0]:.4f}, {self.ci95[1]:.4f}]"
+
+
+def _why_undefined(trials: int, steps: int) -> str:
+    if trials == 0:
+        return "no successful trial"
+    return "no active step" if steps == 0 else "not finite"
 
 
 def mean_intervention(result: RowResult | RowSummary, reference: str = "nominal", steps: str = "all",
@@ -106,24 +123,30 @@ def mean_intervention(result: RowResult | RowSummary, reference: str = "nominal"
     s = result if isinstance(result, RowSummary) else RowSummary.of(result, keep=False)
     m = s.successes
     name = f"{reference}/{steps}"
-    if m < 2:
-        return MeanSummary(name, math.nan, (math.nan, math.nan), m, 0)
+    undefined = (math.nan, math.nan)
+    if m == 0:
+        return MeanSummary(name, math.nan, undefined, 0, 0)
     col = MOMENT_FIELDS.index
     z975 = float(stats.norm.ppf(0.975))
     if steps == "all":
         j = col("int_nominal" if reference == "nominal" else "int_saturated")
         mean = float(s.mean[j])
+        nst = m * (n_steps or 0)
+        if m == 1:
+            # One trial: its mean is defined (over its steps), a spread and an interval are not.
+            return MeanSummary(name, mean, undefined, m, nst)
         sd = math.sqrt(max(float(s.comoment[j, j]), 0.0) / (m - 1))
         se = sd / math.sqrt(m)
         t = float(stats.t.ppf(0.975, m - 1))
-        nst = m * (n_steps or 0)
         return MeanSummary(name, mean, (mean - t * se, mean + t * se), m, nst, sd)
     a = col("active_nominal" if reference == "nominal" else "active_saturated")
     c = col("active_steps")
     if s.active_steps_total == 0:
-        return MeanSummary(name, math.nan, (math.nan, math.nan), m, 0)
+        return MeanSummary(name, math.nan, undefined, m, 0)
     cbar = float(s.mean[c])
     ratio = float(s.mean[a]) / cbar
+    if m == 1:
+        return MeanSummary(name, ratio, undefined, m, s.active_steps_total)
     # Delta method for a ratio of means: Var(R) ~ Var(s - R c) / (m cbar^2); the residuals have mean 0,
     # and their sum of squares is the quadratic form of the centred cross-products.
     ss = float(s.comoment[a, a] - 2.0 * ratio * s.comoment[a, c] + ratio * ratio * s.comoment[c, c])
