@@ -329,6 +329,14 @@ def test_kernel_claim_detects_a_broken_path(monkeypatch: pytest.MonkeyPatch) -> 
     assert c.verdict == "refuted" and c.counterexample is not None
 
 
+def test_kernel_claim_states_the_horizon_it_ran() -> None:
+    # The self-check runs a shortened horizon; its method says which (computed from the protocols).
+    trials = mc.draw_trials(2, 1)
+    c = cm.kernel_claim(trials, [mc.Protocol(horizon=0.5), mc.Protocol(horizon=0.5, integrator="zoh")])
+    assert "0.5 s horizon (50 steps)" in c.method and "full horizon" not in c.method
+    assert c.states_checked == 2 * 2 * 2 * 50
+
+
 def test_attribution_claims_and_broken_attribution() -> None:
     prot = mc.Protocol(horizon=5.0)
     trials = mc.TrialSet(np.array([[-5.0, 0.0], [-4.0, 0.5]]), np.array([[5.0, 0.0], [0.0, 0.0]]),

@@ -274,12 +274,19 @@ def kernel_claim(trials: mc.TrialSet, protocols: Sequence[mc.Protocol], rows: Se
         statement="the numba Monte Carlo kernel (compiled formulas of cbfverify._kernels) and the generic path "
         "(safety_filter / saturate called on batches, one call per step) give identical results bit for bit",
         verdict="confirmed" if ok else "refuted",
-        method=f"{len(trials)} trials x full horizon x {len(protocols)} protocol readings, every per-trial field",
+        method=f"{len(trials)} trials x {_horizons(protocols)} x {len(protocols)} protocol readings, "
+        "every per-trial field",
         states_checked=n * protocols[0].n_steps if protocols else 0, subject="toolkit",
         evidence="bitwise equal on every field" if ok else f"{len(diffs)} differing fields",
         counterexample=diffs[0] if diffs else None,
         details={"protocols": [p.label() for p in protocols], "differences": diffs[:10]},
     )
+
+
+def _horizons(protocols: Sequence[mc.Protocol]) -> str:
+    """The horizon(s) the readings ran, e.g. ``3 s horizon (300 steps)``: the check shortens Table I's 20 s."""
+    spans = sorted({(p.horizon, p.n_steps) for p in protocols})
+    return " / ".join(f"{h:g} s horizon ({n:,} steps)" for h, n in spans) or "no horizon"
 
 
 def _wrap(fn: Any) -> Any:
