@@ -669,3 +669,71 @@ def test_one_trial_statistics_undefined_alike_in_text_and_json(tmp_path, capsys)
     assert "nan" not in out
     assert f"{first['mean']:.4f} [undefined" in out
     assert "1.21 undecided" in out
+
+
+@pytest.mark.parametrize("args, named", [
+    (["--lam", "1e100"], "lam=1e+100"),
+    (["--lam", "1e308", "--no-attribution"], "lam=1e+308"),
+    (["--obstacle-radius", "1e300"], "obstacle_radius=1e+300"),
+    (["--obstacle-center", "1e300", "0"], "obstacle_center=[1e+300, 0.0]"),
+    (["--kp", "1e100", "--no-attribution"], "kp=1e+100"),
+    (["--kd", "1e300"], "kd=1e+300"),
+    (["--lam", "1e6"], "lam=1e+06 with horizon=20 s"),  # the attribution's cost bound
+])
+def test_parameters_beyond_the_simulation_range_refused_up_front(args, named, capsys) -> None:  # type: ignore[no-untyped-def]
+    # Refused before any work (exit 2, one line naming the argument): no solver error (exit 3),
+    # no RuntimeWarning, no message about an internal `u`.
+    with __import__("warnings").catch_warnings():
+        __import__("warnings").simplefilter("error", RuntimeWarning)
+        assert main(["montecarlo", "--trials", "3", "--readings", "none", "--no-progress", *args]) == 2
+    err = capsys.readouterr().err
+    assert named in err and "internal error" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_attribution_cost_bound_is_the_stiff_step_count() -> None:
+    from cbfverify.montecarlo import limits
+
+    prot = mc.Protocol(params=FilterParams(lam=1000.0))
+    t, step = prot.horizon, mc.IVP_OPTIONS["max_step"]
+    assert limits.continuous_cost(prot) == 12 * (t / step + 1000.0 * t / limits.STIFF_RHO)
+    limits.check_protocol(prot, attribution=True)  # lam = 1000 is attributed (~5e4 evaluations)
+    limits.check_protocol(mc.Protocol(params=FilterParams(lam=1e6)), attribution=False)
+    with pytest.raises(InvalidArgument, match="--no-attribution"):
+        limits.check_protocol(mc.Protocol(params=FilterParams(lam=1e6)), attribution=True)
+
+
+def test_row_leaving_the_float64_range_is_refused_after_it_runs() -> None:
+    # A row whose commands exceed the range the statistics can square twice: refused, naming lam and dt,
+    # with no RuntimeWarning from the moments.
+    def huge(p, v, u, params):  # type: ignore[no-untyped-def]
+        return np.full_like(np.asarray(u, dtype=np.float64), 1e80)
+
+    plan = mc.TrialPlan(3, 0)
+    with __import__("warnings").catch_warnings():
+        __import__("warnings").simplefilter("error", RuntimeWarning)
+        with pytest.raises(InvalidArgument, match=r"lam=1, dt=0.01: row 'huge'.*3 of 3 trials"):
+            mc.run_plan_rows(plan, mc.Protocol(horizon=0.1), [mc.Row("huge", huge)])
+
+
+def test_h_rounding_bound_is_rigorous_and_a_graze_within_it_is_not_a_collision() -> None:
+    from fractions import Fraction
+
+    from cbfverify.montecarlo.continuous import h_rounding_bound
+
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        ang, r = rng.uniform(0, 2 * np.pi), float(rng.uniform(0.1, 10.0))
+        ox, oy = (float(c) for c in rng.uniform(-5, 5, 2))
+        x, y = ox + r * np.cos(ang), oy + r * np.sin(ang)  # on the circle up to rounding: h ~ 0
+        d2 = float(((np.array([x]) - ox) ** 2 + (np.array([y]) - oy) ** 2)[0])
+        h = float(((np.array([x]) - ox) ** 2 + (np.array([y]) - oy) ** 2 - r * r)[0])
+        exact = (Fraction(x) - Fraction(ox)) ** 2 + (Fraction(y) - Fraction(oy)) ** 2 - Fraction(r) ** 2
+        assert abs(Fraction(h) - exact) <= Fraction(h_rounding_bound(d2, r))
+    base = {"h0": 1.0, "z0": 1.0, "safeguard_steps": 0, "infeasible_steps": 0, "clipped_steps": 0,
+            "zoh_collided": False}
+    graze = {"collided": True, "min_h": -4e-16, "h_rounding": 2.2e-15}
+    want = ("integrator", ("rounding-graze", "integrator"))
+    assert mc._classify({**base, "continuous": graze}, mc.Protocol()) == want
+    deeper = {**graze, "min_h": -1e-12}
+    assert mc._classify({**base, "continuous": deeper}, mc.Protocol())[0] == "unexplained"
+    assert "rounding-graze" in mc.CAUSES

@@ -39,6 +39,10 @@ CAUSES: dict[str, str] = {
     "actuation ball meets the ECBF constraint there",
     "norm-bound": "the reading clips u* to U_max and clipping changed u* at a sample before the collision "
     "(the applied command can leave the ECBF half-space)",
+    "rounding-graze": "the continuous-time closed loop 'collides' no deeper than the rounding error of h itself "
+    "(min h >= -gamma_10 (|p - p_o|^2 + r^2), a rigorous bound on evaluating h in float64): a graze on the "
+    "boundary whose sign float64 does not decide; the chain counts the continuous level as safe (h >= 0 up to "
+    "rounding, as Theorem IV.1 predicts) and the next level names the primary cause",
     "discretization": "the same trial is safe when the filter acts continuously (solve_ivp, event h = 0) but "
     "collides under the exact zero-order hold: the sampled-data gap of Remark IV.2",
     "integrator": "the same trial is safe under the exact zero-order hold but collides under the reading's "
@@ -110,20 +114,29 @@ def _classify(facts: Mapping[str, Any], protocol: Protocol) -> tuple[str, tuple[
     The primary cause is decided by the first model in the chain continuous time -> exact
     zero-order hold -> the reading's integrator under which the trial collides: in continuous
     time, the first violated hypothesis of Theorem IV.1 in :data:`CAUSES` order; under the
-    zero-order hold only, ``discretization``; under the integrator only, ``integrator``.
+    zero-order hold only, ``discretization``; under the integrator only, ``integrator``. A
+    continuous-time "collision" no deeper than the rounding bound of h
+    (:func:`~cbfverify.montecarlo.continuous.h_rounding_bound`) is ``rounding-graze`` and counts as
+    safe at that level.
     """
     cont = facts["continuous"]
+    # Facts recorded before the bound existed have no h_rounding: never a graze then.
+    graze = bool(cont["collided"]) and cont.get("h_rounding") is not None \
+        and float(cont["min_h"]) >= -float(cont["h_rounding"])
+    # A graze within the rounding of h is not a continuous-time collision: h >= 0 up to rounding.
+    cont_collided = bool(cont["collided"]) and not graze
     applies = {
         "unsafe-start": facts["h0"] < 0.0,
         "outside-second-order-set": facts["h0"] >= 0.0 and facts["z0"] < 0.0,
         "safeguard": facts["safeguard_steps"] > 0,
         "infeasible": facts["infeasible_steps"] > 0,
         "norm-bound": protocol.clip and facts["clipped_steps"] > 0,
-        "discretization": not cont["collided"] and facts["zoh_collided"],
+        "rounding-graze": graze,
+        "discretization": not cont_collided and facts["zoh_collided"],
         "integrator": protocol.integrator != "zoh" and not facts["zoh_collided"],
     }
     causes = tuple(c for c in _CAUSE_ORDER if applies.get(c, False))
-    if cont["collided"]:
+    if cont_collided:
         level = [c for c in _CONTINUOUS_CAUSES if applies[c]]
         primary = level[0] if level else "unexplained"
     elif facts["zoh_collided"]:
@@ -195,7 +208,8 @@ def attribute(trials: TrialSet, protocol: Protocol, indices: Iterable[int], *,
                 "clipped_steps": int(np.count_nonzero(clipped)),
                 "max_norm_ustar": float(_norm(ustar).max()) if upto else 0.0,
                 "continuous": {"collided": cont.collided, "min_h": cont.min_h, "t_min": cont.t_min,
-                               "t_collision": cont.t_collision, "near": cont.near, "nfev": cont.nfev},
+                               "t_collision": cont.t_collision, "near": cont.near, "nfev": cont.nfev,
+                               "h_rounding": cont.h_rounding},
                 "zoh_collided": bool(zoh_collided),
             }
             primary, causes = _classify(facts, protocol)

@@ -14,7 +14,7 @@ from cbfverify.errors import InvalidArgument, SolverError
 from cbfverify.montecarlo.kernels import _filter_one
 from cbfverify.montecarlo.protocol import Protocol
 
-__all__ = ["CONTINUOUS_BAND", "ContinuousRun", "IVP_OPTIONS", "simulate_continuous"]
+__all__ = ["CONTINUOUS_BAND", "ContinuousRun", "IVP_OPTIONS", "h_rounding_bound", "simulate_continuous"]
 
 
 #: solve_ivp tolerances of the continuous-time reference: DOP853 (8th order), rtol 1e-10 and
@@ -27,9 +27,31 @@ IVP_OPTIONS: dict[str, float] = {"rtol": 1e-10, "atol": 1e-12, "max_step": 0.05}
 CONTINUOUS_BAND = 1e-6
 
 
+#: Unit roundoff of float64, 2^-53.
+_U = 2.0 ** -53
+
+
+def h_rounding_bound(dx2_plus_dy2: float, r: float) -> float:
+    r"""A rigorous bound on the rounding error of ``h = (x - ox)**2 + (y - oy)**2 - r*r`` in float64.
+
+    For float inputs x, ox, ..., each difference, square, the sum and the final subtraction are
+    one correctly rounded operation each (numpy's ``**2`` is a multiply), so the computed value is
+    :math:`h + \theta_5 (d_x^2 + d_y^2) + \theta_2 r^2` with :math:`|\theta_k| \le \gamma_k = k u / (1 - k u)`
+    (Higham, Lemma 3.1), whence :math:`|\tilde h - h| \le \gamma_5 (d_x^2 + d_y^2 + r^2)`. Evaluated
+    from the *computed* squares (within :math:`\gamma_3` of the exact ones) and rounded once more,
+    :math:`\gamma_{10}` covers both (the factor 2 over :math:`\gamma_5` is the slack, not a tolerance).
+    A computed h of magnitude below this bound does not have a decided sign at that state.
+    """
+    return 10.0 * _U / (1.0 - 10.0 * _U) * (float(dx2_plus_dy2) + r * r)
+
+
 @dataclass(frozen=True, slots=True)
 class ContinuousRun:
-    """The closed loop with the controller applied continuously in time (Theorem IV.1's setting)."""
+    """The closed loop with the controller applied continuously in time (Theorem IV.1's setting).
+
+    ``h_rounding``: :func:`h_rounding_bound` at the state of ``min_h``; a collision no deeper than it
+    (``-h_rounding <= min_h``) is a graze float64 does not decide at the solver's own state.
+    """
 
     collided: bool
     min_h: float
@@ -37,6 +59,12 @@ class ContinuousRun:
     t_collision: float | None
     near: bool
     nfev: int
+    h_rounding: float = 0.0
+
+    @property
+    def rounding_graze(self) -> bool:
+        """Collided, but no deeper than the rounding of h itself (:func:`h_rounding_bound`)."""
+        return self.collided and self.min_h >= -self.h_rounding
 
 
 def simulate_continuous(p0: Any, v0: Any, goal: Any, protocol: Protocol, *,
@@ -94,4 +122,5 @@ def simulate_continuous(p0: Any, v0: Any, goal: Any, protocol: Protocol, *,
     collided = t_col is not None
     mh = float(hs[j])
     near = abs(mh) < CONTINUOUS_BAND
-    return ContinuousRun(collided, mh, float(sol.t[j]), t_col, near, int(sol.nfev))
+    d2 = float((sol.y[0, j] - ox) ** 2 + (sol.y[1, j] - oy) ** 2)
+    return ContinuousRun(collided, mh, float(sol.t[j]), t_col, near, int(sol.nfev), h_rounding_bound(d2, r))

@@ -326,7 +326,7 @@ _ROW_FIELDS = ("collided", "first_step", "min_h", "min_h_sampled", "int_nominal"
 #: the two per-trial mean interventions, the two sums over active steps, and the active-step count.
 MOMENT_FIELDS = ("int_nominal", "int_saturated", "active_nominal", "active_saturated", "active_steps")
 #: Version of a chunk result of :func:`run_plan_rows` (part of its checkpoint key).
-_SUMMARY_LAYOUT = 1
+_SUMMARY_LAYOUT = 2  # 2: "diverged"
 
 
 def _moments(x: NDArray[np.float64]) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
@@ -405,6 +405,10 @@ class RowSummary:
     seconds: float = 0.0
     #: The row's function (:func:`cbfverify.chunks.callable_key`: a partial with its arguments).
     function: str = ""
+    #: Trials whose closed loop left the float64 range (a norm or intervention above
+    #: ``limits.MAGNITUDE_LIMIT`` or not finite); see
+    #: :func:`cbfverify.montecarlo.limits.check_finite_rows`.
+    diverged: int = 0
 
     def __post_init__(self) -> None:
         k = len(MOMENT_FIELDS)
@@ -459,6 +463,7 @@ class RowSummary:
             collisions_outside_s2=sum(int(p["collisions_outside_s2"]) for p in parts),
             collided_trials=cat("collided_trials", np.int64), collided_first_step=cat("collided_first_step", np.int64),
             collided=cat("collided", np.bool_), min_h_trials=cat("min_h_trials", np.float64), seconds=seconds,
+            diverged=sum(int(p.get("diverged", 0)) for p in parts),
         )
 
 
@@ -467,7 +472,15 @@ def _summary_chunk(res: RowResult, trials: TrialSet | None, protocol: Protocol |
     """What a chunk sends back: counts, moments, and the collisions (``keep``) or every trial (``per_trial``)."""
     ok = ~res.collided
     x = np.column_stack([np.asarray(getattr(res, f), dtype=np.float64)[ok] for f in MOMENT_FIELDS])
-    m, mean, com = _moments(x)
+    fields = np.column_stack([np.asarray(getattr(res, f), dtype=np.float64) for f in (*MOMENT_FIELDS, "max_norm")])
+    from cbfverify.montecarlo.limits import MAGNITUDE_LIMIT  # here: limits imports scipy's integrators
+
+    # "not <=": NaN counts too.
+    diverged = int(np.count_nonzero(~(np.abs(fields) <= MAGNITUDE_LIMIT).all(axis=1)))
+    # A trial that left float64 makes the moments inf - inf; it is counted (diverged) and the run
+    # refused (limits.check_finite_rows), so numpy's RuntimeWarning would only repeat it.
+    with np.errstate(all="ignore"):
+        m, mean, com = _moments(x)
     if trials is not None and protocol is not None:
         prm = protocol.params
         outside = (barrier_rate(trials.p0, trials.v0, prm) + prm.lam * barrier(trials.p0, prm)) < 0.0
@@ -485,6 +498,7 @@ def _summary_chunk(res: RowResult, trials: TrialSet | None, protocol: Protocol |
         "collided_first_step": res.first_step[hit].astype(np.int64) if keep else None,
         "collided": res.collided.copy() if per_trial else None,
         "min_h_trials": res.min_h.copy() if per_trial else None,
+        "diverged": diverged,
     }
 
 
@@ -550,6 +564,10 @@ def run_plan_rows(plan: TrialPlan, protocol: Protocol, rows: Sequence[Row] | Non
             raise Interrupted(dict(out), f"interrupted after {len(out)} of {len(rows)} rows") from None
         out[row.name] = dataclasses.replace(RowSummary.merge(row.name, run.results, time.perf_counter() - t0),
                                             function=fn_key)
+        # Before another row or the attribution runs on a closed loop that left float64.
+        from cbfverify.montecarlo.limits import check_finite_rows
+
+        check_finite_rows({row.name: out[row.name]}, protocol)
     return out
 
 

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from cbfverify.chunks import Executor
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.experiment import Experiment, ReadingResult, protocol_variants, run_readings
+from cbfverify.montecarlo.limits import check_protocol
 from cbfverify.montecarlo.protocol import TRIAL_CHUNK, Protocol, TrialPlan
 from cbfverify.montecarlo.rows import Row, default_rows
 from cbfverify.montecarlo.simulate import _min_h
@@ -44,11 +45,17 @@ def run_study(n: int, seed: int, protocol: Protocol | None = None, *, readings: 
 
     Raises
     ------
+    InvalidArgument
+        Before any work, a protocol outside the simulation's range
+        (:func:`cbfverify.montecarlo.limits.check_protocol`); after a row, one whose closed loop
+        left float64 (:func:`~cbfverify.montecarlo.limits.check_finite_rows`).
     cbfverify.interrupts.Interrupted
         On Ctrl-C or SIGTERM; ``partial`` is ``(experiment, readings)`` with what finished
         (:func:`run_readings`), ``experiment.interrupted`` true.
     """
     protocol = Protocol() if protocol is None else protocol
+    # Before any work: parameters outside the simulation's float64 range or the attribution's budget.
+    check_protocol(protocol, attribution=attribution)
     if readings not in ("none", "one", "full"):
         raise InvalidArgument(f"readings={readings!r} must be 'none', 'one' or 'full'")
     try:

@@ -1,0 +1,152 @@
+r"""The range of parameters over which the single-obstacle closed-loop simulation means something.
+
+The reference filter is exact at any magnitude; the closed-loop simulation is not: it forms
+products of the parameters and the state in float64, and the attribution's continuous-time
+reference integrates a system whose stiffness grows with :math:`\lambda`. Two checks run before
+any work (:func:`check_protocol`, called by :func:`cbfverify.montecarlo.study.run_study`), each
+refusing with an :class:`~cbfverify.errors.InvalidArgument` that names the parameter (exit 2):
+
+* **magnitudes** (:func:`start_magnitude`): at every start of the boxes with every goal, the
+  quantities the first step forms, :math:`\lambda^2 h`, :math:`4 \lambda |d| |v|` (the ECBF
+  half-space's ``b``, eqs. (11)-(12)), :math:`|d|^2 + r^2` (h) and :math:`k_p |p - p_g| + k_d |v|`
+  (the nominal command (6)), are at most :data:`MAGNITUDE_LIMIT` = :math:`\text{DBL\_MAX}^{1/4} / 2^{8}`
+  (~4.5e74): an intervention is at most of that size, and the statistics take it to the fourth
+  power (Welch-Satterthwaite's degrees of freedom square a variance), :math:`4 M^4 \le \text{DBL\_MAX} / 2^{30}`,
+  room for sums over :data:`~cbfverify.montecarlo.protocol.MAX_TRIALS` (< 2^30) trials;
+* **the continuous-time reference's cost** (:func:`continuous_cost`, with the attribution only): in
+  the stiff regime the explicit DOP853 of :mod:`~cbfverify.montecarlo.continuous` is limited by
+  stability, not accuracy. Where the ECBF constraint is active the closed loop holds
+  :math:`(d/dt + \lambda)^2 h = 0`, a double pole at :math:`-\lambda`; DOP853's stability interval on
+  the negative real axis ends near -6 and its step-size controller settles below it (about 4.4
+  measured at :math:`\lambda = 1000`), so a step is at most :math:`\rho / \lambda` with
+  :data:`STIFF_RHO` = 4, and each of its 12 stages is one evaluation. Over the horizon T at most
+  :math:`12 (T / \text{max\_step} + \lambda T / \rho)` evaluations; above
+  :data:`CONTINUOUS_NFEV_BUDGET` (about a minute of Python per collision at ~60 us an evaluation)
+  the attribution is refused (``--no-attribution`` runs the rows alone). Far beyond it the solver
+  cannot run at all: its least step, 10 ulps of t (~3.5e-14 s at 20 s), exceeds :math:`\rho / \lambda`
+  from :math:`\lambda \approx 10^{14}`, where ``solve_ivp`` fails ("Required step size is less than
+  spacing between numbers").
+
+What the closed loop does after the first step is not bounded up front (the filter's command is
+not bounded by :math:`U_{\max}`: past a collision it grows like :math:`\lambda^2 |h|`, and for
+:math:`\lambda\,dt > 2` the sampled loop amplifies, :math:`|1 - \lambda\,dt| > 1`): a row whose
+state or command leaves this range (a norm or intervention above :data:`MAGNITUDE_LIMIT`, or not
+finite) in some trial is reported after the row by
+:func:`check_finite_rows`, again naming the parameters, exit 2.
+"""
+
+from __future__ import annotations
+
+import math
+import sys  # float_info
+from collections.abc import Mapping
+from typing import Any
+
+from cbfverify.errors import InvalidArgument
+from cbfverify.montecarlo.continuous import IVP_OPTIONS
+from cbfverify.montecarlo.protocol import Protocol
+
+__all__ = ["CONTINUOUS_NFEV_BUDGET", "MAGNITUDE_LIMIT", "STIFF_RHO", "check_finite_rows", "check_protocol",
+           "continuous_cost", "start_magnitude"]
+
+#: The largest magnitude of a first-step quantity, or of a row's norm or intervention after the run:
+#: DBL_MAX^(1/4) / 2^8 (~4.5e74), so that 4 M^4 (a squared variance) <= DBL_MAX / 2^30 (MAX_TRIALS < 2^30).
+MAGNITUDE_LIMIT = sys.float_info.max ** 0.25 / 2.0 ** 8
+#: Step of DOP853 on the stiff mode, times lambda (stability interval ~[-6, 0]; 4.4 measured at lam = 1000).
+STIFF_RHO = 4.0
+#: Evaluations of the closed loop's right-hand side the continuous-time reference may need per collision.
+CONTINUOUS_NFEV_BUDGET = 1_000_000
+# DOP853: 12 stages (evaluations) per accepted step.
+_STAGES = 12
+
+
+def continuous_cost(protocol: Protocol) -> float:
+    r"""The most right-hand-side evaluations the continuous-time reference takes on one trial.
+
+    :math:`12 (T / \text{max\_step} + \lambda T / \rho)`: the steps forced by ``max_step`` plus those
+    forced by stability on the double pole at :math:`-\lambda` when the ECBF constraint is active for
+    the whole horizon (:data:`STIFF_RHO`; see the module docstring).
+    """
+    t = protocol.horizon
+    return _STAGES * (t / IVP_OPTIONS["max_step"] + protocol.params.lam * t / STIFF_RHO)
+
+
+def start_magnitude(protocol: Protocol) -> dict[str, float]:
+    """The first step's largest quantities, by the parameter that scales them (see the module docstring).
+
+    ``{"lam": lam^2 h + 4 lam |d| |v|, "obstacle": |d|^2 + r^2, "gains": kp |p - g| + kd |v|}`` over the
+    start, velocity and goal boxes (``d = p - p_o``), in float64 (``inf`` where it overflows).
+    """
+    prm = protocol.params
+
+    def far(box: tuple[tuple[float, float], tuple[float, float]], cx: float, cy: float) -> float:
+        (xlo, xhi), (ylo, yhi) = box
+        return math.hypot(max(abs(xlo - cx), abs(xhi - cx)), max(abs(ylo - cy), abs(yhi - cy)))
+
+    ox, oy = prm.obstacle_center
+    d = far(protocol.start_box, ox, oy)
+    speed = far(protocol.velocity_box, 0.0, 0.0)
+    # |p - g| <= |p| + |g|, each bounded over its box.
+    pg = far(protocol.start_box, 0.0, 0.0) + far(protocol.goal_box, 0.0, 0.0)
+    h = d * d + prm.obstacle_radius * prm.obstacle_radius
+    lam = prm.lam
+    return {"lam": lam * lam * h + 4.0 * lam * d * speed, "obstacle": h,
+            "gains": protocol.kp * pg + protocol.kd * speed}
+
+
+def check_protocol(protocol: Protocol, *, attribution: bool) -> None:
+    """Refuse, before any work, a protocol outside the simulation's range (see the module docstring).
+
+    Raises
+    ------
+    InvalidArgument
+        A first-step quantity above :data:`MAGNITUDE_LIMIT` (naming ``lam``, ``obstacle_center`` /
+        ``obstacle_radius``, or ``kp`` / ``kd``), or, with ``attribution``, a continuous-time
+        reference above :data:`CONTINUOUS_NFEV_BUDGET` evaluations (naming ``lam`` and ``horizon``).
+    """
+    prm = protocol.params
+    mag = start_magnitude(protocol)
+    names = {"lam": f"lam={prm.lam:g}",
+             "obstacle": f"obstacle_center={list(prm.obstacle_center)}, obstacle_radius={prm.obstacle_radius:g}",
+             "gains": f"kp={protocol.kp:g}, kd={protocol.kd:g}"}
+    what = {"lam": "lam^2 h + 4 lam |p - p_o| |v| (the ECBF half-space's b, eqs. (11)-(12))",
+            "obstacle": "|p - p_o|^2 + r^2 (the barrier h)",
+            "gains": "kp |p - p_g| + kd |v| (the nominal command (6))"}
+    for key in ("obstacle", "lam", "gains"):
+        if not mag[key] <= MAGNITUDE_LIMIT:
+            raise InvalidArgument(f"{names[key]}: {what[key]} reaches {mag[key]:.3g} at the start boxes, "
+                                  "above "
+                                  f"{MAGNITUDE_LIMIT:.3g} = DBL_MAX^(1/4)/2^8, beyond which the closed-loop "
+                                  "simulation's "
+                                  "float64 arithmetic overflows; give a smaller value (docs/montecarlo.md)")
+    if attribution:
+        cost = continuous_cost(protocol)
+        if not cost <= CONTINUOUS_NFEV_BUDGET:
+            lam_max = (CONTINUOUS_NFEV_BUDGET / _STAGES - protocol.horizon / IVP_OPTIONS["max_step"]) \
+                * STIFF_RHO / protocol.horizon
+            raise InvalidArgument(
+                f"lam={prm.lam:g} with horizon={protocol.horizon:g} s: the failure attribution's continuous-time "
+                f"reference (explicit DOP853, stiff at large lam) may need {cost:.3g} evaluations per collision, "
+                f"above its budget of {CONTINUOUS_NFEV_BUDGET:,} (lam <= {max(lam_max, 0.0):.3g} at this "
+                "horizon); give --no-attribution, a smaller lam or a shorter horizon (docs/montecarlo.md)")
+
+
+def check_finite_rows(results: Mapping[str, Any], protocol: Protocol) -> None:
+    """Refuse a run in which a row's closed loop left float64 (``diverged`` trials of its summary).
+
+    Raises
+    ------
+    InvalidArgument
+        Naming ``lam`` and ``dt`` (the sampled loop amplifies for lam dt > 2) and the row.
+    """
+    prm = protocol.params
+    for name, res in results.items():
+        bad = int(getattr(res, "diverged", 0))
+        if bad:
+            raise InvalidArgument(
+                f"lam={prm.lam:g}, dt={protocol.dt:g}: row {name!r}'s closed loop left the simulation's float64 range "
+                f"(a command or intervention above {MAGNITUDE_LIMIT:.3g}, or overflowing) in {bad:,} of "
+                f"{res.trials:,} trials, so its interventions and norms are "
+                f"not meaningful; lam dt = {prm.lam * protocol.dt:.3g}"
+                + (" > 2, where the sampled ECBF loop amplifies (|1 - lam dt| > 1)" if prm.lam * protocol.dt > 2
+                   else "") + "; give a smaller lam or dt (docs/montecarlo.md)")
