@@ -376,7 +376,8 @@ class Report:
         out = [
             f"# cbfverify {self.version} verification report",
             "",
-            f"seed {self.seed}{' (quick run)' if self.quick else ''}; {len(self.claims)} claims"
+            f"seed {self.seed}{' (quick run)' if self.quick else ''}; {len(self.claims)} "
+            f"claim{'' if len(self.claims) == 1 else 's'}"
             + (" (**interrupted**: the checks that finished)" if self.interrupted else "") + ".",
             "",
         ]

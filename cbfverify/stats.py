@@ -231,8 +231,11 @@ def compare_proportions(k: int, n: int, k_ref: int, n_ref: int, *, confidence: f
     ok = ci.contains(0.0)
     statement = (f"Newcombe score interval for {label} - {ref_label}: {100 * d:+.2f} points "
                  f"[{100 * ci.low:+.2f}, {100 * ci.high:+.2f}] at {_pct(conf)} ({k}/{n} vs {k_ref}/{n_ref}); "
-                 f"{'contains 0: compatible' if ok else 'excludes 0: significant'}; detects "
-                 f"|difference| >= {100 * mdd:.2g} points with {_pct(POWER)} power")
+                 f"{'contains 0: compatible' if ok else 'excludes 0: significant'}; "
+                 + (f"detects |difference| >= {100 * mdd:.3g} points with {_pct(POWER)} power" if mdd < 1.0 else
+                    # A difference of two rates is at most 100 points: such a test has no power.
+                    f"no power: the smallest difference detectable with {_pct(POWER)} power, {100 * mdd:.3g} "
+                    "points, exceeds the 100 points two rates can differ by"))
     return TestResult(kind="reproduction", test="Newcombe hybrid score interval for a difference of proportions "
                       "(method 10)", verdict="reproduced" if ok else "not-reproduced", estimate=d, interval=ci,
                       sample_size={"n": n, "n_ref": n_ref}, statement=statement, detectable=mdd,
@@ -289,11 +292,12 @@ def compare_means(mean: float, sd: float, n: int, ref_mean: float, n_ref: int, *
     ci = Interval(lo - half, hi + half, conf)
     ok = ci.contains(0.0)
     mdd = float(_st.norm.ppf(1 - (1 - conf) / 2) + _st.norm.ppf(POWER)) * se
-    statement = (f"Welch interval for {label} - {ref_label}: {d:+.4f} [{lo:+.4f}, {hi:+.4f}] at {_pct(conf)} "
+    # The interval printed is the one decided on (the widened one, as the evidence column has it).
+    statement = (f"Welch interval for {label} - {ref_label}: {d:+.4f} [{ci.low:+.4f}, {ci.high:+.4f}] at {_pct(conf)} "
                  f"(n = {n} vs {n_ref}"
                  + (", reference SD assumed equal to ours" if assumed else "")
-                 + (f"; widened by +-{half:g} for the printed {ref_decimals} decimals" if half else "")
-                 + f"); {'compatible' if ok else 'significant'}; detects |difference| >= {mdd:.2g} with "
+                 + (f"; including +-{half:g} for the printed {ref_decimals} decimals" if half else "")
+                 + f"); {'compatible' if ok else 'significant'}; detects |difference| >= {mdd:.3g} with "
                  f"{_pct(POWER)} power")
     return TestResult(kind="reproduction", test="Welch two-sample interval for a difference of means",
                       verdict="reproduced" if ok else "not-reproduced", estimate=d, interval=ci,

@@ -43,6 +43,7 @@ def test_report_formats_and_recheck(tmp_path) -> None:  # type: ignore[no-untype
                                       "counterexample"}
     assert data["claims"][0]["counterexample"]["p"][1] == "inf"  # valid JSON, value visible
     assert "a \\| b" in r.markdown() and "thm-x" in r.table()
+    assert "; 1 claim." in r.markdown() and "; 2 claims." in Report(version="0", seed=1, claims=(c, c)).markdown()
     assert c.recheck_ok() is True and not c.passed
     assert r.toolkit_ok  # a refuted *paper* claim is a finding, not a toolkit failure
 

@@ -78,6 +78,9 @@ def test_welch_rounding_and_assumed_sd() -> None:
     bad = stats.compare_means(1.2200, 0.01, 10_000, 1.21, 9961, ref_decimals=2)
     assert ok.verdict == "reproduced" and bad.verdict == "not-reproduced"
     assert ok.extra["ref_sd_assumed"] and "assumed equal" in ok.statement
+    # The statement prints the interval decided on, the widened one (as the evidence column does).
+    assert f"[{ok.interval.low:+.4f}, {ok.interval.high:+.4f}]" in ok.statement
+    assert "including +-0.005 for the printed 2 decimals" in ok.statement
     with pytest.raises(InvalidArgument, match="n_ref"):
         stats.compare_means(1.0, 0.1, 10, 1.0, 1)
     with pytest.raises(InvalidArgument, match="mean"):
@@ -131,3 +134,13 @@ def test_median_interval_rejects_broken_input() -> None:
         stats.ratio_in_band([500.0, -1.0, 500, 500, 500, 500], 250, 1000)
     with pytest.raises(InvalidArgument, match="band"):
         stats.ratio_in_band([500.0] * 6, 1000, 250)
+
+
+def test_a_test_without_power_says_so_and_detectable_differences_read_as_numbers() -> None:
+    # One trial against 10,000 at a rate near 1/2: the smallest detectable difference exceeds the 100 points two
+    # rates can differ by ("detects |difference| >= 1.4e+02 points" before).
+    weak = stats.compare_proportions(1, 1, 6943, 10_000)
+    assert "no power" in weak.statement and "e+" not in weak.statement, weak.statement
+    strong = stats.compare_proportions(6943, 10_000, 9961, 10_000)
+    assert "detects |difference| >= " in strong.statement and "no power" not in strong.statement
+    assert "e+" not in stats.compare_means(1.2, 50.0, 10, 1.21, 9961).statement
