@@ -84,7 +84,11 @@ MUTATIONS = [
     ("intersample.enclose", "intersample.enclose_batch", ("hi_out[i] = _unscale_up(hi, -2 * m, fb, ib)",
                                                           "hi_out[i] = _unscale_up(hi, -2 * m + 1, fb, ib)")),
     ("multi.rows", "multi.single_rows", ("wx = tx + mu * ax", "wx = tx + mu * ax * 1.5")),
-    ("multi.fast", "multi.fast_rows", ("S[_UR * B + q] = 0.0 if tk else wr", "S[_UR * B + q] = 1e-300 if tk else wr")),
+    # ~24 s (the largest kernel compiled once more, uncached): under -m slow; the default suite
+    # still mutates every other entry point, and fast_rows' canary runs in every test process.
+    pytest.param("multi.fast", "multi.fast_rows",
+                 ("S[_UR * B + q] = 0.0 if tk else wr", "S[_UR * B + q] = 1e-300 if tk else wr"),
+                 marks=pytest.mark.slow),
     ("multi.rows", "multi.saturate_flat", ("out[2 * i + 1] = ty", "out[2 * i + 1] = ty * 1.5")),
     ("multi.select", "multi.select_kernel", ("bound[i] = bnd", "bound[i] = 1.5 * bnd")),
     ("conformance", "conformance.bounds_batch", ("a2 = ax * ax + ay * ay", "a2 = ax * ax + ay * ay * 1.5")),
@@ -118,7 +122,12 @@ def _compiled_from_mutated_source(kernel: Any, old: str, new: str, *, count: int
     return bad
 
 
-@pytest.mark.parametrize(("family", "name", "mutation"), MUTATIONS, ids=[f"{m[1]}:{m[2][1]}" for m in MUTATIONS])
+def _values(m):  # type: ignore[no-untyped-def]
+    return m.values if hasattr(m, "values") else m  # a pytest.param's arguments
+
+
+@pytest.mark.parametrize(("family", "name", "mutation"), MUTATIONS,
+                         ids=[f"{_values(m)[1]}:{_values(m)[2][1]}" for m in MUTATIONS])
 def test_the_canary_refuses_a_compiled_kernel_that_disagrees_with_its_source(monkeypatch, family, name,
                                                                             mutation):
     module_name, attr, _calls = _canary.ENTRY_POINTS[name]
