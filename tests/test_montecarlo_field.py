@@ -366,3 +366,24 @@ def test_a_velocity_below_the_domain_reaches_the_filters_as_zero() -> None:
     for row in default_field_rows():
         tr = field_trajectory((-3.0, 0.3), (1e-61, -3e-70), (4.0, -0.5), prot, scene, row)
         assert np.isfinite(tr.u).all(), row.name
+
+
+@pytest.mark.parametrize(("args", "named"), [
+    (["--lam", "1e100"], "lam=1e+100 is outside [1e-60, 1e+60]"),
+    (["--lam", "1e-70"], "lam=1e-70 is outside"),
+    (["--u-max", "1e70"], "u_max=1e+70 is outside"),
+    (["--lam", "1e40"], "obstacle 0 (center"),  # the magnitude bound, with the obstacle named
+    (["--kp", "1e300"], "kp=1e+300"),
+])
+def test_the_field_study_refuses_parameters_beyond_its_range_up_front(args, named, capsys) -> None:  # type: ignore[no-untyped-def]
+    # Before any work, one line naming the argument (the filters raised from inside the run,
+    # naming an internal state, or a coefficient overflow, before).
+    with __import__("warnings").catch_warnings():
+        __import__("warnings").simplefilter("error", RuntimeWarning)
+        assert main(["montecarlo", "--random-obstacles", "3", "--trials", "2", "--horizon", "0.3", "--no-progress",
+                     *args]) == 2
+    err = capsys.readouterr().err
+    assert named in err and len(err.strip().splitlines()) == 1, err
+    with pytest.raises(InvalidArgument, match="outside"):
+        run_field_study(draw_field_trials(2, 0, Protocol(horizon=0.3), SQUEEZE),
+                        Protocol(horizon=0.3, params=__import__("cbfverify").FilterParams(lam=1e100)), SQUEEZE)

@@ -45,9 +45,11 @@ from typing import Any
 from cbfverify.errors import InvalidArgument
 from cbfverify.montecarlo.continuous import IVP_OPTIONS
 from cbfverify.montecarlo.protocol import Protocol
+from cbfverify.multi import _HI, _LO
+from cbfverify.scene import Scene
 
-__all__ = ["CONTINUOUS_NFEV_BUDGET", "MAGNITUDE_LIMIT", "STIFF_RHO", "check_finite_rows", "check_protocol",
-           "continuous_cost", "start_magnitude"]
+__all__ = ["CONTINUOUS_NFEV_BUDGET", "MAGNITUDE_LIMIT", "STIFF_RHO", "check_field_protocol", "check_finite_rows",
+           "check_protocol", "continuous_cost", "start_magnitude"]
 
 #: The largest magnitude of a first-step quantity, or of a row's norm or intervention after the run:
 #: DBL_MAX^(1/4) / 2^8 (~4.5e74), so that 4 M^4 (a squared variance) <= DBL_MAX / 2^30 (MAX_TRIALS < 2^30).
@@ -71,11 +73,13 @@ def continuous_cost(protocol: Protocol) -> float:
     return _STAGES * (t / IVP_OPTIONS["max_step"] + protocol.params.lam * t / STIFF_RHO)
 
 
-def start_magnitude(protocol: Protocol) -> dict[str, float]:
+def start_magnitude(protocol: Protocol, obstacle: tuple[tuple[float, float], float] | None = None
+                    ) -> dict[str, float]:
     """The first step's largest quantities, by the parameter that scales them (see the module docstring).
 
     ``{"lam": lam^2 h + 4 lam |d| |v|, "obstacle": |d|^2 + r^2, "gains": kp |p - g| + kd |v|}`` over the
     start, velocity and goal boxes (``d = p - p_o``), in float64 (``inf`` where it overflows).
+    ``obstacle`` (centre, radius) replaces the protocol's own (one obstacle of a scene).
     """
     prm = protocol.params
 
@@ -83,12 +87,12 @@ def start_magnitude(protocol: Protocol) -> dict[str, float]:
         (xlo, xhi), (ylo, yhi) = box
         return math.hypot(max(abs(xlo - cx), abs(xhi - cx)), max(abs(ylo - cy), abs(yhi - cy)))
 
-    ox, oy = prm.obstacle_center
+    (ox, oy), radius = (prm.obstacle_center, prm.obstacle_radius) if obstacle is None else obstacle
     d = far(protocol.start_box, ox, oy)
     speed = far(protocol.velocity_box, 0.0, 0.0)
     # |p - g| <= |p| + |g|, each bounded over its box.
     pg = far(protocol.start_box, 0.0, 0.0) + far(protocol.goal_box, 0.0, 0.0)
-    h = d * d + prm.obstacle_radius * prm.obstacle_radius
+    h = d * d + radius * radius
     lam = prm.lam
     return {"lam": lam * lam * h + 4.0 * lam * d * speed, "obstacle": h,
             "gains": protocol.kp * pg + protocol.kd * speed}
@@ -129,6 +133,43 @@ def check_protocol(protocol: Protocol, *, attribution: bool) -> None:
                 f"reference (explicit DOP853, stiff at large lam) may need {cost:.3g} evaluations per collision, "
                 f"above its budget of {CONTINUOUS_NFEV_BUDGET:,} (lam <= {max(lam_max, 0.0):.3g} at this "
                 "horizon); give --no-attribution, a smaller lam or a shorter horizon (docs/montecarlo.md)")
+
+
+def check_field_protocol(protocol: Protocol, scene: Scene) -> None:
+    """:func:`check_protocol`'s magnitudes for every obstacle of a scene, and the domain of :mod:`cbfverify.multi`.
+
+    The several-obstacle rows call :func:`cbfverify.multi.sequential_filter`, which refuses a state
+    outside :func:`cbfverify.multi.in_range`: ``lam`` and ``u_max`` must lie in its ``[1e-60, 1e60]``
+    (a parameter outside it puts every state outside; the scene's radii are checked by the scene).
+    The magnitudes of :func:`start_magnitude` are checked with each obstacle in turn. Called before
+    any work by
+    :func:`cbfverify.montecarlo.multi.run_field_study` and ``run_field_montecarlo``.
+
+    Raises
+    ------
+    InvalidArgument
+        Naming ``lam``, ``u_max``, ``kp`` / ``kd``, or the obstacle (its index in the scene, centre and radius).
+    """
+    prm = protocol.params
+    for name, val in (("lam", prm.lam), ("u_max", prm.u_max)):
+        if not _LO <= val <= _HI:
+            raise InvalidArgument(f"{name}={val:g} is outside [{_LO:g}, {_HI:g}], the domain of the several-obstacle "
+                                  "filters (cbfverify.multi.in_range); give a value inside it (docs/montecarlo.md)")
+    for k, ob in enumerate(scene.obstacles):  # radii and centres: in the domain already (scene.RADIUS_RANGE)
+        where = f"obstacle {k} (center {list(ob.center)}, radius {ob.radius:g})"
+        mag = start_magnitude(protocol, (ob.center, ob.radius))
+        for key, what in (("obstacle", "|p - p_k|^2 + r_k^2 (its barrier h_k)"),
+                          ("lam", f"lam^2 h_k + 4 lam |p - p_k| |v| (its ECBF half-space's b, lam={prm.lam:g})")):
+            if not mag[key] <= MAGNITUDE_LIMIT:
+                raise InvalidArgument(f"{where}: {what} reaches {mag[key]:.3g} at the start boxes, above "
+                                      f"{MAGNITUDE_LIMIT:.3g} = DBL_MAX^(1/4)/2^8, beyond which the closed-loop "
+                                      "simulation's float64 arithmetic overflows (docs/montecarlo.md)")
+    gains = start_magnitude(protocol)["gains"]
+    if not gains <= MAGNITUDE_LIMIT:
+        raise InvalidArgument(f"kp={protocol.kp:g}, kd={protocol.kd:g}: kp |p - p_g| + kd |v| (the nominal command "
+                              f"(6)) reaches {gains:.3g} at the start boxes, above {MAGNITUDE_LIMIT:.3g} = "
+                              "DBL_MAX^(1/4)/2^8, beyond which the closed-loop simulation's float64 arithmetic "
+                              "overflows (docs/montecarlo.md)")
 
 
 def check_finite_rows(results: Mapping[str, Any], protocol: Protocol) -> None:

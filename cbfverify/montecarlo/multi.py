@@ -61,6 +61,7 @@ from cbfverify.claims import jsonable
 from cbfverify.errors import InvalidArgument
 from cbfverify.filters import saturate
 from cbfverify.montecarlo.field import FIELD_CHUNK, check_field_trials, draw_field_block, field_h
+from cbfverify.montecarlo.limits import check_field_protocol
 from cbfverify.montecarlo.protocol import Protocol, TrialSet
 from cbfverify.montecarlo.simulate import integrate_step, row_output
 from cbfverify.montecarlo.statistics import wilson_interval
@@ -545,6 +546,7 @@ def run_field_study(trials: TrialSet, protocol: Protocol, scene: Scene, *, rows:
                     attribution: bool = True, source: str = "", progress: Progress | None = None
                     ) -> FieldExperiment:
     """Run every row (:func:`run_field_rows`) and attribute every collision of the rows marked ``attribute``."""
+    check_field_protocol(protocol, scene)
     t0 = time.perf_counter()
     rows = default_field_rows() if rows is None else tuple(rows)
     results = run_field_rows(trials, protocol, scene, rows, progress=progress)
@@ -624,6 +626,7 @@ def run_field_montecarlo(n_trials: int, seed: int, protocol: Protocol, scene: Sc
     for name, value, lo in (("n_trials", n_trials, 1), ("seed", seed, 0), ("chunk_size", chunk_size, 1)):
         if isinstance(value, bool) or not isinstance(value, int) or value < lo:
             raise InvalidArgument(f"{name}={value!r} must be an integer >= {lo}")
+    check_field_protocol(protocol, scene)
     t0 = time.perf_counter()
     rows = default_field_rows() if rows is None else tuple(rows)
     names = [r.name for r in rows]
