@@ -220,6 +220,11 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
 
     Ctrl-C (``KeyboardInterrupt``) stops the run after the current check: the report holds
     the rows that finished, with ``interrupted=True``.
+
+    Raises
+    ------
+    InvalidArgument
+        ``select`` names an unknown check, or one check more than once.
     """
     t_start = time.perf_counter()
     specs = registered_checks()
@@ -230,6 +235,9 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
         unknown = [n for n in select if n not in names]
         if unknown:
             raise InvalidArgument(f"unknown checks {unknown}; known: {sorted(names)}")
+        twice = sorted({n for n in select if list(select).count(n) > 1})
+        if twice:  # as the CLI refuses it: a name twice is a slip, not a request to run it twice
+            raise InvalidArgument(f"select={list(select)!r} names {', '.join(twice)} more than once")
         chosen = [s for s in specs if s.name in select]
         if dependencies:
             run_specs, added = _with_needs(specs, chosen)

@@ -75,6 +75,8 @@ def test_run_rejects_unknown_check() -> None:
     with pytest.raises(InvalidArgument, match="unknown checks"):
         run(CheckContext(quick=True), select=["no-such-check"])
     assert "reference" in [s.name for s in registered_checks()]
+    with pytest.raises(InvalidArgument, match="names reference more than once"):  # as verify --check refuses it
+        run(CheckContext(quick=True), select=["reference", "reference"])
 
 
 def test_timing_dependent_rows_are_timing_fields() -> None:
