@@ -54,8 +54,8 @@ from numba.core.dispatcher import Dispatcher
 
 from cbfverify.errors import VerificationError
 
-__all__ = ["ENTRY_POINTS", "EXACT_STATES", "EXEMPT", "FAMILIES", "FILTER_STATES", "classify", "ensure", "first_use",
-           "interpreted", "run_all", "status"]
+__all__ = ["ENTRY_POINTS", "EXACT_STATES", "EXEMPT", "FAMILIES", "FAST_ROWS_STATES", "FILTER_STATES", "classify",
+           "ensure", "first_use", "interpreted", "run_all", "status"]
 
 # (p, v, u_nom): p relative to the obstacle centre in units of r, v in units of r * lam,
 # u_nom in units of u_max. With Table I parameters (lam = 1, u_max = 2, centre 0, r = 1,
@@ -936,24 +936,40 @@ def _multi_rows_calls() -> list[tuple[Any, ...]]:
     return calls + _multi_rows_boundary_calls()
 
 
-def _fast_rows_calls() -> list[tuple[Any, ...]]:
-    # The certified fast path (K >= 2, no disk): the two-obstacle states (one outside the domain),
-    # and a seeded four-obstacle scene whose rows reach every certificate, the dual steps and the
-    # fallback flag; with the certificate's projection test on and (the tests' broken variant) off.
-    from cbfverify import multi
+#: The states of :func:`_four_scene` that ``fast_rows``' own canary runs (the disk's and the
+#: feasibility kernel's run all 48): of 295 one-operator mutants of ``cbfverify/_multi_fast.py``
+#: (each arithmetic, comparison and boolean operator of its kernels changed in turn), these 10
+#: detect every one that the 48 states detect and the two-obstacle states do not, each mutant by
+#: two of them where two of the 48 detect it (``tests/test_canary.py``, under ``-m slow``). The
+#: interpreted twin of ``fast_rows`` costs ~0.15 ms a state: 48 states three times were ~7 ms.
+FAST_ROWS_STATES: tuple[int, ...] = (3, 4, 7, 8, 9, 13, 15, 23, 25, 36)
+
+
+def _four_scene() -> tuple[np.ndarray, ...]:
+    # A seeded four-obstacle scene of 48 states whose rows reach every certificate, the dual steps
+    # and the fallback flag of the fast path: (p, v, t saturated, centres, radii).
     from cbfverify.checks.multi import random_scene
     from cbfverify.filters import saturate
     from cbfverify.params import FilterParams
 
+    obs, p4, v4, u4 = random_scene(np.random.default_rng(18), 4, 48, FilterParams())
+    return (np.ascontiguousarray(p4), np.ascontiguousarray(v4), np.ascontiguousarray(saturate(u4, _TABLE_I[1])),
+            np.array([o.center for o in obs]), np.array([o.radius for o in obs]))
+
+
+def _fast_rows_calls() -> list[tuple[Any, ...]]:
+    # The certified fast path (K >= 2, no disk): the two-obstacle states (one outside the domain),
+    # and the states FAST_ROWS_STATES of the four-obstacle scene; with the certificate's projection
+    # test on and (the tests' broken variant) off.
+    from cbfverify import multi
+
     lam, u_max, _ox, _oy, _r, eps = _TABLE_I
     p, v, t, centres, radii = _multi_inputs()
-    obs, p4, v4, u4 = random_scene(np.random.default_rng(18), 4, 48, FilterParams())
-    c4 = np.array([o.center for o in obs])
-    r4 = np.array([o.radius for o in obs])
-    t4 = np.ascontiguousarray(saturate(u4, u_max))
+    p4, v4, t4, c4, r4 = _four_scene()
+    sel = list(FAST_ROWS_STATES)
     calls = []
     two = (p, v, t, centres, radii)
-    four = (np.ascontiguousarray(p4), np.ascontiguousarray(v4), t4, c4, r4)
+    four = (np.ascontiguousarray(p4[sel]), np.ascontiguousarray(v4[sel]), np.ascontiguousarray(t4[sel]), c4, r4)
     # The full depth (3), and the lower ones that only the parts benchmark uses (0: the block
     # alone; 2: no search past the first vertex step).
     for (pp, vv, tt, cc, rr), check_w, depth in ((two, True, 3), (four, True, 3), (four, False, 3), (two, True, 0),
@@ -975,9 +991,7 @@ def _fast_outputs(target_zero: bool) -> list[tuple[Any, ...]]:
 
     lam, u_max, _ox, _oy, _r, eps = _TABLE_I
     out = []
-    base = _fast_rows_calls()
-    for call in (base[1], base[0]):
-        pp, vv, tt, cc, rr = call[:5]
+    for pp, vv, tt, cc, rr in (_four_scene(), _multi_inputs()):  # the whole scene, then the two obstacles
         n, k = len(pp), len(rr)
         tt = np.zeros((n, 2)) if target_zero else tt
         uo, bnd, act, flag = np.zeros((n, 2)), np.zeros(n), np.zeros((n, k), np.bool_), np.zeros(n, np.bool_)

@@ -456,3 +456,96 @@ def test_extreme_parameters_leak_no_warning_and_probe_finite_states(prm):
         assert np.signbit(arrays[0]).any() or ox != 0.0  # the signed zero survives
         fn = cbfverify.scalar_filter(params)
         assert _canary.scalar_problem(fn, params) is None
+
+
+# One-operator mutants of cbfverify/_multi_fast.py's kernels: each listed operator of a code line
+# (after the module's helpers begin) changed in turn; interpreted (numba.njit as the identity), so
+# that hundreds run in seconds: a canary compares a kernel with its interpretation, and a mutant
+# interpretation differs from the compiled kernel exactly where a stale compiled kernel would.
+_OPS = ((" + ", " - "), (" - ", " + "), (" * ", " / "), (" < ", " <= "), (" <= ", " < "), (" > ", " >= "),
+        (" >= ", " > "), (" and ", " or "), (" or ", " and "), (" & ", " | "), (" | ", " & "), ("== 1.0", "!= 1.0"),
+        (" == ", " != "), ("1.0 if", "0.0 if"), ("[j]", "[0]"))
+
+
+def _fast_rows_mutants() -> list[Any]:
+    import types
+
+    from cbfverify import _multi_fast
+
+    src = inspect.getsource(_multi_fast)
+    lines = src.split("\n")
+    first = next(i for i, ln in enumerate(lines) if ln.startswith("def _inline("))
+    real = numba.njit
+
+    def ident(*a: Any, **k: Any) -> Any:
+        return a[0] if a and callable(a[0]) else (lambda f: f)
+
+    out = []
+    in_doc = False
+    for li in range(first, len(lines)):
+        s = lines[li].strip()
+        if s.count('"""') == 1:
+            in_doc = not in_doc
+            continue
+        if in_doc or '"""' in s or not s or s.startswith(("#", "@", "def ")):
+            continue
+        code = lines[li].split("#")[0]
+        for a, b in _OPS:
+            k = code.find(a)
+            if k < 0:
+                continue
+            text = "\n".join([*lines[:li], lines[li][:k] + b + lines[li][k + len(a):], *lines[li + 1:]])
+            mod = types.ModuleType("mutant")
+            numba.njit = ident  # type: ignore[assignment]
+            try:
+                exec(compile(text, "mutant.py", "exec"), mod.__dict__)  # noqa: S102 - our own source, mutated
+            except Exception:  # noqa: BLE001 - a mutant that does not even define its functions
+                continue
+            finally:
+                numba.njit = real  # type: ignore[assignment]
+            out.append(mod.fast_rows)
+    return out
+
+
+def _detected_by(fn: Any, call: tuple[Any, ...]) -> set[int]:
+    """The states (rows) of ``call`` on which ``fn`` differs from the compiled fast_rows (or raises)."""
+    from cbfverify import _multi_fast
+
+    n = len(call[0])
+    bad = set()
+    for i in range(n):
+        row = [x[i:i + 1].copy() if isinstance(x, np.ndarray) and j not in (3, 4) else
+               (x.copy() if isinstance(x, np.ndarray) else x) for j, x in enumerate(call)]
+        ref = [x.copy() if isinstance(x, np.ndarray) else x for x in row]
+        want = _multi_fast.fast_rows(*ref)
+        try:
+            with np.errstate(all="ignore"):
+                got = fn(*row)
+        except Exception:  # noqa: BLE001 - a mutant that raises is caught by the canary too
+            bad.add(i)
+            continue
+        if got != want or any(a.tobytes() != b.tobytes() for a, b in zip(row[16:], ref[16:], strict=True)):
+            bad.add(i)
+    return bad
+
+
+@pytest.mark.slow  # ~30 s: 295 mutants on 48 + 10 states, interpreted
+def test_the_fast_rows_canary_states_detect_every_mutant_the_whole_scene_detects() -> None:
+    # _canary.FAST_ROWS_STATES: 10 of the 48 four-obstacle states. Every mutant that the 48 detect
+    # and the two-obstacle calls do not is detected by the 10, by two of them where two of the 48 do.
+    calls = _canary._fast_rows_calls()  # two (depth 3), four (3), four without w's test (3), two (0), four (2)
+    p4, v4, t4, c4, r4 = _canary._four_scene()
+    whole = [(p4, v4, t4, c4, r4, *calls[k][5:]) for k in (1, 2, 4)]
+    whole = [tuple(np.zeros((48, *x.shape[1:]), x.dtype) if isinstance(x, np.ndarray) and j >= 16 else x
+                   for j, x in enumerate(c)) for c in whole]
+    mutants = _fast_rows_mutants()
+    assert len(mutants) > 250
+    sel = set(_canary.FAST_ROWS_STATES)
+    unique = 0
+    for fn in mutants:
+        if any(_detected_by(fn, calls[k]) for k in (0, 3)):
+            continue  # the two-obstacle states catch it
+        found = set().union(*(_detected_by(fn, c) for c in whole))
+        assert len(found & sel) >= min(2, len(found)), (fn, sorted(found))
+        unique += len(found) == 1
+    assert unique > 0  # some mutants only one state of the 48 detects: the choice of states matters
