@@ -32,9 +32,7 @@ code as the user. So every ancestor of the root, up to ``/`` (the root's path is
 made absolute and its symbolic links resolved first, and that resolved path is the
 one used from then on), must be owned by the user or by root and not be writable by
 group or others unless its sticky bit is set (``/tmp``: others cannot rename what is
-ours in it), OpenSSH's ``StrictModes`` rule (:func:`check_ancestors`; group-write is
-accepted on a directory of the user's whose group is provably the user's private group,
-:mod:`cbfverify._private_group`), since whoever
+ours in it), OpenSSH's ``StrictModes`` rule (:func:`check_ancestors`), since whoever
 can write an ancestor can rename the root away and put a tree of their own in its
 place. Every directory from the root down (root, key directory, the numba
 and C directories) is created mode 0700 (missing ancestors too) and must be a real
@@ -88,7 +86,6 @@ import numba
 import numpy as np
 from numba.core import caching as _nb_caching
 
-from cbfverify import _private_group
 from cbfverify._version import __version__
 from cbfverify.errors import CacheWarning
 
@@ -108,10 +105,6 @@ __all__ = [
 
 #: The package directory whose ``.py`` files the key covers.
 PACKAGE_DIR = Path(__file__).resolve().parent
-
-#: The accounts and groups :func:`check_ancestors` reads to accept a group-writable ancestor in a
-#: user-private group (:mod:`cbfverify._private_group`); None: the system's (tests put made-up ones here).
-_GROUP_DATABASE: _private_group.GroupDatabase | None = None
 
 # Bump when the layout under a key changes, so that an older layout is never read.
 _LAYOUT_VERSION = "1"
@@ -335,11 +328,7 @@ def check_ancestors(path: Path) -> str | None:
     write a directory can rename any entry of it and put another in its place (a
     symbolic link to a tree they own) however private the entry itself is; in a sticky
     directory (``/tmp``) only the entry's owner, the directory's owner and root can,
-    hence the owner rule. Root is trusted: it can run code as the user anyway. One
-    exception: a directory of the user's that is writable by its group alone, where that
-    group is provably the user's private group, holding no one else
-    (:func:`cbfverify._private_group.private_group_problem`: Debian's patch of the same rule,
-    made stricter, for the umask 002 that Debian and Ubuntu give such users).
+    hence the owner rule. Root is trusted: it can run code as the user anyway.
 
     Ancestors that do not exist (yet) are skipped, and so is one that is not a
     directory: :func:`ensure_private_directory` creates the missing ones mode 0700,
@@ -365,17 +354,9 @@ def check_ancestors(path: Path) -> str | None:
             return (f"{d}, an ancestor of {path}, is owned by uid {st.st_uid}, neither the current user "
                     f"(uid {uid}) nor root: its owner could replace what it holds")
         if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not st.st_mode & stat.S_ISVTX:
-            why = None
-            if st.st_uid == uid and not st.st_mode & stat.S_IWOTH:
-                # Group-write alone, on a directory of ours: harmless where the group is provably
-                # ours alone (a user-private group under umask 002; Debian's StrictModes).
-                why = _private_group.private_group_problem(uid, st.st_gid, _GROUP_DATABASE)
-                if why is None:
-                    continue
-            because = "" if why is None else f"; group-write is harmless only in a private group, and here {why}"
             return (f"{d}, an ancestor of {path}, is writable by group or others without the sticky bit "
                     f"(mode {stat.S_IMODE(st.st_mode):04o}): they could rename what it holds and put their own "
-                    f"in its place{because}")
+                    "in its place")
     return None
 
 
