@@ -702,6 +702,17 @@ def test_attribution_cost_bound_is_the_stiff_step_count() -> None:
         limits.check_protocol(mc.Protocol(params=FilterParams(lam=1e6)), attribution=True)
 
 
+def test_the_velocity_term_of_b_is_bounded_up_front() -> None:
+    # b = 2|v|^2 + 4 lam d.v + lam^2 h (12): a tiny lam does not make a huge velocity box harmless
+    # (it passed the up-front check with b's lam terms alone, and was refused only after the rows ran).
+    from cbfverify.montecarlo import limits
+
+    prot = mc.Protocol(params=FilterParams(lam=1e-40), velocity_box=((-1e60, 1e60), (-1e60, 1e60)), kd=1e-30)
+    assert limits.start_magnitude(prot)["velocity"] == pytest.approx(4e120, rel=1e-12)
+    with pytest.raises(InvalidArgument, match="velocity_box=.*2 \\|v\\|\\^2"):
+        limits.check_protocol(prot, attribution=False)
+
+
 def test_row_leaving_the_float64_range_is_refused_after_it_runs() -> None:
     # A row whose commands exceed the range the statistics can square twice: refused, naming lam and dt,
     # with no RuntimeWarning from the moments.

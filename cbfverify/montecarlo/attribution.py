@@ -40,9 +40,10 @@ CAUSES: dict[str, str] = {
     "norm-bound": "the reading clips u* to U_max and clipping changed u* at a sample before the collision "
     "(the applied command can leave the ECBF half-space)",
     "rounding-graze": "the continuous-time closed loop 'collides' no deeper than the rounding error of h itself "
-    "(min h >= -gamma_10 (|p - p_o|^2 + r^2), a rigorous bound on evaluating h in float64): a graze on the "
-    "boundary whose sign float64 does not decide; the chain counts the continuous level as safe (h >= 0 up to "
-    "rounding, as Theorem IV.1 predicts) and the next level names the primary cause",
+    "at the solver's states (min h >= -gamma_10 (|p - p_o|^2 + r^2), a rigorous bound on evaluating h in "
+    "float64 at a given state; the integration's own error, bounded only by the solver's tolerance, and dips "
+    "between its steps are not included): a graze whose sign the computation does not decide; the chain does "
+    "not count it as a continuous-time collision and the next level names the primary cause",
     "discretization": "the same trial is safe when the filter acts continuously (solve_ivp, event h = 0) but "
     "collides under the exact zero-order hold: the sampled-data gap of Remark IV.2",
     "integrator": "the same trial is safe under the exact zero-order hold but collides under the reading's "
@@ -115,9 +116,10 @@ def _classify(facts: Mapping[str, Any], protocol: Protocol) -> tuple[str, tuple[
     zero-order hold -> the reading's integrator under which the trial collides: in continuous
     time, the first violated hypothesis of Theorem IV.1 in :data:`CAUSES` order; under the
     zero-order hold only, ``discretization``; under the integrator only, ``integrator``. A
-    continuous-time "collision" no deeper than the rounding bound of h
-    (:func:`~cbfverify.montecarlo.continuous.h_rounding_bound`) is ``rounding-graze`` and counts as
-    safe at that level.
+    continuous-time "collision" no deeper than the rounding bound of h at the solver's states
+    (:func:`~cbfverify.montecarlo.continuous.h_rounding_bound`; the integration error is not in
+    it) is ``rounding-graze`` and is not counted as a collision at that level: a graze the
+    computation does not decide, not a proof of safety.
     """
     cont = facts["continuous"]
     # Facts recorded before the bound existed have no h_rounding: never a graze then.

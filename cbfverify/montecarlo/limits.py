@@ -7,11 +7,12 @@ any work (:func:`check_protocol`, called by :func:`cbfverify.montecarlo.study.ru
 refusing with an :class:`~cbfverify.errors.InvalidArgument` that names the parameter (exit 2):
 
 * **magnitudes** (:func:`start_magnitude`): at every start of the boxes with every goal, the
-  quantities the first step forms, :math:`\lambda^2 h`, :math:`4 \lambda |d| |v|` (the ECBF
-  half-space's ``b``, eqs. (11)-(12)), :math:`|d|^2 + r^2` (h) and :math:`k_p |p - p_g| + k_d |v|`
-  (the nominal command (6)), are at most :data:`MAGNITUDE_LIMIT` = :math:`\text{DBL\_MAX}^{1/4} / 2^{8}`
-  (~4.5e74): an intervention is at most of that size, and the statistics take it to the fourth
-  power (Welch-Satterthwaite's degrees of freedom square a variance), :math:`4 M^4 \le \text{DBL\_MAX} / 2^{30}`,
+  quantities the first step forms, :math:`2 |v|^2`, :math:`\lambda^2 h`, :math:`4 \lambda |d| |v|`
+  (the terms of the ECBF half-space's ``b``, eqs. (11)-(12)), :math:`|d|^2 + r^2` (h) and
+  :math:`k_p |p - p_g| + k_d |v|` (the nominal command (6)), are at most :data:`MAGNITUDE_LIMIT`
+  = :math:`\text{DBL\_MAX}^{1/4} / 2^{8}` (~4.5e74): an intervention is at most of that size,
+  and the statistics take it to the fourth power (Welch-Satterthwaite's degrees of freedom square
+  a variance), :math:`4 M^4 \le \text{DBL\_MAX} / 2^{30}`,
   room for sums over :data:`~cbfverify.montecarlo.protocol.MAX_TRIALS` (< 2^30) trials;
 * **the continuous-time reference's cost** (:func:`continuous_cost`, with the attribution only): in
   the stiff regime the explicit DOP853 of :mod:`~cbfverify.montecarlo.continuous` is limited by
@@ -77,8 +78,9 @@ def start_magnitude(protocol: Protocol, obstacle: tuple[tuple[float, float], flo
                     ) -> dict[str, float]:
     """The first step's largest quantities, by the parameter that scales them (see the module docstring).
 
-    ``{"lam": lam^2 h + 4 lam |d| |v|, "obstacle": |d|^2 + r^2, "gains": kp |p - g| + kd |v|}`` over the
-    start, velocity and goal boxes (``d = p - p_o``), in float64 (``inf`` where it overflows).
+    ``{"lam": lam^2 h + 4 lam |d| |v|, "obstacle": |d|^2 + r^2, "gains": kp |p - g| + kd |v|,
+    "velocity": 2 |v|^2}`` over the start, velocity and goal boxes (``d = p - p_o``), in float64
+    (``inf`` where it overflows); b of (12) is at most ``velocity + lam`` in magnitude.
     ``obstacle`` (centre, radius) replaces the protocol's own (one obstacle of a scene).
     """
     prm = protocol.params
@@ -95,7 +97,7 @@ def start_magnitude(protocol: Protocol, obstacle: tuple[tuple[float, float], flo
     h = d * d + radius * radius
     lam = prm.lam
     return {"lam": lam * lam * h + 4.0 * lam * d * speed, "obstacle": h,
-            "gains": protocol.kp * pg + protocol.kd * speed}
+            "gains": protocol.kp * pg + protocol.kd * speed, "velocity": 2.0 * speed * speed}
 
 
 def check_protocol(protocol: Protocol, *, attribution: bool) -> None:
@@ -112,11 +114,13 @@ def check_protocol(protocol: Protocol, *, attribution: bool) -> None:
     mag = start_magnitude(protocol)
     names = {"lam": f"lam={prm.lam:g}",
              "obstacle": f"obstacle_center={list(prm.obstacle_center)}, obstacle_radius={prm.obstacle_radius:g}",
-             "gains": f"kp={protocol.kp:g}, kd={protocol.kd:g}"}
+             "gains": f"kp={protocol.kp:g}, kd={protocol.kd:g}",
+             "velocity": f"velocity_box={[list(b) for b in protocol.velocity_box]}"}
     what = {"lam": "lam^2 h + 4 lam |p - p_o| |v| (the ECBF half-space's b, eqs. (11)-(12))",
             "obstacle": "|p - p_o|^2 + r^2 (the barrier h)",
-            "gains": "kp |p - p_g| + kd |v| (the nominal command (6))"}
-    for key in ("obstacle", "lam", "gains"):
+            "gains": "kp |p - p_g| + kd |v| (the nominal command (6))",
+            "velocity": "2 |v|^2 (the ECBF half-space's b, eq. (12))"}
+    for key in ("obstacle", "velocity", "lam", "gains"):
         if not mag[key] <= MAGNITUDE_LIMIT:
             raise InvalidArgument(f"{names[key]}: {what[key]} reaches {mag[key]:.3g} at the start boxes, "
                                   "above "
@@ -164,7 +168,12 @@ def check_field_protocol(protocol: Protocol, scene: Scene) -> None:
                 raise InvalidArgument(f"{where}: {what} reaches {mag[key]:.3g} at the start boxes, above "
                                       f"{MAGNITUDE_LIMIT:.3g} = DBL_MAX^(1/4)/2^8, beyond which the closed-loop "
                                       "simulation's float64 arithmetic overflows (docs/montecarlo.md)")
-    gains = start_magnitude(protocol)["gains"]
+    common = start_magnitude(protocol)
+    if not common["velocity"] <= MAGNITUDE_LIMIT:
+        raise InvalidArgument(f"velocity_box={[list(b) for b in protocol.velocity_box]}: 2 |v|^2 (the ECBF "
+                              f"half-spaces' b, eq. (12)) reaches {common['velocity']:.3g}, above "
+                              f"{MAGNITUDE_LIMIT:.3g} = DBL_MAX^(1/4)/2^8 (docs/montecarlo.md)")
+    gains = common["gains"]
     if not gains <= MAGNITUDE_LIMIT:
         raise InvalidArgument(f"kp={protocol.kp:g}, kd={protocol.kd:g}: kp |p - p_g| + kd |v| (the nominal command "
                               f"(6)) reaches {gains:.3g} at the start boxes, above {MAGNITUDE_LIMIT:.3g} = "
