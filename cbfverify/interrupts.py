@@ -46,6 +46,13 @@ class Interrupted(KeyboardInterrupt):
         self.partial = partial
 
 
+#: The order in which :func:`deferred_interrupts` delivers the signals it held: the terminating
+#: one first. Ctrl-C's ``KeyboardInterrupt`` raised first would propagate out of the loop of
+#: deliveries, and a SIGTERM held with it would never be delivered (a review saw the process carry
+#: on, exit status 0, after a SIGTERM whose disposition was the default, to terminate).
+_DELIVERY_ORDER: tuple[signal.Signals, ...] = (signal.SIGTERM, signal.SIGINT)
+
+
 @contextlib.contextmanager
 def deferred_interrupts() -> Iterator[None]:
     """Hold Ctrl-C (SIGINT) and SIGTERM for the duration of the block, then deliver them.
@@ -54,8 +61,19 @@ def deferred_interrupts() -> Iterator[None]:
     (:func:`cbfverify.output.staged_dir`): a signal that arrives inside the block is
     recorded, and raised again with :func:`signal.raise_signal` once the previous handlers are
     restored, so it has its usual effect (``KeyboardInterrupt``, the command line's SIGTERM
-    handler) right after the block. The block must be short: it cannot be interrupted.
-    Outside the main thread, where Python cannot install handlers, the block runs unprotected.
+    handler, or the default: termination) right after the block. The block must be short: it
+    cannot be interrupted. Outside the main thread, where Python cannot install handlers, the
+    block runs unprotected.
+
+    Every signal held is delivered, each once, SIGTERM before SIGINT (:data:`_DELIVERY_ORDER`),
+    whatever the order they arrived in: a SIGTERM at its default disposition ends the process, and
+    a handler that raises does not keep the other signal from being delivered. When handlers of
+    both raise, the first exception (SIGTERM's) propagates and the second is dropped, as one
+    exception can propagate; both handlers have run.
+
+    Whatever must happen before the process may end (removing a temporary directory) belongs
+    inside the block: a default-disposition SIGTERM held by it ends the process at the end of
+    the block, before any ``finally`` around it.
     """
     pending: list[int] = []
 
@@ -64,7 +82,7 @@ def deferred_interrupts() -> Iterator[None]:
 
     previous: dict[int, Any] = {}
     try:
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in _DELIVERY_ORDER:
             old = signal.getsignal(sig)
             if old is None:  # a handler installed from C: it could not be put back, so it is left alone
                 continue
@@ -80,5 +98,12 @@ def deferred_interrupts() -> Iterator[None]:
     finally:
         for held, handler in previous.items():
             signal.signal(held, handler)
-        for signum in dict.fromkeys(pending):
-            signal.raise_signal(signum)
+        first: BaseException | None = None
+        for signum in (s for s in _DELIVERY_ORDER if s in pending):
+            try:
+                signal.raise_signal(signum)
+            except BaseException as exc:  # noqa: BLE001 -- re-raised below, after the other signal
+                if first is None:
+                    first = exc
+        if first is not None:
+            raise first

@@ -17,8 +17,10 @@ writer of cbfverify goes through this module:
 * :func:`staged_dir` is for a command that writes several files into one directory: they
   are written into a staging directory first and put in place together, in one step that
   Ctrl-C and SIGTERM cannot split (:func:`cbfverify.interrupts.deferred_interrupts`); the
-  command's own file names that the run did not write are removed in that step, so the
-  directory never mixes two runs' outputs.
+  command's own file names that the run did not write are removed in that step. A name that
+  cannot be replaced (a directory, another user's file in a sticky folder) is refused before
+  the first rename, and a rename the system refuses midway is undone, so the directory does not
+  mix two runs' outputs (the one exception, an undoing that fails too, is stated in the error).
 * :func:`save_figure` writes matplotlib figures byte-reproducibly (fixed
   ``svg.hashsalt``, no date or software metadata), atomically; :func:`save_npz`
   writes ``.npz`` archives atomically, every member with a fixed date.
@@ -27,8 +29,10 @@ writer of cbfverify goes through this module:
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
+import stat
 import sys
 import tempfile
 import zipfile
@@ -294,6 +298,132 @@ def atomic_path(path: str | os.PathLike[str], *, option: str = "output") -> Iter
 STAGING_PREFIX = ".cbfverify-staging-"
 
 
+def _refuse_unreplaceable(target: Path, names: Collection[str], option: str) -> None:
+    """Refuse, before :func:`staged_dir` renames anything, a name of ``out`` it could not replace or remove.
+
+    A directory (``os.replace`` of a file over it fails: ``IsADirectoryError``), another node that
+    is not a regular file or a symbolic link (a FIFO, a device: as :func:`check_output_path`
+    refuses them), and another user's file in a sticky directory that is not ours (``/tmp``:
+    renaming over it or removing it is ``EPERM``, unless we are root). Checked for every name
+    first, so that the step that follows starts only where it can be expected to finish.
+    """
+    try:
+        dir_st = target.stat()
+    except OSError as err:
+        raise OutputPathError(f"{option} {str(target)!r}: cannot write ({err.strerror or err})") from None
+    euid = os.geteuid() if hasattr(os, "geteuid") else None
+    sticky = bool(dir_st.st_mode & stat.S_ISVTX) and euid not in (None, 0, dir_st.st_uid)
+    for name in sorted(names):
+        try:
+            st = os.lstat(target / name)
+        except FileNotFoundError:
+            continue
+        except OSError as err:
+            raise OutputPathError(f"{option} {str(target)!r}: cannot replace {name!r} "
+                                  f"({err.strerror or err}); nothing was changed") from None
+        if stat.S_ISDIR(st.st_mode):
+            raise OutputPathError(f"{option} {str(target)!r}: {name!r} is a directory, where this command "
+                                  f"writes a file of that name; remove or rename it (nothing was changed)")
+        if not (stat.S_ISREG(st.st_mode) or stat.S_ISLNK(st.st_mode)):
+            raise OutputPathError(f"{option} {str(target)!r}: {name!r} exists and is not a regular file, where "
+                                  f"this command writes a file of that name; remove it (nothing was changed)")
+        if sticky and st.st_uid != euid:
+            raise OutputPathError(f"{option} {str(target)!r}: {name!r} belongs to another user in a sticky "
+                                  f"directory, so it cannot be replaced or removed (nothing was changed)")
+
+
+def _swap(stage: Path, target: Path, written: list[str], stale: list[str], option: str) -> None:
+    """Put ``stage``'s ``written`` files in place in ``target`` and remove ``target``'s ``stale`` ones.
+
+    All or nothing: the previous files are kept in ``stage/.previous-*`` until every new file is in
+    place, and on an ``OSError`` the renames already made are undone. The previous version of each
+    replaced file is kept by a hard link (the rename of the new file over it then stays atomic for a
+    reader, who sees the old file or the new one, never none); where a hard link cannot be made (a
+    file system without them, ``fs.protected_hardlinks``) the previous file is moved instead. A stale
+    file is moved there (the move is its removal).
+
+    Raises :class:`OutputPathError` naming the file that failed. If the undoing itself fails, the
+    message names the files that could not be restored and the folder holding their previous
+    versions, and ``stage`` must then be kept (``.keep`` is written in it).
+    """
+    try:
+        # Hidden (the block's files are the names not starting with "."), and a fresh name.
+        backup = Path(tempfile.mkdtemp(dir=stage, prefix=".previous-"))
+    except OSError as err:
+        raise OutputPathError(f"{option} {str(target)!r}: cannot write ({err.strerror or err}); "
+                              f"nothing was changed") from None
+    linked: list[str] = []  # previous file still in target, a hard link of it in backup
+    moved: list[str] = []  # previous file moved into backup (target has no file of that name)
+    placed: list[str] = []  # the new file renamed into target
+    step = ""
+    try:
+        for name in written:
+            dst = target / name
+            if not os.path.lexists(dst):
+                continue
+            step = f"cannot keep the previous {name!r}"
+            _not_a_directory(dst)
+            try:
+                os.link(dst, backup / name, follow_symlinks=False)
+                linked.append(name)
+            except (OSError, NotImplementedError):  # no hard link possible here: moved instead (docstring)
+                os.replace(dst, backup / name)
+                moved.append(name)
+        for name in stale:
+            step = f"cannot remove the previous {name!r}"
+            try:
+                _not_a_directory(target / name)
+                os.replace(target / name, backup / name)
+            except FileNotFoundError:  # removed meanwhile by someone else: what this step was to do
+                continue
+            moved.append(name)
+        for name in written:
+            src, dst = stage / name, target / name
+            step = f"cannot put {name!r} in place"
+            os.chmod(src, _mode_for(backup / name if name in moved else dst))
+            os.replace(src, dst)
+            placed.append(name)
+    except OSError as err:
+        failed = _undo(target, backup, placed, linked, moved)
+        why = f"{option} {str(target)!r}: {step} ({err.strerror or err})"
+        if failed:
+            (stage / ".keep").touch()
+            raise OutputPathError(f"{why}; could not restore {', '.join(map(repr, failed))}: their previous "
+                                  f"versions are in {str(backup)!r}") from None
+        raise OutputPathError(f"{why}; nothing was changed") from None
+
+
+def _not_a_directory(path: Path) -> None:
+    """Raise ``IsADirectoryError`` for a directory (not a link to one) at ``path``.
+
+    Checked again right before a previous file is moved aside: a directory made there since
+    :func:`_refuse_unreplaceable` would be moved into the staging directory, which is then deleted.
+    """
+    if path.is_dir() and not path.is_symlink():
+        raise IsADirectoryError(errno.EISDIR, "Is a directory", str(path))
+
+
+def _undo(target: Path, backup: Path, placed: list[str], linked: list[str], moved: list[str]) -> list[str]:
+    """Undo a part of :func:`_swap`: every previous file back in ``target``; the names not restored."""
+    failed: list[str] = []
+    for name in reversed(placed):
+        try:
+            if name in linked or name in moved:
+                os.replace(backup / name, target / name)  # the previous file over the new one
+            else:
+                os.unlink(target / name)  # a name this run added
+        except OSError:
+            failed.append(name)
+    for name in moved:
+        if name in placed:
+            continue
+        try:
+            os.replace(backup / name, target / name)
+        except OSError:
+            failed.append(name)
+    return failed
+
+
 @contextlib.contextmanager
 def staged_dir(out: str | os.PathLike[str], owned: Collection[str], *, option: str = "output") -> Iterator[Path]:
     """A staging directory for the files of ``out``; on success they replace ``out``'s in one step.
@@ -301,12 +431,29 @@ def staged_dir(out: str | os.PathLike[str], owned: Collection[str], *, option: s
     The block writes its files (plain files, no sub-directories) into the staging directory it
     is given. When it ends normally, every file written there is renamed into ``out``
     (:func:`os.replace`, over the previous file of that name), and every name of ``owned`` (the
-    command's own output names) that this run did not write is removed from ``out``; the
-    renames and removals run inside :func:`cbfverify.interrupts.deferred_interrupts`, so Ctrl-C
-    or SIGTERM cannot leave ``out`` holding part of this run's files next to part of the
-    previous run's. Any other file in ``out`` (the user's) is never touched. If the block
-    raises (KeyboardInterrupt included), the staging directory is removed and ``out`` is left
-    as it was.
+    command's own output names) that this run did not write is removed from ``out``. Any other
+    file in ``out`` (the user's) is never touched.
+
+    What is guaranteed:
+
+    * If the block raises (KeyboardInterrupt included), the staging directory is removed and
+      ``out`` is left as it was.
+    * Ctrl-C and SIGTERM cannot split the step: it runs inside
+      :func:`cbfverify.interrupts.deferred_interrupts`, and the signal takes effect after it
+      (a SIGTERM at its default disposition ends the process once the step and the removal of
+      the staging directory are done).
+    * Before the first rename, every name to be replaced or removed is checked: one that is a
+      directory, another node that is not a regular file (a FIFO, a device), or another user's
+      file in a sticky directory is refused, naming it, and nothing is changed.
+    * Should the operating system refuse a rename nonetheless (a file made immutable, a disk
+      error, a change to ``out`` by another process since the check), the renames already made
+      are undone, so ``out`` holds the previous run's files again, and the error names the file.
+      Only if that undoing fails too is ``out`` left mixed: the error then names the files not
+      restored and the staging directory, which is kept and holds their previous versions.
+
+    So ``out`` never mixes two runs' outputs, except in that last case, which the message states.
+    A reader of one file sees the previous file or the new one (each rename is atomic); a reader
+    of several files while the step runs (milliseconds) may see some of each.
 
     The staging directory is inside ``out`` (hidden, :data:`STAGING_PREFIX`), not beside it:
     on the same file system as ``out``'s files (so the renames are renames, not copies), and in
@@ -325,7 +472,9 @@ def staged_dir(out: str | os.PathLike[str], owned: Collection[str], *, option: s
     Raises
     ------
     OutputPathError
-        The staging directory cannot be created, or a file cannot be put in place.
+        The staging directory cannot be created, a name of ``out`` cannot be replaced or removed
+        (checked before any rename), or a rename failed (undone, as above); the message names the
+        file.
     """
     target = Path(out)
     try:
@@ -334,19 +483,29 @@ def staged_dir(out: str | os.PathLike[str], owned: Collection[str], *, option: s
         raise OutputPathError(f"{option} {str(target)!r}: cannot write ({err.strerror or err})") from None
     try:
         yield stage
-        written = sorted(p.name for p in stage.iterdir() if p.is_file() and not p.name.startswith("."))
+        try:
+            written = sorted(p.name for p in stage.iterdir() if p.is_file() and not p.name.startswith("."))
+        except OSError as err:
+            raise OutputPathError(f"{option} {str(target)!r}: cannot write ({err.strerror or err})") from None
+        # Only the stale names that are files (or links) are removed: a directory or a FIFO of such a
+        # name is not this command's output, so it is left alone, as any other file of the user's.
+        stale = [n for n in sorted(set(owned) - set(written))
+                 if (target / n).is_symlink() or (target / n).is_file()]
         with deferred_interrupts():
-            for name in written:
-                src, dst = stage / name, target / name
-                os.chmod(src, _mode_for(dst))
-                os.replace(src, dst)
-            for name in sorted(set(owned) - set(written)):
-                stale = target / name
-                if stale.is_file() or stale.is_symlink():
-                    stale.unlink()
-    except OSError as err:
-        raise OutputPathError(f"{option} {str(target)!r}: cannot write ({err.strerror or err})") from None
+            try:
+                _refuse_unreplaceable(target, written + stale, option)
+                _swap(stage, target, written, stale, option)
+            finally:
+                # Inside the deferred block: a held SIGTERM at its default disposition ends the process
+                # when the block ends, before the outer ``finally`` could remove the staging directory.
+                _remove_stage(stage)
     finally:
+        _remove_stage(stage)
+
+
+def _remove_stage(stage: Path) -> None:
+    """Remove :func:`staged_dir`'s staging directory, unless :func:`_swap` kept it (``.keep``)."""
+    if not (stage / ".keep").exists():
         shutil.rmtree(stage, ignore_errors=True)
 
 

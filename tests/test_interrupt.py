@@ -336,3 +336,81 @@ def test_bench_subprocess_signal(tmp_path: Path) -> None:
     assert doc["interrupted"] is True and [m["id"] for m in doc["methods"]] == ["closed-form-numpy"]
     assert_valid("bench", doc)
     assert latency < _GENEROUS_S
+
+
+# --- 4. deferred_interrupts: every held signal takes effect ------------------------------------------------
+
+_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _python(code: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    """``code`` in a fresh interpreter (a signal at its default disposition would end the test runner)."""
+    env = {**os.environ, "PYTHONPATH": str(_ROOT)}
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True, timeout=60)
+
+
+def test_deferred_interrupts_delivers_a_sigterm_held_with_a_sigint() -> None:
+    # SIGINT re-raised first was a KeyboardInterrupt out of the loop of deliveries: the SIGTERM held
+    # with it was never delivered. Now SIGTERM goes first and each handler runs, whichever raises.
+    from cbfverify.interrupts import deferred_interrupts
+
+    seen: list[str] = []
+
+    def term(signum: int, frame: Any) -> None:
+        seen.append("TERM")
+
+    def term_raising(signum: int, frame: Any) -> None:
+        seen.append("TERM")
+        raise SystemExit(143)
+
+    def int_recording(signum: int, frame: Any) -> None:
+        seen.append("INT")
+        raise KeyboardInterrupt
+
+    old_term, old_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    try:
+        signal.signal(signal.SIGTERM, term)
+        with pytest.raises(KeyboardInterrupt), deferred_interrupts():
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGTERM)
+        assert seen == ["TERM"]
+        # both handlers raise: both run, the first exception (SIGTERM's) propagates
+        seen.clear()
+        signal.signal(signal.SIGTERM, term_raising)
+        signal.signal(signal.SIGINT, int_recording)
+        with pytest.raises(SystemExit), deferred_interrupts():
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGTERM)
+        assert seen == ["TERM", "INT"]
+        assert signal.getsignal(signal.SIGTERM) is term_raising and signal.getsignal(signal.SIGINT) is int_recording
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+
+
+def test_a_default_sigterm_held_with_a_sigint_ends_the_process(tmp_path: Path) -> None:
+    # The review's case: SIGTERM at its default disposition, the KeyboardInterrupt caught by the caller;
+    # the process carried on and exited 0.
+    code = ("import os, signal, sys\nfrom cbfverify.interrupts import deferred_interrupts\n"
+            "try:\n    with deferred_interrupts():\n        os.kill(os.getpid(), signal.SIGINT)\n"
+            "        os.kill(os.getpid(), signal.SIGTERM)\nexcept KeyboardInterrupt:\n    pass\nsys.exit(0)\n")
+    res = _python(code, tmp_path)
+    assert res.returncode == -signal.SIGTERM, (res.returncode, res.stderr)
+
+
+def test_a_default_sigterm_during_the_swap_leaves_no_staging_directory(tmp_path: Path) -> None:
+    # Library use, no SIGTERM handler: the held SIGTERM ended the process when the deferred block ended,
+    # before staged_dir's `finally` removed its staging directory from out.
+    code = ("import os, signal\nfrom cbfverify import output\nreal = os.replace\n"
+            "def replace(src, dst):\n    os.kill(os.getpid(), signal.SIGTERM)  # held: the step goes on\n"
+            "    return real(src, dst)\n"
+            "os.replace = replace\n"
+            "with output.staged_dir('out', ('a.txt', 'b.txt')) as stage:\n"
+            "    (stage / 'a.txt').write_text('new a')\n"
+            "print('not reached')\n")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "a.txt").write_text("old a")
+    (tmp_path / "out" / "b.txt").write_text("old b")
+    res = _python(code, tmp_path)
+    assert res.returncode == -signal.SIGTERM and "not reached" not in res.stdout, (res.returncode, res.stderr)
+    assert {p.name: p.read_text() for p in (tmp_path / "out").iterdir()} == {"a.txt": "new a"}

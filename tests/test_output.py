@@ -198,3 +198,99 @@ def test_a_closed_pipe_is_noticed_on_a_large_write() -> None:
     res = subprocess.run(f"{_sys.executable} -c \"{code}\" | head -c 10 > /dev/null; exit ${{PIPESTATUS[0]}}",
                          shell=True, executable="/bin/bash", capture_output=True, timeout=120)
     assert res.returncode == 41, res.stderr
+
+
+# ---- staged_dir: the swap is all or nothing ----------------------------------------------------------------
+
+def _tree(d: Path) -> dict[str, bytes | str]:
+    """``d``'s entries: a file's bytes, ``"dir"`` for a directory (a staging directory shows by its name)."""
+    return {p.name: "dir" if p.is_dir() else p.read_bytes() for p in sorted(d.iterdir())}
+
+
+def _previous_run(d: Path) -> dict[str, bytes | str]:
+    # The review's case: a.txt and b.txt of a previous run (b.txt is stale for this one), and a
+    # directory where this run writes sweep.json.
+    (d / "a.txt").write_text("old a")
+    (d / "b.txt").write_text("old b")
+    (d / "sweep.json").mkdir()
+    (d / "mine.txt").write_text("the user's")
+    return _tree(d)
+
+
+def _this_run(stage: Path) -> None:
+    for name in ("a.txt", "sweep.json", "z.txt"):
+        (stage / name).write_text(f"new {name}")
+
+
+def test_staged_dir_refuses_a_directory_in_the_way_before_any_rename(tmp_path: Path) -> None:
+    # The rename loop raised at sweep.json ("Is a directory"), after a.txt was replaced: out held
+    # the new a.txt, the old stale b.txt, no z.txt, and the error did not name the file.
+    before = _previous_run(tmp_path)
+    with pytest.raises(OutputPathError, match=r"--out .*'sweep\.json' is a directory.*nothing was changed"):
+        with output.staged_dir(tmp_path, ("a.txt", "b.txt", "sweep.json", "z.txt"), option="--out") as stage:
+            _this_run(stage)
+    assert _tree(tmp_path) == before  # no new file, b.txt kept, no staging directory
+
+
+def test_staged_dir_refuses_another_users_file_in_a_sticky_directory(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # Renaming over (or removing) another user's file in a sticky directory not ours is EPERM: checked
+    # first. Run as another uid than the files' owner (the test may run as root, who is exempt).
+    (tmp_path / "a.txt").write_text("the user's")  # not this command's: never checked nor touched
+    (tmp_path / "b.txt").write_text("old b")
+    before = _tree(tmp_path)
+    tmp_path.chmod(0o1777)
+    monkeypatch.setattr(os, "geteuid", lambda: os.stat(tmp_path).st_uid + 4321)
+    with pytest.raises(OutputPathError, match=r"'b\.txt' belongs to another user in a sticky directory"):
+        with output.staged_dir(tmp_path, ("b.txt", "z.txt")) as stage:
+            (stage / "z.txt").write_text("new")  # b.txt is stale: its removal is refused as a replacement is
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("hard_links", [True, False])
+def test_staged_dir_undoes_its_renames_when_the_system_refuses_one(tmp_path: Path, monkeypatch,  # type: ignore[no-untyped-def]
+                                                                    hard_links: bool) -> None:
+    # A failure the checks cannot foresee (EPERM of an immutable file, EIO) in the middle of the step:
+    # the renames made are undone, out holds the previous run's files, the error names the file.
+    (tmp_path / "a.txt").write_text("old a")
+    (tmp_path / "b.txt").write_text("old b")
+    (tmp_path / "mine.txt").write_text("the user's")
+    before = _tree(tmp_path)
+    real = os.replace
+
+    def refuse_z(src, dst):  # type: ignore[no-untyped-def]
+        if Path(dst) == tmp_path / "z.txt":  # the last file put in place, after a.txt and b.txt's removal
+            raise OSError(errno.EPERM, "Operation not permitted")
+        return real(src, dst)
+
+    def no_link(*args, **kw):  # type: ignore[no-untyped-def]
+        raise OSError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "replace", refuse_z)
+    if not hard_links:  # the previous files are moved aside instead of linked
+        monkeypatch.setattr(os, "link", no_link)
+    with pytest.raises(OutputPathError, match=r"cannot put 'z\.txt' in place \(Operation not permitted\); "
+                                              r"nothing was changed"):
+        with output.staged_dir(tmp_path, ("a.txt", "b.txt", "z.txt")) as stage:
+            (stage / "a.txt").write_text("new a")
+            (stage / "c.txt").write_text("new c")
+            (stage / "z.txt").write_text("new z")
+    assert _tree(tmp_path) == before
+
+
+def test_staged_dir_names_what_it_could_not_restore_and_keeps_it(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    (tmp_path / "a.txt").write_text("old a")
+    real = os.replace
+
+    def broken(src, dst):  # type: ignore[no-untyped-def]
+        if Path(dst).name == "z.txt" or Path(src).parent.name.startswith(".previous-"):
+            raise OSError(errno.EIO, "Input/output error")  # the step, then its undoing, fail
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", broken)
+    with pytest.raises(OutputPathError, match=r"could not restore 'a\.txt': their previous versions are in") as e:
+        with output.staged_dir(tmp_path, ("a.txt", "z.txt")) as stage:
+            (stage / "a.txt").write_text("new a")
+            (stage / "z.txt").write_text("new z")
+    kept = str(e.value).rsplit(" are in ", 1)[1].strip("'")
+    assert (Path(kept) / "a.txt").read_text() == "old a"  # the previous version, not deleted
+    assert Path(kept).parent.name.startswith(output.STAGING_PREFIX)
