@@ -283,7 +283,13 @@ def s2_states(rng: np.random.Generator, n: int, params: FilterParams, *, grazing
 # ---- chunk functions (run on the workers) -------------------------------------------------------
 
 def _block_trials(seed: int, block: int, size: int, protocol: mc.Protocol) -> mc.TrialSet:
-    """The first ``size`` trials of block ``block`` (of :data:`TRIAL_CHUNK`) of root ``seed`` under ``protocol``.
+    """The trials of block ``block`` (of :data:`TRIAL_CHUNK`) of root ``seed`` under ``protocol``: ``size`` of them.
+
+    ``mc.draw_trials(size, ...)`` of the block's sequence: a block of ``size`` trials, not the first
+    ``size`` of the full block's :data:`TRIAL_CHUNK` (``_uniform`` draws the x coordinates of all
+    trials, then the y coordinates, so a shorter draw is not a prefix of a longer one): a run of 300
+    trials is not the first 300 of a run of 500. Within one run every grid point is cut into chunks
+    of the same sizes, so every point sees the same trials.
 
     Drawn from the block's whole seed sequence ``chunk_seed(seed, "sweep/trials", block)``: one 32-bit
     word of it as an integer seed made blocks 115,804 and 118,488 of seed 0 the same trials.
@@ -469,7 +475,8 @@ def run_sweep(grid: Grid, *, trials: int = 1000, states: int = 20_000, seed: int
     st_run = run_chunks(functools.partial(_states_chunk, protocols=protocols, seed=seed), st_plan,
                         executor=executor, key=key, progress=progress, label="sweep S2 states")
     rows = [_row(pt, [r for c, r in zip(mc_plan, mc_run.results, strict=True) if c.group == str(i)],
-                 [r for c, r in zip(st_plan, st_run.results, strict=True) if c.group == str(i)], sampled_data)
+                 [r for c, r in zip(st_plan, st_run.results, strict=True) if c.group == str(i)], sampled_data,
+                 grid.horizon)
             for i, pt in enumerate(points)]
     return SweepResult(grid, trials, states, seed, sampled_data, tuple(rows))
 
@@ -486,11 +493,12 @@ def _counts(parts: Sequence[Mapping[str, Any]], key: str) -> dict[str, int]:
 
 
 def _row(point: Mapping[str, float], mcs: Sequence[Mapping[str, Any]], sts: Sequence[Mapping[str, Any]],
-         sampled: bool) -> dict[str, Any]:
+         sampled: bool, horizon: float) -> dict[str, Any]:
     n = _add(mcs, "trials")
     k = _add(mcs, "filter_collisions")
     lo, hi = mc.wilson_interval(k, n)
-    row: dict[str, Any] = {**point, "table_I": all(point[p] == TABLE_I[p] for p in SWEEP_PARAMETERS),
+    row: dict[str, Any] = {**point, "table_I": horizon == HORIZON and all(point[p] == TABLE_I[p]
+                                                                          for p in SWEEP_PARAMETERS),
                            "trials": n, "filter_collisions": k, "filter_rate": k / n, "filter_ci95_low": lo,
                            "filter_ci95_high": hi, "filter_attributed": _add(mcs, "filter_attributed"),
                            "filter_causes": _counts(mcs, "filter_causes"),
@@ -519,8 +527,9 @@ def plot_heatmaps(result: SweepResult, out: str | Path) -> list[Path]:
 
     x is the first swept parameter, y the second (one row if only one is swept); further swept
     parameters give one panel per combination of their values (the last varying fastest). The star
-    marks the cell whose every parameter, swept and fixed, is Table I's; a grid without that point
-    has no star. ``heatmaps.npz`` holds each measure as a ``(panel, y, x)`` array, ``axis_<name>``
+    marks the cell whose every parameter, swept and fixed, is Table I's, over Table I's horizon
+    (:data:`HORIZON`, Section V's 20 s); a grid without that point, or over another horizon, has no
+    star. ``heatmaps.npz`` holds each measure as a ``(panel, y, x)`` array, ``axis_<name>``
     for every swept parameter (its values in grid order) and ``panel_<name>`` for each panel
     parameter (its value in each panel).
     """
@@ -545,9 +554,10 @@ def plot_heatmaps(result: SweepResult, out: str | Path) -> list[Path]:
     arrays: dict[str, Any] = {f"axis_{n}": np.asarray(getattr(grid, n)) for n in axes}
     for k, n in enumerate(rest):
         arrays[f"panel_{n}"] = np.asarray([combo[k] for combo in panels])
-    # Table I's cell: only where every parameter, swept or fixed, is Table I's (no star otherwise).
+    # Table I's cell: only where every parameter, swept or fixed, and the horizon are Table I's (no star
+    # otherwise): the rates over a 0.1 s horizon are not Table I's experiment, whatever its parameters.
     star = None
-    if all(v == TABLE_I[n] for n, v in fixed.items()) and TABLE_I[xname] in xs \
+    if grid.horizon == HORIZON and all(v == TABLE_I[n] for n, v in fixed.items()) and TABLE_I[xname] in xs \
             and (yname is None or TABLE_I[yname] in ys):
         star = (xs.index(TABLE_I[xname]), ys.index(TABLE_I[yname]) if yname else 0,
                 tuple(TABLE_I[n] for n in rest))

@@ -345,13 +345,30 @@ def test_the_table_i_star_is_only_on_the_cell_whose_every_parameter_is_table_is(
     seen.clear()
     sweep.plot_heatmaps(_tiny(lam=(0.5, 2.0)), tmp_path)
     assert all(not stars for _, axes in seen for _, stars in axes)
-    # the Table I cell itself: one star per figure, at lam = 1 (x index 1)
+    # the Table I cell itself: one star per figure, at lam = 1 (x index 1), over Table I's horizon
     seen.clear()
-    res = _tiny(lam=(0.5, 1.0, 2.0))
+    res = _over_table_i_horizon(_tiny(lam=(0.5, 1.0, 2.0)))
     sweep.plot_heatmaps(res, tmp_path)
     stars = [ln for _, axes in seen for _, lines in axes for ln in lines]
     assert len(stars) == len(seen) == len(sweep.MEASURES)
     assert all(list(ln.get_xdata()) == [1] and list(ln.get_ydata()) == [0] for ln in stars)
+
+
+def _over_table_i_horizon(res: sweep.SweepResult) -> sweep.SweepResult:
+    """``res`` as if run over Table I's horizon (20 s): the heat maps read the grid and the rows only."""
+    return dataclasses.replace(res, grid=dataclasses.replace(res.grid, horizon=sweep.HORIZON))
+
+
+def test_the_table_i_star_and_column_require_table_is_horizon(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # Every parameter was checked, not the horizon: a 0.1 s run had its lam = 1 cell starred as Table I's.
+    seen = _figures(monkeypatch)
+    res = _tiny(lam=(0.5, 1.0, 2.0))  # horizon 0.1 s
+    assert not any(r["table_I"] for r in res.rows)
+    sweep.plot_heatmaps(res, tmp_path)
+    assert seen and all(not stars for _, axes in seen for _, stars in axes)
+    seen.clear()
+    sweep.plot_heatmaps(_over_table_i_horizon(res), tmp_path)  # the same grid over 20 s: starred
+    assert sum(len(stars) for _, axes in seen for _, stars in axes) == len(sweep.MEASURES)
 
 
 def test_heatmaps_npz_names_every_swept_parameter(tmp_path) -> None:  # type: ignore[no-untyped-def]
