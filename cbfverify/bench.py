@@ -1090,7 +1090,8 @@ def _with_ratio(r: MethodResult, ratio: float) -> MethodResult:
 
 # ---- the figure --------------------------------------------------------------------------------
 
-def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str] | None = None) -> Path:
+def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str] | None = None,
+                 option: str = "path") -> Path:
     """Histograms of latency per method on a log-x axis, like Fig. 4, at ``path``; raw arrays beside it (.npz).
 
     The format follows ``path``'s suffix (``.png``, ``.svg``, ``.pdf``; none: ``.png`` is
@@ -1099,6 +1100,18 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     axis. Both files are written atomically and byte-reproducibly
     (:func:`cbfverify.output.save_figure`). The folder of ``path`` must exist: it is not
     created, as ``cbfverify bench --figure`` creates none (:func:`cbfverify.output.check_output_path`).
+
+    Parameters
+    ----------
+    result
+        The benchmark's result.
+    path
+        The figure file.
+    methods
+        The methods to plot (default: every timed one).
+    option
+        What named ``path``, for messages: the argument ``path`` by default; the command line
+        passes ``"--figure"``.
 
     Raises
     ------
@@ -1110,14 +1123,15 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     """
     from cbfverify.output import FIGURE_SUFFIXES, check_output_path, refuse_empty_path, save_figure, save_npz
 
-    refuse_empty_path(path, "--figure")  # Path('') is '.', which has no name to suffix
+    # Named after the argument, not the CLI's --figure: a library caller has no --figure to look for.
+    refuse_empty_path(path, option)  # Path('') is '.', which has no name to suffix
     path = Path(path)
     if path.suffix.lower() not in FIGURE_SUFFIXES:
         # The file written is the file returned (savefig would silently append .png).
         path = path.with_name(path.name + ".png")
     # Both files checked first, as the CLI checks --figure: a missing folder is refused, not created.
-    check_output_path(path, "--figure", stdout=False)
-    check_output_path(path.with_suffix(".npz"), "--figure (raw latencies)", stdout=False)
+    check_output_path(path, option, stdout=False)
+    check_output_path(path.with_suffix(".npz"), f"{option} (raw latencies)", stdout=False)
 
     import matplotlib
 
@@ -1148,11 +1162,11 @@ def plot_latency(result: BenchResult, path: str | Path, *, methods: Iterable[str
     ax.grid(True, which="both", alpha=0.2)
     fig.tight_layout()
     try:
-        save_figure(fig, path, option="--figure")
+        save_figure(fig, path, option=option)
     finally:
         plt.close(fig)
     raw: dict[str, Any] = {m.id: m.latencies_us for m in chosen}
-    save_npz(path.with_suffix(".npz"), raw, option="--figure")
+    save_npz(path.with_suffix(".npz"), raw, option=f"{option} (raw latencies)")
     return path
 
 

@@ -291,11 +291,15 @@ def test_figure(small_result, tmp_path):
 def test_plot_latency_refuses_a_missing_folder_as_the_cli_does(tmp_path):
     # plot_latency created the missing folders of its file, where bench --figure refuses them.
     fig = tmp_path / "no" / "such" / "fig4.png"
-    with pytest.raises(OutputPathError, match=r"--figure '.*fig4\.png': folder '.*such' does not exist"):
+    with pytest.raises(OutputPathError, match=r"^path '.*fig4\.png': folder '.*such' does not exist"):
         bench.plot_latency(_fake(500.0), fig)
     assert not (tmp_path / "no").exists()
-    with pytest.raises(OutputPathError, match="--figure '': empty path"):
+    # the library names its argument (it said "--figure '': empty path", an option a caller never gave);
+    # the command line passes its option's name
+    with pytest.raises(OutputPathError, match="^path '': empty path$"):
         bench.plot_latency(_fake(500.0), "")
+    with pytest.raises(OutputPathError, match=r"^--figure '.*fig4\.png': folder '.*such' does not exist"):
+        bench.plot_latency(_fake(500.0), fig, option="--figure")
 
 
 def test_cli_bench(tmp_path, capsys):

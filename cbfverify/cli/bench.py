@@ -180,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
         write_text(json_path, text, option="--json")
         print(f"JSON: {json_path}", file=sys.stderr)
     if fig_path is not None:
-        path = bench.plot_latency(result, fig_path)
+        path = bench.plot_latency(result, fig_path, option="--figure")
         print(f"figure: {path} (raw latencies: {path.with_suffix('.npz')})", file=sys.stderr)
     print(result.table(), file=out)
     print(f"states: {result.states.get('halfspace_active_fraction', 0):.0%} with (15) active, "
