@@ -713,15 +713,14 @@ def _map_block(p: NDArray[np.float64], v: NDArray[np.float64],
             "dip_below_floor": shown & ~(dip > dip_floor),
             "beyond_range": np.zeros(len(p), dtype=np.bool_),
         }
-    values = {"a2": a2, "h": h, "z": z, "b": b, "u_norm": u_norm, "em": em, "em_threshold": em_threshold,
-              "em_scale": scale, "h_next": h_next, "next_scale": next_scale}
-    _certify(layers, fields, p, v, u, u_sat, h_min, values, dip_floor, spec)
+    values = {"a2": a2, "h": h, "z": z, "b": b, "u_norm": u_norm, "em_scale": scale, "h_next": h_next,
+              "next_scale": next_scale}
+    _certify(layers, fields, p, v, u, u_sat, h_min, values, spec)
     return layers, fields
 
 
 def _certify(layers: dict[str, Any], fields: dict[str, Any], p: FloatArray, v: FloatArray, u: FloatArray,
-             u_sat: FloatArray, h_min: FloatArray, values: dict[str, FloatArray], dip_floor: FloatArray,
-             spec: MapSpec) -> None:
+             u_sat: FloatArray, h_min: FloatArray, values: dict[str, FloatArray], spec: MapSpec) -> None:
     """Recompute, in place and exactly, every node whose float64 layers are not certified.
 
     :func:`cbfverify._map_exact.uncertified` finds them (overflow, underflow, a clamped library
@@ -730,6 +729,11 @@ def _certify(layers: dict[str, Any], fields: dict[str, Any], p: FloatArray, v: F
     :func:`cbfverify._map_exact.exact_node` gives their exact predicates and correctly rounded
     fields. ``feasible`` is exact already (:func:`cbfverify.is_feasible`). The one step shared by
     :func:`compute_map` and :func:`point_layers`, so that both return the same bits.
+
+    ``ecbf_violated`` is not in :data:`_DECIDED_EXACTLY`: in range it keeps its float64 test, since
+    its threshold is the residual's rounding bound by design (:mod:`cbfverify._map_exact`). The
+    dip's rounding floor is computed exactly there too (the float one under- or overflows where
+    the scale leaves the range).
     """
     prm = spec.params
     thr = prm.u_max * (1.0 + NORM_RTOL)
@@ -738,7 +742,7 @@ def _certify(layers: dict[str, Any], fields: dict[str, Any], p: FloatArray, v: F
         node = _map_exact.exact_node(
             (float(p[i, 0]), float(p[i, 1])), (float(v[i, 0]), float(v[i, 1])), (float(u[i, 0]), float(u[i, 1])),
             (float(u_sat[i, 0]), float(u_sat[i, 1])), float(h_min[i]), params=prm, dt=spec.dt,
-            norm_threshold=thr, ecbf_rtol=ECBF_RTOL, dip_floor=float(dip_floor[i]))
+            norm_threshold=thr, ecbf_rtol=ECBF_RTOL, dip_ulps=DIP_ULPS)
         # In range, only the undecided predicates and the fields whose sign they state change (by
         # rounding-level amounts); the other fields keep their float64 values in the written order.
         for name in node if out[i] else _DECIDED_EXACTLY:
@@ -822,12 +826,12 @@ def point_layers(p: Any, v: Any, spec: MapSpec) -> dict[str, Any]:
         }
     arrays = {k: np.array([x]) for k, x in out.items()}
     values = {k: np.array([x], dtype=np.float64) for k, x in
-              (("a2", a2), ("h", h), ("z", z), ("b", b), ("u_norm", u_norm), ("em", em),
-               ("em_threshold", em_threshold), ("em_scale", scale), ("h_next", h_next), ("next_scale", next_scale))}
+              (("a2", a2), ("h", h), ("z", z), ("b", b), ("u_norm", u_norm), ("em_scale", scale),
+               ("h_next", h_next), ("next_scale", next_scale))}
     layers = {k: arrays[k] for k in LAYERS}
     fields = {k: arrays[k] for k in AUX_FIELDS}
     _certify(layers, fields, pa[None, :], va[None, :], ua[None, :], np.array([[sx, sy]]), np.array([h_min]),
-             values, np.array([dip_floor]), spec)
+             values, spec)
     return {k: (layers | fields)[k][0].item() for k in out}
 
 

@@ -1077,3 +1077,84 @@ def test_hidden_collision_always_has_a_dip() -> None:
     assert m.fields["dip_below_floor"][hidden].all()
     # Where no dip is below the floor the flag stays off (ordinary maps).
     assert not compute_map(SPECS["position"]).fields["dip_below_floor"].any()
+
+
+def test_the_safeguard_is_decided_exactly_at_a_subnormal_eps() -> None:
+    # Defect: ||A||^2 >= eps was trusted in float64 under gradual underflow: the float ||A||^2 =
+    # 3.554959797493e-310 is just below eps, RN(exact ||A||^2) = eps, and the filter projects
+    # (u* ~ 5e148), yet point_layers and compute_map said norm_violation_worst=False and
+    # u_norm_worst=1: the scale d^2 + r^2 stays in range (r^2) and 8 u eps is below one spacing.
+    from cbfverify import _map_exact
+
+    prm = FilterParams(lam=1e-3, u_max=1.0, obstacle_radius=1.0, eps=3.55495979749303e-310)
+    p, v = (8.513193302228085e-156, 4.049633901505699e-156), (0.0, 0.0)
+    spec = MapSpec(params=prm)
+    u_star = safety_filter(np.array(p), np.array(v), nominal_pd(np.array(p), np.array(v), np.asarray(spec.goal),
+                                                                kp=spec.kp, kd=spec.kd), prm)
+    assert np.hypot(*u_star) > 1e148  # the library projects here
+    # The same node as the first of a 2 x 2 map (linspace starts exactly at the extent's minimum).
+    fmap = compute_map(MapSpec(params=prm, velocity=v, extent=(p[0], 2 * p[0], p[1], 2 * p[1]), resolution=2))
+    assert tuple(fmap.position[0, 0]) == p
+    for got in (point_layers(p, v, spec), {k: a[0, 0].item() for k, a in (fmap.layers | fmap.fields).items()}):
+        assert got["norm_violation_worst"] is True and not got["beyond_range"]
+        assert got["u_norm_worst"] == pytest.approx(5.303745217213301e148, rel=1e-12)
+    # Generally: every nonzero ||A||^2 below the normal range is recomputed; an exact 0 (p = p_o) is not.
+    n = 3
+    pts = np.array([p, (0.0, 0.0), (1e-200, 0.0)])
+    zeros = np.zeros((n, 2))
+    a2 = 4.0 * (pts[:, 0] ** 2 + pts[:, 1] ** 2)
+    values = {"a2": a2, "h": np.full(n, -1.0), "z": np.full(n, -1.0), "b": np.full(n, -1.0),
+              "u_norm": np.full(n, 0.5), "h_next": np.full(n, -1.0), "em_scale": np.ones(n), "next_scale": np.ones(n)}
+    out, _near = _map_exact.uncertified(pts, zeros, zeros + 0.5, zeros + 0.5, np.full(n, -1.0), {"norm": 1.0},
+                                        values, prm)
+    assert out.tolist() == [True, False, True]
+
+
+def _scaled_radial(k: int, vt: float, extent: tuple[float, float, float, float], dt: float, res: int) -> MapSpec:
+    """A radial map with p, v, r, U, goal and the extent times 2**k and eps times 2**2k (exact)."""
+    s = 2.0**k
+    prm = FilterParams(lam=1.0, u_max=2.0 * s, obstacle_radius=s, eps=1e-10 * s * s)
+    return MapSpec(slice="radial", tangential_speed=vt * s, extent=tuple(e * s for e in extent),  # type: ignore[arg-type]
+                   goal=(5.0 * s, 0.0), resolution=res, params=prm, dt=dt)
+
+
+def test_the_dip_floor_of_recomputed_nodes_is_exact() -> None:
+    # Defect: exact_node compared the dip with the float floor 64 u h_scale, which underflows to 0
+    # below scales of ~2**-1020 and is computed from a clamped h_scale above the range: at 2**-515
+    # node [14, 11] showed a dip of 5e-324 (min_h's subnormal rounding) where the unscaled map has
+    # no dip; at 2**515 (min_h clamped) 315 of 441 nodes showed dips of 1.8e308, the unscaled map none.
+    args = (0.1, (0.0, 2.0, -0.5, 0.5), 0.1, 15)
+    unscaled = compute_map(_scaled_radial(0, *args)).layers["intersample_dip"] > 0
+    assert unscaled.any()  # genuine dips, kept at 2**-515
+    small = compute_map(_scaled_radial(-515, *args)).layers["intersample_dip"]
+    assert small[14, 11] == 0.0
+    assert ((small > 0) == unscaled).all()
+    big = compute_map(_scaled_radial(515, 0.5, (0.0, 4.0, -2.0, 4.0), 0.01, 9))
+    assert not compute_map(_scaled_radial(0, 0.5, (0.0, 4.0, -2.0, 4.0), 0.01, 9)).layers["intersample_dip"].any()
+    assert big.fields["beyond_range"].all()  # min_h clamped: the dip is certified only by signs
+    assert not big.layers["intersample_dip"].any()
+
+
+def test_uncertified_reads_exactly_the_values_it_is_given() -> None:
+    # Defect: the ECBF residual and its threshold were passed to uncertified and never read, as if
+    # ecbf_violated were certified there; it is not, by design (the _map_exact docstring), and a value
+    # passed in that belief is refused.
+    from cbfverify import _map_exact
+
+    prm = FilterParams()
+    one = np.ones(1)
+    values = {k: one for k in ("a2", "h", "z", "b", "u_norm", "h_next", "em_scale", "next_scale")}
+    pv = np.ones((1, 2))
+    _map_exact.uncertified(pv, pv, pv, pv, one, {"norm": 2.0}, values, prm)
+    with pytest.raises(InvalidArgument, match="em_threshold"):
+        _map_exact.uncertified(pv, pv, pv, pv, one, {"norm": 2.0}, values | {"em_threshold": one}, prm)
+    assert "ecbf_violated" in (_map_exact.__doc__ or "")
+
+
+def test_certify_ulps_are_at_least_twice_their_derived_roundings() -> None:
+    # Defect: the comment said so, but h had 8 for gamma_5 and b 16 for 9 roundings.
+    from cbfverify import _map_exact
+
+    derived = {"h": 5, "z": 7, "b": 9, "a2": 5, "u_norm": 2, "h_next": 15}
+    assert set(derived) == set(_map_exact.CERTIFY_ULPS)
+    assert all(_map_exact.CERTIFY_ULPS[k] >= 2 * n for k, n in derived.items())
