@@ -100,6 +100,33 @@ def start_magnitude(protocol: Protocol, obstacle: tuple[tuple[float, float], flo
             "gains": protocol.kp * pg + protocol.kd * speed, "velocity": 2.0 * speed * speed}
 
 
+#: What each quantity of :func:`start_magnitude` is, for the messages.
+_WHAT = {"lam": "lam^2 h + 4 lam |p - p_o| |v| (the ECBF half-space's b, eqs. (11)-(12))",
+         "obstacle": "|p - p_o|^2 + r^2 (the barrier h)",
+         "gains": "kp |p - p_g| + kd |v| (the nominal command (6))",
+         "velocity": "2 |v|^2 (the ECBF half-space's b, eq. (12))"}
+
+
+def _names(protocol: Protocol) -> dict[str, str]:
+    """The parameters that scale each quantity of :func:`start_magnitude`, as a message names them."""
+    prm = protocol.params
+    return {"lam": f"lam={prm.lam:g}",
+            "obstacle": f"obstacle_center={list(prm.obstacle_center)}, obstacle_radius={prm.obstacle_radius:g}",
+            "gains": f"kp={protocol.kp:g}, kd={protocol.kd:g}",
+            "velocity": f"velocity_box={[list(b) for b in protocol.velocity_box]}"}
+
+
+def _refuse_large(mag: Mapping[str, float], keys: tuple[str, ...], names: Mapping[str, str],
+                  what: Mapping[str, str]) -> None:
+    """Raise for the first of ``keys`` whose magnitude exceeds :data:`MAGNITUDE_LIMIT`, naming its parameters."""
+    for key in keys:
+        if not mag[key] <= MAGNITUDE_LIMIT:
+            raise InvalidArgument(f"{names[key]}: {what[key]} reaches {mag[key]:.3g} at the start boxes, above "
+                                  f"{MAGNITUDE_LIMIT:.3g} = DBL_MAX^(1/4)/2^8, beyond which the closed-loop "
+                                  "simulation's float64 arithmetic overflows; give a smaller value "
+                                  "(docs/montecarlo.md)")
+
+
 def check_protocol(protocol: Protocol, *, attribution: bool) -> None:
     """Refuse, before any work, a protocol outside the simulation's range (see the module docstring).
 
@@ -107,26 +134,12 @@ def check_protocol(protocol: Protocol, *, attribution: bool) -> None:
     ------
     InvalidArgument
         A first-step quantity above :data:`MAGNITUDE_LIMIT` (naming ``lam``, ``obstacle_center`` /
-        ``obstacle_radius``, or ``kp`` / ``kd``), or, with ``attribution``, a continuous-time
-        reference above :data:`CONTINUOUS_NFEV_BUDGET` evaluations (naming ``lam`` and ``horizon``).
+        ``obstacle_radius``, ``velocity_box``, or ``kp`` / ``kd``), or, with ``attribution``, a
+        continuous-time reference above :data:`CONTINUOUS_NFEV_BUDGET` evaluations (naming ``lam``
+        and ``horizon``).
     """
     prm = protocol.params
-    mag = start_magnitude(protocol)
-    names = {"lam": f"lam={prm.lam:g}",
-             "obstacle": f"obstacle_center={list(prm.obstacle_center)}, obstacle_radius={prm.obstacle_radius:g}",
-             "gains": f"kp={protocol.kp:g}, kd={protocol.kd:g}",
-             "velocity": f"velocity_box={[list(b) for b in protocol.velocity_box]}"}
-    what = {"lam": "lam^2 h + 4 lam |p - p_o| |v| (the ECBF half-space's b, eqs. (11)-(12))",
-            "obstacle": "|p - p_o|^2 + r^2 (the barrier h)",
-            "gains": "kp |p - p_g| + kd |v| (the nominal command (6))",
-            "velocity": "2 |v|^2 (the ECBF half-space's b, eq. (12))"}
-    for key in ("obstacle", "velocity", "lam", "gains"):
-        if not mag[key] <= MAGNITUDE_LIMIT:
-            raise InvalidArgument(f"{names[key]}: {what[key]} reaches {mag[key]:.3g} at the start boxes, "
-                                  "above "
-                                  f"{MAGNITUDE_LIMIT:.3g} = DBL_MAX^(1/4)/2^8, beyond which the closed-loop "
-                                  "simulation's "
-                                  "float64 arithmetic overflows; give a smaller value (docs/montecarlo.md)")
+    _refuse_large(start_magnitude(protocol), ("obstacle", "velocity", "lam", "gains"), _names(protocol), _WHAT)
     if attribution:
         cost = continuous_cost(protocol)
         if not cost <= CONTINUOUS_NFEV_BUDGET:
@@ -146,39 +159,27 @@ def check_field_protocol(protocol: Protocol, scene: Scene) -> None:
     outside :func:`cbfverify.multi.in_range`: ``lam`` and ``u_max`` must lie in its ``[1e-60, 1e60]``
     (a parameter outside it puts every state outside; the scene's radii are checked by the scene).
     The magnitudes of :func:`start_magnitude` are checked with each obstacle in turn. Called before
-    any work by
-    :func:`cbfverify.montecarlo.multi.run_field_study` and ``run_field_montecarlo``.
+    any work by :func:`cbfverify.montecarlo.multi.run_field_study` and ``run_field_montecarlo``.
 
     Raises
     ------
     InvalidArgument
-        Naming ``lam``, ``u_max``, ``kp`` / ``kd``, or the obstacle (its index in the scene, centre and radius).
+        Naming ``lam``, ``u_max``, ``velocity_box``, ``kp`` / ``kd``, or the obstacle (its index in
+        the scene, centre and radius).
     """
     prm = protocol.params
     for name, val in (("lam", prm.lam), ("u_max", prm.u_max)):
         if not _LO <= val <= _HI:
             raise InvalidArgument(f"{name}={val:g} is outside [{_LO:g}, {_HI:g}], the domain of the several-obstacle "
                                   "filters (cbfverify.multi.in_range); give a value inside it (docs/montecarlo.md)")
+    what = {"obstacle": "|p - p_k|^2 + r_k^2 (its barrier h_k)",
+            "lam": f"lam^2 h_k + 4 lam |p - p_k| |v| (its ECBF half-space's b, lam={prm.lam:g})"}
     for k, ob in enumerate(scene.obstacles):  # radii and centres: in the domain already (scene.RADIUS_RANGE)
         where = f"obstacle {k} (center {list(ob.center)}, radius {ob.radius:g})"
-        mag = start_magnitude(protocol, (ob.center, ob.radius))
-        for key, what in (("obstacle", "|p - p_k|^2 + r_k^2 (its barrier h_k)"),
-                          ("lam", f"lam^2 h_k + 4 lam |p - p_k| |v| (its ECBF half-space's b, lam={prm.lam:g})")):
-            if not mag[key] <= MAGNITUDE_LIMIT:
-                raise InvalidArgument(f"{where}: {what} reaches {mag[key]:.3g} at the start boxes, above "
-                                      f"{MAGNITUDE_LIMIT:.3g} = DBL_MAX^(1/4)/2^8, beyond which the closed-loop "
-                                      "simulation's float64 arithmetic overflows (docs/montecarlo.md)")
-    common = start_magnitude(protocol)
-    if not common["velocity"] <= MAGNITUDE_LIMIT:
-        raise InvalidArgument(f"velocity_box={[list(b) for b in protocol.velocity_box]}: 2 |v|^2 (the ECBF "
-                              f"half-spaces' b, eq. (12)) reaches {common['velocity']:.3g}, above "
-                              f"{MAGNITUDE_LIMIT:.3g} = DBL_MAX^(1/4)/2^8 (docs/montecarlo.md)")
-    gains = common["gains"]
-    if not gains <= MAGNITUDE_LIMIT:
-        raise InvalidArgument(f"kp={protocol.kp:g}, kd={protocol.kd:g}: kp |p - p_g| + kd |v| (the nominal command "
-                              f"(6)) reaches {gains:.3g} at the start boxes, above {MAGNITUDE_LIMIT:.3g} = "
-                              "DBL_MAX^(1/4)/2^8, beyond which the closed-loop simulation's float64 arithmetic "
-                              "overflows (docs/montecarlo.md)")
+        _refuse_large(start_magnitude(protocol, (ob.center, ob.radius)), ("obstacle", "lam"),
+                      {"obstacle": where, "lam": where}, what)
+    # The quantities no obstacle scales: the protocol's own velocity box and gains.
+    _refuse_large(start_magnitude(protocol), ("velocity", "gains"), _names(protocol), _WHAT)
 
 
 def check_finite_rows(results: Mapping[str, Any], protocol: Protocol) -> None:
