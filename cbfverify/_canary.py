@@ -543,11 +543,13 @@ def _multi_boundary_families() -> list[tuple[tuple[float, float, float, float, f
     return out
 
 
-def _multi_rows_boundary_calls() -> list[tuple[Any, ...]]:
-    # multi_rows' feasibility-only variant with the disk (outputs yes, no: booleans only).
-    from cbfverify import _multi_kernels, multi
+def _multi_boundary_calls(kernel: Any, outputs: tuple[int, ...],
+                          args_of: Callable[..., tuple[Any, ...]]) -> list[tuple[Any, ...]]:
+    """``kernel``'s boundary probes (:func:`probe_call`) on each family of :func:`_multi_boundary_families`.
 
-    eps = _TABLE_I[5]
+    ``args_of(pq, vq, centres, radii, lam, u_max)`` builds the kernel's arguments for the states
+    ``pq, vq`` of a family; ``outputs`` are the positions of its boolean outputs.
+    """
     calls = []
     for (lam, u_max, _ox, _oy, _r), p, w, root, centres, radii in _multi_boundary_families():
         states = _speeds(p, w)
@@ -555,15 +557,28 @@ def _multi_rows_boundary_calls() -> list[tuple[Any, ...]]:
         def make_args(s: np.ndarray, q: int, states: Any = states, centres: np.ndarray = centres,
                       radii: np.ndarray = radii, lam: float = lam, u_max: float = u_max) -> tuple[Any, ...]:
             pq, vq = states(s, q)
-            n, k = len(s), len(radii)
-            return (pq, vq, np.zeros((n, 2)), centres, radii, lam, u_max, eps, True, True, multi._LO, multi._HI,
-                    multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, np.zeros((n, 2)),
-                    np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n),
-                    np.zeros((n, k), np.bool_), np.zeros(n, np.bool_))
+            return args_of(pq, vq, centres, radii, lam, u_max)
 
-        calls.append(probe_call(_multi_kernels.multi_rows, root * (1.0 - _BRACKET), root * (1.0 + _BRACKET),
-                                make_args, (17, 18), ladder=False))
+        calls.append(probe_call(kernel, root * (1.0 - _BRACKET), root * (1.0 + _BRACKET), make_args, outputs,
+                                ladder=False))
     return calls
+
+
+def _multi_rows_boundary_calls() -> list[tuple[Any, ...]]:
+    # multi_rows' feasibility-only variant with the disk (outputs yes, no: booleans only).
+    from cbfverify import _multi_kernels, multi
+
+    eps = _TABLE_I[5]
+
+    def args_of(pq: np.ndarray, vq: np.ndarray, centres: np.ndarray, radii: np.ndarray, lam: float,
+                u_max: float) -> tuple[Any, ...]:
+        n, k = len(pq), len(radii)
+        return (pq, vq, np.zeros((n, 2)), centres, radii, lam, u_max, eps, True, True, multi._LO, multi._HI,
+                multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, np.zeros((n, 2)),
+                np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n),
+                np.zeros((n, k), np.bool_), np.zeros(n, np.bool_))
+
+    return _multi_boundary_calls(_multi_kernels.multi_rows, (17, 18), args_of)
 
 
 def _feasible_rows_boundary_calls() -> list[tuple[Any, ...]]:
@@ -573,25 +588,19 @@ def _feasible_rows_boundary_calls() -> list[tuple[Any, ...]]:
     from cbfverify import _multi_disk, _multi_fast, multi
 
     eps = _TABLE_I[5]
-    calls = []
-    for (lam, u_max, _ox, _oy, _r), p, w, root, centres, radii in _multi_boundary_families():
-        states = _speeds(p, w)
 
-        def make_args(s: np.ndarray, q: int, states: Any = states, centres: np.ndarray = centres,
-                      radii: np.ndarray = radii, lam: float = lam, u_max: float = u_max) -> tuple[Any, ...]:
-            pq, vq = states(s, q)
-            n, k = len(s), len(radii)
-            uo, bnd, flag = np.zeros((n, 2)), np.zeros(n), np.zeros(n, np.bool_)
-            _multi_fast.fast_rows(pq, vq, np.zeros((n, 2)), centres, radii, lam, u_max, eps, multi._LO,
-                                  multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True,
-                                  _multi_fast.DEPTH_FULL, uo, bnd, np.zeros((n, k), np.bool_), flag)
-            # norm_bound True: with the disk (without it these states are all feasible).
-            return (pq, vq, centres, radii, lam, u_max, eps, multi._CERT_FACTOR, multi._GAMMA_B, multi._U,
-                    True, uo, bnd, flag, np.zeros(n, np.bool_))
+    def args_of(pq: np.ndarray, vq: np.ndarray, centres: np.ndarray, radii: np.ndarray, lam: float,
+                u_max: float) -> tuple[Any, ...]:
+        n, k = len(pq), len(radii)
+        uo, bnd, flag = np.zeros((n, 2)), np.zeros(n), np.zeros(n, np.bool_)
+        _multi_fast.fast_rows(pq, vq, np.zeros((n, 2)), centres, radii, lam, u_max, eps, multi._LO,
+                              multi._HI, multi._CERT_FACTOR, multi._EXACT_REL, multi._GAMMA_B, multi._U, True,
+                              _multi_fast.DEPTH_FULL, uo, bnd, np.zeros((n, k), np.bool_), flag)
+        # norm_bound True: with the disk (without it these states are all feasible).
+        return (pq, vq, centres, radii, lam, u_max, eps, multi._CERT_FACTOR, multi._GAMMA_B, multi._U,
+                True, uo, bnd, flag, np.zeros(n, np.bool_))
 
-        calls.append(probe_call(_multi_disk.feasible_rows, root * (1.0 - _BRACKET), root * (1.0 + _BRACKET),
-                                make_args, (13, 14), ladder=False))
-    return calls
+    return _multi_boundary_calls(_multi_disk.feasible_rows, (13, 14), args_of)
 
 
 def _sign_unsure_boundary_calls() -> list[tuple[Any, ...]]:
