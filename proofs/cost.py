@@ -225,7 +225,8 @@ def prove_bounded(params: FilterParams, *, filt: FilterFn = paper_filter,
                            "u_nom": [float(s2[4]), float(s2[5])], "operations": n2},
                "params": params.to_dict()}
     return Claim(
-        id="claim-bounded-flops", statement="the filter executes in a strictly bounded, deterministic number of "
+        id="claim-bounded-flops", kind="universal",
+        statement="the filter executes in a strictly bounded, deterministic number of "
         "floating-point operations per timestep, independent of the state or nominal command (no conditional "
         "branches beyond the single max)", verdict="proved" if independent else "refuted",
         method="operation counting by tracing (13)+(16) as printed and cbfverify.formulas with a counting number type",
@@ -259,7 +260,8 @@ def prove_bounded_corrected(params: FilterParams, *, filt: FilterFn = reference_
     ok = bool(straight and covered)
     per_path = {"".join("T" if b else "F" for b in p): sorted(v)[0] for p, v in sorted(paths.items())}
     return Claim(
-        id="claim-bounded-flops-corrected", statement="the filter's operation count is bounded by a state-independent "
+        id="claim-bounded-flops-corrected", kind="proof",
+        statement="the filter's operation count is bounded by a state-independent "
         "constant (its worst case over all control-flow paths); the count itself depends on which cases of (13) and "
         "(16) and of the max are taken, unless both sides of each case are evaluated and selected",
         verdict="proved" if ok else "refuted", method="counting-type traces of cbfverify.formulas covering every path",

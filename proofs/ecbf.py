@@ -43,7 +43,8 @@ def prove_eq10(ecbf: sp.Expr | None = None) -> Claim:
     identity = is_identity(e, (A * s.u)[0] - b)
     ok = bool(affine and identity)
     return Claim(
-        id="eq-10", statement="substituting (8)-(9) into (7) gives the affine constraint A(x) u >= b(x) (10)",
+        id="eq-10", kind="proof",
+        statement="substituting (8)-(9) into (7) gives the affine constraint A(x) u >= b(x) (10)",
         verdict="proved" if ok else "refuted",
         method="sympy: E = hddot + 2 lam hdot + lam^2 h from the derived derivatives; Hessian in u; E - (A u - b)",
         evidence="E is affine in u (zero Hessian) and E == A u - b identically, with A = dE/du, b = -E(u=0)" if ok
@@ -58,7 +59,8 @@ def prove_eq11(A_paper: sp.Matrix | None = None) -> Claim:
     A = PAPER.A() if A_paper is None else sp.Matrix(A_paper)
     ok = A.shape == (1, 2) and all(is_identity(m.A[k], A[k]) for k in range(2))
     return Claim(
-        id="eq-11", statement="A(x) = 2 (p - p_o)^T in R^{1x2} (11)", verdict="proved" if ok else "refuted",
+        id="eq-11", kind="proof",
+        statement="A(x) = 2 (p - p_o)^T in R^{1x2} (11)", verdict="proved" if ok else "refuted",
         method="sympy: A = d E / d u from the derivation; compared with (11)",
         evidence=f"derived A = {list(m.A)}, equal to (11)" if ok else f"derived A = {list(m.A)}, stated {list(A)}",
         counterexample=None if ok else {"derived": [str(a) for a in m.A], "stated": [str(a) for a in A]},
@@ -82,7 +84,8 @@ def prove_eq12(b_paper: sp.Expr | None = None, A_paper: sp.Matrix | None = None)
     ok = bool(same_b and equivalent and wrong_sign_differs)
     residual = sp.expand(m.ecbf - ((A * s.u)[0] - b))
     return Claim(
-        id="eq-12", statement="b(x) = -(2||v||^2 + 4 lam (p - p_o)^T v + lam^2 (||p - p_o||^2 - r_o^2)) (12), and "
+        id="eq-12", kind="proof",
+        statement="b(x) = -(2||v||^2 + 4 lam (p - p_o)^T v + lam^2 (||p - p_o||^2 - r_o^2)) (12), and "
         "A u >= b is equivalent to the ECBF condition (7) (sign convention of (12))",
         verdict="proved" if ok else "refuted",
         method="sympy: derived b = -E(u = 0) vs (12); E - (A u - b) == 0 identically; E - (A u + b) != 0",
@@ -102,7 +105,8 @@ def impl_ecbf(coefficients: Callable[..., Any] = formulas.ecbf_coefficients) -> 
     ax, ay, b = coefficients(s.px - s.ox, s.py - s.oy, s.vx, s.vy, s.lam, s.r)
     ok = is_identity(ax, m.A[0]) and is_identity(ay, m.A[1]) and is_identity(b, m.b)
     return Claim(
-        id="impl-ecbf", statement="cbfverify.formulas.ecbf_coefficients computes the derived A (11) and b (12)",
+        id="impl-ecbf", kind="proof",
+        statement="cbfverify.formulas.ecbf_coefficients computes the derived A (11) and b (12)",
         verdict="proved" if ok else "refuted", subject="toolkit",
         method="the implementation executed on sympy symbols, compared identically with the derivation",
         evidence="ecbf_coefficients(symbols) == derived (A, b) identically" if ok else

@@ -104,7 +104,8 @@ def prove_thm_II2(n: int, rng: np.random.Generator, params: FilterParams, *,
                         "A_u_minus_b": float(res), "params": params.to_dict()})
     ok = bool(symbolic and not bad)
     return Claim(
-        id=THM_II2_ID, statement="for any x with A(x) != 0 for which (14) is well defined, the filter (13)-(14) yields "
+        id=THM_II2_ID, kind="proof",
+        statement="for any x with A(x) != 0 for which (14) is well defined, the filter (13)-(14) yields "
         "u* with A(x) u* >= b(x)", verdict="proved" if ok else "refuted", states_checked=checked,
         method="sympy case analysis of A u* - b; exact rational evaluation of filter_components",
         evidence=f"A u* - b = s >= 0 (u~ safe) or 0 (active) for every u~; exactly >= 0 at {checked:,} rational states"
@@ -133,7 +134,7 @@ def prove_eq18(stated_max: Callable[[Any, Any, Any], Any] | None = None) -> Clai
     matches = is_identity(stated(_AX, _AY, U), U * na)
     ok = bool(lagrange and attained and in_ball and matches)
     return Claim(
-        id="eq-18", statement="the half-space meets the ball iff b(x) <= U_max ||A(x)||_2 (18): "
+        id="eq-18", kind="proof", statement="the half-space meets the ball iff b(x) <= U_max ||A(x)||_2 (18): "
         "max_{||u|| <= U_max} A u = U_max ||A||, attained at U_max A^T/||A||",
         verdict="proved" if ok else "refuted", method="sympy: Lagrange's identity (Cauchy-Schwarz), the maximiser",
         evidence="||A||^2||u||^2 - (A u)^2 = (a_x u_y - a_y u_x)^2 >= 0, so A u <= U_max ||A|| on the ball, with "
@@ -184,7 +185,7 @@ def prove_prop_II4(n: int, rng: np.random.Generator, params: FilterParams, *,
     a0_ok = bool(cond(Fraction(-1), Fraction(0), q["u_max"])) and not bool(cond(Fraction(1), Fraction(0), q["u_max"]))
     ok = bool(lemma and not mismatches and b0_ok and a0_ok)
     return Claim(
-        id=PROP_II4_ID,
+        id=PROP_II4_ID, kind="proof",
         statement="for A(x) != 0, the joint feasible set of (17) is nonempty iff b(x) <= U_max ||A(x)|| "
         "(18); (at A = 0, (18) reads b <= 0: exactly when {u : 0 >= b} is nonempty)",
         verdict="proved" if ok else "refuted", states_checked=checked,
@@ -220,7 +221,8 @@ def prove_remark_II3(params: FilterParams, *, filter_components: Callable[..., A
     no_input = b > 0  # 0 * u >= b is false for every u
     ok = bool(returns_sat and no_input and prove_prop_II4(40, np.random.default_rng(0), params).passed)
     return Claim(
-        id="remark-II.3", statement="Theorem II.2 concerns only the ECBF constraint; A(x) = 0 is handled by the "
+        id="remark-II.3", kind="proof",
+        statement="Theorem II.2 concerns only the ECBF constraint; A(x) = 0 is handled by the "
         "safeguard; a state whose half-space misses the actuation ball is infeasible for any bounded-input controller",
         verdict="proved" if ok else "refuted", states_checked=1,
         method="exact evaluation of filter_components at p = p_o; b at A = 0 (sympy); Proposition II.4 (=>)",
@@ -254,7 +256,8 @@ def impl_feasibility(n: int, rng: np.random.Generator, params: FilterParams, *,
             bad.append({"p": P[i].tolist(), "v": V[i].tolist(), "got": bool(got[i])})
     ok = sym_ok and not bad
     return Claim(
-        id="impl-feasibility", statement="formulas.feasibility_margin is U_max ||A|| - b and is_feasible decides (18) "
+        id="impl-feasibility", kind="universal",
+        statement="formulas.feasibility_margin is U_max ||A|| - b and is_feasible decides (18) "
         "exactly (A = 0 included)", verdict="confirmed" if ok else "refuted", subject="toolkit", states_checked=n,
         method="implementation on sympy symbols; is_feasible vs exact rational decision",
         evidence=f"margin identical to U_max ||A|| - b; is_feasible exact on {n:,} states ({n // 10 + 1} at A = 0)"
@@ -349,7 +352,8 @@ def nlp17_crosscheck(n: int, rng: np.random.Generator, u_max: float = 2.0, *,
                                       "exact": want.tolist(), "closed_form_14": cf.tolist(), "status": status}
     ok = worst <= 1.0 and feas_agree == feas_compared and failures == 0
     return Claim(
-        id="casadi-nlp17", statement="(17) built in casadi and solved by ipopt equals the exact geometric solution, "
+        id="casadi-nlp17", kind="universal",
+        statement="(17) built in casadi and solved by ipopt equals the exact geometric solution, "
         "equals (14) whenever (14)'s output is in the ball, and is infeasible exactly when (18) fails",
         verdict="confirmed" if ok else "refuted", subject="toolkit", states_checked=compared,
         method="casadi nlpsol('ipopt'), ||u||^2 <= U_max^2, random seeded instances",

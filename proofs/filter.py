@@ -80,7 +80,8 @@ def prove_eq13(saturated_branch: Callable[..., Vec] | None = None) -> Claim:
     # In the saturated case n > U_max: write n^2 = U^2 + k with k > 0 to decide the sign of the excess.
     ok = excess == 0 or bool(sp.simplify(excess).is_nonpositive)
     return Claim(
-        id="eq-13", statement="the saturation (13) guarantees ||u~||_2 <= U_max", verdict="proved" if ok else "refuted",
+        id="eq-13", kind="proof",
+        statement="the saturation (13) guarantees ||u~||_2 <= U_max", verdict="proved" if ok else "refuted",
         method="sympy: case ||u|| <= U_max trivial; case ||u|| > U_max: ||U_max u/||u||||^2 - U_max^2 simplified",
         evidence="unsaturated: u~ = u; saturated: ||u~||^2 = U_max^2 identically, so ||u~|| <= U_max always" if ok else
         f"saturated branch gives ||u~||^2 - U_max^2 = {excess}, not <= 0",
@@ -151,7 +152,8 @@ def prove_eq14(projection: Callable[..., Vec] = paper_projection) -> Claim:
     moves = any(d != 0 for d in act["deviation"])
     ok = safe and unchanged and moves
     return Claim(
-        id="eq-14", statement="for A(x) != 0 the projection (14) yields u* with A(x) u* >= b(x) for every u~, "
+        id="eq-14", kind="proof",
+        statement="for A(x) != 0 the projection (14) yields u* with A(x) u* >= b(x) for every u~, "
         "and u* = u~ exactly when u~ already satisfies (10)", verdict="proved" if ok else "refuted",
         method="sympy: b = A u~ + c, the max split into c <= 0 and c > 0; signs decided under ||A||^2 > 0",
         evidence=f"A u* - b = {ina['residual']} (c = -s <= 0) and {act['residual']} (c = s > 0): >= 0; "
@@ -233,7 +235,7 @@ def prove_eq16(params: FilterParams, *, filter_components: Callable[..., Vec] = 
         ev = (f"||A||^2 identity: {a2_identity}; eps <= 4 r_o^2: {never_in_safe}; "
               f"dropped-constraint witness confirmed: {gap_shown}")
     return Claim(
-        id="eq-16",
+        id="eq-16", kind="proof",
         statement="the safeguard (16) returns (14) where ||A||^2 >= eps, and since ||A||^2 = 4||p - p_o||^2 "
         ">= 4 r_o^2 where h >= 0 it does not trigger in the safe operating region; it is a fallback, not part of the "
         "safety guarantee", verdict="proved" if ok else "refuted",
@@ -293,7 +295,8 @@ def prove_remark_II1(params: FilterParams, *, safeguard_condition: Callable[[Any
         return 0 < 4 * d2 < Fraction(prm.eps) and c["area_in_p_plane"] > 0
 
     return Claim(
-        id="remark-II.1", statement="the case ||A||_2^2 < eps is a measure-zero set in continuous time",
+        id="remark-II.1", kind="universal",
+        statement="the case ||A||_2^2 < eps is a measure-zero set in continuous time",
         verdict="refuted" if refuted else "proved",
         method="sympy: solve 4||p - p_o||^2 < eps; area by polar integration; exact witness point",
         evidence=f"{{||A||^2 < eps}} = {{||p - p_o|| < sqrt(eps)/2}} x R^2: a disk of area pi eps/4 = "
@@ -320,7 +323,7 @@ def prove_remark_II1_corrected(params: FilterParams) -> Claim:
     inside = q["eps"] < 4 * q["r"] ** 2
     ok = bool(null and inside)
     return Claim(
-        id="remark-II.1-corrected",
+        id="remark-II.1-corrected", kind="proof",
         statement="the singular set {A = 0} = {p = p_o} x R^2 is measure-zero; the safeguard "
         "set {||A||^2 < eps} has positive measure but, when eps < 4 r_o^2, lies inside the obstacle (3), so states "
         "with h >= 0 never trigger it and it does not affect the continuous-time guarantee",
@@ -405,7 +408,8 @@ def impl_filter(n: int, rng: np.random.Generator, params: FilterParams, *,
                         "saturated_got": [float(c) for c in sat_i]})
     total = len(states)
     return Claim(
-        id="impl-filter", statement="formulas.saturate_components, projection_step and filter_components compute "
+        id="impl-filter", kind="universal",
+        statement="formulas.saturate_components, projection_step and filter_components compute "
         "(13), (14) and (16) exactly", verdict="confirmed" if not bad else "refuted", subject="toolkit",
         method="implementation run on exact rationals (Pythagorean norms) and sympy sqrt norms; exact equality",
         states_checked=total,

@@ -245,9 +245,11 @@ def prove_thm_IV1(params: FilterParams, *, cex: dict[str, Any] | None = None,
                      "h(x(0)) >= 0 and the control is applied continuously")
     if found is None:
         ev = "no candidate counterexample confirmed for these parameters; the proof's gap (z(0) >= 0 unused) remains"
-        return [Claim(id="thm-IV.1", statement=statement_thm, verdict="inconclusive", method="closed-loop search",
+        return [Claim(id="thm-IV.1", kind="universal",
+                      statement=statement_thm, verdict="inconclusive", method="closed-loop search",
                       evidence=ev),
-                Claim(id="remark-II.5", statement=statement_rem, verdict="inconclusive", method="closed-loop search",
+                Claim(id="remark-II.5", kind="universal",
+                      statement=statement_rem, verdict="inconclusive", method="closed-loop search",
                       evidence=ev)]
     c = found[0]
     ok1, tr1 = refutes(c, tol=TOL_FIRST, filt=filt)
@@ -275,18 +277,22 @@ def prove_thm_IV1(params: FilterParams, *, cex: dict[str, Any] | None = None,
               "re-integrated at 1e-13" + (" and by Radau at 1e-10" if radau else ""))
     if not confirmed:
         ev = f"candidate not confirmed (1e-12: {ok1}, 1e-13: {ok2}, agree: {agree})"
-        return [Claim(id="thm-IV.1", statement=statement_thm, verdict="inconclusive", method=method, evidence=ev,
+        return [Claim(id="thm-IV.1", kind="universal",
+                      statement=statement_thm, verdict="inconclusive", method=method, evidence=ev,
                       details={"candidate": cex_out}),
-                Claim(id="remark-II.5", statement=statement_rem, verdict="inconclusive", method=method, evidence=ev)]
+                Claim(id="remark-II.5", kind="universal",
+                      statement=statement_rem, verdict="inconclusive", method=method, evidence=ev)]
     ev = (f"from p = {c['p']}, v = {c['v']} (h(0) = {h0:.4g} >= 0, z(0) = hdot + lam h = {z0:.4g} < 0), PD to "
           f"{c['u_nom']['goal']}: h = 0 at t = {tr1.t_cross:.6f} s (analytic -h0/z0 = "
           f"{predicted if predicted is None else round(predicted, 6)}), min h = {tr1.min_h:.4g}, "
           f"min ||p - p_o|| = {tr1.min_dist:.3g} > 0, back in S2 at t = {c['horizon']:g} s (so A != 0 for all t); the "
           "proof's last step needs z(0) >= 0")
     return [
-        Claim(id="thm-IV.1", statement=statement_thm, verdict="refuted", method=method, states_checked=1,
+        Claim(id="thm-IV.1", kind="universal",
+              statement=statement_thm, verdict="refuted", method=method, states_checked=1,
               evidence=ev, counterexample=cex_out, worst_margin=tr1.min_h, recheck=_recheck),
-        Claim(id="remark-II.5", statement=statement_rem, verdict="refuted", method=method, states_checked=1,
+        Claim(id="remark-II.5", kind="universal",
+              statement=statement_rem, verdict="refuted", method=method, states_checked=1,
               evidence=f"same counterexample: A u* >= b holds along it (min A u* - b = {tr1.min_residual:.3g}, "
               f"rounding level) and h(0) >= 0, yet min h = {tr1.min_h:.4g}", counterexample=cex_out,
               worst_margin=tr1.min_h, recheck=_recheck),
@@ -386,10 +392,12 @@ def prove_thm_IV1_corrected(n: int, rng: np.random.Generator, params: FilterPara
     details = {"lemma": lemma, "worst_trajectory": worst_state, "nfev": nfev}
     verdict: Verdict = "proved" if ok else ("inconclusive" if symbolic else "refuted")
     method = "sympy: Lie derivative of z, comparison lemma identities, dsolve; DOP853 trajectories from S2"
-    return [Claim(id="thm-IV.1-corrected", statement=corr, verdict=verdict, method=method, states_checked=n,
+    return [Claim(id="thm-IV.1-corrected", kind="proof",
+                  statement=corr, verdict=verdict, method=method, states_checked=n,
                   evidence=ev, worst_margin=worst, details=details,
                   counterexample=None if ok else worst_state),
-            Claim(id="remark-II.5-corrected", statement=corr_rem, verdict=verdict, method=method, states_checked=n,
+            Claim(id="remark-II.5-corrected", kind="proof",
+                  statement=corr_rem, verdict=verdict, method=method, states_checked=n,
                   evidence="the proof of thm-IV.1-corrected uses only A u >= b along the trajectory" if ok else ev,
                   worst_margin=worst)]
 
@@ -454,7 +462,8 @@ def prove_remark_IV2_sampled(params: FilterParams, dt: Fraction = Fraction(1, 10
     qp_same = j is not None and bool(np.allclose(j, [float(us[0]), float(us[1])], rtol=0, atol=1e-15))
     ok = bool(holds and dips and h0 >= 0 and z0 >= 0)
     return Claim(
-        id="remark-IV.2-sampled", statement="under a zero-order hold h can dip below zero between samples although "
+        id="remark-IV.2-sampled", kind="existence",
+        statement="under a zero-order hold h can dip below zero between samples although "
         "A(x) u* >= b(x) held at the preceding sample", verdict="proved" if ok else "refuted", states_checked=1,
         method="exact: filter_components on rationals; the ZOH quartic h(t) minimised over [0, dt] via exact real "
         "roots of h'(t) (sympy)",
@@ -475,7 +484,8 @@ def prove_remark_IV2_sampled(params: FilterParams, dt: Fraction = Fraction(1, 10
 def prove_remark_IV2(sampled: Claim, thm: Claim) -> Claim:
     """Remark IV.2 as a whole: the attribution to the discretization gap is not decidable here."""
     return Claim(
-        id="remark-IV.2", statement="the discretization gap (h dipping between samples although A u* >= b held at "
+        id="remark-IV.2", kind="reproduction",
+        statement="the discretization gap (h dipping between samples although A u* >= b held at "
         "the samples), not a failure of the projection, is the primary source of the residual collision rate of "
         "Section V; shared with QP-based filters at the same rate",
         verdict="inconclusive", method="decomposed: remark-IV.2-sampled (proved here); the attribution needs the "

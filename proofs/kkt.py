@@ -98,7 +98,8 @@ def prove_eq15(projection: Callable[..., Vec] = paper_projection) -> Claim:
         rows[name] = {"k": str(k), "decomposition": decomposed, "u_star_feasible": feasible}
         ok = ok and bool(feasible and decomposed and k_ok)
     return Claim(
-        id="eq-15", statement="for A(x) != 0, (14) is the exact solution of argmin 1/2||u - u~||^2 s.t. A u >= b (15) "
+        id="eq-15", kind="proof",
+        statement="for A(x) != 0, (14) is the exact solution of argmin 1/2||u - u~||^2 s.t. A u >= b (15) "
         "(= (19)): the ECBF condition with minimal Euclidean deviation from u~",
         verdict="proved" if ok else "refuted",
         method="sympy: ||u - u~||^2 - ||u* - u~||^2 = ||u - u*||^2 + 2 k (A u - b), k >= 0 in both cases of the max",
@@ -128,7 +129,8 @@ def prove_eq20(lagrangian: Callable[..., Any] = paper_lagrangian) -> Claim:
     underestimates = gap_t == 0 or bool(gap_t.is_nonnegative)
     ok = bool(standard and underestimates)
     return Claim(
-        id="eq-20", statement="L(u, mu) = 1/2||u - u~||^2 + mu (b - A u) (20) is the Lagrangian of (19), mu >= 0",
+        id="eq-20", kind="proof",
+        statement="L(u, mu) = 1/2||u - u~||^2 + mu (b - A u) (20) is the Lagrangian of (19), mu >= 0",
         verdict="proved" if ok else "refuted",
         method="sympy: L - (f + mu g) with g = b - A u <= 0; sign of f - L for mu >= 0, A u >= b",
         evidence=f"L == f + mu (b - A u) identically; f - L = {gap_t} >= 0 for mu >= 0 on A u >= b (t = A u - b)"
@@ -146,7 +148,7 @@ def prove_eq21(lagrangian: Callable[..., Any] = paper_lagrangian) -> Claim:
     ok = all(is_identity(g, st) for g, st in zip(grad, stated, strict=True))
     sol = sp.solve(grad, [_WX, _WY], dict=True)
     return Claim(
-        id="eq-21", statement="dL/du = (u - u~) - mu A^T = 0 (21), hence u = u~ + mu A^T",
+        id="eq-21", kind="proof", statement="dL/du = (u - u~) - mu A^T = 0 (21), hence u = u~ + mu A^T",
         verdict="proved" if ok else "refuted", method="sympy: gradient of (20), solved for u",
         evidence=f"grad L = {grad}, equal to (21); solving gives u = {sol[0] if sol else '?'}" if ok else
         f"grad L = {grad} differs from (21) {stated}",
@@ -209,7 +211,8 @@ def prove_eq22_24(projection: Callable[..., Vec] = paper_projection) -> list[Cla
         stationary = all(results[n]["stationarity (21)"] for n in results)
         ok = bool(std and stationary and all(per_case.values()))
         claims.append(Claim(
-            id=cid, statement=text + "; (21)-(24) are the KKT conditions of (19) and the closed form satisfies them",
+            id=cid, kind="proof",
+            statement=text + "; (21)-(24) are the KKT conditions of (19) and the closed form satisfies them",
             verdict="proved" if ok else "refuted",
             method="sympy: KKT system of min f s.t. g = b - A u <= 0; the closed form in both cases of the max",
             evidence="holds for the closed form in both cases (inactive: b - A u~ = -s <= 0, mu = 0 the only "
@@ -232,7 +235,7 @@ def prove_eq25(multiplier: Callable[..., Any] = formulas.projection_multiplier, 
     impl = multiplier(_AX, _AY, _B, ux, uy)
     ok = len(sol) == 1 and is_identity(sol[0], printed) and is_identity(sol[0], impl)
     return Claim(
-        id="eq-25", statement="A(u~ + mu A^T) = b  =>  mu = (b - A u~)/||A||_2^2 (25)",
+        id="eq-25", kind="proof", statement="A(u~ + mu A^T) = b  =>  mu = (b - A u~)/||A||_2^2 (25)",
         verdict="proved" if ok else "refuted",
         method="sympy.solve for mu; compared with (25) and with formulas.projection_multiplier run on symbols",
         evidence=f"unique solution mu = {sol[0] if sol else '?'}, equal to (25) and to projection_multiplier(symbols)"
@@ -272,7 +275,8 @@ def prove_eq26(n: int, rng: np.random.Generator, *, combined: Callable[..., Vec]
                         "expected": [float(w) for w in want], "got": [float(g) for g in got]})
     ok = bool(kkt_ok and same_as_14 and not bad)
     return Claim(
-        id="eq-26", statement="u* = u~ + max(0, (b - A u~)/||A||^2) A^T (26) combines both cases and matches (14)",
+        id="eq-26", kind="proof",
+        statement="u* = u~ + max(0, (b - A u~)/||A||^2) A^T (26) combines both cases and matches (14)",
         verdict="proved" if ok else "refuted", states_checked=n,
         method="sympy KKT case analysis of (26); identity with (14); projection_step on exact rationals",
         evidence=f"(26) satisfies (21)-(24) in both cases, equals (14), and projection_step equals it exactly on {n:,} "
@@ -294,7 +298,8 @@ def prove_eq26_sanity(combined: Callable[..., Vec] = paper_projection) -> Claim:
         gy = sp.simplify(sp.sympify(sy).subs(sub))
         ok = ok and is_identity(gx, want) and is_identity(gy, uy)
     return Claim(
-        id="eq-26-sanity", statement="for A = [1, 0], (26) reduces to u_x* = max(u~_x, b) (and u_y* = u~_y)",
+        id="eq-26-sanity", kind="proof",
+        statement="for A = [1, 0], (26) reduces to u_x* = max(u~_x, b) (and u_y* = u~_y)",
         verdict="proved" if ok else "refuted", method="sympy: (26) at A = [1, 0], both cases of the max",
         evidence="u_x* = u~_x when b <= u~_x, = b when b > u~_x, i.e. max(u~_x, b); u_y* = u~_y" if ok else
         f"(26) at A = [1, 0] gives ({sx}, {sy})",
@@ -347,7 +352,8 @@ def qp15_crosscheck(n: int, rng: np.random.Generator, *,
                                       "closed_form": want.tolist()}
     ok = worst <= 1.0 and failures == 0
     return Claim(
-        id="casadi-qp15", statement="(15) built in casadi and solved by qpOASES equals the closed form (14)",
+        id="casadi-qp15", kind="universal",
+        statement="(15) built in casadi and solved by qpOASES equals the closed form (14)",
         verdict="confirmed" if ok else "refuted", subject="toolkit", states_checked=n - failures,
         method="casadi qpsol('qpoases') on random (A, b, u~), seeded", worst_margin=1.0 - worst,
         evidence=f"worst |qpOASES - closed form| = {worst:.3g} x tolerance 1e-8 (1 + |u*|) on {n - failures:,} "

@@ -63,7 +63,8 @@ def prove_eq5(h: sp.Expr | None = None) -> Claim:
     ok_c1 = h.is_polynomial(s.px, s.py, s.vx, s.vy)
     ok = bool(ok_form and ok_set and ok_c1)
     return Claim(
-        id="eq-5", statement="h(x) = ||p - p_o||^2 - r_o^2 is C^1 and {x : h(x) < 0} is exactly the unsafe set (3), "
+        id="eq-5", kind="proof",
+        statement="h(x) = ||p - p_o||^2 - r_o^2 is C^1 and {x : h(x) < 0} is exactly the unsafe set (3), "
         "so S = {h >= 0} (4) is the complement of the open disk", verdict="proved" if ok else "refuted",
         method="sympy: h as a function of n = ||p - p_o|| >= 0; solve_univariate_inequality(h < 0)",
         evidence="h = n^2 - r_o^2 < 0 iff 0 <= n < r_o; h is a polynomial, hence C^1" if ok else
@@ -97,7 +98,8 @@ def prove_eq6(nominal: Callable[..., Any] = formulas.nominal_pd_components) -> C
     hurwitz = is_identity(char, (lam_s**2 + kd * lam_s + kp) ** 2)
     ok = bool(same and linear and hurwitz)
     return Claim(
-        id="eq-6", statement="u_nom = -k_p (p - p_g) - k_d v (6); with k_p, k_d > 0 it makes (p_g, 0) asymptotically "
+        id="eq-6", kind="proof",
+        statement="u_nom = -k_p (p - p_g) - k_d v (6); with k_p, k_d > 0 it makes (p_g, 0) asymptotically "
         "stable in the unconstrained setting", verdict="proved" if ok else "refuted",
         method="nominal_pd_components on sympy symbols; characteristic polynomial of the linear closed loop",
         evidence=f"implementation equals (6); closed loop linear in the error with characteristic polynomial {char}: "
@@ -115,7 +117,7 @@ def prove_eq8(hdot_paper: sp.Expr | None = None) -> Claim:
     same = is_identity(m.hdot, paper)
     ok = free_of_u and same
     return Claim(
-        id="eq-8", statement="hdot(x) = 2 (p - p_o)^T v (8)", verdict="proved" if ok else "refuted",
+        id="eq-8", kind="proof", statement="hdot(x) = 2 (p - p_o)^T v (8)", verdict="proved" if ok else "refuted",
         method="sympy: hdot = grad(h) . f(x, u) with f = [v; u] from (1), h from (5); compared with (8)",
         evidence=f"derived hdot = {m.hdot}; equal to (8) identically; free of u" if ok else
         f"derived hdot = {m.hdot} differs from the stated {sp.expand(paper)} (free of u: {free_of_u})",
@@ -136,7 +138,8 @@ def prove_eq9(hddot_paper: sp.Expr | None = None) -> Claim:
     rel2 = g1.is_zero_matrix and is_identity(g2[0], 2 * (s.px - s.ox)) and is_identity(g2[1], 2 * (s.py - s.oy))
     ok = bool(same and rel2)
     return Claim(
-        id="eq-9", statement="hddot(x, u) = 2||v||^2 + 2 (p - p_o)^T u (9); h has relative degree two w.r.t. (1)",
+        id="eq-9", kind="proof",
+        statement="hddot(x, u) = 2||v||^2 + 2 (p - p_o)^T u (9); h has relative degree two w.r.t. (1)",
         verdict="proved" if ok else "refuted",
         method="sympy: hddot = grad(hdot) . f(x, u); d(hdot)/du and d(hddot)/du",
         evidence=(f"derived hddot = {m.hddot}, equal to (9); d(hdot)/du = 0, d(hddot)/du = 2(p - p_o)^T: relative "
@@ -196,7 +199,8 @@ def casadi_derivatives(n: int, rng: np.random.Generator, *, hdot: sp.Expr | None
                 worst, worst_pt = err, row.tolist()
     ok = worst <= 1.0
     return Claim(
-        id="casadi-ad", statement="casadi AD (jtimes, jacobian) of h (5) along (1) reproduces the sympy hdot, hddot",
+        id="casadi-ad", kind="universal",
+        statement="casadi AD (jtimes, jacobian) of h (5) along (1) reproduces the sympy hdot, hddot",
         verdict="confirmed" if ok else "refuted", method="casadi SX jtimes / jacobian vs sympy lambdify, float64",
         states_checked=n, subject="toolkit", worst_margin=1.0 - worst,
         evidence=f"worst |AD - sympy| = {worst:.3g} x tolerance 2 gamma_16 sum|terms| over {n:,} random states",
@@ -242,7 +246,8 @@ def impl_model(n: int, rng: np.random.Generator, params: FilterParams, *,
                                      "h_exact": float(h_ex), "hdot": float(hd_f[i]), "hdot_exact": float(hd_ex)}
     ok = worst <= 1.0
     return Claim(
-        id="impl-model", statement="cbfverify.barrier and barrier_rate evaluate the derived h (5) and hdot (8)",
+        id="impl-model", kind="universal",
+        statement="cbfverify.barrier and barrier_rate evaluate the derived h (5) and hdot (8)",
         verdict="confirmed" if ok else "refuted", method="exact rational evaluation of the sympy derivation",
         states_checked=n, subject="toolkit", worst_margin=1.0 - worst,
         evidence=f"worst error {worst:.3g} x rounding bound over {n:,} dyadic states",

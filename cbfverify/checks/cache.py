@@ -116,7 +116,7 @@ def integrity_claim(layout: _cache.CacheLayout | None = None, **kwargs: Any) -> 
     where = "a private temporary directory" if lay.private else str(lay.root)
     note = f" (the default root was refused: {lay.problem})" if lay.problem else ""
     return Claim(
-        id="cache-integrity",
+        id="cache-integrity", kind="universal",
         statement="compiled kernels are cached by the content of every source they depend on, in directories "
                   "only the user can write, and the C library's hash is verified before it is loaded",
         verdict="confirmed" if not problems else "refuted",
@@ -166,7 +166,7 @@ def canary_claim(ctx: CheckContext | None = None) -> Claim:
     else:
         evidence = f"compiled kernels no canary checks: {', '.join(kinds['uncovered'])}"
     return Claim(
-        id="kernel-canary",
+        id="kernel-canary", kind="universal",
         statement="every compiled entry point agrees bit for bit with its own Python source "
                   "(cbfverify.formulas and the kernels' own code) on its canary inputs",
         verdict="confirmed" if ok else "refuted",

@@ -329,7 +329,7 @@ def intersample_claims(ctx: CheckContext, impl: IntersampleImpl | None = None, *
               "dt in {0.01, 1e-7, 1, 1e4}")
     ok_min = worst_ulps <= MIN_H_ULPS
     claims = [
-        Claim(id="intersample-min-h", subject="toolkit", method=method, states_checked=n_done,
+        Claim(id="intersample-min-h", kind="universal", subject="toolkit", method=method, states_checked=n_done,
               statement=f"min_h equals the exact intersample minimum of h to within {MIN_H_ULPS:g} u of the scale of h "
                         "(h_scale at the true or the returned minimiser, the larger)",
               verdict="confirmed" if ok_min else "refuted", worst_margin=1.0 - worst_ulps / MIN_H_ULPS,
@@ -337,7 +337,7 @@ def intersample_claims(ctx: CheckContext, impl: IntersampleImpl | None = None, *
               counterexample=None if ok_min else worst_state,
               details={"worst_ulps_of_scale": worst_ulps, "worst_state": worst_state,
                        "kinds": list(ADVERSARIAL_KINDS)}),
-        Claim(id="intersample-enclosure", subject="toolkit", method=method, states_checked=n_done,
+        Claim(id="intersample-enclosure", kind="universal", subject="toolkit", method=method, states_checked=n_done,
               statement="enclose_min_h contains the 50-digit minimum of h on every state (lo <= min <= hi)",
               verdict="confirmed" if n_miss == 0 else "refuted",
               evidence=("contains the truth on every state" if n_miss == 0 else
@@ -347,7 +347,7 @@ def intersample_claims(ctx: CheckContext, impl: IntersampleImpl | None = None, *
     wmax = max(widths) if widths else 0.0
     ok_w = wmax <= WIDTH_REL
     claims.append(Claim(
-        id="intersample-enclosure-width", subject="toolkit", method=method, states_checked=n_wc,
+        id="intersample-enclosure-width", kind="universal", subject="toolkit", method=method, states_checked=n_wc,
         statement=f"enclose_min_h is at most {WIDTH_REL:g} wide relative to the scale of h on well-conditioned states "
                   "(motion per period <= 10 (|p - p_o| + r_o))",
         verdict="confirmed" if ok_w else "refuted", worst_margin=1.0 - wmax / WIDTH_REL,
@@ -613,7 +613,7 @@ def integrate_claims(ctx: CheckContext, *, n: int | None = None) -> list[Claim]:
     tol = 1e-10
     w = max((r["worst"] for r in run.results), default=0.0)
     return [Claim(
-        id="intersample-integrate", subject="toolkit",
+        id="intersample-integrate", kind="universal", subject="toolkit",
         statement="integrate_min_h (adaptive solve_ivp with events) agrees with min_h on the double integrator",
         verdict="confirmed" if w <= tol else "refuted", method=f"DOP853, rtol = atol = 1e-12, {m} adversarial states",
         states_checked=m, worst_margin=1.0 - w / tol,

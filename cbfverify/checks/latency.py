@@ -177,7 +177,7 @@ def _codegen_claim(ctx: CheckContext) -> Claim:
     shown = failed or last  # the comparison whose first mismatch (if any) the row carries
     assert shown is not None  # runnable always holds the baseline loop
     return Claim(
-        id="codegen-c-equals-reference",
+        id="codegen-c-equals-reference", kind="universal",
         statement="the casadi-generated C filter (cbfverify.codegen) equals safety_filter bit for bit",
         verdict="confirmed" if failed is None else "refuted",
         method=f"bitwise comparison on sample_all ({per} states per stratum) for each batch loop this CPU runs "

@@ -194,7 +194,7 @@ def attribution_claim(exp: mc.Experiment, *, quick: bool) -> list[Claim]:
     collided = fres.collisions
     tk_ok = not bad and not mismatch and n == collided and sum(counts.values()) == n
     toolkit = Claim(
-        id="mc-attribution",
+        id="mc-attribution", kind="universal",
         statement="every filter collision gets exactly one primary cause, re-derivable from its recorded evidence, "
         "and the step-by-step rerun finds the collision at the same step as the batch kernel",
         verdict="confirmed" if tk_ok else "refuted",
@@ -270,7 +270,7 @@ def kernel_claim(trials: mc.TrialSet, protocols: Sequence[mc.Protocol], rows: Se
     ok = not diffs
     n = len(trials) * len(protocols) * len(rows)
     return Claim(
-        id="mc-kernel",
+        id="mc-kernel", kind="universal",
         statement="the numba Monte Carlo kernel (compiled formulas of cbfverify._kernels) and the generic path "
         "(safety_filter / saturate called on batches, one call per step) give identical results bit for bit",
         verdict="confirmed" if ok else "refuted",
@@ -311,7 +311,7 @@ def figure_claims(sc: mc.Showcase) -> list[Claim]:
     final = float(np.hypot(*(fil.p[-1] - goal)))
     ok1 = nom_hit and fil_min >= 0.0 and passes
     c1 = Claim(
-        id="fig-1",
+        id="fig-1", kind="universal",
         statement="Fig. 1 (start [-4, 0.5], goal [5, 0]): the saturated PD controller crashes through the obstacle; "
         "the saturate-then-project filter safely arcs around it",
         verdict="confirmed" if ok1 else "refuted",
@@ -328,7 +328,7 @@ def figure_claims(sc: mc.Showcase) -> list[Claim]:
     bound = prm.u_max * (1.0 + gamma(7))
     ok2 = max_nom > prm.u_max and max_sat <= bound and max_u <= bound
     c2 = Claim(
-        id="fig-2",
+        id="fig-2", kind="universal",
         statement="Fig. 2: the nominal PD command exceeds U_max = 2; the saturated and the final safe command remain "
         "within the bound for this trajectory",
         verdict="confirmed" if ok2 else "refuted",
@@ -342,7 +342,7 @@ def figure_claims(sc: mc.Showcase) -> list[Claim]:
     )
     ok3 = nom_hit and fil_min >= 0.0
     c3 = Claim(
-        id="fig-3",
+        id="fig-3", kind="universal",
         statement="Fig. 3: the unfiltered trajectory violates h(t) >= 0; the filter maintains h(t) >= 0 for all time",
         verdict="confirmed" if ok3 else "refuted",
         method=f"h along the showcase ({label}) at the {how}",

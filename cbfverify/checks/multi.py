@@ -426,7 +426,8 @@ def _kkt_claim(ctx: CheckContext, s: Solvers) -> Claim:
           f"({osqp_stats['feasibility_disagree']} feasibility disagreements, {osqp_stats['not_solved']} not solved), "
           f"max |diff| {osqp_stats['max_abs_diff']:.1e}; exact rational QP within 2^22 u S: dyadic "
           f"{dy['agree']}/{dy['compared']}, near-parallel/near-concurrent {dg['agree']}/{dg['compared']}")
-    return Claim(id="multi-kkt", statement="multi_filter returns the minimiser of the K-obstacle QP (with and "
+    return Claim(id="multi-kkt", kind="universal",
+                 statement="multi_filter returns the minimiser of the K-obstacle QP (with and "
                  "without the disk ||u|| <= U_max) within 2^22 u S of the exact one, or reports infeasibility "
                  "exactly where the set is empty",
                  verdict="confirmed" if ok else "refuted",
@@ -578,7 +579,7 @@ def _k1_claim(ctx: CheckContext, s: Solvers) -> Claim:
     seq_equal = sum(c["seq_equal"] for c in counts.values())
     skipped = sum(c["out_of_range"] for c in counts.values())
     ok = equal == checked and seq_equal == checked and checked > 0
-    return Claim(id="multi-k1-equals-reference",
+    return Claim(id="multi-k1-equals-reference", kind="universal",
                  statement="With one obstacle and no disk, multi_filter and sequential_filter equal safety_filter "
                            "(eqs. (13), (16)) value for value",
                  verdict="confirmed" if ok else "refuted",
@@ -641,7 +642,7 @@ def _joint_claim(ctx: CheckContext, s: Solvers) -> Claim:
     exact_feasible_count = int(f18.sum())
     ok = (stats["agree"] == stats["feasible"] == exact_feasible_count and stats["feasibility_disagree"] == 0
           and bad is None)
-    return Claim(id="multi-joint-equals-17",
+    return Claim(id="multi-joint-equals-17", kind="universal",
                  statement="With one obstacle and the disk, multi_filter solves the joint problem (17), and is "
                            "infeasible exactly where test (18) fails",
                  verdict="confirmed" if ok else "refuted",

@@ -213,21 +213,21 @@ def reference_claims(
     for cid, (ratio, cex) in worst.items():
         ok = ratio <= 1.0
         claims.append(Claim(
-            id=cid, statement=statements[cid], verdict="confirmed" if ok else "refuted",
+            id=cid, kind="universal", statement=statements[cid], verdict="confirmed" if ok else "refuted",
             method="exact rational / 200-bit oracle written from the paper, " + ", ".join(strata),
             states_checked=total, subject="toolkit", worst_margin=1.0 - ratio,
             evidence=f"worst error = {ratio:.3g} x derived bound over {total:,} states in {len(strata)} strata",
             counterexample=None if ok else cex, details={"worst_error_over_bound": ratio, "worst_state": cex},
         ))
     claims.append(Claim(
-        id="ref-feasible", statement="is_feasible decides (18) exactly for the given float inputs",
+        id="ref-feasible", kind="universal", statement="is_feasible decides (18) exactly for the given float inputs",
         verdict="confirmed" if not feas_bad else "refuted", method="exact rational evaluation of (18)",
         states_checked=total, subject="toolkit",
         evidence="agrees with exact evaluation on every state" if not feas_bad else f"{len(feas_bad)}+ disagreements",
         counterexample=feas_bad[0] if feas_bad else None,
     ))
     claims.append(Claim(
-        id="ref-scalar", statement="the scalar fast path equals the batch filter bit for bit",
+        id="ref-scalar", kind="universal", statement="the scalar fast path equals the batch filter bit for bit",
         verdict="confirmed" if not scalar_bad else "refuted", method="bitwise comparison",
         states_checked=total, subject="toolkit",
         evidence="bitwise equal on every state" if not scalar_bad else f"{len(scalar_bad)}+ mismatches",
@@ -460,7 +460,7 @@ def fallback_claims(ctx: CheckContext, impl: Implementation | None = None, *, pe
                                     "params": prm.to_dict(), "expected": ex, "got": [float(x) for x in got]})
     ok = not bad and compared > 0
     return [Claim(
-        id="ref-fallback-correct-rounding",
+        id="ref-fallback-correct-rounding", kind="universal",
         statement="on states whose float64 intermediates leave the range, safety_filter, scalar_filter, "
         "ecbf_constraint and saturate return the correctly rounded exact value (the README's numerics contract)",
         verdict="confirmed" if ok else "refuted",

@@ -168,7 +168,7 @@ def sd_filter_claims(ctx: CheckContext, filters: list[FilterUnderTest] | None = 
         ok = k == 0 and unc == 0 and k_next == 0
         verdict: Verdict = "confirmed" if ok else ("refuted" if k else "inconclusive")
         claims.append(Claim(
-            id=f"sd-filter-{f.name}", subject="toolkit",
+            id=f"sd-filter-{f.name}", kind="universal", subject="toolkit",
             statement=f"sampled_data_filter(method={f.name!r}) keeps h >= 0 between samples (exact zero-order "
                       f"hold, dt = {dt:g}) and the next sample in S2, on every state meeting its hypotheses",
             verdict=verdict,
@@ -327,7 +327,7 @@ def margin_sound_claims(ctx: CheckContext, *, n: int | None = None, dt: float = 
             if x["excess_max"] is not None and (emax is None or x["excess_max"] > emax):
                 emax, worst = x["excess_max"], x["worst"]
         out.append(Claim(
-            id=f"sd-margin-sound-{meth}", subject="toolkit",
+            id=f"sd-margin-sound-{meth}", kind="universal", subject="toolkit",
             statement=f"the margin of {meth!r} (x {margin_scale:g}) is at least the quantity its derivation bounds, "
                       f"on every sampled time, input and reachable state (dt = {dt:g})",
             verdict="confirmed" if k == 0 else "refuted",
@@ -369,7 +369,7 @@ def broken_margin_claims(ctx: CheckContext, *, n: int | None = None, dt: float =
             missed.append(meth)
     ev = f"caught: {caught}" + (f"; halving still bounds the sampled supremum (ratio): {loose}" if loose else "")
     return [Claim(
-        id="sd-broken-margin", subject="toolkit",
+        id="sd-broken-margin", kind="universal", subject="toolkit",
         statement="the sd-filter and sd-margin-sound checks refute every certified method whose margin is scaled by "
                   "0.5 (one-step: only the end-point constraint), unless the halved margin still bounds what it "
                   "claims to on every sampled state",
@@ -449,7 +449,7 @@ def closed_loop_claims(ctx: CheckContext, *, trials: int | None = None, dts: Seq
             total += len(tr) * len(ms)
     bad = {k: r for k, r in results.items() if r["collisions"]}
     return [Claim(
-        id="sd-closed-loop", subject="toolkit",
+        id="sd-closed-loop", kind="universal", subject="toolkit",
         statement="every certified sampled-data filter has zero collisions (exact hold, intersample collisions) "
                   "from starts in S2, Table II protocol and a grazing protocol, dt = "
                   + ", ".join(f"{d:g}" for d in dts),
@@ -661,7 +661,7 @@ def conservatism_claims(ctx: CheckContext, *, n: int | None = None, dts: Sequenc
                    f" vs {g['extra_over_rate0']['published']} {g['extra_over_rate0']['published_extra']:+.3g}"
                    for k, g in goal.items())
     return [Claim(
-        id="sd-conservatism", subject="toolkit",
+        id="sd-conservatism", kind="universal", subject="toolkit",
         statement="the fair table: every certified filter has zero certified intersample violations and zero "
                   "closed-loop collisions on the same states; the extra intervention of our best filter over the "
                   "unsafe references (none, none-rate) against the best published one is in the details",
@@ -838,7 +838,7 @@ def multi_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_D
         verdict: Verdict = "confirmed" if ok else ("refuted" if (viol or hit.any()) else "inconclusive")
         name = f"{meth}{'-broken' if endpoint_only else ''}"
         claims.append(Claim(
-            id=f"sd-multi-{name}", subject="toolkit",
+            id=f"sd-multi-{name}", kind="universal", subject="toolkit",
             statement=f"multi_sampled_data_filter(method={meth!r}) keeps every obstacle's h >= 0 between samples "
                       f"(dt = {dt:g}) on states in every S2 with a feasible joint problem, and in closed loop",
             verdict=verdict,
