@@ -23,8 +23,8 @@ from typing import Any, Literal
 from cbfverify.errors import InvalidArgument
 from cbfverify.output import counted, write_text
 
-__all__ = ["CLAIM_KINDS", "MARGIN_LEGEND", "NEGATIVE", "PASSING", "VERDICTS", "Claim", "ClaimKind", "Report", "Verdict",
-           "combine", "jsonable", "merge"]
+__all__ = ["CLAIM_KINDS", "MARGIN_LEGEND", "NEGATIVE", "PASSING", "REPORT_KINDS", "VERDICTS", "Claim", "ClaimKind",
+           "Report", "Verdict", "combine", "jsonable", "merge"]
 
 Verdict = Literal["proved", "confirmed", "refuted", "reproduced", "not-reproduced", "inconclusive"]
 VERDICTS: tuple[str, ...] = ("proved", "confirmed", "refuted", "reproduced", "not-reproduced", "inconclusive")
@@ -34,6 +34,9 @@ PASSING: frozenset[str] = frozenset({"proved", "confirmed", "reproduced"})
 Subject = Literal["paper", "toolkit"]
 ClaimKind = Literal["", "proof", "universal", "existence", "reproduction", "timing"]
 CLAIM_KINDS: tuple[str, ...] = ("", "proof", "universal", "existence", "reproduction", "timing")
+#: The kinds a row of a ``cbfverify verify`` report may have: every kind but ``""`` (unspecified),
+#: which :func:`cbfverify.verify.run` refuses (docs/verdicts.md).
+REPORT_KINDS: tuple[str, ...] = tuple(k for k in CLAIM_KINDS if k)
 #: Verdicts under which the statement does not hold (the negative verdicts).
 NEGATIVE: frozenset[str] = frozenset({"refuted", "not-reproduced"})
 
@@ -96,8 +99,10 @@ class Claim:
         :meth:`statement_of_method` supplies the wording.
     kind
         The claim kind of ``docs/verdicts.md``: ``proof``, ``universal``, ``existence``,
-        ``reproduction``, ``timing``, or ``""`` (unspecified). An ``existence`` row never
-        takes a negative verdict from a search (:func:`combine` enforces it).
+        ``reproduction``, ``timing``, or ``""`` (unspecified: allowed for a claim built outside
+        ``cbfverify verify``; a check whose row has no kind fails, :func:`cbfverify.verify.run`).
+        An ``existence`` row never takes a negative verdict from a search (:func:`combine`
+        enforces it).
     """
 
     id: str

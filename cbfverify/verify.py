@@ -7,7 +7,7 @@ A check is one function registered in one place, its own module::
     @register_check("my-check", order=300)
     def my_check(ctx: CheckContext) -> list[Claim]:
         rng = ctx.rng("my-check")
-        ...
+        ...  # every row with a kind: Claim(..., kind="universal") (docs/verdicts.md)
 
 :func:`discover` imports every module of :mod:`cbfverify.checks` and of
 :mod:`cbfverify.proofs` (the repository's ``proofs/`` folder, installed under that
@@ -32,7 +32,7 @@ import numpy as np
 
 from cbfverify._version import __version__
 from cbfverify.chunks import Executor
-from cbfverify.claims import Claim, Report, merge
+from cbfverify.claims import REPORT_KINDS, Claim, Report, merge
 from cbfverify.errors import CheckpointError, DistributedError, InvalidArgument, VerificationError
 from cbfverify.params import FilterParams
 from cbfverify.progress import Progress
@@ -209,7 +209,9 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
     """Run the registered checks (or those named in ``select``) and collect a report.
 
     A check that raises is recorded in ``Report.errors`` (with its traceback's last
-    line) rather than aborting the run; such a run is not ``toolkit_ok``.
+    line) rather than aborting the run; such a run is not ``toolkit_ok``. So is a check
+    that returns a row without a kind (``kind=""``): every row of the report has one of
+    :data:`cbfverify.claims.REPORT_KINDS`.
 
     With ``select``, the checks they need (:func:`register_check`'s ``needs``) run too
     (``dependencies=True``), and of those only the rows sharing an id with a selected
@@ -258,7 +260,7 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
                 bar.describe(spec.name)
                 t0 = time.perf_counter()
                 try:
-                    claims = list(spec.fn(ctx))
+                    claims = _with_kinds(spec.name, spec.fn(ctx))
                 except (CheckpointError, DistributedError):
                     raise  # a refused checkpoint or an unreachable scheduler is the user's input: exit 2
                 except Exception as err:  # a crashed check is reported, not fatal
@@ -290,6 +292,27 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
     return Report(version=__version__, seed=ctx.seed, claims=merged, quick=ctx.quick,
                   errors=tuple(errors) + problems, interrupted=interrupted, meta=meta,
                   seconds=round(time.perf_counter() - t_start, 3))
+
+
+def _with_kinds(name: str, claims: Sequence[Claim]) -> list[Claim]:
+    """``claims`` as a list, if every row has one of :data:`~cbfverify.claims.REPORT_KINDS`.
+
+    The kind decides how a row is judged and combined (docs/verdicts.md: an ``existence``
+    search is never negative evidence), so a row without one cannot be judged.
+
+    Raises
+    ------
+    VerificationError
+        A row's kind is ``""`` (unspecified): :func:`run` records it as the check's error,
+        like a crash, and the report is not ``toolkit_ok``.
+    """
+    rows = list(claims)
+    bare = [c.id for c in rows if c.kind not in REPORT_KINDS]
+    if bare:
+        raise VerificationError(f"check {name!r} returned rows without a kind ({', '.join(bare[:5])}"
+                                f"{', ...' if len(bare) > 5 else ''}): every row of verify needs one of "
+                                f"{', '.join(REPORT_KINDS)} (docs/verdicts.md)")
+    return rows
 
 
 def _waiting(c: Claim, skipped: dict[str, str]) -> Claim:

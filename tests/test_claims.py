@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from cbfverify.claims import Claim, Report, merge
+from cbfverify.claims import REPORT_KINDS, Claim, Report, merge
 from cbfverify.errors import InvalidArgument
 from cbfverify.verify import CheckContext, registered_checks, run
 
@@ -107,7 +107,9 @@ def scratch_checks():  # type: ignore[no-untyped-def]
 
 
 def _row(cid: str, verdict: str, **kw) -> Claim:  # type: ignore[no-untyped-def]
-    return Claim(**{"id": cid, "statement": "s", "verdict": verdict, "method": "m", **kw})  # type: ignore[arg-type]
+    # A row of a verify report needs a kind (test_a_row_without_a_kind_fails_its_check): "universal" unless given.
+    return Claim(**{"id": cid, "statement": "s", "verdict": verdict, "method": "m", "kind": "universal",
+                    **kw})  # type: ignore[arg-type]
 
 
 def test_a_needed_check_runs_and_completes_the_row(scratch_checks) -> None:  # type: ignore[no-untyped-def]
@@ -206,6 +208,55 @@ def test_an_existence_search_is_never_negative_evidence() -> None:
     assert c.verdict == "refuted"  # a proof can establish non-existence
     with pytest.raises(InvalidArgument, match="kind"):
         _row("ex", "proved", kind="lemma")
+
+
+def test_a_row_without_a_kind_fails_its_check(scratch_checks) -> None:  # type: ignore[no-untyped-def]
+    # kind "" is allowed in a Claim built outside verify, not in a verify report: the check fails.
+    scratch_checks("zz-bare", lambda ctx: [_row("zz-kind", "confirmed"), _row("zz-bare", "proved", kind="")],
+                   order=999)
+    scratch_checks("zz-kinded", lambda ctx: [_row("zz-ok", "proved", kind="proof")], order=999)
+    rep = run(CheckContext(quick=True), select=["zz-bare", "zz-kinded"])
+    assert [c.id for c in rep.claims] == ["zz-ok"] and not rep.toolkit_ok
+    (err,) = rep.errors
+    assert err.startswith("zz-bare: cbfverify.errors.VerificationError") and "without a kind (zz-bare)" in err
+    assert run(CheckContext(quick=True), select=["zz-kinded"]).toolkit_ok
+    assert "" not in REPORT_KINDS and set(REPORT_KINDS) == {"proof", "universal", "existence", "reproduction",
+                                                            "timing"}
+
+
+# The checks of verify, among those whose rows had no kind, that take a few seconds between them under
+# --quick; the others (the reference oracle, the canaries, the sd-* closed loops, the Monte Carlo, the
+# benchmarks) are left to the slow test below.
+_FAST_CHECKS = ("proofs-model", "proofs-ecbf", "proofs-filter", "proofs-kkt", "proofs-feasibility",
+                "proofs-invariance", "proofs-cost", "intersample-integrate", "sd-filter", "montecarlo-figures")
+
+
+def _kindless(rep: Report) -> list[str]:
+    return [c.id for c in rep.claims if c.kind not in REPORT_KINDS]
+
+
+def test_every_row_of_the_fast_checks_has_a_kind() -> None:
+    from cbfverify.checks.cache import integrity_claim
+
+    rep = run(CheckContext(quick=True), select=list(_FAST_CHECKS), dependencies=False)
+    assert not rep.errors, rep.errors
+    assert len(rep.claims) > 40 and not _kindless(rep)
+    assert integrity_claim().kind == "universal"
+    kinds = {c.id: c.kind for c in rep.claims}
+    assert kinds["eq-12"] == kinds["thm-II.2"] == kinds["claim-bounded-flops-corrected"] == "proof"
+    # A refuted "for every state" is universal; "h can dip between samples" is an existence claim.
+    assert kinds["thm-IV.1"] == kinds["remark-II.1"] == kinds["claim-bounded-flops"] == "universal"
+    assert kinds["remark-IV.2-sampled"] == "existence"
+
+
+@pytest.mark.slow
+def test_every_row_of_verify_has_a_kind() -> None:
+    rep = run(CheckContext(quick=True))
+    assert not rep.errors, rep.errors
+    assert not _kindless(rep)
+    kinds = {c.id: c.kind for c in rep.claims}
+    # Combined rows take their first part's kind: a proof stays a proof where a sweep adds evidence.
+    assert kinds["thm-II.2"] == kinds["prop-II.4"] == "proof" and kinds["remark-IV.2"] == "reproduction"
 
 
 def test_stability_claim_detects_a_flip() -> None:

@@ -229,6 +229,7 @@ def test_timing_free_report_validates() -> None:
         ("verify", lambda d: d["claims"][0].pop("verdict")),
         ("verify", lambda d: d.pop("counts")),  # always written (README's format)
         ("verify", lambda d: d["claims"][0].pop("kind")),
+        ("verify", lambda d: d["claims"][0].update(kind="")),  # every row of verify has one of the five kinds
         ("verify", lambda d: d.update(interrupted="no")),
         ("montecarlo", lambda d: d["rates"]["filter"].update(rate=1.5)),
         ("montecarlo", lambda d: d.pop("protocol")),
