@@ -254,6 +254,43 @@ def test_states_on_which_the_filter_raises_are_failures():
     assert not rep.passed
     assert rep.counterexample.raised.startswith("ZeroDivisionError")
     assert math.isnan(rep.counterexample.got[0])
+    # The states of a raising batch that answer alone, and in a batch without the raising ones,
+    # are judged on their answers: the failures are the states it raises on, a systematic class.
+    assert rep.classification != "batch-dependent"
+
+
+def test_a_filter_that_raises_on_every_batch_does_not_conform():
+    # A filter that answers one state (and the probe's few) but raises on a real batch: every
+    # state answers alone, so nothing explains the batch's exception but the batch itself.
+    good = make_filter()
+
+    def batch_shy(p, v, u):
+        if len(p) > 4:
+            raise RuntimeError("batched call not supported")
+        return good(p, v, u)
+
+    rep = check_filter(batch_shy, states=2_000)
+    assert not rep.passed and rep.failures > 0
+    assert rep.classification == "batch-dependent"
+    assert "raised in a batch of" in rep.counterexample.raised and "not alone" in rep.counterexample.raised
+    assert "RuntimeError: batched call not supported" in rep.counterexample.raised
+
+
+def test_a_batch_that_raises_without_its_raising_states_fails_them_too():
+    # Raises near the centre (for the whole batch, as vectorised code does) and on any batch of
+    # more than 4 states: the batch of the states that answer alone raises too, so they fail.
+    good = make_filter()
+
+    def both(p, v, u):
+        if np.any(np.hypot(p[:, 0], p[:, 1]) < 1e-3):
+            raise ZeroDivisionError("too close")
+        if len(p) > 4:
+            raise RuntimeError("batched call not supported")
+        return good(p, v, u)
+
+    rep = check_filter(both, states=5_000)
+    assert not rep.passed
+    assert rep.failure_classes["pass_alone"] > 0 and rep.classification == "batch-dependent"
 
 
 # ---- property checks and strategies in a user's own test suite -----------------------------------

@@ -55,6 +55,11 @@ BAD = textwrap.dedent("""
     def slow(p, v, u):
         time.sleep(0.02)
         return safety_filter(p, v, u)
+    def raise_then_slow(p, v, u):
+        if p.shape[0] > 4:
+            raise RuntimeError("batched call not supported")
+        time.sleep(0.02)
+        return safety_filter(p, v, u)
 """)
 
 
@@ -91,12 +96,26 @@ def test_exit_crash_and_hang_raise_filter_under_test_error(bad_module, name, mes
     assert info.value.kind == ("timed out" if name == "hangs" else "terminated")
 
 
+def test_a_timeout_while_re_running_a_raising_batch_names_the_batch_exception(bad_module):
+    # The batch raised at once; its states run one at a time (0.02 s each) past the timeout: the
+    # message says so, not "no answer on a batch" as if the batch had hung.
+    with pytest.raises(FilterUnderTestError, match=r"one at a time after the batch raised RuntimeError: "
+                                                   r"batched call not supported") as info:
+        check_filter("bad_filters:raise_then_slow", states=2_000, isolate=True, timeout=1.0, batch_size=256)
+    assert info.value.kind == "timed out"
+
+
 def test_budget_gives_an_honest_partial_report():
     import time
 
     from cbfverify import safety_filter
 
     def slow(p, v, u):
+        time.sleep(0.02)
+        return safety_filter(p, v, u)
+    def raise_then_slow(p, v, u):
+        if p.shape[0] > 4:
+            raise RuntimeError("batched call not supported")
         time.sleep(0.02)
         return safety_filter(p, v, u)
 

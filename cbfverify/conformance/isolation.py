@@ -176,9 +176,20 @@ class Runner:
             raise InvalidArgument(f"{self.name} raised {type(err).__name__}: {err} on {p.shape[0]} ordinary "
                                   f"states; expected the signature {kind}") from err
 
-    def __call__(self, p: FloatArray, v: FloatArray, u: FloatArray,
-                 extra: tuple[Any, ...] = ()) -> tuple[FloatArray, list[str | None]]:
-        """Outputs ``(n, 2)`` (NaN where it raised) and the exception per state (``None`` where none)."""
+    def __call__(self, p: FloatArray, v: FloatArray, u: FloatArray, extra: tuple[Any, ...] = (),
+                 on_isolate: Callable[[str], None] | None = None) -> tuple[FloatArray, list[str | None]]:
+        """Outputs ``(n, 2)`` (NaN where it raised) and the exception per state (``None`` where none).
+
+        Where the batch raises, each state is run alone to find the ones it raises on (a
+        vectorised filter raises for a whole batch because of one bad state). A state that
+        passes alone is still a failure if the batch's exception is not explained by the states
+        that raise alone: when none of them does, or the batch of the states that passed alone
+        raises too, those states fail with the batch's exception (``"raised in a batch of N
+        states, not alone: ..."``): a filter that cannot answer the batches it is given does not
+        conform, and the classification re-runs them alone (``batch-dependent``).
+        ``on_isolate`` (the isolated child's note to its parent) is called with the batch's
+        exception before the states are run one at a time.
+        """
         n = p.shape[0]
         raised: list[str | None] = [None] * n
         try:
@@ -193,8 +204,10 @@ class Runner:
         except SystemExit as err:
             raise FilterUnderTestError(f"the filter under test terminated: it raised SystemExit({err.code!r})",
                                        kind="terminated") from None
-        except Exception:  # noqa: BLE001 -- isolate the states on which the implementation raises
-            pass
+        except Exception as err:  # noqa: BLE001 -- isolate the states on which the implementation raises
+            batch_error = f"{type(err).__name__}: {err}"
+        if on_isolate is not None:
+            on_isolate(batch_error)
         out = np.full((n, 2), np.nan)
         for i in range(n):
             try:
@@ -209,6 +222,28 @@ class Runner:
                                            kind="terminated") from None
             except Exception as err:  # noqa: BLE001
                 raised[i] = f"{type(err).__name__}: {err}"
+        alone = [i for i in range(n) if raised[i] is None]
+        n_batch = n
+        if alone and len(alone) < n and not self.scalar:
+            # Some states raise alone: does the batch of the others answer? (Then the batch's
+            # exception was theirs. A scalar filter's batch is this module's loop over its states:
+            # nothing to ask.)
+            idx = np.array(alone)
+            try:
+                with np.errstate(all="ignore"):
+                    self._batch(p[idx], v[idx], u[idx], extra)
+                alone = []
+            except (InvalidShape, _BadOutput):
+                alone = []  # judged on the one-state answers (a shape or dtype failure is per call)
+            except SystemExit as err:
+                raise FilterUnderTestError(f"the filter under test terminated: it raised SystemExit({err.code!r})",
+                                           kind="terminated") from None
+            except Exception as err:  # noqa: BLE001
+                batch_error = f"{type(err).__name__}: {err}"
+                n_batch = len(alone)
+        for i in alone:
+            out[i] = np.nan
+            raised[i] = f"raised in a batch of {n_batch} states, not alone: {batch_error}"
         return out, raised
 
 
@@ -293,7 +328,7 @@ def _child_main(conn: Any, spec: tuple[Any, ...], scalar: bool) -> None:  # prag
                 runner.probe(*msg[1:])
                 conn.send(("ok", None, None, flushes_subnormals()))
             else:
-                out, raised = runner(*msg[1:])
+                out, raised = runner(*msg[1:], on_isolate=lambda e: conn.send(("isolating", e)))
                 conn.send(("ok", out, raised, flushes_subnormals(), runner.narrow_output, runner.mutates_inputs))
         except FilterUnderTestError as err:
             # Runner turns SystemExit into this error; in the child the faithful behaviour is to end
@@ -377,6 +412,11 @@ class IsolatedCaller:
         except (BrokenPipeError, ConnectionResetError, OSError):
             return self._recv(0.0, during)
         reply = self._recv(self.timeout, during)
+        while reply[0] == "isolating":
+            # The batch raised and the child runs its states one at a time: a new phase, with its
+            # own --timeout, named in a timeout's message.
+            during = f"{during} (re-running them one at a time after the batch raised {reply[1]})"
+            reply = self._recv(self.timeout, during)
         if reply[0] == "terminated":
             self._kill()
             raise FilterUnderTestError(reply[1], kind="terminated")
