@@ -328,7 +328,8 @@ def _child_main(conn: Any, spec: tuple[Any, ...], scalar: bool) -> None:  # prag
                 runner.probe(*msg[1:])
                 conn.send(("ok", None, None, flushes_subnormals()))
             else:
-                out, raised = runner(*msg[1:], on_isolate=lambda e: conn.send(("isolating", e)))
+                _, pc, vc, uc, extra = msg
+                out, raised = runner(pc, vc, uc, extra, on_isolate=lambda e: conn.send(("isolating", e)))
                 conn.send(("ok", out, raised, flushes_subnormals(), runner.narrow_output, runner.mutates_inputs))
         except FilterUnderTestError as err:
             # Runner turns SystemExit into this error; in the child the faithful behaviour is to end
