@@ -8,6 +8,7 @@ re-runs and shrinking included) of tests/test_conformance.py, run in this proces
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 
@@ -20,6 +21,7 @@ from tests.test_conformance import make_filter  # noqa: E402
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
     good, bad = make_filter(), make_filter(cross=3.0)
     check_filter(good, states=2000)  # compile and warm up
     sb = sampling.sample("box", 100_000, np.random.default_rng(0))

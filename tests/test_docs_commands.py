@@ -252,11 +252,33 @@ def test_readme_python_blocks_run_in_order(clone: Path, monkeypatch: pytest.Monk
     assert (clone / "report.json").is_file() and (clone / "maps" / "position.npz").is_file()
 
 
+#: The third-party libraries of the conformance recipes (pyproject's `recipes` extra, with jax).
+RECIPE_LIBRARIES = frozenset({"cbfpy", "cbfjax", "jax"})
+
+
+def imported_modules(body: str) -> set[str]:
+    """The top-level modules a code block's ``import X, Y`` and ``from X import`` lines name."""
+    out = set()
+    for names in re.findall(r"^\s*import\s+([^#\n]+)", body, re.M):
+        out.update(n.split()[0].split(".")[0] for n in names.split(",") if n.strip())
+    out.update(m.split(".")[0] for m in re.findall(r"^\s*from\s+([\w.]+)\s+import", body, re.M))
+    return out
+
+
+def test_imported_modules_finds_every_import_form() -> None:
+    body = "import os\nimport jax, jax.numpy as jnp, numpy as np, cbfjax\n  from cbfpy.x import y\nx = 1  # import z\n"
+    assert imported_modules(body) == {"os", "jax", "numpy", "cbfjax", "cbfpy"}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("where", [f"{p.name}:{ln}" for p in DOCS[1:] for ln, _ in blocks(p, "python")])
 def test_docs_python_blocks_run(where: str, clone: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     name, line = where.split(":")
     body = dict(blocks(ROOT / "docs" / name, "python"))[int(line)]
+    for lib in sorted(imported_modules(body) & RECIPE_LIBRARIES):
+        # A recipe of a third-party library (the `recipes` extra, which CI does not install): its
+        # analysis script's own test skips the same way without it.
+        pytest.importorskip(lib, reason=f"{where} uses {lib} (pip install -e '.[recipes]')")
     monkeypatch.chdir(clone)
     monkeypatch.syspath_prepend(str(clone))
     ns: dict[str, object] = {"__name__": "docs"}
