@@ -433,8 +433,11 @@ def test_cli_exit_statuses_and_json(user_module, capsys):
     (["check", "--c-library", "missing.so", "--symbol", "f"], "cannot load"),
     (["check", "my_port:good", "--lam", "-1"], "lam=-1.0"),
     (["check", "my_port:good", "--scalar"], "signature"),
+    # The CLI names its options, not the library's parameter (scalar=True is not available with a scene).
+    (["check", "my_port:good", "--scalar", "--scene", "scene.json"], "error: --scalar is not available with --scene: "),
 ])
 def test_cli_usage_errors_exit_2_with_one_line(user_module, capsys, argv, message):
+    (user_module / "scene.json").write_text('{"obstacles": [{"center": [0, 0], "radius": 1}]}')
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert message in err
@@ -485,6 +488,15 @@ def _check_never_run(*args, **kwargs):  # type: ignore[no-untyped-def]
     (["--states", "10000001"], "MAX_STATES = 10,000,000"),
     (["--timeout", "1e300"], r"--timeout 1e\+300 is above 604,800 s \(a week\)"),
     (["--stratum", "box", "--stratum", "far", "--stratum", "box"], "--stratum box far box lists a value twice: box"),
+    # A second --scene replaced the first silently (the check ran on b.json alone); so did every
+    # single-valued option: each is refused when given twice.
+    (["--scene", "{tmp}/scene.json", "--scene", "{tmp}/b.json"],
+     r"^cbfverify check: error: --scene \S+scene.json --scene \S+b.json: --scene is given twice, give it once"),
+    (["--seed", "1", "--seed", "2", "--seed", "3"], "--seed 1 --seed 2 --seed 3: --seed is given 3 times"),
+    (["--input-box", "1", "1", "--input-box", "2", "2"], "--input-box 1.0 1.0 --input-box 2.0 2.0: --input-box is"),
+    (["--json", "-", "--json", "{tmp}/r.json"], "--json is given twice"),
+    (["--solver-tolerance", "1e-6", "--solver-tolerance", "1e-3"], "--solver-tolerance is given twice"),
+    (["--problem", "qp", "--problem", "joint"], "--problem is given twice"),
     (["--json", "{tmp}/scene.json", "--scene", "{tmp}/scene.json"], "is the input --scene"),
     (["--json", "{tmp}/lib.so"], "is the input --c-library"),
     (["--json", ""], "--json '': empty path"),

@@ -396,3 +396,60 @@ def test_every_state_is_judged_beyond_range_or_infeasible(problem):
     rep = check_filter(make_filter(), states=1_500, problem=problem, shrink=False)
     for s in rep.per_stratum:
         assert s.judged + s.beyond_range + s.infeasible + s.not_run == s.states, s
+
+
+@pytest.mark.parametrize("problem", [Problem(obstacles=(Obstacle((0.0, 0.0), 1.0),)), Problem(name="joint"),
+                                     Problem(name="joint", input_box=(2.0, 2.0))], ids=["scene", "joint", "input-box"])
+def test_a_non_finite_answer_fails_only_the_checks_made(problem):
+    # The problems of cbfverify.multi make only the reference comparison; a NaN answer was counted
+    # under ecbf-constraint and nearest-point too (failures_by_check {reference: 5, ecbf-constraint: 5, ...}).
+    def nan(p, v, u, *scene):
+        return np.full_like(u, np.nan)
+
+    rep = check_filter(nan, states=200, problem=problem, shrink=False)
+    assert rep.failures == rep.states_checked > 0
+    assert rep.failures_by_check == {"reference": rep.failures, "ecbf-constraint": 0, "nearest-point": 0}
+    assert rep.counterexample.failed_checks == ("reference",)
+    # The one-obstacle problems make all three: a non-finite answer fails each at every judged state.
+    paper = check_filter(nan, states=200, shrink=False)
+    assert paper.failures_by_check == dict.fromkeys(("reference", "ecbf-constraint", "nearest-point"),
+                                                    paper.failures)
+
+
+def test_the_reference_line_counts_obstacles_in_the_singular_and_plural():
+    one = Problem(obstacles=(Obstacle((0.0, 0.0), 1.0),)).describe()
+    assert one.endswith("; 1 obstacle (cbfverify.multi)"), one
+    two = Problem(obstacles=(Obstacle((0.0, 0.0), 1.0), Obstacle((3.0, 0.0), 1.0))).describe()
+    assert two.endswith("; 2 obstacles (cbfverify.multi)"), two
+
+
+def test_solver_tolerance_help_names_the_osqp_settings_of_the_analysis(capsys):
+    # The help said "OSQP at eps 1e-8"; docs/conformance.md and analyses/conformance_filters.py use 1e-9.
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    analysis = (root / "analyses" / "conformance_filters.py").read_text()
+    eps = re.search(r'osqp_filter = _paper_qp\("osqp", eps_abs=([0-9e.-]+), eps_rel=\1, polish=True\)', analysis)
+    assert eps, "analyses/conformance_filters.py's osqp_filter changed: update this test and the help"
+    with pytest.raises(SystemExit):
+        main(["check", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"OSQP at eps_abs = eps_rel = {eps.group(1)} with polishing" in text, text
+    docs = " ".join((root / "docs" / "conformance.md").read_text().split())
+    assert f"OSQP at `eps_abs = eps_rel = {eps.group(1)}`" in docs
+
+
+def test_the_json_example_of_the_docs_has_the_keys_of_a_real_report():
+    # The example omitted ordinary_worst_error and ordinary_worst_rel_error, which every report has.
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "conformance.md").read_text()
+    block = re.search(r"## JSON \(`--json`.*?```json\n(.*?)```", page, re.S)
+    assert block, "docs/conformance.md has no JSON example"
+    example = json.loads(block.group(1))
+    real = check_filter(make_filter(cross=3.0), states=2_000, shrink=False).to_dict()
+    assert list(example) == list(real)
+    assert list(example["counterexample"]) == list(real["counterexample"])
+    assert list(example["per_stratum"]["box"]) == list(real["per_stratum"]["box"])

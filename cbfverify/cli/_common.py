@@ -8,6 +8,7 @@ import math
 import os
 from collections.abc import Hashable, Sequence
 from pathlib import Path
+from typing import Any
 
 from cbfverify.errors import InvalidArgument
 from cbfverify.output import refuse_empty_path
@@ -176,6 +177,45 @@ def refuse_repeated(option: str, values: Sequence[Hashable]) -> None:
     if twice:
         raise InvalidArgument(f"{option} {' '.join(map(str, values))} lists a value twice: "
                               f"{', '.join(map(str, twice))}")
+
+
+class _StoreOnce(argparse._StoreAction):
+    """argparse's ``store``, keeping every value of an option given more than once (:func:`single_valued`)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        given = getattr(namespace, "given_values", None)
+        if given is None:  # not a parser default: a fresh dict per parse
+            given = {}
+            namespace.given_values = given
+        given.setdefault(self.dest, (option_string or self.dest, []))[1].append(values)
+        super().__call__(parser, namespace, values, option_string)
+
+
+def single_valued(parser: argparse.ArgumentParser) -> None:
+    """Make every option of ``parser`` added afterwards with argparse's default action refusable when repeated.
+
+    argparse keeps the last of ``--scene a.json --scene b.json`` silently; with this, the values are
+    kept and :func:`refuse_given_twice` refuses the repetition after parsing (one line, status 2, as a
+    value an ``append`` option lists twice: :func:`refuse_repeated`). Run right after the parser is
+    made, before its options are added (argument groups share the parser's registry).
+    """
+    parser.register("action", None, _StoreOnce)
+    parser.register("action", "store", _StoreOnce)
+
+
+def refuse_given_twice(args: argparse.Namespace) -> None:
+    """Raise :class:`InvalidArgument` for a single-valued option (:func:`single_valued`) given more than once.
+
+    The message: ``"--scene a.json --scene b.json: --scene is given twice, give it once (...)"`` (the first
+    such option, in the order of the command line's first occurrences).
+    """
+    for option, values in (getattr(args, "given_values", None) or {}).values():
+        if len(values) > 1:
+            shown = " ".join(f"{option} {' '.join(map(str, v)) if isinstance(v, list) else v}" for v in values)
+            times = "twice" if len(values) == 2 else f"{len(values)} times"
+            raise InvalidArgument(f"{shown}: {option} is given {times}, give it once (the last would replace "
+                                  "the others)")
 
 
 def refuse_changed(args: argparse.Namespace, dests: tuple[str, ...], mode: str,

@@ -16,8 +16,10 @@ from cbfverify.cli._common import (
     path_text,
     positive_int,
     refuse_changed,
+    refuse_given_twice,
     refuse_repeated,
     remember_defaults,
+    single_valued,
 )
 from cbfverify.errors import CBFVerifyError, FilterUnderTestError, VerificationError
 from cbfverify.output import check_distinct_files, check_output_path, write_text
@@ -67,6 +69,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "1 when it does not (or the budget ended before the minimum sample: inconclusive), 2 on bad usage, "
         "3 on an internal error, 4 when the filter under test terminated its process, crashed or timed out.",
     )
+    single_valued(p)  # `--scene a.json --scene b.json` is refused, not run on b.json alone
     p.add_argument("target", nargs="?", metavar="MODULE:FUNCTION", help="the Python implementation to check")
     p.add_argument("--c-library", metavar="PATH", type=path_text, help="shared library holding a C implementation")
     p.add_argument("--symbol", metavar="NAME", help="name of the C function in --c-library")
@@ -87,7 +90,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     t.add_argument("--atol", type=_nonneg_float, help="absolute tolerance")
     t.add_argument("--solver-tolerance", type=_nonneg_float, metavar="T",
                    help="preset for a QP solver stopped at tolerance T: rtol = atol = T (e.g. 1e-6 for DAQP, "
-                        "Clarabel, OSQP at eps 1e-8)")
+                        "Clarabel, and OSQP at eps_abs = eps_rel = 1e-9 with polishing; 1e-3 for OSQP at its "
+                        "defaults)")
     r = p.add_argument_group("reference problem")
     r.add_argument("--problem", choices=conformance.PROBLEMS, default=None,
                    help="paper: saturate then project with the safeguard (16) (default); qp: the exact QP (15) "
@@ -142,7 +146,8 @@ def _tolerance(args: argparse.Namespace) -> conformance.Tolerance:
 
 
 def _check_sizes(args: argparse.Namespace) -> None:
-    """Refuse a size beyond its limit (:class:`_Usage`) or a stratum given twice, before any work."""
+    """Refuse an option given twice or a size beyond its limit (:class:`_Usage`), before any work."""
+    refuse_given_twice(args)
     # The library's limit and message (conformance.MAX_STATES), before the paths and the target are checked.
     too_many = conformance.states_over_limit(args.states)
     if too_many:
@@ -169,6 +174,9 @@ def run(args: argparse.Namespace) -> int:
                 raise _Usage("--scene needs a Python FUNCTION(p, v, u_nom, centers, radii), not --c-library")
             fn: str | conformance.CLibrary = conformance.CLibrary(args.c_library, args.symbol)
         elif args.target:
+            if args.scalar and problem.scene:  # the library's own message names its parameter, scalar=True
+                raise _Usage("--scalar is not available with --scene: the filter takes FUNCTION(p, v, u_nom, "
+                             "centers, radii) on arrays")
             if ":" not in args.target or args.target.startswith(":") or args.target.endswith(":"):
                 raise _Usage(f"target {args.target!r} must have the form MODULE:FUNCTION, e.g. my_filters:safe_u")
             fn = args.target

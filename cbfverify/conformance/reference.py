@@ -150,7 +150,8 @@ class Problem:
                         "joint": "the joint problem (17): every obstacle's half-plane and |u| <= U_max "
                                  "(safeguard per obstacle)"}[self.name]
                 text = f"{self.name}: {text}"
-            text += f"; {len(self.obstacles)} obstacles (cbfverify.multi)"
+            k = len(self.obstacles)
+            text += f"; {k} obstacle{'' if k == 1 else 's'} (cbfverify.multi)"
         return text
 
     def to_dict(self) -> dict[str, object]:
@@ -425,10 +426,15 @@ def judge(ref: Reference, got: FloatArray, tol_model: Tolerance, run: BoolArray)
         ratios = {"reference": r_ref}
         if ref.props is not None:
             ratios.update(_property_ratios(ref.props, got, tol))
+            made = CHECKS
         else:
-            ratios.update({"ecbf-constraint": np.zeros(n), "nearest-point": np.zeros(n)})
-        for key in ratios:
+            # The problems of cbfverify.multi: only the reference comparison is made; the property
+            # checks (one obstacle's half-plane) are not, and a non-finite answer does not fail them.
+            made = ("reference",)
+        for key in made:
             ratios[key] = np.where(judged, np.where(finite, np.nan_to_num(ratios[key], nan=np.inf), np.inf), 0.0)
+        for key in CHECKS:
+            ratios.setdefault(key, np.zeros(n))
         ratio = np.maximum.reduce([ratios[key] for key in CHECKS])
         rel = np.where(err == 0.0, 0.0, err / scale)
     return Judgement(judged, ratio, ratios, expected, alternative, np.where(judged, err, 0.0),

@@ -38,8 +38,8 @@ TOLERANCE_FACTOR = 4.0
 #: Ulps of the larger output component added to the tolerance (a different final rounding of each component).
 TOLERANCE_ULPS = 2.0
 #: Documented presets of ``--solver-tolerance``: a QP solver stopped at tolerance T is checked with
-#: ``rtol = atol = T``. 1e-6 suits DAQP, Clarabel and OSQP at eps_abs = eps_rel = 1e-8 (polished);
-#: OSQP at its defaults (eps 1e-3) needs 1e-3.
+#: ``rtol = atol = T``. 1e-6 suits DAQP, Clarabel and OSQP at eps_abs = eps_rel = 1e-9 (polished;
+#: analyses/conformance_filters.py's osqp_filter); OSQP at its defaults (eps 1e-3) needs 1e-3.
 SOLVER_TOLERANCE_PRESETS: dict[str, float] = {"daqp": 1e-6, "clarabel": 1e-6, "osqp-tight": 1e-6,
                                               "osqp-default": 1e-3}
 
