@@ -462,7 +462,7 @@ def test_cli_exit_statuses_and_json(user_module, capsys):
 @pytest.mark.parametrize("argv, message", [
     (["check", "no_such_module_xyz:f"], "no module named 'no_such_module_xyz'"),
     (["check", "my_port:missing"], "has no attribute 'missing'"),
-    (["check", "my_port:not_callable"], "not a callable"),
+    (["check", "my_port:not_callable"], "my_port:not_callable is an int, not a callable"),
     (["check", "my_port"], "MODULE:FUNCTION"),
     (["check"], "nothing to check"),
     (["check", "my_port:good", "--c-library", "x.so", "--symbol", "f"], "not both"),
@@ -795,6 +795,14 @@ def test_a_wrong_shape_on_some_calls_is_a_failure_not_a_usage_error() -> None:
     rep = check_filter(lambda p, v, u: np.squeeze(_paper_numpy(p, v, u)), states=300)
     assert not rep.passed and rep.classification == "batch-dependent"
     assert "returned shape (2,)" in (rep.counterexample.raised or "")
+
+
+@pytest.mark.parametrize("returned, named", [(None, "returned NoneType for"), ("abc", "returned str 'abc' for"),
+                                             ((x for x in ()), "returned generator <generator")])
+def test_a_filter_returning_no_array_is_told_what_it_returned(returned: object, named: str) -> None:
+    # The probe batch: a usage error naming the object (it was "returned shape ()").
+    with pytest.raises(InvalidShape, match=named):
+        check_filter(lambda p, v, u: returned, states=300)
 
 
 def test_a_filter_that_writes_into_its_arguments_is_named() -> None:

@@ -16,6 +16,7 @@ import importlib
 import multiprocessing
 import os
 import pickle
+import reprlib
 import signal
 import sys
 from collections.abc import Callable
@@ -79,7 +80,8 @@ def load_target(spec: str) -> Callable[..., Any]:
         except AttributeError:
             raise InvalidArgument(f"module {module_name!r} has no attribute {attr!r}") from None
     if not callable(obj):
-        raise InvalidArgument(f"{spec} is a {type(obj).__name__}, not a callable")
+        kind = type(obj).__name__
+        raise InvalidArgument(f"{spec} is {'an' if kind[:1].lower() in 'aeiou' else 'a'} {kind}, not a callable")
     return obj  # type: ignore[no-any-return]
 
 
@@ -149,8 +151,11 @@ class Runner:
             raise InvalidShape(f"{self.name} returned {type(res).__name__}, "
                                f"not a float array of shape ({n}, 2)") from err
         if out.shape != (n, 2):
-            raise InvalidShape(f"{self.name} returned shape {out.shape} for inputs of shape ({n}, 2); "
-                               f"expected ({n}, 2)")
+            # A non-array (None, a string, a generator) becomes a 0-d object array: name what it is.
+            what = (f"{type(res).__name__}" + ("" if res is None else f" {reprlib.repr(res)}") if out.ndim == 0
+                    else f"shape {out.shape}")
+            raise InvalidShape(f"{self.name} returned {what} for inputs of shape ({n}, 2); expected an array of "
+                               f"shape ({n}, 2)")
         if out.dtype.kind == "c":
             raise _BadOutput(f"returned complex values (dtype {out.dtype})")
         if out.dtype.kind != "f":
