@@ -126,9 +126,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _canary, _multi_disk, _multi_fast, _multi_kernels, formulas
-from cbfverify._arrays import broadcast_vectors
+from cbfverify._arrays import broadcast_vectors, real_array
 from cbfverify._kernels import needs_strict
-from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, VerificationError
+from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, NonFiniteInput, VerificationError
 from cbfverify.filters import saturate
 from cbfverify.params import FilterParams, resolve_params
 from cbfverify.rounding import UNIT_ROUNDOFF, b_error_bound, gamma
@@ -497,8 +497,22 @@ def multi_constraints(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
 
 
 def candidate_count(k: int, *, norm_bound: bool = False) -> int:
-    """Number of candidates for ``k`` constraints: ``1 + k + k(k-1)/2`` (+ ``2k`` with the disk)."""
-    return 1 + k + k * (k - 1) // 2 + (2 * k if norm_bound else 0)
+    """Number of candidates for ``k`` constraints: ``1 + k + k(k-1)/2`` (+ ``2k`` with the disk).
+
+    Raises
+    ------
+    InvalidType
+        ``k`` is not an integer (a bool is not), or ``norm_bound`` not a bool.
+    InvalidArgument
+        ``k`` is negative.
+    """
+    if isinstance(k, bool | np.bool_) or not isinstance(k, int | np.integer):
+        raise InvalidType(f"k={k!r} must be an integer (the number of constraints)")
+    if k < 0:
+        raise InvalidArgument(f"k={k!r} must be >= 0 (the number of constraints)")
+    disk = _check_flag("norm_bound", norm_bound)
+    k = int(k)
+    return 1 + k + k * (k - 1) // 2 + (2 * k if disk else 0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -1750,10 +1764,15 @@ def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obsta
     centres, radii = _check_obstacles(obstacles)
     lead, (pf, vf, tf) = broadcast_vectors(p=p, v=v, target=target)
     _check_domain(pf, vf, centres, radii, prm)
-    ea = np.asarray(extra_a, dtype=np.float64)
-    eb = np.asarray(extra_b, dtype=np.float64)
+    # As p is read (cbfverify._arrays, docs/numerics.md): complex, booleans, strings and masked
+    # entries refused (np.asarray would drop an imaginary part, a mask, take True as 1.0).
+    ea = real_array("extra_a", extra_a)
+    eb = real_array("extra_b", extra_b)
     if ea.ndim != 2 or ea.shape[1] != 2 or eb.shape != (ea.shape[0],):
         raise InvalidArgument(f"extra_a (shape {ea.shape}) must be (M, 2) and extra_b (shape {eb.shape}) (M,)")
+    for name, arr in (("extra_a", ea), ("extra_b", eb)):
+        if not np.isfinite(arr).all():
+            raise NonFiniteInput(f"{name} contains NaN or infinite values")
 
     def in_dom(a: Any) -> Any:
         m = np.abs(a)

@@ -370,6 +370,9 @@ def test_deferred_interrupts_delivers_a_sigterm_held_with_a_sigint() -> None:
     old_term, old_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     try:
         signal.signal(signal.SIGTERM, term)
+        # Python's own SIGINT handler, whatever this process started with (a job started in the
+        # background by a non-interactive shell starts with SIGINT ignored, and keeps it so).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         with pytest.raises(KeyboardInterrupt), deferred_interrupts():
             os.kill(os.getpid(), signal.SIGINT)
             os.kill(os.getpid(), signal.SIGTERM)

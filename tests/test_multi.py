@@ -826,3 +826,28 @@ def test_the_exact_safeguard_compares_the_correctly_rounded_norm() -> None:
     assert g[0] == (float(Fraction(4) * Fraction(1e-70) ** 2) >= 4e-140)
     res = multi_filter([[2.0**-600, 0.0]], [[0.0, 0.0]], [[1.0, 0.5]], obs, PRM)
     assert res.feasible[0] and (res.u[0] == [1.0, 0.5]).all() and not res.active[0, 0]
+
+
+@pytest.mark.parametrize("k, flag, error", [(-1, False, InvalidArgument), (2.5, False, InvalidType),
+                                            (True, False, InvalidType), (3, "x", InvalidType)])
+def test_candidate_count_refuses_what_is_not_a_count(k: Any, flag: Any, error: type[Exception]) -> None:
+    with pytest.raises(error):
+        multi.candidate_count(k, norm_bound=flag)
+
+
+@pytest.mark.parametrize("ea, eb, error", [
+    (np.array([[1 + 1j, 0.0], [-1.0, 0.0]]), [0.0, -1.0], InvalidType),  # was solved with 1 + 0j
+    ([[1.0, 0.0]], np.array([0.5 + 3j]), InvalidType),
+    (np.ma.masked_array([[1.0, 0.0]], mask=[[True, False]]), [0.5], InvalidType),  # the mask was dropped
+    ([[True, False]], [0.0], InvalidType),  # booleans were 1.0 and 0.0
+    ([["a", "b"]], [1.0], InvalidType),  # a raw ValueError
+    ([[1.0, 0.0], [1.0]], [0.0, 0.0], InvalidShape),  # a raw numpy ValueError
+    ([[10**400, 0]], [0.5], InvalidArgument),  # a raw OverflowError
+    ([[np.nan, 0.0]], [1.0], NonFiniteInput),
+])
+def test_halfplanes_reads_its_extra_rows_as_p_is_read(ea: Any, eb: Any, error: type[Exception]) -> None:
+    # docs/numerics.md's table of input handling, for extra_a / extra_b as for p.
+    obs = [Obstacle((0.0, 0.0), 1.0), Obstacle((2.5, 0.5), 0.8)]
+    p, v, t = np.array([1.2, 1.1]), np.array([0.4, -0.9]), np.array([1.5, -1.0])
+    with pytest.raises(error):
+        multi.multi_filter_halfplanes(p, v, t, obs, PRM, extra_a=ea, extra_b=eb)
