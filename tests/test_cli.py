@@ -554,3 +554,34 @@ def test_an_empty_path_is_refused_for_every_path_option_of_every_command(command
     err = capsys.readouterr().err
     assert err == f"cbfverify {command}: error: {option} '': empty path\n"
     assert not any(tmp_path.iterdir())  # nothing created, not even --out's directory
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["montecarlo", "--scene", "a.json", "--scene", "b.json"], "--scene"),
+    (["verify", "--quick", "--seed", "1", "--seed", "2"], "--seed"),
+    (["feasibility-map", "--out", "m1", "--out", "m2"], "--out"),
+    (["bench", "--obstacles", "8", "--obstacles", "2"], "--obstacles"),
+    (["sweep", "--out", "s", "--trials", "10", "--trials", "20"], "--trials"),
+])
+def test_every_subcommand_refuses_a_single_valued_option_given_twice(
+        argv: list[str], option: str, capsys: pytest.CaptureFixture[str], tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # argparse keeps the last value silently (`--scene a --scene b` ran on b alone): refused before
+    # any work, one line, status 2, for every subcommand (cli._SingleValuedParser). In tmp_path:
+    # without the refusal the commands run and write their outputs.
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == ExitStatus.USAGE
+    err = capsys.readouterr().err.strip()
+    assert f"{option} is given twice, give it once" in err and len(err.splitlines()) == 1
+
+
+def test_every_subcommand_parser_keeps_repeated_values() -> None:
+    # The mechanism is on every subcommand, including those added later.
+    from cbfverify.cli import build_parser
+    from cbfverify.cli._common import _StoreOnce
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, sp in sub.choices.items():
+        stores = [a for a in sp._actions if type(a) is argparse._StoreAction]
+        assert not stores, f"{name}: {[a.option_strings for a in stores]} would keep the last value silently"
+    assert any(isinstance(a, _StoreOnce) for a in sub.choices["montecarlo"]._actions)

@@ -30,7 +30,14 @@ from contextlib import contextmanager
 from typing import Any, NoReturn
 
 from cbfverify._version import __version__
-from cbfverify.cli._common import ExitStatus, refuse_empty_paths, remember_path_options, user_cache_dir
+from cbfverify.cli._common import (
+    ExitStatus,
+    refuse_empty_paths,
+    refuse_given_twice,
+    remember_path_options,
+    single_valued,
+    user_cache_dir,
+)
 from cbfverify.errors import CBFVerifyError, VerificationError
 from cbfverify.verify import DEBUG_ENV, debug_requested
 
@@ -55,7 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"cbfverify {__version__}")
     parser.add_argument("--debug", action="store_true",
                         help=f"print the traceback of an internal error (or set {DEBUG_ENV}=1)")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    # Every subcommand's single-valued options refuse a repetition (`--scene a --scene b` ran on b).
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_SingleValuedParser)
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
         if not info.name.startswith("_"):
             importlib.import_module(f"{__name__}.{info.name}").add_parser(sub)
@@ -69,6 +77,18 @@ def build_parser() -> argparse.ArgumentParser:
         ps._negative_number_matcher = _NEGATIVE_NUMBER  # private, but the one hook argparse has
         ps.error = types.MethodType(_one_line_error, ps)  # type: ignore[method-assign]
     return parser
+
+
+class _SingleValuedParser(argparse.ArgumentParser):
+    """A subcommand's parser whose options with argparse's default action keep every value given.
+
+    :func:`cbfverify.cli._common.single_valued`; :func:`_main` refuses a repetition after parsing
+    (:func:`~cbfverify.cli._common.refuse_given_twice`): argparse would keep the last silently.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        single_valued(self)
 
 
 def _one_line_error(self: argparse.ArgumentParser, message: str) -> NoReturn:
@@ -193,6 +213,7 @@ def _main(argv: Sequence[str] | None) -> int:
     try:
         with _signals(), _hypothesis_home():
             refuse_empty_paths(args)  # '' is never "no file" (output.refuse_empty_path), for every command
+            refuse_given_twice(args)  # a single-valued option given twice (_SingleValuedParser), for every command
             status = int(args.func(args))
             sys.stdout.flush()  # a closed pipe shows here, inside the mapping, not at interpreter exit
             return status
