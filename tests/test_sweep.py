@@ -57,7 +57,8 @@ def test_a_3x2_sweep_writes_its_table_and_figures_and_resumes_identically(tmp_pa
     a, b = (json.loads((tmp_path / d / "sweep.json").read_text()) for d in ("a", "b"))
     assert a == b
     # another grid in the same checkpoint directory is refused, not mixed in
-    assert main([*argv[:-2], "--checkpoint", str(tmp_path / "ck"), "--trials", "30", "--out", str(tmp_path / "c")]) == 2
+    other = [("30" if a == "20" and argv[i - 1] == "--trials" else a) for i, a in enumerate(argv)]  # --trials 30
+    assert main([*other, "--out", str(tmp_path / "c")]) == 2
     assert "were written for another run" in capsys.readouterr().err
 
 
