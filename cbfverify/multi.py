@@ -115,7 +115,8 @@ the rows it flags; its answers are the same booleans.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any
@@ -299,12 +300,17 @@ def obstacle_list(obstacles: Obstacle | Sequence[Obstacle]) -> list[Obstacle]:
     Raises
     ------
     InvalidType
-        Not a sequence, or an element that is not an :class:`Obstacle`.
+        Not a sequence, an unordered collection (a set, a mapping: ``active[..., k]`` refers to
+        ``obstacles[k]``, which a set's iteration order does not fix), or an element that is not an
+        :class:`Obstacle`.
     InvalidArgument
         No obstacle.
     """
     if isinstance(obstacles, Obstacle):
         return [obstacles]
+    if isinstance(obstacles, AbstractSet | Mapping):
+        raise InvalidType(f"obstacles is a {type(obstacles).__name__}, which has no order: give a list or tuple "
+                          "(active[..., k] refers to obstacles[k])")
     try:
         obs = list(obstacles)
     except TypeError:

@@ -851,3 +851,18 @@ def test_halfplanes_reads_its_extra_rows_as_p_is_read(ea: Any, eb: Any, error: t
     p, v, t = np.array([1.2, 1.1]), np.array([0.4, -0.9]), np.array([1.5, -1.0])
     with pytest.raises(error):
         multi.multi_filter_halfplanes(p, v, t, obs, PRM, extra_a=ea, extra_b=eb)
+
+
+@pytest.mark.parametrize("make", [set, frozenset, lambda obs: dict.fromkeys(obs),
+                                  lambda obs: dict.fromkeys(obs).keys()],
+                         ids=["set", "frozenset", "dict", "keys"])
+def test_obstacles_without_an_order_are_refused(make: Any) -> None:
+    # active[..., k] refers to obstacles[k]: a set's (or a mapping's) iteration order fixes no k.
+    obs = [Obstacle((0.0, 0.0), 1.0), Obstacle((2.5, 0.5), 0.8), Obstacle((-2.0, 1.0), 0.5)]
+    p, v, u = np.array([1.2, 1.1]), np.array([0.4, -0.9]), np.array([1.5, -1.0])
+    with pytest.raises(InvalidType, match="no order"):
+        multi_filter(p, v, u, make(obs), PRM)
+    with pytest.raises(InvalidType, match="no order"):
+        multi_feasible(p, v, make(obs), PRM)
+    multi_filter(p, v, u, tuple(obs), PRM)  # a tuple, a list and a generator keep their order
+    multi_filter(p, v, u, (o for o in obs), PRM)
