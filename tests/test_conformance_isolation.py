@@ -55,6 +55,7 @@ BAD = textwrap.dedent("""
     def slow(p, v, u):
         time.sleep(0.02)
         return safety_filter(p, v, u)
+
     def raise_then_slow(p, v, u):
         if p.shape[0] > 4:
             raise RuntimeError("batched call not supported")
@@ -111,11 +112,6 @@ def test_budget_gives_an_honest_partial_report():
     from cbfverify import safety_filter
 
     def slow(p, v, u):
-        time.sleep(0.02)
-        return safety_filter(p, v, u)
-    def raise_then_slow(p, v, u):
-        if p.shape[0] > 4:
-            raise RuntimeError("batched call not supported")
         time.sleep(0.02)
         return safety_filter(p, v, u)
 

@@ -16,10 +16,8 @@ from cbfverify.cli._common import (
     path_text,
     positive_int,
     refuse_changed,
-    refuse_given_twice,
     refuse_repeated,
     remember_defaults,
-    single_valued,
 )
 from cbfverify.errors import CBFVerifyError, FilterUnderTestError, VerificationError
 from cbfverify.output import check_distinct_files, check_output_path, write_text
@@ -69,7 +67,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "1 when it does not (or the budget ended before the minimum sample: inconclusive), 2 on bad usage, "
         "3 on an internal error, 4 when the filter under test terminated its process, crashed or timed out.",
     )
-    single_valued(p)  # `--scene a.json --scene b.json` is refused, not run on b.json alone
     p.add_argument("target", nargs="?", metavar="MODULE:FUNCTION", help="the Python implementation to check")
     p.add_argument("--c-library", metavar="PATH", type=path_text, help="shared library holding a C implementation")
     p.add_argument("--symbol", metavar="NAME", help="name of the C function in --c-library")
@@ -146,8 +143,11 @@ def _tolerance(args: argparse.Namespace) -> conformance.Tolerance:
 
 
 def _check_sizes(args: argparse.Namespace) -> None:
-    """Refuse an option given twice or a size beyond its limit (:class:`_Usage`), before any work."""
-    refuse_given_twice(args)
+    """Refuse a size beyond its limit (:class:`_Usage`) or a stratum given twice, before any work.
+
+    (An option that takes one value, given twice, is refused by :func:`cbfverify.cli._main` for every
+    subcommand, before this.)
+    """
     # The library's limit and message (conformance.MAX_STATES), before the paths and the target are checked.
     too_many = conformance.states_over_limit(args.states)
     if too_many:

@@ -99,6 +99,12 @@ def _as_float_pair(r: Any, name: str) -> tuple[float, float]:
     return float(a), float(b)
 
 
+def _terminated(err: SystemExit, during: str = "") -> FilterUnderTestError:
+    """The error for a filter that raised ``SystemExit`` (``during``: where, e.g. " on the probe batch")."""
+    return FilterUnderTestError(f"the filter under test terminated: it raised SystemExit({err.code!r}){during}",
+                                kind="terminated")
+
+
 #: The names of a several-obstacle filter's arguments after ``p, v, u_nom`` (fn(p, v, u_nom, centers, radii)).
 _EXTRA_NAMES = ("centers", "radii")
 
@@ -173,8 +179,7 @@ class Runner:
         except _BadOutput:
             pass  # complex or non-float values are failures of the sweep, not usage errors
         except SystemExit as err:
-            raise FilterUnderTestError(f"the filter under test terminated: it raised SystemExit({err.code!r}) "
-                                       "on the probe batch", kind="terminated") from None
+            raise _terminated(err, " on the probe batch") from None
         except Exception as err:  # noqa: BLE001 -- any failure here is a usage error, reported as such
             kind = ("fn(px, py, vx, vy, ux, uy) -> (ux, uy)" if self.scalar else
                     "fn(p, v, u_nom, centers, radii) -> u" if extra else "fn(p, v, u_nom) -> u, arrays (N, 2)")
@@ -207,8 +212,7 @@ class Runner:
         except _BadOutput as err:
             return np.full((n, 2), np.nan), [f"{self.name} {err}"] * n
         except SystemExit as err:
-            raise FilterUnderTestError(f"the filter under test terminated: it raised SystemExit({err.code!r})",
-                                       kind="terminated") from None
+            raise _terminated(err) from None
         except Exception as err:  # noqa: BLE001 -- isolate the states on which the implementation raises
             batch_error = f"{type(err).__name__}: {err}"
         if on_isolate is not None:
@@ -223,8 +227,7 @@ class Runner:
             except _BadOutput as err:
                 raised[i] = f"{self.name} {err}"
             except SystemExit as err:
-                raise FilterUnderTestError(f"the filter under test terminated: it raised SystemExit({err.code!r})",
-                                           kind="terminated") from None
+                raise _terminated(err) from None
             except Exception as err:  # noqa: BLE001
                 raised[i] = f"{type(err).__name__}: {err}"
         alone = [i for i in range(n) if raised[i] is None]
@@ -241,8 +244,7 @@ class Runner:
             except (InvalidShape, _BadOutput):
                 alone = []  # judged on the one-state answers (a shape or dtype failure is per call)
             except SystemExit as err:
-                raise FilterUnderTestError(f"the filter under test terminated: it raised SystemExit({err.code!r})",
-                                           kind="terminated") from None
+                raise _terminated(err) from None
             except Exception as err:  # noqa: BLE001
                 batch_error = f"{type(err).__name__}: {err}"
                 n_batch = len(alone)
