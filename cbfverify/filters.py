@@ -173,6 +173,9 @@ def scalar_filter(params: FilterParams | None = None) -> ScalarFilter:
     The function raises :class:`~cbfverify.errors.NonFiniteInput` for NaN or infinite
     arguments and numba's ``TypeError`` for arguments that are not real numbers
     (:func:`safety_filter_scalar` turns the latter into :class:`~cbfverify.errors.InvalidType`).
+    It converts its arguments as numba's dispatcher does, without a check of its own (that
+    would cost about half of its call): a ``bool`` is taken as 0.0 or 1.0, which
+    :func:`safety_filter_scalar` and the array functions refuse.
     """
     prm = resolve_params(params)
     return _compiled_scalar(prm, _zero_signs(prm))
@@ -202,15 +205,21 @@ def safety_filter_scalar(
     NonFiniteInput
         If an argument is NaN or infinite.
     InvalidType
-        If an argument is not a real number (a ``TypeError``).
+        If an argument is not a real number, or is a boolean (a ``TypeError``; the array functions
+        refuse booleans too).
     InvalidArgument
         If an argument is a Python integer beyond the float64 range (as everywhere in the API).
     """
+    args = (px, py, vx, vy, ux, uy)
+    for name, x in zip(("px", "py", "vx", "vy", "ux", "uy"), args, strict=True):
+        # numba's dispatcher would take a bool as 0.0 / 1.0; the array functions refuse booleans
+        # (_arrays.real_array), and so does this one (~0.2 us against the ~10 us of the call).
+        if type(x) is bool or type(x) is np.bool_:
+            raise InvalidType(f"{name}={x!r} is a boolean, not a real number")
     f = scalar_filter(params)
     try:
         return f(px, py, vx, vy, ux, uy)  # type: ignore[no-any-return]
     except TypeError as err:  # numba's "no matching definition": not six real numbers
-        args = (px, py, vx, vy, ux, uy)
         # Only after the failure (the fast path stays as it is): a huge int is a value error, not a type error.
         for name, x in zip(("px", "py", "vx", "vy", "ux", "uy"), args, strict=True):
             if isinstance(x, int) and not isinstance(x, bool):

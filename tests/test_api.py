@@ -252,6 +252,20 @@ def test_scalar_path_returns_floats_and_validates() -> None:
     assert big == tuple(cv.safety_filter([1e200, 0.0], [1e200, -1e200], [1e300, 0.0]).tolist())
 
 
+@pytest.mark.parametrize("pos", range(6))
+@pytest.mark.parametrize("flag", [True, False, np.True_])
+def test_the_scalar_path_refuses_booleans_as_the_array_functions_do(pos: int, flag: object) -> None:
+    # safety_filter_scalar(True, ...) was the state px = 1.0 (numba's conversion) where
+    # safety_filter([True, 0.0], ...) is refused.
+    args: list[object] = [-1.5, 0.2, 1.0, 0.0, 1.0, 0.0]
+    args[pos] = flag
+    name = ("px", "py", "vx", "vy", "ux", "uy")[pos]
+    with pytest.raises(InvalidType, match=f"{name}=.*boolean"):
+        cv.safety_filter_scalar(*args)  # type: ignore[arg-type]
+    with pytest.raises(InvalidType, match="boolean"):
+        cv.safety_filter([flag, flag], [1.0, 0.0], [1.0, 0.0])
+
+
 def test_scalar_filter_is_cached_per_params() -> None:
     assert cv.scalar_filter(P) is cv.scalar_filter(FilterParams())
     with pytest.raises(NonFiniteInput, match="px"):
