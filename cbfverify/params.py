@@ -102,7 +102,12 @@ class FilterParams:
 def resolve_params(params: object) -> FilterParams:
     """``params``, or Table I's :class:`FilterParams` for ``None``; anything else is an :class:`InvalidType`."""
     if params is None:
-        return FilterParams()
+        return _TABLE_I
     if not isinstance(params, FilterParams):
         raise InvalidType(f"params={params!r} must be a FilterParams or None")
     return params
+
+
+#: Table I's parameters, built once: ``FilterParams()`` validates its fields (~20 us), which was
+#: most of the cost of a scalar call with ``params=None``; the instance is frozen, so one serves all.
+_TABLE_I = FilterParams()
