@@ -1510,12 +1510,15 @@ def intersample_report(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, para
         pass
     sc = float(h_scale(pa, va, ua, t, params))
     consistent = bool(lo <= h <= hi) and (hi_ is None or abs(float(hi_) - float(h)) <= 1e-9 * sc)
+    # Where the minimum is at the sample itself (tau = 0: the state is already inside the obstacle)
+    # the period adds nothing: "inside the period" said otherwise (a review).
+    where = "at the sample itself (tau = 0)" if t == 0 else "inside the period"
     if lo >= 0:
         verdict = "h >= 0 throughout (certified)"
     elif hi < 0:
-        verdict = "h < 0 inside the period (certified)"
+        verdict = f"h < 0 {where} (certified)"
     elif h < 0:
-        verdict = "h < 0 inside the period (certified by the exact sign of min_h; the enclosure straddles 0)"
+        verdict = f"h < 0 {where} (certified by the exact sign of min_h; the enclosure straddles 0)"
     elif h > 0:
         verdict = "h > 0 throughout (certified by the exact sign of min_h; the enclosure straddles 0)"
     else:

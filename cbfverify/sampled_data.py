@@ -488,6 +488,24 @@ def _one_step_weights(T: float, pieces: int, endpoint_only: bool) -> FloatArray:
     return w[-1:] if endpoint_only else w
 
 
+def _weighted(w: FloatArray, x: FloatArray) -> FloatArray:
+    """``out[:, r, ...] = sum_k w[r, k] * x[:, k, ...]``, the k summed in order, element by element.
+
+    Not ``x @ w.T`` or ``einsum``: BLAS's matmul and einsum's inner loops choose their kernel and
+    summation order (and fused multiply-adds) by the operands' shapes, so a state's rows, and the
+    one-step filter's answer, differed in the last bits between a batch of one state and a larger
+    batch (a review: 4 of 2,000 states at dt = 0.1), and ``montecarlo.trajectory`` did not
+    reproduce the CLI's trial. numpy's multiply and add round each element alone: the same bits
+    for every batch size.
+    """
+    rows, cols = w.shape
+    wb = w.reshape(1, rows, cols, *([1] * (x.ndim - 2)))
+    out = wb[:, :, 0] * x[:, None, 0]
+    for k in range(1, cols):
+        out = out + wb[:, :, k] * x[:, None, k]
+    return out
+
+
 def _one_step_rows_scaled(g: FloatArray, G: FloatArray, gm: FloatArray, Gm: FloatArray, T: float,
                           endpoint_only: bool) -> tuple[FloatArray, FloatArray, FloatArray]:
     r"""The one-step rows ``a, b, mag`` of :func:`_rows_flat` for a period that overflows them, each row rescaled.
@@ -520,10 +538,42 @@ def _one_step_rows_scaled(g: FloatArray, G: FloatArray, gm: FloatArray, Gm: Floa
         S = (ek[cols][None, :] + ex[:, cols]).max(axis=1, keepdims=True)
         f = ek[None, cols] - S  # column k of this row scaled by 2**f
         wr = w[r, cols]
-        mag[:, r] = np.ldexp(m[:, cols], f) @ wr
-        a[:, r] = np.einsum("k,nkx->nx", wr, np.ldexp(G[:, cols], f[:, :, None]))
-        b[:, r] = -(np.ldexp(g[:, cols], f) @ wr) + _SLACK * mag[:, r]
+        w1 = wr[None, :]  # _weighted: the same bits whatever the batch
+        mag[:, r] = _weighted(w1, np.ldexp(m[:, cols], f))[:, 0]
+        a[:, r] = _weighted(w1, np.ldexp(G[:, cols], f[:, :, None]))[:, 0]
+        b[:, r] = -(_weighted(w1, np.ldexp(g[:, cols], f))[:, 0]) + _SLACK * mag[:, r]
     return a, b, mag
+
+
+def _rate_rows_scaled(A: FloatArray, c1: FloatArray, c1_mag: FloatArray, z0: FloatArray, z0_mag: FloatArray,
+                      nu: FloatArray, a_mag: FloatArray, T: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""The rate rows :math:`A u \ge -c_1 - z_0/T + \nu` of states whose terms overflow, each divided by :math:`2^E`.
+
+    :math:`E` per state is the largest exponent of the row's magnitudes (``c1_mag``,
+    :math:`z_0^{mag}/T` from the exponents of its factors, ``a_mag`` = :math:`2\|d\|U`, nu), so
+    every scaled magnitude is below 1 and the largest at least 1/4; :math:`z_0/T` is formed as a
+    quotient of two numbers of order 1 times a power of two, never overflowing. The scaled row is
+    the same constraint (a positive factor); each scaled term is rounded once more or lost to
+    underflow (below :math:`2^{-1074}`), far below the row's slack, :math:`2^{-36}` of its scaled
+    magnitude (at least 1/4). A state whose nu is not finite keeps ``b = +inf`` (no guarantee).
+    """
+    def ex(x: FloatArray) -> NDArray[np.int64]:
+        # x < 2**ex(x) for finite x > 0; a zero never sets the scale
+        return np.where(x > 0, np.frexp(x)[1], -(2**30)).astype(np.int64)
+
+    eT = math.frexp(T)[1]
+    Tm = math.ldexp(T, -eT)  # in [1/2, 1)
+    e_z = ex(z0_mag)
+    E = np.maximum.reduce([ex(c1_mag), e_z - eT + 1, ex(a_mag), ex(np.where(np.isfinite(nu), nu, 0.0))])
+    fin = np.isfinite(nu) & np.isfinite(c1_mag) & np.isfinite(z0_mag) & np.isfinite(a_mag)
+    E = np.where(fin, E, 0)
+    zq = np.ldexp(z0, -e_z) / Tm  # z0 / T = zq 2**(e_z - eT), |zq| < 2
+    zqm = np.ldexp(z0_mag, -e_z) / Tm
+    a = np.ldexp(A, -E[:, None])
+    mag = np.ldexp(c1_mag, -E) + np.ldexp(zqm, e_z - eT - E) + np.ldexp(a_mag, -E) + np.ldexp(nu, -E)
+    b = -np.ldexp(c1, -E) - np.ldexp(zq, e_z - eT - E) + np.ldexp(nu, -E) + _SLACK * mag
+    b = np.where(fin, b, np.inf)
+    return a, b, np.where(fin, mag, np.inf)
 
 
 def _rows_flat(pf: FloatArray, vf: FloatArray, params: FilterParams, T: float, method: str,
@@ -545,16 +595,28 @@ def _rows_flat(pf: FloatArray, vf: FloatArray, params: FilterParams, T: float, m
         return A[:, None, :], (b_ecbf + nu + _SLACK * mag)[:, None], nu, mag[:, None]
     if method in _RATE_BASE:
         mag = c1_mag + z0_mag / T + 2 * nd * U + nu
-        return A[:, None, :], (-c1 - z0 / T + nu + _SLACK * mag)[:, None], nu, mag[:, None]
+        b_rate = -c1 - z0 / T + nu + _SLACK * mag
+        # A short period overflows z0 / T or its magnitude (dt <= ~2e-308 at Table I: b was +inf or
+        # inf - inf = NaN, a trivially met constraint reported infeasible): those states' rows
+        # divided by a power of two (_rate_rows_scaled); the others, finite, keep their bits (a
+        # finite b near the float64 limit is harmless to the projection: mu overflows to -inf,
+        # clipped to 0, or +inf, beyond the ball).
+        bad = ~(np.isfinite(b_rate) & np.isfinite(mag))
+        if bad.any():
+            A = A.copy()
+            sel = np.flatnonzero(bad)
+            A[sel], b_rate[sel], mag[sel] = _rate_rows_scaled(A[sel], c1[sel], c1_mag[sel], z0[sel], z0_mag[sel],
+                                                              nu[sel], 2 * nd[sel] * U, T)
+        return A[:, None, :], b_rate[:, None], nu, mag[:, None]
     # one-step: zeta(tau; u) = sum_k (g_k + G_k u) tau^k, the ||u||^2 terms dropped (>= 0)
     g = np.stack([z0, c1, lam * nv * nv, np.zeros_like(z0)], axis=1)
     G = np.stack([np.zeros_like(pf), A, 3.0 * vf + lam * d, lam * vf], axis=1)
     gm = np.stack([z0_mag, c1_mag, lam * nv * nv, np.zeros_like(z0)], axis=1)
     Gm = np.stack([np.zeros_like(z0), 2 * nd * U, _norm(3.0 * vf + lam * d) * U, lam * nv * U], axis=1)
     w = _one_step_weights(T, ONE_STEP_PIECES, endpoint_only)
-    mag = (gm + Gm) @ w.T
-    a = np.einsum("rk,nkx->nrx", w, G)
-    b = -(g @ w.T) + _SLACK * mag
+    mag = _weighted(w, gm + Gm)  # not matmul: the same bits for every batch size (_weighted)
+    a = _weighted(w, G)
+    b = -_weighted(w, g) + _SLACK * mag
     # Where a long period overflows a state's rows (h^3 and its products; 0 * inf is NaN) or
     # leaves them beyond 2**500 (the projection squares them: |a|^2 <= 2**1001 stays finite), the
     # same constraints rescaled (_one_step_rows_scaled); other rows keep their bits. Rows still

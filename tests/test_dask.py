@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -175,6 +176,10 @@ def test_montecarlo_identical_chunked_in_process_and_on_a_local_cluster(local: c
 def _untimed(report: dict) -> dict:
     """A JSON report without its timing fields, as ``Report.to_dict(timing=False)`` defines them."""
     out = _strip(report)
+    # The counts without the timing rows, as to_dict(timing=False) has them: latency-500x's verdict
+    # (not-reproduced or inconclusive) moved with the machine's load between the two runs and
+    # failed this test once.
+    out["counts"] = dict(Counter(c["verdict"] for c in out["claims"] if not c.get("timing_dependent")))
     for c in out["claims"]:
         if c.get("timing_dependent"):
             for key in ("verdict", "evidence", "worst_margin", "details", "counterexample", "states_checked",

@@ -500,6 +500,10 @@ def test_the_report_decides_by_min_hs_certified_sign_where_the_enclosure_straddl
     # Beyond the integrator's domain: the exact and rigorous answers alone, the integrator's null.
     far = intersample_report([1e200, 0.0], [0.0, 0.0], [0.0, 0.0], 1.0)
     assert far["h_integrated"] is None and far["tau_integrated"] is None and far["consistent"]
+    # A state already inside the obstacle, at rest: the minimum is the sample's own h (tau = 0), not
+    # "inside the period" (a review).
+    rest = intersample_report([0.0, 0.0], [0.0, 0.0], [0.0, 0.0], 1.0)
+    assert rest["tau"] == 0.0 and rest["verdict"] == "h < 0 at the sample itself (tau = 0) (certified)"
     assert far["verdict"] == "h >= 0 throughout (certified)"
 
 

@@ -437,3 +437,57 @@ def test_bgp_lemma2_margin_is_finite_up_to_the_float64_range() -> None:
     u = [sampled_data_filter(p, v, un, PRM, dt=dt, method="one-step") for dt in (1e50, 1e100, 1e200, 1.7e308)]
     assert all(np.allclose(x, u[0], rtol=1e-9, atol=1e-12) for x in u)
     assert u[0][0, 0] == 1.0 and 0 < u[0][0, 1] < 1e-10  # v . u > 0 required by the slack on the tau^3 row
+
+
+@pytest.mark.parametrize("method", ["z-margin", "bgp-thm3", "bgp-cor3", "none-rate"])
+def test_a_tiny_period_keeps_the_rate_rows_finite_and_the_constraint_met(method: str) -> None:
+    # b = -c1 - z0/T + nu: at dt = 2e-308 z0_mag / T overflowed and b was +inf (at 1e-310 inf - inf =
+    # NaN), so a state whose exact constraint is met by every command (b ~ -1.5e308) was reported
+    # infeasible (a review). The overflowing rows are now divided by a power of two.
+    p, v, un = np.array([[2.0, 0.0]]), np.array([[0.0, 0.5]]), np.array([[-1.0, 0.3]])
+    for dt in (1e-300, 1e-307, 2e-308, 1e-310, 5e-324):
+        a, b = sampled_data_constraints(p, v, PRM, dt=dt, method=method)
+        assert np.isfinite(a).all() and np.isfinite(b).all() and (b < 0).all(), (dt, a, b)
+        assert sampled_data_feasible(p, v, PRM, dt=dt, method=method).all(), dt
+        assert (sampled_data_filter(p, v, un, PRM, dt=dt, method=method) == un).all(), dt  # inactive
+    # Rows that do not overflow keep their bits: a is A.
+    a, _ = sampled_data_constraints(p, v, PRM, dt=1e-300, method=method)
+    assert (a[:, 0] == ecbf_constraint(p, v, PRM)[0]).all()
+    # A state with z0 < 0 (outside S2: h > 0, moving in fast) needs b ~ +|z0| / T: still infeasible.
+    q, w = np.array([[1.5, 0.0]]), np.array([[-3.0, 0.0]])
+    for dt in (2e-308, 5e-324):
+        assert not sampled_data_feasible(q, w, PRM, dt=dt, method=method).any(), dt
+
+
+@pytest.mark.parametrize("method", MARGINS)
+def test_a_state_gets_the_same_bits_alone_and_in_a_batch(method: str) -> None:
+    # The one-step rows were sums by matmul / einsum, whose kernels and summation order depend on the
+    # operands' shapes: a state's command alone differed in the last bit from the same state in a
+    # batch (a review: the first state below, 4 of 2,000 random states), and montecarlo.trajectory()
+    # did not reproduce the CLI's trial.
+    g = np.random.default_rng(0)
+    th = g.uniform(0, 2 * np.pi, 300)
+    P = np.c_[np.cos(th), np.sin(th)] * g.uniform(1.0, 3, 300)[:, None]
+    V, UN = g.uniform(-2, 2, (300, 2)), g.uniform(-6, 6, (300, 2))
+    P[0], V[0], UN[0] = ([-1.5690123592963754, 1.9752353332886392], [0.2819276676344882, -0.9567706067899007],
+                         [5.747661035430527, -0.32240415562380687])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        batch = sampled_data_filter(P, V, UN, PRM, dt=0.1, method=method)
+        alone = np.array([sampled_data_filter(P[i], V[i], UN[i], PRM, dt=0.1, method=method) for i in range(300)])
+    assert batch.view(np.int64).tolist() == alone.view(np.int64).tolist()
+
+
+def test_the_several_obstacle_one_step_filter_gets_the_same_bits_alone_and_in_a_batch() -> None:
+    from cbfverify.multi import Obstacle
+    from cbfverify.sampled_data import multi_sampled_data_filter
+
+    obs = [Obstacle((0.0, 0.0), 1.0), Obstacle((1.5, 1.2), 0.5), Obstacle((-0.5, 2.2), 0.7)]
+    g = np.random.default_rng(1)
+    P, V, UN = g.uniform(-2.5, 2.5, (400, 2)), g.uniform(-2, 2, (400, 2)), g.uniform(-6, 6, (400, 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        batch = multi_sampled_data_filter(P, V, UN, obs, dt=0.1, method="one-step")
+        alone = np.array([multi_sampled_data_filter(P[i], V[i], UN[i], obs, dt=0.1, method="one-step")
+                          for i in range(400)])
+    assert batch.view(np.int64).tolist() == alone.view(np.int64).tolist()
