@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from cbfverify import FilterParams
+from cbfverify import FilterParams, safety_filter
 from cbfverify.cli import main
 from cbfverify.conformance import (
     CLASSES,
@@ -277,6 +277,29 @@ def test_scene_tolerance_covers_another_correct_saturation_and_no_more(obs):
     assert ok.passed, ok.summary()
     bad = check_filter(_scene_filter(2.0**-40), states=3_000, problem=prob)
     assert not bad.passed and bad.failures > 100, bad.summary()  # "noise-level": 1e-12 relative
+
+
+@pytest.mark.parametrize("radii", [(1.0, 1.0000001), (1.0, float(np.nextafter(1.0, 2.0)))])
+def test_a_correct_float_filter_conforms_on_concentric_obstacles(radii):
+    # A review: the exact QP on the float A_k, b_k (and a brute-force filter) failed 12-98 states
+    # of ~3,900 at up to 4.1x the tolerance on two concentric obstacles: the reference solves such
+    # states exactly, and its bound was the final rounding alone, not the float evaluation of
+    # (11)-(12) that every float filter makes. The larger disk's half-plane implies the other's
+    # (same A, larger b), so safety_filter with it alone is a correct filter of the scene.
+    obs = (Obstacle((0.0, 0.0), radii[0]), Obstacle((0.0, 0.0), radii[1]))
+
+    def larger_alone(p, v, u, centers, radii_):
+        return safety_filter(p, v, u, FilterParams(obstacle_center=tuple(centers[1]), obstacle_radius=radii_[1]))
+
+    def smaller_alone(p, v, u, centers, radii_):  # wrong where the larger disk's constraint binds
+        return safety_filter(p, v, u, FilterParams(obstacle_center=tuple(centers[0]), obstacle_radius=radii_[0]))
+
+    prob = Problem(obstacles=obs)
+    ok = check_filter(larger_alone, states=5_000, problem=prob)
+    assert ok.passed, ok.summary()
+    if radii[1] - radii[0] > 1e-9:  # a 1-ulp larger radius is within every float filter's error
+        bad = check_filter(smaller_alone, states=5_000, problem=prob)
+        assert not bad.passed, bad.summary()
 
 
 def test_a_far_obstacle_of_the_scene_does_not_make_ordinary_states_extreme():

@@ -387,3 +387,23 @@ def test_the_field_study_refuses_parameters_beyond_its_range_up_front(args, name
     with pytest.raises(InvalidArgument, match="outside"):
         run_field_study(draw_field_trials(2, 0, Protocol(horizon=0.3), SQUEEZE),
                         Protocol(horizon=0.3, params=__import__("cbfverify").FilterParams(lam=1e100)), SQUEEZE)
+
+
+def test_a_collision_is_blamed_on_the_hit_obstacles_start_not_anothers() -> None:
+    # A review: in a scene of 20 overlapping obstacles (seed 4, trial 8) the sequential row hits
+    # obstacle 7, which starts inside its S2 (z_7(0) = 1.75), after violating its half-plane on 171
+    # steps; only obstacle 2 starts outside its S2, and the collision was filed under
+    # outside-second-order-set ("z_k(0) < 0 for some k"). Obstacle k's invariance uses no other
+    # obstacle's data: the cause is now the hit obstacle's.
+    from pathlib import Path
+
+    scene = scene_from_dict(json.loads((Path(__file__).parent / "scene_20_overlapping.json").read_text()))
+    trial = TrialSet(np.array([[-1.3891032348152503, 0.6486473905800114]]),
+                     np.array([[-0.2575381150536369, -0.4555923798246303]]),
+                     np.array([[4.602376420138682, 1.0259135265209913]]))
+    row = next(r for r in default_field_rows() if r.name == "sequential")
+    (att,) = attribute_field(trial, Protocol(), scene, row, [0])
+    z0 = att.facts["z0"]
+    assert att.facts["hit"] == 7 and z0[7] > 0 and any(z < 0 for z in z0), att.facts
+    assert not att.facts["z0_negative"] and att.primary == "constraint-violated", (att.primary, att.causes)
+    assert att.facts["violated_steps"] > 0 and att.recheck(Protocol())

@@ -39,7 +39,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfverify import _canary, _kernels, rounding
+from cbfverify import _canary, _kernels, formulas, rounding
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
 from cbfverify.filters import safety_filter, saturate
@@ -351,7 +351,15 @@ def _multi_reference(problem: Problem, p: FloatArray, v: FloatArray, u: FloatArr
             res = multi.multi_filter(p[idx], v[idx], u[idx], obstacles, mprm, norm_bound=problem.name == "joint")
         feasible[idx] = res.feasible
         expected[idx] = res.u
-        bound[idx] = res.error_bound
+        # The reference's own error, or where larger (a state it solved exactly) how far the float
+        # evaluation of (11)-(12), which every float implementation makes, moves the minimiser.
+        fe = np.flatnonzero(res.feasible)
+        data = np.zeros(len(idx))
+        if len(fe):
+            data[fe] = _data_bound(p[idx[fe]], v[idx[fe]], res.u[fe], res.active[fe], res.norm_active[fe],
+                                   obstacles, mprm, joint=problem.name == "joint",
+                                   extra=_box_rows(box) if box is not None else None)
+        bound[idx] = np.maximum(res.error_bound, data)
         if box is None:
             # error_bound takes the float sat(u_nom) as the problem's data; an implementation that
             # saturates another way (hypot, a quotient taken once, extended precision) starts from
@@ -375,6 +383,77 @@ def _multi_reference(problem: Problem, p: FloatArray, v: FloatArray, u: FloatArr
     return Reference(judged=judged, beyond=~ok, infeasible=ok & ~feasible, expected=expected,
                      bound=np.where(judged, bound, np.nan), alternative=np.full((n, 2), np.nan),
                      alt_bound=np.full(n, np.nan), target=target, safeguard=safeguard, props=None)
+
+
+def _data_bound(p: FloatArray, v: FloatArray, u: FloatArray, active: BoolArray, norm_active: BoolArray,
+                obstacles: Sequence[Obstacle], prm: FilterParams, *, joint: bool,
+                extra: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:
+    r"""How far the roundings of (11)-(12) that every float implementation makes can move the minimiser ``u``.
+
+    ``MultiFilterResult.error_bound`` bounds the reference's own error against the exact minimiser
+    of the problem whose data are the exact values of (11)-(12) at the float inputs. Where the
+    reference solved a state exactly that is the final rounding alone, while a float
+    implementation evaluates :math:`A_k, b_k` in float64 and solves *that* problem: a correct
+    filter then differed from the reference by up to :math:`\gamma B_k/\|A_k\|` (a review:
+    concentric obstacles of radii 1 and 1.0000001, 12 of 3,868 states failing at 4.1x the
+    tolerance). This is that distance to first order, by :mod:`cbfverify.multi`'s candidate radii
+    at ``u``'s active structure: the lines tight at ``u`` or within their data error of it
+    (``near``), each moving by :math:`s_k = (\gamma_{12} B_k + 4u\|A_k\|_1\|u\|_1)/\|A_k\|`; a vertex of two
+    of them by :math:`(s_i + s_j)/\sin\theta` (pairs whose determinant is within its rounding of 0
+    skipped: parallel in float, one line decides); with the disk (``joint``) a chord end, and the
+    fixed rows of ``extra`` (a box: exact data) move by 0. The reference's bound is the larger of
+    this and its own ``error_bound``.
+    """
+    uu = rounding.UNIT_ROUNDOFF
+    gb = rounding.gamma(12)
+    c = np.array([o.center for o in obstacles], dtype=np.float64)
+    r = np.array([o.radius for o in obstacles], dtype=np.float64)
+    dx, dy = p[:, 0:1] - c[None, :, 0], p[:, 1:2] - c[None, :, 1]
+    vx, vy = v[:, 0:1], v[:, 1:2]
+    ux, uy = u[:, 0:1], u[:, 1:2]
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        ax, ay, b = formulas.ecbf_coefficients(dx, dy, vx, vy, prm.lam, r[None, :])
+        ax, ay = ax * np.ones_like(dy), ay * np.ones_like(dx)
+        bs = rounding.b_error_bound(dx, dy, vx, vy, prm.lam, r[None, :]) / rounding.gamma(9)
+        guarded = ax * ax + ay * ay >= prm.eps
+        if extra is not None:  # exact rows (a box): appended, with no data error (bs = 0)
+            n, m = len(p), len(extra[1])
+            ax = np.concatenate([ax, np.broadcast_to(extra[0][None, :, 0], (n, m))], axis=1)
+            ay = np.concatenate([ay, np.broadcast_to(extra[0][None, :, 1], (n, m))], axis=1)
+            b = np.concatenate([b, np.broadcast_to(extra[1][None, :], (n, m))], axis=1)
+            bs = np.concatenate([bs, np.zeros((n, m))], axis=1)
+            guarded = np.concatenate([guarded, np.ones((n, m), bool)], axis=1)
+            active = np.concatenate([active, np.zeros((n, m), bool)], axis=1)
+        a1 = np.abs(ax) + np.abs(ay)
+        e_data = gb * bs + 4 * uu * a1 * (np.abs(ux) + np.abs(uy)) * (bs > 0)
+        na = np.sqrt(ax * ax + ay * ay)
+        res = b - (ax * ux + ay * uy)
+        near = guarded & (active | (np.abs(res) <= 4 * (e_data + 8 * uu * (np.abs(ax * ux) + np.abs(ay * uy)))))
+        shift = np.where(near, e_data / np.where(na > 0, na, 1.0), 0.0)
+        out = shift.max(axis=1, initial=0.0)
+        for i in np.flatnonzero(near.sum(axis=1) >= 2):
+            ks = np.flatnonzero(near[i])
+            for m, ki in enumerate(ks):
+                for kj in ks[m + 1:]:
+                    det = ax[i, ki] * ay[i, kj] - ay[i, ki] * ax[i, kj]
+                    det_err = 8 * uu * (abs(ax[i, ki] * ay[i, kj]) + abs(ay[i, ki] * ax[i, kj]))
+                    if not abs(det) > det_err:
+                        continue  # parallel in float: a vertex no float filter forms
+                    vb = ((shift[i, ki] + shift[i, kj]) * na[i, ki] * na[i, kj]
+                          + 8 * uu * (abs(b[i, ki]) * a1[i, kj] + abs(b[i, kj]) * a1[i, ki])) / abs(det)
+                    out[i] = max(out[i], vb)
+        if joint:
+            # A chord end: the line's distance to 0 moves by s + 4u|beta|, the half-chord with it.
+            U = prm.u_max
+            beta = np.abs(b) / np.where(na > 0, na, 1.0)
+            sb = (gb * bs + 4 * uu * a1 * U) / np.where(na > 0, na, 1.0)
+            dbeta = sb + 4 * uu * beta
+            tau = np.sqrt(np.maximum(U * U - beta * beta, 0.0))
+            dtau2 = 2 * beta * dbeta + dbeta * dbeta + 8 * uu * (U * U + beta * beta)
+            dtau = np.where(tau > 0, np.minimum(np.sqrt(dtau2), dtau2 / np.where(tau > 0, tau, 1.0)), np.sqrt(dtau2))
+            chord = np.where(near & norm_active[:, None], dbeta + dtau + 8 * uu * (beta + tau + U), 0.0)
+            out = np.maximum(out, chord.max(axis=1, initial=0.0))
+    return np.where(np.isfinite(out), out, np.inf)
 
 
 # ---- judging the implementation's outputs -------------------------------------------------------

@@ -103,8 +103,8 @@ GOAL_TOL = 0.5
 
 #: Causes of a collision of a CBF row, in precedence order (the first that applies is primary).
 FIELD_CAUSES: dict[str, str] = {
-    "outside-second-order-set": "z_k(0) = hdot_k(0) + lam h_k(0) < 0 for some obstacle k: the start is outside the "
-    "intersection of the second-order safe sets, the theorem's hypothesis",
+    "outside-second-order-set": "z_k(0) = hdot_k(0) + lam h_k(0) < 0 for the obstacle k hit: the start is outside its "
+    "second-order safe set, the hypothesis of its invariance (the theorem's, for that obstacle)",
     "safeguard": "||A_k||^2 < eps for the obstacle hit, at a sample before the collision: its constraint was dropped "
     "(16)",
     "infeasible": "the row's problem was empty at a sample before the collision (the half-planes, or with the norm "
@@ -471,7 +471,8 @@ def attribute_field(trials: TrialSet, protocol: Protocol, scene: Scene, row: Fie
     Each trial is rerun step by step (:func:`field_trajectory`); before its first collision are
     counted the steps where the hit obstacle's safeguard fired, where the row's problem was
     empty, where the applied command violated the hit obstacle's half-plane, and where clipping
-    changed the command; :math:`z_k(0)` is evaluated for every obstacle; and the trial is rerun
+    changed the command; :math:`z_k(0)` is evaluated for every obstacle (``z0``; ``z0_negative`` is
+    the hit obstacle's sign, the cause ``outside-second-order-set``); and the trial is rerun
     under the exact zero-order hold (``discretization`` vs ``integrator``).
     """
     prm = protocol.params
@@ -499,7 +500,10 @@ def attribute_field(trials: TrialSet, protocol: Protocol, scene: Scene, row: Fie
                 zoh_col = _first_inside(tz, zoh, scene)[0] < zoh.n_steps or bool(tz.h[-1].min() < 0.0)
             facts: dict[str, Any] = {
                 "p0": p0.tolist(), "v0": v0.tolist(), "goal": g.tolist(), "first_sample_inside": k, "hit": hit,
-                "z0": z0.tolist(), "z0_negative": bool((z0 < 0).any()),
+                # The hit obstacle's alone: obstacle k's invariance argument uses no other obstacle's
+                # data (as the safeguard and violation counts are the hit obstacle's); with any k,
+                # a collision with an obstacle started inside its S2 was blamed on another's start.
+                "z0": z0.tolist(), "z0_negative": bool(z0[hit] < 0),
                 "safeguard_steps": int(np.count_nonzero(a2 < prm.eps)),
                 "infeasible_steps": int(np.count_nonzero(tr.infeasible[:upto])),
                 "violated_steps": int(np.count_nonzero(tr.violated[:upto, hit])),
