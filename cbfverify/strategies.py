@@ -22,8 +22,9 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -35,7 +36,38 @@ from cbfverify import sampling
 from cbfverify.errors import InvalidArgument
 from cbfverify.params import FilterParams
 
-__all__ = ["PARAM_RANGES", "State", "filter_params", "relative_offsets", "states", "stratum_states"]
+__all__ = ["PARAM_RANGES", "State", "filter_params", "pinned_constants", "relative_offsets", "states",
+           "stratum_states"]
+
+
+@contextlib.contextmanager
+def pinned_constants() -> Iterator[None]:
+    """Run the hypothesis searches inside without the constants hypothesis collects from loaded modules.
+
+    hypothesis (>= 6.131) draws about 5 % of its values from the literal constants of the "local"
+    modules (not the standard library, not site-packages) in ``sys.modules`` *when it draws*: a
+    seeded search then depended on which modules happened to be imported, so the same ``verify``
+    twice in one process gave another ``norm-exceedance`` search the second time (44 against 58
+    examples before the shrunk counterexample), as would an editable against a site-packages
+    install, or the user's own modules. Inside this context the pool of local constants is empty
+    (hypothesis' global constants, the same in every process, stay); on a hypothesis without that
+    machinery (its private names absent) it does nothing. Not thread-safe against a hypothesis
+    run in another thread of the same process.
+    """
+    try:
+        from hypothesis.internal.conjecture import providers
+
+        get, cache, empty = providers._get_local_constants, providers.CONSTANTS_CACHE, providers.Constants()
+        cache.cache.clear()
+    except (ImportError, AttributeError):  # another hypothesis: nothing to pin
+        yield
+        return
+    providers._get_local_constants = lambda: empty
+    try:
+        yield
+    finally:
+        providers._get_local_constants = get
+        cache.cache.clear()  # the permitted-constant tables were built from the empty pool
 
 
 class State(NamedTuple):

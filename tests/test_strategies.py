@@ -115,3 +115,34 @@ def test_extreme_parameters_never_give_a_non_finite_state(prm: FilterParams) -> 
 
     draw()
     assert len(seen) > 50
+
+
+def test_a_seeded_search_does_not_depend_on_the_modules_loaded(tmp_path, monkeypatch) -> None:
+    # hypothesis draws some values from the literal constants of the local modules loaded when it
+    # draws: the same verify twice in one process gave norm-exceedance's search 44 examples, then 58.
+    # Our searches pin that pool (strategies.pinned_constants): the same seed draws the same states
+    # after a module full of constants is imported (70 of 100 states differed without it).
+    import importlib
+    import sys
+
+    from cbfverify.checks.sweeps import _search
+    from cbfverify.params import FilterParams
+
+    seen: list[tuple[tuple[float, ...], ...]] = []
+
+    def judge(s):
+        seen.append((tuple(s.p), tuple(s.v), tuple(s.u_nom)))
+        return False, 0.0, {}
+
+    _search(FilterParams(), judge, seed=5, max_examples=100)
+    first = list(seen)
+    consts = [3.9990001, 4.0000001, 1e-300, 2.5e10, -7.25, 0.1, *(i * 0.37 for i in range(300)), *range(-50, 400, 3)]
+    (tmp_path / "cbfv_constants_probe.py").write_text("".join(f"C{i} = {x!r}\n" for i, x in enumerate(consts)))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    importlib.import_module("cbfv_constants_probe")
+    seen.clear()
+    try:
+        _search(FilterParams(), judge, seed=5, max_examples=100)
+    finally:
+        sys.modules.pop("cbfv_constants_probe", None)
+    assert len(first) == 100 and seen == first

@@ -49,7 +49,7 @@ from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter, saturate
 from cbfverify.params import FilterParams
 from cbfverify.sampling import STRATA, STRATUM_DOCS, StateBatch, sample
-from cbfverify.strategies import State, states
+from cbfverify.strategies import State, pinned_constants, states
 from cbfverify.verify import CheckContext, register_check
 
 __all__ = [
@@ -173,7 +173,8 @@ def _search(prm: FilterParams, judge: Callable[[State], tuple[bool, float, dict[
                    suppress_health_check=list(HealthCheck), report_multiple_bugs=False,
                    phases=(Phase.generate, Phase.target, Phase.shrink))
     try:
-        ex = find(states(prm, strata=strata), condition, settings=cfg, random=random.Random(seed))
+        with pinned_constants():  # independent of the modules loaded (strategies.pinned_constants)
+            ex = find(states(prm, strata=strata), condition, settings=cfg, random=random.Random(seed))
     except NoSuchExample:
         return SearchResult(calls[0], None)
     try:

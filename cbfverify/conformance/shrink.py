@@ -87,12 +87,15 @@ class Shrinker:
         from hypothesis import strategies as hst
         from hypothesis.errors import Flaky, NoSuchExample
 
+        from cbfverify.strategies import pinned_constants
+
         strat = hst.tuples(*(hst.sampled_from(candidates(st[i], self.anchor[i])) for i in range(6)))
         cfg = settings(database=None, max_examples=max_examples, deadline=None, derandomize=False,
                        phases=[Phase.generate, Phase.shrink], report_multiple_bugs=False, verbosity=Verbosity.quiet,
                        suppress_health_check=list(HealthCheck))
         try:
-            found = find(strat, self.fails, settings=cfg, random=random.Random(seed))
+            with pinned_constants():  # independent of the modules loaded (the user's among them)
+                found = find(strat, self.fails, settings=cfg, random=random.Random(seed))
         except NoSuchExample:
             return None
         except Flaky:
