@@ -1064,8 +1064,13 @@ def run_bench(config: BenchConfig | None = None, *, progress: Progress | None = 
     if base is not None:
         results = [r if r.mean_us is None else _with_ratio(r, r.mean_us / base.mean_us)  # type: ignore[operator]
                    for r in results]
-    # (15) is active where its exact answer moved the saturated command.
-    moved = np.abs(ref15 - _saturated(states.u_nom, prm.u_max)).max(axis=1) > 0
+    # (15) is active where the saturated command violates the half-space, b - A u~ > 0 (with the
+    # safeguard). Not "where the exact answer differs from the float saturate(u_nom)": the exact
+    # reference rounds the saturation once, and differed by an ulp on every saturated state, so
+    # 68 % was reported where 32 % are active (a review).
+    a_h, b_h = ecbf_constraint(states.p, states.v, prm)
+    s_h = _saturated(states.u_nom, prm.u_max)
+    moved = ((a_h * a_h).sum(axis=1) >= prm.eps) & (b_h - (a_h * s_h).sum(axis=1) > 0)
     norm_active = np.abs(ref17 - ref15).max(axis=1) > 1e-12
     info_states = {"n": len(states), "seed": cfg.seed,
                    "distribution": "p uniform in the annulus r_o..4 r_o, v in [-1.5,1.5]^2, u_nom = PD (6) "

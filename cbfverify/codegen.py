@@ -818,7 +818,7 @@ EXTRA_STRATA: tuple[str, ...] = ("centre-huge-speed",)
 
 
 def extra_strata(n: int, rng: np.random.Generator, params: FilterParams | None = None) -> dict[str, Any]:
-    """States where the generated C and the kernel once disagreed, ``n`` of each (issue 14 item 5).
+    """States where the generated C and the kernel once disagreed, ``n`` of each (issue 14 item 5, a review).
 
     ``centre-huge-speed``: positions within ``1e-8 r .. 1e-2 r`` of the centre (the
     safeguard mostly off), speeds ``1e140 .. 1e154`` in a random direction and, half
@@ -842,7 +842,15 @@ def extra_strata(n: int, rng: np.random.Generator, params: FilterParams | None =
     u = rng.uniform(-3.0, 3.0, (n, 2)) * prm.u_max
     p = d + np.array([ox, oy])
     goal = rng.uniform(-6.0, 6.0, (n, 2))
-    return {"centre-huge-speed": StateBatch("centre-huge-speed", p, v, u, goal)}
+    # ``signed-zeros``: components drawn from +-0.0 and a few dyadic values, so that the sign of a
+    # zero difference and product is exercised (a review: casadi folds py - (-0.0) into py, so
+    # with a centre component -0.0 the C returned -0.0 where the reference has +0.0).
+    vals = np.array([0.0, -0.0, 1.5, -1.5, 2.25, -0.75])
+    pz = rng.choice(vals, (n, 2))
+    vz = rng.choice(vals, (n, 2))
+    uz = rng.choice(vals, (n, 2)) * prm.u_max
+    return {"centre-huge-speed": StateBatch("centre-huge-speed", p, v, u, goal),
+            "signed-zeros": StateBatch("signed-zeros", pz, vz, uz, goal)}
 
 
 def compare_with_reference(cfilter: CFilter, rng: np.random.Generator, *, per_stratum: int = 1000) -> Comparison:

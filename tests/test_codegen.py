@@ -181,6 +181,26 @@ def test_every_variant_is_in_the_source():
         assert symbol in src
 
 
+def test_a_library_its_self_check_refuses_refutes_the_codegen_row_instead_of_an_error(tmp_path):
+    # A review: at u_max = 1 casadi rewrites u_x * (1 / m) as u_x / m (one rounding where the reference
+    # has two), c_filter's self-check refuses the library, and `verify --check latency --u-max 1`
+    # ended with a toolkit error and no row at all (its timing row lost too). The row is refuted now.
+    from cbfverify.checks import latency
+    from cbfverify.errors import VerificationError
+    from cbfverify.verify import CheckContext
+
+    prm = FilterParams(u_max=1.0)
+    try:
+        codegen.c_filter(prm, directory=tmp_path)
+    except VerificationError:
+        pass
+    else:  # pragma: no cover - a casadi that no longer folds the quotient
+        pytest.skip("this casadi's C equals the reference at u_max = 1")
+    row = latency._codegen_claim(CheckContext(seed=1, quick=True, params=prm))
+    assert row.verdict == "refuted" and "self-check" in row.evidence and row.counterexample is not None
+    assert row.recheck is not None and row.recheck(row)
+
+
 def test_codegen_row_confirms_every_variant_and_refutes_a_broken_filter(monkeypatch, tmp_path):
     from cbfverify.checks import latency
     from cbfverify.verify import CheckContext

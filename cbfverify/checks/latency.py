@@ -34,7 +34,8 @@ from typing import Any
 
 from cbfverify import bench, codegen, stats
 from cbfverify.claims import Claim
-from cbfverify.errors import InvalidArgument
+from cbfverify.errors import InvalidArgument, VerificationError
+from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
 
 __all__ = ["FACTOR", "PAPER_CLOSED_FORM_US", "PAPER_OSQP_US", "RUNS", "RUNS_QUICK", "TARGET", "latency_claim"]
@@ -121,6 +122,15 @@ def _rechecker(cmp: codegen.Comparison, cf: codegen.CFilter) -> Callable[[Claim]
     return recheck
 
 
+def _refused_again(params: FilterParams) -> bool:
+    """Whether :func:`cbfverify.codegen.c_filter` still refuses the library for ``params`` (the row's recheck)."""
+    try:
+        codegen.c_filter(params)
+    except VerificationError:
+        return True
+    return False
+
+
 def _median_ratio(result: bench.BenchResult) -> float | None:
     try:
         a, b = result.method("osqp-fresh").stat("p50"), result.method(bench.BASELINE).stat("p50")
@@ -159,7 +169,19 @@ def check_latency(ctx: CheckContext) -> list[Claim]:
 def _codegen_claim(ctx: CheckContext) -> Claim:
     """``codegen-c-equals-reference``: every batch loop this CPU runs equals safety_filter bit for bit."""
     per = 300 if ctx.quick else 2000
-    first = codegen.c_filter(ctx.params)
+    common = {"id": "codegen-c-equals-reference", "kind": "universal", "subject": "toolkit",
+              "statement": "the casadi-generated C filter (cbfverify.codegen) equals safety_filter bit for bit"}
+    try:
+        first = codegen.c_filter(ctx.params)
+    except VerificationError as err:
+        # The library's own self-check (13 canary states) found a state where it differs, and
+        # c_filter refused it: that is this row's answer, refuted, not a toolkit error (at
+        # u_max = 1 casadi rewrites u_x * (1 / m) as u_x / m, one rounding where the reference
+        # has two; the whole latency check, its timing row too, used to end in an error).
+        return Claim(verdict="refuted", method="the library's self-check on the canary states (cbfverify._canary) "
+                     "before any use", states_checked=13, evidence=f"refused by its self-check: {err}",
+                     counterexample={"self_check": str(err)}, details={"refused": True},
+                     recheck=lambda _claim: _refused_again(ctx.params), **common)  # type: ignore[arg-type]
     states, mismatches = 0, 0
     per_variant: dict[str, dict[str, int]] = {}
     failed: tuple[codegen.Comparison, codegen.CFilter] | None = None
@@ -177,12 +199,11 @@ def _codegen_claim(ctx: CheckContext) -> Claim:
     shown = failed or last  # the comparison whose first mismatch (if any) the row carries
     assert shown is not None  # runnable always holds the baseline loop
     return Claim(
-        id="codegen-c-equals-reference", kind="universal",
-        statement="the casadi-generated C filter (cbfverify.codegen) equals safety_filter bit for bit",
+        **common,  # type: ignore[arg-type]
         verdict="confirmed" if failed is None else "refuted",
         method=f"bitwise comparison on sample_all ({per} states per stratum) for each batch loop this CPU runs "
                f"({variants}), {' '.join(codegen.CFLAGS)}",
-        states_checked=states, subject="toolkit",
+        states_checked=states,
         evidence=f"bitwise equal on every state, loops {variants}" if failed is None else
         f"{mismatches} of {states} states differ (first in the {failed[1].variant} loop, "
         f"max |diff| {failed[0].max_abs_diff:.3g})",
