@@ -511,7 +511,8 @@ def test_skipped_attribution_is_null_not_zero_counts(monkeypatch: pytest.MonkeyP
     assert doc["attribution"] is None and doc["attribution_all"] is None and doc["attribution_examples"] is None
     assert_valid("montecarlo", doc)
     text = mc.summary_text(exp)
-    assert f"failure attribution: not run (--no-attribution); the filter's {exp.rate('filter').collisions}" in text
+    assert ("failure attribution: not run (attribution=False / --no-attribution); the filter's "
+            f"{exp.rate('filter').collisions}") in text
     # a run whose attribution finished keeps the counts (every cause, zeros included)
     ran = mc.run_experiment(mc.TrialSet(np.array([[-4.0, 0.5]]), np.zeros((1, 2)), np.array([[5.0, 0.0]])), SHORT)
     assert ran.attributed and mc.experiment_json(ran)["attribution"] == dict.fromkeys(mc.CAUSES, 0)
@@ -538,7 +539,7 @@ def test_cli_no_attribution_json_says_not_run(tmp_path, capsys) -> None:  # type
     doc = json.loads(js.read_text())
     assert doc["attribution"] is None and doc["attribution_all"] is None
     assert_valid("montecarlo", doc)
-    assert "failure attribution: not run (--no-attribution)" in capsys.readouterr().out
+    assert "failure attribution: not run (attribution=False / --no-attribution)" in capsys.readouterr().out
 
 
 def test_cli_json_and_csv_on_one_file_refused(tmp_path, capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]

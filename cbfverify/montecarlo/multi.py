@@ -727,7 +727,7 @@ def field_summary_text(exp: FieldExperiment) -> str:
         lines.append(f"{name:12s} {cell(s['collisions']):>22s} {cell(s['stalls']):>22s} "
                      f"{cell(s['infeasible_trials']):>22s} {cell(s['violation_trials']):>22s}")
     if not exp.attributed:
-        lines.append("causes: not attributed (the attribution did not run, --no-attribution)")
+        lines.append("causes: not attributed (the attribution did not run: attribution=False / --no-attribution)")
     for name in exp.results:
         counts = {k: v for k, v in exp.attribution_counts(name).items() if v}
         if counts:

@@ -165,8 +165,8 @@ def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str
         lines.append("  " + mt.statement)
     if not exp.attributed:
         lines.append("failure attribution: not run"
-                     + (" (--no-attribution, or interrupted before it finished)" if exp.interrupted
-                        else " (--no-attribution)")
+                     + (" (attribution=False / --no-attribution, or interrupted before it finished)" if exp.interrupted
+                        else " (attribution=False / --no-attribution)")
                      + f"; the filter's {exp.rate('filter').collisions} collision(s) have no cause assigned")
     elif exp.attributions:
         counts = {k: v for k, v in exp.attribution_counts().items() if v}
