@@ -40,7 +40,7 @@ it. States are drawn so that the polygon problem is feasible (see :func:`bench_s
 
 Exact references
 ----------------
-(15): the closed form (14)/(16) evaluated at 256 bits and rounded once
+(15): the closed form (13), (14)/(16), correctly rounded from its exact value
 (:func:`cbfverify._fallback.filter_state`). (17): :func:`joint_projection`, the
 closed-form projection of :math:`\\tilde u` onto half-space ∩ disk, at 256 bits.
 
@@ -213,7 +213,7 @@ def bench_states(n: int, rng: np.random.Generator, params: FilterParams | None =
 def exact_halfspace(states: BenchStates, params: FilterParams) -> NDArray[np.float64]:
     r"""The exact solution of (15) at :math:`\\tilde u = \\operatorname{sat}(u_{nom})`, with safeguard (16).
 
-    Computed at 256 bits and rounded once to float64.
+    Correctly rounded from the exact value (:func:`cbfverify._fallback.filter_state`).
     """
     return np.array([_fallback.filter_state(states.p[i], states.v[i], states.u_nom[i], params)
                      for i in range(len(states))], dtype=np.float64).reshape(-1, 2)
@@ -737,7 +737,8 @@ class MethodResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON entry of this method."""
-        ref = {"15": "exact solution of (15) at 256 bits", "17": "exact solution of (17) (joint_projection, 256 bits)"}
+        ref = {"15": "exact solution of (15), correctly rounded",
+               "17": "exact solution of (17) (joint_projection, 256 bits)"}
         d: dict[str, Any] = {"id": self.id, "description": self.description, "problem": f"({self.problem})",
                              "kind": self.kind, "skipped": self.skipped}
         for s in ("mean", "std", "p50", "p99", "max", "min"):

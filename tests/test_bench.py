@@ -389,6 +389,16 @@ def test_cli_figure_in_a_missing_folder_is_refused_as_every_file_option(tmp_path
     assert "empty path" in _usage(["--json", ""], capsys)
 
 
+def test_cli_figure_without_a_suffix_is_a_directory_created_if_missing(tmp_path):
+    # A review: --figure newdir (no trailing slash) was refused ("give a file ending in .png, ...")
+    # although --help says a directory is created if missing; a name without a suffix is no figure file.
+    from cbfverify.cli.bench import figure_files, figure_path
+
+    d = tmp_path / "newfigdir"
+    assert figure_files(str(d))["--figure"] == d / "latency.png"
+    assert figure_path(str(d)) == d / "latency.png" and d.is_dir()
+
+
 def test_min_seconds_stops_at_max_timed_calls_and_the_estimate_counts_with_it(monkeypatch):
     # --min-seconds 1000 announced "estimated 1002 s" and stopped after 6 s at an undocumented
     # 10,000 passes; the bound is MAX_TIMED_CALLS calls (the latencies are all kept), in the estimate too.

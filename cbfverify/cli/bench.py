@@ -92,11 +92,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def _is_dir_form(text: str) -> bool:
-    """Whether ``--figure TEXT`` names a directory (a trailing separator, or an existing directory).
+    """Whether ``--figure TEXT`` names a directory: a trailing separator, an existing directory, or no suffix.
 
-    Not ``''``, which :class:`~pathlib.Path` reads as the current directory: it is refused as an empty path.
+    A name without a suffix cannot be a figure file (.png, .svg, .pdf): ``--figure newdir`` was
+    refused although ``--help`` says a directory is created if missing (a review). Not ``''``,
+    which :class:`~pathlib.Path` reads as the current directory: it is refused as an empty path.
     """
-    return bool(text) and (text.endswith(("/", os.sep)) or Path(text).is_dir())
+    return bool(text) and (text.endswith(("/", os.sep)) or Path(text).is_dir() or Path(text).suffix == "")
 
 
 def figure_files(text: str) -> dict[str, Path]:
