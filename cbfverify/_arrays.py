@@ -100,7 +100,10 @@ def real_scalar(name: str, value: object, *, error: type[InvalidArgument] = Inva
     float64 range raises ``error``.
     """
     what = "a positive finite number" if positive else "a finite number"
-    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+    if isinstance(value, bool | np.bool_):
+        # Named: "lam=True must be a positive finite number" read as if True were out of range.
+        raise type_error(f"{name}={_short(value)} is a boolean; it must be {what}")
+    if not isinstance(value, numbers.Real):
         raise type_error(f"{name}={_short(value)} must be {what}")
     try:
         x = float(value)

@@ -84,3 +84,11 @@ def test_resolve_params() -> None:
     assert resolve_params(p) is p
     with pytest.raises(InvalidType, match="params"):
         resolve_params({"lam": 2.0})
+
+
+@pytest.mark.parametrize("field_", ["lam", "u_max", "obstacle_radius", "eps"])
+def test_a_boolean_parameter_is_named_a_boolean(field_: str) -> None:
+    # A review: FilterParams(lam=True) said "lam=True must be a positive finite number", as if the
+    # value were out of range; True is 1 to Python, and a boolean here is a mistake.
+    with pytest.raises(InvalidParameter, match=rf"^{field_}=True is a boolean; it must be a positive finite number"):
+        FilterParams(**{field_: True})
