@@ -250,8 +250,11 @@ def test_no_hypothesis_folder_in_the_working_directory(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert list(work.iterdir()) == []
-    # The check does use hypothesis' storage; it went to the user cache directory.
-    assert (tmp_path / "cache" / "cbfverify" / "hypothesis").is_dir()
+    # Whatever hypothesis stores goes to the user cache directory. (Its constants cache, written when
+    # it scanned the loaded modules for constants, was the one file a verify run made; our searches
+    # now run with that pool pinned empty, strategies.pinned_constants, so it writes nothing.)
+    stored = tmp_path / "cache" / "cbfverify" / "hypothesis"
+    assert not stored.exists() or stored.is_dir()
 
 
 # ---- the other subcommands' outputs ---------------------------------------------------------------

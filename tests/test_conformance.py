@@ -276,6 +276,26 @@ def test_a_filter_that_raises_on_every_batch_does_not_conform():
     assert "RuntimeError: batched call not supported" in rep.counterexample.raised
 
 
+def test_a_scalar_filter_that_raises_on_some_states_fails_those_states_alone():
+    # A review: a scalar port correct everywhere but at p = p_o exactly (mu computed before the
+    # safeguard: ZeroDivisionError) had 993 of 1,000 states failed as "raised in a batch", classified
+    # batch-dependent. A scalar filter is called one state at a time: only the raising states fail.
+    sf = scalar_filter(PRM)
+
+    def centre_shy(px, py, vx, vy, ux, uy):
+        if px == 0.0 and py == 0.0:
+            raise ZeroDivisionError("float division by zero")
+        return sf(px, py, vx, vy, ux, uy)
+
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-3, 3, (60, 2))
+    p[::10] = 0.0  # 6 states at the centre
+    v, u = rng.uniform(-1, 1, (60, 2)), rng.uniform(-3, 3, (60, 2))
+    rep = check_states(centre_shy, p, v, u, PRM, scalar=True)
+    assert rep.failures == 6 and rep.classification != "batch-dependent", rep.summary()
+    assert "ZeroDivisionError" in rep.counterexample.raised and "in a batch" not in rep.counterexample.raised
+
+
 def test_a_batch_that_raises_without_its_raising_states_fails_them_too():
     # Raises near the centre (for the whole batch, as vectorised code does) and on any batch of
     # more than 4 states: the batch of the states that answer alone raises too, so they fail.

@@ -232,10 +232,15 @@ class Runner:
                 raised[i] = f"{type(err).__name__}: {err}"
         alone = [i for i in range(n) if raised[i] is None]
         n_batch = n
-        if alone and len(alone) < n and not self.scalar:
+        if alone and len(alone) < n and self.scalar:
+            # A scalar filter's batch is this module's loop over its states, one call each: a state
+            # that raises alone explains the loop's exception, and the others are judged on their
+            # own answers (they were all failed as "raised in a batch", batch-dependent: a review,
+            # 993 of 1,000 states failed for the 65 at the obstacle's centre).
+            alone = []
+        elif alone and len(alone) < n:
             # Some states raise alone: does the batch of the others answer? (Then the batch's
-            # exception was theirs. A scalar filter's batch is this module's loop over its states:
-            # nothing to ask.)
+            # exception was theirs.)
             idx = np.array(alone)
             try:
                 with np.errstate(all="ignore"):
