@@ -394,6 +394,24 @@ def test_c_reference_passes_and_broken_fails(c_libs):
     assert check_filter(c_filter(c_libs["ref_filter"], "cbf_filter", prm), prm, states=5_000).passed
 
 
+def test_a_c_filter_that_writes_into_its_params_is_named(tmp_path):
+    # A review: a correct C port that wrote lam = 99 into its (const) params after each call was
+    # judged on later calls with lam = 99, and its counterexample did not reproduce alone. Each call
+    # gets a fresh copy now, and a write into it is the call's error, naming params (on the probe
+    # batch: a usage error).
+    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if cc is None:
+        pytest.skip("no C compiler (cc, gcc or clang) on PATH")
+    lib = tmp_path / "libwrites_params.so"
+    subprocess.run([cc, "-O2", "-fPIC", "-shared", str(C_DIR / "writes_params.c"), str(C_DIR / "ref_filter.c"),
+                    "-o", str(lib), "-lm"], check=True, capture_output=True)
+    f = c_filter(lib, "cbf_filter_writes_params", PRM)
+    with pytest.raises(RuntimeError, match=r"wrote into params .*\[1\.0, 2\.0.* became \[99\.0"):
+        f(np.array([[3.0, 0.5]]), np.array([[0.0, 0.0]]), np.array([[1.0, 0.0]]))
+    with pytest.raises(InvalidArgument, match="wrote into params"):  # the probe batch: a usage error, exit 2
+        check_filter(f, PRM, states=2_000, shrink=False)
+
+
 def test_c_load_errors(c_libs, tmp_path):
     with pytest.raises(InvalidArgument, match="cannot load"):
         c_filter(tmp_path / "missing.so", "cbf_filter")

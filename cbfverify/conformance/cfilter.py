@@ -99,14 +99,20 @@ def c_filter(library: str | os.PathLike[str], symbol: str, params: FilterParams 
     cfun.argtypes = [dptr, dptr, dptr, dptr, ctypes.c_size_t, dptr]
     cfun.restype = None
     ox, oy = prm.obstacle_center
-    cparams = (ctypes.c_double * 6)(prm.lam, prm.u_max, ox, oy, prm.obstacle_radius, prm.eps)
+    values = (prm.lam, prm.u_max, ox, oy, prm.obstacle_radius, prm.eps)
 
     def call(p: FloatArray, v: FloatArray, u_nom: FloatArray) -> FloatArray:
         pa, va, ua = (np.ascontiguousarray(x, dtype=np.float64) for x in (p, v, u_nom))
         n = pa.shape[0]
         out = np.zeros((n, 2))
+        # A fresh copy per call: a function that wrote into params (a const pointer) ran every later
+        # call with its own values, and its counterexamples did not reproduce (a review).
+        cparams = (ctypes.c_double * 6)(*values)
         cfun(pa.ctypes.data_as(dptr), va.ctypes.data_as(dptr), ua.ctypes.data_as(dptr),
              out.ctypes.data_as(dptr), n, cparams)
+        if tuple(cparams) != values:  # finite values: == compares them exactly
+            raise RuntimeError(f"the C function wrote into params (const double *): {list(values)} became "
+                               f"{list(cparams)}")
         return out
 
     call.__qualname__ = f"{os.path.basename(path)}:{symbol}"
