@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from cbfverify.conformance.cfilter import c_filter, flushes_subnormals
 from cbfverify.errors import FilterUnderTestError, InvalidArgument, InvalidShape, InvalidType
+from cbfverify.output import counted
 from cbfverify.params import FilterParams
 
 FloatArray = NDArray[np.float64]
@@ -255,7 +256,7 @@ class Runner:
                 n_batch = len(alone)
         for i in alone:
             out[i] = np.nan
-            raised[i] = f"raised in a batch of {n_batch} states, not alone: {batch_error}"
+            raised[i] = f"raised in a batch of {counted(n_batch, 'state')}, not alone: {batch_error}"
         return out, raised
 
 
@@ -446,7 +447,7 @@ class IsolatedCaller:
     def __call__(self, p: FloatArray, v: FloatArray, u: FloatArray,
                  extra: tuple[Any, ...] = ()) -> tuple[FloatArray, list[str | None]]:
         """Outputs ``(n, 2)`` (NaN where it raised) and the exception per state (``None`` where none)."""
-        reply = self._ask(("call", p, v, u, extra), f"on a batch of {p.shape[0]} states")
+        reply = self._ask(("call", p, v, u, extra), f"on a batch of {counted(p.shape[0], 'state')}")
         return reply[1], reply[2]
 
     def _kill(self) -> None:
