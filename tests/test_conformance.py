@@ -775,13 +775,18 @@ def test_a_filter_wrong_only_on_small_calls_does_not_conform(small: int) -> None
 
 
 def test_the_call_sizes_cover_every_state_once() -> None:
-    from cbfverify.conformance.sweep import SMALL_CALLS, _call_chunks
+    from cbfverify.conformance.sweep import RAMP_CALLS, SMALL_CALLS, _call_chunks
 
     for n, bs in ((0, 8), (3, 8), (20, 8), (20, 2), (5000, 1024)):
         calls = _call_chunks(np.arange(n), bs)
         assert np.array_equal(np.concatenate(calls) if calls else np.arange(0), np.arange(n))
         assert all(1 <= len(c) <= bs for c in calls)
         assert [len(c) for c in calls[:len(SMALL_CALLS)]] == [min(s, bs) for s in SMALL_CALLS][:len(calls)]
+    # Then growing calls before whole batches, so that a budget's round robin over the strata covers
+    # each about alike (a review: whole batches right after the small calls gave a short budget's
+    # states to the first three strata).
+    sizes = [len(c) for c in _call_chunks(np.arange(5000), 1024)]
+    assert sizes[:len(SMALL_CALLS) + len(RAMP_CALLS) + 1] == [*SMALL_CALLS, *RAMP_CALLS, 1024]
 
 
 def test_an_overflowed_ratio_reads_the_same_everywhere() -> None:

@@ -76,11 +76,19 @@ MIN_STATES = 1000
 SMALL_CALLS: tuple[int, ...] = (1, 1, 1, 1, 2, 3)
 
 
+#: Calls between :data:`SMALL_CALLS` and whole batches, so that the round robin over the strata
+#: of a sweep cut short by ``budget`` has given every stratum about as many states.
+RAMP_CALLS: tuple[int, ...] = (64, 256)
+
+
 def _call_chunks(idx: NDArray[np.intp], batch_size: int) -> list[NDArray[np.intp]]:
-    """``idx`` (a stratum's judged states, in order) cut into calls: :data:`SMALL_CALLS`, then ``batch_size``."""
+    """``idx`` (a stratum's judged states, in order) cut into calls.
+
+    :data:`SMALL_CALLS`, :data:`RAMP_CALLS`, then ``batch_size`` (each at most ``batch_size``).
+    """
     out: list[NDArray[np.intp]] = []
     s = 0
-    for size in SMALL_CALLS:
+    for size in (*SMALL_CALLS, *RAMP_CALLS):
         if s >= len(idx):
             break
         size = min(size, batch_size)
@@ -274,7 +282,10 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
     raiseds: list[list[str | None]] = [[None] * p.shape[0] for _, p, _, _ in batches]
     runs = [np.zeros(p.shape[0], bool) for _, p, _, _ in batches]
     chunks = [_call_chunks(np.flatnonzero(r.judged), batch_size) for r in refs]
-    # Round robin over the strata: a sweep cut short by the budget has covered every stratum alike.
+    # Round robin over the strata, the calls of each growing (_call_chunks): a sweep cut short by
+    # the budget has covered every stratum about alike (with whole batches right after the small
+    # calls, a short budget gave the first three of 16 strata 1,033 states and the others 9 each,
+    # with a slow filter: a review).
     order = []
     for m in range(max((len(c) for c in chunks), default=0)):
         order += [(k, c[m]) for k, c in enumerate(chunks) if m < len(c)]
