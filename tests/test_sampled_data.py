@@ -491,3 +491,17 @@ def test_the_several_obstacle_one_step_filter_gets_the_same_bits_alone_and_in_a_
         alone = np.array([multi_sampled_data_filter(P[i], V[i], UN[i], obs, dt=0.1, method="one-step")
                           for i in range(400)])
     assert batch.view(np.int64).tolist() == alone.view(np.int64).tolist()
+
+
+def test_a_filter_row_with_no_hypothesis_state_is_inconclusive_not_confirmed() -> None:
+    # A review: under lam = 50, u_max = 1e-3, r = 1e3, eps = 1e-3 no state of the sample meets the
+    # global-constant methods' hypotheses, and sd-filter-bgp-lemma2, -cor1, -cor3 were "confirmed"
+    # on 0 states. No evidence is inconclusive (docs/verdicts.md).
+    from cbfverify import verify
+
+    prm = FilterParams(lam=50.0, u_max=1e-3, eps=1e-3, obstacle_radius=1e3, obstacle_center=(1e5, -3e4))
+    rep = verify.run(CheckContext(seed=0, quick=True, params=prm), select=["sd-filter"])
+    rows = {c.id: c for c in rep.claims}
+    empty = [c for c in rows.values() if c.states_checked == 0]
+    assert empty and all(c.verdict == "inconclusive" and "no evidence" in c.evidence for c in empty)
+    assert all(c.verdict != "confirmed" or c.states_checked for c in rows.values())

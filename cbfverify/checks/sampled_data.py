@@ -166,7 +166,9 @@ def sd_filter_claims(ctx: CheckContext, filters: list[FilterUnderTest] | None = 
                 worst_hi, worst = x["hi_min"], x["worst"]
         cex = worst if k else None
         ok = k == 0 and unc == 0 and k_next == 0
-        verdict: Verdict = "confirmed" if ok else ("refuted" if k else "inconclusive")
+        # No state meeting the hypotheses is no evidence (docs/verdicts.md): inconclusive, not
+        # confirmed on 0 states (a review: bgp-lemma2, -cor1, -cor3 under u_max = 1e-3, r = 1e3).
+        verdict: Verdict = ("refuted" if k else "inconclusive") if not ok or nh == 0 else "confirmed"
         claims.append(Claim(
             id=f"sd-filter-{f.name}", kind="universal", subject="toolkit",
             statement=f"sampled_data_filter(method={f.name!r}) keeps h >= 0 between samples (exact zero-order "
@@ -174,7 +176,8 @@ def sd_filter_claims(ctx: CheckContext, filters: list[FilterUnderTest] | None = 
             verdict=verdict,
             method=f"enclose_min_h on {nh:,} hypothesis states of {m:,} (grazing + annulus)",
             states_checked=nh, worst_margin=min(los) if los else None,
-            evidence=(f"{cert:,} certified h_min >= 0, {k} certified violations, {unc} not "
+            evidence=("no state of the sample meets the method's hypotheses: no evidence; " if nh == 0 else "")
+            + (f"{cert:,} certified h_min >= 0, {k} certified violations, {unc} not "
                       f"certified, {k_next} next samples outside S2; next sample's tightened problem infeasible "
                       f"on {n_inf:,} ({n_inf / nh if nh else 0.0:.3%})"),
             counterexample=cex,
