@@ -1037,10 +1037,16 @@ def render_map(fmap: FeasibilityMap, stem: str | Path, *, formats: tuple[str, ..
         # The dip is nonzero only on the band where hdot changes sign within one period
         # (width ~ ||v|| dt): a log scale over six decades, zero shown as the background.
         topd = float(np.nanmax(dip))
-        if topd > 0.0:
+        # matplotlib's colorbar for a LogNorm raised "Invalid vmin or vmax" from vmin ~ 1e-292
+        # (measured with matplotlib 3.x): the log scale only well inside the float64 range.
+        if 1e-280 <= topd * 1e-6 and topd <= 1e280:
             dcmap = colormaps["YlOrBr"].with_extremes(bad="#fffff2", under="#fffff2")
             show(panels["intersample_dip"], np.ma.masked_equal(dip, 0.0), dcmap, colors.LogNorm(topd * 1e-6, topd),
                  "dip [m$^2$] (log)", extend="min")
+        elif topd > 0.0:
+            # Dips so small (an obstacle of radius 1e-150: h ~ 1e-300) or large that matplotlib's
+            # log colorbar fails (exit 3 in a review): a linear scale.
+            show(panels["intersample_dip"], dip, "YlOrBr", colors.Normalize(0.0, topd), "dip [m$^2$] (linear)")
         else:
             show(panels["intersample_dip"], dip, "YlOrBr", colors.Normalize(0.0, 1.0), "dip [m$^2$] (all zero)")
         _outline(panels["intersample_dip"], x, y, f["hidden_collision"], "red")

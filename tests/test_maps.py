@@ -1158,3 +1158,11 @@ def test_certify_ulps_are_at_least_twice_their_derived_roundings() -> None:
     derived = {"h": 5, "z": 7, "b": 9, "a2": 5, "u_norm": 2, "h_next": 15}
     assert set(derived) == set(_map_exact.CERTIFY_ULPS)
     assert all(_map_exact.CERTIFY_ULPS[k] >= 2 * n for k, n in derived.items())
+
+
+def test_a_map_at_tiny_scales_is_drawn(tmp_path: Path) -> None:
+    # A review: an obstacle of radius 1e-150 (dips ~1e-300) ended in "internal error: Invalid vmin or
+    # vmax", exit 3: matplotlib's log colorbar fails from vmin ~ 1e-292; such dips are drawn linear.
+    status = main(["feasibility-map", "--obstacle-radius", "1e-150", "--slice", "radial", "--extent", "0", "3e-150",
+                   "-3e-150", "3e-150", "--resolution", "20", "--out", str(tmp_path), "--no-svg", "--no-npz"])
+    assert status == 0 and (tmp_path / "map_radial.png").is_file()
