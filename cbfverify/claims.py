@@ -223,6 +223,13 @@ def _cut(text: str, width: int) -> str:
     return text if len(text) <= width else text[: max(width - 1, 0)] + "…"
 
 
+
+def _scalars(v: object) -> str:
+    """A meta value for a header line: a list or tuple of scalars as ``(a, b)``, anything else as ``str``."""
+    if isinstance(v, (list, tuple)):
+        return "(" + ", ".join(str(x) for x in v) + ")"
+    return str(v)
+
 @dataclass(frozen=True, slots=True)
 class Report:
     """The result of one ``cbfverify verify`` run.
@@ -258,7 +265,9 @@ class Report:
         lines = []
         for key, val in self.meta.items():
             if isinstance(val, Mapping):
-                text = ", ".join(f"{k}={v}" for k, v in val.items() if not isinstance(v, (Mapping, list, tuple)))
+                text = ", ".join(f"{k}={_scalars(v)}" for k, v in val.items() if not isinstance(v, Mapping)
+                                 and (not isinstance(v, (list, tuple)) or all(not isinstance(x, (Mapping, list, tuple))
+                                                                              for x in v)))
             else:
                 text = str(val)
             lines.append(f"{key}: {text}")

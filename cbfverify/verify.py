@@ -288,6 +288,14 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
     if skipped:
         meta["waiting_for"] = ", ".join(f"{d} (needed by {s}, not run)" for d, s in skipped.items())
         merged = tuple(_waiting(c, skipped) for c in merged)
+    # The parameters the rows were computed under (a review: the report never said), and a
+    # warning where they are not Table I's: the paper's numeric claims (Table II, Figs. 1-4, the
+    # 1.21 intervention, the 500x latency) are statements about Table I's setting.
+    meta["params"] = ctx.params.to_dict()
+    if ctx.params != FilterParams():
+        meta["not_table_i"] = ("these are not the paper's Table I parameters: the rows reproducing its numbers "
+                               "(Table II, Figs. 1-4, intervention-1.21, latency-500x) compare another setting "
+                               "with the paper's")
     meta["kernel_cache"] = _build_info()
     return Report(version=__version__, seed=ctx.seed, claims=merged, quick=ctx.quick,
                   errors=tuple(errors) + problems, interrupted=interrupted, meta=meta,

@@ -286,3 +286,18 @@ def test_verdicts_are_stable() -> None:
     assert c.verdict == "confirmed", c.evidence
     mc = {k: v for k, v in c.details["runs"].items() if k.startswith("montecarlo")}
     assert all(v["table-II"] == "reproduced" for v in mc.values()), mc  # Table II holds up to 1e5 trials
+
+
+def test_the_report_says_which_parameters_it_used() -> None:
+    # A review: under --lam 2 ... neither the table nor the JSON said which parameters the rows were
+    # computed under, and the paper's Table I numbers were compared with another setting silently.
+    from cbfverify import verify
+    from cbfverify.params import FilterParams
+    from cbfverify.verify import CheckContext
+
+    other = verify.run(CheckContext(seed=0, quick=True, params=FilterParams(lam=2.0)), select=["proofs-model"])
+    assert other.meta["params"]["lam"] == 2.0 and "not the paper's Table I" in other.meta["not_table_i"]
+    assert "params: lam=2.0, u_max=2.0, obstacle_center=(0.0, 0.0)" in other.table()
+    assert other.to_dict()["meta"]["params"] == FilterParams(lam=2.0).to_dict()
+    table_i = verify.run(CheckContext(seed=0, quick=True), select=["proofs-model"])
+    assert table_i.meta["params"] == FilterParams().to_dict() and "not_table_i" not in table_i.meta
