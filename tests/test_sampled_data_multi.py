@@ -46,6 +46,16 @@ def test_row_confirms_the_filter_and_refutes_the_broken_one() -> None:
     assert bad.verdict == "refuted" and bad.counterexample is not None
 
 
+def test_collisions_after_the_joint_problem_became_infeasible_do_not_refute_the_theorem() -> None:
+    # A review: at lam = 2 the closed loop's joint one-step problem became infeasible in every trial
+    # before its collisions, and the row refuted Theorem M (whose hypothesis is a feasible joint
+    # problem; recursive feasibility is not claimed): `verify --check sd-multi --lam 2` exited 3.
+    ctx = CheckContext(quick=True, seed=0, params=FilterParams(lam=2.0))
+    (row,) = multi_claims(ctx, n=1000, dt=0.01, methods=("one-step",), trials=20)
+    assert row.details["loop_trials_infeasible"] > 0 and row.details["loop_collisions_after_infeasible"] > 0
+    assert row.details["loop_collisions"] == 0 and row.verdict == "confirmed", row.evidence
+
+
 def test_bad_obstacles_are_named() -> None:
     with pytest.raises(InvalidArgument, match="obstacles"):
         multi_sampled_data_filter([2.0, 0.0], [0.0, 0.0], [0.0, 0.0], [], PRM, dt=0.01)

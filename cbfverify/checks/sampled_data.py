@@ -827,13 +827,21 @@ def multi_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_D
         idx = np.flatnonzero(keep & goal_free)
         pp, vv, gg = tr.p0[idx], tr.v0[idx], tr.goal[idx]
         hit = np.zeros(len(idx), dtype=bool)
+        # Theorem M holds while the joint problem stays feasible (recursive feasibility is not
+        # claimed): a collision after a sample where it was infeasible is outside the hypothesis
+        # and counted apart (a review: at lam = 2 every one of the 20 trials became infeasible
+        # before its collision, and the row refuted the theorem, exit 3).
+        outside = np.zeros(len(idx), dtype=bool)
+        lost = np.zeros(len(idx), dtype=bool)  # the joint problem was infeasible at some sample so far
         for _ in range(int(round(20.0 / dt))):
+            lost |= ~np.asarray(multi_sampled_data_feasible(pp, vv, scene, prm, dt=dt, method=meth), bool)
             u = multi_sampled_data_filter(pp, vv, nominal_pd(pp, vv, gg), scene, prm, dt=dt, method=meth,
                                           endpoint_only=endpoint_only)
             for o in scene:
                 hm, _ = min_h(pp, vv, u, dt, dataclasses.replace(prm, obstacle_center=o.center,
                                                                  obstacle_radius=o.radius))
-                hit |= hm < 0
+                hit |= (hm < 0) & ~lost & ~outside
+                outside |= (hm < 0) & lost & ~hit
             pp, vv = pp + vv * dt + 0.5 * u * dt * dt, vv + u * dt
         reached = np.linalg.norm(pp - gg, axis=1) <= 0.1
         stopped = ~reached & (np.linalg.norm(vv, axis=1) < 0.05)
@@ -850,10 +858,14 @@ def multi_claims(ctx: CheckContext, *, n: int | None = None, dt: float = PAPER_D
             states_checked=hyp_n * 3, counterexample=cex,
             evidence=(f"{viol} certified violations, {unc} not certified, {nxt_bad} next samples outside S2; joint "
                       f"problem infeasible on {given / max(tot, 1):.3%} of S2; closed loop: "
-                      f"{int(hit.sum())} collisions, goal reached {float(reached.mean()) if len(idx) else 0:.1%}, "
+                      f"{int(hit.sum())} collisions with the joint problem feasible at every sample before, "
+                      f"{int(outside.sum())} after it was infeasible (outside the hypothesis; "
+                      f"{int(lost.sum())} trials lost feasibility), "
+                      f"goal reached {float(reached.mean()) if len(idx) else 0:.1%}, "
                       f"stopped short {float(stopped.mean()) if len(idx) else 0:.1%}"),
             details={"violations": viol, "uncertified": unc, "next_not_s2": nxt_bad, "given_up": given / max(tot, 1),
                      "loop_trials": len(idx), "loop_collisions": int(hit.sum()),
+                     "loop_collisions_after_infeasible": int(outside.sum()), "loop_trials_infeasible": int(lost.sum()),
                      "goal_reach": float(reached.mean()) if len(idx) else None,
                      "stopped_short": float(stopped.mean()) if len(idx) else None},
         ))
