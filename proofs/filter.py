@@ -168,6 +168,26 @@ def prove_eq14(projection: Callable[..., Vec] = paper_projection) -> Claim:
 # ---- eq-16 and Remark II.1 -----------------------------------------------------------------
 
 
+def _num(x: Fraction) -> float | str:
+    """``float(x)``, or where it is beyond the float64 range (lam = 1e308: b ~ 1e616) :func:`approx`'s text."""
+    try:
+        return float(x)
+    except OverflowError:
+        return approx(x)
+
+
+def _sqrt_approx(x: Fraction, bits: int = 64) -> Fraction:
+    """A rational within about 2^-bits relative of sqrt(x) >= 0, in integers (``float(x)`` overflowed at lam = 1e308).
+
+    :func:`safeguard_witness` checks its ``b`` exactly and adjusts ``v_y``.
+    """
+    if x <= 0:
+        return Fraction(0)
+    n, d = x.numerator, x.denominator
+    k = max(0, bits - (n.bit_length() - d.bit_length()) // 2)  # sqrt(n d 4^k) has >= bits bits
+    return Fraction(math.isqrt(n * d * 4**k), d * 2**k)
+
+
 def safeguard_witness(params: FilterParams) -> dict[str, Any]:
     """An exact state with ``0 < ||A||^2 < eps`` where the safeguard's output violates (10).
 
@@ -186,7 +206,13 @@ def safeguard_witness(params: FilterParams) -> dict[str, Any]:
     na = Fraction(math.sqrt(float(a2)))  # a rational lower bound is not needed: b is checked exactly below
     # b = base - 2 vy^2 must lie in (0, U_max ||A||]: aim at the middle of the admissible interval of vy^2.
     target = base - q["u_max"] * na / 2
-    vy = Fraction(math.sqrt(max(float(target / 2), 0.0))).limit_denominator(10**15)
+    # v_y to the precision the interval needs: its width U ||A|| / 2 relative to b's terms ~ base
+    # (at lam = 1e308, 1e-621: a float or a 15-digit fraction cannot hit it).
+    ratio = base / (q["u_max"] * na) if na > 0 else Fraction(1)
+    bits = max(64, ratio.numerator.bit_length() - ratio.denominator.bit_length() + 32)
+    vy = _sqrt_approx(max(target / 2, Fraction(0)), bits)
+    if bits == 64:
+        vy = vy.limit_denominator(10**15)  # the moderate case: a short fraction, as before
     for _ in range(60):
         b = base - 2 * vy * vy
         if b > 0 and b * b <= q["u_max"] ** 2 * a2:
@@ -244,10 +270,10 @@ def prove_eq16(params: FilterParams, *, filter_components: Callable[..., Vec] = 
         counterexample=None if never_in_safe else {
             "p": [float(q["ox"] + q["r"]), float(q["oy"])], "v": [0.0, 0.0], "params": params.to_dict(),
             "why": "h = 0 but ||A||^2 = 4 r_o^2 < eps: the safeguard fires in S"},
-        details={"does_not_guarantee": {"p": [float(px), float(py)], "v": [float(vx), float(vy)],
+        details={"does_not_guarantee": {"p": [_num(px), _num(py)], "v": [_num(vx), _num(vy)],
                                         "v_exact": [str(vx), str(vy)],
-                                        "u_nom": [0.0, 0.0], "A_norm2": float(a2), "b": float(b),
-                                        "A_u_minus_b": float(ax * out[0] + ay * out[1] - b),
+                                        "u_nom": [0.0, 0.0], "A_norm2": _num(a2), "b": _num(b),
+                                        "A_u_minus_b": _num(ax * out[0] + ay * out[1] - b),
                                         "feasible_18": bool(feasible)},
                  "condition_never_fires_in_S": "eps <= 4 r_o^2"},
     )

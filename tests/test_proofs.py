@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from fractions import Fraction
@@ -451,3 +452,20 @@ def test_evidence_beyond_the_float_range_is_printed_not_raised() -> None:
     assert claim.verdict == "proved" and "b = 1e+600 > 0" in claim.evidence
     assert approx(Fraction(10**400, 3)) == "3.33333e+399" and approx(Fraction(1, 3), ".3g") == "0.333"
     assert approx(sp.Rational(-(10**400), 7)) == "-1.42857e+399" and approx(2.5) == "2.5"
+
+
+@pytest.mark.parametrize("lam", [1e150, 1e308])
+def test_eq16s_witness_is_built_at_extreme_lam(lam: float) -> None:
+    # A review: --lam 1e308 ended proofs-filter with "OverflowError: integer division result too large
+    # for a float" (float(target / 2) in safeguard_witness); with a float or a 15-digit v_y the
+    # admissible interval (1e-621 of b's terms wide) is missed and eq-16 would read refuted.
+    from cbfverify.proofs.filter import prove_eq16, safeguard_witness
+
+    from cbfverify.params import FilterParams
+
+    prm = FilterParams(lam=lam)
+    w = safeguard_witness(prm)
+    assert 0 < w["b"] and w["b"] ** 2 <= Fraction(prm.u_max) ** 2 * w["a2"]
+    row = prove_eq16(prm)
+    assert row.verdict == "proved", row.evidence
+    json.dumps(row.details, allow_nan=False)  # b ~ 1e616 is written as text, not inf
