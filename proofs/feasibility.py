@@ -325,10 +325,13 @@ def nlp17_crosscheck(n: int, rng: np.random.Generator, u_max: float = 2.0, *,
             ut = ut * (u_max / math.sqrt(ut @ ut))
         b = float(rng.uniform(-u_max * na, 1.3 * u_max * na))
         want = exact(a, b, ut, u_max)
+        # ipopt solves the instance in units of U_max (w = u / U_max: the same problem, scaled so
+        # that its tolerances mean the same at every U_max; at U_max = 1e-3 the unscaled one missed
+        # the 1e-6 (1 + |u|) tolerance 64x, a review) and the answer is scaled back.
         try:
             with quiet_stdout():
-                sol = solver(x0=ut.tolist(), p=[a[0], a[1], b, ut[0], ut[1]], lbg=[0.0, -ca.inf],
-                             ubg=[ca.inf, u_max * u_max])
+                sol = solver(x0=(ut / u_max).tolist(), p=[a[0], a[1], b / u_max, ut[0] / u_max, ut[1] / u_max],
+                             lbg=[0.0, -ca.inf], ubg=[ca.inf, 1.0])
         except RuntimeError as err:
             raise SolverError(f"ipopt failed on (17) with A={a.tolist()}, b={b}: {err}") from err
         status = solver.stats().get("return_status", "")
@@ -340,13 +343,14 @@ def nlp17_crosscheck(n: int, rng: np.random.Generator, u_max: float = 2.0, *,
             if want is not None and not success:
                 failures += 1
             continue
-        got = np.asarray(sol["x"]).ravel()
+        got = np.asarray(sol["x"]).ravel() * u_max
         compared += 1
-        rel = float(np.max(np.abs(got - want)) / (_NLP_RTOL * (1 + np.max(np.abs(want)))))
+        # The tolerance in the same units: 1e-6 (1 + |u| / U_max) U_max.
+        rel = float(np.max(np.abs(got - want)) / (_NLP_RTOL * (u_max + np.max(np.abs(want)))))
         cf = np.asarray(closed_form(a[0], a[1], b, ut[0], ut[1], 1e-10))
         if cf @ cf <= u_max * u_max:
             equal_14 += 1
-            rel = max(rel, float(np.max(np.abs(got - cf)) / (_NLP_RTOL * (1 + np.max(np.abs(cf))))))
+            rel = max(rel, float(np.max(np.abs(got - cf)) / (_NLP_RTOL * (u_max + np.max(np.abs(cf))))))
         if rel > worst:
             worst, worst_case = rel, {"A": a.tolist(), "b": b, "u_tilde": ut.tolist(), "ipopt": got.tolist(),
                                       "exact": want.tolist(), "closed_form_14": cf.tolist(), "status": status}
@@ -358,8 +362,8 @@ def nlp17_crosscheck(n: int, rng: np.random.Generator, u_max: float = 2.0, *,
         verdict="confirmed" if ok else "refuted", subject="toolkit", states_checked=compared,
         method="casadi nlpsol('ipopt'), ||u||^2 <= U_max^2, random seeded instances",
         worst_margin=1.0 - worst,
-        evidence=f"worst error {worst:.3g} x tolerance 1e-6 (1 + |u|) on {compared:,} feasible instances ({equal_14} "
-        f"with (14) in the ball); feasibility verdicts agree with (18) on {feas_agree}/{feas_compared}; "
+        evidence=f"worst error {worst:.3g} x tolerance 1e-6 (U_max + |u|) on {compared:,} feasible instances "
+        f"({equal_14} with (14) in the ball); feasibility verdicts agree with (18) on {feas_agree}/{feas_compared}; "
         f"{failures} solver failures on feasible instances",
         counterexample=None if ok else worst_case,
         details={"compared": compared, "equal_to_14": equal_14, "feasibility_compared": feas_compared,

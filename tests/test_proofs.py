@@ -469,3 +469,13 @@ def test_eq16s_witness_is_built_at_extreme_lam(lam: float) -> None:
     row = prove_eq16(prm)
     assert row.verdict == "proved", row.evidence
     json.dumps(row.details, allow_nan=False)  # b ~ 1e616 is written as text, not inf
+
+
+@pytest.mark.parametrize("u_max", [1e-3, 2.0, 1e3])
+def test_the_ipopt_crosscheck_of_17_holds_at_every_scale_of_u_max(u_max: float) -> None:
+    # A review: at u_max = 1e-3 the casadi-nlp17 self-check was refuted (64x its tolerance) because
+    # ipopt's tolerances are absolute: the instance is solved in units of U_max now.
+    from cbfverify.proofs.feasibility import nlp17_crosscheck
+
+    row = nlp17_crosscheck(60, np.random.default_rng(0), u_max)
+    assert row.verdict == "confirmed", row.evidence
