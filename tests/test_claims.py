@@ -301,3 +301,21 @@ def test_the_report_says_which_parameters_it_used() -> None:
     assert other.to_dict()["meta"]["params"] == FilterParams(lam=2.0).to_dict()
     table_i = verify.run(CheckContext(seed=0, quick=True), select=["proofs-model"])
     assert table_i.meta["params"] == FilterParams().to_dict() and "not_table_i" not in table_i.meta
+
+
+def test_the_paper_reproduction_rows_are_not_judged_under_other_parameters() -> None:
+    # A review: under lam = 2, u_max = 1.5, r = 0.5, centre (1, -2) table-II and intervention-1.21 read
+    # not-reproduced and fig-1 / fig-3 refuted (the PD run misses the moved obstacle), with nothing
+    # saying the run differs from Table I, and --fail-on-refuted exited 1 on them.
+    from cbfverify import verify
+    from cbfverify.params import FilterParams
+    from cbfverify.verify import CheckContext
+
+    prm = FilterParams(lam=2.0, u_max=1.5, obstacle_radius=0.5, obstacle_center=(1.0, -2.0))
+    rep = verify.run(CheckContext(seed=0, quick=True, params=prm), select=["montecarlo", "montecarlo-figures"])
+    rows = {c.id: c for c in rep.claims}
+    for rid in ("table-II", "intervention-1.21"):
+        assert rows[rid].verdict == "inconclusive" and rows[rid].evidence.startswith("not judged"), rows[rid].evidence
+    for rid in ("fig-1", "fig-3"):
+        assert rows[rid].verdict == "inconclusive" and "not Table I" in rows[rid].evidence, rows[rid].evidence
+    assert "nan" not in rows["intervention-1.21"].evidence

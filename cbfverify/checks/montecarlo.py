@@ -19,6 +19,7 @@ from each chunk's own seed, so ``cbfverify montecarlo --seed S`` reproduces the 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -26,7 +27,8 @@ import numpy as np
 
 from cbfverify import montecarlo as mc
 from cbfverify import stats
-from cbfverify.claims import Claim
+from cbfverify.claims import Claim, Verdict
+from cbfverify.params import FilterParams
 from cbfverify.rounding import gamma
 from cbfverify.verify import CheckContext, register_check
 
@@ -84,11 +86,17 @@ def table_claim(readings: Sequence[mc.ReadingResult], *, quick: bool,
         d = r.to_dict()
         d["two_sample"] = v
         readings_json.append(d)
+    verdict: Verdict = "reproduced" if ok else "not-reproduced"
+    if base.protocol.params != FilterParams():
+        # The paper's counts are Table I's: another setting is measured, not compared (a review:
+        # not-reproduced at lam = 2, r = 0.5, and with an obstacle 1e5 m away, 0 PD collisions).
+        verdict = "inconclusive"
+        ev = "not judged: the parameters are not Table I's, the paper's counts are; measured: " + ev
     return Claim(
         id="table-II", kind="reproduction",
         statement="Table II: over 10,000 randomized trials the saturated PD controller collides in 69.44% of trials "
         "and the saturate-then-project filter in 0.39%",
-        verdict="reproduced" if ok else "not-reproduced",
+        verdict=verdict,
         method=f"Monte Carlo, {nom.trials:,} trials x {base.protocol.n_steps} steps per reading; each rate against "
         "the paper's count of 10,000 as two binomial estimates (Newcombe score interval of the difference, 97.5% "
         "each: family-wise 95%)",
@@ -124,14 +132,19 @@ def intervention_claim(readings: Sequence[mc.ReadingResult], *, quick: bool) -> 
           f"[{m.ci95[0]:.4f}, {m.ci95[1]:.4f}] vs 1.21 (= [1.205, 1.215]); "
           + ("" if test is None or test.interval is None else
              f"difference {test.estimate:+.4f}, Welch [{test.interval.low:+.4f}, {test.interval.high:+.4f}]; ")
-          + ", ".join(f"{x.reading} {x.mean:.3f}" for x in base.interventions)
+          + ", ".join(f"{x.reading} {x.mean:.3f}" if math.isfinite(x.mean) else f"{x.reading} n/a (no step)"
+                      for x in base.interventions)
           + f"; {n_ok}/{sum(len(t) for t in table.values())} (reading, definition) pairs compatible")
     if quick:
         ev += f" (--quick: {m.trials:,} successful trials)"
+    verdict: Verdict = "reproduced" if ok else "not-reproduced"
+    if base.protocol.params != FilterParams():  # the paper's 1.21 is Table I's (table_ii_claim)
+        verdict = "inconclusive"
+        ev = "not judged: the parameters are not Table I's, the paper's 1.21 is; measured: " + ev
     return Claim(
         id="intervention-1.21", kind="reproduction",
         statement="Section V-C: across all successful trials the mean intervention magnitude was 1.21",
-        verdict="reproduced" if ok else "not-reproduced",
+        verdict=verdict,
         method="mean over successful filter trials of the per-trial mean ||u* - u_nom||, against the paper's 1.21 "
         "from its 9,961 successful trials (Welch; the paper's SD assumed equal to ours; 1.21 = [1.205, 1.215])",
         states_checked=m.steps,
@@ -310,15 +323,22 @@ def figure_claims(sc: mc.Showcase) -> list[Claim]:
     goal = np.asarray(mc.SHOWCASE["goal"])
     final = float(np.hypot(*(fil.p[-1] - goal)))
     ok1 = nom_hit and fil_min >= 0.0 and passes
+    # Fig. 1's scene is Table I's: under other parameters the PD run may miss the obstacle, which
+    # refutes nothing the paper says (a review: fig-1 and fig-3 read refuted at lam = 2, r = 0.5).
+    # The filter's part still decides: unsafe is refuted at any parameters.
+    other = prm != FilterParams()
+    v1: Verdict = "confirmed" if ok1 else ("inconclusive" if other and fil_min >= 0.0 and not nom_hit else "refuted")
+    note = " (parameters not Table I's: the PD run is not Fig. 1's scene, only the filter's part is judged)" \
+        if other and not nom_hit and fil_min >= 0.0 else ""
     c1 = Claim(
         id="fig-1", kind="universal",
         statement="Fig. 1 (start [-4, 0.5], goal [5, 0]): the saturated PD controller crashes through the obstacle; "
         "the saturate-then-project filter safely arcs around it",
-        verdict="confirmed" if ok1 else "refuted",
+        verdict=v1,
         method=f"simulation of the showcase ({label}); h checked at the {how}",
         states_checked=2 * (sc.protocol.n_steps + 1),
         evidence=(f"PD min h = {nom.h.min():.4f} ({'collides' if nom_hit else 'no collision'}); filter min h = "
-                  f"{fil_min:.4f}, passes x = {ox + r:g}: {passes}, ends {final:.3f} m from the goal"),
+                  f"{fil_min:.4f}, passes x = {ox + r:g}: {passes}, ends {final:.3f} m from the goal{note}"),
         worst_margin=fil_min,
     )
     n = lambda a: np.hypot(a[:, 0], a[:, 1])  # noqa: E731
@@ -341,13 +361,14 @@ def figure_claims(sc: mc.Showcase) -> list[Claim]:
                  "active_steps": int(np.count_nonzero(n(fil.u - fil.u_sat) > 0))},
     )
     ok3 = nom_hit and fil_min >= 0.0
+    v3: Verdict = "confirmed" if ok3 else ("inconclusive" if other and fil_min >= 0.0 and not nom_hit else "refuted")
     c3 = Claim(
         id="fig-3", kind="universal",
         statement="Fig. 3: the unfiltered trajectory violates h(t) >= 0; the filter maintains h(t) >= 0 for all time",
-        verdict="confirmed" if ok3 else "refuted",
+        verdict=v3,
         method=f"h along the showcase ({label}) at the {how}",
         states_checked=2 * (sc.protocol.n_steps + 1),
-        evidence=f"PD min h = {nom.h.min():.4f}; filter min h = {fil_min:.6f} ({how})",
+        evidence=f"PD min h = {nom.h.min():.4f}; filter min h = {fil_min:.6f} ({how}){note}",
         worst_margin=fil_min,
         details={"filter_min_h_samples": float(fil.h.min()), "filter_min_h_between": between,
                  "nominal_min_h_between": sc.nominal_between_min_h},
