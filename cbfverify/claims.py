@@ -223,12 +223,16 @@ def _cut(text: str, width: int) -> str:
     return text if len(text) <= width else text[: max(width - 1, 0)] + "…"
 
 
-
-def _scalars(v: object) -> str:
-    """A meta value for a header line: a list or tuple of scalars as ``(a, b)``, anything else as ``str``."""
+def _meta_item(v: object) -> str | None:
+    """A mapping's meta value on a header line: a scalar as ``str``, a flat list or tuple as ``(a, b)``, else None."""
+    if isinstance(v, Mapping):
+        return None
     if isinstance(v, (list, tuple)):
+        if any(isinstance(x, (Mapping, list, tuple)) for x in v):
+            return None
         return "(" + ", ".join(str(x) for x in v) + ")"
     return str(v)
+
 
 @dataclass(frozen=True, slots=True)
 class Report:
@@ -265,9 +269,7 @@ class Report:
         lines = []
         for key, val in self.meta.items():
             if isinstance(val, Mapping):
-                text = ", ".join(f"{k}={_scalars(v)}" for k, v in val.items() if not isinstance(v, Mapping)
-                                 and (not isinstance(v, (list, tuple)) or all(not isinstance(x, (Mapping, list, tuple))
-                                                                              for x in v)))
+                text = ", ".join(f"{k}={t}" for k, v in val.items() if (t := _meta_item(v)) is not None)
             else:
                 text = str(val)
             lines.append(f"{key}: {text}")

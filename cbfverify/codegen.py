@@ -814,7 +814,7 @@ class Comparison:
 
 
 #: Strata of :func:`extra_strata`, beyond :func:`cbfverify.sampling.sample_all`'s.
-EXTRA_STRATA: tuple[str, ...] = ("centre-huge-speed",)
+EXTRA_STRATA: tuple[str, ...] = ("centre-huge-speed", "signed-zeros")
 
 
 def extra_strata(n: int, rng: np.random.Generator, params: FilterParams | None = None) -> dict[str, Any]:

@@ -211,7 +211,8 @@ def safety_filter_scalar(
         If an argument is a Python integer beyond the float64 range (as everywhere in the API).
     """
     args = (px, py, vx, vy, ux, uy)
-    for name, x in zip(("px", "py", "vx", "vy", "ux", "uy"), args, strict=True):
+    names = ("px", "py", "vx", "vy", "ux", "uy")
+    for name, x in zip(names, args, strict=True):
         # numba's dispatcher would take a bool as 0.0 / 1.0; the array functions refuse booleans
         # (_arrays.real_array), and so does this one (~0.2 us against the ~10 us of the call).
         if type(x) is bool or type(x) is np.bool_:
@@ -221,7 +222,7 @@ def safety_filter_scalar(
         return f(px, py, vx, vy, ux, uy)  # type: ignore[no-any-return]
     except TypeError as err:  # numba's "no matching definition": not six real numbers
         # Only after the failure (the fast path stays as it is): a huge int is a value error, not a type error.
-        for name, x in zip(("px", "py", "vx", "vy", "ux", "uy"), args, strict=True):
+        for name, x in zip(names, args, strict=True):
             if isinstance(x, int) and not isinstance(x, bool):
                 try:
                     float(x)
@@ -230,7 +231,6 @@ def safety_filter_scalar(
         if all(isinstance(x, numbers.Real) and not isinstance(x, bool | np.bool_) for x in args):
             # Real numbers numba has no type for (a Fraction, say): the value each stands for,
             # rounded to float64 as the array functions round it.
-            fx = [real_scalar(n, x, positive=False) for n, x in zip(("px", "py", "vx", "vy", "ux", "uy"), args,
-                                                                      strict=True)]
+            fx = [real_scalar(n, x, positive=False) for n, x in zip(names, args, strict=True)]
             return safety_filter_scalar(fx[0], fx[1], fx[2], fx[3], fx[4], fx[5], params)
         raise InvalidType(f"the scalar filter takes six real numbers, got {args!r}") from err

@@ -9,7 +9,7 @@ from typing import Any
 from cbfverify._arrays import real_scalar
 from cbfverify.errors import InvalidParameter, InvalidType
 
-__all__ = ["FilterParams", "resolve_params"]
+__all__ = ["FilterParams", "is_table_i", "resolve_params"]
 
 
 def _positive_finite(name: str, value: object) -> float:
@@ -111,3 +111,8 @@ def resolve_params(params: object) -> FilterParams:
 #: Table I's parameters, built once: ``FilterParams()`` validates its fields (~20 us), which was
 #: most of the cost of a scalar call with ``params=None``; the instance is frozen, so one serves all.
 _TABLE_I = FilterParams()
+
+
+def is_table_i(params: FilterParams) -> bool:
+    """Whether ``params`` are the paper's Table I (the setting its numeric claims are about)."""
+    return params == _TABLE_I

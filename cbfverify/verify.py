@@ -34,7 +34,7 @@ from cbfverify._version import __version__
 from cbfverify.chunks import Executor
 from cbfverify.claims import REPORT_KINDS, Claim, Report, merge
 from cbfverify.errors import CheckpointError, DistributedError, InvalidArgument, VerificationError
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, is_table_i
 from cbfverify.progress import Progress
 
 __all__ = ["CheckContext", "CheckSpec", "discover", "register_check", "registered_checks", "run"]
@@ -289,13 +289,12 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
         meta["waiting_for"] = ", ".join(f"{d} (needed by {s}, not run)" for d, s in skipped.items())
         merged = tuple(_waiting(c, skipped) for c in merged)
     # The parameters the rows were computed under (a review: the report never said), and a
-    # warning where they are not Table I's: the paper's numeric claims (Table II, Figs. 1-4, the
-    # 1.21 intervention, the 500x latency) are statements about Table I's setting.
+    # warning where they are not Table I's, the setting of the paper's numeric claims.
     meta["params"] = ctx.params.to_dict()
-    if ctx.params != FilterParams():
-        meta["not_table_i"] = ("these are not the paper's Table I parameters: the rows reproducing its numbers "
-                               "(Table II, Figs. 1-4, intervention-1.21, latency-500x) compare another setting "
-                               "with the paper's")
+    if not is_table_i(ctx.params):
+        meta["not_table_i"] = ("these are not the paper's Table I parameters: table-II and intervention-1.21 are "
+                               "not judged, fig-1 and fig-3 judge the filter's part alone where the PD run misses "
+                               "the obstacle (docs/verdicts.md)")
     meta["kernel_cache"] = _build_info()
     return Report(version=__version__, seed=ctx.seed, claims=merged, quick=ctx.quick,
                   errors=tuple(errors) + problems, interrupted=interrupted, meta=meta,

@@ -209,9 +209,9 @@ def safeguard_witness(params: FilterParams) -> dict[str, Any]:
     # v_y to the precision the interval needs: its width U ||A|| / 2 relative to b's terms ~ base
     # (at lam = 1e308, 1e-621: a float or a 15-digit fraction cannot hit it).
     ratio = base / (q["u_max"] * na) if na > 0 else Fraction(1)
-    bits = max(64, ratio.numerator.bit_length() - ratio.denominator.bit_length() + 32)
-    vy = _sqrt_approx(max(target / 2, Fraction(0)), bits)
-    if bits == 64:
+    needed = ratio.numerator.bit_length() - ratio.denominator.bit_length() + 32
+    vy = _sqrt_approx(max(target / 2, Fraction(0)), max(64, needed))
+    if needed <= 64:
         vy = vy.limit_denominator(10**15)  # the moderate case: a short fraction, as before
     for _ in range(60):
         b = base - 2 * vy * vy

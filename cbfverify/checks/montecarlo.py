@@ -28,7 +28,7 @@ import numpy as np
 from cbfverify import montecarlo as mc
 from cbfverify import stats
 from cbfverify.claims import Claim, Verdict
-from cbfverify.params import FilterParams
+from cbfverify.params import is_table_i
 from cbfverify.rounding import gamma
 from cbfverify.verify import CheckContext, register_check
 
@@ -87,7 +87,7 @@ def table_claim(readings: Sequence[mc.ReadingResult], *, quick: bool,
         d["two_sample"] = v
         readings_json.append(d)
     verdict: Verdict = "reproduced" if ok else "not-reproduced"
-    if base.protocol.params != FilterParams():
+    if not is_table_i(base.protocol.params):
         # The paper's counts are Table I's: another setting is measured, not compared (a review:
         # not-reproduced at lam = 2, r = 0.5, and with an obstacle 1e5 m away, 0 PD collisions).
         verdict = "inconclusive"
@@ -138,7 +138,7 @@ def intervention_claim(readings: Sequence[mc.ReadingResult], *, quick: bool) -> 
     if quick:
         ev += f" (--quick: {m.trials:,} successful trials)"
     verdict: Verdict = "reproduced" if ok else "not-reproduced"
-    if base.protocol.params != FilterParams():  # the paper's 1.21 is Table I's (table_ii_claim)
+    if not is_table_i(base.protocol.params):  # the paper's 1.21 is Table I's (table_ii_claim)
         verdict = "inconclusive"
         ev = "not judged: the parameters are not Table I's, the paper's 1.21 is; measured: " + ev
     return Claim(
@@ -326,10 +326,10 @@ def figure_claims(sc: mc.Showcase) -> list[Claim]:
     # Fig. 1's scene is Table I's: under other parameters the PD run may miss the obstacle, which
     # refutes nothing the paper says (a review: fig-1 and fig-3 read refuted at lam = 2, r = 0.5).
     # The filter's part still decides: unsafe is refuted at any parameters.
-    other = prm != FilterParams()
-    v1: Verdict = "confirmed" if ok1 else ("inconclusive" if other and fil_min >= 0.0 and not nom_hit else "refuted")
+    elsewhere = not is_table_i(prm) and not nom_hit and fil_min >= 0.0  # only the PD part fails, off Table I
+    v1: Verdict = "confirmed" if ok1 else ("inconclusive" if elsewhere else "refuted")
     note = " (parameters not Table I's: the PD run is not Fig. 1's scene, only the filter's part is judged)" \
-        if other and not nom_hit and fil_min >= 0.0 else ""
+        if elsewhere else ""
     c1 = Claim(
         id="fig-1", kind="universal",
         statement="Fig. 1 (start [-4, 0.5], goal [5, 0]): the saturated PD controller crashes through the obstacle; "
@@ -361,7 +361,7 @@ def figure_claims(sc: mc.Showcase) -> list[Claim]:
                  "active_steps": int(np.count_nonzero(n(fil.u - fil.u_sat) > 0))},
     )
     ok3 = nom_hit and fil_min >= 0.0
-    v3: Verdict = "confirmed" if ok3 else ("inconclusive" if other and fil_min >= 0.0 and not nom_hit else "refuted")
+    v3: Verdict = "confirmed" if ok3 else ("inconclusive" if elsewhere else "refuted")
     c3 = Claim(
         id="fig-3", kind="universal",
         statement="Fig. 3: the unfiltered trajectory violates h(t) >= 0; the filter maintains h(t) >= 0 for all time",

@@ -39,7 +39,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfverify import _canary, _kernels, formulas, rounding
+from cbfverify import _canary, _kernels, rounding
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
 from cbfverify.filters import safety_filter, saturate
@@ -404,28 +404,27 @@ def _data_bound(p: FloatArray, v: FloatArray, u: FloatArray, active: BoolArray, 
     fixed rows of ``extra`` (a box: exact data) move by 0. The reference's bound is the larger of
     this and its own ``error_bound``.
     """
-    uu = rounding.UNIT_ROUNDOFF
-    gb = rounding.gamma(12)
-    c = np.array([o.center for o in obstacles], dtype=np.float64)
-    r = np.array([o.radius for o in obstacles], dtype=np.float64)
-    dx, dy = p[:, 0:1] - c[None, :, 0], p[:, 1:2] - c[None, :, 1]
-    vx, vy = v[:, 0:1], v[:, 1:2]
+    from cbfverify import multi
+
+    uu, gb = multi._U, multi._GAMMA_B
+    centres, radii = multi._check_obstacles(obstacles)
     ux, uy = u[:, 0:1], u[:, 1:2]
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        ax, ay, b = formulas.ecbf_coefficients(dx, dy, vx, vy, prm.lam, r[None, :])
-        ax, ay = ax * np.ones_like(dy), ay * np.ones_like(dx)
-        bs = rounding.b_error_bound(dx, dy, vx, vy, prm.lam, r[None, :]) / rounding.gamma(9)
+        # (11)-(12) and b's error scale as the reference computes them (the states are in its range).
+        ax, ay, b, bs = multi._coefficients(p, v, centres, radii, prm.lam)
         guarded = ax * ax + ay * ay >= prm.eps
-        if extra is not None:  # exact rows (a box): appended, with no data error (bs = 0)
+        # How far each line's float data move it, times ||A_k||: b's rounding and A's.
+        e_data = gb * bs + 4 * uu * (np.abs(ax) + np.abs(ay)) * (np.abs(ux) + np.abs(uy))
+        if extra is not None:  # exact rows (a box): appended, with no data error
             n, m = len(p), len(extra[1])
             ax = np.concatenate([ax, np.broadcast_to(extra[0][None, :, 0], (n, m))], axis=1)
             ay = np.concatenate([ay, np.broadcast_to(extra[0][None, :, 1], (n, m))], axis=1)
             b = np.concatenate([b, np.broadcast_to(extra[1][None, :], (n, m))], axis=1)
             bs = np.concatenate([bs, np.zeros((n, m))], axis=1)
+            e_data = np.concatenate([e_data, np.zeros((n, m))], axis=1)
             guarded = np.concatenate([guarded, np.ones((n, m), bool)], axis=1)
             active = np.concatenate([active, np.zeros((n, m), bool)], axis=1)
         a1 = np.abs(ax) + np.abs(ay)
-        e_data = gb * bs + 4 * uu * a1 * (np.abs(ux) + np.abs(uy)) * (bs > 0)
         na = np.sqrt(ax * ax + ay * ay)
         res = b - (ax * ux + ay * uy)
         near = guarded & (active | (np.abs(res) <= 4 * (e_data + 8 * uu * (np.abs(ax * ux) + np.abs(ay * uy)))))
