@@ -505,3 +505,28 @@ def test_a_filter_row_with_no_hypothesis_state_is_inconclusive_not_confirmed() -
     empty = [c for c in rows.values() if c.states_checked == 0]
     assert empty and all(c.verdict == "inconclusive" and "no evidence" in c.evidence for c in empty)
     assert all(c.verdict != "confirmed" or c.states_checked for c in rows.values())
+
+
+@pytest.mark.parametrize("method", ["z-margin", "bgp-thm3", "bgp-cor3", "none-rate"])
+def test_the_rate_rows_at_tiny_periods_on_generated_states(method: str) -> None:
+    # The class of the tiny-period fix: generated states with z0 = 2 d.v + lam h > 0 (outside the
+    # obstacle, not closing in fast) meet their constraint with every command at dt -> 0, so they are
+    # feasible and the command passes saturated; states with z0 < 0 stay infeasible.
+    g = np.random.default_rng(11)
+    th = g.uniform(0, 2 * np.pi, 400)
+    p = np.c_[np.cos(th), np.sin(th)] * g.uniform(1.2, 4.0, 400)[:, None]
+    v = g.uniform(-1, 1, (400, 2))
+    un = g.uniform(-4, 4, (400, 2))
+    d = p - np.asarray(PRM.obstacle_center)
+    z0 = 2 * (d * v).sum(axis=1) + PRM.lam * ((d * d).sum(axis=1) - PRM.obstacle_radius ** 2)
+    pos, neg = z0 > 1e-3, z0 < -1e-3
+    assert pos.sum() > 100 and neg.sum() > 10
+    for dt in (2e-308, 1e-315, 5e-324):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            ok = sampled_data_feasible(p, v, PRM, dt=dt, method=method)
+            _, b = sampled_data_constraints(p, v, PRM, dt=dt, method=method)
+            u = sampled_data_filter(p, v, un, PRM, dt=dt, method=method)
+        assert ok[pos].all() and not ok[neg].any(), dt
+        assert np.isfinite(b[pos]).all() and (b[pos] < 0).all(), dt
+        assert (u[pos] == saturate(un[pos], PRM.u_max)).all(), dt
