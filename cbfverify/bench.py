@@ -562,8 +562,12 @@ class _OsqpCall:
             return math.nan, math.nan
         return float(res.x[0]), float(res.x[1])
 
+    def reset_counts(self) -> None:
+        """Forget the statuses counted so far (the harness calls it after the untimed warm-up)."""
+        self.status = {}
+
     def info(self) -> dict[str, Any]:
-        """Solver status counts and settings (JSON-ready)."""
+        """Solver status counts over the timed calls (they sum to the method's ``calls``) and settings (JSON-ready)."""
         return {"status_counts": dict(self.status), "eps_abs": self.settings.eps_abs,
                 "eps_rel": self.settings.eps_rel, "polishing": self.settings.polishing,
                 "max_iter": self.settings.max_iter, "warm_start": self.warm,
@@ -873,6 +877,9 @@ def _time_scalar(fn: Callable[..., Any], args: Sequence[tuple[float, ...]], warm
     max_passes = _max_passes(n)
     for i in range(min(warmup, n)):
         fn(*args[i])
+    reset = getattr(fn, "reset_counts", None)
+    if reset is not None:
+        reset()  # a method's own counts (OSQP's statuses) then cover exactly the timed calls
     out = np.empty((n, 2))
     clock = time.perf_counter_ns
     passes: list[NDArray[np.int64]] = []

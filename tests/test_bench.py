@@ -411,3 +411,11 @@ def test_min_seconds_stops_at_max_timed_calls_and_the_estimate_counts_with_it(mo
     estimate = float(line.split("estimated ")[1].split(" s")[0])
     assert estimate < 30, line
     assert bench._max_passes(7) == 14 and bench._max_passes(1000) == 1  # at least the one pass
+
+
+def test_osqp_status_counts_cover_exactly_the_timed_calls(small_result):
+    # The pilot and warm-up calls are untimed: counting them made the statuses sum to more than
+    # the calls reported beside them (a review).
+    for m in small_result.methods:
+        if m.id.startswith("osqp") and m.skipped is None:
+            assert sum(m.info["status_counts"].values()) == m.calls, m.id
