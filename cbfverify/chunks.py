@@ -364,17 +364,18 @@ class Checkpoint:
                 fmt = stored.get("format")
             except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as err:
                 raise CheckpointError(f"checkpoint file {str(path)!r} is damaged ({type(err).__name__}: {err}); "
-                                      "delete the directory, or use another --checkpoint directory") from None
+                                      "delete the directory, or use another checkpoint directory "
+                                      "(checkpoint=, --checkpoint)") from None
             if fmt != CHECKPOINT_FORMAT:
                 # Before any work, and before a key: every check directory of it is of that format.
                 raise self._refuse(f"checkpoint={str(self.root)!r} was written in checkpoint format {fmt!r}; this "
                                    f"cbfverify reads format {CHECKPOINT_FORMAT} only (its chunk files carry a digest "
                                    "of their contents, and some checks draw other trials): delete the directory, or "
-                                   "use another --checkpoint directory")
+                                   "use another checkpoint directory (checkpoint=, --checkpoint)")
             if seed != root_seed:
                 raise self._refuse(f"checkpoint={str(self.root)!r} holds the chunks of another run, with seed "
                                    f"{seed!r}; this run's seed is {root_seed!r}: they are not mixed in: use another "
-                                   "--checkpoint directory")
+                                   "checkpoint directory (checkpoint=, --checkpoint)")
             return
         self.root.mkdir(parents=True, exist_ok=True)
         _atomic_write(path, (json.dumps({"format": CHECKPOINT_FORMAT, "root_seed": root_seed}) + "\n").encode())
@@ -407,14 +408,15 @@ class Checkpoint:
                         f"checkpoint={str(self.root)!r}: the chunks of {check_id!r} are in checkpoint format "
                         f"{stored['key'].get('format')!r}; this cbfverify reads format {CHECKPOINT_FORMAT} only (its "
                         f"chunk files carry a digest of their contents, and some checks draw other trials): delete "
-                        f"{str(d)!r} to recompute, or use another --checkpoint directory")
+                        f"{str(d)!r} to recompute, or use another checkpoint directory (checkpoint=, --checkpoint)")
                 if stored["sha256"] != digest:
                     old = stored["key"]
                     diff = sorted(k for k in set(old) | set(full) if old.get(k) != full.get(k))
                     shown = "; ".join(f"{k}: stored {old.get(k)!r}, this run {full.get(k)!r}" for k in diff[:6])
                     raise self._refuse(
                         f"checkpoint={str(self.root)!r}: the chunks of {check_id!r} were written for another run "
-                        f"({shown}); they are not mixed in: use another --checkpoint directory or delete {str(d)!r}")
+                        f"({shown}); they are not mixed in: use another checkpoint directory (checkpoint=, "
+                        f"--checkpoint) or delete {str(d)!r}")
             else:
                 if not d.exists():
                     d.mkdir(parents=True)
@@ -558,8 +560,8 @@ def _import_distributed() -> Any:
     try:
         import distributed
     except ImportError as err:
-        raise DistributedError(f"--scheduler needs dask.distributed, which is not installed: {DASK_EXTRA_HINT}") \
-            from err
+        raise DistributedError("a Dask scheduler (scheduler=, --scheduler) needs dask.distributed, which is not "
+                               f"installed: {DASK_EXTRA_HINT}") from err
     return distributed
 
 

@@ -229,8 +229,8 @@ def compute_field_map(scene: Scene, spec: FieldMapSpec | None = None) -> FieldMa
         raise InvalidArgument(
             f"the map's velocity {tuple(spec.velocity)} over its extent {spec.extent_for(scene)} puts position "
             f"{po[i].tolist()} outside the domain of cbfverify.multi (components of v and of p - p_k 0 or of "
-            "magnitude in [1e-60, 1e60], b_k's scale in [1e-120, 1e120]): choose another velocity (--velocity) "
-            "or extent (--extent)")
+            "magnitude in [1e-60, 1e60], b_k's scale in [1e-120, 1e120]): choose another velocity (velocity=, "
+            "--velocity) or extent (extent=, --extent)")
     un = nominal_pd(po, vo, np.array(spec.goal), spec.kp, spec.kd)
     joint = ~multi_feasible(po, vo, obs, prm, norm_bound=True)
     half = ~multi_feasible(po, vo, obs, prm)

@@ -149,7 +149,8 @@ def check_protocol(protocol: Protocol, *, attribution: bool) -> None:
                 f"lam={prm.lam:g} with horizon={protocol.horizon:g} s: the failure attribution's continuous-time "
                 f"reference (explicit DOP853, stiff at large lam) may need {cost:.3g} evaluations per collision, "
                 f"above its budget of {CONTINUOUS_NFEV_BUDGET:,} (lam <= {max(lam_max, 0.0):.3g} at this "
-                "horizon); give --no-attribution, a smaller lam or a shorter horizon (docs/montecarlo.md)")
+                "horizon); give attribution=False (--no-attribution), a smaller lam or a shorter horizon "
+                "(docs/montecarlo.md)")
 
 
 def check_field_protocol(protocol: Protocol, scene: Scene) -> None:
