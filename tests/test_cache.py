@@ -627,6 +627,31 @@ def test_an_unwritable_cache_compiles_in_a_private_directory(tmp_path, pristine,
             codegen.c_filter(directory=blocker / "c")
 
 
+@needs_cc
+def test_the_private_directory_obeys_the_ancestor_rule(tmp_path, pristine, fast_compile, monkeypatch):
+    # A review: with the cache refused, the library was compiled into, and loaded from, a
+    # mkdtemp directory under a TMPDIR writable by others without the sticky bit, which they
+    # could rename and replace. Now nothing is built there: a SolverError names both reasons.
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    bad_tmp = tmp_path / "shared-tmp"
+    bad_tmp.mkdir()
+    bad_tmp.chmod(0o777)
+    monkeypatch.setattr(codegen, "_PRIVATE", [])
+    monkeypatch.setattr(codegen.tempfile, "tempdir", str(bad_tmp))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CacheWarning)
+        with pytest.raises(SolverError, match="cannot be trusted either .*writable by group or others"):
+            codegen.c_filter(directory=blocker / "c")
+    assert not list(bad_tmp.rglob("*.so")) and not fast_compile
+    # The same TMPDIR made private (sticky is enough, as /tmp): the library is built there.
+    bad_tmp.chmod(0o1777)
+    monkeypatch.setattr(codegen, "_PRIVATE", [])
+    with pytest.warns(CacheWarning, match="private temporary directory"):
+        cf = codegen.c_filter(directory=blocker / "c")
+    assert bad_tmp in cf.library.parents
+
+
 def test_bench_skips_closed_form_c_when_the_library_cannot_be_built(monkeypatch):
     from cbfverify import bench
 

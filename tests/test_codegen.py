@@ -112,7 +112,7 @@ def test_source_comes_from_casadi_and_the_formulas():
     # casadi's own evaluation of the same expression graph agrees with the reference.
     fn = codegen.casadi_filter()
     p, v, u = [1.5, -0.3], [-1.0, 0.4], [-3.0, 2.5]
-    u_ca, bad = fn(p, v, u)
+    u_ca, bad = fn(p, v, u, codegen.parameter_vector())
     assert float(bad) == 0.0
     assert np.array_equal(np.asarray(u_ca).ravel(), safety_filter(p, v, u))
     assert codegen.casadi_filter(ecbf=formulas.ecbf_coefficients).name() == "cbfverify_filter"
@@ -181,24 +181,46 @@ def test_every_variant_is_in_the_source():
         assert symbol in src
 
 
-def test_a_library_its_self_check_refuses_refutes_the_codegen_row_instead_of_an_error(tmp_path):
-    # A review: at u_max = 1 casadi rewrites u_x * (1 / m) as u_x / m (one rounding where the reference
-    # has two), c_filter's self-check refuses the library, and `verify --check latency --u-max 1`
-    # ended with a toolkit error and no row at all (its timing row lost too). The row is refuted now.
+def test_a_library_its_self_check_refuses_refutes_the_codegen_row_instead_of_an_error(tmp_path, monkeypatch):
+    # A review: at u_max = 1 casadi rewrote u_x * (1 / m) as u_x / m (one rounding where the reference
+    # has two), c_filter's self-check refused the library, and `verify --check latency --u-max 1`
+    # ended with a toolkit error and no row at all (its timing row lost too). The parameters are now
+    # an input of the casadi function (the next test); a refusal of the self-check, forced here,
+    # still refutes the row instead of raising.
     from cbfverify.checks import latency
     from cbfverify.errors import VerificationError
     from cbfverify.verify import CheckContext
 
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(codegen, "_self_check", lambda dll, lib, prm: "state 0: C [0.0, 0.0], reference [1.0, 0.0]")
     prm = FilterParams(u_max=1.0)
-    try:
+    with pytest.raises(VerificationError, match="disagrees with the reference"):
         codegen.c_filter(prm, directory=tmp_path)
-    except VerificationError:
-        pass
-    else:  # pragma: no cover - a casadi that no longer folds the quotient
-        pytest.skip("this casadi's C equals the reference at u_max = 1")
     row = latency._codegen_claim(CheckContext(seed=1, quick=True, params=prm))
     assert row.verdict == "refuted" and "self-check" in row.evidence and row.counterexample is not None
-    assert row.recheck is not None and row.recheck(row)
+
+
+# Parameters at which casadi's folding of a constant operand was not IEEE-exact (a review): u_max = 1
+# (u_x * (1 / m) into u_x / m), a centre component -0.0 (p_x - (-0.0) into p_x), and the two with
+# lam = r = 1 (products by 1 folded away).
+FOLDING = (FilterParams(u_max=1.0), FilterParams(obstacle_center=(-0.0, 0.0)),
+           FilterParams(obstacle_center=(0.0, -0.0)),
+           FilterParams(obstacle_center=(-0.0, -0.0), u_max=1.0, lam=1.0, obstacle_radius=1.0))
+
+
+@pytest.mark.parametrize("params", FOLDING, ids=["u_max=1", "centre=(-0,0)", "centre=(0,-0)", "all"])
+def test_parameters_casadi_used_to_fold_give_the_reference_bit_for_bit(cache, rng, params):
+    # Every stratum (signed zeros included) on every variant this CPU runs; the self-check refused
+    # the first two before the parameters became the casadi function's input.
+    for variant in RUNNABLE:
+        cf = codegen.c_filter(params, directory=cache, variant=variant)
+        cmp = codegen.compare_with_reference(cf, rng, per_stratum=300)
+        assert cmp.equal, (variant, cmp.first)
+    fn = codegen.casadi_filter(params)
+    p, v, u = [-0.0, 3.0], [-0.0, 0.0], [-0.0, -0.0]
+    u_ca, _bad = fn(p, v, u, codegen.parameter_vector(params))
+    ref = safety_filter(p, v, u, params)
+    assert np.array_equal(np.asarray(u_ca).ravel().view(np.int64), ref.view(np.int64))
 
 
 def test_codegen_row_confirms_every_variant_and_refutes_a_broken_filter(monkeypatch, tmp_path):

@@ -906,7 +906,8 @@ def test_a_velocity_outside_the_domain_names_the_maps_settings(velocity: tuple[f
     from cbfverify.field_maps import FieldMapSpec, compute_field_map
     from cbfverify.scene import scene_from_dict
 
-    with pytest.raises(InvalidArgument, match=r"the map's velocity .*\(velocity=, --velocity\) or extent \(extent=, --extent\)"):
+    with pytest.raises(InvalidArgument,
+                       match=r"the map's velocity .*\(velocity=, --velocity\) or extent \(extent=, --extent\)"):
         compute_field_map(scene_from_dict(TWO_OBSTACLES), FieldMapSpec(resolution=3, velocity=velocity))
 
 

@@ -34,7 +34,7 @@ from typing import Any
 
 from cbfverify import bench, codegen, stats
 from cbfverify.claims import Claim
-from cbfverify.errors import InvalidArgument, VerificationError
+from cbfverify.errors import InvalidArgument, SolverError, VerificationError
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
 
@@ -182,6 +182,12 @@ def _codegen_claim(ctx: CheckContext) -> Claim:
                      "before any use", states_checked=13, evidence=f"refused by its self-check: {err}",
                      counterexample={"self_check": str(err)}, details={"refused": True},
                      recheck=lambda _claim: _refused_again(ctx.params), **common)  # type: ignore[arg-type]
+    except SolverError as err:
+        # Not built at all (no directory it could be built in safely, a failed compilation): no
+        # evidence either way, and the latency rows beside it still stand.
+        return Claim(verdict="inconclusive", method="cbfverify.codegen.c_filter", states_checked=0,
+                     evidence=f"the C filter could not be built here: {err}", details={"built": False},
+                     **common)  # type: ignore[arg-type]
     states, mismatches = 0, 0
     per_variant: dict[str, dict[str, int]] = {}
     failed: tuple[codegen.Comparison, codegen.CFilter] | None = None
