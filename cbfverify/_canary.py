@@ -775,6 +775,19 @@ def c_library_problem(raw: Callable[..., int], params: Any) -> str | None:
     ox, oy = params.obstacle_center
     prm = (params.lam, params.u_max, ox, oy, params.obstacle_radius, params.eps)
     p, v, u = filter_arrays(params.lam, params.u_max, ox, oy, params.obstacle_radius)
+    labels: list[Any] = list(FILTER_STATES)
+    # The safeguard (16) at this eps, where it decides the output: at rest near the centre
+    # (b ~ lam^2 r^2 > 0, so the projection is active) with ||A||^2 = 4 d^2 = eps / 2 (it fires:
+    # the saturated command, 0) and 2 eps (it does not: a large projected command). The fixed
+    # states above sit at Table I's eps only (a review: a library built for eps = 1e-12 passed).
+    for frac in (0.125, 0.5):
+        d = math.sqrt(params.eps * frac)
+        if math.isfinite(d) and d > 0.0 and math.isfinite(ox + d):
+            p = np.vstack([p, [[ox + d, oy]]])
+            v = np.vstack([v, [[0.0, 0.0]]])
+            u = np.vstack([u, [[0.0, 0.0]]])
+            labels.append(((ox + d, oy), (0.0, 0.0), (0.0, 0.0)))
+    p, v, u = (np.ascontiguousarray(a) for a in (p, v, u))
     n = len(p)
     out, flags = np.zeros((n, 2)), np.zeros(n, dtype=np.bool_)
     raw(p, v, u, out, flags)
@@ -784,9 +797,9 @@ def c_library_problem(raw: Callable[..., int], params: Any) -> str | None:
         with np.errstate(all="ignore"):
             sx, sy, bad = py_one(*(np.float64(x) for x in (*p[i], *v[i], *u[i], *prm)))
         if bool(bad) != bool(flags[i]):
-            return f"state {i} {FILTER_STATES[i]}: C flag {bool(flags[i])}, reference flag {bool(bad)}"
+            return f"state {i} {labels[i]}: C flag {bool(flags[i])}, reference flag {bool(bad)}"
         if not bad and _bits(out[i]) != _bits(np.array([sx, sy], dtype=np.float64)):
-            return f"state {i} {FILTER_STATES[i]}: C {out[i].tolist()}, reference {[float(sx), float(sy)]}"
+            return f"state {i} {labels[i]}: C {out[i].tolist()}, reference {[float(sx), float(sy)]}"
     return None
 
 

@@ -408,7 +408,10 @@ def c_source(params: FilterParams | None = None, *, ecbf: EcbfFn = formulas.ecbf
     # array, which the compiler folds into the inlined function as IEEE arithmetic allows.
     values = ", ".join(x.hex() for x in parameter_vector(params))
     constants = (f"\n/* cbfverify: the parameters {', '.join(PARAMETER_ORDER)} (casadi_filter's input prm) */\n"
-                 f"static const casadi_real cbf_prm[{len(PARAMETER_ORDER)}] = {{{values}}};\n")
+                 f"static const casadi_real cbf_prm[{len(PARAMETER_ORDER)}] = {{{values}}};\n"
+                 "/* Which parameters the library holds (c_filter's self-check compares them bit for bit). */\n"
+                 "CASADI_SYMBOL_EXPORT void cbfverify_filter_parameters(double* out) {\n"
+                 "  memcpy(out, cbf_prm, sizeof cbf_prm);\n}\n")
     loop = _BATCH_LOOP.replace("{begin}", _BEGIN).replace("{call}", _CALL).replace("{flags}", _FLAGS)
     for key, val in (("{sz_w}", fn.sz_w()), ("{sz_iw}", fn.sz_iw()), ("{chunk}", _CHUNK)):
         loop = loop.replace(key, str(val))
@@ -684,7 +687,25 @@ def _load(lib: Path) -> Any:
 
 
 def _self_check(dll: Any, lib: Path, prm: FilterParams) -> str | None:
-    """The canary of a loaded library: every loop it can run against the interpreted reference kernel."""
+    """The canary of a loaded library: its parameters, then every loop it can run against the reference kernel.
+
+    The parameters it was compiled with (``cbfverify_filter_parameters``) must be ``prm``'s, bit
+    for bit: a valid library of other parameters under this one's name passed the canary states
+    wherever they do not tell the two apart (a review: a library of ``eps = 1e-12`` in Table I's
+    place).
+    """
+    try:
+        held = dll.cbfverify_filter_parameters
+    except AttributeError:
+        return "the library does not export cbfverify_filter_parameters (not built by this cbfverify)"
+    held.restype = None
+    held.argtypes = [ctypes.c_void_p]
+    got = np.zeros(len(PARAMETER_ORDER))
+    held(got.ctypes.data)
+    want = np.array(parameter_vector(prm), dtype=np.float64)
+    if got.tobytes() != want.tobytes():
+        return (f"it holds the parameters {dict(zip(PARAMETER_ORDER, got.tolist(), strict=True))}, not "
+                f"{dict(zip(PARAMETER_ORDER, want.tolist(), strict=True))}")
     supports = dll.cbfverify_cpu_supports
     supports.restype = ctypes.c_int
     supports.argtypes = [ctypes.c_int]

@@ -110,6 +110,44 @@ def refuse_empty_path(path: str | os.PathLike[str], option: str) -> None:
         raise OutputPathError(f"{option} '': empty path")
 
 
+def _through_links(path: str | os.PathLike[str]) -> Path:
+    """The file ``path`` names, through symbolic links: what a write to ``path`` must replace.
+
+    :func:`os.replace` on a link's own name replaces the link, not the file it points to (a
+    review: ``--json link.json`` left the linked file as it was, and ``--json /dev/stdout`` as
+    root replaced the system's ``/dev/stdout`` link with a regular file). A dangling link names
+    the file it would create, as a shell's ``>`` does.
+    """
+    return Path(os.path.realpath(path))
+
+
+def _link_chain(shown: str) -> list[Path]:
+    """``shown`` and every name its chain of symbolic links passes through (absolute; at most 40 hops)."""
+    chain = [Path(os.path.abspath(shown))]
+    for _ in range(40):
+        try:
+            nxt = os.readlink(chain[-1])
+        except OSError:  # not a link (or not there): the chain ends
+            break
+        chain.append(Path(os.path.abspath(os.path.join(chain[-1].parent, nxt))))
+    return chain
+
+
+def _refuse_special(shown: str, real: Path, option: str, stdout: bool) -> None:
+    """Refuse a path into ``/dev`` or ``/proc`` (a device, a process's descriptor) at any link, or a link loop.
+
+    ``--json /dev/stdout`` with standard output redirected to a file resolves to that file, whose
+    replacement the shell's descriptor would not see: ``-`` is the way to standard output.
+    """
+    hint = " (use '-' for standard output)" if stdout else ""
+    if real.is_symlink():  # realpath leaves a loop unresolved
+        raise OutputPathError(f"{option} {shown!r} is a loop of symbolic links")
+    for name in (*_link_chain(shown), real):
+        if name.parts[:2] in (("/", "dev"), ("/", "proc")):
+            raise OutputPathError(f"{option} {shown!r} is (or links to) {str(name)!r}, a device or process file, "
+                                  f"not a regular file{hint}")
+
+
 def check_output_path(path: str | os.PathLike[str], option: str, *, stdout: bool = True,
                       create_parent: bool = False) -> Path | None:
     """Validate an output file path before any work; ``None`` for ``"-"`` (standard output).
@@ -138,7 +176,9 @@ def check_output_path(path: str | os.PathLike[str], option: str, *, stdout: bool
             return None
         raise OutputPathError(f"{option} '-': standard output is not supported for this option; give a file path")
     refuse_empty_path(shown, option)
-    p = Path(shown)
+    # Through symbolic links: the file a write replaces (atomic_path writes to the same one).
+    p = _through_links(shown)
+    _refuse_special(shown, p, option, stdout)
     if p.is_dir():
         raise OutputPathError(f"{option} {shown!r} is a directory, not a file")
     if p.exists() and not p.is_file():
@@ -273,7 +313,9 @@ def atomic_path(path: str | os.PathLike[str], *, option: str = "output") -> Iter
         The temporary file cannot be created or renamed (an ``OSError`` in the write
         itself is re-raised as this, naming ``option`` and ``path``).
     """
-    target = Path(path)
+    # Through symbolic links (check_output_path's file): replacing a link's own name would leave
+    # the file it points to unchanged, and replace a system link such as /dev/stdout.
+    target = _through_links(path)
     try:
         fd, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=f".tmp{target.suffix}")
     except OSError as err:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
 import json
 import os
 import shutil
@@ -15,7 +17,7 @@ import numpy as np
 import pytest
 
 import cbfverify as cv
-from cbfverify import _cache, _canary, _kernels, codegen
+from cbfverify import FilterParams, _cache, _canary, _kernels, codegen, safety_filter
 from cbfverify.errors import CacheWarning, SolverError, VerificationError
 
 PACKAGE = Path(cv.__file__).resolve().parent
@@ -608,6 +610,45 @@ def test_a_library_failing_its_self_check_is_rebuilt_once_then_refused(tmp_path,
     assert not list(d2.glob("*.so"))  # the refused library is not left to be loaded next time
     codegen._canary._STATUS.pop("c_library", None)
     codegen._canary.record("c_library", "passed")
+
+
+@needs_cc
+@pytest.mark.parametrize("other", [FilterParams(eps=1e-12), FilterParams(eps=1e-8)], ids=["eps=1e-12", "eps=1e-8"])
+def test_a_valid_library_of_other_parameters_in_this_ones_place_is_rebuilt(tmp_path, pristine, other):
+    # A review: a library built for eps = 1e-12, planted in Table I's place with a matching
+    # sidecar, passed the 13 canary states (none of them tells the two safeguards apart) and
+    # was used: at p = (3e-6, 0) it projected where the safeguard must fire.
+    d = _fresh_dir(tmp_path, pristine)
+    built = codegen.c_filter(other, directory=tmp_path / "other")
+    assert codegen._self_check(codegen._load(built.library), built.library, FilterParams()) is not None
+    for f in d.glob("*.so"):
+        f.unlink()
+    data = built.library.read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    planted = d / f"cbf_filter_{pristine.key[:24]}-{digest[:16]}.so"
+    planted.write_bytes(data)
+    planted.chmod(0o700)
+    (d / f"cbf_filter_{pristine.key[:24]}.sha256").write_text(digest + "\n")
+    cf = codegen.c_filter(directory=d)
+    assert cf.compiled and cf.sha256 == pristine.sha256
+    p, v, u = [3e-6, 0.0], [0.0, 0.0], [0.0, 0.0]  # ||A||^2 = 3.6e-11 < eps = 1e-10: the safeguard fires
+    assert np.array_equal(cf(p, v, u), safety_filter(p, v, u))
+
+
+@needs_cc
+def test_the_canary_tells_the_safeguard_of_another_eps_apart(pristine):
+    # Without the parameter check, the canary's own states at this eps catch a library of another.
+    other = codegen.c_filter(FilterParams(eps=1e-12), directory=pristine.library.parent.parent / "eps12")
+    dll = codegen._load(other.library)
+    fn = dll.cbfverify_filter_batch
+    fn.restype = ctypes.c_longlong
+    fn.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_longlong]
+
+    def raw(p, v, u, out, flags):
+        return int(fn(p.ctypes.data, v.ctypes.data, u.ctypes.data, out.ctypes.data, flags.ctypes.data, p.shape[0]))
+
+    assert codegen._canary.c_library_problem(raw, FilterParams(eps=1e-12)) is None
+    assert "state 13" in codegen._canary.c_library_problem(raw, FilterParams())
 
 
 @needs_cc

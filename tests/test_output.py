@@ -35,7 +35,10 @@ def test_dash_is_stdout_and_a_good_path_is_returned(tmp_path: Path) -> None:
         (lambda t: t / "missing" / "r.json", "folder .* does not exist"),
         (lambda t: t, "is a directory"),
         (lambda t: Path("/dev/full"), "not a regular file"),
-        (lambda t: Path("/proc/r.json"), "not writable"),  # refused even to root, unlike a chmod'ed folder
+        (lambda t: Path("/proc/r.json"), "device or process file"),
+        # A folder not even root may write (sysfs), for the write probe itself.
+        pytest.param(lambda t: Path("/sys/r.json"), "not writable",
+                     marks=pytest.mark.skipif(not Path("/sys").is_dir(), reason="no /sys")),
         (lambda t: _file(t / "f") / "r.json", "is not a folder"),
     ],
 )
@@ -294,3 +297,35 @@ def test_staged_dir_names_what_it_could_not_restore_and_keeps_it(tmp_path: Path,
     kept = str(e.value).rsplit(" are in ", 1)[1].strip("'")
     assert (Path(kept) / "a.txt").read_text() == "old a"  # the previous version, not deleted
     assert Path(kept).parent.name.startswith(output.STAGING_PREFIX)
+
+
+# ---- symbolic links (a review: the link itself was replaced, /dev/stdout among them) ----------------
+
+def test_a_link_is_written_through_and_stays_a_link(tmp_path: Path) -> None:
+    from cbfverify.output import check_output_path, write_text
+
+    target = tmp_path / "target.json"
+    target.write_text('{"old": 1}\n')
+    link = tmp_path / "link.json"
+    link.symlink_to("target.json")
+    assert check_output_path(link, "--json") == target
+    write_text(link, "new\n", option="--json")
+    assert link.is_symlink() and os.readlink(link) == "target.json"
+    assert target.read_text() == "new\n"
+    dangling = tmp_path / "dangling.json"
+    dangling.symlink_to("created.json")
+    write_text(dangling, "made\n", option="--json")
+    assert dangling.is_symlink() and (tmp_path / "created.json").read_text() == "made\n"
+
+
+def test_links_into_dev_or_proc_and_link_loops_are_refused(tmp_path: Path) -> None:
+    from cbfverify.errors import OutputPathError
+    from cbfverify.output import check_output_path
+
+    (tmp_path / "null.json").symlink_to("/dev/null")
+    (tmp_path / "a").symlink_to("b")
+    (tmp_path / "b").symlink_to("a")
+    for path, match in (("/dev/stdout", "use '-' for standard output"), (tmp_path / "null.json", "/dev/null"),
+                        ("/proc/self/fd/1", "device or process file"), (tmp_path / "a", "loop of symbolic links")):
+        with pytest.raises(OutputPathError, match=match):
+            check_output_path(path, "--json")

@@ -232,6 +232,37 @@ def test_closed_loop_check_refutes_an_unsafe_controller() -> None:
     assert ok.verdict == "confirmed", ok.evidence
 
 
+def test_closed_loop_runs_under_the_runs_parameters_and_counts_infeasible_trials_apart() -> None:
+    # A review: the protocols were built without params, so every row ran at Table I whatever
+    # --lam / --u-max said, and the row was "confirmed" at lam = 2, u_max = 1.5, where the one-step
+    # filter's problem becomes infeasible along the loop and 12 of 200 trials then collide.
+    from cbfverify.sampled_data import sampled_data_filter
+
+    prm = FilterParams(lam=2.0, u_max=1.5)
+    seen = set()
+
+    def spy(dt):
+        def fn(p, v, un, q):
+            seen.add((q.lam, q.u_max))
+            return sampled_data_filter(p, v, un, q, dt=dt, method="one-step")
+        return fn
+
+    (c,) = closed_loop_claims(CheckContext(quick=True, seed=0, params=prm), trials=200, dts=(0.05,),
+                              row_fns={"one-step": spy})
+    assert seen == {(2.0, 1.5)}
+    res = c.details["results"]["table-II/dt=0.05/one-step"]
+    assert res["collisions"] == 0 and res["collisions_after_infeasible"] > 0
+    assert res["trials_with_infeasible_sample"] >= res["collisions_after_infeasible"]
+    assert c.verdict == "confirmed" and "outside the guarantee" in c.evidence
+    # The bookkeeping hides nothing: an unsafe controller under a certified row's name still
+    # collides in trials where that row's hypotheses held at every sample.
+    from cbfverify.montecarlo import saturated_pd
+
+    (bad,) = closed_loop_claims(CheckContext(quick=True, seed=0), trials=40, dts=(0.05,),
+                                row_fns={"one-step": lambda dt: saturated_pd})
+    assert bad.verdict == "refuted", bad.evidence
+
+
 def test_exact_s2_membership_rejects_a_state_rounded_onto_the_boundary() -> None:
     p = np.array([math.cos(4.0), math.sin(4.0)])  # |p|^2 is 1 - 4e-17 exactly, float h rounds to 0
     assert not in_second_order_set(p, np.zeros(2), PRM, exact=True)

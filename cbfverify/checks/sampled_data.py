@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from cbfverify.checks.intersample import PAPER_DT, _s2_mixture
 from cbfverify.chunks import Chunk, chunk_seed, plan_groups, run_chunks
 from cbfverify.claims import Claim, Verdict
-from cbfverify.errors import InvalidArgument
+from cbfverify.errors import InvalidArgument, VerificationError
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
 
@@ -409,18 +409,93 @@ def closed_loop(fn: Callable[..., FloatArray], p0: FloatArray, v0: FloatArray, g
     return {"collided": collided, "reached": reached}
 
 
-def _protocols(dt: float) -> dict[str, Any]:
+def _protocols(dt: float, prm: FilterParams) -> dict[str, Any]:
+    """The two closed-loop protocols of ``sd-closed-loop`` under the run's parameters ``prm``.
+
+    The protocol's ``params`` are the ones every row is called with (``run_rows``): without them
+    the loops ran at Table I whatever ``--lam`` / ``--u-max`` said (a review).
+    """
     from cbfverify.montecarlo import Protocol
 
     return {
         # Table II: the paper's boxes, read with the goal box that reproduces it (docs/montecarlo.md),
         # under the exact hold with intersample collisions.
-        "table-II": Protocol(dt=dt, integrator="zoh", collision="intersample"),
+        "table-II": Protocol(params=prm, dt=dt, integrator="zoh", collision="intersample"),
         # Grazing: starts 0.01-0.15 above the top of the obstacle, moving past it at speed 1-3
         # and slightly down (about half of them in S2); the goal box pulls them across its top.
-        "grazing": Protocol(dt=dt, integrator="zoh", collision="intersample", start_box=((-0.6, 0.0), (1.01, 1.15)),
-                            velocity_box=((1.0, 3.0), (-0.05, 0.1))),
+        "grazing": Protocol(params=prm, dt=dt, integrator="zoh", collision="intersample",
+                            start_box=((-0.6, 0.0), (1.01, 1.15)), velocity_box=((1.0, 3.0), (-0.05, 0.1))),
     }
+
+
+@dataclass
+class _Record:
+    """One row's samples (every trial, in step order), and the first sample outside S2 and where (H2)-(H3) fail.
+
+    Both per trial, -1 for none, filled by :meth:`finish`.
+    """
+
+    n: int
+    method: str | None
+    samples: list[tuple[FloatArray, FloatArray]] = field(default_factory=list)
+    left_s2: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    infeasible: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def finish(self, prm: FilterParams, dt: float) -> None:
+        """Test every recorded sample at once (one vectorised call each, not one per step)."""
+        from cbfverify.sampled_data import in_second_order_set, sampled_data_feasible
+
+        self.left_s2 = np.full(self.n, -1, dtype=np.int64)
+        self.infeasible = np.full(self.n, -1, dtype=np.int64)
+        if self.method is None or not self.samples:
+            return
+        p = np.stack([a for a, _ in self.samples])  # (steps, n, 2)
+        v = np.stack([b for _, b in self.samples])
+        self.samples = []
+        out = ~in_second_order_set(p, v, prm, exact=True)
+        bad = ~sampled_data_feasible(p, v, prm, dt=dt, method=self.method, domain=comparison_domain())
+        for flags, first in ((out, self.left_s2), (bad, self.infeasible)):
+            anyf = flags.any(axis=0)
+            first[anyf] = np.argmax(flags, axis=0)[anyf]
+
+    def excused(self, first_step: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Collisions outside the guarantee: on an arc after a sample in S2 where (H2)-(H3) failed first.
+
+        The one-step promise (x_k in S2 and (H2)-(H3) at x_k: the arc is safe and x_{k+1} in S2)
+        held at every sample before the first infeasible one only if the trial had not left S2 by
+        then; a collision on an arc before it, or after a sample outside S2 that no infeasible
+        sample preceded, is the filter's.
+        """
+        inf = self.infeasible
+        left = self.left_s2
+        first_inf_in_s2 = (inf >= 0) & ((left < 0) | (inf < left))
+        return first_inf_in_s2 & (first_step >= inf)
+
+
+def _recording(fn: Callable[..., FloatArray], method: str | None, n: int
+               ) -> tuple[Callable[..., FloatArray], _Record]:
+    """``fn`` and a :class:`_Record` of the samples it is called on, to find where the hypotheses fail.
+
+    Theorem E / the one-step certificate promise a safe arc and the next sample in S2 only where
+    x_k is in S2 and (H2)-(H3) (:func:`cbfverify.sampled_data.sampled_data_feasible`) hold; nothing
+    keeps (H2)-(H3) holding along the loop (recursive feasibility). A collision after the first
+    sample where they fail, the trial still in S2 there, is counted apart (:meth:`_Record.excused`);
+    every other collision refutes the row. The generic step calls a row on every trial, in step
+    order (``run_rows``), so the samples are per trial and per step. ``method`` None (a test's
+    controller): nothing is recorded, every collision counts.
+    """
+    rec = _Record(n, method)
+    if method is None:
+        return fn, rec
+
+    def row(p: Any, v: Any, un: Any, prm: FilterParams) -> FloatArray:
+        pa = np.array(p, dtype=np.float64)
+        if pa.shape != (n, 2):
+            raise VerificationError(f"sd-closed-loop: a row was called on {pa.shape[0]} trials, not {n}")
+        rec.samples.append((pa, np.array(v, dtype=np.float64)))
+        return fn(p, v, un, prm)
+
+    return row, rec
 
 
 def closed_loop_claims(ctx: CheckContext, *, trials: int | None = None, dts: Sequence[float] = LOOP_DTS,
@@ -432,7 +507,7 @@ def closed_loop_claims(ctx: CheckContext, *, trials: int | None = None, dts: Seq
     tests use it to show that an unsafe controller is refuted.
     """
     from cbfverify.montecarlo import Row, draw_trials, run_rows
-    from cbfverify.sampled_data import CERTIFIED, in_second_order_set
+    from cbfverify.sampled_data import CERTIFIED, MARGINS, in_second_order_set
 
     prm = ctx.params
     nt = trials if trials is not None else (40 if ctx.quick else 400)
@@ -441,24 +516,40 @@ def closed_loop_claims(ctx: CheckContext, *, trials: int | None = None, dts: Seq
     results: dict[str, dict[str, int]] = {}
     total = 0
     for dt in dts:
-        for name, prot in _protocols(dt).items():
+        for name, prot in _protocols(dt, prm).items():
             tr = draw_trials(nt, ctx.seed, prot)
             s2 = in_second_order_set(tr.p0, tr.v0, prm, exact=True)
             tr = tr.subset(np.flatnonzero(s2))
-            rows = [Row(m, fns[m](dt)) for m in ms]
+            recorded = {m: _recording(fns[m](dt), m if m in MARGINS else None, len(tr)) for m in ms}
+            rows = [Row(m, recorded[m][0]) for m in ms]
             res = run_rows(tr, prot, rows, progress=ctx.progress)
             for m in ms:
-                results[f"{name}/dt={dt:g}/{m}"] = {"trials": len(tr), "collisions": int(res[m].collided.sum())}
+                hit, rec = res[m].collided, recorded[m][1]
+                rec.finish(prm, dt)
+                excused = hit & rec.excused(res[m].first_step)
+                results[f"{name}/dt={dt:g}/{m}"] = {
+                    "trials": len(tr), "collisions": int((hit & ~excused).sum()),
+                    "collisions_after_infeasible": int(excused.sum()),
+                    "trials_with_infeasible_sample": int((rec.infeasible >= 0).sum()),
+                    "trials_leaving_s2": int((rec.left_s2 >= 0).sum())}
             total += len(tr) * len(ms)
     bad = {k: r for k, r in results.items() if r["collisions"]}
+    apart = {k: r["collisions_after_infeasible"] for k, r in results.items() if r["collisions_after_infeasible"]}
+    infeasible = sum(r["trials_with_infeasible_sample"] for r in results.values())
+    note = ("" if not infeasible else
+            f"; {infeasible} trial-rows had a sample where the certificate's hypotheses (H2)-(H3) failed "
+            "(recursive feasibility is not guaranteed), "
+            + (f"and collided afterwards: {apart} (outside the guarantee, not counted)" if apart
+               else "none of them collided"))
     return [Claim(
         id="sd-closed-loop", kind="universal", subject="toolkit",
         statement="every certified sampled-data filter has zero collisions (exact hold, intersample collisions) "
-                  "from starts in S2, Table II protocol and a grazing protocol, dt = "
-                  + ", ".join(f"{d:g}" for d in dts),
+                  "from starts in S2 while its hypotheses (H2)-(H3) hold at every sample, Table II protocol and "
+                  "a grazing protocol, dt = " + ", ".join(f"{d:g}" for d in dts),
         verdict="confirmed" if not bad else "refuted",
-        method=f"cbfverify.montecarlo.run_rows, {nt} trials per protocol (S2 starts kept), {len(ms)} filters",
-        states_checked=total, evidence=("no collision" if not bad else f"collisions: {bad}"),
+        method=f"cbfverify.montecarlo.run_rows, {nt} trials per protocol (S2 starts kept), {len(ms)} filters; "
+               "(H2)-(H3) recorded at every sample (sampled_data_feasible)",
+        states_checked=total, evidence=("no collision" if not bad else f"collisions: {bad}") + note,
         details={"results": results},
     )]
 
