@@ -197,7 +197,7 @@ def check_output_path(path: str | os.PathLike[str], option: str, *, stdout: bool
     if not parent.is_dir():
         raise OutputPathError(f"{option} {shown!r}: {str(parent)!r} is not a folder")
     _probe_writable(parent, option, shown)
-    return p
+    return Path(shown)  # the user's name (messages say it); atomic_path writes through its links
 
 
 def check_figure_path(path: str | os.PathLike[str], option: str) -> Path:

@@ -495,6 +495,27 @@ def test_montecarlo_help_states_the_exit_rule_it_applies(capsys: pytest.CaptureF
     from cbfverify.cli import montecarlo as cli_mc
 
     assert 'verdicts()["table_II_compatible"]' in inspect.getsource(cli_mc)
+    assert "not judged" in text
+
+
+def test_montecarlo_off_the_papers_setting_is_not_judged(capsys: pytest.CaptureFixture[str]) -> None:
+    # A review: at lam = 2 montecarlo printed "table-II no" and exited 1, where verify's table-II
+    # row is "not judged" (the paper's counts are Table I's). Now null in the JSON, the reason on
+    # the line, exit 0; the same for a changed protocol constant (dt), and Table I still judged.
+    import json
+
+    for extra in (["--lam", "2"], ["--dt", "0.02"]):
+        code = main(["montecarlo", "--trials", "300", "--readings", "none", "--no-attribution", "--no-progress",
+                     "--json", "-", *extra])
+        cap = capsys.readouterr()
+        doc = json.loads(cap.out)
+        rd = doc["readings"][0]
+        assert code == 0 and rd["table_II_compatible"] is None and rd["not_judged"], extra
+        assert "not judged (not the paper's setting" in cap.err
+    code = main(["montecarlo", "--trials", "300", "--readings", "none", "--no-attribution", "--no-progress",
+                 "--json", "-"])
+    rd = json.loads(capsys.readouterr().out)["readings"][0]
+    assert rd["not_judged"] is None and isinstance(rd["table_II_compatible"], bool)
 
 
 def _never_run(*args, **kwargs):  # type: ignore[no-untyped-def]

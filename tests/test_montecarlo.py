@@ -656,7 +656,7 @@ def test_one_trial_statistics_undefined_alike_in_text_and_json(tmp_path, capsys)
     # One successful trial: its mean is defined, its interval and the Welch test are not; the text
     # says "undefined" / "undecided" where the JSON has null, and the steps are the steps simulated.
     path = tmp_path / "t1.json"
-    main(["montecarlo", "--trials", "1", "--horizon", "2", "--readings", "none", "--no-progress",
+    main(["montecarlo", "--trials", "1", "--readings", "none", "--no-progress",
           "--no-attribution", "--json", str(path)])
     out = capsys.readouterr().out
     doc = json.loads(path.read_text())

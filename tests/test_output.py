@@ -308,7 +308,7 @@ def test_a_link_is_written_through_and_stays_a_link(tmp_path: Path) -> None:
     target.write_text('{"old": 1}\n')
     link = tmp_path / "link.json"
     link.symlink_to("target.json")
-    assert check_output_path(link, "--json") == target
+    assert check_output_path(link, "--json") == link  # the name given; writes go through it
     write_text(link, "new\n", option="--json")
     assert link.is_symlink() and os.readlink(link) == "target.json"
     assert target.read_text() == "new\n"

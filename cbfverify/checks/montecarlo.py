@@ -87,9 +87,10 @@ def table_claim(readings: Sequence[mc.ReadingResult], *, quick: bool,
         d["two_sample"] = v
         readings_json.append(d)
     verdict: Verdict = "reproduced" if ok else "not-reproduced"
-    if not is_table_i(base.protocol.params):
+    if base.protocol.unlike_the_paper() is not None:
         # The paper's counts are Table I's: another setting is measured, not compared (a review:
         # not-reproduced at lam = 2, r = 0.5, and with an obstacle 1e5 m away, 0 PD collisions).
+        # The same rule as cbfverify montecarlo's table-II line (Protocol.unlike_the_paper).
         verdict = "inconclusive"
         ev = "not judged: the parameters are not Table I's, the paper's counts are; measured: " + ev
     return Claim(
@@ -138,7 +139,7 @@ def intervention_claim(readings: Sequence[mc.ReadingResult], *, quick: bool) -> 
     if quick:
         ev += f" (--quick: {m.trials:,} successful trials)"
     verdict: Verdict = "reproduced" if ok else "not-reproduced"
-    if not is_table_i(base.protocol.params):  # the paper's 1.21 is Table I's (table_ii_claim)
+    if base.protocol.unlike_the_paper() is not None:  # the paper's 1.21 is Table I's (table_claim)
         verdict = "inconclusive"
         ev = "not judged: the parameters are not Table I's, the paper's 1.21 is; measured: " + ev
     return Claim(

@@ -64,8 +64,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "collision rates, the mean intervention, a primary cause for every filter collision, and Figures 1-3 "
         "of the showcase. Exit status 0 when Table II's rates (69.44%, 0.39%) are compatible with ours under the "
         "chosen reading (Newcombe's interval for the difference against the paper's 10,000 trials, "
-        "docs/montecarlo.md; not merely inside our 95% interval, which narrows as the trials grow), 1 when not, "
-        "2 on bad usage or an unusable output path (checked before the run), "
+        "docs/montecarlo.md; not merely inside our 95% interval, which narrows as the trials grow), 1 when not "
+        "(0, 'not judged', off the paper's setting: other parameters, gains, dt, horizon or boxes), 2 on bad "
+        "usage or an unusable output path (checked before the run), "
         "130 when interrupted (Ctrl-C, SIGTERM: the rows and readings that finished are written to --json and "
         "--csv, marked \"interrupted\": true and by an interrupted column; no figures; with --scene or "
         "--random-obstacles nothing is written and previous files stay, docs/interrupts.md).",
@@ -243,7 +244,9 @@ def _run_checked(args: argparse.Namespace, json_path: Path | None, csv_path: Pat
     summary = mc.summary_text(exp, readings)
     # With a document on stdout the summary goes to stderr, so that stdout stays one document.
     print(summary, file=sys.stderr if "-" in (args.json, args.csv) else sys.stdout)
-    return ExitStatus.OK if readings[0].verdicts()["table_II_compatible"] else ExitStatus.FAILED
+    # Off the paper's setting (table_II_compatible None: not judged) nothing was compared: 0.
+    judged = readings[0].verdicts()["table_II_compatible"]
+    return ExitStatus.FAILED if judged is False else ExitStatus.OK
 
 
 def _interrupted(args: argparse.Namespace, exp: mc.Experiment, readings: list[mc.ReadingResult], text: str,

@@ -241,6 +241,14 @@ class ReadingResult:
         out["table_II_compatible"] = out["nominal_rate_compatible"] and out["filter_rate_compatible"]
         out["intervention_compatible"] = {k: None if t is None else t.verdict == "reproduced"
                                           for k, t in self.mean_tests().items()}
+        # Off the paper's setting nothing is compared: null, with the reason (a review: montecarlo
+        # printed "table-II no" and exited 1 at lam = 2, where verify says "not judged").
+        unlike = self.protocol.unlike_the_paper()
+        out["not_judged"] = unlike
+        if unlike is not None:
+            for key in ("nominal_rate_compatible", "filter_rate_compatible", "table_II_compatible"):
+                out[key] = None
+            out["intervention_compatible"] = dict.fromkeys(out["intervention_compatible"])
         return out
 
     def to_dict(self) -> dict[str, Any]:

@@ -134,7 +134,10 @@ def write_csv(exp: Experiment, path: str | Path) -> None:
 
 
 def _verdict_word(compatible: bool | None) -> str:
-    """``yes`` / ``no``, or ``undecided`` where the JSON has ``null`` (too few successful trials for the test)."""
+    """``yes`` / ``no``, or ``undecided`` where the JSON has ``null`` (too few successful trials for the test).
+
+    (Off the paper's setting every comparison is ``null`` and the line says "not judged" instead.)
+    """
     return "undecided" if compatible is None else ("yes" if compatible else "no")
 
 
@@ -180,7 +183,9 @@ def summary_text(exp: Experiment, readings: Sequence[ReadingResult] = ()) -> str
         for rd in readings:
             v = rd.verdicts()
             nom, fil = rd.rates["nominal"], rd.rates["filter"]
+            judged = (f"table-II {_verdict_word(v['table_II_compatible']):3s} "
+                      f"1.21 {_verdict_word(v['intervention_compatible']['nominal/all'])}"
+                      if v["not_judged"] is None else f"table-II and 1.21 not judged ({v['not_judged']})")
             lines.append(f"  {rd.protocol.label():42s} nominal {100 * nom.rate:6.2f}% filter {100 * fil.rate:5.2f}% "
-                         f"table-II {'yes' if v['table_II_compatible'] else 'no ':3s} "
-                         f"1.21 {_verdict_word(v['intervention_compatible']['nominal/all'])}")
+                         + judged)
     return "\n".join(lines)

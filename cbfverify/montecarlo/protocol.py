@@ -165,6 +165,22 @@ class Protocol:
         """A copy with ``changes`` (validated)."""
         return dataclasses.replace(self, **changes)
 
+    def unlike_the_paper(self) -> str | None:
+        """Why the paper's Table II and 1.21 are not this setting's to compare with, or ``None``.
+
+        The paper's figures are those of Table I's parameters under its protocol (Section V-C: PD
+        gains 1 and 0.5, dt = 0.01 s, 20 s, its start and velocity boxes); the readings (goal box,
+        integrator, collision test, clip) are interpretations of that protocol and are compared.
+        Another setting is measured, not judged (``verify``'s ``table-II`` and ``intervention-1.21``
+        rows and ``cbfverify montecarlo``'s ``table-II`` line alike).
+        """
+        paper = Protocol()
+        moved = [name for name in ("kp", "kd", "dt", "horizon", "start_box", "velocity_box")
+                 if getattr(self, name) != getattr(paper, name)]
+        if self.params != paper.params:
+            moved.insert(0, "filter parameters than Table I's")
+        return None if not moved else "not the paper's setting: other " + ", ".join(moved)
+
     def label(self) -> str:
         """Short label: ``goal/integrator/collision[/clip]``."""
         return f"{self.goal}/{self.integrator}/{self.collision}" + ("/clip" if self.clip else "")
