@@ -233,7 +233,8 @@ def prove_thm_multi(n: int, rng: np.random.Generator, params: FilterParams, *, e
     else:
         ev = f"symbolic steps fail: identity per obstacle {ident['per_obstacle']}, coupled {ident['coupled']}"
     verdict: Verdict = "proved" if ok else ("inconclusive" if symbolic else "refuted")
-    return Claim(id="thm-multi", statement=statement, verdict=verdict, kind="proof",
+    # The toolkit's theorem (the paper leaves several obstacles to future work): subject toolkit.
+    return Claim(id="thm-multi", statement=statement, verdict=verdict, kind="proof", subject="toolkit",
                  method="sympy: Lie derivative of z_k per obstacle, comparison lemma (cbfverify.proofs.invariance); "
                  "DOP853 closed loop under multi_filter(norm_bound=True), feasibility by multi_feasible",
                  states_checked=n + len(states), evidence=ev, worst_margin=worst,

@@ -323,11 +323,18 @@ def test_exact_fallback_decides_ties() -> None:
 
 def test_sequential_filter_can_violate_an_earlier_constraint() -> None:
     claim = mcheck._remark_claim(CTX, mcheck.Solvers(), True)
-    assert claim.verdict == "confirmed" and claim.details["naive_violates"] > 0
+    assert claim.verdict == "reproduced" and claim.details["naive_violates"] > 0
+    # The witness is a state outside both obstacles (a review: the worst one had collided already).
+    ce0 = claim.counterexample or {}
+    assert all(math.dist(ce0["p"], o[:2]) > o[2] for o in ce0["obstacles"])
     assert claim.recheck_ok() is True
     ce = dict(claim.counterexample or {})
     ce["u_naive"] = [0.0, 0.0]  # tampered evidence must not re-check
     assert claim.recheck is not None and not claim.recheck(dataclasses.replace(claim, counterexample=ce))
+    inside = dict(claim.counterexample or {})
+    o0 = inside["obstacles"][0]
+    inside["p"] = [o0[0], o0[1]]  # a witness inside an obstacle does not re-check either
+    assert not claim.recheck(dataclasses.replace(claim, counterexample=inside))
 
 
 # ---- the check rows catch broken solvers --------------------------------------------------------
@@ -379,11 +386,13 @@ def good_claims() -> dict[str, Any]:
 def test_check_rows_pass(good_claims: dict[str, Any]) -> None:
     assert set(good_claims) == {"multi-kkt", "multi-k1-equals-reference", "multi-joint-equals-17", "remark-II-multi",
                                 "multi-squeeze"}
-    assert good_claims["multi-squeeze"].verdict == "confirmed"
+    assert good_claims["multi-squeeze"].verdict == "confirmed" and good_claims["multi-squeeze"].subject == "toolkit"
     for cid in ("multi-kkt", "multi-k1-equals-reference", "multi-joint-equals-17"):
         assert good_claims[cid].subject == "toolkit" and good_claims[cid].verdict == "confirmed", cid
     remark = good_claims["remark-II-multi"]
-    assert remark.subject == "paper" and remark.verdict == "confirmed"
+    # The paper's existence claim, reproduced by a re-checked witness, with the existence statement.
+    assert remark.subject == "paper" and remark.verdict == "reproduced" and remark.kind == "existence"
+    assert remark.statistics.startswith("existence: ")
     assert "Extension to multiple obstacles would require either a QP solver or an active-set argument" in \
         remark.statement
 

@@ -663,6 +663,12 @@ def _violation_exact(ce: dict[str, Any]) -> bool:
                                            obstacles, prm))
     if u.tolist() != ce["u_naive"]:
         return False
+    # The witness is outside every obstacle, exactly (h_k > 0): a state inside one has collided.
+    px, py = (Fraction(float(x)) for x in ce["p"])
+    for o in obstacles:
+        cx, cy = (Fraction(float(x)) for x in o.center)
+        if (px - cx) ** 2 + (py - cy) ** 2 <= Fraction(float(o.radius)) ** 2:
+            return False
     j = ce["violated_obstacle"]
     rows = _exact_rows(ce["p"], ce["v"], [obstacles[j]], prm, [True])
     ax, ay, b = rows[0]
@@ -674,7 +680,7 @@ def _remark_claim(ctx: CheckContext, s: Solvers, kkt_ok: bool) -> Claim:
     rng = ctx.rng("remark-II-multi")
     n_scenes = 10
     per = max(100, min(100_000, ctx.states // 20) // n_scenes)
-    totals = {"states": 0, "feasible": 0, "naive_violates": 0, "naive_feasible_suboptimal": 0,
+    totals = {"states": 0, "inside_skipped": 0, "feasible": 0, "naive_violates": 0, "naive_feasible_suboptimal": 0,
               "naive_optimal": 0}
     worst: tuple[float, dict[str, Any]] | None = None
     with ctx.progress.stage("remark-II-multi", total=n_scenes * per, unit="state") as bar:
@@ -695,7 +701,12 @@ def _remark_claim(ctx: CheckContext, s: Solvers, kkt_ok: bool) -> Claim:
             err = _GAMMA_B * bscale + 8 * _U * np.abs(A * naive[:, None, :]).sum(axis=2)
             viol = g & (res > err)
             ut = saturate(u, prm.u_max)
-            feas = r.feasible
+            # Only states outside every obstacle (h_k > 0 with a relative margin far above rounding):
+            # random_scene also draws positions inside one, where the robot has already collided, and
+            # the worst violation was such a state (a review).
+            outside = ((d ** 2).sum(axis=2) > radii[None] ** 2 * (1 + 1e-9)).all(axis=1)
+            totals["inside_skipped"] += int((~outside).sum())
+            feas = r.feasible & outside
             dist_opt = np.hypot(*(r.u - ut).T)
             dist_naive = np.hypot(*(naive - ut).T)
             # Suboptimal only beyond the data-derived accuracy of the exact solution (2^22 u S).
@@ -722,12 +733,19 @@ def _remark_claim(ctx: CheckContext, s: Solvers, kkt_ok: bool) -> Claim:
     f = max(totals["feasible"], 1)
     rates = {"violation_rate": totals["naive_violates"] / f, "suboptimal_rate": totals["naive_feasible_suboptimal"] / f}
     ce = worst[1] if worst else None
-    confirmed = totals["naive_violates"] > 0 and kkt_ok
+    # An existence claim of the paper's (chaining the closed form is not enough): a re-checked
+    # witness reproduces it (docs/verdicts.md; it read "confirmed", the toolkit's word, with a
+    # universal claim's statistics: a review).
+    stat = stats.existence(totals["naive_violates"], totals["states"], rechecked=kkt_ok and ce is not None
+                           and _violation_exact(ce), positive="reproduced",
+                           what="witness", distribution=f"{n_scenes} random two-obstacle scenes (a witness: a "
+                           "state outside both obstacles where the naive output violates a guarded constraint)")
     verdict: Verdict
-    if confirmed:
-        verdict = "confirmed"
+    if stat.verdict == "reproduced":
+        verdict = "reproduced"
         ev = (f"the naive composition violates an obstacle's ECBF constraint on {totals['naive_violates']}/"
-              f"{totals['feasible']} feasible two-obstacle states ({100 * rates['violation_rate']:.2f} %) and is "
+              f"{totals['feasible']} feasible two-obstacle states outside both obstacles "
+              f"({100 * rates['violation_rate']:.2f} %; {totals['inside_skipped']} drawn inside one skipped) and is "
               f"feasible but not optimal on {totals['naive_feasible_suboptimal']} "
               f"({100 * rates['suboptimal_rate']:.2f} %); this shows that the naive composition fails (not that no "
               f"other composition could work); the active-set solution passed the multi-kkt certificates "
@@ -735,11 +753,12 @@ def _remark_claim(ctx: CheckContext, s: Solvers, kkt_ok: bool) -> Claim:
     else:
         verdict = "inconclusive"
         ev = ("the naive composition never violated a constraint here" if totals["naive_violates"] == 0
-              else "the active-set solution did not certify (multi-kkt), so the comparison is not conclusive")
+              else "the active-set solution did not certify (multi-kkt), or the witness did not re-check exactly, "
+              "so the comparison is not conclusive")
     return Claim(id="remark-II-multi", statement=STATEMENT, verdict=verdict,
                  method=f"sequential_filter vs multi_filter on {totals['states']} states of {n_scenes} random "
                         "two-obstacle scenes; violation beyond the residual's rounding bound",
-                 states_checked=totals["states"], evidence=ev, counterexample=ce,
+                 states_checked=totals["states"], evidence=ev, counterexample=ce, statistics=stat.statement,
                  worst_margin=None if ce is None else -ce["residual_b_minus_Au"], subject="paper", kind="existence",
                  details={**totals, **rates},
                  recheck=(lambda c: c.counterexample is not None and _violation_exact(c.counterexample)))
@@ -823,7 +842,7 @@ def squeeze_claim(ctx: CheckContext, obstacles: Sequence[Obstacle] = SQUEEZE) ->
                  "argument': no command may exist at all)",
                  verdict=verdict, method="cbfverify.field_maps position maps (multi_feasible, exact) at 6 speeds; "
                  "witness rechecked by is_feasible and the exact joint decision", states_checked=states,
-                 evidence=ev, subject="paper", kind="existence", statistics=stat.statement,
+                 evidence=ev, subject="toolkit", kind="existence", statistics=stat.statement,
                  recheck=lambda c: c.details["witness"] is not None and _squeeze_witness_ok(c.details["witness"], prm,
                                                                                             obstacles),
                  details={"per_speed": per_speed, "witness": witness,
