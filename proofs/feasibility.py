@@ -177,6 +177,21 @@ def prove_prop_II4(n: int, rng: np.random.Generator, params: FilterParams, *,
         checked += 1
         if got != truth and len(mismatches) < 3:
             mismatches.append({"A": [float(ax), float(ay)], "b": float(b), "condition": got, "nonempty": truth})
+    # At the threshold from both sides, exactly: b = U ||A|| (1 +- 2^-k) and U ||A|| +- 2^-k, k up
+    # to 200, at several scales of ||A||. A test off by a little (b <= U ||A|| + 1/100, or a
+    # factor 1 + 1e-3) passed the grid above, 1/16 apart (a review).
+    for na in (Fraction(1, 3), Fraction(1), Fraction(5, 2), Fraction(1000), Fraction(1, 1000)):
+        ax, ay = na, Fraction(0)
+        thr = q["u_max"] * na
+        for k in (1, 2, 4, 8, 16, 30, 53, 60, 100, 200):
+            d = Fraction(1, 2**k)
+            for b in (thr * (1 + d), thr * (1 - d), thr + d, thr - d):
+                truth = _exact_nonempty(ax, ay, b, q["u_max"])
+                got = bool(cond(b, na, q["u_max"]))
+                checked += 1
+                if got != truth and len(mismatches) < 3:
+                    mismatches.append({"A": [float(ax), float(ay)], "b": str(b), "condition": got,
+                                       "nonempty": truth})
     # A = 0: b = lam^2 r_o^2 - 2||v||^2 at p = p_o (sympy), so both signs occur.
     m = derive_model()
     s = SYM
@@ -190,7 +205,7 @@ def prove_prop_II4(n: int, rng: np.random.Generator, params: FilterParams, *,
         "(18); (at A = 0, (18) reads b <= 0: exactly when {u : 0 >= b} is nonempty)",
         verdict="proved" if ok else "refuted", states_checked=checked,
         method="(<=) witness U_max A^T/||A||; (=>) Cauchy-Schwarz via Lagrange's identity (eq-18); exact check of the "
-        "test at rational states and at A = 0",
+        "test at rational states, at b = U_max ||A|| (1 +- 2^-k) and U_max ||A|| +- 2^-k (k <= 200), and at A = 0",
         evidence=f"both directions from eq-18; the test agrees with the derived criterion at {checked:,} exact states; "
         f"at A = 0, b = lam^2 r_o^2 - 2||v||^2 takes both signs and (18) = [b <= 0] is exact" if ok else
         f"lemma: {lemma}; A = 0: {a0_ok}; mismatches: {mismatches}",

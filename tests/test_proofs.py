@@ -254,6 +254,11 @@ def test_prop_II4_and_broken():
     assert feasibility.prove_prop_II4(80, rng(), PRM).verdict == "proved"
     assert feasibility.prove_prop_II4(80, rng(), PRM, condition=lambda b, na, u: b <= 2 * u * na).verdict == "refuted"
     assert feasibility.prove_prop_II4(80, rng(), PRM, condition=lambda b, na, u: b < u * na).verdict == "refuted"
+    # Off by a little (a review: both passed the 1/16 grid and the row said proved).
+    for slightly in (lambda b, na, u: b <= u * na + Fraction(1, 100),
+                     lambda b, na, u: b <= u * na * (1 + Fraction(1, 1000)),
+                     lambda b, na, u: b <= u * na - Fraction(1, 10**12)):
+        assert feasibility.prove_prop_II4(200, np.random.default_rng(0), PRM, condition=slightly).verdict == "refuted"
 
 
 def test_remark_II3_and_broken():
