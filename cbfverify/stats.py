@@ -50,6 +50,7 @@ __all__ = [
     "compare_means",
     "compare_proportions",
     "existence",
+    "median_below",
     "min_repeats",
     "newcombe_interval",
     "ratio_in_band",
@@ -412,6 +413,45 @@ def min_repeats(confidence: float = CONFIDENCE) -> int:
     r"""The fewest runs whose extremes bracket the median at ``confidence``: :math:`1 - 2^{1-k} \ge c`."""
     conf = _check_conf(confidence)
     return max(2, math.ceil(1 - math.log2(1 - conf)))
+
+
+def median_below(values: Sequence[float], bound: float, *, confidence: float = CONFIDENCE, label: str = "value",
+                 unit: str = "") -> TestResult:
+    r"""Whether the median of a repeatedly measured positive quantity lies below ``bound``.
+
+    The same distribution-free order-statistic interval as :func:`ratio_in_band`
+    (``scipy.stats.quantile_test``). **Decision**: ``reproduced`` when the interval lies wholly
+    below ``bound``, ``not-reproduced`` when wholly at or above it, ``inconclusive`` when it
+    straddles it. Assumptions: independent, identically distributed runs; at least
+    :func:`min_repeats` of them.
+    """
+    conf = _check_conf(confidence)
+    r = np.asarray(values, dtype=np.float64)
+    if r.ndim != 1 or not np.isfinite(r).all() or (r <= 0).any():
+        raise InvalidArgument(f"values={list(values)!r} must be a list of finite positive numbers")
+    if not (math.isfinite(bound) and bound > 0):
+        raise InvalidArgument(f"bound={bound!r} must be finite and positive")
+    k = r.size
+    need = min_repeats(conf)
+    if k < need:
+        raise InvalidArgument(f"values has {k} runs; at least {need} are needed for a {_pct(conf)} interval")
+    ci = _st.quantile_test(r, q=float(np.median(r)), p=0.5).confidence_interval(confidence_level=conf)
+    iv = Interval(float(ci.low), float(ci.high), conf)
+    med = float(np.median(r))
+    verdict: Verdict
+    if iv.high < bound:
+        verdict, word = "reproduced", "below"
+    elif iv.low >= bound:
+        verdict, word = "not-reproduced", "not below"
+    else:
+        verdict, word = "inconclusive", "straddles"
+    statement = (f"median {label} {med:.4g}{unit} [{iv.low:.4g}, {iv.high:.4g}] at >= {_pct(conf)} (order "
+                 f"statistics, k = {k} runs); {word} {bound:g}{unit}")
+    return TestResult(kind="timing", test="distribution-free order-statistic interval for a median",
+                      verdict=verdict, estimate=med, interval=iv, sample_size={"runs": k}, statement=statement,
+                      detectable=(iv.high - iv.low) / (2 * med),
+                      assumptions="independent, identically distributed runs on one machine",
+                      extra={"values": [float(x) for x in r], "bound": bound})
 
 
 def ratio_in_band(ratios: Sequence[float], low: float, high: float, *, confidence: float = CONFIDENCE,

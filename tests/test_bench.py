@@ -419,3 +419,29 @@ def test_osqp_status_counts_cover_exactly_the_timed_calls(small_result):
     for m in small_result.methods:
         if m.id.startswith("osqp") and m.skipped is None:
             assert sum(m.info["status_counts"].values()) == m.calls, m.id
+
+
+@pytest.mark.parametrize(("cf_means", "verdict"), [
+    ([0.4] * 6, "reproduced"), ([2.0] * 6, "not-reproduced"), ([0.5, 0.6, 0.8, 1.2, 1.5, 2.0], "inconclusive"),
+    ([0.4] * 3, "inconclusive"),
+])
+def test_sub_microsecond_claim_logic(cf_means, verdict):
+    # The paper's "deterministic sub-microsecond execution": the median of the runs' mean per call
+    # against 1 us (a review: the claim had no row). A slow filter is not-reproduced, too few runs
+    # or an interval across 1 us inconclusive; the paper's own Fig. 4 figures are only reported.
+    from cbfverify.checks.latency import sub_microsecond_claim
+
+    claim = sub_microsecond_claim([_fake(100.0, cf) for cf in cf_means])
+    assert claim.verdict == verdict and claim.subject == "paper" and claim.timing_dependent
+    assert "3.34 us" in claim.evidence
+
+
+def test_median_below_refuses_bad_input_and_decides():
+    from cbfverify import stats
+    from cbfverify.errors import InvalidArgument
+
+    assert stats.median_below([0.1] * 6, 1.0).verdict == "reproduced"
+    assert stats.median_below([1.0] * 6, 1.0).verdict == "not-reproduced"  # at the bound is not below it
+    for bad in ([0.1] * 5, [0.1, -1.0] * 3, [float("nan")] * 6):
+        with pytest.raises(InvalidArgument):
+            stats.median_below(bad, 1.0)

@@ -19,6 +19,16 @@
     straddles 250 or 1000. A single noisy ratio no longer decides the verdict. It is still a
     timing: the row is marked timing-dependent, with the machine in ``details``.
 
+``claim-sub-microsecond`` (subject: paper)
+    "deterministic sub-microsecond execution [times] ... with minimal jitter" (Section I, line 17;
+    contribution 6, line 26; Sections VI-VII, lines 286 and 292). Read as: the filter's mean
+    execution time per call, measured as the paper measures it (``closed-form-python``: one call
+    from Python per state), is below 1 µs. **Test** (:func:`cbfverify.stats.median_below`): the
+    95 % interval of the median over the ``k`` runs of ``latency-500x`` of each run's mean, against
+    1 µs. "Deterministic" and "minimal jitter" state no threshold: the row reports the spread
+    (std, p99, max / median) and the paper's own Fig. 4 figures (mean 3.34 µs, std 3.73 µs, max
+    144 µs) beside it, and judges neither. Timing-dependent.
+
 ``codegen-c-equals-reference`` (subject: toolkit)
     The casadi-generated C filter (:mod:`cbfverify.codegen`) equals
     :func:`cbfverify.safety_filter` bit for bit on every stratum of
@@ -38,11 +48,17 @@ from cbfverify.errors import InvalidArgument, SolverError, VerificationError
 from cbfverify.params import FilterParams
 from cbfverify.verify import CheckContext, register_check
 
-__all__ = ["FACTOR", "PAPER_CLOSED_FORM_US", "PAPER_OSQP_US", "RUNS", "RUNS_QUICK", "TARGET", "latency_claim"]
+__all__ = ["FACTOR", "PAPER_CLOSED_FORM_US", "PAPER_OSQP_US", "RUNS", "RUNS_QUICK", "SUB_MICROSECOND_US", "TARGET",
+           "latency_claim", "sub_microsecond_claim"]
 
 #: The paper's Fig. 4 means (compared against, never used to decide).
 PAPER_OSQP_US = 1664.876
 PAPER_CLOSED_FORM_US = 3.34
+#: The paper's Fig. 4 spread of the closed-form filter (compared against, never used to decide).
+PAPER_CLOSED_FORM_STD_US = 3.73
+PAPER_CLOSED_FORM_MAX_US = 144.0
+#: "sub-microsecond": the bound on the mean execution time per call [µs].
+SUB_MICROSECOND_US = 1.0
 #: "approximately 500x" and the tolerance factor of its reading: the band [250, 1000].
 TARGET = 500.0
 FACTOR = 2.0
@@ -115,6 +131,51 @@ def latency_claim(results: bench.BenchResult | Sequence[bench.BenchResult], *, t
                  worst_margin=None, **common)
 
 
+def sub_microsecond_claim(results: Sequence[bench.BenchResult]) -> Claim:
+    """The ``claim-sub-microsecond`` row from the runs of ``latency-500x`` (pure: tests feed it fake tables)."""
+    runs = list(results)
+    timed = [b for b in (_baseline(r) for r in runs) if b is not None]
+    means = [m for m in (b.mean_us for b in timed) if m is not None and m > 0]
+    common: dict[str, Any] = {
+        "id": "claim-sub-microsecond", "kind": "timing", "timing_dependent": True,
+        "statement": "deterministic sub-microsecond execution with minimal jitter (lines 17, 26, 286, 292): the "
+                     "closed-form filter's mean execution time per call is below 1 us",
+        "method": f"cbfverify.bench closed-form-python (one call from Python per state, the paper's measurement), "
+                  f"{len(means)} runs; interval for the median of the run means against {SUB_MICROSECOND_US:g} us",
+        "states_checked": sum(r.config.calls for r in runs)}
+    paper = (f"the paper's own Fig. 4: mean {PAPER_CLOSED_FORM_US:g} us, std {PAPER_CLOSED_FORM_STD_US:g} us, max "
+             f"{PAPER_CLOSED_FORM_MAX_US:g} us (its mean is not below 1 us, its std exceeds its mean)")
+    need = stats.min_repeats(stats.CONFIDENCE)
+    if len(means) < need:
+        why = f"{len(means)} run(s) timed closed-form-python: at least {need} are needed for a 95% interval"
+        return Claim(verdict="inconclusive", evidence=f"{why}; {paper}", statistics=f"no interval: {why}",
+                     details={"run_means_us": means}, **common)
+    test = stats.median_below(means, SUB_MICROSECOND_US, label="mean per call", unit=" us")
+    first = _baseline(runs[0])
+    assert first is not None
+    spread = {k: first.stat(k) for k in ("p50", "std", "p99", "max")}
+    p50 = spread["p50"] or float("nan")
+    jitter = (f"first run's {first.calls:,} calls: median {p50:.3g} us, std {spread['std']:.3g} us, p99 "
+              f"{spread['p99']:.3g} us, max {spread['max']:.3g} us ({(spread['max'] or 0) / p50:.0f}x the median; "
+              "on a general-purpose OS a call can be preempted: 'deterministic' and 'minimal jitter' state no "
+              "threshold and are not judged)")
+    return Claim(verdict=test.verdict, statistics=test.statement,  # type: ignore[arg-type]
+                 evidence=f"{test.statement}; {jitter}; {paper}",
+                 details={"test": test.to_dict(), "run_means_us": means, "spread_first_run_us": spread,
+                          "paper_us": {"mean": PAPER_CLOSED_FORM_US, "std": PAPER_CLOSED_FORM_STD_US,
+                                       "max": PAPER_CLOSED_FORM_MAX_US},
+                          "note": "timing-dependent: the verdict reflects this machine and its load"},
+                 **common)
+
+
+def _baseline(result: bench.BenchResult) -> bench.MethodResult | None:
+    try:
+        m = result.method(bench.BASELINE)
+    except KeyError:
+        return None
+    return m if m.mean_us is not None else None
+
+
 def _rechecker(cmp: codegen.Comparison, cf: codegen.CFilter) -> Callable[[Claim], bool]:
     def recheck(_claim: Claim) -> bool:
         return cmp.recheck(cf)
@@ -158,6 +219,7 @@ def check_latency(ctx: CheckContext) -> list[Claim]:
     for _ in range(1, RUNS_QUICK if ctx.quick else RUNS):
         runs.append(bench.run_bench(again, progress=ctx.progress))
     claims.append(latency_claim(runs))
+    claims.append(sub_microsecond_claim(runs))
     if have_cc:
         try:
             claims.append(_codegen_claim(ctx))
