@@ -152,7 +152,10 @@ class Claim:
             return "a re-checkable counterexample: no confidence level"
         if self.states_checked:
             return f"every one of {self.states_checked:,} checked states (no distributional statement)"
-        return ""
+        # Never empty (a review: rows without one had "" in the report): what is left to say.
+        if self.verdict == "inconclusive":
+            return "no statistical statement: the row was not decided (its evidence says why)"
+        return "a deterministic check: no sampling, no confidence level"
 
     def with_seconds(self, seconds: float) -> Claim:
         """A copy with the timing field set."""

@@ -251,6 +251,7 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
     groups: list[list[Claim]] = []
     dep_groups: list[list[Claim]] = []
     errors: list[str] = []
+    finished: set[str] = set()
     interrupted = False
     # The KeyboardInterrupt handler spans the whole loop, not only the check: a signal arriving
     # between two checks (the bar's update, the bookkeeping) must keep the finished rows too.
@@ -275,6 +276,7 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
                 dt = (time.perf_counter() - t0) / max(len(claims), 1)
                 rows = [c.with_seconds(round(dt, 3)) for c in claims]
                 (dep_groups if spec.name in added else groups).append(rows)
+                finished.add(spec.name)
                 bar.advance()
     except KeyboardInterrupt:
         interrupted = True
@@ -285,9 +287,15 @@ def run(ctx: CheckContext, *, select: Sequence[str] | None = None, dependencies:
     meta: dict[str, Any] = {}
     if added:
         meta["dependencies"] = ", ".join(f"{d} (needed by {s})" for d, s in added.items())
-    if skipped:
-        meta["waiting_for"] = ", ".join(f"{d} (needed by {s}, not run)" for d, s in skipped.items())
-        merged = tuple(_waiting(c, skipped) for c in merged)
+    # Checks a row waits for: skipped by the selection (not run), or cut off by an interrupt (a
+    # review: an interrupted run made remark-IV.2 inconclusive without saying it waited).
+    missing = {d: "not run" for d in skipped}
+    if interrupted:
+        missing.update({sp.name: "interrupted before it finished" for sp in run_specs if sp.name not in finished})
+    if missing:
+        meta["waiting_for"] = ", ".join(
+            f"{d} ({'needed by ' + skipped[d] + ', ' if d in skipped else ''}{why})" for d, why in missing.items())
+        merged = tuple(_waiting(c, missing) for c in merged)
     # The parameters the rows were computed under (a review: the report never said), and a
     # warning where they are not Table I's, the setting of the paper's numeric claims.
     meta["params"] = ctx.params.to_dict()
@@ -322,9 +330,14 @@ def _with_kinds(name: str, claims: Sequence[Claim]) -> list[Claim]:
     return rows
 
 
-def _waiting(c: Claim, skipped: dict[str, str]) -> Claim:
-    """Mark a row that a skipped dependency would have completed (declared in its ``details["needs"]``)."""
-    needs = [d for d in c.details.get("needs", ()) if d in skipped]
+def _waiting(c: Claim, missing: dict[str, str]) -> Claim:
+    """Mark a row that a missing dependency would have completed (declared in its ``details["needs"]``).
+
+    ``missing`` maps a check to why it is missing: ``"not run"`` (the selection skipped it) or
+    ``"interrupted before it finished"``.
+    """
+    needs = [d for d in c.details.get("needs", ()) if d in missing]
     if not needs:
         return c
-    return dataclasses.replace(c, evidence=c.evidence + f" (partial: waits for check {', '.join(needs)}, not run)")
+    why = "; ".join(f"{d}, {missing[d]}" for d in needs)
+    return dataclasses.replace(c, evidence=c.evidence + f" (partial: waits for check {why})")

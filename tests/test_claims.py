@@ -127,6 +127,22 @@ def test_a_needed_check_runs_and_completes_the_row(scratch_checks) -> None:  # t
     assert c.verdict == "inconclusive" and "waits for check zz-mc" in c.evidence and skipped.meta["waiting_for"]
 
 
+def test_an_interrupt_before_a_needed_check_marks_the_row_partial(scratch_checks) -> None:  # type: ignore[no-untyped-def]
+    # A review: Ctrl-C during montecarlo left remark-IV.2 inconclusive with no "(partial: waits
+    # for ...)" and no meta["waiting_for"], as if the verdict were the full run's.
+    def interrupted(ctx):  # type: ignore[no-untyped-def]
+        raise KeyboardInterrupt
+
+    scratch_checks("zz-mc", interrupted, order=998)
+    scratch_checks("zz-proof", lambda ctx: [_row("zz-claim", "inconclusive", details={"needs": ["zz-mc"]})],
+                   order=997, needs=("zz-mc",))
+    rep = run(CheckContext(quick=True), select=["zz-proof", "zz-mc"])
+    c = rep.claim("zz-claim")
+    assert rep.interrupted and c.verdict == "inconclusive"
+    assert "(partial: waits for check zz-mc, interrupted before it finished)" in c.evidence
+    assert "zz-mc (interrupted before it finished)" in rep.meta["waiting_for"]
+
+
 def test_every_needs_names_a_registered_check() -> None:
     names = {s.name for s in registered_checks()}
     assert all(set(s.needs) <= names for s in registered_checks())
@@ -319,3 +335,15 @@ def test_the_paper_reproduction_rows_are_not_judged_under_other_parameters() -> 
     for rid in ("fig-1", "fig-3"):
         assert rows[rid].verdict == "inconclusive" and "not Table I" in rows[rid].evidence, rows[rid].evidence
     assert "nan" not in rows["intervention-1.21"].evidence
+
+
+def test_every_row_has_a_statistical_statement() -> None:
+    # A review: cache-integrity (no states, no statistics) and a partial remark-IV.2 had "" as
+    # their statistics; the schema now requires a non-empty one on every untimed row.
+    from cbfverify.checks.cache import integrity_claim
+
+    assert integrity_claim().statement_of_method().startswith("a deterministic inspection")
+    bare = Claim(id="x", statement="s", verdict="confirmed", method="m", kind="universal")
+    assert bare.statement_of_method()
+    undecided = Claim(id="y", statement="s", verdict="inconclusive", method="m", kind="existence")
+    assert "not decided" in undecided.statement_of_method()

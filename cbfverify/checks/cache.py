@@ -123,6 +123,8 @@ def integrity_claim(layout: _cache.CacheLayout | None = None, **kwargs: Any) -> 
         method="run-time dispatcher walk against the key's file list; lstat owner/mode of every cache "
                "directory and file; SHA-256 of every recorded C library against its sidecar",
         states_checked=0, subject="toolkit",
+        statistics=(f"a deterministic inspection of this process's cache ({counts['compiled_files']} compiled files, "
+                    f"{counts['libraries']} C libraries): no sampling, no confidence level"),
         evidence=(f"key {lay.key} covers the {counts['compiled_files']} files compiled code came from "
                   f"({counts['sources']} keyed); cache in {where}{note}; {counts['libraries']} C libraries "
                   "match their recorded hashes") if not problems else "; ".join(problems[:3]),
