@@ -86,9 +86,15 @@ def _as_float_array(name: str, value: Any) -> FloatArray:
     if kind in "USVMm" or (kind == "O" and not all(isinstance(x, numbers.Real) for x in raw.flat)):
         raise InvalidType(f"{name} must be an array of real numbers, got {_short(value)}")
     try:
-        return np.asarray(raw, dtype=np.float64)
+        with np.errstate(over="ignore"):
+            out = np.asarray(raw, dtype=np.float64)
     except OverflowError as err:  # a Python int beyond 2**1024
         raise InvalidArgument(f"{name} has an entry beyond the float64 range: {_short(value)}") from err
+    if kind == "f" and raw.dtype.itemsize > 8 and np.isinf(out).any() and np.isfinite(raw[np.isinf(out)]).any():
+        # A finite long double beyond float64 became inf in the cast (with a RuntimeWarning), and
+        # was then called "NaN or infinite": named as what it is, as an int beyond 2**1024 is (a review).
+        raise InvalidArgument(f"{name} has an entry beyond the float64 range: {_short(value)}")
+    return out
 
 
 def real_scalar(name: str, value: object, *, error: type[InvalidArgument] = InvalidArgument,

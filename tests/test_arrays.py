@@ -41,3 +41,22 @@ def test_mismatched_shapes_still_broadcast_or_fail(rng):
     assert lead == (4,) and vf.shape == (4, 2)
     with pytest.raises(InvalidShape, match="do not broadcast"):
         broadcast_vectors(p=p, v=np.zeros((3, 2)))
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).max <= np.finfo(np.float64).max, reason="long double is float64 here")
+def test_a_finite_long_double_beyond_float64_is_named_as_out_of_range():
+    # A review: 10**4000 as a long double passed numpy's cast with a RuntimeWarning and was then
+    # reported as "NaN or infinite"; now the same one-line error as an integer beyond 2**1024.
+    import warnings
+
+    from cbfverify.errors import InvalidArgument, NonFiniteInput
+
+    big = np.array([np.longdouble(10) ** 4000, 0.0], dtype=np.longdouble)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(InvalidArgument, match="p has an entry beyond the float64 range"):
+            safety_filter(big, [1.0, 0.0], [0.0, 0.0])
+        with pytest.raises(NonFiniteInput):
+            safety_filter(np.array([np.longdouble("inf"), 0.0]), [1.0, 0.0], [0.0, 0.0])
+        assert np.array_equal(safety_filter(np.array([1.5, 0.0], dtype=np.longdouble), [1.0, 0.0], [0.0, 0.0]),
+                              safety_filter([1.5, 0.0], [1.0, 0.0], [0.0, 0.0]))
