@@ -1488,7 +1488,7 @@ def intersample_report(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, para
     """All three analyses of one state, as a JSON-ready dictionary (the ``cbfverify intersample`` command).
 
     ``consistent`` is True when the enclosure contains :func:`min_h`'s value and the
-    integrated value lies within ``1e-9`` of the scale of h of it (DOP853 at
+    integrated value lies within ``1e-9`` of the scale of h of it, or in the enclosure (DOP853 at
     ``rtol = atol = 1e-12`` reproduces the quadratic trajectory to rounding; see the
     ``intersample-integrate`` check). Beyond the integrator's domain (a magnitude above
     2^500) ``h_integrated`` and ``tau_integrated`` are None and only the enclosure is compared.
@@ -1509,7 +1509,11 @@ def intersample_report(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, para
     except InvalidArgument:  # beyond the integrator's domain: the exact and rigorous answers stand alone
         pass
     sc = float(h_scale(pa, va, ua, t, params))
-    consistent = bool(lo <= h <= hi) and (hi_ is None or abs(float(hi_) - float(h)) <= 1e-9 * sc)
+    # The integrated value agrees where it is within 1e-9 of the scale of h, or inside the rigorous
+    # enclosure itself: at tiny magnitudes h's scale underflows to 0 and the first test read
+    # |0 - 5e-324| <= 0, "not consistent", though the enclosure held both (a review).
+    consistent = bool(lo <= h <= hi) and (hi_ is None or abs(float(hi_) - float(h)) <= 1e-9 * sc
+                                         or bool(lo <= hi_ <= hi))
     # Where the minimum is at the sample itself (tau = 0: the state is already inside the obstacle)
     # the period adds nothing: "inside the period" said otherwise (a review).
     where = "at the sample itself (tau = 0)" if t == 0 else "inside the period"

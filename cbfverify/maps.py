@@ -682,7 +682,7 @@ def _map_block(p: NDArray[np.float64], v: NDArray[np.float64],
         dux = u[:, 0] - u_sat[:, 0]
         duy = u[:, 1] - u_sat[:, 1]
         worst = _worst_norm_from(a, b, prm)
-        h_next = barrier(p + v * dt + u * (0.5 * dt * dt), prm)
+        h_next = _h_at(p + v * dt + u * (0.5 * dt * dt), prm)
         dip = np.minimum(h, h_next) - h_min
         dip_floor = DIP_ULPS * UNIT_ROUNDOFF * next_scale
         em = a[:, 0] * u[:, 0] + a[:, 1] * u[:, 1] - b
@@ -717,6 +717,20 @@ def _map_block(p: NDArray[np.float64], v: NDArray[np.float64],
               "next_scale": next_scale}
     _certify(layers, fields, p, v, u, u_sat, h_min, values, spec)
     return layers, fields
+
+
+def _h_at(q: FloatArray, prm: FilterParams) -> FloatArray:
+    """``barrier`` at the next samples ``q`` ``(n, 2)``; +inf where ``q`` left the float64 range.
+
+    The next sample overflows at huge ``dt`` (1e160: a review, "p contains NaN or infinite
+    values"); there h's scale at ``dt`` overflows too, so :func:`_certify` recomputes the node
+    exactly and the +inf is never returned.
+    """
+    fin = np.isfinite(q).all(axis=1)
+    out = np.full(q.shape[0], np.inf)
+    if fin.any():
+        out[fin] = np.asarray(barrier(q[fin], prm), dtype=np.float64).reshape(-1)
+    return out
 
 
 def _certify(layers: dict[str, Any], fields: dict[str, Any], p: FloatArray, v: FloatArray, u: FloatArray,
@@ -795,7 +809,7 @@ def point_layers(p: Any, v: Any, spec: MapSpec) -> dict[str, Any]:
         z = float(barrier_rate(pa, va, prm)) + prm.lam * h
         u_norm = math.sqrt(ux * ux + uy * uy)
         c = max(b, 0.0) / math.sqrt(a2) if a2 >= prm.eps else 0.0
-        h_next = float(barrier(pa + va * dt + ua * (0.5 * dt * dt), prm))
+        h_next = float(_h_at((pa + va * dt + ua * (0.5 * dt * dt)).reshape(1, 2), prm)[0])
         dip = min(h, h_next) - h_min
         dip_floor = DIP_ULPS * UNIT_ROUNDOFF * next_scale
         dux, duy = ux - sx, uy - sy

@@ -505,6 +505,20 @@ def test_the_report_decides_by_min_hs_certified_sign_where_the_enclosure_straddl
     rest = intersample_report([0.0, 0.0], [0.0, 0.0], [0.0, 0.0], 1.0)
     assert rest["tau"] == 0.0 and rest["verdict"] == "h < 0 at the sample itself (tau = 0) (certified)"
     assert far["verdict"] == "h >= 0 throughout (certified)"
+    # Tiny magnitudes: h's scale underflows to 0; the integrated 0.0 lies in the enclosure
+    # [0, 1e-323] with min h = 5e-324, so the three agree (a review: "consistent": false, exit 1).
+    tiny = intersample_report([-3e-165, 1e-165], [1e-165, 0.0], [0.0, 1e-165], 3.0,
+                              FilterParams(obstacle_radius=1e-165))
+    assert tiny["lo"] <= tiny["h_min"] <= tiny["hi"] and tiny["consistent"]
+    # And a real disagreement is still caught: an integrated value outside the enclosure.
+    import cbfverify.intersample as isx
+
+    real = isx.integrate_min_h
+    try:
+        isx.integrate_min_h = lambda *a, **k: (real(*a, **k)[0] + 1.0, 0.0)  # type: ignore[assignment]
+        assert not intersample_report([-2.0, 0.3], [1.5, -0.1], [0.2, 0.1], 0.5)["consistent"]
+    finally:
+        isx.integrate_min_h = real  # type: ignore[assignment]
 
 
 def test_min_h_where_the_derivatives_discriminant_overflowed_the_fast_path() -> None:

@@ -1167,3 +1167,17 @@ def test_a_map_at_tiny_scales_is_drawn(tmp_path: Path) -> None:
     status = main(["feasibility-map", "--obstacle-radius", "1e-150", "--slice", "radial", "--extent", "0", "3e-150",
                    "-3e-150", "3e-150", "--resolution", "20", "--out", str(tmp_path), "--no-svg", "--no-npz"])
     assert status == 0 and (tmp_path / "map_radial.png").is_file()
+
+
+def test_a_period_whose_next_sample_overflows_is_mapped_exactly() -> None:
+    # A review: --dt 1e160 ended in "p contains NaN or infinite values" (the next sample
+    # p + v dt + u dt^2/2 overflowed and reached barrier()); those nodes are recomputed exactly,
+    # and the scalar twin gives the same bits.
+    spec = MapSpec(slice="position", resolution=(6, 5), velocity=(1.0, 0.5), extent=(-6, 2, -3, 3), dt=1e160)
+    m = compute_map(spec)
+    for i, j in ((0, 0), (2, 3), (4, 5)):
+        pt = point_layers(m.position[i, j], m.velocity[i, j], spec)
+        for key, value in pt.items():
+            got = m.layers[key][i, j] if key in m.layers else m.fields[key][i, j]
+            assert got == value or (got != got and value != value), (key, got, value)
+    assert m.recheck(n=10, seed=1) == []
