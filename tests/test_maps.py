@@ -1181,3 +1181,36 @@ def test_a_period_whose_next_sample_overflows_is_mapped_exactly() -> None:
             got = m.layers[key][i, j] if key in m.layers else m.fields[key][i, j]
             assert got == value or (got != got and value != value), (key, got, value)
     assert m.recheck(n=10, seed=1) == []
+
+
+@pytest.mark.parametrize("scene", [False, True], ids=["single", "scene"])
+def test_an_interrupt_while_writing_a_map_leaves_the_previous_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                     scene: bool) -> None:
+    # A review: Ctrl-C while rendering replaced the PNG and left the older SVG and .npz (exit 130).
+    # The three files are staged and replace the previous ones together, or not at all.
+    import hashlib
+    import json
+
+    import cbfverify.maps as maps
+    from cbfverify import field_maps
+
+    out = tmp_path / "maps"
+    base = ["feasibility-map", "--resolution", "12", "--out", str(out)]
+    if scene:
+        scene_file = tmp_path / "scene.json"
+        scene_file.write_text(json.dumps(TWO_OBSTACLES))
+        base += ["--scene", str(scene_file)]
+    assert main([*base, "--velocity", "3", "-1"]) == 0
+    before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.iterdir()}
+    assert len(before) == 3
+    module, name = (field_maps, "render_field_map") if scene else (maps, "render_map")
+    real = getattr(module, name)
+
+    def render_then_interrupt(*args, **kwargs):  # type: ignore[no-untyped-def]
+        real(*args, **kwargs)  # every figure written (into the staging directory), then Ctrl-C
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(module, name, render_then_interrupt)
+    assert main([*base, "--velocity", "2", "0"]) == 130
+    after = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.iterdir()}
+    assert after == before  # nothing replaced, no staging directory left

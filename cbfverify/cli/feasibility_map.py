@@ -21,7 +21,7 @@ from cbfverify.cli._common import (
     whole_number,
 )
 from cbfverify.errors import InvalidArgument
-from cbfverify.output import check_distinct_files, check_output_dir, check_output_path
+from cbfverify.output import check_distinct_files, check_output_dir, check_output_path, staged_dir
 
 #: Above this estimated size of the .npz (before compression) the command warns first (~100 MB).
 NPZ_WARN_BYTES = 100 * 1024 * 1024
@@ -165,10 +165,14 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
     fmap = maps.compute_map(spec)
     t0 = time.perf_counter()
-    written = maps.render_map(fmap, stem, formats=formats)
+    # The figures and the arrays replace the previous ones together (staged_dir), or not at all:
+    # an interrupt while rendering replaced the PNG and left the older SVG and .npz (a review).
+    with staged_dir(out, _owned(stem), option="--out") as stage:
+        written = maps.render_map(fmap, stage / stem.name, formats=formats)
+        if not args.no_npz:
+            written.append(fmap.save_npz(stage / f"{stem.name}.npz"))
+    written = [out / w.name for w in written]
     render_s = time.perf_counter() - t0
-    if not args.no_npz:
-        written.append(fmap.save_npz(stem.with_name(stem.name + ".npz")))
     nx, ny = spec.resolution  # type: ignore[misc]
     print(f"{spec.slice} slice, {nx} x {ny} grid: layers in {fmap.seconds:.2f} s, figures in {render_s:.2f} s")
     for name in ("feasible", "norm_violation_pd", "norm_violation_worst", "second_order_set"):
@@ -177,6 +181,15 @@ def run(args: argparse.Namespace) -> int:
     for path in written:
         print(f"wrote {path}", file=sys.stderr)
     return ExitStatus.OK
+
+
+def _owned(stem: Path) -> tuple[str, ...]:
+    """The file names a map of ``stem`` owns in ``--out``, replaced together.
+
+    A stale one (an SVG of an earlier run, now with ``--no-svg``) is removed, so that the folder
+    never mixes two maps.
+    """
+    return tuple(f"{stem.name}.{ext}" for ext in ("png", "svg", "npz"))
 
 
 def _reject_options_without_scene_meaning(args: argparse.Namespace) -> None:
@@ -218,7 +231,9 @@ def _run_scene(args: argparse.Namespace) -> int:
     # The scene file could be one of them (--out beside it, --name its stem): it would be overwritten.
     check_distinct_files({f"--out ({f.name})": f for f in files}, {"--scene": Path(args.scene)})
     fmap = field_maps.compute_field_map(scene, spec)
-    written = field_maps.render_field_map(fmap, stem, formats=formats, npz=not args.no_npz)
+    with staged_dir(out, _owned(stem), option="--out") as stage:  # together or not at all, as run()'s
+        written = field_maps.render_field_map(fmap, stage / stem.name, formats=formats, npz=not args.no_npz)
+    written = [out / w.name for w in written]
     counts = fmap.counts()
     print(f"scene {args.scene}: {len(scene)} obstacles, {args.resolution} x {args.resolution} grid, "
           f"{counts['outside']:,} nodes outside the obstacles, layers in {fmap.seconds:.2f} s")
