@@ -33,6 +33,7 @@ there. The figure draws one panel per layer with the obstacles; the raw arrays g
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Mapping
@@ -178,10 +179,20 @@ class FieldMap:
         return {"p": [float(self.x[j]), float(self.y[i])], "v": list(self.spec.velocity), "i": i, "j": j}
 
     def npz_arrays(self) -> dict[str, NDArray[Any]]:
-        """``x``, ``y``, ``velocity``, ``centers``, ``radii``, ``inside`` and one array per layer."""
+        """``x``, ``y``, ``velocity``, ``centers``, ``radii``, ``inside``, ``spec`` and one array per layer.
+
+        ``spec`` is the map's settings as JSON (extent, resolution, velocity, goal, gains and the
+        filter parameters lam, u_max, eps): without it the file did not say which parameters made
+        it (a review), as the single-obstacle map's ``spec`` does.
+        """
+        s = self.spec
+        settings = {"extent": list(s.extent_for(self.scene)), "resolution": s.resolution,
+                    "velocity": list(s.velocity), "goal": list(s.goal), "kp": s.kp, "kd": s.kd,
+                    "params": s.params.to_dict()}
         return {"x": self.x, "y": self.y, "velocity": np.array(self.spec.velocity),
                 "centers": np.array([o.center for o in self.scene.obstacles]),
                 "radii": np.array([o.radius for o in self.scene.obstacles]), "inside": self.inside,
+                "spec": np.array(json.dumps(settings, sort_keys=True)),
                 **{k: np.asarray(v) for k, v in self.layers.items()}}
 
     def save_npz(self, path: str | Path) -> Path:

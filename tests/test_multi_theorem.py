@@ -101,10 +101,13 @@ def test_cli_feasibility_map_scene(tmp_path) -> None:  # type: ignore[no-untyped
     scene = tmp_path / "s.json"
     scene.write_text(json.dumps(Scene(mcheck.SQUEEZE).to_dict()))
     rc = main(["feasibility-map", "--scene", str(scene), "--velocity", "4", "0", "--resolution", "40",
-               "--out", str(tmp_path / "m"), "--no-svg"])
+               "--out", str(tmp_path / "m"), "--no-svg", "--lam", "2", "--u-max", "3"])
     assert rc == 0 and (tmp_path / "m" / "map_scene.png").exists()
     with np.load(tmp_path / "m" / "map_scene.npz") as z:
         assert set(FIELD_LAYERS) <= set(z.files) and z["inside"].shape == (40, 40)
+        # The file says which settings made it (a review: the parameters were nowhere in it).
+        spec = json.loads(str(z["spec"]))
+        assert spec["params"]["lam"] == 2.0 and spec["params"]["u_max"] == 3.0 and spec["resolution"] == 40
     assert main(["feasibility-map", "--scene", str(scene), "--slice", "radial", "--out", str(tmp_path / "m")]) == 2
     files = render_field_map(compute_field_map(Scene(mcheck.SQUEEZE), FieldMapSpec(resolution=10)),
                              tmp_path / "r" / "x", formats=("png",))
