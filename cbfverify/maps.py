@@ -81,6 +81,7 @@ from cbfverify.nominal import nominal_pd
 from cbfverify.output import save_figure, save_npz
 from cbfverify.overlays import OVERLAY_MARGIN, OVERLAY_POINTS, clipped_circle, overlay_box
 from cbfverify.params import FilterParams, resolve_params
+from cbfverify.progress import Progress
 from cbfverify.rounding import UNIT_ROUNDOFF, gamma
 
 __all__ = [
@@ -627,7 +628,7 @@ def npz_size_estimate(spec: MapSpec) -> int:
 MAP_BLOCK = 1 << 16
 
 
-def compute_map(spec: MapSpec) -> FeasibilityMap:
+def compute_map(spec: MapSpec, *, progress: Progress | None = None) -> FeasibilityMap:
     """Evaluate every layer of :data:`LAYERS` (and :data:`AUX_FIELDS`) on the grid of ``spec``.
 
     Vectorised: each quantity is a call of the compiled batch API
@@ -636,6 +637,10 @@ def compute_map(spec: MapSpec) -> FeasibilityMap:
     pointwise API at that state bit for bit (:func:`point_layers`,
     :meth:`FeasibilityMap.recheck`) whatever the block size.
 
+    ``progress`` (default: silent) shows a bar over the nodes, and one over the nodes recomputed
+    exactly where there are many (at huge magnitudes every node is, milliseconds each: a review
+    saw a 300 x 300 map run for minutes with nothing on the screen).
+
     Raises
     ------
     InvalidArgument
@@ -643,11 +648,16 @@ def compute_map(spec: MapSpec) -> FeasibilityMap:
         overflows (an extent beyond ~1e150).
     """
     t0 = time.perf_counter()
+    prog = Progress(enabled=False) if progress is None else progress
     ny, nx = spec.shape
     p3, v3 = slice_states(spec)
     p = np.ascontiguousarray(p3).reshape(-1, 2)
     v = np.ascontiguousarray(v3).reshape(-1, 2)
-    blocks = [_map_block(p[i:i + MAP_BLOCK], v[i:i + MAP_BLOCK], spec) for i in range(0, len(p), MAP_BLOCK)]
+    blocks = []
+    with prog.stage("map", total=len(p), unit="node") as bar:
+        for i in range(0, len(p), MAP_BLOCK):
+            blocks.append(_map_block(p[i:i + MAP_BLOCK], v[i:i + MAP_BLOCK], spec, prog))
+            bar.advance(len(p[i:i + MAP_BLOCK]))
     layers = {k: np.concatenate([bl[0][k] for bl in blocks]) for k in blocks[0][0]}
     fields = {k: np.concatenate([bl[1][k] for bl in blocks]) for k in blocks[0][1]}
     shaped = {k: a_.reshape(ny, nx) for k, a_ in layers.items()}
@@ -658,7 +668,7 @@ def compute_map(spec: MapSpec) -> FeasibilityMap:
 
 
 def _map_block(p: NDArray[np.float64], v: NDArray[np.float64],
-               spec: MapSpec) -> tuple[dict[str, Any], dict[str, Any]]:
+               spec: MapSpec, progress: Progress | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """Every layer and auxiliary field on the nodes ``p``, ``v`` (flat ``(n, 2)``), as flat arrays."""
     prm = spec.params
     u_nom = nominal_pd(p, v, np.asarray(spec.goal), kp=spec.kp, kd=spec.kd)
@@ -715,7 +725,7 @@ def _map_block(p: NDArray[np.float64], v: NDArray[np.float64],
         }
     values = {"a2": a2, "h": h, "z": z, "b": b, "u_norm": u_norm, "em_scale": scale, "h_next": h_next,
               "next_scale": next_scale}
-    _certify(layers, fields, p, v, u, u_sat, h_min, values, spec)
+    _certify(layers, fields, p, v, u, u_sat, h_min, values, spec, progress)
     return layers, fields
 
 
@@ -734,7 +744,8 @@ def _h_at(q: FloatArray, prm: FilterParams) -> FloatArray:
 
 
 def _certify(layers: dict[str, Any], fields: dict[str, Any], p: FloatArray, v: FloatArray, u: FloatArray,
-             u_sat: FloatArray, h_min: FloatArray, values: dict[str, FloatArray], spec: MapSpec) -> None:
+             u_sat: FloatArray, h_min: FloatArray, values: dict[str, FloatArray], spec: MapSpec,
+             progress: Progress | None = None) -> None:
     """Recompute, in place and exactly, every node whose float64 layers are not certified.
 
     :func:`cbfverify._map_exact.uncertified` finds them (overflow, underflow, a clamped library
@@ -752,15 +763,25 @@ def _certify(layers: dict[str, Any], fields: dict[str, Any], p: FloatArray, v: F
     prm = spec.params
     thr = prm.u_max * (1.0 + NORM_RTOL)
     out, near = _map_exact.uncertified(p, v, u, u_sat, h_min, {"norm": thr}, values, prm)
-    for i in np.flatnonzero(out | near):
-        node = _map_exact.exact_node(
-            (float(p[i, 0]), float(p[i, 1])), (float(v[i, 0]), float(v[i, 1])), (float(u[i, 0]), float(u[i, 1])),
-            (float(u_sat[i, 0]), float(u_sat[i, 1])), float(h_min[i]), params=prm, dt=spec.dt,
-            norm_threshold=thr, ecbf_rtol=ECBF_RTOL, dip_ulps=DIP_ULPS)
-        # In range, only the undecided predicates and the fields whose sign they state change (by
-        # rounding-level amounts); the other fields keep their float64 values in the written order.
-        for name in node if out[i] else _DECIDED_EXACTLY:
-            (layers if name in layers else fields)[name][i] = node[name]
+    todo = np.flatnonzero(out | near)
+    # A bar only where the exact nodes take a while (each is milliseconds): not for the few
+    # rounding-level nodes of an ordinary map.
+    prog = progress if progress is not None and len(todo) >= _EXACT_BAR_MIN else Progress(enabled=False)
+    with prog.stage("exact nodes", total=len(todo), unit="node") as bar:
+        for i in todo:
+            node = _map_exact.exact_node(
+                (float(p[i, 0]), float(p[i, 1])), (float(v[i, 0]), float(v[i, 1])),
+                (float(u[i, 0]), float(u[i, 1])), (float(u_sat[i, 0]), float(u_sat[i, 1])), float(h_min[i]),
+                params=prm, dt=spec.dt, norm_threshold=thr, ecbf_rtol=ECBF_RTOL, dip_ulps=DIP_ULPS)
+            # In range, only the undecided predicates and the fields whose sign they state change (by
+            # rounding-level amounts); the other fields keep their float64 values in the written order.
+            for name in node if out[i] else _DECIDED_EXACTLY:
+                (layers if name in layers else fields)[name][i] = node[name]
+            bar.advance()
+
+
+#: Exact nodes in a block from which :func:`_certify` shows a bar (about a second of them).
+_EXACT_BAR_MIN = 256
 
 
 #: What an in-range node whose float64 predicates are undecided takes from the exact evaluation.
@@ -877,11 +898,14 @@ def position_slice_circles(velocity: Any, params: FilterParams | None = None) ->
     lam, r = params.lam, params.obstacle_radius
     vv = np.array([vx, vy])
     v2 = vx * vx + vy * vy
-    return {
-        "h": (o.copy(), r),
-        "z": (o - vv / lam, math.sqrt(r * r + v2 / (lam * lam))),
-        "b": (o - 2.0 * vv / lam, math.sqrt(r * r + 2.0 * v2 / (lam * lam))),
-    }
+    # Drawn circles only: at huge speeds their centres and radii overflow to inf (the overlay is
+    # then off the figure), which is no reason for a RuntimeWarning on the command line.
+    with np.errstate(over="ignore"):
+        return {
+            "h": (o.copy(), r),
+            "z": (o - vv / lam, math.sqrt(r * r + v2 / (lam * lam))),
+            "b": (o - 2.0 * vv / lam, math.sqrt(r * r + 2.0 * v2 / (lam * lam))),
+        }
 
 
 # ---- rendering ------------------------------------------------------------------------------

@@ -1214,3 +1214,15 @@ def test_an_interrupt_while_writing_a_map_leaves_the_previous_files(tmp_path: Pa
     assert main([*base, "--velocity", "2", "0"]) == 130
     after = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.iterdir()}
     assert after == before  # nothing replaced, no staging directory left
+
+
+def test_a_map_shows_progress_over_its_nodes(capsys: pytest.CaptureFixture[str]) -> None:
+    # A review: a 300 x 300 map at huge speeds (every node exact, milliseconds each) ran for
+    # minutes with nothing on the screen; compute_map takes a Progress, the CLI passes one.
+    from cbfverify.progress import Progress
+
+    spec = MapSpec(slice="position", resolution=(4, 3), velocity=(1.0, 0.0))
+    quiet = compute_map(spec)
+    shown = compute_map(spec, progress=Progress(enabled=True))
+    assert "map" in capsys.readouterr().err
+    assert all(np.array_equal(quiet.layers[k], shown.layers[k]) for k in quiet.layers)

@@ -22,6 +22,7 @@ from cbfverify.cli._common import (
 )
 from cbfverify.errors import InvalidArgument
 from cbfverify.output import check_distinct_files, check_output_dir, check_output_path, staged_dir
+from cbfverify.progress import Progress
 
 #: Above this estimated size of the .npz (before compression) the command warns first (~100 MB).
 NPZ_WARN_BYTES = 100 * 1024 * 1024
@@ -118,6 +119,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                    help="file stem, a plain file name without a folder (default map_<slice>)")
     p.add_argument("--no-svg", action="store_true", help="write no SVG")
     p.add_argument("--no-npz", action="store_true", help="write no .npz (the figures only)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr (shown in a terminal)")
     add_params_options(p)
     # Several obstacles (issue 18): cbfverify.field_maps.
     p.add_argument("--scene", metavar="FILE.json", type=path_text, default=None,
@@ -163,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"cbfverify feasibility-map: warning: the .npz will hold about {size / 1e6:,.0f} MB of arrays "
                   "before compression (the file is smaller, by how much depends on the map); --no-npz skips it",
                   file=sys.stderr)
-    fmap = maps.compute_map(spec)
+    fmap = maps.compute_map(spec, progress=Progress(enabled=False if args.no_progress else None))
     t0 = time.perf_counter()
     # The figures and the arrays replace the previous ones together (staged_dir), or not at all:
     # an interrupt while rendering replaced the PNG and left the older SVG and .npz (a review).
