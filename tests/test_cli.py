@@ -218,7 +218,7 @@ def test_interrupt_writes_the_finished_rows_marked_interrupted(kind: str, tmp_pa
 def test_interrupt_outside_verify_is_one_line_and_130(tmp_path: Path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
     from cbfverify import maps
 
-    def stop(spec):  # type: ignore[no-untyped-def]
+    def stop(spec, **kwargs):  # type: ignore[no-untyped-def]
         raise KeyboardInterrupt
 
     monkeypatch.setattr(maps, "compute_map", stop)
