@@ -323,7 +323,7 @@ def obstacle_list(obstacles: Obstacle | Sequence[Obstacle]) -> list[Obstacle]:
     return obs
 
 
-def _check_obstacles(obstacles: Sequence[Obstacle]) -> tuple[FloatArray, FloatArray]:
+def _check_obstacles(obstacles: Obstacle | Sequence[Obstacle]) -> tuple[FloatArray, FloatArray]:
     obs = obstacle_list(obstacles)
     return np.array([o.center for o in obs], dtype=np.float64), np.array([o.radius for o in obs])
 
@@ -379,7 +379,7 @@ def _in_range_mask(pf: FloatArray, vf: FloatArray, centres: FloatArray, radii: F
     return np.asarray(np.asarray(ok).all(axis=1) & par, dtype=np.bool_)
 
 
-def in_range(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
+def in_range(p: ArrayLike, v: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
              params: FilterParams | None = None) -> BoolArray:
     r"""Whether each state lies in the domain where this module's error bounds hold.
 
@@ -466,7 +466,7 @@ def _dedupe(centres: FloatArray, radii: FloatArray) -> tuple[FloatArray, FloatAr
     return np.ascontiguousarray(uniq[:, :2]), np.ascontiguousarray(uniq[:, 2]), np.asarray(inv, np.intp).ravel()
 
 
-def multi_constraints(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
+def multi_constraints(p: ArrayLike, v: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
                       params: FilterParams | None = None) -> tuple[FloatArray, FloatArray]:
     r"""ECBF half-planes :math:`A_k u \ge b_k` of every obstacle, eqs. (11)-(12).
 
@@ -1092,8 +1092,8 @@ def _exact_select(p: tuple[float, float], v: tuple[float, float], t: tuple[float
         return True, float(bx), float(by), act, nact
 
 
-def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], params: FilterParams | None = None,
-                   *, norm_bound: bool = False) -> BoolArray:
+def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
+                   params: FilterParams | None = None, *, norm_bound: bool = False) -> BoolArray:
     r"""Whether :math:`\{u : A_k u \ge b_k,\ k \in G\}` [:math:`\cap \{\|u\| \le U_{\max}\}`] is nonempty.
 
     Decided for the exact rational values of the float inputs: a float decision where every
@@ -1128,8 +1128,8 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], pa
     return _multi_feasible_impl(p, v, obstacles, params, norm_bound=norm_bound, fast=True)
 
 
-def _multi_feasible_impl(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle], params: FilterParams | None, *,
-                         norm_bound: bool, fast: bool) -> BoolArray:
+def _multi_feasible_impl(p: ArrayLike, v: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
+                         params: FilterParams | None, *, norm_bound: bool, fast: bool) -> BoolArray:
     """:func:`multi_feasible`; ``fast=False`` skips the certified fast path of K >= 2 (the benchmark's baseline)."""
     prm = resolve_params(params)
     norm_bound = _check_flag("norm_bound", norm_bound)
@@ -1171,7 +1171,7 @@ def _multi_feasible_impl(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacl
     return out.reshape(lead)[()]
 
 
-def _multi_feasible_numpy(p: ArrayLike, v: ArrayLike, obstacles: Sequence[Obstacle],
+def _multi_feasible_numpy(p: ArrayLike, v: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
                           params: FilterParams | None = None, *, norm_bound: bool = False) -> BoolArray:
     """The numpy path of :func:`multi_feasible` (candidates in numpy): the reference of the compiled kernel."""
     prm = resolve_params(params)
@@ -1270,7 +1270,7 @@ def _single_fast(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, cx: float, cy: fl
                                       bnd.reshape(lead))
 
 
-def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
+def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
                  params: FilterParams | None = None, *, norm_bound: bool = False) -> MultiFilterResult:
     r"""Minimiser of :math:`\|u - \operatorname{sat}(u_{nom})\|^2` over every obstacle's ECBF half-plane.
 
@@ -1449,14 +1449,14 @@ def _multi_fast_flat(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, centres: Floa
                                       na.reshape(lead), bnd.reshape(lead))
 
 
-def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
+def _multi_filter_impl(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
                        params: FilterParams | None, *, norm_bound: bool, fast: bool) -> MultiFilterResult:
     """:func:`multi_filter`; ``fast=False`` skips the certified fast path of K >= 2 (the tests' reference)."""
     prm = resolve_params(params)
     norm_bound = _check_flag("norm_bound", norm_bound)
     tried = False  # the fused K = 1 path already ran (and flagged a row): not twice
-    if (not norm_bound and type(obstacles) in (list, tuple) and len(obstacles) == 1
-            and type(obstacles[0]) is Obstacle and not needs_strict(prm.u_max, prm.eps)):
+    if (not norm_bound and isinstance(obstacles, list | tuple) and type(obstacles) in (list, tuple)
+            and len(obstacles) == 1 and type(obstacles[0]) is Obstacle and not needs_strict(prm.u_max, prm.eps)):
         tried = True
         # One obstacle in a list, the common K = 1 call: its floats straight from the (validated,
         # frozen) Obstacle, without _check_obstacles' arrays (~2-4 us per call).
@@ -1617,7 +1617,7 @@ def _settle_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatA
     return ok
 
 
-def _multi_filter_numpy(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
+def _multi_filter_numpy(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
                         params: FilterParams | None = None, *, norm_bound: bool = False) -> MultiFilterResult:
     """The numpy path of :func:`multi_filter` (candidates in numpy): the reference of the compiled kernel."""
     prm = resolve_params(params)
@@ -1671,7 +1671,7 @@ def _multi_filter_numpy(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles:
                              norm_active=norm_active.reshape(lead), error_bound=bound.reshape(lead))
 
 
-def sequential_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Sequence[Obstacle],
+def sequential_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
                       params: FilterParams | None = None) -> FloatArray:
     r"""The naive composition: saturate (13), then project (14)/(16) onto each obstacle's half-plane in turn.
 
@@ -1729,7 +1729,7 @@ def _exact_select_rows(rows: Sequence[tuple[Fraction, Fraction, Fraction]],
     return True, float(bx), float(by), [ax * bx + ay * by == b for ax, ay, b in rows]
 
 
-def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obstacles: Sequence[Obstacle],
+def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obstacles: Obstacle | Sequence[Obstacle],
                             params: FilterParams | None = None, *, extra_a: ArrayLike,
                             extra_b: ArrayLike) -> MultiFilterResult:
     r"""Minimiser of :math:`\|u - t\|^2` over every obstacle's ECBF half-plane and fixed half-planes :math:`G u \ge h`.

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 
-from cbfverify import FilterParams, safety_filter, scalar_filter
+from cbfverify import FilterParams, safety_filter, saturate, scalar_filter
 from cbfverify.cli import main
 from cbfverify.conformance import (
     CHECKS,
@@ -818,19 +818,21 @@ def _paper_numpy(p, v, u_nom):  # type: ignore[no-untyped-def]
     return u + k[:, None] * a
 
 
-def test_a_distance_cut_off_is_found_by_the_far_stratum() -> None:
+@pytest.mark.parametrize("cut", [20.0, 1e7, 1e10])
+def test_a_distance_cut_off_is_found_by_the_far_stratum(cut: float) -> None:
     # "Ignore the obstacle beyond 20 m": wrong wherever the robot closes fast, at every distance. Only
-    # the far stratum samples ordinary states that far out (the box reaches 6 radii).
+    # the far stratum samples ordinary states that far out (the box reaches 6 radii); a review's cut-off
+    # at 1e7 radii conformed while the stratum stopped at 1e6.
     def skip_far(p, v, u_nom):  # type: ignore[no-untyped-def]
         out = _paper_numpy(p, v, u_nom)
-        far = np.hypot(p[:, 0], p[:, 1]) > 20.0
-        out[far] = safety_filter(p[far], v[far], u_nom[far], FilterParams(obstacle_radius=1e-300))  # sat only
+        far = np.hypot(p[:, 0], p[:, 1]) > cut
+        out[far] = saturate(u_nom[far], FilterParams().u_max)  # the obstacle skipped: the saturated command
         return out
 
     assert check_filter(_paper_numpy, states=600, strata=["far"]).passed
     rep = check_filter(skip_far, states=600, strata=["far"])
     assert not rep.passed and rep.classification == "systematic" and not rep.counterexample.extreme
-    assert rep.counterexample.stratum == "far" and math.hypot(*rep.counterexample.p) > 20.0
+    assert rep.counterexample.stratum == "far" and math.hypot(*rep.counterexample.p) > cut
 
 
 def test_a_wrong_shape_on_some_calls_is_a_failure_not_a_usage_error() -> None:

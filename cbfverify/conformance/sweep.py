@@ -107,15 +107,19 @@ STRATUM_DOCS: dict[str, str] = {
     "small-components": "box states with 1 to 6 components of magnitude 1e-150 to 1e-100",
     "near-centre": "|p - p_o| log-uniform in [1e-19, 1e-6] at a uniform angle, v and u_nom from the box: "
                    "ordinary magnitudes deep inside the obstacle, between 'centre' (exactly 0) and 'box'",
-    "far": "|p - p_o| log-uniform in [10, 1e6] obstacle radii at a uniform angle; half the states closing on the "
+    "far": "|p - p_o| log-uniform in [10, 1e12] obstacle radii at a uniform angle; half the states closing on the "
            "obstacle at lam |p - p_o| x [0.2, 2] (the constraint active far away), half with a speed log-uniform "
            "up to that; u_nom from the box: ordinary magnitudes beyond the box",
 }
 
 #: Range of |p - p_o| in the far stratum, in obstacle radii (decades). The box reaches 6 (its
 #: half-width); a filter that skips the obstacle beyond a cut-off distance (a common shortcut)
-#: is wrong wherever a robot closes fast enough, at every distance, and is found here.
-FAR_DECADES: tuple[float, float] = (1.0, 6.0)
+#: is wrong wherever a robot closes fast enough, at every distance, and is found here: up to
+#: 1e12 radii (a review: with 1e6 a cut-off at 1e7 radii conformed, and beyond 1e100 only
+#: large-components found it, classified extreme-magnitude-only). Not further: there b ~
+#: lam^2 |p - p_o|^2 reaches 1e24 at Table I, and beyond ~1e30 QP solvers read a bound as
+#: infinite (DAQP's "no bound" is 1e30: at 1e15 radii its recipe returned "no solution").
+FAR_DECADES: tuple[float, float] = (1.0, 12.0)
 
 #: Range of |p - p_o| in the near-centre stratum (decades). Below ~1e-5 the safeguard (16) drops the
 #: constraint for eps = 1e-10 and |v| ~ 1, above it the box covers; a soft or relative safeguard
