@@ -16,6 +16,7 @@ __all__ = [
     "DistributedError",
     "InvalidArgument",
     "InvalidParameter",
+    "InvalidParameterType",
     "InvalidShape",
     "InvalidType",
     "NonFiniteInput",
@@ -59,6 +60,16 @@ class InvalidShape(InvalidArgument):
 
 class InvalidType(CBFVerifyError, TypeError):
     """An argument is of a type the function cannot accept."""
+
+
+class InvalidParameterType(InvalidParameter, InvalidType):
+    """A parameter of a type that is no real number: a complex number, a string.
+
+    A :class:`~cbfverify.params.FilterParams` field, ``u_max``, ``kp``, an obstacle's radius. Both
+    an :class:`InvalidParameter` (a ``ValueError``, as it was) and an :class:`InvalidType` (a
+    ``TypeError``, as docs/numerics.md's table says of every non-real input: a review found
+    ``except TypeError`` missing it).
+    """
 
 
 class NonFiniteInput(InvalidArgument):

@@ -19,14 +19,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _canary, _fallback, _kernels
 from cbfverify._arrays import _short, broadcast_vectors, real_scalar, require_finite
-from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, NonFiniteInput
+from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidParameterType, InvalidType, NonFiniteInput
 from cbfverify.params import FilterParams, resolve_params
 
 __all__ = ["safety_filter", "safety_filter_scalar", "saturate", "scalar_filter"]
 
 
 def _check_u_max(u_max: float) -> float:
-    return real_scalar("u_max", u_max, error=InvalidParameter, type_error=InvalidParameter)
+    return real_scalar("u_max", u_max, error=InvalidParameter, type_error=InvalidParameterType)
 
 
 def saturate(u: ArrayLike, u_max: float) -> NDArray[np.float64]:

@@ -204,8 +204,8 @@ class Obstacle:
         # Reuse FilterParams' validation so that both accept exactly the same values.
         try:
             fp = FilterParams(obstacle_center=self.center, obstacle_radius=self.radius)
-        except InvalidParameter as err:
-            raise InvalidParameter(f"Obstacle(center={self.center!r}, radius={self.radius!r}): {err}") from None
+        except InvalidParameter as err:  # the same class (InvalidParameterType for a non-real), the obstacle named
+            raise type(err)(f"Obstacle(center={self.center!r}, radius={self.radius!r}): {err}") from None
         object.__setattr__(self, "center", fp.obstacle_center)
         object.__setattr__(self, "radius", fp.obstacle_radius)
 

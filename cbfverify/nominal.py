@@ -7,12 +7,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _fallback, _kernels
 from cbfverify._arrays import broadcast_vectors, real_scalar
-from cbfverify.errors import InvalidParameter
+from cbfverify.errors import InvalidParameter, InvalidParameterType
 
 __all__ = ["nominal_pd"]
 
 def _gain(name: str, value: float) -> float:
-    return real_scalar(name, value, error=InvalidParameter, type_error=InvalidParameter)
+    return real_scalar(name, value, error=InvalidParameter, type_error=InvalidParameterType)
 
 
 def nominal_pd(

@@ -7,14 +7,14 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from cbfverify._arrays import real_scalar
-from cbfverify.errors import InvalidParameter, InvalidType
+from cbfverify.errors import InvalidParameter, InvalidParameterType, InvalidType
 
 __all__ = ["FilterParams", "is_table_i", "resolve_params"]
 
 
 def _positive_finite(name: str, value: object) -> float:
     # Python and numpy reals; an int beyond the float64 range is an InvalidParameter too.
-    return real_scalar(name, value, error=InvalidParameter, type_error=InvalidParameter)
+    return real_scalar(name, value, error=InvalidParameter, type_error=InvalidParameterType)
 
 
 def _centre(value: object) -> tuple[float, float]:
@@ -27,10 +27,10 @@ def _centre(value: object) -> tuple[float, float]:
     if len(items) != 2:
         raise InvalidParameter(f"obstacle_center={value!r} must be a pair of finite numbers")
     try:
-        cx, cy = (real_scalar("obstacle_center", c, error=InvalidParameter, type_error=InvalidParameter,
+        cx, cy = (real_scalar("obstacle_center", c, error=InvalidParameter, type_error=InvalidParameterType,
                               positive=False) for c in items)
-    except InvalidParameter:
-        raise InvalidParameter(f"obstacle_center={value!r} must be a pair of finite numbers") from None
+    except InvalidParameter as err:  # the same class: InvalidParameterType for a non-real component
+        raise type(err)(f"obstacle_center={value!r} must be a pair of finite numbers") from None
     return (cx, cy)
 
 

@@ -92,3 +92,21 @@ def test_a_boolean_parameter_is_named_a_boolean(field_: str) -> None:
     # value were out of range; True is 1 to Python, and a boolean here is a mistake.
     with pytest.raises(InvalidParameter, match=rf"^{field_}=True is a boolean; it must be a positive finite number"):
         FilterParams(**{field_: True})
+
+
+@pytest.mark.parametrize("make", [
+    lambda: FilterParams(lam=1j), lambda: FilterParams(eps="1e-10"), lambda: FilterParams(obstacle_center=(1j, 0.0)),
+    lambda: __import__("cbfverify").saturate([6.0, -0.2], 1j),
+    lambda: __import__("cbfverify").nominal_pd([-1.5, 0.2], [1.0, 0.0], [5.0, 0.0], kp="1"),
+    lambda: __import__("cbfverify.multi", fromlist=["Obstacle"]).Obstacle((0.0, 0.0), 1j),
+])
+def test_a_parameter_that_is_no_real_number_is_a_type_error_and_a_parameter_error(make) -> None:  # type: ignore[no-untyped-def]
+    # A review: these raised InvalidParameter (a ValueError) only, where docs/numerics.md's table
+    # promises InvalidType (a TypeError) for every non-real input; now both, so neither
+    # `except ValueError` nor `except TypeError` misses it.
+    from cbfverify.errors import InvalidParameter, InvalidParameterType, InvalidType
+
+    with pytest.raises(InvalidParameterType) as info:
+        make()
+    assert isinstance(info.value, InvalidParameter) and isinstance(info.value, InvalidType)
+    assert isinstance(info.value, ValueError) and isinstance(info.value, TypeError)
