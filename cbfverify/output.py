@@ -134,7 +134,7 @@ def _link_chain(shown: str) -> list[Path]:
 
 
 def _refuse_special(shown: str, real: Path, option: str, stdout: bool) -> None:
-    """Refuse a path into ``/dev`` or ``/proc`` (a device, a process's descriptor) at any link, or a link loop.
+    """Refuse a path into ``/dev`` (but ``/dev/shm``) or ``/proc`` at any link, or a link loop.
 
     ``--json /dev/stdout`` with standard output redirected to a file resolves to that file, whose
     replacement the shell's descriptor would not see: ``-`` is the way to standard output.
@@ -143,7 +143,8 @@ def _refuse_special(shown: str, real: Path, option: str, stdout: bool) -> None:
     if real.is_symlink():  # realpath leaves a loop unresolved
         raise OutputPathError(f"{option} {shown!r} is a loop of symbolic links")
     for name in (*_link_chain(shown), real):
-        if name.parts[:2] in (("/", "dev"), ("/", "proc")):
+        # /dev/shm is a file system for ordinary files (tmpfs), not a device.
+        if name.parts[:2] in (("/", "dev"), ("/", "proc")) and name.parts[:3] != ("/", "dev", "shm"):
             raise OutputPathError(f"{option} {shown!r} is (or links to) {str(name)!r}, a device or process file, "
                                   f"not a regular file{hint}")
 

@@ -329,3 +329,5 @@ def test_links_into_dev_or_proc_and_link_loops_are_refused(tmp_path: Path) -> No
                         ("/proc/self/fd/1", "device or process file"), (tmp_path / "a", "loop of symbolic links")):
         with pytest.raises(OutputPathError, match=match):
             check_output_path(path, "--json")
+    if Path("/dev/shm").is_dir() and os.access("/dev/shm", os.W_OK):  # tmpfs: ordinary files, accepted
+        assert check_output_path("/dev/shm/cbfverify-test-report.json", "--json") is not None
