@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy import stats as _st
 
 from cbfverify.errors import InvalidArgument
@@ -415,6 +416,24 @@ def min_repeats(confidence: float = CONFIDENCE) -> int:
     return max(2, math.ceil(1 - math.log2(1 - conf)))
 
 
+def _median_interval(name: str, values: Sequence[float], conf: float
+                     ) -> tuple[NDArray[np.float64], Interval, float]:
+    """``values`` validated, the order-statistic interval for their median, and the median.
+
+    Finite, positive, at least :func:`min_repeats` of them (errors name ``name``); the interval is
+    ``scipy.stats.quantile_test``'s: what :func:`median_below` and :func:`ratio_in_band` decide on.
+    """
+    r = np.asarray(values, dtype=np.float64)
+    if r.ndim != 1 or not np.isfinite(r).all() or (r <= 0).any():
+        raise InvalidArgument(f"{name}={list(values)!r} must be a list of finite positive numbers")
+    k = r.size
+    need = min_repeats(conf)
+    if k < need:
+        raise InvalidArgument(f"{name} has {k} runs; at least {need} are needed for a {_pct(conf)} interval")
+    ci = _st.quantile_test(r, q=float(np.median(r)), p=0.5).confidence_interval(confidence_level=conf)
+    return r, Interval(float(ci.low), float(ci.high), conf), float(np.median(r))
+
+
 def median_below(values: Sequence[float], bound: float, *, confidence: float = CONFIDENCE, label: str = "value",
                  unit: str = "") -> TestResult:
     r"""Whether the median of a repeatedly measured positive quantity lies below ``bound``.
@@ -426,18 +445,10 @@ def median_below(values: Sequence[float], bound: float, *, confidence: float = C
     :func:`min_repeats` of them.
     """
     conf = _check_conf(confidence)
-    r = np.asarray(values, dtype=np.float64)
-    if r.ndim != 1 or not np.isfinite(r).all() or (r <= 0).any():
-        raise InvalidArgument(f"values={list(values)!r} must be a list of finite positive numbers")
+    r, iv, med = _median_interval("values", values, conf)
     if not (math.isfinite(bound) and bound > 0):
         raise InvalidArgument(f"bound={bound!r} must be finite and positive")
     k = r.size
-    need = min_repeats(conf)
-    if k < need:
-        raise InvalidArgument(f"values has {k} runs; at least {need} are needed for a {_pct(conf)} interval")
-    ci = _st.quantile_test(r, q=float(np.median(r)), p=0.5).confidence_interval(confidence_level=conf)
-    iv = Interval(float(ci.low), float(ci.high), conf)
-    med = float(np.median(r))
     verdict: Verdict
     if iv.high < bound:
         verdict, word = "reproduced", "below"
@@ -470,18 +481,10 @@ def ratio_in_band(ratios: Sequence[float], low: float, high: float, *, confidenc
     :func:`min_repeats` runs are needed (6 at 95 %).
     """
     conf = _check_conf(confidence)
-    r = np.asarray(ratios, dtype=np.float64)
-    if r.ndim != 1 or not np.isfinite(r).all() or (r <= 0).any():
-        raise InvalidArgument(f"ratios={list(ratios)!r} must be a list of finite positive numbers")
+    r, iv, med = _median_interval("ratios", ratios, conf)
     if not (math.isfinite(low) and math.isfinite(high) and 0 < low < high):
         raise InvalidArgument(f"band [{low!r}, {high!r}] must satisfy 0 < low < high < inf")
     k = r.size
-    need = min_repeats(conf)
-    if k < need:
-        raise InvalidArgument(f"ratios has {k} runs; at least {need} are needed for a {_pct(conf)} interval")
-    ci = _st.quantile_test(r, q=float(np.median(r)), p=0.5).confidence_interval(confidence_level=conf)
-    iv = Interval(float(ci.low), float(ci.high), conf)
-    med = float(np.median(r))
     verdict: Verdict
     if low <= iv.low and iv.high <= high:
         verdict, word = "reproduced", "inside"
