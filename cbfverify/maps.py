@@ -656,8 +656,9 @@ def compute_map(spec: MapSpec, *, progress: Progress | None = None) -> Feasibili
     blocks = []
     with prog.stage("map", total=len(p), unit="node") as bar:
         for i in range(0, len(p), MAP_BLOCK):
-            blocks.append(_map_block(p[i:i + MAP_BLOCK], v[i:i + MAP_BLOCK], spec, prog))
-            bar.advance(len(p[i:i + MAP_BLOCK]))
+            pb, vb = p[i:i + MAP_BLOCK], v[i:i + MAP_BLOCK]
+            blocks.append(_map_block(pb, vb, spec, prog))
+            bar.advance(len(pb))
     layers = {k: np.concatenate([bl[0][k] for bl in blocks]) for k in blocks[0][0]}
     fields = {k: np.concatenate([bl[1][k] for bl in blocks]) for k in blocks[0][1]}
     shaped = {k: a_.reshape(ny, nx) for k, a_ in layers.items()}

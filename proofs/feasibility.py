@@ -164,39 +164,36 @@ def prove_prop_II4(n: int, rng: np.random.Generator, params: FilterParams, *,
     lemma = prove_eq18().passed
     q = frac_params(params)
     mismatches: list[dict[str, Any]] = []
-    checked = 0
     from cbfverify.proofs._common import pythagorean_vector
 
+    states: list[tuple[Fraction, Fraction, Fraction, Fraction]] = []  # (A_x, A_y, b, ||A||)
     for i in range(n):
         na = Fraction(int(rng.integers(0, 33)), 8) if i % 8 else Fraction(0)
         ax, ay = pythagorean_vector(rng, na) if na else (Fraction(0), Fraction(0))
         # b near the threshold U ||A|| on both sides, far from it, and (one in four) exactly on it.
-        b = q["u_max"] * na + (Fraction(0) if i % 4 == 1 else Fraction(int(rng.integers(-40, 41)), 16))
-        truth = _exact_nonempty(ax, ay, b, q["u_max"])
-        got = bool(cond(b, na, q["u_max"]))
-        checked += 1
-        if got != truth and len(mismatches) < 3:
-            mismatches.append({"A": [float(ax), float(ay)], "b": float(b), "condition": got, "nonempty": truth})
+        states.append((ax, ay, q["u_max"] * na + (Fraction(0) if i % 4 == 1 else
+                                                  Fraction(int(rng.integers(-40, 41)), 16)), na))
     # At the threshold from both sides, exactly: b = U ||A|| (1 +- 2^-k) and U ||A|| +- 2^-k, k up
     # to 200, at several scales of ||A||. A test off by a little (b <= U ||A|| + 1/100, or a
     # factor 1 + 1e-3) passed the grid above, 1/16 apart (a review).
     for na in (Fraction(1, 3), Fraction(1), Fraction(5, 2), Fraction(1000), Fraction(1, 1000)):
-        ax, ay = na, Fraction(0)
         thr = q["u_max"] * na
         for k in (1, 2, 4, 8, 16, 30, 53, 60, 100, 200):
             d = Fraction(1, 2**k)
-            for b in (thr * (1 + d), thr * (1 - d), thr + d, thr - d):
-                truth = _exact_nonempty(ax, ay, b, q["u_max"])
-                got = bool(cond(b, na, q["u_max"]))
-                checked += 1
-                if got != truth and len(mismatches) < 3:
-                    mismatches.append({"A": [float(ax), float(ay)], "b": str(b), "condition": got,
-                                       "nonempty": truth})
+            states += [(na, Fraction(0), b, na) for b in (thr * (1 + d), thr * (1 - d), thr + d, thr - d)]
+    for ax, ay, b, na in states:
+        truth = _exact_nonempty(ax, ay, b, q["u_max"])
+        got = bool(cond(b, na, q["u_max"]))
+        if got != truth and len(mismatches) < 3:
+            # b as a float where that is exact, else as the fraction (2^-200 off the threshold)
+            mismatches.append({"A": [float(ax), float(ay)], "b": float(b) if Fraction(float(b)) == b else str(b),
+                               "condition": got, "nonempty": truth})
     # A = 0: b = lam^2 r_o^2 - 2||v||^2 at p = p_o (sympy), so both signs occur.
     m = derive_model()
     s = SYM
     b0 = sp.expand(m.b.subs({s.px: s.ox, s.py: s.oy}))
     b0_ok = is_identity(b0, s.lam**2 * s.r**2 - 2 * (s.vx**2 + s.vy**2))
+    checked = len(states)
     a0_ok = bool(cond(Fraction(-1), Fraction(0), q["u_max"])) and not bool(cond(Fraction(1), Fraction(0), q["u_max"]))
     ok = bool(lemma and not mismatches and b0_ok and a0_ok)
     return Claim(

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from cbfverify.chunks import chunk_seed
 from cbfverify.errors import InvalidArgument, InvalidParameter
-from cbfverify.params import FilterParams
+from cbfverify.params import FilterParams, is_table_i
 
 __all__ = [
     "COLLISIONS", "DEFAULT_TRIALS", "GOAL_READINGS", "INTEGRATORS", "MAX_STEPS", "MAX_TRIALS", "Protocol",
@@ -177,7 +177,7 @@ class Protocol:
         paper = Protocol()
         moved = [name for name in ("kp", "kd", "dt", "horizon", "start_box", "velocity_box")
                  if getattr(self, name) != getattr(paper, name)]
-        if self.params != paper.params:
+        if not is_table_i(self.params):
             moved.insert(0, "filter parameters than Table I's")
         return None if not moved else "not the paper's setting: other " + ", ".join(moved)
 
