@@ -1174,7 +1174,7 @@ def _contour_fields(spec: MapSpec) -> tuple[FloatArray, FloatArray, dict[str, Fl
     d = p - np.asarray(prm.obstacle_center)
     lam, r, u_max = prm.lam, prm.obstacle_radius, prm.u_max
     mag = max(float(np.max(np.abs(d))), float(np.max(np.abs(v))), r, u_max)
-    if 2.0**-200 <= mag <= 2.0**200:
+    if 2.0**-200 <= mag <= 2.0**200 and lam <= 2.0**200:
         # Ordinary magnitudes: the library's own fields, as every figure drawn so far.
         a, b = ecbf_constraint(p, v, prm)
         a2 = a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1]
@@ -1183,14 +1183,18 @@ def _contour_fields(spec: MapSpec) -> tuple[FloatArray, FloatArray, dict[str, Fl
                         "feasibility_margin": (prm.u_max * np.sqrt(a2) - b).reshape(shape)}
     # Huge or tiny magnitudes: d, v, r and U scaled by 2**-k (exactly, but for underflow), which
     # scales z, b and the margin by 2**-2k and keeps their zero sets, the only thing drawn; in
-    # float64 the unscaled fields overflow, or saturate and cancel to wrong signs.
+    # float64 the unscaled fields overflow, or saturate and cancel to wrong signs. A huge lam
+    # (lam^2 overflows beyond ~1.3e154) is divided out likewise: z by s = lam, b and the margin by
+    # s^2 (positive factors: the same zero sets), each term divided before it is summed.
     k = math.frexp(mag)[1]
     d, v = np.ldexp(d, -k), np.ldexp(v, -k)
     r, u_max = math.ldexp(r, -k), math.ldexp(u_max, -k)
+    s = lam if lam > 1.0 else 1.0
+    ls = lam / s  # 1 where lam is divided out, else lam
     with np.errstate(under="ignore"):  # r^2 below 2**-1074 next to terms of order 1: negligible
         dd = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
         dv = d[:, 0] * v[:, 0] + d[:, 1] * v[:, 1]
-        z = 2.0 * dv + lam * (dd - r * r)
-        b = -(2.0 * (v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1]) + 4.0 * lam * dv + lam * lam * (dd - r * r))
-        margin = u_max * np.sqrt(4.0 * dd) - b
+        z = 2.0 * dv / s + ls * (dd - r * r)
+        b = -(2.0 * (v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1]) / s / s + 4.0 * ls * dv / s + ls * ls * (dd - r * r))
+        margin = u_max * np.sqrt(4.0 * dd) / s / s - b
     return cx, cy, {"b": b.reshape(shape), "z": z.reshape(shape), "feasibility_margin": margin.reshape(shape)}

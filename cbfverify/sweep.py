@@ -334,6 +334,15 @@ def _trials_chunk(chunk: Chunk, *, protocols: tuple[mc.Protocol, ...], seed: int
             raise InvalidArgument("the sampled-data row needs cbfverify.sampled_data")
         rows.append(row)
     res = mc.run_rows(trials, prot, rows)
+    from cbfverify.montecarlo.limits import check_finite_rows  # here: limits loads scipy's integrators
+
+    # A row whose loop left float64 has no meaningful rate or norms (montecarlo refuses it too).
+    check_finite_rows({"filter": res["filter"]}, prot)
+    if sampled:
+        try:
+            check_finite_rows({"sampled-data": res["sampled-data"]}, prot)
+        except InvalidArgument as exc:
+            raise InvalidArgument(f"{exc}; or sweep without that row (--no-sampled-data)") from None
     hit = np.flatnonzero(res["filter"].collided)
     attributed = mc.attribute(trials, prot, hit[:MAX_ATTRIBUTED])
     out: dict[str, Any] = {

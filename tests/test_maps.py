@@ -938,6 +938,51 @@ def test_contour_grid_stays_within_what_float64_resolves() -> None:
     assert fields["b"].shape == (400, n)
 
 
+@pytest.mark.parametrize("slice_", ["position", "radial"])
+def test_contour_fields_at_a_huge_lam_have_the_exact_fields_signs(slice_: str) -> None:
+    # At lam = 1e300, lam^2 overflows: b and the margin saturated at +-1.8e308, whose range
+    # matplotlib's contour takes (zmax - zmin: "overflow encountered in scalar subtract" on every
+    # map). Now lam is divided out (positive factors keep the zero sets, the only thing drawn):
+    # every node finite, of the exact sign, and each field's range finite.
+    from fractions import Fraction
+
+    from cbfverify import maps
+    from cbfverify.maps import slice_states
+
+    prm = FilterParams(lam=1e300)
+    spec = MapSpec(slice=slice_, resolution=401, params=prm)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cx, cy, fields = maps._contour_fields(spec)
+    p3, v3 = slice_states(MapSpec(slice=slice_, resolution=(cx.size, cy.size), params=prm))
+    p, v = p3.reshape(-1, 2), v3.reshape(-1, 2)
+    lam, r = Fraction(prm.lam), Fraction(prm.obstacle_radius)
+    cxo, cyo = (Fraction(c) for c in prm.obstacle_center)
+    rng = np.random.default_rng(0)
+    checked = 0
+    for i in rng.choice(p.shape[0], 60, replace=False):
+        dx, dy = Fraction(p[i, 0]) - cxo, Fraction(p[i, 1]) - cyo
+        vx, vy = Fraction(v[i, 0]), Fraction(v[i, 1])
+        dd, dv = dx * dx + dy * dy, dx * vx + dy * vy
+        z = 2 * dv + lam * (dd - r * r)
+        b = -(2 * (vx * vx + vy * vy) + 4 * lam * dv + lam * lam * (dd - r * r))
+        scale_z = 2 * abs(dv) + lam * (dd + r * r)
+        scale_b = 2 * (vx * vx + vy * vy) + 4 * lam * abs(dv) + lam * lam * (dd + r * r)
+        for key, exact, scale in (("z", z, scale_z), ("b", b, scale_b)):
+            got = fields[key].reshape(-1)[i]
+            assert np.isfinite(got)
+            # The sign is the contour's only content; a node within rounding of 0 (far below
+            # 1e-9 of its terms' scale) may take either.
+            if abs(exact) > Fraction(1, 10**9) * scale:
+                checked += 1
+                assert (got > 0) == (exact > 0), (key, i)
+        assert np.isfinite(fields["feasibility_margin"].reshape(-1)[i])
+    assert checked >= 100  # nearly every node's two signs were compared
+    for key, fld in fields.items():
+        with np.errstate(over="raise"):
+            assert np.isfinite(np.nanmax(fld) - np.nanmin(fld)), key
+
+
 def test_a_scene_map_too_large_for_memory_is_refused_before_any_work(tmp_path: Path) -> None:
     from cbfverify import field_maps
     from cbfverify.montecarlo import random_field

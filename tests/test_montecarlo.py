@@ -730,7 +730,8 @@ def test_row_leaving_the_float64_range_is_refused_after_it_runs() -> None:
     plan = mc.TrialPlan(3, 0)
     with __import__("warnings").catch_warnings():
         __import__("warnings").simplefilter("error", RuntimeWarning)
-        with pytest.raises(InvalidArgument, match=r"lam=1, dt=0.01: row 'huge'.*3 of 3 trials"):
+        with pytest.raises(InvalidArgument, match=r"lam=1, dt=0.01, u_max=2: row 'huge'.*3 of 3 trials.*"
+                           r"the row's own commands left the range"):
             mc.run_plan_rows(plan, mc.Protocol(horizon=0.1), [mc.Row("huge", huge)])
 
 

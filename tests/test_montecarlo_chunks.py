@@ -235,3 +235,33 @@ def test_csv_needs_the_per_trial_outcomes_and_is_written_chunk_by_chunk(tmp_path
         mc.write_csv(lean, tmp_path / "u.csv")
     doc = mc.experiment_json(exp)
     assert doc["trial_chunk"] == 50 and json.loads(json.dumps(doc))["trials"] == 130
+
+
+def test_a_loop_leaving_float64_names_what_let_it(capsys) -> None:  # type: ignore[no-untyped-def]
+    # The refusal said "give a smaller lam or dt" whatever the cause; at lam dt = 0.01 with
+    # u_max = 1e300 the cause is u_max (the sampled-data filter's commands reach it), and the
+    # per-row count is the RowResult's own (the sweep's chunks check it too).
+    import warnings
+
+    from cbfverify.cli import main
+    from cbfverify.params import FilterParams
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's overflow warnings no longer precede the message
+        rc = main(["montecarlo", "--u-max", "1e300", "--trials", "10", "--horizon", "2", "--sampled-data",
+                   "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "'sampled-data'" in err and "10 of 10 trials" in err
+    assert "u_max = 1e+300 admits commands above 4.52e+74" in err and "smaller lam" not in err
+    prot = mc.Protocol(params=FilterParams(u_max=1e300), horizon=2.0)
+    trials = mc.draw_trials(4, 0, prot)
+    res = mc.run_rows(trials, prot, [mc.sampled_data_row(prot.dt)])
+    assert res["sampled-data"].diverged == 4
+    assert mc.run_rows(trials, prot)["filter"].diverged == 0
+    # The lam dt > 2 reading keeps its remedy.
+    amplifying = mc.Protocol(params=FilterParams(lam=300.0), horizon=2.0)
+    with pytest.raises(InvalidArgument, match=r"lam dt = 3 > 2, where the sampled ECBF loop amplifies .*: give a "
+                       r"smaller lam or dt \("):
+        from cbfverify.montecarlo.limits import check_finite_rows
+
+        check_finite_rows({"x": res["sampled-data"]}, amplifying)

@@ -106,6 +106,25 @@ def test_a_lam_beyond_the_attributions_budget_is_refused_with_the_grid(tmp_path,
     assert rc == 2 and "lam=1e+20" in err and "--lam" in err and not (tmp_path / "o").exists()
 
 
+def test_a_row_whose_loop_leaves_float64_is_refused_not_reported(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    # At u_max = 1e300 the sampled-data filter's commands reach ~1e300 (its margin scales with
+    # u_max): every trial's loop leaves float64. montecarlo refused that row; the sweep wrote
+    # sd_rate 0 (a rate of trials whose states had overflowed) after two numpy overflow warnings.
+    import warnings
+
+    base = ["sweep", "--no-progress", "--trials", "20", "--states", "20", "--horizon", "2", "--u-max", "1e300"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the overflow is named by the refusal, not by numpy
+        rc = main([*base, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and not (tmp_path / "o").exists()
+    assert "'sampled-data'" in err and "20 of 20 trials" in err and "u_max = 1e+300 admits commands" in err
+    assert "a u_max of at most 4.52e+74" in err and "--no-sampled-data" in err and "smaller lam" not in err
+    # Without that row the paper's filter (saturated at 1e300: ordinary commands) is reported.
+    assert main([*base, "--no-sampled-data", "--out", str(tmp_path / "p")]) == 0
+    capsys.readouterr()
+
+
 def test_an_unusable_out_directory_is_refused_before_the_work(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
     (tmp_path / "f").write_text("")
     assert main(["sweep", "--out", str(tmp_path / "f" / "x"), "--trials", "2", "--no-progress"]) == 2

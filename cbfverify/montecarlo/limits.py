@@ -188,21 +188,38 @@ def check_field_protocol(protocol: Protocol, scene: Scene) -> None:
 
 
 def check_finite_rows(results: Mapping[str, Any], protocol: Protocol) -> None:
-    """Refuse a run in which a row's closed loop left float64 (``diverged`` trials of its summary).
+    """Refuse a run in which a row's closed loop left float64 (``diverged`` trials of its result).
+
+    ``results`` maps a row's name to its :class:`~cbfverify.montecarlo.simulate.RowSummary` or
+    :class:`~cbfverify.montecarlo.simulate.RowResult` (both count their ``diverged`` trials).
 
     Raises
     ------
     InvalidArgument
-        Naming ``lam`` and ``dt`` (the sampled loop amplifies for lam dt > 2) and the row.
+        Naming the row and what can make its loop leave float64: ``lam`` and ``dt`` (the sampled
+        loop amplifies for lam dt > 2), and ``u_max`` where it admits commands above
+        :data:`MAGNITUDE_LIMIT` (the sampled-data filter's commands reach it with a huge ``u_max``).
     """
     prm = protocol.params
     for name, res in results.items():
         bad = int(getattr(res, "diverged", 0))
         if bad:
+            total = int(getattr(res, "trials", len(res)))
+            amplifies = prm.lam * protocol.dt > 2
+            big_u = prm.u_max > MAGNITUDE_LIMIT
+            causes = []
+            if amplifies:
+                causes.append(f"lam dt = {prm.lam * protocol.dt:.3g} > 2, where the sampled ECBF loop amplifies "
+                              "(|1 - lam dt| > 1): give a smaller lam or dt")
+            if big_u:
+                causes.append(f"u_max = {prm.u_max:g} admits commands above {MAGNITUDE_LIMIT:.3g}: give a u_max of "
+                              f"at most {MAGNITUDE_LIMIT:.3g}")
+            if not causes:
+                # Neither parameter lets a saturated loop grow: the row's own commands did.
+                causes.append(f"neither lam dt = {prm.lam * protocol.dt:.3g} (<= 2) nor u_max lets the loop grow, so "
+                              "the row's own commands left the range: check what it returns")
             raise InvalidArgument(
-                f"lam={prm.lam:g}, dt={protocol.dt:g}: row {name!r}'s closed loop left the simulation's float64 range "
-                f"(a command or intervention above {MAGNITUDE_LIMIT:.3g}, or overflowing) in {bad:,} of "
-                f"{res.trials:,} trials, so its interventions and norms are "
-                f"not meaningful; lam dt = {prm.lam * protocol.dt:.3g}"
-                + (" > 2, where the sampled ECBF loop amplifies (|1 - lam dt| > 1)" if prm.lam * protocol.dt > 2
-                   else "") + "; give a smaller lam or dt (docs/montecarlo.md)")
+                f"lam={prm.lam:g}, dt={protocol.dt:g}, u_max={prm.u_max:g}: row {name!r}'s closed loop left the "
+                f"simulation's float64 range (a command or intervention above {MAGNITUDE_LIMIT:.3g}, or overflowing) "
+                f"in {bad:,} of {total:,} trials, so its interventions and norms are not meaningful; "
+                + "; ".join(causes) + " (docs/montecarlo.md)")

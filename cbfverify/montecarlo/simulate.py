@@ -68,7 +68,11 @@ def _blocks(n: int, size: int) -> list[tuple[int, int]]:
 
 
 def _norm(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    return np.sqrt(a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1])
+    # A command beyond ~1.3e154 overflows its square to inf, which is the norm's right reading
+    # here: the trial is counted as having left float64 (RowResult.diverged) and the run refused
+    # (limits.check_finite_rows), so numpy's warning would only come before that message.
+    with np.errstate(over="ignore"):
+        return np.sqrt(a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1])
 
 
 def integrate_step(st: NDArray[np.float64], p: NDArray[np.float64], v: NDArray[np.float64],
@@ -123,7 +127,8 @@ def _generic_step(st: NDArray[np.float64], goal: NDArray[np.float64], k: int, fn
     v = st[:, 2:4]
     dx = p[:, 0] - ox
     dy = p[:, 1] - oy
-    h = dx * dx + dy * dy - r * r
+    with np.errstate(over="ignore", invalid="ignore"):  # a position beyond float64: as in _norm
+        h = dx * dx + dy * dy - r * r
     np.minimum(acc[:, 0], h, out=acc[:, 0])
     acc[(h < 0.0) & (acc[:, 1] < 0.0), 1] = k
     un = nominal_pd(p, v, goal, protocol.kp, protocol.kd)
@@ -183,6 +188,24 @@ class RowResult:
 
     def __len__(self) -> int:
         return int(self.collided.shape[0])
+
+    @property
+    def diverged(self) -> int:
+        """Trials whose closed loop left float64.
+
+        A mean intervention, active sum or the largest norm above ``limits.MAGNITUDE_LIMIT``, or
+        NaN (:func:`cbfverify.montecarlo.limits.check_finite_rows`).
+        """
+        return _diverged(self)
+
+
+def _diverged(res: RowResult) -> int:
+    """:attr:`RowResult.diverged`, the count :class:`RowSummary` adds over its chunks."""
+    fields = np.column_stack([np.asarray(getattr(res, f), dtype=np.float64) for f in (*MOMENT_FIELDS, "max_norm")])
+    from cbfverify.montecarlo.limits import MAGNITUDE_LIMIT  # here: limits imports scipy's integrators
+
+    # "not <=": NaN counts too.
+    return int(np.count_nonzero(~(np.abs(fields) <= MAGNITUDE_LIMIT).all(axis=1)))
 
 
 def _run_row(trials: TrialSet, protocol: Protocol, row: Row, bar: Any = None) -> RowResult:
@@ -472,11 +495,7 @@ def _summary_chunk(res: RowResult, trials: TrialSet | None, protocol: Protocol |
     """What a chunk sends back: counts, moments, and the collisions (``keep``) or every trial (``per_trial``)."""
     ok = ~res.collided
     x = np.column_stack([np.asarray(getattr(res, f), dtype=np.float64)[ok] for f in MOMENT_FIELDS])
-    fields = np.column_stack([np.asarray(getattr(res, f), dtype=np.float64) for f in (*MOMENT_FIELDS, "max_norm")])
-    from cbfverify.montecarlo.limits import MAGNITUDE_LIMIT  # here: limits imports scipy's integrators
-
-    # "not <=": NaN counts too.
-    diverged = int(np.count_nonzero(~(np.abs(fields) <= MAGNITUDE_LIMIT).all(axis=1)))
+    diverged = res.diverged
     # A trial that left float64 makes the moments inf - inf; it is counted (diverged) and the run
     # refused (limits.check_finite_rows), so numpy's RuntimeWarning would only repeat it.
     with np.errstate(all="ignore"):
