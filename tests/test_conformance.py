@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 
-from cbfverify import FilterParams, safety_filter, saturate, scalar_filter
+from cbfverify import FilterParams, ecbf_constraint, rounding, safety_filter, saturate, scalar_filter
 from cbfverify.cli import main
 from cbfverify.conformance import (
     CHECKS,
@@ -102,6 +102,41 @@ def scalar_python_filter(prm: FilterParams = PRM, cross: float = 4.0):
         return ux, uy
 
     return f
+
+
+def derived_bound(p: np.ndarray, v: np.ndarray, u_nom: np.ndarray, prm: FilterParams = PRM) -> np.ndarray:
+    r"""The reference's derived rounding bound :math:`B` of (14) per state, from :mod:`cbfverify.rounding`.
+
+    :func:`cbfverify.rounding.filter_error_bound` at the float offset, velocity, saturated command
+    and clipped multiplier: the derivation the strict model cites, evaluated here in plain Python
+    rather than by the checker's compiled batch, so that a test built on it does not move with the
+    checker's own arithmetic of the tolerance.
+    """
+    s = saturate(u_nom, prm.u_max)
+    a, b = ecbf_constraint(p, v, prm)
+    ox, oy = prm.obstacle_center
+    out = np.empty(len(p))
+    for i in range(len(p)):
+        a2 = a[i, 0] * a[i, 0] + a[i, 1] * a[i, 1]
+        mu = max((b[i] - (a[i, 0] * s[i, 0] + a[i, 1] * s[i, 1])) / a2, 0.0)
+        out[i] = rounding.filter_error_bound(p[i, 0] - ox, p[i, 1] - oy, v[i, 0], v[i, 1], s[i, 0], s[i, 1], mu,
+                                             math.hypot(u_nom[i, 0], u_nom[i, 1]), prm.lam, prm.u_max,
+                                             prm.obstacle_radius, math.sqrt)
+    return out
+
+
+def unit_normal(p: np.ndarray, v: np.ndarray, prm: FilterParams = PRM) -> np.ndarray:
+    """:math:`A / \\|A\\|` per state: the direction in which the ECBF constraint ``A u >= b`` gains slack."""
+    a, _ = ecbf_constraint(p, v, prm)
+    return a / np.hypot(a[:, 0], a[:, 1])[:, None]
+
+
+#: States where the projection (14) is active and the derived bound B is ~100x an ulp of the answer
+#: (|p| ~ 1e3, b ~ 1e5..1e6: B ~ 1e-12 against ulps ~ 1e-14), so that an offset of a fraction or a
+#: small multiple of a tolerance is not lost to the rounding of the offset (half an ulp: < 1.5 %).
+PROJECTED = (np.array([[0.0, -1000.0], [30.0, -700.0], [-250.0, 400.0]]),
+             np.array([[0.0, 600.0], [-10.0, 400.0], [100.0, -150.0]]),
+             np.array([[0.5, 0.3], [3.0, -1.0], [-0.2, 0.1]]))
 
 
 def assert_real_counterexample(bad, report: ConformanceReport, prm: FilterParams = PRM) -> None:
@@ -326,6 +361,97 @@ def test_assert_conforms_raises_on_a_wrong_filter():
     p, v, u = np.array([[0.0, -6.0]]), np.array([[0.0, 3.0]]), np.array([[0.0, 0.0]])
     with pytest.raises(AssertionError, match="DOES NOT CONFORM"):
         assert_conforms(make_filter(cross=3.0), p, v, u, PRM)
+
+
+@pytest.mark.parametrize("late", [True, False])
+def test_the_safeguard_band_excuses_rounding_of_the_threshold_and_no_more(late: bool) -> None:
+    """A safeguard threshold off by 1e-12 relative fails at ||A||^2 = eps (1 +- 1e-13), outside the band.
+
+    Mutant caught: the band around ``||A||^2 = eps`` in which either branch of (16) is accepted
+    (``reference._BAND = gamma_16``, ~1.8e-15 relative) widened 2**20 times (~1.9e-9) passed every
+    test: the other safeguard tests are off by a factor 1e4 (eps = 1e-6 for 1e-10), far outside any
+    band. Here the filter guards at eps (1 + 1e-12) (``late``: unprojected where it must project)
+    or at eps (1 - 1e-12) (projects where the safeguard must act); the states lie 1e-13 and 3e-13
+    relative from eps on the wrong side, 56 and 170 bands out, and the two branches differ by ~1e5
+    (mu ~ b / eps with b ~ lam^2 r^2 = 1 at the centre).
+    """
+    eps = PRM.eps
+    bad = make_filter(eps=eps * (1 + 1e-12) if late else eps * (1 - 1e-12))
+    rel = np.array([1e-13, 3e-13]) * (1.0 if late else -1.0)
+    dx = np.sqrt(eps * (1 + rel)) / 2
+    p = np.stack([dx, np.zeros_like(dx)], axis=1)
+    a2 = 4 * dx * dx
+    # The states are where they are meant to be: on the filter's wrong side, outside the real band.
+    assert ((a2 >= eps) & (a2 < eps * (1 + 1e-12)) if late else (a2 < eps) & (a2 >= eps * (1 - 1e-12))).all()
+    assert (np.abs(a2 - eps) > 10 * rounding.gamma(16) * eps).all()
+    v, u = np.zeros_like(p), np.tile([0.5, 0.3], (len(p), 1))
+    rep = check_states(bad, p, v, u, PRM, shrink=False)
+    assert rep.states_checked == len(p) and rep.failures == len(p), rep.summary()
+    for good in (make_filter(), safety_filter):
+        assert check_states(good, p, v, u, PRM, shrink=False).passed
+
+
+def test_the_ecbf_check_fires_beyond_its_slack_and_names_the_constraint() -> None:
+    """An output 3x the ECBF check's slack on the infeasible side fails ``ecbf-constraint`` itself.
+
+    Mutant caught: the slack of the ECBF property check (``reference._property_ratios``'s
+    ``slack_c``) multiplied by 10 passed every test: the verdict does not move (by design the slack
+    covers the reference comparison's tolerance, so an output failing this check fails the
+    reference too), but the report's ``failures_by_check`` and the counterexample's
+    ``failed_checks`` -- what the report says is wrong -- lose the constraint. The slack is the
+    package docstring's ||A|| (tau + B) + E_b + gamma_5 (|A_x u_x| + |A_y u_y| + |b|), with
+    tau = 4 B + 2 ulp, B and E_b from cbfverify.rounding; the output is pushed along -A / ||A||.
+    """
+    p, v, u = PROJECTED
+
+    def inward(p_, v_, u_):
+        ref = safety_filter(p_, v_, u_, PRM)
+        a, b = ecbf_constraint(p_, v_, PRM)
+        na = np.hypot(a[:, 0], a[:, 1])
+        bnd = derived_bound(p_, v_, u_)
+        tau = 4.0 * bnd + 2.0 * np.spacing(np.abs(ref).max(axis=1))
+        d = p_ - np.asarray(PRM.obstacle_center)
+        eb = rounding.b_error_bound(d[:, 0], d[:, 1], v_[:, 0], v_[:, 1], PRM.lam, PRM.obstacle_radius)
+        slack = na * (tau + bnd) + eb + rounding.gamma(5) * (np.abs(a * ref).sum(axis=1) + np.abs(b))
+        return ref - (3.0 * slack / na)[:, None] * unit_normal(p_, v_)
+
+    rep = check_states(inward, p, v, u, PRM, shrink=False)
+    assert rep.failures_by_check["ecbf-constraint"] == len(p), rep.summary()
+    assert "ecbf-constraint" in rep.counterexample.failed_checks
+    assert check_states(safety_filter, p, v, u, PRM, shrink=False).passed
+
+
+def test_the_nearest_point_check_fires_where_the_constraint_is_inactive() -> None:
+    """Where A sat(u_nom) > b strictly, an output moved along +A by 3x the check's scale fails ``nearest-point``.
+
+    Mutant caught: the nearest-point check's inactive case (where the constraint is inactive the
+    output must be the saturated nominal: ``|u - sat(u_nom)| <= s``) dropped passed every test. The
+    move is along A / ||A||, into the feasible side, so the remaining parts of the check (a
+    perpendicular or a backward component) see nothing; as with the ECBF check the verdict is the
+    reference's too, and what the mutant loses is the check named in ``failures_by_check`` and in
+    the counterexample. The scale is the package docstring's s = tau + B + E_sat + gamma_4 |w|
+    with tau = 4 E_sat + 2 ulp (the reference's bound where nothing is projected is E_sat's).
+    The states move away from the obstacle: b ~ -20..-60 against A sat(u_nom) of a few units.
+    """
+    p = np.array([[3.0, 0.0], [0.0, -2.5], [-4.0, 1.0]])
+    v = np.array([[1.0, 0.2], [0.3, -1.0], [-1.5, 0.5]])
+    u = np.array([[0.5, 0.3], [-0.4, 0.2], [0.1, -0.6]])
+    a, b = ecbf_constraint(p, v, PRM)
+    assert (a[:, 0] * u[:, 0] + a[:, 1] * u[:, 1] > b + 1.0).all()  # inactive, by far
+
+    def pushed(p_, v_, u_):
+        s = saturate(u_, PRM.u_max)
+        esat = np.array([rounding.saturation_error_bound(math.hypot(*x), PRM.u_max) for x in u_])
+        tau = 4.0 * esat + 2.0 * np.spacing(np.abs(s).max(axis=1))
+        scale = tau + derived_bound(p_, v_, u_) + esat
+        w = 3.0 * scale / (1 - 3.0 * rounding.gamma(4))  # |w| = 3 (scale + gamma_4 |w|)
+        return s + w[:, None] * unit_normal(p_, v_)
+
+    rep = check_states(pushed, p, v, u, PRM, shrink=False)
+    assert rep.failures_by_check["nearest-point"] == len(p), rep.summary()
+    assert "nearest-point" in rep.counterexample.failed_checks
+    assert rep.failures_by_check["ecbf-constraint"] == 0
+    assert check_states(safety_filter, p, v, u, PRM, shrink=False).passed
 
 
 def test_property_checks_fire_without_reference_disagreement_being_the_only_signal():

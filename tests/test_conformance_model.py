@@ -19,7 +19,8 @@ from cbfverify.conformance import (
 )
 from cbfverify.errors import InvalidArgument, InvalidShape, InvalidType
 from cbfverify.multi import Obstacle, multi_filter, multi_filter_halfplanes, sequential_filter
-from tests.test_conformance import make_filter
+from tests.test_conformance import PROJECTED, derived_bound, make_filter, unit_normal
+from tests.tolerances import TOL
 
 PRM = FilterParams()
 N = 10_000  # ~660 states per stratum: every bug below shows on hundreds of them
@@ -76,6 +77,35 @@ def test_an_error_above_the_stated_tolerance_still_fails():
 
     assert not check_filter(offset, states=N, tolerance=Tolerance(atol=2e-7), shrink=False).passed
     assert check_filter(offset, states=N, tolerance=Tolerance(atol=2e-6), shrink=False).passed
+
+
+@pytest.mark.parametrize(("fraction", "passes"), [(0.9, True), (1.1, False)])
+def test_the_strict_model_allows_k_times_the_derived_bound_and_no_more(fraction: float, passes: bool) -> None:
+    """An error of 0.9 / 1.1 times the strict allowance K B + 2 ulp (K = 4, documented) passes / fails.
+
+    Mutants caught: the strict model's K B multiplied by 10 inside ``Tolerance.allowance``
+    (``10 * self.factor * bound``: the report's ``"factor": 4.0``, the one literal that pinned K,
+    still reads 4) passed every test; so did K dropped (``bound`` alone, 1 x B). B comes from
+    :func:`cbfverify.rounding.filter_error_bound` (the cited derivation), K = 4 and the 2 ulps from
+    the package docstring: not from the checker's code. The offset is along A / ||A||, into the
+    feasible side: it stays on the projection's ray (the nearest-point check sees no perpendicular
+    or backward component) and only loosens A u >= b.
+    """
+    p, v, u = PROJECTED
+
+    def offset(p_, v_, u_):
+        ref = safety_filter(p_, v_, u_, PRM)
+        tau = 4.0 * derived_bound(p_, v_, u_) + 2.0 * np.spacing(np.abs(ref).max(axis=1))
+        return ref + (fraction * tau)[:, None] * unit_normal(p_, v_)
+
+    rep = check_states(offset, p, v, u, PRM, shrink=False)
+    assert rep.states_checked == len(p)
+    assert rep.passed is passes, rep.summary()
+    # The worst error / tolerance is the fraction chosen, up to the offset's own rounding.
+    assert abs(rep.worst_error - fraction) < TOL["conformance_offset_ratio_abs"], rep.worst_error
+    if not passes:
+        assert rep.failures == len(p) and rep.failures_by_check["reference"] == len(p)
+    assert check_states(safety_filter, p, v, u, PRM, shrink=False).passed
 
 
 def test_a_wrong_formula_still_fails_under_the_solver_tolerance_and_is_systematic():

@@ -8,6 +8,7 @@ import xml.etree.ElementTree as ET
 import zipfile
 from collections.abc import Callable
 from dataclasses import replace
+from fractions import Fraction
 from pathlib import Path
 from re import escape as re_escape
 
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cbfverify import FilterParams, InvalidArgument, ecbf_constraint, is_feasible, nominal_pd, safety_filter
+from cbfverify import FilterParams, InvalidArgument, ecbf_constraint, is_feasible, maps, nominal_pd, safety_filter
 from cbfverify.cli import main
 from cbfverify.maps import (
     AUX_FIELDS,
@@ -1325,3 +1326,43 @@ def test_the_second_order_set_layer_requires_the_safeguards_hypothesis() -> None
     assert not layer[band].any() and layer[beyond].all()
     for i, j in zip(*np.nonzero(band | beyond), strict=True):
         assert point_layers(m.position[i, j], m.velocity[i, j], spec)["second_order_set"] == layer[i, j]
+
+
+def test_the_residual_scale_bounds_the_residuals_rounding_where_r_squared_dominates() -> None:
+    """``|fl(A u - b) - (A u - b)| <= ECBF_RTOL * _residual_scale`` at states where r^2 is the scale.
+
+    Mutant caught: the obstacle's ``r^2`` dropped from ``maps._residual_scale`` passed every test.
+    Near the obstacle's centre b = -(2|v|^2 + 4 lam d.v + lam^2 (|d|^2 - r^2)) is ~lam^2 r^2 and
+    carries the roundings of lam^2 r^2 (lam = 1.3, r = 0.7: r*r and lam*lam are inexact). Where the
+    safeguard fires (offsets and speeds ~1e-7) u* = sat(u_nom) and every other term of the scale is
+    below 1e-6 of lam^2 r^2: without r^2 the float residual's error exceeds the stated bound 1e3 to
+    1e5 times (measured). Where the projection acts (~1e-3) A u* = b and r^2 is half the scale: the
+    residual is at its rounding level there, the regime of the ``ecbf_violated`` threshold, and the
+    bound must hold too. The exact residual of the float u* at the float inputs is computed in
+    rationals (the filter's own rounding of u*, the rest of ECBF_RTOL, is not at stake here).
+    """
+    prm = FilterParams(lam=1.3, obstacle_radius=0.7, obstacle_center=(0.1, -0.2))
+    o = np.asarray(prm.obstacle_center)
+    rng = np.random.default_rng(0)
+    off = np.repeat([1e-7, 1e-3], 8)[:, None]
+    p = o + rng.normal(size=(16, 2)) * off
+    v = rng.normal(size=(16, 2)) * off
+    u = safety_filter(p, v, nominal_pd(p, v, np.array([5.0, 0.0])), prm)
+    a, b = ecbf_constraint(p, v, prm)
+    em = a[:, 0] * u[:, 0] + a[:, 1] * u[:, 1] - b  # as maps._map_block writes it
+    d = p - o
+    scale = maps._residual_scale(d[:, 0], d[:, 1], v[:, 0], v[:, 1], u[:, 0], u[:, 1], prm.lam, prm.obstacle_radius)
+    lam, r = Fraction(prm.lam), Fraction(prm.obstacle_radius)
+    errors = []
+    for i in range(len(p)):
+        dx, dy = Fraction(p[i, 0]) - Fraction(o[0]), Fraction(p[i, 1]) - Fraction(o[1])
+        vx, vy = Fraction(v[i, 0]), Fraction(v[i, 1])
+        b_exact = -(2 * (vx * vx + vy * vy) + 4 * lam * (dx * vx + dy * vy) + lam * lam * (dx * dx + dy * dy - r * r))
+        exact = 2 * dx * Fraction(u[i, 0]) + 2 * dy * Fraction(u[i, 1]) - b_exact
+        errors.append(abs(Fraction(em[i]) - exact))
+        assert errors[-1] <= Fraction(maps.ECBF_RTOL) * Fraction(scale[i]), (i, float(errors[-1]), scale[i])
+    # The bound is tested where it has something to bound (no state rounds exactly).
+    assert all(e > 0 for e in errors)
+    a2 = a[:, 0] ** 2 + a[:, 1] ** 2
+    assert (a2[:8] < prm.eps).all() and (a2[8:] >= prm.eps).all()
+    assert (np.hypot(*u[8:].T) > 10 * prm.u_max).all()  # projected: far beyond the saturated command

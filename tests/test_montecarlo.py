@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from cbfverify import FilterParams, safety_filter
+from cbfverify import FilterParams, barrier, safety_filter
 from cbfverify import montecarlo as mc
 from cbfverify.checks import montecarlo as cm
 from cbfverify.cli import main
 from cbfverify.errors import InvalidArgument, InvalidParameter
+from cbfverify.montecarlo import attribution
 from tests.tolerances import TOL
 
 try:
@@ -284,6 +285,57 @@ def test_classify_precedence_on_synthetic_facts() -> None:
     assert mc._classify({**base, "continuous": {"collided": False}, "zoh_collided": False}, prot)[0] == "integrator"
     assert set(mc.CAUSES) >= {"discretization", "infeasible", "outside-second-order-set", "safeguard",
                               "norm-bound", "integrator", "unexplained"}
+
+
+def _straight_trajectory(y0: float, x_k: float, step: float, k: int, n: int) -> mc.Trajectory:
+    """A synthetic trajectory at constant velocity along y = ``y0``, sample ``k`` at x = ``x_k``.
+
+    ``u = 0`` and ``p_{j+1} = p_j + v dt`` up to the rounding of the positions: the zero-order hold's
+    arcs are the segments between the samples, which :func:`cbfverify.intersample.min_h` scans.
+    """
+    prm = FilterParams()
+    dt = mc.Protocol().dt
+    j = np.arange(n + 1, dtype=np.float64)
+    p = np.stack([x_k + (j - k) * step, np.full(n + 1, y0)], axis=1)
+    v = np.tile([step / dt, 0.0], (n + 1, 1))
+    zero = np.zeros((n, 2))
+    h = np.asarray(barrier(p, prm), dtype=np.float64)
+    return mc.Trajectory(t=j * dt, p=p, v=v, u=zero, u_nom=zero.copy(), u_sat=zero.copy(), h=h)
+
+
+@needs_min_h
+def test_the_first_intersample_collision_is_the_arc_that_enters(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The first collision under the intersample reading is the step whose arc dips below h = 0.
+
+    Mutant caught: in ``attribution._first_collision`` the fallback's ``int(neg[0]) - 1`` (the first
+    negative sample closes the arc before it) with its ``- 1`` dropped passed every test; so would a
+    shift of the main branch (``int(neg[0]) +- 1``), which the kernel comparison of
+    test_attribution_under_intersample_reading_matches_kernel already catches. Here the collision
+    step is known by construction. (i) A chord at y = 0.9 through the unit obstacle
+    (half-length sqrt(1 - 0.81) = 0.436) crossed between samples 4 and 5 (x = -/+0.446, both outside):
+    no sample is inside, the arc of step 4 is. (ii) Sample 5 inside (x = -0.5 on y = 0): the arc of
+    step 4 enters, the sampled reading's first collision is sample 5. (iii) The fallback, where min_h
+    (exact arcs) and h at the samples (float) disagree on a sign: a negative sample closes the arc
+    before it. The attribution reports the step and its time k dt.
+    """
+    sample, inter = mc.Protocol(horizon=0.1), mc.Protocol(horizon=0.1, collision="intersample")
+    chord = 2 * math.sqrt(1 - 0.9**2) + 0.02
+    hidden = _straight_trajectory(0.9, -chord / 2, chord, 4, 10)
+    assert (hidden.h > 0).all()
+    assert attribution._first_collision(hidden, inter) == 4
+    assert attribution._first_collision(hidden, sample) == -1
+    entering = _straight_trajectory(0.0, -0.5, 0.7, 5, 10)
+    assert np.flatnonzero(entering.h < 0)[0] == 5
+    assert attribution._first_collision(entering, inter) == 4
+    assert attribution._first_collision(entering, sample) == 5
+    far = _straight_trajectory(5.0, -1.0, 0.1, 0, 10)  # never near the obstacle
+    far.h[7] = -1e-300  # a sample's float h negative where every exact arc stays above 0
+    assert attribution._first_collision(far, inter) == 6
+    # Through attribute(): the facts of the synthetic trial report the step and its time.
+    monkeypatch.setattr(attribution, "trajectory", lambda *args, **kwargs: hidden)
+    trials = mc.TrialSet(hidden.p[:1].copy(), hidden.v[:1].copy(), np.array([[5.0, 0.9]]))
+    (a,) = mc.attribute(trials, inter, [0])
+    assert a.facts["first_step"] == 4 and a.facts["t_collision"] == 4 * inter.dt  # the same product
 
 
 def test_continuous_showcase() -> None:

@@ -110,6 +110,34 @@ def test_squeeze_rows_and_every_collision_attributed() -> None:
     assert "sequential" in text and "constraint-violated 2" in text
 
 
+def test_the_field_attribution_locates_the_first_collision_and_its_obstacle() -> None:
+    """``_first_inside`` is the first arc (intersample) or sample (sample) inside some obstacle, and which.
+
+    Mutant caught: the field attribution's first collision step off by one (``k = int(neg[0]) + 1``
+    in ``montecarlo.multi._first_inside``) passed every test: none pinned the step, only the causes
+    derived from the counts of events before it (safeguard, infeasible, violated). A synthetic
+    straight run (u = 0) along y = 0.9: the chord of the unit obstacle at the origin (half-length
+    sqrt(1 - 0.81) = 0.436) is crossed between samples 2 and 3 (x = -/+0.446, both outside), and
+    sample 6 lies inside the second obstacle (x = 3.12, centre (3, 0.9)), whose circle the arc of
+    step 5 enters.
+    """
+    from cbfverify.montecarlo.multi import FieldTrajectory, _first_inside
+
+    scene = Scene((Obstacle((0.0, 0.0), 1.0), Obstacle((3.0, 0.9), 0.5)))
+    sample, inter = Protocol(horizon=0.1), Protocol(horizon=0.1, collision="intersample")
+    n, dt = sample.n_steps, sample.dt
+    step = 2 * math.sqrt(1 - 0.9**2) + 0.02
+    j = np.arange(n + 1, dtype=np.float64)
+    p = np.stack([-step / 2 + (j - 2) * step, np.full(n + 1, 0.9)], axis=1)
+    zero = np.zeros((n, 2))
+    tr = FieldTrajectory(t=j * dt, p=p, v=np.tile([step / dt, 0.0], (n + 1, 1)), h=field_h(p, scene), u=zero,
+                         u_nom=zero.copy(), u_pre_clip=zero.copy(), infeasible=np.zeros(n, bool),
+                         violated=np.zeros((n, 2), bool))
+    assert (tr.h[:, 0] > 0).all() and np.flatnonzero(tr.h[:, 1] < 0)[0] == 6
+    assert _first_inside(tr, inter, scene) == (2, 0)
+    assert _first_inside(tr, sample, scene) == (6, 1)
+
+
 def test_infeasibility_events_and_fallback() -> None:
     # Head-on at |v| = |d| = 5 towards an obstacle of radius 0.5: b = lam^2 (|d|^2 + r^2) = 25.25 >
     # U_max ||A|| = 20, so the joint problem (17) is empty (test (18)); exact-norm reports the

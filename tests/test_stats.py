@@ -59,6 +59,29 @@ def test_compare_proportions_rejects_broken_input() -> None:
         stats.compare_proportions(1, 10, 1, 10, confidence=1.5)
 
 
+@pytest.mark.parametrize("confidence", [0.95, 0.99])
+def test_detectable_differences_are_the_two_sided_formulas_of_the_docstrings(confidence: float) -> None:
+    """``detectable`` is (z_{1-alpha/2} + z_P) times the standard error, by scipy's normal quantiles.
+
+    Mutant caught: a one-sided z_{1-alpha} in place of z_{1-alpha/2} (in either test) passed every
+    test, which only bounded ``detectable`` loosely. At alpha = 0.05 that changes the factor from
+    1.960 + 0.842 = 2.802 to 1.645 + 0.842 = 2.486, 11 % smaller: far beyond the formulas' rounding.
+    The docstrings' formulas, for two rates: sqrt(pbar (1 - pbar) (1/n + 1/n_ref)) at the pooled
+    rate; for two means: Welch's s_e = sqrt(s^2/n + s_ref^2/n_ref).
+    """
+    alpha = 1 - confidence
+    z = st.norm.ppf(1 - alpha / 2) + st.norm.ppf(stats.POWER)
+    k, n, k_ref, n_ref = 34_495, 50_000, 6944, 10_000
+    pbar = (k + k_ref) / (n + n_ref)
+    res = stats.compare_proportions(k, n, k_ref, n_ref, confidence=confidence)
+    assert res.detectable == pytest.approx(z * math.sqrt(pbar * (1 - pbar) * (1 / n + 1 / n_ref)),
+                                           rel=TOL["scipy_same_formula_rel"])
+    sd, n1, sd_ref, n2 = 0.3, 400, 0.5, 150
+    welch = stats.compare_means(1.2, sd, n1, 1.25, n2, ref_sd=sd_ref, confidence=confidence)
+    assert welch.detectable == pytest.approx(z * math.sqrt(sd**2 / n1 + sd_ref**2 / n2),
+                                             rel=TOL["scipy_same_formula_rel"])
+
+
 def test_welch_matches_scipy_on_raw_samples() -> None:
     rng = np.random.default_rng(0)
     a, b = rng.normal(1.2, 0.3, 400), rng.normal(1.25, 0.5, 150)

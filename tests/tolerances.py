@@ -106,6 +106,13 @@ TOL: dict[str, float] = {
     # Clopper-Pearson bound at k = 0): different operation orders and scipy's own t/beta
     # quantile solvers agree to ~1e-12 relative; 1e-9 leaves room for their iterative roots.
     "scipy_same_formula_rel": 1e-9,
+    # conformance (tests/test_conformance_model.py): error / tolerance of an output offset from the
+    # reference by a chosen fraction of the strict allowance tau = 4 B + 2 ulp, against that fraction.
+    # The test's B is the checker's bit for bit (the same rounding.filter_error_bound on the same
+    # floats); what moves the ratio is the rounding of ref + offset, at most half an ulp of the
+    # answer, against tau >= 350 ulps on the states used (B >= 87 ulps): <= 0.0015 (measured 0.001).
+    # 0.05 is 30x that and 20x below the verdict's 1, so a K off by 10 % or more cannot pass it.
+    "conformance_offset_ratio_abs": 0.05,
     # cbfjax recipes (tests/test_conformance_recipes.py). cbfjax calls qpax with its default
     # solver_tol = 1e-5 and no way to change it. On 20,000 states (seed 0, docs/conformance.md) all
     # but 5 of its box-QP answers are within 2.4e-3 of the exact box QP (worst on the activation
