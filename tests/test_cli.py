@@ -377,11 +377,11 @@ def test_check_scene_rejects_the_single_obstacle_options(option: list[str], tmp_
 
 @pytest.mark.parametrize(("extra", "message"), [
     (["--in-process", "--timeout", "5"], "--in-process runs the filter without a timeout; --timeout would be ignored"),
-    (["--min-states", "1000"], "--min-states 1000 applies under --budget"),
     (["--input-box", "1e308", "1e308"], r"input_box=\(1e\+308, 1e\+308\) \(--input-box\) must lie in \[1e-60, 1e60\]"),
 ])
 def test_check_refuses_options_it_would_ignore_or_cannot_solve(extra: list[str], message: str, capsys) -> None:  # type: ignore[no-untyped-def]
-    # A review: --timeout with --in-process and --min-states without --budget were ignored silently;
+    # A review: --timeout with --in-process was ignored silently (and --min-states without --budget,
+    # which now sets a full sweep's minimum sample: tests/test_conformance.py);
     # an input box beyond cbfverify.multi's domain was named by the solver's internals (extra_a, extra_b).
     import re
 

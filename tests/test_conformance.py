@@ -1047,3 +1047,111 @@ def test_the_atol_hint_is_only_for_rounding_sized_errors_and_a_stated_tolerance_
     slack = check_filter(lambda p, v, u: _paper_numpy(p, v, u) * (1 + 1e-7), states=300,
                          tolerance=Tolerance.solver(1e-9))
     assert slack.classification == "noise-level" and "beyond the stated tolerance" in slack.explanation()
+
+
+def test_a_full_sweep_that_judges_too_few_states_is_inconclusive(capsys) -> None:  # type: ignore[no-untyped-def]
+    """At lam = 1e-200 (lam^2 underflows) 1,844 of 2,000 states lie beyond the reference's range.
+
+    ``safety_filter`` without ``params`` implements lam = 1, not 1e-200; on the 156 judged states it
+    agrees, and the report said CONFORMS (exit 0) on them (a review). A full sweep must now judge
+    min(MIN_STATES, half the states sampled), else ``inconclusive``; ``--min-states`` sets it.
+    """
+    from cbfverify.conformance import sweep as csweep
+
+    rep = check_filter(safety_filter, FilterParams(lam=1e-200), states=2000)
+    assert rep.verdict == "inconclusive" and not rep.passed and rep.failures == 0
+    assert rep.states_checked == 156 and rep.states_planned == 2000 and rep.min_states == csweep.MIN_STATES
+    assert "only 156 of the 2,000 states could be judged (1,844 beyond" in rep.explanation()
+    assert rep.to_dict()["min_states"] == csweep.MIN_STATES
+    assert check_filter(safety_filter, FilterParams(lam=1e-200), states=2000, min_states=156).passed
+    assert not check_filter(safety_filter, FilterParams(lam=1e-200), states=2000, min_states=157).passed
+    # At Table I the 118 "huge" states of 2,000 are beyond range: far above half judged.
+    ok = check_filter(safety_filter, states=2000)
+    assert ok.passed and ok.min_states == 1000 and ok.states_checked == 1882
+    # Small sweeps need half: 30 states, all judgeable but the huge stratum's (two of them).
+    small = check_filter(safety_filter, states=30)
+    assert small.passed and small.min_states == 15
+    # The CLI: --min-states now applies without --budget.
+    base = ["check", "cbfverify:safety_filter", "--lam", "1e-200", "--states", "2000", "--no-progress", "--in-process"]
+    assert main(base) == 1
+    assert "fewer than the minimum sample of 1,000" in capsys.readouterr().err
+    assert main([*base, "--min-states", "100"]) == 0
+    capsys.readouterr()
+
+
+def _confusing_port(prm: FilterParams, mistake: str | None):  # type: ignore[no-untyped-def]
+    """(13)+(16) with one of the mistakes that Table I hides: ``lam`` for lam^2, ``r`` for r^2, ``centre`` (A = 2p)."""
+    def f(p, v, u):  # type: ignore[no-untyped-def]
+        d = p - (0.0 if mistake == "centre" else np.asarray(prm.obstacle_center))
+        l2 = prm.lam if mistake == "lam" else prm.lam * prm.lam
+        r2 = prm.obstacle_radius if mistake == "r" else prm.obstacle_radius ** 2
+        b = -(2 * (v * v).sum(-1) + 4 * prm.lam * (d * v).sum(-1) + l2 * ((d * d).sum(-1) - r2))
+        s = saturate(u, prm.u_max)
+        a = 2 * d
+        a2 = (a * a).sum(-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mu = np.where(a2 >= prm.eps, np.maximum(0.0, (b - (a * s).sum(-1)) / a2), 0.0)
+        return s + mu[:, None] * a
+    return f
+
+
+@pytest.mark.parametrize("mistake", ["lam", "r", "centre"])
+def test_a_pass_at_coinciding_parameters_says_so_and_the_suggested_ones_catch_the_mistake(mistake: str) -> None:
+    """A review: lam for lam^2, r for r^2 and A = 2p each passed ``check`` at Table I, silently.
+
+    At Table I lam = lam^2, r_o = r_o^2 and p_o = 0, so each such port *is* the paper's filter there;
+    the passing report now lists the coincidences and suggests ``NONDEGENERATE_PARAMS``, where the
+    same mistake fails.
+    """
+    from cbfverify.conformance import NONDEGENERATE_PARAMS, Problem, parameter_coincidences
+
+    rep = check_filter(_confusing_port(PRM, mistake), states=1500)
+    assert rep.passed and rep.coincidences == ("lam^2 = lam", "r_o^2 = r_o", "p_o = 0, so p - p_o = p")
+    assert "note: at these parameters lam^2 = lam; r_o^2 = r_o; p_o = 0" in rep.summary()
+    assert "--lam 1.7 --u-max 1.3 --obstacle-radius 0.6 --obstacle-center 0.3 -0.8" in rep.summary()
+    assert rep.to_dict()["parameter_coincidences"] == list(rep.coincidences)
+    assert parameter_coincidences(NONDEGENERATE_PARAMS, Problem()) == ()
+    bad = check_filter(_confusing_port(NONDEGENERATE_PARAMS, mistake), NONDEGENERATE_PARAMS, states=1500)
+    assert not bad.passed and bad.classification == "systematic"
+    good = check_filter(_confusing_port(NONDEGENERATE_PARAMS, None), NONDEGENERATE_PARAMS, states=1500)
+    assert good.passed and "note: at these parameters" not in good.summary()
+
+
+def test_parameter_coincidences_are_each_named() -> None:
+    from cbfverify.conformance import Problem, parameter_coincidences
+    from cbfverify.multi import Obstacle
+
+    one = parameter_coincidences(FilterParams(lam=2.0, u_max=1.0, obstacle_center=(0.0, 3.0), obstacle_radius=2.0),
+                                 Problem())
+    assert one == ("lam^2 = 2 lam", "u_max^2 = u_max", "p_o,x = 0, so p_x - p_o,x = p_x")
+    assert parameter_coincidences(FilterParams(lam=4.0, obstacle_center=(1.0, 1.0), obstacle_radius=2.0),
+                                  Problem()) == ("lam^2 = 4 lam",)
+    scene = Problem(obstacles=(Obstacle((1.0, 0.0), 1.0), Obstacle((2.0, 2.0), 0.5)))
+    assert parameter_coincidences(FilterParams(lam=1.5), scene) == (
+        "r_o^2 = r_o (obstacle 0)", "p_o,y = 0, so p_y - p_o,y = p_y (obstacle 0)")
+
+
+@pytest.mark.parametrize(("target", "hint"), [
+    ("./my_filter.py:safe_u", "give my_filter:safe_u (the current"),
+    ("my_filter.py:safe_u", "give my_filter:safe_u (the current"),
+    ("sub/dir/my_filter.py:f", "give my_filter:f and run from 'sub/dir' (or put it on PYTHONPATH)"),
+])
+def test_a_file_path_as_module_is_named_with_what_to_give(target: str, hint: str) -> None:
+    # A review: importlib's "the 'package' argument is required to perform a relative import" and
+    # "no module named 'my_filter.py'" did not say to give the module's name.
+    from cbfverify.conformance.isolation import load_target
+
+    with pytest.raises(InvalidArgument, match="MODULE is a module name, not a file path") as err:
+        load_target(target)
+    assert hint in str(err.value)
+
+
+def test_the_explanation_counts_one_failure_in_the_singular() -> None:
+    def one_wrong(p, v, u):  # type: ignore[no-untyped-def]
+        out = safety_filter(p, v, u)
+        hit = (p[:, 0] == 0.0) & (p[:, 1] == 0.1) & (v[:, 1] == -0.03)  # one state of check_states below
+        out[hit] += 1.0
+        return out
+
+    rep = check_states(one_wrong, [[0.0, 0.1], [0.5, 2.0]], [[0.0, -0.03], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]])
+    assert rep.failures == 1 and "systematic: 1 failure at ordinary magnitudes" in rep.explanation()

@@ -105,7 +105,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     x.add_argument("--budget", type=_positive_float, metavar="SECONDS",
                    help="stop after SECONDS with a partial report (inconclusive before the minimum sample)")
     x.add_argument("--min-states", type=positive_int, metavar="N",
-                   help="minimum judged states under --budget (default min(1000, states))")
+                   help="minimum judged states, else inconclusive where nothing failed (default min(1000, half "
+                   "the states sampled); under --budget min(1000, the states it could judge))")
     x.add_argument("--batch-size", type=positive_int, default=1024, help="states per call (default 1024)")
     x.add_argument("--in-process", action="store_true",
                    help="run the filter in this process (no isolation, no timeout; for debugging)")
@@ -158,9 +159,6 @@ def _check_sizes(args: argparse.Namespace) -> None:
     # Options the run would ignore (a review: both were accepted silently).
     if args.in_process:
         refuse_changed(args, ("timeout",), "--in-process runs the filter without a timeout", error=_Usage)
-    if args.min_states is not None and args.budget is None:
-        raise _Usage(f"--min-states {args.min_states} applies under --budget (the judged states a budget may not "
-                     "stop short of); without --budget every state of --states is judged: drop it or give --budget")
 
 
 def run(args: argparse.Namespace) -> int:

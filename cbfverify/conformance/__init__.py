@@ -93,9 +93,11 @@ from cbfverify.conformance.report import (
     CLASSES,
     NOISE_FACTOR,
     NOISE_RTOL,
+    NONDEGENERATE_PARAMS,
     ConformanceReport,
     Counterexample,
     StratumResult,
+    parameter_coincidences,
 )
 from cbfverify.conformance.sweep import (
     DEFAULT_STATES,
@@ -129,6 +131,7 @@ __all__ = [
     "MAX_STATES",
     "NOISE_FACTOR",
     "NOISE_RTOL",
+    "NONDEGENERATE_PARAMS",
     "PROBLEMS",
     "SOLVER_TOLERANCE_PRESETS",
     "STATE_BYTES",
@@ -146,5 +149,6 @@ __all__ = [
     "c_filter",
     "check_filter",
     "check_states",
+    "parameter_coincidences",
     "states_over_limit",
 ]

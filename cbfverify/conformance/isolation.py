@@ -20,6 +20,7 @@ import reprlib
 import signal
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -61,6 +62,16 @@ def load_target(spec: str) -> Callable[..., Any]:
     module_name, sep, attr = spec.partition(":")
     if not sep or not module_name or not attr:
         raise InvalidArgument(f"target {spec!r} must have the form MODULE:FUNCTION, e.g. my_filters:safe_u")
+    if module_name.endswith(".py") or "/" in module_name or os.sep in module_name:
+        # A file path: importlib's own message ("the 'package' argument is required to perform a
+        # relative import", "no module named 'my_filter.py'") does not say what to give instead.
+        path = Path(module_name)
+        stem = path.stem if path.suffix == ".py" else path.name
+        where = str(path.parent) if str(path.parent) not in ("", ".") else ""
+        raise InvalidArgument(
+            f"target {spec!r}: MODULE is a module name, not a file path: give {stem}:{attr}"
+            + (f" and run from {where!r} (or put it on PYTHONPATH)" if where else "")
+            + " (the current directory is searched first)")
     # Users expect `cbfverify check mymod:f` to find mymod.py in the directory they are in,
     # as `python -m` does; the console script does not put it on sys.path by itself.
     cwd = os.getcwd()

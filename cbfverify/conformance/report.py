@@ -18,7 +18,50 @@ from cbfverify.output import counted
 from cbfverify.params import FilterParams
 
 __all__ = ["ATOL_HINT_MAX", "CLASSES", "NOISE_FACTOR", "NOISE_RTOL", "ConformanceReport", "Counterexample",
-           "StratumResult"]
+           "NONDEGENERATE_PARAMS", "StratumResult", "parameter_coincidences"]
+
+#: Parameters with none of :func:`parameter_coincidences`, which a passing report's note suggests
+#: checking a port at too (``tests/test_conformance.py`` fails three planted port mistakes there
+#: that pass at Table I).
+NONDEGENERATE_PARAMS = FilterParams(lam=1.7, u_max=1.3, obstacle_center=(0.3, -0.8), obstacle_radius=0.6)
+
+
+def parameter_coincidences(params: FilterParams, problem: Problem) -> tuple[str, ...]:
+    r"""The coincidences of these parameters under which common porting mistakes cancel.
+
+    At Table I (:math:`\lambda = 1`, :math:`r_o = 1`, :math:`p_o = 0`) a port that writes
+    :math:`\lambda` for :math:`\lambda^2` in (12), :math:`r_o` for :math:`r_o^2`, or :math:`2p`
+    for :math:`A = 2(p - p_o)` computes the paper's filter exactly, so it conforms there and is
+    wrong at any other parameters (a review: each passed ``cbfverify check`` at the defaults).
+    Listed: :math:`\lambda^2 = \lambda`, :math:`2\lambda` or :math:`4\lambda` (the coefficients of (12)
+    are :math:`2, 4\lambda, \lambda^2`); :math:`U_{\max} = 1` (:math:`U = U^2`); and per obstacle
+    :math:`r = 1` and a zero centre coordinate. Empty where none holds.
+    """
+    out = []
+    lam = params.lam
+    for k, name in ((1.0, "lam^2 = lam"), (2.0, "lam^2 = 2 lam"), (4.0, "lam^2 = 4 lam")):
+        if lam == k:
+            out.append(name)
+    if params.u_max == 1.0:
+        out.append("u_max^2 = u_max")
+    obstacles = problem.obstacle_list(params)
+    for i, ob in enumerate(obstacles):
+        which = "" if len(obstacles) == 1 else f" (obstacle {i})"
+        if ob.radius == 1.0:
+            out.append(f"r_o^2 = r_o{which}")
+        zero = [axis for axis, c in zip("xy", ob.center, strict=True) if c == 0.0]
+        if len(zero) == 2:
+            out.append(f"p_o = 0, so p - p_o = p{which}")
+        elif zero:
+            out.append(f"p_o,{zero[0]} = 0, so p_{zero[0]} - p_o,{zero[0]} = p_{zero[0]}{which}")
+    return tuple(out)
+
+
+def _options(prm: FilterParams) -> str:
+    """``prm`` as the parameter options of ``cbfverify check`` (all but ``--eps``)."""
+    return (f"--lam {prm.lam:g} --u-max {prm.u_max:g} --obstacle-radius {prm.obstacle_radius:g} "
+            f"--obstacle-center {prm.obstacle_center[0]:g} {prm.obstacle_center[1]:g}")
+
 
 #: Failure classes, in the order they take precedence as the report's ``classification``.
 CLASSES: tuple[str, ...] = ("batch-dependent", "extreme-magnitude-only", "safeguard-only", "noise-level",
@@ -243,9 +286,12 @@ class ConformanceReport:
     extreme_counterexample
         A shrunk counterexample of extreme magnitude, when there are extreme failures besides ordinary ones.
     inconclusive
-        Nothing failed, but too few states were judged to conclude: the budget ended before the
-        minimum sample, or no state at all could be judged (every one beyond the reference's
-        range or where its problem is empty).
+        Nothing failed, but too few states were judged to conclude: fewer than ``min_states``
+        (the budget ended before the minimum sample, or the parameters put most states beyond the
+        reference's range or where its problem is empty).
+    min_states
+        The minimum sample the verdict required where nothing failed (0 where states failed:
+        a failure needs no minimum); ``cbfverify.conformance.check_filter``'s ``min_states``.
     budget_exhausted
         The budget (``budget`` seconds) ended the sweep before every state was run.
     states_planned
@@ -281,6 +327,7 @@ class ConformanceReport:
     inconclusive: bool = False
     budget_exhausted: bool = False
     states_planned: int = 0
+    min_states: int = 0
     ordinary_worst_error: float = 0.0
     ordinary_worst_rel_error: float = 0.0
     isolated: bool = False
@@ -306,6 +353,11 @@ class ConformanceReport:
         if self.failures:
             return "does not conform"
         return "inconclusive" if self.inconclusive else "conforms"
+
+    @property
+    def coincidences(self) -> tuple[str, ...]:
+        """:func:`parameter_coincidences` of the report's parameters and problem."""
+        return parameter_coincidences(self.params, self.problem)
 
     @property
     def beyond_range(self) -> int:
@@ -339,15 +391,20 @@ class ConformanceReport:
         if self.classification is None:
             if self.inconclusive and not self.budget_exhausted:
                 infeasible = sum(s.infeasible for s in self.per_stratum)
-                return (f"inconclusive: none of the {self.states_planned:,} states could be judged "
-                        f"({self.beyond_range:,} beyond the reference's range, {infeasible:,} where its problem "
-                        "is empty): no evidence either way")
+                why = (f"{self.beyond_range:,} beyond the reference's range, {infeasible:,} where its problem "
+                       "is empty")
+                if not self.states_checked:
+                    return (f"inconclusive: none of the {self.states_planned:,} states could be judged ({why}): "
+                            "no evidence either way")
+                return (f"inconclusive: only {self.states_checked:,} of the {self.states_planned:,} states could be "
+                        f"judged ({why}), fewer than the minimum sample of {self.min_states:,}: nothing failed, "
+                        "but these parameters leave most of the sweep unjudged (--min-states sets the minimum)")
             if self.inconclusive:
                 return (f"inconclusive: the budget ended after {self.states_checked:,} judged states, before the "
                         "minimum sample; nothing failed so far")
             return ""
         text = {
-            "batch-dependent": f"batch-dependent: of {fc.get('rerun', 0)} failing states re-run, "
+            "batch-dependent": f"batch-dependent: of {counted(fc.get('rerun', 0), 'failing state')} re-run, "
                                f"{fc.get('pass_alone', 0)} pass when called alone and {fc.get('pass_reordered', 0)} "
                                "pass in a reversed batch: the output depends on the other states of the call or on "
                                "earlier calls (a stale cache or constraint matrix, a wrong batch shape); the re-runs "
@@ -368,13 +425,13 @@ class ConformanceReport:
                               if self.tolerance.strict else
                               f"beyond the stated tolerance (rtol {self.tolerance.rtol:g}, atol "
                               f"{self.tolerance.atol:g}): a solver stopping looser than stated?"),
-            "systematic": f"systematic: {fc.get('ordinary', 0):,} failures at ordinary magnitudes, beyond noise "
-                          f"(worst {_ratio(self.ordinary_worst_error)} x tolerance, relative error "
+            "systematic": f"systematic: {counted(fc.get('ordinary', 0), 'failure')} at ordinary magnitudes, "
+                          f"beyond noise (worst {_ratio(self.ordinary_worst_error)} x tolerance, relative error "
                           f"{self.ordinary_worst_rel_error:.3g}): "
                           "a wrong formula or branch, or a solver far outside the stated tolerance",
         }[self.classification]
         if self.classification in ("safeguard-only", "noise-level", "systematic") and fc.get("extreme", 0):
-            text += (f"; besides, {fc['extreme']:,} failures at extreme magnitudes (a component outside "
+            text += (f"; besides, {counted(fc['extreme'], 'failure')} at extreme magnitudes (a component outside "
                      "[1e-20, 1e20]), reported separately")
         return text
 
@@ -387,6 +444,7 @@ class ConformanceReport:
             "explanation": self.explanation(),
             "states_checked": self.states_checked,
             "states_planned": self.states_planned,
+            "min_states": self.min_states,
             "worst_error": _num(self.worst_error),
             "worst_abs_error": _num(self.worst_abs_error),
             "worst_rel_error": _num(self.worst_rel_error),
@@ -401,6 +459,7 @@ class ConformanceReport:
             "extreme_counterexample": (None if self.extreme_counterexample is None else
                                        self.extreme_counterexample.to_dict()),
             "params": self.params.to_dict(),
+            "parameter_coincidences": list(self.coincidences),
             "problem": self.problem.to_dict(),
             "seed": self.seed,
             "tolerance": self.tolerance.to_dict(),
@@ -442,6 +501,12 @@ class ConformanceReport:
         if self.narrow_output:
             lines.append(f"  note: the filter returns {self.narrow_output} arrays (compared as float64): its answers "
                          "carry that precision's rounding")
+        if self.passed and self.coincidences:
+            # A pass here does not cover a port's use at other parameters (parameter_coincidences).
+            lines.append(f"  note: at these parameters {'; '.join(self.coincidences)}: a port that confuses these "
+                         "terms (lam for lam^2, r_o for r_o^2, p for p - p_o) computes the same filter here; if it "
+                         "will run at other parameters, build it with them and check it there too, e.g. "
+                         f"{_options(NONDEGENERATE_PARAMS)} (docs/conformance.md)")
         if self.flush_to_zero:
             lines.append("  note: the filter's process flushes subnormals to zero (FTZ/DAZ), detected after calling "
                          "it: its outputs on subnormal inputs are those of FTZ arithmetic")

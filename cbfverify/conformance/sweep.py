@@ -66,7 +66,11 @@ DEFAULT_BATCH = 1024
 DEFAULT_TIMEOUT = 60.0
 #: Failing states re-run alone and in a reversed batch to detect batch- or history-dependence.
 RERUN_STATES = 32
-#: The minimum sample when a budget ends the sweep early: fewer judged states give ``inconclusive``.
+#: The minimum sample: fewer judged states, with none failing, give ``inconclusive``. When a budget
+#: ends the sweep early, min(MIN_STATES, the states it could judge); after a full sweep,
+#: min(MIN_STATES, half the states sampled): at parameters that put most states beyond the
+#: reference's range (``--lam 1e-200``: lam^2 underflows), a "conforms" on the few judged states
+#: was no evidence about the rest (a review: 156 of 2,000 judged, a wrong filter passed).
 MIN_STATES = 1000
 
 #: The sizes of the first calls of every stratum, before its states go in batches of
@@ -352,6 +356,7 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
     classification = None
     cex = ext_cex = None
     inconclusive = False
+    need = 0
     ord_worst = (0.0, 0.0)
     if n_fail:
         classification, classes, cex, ext_cex, ord_worst = _classify(session, batches, judgements, gots, raiseds,
@@ -363,14 +368,15 @@ def _run(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatArray,
         if exhausted:
             need = min(MIN_STATES, total) if min_states is None else min_states
         else:
-            need = 1 if min_states is None else min(min_states, 1)
+            need = min(MIN_STATES, -(-planned // 2)) if min_states is None else min_states
+        need = max(need, 1)
         inconclusive = judged_total < need
     return ConformanceReport(
         passed=n_fail == 0 and not inconclusive, params=prm, seed=seed, states_checked=judged_total,
         per_stratum=tuple(per), failures=n_fail, failures_by_check=counts, worst_error=worst,
         worst_abs_error=worst_abs, counterexample=cex, worst_rel_error=worst_rel, tolerance=session.tol,
         problem=problem, classification=classification, failure_classes=classes, extreme_counterexample=ext_cex,
-        inconclusive=inconclusive, budget_exhausted=exhausted, states_planned=planned,
+        inconclusive=inconclusive, budget_exhausted=exhausted, states_planned=planned, min_states=need,
         ordinary_worst_error=ord_worst[0], ordinary_worst_rel_error=ord_worst[1],
         isolated=session.caller.isolated, flush_to_zero=session.caller.flush_to_zero,
         narrow_output=getattr(session.caller, "narrow_output", None),
@@ -560,7 +566,10 @@ def check_filter(
         Stop after this many seconds with a partial report (``inconclusive`` if fewer than
         ``min_states`` states were judged and none failed).
     min_states
-        The minimum sample under a budget (default ``min(1000, states)``).
+        The minimum sample: fewer judged states, with none failing, make the report
+        ``inconclusive`` (default :data:`MIN_STATES` = 1000, capped at the states a budget could
+        judge, or, after a full sweep, at half the states sampled; states beyond the reference's
+        range or where its problem is empty are not judged).
     batch_size
         States per call of ``fn``.
     progress
