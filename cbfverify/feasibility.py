@@ -51,6 +51,23 @@ def is_feasible(p: ArrayLike, v: ArrayLike, params: FilterParams | None = None) 
     Returns
     -------
     ndarray of bool, shape ``(...)``
+
+    Raises
+    ------
+    InvalidShape
+        An array whose last axis is not of length 2 (a scalar included), ragged nesting, or leading
+        axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry: a string, a boolean (``True`` is not read as 1.0), a complex number (never
+        truncated to its real part), a masked array with masked entries; ``params`` not a
+        :class:`~cbfverify.params.FilterParams` (or None).
+    InvalidArgument
+        An entry (a Python integer such as ``10**400``) beyond the float64 range.
+    VerificationError
+        The compiled kernel disagrees with its Python source at first use (:mod:`cbfverify._canary`):
+        a miscompilation, not a bad input.
     """
     params = resolve_params(params)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v, check_finite=False)

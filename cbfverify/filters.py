@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import numba
 import numpy as np
+from numba.core.errors import NumbaTypeError
 from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _canary, _fallback, _kernels
@@ -47,6 +48,26 @@ def saturate(u: ArrayLike, u_max: float) -> NDArray[np.float64]:
     ndarray, shape ``(..., 2)``
         Vectors whose squared norm under- or overflows float64 are recomputed exactly
         and correctly rounded (:mod:`cbfverify._fallback`).
+
+    Raises
+    ------
+    InvalidShape
+        ``u`` whose last axis is not of length 2 (a scalar included), or ragged nesting.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry: a string, a boolean (``True`` is not read as 1.0), a complex number (never
+        truncated to its real part), a masked array with masked entries.
+    InvalidArgument
+        An entry (a Python integer such as ``10**400``) beyond the float64 range.
+    InvalidParameter
+        ``u_max`` not positive, not finite, or a Python integer beyond the float64 range.
+    InvalidParameterType
+        ``u_max`` not a real number (a string, a complex number, a boolean, an array): both an
+        :class:`~cbfverify.errors.InvalidParameter` and an :class:`~cbfverify.errors.InvalidType`.
+    VerificationError
+        The compiled kernel disagrees with its Python source at first use (:mod:`cbfverify._canary`):
+        a miscompilation, not a bad input.
     """
     u_max = _check_u_max(u_max)
     lead, (uf,) = broadcast_vectors(u=u, check_finite=False)
@@ -95,8 +116,20 @@ def safety_filter(
 
     Raises
     ------
-    InvalidShape, NonFiniteInput
-        For a wrong last axis or non-finite input (both ``ValueError``).
+    InvalidShape
+        An array whose last axis is not of length 2 (a scalar included), ragged nesting, or leading
+        axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry: a string, a boolean (``True`` is not read as 1.0), a complex number (never
+        truncated to its real part), a masked array with masked entries; ``params`` not a
+        :class:`~cbfverify.params.FilterParams` (or None).
+    InvalidArgument
+        An entry (a Python integer such as ``10**400``) beyond the float64 range.
+    VerificationError
+        The compiled kernel disagrees with its Python source at first use (:mod:`cbfverify._canary`):
+        a miscompilation, not a bad input.
     """
     params = resolve_params(params)
     lead, (pf, vf, uf) = broadcast_vectors(p=p, v=v, u_nom=u_nom, check_finite=False)
@@ -175,7 +208,16 @@ def scalar_filter(params: FilterParams | None = None) -> ScalarFilter:
     (:func:`safety_filter_scalar` turns the latter into :class:`~cbfverify.errors.InvalidType`).
     It converts its arguments as numba's dispatcher does, without a check of its own (that
     would cost about half of its call): a ``bool`` is taken as 0.0 or 1.0, which
-    :func:`safety_filter_scalar` and the array functions refuse.
+    :func:`safety_filter_scalar` and the array functions refuse. (An argument of an array type
+    numba does not know, a masked array, raises numba's ``NumbaTypeError``, not a ``TypeError``.)
+
+    Raises
+    ------
+    InvalidType
+        ``params`` not a :class:`~cbfverify.params.FilterParams` (or None).
+    VerificationError
+        The compiled function disagrees with its Python source on the canary's states
+        (:mod:`cbfverify._canary`, at the first use of each parameter set): a miscompilation.
     """
     prm = resolve_params(params)
     return _compiled_scalar(prm, _zero_signs(prm))
@@ -205,10 +247,14 @@ def safety_filter_scalar(
     NonFiniteInput
         If an argument is NaN or infinite.
     InvalidType
-        If an argument is not a real number, or is a boolean (a ``TypeError``; the array functions
-        refuse booleans too).
+        If an argument is not a real number (a string, a complex number, an array, a masked array),
+        or is a boolean (a ``TypeError``; the array functions refuse booleans too); or ``params``
+        is not a :class:`~cbfverify.params.FilterParams` (or None).
     InvalidArgument
         If an argument is a Python integer beyond the float64 range (as everywhere in the API).
+    VerificationError
+        The compiled function disagrees with its Python source at first use (:mod:`cbfverify._canary`):
+        a miscompilation, not a bad input.
     """
     args = (px, py, vx, vy, ux, uy)
     names = ("px", "py", "vx", "vy", "ux", "uy")
@@ -220,7 +266,10 @@ def safety_filter_scalar(
     f = scalar_filter(params)
     try:
         return f(px, py, vx, vy, ux, uy)  # type: ignore[no-any-return]
-    except TypeError as err:  # numba's "no matching definition": not six real numbers
+    # numba's "no matching definition" (a TypeError): not six real numbers; and its NumbaTypeError
+    # (not a TypeError) for an array type it cannot type at all, a masked array: without it that
+    # leaked as a numba error instead of the documented InvalidType.
+    except (TypeError, NumbaTypeError) as err:
         # Only after the failure (the fast path stays as it is): a huge int is a value error, not a type error.
         for name, x in zip(names, args, strict=True):
             if isinstance(x, int) and not isinstance(x, bool):

@@ -44,8 +44,20 @@ def ecbf_constraint(
 
     Raises
     ------
-    InvalidShape, NonFiniteInput
-        For a wrong last axis or non-finite input (both ``ValueError``).
+    InvalidShape
+        An array whose last axis is not of length 2 (a scalar included), ragged nesting, or leading
+        axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry: a string, a boolean (``True`` is not read as 1.0), a complex number (never
+        truncated to its real part), a masked array with masked entries; ``params`` not a
+        :class:`~cbfverify.params.FilterParams` (or None).
+    InvalidArgument
+        An entry (a Python integer such as ``10**400``) beyond the float64 range.
+    VerificationError
+        The compiled kernel disagrees with its Python source at first use (:mod:`cbfverify._canary`):
+        a miscompilation, not a bad input.
     """
     params = _default(params)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v, check_finite=False)
@@ -63,9 +75,32 @@ def ecbf_constraint(
 
 
 def barrier(p: ArrayLike, params: FilterParams | None = None) -> NDArray[np.float64]:
-    r"""Barrier :math:`h = \|p - p_o\|^2 - r_o^2`, eq. (5); shape ``(...)``.
+    r"""Barrier :math:`h = \|p - p_o\|^2 - r_o^2`, eq. (5).
 
-    A value beyond the float64 range is clamped to the largest finite float64.
+    Parameters
+    ----------
+    p
+        Positions, shape ``(..., 2)``.
+    params
+        Filter parameters; Table I defaults when omitted.
+
+    Returns
+    -------
+    ndarray, shape ``(...)``
+        A value beyond the float64 range is clamped to the largest finite float64.
+
+    Raises
+    ------
+    InvalidShape
+        ``p`` whose last axis is not of length 2 (a scalar included), or ragged nesting.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry: a string, a boolean (``True`` is not read as 1.0), a complex number (never
+        truncated to its real part), a masked array with masked entries; ``params`` not a
+        :class:`~cbfverify.params.FilterParams` (or None).
+    InvalidArgument
+        An entry (a Python integer such as ``10**400``) beyond the float64 range.
     """
     params = _default(params)
     lead, (pf,) = broadcast_vectors(p=p)
@@ -82,7 +117,34 @@ def barrier(p: ArrayLike, params: FilterParams | None = None) -> NDArray[np.floa
 
 
 def barrier_rate(p: ArrayLike, v: ArrayLike, params: FilterParams | None = None) -> NDArray[np.float64]:
-    r"""Barrier rate :math:`\dot h = 2 (p - p_o)^\top v`, eq. (8); shape ``(...)``, overflow clamped."""
+    r"""Barrier rate :math:`\dot h = 2 (p - p_o)^\top v`, eq. (8).
+
+    Parameters
+    ----------
+    p, v
+        Positions and velocities, shape ``(..., 2)``; leading axes broadcast.
+    params
+        Filter parameters; Table I defaults when omitted.
+
+    Returns
+    -------
+    ndarray, shape ``(...)``
+        A value beyond the float64 range is clamped to the largest finite float64.
+
+    Raises
+    ------
+    InvalidShape
+        An array whose last axis is not of length 2 (a scalar included), ragged nesting, or leading
+        axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry: a string, a boolean (``True`` is not read as 1.0), a complex number (never
+        truncated to its real part), a masked array with masked entries; ``params`` not a
+        :class:`~cbfverify.params.FilterParams` (or None).
+    InvalidArgument
+        An entry (a Python integer such as ``10**400``) beyond the float64 range.
+    """
     params = _default(params)
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     d = pf - np.asarray(params.obstacle_center)

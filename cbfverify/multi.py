@@ -127,11 +127,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfverify import _canary, _multi_disk, _multi_fast, _multi_kernels, formulas
-from cbfverify._arrays import broadcast_vectors, real_array
+from cbfverify._arrays import _short, broadcast_vectors, real_array
 from cbfverify._kernels import needs_strict
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, NonFiniteInput, VerificationError
 from cbfverify.filters import saturate
-from cbfverify.params import FilterParams, resolve_params
+from cbfverify.params import FilterParams, _centre, _positive_finite, resolve_params
 from cbfverify.rounding import UNIT_ROUNDOFF, b_error_bound, gamma
 
 __all__ = [
@@ -194,20 +194,30 @@ class Obstacle:
     Raises
     ------
     InvalidParameter
-        If the centre is not a pair of finite numbers or the radius is not positive finite.
+        If the centre is not a pair of finite numbers or the radius is not positive finite (a
+        Python integer beyond the float64 range included). The message names the field,
+        ``center`` or ``radius``.
+    InvalidParameterType
+        If the radius or a component of the centre is not a real number (a string, a complex
+        number, a boolean): both an :class:`~cbfverify.errors.InvalidParameter` and an
+        :class:`~cbfverify.errors.InvalidType`.
     """
 
     center: tuple[float, float]
     radius: float
 
     def __post_init__(self) -> None:
-        # Reuse FilterParams' validation so that both accept exactly the same values.
+        # FilterParams' own field validators, so that both accept exactly the same values, but
+        # called with this class' field names: through FilterParams the message said
+        # "obstacle_radius=-1", an argument Obstacle does not have. The radius first, as
+        # FilterParams checks it before the centre.
         try:
-            fp = FilterParams(obstacle_center=self.center, obstacle_radius=self.radius)
+            radius = _positive_finite("radius", self.radius)
+            center = _centre(self.center, "center")
         except InvalidParameter as err:  # the same class (InvalidParameterType for a non-real), the obstacle named
-            raise type(err)(f"Obstacle(center={self.center!r}, radius={self.radius!r}): {err}") from None
-        object.__setattr__(self, "center", fp.obstacle_center)
-        object.__setattr__(self, "radius", fp.obstacle_radius)
+            raise type(err)(f"Obstacle(center={_short(self.center)}, radius={_short(self.radius)}): {err}") from None
+        object.__setattr__(self, "center", center)
+        object.__setattr__(self, "radius", radius)
 
     @classmethod
     def from_params(cls, params: FilterParams) -> Obstacle:
@@ -420,6 +430,18 @@ def in_range(p: ArrayLike, v: ArrayLike, obstacles: Obstacle | Sequence[Obstacle
     Returns
     -------
     ndarray of bool, shape ``(...)``
+
+    Raises
+    ------
+    InvalidShape
+        An array whose last axis is not of length 2, or leading axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry (a state is finite or refused; never False for it).
+    InvalidType
+        A non-real entry (string, boolean, complex, masked), ``params`` not a
+        :class:`~cbfverify.params.FilterParams`, or ``obstacles`` not a sequence of :class:`Obstacle`.
+    InvalidArgument
+        No obstacle, or an entry (a Python integer) beyond the float64 range.
     """
     prm = resolve_params(params)
     centres, radii = _check_obstacles(obstacles)
@@ -506,8 +528,16 @@ def multi_constraints(p: ArrayLike, v: ArrayLike, obstacles: Obstacle | Sequence
 
     Raises
     ------
-    InvalidShape, NonFiniteInput, InvalidType, InvalidArgument
-        Bad arrays, bad obstacles, or coefficients beyond the float64 range.
+    InvalidShape
+        An array whose last axis is not of length 2, or leading axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry (string, boolean, complex, masked), ``params`` not a
+        :class:`~cbfverify.params.FilterParams`, or ``obstacles`` not a sequence of :class:`Obstacle`.
+    InvalidArgument
+        No obstacle, an entry (a Python integer) beyond the float64 range, or coefficients beyond
+        the float64 range (no extended-range fallback here, unlike :func:`cbfverify.ecbf_constraint`).
     """
     params = resolve_params(params)
     centres, radii = _check_obstacles(obstacles)
@@ -1120,10 +1150,24 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Obstacle | Sequence[Ob
     domain of :func:`in_range`; a state outside it is decided exactly by the same rational and
     256-bit test, without a float decision (milliseconds per state). Strict parameters
     (:func:`cbfverify._kernels.needs_strict`) raise :class:`~cbfverify.errors.InvalidParameter`.
-    With one obstacle and ``norm_bound`` this is Proposition II.4's test (18); without the disk a
-    single guarded half-plane is always nonempty. The safeguard set :math:`G` (16) is decided on
-    the float :math:`\|A_k\|^2`, as the single-obstacle filter decides it (outside the domain on
-    the correctly rounded one, as its fallback does).
+    The safeguard set :math:`G` (16) is decided on the float :math:`\|A_k\|^2`, as the
+    single-obstacle filter decides it (outside the domain on the correctly rounded one, as its
+    fallback does): a line in the safeguard disk is dropped *before* nonemptiness is tested.
+
+    With one obstacle and ``norm_bound``, this equals Proposition II.4's test (18)
+    (:func:`cbfverify.is_feasible`, with that obstacle in ``params``) exactly where the safeguard
+    keeps the line, :math:`\mathrm{fl}(\|A\|^2) \ge \epsilon`: the set is then the half-plane
+    and the disk, whose nonemptiness (18) decides, and both decisions are exact for the float
+    inputs. Inside the safeguard disk, :math:`\mathrm{fl}(\|A\|^2) < \epsilon` (the positions
+    within about :math:`\sqrt{\epsilon}/2` of the centre; with Table I's :math:`\epsilon`, deep
+    inside the obstacle), they differ:
+    the line is dropped, the set is the disk alone and this returns True, while
+    :func:`cbfverify.is_feasible` applies (18) literally to the nearly vanishing :math:`A` and
+    returns False wherever :math:`b > U_{\max}\|A\|` (for example at the centre with
+    :math:`v = 0`, where :math:`A = 0` and :math:`b = \lambda^2 r^2 > 0`). This is the answer of
+    the problem :func:`multi_filter` solves, which returns :math:`\tilde u` there as
+    :func:`cbfverify.safety_filter` does. Without the disk a single guarded half-plane is
+    always nonempty.
 
     Parameters
     ----------
@@ -1139,6 +1183,25 @@ def multi_feasible(p: ArrayLike, v: ArrayLike, obstacles: Obstacle | Sequence[Ob
     Returns
     -------
     ndarray of bool, shape ``(...)``
+
+    Raises
+    ------
+    InvalidShape
+        An array whose last axis is not of length 2, or leading axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry (string, boolean, complex, masked), ``params`` not a
+        :class:`~cbfverify.params.FilterParams`, ``norm_bound`` not a bool, or ``obstacles`` not
+        a sequence of :class:`Obstacle`.
+    InvalidArgument
+        No obstacle, or an entry (a Python integer) beyond the float64 range. A state outside
+        :func:`in_range` is not refused: it is decided exactly.
+    InvalidParameter
+        Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
+    VerificationError
+        The compiled kernel disagrees with its source at first use (:mod:`cbfverify._canary`): a
+        miscompilation, not a bad input.
     """
     return _multi_feasible_impl(p, v, obstacles, params, norm_bound=norm_bound, fast=True)
 
@@ -1327,12 +1390,22 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Obstac
 
     Raises
     ------
-    InvalidShape, NonFiniteInput, InvalidType
-        Bad arrays or obstacles.
+    InvalidShape
+        An array whose last axis is not of length 2, or leading axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry (string, boolean, complex, masked), ``params`` not a
+        :class:`~cbfverify.params.FilterParams`, ``norm_bound`` not a bool, or ``obstacles`` not
+        a sequence of :class:`Obstacle`.
     InvalidArgument
-        No obstacle.
+        No obstacle, or an entry (a Python integer) beyond the float64 range. A state outside
+        :func:`in_range` is not refused: it is solved exactly.
     InvalidParameter
         Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
+    VerificationError
+        A compiled kernel disagrees with its source at first use (:mod:`cbfverify._canary`): a
+        miscompilation, not a bad input.
     """
     return _multi_filter_impl(p, v, u_nom, obstacles, params, norm_bound=norm_bound, fast=True)
 
@@ -1696,12 +1769,46 @@ def sequential_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: O
 
     This is what a user might write from the single-obstacle filter. It is *not* the
     solution of the K-obstacle QP: a later projection can undo an earlier one (see the
-    ``remark-II-multi`` row of ``cbfverify verify``). With one obstacle it equals
-    :func:`cbfverify.safety_filter`.
+    ``remark-II-multi`` row of ``cbfverify verify``). With one obstacle, on states of
+    :func:`in_range` (the only ones it accepts) and for parameters that do not need the
+    reference's strict kernels, it equals :func:`cbfverify.safety_filter`.
+
+    Unlike :func:`cbfverify.safety_filter` and :func:`multi_filter`, which answer every finite
+    state (by an exact fallback where float64 does not suffice), it has no extended-range
+    fallback: a batch with one state outside :func:`in_range` raises (filter the batch with
+    that mask first).
+
+    Parameters
+    ----------
+    p, v, u_nom
+        Shape ``(..., 2)``, broadcast.
+    obstacles
+        The obstacles (K >= 1), projected onto in their order.
+    params
+        ``lam``, ``u_max`` and ``eps``; its ``obstacle_center`` / ``obstacle_radius`` are not used.
 
     Returns
     -------
     ndarray, shape ``(..., 2)``
+
+    Raises
+    ------
+    InvalidShape
+        An array whose last axis is not of length 2, or leading axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry (string, boolean, complex, masked), ``params`` not a
+        :class:`~cbfverify.params.FilterParams`, or ``obstacles`` not a sequence of :class:`Obstacle`.
+    InvalidArgument
+        A state outside :func:`in_range`, e.g. ``v = (1e-61, 0)``, ``p = (1e70, 0)``, or for every
+        state parameters outside it (``lam = 1e-200``, a radius beyond 1e60); no obstacle; an entry
+        (a Python integer) beyond the float64 range.
+    InvalidParameter
+        Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
+    VerificationError
+        The compiled saturation kernel disagrees with its source at first use
+        (:mod:`cbfverify._canary`): a miscompilation, not a bad input.
     """
     prm = resolve_params(params)
     centres, radii = _check_obstacles(obstacles)
@@ -1756,9 +1863,11 @@ def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obsta
     The same active-set argument and candidates as :func:`multi_filter` (without the disk), with
     the rows :math:`(G_m, h_m)` appended as exact constraints (never guarded), and the target
     :math:`t` taken as given (no saturation). A box :math:`|u_x| \le U_X, |u_y| \le U_Y` is
-    ``extra_a = [[1, 0], [-1, 0], [0, 1], [0, -1]]``, ``extra_b = [-UX, -UX, -UY, -UY]``. Float answers
-    and exact fallbacks follow :func:`multi_filter`'s contract (the rows' :math:`h_m` enter the error
-    estimates with the scale :math:`|h_m|`).
+    ``extra_a = [[1, 0], [-1, 0], [0, 1], [0, -1]]``, ``extra_b = [-UX, -UX, -UY, -UY]``. On states of
+    :func:`in_range`, float answers and exact fallbacks follow :func:`multi_filter`'s contract (the
+    rows' :math:`h_m` enter the error estimates with the scale :math:`|h_m|`). Unlike
+    :func:`multi_filter`, it has no extended-range path: a batch with a state outside
+    :func:`in_range` raises (filter the batch with that mask first).
 
     Parameters
     ----------
@@ -1778,8 +1887,24 @@ def multi_filter_halfplanes(p: ArrayLike, v: ArrayLike, target: ArrayLike, obsta
 
     Raises
     ------
-    InvalidShape, NonFiniteInput, InvalidType, InvalidArgument, InvalidParameter
-        As :func:`multi_filter`; bad extra rows or a target outside the domain.
+    InvalidShape
+        ``p``, ``v`` or ``target`` whose last axis is not of length 2, or leading axes that do not
+        broadcast.
+    NonFiniteInput
+        A NaN or infinite entry (of ``extra_a`` and ``extra_b`` too).
+    InvalidType
+        A non-real entry (string, boolean, complex, masked; of ``extra_a`` and ``extra_b`` too),
+        ``params`` not a :class:`~cbfverify.params.FilterParams`, or ``obstacles`` not a sequence of
+        :class:`Obstacle`.
+    InvalidArgument
+        A state outside :func:`in_range` (refused, not solved exactly as :func:`multi_filter` solves
+        it), a target outside the domain, extra rows of the wrong shapes, a zero row or magnitudes
+        outside it; no obstacle; an entry (a Python integer) beyond the float64 range.
+    InvalidParameter
+        Parameters that need the reference's strict kernels (:func:`cbfverify._kernels.needs_strict`).
+    VerificationError
+        The compiled selection kernel disagrees with its source at first use
+        (:mod:`cbfverify._canary`): a miscompilation, not a bad input.
     """
     prm = resolve_params(params)
     centres, radii = _check_obstacles(obstacles)

@@ -31,6 +31,27 @@ def nominal_pd(
     -------
     ndarray, shape ``(..., 2)``
         Components beyond the float64 range are clamped to the largest finite float.
+
+    Raises
+    ------
+    InvalidShape
+        An array whose last axis is not of length 2 (a scalar included), ragged nesting, or leading
+        axes that do not broadcast.
+    NonFiniteInput
+        A NaN or infinite entry.
+    InvalidType
+        A non-real entry: a string, a boolean (``True`` is not read as 1.0), a complex number (never
+        truncated to its real part), a masked array with masked entries.
+    InvalidArgument
+        An entry (a Python integer such as ``10**400``) beyond the float64 range.
+    InvalidParameter
+        ``kp`` or ``kd`` not positive, not finite, or a Python integer beyond the float64 range.
+    InvalidParameterType
+        ``kp`` or ``kd`` not a real number (a string, a complex number, a boolean, an array): both
+        an :class:`~cbfverify.errors.InvalidParameter` and an :class:`~cbfverify.errors.InvalidType`.
+    VerificationError
+        The compiled kernel disagrees with its Python source at first use (:mod:`cbfverify._canary`):
+        a miscompilation, not a bad input.
     """
     kp = _gain("kp", kp)
     kd = _gain("kd", kd)

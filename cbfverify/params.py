@@ -17,20 +17,22 @@ def _positive_finite(name: str, value: object) -> float:
     return real_scalar(name, value, error=InvalidParameter, type_error=InvalidParameterType)
 
 
-def _centre(value: object) -> tuple[float, float]:
+def _centre(value: object, name: str = "obstacle_center") -> tuple[float, float]:
+    # ``name`` is the field the caller's user wrote: cbfverify.multi.Obstacle validates its
+    # ``center`` here too, and a message naming obstacle_center sent its reader to the wrong field.
     try:
         items: tuple[Any, ...] = tuple(value)  # type: ignore[call-overload,arg-type]
     except TypeError:
         raise InvalidParameter(
-            f"obstacle_center={value!r} must be a pair of finite numbers"
+            f"{name}={value!r} must be a pair of finite numbers"
         ) from None
     if len(items) != 2:
-        raise InvalidParameter(f"obstacle_center={value!r} must be a pair of finite numbers")
+        raise InvalidParameter(f"{name}={value!r} must be a pair of finite numbers")
     try:
-        cx, cy = (real_scalar("obstacle_center", c, error=InvalidParameter, type_error=InvalidParameterType,
+        cx, cy = (real_scalar(name, c, error=InvalidParameter, type_error=InvalidParameterType,
                               positive=False) for c in items)
     except InvalidParameter as err:  # the same class: InvalidParameterType for a non-real component
-        raise type(err)(f"obstacle_center={value!r} must be a pair of finite numbers") from None
+        raise type(err)(f"{name}={value!r} must be a pair of finite numbers") from None
     return (cx, cy)
 
 
@@ -56,8 +58,12 @@ class FilterParams:
     Raises
     ------
     InvalidParameter
-        If a field is non-finite or non-positive, or the centre is not a pair of
-        finite numbers. Also a ``ValueError``.
+        If a field is non-finite or non-positive (a Python integer beyond the float64 range
+        included), or the centre is not a pair of finite numbers. A ``ValueError``.
+    InvalidParameterType
+        If a field (or a component of the centre) is not a real number: a string, a complex
+        number, a boolean. Both an :class:`InvalidParameter` and an
+        :class:`~cbfverify.errors.InvalidType` (a ``TypeError``).
     """
 
     lam: float = 1.0
@@ -87,7 +93,14 @@ class FilterParams:
     def from_dict(cls, data: dict[str, Any]) -> FilterParams:
         """Inverse of :meth:`to_dict`.
 
-        Unknown keys raise :class:`InvalidParameter`; a non-mapping raises :class:`InvalidType`.
+        Raises
+        ------
+        InvalidType
+            If ``data`` is not a mapping.
+        InvalidParameter
+            For an unknown key, or a field value :class:`FilterParams` refuses.
+        InvalidParameterType
+            For a field value that is not a real number (as :class:`FilterParams`).
         """
         if not isinstance(data, Mapping):
             raise InvalidType(f"FilterParams.from_dict takes a mapping of fields, got {data!r}")
