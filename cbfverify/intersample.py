@@ -942,7 +942,7 @@ def min_h(
     # keeps the error bound).
     for i in np.flatnonzero(unsure):
         h[i] = _signed(float(h[i]), exact_min_sign(*_exact_inputs(pf[i], vf[i], uf[i], params, dt)))
-    return h.reshape(lead), t.reshape(lead)
+    return h.reshape(lead)[()], t.reshape(lead)[()]
 
 
 #: min_h's sign check threshold, in u times the scale at dt (its error bound is 12).
@@ -1107,7 +1107,7 @@ def _enclose(p: ArrayLike, v: ArrayLike, u: ArrayLike, dt: float, params: Filter
             lo[i] = max(lo[i], 0.0)
         if sign <= 0:
             hi[i] = min(hi[i], 0.0)
-    return lo.reshape(lead), hi.reshape(lead)
+    return lo.reshape(lead)[()], hi.reshape(lead)[()]
 
 
 def h_scale(
@@ -1136,7 +1136,7 @@ def h_scale(
         qs = [abs(F(float(pf[i, k])) - F(params.obstacle_center[k])) + abs(F(float(vf[i, k]))) * ti
               + abs(F(float(uf[i, k]))) * ti * ti / 2 for k in range(2)]
         s[i] = _float_near(qs[0] ** 2 + qs[1] ** 2 + F(r) ** 2)
-    return np.minimum(s, _BIG).reshape(lead)
+    return np.minimum(s, _BIG).reshape(lead)[()]
 
 
 def _times(tau: ArrayLike, lead: tuple[int, ...]) -> FloatArray:
@@ -1303,7 +1303,7 @@ def integrate_min_h(
         for te, ye in zip(sol.t_events[0], sol.y_events[0], strict=True):
             cands.append((hval(ye), float(te)))
         h[i], t[i] = min(cands)
-    return h.reshape(lead), t.reshape(lead)
+    return h.reshape(lead)[()], t.reshape(lead)[()]
 
 
 # ---- the closed loop: discretization gap and the Euler step ----------------------------------

@@ -229,6 +229,9 @@ class Obstacle:
 class MultiFilterResult:
     r"""Result of :func:`multi_filter`; arrays over the leading shape ``(...)`` of the inputs.
 
+    For a single state (leading shape ``()``) ``feasible``, ``norm_active`` and ``error_bound`` are
+    numpy scalars (``np.bool_``, ``np.float64``), as :func:`cbfverify.is_feasible` returns, not 0-d arrays.
+
     Attributes
     ----------
     u
@@ -267,6 +270,8 @@ class MultiFilterResult:
         if (self.u.shape != (*lead, 2) or self.active.shape[:-1] != lead or self.norm_active.shape != lead
                 or self.error_bound.shape != lead):
             raise InvalidArgument("MultiFilterResult fields have inconsistent shapes")
+        if lead == ():
+            _single_scalars(self)
 
     @classmethod
     def _trusted(cls, u: FloatArray, feasible: BoolArray, active: BoolArray, norm_active: BoolArray,
@@ -282,6 +287,8 @@ class MultiFilterResult:
         for name, value in (("u", u), ("feasible", feasible), ("active", active), ("norm_active", norm_active),
                             ("error_bound", error_bound)):
             object.__setattr__(self, name, value)
+        if feasible.ndim == 0:
+            _single_scalars(self)
         return self
 
     def check(self) -> None:
@@ -300,6 +307,15 @@ class MultiFilterResult:
             raise InvalidArgument("MultiFilterResult: no constraint may be active where infeasible")
         if not (self.error_bound[f] >= 0).all() or not np.isnan(self.error_bound[~f]).all():
             raise InvalidArgument("MultiFilterResult: error_bound must be >= 0 where feasible, NaN elsewhere")
+
+
+def _single_scalars(res: MultiFilterResult) -> None:
+    """A single state's ``feasible``, ``norm_active``, ``error_bound`` as numpy scalars, not 0-d arrays.
+
+    The convention of :func:`cbfverify.is_feasible` and of every per-state output of one state.
+    """
+    for name in ("feasible", "norm_active", "error_bound"):
+        object.__setattr__(res, name, np.asarray(getattr(res, name))[()])
 
 
 def obstacle_list(obstacles: Obstacle | Sequence[Obstacle]) -> list[Obstacle]:

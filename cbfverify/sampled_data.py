@@ -422,7 +422,7 @@ def sampled_data_margin(
     with np.errstate(over="ignore", invalid="ignore"):
         # beyond the float64 range the margin is +inf (no guarantee there)
         nu = _margin_flat(d, vf, params, dt, method, _resolve_domain(domain))
-    return np.where(np.isnan(nu), np.inf, nu).reshape(lead)
+    return np.where(np.isnan(nu), np.inf, nu).reshape(lead)[()]
 
 
 def in_second_order_set(p: ArrayLike, v: ArrayLike, params: FilterParams | None = None, *,
@@ -448,7 +448,7 @@ def in_second_order_set(p: ArrayLike, v: ArrayLike, params: FilterParams | None 
             unsure = (np.abs(h) <= 2 * g8 * sh) | (np.abs(z) <= 2 * g8 * sz) | ~np.isfinite(sz)
             for i in np.flatnonzero(unsure):
                 out[i] = _s2_exact(pf[i], vf[i], params)
-    return np.asarray(out).reshape(lead)
+    return np.asarray(out).reshape(lead)[()]
 
 
 def _s2_exact(p: FloatArray, v: FloatArray, params: FilterParams) -> bool:
@@ -758,7 +758,7 @@ def sampled_data_feasible(
     lead, (pf, vf) = broadcast_vectors(p=p, v=v)
     with np.errstate(over="ignore", invalid="ignore"):
         ok = _hyp_flat(pf, vf, params, dt, method, _resolve_domain(domain))
-    return np.asarray(ok).reshape(lead)
+    return np.asarray(ok).reshape(lead)[()]
 
 
 def sampled_data_constraints(
@@ -1087,7 +1087,7 @@ def multi_sampled_data_feasible(
         a, b, mag, guard = _multi_rows(pf, vf, prms, dt, method, _resolve_domain(domain))
         _, f = _project(np.zeros_like(pf), a, b, mag, params.u_max)
         ok = f & guard & np.all(np.isfinite(b), axis=1)
-    return np.asarray(ok).reshape(lead)
+    return np.asarray(ok).reshape(lead)[()]
 
 
 def multi_sampled_data_filter(

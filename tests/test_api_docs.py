@@ -294,3 +294,47 @@ def test_obstacle_errors_name_its_own_fields(center: Any, radius: Any, field: st
     msg = str(info.value)
     assert f": {field} must be" in msg
     assert "obstacle_radius" not in msg and "obstacle_center" not in msg
+
+
+def test_a_single_state_gives_numpy_scalars_and_a_batch_arrays() -> None:
+    """A review: per-state outputs of one state were numpy scalars from some functions
+    (``is_feasible``, ``barrier``) and 0-d arrays from others (``in_second_order_set``,
+    ``sampled_data_feasible``, ``min_h``, ``MultiFilterResult.feasible`` ...). Now every one is a
+    numpy scalar for a single state (``np.generic``) and an array of the leading shape for a batch.
+    """
+    import cbfverify as cv
+    from cbfverify import intersample, multi
+    from cbfverify import sampled_data as sd
+    from cbfverify.multi import Obstacle
+
+    one = Obstacle((0.0, 0.0), 1.0)
+    two = [one, Obstacle((3.0, 0.0), 1.0)]
+    p, v, u = [0.5, 1.2], [0.3, -0.1], [1.0, 0.0]
+    calls = {
+        "is_feasible": lambda p, v, u: cv.is_feasible(p, v),
+        "barrier": lambda p, v, u: cv.barrier(p),
+        "barrier_rate": lambda p, v, u: cv.barrier_rate(p, v),
+        "ecbf_constraint b": lambda p, v, u: cv.ecbf_constraint(p, v)[1],
+        "in_second_order_set": lambda p, v, u: sd.in_second_order_set(p, v),
+        "sampled_data_feasible": lambda p, v, u: sd.sampled_data_feasible(p, v, dt=0.01),
+        "sampled_data_margin": lambda p, v, u: sd.sampled_data_margin(p, v, dt=0.01),
+        "multi_in_second_order_set": lambda p, v, u: sd.multi_in_second_order_set(p, v, two),
+        "multi_sampled_data_feasible": lambda p, v, u: sd.multi_sampled_data_feasible(p, v, two, dt=0.01),
+        "min_h h": lambda p, v, u: intersample.min_h(p, v, u, 0.01)[0],
+        "min_h t": lambda p, v, u: intersample.min_h(p, v, u, 0.01)[1],
+        "enclose_min_h lo": lambda p, v, u: intersample.enclose_min_h(p, v, u, 0.01)[0],
+        "h_scale": lambda p, v, u: intersample.h_scale(p, v, u, 0.01),
+        "multi_feasible": lambda p, v, u: multi.multi_feasible(p, v, two),
+    }
+    for k_obs in ([one], two):
+        for nb in (False, True):
+            for field in ("feasible", "norm_active", "error_bound"):
+                calls[f"multi_filter {len(k_obs)} {nb} {field}"] = (
+                    lambda p, v, u, k_obs=k_obs, nb=nb, field=field:
+                    getattr(multi.multi_filter(p, v, u, k_obs, norm_bound=nb), field))
+    for name, fn in calls.items():
+        single = fn(p, v, u)
+        assert isinstance(single, np.generic) and not isinstance(single, np.ndarray), (name, type(single))
+        batch = fn([p, p, p], [v, v, v], [u, u, u])
+        assert isinstance(batch, np.ndarray) and batch.shape == (3,), (name, type(batch))
+        assert batch[0] == single or (np.isnan(batch[0]) and np.isnan(single)), name
