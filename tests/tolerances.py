@@ -50,6 +50,11 @@ TOL: dict[str, float] = {
     # (the authors' bugged margin misses a first-order term, ~0.1 at dt = 0.05).
     "sd_margin_vs_sample_rel": 1e-9,
     "sd_margin_vs_sample_abs": 1e-12,
+    # A published margin vs its closed form recomputed in the test (tests/test_audit3.py): the same
+    # formula in another order, ~30 roundings a side on sums of positive terms and one subtraction that
+    # loses at most a few bits at the states tested: ~gamma_30 * 16 < 1e-13; 1e-12 bounds it, and is
+    # far below the changes it guards (a dropped 1/(1 - T) at T = 0.01, a speed term: >= 1e-3 relative).
+    "sd_margin_closed_form_rel": 1e-12,
     # Euler-minus-exact position of one step, computed by subtracting two O(1) positions:
     # absolute error ~4u * |p + v dt| ~ 1e-15 against |u| dt^2/2 ~ 1e-4: 1e-11 relative; 1e-9 bounds it.
     "euler_dp_rel": 1e-9,
