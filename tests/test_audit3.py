@@ -499,14 +499,16 @@ def test_chunks_out_of_plan_order_are_refused() -> None:
 
 def test_a_dropped_constraint_is_not_counted_as_violated() -> None:
     """Mutant: _violations without the safeguard's guard ``||A_k||^2 >= eps``. At an obstacle's centre
-    its constraint is dropped (16) (``A_k = 0`` and ``b_k > 0``: never met): a violation count there
-    blamed the command for a constraint no filter applies; the other obstacle's is still counted."""
+    its constraint is dropped (16) (``A_k = 0`` and, at rest, ``b_k = lam^2 r_k^2 > 0``: never met): a
+    violation count there blamed the command for a constraint no filter applies; the other obstacle's
+    is still counted."""
     from cbfverify.montecarlo.multi import _violations
     from cbfverify.multi import Obstacle
 
     obs = [Obstacle((0.0, 0.0), 1.0), Obstacle((5.0, 0.0), 1.0)]
-    p, v = np.array([[0.0, 0.0]]), np.array([[1.0, 0.0]])  # at obstacle 0's centre, heading for obstacle 1
-    viol = _violations(p, v, np.array([[2.0, 0.0]]), obs, PRM)  # full thrust at obstacle 1
+    p, v = np.array([[0.0, 0.0]]), np.array([[0.0, 0.0]])  # at rest at obstacle 0's centre
+    # Thrust at obstacle 1: A_1 u = -10 * 3 = -30 < b_1 = -lam^2 h_1 = -24, violated.
+    viol = _violations(p, v, np.array([[3.0, 0.0]]), obs, PRM)
     assert viol.tolist() == [[False, True]]
 
 
