@@ -1113,6 +1113,12 @@ def multi_sampled_data_filter(
     guarantee (the candidate with the largest smallest relative residual). ``endpoint_only``
     is False but in the refutation check of ``verify``'s ``sd-multi`` row and its tests: the
     one-step margin at the hold's endpoint only, a deliberately unsound certificate.
+
+    The default ``method`` is ``"one-step"``, not :func:`sampled_data_filter`'s ``"exact"``: with
+    several obstacles the exact method's one row per obstacle left the robot short of its goal
+    more often in the ``sd-multi`` closed loops (docs/sampled_data.md, "Several obstacles"), so a
+    list of one obstacle here is not :func:`sampled_data_filter`'s default; pass
+    ``method="exact"`` for that.
     """
     params = resolve_params(params)
     dt = _check_dt(dt)
