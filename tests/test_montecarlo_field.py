@@ -435,3 +435,107 @@ def test_a_collision_is_blamed_on_the_hit_obstacles_start_not_anothers() -> None
     assert att.facts["hit"] == 7 and z0[7] > 0 and any(z < 0 for z in z0), att.facts
     assert not att.facts["z0_negative"] and att.primary == "constraint-violated", (att.primary, att.causes)
     assert att.facts["violated_steps"] > 0 and att.recheck(Protocol())
+
+
+# ---- the attribution's window and obstacle, the sampled-data row's events (a fourth mutation audit) ----
+
+def _synthetic_collision(violated: np.ndarray):  # type: ignore[no-untyped-def]
+    """A straight run (u = 0) along y = 0 into obstacle 0 (unit disk at the origin), first inside at sample 6.
+
+    Obstacle 1 (radius 0.3 at (0, 3)) is never approached. Samples x_j = -1.5 + 0.1 j: x_5 = -1.0 is on
+    the circle (h = 0, not inside), x_6 = -0.9 is inside (h = -0.19). ``violated`` (10, 2) is the
+    trajectory's per-step, per-obstacle violation record; everything else holds (feasible, no
+    clipping, no safeguard: ||A_0||^2 = 4 |p|^2 >= 4 * 0.81).
+    """
+    from cbfverify.montecarlo.multi import FieldTrajectory
+
+    scene = Scene((Obstacle((0.0, 0.0), 1.0), Obstacle((0.0, 3.0), 0.3)))
+    prot = Protocol(horizon=0.1)
+    n, dt = prot.n_steps, prot.dt
+    j = np.arange(n + 1, dtype=np.float64)
+    p = np.stack([-1.5 + 0.1 * j, np.zeros(n + 1)], axis=1)
+    zero = np.zeros((n, 2))
+    tr = FieldTrajectory(t=j * dt, p=p, v=np.tile([0.1 / dt, 0.0], (n + 1, 1)), h=field_h(p, scene), u=zero,
+                         u_nom=zero.copy(), u_pre_clip=zero.copy(), infeasible=np.zeros(n, bool),
+                         violated=np.asarray(violated, dtype=bool))
+    assert np.flatnonzero(tr.h.min(axis=1) < 0)[0] == 6 and (tr.h[:, 1] > 0).all()
+    # the recorded start: at rest outside both obstacles, so z_k(0) = lam h_k(0) > 0 for both
+    trial = TrialSet(p[:1].copy(), np.zeros((1, 2)), np.array([[4.0, 0.0]]))
+    return scene, prot, trial, tr
+
+
+def _attribute_synthetic(monkeypatch: pytest.MonkeyPatch, violated: np.ndarray):  # type: ignore[no-untyped-def]
+    from cbfverify.montecarlo import multi
+
+    scene, prot, trial, tr = _synthetic_collision(violated)
+    # the reading's run and its zero-order-hold rerun both return the synthetic trajectory
+    monkeypatch.setattr(multi, "field_trajectory", lambda *args, **kwargs: tr)
+    row = next(r for r in default_field_rows() if r.name == "exact")
+    (att,) = attribute_field(trial, prot, scene, row, [0])
+    assert att.facts["first_sample_inside"] == 6 and att.facts["hit"] == 0 and not att.facts["z0_negative"]
+    assert att.facts["safeguard_steps"] == 0 and att.facts["infeasible_steps"] == 0 and att.recheck(prot)
+    return att
+
+
+def test_the_attribution_counts_the_violations_of_the_obstacle_hit_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Another obstacle's violated half-plane is not a cause of a collision with obstacle 0.
+
+    Mutant caught (mf5): the attribution's violation count over *any* obstacle
+    (``tr.violated[:upto].any(axis=1)`` for ``tr.violated[:upto, hit]`` in ``attribute_field``)
+    passed every test: in the tests' runs the hit obstacle's half-plane was violated whenever another
+    was. Here obstacle 1's is violated at steps 1-3, before the collision with obstacle 0 at sample 6,
+    and obstacle 0's never: no hypothesis of obstacle 0's invariance fails, so the collision is the
+    sampled-data gap (the synthetic zero-order-hold rerun collides too), not ``constraint-violated``.
+    """
+    viol = np.zeros((10, 2), bool)
+    viol[1:4, 1] = True
+    att = _attribute_synthetic(monkeypatch, viol)
+    assert att.facts["violated_steps"] == 0, att.facts
+    assert att.primary == "discretization" and att.causes == ("discretization",), (att.primary, att.causes)
+
+
+def test_the_attribution_window_ends_before_the_collision_step(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Events at the first sample inside, or after it, are not causes of the collision.
+
+    Mutant caught (mf6): the window ``upto = k + 1`` (for ``upto = k``) in ``attribute_field``,
+    which counts the command applied at the collision sample k itself, passed every test. Obstacle
+    0's half-plane is violated exactly at step 6 (the first sample inside) and at step 8, never
+    before: the command at sample 6 is applied once the robot is already inside, so it cannot have
+    caused the entry; with the window closed at k the collision is ``discretization``.
+    """
+    viol = np.zeros((10, 2), bool)
+    viol[[6, 8], 0] = True
+    att = _attribute_synthetic(monkeypatch, viol)
+    assert att.facts["violated_steps"] == 0, att.facts
+    assert att.primary == "discretization", (att.primary, att.causes)
+    # control: the same violation one step earlier, at step 5 (x = -1.0, on the circle), is counted
+    viol[5, 0] = True
+    att = _attribute_synthetic(monkeypatch, viol)
+    assert att.facts["violated_steps"] == 1 and att.primary == "constraint-violated", att.facts
+
+
+def test_the_sampled_data_row_records_its_infeasibility_events() -> None:
+    """Head-on at 5 m/s into a small obstacle: the tightened joint problem is empty, the row says so.
+
+    Mutant caught (mf9): the sampled-data row's infeasibility flag always False (``_row_sampled_data``
+    returning ``np.zeros(len(p), bool)`` for ``~multi_sampled_data_feasible(...)``) passed every
+    test: no test ran the row where its problem is empty. At p = (-5, 0), v = (5, 0) towards a disk
+    of radius 0.5 at the origin, b = lam^2 (|d|^2 + r^2) = 25.25 > U_max ||A|| = 20 already for the
+    untightened joint problem (17) (test_infeasibility_events_and_fallback), so the tightened one is
+    empty too at step 0; the row's per-step flag is exactly ~multi_sampled_data_feasible at each
+    sample of its own trajectory, and the per-trial count is their number.
+    """
+    from cbfverify.montecarlo.multi import field_trajectory, sampled_data_field_row
+    from cbfverify.sampled_data import multi_sampled_data_feasible
+
+    t = TrialSet(np.array([[-5.0, 0.0]]), np.array([[5.0, 0.0]]), np.array([[4.0, 3.0]]))
+    sc = Scene((Obstacle((0.0, 0.0), 0.5), Obstacle((0.0, 3.0), 0.5)))
+    prot = Protocol(horizon=0.2)
+    row = sampled_data_field_row(prot.dt)
+    assert not multi_sampled_data_feasible(t.p0, t.v0, sc.obstacles, prot.params, dt=prot.dt)[0]
+    res = run_field_rows(t, prot, sc, [row])["sampled-data"]
+    tr = field_trajectory(t.p0[0], t.v0[0], t.goal[0], prot, sc, row)
+    expect = ~multi_sampled_data_feasible(tr.p[:-1], tr.v[:-1], sc.obstacles, prot.params, dt=prot.dt)
+    assert tr.infeasible[0] and np.array_equal(tr.infeasible, expect)
+    assert res.infeasible_steps[0] == int(expect.sum()) > 0
+    assert res.summary()["infeasible_trials"]["count"] == 1
