@@ -83,8 +83,10 @@ def prove_multi_identity(k: int = 3, *, ecbf: Ecbf = formulas.ecbf_coefficients)
 
     ``ecbf`` (the function under test) gives :math:`A_k, b_k` from the offset
     :math:`p - c_k`, the velocity, :math:`\lambda` and :math:`r_k`; the left side is derived by Lie
-    differentiation of :math:`h_k` along (1). ``coupled`` lists obstacles whose identity mentions
-    another obstacle's centre or radius (it must be empty).
+    differentiation of :math:`h_k` along (1). ``coupled`` lists obstacles whose right side (the
+    output of ``ecbf``) mentions another obstacle's centre or radius (it must be empty), even in a
+    term that cancels exactly: evaluated in floats it does not, and obstacle k's constraint would
+    then depend on another obstacle's data.
     """
     s = SYM
     f = sp.Matrix([s.vx, s.vy, s.ux, s.uy])  # (1)
@@ -99,9 +101,12 @@ def prove_multi_identity(k: int = 3, *, ecbf: Ecbf = formulas.ecbf_coefficients)
         zdot = sp.expand((sp.Matrix([z]).jacobian(x) * f)[0])
         ax, ay, b = ecbf(dx, dy, s.vx, s.vy, s.lam, r)
         lhs = zdot + s.lam * z
-        ok.append(bool(is_identity(lhs, ax * s.ux + ay * s.uy - b)))
+        rhs = ax * s.ux + ay * s.uy - b
+        ok.append(bool(is_identity(lhs, rhs)))
         others = {q for i, t in enumerate(syms) if i != j for q in t}
-        if sp.sympify(lhs).free_symbols & others:
+        # The right side (the function under test) is what can read another obstacle's data: the
+        # left side is derived from h_j alone, so testing it (as before) could never find coupling.
+        if sp.sympify(rhs).free_symbols & others:
             coupled.append(j)
     return {"per_obstacle": ok, "coupled": coupled, "k": k}
 

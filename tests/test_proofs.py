@@ -542,3 +542,74 @@ def test_rounding_depth_and_broken_bounds() -> None:
         bounds = (prounding.TracedBound("broken", prounding.BOUNDS[0].formula, broken),)
         c = prounding.prove_rounding_depth(30, rng(), bounds=bounds)
         assert c.verdict == "refuted" and c.counterexample["bound"] == "broken", broken.__name__
+
+
+# ---- mutation-audit survivors of proofs/invariance.py (pi2-pi5) --------------------------------------
+
+
+def test_thm_IV1_corrected_rejects_a_small_violation():
+    """pi2 (the corrected theorem's tolerance 1e-7 -> 1e-2): a filter that lets h sink to ~-2e-3.
+
+    The filter is the reference for an obstacle shrunk by 1e-3 (lam = 3), fed a nominal pressing
+    straight at the centre, so its constraint is active throughout: h_shrunk(t) = e^{-3t}(h_s0 +
+    z_s0 t) -> 0 and the true h -> (1 - 1e-3)^2 - 1 ~ -2e-3 by t = 6: far above integration error
+    (1e-9), far below 1e-2. The row must not prove the theorem for it.
+    """
+    import math
+
+    from cbfverify.filters import scalar_filter
+
+    prm = FilterParams(lam=3.0)
+    delta = 1e-3
+    shrunk = scalar_filter(FilterParams(lam=3.0, obstacle_radius=1.0 - delta))
+
+    def pressing(px, py, vx, vy, ux, uy):
+        n = math.hypot(px, py)
+        return shrunk(px, py, vx, vy, -5.0 * px / n, -5.0 * py / n)
+
+    corr, _ = invariance.prove_thm_IV1_corrected(2, rng(), prm, filt=pressing)
+    assert (1.0 - delta) ** 2 - 1.0 <= corr.worst_margin < -1e-4
+    assert corr.verdict == "inconclusive" and corr.counterexample is not None
+
+
+def test_comparison_lemma_step1_checks_the_models_eq7(monkeypatch):
+    """pi3 (``step1`` drops ``rhs == m.ecbf``): a model whose (7) disagrees with its own A u - b.
+
+    With the real model the clause is implied by the other (zdot + lam z is (7) by construction), so
+    only a model whose ``ecbf`` is not the A u - b derived alongside it separates the two: step1
+    must fail, the corrected theorem must not be proved.
+    """
+    import dataclasses
+
+    real = invariance.derive_model
+    monkeypatch.setattr(invariance, "derive_model", lambda: dataclasses.replace(real(), ecbf=real().ecbf + S.lam))
+    lemma = invariance.prove_comparison_lemma()
+    assert not lemma["step1"] and lemma["step2"] and lemma["sharp"]
+    monkeypatch.setattr(invariance, "derive_model", real)
+    assert invariance.prove_comparison_lemma()["step1"]
+
+
+def test_remark_IV2_sampled_needs_the_witness_in_S2():
+    """pi4 (remark IV.2's ``ok`` drops ``z0 >= 0``): a witness on the boundary moving inward.
+
+    At p - p_o = (-r, 0) with v = (1/8, w): h0 = 0, z0 = -r/4 < 0 (outside S2), A u* >= b holds and h
+    dips (it would in continuous time too): it does not show a *sampling* effect, so it must be refuted.
+    """
+    w = invariance._intersample_witness(PRM)
+    c = invariance.prove_remark_IV2_sampled(PRM, witness={**w, "vx": Fraction(1, 8)})
+    assert c.verdict == "refuted" and "A u* >= b: True; dips: True; h0 >= 0: True" in c.evidence
+
+
+def test_counterexample_must_end_in_S2_with_a_margin_on_z():
+    """pi5 (``refutes`` drops ``z_end > H_CROSS``): a crossing whose end state has h_end > H_CROSS >= z_end.
+
+    lam = 0.25, PD (kp = kd = 4) to a goal just outside the obstacle (h = 3e-3): the robot crosses
+    (min h ~ -0.1), comes out and creeps back to the goal; at t = 20 h_end ~ 1e-2 but
+    z_end = hdot + lam h ~ 5.6e-4 <= H_CROSS: hypothesis (ii) beyond the horizon is not certified
+    with margin, so the candidate must not be accepted.
+    """
+    cex = {"p": [-1.05, 0.1], "v": [0.5, 0.0], "u_nom": {"kind": "pd", "goal": [-1.0015, 0.0], "kp": 4.0, "kd": 4.0},
+           "params": FilterParams(lam=0.25).to_dict(), "horizon": 20.0}
+    ok, tr = invariance.refutes(cex)
+    assert tr.min_h < -invariance.H_CROSS and tr.h_end > invariance.H_CROSS >= tr.z_end > 0
+    assert tr.min_dist > invariance.A_MARGIN and not ok

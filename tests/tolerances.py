@@ -87,6 +87,10 @@ TOL: dict[str, float] = {
     # proofs: the exact 2-D solution of (17) is optimal, a grid point can only tie it: the
     # exact one's cost carries ~10 roundings of O(10) values (~1e-14); 1e-9 absolute.
     "proofs_joint_vs_grid_abs": 1e-9,
+    # proofs/multi.py's squeeze_states: h_k of a start on a boundary, c_k + r_k (cos a, sin a), computed
+    # in floats: ||d||^2 - r^2 with |d| = r <= 0.6 and ~5 roundings of values <= 0.36: |h| <= ~2e-16;
+    # 1e-15 is the module's own admission bound (the test checks the same number, not a looser one).
+    "multi_boundary_h_abs": 1e-15,
     # multi: a 256-bit or rational reference rounded to float64 is within half an ulp, i.e.
     # u |x| relative; 2u also covers the comparison of a rounded value with a rounded one.
     "multi_reference_rounding_rel": 2 * U,
