@@ -26,9 +26,9 @@ the layers (``layer[i, j]`` at ``(x[j], y[i])``):
     :math:`\tilde u` may lie a rounding inside the circle: the exact selection, where a row needs it,
     then finds the disk slack, and so a node of the saturated band can read False).
 
-Nodes inside or on an obstacle (some :math:`h_k \le 0`) are ``inside`` and every layer is False
-there. The figure draws one panel per layer with the obstacles; the raw arrays go to an
-``.npz`` beside it.
+Nodes inside or on an obstacle (some :math:`h_k \le 0`, decided exactly: :func:`_inside`) are
+``inside`` and every layer is False there. The figure draws one panel per layer with the
+obstacles; the raw arrays go to an ``.npz`` beside it.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfverify.errors import InvalidArgument, InvalidParameter
-from cbfverify.maps import check_grid, grid_axes, grid_problem
+from cbfverify.maps import cell_extent, check_grid, grid_axes, grid_problem
 from cbfverify.multi import (
     Obstacle,
     _check_params_domain,
@@ -222,6 +222,32 @@ def check_field_size(spec: FieldMapSpec, scene: Scene) -> None:
                                "memory); lower the resolution")
 
 
+def _inside(p: NDArray[np.float64], c: NDArray[np.float64], r: NDArray[np.float64]) -> NDArray[np.bool_]:
+    r"""Whether some :math:`h_k(p) = \|p - c_k\|^2 - r_k^2 \le 0`, decided exactly.
+
+    In float64 a node a rounding outside a circle read as inside (a review: h = +1.2e-32 exactly,
+    every layer forced False; the single-obstacle maps decide h exactly). The float value decides
+    where it is farther from 0 than its rounding error: at most 5 roundings of terms summing to
+    :math:`\|d\|^2 + r^2` (bounded by :math:`\gamma_8` of it here, with room), plus subnormal
+    spacings; nodes within that band are decided in rational arithmetic.
+    """
+    from fractions import Fraction
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = p[:, None, :] - c[None]
+        dd = (d * d).sum(axis=2)
+        h = dd - r * r
+        scale = dd + r * r
+    g8 = 8 * 2.0**-53 / (1 - 8 * 2.0**-53)
+    unsure = ~(np.abs(h) > g8 * scale + 8 * 2.0**-1074)  # NaN or inf (overflow) counts as unsure
+    inside = (h <= 0.0) & ~unsure
+    for i, k in zip(*np.nonzero(unsure), strict=True):
+        dx, dy = Fraction(p[i, 0]) - Fraction(c[k, 0]), Fraction(p[i, 1]) - Fraction(c[k, 1])
+        if dx * dx + dy * dy <= Fraction(r[k]) ** 2:
+            inside[i, k] = True
+    return inside.any(axis=1)
+
+
 def compute_field_map(scene: Scene, spec: FieldMapSpec | None = None) -> FieldMap:
     """Evaluate every layer of :data:`FIELD_LAYERS` on the position grid of ``spec`` over ``scene``."""
     t0 = time.perf_counter()
@@ -240,8 +266,7 @@ def compute_field_map(scene: Scene, spec: FieldMapSpec | None = None) -> FieldMa
     obs: tuple[Obstacle, ...] = scene.obstacles
     c = np.array([o.center for o in obs])
     r = np.array([o.radius for o in obs])
-    d = p[:, None, :] - c[None]
-    inside = ((d * d).sum(axis=2) - r * r <= 0.0).any(axis=1)
+    inside = _inside(p, c, r)
     out = ~inside
     po, vo = p[out], v[out]
     # The layers' functions have no extended-range fallback: a map whose velocity (or extent, with
@@ -310,7 +335,7 @@ def render_field_map(fmap: FieldMap, stem: str | Path, *, formats: tuple[str, ..
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     spec, prm = fmap.spec, fmap.spec.params
-    ext = (float(fmap.x[0]), float(fmap.x[-1]), float(fmap.y[0]), float(fmap.y[-1]))
+    ext = cell_extent(fmap.x, fmap.y)  # each cell centred on its node, as render_map draws them
     box = overlay_box(ext)
     # Each panel as tall as the map's aspect asks (clamped), and constrained layout: with a fixed
     # height, a scene taller than wide shrank its panels under the figure title, which then lay

@@ -97,6 +97,7 @@ __all__ = [
     "SLICES",
     "FeasibilityMap",
     "MapSpec",
+    "cell_extent",
     "compute_map",
     "check_grid",
     "grid_axes",
@@ -941,6 +942,18 @@ def _title(spec: MapSpec) -> str:
             f"dt = {spec.dt:g} s")
 
 
+def cell_extent(x: FloatArray, y: FloatArray) -> tuple[float, float, float, float]:
+    """The ``imshow`` extent that centres each grid node in its cell: the node range widened by half a cell.
+
+    ``x``, ``y`` are a map's uniform node axes (at least 2 nodes each). With the node range itself as
+    the extent, the raster's n cells span n - 1 spacings, and a node's cell lies up to half a cell
+    off it (a review: a scene map drew a layer true at (0.6, 1) over the obstacle at x in [-1, 1]).
+    """
+    dx = (float(x[-1]) - float(x[0])) / (len(x) - 1)
+    dy = (float(y[-1]) - float(y[0])) / (len(y) - 1)
+    return (float(x[0]) - dx / 2, float(x[-1]) + dx / 2, float(y[0]) - dy / 2, float(y[-1]) + dy / 2)
+
+
 def render_map(fmap: FeasibilityMap, stem: str | Path, *, formats: tuple[str, ...] = ("png", "svg"),
                dpi: int = 130) -> list[Path]:
     r"""Draw every layer of ``fmap`` as one panel of a figure; write ``stem.<fmt>`` for each format.
@@ -974,9 +987,7 @@ def render_map(fmap: FeasibilityMap, stem: str | Path, *, formats: tuple[str, ..
     spec = fmap.spec
     prm = spec.params
     x, y = fmap.x, fmap.y
-    dx = (x[-1] - x[0]) / (len(x) - 1)
-    dy = (y[-1] - y[0]) / (len(y) - 1)
-    ext = (x[0] - dx / 2, x[-1] + dx / 2, y[0] - dy / 2, y[-1] + dy / 2)
+    ext = cell_extent(x, y)
     xl, yl = spec.axis_labels()
 
     height = 9.6

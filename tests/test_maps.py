@@ -770,6 +770,53 @@ def test_render_field_map_npz_keyword(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.b.png"]
 
 
+def test_scene_map_cells_are_centred_on_their_nodes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A review: render_field_map passed the node range as imshow's extent, so n cells spanned
+    # n - 1 spacings and a node's cell lay up to half a cell off it (at 6 x 6, a layer true at
+    # (0.6, +-1) was painted over the obstacle on x in [-1, 1]). Now centred, as render_map draws.
+    import matplotlib.pyplot as plt
+
+    from cbfverify.field_maps import FieldMapSpec, compute_field_map, render_field_map
+    from cbfverify.maps import cell_extent
+    from cbfverify.scene import scene_from_dict
+
+    figures: list = []  # type: ignore[type-arg]
+    close = plt.close
+    monkeypatch.setattr(plt, "close", lambda fig=None: (figures.append(fig), close(fig)))
+    fmap = compute_field_map(scene_from_dict(TWO_OBSTACLES), FieldMapSpec(resolution=6))
+    render_field_map(fmap, tmp_path / "m", formats=("png",), npz=False)
+    (fig,) = figures
+    dx, dy = np.diff(fmap.x)[0], np.diff(fmap.y)[0]
+    want = (fmap.x[0] - dx / 2, fmap.x[-1] + dx / 2, fmap.y[0] - dy / 2, fmap.y[-1] + dy / 2)
+    assert cell_extent(fmap.x, fmap.y) == pytest.approx(want, rel=1e-15)
+    for ax in fig.axes:
+        for im in ax.get_images():
+            assert tuple(im.get_extent()) == pytest.approx(want, rel=1e-15)
+            # Each node lies at the centre of its own cell of the raster.
+            cols = (fmap.x - want[0]) / (want[1] - want[0]) * len(fmap.x)
+            assert np.allclose(cols - np.floor(cols), 0.5)
+
+
+def test_scene_map_decides_inside_exactly() -> None:
+    # A review: nodes (0, -0.3999999999999999) and (-1, -0.3999999999999999) of this grid lie
+    # exactly 1.2e-32 outside the first circle, and float64 read them as inside (every layer
+    # forced False there); the single-obstacle maps decide h exactly, now the scene maps too.
+    from fractions import Fraction
+
+    from cbfverify.field_maps import FieldMapSpec, compute_field_map
+    from cbfverify.scene import scene_from_dict
+
+    scene = scene_from_dict({"obstacles": [{"center": [-0.5, -0.4], "radius": 0.5},
+                                           {"center": [0.6, 0.5], "radius": 0.3}]})
+    fm = compute_field_map(scene, FieldMapSpec(resolution=21, velocity=(0.5, 0.0), extent=(-1.0, 1.0, -1.0, 1.0)))
+    xx, yy = np.meshgrid(fm.x, fm.y)
+    exact = np.array([[any((Fraction(float(xx[i, j])) - Fraction(o.center[0])) ** 2
+                           + (Fraction(float(yy[i, j])) - Fraction(o.center[1])) ** 2 <= Fraction(o.radius) ** 2
+                           for o in scene.obstacles) for j in range(21)] for i in range(21)])
+    assert np.array_equal(fm.inside, exact)
+    assert not fm.inside[np.isclose(yy, -0.4) & np.isclose(xx, 0.0)].any()
+
+
 def test_cli_scene_unusable_output_file_exits_2_before_any_work(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                                 capsys: pytest.CaptureFixture[str]) -> None:
     scene = _scene_file(tmp_path, TWO_OBSTACLES)

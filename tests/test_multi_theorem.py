@@ -95,9 +95,12 @@ def test_field_map_layers_are_consistent() -> None:
     assert not (L["norm_bound_active"] & L["joint_infeasible"]).any()
     assert not any((v & fm.inside).any() for v in L.values())
     assert L["joint_infeasible"].any() and L["norm_bound_active"].any()
+    # Outside the obstacles the half-planes alone are never empty (Farkas: docs/multi_obstacle.md).
+    assert not L["halfplane_infeasible"].any()
     # The naive port violates a constraint near two obstacles at a moderate speed.
     slow = compute_field_map(Scene(mcheck.SQUEEZE), FieldMapSpec(resolution=150, velocity=(1.0, 0.0)))
     assert slow.layers["naive_violates"].any()
+    assert not slow.layers["halfplane_infeasible"].any()
 
 
 def test_cli_feasibility_map_scene(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -21,7 +21,7 @@ from cbfverify.cli._common import (
     whole_number,
 )
 from cbfverify.errors import InvalidArgument
-from cbfverify.output import check_distinct_files, check_output_dir, check_output_path, staged_dir
+from cbfverify.output import check_distinct_files, check_output_dir, check_output_path, counted, staged_dir
 from cbfverify.progress import Progress
 
 #: Above this estimated size of the .npz (before compression) the command warns first (~100 MB).
@@ -257,7 +257,7 @@ def _run_scene(args: argparse.Namespace) -> int:
         written = field_maps.render_field_map(fmap, stage / stem.name, formats=formats, npz=not args.no_npz)
     written = [out / w.name for w in written]
     counts = fmap.counts()
-    print(f"scene {args.scene}: {len(scene)} obstacles, {args.resolution} x {args.resolution} grid, "
+    print(f"scene {args.scene}: {counted(len(scene), 'obstacle')}, {args.resolution} x {args.resolution} grid, "
           f"{counts['outside']:,} nodes outside the obstacles, layers in {fmap.seconds:.2f} s")
     for name in field_maps.FIELD_LAYERS:
         frac = counts[name] / max(1, counts["outside"])
