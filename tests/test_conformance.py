@@ -1155,3 +1155,30 @@ def test_the_explanation_counts_one_failure_in_the_singular() -> None:
 
     rep = check_states(one_wrong, [[0.0, 0.1], [0.5, 2.0]], [[0.0, -0.03], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]])
     assert rep.failures == 1 and "systematic: 1 failure at ordinary magnitudes" in rep.explanation()
+
+
+def test_the_coincidence_note_of_a_scene_check_suggests_what_scene_accepts(tmp_path: Path) -> None:
+    """A review: with ``--scene`` the note suggested ``--obstacle-radius`` / ``--obstacle-center``,
+    which ``--scene`` refuses; it now asks for a scene without the coincidences."""
+    import json
+
+    from cbfverify.conformance import Problem
+    from cbfverify.multi import Obstacle
+
+    rep = check_filter(_scene_port, problem=Problem(obstacles=(Obstacle((0.0, 0.0), 1.0),)), states=300)
+    text = rep.summary()
+    assert rep.passed and "note: at these parameters lam^2 = lam" in text
+    assert "--lam 1.7 --u-max 1.3 with a scene whose radii are not 1" in text and "--obstacle-radius" not in text
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps({"obstacles": [{"center": [0.0, 0.0], "radius": 1.0}]}))
+    # What the note suggests is accepted by the CLI (and the port, built with lam = 1, fails there).
+    assert main(["check", "tests.test_conformance:_scene_port", "--scene", str(scene), "--lam", "1.7", "--u-max", "1.3",
+                 "--states", "200", "--no-progress", "--in-process"]) == 1
+
+
+def _scene_port(p, v, u, centers, radii):  # type: ignore[no-untyped-def]
+    """A several-obstacle port that implements Table I's lam and u_max (the test above)."""
+    from cbfverify.multi import Obstacle, multi_filter
+
+    obs = [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii, strict=True)]
+    return multi_filter(p, v, u, obs).u

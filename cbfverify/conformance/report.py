@@ -503,10 +503,15 @@ class ConformanceReport:
                          "carry that precision's rounding")
         if self.passed and self.coincidences:
             # A pass here does not cover a port's use at other parameters (parameter_coincidences).
+            prm = NONDEGENERATE_PARAMS
+            other = (_options(prm) if self.problem.obstacles is None else
+                     # --scene refuses --obstacle-center / --obstacle-radius: the scene file gives them.
+                     f"--lam {prm.lam:g} --u-max {prm.u_max:g} with a scene whose radii are not 1 and whose "
+                     "centres have no zero coordinate")
             lines.append(f"  note: at these parameters {'; '.join(self.coincidences)}: a port that confuses these "
                          "terms (lam for lam^2, r_o for r_o^2, p for p - p_o) computes the same filter here; if it "
-                         "will run at other parameters, build it with them and check it there too, e.g. "
-                         f"{_options(NONDEGENERATE_PARAMS)} (docs/conformance.md)")
+                         "will run at other parameters, build it with them (the filter keeps its own lam and u_max) "
+                         f"and check it there too, e.g. {other} (docs/conformance.md)")
         if self.flush_to_zero:
             lines.append("  note: the filter's process flushes subnormals to zero (FTZ/DAZ), detected after calling "
                          "it: its outputs on subnormal inputs are those of FTZ arithmetic")
