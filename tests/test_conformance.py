@@ -1182,3 +1182,18 @@ def _scene_port(p, v, u, centers, radii):  # type: ignore[no-untyped-def]
 
     obs = [Obstacle(tuple(c), float(r)) for c, r in zip(centers, radii, strict=True)]
     return multi_filter(p, v, u, obs).u
+
+
+def test_a_systematic_report_shows_a_systematic_counterexample() -> None:
+    """A review: a solver filter whose NaNs made the run "systematic" was shown with a noise-level
+    counterexample (the smallest failing state, 1.8x tolerance), suggesting a looser tolerance."""
+    def noisy_with_nans(p, v, u):  # type: ignore[no-untyped-def]
+        out = safety_filter(p, v, u) * (1 + 1e-12)  # noise-level everywhere (NOISE_RTOL)
+        far = np.hypot(p[:, 0], p[:, 1]) > 1.2
+        out[far & (np.abs(v[:, 0]) > 0.5)] = np.nan  # beyond noise, at ordinary magnitudes
+        return out
+
+    rep = check_filter(noisy_with_nans, states=3000, strata=("box", "safe-boundary", "activation-boundary"))
+    assert rep.classification == "systematic" and rep.failure_classes["noise"] > 0
+    c = rep.counterexample
+    assert c is not None and not np.isfinite(c.got).all() and not c.extreme

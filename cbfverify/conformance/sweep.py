@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -261,9 +262,12 @@ class _Session:
                 raised[i] = r[k]
         return judge(ref, got, self.tol, np.ones(n, bool)), got, raised
 
-    def fails(self, st: Sequence[float]) -> bool:
+    def fails(self, st: Sequence[float], *, beyond_noise: bool = False) -> bool:
+        """Whether state ``st`` fails alone; with ``beyond_noise``, by more than noise (NOISE_FACTOR, NOISE_RTOL)."""
         a = np.asarray(st, dtype=np.float64).reshape(1, 6)
         j, _, _ = self.judge_states(a[:, 0:2].copy(), a[:, 2:4].copy(), a[:, 4:6].copy())
+        if beyond_noise:
+            return bool(j.judged[0] and j.ratio[0] > NOISE_FACTOR and not j.rel_error[0] <= NOISE_RTOL)
         return bool(j.judged[0] and j.ratio[0] > 1.0)
 
     def counterexample(self, st: Sequence[float], stratum: str, *, alone: bool = True,
@@ -432,14 +436,16 @@ def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatA
         a = np.asarray(st, dtype=np.float64).reshape(1, 6)
         return bool(extreme_mask(a[:, 0:2], a[:, 2:4], a[:, 4:6], session.centres)[0])
 
-    def shrunk(r: int) -> Counterexample:
+    def shrunk(r: int, *, beyond_noise: bool = False) -> Counterexample:
         st = [*p[r], *v[r], *u[r]]
         name = batches[fk[r]][0]
         if shrink:
             anchor = (*session.centres[0], 0.0, 0.0, 0.0, 0.0)
-            # An extreme counterexample stays extreme while it shrinks (else it would duplicate the ordinary one).
+            # An extreme counterexample stays extreme while it shrinks (else it would duplicate the
+            # ordinary one); a systematic one stays beyond noise (else it shrank to a noise failure).
             keep = bool(extreme[r])
-            pred = (lambda s_: session.fails(s_) and is_extreme(s_)) if keep else session.fails
+            fails = functools.partial(session.fails, beyond_noise=beyond_noise)
+            pred = (lambda s_: fails(s_) and is_extreme(s_)) if keep else fails
             st = Shrinker(pred, anchor).shrink(st, seed)
             if not pred(st):  # a deterministic filter cannot get here: every accepted step re-checked it
                 st = [*p[r], *v[r], *u[r]]
@@ -455,8 +461,21 @@ def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatA
     reproducible = [int(r) for m, r in enumerate(pick) if alone_fail[m]]
     ordinary = [r for r in reproducible if not extreme[r]]
     extremes = [r for r in reproducible if extreme[r]]
+    if classification == "systematic":
+        # The counterexample shows what made the run systematic: an ordinary failure beyond noise and
+        # off the safeguard, not the smallest failing state whatever its kind (a review: a solver's
+        # NaNs were "systematic" while the state shown was a 1.8x-tolerance noise failure, which
+        # suggested loosening the tolerance). Beyond the re-run sample, the first few candidates.
+        strong = [r for r in ordinary if not (noise[r] or guard[r])]
+        if not strong:
+            for r in (int(x) for x in rank[len(pick):len(pick) + RERUN_STATES]):
+                if not (extreme[r] or noise[r] or guard[r]) and session.fails([*p[r], *v[r], *u[r]]):
+                    strong = [r]
+                    break
+        ordinary = strong + [r for r in ordinary if r not in strong]
+    first_strong = classification == "systematic" and bool(ordinary) and not (noise[ordinary[0]] or guard[ordinary[0]])
     if ordinary:
-        cex = shrunk(ordinary[0])
+        cex = shrunk(ordinary[0], beyond_noise=first_strong)
         ext = shrunk(extremes[0]) if extremes else None
         if ext is None and extreme.any():
             # Extreme failures beyond the re-run sample: take the smallest of them.
