@@ -1197,3 +1197,26 @@ def test_a_systematic_report_shows_a_systematic_counterexample() -> None:
     assert rep.classification == "systematic" and rep.failure_classes["noise"] > 0
     c = rep.counterexample
     assert c is not None and not np.isfinite(c.got).all() and not c.extreme
+
+
+def test_a_box_in_place_of_the_norm_bound_is_named() -> None:
+    """A review: a QP filter given |u_x|, |u_y| <= U_max instead of ||u|| <= U_max (17) was "a
+    wrong formula or branch" with no word of the norm bound; the report now counts the failing
+    outputs outside the disk and asks whether a box or polygon replaced it."""
+    from cbfverify.conformance import Problem
+    from cbfverify.multi import Obstacle, multi_filter_halfplanes
+
+    def box_instead_of_disk(p, v, u):  # type: ignore[no-untyped-def]
+        # The half-planes of (17) and the box [-U, U]^2 instead of the disk: the nearest point of
+        # the half-planes, clipped to the box (exact where the box is not active; outside the
+        # disk at the box's corners).
+        out = multi_filter_halfplanes(p, v, u, [Obstacle((0.0, 0.0), 1.0)], extra_a=np.array(
+            [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]), extra_b=np.full(4, -2.0)).u
+        return out
+
+    rep = check_filter(box_instead_of_disk, problem=Problem(name="joint"), states=1500,
+                       strata=("box", "saturation-boundary", "activation-boundary"))
+    assert not rep.passed and rep.failure_classes.get("norm_exceeded", 0) > 0
+    assert "outside the disk ||u|| <= U_max of (17): a box or polygon in place of the norm bound?" in rep.explanation()
+    paper = check_filter(lambda p, v, u: safety_filter(p, v, u) * 1.001, states=300)
+    assert "norm_exceeded" not in paper.failure_classes  # only the joint problem has the disk

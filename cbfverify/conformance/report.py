@@ -433,6 +433,9 @@ class ConformanceReport:
         if self.classification in ("safeguard-only", "noise-level", "systematic") and fc.get("extreme", 0):
             text += (f"; besides, {counted(fc['extreme'], 'failure')} at extreme magnitudes (a component outside "
                      "[1e-20, 1e20]), reported separately")
+        if fc.get("norm_exceeded", 0):
+            text += (f"; {fc['norm_exceeded']:,} of the failing outputs lie outside the disk ||u|| <= U_max of "
+                     "(17): a box or polygon in place of the norm bound?")
         return text
 
     def to_dict(self) -> dict[str, Any]:

@@ -419,6 +419,15 @@ def _classify(session: _Session, batches: Sequence[tuple[str, FloatArray, FloatA
     classes = {"extreme": int(extreme.sum()), "ordinary": int((~extreme).sum()), "safeguard": int(guard.sum()),
                "noise": int(noise.sum()), "rerun": len(pick), "pass_alone": int((~alone_fail).sum()),
                "pass_reordered": int((~reord_fail).sum())}
+    if session.problem.name == "joint" and session.problem.input_box is None:
+        # The joint problem (17) has the disk ||u|| <= U_max: failing outputs outside it (beyond the
+        # tolerance's rtol, and 2^-40 relative for rounding) point at a box or polygon in its place,
+        # the usual way a QP solver is given the norm bound (a review: only "a wrong formula").
+        got = np.vstack([gots[k][i] for k, i in fails])
+        with np.errstate(over="ignore", invalid="ignore"):
+            norm = np.hypot(got[:, 0], got[:, 1])
+        lim = session.prm.u_max * (1.0 + max(session.tol.rtol, 2.0**-40))
+        classes["norm_exceeded"] = int(np.count_nonzero(norm > lim))
     # Ordinary failures decide the class; extreme ones are reported beside it (failure_classes["extreme"]).
     ordn = ~extreme
     if classes["pass_alone"] or classes["pass_reordered"]:
