@@ -43,7 +43,7 @@ from cbfverify import _canary, _kernels, rounding
 from cbfverify.conformance.tolerance import Tolerance
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType
 from cbfverify.filters import safety_filter, saturate
-from cbfverify.multi import Obstacle
+from cbfverify.multi import _HI, _LO, Obstacle
 from cbfverify.params import FilterParams
 
 __all__ = ["CHECKS", "PROBLEMS", "Problem"]
@@ -109,7 +109,7 @@ class Problem:
                 raise InvalidArgument(f"input_box={self.input_box!r} must be two positive finite numbers")
             # The box's rows enter cbfverify.multi's solver (extra_b = -UX, -UY), whose domain is
             # [1e-60, 1e60]: said here, in the box's terms (a review saw "extra_a rows must be ...").
-            if not all(1e-60 <= x <= 1e60 for x in (ux, uy)):
+            if not all(_LO <= x <= _HI for x in (ux, uy)):
                 raise InvalidArgument(f"input_box={self.input_box!r} (--input-box) must lie in [1e-60, 1e60]: the "
                                       "box QP is solved by cbfverify.multi, whose domain that is")
             if self.name == "paper":

@@ -194,18 +194,14 @@ class RowResult:
         """Trials whose closed loop left float64.
 
         A mean intervention, active sum or the largest norm above ``limits.MAGNITUDE_LIMIT``, or
-        NaN (:func:`cbfverify.montecarlo.limits.check_finite_rows`).
+        NaN (:func:`cbfverify.montecarlo.limits.check_finite_rows`); :class:`RowSummary` adds the
+        chunks' counts.
         """
-        return _diverged(self)
+        fields = np.column_stack([np.asarray(getattr(self, f), dtype=np.float64) for f in (*MOMENT_FIELDS, "max_norm")])
+        from cbfverify.montecarlo.limits import MAGNITUDE_LIMIT  # here: limits imports scipy's integrators
 
-
-def _diverged(res: RowResult) -> int:
-    """:attr:`RowResult.diverged`, the count :class:`RowSummary` adds over its chunks."""
-    fields = np.column_stack([np.asarray(getattr(res, f), dtype=np.float64) for f in (*MOMENT_FIELDS, "max_norm")])
-    from cbfverify.montecarlo.limits import MAGNITUDE_LIMIT  # here: limits imports scipy's integrators
-
-    # "not <=": NaN counts too.
-    return int(np.count_nonzero(~(np.abs(fields) <= MAGNITUDE_LIMIT).all(axis=1)))
+        # "not <=": NaN counts too.
+        return int(np.count_nonzero(~(np.abs(fields) <= MAGNITUDE_LIMIT).all(axis=1)))
 
 
 def _run_row(trials: TrialSet, protocol: Protocol, row: Row, bar: Any = None) -> RowResult:
