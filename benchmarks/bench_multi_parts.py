@@ -1,9 +1,11 @@
-"""Where the several-obstacle fast path's time goes: ``fast_rows`` at each depth against ``multi_filter``.
+"""Where the several-obstacle fast path's time goes: its first stage at each depth, the rest, ``multi_filter``.
 
 A thin script over :func:`cbfverify.multi_bench.fast_path_parts` (the states of
-``benchmarks/bench_multi.py`` for the same K and seed): the kernel timed with its block phase
-alone, then with certificates 1 and 2, the search's first vertex step and the rest of the
-search, interleaved in one process, each part's cost the difference of two depths. Usage::
+``benchmarks/bench_multi.py`` for the same K and seed): the first stage
+(``cbfverify._multi_quick``) timed with its block phase alone, then with certificates 1 and 2
+and the first vertex step, then the whole fast path (``fast_rows`` on the rows the first stage
+leaves), ``multi_filter``, and ``fast_rows`` alone on every row (the baseline), interleaved in
+one process, each part's cost the difference of two entries. Usage::
 
     .venv/bin/python benchmarks/bench_multi_parts.py [--k 8] [--n 50000] [--repeat 7] [--json out.json]
 """

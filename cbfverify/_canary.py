@@ -1018,6 +1018,26 @@ def _fast_rows_calls() -> list[tuple[Any, ...]]:
     return calls
 
 
+def _quick_rows_calls() -> list[tuple[Any, ...]]:
+    # The first stage of the fast path (cbfverify._multi_quick): the states of _fast_rows_calls
+    # (two obstacles, one state outside the domain; the four-obstacle scene's, every certificate),
+    # every depth, and the broken certificate (check_w False) of the tests.
+    from cbfverify import multi
+
+    lam, u_max, _ox, _oy, _r, eps = _TABLE_I
+    p, v, t, centres, radii = _multi_inputs()
+    p4, v4, t4, c4, r4 = _four_scene()
+    calls = []
+    for (pp, vv, tt, cc, rr), check_w, depth in (((p, v, t, centres, radii), True, 2), ((p4, v4, t4, c4, r4), True, 2),
+                                                 ((p4, v4, t4, c4, r4), False, 2), ((p4, v4, t4, c4, r4), True, 1),
+                                                 ((p, v, t, centres, radii), True, 0)):
+        n, k = len(pp), len(rr)
+        calls.append((pp, vv, tt, cc, rr, lam, u_max, eps, multi._LO, multi._HI, multi._CERT_FACTOR,
+                      multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, depth, np.zeros((n, 2)), np.zeros(n),
+                      np.zeros((n, k), np.bool_), np.zeros(n, np.bool_)))
+    return calls
+
+
 def _fast_outputs(target_zero: bool) -> list[tuple[Any, ...]]:
     # fast_rows' own outputs, (p, v, t, centres, radii, u, bound, active, flag), on the
     # four-obstacle scene and the two-obstacle states of _fast_rows_calls (t saturated, or 0 for
@@ -1197,6 +1217,7 @@ ENTRY_POINTS: dict[str, tuple[str, str, Callable[[], list[tuple[Any, ...]]]]] = 
     "multi.single_rows": ("cbfverify._multi_kernels", "single_rows", _single_rows_calls),
     "multi.single_fast": ("cbfverify._multi_kernels", "single_fast", _single_fast_calls),
     "multi.fast_rows": ("cbfverify._multi_fast", "fast_rows", _fast_rows_calls),
+    "multi.quick_rows": ("cbfverify._multi_quick", "quick_rows", _quick_rows_calls),
     "multi.disk_rows": ("cbfverify._multi_disk", "disk_rows", _disk_rows_calls),
     "multi.feasible_rows": ("cbfverify._multi_disk", "feasible_rows", _feasible_rows_calls),
     "multi.saturate_flat": ("cbfverify._multi_kernels", "saturate_flat", _saturate_flat_calls),
@@ -1214,7 +1235,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "intersample.min_h": ("intersample.min_batch", "intersample.sign_unsure"),
     "intersample.enclose": ("intersample.enclose_batch",),
     "multi.rows": ("multi.multi_rows", "multi.single_rows", "multi.single_fast", "multi.saturate_flat"),
-    "multi.fast": ("multi.fast_rows", "multi.disk_rows", "multi.feasible_rows"),
+    "multi.fast": ("multi.quick_rows", "multi.fast_rows", "multi.disk_rows", "multi.feasible_rows"),
     "multi.select": ("multi.select_kernel",),
     "conformance": ("conformance.bounds_batch",),
     "sweeps.theorem": ("sweeps.thm_kernel",),

@@ -238,16 +238,12 @@ def _proj(L, j, q, tx, ty, gb, uu):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def _vertex(L, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
-    """Vertex of lines ``i1 < j1``: (x, y, rho, ok), ``ok`` = valid, not unsure, finite (``multi_rows`` verbatim)."""
-    axi = _at(L, i1, _AX, q)
-    ayi = _at(L, i1, _AY, q)
-    bi = _at(L, i1, _B, q)
-    axk = _at(L, j1, _AX, q)
-    ayk = _at(L, j1, _AY, q)
-    bk = _at(L, j1, _B, q)
-    gi = _at(L, i1, _G, q) == 1.0
-    gk = _at(L, j1, _G, q) == 1.0
+def _vertex_lines(axi, ayi, bi, bsi, nai, gi, axk, ayk, bk, bsk, nak, gk, gb, uu):  # type: ignore[no-untyped-def]
+    """Vertex of lines ``i < k`` from their data (A, b, scale, norm, guarded): (x, y, rho, ok), ``multi_rows`` verbatim.
+
+    ``ok`` = valid, not unsure, finite. The one formula of :func:`_vertex` and of
+    :mod:`cbfverify._multi_quick`'s vertex step.
+    """
     det = axi * ayk - ayi * axk
     dd = det if det != 0 else 1.0
     vxx = (bi * ayk - bk * ayi) / dd
@@ -257,16 +253,24 @@ def _vertex(L, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
     okv = gi and gk and (adet > 0)
     a1i = abs(axi) + abs(ayi)
     a1k = abs(axk) + abs(ayk)
-    sni = _at(L, i1, _NA, q) if gi else 1.0
-    snk = _at(L, j1, _NA, q) if gk else 1.0
-    sv = (gb * _at(L, i1, _BS, q) + 4 * uu * a1i * (abs(vxx) + abs(vyy))) / sni
-    sw = (gb * _at(L, j1, _BS, q) + 4 * uu * a1k * (abs(vxx) + abs(vyy))) / snk
+    sni = nai if gi else 1.0
+    snk = nak if gk else 1.0
+    sv = (gb * bsi + 4 * uu * a1i * (abs(vxx) + abs(vyy))) / sni
+    sw = (gb * bsk + 4 * uu * a1k * (abs(vxx) + abs(vyy))) / snk
     ad = adet if adet > 0 else 1.0
     sin_inv = sni * snk / ad
     rho = (sv + sw) * sin_inv + 8 * uu * (abs(bi) * a1k + abs(bk) * a1i) / ad
     unsure = gi and gk and (adet <= det_err)
     ok = okv and not unsure and math.isfinite(vxx) and math.isfinite(vyy) and math.isfinite(rho)
     return vxx, vyy, rho, ok
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _vertex(L, i1, j1, q, gb, uu):  # type: ignore[no-untyped-def]
+    """Vertex of lines ``i1 < j1``: (x, y, rho, ok), ``ok`` = valid, not unsure, finite (``multi_rows`` verbatim)."""
+    return _vertex_lines(_at(L, i1, _AX, q), _at(L, i1, _AY, q), _at(L, i1, _B, q), _at(L, i1, _BS, q),
+                         _at(L, i1, _NA, q), _at(L, i1, _G, q) == 1.0, _at(L, j1, _AX, q), _at(L, j1, _AY, q),
+                         _at(L, j1, _B, q), _at(L, j1, _BS, q), _at(L, j1, _NA, q), _at(L, j1, _G, q) == 1.0, gb, uu)
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
@@ -554,6 +558,52 @@ def _wstate(S, q):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy")
+def scene_domain(centres, radii, lam, u_max, lo, hi):  # type: ignore[no-untyped-def]
+    """The scene's part of :func:`fast_rows`' domain test: (par_ok, max |c_x|, max |c_y|, r_max^2, hi / 2, B's bound).
+
+    ``par_ok``: ``lam``, ``u_max`` and every radius in [lo, hi], every centre component 0 or of
+    magnitude in [2^-100, hi / 2], and lam^2 r_min^2 clear of lo^2 (fast_rows' docstring); the rest
+    are the per-state test's constants (:func:`in_domain`).
+    """
+    k = radii.shape[0]
+    par_ok = (lo <= lam <= hi) and (lo <= u_max <= hi)
+    cxm = 0.0
+    cym = 0.0
+    rmin = np.inf
+    rmax = 0.0
+    for j in range(k):
+        par_ok = par_ok and (lo <= radii[j] <= hi)
+        par_ok = par_ok and _mag(centres[j, 0], _PMIN, 0.5 * hi) and _mag(centres[j, 1], _PMIN, 0.5 * hi)
+        cxm = max(cxm, abs(centres[j, 0]))
+        cym = max(cym, abs(centres[j, 1]))
+        rmin = min(rmin, radii[j])
+        rmax = max(rmax, radii[j])
+    lo2 = lo * lo
+    hi2 = hi * hi
+    # Every B_j >= lam^2 r_j^2 (its third term), so the lower bound of the domain holds for all
+    # states where lam^2 r_min^2 clears lo^2 with room for B_j's roundings.
+    par_ok = par_ok and (lam * lam * (rmin * rmin)) * (1 - 2.0**-40) >= lo2
+    return par_ok, cxm, cym, rmax * rmax, 0.5 * hi, hi2 * (1 - 2.0**-40)
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def in_domain(px, py, vx, vy, par_ok, lam, lo, hi, cxm, cym, rm2, ph, bmax):  # type: ignore[no-untyped-def]
+    """The per-state part of :func:`fast_rows`' domain test (its docstring), with :func:`scene_domain`'s constants.
+
+    p's components 0 or in [2^-100, hi / 2], v's in {0} U [lo, hi], and an upper bound of every
+    B_j within hi^2 (``bup``: B with |d_x| <= |p_x| + max |c_x|, the same in y, and r_max), as
+    ``&`` of selects (no branch: the loop that calls it vectorises).
+    """
+    avx = abs(vx)
+    avy = abs(vy)
+    ex = abs(px) + cxm
+    ey = abs(py) + cym
+    bup = 2 * (avx * avx + avy * avy) + 4 * lam * (ex * avx + ey * avy) + lam * lam * (ex * ex + ey * ey + rm2)
+    return (par_ok & _mag(px, _PMIN, ph) & _mag(py, _PMIN, ph) & _mag(vx, lo, hi) & _mag(vy, lo, hi)
+            & (bup <= bmax))
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax):  # type: ignore[no-untyped-def]
     """The block phase of :func:`fast_rows`: per-line data, t's signs and w_{j*}'s test for ``nb`` states.
 
@@ -568,19 +618,8 @@ def _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm
         # The domain (in_range), sufficiently and per state (fast_rows' docstring):
         # p's components 0 or in [2^-100, hi / 2], v's in {0} U [lo, hi], and an upper bound of
         # every B_j within hi^2; the scene's part (centres, radii, lam) is par_ok.
-        px = S[_PX * B + q]
-        py = S[_PY * B + q]
-        vx = S[_VX * B + q]
-        vy = S[_VY * B + q]
-        apx = abs(px)
-        apy = abs(py)
-        avx = abs(vx)
-        avy = abs(vy)
-        ex = apx + cxm
-        ey = apy + cym
-        bup = 2 * (avx * avx + avy * avy) + 4 * lam * (ex * avx + ey * avy) + lam * lam * (ex * ex + ey * ey + rm2)
-        okq = (par_ok & _mag(px, _PMIN, ph) & _mag(py, _PMIN, ph) & _mag(vx, lo, hi) & _mag(vy, lo, hi)
-               & (bup <= bmax))
+        okq = in_domain(S[_PX * B + q], S[_PY * B + q], S[_VX * B + q], S[_VY * B + q], par_ok, lam, lo, hi, cxm, cym,
+                        rm2, ph, bmax)
         S[_OK * B + q] = 1.0 if okq else 0.0
         S[_TOK * B + q] = 1.0
         S[_JST * B + q] = -1.0
@@ -718,26 +757,7 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
         rad[j] = radii[jj]
         val[j] = eps if j < k else np.inf
     W = np.empty((4, k))
-    par_ok = (lo <= lam <= hi) and (lo <= u_max <= hi)
-    cxm = 0.0
-    cym = 0.0
-    rmin = np.inf
-    rmax = 0.0
-    for j in range(k):
-        par_ok = par_ok and (lo <= radii[j] <= hi)
-        par_ok = par_ok and _mag(centres[j, 0], _PMIN, 0.5 * hi) and _mag(centres[j, 1], _PMIN, 0.5 * hi)
-        cxm = max(cxm, abs(centres[j, 0]))
-        cym = max(cym, abs(centres[j, 1]))
-        rmin = min(rmin, radii[j])
-        rmax = max(rmax, radii[j])
-    lo2 = lo * lo
-    hi2 = hi * hi
-    # Every B_j >= lam^2 r_j^2 (its third term), so the lower bound of the domain holds for all
-    # states where lam^2 r_min^2 clears lo^2 with room for B_j's roundings.
-    par_ok = par_ok and (lam * lam * (rmin * rmin)) * (1 - 2.0**-40) >= lo2
-    rm2 = rmax * rmax
-    ph = 0.5 * hi
-    bmax = hi2 * (1 - 2.0**-40)
+    par_ok, cxm, cym, rm2, ph, bmax = scene_domain(centres, radii, lam, u_max, lo, hi)
     count = 0
     uf = u_out.reshape(2 * n)  # u_out's rows, flat (a loop storing u_out[i, 0], u_out[i, 1] stays scalar)
     for s0 in range(0, n, B):
@@ -860,11 +880,13 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
 def fallback_fraction(p: NDArray[np.float64], v: NDArray[np.float64], u_nom: NDArray[np.float64],
                       centres: NDArray[np.float64], radii: NDArray[np.float64], lam: float, u_max: float, eps: float,
                       depth: int = DEPTH_FULL) -> float:
-    """The fraction of rows :func:`fast_rows` flags (sent to ``multi_rows``) for these states and obstacles.
+    """The fraction of rows the fast path flags (sent to ``multi_rows``) for these states and obstacles.
 
-    ``p, v, u_nom`` are ``(n, 2)``, ``u_nom`` unsaturated; the obstacles deduplicated, K >= 2.
-    What ``benchmarks/bench_multi.py`` reports as the fast path's fallback fraction; with a lower
-    ``depth`` (:func:`fast_rows`), the fraction left after that part.
+    The fast path of :func:`cbfverify.multi._fast_rows`: :mod:`cbfverify._multi_quick`'s first
+    stage, then :func:`fast_rows` on the rows it leaves. ``p, v, u_nom`` are ``(n, 2)``, ``u_nom``
+    unsaturated; the obstacles deduplicated, K >= 2. What ``benchmarks/bench_multi.py`` reports
+    as the fast path's fallback fraction; with a lower ``depth`` (:func:`fast_rows`'s, on the rows
+    the first stage leaves), the fraction left after that part.
     """
     from cbfverify import multi
     from cbfverify.filters import saturate

@@ -126,7 +126,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cbfverify import _canary, _multi_disk, _multi_fast, _multi_kernels, formulas
+from cbfverify import _canary, _multi_disk, _multi_fast, _multi_kernels, _multi_quick, formulas
 from cbfverify._arrays import _short, broadcast_vectors, real_array
 from cbfverify._kernels import needs_strict
 from cbfverify.errors import InvalidArgument, InvalidParameter, InvalidType, NonFiniteInput, VerificationError
@@ -1426,19 +1426,46 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Obstac
     return _multi_filter_impl(p, v, u_nom, obstacles, params, norm_bound=norm_bound, fast=True)
 
 
+#: The fast path's first stage (:mod:`cbfverify._multi_quick`) runs from this K up, where it pays
+#: for itself: it settles the same rows with the same bits as ``fast_rows`` (tests/test_multi_quick.py),
+#: so the choice changes only the time. ``benchmarks/bench_multi_parts.py --k K`` prints the two
+#: stages' time over ``fast_rows`` alone; on the bench states it measured 1.01-1.05x at K = 2-5,
+#: 0.97-0.99x at 6, 0.93-0.96x at 8 and 0.83-0.85x at 12 and 16 (two rounds, one process each K).
+_QUICK_MIN_K = 6
+
+
 def _fast_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
                prm: FilterParams, uo: FloatArray, bnd: FloatArray, active: BoolArray, flag: BoolArray, *,
-               check_w: bool = True, depth: int = _multi_fast.DEPTH_FULL) -> int:
-    """:func:`cbfverify._multi_fast.fast_rows` with this module's constants: the one place its argument list is spelled.
+               check_w: bool = True, depth: int = _multi_fast.DEPTH_FULL, quick: bool | None = None) -> int:
+    """The certified fast path of K >= 2: :func:`cbfverify._multi_quick.quick_rows`, then ``fast_rows`` on rows it left.
 
-    ``pf, vf, tf`` ``(n, 2)`` C-contiguous float64 (``tf`` saturated), the obstacles deduplicated
-    (K >= 2); fills ``uo`` ``(n, 2)``, ``bnd`` ``(n,)``, ``active`` ``(n, K)`` and ``flag`` ``(n,)``
-    and returns the number of flagged rows. ``check_w`` and ``depth`` as ``fast_rows`` has them
-    (the tests' broken certificate, the parts bench).
+    The one place the kernels' argument list is spelled. ``pf, vf, tf`` ``(n, 2)`` C-contiguous
+    float64 (``tf`` saturated), the obstacles deduplicated (K >= 2); fills ``uo`` ``(n, 2)``,
+    ``bnd`` ``(n,)``, ``active`` ``(n, K)`` and ``flag`` ``(n,)`` and returns the number of rows
+    flagged (left to ``multi_rows``). ``check_w`` and ``depth`` as
+    :func:`cbfverify._multi_fast.fast_rows` has them (the tests' broken certificate, the parts
+    bench; ``check_w`` also reaches ``quick_rows``); ``quick`` True or False runs the first
+    stage or not (the tests, the parts bench), None (the library's calls) from
+    :data:`_QUICK_MIN_K` obstacles up.
     """
     _canary.ensure("multi.fast")
-    return int(_multi_fast.fast_rows(pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR,
-                                     _EXACT_REL, _GAMMA_B, _U, check_w, int(depth), uo, bnd, active, flag))
+    args = (prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, check_w)
+    if quick is None:
+        quick = len(radii) >= _QUICK_MIN_K
+    if not quick:
+        return int(_multi_fast.fast_rows(pf, vf, tf, centres, radii, *args, int(depth), uo, bnd, active, flag))
+    nq = int(_multi_quick.quick_rows(pf, vf, tf, centres, radii, *args, _multi_quick.DEPTH_FULL, uo, bnd, active,
+                                     flag))
+    if nq == 0:
+        return 0
+    # The rows quick_rows left, gathered (in order), through fast_rows, and back.
+    idx = np.flatnonzero(flag)
+    m, k = len(idx), len(radii)
+    uo_s, bnd_s, act_s, flag_s = np.empty((m, 2)), np.empty(m), np.empty((m, k), bool), np.empty(m, bool)
+    nf = int(_multi_fast.fast_rows(pf[idx], vf[idx], tf[idx], centres, radii, *args, int(depth), uo_s, bnd_s, act_s,
+                                   flag_s))
+    uo[idx], bnd[idx], active[idx], flag[idx] = uo_s, bnd_s, act_s, flag_s
+    return nf
 
 
 def _disk_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,

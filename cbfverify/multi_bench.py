@@ -316,24 +316,30 @@ def _fallback(p: FloatArray, v: FloatArray, u: FloatArray, obstacles: Sequence[O
     return _multi_fast.fallback_fraction(p, v, u, centres, radii, prm.lam, prm.u_max, prm.eps)
 
 
-#: The parts of the K >= 2 fast path that ``fast_rows``' depths add, in order (:func:`fast_path_parts`).
-PARTS: tuple[str, ...] = ("block phase (per-line data, t's and w_{j*}'s tests)", "certificates 1 and 2, their outputs",
-                          "the search's first vertex step", "the rest of the search (dual steps, certificate 4)")
+#: The parts of the K >= 2 fast path, in order (:func:`fast_path_parts`): the first stage
+#: (:mod:`cbfverify._multi_quick`) at its depths 0-2, then ``fast_rows`` on the rows it leaves.
+PARTS: tuple[str, ...] = ("first stage: block phase (residuals at t and w_{j*})", "first stage: certificates 1 and 2",
+                          "first stage: the first vertex step",
+                          "fast_rows on the rows left (its search: dual steps, certificate 4)")
 
 
 def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int = 0,
                     params: FilterParams | None = None) -> dict[str, Any]:
-    """Where the K >= 2 fast path's time goes: ``fast_rows`` at each depth, and ``multi_filter``, in one process.
+    """Where the K >= 2 fast path's time goes: the first stage at each depth, the whole, ``multi_filter``; one process.
 
-    The states of :func:`multi_bench` for this K (the same seed). ``fast_rows``
-    (:mod:`cbfverify._multi_fast`) is timed at every ``depth`` (0: the block phase alone, every
-    row flagged; 1: with certificates 1 and 2; 2: with the search's first vertex step; 3: the
-    full fast path), interleaved with ``multi_filter`` (the kernel and the Python, saturation and
-    fallback around it), best of ``repeat`` rounds. The difference of two depths is the cost of
-    the part the higher one adds (:data:`PARTS`), per state of the batch; ``flagged_fraction`` is
-    the fraction of rows a depth leaves to ``multi_rows``.
+    The states of :func:`multi_bench` for this K (the same seed). The first stage
+    (:func:`cbfverify._multi_quick.quick_rows`) is timed at its depths (0: the block phase
+    alone, every row flagged; 1: with certificates 1 and 2; 2: with the first vertex step), then
+    the whole fast path (:func:`cbfverify.multi._fast_rows`: the first stage, then
+    :func:`cbfverify._multi_fast.fast_rows` on the rows it flags), interleaved with
+    ``multi_filter`` (the kernels and the Python, saturation and fallback around them) and with
+    ``fast_rows`` alone on every row (``fast_rows_alone_ns``: the fast path without the first
+    stage, the baseline of its gain), best of ``repeat`` rounds. The difference of two entries
+    is the cost of the part the later one adds (:data:`PARTS`), per state of the batch;
+    ``flagged_fraction`` is the fraction of rows an entry leaves (to ``fast_rows``, for the first
+    three; to ``multi_rows``, for the last).
     """
-    from cbfverify import _multi_fast
+    from cbfverify import _multi_quick
     from cbfverify.checks.multi import random_scene
 
     prm = resolve_params(params)
@@ -347,31 +353,45 @@ def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int =
     kk = len(radii)
     out = (np.empty((n, 2)), np.empty(n), np.empty((n, kk), bool), np.empty(n, bool))
     flagged: dict[int, int] = {}
+    full = len(PARTS) - 1
 
     def at(depth: int) -> Callable[[], None]:
         def run() -> None:
-            flagged[depth] = multi._fast_rows(pf, vf, tf, centres, radii, prm, *out, depth=depth)
+            if depth == full:
+                flagged[depth] = multi._fast_rows(pf, vf, tf, centres, radii, prm, *out, quick=True)
+            else:
+                flagged[depth] = int(_multi_quick.quick_rows(
+                    pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI, multi._CERT_FACTOR,
+                    multi._EXACT_REL, multi._GAMMA_B, multi._U, True, depth, *out))
         return run
 
-    depths = range(_multi_fast.DEPTH_FULL + 1)
-    times = interleaved_best([*(at(d) for d in depths), lambda: multi_filter(p, v, u, obstacles, prm)], repeat)
+    def alone() -> None:
+        multi._fast_rows(pf, vf, tf, centres, radii, prm, *out, quick=False)
+
+    depths = range(len(PARTS))
+    times = interleaved_best([*(at(d) for d in depths), alone, lambda: multi_filter(p, v, u, obstacles, prm)],
+                             repeat)
     return {"K": k, "n": n, "seed": seed, "repeat": repeat, "multi_filter_ns": times[-1] / n * 1e9,
+            "fast_rows_alone_ns": times[-2] / n * 1e9,
             "depths": [{"depth": d, "part": PARTS[d], "ns": times[d] / n * 1e9, "flagged_fraction": flagged[d] / n}
                        for d in depths]}
 
 
 def fast_path_parts_table(parts: dict[str, Any]) -> str:
-    """Text table of :func:`fast_path_parts`: each depth's time, the part it adds, the rows it leaves."""
+    """Text table of :func:`fast_path_parts`: each entry's time, the part it adds, the rows it leaves."""
     lines = [f"K = {parts['K']}, {parts['n']:,} states (seed {parts['seed']}), best of {parts['repeat']}; ns per "
              "state of the batch",
-             f"{'depth':>5s} {'fast_rows':>10s} {'part adds':>10s} {'rows left':>10s}  part"]
+             f"{'depth':>5s} {'kernels':>10s} {'part adds':>10s} {'rows left':>10s}  part"]
     prev = 0.0
     for r in parts["depths"]:
         lines.append(f"{r['depth']:5d} {r['ns']:10.1f} {r['ns'] - prev:10.1f} {100 * r['flagged_fraction']:9.2f}%  "
                      f"{r['part']}")
         prev = r["ns"]
-    lines.append(f"multi_filter {parts['multi_filter_ns']:.1f} (the kernel at depth 3 plus "
+    lines.append(f"multi_filter {parts['multi_filter_ns']:.1f} (the whole fast path plus "
                  f"{parts['multi_filter_ns'] - prev:.1f}: Python, saturation, the fallback rows)")
+    alone = parts["fast_rows_alone_ns"]
+    lines.append(f"fast_rows alone on every row (no first stage) {alone:.1f}: the fast path takes "
+                 f"{prev / alone:.2f}x its time")
     return "\n".join(lines)
 
 

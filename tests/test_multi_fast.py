@@ -36,15 +36,15 @@ def _bits(a: Any, b: Any) -> bool:
 
 
 def fast_flags(p: Any, v: Any, u: Any, obs: list[Obstacle], prm: FilterParams, check_w: bool = True,
-               depth: int = _multi_fast.DEPTH_FULL) -> tuple[Any, ...]:
-    """The fast kernel on the deduplicated obstacles: (flag, u, bound, active) per row."""
+               depth: int = _multi_fast.DEPTH_FULL, quick: bool = True) -> tuple[Any, ...]:
+    """The fast path on the deduplicated obstacles: (flag, u, bound, active) a row (``quick=False``: fast_rows only)."""
     cen, rad = multi._check_obstacles(obs)
     cen, rad, _ = multi._dedupe(cen, rad)
     p, v = np.ascontiguousarray(p), np.ascontiguousarray(v)
     t = np.ascontiguousarray(saturate(u, prm.u_max))
     n, k = len(p), len(rad)
     uo, bnd, act, flag = np.empty((n, 2)), np.empty(n), np.empty((n, k), bool), np.empty(n, bool)
-    cnt = multi._fast_rows(p, v, t, cen, rad, prm, uo, bnd, act, flag, check_w=check_w, depth=depth)
+    cnt = multi._fast_rows(p, v, t, cen, rad, prm, uo, bnd, act, flag, check_w=check_w, depth=depth, quick=quick)
     assert cnt == int(flag.sum())
     return flag, uo, bnd, act
 
@@ -224,8 +224,8 @@ def test_kernel_without_the_projection_test_is_wrong_on_a_random_row() -> None:
     i = 1909
     q = ref_qp(p[i], v[i], saturate(u, prm.u_max)[i], obs, prm)
     assert q is not None
-    good = fast_flags(p[i:i + 1], v[i:i + 1], u[i:i + 1], obs, prm, True)
-    broken = fast_flags(p[i:i + 1], v[i:i + 1], u[i:i + 1], obs, prm, False)
+    good = fast_flags(p[i:i + 1], v[i:i + 1], u[i:i + 1], obs, prm, True, quick=False)
+    broken = fast_flags(p[i:i + 1], v[i:i + 1], u[i:i + 1], obs, prm, False, quick=False)
     assert not good[0][0] and not broken[0][0]
     assert _exact_dist(good[1][0, 0], good[1][0, 1], q) <= good[2][0]
     assert _exact_dist(broken[1][0, 0], broken[1][0, 1], q) > 1e3 * broken[2][0]
@@ -247,14 +247,14 @@ def test_every_depth_is_a_correct_fast_path_and_the_parts_bench_counts_it() -> N
     # lower depth is settled with the same bits at the full depth, the flagged counts fall with
     # depth, and each depth reaches rows the one below does not (block, certificates 1 and 2,
     # first vertex, search), on a seeded K = 8 scene.
-    from cbfverify.multi_bench import fast_path_parts
+    from cbfverify.multi_bench import PARTS, fast_path_parts
 
     prm = FilterParams()
     obs, p, v, u = mcheck.random_scene(np.random.default_rng([2, 8, 6]), 8, 4000, prm)
-    full = fast_flags(p, v, u, obs, prm)
+    full = fast_flags(p, v, u, obs, prm, quick=False)
     counts = []
     for depth in range(_multi_fast.DEPTH_FULL + 1):
-        got = fast_flags(p, v, u, obs, prm, True, depth)
+        got = fast_flags(p, v, u, obs, prm, True, depth, quick=False)
         kept = ~got[0]
         assert not (kept & full[0]).any()
         for a, b in zip(got[1:], full[1:], strict=True):
@@ -262,7 +262,7 @@ def test_every_depth_is_a_correct_fast_path_and_the_parts_bench_counts_it() -> N
         counts.append(int(got[0].sum()))
     assert counts[0] == len(p) and counts[0] > counts[1] > counts[2] > counts[3]
     parts = fast_path_parts(8, n=4000, repeat=1, seed=0)
-    assert [r["depth"] for r in parts["depths"]] == list(range(_multi_fast.DEPTH_FULL + 1))
+    assert [r["depth"] for r in parts["depths"]] == list(range(len(PARTS)))
     fr = [r["flagged_fraction"] for r in parts["depths"]]
     assert fr[0] == 1.0 and fr == sorted(fr, reverse=True) and all(r["ns"] > 0 for r in parts["depths"])
 
