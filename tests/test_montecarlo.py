@@ -7,6 +7,7 @@ import dataclasses
 import functools
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -760,6 +761,17 @@ def test_attribution_cost_bound_is_the_stiff_step_count() -> None:
     limits.check_protocol(mc.Protocol(params=FilterParams(lam=1e6)), attribution=False)
     with pytest.raises(InvalidArgument, match="--no-attribution"):
         limits.check_protocol(mc.Protocol(params=FilterParams(lam=1e6)), attribution=True)
+    # The limits check_protocol names (and cbfverify sweep --help prints) are its own boundary: a
+    # lam 1e-9 relative below passes, 1e-9 above is refused, the refusal names the limit; the whole
+    # seconds on either side of the horizon's limit (dt = 1 s, so that the steps are whole).
+    lam_max = limits.attribution_lam_limit(prot.horizon)
+    limits.check_protocol(mc.Protocol(params=FilterParams(lam=lam_max * (1 - 1e-9))), attribution=True)
+    with pytest.raises(InvalidArgument, match=re.escape(f"lam <= {lam_max:.3g} at this horizon")):
+        limits.check_protocol(mc.Protocol(params=FilterParams(lam=lam_max * (1 + 1e-9))), attribution=True)
+    t_max = limits.attribution_horizon_limit(1.0)
+    limits.check_protocol(mc.Protocol(horizon=float(math.floor(t_max)), dt=1.0), attribution=True)
+    with pytest.raises(InvalidArgument, match="--no-attribution"):
+        limits.check_protocol(mc.Protocol(horizon=float(math.ceil(t_max)), dt=1.0), attribution=True)
 
 
 def test_the_velocity_term_of_b_is_bounded_up_front() -> None:

@@ -452,6 +452,11 @@ def test_the_bounds_on_trials_and_states_are_stated_and_values_printed_exactly(t
     text = " ".join(capsys.readouterr().out.split())
     assert "2 to 1,000,000,000" in text and "2 to 10,000,000,000" in text
     assert f"at most {sweep.MAX_RUN_CHUNKS:,} chunks" in text
+    # The attribution's limits are computed (montecarlo.limits), not written into the help.
+    from cbfverify.montecarlo import limits
+
+    assert f"at most {limits.attribution_lam_limit(sweep.HORIZON):,.0f} at the default horizon" in text
+    assert f"at lam 1, at most {limits.attribution_horizon_limit(1.0):,.0f} s" in text
     # the whole run is capped: four points of 10^9 trials are 16 million chunks, refused before the work
     monkeypatch.setattr(sweep, "run_sweep", _no_run)
     with _deadline(60):

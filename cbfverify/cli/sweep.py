@@ -10,6 +10,7 @@ from cbfverify import sweep
 from cbfverify.cli._common import finite_float, nonneg_int, path_text, whole_number
 from cbfverify.cli._distributed import add_distributed_options, check_distributed_options, executor_from, report_reuse
 from cbfverify.errors import InvalidArgument
+from cbfverify.montecarlo.limits import attribution_horizon_limit, attribution_lam_limit
 from cbfverify.montecarlo.protocol import MAX_STEPS, MAX_TRIALS
 from cbfverify.output import check_output_dir, discard_empty_dir
 from cbfverify.progress import Progress
@@ -38,8 +39,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         "is created and the run starts), 3 on an internal error, 130 when interrupted (Ctrl-C, SIGTERM).",
     )
     g = p.add_argument_group("the grid (lists of values; Table I when omitted)")
-    limits = {"lam": "; each within the failure attribution's budget, as montecarlo's (about 1.7e4 at the "
-              "default horizon, docs/montecarlo.md)",
+    limits = {"lam": "; each within the failure attribution's budget, as montecarlo's (at most "
+              f"{attribution_lam_limit(sweep.HORIZON):,.0f} at the default horizon, docs/montecarlo.md)",
               "dt": f"; horizon/dt whole, at most {MAX_STEPS:,} steps",
               "obstacle_radius": f"; each at least {sweep.MIN_OBSTACLE_RADIUS:g} m (below it the grazing states' h "
               f"underflows) and at most {sweep.MAX_OBSTACLE_RADIUS:g} m, the half-width of the sampled position box"}
@@ -50,7 +51,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--horizon", type=finite_float, default=sweep.HORIZON,
                    help=f"Monte Carlo horizon [s] of every grid point, not swept (default {sweep.HORIZON:g}); "
                    f"every --dt must divide it into at most {MAX_STEPS:,} steps, and with every --lam it must "
-                   "stay within the failure attribution's budget, as montecarlo's (at lam 1, about 4,000 s)")
+                   "stay within the failure attribution's budget, as montecarlo's (at lam 1, at most "
+                   f"{attribution_horizon_limit(1.0):,.0f} s)")
     p.add_argument("--trials", type=_at_least_two, default=1000,
                    help=f"Monte Carlo trials per grid point, 2 to {MAX_TRIALS:,} (default 1000)")
     p.add_argument("--states", type=_at_least_two, default=20_000,

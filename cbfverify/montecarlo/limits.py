@@ -49,8 +49,9 @@ from cbfverify.montecarlo.protocol import Protocol
 from cbfverify.multi import _check_params_domain
 from cbfverify.scene import Scene
 
-__all__ = ["CONTINUOUS_NFEV_BUDGET", "MAGNITUDE_LIMIT", "STIFF_RHO", "check_field_protocol", "check_finite_rows",
-           "check_protocol", "continuous_cost", "start_magnitude"]
+__all__ = ["CONTINUOUS_NFEV_BUDGET", "MAGNITUDE_LIMIT", "STIFF_RHO", "attribution_horizon_limit",
+           "attribution_lam_limit", "check_field_protocol", "check_finite_rows", "check_protocol", "continuous_cost",
+           "start_magnitude"]
 
 #: The largest magnitude of a first-step quantity, or of a row's norm or intervention after the run:
 #: DBL_MAX^(1/4) / 2^8 (~4.5e74), so that 4 M^4 (a squared variance) <= DBL_MAX / 2^30 (MAX_TRIALS < 2^30).
@@ -72,6 +73,25 @@ def continuous_cost(protocol: Protocol) -> float:
     """
     t = protocol.horizon
     return _STAGES * (t / IVP_OPTIONS["max_step"] + protocol.params.lam * t / STIFF_RHO)
+
+
+def attribution_lam_limit(horizon: float) -> float:
+    r"""The largest :math:`\lambda` whose :func:`continuous_cost` at ``horizon`` [s] is within the budget.
+
+    :math:`(B / 12 - T / \text{max\_step})\,\rho / T` with :math:`B` = :data:`CONTINUOUS_NFEV_BUDGET`
+    (0 where even :math:`\lambda = 0` exceeds it): the bound :func:`check_protocol` names when it
+    refuses, and the one ``cbfverify sweep --help`` prints.
+    """
+    return max((CONTINUOUS_NFEV_BUDGET / _STAGES - horizon / IVP_OPTIONS["max_step"]) * STIFF_RHO / horizon, 0.0)
+
+
+def attribution_horizon_limit(lam: float) -> float:
+    r"""The longest horizon [s] whose :func:`continuous_cost` at ``lam`` is within the budget.
+
+    :math:`(B / 12) / (1 / \text{max\_step} + \lambda / \rho)`, :func:`attribution_lam_limit`
+    solved for :math:`T`.
+    """
+    return CONTINUOUS_NFEV_BUDGET / _STAGES / (1 / IVP_OPTIONS["max_step"] + lam / STIFF_RHO)
 
 
 def start_magnitude(protocol: Protocol, obstacle: tuple[tuple[float, float], float] | None = None
@@ -151,12 +171,11 @@ def check_protocol(protocol: Protocol, *, attribution: bool, remedy: str = _ATTR
     if attribution:
         cost = continuous_cost(protocol)
         if not cost <= CONTINUOUS_NFEV_BUDGET:
-            lam_max = (CONTINUOUS_NFEV_BUDGET / _STAGES - protocol.horizon / IVP_OPTIONS["max_step"]) \
-                * STIFF_RHO / protocol.horizon
+            lam_max = attribution_lam_limit(protocol.horizon)
             raise InvalidArgument(
                 f"lam={prm.lam:g} with horizon={protocol.horizon:g} s: the failure attribution's continuous-time "
                 f"reference (explicit DOP853, stiff at large lam) may need {cost:.3g} evaluations per collision, "
-                f"above its budget of {CONTINUOUS_NFEV_BUDGET:,} (lam <= {max(lam_max, 0.0):.3g} at this "
+                f"above its budget of {CONTINUOUS_NFEV_BUDGET:,} (lam <= {lam_max:.3g} at this "
                 f"horizon); {remedy} (docs/montecarlo.md)")
 
 
