@@ -100,8 +100,10 @@ fast path (:func:`_single_fast`: saturation inside the kernel, no separate input
 back to the general path for any row it cannot settle. Two or more obstacles without the disk
 first take the KKT-certified fast path of :mod:`cbfverify._multi_fast` (a few O(K) steps of a
 dual active-set search per state, kept only where a certificate proves the candidate is the
-minimiser; its proof is that module's docstring), and the rows it cannot certify go to
-``multi_rows`` and then, as before, to the exact selection (:func:`_fast_then_rows`). With the
+minimiser; its proof is that module's docstring; from :data:`_QUICK_MIN_K` obstacles up, its
+first certificates are first tried by the cheaper residuals of :mod:`cbfverify._multi_quick`, the
+same rows with the same bits), and the rows it cannot certify go to ``multi_rows`` and then,
+as before, to the exact selection (:func:`_fast_then_rows`). With the
 disk the same fast path runs on the half-plane problem (a relaxation of the disk problem) and
 :mod:`cbfverify._multi_disk` keeps its answer where it is provably the disk problem's too (inside
 the disk, the saturated command on its circle, a line-circle point, or a set that one line
