@@ -87,8 +87,14 @@ In the domain of :func:`cbfverify._multi_fast.fast_rows` (the same test,
 
 Every other row is flagged (its outputs meaningless), as is every row outside the domain.
 
-Two of these tests rarely decide anything, and are kept for the agreement with ``fast_rows``
-(the same rows, the same bits): with :math:`j^\ast` the farthest violated line, :math:`w_m` can
+Where both kernels settle a row by the same certificate they give it the same bits (the same
+formulas); on random scenes they settle the same rows (``tests/test_multi_quick.py``). They need
+not elsewhere: where two lines tie for :math:`j^\ast` (or m) up to rounding, as near-duplicate
+obstacles make them, their residuals may rank them differently, and where a line's residual lies
+between the two kernels' bands one calls it sure and the other not; then one may settle a row
+(certified) that the other leaves to ``multi_rows``.
+Two of the tests above rarely decide anything, and are kept for that agreement: with
+:math:`j^\ast` the farthest violated line, :math:`w_m` can
 satisfy :math:`j^\ast` only where the two distances tie up to rounding (the minimiser over
 both lines is at least as far as line :math:`j^\ast`), so certificate 3's exclusion for m
 matters only where rounding misranks them (``tests/test_multi_quick.py`` gives the vertex step

@@ -101,8 +101,8 @@ back to the general path for any row it cannot settle. Two or more obstacles wit
 first take the KKT-certified fast path of :mod:`cbfverify._multi_fast` (a few O(K) steps of a
 dual active-set search per state, kept only where a certificate proves the candidate is the
 minimiser; its proof is that module's docstring; from :data:`_QUICK_MIN_K` obstacles up, its
-first certificates are first tried by the cheaper residuals of :mod:`cbfverify._multi_quick`, the
-same rows with the same bits), and the rows it cannot certify go to ``multi_rows`` and then,
+first certificates are first tried by the cheaper residuals of :mod:`cbfverify._multi_quick`,
+certified the same way), and the rows it cannot certify go to ``multi_rows`` and then,
 as before, to the exact selection (:func:`_fast_then_rows`). With the
 disk the same fast path runs on the half-plane problem (a relaxation of the disk problem) and
 :mod:`cbfverify._multi_disk` keeps its answer where it is provably the disk problem's too (inside
@@ -1429,8 +1429,11 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Obstac
 
 
 #: The fast path's first stage (:mod:`cbfverify._multi_quick`) runs from this K up, where it pays
-#: for itself: it settles the same rows with the same bits as ``fast_rows`` (tests/test_multi_quick.py),
-#: so the choice changes only the time. ``benchmarks/bench_multi_parts.py --k K`` prints the two
+#: for itself. Its answers meet the same contract (each certified within its bound of the exact
+#: minimiser); on random scenes they are ``fast_rows``' rows with the same bits, and where two lines
+#: tie for the farthest up to rounding (near-duplicate obstacles) the two kernels may start from
+#: different lines, so that one settles a row the other leaves to ``multi_rows`` (another certified
+#: answer: tests/test_multi_quick.py). ``benchmarks/bench_multi_parts.py --k K`` prints the two
 #: stages' time over ``fast_rows`` alone; on the bench states it measured 1.01-1.05x at K = 2-5,
 #: 0.97-0.99x at 6, 0.93-0.96x at 8 and 0.83-0.85x at 12 and 16 (two rounds, one process each K).
 _QUICK_MIN_K = 6

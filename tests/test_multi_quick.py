@@ -8,8 +8,11 @@ bound and the candidate's radius term; at near-ties (t on a line, or t's project
 parallel line, exactly but for the rounding of a radius) every row it settles is within its bound
 of the exact minimiser and is fast_rows' row bit for bit, and without its band (cert = 0) some
 are wrong; certificate 3's exclusion rejects a wrong vertex that the test without it accepts;
-rows outside the domain and at depth 0 are flagged. The whole path's contract (the numpy path,
-the general kernel on flagged rows) is tests/test_multi_fast.py's, which runs through this stage.
+rows outside the domain and at depth 0 are flagged; and where two lines tie for the farthest up
+to rounding (a review's state) the first stage settles, within its bound, a row fast_rows leaves
+to multi_rows, so the two agree bit for bit only where they take the same lines. The whole
+path's contract (the numpy path, the general kernel on flagged rows) is tests/test_multi_fast.py's,
+which runs through this stage.
 """
 
 from __future__ import annotations
@@ -266,3 +269,37 @@ def test_out_of_domain_rows_and_depths_are_flagged() -> None:
     assert one[0].sum() > two[0].sum()
     assert not (one[3][~one[0]].sum(axis=1) > 1).any()  # depth 1: no vertex certificate
     assert (two[3][~two[0]].sum(axis=1) == 2).any()
+
+
+def test_a_ranking_tie_can_settle_a_row_fast_rows_leaves() -> None:
+    # Found by a review: three pairs of near-duplicate obstacles (centres a few ulps apart) at
+    # K = 6, where lines 0 and 5 tie for the farthest at t up to rounding. The two kernels rank
+    # them differently: the first stage starts from line 5 and certifies the vertex of lines 4
+    # and 5 (the exact minimiser's active set), fast_rows starts from line 0 and leaves the row to
+    # multi_rows. Both answers are within their bounds of the exact minimiser; their bits differ.
+    from tests.test_multi import ref_qp
+
+    h = float.fromhex
+    p = np.array([[h("0x1.db2714e285a29p+10"), h("0x1.5f8ad9e29e5bbp+12")]])
+    v = np.array([[h("0x1.266ef8efc1e35p+13"), h("0x1.60789aad01f8ap+13")]])
+    t = np.array([[h("0x1.6866cd3c7813bp+76"), h("-0x1.b7f436fed5d24p+73")]])  # |t| < u_max: t saturated is t
+    cen = [("0x1.59cef42f09e00p+11", "-0x1.b2ee7f242888cp+11"), ("0x1.57d2f6af87a4dp+5", "-0x1.b61159305708dp+12"),
+           ("0x1.13997a10611ddp+11", "0x1.655f29da5c8c2p+12"), ("0x1.57d2f6af87a4ap+5", "-0x1.b611593057090p+12"),
+           ("0x1.13997a10611e0p+11", "0x1.655f29da5c8c4p+12"), ("0x1.59cef42f09e03p+11", "-0x1.b2ee7f2428889p+11")]
+    rad = ["0x1.bac8dcf922a1bp+6", "0x1.3e29dc2ccf977p+8", "0x1.f4da29c6259ddp+3", "0x1.f4da29c6259dfp+3",
+           "0x1.3e29dc2ccf979p+8", "0x1.3e29dc2ccf977p+8"]
+    obs = [Obstacle((h(a), h(b)), h(r)) for (a, b), r in zip(cen, rad, strict=True)]
+    prm = FilterParams(lam=h("0x1.16c524f4198b6p+10"), u_max=1e24, eps=h("0x1.b7cdfd9d7bdbbp-34"))
+    # The tie: lines 0 and 5's exact residuals at t agree to 1e-14 relative.
+    r0, r5 = (exact_residual(p[0], v[0], obs[j].center, obs[j].radius, prm.lam, t[0]) for j in (0, 5))
+    assert abs(r0 - r5) < Fraction(1, 10**14) * abs(r0)
+    q = ref_qp(p[0], v[0], t[0], obs, prm)
+    assert q is not None
+    first = quick(p, v, t, obs, prm)
+    alone = fast_flags(p, v, t, obs, prm, quick=False)
+    assert not first[0][0] and alone[0][0]
+    assert list(np.flatnonzero(first[3][0])) == [4, 5]
+    assert _exact_dist(first[1][0, 0], first[1][0, 1], q) <= first[2][0]
+    for res in (multi.multi_filter(p, v, t, obs, prm),
+                multi._multi_filter_impl(p, v, t, obs, prm, norm_bound=False, fast=False)):
+        assert res.feasible[0] and _exact_dist(res.u[0, 0], res.u[0, 1], q) <= res.error_bound[0]
