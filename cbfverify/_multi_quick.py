@@ -43,7 +43,8 @@ that may underflow, times what multiplies it afterwards: at most :math:`(3 + |d_
 (the same in y) and :math:`r_j \le r_{\max}`, so :math:`M_j(x) \le M(x)`, the same sum with
 :math:`e_x, e_y, r_{\max}`: one number per state and point, computed once. Where x is a float
 candidate within :math:`\rho_x` of the exact one :math:`x^\ast` (the radius of
-``multi_rows``' formulas, the premise of every certificate; 0 for :math:`\tilde u`),
+``multi_rows``' formulas, the premise of every certificate; 0 for :math:`\tilde u`; a first-order
+estimate, as :mod:`cbfverify.multi` documents it, and the one premise here that is not rigorous),
 :math:`|\rho_j(x^\ast) - \rho_j(x)| \le \|A_j\|\rho_x \le 2(e_x + e_y)\rho_x`. So with
 
 .. math::
