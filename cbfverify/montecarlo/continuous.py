@@ -12,6 +12,7 @@ from scipy.integrate import solve_ivp
 
 from cbfverify.errors import InvalidArgument, SolverError
 from cbfverify.montecarlo.kernels import _filter_one
+from cbfverify.montecarlo.limits import IVP_MAX_STEP
 from cbfverify.montecarlo.protocol import Protocol
 
 __all__ = ["CONTINUOUS_BAND", "ContinuousRun", "IVP_OPTIONS", "h_rounding_bound", "simulate_continuous"]
@@ -22,7 +23,7 @@ __all__ = ["CONTINUOUS_BAND", "ContinuousRun", "IVP_OPTIONS", "h_rounding_bound"
 #: a grazing contact is reported as ``near``; max_step 0.05 s keeps the event function h from
 #: skipping a dip shorter than a step (a dip through the unit disc at speeds <= ~5 lasts > 0.05 s
 #: unless it is shallower than the band).
-IVP_OPTIONS: dict[str, float] = {"rtol": 1e-10, "atol": 1e-12, "max_step": 0.05}
+IVP_OPTIONS: dict[str, float] = {"rtol": 1e-10, "atol": 1e-12, "max_step": IVP_MAX_STEP}
 #: |min h| below this is a grazing contact the continuous-time verdict does not decide (see IVP_OPTIONS).
 CONTINUOUS_BAND = 1e-6
 

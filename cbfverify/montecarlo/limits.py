@@ -44,12 +44,11 @@ from collections.abc import Mapping
 from typing import Any
 
 from cbfverify.errors import InvalidArgument
-from cbfverify.montecarlo.continuous import IVP_OPTIONS
 from cbfverify.montecarlo.protocol import Protocol
 from cbfverify.multi import _check_params_domain
 from cbfverify.scene import Scene
 
-__all__ = ["CONTINUOUS_NFEV_BUDGET", "MAGNITUDE_LIMIT", "STIFF_RHO", "attribution_horizon_limit",
+__all__ = ["CONTINUOUS_NFEV_BUDGET", "IVP_MAX_STEP", "MAGNITUDE_LIMIT", "STIFF_RHO", "attribution_horizon_limit",
            "attribution_lam_limit", "check_field_protocol", "check_finite_rows", "check_protocol", "continuous_cost",
            "start_magnitude"]
 
@@ -64,6 +63,14 @@ CONTINUOUS_NFEV_BUDGET = 1_000_000
 _STAGES = 12
 
 
+#: The continuous-time reference's largest step [s], ``IVP_OPTIONS["max_step"]`` of
+#: :mod:`cbfverify.montecarlo.continuous` (which reads it from here, and says why 0.05 s). Kept in
+#: this light module because the budget below needs it and ``cbfverify sweep --help`` prints that
+#: budget's limits: importing ``continuous`` would load ``scipy.integrate`` with every command's
+#: parser (``tests/test_cli.py::test_the_parser_imports_no_monte_carlo_statistics``).
+IVP_MAX_STEP = 0.05
+
+
 def continuous_cost(protocol: Protocol) -> float:
     r"""The most right-hand-side evaluations the continuous-time reference takes on one trial.
 
@@ -72,7 +79,7 @@ def continuous_cost(protocol: Protocol) -> float:
     the whole horizon (:data:`STIFF_RHO`; see the module docstring).
     """
     t = protocol.horizon
-    return _STAGES * (t / IVP_OPTIONS["max_step"] + protocol.params.lam * t / STIFF_RHO)
+    return _STAGES * (t / IVP_MAX_STEP + protocol.params.lam * t / STIFF_RHO)
 
 
 def attribution_lam_limit(horizon: float) -> float:
@@ -82,7 +89,7 @@ def attribution_lam_limit(horizon: float) -> float:
     (0 where even :math:`\lambda = 0` exceeds it): the bound :func:`check_protocol` names when it
     refuses, and the one ``cbfverify sweep --help`` prints.
     """
-    return max((CONTINUOUS_NFEV_BUDGET / _STAGES - horizon / IVP_OPTIONS["max_step"]) * STIFF_RHO / horizon, 0.0)
+    return max((CONTINUOUS_NFEV_BUDGET / _STAGES - horizon / IVP_MAX_STEP) * STIFF_RHO / horizon, 0.0)
 
 
 def attribution_horizon_limit(lam: float) -> float:
@@ -91,7 +98,7 @@ def attribution_horizon_limit(lam: float) -> float:
     :math:`(B / 12) / (1 / \text{max\_step} + \lambda / \rho)`, :func:`attribution_lam_limit`
     solved for :math:`T`.
     """
-    return CONTINUOUS_NFEV_BUDGET / _STAGES / (1 / IVP_OPTIONS["max_step"] + lam / STIFF_RHO)
+    return CONTINUOUS_NFEV_BUDGET / _STAGES / (1 / IVP_MAX_STEP + lam / STIFF_RHO)
 
 
 def start_magnitude(protocol: Protocol, obstacle: tuple[tuple[float, float], float] | None = None
