@@ -10,9 +10,10 @@ of the exact minimiser and is fast_rows' row bit for bit, and without its band (
 are wrong; certificate 3's exclusion rejects a wrong vertex that the test without it accepts;
 rows outside the domain and at depth 0 are flagged; and where two lines tie for the farthest up
 to rounding (a review's state) the first stage settles, within its bound, a row fast_rows leaves
-to multi_rows, so the two agree bit for bit only where they take the same lines. The whole
-path's contract (the numpy path, the general kernel on flagged rows) is tests/test_multi_fast.py's,
-which runs through this stage.
+to multi_rows, so the two agree bit for bit only where they take the same lines. A slow test
+compiles mutated copies (a sign test or the band weakened, the vertex's other lines unchecked)
+and shows these checks report each. The whole path's contract (the numpy path, the general
+kernel on flagged rows) is tests/test_multi_fast.py's, which runs through this stage.
 """
 
 from __future__ import annotations
@@ -35,14 +36,17 @@ from tests.tolerances import U
 
 
 def quick(p: Any, v: Any, t: Any, obs: list[Obstacle], prm: FilterParams, *, check_w: bool = True,
-          depth: int = mq.DEPTH_FULL, cert: float = multi._CERT_FACTOR) -> tuple[Any, ...]:
-    """quick_rows alone on the deduplicated obstacles, ``t`` as given (already saturated): (flag, u, bound, active)."""
+          depth: int = mq.DEPTH_FULL, cert: float = multi._CERT_FACTOR, kernel: Any = None) -> tuple[Any, ...]:
+    """quick_rows alone on the deduplicated obstacles, ``t`` as given (already saturated): (flag, u, bound, active).
+
+    ``kernel``: a mutated copy of quick_rows in its place (the slow test of the mutants, below).
+    """
     cen, rad = multi._check_obstacles(obs)
     cen, rad, _ = multi._dedupe(cen, rad)
     p, v, t = (np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 2)) for x in (p, v, t))
     n, k = len(p), len(rad)
     uo, bnd, act, flag = np.empty((n, 2)), np.empty(n), np.empty((n, k), bool), np.empty(n, bool)
-    cnt = mq.quick_rows(p, v, t, cen, rad, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI, cert,
+    cnt = (kernel or mq.quick_rows)(p, v, t, cen, rad, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI, cert,
                         multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, depth, uo, bnd, act, flag)
     assert cnt == int(flag.sum())
     return flag, uo, bnd, act
@@ -87,11 +91,14 @@ def _extreme_states(rng: np.random.Generator, n: int) -> list[tuple[Any, ...]]:
     return out
 
 
-def test_residual_is_within_its_rigorous_bound_and_not_within_u_m() -> None:
-    # |R - rho_j(x)| <= gamma_8 M_j(x) + U (module docstring), in exact arithmetic on float inputs;
-    # the bound with gamma_1 in place of gamma_8 fails on the same states (the check has teeth: the
-    # largest error seen is ~5u M); and the kernel's band G is at least the bound.
+def _band_failures(band: Any = mq._band) -> tuple[int, Fraction]:
+    """(states where the error exceeds gamma_8 M + U or ``band`` misses that bound, largest error / M).
+
+    The residual R against its exact value on :func:`_extreme_states`; ``band`` (the kernel's G,
+    or a mutated copy) at radius 0 must hold the bound, and at a radius rho_x also 2 (e_x + e_y) rho_x.
+    """
     worst = Fraction(0)
+    fails = 0
     for p, v, c, r, lam, x in _extreme_states(np.random.default_rng(31), 1500):
         dx, dy = p[0] - c[0], p[1] - c[1]
         p2 = 2 * (v[0] * v[0] + v[1] * v[1])
@@ -102,15 +109,23 @@ def test_residual_is_within_its_rigorous_bound_and_not_within_u_m() -> None:
         und = mq.underflow_term(lam, abs(c[0]), abs(c[1]), 2 * max(abs(p[0]), abs(p[1])))
         err = abs(Fraction(res) - exact_residual(p, v, c, r, lam, x))
         bound = Fraction(gamma(8)) * Fraction(m) + Fraction(und)
-        assert err <= bound
-        # The kernel's band G at a point of radius 0 (f = 1) holds the bound: |R - rho_j| <= G.
+        # The band G at a point of radius 0 (f = 1) holds the bound, |R - rho_j| <= G; at a float
+        # candidate of radius rho_x it also holds ||A_j|| rho_x <= 2 (e_x + e_y) rho_x.
         ex, ey = abs(p[0]) + abs(c[0]), abs(p[1]) + abs(c[1])
-        assert Fraction(mq._band(m, 0.0, ex, ey, und, 1.0, multi._GAMMA_B)) >= bound
-        # At a float candidate of radius rho_x it also holds ||A_j|| rho_x <= 2 (e_x + e_y) rho_x.
         rx = float(np.hypot(*x)) * 1e-9
-        with_rho = Fraction(mq._band(m, rx, ex, ey, und, 1.0, multi._GAMMA_B))
-        assert with_rho >= bound + 2 * Fraction(ex + ey) * Fraction(rx)
+        fails += not (err <= bound and Fraction(band(m, 0.0, ex, ey, und, 1.0, multi._GAMMA_B)) >= bound
+                      and Fraction(band(m, rx, ex, ey, und, 1.0, multi._GAMMA_B))
+                      >= bound + 2 * Fraction(ex + ey) * Fraction(rx))
         worst = max(worst, err / Fraction(m))
+    return fails, worst
+
+
+def test_residual_is_within_its_rigorous_bound_and_not_within_u_m() -> None:
+    # |R - rho_j(x)| <= gamma_8 M_j(x) + U (module docstring), in exact arithmetic on float inputs;
+    # the bound with gamma_1 in place of gamma_8 fails on the same states (the check has teeth: the
+    # largest error seen is ~5u M); and the kernel's band G is at least the bound.
+    fails, worst = _band_failures()
+    assert fails == 0
     assert worst > Fraction(U)
 
 
@@ -171,7 +186,7 @@ def _near_ties_at_w(rng: np.random.Generator, n: int, prm: FilterParams) -> tupl
 
 
 def _wrong_rows(scenes: list[list[Obstacle]], p: Any, v: Any, t: Any, prm: FilterParams,
-                cert: float) -> tuple[int, int]:
+                cert: float, kernel: Any = None) -> tuple[int, int]:
     """(rows quick_rows settles, rows whose answer is farther than its bound from the exact minimiser).
 
     At the real band (``cert`` = multi's factor) every settled row is also fast_rows', bit for bit.
@@ -180,7 +195,7 @@ def _wrong_rows(scenes: list[list[Obstacle]], p: Any, v: Any, t: Any, prm: Filte
 
     settled = wrong = 0
     for i, obs in enumerate(scenes):
-        got = quick(p[i], v[i], t[i], obs, prm, cert=cert)
+        got = quick(p[i], v[i], t[i], obs, prm, cert=cert, kernel=kernel)
         flag, uo, bnd, _act = got
         if flag[0]:
             continue
@@ -193,6 +208,15 @@ def _wrong_rows(scenes: list[list[Obstacle]], p: Any, v: Any, t: Any, prm: Filte
     return settled, wrong
 
 
+def _tie_scenes(where: str, prm: FilterParams) -> tuple[list[list[Obstacle]], Any, Any, Any]:
+    """The seeded near-tie states at t (a far second obstacle) or at w_0 (a nearly parallel second line)."""
+    if where == "t":
+        obs0, p, v, t = _near_ties(np.random.default_rng(77), 300, prm)
+        far = Obstacle((40.0, 40.0), 0.5)
+        return [[o, far] for o in obs0], p, v, t
+    return *_near_ties_at_w(np.random.default_rng(78), 300, prm),
+
+
 @pytest.mark.parametrize("where", ["t", "w"])
 def test_near_ties_are_flagged_not_certified_wrongly_and_the_band_is_what_keeps_them_so(where: str) -> None:
     # t on obstacle 0's line, or t violating line 0 and its exact projection w_0 on line 1 (exactly
@@ -200,12 +224,7 @@ def test_near_ties_are_flagged_not_certified_wrongly_and_the_band_is_what_keeps_
     # sign. Every row quick_rows settles is within its bound of the exact minimiser; with the band
     # removed (cert = 0) some row is settled wrongly.
     prm = FilterParams()
-    if where == "t":
-        obs0, p, v, t = _near_ties(np.random.default_rng(77), 300, prm)
-        far = Obstacle((40.0, 40.0), 0.5)
-        scenes = [[o, far] for o in obs0]
-    else:
-        scenes, p, v, t = _near_ties_at_w(np.random.default_rng(78), 300, prm)
+    scenes, p, v, t = _tie_scenes(where, prm)
     settled, wrong = _wrong_rows(scenes, p, v, t, prm, multi._CERT_FACTOR)
     assert wrong == 0
     settled0, wrong0 = _wrong_rows(scenes, p, v, t, prm, 0.0)
@@ -303,3 +322,52 @@ def test_a_ranking_tie_can_settle_a_row_fast_rows_leaves() -> None:
     for res in (multi.multi_filter(p, v, t, obs, prm),
                 multi._multi_filter_impl(p, v, t, obs, prm, norm_bound=False, fast=False)):
         assert res.feasible[0] and _exact_dist(res.u[0, 0], res.u[0, 1], q) <= res.error_bound[0]
+
+
+def _kernel_failures(kernel: Any) -> list[str]:
+    """What the checks above report of a (mutated) quick_rows: bits against fast_rows, near-ties."""
+    out = []
+    for k, prm in ((3, FilterParams(lam=3.0, u_max=0.5)), (8, FilterParams())):
+        obs, p, v, u = mcheck.random_scene(np.random.default_rng([4, k, 19]), k, 4000, prm)
+        q = quick(p, v, saturate(u, prm.u_max), obs, prm, kernel=kernel)
+        full = fast_flags(p, v, u, obs, prm, quick=False)
+        kept = ~q[0]
+        if (kept & full[0]).any() or not all(_bits(a[kept], b[kept]) for a, b in zip(q[1:], full[1:], strict=True)):
+            out.append(f"random scene K={k}: not fast_rows' rows")
+    for where in ("t", "w"):
+        prm = FilterParams()
+        try:
+            wrong = _wrong_rows(*_tie_scenes(where, prm), prm, multi._CERT_FACTOR, kernel=kernel)[1]
+        except AssertionError:
+            out.append(f"near-ties at {where}: not fast_rows' rows")
+            continue
+        if wrong:
+            out.append(f"near-ties at {where}: {wrong} rows beyond their bound")
+    return out
+
+
+@pytest.mark.slow  # ~1-3 min: mutated copies of the kernels compiled (no cache)
+def test_mutated_first_stages_are_caught() -> None:
+    # Each test of the band's role above can fail: quick_rows compiled with one sign test or the
+    # band weakened is reported by the checks above (the real kernel passes them in the default
+    # suite). The rule's quick test in certificate 2 is not mutated: dropping it is equivalent
+    # (module docstring: a projection's radius always passes the full rule, which fast_rows applies).
+    from tests.test_canary import _compiled_from_mutated_source as mutated
+
+    def with_block(**callees: Any) -> Any:
+        block = mutated(mq._block, "    l4 = 4 * lam\n", "    l4 = 4 * lam\n", callees=callees)  # no-op: a copy
+        return mutated(mq.quick_rows, "    count = 0\n", "    count = 0\n", callees={"_block": block})
+
+    kernels = {
+        "t: surely satisfied at 0": with_block(_tl=mutated(mq._tl, "    sure = rg < -e\n", "    sure = rg < 0.0\n")),
+        "t: surely violated at 0": with_block(_tl=mutated(mq._tl, "    viol = rg > e\n", "    viol = rg > 0.0\n")),
+        "w: surely satisfied at 0": with_block(_wl=mutated(mq._wl, "(wok if rg < -e else 0.0)",
+                                                             "(wok if rg < 0.0 else 0.0)")),
+        "vertex: other lines unchecked": mutated(mq.quick_rows, "    count = 0\n", "    count = 0\n", callees={
+            "_vertex_step": mutated(mq._vertex_step, "_at(L, j, _T3, q)) < -e):", "_at(L, j, _T3, q)) < 1e300):")}),
+    }
+    for name, kernel in kernels.items():
+        assert _kernel_failures(kernel), name
+    for old, new in (("(2 * gb * mst + 2 * (ex + ey) * rho)", "(gb * mst / 2 + 2 * (ex + ey) * rho)"),
+                     ("(2 * gb * mst + 2 * (ex + ey) * rho)", "(2 * gb * mst + 0 * (ex + ey) * rho)")):
+        assert _band_failures(mutated(mq._band, old, new))[0] > 0, new
