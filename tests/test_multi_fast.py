@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from cbfverify import _multi_fast, multi
+from cbfverify import _multi_fast, _multi_quick, multi
 from cbfverify.checks import multi as mcheck
 from cbfverify.errors import CBFVerifyError
 from cbfverify.filters import saturate
@@ -345,7 +345,7 @@ def _domain_states(rng: np.random.Generator, n: int) -> tuple[Any, Any]:
 
 
 def _unflagged_outside_in_range(kernel: Any, obs: list[Obstacle], p: Any, v: Any, prm: FilterParams) -> int:
-    """States ``kernel`` (a fast_rows) does not flag although in_range refuses them."""
+    """States ``kernel`` (a fast_rows or a quick_rows: the same arguments) keeps although in_range refuses them."""
     cen, rad = multi._dedupe(*multi._check_obstacles(obs))[:2]
     n, k = len(p), len(rad)
     t = np.zeros((n, 2))
@@ -369,6 +369,7 @@ def test_the_per_state_domain_test_implies_in_range() -> None:
     for obs in scenes:
         p, v = _domain_states(rng, 4000)
         assert _unflagged_outside_in_range(_multi_fast.fast_rows, obs, p, v, prm) == 0
+        assert _unflagged_outside_in_range(_multi_quick.quick_rows, obs, p, v, prm) == 0  # the same in_domain
         ok = multi.in_range(p, v, obs, prm)
         assert 0 < ok.sum() < len(ok)  # both sides present
         u = rng.uniform(-3, 3, p.shape)
@@ -395,20 +396,25 @@ def test_the_per_state_domain_test_implies_in_range() -> None:
     assert all(_bits(getattr(fast, f), getattr(gen, f)) for f in FIELDS)
 
 
-@pytest.mark.slow  # ~35-65 s: two mutated copies of the largest kernel compiled (no cache)
+@pytest.mark.slow  # ~35-90 s: mutated copies of the largest kernels compiled (no cache)
 def test_a_weaker_domain_test_is_caught() -> None:
-    # The property above can fail: fast_rows compiled with _block's lower bound on p dropped
-    # (_PMIN -> 0) keeps states whose offset p_x - c_x = 1e-70 is below in_range's 1e-60.
-    from tests.test_canary import _compiled_from_mutated_source
+    # The property above can fail: fast_rows and quick_rows compiled with in_domain's lower bound on
+    # p dropped (_PMIN -> 0) keep states whose offset p_x - c_x = 1e-70 is below in_range's 1e-60.
+    from tests.test_canary import _compiled_from_mutated_source as mutated
 
-    weak_block = _compiled_from_mutated_source(_multi_fast._block, "_PMIN, ph)", "0.0, ph)", count=2)
-    # fast_rows' own source unchanged (a no-op mutation), calling the weakened _block.
-    weak = _compiled_from_mutated_source(_multi_fast.fast_rows, "    count = 0\n", "    count = 0\n",
-                                         callees={"_block": weak_block})
+    weak_domain = mutated(_multi_fast.in_domain, "_PMIN, ph)", "0.0, ph)", count=2)
+    # The blocks' and kernels' own sources unchanged (no-op mutations), calling the weakened test.
+    weak_fast = mutated(_multi_fast.fast_rows, "    count = 0\n", "    count = 0\n", callees={
+        "_block": mutated(_multi_fast._block, "    B = BLOCK\n", "    B = BLOCK\n",
+                          callees={"in_domain": weak_domain})})
+    weak_quick = mutated(_multi_quick.quick_rows, "    count = 0\n", "    count = 0\n", callees={
+        "_block": mutated(_multi_quick._block, "    l4 = 4 * lam\n", "    l4 = 4 * lam\n",
+                          callees={"in_domain": weak_domain})})
     prm = FilterParams()
     obs = [Obstacle((0.0, 0.0), 0.5), Obstacle((1.0, -0.5), 0.3)]
     p = np.array([[1e-70, 1.5], [-1e-65, 0.4]])
     v = np.array([[0.3, 0.1], [0.2, 0.2]])
     assert not multi.in_range(p, v, obs, prm).any()
-    assert _unflagged_outside_in_range(weak, obs, p, v, prm) == 2
-    assert _unflagged_outside_in_range(_multi_fast.fast_rows, obs, p, v, prm) == 0
+    for weak, real in ((weak_fast, _multi_fast.fast_rows), (weak_quick, _multi_quick.quick_rows)):
+        assert _unflagged_outside_in_range(weak, obs, p, v, prm) == 2
+        assert _unflagged_outside_in_range(real, obs, p, v, prm) == 0
