@@ -47,6 +47,7 @@ from cbfverify.errors import InvalidArgument
 from cbfverify.feasibility import is_feasible
 from cbfverify.filters import safety_filter
 from cbfverify.intersample import enclose_min_h
+from cbfverify.montecarlo.limits import check_finite_rows, check_protocol
 from cbfverify.nominal import nominal_pd
 from cbfverify.output import atomic_path, check_output_dir, save_figure, save_npz, staged_dir, write_text
 from cbfverify.params import FilterParams
@@ -194,10 +195,6 @@ class Grid:
         if isinstance(h, bool) or not isinstance(h, (int, float)) or not (math.isfinite(h) and h > 0):
             raise InvalidArgument(f"horizon={h!r} must be one positive finite number [s] (it is not swept)")
         object.__setattr__(self, "horizon", float(h))
-        # Imported here: montecarlo.limits loads scipy's integrators, and every command's --help
-        # builds the sweep's parser (tests/test_cli.py::test_the_parser_imports_no_monte_carlo_statistics).
-        from cbfverify.montecarlo.limits import check_protocol
-
         for pt in self.points():
             # Validates every point (FilterParams, whole number of steps), and the simulation's range as
             # montecarlo checks it: every trial chunk attributes its collisions (mc.attribute, a
@@ -334,8 +331,6 @@ def _trials_chunk(chunk: Chunk, *, protocols: tuple[mc.Protocol, ...], seed: int
             raise InvalidArgument("the sampled-data row needs cbfverify.sampled_data")
         rows.append(row)
     res = mc.run_rows(trials, prot, rows)
-    from cbfverify.montecarlo.limits import check_finite_rows  # here: limits loads scipy's integrators
-
     # A row whose loop left float64 has no meaningful rate or norms (montecarlo refuses it too).
     check_finite_rows({"filter": res["filter"]}, prot)
     if sampled:

@@ -38,6 +38,7 @@ from cbfverify.montecarlo.kernels import (
     _advance,
     _final_sample,
 )
+from cbfverify.montecarlo.limits import MAGNITUDE_LIMIT, check_finite_rows
 from cbfverify.montecarlo.protocol import Protocol, TrialPlan, TrialSet
 from cbfverify.montecarlo.rows import _MODES, Filter, Row, default_rows
 from cbfverify.nominal import nominal_pd
@@ -198,8 +199,6 @@ class RowResult:
         chunks' counts.
         """
         fields = np.column_stack([np.asarray(getattr(self, f), dtype=np.float64) for f in (*MOMENT_FIELDS, "max_norm")])
-        from cbfverify.montecarlo.limits import MAGNITUDE_LIMIT  # here: limits imports scipy's integrators
-
         # "not <=": NaN counts too.
         return int(np.count_nonzero(~(np.abs(fields) <= MAGNITUDE_LIMIT).all(axis=1)))
 
@@ -580,8 +579,6 @@ def run_plan_rows(plan: TrialPlan, protocol: Protocol, rows: Sequence[Row] | Non
         out[row.name] = dataclasses.replace(RowSummary.merge(row.name, run.results, time.perf_counter() - t0),
                                             function=fn_key)
         # Before another row or the attribution runs on a closed loop that left float64.
-        from cbfverify.montecarlo.limits import check_finite_rows
-
         check_finite_rows({row.name: out[row.name]}, protocol)
     return out
 
