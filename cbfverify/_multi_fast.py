@@ -558,6 +558,40 @@ def _wstate(S, q):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy")
+def padded_scene(centres, radii, eps):  # type: ignore[no-untyped-def]
+    """The scene padded to a multiple of :data:`_PAD` lines: (centres, radii, eps or +inf per line).
+
+    Padding lines are copies of line 0 with the threshold +inf, so never guarded (16): the block
+    loops take :data:`_GRP` or :data:`_PAD` lines a pass with no test of the line count.
+    """
+    k = radii.shape[0]
+    kp = (k + _PAD - 1) // _PAD * _PAD
+    cen = np.empty((kp, 2))
+    rad = np.empty(kp)
+    val = np.zeros(kp)
+    for j in range(kp):
+        jj = j if j < k else 0
+        cen[j, 0] = centres[jj, 0]
+        cen[j, 1] = centres[jj, 1]
+        rad[j] = radii[jj]
+        val[j] = eps if j < k else np.inf
+    return cen, rad, val
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def load_block(S, pf, vf, tf, s0, nb):  # type: ignore[no-untyped-def]
+    """States ``s0 .. s0 + nb`` of the inputs into the block's first six rows (p, v, t; the first stage's too)."""
+    B = BLOCK
+    for q in range(nb):
+        S[_PX * B + q] = pf[s0 + q, 0]
+        S[_PY * B + q] = pf[s0 + q, 1]
+        S[_VX * B + q] = vf[s0 + q, 0]
+        S[_VY * B + q] = vf[s0 + q, 1]
+        S[_TX * B + q] = tf[s0 + q, 0]
+        S[_TY * B + q] = tf[s0 + q, 1]
+
+
+@numba.njit(cache=True, error_model="numpy")
 def scene_domain(centres, radii, lam, u_max, lo, hi):  # type: ignore[no-untyped-def]
     """The scene's part of :func:`fast_rows`' domain test: (par_ok, max |c_x|, max |c_y|, r_max^2, hi / 2, B's bound).
 
@@ -745,30 +779,15 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
     gb = gamma_b
     B = BLOCK
     S = np.zeros(_NS * B)
-    kp = (k + _PAD - 1) // _PAD * _PAD
-    L = np.zeros(kp * _NF * B)
-    cen = np.empty((kp, 2))
-    rad = np.empty(kp)
-    val = np.zeros(kp)
-    for j in range(kp):
-        jj = j if j < k else 0
-        cen[j, 0] = centres[jj, 0]
-        cen[j, 1] = centres[jj, 1]
-        rad[j] = radii[jj]
-        val[j] = eps if j < k else np.inf
+    cen, rad, val = padded_scene(centres, radii, eps)
+    L = np.zeros(len(rad) * _NF * B)
     W = np.empty((4, k))
     par_ok, cxm, cym, rm2, ph, bmax = scene_domain(centres, radii, lam, u_max, lo, hi)
     count = 0
     uf = u_out.reshape(2 * n)  # u_out's rows, flat (a loop storing u_out[i, 0], u_out[i, 1] stays scalar)
     for s0 in range(0, n, B):
         nb = min(B, n - s0)
-        for q in range(nb):
-            S[_PX * B + q] = pf[s0 + q, 0]
-            S[_PY * B + q] = pf[s0 + q, 1]
-            S[_VX * B + q] = vf[s0 + q, 0]
-            S[_VY * B + q] = vf[s0 + q, 1]
-            S[_TX * B + q] = tf[s0 + q, 0]
-            S[_TY * B + q] = tf[s0 + q, 1]
+        load_block(S, pf, vf, tf, s0, nb)
         _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax)
         if depth < 1:
             for q in range(nb):

@@ -115,13 +115,25 @@ import numba
 import numpy as np
 
 from cbfverify._multi_fast import (
+    _FMAX,
     _GAMMA9,
+    _GRP,
+    _PAD,
+    _PX,
+    _PY,
+    _TX,
+    _TY,
+    _VX,
+    _VY,
+    BLOCK,
     _b_bound,
     _ecbf,
     _kept_quick,
     _proj_line,
     _vertex_lines,
     in_domain,
+    load_block,
+    padded_scene,
     scene_domain,
 )
 
@@ -130,20 +142,15 @@ __all__ = ["BLOCK", "DEPTH_FULL", "quick_rows"]
 #: ``quick_rows``' ``depth`` as used: certificates 1, 2 and the first vertex step.
 DEPTH_FULL = 2
 
-#: States per block (the per-line data of a block stays in L1, as in :mod:`cbfverify._multi_fast`).
-BLOCK = 32
-
-_GRP = 4
-_PAD = 2
-_FMAX = 1.7976931348623157e308
 _ETA = 5e-324
 
-# Per-state rows S[row * BLOCK + q]: the inputs; in the domain; 2|v|^2; g = 4 lam v + 2x at the
-# current point; e_x, e_y; the band f G at the current point; t surely feasible; j* and its R^2/D;
-# line j*'s centre and radius (gathered); w_{j*} (x, y, radius), finite, certified; m and its
-# R^2/D; settled, and the answer (x, y, radius).
-(_PX, _PY, _VX, _VY, _TX, _TY, _OK, _P2, _GX, _GY, _EX, _EY, _E, _TOK, _JST, _JD, _CX, _CY, _CR, _WX, _WY, _WR,
- _WF, _WOK, _M, _MD, _SET, _UX, _UY, _UR) = range(30)
+# Per-state rows S[row * BLOCK + q] (BLOCK, the lines per pass _GRP and the padding _PAD are
+# cbfverify._multi_fast's, as are the first six rows, the inputs, which load_block fills): in the
+# domain; 2|v|^2; g = 4 lam v + 2x at the current point; e_x, e_y; the band f G at the current
+# point; t surely feasible; j* and its R^2/D; line j*'s centre and radius (gathered); w_{j*} (x, y,
+# radius), finite, certified; m and its R^2/D; settled, and the answer (x, y, radius).
+(_OK, _P2, _GX, _GY, _EX, _EY, _E, _TOK, _JST, _JD, _CX, _CY, _CR, _WX, _WY, _WR,
+ _WF, _WOK, _M, _MD, _SET, _UX, _UY, _UR) = range(_TY + 1, 30)
 _NS = 30
 # Per-line data _at(L, j, field, q): p - c (x, y), lam^2 (D - r^2), D, guarded (1.0 / 0.0), t's
 # sign (-1 surely satisfied or not guarded, 1 surely violated, 0 in the band).
@@ -432,30 +439,15 @@ def quick_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_
     gb = gamma_b
     B = BLOCK
     S = np.zeros(_NS * B)
-    kp = (k + _PAD - 1) // _PAD * _PAD
-    L = np.zeros(kp * _NF * B)
-    cen = np.empty((kp, 2))
-    rad = np.empty(kp)
-    val = np.zeros(kp)
-    for j in range(kp):
-        jj = j if j < k else 0
-        cen[j, 0] = centres[jj, 0]
-        cen[j, 1] = centres[jj, 1]
-        rad[j] = radii[jj]
-        val[j] = eps if j < k else np.inf
+    cen, rad, val = padded_scene(centres, radii, eps)
+    L = np.zeros(len(rad) * _NF * B)
     par_ok, cxm, cym, rm2, ph, bmax = scene_domain(centres, radii, lam, u_max, lo, hi)
     und = underflow_term(lam, cxm, cym, hi)
     count = 0
     uf = u_out.reshape(2 * n)
     for s0 in range(0, n, B):
         nb = min(B, n - s0)
-        for q in range(nb):
-            S[_PX * B + q] = pf[s0 + q, 0]
-            S[_PY * B + q] = pf[s0 + q, 1]
-            S[_VX * B + q] = vf[s0 + q, 0]
-            S[_VY * B + q] = vf[s0 + q, 1]
-            S[_TX * B + q] = tf[s0 + q, 0]
-            S[_TY * B + q] = tf[s0 + q, 1]
+        load_block(S, pf, vf, tf, s0, nb)
         _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax, und)
         if depth < 1:
             for q in range(nb):
