@@ -1439,12 +1439,30 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Obstac
 _QUICK_MIN_K = 6
 
 
+def _kernel_args(prm: FilterParams,
+                 check_w: bool) -> tuple[float, float, float, float, float, float, float, float, float, bool]:
+    """The scalar arguments ``fast_rows`` and ``quick_rows`` share (after the scene, before ``depth``): spelled once."""
+    return (prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, check_w)
+
+
+def _quick_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
+                prm: FilterParams, uo: FloatArray, bnd: FloatArray, active: BoolArray, flag: BoolArray, *,
+                check_w: bool = True, depth: int = _multi_quick.DEPTH_FULL) -> int:
+    """:func:`cbfverify._multi_quick.quick_rows` alone, arguments and outputs as :func:`_fast_rows`; the flagged count.
+
+    ``depth`` below :data:`cbfverify._multi_quick.DEPTH_FULL` stops it early (the parts bench).
+    """
+    _canary.ensure("multi.fast")
+    return int(_multi_quick.quick_rows(pf, vf, tf, centres, radii, *_kernel_args(prm, check_w), int(depth), uo, bnd,
+                                       active, flag))
+
+
 def _fast_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
                prm: FilterParams, uo: FloatArray, bnd: FloatArray, active: BoolArray, flag: BoolArray, *,
                check_w: bool = True, depth: int = _multi_fast.DEPTH_FULL, quick: bool | None = None) -> int:
     """The certified fast path of K >= 2: :func:`cbfverify._multi_quick.quick_rows`, then ``fast_rows`` on rows it left.
 
-    The one place the kernels' argument list is spelled. ``pf, vf, tf`` ``(n, 2)`` C-contiguous
+    ``pf, vf, tf`` ``(n, 2)`` C-contiguous
     float64 (``tf`` saturated), the obstacles deduplicated (K >= 2); fills ``uo`` ``(n, 2)``,
     ``bnd`` ``(n,)``, ``active`` ``(n, K)`` and ``flag`` ``(n,)`` and returns the number of rows
     flagged (left to ``multi_rows``). ``check_w`` and ``depth`` as
@@ -1454,14 +1472,12 @@ def _fast_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArr
     :data:`_QUICK_MIN_K` obstacles up.
     """
     _canary.ensure("multi.fast")
-    args = (prm.lam, prm.u_max, prm.eps, _LO, _HI, _CERT_FACTOR, _EXACT_REL, _GAMMA_B, _U, check_w)
+    args = _kernel_args(prm, check_w)
     if quick is None:
         quick = len(radii) >= _QUICK_MIN_K
     if not quick:
         return int(_multi_fast.fast_rows(pf, vf, tf, centres, radii, *args, int(depth), uo, bnd, active, flag))
-    nq = int(_multi_quick.quick_rows(pf, vf, tf, centres, radii, *args, _multi_quick.DEPTH_FULL, uo, bnd, active,
-                                     flag))
-    if nq == 0:
+    if _quick_rows(pf, vf, tf, centres, radii, prm, uo, bnd, active, flag, check_w=check_w) == 0:
         return 0
     # The rows quick_rows left, gathered (in order), through fast_rows, and back.
     idx = np.flatnonzero(flag)

@@ -339,7 +339,6 @@ def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int =
     ``flagged_fraction`` is the fraction of rows an entry leaves (to ``fast_rows``, for the first
     three; to ``multi_rows``, for the last).
     """
-    from cbfverify import _multi_quick
     from cbfverify.checks.multi import random_scene
 
     prm = resolve_params(params)
@@ -360,9 +359,7 @@ def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int =
             if depth == full:
                 flagged[depth] = multi._fast_rows(pf, vf, tf, centres, radii, prm, *out, quick=True)
             else:
-                flagged[depth] = int(_multi_quick.quick_rows(
-                    pf, vf, tf, centres, radii, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI, multi._CERT_FACTOR,
-                    multi._EXACT_REL, multi._GAMMA_B, multi._U, True, depth, *out))
+                flagged[depth] = multi._quick_rows(pf, vf, tf, centres, radii, prm, *out, depth=depth)
         return run
 
     def alone() -> None:
