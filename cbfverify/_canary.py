@@ -994,6 +994,26 @@ def _four_scene() -> tuple[np.ndarray, ...]:
             np.array([o.center for o in obs]), np.array([o.radius for o in obs]))
 
 
+#: The states of :func:`_dual_scene` (a seeded eight-obstacle scene of 4,000 states): rows that
+#: the first stage's dual step settles by certificate 4 (491, 752) and by a vertex (117, 257),
+#: rows it leaves to ``fast_rows`` (877, 1079), and two settled by certificate 1 or 2 (0, 1).
+DUAL_STATES: tuple[int, ...] = (0, 1, 117, 257, 491, 752, 877, 1079)
+
+
+def _dual_scene() -> tuple[np.ndarray, ...]:
+    # Eight obstacles, the states DUAL_STATES, where the first stage's dual step decides rows (the
+    # four-obstacle scene's rows all end at its first vertex step): (p, v, t saturated, centres, radii).
+    from cbfverify.checks.multi import random_scene
+    from cbfverify.filters import saturate
+    from cbfverify.params import FilterParams
+
+    obs, p8, v8, u8 = random_scene(np.random.default_rng(88), 8, 4000, FilterParams())
+    sel = list(DUAL_STATES)
+    return (np.ascontiguousarray(p8[sel]), np.ascontiguousarray(v8[sel]),
+            np.ascontiguousarray(saturate(u8[sel], _TABLE_I[1])), np.array([o.center for o in obs]),
+            np.array([o.radius for o in obs]))
+
+
 def _fast_rows_calls() -> list[tuple[Any, ...]]:
     # The certified fast path (K >= 2, no disk): the two-obstacle states (one outside the domain),
     # and the states FAST_ROWS_STATES of the four-obstacle scene; with the certificate's projection
@@ -1020,21 +1040,40 @@ def _fast_rows_calls() -> list[tuple[Any, ...]]:
 
 def _quick_rows_calls() -> list[tuple[Any, ...]]:
     # The first stage of the fast path (cbfverify._multi_quick): the states of _fast_rows_calls
-    # (two obstacles, one state outside the domain; the four-obstacle scene's, every certificate),
-    # every depth, and the broken certificate (check_w False) of the tests.
+    # (two obstacles, one state outside the domain; the four-obstacle scene's, every certificate
+    # to the first vertex step), the eight-obstacle states of the dual step, every depth, and the
+    # broken certificate (check_w False) of the tests.
     from cbfverify import multi
 
     lam, u_max, _ox, _oy, _r, eps = _TABLE_I
     p, v, t, centres, radii = _multi_inputs()
     p4, v4, t4, c4, r4 = _four_scene()
     calls = []
-    for (pp, vv, tt, cc, rr), check_w, depth in (((p, v, t, centres, radii), True, 2), ((p4, v4, t4, c4, r4), True, 2),
-                                                 ((p4, v4, t4, c4, r4), False, 2), ((p4, v4, t4, c4, r4), True, 1),
+    eight = _dual_scene()
+    for (pp, vv, tt, cc, rr), check_w, depth in (((p, v, t, centres, radii), True, 3), ((p4, v4, t4, c4, r4), True, 3),
+                                                 ((p4, v4, t4, c4, r4), False, 3), (eight, True, 3), (eight, False, 3),
+                                                 ((p4, v4, t4, c4, r4), True, 2), ((p4, v4, t4, c4, r4), True, 1),
                                                  ((p, v, t, centres, radii), True, 0)):
         n, k = len(pp), len(rr)
         calls.append((pp, vv, tt, cc, rr, lam, u_max, eps, multi._LO, multi._HI, multi._CERT_FACTOR,
                       multi._EXACT_REL, multi._GAMMA_B, multi._U, check_w, depth, np.zeros((n, 2)), np.zeros(n),
                       np.zeros((n, k), np.bool_), np.zeros(n, np.bool_)))
+    return calls
+
+
+def _empty_rows_calls() -> list[tuple[Any, ...]]:
+    # Certificate 4 over every triple (cbfverify._multi_quick.empty_rows) on every state of the
+    # eight-obstacle scene (two of them with an empty set, which it proves; the others not), and
+    # on the two-obstacle states (fewer than three lines: nothing to test).
+    from cbfverify import multi
+
+    lam, u_max, _ox, _oy, _r, eps = _TABLE_I
+    calls = []
+    for pp, vv, _tt, cc, rr in (_dual_scene(), _multi_inputs()):
+        n, k = len(pp), len(rr)
+        calls.append((pp, vv, np.arange(n), cc, rr, lam, u_max, eps, multi._LO, multi._HI, multi._CERT_FACTOR,
+                      multi._GAMMA_B, multi._U, np.zeros((n, 2)), np.zeros(n), np.ones((n, k), np.bool_),
+                      np.ones(n, np.bool_)))
     return calls
 
 
@@ -1218,6 +1257,7 @@ ENTRY_POINTS: dict[str, tuple[str, str, Callable[[], list[tuple[Any, ...]]]]] = 
     "multi.single_fast": ("cbfverify._multi_kernels", "single_fast", _single_fast_calls),
     "multi.fast_rows": ("cbfverify._multi_fast", "fast_rows", _fast_rows_calls),
     "multi.quick_rows": ("cbfverify._multi_quick", "quick_rows", _quick_rows_calls),
+    "multi.empty_rows": ("cbfverify._multi_quick", "empty_rows", _empty_rows_calls),
     "multi.disk_rows": ("cbfverify._multi_disk", "disk_rows", _disk_rows_calls),
     "multi.feasible_rows": ("cbfverify._multi_disk", "feasible_rows", _feasible_rows_calls),
     "multi.saturate_flat": ("cbfverify._multi_kernels", "saturate_flat", _saturate_flat_calls),
@@ -1235,7 +1275,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "intersample.min_h": ("intersample.min_batch", "intersample.sign_unsure"),
     "intersample.enclose": ("intersample.enclose_batch",),
     "multi.rows": ("multi.multi_rows", "multi.single_rows", "multi.single_fast", "multi.saturate_flat"),
-    "multi.fast": ("multi.quick_rows", "multi.fast_rows", "multi.disk_rows", "multi.feasible_rows"),
+    "multi.fast": ("multi.quick_rows", "multi.empty_rows", "multi.fast_rows", "multi.disk_rows", "multi.feasible_rows"),
     "multi.select": ("multi.select_kernel",),
     "conformance": ("conformance.bounds_batch",),
     "sweeps.theorem": ("sweeps.thm_kernel",),

@@ -557,6 +557,17 @@ def _wstate(S, q):  # type: ignore[no-untyped-def]
     return S[_WX * B + q], S[_WY * B + q], S[_WR * B + q], S[_JST * B + q], S[_WOK * B + q]
 
 
+@numba.njit(cache=True, inline="always")
+def write_empty(i, k, u_out, bound, active, flag):  # type: ignore[no-untyped-def]
+    """Row ``i`` settled by certificate 4, the constraint set empty: ``u`` and the bound NaN, no active line."""
+    flag[i] = False
+    u_out[i, 0] = np.nan
+    u_out[i, 1] = np.nan
+    bound[i] = np.nan
+    for j in range(k):
+        active[i, j] = False
+
+
 @numba.njit(cache=True, error_model="numpy")
 def padded_scene(centres, radii, eps):  # type: ignore[no-untyped-def]
     """The scene padded to a multiple of :data:`_PAD` lines: (centres, radii, eps or +inf per line).
@@ -579,9 +590,12 @@ def padded_scene(centres, radii, eps):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
-def load_block(S, pf, vf, tf, s0, nb):  # type: ignore[no-untyped-def]
-    """States ``s0 .. s0 + nb`` of the inputs into the block's first six rows (p, v, t; the first stage's too)."""
-    B = BLOCK
+def load_block(S, pf, vf, tf, s0, nb, B):  # type: ignore[no-untyped-def]
+    """States ``s0 .. s0 + nb`` of the inputs into the first six rows (p, v, t) of a block of ``B`` states.
+
+    ``B`` is :data:`BLOCK` here and the first stage's own block size there (a constant either way,
+    once inlined).
+    """
     for q in range(nb):
         S[_PX * B + q] = pf[s0 + q, 0]
         S[_PY * B + q] = pf[s0 + q, 1]
@@ -787,7 +801,7 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
     uf = u_out.reshape(2 * n)  # u_out's rows, flat (a loop storing u_out[i, 0], u_out[i, 1] stays scalar)
     for s0 in range(0, n, B):
         nb = min(B, n - s0)
-        load_block(S, pf, vf, tf, s0, nb)
+        load_block(S, pf, vf, tf, s0, nb, BLOCK)
         _block(nb, S, L, cen, rad, val, par_ok, lam, lo, hi, f, gb, uu, cxm, cym, rm2, ph, bmax)
         if depth < 1:
             for q in range(nb):
@@ -872,12 +886,7 @@ def fast_rows(pf, vf, tf, centres, radii, lam, u_max, eps, lo, hi, cert, exact_r
                 certified, cx, cy, crho, on1, on2 = _search(L, W, q, k, jst, tx, ty, f, gb, uu, check_w)
             if on1 == -2:
                 # Certificate 4: the constraint set is empty (u NaN, as MultiFilterResult has it).
-                flag[i] = False
-                u_out[i, 0] = np.nan
-                u_out[i, 1] = np.nan
-                bound[i] = np.nan
-                for j in range(k):
-                    active[i, j] = False
+                write_empty(i, k, u_out, bound, active, flag)
                 continue
             if not certified:
                 count += 1
@@ -902,7 +911,8 @@ def fallback_fraction(p: NDArray[np.float64], v: NDArray[np.float64], u_nom: NDA
     """The fraction of rows the fast path flags (sent to ``multi_rows``) for these states and obstacles.
 
     The fast path of :func:`cbfverify.multi._fast_rows`: :mod:`cbfverify._multi_quick`'s first
-    stage, then :func:`fast_rows` on the rows it leaves. ``p, v, u_nom`` are ``(n, 2)``, ``u_nom``
+    stage, then :func:`fast_rows` on the rows it leaves, then certificate 4 over every triple
+    (``_multi_quick.empty_rows``) on the rest. ``p, v, u_nom`` are ``(n, 2)``, ``u_nom``
     unsaturated; the obstacles deduplicated, K >= 2. What ``benchmarks/bench_multi.py`` reports
     as the fast path's fallback fraction; with a lower ``depth`` (:func:`fast_rows`'s, on the rows
     the first stage leaves), the fraction left after that part.

@@ -101,8 +101,9 @@ back to the general path for any row it cannot settle. Two or more obstacles wit
 first take the KKT-certified fast path of :mod:`cbfverify._multi_fast` (a few O(K) steps of a
 dual active-set search per state, kept only where a certificate proves the candidate is the
 minimiser; its proof is that module's docstring; from :data:`_QUICK_MIN_K` obstacles up, its
-first certificates are first tried by the cheaper residuals of :mod:`cbfverify._multi_quick`,
-certified the same way), and the rows it cannot certify go to ``multi_rows`` and then,
+certificates up to the first dual step are first tried by the cheaper residuals of
+:mod:`cbfverify._multi_quick`, certified the same way, and the rows the search leaves are tested
+for an empty set over every triple of lines), and the rows it cannot certify go to ``multi_rows`` and then,
 as before, to the exact selection (:func:`_fast_then_rows`). With the
 disk the same fast path runs on the half-plane problem (a relaxation of the disk problem) and
 :mod:`cbfverify._multi_disk` keeps its answer where it is provably the disk problem's too (inside
@@ -1429,14 +1430,15 @@ def multi_filter(p: ArrayLike, v: ArrayLike, u_nom: ArrayLike, obstacles: Obstac
 
 
 #: The fast path's first stage (:mod:`cbfverify._multi_quick`) runs from this K up, where it pays
-#: for itself. Its answers meet the same contract (each certified within its bound of the exact
+#: for itself: since its vertex and dual steps were batched across blocks, at every K >= 2 (the
+#: fast path's). Its answers meet the same contract (each certified within its bound of the exact
 #: minimiser); on random scenes they are ``fast_rows``' rows with the same bits, and where two lines
 #: tie for the farthest up to rounding (near-duplicate obstacles) the two kernels may start from
 #: different lines, so that one settles a row the other leaves to ``multi_rows`` (another certified
 #: answer: tests/test_multi_quick.py). ``benchmarks/bench_multi_parts.py --k K`` prints the two
-#: stages' time over ``fast_rows`` alone; on the bench states it measured 1.01-1.05x at K = 2-5,
-#: 0.97-0.99x at 6, 0.93-0.96x at 8 and 0.83-0.85x at 12 and 16 (two rounds, one process each K).
-_QUICK_MIN_K = 6
+#: stages' time over ``fast_rows`` alone; on the bench states it measured 0.89x at K = 2, 0.76x at
+#: 3, 0.68x at 4, 0.63x at 5, 0.54-0.55x at 6 and 8 and 0.43x at 12 (one process each K).
+_QUICK_MIN_K = 2
 
 
 def _kernel_args(prm: FilterParams,
@@ -1460,7 +1462,11 @@ def _quick_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatAr
 def _fast_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArray, radii: FloatArray,
                prm: FilterParams, uo: FloatArray, bnd: FloatArray, active: BoolArray, flag: BoolArray, *,
                check_w: bool = True, depth: int = _multi_fast.DEPTH_FULL, quick: bool | None = None) -> int:
-    """The certified fast path of K >= 2: :func:`cbfverify._multi_quick.quick_rows`, then ``fast_rows`` on rows it left.
+    """The certified fast path of K >= 2: ``quick_rows``, ``fast_rows`` on rows it left, ``empty_rows`` on the rest.
+
+    :func:`cbfverify._multi_quick.quick_rows` first, then :func:`cbfverify._multi_fast.fast_rows` on
+    the rows it leaves, then :func:`cbfverify._multi_quick.empty_rows` (certificate 4 over every
+    triple) on the rows both leave; ``quick`` False runs ``fast_rows`` alone.
 
     ``pf, vf, tf`` ``(n, 2)`` C-contiguous
     float64 (``tf`` saturated), the obstacles deduplicated (K >= 2); fills ``uo`` ``(n, 2)``,
@@ -1486,6 +1492,10 @@ def _fast_rows(pf: FloatArray, vf: FloatArray, tf: FloatArray, centres: FloatArr
     nf = int(_multi_fast.fast_rows(pf[idx], vf[idx], tf[idx], centres, radii, *args, int(depth), uo_s, bnd_s, act_s,
                                    flag_s))
     uo[idx], bnd[idx], active[idx], flag[idx] = uo_s, bnd_s, act_s, flag_s
+    if nf and depth == _multi_fast.DEPTH_FULL:
+        # The rows both left: certificate 4 over every triple (most of them have an empty set).
+        nf -= int(_multi_quick.empty_rows(pf, vf, idx[flag_s], centres, radii, prm.lam, prm.u_max, prm.eps, _LO, _HI,
+                                          _CERT_FACTOR, _GAMMA_B, _U, uo, bnd, active, flag))
     return nf
 
 

@@ -32,7 +32,8 @@ obstacles (a row with :math:`\|A_k\|^2 < \epsilon` gets the lower bound :math:`-
 their answers are compared with ``multi_filter``'s on the feasible states (``*_max_dev``).
 
 Every time is the best of ``repeat`` runs (the least noisy estimate on a shared machine); the
-batch methods are timed interleaved, so that a change of machine load hits both sides of a ratio.
+batch methods and the QP sweeps are timed interleaved, in the same rounds, so that a change of
+machine load hits both sides of every ratio (the numpy path, kept for the record, is timed after).
 The goals of issue 18 (K = 1 within 2x of ``safety_filter``, K = 8 within 15x, and at K = 8 at
 least 100x faster per state than OSQP and DAQP) are reported as measured, met or not.
 """
@@ -272,24 +273,26 @@ def multi_bench(ks: Sequence[int] = (1, 8), *, n: int = 100_000, qp_states: int 
         obstacles, p, v, u = random_scene(np.random.default_rng([seed, k]), k, n, prm)
         one = FilterParams(lam=prm.lam, u_max=prm.u_max, eps=prm.eps, obstacle_center=obstacles[0].center,
                            obstacle_radius=obstacles[0].radius)
-        t_sf, t_m, t_md = interleaved_best([
-            lambda: safety_filter(p, v, u, one),  # noqa: B023
-            lambda: multi_filter(p, v, u, obstacles, prm),  # noqa: B023
-            lambda: multi_filter(p, v, u, obstacles, prm, norm_bound=True),  # noqa: B023
-        ], repeat)
-        m_np = min(n, 20_000)  # the old numpy path is slow: a slice suffices for its per-state cost
-        (t_np,) = interleaved_best([lambda: multi._multi_filter_numpy(  # noqa: B023
-            p[:m_np], v[:m_np], u[:m_np], obstacles, prm)], max(1, repeat // 2))  # noqa: B023
         m = min(qp_states, n)
         ref = multi_filter(p[:m], v[:m], u[:m], obstacles, prm)
         a, lo_b, ut = _qp_data(p[:m], v[:m], u[:m], obstacles, prm)
         x_osqp, run_osqp, sweep_osqp = _osqp_solve_all(a, lo_b, ut)
-        fns = [sweep_osqp]
+        fns = [
+            lambda: safety_filter(p, v, u, one),  # noqa: B023
+            lambda: multi_filter(p, v, u, obstacles, prm),  # noqa: B023
+            lambda: multi_filter(p, v, u, obstacles, prm, norm_bound=True),  # noqa: B023
+            sweep_osqp,
+        ]
         x_daqp = core_daqp = None
         if daqp_available():
             x_daqp, core_daqp, sweep_daqp = _daqp_solve_all(a, lo_b, ut)
             fns.append(sweep_daqp)
-        times = interleaved_best(fns, max(1, repeat // 2))
+        # Every method in the same rounds: the machine's speed drifts (1.7x within half an hour on
+        # the bench machine), and a ratio of two times from different rounds carried the drift.
+        t_sf, t_m, t_md, *times = interleaved_best(fns, repeat)
+        m_np = min(n, 20_000)  # the old numpy path is slow: a slice suffices for its per-state cost
+        (t_np,) = interleaved_best([lambda: multi._multi_filter_numpy(  # noqa: B023
+            p[:m_np], v[:m_np], u[:m_np], obstacles, prm)], max(1, repeat // 2))  # noqa: B023
         rows.append(MultiBenchRow(
             k=k, n=n, qp_states=m, safety_filter_ns=t_sf / n * 1e9, multi_ns=t_m / n * 1e9,
             multi_disk_ns=t_md / n * 1e9, multi_numpy_ns=t_np / m_np * 1e9, osqp_ns=times[0] / m * 1e9,
@@ -317,10 +320,11 @@ def _fallback(p: FloatArray, v: FloatArray, u: FloatArray, obstacles: Sequence[O
 
 
 #: The parts of the K >= 2 fast path, in order (:func:`fast_path_parts`): the first stage
-#: (:mod:`cbfverify._multi_quick`) at its depths 0-2, then ``fast_rows`` on the rows it leaves.
+#: (:mod:`cbfverify._multi_quick`) at its depths 0-3, then ``fast_rows`` on the rows it leaves.
 PARTS: tuple[str, ...] = ("first stage: block phase (residuals at t and w_{j*})", "first stage: certificates 1 and 2",
                           "first stage: the first vertex step",
-                          "fast_rows on the rows left (its search: dual steps, certificate 4)")
+                          "first stage: the first dual step (and certificate 4)",
+                          "fast_rows on the rows left (its search), then certificate 4 over every triple")
 
 
 def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int = 0,
@@ -329,7 +333,8 @@ def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int =
 
     The states of :func:`multi_bench` for this K (the same seed). The first stage
     (:func:`cbfverify._multi_quick.quick_rows`) is timed at its depths (0: the block phase
-    alone, every row flagged; 1: with certificates 1 and 2; 2: with the first vertex step), then
+    alone, every row flagged; 1: with certificates 1 and 2; 2: with the first vertex step; 3: with
+    the first dual step and certificate 4), then
     the whole fast path (:func:`cbfverify.multi._fast_rows`: the first stage, then
     :func:`cbfverify._multi_fast.fast_rows` on the rows it flags), interleaved with
     ``multi_filter`` (the kernels and the Python, saturation and fallback around them) and with
@@ -337,7 +342,7 @@ def fast_path_parts(k: int = 8, *, n: int = 50_000, repeat: int = 5, seed: int =
     stage, the baseline of its gain), best of ``repeat`` rounds. The difference of two entries
     is the cost of the part the later one adds (:data:`PARTS`), per state of the batch;
     ``flagged_fraction`` is the fraction of rows an entry leaves (to ``fast_rows``, for the first
-    three; to ``multi_rows``, for the last).
+    four; to ``multi_rows``, for the last).
     """
     from cbfverify.checks.multi import random_scene
 

@@ -90,6 +90,7 @@ MUTATIONS = [
                  ("S[_UR * B + q] = 0.0 if tk else wr", "S[_UR * B + q] = 1e-300 if tk else wr"),
                  marks=pytest.mark.slow),
     ("multi.rows", "multi.saturate_flat", ("out[2 * i + 1] = ty", "out[2 * i + 1] = ty * 1.5")),
+    ("multi.fast", "multi.empty_rows", ("found = True", "found = False")),
     ("multi.select", "multi.select_kernel", ("bound[i] = bnd", "bound[i] = 1.5 * bnd")),
     ("conformance", "conformance.bounds_batch", ("a2 = ax * ax + ay * ay", "a2 = ax * ax + ay * ay * 1.5")),
     ("sweeps.theorem", "sweeps.thm_kernel", ("margin[i] = res / scale", "margin[i] = 1.5 * res / scale")),

@@ -73,11 +73,13 @@ def test_quick_rows_settles_what_fast_rows_settles_with_the_same_bits(k: int, pr
     assert not (kept & full[0]).any()
     for a, b in zip(q[1:], full[1:], strict=True):
         assert _bits(a[kept], b[kept])
-    # The two stages together: fast_rows' rows, bit for bit (the rows quick_rows leaves go to it).
+    # The stages together: fast_rows' rows, bit for bit (the rows quick_rows leaves go to it), and
+    # rows empty_rows proves empty among those fast_rows leaves (u NaN; infeasible: its test below).
     both = fast_flags(p, v, u, obs, prm)
     for a, b in zip(both, full, strict=True):
         assert _bits(a[~full[0]], b[~full[0]])
-    assert _bits(both[0], full[0])
+    extra = ~both[0] & full[0]
+    assert not (both[0] & ~full[0]).any() and np.isnan(both[2][extra]).all()
 
 
 def _extreme_states(rng: np.random.Generator, n: int) -> list[tuple[Any, ...]]:
@@ -262,10 +264,19 @@ def test_vertex_step_exclusion_rejects_a_wrong_vertex() -> None:
               multi._GAMMA_B, multi._U, cxm, cym, rm2, ph, bmax, und)
     assert S[mq._JST * B] == 1.0  # the block's own j* is the farthest line, m's
     S[mq._JST * B], S[mq._M * B] = 0.0, 1.0  # the broken selection
-    args = (S, L, 0, 2, cen, rad, prm.eps, prm.lam, multi._CERT_FACTOR, multi._GAMMA_B, multi._U, rm2,
-            multi._EXACT_REL)
-    good = mq._vertex_step(*args, True, und)
-    broken = mq._vertex_step(*args, False, und)
+
+    def vertex_step(check_w: bool) -> tuple[bool, float, float, float]:
+        # The kernel's vertex step on the block's one row: gathered into a batch, then certified.
+        V = mq.VBATCH
+        C, rows = np.zeros(mq._NC * V), np.zeros(V, np.int64)
+        nv = mq._vertex_gather(1, 0, S, L, C, rows, 0, np.zeros(B, np.int64), 2, cen, rad, prm.lam, check_w)
+        assert nv == 1
+        mq._vertex_batch(nv, C, 2, cen, rad, prm.eps, prm.lam, multi._CERT_FACTOR, multi._GAMMA_B, multi._U, rm2,
+                         multi._EXACT_REL, und)
+        return C[mq._COK * V] == 1.0, C[mq._CUX * V], C[mq._CUY * V], C[mq._CUR * V]
+
+    good = vertex_step(True)
+    broken = vertex_step(False)
     assert not good[0]
     assert broken[0]
     q = ref_qp(p[0], v[0], t[0], obs, prm)
@@ -273,6 +284,81 @@ def test_vertex_step_exclusion_rejects_a_wrong_vertex() -> None:
     # The real path certifies the exact minimiser's candidate.
     f, uo, bnd, _ = quick(p, v, t, obs, prm)
     assert not f[0] and _exact_dist(uo[0, 0], uo[0, 1], q) <= bnd[0]
+
+
+def _dual_step(obs: list[Obstacle], prm: FilterParams, lines: tuple[int, int, int], check_w: bool = True,
+               kernel: Any = None) -> tuple[bool, list[tuple[bool, float, float, float]]]:
+    """The dual step (``kernel``: _dual_batch or a mutated copy) on p = v = t = 0, lines a, b, c as given.
+
+    Returns (certificate 4, [(certified, x, y, radius) for the vertices of a and c, of b and c]).
+    """
+    cen, rad = multi._check_obstacles(obs)
+    _ok, cxm, cym, rm2, _ph, _bmax = multi._multi_fast.scene_domain(cen, rad, prm.lam, prm.u_max, multi._LO,
+                                                                    multi._HI)
+    V = mq.DBATCH
+    D = np.zeros(mq._ND * V)
+    D[mq._DEX * V], D[mq._DEY * V] = cxm, cym  # |p| + max |c|, p = 0
+    for j, fld in zip(lines, (mq._DAX, mq._DBX, mq._DCX), strict=True):
+        D[[fld * V, (fld + 1) * V, (fld + 2) * V, (fld + 3) * V]] = cen[j, 0], cen[j, 1], rad[j], float(j)
+    und = mq.underflow_term(prm.lam, cxm, cym, multi._HI)
+    (kernel or mq._dual_batch)(1, D, len(rad), prm.eps, cen, rad, prm.lam, multi._CERT_FACTOR, multi._GAMMA_B,
+                               multi._U, rm2, multi._EXACT_REL, check_w, und)
+    return D[mq._DEMPTY * V] == 1.0, [(D[(f + 6) * V] == 1.0, D[f * V], D[(f + 1) * V], D[(f + 2) * V])
+                                      for f in (mq._DV1, mq._DV2)]
+
+
+#: Lines at p = v = 0 (a.x >= b): a: x >= 1 (distance 1 from t = 0), c: x + 0.1 y >= 2 (distance
+#: ~1.99, its projection ~(1.98, 0.198) satisfies a), b: 10x + 10y >= -49 (t satisfies it).
+_DUAL_LINES = [(1.0, 0.0, 1.0), (1.0, 0.1, 2.0), (10.0, 10.0, -49.0)]
+
+
+def test_dual_step_exclusion_rejects_a_wrong_vertex() -> None:
+    # Certificate 3's exclusions in the dual step: as in the vertex step (above), with a = j* the
+    # farthest line they hold by geometry up to rounding, so the dual step is given lines whose a
+    # is the nearer: the true minimiser is w_c, the vertex of a and c, (1, 10), is wrong and
+    # satisfies b. With the exclusions no candidate is certified (the row goes to fast_rows);
+    # without them (check_w False) the wrong vertex is.
+    from tests.test_multi import ref_qp
+
+    prm = FilterParams()
+    obs, p, v, t = _lines_state(_DUAL_LINES)
+    empty, cands = _dual_step(obs, prm, (0, 2, 1))
+    assert not empty and not any(c[0] for c in cands)
+    empty, cands = _dual_step(obs, prm, (0, 2, 1), check_w=False)
+    assert not empty and cands[0][0]
+    q = ref_qp(p[0], v[0], t[0], obs, prm)
+    assert q is not None and _exact_dist(cands[0][1], cands[0][2], q) > 1e6 * cands[0][3]
+
+
+def _empty_wrong(kernel: Any = None) -> tuple[int, int]:
+    """(rows ``kernel`` (empty_rows or a mutated copy) proves empty, run on every row; those found feasible).
+
+    Random eight- and five-obstacle scenes; the reference is multi_filter without the fast path
+    (multi_rows and the exact selection).
+    """
+    settled = wrong = 0
+    for seed, k in ((90, 8), (91, 8), (92, 5)):
+        prm = FilterParams()
+        obs, p, v, u = mcheck.random_scene(np.random.default_rng(seed), k, 20_000, prm)
+        cen, rad = multi._dedupe(*multi._check_obstacles(obs))[:2]
+        pf, vf = np.ascontiguousarray(p), np.ascontiguousarray(v)
+        n = len(pf)
+        flag = np.ones(n, bool)
+        (kernel or mq.empty_rows)(pf, vf, np.arange(n), cen, rad, prm.lam, prm.u_max, prm.eps, multi._LO, multi._HI,
+                                  multi._CERT_FACTOR, multi._GAMMA_B, multi._U, np.zeros((n, 2)), np.zeros(n),
+                                  np.zeros((n, len(rad)), bool), flag)
+        ref = multi._multi_filter_impl(p[~flag], v[~flag], u[~flag], obs, prm, norm_bound=False, fast=False)
+        settled += int((~flag).sum())
+        wrong += int(ref.feasible.sum())
+    return settled, wrong
+
+
+def test_empty_rows_proves_only_empty_sets() -> None:
+    # Certificate 4 over every triple, run on every row of random scenes (not only the few the
+    # fast path leaves): each row it proves empty is infeasible by multi_rows and the exact
+    # selection.
+    settled, wrong = _empty_wrong()
+    assert settled >= 20 and wrong == 0
 
 
 def test_out_of_domain_rows_and_depths_are_flagged() -> None:
@@ -284,10 +370,20 @@ def test_out_of_domain_rows_and_depths_are_flagged() -> None:
     assert flag[5] and flag[7] and not flag.all()
     assert quick(p, v, t, obs, prm, depth=0)[0].all()
     one = quick(p, v, t, obs, prm, depth=1)
-    two = quick(p, v, t, obs, prm)
-    assert one[0].sum() > two[0].sum()
+    two = quick(p, v, t, obs, prm, depth=2)
+    three = quick(p, v, t, obs, prm)
+    assert one[0].sum() > two[0].sum() > three[0].sum()
     assert not (one[3][~one[0]].sum(axis=1) > 1).any()  # depth 1: no vertex certificate
     assert (two[3][~two[0]].sum(axis=1) == 2).any()
+    # What a lower depth settles, a higher one settles the same. Depth 2 never proves a set empty;
+    # the dual step does (certificate 4: u and bound NaN), on eight obstacles.
+    obs, p, v, u = mcheck.random_scene(np.random.default_rng(88), 8, 4000, prm)
+    t = saturate(u, prm.u_max)
+    two, three = quick(p, v, t, obs, prm, depth=2), quick(p, v, t, obs, prm)
+    assert (~two[0] <= ~three[0]).all() and three[0].sum() < two[0].sum() / 4
+    for a, b in zip(two[1:], three[1:], strict=True):
+        assert _bits(a[~two[0]], b[~two[0]])
+    assert not np.isnan(two[2][~two[0]]).any() and np.isnan(three[2][~three[0]]).any()
 
 
 def test_a_ranking_tie_can_settle_a_row_fast_rows_leaves() -> None:
@@ -358,16 +454,34 @@ def test_mutated_first_stages_are_caught() -> None:
         block = mutated(mq._block, "    l4 = 4 * lam\n", "    l4 = 4 * lam\n", callees=callees)  # no-op: a copy
         return mutated(mq.quick_rows, "    count = 0\n", "    count = 0\n", callees={"_block": block})
 
+    def with_dual(find: tuple[str, str] = ("    W = DBATCH\n", "    W = DBATCH\n"), **callees: Any) -> Any:
+        dual = mutated(mq._dual_batch, *find, callees=callees)
+        return mutated(mq.quick_rows, "    count = 0\n", "    count = 0\n", callees={"_dual_batch": dual})
+
     kernels = {
         "t: surely satisfied at 0": with_block(_tl=mutated(mq._tl, "    sure = rg < -e\n", "    sure = rg < 0.0\n")),
         "t: surely violated at 0": with_block(_tl=mutated(mq._tl, "    viol = rg > e\n", "    viol = rg > 0.0\n")),
         "w: surely satisfied at 0": with_block(_wl=mutated(mq._wl, "(wok if rg < -e else 0.0)",
                                                              "(wok if rg < 0.0 else 0.0)")),
         "vertex: other lines unchecked": mutated(mq.quick_rows, "    count = 0\n", "    count = 0\n", callees={
-            "_vertex_step": mutated(mq._vertex_step, "_at(L, j, _T3, q)) < -e):", "_at(L, j, _T3, q)) < 1e300):")}),
+            "_vertex_batch": mutated(mq._vertex_batch, "if (skip | (r < -e)) else 0.0",
+                                     "if (skip | (r < 1e300)) else 0.0")}),
+        "dual step: other lines unchecked": with_dual(_test=mutated(mq._test, "(skip | (r < -D[(fld + 5) * W + c]))",
+                                                                     "(skip | (r < 1e300))")),
+        "certificate 4: a vertex's test dropped": with_dual(
+            find=("& bcok & a_bc)", "& bcok)")),
     }
     for name, kernel in kernels.items():
         assert _kernel_failures(kernel), name
+    # The dual step's exclusion for l, on the constructed lines of its test (random rows never
+    # reach it, as for the vertex step's exclusion for m).
+    dual = mutated(mq._dual_batch, "& ((sc | (not check_w)) | (fc & a_wc)))", ")")
+    assert _dual_step(_lines_state(_DUAL_LINES)[0], FilterParams(), (0, 2, 1), kernel=dual)[1][0][0]
+    # Not mutated: certificate 4's projection tests. Each is implied by the two vertex tests it is
+    # combined with (module docstring), so dropping one changes no answer.
+    # Certificate 4 over every triple (empty_rows): with one of its vertex tests dropped, rows with
+    # a nonempty set are declared empty.
+    assert _empty_wrong(mutated(mq.empty_rows, "((vm[a, c] >> b) & 1) == 1 and ", ""))[1] > 0
     for old, new in (("(2 * gb * mst + 2 * (ex + ey) * rho)", "(gb * mst / 2 + 2 * (ex + ey) * rho)"),
                      ("(2 * gb * mst + 2 * (ex + ey) * rho)", "(2 * gb * mst + 0 * (ex + ey) * rho)")):
         assert _band_failures(mutated(mq._band, old, new))[0] > 0, new
