@@ -332,9 +332,12 @@ def test_the_sweep_puts_its_outputs_in_place_in_a_step_an_interrupt_cannot_split
     from cbfverify.interrupts import deferred_interrupts
     from cbfverify.output import staged_dir
 
+    # signal.raise_signal, not os.kill: it is delivered to this (the main) thread before it returns.
+    # os.kill lets the kernel pick any thread of the process, and one CI run (the machine loaded by
+    # a second job) saw the block end with the signal not yet handled ("DID NOT RAISE").
     with pytest.raises(KeyboardInterrupt):
         with deferred_interrupts():
-            os.kill(os.getpid(), signal.SIGINT)
+            signal.raise_signal(signal.SIGINT)
             done = True  # reached: the signal waits for the end of the block
     assert done and signal.getsignal(signal.SIGINT) is signal.default_int_handler
     (tmp_path / "a.txt").write_text("old")
@@ -343,7 +346,7 @@ def test_the_sweep_puts_its_outputs_in_place_in_a_step_an_interrupt_cannot_split
         with staged_dir(tmp_path, ("a.txt", "b.txt")) as stage:
             (stage / "a.txt").write_text("new")
             (stage / "b.txt").write_text("new")
-            os.kill(os.getpid(), signal.SIGINT)  # arrives before the step: nothing is put in place
+            signal.raise_signal(signal.SIGINT)  # arrives before the step: nothing is put in place
     assert _snapshot(tmp_path) == {"a.txt": b"old", "mine.txt": b"the user's"}
 
 
