@@ -328,25 +328,46 @@ def test_an_interrupt_while_the_sweep_writes_leaves_the_previous_outputs(tmp_pat
     assert _snapshot(tmp_path) == before  # nothing of the new run, no staging directory left
 
 
-def test_the_sweep_puts_its_outputs_in_place_in_a_step_an_interrupt_cannot_split(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from cbfverify.interrupts import deferred_interrupts
-    from cbfverify.output import staged_dir
+#: The interrupt-step test's body, run in a fresh interpreter (argv[1]: the output directory).
+_STEP_SCRIPT = """
+import json, os, signal, sys
+from pathlib import Path
+from cbfverify.interrupts import deferred_interrupts
+from cbfverify.output import staged_dir
+out, d = {}, Path(sys.argv[1])
+done = False
+try:
+    with deferred_interrupts():
+        os.kill(os.getpid(), signal.SIGINT)
+        done = True  # reached: the signal waits for the end of the block
+except KeyboardInterrupt:
+    out["first"] = "raised"
+out["done"] = done
+out["restored"] = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+try:
+    with staged_dir(d, ("a.txt", "b.txt")) as stage:
+        (stage / "a.txt").write_text("new")
+        (stage / "b.txt").write_text("new")
+        os.kill(os.getpid(), signal.SIGINT)  # arrives before the step: nothing is put in place
+except KeyboardInterrupt:
+    out["second"] = "raised"
+print(json.dumps(out))
+"""
 
-    # signal.raise_signal, not os.kill: it is delivered to this (the main) thread before it returns.
-    # os.kill lets the kernel pick any thread of the process, and one CI run (the machine loaded by
-    # a second job) saw the block end with the signal not yet handled ("DID NOT RAISE").
-    with pytest.raises(KeyboardInterrupt):
-        with deferred_interrupts():
-            signal.raise_signal(signal.SIGINT)
-            done = True  # reached: the signal waits for the end of the block
-    assert done and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+def test_the_sweep_puts_its_outputs_in_place_in_a_step_an_interrupt_cannot_split(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # In a fresh interpreter: in the test process the first block ended twice in two CI runs (of
+    # four, not reproduced alone or under a watcher of the handlers and the signal mask) with the
+    # signal not delivered; the behaviour tested is one process's own signal handling.
+    import subprocess
+    import sys
+
     (tmp_path / "a.txt").write_text("old")
     (tmp_path / "mine.txt").write_text("the user's")
-    with pytest.raises(KeyboardInterrupt):
-        with staged_dir(tmp_path, ("a.txt", "b.txt")) as stage:
-            (stage / "a.txt").write_text("new")
-            (stage / "b.txt").write_text("new")
-            signal.raise_signal(signal.SIGINT)  # arrives before the step: nothing is put in place
+    run = subprocess.run([sys.executable, "-c", _STEP_SCRIPT, str(tmp_path)], capture_output=True, text=True,
+                         timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout) == {"first": "raised", "done": True, "restored": True, "second": "raised"}
     assert _snapshot(tmp_path) == {"a.txt": b"old", "mine.txt": b"the user's"}
 
 
