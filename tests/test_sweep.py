@@ -335,6 +335,9 @@ from pathlib import Path
 from cbfverify.interrupts import deferred_interrupts
 from cbfverify.output import staged_dir
 out, d = {}, Path(sys.argv[1])
+# Ctrl-C's handler, as at a terminal: a process started in the background by a shell without job
+# control (a CI script's `cmd &`) inherits SIGINT ignored, and Python then installs no handler.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 done = False
 try:
     with deferred_interrupts():
@@ -356,9 +359,10 @@ print(json.dumps(out))
 
 
 def test_the_sweep_puts_its_outputs_in_place_in_a_step_an_interrupt_cannot_split(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    # In a fresh interpreter: in the test process the first block ended twice in two CI runs (of
-    # four, not reproduced alone or under a watcher of the handlers and the signal mask) with the
-    # signal not delivered; the behaviour tested is one process's own signal handling.
+    # In a fresh interpreter, with Ctrl-C's handler installed first (the script): this test had
+    # assumed the test process's SIGINT handler was Python's, and failed ("DID NOT RAISE") in a
+    # pytest started in the background by a shell, where SIGINT is inherited ignored (an ignored
+    # SIGINT held by deferred_interrupts is, correctly, still ignored when delivered).
     import subprocess
     import sys
 
