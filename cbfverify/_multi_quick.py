@@ -262,16 +262,21 @@ def _line_data(px, py, vx, vy, cx, cy, rj, epsj, lam):  # type: ignore[no-untype
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
+def _line_t(px, py, cx, cy, rr, eps, l2):  # type: ignore[no-untyped-def]
+    """A line's ``p - c``, ``D``, ``lam^2 (D - r^2)`` (for :func:`_resid`) and its guard: every pass's operations."""
+    dx = px - cx
+    dy = py - cy
+    dd = dx * dx + dy * dy
+    return dx, dy, dd, l2 * (dd - rr), 4.0 * dd >= eps
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _tl(Lg, i, q, px, py, p2, gx, gy, e, cx, cy, rr, epsj, fj, l2, tok, js, jd):  # type: ignore[no-untyped-def]
     """Line ``i`` of a pass at t: its sign into ``Lg``; the updated accumulators (t feasible, j*, R^2/D)."""
     o = i * _NF * BLOCK
     B = BLOCK
-    dx = px - cx
-    dy = py - cy
-    dd = dx * dx + dy * dy
-    t3 = l2 * (dd - rr)
+    dx, dy, dd, t3, gj = _line_t(px, py, cx, cy, rr, epsj, l2)
     r = _resid(p2, gx, gy, dx, dy, t3)
-    gj = 4.0 * dd >= epsj
     rg = r if gj else -np.inf
     sure = rg < -e
     viol = rg > e
@@ -284,11 +289,9 @@ def _tl(Lg, i, q, px, py, p2, gx, gy, e, cx, cy, rr, epsj, fj, l2, tok, js, jd):
 @numba.njit(cache=True, error_model="numpy", inline="always")
 def _wl(px, py, cx, cy, rr, epsj, l2, p2, gx, gy, e, js, fj, wok, m, md):  # type: ignore[no-untyped-def]
     """Line ``fj`` at w_{j*}, its data recomputed (``_tl``'s operations): certificate 2's test and m, updated."""
-    dx = px - cx
-    dy = py - cy
-    dd = dx * dx + dy * dy
-    r = _resid(p2, gx, gy, dx, dy, l2 * (dd - rr))
-    skip = (js == fj) | (not (4.0 * dd >= epsj))
+    dx, dy, dd, t3, gj = _line_t(px, py, cx, cy, rr, epsj, l2)
+    r = _resid(p2, gx, gy, dx, dy, t3)
+    skip = (js == fj) | (not gj)
     rg = -np.inf if skip else r
     viol = rg > e
     d = r * r / dd if viol else -np.inf
@@ -465,8 +468,8 @@ def _vertex_gather(nb, s0, S, L, C, VI, nv, Q, k, cen, rad, lam, check_w):  # ty
         C[_C2Y * V + c] = cen[j1, 1]
         C[_C2R * V + c] = rad[j1]
         # Line j*'s data for its residual at w_m (_tl's operations).
-        djx, djy, djt, _gj = _line_t(S[_PX * B + q], S[_PY * B + q], cen[jst, 0], cen[jst, 1], rad[jst] * rad[jst],
-                                     0.0, l2)
+        djx, djy, _dd, djt, _gj = _line_t(S[_PX * B + q], S[_PY * B + q], cen[jst, 0], cen[jst, 1],
+                                          rad[jst] * rad[jst], 0.0, l2)
         C[_CJX * V + c] = djx
         C[_CJY * V + c] = djy
         C[_CJT * V + c] = djt
@@ -543,12 +546,10 @@ def _vertex_batch(nv, C, k, cen, rad, eps, lam, f, gb, uu, rm2, exact_rel, und):
         rr = rad[j] * rad[j]
         fj = float(j)
         for c in range(nv):
-            dx = C[_CPX * V + c] - cx
-            dy = C[_CPY * V + c] - cy
-            dd = dx * dx + dy * dy
-            r = _resid(C[_CP2 * V + c], C[_CGX * V + c], C[_CGY * V + c], dx, dy, l2 * (dd - rr))
+            dx, dy, dd, t3, gj = _line_t(C[_CPX * V + c], C[_CPY * V + c], cx, cy, rr, eps, l2)
+            r = _resid(C[_CP2 * V + c], C[_CGX * V + c], C[_CGY * V + c], dx, dy, t3)
             e = C[_CE * V + c]
-            skip = (C[_CI1 * V + c] == fj) | (C[_CJ1 * V + c] == fj) | (not (4.0 * dd >= eps))
+            skip = (C[_CI1 * V + c] == fj) | (C[_CJ1 * V + c] == fj) | (not gj)
             C[_COK * V + c] = C[_COK * V + c] if (skip | (r < -e)) else 0.0
             d = r * r / dd if ((not skip) & (r > e)) else -np.inf
             far = d > C[_CLD * V + c]
@@ -599,15 +600,6 @@ def _dual_gather(nv, C, VI, D, DI, nd, cen, rad):  # type: ignore[no-untyped-def
             D[(dst + 3) * W + nd] = float(j)
         nd += 1
     return nd
-
-
-@numba.njit(cache=True, error_model="numpy", inline="always")
-def _line_t(px, py, cx, cy, rr, eps, l2):  # type: ignore[no-untyped-def]
-    """A line's data for :func:`_resid` (``p - c``, ``lam^2 (D - r^2)``) and its guard, by ``_tl``'s operations."""
-    dx = px - cx
-    dy = py - cy
-    dd = dx * dx + dy * dy
-    return dx, dy, l2 * (dd - rr), 4.0 * dd >= eps
 
 
 @numba.njit(cache=True, error_model="numpy", inline="always")
@@ -682,9 +674,9 @@ def _dual_batch(nd, D, k, eps, cen, rad, lam, f, gb, uu, rm2, exact_rel, check_w
         ra = D[_DAR * W + c]
         rb = D[_DBR * W + c]
         rc = D[_DCR * W + c]
-        dxa, dya, t3a, ga = _line_t(px, py, D[_DAX * W + c], D[_DAY * W + c], ra * ra, eps, l2)
-        dxb, dyb, t3b, gb_ = _line_t(px, py, D[_DBX * W + c], D[_DBY * W + c], rb * rb, eps, l2)
-        dxc, dyc, t3c, gc = _line_t(px, py, D[_DCX * W + c], D[_DCY * W + c], rc * rc, eps, l2)
+        dxa, dya, _da, t3a, ga = _line_t(px, py, D[_DAX * W + c], D[_DAY * W + c], ra * ra, eps, l2)
+        dxb, dyb, _db, t3b, gb_ = _line_t(px, py, D[_DBX * W + c], D[_DBY * W + c], rb * rb, eps, l2)
+        dxc, dyc, _dc, t3c, gc = _line_t(px, py, D[_DCX * W + c], D[_DCY * W + c], rc * rc, eps, l2)
         # t's signs (_tl's): surely violated, surely satisfied or not guarded.
         gtx, gty, et = _point(tx, ty, 0.0, vx, vy, p2, ex, ey, l4, l2, rm2, und, f, gb)
         rta = _resid(p2, gtx, gty, dxa, dya, t3a) if ga else -np.inf
@@ -743,7 +735,7 @@ def _dual_batch(nd, D, k, eps, cen, rad, lam, f, gb, uu, rm2, exact_rel, check_w
         rr = rad[j] * rad[j]
         fj = float(j)
         for c in range(nd):
-            dx, dy, t3, gj = _line_t(D[_DPX * W + c], D[_DPY * W + c], cx, cy, rr, eps, l2)
+            dx, dy, _dd, t3, gj = _line_t(D[_DPX * W + c], D[_DPY * W + c], cx, cy, rr, eps, l2)
             p2 = D[_DP2 * W + c]
             own_a = D[_DAI * W + c] == fj
             own_b = D[_DBI * W + c] == fj
@@ -909,7 +901,7 @@ def empty_rows(pf, vf, rows, centres, radii, lam, u_max, eps, lo, hi, cert, gamm
         ex = abs(px) + cxm
         ey = abs(py) + cym
         for j in range(k):
-            dx, dy, t3, _gj = _line_t(px, py, centres[j, 0], centres[j, 1], radii[j] * radii[j], eps, l2)
+            dx, dy, _dd, t3, _gj = _line_t(px, py, centres[j, 0], centres[j, 1], radii[j] * radii[j], eps, l2)
             lt[j, 0] = dx
             lt[j, 1] = dy
             lt[j, 2] = t3
